@@ -1,0 +1,196 @@
+//! Measuring the forward pass: work (FLOP) per forward, wall time, peak memory, load.
+//! Used by `guided-stereo bench`; numbers are reported, never asserted.
+
+use std::time::Instant;
+
+use burn::prelude::*;
+use serde::Serialize;
+
+use crate::model::{PsmNet, Variant};
+
+/// Convolution work of one forward pass in FLOP (2 per multiply-add), counted the way
+/// PyTorch's `FlopCounterMode` counts it (convolutions only; a transposed convolution counts
+/// its input positions). Stacked hourglass: 369.39 GFLOP at 256x512, 1350.59 at 384x1248.
+pub fn forward_flop(variant: Variant, h: usize, w: usize, max_disp: usize, pools: [usize; 4]) -> f64 {
+    let half = |n: usize| n.div_ceil(2);
+    let (h2, w2) = (half(h), half(w));
+    let (h4, w4) = (half(h2), half(w2));
+    let (a2, a4) = ((h2 * w2) as f64, (h4 * w4) as f64);
+    let conv = |cin: usize, cout: usize, k: usize, area: f64| 2.0 * (cin * cout * k) as f64 * area;
+    let mut fe = conv(3, 32, 9, a2) + 2.0 * conv(32, 32, 9, a2); // firstconv
+    fe += 6.0 * conv(32, 32, 9, a2); // layer1
+    fe += conv(32, 64, 9, a4) + conv(64, 64, 9, a4) + conv(32, 64, 1, a4);
+    fe += 30.0 * conv(64, 64, 9, a4); // layer2
+    fe += conv(64, 128, 9, a4) + conv(128, 128, 9, a4) + conv(64, 128, 1, a4);
+    fe += 4.0 * conv(128, 128, 9, a4); // layer3
+    fe += 6.0 * conv(128, 128, 9, a4); // layer4
+    for k in pools {
+        fe += conv(128, 32, 1, ((h4 / k) * (w4 / k)) as f64);
+    }
+    fe += conv(320, 128, 9, a4) + conv(128, 32, 1, a4);
+    let d4 = max_disp / 4;
+    let v = (d4 * h4 * w4) as f64;
+    let v8 = (half(d4) * half(h4) * half(w4)) as f64;
+    let v64 = (half(half(d4)) * half(half(h4)) * half(half(w4))) as f64;
+    let head = conv(32, 32, 27, v) + conv(32, 1, 27, v);
+    let mut agg = conv(64, 32, 27, v) + conv(32, 32, 27, v) + 2.0 * conv(32, 32, 27, v);
+    match variant {
+        Variant::Stacked => {
+            let hg = conv(32, 64, 27, v8)
+                + conv(64, 64, 27, v8)
+                + conv(64, 64, 27, v64)
+                + conv(64, 64, 27, v64)
+                + conv(64, 64, 27, v64) // conv5 (transposed): input at 1/16
+                + conv(64, 32, 27, v8); // conv6 (transposed): input at 1/8
+            agg += 3.0 * hg + 3.0 * head;
+        }
+        Variant::Basic => agg += 3.0 * 2.0 * conv(32, 32, 27, v) + head,
+    }
+    2.0 * fe + agg
+}
+
+/// Peak resident memory of this process so far (`VmHWM`), in bytes, where Linux tells it.
+pub fn peak_rss_bytes() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
+/// Resets the kernel's peak-RSS counter of this process (Linux `clear_refs` 5), so that
+/// each benchmark size reports its own peak. Returns false where unsupported.
+pub fn reset_peak_rss() -> bool {
+    std::fs::write("/proc/self/clear_refs", "5").is_ok()
+}
+
+/// The 1-minute load average, where Linux tells it.
+pub fn load_average() -> Option<f64> {
+    std::fs::read_to_string("/proc/loadavg")
+        .ok()?
+        .split_whitespace()
+        .next()?
+        .parse()
+        .ok()
+}
+
+/// Result of timing one configuration.
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchResult {
+    /// What was timed (`eval-forward`).
+    pub mode: String,
+    /// Network variant.
+    pub variant: Variant,
+    /// Input height.
+    pub height: usize,
+    /// Input width.
+    pub width: usize,
+    /// Disparity levels.
+    pub max_disp: usize,
+    /// Backend name.
+    pub backend: String,
+    /// rayon worker threads.
+    pub threads: usize,
+    /// Seconds of every timed run (after one warm-up).
+    pub runs_s: Vec<f64>,
+    /// Fastest run.
+    pub min_s: f64,
+    /// Median run.
+    pub median_s: f64,
+    /// Convolution work per forward, GFLOP.
+    pub gflop: f64,
+    /// `gflop / min_s`.
+    pub gflops_at_min: f64,
+    /// `gflop / median_s`.
+    pub gflops_at_median: f64,
+    /// Peak RSS during this configuration, MiB (None where unknown).
+    pub peak_rss_mib: Option<f64>,
+    /// 1-minute load average before and after.
+    pub load_before: Option<f64>,
+    /// 1-minute load average after the runs.
+    pub load_after: Option<f64>,
+}
+
+/// Median of a non-empty slice.
+pub fn median(xs: &[f64]) -> f64 {
+    let mut v = xs.to_vec();
+    v.sort_by(|a, b| a.total_cmp(b));
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
+/// Times the evaluation forward of `net` on a deterministic pseudo-random pair of `h x w`
+/// (the right image is the left shifted by 8 px), one warm-up then `runs` timed runs.
+pub fn bench_forward(net: &PsmNet, h: usize, w: usize, runs: usize, backend: &str) -> BenchResult {
+    let device = net.feature_extraction.firstconv[0].conv.weight.device();
+    let mut state = 0x2545F4914F6CDD1Du64;
+    let mut next = || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        (state >> 40) as f32 / (1u64 << 24) as f32 * 4.0 - 2.0
+    };
+    let data: Vec<f32> = (0..3 * h * w).map(|_| next()).collect();
+    let left = Tensor::<4>::from_data(TensorData::new(data, [1, 3, h, w]), &device);
+    let right = Tensor::cat(
+        vec![
+            left.clone().slice(s![.., .., .., 8..]),
+            left.clone().slice(s![.., .., .., ..8]),
+        ],
+        3,
+    );
+    let load_before = load_average();
+    reset_peak_rss();
+    let run = || {
+        let t = Instant::now();
+        let d = net.forward(left.clone(), right.clone());
+        let _ = d.into_data();
+        t.elapsed().as_secs_f64()
+    };
+    run();
+    let runs_s: Vec<f64> = (0..runs.max(1)).map(|_| run()).collect();
+    let min_s = runs_s.iter().copied().fold(f64::INFINITY, f64::min);
+    let median_s = median(&runs_s);
+    let variant = match net.aggregation {
+        crate::hourglass::Aggregation::Stacked(_) => Variant::Stacked,
+        crate::hourglass::Aggregation::Basic(_) => Variant::Basic,
+    };
+    let gflop = forward_flop(variant, h, w, net.max_disp, net.spp_pools) / 1e9;
+    BenchResult {
+        mode: "eval-forward".into(),
+        variant,
+        height: h,
+        width: w,
+        max_disp: net.max_disp,
+        backend: backend.into(),
+        threads: rayon::current_num_threads(),
+        runs_s,
+        min_s,
+        median_s,
+        gflop,
+        gflops_at_min: gflop / min_s,
+        gflops_at_median: gflop / median_s,
+        peak_rss_mib: peak_rss_bytes().map(|b| b as f64 / 1048576.0),
+        load_before,
+        load_after: load_average(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flop_count_matches_torch_flop_counter() {
+        // Figures of the PyTorch peer (FlopCounterMode), shared/peer/bench_torch.py.
+        let p = [64, 32, 16, 8];
+        let g = |v, h, w| forward_flop(v, h, w, 192, p) / 1e9;
+        assert!((g(Variant::Stacked, 256, 512) - 369.39).abs() < 0.01);
+        assert!((g(Variant::Stacked, 384, 1248) - 1350.59).abs() < 0.01);
+        assert!((g(Variant::Basic, 256, 512) - 377.54).abs() < 0.01);
+        assert!((g(Variant::Basic, 384, 1248) - 1380.40).abs() < 0.01);
+    }
+}

@@ -1,0 +1,327 @@
+//! Dense disparity maps: the type, the file formats (KITTI 16-bit PNG, PFM), the colour map
+//! and the conversion to depth. Every writer is atomic (temporary file, then rename).
+
+use std::io::Write;
+use std::path::Path;
+
+use crate::error::{Error, Result};
+use crate::weights::tmp_path;
+
+/// A disparity map for the left view, in pixels, row-major `H x W`.
+/// Invalid pixels (in ground truth) are `NaN`; predictions are always finite.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Disparity {
+    /// Width in pixels.
+    pub width: usize,
+    /// Height in pixels.
+    pub height: usize,
+    /// One value per pixel.
+    pub data: Vec<f32>,
+}
+
+impl Disparity {
+    /// Wraps `data` (length `width * height`).
+    pub fn new(width: usize, height: usize, data: Vec<f32>) -> Result<Self> {
+        if data.len() != width * height {
+            return Err(Error::invalid(
+                "disparity",
+                format!("{} values for {width}x{height}", data.len()),
+            ));
+        }
+        Ok(Self {
+            width,
+            height,
+            data,
+        })
+    }
+
+    /// Value at (`x`, `y`).
+    pub fn get(&self, x: usize, y: usize) -> f32 {
+        self.data[y * self.width + x]
+    }
+
+    /// Whether a ground-truth value counts (finite and > 0).
+    pub fn is_valid(v: f32) -> bool {
+        v.is_finite() && v > 0.0
+    }
+
+    /// Crops the rectangle at (`x`, `y`) of size `w x h`.
+    pub fn crop(&self, x: usize, y: usize, w: usize, h: usize) -> Result<Self> {
+        if x + w > self.width || y + h > self.height {
+            return Err(Error::invalid(
+                "crop",
+                format!("{w}x{h} at ({x}, {y}) outside {}x{}", self.width, self.height),
+            ));
+        }
+        let mut data = Vec::with_capacity(w * h);
+        for row in y..y + h {
+            data.extend_from_slice(&self.data[row * self.width + x..row * self.width + x + w]);
+        }
+        Self::new(w, h, data)
+    }
+
+    /// Reads ground truth or hints: a 16-bit PNG with `d = value / 256` (0 = invalid), or a
+    /// PFM (0, NaN and inf invalid). Invalid pixels become NaN.
+    pub fn read(path: &Path) -> Result<Self> {
+        let is_pfm = path
+            .extension()
+            .map(|e| e.eq_ignore_ascii_case("pfm"))
+            .unwrap_or(false);
+        if is_pfm {
+            read_pfm(path)
+        } else {
+            read_kitti_png(path)
+        }
+    }
+
+    /// Writes a KITTI disparity PNG: uint16 `round(d * 256)`, 0 = invalid.
+    pub fn write_kitti_png(&self, path: &Path) -> Result<()> {
+        let raw: Vec<u16> = self
+            .data
+            .iter()
+            .map(|&d| {
+                if Self::is_valid(d) {
+                    (d as f64 * 256.0).round().clamp(1.0, 65535.0) as u16
+                } else {
+                    0
+                }
+            })
+            .collect();
+        let img = image::ImageBuffer::<image::Luma<u16>, _>::from_raw(
+            self.width as u32,
+            self.height as u32,
+            raw,
+        )
+        .ok_or_else(|| Error::invalid("disparity", "buffer size"))?;
+        save_image(&image::DynamicImage::ImageLuma16(img), path)
+    }
+
+    /// Writes a little-endian grey PFM (`Pf`, scale -1, rows bottom-to-top). Invalid = inf.
+    pub fn write_pfm(&self, path: &Path) -> Result<()> {
+        let mut out = format!("Pf\n{} {}\n-1.0\n", self.width, self.height).into_bytes();
+        for row in (0..self.height).rev() {
+            for &v in &self.data[row * self.width..(row + 1) * self.width] {
+                let v = if v.is_nan() { f32::INFINITY } else { v };
+                out.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        write_atomic(path, &out)
+    }
+
+    /// Writes a colour-mapped PNG with the KITTI devkit colour map, scaled to `max_disp`
+    /// (or to the largest value when `None`); invalid pixels are black.
+    pub fn write_color(&self, path: &Path, max_disp: Option<f32>) -> Result<()> {
+        let max = max_disp.unwrap_or_else(|| {
+            self.data
+                .iter()
+                .copied()
+                .filter(|v| Self::is_valid(*v))
+                .fold(1.0f32, f32::max)
+        });
+        let mut rgb = Vec::with_capacity(self.data.len() * 3);
+        for &d in &self.data {
+            let c = if Self::is_valid(d) {
+                kitti_color(d / max)
+            } else {
+                [0, 0, 0]
+            };
+            rgb.extend_from_slice(&c);
+        }
+        let img =
+            image::RgbImage::from_raw(self.width as u32, self.height as u32, rgb).expect("size");
+        save_image(&image::DynamicImage::ImageRgb8(img), path)
+    }
+
+    /// Depth `Z = focal * baseline / (d + doffs)` (same unit as `baseline`); invalid or
+    /// non-positive disparities give NaN.
+    pub fn to_depth(&self, focal_px: f32, baseline: f32, doffs: f32) -> Disparity {
+        let data = self
+            .data
+            .iter()
+            .map(|&d| {
+                let den = d + doffs;
+                if d.is_finite() && den > 0.0 {
+                    focal_px * baseline / den
+                } else {
+                    f32::NAN
+                }
+            })
+            .collect();
+        Disparity {
+            width: self.width,
+            height: self.height,
+            data,
+        }
+    }
+}
+
+/// KITTI devkit `disp_to_color` for a value in `[0, 1]` (clamped).
+pub fn kitti_color(v: f32) -> [u8; 3] {
+    const MAP: [[f32; 4]; 8] = [
+        [0., 0., 0., 114.],
+        [0., 0., 1., 185.],
+        [1., 0., 0., 114.],
+        [1., 0., 1., 174.],
+        [0., 1., 0., 114.],
+        [0., 1., 1., 185.],
+        [1., 1., 0., 114.],
+        [1., 1., 1., 0.],
+    ];
+    let total: f32 = MAP[..7].iter().map(|m| m[3]).sum();
+    let v = v.clamp(0.0, 1.0);
+    let mut start = 0.0;
+    let mut i = 0;
+    while i < 6 {
+        let end = start + MAP[i][3] / total;
+        if v <= end {
+            break;
+        }
+        start = end;
+        i += 1;
+    }
+    let t = ((v - start) * total / MAP[i][3]).clamp(0.0, 1.0);
+    let mut c = [0u8; 3];
+    for k in 0..3 {
+        let x = MAP[i][k] * (1.0 - t) + MAP[i + 1][k] * t;
+        c[k] = (x.clamp(0.0, 1.0) * 255.0).round() as u8;
+    }
+    c
+}
+
+fn read_kitti_png(path: &Path) -> Result<Disparity> {
+    let img = crate::image_io::open_image(path)?;
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let raw = match img {
+        image::DynamicImage::ImageLuma16(b) => b.into_raw(),
+        other => {
+            return Err(Error::bad_file(
+                path,
+                format!(
+                    "a disparity PNG must be 16-bit grey (value = d * 256), found {:?}",
+                    other.color()
+                ),
+            ))
+        }
+    };
+    let data = raw
+        .into_iter()
+        .map(|v| if v == 0 { f32::NAN } else { v as f32 / 256.0 })
+        .collect();
+    Disparity::new(w, h, data)
+}
+
+/// Reads a PFM file (`Pf` grey; `PF` colour is rejected), either endianness, rows stored
+/// bottom-to-top. 0, NaN and inf become NaN (invalid).
+pub fn read_pfm(path: &Path) -> Result<Disparity> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bad = |m: &str| Error::bad_file(path, format!("not a valid PFM file: {m}"));
+    let mut fields = Vec::new();
+    let mut pos = 0;
+    // Three whitespace-separated header tokens after the magic, then one whitespace byte.
+    while fields.len() < 4 {
+        while pos < bytes.len() && bytes[pos].is_ascii_whitespace() {
+            pos += 1;
+        }
+        let start = pos;
+        while pos < bytes.len() && !bytes[pos].is_ascii_whitespace() {
+            pos += 1;
+        }
+        if start == pos || pos - start > 32 {
+            return Err(bad("truncated header"));
+        }
+        fields.push(String::from_utf8_lossy(&bytes[start..pos]).into_owned());
+    }
+    pos += 1; // the single whitespace after the scale
+    match fields[0].as_str() {
+        "Pf" => {}
+        "PF" => {
+            return Err(Error::bad_file(
+                path,
+                "colour PFM (PF) is not a disparity map; expected grey 'Pf'",
+            ))
+        }
+        _ => return Err(bad("missing 'Pf' magic")),
+    }
+    let w: usize = fields[1].parse().map_err(|_| bad("bad width"))?;
+    let h: usize = fields[2].parse().map_err(|_| bad("bad height"))?;
+    let scale: f32 = fields[3].parse().map_err(|_| bad("bad scale"))?;
+    let need = w
+        .checked_mul(h)
+        .and_then(|n| n.checked_mul(4))
+        .ok_or_else(|| bad("size overflow"))?;
+    if w == 0 || h == 0 || pos > bytes.len() || bytes.len() - pos < need {
+        return Err(bad(&format!(
+            "expected {need} bytes of data for {w}x{h}, found {}",
+            bytes.len().saturating_sub(pos)
+        )));
+    }
+    let little = scale < 0.0;
+    let mut data = vec![0f32; w * h];
+    for (i, chunk) in bytes[pos..pos + need].chunks_exact(4).enumerate() {
+        let b = [chunk[0], chunk[1], chunk[2], chunk[3]];
+        let v = if little {
+            f32::from_le_bytes(b)
+        } else {
+            f32::from_be_bytes(b)
+        };
+        let (row, col) = (h - 1 - i / w, i % w);
+        data[row * w + col] = if Disparity::is_valid(v) { v } else { f32::NAN };
+    }
+    Disparity::new(w, h, data)
+}
+
+/// Writes `bytes` to `path` atomically (temporary file in the same folder, then rename).
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = tmp_path(path);
+    let mut f = std::fs::File::create(&tmp).map_err(|e| Error::io(path, e))?;
+    f.write_all(bytes)
+        .and_then(|_| f.sync_all())
+        .map_err(|e| Error::io(path, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}
+
+/// Encodes `img` as PNG and writes it atomically.
+pub fn save_image(img: &image::DynamicImage, path: &Path) -> Result<()> {
+    let mut buf = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut buf, image::ImageFormat::Png)
+        .map_err(|e| Error::bad_file(path, format!("cannot encode PNG: {e}")))?;
+    write_atomic(path, &buf.into_inner())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pfm_and_png_round_trip() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = Disparity::new(3, 2, vec![1.5, f32::NAN, 3.25, 10.0, 0.5, 191.0]).unwrap();
+        let pfm = dir.path().join("d.pfm");
+        d.write_pfm(&pfm).unwrap();
+        let back = Disparity::read(&pfm).unwrap();
+        assert_eq!(back.data[0], 1.5);
+        assert!(back.data[1].is_nan());
+        assert_eq!(back.data[5], 191.0);
+        let png = dir.path().join("d.png");
+        d.write_kitti_png(&png).unwrap();
+        let back = Disparity::read(&png).unwrap();
+        assert_eq!(back.data[2], 3.25);
+        assert!(back.data[1].is_nan());
+        assert_eq!(back.data[4], 0.5);
+    }
+
+    #[test]
+    fn truncated_pfm_is_an_error_naming_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("t.pfm");
+        std::fs::write(&p, b"Pf\n10 10\n-1.0\n\0\0\0\0").unwrap();
+        let e = Disparity::read(&p).unwrap_err().to_string();
+        assert!(e.contains("t.pfm") && e.contains("expected 400 bytes"), "{e}");
+    }
+
+    #[test]
+    fn colour_map_ends() {
+        assert_eq!(kitti_color(0.0), [0, 0, 0]);
+        assert_eq!(kitti_color(1.0), [255, 255, 255]);
+    }
+}

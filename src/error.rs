@@ -1,0 +1,69 @@
+//! The library's error type: every failure names the file or the parameter and the problem.
+
+use std::path::PathBuf;
+
+/// Errors of guided-stereo. Bad input never panics: it comes back as one of these.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// A file could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// A file exists but its content is not what was expected.
+    #[error("{path}: {message}")]
+    BadFile {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong with it.
+        message: String,
+    },
+    /// A weight file does not fit the model (wrong key, shape, missing or extra tensors).
+    #[error("weights {path}: {message}")]
+    Weights {
+        /// The weight file.
+        path: PathBuf,
+        /// Which keys or shapes are wrong.
+        message: String,
+    },
+    /// An argument or configuration value is invalid.
+    #[error("invalid {what}: {message}")]
+    Invalid {
+        /// The parameter or input that is wrong.
+        what: String,
+        /// Why.
+        message: String,
+    },
+}
+
+impl Error {
+    /// Shorthand for [`Error::BadFile`].
+    pub fn bad_file(path: impl Into<PathBuf>, message: impl Into<String>) -> Self {
+        Self::BadFile {
+            path: path.into(),
+            message: message.into(),
+        }
+    }
+
+    /// Shorthand for [`Error::Invalid`].
+    pub fn invalid(what: impl Into<String>, message: impl Into<String>) -> Self {
+        Self::Invalid {
+            what: what.into(),
+            message: message.into(),
+        }
+    }
+
+    /// Shorthand for [`Error::Io`].
+    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Self::Io {
+            path: path.into(),
+            source,
+        }
+    }
+}
+
+/// Result with [`Error`].
+pub type Result<T, E = Error> = std::result::Result<T, E>;

@@ -1,0 +1,144 @@
+//! Reading stereo images into RGB float arrays, with clear errors for unusable files.
+
+use std::path::Path;
+
+use crate::error::{Error, Result};
+
+/// An RGB image with channel values in `[0, 1]`, row-major `H x W x 3`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RgbImage {
+    /// Width in pixels.
+    pub width: usize,
+    /// Height in pixels.
+    pub height: usize,
+    /// Interleaved RGB values in `[0, 1]`, `height * width * 3` of them.
+    pub data: Vec<f32>,
+}
+
+impl RgbImage {
+    /// Builds an image from interleaved 8-bit RGB bytes (as the official code sees a PNG).
+    pub fn from_rgb8(width: usize, height: usize, bytes: &[u8]) -> Result<Self> {
+        if bytes.len() != width * height * 3 {
+            return Err(Error::invalid(
+                "image",
+                format!(
+                    "{} bytes for a {width}x{height} RGB image (expected {})",
+                    bytes.len(),
+                    width * height * 3
+                ),
+            ));
+        }
+        Ok(Self {
+            width,
+            height,
+            data: bytes.iter().map(|&b| b as f32 / 255.0).collect(),
+        })
+    }
+
+    /// The 8-bit values (rounded), as used by the colour tests of sparsity expansion.
+    pub fn to_rgb8(&self) -> Vec<u8> {
+        self.data
+            .iter()
+            .map(|&v| (v * 255.0).round().clamp(0.0, 255.0) as u8)
+            .collect()
+    }
+
+    /// Crops the rectangle at (`x`, `y`) of size `w x h`.
+    pub fn crop(&self, x: usize, y: usize, w: usize, h: usize) -> Result<Self> {
+        if x + w > self.width || y + h > self.height {
+            return Err(Error::invalid(
+                "crop",
+                format!(
+                    "{w}x{h} at ({x}, {y}) does not fit in a {}x{} image",
+                    self.width, self.height
+                ),
+            ));
+        }
+        let mut data = Vec::with_capacity(w * h * 3);
+        for row in y..y + h {
+            let start = (row * self.width + x) * 3;
+            data.extend_from_slice(&self.data[start..start + w * 3]);
+        }
+        Ok(Self {
+            width: w,
+            height: h,
+            data,
+        })
+    }
+}
+
+/// Reads a PNG/any format `image` decodes as RGB in `[0, 1]`.
+///
+/// 8-bit images are divided by 255 (the official preprocessing). Grey images become three
+/// equal channels; 16-bit images are scaled by 1/65535 (so a 16-bit copy of an 8-bit image,
+/// `v * 257`, gives the same input); an alpha channel is dropped.
+pub fn read_rgb(path: &Path) -> Result<RgbImage> {
+    let img = open_image(path)?;
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    if w == 0 || h == 0 {
+        return Err(Error::bad_file(path, "the image is empty"));
+    }
+    use image::DynamicImage as D;
+    let data: Vec<f32> = match img {
+        D::ImageLuma8(_) | D::ImageLumaA8(_) | D::ImageRgb8(_) | D::ImageRgba8(_) => img
+            .into_rgb8()
+            .into_raw()
+            .into_iter()
+            .map(|v| v as f32 / 255.0)
+            .collect(),
+        D::ImageLuma16(_) | D::ImageLumaA16(_) | D::ImageRgb16(_) | D::ImageRgba16(_) => img
+            .into_rgb16()
+            .into_raw()
+            .into_iter()
+            .map(|v| v as f32 / 65535.0)
+            .collect(),
+        other => {
+            return Err(Error::bad_file(
+                path,
+                format!("unsupported pixel format {:?}", other.color()),
+            ))
+        }
+    };
+    Ok(RgbImage {
+        width: w,
+        height: h,
+        data,
+    })
+}
+
+/// Opens and decodes an image file, mapping failures to errors that name the file.
+pub fn open_image(path: &Path) -> Result<image::DynamicImage> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let reader = image::ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| Error::io(path, e))?;
+    if reader.format().is_none() {
+        return Err(Error::bad_file(
+            path,
+            "not an image this build can read (supported: PNG)",
+        ));
+    }
+    reader
+        .decode()
+        .map_err(|e| Error::bad_file(path, format!("cannot decode image: {e}")))
+}
+
+/// Reads a stereo pair and checks that both images have the same size.
+pub fn read_pair(left: &Path, right: &Path) -> Result<(RgbImage, RgbImage)> {
+    let l = read_rgb(left)?;
+    let r = read_rgb(right)?;
+    if (l.width, l.height) != (r.width, r.height) {
+        return Err(Error::bad_file(
+            right,
+            format!(
+                "size {}x{} differs from the left image {} ({}x{})",
+                r.width,
+                r.height,
+                left.display(),
+                l.width,
+                l.height
+            ),
+        ));
+    }
+    Ok((l, r))
+}

@@ -1,0 +1,126 @@
+//! Small building blocks shared by the 2-D feature extractor and the 3-D aggregation:
+//! convolution + BatchNorm pairs named like the official `convbn` / `convbn_3d` helpers.
+
+use burn::nn::conv::{
+    Conv2d, Conv2dConfig, Conv3d, Conv3dConfig, ConvTranspose3d, ConvTranspose3dConfig,
+};
+use burn::nn::{BatchNorm, BatchNormConfig, Initializer, PaddingConfig2d, PaddingConfig3d};
+use burn::prelude::*;
+use burn::tensor::activation::relu;
+
+/// PSMNet's initialisation: N(0, sqrt(2 / n)) with n = prod(kernel) * out_channels
+/// (Kaiming normal, fan-out), as in the official `__init__`.
+pub(crate) fn psm_init(kernel_volume: usize, out_channels: usize) -> Initializer {
+    Initializer::Normal {
+        mean: 0.0,
+        std: (2.0 / (kernel_volume * out_channels) as f64).sqrt(),
+    }
+}
+
+/// `convbn`: Conv2d without bias followed by BatchNorm2d (official `submodule.convbn`).
+/// The padding equals the dilation when dilation > 1, as in the official helper.
+#[derive(Module, Debug)]
+pub struct ConvBn2d {
+    /// The convolution (torch index `.0`).
+    pub conv: Conv2d,
+    /// The batch norm (torch index `.1`).
+    pub bn: BatchNorm,
+}
+
+impl ConvBn2d {
+    /// Builds `convbn(cin, cout, k, stride, pad, dilation)`.
+    pub fn new(
+        cin: usize,
+        cout: usize,
+        k: usize,
+        stride: usize,
+        pad: usize,
+        dilation: usize,
+        device: &Device,
+    ) -> Self {
+        let p = if dilation > 1 { dilation } else { pad };
+        let conv = Conv2dConfig::new([cin, cout], [k, k])
+            .with_stride([stride, stride])
+            .with_dilation([dilation, dilation])
+            .with_padding(PaddingConfig2d::Explicit(p, p, p, p))
+            .with_bias(false)
+            .with_initializer(psm_init(k * k, cout))
+            .init(device);
+        let bn = BatchNormConfig::new(cout).init(device);
+        Self { conv, bn }
+    }
+
+    /// conv then BN (no activation).
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        self.bn.forward(self.conv.forward(x))
+    }
+
+    /// conv, BN, ReLU.
+    pub fn forward_relu(&self, x: Tensor<4>) -> Tensor<4> {
+        relu(self.forward(x))
+    }
+}
+
+/// `convbn_3d`: Conv3d without bias followed by BatchNorm3d (official `submodule.convbn_3d`).
+#[derive(Module, Debug)]
+pub struct ConvBn3d {
+    /// The convolution (torch index `.0`).
+    pub conv: Conv3d,
+    /// The batch norm (torch index `.1`).
+    pub bn: BatchNorm,
+}
+
+impl ConvBn3d {
+    /// Builds `convbn_3d(cin, cout, 3, stride, 1)`, the only geometry PSMNet uses.
+    pub fn new(cin: usize, cout: usize, stride: usize, device: &Device) -> Self {
+        let conv = Conv3dConfig::new([cin, cout], [3, 3, 3])
+            .with_stride([stride; 3])
+            .with_padding(PaddingConfig3d::Explicit(1, 1, 1))
+            .with_bias(false)
+            .with_initializer(psm_init(27, cout))
+            .init(device);
+        let bn = BatchNormConfig::new(cout).init(device);
+        Self { conv, bn }
+    }
+
+    /// conv then BN (no activation).
+    pub fn forward(&self, x: Tensor<5>) -> Tensor<5> {
+        self.bn.forward(self.conv.forward(x))
+    }
+
+    /// conv, BN, ReLU.
+    pub fn forward_relu(&self, x: Tensor<5>) -> Tensor<5> {
+        relu(self.forward(x))
+    }
+}
+
+/// ConvTranspose3d (k3, s2, p1, output_padding 1, no bias) + BatchNorm3d: the hourglass
+/// up-sampling step (`conv5`, `conv6` in the official `hourglass`). It doubles D, H and W.
+#[derive(Module, Debug)]
+pub struct DeconvBn3d {
+    /// The transposed convolution (torch index `.0`).
+    pub conv: ConvTranspose3d,
+    /// The batch norm (torch index `.1`).
+    pub bn: BatchNorm,
+}
+
+impl DeconvBn3d {
+    /// Builds the x2 up-sampling transposed convolution `cin -> cout`.
+    pub fn new(cin: usize, cout: usize, device: &Device) -> Self {
+        // torch initialises ConvTranspose3d with its default (kaiming uniform); the official
+        // init loop only touches Conv2d/Conv3d. Any sane init serves: weights are loaded.
+        let conv = ConvTranspose3dConfig::new([cin, cout], [3, 3, 3])
+            .with_stride([2; 3])
+            .with_padding([1; 3])
+            .with_padding_out([1; 3])
+            .with_bias(false)
+            .init(device);
+        let bn = BatchNormConfig::new(cout).init(device);
+        Self { conv, bn }
+    }
+
+    /// deconv then BN (no activation).
+    pub fn forward(&self, x: Tensor<5>) -> Tensor<5> {
+        self.bn.forward(self.conv.forward(x))
+    }
+}

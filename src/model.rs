@@ -1,0 +1,195 @@
+//! PSMNet: feature extraction, concatenation volume, 3-D aggregation and regression, kept
+//! as separate reachable stages so the guidance layer can act on the volume before `dres0`
+//! and parity tests can check intermediates.
+
+use burn::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::cost_volume::concat_volume;
+use crate::error::{Error, Result};
+use crate::feature::FeatureExtraction;
+use crate::hourglass::{Aggregation, BasicAggregation, Costs, StackedHourglass};
+use crate::regression::regress;
+
+/// Which PSMNet aggregation network to build.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Variant {
+    /// Stacked hourglass with three cumulative heads (the official KITTI weights).
+    #[default]
+    Stacked,
+    /// Plain residual 3-D blocks, one head.
+    Basic,
+}
+
+impl std::str::FromStr for Variant {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "stacked" | "stackhourglass" => Ok(Self::Stacked),
+            "basic" => Ok(Self::Basic),
+            other => Err(Error::invalid(
+                "variant",
+                format!("'{other}' (expected 'stacked' or 'basic')"),
+            )),
+        }
+    }
+}
+
+/// Configuration of [`PsmNet`].
+#[derive(Config, Debug)]
+pub struct PsmNetConfig {
+    /// Aggregation variant.
+    #[config(default = "Variant::Stacked")]
+    pub variant: Variant,
+    /// Largest disparity + 1 the network can output (levels 0..max_disp-1); multiple of 4.
+    #[config(default = 192)]
+    pub max_disp: usize,
+    /// Convention of every bilinear/trilinear upsampling. The 2018 weights (KITTI 2015,
+    /// torch 0.4) expect `true` (official README, notice 1); weights trained with torch >= 1.x
+    /// expect `false`.
+    #[config(default = true)]
+    pub align_corners: bool,
+    /// SPP average-pool sizes of branch1..branch4 (official `[64, 32, 16, 8]`); smaller values
+    /// let tests run on small images.
+    #[config(default = "[64, 32, 16, 8]")]
+    pub spp_pools: [usize; 4],
+}
+
+impl PsmNetConfig {
+    /// Checks the configuration: `max_disp` a positive multiple of 4, pools positive.
+    pub fn validate(&self) -> Result<()> {
+        if self.max_disp == 0 || self.max_disp % 4 != 0 {
+            return Err(Error::invalid(
+                "max_disp",
+                format!("{} is not a positive multiple of 4", self.max_disp),
+            ));
+        }
+        if self.spp_pools.contains(&0) {
+            return Err(Error::invalid("spp_pools", "pool sizes must be > 0"));
+        }
+        Ok(())
+    }
+
+    /// Builds a freshly initialised network (PSMNet's init) on `device`.
+    pub fn init(&self, device: &Device) -> Result<PsmNet> {
+        self.validate()?;
+        let aggregation = match self.variant {
+            Variant::Stacked => Aggregation::Stacked(StackedHourglass::new(device)),
+            Variant::Basic => Aggregation::Basic(BasicAggregation::new(device)),
+        };
+        Ok(PsmNet {
+            feature_extraction: FeatureExtraction::new(
+                self.spp_pools,
+                self.align_corners,
+                device,
+            ),
+            aggregation,
+            max_disp: self.max_disp,
+            align_corners: self.align_corners,
+            spp_pools: self.spp_pools,
+        })
+    }
+}
+
+/// PSMNet (Chang & Chen, CVPR 2018), structured like the official module so that weight
+/// paths are the official names (see [`crate::weights`]).
+#[derive(Module, Debug)]
+pub struct PsmNet {
+    /// Shared 2-D feature extractor.
+    pub feature_extraction: FeatureExtraction,
+    /// 3-D aggregation (stacked hourglass or basic).
+    pub aggregation: Aggregation,
+    /// Number of full-resolution disparity levels.
+    pub max_disp: usize,
+    /// Upsampling convention.
+    pub align_corners: bool,
+    /// SPP pool sizes (needed to check input sizes).
+    pub spp_pools: [usize; 4],
+}
+
+impl PsmNet {
+    /// Number of quarter-resolution levels in the volume (`max_disp / 4`).
+    pub fn levels(&self) -> usize {
+        self.max_disp / 4
+    }
+
+    /// Checks that an input of `h x w` pixels can go through the network: both multiples of
+    /// 16 (two stride-2 steps below 1/4 and back) and the 1/4 map at least as large as the
+    /// biggest SPP pool. [`crate::StereoModel`] pads images to satisfy the first rule.
+    pub fn check_input_size(&self, h: usize, w: usize) -> Result<()> {
+        if h % 16 != 0 || w % 16 != 0 {
+            return Err(Error::invalid(
+                "input size",
+                format!("{w}x{h} is not a multiple of 16 (pad the images first)"),
+            ));
+        }
+        let pool = self.spp_pools.iter().copied().max().unwrap_or(1);
+        if h / 4 < pool || w / 4 < pool {
+            return Err(Error::invalid(
+                "input size",
+                format!(
+                    "{w}x{h} is too small: the network needs at least {}x{} pixels \
+                     (its largest SPP pool is {pool} at 1/4 resolution)",
+                    4 * pool,
+                    4 * pool
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Stage 1: features of both images, `[B, 32, H/4, W/4]` each.
+    pub fn features(&self, left: Tensor<4>, right: Tensor<4>) -> (Tensor<4>, Tensor<4>) {
+        (
+            self.feature_extraction.forward(left),
+            self.feature_extraction.forward(right),
+        )
+    }
+
+    /// Stage 2: the concatenation volume `[B, 64, D/4, H/4, W/4]`.
+    pub fn cost_volume(&self, left_feat: Tensor<4>, right_feat: Tensor<4>) -> Tensor<5> {
+        concat_volume(left_feat, right_feat, self.levels())
+    }
+
+    /// Stage 3: aggregation, costs before upsampling (three heads only when `all_heads` and
+    /// the variant is stacked).
+    pub fn aggregate(&self, volume: Tensor<5>, all_heads: bool) -> Costs {
+        self.aggregation.forward(volume, all_heads)
+    }
+
+    /// Stage 4: each cost to a full-resolution disparity `[B, H, W]`.
+    pub fn regress(&self, costs: Costs, h: usize, w: usize) -> Vec<Tensor<3>> {
+        costs
+            .into_iter()
+            .map(|c| regress(c, [self.max_disp, h, w], self.align_corners))
+            .collect()
+    }
+
+    /// The whole network with a hook on the volume right before `dres0` (where guidance acts):
+    /// returns one disparity per head (`all_heads`) or the final one.
+    pub fn forward_with(
+        &self,
+        left: Tensor<4>,
+        right: Tensor<4>,
+        all_heads: bool,
+        volume_hook: impl FnOnce(Tensor<5>) -> Tensor<5>,
+    ) -> Vec<Tensor<3>> {
+        let [_, _, h, w] = left.dims();
+        let (fl, fr) = self.features(left, right);
+        let volume = volume_hook(self.cost_volume(fl, fr));
+        self.regress(self.aggregate(volume, all_heads), h, w)
+    }
+
+    /// Evaluation forward: normalised, padded images `[B, 3, H, W]` -> disparity `[B, H, W]`.
+    pub fn forward(&self, left: Tensor<4>, right: Tensor<4>) -> Tensor<3> {
+        self.forward_with(left, right, false, |v| v)
+            .pop()
+            .expect("one head")
+    }
+
+    /// Training forward: `[pred1, pred2, pred3]` for the stacked hourglass, `[pred]` for basic.
+    pub fn forward_train(&self, left: Tensor<4>, right: Tensor<4>) -> Vec<Tensor<3>> {
+        self.forward_with(left, right, true, |v| v)
+    }
+}

@@ -1,0 +1,103 @@
+//! From a quarter-resolution cost to disparity (SPEC §1, "Output"): trilinear upsampling to
+//! `[max_disp, H, W]`, softmax over disparity of `+cost`, and soft-argmin `Σ d · p(d)`.
+//!
+//! burn 0.22 has no 3-D interpolation, so the trilinear upsampling is done separably and
+//! exactly: a linear pass along D (a small interpolation matrix applied with one matmul) and
+//! then burn's bilinear pass over H x W. Trilinear interpolation is the product of three
+//! 1-D linear interpolations, so the order does not change the result beyond rounding.
+
+use burn::prelude::*;
+use burn::tensor::activation::softmax;
+use burn::tensor::module::interpolate;
+use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
+
+/// Source coordinate of output index `dst` for 1-D linear resizing `n_in -> n_out`,
+/// with PyTorch's conventions for `align_corners`.
+fn source_coord(dst: usize, n_in: usize, n_out: usize, align_corners: bool) -> f64 {
+    if align_corners {
+        if n_out <= 1 {
+            0.0
+        } else {
+            dst as f64 * (n_in as f64 - 1.0) / (n_out as f64 - 1.0)
+        }
+    } else {
+        let scale = n_in as f64 / n_out as f64;
+        ((dst as f64 + 0.5) * scale - 0.5).max(0.0)
+    }
+}
+
+/// The `[n_out, n_in]` matrix of 1-D linear interpolation (two non-zeros per row).
+pub fn linear_resize_matrix(n_in: usize, n_out: usize, align_corners: bool) -> Vec<f32> {
+    let mut m = vec![0f32; n_out * n_in];
+    for d in 0..n_out {
+        let src = source_coord(d, n_in, n_out, align_corners);
+        let i0 = (src.floor() as usize).min(n_in - 1);
+        let i1 = (i0 + 1).min(n_in - 1);
+        let lambda = (src - i0 as f64) as f32;
+        m[d * n_in + i0] += 1.0 - lambda;
+        m[d * n_in + i1] += lambda;
+    }
+    m
+}
+
+/// Trilinear upsampling of a cost `[B, 1, D4, H4, W4]` to `[B, D, H, W]`.
+pub fn upsample_cost(cost: Tensor<5>, size: [usize; 3], align_corners: bool) -> Tensor<4> {
+    let [b, _, d4, h4, w4] = cost.dims();
+    let [d, h, w] = size;
+    let device = cost.device();
+    // Linear along D: [D, D4] x [B, D4, H4*W4] -> [B, D, H4*W4].
+    let m = Tensor::<2>::from_data(
+        TensorData::new(linear_resize_matrix(d4, d, align_corners), [d, d4]),
+        &device,
+    );
+    let x = cost.reshape([b, d4, h4 * w4]);
+    let x = m.unsqueeze::<3>().matmul(x).reshape([b, d, h4, w4]);
+    // Bilinear over H x W, with the D levels as channels.
+    interpolate(
+        x,
+        InterpolateOptions::new(InterpolateMode::Bilinear)
+            .with_output_size([h, w])
+            .with_align_corners(align_corners),
+    )
+}
+
+/// Soft-argmin over the level axis: `softmax(cost, dim 1)` then `Σ_d d · p(d)`.
+/// `[B, D, H, W]` -> disparity `[B, H, W]`.
+pub fn disparity_regression(cost: Tensor<4>) -> Tensor<3> {
+    let [_, d, _, _] = cost.dims();
+    let device = cost.device();
+    let prob = softmax(cost, 1);
+    let levels = Tensor::<1, Int>::arange(0..d as i64, &device)
+        .float()
+        .reshape([1, d, 1, 1]);
+    (prob * levels).sum_dim(1).squeeze_dim::<3>(1)
+}
+
+/// Cost before upsampling -> full-resolution disparity `[B, H, W]`.
+pub fn regress(cost: Tensor<5>, size: [usize; 3], align_corners: bool) -> Tensor<3> {
+    disparity_regression(upsample_cost(cost, size, align_corners))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn resize_matrix_rows_sum_to_one_and_hit_the_corners() {
+        for &ac in &[true, false] {
+            let m = linear_resize_matrix(48, 192, ac);
+            for r in 0..192 {
+                let s: f32 = m[r * 48..(r + 1) * 48].iter().sum();
+                assert!((s - 1.0).abs() < 1e-6, "row {r} sums to {s}");
+            }
+        }
+        let m = linear_resize_matrix(48, 192, true);
+        assert_eq!(m[0], 1.0);
+        assert_eq!(m[191 * 48 + 47], 1.0);
+        // align_corners=false: output 0 maps to source -0.375 -> clamped to 0.
+        let m = linear_resize_matrix(48, 192, false);
+        assert_eq!(m[0], 1.0);
+        // output 2 -> (2.5 * 0.25) - 0.5 = 0.125: 0.875 * x0 + 0.125 * x1.
+        assert!((m[2 * 48] - 0.875).abs() < 1e-7 && (m[2 * 48 + 1] - 0.125).abs() < 1e-7);
+    }
+}

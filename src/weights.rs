@@ -1,0 +1,328 @@
+//! Weights: import of the official PyTorch checkpoints and burn-native (safetensors) files.
+//!
+//! Import reads the pickle with burn-store's PyTorch reader, which only understands the
+//! tensor-storage subset of pickle and never executes code from the file. Keys are mapped
+//! from the official names to ours by [`torch_to_burn_key`], a short table that mirrors the
+//! official `nn.Sequential` indices; every tensor of the file must be used and every
+//! parameter of the model must be filled, with the right shape, or the import fails naming
+//! the keys.
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+
+use burn::prelude::*;
+use burn::store::{
+    ModuleSnapshot, ModuleStore, PyTorchToBurnAdapter, PytorchStore, SafetensorsStore,
+};
+
+use crate::error::{Error, Result};
+use crate::model::PsmNet;
+
+/// The converted official KITTI 2015 weights, embedded in the binary (see `checkpoints/`).
+pub const KITTI2015_SAFETENSORS: &[u8] = include_bytes!(concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/checkpoints/psmnet_kitti2015.safetensors"
+));
+
+/// Maps an official PSMNet state-dict key (with or without the `module.` prefix of
+/// `nn.DataParallel`) to the burn path of the same tensor.
+///
+/// `Ok(None)` means the key is deliberately ignored (`num_batches_tracked`: burn's BatchNorm
+/// has no such buffer). Unknown keys are an error naming the key.
+///
+/// The table, where `cb(0) = conv` and `cb(1) = bn` (a `convbn` is `Sequential(conv, bn)`):
+/// - `firstconv.{0,2,4}.j` -> `firstconv.{0,1,2}.cb(j)` (ReLUs sit at the odd indices)
+/// - `layerN.i.conv1.0.j` -> `layerN.i.conv1.cb(j)` (`conv1 = Sequential(convbn, ReLU)`)
+/// - `layerN.i.{conv2,downsample}.j` -> `layerN.i.{conv2,downsample}.cb(j)`
+/// - `branchK.1.j` -> `branchK.conv.cb(j)` (the AvgPool is index 0)
+/// - `lastconv.0.j` -> `lastconv.convbn.cb(j)`, `lastconv.2` -> `lastconv.conv`
+/// - `dresN.{0,2}.j` -> `aggregation.dresN.{0,1}.cb(j)` (dres0, dres1, basic dres2..4)
+/// - `dresN.convM.0.j` (M = 1, 3, 4) or `dresN.convM.j` (M = 2, 5, 6) -> `aggregation.dresN.convM.cb(j)`
+/// - `classifK.0.j` / `classify.0.j` -> `aggregation.<head>.convbn.cb(j)`, `.2` -> `.conv`
+pub fn torch_to_burn_key(key: &str) -> Result<Option<String>> {
+    let k = key.strip_prefix("module.").unwrap_or(key);
+    let unknown = || Error::invalid("checkpoint key", format!("'{key}' is not a PSMNet key"));
+    let (path, leaf) = k.rsplit_once('.').ok_or_else(unknown)?;
+    if leaf == "num_batches_tracked" {
+        return Ok(None);
+    }
+    if !matches!(leaf, "weight" | "bias" | "running_mean" | "running_var") {
+        return Err(unknown());
+    }
+    let segs: Vec<&str> = path.split('.').collect();
+    let cb = |j: &str| match j {
+        "0" => Some("conv"),
+        "1" => Some("bn"),
+        _ => None,
+    };
+    let mapped: Option<String> = match segs.as_slice() {
+        ["feature_extraction", "firstconv", i @ ("0" | "2" | "4"), j] => cb(j).map(|c| {
+            let idx = i.parse::<usize>().unwrap_or(0) / 2;
+            format!("feature_extraction.firstconv.{idx}.{c}")
+        }),
+        ["feature_extraction", layer @ ("layer1" | "layer2" | "layer3" | "layer4"), b, "conv1", "0", j] => {
+            cb(j).map(|c| format!("feature_extraction.{layer}.{b}.conv1.{c}"))
+        }
+        ["feature_extraction", layer @ ("layer1" | "layer2" | "layer3" | "layer4"), b, conv @ ("conv2" | "downsample"), j] => {
+            cb(j).map(|c| format!("feature_extraction.{layer}.{b}.{conv}.{c}"))
+        }
+        ["feature_extraction", br @ ("branch1" | "branch2" | "branch3" | "branch4"), "1", j] => {
+            cb(j).map(|c| format!("feature_extraction.{br}.conv.{c}"))
+        }
+        ["feature_extraction", "lastconv", "0", j] => {
+            cb(j).map(|c| format!("feature_extraction.lastconv.convbn.{c}"))
+        }
+        ["feature_extraction", "lastconv", "2"] => {
+            Some("feature_extraction.lastconv.conv".to_string())
+        }
+        [dres @ ("dres0" | "dres1" | "dres2" | "dres3" | "dres4"), i @ ("0" | "2"), j] => {
+            cb(j).map(|c| {
+                let idx = if *i == "0" { 0 } else { 1 };
+                format!("aggregation.{dres}.{idx}.{c}")
+            })
+        }
+        [hg @ ("dres2" | "dres3" | "dres4"), conv @ ("conv1" | "conv3" | "conv4"), "0", j] => {
+            cb(j).map(|c| format!("aggregation.{hg}.{conv}.{c}"))
+        }
+        [hg @ ("dres2" | "dres3" | "dres4"), conv @ ("conv2" | "conv5" | "conv6"), j] => {
+            cb(j).map(|c| format!("aggregation.{hg}.{conv}.{c}"))
+        }
+        [head @ ("classif1" | "classif2" | "classif3" | "classify"), "0", j] => {
+            cb(j).map(|c| format!("aggregation.{head}.convbn.{c}"))
+        }
+        [head @ ("classif1" | "classif2" | "classif3" | "classify"), "2"] => {
+            Some(format!("aggregation.{head}.conv"))
+        }
+        _ => None,
+    };
+    mapped
+        .map(|p| Some(format!("{p}.{leaf}")))
+        .ok_or_else(unknown)
+}
+
+/// What an import applied, for reports.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ImportReport {
+    /// Tensors copied into the model.
+    pub applied: usize,
+    /// Keys of the file that were ignored on purpose (`num_batches_tracked`).
+    pub ignored: usize,
+    /// Number of parameters of the model.
+    pub parameters: usize,
+}
+
+fn weights_err(path: &Path, message: impl Into<String>) -> Error {
+    Error::Weights {
+        path: path.to_path_buf(),
+        message: message.into(),
+    }
+}
+
+fn check_apply(
+    path: &Path,
+    result: burn::store::ApplyResult,
+    file_keys: usize,
+) -> Result<usize> {
+    let mut problems = Vec::new();
+    for e in &result.errors {
+        problems.push(format!("{e}"));
+    }
+    if !result.missing.is_empty() {
+        let names: Vec<&str> = result.missing.iter().map(|(k, _)| k.as_str()).collect();
+        problems.push(format!(
+            "{} model tensors are not in the file, e.g. {}",
+            names.len(),
+            names.iter().take(5).cloned().collect::<Vec<_>>().join(", ")
+        ));
+    }
+    if !result.unused.is_empty() {
+        problems.push(format!(
+            "{} tensors of the file are not used by the model, e.g. {}",
+            result.unused.len(),
+            result.unused.iter().take(5).cloned().collect::<Vec<_>>().join(", ")
+        ));
+    }
+    if !problems.is_empty() {
+        return Err(weights_err(path, problems.join("; ")));
+    }
+    if result.applied.len() != file_keys {
+        return Err(weights_err(
+            path,
+            format!(
+                "applied {} tensors of {} in the file",
+                result.applied.len(),
+                file_keys
+            ),
+        ));
+    }
+    Ok(result.applied.len())
+}
+
+/// Loads an official PyTorch PSMNet checkpoint (legacy torch <= 1.5 pickle or the zip format
+/// of torch >= 1.6; a `{'state_dict': ...}` dict or a bare state dict) into `model`.
+pub fn import_pytorch(model: PsmNet, path: &Path) -> Result<(PsmNet, ImportReport)> {
+    if !path.is_file() {
+        return Err(Error::io(
+            path,
+            std::io::Error::new(std::io::ErrorKind::NotFound, "no such file"),
+        ));
+    }
+    let open = |top: Option<&str>| {
+        let store = PytorchStore::from_file(path).map_indices_contiguous(false);
+        let mut store = match top {
+            Some(t) => store.with_top_level_key(t),
+            None => store,
+        };
+        let tensors = store
+            .get_all_tensors()
+            .map(|t| t.values().cloned().collect::<Vec<_>>());
+        tensors
+    };
+    // Official checkpoints wrap the state dict in {'state_dict': ...}; accept a bare one too.
+    let tensors = match open(Some("state_dict")) {
+        Ok(t) if !t.is_empty() => t,
+        first => match open(None) {
+            Ok(t) if !t.is_empty() => t,
+            Ok(_) => return Err(weights_err(path, "the file holds no tensors")),
+            Err(e) => {
+                let first = first.err().map(|e| e.to_string()).unwrap_or_default();
+                return Err(weights_err(
+                    path,
+                    format!("not a readable PyTorch checkpoint ({first}; {e})"),
+                ));
+            }
+        },
+    };
+    let mut renamed = Vec::with_capacity(tensors.len());
+    let mut seen = BTreeSet::new();
+    let mut ignored = 0;
+    for mut t in tensors {
+        match torch_to_burn_key(&t.name).map_err(|e| weights_err(path, e.to_string()))? {
+            None => ignored += 1,
+            Some(name) => {
+                if !seen.insert(name.clone()) {
+                    return Err(weights_err(path, format!("duplicate key '{}'", t.name)));
+                }
+                t.name = name;
+                renamed.push(t);
+            }
+        }
+    }
+    let n = renamed.len();
+    let mut model = model;
+    let result = model.apply(renamed, None, Some(Box::new(PyTorchToBurnAdapter)), true);
+    let applied = check_apply(path, result, n)?;
+    let parameters = model.num_params();
+    Ok((
+        model,
+        ImportReport {
+            applied,
+            ignored,
+            parameters,
+        },
+    ))
+}
+
+/// Loads burn-native safetensors weights (as written by [`save_safetensors`]).
+pub fn load_safetensors(model: PsmNet, path: &Path) -> Result<PsmNet> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    load_safetensors_bytes(model, bytes, path)
+}
+
+/// Loads burn-native safetensors weights from memory; `origin` names them in errors.
+pub fn load_safetensors_bytes(model: PsmNet, bytes: Vec<u8>, origin: &Path) -> Result<PsmNet> {
+    if safetensors::SafeTensors::read_metadata(&bytes).is_err() {
+        return Err(weights_err(
+            origin,
+            "not a safetensors file (truncated or another format)",
+        ));
+    }
+    let mut store = SafetensorsStore::from_bytes(Some(bytes))
+        .skip_enum_variants(true)
+        .allow_partial(true)
+        .validate(false);
+    let keys = store
+        .keys()
+        .map_err(|e| weights_err(origin, e.to_string()))?
+        .len();
+    let mut model = model;
+    let result = model
+        .load_from(&mut store)
+        .map_err(|e| weights_err(origin, e.to_string()))?;
+    check_apply(origin, result, keys)?;
+    Ok(model)
+}
+
+/// Writes burn-native safetensors weights atomically (temporary file, then rename).
+pub fn save_safetensors(model: &PsmNet, path: &Path) -> Result<()> {
+    let tmp = tmp_path(path);
+    let mut store = SafetensorsStore::from_file(&tmp)
+        .skip_enum_variants(true)
+        .overwrite(true);
+    model
+        .save_into(&mut store)
+        .map_err(|e| weights_err(path, e.to_string()))?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}
+
+/// `dir/.name.tmp`: where atomic writers put data before the rename.
+pub fn tmp_path(path: &Path) -> PathBuf {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    path.with_file_name(format!(".{name}.tmp"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::torch_to_burn_key;
+
+    fn map(k: &str) -> String {
+        torch_to_burn_key(k).unwrap().unwrap()
+    }
+
+    #[test]
+    fn official_keys_map_to_burn_paths() {
+        assert_eq!(
+            map("module.feature_extraction.firstconv.4.1.running_var"),
+            "feature_extraction.firstconv.2.bn.running_var"
+        );
+        assert_eq!(
+            map("module.feature_extraction.layer2.0.conv1.0.0.weight"),
+            "feature_extraction.layer2.0.conv1.conv.weight"
+        );
+        assert_eq!(
+            map("module.feature_extraction.layer2.0.downsample.1.bias"),
+            "feature_extraction.layer2.0.downsample.bn.bias"
+        );
+        assert_eq!(
+            map("module.feature_extraction.branch1.1.0.weight"),
+            "feature_extraction.branch1.conv.conv.weight"
+        );
+        assert_eq!(
+            map("feature_extraction.lastconv.2.weight"),
+            "feature_extraction.lastconv.conv.weight"
+        );
+        assert_eq!(map("module.dres0.2.1.weight"), "aggregation.dres0.1.bn.weight");
+        assert_eq!(
+            map("module.dres4.conv1.0.0.weight"),
+            "aggregation.dres4.conv1.conv.weight"
+        );
+        assert_eq!(map("module.dres2.conv5.0.weight"), "aggregation.dres2.conv5.conv.weight");
+        assert_eq!(map("module.classif3.2.weight"), "aggregation.classif3.conv.weight");
+        assert_eq!(
+            map("module.classify.0.1.running_mean"),
+            "aggregation.classify.convbn.bn.running_mean"
+        );
+        assert_eq!(torch_to_burn_key("module.dres0.0.1.num_batches_tracked").unwrap(), None);
+    }
+
+    #[test]
+    fn unknown_keys_are_named_in_the_error() {
+        for k in ["module.fc.weight", "module.dres0.1.0.weight", "nonsense", "module.classif1.2.scale"] {
+            let e = torch_to_burn_key(k).unwrap_err().to_string();
+            assert!(e.contains(k), "{e}");
+        }
+    }
+}
