@@ -24,6 +24,7 @@ pub mod hourglass;
 pub mod image_io;
 pub mod inference;
 pub mod layers;
+pub mod loss;
 pub mod metrics;
 pub mod model;
 pub mod regression;
