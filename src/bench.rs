@@ -11,7 +11,13 @@ use crate::model::{PsmNet, Variant};
 /// Convolution work of one forward pass in FLOP (2 per multiply-add), counted the way
 /// PyTorch's `FlopCounterMode` counts it (convolutions only; a transposed convolution counts
 /// its input positions). Stacked hourglass: 369.39 GFLOP at 256x512, 1350.59 at 384x1248.
-pub fn forward_flop(variant: Variant, h: usize, w: usize, max_disp: usize, pools: [usize; 4]) -> f64 {
+pub fn forward_flop(
+    variant: Variant,
+    h: usize,
+    w: usize,
+    max_disp: usize,
+    pools: [usize; 4],
+) -> f64 {
     let half = |n: usize| n.div_ceil(2);
     let (h2, w2) = (half(h), half(w));
     let (h4, w4) = (half(h2), half(w2));
@@ -154,10 +160,7 @@ pub fn bench_forward(net: &PsmNet, h: usize, w: usize, runs: usize, backend: &st
     let runs_s: Vec<f64> = (0..runs.max(1)).map(|_| run()).collect();
     let min_s = runs_s.iter().copied().fold(f64::INFINITY, f64::min);
     let median_s = median(&runs_s);
-    let variant = match net.aggregation {
-        crate::hourglass::Aggregation::Stacked(_) => Variant::Stacked,
-        crate::hourglass::Aggregation::Basic(_) => Variant::Basic,
-    };
+    let variant = net.variant();
     let gflop = forward_flop(variant, h, w, net.max_disp, net.spp_pools) / 1e9;
     BenchResult {
         mode: "eval-forward".into(),

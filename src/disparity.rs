@@ -50,7 +50,10 @@ impl Disparity {
         if x + w > self.width || y + h > self.height {
             return Err(Error::invalid(
                 "crop",
-                format!("{w}x{h} at ({x}, {y}) outside {}x{}", self.width, self.height),
+                format!(
+                    "{w}x{h} at ({x}, {y}) outside {}x{}",
+                    self.width, self.height
+                ),
             ));
         }
         let mut data = Vec::with_capacity(w * h);
@@ -316,7 +319,10 @@ mod tests {
         let p = dir.path().join("t.pfm");
         std::fs::write(&p, b"Pf\n10 10\n-1.0\n\0\0\0\0").unwrap();
         let e = Disparity::read(&p).unwrap_err().to_string();
-        assert!(e.contains("t.pfm") && e.contains("expected 400 bytes"), "{e}");
+        assert!(
+            e.contains("t.pfm") && e.contains("expected 400 bytes"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -200,4 +200,3 @@ impl FeatureExtraction {
             .forward(self.lastconv.convbn.forward_relu(cat))
     }
 }
-

@@ -156,7 +156,9 @@ impl StackedHourglass {
         let cost0 = two_convbn(&self.dres1, cost0.clone(), false) + cost0;
         let (out1, pre1, post1) = self.dres2.forward(cost0.clone(), None, None);
         let out1 = out1 + cost0.clone();
-        let (out2, _pre2, post2) = self.dres3.forward(out1.clone(), Some(pre1.clone()), Some(post1));
+        let (out2, _pre2, post2) =
+            self.dres3
+                .forward(out1.clone(), Some(pre1.clone()), Some(post1));
         let out2 = out2 + cost0.clone();
         let (out3, _pre3, _post3) = self.dres4.forward(out2.clone(), Some(pre1), Some(post2));
         let out3 = out3 + cost0;
@@ -213,7 +215,9 @@ impl BasicAggregation {
 }
 
 /// The 3-D aggregation of either variant (enum variant names are not part of weight paths).
+/// One per model, so the size difference of the variants does not matter.
 #[derive(Module, Debug)]
+#[allow(clippy::large_enum_variant)]
 pub enum Aggregation {
     /// Stacked hourglass (three heads).
     Stacked(StackedHourglass),

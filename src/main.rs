@@ -222,11 +222,7 @@ fn expand_inputs(spec: &str) -> Result<Vec<PathBuf>> {
         std::fs::read_dir(p)
             .with_context(|| format!("{spec}: cannot list directory"))?
             .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|f| {
-                f.is_file()
-                    && f.extension()
-                        .is_some_and(|e| e.eq_ignore_ascii_case("png"))
-            })
+            .filter(|f| f.is_file() && f.extension().is_some_and(|e| e.eq_ignore_ascii_case("png")))
             .collect()
     } else if p.exists() {
         vec![p.to_path_buf()]
@@ -265,7 +261,6 @@ fn write_outputs(
     out: &OutputArgs,
     input: &Path,
     many: bool,
-    max_disp: usize,
 ) -> Result<Vec<PathBuf>> {
     let mut written = Vec::new();
     if let Some(t) = &out.out {
@@ -280,7 +275,7 @@ fn write_outputs(
     }
     if let Some(t) = &out.color {
         let p = output_for(t, input, many, "png")?;
-        disp.write_color(&p, Some(max_disp as f32))?;
+        disp.write_color(&p, None)?;
         written.push(p);
     }
     if let (Some(t), Some(f), Some(b)) = (&out.depth, out.focal, out.baseline) {
@@ -291,7 +286,11 @@ fn write_outputs(
             let scaled = Disparity::new(
                 depth.width,
                 depth.height,
-                depth.data.iter().map(|z| z * out.depth_scale / 256.0).collect(),
+                depth
+                    .data
+                    .iter()
+                    .map(|z| z * out.depth_scale / 256.0)
+                    .collect(),
             )?;
             // write_kitti_png multiplies by 256: the stored value is z * depth_scale.
             scaled.write_kitti_png(&p)?;
@@ -339,7 +338,7 @@ fn infer(a: InferArgs) -> Result<()> {
             .predict(&li, &ri)
             .with_context(|| format!("pair {} / {}", l.display(), r.display()))?;
         let secs = t.elapsed().as_secs_f64();
-        let written = write_outputs(&disp, out, l, many, a.model.max_disp)?;
+        let written = write_outputs(&disp, out, l, many)?;
         if a.json {
             println!(
                 "{}",
@@ -436,7 +435,7 @@ fn demo(a: DemoArgs) -> Result<()> {
     let m = evaluate(&disp, &gt, None)?;
     let color = a.out_dir.join("motorcycle_disparity_color.png");
     let png = a.out_dir.join("motorcycle_disparity.png");
-    disp.write_color(&color, Some(192.0))?;
+    disp.write_color(&color, None)?;
     disp.write_kitti_png(&png)?;
     let _ = std::fs::remove_dir_all(&dir);
     if a.json {

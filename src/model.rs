@@ -22,6 +22,16 @@ pub enum Variant {
     Basic,
 }
 
+impl Variant {
+    /// The name used in configs and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Stacked => "stacked",
+            Self::Basic => "basic",
+        }
+    }
+}
+
 impl std::str::FromStr for Variant {
     type Err = Error;
     fn from_str(s: &str) -> Result<Self> {
@@ -59,7 +69,7 @@ pub struct PsmNetConfig {
 impl PsmNetConfig {
     /// Checks the configuration: `max_disp` a positive multiple of 4, pools positive.
     pub fn validate(&self) -> Result<()> {
-        if self.max_disp == 0 || self.max_disp % 4 != 0 {
+        if self.max_disp == 0 || !self.max_disp.is_multiple_of(4) {
             return Err(Error::invalid(
                 "max_disp",
                 format!("{} is not a positive multiple of 4", self.max_disp),
@@ -79,11 +89,7 @@ impl PsmNetConfig {
             Variant::Basic => Aggregation::Basic(BasicAggregation::new(device)),
         };
         Ok(PsmNet {
-            feature_extraction: FeatureExtraction::new(
-                self.spp_pools,
-                self.align_corners,
-                device,
-            ),
+            feature_extraction: FeatureExtraction::new(self.spp_pools, self.align_corners, device),
             aggregation,
             max_disp: self.max_disp,
             align_corners: self.align_corners,
@@ -109,6 +115,14 @@ pub struct PsmNet {
 }
 
 impl PsmNet {
+    /// Which aggregation network this is.
+    pub fn variant(&self) -> Variant {
+        match self.aggregation {
+            Aggregation::Stacked(_) => Variant::Stacked,
+            Aggregation::Basic(_) => Variant::Basic,
+        }
+    }
+
     /// Number of quarter-resolution levels in the volume (`max_disp / 4`).
     pub fn levels(&self) -> usize {
         self.max_disp / 4
@@ -118,7 +132,7 @@ impl PsmNet {
     /// 16 (two stride-2 steps below 1/4 and back) and the 1/4 map at least as large as the
     /// biggest SPP pool. [`crate::StereoModel`] pads images to satisfy the first rule.
     pub fn check_input_size(&self, h: usize, w: usize) -> Result<()> {
-        if h % 16 != 0 || w % 16 != 0 {
+        if !h.is_multiple_of(16) || !w.is_multiple_of(16) {
             return Err(Error::invalid(
                 "input size",
                 format!("{w}x{h} is not a multiple of 16 (pad the images first)"),

@@ -16,7 +16,7 @@ use burn::store::{
 };
 
 use crate::error::{Error, Result};
-use crate::model::PsmNet;
+use crate::model::{PsmNet, Variant};
 
 /// The converted official KITTI 2015 weights, embedded in the binary (see `checkpoints/`).
 pub const KITTI2015_SAFETENSORS: &[u8] = include_bytes!(concat!(
@@ -75,12 +75,11 @@ pub fn torch_to_burn_key(key: &str) -> Result<Option<String>> {
         ["feature_extraction", "lastconv", "2"] => {
             Some("feature_extraction.lastconv.conv".to_string())
         }
-        [dres @ ("dres0" | "dres1" | "dres2" | "dres3" | "dres4"), i @ ("0" | "2"), j] => {
-            cb(j).map(|c| {
+        [dres @ ("dres0" | "dres1" | "dres2" | "dres3" | "dres4"), i @ ("0" | "2"), j] => cb(j)
+            .map(|c| {
                 let idx = if *i == "0" { 0 } else { 1 };
                 format!("aggregation.{dres}.{idx}.{c}")
-            })
-        }
+            }),
         [hg @ ("dres2" | "dres3" | "dres4"), conv @ ("conv1" | "conv3" | "conv4"), "0", j] => {
             cb(j).map(|c| format!("aggregation.{hg}.{conv}.{c}"))
         }
@@ -98,6 +97,20 @@ pub fn torch_to_burn_key(key: &str) -> Result<Option<String>> {
     mapped
         .map(|p| Some(format!("{p}.{leaf}")))
         .ok_or_else(unknown)
+}
+
+/// Guesses the variant of a checkpoint from its (mapped) keys: the stacked hourglass has
+/// `classif1..3` heads, the basic variant one `classify` head.
+pub fn detect_variant<'a>(mut keys: impl Iterator<Item = &'a str>) -> Option<Variant> {
+    keys.find_map(|k| {
+        if k.starts_with("aggregation.classif1.") {
+            Some(Variant::Stacked)
+        } else if k.starts_with("aggregation.classify.") {
+            Some(Variant::Basic)
+        } else {
+            None
+        }
+    })
 }
 
 /// What an import applied, for reports.
@@ -118,11 +131,7 @@ fn weights_err(path: &Path, message: impl Into<String>) -> Error {
     }
 }
 
-fn check_apply(
-    path: &Path,
-    result: burn::store::ApplyResult,
-    file_keys: usize,
-) -> Result<usize> {
+fn check_apply(path: &Path, result: burn::store::ApplyResult, file_keys: usize) -> Result<usize> {
     let mut problems = Vec::new();
     for e in &result.errors {
         problems.push(format!("{e}"));
@@ -139,7 +148,13 @@ fn check_apply(
         problems.push(format!(
             "{} tensors of the file are not used by the model, e.g. {}",
             result.unused.len(),
-            result.unused.iter().take(5).cloned().collect::<Vec<_>>().join(", ")
+            result
+                .unused
+                .iter()
+                .take(5)
+                .cloned()
+                .collect::<Vec<_>>()
+                .join(", ")
         ));
     }
     if !problems.is_empty() {
@@ -185,10 +200,13 @@ pub fn import_pytorch(model: PsmNet, path: &Path) -> Result<(PsmNet, ImportRepor
             Ok(t) if !t.is_empty() => t,
             Ok(_) => return Err(weights_err(path, "the file holds no tensors")),
             Err(e) => {
-                let first = first.err().map(|e| e.to_string()).unwrap_or_default();
+                let mut why = first.err().map(|e| e.to_string()).unwrap_or_default();
+                if why != e.to_string() {
+                    why = format!("{why}; {e}");
+                }
                 return Err(weights_err(
                     path,
-                    format!("not a readable PyTorch checkpoint ({first}; {e})"),
+                    format!("not a readable PyTorch checkpoint ({why})"),
                 ));
             }
         },
@@ -209,9 +227,21 @@ pub fn import_pytorch(model: PsmNet, path: &Path) -> Result<(PsmNet, ImportRepor
         }
     }
     let n = renamed.len();
+    let file_variant = detect_variant(renamed.iter().map(|t| t.name.as_str()));
+    let model_variant = model.variant();
     let mut model = model;
     let result = model.apply(renamed, None, Some(Box::new(PyTorchToBurnAdapter)), true);
-    let applied = check_apply(path, result, n)?;
+    let applied = check_apply(path, result, n).map_err(|e| match (e, file_variant) {
+        (Error::Weights { path, message }, Some(v)) if v != model_variant => Error::Weights {
+            path,
+            message: format!(
+                "{message} (this looks like a '{}' checkpoint; the model is '{}')",
+                v.name(),
+                model_variant.name()
+            ),
+        },
+        (e, _) => e,
+    })?;
     let parameters = model.num_params();
     Ok((
         model,
@@ -256,7 +286,10 @@ pub fn load_safetensors_bytes(model: PsmNet, bytes: Vec<u8>, origin: &Path) -> R
 /// Writes burn-native safetensors weights atomically (temporary file, then rename).
 pub fn save_safetensors(model: &PsmNet, path: &Path) -> Result<()> {
     let tmp = tmp_path(path);
+    // No metadata: burn keeps it in a HashMap, whose order would make the bytes (and the
+    // sha256 recorded in checkpoints/README.md) differ from run to run.
     let mut store = SafetensorsStore::from_file(&tmp)
+        .clear_metadata()
         .skip_enum_variants(true)
         .overwrite(true);
     model
@@ -304,23 +337,40 @@ mod tests {
             map("feature_extraction.lastconv.2.weight"),
             "feature_extraction.lastconv.conv.weight"
         );
-        assert_eq!(map("module.dres0.2.1.weight"), "aggregation.dres0.1.bn.weight");
+        assert_eq!(
+            map("module.dres0.2.1.weight"),
+            "aggregation.dres0.1.bn.weight"
+        );
         assert_eq!(
             map("module.dres4.conv1.0.0.weight"),
             "aggregation.dres4.conv1.conv.weight"
         );
-        assert_eq!(map("module.dres2.conv5.0.weight"), "aggregation.dres2.conv5.conv.weight");
-        assert_eq!(map("module.classif3.2.weight"), "aggregation.classif3.conv.weight");
+        assert_eq!(
+            map("module.dres2.conv5.0.weight"),
+            "aggregation.dres2.conv5.conv.weight"
+        );
+        assert_eq!(
+            map("module.classif3.2.weight"),
+            "aggregation.classif3.conv.weight"
+        );
         assert_eq!(
             map("module.classify.0.1.running_mean"),
             "aggregation.classify.convbn.bn.running_mean"
         );
-        assert_eq!(torch_to_burn_key("module.dres0.0.1.num_batches_tracked").unwrap(), None);
+        assert_eq!(
+            torch_to_burn_key("module.dres0.0.1.num_batches_tracked").unwrap(),
+            None
+        );
     }
 
     #[test]
     fn unknown_keys_are_named_in_the_error() {
-        for k in ["module.fc.weight", "module.dres0.1.0.weight", "nonsense", "module.classif1.2.scale"] {
+        for k in [
+            "module.fc.weight",
+            "module.dres0.1.0.weight",
+            "nonsense",
+            "module.classif1.2.scale",
+        ] {
             let e = torch_to_burn_key(k).unwrap_err().to_string();
             assert!(e.contains(k), "{e}");
         }

@@ -13,14 +13,18 @@ pub fn fixture(name: &str) -> PathBuf {
 
 /// `data/<name>` (the bundled real pairs).
 pub fn data(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("data").join(name)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("data")
+        .join(name)
 }
 
 /// A tensor of a safetensors fixture file as (shape, f32 values); u8/u16 are widened.
 pub fn read_tensor(file: &str, name: &str) -> (Vec<usize>, Vec<f32>) {
     let bytes = std::fs::read(fixture(file)).unwrap();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-    let t = st.tensor(name).unwrap_or_else(|_| panic!("{file}: no tensor {name}"));
+    let t = st
+        .tensor(name)
+        .unwrap_or_else(|_| panic!("{file}: no tensor {name}"));
     let raw = t.data();
     let values = match t.dtype() {
         safetensors::Dtype::F32 => raw
@@ -45,7 +49,10 @@ pub fn fixture_tensor<const D: usize>(file: &str, name: &str, device: &Device) -
 
 /// Values of a tensor.
 pub fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap()
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .unwrap()
 }
 
 /// (max |a - b|, mean |a - b|, max |b|).

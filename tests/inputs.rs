@@ -1,4 +1,258 @@
-//! Bad input: clear errors that name the file and the problem, never a panic.
+//! Bad input: clear errors that name the file and the problem, never a panic; through the
+//! library and through the CLI (exit code != 0, message on stderr).
+
+use std::path::Path;
+use std::process::Command;
+
+use guided_stereo::burn::prelude::*;
+use guided_stereo::{read_pair, read_rgb, Disparity, PsmNetConfig, RgbImage, StereoModel};
+
+use crate::common::data;
+
+fn cli(args: &[&str]) -> (i32, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_guided-stereo"))
+        .args(args)
+        .output()
+        .unwrap();
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// Writes an RGB8 PNG of `w x h` with a simple pattern.
+fn write_png(path: &Path, w: u32, h: u32) {
+    let img = image::RgbImage::from_fn(w, h, |x, y| {
+        image::Rgb([(x % 251) as u8, (y % 241) as u8, 7])
+    });
+    img.save(path).unwrap();
+}
 
 #[test]
-fn placeholder_until_written() {}
+fn mismatched_pair_sizes() {
+    let (l, r) = (data("motorcycle/left.png"), data("oakd_desk/right.png"));
+    let e = read_pair(&l, &r).unwrap_err().to_string();
+    assert!(
+        e.contains("oakd_desk/right.png") && e.contains("640x480") && e.contains("741x500"),
+        "{e}"
+    );
+    let (code, _, err) = cli(&[
+        "infer",
+        "--left",
+        s(&l),
+        "--right",
+        s(&r),
+        "--out",
+        "/tmp/never.png",
+    ]);
+    assert_ne!(code, 0);
+    assert!(err.contains("differs from the left image"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+}
+
+#[test]
+fn unreadable_and_unsupported_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("nope.png");
+    let e = read_rgb(&missing).unwrap_err().to_string();
+    assert!(e.contains("nope.png"), "{e}");
+    let text = dir.path().join("notes.png");
+    std::fs::write(&text, "not an image").unwrap();
+    let e = read_rgb(&text).unwrap_err().to_string();
+    assert!(e.contains("notes.png") && e.contains("not an image"), "{e}");
+    let broken = dir.path().join("broken.png");
+    let png = std::fs::read(data("motorcycle/left.png")).unwrap();
+    std::fs::write(&broken, &png[..png.len() / 3]).unwrap();
+    let e = read_rgb(&broken).unwrap_err().to_string();
+    assert!(
+        e.contains("broken.png") && e.contains("cannot decode"),
+        "{e}"
+    );
+    let (code, _, err) = cli(&[
+        "eval",
+        "--left",
+        s(&text),
+        "--right",
+        s(&text),
+        "--gt",
+        s(&text),
+    ]);
+    assert_ne!(code, 0);
+    assert!(err.contains("notes.png"), "{err}");
+}
+
+#[test]
+fn grey_and_16_bit_images_are_read_as_rgb() {
+    // The OAK-D pair is 8-bit grey: three equal channels.
+    let g = read_rgb(&data("oakd_desk/left.png")).unwrap();
+    assert_eq!((g.width, g.height), (640, 480));
+    assert!(g.data.chunks(3).all(|p| p[0] == p[1] && p[1] == p[2]));
+    assert!(g.data.iter().any(|&v| v > 0.1));
+    // A 16-bit copy (v * 257) of an 8-bit image reads as the same values.
+    let rgb8 = image::open(data("motorcycle/left.png"))
+        .unwrap()
+        .into_rgb8();
+    let crop8 = image::imageops::crop_imm(&rgb8, 0, 0, 64, 32).to_image();
+    let crop16 = image::ImageBuffer::<image::Rgb<u16>, _>::from_fn(64, 32, |x, y| {
+        let p = crop8.get_pixel(x, y);
+        image::Rgb([p[0] as u16 * 257, p[1] as u16 * 257, p[2] as u16 * 257])
+    });
+    let dir = tempfile::tempdir().unwrap();
+    let (p8, p16) = (dir.path().join("a8.png"), dir.path().join("a16.png"));
+    crop8.save(&p8).unwrap();
+    crop16.save(&p16).unwrap();
+    let (a, b) = (read_rgb(&p8).unwrap(), read_rgb(&p16).unwrap());
+    let max = a
+        .data
+        .iter()
+        .zip(&b.data)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0f32, f32::max);
+    assert!(max < 1e-6, "8-bit vs 16-bit: {max}");
+}
+
+#[test]
+fn images_too_small_for_the_network() {
+    let device = Device::flex();
+    let model = StereoModel::kitti2015(&device).unwrap();
+    let img = RgbImage::from_rgb8(200, 120, &vec![100u8; 200 * 120 * 3]).unwrap();
+    let e = model.predict(&img, &img).unwrap_err().to_string();
+    assert!(
+        e.contains("200x120 is too small") && e.contains("256x256"),
+        "{e}"
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("small.png");
+    write_png(&p, 200, 120);
+    let (code, _, err) = cli(&[
+        "infer",
+        "--left",
+        s(&p),
+        "--right",
+        s(&p),
+        "--out",
+        s(&dir.path().join("o.png")),
+    ]);
+    assert_ne!(code, 0);
+    assert!(err.contains("too small"), "{err}");
+    assert!(!dir.path().join("o.png").exists());
+}
+
+#[test]
+fn ground_truth_of_another_size_or_format() {
+    let dir = tempfile::tempdir().unwrap();
+    let gt = dir.path().join("gt.pfm");
+    Disparity::new(4, 3, vec![1.0; 12])
+        .unwrap()
+        .write_pfm(&gt)
+        .unwrap();
+    let (l, r) = (data("motorcycle/left.png"), data("motorcycle/right.png"));
+    let (code, _, err) = cli(&[
+        "eval",
+        "--left",
+        s(&l),
+        "--right",
+        s(&r),
+        "--gt",
+        s(&gt),
+        "--json",
+    ]);
+    assert_ne!(code, 0);
+    assert!(
+        err.contains("gt.pfm") && err.contains("4x3") && err.contains("741x500"),
+        "{err}"
+    );
+    // An 8-bit PNG is not a disparity map.
+    let e = Disparity::read(&l).unwrap_err().to_string();
+    assert!(e.contains("left.png") && e.contains("16-bit"), "{e}");
+}
+
+#[test]
+fn max_disp_must_be_a_multiple_of_four() {
+    let e = PsmNetConfig::new()
+        .with_max_disp(190)
+        .init(&Device::flex())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("max_disp") && e.contains("190"), "{e}");
+    let (l, r) = (data("motorcycle/left.png"), data("motorcycle/right.png"));
+    let (code, _, err) = cli(&[
+        "infer",
+        "--left",
+        s(&l),
+        "--right",
+        s(&r),
+        "--out",
+        "/tmp/x.png",
+        "--max-disp",
+        "190",
+    ]);
+    assert_ne!(code, 0);
+    assert!(
+        err.contains("max_disp") && err.contains("multiple of 4"),
+        "{err}"
+    );
+}
+
+#[test]
+fn unknown_device_and_missing_backend() {
+    let (code, _, err) = cli(&["bench", "--device", "tpu"]);
+    assert_ne!(code, 0);
+    assert!(err.contains("tpu"), "{err}");
+    if !cfg!(feature = "wgpu") {
+        let (code, _, err) = cli(&["bench", "--device", "wgpu", "--size", "256x256"]);
+        assert_ne!(code, 0);
+        assert!(err.contains("--features wgpu"), "{err}");
+    }
+}
+
+#[test]
+fn infer_over_a_directory_writes_one_output_per_pair() {
+    let dir = tempfile::tempdir().unwrap();
+    let (ld, rd, od) = (
+        dir.path().join("l"),
+        dir.path().join("r"),
+        dir.path().join("out"),
+    );
+    std::fs::create_dir_all(&ld).unwrap();
+    std::fs::create_dir_all(&rd).unwrap();
+    let left = image::open(data("motorcycle/left.png"))
+        .unwrap()
+        .into_rgb8();
+    let right = image::open(data("motorcycle/right.png"))
+        .unwrap()
+        .into_rgb8();
+    for (i, x) in [(0u32, 0u32), (1, 160)] {
+        image::imageops::crop_imm(&left, x, 0, 256, 256)
+            .to_image()
+            .save(ld.join(format!("p{i}.png")))
+            .unwrap();
+        image::imageops::crop_imm(&right, x, 0, 256, 256)
+            .to_image()
+            .save(rd.join(format!("p{i}.png")))
+            .unwrap();
+    }
+    let (code, out, err) = cli(&[
+        "infer",
+        "--left",
+        s(&ld),
+        "--right",
+        s(&rd),
+        "--out",
+        s(&od),
+        "--max-disp",
+        "64",
+        "--json",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    assert_eq!(out.lines().count(), 2, "{out}");
+    for i in 0..2 {
+        let d = Disparity::read(&od.join(format!("p{i}.png"))).unwrap();
+        assert_eq!((d.width, d.height), (256, 256));
+    }
+}

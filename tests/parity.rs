@@ -41,25 +41,49 @@ fn crop_features_cost_and_disparity() {
     let net = model(true, &device);
 
     let (fl, fr) = net.features(left.clone(), right.clone());
-    let (max, _, range) = diff(&values(fl.clone()), &read_tensor("crop.safetensors", "feat_left").1);
-    println!("feat_left: max |d| {max:.3e}, range {range:.2}, rel {:.3e}", max / range);
+    let (max, _, range) = diff(
+        &values(fl.clone()),
+        &read_tensor("crop.safetensors", "feat_left").1,
+    );
+    println!(
+        "feat_left: max |d| {max:.3e}, range {range:.2}, rel {:.3e}",
+        max / range
+    );
     assert!(max / range <= 1e-4, "features: max {max} of range {range}");
 
     let cost3 = net.aggregate(net.cost_volume(fl, fr), false).pop().unwrap();
-    let (max, _, range) = diff(&values(cost3.clone()), &read_tensor("crop.safetensors", "cost3").1);
-    println!("cost3: max |d| {max:.3e}, range {range:.2}, rel {:.3e}", max / range);
+    let (max, _, range) = diff(
+        &values(cost3.clone()),
+        &read_tensor("crop.safetensors", "cost3").1,
+    );
+    println!(
+        "cost3: max |d| {max:.3e}, range {range:.2}, rel {:.3e}",
+        max / range
+    );
     assert!(max / range <= 1e-4, "cost3: max {max} of range {range}");
 
     let disp = net.regress(vec![cost3], 256, 512).pop().unwrap();
-    let (max, mean, _) = diff(&values(disp), &read_tensor("crop.safetensors", "disp_ac_true").1);
+    let (max, mean, _) = diff(
+        &values(disp),
+        &read_tensor("crop.safetensors", "disp_ac_true").1,
+    );
     println!("disp align_corners=true: max |d| {max:.3e} px, mean {mean:.3e} px");
-    assert!(max <= 5e-3 && mean <= 1e-4, "disparity: max {max}, mean {mean}");
+    assert!(
+        max <= 5e-3 && mean <= 1e-4,
+        "disparity: max {max}, mean {mean}"
+    );
 
     let net = model(false, &device);
     let disp = net.forward(left, right);
-    let (max, mean, _) = diff(&values(disp), &read_tensor("crop.safetensors", "disp_ac_false").1);
+    let (max, mean, _) = diff(
+        &values(disp),
+        &read_tensor("crop.safetensors", "disp_ac_false").1,
+    );
     println!("disp align_corners=false: max |d| {max:.3e} px, mean {mean:.3e} px");
-    assert!(max <= 5e-3 && mean <= 1e-4, "disparity (ac false): max {max}, mean {mean}");
+    assert!(
+        max <= 5e-3 && mean <= 1e-4,
+        "disparity (ac false): max {max}, mean {mean}"
+    );
 }
 
 /// Full Motorcycle pair through the library (padding top 12 / right 11, crop back): the
@@ -75,9 +99,15 @@ fn full_motorcycle_epe() {
     .unwrap();
     let disp = model.predict(&l, &r).unwrap();
     assert_eq!((disp.width, disp.height), (741, 500));
-    let (max, mean, _) = diff(&disp.data, &read_tensor("full.safetensors", "disp_ac_true").1);
+    let (max, mean, _) = diff(
+        &disp.data,
+        &read_tensor("full.safetensors", "disp_ac_true").1,
+    );
     println!("full disparity: max |d| {max:.3e} px, mean {mean:.3e} px");
-    assert!(max <= 5e-3 && mean <= 1e-4, "full disparity: max {max}, mean {mean}");
+    assert!(
+        max <= 5e-3 && mean <= 1e-4,
+        "full disparity: max {max}, mean {mean}"
+    );
     let gt = Disparity::read(&crate::common::data("motorcycle/disp_gt.png")).unwrap();
     let m = evaluate(&disp, &gt, None).unwrap();
     println!("full EPE {:.6} (official 1.799263), D1 {:.6}", m.epe, m.d1);
@@ -113,11 +143,24 @@ fn train_step_loss_and_gradients() {
     let checks: Vec<(&str, Vec<f32>)> = vec![
         (
             "feature_extraction.firstconv.0.0.weight",
-            values(net.feature_extraction.firstconv[0].conv.weight.grad(&grads).unwrap()),
+            values(
+                net.feature_extraction.firstconv[0]
+                    .conv
+                    .weight
+                    .grad(&grads)
+                    .unwrap(),
+            ),
         ),
         (
             "feature_extraction.lastconv.2.weight",
-            values(net.feature_extraction.lastconv.conv.weight.grad(&grads).unwrap()),
+            values(
+                net.feature_extraction
+                    .lastconv
+                    .conv
+                    .weight
+                    .grad(&grads)
+                    .unwrap(),
+            ),
         ),
         (
             "dres0.0.0.weight",
@@ -131,7 +174,10 @@ fn train_step_loss_and_gradients() {
     for (name, ours) in checks {
         let (_, official) = read_tensor("train.safetensors", &format!("grad.{name}"));
         let (max, _, range) = diff(&ours, &official);
-        println!("grad {name}: max |d| {max:.3e}, max |g| {range:.3e}, rel {:.3e}", max / range);
+        println!(
+            "grad {name}: max |d| {max:.3e}, max |g| {range:.3e}, rel {:.3e}",
+            max / range
+        );
         assert!(max / range <= 1e-3, "gradient {name}: max {max} of {range}");
     }
 }

@@ -27,7 +27,11 @@ pub fn supervised_loss(preds: &[Tensor<3>], gt: Tensor<3>, max_disp: usize) -> T
         .greater_elem(0.0)
         .bool_and(gt.clone().lower_elem(max_disp as f32))
         .float();
-    let weights: &[f32] = if preds.len() == 3 { &HEAD_WEIGHTS } else { &[1.0] };
+    let weights: &[f32] = if preds.len() == 3 {
+        &HEAD_WEIGHTS
+    } else {
+        &[1.0]
+    };
     let mut total: Option<Tensor<1>> = None;
     for (p, &w) in preds.iter().zip(weights) {
         let term = smooth_l1_masked(p.clone(), gt.clone(), mask.clone()).mul_scalar(w);
