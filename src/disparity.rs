@@ -214,8 +214,19 @@ fn read_kitti_png(path: &Path) -> Result<Disparity> {
 }
 
 /// Reads a PFM file (`Pf` grey; `PF` colour is rejected), either endianness, rows stored
-/// bottom-to-top. 0, NaN and inf become NaN (invalid).
+/// bottom-to-top. 0, NaN, inf and negative values become NaN (invalid).
 pub fn read_pfm(path: &Path) -> Result<Disparity> {
+    let mut d = read_pfm_raw(path)?;
+    for v in &mut d.data {
+        if !Disparity::is_valid(*v) {
+            *v = f32::NAN;
+        }
+    }
+    Ok(d)
+}
+
+/// Reads a PFM file as stored (rows put top-to-bottom), without marking invalid values.
+pub fn read_pfm_raw(path: &Path) -> Result<Disparity> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     let bad = |m: &str| Error::bad_file(path, format!("not a valid PFM file: {m}"));
     let mut fields = Vec::new();
@@ -268,7 +279,7 @@ pub fn read_pfm(path: &Path) -> Result<Disparity> {
             f32::from_be_bytes(b)
         };
         let (row, col) = (h - 1 - i / w, i % w);
-        data[row * w + col] = if Disparity::is_valid(v) { v } else { f32::NAN };
+        data[row * w + col] = v;
     }
     Disparity::new(w, h, data)
 }

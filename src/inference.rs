@@ -11,6 +11,7 @@ use burn::prelude::*;
 
 use crate::disparity::Disparity;
 use crate::error::{Error, Result};
+use crate::guidance::{quarter_fields, GuidanceConfig, GuidanceLayer, SparseHints};
 use crate::image_io::RgbImage;
 use crate::model::{PsmNet, PsmNetConfig};
 use crate::weights;
@@ -169,5 +170,25 @@ impl StereoModel {
     /// Dense disparity of the left view (official preprocessing, padding and crop).
     pub fn predict(&self, left: &RgbImage, right: &RgbImage) -> Result<Disparity> {
         self.predict_with(left, right, |v| v)
+    }
+
+    /// Dense disparity guided by sparse hints: the guidance fields (expanded or hint-only,
+    /// per `config.mode`) modulate the cost volume through `layer` before `dres0`.
+    pub fn predict_guided(
+        &self,
+        left: &RgbImage,
+        right: &RgbImage,
+        hints: &SparseHints,
+        layer: &GuidanceLayer,
+        config: &GuidanceConfig,
+    ) -> Result<Disparity> {
+        let pad = self.check_pair(left, right)?;
+        hints.validate(self.net.max_disp)?;
+        let q = quarter_fields(left, hints, config, pad)?;
+        let weights = layer.weights(&[q], self.net.levels(), &self.device);
+        self.predict_with(left, right, |v| match weights {
+            Some(w) => v * w,
+            None => v,
+        })
     }
 }

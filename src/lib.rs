@@ -20,6 +20,7 @@ pub mod device;
 pub mod disparity;
 pub mod error;
 pub mod feature;
+pub mod guidance;
 pub mod hourglass;
 pub mod image_io;
 pub mod inference;

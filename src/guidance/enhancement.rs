@@ -1,0 +1,322 @@
+//! The enhancement layer (paper 3.2 and 3.4, SPEC §2.1 "Units in the 1/4 volume"): a weight
+//! volume `[B, 1, D/4, H/4, W/4]` built from the 1/4 guidance fields multiplies every
+//! feature channel of the concatenation volume right before `dres0`.
+//!
+//! With `G(d) = exp(-(d - d_i/4)² / (2 (w/4)²))` at quarter level `d = 0 .. D/4 - 1`:
+//! - `gsm` (Poggi et al.): `k · G` with `w = c`;
+//! - `expand`: `h · G` on the whole expanded region;
+//! - `f`: `(1 - α) · h · G + α`, `α = min(1, dist / v)`;
+//! - `fs`: `b + h · exp(-((d - d_i/4)² / (2 (w/4)²) + (dist/4)² / (2 (v/4)²)))`.
+//!
+//! Cells without guidance get 1 at every level. Disparities and widths are divided by 4
+//! (the volume is at 1/4 resolution) and so are distances and `v`, so that `α` and the
+//! `f^s` distance term equal their full-resolution values; `h`, `k` and `b` are not scaled.
+//! The layer is differentiable in the volume and in its parameters, which may be learnable.
+
+use burn::module::Param;
+use burn::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::fields::{Downsample, QuarterFields};
+use crate::error::{Error, Result};
+
+/// Which enhancement to apply.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum GuidanceMode {
+    /// No guidance: the layer is the identity.
+    #[default]
+    None,
+    /// Guided Stereo Matching (Poggi et al. 2019): Gaussian at hint pixels only.
+    Gsm,
+    /// Sparsity expansion with the plain Gaussian `g` on every region pixel.
+    Expand,
+    /// Expansion with the distance-weighted `f`.
+    F,
+    /// Expansion with the shifted distance-weighted `f^s` (the paper's best).
+    Fs,
+}
+
+impl GuidanceMode {
+    /// The name used on the command line and in configs.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::None => "none",
+            Self::Gsm => "gsm",
+            Self::Expand => "expand",
+            Self::F => "f",
+            Self::Fs => "fs",
+        }
+    }
+
+    /// Whether the mode grows regions (all but `none` and `gsm`).
+    pub fn expands(self) -> bool {
+        matches!(self, Self::Expand | Self::F | Self::Fs)
+    }
+}
+
+impl std::str::FromStr for GuidanceMode {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s.to_ascii_lowercase().as_str() {
+            "none" | "baseline" => Ok(Self::None),
+            "gsm" => Ok(Self::Gsm),
+            "expand" | "expansion" => Ok(Self::Expand),
+            "f" => Ok(Self::F),
+            "fs" | "f^s" => Ok(Self::Fs),
+            o => Err(Error::invalid(
+                "guidance mode",
+                format!("'{o}' (expected none, gsm, expand, f or fs)"),
+            )),
+        }
+    }
+}
+
+/// Configuration of the guidance: mode, parameters (full-resolution units) and expansion
+/// settings. Unset parameters take the paper's inference-time values for the mode
+/// ([`GuidanceConfig::resolved`]).
+#[derive(Config, Debug)]
+pub struct GuidanceConfig {
+    /// The enhancement.
+    #[config(default = "GuidanceMode::None")]
+    pub mode: GuidanceMode,
+    /// GSM peak height (default 10).
+    pub k: Option<f64>,
+    /// GSM width in px (default 1).
+    pub c: Option<f64>,
+    /// Gaussian height of expand / f / f^s (default 20).
+    pub h: Option<f64>,
+    /// Gaussian width in px of expand / f / f^s (default 1).
+    pub w: Option<f64>,
+    /// Distance sensitivity in px (f: 30, f^s: 1).
+    pub v: Option<f64>,
+    /// f^s floor (default 0.1).
+    pub b: Option<f64>,
+    /// Colour threshold of the cross-based regions on 0..255 (paper: 15 at inference).
+    #[config(default = 15.0)]
+    pub tau: f64,
+    /// Arm length limit `L` in px, anchor excluded (paper: 30).
+    #[config(default = 30)]
+    pub length: usize,
+    /// Passage to the 1/4 grid (default: nearest for gsm, closest for the expanding modes).
+    pub downsample: Option<Downsample>,
+    /// Whether k, c, h, w, v, b are trained (saved in checkpoints either way).
+    #[config(default = false)]
+    pub learnable: bool,
+    /// Quarter level of a full-resolution disparity: `false` (default, as Poggi's code and
+    /// the parity fixture) uses `d / 4`; `true` uses the exact level `d (D/4 - 1) / (D - 1)`
+    /// of the align_corners trilinear upsampling (SPEC §2.1 "Level mapping").
+    #[config(default = false)]
+    pub exact_levels: bool,
+}
+
+/// Resolved parameters (every value set).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct GuidanceParams {
+    /// GSM height.
+    pub k: f64,
+    /// GSM width.
+    pub c: f64,
+    /// Gaussian height.
+    pub h: f64,
+    /// Gaussian width.
+    pub w: f64,
+    /// Distance sensitivity.
+    pub v: f64,
+    /// f^s floor.
+    pub b: f64,
+}
+
+impl GuidanceConfig {
+    /// The parameters with the paper's inference-only defaults filled in (SPEC §2): GSM
+    /// k = 10, c = 1; expand h = 20, w = 1; f w = 1, h = 20, v = 30; f^s w = 1, h = 20,
+    /// v = 1, b = 0.1.
+    pub fn resolved(&self) -> GuidanceParams {
+        let v_default = if self.mode == GuidanceMode::F {
+            30.0
+        } else {
+            1.0
+        };
+        GuidanceParams {
+            k: self.k.unwrap_or(10.0),
+            c: self.c.unwrap_or(1.0),
+            h: self.h.unwrap_or(20.0),
+            w: self.w.unwrap_or(1.0),
+            v: self.v.unwrap_or(v_default),
+            b: self.b.unwrap_or(0.1),
+        }
+    }
+
+    /// The downsampling in effect.
+    pub fn downsample_mode(&self) -> Downsample {
+        self.downsample.unwrap_or(if self.mode.expands() {
+            Downsample::Closest
+        } else {
+            Downsample::Nearest
+        })
+    }
+
+    /// Checks the parameters (widths and v > 0, everything finite).
+    pub fn validate(&self) -> Result<()> {
+        let p = self.resolved();
+        for (name, val, positive) in [
+            ("k", p.k, false),
+            ("c", p.c, true),
+            ("h", p.h, false),
+            ("w", p.w, true),
+            ("v", p.v, true),
+            ("b", p.b, false),
+        ] {
+            if !val.is_finite() || (positive && val <= 0.0) {
+                return Err(Error::invalid(
+                    format!("guidance parameter {name}"),
+                    format!(
+                        "{val} (must be finite{})",
+                        if positive { " and > 0" } else { "" }
+                    ),
+                ));
+            }
+        }
+        if !self.tau.is_finite() {
+            return Err(Error::invalid("tau", "must be finite"));
+        }
+        Ok(())
+    }
+
+    /// Builds the layer on `device`.
+    pub fn init(&self, device: &Device) -> Result<GuidanceLayer> {
+        self.validate()?;
+        let p = self.resolved();
+        let param = |v: f64| {
+            Param::from_tensor(Tensor::<1>::from_floats([v as f32], device))
+                .set_require_grad(self.learnable)
+        };
+        Ok(GuidanceLayer {
+            k: param(p.k),
+            c: param(p.c),
+            h: param(p.h),
+            w: param(p.w),
+            v: param(p.v),
+            b: param(p.b),
+            mode: self.mode.name().to_string(),
+            exact_levels: self.exact_levels,
+        })
+    }
+}
+
+/// The enhancement layer. Parameters are in full-resolution units.
+#[derive(Module, Debug)]
+pub struct GuidanceLayer {
+    /// GSM height.
+    pub k: Param<Tensor<1>>,
+    /// GSM width (px).
+    pub c: Param<Tensor<1>>,
+    /// Gaussian height.
+    pub h: Param<Tensor<1>>,
+    /// Gaussian width (px).
+    pub w: Param<Tensor<1>>,
+    /// Distance sensitivity (px).
+    pub v: Param<Tensor<1>>,
+    /// f^s floor.
+    pub b: Param<Tensor<1>>,
+    /// Mode name (see [`GuidanceMode`]).
+    pub mode: String,
+    /// Exact level mapping (see [`GuidanceConfig::exact_levels`]).
+    pub exact_levels: bool,
+}
+
+fn scalar5(p: &Param<Tensor<1>>) -> Tensor<5> {
+    p.val().reshape([1, 1, 1, 1, 1])
+}
+
+impl GuidanceLayer {
+    /// The mode of this layer.
+    pub fn mode(&self) -> GuidanceMode {
+        self.mode.parse().unwrap_or_default()
+    }
+
+    /// The weight volume `[B, 1, levels, H4, W4]` for a batch of 1/4 fields;
+    /// `max_disp` = `4 * levels` full-resolution levels. `None` when no cell is guided
+    /// (or the mode is `none`): the volume is then left untouched.
+    pub fn weights(
+        &self,
+        fields: &[QuarterFields],
+        levels: usize,
+        device: &Device,
+    ) -> Option<Tensor<5>> {
+        let mode = self.mode();
+        if mode == GuidanceMode::None || fields.iter().all(|f| f.guided_cells() == 0) {
+            return None;
+        }
+        let (h4, w4) = (fields[0].height, fields[0].width);
+        let b = fields.len();
+        let stack = |get: &dyn Fn(&QuarterFields) -> Vec<f32>| {
+            let data: Vec<f32> = fields.iter().flat_map(get).collect();
+            Tensor::<5>::from_data(TensorData::new(data, [b, 1, 1, h4, w4]), device)
+        };
+        let max_disp = 4 * levels;
+        // Full-resolution disparity -> quarter level (SPEC §2.1 "Level mapping").
+        let s = if self.exact_levels && levels > 1 {
+            (levels - 1) as f32 / (max_disp - 1) as f32
+        } else {
+            0.25
+        };
+        let d_hint = stack(&|f| f.disp.iter().map(|d| d * s).collect());
+        let region = stack(&|f| f.region.iter().map(|&r| r as u8 as f32).collect());
+        let level = Tensor::<1, Int>::arange(0..levels as i64, device)
+            .float()
+            .reshape([1, 1, levels, 1, 1]);
+        let sq = (level - d_hint).powf_scalar(2.0); // [B, 1, L, H4, W4]
+        let gauss = |width: &Param<Tensor<1>>| {
+            let wq = scalar5(width).mul_scalar(s);
+            (sq.clone().neg() / (wq.clone() * wq).mul_scalar(2.0)).exp()
+        };
+        let f = match mode {
+            GuidanceMode::None => unreachable!(),
+            GuidanceMode::Gsm => scalar5(&self.k) * gauss(&self.c),
+            GuidanceMode::Expand => scalar5(&self.h) * gauss(&self.w),
+            GuidanceMode::F => {
+                let dist = stack(&|f| f.dist.clone());
+                let alpha = (dist / scalar5(&self.v)).clamp_max(1.0);
+                (alpha.clone().neg().add_scalar(1.0)) * scalar5(&self.h) * gauss(&self.w) + alpha
+            }
+            GuidanceMode::Fs => {
+                let dist_q = stack(&|f| f.dist.iter().map(|d| d * 0.25).collect());
+                let vq = scalar5(&self.v).mul_scalar(0.25);
+                let wq = scalar5(&self.w).mul_scalar(s);
+                let expo = sq.clone() / (wq.clone() * wq).mul_scalar(2.0)
+                    + dist_q.powf_scalar(2.0) / (vq.clone() * vq).mul_scalar(2.0);
+                scalar5(&self.b) + scalar5(&self.h) * expo.neg().exp()
+            }
+        };
+        // Guided cells take f, the others 1.
+        Some(f * region.clone() + region.neg().add_scalar(1.0))
+    }
+
+    /// Multiplies the concatenation volume `[B, C, levels, H4, W4]` by the weight volume.
+    /// Without guided cells the volume is returned unchanged (bit-equal).
+    pub fn forward(&self, volume: Tensor<5>, fields: &[QuarterFields]) -> Result<Tensor<5>> {
+        let [b, _, levels, h4, w4] = volume.dims();
+        if fields.len() != b {
+            return Err(Error::invalid(
+                "guidance",
+                format!("{} field sets for a batch of {b}", fields.len()),
+            ));
+        }
+        for f in fields {
+            if (f.height, f.width) != (h4, w4) {
+                return Err(Error::invalid(
+                    "guidance",
+                    format!(
+                        "1/4 fields are {}x{} but the volume is {w4}x{h4}",
+                        f.width, f.height
+                    ),
+                ));
+            }
+        }
+        Ok(match self.weights(fields, levels, &volume.device()) {
+            Some(w) => volume * w,
+            None => volume,
+        })
+    }
+}

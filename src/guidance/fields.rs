@@ -1,0 +1,160 @@
+//! Per-pixel guidance fields and their passage to the 1/4 grid of the cost volume
+//! (SPEC §2.1 "Padding" and "Downsampling to 1/4").
+
+use crate::error::{Error, Result};
+
+/// Marker for "no guidance" in [`GuidanceFields::dist2`].
+pub const NO_DIST2: u32 = u32::MAX;
+
+/// Full-resolution guidance: for each pixel the disparity of the hint it takes and the
+/// squared distance to that hint (`NO_DIST2` outside every region).
+#[derive(Debug, Clone, PartialEq)]
+pub struct GuidanceFields {
+    /// Width in pixels.
+    pub width: usize,
+    /// Height in pixels.
+    pub height: usize,
+    /// Assigned hint disparity (full-resolution px), 0 outside every region.
+    pub disp: Vec<f32>,
+    /// Squared distance to the assigned hint in px², `NO_DIST2` outside every region.
+    pub dist2: Vec<u32>,
+}
+
+impl GuidanceFields {
+    /// Fields with no guidance anywhere.
+    pub fn empty(width: usize, height: usize) -> Self {
+        Self {
+            width,
+            height,
+            disp: vec![0.0; width * height],
+            dist2: vec![NO_DIST2; width * height],
+        }
+    }
+
+    /// Whether pixel `i` is inside a region.
+    pub fn in_region(&self, i: usize) -> bool {
+        self.dist2[i] != NO_DIST2
+    }
+
+    /// Number of pixels inside a region.
+    pub fn region_px(&self) -> usize {
+        self.dist2.iter().filter(|&&d| d != NO_DIST2).count()
+    }
+
+    /// Pads like the images: `top` rows above, `right` columns on the right, no guidance there.
+    pub fn pad(&self, top: usize, right: usize) -> Self {
+        let (w, h) = (self.width + right, self.height + top);
+        let mut out = Self::empty(w, h);
+        for y in 0..self.height {
+            let src = y * self.width;
+            let dst = (y + top) * w;
+            out.disp[dst..dst + self.width].copy_from_slice(&self.disp[src..src + self.width]);
+            out.dist2[dst..dst + self.width].copy_from_slice(&self.dist2[src..src + self.width]);
+        }
+        out
+    }
+
+    /// Brings the (padded) fields to the 1/4 grid. Width and height must be multiples of 4.
+    pub fn downsample(&self, mode: Downsample) -> Result<QuarterFields> {
+        if !self.width.is_multiple_of(4) || !self.height.is_multiple_of(4) {
+            return Err(Error::invalid(
+                "guidance fields",
+                format!("{}x{} is not a multiple of 4", self.width, self.height),
+            ));
+        }
+        let (w4, h4) = (self.width / 4, self.height / 4);
+        let mut q = QuarterFields::empty(w4, h4);
+        for y4 in 0..h4 {
+            for x4 in 0..w4 {
+                let pick = match mode {
+                    // What nearest interpolation by 1/4 does: drops hints off the grid.
+                    Downsample::Nearest => {
+                        let i = 4 * y4 * self.width + 4 * x4;
+                        self.in_region(i).then_some(i)
+                    }
+                    // The block pixel nearest to its own hint; ties: first in row-major order.
+                    Downsample::Closest => {
+                        let mut best: Option<usize> = None;
+                        for dy in 0..4 {
+                            for dx in 0..4 {
+                                let i = (4 * y4 + dy) * self.width + 4 * x4 + dx;
+                                if self.in_region(i)
+                                    && best.is_none_or(|b| self.dist2[i] < self.dist2[b])
+                                {
+                                    best = Some(i);
+                                }
+                            }
+                        }
+                        best
+                    }
+                };
+                if let Some(i) = pick {
+                    let c = y4 * w4 + x4;
+                    q.region[c] = true;
+                    q.disp[c] = self.disp[i];
+                    q.dist[c] = (self.dist2[i] as f64).sqrt() as f32;
+                }
+            }
+        }
+        Ok(q)
+    }
+}
+
+/// How full-resolution fields reach the 1/4 grid.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Downsample {
+    /// Pixel (4·y, 4·x) of each block (Poggi et al.'s choice; a faithful GSM baseline).
+    Nearest,
+    /// **Decision** (SPEC §2): the block pixel with the smallest distance to its hint, so
+    /// that dense expanded maps survive the 1/4 grid.
+    Closest,
+}
+
+impl std::str::FromStr for Downsample {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "nearest" => Ok(Self::Nearest),
+            "closest" => Ok(Self::Closest),
+            o => Err(Error::invalid(
+                "downsample",
+                format!("'{o}' (expected nearest or closest)"),
+            )),
+        }
+    }
+}
+
+/// Guidance on the 1/4 grid of the cost volume: per cell whether it is guided, the hint
+/// disparity (full-resolution px) and the distance to the hint (full-resolution px).
+#[derive(Debug, Clone, PartialEq)]
+pub struct QuarterFields {
+    /// Width of the 1/4 grid.
+    pub width: usize,
+    /// Height of the 1/4 grid.
+    pub height: usize,
+    /// Hint disparity in full-resolution pixels, 0 without guidance.
+    pub disp: Vec<f32>,
+    /// Distance to the hint in full-resolution pixels, 0 without guidance.
+    pub dist: Vec<f32>,
+    /// Whether the cell is guided.
+    pub region: Vec<bool>,
+}
+
+impl QuarterFields {
+    /// A grid without guidance.
+    pub fn empty(width: usize, height: usize) -> Self {
+        Self {
+            width,
+            height,
+            disp: vec![0.0; width * height],
+            dist: vec![0.0; width * height],
+            region: vec![false; width * height],
+        }
+    }
+
+    /// Number of guided cells.
+    pub fn guided_cells(&self) -> usize {
+        self.region.iter().filter(|&&r| r).count()
+    }
+}

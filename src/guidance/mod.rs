@@ -1,0 +1,49 @@
+//! Sparse guidance inside the cost volume (SPEC §2, the paper's method and its baseline).
+//!
+//! - [`hints`]: sparse disparity hints (files, depth maps, sampling from ground truth);
+//! - [`expansion`]: sparsity expansion over cross-based colour regions (paper 3.3);
+//! - [`fields`]: per-pixel guidance fields, padding and downsampling to the 1/4 grid;
+//! - [`enhancement`]: the differentiable layer that multiplies the concatenation volume
+//!   (GSM, expansion, distance-weighted `f` and shifted `f^s`, paper 3.2 and 3.4).
+
+pub mod enhancement;
+pub mod expansion;
+pub mod fields;
+pub mod hints;
+
+pub use enhancement::{GuidanceConfig, GuidanceLayer, GuidanceMode};
+pub use expansion::{cross_expand, hint_only};
+pub use fields::{Downsample, GuidanceFields, QuarterFields};
+pub use hints::SparseHints;
+
+use crate::error::Result;
+use crate::image_io::RgbImage;
+use crate::inference::Padding;
+
+/// Full-resolution guidance fields for a left image and its hints: sparsity expansion for
+/// the expanding modes, the hint pixels alone for `gsm` (and `none`).
+pub fn full_fields(
+    left: &RgbImage,
+    hints: &SparseHints,
+    config: &GuidanceConfig,
+) -> Result<GuidanceFields> {
+    hints.check_size(left.width, left.height)?;
+    if config.mode.expands() {
+        cross_expand(&left.to_rgb8(), hints, config.tau as f32, config.length)
+    } else {
+        Ok(hint_only(hints))
+    }
+}
+
+/// The 1/4 fields that the enhancement layer consumes: [`full_fields`], padded like the
+/// images, then downsampled by the configured rule.
+pub fn quarter_fields(
+    left: &RgbImage,
+    hints: &SparseHints,
+    config: &GuidanceConfig,
+    pad: Padding,
+) -> Result<QuarterFields> {
+    full_fields(left, hints, config)?
+        .pad(pad.top, pad.right)
+        .downsample(config.downsample_mode())
+}
