@@ -197,3 +197,113 @@ mod tests {
         assert!((g(Variant::Basic, 384, 1248) - 1380.40).abs() < 0.01);
     }
 }
+
+/// Timing of sparsity expansion + padding + downsampling to the 1/4 grid.
+#[derive(Debug, Clone, Serialize)]
+pub struct ExpansionBench {
+    /// Image width.
+    pub width: usize,
+    /// Image height.
+    pub height: usize,
+    /// Number of hints.
+    pub hints: usize,
+    /// rayon worker threads.
+    pub threads: usize,
+    /// Milliseconds of every run (after one warm-up).
+    pub runs_ms: Vec<f64>,
+    /// Fastest run, ms.
+    pub min_ms: f64,
+    /// Median run, ms.
+    pub median_ms: f64,
+    /// Fraction of the image inside a region.
+    pub coverage: f64,
+}
+
+/// Times [`crate::guidance::quarter_fields`] (expansion, padding to a multiple of 16 and
+/// downsampling) on `left` with `hints`.
+pub fn bench_expansion(
+    left: &crate::RgbImage,
+    hints: &crate::guidance::SparseHints,
+    config: &crate::guidance::GuidanceConfig,
+    runs: usize,
+) -> crate::Result<ExpansionBench> {
+    let pad = crate::inference::Padding::to_multiple(left.height, left.width, 16);
+    let coverage = crate::guidance::full_fields(left, hints, config)?.region_px() as f64
+        / (left.width * left.height) as f64;
+    let mut runs_ms = Vec::new();
+    for i in 0..=runs.max(1) {
+        let t = Instant::now();
+        let q = crate::guidance::quarter_fields(left, hints, config, pad)?;
+        std::hint::black_box(&q);
+        if i > 0 {
+            runs_ms.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    Ok(ExpansionBench {
+        width: left.width,
+        height: left.height,
+        hints: hints.count(),
+        threads: rayon::current_num_threads(),
+        min_ms: runs_ms.iter().copied().fold(f64::INFINITY, f64::min),
+        median_ms: median(&runs_ms),
+        runs_ms,
+        coverage,
+    })
+}
+
+/// Guided against unguided forward on the same pair, alternating, in one run.
+#[derive(Debug, Clone, Serialize)]
+pub struct GuidedBench {
+    /// Guidance mode.
+    pub mode: String,
+    /// Image width.
+    pub width: usize,
+    /// Image height.
+    pub height: usize,
+    /// rayon worker threads.
+    pub threads: usize,
+    /// Seconds of every unguided run.
+    pub unguided_s: Vec<f64>,
+    /// Seconds of every guided run (fields, weights and forward included).
+    pub guided_s: Vec<f64>,
+    /// min(guided) / min(unguided).
+    pub ratio_min: f64,
+    /// median(guided) / median(unguided).
+    pub ratio_median: f64,
+}
+
+/// Times `predict` and `predict_guided` alternately (`runs` each, after one warm-up each).
+pub fn bench_guided(
+    model: &crate::StereoModel,
+    left: &crate::RgbImage,
+    right: &crate::RgbImage,
+    hints: &crate::guidance::SparseHints,
+    config: &crate::guidance::GuidanceConfig,
+    runs: usize,
+) -> crate::Result<GuidedBench> {
+    let layer = config.init(&model.device)?;
+    let (mut unguided_s, mut guided_s) = (Vec::new(), Vec::new());
+    for i in 0..=runs.max(1) {
+        let t = Instant::now();
+        std::hint::black_box(model.predict(left, right)?);
+        let a = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        std::hint::black_box(model.predict_guided(left, right, hints, &layer, config)?);
+        let b = t.elapsed().as_secs_f64();
+        if i > 0 {
+            unguided_s.push(a);
+            guided_s.push(b);
+        }
+    }
+    let min = |v: &[f64]| v.iter().copied().fold(f64::INFINITY, f64::min);
+    Ok(GuidedBench {
+        mode: config.mode.name().into(),
+        width: left.width,
+        height: left.height,
+        threads: rayon::current_num_threads(),
+        ratio_min: min(&guided_s) / min(&unguided_s),
+        ratio_median: median(&guided_s) / median(&unguided_s),
+        unguided_s,
+        guided_s,
+    })
+}

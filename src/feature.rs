@@ -5,10 +5,9 @@
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::pool::{AvgPool2d, AvgPool2dConfig};
 use burn::prelude::*;
-use burn::tensor::module::interpolate;
-use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 
 use crate::layers::{psm_init, ConvBn2d};
+use crate::regression::resize_bilinear;
 
 /// Residual block `conv2(relu(conv1(x))) + downsample(x)`.
 ///
@@ -96,12 +95,7 @@ impl SppBranch {
 
     fn forward(&self, x: Tensor<4>, size: [usize; 2], align_corners: bool) -> Tensor<4> {
         let y = self.conv.forward_relu(self.pool.forward(x));
-        interpolate(
-            y,
-            InterpolateOptions::new(InterpolateMode::Bilinear)
-                .with_output_size(size)
-                .with_align_corners(align_corners),
-        )
+        resize_bilinear(y, size, align_corners)
     }
 }
 

@@ -12,13 +12,16 @@
 //! - [`model`]: the network and its configuration;
 //! - [`weights`]: official-checkpoint import and burn-native weights;
 //! - [`inference`]: preprocessing, padding and [`StereoModel`];
-//! - [`disparity`], [`image_io`], [`metrics`]: file formats and evaluation.
+//! - [`guidance`]: sparse hints, sparsity expansion and the enhancement layer;
+//! - [`disparity`], [`image_io`], [`metrics`], [`evaluation`], [`plot`]: file formats,
+//!   metrics, paper-style tables and plots.
 
 pub mod bench;
 pub mod cost_volume;
 pub mod device;
 pub mod disparity;
 pub mod error;
+pub mod evaluation;
 pub mod feature;
 pub mod guidance;
 pub mod hourglass;
@@ -28,6 +31,7 @@ pub mod layers;
 pub mod loss;
 pub mod metrics;
 pub mod model;
+pub mod plot;
 pub mod regression;
 pub mod weights;
 

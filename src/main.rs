@@ -9,9 +9,12 @@ use clap::{Args, Parser, Subcommand};
 use serde_json::json;
 
 use guided_stereo::bench::{bench_forward, forward_flop};
+use guided_stereo::evaluation::{evaluate_modes, table, ModeRecord};
+use guided_stereo::guidance::{full_fields, Downsample, GuidanceConfig, GuidanceMode, SparseHints};
+use guided_stereo::plot::{line_plot, Series};
 use guided_stereo::weights::{import_pytorch, save_safetensors};
 use guided_stereo::{
-    evaluate, read_pair, Backend, Disparity, Metrics, PsmNetConfig, StereoModel, Variant,
+    evaluate, read_pair, read_rgb, Backend, Disparity, Metrics, PsmNetConfig, StereoModel, Variant,
     WeightsSource,
 };
 
@@ -36,6 +39,8 @@ enum Command {
     Eval(EvalArgs),
     /// Converts an official PyTorch checkpoint to burn-native safetensors.
     Convert(ConvertArgs),
+    /// Sparsity expansion of hints over the left image (writes the expanded map).
+    Expand(ExpandArgs),
     /// Times the evaluation forward pass (time, GFLOP/s, peak memory).
     Bench(BenchArgs),
 }
@@ -97,18 +102,97 @@ struct OutputArgs {
     /// Depth map (PFM float in the unit of --baseline, or 16-bit PNG in --depth-scale units).
     #[arg(long, requires_all = ["focal", "baseline"])]
     depth: Option<PathBuf>,
-    /// Focal length in pixels (for --depth).
-    #[arg(long)]
-    focal: Option<f32>,
-    /// Stereo baseline (for --depth); the depth comes out in this unit.
-    #[arg(long)]
-    baseline: Option<f32>,
-    /// Disparity offset of the principal points (Middlebury `doffs`), for --depth.
-    #[arg(long, default_value_t = 0.0)]
-    doffs: f32,
     /// Depth PNG value per unit of depth (1000 = millimetres when the baseline is in metres).
     #[arg(long, default_value_t = 1000.0)]
     depth_scale: f32,
+}
+
+/// Camera geometry, for depth output and depth-map hints.
+#[derive(Args, Clone, Default)]
+struct CameraArgs {
+    /// Focal length in pixels.
+    #[arg(long)]
+    focal: Option<f32>,
+    /// Stereo baseline; depth is in this unit.
+    #[arg(long)]
+    baseline: Option<f32>,
+    /// Disparity offset of the principal points (Middlebury `doffs`): Z = f B / (d + doffs).
+    #[arg(long, default_value_t = 0.0)]
+    doffs: f32,
+}
+
+/// Sparse hints and the guidance parameters (full-resolution units; unset values take the
+/// paper's inference-time defaults for each mode).
+#[derive(Args, Clone, Default)]
+struct GuidanceArgs {
+    /// Sparse hints: KITTI 16-bit PNG (d * 256, 0 = none) or PFM (0 / NaN / inf = none).
+    #[arg(long)]
+    hints: Option<PathBuf>,
+    /// Read --hints as a 16-bit depth PNG with this many units per depth unit (needs
+    /// --focal and --baseline; disparity = f B / depth - doffs).
+    #[arg(long, requires_all = ["focal", "baseline"])]
+    hints_depth_scale: Option<f32>,
+    /// Colour threshold of the expansion regions (0..255).
+    #[arg(long, default_value_t = 15.0)]
+    tau: f64,
+    /// Arm length limit L of the expansion regions (px, anchor excluded).
+    #[arg(long, default_value_t = 30)]
+    length: usize,
+    /// GSM height (default 10).
+    #[arg(long)]
+    k: Option<f64>,
+    /// GSM width in px (default 1).
+    #[arg(long)]
+    c: Option<f64>,
+    /// Gaussian height of expand / f / fs (default 20).
+    #[arg(long)]
+    h: Option<f64>,
+    /// Gaussian width in px of expand / f / fs (default 1).
+    #[arg(long)]
+    w: Option<f64>,
+    /// Distance sensitivity in px (f: 30, fs: 1).
+    #[arg(long)]
+    v: Option<f64>,
+    /// fs floor (default 0.1).
+    #[arg(long)]
+    b: Option<f64>,
+    /// Passage to the 1/4 grid: nearest or closest (default: nearest for gsm, closest else).
+    #[arg(long)]
+    downsample: Option<Downsample>,
+    /// Map disparities to the exact quarter level of the trilinear upsampling instead of d/4.
+    #[arg(long)]
+    exact_levels: bool,
+}
+
+impl GuidanceArgs {
+    fn config(&self, mode: GuidanceMode) -> GuidanceConfig {
+        GuidanceConfig::new()
+            .with_mode(mode)
+            .with_tau(self.tau)
+            .with_length(self.length)
+            .with_k(self.k)
+            .with_c(self.c)
+            .with_h(self.h)
+            .with_w(self.w)
+            .with_v(self.v)
+            .with_b(self.b)
+            .with_downsample(self.downsample)
+            .with_exact_levels(self.exact_levels)
+    }
+
+    /// Reads the hint file, if any, checked against the image size and `max_disp`.
+    fn read(&self, cam: &CameraArgs, max_disp: usize) -> Result<Option<SparseHints>> {
+        let Some(path) = &self.hints else {
+            return Ok(None);
+        };
+        let hints = match (self.hints_depth_scale, cam.focal, cam.baseline) {
+            (Some(scale), Some(f), Some(b)) => {
+                SparseHints::read_depth_png(path, scale, f, b, cam.doffs, max_disp)?
+            }
+            _ => SparseHints::read(path, max_disp)?,
+        };
+        Ok(Some(hints))
+    }
 }
 
 #[derive(Args)]
@@ -122,8 +206,35 @@ struct InferArgs {
     #[command(flatten)]
     output: OutputArgs,
     #[command(flatten)]
+    camera: CameraArgs,
+    #[command(flatten)]
+    guidance: GuidanceArgs,
+    /// Guidance mode used with --hints: gsm, expand, f or fs (the paper's method).
+    #[arg(long = "guidance", default_value = "fs")]
+    guidance_mode: GuidanceMode,
+    #[command(flatten)]
     model: ModelArgs,
     /// Print one JSON object per pair on stdout.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+struct ExpandArgs {
+    /// Left image (colour regions are grown on it).
+    #[arg(long)]
+    left: PathBuf,
+    #[command(flatten)]
+    guidance: GuidanceArgs,
+    #[command(flatten)]
+    camera: CameraArgs,
+    /// Expanded disparity as KITTI 16-bit PNG (0 outside every region).
+    #[arg(long)]
+    out: PathBuf,
+    /// Colour-mapped picture of the expanded map.
+    #[arg(long)]
+    color: Option<PathBuf>,
+    /// Print one JSON object on stdout.
     #[arg(long)]
     json: bool,
 }
@@ -152,6 +263,25 @@ struct EvalArgs {
     /// Ground truth: KITTI 16-bit PNG (d * 256, 0 invalid) or PFM (0/inf invalid).
     #[arg(long)]
     gt: PathBuf,
+    #[command(flatten)]
+    guidance: GuidanceArgs,
+    #[command(flatten)]
+    camera: CameraArgs,
+    /// Sample hints from the ground truth at this density (fraction of valid pixels).
+    #[arg(long, conflicts_with = "hints")]
+    hint_density: Option<f64>,
+    /// Seed of the hint sampling (nested across densities).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Guidance modes to compare, comma-separated (default: none without hints, all with).
+    #[arg(long, value_delimiter = ',')]
+    modes: Vec<GuidanceMode>,
+    /// Density sweep: sample hints at each density and compare the modes (writes --plot).
+    #[arg(long, value_delimiter = ',', conflicts_with_all = ["hints", "hint_density"])]
+    densities: Vec<f64>,
+    /// PNG plot of EPE against density per mode (with --densities).
+    #[arg(long, default_value = "eval_sweep.png")]
+    plot: PathBuf,
     #[command(flatten)]
     model: ModelArgs,
     /// Print one JSON object on stdout.
@@ -192,7 +322,18 @@ struct BenchArgs {
     /// Compute backend.
     #[arg(long, default_value = "flex")]
     device: Backend,
-    /// Print one JSON object per size on stdout.
+    /// Also time sparsity expansion + 1/4 downsampling on the bundled Motorcycle pair
+    /// (741x500) with 5 % hints sampled from its ground truth.
+    #[arg(long)]
+    expansion: bool,
+    /// Also time the guided forward in this mode against the unguided one on the bundled
+    /// Motorcycle pair, alternating (5 % hints).
+    #[arg(long)]
+    guided: Option<GuidanceMode>,
+    /// Skip the plain forward benchmark (with --expansion / --guided).
+    #[arg(long)]
+    no_forward: bool,
+    /// Print one JSON object per measurement on stdout.
     #[arg(long)]
     json: bool,
 }
@@ -204,6 +345,7 @@ fn main() -> ExitCode {
         Command::Demo(a) => demo(a),
         Command::Eval(a) => eval(a),
         Command::Convert(a) => convert(a),
+        Command::Expand(a) => expand(a),
         Command::Bench(a) => bench(a),
     };
     match result {
@@ -259,6 +401,7 @@ fn output_for(target: &Path, input: &Path, many: bool, ext: &str) -> Result<Path
 fn write_outputs(
     disp: &Disparity,
     out: &OutputArgs,
+    cam: &CameraArgs,
     input: &Path,
     many: bool,
 ) -> Result<Vec<PathBuf>> {
@@ -278,10 +421,10 @@ fn write_outputs(
         disp.write_color(&p, None)?;
         written.push(p);
     }
-    if let (Some(t), Some(f), Some(b)) = (&out.depth, out.focal, out.baseline) {
+    if let (Some(t), Some(f), Some(b)) = (&out.depth, cam.focal, cam.baseline) {
         let is_png = t.extension().is_some_and(|e| e.eq_ignore_ascii_case("png"));
         let p = output_for(t, input, many, if is_png { "png" } else { "pfm" })?;
-        let depth = disp.to_depth(f, b, out.doffs);
+        let depth = disp.to_depth(f, b, cam.doffs);
         if is_png {
             let scaled = Disparity::new(
                 depth.width,
@@ -319,7 +462,17 @@ fn infer(a: InferArgs) -> Result<()> {
         bail!("nothing to write: give --out, --pfm, --color or --depth");
     }
     let many = lefts.len() > 1 || Path::new(&a.left).is_dir();
+    if a.guidance.hints.is_some() && many {
+        bail!("--hints takes one hint file: use it with a single pair");
+    }
+    let hints = a.guidance.read(&a.camera, a.model.max_disp)?;
+    let gcfg = a.guidance.config(if hints.is_some() {
+        a.guidance_mode
+    } else {
+        GuidanceMode::None
+    });
     let model = a.model.load()?;
+    let layer = gcfg.init(&model.device)?;
     let bar = if many && !a.json {
         indicatif::ProgressBar::new(lefts.len() as u64).with_style(
             indicatif::ProgressStyle::with_template(
@@ -334,16 +487,19 @@ fn infer(a: InferArgs) -> Result<()> {
         bar.set_message(l.display().to_string());
         let (li, ri) = read_pair(l, r)?;
         let t = Instant::now();
-        let disp = model
-            .predict(&li, &ri)
-            .with_context(|| format!("pair {} / {}", l.display(), r.display()))?;
+        let disp = match &hints {
+            Some(h) => model.predict_guided(&li, &ri, h, &layer, &gcfg),
+            None => model.predict(&li, &ri),
+        }
+        .with_context(|| format!("pair {} / {}", l.display(), r.display()))?;
         let secs = t.elapsed().as_secs_f64();
-        let written = write_outputs(&disp, out, l, many)?;
+        let written = write_outputs(&disp, out, &a.camera, l, many)?;
         if a.json {
             println!(
                 "{}",
                 json!({"left": l, "right": r, "width": disp.width, "height": disp.height,
-                       "seconds": secs, "written": written})
+                       "seconds": secs, "written": written, "guidance": gcfg.mode.name(),
+                       "hints": hints.as_ref().map(|h| h.count())})
             );
         } else if !many {
             println!(
@@ -391,17 +547,202 @@ fn eval(a: EvalArgs) -> Result<()> {
             l.height
         );
     }
-    let model = a.model.load()?;
-    let t = Instant::now();
-    let disp = model.predict(&l, &r)?;
-    let secs = t.elapsed().as_secs_f64();
-    let m = evaluate(&disp, &gt, None)?;
-    if a.json {
-        let mut v = serde_json::to_value(m)?;
-        v["seconds"] = json!(secs);
-        println!("{v}");
+    for &d in a.densities.iter().chain(&a.hint_density) {
+        if !(d > 0.0 && d <= 1.0) {
+            bail!("hint density {d} is not in (0, 1]");
+        }
+    }
+    let file_hints = a.guidance.read(&a.camera, a.model.max_disp)?;
+    if let Some(h) = &file_hints {
+        h.check_size(l.width, l.height)
+            .with_context(|| format!("{}", a.guidance.hints.as_ref().unwrap().display()))?;
+    }
+    let guided = file_hints.is_some() || a.hint_density.is_some() || !a.densities.is_empty();
+    let modes = if !a.modes.is_empty() {
+        a.modes.clone()
+    } else if guided {
+        vec![
+            GuidanceMode::None,
+            GuidanceMode::Gsm,
+            GuidanceMode::Expand,
+            GuidanceMode::F,
+            GuidanceMode::Fs,
+        ]
     } else {
-        println!("{}  [{secs:.2} s]", metrics_line(&m));
+        vec![GuidanceMode::None]
+    };
+    if !guided && modes.iter().any(|&m| m != GuidanceMode::None) {
+        bail!("guidance modes need hints: give --hints, --hint-density or --densities");
+    }
+    let model = a.model.load()?;
+    let base = a.guidance.config(GuidanceMode::None);
+    let pair = (&l, &r, &gt);
+
+    if !a.densities.is_empty() {
+        return sweep(&a, &model, pair, &modes, &base);
+    }
+    let (hints, density) = match (file_hints, a.hint_density) {
+        (Some(h), _) => (h, None),
+        (None, Some(p)) => (SparseHints::sample_from_gt(&gt, p, a.seed)?, Some(p)),
+        (None, None) => (SparseHints::empty(l.width, l.height), None),
+    };
+    let records = evaluate_modes(&model, pair, &hints, &modes, &base, density)?;
+    if a.json {
+        if !guided {
+            // The plain form: one metrics object (epe, bad1, bad2, bad3, d1, valid_px).
+            let mut v = serde_json::to_value(records[0].all)?;
+            v["seconds"] = json!(records[0].seconds);
+            println!("{v}");
+        } else {
+            println!(
+                "{}",
+                json!({"left": a.left, "gt": a.gt, "hints": hints.count(), "density": density,
+                       "seed": a.seed, "records": records})
+            );
+        }
+    } else if !guided {
+        println!(
+            "{}  [{:.2} s]",
+            metrics_line(&records[0].all),
+            records[0].seconds
+        );
+    } else {
+        print!("{}", table(&records));
+    }
+    Ok(())
+}
+
+fn sweep(
+    a: &EvalArgs,
+    model: &StereoModel,
+    pair: (
+        &guided_stereo::RgbImage,
+        &guided_stereo::RgbImage,
+        &Disparity,
+    ),
+    modes: &[GuidanceMode],
+    base: &GuidanceConfig,
+) -> Result<()> {
+    let gt = pair.2;
+    let mut records: Vec<ModeRecord> = Vec::new();
+    let bar = if a.json {
+        indicatif::ProgressBar::hidden()
+    } else {
+        indicatif::ProgressBar::new((a.densities.len() * modes.len()) as u64).with_style(
+            indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} runs, ETA {eta} {msg}")
+                .expect("template"),
+        )
+    };
+    // The unguided prediction does not depend on the density: run it once.
+    let baseline = if modes.contains(&GuidanceMode::None) {
+        let t = Instant::now();
+        let disp = model.predict(pair.0, pair.1)?;
+        Some((disp, t.elapsed().as_secs_f64()))
+    } else {
+        None
+    };
+    for &p in &a.densities {
+        let hints = SparseHints::sample_from_gt(gt, p, a.seed)?;
+        for &m in modes {
+            bar.set_message(format!("{} at {:.0} %", m.name(), p * 100.0));
+            let rec = match (&baseline, m) {
+                (Some((disp, secs)), GuidanceMode::None) => {
+                    let nohint: Vec<bool> = hints.mask().iter().map(|h| !h).collect();
+                    ModeRecord {
+                        mode: m.name().into(),
+                        density: Some(p),
+                        hints: hints.count(),
+                        all: evaluate(disp, gt, None)?,
+                        nohint: evaluate(disp, gt, Some(&nohint))?,
+                        seconds: *secs,
+                    }
+                }
+                _ => evaluate_modes(model, pair, &hints, &[m], base, Some(p))?.remove(0),
+            };
+            records.push(rec);
+            bar.inc(1);
+        }
+    }
+    bar.finish_and_clear();
+    let series: Vec<Series> = modes
+        .iter()
+        .map(|m| Series {
+            name: m.name().into(),
+            points: records
+                .iter()
+                .filter(|r| r.mode == m.name())
+                .map(|r| (100.0 * r.density.unwrap_or(0.0), r.all.epe))
+                .collect(),
+        })
+        .collect();
+    line_plot(
+        &a.plot,
+        &format!(
+            "EPE vs hint density ({})",
+            a.left.file_name().unwrap_or_default().to_string_lossy()
+        ),
+        "hint density (% of valid GT pixels)",
+        "EPE (px)",
+        &series,
+        (800, 500),
+    )?;
+    if a.json {
+        println!(
+            "{}",
+            json!({"left": a.left, "gt": a.gt, "seed": a.seed, "plot": a.plot, "records": records})
+        );
+    } else {
+        print!("{}", table(&records));
+        println!("plot: {}", a.plot.display());
+    }
+    Ok(())
+}
+
+fn expand(a: ExpandArgs) -> Result<()> {
+    let left = read_rgb(&a.left)?;
+    let hints = a
+        .guidance
+        .read(&a.camera, usize::MAX)?
+        .context("--hints is required")?;
+    hints
+        .check_size(left.width, left.height)
+        .with_context(|| format!("{}", a.guidance.hints.as_ref().unwrap().display()))?;
+    let cfg = a.guidance.config(GuidanceMode::Fs);
+    let t = Instant::now();
+    let fields = full_fields(&left, &hints, &cfg)?;
+    let secs = t.elapsed().as_secs_f64();
+    let data: Vec<f32> = (0..fields.disp.len())
+        .map(|i| {
+            if fields.in_region(i) {
+                fields.disp[i]
+            } else {
+                f32::NAN
+            }
+        })
+        .collect();
+    let map = Disparity::new(fields.width, fields.height, data)?;
+    map.write_kitti_png(&a.out)?;
+    if let Some(c) = &a.color {
+        map.write_color(c, None)?;
+    }
+    let coverage = fields.region_px() as f64 / fields.disp.len() as f64;
+    if a.json {
+        println!(
+            "{}",
+            json!({"hints": hints.count(), "region_px": fields.region_px(), "coverage": coverage,
+                   "tau": a.guidance.tau, "length": a.guidance.length, "seconds": secs,
+                   "out": a.out, "color": a.color})
+        );
+    } else {
+        println!(
+            "{} hints expanded over {:.1} % of the image (tau {}, L {}) in {:.1} ms -> {}",
+            hints.count(),
+            100.0 * coverage,
+            a.guidance.tau,
+            a.guidance.length,
+            secs * 1e3,
+            a.out.display()
+        );
     }
     Ok(())
 }
@@ -415,17 +756,7 @@ fn demo(a: DemoArgs) -> Result<()> {
     std::fs::create_dir_all(&a.out_dir)
         .with_context(|| format!("{}: cannot create directory", a.out_dir.display()))?;
     // The embedded files go through the same readers as user files.
-    let dir = tempfile_dir()?;
-    let (lp, rp, gp) = (
-        dir.join("left.png"),
-        dir.join("right.png"),
-        dir.join("disp_gt.png"),
-    );
-    std::fs::write(&lp, DEMO_LEFT)?;
-    std::fs::write(&rp, DEMO_RIGHT)?;
-    std::fs::write(&gp, DEMO_GT)?;
-    let (l, r) = read_pair(&lp, &rp)?;
-    let gt = Disparity::read(&gp)?;
+    let (l, r, gt) = demo_pair()?;
     let t = Instant::now();
     let model = StereoModel::kitti2015(&a.device.device()?)?;
     let load_s = t.elapsed().as_secs_f64();
@@ -437,7 +768,6 @@ fn demo(a: DemoArgs) -> Result<()> {
     let png = a.out_dir.join("motorcycle_disparity.png");
     disp.write_color(&color, None)?;
     disp.write_kitti_png(&png)?;
-    let _ = std::fs::remove_dir_all(&dir);
     if a.json {
         let mut v = serde_json::to_value(m)?;
         v["seconds"] = json!(secs);
@@ -508,35 +838,83 @@ fn parse_size(s: &str) -> Result<(usize, usize)> {
     }
 }
 
+/// The bundled Motorcycle pair and its ground truth, decoded.
+fn demo_pair() -> Result<(guided_stereo::RgbImage, guided_stereo::RgbImage, Disparity)> {
+    let dir = tempfile_dir()?;
+    let (lp, rp, gp) = (
+        dir.join("left.png"),
+        dir.join("right.png"),
+        dir.join("disp_gt.png"),
+    );
+    std::fs::write(&lp, DEMO_LEFT)?;
+    std::fs::write(&rp, DEMO_RIGHT)?;
+    std::fs::write(&gp, DEMO_GT)?;
+    let (l, r) = read_pair(&lp, &rp)?;
+    let gt = Disparity::read(&gp)?;
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok((l, r, gt))
+}
+
 fn bench(a: BenchArgs) -> Result<()> {
     let device = a.device.device()?;
-    let net = PsmNetConfig::new()
-        .with_variant(a.variant)
-        .with_max_disp(a.max_disp)
-        .init(&device)?;
-    for s in &a.size {
-        let (h, w) = parse_size(s)?;
-        net.check_input_size(h, w)?;
-        let r = bench_forward(&net, h, w, a.runs, &a.device.to_string());
-        if a.json {
-            println!("{}", serde_json::to_string(&r)?);
-        } else {
-            println!(
-                "{:?} {}x{} D={} on {} ({} threads): min {:.2} s, median {:.2} s, {:.1} GFLOP -> {:.1} GFLOP/s (min), peak RSS {} MiB, load {:?} -> {:?}",
-                r.variant,
-                h,
-                w,
-                a.max_disp,
-                r.backend,
-                r.threads,
-                r.min_s,
-                r.median_s,
-                forward_flop(a.variant, h, w, a.max_disp, net.spp_pools) / 1e9,
-                r.gflops_at_min,
-                r.peak_rss_mib.map(|m| format!("{m:.0}")).unwrap_or("?".into()),
-                r.load_before,
-                r.load_after
-            );
+    if !a.no_forward {
+        let net = PsmNetConfig::new()
+            .with_variant(a.variant)
+            .with_max_disp(a.max_disp)
+            .init(&device)?;
+        for s in &a.size {
+            let (h, w) = parse_size(s)?;
+            net.check_input_size(h, w)?;
+            let r = bench_forward(&net, h, w, a.runs, &a.device.to_string());
+            if a.json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!(
+                    "{:?} {}x{} D={} on {} ({} threads): min {:.2} s, median {:.2} s, {:.1} GFLOP -> {:.1} GFLOP/s (min), peak RSS {} MiB, load {:?} -> {:?}",
+                    r.variant,
+                    h,
+                    w,
+                    a.max_disp,
+                    r.backend,
+                    r.threads,
+                    r.min_s,
+                    r.median_s,
+                    forward_flop(a.variant, h, w, a.max_disp, net.spp_pools) / 1e9,
+                    r.gflops_at_min,
+                    r.peak_rss_mib.map(|m| format!("{m:.0}")).unwrap_or("?".into()),
+                    r.load_before,
+                    r.load_after
+                );
+            }
+        }
+    }
+    if a.expansion || a.guided.is_some() {
+        let (l, r, gt) = demo_pair()?;
+        let hints = SparseHints::sample_from_gt(&gt, 0.05, 0)?;
+        if a.expansion {
+            let cfg = GuidanceConfig::new().with_mode(GuidanceMode::Fs);
+            let e = guided_stereo::bench::bench_expansion(&l, &hints, &cfg, a.runs.max(10))?;
+            if a.json {
+                println!("{}", json!({"mode": "expansion", "result": e}));
+            } else {
+                println!(
+                    "expansion + 1/4 downsampling {}x{}, {} hints, {} threads: min {:.2} ms, median {:.2} ms (coverage {:.1} %)",
+                    e.width, e.height, e.hints, e.threads, e.min_ms, e.median_ms, 100.0 * e.coverage
+                );
+            }
+        }
+        if let Some(mode) = a.guided {
+            let model = StereoModel::kitti2015(&device)?;
+            let cfg = GuidanceConfig::new().with_mode(mode);
+            let g = guided_stereo::bench::bench_guided(&model, &l, &r, &hints, &cfg, a.runs)?;
+            if a.json {
+                println!("{}", json!({"mode": "guided-vs-unguided", "result": g}));
+            } else {
+                println!(
+                    "guided ({}) vs unguided forward {}x{}, {} threads: ratio min {:.3}, median {:.3} (unguided {:?} s, guided {:?} s)",
+                    g.mode, g.width, g.height, g.threads, g.ratio_min, g.ratio_median, g.unguided_s, g.guided_s
+                );
+            }
         }
     }
     Ok(())

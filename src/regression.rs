@@ -2,14 +2,15 @@
 //! `[max_disp, H, W]`, softmax over disparity of `+cost`, and soft-argmin `Σ d · p(d)`.
 //!
 //! burn 0.22 has no 3-D interpolation, so the trilinear upsampling is done separably and
-//! exactly: a linear pass along D (a small interpolation matrix applied with one matmul) and
-//! then burn's bilinear pass over H x W. Trilinear interpolation is the product of three
-//! 1-D linear interpolations, so the order does not change the result beyond rounding.
+//! exactly: one linear pass per axis, each a small interpolation matrix (two non-zeros per
+//! row) applied with a matmul. Trilinear interpolation is the product of three 1-D linear
+//! interpolations, so the order does not change the result beyond rounding. Bilinear resizing
+//! ([`resize_bilinear`], also used by the SPP branches) is built the same way rather than with
+//! burn's `interpolate`, whose backward pass burn-ndarray does not implement: with matmuls the
+//! network trains on every backend.
 
 use burn::prelude::*;
 use burn::tensor::activation::softmax;
-use burn::tensor::module::interpolate;
-use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 
 /// Source coordinate of output index `dst` for 1-D linear resizing `n_in -> n_out`,
 /// with PyTorch's conventions for `align_corners`.
@@ -40,25 +41,49 @@ pub fn linear_resize_matrix(n_in: usize, n_out: usize, align_corners: bool) -> V
     m
 }
 
+fn resize_matrix(n_in: usize, n_out: usize, align_corners: bool, device: &Device) -> Tensor<2> {
+    Tensor::from_data(
+        TensorData::new(
+            linear_resize_matrix(n_in, n_out, align_corners),
+            [n_out, n_in],
+        ),
+        device,
+    )
+}
+
+/// Bilinear resizing `[N, C, H, W]` -> `[N, C, h, w]` with PyTorch's `align_corners`
+/// conventions (as `F.interpolate(mode='bilinear')`), as two matmuls; differentiable on
+/// every backend.
+pub fn resize_bilinear(x: Tensor<4>, size: [usize; 2], align_corners: bool) -> Tensor<4> {
+    let [n, c, hi, wi] = x.dims();
+    let [ho, wo] = size;
+    let device = x.device();
+    // Along W: [N*C*H, W] x [W, w].
+    let mw = resize_matrix(wi, wo, align_corners, &device).transpose();
+    let y = x
+        .reshape([n * c * hi, wi])
+        .matmul(mw)
+        .reshape([n * c, hi, wo]);
+    // Along H: [h, H] x [N*C, H, w].
+    let mh = resize_matrix(hi, ho, align_corners, &device)
+        .unsqueeze::<3>()
+        .expand([n * c, ho, hi]);
+    mh.matmul(y).reshape([n, c, ho, wo])
+}
+
 /// Trilinear upsampling of a cost `[B, 1, D4, H4, W4]` to `[B, D, H, W]`.
 pub fn upsample_cost(cost: Tensor<5>, size: [usize; 3], align_corners: bool) -> Tensor<4> {
     let [b, _, d4, h4, w4] = cost.dims();
     let [d, h, w] = size;
     let device = cost.device();
-    // Linear along D: [D, D4] x [B, D4, H4*W4] -> [B, D, H4*W4].
-    let m = Tensor::<2>::from_data(
-        TensorData::new(linear_resize_matrix(d4, d, align_corners), [d, d4]),
-        &device,
-    );
+    // Linear along D first (on the small grid): [D, D4] x [B, D4, H4*W4] -> [B, D, H4*W4].
+    let m = resize_matrix(d4, d, align_corners, &device)
+        .unsqueeze::<3>()
+        .expand([b, d, d4]);
     let x = cost.reshape([b, d4, h4 * w4]);
-    let x = m.unsqueeze::<3>().matmul(x).reshape([b, d, h4, w4]);
-    // Bilinear over H x W, with the D levels as channels.
-    interpolate(
-        x,
-        InterpolateOptions::new(InterpolateMode::Bilinear)
-            .with_output_size([h, w])
-            .with_align_corners(align_corners),
-    )
+    let x = m.matmul(x).reshape([b, d, h4, w4]);
+    // Then bilinear over H x W, with the D levels as channels.
+    resize_bilinear(x, [h, w], align_corners)
 }
 
 /// Soft-argmin over the level axis: `softmax(cost, dim 1)` then `Σ_d d · p(d)`.
@@ -81,6 +106,30 @@ pub fn regress(cost: Tensor<5>, size: [usize; 3], align_corners: bool) -> Tensor
 #[cfg(test)]
 mod tests {
     use super::*;
+    use burn::tensor::module::interpolate;
+    use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
+
+    #[test]
+    fn matmul_bilinear_equals_burn_interpolate() {
+        let device = Device::flex();
+        let data: Vec<f32> = (0..2 * 3 * 5 * 7)
+            .map(|i| ((i * 37) % 23) as f32 - 11.0)
+            .collect();
+        let x = Tensor::<4>::from_data(TensorData::new(data, [2, 3, 5, 7]), &device);
+        for ac in [true, false] {
+            for size in [[20, 28], [9, 13], [5, 7]] {
+                let ours = resize_bilinear(x.clone(), size, ac);
+                let burn = interpolate(
+                    x.clone(),
+                    InterpolateOptions::new(InterpolateMode::Bilinear)
+                        .with_output_size(size)
+                        .with_align_corners(ac),
+                );
+                let d: f32 = (ours - burn).abs().max().into_scalar::<f32>();
+                assert!(d < 1e-5, "align_corners {ac}, size {size:?}: max diff {d}");
+            }
+        }
+    }
 
     #[test]
     fn resize_matrix_rows_sum_to_one_and_hit_the_corners() {

@@ -3,6 +3,7 @@
 //! - `inputs`: bad input gives clear errors, through the library and the CLI.
 
 mod common;
+mod gradients;
 mod guidance;
 mod inputs;
 mod parity;

@@ -190,7 +190,7 @@ impl SparseHints {
         // Partial Fisher-Yates: the first `take` entries are a uniform sample, and the
         // permutation prefix does not depend on `take`, so densities nest.
         for i in 0..take {
-            let j = i + (rng.next() % (valid.len() - i) as u64) as usize;
+            let j = i + (rng.next_u64() % (valid.len() - i) as u64) as usize;
             valid.swap(i, j);
         }
         let mut hints = Self::empty(gt.width, gt.height);
@@ -221,7 +221,7 @@ pub struct SplitMix64(pub u64);
 
 impl SplitMix64 {
     /// Next 64 random bits.
-    pub fn next(&mut self) -> u64 {
+    pub fn next_u64(&mut self) -> u64 {
         self.0 = self.0.wrapping_add(0x9E3779B97F4A7C15);
         let mut z = self.0;
         z = (z ^ (z >> 30)).wrapping_mul(0xBF58476D1CE4E5B9);
