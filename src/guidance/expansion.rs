@@ -13,33 +13,105 @@
 //!   comparison); exact ties go to the hint first in row-major order; a hint pixel keeps its
 //!   own hint (distance 0).
 //!
-//! Parallel with rayon and deterministic: regions are grown per hint in parallel, then each
-//! row merges its runs with the total order `(dist², hint index)`, so the result does not
-//! depend on the number of threads.
+//! Parallel with rayon and deterministic: the image is cut into bands of rows; each band
+//! grows (the part inside the band of) every region that reaches it and keeps, per pixel,
+//! the smallest `(dist², hint index)`, a total order, so the result does not depend on the
+//! number of threads or on the order of the work. The colour tests of a row run branch-free
+//! over the arm's window so that the compiler vectorises them (AVX2 where the CPU has it,
+//! chosen at run time).
 
 use rayon::prelude::*;
 
 use super::fields::GuidanceFields;
-use super::hints::SparseHints;
+use super::hints::{Hint, SparseHints};
 use crate::error::{Error, Result};
 
-/// One horizontal run of a region: hint `hint`, row `y`, columns `xl..=xr`.
-#[derive(Debug, Clone, Copy)]
-struct Run {
-    hint: u32,
-    y: u32,
-    xl: u32,
-    xr: u32,
+/// Rows per parallel band.
+const BAND: usize = 8;
+
+/// The image as three planes, for vectorisable colour tests.
+struct Planes {
+    r: Vec<u8>,
+    g: Vec<u8>,
+    b: Vec<u8>,
 }
 
-#[inline]
-fn close(rgb: &[u8], i: usize, anchor: [u8; 3], tau: i32) -> bool {
-    let p = &rgb[3 * i..3 * i + 3];
-    let d = (p[0] as i32 - anchor[0] as i32)
-        .abs()
-        .max((p[1] as i32 - anchor[1] as i32).abs())
-        .max((p[2] as i32 - anchor[2] as i32).abs());
-    d <= tau
+impl Planes {
+    fn new(rgb: &[u8]) -> Self {
+        let n = rgb.len() / 3;
+        let (mut r, mut g, mut b) = (vec![0; n], vec![0; n], vec![0; n]);
+        for (i, p) in rgb.chunks_exact(3).enumerate() {
+            r[i] = p[0];
+            g[i] = p[1];
+            b[i] = p[2];
+        }
+        Self { r, g, b }
+    }
+
+    /// Channel-max colour difference to `anchor` is at most `tau`.
+    #[inline(always)]
+    fn close(&self, i: usize, anchor: [u8; 3], tau: u8) -> bool {
+        self.r[i].abs_diff(anchor[0]) <= tau
+            && self.g[i].abs_diff(anchor[1]) <= tau
+            && self.b[i].abs_diff(anchor[2]) <= tau
+    }
+
+    /// `pass[k] = 1` where pixel `start + k` is within `tau` of `anchor` (branch-free, so
+    /// the compiler vectorises it).
+    #[inline(always)]
+    fn pass_row(&self, start: usize, pass: &mut [u8], anchor: [u8; 3], tau: u8) {
+        let n = pass.len();
+        let (r, g, b) = (
+            &self.r[start..start + n],
+            &self.g[start..start + n],
+            &self.b[start..start + n],
+        );
+        let [ar, ag, ab] = anchor;
+        for k in 0..n {
+            // |a - b| as max - min keeps every step in 8-bit lanes.
+            let dr = r[k].max(ar) - r[k].min(ar);
+            let dg = g[k].max(ag) - g[k].min(ag);
+            let db = b[k].max(ab) - b[k].min(ab);
+            pass[k] = (dr.max(dg).max(db) <= tau) as u8;
+        }
+    }
+}
+
+/// Merge keys: `dist² << shift | hint index`, compared as integers (smaller wins). `u32`
+/// when both fit (L <= 45 and fewer than 2^20 hints), else `u64`.
+trait Key: Copy + Ord + Send + Sync {
+    const NONE: Self;
+    fn make(dist2: u32, idx: u32) -> Self;
+    fn dist2(self) -> u32;
+    fn index(self) -> usize;
+}
+
+impl Key for u32 {
+    const NONE: Self = u32::MAX;
+    #[inline(always)]
+    fn make(dist2: u32, idx: u32) -> Self {
+        (dist2 << 20) | idx
+    }
+    fn dist2(self) -> u32 {
+        self >> 20
+    }
+    fn index(self) -> usize {
+        (self & 0xF_FFFF) as usize
+    }
+}
+
+impl Key for u64 {
+    const NONE: Self = u64::MAX;
+    #[inline(always)]
+    fn make(dist2: u32, idx: u32) -> Self {
+        ((dist2 as u64) << 32) | idx as u64
+    }
+    fn dist2(self) -> u32 {
+        (self >> 32) as u32
+    }
+    fn index(self) -> usize {
+        (self & 0xFFFF_FFFF) as usize
+    }
 }
 
 /// Expands `hints` over the colour image `rgb` (interleaved 8-bit RGB, `width x height`)
@@ -61,119 +133,198 @@ pub fn cross_expand(
             ),
         ));
     }
-    // Differences are integers: `diff <= tau` is `diff <= floor(tau)`.
-    let tau = if tau.is_nan() {
-        -1
-    } else {
-        tau.floor().clamp(-1.0, 255.0) as i32
-    };
+    if tau < 0.0 || tau.is_nan() {
+        // Nothing passes the colour test: each region is its hint pixel.
+        return Ok(hint_only(hints));
+    }
+    // Differences are integers in 0..=255: `diff <= tau` is `diff <= floor(tau)`.
+    let tau = tau.floor().min(255.0) as u8;
     let list = hints.list();
     if list.len() >= u32::MAX as usize {
         return Err(Error::invalid("hints", "too many hints"));
     }
-    // 1. Grow every region (independent per hint, in parallel).
-    let runs: Vec<Vec<Run>> = list
-        .par_chunks(512)
-        .enumerate()
-        .map(|(chunk, hs)| {
-            let mut out = Vec::with_capacity(hs.len() * 8);
-            for (k, hint) in hs.iter().enumerate() {
-                let idx = (chunk * 512 + k) as u32;
-                let (xi, yi) = (hint.x, hint.y);
-                let a = 3 * (yi * w + xi);
-                let anchor = [rgb[a], rgb[a + 1], rgb[a + 2]];
-                let mut top = yi;
-                while top > 0
-                    && yi - (top - 1) <= length
-                    && close(rgb, (top - 1) * w + xi, anchor, tau)
-                {
-                    top -= 1;
-                }
-                let mut bottom = yi;
-                while bottom + 1 < h
-                    && bottom + 1 - yi <= length
-                    && close(rgb, (bottom + 1) * w + xi, anchor, tau)
-                {
-                    bottom += 1;
-                }
-                for y in top..=bottom {
-                    let row = y * w;
-                    let mut xl = xi;
-                    while xl > 0 && xi - (xl - 1) <= length && close(rgb, row + xl - 1, anchor, tau)
-                    {
-                        xl -= 1;
-                    }
-                    let mut xr = xi;
-                    while xr + 1 < w
-                        && xr + 1 - xi <= length
-                        && close(rgb, row + xr + 1, anchor, tau)
-                    {
-                        xr += 1;
-                    }
-                    out.push(Run {
-                        hint: idx,
-                        y: y as u32,
-                        xl: xl as u32,
-                        xr: xr as u32,
-                    });
-                }
-            }
-            out
-        })
-        .collect();
-    // 2. Bucket the runs by row (counting sort; keeps hint order inside a row).
-    let mut start = vec![0usize; h + 1];
-    for r in runs.iter().flatten() {
-        start[r.y as usize + 1] += 1;
-    }
-    for y in 0..h {
-        start[y + 1] += start[y];
-    }
-    let mut fill = start.clone();
-    let mut by_row = vec![
-        Run {
-            hint: 0,
-            y: 0,
-            xl: 0,
-            xr: 0
-        };
-        start[h]
-    ];
-    for r in runs.iter().flatten() {
-        let slot = &mut fill[r.y as usize];
-        by_row[*slot] = *r;
-        *slot += 1;
-    }
-    // 3. Merge per row (in parallel): smallest (dist², hint index) wins.
+    let length = length.min(w.max(h));
+    let planes = Planes::new(rgb);
+    let job = Job {
+        planes: &planes,
+        list: &list,
+        w,
+        h,
+        tau,
+        length,
+    };
     let mut fields = GuidanceFields::empty(w, h);
-    fields
-        .disp
-        .par_chunks_mut(w)
-        .zip(fields.dist2.par_chunks_mut(w))
-        .enumerate()
-        .for_each(|(y, (disp_row, dist_row))| {
-            let mut best = vec![u64::MAX; w];
-            for r in &by_row[start[y]..start[y + 1]] {
-                let hint = &list[r.hint as usize];
-                let dy = y as i64 - hint.y as i64;
-                let (xl, xr) = (r.xl as usize, r.xr as usize);
-                for (x, slot) in best[xl..=xr].iter_mut().enumerate() {
-                    let dx = (xl + x) as i64 - hint.x as i64;
-                    let key = (((dx * dx + dy * dy) as u64) << 32) | r.hint as u64;
-                    if key < *slot {
-                        *slot = key;
+    if length <= 45 && list.len() < (1 << 20) {
+        job.run::<u32>(&mut fields);
+    } else {
+        job.run::<u64>(&mut fields);
+    }
+    Ok(fields)
+}
+
+/// The arm ends around centre `c` of a row window: the largest `l <= c <= r` such that
+/// every `pass[l..=r]` is 1, scanning 8 bytes at a time (SWAR) from the centre outwards.
+#[inline(always)]
+fn arm_extent(pass: &[u8], c: usize) -> (usize, usize) {
+    const ONES: u64 = 0x0101_0101_0101_0101;
+    let n = pass.len();
+    let mut r = c;
+    loop {
+        if r + 8 < n {
+            let word = u64::from_le_bytes(pass[r + 1..r + 9].try_into().expect("8 bytes"));
+            let fails = !word & ONES;
+            if fails == 0 {
+                r += 8;
+                continue;
+            }
+            r += (fails.trailing_zeros() / 8) as usize;
+        } else {
+            while r + 1 < n && pass[r + 1] != 0 {
+                r += 1;
+            }
+        }
+        break;
+    }
+    let mut l = c;
+    loop {
+        if l >= 8 {
+            let word = u64::from_le_bytes(pass[l - 8..l].try_into().expect("8 bytes"));
+            let fails = !word & ONES;
+            if fails == 0 {
+                l -= 8;
+                continue;
+            }
+            l -= (fails.leading_zeros() / 8) as usize;
+        } else {
+            while l > 0 && pass[l - 1] != 0 {
+                l -= 1;
+            }
+        }
+        break;
+    }
+    (l, r)
+}
+
+/// One expansion: the image, the hints and the rule's parameters.
+struct Job<'a> {
+    planes: &'a Planes,
+    list: &'a [Hint],
+    w: usize,
+    h: usize,
+    tau: u8,
+    length: usize,
+}
+
+impl Job<'_> {
+    fn run<K: Key>(&self, fields: &mut GuidanceFields) {
+        let w = self.w;
+        fields
+            .disp
+            .par_chunks_mut(BAND * w)
+            .zip(fields.dist2.par_chunks_mut(BAND * w))
+            .enumerate()
+            .for_each(|(band, (disp, dist2))| {
+                let y0 = band * BAND;
+                let mut best = vec![K::NONE; disp.len()];
+                self.band_dispatch(y0, &mut best);
+                for (i, &key) in best.iter().enumerate() {
+                    if key != K::NONE {
+                        disp[i] = self.list[key.index()].d;
+                        dist2[i] = key.dist2();
                     }
                 }
+            });
+    }
+
+    /// Runs [`Job::band`] with AVX2 code when the CPU has it (same results either way).
+    fn band_dispatch<K: Key>(&self, y0: usize, best: &mut [K]) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above); `band_avx2` only enables
+            // it for code the compiler generates from the same safe Rust.
+            unsafe { self.band_avx2(y0, best) };
+            return;
+        }
+        self.band(y0, best);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn band_avx2<K: Key>(&self, y0: usize, best: &mut [K]) {
+        self.band(y0, best);
+    }
+
+    /// Grows (the rows `y0..y0 + BAND` of) every region that reaches the band and merges
+    /// them into `best`.
+    #[inline(always)]
+    fn band<K: Key>(&self, y0: usize, best: &mut [K]) {
+        let (w, h, tau, length, p) = (self.w, self.h, self.tau, self.length, self.planes);
+        let y1 = (y0 + BAND).min(h);
+        // Hints whose vertical arm can reach the band (the list is in row-major order).
+        let lo = self.list.partition_point(|q| q.y + length < y0);
+        let hi = self.list.partition_point(|q| q.y < y1 + length);
+        let mut pass = vec![0u8; 2 * length + 1];
+        for (k, hint) in self.list[lo..hi].iter().enumerate() {
+            let idx = (lo + k) as u32;
+            let (xi, yi) = (hint.x, hint.y);
+            let a = yi * w + xi;
+            let anchor = [p.r[a], p.g[a], p.b[a]];
+            // Vertical arm first: up and down from the anchor, stopping at the first failure.
+            let mut top = yi;
+            while top > y0 && yi - (top - 1) <= length && p.close((top - 1) * w + xi, anchor, tau) {
+                top -= 1;
             }
-            for x in 0..w {
-                if best[x] != u64::MAX {
-                    let hint = &list[(best[x] & 0xFFFF_FFFF) as usize];
-                    disp_row[x] = hint.d;
-                    dist_row[x] = (best[x] >> 32) as u32;
+            let mut bottom = yi;
+            while bottom + 1 < y1
+                && bottom + 1 - yi <= length
+                && p.close((bottom + 1) * w + xi, anchor, tau)
+            {
+                bottom += 1;
+            }
+            // Only the part of the segment inside the band matters here, but the arm must be
+            // unbroken from the anchor: walk it from the anchor when the anchor is outside.
+            let (mut from, mut to) = (top, bottom);
+            if yi < y0 {
+                let mut y = yi;
+                while y + 1 < y1 && y + 1 - yi <= length && p.close((y + 1) * w + xi, anchor, tau) {
+                    y += 1;
+                }
+                if y < y0 {
+                    continue;
+                }
+                (from, to) = (y0, y);
+            } else if yi >= y1 {
+                let mut y = yi;
+                while y > y0 && yi - (y - 1) <= length && p.close((y - 1) * w + xi, anchor, tau) {
+                    y -= 1;
+                }
+                if y >= y1 {
+                    continue;
+                }
+                (from, to) = (y, y1 - 1);
+            }
+            // Horizontal arms from every pixel of the vertical segment inside the band.
+            let xs = xi.saturating_sub(length);
+            let xe = (xi + length).min(w - 1);
+            let c = xi - xs;
+            let win = &mut pass[..xe - xs + 1];
+            for y in from..=to {
+                let row = y * w;
+                p.pass_row(row + xs, win, anchor, tau);
+                let (l, r) = arm_extent(win, c);
+                let dy = y.abs_diff(yi) as u32;
+                let dy2 = dy * dy;
+                let (xl, xr) = (xs + l, xs + r);
+                let out = &mut best[(y - y0) * w + xl..=(y - y0) * w + xr];
+                let x0 = xl as i32 - xi as i32;
+                for (j, slot) in out.iter_mut().enumerate() {
+                    let dx = (x0 + j as i32).unsigned_abs();
+                    let key = K::make(dx * dx + dy2, idx);
+                    *slot = (*slot).min(key);
                 }
             }
-        });
-    Ok(fields)
+        }
+    }
 }
 
 /// GSM's "hint only" fields: every hint pixel is guided with its own hint, nothing else

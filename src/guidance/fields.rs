@@ -1,6 +1,8 @@
 //! Per-pixel guidance fields and their passage to the 1/4 grid of the cost volume
 //! (SPEC §2.1 "Padding" and "Downsampling to 1/4").
 
+use rayon::prelude::*;
+
 use crate::error::{Error, Result};
 
 /// Marker for "no guidance" in [`GuidanceFields::dist2`].
@@ -64,30 +66,12 @@ impl GuidanceFields {
         }
         let (w4, h4) = (self.width / 4, self.height / 4);
         let mut q = QuarterFields::empty(w4, h4);
-        for y4 in 0..h4 {
-            for x4 in 0..w4 {
-                let pick = match mode {
-                    // What nearest interpolation by 1/4 does: drops hints off the grid.
-                    Downsample::Nearest => {
-                        let i = 4 * y4 * self.width + 4 * x4;
-                        self.in_region(i).then_some(i)
-                    }
-                    // The block pixel nearest to its own hint; ties: first in row-major order.
-                    Downsample::Closest => {
-                        let mut best: Option<usize> = None;
-                        for dy in 0..4 {
-                            for dx in 0..4 {
-                                let i = (4 * y4 + dy) * self.width + 4 * x4 + dx;
-                                if self.in_region(i)
-                                    && best.is_none_or(|b| self.dist2[i] < self.dist2[b])
-                                {
-                                    best = Some(i);
-                                }
-                            }
-                        }
-                        best
-                    }
-                };
+        let rows: Vec<Vec<Option<usize>>> = (0..h4)
+            .into_par_iter()
+            .map(|y4| (0..w4).map(|x4| self.pick(mode, x4, y4)).collect())
+            .collect();
+        for (y4, row) in rows.into_iter().enumerate() {
+            for (x4, pick) in row.into_iter().enumerate() {
                 if let Some(i) = pick {
                     let c = y4 * w4 + x4;
                     q.region[c] = true;
@@ -97,6 +81,30 @@ impl GuidanceFields {
             }
         }
         Ok(q)
+    }
+
+    /// The full-resolution pixel that 1/4 cell (`x4`, `y4`) takes, if any.
+    fn pick(&self, mode: Downsample, x4: usize, y4: usize) -> Option<usize> {
+        match mode {
+            // What nearest interpolation by 1/4 does: drops hints off the grid.
+            Downsample::Nearest => {
+                let i = 4 * y4 * self.width + 4 * x4;
+                self.in_region(i).then_some(i)
+            }
+            // The block pixel nearest to its own hint; ties: first in row-major order.
+            Downsample::Closest => {
+                let mut best: Option<usize> = None;
+                for dy in 0..4 {
+                    for dx in 0..4 {
+                        let i = (4 * y4 + dy) * self.width + 4 * x4 + dx;
+                        if self.in_region(i) && best.is_none_or(|b| self.dist2[i] < self.dist2[b]) {
+                            best = Some(i);
+                        }
+                    }
+                }
+                best
+            }
+        }
     }
 }
 
