@@ -18,6 +18,7 @@
 
 pub mod bench;
 pub mod cost_volume;
+pub mod data;
 pub mod device;
 pub mod disparity;
 pub mod error;
@@ -33,6 +34,7 @@ pub mod metrics;
 pub mod model;
 pub mod plot;
 pub mod regression;
+pub mod train;
 pub mod weights;
 
 pub use burn;

@@ -1,12 +1,12 @@
 //! Disparity error metrics over pixels with valid ground truth (SPEC §4).
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::disparity::Disparity;
 use crate::error::{Error, Result};
 
 /// Errors of a prediction against ground truth.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Metrics {
     /// Mean absolute error in pixels (EPE / "Avg PX").
     pub epe: f64,

@@ -1,0 +1,409 @@
+//! Training configuration (TOML, serde). Unknown or misspelt fields are errors that name
+//! the field, the line and the column.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::data::DatasetConfig;
+use crate::device::Backend;
+use crate::error::{Error, Result};
+use crate::guidance::{Downsample, GuidanceConfig, GuidanceMode};
+use crate::loss::SelfSupervisedWeights;
+use crate::model::{PsmNetConfig, Variant};
+
+/// A whole training run.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Run name (the default output folder is `runs/<name>`).
+    pub name: String,
+    /// Seed of every random choice (samples, crops, augmentation, hints).
+    #[serde(default)]
+    pub seed: u64,
+    /// Number of optimiser steps.
+    pub steps: u64,
+    /// Compute backend (autodiff is added).
+    #[serde(default)]
+    pub backend: Backend,
+    /// The network.
+    pub model: ModelSection,
+    /// Guidance inside the cost volume during training (and validation).
+    #[serde(default)]
+    pub guidance: GuidanceSection,
+    /// Data.
+    pub data: DataSection,
+    /// Loss.
+    #[serde(default)]
+    pub loss: LossSection,
+    /// Optimiser.
+    #[serde(default)]
+    pub optim: OptimSection,
+    /// Checkpoints, logging and validation.
+    #[serde(default)]
+    pub checkpoint: CheckpointSection,
+}
+
+/// `[model]`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ModelSection {
+    /// `stacked` or `basic`.
+    #[serde(default)]
+    pub variant: Variant,
+    /// Disparity levels (multiple of 4).
+    #[serde(default = "default_max_disp")]
+    pub max_disp: usize,
+    /// Upsampling convention.
+    #[serde(default = "default_true")]
+    pub align_corners: bool,
+    /// SPP pool sizes (small values for small crops).
+    #[serde(default = "default_pools")]
+    pub spp_pools: [usize; 4],
+    /// Initial weights: `kitti2015` (bundled), `random`, or a weight file.
+    #[serde(default = "default_init")]
+    pub init: String,
+    /// Parts that are not trained: `feature_extraction`, `aggregation`, `guidance`.
+    /// A frozen part also keeps its BatchNorm statistics (burn runs frozen BN in eval mode).
+    #[serde(default)]
+    pub freeze: Vec<String>,
+}
+
+fn default_max_disp() -> usize {
+    192
+}
+fn default_true() -> bool {
+    true
+}
+fn default_pools() -> [usize; 4] {
+    [64, 32, 16, 8]
+}
+fn default_init() -> String {
+    "kitti2015".into()
+}
+
+impl ModelSection {
+    /// The network configuration.
+    pub fn config(&self) -> PsmNetConfig {
+        PsmNetConfig::new()
+            .with_variant(self.variant)
+            .with_max_disp(self.max_disp)
+            .with_align_corners(self.align_corners)
+            .with_spp_pools(self.spp_pools)
+    }
+}
+
+/// `[guidance]`: the enhancement during training; parameters in full-resolution px.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct GuidanceSection {
+    /// `none`, `gsm`, `expand`, `f` or `fs`.
+    #[serde(default)]
+    pub mode: GuidanceMode,
+    /// GSM height.
+    pub k: Option<f64>,
+    /// GSM width.
+    pub c: Option<f64>,
+    /// Gaussian height.
+    pub h: Option<f64>,
+    /// Gaussian width.
+    pub w: Option<f64>,
+    /// Distance sensitivity.
+    pub v: Option<f64>,
+    /// f^s floor.
+    pub b: Option<f64>,
+    /// Expansion colour threshold (paper: 5 for fine-tuning).
+    #[serde(default = "default_tau")]
+    pub tau: f64,
+    /// Expansion arm length.
+    #[serde(default = "default_length")]
+    pub length: usize,
+    /// 1/4 downsampling.
+    pub downsample: Option<Downsample>,
+    /// Train k, c, h, w, v, b.
+    #[serde(default)]
+    pub learnable: bool,
+    /// Hint density range, drawn uniformly per sample (fraction of valid GT pixels).
+    #[serde(default = "default_density")]
+    pub hint_density: [f64; 2],
+}
+
+fn default_tau() -> f64 {
+    15.0
+}
+fn default_length() -> usize {
+    30
+}
+fn default_density() -> [f64; 2] {
+    [0.02, 0.10]
+}
+
+impl Default for GuidanceSection {
+    fn default() -> Self {
+        Self {
+            mode: GuidanceMode::None,
+            k: None,
+            c: None,
+            h: None,
+            w: None,
+            v: None,
+            b: None,
+            tau: default_tau(),
+            length: default_length(),
+            downsample: None,
+            learnable: false,
+            hint_density: default_density(),
+        }
+    }
+}
+
+impl GuidanceSection {
+    /// The layer configuration.
+    pub fn config(&self) -> GuidanceConfig {
+        GuidanceConfig::new()
+            .with_mode(self.mode)
+            .with_k(self.k)
+            .with_c(self.c)
+            .with_h(self.h)
+            .with_w(self.w)
+            .with_v(self.v)
+            .with_b(self.b)
+            .with_tau(self.tau)
+            .with_length(self.length)
+            .with_downsample(self.downsample)
+            .with_learnable(self.learnable)
+    }
+}
+
+/// `[data]`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct DataSection {
+    /// Training data.
+    pub train: DatasetConfig,
+    /// Validation data (default: a deterministic split of `train`).
+    #[serde(default)]
+    pub val: Option<DatasetConfig>,
+    /// Validation share when `val` is not given (every 1/f-th sample; 0 = none).
+    #[serde(default = "default_val_fraction")]
+    pub val_fraction: f64,
+    /// Random crop `[height, width]` (official: 256 x 512).
+    pub crop: [usize; 2],
+    /// Photometric augmentation strength (0 = off).
+    #[serde(default)]
+    pub photometric: f64,
+    /// Samples per optimiser micro-step.
+    #[serde(default = "default_one")]
+    pub batch_size: usize,
+    /// Micro-steps whose gradients are accumulated into one optimiser step.
+    #[serde(default = "default_one")]
+    pub accumulation: usize,
+}
+
+fn default_val_fraction() -> f64 {
+    0.2
+}
+fn default_one() -> usize {
+    1
+}
+
+/// Which loss.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum LossKind {
+    /// Smooth L1 on the three heads against ground truth.
+    #[default]
+    Supervised,
+    /// Image warping (no ground truth used).
+    SelfSupervised,
+}
+
+/// `[loss]`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct LossSection {
+    /// `supervised` or `self_supervised`.
+    #[serde(default)]
+    pub kind: LossKind,
+    /// Self-supervised weights (alpha, smoothness, hints).
+    #[serde(default)]
+    pub self_supervised: SelfSupervisedWeights,
+}
+
+impl Default for LossSection {
+    fn default() -> Self {
+        Self {
+            kind: LossKind::Supervised,
+            self_supervised: SelfSupervisedWeights::default(),
+        }
+    }
+}
+
+/// `[optim]`: Adam with a piecewise-constant learning rate.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct OptimSection {
+    /// Initial learning rate (official: 1e-3).
+    #[serde(default = "default_lr")]
+    pub lr: f64,
+    /// `[[step, lr], ...]`: from `step` on, use `lr` (official KITTI: 1e-4 after epoch 200).
+    #[serde(default)]
+    pub milestones: Vec<(u64, f64)>,
+    /// Adam beta 1.
+    #[serde(default = "default_beta1")]
+    pub beta1: f32,
+    /// Adam beta 2.
+    #[serde(default = "default_beta2")]
+    pub beta2: f32,
+}
+
+fn default_lr() -> f64 {
+    1e-3
+}
+fn default_beta1() -> f32 {
+    0.9
+}
+fn default_beta2() -> f32 {
+    0.999
+}
+
+impl Default for OptimSection {
+    fn default() -> Self {
+        Self {
+            lr: default_lr(),
+            milestones: Vec::new(),
+            beta1: default_beta1(),
+            beta2: default_beta2(),
+        }
+    }
+}
+
+impl OptimSection {
+    /// Learning rate at `step`.
+    pub fn lr_at(&self, step: u64) -> f64 {
+        self.milestones
+            .iter()
+            .filter(|(s, _)| *s <= step)
+            .max_by_key(|(s, _)| *s)
+            .map(|(_, lr)| *lr)
+            .unwrap_or(self.lr)
+    }
+}
+
+/// `[checkpoint]`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct CheckpointSection {
+    /// Save every this many steps (and at the end, and on Ctrl-C).
+    #[serde(default = "default_every")]
+    pub every: u64,
+    /// Keep this many latest checkpoints (plus the best on validation).
+    #[serde(default = "default_keep")]
+    pub keep_last: usize,
+    /// Validate every this many steps (0 = only at the end).
+    #[serde(default = "default_every")]
+    pub validate_every: u64,
+    /// At most this many validation samples.
+    #[serde(default = "default_val_max")]
+    pub val_max: usize,
+}
+
+fn default_every() -> u64 {
+    50
+}
+fn default_keep() -> usize {
+    3
+}
+fn default_val_max() -> usize {
+    8
+}
+
+impl Default for CheckpointSection {
+    fn default() -> Self {
+        Self {
+            every: default_every(),
+            keep_last: default_keep(),
+            validate_every: default_every(),
+            val_max: default_val_max(),
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Parses a TOML config; errors name the field and its position.
+    pub fn from_toml(text: &str, origin: &Path) -> Result<Self> {
+        let cfg: Self =
+            toml::from_str(text).map_err(|e| Error::bad_file(origin, format!("config: {e}")))?;
+        cfg.validate()
+            .map_err(|e| Error::bad_file(origin, e.to_string()))?;
+        Ok(cfg)
+    }
+
+    /// Reads a TOML config file.
+    pub fn read(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        Self::from_toml(&text, path)
+    }
+
+    /// Checks values that the types cannot.
+    pub fn validate(&self) -> Result<()> {
+        self.model
+            .config()
+            .validate()
+            .map_err(|e| Error::invalid("model.max_disp", e.to_string()))?;
+        self.guidance.config().validate()?;
+        let [h, w] = self.data.crop;
+        if h % 16 != 0 || w % 16 != 0 || h == 0 || w == 0 {
+            return Err(Error::invalid(
+                "data.crop",
+                format!("[{h}, {w}] must be positive multiples of 16"),
+            ));
+        }
+        let pool = self.model.spp_pools.iter().copied().max().unwrap_or(1);
+        if h / 4 < pool || w / 4 < pool {
+            return Err(Error::invalid(
+                "data.crop",
+                format!(
+                    "[{h}, {w}] is too small for model.spp_pools (largest pool {pool} needs {} px)",
+                    4 * pool
+                ),
+            ));
+        }
+        if self.data.batch_size == 0 || self.data.accumulation == 0 {
+            return Err(Error::invalid(
+                "data.batch_size",
+                "batch_size and accumulation must be >= 1",
+            ));
+        }
+        let [lo, hi] = self.guidance.hint_density;
+        if !(0.0..=1.0).contains(&lo) || !(lo..=1.0).contains(&hi) {
+            return Err(Error::invalid(
+                "guidance.hint_density",
+                format!("[{lo}, {hi}] is not a range in [0, 1]"),
+            ));
+        }
+        if !(self.optim.lr > 0.0) {
+            return Err(Error::invalid("optim.lr", "must be > 0"));
+        }
+        for f in &self.model.freeze {
+            if !matches!(
+                f.as_str(),
+                "feature_extraction" | "aggregation" | "guidance"
+            ) {
+                return Err(Error::invalid(
+                    "model.freeze",
+                    format!("'{f}' (expected feature_extraction, aggregation or guidance)"),
+                ));
+            }
+        }
+        if self.checkpoint.every == 0 {
+            return Err(Error::invalid("checkpoint.every", "must be >= 1"));
+        }
+        Ok(())
+    }
+
+    /// The default output folder.
+    pub fn default_out(&self) -> PathBuf {
+        PathBuf::from("runs").join(&self.name)
+    }
+}

@@ -1,0 +1,628 @@
+//! Training: supervised fine-tuning and self-supervised warping-loss training, with or
+//! without guidance inside the cost volume (SPEC §3).
+//!
+//! A run folder holds `config.toml` (the config as run), `metrics.jsonl` (one line per step
+//! and per validation), `checkpoints/step_NNNNNNNN/` (model, optimiser state and
+//! `state.json`, each written into a temporary folder that is renamed when complete),
+//! `checkpoints/latest`, `checkpoints/best/` and `curves.png`. Every random choice is a pure
+//! function of `(seed, step, slot)`, so `--resume` continues exactly where a run stopped.
+
+pub mod config;
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use burn::optim::{AdamConfig, GradientsAccumulator, GradientsParams, ModuleOptimizer};
+use burn::prelude::*;
+use burn::store::{BurnpackStore, ModuleSnapshot};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+pub use config::{LossKind, TrainConfig};
+
+use crate::data::{photometric, random_crop, sample_rng, unit, Dataset, Sample};
+use crate::disparity::{write_atomic, Disparity};
+use crate::error::{Error, Result};
+use crate::guidance::{quarter_fields, GuidanceConfig, GuidanceLayer, QuarterFields, SparseHints};
+use crate::inference::{image_tensor, Padding};
+use crate::loss::{self_supervised_loss, supervised_loss};
+use crate::metrics::{evaluate, Metrics};
+use crate::model::PsmNet;
+use crate::weights;
+
+/// PSMNet with its guidance layer: what a training checkpoint holds.
+#[derive(Module, Debug)]
+pub struct GuidedPsmNet {
+    /// The network.
+    pub net: PsmNet,
+    /// The enhancement layer (its parameters may be learnable).
+    pub guidance: GuidanceLayer,
+}
+
+/// A prepared batch.
+struct Batch {
+    left: Tensor<4>,
+    right: Tensor<4>,
+    left_raw: Tensor<4>,
+    right_raw: Tensor<4>,
+    gt: Tensor<3>,
+    hints: Tensor<3>,
+    fields: Vec<QuarterFields>,
+}
+
+/// One line of `metrics.jsonl`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct StepLog {
+    /// `train` or `val`.
+    pub kind: String,
+    /// Optimiser step (1-based after the update).
+    pub step: u64,
+    /// Training loss of the step.
+    #[serde(default)]
+    pub loss: Option<f64>,
+    /// Learning rate used.
+    #[serde(default)]
+    pub lr: Option<f64>,
+    /// Seconds of the step.
+    #[serde(default)]
+    pub seconds: Option<f64>,
+    /// Validation metrics without guidance.
+    #[serde(default)]
+    pub val_unguided: Option<Metrics>,
+    /// Validation metrics with the run's guidance.
+    #[serde(default)]
+    pub val_guided: Option<Metrics>,
+}
+
+/// `state.json` of a checkpoint.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CheckpointState {
+    /// Steps done.
+    pub step: u64,
+    /// Best validation EPE so far (guided when the run has guidance).
+    pub best_epe: Option<f64>,
+    /// The run's config.
+    pub config: TrainConfig,
+}
+
+/// A training run in progress.
+pub struct Trainer {
+    /// The config.
+    pub cfg: TrainConfig,
+    /// Output folder.
+    pub out: PathBuf,
+    /// Model (on the autodiff device).
+    pub model: GuidedPsmNet,
+    optim: ModuleOptimizer,
+    /// Steps done.
+    pub step: u64,
+    best_epe: Option<f64>,
+    device: Device,
+    plain: Device,
+    train: Dataset,
+    train_idx: Vec<usize>,
+    val: Dataset,
+    val_idx: Vec<usize>,
+    gcfg: GuidanceConfig,
+}
+
+fn err(path: &Path, e: impl std::fmt::Display) -> Error {
+    Error::bad_file(path, e.to_string())
+}
+
+/// Builds the model of a config (initial weights loaded, frozen parts frozen).
+pub fn build_model(cfg: &TrainConfig, device: &Device) -> Result<GuidedPsmNet> {
+    let net = cfg.model.config().init(device)?;
+    let net = match cfg.model.init.as_str() {
+        "random" => net,
+        "kitti2015" => weights::load_safetensors_bytes(
+            net,
+            weights::KITTI2015_SAFETENSORS.to_vec(),
+            Path::new("<embedded psmnet_kitti2015.safetensors>"),
+        )?,
+        path => {
+            let p = Path::new(path);
+            if crate::inference::is_pytorch_checkpoint(p) {
+                weights::import_pytorch(net, p)?.0
+            } else {
+                weights::load_safetensors(net, p)?
+            }
+        }
+    };
+    let mut model = GuidedPsmNet {
+        net,
+        guidance: cfg.guidance.config().init(device)?,
+    };
+    for part in &cfg.model.freeze {
+        match part.as_str() {
+            "feature_extraction" => {
+                model.net.feature_extraction = model.net.feature_extraction.no_grad()
+            }
+            "aggregation" => model.net.aggregation = model.net.aggregation.no_grad(),
+            _ => model.guidance = model.guidance.no_grad(),
+        }
+    }
+    Ok(model)
+}
+
+impl Trainer {
+    /// Starts a run in `out`, or resumes the latest checkpoint there when `resume`.
+    pub fn new(cfg: TrainConfig, out: &Path, resume: bool) -> Result<Self> {
+        cfg.validate()?;
+        let plain = cfg.backend.device()?;
+        let device = plain.clone().autodiff();
+        let train = cfg.data.train.open()?;
+        let (train_idx, val, val_idx) = match &cfg.data.val {
+            Some(v) => {
+                let val = v.open()?;
+                let n = val.len();
+                ((0..train.len()).collect(), val, (0..n).collect())
+            }
+            None => {
+                let (t, v) = train.split(cfg.data.val_fraction);
+                (t, train.clone(), v)
+            }
+        };
+        if train_idx.is_empty() {
+            return Err(Error::invalid(
+                "data.train",
+                "no training samples left after the split",
+            ));
+        }
+        std::fs::create_dir_all(out.join("checkpoints")).map_err(|e| Error::io(out, e))?;
+        let mut model = build_model(&cfg, &device)?;
+        let adam = AdamConfig::new()
+            .with_beta_1(cfg.optim.beta1)
+            .with_beta_2(cfg.optim.beta2);
+        let mut optim = adam.init();
+        let (mut step, mut best_epe) = (0, None);
+        let latest = out.join("checkpoints/latest");
+        if resume && latest.is_file() {
+            let name = std::fs::read_to_string(&latest).map_err(|e| Error::io(&latest, e))?;
+            let dir = out.join("checkpoints").join(name.trim());
+            let state: CheckpointState = serde_json::from_str(
+                &std::fs::read_to_string(dir.join("state.json")).map_err(|e| Error::io(&dir, e))?,
+            )
+            .map_err(|e| err(&dir.join("state.json"), e))?;
+            let mut cfg_check = state.config.clone();
+            cfg_check.steps = cfg.steps;
+            if cfg_check != cfg {
+                return Err(Error::bad_file(
+                    &dir,
+                    "the checkpoint was made with a different config (only `steps` may change on resume)",
+                ));
+            }
+            let mut store = BurnpackStore::from_file(dir.join("model.bpk"));
+            model
+                .load_from(&mut store)
+                .map_err(|e| err(&dir.join("model.bpk"), e))?;
+            optim = optim
+                .load(dir.join("optim.bpk"))
+                .map_err(|e| err(&dir.join("optim.bpk"), format!("{e:?}")))?;
+            step = state.step;
+            best_epe = state.best_epe;
+            truncate_metrics(&out.join("metrics.jsonl"), step)?;
+        } else if resume {
+            return Err(Error::bad_file(
+                &latest,
+                "--resume: no checkpoint to resume from",
+            ));
+        } else if latest.is_file() {
+            return Err(Error::bad_file(
+                out,
+                "this run folder already has checkpoints: pass --resume to continue, or choose another --out",
+            ));
+        }
+        let text =
+            toml::to_string_pretty(&cfg).map_err(|e| Error::invalid("config", e.to_string()))?;
+        write_atomic(&out.join("config.toml"), text.as_bytes())?;
+        let gcfg = cfg.guidance.config();
+        Ok(Self {
+            cfg,
+            out: out.to_path_buf(),
+            model,
+            optim,
+            step,
+            best_epe,
+            device,
+            plain,
+            train,
+            train_idx,
+            val,
+            val_idx,
+            gcfg,
+        })
+    }
+
+    /// Loads, crops and augments one sample for `(step, micro, slot)` and draws its hints.
+    fn sample(
+        &self,
+        step: u64,
+        micro: u64,
+        slot: u64,
+    ) -> Result<(Sample, SparseHints, QuarterFields)> {
+        let cfg = &self.cfg;
+        let mut rng = sample_rng(cfg.seed, step * cfg.data.accumulation as u64 + micro, slot);
+        let idx = self.train_idx[(rng.next_u64() % self.train_idx.len() as u64) as usize];
+        let full = self.train.get(idx)?;
+        let [h, w] = cfg.data.crop;
+        let mut s = random_crop(&full, h, w, &mut rng)?;
+        photometric(&mut s, cfg.data.photometric, &mut rng);
+        let hints = self.hints_for(&s, &mut rng)?;
+        let q = quarter_fields(&s.left, &hints, &self.gcfg, Padding { top: 0, right: 0 })?;
+        Ok((s, hints, q))
+    }
+
+    fn hints_for(
+        &self,
+        s: &Sample,
+        rng: &mut crate::guidance::hints::SplitMix64,
+    ) -> Result<SparseHints> {
+        let [lo, hi] = self.cfg.guidance.hint_density;
+        let density = lo + (hi - lo) * unit(rng);
+        let seed = rng.next_u64();
+        let mut hints = match (&s.hints, &s.gt) {
+            (Some(h), _) => h.clone(),
+            (None, Some(gt)) => SparseHints::sample_from_gt(gt, density, seed)?,
+            (None, None) => SparseHints::empty(s.left.width, s.left.height),
+        };
+        // Hints at or beyond max_disp cannot be represented in the volume: drop them.
+        for d in &mut hints.data {
+            if *d >= self.cfg.model.max_disp as f32 {
+                *d = 0.0;
+            }
+        }
+        Ok(hints)
+    }
+
+    fn batch(&self, step: u64, micro: u64) -> Result<Batch> {
+        let bs = self.cfg.data.batch_size;
+        let items: Vec<Result<(Sample, SparseHints, QuarterFields)>> = (0..bs as u64)
+            .into_par_iter()
+            .map(|slot| self.sample(step, micro, slot))
+            .collect();
+        let items = items.into_iter().collect::<Result<Vec<_>>>()?;
+        let d = &self.device;
+        let pad = Padding { top: 0, right: 0 };
+        let [h, w] = self.cfg.data.crop;
+        let raw = |img: &crate::RgbImage| {
+            let mut v = vec![0f32; 3 * h * w];
+            for (i, px) in img.data.chunks_exact(3).enumerate() {
+                for c in 0..3 {
+                    v[c * h * w + i] = px[c];
+                }
+            }
+            Tensor::<4>::from_data(TensorData::new(v, [1, 3, h, w]), d)
+        };
+        let plane = |v: Vec<f32>| Tensor::<3>::from_data(TensorData::new(v, [1, h, w]), d);
+        let (mut l, mut r, mut lr, mut rr, mut g, mut hs, mut qs) =
+            (vec![], vec![], vec![], vec![], vec![], vec![], vec![]);
+        for (s, hints, q) in items {
+            l.push(image_tensor(&s.left, pad, d));
+            r.push(image_tensor(&s.right, pad, d));
+            lr.push(raw(&s.left));
+            rr.push(raw(&s.right));
+            let gt =
+                s.gt.as_ref()
+                    .map(|g| {
+                        g.data
+                            .iter()
+                            .map(|&v| if Disparity::is_valid(v) { v } else { 0.0 })
+                            .collect()
+                    })
+                    .unwrap_or_else(|| vec![0.0; h * w]);
+            g.push(plane(gt));
+            hs.push(plane(hints.data));
+            qs.push(q);
+        }
+        Ok(Batch {
+            left: Tensor::cat(l, 0),
+            right: Tensor::cat(r, 0),
+            left_raw: Tensor::cat(lr, 0),
+            right_raw: Tensor::cat(rr, 0),
+            gt: Tensor::cat(g, 0),
+            hints: Tensor::cat(hs, 0),
+            fields: qs,
+        })
+    }
+
+    /// The loss of one batch (differentiable).
+    fn loss(&self, b: Batch) -> Result<Tensor<1>> {
+        let m = &self.model;
+        if self.cfg.loss.kind == LossKind::Supervised
+            && !b.gt.clone().greater_elem(0.0).any().into_scalar::<bool>()
+        {
+            return Err(Error::invalid(
+                "loss.kind",
+                "supervised training needs ground truth in every sample",
+            ));
+        }
+        let weights = m.guidance.weights(&b.fields, m.net.levels(), &self.device);
+        let preds = m
+            .net
+            .forward_with(b.left, b.right, true, |v| match weights {
+                Some(w) => v * w,
+                None => v,
+            });
+        Ok(match self.cfg.loss.kind {
+            LossKind::Supervised => supervised_loss(&preds, b.gt, m.net.max_disp),
+            LossKind::SelfSupervised => self_supervised_loss(
+                b.left_raw,
+                b.right_raw,
+                preds.last().expect("a prediction").clone(),
+                Some(b.hints),
+                &self.cfg.loss.self_supervised,
+            ),
+        })
+    }
+
+    /// One optimiser step (with gradient accumulation); returns its log line.
+    pub fn step_once(&mut self) -> Result<StepLog> {
+        let t = Instant::now();
+        let acc = self.cfg.data.accumulation;
+        let mut accum = GradientsAccumulator::<GuidedPsmNet>::new();
+        let mut total = 0.0;
+        for micro in 0..acc as u64 {
+            let batch = self.batch(self.step, micro)?;
+            let loss = self.loss(batch)?.div_scalar(acc as f32);
+            total += loss.clone().into_scalar::<f32>() as f64;
+            let grads = GradientsParams::from_grads(loss.backward(), &self.model);
+            accum.accumulate(&self.model, grads);
+        }
+        if !total.is_finite() {
+            return Err(Error::invalid(
+                "training",
+                format!("loss became {total} at step {}", self.step + 1),
+            ));
+        }
+        let lr = self.cfg.optim.lr_at(self.step);
+        // Module clones share their tensors; the step returns the updated module.
+        self.model = self.optim.step(lr, self.model.clone(), accum.grads());
+        self.step += 1;
+        Ok(StepLog {
+            kind: "train".into(),
+            step: self.step,
+            loss: Some(total),
+            lr: Some(lr),
+            seconds: Some(t.elapsed().as_secs_f64()),
+            val_unguided: None,
+            val_guided: None,
+        })
+    }
+
+    /// Validation EPE / D1 without guidance and with the run's guidance (hints sampled from
+    /// the ground truth at the middle of the density range, fixed seed).
+    pub fn validate(&self) -> Result<Option<StepLog>> {
+        if self.val_idx.is_empty() {
+            return Ok(None);
+        }
+        let model = self.model.valid();
+        let mid = 0.5 * (self.cfg.guidance.hint_density[0] + self.cfg.guidance.hint_density[1]);
+        let (mut un, mut gu) = (Vec::new(), Vec::new());
+        for &i in self.val_idx.iter().take(self.cfg.checkpoint.val_max) {
+            let s = self.val.get(i)?;
+            let Some(gt) = &s.gt else { continue };
+            let pad = Padding::to_multiple(s.left.height, s.left.width, 16);
+            model
+                .net
+                .check_input_size(s.left.height + pad.top, s.left.width + pad.right)?;
+            let l = image_tensor(&s.left, pad, &self.plain);
+            let r = image_tensor(&s.right, pad, &self.plain);
+            let run = |w: Option<Tensor<5>>| -> Result<Disparity> {
+                let d = model
+                    .net
+                    .forward_with(l.clone(), r.clone(), false, |v| match w {
+                        Some(w) => v * w,
+                        None => v,
+                    });
+                crate::inference::crop_prediction(
+                    d.into_iter().last().expect("pred"),
+                    pad,
+                    s.left.height,
+                    s.left.width,
+                )
+            };
+            un.push(evaluate(&run(None)?, gt, None)?);
+            if self.gcfg.mode != crate::guidance::GuidanceMode::None {
+                let hints = match &s.hints {
+                    Some(h) => h.clone(),
+                    None => SparseHints::sample_from_gt(gt, mid, self.cfg.seed ^ i as u64)?,
+                };
+                let q = quarter_fields(&s.left, &hints, &self.gcfg, pad)?;
+                let w = model
+                    .guidance
+                    .weights(&[q], model.net.levels(), &self.plain);
+                gu.push(evaluate(&run(w)?, gt, None)?);
+            }
+        }
+        if un.is_empty() {
+            return Ok(None);
+        }
+        Ok(Some(StepLog {
+            kind: "val".into(),
+            step: self.step,
+            loss: None,
+            lr: None,
+            seconds: None,
+            val_unguided: Some(mean_metrics(&un)),
+            val_guided: (!gu.is_empty()).then(|| mean_metrics(&gu)),
+        }))
+    }
+
+    /// Writes a checkpoint of the current state atomically and prunes old ones.
+    pub fn save_checkpoint(&self, best: bool) -> Result<PathBuf> {
+        let ckpts = self.out.join("checkpoints");
+        let name = format!("step_{:08}", self.step);
+        let tmp = ckpts.join(format!(".tmp-{name}"));
+        let _ = std::fs::remove_dir_all(&tmp);
+        std::fs::create_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
+        let mut store = BurnpackStore::from_file(tmp.join("model.bpk")).overwrite(true);
+        self.model
+            .save_into(&mut store)
+            .map_err(|e| err(&tmp.join("model.bpk"), e))?;
+        self.optim
+            .save(tmp.join("optim.bpk"))
+            .map_err(|e| err(&tmp.join("optim.bpk"), format!("{e:?}")))?;
+        let state = CheckpointState {
+            step: self.step,
+            best_epe: self.best_epe,
+            config: self.cfg.clone(),
+        };
+        let json = serde_json::to_string_pretty(&state)
+            .map_err(|e| Error::invalid("state", e.to_string()))?;
+        write_atomic(&tmp.join("state.json"), json.as_bytes())?;
+        let dir = ckpts.join(&name);
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::rename(&tmp, &dir).map_err(|e| Error::io(&dir, e))?;
+        write_atomic(&ckpts.join("latest"), name.as_bytes())?;
+        if best {
+            let b = ckpts.join("best");
+            let btmp = ckpts.join(".tmp-best");
+            let _ = std::fs::remove_dir_all(&btmp);
+            std::fs::create_dir_all(&btmp).map_err(|e| Error::io(&btmp, e))?;
+            for f in ["model.bpk", "state.json"] {
+                std::fs::copy(dir.join(f), btmp.join(f)).map_err(|e| Error::io(&btmp, e))?;
+            }
+            weights::save_safetensors(&self.model.net.valid(), &btmp.join("psmnet.safetensors"))?;
+            let _ = std::fs::remove_dir_all(&b);
+            std::fs::rename(&btmp, &b).map_err(|e| Error::io(&b, e))?;
+        }
+        // Keep the last `keep_last` step folders.
+        let mut steps: Vec<PathBuf> = std::fs::read_dir(&ckpts)
+            .map_err(|e| Error::io(&ckpts, e))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                p.file_name()
+                    .is_some_and(|n| n.to_string_lossy().starts_with("step_"))
+            })
+            .collect();
+        steps.sort();
+        let keep = self.cfg.checkpoint.keep_last.max(1);
+        for old in steps.iter().take(steps.len().saturating_sub(keep)) {
+            let _ = std::fs::remove_dir_all(old);
+        }
+        Ok(dir)
+    }
+
+    /// Runs until `cfg.steps` or until `stop` is set (then saves and returns).
+    /// `on_log` sees every log line (for progress bars).
+    pub fn run(&mut self, stop: &AtomicBool, mut on_log: impl FnMut(&StepLog)) -> Result<()> {
+        let metrics = self.out.join("metrics.jsonl");
+        let ck = self.cfg.checkpoint.clone();
+        while self.step < self.cfg.steps {
+            let log = self.step_once()?;
+            append_line(&metrics, &log)?;
+            on_log(&log);
+            let last = self.step == self.cfg.steps;
+            let stopping = stop.load(Ordering::SeqCst);
+            let mut best = false;
+            if (ck.validate_every > 0 && self.step % ck.validate_every == 0) || last {
+                if let Some(v) = self.validate()? {
+                    let epe = v.val_guided.or(v.val_unguided).map(|m| m.epe);
+                    if let Some(e) = epe {
+                        if self.best_epe.is_none_or(|b| e < b) {
+                            self.best_epe = Some(e);
+                            best = true;
+                        }
+                    }
+                    append_line(&metrics, &v)?;
+                    on_log(&v);
+                }
+            }
+            if self.step % ck.every == 0 || last || stopping || best {
+                self.save_checkpoint(best)?;
+            }
+            if stopping {
+                break;
+            }
+        }
+        plot_curves(&metrics, &self.out.join("curves.png"))?;
+        Ok(())
+    }
+}
+
+fn mean_metrics(ms: &[Metrics]) -> Metrics {
+    let n = ms.len() as f64;
+    Metrics {
+        epe: ms.iter().map(|m| m.epe).sum::<f64>() / n,
+        bad1: ms.iter().map(|m| m.bad1).sum::<f64>() / n,
+        bad2: ms.iter().map(|m| m.bad2).sum::<f64>() / n,
+        bad3: ms.iter().map(|m| m.bad3).sum::<f64>() / n,
+        d1: ms.iter().map(|m| m.d1).sum::<f64>() / n,
+        valid_px: ms.iter().map(|m| m.valid_px).sum(),
+    }
+}
+
+fn append_line(path: &Path, log: &StepLog) -> Result<()> {
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .map_err(|e| Error::io(path, e))?;
+    let line = serde_json::to_string(log).map_err(|e| Error::invalid("log", e.to_string()))?;
+    writeln!(f, "{line}").map_err(|e| Error::io(path, e))
+}
+
+/// Drops log lines after `step` (written after the checkpoint a run resumes from).
+fn truncate_metrics(path: &Path, step: u64) -> Result<()> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(());
+    };
+    let kept: Vec<&str> = text
+        .lines()
+        .filter(|l| serde_json::from_str::<StepLog>(l).is_ok_and(|s| s.step <= step))
+        .collect();
+    let mut out = kept.join("\n");
+    if !out.is_empty() {
+        out.push('\n');
+    }
+    write_atomic(path, out.as_bytes())
+}
+
+/// Plots training loss and validation EPE from `metrics.jsonl`.
+pub fn plot_curves(metrics: &Path, out: &Path) -> Result<()> {
+    let text = std::fs::read_to_string(metrics).map_err(|e| Error::io(metrics, e))?;
+    let logs: Vec<StepLog> = text
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect();
+    let pick = |f: &dyn Fn(&StepLog) -> Option<f64>| -> Vec<(f64, f64)> {
+        logs.iter()
+            .filter_map(|l| f(l).map(|v| (l.step as f64, v)))
+            .collect()
+    };
+    let mut series = vec![crate::plot::Series {
+        name: "train loss".into(),
+        points: pick(&|l| l.loss),
+    }];
+    for (name, f) in [
+        (
+            "val EPE (unguided)",
+            &(|l: &StepLog| l.val_unguided.map(|m| m.epe)) as &dyn Fn(&StepLog) -> Option<f64>,
+        ),
+        ("val EPE (guided)", &|l: &StepLog| {
+            l.val_guided.map(|m| m.epe)
+        }),
+    ] {
+        let p = pick(f);
+        if !p.is_empty() {
+            series.push(crate::plot::Series {
+                name: name.into(),
+                points: p,
+            });
+        }
+    }
+    if series[0].points.is_empty() {
+        return Ok(());
+    }
+    crate::plot::line_plot(
+        out,
+        "training curves",
+        "step",
+        "loss / EPE (px)",
+        &series,
+        (800, 500),
+    )
+}
