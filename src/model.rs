@@ -207,3 +207,56 @@ impl PsmNet {
         self.forward_with(left, right, true, |v| v)
     }
 }
+
+/// Replaces every convolution weight (rank >= 4) by a seeded draw of PSMNet's
+/// initialisation N(0, sqrt(2 / (kernel volume * out channels))), so that a randomly
+/// initialised network is reproducible from a seed (burn's own initialisers draw from a
+/// global generator that other threads may use at the same time).
+struct SeededInit {
+    rng: crate::guidance::hints::SplitMix64,
+}
+
+impl burn::module::ModuleMapper for SeededInit {
+    fn map_float<const D: usize>(
+        &mut self,
+        param: burn::module::Param<Tensor<D>>,
+    ) -> burn::module::Param<Tensor<D>> {
+        if D < 4 {
+            return param;
+        }
+        let rng = &mut self.rng;
+        param.map(|t| {
+            let dims = t.dims();
+            let n: usize = dims.iter().product();
+            let fan: usize = dims[2..].iter().product::<usize>() * dims[0];
+            let std = (2.0 / fan as f64).sqrt();
+            let mut v = Vec::with_capacity(n);
+            while v.len() < n {
+                // Box-Muller on two uniforms in (0, 1].
+                let u1 = ((rng.next_u64() >> 11) as f64 + 1.0) / (1u64 << 53) as f64;
+                let u2 = (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
+                let r = (-2.0 * u1.ln()).sqrt();
+                let a = std::f64::consts::TAU * u2;
+                v.push((std * r * a.cos()) as f32);
+                v.push((std * r * a.sin()) as f32);
+            }
+            v.truncate(n);
+            let device = t.device();
+            let fresh = Tensor::<D>::from_data(TensorData::new(v, dims), &device);
+            if t.is_require_grad() {
+                fresh.require_grad()
+            } else {
+                fresh
+            }
+        })
+    }
+}
+
+impl PsmNet {
+    /// The same network with every convolution weight redrawn from `seed` (PSMNet's init).
+    pub fn reinit_seeded(self, seed: u64) -> Self {
+        self.map(&mut SeededInit {
+            rng: crate::guidance::hints::SplitMix64(seed),
+        })
+    }
+}

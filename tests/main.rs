@@ -7,4 +7,5 @@ mod gradients;
 mod guidance;
 mod inputs;
 mod parity;
+mod training;
 mod weights;

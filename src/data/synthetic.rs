@@ -80,7 +80,7 @@ impl Texture {
                 (
                     f * a.cos(),
                     f * a.sin(),
-                    u() * 6.283,
+                    u() * std::f32::consts::TAU,
                     [0.25 * u(), 0.25 * u(), 0.25 * u()],
                 )
             })
@@ -133,7 +133,7 @@ impl Shape {
 /// Generates the scene numbered `seed` (the same seed always gives the same pair).
 pub fn generate(config: &SyntheticConfig, seed: u64) -> SyntheticPair {
     let (w, h) = (config.width, config.height);
-    let mut rng = SplitMix64(seed ^ 0x5EED_0F_5CE4E5);
+    let mut rng = SplitMix64(seed ^ 0x5EED_0F5C_E4E5);
     let u = |rng: &mut SplitMix64| (rng.next_u64() >> 40) as f32 / (1u64 << 24) as f32;
     let span = config.max_disp - config.min_disp;
     // Background: disparity grows linearly from the top row to the bottom row.

@@ -100,7 +100,8 @@ pub struct GuidanceConfig {
     pub length: usize,
     /// Passage to the 1/4 grid (default: nearest for gsm, closest for the expanding modes).
     pub downsample: Option<Downsample>,
-    /// Whether k, c, h, w, v, b are trained (saved in checkpoints either way).
+    /// Whether the mode's parameters (gsm: k, c; expand: h, w; f: h, w, v; fs: h, w, v, b)
+    /// are trained. All six are saved in checkpoints either way.
     #[config(default = false)]
     pub learnable: bool,
     /// Quarter level of a full-resolution disparity: `false` (default, as Poggi's code and
@@ -187,17 +188,25 @@ impl GuidanceConfig {
     pub fn init(&self, device: &Device) -> Result<GuidanceLayer> {
         self.validate()?;
         let p = self.resolved();
-        let param = |v: f64| {
+        // Only the parameters the mode uses are trained (the others would get no gradient).
+        let used: &[&str] = match self.mode {
+            GuidanceMode::None => &[],
+            GuidanceMode::Gsm => &["k", "c"],
+            GuidanceMode::Expand => &["h", "w"],
+            GuidanceMode::F => &["h", "w", "v"],
+            GuidanceMode::Fs => &["h", "w", "v", "b"],
+        };
+        let param = |name: &str, v: f64| {
             Param::from_tensor(Tensor::<1>::from_floats([v as f32], device))
-                .set_require_grad(self.learnable)
+                .set_require_grad(self.learnable && used.contains(&name))
         };
         Ok(GuidanceLayer {
-            k: param(p.k),
-            c: param(p.c),
-            h: param(p.h),
-            w: param(p.w),
-            v: param(p.v),
-            b: param(p.b),
+            k: param("k", p.k),
+            c: param("c", p.c),
+            h: param("h", p.h),
+            w: param("w", p.w),
+            v: param("v", p.v),
+            b: param("b", p.b),
             mode: self.mode.name().to_string(),
             exact_levels: self.exact_levels,
         })

@@ -382,7 +382,7 @@ impl TrainConfig {
                 format!("[{lo}, {hi}] is not a range in [0, 1]"),
             ));
         }
-        if !(self.optim.lr > 0.0) {
+        if self.optim.lr.is_nan() || self.optim.lr <= 0.0 {
             return Err(Error::invalid("optim.lr", "must be > 0"));
         }
         for f in &self.model.freeze {

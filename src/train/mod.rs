@@ -112,11 +112,12 @@ fn err(path: &Path, e: impl std::fmt::Display) -> Error {
     Error::bad_file(path, e.to_string())
 }
 
-/// Builds the model of a config (initial weights loaded, frozen parts frozen).
+/// Builds the model of a config (initial weights loaded, frozen parts frozen). A random
+/// initialisation is seeded with the run's seed, so it is reproducible.
 pub fn build_model(cfg: &TrainConfig, device: &Device) -> Result<GuidedPsmNet> {
     let net = cfg.model.config().init(device)?;
     let net = match cfg.model.init.as_str() {
-        "random" => net,
+        "random" => net.reinit_seeded(cfg.seed),
         "kitti2015" => weights::load_safetensors_bytes(
             net,
             weights::KITTI2015_SAFETENSORS.to_vec(),
@@ -194,10 +195,15 @@ impl Trainer {
                     "the checkpoint was made with a different config (only `steps` may change on resume)",
                 ));
             }
-            let mut store = BurnpackStore::from_file(dir.join("model.bpk"));
-            model
-                .load_from(&mut store)
-                .map_err(|e| err(&dir.join("model.bpk"), e))?;
+            let bpk = dir.join("model.bpk");
+            let mut store = BurnpackStore::from_file(&bpk);
+            let res = model.load_from(&mut store).map_err(|e| err(&bpk, e))?;
+            if !res.missing.is_empty() || !res.errors.is_empty() || !res.unused.is_empty() {
+                return Err(err(
+                    &bpk,
+                    format!("checkpoint does not fit the model: {res}"),
+                ));
+            }
             optim = optim
                 .load(dir.join("optim.bpk"))
                 .map_err(|e| err(&dir.join("optim.bpk"), format!("{e:?}")))?;
@@ -358,9 +364,8 @@ impl Trainer {
         })
     }
 
-    /// One optimiser step (with gradient accumulation); returns its log line.
-    pub fn step_once(&mut self) -> Result<StepLog> {
-        let t = Instant::now();
+    /// Loss and (accumulated) gradients of the next step, without updating the model.
+    pub fn gradients(&self) -> Result<(f64, GradientsParams)> {
         let acc = self.cfg.data.accumulation;
         let mut accum = GradientsAccumulator::<GuidedPsmNet>::new();
         let mut total = 0.0;
@@ -371,6 +376,13 @@ impl Trainer {
             let grads = GradientsParams::from_grads(loss.backward(), &self.model);
             accum.accumulate(&self.model, grads);
         }
+        Ok((total, accum.grads()))
+    }
+
+    /// One optimiser step (with gradient accumulation); returns its log line.
+    pub fn step_once(&mut self) -> Result<StepLog> {
+        let t = Instant::now();
+        let (total, grads) = self.gradients()?;
         if !total.is_finite() {
             return Err(Error::invalid(
                 "training",
@@ -379,7 +391,7 @@ impl Trainer {
         }
         let lr = self.cfg.optim.lr_at(self.step);
         // Module clones share their tensors; the step returns the updated module.
-        self.model = self.optim.step(lr, self.model.clone(), accum.grads());
+        self.model = self.optim.step(lr, self.model.clone(), grads);
         self.step += 1;
         Ok(StepLog {
             kind: "train".into(),
@@ -459,7 +471,10 @@ impl Trainer {
         let _ = std::fs::remove_dir_all(&tmp);
         std::fs::create_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
         let mut store = BurnpackStore::from_file(tmp.join("model.bpk")).overwrite(true);
+        // `valid()` synchronises BatchNorm running statistics (burn keeps per-thread copies
+        // until then) and keeps parameter ids, which the optimiser state refers to.
         self.model
+            .valid()
             .save_into(&mut store)
             .map_err(|e| err(&tmp.join("model.bpk"), e))?;
         self.optim
@@ -518,7 +533,7 @@ impl Trainer {
             let last = self.step == self.cfg.steps;
             let stopping = stop.load(Ordering::SeqCst);
             let mut best = false;
-            if (ck.validate_every > 0 && self.step % ck.validate_every == 0) || last {
+            if (ck.validate_every > 0 && self.step.is_multiple_of(ck.validate_every)) || last {
                 if let Some(v) = self.validate()? {
                     let epe = v.val_guided.or(v.val_unguided).map(|m| m.epe);
                     if let Some(e) = epe {
@@ -531,7 +546,7 @@ impl Trainer {
                     on_log(&v);
                 }
             }
-            if self.step % ck.every == 0 || last || stopping || best {
+            if self.step.is_multiple_of(ck.every) || last || stopping || best {
                 self.save_checkpoint(best)?;
             }
             if stopping {

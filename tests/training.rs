@@ -1,0 +1,271 @@
+//! Training on the CPU backend with tiny configs: learning happens, the warping loss means
+//! what it should, gradients reach every trainable parameter, resume is exact, Ctrl-C saves,
+//! and config errors name the field.
+
+use std::path::Path;
+use std::sync::atomic::AtomicBool;
+
+use guided_stereo::burn::module::{Module, ModuleVisitor, Param};
+use guided_stereo::burn::optim::GradientsParams;
+use guided_stereo::burn::prelude::*;
+use guided_stereo::burn::store::{BurnToPyTorchAdapter, ModuleSnapshot};
+use guided_stereo::data::{generate, SyntheticConfig};
+use guided_stereo::loss::self_supervised::photometric_loss;
+use guided_stereo::train::{TrainConfig, Trainer};
+
+use crate::common::values;
+
+fn tiny(extra: &str) -> TrainConfig {
+    let text = format!(
+        r#"
+name = "tiny"
+seed = 7
+steps = 4
+[model]
+max_disp = 16
+spp_pools = [8, 4, 2, 1]
+init = "random"
+[guidance]
+mode = "fs"
+learnable = true
+h = 5.0
+w = 8.0
+v = 10.0
+b = 1.0
+tau = 10.0
+length = 6
+[data]
+train = {{ kind = "synthetic", width = 96, height = 48, min_disp = 1.0, max_disp = 14.0, layers = 2, count = 3 }}
+val_fraction = 0.0
+crop = [32, 64]
+batch_size = 1
+[checkpoint]
+every = 2
+validate_every = 0
+{extra}
+"#
+    );
+    TrainConfig::from_toml(&text, Path::new("tiny.toml")).unwrap()
+}
+
+fn weights_of(t: &Trainer) -> Vec<(String, Vec<f32>)> {
+    t.model
+        .valid()
+        .collect(None, Some(Box::new(BurnToPyTorchAdapter)), true)
+        .into_iter()
+        .map(|p| {
+            let b = p.to_bytes().unwrap();
+            let v = b
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect();
+            (p.name.clone(), v)
+        })
+        .collect()
+}
+
+#[test]
+fn loss_decreases_when_overfitting_a_tiny_synthetic_batch() {
+    let mut cfg = tiny("");
+    // One scene, cropped whole, no augmentation: the same batch every step.
+    if let guided_stereo::data::DatasetConfig::Synthetic { config, count, .. } = &mut cfg.data.train
+    {
+        config.width = 64;
+        config.height = 32;
+        *count = 1;
+    }
+    cfg.steps = 40;
+    cfg.optim.lr = 2e-3;
+    cfg.checkpoint.every = 1000;
+    let dir = tempfile::tempdir().unwrap();
+    let mut t = Trainer::new(cfg, dir.path(), false).unwrap();
+    let mut losses = Vec::new();
+    t.run(&AtomicBool::new(false), |l| losses.extend(l.loss))
+        .unwrap();
+    let first = losses[..3].iter().sum::<f64>() / 3.0;
+    let last = losses[losses.len() - 5..].iter().sum::<f64>() / 5.0;
+    println!("overfit: first {first:.3}, last {last:.3}");
+    assert!(last < 0.5 * first, "loss {first} -> {last}");
+    assert!(dir.path().join("curves.png").is_file());
+}
+
+#[test]
+fn warping_loss_is_near_zero_for_the_true_disparity_and_larger_for_a_wrong_one() {
+    let device = Device::flex();
+    let p = generate(
+        &SyntheticConfig {
+            width: 128,
+            height: 64,
+            min_disp: 2.0,
+            max_disp: 20.0,
+            layers: 3,
+        },
+        11,
+    );
+    let raw = |img: &guided_stereo::RgbImage| {
+        // [1, 3, H, W] in [0, 1], not normalised (what the warping loss compares).
+        let (h, w) = (img.height, img.width);
+        let mut v = vec![0f32; 3 * h * w];
+        for (i, px) in img.data.chunks_exact(3).enumerate() {
+            for c in 0..3 {
+                v[c * h * w + i] = px[c];
+            }
+        }
+        Tensor::<4>::from_data(TensorData::new(v, [1, 3, h, w]), &device)
+    };
+    let (l, r) = (raw(&p.left), raw(&p.right));
+    let gt = Tensor::<3>::from_data(
+        TensorData::new(p.disparity.data.clone(), [1, 64, 128]),
+        &device,
+    );
+    let loss = |d: Tensor<3>| values(photometric_loss(l.clone(), r.clone(), d, 0.85))[0];
+    let true_loss = loss(gt.clone());
+    let shifted = loss(gt.clone() + 3.0);
+    let zero = loss(gt.clone() * 0.0);
+    println!("warping loss: true {true_loss:.4}, +3 px {shifted:.4}, zero {zero:.4}");
+    assert!(true_loss < 0.05, "true disparity loss {true_loss}");
+    assert!(shifted > 3.0 * true_loss && zero > 3.0 * true_loss);
+}
+
+struct GradCheck<'a> {
+    grads: &'a GradientsParams,
+    checked: usize,
+    bad: Vec<String>,
+}
+
+impl ModuleVisitor for GradCheck<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if !param.val().is_require_grad() {
+            return;
+        }
+        self.checked += 1;
+        match self.grads.get::<D>(param.id) {
+            Some(g) => {
+                let v = values(g);
+                if !v.iter().all(|x| x.is_finite()) || v.iter().all(|&x| x == 0.0) {
+                    self.bad
+                        .push(format!("{:?} {:?}", param.id, param.val().dims()));
+                }
+            }
+            None => self.bad.push(format!("{:?} (no gradient)", param.id)),
+        }
+    }
+}
+
+#[test]
+fn after_one_step_every_trainable_parameter_has_a_finite_nonzero_gradient() {
+    for loss in ["supervised", "self_supervised"] {
+        let cfg = tiny(&format!("[loss]\nkind = \"{loss}\""));
+        let dir = tempfile::tempdir().unwrap();
+        let t = Trainer::new(cfg, dir.path(), false).unwrap();
+        let (value, grads) = t.gradients().unwrap();
+        assert!(value.is_finite() && value > 0.0, "{loss}: loss {value}");
+        let mut v = GradCheck {
+            grads: &grads,
+            checked: 0,
+            bad: vec![],
+        };
+        t.model.visit(&mut v);
+        println!("{loss}: {} trainable tensors checked", v.checked);
+        // 259 network tensors (convolutions, BN gamma/beta) + h, w, v, b of f^s.
+        assert_eq!(v.checked, 263, "{loss}: trainable tensors");
+        assert!(
+            v.bad.is_empty(),
+            "{loss}: parameters without a usable gradient: {:?}",
+            v.bad
+        );
+    }
+}
+
+#[test]
+fn an_interrupted_and_resumed_run_ends_with_the_same_weights() {
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let mut straight = Trainer::new(tiny(""), a.path(), false).unwrap();
+    straight.run(&AtomicBool::new(false), |_| {}).unwrap();
+
+    // Ctrl-C after the first step: the run saves a checkpoint and returns.
+    let mut first = Trainer::new(tiny(""), b.path(), false).unwrap();
+    first.run(&AtomicBool::new(true), |_| {}).unwrap();
+    assert_eq!(first.step, 1);
+    assert!(b
+        .path()
+        .join("checkpoints/step_00000001/model.bpk")
+        .is_file());
+    let at_stop = weights_of(&first);
+    drop(first);
+    let mut resumed = Trainer::new(tiny(""), b.path(), true).unwrap();
+    assert_eq!(resumed.step, 1);
+    for ((n, a), (_, b)) in at_stop.iter().zip(&weights_of(&resumed)) {
+        let m = a
+            .iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max);
+        assert!(
+            m == 0.0,
+            "{n} differs by {m} right after loading the checkpoint"
+        );
+    }
+    resumed.run(&AtomicBool::new(false), |_| {}).unwrap();
+    assert_eq!(resumed.step, 4);
+
+    let (wa, wb) = (weights_of(&straight), weights_of(&resumed));
+    assert_eq!(wa.len(), wb.len());
+    let mut max = 0f32;
+    for ((na, va), (nb, vb)) in wa.iter().zip(&wb) {
+        assert_eq!(na, nb);
+        let mut m = 0f32;
+        for (x, y) in va.iter().zip(vb) {
+            m = m.max((x - y).abs());
+        }
+        if m > 1e-5 {
+            println!("differs: {na} by {m}");
+        }
+        max = max.max(m);
+    }
+    println!("resume: max |weight difference| {max:e}");
+    assert!(max <= 1e-5, "resumed weights differ by {max}");
+    // The log has one line per step, none repeated.
+    let log = std::fs::read_to_string(b.path().join("metrics.jsonl")).unwrap();
+    assert_eq!(log.lines().filter(|l| l.contains("\"train\"")).count(), 4);
+}
+
+#[test]
+fn config_errors_name_the_field() {
+    let base = "name = \"x\"\nsteps = 1\n[model]\nspp_pools = [16, 8, 4, 2]\n[data]\ntrain = { kind = \"synthetic\", width = 64, height = 64, min_disp = 1.0, max_disp = 9.0, layers = 1, count = 1 }\ncrop = [64, 64]\n";
+    let err = |text: &str| {
+        TrainConfig::from_toml(text, Path::new("bad.toml"))
+            .unwrap_err()
+            .to_string()
+    };
+    let e = err(&base.replace("steps = 1", "stpes = 1"));
+    assert!(e.contains("bad.toml") && e.contains("stpes"), "{e}");
+    let e = err(&base.replace("[model]", "[model]\nmax_disp = \"many\""));
+    assert!(e.contains("max_disp"), "{e}");
+    let e = err(&base.replace("[model]", "[model]\nmax_disp = 190"));
+    assert!(e.contains("max_disp") && e.contains("190"), "{e}");
+    let e = err(&base.replace("crop = [64, 64]", "crop = [60, 64]"));
+    assert!(e.contains("data.crop"), "{e}");
+    let e = err(&base.replace("kind = \"synthetic\"", "kind = \"kitty\""));
+    assert!(e.contains("kitty"), "{e}");
+    let e = err(&base.replace("[model]", "[model]\nfreeze = [\"head\"]"));
+    assert!(e.contains("model.freeze") && e.contains("head"), "{e}");
+    // A dataset folder that is not there is named.
+    let cfg = TrainConfig::from_toml(
+        &base.replace(
+            "{ kind = \"synthetic\", width = 64, height = 64, min_disp = 1.0, max_disp = 9.0, layers = 1, count = 1 }",
+            "{ kind = \"kitti2015\", root = \"/nonexistent/kitti\" }",
+        ),
+        Path::new("k.toml"),
+    )
+    .unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let e = Trainer::new(cfg, dir.path(), false)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("/nonexistent/kitti/training/image_2") && e.contains("not found"),
+        "{e}"
+    );
+}
