@@ -307,3 +307,79 @@ pub fn bench_guided(
         guided_s,
     })
 }
+
+/// Timing of one supervised training step (forward of the three heads, backward, Adam).
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainStepBench {
+    /// Input height.
+    pub height: usize,
+    /// Input width.
+    pub width: usize,
+    /// Disparity levels.
+    pub max_disp: usize,
+    /// rayon worker threads.
+    pub threads: usize,
+    /// Seconds of every timed step (after one warm-up step).
+    pub runs_s: Vec<f64>,
+    /// Fastest step.
+    pub min_s: f64,
+    /// Median step.
+    pub median_s: f64,
+    /// Peak RSS of the process during the steps, MiB.
+    pub peak_rss_mib: Option<f64>,
+}
+
+/// Times `runs` training steps of the stacked hourglass at `h x w` (random weights, a
+/// pseudo-random pair, constant ground truth), after one warm-up step.
+pub fn bench_train_step(
+    h: usize,
+    w: usize,
+    max_disp: usize,
+    runs: usize,
+) -> crate::Result<TrainStepBench> {
+    use burn::optim::{AdamConfig, GradientsParams};
+    let device = Device::flex().autodiff();
+    let mut net = crate::PsmNetConfig::new()
+        .with_max_disp(max_disp)
+        .init(&device)?;
+    let mut optim = AdamConfig::new().init();
+    let data: Vec<f32> = (0..3 * h * w)
+        .map(|i| ((i * 7919 % 1000) as f32 / 500.0) - 1.0)
+        .collect();
+    let left = Tensor::<4>::from_data(TensorData::new(data, [1, 3, h, w]), &device);
+    let right = Tensor::cat(
+        vec![
+            left.clone().slice(s![.., .., .., 8..]),
+            left.clone().slice(s![.., .., .., ..8]),
+        ],
+        3,
+    );
+    let gt = Tensor::<3>::full([1, h, w], 8.0, &device);
+    reset_peak_rss();
+    let mut runs_s = Vec::new();
+    for i in 0..=runs.max(1) {
+        let t = Instant::now();
+        let preds = net.forward_train(left.clone(), right.clone());
+        let loss = crate::loss::supervised_loss(&preds, gt.clone(), max_disp);
+        let grads = GradientsParams::from_grads(loss.backward(), &net);
+        net = optim.step(1e-4, net, grads);
+        let _ = net.feature_extraction.firstconv[0]
+            .conv
+            .weight
+            .val()
+            .into_data();
+        if i > 0 {
+            runs_s.push(t.elapsed().as_secs_f64());
+        }
+    }
+    Ok(TrainStepBench {
+        height: h,
+        width: w,
+        max_disp,
+        threads: rayon::current_num_threads(),
+        min_s: runs_s.iter().copied().fold(f64::INFINITY, f64::min),
+        median_s: median(&runs_s),
+        runs_s,
+        peak_rss_mib: peak_rss_bytes().map(|b| b as f64 / 1048576.0),
+    })
+}

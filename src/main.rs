@@ -351,7 +351,10 @@ struct BenchArgs {
     /// Motorcycle pair, alternating (5 % hints).
     #[arg(long)]
     guided: Option<GuidanceMode>,
-    /// Skip the plain forward benchmark (with --expansion / --guided).
+    /// Also time one supervised training step (forward, backward, Adam) at the first --size.
+    #[arg(long)]
+    train: bool,
+    /// Skip the plain forward benchmark (with --expansion / --guided / --train).
     #[arg(long)]
     no_forward: bool,
     /// Print one JSON object per measurement on stdout.
@@ -988,6 +991,26 @@ fn bench(a: BenchArgs) -> Result<()> {
                     r.load_after
                 );
             }
+        }
+    }
+    if a.train {
+        let (h, w) = parse_size(&a.size[0])?;
+        let t = guided_stereo::bench::bench_train_step(h, w, a.max_disp, a.runs)?;
+        if a.json {
+            println!("{}", json!({"mode": "train-step", "result": t}));
+        } else {
+            println!(
+                "train step {}x{} D={} ({} threads): min {:.2} s, median {:.2} s, peak RSS {} MiB",
+                h,
+                w,
+                t.max_disp,
+                t.threads,
+                t.min_s,
+                t.median_s,
+                t.peak_rss_mib
+                    .map(|m| format!("{m:.0}"))
+                    .unwrap_or("?".into())
+            );
         }
     }
     if a.expansion || a.guided.is_some() {

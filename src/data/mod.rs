@@ -78,6 +78,11 @@ pub enum DatasetConfig {
         /// The root folder.
         root: PathBuf,
     },
+    /// Several datasets in one (samples drawn uniformly over all of them).
+    Concat {
+        /// The parts.
+        parts: Vec<DatasetConfig>,
+    },
 }
 
 /// Paths of one pair.
@@ -108,6 +113,8 @@ pub enum Dataset {
     },
     /// Files on disk.
     Files(Vec<PairPaths>),
+    /// Several datasets, indexed one after the other.
+    Concat(Vec<Dataset>),
 }
 
 fn missing(path: &Path, what: &str) -> Error {
@@ -158,6 +165,14 @@ impl DatasetConfig {
     /// Opens the dataset, checking that every file it lists exists.
     pub fn open(&self) -> Result<Dataset> {
         let files = match self {
+            Self::Concat { parts } => {
+                if parts.is_empty() {
+                    return Err(Error::invalid("data.parts", "a concat dataset needs parts"));
+                }
+                return Ok(Dataset::Concat(
+                    parts.iter().map(|p| p.open()).collect::<Result<_>>()?,
+                ));
+            }
             Self::Synthetic {
                 config,
                 count,
@@ -263,6 +278,7 @@ impl Dataset {
         match self {
             Self::Synthetic { seeds, .. } => seeds.len(),
             Self::Files(f) => f.len(),
+            Self::Concat(parts) => parts.iter().map(|p| p.len()).sum(),
         }
     }
 
@@ -274,6 +290,16 @@ impl Dataset {
     /// Loads sample `i`.
     pub fn get(&self, i: usize) -> Result<Sample> {
         match self {
+            Self::Concat(parts) => {
+                let mut i = i;
+                for p in parts {
+                    if i < p.len() {
+                        return p.get(i);
+                    }
+                    i -= p.len();
+                }
+                Err(Error::invalid("dataset index", format!("{i} out of range")))
+            }
             Self::Synthetic { config, seeds } => {
                 let p = generate(config, seeds[i]);
                 Ok(Sample {
