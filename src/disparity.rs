@@ -192,20 +192,7 @@ pub fn kitti_color(v: f32) -> [u8; 3] {
 }
 
 fn read_kitti_png(path: &Path) -> Result<Disparity> {
-    let img = crate::image_io::open_image(path)?;
-    let (w, h) = (img.width() as usize, img.height() as usize);
-    let raw = match img {
-        image::DynamicImage::ImageLuma16(b) => b.into_raw(),
-        other => {
-            return Err(Error::bad_file(
-                path,
-                format!(
-                    "a disparity PNG must be 16-bit grey (value = d * 256), found {:?}",
-                    other.color()
-                ),
-            ))
-        }
-    };
+    let (w, h, raw) = crate::image_io::read_u16_png(path, "a disparity PNG (value = d * 256)")?;
     let data = raw
         .into_iter()
         .map(|v| if v == 0 { f32::NAN } else { v as f32 / 256.0 })

@@ -140,3 +140,17 @@ pub fn read_pair(left: &Path, right: &Path) -> Result<(RgbImage, RgbImage)> {
     }
     Ok((l, r))
 }
+
+/// Reads a 16-bit grey PNG (disparity, depth) as `(width, height, values)`; any other pixel
+/// format is an error naming the file and saying what `what` must be.
+pub fn read_u16_png(path: &Path, what: &str) -> Result<(usize, usize, Vec<u16>)> {
+    let img = open_image(path)?;
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    match img {
+        image::DynamicImage::ImageLuma16(b) => Ok((w, h, b.into_raw())),
+        other => Err(Error::bad_file(
+            path,
+            format!("{what} must be 16-bit grey, found {:?}", other.color()),
+        )),
+    }
+}

@@ -55,6 +55,19 @@ pub fn image_tensor(img: &RgbImage, pad: Padding, device: &Device) -> Tensor<4> 
     Tensor::from_data(TensorData::new(data, [1, 3, h, w]), device)
 }
 
+/// An image as `[1, 3, H, W]` with values in [0, 1] (not normalised), as the
+/// self-supervised photometric loss compares them.
+pub fn raw_tensor(img: &RgbImage, device: &Device) -> Tensor<4> {
+    let (h, w) = (img.height, img.width);
+    let mut v = vec![0f32; 3 * h * w];
+    for (i, px) in img.data.chunks_exact(3).enumerate() {
+        for c in 0..3 {
+            v[c * h * w + i] = px[c];
+        }
+    }
+    Tensor::from_data(TensorData::new(v, [1, 3, h, w]), device)
+}
+
 /// A disparity tensor `[1, Hp, Wp]` cropped back to the image (`[top:, :W]`).
 pub fn crop_prediction(disp: Tensor<3>, pad: Padding, h: usize, w: usize) -> Result<Disparity> {
     let d = disp.slice(s![0..1, pad.top..pad.top + h, 0..w]);

@@ -102,17 +102,7 @@ fn warping_loss_is_near_zero_for_the_true_disparity_and_larger_for_a_wrong_one()
         },
         11,
     );
-    let raw = |img: &guided_stereo::RgbImage| {
-        // [1, 3, H, W] in [0, 1], not normalised (what the warping loss compares).
-        let (h, w) = (img.height, img.width);
-        let mut v = vec![0f32; 3 * h * w];
-        for (i, px) in img.data.chunks_exact(3).enumerate() {
-            for c in 0..3 {
-                v[c * h * w + i] = px[c];
-            }
-        }
-        Tensor::<4>::from_data(TensorData::new(v, [1, 3, h, w]), &device)
-    };
+    let raw = |img| guided_stereo::inference::raw_tensor(img, &device);
     let (l, r) = (raw(&p.left), raw(&p.right));
     let gt = Tensor::<3>::from_data(
         TensorData::new(p.disparity.data.clone(), [1, 64, 128]),

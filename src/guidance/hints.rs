@@ -109,17 +109,7 @@ impl SparseHints {
                 "depth scale, focal length and baseline must be > 0",
             ));
         }
-        let img = crate::image_io::open_image(path)?;
-        let (w, h) = (img.width() as usize, img.height() as usize);
-        let raw = match img {
-            image::DynamicImage::ImageLuma16(b) => b.into_raw(),
-            other => {
-                return Err(Error::bad_file(
-                    path,
-                    format!("a depth PNG must be 16-bit grey, found {:?}", other.color()),
-                ))
-            }
-        };
+        let (w, h, raw) = crate::image_io::read_u16_png(path, "a depth PNG")?;
         let data = raw
             .into_iter()
             .map(|v| {

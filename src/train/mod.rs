@@ -26,7 +26,7 @@ use crate::data::{photometric, random_crop, sample_rng, unit, Dataset, Sample};
 use crate::disparity::{write_atomic, Disparity};
 use crate::error::{Error, Result};
 use crate::guidance::{quarter_fields, GuidanceConfig, GuidanceLayer, QuarterFields, SparseHints};
-use crate::inference::{image_tensor, Padding};
+use crate::inference::{image_tensor, raw_tensor, Padding};
 use crate::loss::{self_supervised_loss, supervised_loss};
 use crate::metrics::{evaluate, Metrics};
 use crate::model::PsmNet;
@@ -293,23 +293,14 @@ impl Trainer {
         let d = &self.device;
         let pad = Padding { top: 0, right: 0 };
         let [h, w] = self.cfg.data.crop;
-        let raw = |img: &crate::RgbImage| {
-            let mut v = vec![0f32; 3 * h * w];
-            for (i, px) in img.data.chunks_exact(3).enumerate() {
-                for c in 0..3 {
-                    v[c * h * w + i] = px[c];
-                }
-            }
-            Tensor::<4>::from_data(TensorData::new(v, [1, 3, h, w]), d)
-        };
         let plane = |v: Vec<f32>| Tensor::<3>::from_data(TensorData::new(v, [1, h, w]), d);
         let (mut l, mut r, mut lr, mut rr, mut g, mut hs, mut qs) =
             (vec![], vec![], vec![], vec![], vec![], vec![], vec![]);
         for (s, hints, q) in items {
             l.push(image_tensor(&s.left, pad, d));
             r.push(image_tensor(&s.right, pad, d));
-            lr.push(raw(&s.left));
-            rr.push(raw(&s.right));
+            lr.push(raw_tensor(&s.left, d));
+            rr.push(raw_tensor(&s.right, d));
             let gt =
                 s.gt.as_ref()
                     .map(|g| {
