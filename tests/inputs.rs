@@ -256,3 +256,72 @@ fn infer_over_a_directory_writes_one_output_per_pair() {
         assert_eq!((d.width, d.height), (256, 256));
     }
 }
+
+#[test]
+fn expand_command_and_bad_hints() {
+    let dir = tempfile::tempdir().unwrap();
+    let left = data("motorcycle/left.png");
+    let hints = crate::common::fixture("hints_p05.png");
+    let out = dir.path().join("e.png");
+    let color = dir.path().join("c.png");
+    let (code, stdout, err) = cli(&[
+        "expand",
+        "--left",
+        s(&left),
+        "--hints",
+        s(&hints),
+        "--out",
+        s(&out),
+        "--color",
+        s(&color),
+        "--json",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    assert_eq!(v["hints"], 17164);
+    assert_eq!(v["region_px"], 291345);
+    let e = Disparity::read(&out).unwrap();
+    assert_eq!((e.width, e.height), (741, 500));
+    assert!(color.is_file());
+
+    // Hints of another size, and hints beyond max_disp, are errors naming the file.
+    let small = dir.path().join("small_hints.png");
+    let mut h = guided_stereo::guidance::SparseHints::empty(20, 10);
+    h.data[3] = 5.0;
+    h.write_png(&small).unwrap();
+    let (code, _, err) = cli(&[
+        "expand",
+        "--left",
+        s(&left),
+        "--hints",
+        s(&small),
+        "--out",
+        s(&out),
+    ]);
+    assert_ne!(code, 0);
+    assert!(
+        err.contains("small_hints.png") && err.contains("20x10"),
+        "{err}"
+    );
+    let far = dir.path().join("far_hints.png");
+    let mut h = guided_stereo::guidance::SparseHints::empty(741, 500);
+    h.data[741 * 2 + 5] = 230.0;
+    h.write_png(&far).unwrap();
+    let r = data("motorcycle/right.png");
+    let (code, _, err) = cli(&[
+        "infer",
+        "--left",
+        s(&left),
+        "--right",
+        s(&r),
+        "--hints",
+        s(&far),
+        "--out",
+        s(&out),
+    ]);
+    assert_ne!(code, 0);
+    assert!(
+        err.contains("far_hints.png") && err.contains("(5, 2)") && err.contains("230"),
+        "{err}"
+    );
+}
