@@ -84,8 +84,8 @@ pub fn crop_prediction(disp: Tensor<3>, pad: Padding, h: usize, w: usize) -> Res
 pub enum WeightsSource<'a> {
     /// The official KITTI 2015 weights embedded in the binary (converted, see `checkpoints/`).
     Kitti2015,
-    /// A file: burn-native `.safetensors`, or an official PyTorch checkpoint (`.tar`, `.pth`,
-    /// `.pt`), imported on the fly.
+    /// A file: burn-native `.safetensors`, a training checkpoint's `model.bpk` (its network
+    /// part), or an official PyTorch checkpoint (`.tar`, `.pth`, `.pt`), imported on the fly.
     File(&'a Path),
 }
 
@@ -116,6 +116,9 @@ impl StereoModel {
                 weights::KITTI2015_SAFETENSORS.to_vec(),
                 Path::new("<embedded psmnet_kitti2015.safetensors>"),
             )?,
+            WeightsSource::File(p) if p.extension().is_some_and(|e| e == "bpk") => {
+                weights::load_training_checkpoint(net, p, device)?
+            }
             WeightsSource::File(p) if is_pytorch_checkpoint(p) => {
                 weights::import_pytorch(net, p)?.0
             }

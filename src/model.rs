@@ -260,3 +260,12 @@ impl PsmNet {
         })
     }
 }
+
+/// PSMNet with its guidance layer: what a training checkpoint (`model.bpk`) holds.
+#[derive(Module, Debug)]
+pub struct GuidedPsmNet {
+    /// The network.
+    pub net: PsmNet,
+    /// The enhancement layer (its parameters may be learnable).
+    pub guidance: crate::guidance::GuidanceLayer,
+}

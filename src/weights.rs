@@ -283,6 +283,29 @@ pub fn load_safetensors_bytes(model: PsmNet, bytes: Vec<u8>, origin: &Path) -> R
     Ok(model)
 }
 
+/// Loads the network part of a training checkpoint (`model.bpk` of a run folder) into
+/// `model`; the guidance parameters stored beside it are not needed for that.
+pub fn load_training_checkpoint(model: PsmNet, path: &Path, device: &Device) -> Result<PsmNet> {
+    use burn::store::BurnpackStore;
+    if !path.is_file() {
+        return Err(Error::io(
+            path,
+            std::io::Error::new(std::io::ErrorKind::NotFound, "no such file"),
+        ));
+    }
+    let mut both = crate::model::GuidedPsmNet {
+        net: model,
+        guidance: crate::guidance::GuidanceConfig::new().init(device)?,
+    };
+    let mut store = BurnpackStore::from_file(path);
+    let res = both
+        .load_from(&mut store)
+        .map_err(|e| weights_err(path, e.to_string()))?;
+    let keys = res.applied.len() + res.unused.len();
+    check_apply(path, res, keys)?;
+    Ok(both.net)
+}
+
 /// Writes burn-native safetensors weights atomically (temporary file, then rename).
 pub fn save_safetensors(model: &PsmNet, path: &Path) -> Result<()> {
     let tmp = tmp_path(path);

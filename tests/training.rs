@@ -215,6 +215,36 @@ fn an_interrupted_and_resumed_run_ends_with_the_same_weights() {
     }
     println!("resume: max |weight difference| {max:e}");
     assert!(max <= 1e-5, "resumed weights differ by {max}");
+    // The network part of a training checkpoint loads as `--weights model.bpk`.
+    let bpk = b.path().join("checkpoints/step_00000004/model.bpk");
+    let cfg = tiny("");
+    let sm = guided_stereo::StereoModel::load(
+        &cfg.model.config(),
+        guided_stereo::WeightsSource::File(&bpk),
+        &Device::flex(),
+    )
+    .unwrap();
+    let loaded: Vec<(String, Vec<f32>)> = sm
+        .net
+        .collect(None, Some(Box::new(BurnToPyTorchAdapter)), true)
+        .into_iter()
+        .map(|p| {
+            let b = p.to_bytes().unwrap();
+            (
+                p.name.clone(),
+                b.chunks_exact(4)
+                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                    .collect(),
+            )
+        })
+        .collect();
+    for (name, v) in &loaded {
+        let (_, w) = wb
+            .iter()
+            .find(|(n, _)| n == &format!("net.{name}"))
+            .unwrap();
+        assert!(v == w, "{name} differs after loading model.bpk");
+    }
     // The log has one line per step, none repeated.
     let log = std::fs::read_to_string(b.path().join("metrics.jsonl")).unwrap();
     assert_eq!(log.lines().filter(|l| l.contains("\"train\"")).count(), 4);

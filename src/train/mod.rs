@@ -25,21 +25,12 @@ pub use config::{LossKind, TrainConfig};
 use crate::data::{photometric, random_crop, sample_rng, unit, Dataset, Sample};
 use crate::disparity::{write_atomic, Disparity};
 use crate::error::{Error, Result};
-use crate::guidance::{quarter_fields, GuidanceConfig, GuidanceLayer, QuarterFields, SparseHints};
+use crate::guidance::{quarter_fields, GuidanceConfig, QuarterFields, SparseHints};
 use crate::inference::{image_tensor, raw_tensor, Padding};
 use crate::loss::{self_supervised_loss, supervised_loss};
 use crate::metrics::{evaluate, Metrics};
-use crate::model::PsmNet;
+pub use crate::model::GuidedPsmNet;
 use crate::weights;
-
-/// PSMNet with its guidance layer: what a training checkpoint holds.
-#[derive(Module, Debug)]
-pub struct GuidedPsmNet {
-    /// The network.
-    pub net: PsmNet,
-    /// The enhancement layer (its parameters may be learnable).
-    pub guidance: GuidanceLayer,
-}
 
 /// A prepared batch.
 struct Batch {
