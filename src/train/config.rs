@@ -126,6 +126,10 @@ pub struct GuidanceSection {
     /// Hint density range, drawn uniformly per sample (fraction of valid GT pixels).
     #[serde(default = "default_density")]
     pub hint_density: [f64; 2],
+    /// Share of samples trained without any hint, so that the network keeps working unguided
+    /// (a first 40-step run with hints in every sample lost its unguided accuracy).
+    #[serde(default)]
+    pub no_hint_fraction: f64,
 }
 
 fn default_tau() -> f64 {
@@ -153,6 +157,7 @@ impl Default for GuidanceSection {
             downsample: None,
             learnable: false,
             hint_density: default_density(),
+            no_hint_fraction: 0.0,
         }
     }
 }
@@ -380,6 +385,12 @@ impl TrainConfig {
             return Err(Error::invalid(
                 "guidance.hint_density",
                 format!("[{lo}, {hi}] is not a range in [0, 1]"),
+            ));
+        }
+        if !(0.0..=1.0).contains(&self.guidance.no_hint_fraction) {
+            return Err(Error::invalid(
+                "guidance.no_hint_fraction",
+                format!("{} is not in [0, 1]", self.guidance.no_hint_fraction),
             ));
         }
         if self.optim.lr.is_nan() || self.optim.lr <= 0.0 {

@@ -260,6 +260,9 @@ impl Trainer {
         let [lo, hi] = self.cfg.guidance.hint_density;
         let density = lo + (hi - lo) * unit(rng);
         let seed = rng.next_u64();
+        if unit(rng) < self.cfg.guidance.no_hint_fraction {
+            return Ok(SparseHints::empty(s.left.width, s.left.height));
+        }
         let mut hints = match (&s.hints, &s.gt) {
             (Some(h), _) => h.clone(),
             (None, Some(gt)) => SparseHints::sample_from_gt(gt, density, seed)?,
