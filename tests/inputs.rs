@@ -325,3 +325,21 @@ fn expand_command_and_bad_hints() {
         "{err}"
     );
 }
+
+/// The README's first command: the bundled pair through the bundled weights, scored.
+#[test]
+fn demo_runs_on_the_embedded_pair_and_reports_the_official_score() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demo");
+    let (code, stdout, err) = cli(&["demo", "--out-dir", s(&out), "--json"]);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    for key in ["epe", "bad1", "bad2", "bad3", "d1", "valid_px", "seconds"] {
+        assert!(v.get(key).is_some(), "no {key} in {v}");
+    }
+    assert!((v["epe"].as_f64().unwrap() - 1.7993).abs() < 1e-3, "{v}");
+    assert_eq!(v["valid_px"], 343274);
+    assert!(out.join("motorcycle_disparity_color.png").is_file());
+    let d = Disparity::read(&out.join("motorcycle_disparity.png")).unwrap();
+    assert_eq!((d.width, d.height), (741, 500));
+}
