@@ -116,6 +116,11 @@ pub struct BenchResult {
     pub load_after: Option<f64>,
 }
 
+/// Smallest value of a slice (infinity when empty).
+pub fn min(xs: &[f64]) -> f64 {
+    xs.iter().copied().fold(f64::INFINITY, f64::min)
+}
+
 /// Median of a non-empty slice.
 pub fn median(xs: &[f64]) -> f64 {
     let mut v = xs.to_vec();
@@ -158,7 +163,7 @@ pub fn bench_forward(net: &PsmNet, h: usize, w: usize, runs: usize, backend: &st
     };
     run();
     let runs_s: Vec<f64> = (0..runs.max(1)).map(|_| run()).collect();
-    let min_s = runs_s.iter().copied().fold(f64::INFINITY, f64::min);
+    let min_s = min(&runs_s);
     let median_s = median(&runs_s);
     let variant = net.variant();
     let gflop = forward_flop(variant, h, w, net.max_disp, net.spp_pools) / 1e9;
@@ -244,7 +249,7 @@ pub fn bench_expansion(
         height: left.height,
         hints: hints.count(),
         threads: rayon::current_num_threads(),
-        min_ms: runs_ms.iter().copied().fold(f64::INFINITY, f64::min),
+        min_ms: min(&runs_ms),
         median_ms: median(&runs_ms),
         runs_ms,
         coverage,
@@ -295,7 +300,6 @@ pub fn bench_guided(
             guided_s.push(b);
         }
     }
-    let min = |v: &[f64]| v.iter().copied().fold(f64::INFINITY, f64::min);
     Ok(GuidedBench {
         mode: config.mode.name().into(),
         width: left.width,
@@ -377,7 +381,7 @@ pub fn bench_train_step(
         width: w,
         max_disp,
         threads: rayon::current_num_threads(),
-        min_s: runs_s.iter().copied().fold(f64::INFINITY, f64::min),
+        min_s: min(&runs_s),
         median_s: median(&runs_s),
         runs_s,
         peak_rss_mib: peak_rss_bytes().map(|b| b as f64 / 1048576.0),

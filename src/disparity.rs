@@ -192,12 +192,22 @@ pub fn kitti_color(v: f32) -> [u8; 3] {
 }
 
 fn read_kitti_png(path: &Path) -> Result<Disparity> {
-    let (w, h, raw) = crate::image_io::read_u16_png(path, "a disparity PNG (value = d * 256)")?;
-    let data = raw
-        .into_iter()
-        .map(|v| if v == 0 { f32::NAN } else { v as f32 / 256.0 })
-        .collect();
-    Disparity::new(w, h, data)
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    Disparity::decode_kitti_png(bytes, path)
+}
+
+impl Disparity {
+    /// Decodes a KITTI disparity PNG from bytes (`d = value / 256`, 0 = invalid -> NaN);
+    /// `origin` names them in errors.
+    pub fn decode_kitti_png(bytes: Vec<u8>, origin: &Path) -> Result<Disparity> {
+        let (w, h, raw) =
+            crate::image_io::decode_u16_png(bytes, origin, "a disparity PNG (value = d * 256)")?;
+        let data = raw
+            .into_iter()
+            .map(|v| if v == 0 { f32::NAN } else { v as f32 / 256.0 })
+            .collect();
+        Disparity::new(w, h, data)
+    }
 }
 
 /// Reads a PFM file (`Pf` grey; `PF` colour is rejected), either endianness, rows stored

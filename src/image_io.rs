@@ -71,7 +71,16 @@ impl RgbImage {
 /// equal channels; 16-bit images are scaled by 1/65535 (so a 16-bit copy of an 8-bit image,
 /// `v * 257`, gives the same input); an alpha channel is dropped.
 pub fn read_rgb(path: &Path) -> Result<RgbImage> {
-    let img = open_image(path)?;
+    rgb_from(open_image(path)?, path)
+}
+
+/// Decodes an encoded image (e.g. PNG bytes) as RGB in `[0, 1]`, like [`read_rgb`];
+/// `origin` names it in errors.
+pub fn decode_rgb(bytes: Vec<u8>, origin: &Path) -> Result<RgbImage> {
+    rgb_from(decode_image(bytes, origin)?, origin)
+}
+
+fn rgb_from(img: image::DynamicImage, path: &Path) -> Result<RgbImage> {
     let (w, h) = (img.width() as usize, img.height() as usize);
     if w == 0 || h == 0 {
         return Err(Error::bad_file(path, "the image is empty"));
@@ -106,7 +115,11 @@ pub fn read_rgb(path: &Path) -> Result<RgbImage> {
 
 /// Opens and decodes an image file, mapping failures to errors that name the file.
 pub fn open_image(path: &Path) -> Result<image::DynamicImage> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    decode_image(std::fs::read(path).map_err(|e| Error::io(path, e))?, path)
+}
+
+/// Decodes image bytes; `path` names their origin in errors.
+pub fn decode_image(bytes: Vec<u8>, path: &Path) -> Result<image::DynamicImage> {
     let reader = image::ImageReader::new(std::io::Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| Error::io(path, e))?;
@@ -144,7 +157,19 @@ pub fn read_pair(left: &Path, right: &Path) -> Result<(RgbImage, RgbImage)> {
 /// Reads a 16-bit grey PNG (disparity, depth) as `(width, height, values)`; any other pixel
 /// format is an error naming the file and saying what `what` must be.
 pub fn read_u16_png(path: &Path, what: &str) -> Result<(usize, usize, Vec<u16>)> {
-    let img = open_image(path)?;
+    u16_from(open_image(path)?, path, what)
+}
+
+/// [`read_u16_png`] on image bytes; `origin` names them in errors.
+pub fn decode_u16_png(
+    bytes: Vec<u8>,
+    origin: &Path,
+    what: &str,
+) -> Result<(usize, usize, Vec<u16>)> {
+    u16_from(decode_image(bytes, origin)?, origin, what)
+}
+
+fn u16_from(img: image::DynamicImage, path: &Path, what: &str) -> Result<(usize, usize, Vec<u16>)> {
     let (w, h) = (img.width() as usize, img.height() as usize);
     match img {
         image::DynamicImage::ImageLuma16(b) => Ok((w, h, b.into_raw())),

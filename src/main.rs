@@ -8,9 +8,10 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use serde_json::json;
 
-use guided_stereo::bench::{bench_forward, forward_flop};
+use guided_stereo::bench::bench_forward;
 use guided_stereo::evaluation::{evaluate_modes, table, ModeRecord};
 use guided_stereo::guidance::{full_fields, Downsample, GuidanceConfig, GuidanceMode, SparseHints};
+use guided_stereo::image_io::decode_rgb;
 use guided_stereo::plot::{line_plot, Series};
 use guided_stereo::weights::{import_pytorch, save_safetensors};
 use guided_stereo::{
@@ -813,12 +814,6 @@ fn demo(a: DemoArgs) -> Result<()> {
     Ok(())
 }
 
-fn tempfile_dir() -> Result<PathBuf> {
-    let dir = std::env::temp_dir().join(format!("guided-stereo-demo-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).with_context(|| format!("{}", dir.display()))?;
-    Ok(dir)
-}
-
 fn sha256_file(path: &Path) -> Result<String> {
     use sha2::Digest;
     let bytes = std::fs::read(path).with_context(|| format!("{}", path.display()))?;
@@ -943,20 +938,13 @@ fn train(a: TrainArgs) -> Result<()> {
     Ok(())
 }
 
-/// The bundled Motorcycle pair and its ground truth, decoded.
+/// The bundled Motorcycle pair and its ground truth, decoded from the embedded PNGs by the
+/// same decoders as user files.
 fn demo_pair() -> Result<(guided_stereo::RgbImage, guided_stereo::RgbImage, Disparity)> {
-    let dir = tempfile_dir()?;
-    let (lp, rp, gp) = (
-        dir.join("left.png"),
-        dir.join("right.png"),
-        dir.join("disp_gt.png"),
-    );
-    std::fs::write(&lp, DEMO_LEFT)?;
-    std::fs::write(&rp, DEMO_RIGHT)?;
-    std::fs::write(&gp, DEMO_GT)?;
-    let (l, r) = read_pair(&lp, &rp)?;
-    let gt = Disparity::read(&gp)?;
-    let _ = std::fs::remove_dir_all(&dir);
+    let origin = |name: &str| PathBuf::from(format!("<embedded data/motorcycle/{name}>"));
+    let l = decode_rgb(DEMO_LEFT.to_vec(), &origin("left.png"))?;
+    let r = decode_rgb(DEMO_RIGHT.to_vec(), &origin("right.png"))?;
+    let gt = Disparity::decode_kitti_png(DEMO_GT.to_vec(), &origin("disp_gt.png"))?;
     Ok((l, r, gt))
 }
 
@@ -984,7 +972,7 @@ fn bench(a: BenchArgs) -> Result<()> {
                     r.threads,
                     r.min_s,
                     r.median_s,
-                    forward_flop(a.variant, h, w, a.max_disp, net.spp_pools) / 1e9,
+                    r.gflop,
                     r.gflops_at_min,
                     r.peak_rss_mib.map(|m| format!("{m:.0}")).unwrap_or("?".into()),
                     r.load_before,
