@@ -259,6 +259,27 @@ impl PsmNet {
             rng: crate::guidance::hints::SplitMix64(seed),
         })
     }
+
+    /// The same network with every BatchNorm normalising by its running statistics, also
+    /// during training, while its affine `gamma`/`beta` stay trainable. Fine-tuning with batch 1
+    /// on crops otherwise normalises by one crop's statistics and drags the running statistics
+    /// towards it, which costs the pre-trained network its accuracy (SPEC §3's PyTorch run froze
+    /// BN the same way).
+    pub fn freeze_batch_norm(self) -> Self {
+        self.map(&mut FreezeBatchNorm)
+    }
+}
+
+/// Disables every module-owned training flag (in PSMNet: only BatchNorm's) and nothing else.
+struct FreezeBatchNorm;
+
+impl burn::module::ModuleMapper for FreezeBatchNorm {
+    fn map_flag(
+        &mut self,
+        flag: burn::module::Param<burn::module::Flag>,
+    ) -> burn::module::Param<burn::module::Flag> {
+        flag.with_value(false)
+    }
 }
 
 /// PSMNet with its guidance layer: what a training checkpoint (`model.bpk`) holds.

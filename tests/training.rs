@@ -251,6 +251,47 @@ fn an_interrupted_and_resumed_run_ends_with_the_same_weights() {
 }
 
 #[test]
+fn frozen_batch_norm_and_frozen_parts_keep_their_statistics() {
+    use guided_stereo::train::BatchNormMode;
+    let run = |bn: BatchNormMode, freeze: &[&str]| {
+        let mut cfg = tiny("");
+        cfg.steps = 2;
+        // Pre-trained statistics: a random network normalised by its initial running
+        // statistics (mean 0, variance 1) saturates the softmax and has zero gradients.
+        cfg.model.init = "kitti2015".into();
+        cfg.model.batch_norm = bn;
+        cfg.model.freeze = freeze.iter().map(|s| s.to_string()).collect();
+        let dir = tempfile::tempdir().unwrap();
+        let mut t = Trainer::new(cfg, dir.path(), false).unwrap();
+        let before = weights_of(&t);
+        t.run(&AtomicBool::new(false), |_| {}).unwrap();
+        let after = weights_of(&t);
+        // Names of the tensors that changed.
+        before
+            .into_iter()
+            .zip(after)
+            .filter(|((_, a), (_, b))| a != b)
+            .map(|((n, _), _)| n)
+            .collect::<Vec<_>>()
+    };
+    let stats = |n: &String| n.contains("running_");
+    let feature = |n: &String| n.contains("feature_extraction");
+    // Batch statistics (the default) move the running statistics everywhere.
+    let moved = run(BatchNormMode::Train, &[]);
+    assert!(moved.iter().any(|n| stats(n) && feature(n)), "{moved:?}");
+    assert!(moved.iter().any(|n| stats(n) && !feature(n)), "{moved:?}");
+    // Frozen BN: no running statistic moves, but BN's affine parameters still train.
+    let moved = run(BatchNormMode::Frozen, &[]);
+    assert!(!moved.iter().any(stats), "{moved:?}");
+    assert!(moved.iter().any(|n| n.ends_with("bn.weight") || n.ends_with(".1.weight")));
+    assert!(moved.iter().any(feature), "the feature extractor trains");
+    // A frozen part changes in no way, statistics included; the rest trains.
+    let moved = run(BatchNormMode::Train, &["feature_extraction"]);
+    assert!(!moved.iter().any(feature), "{moved:?}");
+    assert!(moved.iter().any(|n| stats(n) && !feature(n)), "{moved:?}");
+}
+
+#[test]
 fn config_errors_name_the_field() {
     let base = "name = \"x\"\nsteps = 1\n[model]\nspp_pools = [16, 8, 4, 2]\n[data]\ntrain = { kind = \"synthetic\", width = 64, height = 64, min_disp = 1.0, max_disp = 9.0, layers = 1, count = 1 }\ncrop = [64, 64]\n";
     let err = |text: &str| {

@@ -64,9 +64,25 @@ pub struct ModelSection {
     #[serde(default = "default_init")]
     pub init: String,
     /// Parts that are not trained: `feature_extraction`, `aggregation`, `guidance`.
-    /// A frozen part also keeps its BatchNorm statistics (burn runs frozen BN in eval mode).
+    /// A frozen part also keeps its BatchNorm statistics (its BN runs in eval mode).
     #[serde(default)]
     pub freeze: Vec<String>,
+    /// BatchNorm during training: `train` (batch statistics, running statistics updated: the
+    /// official recipe, meant for batch 12) or `frozen` (running statistics, affine trained:
+    /// what keeps a pre-trained network accurate when fine-tuning with batch 1).
+    #[serde(default)]
+    pub batch_norm: BatchNormMode,
+}
+
+/// How BatchNorm behaves while training.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum BatchNormMode {
+    /// Normalise by batch statistics and update the running statistics.
+    #[default]
+    Train,
+    /// Normalise by the running statistics; gamma and beta still train.
+    Frozen,
 }
 
 fn default_max_disp() -> usize {

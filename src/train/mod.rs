@@ -20,7 +20,7 @@ use burn::store::{BurnpackStore, ModuleSnapshot};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-pub use config::{LossKind, TrainConfig};
+pub use config::{BatchNormMode, LossKind, TrainConfig};
 
 use crate::data::{photometric, random_crop, sample_rng, unit, Dataset, Sample};
 use crate::disparity::{write_atomic, Disparity};
@@ -127,13 +127,18 @@ pub fn build_model(cfg: &TrainConfig, device: &Device) -> Result<GuidedPsmNet> {
         net,
         guidance: cfg.guidance.config().init(device)?,
     };
+    if cfg.model.batch_norm == config::BatchNormMode::Frozen {
+        model.net = model.net.freeze_batch_norm();
+    }
+    // `freeze` (not `no_grad`): a frozen part must also stop its BatchNorm from using batch
+    // statistics and rewriting its running statistics.
     for part in &cfg.model.freeze {
         match part.as_str() {
             "feature_extraction" => {
-                model.net.feature_extraction = model.net.feature_extraction.no_grad()
+                model.net.feature_extraction = model.net.feature_extraction.freeze()
             }
-            "aggregation" => model.net.aggregation = model.net.aggregation.no_grad(),
-            _ => model.guidance = model.guidance.no_grad(),
+            "aggregation" => model.net.aggregation = model.net.aggregation.freeze(),
+            _ => model.guidance = model.guidance.freeze(),
         }
     }
     Ok(model)
