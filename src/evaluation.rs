@@ -8,7 +8,7 @@ use serde::Serialize;
 
 use crate::disparity::Disparity;
 use crate::error::Result;
-use crate::guidance::{GuidanceConfig, GuidanceMode, SparseHints};
+use crate::guidance::{GuidanceConfig, GuidanceMode, GuidanceParams, SparseHints};
 use crate::image_io::RgbImage;
 use crate::inference::StereoModel;
 use crate::metrics::{evaluate, Metrics};
@@ -26,6 +26,8 @@ pub struct ModeRecord {
     pub all: Metrics,
     /// Metrics over valid pixels that carry no hint.
     pub nohint: Metrics,
+    /// The guidance parameters used (None for `none`).
+    pub params: Option<GuidanceParams>,
     /// Inference time in seconds.
     pub seconds: f64,
 }
@@ -43,7 +45,7 @@ pub fn evaluate_modes(
     let nohint: Vec<bool> = hints.data.iter().map(|&d| d <= 0.0).collect();
     let mut out = Vec::with_capacity(modes.len());
     for &mode in modes {
-        let cfg = base.clone().with_mode(mode);
+        let cfg = model.resolve_guidance(base.clone().with_mode(mode));
         let layer = cfg.init(&model.device)?;
         let t = Instant::now();
         let disp = model.predict_guided(left, right, hints, &layer, &cfg)?;
@@ -54,6 +56,7 @@ pub fn evaluate_modes(
             hints: hints.count(),
             all: evaluate(&disp, gt, None)?,
             nohint: evaluate(&disp, gt, Some(&nohint))?,
+            params: (mode != GuidanceMode::None).then(|| cfg.resolved()),
             seconds,
         });
     }

@@ -96,6 +96,9 @@ pub struct StereoModel {
     pub net: PsmNet,
     /// Where it runs.
     pub device: Device,
+    /// The guidance the weights were trained with (guided checkpoints record it); `None` for
+    /// weights trained without guidance, such as the official ones.
+    pub trained_guidance: Option<GuidanceConfig>,
 }
 
 /// Whether a path looks like a PyTorch checkpoint rather than safetensors.
@@ -110,6 +113,7 @@ impl StereoModel {
     /// Builds the network described by `config` and loads weights into it.
     pub fn load(config: &PsmNetConfig, weights: WeightsSource, device: &Device) -> Result<Self> {
         let net = config.init(device)?;
+        let mut trained = None;
         let net = match weights {
             WeightsSource::Kitti2015 => weights::load_safetensors_bytes(
                 net,
@@ -122,12 +126,36 @@ impl StereoModel {
             WeightsSource::File(p) if is_pytorch_checkpoint(p) => {
                 weights::import_pytorch(net, p)?.0
             }
-            WeightsSource::File(p) => weights::load_safetensors(net, p)?,
+            WeightsSource::File(p) => {
+                let bytes = std::fs::read(p).map_err(|e| Error::io(p, e))?;
+                trained = weights::read_trained_guidance(&bytes, p)?;
+                weights::load_safetensors_bytes(net, bytes, p)?
+            }
         };
         Ok(Self {
             net,
             device: device.clone(),
+            trained_guidance: trained,
         })
+    }
+
+    /// `cfg` with the parameters it leaves unset (k, c, h, w, v, b, downsampling) taken from
+    /// the guidance these weights were trained with, when the mode is the same: a guided
+    /// checkpoint then runs with its trained values by default, and explicit values still win.
+    pub fn resolve_guidance(&self, cfg: GuidanceConfig) -> GuidanceConfig {
+        match &self.trained_guidance {
+            Some(t) if t.mode == cfg.mode => GuidanceConfig {
+                k: cfg.k.or(t.k),
+                c: cfg.c.or(t.c),
+                h: cfg.h.or(t.h),
+                w: cfg.w.or(t.w),
+                v: cfg.v.or(t.v),
+                b: cfg.b.or(t.b),
+                downsample: cfg.downsample.or(t.downsample),
+                ..cfg
+            },
+            _ => cfg,
+        }
     }
 
     /// The official KITTI 2015 model (stacked hourglass, max_disp 192, align_corners true).

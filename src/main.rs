@@ -294,7 +294,9 @@ struct EvalArgs {
 
 #[derive(Args)]
 struct ConvertArgs {
-    /// Official PyTorch checkpoint (legacy pickle or zip format).
+    /// Official PyTorch checkpoint (legacy pickle or zip format), or a training checkpoint
+    /// (a run's `checkpoints/step_N` or `best` folder, or its `model.bpk`): its guidance is
+    /// recorded in the output so that inference with hints uses the trained parameters.
     #[arg(long)]
     input: PathBuf,
     /// Output burn-native `.safetensors`.
@@ -498,6 +500,7 @@ fn infer(a: InferArgs) -> Result<()> {
         GuidanceMode::None
     });
     let model = a.model.load()?;
+    let gcfg = model.resolve_guidance(gcfg);
     let layer = gcfg.init(&model.device)?;
     let bar = if many && !a.json {
         indicatif::ProgressBar::new(lefts.len() as u64).with_style(
@@ -680,6 +683,7 @@ fn sweep(
                         hints: hints.count(),
                         all: evaluate(disp, gt, None)?,
                         nohint: evaluate(disp, gt, Some(&nohint))?,
+                        params: None,
                         seconds: *secs,
                     }
                 }
@@ -821,6 +825,33 @@ fn sha256_file(path: &Path) -> Result<String> {
 }
 
 fn convert(a: ConvertArgs) -> Result<()> {
+    let step_dir = if a.input.is_dir() {
+        Some(a.input.clone())
+    } else if a.input.extension().is_some_and(|e| e == "bpk") {
+        Some(a.input.parent().unwrap_or(Path::new(".")).to_path_buf())
+    } else {
+        None
+    };
+    if let Some(dir) = step_dir {
+        let guidance = guided_stereo::train::export_checkpoint(&dir, &a.output)?;
+        let sha = sha256_file(&a.output)?;
+        if a.json {
+            println!(
+                "{}",
+                json!({"input": a.input, "output": a.output, "guidance": guidance, "sha256_output": sha})
+            );
+        } else {
+            println!(
+                "{} -> {}\nsha256 output {sha}",
+                a.input.display(),
+                a.output.display()
+            );
+            if let Some(g) = guidance {
+                println!("trained guidance recorded: {}", serde_json::to_string(&g)?);
+            }
+        }
+        return Ok(());
+    }
     let device = Backend::Flex.device()?;
     let net = PsmNetConfig::new().with_variant(a.variant).init(&device)?;
     let (net, report) = import_pytorch(net, &a.input)?;

@@ -16,6 +16,7 @@ use burn::store::{
 };
 
 use crate::error::{Error, Result};
+use crate::guidance::GuidanceConfig;
 use crate::model::{PsmNet, Variant};
 
 /// The converted official KITTI 2015 weights, embedded in the binary (see `checkpoints/`).
@@ -306,19 +307,68 @@ pub fn load_training_checkpoint(model: PsmNet, path: &Path, device: &Device) -> 
     Ok(both.net)
 }
 
+/// Metadata key under which a guided checkpoint records the guidance it was trained with
+/// (mode and parameter values, JSON of [`GuidanceConfig`]).
+pub const GUIDANCE_METADATA_KEY: &str = "guided_stereo.guidance";
+
 /// Writes burn-native safetensors weights atomically (temporary file, then rename).
 pub fn save_safetensors(model: &PsmNet, path: &Path) -> Result<()> {
+    save_safetensors_with(model, None, path)
+}
+
+/// Writes weights trained with guidance in the cost volume together with that guidance, so
+/// that inference with hints uses the trained parameters unless told otherwise.
+pub fn save_guided_safetensors(
+    model: &PsmNet,
+    guidance: &GuidanceConfig,
+    path: &Path,
+) -> Result<()> {
+    save_safetensors_with(model, Some(guidance), path)
+}
+
+fn save_safetensors_with(
+    model: &PsmNet,
+    guidance: Option<&GuidanceConfig>,
+    path: &Path,
+) -> Result<()> {
     let tmp = tmp_path(path);
-    // No metadata: burn keeps it in a HashMap, whose order would make the bytes (and the
-    // sha256 recorded in checkpoints/README.md) differ from run to run.
+    // At most one metadata entry: burn keeps metadata in a HashMap, whose order would make
+    // the bytes (and the sha256 recorded in checkpoints/README.md) differ from run to run.
     let mut store = SafetensorsStore::from_file(&tmp)
         .clear_metadata()
         .skip_enum_variants(true)
         .overwrite(true);
+    if let Some(g) = guidance {
+        let json = serde_json::to_string(g).map_err(|e| weights_err(path, e.to_string()))?;
+        store = store.metadata(GUIDANCE_METADATA_KEY, json);
+    }
     model
         .save_into(&mut store)
         .map_err(|e| weights_err(path, e.to_string()))?;
     std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}
+
+/// The guidance a safetensors weight file was trained with, if it records one
+/// ([`save_guided_safetensors`]); `origin` names the file in errors.
+pub fn read_trained_guidance(bytes: &[u8], origin: &Path) -> Result<Option<GuidanceConfig>> {
+    let (_, meta) = safetensors::SafeTensors::read_metadata(bytes).map_err(|_| {
+        weights_err(
+            origin,
+            "not a safetensors file (truncated or another format)",
+        )
+    })?;
+    let Some(text) = meta
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get(GUIDANCE_METADATA_KEY))
+    else {
+        return Ok(None);
+    };
+    let cfg: GuidanceConfig = serde_json::from_str(text)
+        .map_err(|e| weights_err(origin, format!("metadata '{GUIDANCE_METADATA_KEY}': {e}")))?;
+    cfg.validate()
+        .map_err(|e| weights_err(origin, format!("metadata '{GUIDANCE_METADATA_KEY}': {e}")))?;
+    Ok(Some(cfg))
 }
 
 /// `dir/.name.tmp`: where atomic writers put data before the rename.

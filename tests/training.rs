@@ -283,12 +283,94 @@ fn frozen_batch_norm_and_frozen_parts_keep_their_statistics() {
     // Frozen BN: no running statistic moves, but BN's affine parameters still train.
     let moved = run(BatchNormMode::Frozen, &[]);
     assert!(!moved.iter().any(stats), "{moved:?}");
-    assert!(moved.iter().any(|n| n.ends_with("bn.weight") || n.ends_with(".1.weight")));
+    assert!(moved
+        .iter()
+        .any(|n| n.ends_with("bn.weight") || n.ends_with(".1.weight")));
     assert!(moved.iter().any(feature), "the feature extractor trains");
     // A frozen part changes in no way, statistics included; the rest trains.
     let moved = run(BatchNormMode::Train, &["feature_extraction"]);
     assert!(!moved.iter().any(feature), "{moved:?}");
     assert!(moved.iter().any(|n| stats(n) && !feature(n)), "{moved:?}");
+}
+
+#[test]
+fn an_exported_guided_checkpoint_carries_its_trained_guidance() {
+    use guided_stereo::guidance::{GuidanceConfig, GuidanceMode};
+    let mut cfg = tiny("");
+    cfg.steps = 1;
+    let dir = tempfile::tempdir().unwrap();
+    let mut t = Trainer::new(cfg.clone(), dir.path(), false).unwrap();
+    t.run(&AtomicBool::new(false), |_| {}).unwrap();
+    // h, w, v, b are learnable in `tiny`: the export records their trained values.
+    let layer = t.model.guidance.valid();
+    let trained = |p: &Param<Tensor<1>>| p.val().into_scalar::<f32>() as f64;
+    assert_ne!(trained(&layer.h), 5.0, "h did not train");
+    let step = dir.path().join("checkpoints/step_00000001");
+    let (a, b) = (
+        dir.path().join("a.safetensors"),
+        dir.path().join("b.safetensors"),
+    );
+    let g = guided_stereo::train::export_checkpoint(&step, &a)
+        .unwrap()
+        .unwrap();
+    guided_stereo::train::export_checkpoint(&step, &b).unwrap();
+    assert_eq!(
+        std::fs::read(&a).unwrap(),
+        std::fs::read(&b).unwrap(),
+        "export is deterministic"
+    );
+    assert_eq!(g.mode, GuidanceMode::Fs);
+    assert!(!g.learnable);
+    for (v, p) in [
+        (g.h, &layer.h),
+        (g.w, &layer.w),
+        (g.v, &layer.v),
+        (g.b, &layer.b),
+    ] {
+        assert_eq!(v, Some(trained(p)));
+    }
+    let model = guided_stereo::StereoModel::load(
+        &cfg.model.config(),
+        guided_stereo::WeightsSource::File(&a),
+        &Device::flex(),
+    )
+    .unwrap();
+    assert_eq!(
+        model.trained_guidance.as_ref().map(|g| g.mode),
+        Some(GuidanceMode::Fs)
+    );
+    // Unset parameters of the same mode take the trained values; explicit ones win;
+    // another mode keeps the paper's defaults.
+    let r = model.resolve_guidance(
+        GuidanceConfig::new()
+            .with_mode(GuidanceMode::Fs)
+            .with_b(Some(0.5)),
+    );
+    assert_eq!((r.h, r.w, r.v, r.b), (g.h, g.w, g.v, Some(0.5)));
+    let r = model.resolve_guidance(GuidanceConfig::new().with_mode(GuidanceMode::Gsm));
+    assert_eq!((r.h, r.k), (None, None));
+    // The official weights record no guidance.
+    let official = guided_stereo::StereoModel::kitti2015(&Device::flex()).unwrap();
+    assert!(official.trained_guidance.is_none());
+    // Broken metadata is an error naming the file.
+    let mut bytes = std::fs::read(&a).unwrap();
+    // The mode inside the escaped JSON: `\"fs\"` becomes `\"zz\"`.
+    let at = bytes.windows(4).position(|w| w == b"\"fs\\").unwrap();
+    bytes[at + 1..at + 3].copy_from_slice(b"zz");
+    let bad = dir.path().join("bad.safetensors");
+    std::fs::write(&bad, &bytes).unwrap();
+    let e = guided_stereo::StereoModel::load(
+        &cfg.model.config(),
+        guided_stereo::WeightsSource::File(&bad),
+        &Device::flex(),
+    )
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(
+        e.contains("bad.safetensors") && e.contains("guided_stereo.guidance"),
+        "{e}"
+    );
 }
 
 #[test]

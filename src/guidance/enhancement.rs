@@ -244,6 +244,21 @@ impl GuidanceLayer {
         self.mode.parse().unwrap_or_default()
     }
 
+    /// `base` with every parameter set to this layer's current value (trained or fixed) and
+    /// `learnable` off: what a guided checkpoint records for inference.
+    pub fn trained_config(&self, base: &GuidanceConfig) -> GuidanceConfig {
+        let get = |p: &Param<Tensor<1>>| Some(p.val().into_scalar::<f32>() as f64);
+        base.clone()
+            .with_mode(self.mode())
+            .with_k(get(&self.k))
+            .with_c(get(&self.c))
+            .with_h(get(&self.h))
+            .with_w(get(&self.w))
+            .with_v(get(&self.v))
+            .with_b(get(&self.b))
+            .with_learnable(false)
+    }
+
     /// The weight volume `[B, 1, levels, H4, W4]` for a batch of 1/4 fields;
     /// `max_disp` = `4 * levels` full-resolution levels. `None` when no cell is guided
     /// (or the mode is `none`): the volume is then left untouched.

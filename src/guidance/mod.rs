@@ -11,7 +11,7 @@ pub mod expansion;
 pub mod fields;
 pub mod hints;
 
-pub use enhancement::{GuidanceConfig, GuidanceLayer, GuidanceMode};
+pub use enhancement::{GuidanceConfig, GuidanceLayer, GuidanceMode, GuidanceParams};
 pub use expansion::{cross_expand, hint_only};
 pub use fields::{Downsample, GuidanceFields, QuarterFields};
 pub use hints::SparseHints;

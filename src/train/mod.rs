@@ -23,6 +23,7 @@ use serde::{Deserialize, Serialize};
 pub use config::{BatchNormMode, LossKind, TrainConfig};
 
 use crate::data::{photometric, random_crop, sample_rng, unit, Dataset, Sample};
+use crate::device::Backend;
 use crate::disparity::{write_atomic, Disparity};
 use crate::error::{Error, Result};
 use crate::guidance::{quarter_fields, GuidanceConfig, QuarterFields, SparseHints};
@@ -101,6 +102,44 @@ pub struct Trainer {
 
 fn err(path: &Path, e: impl std::fmt::Display) -> Error {
     Error::bad_file(path, e.to_string())
+}
+
+/// Exports the checkpoint in `step_dir` (a `step_N` or `best` folder of a run: `model.bpk`
+/// and `state.json`) as inference weights at `output` ([`Trainer::export`]); returns the
+/// guidance recorded, if any.
+pub fn export_checkpoint(step_dir: &Path, output: &Path) -> Result<Option<GuidanceConfig>> {
+    let state_path = step_dir.join("state.json");
+    let text = std::fs::read_to_string(&state_path).map_err(|e| Error::io(&state_path, e))?;
+    let state: CheckpointState = serde_json::from_str(&text).map_err(|e| err(&state_path, e))?;
+    let cfg = state.config;
+    let device = Backend::Flex.device()?;
+    let mut model = GuidedPsmNet {
+        net: cfg.model.config().init(&device)?,
+        guidance: cfg.guidance.config().init(&device)?,
+    };
+    let bpk = step_dir.join("model.bpk");
+    if !bpk.is_file() {
+        return Err(Error::bad_file(
+            step_dir,
+            "no model.bpk in this checkpoint folder",
+        ));
+    }
+    let mut store = BurnpackStore::from_file(&bpk);
+    let res = model.load_from(&mut store).map_err(|e| err(&bpk, e))?;
+    if !res.missing.is_empty() || !res.errors.is_empty() || !res.unused.is_empty() {
+        return Err(err(
+            &bpk,
+            format!("checkpoint does not fit its config: {res}"),
+        ));
+    }
+    let gcfg = cfg.guidance.config();
+    if gcfg.mode == crate::guidance::GuidanceMode::None {
+        weights::save_safetensors(&model.net, output)?;
+        return Ok(None);
+    }
+    let g = model.guidance.trained_config(&gcfg);
+    weights::save_guided_safetensors(&model.net, &g, output)?;
+    Ok(Some(g))
 }
 
 /// Builds the model of a config (initial weights loaded, frozen parts frozen). A random
@@ -490,7 +529,7 @@ impl Trainer {
             for f in ["model.bpk", "state.json"] {
                 std::fs::copy(dir.join(f), btmp.join(f)).map_err(|e| Error::io(&btmp, e))?;
             }
-            weights::save_safetensors(&self.model.net.valid(), &btmp.join("psmnet.safetensors"))?;
+            self.export(&btmp.join("psmnet.safetensors"))?;
             let _ = std::fs::remove_dir_all(&b);
             std::fs::rename(&btmp, &b).map_err(|e| Error::io(&b, e))?;
         }
@@ -509,6 +548,19 @@ impl Trainer {
             let _ = std::fs::remove_dir_all(old);
         }
         Ok(dir)
+    }
+
+    /// Writes the network as burn-native safetensors for inference; with guidance in the run,
+    /// the file records the guidance and its current parameter values.
+    pub fn export(&self, path: &Path) -> Result<()> {
+        let net = self.model.net.valid();
+        match self.gcfg.mode {
+            crate::guidance::GuidanceMode::None => weights::save_safetensors(&net, path),
+            _ => {
+                let g = self.model.guidance.valid().trained_config(&self.gcfg);
+                weights::save_guided_safetensors(&net, &g, path)
+            }
+        }
     }
 
     /// Runs until `cfg.steps` or until `stop` is set (then saves and returns).
