@@ -187,6 +187,51 @@ pub fn bench_forward(net: &PsmNet, h: usize, w: usize, runs: usize, backend: &st
     }
 }
 
+/// Timing of a square fp32 matrix product on one backend: the practical compute peak of
+/// this CPU, which the network's GFLOP/s are compared with (issue: forward >= 40 % of peak).
+#[derive(Debug, Clone, Serialize)]
+pub struct GemmBench {
+    /// Matrix size (n x n times n x n).
+    pub n: usize,
+    /// Worker threads.
+    pub threads: usize,
+    /// Seconds of each timed run.
+    pub runs_s: Vec<f64>,
+    /// Fastest run.
+    pub min_s: f64,
+    /// Median run.
+    pub median_s: f64,
+    /// 2 n^3 / min.
+    pub gflops_at_min: f64,
+    /// 2 n^3 / median.
+    pub gflops_at_median: f64,
+}
+
+/// Times `a.matmul(b)` for random `n x n` matrices: one warm-up, then `runs` timed runs.
+pub fn bench_gemm(n: usize, runs: usize, device: &Device) -> GemmBench {
+    let dist = burn::tensor::Distribution::Uniform(-1.0, 1.0);
+    let a = Tensor::<2>::random([n, n], dist, device);
+    let b = Tensor::<2>::random([n, n], dist, device);
+    let run = || {
+        let t = Instant::now();
+        let _ = a.clone().matmul(b.clone()).into_data();
+        t.elapsed().as_secs_f64()
+    };
+    run();
+    let runs_s: Vec<f64> = (0..runs.max(1)).map(|_| run()).collect();
+    let (min_s, median_s) = (min(&runs_s), median(&runs_s));
+    let gflop = 2.0 * (n as f64).powi(3) / 1e9;
+    GemmBench {
+        n,
+        threads: rayon::current_num_threads(),
+        runs_s,
+        min_s,
+        median_s,
+        gflops_at_min: gflop / min_s,
+        gflops_at_median: gflop / median_s,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

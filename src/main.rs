@@ -357,7 +357,10 @@ struct BenchArgs {
     /// Also time one supervised training step (forward, backward, Adam) at the first --size.
     #[arg(long)]
     train: bool,
-    /// Skip the plain forward benchmark (with --expansion / --guided / --train).
+    /// Also time an N x N fp32 matrix product (the CPU's practical peak, e.g. 2048).
+    #[arg(long)]
+    gemm: Option<usize>,
+    /// Skip the plain forward benchmark (with --expansion / --guided / --train / --gemm).
     #[arg(long)]
     no_forward: bool,
     /// Print one JSON object per measurement on stdout.
@@ -1010,6 +1013,17 @@ fn bench(a: BenchArgs) -> Result<()> {
                     r.load_after
                 );
             }
+        }
+    }
+    if let Some(n) = a.gemm {
+        let g = guided_stereo::bench::bench_gemm(n, a.runs.max(5), &device);
+        if a.json {
+            println!("{}", json!({"mode": "gemm", "result": g}));
+        } else {
+            println!(
+                "fp32 GEMM {n}x{n} on {} ({} threads): min {:.3} s, median {:.3} s -> {:.1} GFLOP/s (min), {:.1} (median)",
+                a.device, g.threads, g.min_s, g.median_s, g.gflops_at_min, g.gflops_at_median
+            );
         }
     }
     if a.train {
