@@ -84,6 +84,9 @@ pub fn crop_prediction(disp: Tensor<3>, pad: Padding, h: usize, w: usize) -> Res
 pub enum WeightsSource<'a> {
     /// The official KITTI 2015 weights embedded in the binary (converted, see `checkpoints/`).
     Kitti2015,
+    /// This project's guided checkpoint, embedded in the binary: the official weights
+    /// fine-tuned with f^s guidance in the cost volume (see `checkpoints/README.md`).
+    GuidedFs,
     /// A file: burn-native `.safetensors`, a training checkpoint's `model.bpk` (its network
     /// part), or an official PyTorch checkpoint (`.tar`, `.pth`, `.pt`), imported on the fly.
     File(&'a Path),
@@ -120,6 +123,12 @@ impl StereoModel {
                 weights::KITTI2015_SAFETENSORS.to_vec(),
                 Path::new("<embedded psmnet_kitti2015.safetensors>"),
             )?,
+            WeightsSource::GuidedFs => {
+                let origin = Path::new("<embedded psmnet_guided_fs.safetensors>");
+                let bytes = weights::GUIDED_FS_SAFETENSORS;
+                trained = weights::read_trained_guidance(bytes, origin)?;
+                weights::load_safetensors_bytes(net, bytes.to_vec(), origin)?
+            }
             WeightsSource::File(p) if p.extension().is_some_and(|e| e == "bpk") => {
                 weights::load_training_checkpoint(net, p, device)?
             }

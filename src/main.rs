@@ -51,8 +51,9 @@ enum Command {
 /// Options that choose the network and its weights.
 #[derive(Args, Clone)]
 struct ModelArgs {
-    /// Weights: burn `.safetensors` or an official PyTorch checkpoint (`.tar`/`.pth`/`.pt`).
-    /// Default: the bundled official KITTI 2015 weights.
+    /// Weights: `kitti2015` (bundled official weights, the default), `guided-fs` (bundled
+    /// guided checkpoint: use it with --hints), a burn `.safetensors`, a training checkpoint's
+    /// `model.bpk`, or an official PyTorch checkpoint (`.tar`/`.pth`/`.pt`).
     #[arg(long)]
     weights: Option<PathBuf>,
     /// Network variant: stacked or basic.
@@ -79,13 +80,15 @@ impl ModelArgs {
 
     fn load(&self) -> Result<StereoModel> {
         let device = self.device.device()?;
-        let source = match &self.weights {
-            Some(p) => WeightsSource::File(p),
-            None if self.variant == Variant::Basic => {
-                bail!("the bundled weights are for the stacked variant; pass --weights for basic")
-            }
+        let source = match self.weights.as_deref() {
             None => WeightsSource::Kitti2015,
+            Some(p) if p == Path::new("kitti2015") => WeightsSource::Kitti2015,
+            Some(p) if p == Path::new("guided-fs") => WeightsSource::GuidedFs,
+            Some(p) => WeightsSource::File(p),
         };
+        if self.variant == Variant::Basic && !matches!(source, WeightsSource::File(_)) {
+            bail!("the bundled weights are for the stacked variant; pass --weights for basic")
+        }
         Ok(StereoModel::load(&self.config(), source, &device)?)
     }
 }
@@ -250,6 +253,9 @@ struct DemoArgs {
     /// Compute backend.
     #[arg(long, default_value = "flex")]
     device: Backend,
+    /// Skip the second half (the bundled guided checkpoint with 5 % hints).
+    #[arg(long)]
+    no_guided: bool,
     /// Print one JSON object on stdout.
     #[arg(long)]
     json: bool,
@@ -801,15 +807,7 @@ fn demo(a: DemoArgs) -> Result<()> {
     let png = a.out_dir.join("motorcycle_disparity.png");
     disp.write_color(&color, None)?;
     disp.write_kitti_png(&png)?;
-    if a.json {
-        let mut v = serde_json::to_value(m)?;
-        v["seconds"] = json!(secs);
-        v["load_seconds"] = json!(load_s);
-        v["color"] = json!(color);
-        v["disparity"] = json!(png);
-        v["device"] = json!(a.device.to_string());
-        println!("{v}");
-    } else {
+    if !a.json {
         println!(
             "Middlebury Motorcycle ({}x{}), official PSMNet KITTI 2015 weights on {}",
             l.width, l.height, a.device
@@ -817,6 +815,57 @@ fn demo(a: DemoArgs) -> Result<()> {
         println!("{}", metrics_line(&m));
         println!("inference {secs:.2} s (weights loaded in {load_s:.2} s)");
         println!("wrote {} and {}", color.display(), png.display());
+    }
+    let mut v = serde_json::to_value(m)?;
+    v["seconds"] = json!(secs);
+    v["load_seconds"] = json!(load_s);
+    v["color"] = json!(color);
+    v["disparity"] = json!(png);
+    v["device"] = json!(a.device.to_string());
+    if !a.no_guided {
+        // The product's point: the guided checkpoint with a few accurate depth points. Hints:
+        // 5 % of the ground-truth pixels (seed 0); "no hint" scores only the other pixels.
+        let hints = SparseHints::sample_from_gt(&gt, 0.05, 0)?;
+        let guided =
+            StereoModel::load(&PsmNetConfig::new(), WeightsSource::GuidedFs, &model.device)?;
+        let cfg = guided.resolve_guidance(GuidanceConfig::new().with_mode(GuidanceMode::Fs));
+        let layer = cfg.init(&guided.device)?;
+        let t = Instant::now();
+        let gd = guided.predict_guided(&l, &r, &hints, &layer, &cfg)?;
+        let gsecs = t.elapsed().as_secs_f64();
+        let nohint: Vec<bool> = hints.data.iter().map(|&d| d <= 0.0).collect();
+        let (gm, gn) = (
+            evaluate(&gd, &gt, None)?,
+            evaluate(&gd, &gt, Some(&nohint))?,
+        );
+        let gcolor = a.out_dir.join("motorcycle_guided_disparity_color.png");
+        let gpng = a.out_dir.join("motorcycle_guided_disparity.png");
+        gd.write_color(&gcolor, None)?;
+        gd.write_kitti_png(&gpng)?;
+        if !a.json {
+            println!(
+                "\nguided checkpoint with {} hints (5 % of the ground truth), f^s in the cost volume",
+                hints.count()
+            );
+            println!("{}", metrics_line(&gm));
+            println!("pixels without a hint: {}", metrics_line(&gn));
+            println!(
+                "inference {gsecs:.2} s; wrote {} and {}",
+                gcolor.display(),
+                gpng.display()
+            );
+        }
+        let mut g = serde_json::to_value(gm)?;
+        g["nohint"] = serde_json::to_value(gn)?;
+        g["hints"] = json!(hints.count());
+        g["params"] = serde_json::to_value(cfg.resolved())?;
+        g["seconds"] = json!(gsecs);
+        g["color"] = json!(gcolor);
+        g["disparity"] = json!(gpng);
+        v["guided"] = g;
+    }
+    if a.json {
+        println!("{v}");
     }
     Ok(())
 }

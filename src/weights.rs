@@ -25,6 +25,14 @@ pub const KITTI2015_SAFETENSORS: &[u8] = include_bytes!(concat!(
     "/checkpoints/psmnet_kitti2015.safetensors"
 ));
 
+/// This project's guided checkpoint (the official weights fine-tuned with f^s in the cost
+/// volume, `configs/guided_fs_synthetic.toml`), embedded in the binary; it records its
+/// guidance (see [`read_trained_guidance`]).
+pub const GUIDED_FS_SAFETENSORS: &[u8] = include_bytes!(concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/checkpoints/psmnet_guided_fs.safetensors"
+));
+
 /// Maps an official PSMNet state-dict key (with or without the `module.` prefix of
 /// `nn.DataParallel`) to the burn path of the same tensor.
 ///

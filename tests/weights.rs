@@ -182,18 +182,42 @@ fn wrong_checkpoints_give_errors_that_name_the_problem() {
 }
 
 #[test]
-fn embedded_checkpoint_is_the_documented_file() {
+fn embedded_checkpoints_are_the_documented_files() {
     use sha2::Digest;
-    let sha = format!(
-        "{:x}",
-        sha2::Sha256::digest(guided_stereo::weights::KITTI2015_SAFETENSORS)
-    );
     let readme = std::fs::read_to_string(
         PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("checkpoints/README.md"),
     )
     .unwrap();
-    assert!(
-        readme.contains(&sha),
-        "checkpoints/README.md does not list sha256 {sha}"
-    );
+    for bytes in [
+        guided_stereo::weights::KITTI2015_SAFETENSORS,
+        guided_stereo::weights::GUIDED_FS_SAFETENSORS,
+    ] {
+        let sha = format!("{:x}", sha2::Sha256::digest(bytes));
+        assert!(
+            readme.contains(&sha),
+            "checkpoints/README.md does not list sha256 {sha}"
+        );
+    }
+}
+
+/// The guided checkpoint records the guidance of its recipe, and inference picks it up.
+#[test]
+fn the_guided_checkpoint_records_the_guidance_it_was_trained_with() {
+    use guided_stereo::guidance::{GuidanceConfig, GuidanceMode};
+    use guided_stereo::train::TrainConfig;
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let recipe = TrainConfig::read(&root.join("configs/guided_fs_synthetic.toml")).unwrap();
+    let model = guided_stereo::StereoModel::load(
+        &guided_stereo::PsmNetConfig::new(),
+        guided_stereo::WeightsSource::GuidedFs,
+        &Device::flex(),
+    )
+    .unwrap();
+    let g = model.trained_guidance.clone().expect("trained guidance");
+    assert_eq!(g.mode, GuidanceMode::Fs);
+    let r = recipe.guidance;
+    assert_eq!((g.h, g.w, g.v, g.b), (r.h, r.w, r.v, r.b));
+    assert_eq!((g.tau, g.length), (r.tau, r.length));
+    let used = model.resolve_guidance(GuidanceConfig::new().with_mode(GuidanceMode::Fs));
+    assert_eq!((used.h, used.w, used.v, used.b), (r.h, r.w, r.v, r.b));
 }
