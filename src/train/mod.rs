@@ -104,6 +104,36 @@ fn err(path: &Path, e: impl std::fmt::Display) -> Error {
     Error::bad_file(path, e.to_string())
 }
 
+/// Loads a checkpoint's `model.bpk` into `model`; every tensor must fit.
+fn load_model_bpk(model: &mut GuidedPsmNet, bpk: &Path) -> Result<()> {
+    let mut store = BurnpackStore::from_file(bpk);
+    let res = model.load_from(&mut store).map_err(|e| err(bpk, e))?;
+    if !res.missing.is_empty() || !res.errors.is_empty() || !res.unused.is_empty() {
+        return Err(err(
+            bpk,
+            format!("checkpoint does not fit the model: {res}"),
+        ));
+    }
+    Ok(())
+}
+
+/// Writes the network for inference; with guidance in `gcfg`, the file records the guidance
+/// with the layer's current parameter values.
+fn write_inference_weights(
+    model: &GuidedPsmNet,
+    gcfg: &GuidanceConfig,
+    path: &Path,
+) -> Result<Option<GuidanceConfig>> {
+    let net = model.net.valid();
+    if gcfg.mode == crate::guidance::GuidanceMode::None {
+        weights::save_safetensors(&net, path)?;
+        return Ok(None);
+    }
+    let g = model.guidance.valid().trained_config(gcfg);
+    weights::save_guided_safetensors(&net, &g, path)?;
+    Ok(Some(g))
+}
+
 /// Exports the checkpoint in `step_dir` (a `step_N` or `best` folder of a run: `model.bpk`
 /// and `state.json`) as inference weights at `output` ([`Trainer::export`]); returns the
 /// guidance recorded, if any.
@@ -124,22 +154,8 @@ pub fn export_checkpoint(step_dir: &Path, output: &Path) -> Result<Option<Guidan
             "no model.bpk in this checkpoint folder",
         ));
     }
-    let mut store = BurnpackStore::from_file(&bpk);
-    let res = model.load_from(&mut store).map_err(|e| err(&bpk, e))?;
-    if !res.missing.is_empty() || !res.errors.is_empty() || !res.unused.is_empty() {
-        return Err(err(
-            &bpk,
-            format!("checkpoint does not fit its config: {res}"),
-        ));
-    }
-    let gcfg = cfg.guidance.config();
-    if gcfg.mode == crate::guidance::GuidanceMode::None {
-        weights::save_safetensors(&model.net, output)?;
-        return Ok(None);
-    }
-    let g = model.guidance.trained_config(&gcfg);
-    weights::save_guided_safetensors(&model.net, &g, output)?;
-    Ok(Some(g))
+    load_model_bpk(&mut model, &bpk)?;
+    write_inference_weights(&model, &cfg.guidance.config(), output)
 }
 
 /// Builds the model of a config (initial weights loaded, frozen parts frozen). A random
@@ -230,15 +246,7 @@ impl Trainer {
                     "the checkpoint was made with a different config (only `steps` may change on resume)",
                 ));
             }
-            let bpk = dir.join("model.bpk");
-            let mut store = BurnpackStore::from_file(&bpk);
-            let res = model.load_from(&mut store).map_err(|e| err(&bpk, e))?;
-            if !res.missing.is_empty() || !res.errors.is_empty() || !res.unused.is_empty() {
-                return Err(err(
-                    &bpk,
-                    format!("checkpoint does not fit the model: {res}"),
-                ));
-            }
+            load_model_bpk(&mut model, &dir.join("model.bpk"))?;
             optim = optim
                 .load(dir.join("optim.bpk"))
                 .map_err(|e| err(&dir.join("optim.bpk"), format!("{e:?}")))?;
@@ -553,14 +561,7 @@ impl Trainer {
     /// Writes the network as burn-native safetensors for inference; with guidance in the run,
     /// the file records the guidance and its current parameter values.
     pub fn export(&self, path: &Path) -> Result<()> {
-        let net = self.model.net.valid();
-        match self.gcfg.mode {
-            crate::guidance::GuidanceMode::None => weights::save_safetensors(&net, path),
-            _ => {
-                let g = self.model.guidance.valid().trained_config(&self.gcfg);
-                weights::save_guided_safetensors(&net, &g, path)
-            }
-        }
+        write_inference_weights(&self.model, &self.gcfg, path).map(|_| ())
     }
 
     /// Runs until `cfg.steps` or until `stop` is set (then saves and returns).
