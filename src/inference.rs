@@ -116,35 +116,39 @@ impl StereoModel {
     /// Builds the network described by `config` and loads weights into it.
     pub fn load(config: &PsmNetConfig, weights: WeightsSource, device: &Device) -> Result<Self> {
         let net = config.init(device)?;
-        let mut trained = None;
-        let net = match weights {
-            WeightsSource::Kitti2015 => weights::load_safetensors_bytes(
+        // Safetensors (embedded or on disk) may record the guidance they were trained with.
+        let safetensors = |net, bytes: Vec<u8>, origin: &Path| -> Result<_> {
+            let trained = weights::read_trained_guidance(&bytes, origin)?;
+            Ok((
+                weights::load_safetensors_bytes(net, bytes, origin)?,
+                trained,
+            ))
+        };
+        let (net, trained_guidance) = match weights {
+            WeightsSource::Kitti2015 => safetensors(
                 net,
                 weights::KITTI2015_SAFETENSORS.to_vec(),
                 Path::new("<embedded psmnet_kitti2015.safetensors>"),
             )?,
-            WeightsSource::GuidedFs => {
-                let origin = Path::new("<embedded psmnet_guided_fs.safetensors>");
-                let bytes = weights::GUIDED_FS_SAFETENSORS;
-                trained = weights::read_trained_guidance(bytes, origin)?;
-                weights::load_safetensors_bytes(net, bytes.to_vec(), origin)?
-            }
+            WeightsSource::GuidedFs => safetensors(
+                net,
+                weights::GUIDED_FS_SAFETENSORS.to_vec(),
+                Path::new("<embedded psmnet_guided_fs.safetensors>"),
+            )?,
             WeightsSource::File(p) if p.extension().is_some_and(|e| e == "bpk") => {
-                weights::load_training_checkpoint(net, p, device)?
+                (weights::load_training_checkpoint(net, p, device)?, None)
             }
             WeightsSource::File(p) if is_pytorch_checkpoint(p) => {
-                weights::import_pytorch(net, p)?.0
+                (weights::import_pytorch(net, p)?.0, None)
             }
             WeightsSource::File(p) => {
-                let bytes = std::fs::read(p).map_err(|e| Error::io(p, e))?;
-                trained = weights::read_trained_guidance(&bytes, p)?;
-                weights::load_safetensors_bytes(net, bytes, p)?
+                safetensors(net, std::fs::read(p).map_err(|e| Error::io(p, e))?, p)?
             }
         };
         Ok(Self {
             net,
             device: device.clone(),
-            trained_guidance: trained,
+            trained_guidance,
         })
     }
 
