@@ -232,6 +232,204 @@ pub fn bench_gemm(n: usize, runs: usize, device: &Device) -> GemmBench {
     }
 }
 
+/// One PSMNet 3-D convolution timed with burn-flex's own op and with [`crate::conv3d`].
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ConvOpBench {
+    /// Which layer of the 256x512 network this shape is.
+    pub layer: String,
+    /// Input shape `[n, c, d, h, w]`.
+    pub input: [usize; 5],
+    /// Kernel shape (conv: `[co, ci, k, k, k]`; transposed: `[ci, co, k, k, k]`).
+    pub kernel: [usize; 5],
+    /// Stride.
+    pub stride: usize,
+    /// Whether this is the transposed convolution.
+    pub transposed: bool,
+    /// GFLOP of the forward (2 per multiply-accumulate); dX and dW cost the same each.
+    pub gflop: f64,
+    /// burn-flex forward, dX and dW: min / median seconds.
+    pub burn_s: [[f64; 2]; 3],
+    /// This crate's forward, dX and dW: min / median seconds.
+    pub ours_s: [[f64; 2]; 3],
+}
+
+/// Times forward, input gradient and weight gradient of PSMNet's 3-D convolutions at the
+/// 256x512 cost volume (48 x 64 x 128 at 1/4 resolution), burn-flex against [`crate::conv3d`],
+/// alternating, `runs` timed runs each after one warm-up.
+pub fn bench_conv_ops(runs: usize) -> Vec<ConvOpBench> {
+    use crate::conv3d::Conv3dOps;
+    use burn::backend::flex::FlexTensor;
+    use burn::backend::ops::ModuleOps;
+    use burn::backend::{Flex, TensorMetadata};
+    use burn::tensor::ops::{ConvOptions, ConvTransposeOptions};
+    use burn::tensor::TensorData;
+    type M = Flex;
+    let random = |shape: [usize; 5], seed: u64| {
+        let n: usize = shape.iter().product();
+        let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        let values: Vec<f32> = (0..n)
+            .map(|_| {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                (state >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+            })
+            .collect();
+        FlexTensor::from_data(TensorData::new(values, shape))
+    };
+    let time = |f: &dyn Fn() -> FlexTensor| {
+        let t = Instant::now();
+        let out = f();
+        std::hint::black_box(out.as_slice::<f32>().map(|s| s[0]));
+        t.elapsed().as_secs_f64()
+    };
+    let cases: [(&str, [usize; 5], [usize; 5], usize, bool); 6] = [
+        (
+            "dres0.0 64->32",
+            [1, 64, 48, 64, 128],
+            [32, 64, 3, 3, 3],
+            1,
+            false,
+        ),
+        (
+            "dres1 32->32",
+            [1, 32, 48, 64, 128],
+            [32, 32, 3, 3, 3],
+            1,
+            false,
+        ),
+        (
+            "hourglass conv1 32->64 s2",
+            [1, 32, 48, 64, 128],
+            [64, 32, 3, 3, 3],
+            2,
+            false,
+        ),
+        (
+            "hourglass conv2 64->64",
+            [1, 64, 24, 32, 64],
+            [64, 64, 3, 3, 3],
+            1,
+            false,
+        ),
+        (
+            "hourglass conv6 deconv 64->32",
+            [1, 64, 24, 32, 64],
+            [64, 32, 3, 3, 3],
+            2,
+            true,
+        ),
+        (
+            "classif 32->1",
+            [1, 32, 48, 64, 128],
+            [1, 32, 3, 3, 3],
+            1,
+            false,
+        ),
+    ];
+    let mut out = Vec::new();
+    for (layer, input, kernel, stride, transposed) in cases {
+        let x = random(input, 1);
+        let w = random(kernel, 2);
+        let conv = ConvOptions::new([stride; 3], [1; 3], [1; 3], 1);
+        let tconv = ConvTransposeOptions::new([stride; 3], [1; 3], [1; 3], [1; 3], 1);
+        let y = if transposed {
+            M::conv_transpose3d(x.clone(), w.clone(), None, tconv.clone())
+        } else {
+            M::conv3d(x.clone(), w.clone(), None, conv.clone())
+        };
+        let dy = random(y.shape().dims::<5>(), 3);
+        // Each entry: (burn, ours). For the transposed convolution, dX is a strided
+        // convolution of dY and dW a convolution weight gradient with x and dY swapped.
+        type Op<'a> = Box<dyn Fn() -> FlexTensor + 'a>;
+        let ops: [(Op, Op); 3] = if transposed {
+            [
+                (
+                    Box::new(|| M::conv_transpose3d(x.clone(), w.clone(), None, tconv.clone())),
+                    Box::new(|| M::gs_conv_transpose3d(x.clone(), w.clone(), tconv.clone())),
+                ),
+                (
+                    Box::new(|| {
+                        M::conv_transpose3d_x_backward(w.clone(), dy.clone(), tconv.clone())
+                    }),
+                    Box::new(|| M::gs_conv3d(dy.clone(), w.clone(), conv.clone())),
+                ),
+                (
+                    Box::new(|| {
+                        M::conv_transpose3d_weight_backward(
+                            x.clone(),
+                            w.clone(),
+                            dy.clone(),
+                            tconv.clone(),
+                        )
+                    }),
+                    Box::new(|| {
+                        M::gs_conv3d_weight_grad(dy.clone(), w.clone(), x.clone(), conv.clone())
+                    }),
+                ),
+            ]
+        } else {
+            [
+                (
+                    Box::new(|| M::conv3d(x.clone(), w.clone(), None, conv.clone())),
+                    Box::new(|| M::gs_conv3d(x.clone(), w.clone(), conv.clone())),
+                ),
+                (
+                    Box::new(|| {
+                        M::conv3d_x_backward(x.clone(), w.clone(), dy.clone(), conv.clone())
+                    }),
+                    Box::new(|| {
+                        M::gs_conv3d_x_grad(x.clone(), w.clone(), dy.clone(), conv.clone())
+                    }),
+                ),
+                (
+                    Box::new(|| {
+                        M::conv3d_weight_backward(x.clone(), w.clone(), dy.clone(), conv.clone())
+                    }),
+                    Box::new(|| {
+                        M::gs_conv3d_weight_grad(x.clone(), w.clone(), dy.clone(), conv.clone())
+                    }),
+                ),
+            ]
+        };
+        let mut burn_s = [[0.0; 2]; 3];
+        let mut ours_s = [[0.0; 2]; 3];
+        for (i, (theirs, mine)) in ops.iter().enumerate() {
+            time(theirs.as_ref());
+            time(mine.as_ref());
+            let (mut a, mut b) = (Vec::new(), Vec::new());
+            for _ in 0..runs.max(1) {
+                a.push(time(theirs.as_ref()));
+                b.push(time(mine.as_ref()));
+            }
+            burn_s[i] = [min(&a), median(&a)];
+            ours_s[i] = [min(&b), median(&b)];
+        }
+        let (co, ci) = if transposed {
+            (kernel[0], kernel[1])
+        } else {
+            (kernel[0], kernel[1])
+        };
+        let positions: usize = if transposed {
+            input[2..].iter().product()
+        } else {
+            y.shape().dims::<5>()[2..].iter().product()
+        };
+        let gflop = 2.0 * (co * ci * 27 * positions) as f64 / 1e9;
+        out.push(ConvOpBench {
+            layer: layer.to_string(),
+            input,
+            kernel,
+            stride,
+            transposed,
+            gflop,
+            burn_s,
+            ours_s,
+        });
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -88,7 +88,7 @@ impl Classifier {
 
     /// `[B, 32, D, H, W]` -> cost `[B, 1, D, H, W]`.
     pub fn forward(&self, x: Tensor<5>) -> Tensor<5> {
-        self.conv.forward(self.convbn.forward_relu(x))
+        crate::layers::conv3d_fast(&self.conv, self.convbn.forward_relu(x))
     }
 }
 

@@ -7,6 +7,38 @@ use burn::nn::conv::{
 use burn::nn::{BatchNorm, BatchNormConfig, Initializer, PaddingConfig2d, PaddingConfig3d};
 use burn::prelude::*;
 use burn::tensor::activation::relu;
+use burn::tensor::ops::{ConvOptions, ConvTransposeOptions};
+
+/// Runs a bias-free `Conv3d` module through [`crate::conv3d::conv3d`] (fast CPU kernels and
+/// weight gradient); other configurations take the module's own forward.
+pub fn conv3d_fast(conv: &Conv3d, x: Tensor<5>) -> Tensor<5> {
+    let padding = match conv.padding {
+        PaddingConfig3d::Explicit(d, h, w) => [d, h, w],
+        PaddingConfig3d::Valid => [0; 3],
+        _ => return conv.forward(x),
+    };
+    if conv.bias.is_some() {
+        return conv.forward(x);
+    }
+    let options = ConvOptions::new(conv.stride, padding, conv.dilation, conv.groups);
+    crate::conv3d::conv3d(x, conv.weight.val(), options)
+}
+
+/// Runs a bias-free `ConvTranspose3d` module through [`crate::conv3d::conv_transpose3d`]
+/// (fast CPU gradients).
+pub fn conv_transpose3d_fast(conv: &ConvTranspose3d, x: Tensor<5>) -> Tensor<5> {
+    if conv.bias.is_some() {
+        return conv.forward(x);
+    }
+    let options = ConvTransposeOptions::new(
+        conv.stride,
+        conv.padding,
+        conv.padding_out,
+        conv.dilation,
+        conv.groups,
+    );
+    crate::conv3d::conv_transpose3d(x, conv.weight.val(), options)
+}
 
 /// PSMNet's initialisation: N(0, sqrt(2 / n)) with n = prod(kernel) * out_channels
 /// (Kaiming normal, fan-out), as in the official `__init__`.
@@ -85,7 +117,7 @@ impl ConvBn3d {
 
     /// conv then BN (no activation).
     pub fn forward(&self, x: Tensor<5>) -> Tensor<5> {
-        self.bn.forward(self.conv.forward(x))
+        self.bn.forward(conv3d_fast(&self.conv, x))
     }
 
     /// conv, BN, ReLU.
@@ -121,6 +153,6 @@ impl DeconvBn3d {
 
     /// deconv then BN (no activation).
     pub fn forward(&self, x: Tensor<5>) -> Tensor<5> {
-        self.bn.forward(self.conv.forward(x))
+        self.bn.forward(conv_transpose3d_fast(&self.conv, x))
     }
 }

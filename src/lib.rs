@@ -17,6 +17,7 @@
 //!   metrics, paper-style tables and plots.
 
 pub mod bench;
+pub mod conv3d;
 pub mod cost_volume;
 pub mod data;
 pub mod device;

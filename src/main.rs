@@ -366,6 +366,10 @@ struct BenchArgs {
     /// Also time an N x N fp32 matrix product (the CPU's practical peak, e.g. 2048).
     #[arg(long)]
     gemm: Option<usize>,
+    /// Also time PSMNet's 3-D convolutions (forward, dX, dW at the 256x512 cost volume):
+    /// burn-flex's ops against this crate's kernels.
+    #[arg(long)]
+    conv_ops: bool,
     /// Skip the plain forward benchmark (with --expansion / --guided / --train / --gemm).
     #[arg(long)]
     no_forward: bool,
@@ -1061,6 +1065,30 @@ fn bench(a: BenchArgs) -> Result<()> {
                     r.load_before,
                     r.load_after
                 );
+            }
+        }
+    }
+    if a.conv_ops {
+        for r in guided_stereo::bench::bench_conv_ops(a.runs) {
+            if a.json {
+                println!("{}", json!({"mode": "conv-op", "result": r}));
+            } else {
+                let names = ["forward", "dX", "dW"];
+                for i in 0..3 {
+                    println!(
+                        "{:<30} {:<8} {:>6.2} GFLOP  burn {:.3}/{:.3} s ({:.1} GFLOP/s)  ours {:.3}/{:.3} s ({:.1} GFLOP/s)  speed-up {:.2}x (median)",
+                        r.layer,
+                        names[i],
+                        r.gflop,
+                        r.burn_s[i][0],
+                        r.burn_s[i][1],
+                        r.gflop / r.burn_s[i][1],
+                        r.ours_s[i][0],
+                        r.ours_s[i][1],
+                        r.gflop / r.ours_s[i][1],
+                        r.burn_s[i][1] / r.ours_s[i][1]
+                    );
+                }
             }
         }
     }

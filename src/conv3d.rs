@@ -1,0 +1,791 @@
+//! Fast CPU 3-D convolutions for the cost-volume aggregation, forward and backward.
+//!
+//! Why: burn-flex 0.22 has no tuned Conv3d weight gradient. burn's default computes dW as a
+//! convolution whose *kernel* is the 48x64x128 output gradient, which runs at ~5 GFLOP/s against
+//! ~40 for the forward (`shared/BURN-NOTES.md` §3), so a training step cost ~4x more per FLOP
+//! than inference. This module computes
+//!
+//! - the weight gradient as blocked im2col + GEMM (the `gemm` crate flex itself uses), with the
+//!   long reduction over output positions split across rayon threads;
+//! - the input gradient of a stride-1 convolution as a forward convolution of the output
+//!   gradient with the flipped, transposed kernel;
+//! - the forward with the same blocked im2col + GEMM, written straight into the output;
+//! - the transposed convolution's gradients through the same kernels (its dX is a strided
+//!   convolution, its dW a convolution weight gradient with the roles of input and output
+//!   gradient swapped).
+//!
+//! It plugs into burn as a backend extension (`Conv3dOps`): Flex runs these kernels, NdArray
+//! runs burn's own ops, and the `Autodiff` implementation records a backward step that calls
+//! them. Any other backend (wgpu) takes burn's `conv3d` unchanged, so the model runs anywhere.
+//! Only f32, groups 1 and dilation 1 take the fast path; anything else falls back to burn.
+
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::autodiff::NodeId;
+use burn::backend::flex::FlexTensor;
+use burn::backend::ops::ModuleOps;
+use burn::backend::ops::{ConvOptions, ConvTransposeOptions};
+use burn::backend::tensor::FloatTensor;
+use burn::backend::TensorMetadata;
+use burn::backend::{backend_extension, Autodiff, Backend, Dispatch, DispatchDevice, Flex};
+use burn::prelude::*;
+use burn::tensor::{DType, TensorData};
+use rayon::prelude::*;
+
+/// One convolution's geometry: input `[n, ci, d, h, w]`, kernel `[co, ci, kd, kh, kw]`,
+/// output `[n, co, od, oh, ow]`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Geometry {
+    /// Batch size.
+    pub n: usize,
+    /// Input channels.
+    pub ci: usize,
+    /// Output channels.
+    pub co: usize,
+    /// Input spatial size (d, h, w).
+    pub input: [usize; 3],
+    /// Output spatial size.
+    pub output: [usize; 3],
+    /// Kernel size.
+    pub kernel: [usize; 3],
+    /// Stride.
+    pub stride: [usize; 3],
+    /// Zero padding at the start of each dimension (the end padding follows from the sizes).
+    pub padding: [usize; 3],
+}
+
+impl Geometry {
+    /// The geometry of `conv3d(x, w, options)`, or `None` when the fast path does not apply
+    /// (groups or dilation other than 1, or an empty output).
+    pub fn of_conv(x: [usize; 5], w: [usize; 5], options: &ConvOptions<3>) -> Option<Self> {
+        if options.groups != 1 || options.dilation != [1, 1, 1] || w[1] != x[1] {
+            return None;
+        }
+        let padding = options.padding_begin();
+        let end = options.padding_end();
+        let mut output = [0; 3];
+        for i in 0..3 {
+            let span = x[2 + i] + padding[i] + end[i];
+            if span < w[2 + i] || options.stride[i] == 0 {
+                return None;
+            }
+            output[i] = (span - w[2 + i]) / options.stride[i] + 1;
+        }
+        Some(Self {
+            n: x[0],
+            ci: x[1],
+            co: w[0],
+            input: [x[2], x[3], x[4]],
+            output,
+            kernel: [w[2], w[3], w[4]],
+            stride: options.stride,
+            padding,
+        })
+    }
+
+    fn kernel_volume(&self) -> usize {
+        self.kernel.iter().product()
+    }
+
+    /// Rows of the im2col matrix: one per (input channel, kernel tap).
+    fn rows(&self) -> usize {
+        self.ci * self.kernel_volume()
+    }
+
+    fn in_len(&self) -> usize {
+        self.input.iter().product()
+    }
+
+    fn out_len(&self) -> usize {
+        self.output.iter().product()
+    }
+
+    /// Multiply-accumulates of the forward (the backward's dX and dW cost the same each).
+    pub fn macs(&self) -> u64 {
+        (self.n * self.co * self.out_len() * self.rows()) as u64
+    }
+
+    /// Output positions per im2col block: enough work per GEMM, at least a few blocks per
+    /// thread for small volumes.
+    fn block(&self) -> usize {
+        let threads = rayon::current_num_threads().max(1);
+        (self.out_len().div_ceil(4 * threads)).clamp(64, 1024)
+    }
+}
+
+/// A raw pointer that rayon tasks may share; each task writes a disjoint part.
+#[derive(Clone, Copy)]
+struct SharedMut(*mut f32);
+// SAFETY: every user writes only the rows of its own output block.
+unsafe impl Send for SharedMut {}
+unsafe impl Sync for SharedMut {}
+impl SharedMut {
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
+/// Fills `col` (`rows x len`, row-major) with the input values under each kernel tap for the
+/// output positions `start .. start + len` (linear over od, oh, ow) of one batch item `x`
+/// (`[ci, d, h, w]`). Taps in the padding read 0.
+fn im2col(g: &Geometry, x: &[f32], start: usize, len: usize, col: &mut [f32]) {
+    let [_, oh_n, ow_n] = g.output;
+    let [id_n, ih_n, iw_n] = g.input;
+    let [kd_n, kh_n, kw_n] = g.kernel;
+    let [sd, sh, sw] = g.stride;
+    let [pd, ph, pw] = g.padding;
+    // Row segments of the block: (od, oh, ow0, ow1, offset in block).
+    let mut segments = Vec::with_capacity(len / ow_n + 2);
+    let (mut pos, mut j) = (start, 0);
+    while pos < start + len {
+        let ow0 = pos % ow_n;
+        let row = pos / ow_n;
+        let take = (ow_n - ow0).min(start + len - pos);
+        segments.push((row / oh_n, row % oh_n, ow0, ow0 + take, j));
+        pos += take;
+        j += take;
+    }
+    let in_len = g.in_len();
+    let mut r = 0;
+    for ci in 0..g.ci {
+        let xc = &x[ci * in_len..(ci + 1) * in_len];
+        for kd in 0..kd_n {
+            for kh in 0..kh_n {
+                for kw in 0..kw_n {
+                    let dst = &mut col[r * len..(r + 1) * len];
+                    r += 1;
+                    // Output columns whose input column lies inside the image: [lo, hi).
+                    let lo = pw.saturating_sub(kw).div_ceil(sw);
+                    let hi = if iw_n + pw > kw {
+                        ((iw_n + pw - kw - 1) / sw + 1).min(ow_n)
+                    } else {
+                        0
+                    };
+                    for &(od, oh, ow0, ow1, j0) in &segments {
+                        let out = &mut dst[j0..j0 + (ow1 - ow0)];
+                        let id = (od * sd + kd).wrapping_sub(pd);
+                        let ih = (oh * sh + kh).wrapping_sub(ph);
+                        if id >= id_n || ih >= ih_n || lo >= hi {
+                            out.fill(0.0);
+                            continue;
+                        }
+                        let src = &xc[(id * ih_n + ih) * iw_n..(id * ih_n + ih + 1) * iw_n];
+                        let (a, b) = (lo.clamp(ow0, ow1), hi.clamp(ow0, ow1));
+                        out[..a - ow0].fill(0.0);
+                        out[b - ow0..].fill(0.0);
+                        if a < b {
+                            let first = a * sw + kw - pw;
+                            let inner = &mut out[a - ow0..b - ow0];
+                            if sw == 1 {
+                                inner.copy_from_slice(&src[first..first + (b - a)]);
+                            } else {
+                                for (o, v) in inner.iter_mut().zip(src[first..].iter().step_by(sw))
+                                {
+                                    *o = *v;
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Runs `dst := [dst +] lhs * rhs` for f32 row/column strides, single-threaded (callers
+/// parallelise over blocks).
+#[allow(clippy::too_many_arguments)]
+unsafe fn sgemm(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: *mut f32,
+    dst_rs: usize,
+    accumulate: bool,
+    lhs: *const f32,
+    lhs_rs: usize,
+    lhs_cs: usize,
+    rhs: *const f32,
+    rhs_rs: usize,
+    rhs_cs: usize,
+) {
+    gemm::gemm(
+        m,
+        n,
+        k,
+        dst,
+        1,
+        dst_rs as isize,
+        accumulate,
+        lhs,
+        lhs_cs as isize,
+        lhs_rs as isize,
+        rhs,
+        rhs_cs as isize,
+        rhs_rs as isize,
+        1.0f32,
+        1.0f32,
+        false,
+        false,
+        false,
+        gemm::Parallelism::None,
+    )
+}
+
+/// Forward convolution (no bias): `x` `[n, ci, d, h, w]`, `w` `[co, ci, kd, kh, kw]`, both
+/// contiguous; returns the contiguous `[n, co, od, oh, ow]` output.
+pub fn conv3d_forward(g: &Geometry, x: &[f32], w: &[f32]) -> Vec<f32> {
+    let (rows, p, block) = (g.rows(), g.out_len(), g.block());
+    assert_eq!(x.len(), g.n * g.ci * g.in_len(), "conv3d: input size");
+    assert_eq!(w.len(), g.co * rows, "conv3d: kernel size");
+    let mut out = vec![0.0f32; g.n * g.co * p];
+    let blocks = p.div_ceil(block);
+    let dst = SharedMut(out.as_mut_ptr());
+    let x_item = g.ci * g.in_len();
+    (0..g.n * blocks).into_par_iter().for_each_init(
+        || vec![0.0f32; rows * block],
+        |col, b| {
+            let (n, start) = (b / blocks, (b % blocks) * block);
+            let len = block.min(p - start);
+            im2col(g, &x[n * x_item..(n + 1) * x_item], start, len, col);
+            // out[n, :, start..start+len] (co x len, row stride p) = w (co x rows) * col.
+            // SAFETY: the block's columns of `out` belong to this task alone; all pointers
+            // stay within the slices sized above.
+            unsafe {
+                sgemm(
+                    g.co,
+                    len,
+                    rows,
+                    dst.get().add(n * g.co * p + start),
+                    p,
+                    false,
+                    w.as_ptr(),
+                    rows,
+                    1,
+                    col.as_ptr(),
+                    len,
+                    1,
+                );
+            }
+        },
+    );
+    out
+}
+
+/// Weight gradient of [`conv3d_forward`]: `dW[co, ci, k] = sum over n and output positions of
+/// dy[n, co, o] * x[n, ci, o * stride + k - padding]`. `dy` is `[n, co, od, oh, ow]`,
+/// contiguous. Each rayon task accumulates its own `co x rows` partial sum; they are added at
+/// the end.
+pub fn conv3d_weight_grad(g: &Geometry, x: &[f32], dy: &[f32]) -> Vec<f32> {
+    let (rows, p, block) = (g.rows(), g.out_len(), g.block());
+    assert_eq!(x.len(), g.n * g.ci * g.in_len(), "conv3d dW: input size");
+    assert_eq!(dy.len(), g.n * g.co * p, "conv3d dW: output-gradient size");
+    let blocks = p.div_ceil(block);
+    let x_item = g.ci * g.in_len();
+    let size = g.co * rows;
+    (0..g.n * blocks)
+        .into_par_iter()
+        .fold(
+            || (vec![0.0f32; size], vec![0.0f32; rows * block]),
+            |(mut acc, mut col), b| {
+                let (n, start) = (b / blocks, (b % blocks) * block);
+                let len = block.min(p - start);
+                im2col(g, &x[n * x_item..(n + 1) * x_item], start, len, &mut col);
+                // acc (co x rows) += dy[n, :, start..start+len] (co x len) * col^T (len x rows).
+                // SAFETY: acc, dy and col are sized for these extents above.
+                unsafe {
+                    sgemm(
+                        g.co,
+                        rows,
+                        len,
+                        acc.as_mut_ptr(),
+                        rows,
+                        true,
+                        dy.as_ptr().add(n * g.co * p + start),
+                        p,
+                        1,
+                        col.as_ptr(),
+                        1,
+                        len,
+                    );
+                }
+                (acc, col)
+            },
+        )
+        .map(|(acc, _)| acc)
+        .reduce(
+            || vec![0.0f32; size],
+            |mut a, b| {
+                a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
+                a
+            },
+        )
+}
+
+/// The kernel of the stride-1 input gradient: `w'[ci, co, a, b, c] = w[co, ci, ka-1-a, kb-1-b,
+/// kc-1-c]`, so that `dX = conv3d(dy, w', padding k-1-p)`.
+pub fn flip_transpose_kernel(w: &[f32], shape: [usize; 5]) -> Vec<f32> {
+    let [co, ci, kd, kh, kw] = shape;
+    let kv = kd * kh * kw;
+    let mut out = vec![0.0f32; w.len()];
+    for o in 0..co {
+        for i in 0..ci {
+            for t in 0..kv {
+                out[(i * co + o) * kv + (kv - 1 - t)] = w[(o * ci + i) * kv + t];
+            }
+        }
+    }
+    out
+}
+
+/// A contiguous f32 copy (or view) of a Flex tensor, with its 5-D shape; `None` for other
+/// dtypes or ranks.
+fn f32_data(t: &FlexTensor) -> Option<(std::borrow::Cow<'_, [f32]>, [usize; 5])> {
+    if t.dtype() != DType::F32 {
+        return None;
+    }
+    let shape = dims5(t)?;
+    match t.as_slice::<f32>() {
+        Some(s) => Some((std::borrow::Cow::Borrowed(s), shape)),
+        None => Some((
+            std::borrow::Cow::Owned(t.to_contiguous().as_slice::<f32>()?.to_vec()),
+            shape,
+        )),
+    }
+}
+
+fn flex_tensor(values: Vec<f32>, shape: [usize; 5]) -> FlexTensor {
+    FlexTensor::from_data(TensorData::new(values, shape))
+}
+
+/// Backend operations behind [`conv3d`] and [`conv_transpose3d`]: the default bodies are
+/// burn's own ops; Flex overrides them with the kernels above and Autodiff records a
+/// backward step that uses them.
+#[backend_extension(Flex, NdArray: cfg(feature = "ndarray"), Autodiff)]
+pub trait Conv3dOps: Backend {
+    /// 3-D convolution without bias.
+    fn gs_conv3d(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        options: ConvOptions<3>,
+    ) -> FloatTensor<Self> {
+        Self::conv3d(x, weight, None, options)
+    }
+
+    /// Gradient of [`Conv3dOps::gs_conv3d`] with respect to its input.
+    fn gs_conv3d_x_grad(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        output_grad: FloatTensor<Self>,
+        options: ConvOptions<3>,
+    ) -> FloatTensor<Self> {
+        Self::conv3d_x_backward(x, weight, output_grad, options)
+    }
+
+    /// Gradient of [`Conv3dOps::gs_conv3d`] with respect to its kernel.
+    fn gs_conv3d_weight_grad(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        output_grad: FloatTensor<Self>,
+        options: ConvOptions<3>,
+    ) -> FloatTensor<Self> {
+        Self::conv3d_weight_backward(x, weight, output_grad, options)
+    }
+
+    /// 3-D transposed convolution without bias.
+    fn gs_conv_transpose3d(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        options: ConvTransposeOptions<3>,
+    ) -> FloatTensor<Self> {
+        Self::conv_transpose3d(x, weight, None, options)
+    }
+}
+
+impl Conv3dOps for Flex {
+    fn gs_conv3d(x: FlexTensor, weight: FlexTensor, options: ConvOptions<3>) -> FlexTensor {
+        flex_forward(&x, &weight, &options)
+            .unwrap_or_else(|| <Flex as ModuleOps<Flex>>::conv3d(x, weight, None, options))
+    }
+
+    fn gs_conv3d_x_grad(
+        x: FlexTensor,
+        weight: FlexTensor,
+        output_grad: FlexTensor,
+        options: ConvOptions<3>,
+    ) -> FlexTensor {
+        flex_x_grad(&x, &weight, &output_grad, &options).unwrap_or_else(|| {
+            <Flex as ModuleOps<Flex>>::conv3d_x_backward(x, weight, output_grad, options)
+        })
+    }
+
+    fn gs_conv3d_weight_grad(
+        x: FlexTensor,
+        weight: FlexTensor,
+        output_grad: FlexTensor,
+        options: ConvOptions<3>,
+    ) -> FlexTensor {
+        flex_weight_grad(&x, &weight, &output_grad, &options).unwrap_or_else(|| {
+            <Flex as ModuleOps<Flex>>::conv3d_weight_backward(x, weight, output_grad, options)
+        })
+    }
+}
+
+/// [`conv3d_forward`] on Flex tensors; `None` where the fast path does not apply.
+fn flex_forward(x: &FlexTensor, w: &FlexTensor, options: &ConvOptions<3>) -> Option<FlexTensor> {
+    let ((xs, xd), (ws, wd)) = (f32_data(x)?, f32_data(w)?);
+    let g = Geometry::of_conv(xd, wd, options)?;
+    let [od, oh, ow] = g.output;
+    Some(flex_tensor(
+        conv3d_forward(&g, &xs, &ws),
+        [g.n, g.co, od, oh, ow],
+    ))
+}
+
+/// Stride-1 input gradient as `conv3d(dy, flip_transpose(w), padding k-1-p)`; `None` for
+/// strided convolutions (burn's transposed convolution handles those) or unsupported cases.
+fn flex_x_grad(
+    x: &FlexTensor,
+    w: &FlexTensor,
+    dy: &FlexTensor,
+    options: &ConvOptions<3>,
+) -> Option<FlexTensor> {
+    if options.stride != [1, 1, 1] || options.dilation != [1, 1, 1] || options.groups != 1 {
+        return None;
+    }
+    let xd = dims5(x)?;
+    let ((ws, wd), (gs, gd)) = (f32_data(w)?, f32_data(dy)?);
+    let [co, ci, kd, kh, kw] = wd;
+    let k = [kd, kh, kw];
+    let (begin, end) = (options.padding_begin(), options.padding_end());
+    // Valid when the forward padding is at most k-1 on each side.
+    if !(0..3).all(|i| begin[i] < k[i] && end[i] < k[i]) {
+        return None;
+    }
+    let padding: [(usize, usize); 3] =
+        std::array::from_fn(|i| (k[i] - 1 - begin[i], k[i] - 1 - end[i]));
+    let opts = ConvOptions::new_with_padding([1; 3], padding, [1; 3], 1);
+    let g = Geometry::of_conv(gd, [ci, co, kd, kh, kw], &opts)?;
+    if g.output != [xd[2], xd[3], xd[4]] {
+        return None;
+    }
+    let flipped = flip_transpose_kernel(&ws, wd);
+    Some(flex_tensor(conv3d_forward(&g, &gs, &flipped), xd))
+}
+
+/// [`conv3d_weight_grad`] on Flex tensors; `None` where the fast path does not apply.
+fn flex_weight_grad(
+    x: &FlexTensor,
+    w: &FlexTensor,
+    dy: &FlexTensor,
+    options: &ConvOptions<3>,
+) -> Option<FlexTensor> {
+    let ((xs, xd), (gs, gd), wd) = (f32_data(x)?, f32_data(dy)?, dims5(w)?);
+    let g = Geometry::of_conv(xd, wd, options)?;
+    if [g.n, g.co, g.output[0], g.output[1], g.output[2]] != gd {
+        return None;
+    }
+    Some(flex_tensor(conv3d_weight_grad(&g, &xs, &gs), wd))
+}
+
+/// The 5-D shape of a Flex tensor, `None` for other ranks.
+fn dims5(t: &FlexTensor) -> Option<[usize; 5]> {
+    let shape = t.shape();
+    (shape.num_dims() == 5).then(|| shape.dims::<5>())
+}
+
+#[cfg(feature = "ndarray")]
+impl Conv3dOps for burn::backend::NdArray {}
+
+/// Backward step of [`Conv3dOps::gs_conv3d`] under autodiff.
+#[derive(Debug)]
+struct Conv3dBackward;
+
+impl<B: Conv3dOps> Backward<B, 2> for Conv3dBackward {
+    type State = (NodeId, NodeId, ConvOptions<3>);
+
+    fn backward(
+        self,
+        ops: Ops<Self::State, 2>,
+        grads: &mut Gradients,
+        checkpointer: &mut Checkpointer,
+    ) {
+        let [node_x, node_weight] = ops.parents;
+        let grad = grads.consume::<B>(&ops.node);
+        let (x_state, weight_state, options) = ops.state;
+        let x = checkpointer.retrieve_node_output::<FloatTensor<B>>(x_state);
+        let weight = checkpointer.retrieve_node_output::<FloatTensor<B>>(weight_state);
+        if let Some(node) = node_x {
+            let dx = B::gs_conv3d_x_grad(x.clone(), weight.clone(), grad.clone(), options.clone());
+            grads.register::<B>(node.id, dx);
+        }
+        if let Some(node) = node_weight {
+            grads.register::<B>(node.id, B::gs_conv3d_weight_grad(x, weight, grad, options));
+        }
+    }
+}
+
+/// Backward step of [`Conv3dOps::gs_conv_transpose3d`] under autodiff. The transposed
+/// convolution `y = T(x, W)` is the adjoint of `conv(., W)` with its stride and padding, so
+/// `dX = conv(dY, W)` and `dW = conv_weight_grad(input dY, output gradient x)`.
+#[derive(Debug)]
+struct ConvTranspose3dBackward;
+
+impl<B: Conv3dOps> Backward<B, 2> for ConvTranspose3dBackward {
+    type State = (NodeId, NodeId, ConvTransposeOptions<3>);
+
+    fn backward(
+        self,
+        ops: Ops<Self::State, 2>,
+        grads: &mut Gradients,
+        checkpointer: &mut Checkpointer,
+    ) {
+        let [node_x, node_weight] = ops.parents;
+        let grad = grads.consume::<B>(&ops.node);
+        let (x_state, weight_state, options) = ops.state;
+        let x = checkpointer.retrieve_node_output::<FloatTensor<B>>(x_state);
+        let weight = checkpointer.retrieve_node_output::<FloatTensor<B>>(weight_state);
+        let conv = ConvOptions::new(options.stride, options.padding, options.dilation, 1);
+        let plain = options.groups == 1;
+        if let Some(node) = node_x {
+            let direct = B::gs_conv3d(grad.clone(), weight.clone(), conv.clone());
+            let dx = if plain && direct.shape() == x.shape() {
+                direct
+            } else {
+                B::conv_transpose3d_x_backward(weight.clone(), grad.clone(), options.clone())
+            };
+            grads.register::<B>(node.id, dx);
+        }
+        if let Some(node) = node_weight {
+            let dw = if plain {
+                B::gs_conv3d_weight_grad(grad, weight, x, conv)
+            } else {
+                B::conv_transpose3d_weight_backward(x, weight, grad, options)
+            };
+            grads.register::<B>(node.id, dw);
+        }
+    }
+}
+
+impl<B: Backend + Conv3dOps, C: CheckpointStrategy> Conv3dOps for Autodiff<B, C> {
+    fn gs_conv3d(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        options: ConvOptions<3>,
+    ) -> FloatTensor<Self> {
+        match Conv3dBackward
+            .prepare::<C>([x.node(), weight.node()])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(mut prep) => {
+                let x_state = prep.checkpoint(&x);
+                let weight_state = prep.checkpoint(&weight);
+                let out =
+                    B::gs_conv3d(x.into_primitive(), weight.into_primitive(), options.clone());
+                prep.finish((x_state, weight_state, options), out)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(B::gs_conv3d(
+                x.into_primitive(),
+                weight.into_primitive(),
+                options,
+            )),
+        }
+    }
+
+    fn gs_conv_transpose3d(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        options: ConvTransposeOptions<3>,
+    ) -> FloatTensor<Self> {
+        match ConvTranspose3dBackward
+            .prepare::<C>([x.node(), weight.node()])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(mut prep) => {
+                let x_state = prep.checkpoint(&x);
+                let weight_state = prep.checkpoint(&weight);
+                let out = B::gs_conv_transpose3d(
+                    x.into_primitive(),
+                    weight.into_primitive(),
+                    options.clone(),
+                );
+                prep.finish((x_state, weight_state, options), out)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(B::gs_conv_transpose3d(
+                x.into_primitive(),
+                weight.into_primitive(),
+                options,
+            )),
+        }
+    }
+}
+
+/// Whether tensors on `device` take this module's kernels (Flex, NdArray, and autodiff over
+/// them); other backends use burn's ops.
+pub fn accelerated(device: &Device) -> bool {
+    let plain = device.clone().inner();
+    match plain.as_dispatch() {
+        DispatchDevice::Flex(_) => true,
+        #[cfg(feature = "ndarray")]
+        DispatchDevice::NdArray(_) => true,
+        _ => false,
+    }
+}
+
+/// `conv3d(x, weight)` without bias, through [`Conv3dOps`] on CPU backends (fast weight
+/// gradient) and burn's op elsewhere. Same result as `burn::tensor::module::conv3d`.
+pub fn conv3d(x: Tensor<5>, weight: Tensor<5>, options: ConvOptions<3>) -> Tensor<5> {
+    if accelerated(&x.device()) {
+        Tensor::from_dispatch(<Dispatch as Conv3dOps>::gs_conv3d(
+            x.into_dispatch(),
+            weight.into_dispatch(),
+            options,
+        ))
+    } else {
+        burn::tensor::module::conv3d(x, weight, None, options)
+    }
+}
+
+/// `conv_transpose3d(x, weight)` without bias, through [`Conv3dOps`] on CPU backends (fast
+/// gradients) and burn's op elsewhere.
+pub fn conv_transpose3d(
+    x: Tensor<5>,
+    weight: Tensor<5>,
+    options: ConvTransposeOptions<3>,
+) -> Tensor<5> {
+    if accelerated(&x.device()) {
+        Tensor::from_dispatch(<Dispatch as Conv3dOps>::gs_conv_transpose3d(
+            x.into_dispatch(),
+            weight.into_dispatch(),
+            options,
+        ))
+    } else {
+        burn::tensor::module::conv_transpose3d(x, weight, None, options)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    /// Max |a - b| relative to max |b|.
+    fn rel_err(a: Tensor<5>, b: Tensor<5>) -> f32 {
+        let scale: f32 = b.clone().abs().max().into_scalar();
+        let diff: f32 = (a - b).abs().max().into_scalar();
+        diff / scale.max(1e-6)
+    }
+
+    /// Output, dX and dW of `f` for a fixed input, kernel and output weighting `g`
+    /// (loss = sum(f(x, w) * g)).
+    fn value_and_grads(
+        device: &Device,
+        x: &Tensor<5>,
+        w: &Tensor<5>,
+        g: &Tensor<5>,
+        f: impl Fn(Tensor<5>, Tensor<5>) -> Tensor<5>,
+    ) -> (Tensor<5>, Tensor<5>, Tensor<5>) {
+        let xa = Tensor::<5>::from_data(x.to_data(), device).require_grad();
+        let wa = Tensor::<5>::from_data(w.to_data(), device).require_grad();
+        let y = f(xa.clone(), wa.clone());
+        let grads = (y.clone() * Tensor::from_data(g.to_data(), device))
+            .sum()
+            .backward();
+        let plain = Device::flex();
+        let back = |t: Tensor<5>| Tensor::<5>::from_data(t.to_data(), &plain);
+        (
+            back(y),
+            back(xa.grad(&grads).expect("dX").into()),
+            back(wa.grad(&grads).expect("dW").into()),
+        )
+    }
+
+    fn check_conv(x_shape: [usize; 5], w_shape: [usize; 5], stride: usize) {
+        let plain = Device::flex();
+        let x = Tensor::<5>::random(x_shape, Distribution::Uniform(-1.0, 1.0), &plain);
+        let w = Tensor::<5>::random(w_shape, Distribution::Uniform(-1.0, 1.0), &plain);
+        let options = ConvOptions::new([stride; 3], [1; 3], [1; 3], 1);
+        let reference = burn::tensor::module::conv3d(x.clone(), w.clone(), None, options.clone());
+        let g = reference.random_like(Distribution::Uniform(-1.0, 1.0));
+        let device = Device::flex().autodiff();
+        let ours = value_and_grads(&device, &x, &w, &g, |x, w| conv3d(x, w, options.clone()));
+        let theirs = value_and_grads(&device, &x, &w, &g, |x, w| {
+            burn::tensor::module::conv3d(x, w, None, options.clone())
+        });
+        assert_eq!(ours.0.dims(), theirs.0.dims());
+        for (name, a, b) in [
+            ("y", ours.0, theirs.0),
+            ("dX", ours.1, theirs.1),
+            ("dW", ours.2, theirs.2),
+        ] {
+            let e = rel_err(a, b);
+            assert!(
+                e < 2e-5,
+                "conv {x_shape:?} * {w_shape:?} s{stride}: {name} rel err {e}"
+            );
+        }
+    }
+
+    #[test]
+    fn conv3d_and_its_gradients_match_burn() {
+        // Odd sizes, a batch of 2, more output blocks than threads, both strides PSMNet uses.
+        check_conv([2, 3, 5, 6, 7], [4, 3, 3, 3, 3], 1);
+        check_conv([1, 4, 6, 9, 40], [5, 4, 3, 3, 3], 1);
+        check_conv([2, 3, 6, 7, 9], [4, 3, 3, 3, 3], 2);
+        check_conv([1, 2, 4, 5, 6], [1, 2, 3, 3, 3], 1);
+    }
+
+    #[test]
+    fn conv_transpose3d_and_its_gradients_match_burn() {
+        let plain = Device::flex();
+        let x = Tensor::<5>::random([2, 4, 3, 4, 5], Distribution::Uniform(-1.0, 1.0), &plain);
+        let w = Tensor::<5>::random([4, 3, 3, 3, 3], Distribution::Uniform(-1.0, 1.0), &plain);
+        let options = ConvTransposeOptions::new([2; 3], [1; 3], [1; 3], [1; 3], 1);
+        let reference =
+            burn::tensor::module::conv_transpose3d(x.clone(), w.clone(), None, options.clone());
+        assert_eq!(reference.dims(), [2, 3, 6, 8, 10]);
+        let g = reference.random_like(Distribution::Uniform(-1.0, 1.0));
+        let device = Device::flex().autodiff();
+        let ours = value_and_grads(&device, &x, &w, &g, |x, w| {
+            conv_transpose3d(x, w, options.clone())
+        });
+        let theirs = value_and_grads(&device, &x, &w, &g, |x, w| {
+            burn::tensor::module::conv_transpose3d(x, w, None, options.clone())
+        });
+        for (name, a, b) in [
+            ("y", ours.0, theirs.0),
+            ("dX", ours.1, theirs.1),
+            ("dW", ours.2, theirs.2),
+        ] {
+            let e = rel_err(a, b);
+            assert!(e < 2e-5, "conv_transpose3d: {name} rel err {e}");
+        }
+    }
+
+    #[test]
+    fn geometry_rejects_what_the_kernels_do_not_handle() {
+        let x = [1, 3, 5, 6, 7];
+        let w = [4, 3, 3, 3, 3];
+        let ok = Geometry::of_conv(x, w, &ConvOptions::new([2; 3], [1; 3], [1; 3], 1)).unwrap();
+        assert_eq!(ok.output, [3, 3, 4]);
+        assert_eq!(ok.macs(), 4 * 36 * 81);
+        assert!(Geometry::of_conv(x, w, &ConvOptions::new([1; 3], [1; 3], [2; 3], 1)).is_none());
+        assert!(Geometry::of_conv(
+            x,
+            [4, 1, 3, 3, 3],
+            &ConvOptions::new([1; 3], [1; 3], [1; 3], 3)
+        )
+        .is_none());
+        // A kernel larger than the padded input has no output.
+        assert!(Geometry::of_conv(
+            [1, 3, 1, 1, 1],
+            w,
+            &ConvOptions::new([1; 3], [0; 3], [1; 3], 1)
+        )
+        .is_none());
+    }
+}
