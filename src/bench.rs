@@ -110,10 +110,56 @@ pub struct BenchResult {
     pub gflops_at_median: f64,
     /// Peak RSS during this configuration, MiB (None where unknown).
     pub peak_rss_mib: Option<f64>,
+    /// Seconds of each stage in one extra run after the timed ones: feature extraction (both
+    /// images), cost volume, 3-D aggregation, regression (upsampling, soft-argmin).
+    pub stages_s: StageTimes,
     /// 1-minute load average before and after.
     pub load_before: Option<f64>,
     /// 1-minute load average after the runs.
     pub load_after: Option<f64>,
+}
+
+/// Where one forward spends its time (seconds per stage).
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct StageTimes {
+    /// Feature extraction of both images (2-D CNN, SPP).
+    pub features: f64,
+    /// Concatenation cost volume.
+    pub cost_volume: f64,
+    /// 3-D aggregation (dres0/dres1, hourglasses, classifiers).
+    pub aggregation: f64,
+    /// Upsampling to full resolution and disparity regression.
+    pub regression: f64,
+}
+
+/// Times each stage of one evaluation forward (burn's CPU backends run eagerly, so reading
+/// the clock after each stage's result is materialised attributes the work).
+pub fn time_stages(net: &PsmNet, left: Tensor<4>, right: Tensor<4>) -> StageTimes {
+    let [_, _, h, w] = left.dims();
+    let sync = |t: &Tensor<5>| {
+        let _ = t
+            .clone()
+            .slice(s![0..1, 0..1, 0..1, 0..1, 0..1])
+            .into_data();
+    };
+    let t0 = Instant::now();
+    let (fl, fr) = net.features(left, right);
+    let _ = fr.clone().slice(s![0..1, 0..1, 0..1, 0..1]).into_data();
+    let t1 = Instant::now();
+    let volume = net.cost_volume(fl, fr);
+    sync(&volume);
+    let t2 = Instant::now();
+    let costs = net.aggregate(volume, false);
+    let t3 = Instant::now();
+    let d = net.regress(costs, h, w);
+    let _ = d.into_iter().map(|t| t.into_data()).count();
+    let t4 = Instant::now();
+    StageTimes {
+        features: (t1 - t0).as_secs_f64(),
+        cost_volume: (t2 - t1).as_secs_f64(),
+        aggregation: (t3 - t2).as_secs_f64(),
+        regression: (t4 - t3).as_secs_f64(),
+    }
 }
 
 /// Smallest value of a slice (infinity when empty).
@@ -165,6 +211,7 @@ pub fn bench_forward(net: &PsmNet, h: usize, w: usize, runs: usize, backend: &st
     let runs_s: Vec<f64> = (0..runs.max(1)).map(|_| run()).collect();
     let min_s = min(&runs_s);
     let median_s = median(&runs_s);
+    let stages_s = time_stages(net, left.clone(), right.clone());
     let variant = net.variant();
     let gflop = forward_flop(variant, h, w, net.max_disp, net.spp_pools) / 1e9;
     BenchResult {
@@ -182,6 +229,7 @@ pub fn bench_forward(net: &PsmNet, h: usize, w: usize, runs: usize, backend: &st
         gflops_at_min: gflop / min_s,
         gflops_at_median: gflop / median_s,
         peak_rss_mib: peak_rss_bytes().map(|b| b as f64 / 1048576.0),
+        stages_s,
         load_before,
         load_after: load_average(),
     }

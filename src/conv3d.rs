@@ -34,9 +34,11 @@ use burn::prelude::*;
 use burn::tensor::{DType, TensorData};
 use rayon::prelude::*;
 
-/// One convolution's geometry: input `[n, ci, d, h, w]`, kernel `[co, ci, kd, kh, kw]`,
-/// output `[n, co, od, oh, ow]`.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// One convolution as a gather: output position `o` (per dimension) reads input coordinate
+/// `o * stride + offset` for each kernel tap's offset (out-of-range reads are zero padding).
+/// A plain convolution has offsets `t * dilation - padding`. Input `[n, ci, d, h, w]`, kernel matrix
+/// `[co, ci * taps]`, output `[n, co, od, oh, ow]`.
+#[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Geometry {
     /// Batch size.
     pub n: usize,
@@ -48,19 +50,17 @@ pub struct Geometry {
     pub input: [usize; 3],
     /// Output spatial size.
     pub output: [usize; 3],
-    /// Kernel size.
-    pub kernel: [usize; 3],
     /// Stride.
     pub stride: [usize; 3],
-    /// Zero padding at the start of each dimension (the end padding follows from the sizes).
-    pub padding: [usize; 3],
+    /// Input offset of each kernel tap, per dimension.
+    pub offsets: [Vec<isize>; 3],
 }
 
 impl Geometry {
     /// The geometry of `conv3d(x, w, options)`, or `None` when the fast path does not apply
-    /// (groups or dilation other than 1, or an empty output).
+    /// (groups other than 1, or an empty output).
     pub fn of_conv(x: [usize; 5], w: [usize; 5], options: &ConvOptions<3>) -> Option<Self> {
-        if options.groups != 1 || options.dilation != [1, 1, 1] || w[1] != x[1] {
+        if options.groups != 1 || w[1] != x[1] {
             return None;
         }
         let padding = options.padding_begin();
@@ -68,30 +68,35 @@ impl Geometry {
         let mut output = [0; 3];
         for i in 0..3 {
             let span = x[2 + i] + padding[i] + end[i];
-            if span < w[2 + i] || options.stride[i] == 0 {
+            let reach = options.dilation[i] * (w[2 + i].max(1) - 1) + 1;
+            if span < reach || options.stride[i] == 0 || w[2 + i] == 0 {
                 return None;
             }
-            output[i] = (span - w[2 + i]) / options.stride[i] + 1;
+            output[i] = (span - reach) / options.stride[i] + 1;
         }
+        let offsets = std::array::from_fn(|i| {
+            (0..w[2 + i])
+                .map(|t| (t * options.dilation[i]) as isize - padding[i] as isize)
+                .collect()
+        });
         Some(Self {
             n: x[0],
             ci: x[1],
             co: w[0],
             input: [x[2], x[3], x[4]],
             output,
-            kernel: [w[2], w[3], w[4]],
             stride: options.stride,
-            padding,
+            offsets,
         })
     }
 
-    fn kernel_volume(&self) -> usize {
-        self.kernel.iter().product()
+    fn taps(&self) -> usize {
+        self.offsets.iter().map(Vec::len).product()
     }
 
     /// Rows of the im2col matrix: one per (input channel, kernel tap).
     fn rows(&self) -> usize {
-        self.ci * self.kernel_volume()
+        self.ci * self.taps()
     }
 
     fn in_len(&self) -> usize {
@@ -127,15 +132,30 @@ impl SharedMut {
     }
 }
 
+/// Output indices `[lo, hi)` (of `n_out`) whose input coordinate `o * stride + offset` lies
+/// inside `0 .. n_in`.
+fn valid_range(offset: isize, stride: usize, n_in: usize, n_out: usize) -> (usize, usize) {
+    let lo = if offset < 0 {
+        ((-offset) as usize).div_ceil(stride)
+    } else {
+        0
+    };
+    let last = n_in as isize - 1 - offset;
+    let hi = if last < 0 {
+        0
+    } else {
+        (last as usize / stride + 1).min(n_out)
+    };
+    (lo.min(hi), hi)
+}
+
 /// Fills `col` (`rows x len`, row-major) with the input values under each kernel tap for the
 /// output positions `start .. start + len` (linear over od, oh, ow) of one batch item `x`
 /// (`[ci, d, h, w]`). Taps in the padding read 0.
 fn im2col(g: &Geometry, x: &[f32], start: usize, len: usize, col: &mut [f32]) {
     let [_, oh_n, ow_n] = g.output;
     let [id_n, ih_n, iw_n] = g.input;
-    let [kd_n, kh_n, kw_n] = g.kernel;
     let [sd, sh, sw] = g.stride;
-    let [pd, ph, pw] = g.padding;
     // Row segments of the block: (od, oh, ow0, ow1, offset in block).
     let mut segments = Vec::with_capacity(len / ow_n + 2);
     let (mut pos, mut j) = (start, 0);
@@ -151,32 +171,33 @@ fn im2col(g: &Geometry, x: &[f32], start: usize, len: usize, col: &mut [f32]) {
     let mut r = 0;
     for ci in 0..g.ci {
         let xc = &x[ci * in_len..(ci + 1) * in_len];
-        for kd in 0..kd_n {
-            for kh in 0..kh_n {
-                for kw in 0..kw_n {
+        for &fd in &g.offsets[0] {
+            for &fh in &g.offsets[1] {
+                for &fw in &g.offsets[2] {
                     let dst = &mut col[r * len..(r + 1) * len];
                     r += 1;
-                    // Output columns whose input column lies inside the image: [lo, hi).
-                    let lo = pw.saturating_sub(kw).div_ceil(sw);
-                    let hi = if iw_n + pw > kw {
-                        ((iw_n + pw - kw - 1) / sw + 1).min(ow_n)
-                    } else {
-                        0
-                    };
+                    let (lo, hi) = valid_range(fw, sw, iw_n, ow_n);
                     for &(od, oh, ow0, ow1, j0) in &segments {
                         let out = &mut dst[j0..j0 + (ow1 - ow0)];
-                        let id = (od * sd + kd).wrapping_sub(pd);
-                        let ih = (oh * sh + kh).wrapping_sub(ph);
-                        if id >= id_n || ih >= ih_n || lo >= hi {
+                        let id = (od * sd) as isize + fd;
+                        let ih = (oh * sh) as isize + fh;
+                        if id < 0
+                            || ih < 0
+                            || id as usize >= id_n
+                            || ih as usize >= ih_n
+                            || lo >= hi
+                        {
                             out.fill(0.0);
                             continue;
                         }
-                        let src = &xc[(id * ih_n + ih) * iw_n..(id * ih_n + ih + 1) * iw_n];
+                        let row = (id as usize * ih_n + ih as usize) * iw_n;
+                        let src = &xc[row..row + iw_n];
                         let (a, b) = (lo.clamp(ow0, ow1), hi.clamp(ow0, ow1));
                         out[..a - ow0].fill(0.0);
                         out[b - ow0..].fill(0.0);
                         if a < b {
-                            let first = a * sw + kw - pw;
+                            let first = (a * sw) as isize + fw;
+                            let first = first as usize;
                             let inner = &mut out[a - ow0..b - ow0];
                             if sw == 1 {
                                 inner.copy_from_slice(&src[first..first + (b - a)]);
@@ -452,10 +473,15 @@ fn flex_x_grad(
     dy: &FlexTensor,
     options: &ConvOptions<3>,
 ) -> Option<FlexTensor> {
-    if options.stride != [1, 1, 1] || options.dilation != [1, 1, 1] || options.groups != 1 {
+    if options.dilation != [1, 1, 1] || options.groups != 1 {
         return None;
     }
     let xd = dims5(x)?;
+    if options.stride != [1, 1, 1] {
+        // burn-flex's transposed convolution computes this one as fast (measured with
+        // `bench --conv-ops`), so strided dX stays with burn.
+        return None;
+    }
     let ((ws, wd), (gs, gd)) = (f32_data(w)?, f32_data(dy)?);
     let [co, ci, kd, kh, kw] = wd;
     let k = [kd, kh, kw];
@@ -705,10 +731,20 @@ mod tests {
     }
 
     fn check_conv(x_shape: [usize; 5], w_shape: [usize; 5], stride: usize) {
+        check_conv_dilated(x_shape, w_shape, stride, 1, 1);
+    }
+
+    fn check_conv_dilated(
+        x_shape: [usize; 5],
+        w_shape: [usize; 5],
+        stride: usize,
+        padding: usize,
+        dilation: usize,
+    ) {
         let plain = Device::flex();
         let x = Tensor::<5>::random(x_shape, Distribution::Uniform(-1.0, 1.0), &plain);
         let w = Tensor::<5>::random(w_shape, Distribution::Uniform(-1.0, 1.0), &plain);
-        let options = ConvOptions::new([stride; 3], [1; 3], [1; 3], 1);
+        let options = ConvOptions::new([stride; 3], [padding; 3], [dilation; 3], 1);
         let reference = burn::tensor::module::conv3d(x.clone(), w.clone(), None, options.clone());
         let g = reference.random_like(Distribution::Uniform(-1.0, 1.0));
         let device = Device::flex().autodiff();
@@ -717,6 +753,18 @@ mod tests {
             burn::tensor::module::conv3d(x, w, None, options.clone())
         });
         assert_eq!(ours.0.dims(), theirs.0.dims());
+        // The kernels themselves, called directly on the raw values.
+        let values = |t: &Tensor<5>| t.to_data().into_vec::<f32>().unwrap();
+        let geometry = Geometry::of_conv(x_shape, w_shape, &options).expect("fast path applies");
+        let direct_y = conv3d_forward(&geometry, &values(&x), &values(&w));
+        let direct_dw = conv3d_weight_grad(&geometry, &values(&x), &values(&g));
+        let as_tensor = |v: Vec<f32>, like: &Tensor<5>| {
+            Tensor::<5>::from_data(TensorData::new(v, like.dims()), &plain)
+        };
+        let e = rel_err(as_tensor(direct_y, &theirs.0), theirs.0.clone());
+        assert!(e < 2e-5, "conv3d_forward {x_shape:?}: rel err {e}");
+        let e = rel_err(as_tensor(direct_dw, &theirs.2), theirs.2.clone());
+        assert!(e < 2e-5, "conv3d_weight_grad {x_shape:?}: rel err {e}");
         for (name, a, b) in [
             ("y", ours.0, theirs.0),
             ("dX", ours.1, theirs.1),
@@ -737,6 +785,9 @@ mod tests {
         check_conv([1, 4, 6, 9, 40], [5, 4, 3, 3, 3], 1);
         check_conv([2, 3, 6, 7, 9], [4, 3, 3, 3, 3], 2);
         check_conv([1, 2, 4, 5, 6], [1, 2, 3, 3, 3], 1);
+        // Dilation 2 (PSMNet's layer4 in 2-D), a 1x3x3 kernel (how 2-D convolutions run here).
+        check_conv_dilated([1, 3, 5, 8, 9], [4, 3, 3, 3, 3], 1, 2, 2);
+        check_conv_dilated([1, 3, 1, 8, 9], [4, 3, 1, 3, 3], 2, 0, 1);
     }
 
     #[test]
@@ -773,7 +824,11 @@ mod tests {
         let ok = Geometry::of_conv(x, w, &ConvOptions::new([2; 3], [1; 3], [1; 3], 1)).unwrap();
         assert_eq!(ok.output, [3, 3, 4]);
         assert_eq!(ok.macs(), 4 * 36 * 81);
-        assert!(Geometry::of_conv(x, w, &ConvOptions::new([1; 3], [1; 3], [2; 3], 1)).is_none());
+        assert_eq!(ok.offsets[0], vec![-1, 0, 1]);
+        let dilated =
+            Geometry::of_conv(x, w, &ConvOptions::new([1; 3], [2; 3], [2; 3], 1)).unwrap();
+        assert_eq!(dilated.output, [5, 6, 7]);
+        assert_eq!(dilated.offsets[2], vec![-2, 0, 2]);
         assert!(Geometry::of_conv(
             x,
             [4, 1, 3, 3, 3],

@@ -189,8 +189,6 @@ impl FeatureExtraction {
         let b2 = self.branch2.forward(skip.clone(), [h, w], ac);
         let b1 = self.branch1.forward(skip.clone(), [h, w], ac);
         let cat = Tensor::cat(vec![raw, skip, b4, b3, b2, b1], 1);
-        self.lastconv
-            .conv
-            .forward(self.lastconv.convbn.forward_relu(cat))
+        crate::layers::conv2d_fast(&self.lastconv.conv, self.lastconv.convbn.forward_relu(cat))
     }
 }

@@ -24,6 +24,28 @@ pub fn conv3d_fast(conv: &Conv3d, x: Tensor<5>) -> Tensor<5> {
     crate::conv3d::conv3d(x, conv.weight.val(), options)
 }
 
+/// Runs a bias-free `Conv2d` module as a depth-1 [`crate::conv3d::conv3d`] (fast CPU kernels
+/// and weight gradient, measured in `bench --train`); other configurations take the module's
+/// own forward.
+pub fn conv2d_fast(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    let (top, left, bottom, right) = match conv.padding {
+        PaddingConfig2d::Explicit(t, l, b, r) => (t, l, b, r),
+        PaddingConfig2d::Valid => (0, 0, 0, 0),
+        _ => return conv.forward(x),
+    };
+    if conv.bias.is_some() {
+        return conv.forward(x);
+    }
+    let options = ConvOptions::new_with_padding(
+        [1, conv.stride[0], conv.stride[1]],
+        [(0, 0), (top, bottom), (left, right)],
+        [1, conv.dilation[0], conv.dilation[1]],
+        conv.groups,
+    );
+    let weight = conv.weight.val().unsqueeze_dim::<5>(2);
+    crate::conv3d::conv3d(x.unsqueeze_dim::<5>(2), weight, options).squeeze_dim::<4>(2)
+}
+
 /// Runs a bias-free `ConvTranspose3d` module through [`crate::conv3d::conv_transpose3d`]
 /// (fast CPU gradients).
 pub fn conv_transpose3d_fast(conv: &ConvTranspose3d, x: Tensor<5>) -> Tensor<5> {
@@ -84,7 +106,7 @@ impl ConvBn2d {
 
     /// conv then BN (no activation).
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        self.bn.forward(self.conv.forward(x))
+        self.bn.forward(conv2d_fast(&self.conv, x))
     }
 
     /// conv, BN, ReLU.

@@ -1085,6 +1085,11 @@ fn bench(a: BenchArgs) -> Result<()> {
                     r.load_before,
                     r.load_after
                 );
+                let st = r.stages_s;
+                println!(
+                    "  stages: features {:.2} s, cost volume {:.2} s, aggregation {:.2} s, regression {:.2} s",
+                    st.features, st.cost_volume, st.aggregation, st.regression
+                );
             }
         }
     }
