@@ -754,7 +754,7 @@ mod tests {
         });
         assert_eq!(ours.0.dims(), theirs.0.dims());
         // The kernels themselves, called directly on the raw values.
-        let values = |t: &Tensor<5>| t.to_data().into_vec::<f32>().unwrap();
+        let values = |t: &Tensor<5>| t.to_data().try_into_vec::<f32>().unwrap();
         let geometry = Geometry::of_conv(x_shape, w_shape, &options).expect("fast path applies");
         let direct_y = conv3d_forward(&geometry, &values(&x), &values(&w));
         let direct_dw = conv3d_weight_grad(&geometry, &values(&x), &values(&g));
