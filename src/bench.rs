@@ -152,7 +152,9 @@ pub fn time_stages(net: &PsmNet, left: Tensor<4>, right: Tensor<4>) -> StageTime
     let costs = net.aggregate(volume, false);
     let t3 = Instant::now();
     let d = net.regress(costs, h, w);
-    let _ = d.into_iter().map(|t| t.into_data()).count();
+    for t in d {
+        let _ = t.into_data();
+    }
     let t4 = Instant::now();
     StageTimes {
         features: (t1 - t0).as_secs_f64(),
@@ -331,7 +333,9 @@ pub fn bench_conv_ops(runs: usize) -> Vec<ConvOpBench> {
         std::hint::black_box(out.as_slice::<f32>().map(|s| s[0]));
         t.elapsed().as_secs_f64()
     };
-    let cases: [(&str, [usize; 5], [usize; 5], usize, bool); 6] = [
+    // (layer, input, kernel, stride, transposed)
+    type Case = (&'static str, [usize; 5], [usize; 5], usize, bool);
+    let cases: [Case; 6] = [
         (
             "dres0.0 64->32",
             [1, 64, 48, 64, 128],
@@ -453,11 +457,8 @@ pub fn bench_conv_ops(runs: usize) -> Vec<ConvOpBench> {
             burn_s[i] = [min(&a), median(&a)];
             ours_s[i] = [min(&b), median(&b)];
         }
-        let (co, ci) = if transposed {
-            (kernel[0], kernel[1])
-        } else {
-            (kernel[0], kernel[1])
-        };
+        // Both kernel layouts hold the two channel counts in their first two dims.
+        let (co, ci) = (kernel[0], kernel[1]);
         let positions: usize = if transposed {
             input[2..].iter().product()
         } else {

@@ -725,8 +725,8 @@ mod tests {
         let back = |t: Tensor<5>| Tensor::<5>::from_data(t.to_data(), &plain);
         (
             back(y),
-            back(xa.grad(&grads).expect("dX").into()),
-            back(wa.grad(&grads).expect("dW").into()),
+            back(xa.grad(&grads).expect("dX")),
+            back(wa.grad(&grads).expect("dW")),
         )
     }
 

@@ -1098,12 +1098,11 @@ fn bench(a: BenchArgs) -> Result<()> {
             if a.json {
                 println!("{}", json!({"mode": "conv-op", "result": r}));
             } else {
-                let names = ["forward", "dX", "dW"];
-                for i in 0..3 {
+                for (i, name) in ["forward", "dX", "dW"].into_iter().enumerate() {
                     println!(
                         "{:<30} {:<8} {:>6.2} GFLOP  burn {:.3}/{:.3} s ({:.1} GFLOP/s)  ours {:.3}/{:.3} s ({:.1} GFLOP/s)  speed-up {:.2}x (median)",
                         r.layer,
-                        names[i],
+                        name,
                         r.gflop,
                         r.burn_s[i][0],
                         r.burn_s[i][1],
