@@ -17,7 +17,12 @@
 //! It plugs into burn as a backend extension (`Conv3dOps`): Flex runs these kernels, NdArray
 //! runs burn's own ops, and the `Autodiff` implementation records a backward step that calls
 //! them. Any other backend (wgpu) takes burn's `conv3d` unchanged, so the model runs anywhere.
-//! Only f32, groups 1 and dilation 1 take the fast path; anything else falls back to burn.
+//! Only f32 and groups 1 take the fast path (stride-1 for the kernels' own dX); anything
+//! else falls back to burn.
+
+// burn-ndarray is deprecated in burn 0.22, and the extension must still name it for users who
+// build with the `ndarray` feature.
+#![allow(deprecated)]
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
