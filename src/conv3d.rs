@@ -12,7 +12,11 @@
 //! - the forward with the same blocked im2col + GEMM, written straight into the output;
 //! - the transposed convolution's gradients through the same kernels (its dX is a strided
 //!   convolution, its dW a convolution weight gradient with the roles of input and output
-//!   gradient swapped).
+//!   gradient swapped);
+//! - 2-D convolutions too, as depth-1 3-D ones (`layers::conv2d_fast`).
+//!
+//! `guided-stereo bench --conv-ops` times each PSMNet layer against burn-flex's op (README
+//! "Speed": dW 3.6-5x faster, stride-1 dX 1.5-3.5x, forward 1.4-1.6x).
 //!
 //! It plugs into burn as a backend extension (`Conv3dOps`): Flex runs these kernels, NdArray
 //! runs burn's own ops, and the `Autodiff` implementation records a backward step that calls
