@@ -16,7 +16,7 @@
 //! - 2-D convolutions too, as depth-1 3-D ones (`layers::conv2d_fast`).
 //!
 //! `guided-stereo bench --conv-ops` times each PSMNet layer against burn-flex's op (README
-//! "Speed": dW 3.6-5x faster, stride-1 dX 1.5-3.5x, forward 1.4-1.6x).
+//! "Speed": dW 2.5-5x faster, stride-1 dX 1.5-3.5x, forward 1.4-1.6x).
 //!
 //! It plugs into burn as a backend extension (`Conv3dOps`): Flex runs these kernels, NdArray
 //! runs burn's own ops, and the `Autodiff` implementation records a backward step that calls
