@@ -99,6 +99,7 @@ fn warping_loss_is_near_zero_for_the_true_disparity_and_larger_for_a_wrong_one()
             min_disp: 2.0,
             max_disp: 20.0,
             layers: 3,
+            weak_texture: 0.0,
         },
         11,
     );
@@ -244,6 +245,18 @@ fn an_interrupted_and_resumed_run_ends_with_the_same_weights() {
             .find(|(n, _)| n == &format!("net.{name}"))
             .unwrap();
         assert!(v == w, "{name} differs after loading model.bpk");
+    }
+    // A later stage of a recipe starts from it: `init = ".../model.bpk"`.
+    let mut stage2 = tiny("");
+    stage2.model.init = bpk.display().to_string();
+    let c = tempfile::tempdir().unwrap();
+    let w2 = weights_of(&Trainer::new(stage2, c.path(), false).unwrap());
+    for (name, v) in &loaded {
+        let (_, w) = w2
+            .iter()
+            .find(|(n, _)| n == &format!("net.{name}"))
+            .unwrap();
+        assert!(v == w, "{name}: stage 2 does not start from model.bpk");
     }
     // The log has one line per step, none repeated.
     let log = std::fs::read_to_string(b.path().join("metrics.jsonl")).unwrap();

@@ -36,6 +36,14 @@ pub struct SyntheticConfig {
     pub max_disp: f32,
     /// Number of foreground layers.
     pub layers: usize,
+    /// Probability that a surface (the background or a layer) is weakly textured: almost
+    /// uniform colour with faint noise, like walls, road and car bodies in real scenes. Such
+    /// surfaces are where stereo matching is ambiguous and sparsity expansion covers large
+    /// regions, i.e. where guidance carries information the images do not; without them
+    /// (0, the default and the first checkpoint's setting) a network has little reason to
+    /// learn to read the guidance.
+    #[serde(default)]
+    pub weak_texture: f32,
 }
 
 impl Default for SyntheticConfig {
@@ -46,6 +54,7 @@ impl Default for SyntheticConfig {
             min_disp: 4.0,
             max_disp: 120.0,
             layers: 6,
+            weak_texture: 0.0,
         }
     }
 }
@@ -110,6 +119,19 @@ impl Texture {
         }
         out.map(|v| v.clamp(0.0, 1.0))
     }
+
+    /// Turns the texture into a weak one: faint noise (amplitude 0.004-0.02, i.e. 1-5 grey
+    /// levels) and faint low-frequency shading, the base colour kept.
+    fn weaken(&mut self, rng: &mut SplitMix64) {
+        let mut u = || (rng.next_u64() >> 40) as f32 / (1u64 << 24) as f32;
+        self.noise_amp = 0.004 + 0.016 * u();
+        let shade = 0.02 * u();
+        for wave in &mut self.waves {
+            wave.0 *= 0.1;
+            wave.1 *= 0.1;
+            wave.3 = [shade; 3];
+        }
+    }
 }
 
 #[derive(Debug, Clone)]
@@ -167,6 +189,21 @@ pub fn generate(config: &SyntheticConfig, seed: u64) -> SyntheticPair {
             (d, shape, Texture::random(&mut rng))
         })
         .collect();
+    // Weak textures come from a separate random stream, so that `weak_texture = 0` gives
+    // exactly the scenes of the generator without the option.
+    let mut bg_tex = bg_tex;
+    if config.weak_texture > 0.0 {
+        let mut weak = SplitMix64(seed ^ 0x3EA6_7E47_03E5);
+        let mut maybe = |t: &mut Texture| {
+            if u(&mut weak) < config.weak_texture {
+                t.weaken(&mut weak);
+            }
+        };
+        maybe(&mut bg_tex);
+        for l in &mut layers {
+            maybe(&mut l.2);
+        }
+    }
     layers.sort_by(|a, b| a.0.total_cmp(&b.0));
     let bg_disp = |y: f32| bg_top + (bg_bottom - bg_top) * y / (h.max(2) - 1) as f32;
 
@@ -225,6 +262,7 @@ mod tests {
             min_disp: 2.0,
             max_disp: 30.0,
             layers: 3,
+            weak_texture: 0.0,
         };
         let a = generate(&cfg, 3);
         assert_eq!(a, generate(&cfg, 3));
@@ -233,5 +271,46 @@ mod tests {
         assert!(a.left.data.iter().all(|&v| (0.0..=1.0).contains(&v)));
         // Texture, not flat colour: neighbouring pixels differ somewhere.
         assert!(a.left.data.windows(6).any(|p| (p[0] - p[3]).abs() > 0.02));
+    }
+
+    #[test]
+    fn weak_textures_keep_the_geometry_and_let_expansion_cover_more() {
+        use crate::guidance::expansion::cross_expand;
+        use crate::guidance::hints::SparseHints;
+        let cfg = SyntheticConfig {
+            width: 160,
+            height: 96,
+            min_disp: 2.0,
+            max_disp: 30.0,
+            layers: 3,
+            weak_texture: 0.0,
+        };
+        let weak_cfg = SyntheticConfig {
+            weak_texture: 1.0,
+            ..cfg
+        };
+        let coverage = |p: &SyntheticPair| {
+            let hints = SparseHints::sample_from_gt(&p.disparity, 0.05, 1).unwrap();
+            let rgb: Vec<u8> = p
+                .left
+                .data
+                .iter()
+                .map(|v| (v * 255.0).round() as u8)
+                .collect();
+            let f = cross_expand(&rgb, &hints, 15.0, 30).unwrap();
+            f.disp.iter().filter(|&&d| d > 0.0).count() as f64 / f.disp.len() as f64
+        };
+        let mut sums = (0.0, 0.0);
+        for seed in 0..4 {
+            let (a, b) = (generate(&cfg, seed), generate(&weak_cfg, seed));
+            assert_eq!(a.disparity, b.disparity, "scene {seed}: geometry changed");
+            assert_ne!(a.left, b.left);
+            sums.0 += coverage(&a);
+            sums.1 += coverage(&b);
+        }
+        // Measured: 5 % hints cover 62 % of textured scenes and all but a few pixels of weak
+        // ones (tau 15, L 30).
+        let (a, b) = (sums.0 / 4.0, sums.1 / 4.0);
+        assert!(b > 0.95 && b > a + 0.2, "coverage {a} -> {b}");
     }
 }

@@ -60,7 +60,8 @@ pub struct ModelSection {
     /// SPP pool sizes (small values for small crops).
     #[serde(default = "default_pools")]
     pub spp_pools: [usize; 4],
-    /// Initial weights: `kitti2015` (bundled), `random`, or a weight file.
+    /// Initial weights: `kitti2015` (bundled), `random`, a weight file (`.safetensors`, an
+    /// official `.tar`/`.pth`), or another run's `model.bpk` (a recipe in stages).
     #[serde(default = "default_init")]
     pub init: String,
     /// Parts that are not trained: `feature_extraction`, `aggregation`, `guidance`.

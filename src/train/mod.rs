@@ -171,7 +171,10 @@ pub fn build_model(cfg: &TrainConfig, device: &Device) -> Result<GuidedPsmNet> {
         )?,
         path => {
             let p = Path::new(path);
-            if crate::inference::is_pytorch_checkpoint(p) {
+            if p.extension().is_some_and(|e| e == "bpk") {
+                // Another run's checkpoint (a later stage of a recipe starts from an earlier one).
+                weights::load_training_checkpoint(net, p, device)?
+            } else if crate::inference::is_pytorch_checkpoint(p) {
                 weights::import_pytorch(net, p)?.0
             } else {
                 weights::load_safetensors(net, p)?
