@@ -9,8 +9,22 @@
 //! burn's `interpolate`, whose backward pass burn-ndarray does not implement: with matmuls the
 //! network trains on every backend.
 
+use std::borrow::Cow;
+
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::autodiff::NodeId;
+use burn::backend::flex::FlexTensor;
+use burn::backend::tensor::FloatTensor;
+use burn::backend::TensorMetadata;
+use burn::backend::{
+    backend_extension, Autodiff, AutodiffBackend, Backend, Dispatch, DispatchDevice, Flex,
+};
 use burn::prelude::*;
 use burn::tensor::activation::softmax;
+use burn::tensor::DType;
 
 /// Source coordinate of output index `dst` for 1-D linear resizing `n_in -> n_out`,
 /// with PyTorch's conventions for `align_corners`.
@@ -112,23 +126,139 @@ pub fn disparity_regression(cost: Tensor<4>) -> Tensor<3> {
 
 /// Cost before upsampling -> full-resolution disparity `[B, H, W]`.
 ///
-/// Inference on burn-flex (no autodiff) takes [`regress_fused`], which never builds the
-/// `[B, D, H, W]` volume (25 M values at 256x512: 0.67 s of a 3.8 s forward went to the matmuls,
-/// softmax and sum over it); training and the other backends take the differentiable
-/// composition of [`upsample_cost`] and [`disparity_regression`]. Both compute the same
-/// function (test `fused_regression_equals_the_differentiable_one`).
+/// On burn-flex, with or without autodiff, this is one fused operation ([`RegressionOps`]:
+/// [`regress_fused`] forward, [`regress_fused_backward`] backward) that never builds the
+/// `[B, D, H, W]` volume: 25 M values at 256x512, of which the differentiable composition
+/// keeps three per head for its backward pass (upsampled cost, softmax, product): ~0.9 GiB
+/// of a training step's peak, and 0.67 s of a 3.8 s forward went to the matmuls, softmax
+/// and sum over it. Other backends take the composition of [`upsample_cost`] and
+/// [`disparity_regression`]. Both compute the same function and gradient (tests
+/// `fused_regression_equals_the_differentiable_one`, `fused_regression_gradient_matches`).
 pub fn regress(cost: Tensor<5>, size: [usize; 3], align_corners: bool) -> Tensor<3> {
-    let device = cost.device();
-    if matches!(device.as_dispatch(), burn::backend::DispatchDevice::Flex(_)) {
-        let dims = cost.dims();
-        if let Ok(values) = cost.clone().into_data().try_into_vec::<f32>() {
-            let [b, _, _, _, _] = dims;
-            let [_, h, w] = size;
-            let out = regress_fused(&values, dims, size, align_corners);
-            return Tensor::from_data(TensorData::new(out, [b, h, w]), &device);
-        }
+    let plain = cost.device().inner();
+    if matches!(plain.as_dispatch(), DispatchDevice::Flex(_)) && cost.dtype() == DType::F32 {
+        return Tensor::from_dispatch(<Dispatch as RegressionOps>::gs_regress(
+            cost.into_dispatch(),
+            RegressShape {
+                size,
+                align_corners,
+            },
+        ));
     }
     disparity_regression(upsample_cost(cost, size, align_corners))
+}
+
+/// Output size and convention of the fused regression (one value, so that the backend
+/// extension passes it as one argument).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct RegressShape {
+    /// `[D, H, W]` of the upsampled volume.
+    pub size: [usize; 3],
+    /// Upsampling convention.
+    pub align_corners: bool,
+}
+
+/// Backend operations behind the fused [`regress`]: burn-flex runs the kernels of this
+/// module, autodiff over it records [`RegressBackward`]; other backends are not routed here.
+#[backend_extension(Flex, Autodiff)]
+pub trait RegressionOps: Backend {
+    /// Cost `[B, 1, D4, H4, W4]` -> disparity `[B, H, W]` (upsampling, softmax, soft-argmin).
+    fn gs_regress(cost: FloatTensor<Self>, shape: RegressShape) -> FloatTensor<Self>;
+
+    /// Gradient of [`RegressionOps::gs_regress`] with respect to the cost, given the
+    /// gradient of its output.
+    fn gs_regress_backward(
+        cost: FloatTensor<Self>,
+        output_grad: FloatTensor<Self>,
+        shape: RegressShape,
+    ) -> FloatTensor<Self>;
+}
+
+/// The values of a Flex tensor, row-major (a view when it is contiguous).
+fn flex_values(t: &FlexTensor) -> Cow<'_, [f32]> {
+    match t.as_slice::<f32>() {
+        Some(v) => Cow::Borrowed(v),
+        None => Cow::Owned(
+            t.to_contiguous()
+                .as_slice::<f32>()
+                .map(<[f32]>::to_vec)
+                .unwrap_or_default(),
+        ),
+    }
+}
+
+impl RegressionOps for Flex {
+    fn gs_regress(cost: FlexTensor, shape: RegressShape) -> FlexTensor {
+        let (values, dims) = (flex_values(&cost), cost.shape().dims::<5>());
+        let [_, h, w] = shape.size;
+        let out = regress_fused(&values, dims, shape.size, shape.align_corners);
+        FlexTensor::from_data(TensorData::new(out, [dims[0], h, w]))
+    }
+
+    fn gs_regress_backward(
+        cost: FlexTensor,
+        output_grad: FlexTensor,
+        shape: RegressShape,
+    ) -> FlexTensor {
+        let (values, dims) = (flex_values(&cost), cost.shape().dims::<5>());
+        let grad = flex_values(&output_grad);
+        let out = regress_fused_backward(&values, dims, &grad, shape.size, shape.align_corners);
+        FlexTensor::from_data(TensorData::new(out, dims))
+    }
+}
+
+/// Backward step of [`RegressionOps::gs_regress`] under autodiff: keeps only the small
+/// quarter-resolution cost and recomputes the per-pixel softmax from it.
+#[derive(Debug)]
+struct RegressBackward;
+
+impl<B: RegressionOps> Backward<B, 1> for RegressBackward {
+    type State = (NodeId, RegressShape);
+
+    fn backward(
+        self,
+        ops: Ops<Self::State, 1>,
+        grads: &mut Gradients,
+        checkpointer: &mut Checkpointer,
+    ) {
+        let [node] = ops.parents;
+        let grad = grads.consume::<B>(&ops.node);
+        let (state, shape) = ops.state;
+        let cost = checkpointer.retrieve_node_output::<FloatTensor<B>>(state);
+        if let Some(node) = node {
+            grads.register::<B>(node.id, B::gs_regress_backward(cost, grad, shape));
+        }
+    }
+}
+
+impl<B: Backend + RegressionOps, C: CheckpointStrategy> RegressionOps for Autodiff<B, C> {
+    fn gs_regress(cost: FloatTensor<Self>, shape: RegressShape) -> FloatTensor<Self> {
+        match RegressBackward
+            .prepare::<C>([cost.node()])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(mut prep) => {
+                let state = prep.checkpoint(&cost);
+                let out = B::gs_regress(cost.into_primitive(), shape);
+                prep.finish((state, shape), out)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(B::gs_regress(cost.into_primitive(), shape)),
+        }
+    }
+
+    fn gs_regress_backward(
+        cost: FloatTensor<Self>,
+        output_grad: FloatTensor<Self>,
+        shape: RegressShape,
+    ) -> FloatTensor<Self> {
+        // Not differentiated again (no second-order training here): an untracked result.
+        <Self as AutodiffBackend>::from_inner(B::gs_regress_backward(
+            cost.into_primitive(),
+            output_grad.into_primitive(),
+            shape,
+        ))
+    }
 }
 
 /// Trilinear upsampling of `cost` (`[B, 1, D4, H4, W4]`, values row-major) to `size` = `[D, H,
@@ -178,6 +308,88 @@ pub fn regress_fused(
             }
         },
     );
+    out
+}
+
+/// Gradient of [`regress_fused`] with respect to `cost`, given `grad` (`[B, H, W]`) of its
+/// output. Per output pixel the forward is recomputed (coarse levels, fine levels, softmax
+/// `p`); `d out / d fine_l = p_l (l - out)` is then carried back through the linear
+/// interpolation along D, along W (into a per-row buffer) and along H (rows added into the
+/// coarse rows they read). Rows run in parallel, then coarse planes.
+pub fn regress_fused_backward(
+    cost: &[f32],
+    dims: [usize; 5],
+    grad: &[f32],
+    size: [usize; 3],
+    align_corners: bool,
+) -> Vec<f32> {
+    use rayon::prelude::*;
+    let [b, _, d4, h4, w4] = dims;
+    let [d, h, w] = size;
+    let dt = linear_taps(d4, d, align_corners);
+    let ht = linear_taps(h4, h, align_corners);
+    let wt = linear_taps(w4, w, align_corners);
+    let plane = h4 * w4;
+    // rows[(bi * h + y)][k][x4]: the gradient of output row y w.r.t. coarse level k,
+    // already carried back along W, before the H interpolation.
+    let mut rows = vec![0f32; b * h * d4 * w4];
+    rows.par_chunks_mut(d4 * w4).enumerate().for_each_init(
+        || (vec![0f32; d4], vec![0f32; d], vec![0f32; d4]),
+        |(coarse, fine, gcoarse), (row, acc)| {
+            let (bi, y) = (row / h, row % h);
+            let (y0, y1, ly) = ht[y];
+            let vol = &cost[bi * d4 * plane..(bi + 1) * d4 * plane];
+            for x in 0..w {
+                let g = grad[row * w + x];
+                if g == 0.0 {
+                    continue;
+                }
+                let (x0, x1, lx) = wt[x];
+                for (k, c) in coarse.iter_mut().enumerate() {
+                    let p = &vol[k * plane..];
+                    let top = (1.0 - lx) * p[y0 * w4 + x0] + lx * p[y0 * w4 + x1];
+                    let bottom = (1.0 - lx) * p[y1 * w4 + x0] + lx * p[y1 * w4 + x1];
+                    *c = (1.0 - ly) * top + ly * bottom;
+                }
+                let mut max = f32::NEG_INFINITY;
+                for (f, &(k0, k1, l)) in fine.iter_mut().zip(&dt) {
+                    *f = (1.0 - l) * coarse[k0] + l * coarse[k1];
+                    max = max.max(*f);
+                }
+                let (mut num, mut den) = (0f32, 0f32);
+                for (level, f) in fine.iter_mut().enumerate() {
+                    *f = (*f - max).exp();
+                    num += level as f32 * *f;
+                    den += *f;
+                }
+                let out = num / den;
+                let scale = g / den;
+                gcoarse.fill(0.0);
+                for (level, (&e, &(k0, k1, l))) in fine.iter().zip(&dt).enumerate() {
+                    let gl = scale * e * (level as f32 - out);
+                    gcoarse[k0] += (1.0 - l) * gl;
+                    gcoarse[k1] += l * gl;
+                }
+                for (k, &gk) in gcoarse.iter().enumerate() {
+                    acc[k * w4 + x0] += (1.0 - lx) * gk;
+                    acc[k * w4 + x1] += lx * gk;
+                }
+            }
+        },
+    );
+    // Along H: coarse row j collects (1 - ly) of the rows that read it as y0 and ly of the
+    // rows that read it as y1. One task per (batch, level) plane.
+    let mut out = vec![0f32; b * d4 * plane];
+    out.par_chunks_mut(plane).enumerate().for_each(|(bk, dst)| {
+        let (bi, k) = (bk / d4, bk % d4);
+        for (y, &(y0, y1, ly)) in ht.iter().enumerate() {
+            let src = &rows[((bi * h + y) * d4 + k) * w4..][..w4];
+            for (x4, &v) in src.iter().enumerate() {
+                dst[y0 * w4 + x4] += (1.0 - ly) * v;
+                dst[y1 * w4 + x4] += ly * v;
+            }
+        }
+    });
     out
 }
 
@@ -231,6 +443,51 @@ mod tests {
             let via = regress(cost.clone(), size, ac);
             let d: f32 = (via - reference).abs().max().into_scalar::<f32>();
             assert!(d < 1e-4, "regress, align_corners {ac}: max diff {d}");
+        }
+    }
+
+    #[test]
+    fn fused_regression_gradient_matches_the_differentiable_one() {
+        let plain = Device::flex();
+        let device = Device::flex().autodiff();
+        // A batch of 2, odd sizes, more output rows than threads.
+        let dims = [2, 1, 6, 5, 7];
+        let data: Vec<f32> = (0..dims.iter().product::<usize>())
+            .map(|i| (((i * 37) % 23) as f32 - 11.0) * 0.4)
+            .collect();
+        for ac in [true, false] {
+            let size = [24, 20, 28];
+            let g: Vec<f32> = (0..2 * 20 * 28)
+                .map(|i| ((i * 13) % 7) as f32 * 0.3 - 0.9)
+                .collect();
+            let run = |fused: bool| {
+                let cost = Tensor::<5>::from_data(TensorData::new(data.clone(), dims), &device)
+                    .require_grad();
+                let out = if fused {
+                    regress(cost.clone(), size, ac)
+                } else {
+                    disparity_regression(upsample_cost(cost.clone(), size, ac))
+                };
+                let weight =
+                    Tensor::<3>::from_data(TensorData::new(g.clone(), [2, 20, 28]), &device);
+                let grads = (out.clone() * weight).sum().backward();
+                let dc = cost.grad(&grads).expect("gradient of the cost");
+                (
+                    Tensor::<3>::from_data(out.to_data(), &plain),
+                    Tensor::<5>::from_data(dc.to_data(), &plain),
+                )
+            };
+            let (out_f, grad_f) = run(true);
+            let (out_r, grad_r) = run(false);
+            let d: f32 = (out_f - out_r).abs().max().into_scalar();
+            assert!(d < 1e-4, "align_corners {ac}: output max diff {d}");
+            let scale: f32 = grad_r.clone().abs().max().into_scalar();
+            let d: f32 = (grad_f - grad_r).abs().max().into_scalar();
+            assert!(scale > 1e-3, "the reference gradient is not trivial");
+            assert!(
+                d < 1e-4 * scale.max(1.0),
+                "align_corners {ac}: gradient max diff {d} (max {scale})"
+            );
         }
     }
 
