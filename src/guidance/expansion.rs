@@ -218,6 +218,8 @@ struct Job<'a> {
 impl Job<'_> {
     fn run<K: Key>(&self, fields: &mut GuidanceFields) {
         let w = self.w;
+        let arms: Vec<(usize, usize)> =
+            self.list.par_iter().map(|q| self.vertical_arm(q)).collect();
         fields
             .disp
             .par_chunks_mut(BAND * w)
@@ -226,7 +228,7 @@ impl Job<'_> {
             .for_each(|(band, (disp, dist2))| {
                 let y0 = band * BAND;
                 let mut best = vec![K::NONE; disp.len()];
-                self.band_dispatch(y0, &mut best);
+                self.band_dispatch(y0, &arms, &mut best);
                 for (i, &key) in best.iter().enumerate() {
                     if key != K::NONE {
                         disp[i] = self.list[key.index()].d;
@@ -236,28 +238,50 @@ impl Job<'_> {
             });
     }
 
+    /// The vertical arm of a hint, `(top, bottom)` rows: up and down from the anchor while
+    /// the colour test passes, at most `L` pixels each way. Computed once per hint; the
+    /// bands only clip it.
+    fn vertical_arm(&self, hint: &Hint) -> (usize, usize) {
+        let (w, tau, length, p) = (self.w, self.tau, self.length, self.planes);
+        let (xi, yi) = (hint.x, hint.y);
+        let a = yi * w + xi;
+        let anchor = [p.r[a], p.g[a], p.b[a]];
+        let mut top = yi;
+        while top > 0 && yi - (top - 1) <= length && p.close((top - 1) * w + xi, anchor, tau) {
+            top -= 1;
+        }
+        let mut bottom = yi;
+        while bottom + 1 < self.h
+            && bottom + 1 - yi <= length
+            && p.close((bottom + 1) * w + xi, anchor, tau)
+        {
+            bottom += 1;
+        }
+        (top, bottom)
+    }
+
     /// Runs [`Job::band`] with AVX2 code when the CPU has it (same results either way).
-    fn band_dispatch<K: Key>(&self, y0: usize, best: &mut [K]) {
+    fn band_dispatch<K: Key>(&self, y0: usize, arms: &[(usize, usize)], best: &mut [K]) {
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU supports AVX2 (checked just above); `band_avx2` only enables
             // it for code the compiler generates from the same safe Rust.
-            unsafe { self.band_avx2(y0, best) };
+            unsafe { self.band_avx2(y0, arms, best) };
             return;
         }
-        self.band(y0, best);
+        self.band(y0, arms, best);
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    unsafe fn band_avx2<K: Key>(&self, y0: usize, best: &mut [K]) {
-        self.band(y0, best);
+    unsafe fn band_avx2<K: Key>(&self, y0: usize, arms: &[(usize, usize)], best: &mut [K]) {
+        self.band(y0, arms, best);
     }
 
     /// Grows (the rows `y0..y0 + BAND` of) every region that reaches the band and merges
     /// them into `best`.
     #[inline(always)]
-    fn band<K: Key>(&self, y0: usize, best: &mut [K]) {
+    fn band<K: Key>(&self, y0: usize, arms: &[(usize, usize)], best: &mut [K]) {
         let (w, h, tau, length, p) = (self.w, self.h, self.tau, self.length, self.planes);
         let y1 = (y0 + BAND).min(h);
         // Hints whose vertical arm can reach the band (the list is in row-major order).
@@ -269,39 +293,11 @@ impl Job<'_> {
             let (xi, yi) = (hint.x, hint.y);
             let a = yi * w + xi;
             let anchor = [p.r[a], p.g[a], p.b[a]];
-            // Vertical arm first: up and down from the anchor, stopping at the first failure.
-            let mut top = yi;
-            while top > y0 && yi - (top - 1) <= length && p.close((top - 1) * w + xi, anchor, tau) {
-                top -= 1;
-            }
-            let mut bottom = yi;
-            while bottom + 1 < y1
-                && bottom + 1 - yi <= length
-                && p.close((bottom + 1) * w + xi, anchor, tau)
-            {
-                bottom += 1;
-            }
-            // Only the part of the segment inside the band matters here, but the arm must be
-            // unbroken from the anchor: walk it from the anchor when the anchor is outside.
-            let (mut from, mut to) = (top, bottom);
-            if yi < y0 {
-                let mut y = yi;
-                while y + 1 < y1 && y + 1 - yi <= length && p.close((y + 1) * w + xi, anchor, tau) {
-                    y += 1;
-                }
-                if y < y0 {
-                    continue;
-                }
-                (from, to) = (y0, y);
-            } else if yi >= y1 {
-                let mut y = yi;
-                while y > y0 && yi - (y - 1) <= length && p.close((y - 1) * w + xi, anchor, tau) {
-                    y -= 1;
-                }
-                if y >= y1 {
-                    continue;
-                }
-                (from, to) = (y, y1 - 1);
+            // The vertical segment (computed once per hint), clipped to the band.
+            let (top, bottom) = arms[lo + k];
+            let (from, to) = (top.max(y0), bottom.min(y1 - 1));
+            if from > to {
+                continue;
             }
             // Horizontal arms from every pixel of the vertical segment inside the band.
             let xs = xi.saturating_sub(length);
