@@ -64,3 +64,36 @@ impl Backend {
         }
     }
 }
+
+/// Sets flush-to-zero and denormals-are-zero (MXCSR FTZ | DAZ) on the calling thread, so
+/// that f32 arithmetic on subnormal numbers (below 1.2e-38) runs at full speed instead of
+/// through the CPU's microcode assist, at the cost of treating them as 0. A no-op off x86-64.
+pub fn flush_denormals_on_this_thread() {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let mut csr: u32 = 0;
+        // SAFETY: stmxcsr / ldmxcsr only read and write the SSE control register of this
+        // thread; bits 15 (FTZ) and 6 (DAZ) change how subnormal results and inputs are
+        // treated, nothing else.
+        unsafe {
+            std::arch::asm!("stmxcsr [{}]", in(reg) &mut csr, options(nostack));
+            csr |= (1 << 15) | (1 << 6);
+            std::arch::asm!("ldmxcsr [{}]", in(reg) &csr, options(nostack, readonly));
+        }
+    }
+}
+
+/// Builds rayon's global thread pool (which the CPU backends and this crate's kernels run on)
+/// with denormals flushed on every worker, and flushes them on the calling thread too.
+/// Why: when guidance makes the disparity distributions peaked, the softmax and its
+/// gradients fill the 3-D volumes with subnormal values, and every GEMM over them slowed
+/// down: a guided training step took 16-29 s against 10-13 s unguided (same scenes, 2
+/// cores). Call it once at start, before anything uses rayon; returns `false` if the global
+/// pool already existed (its workers then keep their settings).
+pub fn configure_cpu_threads() -> bool {
+    flush_denormals_on_this_thread();
+    rayon::ThreadPoolBuilder::new()
+        .start_handler(|_| flush_denormals_on_this_thread())
+        .build_global()
+        .is_ok()
+}

@@ -399,6 +399,7 @@ fn configure_allocator() {
 
 fn main() -> ExitCode {
     configure_allocator();
+    guided_stereo::device::configure_cpu_threads();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Infer(a) => infer(a),
