@@ -10,6 +10,8 @@ fn main() -> guided_stereo::Result<()> {
         eprintln!("usage: predict LEFT RIGHT OUT.png");
         std::process::exit(2);
     };
+    // Subnormal floats flushed on rayon's workers (full speed on peaked distributions).
+    guided_stereo::device::configure_cpu_threads();
     let model = StereoModel::kitti2015(&Device::flex())?;
     let (left, right) = read_pair(l.as_ref(), r.as_ref())?;
     let disp = model.predict(&left, &right)?;
