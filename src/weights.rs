@@ -26,7 +26,8 @@ pub const KITTI2015_SAFETENSORS: &[u8] = include_bytes!(concat!(
 ));
 
 /// This project's guided checkpoint (the official weights fine-tuned with f^s in the cost
-/// volume, `configs/guided_fs_synthetic.toml`), embedded in the binary; it records its
+/// volume, `configs/guided_fs_synthetic.toml` then `configs/guided_fs_stage2.toml`), embedded
+/// in the binary; it records its
 /// guidance (see [`read_trained_guidance`]).
 pub const GUIDED_FS_SAFETENSORS: &[u8] = include_bytes!(concat!(
     env!("CARGO_MANIFEST_DIR"),

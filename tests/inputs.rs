@@ -342,8 +342,8 @@ fn demo_runs_on_the_embedded_pair_and_reports_the_official_score() {
     assert!(out.join("motorcycle_disparity_color.png").is_file());
     let d = Disparity::read(&out.join("motorcycle_disparity.png")).unwrap();
     assert_eq!((d.width, d.height), (741, 500));
-    // Second half: the bundled guided checkpoint with 5 % hints (measured EPE 1.5096, also
-    // 1.5108 on the pixels without a hint): clearly better than the official 1.7993.
+    // Second half: the bundled guided checkpoint with 5 % hints (measured EPE 1.2962, also
+    // 1.2983 on the pixels without a hint): clearly better than the official 1.7993.
     let g = &v["guided"];
     assert_eq!(g["hints"], 17164, "{g}");
     assert_eq!(g["params"]["h"], 10.0, "trained parameters used: {g}");
@@ -351,7 +351,7 @@ fn demo_runs_on_the_embedded_pair_and_reports_the_official_score() {
         g["epe"].as_f64().unwrap(),
         g["nohint"]["epe"].as_f64().unwrap(),
     );
-    assert!((epe - 1.5096).abs() < 2e-3, "{g}");
-    assert!(nohint < 0.9 * v["epe"].as_f64().unwrap(), "{g}");
+    assert!((epe - 1.2962).abs() < 2e-3, "{g}");
+    assert!(nohint < 0.8 * v["epe"].as_f64().unwrap(), "{g}");
     assert!(out.join("motorcycle_guided_disparity_color.png").is_file());
 }

@@ -206,7 +206,7 @@ fn the_guided_checkpoint_records_the_guidance_it_was_trained_with() {
     use guided_stereo::guidance::{GuidanceConfig, GuidanceMode};
     use guided_stereo::train::TrainConfig;
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
-    let recipe = TrainConfig::read(&root.join("configs/guided_fs_synthetic.toml")).unwrap();
+    let recipe = TrainConfig::read(&root.join("configs/guided_fs_stage2.toml")).unwrap();
     let model = guided_stereo::StereoModel::load(
         &guided_stereo::PsmNetConfig::new(),
         guided_stereo::WeightsSource::GuidedFs,
