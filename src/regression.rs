@@ -261,6 +261,34 @@ impl<B: Backend + RegressionOps, C: CheckpointStrategy> RegressionOps for Autodi
     }
 }
 
+/// The `D` upsampled cost levels of one output pixel, into `fine` (via the `D4` coarse
+/// levels, bilinear in H x W, into `coarse`); returns their maximum. `vol` is one batch item
+/// `[D4, H4, W4]`, `[w4, plane]` its row length and plane size, `(i0, i1, lambda)` the taps of
+/// the pixel's row and column and `dt` those along D. Shared by the forward and the backward.
+#[inline(always)]
+fn fine_levels(
+    vol: &[f32],
+    [w4, plane]: [usize; 2],
+    (y0, y1, ly): (usize, usize, f32),
+    (x0, x1, lx): (usize, usize, f32),
+    dt: &[(usize, usize, f32)],
+    coarse: &mut [f32],
+    fine: &mut [f32],
+) -> f32 {
+    for (k, c) in coarse.iter_mut().enumerate() {
+        let p = &vol[k * plane..];
+        let top = (1.0 - lx) * p[y0 * w4 + x0] + lx * p[y0 * w4 + x1];
+        let bottom = (1.0 - lx) * p[y1 * w4 + x0] + lx * p[y1 * w4 + x1];
+        *c = (1.0 - ly) * top + ly * bottom;
+    }
+    let mut max = f32::NEG_INFINITY;
+    for (f, &(k0, k1, l)) in fine.iter_mut().zip(dt) {
+        *f = (1.0 - l) * coarse[k0] + l * coarse[k1];
+        max = max.max(*f);
+    }
+    max
+}
+
 /// Trilinear upsampling of `cost` (`[B, 1, D4, H4, W4]`, values row-major) to `size` = `[D, H,
 /// W]`, softmax over D and soft-argmin, pixel by pixel: for each output pixel the D4 coarse
 /// levels are interpolated bilinearly, then linearly to D levels, then reduced. Returns `[B, H,
@@ -287,17 +315,15 @@ pub fn regress_fused(
             let vol = &cost[bi * d4 * plane..(bi + 1) * d4 * plane];
             for (x, o) in dst.iter_mut().enumerate() {
                 let (x0, x1, lx) = wt[x];
-                for (k, c) in coarse.iter_mut().enumerate() {
-                    let p = &vol[k * plane..];
-                    let top = (1.0 - lx) * p[y0 * w4 + x0] + lx * p[y0 * w4 + x1];
-                    let bottom = (1.0 - lx) * p[y1 * w4 + x0] + lx * p[y1 * w4 + x1];
-                    *c = (1.0 - ly) * top + ly * bottom;
-                }
-                let mut max = f32::NEG_INFINITY;
-                for (f, &(k0, k1, l)) in fine.iter_mut().zip(&dt) {
-                    *f = (1.0 - l) * coarse[k0] + l * coarse[k1];
-                    max = max.max(*f);
-                }
+                let max = fine_levels(
+                    vol,
+                    [w4, plane],
+                    (y0, y1, ly),
+                    (x0, x1, lx),
+                    &dt,
+                    coarse,
+                    fine,
+                );
                 let (mut num, mut den) = (0f32, 0f32);
                 for (level, f) in fine.iter().enumerate() {
                     let e = (f - max).exp();
@@ -345,17 +371,15 @@ pub fn regress_fused_backward(
                     continue;
                 }
                 let (x0, x1, lx) = wt[x];
-                for (k, c) in coarse.iter_mut().enumerate() {
-                    let p = &vol[k * plane..];
-                    let top = (1.0 - lx) * p[y0 * w4 + x0] + lx * p[y0 * w4 + x1];
-                    let bottom = (1.0 - lx) * p[y1 * w4 + x0] + lx * p[y1 * w4 + x1];
-                    *c = (1.0 - ly) * top + ly * bottom;
-                }
-                let mut max = f32::NEG_INFINITY;
-                for (f, &(k0, k1, l)) in fine.iter_mut().zip(&dt) {
-                    *f = (1.0 - l) * coarse[k0] + l * coarse[k1];
-                    max = max.max(*f);
-                }
+                let max = fine_levels(
+                    vol,
+                    [w4, plane],
+                    (y0, y1, ly),
+                    (x0, x1, lx),
+                    &dt,
+                    coarse,
+                    fine,
+                );
                 let (mut num, mut den) = (0f32, 0f32);
                 for (level, f) in fine.iter_mut().enumerate() {
                     *f = (*f - max).exp();
