@@ -453,20 +453,24 @@ pub fn flip_transpose_kernel(w: &[f32], shape: [usize; 5]) -> Vec<f32> {
     out
 }
 
-/// A contiguous f32 copy (or view) of a Flex tensor, with its 5-D shape; `None` for other
-/// dtypes or ranks.
-fn f32_data(t: &FlexTensor) -> Option<(std::borrow::Cow<'_, [f32]>, [usize; 5])> {
+/// The values of an f32 Flex tensor, row-major: a view when it is contiguous, else a copy;
+/// `None` for other dtypes. Shared with the fused regression.
+pub(crate) fn flex_f32(t: &FlexTensor) -> Option<std::borrow::Cow<'_, [f32]>> {
     if t.dtype() != DType::F32 {
         return None;
     }
-    let shape = dims5(t)?;
     match t.as_slice::<f32>() {
-        Some(s) => Some((std::borrow::Cow::Borrowed(s), shape)),
-        None => Some((
-            std::borrow::Cow::Owned(t.to_contiguous().as_slice::<f32>()?.to_vec()),
-            shape,
+        Some(s) => Some(std::borrow::Cow::Borrowed(s)),
+        None => Some(std::borrow::Cow::Owned(
+            t.to_contiguous().as_slice::<f32>()?.to_vec(),
         )),
     }
+}
+
+/// [`flex_f32`] with the tensor's 5-D shape; `None` for other dtypes or ranks.
+fn f32_data(t: &FlexTensor) -> Option<(std::borrow::Cow<'_, [f32]>, [usize; 5])> {
+    let shape = dims5(t)?;
+    Some((flex_f32(t)?, shape))
 }
 
 fn flex_tensor(values: Vec<f32>, shape: [usize; 5]) -> FlexTensor {

@@ -133,7 +133,8 @@ pub fn disparity_regression(cost: Tensor<4>) -> Tensor<3> {
 /// of a training step's peak, and 0.67 s of a 3.8 s forward went to the matmuls, softmax
 /// and sum over it. Other backends take the composition of [`upsample_cost`] and
 /// [`disparity_regression`]. Both compute the same function and gradient (tests
-/// `fused_regression_equals_the_differentiable_one`, `fused_regression_gradient_matches`).
+/// `fused_regression_equals_the_differentiable_one`,
+/// `fused_regression_gradient_matches_the_differentiable_one`).
 pub fn regress(cost: Tensor<5>, size: [usize; 3], align_corners: bool) -> Tensor<3> {
     let plain = cost.device().inner();
     if matches!(plain.as_dispatch(), DispatchDevice::Flex(_)) && cost.dtype() == DType::F32 {
@@ -174,17 +175,9 @@ pub trait RegressionOps: Backend {
     ) -> FloatTensor<Self>;
 }
 
-/// The values of a Flex tensor, row-major (a view when it is contiguous).
+/// The values of a Flex tensor that [`regress`] routed here (it routes f32 tensors only).
 fn flex_values(t: &FlexTensor) -> Cow<'_, [f32]> {
-    match t.as_slice::<f32>() {
-        Some(v) => Cow::Borrowed(v),
-        None => Cow::Owned(
-            t.to_contiguous()
-                .as_slice::<f32>()
-                .map(<[f32]>::to_vec)
-                .unwrap_or_default(),
-        ),
-    }
+    crate::conv3d::flex_f32(t).expect("regress routes only f32 tensors to RegressionOps")
 }
 
 impl RegressionOps for Flex {
@@ -261,12 +254,13 @@ impl<B: Backend + RegressionOps, C: CheckpointStrategy> RegressionOps for Autodi
     }
 }
 
-/// The `D` upsampled cost levels of one output pixel, into `fine` (via the `D4` coarse
-/// levels, bilinear in H x W, into `coarse`); returns their maximum. `vol` is one batch item
+/// The softmax of one output pixel's `D` upsampled cost levels: `fine` ends up holding
+/// `exp(level - max)` (via the `D4` coarse levels, bilinear in H x W, into `coarse`);
+/// returns `(Σ l · e_l, Σ e_l)`, so that the soft-argmin is their ratio. `vol` is one batch item
 /// `[D4, H4, W4]`, `[w4, plane]` its row length and plane size, `(i0, i1, lambda)` the taps of
 /// the pixel's row and column and `dt` those along D. Shared by the forward and the backward.
 #[inline(always)]
-fn fine_levels(
+fn softmax_levels(
     vol: &[f32],
     [w4, plane]: [usize; 2],
     (y0, y1, ly): (usize, usize, f32),
@@ -274,7 +268,7 @@ fn fine_levels(
     dt: &[(usize, usize, f32)],
     coarse: &mut [f32],
     fine: &mut [f32],
-) -> f32 {
+) -> (f32, f32) {
     for (k, c) in coarse.iter_mut().enumerate() {
         let p = &vol[k * plane..];
         let top = (1.0 - lx) * p[y0 * w4 + x0] + lx * p[y0 * w4 + x1];
@@ -286,7 +280,13 @@ fn fine_levels(
         *f = (1.0 - l) * coarse[k0] + l * coarse[k1];
         max = max.max(*f);
     }
-    max
+    let (mut num, mut den) = (0f32, 0f32);
+    for (level, f) in fine.iter_mut().enumerate() {
+        *f = (*f - max).exp();
+        num += level as f32 * *f;
+        den += *f;
+    }
+    (num, den)
 }
 
 /// Trilinear upsampling of `cost` (`[B, 1, D4, H4, W4]`, values row-major) to `size` = `[D, H,
@@ -315,7 +315,7 @@ pub fn regress_fused(
             let vol = &cost[bi * d4 * plane..(bi + 1) * d4 * plane];
             for (x, o) in dst.iter_mut().enumerate() {
                 let (x0, x1, lx) = wt[x];
-                let max = fine_levels(
+                let (num, den) = softmax_levels(
                     vol,
                     [w4, plane],
                     (y0, y1, ly),
@@ -324,12 +324,6 @@ pub fn regress_fused(
                     coarse,
                     fine,
                 );
-                let (mut num, mut den) = (0f32, 0f32);
-                for (level, f) in fine.iter().enumerate() {
-                    let e = (f - max).exp();
-                    num += level as f32 * e;
-                    den += e;
-                }
                 *o = num / den;
             }
         },
@@ -371,7 +365,7 @@ pub fn regress_fused_backward(
                     continue;
                 }
                 let (x0, x1, lx) = wt[x];
-                let max = fine_levels(
+                let (num, den) = softmax_levels(
                     vol,
                     [w4, plane],
                     (y0, y1, ly),
@@ -380,12 +374,6 @@ pub fn regress_fused_backward(
                     coarse,
                     fine,
                 );
-                let (mut num, mut den) = (0f32, 0f32);
-                for (level, f) in fine.iter_mut().enumerate() {
-                    *f = (*f - max).exp();
-                    num += level as f32 * *f;
-                    den += *f;
-                }
                 let out = num / den;
                 let scale = g / den;
                 gcoarse.fill(0.0);

@@ -161,7 +161,7 @@ pub fn generate(config: &SyntheticConfig, seed: u64) -> SyntheticPair {
     // Background: disparity grows linearly from the top row to the bottom row.
     let bg_top = config.min_disp + 0.1 * span * u(&mut rng);
     let bg_bottom = bg_top + 0.35 * span * u(&mut rng);
-    let bg_tex = Texture::random(&mut rng);
+    let mut bg_tex = Texture::random(&mut rng);
     // Foreground layers, sorted far to near.
     let mut layers: Vec<(f32, Shape, Texture)> = (0..config.layers)
         .map(|_| {
@@ -191,7 +191,6 @@ pub fn generate(config: &SyntheticConfig, seed: u64) -> SyntheticPair {
         .collect();
     // Weak textures come from a separate random stream, so that `weak_texture = 0` gives
     // exactly the scenes of the generator without the option.
-    let mut bg_tex = bg_tex;
     if config.weak_texture > 0.0 {
         let mut weak = SplitMix64(seed ^ 0x3EA6_7E47_03E5);
         let mut maybe = |t: &mut Texture| {
