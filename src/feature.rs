@@ -40,12 +40,12 @@ impl BasicBlock {
 
     /// Forward pass of the block.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let out = self.conv2.forward(self.conv1.forward_relu(x.clone()));
+        let out = self.conv1.forward_relu(x.clone());
         let skip = match &self.downsample {
             Some(d) => d.forward(x),
             None => x,
         };
-        out + skip
+        self.conv2.forward_fused(out, Some(skip), false)
     }
 }
 

@@ -4,7 +4,6 @@
 use burn::nn::conv::{Conv3d, Conv3dConfig};
 use burn::nn::PaddingConfig3d;
 use burn::prelude::*;
-use burn::tensor::activation::relu;
 
 use crate::layers::{psm_init, ConvBn3d, DeconvBn3d};
 
@@ -46,18 +45,13 @@ impl Hourglass {
         postsqu: Option<Tensor<5>>,
     ) -> (Tensor<5>, Tensor<5>, Tensor<5>) {
         let out = self.conv1.forward_relu(x);
-        let pre = self.conv2.forward(out);
-        let pre = match postsqu {
-            Some(p) => relu(pre + p),
-            None => relu(pre),
-        };
+        // relu(conv2(out) + postsqu) / relu(conv2(out)).
+        let pre = self.conv2.forward_fused(out, postsqu, true);
         let out = self.conv3.forward_relu(pre.clone());
         let out = self.conv4.forward_relu(out);
-        let up = self.conv5.forward(out);
-        let post = match presqu {
-            Some(p) => relu(up + p),
-            None => relu(up + pre.clone()),
-        };
+        // relu(conv5(out) + presqu), or + pre without one.
+        let skip = presqu.unwrap_or_else(|| pre.clone());
+        let post = self.conv5.forward_fused(out, Some(skip), true);
         let out = self.conv6.forward(post.clone());
         (out, pre, post)
     }
@@ -95,12 +89,13 @@ impl Classifier {
 /// Two convbn_3d with a ReLU between (and, when `relu_out`, after): `dres0` (64->32, ReLU
 /// after), `dres1` and the basic variant's `dres2..4` (32->32, no final ReLU).
 pub fn two_convbn(block: &[ConvBn3d], x: Tensor<5>, relu_out: bool) -> Tensor<5> {
-    let y = block[1].forward(block[0].forward_relu(x));
-    if relu_out {
-        relu(y)
-    } else {
-        y
-    }
+    block[1].forward_fused(block[0].forward_relu(x), None, relu_out)
+}
+
+/// [`two_convbn`] plus a residual on its input, `convbn(relu(convbn(x))) + x` (`dres1` and the
+/// basic variant's `dres2..4`), the add fused into the second convolution at inference.
+pub fn two_convbn_residual(block: &[ConvBn3d], x: Tensor<5>) -> Tensor<5> {
+    block[1].forward_fused(block[0].forward_relu(x.clone()), Some(x), false)
 }
 
 fn make_pair(cin: usize, device: &Device) -> Vec<ConvBn3d> {
@@ -153,7 +148,7 @@ impl StackedHourglass {
     /// Volume -> `[cost1, cost2, cost3]` (all three only when `all_heads`, else `[cost3]`).
     pub fn forward(&self, cost: Tensor<5>, all_heads: bool) -> Costs {
         let cost0 = two_convbn(&self.dres0, cost, true);
-        let cost0 = two_convbn(&self.dres1, cost0.clone(), false) + cost0;
+        let cost0 = two_convbn_residual(&self.dres1, cost0);
         let (out1, pre1, post1) = self.dres2.forward(cost0.clone(), None, None);
         let out1 = out1 + cost0.clone();
         let (out2, _pre2, post2) =
@@ -208,7 +203,7 @@ impl BasicAggregation {
     pub fn forward(&self, cost: Tensor<5>) -> Costs {
         let mut cost0 = two_convbn(&self.dres0, cost, true);
         for block in [&self.dres1, &self.dres2, &self.dres3, &self.dres4] {
-            cost0 = two_convbn(block, cost0.clone(), false) + cost0;
+            cost0 = two_convbn_residual(block, cost0);
         }
         vec![self.classify.forward(cost0)]
     }

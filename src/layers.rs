@@ -9,41 +9,98 @@ use burn::prelude::*;
 use burn::tensor::activation::relu;
 use burn::tensor::ops::{ConvOptions, ConvTransposeOptions};
 
-/// Runs a bias-free `Conv3d` module through [`crate::conv3d::conv3d`] (fast CPU kernels and
-/// weight gradient); other configurations take the module's own forward.
-pub fn conv3d_fast(conv: &Conv3d, x: Tensor<5>) -> Tensor<5> {
+/// The options of a bias-free `Conv3d` module with explicit (or no) padding, the case the
+/// fast kernels take; `None` otherwise.
+fn conv3d_options(conv: &Conv3d) -> Option<ConvOptions<3>> {
     let padding = match conv.padding {
         PaddingConfig3d::Explicit(d, h, w) => [d, h, w],
         PaddingConfig3d::Valid => [0; 3],
-        _ => return conv.forward(x),
+        _ => return None,
     };
     if conv.bias.is_some() {
-        return conv.forward(x);
+        return None;
     }
-    let options = ConvOptions::new(conv.stride, padding, conv.dilation, conv.groups);
-    crate::conv3d::conv3d(x, conv.weight.val(), options)
+    Some(ConvOptions::new(
+        conv.stride,
+        padding,
+        conv.dilation,
+        conv.groups,
+    ))
+}
+
+/// The options of a bias-free `Conv2d` module run as a depth-1 3-D convolution; `None`
+/// where the fast kernels do not apply.
+fn conv2d_options(conv: &Conv2d) -> Option<ConvOptions<3>> {
+    let (top, left, bottom, right) = match conv.padding {
+        PaddingConfig2d::Explicit(t, l, b, r) => (t, l, b, r),
+        PaddingConfig2d::Valid => (0, 0, 0, 0),
+        _ => return None,
+    };
+    if conv.bias.is_some() {
+        return None;
+    }
+    Some(ConvOptions::new_with_padding(
+        [1, conv.stride[0], conv.stride[1]],
+        [(0, 0), (top, bottom), (left, right)],
+        [1, conv.dilation[0], conv.dilation[1]],
+        conv.groups,
+    ))
+}
+
+/// Runs a bias-free `Conv3d` module through [`crate::conv3d::conv3d`] (fast CPU kernels and
+/// weight gradient); other configurations take the module's own forward.
+pub fn conv3d_fast(conv: &Conv3d, x: Tensor<5>) -> Tensor<5> {
+    match conv3d_options(conv) {
+        Some(options) => crate::conv3d::conv3d(x, conv.weight.val(), options),
+        None => conv.forward(x),
+    }
 }
 
 /// Runs a bias-free `Conv2d` module as a depth-1 [`crate::conv3d::conv3d`] (fast CPU kernels
 /// and weight gradient, measured in `bench --train`); other configurations take the module's
 /// own forward.
 pub fn conv2d_fast(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
-    let (top, left, bottom, right) = match conv.padding {
-        PaddingConfig2d::Explicit(t, l, b, r) => (t, l, b, r),
-        PaddingConfig2d::Valid => (0, 0, 0, 0),
-        _ => return conv.forward(x),
-    };
-    if conv.bias.is_some() {
-        return conv.forward(x);
+    match conv2d_options(conv) {
+        Some(options) => {
+            let weight = conv.weight.val().unsqueeze_dim::<5>(2);
+            crate::conv3d::conv3d(x.unsqueeze_dim::<5>(2), weight, options).squeeze_dim::<4>(2)
+        }
+        None => conv.forward(x),
     }
-    let options = ConvOptions::new_with_padding(
-        [1, conv.stride[0], conv.stride[1]],
-        [(0, 0), (top, bottom), (left, right)],
-        [1, conv.dilation[0], conv.dilation[1]],
-        conv.groups,
-    );
-    let weight = conv.weight.val().unsqueeze_dim::<5>(2);
-    crate::conv3d::conv3d(x.unsqueeze_dim::<5>(2), weight, options).squeeze_dim::<4>(2)
+}
+
+/// A BatchNorm's inference map as one multiply-add per channel: `(gamma / sqrt(var + eps),
+/// beta - mean * gamma / sqrt(var + eps))`, so that `bn(y) = y * scale + shift`.
+pub fn folded_batch_norm(bn: &BatchNorm) -> (Tensor<1>, Tensor<1>) {
+    let scale = bn.gamma.val() / (bn.running_var.value() + bn.epsilon).sqrt();
+    let shift = bn.beta.val() - bn.running_mean.value() * scale.clone();
+    (scale, shift)
+}
+
+/// Whether a layer on `device` runs the fused inference kernels (convolution, folded
+/// BatchNorm, residual and ReLU in one pass): a CPU backend without autodiff. Under autodiff
+/// the layers keep burn's BatchNorm (training statistics, gradients).
+fn fused_inference(device: &Device) -> bool {
+    !device.is_autodiff() && crate::conv3d::accelerated(device)
+}
+
+/// `act(bn(y) [+ residual])` with burn's ops: the unfused path.
+fn bn_residual_act<const D: usize>(
+    bn: &BatchNorm,
+    y: Tensor<D>,
+    residual: Option<Tensor<D>>,
+    relu_out: bool,
+) -> Tensor<D> {
+    let y = bn.forward(y);
+    let y = match residual {
+        Some(r) => y + r,
+        None => y,
+    };
+    if relu_out {
+        relu(y)
+    } else {
+        y
+    }
 }
 
 /// Runs a bias-free `ConvTranspose3d` module through [`crate::conv3d::conv_transpose3d`]
@@ -106,12 +163,37 @@ impl ConvBn2d {
 
     /// conv then BN (no activation).
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        self.bn.forward(conv2d_fast(&self.conv, x))
+        self.forward_fused(x, None, false)
     }
 
     /// conv, BN, ReLU.
     pub fn forward_relu(&self, x: Tensor<4>) -> Tensor<4> {
-        relu(self.forward(x))
+        self.forward_fused(x, None, true)
+    }
+
+    /// `act(bn(conv(x)) [+ residual])`, in one fused pass at inference on CPU backends.
+    pub fn forward_fused(
+        &self,
+        x: Tensor<4>,
+        residual: Option<Tensor<4>>,
+        relu_out: bool,
+    ) -> Tensor<4> {
+        if let (true, Some(options)) = (fused_inference(&x.device()), conv2d_options(&self.conv)) {
+            let (scale, shift) = folded_batch_norm(&self.bn);
+            let weight = self.conv.weight.val().unsqueeze_dim::<5>(2);
+            let residual = residual.map(|r| r.unsqueeze_dim::<5>(2));
+            let y = crate::conv3d::conv3d_affine(
+                x.unsqueeze_dim::<5>(2),
+                weight,
+                scale,
+                shift,
+                residual,
+                relu_out,
+                options,
+            );
+            return y.squeeze_dim::<4>(2);
+        }
+        bn_residual_act(&self.bn, conv2d_fast(&self.conv, x), residual, relu_out)
     }
 }
 
@@ -139,12 +221,29 @@ impl ConvBn3d {
 
     /// conv then BN (no activation).
     pub fn forward(&self, x: Tensor<5>) -> Tensor<5> {
-        self.bn.forward(conv3d_fast(&self.conv, x))
+        self.forward_fused(x, None, false)
     }
 
     /// conv, BN, ReLU.
     pub fn forward_relu(&self, x: Tensor<5>) -> Tensor<5> {
-        relu(self.forward(x))
+        self.forward_fused(x, None, true)
+    }
+
+    /// `act(bn(conv(x)) [+ residual])`, in one fused pass at inference on CPU backends.
+    pub fn forward_fused(
+        &self,
+        x: Tensor<5>,
+        residual: Option<Tensor<5>>,
+        relu_out: bool,
+    ) -> Tensor<5> {
+        if let (true, Some(options)) = (fused_inference(&x.device()), conv3d_options(&self.conv)) {
+            let (scale, shift) = folded_batch_norm(&self.bn);
+            let weight = self.conv.weight.val();
+            return crate::conv3d::conv3d_affine(
+                x, weight, scale, shift, residual, relu_out, options,
+            );
+        }
+        bn_residual_act(&self.bn, conv3d_fast(&self.conv, x), residual, relu_out)
     }
 }
 
@@ -175,6 +274,22 @@ impl DeconvBn3d {
 
     /// deconv then BN (no activation).
     pub fn forward(&self, x: Tensor<5>) -> Tensor<5> {
-        self.bn.forward(conv_transpose3d_fast(&self.conv, x))
+        self.forward_fused(x, None, false)
+    }
+
+    /// `act(bn(deconv(x)) [+ residual])`; the BatchNorm, residual and ReLU in one pass at
+    /// inference on CPU backends.
+    pub fn forward_fused(
+        &self,
+        x: Tensor<5>,
+        residual: Option<Tensor<5>>,
+        relu_out: bool,
+    ) -> Tensor<5> {
+        let y = conv_transpose3d_fast(&self.conv, x);
+        if fused_inference(&y.device()) {
+            let (scale, shift) = folded_batch_norm(&self.bn);
+            return crate::conv3d::affine(y, scale, shift, residual, relu_out);
+        }
+        bn_residual_act(&self.bn, y, residual, relu_out)
     }
 }

@@ -43,6 +43,9 @@ use burn::prelude::*;
 use burn::tensor::{DType, TensorData};
 use rayon::prelude::*;
 
+pub mod direct;
+pub use direct::conv3d_forward_direct;
+
 /// One convolution as a gather: output position `o` (per dimension) reads input coordinate
 /// `o * stride + offset` for each kernel tap's offset (out-of-range reads are zero padding).
 /// A plain convolution has offsets `t * dilation - padding`. Input `[n, ci, d, h, w]`, kernel matrix
@@ -519,6 +522,97 @@ pub trait Conv3dOps: Backend {
     ) -> FloatTensor<Self> {
         Self::conv_transpose3d(x, weight, None, options)
     }
+
+    /// Inference `act(conv3d(x, weight) * scale + shift)` with per-channel `scale` and
+    /// `shift` `[co]` (a folded BatchNorm): one pass over the output instead of a convolution,
+    /// the BatchNorm's elementwise passes and the ReLU. Not differentiable on Flex (callers use
+    /// it without autodiff only).
+    fn gs_conv3d_affine(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        scale: FloatTensor<Self>,
+        shift: FloatTensor<Self>,
+        relu: bool,
+        options: ConvOptions<3>,
+    ) -> FloatTensor<Self> {
+        let y = Self::conv3d(x, weight, None, options);
+        affine_reference::<Self>(y, Affine::new(scale, shift, None, relu))
+    }
+
+    /// [`Conv3dOps::gs_conv3d_affine`] with `residual` added before the ReLU.
+    #[allow(clippy::too_many_arguments)]
+    fn gs_conv3d_affine_residual(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        scale: FloatTensor<Self>,
+        shift: FloatTensor<Self>,
+        residual: FloatTensor<Self>,
+        relu: bool,
+        options: ConvOptions<3>,
+    ) -> FloatTensor<Self> {
+        let y = Self::conv3d(x, weight, None, options);
+        affine_reference::<Self>(y, Affine::new(scale, shift, Some(residual), relu))
+    }
+
+    /// Inference `act(y * scale + shift [+ residual])` on its own (after a transposed
+    /// convolution); `residual` of `y`'s shape, or empty for none (the extension macro cannot
+    /// route an optional tensor).
+    fn gs_affine(
+        y: FloatTensor<Self>,
+        scale: FloatTensor<Self>,
+        shift: FloatTensor<Self>,
+        residual: FloatTensor<Self>,
+        relu: bool,
+    ) -> FloatTensor<Self> {
+        let residual = (residual.shape().num_elements() > 0).then_some(residual);
+        affine_reference::<Self>(y, Affine::new(scale, shift, residual, relu))
+    }
+}
+
+/// A folded BatchNorm and what follows it, the arguments of [`Conv3dOps::gs_conv3d_affine`]:
+/// `act(y * scale + shift [+ residual])` per output channel.
+struct Affine<B: Backend> {
+    /// Per-channel factor `[co]` (`gamma / sqrt(running_var + eps)`).
+    pub scale: FloatTensor<B>,
+    /// Per-channel offset `[co]` (`beta - running_mean * scale`).
+    pub shift: FloatTensor<B>,
+    /// Added after the affine map, before the ReLU (the output's shape).
+    pub residual: Option<FloatTensor<B>>,
+    /// Whether a ReLU ends it.
+    pub relu: bool,
+}
+
+impl<B: Backend> Affine<B> {
+    fn new(
+        scale: FloatTensor<B>,
+        shift: FloatTensor<B>,
+        residual: Option<FloatTensor<B>>,
+        relu: bool,
+    ) -> Self {
+        Self {
+            scale,
+            shift,
+            residual,
+            relu,
+        }
+    }
+}
+
+/// [`Affine`] with burn's elementwise ops: the definition the fused kernels are tested against.
+fn affine_reference<B: Backend>(y: FloatTensor<B>, affine: Affine<B>) -> FloatTensor<B> {
+    let co = affine.scale.shape().num_elements();
+    let mut dims = vec![1usize; y.shape().num_dims()];
+    dims[1] = co;
+    let scale = B::float_reshape(affine.scale, dims.clone().into());
+    let shift = B::float_reshape(affine.shift, dims.into());
+    let mut out = B::float_add(B::float_mul(y, scale), shift);
+    if let Some(r) = affine.residual {
+        out = B::float_add(out, r);
+    }
+    if affine.relu {
+        out = B::relu(out);
+    }
+    out
 }
 
 impl Conv3dOps for Flex {
@@ -548,6 +642,162 @@ impl Conv3dOps for Flex {
             <Flex as ModuleOps<Flex>>::conv3d_weight_backward(x, weight, output_grad, options)
         })
     }
+
+    fn gs_conv3d_affine(
+        x: FlexTensor,
+        weight: FlexTensor,
+        scale: FlexTensor,
+        shift: FlexTensor,
+        relu: bool,
+        options: ConvOptions<3>,
+    ) -> FlexTensor {
+        flex_conv_affine(x, weight, Affine::new(scale, shift, None, relu), options)
+    }
+
+    fn gs_conv3d_affine_residual(
+        x: FlexTensor,
+        weight: FlexTensor,
+        scale: FlexTensor,
+        shift: FlexTensor,
+        residual: FlexTensor,
+        relu: bool,
+        options: ConvOptions<3>,
+    ) -> FlexTensor {
+        let affine = Affine::new(scale, shift, Some(residual), relu);
+        flex_conv_affine(x, weight, affine, options)
+    }
+
+    fn gs_affine(
+        y: FlexTensor,
+        scale: FlexTensor,
+        shift: FlexTensor,
+        residual: FlexTensor,
+        relu: bool,
+    ) -> FlexTensor {
+        let residual = (residual.shape().num_elements() > 0).then_some(residual);
+        let affine = Affine::new(scale, shift, residual, relu);
+        flex_affine(&y, &affine).unwrap_or_else(|| affine_reference::<Flex>(y, affine))
+    }
+}
+
+/// The fused convolution + [`Affine`] on Flex, burn's ops where the fast path does not apply.
+fn flex_conv_affine(
+    x: FlexTensor,
+    weight: FlexTensor,
+    affine: Affine<Flex>,
+    options: ConvOptions<3>,
+) -> FlexTensor {
+    flex_forward_affine(&x, &weight, &affine, &options).unwrap_or_else(|| {
+        let y = <Flex as ModuleOps<Flex>>::conv3d(x, weight, None, options);
+        affine_reference::<Flex>(y, affine)
+    })
+}
+
+/// The values of an [`Affine`] on Flex (views, or copies of non-contiguous tensors).
+struct AffineValues<'a> {
+    scale: std::borrow::Cow<'a, [f32]>,
+    shift: std::borrow::Cow<'a, [f32]>,
+    residual: Option<std::borrow::Cow<'a, [f32]>>,
+    relu: bool,
+}
+
+impl<'a> AffineValues<'a> {
+    /// `None` unless all are f32 and fit `co` channels and an output of `len` values.
+    fn of(affine: &'a Affine<Flex>, co: usize, len: usize) -> Option<Self> {
+        let (scale, shift) = (flex_f32(&affine.scale)?, flex_f32(&affine.shift)?);
+        let residual = match &affine.residual {
+            Some(r) => Some(flex_f32(r)?),
+            None => None,
+        };
+        let fits = scale.len() == co
+            && shift.len() == co
+            && residual.as_ref().is_none_or(|r| r.len() == len);
+        fits.then_some(Self {
+            scale,
+            shift,
+            residual,
+            relu: affine.relu,
+        })
+    }
+
+    fn epilogue(&self) -> Epilogue<'_> {
+        Epilogue {
+            scale: &self.scale,
+            shift: &self.shift,
+            residual: self.residual.as_deref(),
+            relu: self.relu,
+        }
+    }
+}
+
+/// [`Conv3dOps::gs_conv3d_affine`] on Flex; `None` where the fast path does not apply.
+fn flex_forward_affine(
+    x: &FlexTensor,
+    w: &FlexTensor,
+    affine: &Affine<Flex>,
+    options: &ConvOptions<3>,
+) -> Option<FlexTensor> {
+    let ((xs, xd), (ws, wd)) = (f32_data(x)?, f32_data(w)?);
+    let g = Geometry::of_conv(xd, wd, options)?;
+    let [od, oh, ow] = g.output;
+    let values = AffineValues::of(affine, g.co, g.n * g.co * g.out_len())?;
+    let out = forward_best_with(&g, &xs, &ws, Some(&values.epilogue()));
+    Some(flex_tensor(out, [g.n, g.co, od, oh, ow]))
+}
+
+/// [`Conv3dOps::gs_affine`] on Flex; `None` where the fast path does not apply.
+fn flex_affine(y: &FlexTensor, affine: &Affine<Flex>) -> Option<FlexTensor> {
+    let (ys, yd) = f32_data(y)?;
+    let (co, len) = (yd[1], ys.len());
+    let values = AffineValues::of(affine, co, len)?;
+    let mut out = ys.into_owned();
+    values
+        .epilogue()
+        .apply_in_place(&mut out, co, len / (yd[0] * co).max(1));
+    Some(flex_tensor(out, yd))
+}
+
+/// A folded BatchNorm, an optional residual and an optional ReLU applied to a convolution's
+/// output as it is written: `act(y * scale[o] + shift[o] + residual)`.
+pub struct Epilogue<'a> {
+    /// Per output channel factor.
+    pub scale: &'a [f32],
+    /// Per output channel offset.
+    pub shift: &'a [f32],
+    /// Added after the affine map (`[n, co, positions]`, like the output).
+    pub residual: Option<&'a [f32]>,
+    /// Whether a ReLU follows.
+    pub relu: bool,
+}
+
+impl Epilogue<'_> {
+    /// Maps `row[i] := act(row[i] * scale[o] + shift[o] + residual[at + i])` for output
+    /// channel `o`; `at` is the row's offset in the whole output.
+    #[inline]
+    pub fn apply_row(&self, o: usize, at: usize, row: &mut [f32]) {
+        let (s, t, relu) = (self.scale[o], self.shift[o], self.relu);
+        let act = |v: f32| if relu { v.max(0.0) } else { v };
+        match self.residual {
+            Some(r) => {
+                let r = &r[at..at + row.len()];
+                for (d, &q) in row.iter_mut().zip(r) {
+                    *d = act(*d * s + t + q);
+                }
+            }
+            None => row.iter_mut().for_each(|d| *d = act(*d * s + t)),
+        }
+    }
+
+    /// Applies the epilogue in place to a whole output, `[n, co, p]` with `p` positions per
+    /// channel.
+    pub fn apply_in_place(&self, out: &mut [f32], co: usize, p: usize) {
+        if p == 0 || co == 0 {
+            return;
+        }
+        out.par_chunks_mut(p)
+            .enumerate()
+            .for_each(|(row, chunk)| self.apply_row(row % co, row * p, chunk));
+    }
 }
 
 /// [`conv3d_forward`] on Flex tensors; `None` where the fast path does not apply.
@@ -555,12 +805,38 @@ fn flex_forward(x: &FlexTensor, w: &FlexTensor, options: &ConvOptions<3>) -> Opt
     let ((xs, xd), (ws, wd)) = (f32_data(x)?, f32_data(w)?);
     let g = Geometry::of_conv(xd, wd, options)?;
     let [od, oh, ow] = g.output;
-    let out = if g.co == 1 && g.stride == [1; 3] {
-        conv3d_forward_single(&g, &xs, &ws)
+    Some(flex_tensor(
+        forward_best(&g, &xs, &ws),
+        [g.n, g.co, od, oh, ow],
+    ))
+}
+
+/// The fastest forward kernel for `g`: the single-channel stencil for the classifiers, the
+/// direct AVX-512 kernel for other stride-1 convolutions, im2col + GEMM otherwise.
+pub fn forward_best(g: &Geometry, x: &[f32], w: &[f32]) -> Vec<f32> {
+    forward_best_with(g, x, w, None)
+}
+
+/// [`forward_best`] followed by an [`Epilogue`]: fused into the direct kernel's write-out,
+/// one in-place pass after the other kernels.
+pub fn forward_best_with(
+    g: &Geometry,
+    x: &[f32],
+    w: &[f32],
+    epi: Option<&Epilogue<'_>>,
+) -> Vec<f32> {
+    if direct::applies(g) && g.co > 1 {
+        return conv3d_forward_direct(g, x, w, epi);
+    }
+    let mut out = if g.co == 1 && g.stride == [1; 3] {
+        conv3d_forward_single(g, x, w)
     } else {
-        conv3d_forward(&g, &xs, &ws)
+        conv3d_forward(g, x, w)
     };
-    Some(flex_tensor(out, [g.n, g.co, od, oh, ow]))
+    if let Some(e) = epi {
+        e.apply_in_place(&mut out, g.co, g.out_len());
+    }
+    out
 }
 
 /// Stride-1 input gradient as `conv3d(dy, flip_transpose(w), padding k-1-p)`; `None` for
@@ -596,7 +872,7 @@ fn flex_x_grad(
         return None;
     }
     let flipped = flip_transpose_kernel(&ws, wd);
-    Some(flex_tensor(conv3d_forward(&g, &gs, &flipped), xd))
+    Some(flex_tensor(forward_best(&g, &gs, &flipped), xd))
 }
 
 /// [`conv3d_weight_grad`] on Flex tensors; `None` where the fast path does not apply.
@@ -792,6 +1068,53 @@ pub fn conv_transpose3d(
     }
 }
 
+/// Inference `act(conv3d(x, weight) * scale + shift [+ residual])` (a convolution with its
+/// BatchNorm folded to per-channel `scale`, `shift` `[co]`): fused on Flex, burn's ops
+/// elsewhere. Not for autodiff tensors on Flex (no backward is recorded; callers check).
+pub fn conv3d_affine(
+    x: Tensor<5>,
+    weight: Tensor<5>,
+    scale: Tensor<1>,
+    shift: Tensor<1>,
+    residual: Option<Tensor<5>>,
+    relu: bool,
+    options: ConvOptions<3>,
+) -> Tensor<5> {
+    let (x, w) = (x.into_dispatch(), weight.into_dispatch());
+    let (s, t) = (scale.into_dispatch(), shift.into_dispatch());
+    Tensor::from_dispatch(match residual {
+        Some(r) => <Dispatch as Conv3dOps>::gs_conv3d_affine_residual(
+            x,
+            w,
+            s,
+            t,
+            r.into_dispatch(),
+            relu,
+            options,
+        ),
+        None => <Dispatch as Conv3dOps>::gs_conv3d_affine(x, w, s, t, relu, options),
+    })
+}
+
+/// Inference `act(y * scale + shift [+ residual])` per channel of `y` (the epilogue of
+/// [`conv3d_affine`] after a transposed convolution): one pass on Flex.
+pub fn affine(
+    y: Tensor<5>,
+    scale: Tensor<1>,
+    shift: Tensor<1>,
+    residual: Option<Tensor<5>>,
+    relu: bool,
+) -> Tensor<5> {
+    let residual = residual.unwrap_or_else(|| Tensor::empty([0, 0, 0, 0, 0], &y.device()));
+    Tensor::from_dispatch(<Dispatch as Conv3dOps>::gs_affine(
+        y.into_dispatch(),
+        scale.into_dispatch(),
+        shift.into_dispatch(),
+        residual.into_dispatch(),
+        relu,
+    ))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -905,6 +1228,107 @@ mod tests {
                 diff <= 2e-5 * scale,
                 "{xs:?} * {ws:?}: max diff {diff} of {scale}"
             );
+        }
+    }
+
+    #[test]
+    fn direct_kernel_equals_im2col_gemm() {
+        if !direct::available() {
+            eprintln!("skipped: this CPU has no AVX-512F, the direct kernel never runs here");
+            return;
+        }
+        let plain = Device::flex();
+        // (input, kernel, padding, dilation): batch 2, channel counts off the 8-channel tile,
+        // runs shorter than a 48-position tile, a row wider than a task, 2-D (1x3x3) and 1x1x1
+        // kernels, dilation 2, no padding, padding larger than the kernel reach.
+        for (xs, ws, pad, dil) in [
+            ([2, 3, 5, 6, 7], [4, 3, 3, 3, 3], 1, 1),
+            ([1, 16, 6, 9, 40], [12, 16, 3, 3, 3], 1, 1),
+            ([1, 8, 4, 5, 6], [32, 8, 3, 3, 3], 1, 1),
+            ([1, 3, 5, 8, 9], [5, 3, 3, 3, 3], 2, 2),
+            ([1, 2, 1, 8, 9], [9, 2, 1, 3, 3], 0, 1),
+            ([1, 4, 1, 3, 600], [8, 4, 1, 3, 3], 1, 1),
+            ([2, 6, 3, 4, 5], [7, 6, 1, 1, 1], 0, 1),
+            ([1, 3, 3, 4, 5], [8, 3, 3, 3, 3], 3, 1),
+        ] {
+            let x = Tensor::<5>::random(xs, Distribution::Uniform(-1.0, 1.0), &plain);
+            let w = Tensor::<5>::random(ws, Distribution::Uniform(-1.0, 1.0), &plain);
+            let pad = if ws[2] == 1 { [0, pad, pad] } else { [pad; 3] };
+            let dil = if ws[2] == 1 { [1, dil, dil] } else { [dil; 3] };
+            let options = ConvOptions::new([1; 3], pad, dil, 1);
+            let g = Geometry::of_conv(xs, ws, &options).unwrap();
+            let values = |t: &Tensor<5>| t.to_data().try_into_vec::<f32>().unwrap();
+            let (xv, wv) = (values(&x), values(&w));
+            let (a, b) = (
+                conv3d_forward_direct(&g, &xv, &wv, None),
+                conv3d_forward(&g, &xv, &wv),
+            );
+            assert_eq!(a.len(), b.len());
+            let scale = b.iter().fold(0f32, |m, v| m.max(v.abs()));
+            assert!(scale > 0.1, "{xs:?} * {ws:?}: degenerate reference");
+            let diff = a
+                .iter()
+                .zip(&b)
+                .fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+            assert!(
+                diff <= 2e-5 * scale,
+                "{xs:?} * {ws:?} pad {pad:?} dil {dil:?}: max diff {diff} of {scale}"
+            );
+        }
+    }
+
+    #[test]
+    fn fused_affine_equals_conv_then_elementwise_ops() {
+        let plain = Device::flex();
+        let u = |shape: [usize; 5]| {
+            Tensor::<5>::random(shape, Distribution::Uniform(-1.0, 1.0), &plain)
+        };
+        // Stride 1 (direct kernel, fused write-out), stride 2 (im2col + GEMM, then one pass),
+        // one output channel (stencil, then one pass); with and without residual and ReLU.
+        for (xs, ws, stride) in [
+            ([2, 3, 5, 6, 7], [10, 3, 3, 3, 3], 1),
+            ([1, 4, 6, 7, 9], [8, 4, 3, 3, 3], 2),
+            ([1, 4, 4, 5, 6], [1, 4, 3, 3, 3], 1),
+        ] {
+            let (x, w) = (u(xs), u(ws));
+            let options = ConvOptions::new([stride; 3], [1; 3], [1; 3], 1);
+            let y = burn::tensor::module::conv3d(x.clone(), w.clone(), None, options.clone());
+            let co = ws[0];
+            let scale = Tensor::<1>::random([co], Distribution::Uniform(0.5, 2.0), &plain);
+            let shift = Tensor::<1>::random([co], Distribution::Uniform(-0.5, 0.5), &plain);
+            let r = y.random_like(Distribution::Uniform(-1.0, 1.0));
+            for (residual, relu) in [
+                (None, false),
+                (None, true),
+                (Some(r.clone()), false),
+                (Some(r), true),
+            ] {
+                let mut want = y.clone() * scale.clone().reshape([1, co as i32, 1, 1, 1])
+                    + shift.clone().reshape([1, co as i32, 1, 1, 1]);
+                if let Some(r) = &residual {
+                    want = want + r.clone();
+                }
+                if relu {
+                    want = burn::tensor::activation::relu(want);
+                }
+                let fused = conv3d_affine(
+                    x.clone(),
+                    w.clone(),
+                    scale.clone(),
+                    shift.clone(),
+                    residual.clone(),
+                    relu,
+                    options.clone(),
+                );
+                let e = rel_err(fused, want.clone());
+                assert!(
+                    e < 2e-5,
+                    "conv3d_affine {xs:?} s{stride} relu {relu}: rel err {e}"
+                );
+                let alone = affine(y.clone(), scale.clone(), shift.clone(), residual, relu);
+                let e = rel_err(alone, want);
+                assert!(e < 1e-6, "affine {xs:?} relu {relu}: rel err {e}");
+            }
         }
     }
 
