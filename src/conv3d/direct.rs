@@ -72,6 +72,9 @@ impl Padded {
         let in_len = id_n * ih_n * iw_n;
         // Slack: the last tile of a run may start up to POS_BLOCK - 1 positions past the last
         // valid output, and a garbage column reads up to one row further.
+        // Grid columns `e0 .. e1` hold input columns (the others are padding).
+        let e0 = (-lo[2]).max(0) as usize;
+        let e1 = ((iw_n as isize - lo[2]).max(0) as usize).clamp(e0, wp);
         let mut data = vec![0.0f32; g.ci * plane + POS_BLOCK + wp];
         data[..g.ci * plane]
             .par_chunks_mut(wp)
@@ -83,12 +86,7 @@ impl Padded {
                     return;
                 }
                 let src = &x[c * in_len + (id as usize * ih_n + ih as usize) * iw_n..][..iw_n];
-                for (e, v) in dst.iter_mut().enumerate() {
-                    let iw = e as isize + lo[2];
-                    if iw >= 0 && (iw as usize) < iw_n {
-                        *v = src[iw as usize];
-                    }
-                }
+                dst[e0..e1].copy_from_slice(&src[(e0 as isize + lo[2]) as usize..][..e1 - e0]);
             });
         let mut shifts = Vec::with_capacity(g.offsets.iter().map(Vec::len).product());
         for &fd in &g.offsets[0] {
