@@ -162,7 +162,8 @@ def main():
     if "guided-vs-unguided" in extras:
         g = extras["guided-vs-unguided"]
         print(f"guided (f^s) forward / unguided, Motorcycle: {g['ratio_min']:.3f} (min), "
-              f"{g['ratio_median']:.3f} (median)")
+              f"{g['ratio_median']:.3f} (median); the guidance work alone (fields, weights, product) "
+              f"{1e3 * min(g['guidance_s']):.1f} ms = {100 * g['work_ratio_min']:.2f} % of the unguided forward")
     if "expansion" in extras:
         e = extras["expansion"]
         print(f"sparsity expansion at {e['width']}x{e['height']}, {e['hints']} hints: "

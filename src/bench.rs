@@ -567,9 +567,16 @@ pub struct GuidedBench {
     pub ratio_min: f64,
     /// median(guided) / median(unguided).
     pub ratio_median: f64,
+    /// Seconds of the guidance work alone in each round (1/4 fields from the hints, the
+    /// weight volume, and its product with a volume of the network's shape), timed between
+    /// the two forwards: the overhead without the noise of two 5-8 s runs on a shared machine.
+    pub guidance_s: Vec<f64>,
+    /// min(guidance work) / min(unguided forward).
+    pub work_ratio_min: f64,
 }
 
-/// Times `predict` and `predict_guided` alternately (`runs` each, after one warm-up each).
+/// Times `predict` and `predict_guided` alternately (`runs` each, after one warm-up each), and
+/// the guidance work on its own between them.
 pub fn bench_guided(
     model: &crate::StereoModel,
     left: &crate::RgbImage,
@@ -579,17 +586,30 @@ pub fn bench_guided(
     runs: usize,
 ) -> crate::Result<GuidedBench> {
     let layer = config.init(&model.device)?;
-    let (mut unguided_s, mut guided_s) = (Vec::new(), Vec::new());
+    let pad = crate::inference::Padding::to_multiple(left.height, left.width, 16);
+    let levels = model.net.levels();
+    let (h4, w4) = ((left.height + pad.top) / 4, (left.width + pad.right) / 4);
+    let volume = Tensor::<5>::ones([1, 64, levels, h4, w4], &model.device);
+    let (mut unguided_s, mut guided_s, mut guidance_s) = (Vec::new(), Vec::new(), Vec::new());
     for i in 0..=runs.max(1) {
         let t = Instant::now();
         std::hint::black_box(model.predict(left, right)?);
         let a = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let q = crate::guidance::quarter_fields(left, hints, config, pad)?;
+        if let Some(w) = layer.weights(&[q], levels, &model.device) {
+            let _ = (volume.clone() * w)
+                .slice(s![0..1, 0..1, 0..1, 0..1, 0..1])
+                .into_data();
+        }
+        let c = t.elapsed().as_secs_f64();
         let t = Instant::now();
         std::hint::black_box(model.predict_guided(left, right, hints, &layer, config)?);
         let b = t.elapsed().as_secs_f64();
         if i > 0 {
             unguided_s.push(a);
             guided_s.push(b);
+            guidance_s.push(c);
         }
     }
     Ok(GuidedBench {
@@ -599,8 +619,10 @@ pub fn bench_guided(
         threads: rayon::current_num_threads(),
         ratio_min: min(&guided_s) / min(&unguided_s),
         ratio_median: median(&guided_s) / median(&unguided_s),
+        work_ratio_min: min(&guidance_s) / min(&unguided_s),
         unguided_s,
         guided_s,
+        guidance_s,
     })
 }
 
