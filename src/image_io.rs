@@ -38,7 +38,11 @@ impl RgbImage {
     /// The 8-bit values (rounded), as used by the colour tests of sparsity expansion.
     pub fn to_rgb8(&self) -> Vec<u8> {
         // `as u8` saturates (negative -> 0, > 255 -> 255); + 0.5 rounds the non-negative rest.
-        self.data.iter().map(|&v| (v * 255.0 + 0.5) as u8).collect()
+        use rayon::prelude::*;
+        self.data
+            .par_iter()
+            .map(|&v| (v * 255.0 + 0.5) as u8)
+            .collect()
     }
 
     /// Crops the rectangle at (`x`, `y`) of size `w x h`.

@@ -29,26 +29,54 @@ use crate::error::{Error, Result};
 /// Rows per parallel band.
 const BAND: usize = 8;
 
-/// The image as three planes, for vectorisable colour tests.
+/// Columns of padding on each side of every plane row, so that a 64-pixel window centred
+/// on any pixel can be loaded without bounds checks (the padding is never part of a region:
+/// arms are clipped to the image).
+const PAD: usize = 32;
+
+/// The image as three planes with [`PAD`] columns of padding per side, for vectorised
+/// colour tests.
 struct Planes {
     r: Vec<u8>,
     g: Vec<u8>,
     b: Vec<u8>,
+    /// Row stride, `w + 2 * PAD`.
+    stride: usize,
 }
 
 impl Planes {
-    fn new(rgb: &[u8]) -> Self {
-        let n = rgb.len() / 3;
+    fn new(rgb: &[u8], w: usize, h: usize) -> Self {
+        let stride = w + 2 * PAD;
+        let n = stride * h;
         let (mut r, mut g, mut b) = (vec![0; n], vec![0; n], vec![0; n]);
-        for (i, p) in rgb.chunks_exact(3).enumerate() {
-            r[i] = p[0];
-            g[i] = p[1];
-            b[i] = p[2];
+        if w > 0 {
+            r.par_chunks_mut(stride)
+                .zip(g.par_chunks_mut(stride))
+                .zip(b.par_chunks_mut(stride))
+                .zip(rgb.par_chunks_exact(3 * w))
+                .for_each(|(((r, g), b), row)| {
+                    for (x, p) in row.chunks_exact(3).enumerate() {
+                        (r[PAD + x], g[PAD + x], b[PAD + x]) = (p[0], p[1], p[2]);
+                    }
+                });
         }
-        Self { r, g, b }
+        Self { r, g, b, stride }
     }
 
-    /// Channel-max colour difference to `anchor` is at most `tau`.
+    /// Index of pixel `(x, y)` in the planes.
+    #[inline(always)]
+    fn at(&self, x: usize, y: usize) -> usize {
+        y * self.stride + PAD + x
+    }
+
+    /// The colour of pixel `(x, y)`.
+    #[inline(always)]
+    fn rgb(&self, x: usize, y: usize) -> [u8; 3] {
+        let i = self.at(x, y);
+        [self.r[i], self.g[i], self.b[i]]
+    }
+
+    /// Channel-max colour difference of plane index `i` to `anchor` is at most `tau`.
     #[inline(always)]
     fn close(&self, i: usize, anchor: [u8; 3], tau: u8) -> bool {
         self.r[i].abs_diff(anchor[0]) <= tau
@@ -56,8 +84,8 @@ impl Planes {
             && self.b[i].abs_diff(anchor[2]) <= tau
     }
 
-    /// `pass[k] = 1` where pixel `start + k` is within `tau` of `anchor` (branch-free, so
-    /// the compiler vectorises it).
+    /// `pass[k] = 1` where plane index `start + k` is within `tau` of `anchor` (branch-free,
+    /// so the compiler vectorises it).
     #[inline(always)]
     fn pass_row(&self, start: usize, pass: &mut [u8], anchor: [u8; 3], tau: u8) {
         let n = pass.len();
@@ -74,6 +102,59 @@ impl Planes {
             let db = b[k].max(ab) - b[k].min(ab);
             pass[k] = (dr.max(dg).max(db) <= tau) as u8;
         }
+    }
+
+    /// Bit `k` set where pixel `(x - 32 + k, y)` is within `tau` of `anchor`, for the 64
+    /// pixels around `x` (bits outside the image are meaningless; callers clip).
+    #[inline(always)]
+    fn pass_mask(&self, x: usize, y: usize, anchor: [u8; 3], tau: u8) -> u64 {
+        // Plane index of pixel (x - 32, y): inside the row's left padding at worst.
+        let start = self.at(x, y) - 32;
+        let (r, g, b) = (
+            &self.r[start..start + 64],
+            &self.g[start..start + 64],
+            &self.b[start..start + 64],
+        );
+        let [ar, ag, ab] = anchor;
+        let mut mask = 0u64;
+        for k in 0..64 {
+            let dr = r[k].max(ar) - r[k].min(ar);
+            let dg = g[k].max(ag) - g[k].min(ag);
+            let db = b[k].max(ab) - b[k].min(ab);
+            mask |= ((dr.max(dg).max(db) <= tau) as u64) << k;
+        }
+        mask
+    }
+
+    /// [`Planes::pass_mask`] with AVX2: per channel `|v - a|` as two saturating subtractions,
+    /// `<= tau` as `min(d, tau) == d`, the three channels ANDed and packed by `movemask`.
+    ///
+    /// # Safety
+    /// The CPU has AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn pass_mask_avx2(&self, x: usize, y: usize, anchor: [u8; 3], tau: u8) -> u64 {
+        use std::arch::x86_64::*;
+        let start = self.at(x, y) - 32;
+        let t = _mm256_set1_epi8(tau as i8);
+        let mut halves = [0u32; 2];
+        for (half, bits) in halves.iter_mut().enumerate() {
+            let mut ok = _mm256_set1_epi8(-1);
+            for (plane, a) in [
+                (&self.r, anchor[0]),
+                (&self.g, anchor[1]),
+                (&self.b, anchor[2]),
+            ] {
+                let window = &plane[start + 32 * half..start + 32 * half + 32];
+                // SAFETY: `window` is 32 bytes long (bounds-checked slice above).
+                let v = unsafe { _mm256_loadu_si256(window.as_ptr() as *const __m256i) };
+                let a = _mm256_set1_epi8(a as i8);
+                let d = _mm256_or_si256(_mm256_subs_epu8(v, a), _mm256_subs_epu8(a, v));
+                ok = _mm256_and_si256(ok, _mm256_cmpeq_epi8(_mm256_min_epu8(d, t), d));
+            }
+            *bits = _mm256_movemask_epi8(ok) as u32;
+        }
+        halves[0] as u64 | (halves[1] as u64) << 32
     }
 }
 
@@ -144,7 +225,7 @@ pub fn cross_expand(
         return Err(Error::invalid("hints", "too many hints"));
     }
     let length = length.min(w.max(h));
-    let planes = Planes::new(rgb);
+    let planes = Planes::new(rgb, w, h);
     let job = Job {
         planes: &planes,
         list: &list,
@@ -154,11 +235,7 @@ pub fn cross_expand(
         length,
     };
     let mut fields = GuidanceFields::empty(w, h);
-    if length <= 45 && list.len() < (1 << 20) {
-        job.run::<u32>(&mut fields);
-    } else {
-        job.run::<u64>(&mut fields);
-    }
+    job.run_any(&mut fields, false);
     Ok(fields)
 }
 
@@ -216,10 +293,31 @@ struct Job<'a> {
 }
 
 impl Job<'_> {
-    fn run<K: Key>(&self, fields: &mut GuidanceFields) {
+    /// Fills `fields` with the narrowest keys that fit; `generic` keeps to [`Job::band`]
+    /// (tests compare the two paths).
+    fn run_any(&self, fields: &mut GuidanceFields, generic: bool) {
+        if self.length <= 45 && self.list.len() < (1 << 20) {
+            self.run::<u32>(fields, generic);
+        } else {
+            self.run::<u64>(fields, generic);
+        }
+    }
+
+    /// Whether [`Job::band_mask`] applies: arms fit a 64-bit mask (`L <= 31`) and keys fit
+    /// `u32`.
+    fn masks_fit(&self) -> bool {
+        self.length <= 31 && self.list.len() < (1 << 20)
+    }
+
+    fn run<K: Key>(&self, fields: &mut GuidanceFields, generic: bool) {
         let w = self.w;
         let arms: Vec<(usize, usize)> =
             self.list.par_iter().map(|q| self.vertical_arm(q)).collect();
+        // `(dx² << 20)` for dx = k - 32, the u32 keys' distance part of each window column.
+        let dx_keys: Vec<u32> = (0..64)
+            .map(|k: i32| (((k - 32) * (k - 32)) as u32) << 20)
+            .collect();
+        let masks = !generic && self.masks_fit();
         fields
             .disp
             .par_chunks_mut(BAND * w)
@@ -227,33 +325,137 @@ impl Job<'_> {
             .enumerate()
             .for_each(|(band, (disp, dist2))| {
                 let y0 = band * BAND;
-                let mut best = vec![K::NONE; disp.len()];
-                self.band_dispatch(y0, &arms, &mut best);
-                for (i, &key) in best.iter().enumerate() {
-                    if key != K::NONE {
-                        disp[i] = self.list[key.index()].d;
-                        dist2[i] = key.dist2();
-                    }
+                if masks {
+                    let mut best = vec![u32::NONE; disp.len()];
+                    self.band_mask_dispatch(y0, &arms, &dx_keys, &mut best);
+                    self.write_band(&best, disp, dist2);
+                } else {
+                    let mut best = vec![K::NONE; disp.len()];
+                    self.band_dispatch(y0, &arms, &mut best);
+                    self.write_band(&best, disp, dist2);
                 }
             });
+    }
+
+    /// Each pixel's winning hint (disparity, squared distance) from the band's merged keys.
+    fn write_band<K: Key>(&self, best: &[K], disp: &mut [f32], dist2: &mut [u32]) {
+        for (i, &key) in best.iter().enumerate() {
+            if key != K::NONE {
+                disp[i] = self.list[key.index()].d;
+                dist2[i] = key.dist2();
+            }
+        }
+    }
+
+    /// Runs [`Job::band_mask`] with AVX2 code when the CPU has it (same results either way).
+    fn band_mask_dispatch(
+        &self,
+        y0: usize,
+        arms: &[(usize, usize)],
+        dx_keys: &[u32],
+        best: &mut [u32],
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above); `band_mask_avx2` only
+            // enables it for code the compiler generates from the same safe Rust.
+            unsafe { self.band_mask_avx2(y0, arms, dx_keys, best) };
+            return;
+        }
+        self.band_mask::<false>(y0, arms, dx_keys, best);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn band_mask_avx2(
+        &self,
+        y0: usize,
+        arms: &[(usize, usize)],
+        dx_keys: &[u32],
+        best: &mut [u32],
+    ) {
+        self.band_mask::<true>(y0, arms, dx_keys, best);
+    }
+
+    /// [`Job::band`] for arms of at most 31 pixels: the colour tests of a row are one 64-bit
+    /// mask around the anchor column (bit 32), each arm is a count of consecutive set bits
+    /// from the centre, clipped to `L` and to the image, and a key is a table lookup plus the
+    /// row's constant (`dy² << 20 | hint index`). Same result as [`Job::band`] (tested).
+    /// `AVX2`: build the masks with [`Planes::pass_mask_avx2`] (only from
+    /// [`Job::band_mask_avx2`]).
+    #[inline(always)]
+    fn band_mask<const AVX2: bool>(
+        &self,
+        y0: usize,
+        arms: &[(usize, usize)],
+        dx_keys: &[u32],
+        best: &mut [u32],
+    ) {
+        let (w, h, tau, length, p) = (self.w, self.h, self.tau, self.length, self.planes);
+        let y1 = (y0 + BAND).min(h);
+        let lo = self.list.partition_point(|q| q.y + length < y0);
+        let hi = self.list.partition_point(|q| q.y < y1 + length);
+        for (k, hint) in self.list[lo..hi].iter().enumerate() {
+            let idx = (lo + k) as u32;
+            let (xi, yi) = (hint.x, hint.y);
+            let (top, bottom) = arms[lo + k];
+            let (from, to) = (top.max(y0), bottom.min(y1 - 1));
+            if from > to {
+                continue;
+            }
+            let anchor = p.rgb(xi, yi);
+            let (max_l, max_r) = (length.min(xi), length.min(w - 1 - xi));
+            for y in from..=to {
+                let mask = if AVX2 {
+                    #[cfg(target_arch = "x86_64")]
+                    // SAFETY: AVX2 is only true inside `band_mask_avx2`, which runs where the
+                    // CPU has AVX2.
+                    unsafe {
+                        p.pass_mask_avx2(xi, y, anchor, tau)
+                    }
+                    #[cfg(not(target_arch = "x86_64"))]
+                    p.pass_mask(xi, y, anchor, tau)
+                } else {
+                    p.pass_mask(xi, y, anchor, tau)
+                };
+                // Consecutive passes right of the centre (bits 33..) and left of it (31..0).
+                let r = ((mask >> 33).trailing_ones() as usize).min(max_r);
+                let l = ((mask as u32).leading_ones() as usize).min(max_l);
+                let dy = y.abs_diff(yi) as u32;
+                let row_key = ((dy * dy) << 20) | idx;
+                let at = (y - y0) * w + xi;
+                let out = &mut best[at - l..=at + r];
+                let keys = &dx_keys[32 - l..=32 + r];
+                if AVX2 {
+                    #[cfg(target_arch = "x86_64")]
+                    // SAFETY: as above, AVX2 is only true where the CPU has it.
+                    unsafe {
+                        merge_avx2(out, keys, row_key)
+                    }
+                    #[cfg(not(target_arch = "x86_64"))]
+                    merge(out, keys, row_key);
+                } else {
+                    merge(out, keys, row_key);
+                }
+            }
+        }
     }
 
     /// The vertical arm of a hint, `(top, bottom)` rows: up and down from the anchor while
     /// the colour test passes, at most `L` pixels each way. Computed once per hint; the
     /// bands only clip it.
     fn vertical_arm(&self, hint: &Hint) -> (usize, usize) {
-        let (w, tau, length, p) = (self.w, self.tau, self.length, self.planes);
+        let (tau, length, p) = (self.tau, self.length, self.planes);
         let (xi, yi) = (hint.x, hint.y);
-        let a = yi * w + xi;
-        let anchor = [p.r[a], p.g[a], p.b[a]];
+        let anchor = p.rgb(xi, yi);
         let mut top = yi;
-        while top > 0 && yi - (top - 1) <= length && p.close((top - 1) * w + xi, anchor, tau) {
+        while top > 0 && yi - (top - 1) <= length && p.close(p.at(xi, top - 1), anchor, tau) {
             top -= 1;
         }
         let mut bottom = yi;
         while bottom + 1 < self.h
             && bottom + 1 - yi <= length
-            && p.close((bottom + 1) * w + xi, anchor, tau)
+            && p.close(p.at(xi, bottom + 1), anchor, tau)
         {
             bottom += 1;
         }
@@ -291,8 +493,7 @@ impl Job<'_> {
         for (k, hint) in self.list[lo..hi].iter().enumerate() {
             let idx = (lo + k) as u32;
             let (xi, yi) = (hint.x, hint.y);
-            let a = yi * w + xi;
-            let anchor = [p.r[a], p.g[a], p.b[a]];
+            let anchor = p.rgb(xi, yi);
             // The vertical segment (computed once per hint), clipped to the band.
             let (top, bottom) = arms[lo + k];
             let (from, to) = (top.max(y0), bottom.min(y1 - 1));
@@ -305,8 +506,7 @@ impl Job<'_> {
             let c = xi - xs;
             let win = &mut pass[..xe - xs + 1];
             for y in from..=to {
-                let row = y * w;
-                p.pass_row(row + xs, win, anchor, tau);
+                p.pass_row(p.at(xs, y), win, anchor, tau);
                 let (l, r) = arm_extent(win, c);
                 let dy = y.abs_diff(yi) as u32;
                 let dy2 = dy * dy;
@@ -320,6 +520,48 @@ impl Job<'_> {
                 }
             }
         }
+    }
+}
+
+/// `out[j] = min(out[j], keys[j] + row_key)`: one row of a region merged into the band.
+#[inline(always)]
+fn merge(out: &mut [u32], keys: &[u32], row_key: u32) {
+    for (slot, &dk) in out.iter_mut().zip(keys) {
+        *slot = (*slot).min(dk + row_key);
+    }
+}
+
+/// [`merge`] with AVX2, 8 keys at a time; the last group overlaps the previous one instead of
+/// a scalar tail (a minimum taken twice with the same key is the same minimum). The last group
+/// is read before the others are written and written last: reading it back after an
+/// overlapping store would stall store-to-load forwarding.
+///
+/// # Safety
+/// The CPU has AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn merge_avx2(out: &mut [u32], keys: &[u32], row_key: u32) {
+    use std::arch::x86_64::*;
+    let n = out.len().min(keys.len());
+    if n < 8 {
+        merge(out, keys, row_key);
+        return;
+    }
+    let rk = _mm256_set1_epi32(row_key as i32);
+    let (o, k) = (out.as_mut_ptr(), keys.as_ptr());
+    // SAFETY: every access below covers 8 elements at an offset <= n - 8 of both slices.
+    unsafe {
+        let group = |at: usize| {
+            let key = _mm256_add_epi32(_mm256_loadu_si256(k.add(at).cast()), rk);
+            _mm256_min_epu32(_mm256_loadu_si256(o.add(at).cast()), key)
+        };
+        let last = group(n - 8);
+        let mut at = 0;
+        while at + 8 < n {
+            _mm256_storeu_si256(o.add(at).cast(), group(at));
+            at += 8;
+        }
+        _mm256_storeu_si256(o.add(n - 8).cast(), last);
     }
 }
 
@@ -518,5 +760,52 @@ mod tests {
         let b = many.install(|| cross_expand(&rgb, &hints, 15.0, 10).unwrap());
         assert_eq!(a, b);
         assert!(a.region_px() > 300);
+    }
+
+    #[test]
+    fn mask_path_equals_the_generic_path() {
+        // Widths below, at and above the 64-pixel window, hints on the borders, arm lengths
+        // 0..=31 (the mask path's range) and thresholds from strict to permissive.
+        let mut s = 777u64;
+        let mut next = || {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (s >> 33) as u32
+        };
+        for (w, h) in [(5, 7), (40, 23), (64, 9), (131, 37)] {
+            let rgb: Vec<u8> = (0..w * h)
+                .flat_map(|i| {
+                    let base = (((i % w) / 9 + (i / w) / 4) % 3) as u8 * 50;
+                    let n = (next() % 8) as u8;
+                    [base + n, base + (n & 3), base]
+                })
+                .collect();
+            let mut hints = SparseHints::empty(w, h);
+            for i in [0, w - 1, (h - 1) * w, w * h - 1] {
+                hints.data[i] = 3.0;
+            }
+            for _ in 0..(w * h / 12) {
+                hints.data[next() as usize % (w * h)] = 1.0 + (next() % 50) as f32;
+            }
+            let list = hints.list();
+            let planes = Planes::new(&rgb, w, h);
+            for (tau, length) in [(0u8, 5), (4, 1), (6, 17), (20, 31), (255, 31), (10, 0)] {
+                let job = Job {
+                    planes: &planes,
+                    list: &list,
+                    w,
+                    h,
+                    tau,
+                    length: length.min(w.max(h)),
+                };
+                assert!(job.masks_fit());
+                let (mut a, mut b) = (GuidanceFields::empty(w, h), GuidanceFields::empty(w, h));
+                job.run_any(&mut a, false);
+                job.run_any(&mut b, true);
+                assert_eq!(a, b, "{w}x{h} tau {tau} L {length}");
+                assert!(a.region_px() >= list.len());
+            }
+        }
     }
 }

@@ -66,20 +66,23 @@ impl GuidanceFields {
         }
         let (w4, h4) = (self.width / 4, self.height / 4);
         let mut q = QuarterFields::empty(w4, h4);
-        let rows: Vec<Vec<Option<usize>>> = (0..h4)
-            .into_par_iter()
-            .map(|y4| (0..w4).map(|x4| self.pick(mode, x4, y4)).collect())
-            .collect();
-        for (y4, row) in rows.into_iter().enumerate() {
-            for (x4, pick) in row.into_iter().enumerate() {
-                if let Some(i) = pick {
-                    let c = y4 * w4 + x4;
-                    q.region[c] = true;
-                    q.disp[c] = self.disp[i];
-                    q.dist[c] = (self.dist2[i] as f64).sqrt() as f32;
-                }
-            }
+        if w4 == 0 {
+            return Ok(q);
         }
+        q.region
+            .par_chunks_mut(w4)
+            .zip(q.disp.par_chunks_mut(w4))
+            .zip(q.dist.par_chunks_mut(w4))
+            .enumerate()
+            .for_each(|(y4, ((region, disp), dist))| {
+                for x4 in 0..w4 {
+                    if let Some(i) = self.pick(mode, x4, y4) {
+                        region[x4] = true;
+                        disp[x4] = self.disp[i];
+                        dist[x4] = (self.dist2[i] as f64).sqrt() as f32;
+                    }
+                }
+            });
         Ok(q)
     }
 
