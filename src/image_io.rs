@@ -41,7 +41,9 @@ impl RgbImage {
         use rayon::prelude::*;
         self.data
             .par_iter()
-            .map(|&v| (v * 255.0 + 0.5) as u8)
+            // The clamp keeps the conversion vectorisable; the result equals the
+            // saturating `as u8` (NaN -> 0 either way).
+            .map(|&v| (v * 255.0 + 0.5).clamp(0.0, 255.0) as i32 as u8)
             .collect()
     }
 

@@ -22,7 +22,7 @@
 
 use rayon::prelude::*;
 
-use super::fields::GuidanceFields;
+use super::fields::{Downsample, GuidanceFields, QuarterFields};
 use super::hints::{Hint, SparseHints};
 use crate::error::{Error, Result};
 
@@ -165,6 +165,8 @@ trait Key: Copy + Ord + Send + Sync {
     fn make(dist2: u32, idx: u32) -> Self;
     fn dist2(self) -> u32;
     fn index(self) -> usize;
+    /// The keys as `u32`, for the mask path (`None` for wider keys).
+    fn as_u32(keys: &mut [Self]) -> Option<&mut [u32]>;
 }
 
 impl Key for u32 {
@@ -178,6 +180,9 @@ impl Key for u32 {
     }
     fn index(self) -> usize {
         (self & 0xF_FFFF) as usize
+    }
+    fn as_u32(keys: &mut [Self]) -> Option<&mut [u32]> {
+        Some(keys)
     }
 }
 
@@ -193,6 +198,9 @@ impl Key for u64 {
     fn index(self) -> usize {
         (self & 0xFFFF_FFFF) as usize
     }
+    fn as_u32(_: &mut [Self]) -> Option<&mut [u32]> {
+        None
+    }
 }
 
 /// Expands `hints` over the colour image `rgb` (interleaved 8-bit RGB, `width x height`)
@@ -204,6 +212,58 @@ pub fn cross_expand(
     length: usize,
 ) -> Result<GuidanceFields> {
     let (w, h) = (hints.width, hints.height);
+    let list = hints.list();
+    let Some(tau) = checked_tau(rgb, hints, list.len(), tau)? else {
+        // Nothing passes the colour test: each region is its hint pixel.
+        return Ok(hint_only(hints));
+    };
+    let planes = Planes::new(rgb, w, h);
+    let job = Job::new(&planes, &list, w, h, tau, length);
+    let mut fields = GuidanceFields::empty(w, h);
+    job.run_any(&mut fields, false);
+    Ok(fields)
+}
+
+/// [`cross_expand`] straight to the 1/4 grid: the same result as
+/// `cross_expand(..)?.pad(top, right).downsample(mode)` (tested) without the full-resolution
+/// fields. Each band of 8 padded rows (two rows of cells) is expanded into a buffer of merge
+/// keys and its cells are picked from that buffer while it is in cache.
+pub fn cross_expand_quarter(
+    rgb: &[u8],
+    hints: &SparseHints,
+    tau: f32,
+    length: usize,
+    top: usize,
+    right: usize,
+    mode: Downsample,
+) -> Result<QuarterFields> {
+    let (w, h) = (hints.width, hints.height);
+    let list = hints.list();
+    let Some(tau) = checked_tau(rgb, hints, list.len(), tau)? else {
+        return hint_only(hints).pad(top, right).downsample(mode);
+    };
+    let (wp, hp) = (w + right, h + top);
+    if !wp.is_multiple_of(4) || !hp.is_multiple_of(4) {
+        return Err(Error::invalid(
+            "guidance fields",
+            format!("{wp}x{hp} is not a multiple of 4"),
+        ));
+    }
+    let planes = Planes::new(rgb, w, h);
+    let job = Job::new(&planes, &list, w, h, tau, length);
+    let mut q = QuarterFields::empty(wp / 4, hp / 4);
+    if job.length <= 45 && list.len() < (1 << 20) {
+        job.run_quarter::<u32>(&mut q, top, mode, false);
+    } else {
+        job.run_quarter::<u64>(&mut q, top, mode, false);
+    }
+    Ok(q)
+}
+
+/// Checks that `rgb` fits the hints and returns `tau` as the integer threshold it is on 8-bit
+/// differences (`diff <= tau` is `diff <= floor(tau)`), or `None` when nothing can pass.
+fn checked_tau(rgb: &[u8], hints: &SparseHints, count: usize, tau: f32) -> Result<Option<u8>> {
+    let (w, h) = (hints.width, hints.height);
     if rgb.len() != w * h * 3 {
         return Err(Error::invalid(
             "sparsity expansion",
@@ -214,29 +274,13 @@ pub fn cross_expand(
             ),
         ));
     }
-    if tau < 0.0 || tau.is_nan() {
-        // Nothing passes the colour test: each region is its hint pixel.
-        return Ok(hint_only(hints));
-    }
-    // Differences are integers in 0..=255: `diff <= tau` is `diff <= floor(tau)`.
-    let tau = tau.floor().min(255.0) as u8;
-    let list = hints.list();
-    if list.len() >= u32::MAX as usize {
+    if count >= u32::MAX as usize {
         return Err(Error::invalid("hints", "too many hints"));
     }
-    let length = length.min(w.max(h));
-    let planes = Planes::new(rgb, w, h);
-    let job = Job {
-        planes: &planes,
-        list: &list,
-        w,
-        h,
-        tau,
-        length,
-    };
-    let mut fields = GuidanceFields::empty(w, h);
-    job.run_any(&mut fields, false);
-    Ok(fields)
+    if tau < 0.0 || tau.is_nan() {
+        return Ok(None);
+    }
+    Ok(Some(tau.floor().min(255.0) as u8))
 }
 
 /// The arm ends around centre `c` of a row window: the largest `l <= c <= r` such that
@@ -292,7 +336,130 @@ struct Job<'a> {
     length: usize,
 }
 
-impl Job<'_> {
+impl<'a> Job<'a> {
+    fn new(
+        planes: &'a Planes,
+        list: &'a [Hint],
+        w: usize,
+        h: usize,
+        tau: u8,
+        length: usize,
+    ) -> Self {
+        Self {
+            planes,
+            list,
+            w,
+            h,
+            tau,
+            // Longer arms than the image are the same arms.
+            length: length.min(w.max(h)),
+        }
+    }
+
+    /// The vertical arms of every hint and the `dx² << 20` key table of the mask path.
+    fn arms_and_keys(&self) -> (Vec<(usize, usize)>, Vec<u32>) {
+        let arms = self.list.par_iter().map(|q| self.vertical_arm(q)).collect();
+        // `(dx² << 20)` for dx = k - 32, the u32 keys' distance part of each window column.
+        let dx_keys = (0..64)
+            .map(|k: i32| (((k - 32) * (k - 32)) as u32) << 20)
+            .collect();
+        (arms, dx_keys)
+    }
+
+    /// Merges every region into the keys `best` of image rows `y0 .. y0 + best.len() / w`,
+    /// by the mask path where it applies (and `generic` is false).
+    fn merge_rows<K: Key>(
+        &self,
+        y0: usize,
+        arms: &[(usize, usize)],
+        dx_keys: &[u32],
+        best: &mut [K],
+        generic: bool,
+    ) {
+        if !generic && self.masks_fit() {
+            if let Some(keys) = K::as_u32(best) {
+                self.band_mask_dispatch(y0, arms, dx_keys, keys);
+                return;
+            }
+        }
+        self.band_dispatch(y0, arms, best);
+    }
+
+    /// Fills the 1/4 fields `q` (padded by `top` rows above, and on the right up to
+    /// `4 * q.width`) from bands of 8 padded rows: see [`cross_expand_quarter`].
+    fn run_quarter<K: Key>(
+        &self,
+        q: &mut QuarterFields,
+        top: usize,
+        mode: Downsample,
+        generic: bool,
+    ) {
+        let (w, h, w4) = (self.w, self.h, q.width);
+        if w4 == 0 || q.height == 0 {
+            return;
+        }
+        let (arms, dx_keys) = self.arms_and_keys();
+        let cells = (BAND / 4) * w4;
+        q.region
+            .par_chunks_mut(cells)
+            .zip(q.disp.par_chunks_mut(cells))
+            .zip(q.dist.par_chunks_mut(cells))
+            .enumerate()
+            .for_each(|(band, ((region, disp), dist))| {
+                // Padded rows p0 .. p0 + 4 * cell rows; image row = padded row - top.
+                let p0 = band * BAND;
+                let cell_rows = region.len() / w4;
+                let ya = p0.saturating_sub(top).min(h);
+                let yb = (p0 + 4 * cell_rows).saturating_sub(top).min(h);
+                let mut best = vec![K::NONE; (yb - ya) * w];
+                if yb > ya {
+                    self.merge_rows(ya, &arms, &dx_keys, &mut best, generic);
+                }
+                // The key of padded pixel (x, p) (NONE in the padding).
+                let key = |x: usize, p: usize| {
+                    let y = p.wrapping_sub(top);
+                    if p < top || y < ya || y >= yb || x >= w {
+                        K::NONE
+                    } else {
+                        best[(y - ya) * w + x]
+                    }
+                };
+                for r in 0..cell_rows {
+                    for x4 in 0..w4 {
+                        let (x, p) = (4 * x4, p0 + 4 * r);
+                        // The rules of `GuidanceFields::pick`: the corner pixel, or the
+                        // smallest distance with ties to the first in raster order.
+                        let pick = match mode {
+                            Downsample::Nearest => key(x, p),
+                            Downsample::Closest => {
+                                // Smallest (dist², raster position), branch-free.
+                                let mut order = u64::MAX;
+                                for dy in 0..4 {
+                                    for dx in 0..4 {
+                                        let k = key(x + dx, p + dy);
+                                        let o = ((k.dist2() as u64) << 4) | (4 * dy + dx) as u64;
+                                        order = order.min(if k == K::NONE { u64::MAX } else { o });
+                                    }
+                                }
+                                if order == u64::MAX {
+                                    K::NONE
+                                } else {
+                                    let at = (order & 15) as usize;
+                                    key(x + at % 4, p + at / 4)
+                                }
+                            }
+                        };
+                        if pick != K::NONE {
+                            let c = r * w4 + x4;
+                            region[c] = true;
+                            disp[c] = self.list[pick.index()].d;
+                            dist[c] = (pick.dist2() as f64).sqrt() as f32;
+                        }
+                    }
+                }
+            });
+    }
+
     /// Fills `fields` with the narrowest keys that fit; `generic` keeps to [`Job::band`]
     /// (tests compare the two paths).
     fn run_any(&self, fields: &mut GuidanceFields, generic: bool) {
@@ -311,29 +478,16 @@ impl Job<'_> {
 
     fn run<K: Key>(&self, fields: &mut GuidanceFields, generic: bool) {
         let w = self.w;
-        let arms: Vec<(usize, usize)> =
-            self.list.par_iter().map(|q| self.vertical_arm(q)).collect();
-        // `(dx² << 20)` for dx = k - 32, the u32 keys' distance part of each window column.
-        let dx_keys: Vec<u32> = (0..64)
-            .map(|k: i32| (((k - 32) * (k - 32)) as u32) << 20)
-            .collect();
-        let masks = !generic && self.masks_fit();
+        let (arms, dx_keys) = self.arms_and_keys();
         fields
             .disp
             .par_chunks_mut(BAND * w)
             .zip(fields.dist2.par_chunks_mut(BAND * w))
             .enumerate()
             .for_each(|(band, (disp, dist2))| {
-                let y0 = band * BAND;
-                if masks {
-                    let mut best = vec![u32::NONE; disp.len()];
-                    self.band_mask_dispatch(y0, &arms, &dx_keys, &mut best);
-                    self.write_band(&best, disp, dist2);
-                } else {
-                    let mut best = vec![K::NONE; disp.len()];
-                    self.band_dispatch(y0, &arms, &mut best);
-                    self.write_band(&best, disp, dist2);
-                }
+                let mut best = vec![K::NONE; disp.len()];
+                self.merge_rows(band * BAND, &arms, &dx_keys, &mut best, generic);
+                self.write_band(&best, disp, dist2);
             });
     }
 
@@ -391,8 +545,8 @@ impl Job<'_> {
         dx_keys: &[u32],
         best: &mut [u32],
     ) {
-        let (w, h, tau, length, p) = (self.w, self.h, self.tau, self.length, self.planes);
-        let y1 = (y0 + BAND).min(h);
+        let (w, tau, length, p) = (self.w, self.tau, self.length, self.planes);
+        let y1 = y0 + best.len() / w;
         let lo = self.list.partition_point(|q| q.y + length < y0);
         let hi = self.list.partition_point(|q| q.y < y1 + length);
         for (k, hint) in self.list[lo..hi].iter().enumerate() {
@@ -484,8 +638,8 @@ impl Job<'_> {
     /// them into `best`.
     #[inline(always)]
     fn band<K: Key>(&self, y0: usize, arms: &[(usize, usize)], best: &mut [K]) {
-        let (w, h, tau, length, p) = (self.w, self.h, self.tau, self.length, self.planes);
-        let y1 = (y0 + BAND).min(h);
+        let (w, tau, length, p) = (self.w, self.tau, self.length, self.planes);
+        let y1 = y0 + best.len() / w;
         // Hints whose vertical arm can reach the band (the list is in row-major order).
         let lo = self.list.partition_point(|q| q.y + length < y0);
         let hi = self.list.partition_point(|q| q.y < y1 + length);
@@ -760,6 +914,61 @@ mod tests {
         let b = many.install(|| cross_expand(&rgb, &hints, 15.0, 10).unwrap());
         assert_eq!(a, b);
         assert!(a.region_px() > 300);
+    }
+
+    #[test]
+    fn quarter_path_equals_expand_pad_downsample() {
+        let mut s = 4242u64;
+        let mut next = || {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (s >> 33) as u32
+        };
+        for (w, h) in [(13, 9), (64, 30), (131, 37)] {
+            let rgb: Vec<u8> = (0..w * h)
+                .flat_map(|i| {
+                    let base = (((i % w) / 6 + (i / w) / 5) % 3) as u8 * 60;
+                    let n = (next() % 7) as u8;
+                    [base + n, base, base + (n & 1)]
+                })
+                .collect();
+            let mut hints = SparseHints::empty(w, h);
+            for _ in 0..(w * h / 10) {
+                hints.data[next() as usize % (w * h)] = 1.0 + (next() % 60) as f32;
+            }
+            let right = (4 - w % 4) % 4;
+            for top in [(4 - h % 4) % 4, (4 - h % 4) % 4 + 8] {
+                // Mask path, generic u32 path (L > 31), u64 keys (L > 45), no colour passing.
+                for (tau, length) in [(6.0, 17), (20.0, 31), (12.0, 40), (255.0, 50), (-1.0, 9)] {
+                    for mode in [Downsample::Closest, Downsample::Nearest] {
+                        let want = cross_expand(&rgb, &hints, tau, length)
+                            .unwrap()
+                            .pad(top, right)
+                            .downsample(mode)
+                            .unwrap();
+                        let got = cross_expand_quarter(&rgb, &hints, tau, length, top, right, mode)
+                            .unwrap();
+                        assert_eq!(got, want, "{w}x{h} top {top} tau {tau} L {length} {mode:?}");
+                        if mode == Downsample::Closest {
+                            assert!(want.guided_cells() > 0);
+                        }
+                    }
+                }
+            }
+            let e = cross_expand_quarter(
+                &rgb,
+                &hints,
+                5.0,
+                5,
+                1 + (4 - h % 4) % 4,
+                right,
+                Downsample::Closest,
+            )
+            .unwrap_err()
+            .to_string();
+            assert!(e.contains("not a multiple of 4"), "{e}");
+        }
     }
 
     #[test]

@@ -12,7 +12,7 @@ pub mod fields;
 pub mod hints;
 
 pub use enhancement::{GuidanceConfig, GuidanceLayer, GuidanceMode, GuidanceParams};
-pub use expansion::{cross_expand, hint_only};
+pub use expansion::{cross_expand, cross_expand_quarter, hint_only};
 pub use fields::{Downsample, GuidanceFields, QuarterFields};
 pub use hints::SparseHints;
 
@@ -43,6 +43,19 @@ pub fn quarter_fields(
     config: &GuidanceConfig,
     pad: Padding,
 ) -> Result<QuarterFields> {
+    if config.mode.expands() {
+        // Expansion and downsampling in one pass (same result, tested in `expansion`).
+        hints.check_size(left.width, left.height)?;
+        return cross_expand_quarter(
+            &left.to_rgb8(),
+            hints,
+            config.tau as f32,
+            config.length,
+            pad.top,
+            pad.right,
+            config.downsample_mode(),
+        );
+    }
     full_fields(left, hints, config)?
         .pad(pad.top, pad.right)
         .downsample(config.downsample_mode())
