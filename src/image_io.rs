@@ -4,6 +4,13 @@ use std::path::Path;
 
 use crate::error::{Error, Result};
 
+/// A `[0, 1]` channel value as the 8-bit value it was read from (rounded; out-of-range
+/// values saturate, NaN gives 0). The clamp keeps the conversion vectorisable.
+#[inline(always)]
+pub fn unit_to_u8(v: f32) -> u8 {
+    (v * 255.0 + 0.5).clamp(0.0, 255.0) as i32 as u8
+}
+
 /// An RGB image with channel values in `[0, 1]`, row-major `H x W x 3`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RgbImage {
@@ -39,12 +46,7 @@ impl RgbImage {
     pub fn to_rgb8(&self) -> Vec<u8> {
         // `as u8` saturates (negative -> 0, > 255 -> 255); + 0.5 rounds the non-negative rest.
         use rayon::prelude::*;
-        self.data
-            .par_iter()
-            // The clamp keeps the conversion vectorisable; the result equals the
-            // saturating `as u8` (NaN -> 0 either way).
-            .map(|&v| (v * 255.0 + 0.5).clamp(0.0, 255.0) as i32 as u8)
-            .collect()
+        self.data.par_iter().map(|&v| unit_to_u8(v)).collect()
     }
 
     /// Crops the rectangle at (`x`, `y`) of size `w x h`.

@@ -9,14 +9,20 @@
 //!   long reduction over output positions split across rayon threads;
 //! - the input gradient of a stride-1 convolution as a forward convolution of the output
 //!   gradient with the flipped, transposed kernel;
-//! - the forward with the same blocked im2col + GEMM, written straight into the output;
+//! - the forward of stride-1 convolutions (and so the stride-1 dX) with a direct AVX-512
+//!   micro-kernel that reads a padded copy of the input instead of an im2col matrix
+//!   ([`direct`]); other strides with the same blocked im2col + GEMM, written straight into
+//!   the output;
+//! - at inference, the BatchNorm folded into a per-channel scale and shift and applied, with
+//!   the residual add and the ReLU, as the output is written ([`conv3d_affine`], [`Epilogue`]):
+//!   burn's BatchNorm, add and ReLU each made a pass over the volume;
 //! - the transposed convolution's gradients through the same kernels (its dX is a strided
 //!   convolution, its dW a convolution weight gradient with the roles of input and output
 //!   gradient swapped);
 //! - 2-D convolutions too, as depth-1 3-D ones (`layers::conv2d_fast`).
 //!
 //! `guided-stereo bench --conv-ops` times each PSMNet layer against burn-flex's op (README
-//! "Speed": dW 2.5-5x faster, stride-1 dX 1.5-3.5x, forward 1.4-1.6x).
+//! "Speed": dW 2.5-5x faster, stride-1 forward and dX 2-3x, strided forward 1.3-1.4x).
 //!
 //! It plugs into burn as a backend extension (`Conv3dOps`): Flex runs these kernels, NdArray
 //! runs burn's own ops, and the `Autodiff` implementation records a backward step that calls

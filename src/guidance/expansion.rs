@@ -25,6 +25,7 @@ use rayon::prelude::*;
 use super::fields::{Downsample, GuidanceFields, QuarterFields};
 use super::hints::{Hint, SparseHints};
 use crate::error::{Error, Result};
+use crate::image_io::{unit_to_u8, RgbImage};
 
 /// Rows per parallel band.
 const BAND: usize = 8;
@@ -46,6 +47,16 @@ struct Planes {
 
 impl Planes {
     fn new(rgb: &[u8], w: usize, h: usize) -> Self {
+        Self::from_values(rgb, w, h, |v| v)
+    }
+
+    /// The planes of an interleaved RGB image of any value type, converted by `to_u8`.
+    fn from_values<T: Copy + Sync>(
+        rgb: &[T],
+        w: usize,
+        h: usize,
+        to_u8: impl Fn(T) -> u8 + Sync,
+    ) -> Self {
         let stride = w + 2 * PAD;
         let n = stride * h;
         let (mut r, mut g, mut b) = (vec![0; n], vec![0; n], vec![0; n]);
@@ -56,7 +67,8 @@ impl Planes {
                 .zip(rgb.par_chunks_exact(3 * w))
                 .for_each(|(((r, g), b), row)| {
                     for (x, p) in row.chunks_exact(3).enumerate() {
-                        (r[PAD + x], g[PAD + x], b[PAD + x]) = (p[0], p[1], p[2]);
+                        (r[PAD + x], g[PAD + x], b[PAD + x]) =
+                            (to_u8(p[0]), to_u8(p[1]), to_u8(p[2]));
                     }
                 });
         }
@@ -213,7 +225,7 @@ pub fn cross_expand(
 ) -> Result<GuidanceFields> {
     let (w, h) = (hints.width, hints.height);
     let list = hints.list();
-    let Some(tau) = checked_tau(rgb, hints, list.len(), tau)? else {
+    let Some(tau) = checked_tau(rgb.len(), hints, list.len(), tau)? else {
         // Nothing passes the colour test: each region is its hint pixel.
         return Ok(hint_only(hints));
     };
@@ -225,11 +237,12 @@ pub fn cross_expand(
 }
 
 /// [`cross_expand`] straight to the 1/4 grid: the same result as
-/// `cross_expand(..)?.pad(top, right).downsample(mode)` (tested) without the full-resolution
-/// fields. Each band of 8 padded rows (two rows of cells) is expanded into a buffer of merge
-/// keys and its cells are picked from that buffer while it is in cache.
+/// `cross_expand(&left.to_rgb8(), ..)?.pad(top, right).downsample(mode)` (tested) without the
+/// full-resolution fields. Each band of 8 padded rows (two rows of cells) is expanded into a
+/// buffer of merge keys and its cells are picked from that buffer while it is in cache; the
+/// colour planes are built straight from `left`.
 pub fn cross_expand_quarter(
-    rgb: &[u8],
+    left: &RgbImage,
     hints: &SparseHints,
     tau: f32,
     length: usize,
@@ -239,7 +252,7 @@ pub fn cross_expand_quarter(
 ) -> Result<QuarterFields> {
     let (w, h) = (hints.width, hints.height);
     let list = hints.list();
-    let Some(tau) = checked_tau(rgb, hints, list.len(), tau)? else {
+    let Some(tau) = checked_tau(left.data.len(), hints, list.len(), tau)? else {
         return hint_only(hints).pad(top, right).downsample(mode);
     };
     let (wp, hp) = (w + right, h + top);
@@ -249,7 +262,7 @@ pub fn cross_expand_quarter(
             format!("{wp}x{hp} is not a multiple of 4"),
         ));
     }
-    let planes = Planes::new(rgb, w, h);
+    let planes = Planes::from_values(&left.data, w, h, unit_to_u8);
     let job = Job::new(&planes, &list, w, h, tau, length);
     let mut q = QuarterFields::empty(wp / 4, hp / 4);
     if job.length <= 45 && list.len() < (1 << 20) {
@@ -260,16 +273,16 @@ pub fn cross_expand_quarter(
     Ok(q)
 }
 
-/// Checks that `rgb` fits the hints and returns `tau` as the integer threshold it is on 8-bit
-/// differences (`diff <= tau` is `diff <= floor(tau)`), or `None` when nothing can pass.
-fn checked_tau(rgb: &[u8], hints: &SparseHints, count: usize, tau: f32) -> Result<Option<u8>> {
+/// Checks that an image of `values` channel values fits the hints and returns `tau` as the
+/// integer threshold it is on 8-bit differences (`diff <= tau` is `diff <= floor(tau)`), or
+/// `None` when nothing can pass.
+fn checked_tau(values: usize, hints: &SparseHints, count: usize, tau: f32) -> Result<Option<u8>> {
     let (w, h) = (hints.width, hints.height);
-    if rgb.len() != w * h * 3 {
+    if values != w * h * 3 {
         return Err(Error::invalid(
             "sparsity expansion",
             format!(
-                "image has {} bytes, hints are {w}x{h} (expected {} bytes)",
-                rgb.len(),
+                "image has {values} values, hints are {w}x{h} (expected {})",
                 w * h * 3
             ),
         ));
@@ -937,6 +950,8 @@ mod tests {
             for _ in 0..(w * h / 10) {
                 hints.data[next() as usize % (w * h)] = 1.0 + (next() % 60) as f32;
             }
+            let image = RgbImage::from_rgb8(w, h, &rgb).unwrap();
+            assert_eq!(image.to_rgb8(), rgb);
             let right = (4 - w % 4) % 4;
             for top in [(4 - h % 4) % 4, (4 - h % 4) % 4 + 8] {
                 // Mask path, generic u32 path (L > 31), u64 keys (L > 45), no colour passing.
@@ -947,8 +962,9 @@ mod tests {
                             .pad(top, right)
                             .downsample(mode)
                             .unwrap();
-                        let got = cross_expand_quarter(&rgb, &hints, tau, length, top, right, mode)
-                            .unwrap();
+                        let got =
+                            cross_expand_quarter(&image, &hints, tau, length, top, right, mode)
+                                .unwrap();
                         assert_eq!(got, want, "{w}x{h} top {top} tau {tau} L {length} {mode:?}");
                         if mode == Downsample::Closest {
                             assert!(want.guided_cells() > 0);
@@ -957,7 +973,7 @@ mod tests {
                 }
             }
             let e = cross_expand_quarter(
-                &rgb,
+                &image,
                 &hints,
                 5.0,
                 5,

@@ -47,7 +47,7 @@ pub fn quarter_fields(
         // Expansion and downsampling in one pass (same result, tested in `expansion`).
         hints.check_size(left.width, left.height)?;
         return cross_expand_quarter(
-            &left.to_rgb8(),
+            left,
             hints,
             config.tau as f32,
             config.length,
