@@ -1,6 +1,7 @@
 //! Integration tests (one binary to keep link time down on 2 cores):
 //! - `parity`: against outputs of the official PyTorch code (`tests/fixtures/`);
-//! - `inputs`: bad input gives clear errors, through the library and the CLI.
+//! - `inputs`: bad input gives clear errors, through the library and the CLI;
+//! - `wgpu` (feature `wgpu`): burn-wgpu gives the disparities of burn-flex.
 
 mod common;
 mod gradients;
@@ -9,3 +10,5 @@ mod inputs;
 mod parity;
 mod training;
 mod weights;
+#[cfg(feature = "wgpu")]
+mod wgpu;

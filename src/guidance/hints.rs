@@ -40,8 +40,10 @@ impl SparseHints {
     /// The hints in row-major order (smaller y first, then smaller x): the order that breaks
     /// exact ties in sparsity expansion.
     pub fn list(&self) -> Vec<Hint> {
+        use rayon::prelude::*;
+        // rayon's collect keeps the order: the list stays row-major.
         self.data
-            .iter()
+            .par_iter()
             .enumerate()
             .filter(|(_, &d)| d > 0.0)
             .map(|(i, &d)| Hint {
