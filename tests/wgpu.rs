@@ -32,7 +32,10 @@ fn wgpu_disparities_equal_flex() {
     let b = gpu.predict(&l, &r).unwrap();
     let (max, mean, range) = diff(&b.data, &a.data);
     println!("unguided: max |d| {max:.3e} px, mean {mean:.3e} px (disparities up to {range:.1})");
-    assert!(max <= 2e-2 && mean <= 1e-3, "unguided: max {max}, mean {mean}");
+    assert!(
+        max <= 2e-2 && mean <= 1e-3,
+        "unguided: max {max}, mean {mean}"
+    );
     let config = GuidanceConfig::new().with_mode(GuidanceMode::Fs);
     let (la, lb) = (
         config.init(&cpu.device).unwrap(),
@@ -42,5 +45,8 @@ fn wgpu_disparities_equal_flex() {
     let b = gpu.predict_guided(&l, &r, &hints, &lb, &config).unwrap();
     let (max, mean, _) = diff(&b.data, &a.data);
     println!("guided f^s: max |d| {max:.3e} px, mean {mean:.3e} px");
-    assert!(max <= 2e-2 && mean <= 1e-3, "guided: max {max}, mean {mean}");
+    assert!(
+        max <= 2e-2 && mean <= 1e-3,
+        "guided: max {max}, mean {mean}"
+    );
 }
