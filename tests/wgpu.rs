@@ -11,16 +11,17 @@ use crate::common::{data, diff};
 #[test]
 fn wgpu_disparities_equal_flex() {
     let (l, r) = read_pair(&data("motorcycle/left.png"), &data("motorcycle/right.png")).unwrap();
-    // A 128x256 crop with structure (the motorcycle), small enough for a software driver.
+    // A 256x256 crop (the smallest input the network takes) with structure (the motorcycle),
+    // small enough for a software driver.
     let (l, r) = (
-        l.crop(250, 180, 256, 128).unwrap(),
-        r.crop(250, 180, 256, 128).unwrap(),
+        l.crop(250, 150, 256, 256).unwrap(),
+        r.crop(250, 150, 256, 256).unwrap(),
     );
     let gt = Disparity::read(&data("motorcycle/disp_gt.png")).unwrap();
-    let mut hints = SparseHints::empty(256, 128);
-    for y in (0..128).step_by(7) {
+    let mut hints = SparseHints::empty(256, 256);
+    for y in (0..256).step_by(7) {
         for x in (0..256).step_by(5) {
-            let d = gt.data[(180 + y) * gt.width + 250 + x];
+            let d = gt.data[(150 + y) * gt.width + 250 + x];
             if d > 0.0 && d < 192.0 {
                 hints.data[y * 256 + x] = d;
             }
