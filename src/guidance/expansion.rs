@@ -27,8 +27,9 @@ use super::hints::{Hint, SparseHints};
 use crate::error::{Error, Result};
 use crate::image_io::{unit_to_u8, RgbImage};
 
-/// Rows per parallel band.
-const BAND: usize = 8;
+/// Rows per parallel band (a multiple of 4, so that a band holds whole rows of 1/4 cells;
+/// 16 measured 5.1-5.2 ms against 5.4-5.5 with 8 at 741x500, 32 no better).
+const BAND: usize = 16;
 
 /// Columns of padding on each side of every plane row, so that a 64-pixel window centred
 /// on any pixel can be loaded without bounds checks (the padding is never part of a region:
@@ -238,7 +239,7 @@ pub fn cross_expand(
 
 /// [`cross_expand`] straight to the 1/4 grid: the same result as
 /// `cross_expand(&left.to_rgb8(), ..)?.pad(top, right).downsample(mode)` (tested) without the
-/// full-resolution fields. Each band of 8 padded rows (two rows of cells) is expanded into a
+/// full-resolution fields. Each band of 16 padded rows (four rows of cells) is expanded into a
 /// buffer of merge keys and its cells are picked from that buffer while it is in cache; the
 /// colour planes are built straight from `left`.
 pub fn cross_expand_quarter(
@@ -399,7 +400,7 @@ impl<'a> Job<'a> {
     }
 
     /// Fills the 1/4 fields `q` (padded by `top` rows above, and on the right up to
-    /// `4 * q.width`) from bands of 8 padded rows: see [`cross_expand_quarter`].
+    /// `4 * q.width`) from bands of [`BAND`] padded rows: see [`cross_expand_quarter`].
     fn run_quarter<K: Key>(
         &self,
         q: &mut QuarterFields,
