@@ -78,10 +78,11 @@ pub fn folded_batch_norm(bn: &BatchNorm) -> (Tensor<1>, Tensor<1>) {
 }
 
 /// Whether a layer on `device` runs the fused inference kernels (convolution, folded
-/// BatchNorm, residual and ReLU in one pass): a CPU backend without autodiff. Under autodiff
-/// the layers keep burn's BatchNorm (training statistics, gradients).
+/// BatchNorm, residual and ReLU in one pass): burn-flex without autodiff. Under autodiff the
+/// layers keep burn's BatchNorm (training statistics, gradients), and on other backends
+/// burn's ops.
 fn fused_inference(device: &Device) -> bool {
-    !device.is_autodiff() && crate::conv3d::accelerated(device)
+    crate::conv3d::fuses_inference(device)
 }
 
 /// `act(bn(y) [+ residual])` with burn's ops: the unfused path.

@@ -1042,6 +1042,19 @@ pub fn accelerated(device: &Device) -> bool {
     }
 }
 
+/// Whether [`conv3d_affine`] and [`affine`] run fused kernels on `device`: burn-flex without
+/// autodiff. Elsewhere their default bodies are burn's unfused ops, so callers keep their own
+/// unfused path (burn's BatchNorm) there.
+pub fn fuses_inference(device: &Device) -> bool {
+    if device.is_autodiff() {
+        return false;
+    }
+    matches!(
+        device.clone().inner().as_dispatch(),
+        DispatchDevice::Flex(_)
+    )
+}
+
 /// `conv3d(x, weight)` without bias, through [`Conv3dOps`] on CPU backends (fast weight
 /// gradient) and burn's op elsewhere. Same result as `burn::tensor::module::conv3d`.
 pub fn conv3d(x: Tensor<5>, weight: Tensor<5>, options: ConvOptions<3>) -> Tensor<5> {
