@@ -22,7 +22,7 @@
 
 use rayon::prelude::*;
 
-use super::fields::{Downsample, GuidanceFields, QuarterFields};
+use super::fields::{quarter_size, Downsample, GuidanceFields, QuarterFields};
 use super::hints::{Hint, SparseHints};
 use crate::error::{Error, Result};
 use crate::image_io::{unit_to_u8, RgbImage};
@@ -256,16 +256,10 @@ pub fn cross_expand_quarter(
     let Some(tau) = checked_tau(left.data.len(), hints, list.len(), tau)? else {
         return hint_only(hints).pad(top, right).downsample(mode);
     };
-    let (wp, hp) = (w + right, h + top);
-    if !wp.is_multiple_of(4) || !hp.is_multiple_of(4) {
-        return Err(Error::invalid(
-            "guidance fields",
-            format!("{wp}x{hp} is not a multiple of 4"),
-        ));
-    }
+    let (w4, h4) = quarter_size(w + right, h + top)?;
     let planes = Planes::from_values(&left.data, w, h, unit_to_u8);
     let job = Job::new(&planes, &list, w, h, tau, length);
-    let mut q = QuarterFields::empty(wp / 4, hp / 4);
+    let mut q = QuarterFields::empty(w4, h4);
     if job.length <= 45 && list.len() < (1 << 20) {
         job.run_quarter::<u32>(&mut q, top, mode, false);
     } else {
@@ -441,28 +435,12 @@ impl<'a> Job<'a> {
                 for r in 0..cell_rows {
                     for x4 in 0..w4 {
                         let (x, p) = (4 * x4, p0 + 4 * r);
-                        // The rules of `GuidanceFields::pick`: the corner pixel, or the
-                        // smallest distance with ties to the first in raster order.
-                        let pick = match mode {
-                            Downsample::Nearest => key(x, p),
-                            Downsample::Closest => {
-                                // Smallest (dist², raster position), branch-free.
-                                let mut order = u64::MAX;
-                                for dy in 0..4 {
-                                    for dx in 0..4 {
-                                        let k = key(x + dx, p + dy);
-                                        let o = ((k.dist2() as u64) << 4) | (4 * dy + dx) as u64;
-                                        order = order.min(if k == K::NONE { u64::MAX } else { o });
-                                    }
-                                }
-                                if order == u64::MAX {
-                                    K::NONE
-                                } else {
-                                    let at = (order & 15) as usize;
-                                    key(x + at % 4, p + at / 4)
-                                }
-                            }
-                        };
+                        let pick = mode
+                            .pick(|dx, dy| {
+                                let k = key(x + dx, p + dy);
+                                (k != K::NONE).then(|| k.dist2())
+                            })
+                            .map_or(K::NONE, |(dx, dy)| key(x + dx, p + dy));
                         if pick != K::NONE {
                             let c = r * w4 + x4;
                             region[c] = true;

@@ -58,13 +58,7 @@ impl GuidanceFields {
 
     /// Brings the (padded) fields to the 1/4 grid. Width and height must be multiples of 4.
     pub fn downsample(&self, mode: Downsample) -> Result<QuarterFields> {
-        if !self.width.is_multiple_of(4) || !self.height.is_multiple_of(4) {
-            return Err(Error::invalid(
-                "guidance fields",
-                format!("{}x{} is not a multiple of 4", self.width, self.height),
-            ));
-        }
-        let (w4, h4) = (self.width / 4, self.height / 4);
+        let (w4, h4) = quarter_size(self.width, self.height)?;
         let mut q = QuarterFields::empty(w4, h4);
         if w4 == 0 {
             return Ok(q);
@@ -88,27 +82,53 @@ impl GuidanceFields {
 
     /// The full-resolution pixel that 1/4 cell (`x4`, `y4`) takes, if any.
     fn pick(&self, mode: Downsample, x4: usize, y4: usize) -> Option<usize> {
-        match mode {
+        let index = |dx: usize, dy: usize| (4 * y4 + dy) * self.width + 4 * x4 + dx;
+        let (dx, dy) = mode.pick(|dx, dy| {
+            let i = index(dx, dy);
+            self.in_region(i).then(|| self.dist2[i])
+        })?;
+        Some(index(dx, dy))
+    }
+}
+
+impl Downsample {
+    /// The pixel `(dx, dy)` of a 4x4 cell that the cell takes, given each pixel's squared
+    /// distance to its hint (`None` outside every region). The one definition of the rule,
+    /// shared by [`GuidanceFields::downsample`] and the fused expansion.
+    pub(crate) fn pick(
+        self,
+        dist2: impl Fn(usize, usize) -> Option<u32>,
+    ) -> Option<(usize, usize)> {
+        match self {
             // What nearest interpolation by 1/4 does: drops hints off the grid.
-            Downsample::Nearest => {
-                let i = 4 * y4 * self.width + 4 * x4;
-                self.in_region(i).then_some(i)
-            }
+            Downsample::Nearest => dist2(0, 0).map(|_| (0, 0)),
             // The block pixel nearest to its own hint; ties: first in row-major order.
+            // Branch-free: the smallest `dist² << 4 | raster position`.
             Downsample::Closest => {
-                let mut best: Option<usize> = None;
+                let mut order = u64::MAX;
                 for dy in 0..4 {
                     for dx in 0..4 {
-                        let i = (4 * y4 + dy) * self.width + 4 * x4 + dx;
-                        if self.in_region(i) && best.is_none_or(|b| self.dist2[i] < self.dist2[b]) {
-                            best = Some(i);
-                        }
+                        let o = dist2(dx, dy)
+                            .map_or(u64::MAX, |d| ((d as u64) << 4) | (4 * dy + dx) as u64);
+                        order = order.min(o);
                     }
                 }
-                best
+                (order != u64::MAX).then(|| ((order & 3) as usize, ((order >> 2) & 3) as usize))
             }
         }
     }
+}
+
+/// The 1/4 grid of a padded `width x height` field, or an error unless both are multiples
+/// of 4.
+pub(crate) fn quarter_size(width: usize, height: usize) -> Result<(usize, usize)> {
+    if !width.is_multiple_of(4) || !height.is_multiple_of(4) {
+        return Err(Error::invalid(
+            "guidance fields",
+            format!("{width}x{height} is not a multiple of 4"),
+        ));
+    }
+    Ok((width / 4, height / 4))
 }
 
 /// How full-resolution fields reach the 1/4 grid.
