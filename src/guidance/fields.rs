@@ -113,7 +113,7 @@ impl Downsample {
                         order = order.min(o);
                     }
                 }
-                (order != u64::MAX).then(|| ((order & 3) as usize, ((order >> 2) & 3) as usize))
+                (order != u64::MAX).then_some(((order & 3) as usize, ((order >> 2) & 3) as usize))
             }
         }
     }
