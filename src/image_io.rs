@@ -5,10 +5,15 @@ use std::path::Path;
 use crate::error::{Error, Result};
 
 /// A `[0, 1]` channel value as the 8-bit value it was read from (rounded; out-of-range
-/// values saturate, NaN gives 0). The clamp keeps the conversion vectorisable.
+/// values saturate, NaN gives 0). Branch-free so that loops over it vectorise: `max` and
+/// `min` map NaN to 0 and bound the value, so the integer conversion needs no saturation
+/// checks (with `clamp` and `as`, each value took NaN and range tests: scalar code).
 #[inline(always)]
+#[allow(clippy::manual_clamp)] // `clamp` keeps NaN, which is what this avoids
 pub fn unit_to_u8(v: f32) -> u8 {
-    (v * 255.0 + 0.5).clamp(0.0, 255.0) as i32 as u8
+    let x = (v * 255.0 + 0.5).max(0.0).min(255.0);
+    // SAFETY: `x` is finite and within 0..=255 (`max` returns 0 for NaN), so it fits i32.
+    unsafe { x.to_int_unchecked::<i32>() as u8 }
 }
 
 /// An RGB image with channel values in `[0, 1]`, row-major `H x W x 3`.
@@ -185,5 +190,24 @@ fn u16_from(img: image::DynamicImage, path: &Path, what: &str) -> Result<(usize,
             path,
             format!("{what} must be 16-bit grey, found {:?}", other.color()),
         )),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::unit_to_u8;
+
+    #[test]
+    fn unit_to_u8_rounds_saturates_and_maps_nan_to_zero() {
+        for v in 0..=255u8 {
+            assert_eq!(unit_to_u8(v as f32 / 255.0), v);
+        }
+        assert_eq!(unit_to_u8(0.5 / 255.0), 1); // halves round up
+        assert_eq!(unit_to_u8(0.49 / 255.0), 0);
+        assert_eq!(unit_to_u8(-3.0), 0);
+        assert_eq!(unit_to_u8(7.0), 255);
+        assert_eq!(unit_to_u8(f32::INFINITY), 255);
+        assert_eq!(unit_to_u8(f32::NEG_INFINITY), 0);
+        assert_eq!(unit_to_u8(f32::NAN), 0);
     }
 }

@@ -13,12 +13,14 @@
 //!   comparison); exact ties go to the hint first in row-major order; a hint pixel keeps its
 //!   own hint (distance 0).
 //!
-//! Parallel with rayon and deterministic: the image is cut into bands of rows; each band
-//! grows (the part inside the band of) every region that reaches it and keeps, per pixel,
-//! the smallest `(dist², hint index)`, a total order, so the result does not depend on the
-//! number of threads or on the order of the work. The colour tests of a row run branch-free
-//! over the arm's window so that the compiler vectorises them (AVX2 where the CPU has it,
-//! chosen at run time).
+//! Parallel with rayon and deterministic: every merge keeps the smallest of a total order
+//! (per pixel `(dist², hint index)`, per 1/4 cell `(dist², position, hint index)`), so the
+//! result does not depend on the number of threads or on the order of the work. Full
+//! resolution: the image is cut into bands of rows, each growing the part inside it of every
+//! region that reaches it. Straight to the 1/4 grid ([`cross_expand_quarter`]): the hints
+//! are split among the threads, each growing whole regions into a grid of its own. The
+//! colour tests of a row are a 64-bit mask around the anchor (AVX-512BW or AVX2 where the
+//! CPU has them, chosen at run time).
 
 use rayon::prelude::*;
 
@@ -66,12 +68,24 @@ impl Planes {
                 .zip(g.par_chunks_mut(stride))
                 .zip(b.par_chunks_mut(stride))
                 .zip(rgb.par_chunks_exact(3 * w))
-                .for_each(|(((r, g), b), row)| {
-                    for (x, p) in row.chunks_exact(3).enumerate() {
-                        (r[PAD + x], g[PAD + x], b[PAD + x]) =
-                            (to_u8(p[0]), to_u8(p[1]), to_u8(p[2]));
-                    }
-                });
+                .for_each_init(
+                    || vec![0u8; 3 * w],
+                    |bytes, (((r, g), b), row)| {
+                        // The row converted in one contiguous (vectorised) map, then split
+                        // into channels: converting inside the split ran scalar.
+                        for (o, &v) in bytes.iter_mut().zip(row) {
+                            *o = to_u8(v);
+                        }
+                        let (r, g, b) = (
+                            &mut r[PAD..PAD + w],
+                            &mut g[PAD..PAD + w],
+                            &mut b[PAD..PAD + w],
+                        );
+                        for (x, p) in bytes.chunks_exact(3).enumerate() {
+                            (r[x], g[x], b[x]) = (p[0], p[1], p[2]);
+                        }
+                    },
+                );
         }
         Self { r, g, b, stride }
     }
@@ -139,8 +153,10 @@ impl Planes {
         mask
     }
 
-    /// [`Planes::pass_mask`] with AVX2: per channel `|v - a|` as two saturating subtractions,
-    /// `<= tau` as `min(d, tau) == d`, the three channels ANDed and packed by `movemask`.
+    /// [`Planes::pass_mask`] with AVX2. `|v - a| <= tau` is `lo <= v <= hi` with
+    /// `lo = a - tau`, `hi = a + tau` (saturated), that is `(v - lo) mod 256 <= hi - lo`: one
+    /// subtraction, one `min`, one compare per channel; the channels ANDed, packed by
+    /// `movemask`.
     ///
     /// # Safety
     /// The CPU has AVX2.
@@ -149,7 +165,6 @@ impl Planes {
     unsafe fn pass_mask_avx2(&self, x: usize, y: usize, anchor: [u8; 3], tau: u8) -> u64 {
         use std::arch::x86_64::*;
         let start = self.at(x, y) - 32;
-        let t = _mm256_set1_epi8(tau as i8);
         let mut halves = [0u32; 2];
         for (half, bits) in halves.iter_mut().enumerate() {
             let mut ok = _mm256_set1_epi8(-1);
@@ -158,17 +173,52 @@ impl Planes {
                 (&self.g, anchor[1]),
                 (&self.b, anchor[2]),
             ] {
+                let (lo, range) = color_range(a, tau);
                 let window = &plane[start + 32 * half..start + 32 * half + 32];
                 // SAFETY: `window` is 32 bytes long (bounds-checked slice above).
                 let v = unsafe { _mm256_loadu_si256(window.as_ptr() as *const __m256i) };
-                let a = _mm256_set1_epi8(a as i8);
-                let d = _mm256_or_si256(_mm256_subs_epu8(v, a), _mm256_subs_epu8(a, v));
-                ok = _mm256_and_si256(ok, _mm256_cmpeq_epi8(_mm256_min_epu8(d, t), d));
+                let d = _mm256_sub_epi8(v, _mm256_set1_epi8(lo as i8));
+                let m = _mm256_min_epu8(d, _mm256_set1_epi8(range as i8));
+                ok = _mm256_and_si256(ok, _mm256_cmpeq_epi8(m, d));
             }
             *bits = _mm256_movemask_epi8(ok) as u32;
         }
         halves[0] as u64 | (halves[1] as u64) << 32
     }
+
+    /// [`Planes::pass_mask`] with AVX-512BW: the test of [`Planes::pass_mask_avx2`] on 64
+    /// bytes at once, each channel's compare masked by the previous one's result.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F and AVX-512BW.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512bw")]
+    unsafe fn pass_mask_avx512(&self, x: usize, y: usize, anchor: [u8; 3], tau: u8) -> u64 {
+        use std::arch::x86_64::*;
+        let start = self.at(x, y) - 32;
+        let mut ok: __mmask64 = !0;
+        for (plane, a) in [
+            (&self.r, anchor[0]),
+            (&self.g, anchor[1]),
+            (&self.b, anchor[2]),
+        ] {
+            let (lo, range) = color_range(a, tau);
+            let window = &plane[start..start + 64];
+            // SAFETY: `window` is 64 bytes long (bounds-checked slice above).
+            let v = unsafe { _mm512_loadu_si512(window.as_ptr().cast()) };
+            let d = _mm512_sub_epi8(v, _mm512_set1_epi8(lo as i8));
+            ok = _mm512_mask_cmple_epu8_mask(ok, d, _mm512_set1_epi8(range as i8));
+        }
+        ok
+    }
+}
+
+/// `(lo, hi - lo)` of the values within `tau` of `a` (`lo = a - tau`, `hi = a + tau`,
+/// saturated to 0..=255): `v` passes when `v.wrapping_sub(lo) <= hi - lo`.
+#[inline(always)]
+fn color_range(a: u8, tau: u8) -> (u8, u8) {
+    let lo = a.saturating_sub(tau);
+    (lo, a.saturating_add(tau) - lo)
 }
 
 /// Merge keys: `dist² << shift | hint index`, compared as integers (smaller wins). `u32`
@@ -239,9 +289,11 @@ pub fn cross_expand(
 
 /// [`cross_expand`] straight to the 1/4 grid: the same result as
 /// `cross_expand(&left.to_rgb8(), ..)?.pad(top, right).downsample(mode)` (tested) without the
-/// full-resolution fields. Each band of 16 padded rows (four rows of cells) is expanded into a
-/// buffer of merge keys and its cells are picked from that buffer while it is in cache; the
-/// colour planes are built straight from `left`.
+/// full-resolution fields. With `L <= 30` (the paper's 30 included) every region is merged
+/// straight into the cells of the 1/4 grid ([`Job::run_cells`]: 3.2 ms at 741x500 with 5 %
+/// hints against 5.7 ms for the per-pixel bands, alternating binaries); longer arms take
+/// bands of 16 padded rows whose cells are picked from a per-pixel key buffer. The colour
+/// planes are built straight from `left`.
 pub fn cross_expand_quarter(
     left: &RgbImage,
     hints: &SparseHints,
@@ -260,7 +312,9 @@ pub fn cross_expand_quarter(
     let planes = Planes::from_values(&left.data, w, h, unit_to_u8);
     let job = Job::new(&planes, &list, w, h, tau, length);
     let mut q = QuarterFields::empty(w4, h4);
-    if job.length <= 45 && list.len() < (1 << 20) {
+    if job.cells_fit() {
+        job.run_cells(&mut q, top, mode);
+    } else if job.length <= 45 && list.len() < (1 << 20) {
         job.run_quarter::<u32>(&mut q, top, mode, false);
     } else {
         job.run_quarter::<u64>(&mut q, top, mode, false);
@@ -342,6 +396,44 @@ struct Job<'a> {
     h: usize,
     tau: u8,
     length: usize,
+    /// Instruction set of [`Job::run_cells`]: the widest the CPU has (tests pick others).
+    isa: Isa,
+}
+
+/// The vector instruction sets [`Job::run_cells`] has code for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Isa {
+    Portable,
+    Avx2,
+    Avx512,
+}
+
+impl Isa {
+    /// The widest set this CPU has.
+    fn detect() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f")
+                && std::arch::is_x86_feature_detected!("avx512bw")
+            {
+                return Isa::Avx512;
+            }
+            if std::arch::is_x86_feature_detected!("avx2") {
+                return Isa::Avx2;
+            }
+        }
+        Isa::Portable
+    }
+
+    /// This set and the narrower ones (for tests).
+    #[cfg(test)]
+    fn available() -> Vec<Self> {
+        let widest = Self::detect();
+        [Isa::Portable, Isa::Avx2, Isa::Avx512]
+            .into_iter()
+            .filter(|&i| i as u8 <= widest as u8)
+            .collect()
+    }
 }
 
 impl<'a> Job<'a> {
@@ -361,6 +453,7 @@ impl<'a> Job<'a> {
             tau,
             // Longer arms than the image are the same arms.
             length: length.min(w.max(h)),
+            isa: Isa::detect(),
         }
     }
 
@@ -450,6 +543,227 @@ impl<'a> Job<'a> {
                     }
                 }
             });
+    }
+
+    /// Whether [`Job::run_cells`] applies: arms of at most 30 pixels (a row of a region then
+    /// spans at most 16 cells: one 16-lane register) and cell keys that fit `u32` (at most
+    /// 2^17 hints).
+    fn cells_fit(&self) -> bool {
+        self.length <= CELL_MAX_ARM && self.list.len() <= CELL_IDX_MASK as usize + 1
+    }
+
+    /// The 1/4 fields `q` merged straight on the 1/4 grid: the fast path of
+    /// [`cross_expand_quarter`], same result as per-pixel keys and [`Downsample::pick`]
+    /// (tested).
+    ///
+    /// Why this is the same rule: a cell takes, among its pixels, the smallest
+    /// `(dist², raster position)` of each pixel's winning hint, and each pixel's winner is its
+    /// smallest `(dist², hint index)`; both together are the smallest
+    /// `(dist², position, hint index)` over every (pixel, hint) pair of the cell, so one
+    /// integer minimum per cell gives it (key: `dist² << 21 | position << 17 | index`).
+    /// Within one row of one region a cell's candidate is the arm pixel of that cell closest
+    /// to the anchor column: the anchor in its own cell, the right column of the cells to its
+    /// left, the left column of the cells to its right. So a row of a region adds, to each
+    /// cell its arm reaches, a table entry (`dx²` and column, by the anchor's column mod 4)
+    /// plus the row's constant; the rows of a region that share a row of cells are merged in
+    /// a register first and written once. [`Downsample::Nearest`] only has pixel (0, 0):
+    /// padded rows with `y % 4 == 0`, cells whose left column is inside the arm.
+    ///
+    /// Each hint grows its whole region (the vertical arm from the anchor column bit of the
+    /// row masks, no separate pass); the hints are split among the threads, each merging into
+    /// a grid of its own, and the grids are combined by the same minimum (deterministic).
+    fn run_cells(&self, q: &mut QuarterFields, top: usize, mode: Downsample) {
+        let (w4, h4) = (q.width, q.height);
+        if w4 == 0 || h4 == 0 {
+            return;
+        }
+        let tables = cell_tables(mode);
+        // Cell rows of `w4 + 2 * CELL_REACH` keys: a region's 16-cell window never leaves them.
+        let stride = w4 + 2 * CELL_REACH;
+        let chunk = self
+            .list
+            .len()
+            .div_ceil(4 * rayon::current_num_threads())
+            .max(64);
+        let grid = self
+            .list
+            .par_chunks(chunk)
+            .enumerate()
+            .fold(
+                || vec![u32::MAX; stride * h4],
+                |mut grid, (c, hints)| {
+                    self.cells_dispatch(c * chunk, hints, top, mode, &tables, stride, &mut grid);
+                    grid
+                },
+            )
+            .reduce_with(|mut a, b| {
+                for (x, y) in a.iter_mut().zip(&b) {
+                    *x = (*x).min(*y);
+                }
+                a
+            });
+        let Some(grid) = grid else { return };
+        q.region
+            .par_chunks_mut(w4)
+            .zip(q.disp.par_chunks_mut(w4))
+            .zip(q.dist.par_chunks_mut(w4))
+            .zip(grid.par_chunks(stride))
+            .for_each(|(((region, disp), dist), keys)| {
+                for (c, &key) in keys[CELL_REACH..CELL_REACH + w4].iter().enumerate() {
+                    if key != u32::MAX {
+                        region[c] = true;
+                        disp[c] = self.list[(key & CELL_IDX_MASK) as usize].d;
+                        dist[c] = ((key >> 21) as f64).sqrt() as f32;
+                    }
+                }
+            });
+    }
+
+    /// Runs [`Job::cells`] with the instruction set of [`Job::isa`] (same results).
+    #[allow(clippy::too_many_arguments)]
+    fn cells_dispatch(
+        &self,
+        first: usize,
+        hints: &[Hint],
+        top: usize,
+        mode: Downsample,
+        tables: &CellTables,
+        stride: usize,
+        grid: &mut [u32],
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        match self.isa {
+            // SAFETY: `Isa::Avx512` is only set where the CPU has AVX-512F and BW.
+            Isa::Avx512 => {
+                return unsafe { self.cells_avx512(first, hints, top, mode, tables, stride, grid) }
+            }
+            // SAFETY: `Isa::Avx2` is only set where the CPU has AVX2.
+            Isa::Avx2 => {
+                return unsafe { self.cells_avx2(first, hints, top, mode, tables, stride, grid) }
+            }
+            Isa::Portable => {}
+        }
+        // SAFETY: the portable lanes need no particular CPU.
+        unsafe { self.cells::<[u32; 16]>(first, hints, top, mode, tables, stride, grid) };
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512bw")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn cells_avx512(
+        &self,
+        first: usize,
+        hints: &[Hint],
+        top: usize,
+        mode: Downsample,
+        tables: &CellTables,
+        stride: usize,
+        grid: &mut [u32],
+    ) {
+        // SAFETY: this function's caller guarantees AVX-512F and BW.
+        unsafe { self.cells::<Avx512Lanes>(first, hints, top, mode, tables, stride, grid) };
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn cells_avx2(
+        &self,
+        first: usize,
+        hints: &[Hint],
+        top: usize,
+        mode: Downsample,
+        tables: &CellTables,
+        stride: usize,
+        grid: &mut [u32],
+    ) {
+        // SAFETY: this function's caller guarantees AVX2.
+        unsafe { self.cells::<Avx2Lanes>(first, hints, top, mode, tables, stride, grid) };
+    }
+
+    /// Grows the regions of `hints` (list indices from `first`) and merges them into the cell
+    /// keys `grid` (rows of `stride` keys, cell `c` at `CELL_REACH + c`); see
+    /// [`Job::run_cells`], with the instruction set of `S`.
+    ///
+    /// # Safety
+    /// The CPU has `S`'s instruction set.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn cells<S: CellLanes>(
+        &self,
+        first: usize,
+        hints: &[Hint],
+        top: usize,
+        mode: Downsample,
+        tables: &CellTables,
+        stride: usize,
+        grid: &mut [u32],
+    ) {
+        let (w, h, tau, length, p) = (self.w, self.h, self.tau, self.length, self.planes);
+        let nearest = mode == Downsample::Nearest;
+        for (k, hint) in hints.iter().enumerate() {
+            let idx = (first + k) as u32;
+            let (xi, yi) = (hint.x, hint.y);
+            let anchor = p.rgb(xi, yi);
+            let (max_l, max_r) = (length.min(xi), length.min(w - 1 - xi));
+            let table = &tables[xi % 4];
+            // Window of 16 cells from cell floor((xi - 30) / 4); `+ CELL_REACH` in the grid.
+            let base = (xi + 2) / 4;
+            // Down from the anchor (its own row first), then up; each stops at the first
+            // row whose anchor column fails the colour test, or after L rows.
+            for down in [true, false] {
+                // SAFETY (all `S` calls): the caller guarantees `S`'s instruction set.
+                let mut acc = unsafe { S::empty() };
+                let mut acc_row = usize::MAX;
+                for step in (!down) as usize..=length {
+                    let y = if down {
+                        yi + step
+                    } else if step <= yi {
+                        yi - step
+                    } else {
+                        break;
+                    };
+                    if y >= h {
+                        break;
+                    }
+                    let pp = y + top;
+                    if nearest && !pp.is_multiple_of(4) {
+                        // Off the grid: only the vertical arm's test matters here.
+                        if !p.close(p.at(xi, y), anchor, tau) {
+                            break;
+                        }
+                        continue;
+                    }
+                    let mask = unsafe { S::mask(p, xi, y, anchor, tau) };
+                    if mask >> 32 & 1 == 0 {
+                        break;
+                    }
+                    let r = ((mask >> 33).trailing_ones() as usize).min(max_r);
+                    let l = ((mask as u32).leading_ones() as usize).min(max_l);
+                    // Lanes of the window with a candidate: cells of any arm pixel (closest),
+                    // cells whose left column is in the arm (nearest).
+                    let first_cell = if nearest { xi - l + 35 } else { xi - l + 32 } / 4;
+                    let (lo, hi) = (first_cell - base, (xi + r + 32) / 4 - base);
+                    if lo > hi {
+                        continue;
+                    }
+                    let cell_row = pp / 4;
+                    if cell_row != acc_row {
+                        if acc_row != usize::MAX {
+                            unsafe { acc.flush(&mut grid[acc_row * stride + base..]) };
+                        }
+                        acc = unsafe { S::empty() };
+                        acc_row = cell_row;
+                    }
+                    let dy = step as u32;
+                    let row_key = ((dy * dy) << 21) | (((pp % 4) as u32 * 4) << 17) | idx;
+                    acc = unsafe { acc.accumulate(table, row_key, lo, hi) };
+                }
+                if acc_row != usize::MAX {
+                    unsafe { acc.flush(&mut grid[acc_row * stride + base..]) };
+                }
+            }
+        }
     }
 
     /// Fills `fields` with the narrowest keys that fit; `generic` keeps to [`Job::band`]
@@ -666,6 +980,180 @@ impl<'a> Job<'a> {
                 }
             }
         }
+    }
+}
+
+/// Bits of the hint index in a cell key of [`Job::run_cells`].
+const CELL_IDX_MASK: u32 = (1 << 17) - 1;
+
+/// Longest arm of [`Job::run_cells`]: a row of at most 61 pixels spans at most 16 cells.
+const CELL_MAX_ARM: usize = 30;
+
+/// Padding cells on each side of a row of the cell grid of [`Job::run_cells`].
+const CELL_REACH: usize = 8;
+
+/// Per anchor column mod 4, the `dx² << 21 | column-in-cell << 17` part of the keys of the 16
+/// cells from `floor((x - 30) / 4)` around an anchor at column `x` (see [`Job::run_cells`]).
+type CellTables = [[u32; 16]; 4];
+
+/// The [`CellTables`] of a downsampling mode.
+fn cell_tables(mode: Downsample) -> CellTables {
+    let mut t = [[0; 16]; 4];
+    for (phase, row) in t.iter_mut().enumerate() {
+        for (j, entry) in row.iter_mut().enumerate() {
+            // Offset of lane j's cell from the anchor's cell.
+            let o = j as i32 - 8 + (phase >= 2) as i32;
+            let phase = phase as i32;
+            // (dx, column in the cell) of the cell's candidate pixel.
+            let (dx, col) = match mode {
+                Downsample::Nearest => (4 * o - phase, 0),
+                Downsample::Closest if o < 0 => (phase - 3 - 4 * o, 3),
+                Downsample::Closest if o == 0 => (0, phase),
+                Downsample::Closest => (4 * o - phase, 0),
+            };
+            *entry = ((dx * dx) as u32) << 21 | (col as u32) << 17;
+        }
+    }
+    t
+}
+
+/// The 16 cell keys of a region's window (see [`Job::run_cells`]) held in registers, with
+/// the row masks of the same instruction set: portable code, AVX2 or AVX-512BW. Written
+/// with intrinsics: the portable loops over `[u32; 16]` compiled to scalar branches.
+trait CellLanes: Copy {
+    /// All lanes empty (`u32::MAX`).
+    ///
+    /// # Safety
+    /// The CPU has the implementation's instruction set (as for every method).
+    unsafe fn empty() -> Self;
+    /// `lane[j] = min(lane[j], table[j] + row_key)` for the lanes `lo..=hi`.
+    unsafe fn accumulate(self, table: &[u32; 16], row_key: u32, lo: usize, hi: usize) -> Self;
+    /// `out[j] = min(out[j], lane[j])` for `j < 16` (`out` holds at least 16 keys).
+    unsafe fn flush(self, out: &mut [u32]);
+    /// [`Planes::pass_mask`] of row `y` around column `x`.
+    unsafe fn mask(p: &Planes, x: usize, y: usize, anchor: [u8; 3], tau: u8) -> u64;
+}
+
+impl CellLanes for [u32; 16] {
+    unsafe fn empty() -> Self {
+        [u32::MAX; 16]
+    }
+    unsafe fn accumulate(mut self, table: &[u32; 16], row_key: u32, lo: usize, hi: usize) -> Self {
+        for j in lo..=hi {
+            self[j] = self[j].min(table[j].wrapping_add(row_key));
+        }
+        self
+    }
+    unsafe fn flush(self, out: &mut [u32]) {
+        for (o, a) in out.iter_mut().zip(self) {
+            *o = (*o).min(a);
+        }
+    }
+    unsafe fn mask(p: &Planes, x: usize, y: usize, anchor: [u8; 3], tau: u8) -> u64 {
+        p.pass_mask(x, y, anchor, tau)
+    }
+}
+
+/// AVX2: two registers of 8 lanes.
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+struct Avx2Lanes([std::arch::x86_64::__m256i; 2]);
+
+#[cfg(target_arch = "x86_64")]
+impl CellLanes for Avx2Lanes {
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    unsafe fn empty() -> Self {
+        use std::arch::x86_64::*;
+        Self([_mm256_set1_epi32(-1); 2])
+    }
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    unsafe fn accumulate(self, table: &[u32; 16], row_key: u32, lo: usize, hi: usize) -> Self {
+        use std::arch::x86_64::*;
+        let rk = _mm256_set1_epi32(row_key as i32);
+        let (lo, span) = (
+            _mm256_set1_epi32(lo as i32),
+            _mm256_set1_epi32((hi - lo) as i32),
+        );
+        let mut out = self.0;
+        for (half, acc) in out.iter_mut().enumerate() {
+            let j = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+            let j = _mm256_add_epi32(j, _mm256_set1_epi32(8 * half as i32));
+            // Inside `lo..=hi`: `j - lo <= hi - lo` unsigned.
+            let off = _mm256_sub_epi32(j, lo);
+            let inside = _mm256_cmpeq_epi32(_mm256_min_epu32(off, span), off);
+            // SAFETY: `table` has 16 values; this reads 8 from `8 * half`.
+            let t = unsafe { _mm256_loadu_si256(table.as_ptr().add(8 * half).cast()) };
+            // Outside lanes become u32::MAX (all ones): no effect on the minimum.
+            let key = _mm256_or_si256(
+                _mm256_add_epi32(t, rk),
+                _mm256_xor_si256(inside, _mm256_set1_epi32(-1)),
+            );
+            *acc = _mm256_min_epu32(*acc, key);
+        }
+        Self(out)
+    }
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    unsafe fn flush(self, out: &mut [u32]) {
+        use std::arch::x86_64::*;
+        let out = &mut out[..16];
+        for (half, acc) in self.0.into_iter().enumerate() {
+            // SAFETY: `out` has 16 values; this reads and writes 8 from `8 * half`.
+            unsafe {
+                let o = out.as_mut_ptr().add(8 * half).cast();
+                _mm256_storeu_si256(o, _mm256_min_epu32(_mm256_loadu_si256(o), acc));
+            }
+        }
+    }
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    unsafe fn mask(p: &Planes, x: usize, y: usize, anchor: [u8; 3], tau: u8) -> u64 {
+        // SAFETY: this function's caller guarantees AVX2.
+        unsafe { p.pass_mask_avx2(x, y, anchor, tau) }
+    }
+}
+
+/// AVX-512: one register of 16 lanes, the lane range as a write mask.
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+struct Avx512Lanes(std::arch::x86_64::__m512i);
+
+#[cfg(target_arch = "x86_64")]
+impl CellLanes for Avx512Lanes {
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw")]
+    unsafe fn empty() -> Self {
+        use std::arch::x86_64::*;
+        Self(_mm512_set1_epi32(-1))
+    }
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw")]
+    unsafe fn accumulate(self, table: &[u32; 16], row_key: u32, lo: usize, hi: usize) -> Self {
+        use std::arch::x86_64::*;
+        let lanes = (((1u32 << (hi + 1)) - 1) ^ ((1u32 << lo) - 1)) as __mmask16;
+        // SAFETY: `table` has 16 values.
+        let t = unsafe { _mm512_loadu_si512(table.as_ptr().cast()) };
+        let key = _mm512_add_epi32(t, _mm512_set1_epi32(row_key as i32));
+        Self(_mm512_mask_min_epu32(self.0, lanes, self.0, key))
+    }
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw")]
+    unsafe fn flush(self, out: &mut [u32]) {
+        use std::arch::x86_64::*;
+        let out = &mut out[..16];
+        // SAFETY: `out` has 16 values.
+        unsafe {
+            let o = out.as_mut_ptr().cast();
+            _mm512_storeu_si512(o, _mm512_min_epu32(_mm512_loadu_si512(o), self.0));
+        }
+    }
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw")]
+    unsafe fn mask(p: &Planes, x: usize, y: usize, anchor: [u8; 3], tau: u8) -> u64 {
+        // SAFETY: this function's caller guarantees AVX-512F and BW.
+        unsafe { p.pass_mask_avx512(x, y, anchor, tau) }
     }
 }
 
@@ -967,6 +1455,66 @@ mod tests {
     }
 
     #[test]
+    fn cell_path_equals_expand_pad_downsample_on_every_instruction_set() {
+        // The 1/4-grid merge of `run_cells` (L <= 30) against the per-pixel reference, with
+        // each vector code this CPU runs; hints on the borders and in runs of neighbours
+        // (overlaps, ties), several hint chunks (grids combined), pads of 0 to 11 rows.
+        let mut s = 99u64;
+        let mut next = || {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (s >> 33) as u32
+        };
+        for (w, h) in [(7, 5), (61, 19), (131, 45)] {
+            let rgb: Vec<u8> = (0..w * h)
+                .flat_map(|i| {
+                    let base = (((i % w) / 5 + (i / w) / 7) % 3) as u8 * 70;
+                    let n = (next() % 9) as u8;
+                    [base + n, base + (n & 5), base + 1]
+                })
+                .collect();
+            let mut hints = SparseHints::empty(w, h);
+            for i in [0, w - 1, (h - 1) * w, w * h - 1, w + 1, w + 2] {
+                hints.data[i] = 2.5;
+            }
+            for _ in 0..(w * h / 7) {
+                hints.data[next() as usize % (w * h)] = 1.0 + (next() % 80) as f32;
+            }
+            let image = RgbImage::from_rgb8(w, h, &rgb).unwrap();
+            let planes = Planes::from_values(&image.data, w, h, unit_to_u8);
+            let list = hints.list();
+            let right = (4 - w % 4) % 4;
+            for top in [(4 - h % 4) % 4, (4 - h % 4) % 4 + 8] {
+                for (tau, length) in [(0.0, 30), (5.0, 3), (9.0, 12), (30.0, 30), (255.0, 29)] {
+                    for mode in [Downsample::Closest, Downsample::Nearest] {
+                        let want = cross_expand(&rgb, &hints, tau, length)
+                            .unwrap()
+                            .pad(top, right)
+                            .downsample(mode)
+                            .unwrap();
+                        let mut job = Job::new(&planes, &list, w, h, tau as u8, length);
+                        assert!(job.cells_fit());
+                        for isa in Isa::available() {
+                            job.isa = isa;
+                            let mut got = QuarterFields::empty(want.width, want.height);
+                            job.run_cells(&mut got, top, mode);
+                            assert_eq!(
+                                got, want,
+                                "{w}x{h} top {top} tau {tau} L {length} {mode:?} {isa:?}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            assert!(Isa::available().contains(&Isa::Avx2));
+        }
+    }
+
+    #[test]
     fn mask_path_equals_the_generic_path() {
         // Widths below, at and above the 64-pixel window, hints on the borders, arm lengths
         // 0..=31 (the mask path's range) and thresholds from strict to permissive.
@@ -1002,6 +1550,7 @@ mod tests {
                     h,
                     tau,
                     length: length.min(w.max(h)),
+                    isa: Isa::detect(),
                 };
                 assert!(job.masks_fit());
                 let (mut a, mut b) = (GuidanceFields::empty(w, h), GuidanceFields::empty(w, h));

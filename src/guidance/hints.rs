@@ -41,17 +41,30 @@ impl SparseHints {
     /// exact ties in sparsity expansion.
     pub fn list(&self) -> Vec<Hint> {
         use rayon::prelude::*;
-        // rayon's collect keeps the order: the list stays row-major.
-        self.data
-            .par_iter()
+        // Blocks of 32 rows scanned sequentially (an element-wise parallel filter spent more
+        // time in rayon's plumbing than in the scan); concatenated in order, so the list
+        // stays row-major.
+        let w = self.width.max(1);
+        let blocks: Vec<Vec<Hint>> = self
+            .data
+            .par_chunks(32 * w)
             .enumerate()
-            .filter(|(_, &d)| d > 0.0)
-            .map(|(i, &d)| Hint {
-                x: i % self.width,
-                y: i / self.width,
-                d,
+            .map(|(b, block)| {
+                let mut out = Vec::new();
+                for (i, &d) in block.iter().enumerate() {
+                    if d > 0.0 {
+                        let i = b * 32 * w + i;
+                        out.push(Hint {
+                            x: i % w,
+                            y: i / w,
+                            d,
+                        });
+                    }
+                }
+                out
             })
-            .collect()
+            .collect();
+        blocks.concat()
     }
 
     /// Number of hints.
