@@ -110,14 +110,18 @@ pub fn conv_transpose3d_fast(conv: &ConvTranspose3d, x: Tensor<5>) -> Tensor<5> 
     if conv.bias.is_some() {
         return conv.forward(x);
     }
-    let options = ConvTransposeOptions::new(
+    crate::conv3d::conv_transpose3d(x, conv.weight.val(), transpose_options(conv))
+}
+
+/// The options of a burn `ConvTranspose3d` (for the functional ops).
+fn transpose_options(conv: &ConvTranspose3d) -> ConvTransposeOptions<3> {
+    ConvTransposeOptions::new(
         conv.stride,
         conv.padding,
         conv.padding_out,
         conv.dilation,
         conv.groups,
-    );
-    crate::conv3d::conv_transpose3d(x, conv.weight.val(), options)
+    )
 }
 
 /// PSMNet's initialisation: N(0, sqrt(2 / n)) with n = prod(kernel) * out_channels
@@ -286,11 +290,19 @@ impl DeconvBn3d {
         residual: Option<Tensor<5>>,
         relu_out: bool,
     ) -> Tensor<5> {
-        let y = conv_transpose3d_fast(&self.conv, x);
-        if fused_inference(&y.device()) {
+        if fused_inference(&x.device()) && self.conv.bias.is_none() {
             let (scale, shift) = folded_batch_norm(&self.bn);
-            return crate::conv3d::affine(y, scale, shift, residual, relu_out);
+            return crate::conv3d::conv_transpose3d_affine(
+                x,
+                self.conv.weight.val(),
+                scale,
+                shift,
+                residual,
+                relu_out,
+                transpose_options(&self.conv),
+            );
         }
+        let y = conv_transpose3d_fast(&self.conv, x);
         bn_residual_act(&self.bn, y, residual, relu_out)
     }
 }

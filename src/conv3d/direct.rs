@@ -55,6 +55,8 @@ struct Padded {
     data: Vec<f32>,
     /// Padded extents (d, h, w).
     dims: [usize; 3],
+    /// Input offset of grid coordinate 0, per dimension (the smallest tap offset).
+    lo: [isize; 3],
     /// Flattened shift of each kernel tap, in [`Geometry::offsets`] order (d, h, w).
     shifts: Vec<usize>,
 }
@@ -75,19 +77,35 @@ impl Padded {
         // Grid columns `e0 .. e1` hold input columns (the others are padding).
         let e0 = (-lo[2]).max(0) as usize;
         let e1 = ((iw_n as isize - lo[2]).max(0) as usize).clamp(e0, wp);
-        let mut data = vec![0.0f32; g.ci * plane + POS_BLOCK + wp];
-        data[..g.ci * plane]
-            .par_chunks_mut(wp)
+        // Every element is written exactly once (zeros only where there is padding: zeroing
+        // the whole grid first was a second full pass, ~3 % of a forward in `memset`).
+        let len = g.ci * plane + POS_BLOCK + wp;
+        let mut data: Vec<f32> = Vec::with_capacity(len);
+        let (grid, slack) = data.spare_capacity_mut()[..len].split_at_mut(g.ci * plane);
+        slack.fill(std::mem::MaybeUninit::new(0.0));
+        let zero = |d: &mut [std::mem::MaybeUninit<f32>]| d.fill(std::mem::MaybeUninit::new(0.0));
+        // One (channel, depth) plane of the grid per task.
+        grid.par_chunks_mut(hp * wp)
             .enumerate()
-            .for_each(|(row, dst)| {
-                let (c, rest) = (row / (dp * hp), row % (dp * hp));
-                let (id, ih) = ((rest / hp) as isize + lo[0], (rest % hp) as isize + lo[1]);
-                if id < 0 || ih < 0 || id as usize >= id_n || ih as usize >= ih_n {
-                    return;
+            .for_each(|(slab, rows)| {
+                let (c, id) = (slab / dp, (slab % dp) as isize + lo[0]);
+                for (r, dst) in rows.chunks_exact_mut(wp).enumerate() {
+                    let ih = r as isize + lo[1];
+                    if id < 0 || ih < 0 || id as usize >= id_n || ih as usize >= ih_n {
+                        zero(dst);
+                        continue;
+                    }
+                    let src = &x[c * in_len + (id as usize * ih_n + ih as usize) * iw_n..][..iw_n];
+                    let src = &src[(e0 as isize + lo[2]) as usize..][..e1 - e0];
+                    zero(&mut dst[..e0]);
+                    for (d, &v) in dst[e0..e1].iter_mut().zip(src) {
+                        d.write(v);
+                    }
+                    zero(&mut dst[e1..]);
                 }
-                let src = &x[c * in_len + (id as usize * ih_n + ih as usize) * iw_n..][..iw_n];
-                dst[e0..e1].copy_from_slice(&src[(e0 as isize + lo[2]) as usize..][..e1 - e0]);
             });
+        // SAFETY: the grid (every row of every plane) and the slack were written above.
+        unsafe { data.set_len(len) };
         let mut shifts = Vec::with_capacity(g.offsets.iter().map(Vec::len).product());
         for &fd in &g.offsets[0] {
             for &fh in &g.offsets[1] {
@@ -101,11 +119,73 @@ impl Padded {
                 }
             }
         }
-        Self { data, dims, shifts }
+        Self {
+            data,
+            dims,
+            lo,
+            shifts,
+        }
     }
 
     fn channel_stride(&self) -> usize {
         self.dims.iter().product()
+    }
+
+    /// Flattened grid shift of a tap with input offsets `(d, h, w)` (within the offsets the
+    /// grid was built for).
+    fn shift(&self, offset: [isize; 3]) -> usize {
+        let [_, hp, wp] = self.dims;
+        let e: [usize; 3] = std::array::from_fn(|i| (offset[i] - self.lo[i]) as usize);
+        (e[0] * hp + e[1]) * wp + e[2]
+    }
+
+    /// Output channels `8 * cb ..` of the grid run `start .. start + 48 * blocks` into `tile`
+    /// (8 rows of `tile_len`): the taps `shifts`, the block's packed weights `wb`
+    /// (`[ci][tap][8]`), `ci` input channels in chunks of [`CI_CHUNK`].
+    #[allow(clippy::too_many_arguments)]
+    fn run_block(
+        &self,
+        shifts: &[usize],
+        wb: &[f32],
+        ci: usize,
+        start: usize,
+        blocks: usize,
+        tile: &mut [f32],
+        tile_len: usize,
+    ) {
+        let (taps, cstride) = (shifts.len(), self.channel_stride());
+        assert!(wb.len() >= ci * taps * CO_BLOCK && tile.len() >= CO_BLOCK * tile_len);
+        assert!(blocks * POS_BLOCK <= tile_len);
+        let reach = start + (blocks * POS_BLOCK).saturating_sub(1) + cstride * ci.saturating_sub(1);
+        assert!(
+            shifts.iter().all(|&t| t + reach < self.data.len()),
+            "direct: grid bounds"
+        );
+        if !available() {
+            unreachable!("the direct convolution needs AVX-512F");
+        }
+        for c0 in (0..ci).step_by(CI_CHUNK) {
+            let cc = CI_CHUNK.min(ci - c0);
+            for b in 0..blocks {
+                let first = c0 * cstride + start + b * POS_BLOCK;
+                // SAFETY: AVX-512F is available (checked above). The tile reads
+                // `first + shift + cstride * (cc - 1) + 47` at most, inside `data` (asserted
+                // above), weights `(c0 .. c0 + cc) x taps x 8` of `wb` and writes 8 rows of
+                // 48 at `b * 48` in `tile` (both asserted above).
+                unsafe {
+                    tile_8x48(
+                        self.data.as_ptr().add(first),
+                        cstride,
+                        shifts,
+                        cc,
+                        wb.as_ptr().add(c0 * taps * CO_BLOCK),
+                        tile.as_mut_ptr().add(b * POS_BLOCK),
+                        tile_len,
+                        c0 > 0,
+                    );
+                }
+            }
+        }
     }
 }
 
@@ -159,7 +239,6 @@ pub fn conv3d_forward_direct(
     for n in 0..g.n {
         let padded = Padded::new(g, &x[n * x_item..(n + 1) * x_item]);
         let [_, hp, wp] = padded.dims;
-        let cstride = padded.channel_stride();
         let rows_per_task = (TASK_POSITIONS / wp).clamp(1, oh_n);
         let groups = oh_n.div_ceil(rows_per_task);
         let tile_len = (rows_per_task * wp).div_ceil(POS_BLOCK) * POS_BLOCK;
@@ -171,32 +250,9 @@ pub fn conv3d_forward_direct(
                 let rows = rows_per_task.min(oh_n - oh0);
                 let start = (od * hp + oh0) * wp;
                 let blocks = (rows * wp).div_ceil(POS_BLOCK);
-                let taps = padded.shifts.len();
                 for cb in 0..co_blocks {
                     let wb = &packed[cb * k * CO_BLOCK..(cb + 1) * k * CO_BLOCK];
-                    for c0 in (0..g.ci).step_by(CI_CHUNK) {
-                        let cc = CI_CHUNK.min(g.ci - c0);
-                        for b in 0..blocks {
-                            let first = c0 * cstride + start + b * POS_BLOCK;
-                            // SAFETY: `applies` checked AVX-512F. The tile reads
-                            // `first + shift + cstride * (cc - 1) + 47` at most, inside `data`
-                            // thanks to its slack (see `Padded::new`), and weights
-                            // `(c0 .. c0 + cc) x taps x 8` of this block; it reads and writes
-                            // 8 rows of 48 at `b * 48` in a tile of `8 x tile_len`.
-                            unsafe {
-                                tile_8x48(
-                                    padded.data.as_ptr().add(first),
-                                    cstride,
-                                    &padded.shifts,
-                                    cc,
-                                    wb.as_ptr().add(c0 * taps * CO_BLOCK),
-                                    tile.as_mut_ptr().add(b * POS_BLOCK),
-                                    tile_len,
-                                    c0 > 0,
-                                );
-                            }
-                        }
-                    }
+                    padded.run_block(&padded.shifts, wb, g.ci, start, blocks, tile, tile_len);
                     for j in 0..CO_BLOCK.min(g.co - cb * CO_BLOCK) {
                         let o = cb * CO_BLOCK + j;
                         for r in 0..rows {
@@ -222,6 +278,236 @@ pub fn conv3d_forward_direct(
     }
     // SAFETY: the tasks above wrote all `total` elements (rows (n, o, od, oh) for every n,
     // o < co, od < OD, oh < OH, each `ow_n` long).
+    unsafe { out.set_len(total) };
+    out
+}
+
+/// A transposed convolution whose output is `stride` times its input in every dimension
+/// (PSMNet's x2 up-sampling: kernel 3, stride 2, padding 1, output padding 1), groups 1,
+/// dilation 1.
+///
+/// How: output `o = s * m + phase` only receives taps `k` with `(phase + p - k) % s == 0`,
+/// from input `m + (phase + p - k) / s`. So each of the `s³` output phases is a stride-1
+/// convolution of the input with a sub-kernel (1 or 2 taps per dimension for PSMNet), all
+/// read from one zero-padded copy of the input by the micro-kernel of
+/// [`conv3d_forward_direct`]; the phases along W are interleaved while the rows are
+/// written. burn-flex's transposed convolution scatters each input's contributions instead
+/// (~105 GFLOP/s on PSMNet's 64 -> 32 up-sampling, `bench --conv-ops`).
+#[derive(Debug, Clone)]
+pub struct TransposeGeometry {
+    /// Batch size.
+    pub n: usize,
+    /// Input channels.
+    pub ci: usize,
+    /// Output channels.
+    pub co: usize,
+    /// Input spatial size (d, h, w); the output is `stride` times it.
+    pub input: [usize; 3],
+    /// Stride.
+    pub stride: [usize; 3],
+    /// Kernel size.
+    pub kernel: [usize; 3],
+    /// Padding (removed from the start of each dimension of the full output).
+    pub padding: [usize; 3],
+}
+
+impl TransposeGeometry {
+    /// The output size.
+    pub fn output(&self) -> [usize; 3] {
+        std::array::from_fn(|i| self.stride[i] * self.input[i])
+    }
+
+    /// Per dimension and output phase, the taps `(k, input offset)`.
+    fn phase_taps(&self) -> [Vec<Vec<(usize, isize)>>; 3] {
+        std::array::from_fn(|i| {
+            let (s, p) = (self.stride[i] as isize, self.padding[i] as isize);
+            (0..s)
+                .map(|phase| {
+                    (0..self.kernel[i])
+                        .filter(|&k| (phase + p - k as isize).rem_euclid(s) == 0)
+                        .map(|k| (k, (phase + p - k as isize).div_euclid(s)))
+                        .collect()
+                })
+                .collect()
+        })
+    }
+}
+
+/// Transposed convolution of `x` `[n, ci, d, h, w]` by `w` `[ci, co, kd, kh, kw]` (no bias)
+/// for the geometry `t` (see [`TransposeGeometry`]), with `epi` applied to each output row as
+/// it is written. Returns `[n, co, s*d, s*h, s*w]`. Callers check [`available`].
+pub fn conv_transpose3d_direct(
+    t: &TransposeGeometry,
+    x: &[f32],
+    w: &[f32],
+    epi: Option<&Epilogue<'_>>,
+) -> Vec<f32> {
+    assert!(available(), "conv_transpose3d_direct: AVX-512 CPU");
+    let [id_n, ih_n, iw_n] = t.input;
+    let [sd, sh, sw] = t.stride;
+    let out_dims = t.output();
+    let [od_n, oh_n, ow_n] = out_dims;
+    let taps_all: usize = t.kernel.iter().product();
+    assert_eq!(
+        x.len(),
+        t.n * t.ci * id_n * ih_n * iw_n,
+        "conv_transpose3d: input size"
+    );
+    assert_eq!(
+        w.len(),
+        t.ci * t.co * taps_all,
+        "conv_transpose3d: kernel size"
+    );
+    let p = od_n * oh_n * ow_n;
+    let total = t.n * t.co * p;
+    if total == 0 {
+        return Vec::new();
+    }
+    let phases = t.phase_taps();
+    // One padded grid for every phase: offsets from the smallest to the largest.
+    let span = |i: usize| {
+        let offs = phases[i].iter().flatten().map(|&(_, o)| o);
+        let (lo, hi) = (offs.clone().min().unwrap_or(0), offs.max().unwrap_or(0));
+        (lo..=hi).collect::<Vec<isize>>()
+    };
+    let grid = Geometry {
+        n: 1,
+        ci: t.ci,
+        co: t.co,
+        input: t.input,
+        output: t.input,
+        stride: [1; 3],
+        offsets: [span(0), span(1), span(2)],
+    };
+    let co_blocks = t.co.div_ceil(CO_BLOCK);
+    let [_, kh_n, kw_n] = t.kernel;
+    // Per phase (d, h, w order): its taps' (kernel index, offsets) and packed weights
+    // `[co_block][ci][tap][8]`.
+    let mut phase_list = Vec::with_capacity(sd * sh * sw);
+    for pd in &phases[0] {
+        for ph in &phases[1] {
+            for pw in &phases[2] {
+                let mut taps = Vec::new();
+                for &(kd, od) in pd {
+                    for &(kh, oh) in ph {
+                        for &(kw, ow) in pw {
+                            taps.push(((kd * kh_n + kh) * kw_n + kw, [od, oh, ow]));
+                        }
+                    }
+                }
+                let k = t.ci * taps.len();
+                let mut packed = vec![0.0f32; co_blocks * k * CO_BLOCK];
+                for o in 0..t.co {
+                    let (b, j) = (o / CO_BLOCK, o % CO_BLOCK);
+                    for c in 0..t.ci {
+                        for (tap, &(kidx, _)) in taps.iter().enumerate() {
+                            packed[(b * k + c * taps.len() + tap) * CO_BLOCK + j] =
+                                w[(c * t.co + o) * taps_all + kidx];
+                        }
+                    }
+                }
+                phase_list.push((taps, packed));
+            }
+        }
+    }
+    let mut out: Vec<f32> = Vec::with_capacity(total);
+    let dst = SharedMut(out.as_mut_ptr());
+    let x_item = t.ci * id_n * ih_n * iw_n;
+    for n in 0..t.n {
+        let padded = Padded::new(&grid, &x[n * x_item..(n + 1) * x_item]);
+        let [_, hp, wp] = padded.dims;
+        let shifts: Vec<Vec<usize>> = phase_list
+            .iter()
+            .map(|(taps, _)| taps.iter().map(|&(_, o)| padded.shift(o)).collect())
+            .collect();
+        let rows_per_task = (TASK_POSITIONS / wp).clamp(1, ih_n);
+        let groups = ih_n.div_ceil(rows_per_task);
+        let tile_len = (rows_per_task * wp).div_ceil(POS_BLOCK) * POS_BLOCK;
+        (0..id_n * groups).into_par_iter().for_each_init(
+            || vec![0.0f32; sw * CO_BLOCK * tile_len],
+            |tiles, task| {
+                let (md, group) = (task / groups, task % groups);
+                let mh0 = group * rows_per_task;
+                let rows = rows_per_task.min(ih_n - mh0);
+                let start = (md * hp + mh0) * wp;
+                let blocks = (rows * wp).div_ceil(POS_BLOCK);
+                for pd in 0..sd {
+                    for ph in 0..sh {
+                        for cb in 0..co_blocks {
+                            for (pw, tile) in
+                                tiles.chunks_exact_mut(CO_BLOCK * tile_len).enumerate()
+                            {
+                                let phase = (pd * sh + ph) * sw + pw;
+                                let (taps, packed) = &phase_list[phase];
+                                let k = t.ci * taps.len();
+                                if taps.is_empty() {
+                                    tile.fill(0.0);
+                                    continue;
+                                }
+                                let wb = &packed[cb * k * CO_BLOCK..(cb + 1) * k * CO_BLOCK];
+                                padded.run_block(
+                                    &shifts[phase],
+                                    wb,
+                                    t.ci,
+                                    start,
+                                    blocks,
+                                    tile,
+                                    tile_len,
+                                );
+                            }
+                            for j in 0..CO_BLOCK.min(t.co - cb * CO_BLOCK) {
+                                let o = cb * CO_BLOCK + j;
+                                for r in 0..rows {
+                                    let (od, oh) = (sd * md + pd, sh * (mh0 + r) + ph);
+                                    let at = (n * t.co + o) * p + (od * oh_n + oh) * ow_n;
+                                    // SAFETY: output row (n, o, od, oh) belongs to this task
+                                    // alone (od = s*md + pd, oh = s*(mh0 + r) + ph) and lies
+                                    // inside `out`'s capacity.
+                                    let slots = unsafe {
+                                        std::slice::from_raw_parts_mut(
+                                            dst.get().add(at).cast::<std::mem::MaybeUninit<f32>>(),
+                                            ow_n,
+                                        )
+                                    };
+                                    let phase_row = |pw: usize| {
+                                        &tiles[pw * CO_BLOCK * tile_len + j * tile_len + r * wp..]
+                                            [..iw_n]
+                                    };
+                                    // Interleave the W phases: output column s * m + phase.
+                                    if sw == 2 {
+                                        let (even, odd) = (phase_row(0), phase_row(1));
+                                        for ((d, &a), &b) in
+                                            slots.chunks_exact_mut(2).zip(even).zip(odd)
+                                        {
+                                            d[0].write(a);
+                                            d[1].write(b);
+                                        }
+                                    } else {
+                                        for pw in 0..sw {
+                                            for (m, &v) in phase_row(pw).iter().enumerate() {
+                                                slots[sw * m + pw].write(v);
+                                            }
+                                        }
+                                    }
+                                    // SAFETY: every element of the row was written just above
+                                    // (ow_n = s * iw_n: each column s * m + phase once).
+                                    let row = unsafe {
+                                        &mut *(slots as *mut [std::mem::MaybeUninit<f32>]
+                                            as *mut [f32])
+                                    };
+                                    if let Some(e) = epi {
+                                        e.apply_row(o, at, row);
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+            },
+        );
+    }
+    // SAFETY: the tasks above wrote every row (n, o, od, oh) of the output: each (md, mh)
+    // with each phase (pd, ph) once, each row `ow_n` long.
     unsafe { out.set_len(total) };
     out
 }

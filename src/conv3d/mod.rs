@@ -560,6 +560,24 @@ pub trait Conv3dOps: Backend {
         affine_reference::<Self>(y, Affine::new(scale, shift, Some(residual), relu))
     }
 
+    /// Inference `act(conv_transpose3d(x, weight) * scale + shift [+ residual])` (a transposed
+    /// convolution with its BatchNorm folded); `residual` of the output's shape, or empty for
+    /// none (the extension macro cannot route an optional tensor). Not differentiable on Flex.
+    #[allow(clippy::too_many_arguments)]
+    fn gs_conv_transpose3d_affine(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        scale: FloatTensor<Self>,
+        shift: FloatTensor<Self>,
+        residual: FloatTensor<Self>,
+        relu: bool,
+        options: ConvTransposeOptions<3>,
+    ) -> FloatTensor<Self> {
+        let y = Self::conv_transpose3d(x, weight, None, options);
+        let residual = (residual.shape().num_elements() > 0).then_some(residual);
+        affine_reference::<Self>(y, Affine::new(scale, shift, residual, relu))
+    }
+
     /// Inference `act(y * scale + shift [+ residual])` on its own (after a transposed
     /// convolution); `residual` of `y`'s shape, or empty for none (the extension macro cannot
     /// route an optional tensor).
@@ -684,6 +702,91 @@ impl Conv3dOps for Flex {
         let affine = Affine::new(scale, shift, residual, relu);
         flex_affine(&y, &affine).unwrap_or_else(|| affine_reference::<Flex>(y, affine))
     }
+
+    fn gs_conv_transpose3d(
+        x: FlexTensor,
+        weight: FlexTensor,
+        options: ConvTransposeOptions<3>,
+    ) -> FlexTensor {
+        flex_transpose(&x, &weight, None, &options).unwrap_or_else(|| {
+            <Flex as ModuleOps<Flex>>::conv_transpose3d(x, weight, None, options)
+        })
+    }
+
+    fn gs_conv_transpose3d_affine(
+        x: FlexTensor,
+        weight: FlexTensor,
+        scale: FlexTensor,
+        shift: FlexTensor,
+        residual: FlexTensor,
+        relu: bool,
+        options: ConvTransposeOptions<3>,
+    ) -> FlexTensor {
+        let residual = (residual.shape().num_elements() > 0).then_some(residual);
+        let affine = Affine::new(scale, shift, residual, relu);
+        flex_transpose(&x, &weight, Some(&affine), &options).unwrap_or_else(|| {
+            let y = <Flex as ModuleOps<Flex>>::conv_transpose3d(x, weight, None, options);
+            flex_affine(&y, &affine).unwrap_or_else(|| affine_reference::<Flex>(y, affine))
+        })
+    }
+}
+
+/// The geometry of `conv_transpose3d(x, w, options)` when [`direct::conv_transpose3d_direct`]
+/// computes it: an AVX-512 CPU, groups and dilation 1, and an output `stride` times the
+/// input (PSMNet's up-sampling); `None` otherwise.
+fn transpose_geometry(
+    x: [usize; 5],
+    w: [usize; 5],
+    options: &ConvTransposeOptions<3>,
+) -> Option<direct::TransposeGeometry> {
+    if !direct::available()
+        || options.groups != 1
+        || options.dilation != [1; 3]
+        || w[0] != x[1]
+        || x[0] == 0
+    {
+        return None;
+    }
+    let fits = (0..3).all(|i| {
+        let (s, k, p, po) = (
+            options.stride[i],
+            w[2 + i],
+            options.padding[i],
+            options.padding_out[i],
+        );
+        // burn's (and PyTorch's) size: (in - 1) * s - 2p + (k - 1) + po + 1.
+        s > 0 && k > 0 && x[2 + i] > 0 && (x[2 + i] - 1) * s + k + po == s * x[2 + i] + 2 * p
+    });
+    fits.then(|| direct::TransposeGeometry {
+        n: x[0],
+        ci: x[1],
+        co: w[1],
+        input: [x[2], x[3], x[4]],
+        stride: options.stride,
+        kernel: [w[2], w[3], w[4]],
+        padding: options.padding,
+    })
+}
+
+/// Transposed convolution on Flex by the direct kernel, with `affine` fused when given;
+/// `None` where it does not apply.
+fn flex_transpose(
+    x: &FlexTensor,
+    w: &FlexTensor,
+    affine: Option<&Affine<Flex>>,
+    options: &ConvTransposeOptions<3>,
+) -> Option<FlexTensor> {
+    let ((xs, xd), (ws, wd)) = (f32_data(x)?, f32_data(w)?);
+    let t = transpose_geometry(xd, wd, options)?;
+    let [od, oh, ow] = t.output();
+    let len = t.n * t.co * od * oh * ow;
+    let values = match affine {
+        Some(a) => Some(AffineValues::of(a, t.co, len)?),
+        None => None,
+    };
+    let epi = values.as_ref().map(|v| v.epilogue());
+    let out = direct::conv_transpose3d_direct(&t, &xs, &ws, epi.as_ref());
+    Some(flex_tensor(out, [t.n, t.co, od, oh, ow]))
 }
 
 /// The fused convolution + [`Affine`] on Flex, burn's ops where the fast path does not apply.
@@ -1115,6 +1218,30 @@ pub fn conv3d_affine(
     })
 }
 
+/// Inference `act(conv_transpose3d(x, weight) * scale + shift [+ residual])`: the folded
+/// BatchNorm, residual and ReLU applied while the direct kernel writes the output on Flex
+/// (burn's ops elsewhere). Not for autodiff tensors on Flex (callers check).
+pub fn conv_transpose3d_affine(
+    x: Tensor<5>,
+    weight: Tensor<5>,
+    scale: Tensor<1>,
+    shift: Tensor<1>,
+    residual: Option<Tensor<5>>,
+    relu: bool,
+    options: ConvTransposeOptions<3>,
+) -> Tensor<5> {
+    let residual = residual.unwrap_or_else(|| Tensor::empty([0, 0, 0, 0, 0], &x.device()));
+    Tensor::from_dispatch(<Dispatch as Conv3dOps>::gs_conv_transpose3d_affine(
+        x.into_dispatch(),
+        weight.into_dispatch(),
+        scale.into_dispatch(),
+        shift.into_dispatch(),
+        residual.into_dispatch(),
+        relu,
+        options,
+    ))
+}
+
 /// Inference `act(y * scale + shift [+ residual])` per channel of `y` (the epilogue of
 /// [`conv3d_affine`] after a transposed convolution): one pass on Flex.
 pub fn affine(
@@ -1349,6 +1476,74 @@ mod tests {
                 assert!(e < 1e-6, "affine {xs:?} relu {relu}: rel err {e}");
             }
         }
+    }
+
+    #[test]
+    fn direct_transposed_convolution_equals_burn_and_fuses_its_affine() {
+        let plain = Device::flex();
+        let u = |shape: [usize; 5]| {
+            Tensor::<5>::random(shape, Distribution::Uniform(-1.0, 1.0), &plain)
+        };
+        // PSMNet's up-sampling (k3 s2 p1 po1) with output channels off the 8-channel tile,
+        // more than one 8-channel input chunk, rows wider than a 48-position tile, a batch
+        // of 2; then other geometries whose output is stride x input (k4 s2 p1, k2 s2, k3 s1).
+        for (xs, ws, stride, pad, pad_out) in [
+            ([2, 3, 2, 3, 4], [3, 5, 3, 3, 3], 2, 1, 1),
+            ([1, 12, 3, 2, 30], [12, 10, 3, 3, 3], 2, 1, 1),
+            ([1, 4, 2, 3, 5], [4, 17, 3, 3, 3], 2, 1, 1),
+            ([1, 3, 3, 4, 5], [3, 8, 4, 4, 4], 2, 1, 0),
+            ([1, 3, 2, 3, 4], [3, 9, 2, 2, 2], 2, 0, 0),
+            ([1, 5, 3, 4, 6], [5, 6, 3, 3, 3], 1, 1, 0),
+        ] {
+            let (x, w) = (u(xs), u(ws));
+            let options = ConvTransposeOptions::new([stride; 3], [pad; 3], [pad_out; 3], [1; 3], 1);
+            if direct::available() {
+                assert!(
+                    transpose_geometry(xs, ws, &options).is_some(),
+                    "{xs:?} {ws:?}"
+                );
+            }
+            let want =
+                burn::tensor::module::conv_transpose3d(x.clone(), w.clone(), None, options.clone());
+            let got = conv_transpose3d(x.clone(), w.clone(), options.clone());
+            assert_eq!(got.dims(), want.dims());
+            let e = rel_err(got, want.clone());
+            assert!(
+                e < 2e-5,
+                "conv_transpose3d {xs:?} * {ws:?} s{stride}: rel err {e}"
+            );
+            let co = ws[1];
+            let scale = Tensor::<1>::random([co], Distribution::Uniform(0.5, 2.0), &plain);
+            let shift = Tensor::<1>::random([co], Distribution::Uniform(-0.5, 0.5), &plain);
+            let r = want.random_like(Distribution::Uniform(-1.0, 1.0));
+            for (residual, relu) in [(None, true), (Some(r), false)] {
+                let mut expect = want.clone() * scale.clone().reshape([1, co as i32, 1, 1, 1])
+                    + shift.clone().reshape([1, co as i32, 1, 1, 1]);
+                if let Some(r) = &residual {
+                    expect = expect + r.clone();
+                }
+                if relu {
+                    expect = burn::tensor::activation::relu(expect);
+                }
+                let fused = conv_transpose3d_affine(
+                    x.clone(),
+                    w.clone(),
+                    scale.clone(),
+                    shift.clone(),
+                    residual,
+                    relu,
+                    options.clone(),
+                );
+                let e = rel_err(fused, expect);
+                assert!(
+                    e < 2e-5,
+                    "conv_transpose3d_affine {xs:?} relu {relu}: rel err {e}"
+                );
+            }
+        }
+        // Output padding that breaks "stride x input" takes burn's kernel.
+        let odd = ConvTransposeOptions::new([2; 3], [1; 3], [0; 3], [1; 3], 1);
+        assert!(transpose_geometry([1, 3, 2, 3, 4], [3, 4, 3, 3, 3], &odd).is_none());
     }
 
     #[test]
