@@ -577,20 +577,6 @@ pub trait Conv3dOps: Backend {
         let residual = (residual.shape().num_elements() > 0).then_some(residual);
         affine_reference::<Self>(y, Affine::new(scale, shift, residual, relu))
     }
-
-    /// Inference `act(y * scale + shift [+ residual])` on its own (after a transposed
-    /// convolution); `residual` of `y`'s shape, or empty for none (the extension macro cannot
-    /// route an optional tensor).
-    fn gs_affine(
-        y: FloatTensor<Self>,
-        scale: FloatTensor<Self>,
-        shift: FloatTensor<Self>,
-        residual: FloatTensor<Self>,
-        relu: bool,
-    ) -> FloatTensor<Self> {
-        let residual = (residual.shape().num_elements() > 0).then_some(residual);
-        affine_reference::<Self>(y, Affine::new(scale, shift, residual, relu))
-    }
 }
 
 /// A folded BatchNorm and what follows it, the arguments of [`Conv3dOps::gs_conv3d_affine`]:
@@ -689,18 +675,6 @@ impl Conv3dOps for Flex {
     ) -> FlexTensor {
         let affine = Affine::new(scale, shift, Some(residual), relu);
         flex_conv_affine(x, weight, affine, options)
-    }
-
-    fn gs_affine(
-        y: FlexTensor,
-        scale: FlexTensor,
-        shift: FlexTensor,
-        residual: FlexTensor,
-        relu: bool,
-    ) -> FlexTensor {
-        let residual = (residual.shape().num_elements() > 0).then_some(residual);
-        let affine = Affine::new(scale, shift, residual, relu);
-        flex_affine(&y, &affine).unwrap_or_else(|| affine_reference::<Flex>(y, affine))
     }
 
     fn gs_conv_transpose3d(
@@ -854,7 +828,8 @@ fn flex_forward_affine(
     Some(flex_tensor(out, [g.n, g.co, od, oh, ow]))
 }
 
-/// [`Conv3dOps::gs_affine`] on Flex; `None` where the fast path does not apply.
+/// `act(y * scale + shift [+ residual])` in one pass on Flex (after burn's transposed
+/// convolution where the direct one does not apply); `None` where this does not apply.
 fn flex_affine(y: &FlexTensor, affine: &Affine<Flex>) -> Option<FlexTensor> {
     let (ys, yd) = f32_data(y)?;
     let (co, len) = (yd[1], ys.len());
@@ -1242,25 +1217,6 @@ pub fn conv_transpose3d_affine(
     ))
 }
 
-/// Inference `act(y * scale + shift [+ residual])` per channel of `y` (the epilogue of
-/// [`conv3d_affine`] after a transposed convolution): one pass on Flex.
-pub fn affine(
-    y: Tensor<5>,
-    scale: Tensor<1>,
-    shift: Tensor<1>,
-    residual: Option<Tensor<5>>,
-    relu: bool,
-) -> Tensor<5> {
-    let residual = residual.unwrap_or_else(|| Tensor::empty([0, 0, 0, 0, 0], &y.device()));
-    Tensor::from_dispatch(<Dispatch as Conv3dOps>::gs_affine(
-        y.into_dispatch(),
-        scale.into_dispatch(),
-        shift.into_dispatch(),
-        residual.into_dispatch(),
-        relu,
-    ))
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1466,14 +1422,11 @@ mod tests {
                     relu,
                     options.clone(),
                 );
-                let e = rel_err(fused, want.clone());
+                let e = rel_err(fused, want);
                 assert!(
                     e < 2e-5,
                     "conv3d_affine {xs:?} s{stride} relu {relu}: rel err {e}"
                 );
-                let alone = affine(y.clone(), scale.clone(), shift.clone(), residual, relu);
-                let e = rel_err(alone, want);
-                assert!(e < 1e-6, "affine {xs:?} relu {relu}: rel err {e}");
             }
         }
     }
@@ -1541,9 +1494,26 @@ mod tests {
                 );
             }
         }
-        // Output padding that breaks "stride x input" takes burn's kernel.
+        // Output padding that breaks "stride x input" takes burn's kernel, then the affine
+        // map in one pass.
         let odd = ConvTransposeOptions::new([2; 3], [1; 3], [0; 3], [1; 3], 1);
         assert!(transpose_geometry([1, 3, 2, 3, 4], [3, 4, 3, 3, 3], &odd).is_none());
+        let (x, w) = (u([1, 3, 2, 3, 4]), u([3, 4, 3, 3, 3]));
+        let y = burn::tensor::module::conv_transpose3d(x.clone(), w.clone(), None, odd.clone());
+        let scale = Tensor::<1>::random([4], Distribution::Uniform(0.5, 2.0), &plain);
+        let shift = Tensor::<1>::random([4], Distribution::Uniform(-0.5, 0.5), &plain);
+        let r = y.random_like(Distribution::Uniform(-1.0, 1.0));
+        let expect = burn::tensor::activation::relu(
+            y * scale.clone().reshape([1, 4, 1, 1, 1])
+                + shift.clone().reshape([1, 4, 1, 1, 1])
+                + r.clone(),
+        );
+        let fused = conv_transpose3d_affine(x, w, scale, shift, Some(r), true, odd);
+        let e = rel_err(fused, expect);
+        assert!(
+            e < 1e-5,
+            "conv_transpose3d_affine through burn: rel err {e}"
+        );
     }
 
     #[test]
