@@ -43,6 +43,6 @@ pub use device::Backend;
 pub use disparity::Disparity;
 pub use error::{Error, Result};
 pub use image_io::{read_pair, read_rgb, RgbImage};
-pub use inference::{StereoModel, WeightsSource};
+pub use inference::{HintGuidance, StereoModel, Tiling, WeightsSource};
 pub use metrics::{evaluate, Metrics};
 pub use model::{PsmNet, PsmNetConfig, Variant};

@@ -21,8 +21,8 @@ use guided_stereo::image_io::decode_rgb;
 use guided_stereo::plot::{line_plot, Series};
 use guided_stereo::weights::{import_pytorch, save_safetensors};
 use guided_stereo::{
-    evaluate, read_pair, read_rgb, Backend, Disparity, Metrics, PsmNetConfig, StereoModel, Variant,
-    WeightsSource,
+    evaluate, read_pair, read_rgb, Backend, Disparity, Metrics, PsmNetConfig, StereoModel, Tiling,
+    Variant, WeightsSource,
 };
 
 #[derive(Parser)]
@@ -74,6 +74,14 @@ struct ModelArgs {
     /// Compute backend: flex (CPU, default), ndarray (feature `ndarray`), wgpu (feature `wgpu`).
     #[arg(long, default_value = "flex")]
     device: Backend,
+    /// Run in horizontal strips of this many output rows: the memory of a strip instead of
+    /// the whole image (results close to, not equal to, whole-image ones; README "Tiled
+    /// inference").
+    #[arg(long)]
+    tile_rows: Option<usize>,
+    /// Rows of context above and below each strip (with --tile-rows).
+    #[arg(long, default_value_t = 64, requires = "tile_rows")]
+    tile_overlap: usize,
 }
 
 impl ModelArgs {
@@ -95,7 +103,12 @@ impl ModelArgs {
         if self.variant == Variant::Basic && !matches!(source, WeightsSource::File(_)) {
             bail!("the bundled weights are for the stacked variant; pass --weights for basic")
         }
-        Ok(StereoModel::load(&self.config(), source, &device)?)
+        let mut model = StereoModel::load(&self.config(), source, &device)?;
+        model.tiling = self.tile_rows.map(|rows| Tiling {
+            rows,
+            overlap: self.tile_overlap,
+        });
+        Ok(model)
     }
 }
 
@@ -562,7 +575,11 @@ fn infer(a: InferArgs) -> Result<()> {
                 "{}",
                 json!({"left": l, "right": r, "width": disp.width, "height": disp.height,
                        "seconds": secs, "written": written, "guidance": gcfg.mode.name(),
-                       "hints": hints.as_ref().map(|h| h.count())})
+                       "hints": hints.as_ref().map(|h| h.count()),
+                       "tile_rows": model.tiling.map(|t| t.rows),
+                       "tile_overlap": model.tiling.map(|t| t.overlap),
+                       "peak_rss_mib": guided_stereo::bench::peak_rss_bytes()
+                           .map(|b| b as f64 / (1u64 << 20) as f64)})
             );
         } else if !many {
             println!(

@@ -8,6 +8,7 @@ mod gradients;
 mod guidance;
 mod inputs;
 mod parity;
+mod tiling;
 mod training;
 mod weights;
 #[cfg(feature = "wgpu")]
