@@ -1359,29 +1359,43 @@ mod tests {
         );
     }
 
-    #[test]
-    fn identical_with_one_or_many_threads() {
-        let (w, h) = (97, 61);
-        let mut s = 12345u64;
+    /// A blocky colour image with noise (similar-colour regions that overlap in many ways) and
+    /// `count` hints at pseudo-random pixels (from `seed`) besides the pixels `fixed`.
+    fn scene(
+        w: usize,
+        h: usize,
+        seed: u64,
+        count: usize,
+        fixed: &[usize],
+    ) -> (Vec<u8>, SparseHints) {
+        let mut s = seed;
         let mut next = || {
             s = s
                 .wrapping_mul(6364136223846793005)
                 .wrapping_add(1442695040888963407);
             (s >> 33) as u32
         };
-        // Blocky image with noise so that regions overlap in many ways.
-        let rgb: Vec<u8> = (0..w * h)
+        let rgb = (0..w * h)
             .flat_map(|i| {
-                let base = (((i % w) / 7 + (i / w) / 5) % 4) as u8 * 40;
-                let n = (next() % 6) as u8;
-                [base + n, base, base + 2 * n]
+                let base = (((i % w) / 6 + (i / w) / 5) % 3) as u8 * 60;
+                let n = (next() % 8) as u8;
+                [base + n, base + (n & 3), base + (n & 1)]
             })
             .collect();
         let mut hints = SparseHints::empty(w, h);
-        for _ in 0..300 {
-            let i = next() as usize % (w * h);
-            hints.data[i] = 1.0 + (next() % 100) as f32;
+        for &i in fixed {
+            hints.data[i] = 2.5;
         }
+        for _ in 0..count {
+            hints.data[next() as usize % (w * h)] = 1.0 + (next() % 80) as f32;
+        }
+        (rgb, hints)
+    }
+
+    #[test]
+    fn identical_with_one_or_many_threads() {
+        let (w, h) = (97, 61);
+        let (rgb, hints) = scene(w, h, 12345, 300, &[]);
         let one = rayon::ThreadPoolBuilder::new()
             .num_threads(1)
             .build()
@@ -1398,25 +1412,8 @@ mod tests {
 
     #[test]
     fn quarter_path_equals_expand_pad_downsample() {
-        let mut s = 4242u64;
-        let mut next = || {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (s >> 33) as u32
-        };
         for (w, h) in [(13, 9), (64, 30), (131, 37)] {
-            let rgb: Vec<u8> = (0..w * h)
-                .flat_map(|i| {
-                    let base = (((i % w) / 6 + (i / w) / 5) % 3) as u8 * 60;
-                    let n = (next() % 7) as u8;
-                    [base + n, base, base + (n & 1)]
-                })
-                .collect();
-            let mut hints = SparseHints::empty(w, h);
-            for _ in 0..(w * h / 10) {
-                hints.data[next() as usize % (w * h)] = 1.0 + (next() % 60) as f32;
-            }
+            let (rgb, hints) = scene(w, h, 4242, w * h / 10, &[]);
             let image = RgbImage::from_rgb8(w, h, &rgb).unwrap();
             assert_eq!(image.to_rgb8(), rgb);
             let right = (4 - w % 4) % 4;
@@ -1459,28 +1456,9 @@ mod tests {
         // The 1/4-grid merge of `run_cells` (L <= 30) against the per-pixel reference, with
         // each vector code this CPU runs; hints on the borders and in runs of neighbours
         // (overlaps, ties), several hint chunks (grids combined), pads of 0 to 11 rows.
-        let mut s = 99u64;
-        let mut next = || {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (s >> 33) as u32
-        };
         for (w, h) in [(7, 5), (61, 19), (131, 45)] {
-            let rgb: Vec<u8> = (0..w * h)
-                .flat_map(|i| {
-                    let base = (((i % w) / 5 + (i / w) / 7) % 3) as u8 * 70;
-                    let n = (next() % 9) as u8;
-                    [base + n, base + (n & 5), base + 1]
-                })
-                .collect();
-            let mut hints = SparseHints::empty(w, h);
-            for i in [0, w - 1, (h - 1) * w, w * h - 1, w + 1, w + 2] {
-                hints.data[i] = 2.5;
-            }
-            for _ in 0..(w * h / 7) {
-                hints.data[next() as usize % (w * h)] = 1.0 + (next() % 80) as f32;
-            }
+            let borders = [0, w - 1, (h - 1) * w, w * h - 1, w + 1, w + 2];
+            let (rgb, hints) = scene(w, h, 99, w * h / 7, &borders);
             let image = RgbImage::from_rgb8(w, h, &rgb).unwrap();
             let planes = Planes::from_values(&image.data, w, h, unit_to_u8);
             let list = hints.list();
@@ -1518,28 +1496,9 @@ mod tests {
     fn mask_path_equals_the_generic_path() {
         // Widths below, at and above the 64-pixel window, hints on the borders, arm lengths
         // 0..=31 (the mask path's range) and thresholds from strict to permissive.
-        let mut s = 777u64;
-        let mut next = || {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (s >> 33) as u32
-        };
         for (w, h) in [(5, 7), (40, 23), (64, 9), (131, 37)] {
-            let rgb: Vec<u8> = (0..w * h)
-                .flat_map(|i| {
-                    let base = (((i % w) / 9 + (i / w) / 4) % 3) as u8 * 50;
-                    let n = (next() % 8) as u8;
-                    [base + n, base + (n & 3), base]
-                })
-                .collect();
-            let mut hints = SparseHints::empty(w, h);
-            for i in [0, w - 1, (h - 1) * w, w * h - 1] {
-                hints.data[i] = 3.0;
-            }
-            for _ in 0..(w * h / 12) {
-                hints.data[next() as usize % (w * h)] = 1.0 + (next() % 50) as f32;
-            }
+            let borders = [0, w - 1, (h - 1) * w, w * h - 1];
+            let (rgb, hints) = scene(w, h, 777, w * h / 12, &borders);
             let list = hints.list();
             let planes = Planes::new(&rgb, w, h);
             for (tau, length) in [(0u8, 5), (4, 1), (6, 17), (20, 31), (255, 31), (10, 0)] {
