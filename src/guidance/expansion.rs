@@ -577,9 +577,14 @@ impl<'a> Job<'a> {
         if w4 == 0 || h4 == 0 {
             return;
         }
-        let tables = cell_tables(mode);
         // Cell rows of `w4 + 2 * CELL_REACH` keys: a region's 16-cell window never leaves them.
         let stride = w4 + 2 * CELL_REACH;
+        let pass = CellPass {
+            top,
+            mode,
+            tables: cell_tables(mode),
+            stride,
+        };
         let chunk = self
             .list
             .len()
@@ -592,7 +597,7 @@ impl<'a> Job<'a> {
             .fold(
                 || vec![u32::MAX; stride * h4],
                 |mut grid, (c, hints)| {
-                    self.cells_dispatch(c * chunk, hints, top, mode, &tables, stride, &mut grid);
+                    self.cells_dispatch(&pass, c * chunk, hints, &mut grid);
                     grid
                 },
             )
@@ -620,87 +625,50 @@ impl<'a> Job<'a> {
     }
 
     /// Runs [`Job::cells`] with the instruction set of [`Job::isa`] (same results).
-    #[allow(clippy::too_many_arguments)]
-    fn cells_dispatch(
-        &self,
-        first: usize,
-        hints: &[Hint],
-        top: usize,
-        mode: Downsample,
-        tables: &CellTables,
-        stride: usize,
-        grid: &mut [u32],
-    ) {
+    fn cells_dispatch(&self, pass: &CellPass, first: usize, hints: &[Hint], grid: &mut [u32]) {
         #[cfg(target_arch = "x86_64")]
         match self.isa {
             // SAFETY: `Isa::Avx512` is only set where the CPU has AVX-512F and BW.
-            Isa::Avx512 => {
-                return unsafe { self.cells_avx512(first, hints, top, mode, tables, stride, grid) }
-            }
+            Isa::Avx512 => return unsafe { self.cells_avx512(pass, first, hints, grid) },
             // SAFETY: `Isa::Avx2` is only set where the CPU has AVX2.
-            Isa::Avx2 => {
-                return unsafe { self.cells_avx2(first, hints, top, mode, tables, stride, grid) }
-            }
+            Isa::Avx2 => return unsafe { self.cells_avx2(pass, first, hints, grid) },
             Isa::Portable => {}
         }
         // SAFETY: the portable lanes need no particular CPU.
-        unsafe { self.cells::<[u32; 16]>(first, hints, top, mode, tables, stride, grid) };
+        unsafe { self.cells::<[u32; 16]>(pass, first, hints, grid) };
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,avx512bw")]
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn cells_avx512(
-        &self,
-        first: usize,
-        hints: &[Hint],
-        top: usize,
-        mode: Downsample,
-        tables: &CellTables,
-        stride: usize,
-        grid: &mut [u32],
-    ) {
+    unsafe fn cells_avx512(&self, pass: &CellPass, first: usize, hints: &[Hint], grid: &mut [u32]) {
         // SAFETY: this function's caller guarantees AVX-512F and BW.
-        unsafe { self.cells::<Avx512Lanes>(first, hints, top, mode, tables, stride, grid) };
+        unsafe { self.cells::<Avx512Lanes>(pass, first, hints, grid) };
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn cells_avx2(
-        &self,
-        first: usize,
-        hints: &[Hint],
-        top: usize,
-        mode: Downsample,
-        tables: &CellTables,
-        stride: usize,
-        grid: &mut [u32],
-    ) {
+    unsafe fn cells_avx2(&self, pass: &CellPass, first: usize, hints: &[Hint], grid: &mut [u32]) {
         // SAFETY: this function's caller guarantees AVX2.
-        unsafe { self.cells::<Avx2Lanes>(first, hints, top, mode, tables, stride, grid) };
+        unsafe { self.cells::<Avx2Lanes>(pass, first, hints, grid) };
     }
 
     /// Grows the regions of `hints` (list indices from `first`) and merges them into the cell
-    /// keys `grid` (rows of `stride` keys, cell `c` at `CELL_REACH + c`); see
+    /// keys `grid` (rows of `pass.stride` keys, cell `c` at `CELL_REACH + c`); see
     /// [`Job::run_cells`], with the instruction set of `S`.
     ///
     /// # Safety
     /// The CPU has `S`'s instruction set.
     #[inline(always)]
-    #[allow(clippy::too_many_arguments)]
     unsafe fn cells<S: CellLanes>(
         &self,
+        pass: &CellPass,
         first: usize,
         hints: &[Hint],
-        top: usize,
-        mode: Downsample,
-        tables: &CellTables,
-        stride: usize,
         grid: &mut [u32],
     ) {
         let (w, h, tau, length, p) = (self.w, self.h, self.tau, self.length, self.planes);
-        let nearest = mode == Downsample::Nearest;
+        let (top, stride, tables) = (pass.top, pass.stride, &pass.tables);
+        let nearest = pass.mode == Downsample::Nearest;
         for (k, hint) in hints.iter().enumerate() {
             let idx = (first + k) as u32;
             let (xi, yi) = (hint.x, hint.y);
@@ -981,6 +949,15 @@ impl<'a> Job<'a> {
             }
         }
     }
+}
+
+/// What every hint of one [`Job::run_cells`] shares: the padding on top, the downsampling
+/// mode, its [`CellTables`] and the grid's row stride.
+struct CellPass {
+    top: usize,
+    mode: Downsample,
+    tables: CellTables,
+    stride: usize,
 }
 
 /// Bits of the hint index in a cell key of [`Job::run_cells`].
