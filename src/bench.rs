@@ -63,6 +63,11 @@ pub fn peak_rss_bytes() -> Option<u64> {
     Some(kb * 1024)
 }
 
+/// [`peak_rss_bytes`] in MiB.
+pub fn peak_rss_mib() -> Option<f64> {
+    peak_rss_bytes().map(|b| b as f64 / 1048576.0)
+}
+
 /// Resets the kernel's peak-RSS counter of this process (Linux `clear_refs` 5), so that
 /// each benchmark size reports its own peak. Returns false where unsupported.
 pub fn reset_peak_rss() -> bool {
@@ -230,7 +235,7 @@ pub fn bench_forward(net: &PsmNet, h: usize, w: usize, runs: usize, backend: &st
         gflop,
         gflops_at_min: gflop / min_s,
         gflops_at_median: gflop / median_s,
-        peak_rss_mib: peak_rss_bytes().map(|b| b as f64 / 1048576.0),
+        peak_rss_mib: peak_rss_mib(),
         stages_s,
         load_before,
         load_after: load_average(),
@@ -698,6 +703,6 @@ pub fn bench_train_step(
         min_s: min(&runs_s),
         median_s: median(&runs_s),
         runs_s,
-        peak_rss_mib: peak_rss_bytes().map(|b| b as f64 / 1048576.0),
+        peak_rss_mib: peak_rss_mib(),
     })
 }

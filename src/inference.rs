@@ -283,8 +283,8 @@ impl StereoModel {
         })
     }
 
-    /// The prediction (guided when `guidance` is given) in horizontal strips of `tiling.rows` output rows, each run with `tiling.overlap` rows of
-    /// context above and below and only its own rows kept: the memory of a strip instead of
+    /// The prediction (guided when `guidance` is given) in horizontal strips of `tiling.rows`
+    /// output rows, each run with `tiling.overlap` rows of context above and below and only its own rows kept: the memory of a strip instead of
     /// the whole image's cost volume (see [`Tiling`] for what it costs in accuracy). An image
     /// that fits one strip is predicted whole (the same result as without tiling).
     pub fn predict_tiled(
@@ -375,7 +375,7 @@ impl Tiling {
     /// Every boundary lies on the 16-row grid of the padded whole image, so each strip pads
     /// itself exactly as the whole image is padded (the first one) or not at all, and its 1/4
     /// and 1/16 grids are the whole image's: guidance reaches the same cells as without
-    /// tiling (with strips cut anywhere, the guided result moved by 0.9 px on average).
+    /// tiling.
     pub fn strips(&self, height: usize, min_input: usize, pad_top: usize) -> Result<Vec<Strip>> {
         if self.rows == 0 {
             return Err(Error::invalid(

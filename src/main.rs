@@ -578,8 +578,7 @@ fn infer(a: InferArgs) -> Result<()> {
                        "hints": hints.as_ref().map(|h| h.count()),
                        "tile_rows": model.tiling.map(|t| t.rows),
                        "tile_overlap": model.tiling.map(|t| t.overlap),
-                       "peak_rss_mib": guided_stereo::bench::peak_rss_bytes()
-                           .map(|b| b as f64 / (1u64 << 20) as f64)})
+                       "peak_rss_mib": guided_stereo::bench::peak_rss_mib()})
             );
         } else if !many {
             println!(

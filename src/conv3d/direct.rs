@@ -192,14 +192,25 @@ impl Padded {
 /// The kernel `[co, ci, taps]` regrouped into tiles of [`CO_BLOCK`] output channels,
 /// `[co_block][ci][tap][CO_BLOCK]` (zero rows past `co`), the order the micro-kernel reads.
 fn pack_weights(g: &Geometry, w: &[f32]) -> Vec<f32> {
-    let (taps, k) = (g.taps(), g.rows());
-    let blocks = g.co.div_ceil(CO_BLOCK);
-    let mut out = vec![0.0f32; blocks * k * CO_BLOCK];
-    for o in 0..g.co {
+    let taps = g.taps();
+    pack(g.co, g.ci, taps, |o, c, t| w[(o * g.ci + c) * taps + t])
+}
+
+/// The packing of [`pack_weights`] for any kernel layout: `weight(o, c, t)` is output
+/// channel `o`, input channel `c`, tap `t`.
+fn pack(
+    co: usize,
+    ci: usize,
+    taps: usize,
+    weight: impl Fn(usize, usize, usize) -> f32,
+) -> Vec<f32> {
+    let k = ci * taps;
+    let mut out = vec![0.0f32; co.div_ceil(CO_BLOCK) * k * CO_BLOCK];
+    for o in 0..co {
         let (b, j) = (o / CO_BLOCK, o % CO_BLOCK);
-        for c in 0..g.ci {
+        for c in 0..ci {
             for t in 0..taps {
-                out[(b * k + c * taps + t) * CO_BLOCK + j] = w[(o * g.ci + c) * taps + t];
+                out[(b * k + c * taps + t) * CO_BLOCK + j] = weight(o, c, t);
             }
         }
     }
@@ -292,7 +303,7 @@ pub fn conv3d_forward_direct(
 /// read from one zero-padded copy of the input by the micro-kernel of
 /// [`conv3d_forward_direct`]; the phases along W are interleaved while the rows are
 /// written. burn-flex's transposed convolution scatters each input's contributions instead
-/// (~105 GFLOP/s on PSMNet's 64 -> 32 up-sampling, `bench --conv-ops`).
+/// (63-106 GFLOP/s on PSMNet's 64 -> 32 up-sampling over three `bench --conv-ops` runs).
 #[derive(Debug, Clone)]
 pub struct TransposeGeometry {
     /// Batch size.
@@ -395,17 +406,10 @@ pub fn conv_transpose3d_direct(
                         }
                     }
                 }
-                let k = t.ci * taps.len();
-                let mut packed = vec![0.0f32; co_blocks * k * CO_BLOCK];
-                for o in 0..t.co {
-                    let (b, j) = (o / CO_BLOCK, o % CO_BLOCK);
-                    for c in 0..t.ci {
-                        for (tap, &(kidx, _)) in taps.iter().enumerate() {
-                            packed[(b * k + c * taps.len() + tap) * CO_BLOCK + j] =
-                                w[(c * t.co + o) * taps_all + kidx];
-                        }
-                    }
-                }
+                // The transposed kernel is `[ci, co, k]`.
+                let packed = pack(t.co, t.ci, taps.len(), |o, c, tap| {
+                    w[(c * t.co + o) * taps_all + taps[tap].0]
+                });
                 phase_list.push((taps, packed));
             }
         }

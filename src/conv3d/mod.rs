@@ -1229,6 +1229,27 @@ mod tests {
         diff / scale.max(1e-6)
     }
 
+    /// `act(y * scale + shift [+ residual])` per channel with burn's elementwise ops: what the
+    /// fused kernels must give.
+    fn affine_expected(
+        y: Tensor<5>,
+        scale: &Tensor<1>,
+        shift: &Tensor<1>,
+        residual: Option<&Tensor<5>>,
+        relu: bool,
+    ) -> Tensor<5> {
+        let co = scale.dims()[0] as i32;
+        let mut out =
+            y * scale.clone().reshape([1, co, 1, 1, 1]) + shift.clone().reshape([1, co, 1, 1, 1]);
+        if let Some(r) = residual {
+            out = out + r.clone();
+        }
+        if relu {
+            out = burn::tensor::activation::relu(out);
+        }
+        out
+    }
+
     /// Output, dX and dW of `f` for a fixed input, kernel and output weighting `g`
     /// (loss = sum(f(x, w) * g)).
     fn value_and_grads(
@@ -1405,14 +1426,7 @@ mod tests {
                 (Some(r.clone()), false),
                 (Some(r), true),
             ] {
-                let mut want = y.clone() * scale.clone().reshape([1, co as i32, 1, 1, 1])
-                    + shift.clone().reshape([1, co as i32, 1, 1, 1]);
-                if let Some(r) = &residual {
-                    want = want + r.clone();
-                }
-                if relu {
-                    want = burn::tensor::activation::relu(want);
-                }
+                let want = affine_expected(y.clone(), &scale, &shift, residual.as_ref(), relu);
                 let fused = conv3d_affine(
                     x.clone(),
                     w.clone(),
@@ -1470,14 +1484,7 @@ mod tests {
             let shift = Tensor::<1>::random([co], Distribution::Uniform(-0.5, 0.5), &plain);
             let r = want.random_like(Distribution::Uniform(-1.0, 1.0));
             for (residual, relu) in [(None, true), (Some(r), false)] {
-                let mut expect = want.clone() * scale.clone().reshape([1, co as i32, 1, 1, 1])
-                    + shift.clone().reshape([1, co as i32, 1, 1, 1]);
-                if let Some(r) = &residual {
-                    expect = expect + r.clone();
-                }
-                if relu {
-                    expect = burn::tensor::activation::relu(expect);
-                }
+                let expect = affine_expected(want.clone(), &scale, &shift, residual.as_ref(), relu);
                 let fused = conv_transpose3d_affine(
                     x.clone(),
                     w.clone(),
@@ -1503,11 +1510,7 @@ mod tests {
         let scale = Tensor::<1>::random([4], Distribution::Uniform(0.5, 2.0), &plain);
         let shift = Tensor::<1>::random([4], Distribution::Uniform(-0.5, 0.5), &plain);
         let r = y.random_like(Distribution::Uniform(-1.0, 1.0));
-        let expect = burn::tensor::activation::relu(
-            y * scale.clone().reshape([1, 4, 1, 1, 1])
-                + shift.clone().reshape([1, 4, 1, 1, 1])
-                + r.clone(),
-        );
+        let expect = affine_expected(y, &scale, &shift, Some(&r), true);
         let fused = conv_transpose3d_affine(x, w, scale, shift, Some(r), true, odd);
         let e = rel_err(fused, expect);
         assert!(

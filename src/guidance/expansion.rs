@@ -314,7 +314,7 @@ pub fn cross_expand_quarter(
     let mut q = QuarterFields::empty(w4, h4);
     if job.cells_fit() {
         job.run_cells(&mut q, top, mode);
-    } else if job.length <= 45 && list.len() < (1 << 20) {
+    } else if job.u32_keys_fit() {
         job.run_quarter::<u32>(&mut q, top, mode, false);
     } else {
         job.run_quarter::<u64>(&mut q, top, mode, false);
@@ -400,11 +400,13 @@ struct Job<'a> {
     isa: Isa,
 }
 
-/// The vector instruction sets [`Job::run_cells`] has code for.
+/// The vector instruction sets the expansion has code for ([`Job::run_cells`]; the bands
+/// use AVX2 under both wider sets).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Isa {
     Portable,
     Avx2,
+    /// AVX-512F and BW, and AVX2.
     Avx512,
 }
 
@@ -415,6 +417,7 @@ impl Isa {
         {
             if std::arch::is_x86_feature_detected!("avx512f")
                 && std::arch::is_x86_feature_detected!("avx512bw")
+                && std::arch::is_x86_feature_detected!("avx2")
             {
                 return Isa::Avx512;
             }
@@ -423,6 +426,12 @@ impl Isa {
             }
         }
         Isa::Portable
+    }
+
+    /// Whether this set includes AVX2 (both wider sets do: `detect` checks it).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+    fn has_avx2(self) -> bool {
+        self != Isa::Portable
     }
 
     /// This set and the narrower ones (for tests).
@@ -737,17 +746,23 @@ impl<'a> Job<'a> {
     /// Fills `fields` with the narrowest keys that fit; `generic` keeps to [`Job::band`]
     /// (tests compare the two paths).
     fn run_any(&self, fields: &mut GuidanceFields, generic: bool) {
-        if self.length <= 45 && self.list.len() < (1 << 20) {
+        if self.u32_keys_fit() {
             self.run::<u32>(fields, generic);
         } else {
             self.run::<u64>(fields, generic);
         }
     }
 
+    /// Whether per-pixel keys fit `u32` (`dist² << 20 | index`: L <= 45, fewer than 2^20
+    /// hints).
+    fn u32_keys_fit(&self) -> bool {
+        self.length <= 45 && self.list.len() < (1 << 20)
+    }
+
     /// Whether [`Job::band_mask`] applies: arms fit a 64-bit mask (`L <= 31`) and keys fit
     /// `u32`.
     fn masks_fit(&self) -> bool {
-        self.length <= 31 && self.list.len() < (1 << 20)
+        self.length <= 31 && self.u32_keys_fit()
     }
 
     fn run<K: Key>(&self, fields: &mut GuidanceFields, generic: bool) {
@@ -784,8 +799,8 @@ impl<'a> Job<'a> {
         best: &mut [u32],
     ) {
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports AVX2 (checked just above); `band_mask_avx2` only
+        if self.isa.has_avx2() {
+            // SAFETY: the CPU supports AVX2 (see `Isa::has_avx2`); `band_mask_avx2` only
             // enables it for code the compiler generates from the same safe Rust.
             unsafe { self.band_mask_avx2(y0, arms, dx_keys, best) };
             return;
@@ -893,8 +908,8 @@ impl<'a> Job<'a> {
     /// Runs [`Job::band`] with AVX2 code when the CPU has it (same results either way).
     fn band_dispatch<K: Key>(&self, y0: usize, arms: &[(usize, usize)], best: &mut [K]) {
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports AVX2 (checked just above); `band_avx2` only enables
+        if self.isa.has_avx2() {
+            // SAFETY: the CPU supports AVX2 (see `Isa::has_avx2`); `band_avx2` only enables
             // it for code the compiler generates from the same safe Rust.
             unsafe { self.band_avx2(y0, arms, best) };
             return;
