@@ -1,6 +1,6 @@
 //! Paper-style evaluation of guidance modes on a pair with ground truth: one record per
-//! mode with metrics over all valid pixels and over pixels without a hint, and density
-//! sweeps.
+//! mode (and `paste`, the baseline a feature must beat) with metrics over all valid pixels,
+//! inside and outside the expanded region and over pixels without a hint, and density sweeps.
 
 use std::time::Instant;
 
@@ -8,15 +8,55 @@ use serde::Serialize;
 
 use crate::disparity::Disparity;
 use crate::error::Result;
-use crate::guidance::{GuidanceConfig, GuidanceMode, GuidanceParams, SparseHints};
+use crate::guidance::{
+    cross_expand, GuidanceConfig, GuidanceFields, GuidanceMode, GuidanceParams, PriorParams,
+    SparseHints,
+};
 use crate::image_io::RgbImage;
 use crate::inference::StereoModel;
 use crate::metrics::{evaluate, Metrics};
 
-/// The result of one guidance mode.
+/// What one row of an evaluation runs: a guidance mode inside the network, or `paste`, the
+/// simplest thing a user could do instead (the expanded hints, tau and L of the guidance
+/// settings, where they cover, the same checkpoint's unguided disparity elsewhere).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EvalMode {
+    /// The network with this guidance (and the hint prior when the configuration has one).
+    Net(GuidanceMode),
+    /// Expanded hints pasted over the unguided output.
+    Paste,
+}
+
+impl EvalMode {
+    /// The name on the command line and in tables.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Net(m) => m.name(),
+            Self::Paste => "paste",
+        }
+    }
+}
+
+impl std::str::FromStr for EvalMode {
+    type Err = crate::error::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        if s.eq_ignore_ascii_case("paste") {
+            Ok(Self::Paste)
+        } else {
+            s.parse().map(Self::Net).map_err(|_| {
+                crate::error::Error::invalid(
+                    "mode",
+                    format!("'{s}' (expected none, paste, gsm, expand, f or fs)"),
+                )
+            })
+        }
+    }
+}
+
+/// The result of one mode.
 #[derive(Debug, Clone, Serialize)]
 pub struct ModeRecord {
-    /// The mode (`none`, `gsm`, `expand`, `f`, `fs`).
+    /// The mode (`none`, `paste`, `gsm`, `expand`, `f`, `fs`).
     pub mode: String,
     /// Hint density the hints were sampled at (None for hints from a file).
     pub density: Option<f64>,
@@ -26,68 +66,191 @@ pub struct ModeRecord {
     pub all: Metrics,
     /// Metrics over valid pixels that carry no hint.
     pub nohint: Metrics,
-    /// The guidance parameters used (None for `none`).
+    /// Metrics over valid pixels inside the expanded region of the hints (tau, L of the
+    /// guidance settings; where paste uses the hints), None when it is empty.
+    pub region: Option<Metrics>,
+    /// Metrics over valid pixels outside it, None when it is empty.
+    pub outside: Option<Metrics>,
+    /// Share of the valid pixels inside the expanded region.
+    pub region_share: f64,
+    /// The guidance parameters used (None for `none` and `paste`).
     pub params: Option<GuidanceParams>,
+    /// The hint prior's parameters, when it was on.
+    pub prior: Option<PriorParams>,
     /// Inference time in seconds.
     pub seconds: f64,
 }
 
-/// Runs each mode of `modes` (with the parameters of `base`, the mode replaced) on the pair
-/// `(left, right, gt)` and scores the predictions against `gt`.
+/// Scores of `disp` over all valid pixels, those without a hint, inside and outside the
+/// expanded region.
+struct Split<'a> {
+    gt: &'a Disparity,
+    nohint: Vec<bool>,
+    region: Vec<bool>,
+    outside: Vec<bool>,
+    share: f64,
+}
+
+impl<'a> Split<'a> {
+    fn new(gt: &'a Disparity, hints: &SparseHints, fields: &GuidanceFields) -> Self {
+        let region: Vec<bool> = (0..gt.data.len()).map(|i| fields.in_region(i)).collect();
+        let valid = gt.data.iter().filter(|&&g| Disparity::is_valid(g)).count();
+        let inside = gt
+            .data
+            .iter()
+            .zip(&region)
+            .filter(|(&g, &r)| r && Disparity::is_valid(g))
+            .count();
+        Self {
+            gt,
+            nohint: hints.data.iter().map(|&d| d <= 0.0).collect(),
+            outside: region.iter().map(|r| !r).collect(),
+            region,
+            share: inside as f64 / valid.max(1) as f64,
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn record(
+        &self,
+        mode: EvalMode,
+        disp: &Disparity,
+        hints: usize,
+        density: Option<f64>,
+        params: Option<GuidanceParams>,
+        prior: Option<PriorParams>,
+        seconds: f64,
+    ) -> Result<ModeRecord> {
+        Ok(ModeRecord {
+            mode: mode.name().into(),
+            density,
+            hints,
+            all: evaluate(disp, self.gt, None)?,
+            nohint: evaluate(disp, self.gt, Some(&self.nohint))?,
+            region: evaluate(disp, self.gt, Some(&self.region)).ok(),
+            outside: evaluate(disp, self.gt, Some(&self.outside)).ok(),
+            region_share: self.share,
+            params,
+            prior,
+            seconds,
+        })
+    }
+}
+
+/// `unguided` with the expanded hints pasted where `fields` cover.
+pub fn paste(unguided: &Disparity, fields: &GuidanceFields) -> Result<Disparity> {
+    let data = unguided
+        .data
+        .iter()
+        .enumerate()
+        .map(|(i, &d)| if fields.in_region(i) { fields.disp[i] } else { d })
+        .collect();
+    Disparity::new(unguided.width, unguided.height, data)
+}
+
+/// Runs each mode of `modes` (with the parameters of `base`, the mode replaced, and what
+/// the checkpoint recorded for that mode) on the pair `(left, right, gt)` and scores the
+/// predictions against `gt`. `unguided`: the model's unguided prediction with its time, if
+/// already computed (it does not depend on the hints).
 pub fn evaluate_modes(
     model: &StereoModel,
     (left, right, gt): (&RgbImage, &RgbImage, &Disparity),
     hints: &SparseHints,
-    modes: &[GuidanceMode],
+    modes: &[EvalMode],
     base: &GuidanceConfig,
     density: Option<f64>,
+    unguided: Option<&(Disparity, f64)>,
 ) -> Result<Vec<ModeRecord>> {
-    let nohint: Vec<bool> = hints.data.iter().map(|&d| d <= 0.0).collect();
+    hints.check_size(left.width, left.height)?;
+    let fields = cross_expand(&left.to_rgb8(), hints, base.tau as f32, base.length)?;
+    let split = Split::new(gt, hints, &fields);
+    let needs_plain = modes
+        .iter()
+        .any(|&m| matches!(m, EvalMode::Paste | EvalMode::Net(GuidanceMode::None)));
+    let computed;
+    let plain = match (unguided, needs_plain) {
+        (Some(u), _) => Some(u),
+        (None, true) => {
+            let t = Instant::now();
+            let d = model.predict(left, right)?;
+            computed = (d, t.elapsed().as_secs_f64());
+            Some(&computed)
+        }
+        (None, false) => None,
+    };
     let mut out = Vec::with_capacity(modes.len());
     for &mode in modes {
-        let cfg = model.resolve_guidance(base.clone().with_mode(mode));
-        let layer = cfg.init(&model.device)?;
-        let t = Instant::now();
-        let disp = model.predict_guided(left, right, hints, &layer, &cfg)?;
-        let seconds = t.elapsed().as_secs_f64();
-        out.push(ModeRecord {
-            mode: mode.name().into(),
-            density,
-            hints: hints.count(),
-            all: evaluate(&disp, gt, None)?,
-            nohint: evaluate(&disp, gt, Some(&nohint))?,
-            params: (mode != GuidanceMode::None).then(|| cfg.resolved()),
-            seconds,
-        });
+        let rec = match (mode, plain) {
+            (EvalMode::Paste, Some((disp, secs))) => {
+                let t = Instant::now();
+                let pasted = paste(disp, &fields)?;
+                let s = secs + t.elapsed().as_secs_f64();
+                split.record(mode, &pasted, hints.count(), density, None, None, s)?
+            }
+            (EvalMode::Net(GuidanceMode::None), Some((disp, secs)))
+                if !base.prior_params().active() =>
+            {
+                split.record(mode, disp, hints.count(), density, None, None, *secs)?
+            }
+            (EvalMode::Net(m), _) => {
+                let cfg = model.resolve_guidance(base.clone().with_mode(m));
+                let layer = cfg.init(&model.device)?;
+                let t = Instant::now();
+                let disp = model.predict_guided(left, right, hints, &layer, &cfg)?;
+                let seconds = t.elapsed().as_secs_f64();
+                let prior = cfg.prior_params();
+                split.record(
+                    mode,
+                    &disp,
+                    hints.count(),
+                    density,
+                    (m != GuidanceMode::None).then(|| cfg.resolved()),
+                    prior.active().then_some(prior),
+                    seconds,
+                )?
+            }
+            (EvalMode::Paste, None) => unreachable!("the unguided prediction is computed for paste"),
+        };
+        out.push(rec);
     }
     Ok(out)
 }
 
-/// The records as a Markdown table: EPE, bad-2, bad-3, D1 over all pixels and over pixels
-/// without a hint.
+/// The records as a Markdown table: EPE, bad-2, bad-3, D1 over all pixels, EPE and bad-3
+/// inside and outside the expanded region, and over pixels without a hint.
 pub fn table(records: &[ModeRecord]) -> String {
     let mut s = String::from(
-        "| mode | density | EPE | bad-2 | bad-3 | D1 | EPE (no hint) | bad-2 (no hint) | bad-3 (no hint) | D1 (no hint) | s |\n\
-         |---|---|---|---|---|---|---|---|---|---|---|\n",
+        "| mode | density | EPE | bad-2 | bad-3 | D1 | EPE in region | bad-3 in region | EPE outside | bad-3 outside | EPE (no hint) | bad-3 (no hint) | s |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in records {
         let d = r
             .density
             .map(|d| format!("{:.0} %", d * 100.0))
             .unwrap_or_else(|| format!("{} hints", r.hints));
+        let part = |m: &Option<Metrics>| match m {
+            Some(m) => format!("{:.3} | {:.4}", m.epe, m.bad3),
+            None => "- | -".into(),
+        };
         s.push_str(&format!(
-            "| {} | {} | {:.3} | {:.4} | {:.4} | {:.4} | {:.3} | {:.4} | {:.4} | {:.4} | {:.1} |\n",
+            "| {} | {} | {:.3} | {:.4} | {:.4} | {:.4} | {} | {} | {:.3} | {:.4} | {:.1} |\n",
             r.mode,
             d,
             r.all.epe,
             r.all.bad2,
             r.all.bad3,
             r.all.d1,
+            part(&r.region),
+            part(&r.outside),
             r.nohint.epe,
-            r.nohint.bad2,
             r.nohint.bad3,
-            r.nohint.d1,
             r.seconds
+        ));
+    }
+    if let Some(r) = records.first() {
+        s.push_str(&format!(
+            "(expanded region: {:.1} % of the valid pixels)\n",
+            100.0 * r.region_share
         ));
     }
     s

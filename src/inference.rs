@@ -6,12 +6,13 @@
 //! is cropped correctly (its `[top:, :-right]` slice is empty when right = 0).
 
 use std::path::Path;
+use std::sync::Arc;
 
 use burn::prelude::*;
 
 use crate::disparity::Disparity;
 use crate::error::{Error, Result};
-use crate::guidance::{quarter_fields, GuidanceConfig, GuidanceLayer, SparseHints};
+use crate::guidance::{hint_prior, quarter_fields, GuidanceConfig, GuidanceLayer, SparseHints};
 use crate::image_io::RgbImage;
 use crate::model::{PsmNet, PsmNetConfig};
 use crate::weights;
@@ -168,6 +169,15 @@ impl StereoModel {
                 v: cfg.v.or(t.v),
                 b: cfg.b.or(t.b),
                 downsample: cfg.downsample.or(t.downsample),
+                prior_logit: cfg.prior_logit.or(t.prior_logit),
+                prior_width: cfg.prior_width.or(t.prior_width),
+                prior_dist: cfg.prior_dist.or(t.prior_dist),
+                prior_temp: cfg.prior_temp.or(t.prior_temp),
+                prior_wide_logit: cfg.prior_wide_logit.or(t.prior_wide_logit),
+                prior_wide_tau: cfg.prior_wide_tau.or(t.prior_wide_tau),
+                prior_wide_length: cfg.prior_wide_length.or(t.prior_wide_length),
+                reject: cfg.reject.or(t.reject),
+                reject_radius: cfg.reject_radius.or(t.reject_radius),
                 ..cfg
             },
             _ => cfg,
@@ -251,6 +261,10 @@ impl StereoModel {
         layer: &GuidanceLayer,
         config: &GuidanceConfig,
     ) -> Result<Disparity> {
+        hints.check_size(left.width, left.height)?;
+        // The consistency check sees the whole image's hints, also when tiled.
+        let (hints, _) = config.consistent_hints(left, hints)?;
+        let hints = hints.as_ref();
         match self.tiling {
             Some(t) => {
                 let guidance = HintGuidance {
@@ -277,10 +291,19 @@ impl StereoModel {
         hints.validate(self.net.max_disp)?;
         let q = quarter_fields(left, hints, config, pad)?;
         let weights = layer.weights(&[q], self.net.levels(), &self.device);
-        self.predict_with(left, right, |v| match weights {
+        let prior = hint_prior(left, hints, config, pad)?.map(Arc::new);
+        let l = image_tensor(left, pad, &self.device);
+        let r = image_tensor(right, pad, &self.device);
+        let hook = |v: Tensor<5>| match weights {
             Some(w) => v * w,
             None => v,
-        })
+        };
+        let disp = self
+            .net
+            .forward_guided(l, r, false, hook, prior)
+            .pop()
+            .expect("one head");
+        crop_prediction(disp, pad, left.height, left.width)
     }
 
     /// The prediction (guided when `guidance` is given) in horizontal strips of `tiling.rows`

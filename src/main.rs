@@ -15,7 +15,8 @@ use clap::{Args, Parser, Subcommand};
 use serde_json::json;
 
 use guided_stereo::bench::bench_forward;
-use guided_stereo::evaluation::{evaluate_modes, table, ModeRecord};
+use guided_stereo::evaluation::{evaluate_modes, table, EvalMode, ModeRecord};
+use guided_stereo::guidance::patterns::{valid_range, HintNoise, HintPattern};
 use guided_stereo::guidance::{full_fields, Downsample, GuidanceConfig, GuidanceMode, SparseHints};
 use guided_stereo::image_io::decode_rgb;
 use guided_stereo::plot::{line_plot, Series};
@@ -187,6 +188,36 @@ struct GuidanceArgs {
     /// Map disparities to the exact quarter level of the trilinear upsampling instead of d/4.
     #[arg(long)]
     exact_levels: bool,
+    /// Log-odds of the hint prior before the soft-argmin (0: off; default: what the
+    /// checkpoint recorded, else off).
+    #[arg(long)]
+    prior_logit: Option<f64>,
+    /// Width in px of the hint prior's Gaussian (default 1).
+    #[arg(long)]
+    prior_width: Option<f64>,
+    /// Distance scale in px of the hint prior's log-odds (default 30).
+    #[arg(long)]
+    prior_dist: Option<f64>,
+    /// Temperature of the network's distribution where the hint prior acts (default 1).
+    #[arg(long)]
+    prior_temp: Option<f64>,
+    /// Log-odds of the hint prior's wide layer (a second expansion with --prior-wide-tau /
+    /// --prior-wide-length for pixels the first misses; 0: off).
+    #[arg(long)]
+    prior_wide_logit: Option<f64>,
+    /// Colour threshold of the wide layer (default 40).
+    #[arg(long)]
+    prior_wide_tau: Option<f64>,
+    /// Arm length in px of the wide layer (default 60).
+    #[arg(long)]
+    prior_wide_length: Option<usize>,
+    /// Drop hints further than this many px from the median of their same-colour
+    /// neighbours before expansion (0: off; default: what the checkpoint recorded, else off).
+    #[arg(long)]
+    reject: Option<f64>,
+    /// Neighbourhood radius in px of --reject (default 10).
+    #[arg(long)]
+    reject_radius: Option<usize>,
 }
 
 impl GuidanceArgs {
@@ -203,6 +234,15 @@ impl GuidanceArgs {
             .with_b(self.b)
             .with_downsample(self.downsample)
             .with_exact_levels(self.exact_levels)
+            .with_prior_logit(self.prior_logit)
+            .with_prior_width(self.prior_width)
+            .with_prior_dist(self.prior_dist)
+            .with_prior_temp(self.prior_temp)
+            .with_prior_wide_logit(self.prior_wide_logit)
+            .with_prior_wide_tau(self.prior_wide_tau)
+            .with_prior_wide_length(self.prior_wide_length)
+            .with_reject(self.reject)
+            .with_reject_radius(self.reject_radius)
     }
 
     /// Reads the hint file, if any, checked against the image size and `max_disp`.
@@ -301,9 +341,20 @@ struct EvalArgs {
     /// Seed of the hint sampling (nested across densities).
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Guidance modes to compare, comma-separated (default: none without hints, all with).
+    /// Modes to compare, comma-separated: none, paste (expanded hints over the unguided
+    /// output), gsm, expand, f, fs (default: none without hints, all with).
     #[arg(long, value_delimiter = ',')]
-    modes: Vec<GuidanceMode>,
+    modes: Vec<EvalMode>,
+    /// How hints are sampled from the ground truth (with --hint-density / --densities):
+    /// uniform, lidar:BEAMS (scan lines, parallax outliers at depth edges) or grid:WxH.
+    #[arg(long, default_value = "uniform")]
+    hint_pattern: HintPattern,
+    /// Gaussian noise (px) added to every hint (seeded by --seed).
+    #[arg(long, default_value_t = 0.0)]
+    hint_noise: f64,
+    /// Fraction of hints replaced by a uniform value over the ground truth's range.
+    #[arg(long, default_value_t = 0.0)]
+    hint_outliers: f64,
     /// Density sweep: sample hints at each density and compare the modes (writes --plot).
     #[arg(long, value_delimiter = ',', conflicts_with_all = ["hints", "hint_density"])]
     densities: Vec<f64>,
@@ -637,35 +688,49 @@ fn eval(a: EvalArgs) -> Result<()> {
             .with_context(|| format!("{}", a.guidance.hints.as_ref().unwrap().display()))?;
     }
     let guided = file_hints.is_some() || a.hint_density.is_some() || !a.densities.is_empty();
+    let noise = HintNoise {
+        sigma: a.hint_noise,
+        outliers: a.hint_outliers,
+    };
+    noise.validate()?;
+    let unguided_only = |m: &EvalMode| *m == EvalMode::Net(GuidanceMode::None);
     let modes = if !a.modes.is_empty() {
         a.modes.clone()
     } else if guided {
         vec![
-            GuidanceMode::None,
-            GuidanceMode::Gsm,
-            GuidanceMode::Expand,
-            GuidanceMode::F,
-            GuidanceMode::Fs,
+            EvalMode::Net(GuidanceMode::None),
+            EvalMode::Paste,
+            EvalMode::Net(GuidanceMode::Gsm),
+            EvalMode::Net(GuidanceMode::Expand),
+            EvalMode::Net(GuidanceMode::F),
+            EvalMode::Net(GuidanceMode::Fs),
         ]
     } else {
-        vec![GuidanceMode::None]
+        vec![EvalMode::Net(GuidanceMode::None)]
     };
-    if !guided && modes.iter().any(|&m| m != GuidanceMode::None) {
+    if !guided && !modes.iter().all(unguided_only) {
         bail!("guidance modes need hints: give --hints, --hint-density or --densities");
     }
     let model = a.model.load()?;
     let base = a.guidance.config(GuidanceMode::None);
     let pair = (&l, &r, &gt);
 
+    let hints_at = |p: f64| -> Result<SparseHints> {
+        let clean = a.hint_pattern.sample(&gt, p, a.seed)?;
+        Ok(noise.apply(&clean, valid_range(&gt), a.model.max_disp, a.seed)?)
+    };
     if !a.densities.is_empty() {
-        return sweep(&a, &model, pair, &modes, &base);
+        return sweep(&a, &model, pair, &modes, &base, &hints_at);
     }
     let (hints, density) = match (file_hints, a.hint_density) {
-        (Some(h), _) => (h, None),
-        (None, Some(p)) => (SparseHints::sample_from_gt(&gt, p, a.seed)?, Some(p)),
+        (Some(h), _) => (
+            noise.apply(&h, valid_range(&gt), a.model.max_disp, a.seed)?,
+            None,
+        ),
+        (None, Some(p)) => (hints_at(p)?, Some(p)),
         (None, None) => (SparseHints::empty(l.width, l.height), None),
     };
-    let records = evaluate_modes(&model, pair, &hints, &modes, &base, density)?;
+    let records = evaluate_modes(&model, pair, &hints, &modes, &base, density, None)?;
     if a.json {
         if !guided {
             // The plain form: one metrics object (epe, bad1, bad2, bad3, d1, valid_px).
@@ -676,6 +741,7 @@ fn eval(a: EvalArgs) -> Result<()> {
             println!(
                 "{}",
                 json!({"left": a.left, "gt": a.gt, "hints": hints.count(), "density": density,
+                       "pattern": a.hint_pattern.to_string(), "noise": noise,
                        "seed": a.seed, "records": records})
             );
         }
@@ -699,10 +765,10 @@ fn sweep(
         &guided_stereo::RgbImage,
         &Disparity,
     ),
-    modes: &[GuidanceMode],
+    modes: &[EvalMode],
     base: &GuidanceConfig,
+    hints_at: &dyn Fn(f64) -> Result<SparseHints>,
 ) -> Result<()> {
-    let gt = pair.2;
     let mut records: Vec<ModeRecord> = Vec::new();
     let bar = if a.json {
         indicatif::ProgressBar::hidden()
@@ -713,32 +779,15 @@ fn sweep(
         )
     };
     // The unguided prediction does not depend on the density: run it once.
-    let baseline = if modes.contains(&GuidanceMode::None) {
-        let t = Instant::now();
-        let disp = model.predict(pair.0, pair.1)?;
-        Some((disp, t.elapsed().as_secs_f64()))
-    } else {
-        None
-    };
+    let t = Instant::now();
+    let unguided = model.predict(pair.0, pair.1)?;
+    let unguided = (unguided, t.elapsed().as_secs_f64());
     for &p in &a.densities {
-        let hints = SparseHints::sample_from_gt(gt, p, a.seed)?;
+        let hints = hints_at(p)?;
         for &m in modes {
-            bar.set_message(format!("{} at {:.0} %", m.name(), p * 100.0));
-            let rec = match (&baseline, m) {
-                (Some((disp, secs)), GuidanceMode::None) => {
-                    let nohint: Vec<bool> = hints.mask().iter().map(|h| !h).collect();
-                    ModeRecord {
-                        mode: m.name().into(),
-                        density: Some(p),
-                        hints: hints.count(),
-                        all: evaluate(disp, gt, None)?,
-                        nohint: evaluate(disp, gt, Some(&nohint))?,
-                        params: None,
-                        seconds: *secs,
-                    }
-                }
-                _ => evaluate_modes(model, pair, &hints, &[m], base, Some(p))?.remove(0),
-            };
+            bar.set_message(format!("{} at {:.1} %", m.name(), p * 100.0));
+            let rec =
+                evaluate_modes(model, pair, &hints, &[m], base, Some(p), Some(&unguided))?.remove(0);
             records.push(rec);
             bar.inc(1);
         }
@@ -769,7 +818,8 @@ fn sweep(
     if a.json {
         println!(
             "{}",
-            json!({"left": a.left, "gt": a.gt, "seed": a.seed, "plot": a.plot, "records": records})
+            json!({"left": a.left, "gt": a.gt, "seed": a.seed, "plot": a.plot,
+                   "pattern": a.hint_pattern.to_string(), "records": records})
         );
     } else {
         print!("{}", table(&records));

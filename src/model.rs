@@ -2,6 +2,8 @@
 //! as separate reachable stages so the guidance layer can act on the volume before `dres0`
 //! and parity tests can check intermediates.
 
+use std::sync::Arc;
+
 use burn::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -9,7 +11,8 @@ use crate::cost_volume::concat_volume;
 use crate::error::{Error, Result};
 use crate::feature::FeatureExtraction;
 use crate::hourglass::{Aggregation, BasicAggregation, Costs, StackedHourglass};
-use crate::regression::regress;
+use crate::guidance::prior::HintPrior;
+use crate::regression::regress_with_prior;
 
 /// Which PSMNet aggregation network to build.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -174,9 +177,21 @@ impl PsmNet {
 
     /// Stage 4: each cost to a full-resolution disparity `[B, H, W]`.
     pub fn regress(&self, costs: Costs, h: usize, w: usize) -> Vec<Tensor<3>> {
+        self.regress_guided(costs, h, w, None)
+    }
+
+    /// Stage 4 with the hint prior (guidance before the soft-argmin, see
+    /// [`crate::guidance::prior`]) on every head.
+    pub fn regress_guided(
+        &self,
+        costs: Costs,
+        h: usize,
+        w: usize,
+        prior: Option<Arc<HintPrior>>,
+    ) -> Vec<Tensor<3>> {
         costs
             .into_iter()
-            .map(|c| regress(c, [self.max_disp, h, w], self.align_corners))
+            .map(|c| regress_with_prior(c, [self.max_disp, h, w], self.align_corners, prior.clone()))
             .collect()
     }
 
@@ -189,10 +204,23 @@ impl PsmNet {
         all_heads: bool,
         volume_hook: impl FnOnce(Tensor<5>) -> Tensor<5>,
     ) -> Vec<Tensor<3>> {
+        self.forward_guided(left, right, all_heads, volume_hook, None)
+    }
+
+    /// [`PsmNet::forward_with`] with guidance at its second place too: the hint prior on
+    /// the matching cost before each head's soft-argmin (`prior` covers the padded input).
+    pub fn forward_guided(
+        &self,
+        left: Tensor<4>,
+        right: Tensor<4>,
+        all_heads: bool,
+        volume_hook: impl FnOnce(Tensor<5>) -> Tensor<5>,
+        prior: Option<Arc<HintPrior>>,
+    ) -> Vec<Tensor<3>> {
         let [_, _, h, w] = left.dims();
         let (fl, fr) = self.features(left, right);
         let volume = volume_hook(self.cost_volume(fl, fr));
-        self.regress(self.aggregate(volume, all_heads), h, w)
+        self.regress_guided(self.aggregate(volume, all_heads), h, w, prior)
     }
 
     /// Evaluation forward: normalised, padded images `[B, 3, H, W]` -> disparity `[B, H, W]`.

@@ -10,6 +10,7 @@
 //! network trains on every backend.
 
 use std::borrow::Cow;
+use std::sync::Arc;
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -25,6 +26,8 @@ use burn::backend::{
 use burn::prelude::*;
 use burn::tensor::activation::softmax;
 use burn::tensor::DType;
+
+use crate::guidance::prior::HintPrior;
 
 /// Source coordinate of output index `dst` for 1-D linear resizing `n_in -> n_out`,
 /// with PyTorch's conventions for `align_corners`.
@@ -136,6 +139,27 @@ pub fn disparity_regression(cost: Tensor<4>) -> Tensor<3> {
 /// `fused_regression_equals_the_differentiable_one`,
 /// `fused_regression_gradient_matches_the_differentiable_one`).
 pub fn regress(cost: Tensor<5>, size: [usize; 3], align_corners: bool) -> Tensor<3> {
+    regress_with_prior(cost, size, align_corners, None)
+}
+
+/// [`regress`] with the hint prior's logit term added to every pixel's upsampled cost before
+/// the softmax (see [`crate::guidance::prior`]); `prior` covers `[B, H, W]` of `size`.
+/// Fused on burn-flex (the term is added inside the per-pixel softmax, forward and backward),
+/// composed elsewhere.
+pub fn regress_with_prior(
+    cost: Tensor<5>,
+    size: [usize; 3],
+    align_corners: bool,
+    prior: Option<Arc<HintPrior>>,
+) -> Tensor<3> {
+    if let Some(p) = &prior {
+        let [b, ..] = cost.dims();
+        assert_eq!(
+            [p.batch, p.height, p.width],
+            [b, size[1], size[2]],
+            "the hint prior covers the output"
+        );
+    }
     let plain = cost.device().inner();
     if matches!(plain.as_dispatch(), DispatchDevice::Flex(_)) && cost.dtype() == DType::F32 {
         return Tensor::from_dispatch(<Dispatch as RegressionOps>::gs_regress(
@@ -143,20 +167,39 @@ pub fn regress(cost: Tensor<5>, size: [usize; 3], align_corners: bool) -> Tensor
             RegressShape {
                 size,
                 align_corners,
+                prior,
             },
         ));
     }
-    disparity_regression(upsample_cost(cost, size, align_corners))
+    let up = upsample_cost(cost, size, align_corners);
+    let up = match prior {
+        Some(p) => with_prior(up, &p),
+        None => up,
+    };
+    disparity_regression(up)
 }
 
-/// Output size and convention of the fused regression (one value, so that the backend
-/// extension passes it as one argument).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// The upsampled cost `[B, D, H, W]` with the hint prior applied: `cost / T + term` at
+/// pixels with a prior (the differentiable composition of what the fused kernel does).
+pub fn with_prior(up: Tensor<4>, prior: &HintPrior) -> Tensor<4> {
+    let [b, d, h, w] = up.dims();
+    let device = up.device();
+    let (term, scale) = prior.dense(d);
+    let term = Tensor::<4>::from_data(TensorData::new(term, [b, d, h, w]), &device);
+    let scale = Tensor::<4>::from_data(TensorData::new(scale, [b, 1, h, w]), &device);
+    up * scale + term
+}
+
+/// Output size and convention of the fused regression, and the hint prior if any (one
+/// value, so that the backend extension passes it as one argument).
+#[derive(Clone, Debug, PartialEq)]
 pub struct RegressShape {
     /// `[D, H, W]` of the upsampled volume.
     pub size: [usize; 3],
     /// Upsampling convention.
     pub align_corners: bool,
+    /// Logit term added before the softmax (shared, not copied, by forward and backward).
+    pub prior: Option<Arc<HintPrior>>,
 }
 
 /// Backend operations behind the fused [`regress`]: burn-flex runs the kernels of this
@@ -184,7 +227,13 @@ impl RegressionOps for Flex {
     fn gs_regress(cost: FlexTensor, shape: RegressShape) -> FlexTensor {
         let (values, dims) = (flex_values(&cost), cost.shape().dims::<5>());
         let [_, h, w] = shape.size;
-        let out = regress_fused(&values, dims, shape.size, shape.align_corners);
+        let out = regress_fused(
+            &values,
+            dims,
+            shape.size,
+            shape.align_corners,
+            shape.prior.as_deref(),
+        );
         FlexTensor::from_data(TensorData::new(out, [dims[0], h, w]))
     }
 
@@ -195,7 +244,14 @@ impl RegressionOps for Flex {
     ) -> FlexTensor {
         let (values, dims) = (flex_values(&cost), cost.shape().dims::<5>());
         let grad = flex_values(&output_grad);
-        let out = regress_fused_backward(&values, dims, &grad, shape.size, shape.align_corners);
+        let out = regress_fused_backward(
+            &values,
+            dims,
+            &grad,
+            shape.size,
+            shape.align_corners,
+            shape.prior.as_deref(),
+        );
         FlexTensor::from_data(TensorData::new(out, dims))
     }
 }
@@ -233,7 +289,7 @@ impl<B: Backend + RegressionOps, C: CheckpointStrategy> RegressionOps for Autodi
         {
             OpsKind::Tracked(mut prep) => {
                 let state = prep.checkpoint(&cost);
-                let out = B::gs_regress(cost.into_primitive(), shape);
+                let out = B::gs_regress(cost.into_primitive(), shape.clone());
                 prep.finish((state, shape), out)
             }
             OpsKind::UnTracked(prep) => prep.finish(B::gs_regress(cost.into_primitive(), shape)),
@@ -256,37 +312,54 @@ impl<B: Backend + RegressionOps, C: CheckpointStrategy> RegressionOps for Autodi
 
 /// The softmax of one output pixel's `D` upsampled cost levels: `fine` ends up holding
 /// `exp(level - max)` (via the `D4` coarse levels, bilinear in H x W, into `coarse`);
-/// returns `(Σ l · e_l, Σ e_l)`, so that the soft-argmin is their ratio. `vol` is one batch item
+/// returns `(Σ l · e_l, Σ e_l, s)`, so that the soft-argmin is the ratio of the first two
+/// and `s` is the derivative of a level's logit by its cost (`1 / T` under a prior, else 1). `vol` is one batch item
 /// `[D4, H4, W4]`, `[w4, plane]` its row length and plane size, `(i0, i1, lambda)` the taps of
-/// the pixel's row and column and `dt` those along D. Shared by the forward and the backward.
+/// the pixel's row and column and `dt` those along D; `prior` the pixel's hint prior (its
+/// logit term is added to the levels where it is not negligible). Shared by the forward and
+/// the backward.
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 fn softmax_levels(
     vol: &[f32],
     [w4, plane]: [usize; 2],
     (y0, y1, ly): (usize, usize, f32),
     (x0, x1, lx): (usize, usize, f32),
     dt: &[(usize, usize, f32)],
+    prior: Option<(&HintPrior, usize)>,
     coarse: &mut [f32],
     fine: &mut [f32],
-) -> (f32, f32) {
+) -> (f32, f32, f32) {
     for (k, c) in coarse.iter_mut().enumerate() {
         let p = &vol[k * plane..];
         let top = (1.0 - lx) * p[y0 * w4 + x0] + lx * p[y0 * w4 + x1];
         let bottom = (1.0 - lx) * p[y1 * w4 + x0] + lx * p[y1 * w4 + x1];
         *c = (1.0 - ly) * top + ly * bottom;
     }
-    let mut max = f32::NEG_INFINITY;
     for (f, &(k0, k1, l)) in fine.iter_mut().zip(dt) {
         *f = (1.0 - l) * coarse[k0] + l * coarse[k1];
-        max = max.max(*f);
     }
+    // The hint prior: logits / T plus the prior's term (crate::guidance::prior).
+    let mut slope = 1.0;
+    if let Some((p, i)) = prior {
+        if let Some((lo, hi, mu, lg)) = p.span(i, fine.len()) {
+            slope = 1.0 / p.temp;
+            if slope != 1.0 {
+                fine.iter_mut().for_each(|f| *f *= slope);
+            }
+            for (level, f) in fine.iter_mut().enumerate().take(hi).skip(lo) {
+                *f += p.term(level, mu, lg);
+            }
+        }
+    }
+    let max = fine.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     let (mut num, mut den) = (0f32, 0f32);
     for (level, f) in fine.iter_mut().enumerate() {
         *f = (*f - max).exp();
         num += level as f32 * *f;
         den += *f;
     }
-    (num, den)
+    (num, den, slope)
 }
 
 /// Trilinear upsampling of `cost` (`[B, 1, D4, H4, W4]`, values row-major) to `size` = `[D, H,
@@ -298,6 +371,7 @@ pub fn regress_fused(
     dims: [usize; 5],
     size: [usize; 3],
     align_corners: bool,
+    prior: Option<&HintPrior>,
 ) -> Vec<f32> {
     use rayon::prelude::*;
     let [b, _, d4, h4, w4] = dims;
@@ -315,12 +389,13 @@ pub fn regress_fused(
             let vol = &cost[bi * d4 * plane..(bi + 1) * d4 * plane];
             for (x, o) in dst.iter_mut().enumerate() {
                 let (x0, x1, lx) = wt[x];
-                let (num, den) = softmax_levels(
+                let (num, den, _) = softmax_levels(
                     vol,
                     [w4, plane],
                     (y0, y1, ly),
                     (x0, x1, lx),
                     &dt,
+                    prior.map(|p| (p, row * w + x)),
                     coarse,
                     fine,
                 );
@@ -342,6 +417,7 @@ pub fn regress_fused_backward(
     grad: &[f32],
     size: [usize; 3],
     align_corners: bool,
+    prior: Option<&HintPrior>,
 ) -> Vec<f32> {
     use rayon::prelude::*;
     let [b, _, d4, h4, w4] = dims;
@@ -365,17 +441,18 @@ pub fn regress_fused_backward(
                     continue;
                 }
                 let (x0, x1, lx) = wt[x];
-                let (num, den) = softmax_levels(
+                let (num, den, slope) = softmax_levels(
                     vol,
                     [w4, plane],
                     (y0, y1, ly),
                     (x0, x1, lx),
                     &dt,
+                    prior.map(|p| (p, row * w + x)),
                     coarse,
                     fine,
                 );
                 let out = num / den;
-                let scale = g / den;
+                let scale = slope * g / den;
                 gcoarse.fill(0.0);
                 for (level, (&e, &(k0, k1, l))) in fine.iter().zip(&dt).enumerate() {
                     let gl = scale * e * (level as f32 - out);
@@ -444,7 +521,7 @@ mod tests {
         for ac in [true, false] {
             let size = [24, 20, 28];
             let reference = disparity_regression(upsample_cost(cost.clone(), size, ac));
-            let fused = regress_fused(&data, dims, size, ac);
+            let fused = regress_fused(&data, dims, size, ac, None);
             let fused = Tensor::<3>::from_data(TensorData::new(fused, [2, 20, 28]), &device);
             let d: f32 = (fused.clone() - reference.clone())
                 .abs()
@@ -501,6 +578,97 @@ mod tests {
                 "align_corners {ac}: gradient max diff {d} (max {scale})"
             );
         }
+    }
+
+    /// A prior over `[2, 20, 28]` on about a third of the pixels, hints between levels.
+    fn test_prior() -> Arc<HintPrior> {
+        let n = 2 * 20 * 28;
+        let mut mu = vec![0f32; n];
+        let mut log_gain = vec![f32::NEG_INFINITY; n];
+        for i in (0..n).step_by(3) {
+            mu[i] = 1.5 + (i % 19) as f32 * 1.1;
+            log_gain[i] = [1.5, 6.0, 40.0][(i / 3) % 3];
+        }
+        Arc::new(HintPrior {
+            batch: 2,
+            height: 20,
+            width: 28,
+            mu,
+            log_gain,
+            sigma: 1.3,
+            temp: 2.5,
+        })
+    }
+
+    #[test]
+    fn fused_regression_with_prior_equals_the_composition_and_pulls_to_the_hint() {
+        let device = Device::flex();
+        let dims = [2, 1, 6, 5, 7];
+        let data: Vec<f32> = (0..dims.iter().product::<usize>())
+            .map(|i| (((i * 37) % 23) as f32 - 11.0) * 0.7)
+            .collect();
+        let cost = Tensor::<5>::from_data(TensorData::new(data.clone(), dims), &device);
+        let prior = test_prior();
+        let size = [24, 20, 28];
+        for ac in [true, false] {
+            let reference = disparity_regression(with_prior(upsample_cost(cost.clone(), size, ac), &prior));
+            let fused = regress_fused(&data, dims, size, ac, Some(&prior));
+            let fused_t = Tensor::<3>::from_data(TensorData::new(fused.clone(), [2, 20, 28]), &device);
+            let d: f32 = (fused_t - reference.clone()).abs().max().into_scalar::<f32>();
+            assert!(d < 1e-4, "align_corners {ac}: max diff {d}");
+            let via = regress_with_prior(cost.clone(), size, ac, Some(prior.clone()));
+            let d: f32 = (via - reference).abs().max().into_scalar::<f32>();
+            assert!(d < 1e-4, "regress_with_prior, align_corners {ac}: max diff {d}");
+            // The prior moves guided pixels towards their hint, and only those.
+            let plain = regress_fused(&data, dims, size, ac, None);
+            let (mut closer, mut guided) = (0, 0);
+            for i in 0..plain.len() {
+                if !prior.has_prior(i) {
+                    assert_eq!(plain[i], fused[i], "pixel {i} without a prior changed");
+                } else {
+                    guided += 1;
+                    let mu = prior.mu[i];
+                    closer += ((fused[i] - mu).abs() <= (plain[i] - mu).abs() + 1e-4) as usize;
+                    if prior.log_gain[i] >= 40.0 {
+                        assert!((fused[i] - mu).abs() < 0.5, "strong prior at {i}: {} vs hint {mu}", fused[i]);
+                    }
+                }
+            }
+            assert_eq!(closer, guided, "every guided pixel moves towards its hint");
+        }
+    }
+
+    #[test]
+    fn fused_regression_gradient_with_prior_matches_the_composition() {
+        let plain = Device::flex();
+        let device = Device::flex().autodiff();
+        let dims = [2, 1, 6, 5, 7];
+        let data: Vec<f32> = (0..dims.iter().product::<usize>())
+            .map(|i| (((i * 37) % 23) as f32 - 11.0) * 0.4)
+            .collect();
+        let prior = test_prior();
+        let size = [24, 20, 28];
+        let g: Vec<f32> = (0..2 * 20 * 28)
+            .map(|i| ((i * 13) % 7) as f32 * 0.3 - 0.9)
+            .collect();
+        let run = |fused: bool| {
+            let cost =
+                Tensor::<5>::from_data(TensorData::new(data.clone(), dims), &device).require_grad();
+            let out = if fused {
+                regress_with_prior(cost.clone(), size, true, Some(prior.clone()))
+            } else {
+                disparity_regression(with_prior(upsample_cost(cost.clone(), size, true), &prior))
+            };
+            let weight = Tensor::<3>::from_data(TensorData::new(g.clone(), [2, 20, 28]), &device);
+            let grads = (out * weight).sum().backward();
+            let dc = cost.grad(&grads).expect("gradient of the cost");
+            Tensor::<5>::from_data(dc.to_data(), &plain)
+        };
+        let (gf, gr) = (run(true), run(false));
+        let scale: f32 = gr.clone().abs().max().into_scalar();
+        let d: f32 = (gf - gr).abs().max().into_scalar();
+        assert!(scale > 1e-3, "the reference gradient is not trivial");
+        assert!(d < 1e-4 * scale.max(1.0), "gradient max diff {d} (max {scale})");
     }
 
     #[test]

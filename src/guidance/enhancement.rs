@@ -18,6 +18,10 @@ use burn::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::fields::{Downsample, QuarterFields};
+use super::consistency::reject_inconsistent;
+use super::hints::SparseHints;
+use super::prior::PriorParams;
+use crate::image_io::RgbImage;
 use crate::error::{Error, Result};
 
 /// Which enhancement to apply.
@@ -109,6 +113,29 @@ pub struct GuidanceConfig {
     /// of the align_corners trilinear upsampling (SPEC §2.1 "Level mapping").
     #[config(default = false)]
     pub exact_levels: bool,
+    /// Log-odds `λ` of the hint prior before the soft-argmin (guidance at a second place,
+    /// see [`crate::guidance::prior`]); unset or 0: no prior.
+    pub prior_logit: Option<f64>,
+    /// Width `σ` in px of the prior's Gaussian (default 1).
+    pub prior_width: Option<f64>,
+    /// Distance scale `v` in px of the prior's log-odds (default 30, the arm length).
+    pub prior_dist: Option<f64>,
+    /// Temperature `T` of the network's distribution where the prior acts (default 1).
+    pub prior_temp: Option<f64>,
+    /// Log-odds of the prior's wide layer: a second expansion with a larger colour
+    /// threshold and arms that reaches pixels the first misses, with a weaker prior; unset
+    /// or 0: no wide layer.
+    pub prior_wide_logit: Option<f64>,
+    /// Colour threshold of the wide layer (default 40).
+    pub prior_wide_tau: Option<f64>,
+    /// Arm length of the wide layer in px (default 60).
+    pub prior_wide_length: Option<usize>,
+    /// Hint-consistency check before expansion ([`crate::guidance::consistency`]): a hint
+    /// further than this many px from the median of its same-colour neighbours is dropped;
+    /// unset or 0: every hint is used.
+    pub reject: Option<f64>,
+    /// Neighbourhood radius in px of the consistency check (default 10).
+    pub reject_radius: Option<usize>,
 }
 
 /// Resolved parameters (every value set).
@@ -148,6 +175,34 @@ impl GuidanceConfig {
         }
     }
 
+    /// The hint prior's parameters with their defaults filled in (log-odds 0 = off, width
+    /// 1 px, distance scale 30 px, temperature 1).
+    pub fn prior_params(&self) -> PriorParams {
+        PriorParams {
+            logit: self.prior_logit.unwrap_or(0.0),
+            width: self.prior_width.unwrap_or(1.0),
+            dist: self.prior_dist.unwrap_or(30.0),
+            temp: self.prior_temp.unwrap_or(1.0),
+        }
+    }
+
+    /// The hints that pass the consistency check (all of them when it is off), and how many
+    /// were dropped.
+    pub fn consistent_hints<'a>(
+        &self,
+        left: &RgbImage,
+        hints: &'a SparseHints,
+    ) -> Result<(std::borrow::Cow<'a, SparseHints>, usize)> {
+        match self.reject {
+            Some(t) if t > 0.0 => {
+                let radius = self.reject_radius.unwrap_or(10);
+                let (kept, n) = reject_inconsistent(left, hints, t as f32, radius, self.tau as f32)?;
+                Ok((std::borrow::Cow::Owned(kept), n))
+            }
+            _ => Ok((std::borrow::Cow::Borrowed(hints), 0)),
+        }
+    }
+
     /// The downsampling in effect.
     pub fn downsample_mode(&self) -> Downsample {
         self.downsample.unwrap_or(if self.mode.expands() {
@@ -181,7 +236,28 @@ impl GuidanceConfig {
         if !self.tau.is_finite() {
             return Err(Error::invalid("tau", "must be finite"));
         }
-        Ok(())
+        for (name, v) in [
+            ("prior_wide_logit", self.prior_wide_logit),
+            ("prior_wide_tau", self.prior_wide_tau),
+        ] {
+            if let Some(v) = v {
+                if !v.is_finite() || v < 0.0 {
+                    return Err(Error::invalid(
+                        format!("guidance parameter {name}"),
+                        format!("{v} (must be finite and >= 0)"),
+                    ));
+                }
+            }
+        }
+        if let Some(r) = self.reject {
+            if !r.is_finite() || r < 0.0 {
+                return Err(Error::invalid(
+                    "guidance parameter reject",
+                    format!("{r} (must be finite and >= 0)"),
+                ));
+            }
+        }
+        self.prior_params().validate()
     }
 
     /// Builds the layer on `device`.
@@ -238,7 +314,40 @@ fn scalar5(p: &Param<Tensor<1>>) -> Tensor<5> {
     p.val().reshape([1, 1, 1, 1, 1])
 }
 
+/// Smallest value training may leave a width or distance scale at (px): the layer divides
+/// by them, and [`GuidanceConfig::validate`] rejects 0.
+pub const MIN_SCALE: f32 = 1e-2;
+
 impl GuidanceLayer {
+    /// The layer with every parameter projected into its valid range: widths `c`, `w` and the
+    /// distance scale `v` at least [`MIN_SCALE`], heights `k`, `h` and the floor `b` at
+    /// least 0. Training applies it after every optimiser step (projected gradient descent),
+    /// so that Adam cannot drive a parameter to a value an exported checkpoint would then
+    /// fail to validate. Values already in range are unchanged; gradients stay enabled.
+    pub fn constrained(self) -> Self {
+        let clamp = |p: Param<Tensor<1>>, lo: f32| {
+            p.map(|t| {
+                let grad = t.is_require_grad();
+                let t = t.clamp_min(lo).detach();
+                if grad {
+                    t.require_grad()
+                } else {
+                    t
+                }
+            })
+        };
+        Self {
+            k: clamp(self.k, 0.0),
+            c: clamp(self.c, MIN_SCALE),
+            h: clamp(self.h, 0.0),
+            w: clamp(self.w, MIN_SCALE),
+            v: clamp(self.v, MIN_SCALE),
+            b: clamp(self.b, 0.0),
+            mode: self.mode,
+            exact_levels: self.exact_levels,
+        }
+    }
+
     /// The mode of this layer.
     pub fn mode(&self) -> GuidanceMode {
         self.mode.parse().unwrap_or_default()
@@ -342,5 +451,38 @@ impl GuidanceLayer {
             Some(w) => volume * w,
             None => volume,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn constrained_parameters_come_back_into_range_and_stay_trainable() {
+        let device = Device::flex().autodiff();
+        let cfg = GuidanceConfig::new()
+            .with_mode(GuidanceMode::Fs)
+            .with_h(Some(10.0))
+            .with_w(Some(10.0))
+            .with_v(Some(15.0))
+            .with_b(Some(1.0))
+            .with_learnable(true);
+        let mut layer = cfg.init(&device).unwrap();
+        // What an Adam step can do: a width and a distance scale below 0, a negative floor.
+        let set = |v: f32| Param::from_tensor(Tensor::<1>::from_floats([v], &device).require_grad());
+        layer.w = set(-0.3);
+        layer.v = set(0.0);
+        layer.b = set(-2.0);
+        assert!(layer.trained_config(&cfg).validate().is_err(), "out of range before");
+        let layer = layer.constrained();
+        let get = |p: &Param<Tensor<1>>| p.val().into_scalar::<f32>();
+        assert_eq!(get(&layer.w), MIN_SCALE);
+        assert_eq!(get(&layer.v), MIN_SCALE);
+        assert_eq!(get(&layer.b), 0.0);
+        // In-range values are untouched.
+        assert_eq!(get(&layer.h), 10.0);
+        assert!(layer.w.val().is_require_grad() && layer.h.val().is_require_grad());
+        layer.trained_config(&cfg).validate().unwrap();
     }
 }

@@ -1,20 +1,29 @@
 //! Sparse guidance inside the cost volume (SPEC §2, the paper's method and its baseline).
 //!
 //! - [`hints`]: sparse disparity hints (files, depth maps, sampling from ground truth);
+//! - [`patterns`]: hints as sensors deliver them (LiDAR lines, grids) and a noise model;
+//! - [`consistency`]: hints that disagree with their same-colour neighbours dropped before
+//!   expansion (beyond the paper);
 //! - [`expansion`]: sparsity expansion over cross-based colour regions (paper 3.3);
 //! - [`fields`]: per-pixel guidance fields, padding and downsampling to the 1/4 grid;
 //! - [`enhancement`]: the differentiable layer that multiplies the concatenation volume
-//!   (GSM, expansion, distance-weighted `f` and shifted `f^s`, paper 3.2 and 3.4).
+//!   (GSM, expansion, distance-weighted `f` and shifted `f^s`, paper 3.2 and 3.4);
+//! - [`prior`]: the hint prior on the matching cost before the soft-argmin (beyond the
+//!   paper: a robust Bayesian fusion of the network's distribution with the expanded hints).
 
+pub mod consistency;
 pub mod enhancement;
 pub mod expansion;
 pub mod fields;
 pub mod hints;
+pub mod patterns;
+pub mod prior;
 
 pub use enhancement::{GuidanceConfig, GuidanceLayer, GuidanceMode, GuidanceParams};
 pub use expansion::{cross_expand, cross_expand_quarter, hint_only};
 pub use fields::{Downsample, GuidanceFields, QuarterFields};
 pub use hints::SparseHints;
+pub use prior::{HintPrior, PriorParams};
 
 use crate::error::Result;
 use crate::image_io::RgbImage;
@@ -59,4 +68,32 @@ pub fn quarter_fields(
     full_fields(left, hints, config)?
         .pad(pad.top, pad.right)
         .downsample(config.downsample_mode())
+}
+
+/// The hint prior of one image: the expanded hints (tau, L of `config`, whatever the volume
+/// mode) on the padded full-resolution grid, and the wide layer's expansion where it is on;
+/// `None` when the prior is off.
+pub fn hint_prior(
+    left: &RgbImage,
+    hints: &SparseHints,
+    config: &GuidanceConfig,
+    pad: Padding,
+) -> Result<Option<HintPrior>> {
+    let p = config.prior_params();
+    if !p.active() {
+        return Ok(None);
+    }
+    hints.check_size(left.width, left.height)?;
+    let rgb = left.to_rgb8();
+    let fields = cross_expand(&rgb, hints, config.tau as f32, config.length)?.pad(pad.top, pad.right);
+    let wide = match config.prior_wide_logit {
+        Some(logit) if logit > 0.0 => {
+            let tau = config.prior_wide_tau.unwrap_or(40.0) as f32;
+            let length = config.prior_wide_length.unwrap_or(60);
+            Some((cross_expand(&rgb, hints, tau, length)?.pad(pad.top, pad.right), logit))
+        }
+        _ => None,
+    };
+    let wide = wide.as_ref().map(|(f, l)| (std::slice::from_ref(f), *l));
+    Ok(HintPrior::from_layers(std::slice::from_ref(&fields), wide, &p))
 }

@@ -431,7 +431,10 @@ impl Trainer {
         }
         let lr = self.cfg.optim.lr_at(self.step);
         // Module clones share their tensors; the step returns the updated module.
-        self.model = self.optim.step(lr, self.model.clone(), grads);
+        let mut model = self.optim.step(lr, self.model.clone(), grads);
+        // Projected step: guidance parameters back into their valid range.
+        model.guidance = model.guidance.constrained();
+        self.model = model;
         self.step += 1;
         Ok(StepLog {
             kind: "train".into(),

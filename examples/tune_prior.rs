@@ -1,0 +1,170 @@
+//! Grid search of the guidance settings beyond the paper (the hint prior before the
+//! soft-argmin and the hint-consistency check) on generated scenes only: the data policy
+//! keeps every real scene out of tuning.
+//!
+//! For each scene, hint set and consistency setting the network runs once (with and without
+//! f^s in the volume, the guided checkpoint's trained parameters); the final cost is kept and
+//! the regression is repeated with every prior setting through the same code as inference
+//! (`hint_prior`), so the grid costs little more than the forwards. Hint sets: clean 5 %
+//! uniform; noisy (N(0, 0.5 px) and 5 % uniform outliers); LiDAR-like (32 beams, 5 %,
+//! parallax outliers at depth edges, N(0, 0.3 px)). Paste and unguided are scored on the same
+//! hints; every score is split into the expanded region (tau 15, L 30) and the rest.
+//!
+//!     cargo run --release --example tune_prior -- [SCENES] [--json]
+
+use guided_stereo::burn::prelude::*;
+use guided_stereo::data::synthetic::{generate, SyntheticConfig};
+use guided_stereo::evaluation::paste;
+use guided_stereo::guidance::patterns::{valid_range, HintNoise, HintPattern};
+use guided_stereo::guidance::{
+    cross_expand, hint_prior, quarter_fields, GuidanceConfig, GuidanceMode, HintPrior,
+    SparseHints,
+};
+use guided_stereo::inference::{crop_prediction, image_tensor};
+use guided_stereo::regression::regress_fused;
+use guided_stereo::{evaluate, Disparity, PsmNetConfig, StereoModel, WeightsSource};
+
+type Cost = (Vec<f32>, [usize; 5]);
+
+fn main() -> guided_stereo::Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let scenes: u64 = args
+        .iter()
+        .find(|a| !a.starts_with("--"))
+        .map(|a| a.parse().expect("SCENES is a number"))
+        .unwrap_or(4);
+    let json = args.iter().any(|a| a == "--json");
+    let device = Device::flex();
+    let model = StereoModel::load(&PsmNetConfig::new(), WeightsSource::GuidedFs, &device)?;
+    let fs = model.resolve_guidance(GuidanceConfig::new().with_mode(GuidanceMode::Fs));
+    let layer = fs.init(&device)?;
+    // Validation scenes: seeds far from every training seed (0..2999), half weak surfaces,
+    // 256 x 512 like the training crops.
+    let gen = SyntheticConfig {
+        width: 512,
+        height: 256,
+        min_disp: 4.0,
+        max_disp: 96.0,
+        layers: 8,
+        weak_texture: 0.5,
+    };
+    // The grid: (log-odds, temperature) x wide-layer log-odds, width 0.5 px, v 30 px (the
+    // first grids showed v between 10 and 30 px and widths above 0.5 px change nothing or
+    // lose).
+    let grid: Vec<(f64, f64, f64)> = [20.0, 40.0, 80.0]
+        .iter()
+        .flat_map(|&l| [1.0, 3.0, 10.0].map(move |t| (l, t)))
+        .flat_map(|(l, t)| [0.0, 5.0, 15.0].map(move |wl| (l, t, wl)))
+        .collect();
+    let rejects = [0.0, 3.0];
+    let sets = ["clean", "noisy", "lidar"];
+    let mut rows: Vec<serde_json::Value> = Vec::new();
+    let mut acc = std::collections::BTreeMap::<String, [f64; 3]>::new();
+    let mut add = |key: String, v: [f64; 3]| {
+        let e = acc.entry(key).or_insert([0.0; 3]);
+        for i in 0..3 {
+            e[i] += v[i];
+        }
+    };
+    for s in 0..scenes {
+        let seed = 90_000 + s;
+        let pair = generate(&gen, seed);
+        let gt = &pair.disparity;
+        let clean = SparseHints::sample_from_gt(gt, 0.05, seed)?;
+        let noisy = HintNoise {
+            sigma: 0.5,
+            outliers: 0.05,
+        }
+        .apply(&clean, valid_range(gt), 192, seed)?;
+        let lidar = HintNoise {
+            sigma: 0.3,
+            outliers: 0.0,
+        }
+        .apply(
+            &HintPattern::Lidar { beams: 32 }.sample(gt, 0.05, seed)?,
+            valid_range(gt),
+            192,
+            seed,
+        )?;
+        let pad = model.check_pair(&pair.left, &pair.right)?;
+        let (h, w) = (pair.left.height + pad.top, pair.left.width + pad.right);
+        let cost = |hints: Option<&SparseHints>| -> guided_stereo::Result<Cost> {
+            let l = image_tensor(&pair.left, pad, &device);
+            let r = image_tensor(&pair.right, pad, &device);
+            let (fl, fr) = model.net.features(l, r);
+            let mut v = model.net.cost_volume(fl, fr);
+            if let Some(hints) = hints {
+                let q = quarter_fields(&pair.left, hints, &fs, pad)?;
+                if let Some(wv) = layer.weights(&[q], model.net.levels(), &device) {
+                    v = v * wv;
+                }
+            }
+            let c = model.net.aggregate(v, false).pop().expect("one head");
+            let dims = c.dims();
+            Ok((c.into_data().try_to_vec::<f32>().expect("f32 cost"), dims))
+        };
+        let predict = |c: &Cost, prior: Option<&HintPrior>| -> guided_stereo::Result<Disparity> {
+            let out = regress_fused(&c.0, c.1, [192, h, w], true, prior);
+            let t = Tensor::<3>::from_data(TensorData::new(out, [1, h, w]), &device);
+            crop_prediction(t, pad, pair.left.height, pair.left.width)
+        };
+        let plain = cost(None)?;
+        let unguided = predict(&plain, None)?;
+        for (set, hints) in sets.iter().zip([&clean, &noisy, &lidar]) {
+            // The region split of the raw hints' expansion (what paste uses).
+            let fields = cross_expand(&pair.left.to_rgb8(), hints, fs.tau as f32, fs.length)?;
+            let region: Vec<bool> = (0..fields.disp.len()).map(|i| fields.in_region(i)).collect();
+            let outside: Vec<bool> = region.iter().map(|r| !r).collect();
+            let split = |d: &Disparity| -> guided_stereo::Result<[f64; 3]> {
+                Ok([
+                    evaluate(d, gt, None)?.epe,
+                    evaluate(d, gt, Some(&region)).map_or(0.0, |m| m.epe),
+                    evaluate(d, gt, Some(&outside)).map_or(0.0, |m| m.epe),
+                ])
+            };
+            add(format!("{set}|paste"), split(&paste(&unguided, &fields)?)?);
+            add(format!("{set}|unguided"), split(&unguided)?);
+            for &reject in &rejects {
+                let cfg = fs.clone().with_reject(Some(reject));
+                let (kept, _) = cfg.consistent_hints(&pair.left, hints)?;
+                let guided = cost(Some(&kept))?;
+                add(format!("{set}|fs|reject {reject}"), split(&predict(&guided, None)?)?);
+                for (vol, c) in [("none", &plain), ("fs", &guided)] {
+                    for &(logit, temp, wide) in &grid {
+                        let cfg = cfg
+                            .clone()
+                            .with_prior_logit(Some(logit))
+                            .with_prior_temp(Some(temp))
+                            .with_prior_width(Some(0.5))
+                            .with_prior_wide_logit(Some(wide));
+                        let prior = hint_prior(&pair.left, &kept, &cfg, pad)?;
+                        let key = format!(
+                            "{set}|{vol}+prior|reject {reject}|logit {logit}|T {temp}|wide {wide}"
+                        );
+                        add(key, split(&predict(c, prior.as_ref())?)?);
+                    }
+                }
+            }
+        }
+        eprintln!("scene {seed} done");
+    }
+    let n = scenes as f64;
+    for (k, v) in &acc {
+        rows.push(serde_json::json!({"key": k, "epe": v[0] / n, "region": v[1] / n,
+            "outside": v[2] / n}));
+    }
+    if json {
+        println!("{}", serde_json::json!({"scenes": scenes, "rows": rows}));
+    } else {
+        for r in &rows {
+            println!(
+                "{}: {:.3} (region {:.3}, outside {:.3})",
+                r["key"].as_str().unwrap_or(""),
+                r["epe"].as_f64().unwrap_or(0.0),
+                r["region"].as_f64().unwrap_or(0.0),
+                r["outside"].as_f64().unwrap_or(0.0)
+            );
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,347 @@
+//! Hints as sensors deliver them, sampled from ground truth for evaluation: a sampling
+//! pattern (uniform, LiDAR-like scan lines, a regular grid) and a noise model (Gaussian noise
+//! on every hint and a fraction of gross outliers). Everything is a function of the seed.
+
+use std::str::FromStr;
+
+use crate::disparity::Disparity;
+use crate::error::{Error, Result};
+use crate::guidance::hints::{SparseHints, SplitMix64};
+
+/// Where hints come from on the image.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+#[serde(rename_all = "lowercase", tag = "kind")]
+pub enum HintPattern {
+    /// A uniformly random subset of the valid ground-truth pixels (nested across densities).
+    #[default]
+    Uniform,
+    /// `beams` horizontal scan lines, as a LiDAR projected into a rectified camera: evenly
+    /// spaced rows (seeded offset, each beam wandering by at most one row), points along
+    /// each beam every few columns (as many as the density asks), and at depth edges the
+    /// parallax between LiDAR and camera: a point within 3 px of a jump of more than 2 px
+    /// takes, with probability 1/2, the farthest (smallest) disparity within 4 px.
+    Lidar {
+        /// Number of beams.
+        beams: usize,
+    },
+    /// A regular grid of `cols x rows` points (a ToF sensor), seeded sub-cell offset.
+    Grid {
+        /// Points per row.
+        cols: usize,
+        /// Rows of points.
+        rows: usize,
+    },
+}
+
+impl FromStr for HintPattern {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        let bad = |why: &str| {
+            Error::invalid(
+                "hint pattern",
+                format!("'{s}': {why} (expected uniform, lidar:BEAMS or grid:WxH)"),
+            )
+        };
+        if s == "uniform" {
+            return Ok(Self::Uniform);
+        }
+        if let Some(b) = s.strip_prefix("lidar:") {
+            let beams: usize = b.parse().map_err(|_| bad("BEAMS is not a number"))?;
+            if beams == 0 {
+                return Err(bad("BEAMS must be > 0"));
+            }
+            return Ok(Self::Lidar { beams });
+        }
+        if let Some(g) = s.strip_prefix("grid:") {
+            let (c, r) = g.split_once('x').ok_or_else(|| bad("missing 'x'"))?;
+            let cols: usize = c.parse().map_err(|_| bad("W is not a number"))?;
+            let rows: usize = r.parse().map_err(|_| bad("H is not a number"))?;
+            if cols == 0 || rows == 0 {
+                return Err(bad("W and H must be > 0"));
+            }
+            return Ok(Self::Grid { cols, rows });
+        }
+        Err(bad("unknown pattern"))
+    }
+}
+
+impl std::fmt::Display for HintPattern {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Uniform => write!(f, "uniform"),
+            Self::Lidar { beams } => write!(f, "lidar:{beams}"),
+            Self::Grid { cols, rows } => write!(f, "grid:{cols}x{rows}"),
+        }
+    }
+}
+
+/// A uniform draw in `[0, 1)`.
+fn unit(rng: &mut SplitMix64) -> f64 {
+    (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+}
+
+/// A standard normal draw (Box-Muller).
+fn normal(rng: &mut SplitMix64) -> f64 {
+    let u1 = 1.0 - unit(rng);
+    let u2 = unit(rng);
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
+impl HintPattern {
+    /// Samples hints from `gt` with this pattern. `density` (fraction of the valid pixels)
+    /// sets the number of hints for `uniform` and the spacing along the beams for `lidar`;
+    /// `grid` has as many points as its size (those on valid ground truth).
+    pub fn sample(&self, gt: &Disparity, density: f64, seed: u64) -> Result<SparseHints> {
+        if !(density > 0.0 && density <= 1.0) {
+            return Err(Error::invalid(
+                "hint density",
+                format!("{density} is not in (0, 1]"),
+            ));
+        }
+        let (w, h) = (gt.width, gt.height);
+        let mut hints = SparseHints::empty(w, h);
+        let mut rng = SplitMix64(seed ^ 0x5eed_0f_5ca9);
+        match *self {
+            Self::Uniform => return SparseHints::sample_from_gt(gt, density, seed),
+            Self::Lidar { beams } => {
+                let valid = gt.data.iter().filter(|&&g| Disparity::is_valid(g)).count();
+                let per_beam = density * valid as f64 / beams as f64;
+                let step = (w as f64 / per_beam.max(1.0)).max(1.0);
+                let spacing = h as f64 / beams as f64;
+                let offset = unit(&mut rng) * spacing;
+                for b in 0..beams {
+                    let mut y = (offset + b as f64 * spacing) as isize;
+                    let mut x = unit(&mut rng) * step;
+                    while (x as usize) < w {
+                        // The beam wanders by at most one row, and stays in the image.
+                        y = (y + (rng.next_u64() % 3) as isize - 1).clamp(0, h as isize - 1);
+                        let (xi, yi) = (x as usize, y as usize);
+                        let g = gt.get(xi, yi);
+                        if Disparity::is_valid(g) {
+                            hints.data[yi * w + xi] = edge_parallax(gt, xi, yi, &mut rng);
+                        }
+                        x += step;
+                    }
+                }
+            }
+            Self::Grid { cols, rows } => {
+                let (ox, oy) = (unit(&mut rng), unit(&mut rng));
+                for r in 0..rows {
+                    for c in 0..cols {
+                        let x = ((c as f64 + ox) * w as f64 / cols as f64) as usize;
+                        let y = ((r as f64 + oy) * h as f64 / rows as f64) as usize;
+                        let g = gt.get(x.min(w - 1), y.min(h - 1));
+                        if Disparity::is_valid(g) {
+                            hints.data[y.min(h - 1) * w + x.min(w - 1)] = g;
+                        }
+                    }
+                }
+            }
+        }
+        Ok(hints)
+    }
+}
+
+/// The value a LiDAR point at `(x, y)` reports: the ground truth, or near a depth edge (a jump
+/// of more than 2 px within 3 columns), with probability 1/2, the smallest valid disparity
+/// within 4 columns (the background seen past the foreground's edge from the LiDAR's
+/// viewpoint).
+fn edge_parallax(gt: &Disparity, x: usize, y: usize, rng: &mut SplitMix64) -> f32 {
+    let g = gt.get(x, y);
+    let w = gt.width;
+    let near = |r: usize| (x.saturating_sub(r)..=(x + r).min(w - 1)).map(|xx| gt.get(xx, y));
+    let edge = near(3).any(|v| Disparity::is_valid(v) && (v - g).abs() > 2.0);
+    if edge && rng.next_u64() & 1 == 1 {
+        near(4)
+            .filter(|&v| Disparity::is_valid(v))
+            .fold(g, f32::min)
+    } else {
+        g
+    }
+}
+
+/// Noise on hints: every hint plus `N(0, sigma)` px, and a fraction `outliers` of them
+/// replaced by a uniform value over `range` (the ground truth's range in evaluation).
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
+pub struct HintNoise {
+    /// Standard deviation of the Gaussian noise in px.
+    pub sigma: f64,
+    /// Fraction of hints replaced by a uniform value.
+    pub outliers: f64,
+}
+
+impl HintNoise {
+    /// Whether the model changes anything.
+    pub fn is_clean(&self) -> bool {
+        self.sigma == 0.0 && self.outliers == 0.0
+    }
+
+    /// Checks the model: sigma finite and >= 0, outliers in [0, 1].
+    pub fn validate(&self) -> Result<()> {
+        if !self.sigma.is_finite() || self.sigma < 0.0 {
+            return Err(Error::invalid(
+                "hint noise",
+                format!("sigma {} (must be finite and >= 0)", self.sigma),
+            ));
+        }
+        if !(0.0..=1.0).contains(&self.outliers) {
+            return Err(Error::invalid(
+                "hint outliers",
+                format!("{} is not a fraction in [0, 1]", self.outliers),
+            ));
+        }
+        Ok(())
+    }
+
+    /// `hints` with the noise applied (seeded, the same for one seed), every value kept in
+    /// `[0.25, max_disp - 1]` so that the result still passes [`SparseHints::validate`].
+    pub fn apply(
+        &self,
+        hints: &SparseHints,
+        range: (f32, f32),
+        max_disp: usize,
+        seed: u64,
+    ) -> Result<SparseHints> {
+        self.validate()?;
+        let mut out = hints.clone();
+        let mut rng = SplitMix64(seed ^ 0x0a15_e000_0001);
+        let hi = (max_disp as f32 - 1.0).max(0.25);
+        for d in out.data.iter_mut().filter(|d| **d > 0.0) {
+            // Two draws for every hint whatever happens, so hints do not shift each other.
+            let (u, n) = (unit(&mut rng), normal(&mut rng));
+            let v = if u < self.outliers {
+                range.0 as f64 + unit(&mut rng) * (range.1 - range.0) as f64
+            } else {
+                *d as f64 + self.sigma * n
+            };
+            *d = (v as f32).clamp(0.25, hi);
+        }
+        Ok(out)
+    }
+}
+
+/// The range `(min, max)` of the valid values of `gt` (for outliers), `(0.25, 1)` if none.
+pub fn valid_range(gt: &Disparity) -> (f32, f32) {
+    let (lo, hi) = gt
+        .data
+        .iter()
+        .filter(|&&g| Disparity::is_valid(g))
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &g| {
+            (a.min(g), b.max(g))
+        });
+    if lo.is_finite() {
+        (lo, hi)
+    } else {
+        (0.25, 1.0)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// 200 x 120 ground truth: a background at 20 px with a foreground block at 60 px, the
+    /// top rows invalid.
+    fn scene() -> Disparity {
+        let (w, h) = (200, 120);
+        let data = (0..w * h)
+            .map(|i| {
+                let (x, y) = (i % w, i / w);
+                if y < 5 {
+                    f32::NAN
+                } else if (80..140).contains(&x) && (30..90).contains(&y) {
+                    60.0
+                } else {
+                    20.0 + x as f32 * 0.01
+                }
+            })
+            .collect();
+        Disparity::new(w, h, data).unwrap()
+    }
+
+    #[test]
+    fn patterns_parse_and_print() {
+        for s in ["uniform", "lidar:16", "grid:8x6"] {
+            assert_eq!(s.parse::<HintPattern>().unwrap().to_string(), s);
+        }
+        for bad in ["lidar:", "lidar:0", "grid:8", "grid:0x3", "poisson"] {
+            let e = bad.parse::<HintPattern>().unwrap_err().to_string();
+            assert!(e.contains(bad) && e.contains("expected"), "{e}");
+        }
+    }
+
+    #[test]
+    fn lidar_lines_hit_the_density_and_put_outliers_only_at_edges() {
+        let gt = scene();
+        let p = HintPattern::Lidar { beams: 10 };
+        let hints = p.sample(&gt, 0.02, 3).unwrap();
+        let valid = gt.data.iter().filter(|v| !v.is_nan()).count();
+        let n = hints.count() as f64;
+        assert!((n / valid as f64 - 0.02).abs() < 0.006, "{n} hints");
+        // On at most ~10 beams x 3 rows of wander.
+        let rows: std::collections::BTreeSet<usize> =
+            hints.list().iter().map(|h| h.y).collect();
+        assert!(rows.len() <= 10 * 40, "{} rows", rows.len());
+        let mut wrong = 0;
+        for hint in hints.list() {
+            let g = gt.get(hint.x, hint.y);
+            if (hint.d - g).abs() > 1e-6 {
+                wrong += 1;
+                // Only next to the block's vertical edges, and the background value.
+                assert!(
+                    (76..=84).contains(&hint.x) || (135..=144).contains(&hint.x),
+                    "outlier away from an edge at {:?}",
+                    hint
+                );
+                assert!(hint.d < g, "parallax shows the background");
+            }
+        }
+        assert!(wrong > 0, "some points near the edges are parallax outliers");
+        assert_eq!(hints, p.sample(&gt, 0.02, 3).unwrap(), "deterministic per seed");
+        assert_ne!(hints, p.sample(&gt, 0.02, 4).unwrap(), "the seed matters");
+    }
+
+    #[test]
+    fn grid_has_one_point_per_cell_on_valid_pixels() {
+        let gt = scene();
+        let hints = HintPattern::Grid { cols: 10, rows: 6 }
+            .sample(&gt, 0.05, 1)
+            .unwrap();
+        assert!((55..=60).contains(&hints.count()), "{}", hints.count());
+        for hint in hints.list() {
+            assert_eq!(hint.d, gt.get(hint.x, hint.y));
+        }
+    }
+
+    #[test]
+    fn noise_has_the_asked_spread_and_outlier_share() {
+        let gt = scene();
+        let clean = SparseHints::sample_from_gt(&gt, 0.5, 0).unwrap();
+        let noise = HintNoise {
+            sigma: 0.5,
+            outliers: 0.1,
+        };
+        let noisy = noise.apply(&clean, valid_range(&gt), 192, 9).unwrap();
+        assert_eq!(noisy.count(), clean.count(), "no hint lost");
+        let diffs: Vec<f64> = clean
+            .data
+            .iter()
+            .zip(&noisy.data)
+            .filter(|(c, _)| **c > 0.0)
+            .map(|(c, n)| (*n - *c) as f64)
+            .collect();
+        let gross = diffs.iter().filter(|d| d.abs() > 2.5).count() as f64 / diffs.len() as f64;
+        // Outliers are uniform over 20..62: most of them land more than 2.5 px away.
+        assert!((0.06..0.11).contains(&gross), "gross share {gross}");
+        let small: Vec<f64> = diffs.iter().copied().filter(|d| d.abs() <= 2.5).collect();
+        let sd = (small.iter().map(|d| d * d).sum::<f64>() / small.len() as f64).sqrt();
+        assert!((0.45..0.55).contains(&sd), "sd {sd}");
+        assert_eq!(noisy, noise.apply(&clean, valid_range(&gt), 192, 9).unwrap());
+        assert!(noisy.validate(192).is_ok());
+        let bad = HintNoise {
+            sigma: 0.0,
+            outliers: 1.5,
+        };
+        assert!(bad.apply(&clean, (1.0, 2.0), 192, 0).unwrap_err().to_string().contains("1.5"));
+    }
+}

@@ -1,0 +1,305 @@
+//! The hint prior on the matching cost before the soft-argmin (beyond the paper): guidance at
+//! a second place in the network.
+//!
+//! The concatenation-volume modulation (`enhancement`) only *suggests* a level to the 3-D
+//! aggregation, and a network trained that way reads a small part of what the hints carry
+//! (Motorcycle, 5 % hints: the expanded hints alone have EPE 0.19 px over the region, the
+//! guided network 1.09). Pasting the expanded hints over the output uses all of it but has
+//! no defence against a wrong hint. The prior does both, per output pixel, as a Bayesian
+//! fusion of the network's disparity distribution `p(l)` (softmax of the upsampled cost)
+//! with a robust likelihood of the hint `μ` that the expansion assigns to the pixel:
+//!
+//! `p'(l) ∝ p(l)^(1/T) · (1 + A · exp(-(l - μ)² / (2 σ²)))`, `ln A = λ - dist² / (2 v²)`,
+//!
+//! i.e. a Gaussian hint of width `σ` mixed with an outlier floor (the `1`): the logit of
+//! level `l` becomes `cost(l) / T + softplus(ln A - (l - μ)² / (2 σ²))` (unchanged outside
+//! every region). `λ` is the log-odds of "the hint is right" against the floor: where the
+//! network's logit gap between its own mode and the hint's level is below `T · λ` the output
+//! moves to the hint, sharpened by the network's own distribution; where the network is surer
+//! than that (an outlier hint, a region that leaked across a depth edge) it keeps its answer.
+//! The temperature `T` is there because PSMNet's distributions are far from calibrated:
+//! measured on generated scenes, a network that is wrong by many pixels still puts its mode
+//! tens of logits above the true level, so without `T > 1` no finite gain lets good hints
+//! through on weak textures (see `examples/tune_prior.rs`). `dist` is the pixel's distance
+//! to its hint (the expansion's), so confidence falls off away from the anchor. `σ`, `v` and
+//! `dist` are full-resolution px; the output levels are full-resolution disparities, so `μ`
+//! is the hint itself. Softplus keeps the term finite for any `λ`.
+//!
+//! The term is added to the logits inside the fused regression
+//! ([`crate::regression::regress_with_prior`]) and in the differentiable composition
+//! (other backends); gradients reach the cost volume through the posterior.
+
+use crate::error::{Error, Result};
+use crate::guidance::fields::{GuidanceFields, NO_DIST2};
+
+/// `ln` of the largest term the kernels leave out (softplus(x) < 1e-8 for x below this):
+/// levels farther than the radius where the term falls below it are skipped.
+const NEGLIGIBLE_LN: f32 = -18.42;
+
+/// `ln(1 + e^x)`, without overflow for large `x`.
+#[inline]
+pub(crate) fn softplus(x: f32) -> f32 {
+    if x > 15.0 {
+        x + (-x).exp()
+    } else {
+        x.exp().ln_1p()
+    }
+}
+
+/// Resolved prior parameters (full-resolution px).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct PriorParams {
+    /// Log-odds `λ` of a level at the hint against the outlier floor; 0 turns the prior off.
+    pub logit: f64,
+    /// Width `σ` of the hint's Gaussian in px.
+    pub width: f64,
+    /// Distance scale `v` in px: the log-odds fall by `dist² / (2 v²)`.
+    pub dist: f64,
+    /// Temperature `T` of the network's distribution at pixels with a prior.
+    pub temp: f64,
+}
+
+impl PriorParams {
+    /// Checks the parameters: log-odds finite and >= 0; width, distance scale and
+    /// temperature finite and > 0.
+    pub fn validate(&self) -> Result<()> {
+        if !self.logit.is_finite() || self.logit < 0.0 {
+            return Err(Error::invalid(
+                "guidance parameter prior_logit",
+                format!("{} (must be finite and >= 0)", self.logit),
+            ));
+        }
+        for (name, v) in [
+            ("prior_width", self.width),
+            ("prior_dist", self.dist),
+            ("prior_temp", self.temp),
+        ] {
+            if !v.is_finite() || v <= 0.0 {
+                return Err(Error::invalid(
+                    format!("guidance parameter {name}"),
+                    format!("{v} (must be finite and > 0)"),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// Whether the prior does anything.
+    pub fn active(&self) -> bool {
+        self.logit > 0.0
+    }
+}
+
+/// The per-pixel prior of a batch on the padded full-resolution grid `[B, H, W]`: the hint
+/// disparity `μ` and the log-gain `ln A` of each pixel (`-inf`: no prior), and the common
+/// width `σ` and temperature `T`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HintPrior {
+    /// Batch size.
+    pub batch: usize,
+    /// Padded height.
+    pub height: usize,
+    /// Padded width.
+    pub width: usize,
+    /// Hint disparity per pixel (full-resolution px), `[B, H, W]` row-major.
+    pub mu: Vec<f32>,
+    /// `ln A` per pixel, `-inf` outside every region.
+    pub log_gain: Vec<f32>,
+    /// Gaussian width `σ` in px.
+    pub sigma: f32,
+    /// Temperature `T` of the network's logits at pixels with a prior.
+    pub temp: f32,
+}
+
+impl HintPrior {
+    /// The prior of a batch from its full-resolution guidance fields (already padded like
+    /// the images), or `None` when the prior is off or no pixel is guided.
+    pub fn from_fields(fields: &[GuidanceFields], p: &PriorParams) -> Option<Self> {
+        Self::from_layers(fields, None, p)
+    }
+
+    /// [`HintPrior::from_fields`] with a second, wider expansion (`wide`, larger colour
+    /// threshold and arms: the "wide layer") whose pixels outside the first expansion get a
+    /// weaker prior, log-odds `wide_logit` instead of `λ`. Pixels that neither expansion
+    /// reaches keep the network's output.
+    pub fn from_layers(
+        fields: &[GuidanceFields],
+        wide: Option<(&[GuidanceFields], f64)>,
+        p: &PriorParams,
+    ) -> Option<Self> {
+        if !p.active() || fields.is_empty() {
+            return None;
+        }
+        let (h, w) = (fields[0].height, fields[0].width);
+        let inv2v2 = 1.0 / (2.0 * p.dist * p.dist);
+        let mut mu = Vec::with_capacity(fields.len() * h * w);
+        let mut log_gain = Vec::with_capacity(fields.len() * h * w);
+        for (b, f) in fields.iter().enumerate() {
+            assert_eq!((f.height, f.width), (h, w), "fields of one batch share a size");
+            let wf = wide.map(|(wf, logit)| (&wf[b], logit));
+            for (i, (&d, &d2)) in f.disp.iter().zip(&f.dist2).enumerate() {
+                let (d, d2, logit) = match wf {
+                    _ if d2 != NO_DIST2 && d > 0.0 => (d, d2, p.logit),
+                    Some((wf, logit)) if wf.dist2[i] != NO_DIST2 && wf.disp[i] > 0.0 => {
+                        (wf.disp[i], wf.dist2[i], logit)
+                    }
+                    _ => {
+                        mu.push(0.0);
+                        log_gain.push(f32::NEG_INFINITY);
+                        continue;
+                    }
+                };
+                mu.push(d);
+                log_gain.push((logit - d2 as f64 * inv2v2) as f32);
+            }
+        }
+        let prior = Self {
+            batch: fields.len(),
+            height: h,
+            width: w,
+            mu,
+            log_gain,
+            sigma: p.width as f32,
+            temp: p.temp as f32,
+        };
+        (prior.guided_px() > 0).then_some(prior)
+    }
+
+    /// Whether pixel `i` has a prior (its term is not negligible somewhere).
+    #[inline]
+    pub fn has_prior(&self, i: usize) -> bool {
+        self.log_gain[i] > NEGLIGIBLE_LN
+    }
+
+    /// Number of pixels with a prior.
+    pub fn guided_px(&self) -> usize {
+        (0..self.log_gain.len()).filter(|&i| self.has_prior(i)).count()
+    }
+
+    /// The levels `lo..hi` (clamped to `0..levels`) where pixel `i`'s term is not negligible,
+    /// with `μ` and `ln A`; `None` where the pixel has no prior (its logits are then left
+    /// as they are, temperature included).
+    #[inline]
+    pub(crate) fn span(&self, i: usize, levels: usize) -> Option<(usize, usize, f32, f32)> {
+        if !self.has_prior(i) {
+            return None;
+        }
+        let (mu, lg) = (self.mu[i], self.log_gain[i]);
+        // softplus(ln A - z²/2) < 1e-8 beyond z = sqrt(2 (ln A - NEGLIGIBLE_LN)).
+        let r = (2.0 * (lg - NEGLIGIBLE_LN)).sqrt() * self.sigma;
+        let lo = (mu - r).floor().clamp(0.0, levels as f32) as usize;
+        let hi = ((mu + r).ceil() + 1.0).clamp(0.0, levels as f32) as usize;
+        Some((lo, hi, mu, lg))
+    }
+
+    /// The logit term `softplus(ln A - (l - μ)² / (2 σ²))` of level `l`.
+    #[inline]
+    pub(crate) fn term(&self, level: usize, mu: f32, log_gain: f32) -> f32 {
+        let z = level as f32 - mu;
+        softplus(log_gain - (z * z) / (2.0 * self.sigma * self.sigma))
+    }
+
+    /// The dense term `[B, levels, H, W]` and the per-pixel factor on the cost `[B, 1, H,
+    /// W]` (`1 / T` with a prior, 1 without), for the differentiable composition on backends
+    /// without the fused regression.
+    pub fn dense(&self, levels: usize) -> (Vec<f32>, Vec<f32>) {
+        let plane = self.height * self.width;
+        let mut out = vec![0f32; self.batch * levels * plane];
+        let mut scale = vec![1f32; self.batch * plane];
+        for b in 0..self.batch {
+            for p in 0..plane {
+                let i = b * plane + p;
+                if let Some((lo, hi, mu, lg)) = self.span(i, levels) {
+                    scale[i] = 1.0 / self.temp;
+                    for l in lo..hi {
+                        out[(b * levels + l) * plane + p] = self.term(l, mu, lg);
+                    }
+                }
+            }
+        }
+        (out, scale)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn fields() -> GuidanceFields {
+        let mut f = GuidanceFields::empty(4, 2);
+        f.disp[1] = 10.0;
+        f.dist2[1] = 0;
+        f.disp[6] = 20.5;
+        f.dist2[6] = 9;
+        f
+    }
+
+    fn params(logit: f64) -> PriorParams {
+        PriorParams {
+            logit,
+            width: 1.5,
+            dist: 3.0,
+            temp: 2.0,
+        }
+    }
+
+    #[test]
+    fn log_gain_falls_with_distance_and_is_absent_outside_regions() {
+        let prior = HintPrior::from_fields(&[fields()], &params(40.0)).expect("guided pixels");
+        assert_eq!(prior.guided_px(), 2);
+        assert_eq!(prior.log_gain[1], 40.0);
+        // dist² = 9, v = 3: 40 - 9 / 18.
+        assert!((prior.log_gain[6] - 39.5).abs() < 1e-5);
+        assert!(!prior.has_prior(0));
+        assert!(HintPrior::from_fields(&[fields()], &params(0.0)).is_none(), "off");
+    }
+
+    #[test]
+    fn the_wide_layer_fills_only_pixels_the_first_expansion_misses() {
+        let mut wide = GuidanceFields::empty(4, 2);
+        wide.disp[1] = 99.0; // under the first layer's pixel: the first layer wins
+        wide.dist2[1] = 0;
+        wide.disp[3] = 30.0;
+        wide.dist2[3] = 4;
+        let p = params(40.0);
+        let prior = HintPrior::from_layers(&[fields()], Some((&[wide], 8.0)), &p).unwrap();
+        assert_eq!(prior.guided_px(), 3);
+        assert_eq!((prior.mu[1], prior.log_gain[1]), (10.0, 40.0));
+        // dist² = 4, v = 3: 8 - 4 / 18.
+        assert_eq!(prior.mu[3], 30.0);
+        assert!((prior.log_gain[3] - (8.0 - 4.0 / 18.0)).abs() < 1e-5);
+        assert!(!prior.has_prior(0));
+    }
+
+    #[test]
+    fn span_covers_every_non_negligible_level_and_the_term_is_finite() {
+        let prior = HintPrior::from_fields(&[fields()], &params(200.0)).unwrap();
+        let (lo, hi, mu, lg) = prior.span(1, 192).unwrap();
+        assert_eq!(mu, 10.0);
+        for l in 0..192 {
+            let t = prior.term(l, mu, lg);
+            assert!(t.is_finite() && t >= 0.0, "level {l}: {t}");
+            if l < lo || l >= hi {
+                assert!(t < 1e-7, "level {l} outside {lo}..{hi} has term {t}");
+            }
+        }
+        // At the hint the term is ln(1 + A) = softplus(200) ~ 200.
+        assert!((prior.term(10, mu, lg) - 200.0).abs() < 1e-3);
+        assert!((softplus(0.0) - 2f32.ln()).abs() < 1e-6);
+        // Clamped to the levels there are.
+        let (_, hi, _, _) = prior.span(6, 22).unwrap();
+        assert_eq!(hi, 22);
+        assert!(prior.span(0, 192).is_none());
+    }
+
+    #[test]
+    fn bad_parameters_are_errors_naming_them() {
+        let e = params(-1.0).validate().unwrap_err().to_string();
+        assert!(e.contains("prior_logit"), "{e}");
+        let e = PriorParams { width: 0.0, ..params(1.0) }.validate().unwrap_err().to_string();
+        assert!(e.contains("prior_width"), "{e}");
+        let e = PriorParams { temp: f64::NAN, ..params(1.0) }.validate().unwrap_err().to_string();
+        assert!(e.contains("prior_temp"), "{e}");
+        params(30.0).validate().unwrap();
+    }
+}
