@@ -10,7 +10,7 @@
 //! parallax outliers at depth edges, N(0, 0.3 px)). Paste and unguided are scored on the same
 //! hints; every score is split into the expanded region (tau 15, L 30) and the rest.
 //!
-//!     cargo run --release --example tune_prior -- [SCENES] [--json]
+//!     cargo run --release --example tune_prior -- [SCENES] [--stage 1] [--json]
 
 use guided_stereo::burn::prelude::*;
 use guided_stereo::data::synthetic::{generate, SyntheticConfig};
@@ -48,15 +48,28 @@ fn main() -> guided_stereo::Result<()> {
         layers: 8,
         weak_texture: 0.5,
     };
-    // The grid: (log-odds, temperature) x wide-layer log-odds, width 0.5 px, v 30 px (the
-    // first grids showed v between 10 and 30 px and widths above 0.5 px change nothing or
-    // lose).
-    let grid: Vec<(f64, f64, f64)> = [20.0, 40.0, 80.0]
-        .iter()
-        .flat_map(|&l| [1.0, 3.0, 10.0].map(move |t| (l, t)))
-        .flat_map(|(l, t)| [0.0, 5.0, 15.0].map(move |wl| (l, t, wl)))
-        .collect();
-    let rejects = [0.0, 3.0];
+    // The grid, from the command line (`--stage 1`: log-odds x temperature x wide-layer
+    // log-odds; default, stage 2: around stage 1's best, the wide layer's reach and the
+    // consistency threshold): (log-odds, temperature, wide log-odds, wide tau, wide L).
+    // Width 0.5 px and v 30 px throughout (a first grid showed v from 10 to 30 px changing
+    // nothing and widths above 0.5 px losing).
+    let stage1 = args.windows(2).any(|w| w[0] == "--stage" && w[1] == "1");
+    let grid: Vec<(f64, f64, f64, f64, usize)> = if stage1 {
+        [20.0, 40.0, 80.0]
+            .iter()
+            .flat_map(|&l| [1.0, 3.0, 10.0].map(move |t| (l, t)))
+            .flat_map(|(l, t)| [0.0, 5.0, 15.0].map(move |wl| (l, t, wl, 40.0, 60)))
+            .collect()
+    } else {
+        [3.0, 5.0]
+            .iter()
+            .flat_map(|&t| {
+                [(15.0, 40.0, 60), (30.0, 40.0, 60), (15.0, 80.0, 60), (15.0, 40.0, 120), (30.0, 80.0, 120)]
+                    .map(move |(wl, wt, wlen)| (40.0, t, wl, wt, wlen))
+            })
+            .collect()
+    };
+    let rejects: &[f64] = if stage1 { &[0.0, 3.0] } else { &[2.0, 3.0, 5.0] };
     let sets = ["clean", "noisy", "lidar"];
     let mut rows: Vec<serde_json::Value> = Vec::new();
     let mut acc = std::collections::BTreeMap::<String, [f64; 3]>::new();
@@ -124,22 +137,24 @@ fn main() -> guided_stereo::Result<()> {
             };
             add(format!("{set}|paste"), split(&paste(&unguided, &fields)?)?);
             add(format!("{set}|unguided"), split(&unguided)?);
-            for &reject in &rejects {
+            for &reject in rejects {
                 let cfg = fs.clone().with_reject(Some(reject));
                 let (kept, _) = cfg.consistent_hints(&pair.left, hints)?;
                 let guided = cost(Some(&kept))?;
                 add(format!("{set}|fs|reject {reject}"), split(&predict(&guided, None)?)?);
                 for (vol, c) in [("none", &plain), ("fs", &guided)] {
-                    for &(logit, temp, wide) in &grid {
+                    for &(logit, temp, wide, wide_tau, wide_len) in &grid {
                         let cfg = cfg
                             .clone()
                             .with_prior_logit(Some(logit))
                             .with_prior_temp(Some(temp))
                             .with_prior_width(Some(0.5))
-                            .with_prior_wide_logit(Some(wide));
+                            .with_prior_wide_logit(Some(wide))
+                            .with_prior_wide_tau(Some(wide_tau))
+                            .with_prior_wide_length(Some(wide_len));
                         let prior = hint_prior(&pair.left, &kept, &cfg, pad)?;
                         let key = format!(
-                            "{set}|{vol}+prior|reject {reject}|logit {logit}|T {temp}|wide {wide}"
+                            "{set}|{vol}+prior|reject {reject}|logit {logit}|T {temp}|wide {wide} tau {wide_tau} L {wide_len}"
                         );
                         add(key, split(&predict(c, prior.as_ref())?)?);
                     }

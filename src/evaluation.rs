@@ -25,6 +25,9 @@ pub enum EvalMode {
     Net(GuidanceMode),
     /// Expanded hints pasted over the unguided output.
     Paste,
+    /// The guidance the weights recorded (mode and every parameter, the hint prior
+    /// included): what `infer --hints` runs by default.
+    Guided,
 }
 
 impl EvalMode {
@@ -33,6 +36,7 @@ impl EvalMode {
         match self {
             Self::Net(m) => m.name(),
             Self::Paste => "paste",
+            Self::Guided => "guided",
         }
     }
 }
@@ -42,11 +46,13 @@ impl std::str::FromStr for EvalMode {
     fn from_str(s: &str) -> Result<Self> {
         if s.eq_ignore_ascii_case("paste") {
             Ok(Self::Paste)
+        } else if s.eq_ignore_ascii_case("guided") {
+            Ok(Self::Guided)
         } else {
             s.parse().map(Self::Net).map_err(|_| {
                 crate::error::Error::invalid(
                     "mode",
-                    format!("'{s}' (expected none, paste, gsm, expand, f or fs)"),
+                    format!("'{s}' (expected none, paste, guided, gsm, expand, f or fs)"),
                 )
             })
         }
@@ -192,8 +198,18 @@ pub fn evaluate_modes(
             {
                 split.record(mode, disp, hints.count(), density, None, None, *secs)?
             }
-            (EvalMode::Net(m), _) => {
-                let cfg = model.resolve_guidance(base.clone().with_mode(m));
+            (EvalMode::Guided, _) if model.trained_guidance.is_none() => {
+                return Err(crate::error::Error::invalid(
+                    "mode guided",
+                    "these weights recorded no guidance (use --weights guided or name a mode)",
+                ))
+            }
+            (EvalMode::Net(_) | EvalMode::Guided, _) => {
+                let cfg = match mode {
+                    EvalMode::Net(m) => model.resolve_guidance(base.clone().with_mode(m)),
+                    _ => model.default_guidance(base.clone()),
+                };
+                let m = cfg.mode;
                 let layer = cfg.init(&model.device)?;
                 let t = Instant::now();
                 let disp = model.predict_guided(left, right, hints, &layer, &cfg)?;

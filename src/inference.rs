@@ -88,6 +88,11 @@ pub enum WeightsSource<'a> {
     /// This project's guided checkpoint, embedded in the binary: the official weights
     /// fine-tuned with f^s guidance in the cost volume (see `checkpoints/README.md`).
     GuidedFs,
+    /// The recommended guided model: the guided checkpoint's network with the guidance
+    /// settings this project recommends for it ([`weights::recommended_guidance`]: f^s in
+    /// the volume as trained, the hint prior before the soft-argmin and the consistency
+    /// check, tuned on generated scenes).
+    Guided,
     /// A file: burn-native `.safetensors`, a training checkpoint's `model.bpk` (its network
     /// part), or an official PyTorch checkpoint (`.tar`, `.pth`, `.pt`), imported on the fly.
     File(&'a Path),
@@ -138,6 +143,14 @@ impl StereoModel {
                 weights::GUIDED_FS_SAFETENSORS.to_vec(),
                 Path::new("<embedded psmnet_guided_fs.safetensors>"),
             )?,
+            WeightsSource::Guided => {
+                let (net, trained) = safetensors(
+                    net,
+                    weights::GUIDED_FS_SAFETENSORS.to_vec(),
+                    Path::new("<embedded psmnet_guided_fs.safetensors>"),
+                )?;
+                (net, trained.map(weights::recommended_guidance))
+            }
             WeightsSource::File(p) if p.extension().is_some_and(|e| e == "bpk") => {
                 (weights::load_training_checkpoint(net, p, device)?, None)
             }
@@ -182,6 +195,17 @@ impl StereoModel {
             },
             _ => cfg,
         }
+    }
+
+    /// The guidance to use with hints when the caller names no mode: the one these weights
+    /// recorded (mode and every parameter, the hint prior included), else f^s with the
+    /// paper's parameters; values set in `cfg` win.
+    pub fn default_guidance(&self, cfg: GuidanceConfig) -> GuidanceConfig {
+        let mode = self
+            .trained_guidance
+            .as_ref()
+            .map_or(crate::guidance::GuidanceMode::Fs, |t| t.mode);
+        self.resolve_guidance(cfg.with_mode(mode))
     }
 
     /// The official KITTI 2015 model (stacked hourglass, max_disp 192, align_corners true).

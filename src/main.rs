@@ -58,8 +58,9 @@ enum Command {
 /// Options that choose the network and its weights.
 #[derive(Args, Clone)]
 struct ModelArgs {
-    /// Weights: `kitti2015` (bundled official weights, the default), `guided-fs` (bundled
-    /// guided checkpoint: use it with --hints), a burn `.safetensors`, a training checkpoint's
+    /// Weights: `kitti2015` (bundled official weights, the default), `guided` (the bundled
+    /// guided checkpoint with the recommended guidance: use it with --hints), `guided-fs`
+    /// (the same network with only the f^s guidance it was trained with), a burn `.safetensors`, a training checkpoint's
     /// `model.bpk`, or an official PyTorch checkpoint (`.tar`/`.pth`/`.pt`).
     #[arg(long)]
     weights: Option<PathBuf>,
@@ -99,6 +100,7 @@ impl ModelArgs {
             None => WeightsSource::Kitti2015,
             Some(p) if p == Path::new("kitti2015") => WeightsSource::Kitti2015,
             Some(p) if p == Path::new("guided-fs") => WeightsSource::GuidedFs,
+            Some(p) if p == Path::new("guided") => WeightsSource::Guided,
             Some(p) => WeightsSource::File(p),
         };
         if self.variant == Variant::Basic && !matches!(source, WeightsSource::File(_)) {
@@ -274,9 +276,10 @@ struct InferArgs {
     camera: CameraArgs,
     #[command(flatten)]
     guidance: GuidanceArgs,
-    /// Guidance mode used with --hints: gsm, expand, f or fs (the paper's method).
-    #[arg(long = "guidance", default_value = "fs")]
-    guidance_mode: GuidanceMode,
+    /// Guidance mode used with --hints: none, gsm, expand, f or fs (default: what the weights
+    /// recorded, with all its parameters; fs for weights that recorded none).
+    #[arg(long = "guidance")]
+    guidance_mode: Option<GuidanceMode>,
     #[command(flatten)]
     model: ModelArgs,
     /// Print one JSON object per pair on stdout.
@@ -342,7 +345,9 @@ struct EvalArgs {
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Modes to compare, comma-separated: none, paste (expanded hints over the unguided
-    /// output), gsm, expand, f, fs (default: none without hints, all with).
+    /// output), guided (what the weights recorded, e.g. `--weights guided`), gsm, expand, f,
+    /// fs (default: none without hints; with hints none, paste, guided when the weights
+    /// recorded a guidance, gsm, expand, f, fs).
     #[arg(long, value_delimiter = ',')]
     modes: Vec<EvalMode>,
     /// How hints are sampled from the ground truth (with --hint-density / --densities):
@@ -592,13 +597,13 @@ fn infer(a: InferArgs) -> Result<()> {
         bail!("--hints takes one hint file: use it with a single pair");
     }
     let hints = a.guidance.read(&a.camera, a.model.max_disp)?;
-    let gcfg = a.guidance.config(if hints.is_some() {
-        a.guidance_mode
-    } else {
-        GuidanceMode::None
-    });
+    let base = a.guidance.config(GuidanceMode::None);
     let model = a.model.load()?;
-    let gcfg = model.resolve_guidance(gcfg);
+    let gcfg = match (&hints, a.guidance_mode) {
+        (None, _) => base,
+        (Some(_), None) => model.default_guidance(base),
+        (Some(_), Some(m)) => model.resolve_guidance(base.with_mode(m)),
+    };
     let layer = gcfg.init(&model.device)?;
     let bar = if many && !a.json {
         indicatif::ProgressBar::new(lefts.len() as u64).with_style(
@@ -700,6 +705,7 @@ fn eval(a: EvalArgs) -> Result<()> {
         vec![
             EvalMode::Net(GuidanceMode::None),
             EvalMode::Paste,
+            EvalMode::Guided,
             EvalMode::Net(GuidanceMode::Gsm),
             EvalMode::Net(GuidanceMode::Expand),
             EvalMode::Net(GuidanceMode::F),
@@ -712,6 +718,12 @@ fn eval(a: EvalArgs) -> Result<()> {
         bail!("guidance modes need hints: give --hints, --hint-density or --densities");
     }
     let model = a.model.load()?;
+    // `guided` only where the weights recorded a guidance (explicitly asked: an error).
+    let modes: Vec<EvalMode> = if a.modes.is_empty() && model.trained_guidance.is_none() {
+        modes.into_iter().filter(|m| *m != EvalMode::Guided).collect()
+    } else {
+        modes
+    };
     let base = a.guidance.config(GuidanceMode::None);
     let pair = (&l, &r, &gt);
 
@@ -914,45 +926,58 @@ fn demo(a: DemoArgs) -> Result<()> {
     v["disparity"] = json!(png);
     v["device"] = json!(a.device.to_string());
     if !a.no_guided {
-        // The product's point: the guided checkpoint with a few accurate depth points. Hints:
-        // 5 % of the ground-truth pixels (seed 0); "no hint" scores only the other pixels.
+        // The product's point: the guided model with a few accurate depth points, beside the
+        // same network unguided and beside pasting the expanded hints over that (the simplest
+        // thing a user could do instead). Hints: 5 % of the ground-truth pixels (seed 0).
         let hints = SparseHints::sample_from_gt(&gt, 0.05, 0)?;
-        let guided =
-            StereoModel::load(&PsmNetConfig::new(), WeightsSource::GuidedFs, &model.device)?;
-        let cfg = guided.resolve_guidance(GuidanceConfig::new().with_mode(GuidanceMode::Fs));
+        let guided = StereoModel::load(&PsmNetConfig::new(), WeightsSource::Guided, &model.device)?;
+        let cfg = guided.default_guidance(GuidanceConfig::new());
         let layer = cfg.init(&guided.device)?;
         let t = Instant::now();
         let gd = guided.predict_guided(&l, &r, &hints, &layer, &cfg)?;
         let gsecs = t.elapsed().as_secs_f64();
-        let nohint: Vec<bool> = hints.data.iter().map(|&d| d <= 0.0).collect();
-        let (gm, gn) = (
-            evaluate(&gd, &gt, None)?,
-            evaluate(&gd, &gt, Some(&nohint))?,
-        );
-        let gcolor = a.out_dir.join("motorcycle_guided_disparity_color.png");
-        let gpng = a.out_dir.join("motorcycle_guided_disparity.png");
-        gd.write_color(&gcolor, None)?;
-        gd.write_kitti_png(&gpng)?;
+        let t = Instant::now();
+        let unguided = guided.predict(&l, &r)?;
+        let usecs = t.elapsed().as_secs_f64();
+        let fields = guided_stereo::guidance::cross_expand(
+            &l.to_rgb8(),
+            &hints,
+            cfg.tau as f32,
+            cfg.length,
+        )?;
+        let pasted = guided_stereo::evaluation::paste(&unguided, &fields)?;
+        let mut rows = serde_json::Map::new();
         if !a.json {
             println!(
-                "\nguided checkpoint with {} hints (5 % of the ground truth), f^s in the cost volume",
+                "\nguided checkpoint with {} hints (5 % of the ground truth), side by side:",
                 hints.count()
             );
-            println!("{}", metrics_line(&gm));
-            println!("pixels without a hint: {}", metrics_line(&gn));
-            println!(
-                "inference {gsecs:.2} s; wrote {} and {}",
-                gcolor.display(),
-                gpng.display()
-            );
         }
-        let mut g = serde_json::to_value(gm)?;
-        g["nohint"] = serde_json::to_value(gn)?;
+        for (name, d, secs, what) in [
+            ("unguided", &unguided, usecs, "the same network without hints"),
+            ("paste", &pasted, usecs, "expanded hints pasted over the unguided output"),
+            ("guided", &gd, gsecs, "f^s in the volume + hint prior before the soft-argmin"),
+        ] {
+            let m = evaluate(d, &gt, None)?;
+            let color = a.out_dir.join(format!("motorcycle_{name}_color.png"));
+            let png = a.out_dir.join(format!("motorcycle_{name}.png"));
+            d.write_color(&color, None)?;
+            d.write_kitti_png(&png)?;
+            if !a.json {
+                println!("{name:>9}: {}  [{secs:.2} s] ({what})", metrics_line(&m));
+            }
+            let mut g = serde_json::to_value(m)?;
+            g["seconds"] = json!(secs);
+            g["color"] = json!(color);
+            g["disparity"] = json!(png);
+            rows.insert(name.into(), g);
+        }
+        if !a.json {
+            println!("wrote motorcycle_{{unguided,paste,guided}}[_color].png in {}", a.out_dir.display());
+        }
+        let mut g = serde_json::Value::Object(rows);
         g["hints"] = json!(hints.count());
-        g["params"] = serde_json::to_value(cfg.resolved())?;
-        g["seconds"] = json!(gsecs);
-        g["color"] = json!(gcolor);
-        g["disparity"] = json!(gpng);
+        g["guidance"] = serde_json::to_value(&cfg)?;
         v["guided"] = g;
     }
     if a.json {

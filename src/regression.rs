@@ -621,20 +621,38 @@ mod tests {
             assert!(d < 1e-4, "regress_with_prior, align_corners {ac}: max diff {d}");
             // The prior moves guided pixels towards their hint, and only those.
             let plain = regress_fused(&data, dims, size, ac, None);
-            let (mut closer, mut guided) = (0, 0);
+            let (mut to_hint, mut before, mut guided) = (0f32, 0f32, 0);
             for i in 0..plain.len() {
                 if !prior.has_prior(i) {
                     assert_eq!(plain[i], fused[i], "pixel {i} without a prior changed");
                 } else {
-                    guided += 1;
                     let mu = prior.mu[i];
-                    closer += ((fused[i] - mu).abs() <= (plain[i] - mu).abs() + 1e-4) as usize;
+                    assert!((0.0..=23.0).contains(&fused[i]), "pixel {i}: {}", fused[i]);
+                    // Strong priors pull towards the hint (a weak one under T > 1 need not:
+                    // the temperature flattens the network's own distribution too).
                     if prior.log_gain[i] >= 40.0 {
-                        assert!((fused[i] - mu).abs() < 0.5, "strong prior at {i}: {} vs hint {mu}", fused[i]);
+                        guided += 1;
+                        to_hint += (fused[i] - mu).abs();
+                        before += (plain[i] - mu).abs();
+                    }
+                    if prior.log_gain[i] >= 40.0 {
+                        // Near the hint: the cost's slope / T still tilts the peak, by
+                        // sigma² · slope / T at most (under 2 sigma for these costs).
+                        assert!(
+                            (fused[i] - mu).abs() < 2.0 * prior.sigma,
+                            "strong prior at {i}: {} vs hint {mu}",
+                            fused[i]
+                        );
                     }
                 }
             }
-            assert_eq!(closer, guided, "every guided pixel moves towards its hint");
+            assert!(guided > 100, "{guided} strongly guided pixels");
+            assert!(
+                to_hint < 0.25 * before,
+                "strong priors pull towards the hint: mean distance {} -> {}",
+                before / guided as f32,
+                to_hint / guided as f32
+            );
         }
     }
 

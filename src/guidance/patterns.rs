@@ -307,7 +307,10 @@ mod tests {
         let hints = HintPattern::Grid { cols: 10, rows: 6 }
             .sample(&gt, 0.05, 1)
             .unwrap();
-        assert!((55..=60).contains(&hints.count()), "{}", hints.count());
+        // 60 points, of which the row that can fall into the invalid top rows may be lost.
+        assert!((50..=60).contains(&hints.count()), "{}", hints.count());
+        let rows: std::collections::BTreeSet<usize> = hints.list().iter().map(|h| h.y).collect();
+        assert!((5..=6).contains(&rows.len()), "{} rows", rows.len());
         for hint in hints.list() {
             assert_eq!(hint.d, gt.get(hint.x, hint.y));
         }
