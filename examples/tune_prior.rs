@@ -17,8 +17,7 @@ use guided_stereo::data::synthetic::{generate, SyntheticConfig};
 use guided_stereo::evaluation::paste;
 use guided_stereo::guidance::patterns::{valid_range, HintNoise, HintPattern};
 use guided_stereo::guidance::{
-    cross_expand, hint_prior, quarter_fields, GuidanceConfig, GuidanceMode, HintPrior,
-    SparseHints,
+    cross_expand, hint_prior, quarter_fields, GuidanceConfig, GuidanceMode, HintPrior, SparseHints,
 };
 use guided_stereo::inference::{crop_prediction, image_tensor};
 use guided_stereo::regression::regress_fused;
@@ -64,12 +63,22 @@ fn main() -> guided_stereo::Result<()> {
         [3.0, 5.0]
             .iter()
             .flat_map(|&t| {
-                [(15.0, 40.0, 60), (30.0, 40.0, 60), (15.0, 80.0, 60), (15.0, 40.0, 120), (30.0, 80.0, 120)]
-                    .map(move |(wl, wt, wlen)| (40.0, t, wl, wt, wlen))
+                [
+                    (15.0, 40.0, 60),
+                    (30.0, 40.0, 60),
+                    (15.0, 80.0, 60),
+                    (15.0, 40.0, 120),
+                    (30.0, 80.0, 120),
+                ]
+                .map(move |(wl, wt, wlen)| (40.0, t, wl, wt, wlen))
             })
             .collect()
     };
-    let rejects: &[f64] = if stage1 { &[0.0, 3.0] } else { &[2.0, 3.0, 5.0] };
+    let rejects: &[f64] = if stage1 {
+        &[0.0, 3.0]
+    } else {
+        &[2.0, 3.0, 5.0]
+    };
     let sets = ["clean", "noisy", "lidar"];
     let mut rows: Vec<serde_json::Value> = Vec::new();
     let mut acc = std::collections::BTreeMap::<String, [f64; 3]>::new();
@@ -126,7 +135,9 @@ fn main() -> guided_stereo::Result<()> {
         for (set, hints) in sets.iter().zip([&clean, &noisy, &lidar]) {
             // The region split of the raw hints' expansion (what paste uses).
             let fields = cross_expand(&pair.left.to_rgb8(), hints, fs.tau as f32, fs.length)?;
-            let region: Vec<bool> = (0..fields.disp.len()).map(|i| fields.in_region(i)).collect();
+            let region: Vec<bool> = (0..fields.disp.len())
+                .map(|i| fields.in_region(i))
+                .collect();
             let outside: Vec<bool> = region.iter().map(|r| !r).collect();
             let split = |d: &Disparity| -> guided_stereo::Result<[f64; 3]> {
                 Ok([
@@ -141,7 +152,10 @@ fn main() -> guided_stereo::Result<()> {
                 let cfg = fs.clone().with_reject(Some(reject));
                 let (kept, _) = cfg.consistent_hints(&pair.left, hints)?;
                 let guided = cost(Some(&kept))?;
-                add(format!("{set}|fs|reject {reject}"), split(&predict(&guided, None)?)?);
+                add(
+                    format!("{set}|fs|reject {reject}"),
+                    split(&predict(&guided, None)?)?,
+                );
                 for (vol, c) in [("none", &plain), ("fs", &guided)] {
                     for &(logit, temp, wide, wide_tau, wide_len) in &grid {
                         let cfg = cfg
@@ -165,8 +179,10 @@ fn main() -> guided_stereo::Result<()> {
     }
     let n = scenes as f64;
     for (k, v) in &acc {
-        rows.push(serde_json::json!({"key": k, "epe": v[0] / n, "region": v[1] / n,
-            "outside": v[2] / n}));
+        rows.push(
+            serde_json::json!({"key": k, "epe": v[0] / n, "region": v[1] / n,
+            "outside": v[2] / n}),
+        );
     }
     if json {
         println!("{}", serde_json::json!({"scenes": scenes, "rows": rows}));

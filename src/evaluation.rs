@@ -149,7 +149,13 @@ pub fn paste(unguided: &Disparity, fields: &GuidanceFields) -> Result<Disparity>
         .data
         .iter()
         .enumerate()
-        .map(|(i, &d)| if fields.in_region(i) { fields.disp[i] } else { d })
+        .map(|(i, &d)| {
+            if fields.in_region(i) {
+                fields.disp[i]
+            } else {
+                d
+            }
+        })
         .collect();
     Disparity::new(unguided.width, unguided.height, data)
 }
@@ -193,12 +199,11 @@ pub fn evaluate_modes(
                 let s = secs + t.elapsed().as_secs_f64();
                 split.record(mode, &pasted, hints.count(), density, None, None, s)?
             }
-            (EvalMode::Net(GuidanceMode::None), Some((disp, secs)))
-                if !base.prior_params().active() =>
-            {
+            // `none` is the unguided network, whatever the weights recorded.
+            (EvalMode::Net(GuidanceMode::None), Some((disp, secs))) => {
                 split.record(mode, disp, hints.count(), density, None, None, *secs)?
             }
-            (EvalMode::Guided, _) if model.trained_guidance.is_none() => {
+            (EvalMode::Guided, _) if !model.has_guidance() => {
                 return Err(crate::error::Error::invalid(
                     "mode guided",
                     "these weights recorded no guidance (use --weights guided or name a mode)",
@@ -225,7 +230,9 @@ pub fn evaluate_modes(
                     seconds,
                 )?
             }
-            (EvalMode::Paste, None) => unreachable!("the unguided prediction is computed for paste"),
+            (EvalMode::Paste, None) => {
+                unreachable!("the unguided prediction is computed for paste")
+            }
         };
         out.push(rec);
     }

@@ -89,9 +89,9 @@ pub enum WeightsSource<'a> {
     /// fine-tuned with f^s guidance in the cost volume (see `checkpoints/README.md`).
     GuidedFs,
     /// The recommended guided model: the guided checkpoint's network with the guidance
-    /// settings this project recommends for it ([`weights::recommended_guidance`]: f^s in
-    /// the volume as trained, the hint prior before the soft-argmin and the consistency
-    /// check, tuned on generated scenes).
+    /// settings this project recommends for it ([`weights::recommended_guidance`]: the hint
+    /// prior before the soft-argmin with its wide layer and the consistency check, tuned on
+    /// generated scenes).
     Guided,
     /// A file: burn-native `.safetensors`, a training checkpoint's `model.bpk` (its network
     /// part), or an official PyTorch checkpoint (`.tar`, `.pth`, `.pt`), imported on the fly.
@@ -108,8 +108,35 @@ pub struct StereoModel {
     /// The guidance the weights were trained with (guided checkpoints record it); `None` for
     /// weights trained without guidance, such as the official ones.
     pub trained_guidance: Option<GuidanceConfig>,
+    /// The guidance recommended with these weights when it differs from what they were
+    /// trained with (`WeightsSource::Guided`); [`StereoModel::default_guidance`] prefers it.
+    pub recommended_guidance: Option<GuidanceConfig>,
     /// Inference in strips of rows (less memory, see [`Tiling`]); `None`: the whole image.
     pub tiling: Option<Tiling>,
+}
+
+/// `cfg` with every parameter it leaves unset taken from `from` (the mode, tau, L and the
+/// flags stay `cfg`'s).
+fn merge_unset(cfg: GuidanceConfig, from: &GuidanceConfig) -> GuidanceConfig {
+    GuidanceConfig {
+        k: cfg.k.or(from.k),
+        c: cfg.c.or(from.c),
+        h: cfg.h.or(from.h),
+        w: cfg.w.or(from.w),
+        v: cfg.v.or(from.v),
+        b: cfg.b.or(from.b),
+        downsample: cfg.downsample.or(from.downsample),
+        prior_logit: cfg.prior_logit.or(from.prior_logit),
+        prior_width: cfg.prior_width.or(from.prior_width),
+        prior_dist: cfg.prior_dist.or(from.prior_dist),
+        prior_temp: cfg.prior_temp.or(from.prior_temp),
+        prior_wide_logit: cfg.prior_wide_logit.or(from.prior_wide_logit),
+        prior_wide_tau: cfg.prior_wide_tau.or(from.prior_wide_tau),
+        prior_wide_length: cfg.prior_wide_length.or(from.prior_wide_length),
+        reject: cfg.reject.or(from.reject),
+        reject_radius: cfg.reject_radius.or(from.reject_radius),
+        ..cfg
+    }
 }
 
 /// Whether a path looks like a PyTorch checkpoint rather than safetensors.
@@ -143,14 +170,11 @@ impl StereoModel {
                 weights::GUIDED_FS_SAFETENSORS.to_vec(),
                 Path::new("<embedded psmnet_guided_fs.safetensors>"),
             )?,
-            WeightsSource::Guided => {
-                let (net, trained) = safetensors(
-                    net,
-                    weights::GUIDED_FS_SAFETENSORS.to_vec(),
-                    Path::new("<embedded psmnet_guided_fs.safetensors>"),
-                )?;
-                (net, trained.map(weights::recommended_guidance))
-            }
+            WeightsSource::Guided => safetensors(
+                net,
+                weights::GUIDED_FS_SAFETENSORS.to_vec(),
+                Path::new("<embedded psmnet_guided_fs.safetensors>"),
+            )?,
             WeightsSource::File(p) if p.extension().is_some_and(|e| e == "bpk") => {
                 (weights::load_training_checkpoint(net, p, device)?, None)
             }
@@ -161,10 +185,15 @@ impl StereoModel {
                 safetensors(net, std::fs::read(p).map_err(|e| Error::io(p, e))?, p)?
             }
         };
+        let recommended_guidance = match weights {
+            WeightsSource::Guided => trained_guidance.clone().map(weights::recommended_guidance),
+            _ => None,
+        };
         Ok(Self {
             net,
             device: device.clone(),
             trained_guidance,
+            recommended_guidance,
             tiling: None,
         })
     }
@@ -174,38 +203,30 @@ impl StereoModel {
     /// checkpoint then runs with its trained values by default, and explicit values still win.
     pub fn resolve_guidance(&self, cfg: GuidanceConfig) -> GuidanceConfig {
         match &self.trained_guidance {
-            Some(t) if t.mode == cfg.mode => GuidanceConfig {
-                k: cfg.k.or(t.k),
-                c: cfg.c.or(t.c),
-                h: cfg.h.or(t.h),
-                w: cfg.w.or(t.w),
-                v: cfg.v.or(t.v),
-                b: cfg.b.or(t.b),
-                downsample: cfg.downsample.or(t.downsample),
-                prior_logit: cfg.prior_logit.or(t.prior_logit),
-                prior_width: cfg.prior_width.or(t.prior_width),
-                prior_dist: cfg.prior_dist.or(t.prior_dist),
-                prior_temp: cfg.prior_temp.or(t.prior_temp),
-                prior_wide_logit: cfg.prior_wide_logit.or(t.prior_wide_logit),
-                prior_wide_tau: cfg.prior_wide_tau.or(t.prior_wide_tau),
-                prior_wide_length: cfg.prior_wide_length.or(t.prior_wide_length),
-                reject: cfg.reject.or(t.reject),
-                reject_radius: cfg.reject_radius.or(t.reject_radius),
-                ..cfg
-            },
+            Some(t) if t.mode == cfg.mode => merge_unset(cfg, t),
             _ => cfg,
         }
     }
 
-    /// The guidance to use with hints when the caller names no mode: the one these weights
-    /// recorded (mode and every parameter, the hint prior included), else f^s with the
-    /// paper's parameters; values set in `cfg` win.
+    /// The guidance to use with hints when the caller names no mode: the recommended one
+    /// (`--weights guided`), else the one these weights recorded (mode and every
+    /// parameter), else f^s with the paper's parameters; values set in `cfg` win.
     pub fn default_guidance(&self, cfg: GuidanceConfig) -> GuidanceConfig {
-        let mode = self
-            .trained_guidance
-            .as_ref()
-            .map_or(crate::guidance::GuidanceMode::Fs, |t| t.mode);
-        self.resolve_guidance(cfg.with_mode(mode))
+        match &self.recommended_guidance {
+            Some(r) => merge_unset(cfg.with_mode(r.mode), r),
+            None => {
+                let mode = self
+                    .trained_guidance
+                    .as_ref()
+                    .map_or(crate::guidance::GuidanceMode::Fs, |t| t.mode);
+                self.resolve_guidance(cfg.with_mode(mode))
+            }
+        }
+    }
+
+    /// Whether these weights come with a guidance of their own (recorded or recommended).
+    pub fn has_guidance(&self) -> bool {
+        self.recommended_guidance.is_some() || self.trained_guidance.is_some()
     }
 
     /// The official KITTI 2015 model (stacked hourglass, max_disp 192, align_corners true).

@@ -719,8 +719,11 @@ fn eval(a: EvalArgs) -> Result<()> {
     }
     let model = a.model.load()?;
     // `guided` only where the weights recorded a guidance (explicitly asked: an error).
-    let modes: Vec<EvalMode> = if a.modes.is_empty() && model.trained_guidance.is_none() {
-        modes.into_iter().filter(|m| *m != EvalMode::Guided).collect()
+    let modes: Vec<EvalMode> = if a.modes.is_empty() && !model.has_guidance() {
+        modes
+            .into_iter()
+            .filter(|m| *m != EvalMode::Guided)
+            .collect()
     } else {
         modes
     };
@@ -798,8 +801,8 @@ fn sweep(
         let hints = hints_at(p)?;
         for &m in modes {
             bar.set_message(format!("{} at {:.1} %", m.name(), p * 100.0));
-            let rec =
-                evaluate_modes(model, pair, &hints, &[m], base, Some(p), Some(&unguided))?.remove(0);
+            let rec = evaluate_modes(model, pair, &hints, &[m], base, Some(p), Some(&unguided))?
+                .remove(0);
             records.push(rec);
             bar.inc(1);
         }
@@ -954,9 +957,24 @@ fn demo(a: DemoArgs) -> Result<()> {
             );
         }
         for (name, d, secs, what) in [
-            ("unguided", &unguided, usecs, "the same network without hints"),
-            ("paste", &pasted, usecs, "expanded hints pasted over the unguided output"),
-            ("guided", &gd, gsecs, "f^s in the volume + hint prior before the soft-argmin"),
+            (
+                "unguided",
+                &unguided,
+                usecs,
+                "the same network without hints",
+            ),
+            (
+                "paste",
+                &pasted,
+                usecs,
+                "expanded hints pasted over the unguided output",
+            ),
+            (
+                "guided",
+                &gd,
+                gsecs,
+                "hint prior before the soft-argmin, recommended settings",
+            ),
         ] {
             let m = evaluate(d, &gt, None)?;
             let color = a.out_dir.join(format!("motorcycle_{name}_color.png"));
@@ -973,7 +991,10 @@ fn demo(a: DemoArgs) -> Result<()> {
             rows.insert(name.into(), g);
         }
         if !a.json {
-            println!("wrote motorcycle_{{unguided,paste,guided}}[_color].png in {}", a.out_dir.display());
+            println!(
+                "wrote motorcycle_{{unguided,paste,guided}}[_color].png in {}",
+                a.out_dir.display()
+            );
         }
         let mut g = serde_json::Value::Object(rows);
         g["hints"] = json!(hints.count());

@@ -10,8 +10,8 @@ use serde::{Deserialize, Serialize};
 use crate::cost_volume::concat_volume;
 use crate::error::{Error, Result};
 use crate::feature::FeatureExtraction;
-use crate::hourglass::{Aggregation, BasicAggregation, Costs, StackedHourglass};
 use crate::guidance::prior::HintPrior;
+use crate::hourglass::{Aggregation, BasicAggregation, Costs, StackedHourglass};
 use crate::regression::regress_with_prior;
 
 /// Which PSMNet aggregation network to build.
@@ -191,7 +191,9 @@ impl PsmNet {
     ) -> Vec<Tensor<3>> {
         costs
             .into_iter()
-            .map(|c| regress_with_prior(c, [self.max_disp, h, w], self.align_corners, prior.clone()))
+            .map(|c| {
+                regress_with_prior(c, [self.max_disp, h, w], self.align_corners, prior.clone())
+            })
             .collect()
     }
 

@@ -611,14 +611,22 @@ mod tests {
         let prior = test_prior();
         let size = [24, 20, 28];
         for ac in [true, false] {
-            let reference = disparity_regression(with_prior(upsample_cost(cost.clone(), size, ac), &prior));
+            let reference =
+                disparity_regression(with_prior(upsample_cost(cost.clone(), size, ac), &prior));
             let fused = regress_fused(&data, dims, size, ac, Some(&prior));
-            let fused_t = Tensor::<3>::from_data(TensorData::new(fused.clone(), [2, 20, 28]), &device);
-            let d: f32 = (fused_t - reference.clone()).abs().max().into_scalar::<f32>();
+            let fused_t =
+                Tensor::<3>::from_data(TensorData::new(fused.clone(), [2, 20, 28]), &device);
+            let d: f32 = (fused_t - reference.clone())
+                .abs()
+                .max()
+                .into_scalar::<f32>();
             assert!(d < 1e-4, "align_corners {ac}: max diff {d}");
             let via = regress_with_prior(cost.clone(), size, ac, Some(prior.clone()));
             let d: f32 = (via - reference).abs().max().into_scalar::<f32>();
-            assert!(d < 1e-4, "regress_with_prior, align_corners {ac}: max diff {d}");
+            assert!(
+                d < 1e-4,
+                "regress_with_prior, align_corners {ac}: max diff {d}"
+            );
             // The prior moves guided pixels towards their hint, and only those.
             let plain = regress_fused(&data, dims, size, ac, None);
             let (mut to_hint, mut before, mut guided) = (0f32, 0f32, 0);
@@ -686,7 +694,10 @@ mod tests {
         let scale: f32 = gr.clone().abs().max().into_scalar();
         let d: f32 = (gf - gr).abs().max().into_scalar();
         assert!(scale > 1e-3, "the reference gradient is not trivial");
-        assert!(d < 1e-4 * scale.max(1.0), "gradient max diff {d} (max {scale})");
+        assert!(
+            d < 1e-4 * scale.max(1.0),
+            "gradient max diff {d} (max {scale})"
+        );
     }
 
     #[test]

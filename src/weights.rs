@@ -16,7 +16,7 @@ use burn::store::{
 };
 
 use crate::error::{Error, Result};
-use crate::guidance::GuidanceConfig;
+use crate::guidance::{GuidanceConfig, GuidanceMode};
 use crate::model::{PsmNet, Variant};
 
 /// The converted official KITTI 2015 weights, embedded in the binary (see `checkpoints/`).
@@ -35,12 +35,14 @@ pub const GUIDED_FS_SAFETENSORS: &[u8] = include_bytes!(concat!(
 ));
 
 /// The guidance recommended with the guided checkpoint (`--weights guided`): `trained` (what
-/// the file records: f^s and its trained h, w, v, b) plus the guidance beyond the paper, with
+/// the file records: f^s and its trained h, w, v, b, kept for `--guidance fs`) with the
+/// recommended mode and the guidance beyond the paper, with
 /// values from a grid search on generated scenes only (`examples/tune_prior.rs`, results in
 /// `docs/results/`): the hint prior before the soft-argmin with its wide layer, and the
 /// hint-consistency check. Values already set in `trained` are kept.
 pub fn recommended_guidance(trained: GuidanceConfig) -> GuidanceConfig {
     GuidanceConfig {
+        mode: RECOMMENDED.mode,
         prior_logit: trained.prior_logit.or(Some(RECOMMENDED.logit)),
         prior_width: trained.prior_width.or(Some(RECOMMENDED.width)),
         prior_dist: trained.prior_dist.or(Some(RECOMMENDED.dist)),
@@ -55,6 +57,7 @@ pub fn recommended_guidance(trained: GuidanceConfig) -> GuidanceConfig {
 
 /// The values of [`recommended_guidance`].
 struct Recommended {
+    mode: GuidanceMode,
     logit: f64,
     width: f64,
     dist: f64,
@@ -65,10 +68,14 @@ struct Recommended {
     reject: f64,
 }
 
-/// Chosen on generated scenes (`examples/tune_prior.rs`): the setting whose worst ratio
-/// over clean, noisy and LiDAR-like hints (against paste on clean hints, against the better
-/// of paste and unguided on the others) is lowest.
+/// Chosen on generated scenes (`examples/tune_prior.rs`, 4 held-out scenes, results in
+/// `docs/results/tune_prior_stage{1,2}_4scenes.json`): the setting whose worst ratio over
+/// clean, noisy and LiDAR-like hints (against paste on clean hints, against the better of
+/// paste and unguided on the others) is lowest: 0.30 / 0.33 / 0.54. The volume stays
+/// unmodulated: with the same prior, f^s in the concatenation volume measured 0.224 / 0.619
+/// / 0.630 EPE against 0.164 / 0.669 / 0.548 without it (worst ratio 0.63 against 0.55).
 const RECOMMENDED: Recommended = Recommended {
+    mode: GuidanceMode::None,
     logit: 40.0,
     width: 0.5,
     dist: 30.0,

@@ -101,3 +101,92 @@ fn guided_disparities_match_the_fixture() {
         );
     }
 }
+
+/// The recommended guided model (`--weights guided`: the hint prior before the soft-argmin,
+/// its wide layer and the consistency check) against the simplest thing a user could do
+/// instead, pasting the expanded hints over the same network's unguided output, on a crop of
+/// the real Motorcycle pair (held out of training and tuning): clean hints, and noisy hints
+/// with outliers, where paste collapses.
+#[test]
+fn the_recommended_guidance_beats_paste_and_survives_noisy_hints() {
+    use guided_stereo::evaluation::{evaluate_modes, paste, EvalMode};
+    use guided_stereo::guidance::patterns::{valid_range, HintNoise};
+    use guided_stereo::{PsmNetConfig, WeightsSource};
+    let device = Device::flex();
+    let model = StereoModel::load(&PsmNetConfig::new(), WeightsSource::Guided, &device).unwrap();
+    // What `--weights guided` runs by default, and what it keeps for `--guidance fs`.
+    let rec = model.default_guidance(GuidanceConfig::new());
+    assert_eq!(rec.mode, GuidanceMode::None);
+    assert_eq!(rec.prior_logit, Some(40.0));
+    assert_eq!(rec.reject, Some(3.0));
+    let fs = model.resolve_guidance(GuidanceConfig::new().with_mode(GuidanceMode::Fs));
+    assert_eq!(
+        (fs.h, fs.w),
+        (Some(10.0), Some(10.0)),
+        "trained f^s parameters"
+    );
+    assert_eq!(fs.prior_logit, None, "f^s alone is what the file recorded");
+
+    let (l, r, hints) = motorcycle();
+    let gt = Disparity::read(&data("motorcycle/disp_gt.png")).unwrap();
+    let (x, y, w, h) = (250, 90, 320, 256);
+    let (l, r, gt) = (
+        l.crop(x, y, w, h).unwrap(),
+        r.crop(x, y, w, h).unwrap(),
+        gt.crop(x, y, w, h).unwrap(),
+    );
+    let mut crop = SparseHints::empty(w, h);
+    for yy in 0..h {
+        for xx in 0..w {
+            crop.data[yy * w + xx] = hints.data[(y + yy) * hints.width + x + xx];
+        }
+    }
+    let noisy = HintNoise {
+        sigma: 0.5,
+        outliers: 0.05,
+    }
+    .apply(&crop, valid_range(&gt), 192, 1)
+    .unwrap();
+    let modes = [
+        EvalMode::Net(GuidanceMode::None),
+        EvalMode::Paste,
+        EvalMode::Guided,
+    ];
+    let base = GuidanceConfig::new();
+    let clean = evaluate_modes(&model, (&l, &r, &gt), &crop, &modes, &base, None, None).unwrap();
+    let (none, pasted, guided) = (&clean[0], &clean[1], &clean[2]);
+    println!(
+        "clean: none {:.3}, paste {:.3}, guided {:.3} (region {:.1} %)",
+        none.all.epe,
+        pasted.all.epe,
+        guided.all.epe,
+        100.0 * guided.region_share
+    );
+    // Paste is what it says: the expanded hints where they cover, unguided elsewhere.
+    let unguided = model.predict(&l, &r).unwrap();
+    let fields = cross_expand(&l.to_rgb8(), &crop, 15.0, 30).unwrap();
+    let manual = paste(&unguided, &fields).unwrap();
+    assert_eq!(evaluate(&manual, &gt, None).unwrap(), pasted.all);
+    assert_eq!(
+        pasted.outside, none.outside,
+        "paste leaves the rest unguided"
+    );
+    assert!(
+        guided.all.epe < 0.9 * pasted.all.epe,
+        "{} vs paste {}",
+        guided.all.epe,
+        pasted.all.epe
+    );
+    assert!(guided.all.bad3 <= pasted.all.bad3);
+    let noisy = evaluate_modes(&model, (&l, &r, &gt), &noisy, &modes, &base, None, None).unwrap();
+    let best_simple = noisy[0].all.epe.min(noisy[1].all.epe);
+    println!(
+        "noisy: none {:.3}, paste {:.3}, guided {:.3}",
+        noisy[0].all.epe, noisy[1].all.epe, noisy[2].all.epe
+    );
+    assert!(
+        noisy[2].all.epe < 0.9 * best_simple,
+        "{} vs {best_simple}",
+        noisy[2].all.epe
+    );
+}

@@ -439,3 +439,60 @@ fn every_shipped_config_parses() {
     }
     assert!(n >= 7, "only {n} configs");
 }
+
+#[test]
+fn training_with_the_hint_prior_noise_and_lidar_hints_steps_and_records_the_prior() {
+    // The prior before the soft-argmin acts in the training forward (its gradient reaches the
+    // network through the posterior), hints come noisy, with outliers and as scan lines, and
+    // the export records the prior so that inference uses it by default.
+    let cfg = tiny("");
+    let mut cfg = cfg;
+    cfg.steps = 2;
+    cfg.guidance.mode = guided_stereo::guidance::GuidanceMode::None;
+    cfg.guidance.learnable = false;
+    cfg.guidance.no_hint_fraction = 0.0;
+    cfg.guidance.hint_noise = 0.3;
+    cfg.guidance.hint_outliers = 0.05;
+    cfg.guidance.lidar_fraction = 0.5;
+    cfg.guidance.prior_logit = Some(40.0);
+    cfg.guidance.prior_temp = Some(3.0);
+    cfg.guidance.prior_width = Some(0.5);
+    cfg.guidance.prior_wide_logit = Some(15.0);
+    cfg.guidance.reject = Some(3.0);
+    cfg.validate().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let mut t = Trainer::new(cfg.clone(), dir.path(), false).unwrap();
+    let before = weights_of(&t);
+    // The same step without the prior has another loss: the prior is in the forward.
+    let (with_prior, _) = t.gradients().unwrap();
+    let mut plain = cfg.clone();
+    plain.guidance.prior_logit = None;
+    let t_plain = Trainer::new(plain, &dir.path().join("plain"), false).unwrap();
+    let (without, _) = t_plain.gradients().unwrap();
+    assert!(with_prior.is_finite() && without.is_finite());
+    assert!(
+        (with_prior - without).abs() > 1e-6,
+        "the prior changes the loss: {with_prior} vs {without}"
+    );
+    t.run(&AtomicBool::new(false), |_| {}).unwrap();
+    assert_ne!(before, weights_of(&t), "the network trained");
+    let out = dir.path().join("w.safetensors");
+    let g = guided_stereo::train::export_checkpoint(
+        &dir.path().join("checkpoints/step_00000002"),
+        &out,
+    )
+    .unwrap()
+    .expect("a prior-only run records its guidance");
+    assert_eq!(g.prior_logit, Some(40.0));
+    assert_eq!(g.prior_temp, Some(3.0));
+    assert_eq!(g.reject, Some(3.0));
+    // Bad noise settings are errors naming the field.
+    let mut bad = cfg.clone();
+    bad.guidance.hint_outliers = 1.5;
+    let e = bad.validate().unwrap_err().to_string();
+    assert!(e.contains("hint_outliers"), "{e}");
+    let mut bad = cfg;
+    bad.guidance.prior_temp = Some(0.0);
+    let e = bad.validate().unwrap_err().to_string();
+    assert!(e.contains("prior_temp"), "{e}");
+}

@@ -17,12 +17,12 @@ use burn::module::Param;
 use burn::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::fields::{Downsample, QuarterFields};
 use super::consistency::reject_inconsistent;
+use super::fields::{Downsample, QuarterFields};
 use super::hints::SparseHints;
 use super::prior::PriorParams;
-use crate::image_io::RgbImage;
 use crate::error::{Error, Result};
+use crate::image_io::RgbImage;
 
 /// Which enhancement to apply.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -196,7 +196,8 @@ impl GuidanceConfig {
         match self.reject {
             Some(t) if t > 0.0 => {
                 let radius = self.reject_radius.unwrap_or(10);
-                let (kept, n) = reject_inconsistent(left, hints, t as f32, radius, self.tau as f32)?;
+                let (kept, n) =
+                    reject_inconsistent(left, hints, t as f32, radius, self.tau as f32)?;
                 Ok((std::borrow::Cow::Owned(kept), n))
             }
             _ => Ok((std::borrow::Cow::Borrowed(hints), 0)),
@@ -470,11 +471,15 @@ mod tests {
             .with_learnable(true);
         let mut layer = cfg.init(&device).unwrap();
         // What an Adam step can do: a width and a distance scale below 0, a negative floor.
-        let set = |v: f32| Param::from_tensor(Tensor::<1>::from_floats([v], &device).require_grad());
+        let set =
+            |v: f32| Param::from_tensor(Tensor::<1>::from_floats([v], &device).require_grad());
         layer.w = set(-0.3);
         layer.v = set(0.0);
         layer.b = set(-2.0);
-        assert!(layer.trained_config(&cfg).validate().is_err(), "out of range before");
+        assert!(
+            layer.trained_config(&cfg).validate().is_err(),
+            "out of range before"
+        );
         let layer = layer.constrained();
         let get = |p: &Param<Tensor<1>>| p.val().into_scalar::<f32>();
         assert_eq!(get(&layer.w), MIN_SCALE);

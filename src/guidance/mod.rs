@@ -85,15 +85,23 @@ pub fn hint_prior(
     }
     hints.check_size(left.width, left.height)?;
     let rgb = left.to_rgb8();
-    let fields = cross_expand(&rgb, hints, config.tau as f32, config.length)?.pad(pad.top, pad.right);
+    let fields =
+        cross_expand(&rgb, hints, config.tau as f32, config.length)?.pad(pad.top, pad.right);
     let wide = match config.prior_wide_logit {
         Some(logit) if logit > 0.0 => {
             let tau = config.prior_wide_tau.unwrap_or(40.0) as f32;
             let length = config.prior_wide_length.unwrap_or(60);
-            Some((cross_expand(&rgb, hints, tau, length)?.pad(pad.top, pad.right), logit))
+            Some((
+                cross_expand(&rgb, hints, tau, length)?.pad(pad.top, pad.right),
+                logit,
+            ))
         }
         _ => None,
     };
     let wide = wide.as_ref().map(|(f, l)| (std::slice::from_ref(f), *l));
-    Ok(HintPrior::from_layers(std::slice::from_ref(&fields), wide, &p))
+    Ok(HintPrior::from_layers(
+        std::slice::from_ref(&fields),
+        wide,
+        &p,
+    ))
 }

@@ -279,8 +279,7 @@ mod tests {
         let n = hints.count() as f64;
         assert!((n / valid as f64 - 0.02).abs() < 0.006, "{n} hints");
         // On at most ~10 beams x 3 rows of wander.
-        let rows: std::collections::BTreeSet<usize> =
-            hints.list().iter().map(|h| h.y).collect();
+        let rows: std::collections::BTreeSet<usize> = hints.list().iter().map(|h| h.y).collect();
         assert!(rows.len() <= 10 * 40, "{} rows", rows.len());
         let mut wrong = 0;
         for hint in hints.list() {
@@ -296,8 +295,15 @@ mod tests {
                 assert!(hint.d < g, "parallax shows the background");
             }
         }
-        assert!(wrong > 0, "some points near the edges are parallax outliers");
-        assert_eq!(hints, p.sample(&gt, 0.02, 3).unwrap(), "deterministic per seed");
+        assert!(
+            wrong > 0,
+            "some points near the edges are parallax outliers"
+        );
+        assert_eq!(
+            hints,
+            p.sample(&gt, 0.02, 3).unwrap(),
+            "deterministic per seed"
+        );
         assert_ne!(hints, p.sample(&gt, 0.02, 4).unwrap(), "the seed matters");
     }
 
@@ -339,12 +345,19 @@ mod tests {
         let small: Vec<f64> = diffs.iter().copied().filter(|d| d.abs() <= 2.5).collect();
         let sd = (small.iter().map(|d| d * d).sum::<f64>() / small.len() as f64).sqrt();
         assert!((0.45..0.55).contains(&sd), "sd {sd}");
-        assert_eq!(noisy, noise.apply(&clean, valid_range(&gt), 192, 9).unwrap());
+        assert_eq!(
+            noisy,
+            noise.apply(&clean, valid_range(&gt), 192, 9).unwrap()
+        );
         assert!(noisy.validate(192).is_ok());
         let bad = HintNoise {
             sigma: 0.0,
             outliers: 1.5,
         };
-        assert!(bad.apply(&clean, (1.0, 2.0), 192, 0).unwrap_err().to_string().contains("1.5"));
+        assert!(bad
+            .apply(&clean, (1.0, 2.0), 192, 0)
+            .unwrap_err()
+            .to_string()
+            .contains("1.5"));
     }
 }

@@ -135,7 +135,11 @@ impl HintPrior {
         let mut mu = Vec::with_capacity(fields.len() * h * w);
         let mut log_gain = Vec::with_capacity(fields.len() * h * w);
         for (b, f) in fields.iter().enumerate() {
-            assert_eq!((f.height, f.width), (h, w), "fields of one batch share a size");
+            assert_eq!(
+                (f.height, f.width),
+                (h, w),
+                "fields of one batch share a size"
+            );
             let wf = wide.map(|(wf, logit)| (&wf[b], logit));
             for (i, (&d, &d2)) in f.disp.iter().zip(&f.dist2).enumerate() {
                 let (d, d2, logit) = match wf {
@@ -165,6 +169,42 @@ impl HintPrior {
         (prior.guided_px() > 0).then_some(prior)
     }
 
+    /// One batch from per-image priors of `h x w` pixels (`None`: that image has none), or
+    /// `None` when no image has one. Width and temperature are the first prior's (a batch
+    /// shares its configuration).
+    pub fn stack(items: Vec<Option<HintPrior>>, h: usize, w: usize) -> Option<Self> {
+        let first = items.iter().flatten().next()?;
+        let (sigma, temp) = (first.sigma, first.temp);
+        let batch = items.len();
+        let (mut mu, mut log_gain) = (Vec::with_capacity(batch * h * w), Vec::new());
+        for p in &items {
+            match p {
+                Some(p) => {
+                    assert_eq!(
+                        (p.batch, p.height, p.width),
+                        (1, h, w),
+                        "one image of h x w"
+                    );
+                    mu.extend_from_slice(&p.mu);
+                    log_gain.extend_from_slice(&p.log_gain);
+                }
+                None => {
+                    mu.extend(std::iter::repeat_n(0.0, h * w));
+                    log_gain.extend(std::iter::repeat_n(f32::NEG_INFINITY, h * w));
+                }
+            }
+        }
+        Some(Self {
+            batch,
+            height: h,
+            width: w,
+            mu,
+            log_gain,
+            sigma,
+            temp,
+        })
+    }
+
     /// Whether pixel `i` has a prior (its term is not negligible somewhere).
     #[inline]
     pub fn has_prior(&self, i: usize) -> bool {
@@ -173,7 +213,9 @@ impl HintPrior {
 
     /// Number of pixels with a prior.
     pub fn guided_px(&self) -> usize {
-        (0..self.log_gain.len()).filter(|&i| self.has_prior(i)).count()
+        (0..self.log_gain.len())
+            .filter(|&i| self.has_prior(i))
+            .count()
     }
 
     /// The levels `lo..hi` (clamped to `0..levels`) where pixel `i`'s term is not negligible,
@@ -251,7 +293,10 @@ mod tests {
         // dist² = 9, v = 3: 40 - 9 / 18.
         assert!((prior.log_gain[6] - 39.5).abs() < 1e-5);
         assert!(!prior.has_prior(0));
-        assert!(HintPrior::from_fields(&[fields()], &params(0.0)).is_none(), "off");
+        assert!(
+            HintPrior::from_fields(&[fields()], &params(0.0)).is_none(),
+            "off"
+        );
     }
 
     #[test]
@@ -269,6 +314,16 @@ mod tests {
         assert_eq!(prior.mu[3], 30.0);
         assert!((prior.log_gain[3] - (8.0 - 4.0 / 18.0)).abs() < 1e-5);
         assert!(!prior.has_prior(0));
+    }
+
+    #[test]
+    fn a_batch_stacks_images_and_leaves_the_unguided_ones_alone() {
+        let one = HintPrior::from_fields(&[fields()], &params(40.0)).unwrap();
+        let b = HintPrior::stack(vec![None, Some(one.clone())], 2, 4).unwrap();
+        assert_eq!((b.batch, b.mu.len()), (2, 16));
+        assert!((0..8).all(|i| !b.has_prior(i)));
+        assert_eq!(&b.log_gain[8..], &one.log_gain[..]);
+        assert!(HintPrior::stack(vec![None, None], 2, 4).is_none());
     }
 
     #[test]
@@ -296,9 +351,21 @@ mod tests {
     fn bad_parameters_are_errors_naming_them() {
         let e = params(-1.0).validate().unwrap_err().to_string();
         assert!(e.contains("prior_logit"), "{e}");
-        let e = PriorParams { width: 0.0, ..params(1.0) }.validate().unwrap_err().to_string();
+        let e = PriorParams {
+            width: 0.0,
+            ..params(1.0)
+        }
+        .validate()
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("prior_width"), "{e}");
-        let e = PriorParams { temp: f64::NAN, ..params(1.0) }.validate().unwrap_err().to_string();
+        let e = PriorParams {
+            temp: f64::NAN,
+            ..params(1.0)
+        }
+        .validate()
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("prior_temp"), "{e}");
         params(30.0).validate().unwrap();
     }

@@ -60,7 +60,8 @@ pub struct ModelSection {
     /// SPP pool sizes (small values for small crops).
     #[serde(default = "default_pools")]
     pub spp_pools: [usize; 4],
-    /// Initial weights: `kitti2015` (bundled), `random`, a weight file (`.safetensors`, an
+    /// Initial weights: `kitti2015` (bundled), `guided-fs` (the bundled guided checkpoint),
+    /// `random`, a weight file (`.safetensors`, an
     /// official `.tar`/`.pth`), or another run's `model.bpk` (a recipe in stages).
     #[serde(default = "default_init")]
     pub init: String,
@@ -147,6 +148,36 @@ pub struct GuidanceSection {
     /// (a first 40-step run with hints in every sample lost its unguided accuracy).
     #[serde(default)]
     pub no_hint_fraction: f64,
+    /// Gaussian noise (px) on every training hint, so that the network learns hints as
+    /// sensors deliver them.
+    #[serde(default)]
+    pub hint_noise: f64,
+    /// Fraction of training hints replaced by a uniform value over the sample's ground-truth
+    /// range (gross outliers).
+    #[serde(default)]
+    pub hint_outliers: f64,
+    /// Share of samples whose hints are LiDAR-like scan lines (16 to 64 beams, parallax
+    /// outliers at depth edges) instead of uniform.
+    #[serde(default)]
+    pub lidar_fraction: f64,
+    /// Hint prior before the soft-argmin during training (see `GuidanceConfig`).
+    pub prior_logit: Option<f64>,
+    /// Width of the prior's Gaussian (px).
+    pub prior_width: Option<f64>,
+    /// Distance scale of the prior's log-odds (px).
+    pub prior_dist: Option<f64>,
+    /// Temperature of the network's distribution where the prior acts.
+    pub prior_temp: Option<f64>,
+    /// Log-odds of the prior's wide layer.
+    pub prior_wide_logit: Option<f64>,
+    /// Colour threshold of the wide layer.
+    pub prior_wide_tau: Option<f64>,
+    /// Arm length of the wide layer (px).
+    pub prior_wide_length: Option<usize>,
+    /// Hint-consistency threshold (px) before expansion.
+    pub reject: Option<f64>,
+    /// Radius of the consistency check (px).
+    pub reject_radius: Option<usize>,
 }
 
 fn default_tau() -> f64 {
@@ -175,6 +206,18 @@ impl Default for GuidanceSection {
             learnable: false,
             hint_density: default_density(),
             no_hint_fraction: 0.0,
+            hint_noise: 0.0,
+            hint_outliers: 0.0,
+            lidar_fraction: 0.0,
+            prior_logit: None,
+            prior_width: None,
+            prior_dist: None,
+            prior_temp: None,
+            prior_wide_logit: None,
+            prior_wide_tau: None,
+            prior_wide_length: None,
+            reject: None,
+            reject_radius: None,
         }
     }
 }
@@ -194,6 +237,15 @@ impl GuidanceSection {
             .with_length(self.length)
             .with_downsample(self.downsample)
             .with_learnable(self.learnable)
+            .with_prior_logit(self.prior_logit)
+            .with_prior_width(self.prior_width)
+            .with_prior_dist(self.prior_dist)
+            .with_prior_temp(self.prior_temp)
+            .with_prior_wide_logit(self.prior_wide_logit)
+            .with_prior_wide_tau(self.prior_wide_tau)
+            .with_prior_wide_length(self.prior_wide_length)
+            .with_reject(self.reject)
+            .with_reject_radius(self.reject_radius)
     }
 }
 
@@ -404,6 +456,22 @@ impl TrainConfig {
                 format!("[{lo}, {hi}] is not a range in [0, 1]"),
             ));
         }
+        crate::guidance::patterns::HintNoise {
+            sigma: self.guidance.hint_noise,
+            outliers: self.guidance.hint_outliers,
+        }
+        .validate()
+        .map_err(|e| Error::invalid("guidance.hint_noise / hint_outliers", e.to_string()))?;
+        if !(0.0..=1.0).contains(&self.guidance.lidar_fraction) {
+            return Err(Error::invalid(
+                "guidance.lidar_fraction",
+                format!("{} is not in [0, 1]", self.guidance.lidar_fraction),
+            ));
+        }
+        self.guidance
+            .config()
+            .validate()
+            .map_err(|e| Error::invalid("guidance", e.to_string()))?;
         if !(0.0..=1.0).contains(&self.guidance.no_hint_fraction) {
             return Err(Error::invalid(
                 "guidance.no_hint_fraction",

@@ -26,7 +26,10 @@ use crate::data::{photometric, random_crop, sample_rng, unit, Dataset, Sample};
 use crate::device::Backend;
 use crate::disparity::{write_atomic, Disparity};
 use crate::error::{Error, Result};
-use crate::guidance::{quarter_fields, GuidanceConfig, QuarterFields, SparseHints};
+use crate::guidance::patterns::{valid_range, HintNoise, HintPattern};
+use crate::guidance::{
+    hint_prior, quarter_fields, GuidanceConfig, HintPrior, QuarterFields, SparseHints,
+};
 use crate::inference::{image_tensor, raw_tensor, Padding};
 use crate::loss::{self_supervised_loss, supervised_loss};
 use crate::metrics::{evaluate, Metrics};
@@ -42,6 +45,8 @@ struct Batch {
     gt: Tensor<3>,
     hints: Tensor<3>,
     fields: Vec<QuarterFields>,
+    /// The hint prior of the batch (None when off or no sample is guided).
+    prior: Option<std::sync::Arc<HintPrior>>,
 }
 
 /// One line of `metrics.jsonl`.
@@ -125,7 +130,7 @@ fn write_inference_weights(
     path: &Path,
 ) -> Result<Option<GuidanceConfig>> {
     let net = model.net.valid();
-    if gcfg.mode == crate::guidance::GuidanceMode::None {
+    if gcfg.mode == crate::guidance::GuidanceMode::None && !gcfg.prior_params().active() {
         weights::save_safetensors(&net, path)?;
         return Ok(None);
     }
@@ -168,6 +173,11 @@ pub fn build_model(cfg: &TrainConfig, device: &Device) -> Result<GuidedPsmNet> {
             net,
             weights::KITTI2015_SAFETENSORS.to_vec(),
             Path::new("<embedded psmnet_kitti2015.safetensors>"),
+        )?,
+        "guided-fs" => weights::load_safetensors_bytes(
+            net,
+            weights::GUIDED_FS_SAFETENSORS.to_vec(),
+            Path::new("<embedded psmnet_guided_fs.safetensors>"),
         )?,
         path => {
             let p = Path::new(path);
@@ -294,7 +304,7 @@ impl Trainer {
         step: u64,
         micro: u64,
         slot: u64,
-    ) -> Result<(Sample, SparseHints, QuarterFields)> {
+    ) -> Result<(Sample, SparseHints, QuarterFields, Option<HintPrior>)> {
         let cfg = &self.cfg;
         let mut rng = sample_rng(cfg.seed, step * cfg.data.accumulation as u64 + micro, slot);
         let idx = self.train_idx[(rng.next_u64() % self.train_idx.len() as u64) as usize];
@@ -303,8 +313,12 @@ impl Trainer {
         let mut s = random_crop(&full, h, w, &mut rng)?;
         photometric(&mut s, cfg.data.photometric, &mut rng);
         let hints = self.hints_for(&s, &mut rng)?;
-        let q = quarter_fields(&s.left, &hints, &self.gcfg, Padding { top: 0, right: 0 })?;
-        Ok((s, hints, q))
+        let (hints, _) = self.gcfg.consistent_hints(&s.left, &hints)?;
+        let hints = hints.into_owned();
+        let pad = Padding { top: 0, right: 0 };
+        let q = quarter_fields(&s.left, &hints, &self.gcfg, pad)?;
+        let prior = hint_prior(&s.left, &hints, &self.gcfg, pad)?;
+        Ok((s, hints, q, prior))
     }
 
     fn hints_for(
@@ -318,11 +332,30 @@ impl Trainer {
         if unit(rng) < self.cfg.guidance.no_hint_fraction {
             return Ok(SparseHints::empty(s.left.width, s.left.height));
         }
+        let g = &self.cfg.guidance;
+        let lidar = unit(rng) < g.lidar_fraction;
+        let beams = 16 + (rng.next_u64() % 49) as usize;
         let mut hints = match (&s.hints, &s.gt) {
             (Some(h), _) => h.clone(),
+            (None, Some(gt)) if lidar => HintPattern::Lidar { beams }.sample(gt, density, seed)?,
             (None, Some(gt)) => SparseHints::sample_from_gt(gt, density, seed)?,
             (None, None) => SparseHints::empty(s.left.width, s.left.height),
         };
+        let noise = HintNoise {
+            sigma: g.hint_noise,
+            outliers: g.hint_outliers,
+        };
+        if !noise.is_clean() {
+            let range =
+                s.gt.as_ref()
+                    .map_or((0.25, self.cfg.model.max_disp as f32 - 1.0), valid_range);
+            hints = noise.apply(
+                &hints,
+                range,
+                self.cfg.model.max_disp,
+                seed ^ 0x6e6f_6973_65,
+            )?;
+        }
         // Hints at or beyond max_disp cannot be represented in the volume: drop them.
         for d in &mut hints.data {
             if *d >= self.cfg.model.max_disp as f32 {
@@ -334,7 +367,8 @@ impl Trainer {
 
     fn batch(&self, step: u64, micro: u64) -> Result<Batch> {
         let bs = self.cfg.data.batch_size;
-        let items: Vec<Result<(Sample, SparseHints, QuarterFields)>> = (0..bs as u64)
+        let items: Vec<Result<(Sample, SparseHints, QuarterFields, Option<HintPrior>)>> = (0..bs
+            as u64)
             .into_par_iter()
             .map(|slot| self.sample(step, micro, slot))
             .collect();
@@ -343,9 +377,18 @@ impl Trainer {
         let pad = Padding { top: 0, right: 0 };
         let [h, w] = self.cfg.data.crop;
         let plane = |v: Vec<f32>| Tensor::<3>::from_data(TensorData::new(v, [1, h, w]), d);
-        let (mut l, mut r, mut lr, mut rr, mut g, mut hs, mut qs) =
-            (vec![], vec![], vec![], vec![], vec![], vec![], vec![]);
-        for (s, hints, q) in items {
+        let (mut l, mut r, mut lr, mut rr, mut g, mut hs, mut qs, mut ps) = (
+            vec![],
+            vec![],
+            vec![],
+            vec![],
+            vec![],
+            vec![],
+            vec![],
+            vec![],
+        );
+        for (s, hints, q, p) in items {
+            ps.push(p);
             l.push(image_tensor(&s.left, pad, d));
             r.push(image_tensor(&s.right, pad, d));
             lr.push(raw_tensor(&s.left, d));
@@ -371,6 +414,7 @@ impl Trainer {
             gt: Tensor::cat(g, 0),
             hints: Tensor::cat(hs, 0),
             fields: qs,
+            prior: HintPrior::stack(ps, h, w).map(std::sync::Arc::new),
         })
     }
 
@@ -386,12 +430,11 @@ impl Trainer {
             ));
         }
         let weights = m.guidance.weights(&b.fields, m.net.levels(), &self.device);
-        let preds = m
-            .net
-            .forward_with(b.left, b.right, true, |v| match weights {
-                Some(w) => v * w,
-                None => v,
-            });
+        let hook = |v: Tensor<5>| match weights {
+            Some(w) => v * w,
+            None => v,
+        };
+        let preds = m.net.forward_guided(b.left, b.right, true, hook, b.prior);
         Ok(match self.cfg.loss.kind {
             LossKind::Supervised => supervised_loss(&preds, b.gt, m.net.max_disp),
             LossKind::SelfSupervised => self_supervised_loss(
@@ -465,13 +508,15 @@ impl Trainer {
                 .check_input_size(s.left.height + pad.top, s.left.width + pad.right)?;
             let l = image_tensor(&s.left, pad, &self.plain);
             let r = image_tensor(&s.right, pad, &self.plain);
-            let run = |w: Option<Tensor<5>>| -> Result<Disparity> {
+            let run = |w: Option<Tensor<5>>, prior: Option<HintPrior>| -> Result<Disparity> {
+                let hook = |v: Tensor<5>| match w {
+                    Some(w) => v * w,
+                    None => v,
+                };
+                let prior = prior.map(std::sync::Arc::new);
                 let d = model
                     .net
-                    .forward_with(l.clone(), r.clone(), false, |v| match w {
-                        Some(w) => v * w,
-                        None => v,
-                    });
+                    .forward_guided(l.clone(), r.clone(), false, hook, prior);
                 crate::inference::crop_prediction(
                     d.into_iter().last().expect("pred"),
                     pad,
@@ -479,17 +524,19 @@ impl Trainer {
                     s.left.width,
                 )
             };
-            un.push(evaluate(&run(None)?, gt, None)?);
-            if self.gcfg.mode != crate::guidance::GuidanceMode::None {
+            un.push(evaluate(&run(None, None)?, gt, None)?);
+            if self.guided() {
                 let hints = match &s.hints {
                     Some(h) => h.clone(),
                     None => SparseHints::sample_from_gt(gt, mid, self.cfg.seed ^ i as u64)?,
                 };
+                let (hints, _) = self.gcfg.consistent_hints(&s.left, &hints)?;
                 let q = quarter_fields(&s.left, &hints, &self.gcfg, pad)?;
                 let w = model
                     .guidance
                     .weights(&[q], model.net.levels(), &self.plain);
-                gu.push(evaluate(&run(w)?, gt, None)?);
+                let prior = hint_prior(&s.left, &hints, &self.gcfg, pad)?;
+                gu.push(evaluate(&run(w, prior)?, gt, None)?);
             }
         }
         if un.is_empty() {
@@ -504,6 +551,11 @@ impl Trainer {
             val_unguided: Some(mean_metrics(&un)),
             val_guided: (!gu.is_empty()).then(|| mean_metrics(&gu)),
         }))
+    }
+
+    /// Whether the run has guidance (in the volume or as the hint prior).
+    fn guided(&self) -> bool {
+        self.gcfg.mode != crate::guidance::GuidanceMode::None || self.gcfg.prior_params().active()
     }
 
     /// Writes a checkpoint of the current state atomically and prunes old ones.
