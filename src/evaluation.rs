@@ -243,26 +243,27 @@ pub fn evaluate_modes(
 /// inside and outside the expanded region, and over pixels without a hint.
 pub fn table(records: &[ModeRecord]) -> String {
     let mut s = String::from(
-        "| mode | density | EPE | bad-2 | bad-3 | D1 | EPE in region | bad-3 in region | EPE outside | bad-3 outside | EPE (no hint) | bad-3 (no hint) | s |\n\
-         |---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+        "| mode | density | EPE | bad-2 | bad-3 | D1 | region | EPE in region | bad-3 in region | EPE outside | bad-3 outside | EPE (no hint) | bad-3 (no hint) | s |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in records {
         let d = r
             .density
-            .map(|d| format!("{:.0} %", d * 100.0))
+            .map(|d| format!("{} %", d * 100.0))
             .unwrap_or_else(|| format!("{} hints", r.hints));
         let part = |m: &Option<Metrics>| match m {
             Some(m) => format!("{:.3} | {:.4}", m.epe, m.bad3),
             None => "- | -".into(),
         };
         s.push_str(&format!(
-            "| {} | {} | {:.3} | {:.4} | {:.4} | {:.4} | {} | {} | {:.3} | {:.4} | {:.1} |\n",
+            "| {} | {} | {:.3} | {:.4} | {:.4} | {:.4} | {:.1} % | {} | {} | {:.3} | {:.4} | {:.1} |\n",
             r.mode,
             d,
             r.all.epe,
             r.all.bad2,
             r.all.bad3,
             r.all.d1,
+            100.0 * r.region_share,
             part(&r.region),
             part(&r.outside),
             r.nohint.epe,
@@ -270,11 +271,6 @@ pub fn table(records: &[ModeRecord]) -> String {
             r.seconds
         ));
     }
-    if let Some(r) = records.first() {
-        s.push_str(&format!(
-            "(expanded region: {:.1} % of the valid pixels)\n",
-            100.0 * r.region_share
-        ));
-    }
+    s.push_str("(region: share of the valid pixels inside the hints' expansion, tau and L of the guidance settings)\n");
     s
 }

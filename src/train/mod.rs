@@ -627,6 +627,13 @@ impl Trainer {
     pub fn run(&mut self, stop: &AtomicBool, mut on_log: impl FnMut(&StepLog)) -> Result<()> {
         let metrics = self.out.join("metrics.jsonl");
         let ck = self.cfg.checkpoint.clone();
+        // A fresh run scores its starting point, so the curves show where it came from.
+        if self.step == 0 && ck.validate_every > 0 && self.cfg.steps > 0 {
+            if let Some(v) = self.validate()? {
+                append_line(&metrics, &v)?;
+                on_log(&v);
+            }
+        }
         while self.step < self.cfg.steps {
             let log = self.step_once()?;
             append_line(&metrics, &log)?;
