@@ -698,6 +698,8 @@ fn eval(a: EvalArgs) -> Result<()> {
         outliers: a.hint_outliers,
     };
     noise.validate()?;
+    // Parameters are checked before the network runs.
+    a.guidance.config(GuidanceMode::None).validate()?;
     let unguided_only = |m: &EvalMode| *m == EvalMode::Net(GuidanceMode::None);
     let modes = if !a.modes.is_empty() {
         a.modes.clone()

@@ -342,16 +342,60 @@ fn demo_runs_on_the_embedded_pair_and_reports_the_official_score() {
     assert!(out.join("motorcycle_disparity_color.png").is_file());
     let d = Disparity::read(&out.join("motorcycle_disparity.png")).unwrap();
     assert_eq!((d.width, d.height), (741, 500));
-    // Second half: the bundled guided checkpoint with 5 % hints (measured EPE 1.2962, also
-    // 1.2983 on the pixels without a hint): clearly better than the official 1.7993.
+    // Second half: the guided model (`--weights guided`) with 5 % hints, beside the same
+    // network unguided and beside pasting the expanded hints (measured 1.6016, 0.6361, 0.4782).
     let g = &v["guided"];
     assert_eq!(g["hints"], 17164, "{g}");
-    assert_eq!(g["params"]["h"], 10.0, "trained parameters used: {g}");
-    let (epe, nohint) = (
-        g["epe"].as_f64().unwrap(),
-        g["nohint"]["epe"].as_f64().unwrap(),
+    assert_eq!(
+        g["guidance"]["prior_logit"], 40.0,
+        "recommended guidance used: {g}"
     );
-    assert!((epe - 1.2962).abs() < 2e-3, "{g}");
-    assert!(nohint < 0.8 * v["epe"].as_f64().unwrap(), "{g}");
-    assert!(out.join("motorcycle_guided_disparity_color.png").is_file());
+    let epe = |k: &str| g[k]["epe"].as_f64().unwrap();
+    assert!((epe("unguided") - 1.6016).abs() < 2e-3, "{g}");
+    assert!((epe("paste") - 0.6361).abs() < 2e-3, "{g}");
+    assert!((epe("guided") - 0.4782).abs() < 2e-3, "{g}");
+    for name in ["unguided", "paste", "guided"] {
+        assert!(out.join(format!("motorcycle_{name}_color.png")).is_file());
+        assert!(out.join(format!("motorcycle_{name}.png")).is_file());
+    }
+}
+
+#[test]
+fn eval_modes_patterns_and_noise_are_checked() {
+    let (l, r, gt) = (
+        data("motorcycle/left.png"),
+        data("motorcycle/right.png"),
+        data("motorcycle/disp_gt.png"),
+    );
+    let base = ["eval", "--left", s(&l), "--right", s(&r), "--gt", s(&gt)];
+    let run = |extra: &[&str]| {
+        let args: Vec<&str> = base.iter().chain(extra).copied().collect();
+        cli(&args)
+    };
+    // `guided` needs weights that come with a guidance.
+    let (code, _, err) = run(&["--hint-density", "0.05", "--modes", "guided"]);
+    assert_eq!(code, 1);
+    assert!(
+        err.contains("guided") && err.contains("--weights guided"),
+        "{err}"
+    );
+    let (code, _, err) = run(&["--hint-density", "0.05", "--modes", "pasta"]);
+    assert_ne!(code, 0);
+    assert!(err.contains("pasta") && err.contains("paste"), "{err}");
+    let (code, _, err) = run(&["--hint-density", "0.05", "--hint-pattern", "lidar:0"]);
+    assert_ne!(code, 0);
+    assert!(err.contains("lidar:0"), "{err}");
+    let (code, _, err) = run(&["--hint-density", "0.05", "--hint-outliers", "1.5"]);
+    assert_eq!(code, 1);
+    assert!(err.contains("outliers") && err.contains("1.5"), "{err}");
+    let (code, _, err) = run(&[
+        "--hint-density",
+        "0.05",
+        "--weights",
+        "guided",
+        "--prior-temp",
+        "-1",
+    ]);
+    assert_eq!(code, 1);
+    assert!(err.contains("prior_temp"), "{err}");
 }

@@ -100,7 +100,7 @@ impl HintPattern {
         }
         let (w, h) = (gt.width, gt.height);
         let mut hints = SparseHints::empty(w, h);
-        let mut rng = SplitMix64(seed ^ 0x5eed_0f_5ca9);
+        let mut rng = SplitMix64(seed ^ 0x005e_ed0f_5ca9);
         match *self {
             Self::Uniform => return SparseHints::sample_from_gt(gt, density, seed),
             Self::Lidar { beams } => {

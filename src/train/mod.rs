@@ -37,6 +37,9 @@ pub use crate::model::GuidedPsmNet;
 use crate::weights;
 
 /// A prepared batch.
+/// One training sample with its hints, 1/4 fields and hint prior.
+type TrainItem = (Sample, SparseHints, QuarterFields, Option<HintPrior>);
+
 struct Batch {
     left: Tensor<4>,
     right: Tensor<4>,
@@ -299,12 +302,7 @@ impl Trainer {
     }
 
     /// Loads, crops and augments one sample for `(step, micro, slot)` and draws its hints.
-    fn sample(
-        &self,
-        step: u64,
-        micro: u64,
-        slot: u64,
-    ) -> Result<(Sample, SparseHints, QuarterFields, Option<HintPrior>)> {
+    fn sample(&self, step: u64, micro: u64, slot: u64) -> Result<TrainItem> {
         let cfg = &self.cfg;
         let mut rng = sample_rng(cfg.seed, step * cfg.data.accumulation as u64 + micro, slot);
         let idx = self.train_idx[(rng.next_u64() % self.train_idx.len() as u64) as usize];
@@ -353,7 +351,7 @@ impl Trainer {
                 &hints,
                 range,
                 self.cfg.model.max_disp,
-                seed ^ 0x6e6f_6973_65,
+                seed ^ 0x006e_6f69_7365,
             )?;
         }
         // Hints at or beyond max_disp cannot be represented in the volume: drop them.
@@ -367,8 +365,7 @@ impl Trainer {
 
     fn batch(&self, step: u64, micro: u64) -> Result<Batch> {
         let bs = self.cfg.data.batch_size;
-        let items: Vec<Result<(Sample, SparseHints, QuarterFields, Option<HintPrior>)>> = (0..bs
-            as u64)
+        let items: Vec<Result<TrainItem>> = (0..bs as u64)
             .into_par_iter()
             .map(|slot| self.sample(step, micro, slot))
             .collect();
