@@ -529,6 +529,40 @@ fn output_for(target: &Path, input: &Path, many: bool, ext: &str) -> Result<Path
     Ok(target.join(format!("{stem}.{ext}")))
 }
 
+/// The files the outputs of `input` go to, or an error when two of them would be the same
+/// file (they would overwrite each other): checked before the network runs.
+fn plan_outputs(
+    out: &OutputArgs,
+    input: &Path,
+    many: bool,
+) -> Result<Vec<(&'static str, PathBuf)>> {
+    let png = |t: &Path| t.extension().is_some_and(|e| e.eq_ignore_ascii_case("png"));
+    let depth_ext = if out.depth.as_deref().is_some_and(png) {
+        "png"
+    } else {
+        "pfm"
+    };
+    let planned: Vec<(&str, PathBuf)> = [
+        ("--out", out.out.as_deref(), "png"),
+        ("--pfm", out.pfm.as_deref(), "pfm"),
+        ("--color", out.color.as_deref(), "png"),
+        ("--depth", out.depth.as_deref(), depth_ext),
+    ]
+    .into_iter()
+    .filter_map(|(flag, t, ext)| t.map(|t| (flag, t, ext)))
+    .map(|(flag, t, ext)| Ok((flag, output_for(t, input, many, ext)?)))
+    .collect::<Result<_>>()?;
+    for (i, (fa, pa)) in planned.iter().enumerate() {
+        if let Some((fb, _)) = planned[..i].iter().find(|(_, pb)| pb == pa) {
+            bail!(
+                "{}: {fb} and {fa} would both write this file; give them different paths or directories",
+                pa.display()
+            );
+        }
+    }
+    Ok(planned)
+}
+
 fn write_outputs(
     disp: &Disparity,
     out: &OutputArgs,
@@ -537,6 +571,7 @@ fn write_outputs(
     many: bool,
 ) -> Result<Vec<PathBuf>> {
     let mut written = Vec::new();
+    plan_outputs(out, input, many)?;
     if let Some(t) = &out.out {
         let p = output_for(t, input, many, "png")?;
         disp.write_kitti_png(&p)?;
@@ -557,13 +592,36 @@ fn write_outputs(
         let p = output_for(t, input, many, if is_png { "png" } else { "pfm" })?;
         let depth = disp.to_depth(f, b, cam.doffs);
         if is_png {
+            // 16-bit PNG: a depth beyond 65535 / depth_scale does not fit. Decision: such
+            // pixels are written as 0, "no value" (as KITTI's maps mark missing depth), and
+            // the count is reported on stderr, never a silently saturated 65535.
+            let limit = 65535.0 / out.depth_scale;
+            let beyond = depth
+                .data
+                .iter()
+                .filter(|z| z.is_finite() && **z > limit)
+                .count();
+            if beyond > 0 {
+                eprintln!(
+                    "{}: {beyond} pixels deeper than {limit:.3} (the 16-bit range at \
+                     --depth-scale {}) written as 0 = no value; use a PFM output for all of them",
+                    p.display(),
+                    out.depth_scale
+                );
+            }
             let scaled = Disparity::new(
                 depth.width,
                 depth.height,
                 depth
                     .data
                     .iter()
-                    .map(|z| z * out.depth_scale / 256.0)
+                    .map(|&z| {
+                        if z.is_finite() && z <= limit {
+                            z * out.depth_scale / 256.0
+                        } else {
+                            f32::NAN
+                        }
+                    })
                     .collect(),
             )?;
             // write_kitti_png multiplies by 256: the stored value is z * depth_scale.
@@ -617,7 +675,13 @@ fn infer(a: InferArgs) -> Result<()> {
     };
     for (l, r) in lefts.iter().zip(&rights) {
         bar.set_message(l.display().to_string());
+        plan_outputs(out, l, many)?;
         let (li, ri) = read_pair(l, r)?;
+        if let (Some(h), Some(path)) = (&hints, &a.guidance.hints) {
+            // Named here: the hint file is the one of the wrong size, not the pair.
+            h.check_size(li.width, li.height)
+                .with_context(|| format!("{}", path.display()))?;
+        }
         let t = Instant::now();
         let disp = match &hints {
             Some(h) => model.predict_guided(&li, &ri, h, &layer, &gcfg),
@@ -659,11 +723,13 @@ fn infer(a: InferArgs) -> Result<()> {
 
 fn metrics_line(m: &Metrics) -> String {
     format!(
-        "EPE {:.4} px  bad-1 {:.2} %  bad-2 {:.2} %  bad-3 {:.2} %  D1 {:.2} %  ({} valid px)",
+        "EPE {:.4} px  bad-1 {:.2} %  bad-2 {:.2} %  bad-3 {:.2} %  bad-4 {:.2} %  bad-5 {:.2} %  D1 {:.2} %  ({} valid px)",
         m.epe,
         100.0 * m.bad1,
         100.0 * m.bad2,
         100.0 * m.bad3,
+        100.0 * m.bad4,
+        100.0 * m.bad5,
         100.0 * m.d1,
         m.valid_px
     )
@@ -750,7 +816,7 @@ fn eval(a: EvalArgs) -> Result<()> {
     let records = evaluate_modes(&model, pair, &hints, &modes, &base, density, None)?;
     if a.json {
         if !guided {
-            // The plain form: one metrics object (epe, bad1, bad2, bad3, d1, valid_px).
+            // The plain form: one metrics object (epe, bad1 .. bad5, d1, valid_px).
             let mut v = serde_json::to_value(records[0].all)?;
             v["seconds"] = json!(records[0].seconds);
             println!("{v}");

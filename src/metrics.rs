@@ -16,6 +16,12 @@ pub struct Metrics {
     pub bad2: f64,
     /// Fraction of pixels with |err| >= 3.
     pub bad3: f64,
+    /// Fraction of pixels with |err| >= 4 (the paper's tables report >4 and >5).
+    #[serde(default)]
+    pub bad4: f64,
+    /// Fraction of pixels with |err| >= 5.
+    #[serde(default)]
+    pub bad5: f64,
     /// KITTI D1: fraction with |err| > 3 and |err| > 5 % of the ground truth.
     pub d1: f64,
     /// Number of pixels with valid ground truth that were evaluated.
@@ -34,7 +40,8 @@ pub fn evaluate(pred: &Disparity, gt: &Disparity, mask: Option<&[bool]>) -> Resu
             ),
         ));
     }
-    let (mut n, mut sum, mut b1, mut b2, mut b3, mut d1) = (0usize, 0f64, 0usize, 0, 0, 0);
+    let (mut n, mut sum, mut d1) = (0usize, 0f64, 0usize);
+    let mut bad = [0usize; 5];
     for (i, (&p, &g)) in pred.data.iter().zip(&gt.data).enumerate() {
         if !Disparity::is_valid(g) || mask.is_some_and(|m| !m[i]) {
             continue;
@@ -42,9 +49,9 @@ pub fn evaluate(pred: &Disparity, gt: &Disparity, mask: Option<&[bool]>) -> Resu
         let e = (p as f64 - g as f64).abs();
         n += 1;
         sum += e;
-        b1 += (e >= 1.0) as usize;
-        b2 += (e >= 2.0) as usize;
-        b3 += (e >= 3.0) as usize;
+        for (t, b) in bad.iter_mut().enumerate() {
+            *b += (e >= (t + 1) as f64) as usize;
+        }
         d1 += (e > 3.0 && e > 0.05 * g as f64) as usize;
     }
     if n == 0 {
@@ -56,9 +63,11 @@ pub fn evaluate(pred: &Disparity, gt: &Disparity, mask: Option<&[bool]>) -> Resu
     let f = |c: usize| c as f64 / n as f64;
     Ok(Metrics {
         epe: sum / n as f64,
-        bad1: f(b1),
-        bad2: f(b2),
-        bad3: f(b3),
+        bad1: f(bad[0]),
+        bad2: f(bad[1]),
+        bad3: f(bad[2]),
+        bad4: f(bad[3]),
+        bad5: f(bad[4]),
         d1: f(d1),
         valid_px: n,
     })
@@ -78,6 +87,9 @@ mod tests {
         assert_eq!(m.bad1, 0.75);
         assert_eq!(m.bad2, 0.75);
         assert_eq!(m.bad3, 0.5);
+        // 4.0 counts at >= 4, 3.5 does not; nothing reaches 5.
+        assert_eq!(m.bad4, 0.25);
+        assert_eq!(m.bad5, 0.0);
         // 4 px at gt 100 is under 5 %, 3.5 px at gt 10 is over: one D1 outlier.
         assert_eq!(m.d1, 0.25);
     }

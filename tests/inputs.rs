@@ -394,8 +394,157 @@ fn eval_modes_patterns_and_noise_are_checked() {
         "--weights",
         "guided",
         "--prior-temp",
-        "-1",
+        "0",
     ]);
     assert_eq!(code, 1);
     assert!(err.contains("prior_temp"), "{err}");
+}
+
+/// The fault cases of issue 17 that are about one file or one flag: each an error that names
+/// it (or, for depth beyond the 16-bit range, a documented and reported choice).
+#[test]
+fn hint_files_outputs_and_depth_range_are_named() {
+    use guided_stereo::data::{DatasetConfig, PairPaths};
+    use guided_stereo::guidance::SparseHints;
+    let dir = tempfile::tempdir().unwrap();
+    let (l, r) = (dir.path().join("l.png"), dir.path().join("r.png"));
+    write_png(&l, 96, 64);
+    write_png(&r, 96, 64);
+    let mut small = SparseHints::empty(40, 30);
+    small.data[5] = 7.0;
+    let small_path = dir.path().join("hints_small.png");
+    small.write_png(&small_path).unwrap();
+
+    // infer --hints of another size: the message names the hint file.
+    let (code, _, err) = cli(&[
+        "infer",
+        "--left",
+        s(&l),
+        "--right",
+        s(&r),
+        "--hints",
+        s(&small_path),
+        "--out",
+        s(&dir.path().join("d.png")),
+    ]);
+    assert_eq!(code, 1);
+    assert!(
+        err.contains("hints_small.png") && err.contains("40x30"),
+        "{err}"
+    );
+
+    // Two outputs on one file: an error before the network runs, nothing written.
+    let same = dir.path().join("same.png");
+    let (code, _, err) = cli(&[
+        "infer",
+        "--left",
+        s(&l),
+        "--right",
+        s(&r),
+        "--out",
+        s(&same),
+        "--color",
+        s(&same),
+    ]);
+    assert_eq!(code, 1);
+    assert!(
+        err.contains("--out") && err.contains("--color") && err.contains("same.png"),
+        "{err}"
+    );
+    assert!(!same.exists());
+
+    // A dataset whose hint file differs in size from its images: named at load, no panic.
+    let pairs = DatasetConfig::Pairs {
+        pairs: vec![PairPaths {
+            left: l.clone(),
+            right: r.clone(),
+            gt: None,
+            hints: Some(small_path.clone()),
+        }],
+    };
+    let e = pairs.open().unwrap().get(0).unwrap_err().to_string();
+    assert!(
+        e.contains("hints_small.png") && e.contains("40x30") && e.contains("96x64"),
+        "{e}"
+    );
+
+    // A dataset hint beyond max_disp stops training with the sample and the pixel named.
+    let mut far = SparseHints::empty(96, 64);
+    far.data[2 * 96 + 3] = 30.0;
+    let far_path = dir.path().join("hints_far.png");
+    far.write_png(&far_path).unwrap();
+    let toml = format!(
+        r#"
+name = "faults"
+steps = 1
+[model]
+max_disp = 16
+spp_pools = [8, 4, 2, 1]
+init = "random"
+[guidance]
+mode = "fs"
+[data]
+train = {{ kind = "pairs", pairs = [ {{ left = "{}", right = "{}", hints = "{}" }} ] }}
+val_fraction = 0.0
+crop = [64, 96]
+[loss]
+kind = "self_supervised"
+[checkpoint]
+validate_every = 0
+"#,
+        s(&l),
+        s(&r),
+        s(&far_path)
+    );
+    let cfg =
+        guided_stereo::train::TrainConfig::from_toml(&toml, Path::new("faults.toml")).unwrap();
+    // The crop is the whole image: the far hint is always in it.
+    let t = guided_stereo::train::Trainer::new(cfg, &dir.path().join("run"), false).unwrap();
+    let e = t.gradients().unwrap_err().to_string();
+    assert!(e.contains("hints_far.png") && e.contains("30"), "{e}");
+
+    // Supervised training on a sample without ground truth: that sample is named.
+    let toml = toml
+        .replace("hints = \"", "unused = \"")
+        .replace("kind = \"self_supervised\"", "kind = \"supervised\"");
+    let toml = toml.replace(&format!(", unused = \"{}\"", s(&far_path)), "");
+    let cfg =
+        guided_stereo::train::TrainConfig::from_toml(&toml, Path::new("faults.toml")).unwrap();
+    let t = guided_stereo::train::Trainer::new(cfg, &dir.path().join("sup"), false).unwrap();
+    let e = t.gradients().unwrap_err().to_string();
+    assert!(e.contains("every sample") && e.contains("l.png"), "{e}");
+}
+
+#[test]
+fn depth_beyond_the_16_bit_range_is_written_as_no_value_and_reported() {
+    let dir = tempfile::tempdir().unwrap();
+    let (l, r) = (
+        crate::common::fixture("left.png"),
+        crate::common::fixture("right.png"),
+    );
+    let depth = dir.path().join("z.png");
+    // f B = 1e5 m px: every depth is beyond 65.535 m (mm at --depth-scale 1000).
+    let (code, _, err) = cli(&[
+        "infer",
+        "--left",
+        s(&l),
+        "--right",
+        s(&r),
+        "--depth",
+        s(&depth),
+        "--focal",
+        "1e5",
+        "--baseline",
+        "1",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        err.contains("written as 0 = no value") && err.contains("z.png"),
+        "{err}"
+    );
+    let z = Disparity::read(&depth).unwrap();
+    assert!(
+        z.data.iter().all(|v| !Disparity::is_valid(*v)),
+        "no saturated 65535 values"
+    );
 }

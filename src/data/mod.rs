@@ -322,17 +322,32 @@ impl Dataset {
                         ));
                     }
                 }
+                // Read without a range limit here (the dataset does not know the network's
+                // max_disp); the trainer checks the range and names this file.
                 let hints = f
                     .hints
                     .as_deref()
                     .map(|p| SparseHints::read(p, usize::MAX))
                     .transpose()?;
+                if let (Some(h), Some(p)) = (&hints, &f.hints) {
+                    if (h.width, h.height) != (left.width, left.height) {
+                        return Err(Error::bad_file(
+                            p,
+                            format!(
+                                "hint map is {}x{} but the images are {}x{}",
+                                h.width, h.height, left.width, left.height
+                            ),
+                        ));
+                    }
+                }
                 Ok(Sample {
                     left,
                     right,
                     gt,
                     hints,
-                    name: f.left.display().to_string(),
+                    name: f.hints.as_ref().map_or(f.left.display().to_string(), |h| {
+                        format!("{} (hints {})", f.left.display(), h.display())
+                    }),
                 })
             }
         }
@@ -378,19 +393,31 @@ pub fn random_crop(s: &Sample, h: usize, w: usize, rng: &mut SplitMix64) -> Resu
     }
     let x = (unit(rng) * (s.left.width - w + 1) as f64) as usize;
     let y = (unit(rng) * (s.left.height - h + 1) as f64) as usize;
-    let hints = s.hints.as_ref().map(|hm| {
-        let d = Disparity {
-            width: hm.width,
-            height: hm.height,
-            data: hm.data.clone(),
-        };
-        let c = d.crop(x, y, w, h).expect("crop fits");
-        SparseHints {
-            width: w,
-            height: h,
-            data: c.data,
-        }
-    });
+    let hints = s
+        .hints
+        .as_ref()
+        .map(|hm| {
+            if (hm.width, hm.height) != (s.left.width, s.left.height) {
+                return Err(Error::invalid(
+                    "hints",
+                    format!(
+                        "{}: hint map is {}x{} but the images are {}x{}",
+                        s.name, hm.width, hm.height, s.left.width, s.left.height
+                    ),
+                ));
+            }
+            let d = Disparity {
+                width: hm.width,
+                height: hm.height,
+                data: hm.data.clone(),
+            };
+            Ok(SparseHints {
+                width: w,
+                height: h,
+                data: d.crop(x, y, w, h)?.data,
+            })
+        })
+        .transpose()?;
     Ok(Sample {
         left: s.left.crop(x, y, w, h)?,
         right: s.right.crop(x, y, w, h)?,

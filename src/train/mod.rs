@@ -354,12 +354,11 @@ impl Trainer {
                 seed ^ 0x006e_6f69_7365,
             )?;
         }
-        // Hints at or beyond max_disp cannot be represented in the volume: drop them.
-        for d in &mut hints.data {
-            if *d >= self.cfg.model.max_disp as f32 {
-                *d = 0.0;
-            }
-        }
+        // A hint at or beyond max_disp cannot be represented in the volume: an error naming
+        // the sample (its hint file) and the pixel, as for `infer --hints`, not a silent drop.
+        hints
+            .validate(self.cfg.model.max_disp)
+            .map_err(|e| Error::invalid(format!("sample {}", s.name), e.to_string()))?;
         Ok(hints)
     }
 
@@ -385,6 +384,22 @@ impl Trainer {
             vec![],
         );
         for (s, hints, q, p) in items {
+            // Supervised: every sample needs ground truth (checked per sample, named).
+            if self.cfg.loss.kind == LossKind::Supervised
+                && !s
+                    .gt
+                    .as_ref()
+                    .is_some_and(|g| g.data.iter().any(|&v| Disparity::is_valid(v)))
+            {
+                return Err(Error::invalid(
+                    "loss.kind",
+                    format!(
+                        "supervised training needs ground truth in every sample, and {} has none \
+                         (give it a gt, or use kind = \"self_supervised\")",
+                        s.name
+                    ),
+                ));
+            }
             ps.push(p);
             l.push(image_tensor(&s.left, pad, d));
             r.push(image_tensor(&s.right, pad, d));
@@ -418,14 +433,6 @@ impl Trainer {
     /// The loss of one batch (differentiable).
     fn loss(&self, b: Batch) -> Result<Tensor<1>> {
         let m = &self.model;
-        if self.cfg.loss.kind == LossKind::Supervised
-            && !b.gt.clone().greater_elem(0.0).any().into_scalar::<bool>()
-        {
-            return Err(Error::invalid(
-                "loss.kind",
-                "supervised training needs ground truth in every sample",
-            ));
-        }
         let weights = m.guidance.weights(&b.fields, m.net.levels(), &self.device);
         let hook = |v: Tensor<5>| match weights {
             Some(w) => v * w,
@@ -670,6 +677,8 @@ fn mean_metrics(ms: &[Metrics]) -> Metrics {
         bad1: ms.iter().map(|m| m.bad1).sum::<f64>() / n,
         bad2: ms.iter().map(|m| m.bad2).sum::<f64>() / n,
         bad3: ms.iter().map(|m| m.bad3).sum::<f64>() / n,
+        bad4: ms.iter().map(|m| m.bad4).sum::<f64>() / n,
+        bad5: ms.iter().map(|m| m.bad5).sum::<f64>() / n,
         d1: ms.iter().map(|m| m.d1).sum::<f64>() / n,
         valid_px: ms.iter().map(|m| m.valid_px).sum(),
     }
