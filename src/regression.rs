@@ -510,13 +510,19 @@ mod tests {
         }
     }
 
+    /// The test cost `[2, 1, 6, 5, 7]`: a fixed pattern of values in `±11 · scale`.
+    const DIMS: [usize; 5] = [2, 1, 6, 5, 7];
+    fn test_cost(scale: f32) -> Vec<f32> {
+        (0..DIMS.iter().product::<usize>())
+            .map(|i| (((i * 37) % 23) as f32 - 11.0) * scale)
+            .collect()
+    }
+
     #[test]
     fn fused_regression_equals_the_differentiable_one() {
         let device = Device::flex();
-        let dims = [2, 1, 6, 5, 7];
-        let data: Vec<f32> = (0..dims.iter().product::<usize>())
-            .map(|i| (((i * 37) % 23) as f32 - 11.0) * 0.7)
-            .collect();
+        let dims = DIMS;
+        let data = test_cost(0.7);
         let cost = Tensor::<5>::from_data(TensorData::new(data.clone(), dims), &device);
         for ac in [true, false] {
             let size = [24, 20, 28];
@@ -540,10 +546,8 @@ mod tests {
         let plain = Device::flex();
         let device = Device::flex().autodiff();
         // A batch of 2, odd sizes, more output rows than threads.
-        let dims = [2, 1, 6, 5, 7];
-        let data: Vec<f32> = (0..dims.iter().product::<usize>())
-            .map(|i| (((i * 37) % 23) as f32 - 11.0) * 0.4)
-            .collect();
+        let dims = DIMS;
+        let data = test_cost(0.4);
         for ac in [true, false] {
             let size = [24, 20, 28];
             let g: Vec<f32> = (0..2 * 20 * 28)
@@ -603,10 +607,8 @@ mod tests {
     #[test]
     fn fused_regression_with_prior_equals_the_composition_and_pulls_to_the_hint() {
         let device = Device::flex();
-        let dims = [2, 1, 6, 5, 7];
-        let data: Vec<f32> = (0..dims.iter().product::<usize>())
-            .map(|i| (((i * 37) % 23) as f32 - 11.0) * 0.7)
-            .collect();
+        let dims = DIMS;
+        let data = test_cost(0.7);
         let cost = Tensor::<5>::from_data(TensorData::new(data.clone(), dims), &device);
         let prior = test_prior();
         let size = [24, 20, 28];
@@ -668,10 +670,8 @@ mod tests {
     fn fused_regression_gradient_with_prior_matches_the_composition() {
         let plain = Device::flex();
         let device = Device::flex().autodiff();
-        let dims = [2, 1, 6, 5, 7];
-        let data: Vec<f32> = (0..dims.iter().product::<usize>())
-            .map(|i| (((i * 37) % 23) as f32 - 11.0) * 0.4)
-            .collect();
+        let dims = DIMS;
+        let data = test_cost(0.4);
         let prior = test_prior();
         let size = [24, 20, 28];
         let g: Vec<f32> = (0..2 * 20 * 28)
