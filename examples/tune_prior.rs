@@ -11,6 +11,7 @@
 //! hints; every score is split into the expanded region (tau 15, L 30) and the rest.
 //!
 //!     cargo run --release --example tune_prior -- [SCENES] [--stage 1] [--json]
+//!     cargo run --release --example tune_prior -- [SCENES] --recommended | --weights W.safetensors
 
 use guided_stereo::burn::prelude::*;
 use guided_stereo::data::synthetic::{generate, SyntheticConfig};
@@ -25,6 +26,79 @@ use guided_stereo::{evaluate, Disparity, PsmNetConfig, StereoModel, WeightsSourc
 
 type Cost = (Vec<f32>, [usize; 5]);
 
+/// The three hint sets of a scene: clean 5 %, noisy, LiDAR-like.
+fn hint_sets(gt: &Disparity, seed: u64) -> guided_stereo::Result<[SparseHints; 3]> {
+    let clean = SparseHints::sample_from_gt(gt, 0.05, seed)?;
+    let noisy = HintNoise {
+        sigma: 0.5,
+        outliers: 0.05,
+    }
+    .apply(&clean, valid_range(gt), 192, seed)?;
+    let lidar = HintNoise {
+        sigma: 0.3,
+        outliers: 0.0,
+    }
+    .apply(
+        &HintPattern::Lidar { beams: 32 }.sample(gt, 0.05, seed)?,
+        valid_range(gt),
+        192,
+        seed,
+    )?;
+    Ok([clean, noisy, lidar])
+}
+
+/// The validation scenes: seeds 90000.. (far from every training seed), half weak surfaces,
+/// 256 x 512 like the training crops.
+const SCENES: SyntheticConfig = SyntheticConfig {
+    width: 512,
+    height: 256,
+    min_disp: 4.0,
+    max_disp: 96.0,
+    layers: 8,
+    weak_texture: 0.5,
+};
+
+/// Unguided, paste and the model's own default guidance on each hint set (mean EPE).
+fn score_recorded(model: &StereoModel, scenes: u64, json: bool) -> guided_stereo::Result<()> {
+    let cfg = model.default_guidance(GuidanceConfig::new());
+    let layer = cfg.init(&model.device)?;
+    let mut sums = [[0f64; 3]; 3];
+    for s in 0..scenes {
+        let seed = 90_000 + s;
+        let pair = generate(&SCENES, seed);
+        let gt = &pair.disparity;
+        let unguided = model.predict(&pair.left, &pair.right)?;
+        for (k, hints) in hint_sets(gt, seed)?.iter().enumerate() {
+            let fields = cross_expand(&pair.left.to_rgb8(), hints, cfg.tau as f32, cfg.length)?;
+            let guided = model.predict_guided(&pair.left, &pair.right, hints, &layer, &cfg)?;
+            sums[k][0] += evaluate(&unguided, gt, None)?.epe;
+            sums[k][1] += evaluate(&paste(&unguided, &fields)?, gt, None)?.epe;
+            sums[k][2] += evaluate(&guided, gt, None)?.epe;
+        }
+        eprintln!("scene {seed} done");
+    }
+    let n = scenes as f64;
+    let rows: Vec<_> = ["clean", "noisy", "lidar"]
+        .iter()
+        .zip(sums)
+        .map(|(set, v)| {
+            serde_json::json!({"hints": set, "unguided": v[0] / n, "paste": v[1] / n,
+                "guided": v[2] / n})
+        })
+        .collect();
+    if json {
+        println!(
+            "{}",
+            serde_json::json!({"scenes": scenes, "guidance": cfg, "rows": rows})
+        );
+    } else {
+        for r in &rows {
+            println!("{r}");
+        }
+    }
+    Ok(())
+}
+
 fn main() -> guided_stereo::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let scenes: u64 = args
@@ -34,19 +108,26 @@ fn main() -> guided_stereo::Result<()> {
         .unwrap_or(4);
     let json = args.iter().any(|a| a == "--json");
     let device = Device::flex();
-    let model = StereoModel::load(&PsmNetConfig::new(), WeightsSource::GuidedFs, &device)?;
+    // `--weights FILE`: score another checkpoint (e.g. a fine-tuning run's export) with its
+    // recorded guidance only (`--recommended` does the same for the bundled guided model).
+    let weights = args
+        .windows(2)
+        .find(|w| w[0] == "--weights")
+        .map(|w| std::path::PathBuf::from(&w[1]));
+    let only_recorded = weights.is_some() || args.iter().any(|a| a == "--recommended");
+    let model = match &weights {
+        Some(p) => StereoModel::load(&PsmNetConfig::new(), WeightsSource::File(p), &device)?,
+        None if only_recorded => {
+            StereoModel::load(&PsmNetConfig::new(), WeightsSource::Guided, &device)?
+        }
+        None => StereoModel::load(&PsmNetConfig::new(), WeightsSource::GuidedFs, &device)?,
+    };
+    if only_recorded {
+        return score_recorded(&model, scenes, json);
+    }
     let fs = model.resolve_guidance(GuidanceConfig::new().with_mode(GuidanceMode::Fs));
     let layer = fs.init(&device)?;
-    // Validation scenes: seeds far from every training seed (0..2999), half weak surfaces,
-    // 256 x 512 like the training crops.
-    let gen = SyntheticConfig {
-        width: 512,
-        height: 256,
-        min_disp: 4.0,
-        max_disp: 96.0,
-        layers: 8,
-        weak_texture: 0.5,
-    };
+    let gen = SCENES;
     // The grid, from the command line (`--stage 1`: log-odds x temperature x wide-layer
     // log-odds; default, stage 2: around stage 1's best, the wide layer's reach and the
     // consistency threshold): (log-odds, temperature, wide log-odds, wide tau, wide L).
@@ -92,22 +173,7 @@ fn main() -> guided_stereo::Result<()> {
         let seed = 90_000 + s;
         let pair = generate(&gen, seed);
         let gt = &pair.disparity;
-        let clean = SparseHints::sample_from_gt(gt, 0.05, seed)?;
-        let noisy = HintNoise {
-            sigma: 0.5,
-            outliers: 0.05,
-        }
-        .apply(&clean, valid_range(gt), 192, seed)?;
-        let lidar = HintNoise {
-            sigma: 0.3,
-            outliers: 0.0,
-        }
-        .apply(
-            &HintPattern::Lidar { beams: 32 }.sample(gt, 0.05, seed)?,
-            valid_range(gt),
-            192,
-            seed,
-        )?;
+        let [clean, noisy, lidar] = hint_sets(gt, seed)?;
         let pad = model.check_pair(&pair.left, &pair.right)?;
         let (h, w) = (pair.left.height + pad.top, pair.left.width + pad.right);
         let cost = |hints: Option<&SparseHints>| -> guided_stereo::Result<Cost> {

@@ -88,10 +88,8 @@ pub enum WeightsSource<'a> {
     /// This project's guided checkpoint, embedded in the binary: the official weights
     /// fine-tuned with f^s guidance in the cost volume (see `checkpoints/README.md`).
     GuidedFs,
-    /// The recommended guided model: the guided checkpoint's network with the guidance
-    /// settings this project recommends for it ([`weights::recommended_guidance`]: the hint
-    /// prior before the soft-argmin with its wide layer and the consistency check, tuned on
-    /// generated scenes).
+    /// The recommended guided model, embedded: the guided checkpoint fine-tuned with the hint
+    /// prior before the soft-argmin (see `checkpoints/README.md`); it records its guidance.
     Guided,
     /// A file: burn-native `.safetensors`, a training checkpoint's `model.bpk` (its network
     /// part), or an official PyTorch checkpoint (`.tar`, `.pth`, `.pt`), imported on the fly.
@@ -108,9 +106,6 @@ pub struct StereoModel {
     /// The guidance the weights were trained with (guided checkpoints record it); `None` for
     /// weights trained without guidance, such as the official ones.
     pub trained_guidance: Option<GuidanceConfig>,
-    /// The guidance recommended with these weights when it differs from what they were
-    /// trained with (`WeightsSource::Guided`); [`StereoModel::default_guidance`] prefers it.
-    pub recommended_guidance: Option<GuidanceConfig>,
     /// Inference in strips of rows (less memory, see [`Tiling`]); `None`: the whole image.
     pub tiling: Option<Tiling>,
 }
@@ -172,8 +167,8 @@ impl StereoModel {
             )?,
             WeightsSource::Guided => safetensors(
                 net,
-                weights::GUIDED_FS_SAFETENSORS.to_vec(),
-                Path::new("<embedded psmnet_guided_fs.safetensors>"),
+                weights::GUIDED_SAFETENSORS.to_vec(),
+                Path::new("<embedded psmnet_guided.safetensors>"),
             )?,
             WeightsSource::File(p) if p.extension().is_some_and(|e| e == "bpk") => {
                 (weights::load_training_checkpoint(net, p, device)?, None)
@@ -185,15 +180,10 @@ impl StereoModel {
                 safetensors(net, std::fs::read(p).map_err(|e| Error::io(p, e))?, p)?
             }
         };
-        let recommended_guidance = match weights {
-            WeightsSource::Guided => trained_guidance.clone().map(weights::recommended_guidance),
-            _ => None,
-        };
         Ok(Self {
             net,
             device: device.clone(),
             trained_guidance,
-            recommended_guidance,
             tiling: None,
         })
     }
@@ -208,25 +198,20 @@ impl StereoModel {
         }
     }
 
-    /// The guidance to use with hints when the caller names no mode: the recommended one
-    /// (`--weights guided`), else the one these weights recorded (mode and every
-    /// parameter), else f^s with the paper's parameters; values set in `cfg` win.
+    /// The guidance to use with hints when the caller names no mode: the one these weights
+    /// recorded (mode and every parameter, the hint prior included), else f^s with the
+    /// paper's parameters; values set in `cfg` win.
     pub fn default_guidance(&self, cfg: GuidanceConfig) -> GuidanceConfig {
-        match &self.recommended_guidance {
-            Some(r) => merge_unset(cfg.with_mode(r.mode), r),
-            None => {
-                let mode = self
-                    .trained_guidance
-                    .as_ref()
-                    .map_or(crate::guidance::GuidanceMode::Fs, |t| t.mode);
-                self.resolve_guidance(cfg.with_mode(mode))
-            }
-        }
+        let mode = self
+            .trained_guidance
+            .as_ref()
+            .map_or(crate::guidance::GuidanceMode::Fs, |t| t.mode);
+        self.resolve_guidance(cfg.with_mode(mode))
     }
 
-    /// Whether these weights come with a guidance of their own (recorded or recommended).
+    /// Whether these weights come with a guidance of their own (a guided checkpoint).
     pub fn has_guidance(&self) -> bool {
-        self.recommended_guidance.is_some() || self.trained_guidance.is_some()
+        self.trained_guidance.is_some()
     }
 
     /// The official KITTI 2015 model (stacked hourglass, max_disp 192, align_corners true).

@@ -16,7 +16,7 @@ use burn::store::{
 };
 
 use crate::error::{Error, Result};
-use crate::guidance::{GuidanceConfig, GuidanceMode};
+use crate::guidance::GuidanceConfig;
 use crate::model::{PsmNet, Variant};
 
 /// The converted official KITTI 2015 weights, embedded in the binary (see `checkpoints/`).
@@ -34,57 +34,15 @@ pub const GUIDED_FS_SAFETENSORS: &[u8] = include_bytes!(concat!(
     "/checkpoints/psmnet_guided_fs.safetensors"
 ));
 
-/// The guidance recommended with the guided checkpoint (`--weights guided`): `trained` (what
-/// the file records: f^s and its trained h, w, v, b, kept for `--guidance fs`) with the
-/// recommended mode and the guidance beyond the paper, with
-/// values from a grid search on generated scenes only (`examples/tune_prior.rs`, results in
-/// `docs/results/`): the hint prior before the soft-argmin with its wide layer, and the
-/// hint-consistency check. Values already set in `trained` are kept.
-pub fn recommended_guidance(trained: GuidanceConfig) -> GuidanceConfig {
-    GuidanceConfig {
-        mode: RECOMMENDED.mode,
-        prior_logit: trained.prior_logit.or(Some(RECOMMENDED.logit)),
-        prior_width: trained.prior_width.or(Some(RECOMMENDED.width)),
-        prior_dist: trained.prior_dist.or(Some(RECOMMENDED.dist)),
-        prior_temp: trained.prior_temp.or(Some(RECOMMENDED.temp)),
-        prior_wide_logit: trained.prior_wide_logit.or(Some(RECOMMENDED.wide_logit)),
-        prior_wide_tau: trained.prior_wide_tau.or(Some(RECOMMENDED.wide_tau)),
-        prior_wide_length: trained.prior_wide_length.or(Some(RECOMMENDED.wide_length)),
-        reject: trained.reject.or(Some(RECOMMENDED.reject)),
-        ..trained
-    }
-}
-
-/// The values of [`recommended_guidance`].
-struct Recommended {
-    mode: GuidanceMode,
-    logit: f64,
-    width: f64,
-    dist: f64,
-    temp: f64,
-    wide_logit: f64,
-    wide_tau: f64,
-    wide_length: usize,
-    reject: f64,
-}
-
-/// Chosen on generated scenes (`examples/tune_prior.rs`, 4 held-out scenes, results in
-/// `docs/results/tune_prior_stage{1,2}_4scenes.json`): the setting whose worst ratio over
-/// clean, noisy and LiDAR-like hints (against paste on clean hints, against the better of
-/// paste and unguided on the others) is lowest: 0.30 / 0.33 / 0.54. The volume stays
-/// unmodulated: with the same prior, f^s in the concatenation volume measured 0.224 / 0.619
-/// / 0.630 EPE against 0.164 / 0.669 / 0.548 without it (worst ratio 0.63 against 0.55).
-const RECOMMENDED: Recommended = Recommended {
-    mode: GuidanceMode::None,
-    logit: 40.0,
-    width: 0.5,
-    dist: 30.0,
-    temp: 3.0,
-    wide_logit: 15.0,
-    wide_tau: 40.0,
-    wide_length: 60,
-    reject: 3.0,
-};
+/// The recommended guided model (`--weights guided`): the guided checkpoint above fine-tuned
+/// with the hint prior before the soft-argmin active in its forward, on noisy, outlier and
+/// LiDAR-like hints (`configs/guided_prior_synthetic.toml`); it records that guidance (no
+/// volume modulation, the prior with its wide layer, the consistency check), whose values were
+/// chosen on generated scenes only (`examples/tune_prior.rs`).
+pub const GUIDED_SAFETENSORS: &[u8] = include_bytes!(concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/checkpoints/psmnet_guided.safetensors"
+));
 
 /// Maps an official PSMNet state-dict key (with or without the `module.` prefix of
 /// `nn.DataParallel`) to the burn path of the same tensor.

@@ -102,8 +102,8 @@ fn guided_disparities_match_the_fixture() {
     }
 }
 
-/// The recommended guided model (`--weights guided`: the hint prior before the soft-argmin,
-/// its wide layer and the consistency check) against the simplest thing a user could do
+/// The recommended guided model (`--weights guided`: the checkpoint fine-tuned with the hint
+/// prior before the soft-argmin, its wide layer and the consistency check) against the simplest thing a user could do
 /// instead, pasting the expanded hints over the same network's unguided output, on a crop of
 /// the real Motorcycle pair (held out of training and tuning): clean hints, and noisy hints
 /// with outliers, where paste collapses.
@@ -166,6 +166,8 @@ fn the_recommended_guidance_beats_paste_and_survives_noisy_hints() {
     let unguided = model.predict(&l, &r).unwrap();
     let fields = cross_expand(&l.to_rgb8(), &crop, 15.0, 30).unwrap();
     let manual = paste(&unguided, &fields).unwrap();
+    // `none` is the unguided network although the weights record a prior.
+    assert_eq!(evaluate(&unguided, &gt, None).unwrap(), none.all);
     assert_eq!(evaluate(&manual, &gt, None).unwrap(), pasted.all);
     assert_eq!(
         pasted.outside, none.outside,
