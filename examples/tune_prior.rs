@@ -26,6 +26,24 @@ use guided_stereo::{evaluate, Disparity, PsmNetConfig, StereoModel, WeightsSourc
 
 type Cost = (Vec<f32>, [usize; 5]);
 
+/// The sparse heavy-noise sets of `--recommended` / `--weights`: 1 % and 0.5 % hints with
+/// N(0, 1 px) noise and 10 % outliers (where a consistency check has few neighbours).
+fn sparse_noisy_sets(gt: &Disparity, seed: u64) -> guided_stereo::Result<[SparseHints; 2]> {
+    let noise = HintNoise {
+        sigma: 1.0,
+        outliers: 0.1,
+    };
+    Ok([0.01, 0.005]
+        .map(|p| {
+            SparseHints::sample_from_gt(gt, p, seed)
+                .and_then(|h| noise.apply(&h, valid_range(gt), 192, seed))
+        })
+        .into_iter()
+        .collect::<guided_stereo::Result<Vec<_>>>()?
+        .try_into()
+        .expect("two sets"))
+}
+
 /// The three hint sets of a scene: clean 5 %, noisy, LiDAR-like.
 fn hint_sets(gt: &Disparity, seed: u64) -> guided_stereo::Result<[SparseHints; 3]> {
     let clean = SparseHints::sample_from_gt(gt, 0.05, seed)?;
@@ -60,15 +78,24 @@ const SCENES: SyntheticConfig = SyntheticConfig {
 
 /// Unguided, paste and the model's own default guidance on each hint set (mean EPE).
 fn score_recorded(model: &StereoModel, scenes: u64, json: bool) -> guided_stereo::Result<()> {
-    let cfg = model.default_guidance(GuidanceConfig::new());
+    let mut cfg = model.default_guidance(GuidanceConfig::new());
+    // `--reject-radius R`: compare a fixed radius with the default (adaptive) one.
+    let args: Vec<String> = std::env::args().collect();
+    if let Some(w) = args.windows(2).find(|w| w[0] == "--reject-radius") {
+        cfg.reject_radius = Some(w[1].parse().expect("a radius in px"));
+    }
     let layer = cfg.init(&model.device)?;
-    let mut sums = [[0f64; 3]; 3];
+    let mut sums = [[0f64; 3]; 5];
     for s in 0..scenes {
         let seed = 90_000 + s;
         let pair = generate(&SCENES, seed);
         let gt = &pair.disparity;
         let unguided = model.predict(&pair.left, &pair.right)?;
-        for (k, hints) in hint_sets(gt, seed)?.iter().enumerate() {
+        let sets: Vec<SparseHints> = hint_sets(gt, seed)?
+            .into_iter()
+            .chain(sparse_noisy_sets(gt, seed)?)
+            .collect();
+        for (k, hints) in sets.iter().enumerate() {
             let fields = cross_expand(&pair.left.to_rgb8(), hints, cfg.tau as f32, cfg.length)?;
             let guided = model.predict_guided(&pair.left, &pair.right, hints, &layer, &cfg)?;
             sums[k][0] += evaluate(&unguided, gt, None)?.epe;
@@ -78,14 +105,20 @@ fn score_recorded(model: &StereoModel, scenes: u64, json: bool) -> guided_stereo
         eprintln!("scene {seed} done");
     }
     let n = scenes as f64;
-    let rows: Vec<_> = ["clean", "noisy", "lidar"]
-        .iter()
-        .zip(sums)
-        .map(|(set, v)| {
-            serde_json::json!({"hints": set, "unguided": v[0] / n, "paste": v[1] / n,
+    let rows: Vec<_> = [
+        "clean",
+        "noisy",
+        "lidar",
+        "1% heavy noise",
+        "0.5% heavy noise",
+    ]
+    .iter()
+    .zip(sums)
+    .map(|(set, v)| {
+        serde_json::json!({"hints": set, "unguided": v[0] / n, "paste": v[1] / n,
                 "guided": v[2] / n})
-        })
-        .collect();
+    })
+    .collect();
     if json {
         println!(
             "{}",

@@ -217,7 +217,7 @@ struct GuidanceArgs {
     /// neighbours before expansion (0: off; default: what the checkpoint recorded, else off).
     #[arg(long)]
     reject: Option<f64>,
-    /// Neighbourhood radius in px of --reject (default 10).
+    /// Neighbourhood radius in px of --reject (default: three mean hint spacings, 10 to 60).
     #[arg(long)]
     reject_radius: Option<usize>,
 }

@@ -2,7 +2,8 @@
 //! the hints around it on the same surface is dropped before it can be expanded over a whole
 //! region.
 //!
-//! **Decision**: the neighbours of hint `i` are the hints within `radius` px (Chebyshev)
+//! **Decision**: the neighbours of hint `i` are the hints within `radius` px (Chebyshev; by
+//! default three mean hint spacings, see `GuidanceConfig::consistent_hints`)
 //! whose pixel colour is within the expansion's `tau` of `i`'s (max over R, G, B on 0..255,
 //! as the expansion compares colours: the same surface, most likely). With at least
 //! [`MIN_NEIGHBOURS`] of them, `i` is dropped when `|d_i - median_j d_j| > threshold`. Fewer

@@ -76,6 +76,13 @@ impl std::str::FromStr for GuidanceMode {
     }
 }
 
+/// The consistency check's default radius: three mean hint spacings, 10 to 60 px.
+pub(crate) fn adaptive_radius(hints: &SparseHints) -> usize {
+    let n = hints.count().max(1) as f64;
+    let spacing = ((hints.width * hints.height) as f64 / n).sqrt();
+    (3.0 * spacing).round().clamp(10.0, 60.0) as usize
+}
+
 /// Configuration of the guidance: mode, parameters (full-resolution units) and expansion
 /// settings. Unset parameters take the paper's inference-time values for the mode
 /// ([`GuidanceConfig::resolved`]).
@@ -134,7 +141,8 @@ pub struct GuidanceConfig {
     /// further than this many px from the median of its same-colour neighbours is dropped;
     /// unset or 0: every hint is used.
     pub reject: Option<f64>,
-    /// Neighbourhood radius in px of the consistency check (default 10).
+    /// Neighbourhood radius in px of the consistency check (default: three mean hint
+    /// spacings, 10 to 60 px).
     pub reject_radius: Option<usize>,
 }
 
@@ -187,7 +195,9 @@ impl GuidanceConfig {
     }
 
     /// The hints that pass the consistency check (all of them when it is off), and how many
-    /// were dropped.
+    /// were dropped. The radius is `reject_radius`, or by default three times the mean hint
+    /// spacing (`sqrt(W H / n)`), between 10 and 60 px, so that sparse hints still have
+    /// neighbours to be judged by.
     pub fn consistent_hints<'a>(
         &self,
         left: &RgbImage,
@@ -195,7 +205,7 @@ impl GuidanceConfig {
     ) -> Result<(std::borrow::Cow<'a, SparseHints>, usize)> {
         match self.reject {
             Some(t) if t > 0.0 => {
-                let radius = self.reject_radius.unwrap_or(10);
+                let radius = self.reject_radius.unwrap_or_else(|| adaptive_radius(hints));
                 let (kept, n) =
                     reject_inconsistent(left, hints, t as f32, radius, self.tau as f32)?;
                 Ok((std::borrow::Cow::Owned(kept), n))
@@ -458,6 +468,24 @@ impl GuidanceLayer {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_default_consistency_radius_follows_the_hint_spacing() {
+        let mut h = SparseHints::empty(100, 100);
+        h.data[0] = 1.0;
+        assert_eq!(adaptive_radius(&h), 60, "one hint: the cap");
+        for i in (0..10_000).step_by(4) {
+            h.data[i] = 1.0;
+        }
+        // 2,500 hints on 10,000 px: spacing 2 px, radius at the floor.
+        assert_eq!(adaptive_radius(&h), 10);
+        let mut h = SparseHints::empty(100, 100);
+        for i in (0..10_000).step_by(100) {
+            h.data[i] = 1.0;
+        }
+        // 100 hints: spacing 10 px, three spacings.
+        assert_eq!(adaptive_radius(&h), 30);
+    }
 
     #[test]
     fn constrained_parameters_come_back_into_range_and_stay_trainable() {
