@@ -114,18 +114,16 @@ fn the_recommended_guidance_beats_paste_and_survives_noisy_hints() {
     use guided_stereo::{PsmNetConfig, WeightsSource};
     let device = Device::flex();
     let model = StereoModel::load(&PsmNetConfig::new(), WeightsSource::Guided, &device).unwrap();
-    // What `--weights guided` runs by default, and what it keeps for `--guidance fs`.
+    // What `--weights guided` runs by default: the guidance the file records.
     let rec = model.default_guidance(GuidanceConfig::new());
     assert_eq!(rec.mode, GuidanceMode::None);
     assert_eq!(rec.prior_logit, Some(40.0));
+    assert_eq!(rec.prior_temp, Some(3.0));
+    assert_eq!(rec.prior_wide_logit, Some(15.0));
     assert_eq!(rec.reject, Some(3.0));
-    let fs = model.resolve_guidance(GuidanceConfig::new().with_mode(GuidanceMode::Fs));
-    assert_eq!(
-        (fs.h, fs.w),
-        (Some(10.0), Some(10.0)),
-        "trained f^s parameters"
-    );
-    assert_eq!(fs.prior_logit, None, "f^s alone is what the file recorded");
+    // A value set by the caller wins over the recorded one.
+    let mine = model.default_guidance(GuidanceConfig::new().with_prior_temp(Some(1.0)));
+    assert_eq!(mine.prior_temp, Some(1.0));
 
     let (l, r, hints) = motorcycle();
     let gt = Disparity::read(&data("motorcycle/disp_gt.png")).unwrap();
