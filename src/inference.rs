@@ -214,6 +214,25 @@ impl StereoModel {
         self.trained_guidance.is_some()
     }
 
+    /// Plans memory for an `h x w` pair before the forward ([`crate::memory`]): when the
+    /// whole image would not fit the memory this process may use and no tiling is set, sets
+    /// [`StereoModel::tiling`] to strips that fit (64 rows of overlap) and returns them; an
+    /// input that fits in no strip is an error that says what it needs and what fits. With a
+    /// tiling already set, or the available memory unknown, nothing changes.
+    pub fn fit_memory(&mut self, h: usize, w: usize) -> Result<Option<Tiling>> {
+        if self.tiling.is_some() {
+            return Ok(None);
+        }
+        let Some(available) = crate::memory::available_mib() else {
+            return Ok(None);
+        };
+        let plan = crate::memory::plan((h, w), self.net.max_disp, 64, self.min_size(), available)?;
+        if plan.is_some() {
+            self.tiling = plan;
+        }
+        Ok(plan)
+    }
+
     /// The official KITTI 2015 model (stacked hourglass, max_disp 192, align_corners true).
     pub fn kitti2015(device: &Device) -> Result<Self> {
         Self::load(&PsmNetConfig::new(), WeightsSource::Kitti2015, device)

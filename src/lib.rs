@@ -31,6 +31,7 @@ pub mod image_io;
 pub mod inference;
 pub mod layers;
 pub mod loss;
+pub mod memory;
 pub mod metrics;
 pub mod model;
 pub mod plot;

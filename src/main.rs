@@ -656,7 +656,7 @@ fn infer(a: InferArgs) -> Result<()> {
     }
     let hints = a.guidance.read(&a.camera, a.model.max_disp)?;
     let base = a.guidance.config(GuidanceMode::None);
-    let model = a.model.load()?;
+    let mut model = a.model.load()?;
     let gcfg = match (&hints, a.guidance_mode) {
         (None, _) => base,
         (Some(_), None) => model.default_guidance(base),
@@ -677,6 +677,13 @@ fn infer(a: InferArgs) -> Result<()> {
         bar.set_message(l.display().to_string());
         plan_outputs(out, l, many)?;
         let (li, ri) = read_pair(l, r)?;
+        if let Some(t) = model.fit_memory(li.height, li.width)? {
+            eprintln!(
+                "{}: the whole image would not fit the available memory: running in strips of {} rows (--tile-rows)",
+                l.display(),
+                t.rows
+            );
+        }
         if let (Some(h), Some(path)) = (&hints, &a.guidance.hints) {
             // Named here: the hint file is the one of the wrong size, not the pair.
             h.check_size(li.width, li.height)
@@ -785,7 +792,13 @@ fn eval(a: EvalArgs) -> Result<()> {
     if !guided && !modes.iter().all(unguided_only) {
         bail!("guidance modes need hints: give --hints, --hint-density or --densities");
     }
-    let model = a.model.load()?;
+    let mut model = a.model.load()?;
+    if let Some(t) = model.fit_memory(l.height, l.width)? {
+        eprintln!(
+            "the whole image would not fit the available memory: running in strips of {} rows (--tile-rows)",
+            t.rows
+        );
+    }
     // `guided` only where the weights recorded a guidance (explicitly asked: an error).
     let modes: Vec<EvalMode> = if a.modes.is_empty() && !model.has_guidance() {
         modes

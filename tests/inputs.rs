@@ -548,3 +548,47 @@ fn depth_beyond_the_16_bit_range_is_written_as_no_value_and_reported() {
         "no saturated 65535 values"
     );
 }
+
+/// Memory is planned before the forward (issue 17): an image that would not fit runs in
+/// strips that do, and one that fits in no strip stops with what it needs and what fits.
+#[test]
+fn inputs_too_large_for_the_memory_run_in_strips_or_stop_with_a_plan() {
+    let run = |mib: &str, extra: &[&str]| {
+        let out = Command::new(env!("CARGO_BIN_EXE_guided-stereo"))
+            .env("GUIDED_STEREO_MEMORY_MIB", mib)
+            .args([
+                "infer",
+                "--left",
+                s(&data("motorcycle/left.png")),
+                "--right",
+                s(&data("motorcycle/right.png")),
+                "--json",
+            ])
+            .args(extra)
+            .output()
+            .unwrap();
+        (
+            out.status.code().unwrap_or(-1),
+            String::from_utf8_lossy(&out.stdout).into_owned(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let pfm = dir.path().join("d.pfm");
+    let (code, _, err) = run("600", &["--pfm", s(&pfm)]);
+    assert_eq!(code, 1);
+    assert!(!pfm.exists());
+    assert!(
+        err.contains("741x500") && err.contains("600 MiB") && err.contains("--max-disp 80"),
+        "{err}"
+    );
+    let (code, stdout, err) = run("1200", &["--pfm", s(&pfm)]);
+    assert_eq!(code, 0, "{err}");
+    assert!(err.contains("strips of 144 rows"), "{err}");
+    let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    assert_eq!(v["tile_rows"], 144);
+    // The plan kept the peak within the 80 % of 1200 MiB it planned for.
+    assert!(v["peak_rss_mib"].as_f64().unwrap() < 960.0, "{v}");
+    let d = Disparity::read(&pfm).unwrap();
+    assert_eq!((d.width, d.height), (741, 500));
+}
