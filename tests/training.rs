@@ -496,3 +496,67 @@ fn training_with_the_hint_prior_noise_and_lidar_hints_steps_and_records_the_prio
     let e = bad.validate().unwrap_err().to_string();
     assert!(e.contains("prior_temp"), "{e}");
 }
+
+#[test]
+fn a_diverging_run_stops_naming_the_step_and_terms_and_resumes_from_the_last_good_checkpoint() {
+    // Two good steps, then a step whose update is non-finite (an infinite learning rate: what
+    // a non-finite gradient does to Adam), then a forward that overflows (a rate of 1e30). Each
+    // must stop the run naming the step, write no checkpoint of it, and leave `--resume` to
+    // continue from the last good one.
+    let mut cfg = tiny("");
+    cfg.guidance.learnable = false;
+    cfg.steps = 2;
+    cfg.optim.lr = 1e-4;
+    cfg.checkpoint.every = 1;
+    let dir = tempfile::tempdir().unwrap();
+    let mut t = Trainer::new(cfg.clone(), dir.path(), false).unwrap();
+    t.run(&AtomicBool::new(false), |_| {}).unwrap();
+    let good = weights_of(&t);
+    let ckpts = dir.path().join("checkpoints");
+
+    let mut bad = cfg.clone();
+    bad.steps = 4;
+    bad.optim.lr = f64::INFINITY;
+    let mut t = Trainer::new(bad.clone(), dir.path(), true).unwrap();
+    let e = t
+        .run(&AtomicBool::new(false), |_| {})
+        .unwrap_err()
+        .to_string();
+    println!("{e}");
+    assert!(
+        e.contains("step 3") && e.contains("non-finite") && e.contains("--resume"),
+        "{e}"
+    );
+    assert!(
+        !ckpts.join("step_00000003").exists(),
+        "no checkpoint of the failed step"
+    );
+
+    bad.optim.lr = 1e30;
+    let mut t = Trainer::new(bad, dir.path(), true).unwrap();
+    let e = t
+        .run(&AtomicBool::new(false), |_| {})
+        .unwrap_err()
+        .to_string();
+    println!("{e}");
+    // Step 3 blows the weights up (finite, saved), step 4's forward overflows: named with the
+    // loss terms, and not saved.
+    assert!(
+        e.contains("step 4") && e.contains("head1") && e.contains("head3"),
+        "{e}"
+    );
+    assert!(!ckpts.join("step_00000004").exists());
+
+    // Back to step 2 (the last good one is still there: keep_last 2 kept steps 2 and 3).
+    let mut sane = cfg;
+    sane.steps = 4;
+    std::fs::write(ckpts.join("latest"), "step_00000002").unwrap();
+    let mut r = Trainer::new(sane, dir.path(), true).unwrap();
+    assert_eq!(r.step, 2, "resumes from the last good checkpoint");
+    assert_eq!(weights_of(&r), good);
+    r.run(&AtomicBool::new(false), |_| {}).unwrap();
+    assert_eq!(r.step, 4);
+    for (name, v) in weights_of(&r) {
+        assert!(v.iter().all(|x| x.is_finite()), "{name} is not finite");
+    }
+}

@@ -4,5 +4,9 @@
 pub mod self_supervised;
 pub mod supervised;
 
-pub use self_supervised::{self_supervised_loss, warp_right_to_left, SelfSupervisedWeights};
-pub use supervised::{smooth_l1_masked, supervised_loss, HEAD_WEIGHTS};
+pub use self_supervised::{
+    self_supervised_loss, self_supervised_terms, warp_right_to_left, SelfSupervisedWeights,
+};
+pub use supervised::{
+    smooth_l1_masked, sum_terms, supervised_loss, supervised_terms, HEAD_WEIGHTS,
+};

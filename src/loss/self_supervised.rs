@@ -117,14 +117,32 @@ pub fn self_supervised_loss(
     hints: Option<Tensor<3>>,
     weights: &SelfSupervisedWeights,
 ) -> Tensor<1> {
-    let mut loss = photometric_loss(left.clone(), right, disp.clone(), weights.alpha);
+    super::supervised::sum_terms(self_supervised_terms(left, right, disp, hints, weights))
+}
+
+/// The weighted terms of [`self_supervised_loss`] by name (`photometric`, `smoothness`,
+/// `hints`): what a divergence message reports.
+pub fn self_supervised_terms(
+    left: Tensor<4>,
+    right: Tensor<4>,
+    disp: Tensor<3>,
+    hints: Option<Tensor<3>>,
+    weights: &SelfSupervisedWeights,
+) -> Vec<(String, Tensor<1>)> {
+    let mut terms = vec![(
+        "photometric".to_string(),
+        photometric_loss(left.clone(), right, disp.clone(), weights.alpha),
+    )];
     if weights.smoothness > 0.0 {
-        loss = loss + smoothness_loss(disp.clone(), left) * weights.smoothness;
+        terms.push((
+            "smoothness".into(),
+            smoothness_loss(disp.clone(), left) * weights.smoothness,
+        ));
     }
     if let (Some(h), true) = (hints, weights.hints > 0.0) {
         let m = h.clone().greater_elem(0.0).float();
         let l1 = ((disp - h).abs() * m.clone()).sum() / m.sum().clamp_min(1.0);
-        loss = loss + l1 * weights.hints;
+        terms.push(("hints".into(), l1 * weights.hints));
     }
-    loss
+    terms
 }

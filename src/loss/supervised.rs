@@ -22,6 +22,16 @@ pub fn smooth_l1_masked(pred: Tensor<3>, gt: Tensor<3>, mask: Tensor<3>) -> Tens
 /// hourglass, one for basic, which gets weight 1). `gt` `[B, H, W]` with invalid pixels at 0;
 /// the mask is `0 < gt < max_disp` (official KITTI fine-tuning and SceneFlow rules combined).
 pub fn supervised_loss(preds: &[Tensor<3>], gt: Tensor<3>, max_disp: usize) -> Tensor<1> {
+    sum_terms(supervised_terms(preds, gt, max_disp))
+}
+
+/// The terms of [`supervised_loss`], weighted, by name (`head1`.. for the stacked hourglass,
+/// `head` for basic): what a divergence message reports.
+pub fn supervised_terms(
+    preds: &[Tensor<3>],
+    gt: Tensor<3>,
+    max_disp: usize,
+) -> Vec<(String, Tensor<1>)> {
     let mask = gt
         .clone()
         .greater_elem(0.0)
@@ -32,13 +42,29 @@ pub fn supervised_loss(preds: &[Tensor<3>], gt: Tensor<3>, max_disp: usize) -> T
     } else {
         &[1.0]
     };
-    let mut total: Option<Tensor<1>> = None;
-    for (p, &w) in preds.iter().zip(weights) {
-        let term = smooth_l1_masked(p.clone(), gt.clone(), mask.clone()).mul_scalar(w);
-        total = Some(match total {
-            Some(t) => t + term,
-            None => term,
-        });
-    }
-    total.expect("at least one prediction")
+    preds
+        .iter()
+        .zip(weights)
+        .enumerate()
+        .map(|(i, (p, &w))| {
+            let name = if preds.len() == 1 {
+                "head".to_string()
+            } else {
+                format!("head{}", i + 1)
+            };
+            (
+                name,
+                smooth_l1_masked(p.clone(), gt.clone(), mask.clone()).mul_scalar(w),
+            )
+        })
+        .collect()
+}
+
+/// The sum of loss terms.
+pub fn sum_terms(terms: Vec<(String, Tensor<1>)>) -> Tensor<1> {
+    terms
+        .into_iter()
+        .map(|(_, t)| t)
+        .reduce(|a, b| a + b)
+        .expect("at least one term")
 }

@@ -31,7 +31,7 @@ use crate::guidance::{
     hint_prior, quarter_fields, GuidanceConfig, HintPrior, QuarterFields, SparseHints,
 };
 use crate::inference::{image_tensor, raw_tensor, Padding};
-use crate::loss::{self_supervised_loss, supervised_loss};
+use crate::loss::{self_supervised_terms, sum_terms, supervised_terms};
 use crate::metrics::{evaluate, Metrics};
 pub use crate::model::GuidedPsmNet;
 use crate::weights;
@@ -254,12 +254,15 @@ impl Trainer {
                 &std::fs::read_to_string(dir.join("state.json")).map_err(|e| Error::io(&dir, e))?,
             )
             .map_err(|e| err(&dir.join("state.json"), e))?;
+            // `steps` and `[optim]` may change on resume (a longer run; a lower rate after a
+            // divergence), nothing else.
             let mut cfg_check = state.config.clone();
             cfg_check.steps = cfg.steps;
+            cfg_check.optim = cfg.optim.clone();
             if cfg_check != cfg {
                 return Err(Error::bad_file(
                     &dir,
-                    "the checkpoint was made with a different config (only `steps` may change on resume)",
+                    "the checkpoint was made with a different config (only `steps` and `[optim]` may change on resume)",
                 ));
             }
             load_model_bpk(&mut model, &dir.join("model.bpk"))?;
@@ -430,8 +433,8 @@ impl Trainer {
         })
     }
 
-    /// The loss of one batch (differentiable).
-    fn loss(&self, b: Batch) -> Result<Tensor<1>> {
+    /// The loss terms of one batch by name (differentiable; the loss is their sum).
+    fn loss(&self, b: Batch) -> Result<Vec<(String, Tensor<1>)>> {
         let m = &self.model;
         let weights = m.guidance.weights(&b.fields, m.net.levels(), &self.device);
         let hook = |v: Tensor<5>| match weights {
@@ -440,8 +443,8 @@ impl Trainer {
         };
         let preds = m.net.forward_guided(b.left, b.right, true, hook, b.prior);
         Ok(match self.cfg.loss.kind {
-            LossKind::Supervised => supervised_loss(&preds, b.gt, m.net.max_disp),
-            LossKind::SelfSupervised => self_supervised_loss(
+            LossKind::Supervised => supervised_terms(&preds, b.gt, m.net.max_disp),
+            LossKind::SelfSupervised => self_supervised_terms(
                 b.left_raw,
                 b.right_raw,
                 preds.last().expect("a prediction").clone(),
@@ -458,29 +461,67 @@ impl Trainer {
         let mut total = 0.0;
         for micro in 0..acc as u64 {
             let batch = self.batch(self.step, micro)?;
-            let loss = self.loss(batch)?.div_scalar(acc as f32);
-            total += loss.clone().into_scalar::<f32>() as f64;
+            let terms = self.loss(batch)?;
+            let values: Vec<(String, f64)> = terms
+                .iter()
+                .map(|(n, t)| {
+                    (
+                        n.clone(),
+                        t.clone().into_scalar::<f32>() as f64 / acc as f64,
+                    )
+                })
+                .collect();
+            let loss = sum_terms(terms).div_scalar(acc as f32);
+            let value = loss.clone().into_scalar::<f32>() as f64;
+            if !value.is_finite() {
+                // Divergence: stop before the backward, name the step and the terms.
+                let list: Vec<String> = values.iter().map(|(n, v)| format!("{n} {v}")).collect();
+                return Err(self.diverged(format!(
+                    "the loss is {value} ({}{})",
+                    list.join(", "),
+                    if acc > 1 {
+                        format!(", micro-batch {}", micro + 1)
+                    } else {
+                        String::new()
+                    }
+                )));
+            }
+            total += value;
             let grads = GradientsParams::from_grads(loss.backward(), &self.model);
             accum.accumulate(&self.model, grads);
         }
         Ok((total, accum.grads()))
     }
 
+    /// The error of a diverged step: what happened, that nothing was written, how to go on.
+    fn diverged(&self, what: String) -> Error {
+        Error::invalid(
+            "training",
+            format!(
+                "step {}: {what}; the step is not taken and no checkpoint is written: \
+                 `train --resume` continues from the last checkpoint in {} (lower optim.lr \
+                 if it happens again)",
+                self.step + 1,
+                self.out.join("checkpoints").display()
+            ),
+        )
+    }
+
     /// One optimiser step (with gradient accumulation); returns its log line.
     pub fn step_once(&mut self) -> Result<StepLog> {
         let t = Instant::now();
         let (total, grads) = self.gradients()?;
-        if !total.is_finite() {
-            return Err(Error::invalid(
-                "training",
-                format!("loss became {total} at step {}", self.step + 1),
-            ));
-        }
         let lr = self.cfg.optim.lr_at(self.step);
         // Module clones share their tensors; the step returns the updated module.
         let mut model = self.optim.step(lr, self.model.clone(), grads);
         // Projected step: guidance parameters back into their valid range.
         model.guidance = model.guidance.constrained();
+        // A non-finite gradient shows as non-finite weights: never kept, never saved.
+        if let Some(name) = first_non_finite(&model) {
+            return Err(self.diverged(format!(
+                "the update made {name} non-finite (a non-finite gradient; loss {total})"
+            )));
+        }
         self.model = model;
         self.step += 1;
         Ok(StepLog {
@@ -668,6 +709,39 @@ impl Trainer {
         plot_curves(&metrics, &self.out.join("curves.png"))?;
         Ok(())
     }
+}
+
+/// The path of the first parameter of `model` with a NaN or infinite value, if any.
+fn first_non_finite(model: &GuidedPsmNet) -> Option<String> {
+    struct Finder {
+        path: Vec<String>,
+        found: Option<String>,
+    }
+    impl burn::module::ModuleVisitor for Finder {
+        fn enter_module(&mut self, name: &str, _container_type: &str) {
+            self.path.push(name.to_string());
+        }
+        fn exit_module(&mut self, _name: &str, _container_type: &str) {
+            self.path.pop();
+        }
+        fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+            if self.found.is_some() {
+                return;
+            }
+            let t = param.val();
+            let bad = t.clone().is_nan().any().into_scalar::<bool>()
+                || t.is_inf().any().into_scalar::<bool>();
+            if bad {
+                self.found = Some(self.path.join("."));
+            }
+        }
+    }
+    let mut f = Finder {
+        path: Vec::new(),
+        found: None,
+    };
+    model.visit(&mut f);
+    f.found
 }
 
 fn mean_metrics(ms: &[Metrics]) -> Metrics {
