@@ -121,7 +121,7 @@ mod tests {
             .unwrap()
             .expect("strips");
         assert_eq!(t.overlap, 64);
-        assert!(t.rows >= 16 && t.rows % 16 == 0, "{t:?}");
+        assert!(t.rows >= 16 && t.rows.is_multiple_of(16), "{t:?}");
         assert!(forward_mib(t.rows + 128, 752, 192) <= 0.8 * 1200.0);
         assert!(
             forward_mib(t.rows + 128 + 16, 752, 192) > 0.8 * 1200.0,
