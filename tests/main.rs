@@ -1,9 +1,11 @@
 //! Integration tests (one binary to keep link time down on 2 cores):
 //! - `parity`: against outputs of the official PyTorch code (`tests/fixtures/`);
 //! - `inputs`: bad input gives clear errors, through the library and the CLI;
+//! - `fuzz`: bounded mutation fuzzing of every parser of outside data;
 //! - `wgpu` (feature `wgpu`): burn-wgpu gives the disparities of burn-flex.
 
 mod common;
+mod fuzz;
 mod gradients;
 mod guidance;
 mod inputs;
