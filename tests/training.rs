@@ -4,6 +4,7 @@
 
 use std::path::Path;
 use std::sync::atomic::AtomicBool;
+use std::time::{Duration, Instant};
 
 use guided_stereo::burn::module::{Module, ModuleVisitor, Param};
 use guided_stereo::burn::optim::GradientsParams;
@@ -559,4 +560,136 @@ fn a_diverging_run_stops_naming_the_step_and_terms_and_resumes_from_the_last_goo
     for (name, v) in weights_of(&r) {
         assert!(v.iter().all(|x| x.is_finite()), "{name} is not finite");
     }
+}
+
+/// `guided-stereo train` on `cfg` in `out` (resuming when a checkpoint exists), as a child.
+fn spawn_train(config: &Path, out: &Path) -> std::process::Child {
+    let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_guided-stereo"));
+    c.args([
+        "train",
+        "--config",
+        config.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
+    if out.join("checkpoints/latest").is_file() {
+        c.arg("--resume");
+    }
+    c.stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap()
+}
+
+/// The exported weights of a run's step (the export is deterministic).
+fn exported(out: &Path, step: u64) -> Vec<u8> {
+    let file = out.join("export.safetensors");
+    guided_stereo::train::export_checkpoint(
+        &out.join(format!("checkpoints/step_{step:08}")),
+        &file,
+    )
+    .unwrap();
+    std::fs::read(file).unwrap()
+}
+
+#[test]
+fn sigkill_at_random_moments_then_resume_ends_with_the_weights_of_an_uninterrupted_run() {
+    // 12 kills (SIGKILL, no chance to save) at seeded random moments: during steps, during
+    // checkpoint writes (a checkpoint every step: model, Adam state, state, `latest`), during
+    // start-up; each time the run resumes from what is on disk.
+    let mut cfg = tiny("");
+    cfg.steps = 20;
+    cfg.checkpoint.every = 1;
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("tiny.toml");
+    std::fs::write(&config, toml::to_string(&cfg).unwrap()).unwrap();
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    assert!(spawn_train(&config, &a).wait().unwrap().success());
+    let started = Instant::now();
+    let mut rng = guided_stereo::guidance::hints::SplitMix64(11);
+    let (mut kills, mut in_write, mut finished) = (0, 0, false);
+    while kills < 12 {
+        let mut child = spawn_train(&config, &b);
+        let delay = 150 + rng.next_u64() % 1000;
+        std::thread::sleep(Duration::from_millis(delay));
+        if child.try_wait().unwrap().is_some() {
+            finished = true;
+            break;
+        }
+        child.kill().unwrap();
+        child.wait().unwrap();
+        kills += 1;
+        // A temporary checkpoint folder left behind: that kill hit a checkpoint write.
+        let ckpts = b.join("checkpoints");
+        if std::fs::read_dir(&ckpts).is_ok_and(|d| {
+            d.flatten()
+                .any(|e| e.file_name().to_string_lossy().starts_with(".tmp-"))
+        }) {
+            // (the next start removes it, so each kill is counted on its own).
+            in_write += 1;
+        }
+    }
+    if !finished {
+        assert!(
+            spawn_train(&config, &b).wait().unwrap().success(),
+            "the last resume finishes"
+        );
+    }
+    println!(
+        "{kills} kills ({in_write} during a checkpoint write) in {:?}",
+        started.elapsed()
+    );
+    assert!(kills >= 10, "only {kills} kills before the run finished");
+    assert!(in_write >= 1, "no kill hit a checkpoint write");
+    let left: Vec<_> = std::fs::read_dir(b.join("checkpoints"))
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with(".tmp-"))
+        .collect();
+    assert!(left.is_empty(), "no temporary folder left: {left:?}");
+    assert_eq!(
+        exported(&a, 20),
+        exported(&b, 20),
+        "same weights as the uninterrupted run"
+    );
+}
+
+#[test]
+fn a_full_disk_during_a_checkpoint_write_is_an_error_and_the_previous_checkpoint_survives() {
+    let mut cfg = tiny("");
+    cfg.steps = 2;
+    cfg.checkpoint.every = 1;
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("tiny.toml");
+    std::fs::write(&config, toml::to_string(&cfg).unwrap()).unwrap();
+    let out = dir.path().join("run");
+    assert!(spawn_train(&config, &out).wait().unwrap().success());
+    let before = exported(&out, 2);
+    // Step 3 with files limited to 1 MiB (RLIMIT_FSIZE; SIGXFSZ ignored so that the write
+    // fails with EFBIG instead of killing the process): the checkpoint write fails.
+    cfg.steps = 3;
+    std::fs::write(&config, toml::to_string(&cfg).unwrap()).unwrap();
+    let bin = env!("CARGO_BIN_EXE_guided-stereo");
+    let o = std::process::Command::new("bash")
+        .arg("-c")
+        .arg(format!(
+            "trap '' XFSZ; ulimit -f 1024; exec '{bin}' train --config '{}' --out '{}' --resume",
+            config.display(),
+            out.display()
+        ))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("step_00000003") && err.contains("model.bpk"),
+        "{err}"
+    );
+    // The previous checkpoint is intact, `latest` still names it, and it loads.
+    let latest = std::fs::read_to_string(out.join("checkpoints/latest")).unwrap();
+    assert_eq!(latest.trim(), "step_00000002");
+    assert_eq!(exported(&out, 2), before);
+    let t = Trainer::new(cfg, &out, true).unwrap();
+    assert_eq!(t.step, 2);
 }

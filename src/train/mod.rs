@@ -247,6 +247,15 @@ impl Trainer {
         let mut optim = adam.init();
         let (mut step, mut best_epe) = (0, None);
         let latest = out.join("checkpoints/latest");
+        // Temporary folders of checkpoint writes that a killed process left behind are
+        // incomplete by construction (a checkpoint exists only once renamed): removed.
+        if let Ok(entries) = std::fs::read_dir(out.join("checkpoints")) {
+            for e in entries.flatten() {
+                if e.file_name().to_string_lossy().starts_with(".tmp-") {
+                    let _ = std::fs::remove_dir_all(e.path());
+                }
+            }
+        }
         if resume && latest.is_file() {
             let name = std::fs::read_to_string(&latest).map_err(|e| Error::io(&latest, e))?;
             let dir = out.join("checkpoints").join(name.trim());
