@@ -89,6 +89,50 @@ pub fn plan(
     }))
 }
 
+/// MiB per crop pixel of one training sample at 192 levels: the measured peak of a training
+/// step at 256x512, batch 1 (README "Speed": 3309 MiB), less [`BASE_MIB`], per pixel.
+const TRAIN_PER_PX_MIB: f64 = (3309.0 - BASE_MIB) / (256.0 * 512.0);
+
+/// Estimated peak memory (MiB, margin included) of one training step: `batch` crops of
+/// `h x w` with `max_disp` levels (gradient accumulation does not add to it).
+pub fn train_step_mib(h: usize, w: usize, max_disp: usize, batch: usize) -> f64 {
+    MARGIN * (BASE_MIB + TRAIN_PER_PX_MIB * (h * w * batch) as f64 * max_disp as f64 / 192.0)
+}
+
+/// Checks before training that a step fits `available` MiB, or says what it needs and what
+/// would fit (the batch size, else the crop).
+pub fn check_training(
+    crop: [usize; 2],
+    max_disp: usize,
+    batch: usize,
+    available: f64,
+) -> Result<()> {
+    let need = train_step_mib(crop[0], crop[1], max_disp, batch);
+    let budget = BUDGET * available;
+    if need <= budget {
+        return Ok(());
+    }
+    let fits_batch = (1..batch)
+        .rev()
+        .find(|&b| train_step_mib(crop[0], crop[1], max_disp, b) <= budget);
+    let hint = match fits_batch {
+        Some(b) => format!(
+            "batch_size {b} (with accumulation {} for the same batch)",
+            batch.div_ceil(b)
+        ),
+        None => "a smaller data.crop or model.max_disp".into(),
+    };
+    Err(Error::invalid(
+        "memory",
+        format!(
+            "a training step on {batch} crop(s) of {}x{} with max_disp {max_disp} needs about \
+             {need:.0} MiB, but {available:.0} MiB are available (of which {BUDGET} may be \
+             planned for; GUIDED_STEREO_MEMORY_MIB overrides MemAvailable): use {hint}",
+            crop[1], crop[0]
+        ),
+    ))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -110,6 +154,27 @@ mod tests {
         }
         // Half the levels, a bit over half the pixel part.
         assert!(forward_mib(512, 752, 96) < 0.6 * forward_mib(512, 752, 192));
+    }
+
+    #[test]
+    fn training_that_does_not_fit_says_what_would() {
+        // The measured step (256x512, batch 1) is covered by the estimate.
+        let one = train_step_mib(256, 512, 192, 1);
+        assert!((3309.0..1.2 * 3309.0).contains(&one), "{one}");
+        check_training([256, 512], 192, 1, 24_000.0).unwrap();
+        // Batch 4 in 10 GiB: batch 2 fits, with accumulation 2.
+        let e = check_training([256, 512], 192, 4, 10_240.0)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("batch_size 2") && e.contains("accumulation 2"),
+            "{e}"
+        );
+        // Nothing fits at batch 1 in 2 GiB: a smaller crop or max_disp.
+        let e = check_training([256, 512], 192, 1, 2048.0)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("512x256") && e.contains("data.crop"), "{e}");
     }
 
     #[test]

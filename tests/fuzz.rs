@@ -5,7 +5,7 @@
 //! `Err` without panicking, within a time bound and without a large allocation (a header that
 //! claims 10^6 x 10^6 pixels must be refused before anything is allocated).
 //!
-//! `GUIDED_STEREO_FUZZ_ITERS` sets the mutations per target (default 200: a few seconds in CI);
+//! `GUIDED_STEREO_FUZZ_ITERS` sets the mutations per seed (default 1500: about 15 s in CI);
 //! the closing notes report long runs.
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
@@ -23,7 +23,7 @@ fn iters() -> usize {
     std::env::var("GUIDED_STEREO_FUZZ_ITERS")
         .ok()
         .and_then(|v| v.parse().ok())
-        .unwrap_or(200)
+        .unwrap_or(1500)
 }
 
 /// One seeded mutation of `seed`.
@@ -161,7 +161,7 @@ fn fuzz_checkpoint_readers() {
     let guided = guided_stereo::weights::GUIDED_SAFETENSORS;
     // The header (JSON with metadata and offsets) is where parsing happens: mutate a copy of
     // the first 4 KiB followed by the rest.
-    let n = iters().min(60);
+    let n = iters();
     let mut rng = SplitMix64(7);
     let head = 4096.min(guided.len());
     let t = Instant::now();

@@ -219,6 +219,16 @@ impl Trainer {
     /// Starts a run in `out`, or resumes the latest checkpoint there when `resume`.
     pub fn new(cfg: TrainConfig, out: &Path, resume: bool) -> Result<Self> {
         cfg.validate()?;
+        // Memory before anything is read or written (`crate::memory`).
+        if let Some(available) = crate::memory::available_mib() {
+            crate::memory::check_training(
+                cfg.data.crop,
+                cfg.model.max_disp,
+                cfg.data.batch_size,
+                available,
+            )?;
+        }
+
         let plain = cfg.backend.device()?;
         let device = plain.clone().autodiff();
         let train = cfg.data.train.open()?;
