@@ -582,6 +582,18 @@ fn spawn_train(config: &Path, out: &Path) -> std::process::Child {
         .unwrap()
 }
 
+/// `tiny` with `steps` and a checkpoint every step, written as a TOML file for the CLI in a
+/// fresh folder: (folder, config file, config).
+fn tiny_on_disk(steps: u64) -> (tempfile::TempDir, std::path::PathBuf, TrainConfig) {
+    let mut cfg = tiny("");
+    cfg.steps = steps;
+    cfg.checkpoint.every = 1;
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("tiny.toml");
+    std::fs::write(&config, toml::to_string(&cfg).unwrap()).unwrap();
+    (dir, config, cfg)
+}
+
 /// The exported weights of a run's step (the export is deterministic).
 fn exported(out: &Path, step: u64) -> Vec<u8> {
     let file = out.join("export.safetensors");
@@ -598,12 +610,7 @@ fn sigkill_at_random_moments_then_resume_ends_with_the_weights_of_an_uninterrupt
     // 12 kills (SIGKILL, no chance to save) at seeded random moments: during steps, during
     // checkpoint writes (a checkpoint every step: model, Adam state, state, `latest`), during
     // start-up; each time the run resumes from what is on disk.
-    let mut cfg = tiny("");
-    cfg.steps = 20;
-    cfg.checkpoint.every = 1;
-    let dir = tempfile::tempdir().unwrap();
-    let config = dir.path().join("tiny.toml");
-    std::fs::write(&config, toml::to_string(&cfg).unwrap()).unwrap();
+    let (dir, config, _) = tiny_on_disk(20);
     let (a, b) = (dir.path().join("a"), dir.path().join("b"));
     assert!(spawn_train(&config, &a).wait().unwrap().success());
     let started = Instant::now();
@@ -657,12 +664,7 @@ fn sigkill_at_random_moments_then_resume_ends_with_the_weights_of_an_uninterrupt
 
 #[test]
 fn a_full_disk_during_a_checkpoint_write_is_an_error_and_the_previous_checkpoint_survives() {
-    let mut cfg = tiny("");
-    cfg.steps = 2;
-    cfg.checkpoint.every = 1;
-    let dir = tempfile::tempdir().unwrap();
-    let config = dir.path().join("tiny.toml");
-    std::fs::write(&config, toml::to_string(&cfg).unwrap()).unwrap();
+    let (dir, config, mut cfg) = tiny_on_disk(2);
     let out = dir.path().join("run");
     assert!(spawn_train(&config, &out).wait().unwrap().success());
     let before = exported(&out, 2);
