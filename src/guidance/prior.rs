@@ -17,10 +17,11 @@
 //! network's logit gap between its own mode and the hint's level is below `T · λ` the output
 //! moves to the hint, sharpened by the network's own distribution; where the network is surer
 //! than that (an outlier hint, a region that leaked across a depth edge) it keeps its answer.
-//! The temperature `T` is there because PSMNet's distributions are far from calibrated:
-//! measured on generated scenes, a network that is wrong by many pixels still puts its mode
-//! tens of logits above the true level, so without `T > 1` no finite gain lets good hints
-//! through on weak textures (see `examples/tune_prior.rs`). `dist` is the pixel's distance
+//! The temperature `T` is there because PSMNet's distributions are far from calibrated: on
+//! weakly textured generated scenes a network that is wrong by pixels still puts its mode tens
+//! of logits above the true level. Measured there (`examples/tune_prior.rs --stage 1`, 4
+//! scenes, clean 5 % hints, EPE inside the expanded region; paste 0.079): `T = 1` 0.79 / 0.24 /
+//! 0.21 at log-odds 20 / 40 / 80, `T = 3` 0.12, `T = 10` 0.09. `dist` is the pixel's distance
 //! to its hint (the expansion's), so confidence falls off away from the anchor. `σ`, `v` and
 //! `dist` are full-resolution px; the output levels are full-resolution disparities, so `μ`
 //! is the hint itself. Softplus keeps the term finite for any `λ`.
