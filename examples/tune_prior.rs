@@ -249,7 +249,7 @@ fn main() -> guided_stereo::Result<()> {
             add(format!("{set}|unguided"), split(&unguided)?);
             for &reject in rejects {
                 let cfg = fs.clone().with_reject(Some(reject));
-                let (kept, _) = cfg.consistent_hints(&pair.left, hints)?;
+                let kept = cfg.consistent_hints(&pair.left, hints)?;
                 let guided = cost(Some(&kept))?;
                 add(
                     format!("{set}|fs|reject {reject}"),

@@ -39,6 +39,11 @@ impl EvalMode {
             Self::Guided => "guided",
         }
     }
+
+    /// Whether the row needs the unguided prediction (`none` is it, `paste` builds on it).
+    pub fn needs_unguided(self) -> bool {
+        matches!(self, Self::Paste | Self::Net(GuidanceMode::None))
+    }
 }
 
 impl std::str::FromStr for EvalMode {
@@ -176,9 +181,7 @@ pub fn evaluate_modes(
     hints.check_size(left.width, left.height)?;
     let fields = cross_expand(&left.to_rgb8(), hints, base.tau as f32, base.length)?;
     let split = Split::new(gt, hints, &fields);
-    let needs_plain = modes
-        .iter()
-        .any(|&m| matches!(m, EvalMode::Paste | EvalMode::Net(GuidanceMode::None)));
+    let needs_plain = modes.iter().any(|m| m.needs_unguided());
     let computed;
     let plain = match (unguided, needs_plain) {
         (Some(u), _) => Some(u),

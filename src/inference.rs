@@ -280,11 +280,24 @@ impl StereoModel {
         volume_hook: impl FnOnce(Tensor<5>) -> Tensor<5>,
     ) -> Result<Disparity> {
         let pad = self.check_pair(left, right)?;
+        self.run(left, right, pad, volume_hook, None)
+    }
+
+    /// The forward on a checked pair: padding, the network with the volume hook and the hint
+    /// prior, crop back.
+    fn run(
+        &self,
+        left: &RgbImage,
+        right: &RgbImage,
+        pad: Padding,
+        volume_hook: impl FnOnce(Tensor<5>) -> Tensor<5>,
+        prior: Option<Arc<crate::guidance::HintPrior>>,
+    ) -> Result<Disparity> {
         let l = image_tensor(left, pad, &self.device);
         let r = image_tensor(right, pad, &self.device);
         let disp = self
             .net
-            .forward_with(l, r, false, volume_hook)
+            .forward_guided(l, r, false, volume_hook, prior)
             .pop()
             .expect("one head");
         crop_prediction(disp, pad, left.height, left.width)
@@ -312,7 +325,7 @@ impl StereoModel {
     ) -> Result<Disparity> {
         hints.check_size(left.width, left.height)?;
         // The consistency check sees the whole image's hints, also when tiled.
-        let (hints, _) = config.consistent_hints(left, hints)?;
+        let hints = config.consistent_hints(left, hints)?;
         let hints = hints.as_ref();
         match self.tiling {
             Some(t) => {
@@ -341,18 +354,11 @@ impl StereoModel {
         let q = quarter_fields(left, hints, config, pad)?;
         let weights = layer.weights(&[q], self.net.levels(), &self.device);
         let prior = hint_prior(left, hints, config, pad)?.map(Arc::new);
-        let l = image_tensor(left, pad, &self.device);
-        let r = image_tensor(right, pad, &self.device);
         let hook = |v: Tensor<5>| match weights {
             Some(w) => v * w,
             None => v,
         };
-        let disp = self
-            .net
-            .forward_guided(l, r, false, hook, prior)
-            .pop()
-            .expect("one head");
-        crop_prediction(disp, pad, left.height, left.width)
+        self.run(left, right, pad, hook, prior)
     }
 
     /// The prediction (guided when `guidance` is given) in horizontal strips of `tiling.rows`

@@ -529,109 +529,127 @@ fn output_for(target: &Path, input: &Path, many: bool, ext: &str) -> Result<Path
     Ok(target.join(format!("{stem}.{ext}")))
 }
 
+/// One output file of `infer`.
+#[derive(Clone, Copy, PartialEq)]
+enum Output {
+    /// `--out`: KITTI 16-bit PNG.
+    Kitti,
+    /// `--pfm`.
+    Pfm,
+    /// `--color`.
+    Color,
+    /// `--depth`, PNG or PFM by its extension.
+    Depth { png: bool },
+}
+
+impl Output {
+    fn flag(self) -> &'static str {
+        match self {
+            Self::Kitti => "--out",
+            Self::Pfm => "--pfm",
+            Self::Color => "--color",
+            Self::Depth { .. } => "--depth",
+        }
+    }
+}
+
 /// The files the outputs of `input` go to, or an error when two of them would be the same
 /// file (they would overwrite each other): checked before the network runs.
-fn plan_outputs(
-    out: &OutputArgs,
-    input: &Path,
-    many: bool,
-) -> Result<Vec<(&'static str, PathBuf)>> {
-    let png = |t: &Path| t.extension().is_some_and(|e| e.eq_ignore_ascii_case("png"));
-    let depth_ext = if out.depth.as_deref().is_some_and(png) {
-        "png"
-    } else {
-        "pfm"
-    };
-    let planned: Vec<(&str, PathBuf)> = [
-        ("--out", out.out.as_deref(), "png"),
-        ("--pfm", out.pfm.as_deref(), "pfm"),
-        ("--color", out.color.as_deref(), "png"),
-        ("--depth", out.depth.as_deref(), depth_ext),
+fn plan_outputs(out: &OutputArgs, input: &Path, many: bool) -> Result<Vec<(Output, PathBuf)>> {
+    let png = out
+        .depth
+        .as_deref()
+        .is_some_and(|t| t.extension().is_some_and(|e| e.eq_ignore_ascii_case("png")));
+    let planned: Vec<(Output, PathBuf)> = [
+        (Output::Kitti, out.out.as_deref(), "png"),
+        (Output::Pfm, out.pfm.as_deref(), "pfm"),
+        (Output::Color, out.color.as_deref(), "png"),
+        (
+            Output::Depth { png },
+            out.depth.as_deref(),
+            if png { "png" } else { "pfm" },
+        ),
     ]
     .into_iter()
-    .filter_map(|(flag, t, ext)| t.map(|t| (flag, t, ext)))
-    .map(|(flag, t, ext)| Ok((flag, output_for(t, input, many, ext)?)))
+    .filter_map(|(o, t, ext)| t.map(|t| (o, t, ext)))
+    .map(|(o, t, ext)| Ok((o, output_for(t, input, many, ext)?)))
     .collect::<Result<_>>()?;
-    for (i, (fa, pa)) in planned.iter().enumerate() {
-        if let Some((fb, _)) = planned[..i].iter().find(|(_, pb)| pb == pa) {
+    for (i, (oa, pa)) in planned.iter().enumerate() {
+        if let Some((ob, _)) = planned[..i].iter().find(|(_, pb)| pb == pa) {
             bail!(
-                "{}: {fb} and {fa} would both write this file; give them different paths or directories",
-                pa.display()
+                "{}: {} and {} would both write this file; give them different paths or directories",
+                pa.display(),
+                ob.flag(),
+                oa.flag()
             );
         }
     }
     Ok(planned)
 }
 
+/// Writes `disp` to the files [`plan_outputs`] chose; returns their paths.
 fn write_outputs(
     disp: &Disparity,
     out: &OutputArgs,
     cam: &CameraArgs,
-    input: &Path,
-    many: bool,
+    planned: Vec<(Output, PathBuf)>,
 ) -> Result<Vec<PathBuf>> {
-    let mut written = Vec::new();
-    plan_outputs(out, input, many)?;
-    if let Some(t) = &out.out {
-        let p = output_for(t, input, many, "png")?;
-        disp.write_kitti_png(&p)?;
-        written.push(p);
-    }
-    if let Some(t) = &out.pfm {
-        let p = output_for(t, input, many, "pfm")?;
-        disp.write_pfm(&p)?;
-        written.push(p);
-    }
-    if let Some(t) = &out.color {
-        let p = output_for(t, input, many, "png")?;
-        disp.write_color(&p, None)?;
-        written.push(p);
-    }
-    if let (Some(t), Some(f), Some(b)) = (&out.depth, cam.focal, cam.baseline) {
-        let is_png = t.extension().is_some_and(|e| e.eq_ignore_ascii_case("png"));
-        let p = output_for(t, input, many, if is_png { "png" } else { "pfm" })?;
-        let depth = disp.to_depth(f, b, cam.doffs);
-        if is_png {
-            // 16-bit PNG: a depth beyond 65535 / depth_scale does not fit. Decision: such
-            // pixels are written as 0, "no value" (as KITTI's maps mark missing depth), and
-            // the count is reported on stderr, never a silently saturated 65535.
-            let limit = 65535.0 / out.depth_scale;
-            let beyond = depth
-                .data
-                .iter()
-                .filter(|z| z.is_finite() && **z > limit)
-                .count();
-            if beyond > 0 {
-                eprintln!(
-                    "{}: {beyond} pixels deeper than {limit:.3} (the 16-bit range at \
-                     --depth-scale {}) written as 0 = no value; use a PFM output for all of them",
-                    p.display(),
-                    out.depth_scale
-                );
+    for (o, p) in &planned {
+        match *o {
+            Output::Kitti => disp.write_kitti_png(p)?,
+            Output::Pfm => disp.write_pfm(p)?,
+            Output::Color => disp.write_color(p, None)?,
+            Output::Depth { png } => {
+                // clap requires --focal and --baseline with --depth.
+                let (Some(f), Some(b)) = (cam.focal, cam.baseline) else {
+                    bail!("--depth needs --focal and --baseline");
+                };
+                let depth = disp.to_depth(f, b, cam.doffs);
+                if png {
+                    write_depth_png(&depth, out.depth_scale, p)?;
+                } else {
+                    depth.write_pfm(p)?;
+                }
             }
-            let scaled = Disparity::new(
-                depth.width,
-                depth.height,
-                depth
-                    .data
-                    .iter()
-                    .map(|&z| {
-                        if z.is_finite() && z <= limit {
-                            z * out.depth_scale / 256.0
-                        } else {
-                            f32::NAN
-                        }
-                    })
-                    .collect(),
-            )?;
-            // write_kitti_png multiplies by 256: the stored value is z * depth_scale.
-            scaled.write_kitti_png(&p)?;
-        } else {
-            depth.write_pfm(&p)?;
         }
-        written.push(p);
     }
-    Ok(written)
+    Ok(planned.into_iter().map(|(_, p)| p).collect())
+}
+
+/// A depth map as a 16-bit PNG of `z * scale`. A depth beyond 65535 / `scale` does not fit.
+/// Decision: such pixels are written as 0, "no value" (as KITTI's maps mark missing depth),
+/// and the count is reported on stderr, never a silently saturated 65535.
+fn write_depth_png(depth: &Disparity, scale: f32, p: &Path) -> Result<()> {
+    let limit = 65535.0 / scale;
+    let beyond = depth
+        .data
+        .iter()
+        .filter(|z| z.is_finite() && **z > limit)
+        .count();
+    if beyond > 0 {
+        eprintln!(
+            "{}: {beyond} pixels deeper than {limit:.3} (the 16-bit range at \
+             --depth-scale {scale}) written as 0 = no value; use a PFM output for all of them",
+            p.display()
+        );
+    }
+    let scaled = Disparity::new(
+        depth.width,
+        depth.height,
+        depth
+            .data
+            .iter()
+            .map(|&z| {
+                if z.is_finite() && z <= limit {
+                    z * scale / 256.0
+                } else {
+                    f32::NAN
+                }
+            })
+            .collect(),
+    )?;
+    // write_kitti_png multiplies by 256: the stored value is z * scale.
+    Ok(scaled.write_kitti_png(p)?)
 }
 
 fn infer(a: InferArgs) -> Result<()> {
@@ -675,7 +693,7 @@ fn infer(a: InferArgs) -> Result<()> {
     };
     for (l, r) in lefts.iter().zip(&rights) {
         bar.set_message(l.display().to_string());
-        plan_outputs(out, l, many)?;
+        let planned = plan_outputs(out, l, many)?;
         let (li, ri) = read_pair(l, r)?;
         if let Some(t) = model.fit_memory(li.height, li.width)? {
             eprintln!(
@@ -696,7 +714,7 @@ fn infer(a: InferArgs) -> Result<()> {
         }
         .with_context(|| format!("pair {} / {}", l.display(), r.display()))?;
         let secs = t.elapsed().as_secs_f64();
-        let written = write_outputs(&disp, out, &a.camera, l, many)?;
+        let written = write_outputs(&disp, out, &a.camera, planned)?;
         if a.json {
             println!(
                 "{}",
@@ -772,7 +790,8 @@ fn eval(a: EvalArgs) -> Result<()> {
     };
     noise.validate()?;
     // Parameters are checked before the network runs.
-    a.guidance.config(GuidanceMode::None).validate()?;
+    let base = a.guidance.config(GuidanceMode::None);
+    base.validate()?;
     let unguided_only = |m: &EvalMode| *m == EvalMode::Net(GuidanceMode::None);
     let modes = if !a.modes.is_empty() {
         a.modes.clone()
@@ -808,7 +827,6 @@ fn eval(a: EvalArgs) -> Result<()> {
     } else {
         modes
     };
-    let base = a.guidance.config(GuidanceMode::None);
     let pair = (&l, &r, &gt);
 
     let hints_at = |p: f64| -> Result<SparseHints> {
@@ -874,19 +892,27 @@ fn sweep(
                 .expect("template"),
         )
     };
-    // The unguided prediction does not depend on the density: run it once.
-    let t = Instant::now();
-    let unguided = model.predict(pair.0, pair.1)?;
-    let unguided = (unguided, t.elapsed().as_secs_f64());
+    // The unguided prediction does not depend on the density: run it once, if a row uses it.
+    let unguided = if modes.iter().any(|m| m.needs_unguided()) {
+        let t = Instant::now();
+        let disp = model.predict(pair.0, pair.1)?;
+        Some((disp, t.elapsed().as_secs_f64()))
+    } else {
+        None
+    };
     for &p in &a.densities {
         let hints = hints_at(p)?;
-        for &m in modes {
-            bar.set_message(format!("{} at {:.1} %", m.name(), p * 100.0));
-            let rec = evaluate_modes(model, pair, &hints, &[m], base, Some(p), Some(&unguided))?
-                .remove(0);
-            records.push(rec);
-            bar.inc(1);
-        }
+        bar.set_message(format!("{:.1} %", p * 100.0));
+        records.extend(evaluate_modes(
+            model,
+            pair,
+            &hints,
+            modes,
+            base,
+            Some(p),
+            unguided.as_ref(),
+        )?);
+        bar.inc(modes.len() as u64);
     }
     bar.finish_and_clear();
     let series: Vec<Series> = modes

@@ -336,23 +336,27 @@ fn softmax_levels(
         let bottom = (1.0 - lx) * p[y1 * w4 + x0] + lx * p[y1 * w4 + x1];
         *c = (1.0 - ly) * top + ly * bottom;
     }
+    let mut max = f32::NEG_INFINITY;
     for (f, &(k0, k1, l)) in fine.iter_mut().zip(dt) {
         *f = (1.0 - l) * coarse[k0] + l * coarse[k1];
+        max = max.max(*f);
     }
-    // The hint prior: logits / T plus the prior's term (crate::guidance::prior).
+    // The hint prior: logits / T plus the prior's term (crate::guidance::prior); only pixels
+    // with a prior pay for the second pass.
     let mut slope = 1.0;
-    if let Some((p, i)) = prior {
-        if let Some((lo, hi, mu, lg)) = p.span(i, fine.len()) {
-            slope = 1.0 / p.temp;
-            if slope != 1.0 {
-                fine.iter_mut().for_each(|f| *f *= slope);
-            }
-            for (level, f) in fine.iter_mut().enumerate().take(hi).skip(lo) {
+    if let Some((lo, hi, mu, lg, p)) = prior.and_then(|(p, i)| {
+        p.span(i, fine.len())
+            .map(|(lo, hi, mu, lg)| (lo, hi, mu, lg, p))
+    }) {
+        slope = 1.0 / p.temp;
+        for (level, f) in fine.iter_mut().enumerate() {
+            *f *= slope;
+            if (lo..hi).contains(&level) {
                 *f += p.term(level, mu, lg);
             }
         }
+        max = fine.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     }
-    let max = fine.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     let (mut num, mut den) = (0f32, 0f32);
     for (level, f) in fine.iter_mut().enumerate() {
         *f = (*f - max).exp();

@@ -194,23 +194,22 @@ impl GuidanceConfig {
         }
     }
 
-    /// The hints that pass the consistency check (all of them when it is off), and how many
-    /// were dropped. The radius is `reject_radius`, or by default three times the mean hint
+    /// The hints that pass the consistency check (all of them when it is off). The radius is `reject_radius`, or by default three times the mean hint
     /// spacing (`sqrt(W H / n)`), between 10 and 60 px, so that sparse hints still have
     /// neighbours to be judged by.
     pub fn consistent_hints<'a>(
         &self,
         left: &RgbImage,
         hints: &'a SparseHints,
-    ) -> Result<(std::borrow::Cow<'a, SparseHints>, usize)> {
+    ) -> Result<std::borrow::Cow<'a, SparseHints>> {
         match self.reject {
             Some(t) if t > 0.0 => {
                 let radius = self.reject_radius.unwrap_or_else(|| adaptive_radius(hints));
-                let (kept, n) =
+                let (kept, _) =
                     reject_inconsistent(left, hints, t as f32, radius, self.tau as f32)?;
-                Ok((std::borrow::Cow::Owned(kept), n))
+                Ok(std::borrow::Cow::Owned(kept))
             }
-            _ => Ok((std::borrow::Cow::Borrowed(hints), 0)),
+            _ => Ok(std::borrow::Cow::Borrowed(hints)),
         }
     }
 
@@ -250,6 +249,7 @@ impl GuidanceConfig {
         for (name, v) in [
             ("prior_wide_logit", self.prior_wide_logit),
             ("prior_wide_tau", self.prior_wide_tau),
+            ("reject", self.reject),
         ] {
             if let Some(v) = v {
                 if !v.is_finite() || v < 0.0 {
@@ -258,14 +258,6 @@ impl GuidanceConfig {
                         format!("{v} (must be finite and >= 0)"),
                     ));
                 }
-            }
-        }
-        if let Some(r) = self.reject {
-            if !r.is_finite() || r < 0.0 {
-                return Err(Error::invalid(
-                    "guidance parameter reject",
-                    format!("{r} (must be finite and >= 0)"),
-                ));
             }
         }
         self.prior_params().validate()

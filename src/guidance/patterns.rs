@@ -4,6 +4,7 @@
 
 use std::str::FromStr;
 
+use crate::data::unit;
 use crate::disparity::Disparity;
 use crate::error::{Error, Result};
 use crate::guidance::hints::{SparseHints, SplitMix64};
@@ -73,11 +74,6 @@ impl std::fmt::Display for HintPattern {
             Self::Grid { cols, rows } => write!(f, "grid:{cols}x{rows}"),
         }
     }
-}
-
-/// A uniform draw in `[0, 1)`.
-fn unit(rng: &mut SplitMix64) -> f64 {
-    (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64
 }
 
 /// A standard normal draw (Box-Muller).

@@ -31,7 +31,7 @@
 //! (other backends); gradients reach the cost volume through the posterior.
 
 use crate::error::{Error, Result};
-use crate::guidance::fields::{GuidanceFields, NO_DIST2};
+use crate::guidance::fields::GuidanceFields;
 
 /// `ln` of the largest term the kernels leave out (softplus(x) < 1e-8 for x below this):
 /// levels farther than the radius where the term falls below it are skipped.
@@ -114,15 +114,10 @@ pub struct HintPrior {
 
 impl HintPrior {
     /// The prior of a batch from its full-resolution guidance fields (already padded like
-    /// the images), or `None` when the prior is off or no pixel is guided.
-    pub fn from_fields(fields: &[GuidanceFields], p: &PriorParams) -> Option<Self> {
-        Self::from_layers(fields, None, p)
-    }
-
-    /// [`HintPrior::from_fields`] with a second, wider expansion (`wide`, larger colour
-    /// threshold and arms: the "wide layer") whose pixels outside the first expansion get a
-    /// weaker prior, log-odds `wide_logit` instead of `λ`. Pixels that neither expansion
-    /// reaches keep the network's output.
+    /// the images), or `None` when the prior is off or no pixel is guided. `wide`: a second,
+    /// wider expansion (larger colour threshold and arms: the "wide layer") whose pixels
+    /// outside the first expansion get a weaker prior, log-odds `wide_logit` instead of `λ`.
+    /// Pixels that neither expansion reaches keep the network's output.
     pub fn from_layers(
         fields: &[GuidanceFields],
         wide: Option<(&[GuidanceFields], f64)>,
@@ -144,10 +139,8 @@ impl HintPrior {
             let wf = wide.map(|(wf, logit)| (&wf[b], logit));
             for (i, (&d, &d2)) in f.disp.iter().zip(&f.dist2).enumerate() {
                 let (d, d2, logit) = match wf {
-                    _ if d2 != NO_DIST2 && d > 0.0 => (d, d2, p.logit),
-                    Some((wf, logit)) if wf.dist2[i] != NO_DIST2 && wf.disp[i] > 0.0 => {
-                        (wf.disp[i], wf.dist2[i], logit)
-                    }
+                    _ if f.in_region(i) => (d, d2, p.logit),
+                    Some((wf, logit)) if wf.in_region(i) => (wf.disp[i], wf.dist2[i], logit),
                     _ => {
                         mu.push(0.0);
                         log_gain.push(f32::NEG_INFINITY);
@@ -288,14 +281,15 @@ mod tests {
 
     #[test]
     fn log_gain_falls_with_distance_and_is_absent_outside_regions() {
-        let prior = HintPrior::from_fields(&[fields()], &params(40.0)).expect("guided pixels");
+        let prior =
+            HintPrior::from_layers(&[fields()], None, &params(40.0)).expect("guided pixels");
         assert_eq!(prior.guided_px(), 2);
         assert_eq!(prior.log_gain[1], 40.0);
         // dist² = 9, v = 3: 40 - 9 / 18.
         assert!((prior.log_gain[6] - 39.5).abs() < 1e-5);
         assert!(!prior.has_prior(0));
         assert!(
-            HintPrior::from_fields(&[fields()], &params(0.0)).is_none(),
+            HintPrior::from_layers(&[fields()], None, &params(0.0)).is_none(),
             "off"
         );
     }
@@ -319,7 +313,7 @@ mod tests {
 
     #[test]
     fn a_batch_stacks_images_and_leaves_the_unguided_ones_alone() {
-        let one = HintPrior::from_fields(&[fields()], &params(40.0)).unwrap();
+        let one = HintPrior::from_layers(&[fields()], None, &params(40.0)).unwrap();
         let b = HintPrior::stack(vec![None, Some(one.clone())], 2, 4).unwrap();
         assert_eq!((b.batch, b.mu.len()), (2, 16));
         assert!((0..8).all(|i| !b.has_prior(i)));
@@ -329,7 +323,7 @@ mod tests {
 
     #[test]
     fn span_covers_every_non_negligible_level_and_the_term_is_finite() {
-        let prior = HintPrior::from_fields(&[fields()], &params(200.0)).unwrap();
+        let prior = HintPrior::from_layers(&[fields()], None, &params(200.0)).unwrap();
         let (lo, hi, mu, lg) = prior.span(1, 192).unwrap();
         assert_eq!(mu, 10.0);
         for l in 0..192 {

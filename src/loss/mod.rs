@@ -7,6 +7,15 @@ pub mod supervised;
 pub use self_supervised::{
     self_supervised_loss, self_supervised_terms, warp_right_to_left, SelfSupervisedWeights,
 };
-pub use supervised::{
-    smooth_l1_masked, sum_terms, supervised_loss, supervised_terms, HEAD_WEIGHTS,
-};
+pub use supervised::{smooth_l1_masked, supervised_loss, supervised_terms, HEAD_WEIGHTS};
+
+use burn::prelude::*;
+
+/// The sum of loss terms.
+pub fn sum_terms(terms: Vec<(String, Tensor<1>)>) -> Tensor<1> {
+    terms
+        .into_iter()
+        .map(|(_, t)| t)
+        .reduce(|a, b| a + b)
+        .expect("at least one term")
+}

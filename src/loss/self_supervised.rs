@@ -117,7 +117,7 @@ pub fn self_supervised_loss(
     hints: Option<Tensor<3>>,
     weights: &SelfSupervisedWeights,
 ) -> Tensor<1> {
-    super::supervised::sum_terms(self_supervised_terms(left, right, disp, hints, weights))
+    super::sum_terms(self_supervised_terms(left, right, disp, hints, weights))
 }
 
 /// The weighted terms of [`self_supervised_loss`] by name (`photometric`, `smoothness`,

@@ -22,7 +22,7 @@ pub fn smooth_l1_masked(pred: Tensor<3>, gt: Tensor<3>, mask: Tensor<3>) -> Tens
 /// hourglass, one for basic, which gets weight 1). `gt` `[B, H, W]` with invalid pixels at 0;
 /// the mask is `0 < gt < max_disp` (official KITTI fine-tuning and SceneFlow rules combined).
 pub fn supervised_loss(preds: &[Tensor<3>], gt: Tensor<3>, max_disp: usize) -> Tensor<1> {
-    sum_terms(supervised_terms(preds, gt, max_disp))
+    super::sum_terms(supervised_terms(preds, gt, max_disp))
 }
 
 /// The terms of [`supervised_loss`], weighted, by name (`head1`.. for the stacked hourglass,
@@ -58,13 +58,4 @@ pub fn supervised_terms(
             )
         })
         .collect()
-}
-
-/// The sum of loss terms.
-pub fn sum_terms(terms: Vec<(String, Tensor<1>)>) -> Tensor<1> {
-    terms
-        .into_iter()
-        .map(|(_, t)| t)
-        .reduce(|a, b| a + b)
-        .expect("at least one term")
 }

@@ -36,10 +36,10 @@ use crate::metrics::{evaluate, Metrics};
 pub use crate::model::GuidedPsmNet;
 use crate::weights;
 
-/// A prepared batch.
 /// One training sample with its hints, 1/4 fields and hint prior.
 type TrainItem = (Sample, SparseHints, QuarterFields, Option<HintPrior>);
 
+/// A prepared batch.
 struct Batch {
     left: Tensor<4>,
     right: Tensor<4>,
@@ -333,7 +333,7 @@ impl Trainer {
         let mut s = random_crop(&full, h, w, &mut rng)?;
         photometric(&mut s, cfg.data.photometric, &mut rng);
         let hints = self.hints_for(&s, &mut rng)?;
-        let (hints, _) = self.gcfg.consistent_hints(&s.left, &hints)?;
+        let hints = self.gcfg.consistent_hints(&s.left, &hints)?;
         let hints = hints.into_owned();
         let pad = Padding { top: 0, right: 0 };
         let q = quarter_fields(&s.left, &hints, &self.gcfg, pad)?;
@@ -481,20 +481,14 @@ impl Trainer {
         for micro in 0..acc as u64 {
             let batch = self.batch(self.step, micro)?;
             let terms = self.loss(batch)?;
-            let values: Vec<(String, f64)> = terms
-                .iter()
-                .map(|(n, t)| {
-                    (
-                        n.clone(),
-                        t.clone().into_scalar::<f32>() as f64 / acc as f64,
-                    )
-                })
-                .collect();
-            let loss = sum_terms(terms).div_scalar(acc as f32);
+            let loss = sum_terms(terms.clone()).div_scalar(acc as f32);
             let value = loss.clone().into_scalar::<f32>() as f64;
             if !value.is_finite() {
                 // Divergence: stop before the backward, name the step and the terms.
-                let list: Vec<String> = values.iter().map(|(n, v)| format!("{n} {v}")).collect();
+                let list: Vec<String> = terms
+                    .into_iter()
+                    .map(|(n, t)| format!("{n} {}", t.into_scalar::<f32>() as f64 / acc as f64))
+                    .collect();
                 return Err(self.diverged(format!(
                     "the loss is {value} ({}{})",
                     list.join(", "),
@@ -594,7 +588,7 @@ impl Trainer {
                     Some(h) => h.clone(),
                     None => SparseHints::sample_from_gt(gt, mid, self.cfg.seed ^ i as u64)?,
                 };
-                let (hints, _) = self.gcfg.consistent_hints(&s.left, &hints)?;
+                let hints = self.gcfg.consistent_hints(&s.left, &hints)?;
                 let q = quarter_fields(&s.left, &hints, &self.gcfg, pad)?;
                 let w = model
                     .guidance
