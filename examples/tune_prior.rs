@@ -15,13 +15,13 @@
 
 use guided_stereo::burn::prelude::*;
 use guided_stereo::data::synthetic::{generate, SyntheticConfig};
-use guided_stereo::evaluation::paste;
+use guided_stereo::eval::paste;
 use guided_stereo::guidance::patterns::{valid_range, HintNoise, HintPattern};
 use guided_stereo::guidance::{
     cross_expand, hint_prior, quarter_fields, GuidanceConfig, GuidanceMode, HintPrior, SparseHints,
 };
 use guided_stereo::inference::{crop_prediction, image_tensor};
-use guided_stereo::regression::regress_fused;
+use guided_stereo::net::regression::regress_fused;
 use guided_stereo::{evaluate, Disparity, PsmNetConfig, StereoModel, WeightsSource};
 
 type Cost = (Vec<f32>, [usize; 5]);
@@ -84,7 +84,8 @@ fn score_recorded(model: &StereoModel, scenes: u64, json: bool) -> guided_stereo
     if let Some(w) = args.windows(2).find(|w| w[0] == "--reject-radius") {
         cfg.reject_radius = Some(w[1].parse().expect("a radius in px"));
     }
-    let layer = cfg.init(&model.device)?;
+    let guidance = model.guidance(cfg)?;
+    let cfg = &guidance.config;
     let mut sums = [[0f64; 3]; 5];
     for s in 0..scenes {
         let seed = 90_000 + s;
@@ -97,7 +98,7 @@ fn score_recorded(model: &StereoModel, scenes: u64, json: bool) -> guided_stereo
             .collect();
         for (k, hints) in sets.iter().enumerate() {
             let fields = cross_expand(&pair.left.to_rgb8(), hints, cfg.tau as f32, cfg.length)?;
-            let guided = model.predict_guided(&pair.left, &pair.right, hints, &layer, &cfg)?;
+            let guided = model.predict_guided(&pair.left, &pair.right, hints, &guidance)?;
             sums[k][0] += evaluate(&unguided, gt, None)?.epe;
             sums[k][1] += evaluate(&paste(&unguided, &fields)?, gt, None)?.epe;
             sums[k][2] += evaluate(&guided, gt, None)?.epe;
@@ -158,8 +159,8 @@ fn main() -> guided_stereo::Result<()> {
     if only_recorded {
         return score_recorded(&model, scenes, json);
     }
-    let fs = model.resolve_guidance(GuidanceConfig::new().with_mode(GuidanceMode::Fs));
-    let layer = fs.init(&device)?;
+    let guidance = model.guidance(GuidanceConfig::new().with_mode(GuidanceMode::Fs))?;
+    let (fs, layer) = (&guidance.config, &guidance.layer);
     let gen = SCENES;
     // The grid, from the command line (`--stage 1`: log-odds x temperature x wide-layer
     // log-odds; default, stage 2: around stage 1's best, the wide layer's reach and the
@@ -215,7 +216,7 @@ fn main() -> guided_stereo::Result<()> {
             let (fl, fr) = model.net.features(l, r);
             let mut v = model.net.cost_volume(fl, fr);
             if let Some(hints) = hints {
-                let q = quarter_fields(&pair.left, hints, &fs, pad)?;
+                let q = quarter_fields(&pair.left, hints, fs, pad)?;
                 if let Some(wv) = layer.weights(&[q], model.net.levels(), &device) {
                     v = v * wv;
                 }

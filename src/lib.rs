@@ -2,48 +2,43 @@
 //!
 //! Deep stereo matching with sparse depth guidance on [burn]: PSMNet (Chang & Chen, CVPR
 //! 2018) that loads the official PyTorch checkpoints and reproduces their disparities on CPU,
-//! with a library API and a CLI around it.
+//! with guidance inside the cost volume (Poggi et al. 2019; sparsity expansion, `f`, `f^s`)
+//! and a hint prior before the soft-argmin, a library API and a CLI around it.
 //!
-//! Where to find each concept:
-//! - [`feature`]: the shared 2-D feature extractor with SPP;
-//! - [`cost_volume`]: the concatenation volume (guidance acts on it before `dres0`);
-//! - [`hourglass`]: 3-D aggregation (stacked hourglass and the basic variant);
-//! - [`regression`]: trilinear upsampling, softmax and soft-argmin;
-//! - [`model`]: the network and its configuration;
-//! - [`weights`]: official-checkpoint import and burn-native weights;
-//! - [`inference`]: preprocessing, padding and [`StereoModel`];
-//! - [`guidance`]: sparse hints, sparsity expansion and the enhancement layer;
-//! - [`disparity`], [`image_io`], [`metrics`], [`evaluation`], [`plot`]: file formats,
-//!   metrics, paper-style tables and plots.
+//! The map (`ARCHITECTURE.md` has the whole of it), lower layers first; a module uses only
+//! modules above it in this list:
+//! - [`error`], [`rng`], [`device`]: the error type, the seeded generator, backend choice;
+//! - [`io`]: images, disparity maps and their formats, atomic writes, plots;
+//! - `kernels` (crate-internal): the CPU kernels and the one instruction-set decision;
+//! - [`guidance`]: hints, sparsity expansion, guidance fields, the enhancement layer, the
+//!   hint prior, and the one [`guidance::GuidanceConfig`];
+//! - [`net`]: the network (features, cost volume, hourglasses, regression) and its weights;
+//! - [`inference`]: [`StereoModel`]: preprocessing, guided prediction, tiling, memory;
+//! - [`eval`]: metrics and the comparison of guidance modes;
+//! - [`data`], [`train`]: datasets, synthetic scenes, losses and the trainer;
+//! - `cli` (feature `cli`): the command-line tool, one file per subcommand.
 
-pub mod bench;
-pub mod conv3d;
-pub mod cost_volume;
 pub mod data;
 pub mod device;
-pub mod disparity;
 pub mod error;
-pub mod evaluation;
-pub mod feature;
+pub mod eval;
 pub mod guidance;
-pub mod hourglass;
-pub mod image_io;
 pub mod inference;
-pub mod layers;
-pub mod loss;
-pub mod memory;
-pub mod metrics;
-pub mod model;
-pub mod plot;
-pub mod regression;
+pub mod io;
+pub(crate) mod kernels;
+pub mod net;
+pub mod rng;
 pub mod train;
-pub mod weights;
+
+#[cfg(feature = "cli")]
+pub mod cli;
 
 pub use burn;
 pub use device::Backend;
-pub use disparity::Disparity;
 pub use error::{Error, Result};
-pub use image_io::{read_pair, read_rgb, RgbImage};
+pub use eval::{evaluate, Metrics};
+pub use guidance::{Guidance, GuidanceConfig, GuidanceMode, SparseHints};
 pub use inference::{HintGuidance, StereoModel, Tiling, WeightsSource};
-pub use metrics::{evaluate, Metrics};
-pub use model::{PsmNet, PsmNetConfig, Variant};
+pub use io::disparity::Disparity;
+pub use io::image::{read_pair, read_rgb, RgbImage};
+pub use net::{PsmNet, PsmNetConfig, Variant};

@@ -13,7 +13,7 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use guided_stereo::burn::prelude::*;
-use guided_stereo::guidance::hints::SplitMix64;
+use guided_stereo::rng::SplitMix64;
 use guided_stereo::guidance::SparseHints;
 use guided_stereo::{Disparity, PsmNetConfig, Variant};
 
@@ -67,7 +67,7 @@ fn mutate(seed: &[u8], rng: &mut SplitMix64) -> Vec<u8> {
 /// large allocation. Returns the number of executions.
 fn fuzz(name: &str, seeds: &[Vec<u8>], parse: impl Fn(&[u8])) -> usize {
     let mut rng = SplitMix64(0xF022 ^ name.len() as u64);
-    let start_rss = guided_stereo::bench::peak_rss_mib().unwrap_or(0.0);
+    let start_rss = guided_stereo::inference::memory::peak_rss_mib().unwrap_or(0.0);
     let mut runs = 0;
     for seed in seeds {
         // The seed itself, then its mutations.
@@ -92,7 +92,7 @@ fn fuzz(name: &str, seeds: &[Vec<u8>], parse: impl Fn(&[u8])) -> usize {
             runs += 1;
         }
     }
-    let grown = guided_stereo::bench::peak_rss_mib().unwrap_or(0.0) - start_rss;
+    let grown = guided_stereo::inference::memory::peak_rss_mib().unwrap_or(0.0) - start_rss;
     assert!(
         grown < 1024.0,
         "{name}: the peak memory grew by {grown:.0} MiB"
@@ -144,7 +144,7 @@ fn fuzz_image_disparity_and_hint_readers() {
         },
     );
     fuzz("png image", &[rgb_png, small_png.clone()], |b| {
-        let _ = guided_stereo::image_io::decode_rgb(b.to_vec(), Path::new("i.png"));
+        let _ = guided_stereo::io::image::decode_rgb(b.to_vec(), Path::new("i.png"));
     });
     // A header that claims 10^6 x 10^6 pixels is refused before any allocation.
     let mut huge = Vec::from(&b"Pf\n1000000 1000000\n-1.0\n"[..]);
@@ -158,7 +158,7 @@ fn fuzz_image_disparity_and_hint_readers() {
 #[test]
 fn fuzz_checkpoint_readers() {
     let device = Device::flex();
-    let guided = guided_stereo::weights::GUIDED_SAFETENSORS;
+    let guided = guided_stereo::net::weights::GUIDED_SAFETENSORS;
     // The header (JSON with metadata and offsets) is where parsing happens: mutate a copy of
     // the first 4 KiB followed by the rest.
     let n = iters();
@@ -169,10 +169,10 @@ fn fuzz_checkpoint_readers() {
         let mut b = mutate(&guided[..head], &mut rng);
         b.extend_from_slice(&guided[head..]);
         let r = catch_unwind(AssertUnwindSafe(|| {
-            let _ = guided_stereo::weights::read_trained_guidance(&b, Path::new("w.safetensors"));
+            let _ = guided_stereo::net::weights::read_trained_guidance(&b, Path::new("w.safetensors"));
             let net = PsmNetConfig::new().init(&device).unwrap();
             let _ =
-                guided_stereo::weights::load_safetensors_bytes(net, b, Path::new("w.safetensors"));
+                guided_stereo::net::weights::load_safetensors_bytes(net, b, Path::new("w.safetensors"));
         }));
         assert!(r.is_ok(), "safetensors: panic on mutation {i}");
     }
@@ -194,7 +194,7 @@ fn fuzz_checkpoint_readers() {
             .with_spp_pools([8, 4, 2, 1])
             .init(&Device::flex())
             .unwrap();
-        let _ = guided_stereo::weights::import_pytorch(net, &p);
+        let _ = guided_stereo::net::weights::import_pytorch(net, &p);
     });
 }
 

@@ -80,9 +80,10 @@ fn guided_disparities_match_the_fixture() {
         (GuidanceMode::Fs, "disp_fs", 3.839332839517762),
         (GuidanceMode::Gsm, "disp_gsm", 1.8302062548716052),
     ] {
-        let cfg = GuidanceConfig::new().with_mode(mode);
-        let layer = cfg.init(&device).unwrap();
-        let disp = model.predict_guided(&l, &r, &hints, &layer, &cfg).unwrap();
+        let guidance = model
+            .guidance(GuidanceConfig::new().with_mode(mode))
+            .unwrap();
+        let disp = model.predict_guided(&l, &r, &hints, &guidance).unwrap();
         let (max, mean, _) = diff(&disp.data, &read_tensor("guidance.safetensors", name).1);
         let m = evaluate(&disp, &gt, None).unwrap();
         println!(
@@ -109,7 +110,7 @@ fn guided_disparities_match_the_fixture() {
 /// with outliers, where paste collapses.
 #[test]
 fn the_recommended_guidance_beats_paste_and_survives_noisy_hints() {
-    use guided_stereo::evaluation::{evaluate_modes, paste, EvalMode};
+    use guided_stereo::eval::{evaluate_modes, paste, EvalMode};
     use guided_stereo::guidance::patterns::{valid_range, HintNoise};
     use guided_stereo::{PsmNetConfig, WeightsSource};
     let device = Device::flex();

@@ -3,7 +3,7 @@
 
 use guided_stereo::burn::prelude::*;
 use guided_stereo::inference::{image_tensor, Padding};
-use guided_stereo::loss::supervised_loss;
+use guided_stereo::train::loss::supervised_loss;
 use guided_stereo::{
     evaluate, read_pair, Disparity, PsmNet, PsmNetConfig, StereoModel, WeightsSource,
 };
@@ -137,7 +137,7 @@ fn train_step_loss_and_gradients() {
     );
     let grads = loss.backward();
     let guidance_free = match &net.aggregation {
-        guided_stereo::hourglass::Aggregation::Stacked(s) => s,
+        guided_stereo::net::hourglass::Aggregation::Stacked(s) => s,
         _ => unreachable!(),
     };
     let checks: Vec<(&str, Vec<f32>)> = vec![

@@ -71,14 +71,15 @@ fn strips_of_rows_give_nearly_the_whole_image_result() {
     let mut guided =
         StereoModel::load(&PsmNetConfig::new(), WeightsSource::GuidedFs, &device).unwrap();
     let hints = SparseHints::sample_from_gt(&gt, 0.05, 3).unwrap();
-    let cfg = guided.resolve_guidance(GuidanceConfig::new().with_mode(GuidanceMode::Fs));
-    let layer = cfg.init(&device).unwrap();
-    let whole_g = guided.predict_guided(&l, &r, &hints, &layer, &cfg).unwrap();
+    let guidance = guided
+        .guidance(GuidanceConfig::new().with_mode(GuidanceMode::Fs))
+        .unwrap();
+    let whole_g = guided.predict_guided(&l, &r, &hints, &guidance).unwrap();
     guided.tiling = Some(Tiling {
         rows: 128,
         overlap: 32,
     });
-    let tiled_g = guided.predict_guided(&l, &r, &hints, &layer, &cfg).unwrap();
+    let tiled_g = guided.predict_guided(&l, &r, &hints, &guidance).unwrap();
     let (mean, far) = spread(&tiled_g, &whole_g);
     let (ew, et) = (
         evaluate(&whole_g, &gt, None).unwrap(),

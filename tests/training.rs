@@ -11,7 +11,7 @@ use guided_stereo::burn::optim::GradientsParams;
 use guided_stereo::burn::prelude::*;
 use guided_stereo::burn::store::{BurnToPyTorchAdapter, ModuleSnapshot};
 use guided_stereo::data::{generate, SyntheticConfig};
-use guided_stereo::loss::self_supervised::photometric_loss;
+use guided_stereo::train::loss::self_supervised::photometric_loss;
 use guided_stereo::train::{TrainConfig, Trainer};
 
 use crate::common::values;
@@ -449,12 +449,12 @@ fn training_with_the_hint_prior_noise_and_lidar_hints_steps_and_records_the_prio
     let cfg = tiny("");
     let mut cfg = cfg;
     cfg.steps = 2;
-    cfg.guidance.mode = guided_stereo::guidance::GuidanceMode::None;
-    cfg.guidance.learnable = false;
-    cfg.guidance.no_hint_fraction = 0.0;
-    cfg.guidance.hint_noise = 0.3;
-    cfg.guidance.hint_outliers = 0.05;
-    cfg.guidance.lidar_fraction = 0.5;
+    cfg.guidance.layer.mode = guided_stereo::guidance::GuidanceMode::None;
+    cfg.guidance.layer.learnable = false;
+    cfg.guidance.sampling.no_hint_fraction = 0.0;
+    cfg.guidance.sampling.hint_noise = 0.3;
+    cfg.guidance.sampling.hint_outliers = 0.05;
+    cfg.guidance.sampling.lidar_fraction = 0.5;
     cfg.guidance.prior_logit = Some(40.0);
     cfg.guidance.prior_temp = Some(3.0);
     cfg.guidance.prior_width = Some(0.5);
@@ -505,7 +505,7 @@ fn a_diverging_run_stops_naming_the_step_and_terms_and_resumes_from_the_last_goo
     // must stop the run naming the step, write no checkpoint of it, and leave `--resume` to
     // continue from the last good one.
     let mut cfg = tiny("");
-    cfg.guidance.learnable = false;
+    cfg.guidance.layer.learnable = false;
     cfg.steps = 2;
     cfg.optim.lr = 1e-4;
     cfg.checkpoint.every = 1;
@@ -614,7 +614,7 @@ fn sigkill_at_random_moments_then_resume_ends_with_the_weights_of_an_uninterrupt
     let (a, b) = (dir.path().join("a"), dir.path().join("b"));
     assert!(spawn_train(&config, &a).wait().unwrap().success());
     let started = Instant::now();
-    let mut rng = guided_stereo::guidance::hints::SplitMix64(11);
+    let mut rng = guided_stereo::rng::SplitMix64(11);
     let (mut kills, mut in_write, mut finished) = (0, 0, false);
     while kills < 12 {
         let mut child = spawn_train(&config, &b);

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use guided_stereo::burn::prelude::*;
 use guided_stereo::burn::store::{BurnToPyTorchAdapter, ModuleSnapshot};
-use guided_stereo::weights::{
+use guided_stereo::net::weights::{
     import_pytorch, load_safetensors, save_safetensors, torch_to_burn_key,
 };
 use guided_stereo::{PsmNetConfig, Variant};
@@ -189,8 +189,8 @@ fn embedded_checkpoints_are_the_documented_files() {
     )
     .unwrap();
     for bytes in [
-        guided_stereo::weights::KITTI2015_SAFETENSORS,
-        guided_stereo::weights::GUIDED_FS_SAFETENSORS,
+        guided_stereo::net::weights::KITTI2015_SAFETENSORS,
+        guided_stereo::net::weights::GUIDED_FS_SAFETENSORS,
     ] {
         let sha = format!("{:x}", sha2::Sha256::digest(bytes));
         assert!(

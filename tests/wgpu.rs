@@ -38,12 +38,12 @@ fn wgpu_disparities_equal_flex() {
         "unguided: max {max}, mean {mean}"
     );
     let config = GuidanceConfig::new().with_mode(GuidanceMode::Fs);
-    let (la, lb) = (
-        config.init(&cpu.device).unwrap(),
-        config.init(&gpu.device).unwrap(),
+    let (ga, gb) = (
+        cpu.guidance(config.clone()).unwrap(),
+        gpu.guidance(config).unwrap(),
     );
-    let a = cpu.predict_guided(&l, &r, &hints, &la, &config).unwrap();
-    let b = gpu.predict_guided(&l, &r, &hints, &lb, &config).unwrap();
+    let a = cpu.predict_guided(&l, &r, &hints, &ga).unwrap();
+    let b = gpu.predict_guided(&l, &r, &hints, &gb).unwrap();
     let (max, mean, _) = diff(&b.data, &a.data);
     println!("guided f^s: max |d| {max:.3e} px, mean {mean:.3e} px");
     assert!(

@@ -10,11 +10,11 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::disparity::Disparity;
+use crate::io::disparity::Disparity;
 use crate::error::{Error, Result};
-use crate::guidance::hints::SplitMix64;
+use crate::rng::{unit, SplitMix64};
 use crate::guidance::SparseHints;
-use crate::image_io::{read_pair, RgbImage};
+use crate::io::image::{read_pair, RgbImage};
 
 pub use synthetic::{generate, SyntheticConfig, SyntheticPair};
 
@@ -373,11 +373,6 @@ pub fn sample_rng(seed: u64, step: u64, slot: u64) -> SplitMix64 {
     );
     s.next_u64();
     s
-}
-
-/// Uniform in [0, 1).
-pub fn unit(rng: &mut SplitMix64) -> f64 {
-    (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64
 }
 
 /// Crops the same random `h x w` window from both images, the ground truth and the hints.

@@ -8,9 +8,9 @@
 //! front-most layer that covers left position `(x + d, y)`, with that layer's texture there.
 //! Occlusions follow from the depth order. Ground truth is the left-view disparity.
 
-use crate::disparity::Disparity;
-use crate::guidance::hints::SplitMix64;
-use crate::image_io::RgbImage;
+use crate::io::disparity::Disparity;
+use crate::rng::SplitMix64;
+use crate::io::image::RgbImage;
 
 /// A generated stereo pair with its exact left-view disparity.
 #[derive(Debug, Clone, PartialEq)]

@@ -16,7 +16,7 @@ use rayon::prelude::*;
 
 use crate::error::Result;
 use crate::guidance::hints::SparseHints;
-use crate::image_io::RgbImage;
+use crate::io::image::RgbImage;
 
 /// Fewest same-colour neighbours a hint needs to be judged.
 pub const MIN_NEIGHBOURS: usize = 3;

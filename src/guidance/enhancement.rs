@@ -15,254 +15,12 @@
 
 use burn::module::Param;
 use burn::prelude::*;
-use serde::{Deserialize, Serialize};
 
-use super::consistency::reject_inconsistent;
-use super::fields::{Downsample, QuarterFields};
-use super::hints::SparseHints;
-use super::prior::PriorParams;
+use super::config::{GuidanceConfig, GuidanceMode};
+use super::fields::QuarterFields;
 use crate::error::{Error, Result};
-use crate::image_io::RgbImage;
-
-/// Which enhancement to apply.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "lowercase")]
-pub enum GuidanceMode {
-    /// No guidance: the layer is the identity.
-    #[default]
-    None,
-    /// Guided Stereo Matching (Poggi et al. 2019): Gaussian at hint pixels only.
-    Gsm,
-    /// Sparsity expansion with the plain Gaussian `g` on every region pixel.
-    Expand,
-    /// Expansion with the distance-weighted `f`.
-    F,
-    /// Expansion with the shifted distance-weighted `f^s` (the paper's best).
-    Fs,
-}
-
-impl GuidanceMode {
-    /// The name used on the command line and in configs.
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::None => "none",
-            Self::Gsm => "gsm",
-            Self::Expand => "expand",
-            Self::F => "f",
-            Self::Fs => "fs",
-        }
-    }
-
-    /// Whether the mode grows regions (all but `none` and `gsm`).
-    pub fn expands(self) -> bool {
-        matches!(self, Self::Expand | Self::F | Self::Fs)
-    }
-}
-
-impl std::str::FromStr for GuidanceMode {
-    type Err = Error;
-    fn from_str(s: &str) -> Result<Self> {
-        match s.to_ascii_lowercase().as_str() {
-            "none" | "baseline" => Ok(Self::None),
-            "gsm" => Ok(Self::Gsm),
-            "expand" | "expansion" => Ok(Self::Expand),
-            "f" => Ok(Self::F),
-            "fs" | "f^s" => Ok(Self::Fs),
-            o => Err(Error::invalid(
-                "guidance mode",
-                format!("'{o}' (expected none, gsm, expand, f or fs)"),
-            )),
-        }
-    }
-}
-
-/// The consistency check's default radius: three mean hint spacings, 10 to 60 px.
-pub(crate) fn adaptive_radius(hints: &SparseHints) -> usize {
-    let n = hints.count().max(1) as f64;
-    let spacing = ((hints.width * hints.height) as f64 / n).sqrt();
-    (3.0 * spacing).round().clamp(10.0, 60.0) as usize
-}
-
-/// Configuration of the guidance: mode, parameters (full-resolution units) and expansion
-/// settings. Unset parameters take the paper's inference-time values for the mode
-/// ([`GuidanceConfig::resolved`]).
-#[derive(Config, Debug)]
-pub struct GuidanceConfig {
-    /// The enhancement.
-    #[config(default = "GuidanceMode::None")]
-    pub mode: GuidanceMode,
-    /// GSM peak height (default 10).
-    pub k: Option<f64>,
-    /// GSM width in px (default 1).
-    pub c: Option<f64>,
-    /// Gaussian height of expand / f / f^s (default 20).
-    pub h: Option<f64>,
-    /// Gaussian width in px of expand / f / f^s (default 1).
-    pub w: Option<f64>,
-    /// Distance sensitivity in px (f: 30, f^s: 1).
-    pub v: Option<f64>,
-    /// f^s floor (default 0.1).
-    pub b: Option<f64>,
-    /// Colour threshold of the cross-based regions on 0..255 (paper: 15 at inference).
-    #[config(default = 15.0)]
-    pub tau: f64,
-    /// Arm length limit `L` in px, anchor excluded (paper: 30).
-    #[config(default = 30)]
-    pub length: usize,
-    /// Passage to the 1/4 grid (default: nearest for gsm, closest for the expanding modes).
-    pub downsample: Option<Downsample>,
-    /// Whether the mode's parameters (gsm: k, c; expand: h, w; f: h, w, v; fs: h, w, v, b)
-    /// are trained. All six are saved in checkpoints either way.
-    #[config(default = false)]
-    pub learnable: bool,
-    /// Quarter level of a full-resolution disparity: `false` (default, as Poggi's code and
-    /// the parity fixture) uses `d / 4`; `true` uses the exact level `d (D/4 - 1) / (D - 1)`
-    /// of the align_corners trilinear upsampling (SPEC §2.1 "Level mapping").
-    #[config(default = false)]
-    pub exact_levels: bool,
-    /// Log-odds `λ` of the hint prior before the soft-argmin (guidance at a second place,
-    /// see [`crate::guidance::prior`]); unset or 0: no prior.
-    pub prior_logit: Option<f64>,
-    /// Width `σ` in px of the prior's Gaussian (default 1).
-    pub prior_width: Option<f64>,
-    /// Distance scale `v` in px of the prior's log-odds (default 30, the arm length).
-    pub prior_dist: Option<f64>,
-    /// Temperature `T` of the network's distribution where the prior acts (default 1).
-    pub prior_temp: Option<f64>,
-    /// Log-odds of the prior's wide layer: a second expansion with a larger colour
-    /// threshold and arms that reaches pixels the first misses, with a weaker prior; unset
-    /// or 0: no wide layer.
-    pub prior_wide_logit: Option<f64>,
-    /// Colour threshold of the wide layer (default 40).
-    pub prior_wide_tau: Option<f64>,
-    /// Arm length of the wide layer in px (default 60).
-    pub prior_wide_length: Option<usize>,
-    /// Hint-consistency check before expansion ([`crate::guidance::consistency`]): a hint
-    /// further than this many px from the median of its same-colour neighbours is dropped;
-    /// unset or 0: every hint is used.
-    pub reject: Option<f64>,
-    /// Neighbourhood radius in px of the consistency check (default: three mean hint
-    /// spacings, 10 to 60 px).
-    pub reject_radius: Option<usize>,
-}
-
-/// Resolved parameters (every value set).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct GuidanceParams {
-    /// GSM height.
-    pub k: f64,
-    /// GSM width.
-    pub c: f64,
-    /// Gaussian height.
-    pub h: f64,
-    /// Gaussian width.
-    pub w: f64,
-    /// Distance sensitivity.
-    pub v: f64,
-    /// f^s floor.
-    pub b: f64,
-}
 
 impl GuidanceConfig {
-    /// The parameters with the paper's inference-only defaults filled in (SPEC §2): GSM
-    /// k = 10, c = 1; expand h = 20, w = 1; f w = 1, h = 20, v = 30; f^s w = 1, h = 20,
-    /// v = 1, b = 0.1.
-    pub fn resolved(&self) -> GuidanceParams {
-        let v_default = if self.mode == GuidanceMode::F {
-            30.0
-        } else {
-            1.0
-        };
-        GuidanceParams {
-            k: self.k.unwrap_or(10.0),
-            c: self.c.unwrap_or(1.0),
-            h: self.h.unwrap_or(20.0),
-            w: self.w.unwrap_or(1.0),
-            v: self.v.unwrap_or(v_default),
-            b: self.b.unwrap_or(0.1),
-        }
-    }
-
-    /// The hint prior's parameters with their defaults filled in (log-odds 0 = off, width
-    /// 1 px, distance scale 30 px, temperature 1).
-    pub fn prior_params(&self) -> PriorParams {
-        PriorParams {
-            logit: self.prior_logit.unwrap_or(0.0),
-            width: self.prior_width.unwrap_or(1.0),
-            dist: self.prior_dist.unwrap_or(30.0),
-            temp: self.prior_temp.unwrap_or(1.0),
-        }
-    }
-
-    /// The hints that pass the consistency check (all of them when it is off). The radius is `reject_radius`, or by default three times the mean hint
-    /// spacing (`sqrt(W H / n)`), between 10 and 60 px, so that sparse hints still have
-    /// neighbours to be judged by.
-    pub fn consistent_hints<'a>(
-        &self,
-        left: &RgbImage,
-        hints: &'a SparseHints,
-    ) -> Result<std::borrow::Cow<'a, SparseHints>> {
-        match self.reject {
-            Some(t) if t > 0.0 => {
-                let radius = self.reject_radius.unwrap_or_else(|| adaptive_radius(hints));
-                let (kept, _) =
-                    reject_inconsistent(left, hints, t as f32, radius, self.tau as f32)?;
-                Ok(std::borrow::Cow::Owned(kept))
-            }
-            _ => Ok(std::borrow::Cow::Borrowed(hints)),
-        }
-    }
-
-    /// The downsampling in effect.
-    pub fn downsample_mode(&self) -> Downsample {
-        self.downsample.unwrap_or(if self.mode.expands() {
-            Downsample::Closest
-        } else {
-            Downsample::Nearest
-        })
-    }
-
-    /// Checks the parameters (widths and v > 0, everything finite).
-    pub fn validate(&self) -> Result<()> {
-        let p = self.resolved();
-        for (name, val, positive) in [
-            ("k", p.k, false),
-            ("c", p.c, true),
-            ("h", p.h, false),
-            ("w", p.w, true),
-            ("v", p.v, true),
-            ("b", p.b, false),
-        ] {
-            if !val.is_finite() || (positive && val <= 0.0) {
-                return Err(Error::invalid(
-                    format!("guidance parameter {name}"),
-                    format!(
-                        "{val} (must be finite{})",
-                        if positive { " and > 0" } else { "" }
-                    ),
-                ));
-            }
-        }
-        if !self.tau.is_finite() {
-            return Err(Error::invalid("tau", "must be finite"));
-        }
-        for (name, v) in [
-            ("prior_wide_logit", self.prior_wide_logit),
-            ("prior_wide_tau", self.prior_wide_tau),
-            ("reject", self.reject),
-        ] {
-            if let Some(v) = v {
-                if !v.is_finite() || v < 0.0 {
-                    return Err(Error::invalid(
-                        format!("guidance parameter {name}"),
-                        format!("{v} (must be finite and >= 0)"),
-                    ));
-                }
-            }
-        }
-        self.prior_params().validate()
-    }
-
     /// Builds the layer on `device`.
     pub fn init(&self, device: &Device) -> Result<GuidanceLayer> {
         self.validate()?;
@@ -286,7 +44,7 @@ impl GuidanceConfig {
             w: param("w", p.w),
             v: param("v", p.v),
             b: param("b", p.b),
-            mode: self.mode.name().to_string(),
+            mode: self.mode,
             exact_levels: self.exact_levels,
         })
     }
@@ -307,8 +65,9 @@ pub struct GuidanceLayer {
     pub v: Param<Tensor<1>>,
     /// f^s floor.
     pub b: Param<Tensor<1>>,
-    /// Mode name (see [`GuidanceMode`]).
-    pub mode: String,
+    /// The enhancement (a constant of the layer, not a parameter: not in its record).
+    #[module(skip)]
+    pub mode: GuidanceMode,
     /// Exact level mapping (see [`GuidanceConfig::exact_levels`]).
     pub exact_levels: bool,
 }
@@ -353,7 +112,7 @@ impl GuidanceLayer {
 
     /// The mode of this layer.
     pub fn mode(&self) -> GuidanceMode {
-        self.mode.parse().unwrap_or_default()
+        self.mode
     }
 
     /// `base` with every parameter set to this layer's current value (trained or fixed) and
@@ -460,24 +219,6 @@ impl GuidanceLayer {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn the_default_consistency_radius_follows_the_hint_spacing() {
-        let mut h = SparseHints::empty(100, 100);
-        h.data[0] = 1.0;
-        assert_eq!(adaptive_radius(&h), 60, "one hint: the cap");
-        for i in (0..10_000).step_by(4) {
-            h.data[i] = 1.0;
-        }
-        // 2,500 hints on 10,000 px: spacing 2 px, radius at the floor.
-        assert_eq!(adaptive_radius(&h), 10);
-        let mut h = SparseHints::empty(100, 100);
-        for i in (0..10_000).step_by(100) {
-            h.data[i] = 1.0;
-        }
-        // 100 hints: spacing 10 px, three spacings.
-        assert_eq!(adaptive_radius(&h), 30);
-    }
 
     #[test]
     fn constrained_parameters_come_back_into_range_and_stay_trainable() {

@@ -2,8 +2,9 @@
 
 use std::path::Path;
 
-use crate::disparity::Disparity;
+use crate::io::disparity::Disparity;
 use crate::error::{Error, Result};
+use crate::rng::SplitMix64;
 
 /// Sparse disparity hints for the left view, row-major `H x W`, 0 = no hint.
 #[derive(Debug, Clone, PartialEq)]
@@ -80,7 +81,7 @@ impl SparseHints {
             .extension()
             .is_some_and(|e| e.eq_ignore_ascii_case("pfm"));
         let d = if is_pfm {
-            crate::disparity::read_pfm_raw(path)?
+            crate::io::disparity::read_pfm_raw(path)?
         } else {
             Disparity::read(path)?
         };
@@ -124,7 +125,7 @@ impl SparseHints {
                 "depth scale, focal length and baseline must be > 0",
             ));
         }
-        let (w, h, raw) = crate::image_io::read_u16_png(path, "a depth PNG")?;
+        let (w, h, raw) = crate::io::image::read_u16_png(path, "a depth PNG")?;
         let data = raw
             .into_iter()
             .map(|v| {
@@ -218,20 +219,6 @@ impl SparseHints {
     /// Mask of pixels that carry a hint.
     pub fn mask(&self) -> Vec<bool> {
         self.data.iter().map(|&d| d > 0.0).collect()
-    }
-}
-
-/// SplitMix64: a small, well-mixed deterministic generator for reproducible sampling.
-pub struct SplitMix64(pub u64);
-
-impl SplitMix64 {
-    /// Next 64 random bits.
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E3779B97F4A7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58476D1CE4E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D049BB133111EB);
-        z ^ (z >> 31)
     }
 }
 

@@ -1,5 +1,7 @@
 //! Sparse guidance inside the cost volume (SPEC §2, the paper's method and its baseline).
 //!
+//! - [`config`]: the one guidance configuration (library, training TOML, CLI flags,
+//!   checkpoint metadata) and the mode enum;
 //! - [`hints`]: sparse disparity hints (files, depth maps, sampling from ground truth);
 //! - [`patterns`]: hints as sensors deliver them (LiDAR lines, grids) and a noise model;
 //! - [`consistency`]: hints that disagree with their same-colour neighbours dropped before
@@ -11,6 +13,7 @@
 //! - [`prior`]: the hint prior on the matching cost before the soft-argmin (beyond the
 //!   paper: a robust Bayesian fusion of the network's distribution with the expanded hints).
 
+pub mod config;
 pub mod consistency;
 pub mod enhancement;
 pub mod expansion;
@@ -19,15 +22,38 @@ pub mod hints;
 pub mod patterns;
 pub mod prior;
 
-pub use enhancement::{GuidanceConfig, GuidanceLayer, GuidanceMode, GuidanceParams};
+pub use config::{GuidanceConfig, GuidanceMode, GuidanceParams};
+pub use enhancement::GuidanceLayer;
 pub use expansion::{cross_expand, cross_expand_quarter, hint_only};
 pub use fields::{Downsample, GuidanceFields, QuarterFields};
 pub use hints::SparseHints;
 pub use prior::{HintPrior, PriorParams};
 
+use burn::prelude::Device;
+
 use crate::error::Result;
-use crate::image_io::RgbImage;
-use crate::inference::Padding;
+use crate::io::image::{Padding, RgbImage};
+
+/// Guidance ready to run: a configuration and the enhancement layer built from it. Made by
+/// [`crate::StereoModel::guidance`] (which also fills in what the weights recorded) and
+/// passed whole to [`crate::StereoModel::predict_guided`], so that the layer and the
+/// settings it was built from cannot drift apart.
+#[derive(Debug)]
+pub struct Guidance {
+    /// The settings: mode, parameters, expansion, prior and consistency check.
+    pub config: GuidanceConfig,
+    /// The enhancement layer of `config` on the model's device.
+    pub layer: GuidanceLayer,
+}
+
+impl Guidance {
+    /// Validates `config` and builds its layer on `device` (no resolution against weights:
+    /// see [`crate::StereoModel::guidance`] for that).
+    pub fn new(config: GuidanceConfig, device: &Device) -> Result<Self> {
+        let layer = config.init(device)?;
+        Ok(Self { config, layer })
+    }
+}
 
 /// Full-resolution guidance fields for a left image and its hints: sparsity expansion for
 /// the expanding modes, the hint pixels alone for `gsm` (and `none`).

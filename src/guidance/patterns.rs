@@ -4,10 +4,10 @@
 
 use std::str::FromStr;
 
-use crate::data::unit;
-use crate::disparity::Disparity;
+use crate::io::disparity::Disparity;
 use crate::error::{Error, Result};
-use crate::guidance::hints::{SparseHints, SplitMix64};
+use crate::guidance::hints::SparseHints;
+use crate::rng::{unit, SplitMix64};
 
 /// Where hints come from on the image.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]

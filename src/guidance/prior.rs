@@ -27,7 +27,7 @@
 //! is the hint itself. Softplus keeps the term finite for any `λ`.
 //!
 //! The term is added to the logits inside the fused regression
-//! ([`crate::regression::regress_with_prior`]) and in the differentiable composition
+//! ([`crate::net::regression::regress_with_prior`]) and in the differentiable composition
 //! (other backends); gradients reach the cost volume through the posterior.
 
 use crate::error::{Error, Result};

@@ -8,9 +8,9 @@ use serde::{Deserialize, Serialize};
 use crate::data::DatasetConfig;
 use crate::device::Backend;
 use crate::error::{Error, Result};
-use crate::guidance::{Downsample, GuidanceConfig, GuidanceMode};
-use crate::loss::SelfSupervisedWeights;
-use crate::model::{PsmNetConfig, Variant};
+use crate::guidance::GuidanceConfig;
+use crate::train::loss::SelfSupervisedWeights;
+use crate::net::psmnet::{PsmNetConfig, Variant};
 
 /// A whole training run.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -111,141 +111,92 @@ impl ModelSection {
     }
 }
 
-/// `[guidance]`: the enhancement during training; parameters in full-resolution px.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-#[serde(deny_unknown_fields)]
+/// `[guidance]`: the guidance during training and validation, one table in the TOML: the
+/// keys of [`GuidanceConfig`] (the one guidance configuration, parameters in
+/// full-resolution px) beside the keys that say how training hints are drawn
+/// ([`HintSampling`]). Unknown keys are errors that name them.
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct GuidanceSection {
-    /// `none`, `gsm`, `expand`, `f` or `fs`.
-    #[serde(default)]
-    pub mode: GuidanceMode,
-    /// GSM height.
-    pub k: Option<f64>,
-    /// GSM width.
-    pub c: Option<f64>,
-    /// Gaussian height.
-    pub h: Option<f64>,
-    /// Gaussian width.
-    pub w: Option<f64>,
-    /// Distance sensitivity.
-    pub v: Option<f64>,
-    /// f^s floor.
-    pub b: Option<f64>,
-    /// Expansion colour threshold (paper: 5 for fine-tuning).
-    #[serde(default = "default_tau")]
-    pub tau: f64,
-    /// Expansion arm length.
-    #[serde(default = "default_length")]
-    pub length: usize,
-    /// 1/4 downsampling.
-    pub downsample: Option<Downsample>,
-    /// Train k, c, h, w, v, b.
-    #[serde(default)]
-    pub learnable: bool,
+    /// The guidance itself.
+    pub layer: GuidanceConfig,
+    /// How the training hints are drawn.
+    pub sampling: HintSampling,
+}
+
+/// How training hints are drawn from each sample's ground truth (the `[guidance]` keys that
+/// are not [`GuidanceConfig`]'s).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct HintSampling {
     /// Hint density range, drawn uniformly per sample (fraction of valid GT pixels).
-    #[serde(default = "default_density")]
     pub hint_density: [f64; 2],
     /// Share of samples trained without any hint, so that the network keeps working unguided
     /// (a first 40-step run with hints in every sample lost its unguided accuracy).
-    #[serde(default)]
     pub no_hint_fraction: f64,
     /// Gaussian noise (px) on every training hint, so that the network learns hints as
     /// sensors deliver them.
-    #[serde(default)]
     pub hint_noise: f64,
     /// Fraction of training hints replaced by a uniform value over the sample's ground-truth
     /// range (gross outliers).
-    #[serde(default)]
     pub hint_outliers: f64,
     /// Share of samples whose hints are LiDAR-like scan lines (16 to 64 beams, parallax
     /// outliers at depth edges) instead of uniform.
-    #[serde(default)]
     pub lidar_fraction: f64,
-    /// Hint prior before the soft-argmin during training (see `GuidanceConfig`).
-    pub prior_logit: Option<f64>,
-    /// Width of the prior's Gaussian (px).
-    pub prior_width: Option<f64>,
-    /// Distance scale of the prior's log-odds (px).
-    pub prior_dist: Option<f64>,
-    /// Temperature of the network's distribution where the prior acts.
-    pub prior_temp: Option<f64>,
-    /// Log-odds of the prior's wide layer.
-    pub prior_wide_logit: Option<f64>,
-    /// Colour threshold of the wide layer.
-    pub prior_wide_tau: Option<f64>,
-    /// Arm length of the wide layer (px).
-    pub prior_wide_length: Option<usize>,
-    /// Hint-consistency threshold (px) before expansion.
-    pub reject: Option<f64>,
-    /// Radius of the consistency check (px).
-    pub reject_radius: Option<usize>,
 }
 
-fn default_tau() -> f64 {
-    15.0
-}
-fn default_length() -> usize {
-    30
-}
-fn default_density() -> [f64; 2] {
-    [0.02, 0.10]
+impl HintSampling {
+    /// The table keys of this struct (the rest of `[guidance]` is [`GuidanceConfig`]'s).
+    const KEYS: [&'static str; 5] = [
+        "hint_density",
+        "no_hint_fraction",
+        "hint_noise",
+        "hint_outliers",
+        "lidar_fraction",
+    ];
 }
 
-impl Default for GuidanceSection {
+impl Default for HintSampling {
     fn default() -> Self {
         Self {
-            mode: GuidanceMode::None,
-            k: None,
-            c: None,
-            h: None,
-            w: None,
-            v: None,
-            b: None,
-            tau: default_tau(),
-            length: default_length(),
-            downsample: None,
-            learnable: false,
-            hint_density: default_density(),
+            hint_density: [0.02, 0.10],
             no_hint_fraction: 0.0,
             hint_noise: 0.0,
             hint_outliers: 0.0,
             lidar_fraction: 0.0,
-            prior_logit: None,
-            prior_width: None,
-            prior_dist: None,
-            prior_temp: None,
-            prior_wide_logit: None,
-            prior_wide_tau: None,
-            prior_wide_length: None,
-            reject: None,
-            reject_radius: None,
         }
     }
 }
 
-impl GuidanceSection {
-    /// The layer configuration.
-    pub fn config(&self) -> GuidanceConfig {
-        GuidanceConfig::new()
-            .with_mode(self.mode)
-            .with_k(self.k)
-            .with_c(self.c)
-            .with_h(self.h)
-            .with_w(self.w)
-            .with_v(self.v)
-            .with_b(self.b)
-            .with_tau(self.tau)
-            .with_length(self.length)
-            .with_downsample(self.downsample)
-            .with_learnable(self.learnable)
-            .with_prior_logit(self.prior_logit)
-            .with_prior_width(self.prior_width)
-            .with_prior_dist(self.prior_dist)
-            .with_prior_temp(self.prior_temp)
-            .with_prior_wide_logit(self.prior_wide_logit)
-            .with_prior_wide_tau(self.prior_wide_tau)
-            .with_prior_wide_length(self.prior_wide_length)
-            .with_reject(self.reject)
-            .with_reject_radius(self.reject_radius)
+impl<'de> Deserialize<'de> for GuidanceSection {
+    /// One table split by key: [`HintSampling::KEYS`] to the sampling, the rest to the
+    /// [`GuidanceConfig`], each rejecting what it does not know.
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        use serde::de::Error as _;
+        let mut layer = toml::Table::deserialize(d)?;
+        let mut sampling = toml::Table::new();
+        for key in HintSampling::KEYS {
+            if let Some(v) = layer.remove(key) {
+                sampling.insert(key.to_string(), v);
+            }
+        }
+        Ok(Self {
+            layer: toml::Value::Table(layer)
+                .try_into()
+                .map_err(D::Error::custom)?,
+            sampling: toml::Value::Table(sampling)
+                .try_into()
+                .map_err(D::Error::custom)?,
+        })
+    }
+}
+
+impl Serialize for GuidanceSection {
+    /// The one `[guidance]` table again (unset parameters left out).
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        use serde::ser::Error as _;
+        let mut table = toml::Table::try_from(&self.layer).map_err(S::Error::custom)?;
+        table.extend(toml::Table::try_from(&self.sampling).map_err(S::Error::custom)?);
+        table.serialize(s)
     }
 }
 
@@ -425,7 +376,7 @@ impl TrainConfig {
             .config()
             .validate()
             .map_err(|e| Error::invalid("model.max_disp", e.to_string()))?;
-        self.guidance.config().validate()?;
+        self.guidance.layer.validate()?;
         let [h, w] = self.data.crop;
         if h % 16 != 0 || w % 16 != 0 || h == 0 || w == 0 {
             return Err(Error::invalid(
@@ -449,7 +400,7 @@ impl TrainConfig {
                 "batch_size and accumulation must be >= 1",
             ));
         }
-        let [lo, hi] = self.guidance.hint_density;
+        let [lo, hi] = self.guidance.sampling.hint_density;
         if !(0.0..=1.0).contains(&lo) || !(lo..=1.0).contains(&hi) {
             return Err(Error::invalid(
                 "guidance.hint_density",
@@ -457,25 +408,25 @@ impl TrainConfig {
             ));
         }
         crate::guidance::patterns::HintNoise {
-            sigma: self.guidance.hint_noise,
-            outliers: self.guidance.hint_outliers,
+            sigma: self.guidance.sampling.hint_noise,
+            outliers: self.guidance.sampling.hint_outliers,
         }
         .validate()
         .map_err(|e| Error::invalid("guidance.hint_noise / hint_outliers", e.to_string()))?;
-        if !(0.0..=1.0).contains(&self.guidance.lidar_fraction) {
+        if !(0.0..=1.0).contains(&self.guidance.sampling.lidar_fraction) {
             return Err(Error::invalid(
                 "guidance.lidar_fraction",
-                format!("{} is not in [0, 1]", self.guidance.lidar_fraction),
+                format!("{} is not in [0, 1]", self.guidance.sampling.lidar_fraction),
             ));
         }
         self.guidance
-            .config()
+            .layer
             .validate()
             .map_err(|e| Error::invalid("guidance", e.to_string()))?;
-        if !(0.0..=1.0).contains(&self.guidance.no_hint_fraction) {
+        if !(0.0..=1.0).contains(&self.guidance.sampling.no_hint_fraction) {
             return Err(Error::invalid(
                 "guidance.no_hint_fraction",
-                format!("{} is not in [0, 1]", self.guidance.no_hint_fraction),
+                format!("{} is not in [0, 1]", self.guidance.sampling.no_hint_fraction),
             ));
         }
         if self.optim.lr.is_nan() || self.optim.lr <= 0.0 {

@@ -8,6 +8,7 @@
 //! function of `(seed, step, slot)`, so `--resume` continues exactly where a run stopped.
 
 pub mod config;
+pub mod loss;
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -22,19 +23,22 @@ use serde::{Deserialize, Serialize};
 
 pub use config::{BatchNormMode, LossKind, TrainConfig};
 
-use crate::data::{photometric, random_crop, sample_rng, unit, Dataset, Sample};
+use crate::data::{photometric, random_crop, sample_rng, Dataset, Sample};
+use crate::rng::unit;
 use crate::device::Backend;
-use crate::disparity::{write_atomic, Disparity};
+use crate::io::atomic::write_atomic;
+use crate::io::disparity::Disparity;
 use crate::error::{Error, Result};
 use crate::guidance::patterns::{valid_range, HintNoise, HintPattern};
 use crate::guidance::{
     hint_prior, quarter_fields, GuidanceConfig, HintPrior, QuarterFields, SparseHints,
 };
-use crate::inference::{image_tensor, raw_tensor, Padding};
-use crate::loss::{self_supervised_terms, sum_terms, supervised_terms};
-use crate::metrics::{evaluate, Metrics};
-pub use crate::model::GuidedPsmNet;
-use crate::weights;
+use crate::inference::{image_tensor, raw_tensor};
+use crate::io::image::Padding;
+use crate::train::loss::{self_supervised_terms, sum_terms, supervised_terms};
+use crate::eval::metrics::{evaluate, Metrics};
+use crate::net::psmnet::GuidedPsmNet;
+use crate::net::weights;
 
 /// One training sample with its hints, 1/4 fields and hint prior.
 type TrainItem = (Sample, SparseHints, QuarterFields, Option<HintPrior>);
@@ -153,7 +157,7 @@ pub fn export_checkpoint(step_dir: &Path, output: &Path) -> Result<Option<Guidan
     let device = Backend::Flex.device()?;
     let mut model = GuidedPsmNet {
         net: cfg.model.config().init(&device)?,
-        guidance: cfg.guidance.config().init(&device)?,
+        guidance: cfg.guidance.layer.init(&device)?,
     };
     let bpk = step_dir.join("model.bpk");
     if !bpk.is_file() {
@@ -163,7 +167,7 @@ pub fn export_checkpoint(step_dir: &Path, output: &Path) -> Result<Option<Guidan
         ));
     }
     load_model_bpk(&mut model, &bpk)?;
-    write_inference_weights(&model, &cfg.guidance.config(), output)
+    write_inference_weights(&model, &cfg.guidance.layer, output)
 }
 
 /// Builds the model of a config (initial weights loaded, frozen parts frozen). A random
@@ -196,7 +200,7 @@ pub fn build_model(cfg: &TrainConfig, device: &Device) -> Result<GuidedPsmNet> {
     };
     let mut model = GuidedPsmNet {
         net,
-        guidance: cfg.guidance.config().init(device)?,
+        guidance: cfg.guidance.layer.init(device)?,
     };
     if cfg.model.batch_norm == config::BatchNormMode::Frozen {
         model.net = model.net.freeze_batch_norm();
@@ -219,9 +223,9 @@ impl Trainer {
     /// Starts a run in `out`, or resumes the latest checkpoint there when `resume`.
     pub fn new(cfg: TrainConfig, out: &Path, resume: bool) -> Result<Self> {
         cfg.validate()?;
-        // Memory before anything is read or written (`crate::memory`).
-        if let Some(available) = crate::memory::available_mib() {
-            crate::memory::check_training(
+        // Memory before anything is read or written (`crate::inference::memory`).
+        if let Some(available) = crate::inference::memory::available_mib() {
+            crate::inference::memory::check_training(
                 cfg.data.crop,
                 cfg.model.max_disp,
                 cfg.data.batch_size,
@@ -305,7 +309,7 @@ impl Trainer {
         let text =
             toml::to_string_pretty(&cfg).map_err(|e| Error::invalid("config", e.to_string()))?;
         write_atomic(&out.join("config.toml"), text.as_bytes())?;
-        let gcfg = cfg.guidance.config();
+        let gcfg = cfg.guidance.layer.clone();
         Ok(Self {
             cfg,
             out: out.to_path_buf(),
@@ -344,16 +348,16 @@ impl Trainer {
     fn hints_for(
         &self,
         s: &Sample,
-        rng: &mut crate::guidance::hints::SplitMix64,
+        rng: &mut crate::rng::SplitMix64,
     ) -> Result<SparseHints> {
-        let [lo, hi] = self.cfg.guidance.hint_density;
+        let [lo, hi] = self.cfg.guidance.sampling.hint_density;
         let density = lo + (hi - lo) * unit(rng);
         let seed = rng.next_u64();
-        if unit(rng) < self.cfg.guidance.no_hint_fraction {
+        if unit(rng) < self.cfg.guidance.sampling.no_hint_fraction {
             return Ok(SparseHints::empty(s.left.width, s.left.height));
         }
         let g = &self.cfg.guidance;
-        let lidar = unit(rng) < g.lidar_fraction;
+        let lidar = unit(rng) < g.sampling.lidar_fraction;
         let beams = 16 + (rng.next_u64() % 49) as usize;
         let mut hints = match (&s.hints, &s.gt) {
             (Some(h), _) => h.clone(),
@@ -362,8 +366,8 @@ impl Trainer {
             (None, None) => SparseHints::empty(s.left.width, s.left.height),
         };
         let noise = HintNoise {
-            sigma: g.hint_noise,
-            outliers: g.hint_outliers,
+            sigma: g.sampling.hint_noise,
+            outliers: g.sampling.hint_outliers,
         };
         if !noise.is_clean() {
             let range =
@@ -555,7 +559,7 @@ impl Trainer {
             return Ok(None);
         }
         let model = self.model.valid();
-        let mid = 0.5 * (self.cfg.guidance.hint_density[0] + self.cfg.guidance.hint_density[1]);
+        let mid = 0.5 * (self.cfg.guidance.sampling.hint_density[0] + self.cfg.guidance.sampling.hint_density[1]);
         let (mut un, mut gu) = (Vec::new(), Vec::new());
         for &i in self.val_idx.iter().take(self.cfg.checkpoint.val_max) {
             let s = self.val.get(i)?;
@@ -719,6 +723,8 @@ impl Trainer {
                 break;
             }
         }
+        // Without the `plot` feature the curves stay in metrics.jsonl only.
+        #[cfg(feature = "plot")]
         plot_curves(&metrics, &self.out.join("curves.png"))?;
         Ok(())
     }
@@ -798,6 +804,7 @@ fn truncate_metrics(path: &Path, step: u64) -> Result<()> {
 }
 
 /// Plots training loss and validation EPE from `metrics.jsonl`.
+#[cfg(feature = "plot")]
 pub fn plot_curves(metrics: &Path, out: &Path) -> Result<()> {
     let text = std::fs::read_to_string(metrics).map_err(|e| Error::io(metrics, e))?;
     let logs: Vec<StepLog> = text
@@ -809,7 +816,7 @@ pub fn plot_curves(metrics: &Path, out: &Path) -> Result<()> {
             .filter_map(|l| f(l).map(|v| (l.step as f64, v)))
             .collect()
     };
-    let mut series = vec![crate::plot::Series {
+    let mut series = vec![crate::io::plot::Series {
         name: "train loss".into(),
         points: pick(&|l| l.loss),
     }];
@@ -824,7 +831,7 @@ pub fn plot_curves(metrics: &Path, out: &Path) -> Result<()> {
     ] {
         let p = pick(f);
         if !p.is_empty() {
-            series.push(crate::plot::Series {
+            series.push(crate::io::plot::Series {
                 name: name.into(),
                 points: p,
             });
@@ -833,7 +840,7 @@ pub fn plot_curves(metrics: &Path, out: &Path) -> Result<()> {
     if series[0].points.is_empty() {
         return Ok(());
     }
-    crate::plot::line_plot(
+    crate::io::plot::line_plot(
         out,
         "training curves",
         "step",

@@ -7,7 +7,7 @@ use std::sync::Once;
 
 use plotters::prelude::*;
 
-use crate::disparity::save_image;
+use crate::io::atomic::save_image;
 use crate::error::{Error, Result};
 
 /// One line of a plot.

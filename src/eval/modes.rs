@@ -6,15 +6,15 @@ use std::time::Instant;
 
 use serde::Serialize;
 
-use crate::disparity::Disparity;
+use super::metrics::{evaluate, Metrics};
 use crate::error::Result;
 use crate::guidance::{
     cross_expand, GuidanceConfig, GuidanceFields, GuidanceMode, GuidanceParams, PriorParams,
     SparseHints,
 };
-use crate::image_io::RgbImage;
 use crate::inference::StereoModel;
-use crate::metrics::{evaluate, Metrics};
+use crate::io::disparity::Disparity;
+use crate::io::image::RgbImage;
 
 /// What one row of an evaluation runs: a guidance mode inside the network, or `paste`, the
 /// simplest thing a user could do instead (the expanded hints, tau and L of the guidance
@@ -214,13 +214,14 @@ pub fn evaluate_modes(
             }
             (EvalMode::Net(_) | EvalMode::Guided, _) => {
                 let cfg = match mode {
-                    EvalMode::Net(m) => model.resolve_guidance(base.clone().with_mode(m)),
+                    EvalMode::Net(m) => base.clone().with_mode(m),
                     _ => model.default_guidance(base.clone()),
                 };
+                let guidance = model.guidance(cfg)?;
+                let cfg = &guidance.config;
                 let m = cfg.mode;
-                let layer = cfg.init(&model.device)?;
                 let t = Instant::now();
-                let disp = model.predict_guided(left, right, hints, &layer, &cfg)?;
+                let disp = model.predict_guided(left, right, hints, &guidance)?;
                 let seconds = t.elapsed().as_secs_f64();
                 let prior = cfg.prior_params();
                 split.record(

@@ -193,6 +193,25 @@ fn u16_from(img: image::DynamicImage, path: &Path, what: &str) -> Result<(usize,
     }
 }
 
+/// Zero padding added to reach a multiple of 16: rows on top, columns on the right.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Padding {
+    /// Rows added above the image.
+    pub top: usize,
+    /// Columns added right of the image.
+    pub right: usize,
+}
+
+impl Padding {
+    /// Padding that brings `h x w` to multiples of `multiple`.
+    pub fn to_multiple(h: usize, w: usize, multiple: usize) -> Self {
+        Self {
+            top: h.div_ceil(multiple) * multiple - h,
+            right: w.div_ceil(multiple) * multiple - w,
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::unit_to_u8;

@@ -5,7 +5,7 @@ use burn::nn::conv::{Conv3d, Conv3dConfig};
 use burn::nn::PaddingConfig3d;
 use burn::prelude::*;
 
-use crate::layers::{psm_init, ConvBn3d, DeconvBn3d};
+use crate::net::layers::{psm_init, ConvBn3d, DeconvBn3d};
 
 /// Encoder-decoder over the cost volume (official `hourglass(32)`).
 #[derive(Module, Debug)]
@@ -82,7 +82,7 @@ impl Classifier {
 
     /// `[B, 32, D, H, W]` -> cost `[B, 1, D, H, W]`.
     pub fn forward(&self, x: Tensor<5>) -> Tensor<5> {
-        crate::layers::conv3d_fast(&self.conv, self.convbn.forward_relu(x))
+        crate::net::layers::conv3d_fast(&self.conv, self.convbn.forward_relu(x))
     }
 }
 

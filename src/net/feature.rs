@@ -6,8 +6,8 @@ use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::pool::{AvgPool2d, AvgPool2dConfig};
 use burn::prelude::*;
 
-use crate::layers::{psm_init, ConvBn2d};
-use crate::regression::resize_bilinear;
+use crate::net::layers::{psm_init, ConvBn2d};
+use crate::net::regression::resize_bilinear;
 
 /// Residual block `conv2(relu(conv1(x))) + downsample(x)`.
 ///
@@ -189,6 +189,6 @@ impl FeatureExtraction {
         let b2 = self.branch2.forward(skip.clone(), [h, w], ac);
         let b1 = self.branch1.forward(skip.clone(), [h, w], ac);
         let cat = Tensor::cat(vec![raw, skip, b4, b3, b2, b1], 1);
-        crate::layers::conv2d_fast(&self.lastconv.conv, self.lastconv.convbn.forward_relu(cat))
+        crate::net::layers::conv2d_fast(&self.lastconv.conv, self.lastconv.convbn.forward_relu(cat))
     }
 }

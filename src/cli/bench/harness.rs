@@ -6,7 +6,8 @@ use std::time::Instant;
 use burn::prelude::*;
 use serde::Serialize;
 
-use crate::model::{PsmNet, Variant};
+use crate::inference::memory::{peak_rss_mib, reset_peak_rss};
+use crate::net::psmnet::{PsmNet, Variant};
 
 /// Convolution work of one forward pass in FLOP (2 per multiply-add), counted the way
 /// PyTorch's `FlopCounterMode` counts it (convolutions only; a transposed convolution counts
@@ -53,25 +54,6 @@ pub fn forward_flop(
         Variant::Basic => agg += 3.0 * 2.0 * conv(32, 32, 27, v) + head,
     }
     2.0 * fe + agg
-}
-
-/// Peak resident memory of this process so far (`VmHWM`), in bytes, where Linux tells it.
-pub fn peak_rss_bytes() -> Option<u64> {
-    let s = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
-    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kb * 1024)
-}
-
-/// [`peak_rss_bytes`] in MiB.
-pub fn peak_rss_mib() -> Option<f64> {
-    peak_rss_bytes().map(|b| b as f64 / 1048576.0)
-}
-
-/// Resets the kernel's peak-RSS counter of this process (Linux `clear_refs` 5), so that
-/// each benchmark size reports its own peak. Returns false where unsupported.
-pub fn reset_peak_rss() -> bool {
-    std::fs::write("/proc/self/clear_refs", "5").is_ok()
 }
 
 /// The 1-minute load average, where Linux tells it.
@@ -287,7 +269,7 @@ pub fn bench_gemm(n: usize, runs: usize, device: &Device) -> GemmBench {
     }
 }
 
-/// One PSMNet 3-D convolution timed with burn-flex's own op and with [`crate::conv3d`].
+/// One PSMNet 3-D convolution timed with burn-flex's own op and with [`crate::kernels::conv3d`].
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct ConvOpBench {
     /// Which layer of the 256x512 network this shape is.
@@ -309,10 +291,10 @@ pub struct ConvOpBench {
 }
 
 /// Times forward, input gradient and weight gradient of PSMNet's 3-D convolutions at the
-/// 256x512 cost volume (48 x 64 x 128 at 1/4 resolution), burn-flex against [`crate::conv3d`],
+/// 256x512 cost volume (48 x 64 x 128 at 1/4 resolution), burn-flex against [`crate::kernels::conv3d`],
 /// alternating, `runs` timed runs each after one warm-up.
 pub fn bench_conv_ops(runs: usize) -> Vec<ConvOpBench> {
-    use crate::conv3d::Conv3dOps;
+    use crate::kernels::conv3d::Conv3dOps;
     use burn::backend::flex::FlexTensor;
     use burn::backend::ops::ModuleOps;
     use burn::backend::{Flex, TensorMetadata};
@@ -529,7 +511,7 @@ pub fn bench_expansion(
     config: &crate::guidance::GuidanceConfig,
     runs: usize,
 ) -> crate::Result<ExpansionBench> {
-    let pad = crate::inference::Padding::to_multiple(left.height, left.width, 16);
+    let pad = crate::io::image::Padding::to_multiple(left.height, left.width, 16);
     let coverage = crate::guidance::full_fields(left, hints, config)?.region_px() as f64
         / (left.width * left.height) as f64;
     let mut runs_ms = Vec::new();
@@ -587,11 +569,11 @@ pub fn bench_guided(
     left: &crate::RgbImage,
     right: &crate::RgbImage,
     hints: &crate::guidance::SparseHints,
-    config: &crate::guidance::GuidanceConfig,
+    guidance: &crate::guidance::Guidance,
     runs: usize,
 ) -> crate::Result<GuidedBench> {
-    let layer = config.init(&model.device)?;
-    let pad = crate::inference::Padding::to_multiple(left.height, left.width, 16);
+    let (config, layer) = (&guidance.config, &guidance.layer);
+    let pad = crate::io::image::Padding::to_multiple(left.height, left.width, 16);
     let levels = model.net.levels();
     let (h4, w4) = ((left.height + pad.top) / 4, (left.width + pad.right) / 4);
     let volume = Tensor::<5>::ones([1, 64, levels, h4, w4], &model.device);
@@ -609,7 +591,7 @@ pub fn bench_guided(
         }
         let c = t.elapsed().as_secs_f64();
         let t = Instant::now();
-        std::hint::black_box(model.predict_guided(left, right, hints, &layer, config)?);
+        std::hint::black_box(model.predict_guided(left, right, hints, guidance)?);
         let b = t.elapsed().as_secs_f64();
         if i > 0 {
             unguided_s.push(a);
@@ -683,7 +665,7 @@ pub fn bench_train_step(
     for i in 0..=runs.max(1) {
         let t = Instant::now();
         let preds = net.forward_train(left.clone(), right.clone());
-        let loss = crate::loss::supervised_loss(&preds, gt.clone(), max_disp);
+        let loss = crate::train::loss::supervised_loss(&preds, gt.clone(), max_disp);
         let grads = GradientsParams::from_grads(loss.backward(), &net);
         net = optim.step(1e-4, net, grads);
         let _ = net.feature_extraction.firstconv[0]

@@ -18,6 +18,7 @@
 //! work at PSMNet's 128-wide volume).
 
 use super::{Epilogue, Geometry, SharedMut};
+use crate::kernels::cpu::Isa;
 use rayon::prelude::*;
 
 /// Output channels per micro-kernel tile (broadcast weights).
@@ -32,16 +33,10 @@ const CI_CHUNK: usize = 8;
 /// Positions per rayon task, roughly: a few rows of the padded grid.
 const TASK_POSITIONS: usize = 512;
 
-/// Whether this CPU runs the direct kernel (AVX-512F); elsewhere callers use im2col + GEMM.
+/// Whether this CPU runs the direct kernel ([`Isa::Avx512`]); elsewhere callers use
+/// im2col + GEMM.
 pub fn available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx512f")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
+    Isa::detect() >= Isa::Avx512
 }
 
 /// Whether [`conv3d_forward_direct`] handles `g` (stride 1) on this CPU.

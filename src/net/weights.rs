@@ -8,7 +8,7 @@
 //! the keys.
 
 use std::collections::BTreeSet;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use burn::prelude::*;
 use burn::store::{
@@ -17,7 +17,8 @@ use burn::store::{
 
 use crate::error::{Error, Result};
 use crate::guidance::GuidanceConfig;
-use crate::model::{PsmNet, Variant};
+use crate::io::atomic::tmp_path;
+use crate::net::psmnet::{PsmNet, Variant};
 
 /// The converted official KITTI 2015 weights, embedded in the binary (see `checkpoints/`).
 pub const KITTI2015_SAFETENSORS: &[u8] = include_bytes!(concat!(
@@ -313,7 +314,7 @@ pub fn load_training_checkpoint(model: PsmNet, path: &Path, device: &Device) -> 
             std::io::Error::new(std::io::ErrorKind::NotFound, "no such file"),
         ));
     }
-    let mut both = crate::model::GuidedPsmNet {
+    let mut both = crate::net::psmnet::GuidedPsmNet {
         net: model,
         guidance: crate::guidance::GuidanceConfig::new().init(device)?,
     };
@@ -388,15 +389,6 @@ pub fn read_trained_guidance(bytes: &[u8], origin: &Path) -> Result<Option<Guida
     cfg.validate()
         .map_err(|e| weights_err(origin, format!("metadata '{GUIDANCE_METADATA_KEY}': {e}")))?;
     Ok(Some(cfg))
-}
-
-/// `dir/.name.tmp`: where atomic writers put data before the rename.
-pub fn tmp_path(path: &Path) -> PathBuf {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    path.with_file_name(format!(".{name}.tmp"))
 }
 
 #[cfg(test)]

@@ -47,23 +47,23 @@ fn conv2d_options(conv: &Conv2d) -> Option<ConvOptions<3>> {
     ))
 }
 
-/// Runs a bias-free `Conv3d` module through [`crate::conv3d::conv3d`] (fast CPU kernels and
+/// Runs a bias-free `Conv3d` module through [`crate::kernels::conv3d::conv3d`] (fast CPU kernels and
 /// weight gradient); other configurations take the module's own forward.
 pub fn conv3d_fast(conv: &Conv3d, x: Tensor<5>) -> Tensor<5> {
     match conv3d_options(conv) {
-        Some(options) => crate::conv3d::conv3d(x, conv.weight.val(), options),
+        Some(options) => crate::kernels::conv3d::conv3d(x, conv.weight.val(), options),
         None => conv.forward(x),
     }
 }
 
-/// Runs a bias-free `Conv2d` module as a depth-1 [`crate::conv3d::conv3d`] (fast CPU kernels
+/// Runs a bias-free `Conv2d` module as a depth-1 [`crate::kernels::conv3d::conv3d`] (fast CPU kernels
 /// and weight gradient, measured in `bench --train`); other configurations take the module's
 /// own forward.
 pub fn conv2d_fast(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     match conv2d_options(conv) {
         Some(options) => {
             let weight = conv.weight.val().unsqueeze_dim::<5>(2);
-            crate::conv3d::conv3d(x.unsqueeze_dim::<5>(2), weight, options).squeeze_dim::<4>(2)
+            crate::kernels::conv3d::conv3d(x.unsqueeze_dim::<5>(2), weight, options).squeeze_dim::<4>(2)
         }
         None => conv.forward(x),
     }
@@ -82,7 +82,7 @@ pub fn folded_batch_norm(bn: &BatchNorm) -> (Tensor<1>, Tensor<1>) {
 /// layers keep burn's BatchNorm (training statistics, gradients), and on other backends
 /// burn's ops.
 fn fused_inference(device: &Device) -> bool {
-    crate::conv3d::fuses_inference(device)
+    crate::kernels::conv3d::fuses_inference(device)
 }
 
 /// `act(bn(y) [+ residual])` with burn's ops: the unfused path.
@@ -104,13 +104,13 @@ fn bn_residual_act<const D: usize>(
     }
 }
 
-/// Runs a bias-free `ConvTranspose3d` module through [`crate::conv3d::conv_transpose3d`]
+/// Runs a bias-free `ConvTranspose3d` module through [`crate::kernels::conv3d::conv_transpose3d`]
 /// (fast CPU gradients).
 pub fn conv_transpose3d_fast(conv: &ConvTranspose3d, x: Tensor<5>) -> Tensor<5> {
     if conv.bias.is_some() {
         return conv.forward(x);
     }
-    crate::conv3d::conv_transpose3d(x, conv.weight.val(), transpose_options(conv))
+    crate::kernels::conv3d::conv_transpose3d(x, conv.weight.val(), transpose_options(conv))
 }
 
 /// The options of a burn `ConvTranspose3d` (for the functional ops).
@@ -187,7 +187,7 @@ impl ConvBn2d {
             let (scale, shift) = folded_batch_norm(&self.bn);
             let weight = self.conv.weight.val().unsqueeze_dim::<5>(2);
             let residual = residual.map(|r| r.unsqueeze_dim::<5>(2));
-            let y = crate::conv3d::conv3d_affine(
+            let y = crate::kernels::conv3d::conv3d_affine(
                 x.unsqueeze_dim::<5>(2),
                 weight,
                 scale,
@@ -244,7 +244,7 @@ impl ConvBn3d {
         if let (true, Some(options)) = (fused_inference(&x.device()), conv3d_options(&self.conv)) {
             let (scale, shift) = folded_batch_norm(&self.bn);
             let weight = self.conv.weight.val();
-            return crate::conv3d::conv3d_affine(
+            return crate::kernels::conv3d::conv3d_affine(
                 x, weight, scale, shift, residual, relu_out, options,
             );
         }
@@ -292,7 +292,7 @@ impl DeconvBn3d {
     ) -> Tensor<5> {
         if fused_inference(&x.device()) && self.conv.bias.is_none() {
             let (scale, shift) = folded_batch_norm(&self.bn);
-            return crate::conv3d::conv_transpose3d_affine(
+            return crate::kernels::conv3d::conv_transpose3d_affine(
                 x,
                 self.conv.weight.val(),
                 scale,

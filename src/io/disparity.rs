@@ -1,11 +1,10 @@
 //! Dense disparity maps: the type, the file formats (KITTI 16-bit PNG, PFM), the colour map
 //! and the conversion to depth. Every writer is atomic (temporary file, then rename).
 
-use std::io::Write;
 use std::path::Path;
 
 use crate::error::{Error, Result};
-use crate::weights::tmp_path;
+use crate::io::atomic::{save_image, write_atomic};
 
 /// A disparity map for the left view, in pixels, row-major `H x W`.
 /// Invalid pixels (in ground truth) are `NaN`; predictions are always finite.
@@ -201,7 +200,7 @@ impl Disparity {
     /// `origin` names them in errors.
     pub fn decode_kitti_png(bytes: Vec<u8>, origin: &Path) -> Result<Disparity> {
         let (w, h, raw) =
-            crate::image_io::decode_u16_png(bytes, origin, "a disparity PNG (value = d * 256)")?;
+            crate::io::image::decode_u16_png(bytes, origin, "a disparity PNG (value = d * 256)")?;
         let data = raw
             .into_iter()
             .map(|v| if v == 0 { f32::NAN } else { v as f32 / 256.0 })
@@ -279,24 +278,6 @@ pub fn read_pfm_raw(path: &Path) -> Result<Disparity> {
         data[row * w + col] = v;
     }
     Disparity::new(w, h, data)
-}
-
-/// Writes `bytes` to `path` atomically (temporary file in the same folder, then rename).
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = tmp_path(path);
-    let mut f = std::fs::File::create(&tmp).map_err(|e| Error::io(path, e))?;
-    f.write_all(bytes)
-        .and_then(|_| f.sync_all())
-        .map_err(|e| Error::io(path, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
-}
-
-/// Encodes `img` as PNG and writes it atomically.
-pub fn save_image(img: &image::DynamicImage, path: &Path) -> Result<()> {
-    let mut buf = std::io::Cursor::new(Vec::new());
-    img.write_to(&mut buf, image::ImageFormat::Png)
-        .map_err(|e| Error::bad_file(path, format!("cannot encode PNG: {e}")))?;
-    write_atomic(path, &buf.into_inner())
 }
 
 #[cfg(test)]

@@ -220,7 +220,7 @@ pub trait RegressionOps: Backend {
 
 /// The values of a Flex tensor that [`regress`] routed here (it routes f32 tensors only).
 fn flex_values(t: &FlexTensor) -> Cow<'_, [f32]> {
-    crate::conv3d::flex_f32(t).expect("regress routes only f32 tensors to RegressionOps")
+    crate::kernels::conv3d::flex_f32(t).expect("regress routes only f32 tensors to RegressionOps")
 }
 
 impl RegressionOps for Flex {

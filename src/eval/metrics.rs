@@ -2,7 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::disparity::Disparity;
+use crate::io::disparity::Disparity;
 use crate::error::{Error, Result};
 
 /// Errors of a prediction against ground truth.

@@ -133,6 +133,25 @@ pub fn check_training(
     ))
 }
 
+/// Peak resident memory of this process so far (`VmHWM`), in bytes, where Linux tells it.
+pub fn peak_rss_bytes() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
+/// [`peak_rss_bytes`] in MiB.
+pub fn peak_rss_mib() -> Option<f64> {
+    peak_rss_bytes().map(|b| b as f64 / 1048576.0)
+}
+
+/// Resets the kernel's peak-RSS counter of this process (Linux `clear_refs` 5), so that
+/// each benchmark size reports its own peak. Returns false where unsupported.
+pub fn reset_peak_rss() -> bool {
+    std::fs::write("/proc/self/clear_refs", "5").is_ok()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

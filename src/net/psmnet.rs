@@ -7,12 +7,12 @@ use std::sync::Arc;
 use burn::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::cost_volume::concat_volume;
+use crate::net::cost_volume::concat_volume;
 use crate::error::{Error, Result};
-use crate::feature::FeatureExtraction;
+use crate::net::feature::FeatureExtraction;
 use crate::guidance::prior::HintPrior;
-use crate::hourglass::{Aggregation, BasicAggregation, Costs, StackedHourglass};
-use crate::regression::regress_with_prior;
+use crate::net::hourglass::{Aggregation, BasicAggregation, Costs, StackedHourglass};
+use crate::net::regression::regress_with_prior;
 
 /// Which PSMNet aggregation network to build.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -102,7 +102,7 @@ impl PsmNetConfig {
 }
 
 /// PSMNet (Chang & Chen, CVPR 2018), structured like the official module so that weight
-/// paths are the official names (see [`crate::weights`]).
+/// paths are the official names (see [`crate::net::weights`]).
 #[derive(Module, Debug)]
 pub struct PsmNet {
     /// Shared 2-D feature extractor.
@@ -243,7 +243,7 @@ impl PsmNet {
 /// initialised network is reproducible from a seed (burn's own initialisers draw from a
 /// global generator that other threads may use at the same time).
 struct SeededInit {
-    rng: crate::guidance::hints::SplitMix64,
+    rng: crate::rng::SplitMix64,
 }
 
 impl burn::module::ModuleMapper for SeededInit {
@@ -286,7 +286,7 @@ impl PsmNet {
     /// The same network with every convolution weight redrawn from `seed` (PSMNet's init).
     pub fn reinit_seeded(self, seed: u64) -> Self {
         self.map(&mut SeededInit {
-            rng: crate::guidance::hints::SplitMix64(seed),
+            rng: crate::rng::SplitMix64(seed),
         })
     }
 

@@ -1,0 +1,172 @@
+//! Options shared by several subcommands: the model, the outputs, the camera, the hints.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+
+use crate::eval::Metrics;
+use crate::guidance::{GuidanceConfig, GuidanceMode, SparseHints};
+use crate::{Backend, PsmNetConfig, StereoModel, Tiling, Variant, WeightsSource};
+
+/// Options that choose the network and its weights.
+#[derive(Args, Clone)]
+pub(crate) struct ModelArgs {
+    /// Weights: `kitti2015` (bundled official weights, the default), `guided` (the bundled
+    /// guided checkpoint with the recommended guidance: use it with --hints), `guided-fs`
+    /// (the same network with only the f^s guidance it was trained with), a burn `.safetensors`, a training checkpoint's
+    /// `model.bpk`, or an official PyTorch checkpoint (`.tar`/`.pth`/`.pt`).
+    #[arg(long)]
+    pub(crate) weights: Option<PathBuf>,
+    /// Network variant: stacked or basic.
+    #[arg(long, default_value = "stacked")]
+    pub(crate) variant: Variant,
+    /// Disparity levels (multiple of 4).
+    #[arg(long, default_value_t = 192)]
+    pub(crate) max_disp: usize,
+    /// Upsampling convention: true for the 2018 official weights, false for torch >= 1.x ones.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    pub(crate) align_corners: bool,
+    /// Compute backend: flex (CPU, default), ndarray (feature `ndarray`), wgpu (feature `wgpu`).
+    #[arg(long, default_value = "flex")]
+    pub(crate) device: Backend,
+    /// Run in horizontal strips of this many output rows: the memory of a strip instead of
+    /// the whole image (results close to, not equal to, whole-image ones; README "Tiled
+    /// inference").
+    #[arg(long)]
+    pub(crate) tile_rows: Option<usize>,
+    /// Rows of context above and below each strip (with --tile-rows).
+    #[arg(long, default_value_t = 64, requires = "tile_rows")]
+    pub(crate) tile_overlap: usize,
+}
+
+impl ModelArgs {
+    pub(crate) fn config(&self) -> PsmNetConfig {
+        PsmNetConfig::new()
+            .with_variant(self.variant)
+            .with_max_disp(self.max_disp)
+            .with_align_corners(self.align_corners)
+    }
+
+    pub(crate) fn load(&self) -> Result<StereoModel> {
+        let device = self.device.device()?;
+        let source = match self.weights.as_deref() {
+            None => WeightsSource::Kitti2015,
+            Some(p) if p == Path::new("kitti2015") => WeightsSource::Kitti2015,
+            Some(p) if p == Path::new("guided-fs") => WeightsSource::GuidedFs,
+            Some(p) if p == Path::new("guided") => WeightsSource::Guided,
+            Some(p) => WeightsSource::File(p),
+        };
+        if self.variant == Variant::Basic && !matches!(source, WeightsSource::File(_)) {
+            bail!("the bundled weights are for the stacked variant; pass --weights for basic")
+        }
+        let mut model = StereoModel::load(&self.config(), source, &device)?;
+        model.tiling = self.tile_rows.map(|rows| Tiling {
+            rows,
+            overlap: self.tile_overlap,
+        });
+        Ok(model)
+    }
+}
+
+/// Where to write a prediction.
+#[derive(Args, Clone, Default)]
+pub(crate) struct OutputArgs {
+    /// Disparity as KITTI 16-bit PNG (d * 256). With a directory input: an output directory.
+    #[arg(long)]
+    pub(crate) out: Option<PathBuf>,
+    /// Disparity as PFM (float). With a directory input: an output directory.
+    #[arg(long)]
+    pub(crate) pfm: Option<PathBuf>,
+    /// Colour-mapped disparity PNG. With a directory input: an output directory.
+    #[arg(long)]
+    pub(crate) color: Option<PathBuf>,
+    /// Depth map (PFM float in the unit of --baseline, or 16-bit PNG in --depth-scale units).
+    #[arg(long, requires_all = ["focal", "baseline"])]
+    pub(crate) depth: Option<PathBuf>,
+    /// Depth PNG value per unit of depth (1000 = millimetres when the baseline is in metres).
+    #[arg(long, default_value_t = 1000.0)]
+    pub(crate) depth_scale: f32,
+}
+
+/// Camera geometry, for depth output and depth-map hints.
+#[derive(Args, Clone, Default)]
+pub(crate) struct CameraArgs {
+    /// Focal length in pixels.
+    #[arg(long)]
+    pub(crate) focal: Option<f32>,
+    /// Stereo baseline; depth is in this unit.
+    #[arg(long)]
+    pub(crate) baseline: Option<f32>,
+    /// Disparity offset of the principal points (Middlebury `doffs`): Z = f B / (d + doffs).
+    #[arg(long, default_value_t = 0.0)]
+    pub(crate) doffs: f32,
+}
+
+/// Sparse hints and the guidance settings: the flags of [`GuidanceConfig`] (the one
+/// guidance configuration; unset values take the paper's inference-time defaults for each
+/// mode, or what the weights recorded).
+#[derive(Args, Clone, Default)]
+pub(crate) struct HintArgs {
+    /// Sparse hints: KITTI 16-bit PNG (d * 256, 0 = none) or PFM (0 / NaN / inf = none).
+    #[arg(id = "hints", long = "hints")]
+    pub(crate) path: Option<PathBuf>,
+    /// Read --hints as a 16-bit depth PNG with this many units per depth unit (needs
+    /// --focal and --baseline; disparity = f B / depth - doffs).
+    #[arg(long = "hints-depth-scale", requires_all = ["focal", "baseline"])]
+    pub(crate) depth_scale: Option<f32>,
+    #[command(flatten)]
+    pub(crate) guidance: GuidanceConfig,
+}
+
+impl HintArgs {
+    /// The guidance settings with `mode`.
+    pub(crate) fn config(&self, mode: GuidanceMode) -> GuidanceConfig {
+        self.guidance.clone().with_mode(mode)
+    }
+
+    /// Reads the hint file, if any, checked against the image size and `max_disp`.
+    pub(crate) fn read(&self, cam: &CameraArgs, max_disp: usize) -> Result<Option<SparseHints>> {
+        let Some(path) = &self.path else {
+            return Ok(None);
+        };
+        let hints = match (self.depth_scale, cam.focal, cam.baseline) {
+            (Some(scale), Some(f), Some(b)) => {
+                SparseHints::read_depth_png(path, scale, f, b, cam.doffs, max_disp)?
+            }
+            _ => SparseHints::read(path, max_disp)?,
+        };
+        Ok(Some(hints))
+    }
+}
+
+
+/// One line of metrics for the terminal.
+pub(crate) fn metrics_line(m: &Metrics) -> String {
+    format!(
+        "EPE {:.4} px  bad-1 {:.2} %  bad-2 {:.2} %  bad-3 {:.2} %  bad-4 {:.2} %  bad-5 {:.2} %  D1 {:.2} %  ({} valid px)",
+        m.epe,
+        100.0 * m.bad1,
+        100.0 * m.bad2,
+        100.0 * m.bad3,
+        100.0 * m.bad4,
+        100.0 * m.bad5,
+        100.0 * m.d1,
+        m.valid_px
+    )
+}
+
+
+/// `HxW` as (height, width).
+pub(crate) fn parse_size(s: &str) -> Result<(usize, usize)> {
+    let (h, w) = s
+        .to_ascii_lowercase()
+        .split_once('x')
+        .map(|(h, w)| (h.trim().parse(), w.trim().parse()))
+        .with_context(|| format!("size '{s}': expected HxW, e.g. 256x512"))?;
+    match (h, w) {
+        (Ok(h), Ok(w)) => Ok((h, w)),
+        _ => bail!("size '{s}': expected HxW, e.g. 256x512"),
+    }
+}
+

@@ -1,0 +1,181 @@
+//! `guided-stereo bench`: times the forward pass and its parts ([`harness`] measures).
+
+pub(crate) mod harness;
+
+use anyhow::Result;
+use clap::Args;
+use serde_json::json;
+
+use super::args::parse_size;
+use super::demo::demo_pair;
+use crate::guidance::{GuidanceConfig, GuidanceMode, SparseHints};
+use crate::{Backend, PsmNetConfig, StereoModel, Variant};
+use harness::bench_forward;
+
+#[derive(Args)]
+pub(crate) struct BenchArgs {
+    /// Input sizes HxW (repeatable).
+    #[arg(long, default_values = ["256x512"])]
+    pub(crate) size: Vec<String>,
+    /// Timed runs per size (after one warm-up).
+    #[arg(long, default_value_t = 3)]
+    pub(crate) runs: usize,
+    /// Network variant.
+    #[arg(long, default_value = "stacked")]
+    pub(crate) variant: Variant,
+    /// Disparity levels.
+    #[arg(long, default_value_t = 192)]
+    pub(crate) max_disp: usize,
+    /// Compute backend.
+    #[arg(long, default_value = "flex")]
+    pub(crate) device: Backend,
+    /// Also time sparsity expansion + 1/4 downsampling on the bundled Motorcycle pair
+    /// (741x500) with 5 % hints sampled from its ground truth.
+    #[arg(long)]
+    pub(crate) expansion: bool,
+    /// Also time the guided forward in this mode against the unguided one on the bundled
+    /// Motorcycle pair, alternating (5 % hints).
+    #[arg(long)]
+    pub(crate) guided: Option<GuidanceMode>,
+    /// Also time one supervised training step (forward, backward, Adam) at the first --size.
+    #[arg(long)]
+    pub(crate) train: bool,
+    /// Also time an N x N fp32 matrix product (the CPU's practical peak, e.g. 2048).
+    #[arg(long)]
+    pub(crate) gemm: Option<usize>,
+    /// Also time PSMNet's 3-D convolutions (forward, dX, dW at the 256x512 cost volume):
+    /// burn-flex's ops against this crate's kernels.
+    #[arg(long)]
+    pub(crate) conv_ops: bool,
+    /// Skip the plain forward benchmark (with --expansion / --guided / --train / --gemm).
+    #[arg(long)]
+    pub(crate) no_forward: bool,
+    /// Print one JSON object per measurement on stdout.
+    #[arg(long)]
+    pub(crate) json: bool,
+}
+
+pub(crate) fn bench(a: BenchArgs) -> Result<()> {
+    let device = a.device.device()?;
+    if !a.no_forward {
+        let net = PsmNetConfig::new()
+            .with_variant(a.variant)
+            .with_max_disp(a.max_disp)
+            .init(&device)?;
+        for s in &a.size {
+            let (h, w) = parse_size(s)?;
+            net.check_input_size(h, w)?;
+            let r = bench_forward(&net, h, w, a.runs, &a.device.to_string());
+            if a.json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!(
+                    "{:?} {}x{} D={} on {} ({} threads): min {:.2} s, median {:.2} s, {:.1} GFLOP -> {:.1} GFLOP/s (min), peak RSS {} MiB, load {:?} -> {:?}",
+                    r.variant,
+                    h,
+                    w,
+                    a.max_disp,
+                    r.backend,
+                    r.threads,
+                    r.min_s,
+                    r.median_s,
+                    r.gflop,
+                    r.gflops_at_min,
+                    r.peak_rss_mib.map(|m| format!("{m:.0}")).unwrap_or("?".into()),
+                    r.load_before,
+                    r.load_after
+                );
+                let st = r.stages_s;
+                println!(
+                    "  stages: features {:.2} s, cost volume {:.2} s, aggregation {:.2} s, regression {:.2} s",
+                    st.features, st.cost_volume, st.aggregation, st.regression
+                );
+            }
+        }
+    }
+    if a.conv_ops {
+        for r in harness::bench_conv_ops(a.runs) {
+            if a.json {
+                println!("{}", json!({"mode": "conv-op", "result": r}));
+            } else {
+                for (i, name) in ["forward", "dX", "dW"].into_iter().enumerate() {
+                    println!(
+                        "{:<30} {:<8} {:>6.2} GFLOP  burn {:.3}/{:.3} s ({:.1} GFLOP/s)  ours {:.3}/{:.3} s ({:.1} GFLOP/s)  speed-up {:.2}x (median)",
+                        r.layer,
+                        name,
+                        r.gflop,
+                        r.burn_s[i][0],
+                        r.burn_s[i][1],
+                        r.gflop / r.burn_s[i][1],
+                        r.ours_s[i][0],
+                        r.ours_s[i][1],
+                        r.gflop / r.ours_s[i][1],
+                        r.burn_s[i][1] / r.ours_s[i][1]
+                    );
+                }
+            }
+        }
+    }
+    if let Some(n) = a.gemm {
+        let g = harness::bench_gemm(n, a.runs.max(5), &device);
+        if a.json {
+            println!("{}", json!({"mode": "gemm", "result": g}));
+        } else {
+            println!(
+                "fp32 GEMM {n}x{n} on {} ({} threads): min {:.3} s, median {:.3} s -> {:.1} GFLOP/s (min), {:.1} (median)",
+                a.device, g.threads, g.min_s, g.median_s, g.gflops_at_min, g.gflops_at_median
+            );
+        }
+    }
+    if a.train {
+        let (h, w) = parse_size(&a.size[0])?;
+        let t = harness::bench_train_step(h, w, a.max_disp, a.runs)?;
+        if a.json {
+            println!("{}", json!({"mode": "train-step", "result": t}));
+        } else {
+            println!(
+                "train step {}x{} D={} ({} threads): min {:.2} s, median {:.2} s, peak RSS {} MiB",
+                h,
+                w,
+                t.max_disp,
+                t.threads,
+                t.min_s,
+                t.median_s,
+                t.peak_rss_mib
+                    .map(|m| format!("{m:.0}"))
+                    .unwrap_or("?".into())
+            );
+        }
+    }
+    if a.expansion || a.guided.is_some() {
+        let (l, r, gt) = demo_pair()?;
+        let hints = SparseHints::sample_from_gt(&gt, 0.05, 0)?;
+        if a.expansion {
+            let cfg = GuidanceConfig::new().with_mode(GuidanceMode::Fs);
+            let e = harness::bench_expansion(&l, &hints, &cfg, a.runs.max(10))?;
+            if a.json {
+                println!("{}", json!({"mode": "expansion", "result": e}));
+            } else {
+                println!(
+                    "expansion + 1/4 downsampling {}x{}, {} hints, {} threads: min {:.2} ms, median {:.2} ms (coverage {:.1} %)",
+                    e.width, e.height, e.hints, e.threads, e.min_ms, e.median_ms, 100.0 * e.coverage
+                );
+            }
+        }
+        if let Some(mode) = a.guided {
+            let model = StereoModel::kitti2015(&device)?;
+            let guidance = model.guidance(GuidanceConfig::new().with_mode(mode))?;
+            let g = harness::bench_guided(&model, &l, &r, &hints, &guidance, a.runs)?;
+            if a.json {
+                println!("{}", json!({"mode": "guided-vs-unguided", "result": g}));
+            } else {
+                println!(
+                    "guided ({}) vs unguided forward {}x{}, {} threads: ratio min {:.3}, median {:.3} (unguided {:?} s, guided {:?} s); guidance work alone min {:.1} ms = {:.2} % of the unguided forward",
+                    g.mode, g.width, g.height, g.threads, g.ratio_min, g.ratio_median, g.unguided_s, g.guided_s,
+                    1e3 * harness::min(&g.guidance_s), 100.0 * g.work_ratio_min
+                );
+            }
+        }
+    }
+    Ok(())
+}

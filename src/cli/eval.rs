@@ -1,0 +1,257 @@
+//! `guided-stereo eval`: scores predictions against ground truth, one row per guidance mode
+//! beside the unguided network and pasting the expanded hints; density sweeps.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use serde_json::json;
+
+use super::args::{metrics_line, CameraArgs, HintArgs, ModelArgs};
+use crate::eval::{evaluate_modes, table, EvalMode, ModeRecord};
+use crate::guidance::patterns::{valid_range, HintNoise, HintPattern};
+use crate::guidance::{GuidanceConfig, GuidanceMode, SparseHints};
+use crate::io::plot::{line_plot, Series};
+use crate::{read_pair, Disparity, StereoModel};
+
+#[derive(Args)]
+pub(crate) struct EvalArgs {
+    /// Left image.
+    #[arg(long)]
+    pub(crate) left: PathBuf,
+    /// Right image.
+    #[arg(long)]
+    pub(crate) right: PathBuf,
+    /// Ground truth: KITTI 16-bit PNG (d * 256, 0 invalid) or PFM (0/inf invalid).
+    #[arg(long)]
+    pub(crate) gt: PathBuf,
+    #[command(flatten)]
+    pub(crate) hints: HintArgs,
+    #[command(flatten)]
+    pub(crate) camera: CameraArgs,
+    /// Sample hints from the ground truth at this density (fraction of valid pixels).
+    #[arg(long, conflicts_with = "hints")]
+    pub(crate) hint_density: Option<f64>,
+    /// Seed of the hint sampling (nested across densities).
+    #[arg(long, default_value_t = 0)]
+    pub(crate) seed: u64,
+    /// Modes to compare, comma-separated: none, paste (expanded hints over the unguided
+    /// output), guided (what the weights recorded, e.g. `--weights guided`), gsm, expand, f,
+    /// fs (default: none without hints; with hints none, paste, guided when the weights
+    /// recorded a guidance, gsm, expand, f, fs).
+    #[arg(long, value_delimiter = ',')]
+    pub(crate) modes: Vec<EvalMode>,
+    /// How hints are sampled from the ground truth (with --hint-density / --densities):
+    /// uniform, lidar:BEAMS (scan lines, parallax outliers at depth edges) or grid:WxH.
+    #[arg(long, default_value = "uniform")]
+    pub(crate) hint_pattern: HintPattern,
+    /// Gaussian noise (px) added to every hint (seeded by --seed).
+    #[arg(long, default_value_t = 0.0)]
+    pub(crate) hint_noise: f64,
+    /// Fraction of hints replaced by a uniform value over the ground truth's range.
+    #[arg(long, default_value_t = 0.0)]
+    pub(crate) hint_outliers: f64,
+    /// Density sweep: sample hints at each density and compare the modes (writes --plot).
+    #[arg(long, value_delimiter = ',', conflicts_with_all = ["hints", "hint_density"])]
+    pub(crate) densities: Vec<f64>,
+    /// PNG plot of EPE against density per mode (with --densities).
+    #[arg(long, default_value = "eval_sweep.png")]
+    pub(crate) plot: PathBuf,
+    #[command(flatten)]
+    pub(crate) model: ModelArgs,
+    /// Print one JSON object on stdout.
+    #[arg(long)]
+    pub(crate) json: bool,
+}
+
+pub(crate) fn eval(a: EvalArgs) -> Result<()> {
+    let (l, r) = read_pair(&a.left, &a.right)?;
+    let gt = Disparity::read(&a.gt)?;
+    if (gt.width, gt.height) != (l.width, l.height) {
+        bail!(
+            "{}: ground truth is {}x{} but the images are {}x{}",
+            a.gt.display(),
+            gt.width,
+            gt.height,
+            l.width,
+            l.height
+        );
+    }
+    for &d in a.densities.iter().chain(&a.hint_density) {
+        if !(d > 0.0 && d <= 1.0) {
+            bail!("hint density {d} is not in (0, 1]");
+        }
+    }
+    let file_hints = a.hints.read(&a.camera, a.model.max_disp)?;
+    if let Some(h) = &file_hints {
+        h.check_size(l.width, l.height)
+            .with_context(|| format!("{}", a.hints.path.as_ref().unwrap().display()))?;
+    }
+    let guided = file_hints.is_some() || a.hint_density.is_some() || !a.densities.is_empty();
+    let noise = HintNoise {
+        sigma: a.hint_noise,
+        outliers: a.hint_outliers,
+    };
+    noise.validate()?;
+    // Parameters are checked before the network runs.
+    let base = a.hints.config(GuidanceMode::None);
+    base.validate()?;
+    let unguided_only = |m: &EvalMode| *m == EvalMode::Net(GuidanceMode::None);
+    let modes = if !a.modes.is_empty() {
+        a.modes.clone()
+    } else if guided {
+        vec![
+            EvalMode::Net(GuidanceMode::None),
+            EvalMode::Paste,
+            EvalMode::Guided,
+            EvalMode::Net(GuidanceMode::Gsm),
+            EvalMode::Net(GuidanceMode::Expand),
+            EvalMode::Net(GuidanceMode::F),
+            EvalMode::Net(GuidanceMode::Fs),
+        ]
+    } else {
+        vec![EvalMode::Net(GuidanceMode::None)]
+    };
+    if !guided && !modes.iter().all(unguided_only) {
+        bail!("guidance modes need hints: give --hints, --hint-density or --densities");
+    }
+    let mut model = a.model.load()?;
+    if let Some(t) = model.fit_memory(l.height, l.width)? {
+        eprintln!(
+            "the whole image would not fit the available memory: running in strips of {} rows (--tile-rows)",
+            t.rows
+        );
+    }
+    // `guided` only where the weights recorded a guidance (explicitly asked: an error).
+    let modes: Vec<EvalMode> = if a.modes.is_empty() && !model.has_guidance() {
+        modes
+            .into_iter()
+            .filter(|m| *m != EvalMode::Guided)
+            .collect()
+    } else {
+        modes
+    };
+    let pair = (&l, &r, &gt);
+
+    let hints_at = |p: f64| -> Result<SparseHints> {
+        let clean = a.hint_pattern.sample(&gt, p, a.seed)?;
+        Ok(noise.apply(&clean, valid_range(&gt), a.model.max_disp, a.seed)?)
+    };
+    if !a.densities.is_empty() {
+        return sweep(&a, &model, pair, &modes, &base, &hints_at);
+    }
+    let (hints, density) = match (file_hints, a.hint_density) {
+        (Some(h), _) => (
+            noise.apply(&h, valid_range(&gt), a.model.max_disp, a.seed)?,
+            None,
+        ),
+        (None, Some(p)) => (hints_at(p)?, Some(p)),
+        (None, None) => (SparseHints::empty(l.width, l.height), None),
+    };
+    let records = evaluate_modes(&model, pair, &hints, &modes, &base, density, None)?;
+    if a.json {
+        if !guided {
+            // The plain form: one metrics object (epe, bad1 .. bad5, d1, valid_px).
+            let mut v = serde_json::to_value(records[0].all)?;
+            v["seconds"] = json!(records[0].seconds);
+            println!("{v}");
+        } else {
+            println!(
+                "{}",
+                json!({"left": a.left, "gt": a.gt, "hints": hints.count(), "density": density,
+                       "pattern": a.hint_pattern.to_string(), "noise": noise,
+                       "seed": a.seed, "records": records})
+            );
+        }
+    } else if !guided {
+        println!(
+            "{}  [{:.2} s]",
+            metrics_line(&records[0].all),
+            records[0].seconds
+        );
+    } else {
+        print!("{}", table(&records));
+    }
+    Ok(())
+}
+
+pub(crate) fn sweep(
+    a: &EvalArgs,
+    model: &StereoModel,
+    pair: (
+        &crate::RgbImage,
+        &crate::RgbImage,
+        &Disparity,
+    ),
+    modes: &[EvalMode],
+    base: &GuidanceConfig,
+    hints_at: &dyn Fn(f64) -> Result<SparseHints>,
+) -> Result<()> {
+    let mut records: Vec<ModeRecord> = Vec::new();
+    let bar = if a.json {
+        indicatif::ProgressBar::hidden()
+    } else {
+        indicatif::ProgressBar::new((a.densities.len() * modes.len()) as u64).with_style(
+            indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} runs, ETA {eta} {msg}")
+                .expect("template"),
+        )
+    };
+    // The unguided prediction does not depend on the density: run it once, if a row uses it.
+    let unguided = if modes.iter().any(|m| m.needs_unguided()) {
+        let t = Instant::now();
+        let disp = model.predict(pair.0, pair.1)?;
+        Some((disp, t.elapsed().as_secs_f64()))
+    } else {
+        None
+    };
+    for &p in &a.densities {
+        let hints = hints_at(p)?;
+        bar.set_message(format!("{:.1} %", p * 100.0));
+        records.extend(evaluate_modes(
+            model,
+            pair,
+            &hints,
+            modes,
+            base,
+            Some(p),
+            unguided.as_ref(),
+        )?);
+        bar.inc(modes.len() as u64);
+    }
+    bar.finish_and_clear();
+    let series: Vec<Series> = modes
+        .iter()
+        .map(|m| Series {
+            name: m.name().into(),
+            points: records
+                .iter()
+                .filter(|r| r.mode == m.name())
+                .map(|r| (100.0 * r.density.unwrap_or(0.0), r.all.epe))
+                .collect(),
+        })
+        .collect();
+    line_plot(
+        &a.plot,
+        &format!(
+            "EPE vs hint density ({})",
+            a.left.file_name().unwrap_or_default().to_string_lossy()
+        ),
+        "hint density (% of valid GT pixels)",
+        "EPE (px)",
+        &series,
+        (800, 500),
+    )?;
+    if a.json {
+        println!(
+            "{}",
+            json!({"left": a.left, "gt": a.gt, "seed": a.seed, "plot": a.plot,
+                   "pattern": a.hint_pattern.to_string(), "records": records})
+        );
+    } else {
+        print!("{}", table(&records));
+        println!("plot: {}", a.plot.display());
+    }
+    Ok(())
+}
+

@@ -1,0 +1,295 @@
+//! `guided-stereo infer`: disparity (and depth) for a pair, or for directories / globs of pairs.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use serde_json::json;
+
+use super::args::{CameraArgs, HintArgs, ModelArgs, OutputArgs};
+use crate::guidance::GuidanceMode;
+use crate::{read_pair, Disparity};
+
+#[derive(Args)]
+pub(crate) struct InferArgs {
+    /// Left image, a directory of left images, or a glob (quote it).
+    #[arg(long)]
+    pub(crate) left: String,
+    /// Right image, directory or glob, matched to the left ones by sorted order.
+    #[arg(long)]
+    pub(crate) right: String,
+    #[command(flatten)]
+    pub(crate) output: OutputArgs,
+    #[command(flatten)]
+    pub(crate) camera: CameraArgs,
+    #[command(flatten)]
+    pub(crate) hints: HintArgs,
+    /// Guidance mode used with --hints: none, gsm, expand, f or fs (default: what the weights
+    /// recorded, with all its parameters; fs for weights that recorded none).
+    #[arg(long = "guidance")]
+    pub(crate) guidance_mode: Option<GuidanceMode>,
+    #[command(flatten)]
+    pub(crate) model: ModelArgs,
+    /// Print one JSON object per pair on stdout.
+    #[arg(long)]
+    pub(crate) json: bool,
+}
+
+/// Expands a file, a directory (its PNG files) or a glob into a sorted list of files.
+pub(crate) fn expand_inputs(spec: &str) -> Result<Vec<PathBuf>> {
+    let p = Path::new(spec);
+    let mut files: Vec<PathBuf> = if p.is_dir() {
+        std::fs::read_dir(p)
+            .with_context(|| format!("{spec}: cannot list directory"))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|f| f.is_file() && f.extension().is_some_and(|e| e.eq_ignore_ascii_case("png")))
+            .collect()
+    } else if p.exists() {
+        vec![p.to_path_buf()]
+    } else if spec.contains(['*', '?', '[']) {
+        glob::glob(spec)
+            .with_context(|| format!("{spec}: bad glob pattern"))?
+            .filter_map(|r| r.ok())
+            .filter(|f| f.is_file())
+            .collect()
+    } else {
+        bail!("{spec}: no such file or directory");
+    };
+    files.sort();
+    if files.is_empty() {
+        bail!("{spec}: no images found");
+    }
+    Ok(files)
+}
+
+/// Output path for `input` inside `target` when several pairs are processed.
+pub(crate) fn output_for(target: &Path, input: &Path, many: bool, ext: &str) -> Result<PathBuf> {
+    if !many {
+        return Ok(target.to_path_buf());
+    }
+    std::fs::create_dir_all(target)
+        .with_context(|| format!("{}: cannot create output directory", target.display()))?;
+    let stem = input
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "out".into());
+    Ok(target.join(format!("{stem}.{ext}")))
+}
+
+/// One output file of `infer`.
+#[derive(Clone, Copy, PartialEq)]
+pub(crate) enum Output {
+    /// `--out`: KITTI 16-bit PNG.
+    Kitti,
+    /// `--pfm`.
+    Pfm,
+    /// `--color`.
+    Color,
+    /// `--depth`, PNG or PFM by its extension.
+    Depth { png: bool },
+}
+
+impl Output {
+    pub(crate) fn flag(self) -> &'static str {
+        match self {
+            Self::Kitti => "--out",
+            Self::Pfm => "--pfm",
+            Self::Color => "--color",
+            Self::Depth { .. } => "--depth",
+        }
+    }
+}
+
+/// The files the outputs of `input` go to, or an error when two of them would be the same
+/// file (they would overwrite each other): checked before the network runs.
+pub(crate) fn plan_outputs(out: &OutputArgs, input: &Path, many: bool) -> Result<Vec<(Output, PathBuf)>> {
+    let png = out
+        .depth
+        .as_deref()
+        .is_some_and(|t| t.extension().is_some_and(|e| e.eq_ignore_ascii_case("png")));
+    let planned: Vec<(Output, PathBuf)> = [
+        (Output::Kitti, out.out.as_deref(), "png"),
+        (Output::Pfm, out.pfm.as_deref(), "pfm"),
+        (Output::Color, out.color.as_deref(), "png"),
+        (
+            Output::Depth { png },
+            out.depth.as_deref(),
+            if png { "png" } else { "pfm" },
+        ),
+    ]
+    .into_iter()
+    .filter_map(|(o, t, ext)| t.map(|t| (o, t, ext)))
+    .map(|(o, t, ext)| Ok((o, output_for(t, input, many, ext)?)))
+    .collect::<Result<_>>()?;
+    for (i, (oa, pa)) in planned.iter().enumerate() {
+        if let Some((ob, _)) = planned[..i].iter().find(|(_, pb)| pb == pa) {
+            bail!(
+                "{}: {} and {} would both write this file; give them different paths or directories",
+                pa.display(),
+                ob.flag(),
+                oa.flag()
+            );
+        }
+    }
+    Ok(planned)
+}
+
+/// Writes `disp` to the files [`plan_outputs`] chose; returns their paths.
+pub(crate) fn write_outputs(
+    disp: &Disparity,
+    out: &OutputArgs,
+    cam: &CameraArgs,
+    planned: Vec<(Output, PathBuf)>,
+) -> Result<Vec<PathBuf>> {
+    for (o, p) in &planned {
+        match *o {
+            Output::Kitti => disp.write_kitti_png(p)?,
+            Output::Pfm => disp.write_pfm(p)?,
+            Output::Color => disp.write_color(p, None)?,
+            Output::Depth { png } => {
+                // clap requires --focal and --baseline with --depth.
+                let (Some(f), Some(b)) = (cam.focal, cam.baseline) else {
+                    bail!("--depth needs --focal and --baseline");
+                };
+                let depth = disp.to_depth(f, b, cam.doffs);
+                if png {
+                    write_depth_png(&depth, out.depth_scale, p)?;
+                } else {
+                    depth.write_pfm(p)?;
+                }
+            }
+        }
+    }
+    Ok(planned.into_iter().map(|(_, p)| p).collect())
+}
+
+/// A depth map as a 16-bit PNG of `z * scale`. A depth beyond 65535 / `scale` does not fit.
+/// Decision: such pixels are written as 0, "no value" (as KITTI's maps mark missing depth),
+/// and the count is reported on stderr, never a silently saturated 65535.
+pub(crate) fn write_depth_png(depth: &Disparity, scale: f32, p: &Path) -> Result<()> {
+    let limit = 65535.0 / scale;
+    let beyond = depth
+        .data
+        .iter()
+        .filter(|z| z.is_finite() && **z > limit)
+        .count();
+    if beyond > 0 {
+        eprintln!(
+            "{}: {beyond} pixels deeper than {limit:.3} (the 16-bit range at \
+             --depth-scale {scale}) written as 0 = no value; use a PFM output for all of them",
+            p.display()
+        );
+    }
+    let scaled = Disparity::new(
+        depth.width,
+        depth.height,
+        depth
+            .data
+            .iter()
+            .map(|&z| {
+                if z.is_finite() && z <= limit {
+                    z * scale / 256.0
+                } else {
+                    f32::NAN
+                }
+            })
+            .collect(),
+    )?;
+    // write_kitti_png multiplies by 256: the stored value is z * scale.
+    Ok(scaled.write_kitti_png(p)?)
+}
+
+pub(crate) fn infer(a: InferArgs) -> Result<()> {
+    let lefts = expand_inputs(&a.left)?;
+    let rights = expand_inputs(&a.right)?;
+    if lefts.len() != rights.len() {
+        bail!(
+            "{} left images ({}) but {} right images ({})",
+            lefts.len(),
+            a.left,
+            rights.len(),
+            a.right
+        );
+    }
+    let out = &a.output;
+    if out.out.is_none() && out.pfm.is_none() && out.color.is_none() && out.depth.is_none() {
+        bail!("nothing to write: give --out, --pfm, --color or --depth");
+    }
+    let many = lefts.len() > 1 || Path::new(&a.left).is_dir();
+    if a.hints.path.is_some() && many {
+        bail!("--hints takes one hint file: use it with a single pair");
+    }
+    let hints = a.hints.read(&a.camera, a.model.max_disp)?;
+    let base = a.hints.config(GuidanceMode::None);
+    let mut model = a.model.load()?;
+    let guidance = model.guidance(match (&hints, a.guidance_mode) {
+        (None, _) => base,
+        (Some(_), None) => model.default_guidance(base),
+        (Some(_), Some(m)) => base.with_mode(m),
+    })?;
+    let bar = if many && !a.json {
+        indicatif::ProgressBar::new(lefts.len() as u64).with_style(
+            indicatif::ProgressStyle::with_template(
+                "{bar:30} {pos}/{len} pairs, {elapsed} elapsed, ETA {eta} {msg}",
+            )
+            .expect("template"),
+        )
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    for (l, r) in lefts.iter().zip(&rights) {
+        bar.set_message(l.display().to_string());
+        let planned = plan_outputs(out, l, many)?;
+        let (li, ri) = read_pair(l, r)?;
+        if let Some(t) = model.fit_memory(li.height, li.width)? {
+            eprintln!(
+                "{}: the whole image would not fit the available memory: running in strips of {} rows (--tile-rows)",
+                l.display(),
+                t.rows
+            );
+        }
+        if let (Some(h), Some(path)) = (&hints, &a.hints.path) {
+            // Named here: the hint file is the one of the wrong size, not the pair.
+            h.check_size(li.width, li.height)
+                .with_context(|| format!("{}", path.display()))?;
+        }
+        let t = Instant::now();
+        let disp = match &hints {
+            Some(h) => model.predict_guided(&li, &ri, h, &guidance),
+            None => model.predict(&li, &ri),
+        }
+        .with_context(|| format!("pair {} / {}", l.display(), r.display()))?;
+        let secs = t.elapsed().as_secs_f64();
+        let written = write_outputs(&disp, out, &a.camera, planned)?;
+        if a.json {
+            println!(
+                "{}",
+                json!({"left": l, "right": r, "width": disp.width, "height": disp.height,
+                       "seconds": secs, "written": written, "guidance": guidance.config.mode.name(),
+                       "hints": hints.as_ref().map(|h| h.count()),
+                       "tile_rows": model.tiling.map(|t| t.rows),
+                       "tile_overlap": model.tiling.map(|t| t.overlap),
+                       "peak_rss_mib": crate::inference::memory::peak_rss_mib()})
+            );
+        } else if !many {
+            println!(
+                "{}x{} in {secs:.2} s -> {}",
+                disp.width,
+                disp.height,
+                written
+                    .iter()
+                    .map(|p| p.display().to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    if many && !a.json {
+        println!("{} pairs done", lefts.len());
+    }
+    Ok(())
+}
+

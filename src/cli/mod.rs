@@ -1,0 +1,69 @@
+//! The command-line tool, a thin layer over the library: one file per subcommand, the
+//! options they share in [`args`]. Behind the `cli` feature (on by default), so that a
+//! library user with `default-features = false` compiles none of clap, indicatif, plotters.
+
+mod args;
+mod bench;
+mod convert;
+mod demo;
+mod eval;
+mod expand;
+mod infer;
+mod train;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(
+    name = "guided-stereo",
+    version,
+    about = "Deep stereo matching (PSMNet) with sparse depth guidance, on CPU or GPU"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Disparity for a stereo pair, or for directories / globs of pairs.
+    Infer(infer::InferArgs),
+    /// Runs the bundled Motorcycle pair through the bundled weights and scores it.
+    Demo(demo::DemoArgs),
+    /// Scores the prediction for a pair against ground truth (EPE, bad-1/2/3, D1).
+    Eval(eval::EvalArgs),
+    /// Converts an official PyTorch checkpoint to burn-native safetensors.
+    Convert(convert::ConvertArgs),
+    /// Sparsity expansion of hints over the left image (writes the expanded map).
+    Expand(expand::ExpandArgs),
+    /// Times the evaluation forward pass (time, GFLOP/s, peak memory).
+    Bench(bench::BenchArgs),
+    /// Trains (supervised or self-supervised, with or without guidance) from a TOML config.
+    Train(train::TrainArgs),
+}
+
+/// Parses the command line and runs the subcommand: what the `guided-stereo` binary does.
+/// Errors are printed with their chain of causes; the exit code is 1 on error.
+pub fn run() -> ExitCode {
+    crate::device::configure_cpu_threads();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Infer(a) => infer::infer(a),
+        Command::Demo(a) => demo::demo(a),
+        Command::Eval(a) => eval::eval(a),
+        Command::Convert(a) => convert::convert(a),
+        Command::Expand(a) => expand::expand(a),
+        Command::Bench(a) => bench::bench(a),
+        Command::Train(a) => train::train(a),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+

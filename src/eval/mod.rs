@@ -1,0 +1,12 @@
+//! Scoring predictions: the metrics (EPE, bad-N, D1) and the comparison of guidance modes
+//! against the simplest alternatives (unguided, pasting the expanded hints).
+//!
+//! - [`metrics`]: a disparity against ground truth;
+//! - [`modes`]: one row per mode on one pair and hint set, split inside / outside the
+//!   expanded region, and the paper-style table.
+
+pub mod metrics;
+pub mod modes;
+
+pub use metrics::{evaluate, Metrics};
+pub use modes::{evaluate_modes, paste, table, EvalMode, ModeRecord};

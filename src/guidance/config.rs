@@ -1,0 +1,394 @@
+//! The guidance configuration: which enhancement, its parameters and the expansion settings.
+
+use serde::{Deserialize, Serialize};
+
+use super::consistency::reject_inconsistent;
+use super::fields::Downsample;
+use super::hints::SparseHints;
+use super::prior::PriorParams;
+use crate::error::{Error, Result};
+use crate::io::image::RgbImage;
+
+/// Which enhancement to apply.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum GuidanceMode {
+    /// No guidance: the layer is the identity.
+    #[default]
+    None,
+    /// Guided Stereo Matching (Poggi et al. 2019): Gaussian at hint pixels only.
+    Gsm,
+    /// Sparsity expansion with the plain Gaussian `g` on every region pixel.
+    Expand,
+    /// Expansion with the distance-weighted `f`.
+    F,
+    /// Expansion with the shifted distance-weighted `f^s` (the paper's best).
+    Fs,
+}
+
+impl GuidanceMode {
+    /// The name used on the command line and in configs.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::None => "none",
+            Self::Gsm => "gsm",
+            Self::Expand => "expand",
+            Self::F => "f",
+            Self::Fs => "fs",
+        }
+    }
+
+    /// Whether the mode grows regions (all but `none` and `gsm`).
+    pub fn expands(self) -> bool {
+        matches!(self, Self::Expand | Self::F | Self::Fs)
+    }
+}
+
+impl std::str::FromStr for GuidanceMode {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s.to_ascii_lowercase().as_str() {
+            "none" | "baseline" => Ok(Self::None),
+            "gsm" => Ok(Self::Gsm),
+            "expand" | "expansion" => Ok(Self::Expand),
+            "f" => Ok(Self::F),
+            "fs" | "f^s" => Ok(Self::Fs),
+            o => Err(Error::invalid(
+                "guidance mode",
+                format!("'{o}' (expected none, gsm, expand, f or fs)"),
+            )),
+        }
+    }
+}
+
+/// The consistency check's default radius: three mean hint spacings, 10 to 60 px.
+pub(crate) fn adaptive_radius(hints: &SparseHints) -> usize {
+    let n = hints.count().max(1) as f64;
+    let spacing = ((hints.width * hints.height) as f64 / n).sqrt();
+    (3.0 * spacing).round().clamp(10.0, 60.0) as usize
+}
+
+/// Configuration of the guidance: mode, parameters (full-resolution units) and expansion
+/// settings. Unset parameters take the paper's inference-time values for the mode
+/// ([`GuidanceConfig::resolved`]).
+///
+/// The one definition of the guidance settings: the library takes it, training configs read
+/// it as their `[guidance]` table (serde, unknown keys rejected), the CLI's flags are its
+/// fields (clap, feature `cli`; the mode is chosen per subcommand), and guided checkpoints
+/// record it as JSON. A new parameter is one field here.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+#[cfg_attr(feature = "cli", derive(clap::Args))]
+pub struct GuidanceConfig {
+    /// The enhancement (the CLI sets it per subcommand: `infer --guidance`, `eval --modes`).
+    #[cfg_attr(feature = "cli", arg(skip))]
+    pub mode: GuidanceMode,
+    /// GSM peak height (default 10).
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub k: Option<f64>,
+    /// GSM width in px (default 1).
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub c: Option<f64>,
+    /// Gaussian height of expand / f / fs (default 20).
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub h: Option<f64>,
+    /// Gaussian width in px of expand / f / fs (default 1).
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub w: Option<f64>,
+    /// Distance sensitivity in px (f: 30, fs: 1).
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub v: Option<f64>,
+    /// fs floor (default 0.1).
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub b: Option<f64>,
+    /// Colour threshold of the expansion's cross-based regions on 0..255 (paper: 15 at
+    /// inference, 5 for fine-tuning).
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 15.0))]
+    pub tau: f64,
+    /// Arm length limit `L` of the expansion regions in px, anchor excluded (paper: 30).
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 30))]
+    pub length: usize,
+    /// Passage to the 1/4 grid: nearest or closest (default: nearest for gsm, closest for
+    /// the expanding modes).
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub downsample: Option<Downsample>,
+    /// Whether the mode's parameters (gsm: k, c; expand: h, w; f: h, w, v; fs: h, w, v, b)
+    /// are trained. All six are saved in checkpoints either way. Training only, so not a
+    /// flag of the inference commands.
+    #[cfg_attr(feature = "cli", arg(skip))]
+    pub learnable: bool,
+    /// Map disparities to the exact quarter level `d (D/4 - 1) / (D - 1)` of the
+    /// align_corners trilinear upsampling instead of `d / 4` (the default, as Poggi's code
+    /// and the parity fixture; SPEC §2.1 "Level mapping").
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub exact_levels: bool,
+    /// Log-odds `λ` of the hint prior before the soft-argmin (guidance at a second place,
+    /// module `guidance::prior`); unset: what the checkpoint recorded, else off; 0: off.
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub prior_logit: Option<f64>,
+    /// Width `σ` in px of the hint prior's Gaussian (default 1).
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub prior_width: Option<f64>,
+    /// Distance scale `v` in px of the hint prior's log-odds (default 30, the arm length).
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub prior_dist: Option<f64>,
+    /// Temperature `T` of the network's distribution where the hint prior acts (default 1).
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub prior_temp: Option<f64>,
+    /// Log-odds of the hint prior's wide layer: a second expansion with a larger colour
+    /// threshold and longer arms (`prior_wide_tau`, `prior_wide_length`) that reaches pixels
+    /// the first misses, with a weaker prior; unset or 0: no wide layer.
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub prior_wide_logit: Option<f64>,
+    /// Colour threshold of the wide layer (default 40).
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub prior_wide_tau: Option<f64>,
+    /// Arm length of the wide layer in px (default 60).
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub prior_wide_length: Option<usize>,
+    /// Hint-consistency check before expansion (module `guidance::consistency`): a hint
+    /// further than this many px from the median of its same-colour neighbours is dropped;
+    /// unset: what the checkpoint recorded, else off; 0: every hint is used.
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub reject: Option<f64>,
+    /// Neighbourhood radius in px of the consistency check (default: three mean hint
+    /// spacings, 10 to 60 px).
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub reject_radius: Option<usize>,
+}
+
+impl Default for GuidanceConfig {
+    /// Mode `none`, every parameter unset, the paper's inference-time expansion (tau 15, L 30).
+    fn default() -> Self {
+        Self {
+            mode: GuidanceMode::None,
+            k: None,
+            c: None,
+            h: None,
+            w: None,
+            v: None,
+            b: None,
+            tau: 15.0,
+            length: 30,
+            downsample: None,
+            learnable: false,
+            exact_levels: false,
+            prior_logit: None,
+            prior_width: None,
+            prior_dist: None,
+            prior_temp: None,
+            prior_wide_logit: None,
+            prior_wide_tau: None,
+            prior_wide_length: None,
+            reject: None,
+            reject_radius: None,
+        }
+    }
+}
+
+/// `with_<field>` setters, so that a config reads as one expression.
+macro_rules! setters {
+    ($($setter:ident => $field:ident: $ty:ty),* $(,)?) => {
+        $(
+            #[doc = concat!("This config with `", stringify!($field), "` set.")]
+            pub fn $setter(mut self, value: $ty) -> Self {
+                self.$field = value;
+                self
+            }
+        )*
+    };
+}
+/// Resolved parameters (every value set).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct GuidanceParams {
+    /// GSM height.
+    pub k: f64,
+    /// GSM width.
+    pub c: f64,
+    /// Gaussian height.
+    pub h: f64,
+    /// Gaussian width.
+    pub w: f64,
+    /// Distance sensitivity.
+    pub v: f64,
+    /// f^s floor.
+    pub b: f64,
+}
+
+impl GuidanceConfig {
+    /// The default configuration ([`GuidanceConfig::default`]).
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    setters! {
+        with_mode => mode: GuidanceMode,
+        with_k => k: Option<f64>,
+        with_c => c: Option<f64>,
+        with_h => h: Option<f64>,
+        with_w => w: Option<f64>,
+        with_v => v: Option<f64>,
+        with_b => b: Option<f64>,
+        with_tau => tau: f64,
+        with_length => length: usize,
+        with_downsample => downsample: Option<Downsample>,
+        with_learnable => learnable: bool,
+        with_exact_levels => exact_levels: bool,
+        with_prior_logit => prior_logit: Option<f64>,
+        with_prior_width => prior_width: Option<f64>,
+        with_prior_dist => prior_dist: Option<f64>,
+        with_prior_temp => prior_temp: Option<f64>,
+        with_prior_wide_logit => prior_wide_logit: Option<f64>,
+        with_prior_wide_tau => prior_wide_tau: Option<f64>,
+        with_prior_wide_length => prior_wide_length: Option<usize>,
+        with_reject => reject: Option<f64>,
+        with_reject_radius => reject_radius: Option<usize>,
+    }
+
+    /// The parameters with the paper's inference-only defaults filled in (SPEC §2): GSM
+    /// k = 10, c = 1; expand h = 20, w = 1; f w = 1, h = 20, v = 30; f^s w = 1, h = 20,
+    /// v = 1, b = 0.1.
+    pub fn resolved(&self) -> GuidanceParams {
+        let v_default = if self.mode == GuidanceMode::F {
+            30.0
+        } else {
+            1.0
+        };
+        GuidanceParams {
+            k: self.k.unwrap_or(10.0),
+            c: self.c.unwrap_or(1.0),
+            h: self.h.unwrap_or(20.0),
+            w: self.w.unwrap_or(1.0),
+            v: self.v.unwrap_or(v_default),
+            b: self.b.unwrap_or(0.1),
+        }
+    }
+
+    /// The hint prior's parameters with their defaults filled in (log-odds 0 = off, width
+    /// 1 px, distance scale 30 px, temperature 1).
+    pub fn prior_params(&self) -> PriorParams {
+        PriorParams {
+            logit: self.prior_logit.unwrap_or(0.0),
+            width: self.prior_width.unwrap_or(1.0),
+            dist: self.prior_dist.unwrap_or(30.0),
+            temp: self.prior_temp.unwrap_or(1.0),
+        }
+    }
+
+    /// The hints that pass the consistency check (all of them when it is off). The radius is `reject_radius`, or by default three times the mean hint
+    /// spacing (`sqrt(W H / n)`), between 10 and 60 px, so that sparse hints still have
+    /// neighbours to be judged by.
+    pub fn consistent_hints<'a>(
+        &self,
+        left: &RgbImage,
+        hints: &'a SparseHints,
+    ) -> Result<std::borrow::Cow<'a, SparseHints>> {
+        match self.reject {
+            Some(t) if t > 0.0 => {
+                let radius = self.reject_radius.unwrap_or_else(|| adaptive_radius(hints));
+                let (kept, _) =
+                    reject_inconsistent(left, hints, t as f32, radius, self.tau as f32)?;
+                Ok(std::borrow::Cow::Owned(kept))
+            }
+            _ => Ok(std::borrow::Cow::Borrowed(hints)),
+        }
+    }
+
+    /// The downsampling in effect.
+    pub fn downsample_mode(&self) -> Downsample {
+        self.downsample.unwrap_or(if self.mode.expands() {
+            Downsample::Closest
+        } else {
+            Downsample::Nearest
+        })
+    }
+
+    /// Checks the parameters (widths and v > 0, everything finite).
+    pub fn validate(&self) -> Result<()> {
+        let p = self.resolved();
+        for (name, val, positive) in [
+            ("k", p.k, false),
+            ("c", p.c, true),
+            ("h", p.h, false),
+            ("w", p.w, true),
+            ("v", p.v, true),
+            ("b", p.b, false),
+        ] {
+            if !val.is_finite() || (positive && val <= 0.0) {
+                return Err(Error::invalid(
+                    format!("guidance parameter {name}"),
+                    format!(
+                        "{val} (must be finite{})",
+                        if positive { " and > 0" } else { "" }
+                    ),
+                ));
+            }
+        }
+        if !self.tau.is_finite() {
+            return Err(Error::invalid("tau", "must be finite"));
+        }
+        for (name, v) in [
+            ("prior_wide_logit", self.prior_wide_logit),
+            ("prior_wide_tau", self.prior_wide_tau),
+            ("reject", self.reject),
+        ] {
+            if let Some(v) = v {
+                if !v.is_finite() || v < 0.0 {
+                    return Err(Error::invalid(
+                        format!("guidance parameter {name}"),
+                        format!("{v} (must be finite and >= 0)"),
+                    ));
+                }
+            }
+        }
+        self.prior_params().validate()
+    }
+
+    /// This config with every parameter it leaves unset taken from `from` (the mode, tau, L
+    /// and the flags stay this config's): how a checkpoint's recorded guidance fills in what
+    /// the caller did not set.
+    pub fn with_unset_from(self, from: &GuidanceConfig) -> GuidanceConfig {
+        GuidanceConfig {
+            k: self.k.or(from.k),
+            c: self.c.or(from.c),
+            h: self.h.or(from.h),
+            w: self.w.or(from.w),
+            v: self.v.or(from.v),
+            b: self.b.or(from.b),
+            downsample: self.downsample.or(from.downsample),
+            prior_logit: self.prior_logit.or(from.prior_logit),
+            prior_width: self.prior_width.or(from.prior_width),
+            prior_dist: self.prior_dist.or(from.prior_dist),
+            prior_temp: self.prior_temp.or(from.prior_temp),
+            prior_wide_logit: self.prior_wide_logit.or(from.prior_wide_logit),
+            prior_wide_tau: self.prior_wide_tau.or(from.prior_wide_tau),
+            prior_wide_length: self.prior_wide_length.or(from.prior_wide_length),
+            reject: self.reject.or(from.reject),
+            reject_radius: self.reject_radius.or(from.reject_radius),
+            ..self
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_default_consistency_radius_follows_the_hint_spacing() {
+        let mut h = SparseHints::empty(100, 100);
+        h.data[0] = 1.0;
+        assert_eq!(adaptive_radius(&h), 60, "one hint: the cap");
+        for i in (0..10_000).step_by(4) {
+            h.data[i] = 1.0;
+        }
+        // 2,500 hints on 10,000 px: spacing 2 px, radius at the floor.
+        assert_eq!(adaptive_radius(&h), 10);
+        let mut h = SparseHints::empty(100, 100);
+        for i in (0..10_000).step_by(100) {
+            h.data[i] = 1.0;
+        }
+        // 100 hints: spacing 10 px, three spacings.
+        assert_eq!(adaptive_radius(&h), 30);
+    }
+}

@@ -1,0 +1,15 @@
+//! Files in and out: images, disparity and depth maps, atomic writes, plots. Nothing here
+//! knows the network or the guidance; they build on it.
+//!
+//! - [`image`]: RGB images (8- and 16-bit PNG), stereo pairs, the padding to the network's
+//!   multiple of 16;
+//! - [`disparity`]: the disparity map type and its formats (KITTI 16-bit PNG, PFM, colour
+//!   map), depth conversion;
+//! - [`atomic`]: temporary file + rename for every write;
+//! - [`plot`]: line plots of training curves and density sweeps (feature `plot`).
+
+pub mod atomic;
+pub mod disparity;
+pub mod image;
+#[cfg(feature = "plot")]
+pub mod plot;

@@ -1,0 +1,49 @@
+//! The inference epilogue: a folded BatchNorm, an optional residual and an optional ReLU
+//! applied to a convolution's output as it is written.
+
+use rayon::prelude::*;
+
+
+/// A folded BatchNorm, an optional residual and an optional ReLU applied to a convolution's
+/// output as it is written: `act(y * scale[o] + shift[o] + residual)`.
+pub(crate) struct Epilogue<'a> {
+    /// Per output channel factor.
+    pub scale: &'a [f32],
+    /// Per output channel offset.
+    pub shift: &'a [f32],
+    /// Added after the affine map (`[n, co, positions]`, like the output).
+    pub residual: Option<&'a [f32]>,
+    /// Whether a ReLU follows.
+    pub relu: bool,
+}
+
+impl Epilogue<'_> {
+    /// Maps `row[i] := act(row[i] * scale[o] + shift[o] + residual[at + i])` for output
+    /// channel `o`; `at` is the row's offset in the whole output.
+    #[inline]
+    pub fn apply_row(&self, o: usize, at: usize, row: &mut [f32]) {
+        let (s, t, relu) = (self.scale[o], self.shift[o], self.relu);
+        let act = |v: f32| if relu { v.max(0.0) } else { v };
+        match self.residual {
+            Some(r) => {
+                let r = &r[at..at + row.len()];
+                for (d, &q) in row.iter_mut().zip(r) {
+                    *d = act(*d * s + t + q);
+                }
+            }
+            None => row.iter_mut().for_each(|d| *d = act(*d * s + t)),
+        }
+    }
+
+    /// Applies the epilogue in place to a whole output, `[n, co, p]` with `p` positions per
+    /// channel.
+    pub fn apply_in_place(&self, out: &mut [f32], co: usize, p: usize) {
+        if p == 0 || co == 0 {
+            return;
+        }
+        out.par_chunks_mut(p)
+            .enumerate()
+            .for_each(|(row, chunk)| self.apply_row(row % co, row * p, chunk));
+    }
+}
+

@@ -1,0 +1,556 @@
+//! Fast CPU 3-D convolutions for the cost-volume aggregation, forward and backward.
+//!
+//! Why: burn-flex 0.22 has no tuned Conv3d weight gradient. burn's default computes dW as a
+//! convolution whose *kernel* is the 48x64x128 output gradient, which runs at ~5 GFLOP/s against
+//! ~40 for the forward (`shared/BURN-NOTES.md` §3), so a training step cost ~4x more per FLOP
+//! than inference. This module computes
+//!
+//! - the weight gradient as blocked im2col + GEMM ([`im2col`]) (the `gemm` crate flex itself uses), with the
+//!   long reduction over output positions split across rayon threads;
+//! - the input gradient of a stride-1 convolution as a forward convolution of the output
+//!   gradient with the flipped, transposed kernel;
+//! - the forward of stride-1 convolutions (and so the stride-1 dX) with a direct AVX-512
+//!   micro-kernel that reads a padded copy of the input instead of an im2col matrix
+//!   ([`direct`]); other strides with the same blocked im2col + GEMM, written straight into
+//!   the output;
+//! - at inference, the BatchNorm folded into a per-channel scale and shift and applied, with
+//!   the residual add and the ReLU, as the output is written ([`conv3d_affine`], [`Epilogue`]):
+//!   burn's BatchNorm, add and ReLU each made a pass over the volume;
+//! - the transposed convolution's gradients through the same kernels (its dX is a strided
+//!   convolution, its dW a convolution weight gradient with the roles of input and output
+//!   gradient swapped);
+//! - 2-D convolutions too, as depth-1 3-D ones (`layers::conv2d_fast`).
+//!
+//! `guided-stereo bench --conv-ops` times each PSMNet layer against burn-flex's op (README
+//! "Speed": dW 2.5-5x faster, stride-1 forward and dX 2-3x, strided forward 1.3-1.4x).
+//!
+//! It plugs into burn as a backend extension (`Conv3dOps`): Flex runs these kernels, NdArray
+//! runs burn's own ops, and the `Autodiff` implementation records a backward step that calls
+//! them. Any other backend (wgpu) takes burn's `conv3d` unchanged, so the model runs anywhere.
+//! Only f32 and groups 1 take the fast path (stride-1 for the kernels' own dX); anything
+//! else falls back to burn.
+
+use burn::backend::ops::{ConvOptions, ConvTransposeOptions};
+use burn::backend::{Dispatch, DispatchDevice};
+use burn::prelude::*;
+
+mod backend;
+mod backward;
+pub(crate) mod direct;
+pub(crate) use direct::conv3d_forward_direct;
+mod epilogue;
+mod im2col;
+mod geometry;
+mod single;
+
+pub(crate) use backend::{flex_f32, Conv3dOps};
+pub(crate) use epilogue::Epilogue;
+pub(crate) use im2col::{conv3d_forward, conv3d_weight_grad};
+pub(crate) use geometry::{flip_transpose_kernel, valid_range, Geometry, SharedMut};
+pub(crate) use single::conv3d_forward_single;
+
+/// The fastest forward kernel for `g`: the single-channel stencil for the classifiers, the
+/// direct AVX-512 kernel for other stride-1 convolutions, im2col + GEMM otherwise.
+pub(crate) fn forward_best(g: &Geometry, x: &[f32], w: &[f32]) -> Vec<f32> {
+    forward_best_with(g, x, w, None)
+}
+
+/// [`forward_best`] followed by an [`Epilogue`]: fused into the direct kernel's write-out,
+/// one in-place pass after the other kernels.
+pub(crate) fn forward_best_with(
+    g: &Geometry,
+    x: &[f32],
+    w: &[f32],
+    epi: Option<&Epilogue<'_>>,
+) -> Vec<f32> {
+    if direct::applies(g) && g.co > 1 {
+        return conv3d_forward_direct(g, x, w, epi);
+    }
+    let mut out = if g.co == 1 && g.stride == [1; 3] {
+        conv3d_forward_single(g, x, w)
+    } else {
+        conv3d_forward(g, x, w)
+    };
+    if let Some(e) = epi {
+        e.apply_in_place(&mut out, g.co, g.out_len());
+    }
+    out
+}
+
+/// Whether tensors on `device` take this module's kernels (Flex, NdArray, and autodiff over
+/// them); other backends use burn's ops.
+pub(crate) fn accelerated(device: &Device) -> bool {
+    let plain = device.clone().inner();
+    match plain.as_dispatch() {
+        DispatchDevice::Flex(_) => true,
+        #[cfg(feature = "ndarray")]
+        DispatchDevice::NdArray(_) => true,
+        _ => false,
+    }
+}
+
+/// Whether [`conv3d_affine`] and [`affine`] run fused kernels on `device`: burn-flex without
+/// autodiff. Elsewhere their default bodies are burn's unfused ops, so callers keep their own
+/// unfused path (burn's BatchNorm) there.
+pub(crate) fn fuses_inference(device: &Device) -> bool {
+    if device.is_autodiff() {
+        return false;
+    }
+    matches!(
+        device.clone().inner().as_dispatch(),
+        DispatchDevice::Flex(_)
+    )
+}
+
+/// `conv3d(x, weight)` without bias, through [`Conv3dOps`] on CPU backends (fast weight
+/// gradient) and burn's op elsewhere. Same result as `burn::tensor::module::conv3d`.
+pub(crate) fn conv3d(x: Tensor<5>, weight: Tensor<5>, options: ConvOptions<3>) -> Tensor<5> {
+    if accelerated(&x.device()) {
+        Tensor::from_dispatch(<Dispatch as Conv3dOps>::gs_conv3d(
+            x.into_dispatch(),
+            weight.into_dispatch(),
+            options,
+        ))
+    } else {
+        burn::tensor::module::conv3d(x, weight, None, options)
+    }
+}
+
+/// `conv_transpose3d(x, weight)` without bias, through [`Conv3dOps`] on CPU backends (fast
+/// gradients) and burn's op elsewhere.
+pub(crate) fn conv_transpose3d(
+    x: Tensor<5>,
+    weight: Tensor<5>,
+    options: ConvTransposeOptions<3>,
+) -> Tensor<5> {
+    if accelerated(&x.device()) {
+        Tensor::from_dispatch(<Dispatch as Conv3dOps>::gs_conv_transpose3d(
+            x.into_dispatch(),
+            weight.into_dispatch(),
+            options,
+        ))
+    } else {
+        burn::tensor::module::conv_transpose3d(x, weight, None, options)
+    }
+}
+
+/// Inference `act(conv3d(x, weight) * scale + shift [+ residual])` (a convolution with its
+/// BatchNorm folded to per-channel `scale`, `shift` `[co]`): fused on Flex, burn's ops
+/// elsewhere. Not for autodiff tensors on Flex (no backward is recorded; callers check).
+pub(crate) fn conv3d_affine(
+    x: Tensor<5>,
+    weight: Tensor<5>,
+    scale: Tensor<1>,
+    shift: Tensor<1>,
+    residual: Option<Tensor<5>>,
+    relu: bool,
+    options: ConvOptions<3>,
+) -> Tensor<5> {
+    let (x, w) = (x.into_dispatch(), weight.into_dispatch());
+    let (s, t) = (scale.into_dispatch(), shift.into_dispatch());
+    Tensor::from_dispatch(match residual {
+        Some(r) => <Dispatch as Conv3dOps>::gs_conv3d_affine_residual(
+            x,
+            w,
+            s,
+            t,
+            r.into_dispatch(),
+            relu,
+            options,
+        ),
+        None => <Dispatch as Conv3dOps>::gs_conv3d_affine(x, w, s, t, relu, options),
+    })
+}
+
+/// Inference `act(conv_transpose3d(x, weight) * scale + shift [+ residual])`: the folded
+/// BatchNorm, residual and ReLU applied while the direct kernel writes the output on Flex
+/// (burn's ops elsewhere). Not for autodiff tensors on Flex (callers check).
+pub(crate) fn conv_transpose3d_affine(
+    x: Tensor<5>,
+    weight: Tensor<5>,
+    scale: Tensor<1>,
+    shift: Tensor<1>,
+    residual: Option<Tensor<5>>,
+    relu: bool,
+    options: ConvTransposeOptions<3>,
+) -> Tensor<5> {
+    let residual = residual.unwrap_or_else(|| Tensor::empty([0, 0, 0, 0, 0], &x.device()));
+    Tensor::from_dispatch(<Dispatch as Conv3dOps>::gs_conv_transpose3d_affine(
+        x.into_dispatch(),
+        weight.into_dispatch(),
+        scale.into_dispatch(),
+        shift.into_dispatch(),
+        residual.into_dispatch(),
+        relu,
+        options,
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    /// Max |a - b| relative to max |b|.
+    fn rel_err(a: Tensor<5>, b: Tensor<5>) -> f32 {
+        let scale: f32 = b.clone().abs().max().into_scalar();
+        let diff: f32 = (a - b).abs().max().into_scalar();
+        diff / scale.max(1e-6)
+    }
+
+    /// `act(y * scale + shift [+ residual])` per channel with burn's elementwise ops: what the
+    /// fused kernels must give.
+    fn affine_expected(
+        y: Tensor<5>,
+        scale: &Tensor<1>,
+        shift: &Tensor<1>,
+        residual: Option<&Tensor<5>>,
+        relu: bool,
+    ) -> Tensor<5> {
+        let co = scale.dims()[0] as i32;
+        let mut out =
+            y * scale.clone().reshape([1, co, 1, 1, 1]) + shift.clone().reshape([1, co, 1, 1, 1]);
+        if let Some(r) = residual {
+            out = out + r.clone();
+        }
+        if relu {
+            out = burn::tensor::activation::relu(out);
+        }
+        out
+    }
+
+    /// Output, dX and dW of `f` for a fixed input, kernel and output weighting `g`
+    /// (loss = sum(f(x, w) * g)).
+    fn value_and_grads(
+        device: &Device,
+        x: &Tensor<5>,
+        w: &Tensor<5>,
+        g: &Tensor<5>,
+        f: impl Fn(Tensor<5>, Tensor<5>) -> Tensor<5>,
+    ) -> (Tensor<5>, Tensor<5>, Tensor<5>) {
+        let xa = Tensor::<5>::from_data(x.to_data(), device).require_grad();
+        let wa = Tensor::<5>::from_data(w.to_data(), device).require_grad();
+        let y = f(xa.clone(), wa.clone());
+        let grads = (y.clone() * Tensor::from_data(g.to_data(), device))
+            .sum()
+            .backward();
+        let plain = Device::flex();
+        let back = |t: Tensor<5>| Tensor::<5>::from_data(t.to_data(), &plain);
+        (
+            back(y),
+            back(xa.grad(&grads).expect("dX")),
+            back(wa.grad(&grads).expect("dW")),
+        )
+    }
+
+    fn check_conv(x_shape: [usize; 5], w_shape: [usize; 5], stride: usize) {
+        check_conv_dilated(x_shape, w_shape, stride, 1, 1);
+    }
+
+    fn check_conv_dilated(
+        x_shape: [usize; 5],
+        w_shape: [usize; 5],
+        stride: usize,
+        padding: usize,
+        dilation: usize,
+    ) {
+        let plain = Device::flex();
+        let x = Tensor::<5>::random(x_shape, Distribution::Uniform(-1.0, 1.0), &plain);
+        let w = Tensor::<5>::random(w_shape, Distribution::Uniform(-1.0, 1.0), &plain);
+        let options = ConvOptions::new([stride; 3], [padding; 3], [dilation; 3], 1);
+        let reference = burn::tensor::module::conv3d(x.clone(), w.clone(), None, options.clone());
+        let g = reference.random_like(Distribution::Uniform(-1.0, 1.0));
+        let device = Device::flex().autodiff();
+        let ours = value_and_grads(&device, &x, &w, &g, |x, w| conv3d(x, w, options.clone()));
+        let theirs = value_and_grads(&device, &x, &w, &g, |x, w| {
+            burn::tensor::module::conv3d(x, w, None, options.clone())
+        });
+        assert_eq!(ours.0.dims(), theirs.0.dims());
+        // The kernels themselves, called directly on the raw values.
+        let values = |t: &Tensor<5>| t.to_data().try_into_vec::<f32>().unwrap();
+        let geometry = Geometry::of_conv(x_shape, w_shape, &options).expect("fast path applies");
+        let direct_y = conv3d_forward(&geometry, &values(&x), &values(&w));
+        let direct_dw = conv3d_weight_grad(&geometry, &values(&x), &values(&g));
+        let as_tensor = |v: Vec<f32>, like: &Tensor<5>| {
+            Tensor::<5>::from_data(TensorData::new(v, like.dims()), &plain)
+        };
+        let e = rel_err(as_tensor(direct_y, &theirs.0), theirs.0.clone());
+        assert!(e < 2e-5, "conv3d_forward {x_shape:?}: rel err {e}");
+        let e = rel_err(as_tensor(direct_dw, &theirs.2), theirs.2.clone());
+        assert!(e < 2e-5, "conv3d_weight_grad {x_shape:?}: rel err {e}");
+        for (name, a, b) in [
+            ("y", ours.0, theirs.0),
+            ("dX", ours.1, theirs.1),
+            ("dW", ours.2, theirs.2),
+        ] {
+            let e = rel_err(a, b);
+            assert!(
+                e < 2e-5,
+                "conv {x_shape:?} * {w_shape:?} s{stride}: {name} rel err {e}"
+            );
+        }
+    }
+
+    #[test]
+    fn single_output_stencil_equals_im2col_gemm() {
+        let plain = Device::flex();
+        for (xs, ws, pad, dil) in [
+            ([2, 3, 5, 6, 7], [1, 3, 3, 3, 3], 1, 1),
+            ([1, 4, 6, 9, 40], [1, 4, 3, 3, 3], 1, 1),
+            ([1, 3, 5, 8, 9], [1, 3, 3, 3, 3], 2, 2),
+            ([1, 2, 1, 8, 9], [1, 2, 1, 3, 3], 0, 1),
+        ] {
+            let x = Tensor::<5>::random(xs, Distribution::Uniform(-1.0, 1.0), &plain);
+            let w = Tensor::<5>::random(ws, Distribution::Uniform(-1.0, 1.0), &plain);
+            let options = ConvOptions::new([1; 3], [pad; 3], [dil; 3], 1);
+            let g = Geometry::of_conv(xs, ws, &options).unwrap();
+            let values = |t: &Tensor<5>| t.to_data().try_into_vec::<f32>().unwrap();
+            let (xv, wv) = (values(&x), values(&w));
+            let (a, b) = (
+                conv3d_forward_single(&g, &xv, &wv),
+                conv3d_forward(&g, &xv, &wv),
+            );
+            assert_eq!(a.len(), b.len());
+            let scale = b.iter().fold(0f32, |m, v| m.max(v.abs()));
+            let diff = a
+                .iter()
+                .zip(&b)
+                .fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+            assert!(
+                diff <= 2e-5 * scale,
+                "{xs:?} * {ws:?}: max diff {diff} of {scale}"
+            );
+        }
+    }
+
+    #[test]
+    fn direct_kernel_equals_im2col_gemm() {
+        if !direct::available() {
+            eprintln!("skipped: this CPU has no AVX-512F, the direct kernel never runs here");
+            return;
+        }
+        let plain = Device::flex();
+        // (input, kernel, padding, dilation): batch 2, channel counts off the 8-channel tile,
+        // runs shorter than a 48-position tile, a row wider than a task, 2-D (1x3x3) and 1x1x1
+        // kernels, dilation 2, no padding, padding larger than the kernel reach.
+        for (xs, ws, pad, dil) in [
+            ([2, 3, 5, 6, 7], [4, 3, 3, 3, 3], 1, 1),
+            ([1, 16, 6, 9, 40], [12, 16, 3, 3, 3], 1, 1),
+            ([1, 8, 4, 5, 6], [32, 8, 3, 3, 3], 1, 1),
+            ([1, 3, 5, 8, 9], [5, 3, 3, 3, 3], 2, 2),
+            ([1, 2, 1, 8, 9], [9, 2, 1, 3, 3], 0, 1),
+            ([1, 4, 1, 3, 600], [8, 4, 1, 3, 3], 1, 1),
+            ([2, 6, 3, 4, 5], [7, 6, 1, 1, 1], 0, 1),
+            ([1, 3, 3, 4, 5], [8, 3, 3, 3, 3], 3, 1),
+        ] {
+            let x = Tensor::<5>::random(xs, Distribution::Uniform(-1.0, 1.0), &plain);
+            let w = Tensor::<5>::random(ws, Distribution::Uniform(-1.0, 1.0), &plain);
+            let pad = if ws[2] == 1 { [0, pad, pad] } else { [pad; 3] };
+            let dil = if ws[2] == 1 { [1, dil, dil] } else { [dil; 3] };
+            let options = ConvOptions::new([1; 3], pad, dil, 1);
+            let g = Geometry::of_conv(xs, ws, &options).unwrap();
+            let values = |t: &Tensor<5>| t.to_data().try_into_vec::<f32>().unwrap();
+            let (xv, wv) = (values(&x), values(&w));
+            let (a, b) = (
+                conv3d_forward_direct(&g, &xv, &wv, None),
+                conv3d_forward(&g, &xv, &wv),
+            );
+            assert_eq!(a.len(), b.len());
+            let scale = b.iter().fold(0f32, |m, v| m.max(v.abs()));
+            assert!(scale > 0.1, "{xs:?} * {ws:?}: degenerate reference");
+            let diff = a
+                .iter()
+                .zip(&b)
+                .fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+            assert!(
+                diff <= 2e-5 * scale,
+                "{xs:?} * {ws:?} pad {pad:?} dil {dil:?}: max diff {diff} of {scale}"
+            );
+        }
+    }
+
+    #[test]
+    fn fused_affine_equals_conv_then_elementwise_ops() {
+        let plain = Device::flex();
+        let u = |shape: [usize; 5]| {
+            Tensor::<5>::random(shape, Distribution::Uniform(-1.0, 1.0), &plain)
+        };
+        // Stride 1 (direct kernel, fused write-out), stride 2 (im2col + GEMM, then one pass),
+        // one output channel (stencil, then one pass); with and without residual and ReLU.
+        for (xs, ws, stride) in [
+            ([2, 3, 5, 6, 7], [10, 3, 3, 3, 3], 1),
+            ([1, 4, 6, 7, 9], [8, 4, 3, 3, 3], 2),
+            ([1, 4, 4, 5, 6], [1, 4, 3, 3, 3], 1),
+        ] {
+            let (x, w) = (u(xs), u(ws));
+            let options = ConvOptions::new([stride; 3], [1; 3], [1; 3], 1);
+            let y = burn::tensor::module::conv3d(x.clone(), w.clone(), None, options.clone());
+            let co = ws[0];
+            let scale = Tensor::<1>::random([co], Distribution::Uniform(0.5, 2.0), &plain);
+            let shift = Tensor::<1>::random([co], Distribution::Uniform(-0.5, 0.5), &plain);
+            let r = y.random_like(Distribution::Uniform(-1.0, 1.0));
+            for (residual, relu) in [
+                (None, false),
+                (None, true),
+                (Some(r.clone()), false),
+                (Some(r), true),
+            ] {
+                let want = affine_expected(y.clone(), &scale, &shift, residual.as_ref(), relu);
+                let fused = conv3d_affine(
+                    x.clone(),
+                    w.clone(),
+                    scale.clone(),
+                    shift.clone(),
+                    residual.clone(),
+                    relu,
+                    options.clone(),
+                );
+                let e = rel_err(fused, want);
+                assert!(
+                    e < 2e-5,
+                    "conv3d_affine {xs:?} s{stride} relu {relu}: rel err {e}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn direct_transposed_convolution_equals_burn_and_fuses_its_affine() {
+        let plain = Device::flex();
+        let u = |shape: [usize; 5]| {
+            Tensor::<5>::random(shape, Distribution::Uniform(-1.0, 1.0), &plain)
+        };
+        // PSMNet's up-sampling (k3 s2 p1 po1) with output channels off the 8-channel tile,
+        // more than one 8-channel input chunk, rows wider than a 48-position tile, a batch
+        // of 2; then other geometries whose output is stride x input (k4 s2 p1, k2 s2, k3 s1).
+        for (xs, ws, stride, pad, pad_out) in [
+            ([2, 3, 2, 3, 4], [3, 5, 3, 3, 3], 2, 1, 1),
+            ([1, 12, 3, 2, 30], [12, 10, 3, 3, 3], 2, 1, 1),
+            ([1, 4, 2, 3, 5], [4, 17, 3, 3, 3], 2, 1, 1),
+            ([1, 3, 3, 4, 5], [3, 8, 4, 4, 4], 2, 1, 0),
+            ([1, 3, 2, 3, 4], [3, 9, 2, 2, 2], 2, 0, 0),
+            ([1, 5, 3, 4, 6], [5, 6, 3, 3, 3], 1, 1, 0),
+        ] {
+            let (x, w) = (u(xs), u(ws));
+            let options = ConvTransposeOptions::new([stride; 3], [pad; 3], [pad_out; 3], [1; 3], 1);
+            if direct::available() {
+                assert!(
+                    transpose_geometry(xs, ws, &options).is_some(),
+                    "{xs:?} {ws:?}"
+                );
+            }
+            let want =
+                burn::tensor::module::conv_transpose3d(x.clone(), w.clone(), None, options.clone());
+            let got = conv_transpose3d(x.clone(), w.clone(), options.clone());
+            assert_eq!(got.dims(), want.dims());
+            let e = rel_err(got, want.clone());
+            assert!(
+                e < 2e-5,
+                "conv_transpose3d {xs:?} * {ws:?} s{stride}: rel err {e}"
+            );
+            let co = ws[1];
+            let scale = Tensor::<1>::random([co], Distribution::Uniform(0.5, 2.0), &plain);
+            let shift = Tensor::<1>::random([co], Distribution::Uniform(-0.5, 0.5), &plain);
+            let r = want.random_like(Distribution::Uniform(-1.0, 1.0));
+            for (residual, relu) in [(None, true), (Some(r), false)] {
+                let expect = affine_expected(want.clone(), &scale, &shift, residual.as_ref(), relu);
+                let fused = conv_transpose3d_affine(
+                    x.clone(),
+                    w.clone(),
+                    scale.clone(),
+                    shift.clone(),
+                    residual,
+                    relu,
+                    options.clone(),
+                );
+                let e = rel_err(fused, expect);
+                assert!(
+                    e < 2e-5,
+                    "conv_transpose3d_affine {xs:?} relu {relu}: rel err {e}"
+                );
+            }
+        }
+        // Output padding that breaks "stride x input" takes burn's kernel, then the affine
+        // map in one pass.
+        let odd = ConvTransposeOptions::new([2; 3], [1; 3], [0; 3], [1; 3], 1);
+        assert!(transpose_geometry([1, 3, 2, 3, 4], [3, 4, 3, 3, 3], &odd).is_none());
+        let (x, w) = (u([1, 3, 2, 3, 4]), u([3, 4, 3, 3, 3]));
+        let y = burn::tensor::module::conv_transpose3d(x.clone(), w.clone(), None, odd.clone());
+        let scale = Tensor::<1>::random([4], Distribution::Uniform(0.5, 2.0), &plain);
+        let shift = Tensor::<1>::random([4], Distribution::Uniform(-0.5, 0.5), &plain);
+        let r = y.random_like(Distribution::Uniform(-1.0, 1.0));
+        let expect = affine_expected(y, &scale, &shift, Some(&r), true);
+        let fused = conv_transpose3d_affine(x, w, scale, shift, Some(r), true, odd);
+        let e = rel_err(fused, expect);
+        assert!(
+            e < 1e-5,
+            "conv_transpose3d_affine through burn: rel err {e}"
+        );
+    }
+
+    #[test]
+    fn conv3d_and_its_gradients_match_burn() {
+        // Odd sizes, a batch of 2, more output blocks than threads, both strides PSMNet uses.
+        check_conv([2, 3, 5, 6, 7], [4, 3, 3, 3, 3], 1);
+        check_conv([1, 4, 6, 9, 40], [5, 4, 3, 3, 3], 1);
+        check_conv([2, 3, 6, 7, 9], [4, 3, 3, 3, 3], 2);
+        check_conv([1, 2, 4, 5, 6], [1, 2, 3, 3, 3], 1);
+        // Dilation 2 (PSMNet's layer4 in 2-D), a 1x3x3 kernel (how 2-D convolutions run here).
+        check_conv_dilated([1, 3, 5, 8, 9], [4, 3, 3, 3, 3], 1, 2, 2);
+        check_conv_dilated([1, 3, 1, 8, 9], [4, 3, 1, 3, 3], 2, 0, 1);
+    }
+
+    #[test]
+    fn conv_transpose3d_and_its_gradients_match_burn() {
+        let plain = Device::flex();
+        let x = Tensor::<5>::random([2, 4, 3, 4, 5], Distribution::Uniform(-1.0, 1.0), &plain);
+        let w = Tensor::<5>::random([4, 3, 3, 3, 3], Distribution::Uniform(-1.0, 1.0), &plain);
+        let options = ConvTransposeOptions::new([2; 3], [1; 3], [1; 3], [1; 3], 1);
+        let reference =
+            burn::tensor::module::conv_transpose3d(x.clone(), w.clone(), None, options.clone());
+        assert_eq!(reference.dims(), [2, 3, 6, 8, 10]);
+        let g = reference.random_like(Distribution::Uniform(-1.0, 1.0));
+        let device = Device::flex().autodiff();
+        let ours = value_and_grads(&device, &x, &w, &g, |x, w| {
+            conv_transpose3d(x, w, options.clone())
+        });
+        let theirs = value_and_grads(&device, &x, &w, &g, |x, w| {
+            burn::tensor::module::conv_transpose3d(x, w, None, options.clone())
+        });
+        for (name, a, b) in [
+            ("y", ours.0, theirs.0),
+            ("dX", ours.1, theirs.1),
+            ("dW", ours.2, theirs.2),
+        ] {
+            let e = rel_err(a, b);
+            assert!(e < 2e-5, "conv_transpose3d: {name} rel err {e}");
+        }
+    }
+
+    #[test]
+    fn geometry_rejects_what_the_kernels_do_not_handle() {
+        let x = [1, 3, 5, 6, 7];
+        let w = [4, 3, 3, 3, 3];
+        let ok = Geometry::of_conv(x, w, &ConvOptions::new([2; 3], [1; 3], [1; 3], 1)).unwrap();
+        assert_eq!(ok.output, [3, 3, 4]);
+        assert_eq!(ok.macs(), 4 * 36 * 81);
+        assert_eq!(ok.offsets[0], vec![-1, 0, 1]);
+        let dilated =
+            Geometry::of_conv(x, w, &ConvOptions::new([1; 3], [2; 3], [2; 3], 1)).unwrap();
+        assert_eq!(dilated.output, [5, 6, 7]);
+        assert_eq!(dilated.offsets[2], vec![-2, 0, 2]);
+        assert!(Geometry::of_conv(
+            x,
+            [4, 1, 3, 3, 3],
+            &ConvOptions::new([1; 3], [1; 3], [1; 3], 3)
+        )
+        .is_none());
+        // A kernel larger than the padded input has no output.
+        assert!(Geometry::of_conv(
+            [1, 3, 1, 1, 1],
+            w,
+            &ConvOptions::new([1; 3], [0; 3], [1; 3], 1)
+        )
+        .is_none());
+    }
+}
