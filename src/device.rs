@@ -68,7 +68,7 @@ impl Backend {
 /// Sets flush-to-zero and denormals-are-zero (MXCSR FTZ | DAZ) on the calling thread, so
 /// that f32 arithmetic on subnormal numbers (below 1.2e-38) runs at full speed instead of
 /// through the CPU's microcode assist, at the cost of treating them as 0. A no-op off x86-64.
-pub fn flush_denormals_on_this_thread() {
+pub(crate) fn flush_denormals_on_this_thread() {
     #[cfg(target_arch = "x86_64")]
     {
         let mut csr: u32 = 0;

@@ -20,4 +20,3 @@ impl SplitMix64 {
 pub fn unit(rng: &mut SplitMix64) -> f64 {
     (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64
 }
-

@@ -13,8 +13,8 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use guided_stereo::burn::prelude::*;
-use guided_stereo::rng::SplitMix64;
 use guided_stereo::guidance::SparseHints;
+use guided_stereo::rng::SplitMix64;
 use guided_stereo::{Disparity, PsmNetConfig, Variant};
 
 use crate::common::{data, fixture};
@@ -169,10 +169,14 @@ fn fuzz_checkpoint_readers() {
         let mut b = mutate(&guided[..head], &mut rng);
         b.extend_from_slice(&guided[head..]);
         let r = catch_unwind(AssertUnwindSafe(|| {
-            let _ = guided_stereo::net::weights::read_trained_guidance(&b, Path::new("w.safetensors"));
-            let net = PsmNetConfig::new().init(&device).unwrap();
             let _ =
-                guided_stereo::net::weights::load_safetensors_bytes(net, b, Path::new("w.safetensors"));
+                guided_stereo::net::weights::read_trained_guidance(&b, Path::new("w.safetensors"));
+            let net = PsmNetConfig::new().init(&device).unwrap();
+            let _ = guided_stereo::net::weights::load_safetensors_bytes(
+                net,
+                b,
+                Path::new("w.safetensors"),
+            );
         }));
         assert!(r.is_ok(), "safetensors: panic on mutation {i}");
     }

@@ -2,7 +2,8 @@
 //! acceptance test). Fixtures: `tests/fixtures/psmnet_kitti2015/` (see its README).
 
 use guided_stereo::burn::prelude::*;
-use guided_stereo::inference::{image_tensor, Padding};
+use guided_stereo::inference::image_tensor;
+use guided_stereo::io::image::Padding;
 use guided_stereo::train::loss::supervised_loss;
 use guided_stereo::{
     evaluate, read_pair, Disparity, PsmNet, PsmNetConfig, StereoModel, WeightsSource,

@@ -455,11 +455,11 @@ fn training_with_the_hint_prior_noise_and_lidar_hints_steps_and_records_the_prio
     cfg.guidance.sampling.hint_noise = 0.3;
     cfg.guidance.sampling.hint_outliers = 0.05;
     cfg.guidance.sampling.lidar_fraction = 0.5;
-    cfg.guidance.prior_logit = Some(40.0);
-    cfg.guidance.prior_temp = Some(3.0);
-    cfg.guidance.prior_width = Some(0.5);
-    cfg.guidance.prior_wide_logit = Some(15.0);
-    cfg.guidance.reject = Some(3.0);
+    cfg.guidance.layer.prior_logit = Some(40.0);
+    cfg.guidance.layer.prior_temp = Some(3.0);
+    cfg.guidance.layer.prior_width = Some(0.5);
+    cfg.guidance.layer.prior_wide_logit = Some(15.0);
+    cfg.guidance.layer.reject = Some(3.0);
     cfg.validate().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let mut t = Trainer::new(cfg.clone(), dir.path(), false).unwrap();
@@ -467,7 +467,7 @@ fn training_with_the_hint_prior_noise_and_lidar_hints_steps_and_records_the_prio
     // The same step without the prior has another loss: the prior is in the forward.
     let (with_prior, _) = t.gradients().unwrap();
     let mut plain = cfg.clone();
-    plain.guidance.prior_logit = None;
+    plain.guidance.layer.prior_logit = None;
     let t_plain = Trainer::new(plain, &dir.path().join("plain"), false).unwrap();
     let (without, _) = t_plain.gradients().unwrap();
     assert!(with_prior.is_finite() && without.is_finite());
@@ -489,11 +489,11 @@ fn training_with_the_hint_prior_noise_and_lidar_hints_steps_and_records_the_prio
     assert_eq!(g.reject, Some(3.0));
     // Bad noise settings are errors naming the field.
     let mut bad = cfg.clone();
-    bad.guidance.hint_outliers = 1.5;
+    bad.guidance.sampling.hint_outliers = 1.5;
     let e = bad.validate().unwrap_err().to_string();
     assert!(e.contains("hint_outliers"), "{e}");
     let mut bad = cfg;
-    bad.guidance.prior_temp = Some(0.0);
+    bad.guidance.layer.prior_temp = Some(0.0);
     let e = bad.validate().unwrap_err().to_string();
     assert!(e.contains("prior_temp"), "{e}");
 }

@@ -215,7 +215,7 @@ fn the_guided_checkpoint_records_the_guidance_it_was_trained_with() {
     .unwrap();
     let g = model.trained_guidance.clone().expect("trained guidance");
     assert_eq!(g.mode, GuidanceMode::Fs);
-    let r = recipe.guidance;
+    let r = recipe.guidance.layer;
     assert_eq!((g.h, g.w, g.v, g.b), (r.h, r.w, r.v, r.b));
     assert_eq!((g.tau, g.length), (r.tau, r.length));
     let used = model.resolve_guidance(GuidanceConfig::new().with_mode(GuidanceMode::Fs));

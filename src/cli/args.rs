@@ -140,7 +140,6 @@ impl HintArgs {
     }
 }
 
-
 /// One line of metrics for the terminal.
 pub(crate) fn metrics_line(m: &Metrics) -> String {
     format!(
@@ -156,7 +155,6 @@ pub(crate) fn metrics_line(m: &Metrics) -> String {
     )
 }
 
-
 /// `HxW` as (height, width).
 pub(crate) fn parse_size(s: &str) -> Result<(usize, usize)> {
     let (h, w) = s
@@ -169,4 +167,3 @@ pub(crate) fn parse_size(s: &str) -> Result<(usize, usize)> {
         _ => bail!("size '{s}': expected HxW, e.g. 256x512"),
     }
 }
-

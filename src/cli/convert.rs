@@ -86,4 +86,3 @@ pub(crate) fn convert(a: ConvertArgs) -> Result<()> {
     }
     Ok(())
 }
-

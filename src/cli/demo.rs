@@ -79,12 +79,8 @@ pub(crate) fn demo(a: DemoArgs) -> Result<()> {
         let t = Instant::now();
         let unguided = guided.predict(&l, &r)?;
         let usecs = t.elapsed().as_secs_f64();
-        let fields = crate::guidance::cross_expand(
-            &l.to_rgb8(),
-            &hints,
-            cfg.tau as f32,
-            cfg.length,
-        )?;
+        let fields =
+            crate::guidance::cross_expand(&l.to_rgb8(), &hints, cfg.tau as f32, cfg.length)?;
         let pasted = crate::eval::paste(&unguided, &fields)?;
         let mut rows = serde_json::Map::new();
         if !a.json {
@@ -153,4 +149,3 @@ pub(crate) fn demo_pair() -> Result<(crate::RgbImage, crate::RgbImage, Disparity
     let gt = Disparity::decode_kitti_png(DEMO_GT.to_vec(), &origin("disp_gt.png"))?;
     Ok((l, r, gt))
 }
-

@@ -179,11 +179,7 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
 pub(crate) fn sweep(
     a: &EvalArgs,
     model: &StereoModel,
-    pair: (
-        &crate::RgbImage,
-        &crate::RgbImage,
-        &Disparity,
-    ),
+    pair: (&crate::RgbImage, &crate::RgbImage, &Disparity),
     modes: &[EvalMode],
     base: &GuidanceConfig,
     hints_at: &dyn Fn(f64) -> Result<SparseHints>,
@@ -226,7 +222,7 @@ pub(crate) fn sweep(
             name: m.name().into(),
             points: records
                 .iter()
-                .filter(|r| r.mode == m.name())
+                .filter(|r| r.mode == *m)
                 .map(|r| (100.0 * r.density.unwrap_or(0.0), r.all.epe))
                 .collect(),
         })
@@ -254,4 +250,3 @@ pub(crate) fn sweep(
     }
     Ok(())
 }
-

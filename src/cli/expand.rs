@@ -79,4 +79,3 @@ pub(crate) fn expand(a: ExpandArgs) -> Result<()> {
     }
     Ok(())
 }
-

@@ -103,7 +103,11 @@ impl Output {
 
 /// The files the outputs of `input` go to, or an error when two of them would be the same
 /// file (they would overwrite each other): checked before the network runs.
-pub(crate) fn plan_outputs(out: &OutputArgs, input: &Path, many: bool) -> Result<Vec<(Output, PathBuf)>> {
+pub(crate) fn plan_outputs(
+    out: &OutputArgs,
+    input: &Path,
+    many: bool,
+) -> Result<Vec<(Output, PathBuf)>> {
     let png = out
         .depth
         .as_deref()
@@ -292,4 +296,3 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
     }
     Ok(())
 }
-

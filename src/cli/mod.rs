@@ -67,3 +67,67 @@ pub fn run() -> ExitCode {
     }
 }
 
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::guidance::{Downsample, GuidanceMode};
+
+    #[test]
+    fn guidance_flags_fill_the_one_guidance_config() {
+        let cli = Cli::try_parse_from([
+            "guided-stereo",
+            "infer",
+            "--left",
+            "l.png",
+            "--right",
+            "r.png",
+            "--out",
+            "d.png",
+            "--hints",
+            "h.png",
+            "--guidance",
+            "gsm",
+            "--tau",
+            "20",
+            "--k",
+            "7",
+            "--downsample",
+            "closest",
+            "--exact-levels",
+            "--prior-logit",
+            "3",
+            "--reject-radius",
+            "25",
+        ])
+        .unwrap();
+        let Command::Infer(a) = cli.command else {
+            panic!("infer expected");
+        };
+        assert_eq!(a.guidance_mode, Some(GuidanceMode::Gsm));
+        let g = a.hints.config(GuidanceMode::Gsm);
+        assert_eq!(g.mode, GuidanceMode::Gsm);
+        assert_eq!((g.tau, g.length, g.k), (20.0, 30, Some(7.0)));
+        assert_eq!(g.downsample, Some(Downsample::Closest));
+        assert!(g.exact_levels && !g.learnable);
+        assert_eq!((g.prior_logit, g.reject_radius), (Some(3.0), Some(25)));
+        assert_eq!(
+            g.c, None,
+            "unset stays unset (the weights' value or the paper's)"
+        );
+        // A bad value is a parse error that names the flag and the value.
+        let e = Cli::try_parse_from([
+            "guided-stereo",
+            "expand",
+            "--left",
+            "l.png",
+            "--out",
+            "o.png",
+            "--downsample",
+            "cubic",
+        ])
+        .err()
+        .unwrap()
+        .to_string();
+        assert!(e.contains("--downsample") && e.contains("cubic"), "{e}");
+    }
+}

@@ -103,4 +103,3 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
     }
     Ok(())
 }
-

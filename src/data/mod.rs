@@ -10,11 +10,11 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::io::disparity::Disparity;
 use crate::error::{Error, Result};
-use crate::rng::{unit, SplitMix64};
 use crate::guidance::SparseHints;
+use crate::io::disparity::Disparity;
 use crate::io::image::{read_pair, RgbImage};
+use crate::rng::{unit, SplitMix64};
 
 pub use synthetic::{generate, SyntheticConfig, SyntheticPair};
 
@@ -367,7 +367,7 @@ impl Dataset {
 }
 
 /// Randomness for one sample of one step: a pure function of `(seed, step, slot)`.
-pub fn sample_rng(seed: u64, step: u64, slot: u64) -> SplitMix64 {
+pub(crate) fn sample_rng(seed: u64, step: u64, slot: u64) -> SplitMix64 {
     let mut s = SplitMix64(
         seed ^ step.wrapping_mul(0xA24B_AED4_963E_E407) ^ slot.wrapping_mul(0x9FB2_1C65_1E98_DF25),
     );
@@ -376,7 +376,7 @@ pub fn sample_rng(seed: u64, step: u64, slot: u64) -> SplitMix64 {
 }
 
 /// Crops the same random `h x w` window from both images, the ground truth and the hints.
-pub fn random_crop(s: &Sample, h: usize, w: usize, rng: &mut SplitMix64) -> Result<Sample> {
+pub(crate) fn random_crop(s: &Sample, h: usize, w: usize, rng: &mut SplitMix64) -> Result<Sample> {
     if s.left.height < h || s.left.width < w {
         return Err(Error::invalid(
             "data.crop",

@@ -9,8 +9,8 @@
 //! Occlusions follow from the depth order. Ground truth is the left-view disparity.
 
 use crate::io::disparity::Disparity;
-use crate::rng::SplitMix64;
 use crate::io::image::RgbImage;
+use crate::rng::SplitMix64;
 
 /// A generated stereo pair with its exact left-view disparity.
 #[derive(Debug, Clone, PartialEq)]

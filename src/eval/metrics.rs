@@ -2,8 +2,8 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::io::disparity::Disparity;
 use crate::error::{Error, Result};
+use crate::io::disparity::Disparity;
 
 /// Errors of a prediction against ground truth.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

@@ -64,11 +64,19 @@ impl std::str::FromStr for EvalMode {
     }
 }
 
+fn serialize_name<S: serde::Serializer>(
+    m: &EvalMode,
+    s: S,
+) -> std::result::Result<S::Ok, S::Error> {
+    s.serialize_str(m.name())
+}
+
 /// The result of one mode.
 #[derive(Debug, Clone, Serialize)]
 pub struct ModeRecord {
-    /// The mode (`none`, `paste`, `gsm`, `expand`, `f`, `fs`).
-    pub mode: String,
+    /// The mode (written by its name: `none`, `paste`, `guided`, `gsm`, `expand`, `f`, `fs`).
+    #[serde(serialize_with = "serialize_name")]
+    pub mode: EvalMode,
     /// Hint density the hints were sampled at (None for hints from a file).
     pub density: Option<f64>,
     /// Number of hints used.
@@ -133,7 +141,7 @@ impl<'a> Split<'a> {
         seconds: f64,
     ) -> Result<ModeRecord> {
         Ok(ModeRecord {
-            mode: mode.name().into(),
+            mode,
             density,
             hints,
             all: evaluate(disp, self.gt, None)?,
@@ -261,7 +269,7 @@ pub fn table(records: &[ModeRecord]) -> String {
         };
         s.push_str(&format!(
             "| {} | {} | {:.3} | {:.4} | {:.4} | {:.4} | {:.1} % | {} | {} | {:.3} | {:.4} | {:.1} |\n",
-            r.mode,
+            r.mode.name(),
             d,
             r.all.epe,
             r.all.bad2,

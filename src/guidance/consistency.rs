@@ -19,7 +19,7 @@ use crate::guidance::hints::SparseHints;
 use crate::io::image::RgbImage;
 
 /// Fewest same-colour neighbours a hint needs to be judged.
-pub const MIN_NEIGHBOURS: usize = 3;
+pub(crate) const MIN_NEIGHBOURS: usize = 3;
 
 /// The hints that pass the check, and how many were dropped. `threshold` in px, `radius` in
 /// px, `tau` on 0..255.

@@ -28,10 +28,10 @@ use super::fields::{quarter_size, Downsample, GuidanceFields, QuarterFields};
 use super::hints::{Hint, SparseHints};
 use crate::error::{Error, Result};
 use crate::io::image::{unit_to_u8, RgbImage};
+use crate::kernels::cpu::Isa;
+use crate::kernels::expansion::{merge, CellLanes, Planes};
 #[cfg(target_arch = "x86_64")]
 use crate::kernels::expansion::{merge_avx2, Avx2Lanes, Avx512Lanes};
-use crate::kernels::expansion::{merge, CellLanes, Planes};
-use crate::kernels::cpu::Isa;
 
 /// Rows per parallel band (a multiple of 4, so that a band holds whole rows of 1/4 cells;
 /// 16 measured 5.1-5.2 ms against 5.4-5.5 with 8 at 741x500, 32 no better).
@@ -1068,7 +1068,8 @@ mod tests {
             }
         }
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") {
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
             assert!(Isa::available().contains(&Isa::Avx2));
         }
     }

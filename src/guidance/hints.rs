@@ -2,8 +2,8 @@
 
 use std::path::Path;
 
-use crate::io::disparity::Disparity;
 use crate::error::{Error, Result};
+use crate::io::disparity::Disparity;
 use crate::rng::SplitMix64;
 
 /// Sparse disparity hints for the left view, row-major `H x W`, 0 = no hint.

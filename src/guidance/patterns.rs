@@ -4,9 +4,9 @@
 
 use std::str::FromStr;
 
-use crate::io::disparity::Disparity;
 use crate::error::{Error, Result};
 use crate::guidance::hints::SparseHints;
+use crate::io::disparity::Disparity;
 use crate::rng::{unit, SplitMix64};
 
 /// Where hints come from on the image.

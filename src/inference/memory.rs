@@ -95,13 +95,13 @@ const TRAIN_PER_PX_MIB: f64 = (3309.0 - BASE_MIB) / (256.0 * 512.0);
 
 /// Estimated peak memory (MiB, margin included) of one training step: `batch` crops of
 /// `h x w` with `max_disp` levels (gradient accumulation does not add to it).
-pub fn train_step_mib(h: usize, w: usize, max_disp: usize, batch: usize) -> f64 {
+pub(crate) fn train_step_mib(h: usize, w: usize, max_disp: usize, batch: usize) -> f64 {
     MARGIN * (BASE_MIB + TRAIN_PER_PX_MIB * (h * w * batch) as f64 * max_disp as f64 / 192.0)
 }
 
 /// Checks before training that a step fits `available` MiB, or says what it needs and what
 /// would fit (the batch size, else the crop).
-pub fn check_training(
+pub(crate) fn check_training(
     crop: [usize; 2],
     max_disp: usize,
     batch: usize,
@@ -134,7 +134,7 @@ pub fn check_training(
 }
 
 /// Peak resident memory of this process so far (`VmHWM`), in bytes, where Linux tells it.
-pub fn peak_rss_bytes() -> Option<u64> {
+pub(crate) fn peak_rss_bytes() -> Option<u64> {
     let s = std::fs::read_to_string("/proc/self/status").ok()?;
     let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
     let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;

@@ -58,7 +58,7 @@ pub struct StereoModel {
 }
 
 /// Whether a path looks like a PyTorch checkpoint rather than safetensors.
-pub fn is_pytorch_checkpoint(path: &Path) -> bool {
+pub(crate) fn is_pytorch_checkpoint(path: &Path) -> bool {
     !path
         .extension()
         .map(|e| e.eq_ignore_ascii_case("safetensors"))
@@ -337,4 +337,3 @@ pub struct HintGuidance<'a> {
     /// The settings and the enhancement layer.
     pub guidance: &'a Guidance,
 }
-

@@ -51,4 +51,3 @@ pub fn crop_prediction(disp: Tensor<3>, pad: Padding, h: usize, w: usize) -> Res
         .map_err(|e| Error::invalid("prediction", format!("{e:?}")))?;
     Disparity::new(w, h, data)
 }
-

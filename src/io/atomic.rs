@@ -33,4 +33,3 @@ pub fn save_image(img: &image::DynamicImage, path: &Path) -> Result<()> {
         .map_err(|e| Error::bad_file(path, format!("cannot encode PNG: {e}")))?;
     write_atomic(path, &buf.into_inner())
 }
-

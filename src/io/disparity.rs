@@ -222,7 +222,7 @@ pub fn read_pfm(path: &Path) -> Result<Disparity> {
 }
 
 /// Reads a PFM file as stored (rows put top-to-bottom), without marking invalid values.
-pub fn read_pfm_raw(path: &Path) -> Result<Disparity> {
+pub(crate) fn read_pfm_raw(path: &Path) -> Result<Disparity> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     let bad = |m: &str| Error::bad_file(path, format!("not a valid PFM file: {m}"));
     let mut fields = Vec::new();

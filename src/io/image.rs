@@ -10,7 +10,7 @@ use crate::error::{Error, Result};
 /// checks (with `clamp` and `as`, each value took NaN and range tests: scalar code).
 #[inline(always)]
 #[allow(clippy::manual_clamp)] // `clamp` keeps NaN, which is what this avoids
-pub fn unit_to_u8(v: f32) -> u8 {
+pub(crate) fn unit_to_u8(v: f32) -> u8 {
     let x = (v * 255.0 + 0.5).max(0.0).min(255.0);
     // SAFETY: `x` is finite and within 0..=255 (`max` returns 0 for NaN), so it fits i32.
     unsafe { x.to_int_unchecked::<i32>() as u8 }
@@ -127,12 +127,12 @@ fn rgb_from(img: image::DynamicImage, path: &Path) -> Result<RgbImage> {
 }
 
 /// Opens and decodes an image file, mapping failures to errors that name the file.
-pub fn open_image(path: &Path) -> Result<image::DynamicImage> {
+pub(crate) fn open_image(path: &Path) -> Result<image::DynamicImage> {
     decode_image(std::fs::read(path).map_err(|e| Error::io(path, e))?, path)
 }
 
 /// Decodes image bytes; `path` names their origin in errors.
-pub fn decode_image(bytes: Vec<u8>, path: &Path) -> Result<image::DynamicImage> {
+pub(crate) fn decode_image(bytes: Vec<u8>, path: &Path) -> Result<image::DynamicImage> {
     let reader = image::ImageReader::new(std::io::Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| Error::io(path, e))?;
@@ -169,12 +169,12 @@ pub fn read_pair(left: &Path, right: &Path) -> Result<(RgbImage, RgbImage)> {
 
 /// Reads a 16-bit grey PNG (disparity, depth) as `(width, height, values)`; any other pixel
 /// format is an error naming the file and saying what `what` must be.
-pub fn read_u16_png(path: &Path, what: &str) -> Result<(usize, usize, Vec<u16>)> {
+pub(crate) fn read_u16_png(path: &Path, what: &str) -> Result<(usize, usize, Vec<u16>)> {
     u16_from(open_image(path)?, path, what)
 }
 
 /// [`read_u16_png`] on image bytes; `origin` names them in errors.
-pub fn decode_u16_png(
+pub(crate) fn decode_u16_png(
     bytes: Vec<u8>,
     origin: &Path,
     what: &str,

@@ -8,7 +8,7 @@
 //! - [`atomic`]: temporary file + rename for every write;
 //! - [`plot`]: line plots of training curves and density sweeps (feature `plot`).
 
-pub mod atomic;
+pub(crate) mod atomic;
 pub mod disparity;
 pub mod image;
 #[cfg(feature = "plot")]

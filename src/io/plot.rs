@@ -7,8 +7,8 @@ use std::sync::Once;
 
 use plotters::prelude::*;
 
-use crate::io::atomic::save_image;
 use crate::error::{Error, Result};
+use crate::io::atomic::save_image;
 
 /// One line of a plot.
 #[derive(Debug, Clone)]

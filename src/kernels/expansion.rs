@@ -7,7 +7,6 @@
 
 use rayon::prelude::*;
 
-
 /// Columns of padding on each side of every plane row, so that a 64-pixel window centred
 /// on any pixel can be loaded without bounds checks (the padding is never part of a region:
 /// arms are clipped to the image).
@@ -137,7 +136,13 @@ impl Planes {
     /// The CPU has AVX2.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    pub(crate) unsafe fn pass_mask_avx2(&self, x: usize, y: usize, anchor: [u8; 3], tau: u8) -> u64 {
+    pub(crate) unsafe fn pass_mask_avx2(
+        &self,
+        x: usize,
+        y: usize,
+        anchor: [u8; 3],
+        tau: u8,
+    ) -> u64 {
         use std::arch::x86_64::*;
         let start = self.at(x, y) - 32;
         let mut halves = [0u32; 2];
@@ -168,7 +173,13 @@ impl Planes {
     /// The CPU has AVX-512F and AVX-512BW.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,avx512bw")]
-    pub(crate) unsafe fn pass_mask_avx512(&self, x: usize, y: usize, anchor: [u8; 3], tau: u8) -> u64 {
+    pub(crate) unsafe fn pass_mask_avx512(
+        &self,
+        x: usize,
+        y: usize,
+        anchor: [u8; 3],
+        tau: u8,
+    ) -> u64 {
         use std::arch::x86_64::*;
         let start = self.at(x, y) - 32;
         let mut ok: __mmask64 = !0;
@@ -377,4 +388,3 @@ pub(crate) unsafe fn merge_avx2(out: &mut [u32], keys: &[u32], row_key: u32) {
         _mm256_storeu_si256(o.add(n - 8).cast(), last);
     }
 }
-

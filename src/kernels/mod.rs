@@ -8,6 +8,6 @@
 //! - [`expansion`]: the SIMD lanes of sparsity expansion (padded colour planes, 64-pixel
 //!   colour masks, cell keys in registers, row merges).
 
-pub(crate) mod expansion;
 pub(crate) mod conv3d;
 pub(crate) mod cpu;
+pub(crate) mod expansion;

@@ -88,13 +88,13 @@ impl Classifier {
 
 /// Two convbn_3d with a ReLU between (and, when `relu_out`, after): `dres0` (64->32, ReLU
 /// after), `dres1` and the basic variant's `dres2..4` (32->32, no final ReLU).
-pub fn two_convbn(block: &[ConvBn3d], x: Tensor<5>, relu_out: bool) -> Tensor<5> {
+pub(crate) fn two_convbn(block: &[ConvBn3d], x: Tensor<5>, relu_out: bool) -> Tensor<5> {
     block[1].forward_fused(block[0].forward_relu(x), None, relu_out)
 }
 
 /// [`two_convbn`] plus a residual on its input, `convbn(relu(convbn(x))) + x` (`dres1` and the
 /// basic variant's `dres2..4`), the add fused into the second convolution at inference.
-pub fn two_convbn_residual(block: &[ConvBn3d], x: Tensor<5>) -> Tensor<5> {
+pub(crate) fn two_convbn_residual(block: &[ConvBn3d], x: Tensor<5>) -> Tensor<5> {
     block[1].forward_fused(block[0].forward_relu(x.clone()), Some(x), false)
 }
 

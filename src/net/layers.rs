@@ -63,7 +63,8 @@ pub fn conv2d_fast(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     match conv2d_options(conv) {
         Some(options) => {
             let weight = conv.weight.val().unsqueeze_dim::<5>(2);
-            crate::kernels::conv3d::conv3d(x.unsqueeze_dim::<5>(2), weight, options).squeeze_dim::<4>(2)
+            crate::kernels::conv3d::conv3d(x.unsqueeze_dim::<5>(2), weight, options)
+                .squeeze_dim::<4>(2)
         }
         None => conv.forward(x),
     }

@@ -7,10 +7,10 @@ use std::sync::Arc;
 use burn::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::net::cost_volume::concat_volume;
 use crate::error::{Error, Result};
-use crate::net::feature::FeatureExtraction;
 use crate::guidance::prior::HintPrior;
+use crate::net::cost_volume::concat_volume;
+use crate::net::feature::FeatureExtraction;
 use crate::net::hourglass::{Aggregation, BasicAggregation, Costs, StackedHourglass};
 use crate::net::regression::regress_with_prior;
 

@@ -58,7 +58,7 @@ fn linear_taps(n_in: usize, n_out: usize, align_corners: bool) -> Vec<(usize, us
 }
 
 /// The `[n_out, n_in]` matrix of 1-D linear interpolation (two non-zeros per row).
-pub fn linear_resize_matrix(n_in: usize, n_out: usize, align_corners: bool) -> Vec<f32> {
+pub(crate) fn linear_resize_matrix(n_in: usize, n_out: usize, align_corners: bool) -> Vec<f32> {
     let mut m = vec![0f32; n_out * n_in];
     for (d, (i0, i1, lambda)) in linear_taps(n_in, n_out, align_corners)
         .into_iter()
@@ -205,7 +205,7 @@ pub struct RegressShape {
 /// Backend operations behind the fused [`regress`]: burn-flex runs the kernels of this
 /// module, autodiff over it records [`RegressBackward`]; other backends are not routed here.
 #[backend_extension(Flex, Autodiff)]
-pub trait RegressionOps: Backend {
+pub(crate) trait RegressionOps: Backend {
     /// Cost `[B, 1, D4, H4, W4]` -> disparity `[B, H, W]` (upsampling, softmax, soft-argmin).
     fn gs_regress(cost: FloatTensor<Self>, shape: RegressShape) -> FloatTensor<Self>;
 
@@ -415,7 +415,7 @@ pub fn regress_fused(
 /// `p`); `d out / d fine_l = p_l (l - out)` is then carried back through the linear
 /// interpolation along D, along W (into a per-row buffer) and along H (rows added into the
 /// coarse rows they read). Rows run in parallel, then coarse planes.
-pub fn regress_fused_backward(
+pub(crate) fn regress_fused_backward(
     cost: &[f32],
     dims: [usize; 5],
     grad: &[f32],

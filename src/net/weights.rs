@@ -122,7 +122,7 @@ pub fn torch_to_burn_key(key: &str) -> Result<Option<String>> {
 
 /// Guesses the variant of a checkpoint from its (mapped) keys: the stacked hourglass has
 /// `classif1..3` heads, the basic variant one `classify` head.
-pub fn detect_variant<'a>(mut keys: impl Iterator<Item = &'a str>) -> Option<Variant> {
+pub(crate) fn detect_variant<'a>(mut keys: impl Iterator<Item = &'a str>) -> Option<Variant> {
     keys.find_map(|k| {
         if k.starts_with("aggregation.classif1.") {
             Some(Variant::Stacked)

@@ -9,8 +9,8 @@ use crate::data::DatasetConfig;
 use crate::device::Backend;
 use crate::error::{Error, Result};
 use crate::guidance::GuidanceConfig;
-use crate::train::loss::SelfSupervisedWeights;
 use crate::net::psmnet::{PsmNetConfig, Variant};
+use crate::train::loss::SelfSupervisedWeights;
 
 /// A whole training run.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -426,7 +426,10 @@ impl TrainConfig {
         if !(0.0..=1.0).contains(&self.guidance.sampling.no_hint_fraction) {
             return Err(Error::invalid(
                 "guidance.no_hint_fraction",
-                format!("{} is not in [0, 1]", self.guidance.sampling.no_hint_fraction),
+                format!(
+                    "{} is not in [0, 1]",
+                    self.guidance.sampling.no_hint_fraction
+                ),
             ));
         }
         if self.optim.lr.is_nan() || self.optim.lr <= 0.0 {
@@ -452,5 +455,63 @@ impl TrainConfig {
     /// The default output folder.
     pub fn default_out(&self) -> PathBuf {
         PathBuf::from("runs").join(&self.name)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::guidance::GuidanceMode;
+
+    const BASE: &str = "name = \"x\"\nsteps = 1\n[model]\nspp_pools = [16, 8, 4, 2]\n[data]\ntrain = { kind = \"synthetic\", width = 64, height = 64, min_disp = 1.0, max_disp = 9.0, layers = 1, count = 1 }\ncrop = [64, 64]\n";
+
+    fn parse(guidance: &str) -> Result<TrainConfig> {
+        TrainConfig::from_toml(
+            &format!("{BASE}[guidance]\n{guidance}\n"),
+            Path::new("g.toml"),
+        )
+    }
+
+    #[test]
+    fn the_guidance_table_is_the_one_guidance_config_beside_the_hint_sampling() {
+        let cfg = parse(
+            "mode = \"fs\"\nexact_levels = true\nprior_logit = 2.5\nreject = 3.0\nhint_noise = 0.3\nhint_density = [0.01, 0.05]",
+        )
+        .unwrap();
+        let g = &cfg.guidance;
+        assert_eq!(g.layer.mode, GuidanceMode::Fs);
+        // Settable in training now that the section is the library's type.
+        assert!(g.layer.exact_levels);
+        assert_eq!(
+            (g.layer.prior_logit, g.layer.reject),
+            (Some(2.5), Some(3.0))
+        );
+        assert_eq!((g.layer.tau, g.layer.length), (15.0, 30), "defaults");
+        assert_eq!(g.sampling.hint_noise, 0.3);
+        assert_eq!(g.sampling.hint_density, [0.01, 0.05]);
+        // What a run folder's config.toml holds reads back the same.
+        let text = toml::to_string_pretty(&cfg).unwrap();
+        assert_eq!(
+            TrainConfig::from_toml(&text, Path::new("c.toml")).unwrap(),
+            cfg
+        );
+        // No table: every default.
+        let plain = TrainConfig::from_toml(BASE, Path::new("g.toml")).unwrap();
+        assert_eq!(plain.guidance, GuidanceSection::default());
+    }
+
+    #[test]
+    fn unknown_or_mistyped_guidance_keys_are_errors_that_name_them() {
+        for (text, names) in [
+            ("tua = 3.0", ["g.toml", "tua"]),
+            ("mode = \"f^t\"", ["g.toml", "f^t"]),
+            ("hint_noise = \"loud\"", ["g.toml", "loud"]),
+            ("prior_logit = -1.0", ["g.toml", "prior"]),
+        ] {
+            let e = parse(text).unwrap_err().to_string();
+            for n in names {
+                assert!(e.contains(n), "{text}: {e}");
+            }
+        }
     }
 }

@@ -24,21 +24,21 @@ use serde::{Deserialize, Serialize};
 pub use config::{BatchNormMode, LossKind, TrainConfig};
 
 use crate::data::{photometric, random_crop, sample_rng, Dataset, Sample};
-use crate::rng::unit;
 use crate::device::Backend;
-use crate::io::atomic::write_atomic;
-use crate::io::disparity::Disparity;
 use crate::error::{Error, Result};
+use crate::eval::metrics::{evaluate, Metrics};
 use crate::guidance::patterns::{valid_range, HintNoise, HintPattern};
 use crate::guidance::{
     hint_prior, quarter_fields, GuidanceConfig, HintPrior, QuarterFields, SparseHints,
 };
 use crate::inference::{image_tensor, raw_tensor};
+use crate::io::atomic::write_atomic;
+use crate::io::disparity::Disparity;
 use crate::io::image::Padding;
-use crate::train::loss::{self_supervised_terms, sum_terms, supervised_terms};
-use crate::eval::metrics::{evaluate, Metrics};
 use crate::net::psmnet::GuidedPsmNet;
 use crate::net::weights;
+use crate::rng::unit;
+use crate::train::loss::{self_supervised_terms, sum_terms, supervised_terms};
 
 /// One training sample with its hints, 1/4 fields and hint prior.
 type TrainItem = (Sample, SparseHints, QuarterFields, Option<HintPrior>);
@@ -172,7 +172,7 @@ pub fn export_checkpoint(step_dir: &Path, output: &Path) -> Result<Option<Guidan
 
 /// Builds the model of a config (initial weights loaded, frozen parts frozen). A random
 /// initialisation is seeded with the run's seed, so it is reproducible.
-pub fn build_model(cfg: &TrainConfig, device: &Device) -> Result<GuidedPsmNet> {
+pub(crate) fn build_model(cfg: &TrainConfig, device: &Device) -> Result<GuidedPsmNet> {
     let net = cfg.model.config().init(device)?;
     let net = match cfg.model.init.as_str() {
         "random" => net.reinit_seeded(cfg.seed),
@@ -345,11 +345,7 @@ impl Trainer {
         Ok((s, hints, q, prior))
     }
 
-    fn hints_for(
-        &self,
-        s: &Sample,
-        rng: &mut crate::rng::SplitMix64,
-    ) -> Result<SparseHints> {
+    fn hints_for(&self, s: &Sample, rng: &mut crate::rng::SplitMix64) -> Result<SparseHints> {
         let [lo, hi] = self.cfg.guidance.sampling.hint_density;
         let density = lo + (hi - lo) * unit(rng);
         let seed = rng.next_u64();
@@ -559,7 +555,9 @@ impl Trainer {
             return Ok(None);
         }
         let model = self.model.valid();
-        let mid = 0.5 * (self.cfg.guidance.sampling.hint_density[0] + self.cfg.guidance.sampling.hint_density[1]);
+        let mid = 0.5
+            * (self.cfg.guidance.sampling.hint_density[0]
+                + self.cfg.guidance.sampling.hint_density[1]);
         let (mut un, mut gu) = (Vec::new(), Vec::new());
         for &i in self.val_idx.iter().take(self.cfg.checkpoint.val_max) {
             let s = self.val.get(i)?;
@@ -805,7 +803,7 @@ fn truncate_metrics(path: &Path, step: u64) -> Result<()> {
 
 /// Plots training loss and validation EPE from `metrics.jsonl`.
 #[cfg(feature = "plot")]
-pub fn plot_curves(metrics: &Path, out: &Path) -> Result<()> {
+pub(crate) fn plot_curves(metrics: &Path, out: &Path) -> Result<()> {
     let text = std::fs::read_to_string(metrics).map_err(|e| Error::io(metrics, e))?;
     let logs: Vec<StepLog> = text
         .lines()

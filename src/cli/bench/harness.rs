@@ -539,7 +539,7 @@ pub fn bench_expansion(
 #[derive(Debug, Clone, Serialize)]
 pub struct GuidedBench {
     /// Guidance mode.
-    pub mode: String,
+    pub mode: crate::guidance::GuidanceMode,
     /// Image width.
     pub width: usize,
     /// Image height.
@@ -600,7 +600,7 @@ pub fn bench_guided(
         }
     }
     Ok(GuidedBench {
-        mode: config.mode.name().into(),
+        mode: config.mode,
         width: left.width,
         height: left.height,
         threads: rayon::current_num_threads(),

@@ -171,7 +171,7 @@ pub(crate) fn bench(a: BenchArgs) -> Result<()> {
             } else {
                 println!(
                     "guided ({}) vs unguided forward {}x{}, {} threads: ratio min {:.3}, median {:.3} (unguided {:?} s, guided {:?} s); guidance work alone min {:.1} ms = {:.2} % of the unguided forward",
-                    g.mode, g.width, g.height, g.threads, g.ratio_min, g.ratio_median, g.unguided_s, g.guided_s,
+                    g.mode.name(), g.width, g.height, g.threads, g.ratio_min, g.ratio_median, g.unguided_s, g.guided_s,
                     1e3 * harness::min(&g.guidance_s), 100.0 * g.work_ratio_min
                 );
             }

@@ -398,7 +398,11 @@ pub(crate) fn flex_affine(y: &FlexTensor, affine: &Affine<Flex>) -> Option<FlexT
 }
 
 /// [`conv3d_forward`] on Flex tensors; `None` where the fast path does not apply.
-pub(crate) fn flex_forward(x: &FlexTensor, w: &FlexTensor, options: &ConvOptions<3>) -> Option<FlexTensor> {
+pub(crate) fn flex_forward(
+    x: &FlexTensor,
+    w: &FlexTensor,
+    options: &ConvOptions<3>,
+) -> Option<FlexTensor> {
     let ((xs, xd), (ws, wd)) = (f32_data(x)?, f32_data(w)?);
     let g = Geometry::of_conv(xd, wd, options)?;
     let [od, oh, ow] = g.output;
@@ -467,4 +471,3 @@ pub(crate) fn dims5(t: &FlexTensor) -> Option<[usize; 5]> {
 
 #[cfg(feature = "ndarray")]
 impl Conv3dOps for burn::backend::NdArray {}
-

@@ -137,4 +137,3 @@ impl<B: Backend + Conv3dOps, C: CheckpointStrategy> Conv3dOps for Autodiff<B, C>
         }
     }
 }
-

@@ -3,7 +3,6 @@
 
 use rayon::prelude::*;
 
-
 /// A folded BatchNorm, an optional residual and an optional ReLU applied to a convolution's
 /// output as it is written: `act(y * scale[o] + shift[o] + residual)`.
 pub(crate) struct Epilogue<'a> {
@@ -46,4 +45,3 @@ impl Epilogue<'_> {
             .for_each(|(row, chunk)| self.apply_row(row % co, row * p, chunk));
     }
 }
-

@@ -4,7 +4,6 @@
 
 use burn::backend::ops::ConvOptions;
 
-
 /// One convolution as a gather: output position `o` (per dimension) reads input coordinate
 /// `o * stride + offset` for each kernel tap's offset (out-of-range reads are zero padding).
 /// A plain convolution has offsets `t * dilation - padding`. Input `[n, ci, d, h, w]`, kernel matrix
@@ -106,7 +105,12 @@ impl SharedMut {
 
 /// Output indices `[lo, hi)` (of `n_out`) whose input coordinate `o * stride + offset` lies
 /// inside `0 .. n_in`.
-pub(crate) fn valid_range(offset: isize, stride: usize, n_in: usize, n_out: usize) -> (usize, usize) {
+pub(crate) fn valid_range(
+    offset: isize,
+    stride: usize,
+    n_in: usize,
+    n_out: usize,
+) -> (usize, usize) {
     let lo = if offset < 0 {
         ((-offset) as usize).div_ceil(stride)
     } else {
@@ -136,4 +140,3 @@ pub(crate) fn flip_transpose_kernel(w: &[f32], shape: [usize; 5]) -> Vec<f32> {
     }
     out
 }
-

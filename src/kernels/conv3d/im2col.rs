@@ -201,4 +201,3 @@ pub(crate) fn conv3d_weight_grad(g: &Geometry, x: &[f32], dy: &[f32]) -> Vec<f32
             },
         )
 }
-

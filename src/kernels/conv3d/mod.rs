@@ -39,14 +39,14 @@ mod backward;
 pub(crate) mod direct;
 pub(crate) use direct::conv3d_forward_direct;
 mod epilogue;
-mod im2col;
 mod geometry;
+mod im2col;
 mod single;
 
 pub(crate) use backend::{flex_f32, Conv3dOps};
 pub(crate) use epilogue::Epilogue;
-pub(crate) use im2col::{conv3d_forward, conv3d_weight_grad};
 pub(crate) use geometry::{flip_transpose_kernel, valid_range, Geometry, SharedMut};
+pub(crate) use im2col::{conv3d_forward, conv3d_weight_grad};
 pub(crate) use single::conv3d_forward_single;
 
 /// The fastest forward kernel for `g`: the single-channel stencil for the classifiers, the
@@ -188,6 +188,7 @@ pub(crate) fn conv_transpose3d_affine(
 
 #[cfg(test)]
 mod tests {
+    use super::backend::transpose_geometry;
     use super::*;
     use burn::tensor::Distribution;
 

@@ -43,7 +43,13 @@ pub(crate) fn single_row_dispatch(g: &Geometry, x: &[f32], w: &[f32], row: usize
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-pub(crate) unsafe fn single_row_avx2(g: &Geometry, x: &[f32], w: &[f32], row: usize, dst: &mut [f32]) {
+pub(crate) unsafe fn single_row_avx2(
+    g: &Geometry,
+    x: &[f32],
+    w: &[f32],
+    row: usize,
+    dst: &mut [f32],
+) {
     single_row(g, x, w, row, dst);
 }
 
@@ -87,4 +93,3 @@ pub(crate) fn single_row(g: &Geometry, x: &[f32], w: &[f32], row: usize, dst: &m
         }
     }
 }
-

@@ -4,15 +4,15 @@
 pub mod self_supervised;
 pub mod supervised;
 
-pub use self_supervised::{
-    self_supervised_loss, self_supervised_terms, warp_right_to_left, SelfSupervisedWeights,
-};
-pub use supervised::{smooth_l1_masked, supervised_loss, supervised_terms, HEAD_WEIGHTS};
+pub(crate) use self_supervised::self_supervised_terms;
+pub use self_supervised::{self_supervised_loss, warp_right_to_left, SelfSupervisedWeights};
+pub(crate) use supervised::supervised_terms;
+pub use supervised::{smooth_l1_masked, supervised_loss, HEAD_WEIGHTS};
 
 use burn::prelude::*;
 
 /// The sum of loss terms.
-pub fn sum_terms(terms: Vec<(String, Tensor<1>)>) -> Tensor<1> {
+pub(crate) fn sum_terms(terms: Vec<(String, Tensor<1>)>) -> Tensor<1> {
     terms
         .into_iter()
         .map(|(_, t)| t)

@@ -55,7 +55,7 @@ pub fn warp_right_to_left(right: Tensor<4>, disp: Tensor<3>) -> (Tensor<4>, Tens
 }
 
 /// Mean 3x3 SSIM map (valid windows only, `[B, C, H - 2, W - 2]`), C1 = 0.01², C2 = 0.03².
-pub fn ssim3(x: Tensor<4>, y: Tensor<4>) -> Tensor<4> {
+pub(crate) fn ssim3(x: Tensor<4>, y: Tensor<4>) -> Tensor<4> {
     let avg = AvgPool2dConfig::new([3, 3]).with_strides([1, 1]).init();
     let pool = |t: Tensor<4>| avg.forward(t);
     let (c1, c2) = (0.01f32 * 0.01, 0.03f32 * 0.03);
@@ -122,7 +122,7 @@ pub fn self_supervised_loss(
 
 /// The weighted terms of [`self_supervised_loss`] by name (`photometric`, `smoothness`,
 /// `hints`): what a divergence message reports.
-pub fn self_supervised_terms(
+pub(crate) fn self_supervised_terms(
     left: Tensor<4>,
     right: Tensor<4>,
     disp: Tensor<3>,

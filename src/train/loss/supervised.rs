@@ -27,7 +27,7 @@ pub fn supervised_loss(preds: &[Tensor<3>], gt: Tensor<3>, max_disp: usize) -> T
 
 /// The terms of [`supervised_loss`], weighted, by name (`head1`.. for the stacked hourglass,
 /// `head` for basic): what a divergence message reports.
-pub fn supervised_terms(
+pub(crate) fn supervised_terms(
     preds: &[Tensor<3>],
     gt: Tensor<3>,
     max_disp: usize,
