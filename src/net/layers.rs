@@ -49,7 +49,7 @@ fn conv2d_options(conv: &Conv2d) -> Option<ConvOptions<3>> {
 
 /// Runs a bias-free `Conv3d` module through [`crate::kernels::conv3d::conv3d`] (fast CPU kernels and
 /// weight gradient); other configurations take the module's own forward.
-pub fn conv3d_fast(conv: &Conv3d, x: Tensor<5>) -> Tensor<5> {
+pub(crate) fn conv3d_fast(conv: &Conv3d, x: Tensor<5>) -> Tensor<5> {
     match conv3d_options(conv) {
         Some(options) => crate::kernels::conv3d::conv3d(x, conv.weight.val(), options),
         None => conv.forward(x),
@@ -59,7 +59,7 @@ pub fn conv3d_fast(conv: &Conv3d, x: Tensor<5>) -> Tensor<5> {
 /// Runs a bias-free `Conv2d` module as a depth-1 [`crate::kernels::conv3d::conv3d`] (fast CPU kernels
 /// and weight gradient, measured in `bench --train`); other configurations take the module's
 /// own forward.
-pub fn conv2d_fast(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+pub(crate) fn conv2d_fast(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     match conv2d_options(conv) {
         Some(options) => {
             let weight = conv.weight.val().unsqueeze_dim::<5>(2);
@@ -72,7 +72,7 @@ pub fn conv2d_fast(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
 
 /// A BatchNorm's inference map as one multiply-add per channel: `(gamma / sqrt(var + eps),
 /// beta - mean * gamma / sqrt(var + eps))`, so that `bn(y) = y * scale + shift`.
-pub fn folded_batch_norm(bn: &BatchNorm) -> (Tensor<1>, Tensor<1>) {
+pub(crate) fn folded_batch_norm(bn: &BatchNorm) -> (Tensor<1>, Tensor<1>) {
     let scale = bn.gamma.val() / (bn.running_var.value() + bn.epsilon).sqrt();
     let shift = bn.beta.val() - bn.running_mean.value() * scale.clone();
     (scale, shift)
@@ -107,7 +107,7 @@ fn bn_residual_act<const D: usize>(
 
 /// Runs a bias-free `ConvTranspose3d` module through [`crate::kernels::conv3d::conv_transpose3d`]
 /// (fast CPU gradients).
-pub fn conv_transpose3d_fast(conv: &ConvTranspose3d, x: Tensor<5>) -> Tensor<5> {
+pub(crate) fn conv_transpose3d_fast(conv: &ConvTranspose3d, x: Tensor<5>) -> Tensor<5> {
     if conv.bias.is_some() {
         return conv.forward(x);
     }
@@ -146,7 +146,7 @@ pub struct ConvBn2d {
 
 impl ConvBn2d {
     /// Builds `convbn(cin, cout, k, stride, pad, dilation)`.
-    pub fn new(
+    pub(crate) fn new(
         cin: usize,
         cout: usize,
         k: usize,
@@ -168,17 +168,17 @@ impl ConvBn2d {
     }
 
     /// conv then BN (no activation).
-    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+    pub(crate) fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         self.forward_fused(x, None, false)
     }
 
     /// conv, BN, ReLU.
-    pub fn forward_relu(&self, x: Tensor<4>) -> Tensor<4> {
+    pub(crate) fn forward_relu(&self, x: Tensor<4>) -> Tensor<4> {
         self.forward_fused(x, None, true)
     }
 
     /// `act(bn(conv(x)) [+ residual])`, in one fused pass at inference on CPU backends.
-    pub fn forward_fused(
+    pub(crate) fn forward_fused(
         &self,
         x: Tensor<4>,
         residual: Option<Tensor<4>>,
@@ -214,7 +214,7 @@ pub struct ConvBn3d {
 
 impl ConvBn3d {
     /// Builds `convbn_3d(cin, cout, 3, stride, 1)`, the only geometry PSMNet uses.
-    pub fn new(cin: usize, cout: usize, stride: usize, device: &Device) -> Self {
+    pub(crate) fn new(cin: usize, cout: usize, stride: usize, device: &Device) -> Self {
         let conv = Conv3dConfig::new([cin, cout], [3, 3, 3])
             .with_stride([stride; 3])
             .with_padding(PaddingConfig3d::Explicit(1, 1, 1))
@@ -225,18 +225,13 @@ impl ConvBn3d {
         Self { conv, bn }
     }
 
-    /// conv then BN (no activation).
-    pub fn forward(&self, x: Tensor<5>) -> Tensor<5> {
-        self.forward_fused(x, None, false)
-    }
-
     /// conv, BN, ReLU.
-    pub fn forward_relu(&self, x: Tensor<5>) -> Tensor<5> {
+    pub(crate) fn forward_relu(&self, x: Tensor<5>) -> Tensor<5> {
         self.forward_fused(x, None, true)
     }
 
     /// `act(bn(conv(x)) [+ residual])`, in one fused pass at inference on CPU backends.
-    pub fn forward_fused(
+    pub(crate) fn forward_fused(
         &self,
         x: Tensor<5>,
         residual: Option<Tensor<5>>,
@@ -265,7 +260,7 @@ pub struct DeconvBn3d {
 
 impl DeconvBn3d {
     /// Builds the x2 up-sampling transposed convolution `cin -> cout`.
-    pub fn new(cin: usize, cout: usize, device: &Device) -> Self {
+    pub(crate) fn new(cin: usize, cout: usize, device: &Device) -> Self {
         // torch initialises ConvTranspose3d with its default (kaiming uniform); the official
         // init loop only touches Conv2d/Conv3d. Any sane init serves: weights are loaded.
         let conv = ConvTranspose3dConfig::new([cin, cout], [3, 3, 3])
@@ -279,13 +274,13 @@ impl DeconvBn3d {
     }
 
     /// deconv then BN (no activation).
-    pub fn forward(&self, x: Tensor<5>) -> Tensor<5> {
+    pub(crate) fn forward(&self, x: Tensor<5>) -> Tensor<5> {
         self.forward_fused(x, None, false)
     }
 
     /// `act(bn(deconv(x)) [+ residual])`; the BatchNorm, residual and ReLU in one pass at
     /// inference on CPU backends.
-    pub fn forward_fused(
+    pub(crate) fn forward_fused(
         &self,
         x: Tensor<5>,
         residual: Option<Tensor<5>>,

@@ -12,7 +12,7 @@ use crate::net::psmnet::{PsmNet, Variant};
 /// Convolution work of one forward pass in FLOP (2 per multiply-add), counted the way
 /// PyTorch's `FlopCounterMode` counts it (convolutions only; a transposed convolution counts
 /// its input positions). Stacked hourglass: 369.39 GFLOP at 256x512, 1350.59 at 384x1248.
-pub fn forward_flop(
+pub(crate) fn forward_flop(
     variant: Variant,
     h: usize,
     w: usize,
@@ -57,7 +57,7 @@ pub fn forward_flop(
 }
 
 /// The 1-minute load average, where Linux tells it.
-pub fn load_average() -> Option<f64> {
+pub(crate) fn load_average() -> Option<f64> {
     std::fs::read_to_string("/proc/loadavg")
         .ok()?
         .split_whitespace()
@@ -121,7 +121,7 @@ pub struct StageTimes {
 
 /// Times each stage of one evaluation forward (burn's CPU backends run eagerly, so reading
 /// the clock after each stage's result is materialised attributes the work).
-pub fn time_stages(net: &PsmNet, left: Tensor<4>, right: Tensor<4>) -> StageTimes {
+pub(crate) fn time_stages(net: &PsmNet, left: Tensor<4>, right: Tensor<4>) -> StageTimes {
     let [_, _, h, w] = left.dims();
     let sync = |t: &Tensor<5>| {
         let _ = t
@@ -152,12 +152,12 @@ pub fn time_stages(net: &PsmNet, left: Tensor<4>, right: Tensor<4>) -> StageTime
 }
 
 /// Smallest value of a slice (infinity when empty).
-pub fn min(xs: &[f64]) -> f64 {
+pub(crate) fn min(xs: &[f64]) -> f64 {
     xs.iter().copied().fold(f64::INFINITY, f64::min)
 }
 
 /// Median of a non-empty slice.
-pub fn median(xs: &[f64]) -> f64 {
+pub(crate) fn median(xs: &[f64]) -> f64 {
     let mut v = xs.to_vec();
     v.sort_by(|a, b| a.total_cmp(b));
     let n = v.len();
@@ -170,7 +170,13 @@ pub fn median(xs: &[f64]) -> f64 {
 
 /// Times the evaluation forward of `net` on a deterministic pseudo-random pair of `h x w`
 /// (the right image is the left shifted by 8 px), one warm-up then `runs` timed runs.
-pub fn bench_forward(net: &PsmNet, h: usize, w: usize, runs: usize, backend: &str) -> BenchResult {
+pub(crate) fn bench_forward(
+    net: &PsmNet,
+    h: usize,
+    w: usize,
+    runs: usize,
+    backend: &str,
+) -> BenchResult {
     let device = net.feature_extraction.firstconv[0].conv.weight.device();
     let mut state = 0x2545F4914F6CDD1Du64;
     let mut next = || {
@@ -245,7 +251,7 @@ pub struct GemmBench {
 }
 
 /// Times `a.matmul(b)` for random `n x n` matrices: one warm-up, then `runs` timed runs.
-pub fn bench_gemm(n: usize, runs: usize, device: &Device) -> GemmBench {
+pub(crate) fn bench_gemm(n: usize, runs: usize, device: &Device) -> GemmBench {
     let dist = burn::tensor::Distribution::Uniform(-1.0, 1.0);
     let a = Tensor::<2>::random([n, n], dist, device);
     let b = Tensor::<2>::random([n, n], dist, device);
@@ -293,7 +299,7 @@ pub struct ConvOpBench {
 /// Times forward, input gradient and weight gradient of PSMNet's 3-D convolutions at the
 /// 256x512 cost volume (48 x 64 x 128 at 1/4 resolution), burn-flex against [`crate::kernels::conv3d`],
 /// alternating, `runs` timed runs each after one warm-up.
-pub fn bench_conv_ops(runs: usize) -> Vec<ConvOpBench> {
+pub(crate) fn bench_conv_ops(runs: usize) -> Vec<ConvOpBench> {
     use crate::kernels::conv3d::Conv3dOps;
     use burn::backend::flex::FlexTensor;
     use burn::backend::ops::ModuleOps;
@@ -505,7 +511,7 @@ pub struct ExpansionBench {
 
 /// Times [`crate::guidance::quarter_fields`] (expansion, padding to a multiple of 16 and
 /// downsampling) on `left` with `hints`.
-pub fn bench_expansion(
+pub(crate) fn bench_expansion(
     left: &crate::RgbImage,
     hints: &crate::guidance::SparseHints,
     config: &crate::guidance::GuidanceConfig,
@@ -564,7 +570,7 @@ pub struct GuidedBench {
 
 /// Times `predict` and `predict_guided` alternately (`runs` each, after one warm-up each), and
 /// the guidance work on its own between them.
-pub fn bench_guided(
+pub(crate) fn bench_guided(
     model: &crate::StereoModel,
     left: &crate::RgbImage,
     right: &crate::RgbImage,
@@ -636,7 +642,7 @@ pub struct TrainStepBench {
 
 /// Times `runs` training steps of the stacked hourglass at `h x w` (random weights, a
 /// pseudo-random pair, constant ground truth), after one warm-up step.
-pub fn bench_train_step(
+pub(crate) fn bench_train_step(
     h: usize,
     w: usize,
     max_disp: usize,

@@ -35,12 +35,12 @@ const TASK_POSITIONS: usize = 512;
 
 /// Whether this CPU runs the direct kernel ([`Isa::Avx512`]); elsewhere callers use
 /// im2col + GEMM.
-pub fn available() -> bool {
+pub(crate) fn available() -> bool {
     Isa::detect() >= Isa::Avx512
 }
 
 /// Whether [`conv3d_forward_direct`] handles `g` (stride 1) on this CPU.
-pub fn applies(g: &Geometry) -> bool {
+pub(crate) fn applies(g: &Geometry) -> bool {
     g.stride == [1; 3] && available()
 }
 
@@ -216,7 +216,7 @@ fn pack(
 /// `x` `[n, ci, d, h, w]` and `w` `[co, ci, kd, kh, kw]` contiguous, returns the contiguous
 /// `[n, co, od, oh, ow]` output, with `epi` applied to each row as it is written (while the
 /// tile is in cache). Callers check [`applies`].
-pub fn conv3d_forward_direct(
+pub(crate) fn conv3d_forward_direct(
     g: &Geometry,
     x: &[f32],
     w: &[f32],
@@ -319,7 +319,7 @@ pub struct TransposeGeometry {
 
 impl TransposeGeometry {
     /// The output size.
-    pub fn output(&self) -> [usize; 3] {
+    pub(crate) fn output(&self) -> [usize; 3] {
         std::array::from_fn(|i| self.stride[i] * self.input[i])
     }
 
@@ -342,7 +342,7 @@ impl TransposeGeometry {
 /// Transposed convolution of `x` `[n, ci, d, h, w]` by `w` `[ci, co, kd, kh, kw]` (no bias)
 /// for the geometry `t` (see [`TransposeGeometry`]), with `epi` applied to each output row as
 /// it is written. Returns `[n, co, s*d, s*h, s*w]`. Callers check [`available`].
-pub fn conv_transpose3d_direct(
+pub(crate) fn conv_transpose3d_direct(
     t: &TransposeGeometry,
     x: &[f32],
     w: &[f32],

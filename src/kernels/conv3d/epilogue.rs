@@ -20,7 +20,7 @@ impl Epilogue<'_> {
     /// Maps `row[i] := act(row[i] * scale[o] + shift[o] + residual[at + i])` for output
     /// channel `o`; `at` is the row's offset in the whole output.
     #[inline]
-    pub fn apply_row(&self, o: usize, at: usize, row: &mut [f32]) {
+    pub(crate) fn apply_row(&self, o: usize, at: usize, row: &mut [f32]) {
         let (s, t, relu) = (self.scale[o], self.shift[o], self.relu);
         let act = |v: f32| if relu { v.max(0.0) } else { v };
         match self.residual {
@@ -36,7 +36,7 @@ impl Epilogue<'_> {
 
     /// Applies the epilogue in place to a whole output, `[n, co, p]` with `p` positions per
     /// channel.
-    pub fn apply_in_place(&self, out: &mut [f32], co: usize, p: usize) {
+    pub(crate) fn apply_in_place(&self, out: &mut [f32], co: usize, p: usize) {
         if p == 0 || co == 0 {
             return;
         }
