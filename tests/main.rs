@@ -1,6 +1,7 @@
 //! Integration tests (one binary to keep link time down on 2 cores):
 //! - `parity`: against outputs of the official PyTorch code (`tests/fixtures/`);
 //! - `inputs`: bad input gives clear errors, through the library and the CLI;
+//! - `pointcloud`: `infer --calib --ply` against points computed by hand;
 //! - `fuzz`: bounded mutation fuzzing of every parser of outside data;
 //! - `wgpu` (feature `wgpu`): burn-wgpu gives the disparities of burn-flex.
 
@@ -10,6 +11,7 @@ mod gradients;
 mod guidance;
 mod inputs;
 mod parity;
+mod pointcloud;
 mod tiling;
 mod training;
 mod weights;

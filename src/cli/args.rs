@@ -7,6 +7,7 @@ use clap::Args;
 
 use crate::eval::Metrics;
 use crate::guidance::{GuidanceConfig, GuidanceMode, SparseHints};
+use crate::io::calib::Calibration;
 use crate::{Backend, PsmNetConfig, StereoModel, Tiling, Variant, WeightsSource};
 
 /// Options that choose the network and its weights.
@@ -81,26 +82,88 @@ pub(crate) struct OutputArgs {
     /// Colour-mapped disparity PNG. With a directory input: an output directory.
     #[arg(long)]
     pub(crate) color: Option<PathBuf>,
-    /// Depth map (PFM float in the unit of --baseline, or 16-bit PNG in --depth-scale units).
-    #[arg(long, requires_all = ["focal", "baseline"])]
+    /// Depth map (PFM float in the unit of the baseline, or 16-bit PNG in --depth-scale
+    /// units); needs --calib, or --focal and --baseline.
+    #[arg(long)]
     pub(crate) depth: Option<PathBuf>,
     /// Depth PNG value per unit of depth (1000 = millimetres when the baseline is in metres).
     #[arg(long, default_value_t = 1000.0)]
     pub(crate) depth_scale: f32,
+    /// Coloured point cloud as binary little-endian PLY (x y z in the baseline's unit, red
+    /// green blue), pixels with a valid disparity; needs --calib, or --focal and --baseline
+    /// (principal point: --cx / --cy, else the image centre). With a directory input: an
+    /// output directory.
+    #[arg(long)]
+    pub(crate) ply: Option<PathBuf>,
+    /// Leave out of the point cloud the points deeper than this (baseline units).
+    #[arg(long, requires = "ply")]
+    pub(crate) max_depth: Option<f64>,
 }
 
-/// Camera geometry, for depth output and depth-map hints.
+/// Camera geometry, for depth and point-cloud output and depth-map hints: a calibration
+/// file, each value of which a flag may override.
 #[derive(Args, Clone, Default)]
 pub(crate) struct CameraArgs {
-    /// Focal length in pixels.
+    /// Calibration file, its format detected by content: Middlebury calib.txt, KITTI
+    /// calib_cam_to_cam.txt, OpenCV / ROS stereo YAML, stereodemo or guided-stereo JSON.
     #[arg(long)]
-    pub(crate) focal: Option<f32>,
-    /// Stereo baseline; depth is in this unit.
+    pub(crate) calib: Option<PathBuf>,
+    /// Focal length in pixels (overrides --calib).
     #[arg(long)]
-    pub(crate) baseline: Option<f32>,
-    /// Disparity offset of the principal points (Middlebury `doffs`): Z = f B / (d + doffs).
-    #[arg(long, default_value_t = 0.0)]
-    pub(crate) doffs: f32,
+    pub(crate) focal: Option<f64>,
+    /// Stereo baseline; depth is in this unit (overrides --calib).
+    #[arg(long)]
+    pub(crate) baseline: Option<f64>,
+    /// Disparity offset of the principal points (Middlebury `doffs`): Z = f B / (d + doffs)
+    /// (overrides --calib; default 0).
+    #[arg(long)]
+    pub(crate) doffs: Option<f64>,
+    /// Principal point column of the left camera in px (overrides --calib; default: the
+    /// image centre).
+    #[arg(long)]
+    pub(crate) cx: Option<f64>,
+    /// Principal point row in px (overrides --calib; default: the image centre).
+    #[arg(long)]
+    pub(crate) cy: Option<f64>,
+}
+
+impl CameraArgs {
+    /// The calibration of a `width x height` pair: the file's values, then the flags on top;
+    /// `None` when neither gives a focal length and a baseline.
+    pub(crate) fn calibration(&self, width: usize, height: usize) -> Result<Option<Calibration>> {
+        let file = self.calib.as_deref().map(Calibration::read).transpose()?;
+        let focal = self.focal.or(file.map(|c| c.focal));
+        let baseline = self.baseline.or(file.map(|c| c.baseline));
+        let (Some(focal), Some(baseline)) = (focal, baseline) else {
+            return Ok(None);
+        };
+        let cal = Calibration {
+            focal,
+            baseline,
+            cx: self
+                .cx
+                .or(file.map(|c| c.cx))
+                .unwrap_or((width as f64 - 1.0) / 2.0),
+            cy: self
+                .cy
+                .or(file.map(|c| c.cy))
+                .unwrap_or((height as f64 - 1.0) / 2.0),
+            doffs: self.doffs.or(file.map(|c| c.doffs)).unwrap_or(0.0),
+            unit: file.and_then(|c| c.unit),
+            format: file.map_or("command line", |c| c.format),
+        };
+        if !(focal.is_finite() && focal > 0.0 && baseline.is_finite() && baseline > 0.0) {
+            bail!("focal length {focal} and baseline {baseline} must be finite and > 0");
+        }
+        Ok(Some(cal))
+    }
+
+    /// [`CameraArgs::calibration`], required by `what`.
+    pub(crate) fn required(&self, width: usize, height: usize, what: &str) -> Result<Calibration> {
+        self.calibration(width, height)?.with_context(|| {
+            format!("{what} needs the camera: --calib FILE, or --focal and --baseline")
+        })
+    }
 }
 
 /// Sparse hints and the guidance settings: the flags of [`GuidanceConfig`] (the one
@@ -112,8 +175,8 @@ pub(crate) struct HintArgs {
     #[arg(id = "hints", long = "hints")]
     pub(crate) path: Option<PathBuf>,
     /// Read --hints as a 16-bit depth PNG with this many units per depth unit (needs
-    /// --focal and --baseline; disparity = f B / depth - doffs).
-    #[arg(long = "hints-depth-scale", requires_all = ["focal", "baseline"])]
+    /// --calib, or --focal and --baseline; disparity = f B / depth - doffs).
+    #[arg(long = "hints-depth-scale")]
     pub(crate) depth_scale: Option<f32>,
     #[command(flatten)]
     pub(crate) guidance: GuidanceConfig,
@@ -130,11 +193,20 @@ impl HintArgs {
         let Some(path) = &self.path else {
             return Ok(None);
         };
-        let hints = match (self.depth_scale, cam.focal, cam.baseline) {
-            (Some(scale), Some(f), Some(b)) => {
-                SparseHints::read_depth_png(path, scale, f, b, cam.doffs, max_disp)?
+        let hints = match self.depth_scale {
+            Some(scale) => {
+                // The principal point does not enter the depth -> disparity conversion.
+                let c = cam.required(0, 0, "--hints-depth-scale")?;
+                SparseHints::read_depth_png(
+                    path,
+                    scale,
+                    c.focal as f32,
+                    c.baseline as f32,
+                    c.doffs as f32,
+                    max_disp,
+                )?
             }
-            _ => SparseHints::read(path, max_disp)?,
+            None => SparseHints::read(path, max_disp)?,
         };
         Ok(Some(hints))
     }

@@ -9,7 +9,9 @@ use serde_json::json;
 
 use super::args::{CameraArgs, HintArgs, ModelArgs, OutputArgs};
 use crate::guidance::GuidanceMode;
-use crate::{read_pair, Disparity};
+use crate::io::calib::Calibration;
+use crate::io::pointcloud::{point_cloud, write_ply};
+use crate::{read_pair, Disparity, RgbImage};
 
 #[derive(Args)]
 pub(crate) struct InferArgs {
@@ -88,6 +90,8 @@ pub(crate) enum Output {
     Color,
     /// `--depth`, PNG or PFM by its extension.
     Depth { png: bool },
+    /// `--ply`.
+    Ply,
 }
 
 impl Output {
@@ -97,6 +101,7 @@ impl Output {
             Self::Pfm => "--pfm",
             Self::Color => "--color",
             Self::Depth { .. } => "--depth",
+            Self::Ply => "--ply",
         }
     }
 }
@@ -121,6 +126,7 @@ pub(crate) fn plan_outputs(
             out.depth.as_deref(),
             if png { "png" } else { "pfm" },
         ),
+        (Output::Ply, out.ply.as_deref(), "ply"),
     ]
     .into_iter()
     .filter_map(|(o, t, ext)| t.map(|t| (o, t, ext)))
@@ -142,8 +148,9 @@ pub(crate) fn plan_outputs(
 /// Writes `disp` to the files [`plan_outputs`] chose; returns their paths.
 pub(crate) fn write_outputs(
     disp: &Disparity,
+    left: &RgbImage,
     out: &OutputArgs,
-    cam: &CameraArgs,
+    cam: Option<&Calibration>,
     planned: Vec<(Output, PathBuf)>,
 ) -> Result<Vec<PathBuf>> {
     for (o, p) in &planned {
@@ -151,12 +158,15 @@ pub(crate) fn write_outputs(
             Output::Kitti => disp.write_kitti_png(p)?,
             Output::Pfm => disp.write_pfm(p)?,
             Output::Color => disp.write_color(p, None)?,
+            Output::Ply => {
+                let c =
+                    cam.context("--ply needs the camera: --calib FILE, or --focal and --baseline")?;
+                write_ply(p, &point_cloud(disp, left, c, out.max_depth)?)?;
+            }
             Output::Depth { png } => {
-                // clap requires --focal and --baseline with --depth.
-                let (Some(f), Some(b)) = (cam.focal, cam.baseline) else {
-                    bail!("--depth needs --focal and --baseline");
-                };
-                let depth = disp.to_depth(f, b, cam.doffs);
+                let c = cam
+                    .context("--depth needs the camera: --calib FILE, or --focal and --baseline")?;
+                let depth = disp.to_depth(c.focal as f32, c.baseline as f32, c.doffs as f32);
                 if png {
                     write_depth_png(&depth, out.depth_scale, p)?;
                 } else {
@@ -217,8 +227,23 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
         );
     }
     let out = &a.output;
-    if out.out.is_none() && out.pfm.is_none() && out.color.is_none() && out.depth.is_none() {
-        bail!("nothing to write: give --out, --pfm, --color or --depth");
+    if out.out.is_none()
+        && out.pfm.is_none()
+        && out.color.is_none()
+        && out.depth.is_none()
+        && out.ply.is_none()
+    {
+        bail!("nothing to write: give --out, --pfm, --color, --depth or --ply");
+    }
+    // The camera is read and checked before the network runs (its principal point defaults
+    // to each image's centre, so the calibration itself is made per pair).
+    for (flag, wanted) in [
+        ("--depth", out.depth.is_some()),
+        ("--ply", out.ply.is_some()),
+    ] {
+        if wanted {
+            a.camera.required(1, 1, flag)?;
+        }
     }
     let many = lefts.len() > 1 || Path::new(&a.left).is_dir();
     if a.hints.path.is_some() && many {
@@ -265,7 +290,8 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
         }
         .with_context(|| format!("pair {} / {}", l.display(), r.display()))?;
         let secs = t.elapsed().as_secs_f64();
-        let written = write_outputs(&disp, out, &a.camera, planned)?;
+        let cal = a.camera.calibration(li.width, li.height)?;
+        let written = write_outputs(&disp, &li, out, cal.as_ref(), planned)?;
         if a.json {
             println!(
                 "{}",

@@ -5,11 +5,15 @@
 //!   multiple of 16;
 //! - [`disparity`]: the disparity map type and its formats (KITTI 16-bit PNG, PFM, colour
 //!   map), depth conversion;
-//! - [`atomic`]: temporary file + rename for every write;
+//! - [`calib`]: stereo calibration files (Middlebury, KITTI, OpenCV / ROS YAML, JSON);
+//! - [`pointcloud`]: coloured point clouds as PLY;
+//! - `atomic`: temporary file + rename for every write;
 //! - [`plot`]: line plots of training curves and density sweeps (feature `plot`).
 
 pub(crate) mod atomic;
+pub mod calib;
 pub mod disparity;
 pub mod image;
 #[cfg(feature = "plot")]
 pub mod plot;
+pub mod pointcloud;
