@@ -1,7 +1,8 @@
 //! Integration tests (one binary to keep link time down on 2 cores):
 //! - `parity`: against outputs of the official PyTorch code (`tests/fixtures/`);
 //! - `inputs`: bad input gives clear errors, through the library and the CLI;
-//! - `pointcloud`: `infer --calib --ply` against points computed by hand;
+//! - `outputs`: `infer --calib --ply` against points computed by hand, sharded and resumed
+//!   directory jobs;
 //! - `fuzz`: bounded mutation fuzzing of every parser of outside data;
 //! - `wgpu` (feature `wgpu`): burn-wgpu gives the disparities of burn-flex.
 
@@ -10,8 +11,8 @@ mod fuzz;
 mod gradients;
 mod guidance;
 mod inputs;
+mod outputs;
 mod parity;
-mod pointcloud;
 mod tiling;
 mod training;
 mod weights;

@@ -10,7 +10,9 @@ use serde_json::json;
 
 use super::args::metrics_line;
 use crate::guidance::{GuidanceConfig, SparseHints};
+use crate::io::calib::Calibration;
 use crate::io::image::decode_rgb;
+use crate::io::pointcloud::{point_cloud, write_ply};
 use crate::{evaluate, Backend, Disparity, PsmNetConfig, StereoModel, WeightsSource};
 
 #[derive(Args)]
@@ -33,6 +35,7 @@ pub(crate) struct DemoArgs {
 pub(crate) const DEMO_LEFT: &[u8] = include_bytes!("../../data/motorcycle/left.png");
 pub(crate) const DEMO_RIGHT: &[u8] = include_bytes!("../../data/motorcycle/right.png");
 pub(crate) const DEMO_GT: &[u8] = include_bytes!("../../data/motorcycle/disp_gt.png");
+pub(crate) const DEMO_CALIB: &str = include_str!("../../data/motorcycle/calib.json");
 
 pub(crate) fn demo(a: DemoArgs) -> Result<()> {
     std::fs::create_dir_all(&a.out_dir)
@@ -50,6 +53,12 @@ pub(crate) fn demo(a: DemoArgs) -> Result<()> {
     let png = a.out_dir.join("motorcycle_disparity.png");
     disp.write_color(&color, None)?;
     disp.write_kitti_png(&png)?;
+    // The point cloud with the pair's own calibration (embedded, read like a user's file).
+    let cal =
+        Calibration::parse(DEMO_CALIB).map_err(|e| anyhow::anyhow!("embedded calib.json: {e}"))?;
+    let ply = a.out_dir.join("motorcycle_points.ply");
+    let points = point_cloud(&disp, &l, &cal, None)?;
+    write_ply(&ply, &points)?;
     if !a.json {
         println!(
             "Middlebury Motorcycle ({}x{}), official PSMNet KITTI 2015 weights on {}",
@@ -58,12 +67,18 @@ pub(crate) fn demo(a: DemoArgs) -> Result<()> {
         println!("{}", metrics_line(&m));
         println!("inference {secs:.2} s (weights loaded in {load_s:.2} s)");
         println!("wrote {} and {}", color.display(), png.display());
+        println!(
+            "wrote {} ({} points, millimetres, the pair's calib.json)",
+            ply.display(),
+            points.len()
+        );
     }
     let mut v = serde_json::to_value(m)?;
     v["seconds"] = json!(secs);
     v["load_seconds"] = json!(load_s);
     v["color"] = json!(color);
     v["disparity"] = json!(png);
+    v["point_cloud"] = json!({"path": ply, "points": points.len(), "unit": cal.unit});
     v["device"] = json!(a.device.to_string());
     if !a.no_guided {
         // The product's point: the guided model with a few accurate depth points, beside the

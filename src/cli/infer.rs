@@ -18,9 +18,19 @@ pub(crate) struct InferArgs {
     /// Left image, a directory of left images, or a glob (quote it).
     #[arg(long)]
     pub(crate) left: String,
-    /// Right image, directory or glob, matched to the left ones by sorted order.
+    /// Right image, directory or glob. Directories are matched by file name (a name on one
+    /// side only is an error that names it); globs by sorted order.
     #[arg(long)]
     pub(crate) right: String,
+    /// Process only slice I of N (0 <= I < N) of the sorted pairs: pair k belongs to slice
+    /// k mod N. For a cluster's job arrays (Slurm `--array=0-(N-1)`, Kubernetes indexed jobs,
+    /// GNU parallel); the slices of 0..N cover every pair once.
+    #[arg(long, value_name = "I/N")]
+    pub(crate) shard: Option<Shard>,
+    /// Skip a pair whose outputs all exist already (every output is written atomically, so
+    /// an existing file is complete): a job that was stopped resumes where it was.
+    #[arg(long)]
+    pub(crate) skip_existing: bool,
     #[command(flatten)]
     pub(crate) output: OutputArgs,
     #[command(flatten)]
@@ -36,6 +46,60 @@ pub(crate) struct InferArgs {
     /// Print one JSON object per pair on stdout.
     #[arg(long)]
     pub(crate) json: bool,
+}
+
+/// `--shard I/N`: slice `index` of `count`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct Shard {
+    pub(crate) index: usize,
+    pub(crate) count: usize,
+}
+
+impl std::str::FromStr for Shard {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        let bad = || format!("'{s}': expected I/N with 0 <= I < N, e.g. 0/4");
+        let (i, n) = s.split_once('/').ok_or_else(bad)?;
+        let (index, count) = (
+            i.trim().parse().map_err(|_| bad())?,
+            n.trim().parse().map_err(|_| bad())?,
+        );
+        if count == 0 || index >= count {
+            return Err(bad());
+        }
+        Ok(Self { index, count })
+    }
+}
+
+/// The left and right files of `--left` / `--right`, paired: directories by file name (an
+/// unmatched name is an error that names it), otherwise by sorted order (equal counts).
+pub(crate) fn pair_inputs(left: &str, right: &str) -> Result<Vec<(PathBuf, PathBuf)>> {
+    let (lefts, rights) = (expand_inputs(left)?, expand_inputs(right)?);
+    if Path::new(left).is_dir() && Path::new(right).is_dir() {
+        let name = |p: &PathBuf| p.file_name().map(|n| n.to_os_string());
+        let by_name: std::collections::BTreeMap<_, _> =
+            rights.iter().map(|r| (name(r), r.clone())).collect();
+        for r in &rights {
+            if !lefts.iter().any(|l| name(l) == name(r)) {
+                bail!("{}: no left image of this name in {left}", r.display());
+            }
+        }
+        return lefts
+            .into_iter()
+            .map(|l| match by_name.get(&name(&l)) {
+                Some(r) => Ok((l, r.clone())),
+                None => bail!("{}: no right image of this name in {right}", l.display()),
+            })
+            .collect();
+    }
+    if lefts.len() != rights.len() {
+        bail!(
+            "{} left images ({left}) but {} right images ({right})",
+            lefts.len(),
+            rights.len(),
+        );
+    }
+    Ok(lefts.into_iter().zip(rights).collect())
 }
 
 /// Expands a file, a directory (its PNG files) or a glob into a sorted list of files.
@@ -215,17 +279,17 @@ pub(crate) fn write_depth_png(depth: &Disparity, scale: f32, p: &Path) -> Result
 }
 
 pub(crate) fn infer(a: InferArgs) -> Result<()> {
-    let lefts = expand_inputs(&a.left)?;
-    let rights = expand_inputs(&a.right)?;
-    if lefts.len() != rights.len() {
-        bail!(
-            "{} left images ({}) but {} right images ({})",
-            lefts.len(),
-            a.left,
-            rights.len(),
-            a.right
-        );
-    }
+    let all = pair_inputs(&a.left, &a.right)?;
+    let many = all.len() > 1 || Path::new(&a.left).is_dir();
+    let pairs: Vec<(PathBuf, PathBuf)> = match a.shard {
+        Some(s) => all
+            .into_iter()
+            .enumerate()
+            .filter(|(k, _)| k % s.count == s.index)
+            .map(|(_, p)| p)
+            .collect(),
+        None => all,
+    };
     let out = &a.output;
     if out.out.is_none()
         && out.pfm.is_none()
@@ -245,7 +309,6 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
             a.camera.required(1, 1, flag)?;
         }
     }
-    let many = lefts.len() > 1 || Path::new(&a.left).is_dir();
     if a.hints.path.is_some() && many {
         bail!("--hints takes one hint file: use it with a single pair");
     }
@@ -258,7 +321,7 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
         (Some(_), Some(m)) => base.with_mode(m),
     })?;
     let bar = if many && !a.json {
-        indicatif::ProgressBar::new(lefts.len() as u64).with_style(
+        indicatif::ProgressBar::new(pairs.len() as u64).with_style(
             indicatif::ProgressStyle::with_template(
                 "{bar:30} {pos}/{len} pairs, {elapsed} elapsed, ETA {eta} {msg}",
             )
@@ -267,9 +330,22 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
     } else {
         indicatif::ProgressBar::hidden()
     };
-    for (l, r) in lefts.iter().zip(&rights) {
+    let mut skipped = 0;
+    for (l, r) in &pairs {
         bar.set_message(l.display().to_string());
         let planned = plan_outputs(out, l, many)?;
+        if a.skip_existing && planned.iter().all(|(_, p)| p.is_file()) {
+            skipped += 1;
+            if a.json {
+                println!(
+                    "{}",
+                    json!({"left": l, "right": r, "skipped": true,
+                                      "written": planned.iter().map(|(_, p)| p).collect::<Vec<_>>()})
+                );
+            }
+            bar.inc(1);
+            continue;
+        }
         let (li, ri) = read_pair(l, r)?;
         if let Some(t) = model.fit_memory(li.height, li.width)? {
             eprintln!(
@@ -318,7 +394,14 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
     }
     bar.finish_and_clear();
     if many && !a.json {
-        println!("{} pairs done", lefts.len());
+        let shard = a
+            .shard
+            .map(|s| format!(" (slice {}/{})", s.index, s.count))
+            .unwrap_or_default();
+        println!(
+            "{} pairs done{shard}, {skipped} skipped (outputs already there)",
+            pairs.len() - skipped
+        );
     }
     Ok(())
 }

@@ -1,5 +1,7 @@
-//! Point clouds through the CLI: `infer --calib FILE --ply`, read back with a PLY crate and
-//! compared with the points computed by hand from the written disparity.
+//! What `infer` writes for robotics users: point clouds (`--calib FILE --ply`, read back
+//! with a PLY crate and compared with the points computed by hand from the written
+//! disparity), and directory jobs spread over machines (`--shard I/N`, `--skip-existing`,
+//! pairs matched by file name).
 
 use std::process::Command;
 
@@ -105,4 +107,107 @@ fn infer_writes_the_point_cloud_of_its_disparity_with_the_calibration_and_overri
             c[..]
         );
     }
+}
+
+fn cli(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_guided-stereo"))
+        .args(args)
+        .output()
+        .unwrap();
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn directory_jobs_are_matched_by_name_sharded_and_resumed() {
+    let dir = tempfile::tempdir().unwrap();
+    let (l, r, o) = (
+        dir.path().join("L"),
+        dir.path().join("R"),
+        dir.path().join("O"),
+    );
+    for d in [&l, &r] {
+        std::fs::create_dir(d).unwrap();
+    }
+    // Three 256x256 pairs (the network's smallest input), written in another order than
+    // their names sort in.
+    let img = read_rgb(&data("motorcycle/left.png")).unwrap();
+    for (k, name) in ["c.png", "a.png", "b.png"].into_iter().enumerate() {
+        let c = img.crop(40 * k, 100, 256, 256).unwrap();
+        let png = image::RgbImage::from_raw(256, 256, c.to_rgb8()).unwrap();
+        png.save(l.join(name)).unwrap();
+        png.save(r.join(name)).unwrap();
+    }
+    let (ls, rs, os) = (
+        l.to_str().unwrap(),
+        r.to_str().unwrap(),
+        o.to_str().unwrap(),
+    );
+    let written = || {
+        let mut v: Vec<String> = std::fs::read_dir(&o)
+            .map(|d| {
+                d.map(|e| e.unwrap().file_name().into_string().unwrap())
+                    .collect()
+            })
+            .unwrap_or_default();
+        v.sort();
+        v
+    };
+    // Slice 1 of 2 of the sorted pairs a, b, c is b alone.
+    let (ok, _, e) = cli(&[
+        "infer", "--left", ls, "--right", rs, "--out", os, "--shard", "1/2",
+    ]);
+    assert!(ok, "{e}");
+    assert_eq!(written(), ["b.png"]);
+    // Slice 0 resumes with a and c; then every output is there and nothing runs.
+    let (ok, _, e) = cli(&[
+        "infer", "--left", ls, "--right", rs, "--out", os, "--shard", "0/2",
+    ]);
+    assert!(ok, "{e}");
+    assert_eq!(written(), ["a.png", "b.png", "c.png"]);
+    let before = std::fs::metadata(o.join("a.png"))
+        .unwrap()
+        .modified()
+        .unwrap();
+    let (ok, stdout, e) = cli(&[
+        "infer",
+        "--left",
+        ls,
+        "--right",
+        rs,
+        "--out",
+        os,
+        "--skip-existing",
+        "--json",
+    ]);
+    assert!(ok, "{e}");
+    assert_eq!(
+        stdout
+            .lines()
+            .filter(|l| l.contains("\"skipped\":true"))
+            .count(),
+        3,
+        "{stdout}"
+    );
+    assert_eq!(
+        std::fs::metadata(o.join("a.png"))
+            .unwrap()
+            .modified()
+            .unwrap(),
+        before
+    );
+    // A name on one side only is named; so is a slice that does not exist.
+    std::fs::copy(r.join("a.png"), r.join("d.png")).unwrap();
+    let (ok, _, e) = cli(&["infer", "--left", ls, "--right", rs, "--out", os]);
+    assert!(
+        !ok && e.contains("d.png") && e.contains("no left image"),
+        "{e}"
+    );
+    let (ok, _, e) = cli(&[
+        "infer", "--left", ls, "--right", rs, "--out", os, "--shard", "2/2",
+    ]);
+    assert!(!ok && e.contains("2/2") && e.contains("I/N"), "{e}");
 }
