@@ -15,7 +15,11 @@ fn main() -> guided_stereo::Result<()> {
     let model = StereoModel::kitti2015(&Device::flex())?;
     let (left, right) = read_pair(l.as_ref(), r.as_ref())?;
     let disp = model.predict(&left, &right)?;
-    disp.write_color(out.as_ref(), None)?;
+    disp.write_color(
+        out.as_ref(),
+        guided_stereo::io::colormap::Colormap::Turbo,
+        None,
+    )?;
     println!("{}x{} disparity written to {out}", disp.width, disp.height);
     Ok(())
 }

@@ -34,6 +34,7 @@ fn infer_writes_the_point_cloud_of_its_disparity_with_the_calibration_and_overri
     )
     .unwrap();
     let (ply, pfm) = (dir.path().join("cloud.ply"), dir.path().join("disp.pfm"));
+    let color = dir.path().join("grey.png");
     let out = Command::new(env!("CARGO_BIN_EXE_guided-stereo"))
         .args([
             "infer",
@@ -56,6 +57,8 @@ fn infer_writes_the_point_cloud_of_its_disparity_with_the_calibration_and_overri
             "--pfm",
             pfm.to_str().unwrap(),
         ])
+        .args(["--color", color.to_str().unwrap(), "--colormap", "gray"])
+        .args(["--color-range", "20:60"])
         .output()
         .unwrap();
     assert!(
@@ -64,6 +67,12 @@ fn infer_writes_the_point_cloud_of_its_disparity_with_the_calibration_and_overri
         String::from_utf8_lossy(&out.stderr)
     );
     let disp = Disparity::read(&pfm).unwrap();
+    // The picture: grey levels of the disparity on the given range, clamped.
+    let grey = image::open(&color).unwrap().to_rgb8();
+    for (i, &d) in disp.data.iter().enumerate().step_by(97) {
+        let want = (((d - 20.0) / 40.0).clamp(0.0, 1.0) * 255.0).round() as u8;
+        assert_eq!(grey.as_raw()[3 * i], want, "pixel {i}: d {d}");
+    }
     let (f, b, doffs, cx, cy) = (994.978f64, 193.001f64, 31.086f64, 11.193f64, 254.877f64);
     let rgb = left_img.to_rgb8();
     let mut want = Vec::new();

@@ -8,6 +8,7 @@ use clap::Args;
 use crate::eval::Metrics;
 use crate::guidance::{GuidanceConfig, GuidanceMode, SparseHints};
 use crate::io::calib::Calibration;
+use crate::io::colormap::{ColorRange, Colormap};
 use crate::{Backend, PsmNetConfig, StereoModel, Tiling, Variant, WeightsSource};
 
 /// Options that choose the network and its weights.
@@ -82,6 +83,14 @@ pub(crate) struct OutputArgs {
     /// Colour-mapped disparity PNG. With a directory input: an output directory.
     #[arg(long)]
     pub(crate) color: Option<PathBuf>,
+    /// Colour map of --color: turbo (perceptual, the default), kitti (the KITTI devkit's, for
+    /// KITTI comparisons) or gray.
+    #[arg(long, default_value = "turbo")]
+    pub(crate) colormap: Colormap,
+    /// Disparities at the ends of the colour map, MIN:MAX (default: turbo and gray the 1st to
+    /// 99th percentile of the picture's values, kitti 0 to the largest).
+    #[arg(long, requires = "color")]
+    pub(crate) color_range: Option<ColorRange>,
     /// Depth map (PFM float in the unit of the baseline, or 16-bit PNG in --depth-scale
     /// units); needs --calib, or --focal and --baseline.
     #[arg(long)]

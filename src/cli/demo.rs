@@ -11,6 +11,7 @@ use serde_json::json;
 use super::args::metrics_line;
 use crate::guidance::{GuidanceConfig, SparseHints};
 use crate::io::calib::Calibration;
+use crate::io::colormap::{ColorRange, Colormap};
 use crate::io::image::decode_rgb;
 use crate::io::pointcloud::{point_cloud, write_ply};
 use crate::{evaluate, Backend, Disparity, PsmNetConfig, StereoModel, WeightsSource};
@@ -51,7 +52,9 @@ pub(crate) fn demo(a: DemoArgs) -> Result<()> {
     let m = evaluate(&disp, &gt, None)?;
     let color = a.out_dir.join("motorcycle_disparity_color.png");
     let png = a.out_dir.join("motorcycle_disparity.png");
-    disp.write_color(&color, None)?;
+    // One colour scale for every picture, the ground truth's: they compare at a glance.
+    let range = ColorRange::of(&gt.data, Colormap::Turbo);
+    disp.write_color(&color, Colormap::Turbo, range)?;
     disp.write_kitti_png(&png)?;
     // The point cloud with the pair's own calibration (embedded, read like a user's file).
     let cal =
@@ -127,7 +130,7 @@ pub(crate) fn demo(a: DemoArgs) -> Result<()> {
             let m = evaluate(d, &gt, None)?;
             let color = a.out_dir.join(format!("motorcycle_{name}_color.png"));
             let png = a.out_dir.join(format!("motorcycle_{name}.png"));
-            d.write_color(&color, None)?;
+            d.write_color(&color, Colormap::Turbo, range)?;
             d.write_kitti_png(&png)?;
             if !a.json {
                 println!("{name:>9}: {}  [{secs:.2} s] ({what})", metrics_line(&m));

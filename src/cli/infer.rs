@@ -221,7 +221,7 @@ pub(crate) fn write_outputs(
         match *o {
             Output::Kitti => disp.write_kitti_png(p)?,
             Output::Pfm => disp.write_pfm(p)?,
-            Output::Color => disp.write_color(p, None)?,
+            Output::Color => disp.write_color(p, out.colormap, out.color_range)?,
             Output::Ply => {
                 let c =
                     cam.context("--ply needs the camera: --calib FILE, or --focal and --baseline")?;

@@ -5,6 +5,7 @@ use std::path::Path;
 
 use crate::error::{Error, Result};
 use crate::io::atomic::{save_image, write_atomic};
+use crate::io::colormap::{ColorRange, Colormap};
 
 /// A disparity map for the left view, in pixels, row-major `H x W`.
 /// Invalid pixels (in ground truth) are `NaN`; predictions are always finite.
@@ -110,25 +111,13 @@ impl Disparity {
         write_atomic(path, &out)
     }
 
-    /// Writes a colour-mapped PNG with the KITTI devkit colour map, scaled to `max_disp`
-    /// (or to the largest value when `None`); invalid pixels are black.
-    pub fn write_color(&self, path: &Path, max_disp: Option<f32>) -> Result<()> {
-        let max = max_disp.unwrap_or_else(|| {
-            self.data
-                .iter()
-                .copied()
-                .filter(|v| Self::is_valid(*v))
-                .fold(1.0f32, f32::max)
-        });
-        let mut rgb = Vec::with_capacity(self.data.len() * 3);
-        for &d in &self.data {
-            let c = if Self::is_valid(d) {
-                kitti_color(d / max)
-            } else {
-                [0, 0, 0]
-            };
-            rgb.extend_from_slice(&c);
-        }
+    /// Writes a colour-mapped PNG with `map`, scaled to `range` (by default the map's own
+    /// range of these values, [`ColorRange::of`]); invalid pixels are black.
+    pub fn write_color(&self, path: &Path, map: Colormap, range: Option<ColorRange>) -> Result<()> {
+        let range = range
+            .or_else(|| ColorRange::of(&self.data, map))
+            .unwrap_or(ColorRange { min: 0.0, max: 1.0 });
+        let rgb = map.paint(&self.data, range);
         let img =
             image::RgbImage::from_raw(self.width as u32, self.height as u32, rgb).expect("size");
         save_image(&image::DynamicImage::ImageRgb8(img), path)

@@ -7,11 +7,13 @@
 //!   map), depth conversion;
 //! - [`calib`]: stereo calibration files (Middlebury, KITTI, OpenCV / ROS YAML, JSON);
 //! - [`pointcloud`]: coloured point clouds as PLY;
+//! - [`colormap`]: Turbo, KITTI and grey pictures on a robust range;
 //! - `atomic`: temporary file + rename for every write;
 //! - [`plot`]: line plots of training curves and density sweeps (feature `plot`).
 
 pub(crate) mod atomic;
 pub mod calib;
+pub mod colormap;
 pub mod disparity;
 pub mod image;
 #[cfg(feature = "plot")]
