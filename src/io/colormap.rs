@@ -100,7 +100,7 @@ impl Colormap {
         let t = t.clamp(0.0, 1.0);
         match self {
             Self::Turbo => turbo(t),
-            Self::Kitti => super::disparity::kitti_color(t),
+            Self::Kitti => kitti_color(t),
             Self::Gray => {
                 let g = (t * 255.0).round() as u8;
                 [g, g, g]
@@ -120,6 +120,39 @@ impl Colormap {
         }
         rgb
     }
+}
+
+/// KITTI devkit `disp_to_color` for a value in `[0, 1]` (clamped).
+pub(crate) fn kitti_color(v: f32) -> [u8; 3] {
+    const MAP: [[f32; 4]; 8] = [
+        [0., 0., 0., 114.],
+        [0., 0., 1., 185.],
+        [1., 0., 0., 114.],
+        [1., 0., 1., 174.],
+        [0., 1., 0., 114.],
+        [0., 1., 1., 185.],
+        [1., 1., 0., 114.],
+        [1., 1., 1., 0.],
+    ];
+    let total: f32 = MAP[..7].iter().map(|m| m[3]).sum();
+    let v = v.clamp(0.0, 1.0);
+    let mut start = 0.0;
+    let mut i = 0;
+    while i < 6 {
+        let end = start + MAP[i][3] / total;
+        if v <= end {
+            break;
+        }
+        start = end;
+        i += 1;
+    }
+    let t = ((v - start) * total / MAP[i][3]).clamp(0.0, 1.0);
+    let mut c = [0u8; 3];
+    for k in 0..3 {
+        let x = MAP[i][k] * (1.0 - t) + MAP[i + 1][k] * t;
+        c[k] = (x.clamp(0.0, 1.0) * 255.0).round() as u8;
+    }
+    c
 }
 
 /// Turbo (Google, 2019; colour map design by Anton Mikhailov) by its published degree-5
@@ -232,5 +265,11 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("jet"));
+    }
+
+    #[test]
+    fn kitti_map_ends() {
+        assert_eq!(kitti_color(0.0), [0, 0, 0]);
+        assert_eq!(kitti_color(1.0), [255, 255, 255]);
     }
 }

@@ -146,39 +146,6 @@ impl Disparity {
     }
 }
 
-/// KITTI devkit `disp_to_color` for a value in `[0, 1]` (clamped).
-pub fn kitti_color(v: f32) -> [u8; 3] {
-    const MAP: [[f32; 4]; 8] = [
-        [0., 0., 0., 114.],
-        [0., 0., 1., 185.],
-        [1., 0., 0., 114.],
-        [1., 0., 1., 174.],
-        [0., 1., 0., 114.],
-        [0., 1., 1., 185.],
-        [1., 1., 0., 114.],
-        [1., 1., 1., 0.],
-    ];
-    let total: f32 = MAP[..7].iter().map(|m| m[3]).sum();
-    let v = v.clamp(0.0, 1.0);
-    let mut start = 0.0;
-    let mut i = 0;
-    while i < 6 {
-        let end = start + MAP[i][3] / total;
-        if v <= end {
-            break;
-        }
-        start = end;
-        i += 1;
-    }
-    let t = ((v - start) * total / MAP[i][3]).clamp(0.0, 1.0);
-    let mut c = [0u8; 3];
-    for k in 0..3 {
-        let x = MAP[i][k] * (1.0 - t) + MAP[i + 1][k] * t;
-        c[k] = (x.clamp(0.0, 1.0) * 255.0).round() as u8;
-    }
-    c
-}
-
 fn read_kitti_png(path: &Path) -> Result<Disparity> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     Disparity::decode_kitti_png(bytes, path)
@@ -301,11 +268,5 @@ mod tests {
             e.contains("t.pfm") && e.contains("expected 400 bytes"),
             "{e}"
         );
-    }
-
-    #[test]
-    fn colour_map_ends() {
-        assert_eq!(kitti_color(0.0), [0, 0, 0]);
-        assert_eq!(kitti_color(1.0), [255, 255, 255]);
     }
 }
