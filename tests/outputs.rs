@@ -220,3 +220,65 @@ fn directory_jobs_are_matched_by_name_sharded_and_resumed() {
     ]);
     assert!(!ok && e.contains("2/2") && e.contains("I/N"), "{e}");
 }
+
+#[test]
+fn the_left_right_check_drops_inconsistent_pixels_and_keeps_the_rest_unchanged() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut paths = Vec::new();
+    for name in ["left.png", "right.png"] {
+        let img = read_rgb(&data(&format!("motorcycle/{name}"))).unwrap();
+        let c = img.crop(200, 120, 320, 256).unwrap();
+        let p = dir.path().join(name);
+        image::RgbImage::from_raw(320, 256, c.to_rgb8())
+            .unwrap()
+            .save(&p)
+            .unwrap();
+        paths.push(p);
+    }
+    let (l, r) = (paths[0].to_str().unwrap(), paths[1].to_str().unwrap());
+    let run = |extra: &[&str], out: &str| {
+        let pfm = dir.path().join(out);
+        let (ok, stdout, e) = cli(&[
+            &[
+                "infer",
+                "--left",
+                l,
+                "--right",
+                r,
+                "--json",
+                "--pfm",
+                pfm.to_str().unwrap(),
+            ],
+            extra,
+        ]
+        .concat());
+        assert!(ok, "{e}");
+        (Disparity::read(&pfm).unwrap(), stdout)
+    };
+    let (plain, _) = run(&[], "plain.pfm");
+    let (checked, stdout) = run(&["--lr-check", "1"], "checked.pfm");
+    assert!(plain.data.iter().all(|d| d.is_finite()));
+    let dropped = checked.data.iter().filter(|d| !d.is_finite()).count();
+    let share = dropped as f64 / checked.data.len() as f64;
+    // The left border (no match in the right view) and occlusions go; most pixels stay.
+    assert!(share > 0.01 && share < 0.5, "{share}");
+    assert!(stdout.contains("\"lr_invalidated\":"), "{stdout}");
+    for (a, b) in checked.data.iter().zip(&plain.data) {
+        assert!(!a.is_finite() || a == b, "kept pixels are unchanged");
+    }
+    let (ok, _, e) = cli(&[
+        "infer",
+        "--left",
+        l,
+        "--right",
+        r,
+        "--out",
+        "x.png",
+        "--lr-check",
+        "0",
+    ]);
+    assert!(
+        !ok && e.contains("--lr-check 0") && e.contains("> 0"),
+        "{e}"
+    );
+}

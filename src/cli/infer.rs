@@ -9,6 +9,7 @@ use serde_json::json;
 
 use super::args::{CameraArgs, HintArgs, ModelArgs, OutputArgs};
 use crate::guidance::GuidanceMode;
+use crate::inference::left_right_check;
 use crate::io::calib::Calibration;
 use crate::io::pointcloud::{point_cloud, write_ply};
 use crate::{read_pair, Disparity, RgbImage};
@@ -27,6 +28,12 @@ pub(crate) struct InferArgs {
     /// GNU parallel); the slices of 0..N cover every pair once.
     #[arg(long, value_name = "I/N")]
     pub(crate) shard: Option<Shard>,
+    /// Left-right check: also compute the right view's disparity (unguided: hints belong to
+    /// the left view) and invalidate the pixels where |d_L(x) - d_R(x - d_L(x))| > T px
+    /// (occlusions, flying pixels): 0 in the KITTI PNG, inf in the PFM (the Middlebury
+    /// convention), no point in the PLY. Costs a second forward.
+    #[arg(long, value_name = "T")]
+    pub(crate) lr_check: Option<f32>,
     /// Skip a pair whose outputs all exist already (every output is written atomically, so
     /// an existing file is complete): a job that was stopped resumes where it was.
     #[arg(long)]
@@ -299,6 +306,11 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
     {
         bail!("nothing to write: give --out, --pfm, --color, --depth or --ply");
     }
+    if let Some(t) = a.lr_check {
+        if !(t.is_finite() && t > 0.0) {
+            bail!("--lr-check {t}: the threshold must be finite and > 0 px");
+        }
+    }
     // The camera is read and checked before the network runs (its principal point defaults
     // to each image's centre, so the calibration itself is made per pair).
     for (flag, wanted) in [
@@ -365,6 +377,14 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
             None => model.predict(&li, &ri),
         }
         .with_context(|| format!("pair {} / {}", l.display(), r.display()))?;
+        let (disp, lr_dropped) = match a.lr_check {
+            Some(threshold) => {
+                let right = model.predict_right(&li, &ri)?;
+                let (kept, dropped) = left_right_check(&disp, &right, threshold)?;
+                (kept, Some(dropped as f64 / disp.data.len() as f64))
+            }
+            None => (disp, None),
+        };
         let secs = t.elapsed().as_secs_f64();
         let cal = a.camera.calibration(li.width, li.height)?;
         let written = write_outputs(&disp, &li, out, cal.as_ref(), planned)?;
@@ -374,13 +394,16 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
                 json!({"left": l, "right": r, "width": disp.width, "height": disp.height,
                        "seconds": secs, "written": written, "guidance": guidance.config.mode.name(),
                        "hints": hints.as_ref().map(|h| h.count()),
-                       "tile_rows": model.tiling.map(|t| t.rows),
+                       "tile_rows": model.tiling.map(|t| t.rows), "lr_invalidated": lr_dropped,
                        "tile_overlap": model.tiling.map(|t| t.overlap),
                        "peak_rss_mib": crate::inference::memory::peak_rss_mib()})
             );
         } else if !many {
+            let lr = lr_dropped
+                .map(|f| format!(" (left-right check: {:.1} % invalidated)", 100.0 * f))
+                .unwrap_or_default();
             println!(
-                "{}x{} in {secs:.2} s -> {}",
+                "{}x{} in {secs:.2} s{lr} -> {}",
                 disp.width,
                 disp.height,
                 written

@@ -6,8 +6,10 @@
 //!   padding is cropped correctly (its `[top:, :-right]` slice is empty when right = 0);
 //! - [`tiling`]: strips of rows for images whose cost volume does not fit;
 //! - [`memory`]: how much memory a forward needs, and the plan that makes it fit;
+//! - [`lr_check`]: the right view's disparity and the left-right consistency check;
 //! - [`StereoModel`]: weights, guidance resolution and the predict functions.
 
+pub mod lr_check;
 pub mod memory;
 pub mod preprocess;
 pub mod tiling;
@@ -17,6 +19,7 @@ use std::sync::Arc;
 
 use burn::prelude::*;
 
+pub use lr_check::left_right_check;
 pub use preprocess::{crop_prediction, image_tensor, raw_tensor};
 pub use tiling::{Strip, Tiling};
 

@@ -45,6 +45,15 @@ impl Disparity {
         v.is_finite() && v > 0.0
     }
 
+    /// The map mirrored left to right (column `x` becomes `W - 1 - x`).
+    pub fn mirrored(&self) -> Self {
+        let mut data = Vec::with_capacity(self.data.len());
+        for row in self.data.chunks_exact(self.width) {
+            data.extend(row.iter().rev());
+        }
+        Self { data, ..*self }
+    }
+
     /// Crops the rectangle at (`x`, `y`) of size `w x h`.
     pub fn crop(&self, x: usize, y: usize, w: usize, h: usize) -> Result<Self> {
         if x + w > self.width || y + h > self.height {

@@ -54,6 +54,17 @@ impl RgbImage {
         self.data.par_iter().map(|&v| unit_to_u8(v)).collect()
     }
 
+    /// The image mirrored left to right (column `x` becomes `W - 1 - x`).
+    pub fn mirrored(&self) -> Self {
+        let mut data = Vec::with_capacity(self.data.len());
+        for row in self.data.chunks_exact(3 * self.width) {
+            for px in row.chunks_exact(3).rev() {
+                data.extend_from_slice(px);
+            }
+        }
+        Self { data, ..*self }
+    }
+
     /// Crops the rectangle at (`x`, `y`) of size `w x h`.
     pub fn crop(&self, x: usize, y: usize, w: usize, h: usize) -> Result<Self> {
         if x + w > self.width || y + h > self.height {
