@@ -56,6 +56,15 @@ impl Error {
         }
     }
 
+    /// [`Error::Invalid`] for two inputs that must have the same size: "`a` is WxH but `b`
+    /// is WxH".
+    pub fn sizes(what: &str, a: (&str, usize, usize), b: (&str, usize, usize)) -> Self {
+        Self::invalid(
+            what,
+            format!("{} is {}x{} but {} is {}x{}", a.0, a.1, a.2, b.0, b.1, b.2),
+        )
+    }
+
     /// Shorthand for [`Error::Io`].
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         Self::Io {

@@ -33,12 +33,10 @@ pub fn left_right_check(
     threshold: f32,
 ) -> Result<(Disparity, usize)> {
     if (left.width, left.height) != (right.width, right.height) {
-        return Err(Error::invalid(
+        return Err(Error::sizes(
             "left-right check",
-            format!(
-                "left disparity is {}x{} but right is {}x{}",
-                left.width, left.height, right.width, right.height
-            ),
+            ("left disparity", left.width, left.height),
+            ("right", right.width, right.height),
         ));
     }
     if !(threshold.is_finite() && threshold > 0.0) {

@@ -179,12 +179,10 @@ impl StereoModel {
     /// Checks a pair before running: same size, large enough for the network.
     pub fn check_pair(&self, left: &RgbImage, right: &RgbImage) -> Result<Padding> {
         if (left.width, left.height) != (right.width, right.height) {
-            return Err(Error::invalid(
+            return Err(Error::sizes(
                 "stereo pair",
-                format!(
-                    "left is {}x{} but right is {}x{}",
-                    left.width, left.height, right.width, right.height
-                ),
+                ("left", left.width, left.height),
+                ("right", right.width, right.height),
             ));
         }
         let pad = Padding::to_multiple(left.height, left.width, 16);

@@ -32,12 +32,10 @@ pub fn point_cloud(
     max_depth: Option<f64>,
 ) -> Result<Vec<Point>> {
     if (disp.width, disp.height) != (left.width, left.height) {
-        return Err(Error::invalid(
+        return Err(Error::sizes(
             "point cloud",
-            format!(
-                "disparity is {}x{} but the image is {}x{}",
-                disp.width, disp.height, left.width, left.height
-            ),
+            ("disparity", disp.width, disp.height),
+            ("the image", left.width, left.height),
         ));
     }
     let limit = max_depth.unwrap_or(f64::INFINITY);
