@@ -137,41 +137,61 @@ pub(crate) struct CameraArgs {
 }
 
 impl CameraArgs {
-    /// The calibration of a `width x height` pair: the file's values, then the flags on top;
-    /// `None` when neither gives a focal length and a baseline.
-    pub(crate) fn calibration(&self, width: usize, height: usize) -> Result<Option<Calibration>> {
+    /// The camera of this run: `--calib` read and checked once, the flags on top of it.
+    pub(crate) fn camera(&self) -> Result<Camera<'_>> {
         let file = self.calib.as_deref().map(Calibration::read).transpose()?;
-        let focal = self.focal.or(file.map(|c| c.focal));
-        let baseline = self.baseline.or(file.map(|c| c.baseline));
-        let (Some(focal), Some(baseline)) = (focal, baseline) else {
+        Ok(Camera { args: self, file })
+    }
+}
+
+/// What a subcommand says when it needs a camera and has none.
+pub(crate) fn needs_camera(what: &str) -> String {
+    format!("{what} needs the camera: --calib FILE, or --focal and --baseline")
+}
+
+/// [`CameraArgs`] with its calibration file read: the calibration of each image follows
+/// without reading the file again.
+pub(crate) struct Camera<'a> {
+    args: &'a CameraArgs,
+    file: Option<Calibration>,
+}
+
+impl Camera<'_> {
+    /// The calibration of a `width x height` image: the file's values, then the flags on
+    /// top, the principal point by default the image centre; `None` when neither gives a
+    /// focal length and a baseline.
+    pub(crate) fn calibration(&self, width: usize, height: usize) -> Result<Option<Calibration>> {
+        let (a, file) = (self.args, self.file);
+        let (Some(focal), Some(baseline)) = (
+            a.focal.or(file.map(|c| c.focal)),
+            a.baseline.or(file.map(|c| c.baseline)),
+        ) else {
             return Ok(None);
         };
         let cal = Calibration {
             focal,
             baseline,
-            cx: self
+            cx: a
                 .cx
                 .or(file.map(|c| c.cx))
                 .unwrap_or((width as f64 - 1.0) / 2.0),
-            cy: self
+            cy: a
                 .cy
                 .or(file.map(|c| c.cy))
                 .unwrap_or((height as f64 - 1.0) / 2.0),
-            doffs: self.doffs.or(file.map(|c| c.doffs)).unwrap_or(0.0),
+            doffs: a.doffs.or(file.map(|c| c.doffs)).unwrap_or(0.0),
             unit: file.and_then(|c| c.unit),
             format: file.map_or("command line", |c| c.format),
         };
-        if !(focal.is_finite() && focal > 0.0 && baseline.is_finite() && baseline > 0.0) {
-            bail!("focal length {focal} and baseline {baseline} must be finite and > 0");
-        }
+        // The flags go through the same checks as a file's values.
+        cal.validate().map_err(anyhow::Error::msg)?;
         Ok(Some(cal))
     }
 
-    /// [`CameraArgs::calibration`], required by `what`.
+    /// [`Camera::calibration`], required by `what`.
     pub(crate) fn required(&self, width: usize, height: usize, what: &str) -> Result<Calibration> {
-        self.calibration(width, height)?.with_context(|| {
-            format!("{what} needs the camera: --calib FILE, or --focal and --baseline")
-        })
+        self.calibration(width, height)?
+            .with_context(|| needs_camera(what))
     }
 }
 
@@ -198,7 +218,7 @@ impl HintArgs {
     }
 
     /// Reads the hint file, if any, checked against the image size and `max_disp`.
-    pub(crate) fn read(&self, cam: &CameraArgs, max_disp: usize) -> Result<Option<SparseHints>> {
+    pub(crate) fn read(&self, cam: &Camera, max_disp: usize) -> Result<Option<SparseHints>> {
         let Some(path) = &self.path else {
             return Ok(None);
         };

@@ -83,7 +83,7 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
             bail!("hint density {d} is not in (0, 1]");
         }
     }
-    let file_hints = a.hints.read(&a.camera, a.model.max_disp)?;
+    let file_hints = a.hints.read(&a.camera.camera()?, a.model.max_disp)?;
     if let Some(h) = &file_hints {
         h.check_size(l.width, l.height)
             .with_context(|| format!("{}", a.hints.path.as_ref().unwrap().display()))?;

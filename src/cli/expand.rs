@@ -36,7 +36,7 @@ pub(crate) fn expand(a: ExpandArgs) -> Result<()> {
     let left = read_rgb(&a.left)?;
     let hints = a
         .hints
-        .read(&a.camera, usize::MAX)?
+        .read(&a.camera.camera()?, usize::MAX)?
         .context("--hints is required")?;
     hints
         .check_size(left.width, left.height)

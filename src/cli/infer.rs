@@ -7,9 +7,9 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use serde_json::json;
 
-use super::args::{CameraArgs, HintArgs, ModelArgs, OutputArgs};
+use super::args::{needs_camera, CameraArgs, HintArgs, ModelArgs, OutputArgs};
 use crate::guidance::GuidanceMode;
-use crate::inference::left_right_check;
+use crate::inference::lr_check::{check_threshold, left_right_check};
 use crate::io::calib::Calibration;
 use crate::io::pointcloud::{point_cloud, write_ply};
 use crate::{read_pair, Disparity, RgbImage};
@@ -86,10 +86,9 @@ pub(crate) fn pair_inputs(left: &str, right: &str) -> Result<Vec<(PathBuf, PathB
         let name = |p: &PathBuf| p.file_name().map(|n| n.to_os_string());
         let by_name: std::collections::BTreeMap<_, _> =
             rights.iter().map(|r| (name(r), r.clone())).collect();
-        for r in &rights {
-            if !lefts.iter().any(|l| name(l) == name(r)) {
-                bail!("{}: no left image of this name in {left}", r.display());
-            }
+        let left_names: std::collections::BTreeSet<_> = lefts.iter().map(name).collect();
+        if let Some(r) = rights.iter().find(|r| !left_names.contains(&name(r))) {
+            bail!("{}: no left image of this name in {left}", r.display());
         }
         return lefts
             .into_iter()
@@ -230,13 +229,11 @@ pub(crate) fn write_outputs(
             Output::Pfm => disp.write_pfm(p)?,
             Output::Color => disp.write_color(p, out.colormap, out.color_range)?,
             Output::Ply => {
-                let c =
-                    cam.context("--ply needs the camera: --calib FILE, or --focal and --baseline")?;
+                let c = cam.with_context(|| needs_camera("--ply"))?;
                 write_ply(p, &point_cloud(disp, left, c, out.max_depth)?)?;
             }
             Output::Depth { png } => {
-                let c = cam
-                    .context("--depth needs the camera: --calib FILE, or --focal and --baseline")?;
+                let c = cam.with_context(|| needs_camera("--depth"))?;
                 let depth = disp.to_depth(c.focal as f32, c.baseline as f32, c.doffs as f32);
                 if png {
                     write_depth_png(&depth, out.depth_scale, p)?;
@@ -307,24 +304,23 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
         bail!("nothing to write: give --out, --pfm, --color, --depth or --ply");
     }
     if let Some(t) = a.lr_check {
-        if !(t.is_finite() && t > 0.0) {
-            bail!("--lr-check {t}: the threshold must be finite and > 0 px");
-        }
+        check_threshold(t).with_context(|| format!("--lr-check {t}"))?;
     }
     // The camera is read and checked before the network runs (its principal point defaults
     // to each image's centre, so the calibration itself is made per pair).
+    let camera = a.camera.camera()?;
     for (flag, wanted) in [
         ("--depth", out.depth.is_some()),
         ("--ply", out.ply.is_some()),
     ] {
         if wanted {
-            a.camera.required(1, 1, flag)?;
+            camera.required(1, 1, flag)?;
         }
     }
     if a.hints.path.is_some() && many {
         bail!("--hints takes one hint file: use it with a single pair");
     }
-    let hints = a.hints.read(&a.camera, a.model.max_disp)?;
+    let hints = a.hints.read(&camera, a.model.max_disp)?;
     let base = a.hints.config(GuidanceMode::None);
     let mut model = a.model.load()?;
     let guidance = model.guidance(match (&hints, a.guidance_mode) {
@@ -386,7 +382,7 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
             None => (disp, None),
         };
         let secs = t.elapsed().as_secs_f64();
-        let cal = a.camera.calibration(li.width, li.height)?;
+        let cal = camera.calibration(li.width, li.height)?;
         let written = write_outputs(&disp, &li, out, cal.as_ref(), planned)?;
         if a.json {
             println!(

@@ -198,6 +198,7 @@ macro_rules! setters {
         )*
     };
 }
+
 /// Resolved parameters (every value set).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct GuidanceParams {

@@ -571,7 +571,7 @@ impl<'a> Job<'a> {
     ) {
         #[cfg(target_arch = "x86_64")]
         if self.isa >= Isa::Avx2 {
-            // SAFETY: the CPU supports AVX2 (see `Isa::has_avx2`); `band_mask_avx2` only
+            // SAFETY: the CPU supports AVX2 (`Isa::Avx2` or wider, checked just above); `band_mask_avx2` only
             // enables it for code the compiler generates from the same safe Rust.
             unsafe { self.band_mask_avx2(y0, arms, dx_keys, best) };
             return;
@@ -680,7 +680,7 @@ impl<'a> Job<'a> {
     fn band_dispatch<K: Key>(&self, y0: usize, arms: &[(usize, usize)], best: &mut [K]) {
         #[cfg(target_arch = "x86_64")]
         if self.isa >= Isa::Avx2 {
-            // SAFETY: the CPU supports AVX2 (see `Isa::has_avx2`); `band_avx2` only enables
+            // SAFETY: the CPU supports AVX2 (`Isa::Avx2` or wider, checked just above); `band_avx2` only enables
             // it for code the compiler generates from the same safe Rust.
             unsafe { self.band_avx2(y0, arms, best) };
             return;

@@ -25,6 +25,18 @@ impl StereoModel {
     }
 }
 
+/// Checks a left-right threshold: finite and > 0 px.
+pub fn check_threshold(threshold: f32) -> Result<()> {
+    if threshold.is_finite() && threshold > 0.0 {
+        Ok(())
+    } else {
+        Err(Error::invalid(
+            "left-right check",
+            format!("threshold {threshold} (must be finite and > 0 px)"),
+        ))
+    }
+}
+
 /// `left` with every pixel invalid (NaN) where `|d_L(x) - d_R(x - d_L(x))| > threshold` px or
 /// the match has no valid right pixel; returns it and the number of pixels it invalidated.
 pub fn left_right_check(
@@ -39,12 +51,7 @@ pub fn left_right_check(
             ("right", right.width, right.height),
         ));
     }
-    if !(threshold.is_finite() && threshold > 0.0) {
-        return Err(Error::invalid(
-            "left-right check",
-            format!("threshold {threshold} (must be finite and > 0 px)"),
-        ));
-    }
+    check_threshold(threshold)?;
     let w = left.width;
     let mut out = left.clone();
     let mut dropped = 0;

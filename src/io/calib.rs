@@ -68,7 +68,8 @@ impl Calibration {
         Ok(cal)
     }
 
-    fn validate(&self) -> std::result::Result<(), String> {
+    /// Checks the values: focal length and baseline finite and > 0, the others finite.
+    pub fn validate(&self) -> std::result::Result<(), String> {
         for (name, v, positive) in [
             ("focal length", self.focal, true),
             ("cx", self.cx, false),

@@ -156,8 +156,8 @@ pub(crate) fn kitti_color(v: f32) -> [u8; 3] {
 }
 
 /// Turbo (Google, 2019; colour map design by Anton Mikhailov) by its published degree-5
-/// polynomial approximation (Ruofei Du, Google LLC, Apache-2.0), per channel: within a few
-/// levels of the look-up table except at the very start, which it makes darker.
+/// polynomial approximation (Ruofei Du, Google LLC, Apache-2.0), per channel. At its start
+/// it is darker than the look-up table: (35, 23, 27) where the table has (48, 18, 59).
 fn turbo(t: f32) -> [u8; 3] {
     const R: [f32; 6] = [
         0.135_721_4,

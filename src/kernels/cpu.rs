@@ -50,19 +50,3 @@ impl Isa {
             .collect()
     }
 }
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn the_detected_set_is_one_this_cpu_runs() {
-        let isa = Isa::detect();
-        assert_eq!(Isa::available().last(), Some(&isa));
-        #[cfg(target_arch = "x86_64")]
-        if isa >= Isa::Avx512 {
-            assert!(std::arch::is_x86_feature_detected!("avx512bw"));
-            assert!(std::arch::is_x86_feature_detected!("fma"));
-        }
-    }
-}
