@@ -181,7 +181,17 @@ impl Camera<'_> {
                 .unwrap_or((height as f64 - 1.0) / 2.0),
             doffs: a.doffs.or(file.map(|c| c.doffs)).unwrap_or(0.0),
             unit: file.and_then(|c| c.unit),
-            format: file.map_or("command line", |c| c.format),
+            format: match file {
+                Some(c)
+                    if [a.focal, a.baseline, a.doffs, a.cx, a.cy]
+                        .iter()
+                        .all(Option::is_none) =>
+                {
+                    c.format
+                }
+                Some(_) => "--calib with flag overrides",
+                None => "command line",
+            },
         };
         // The flags go through the same checks as a file's values.
         cal.validate().map_err(anyhow::Error::msg)?;
