@@ -5,7 +5,8 @@
 
 use std::process::Command;
 
-use guided_stereo::{read_rgb, Disparity, RgbImage};
+use guided_stereo::eval::sparsification;
+use guided_stereo::{read_rgb, Confidence, Disparity, RgbImage};
 use ply_rs_bw::parser::Parser;
 use ply_rs_bw::ply::{DefaultElement, Property};
 
@@ -34,6 +35,7 @@ fn infer_writes_the_point_cloud_of_its_disparity_with_the_calibration_and_overri
     )
     .unwrap();
     let (ply, pfm) = (dir.path().join("cloud.ply"), dir.path().join("disp.pfm"));
+    let conf = dir.path().join("conf.pfm");
     let color = dir.path().join("grey.png");
     let out = Command::new(env!("CARGO_BIN_EXE_guided-stereo"))
         .args([
@@ -59,6 +61,7 @@ fn infer_writes_the_point_cloud_of_its_disparity_with_the_calibration_and_overri
         ])
         .args(["--color", color.to_str().unwrap(), "--colormap", "gray"])
         .args(["--color-range", "20:60"])
+        .args(["--confidence", conf.to_str().unwrap()])
         .output()
         .unwrap();
     assert!(
@@ -67,6 +70,8 @@ fn infer_writes_the_point_cloud_of_its_disparity_with_the_calibration_and_overri
         String::from_utf8_lossy(&out.stderr)
     );
     let disp = Disparity::read(&pfm).unwrap();
+    let conf = Confidence::read(&conf).unwrap();
+    assert_eq!(conf.data.len(), disp.data.len());
     // The picture: grey levels of the disparity on the given range, clamped.
     let grey = image::open(&color).unwrap().to_rgb8();
     for (i, &d) in disp.data.iter().enumerate().step_by(97) {
@@ -83,6 +88,7 @@ fn infer_writes_the_point_cloud_of_its_disparity_with_the_calibration_and_overri
             want.push((
                 [(x - cx) * z / f, (y - cy) * z / f, z],
                 &rgb[3 * i..3 * i + 3],
+                conf.data[i],
             ));
         }
     }
@@ -103,7 +109,12 @@ fn infer_writes_the_point_cloud_of_its_disparity_with_the_calibration_and_overri
         Property::UChar(x) => x,
         ref p => panic!("{k}: {p:?}"),
     };
-    for (v, (xyz, c)) in vertices.iter().zip(&want) {
+    for (v, (xyz, c, confidence)) in vertices.iter().zip(&want) {
+        assert_eq!(
+            float(v, "confidence"),
+            *confidence as f64,
+            "the PLY carries the confidence"
+        );
         for (k, w) in ["x", "y", "z"].into_iter().zip(xyz) {
             assert!(
                 (float(v, k) - w).abs() <= 1e-4 * w.abs().max(1.0),
@@ -279,6 +290,106 @@ fn the_left_right_check_drops_inconsistent_pixels_and_keeps_the_rest_unchanged()
     ]);
     assert!(
         !ok && e.contains("--lr-check 0") && e.contains("> 0"),
+        "{e}"
+    );
+}
+
+#[test]
+fn the_confidence_ranks_pixels_by_their_error_and_filters_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let (x, y, w, h) = (200, 120, 320, 256);
+    let mut paths = Vec::new();
+    for name in ["left.png", "right.png"] {
+        let img = read_rgb(&data(&format!("motorcycle/{name}"))).unwrap();
+        let c = img.crop(x, y, w, h).unwrap();
+        let p = dir.path().join(name);
+        image::RgbImage::from_raw(w as u32, h as u32, c.to_rgb8())
+            .unwrap()
+            .save(&p)
+            .unwrap();
+        paths.push(p);
+    }
+    let gt = Disparity::read(&data("motorcycle/disp_gt.png"))
+        .unwrap()
+        .crop(x, y, w, h)
+        .unwrap();
+    let (l, r) = (paths[0].to_str().unwrap(), paths[1].to_str().unwrap());
+    let p = |n: &str| dir.path().join(n).to_string_lossy().into_owned();
+    let (plain_p, c_pfm, kept_p, c_png) = (p("plain.pfm"), p("c.pfm"), p("kept.pfm"), p("c.png"));
+    let path = |s: &String| std::path::PathBuf::from(s);
+    let (ok, _, e) = cli(&[
+        "infer",
+        "--left",
+        l,
+        "--right",
+        r,
+        "--pfm",
+        &plain_p,
+        "--confidence",
+        &c_pfm,
+    ]);
+    assert!(ok, "{e}");
+    let plain = Disparity::read(&path(&plain_p)).unwrap();
+    let conf = Confidence::read(&path(&c_pfm)).unwrap();
+    // It means something: the most confident half of the pixels has a much smaller error.
+    let s = sparsification(&plain, &conf, &gt, 20).unwrap();
+    println!(
+        "crop: half ratio {:.3}, AUC {:.3}, oracle {:.3}",
+        s.half_ratio, s.auc, s.oracle_auc
+    );
+    assert!(s.half_ratio < 0.8, "{s:?}");
+    assert!(s.epe[9] < s.epe[19] && s.oracle_auc < s.auc);
+    // The filter drops exactly the pixels below the threshold, and says how many.
+    let (ok, stdout, e) = cli(&[
+        "infer",
+        "--left",
+        l,
+        "--right",
+        r,
+        "--pfm",
+        &kept_p,
+        "--confidence",
+        &c_png,
+        "--min-confidence",
+        "0.5",
+        "--json",
+    ]);
+    assert!(ok, "{e}");
+    let kept = Disparity::read(&path(&kept_p)).unwrap();
+    let png = Confidence::read(&path(&c_png)).unwrap();
+    let mut dropped = 0;
+    for i in 0..kept.data.len() {
+        assert!((png.data[i] - conf.data[i]).abs() <= 0.5 / 65535.0);
+        if conf.data[i] < 0.5 {
+            assert!(
+                kept.data[i].is_nan(),
+                "pixel {i} below the threshold is invalid"
+            );
+            dropped += 1;
+        } else {
+            assert_eq!(kept.data[i], plain.data[i]);
+        }
+    }
+    assert!(dropped > 0 && dropped < kept.data.len(), "{dropped}");
+    let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    let share = v["confidence_invalidated"].as_f64().unwrap();
+    assert!(
+        (share - dropped as f64 / kept.data.len() as f64).abs() < 1e-12,
+        "{v}"
+    );
+    let (ok, _, e) = cli(&[
+        "infer",
+        "--left",
+        l,
+        "--right",
+        r,
+        "--out",
+        "x.png",
+        "--min-confidence",
+        "2",
+    ]);
+    assert!(
+        !ok && e.contains("--min-confidence 2") && e.contains("[0, 1]"),
         "{e}"
     );
 }

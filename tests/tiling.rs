@@ -40,6 +40,10 @@ fn strips_of_rows_give_nearly_the_whole_image_result() {
     });
     let tiled = model.predict(&l, &r).unwrap();
     assert_eq!((tiled.width, tiled.height), (w, h));
+    // With the confidence, strip by strip: the same disparity, a confidence per pixel.
+    let confident = model.predict_confident(&l, &r, None).unwrap();
+    assert_eq!(confident.disparity, tiled);
+    assert_eq!(confident.confidence.data.len(), w * h);
     let (mean, far) = spread(&tiled, &whole);
     let (mw, mt) = (
         evaluate(&whole, &gt, None).unwrap(),
@@ -59,12 +63,20 @@ fn strips_of_rows_give_nearly_the_whole_image_result() {
         mw.bad3
     );
 
-    // One strip covers the image: the whole-image result, exactly.
+    // One strip covers the image: the whole-image result, exactly, the confidence too.
     model.tiling = Some(Tiling {
         rows: 320,
         overlap: 0,
     });
     assert_eq!(model.predict(&l, &r).unwrap(), whole);
+    let one_strip = model.predict_confident(&l, &r, None).unwrap();
+    model.tiling = None;
+    let unstripped = model.predict_confident(&l, &r, None).unwrap();
+    assert_eq!(unstripped.disparity, whole, "same disparity as predict");
+    assert_eq!(one_strip, unstripped);
+    // The strips' confidence is the whole image's away from the strip borders' influence.
+    let (_, mean_c, _) = diff(&confident.confidence.data, &unstripped.confidence.data);
+    assert!(mean_c < 0.1, "mean |confidence difference| {mean_c}");
 
     // Guided (the bundled f^s checkpoint, trained with guidance): the hints of each strip
     // are cropped with it.

@@ -107,6 +107,11 @@ pub(crate) struct OutputArgs {
     /// Leave out of the point cloud the points deeper than this (baseline units).
     #[arg(long, requires = "ply")]
     pub(crate) max_depth: Option<f64>,
+    /// The network's confidence in each pixel (the softmax mass within 4 px of its
+    /// estimate, 0..1) as PFM, or as 16-bit PNG (c * 65535) for a .png name. With a directory
+    /// input: an output directory (PNG files).
+    #[arg(long)]
+    pub(crate) confidence: Option<PathBuf>,
 }
 
 /// Camera geometry, for depth and point-cloud output and depth-map hints: a calibration

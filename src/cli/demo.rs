@@ -9,6 +9,8 @@ use clap::Args;
 use serde_json::json;
 
 use super::args::metrics_line;
+use crate::eval::modes::SPARSIFICATION_STEPS;
+use crate::eval::sparsification;
 use crate::guidance::{GuidanceConfig, SparseHints};
 use crate::io::calib::Calibration;
 use crate::io::colormap::{ColorRange, Colormap};
@@ -47,9 +49,14 @@ pub(crate) fn demo(a: DemoArgs) -> Result<()> {
     let model = StereoModel::kitti2015(&a.device.device()?)?;
     let load_s = t.elapsed().as_secs_f64();
     let t = Instant::now();
-    let disp = model.predict(&l, &r)?;
+    let pred = model.predict_confident(&l, &r, None)?;
     let secs = t.elapsed().as_secs_f64();
-    let m = evaluate(&disp, &gt, None)?;
+    let (disp, conf) = (&pred.disparity, &pred.confidence);
+    let m = evaluate(disp, &gt, None)?;
+    // The confidence, and what it is worth here: the EPE of the most confident half.
+    let conf_png = a.out_dir.join("motorcycle_confidence.png");
+    conf.write(&conf_png)?;
+    let sp = sparsification(disp, conf, &gt, SPARSIFICATION_STEPS)?;
     let color = a.out_dir.join("motorcycle_disparity_color.png");
     let png = a.out_dir.join("motorcycle_disparity.png");
     // One colour scale for every picture, the ground truth's: they compare at a glance.
@@ -60,7 +67,7 @@ pub(crate) fn demo(a: DemoArgs) -> Result<()> {
     let cal =
         Calibration::parse(DEMO_CALIB).map_err(|e| anyhow::anyhow!("embedded calib.json: {e}"))?;
     let ply = a.out_dir.join("motorcycle_points.ply");
-    let points = point_cloud(&disp, &l, &cal, None)?;
+    let points = point_cloud(disp, Some(conf), &l, &cal, None)?;
     write_ply(&ply, &points)?;
     if !a.json {
         println!(
@@ -71,7 +78,12 @@ pub(crate) fn demo(a: DemoArgs) -> Result<()> {
         println!("inference {secs:.2} s (weights loaded in {load_s:.2} s)");
         println!("wrote {} and {}", color.display(), png.display());
         println!(
-            "wrote {} ({} points, millimetres, the pair's calib.json)",
+            "wrote {} (confidence: the most confident half of the pixels has {:.2}x the EPE of all)",
+            conf_png.display(),
+            sp.half_ratio
+        );
+        println!(
+            "wrote {} ({} points with their confidence, millimetres, the pair's calib.json)",
             ply.display(),
             points.len()
         );
@@ -82,6 +94,8 @@ pub(crate) fn demo(a: DemoArgs) -> Result<()> {
     v["color"] = json!(color);
     v["disparity"] = json!(png);
     v["point_cloud"] = json!({"path": ply, "points": points.len(), "unit": cal.unit});
+    v["confidence"] = json!({"path": conf_png, "half_ratio": sp.half_ratio, "auc": sp.auc,
+                             "oracle_auc": sp.oracle_auc});
     v["device"] = json!(a.device.to_string());
     if !a.no_guided {
         // The product's point: the guided model with a few accurate depth points, beside the

@@ -58,6 +58,11 @@ pub(crate) struct EvalArgs {
     /// PNG plot of EPE against density per mode (with --densities).
     #[arg(long, default_value = "eval_sweep.png")]
     pub(crate) plot: PathBuf,
+    /// PNG plot of the sparsification curves: EPE of the most confident pixels against the
+    /// fraction kept, per network row, with each row's oracle (pixels removed by their true
+    /// error). The curves are in the --json output with or without it.
+    #[arg(long, value_name = "PNG", conflicts_with = "densities")]
+    pub(crate) sparsification: Option<PathBuf>,
     #[command(flatten)]
     pub(crate) model: ModelArgs,
     /// Print one JSON object on stdout.
@@ -150,11 +155,16 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
         (None, None) => (SparseHints::empty(l.width, l.height), None),
     };
     let records = evaluate_modes(&model, pair, &hints, &modes, &base, density, None)?;
+    if let Some(plot) = &a.sparsification {
+        sparsification_plot(plot, &a.left, &records)?;
+    }
     if a.json {
         if !guided {
-            // The plain form: one metrics object (epe, bad1 .. bad5, d1, valid_px).
+            // The plain form: one metrics object (epe, bad1 .. bad5, d1, valid_px), its
+            // time and its confidence's sparsification curve.
             let mut v = serde_json::to_value(records[0].all)?;
             v["seconds"] = json!(records[0].seconds);
+            v["sparsification"] = json!(records[0].sparsification);
             println!("{v}");
         } else {
             println!(
@@ -173,6 +183,72 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
     } else {
         print!("{}", table(&records));
     }
+    if !a.json {
+        print!("{}", sparsification_table(&records));
+        if let Some(plot) = &a.sparsification {
+            println!("plot: {}", plot.display());
+        }
+    }
+    Ok(())
+}
+
+/// The sparsification figures of each network row as a Markdown table.
+fn sparsification_table(records: &[ModeRecord]) -> String {
+    let mut s = String::from(
+        "\nconfidence | EPE of the most confident half / EPE of all | AUC | oracle AUC\n",
+    );
+    for r in records {
+        if let Some(sp) = &r.sparsification {
+            s.push_str(&format!(
+                "{} | {:.3} | {:.3} | {:.3}\n",
+                r.mode.name(),
+                sp.half_ratio,
+                sp.auc,
+                sp.oracle_auc
+            ));
+        }
+    }
+    s
+}
+
+/// `eval --sparsification`: each network row's curve and its oracle, EPE against the
+/// percentage of pixels kept.
+fn sparsification_plot(
+    path: &std::path::Path,
+    left: &std::path::Path,
+    records: &[ModeRecord],
+) -> Result<()> {
+    let mut series = Vec::new();
+    for r in records {
+        if let Some(sp) = &r.sparsification {
+            let pts = |y: &[f64]| {
+                sp.kept
+                    .iter()
+                    .map(|k| 100.0 * k)
+                    .zip(y.iter().copied())
+                    .collect()
+            };
+            series.push(Series {
+                name: r.mode.name().into(),
+                points: pts(&sp.epe),
+            });
+            series.push(Series {
+                name: format!("{} oracle", r.mode.name()),
+                points: pts(&sp.oracle),
+            });
+        }
+    }
+    line_plot(
+        path,
+        &format!(
+            "Sparsification ({})",
+            left.file_name().unwrap_or_default().to_string_lossy()
+        ),
+        "pixels kept, most confident first (%)",
+        "EPE of the kept pixels (px)",
+        &series,
+        (800, 500),
+    )?;
     Ok(())
 }
 
@@ -196,7 +272,7 @@ pub(crate) fn sweep(
     // The unguided prediction does not depend on the density: run it once, if a row uses it.
     let unguided = if modes.iter().any(|m| m.needs_unguided()) {
         let t = Instant::now();
-        let disp = model.predict(pair.0, pair.1)?;
+        let disp = model.predict_confident(pair.0, pair.1, None)?;
         Some((disp, t.elapsed().as_secs_f64()))
     } else {
         None

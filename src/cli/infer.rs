@@ -9,10 +9,12 @@ use serde_json::json;
 
 use super::args::{needs_camera, CameraArgs, HintArgs, ModelArgs, OutputArgs};
 use crate::guidance::GuidanceMode;
+use crate::inference::confidence::{check_min_confidence, confidence_filter};
 use crate::inference::lr_check::{check_threshold, left_right_check};
+use crate::inference::HintGuidance;
 use crate::io::calib::Calibration;
 use crate::io::pointcloud::{point_cloud, write_ply};
-use crate::{read_pair, Disparity, RgbImage};
+use crate::{read_pair, Confidence, Disparity, RgbImage};
 
 #[derive(Args)]
 pub(crate) struct InferArgs {
@@ -34,6 +36,10 @@ pub(crate) struct InferArgs {
     /// convention), no point in the PLY. Costs a second forward.
     #[arg(long, value_name = "T")]
     pub(crate) lr_check: Option<f32>,
+    /// Invalidate the pixels whose confidence (see --confidence) is below C, in [0, 1], as
+    /// the left-right check does: 0 in the KITTI PNG, inf in the PFM, no point in the PLY.
+    #[arg(long, value_name = "C")]
+    pub(crate) min_confidence: Option<f32>,
     /// Skip a pair whose outputs all exist already (every output is written atomically, so
     /// an existing file is complete): a job that was stopped resumes where it was.
     #[arg(long)]
@@ -162,6 +168,8 @@ pub(crate) enum Output {
     Depth { png: bool },
     /// `--ply`.
     Ply,
+    /// `--confidence`, PNG or PFM by its extension.
+    Confidence { png: bool },
 }
 
 impl Output {
@@ -172,6 +180,7 @@ impl Output {
             Self::Color => "--color",
             Self::Depth { .. } => "--depth",
             Self::Ply => "--ply",
+            Self::Confidence { .. } => "--confidence",
         }
     }
 }
@@ -183,10 +192,12 @@ pub(crate) fn plan_outputs(
     input: &Path,
     many: bool,
 ) -> Result<Vec<(Output, PathBuf)>> {
-    let png = out
-        .depth
-        .as_deref()
-        .is_some_and(|t| t.extension().is_some_and(|e| e.eq_ignore_ascii_case("png")));
+    let is_png = |t: Option<&Path>| {
+        t.is_some_and(|t| t.extension().is_some_and(|e| e.eq_ignore_ascii_case("png")))
+    };
+    let png = is_png(out.depth.as_deref());
+    // A directory of confidence maps holds PNG files (the PFM name needs a file target).
+    let conf_png = many || is_png(out.confidence.as_deref());
     let planned: Vec<(Output, PathBuf)> = [
         (Output::Kitti, out.out.as_deref(), "png"),
         (Output::Pfm, out.pfm.as_deref(), "pfm"),
@@ -197,6 +208,11 @@ pub(crate) fn plan_outputs(
             if png { "png" } else { "pfm" },
         ),
         (Output::Ply, out.ply.as_deref(), "ply"),
+        (
+            Output::Confidence { png: conf_png },
+            out.confidence.as_deref(),
+            if conf_png { "png" } else { "pfm" },
+        ),
     ]
     .into_iter()
     .filter_map(|(o, t, ext)| t.map(|t| (o, t, ext)))
@@ -215,9 +231,11 @@ pub(crate) fn plan_outputs(
     Ok(planned)
 }
 
-/// Writes `disp` to the files [`plan_outputs`] chose; returns their paths.
+/// Writes `disp` (and its confidence, which `--confidence` needs and the PLY carries when
+/// given) to the files [`plan_outputs`] chose; returns their paths.
 pub(crate) fn write_outputs(
     disp: &Disparity,
+    confidence: Option<&Confidence>,
     left: &RgbImage,
     out: &OutputArgs,
     cam: Option<&Calibration>,
@@ -230,7 +248,7 @@ pub(crate) fn write_outputs(
             Output::Color => disp.write_color(p, out.colormap, out.color_range)?,
             Output::Ply => {
                 let c = cam.with_context(|| needs_camera("--ply"))?;
-                write_ply(p, &point_cloud(disp, left, c, out.max_depth)?)?;
+                write_ply(p, &point_cloud(disp, confidence, left, c, out.max_depth)?)?;
             }
             Output::Depth { png } => {
                 let c = cam.with_context(|| needs_camera("--depth"))?;
@@ -241,6 +259,9 @@ pub(crate) fn write_outputs(
                     depth.write_pfm(p)?;
                 }
             }
+            Output::Confidence { .. } => confidence
+                .context("the confidence was not computed")?
+                .write(p)?,
         }
     }
     Ok(planned.into_iter().map(|(_, p)| p).collect())
@@ -300,12 +321,20 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
         && out.color.is_none()
         && out.depth.is_none()
         && out.ply.is_none()
+        && out.confidence.is_none()
     {
-        bail!("nothing to write: give --out, --pfm, --color, --depth or --ply");
+        bail!("nothing to write: give --out, --pfm, --color, --depth, --ply or --confidence");
     }
     if let Some(t) = a.lr_check {
         check_threshold(t).with_context(|| format!("--lr-check {t}"))?;
     }
+    if let Some(c) = a.min_confidence {
+        check_min_confidence(c).with_context(|| format!("--min-confidence {c}"))?;
+    }
+    // The confidence comes from the same softmax as the disparity (no second forward): it
+    // is computed whenever an output or the filter uses it, the point cloud included.
+    let want_confidence =
+        out.confidence.is_some() || out.ply.is_some() || a.min_confidence.is_some();
     // The camera is read and checked before the network runs (its principal point defaults
     // to each image's centre, so the calibration itself is made per pair).
     let camera = a.camera.camera()?;
@@ -368,11 +397,28 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
                 .with_context(|| format!("{}", path.display()))?;
         }
         let t = Instant::now();
-        let disp = match &hints {
-            Some(h) => model.predict_guided(&li, &ri, h, &guidance),
-            None => model.predict(&li, &ri),
+        let guided = hints.as_ref().map(|h| HintGuidance {
+            hints: h,
+            guidance: &guidance,
+        });
+        let (disp, confidence) = if want_confidence {
+            let p = model.predict_confident(&li, &ri, guided);
+            p.map(|p| (p.disparity, Some(p.confidence)))
+        } else {
+            match guided {
+                Some(g) => model.predict_guided(&li, &ri, g.hints, g.guidance),
+                None => model.predict(&li, &ri),
+            }
+            .map(|d| (d, None))
         }
         .with_context(|| format!("pair {} / {}", l.display(), r.display()))?;
+        let (disp, conf_dropped) = match (a.min_confidence, &confidence) {
+            (Some(min), Some(c)) => {
+                let (kept, dropped) = confidence_filter(&disp, c, min)?;
+                (kept, Some(dropped as f64 / disp.data.len() as f64))
+            }
+            _ => (disp, None),
+        };
         let (disp, lr_dropped) = match a.lr_check {
             Some(threshold) => {
                 let right = model.predict_right(&li, &ri)?;
@@ -383,7 +429,10 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
         };
         let secs = t.elapsed().as_secs_f64();
         let cal = camera.calibration(li.width, li.height)?;
-        let written = write_outputs(&disp, &li, out, cal.as_ref(), planned)?;
+        let written = write_outputs(&disp, confidence.as_ref(), &li, out, cal.as_ref(), planned)?;
+        let mean_conf = confidence
+            .as_ref()
+            .map(|c| c.data.iter().map(|&v| v as f64).sum::<f64>() / c.data.len() as f64);
         if a.json {
             println!(
                 "{}",
@@ -391,13 +440,17 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
                        "seconds": secs, "written": written, "guidance": guidance.config.mode.name(),
                        "hints": hints.as_ref().map(|h| h.count()),
                        "tile_rows": model.tiling.map(|t| t.rows), "lr_invalidated": lr_dropped,
+                       "confidence_invalidated": conf_dropped, "mean_confidence": mean_conf,
                        "tile_overlap": model.tiling.map(|t| t.overlap),
                        "peak_rss_mib": crate::inference::memory::peak_rss_mib()})
             );
         } else if !many {
             let lr = lr_dropped
                 .map(|f| format!(" (left-right check: {:.1} % invalidated)", 100.0 * f))
-                .unwrap_or_default();
+                .unwrap_or_default()
+                + &conf_dropped
+                    .map(|f| format!(" (confidence filter: {:.1} % invalidated)", 100.0 * f))
+                    .unwrap_or_default();
             println!(
                 "{}x{} in {secs:.2} s{lr} -> {}",
                 disp.width,

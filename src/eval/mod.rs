@@ -3,10 +3,13 @@
 //!
 //! - [`metrics`]: a disparity against ground truth;
 //! - [`modes`]: one row per mode on one pair and hint set, split inside / outside the
-//!   expanded region, and the paper-style table.
+//!   expanded region, and the paper-style table;
+//! - [`sparsification`]: whether a confidence map ranks pixels by their error.
 
 pub mod metrics;
 pub mod modes;
+pub mod sparsification;
 
 pub use metrics::{evaluate, Metrics};
 pub use modes::{evaluate_modes, paste, table, EvalMode, ModeRecord};
+pub use sparsification::{sparsification, Sparsification};

@@ -7,12 +7,14 @@ use std::time::Instant;
 use serde::Serialize;
 
 use super::metrics::{evaluate, Metrics};
+use super::sparsification::{sparsification, Sparsification};
 use crate::error::Result;
 use crate::guidance::{
     cross_expand, GuidanceConfig, GuidanceFields, GuidanceMode, GuidanceParams, PriorParams,
     SparseHints,
 };
-use crate::inference::StereoModel;
+use crate::inference::{HintGuidance, Prediction, StereoModel};
+use crate::io::confidence::Confidence;
 use crate::io::disparity::Disparity;
 use crate::io::image::RgbImage;
 
@@ -96,9 +98,15 @@ pub struct ModeRecord {
     pub params: Option<GuidanceParams>,
     /// The hint prior's parameters, when it was on.
     pub prior: Option<PriorParams>,
-    /// Inference time in seconds.
+    /// Inference time in seconds (the confidence included).
     pub seconds: f64,
+    /// The sparsification curve of the network's confidence (None for `paste`, which has
+    /// none of its own).
+    pub sparsification: Option<Sparsification>,
 }
+
+/// Fractions kept at which the sparsification curves of an evaluation are read (5 % steps).
+pub const SPARSIFICATION_STEPS: usize = 20;
 
 /// Scores of `disp` over all valid pixels, those without a hint, inside and outside the
 /// expanded region.
@@ -134,6 +142,7 @@ impl<'a> Split<'a> {
         &self,
         mode: EvalMode,
         disp: &Disparity,
+        confidence: Option<&Confidence>,
         hints: usize,
         density: Option<f64>,
         params: Option<GuidanceParams>,
@@ -152,6 +161,9 @@ impl<'a> Split<'a> {
             params,
             prior,
             seconds,
+            sparsification: confidence
+                .map(|c| sparsification(disp, c, self.gt, SPARSIFICATION_STEPS))
+                .transpose()?,
         })
     }
 }
@@ -176,7 +188,8 @@ pub fn paste(unguided: &Disparity, fields: &GuidanceFields) -> Result<Disparity>
 /// Runs each mode of `modes` (with the parameters of `base`, the mode replaced, and what
 /// the checkpoint recorded for that mode) on the pair `(left, right, gt)` and scores the
 /// predictions against `gt`. `unguided`: the model's unguided prediction with its time, if
-/// already computed (it does not depend on the hints).
+/// already computed (it does not depend on the hints). Every network row is predicted with
+/// its confidence ([`StereoModel::predict_confident`]) and carries its sparsification curve.
 pub fn evaluate_modes(
     model: &StereoModel,
     (left, right, gt): (&RgbImage, &RgbImage, &Disparity),
@@ -184,7 +197,7 @@ pub fn evaluate_modes(
     modes: &[EvalMode],
     base: &GuidanceConfig,
     density: Option<f64>,
-    unguided: Option<&(Disparity, f64)>,
+    unguided: Option<&(Prediction, f64)>,
 ) -> Result<Vec<ModeRecord>> {
     hints.check_size(left.width, left.height)?;
     let fields = cross_expand(&left.to_rgb8(), hints, base.tau as f32, base.length)?;
@@ -195,7 +208,7 @@ pub fn evaluate_modes(
         (Some(u), _) => Some(u),
         (None, true) => {
             let t = Instant::now();
-            let d = model.predict(left, right)?;
+            let d = model.predict_confident(left, right, None)?;
             computed = (d, t.elapsed().as_secs_f64());
             Some(&computed)
         }
@@ -204,16 +217,23 @@ pub fn evaluate_modes(
     let mut out = Vec::with_capacity(modes.len());
     for &mode in modes {
         let rec = match (mode, plain) {
-            (EvalMode::Paste, Some((disp, secs))) => {
+            (EvalMode::Paste, Some((pred, secs))) => {
                 let t = Instant::now();
-                let pasted = paste(disp, &fields)?;
+                let pasted = paste(&pred.disparity, &fields)?;
                 let s = secs + t.elapsed().as_secs_f64();
-                split.record(mode, &pasted, hints.count(), density, None, None, s)?
+                split.record(mode, &pasted, None, hints.count(), density, None, None, s)?
             }
             // `none` is the unguided network, whatever the weights recorded.
-            (EvalMode::Net(GuidanceMode::None), Some((disp, secs))) => {
-                split.record(mode, disp, hints.count(), density, None, None, *secs)?
-            }
+            (EvalMode::Net(GuidanceMode::None), Some((pred, secs))) => split.record(
+                mode,
+                &pred.disparity,
+                Some(&pred.confidence),
+                hints.count(),
+                density,
+                None,
+                None,
+                *secs,
+            )?,
             (EvalMode::Guided, _) if !model.has_guidance() => {
                 return Err(crate::error::Error::invalid(
                     "mode guided",
@@ -229,12 +249,20 @@ pub fn evaluate_modes(
                 let cfg = &guidance.config;
                 let m = cfg.mode;
                 let t = Instant::now();
-                let disp = model.predict_guided(left, right, hints, &guidance)?;
+                let pred = model.predict_confident(
+                    left,
+                    right,
+                    Some(HintGuidance {
+                        hints,
+                        guidance: &guidance,
+                    }),
+                )?;
                 let seconds = t.elapsed().as_secs_f64();
                 let prior = cfg.prior_params();
                 split.record(
                     mode,
-                    &disp,
+                    &pred.disparity,
+                    Some(&pred.confidence),
                     hints.count(),
                     density,
                     (m != GuidanceMode::None).then(|| cfg.resolved()),

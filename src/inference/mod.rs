@@ -7,8 +7,10 @@
 //! - [`tiling`]: strips of rows for images whose cost volume does not fit;
 //! - [`memory`]: how much memory a forward needs, and the plan that makes it fit;
 //! - [`lr_check`]: the right view's disparity and the left-right consistency check;
+//! - [`confidence`]: the network's confidence in its estimate, and the filter on it;
 //! - [`StereoModel`]: weights, guidance resolution and the predict functions.
 
+pub mod confidence;
 pub mod lr_check;
 pub mod memory;
 pub mod preprocess;
@@ -19,15 +21,18 @@ use std::sync::Arc;
 
 use burn::prelude::*;
 
+pub use confidence::Prediction;
 pub use lr_check::left_right_check;
-pub use preprocess::{crop_prediction, image_tensor, raw_tensor};
+pub use preprocess::{crop_prediction, crop_values, image_tensor, raw_tensor};
 pub use tiling::{Strip, Tiling};
 
 use crate::error::{Error, Result};
 use crate::guidance::{hint_prior, quarter_fields, Guidance, GuidanceConfig, SparseHints};
+use crate::io::confidence::Confidence;
 use crate::io::disparity::Disparity;
 use crate::io::image::{Padding, RgbImage};
 use crate::net::psmnet::{PsmNet, PsmNetConfig};
+use crate::net::regression::ConfidenceMeasure;
 use crate::net::weights;
 
 /// Where the weights of a [`StereoModel`] come from.
@@ -211,11 +216,11 @@ impl StereoModel {
         volume_hook: impl FnOnce(Tensor<5>) -> Tensor<5>,
     ) -> Result<Disparity> {
         let pad = self.check_pair(left, right)?;
-        self.run(left, right, pad, volume_hook, None)
+        Ok(self.run(left, right, pad, volume_hook, None, None)?.0)
     }
 
     /// The forward on a checked pair: padding, the network with the volume hook and the hint
-    /// prior, crop back.
+    /// prior, crop back; with the confidence by `measure` when it is given.
     fn run(
         &self,
         left: &RgbImage,
@@ -223,15 +228,27 @@ impl StereoModel {
         pad: Padding,
         volume_hook: impl FnOnce(Tensor<5>) -> Tensor<5>,
         prior: Option<Arc<crate::guidance::HintPrior>>,
-    ) -> Result<Disparity> {
+        measure: Option<ConfidenceMeasure>,
+    ) -> Result<(Disparity, Option<Confidence>)> {
         let l = image_tensor(left, pad, &self.device);
         let r = image_tensor(right, pad, &self.device);
-        let disp = self
+        let (h, w) = (left.height, left.width);
+        let Some(measure) = measure else {
+            let disp = self
+                .net
+                .forward_guided(l, r, false, volume_hook, prior)
+                .pop()
+                .expect("one head");
+            return Ok((crop_prediction(disp, pad, h, w)?, None));
+        };
+        let wp = w + pad.right;
+        let (disp, conf) = self
             .net
-            .forward_guided(l, r, false, volume_hook, prior)
-            .pop()
-            .expect("one head");
-        crop_prediction(disp, pad, left.height, left.width)
+            .forward_confidence(l, r, volume_hook, prior, measure)?;
+        Ok((
+            Disparity::new(w, h, crop_values(&disp, wp, pad, h, w))?,
+            Some(Confidence::new(w, h, crop_values(&conf, wp, pad, h, w))?),
+        ))
     }
 
     /// Dense disparity of the left view (official preprocessing, padding and crop), in strips
@@ -260,7 +277,9 @@ impl StereoModel {
         let hints = hints.as_ref();
         match self.tiling {
             Some(t) => self.predict_tiled(left, right, Some(HintGuidance { hints, guidance }), t),
-            None => self.predict_guided_whole(left, right, hints, guidance),
+            None => Ok(self
+                .predict_guided_whole(left, right, hints, guidance, None)?
+                .0),
         }
     }
 
@@ -271,7 +290,8 @@ impl StereoModel {
         right: &RgbImage,
         hints: &SparseHints,
         guidance: &Guidance,
-    ) -> Result<Disparity> {
+        measure: Option<ConfidenceMeasure>,
+    ) -> Result<(Disparity, Option<Confidence>)> {
         let pad = self.check_pair(left, right)?;
         hints.validate(self.net.max_disp)?;
         let q = quarter_fields(left, hints, &guidance.config, pad)?;
@@ -283,7 +303,7 @@ impl StereoModel {
             Some(w) => v * w,
             None => v,
         };
-        self.run(left, right, pad, hook, prior)
+        self.run(left, right, pad, hook, prior, measure)
     }
 
     /// The prediction (guided when `guidance` is given) in horizontal strips of `tiling.rows`
@@ -297,6 +317,18 @@ impl StereoModel {
         guidance: Option<HintGuidance<'_>>,
         tiling: Tiling,
     ) -> Result<Disparity> {
+        Ok(self.tiled(left, right, guidance, tiling, None)?.0)
+    }
+
+    /// [`StereoModel::predict_tiled`], with the confidence when `measure` is given.
+    fn tiled(
+        &self,
+        left: &RgbImage,
+        right: &RgbImage,
+        guidance: Option<HintGuidance<'_>>,
+        tiling: Tiling,
+        measure: Option<ConfidenceMeasure>,
+    ) -> Result<(Disparity, Option<Confidence>)> {
         self.check_pair(left, right)?;
         if let Some(g) = &guidance {
             g.hints.check_size(left.width, left.height)?;
@@ -306,27 +338,77 @@ impl StereoModel {
         let strips = tiling.strips(left.height, self.min_size(), pad.top)?;
         let (w, h) = (left.width, left.height);
         let mut out = vec![0.0f32; w * h];
+        let mut conf = measure.map(|_| vec![0.0f32; w * h]);
         for strip in &strips {
             let rows = strip.input.end - strip.input.start;
             let crop = |img: &RgbImage| img.crop(0, strip.input.start, w, rows);
             let (l, r) = (crop(left)?, crop(right)?);
-            let disp = match &guidance {
+            let (disp, c) = match &guidance {
                 Some(g) => {
                     let hints = SparseHints {
                         width: w,
                         height: rows,
                         data: g.hints.data[strip.input.start * w..strip.input.end * w].to_vec(),
                     };
-                    self.predict_guided_whole(&l, &r, &hints, g.guidance)?
+                    self.predict_guided_whole(&l, &r, &hints, g.guidance, measure)?
                 }
-                None => self.predict_with(&l, &r, |v| v)?,
+                None => {
+                    let pad = self.check_pair(&l, &r)?;
+                    self.run(&l, &r, pad, |v| v, None, measure)?
+                }
             };
             let skip = strip.output.start - strip.input.start;
             let keep = (strip.output.end - strip.output.start) * w;
-            out[strip.output.start * w..strip.output.end * w]
-                .copy_from_slice(&disp.data[skip * w..skip * w + keep]);
+            let rows_out = strip.output.start * w..strip.output.end * w;
+            out[rows_out.clone()].copy_from_slice(&disp.data[skip * w..skip * w + keep]);
+            if let (Some(all), Some(c)) = (&mut conf, c) {
+                all[rows_out].copy_from_slice(&c.data[skip * w..skip * w + keep]);
+            }
         }
-        Disparity::new(w, h, out)
+        Ok((
+            Disparity::new(w, h, out)?,
+            conf.map(|c| Confidence::new(w, h, c)).transpose()?,
+        ))
+    }
+
+    /// Dense disparity and the network's confidence in it by `measure` ([`confidence`];
+    /// [`confidence::DEFAULT_MEASURE`] is the one chosen for the product), guided
+    /// when `guided` is given, in strips when [`StereoModel::tiling`] is set. The disparity
+    /// is the one [`StereoModel::predict`] / [`StereoModel::predict_guided`] give.
+    pub fn predict_with_confidence(
+        &self,
+        left: &RgbImage,
+        right: &RgbImage,
+        guided: Option<HintGuidance<'_>>,
+        measure: ConfidenceMeasure,
+    ) -> Result<Prediction> {
+        confidence::check_measure(measure)?;
+        // The consistency check sees the whole image's hints, also when tiled.
+        let consistent = match &guided {
+            Some(g) => {
+                g.hints.check_size(left.width, left.height)?;
+                Some(g.guidance.config.consistent_hints(left, g.hints)?)
+            }
+            None => None,
+        };
+        let guided = guided.zip(consistent.as_ref()).map(|(g, h)| HintGuidance {
+            hints: h.as_ref(),
+            guidance: g.guidance,
+        });
+        let (disparity, confidence) = match (guided, self.tiling) {
+            (g, Some(t)) => self.tiled(left, right, g, t, Some(measure))?,
+            (Some(g), None) => {
+                self.predict_guided_whole(left, right, g.hints, g.guidance, Some(measure))?
+            }
+            (None, None) => {
+                let pad = self.check_pair(left, right)?;
+                self.run(left, right, pad, |v| v, None, Some(measure))?
+            }
+        };
+        Ok(Prediction {
+            disparity,
+            confidence: confidence.expect("asked for"),
+        })
     }
 }
 

@@ -51,3 +51,13 @@ pub fn crop_prediction(disp: Tensor<3>, pad: Padding, h: usize, w: usize) -> Res
         .map_err(|e| Error::invalid("prediction", format!("{e:?}")))?;
     Disparity::new(w, h, data)
 }
+
+/// Values of a padded `[Hp, Wp]` map (row length `wp`, row-major) cropped back to the image
+/// (`[top:, :W]`), as [`crop_prediction`] does for a tensor.
+pub fn crop_values(values: &[f32], wp: usize, pad: Padding, h: usize, w: usize) -> Vec<f32> {
+    let mut out = Vec::with_capacity(h * w);
+    for row in values.chunks_exact(wp).skip(pad.top).take(h) {
+        out.extend_from_slice(&row[..w]);
+    }
+    out
+}

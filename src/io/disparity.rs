@@ -110,14 +110,12 @@ impl Disparity {
 
     /// Writes a little-endian grey PFM (`Pf`, scale -1, rows bottom-to-top). Invalid = inf.
     pub fn write_pfm(&self, path: &Path) -> Result<()> {
-        let mut out = format!("Pf\n{} {}\n-1.0\n", self.width, self.height).into_bytes();
-        for row in (0..self.height).rev() {
-            for &v in &self.data[row * self.width..(row + 1) * self.width] {
-                let v = if v.is_nan() { f32::INFINITY } else { v };
-                out.extend_from_slice(&v.to_le_bytes());
-            }
-        }
-        write_atomic(path, &out)
+        let data: Vec<f32> = self
+            .data
+            .iter()
+            .map(|&v| if v.is_nan() { f32::INFINITY } else { v })
+            .collect();
+        write_pfm_values(path, self.width, self.height, &data)
     }
 
     /// Writes a colour-mapped PNG with `map`, scaled to `range` (by default the map's own
@@ -172,6 +170,19 @@ impl Disparity {
             .collect();
         Disparity::new(w, h, data)
     }
+}
+
+/// Writes `data` (`h x w`, row-major) as a little-endian grey PFM (`Pf`, scale -1, rows
+/// bottom-to-top), atomically: the one PFM writer (disparity, depth, confidence).
+pub(crate) fn write_pfm_values(path: &Path, w: usize, h: usize, data: &[f32]) -> Result<()> {
+    let mut out = format!("Pf\n{w} {h}\n-1.0\n").into_bytes();
+    out.reserve(4 * data.len());
+    for row in (0..h).rev() {
+        for &v in &data[row * w..(row + 1) * w] {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    write_atomic(path, &out)
 }
 
 /// Reads a PFM file (`Pf` grey; `PF` colour is rejected), either endianness, rows stored

@@ -5,6 +5,7 @@
 //!   multiple of 16;
 //! - [`disparity`]: the disparity map type and its formats (KITTI 16-bit PNG, PFM, colour
 //!   map), depth conversion;
+//! - [`confidence`]: per-pixel confidence maps and their files (PFM, 16-bit PNG);
 //! - [`calib`]: stereo calibration files (Middlebury, KITTI, OpenCV / ROS YAML, JSON);
 //! - [`pointcloud`]: coloured point clouds as PLY;
 //! - [`colormap`]: Turbo, KITTI and grey pictures on a robust range;
@@ -14,6 +15,7 @@
 pub(crate) mod atomic;
 pub mod calib;
 pub mod colormap;
+pub mod confidence;
 pub mod disparity;
 pub mod image;
 #[cfg(feature = "plot")]

@@ -10,6 +10,7 @@ use std::path::Path;
 
 use super::atomic::write_atomic;
 use super::calib::Calibration;
+use super::confidence::Confidence;
 use super::disparity::Disparity;
 use super::image::{unit_to_u8, RgbImage};
 use crate::error::{Error, Result};
@@ -21,12 +22,17 @@ pub struct Point {
     pub xyz: [f32; 3],
     /// Colour of the left image at the pixel.
     pub rgb: [u8; 3],
+    /// The network's confidence at the pixel, when it was computed (every point of a cloud
+    /// has one or none has).
+    pub confidence: Option<f32>,
 }
 
 /// The points of every pixel with a valid disparity (finite, `d + doffs > 0`) whose depth is
-/// at most `max_depth` (when given), in row-major pixel order.
+/// at most `max_depth` (when given), in row-major pixel order, with the confidence of each
+/// when `confidence` is given.
 pub fn point_cloud(
     disp: &Disparity,
+    confidence: Option<&Confidence>,
     left: &RgbImage,
     cal: &Calibration,
     max_depth: Option<f64>,
@@ -37,6 +43,15 @@ pub fn point_cloud(
             ("disparity", disp.width, disp.height),
             ("the image", left.width, left.height),
         ));
+    }
+    if let Some(c) = confidence {
+        if (c.width, c.height) != (disp.width, disp.height) {
+            return Err(Error::sizes(
+                "point cloud",
+                ("disparity", disp.width, disp.height),
+                ("confidence", c.width, c.height),
+            ));
+        }
     }
     let limit = max_depth.unwrap_or(f64::INFINITY);
     let mut points = Vec::new();
@@ -58,27 +73,48 @@ pub fn point_cloud(
                 z as f32,
             ],
             rgb: [unit_to_u8(c[0]), unit_to_u8(c[1]), unit_to_u8(c[2])],
+            confidence: confidence.map(|c| c.data[i]),
         });
     }
     Ok(points)
 }
 
-/// Writes `points` as a binary little-endian PLY (`float x y z`, `uchar red green blue`),
-/// atomically.
+/// Writes `points` as a binary little-endian PLY (`float x y z`, `uchar red green blue`,
+/// and `float confidence` when the points carry it), atomically. Points that disagree on
+/// carrying a confidence are an error.
 pub fn write_ply(path: &Path, points: &[Point]) -> Result<()> {
+    let with_conf = points.first().is_some_and(|p| p.confidence.is_some());
+    if points.iter().any(|p| p.confidence.is_some() != with_conf) {
+        return Err(Error::invalid(
+            "point cloud",
+            format!(
+                "{}: some points carry a confidence and some do not",
+                path.display()
+            ),
+        ));
+    }
     let header = format!(
         "ply\nformat binary_little_endian 1.0\ncomment guided-stereo point cloud\n\
          element vertex {}\nproperty float x\nproperty float y\nproperty float z\n\
-         property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n",
-        points.len()
+         property uchar red\nproperty uchar green\nproperty uchar blue\n{}end_header\n",
+        points.len(),
+        if with_conf {
+            "property float confidence\n"
+        } else {
+            ""
+        }
     );
-    let mut bytes = Vec::with_capacity(header.len() + points.len() * 15);
+    let stride = if with_conf { 19 } else { 15 };
+    let mut bytes = Vec::with_capacity(header.len() + points.len() * stride);
     bytes.extend_from_slice(header.as_bytes());
     for p in points {
         for v in p.xyz {
             bytes.extend_from_slice(&v.to_le_bytes());
         }
         bytes.extend_from_slice(&p.rgb);
+        if let Some(c) = p.confidence {
+            bytes.extend_from_slice(&c.to_le_bytes());
+        }
     }
     write_atomic(path, &bytes)
 }
@@ -110,7 +146,7 @@ mod tests {
                 .collect::<Vec<_>>(),
         )
         .unwrap();
-        let pts = point_cloud(&disp, &left, &cal, Some(6.0)).unwrap();
+        let pts = point_cloud(&disp, None, &left, &cal, Some(6.0)).unwrap();
         // Z = 100 * 0.5 / (d + 2): 5 m, 2 m, 1 m.
         let want = [
             (
@@ -133,10 +169,22 @@ mod tests {
             }
             assert_eq!(p.rgb, left.to_rgb8()[3 * i..3 * i + 3]);
         }
-        let all = point_cloud(&disp, &left, &cal, None).unwrap();
+        let all = point_cloud(&disp, None, &left, &cal, None).unwrap();
         assert_eq!(all.len(), 4, "without a limit the far pixel is kept");
+        assert!(all.iter().all(|p| p.confidence.is_none()));
+        let conf = Confidence::new(3, 2, vec![0.1, 0.2, 0.3, 0.4, 0.5, 0.6]).unwrap();
+        let with = point_cloud(&disp, Some(&conf), &left, &cal, None).unwrap();
+        let got: Vec<_> = with.iter().map(|p| p.confidence).collect();
+        assert_eq!(got, [Some(0.1), Some(0.4), Some(0.5), Some(0.6)]);
+        let mut mixed = with.clone();
+        mixed[1].confidence = None;
+        let dir = tempfile::tempdir().unwrap();
+        let e = write_ply(&dir.path().join("m.ply"), &mixed)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("m.ply") && e.contains("some points"), "{e}");
         let small = Disparity::new(2, 2, vec![1.0; 4]).unwrap();
-        let e = point_cloud(&small, &left, &cal, None)
+        let e = point_cloud(&small, None, &left, &cal, None)
             .unwrap_err()
             .to_string();
         assert!(e.contains("2x2") && e.contains("3x2"), "{e}");

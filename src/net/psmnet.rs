@@ -12,7 +12,7 @@ use crate::guidance::prior::HintPrior;
 use crate::net::cost_volume::concat_volume;
 use crate::net::feature::FeatureExtraction;
 use crate::net::hourglass::{Aggregation, BasicAggregation, Costs, StackedHourglass};
-use crate::net::regression::regress_with_prior;
+use crate::net::regression::{regress_with_prior, ConfidenceMeasure};
 
 /// Which PSMNet aggregation network to build.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -223,6 +223,39 @@ impl PsmNet {
         let (fl, fr) = self.features(left, right);
         let volume = volume_hook(self.cost_volume(fl, fr));
         self.regress_guided(self.aggregate(volume, all_heads), h, w, prior)
+    }
+
+    /// [`PsmNet::forward_guided`] (final head only) that also returns the confidence of each
+    /// pixel by `measure` ([`crate::net::regression::regress_confidence`]). The final cost is read back to the
+    /// host and regressed there, on any backend; on burn-flex the disparity is bit-identical
+    /// to [`PsmNet::forward_guided`]'s. Returns `(disparity, confidence)`, `[B, H, W]`
+    /// row-major each.
+    pub fn forward_confidence(
+        &self,
+        left: Tensor<4>,
+        right: Tensor<4>,
+        volume_hook: impl FnOnce(Tensor<5>) -> Tensor<5>,
+        prior: Option<Arc<HintPrior>>,
+        measure: ConfidenceMeasure,
+    ) -> Result<(Vec<f32>, Vec<f32>)> {
+        let [_, _, h, w] = left.dims();
+        let (fl, fr) = self.features(left, right);
+        let volume = volume_hook(self.cost_volume(fl, fr));
+        let cost = self.aggregate(volume, false).pop().expect("the final head");
+        let dims = cost.dims();
+        let values = cost
+            .into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .map_err(|e| Error::invalid("cost volume", format!("{e:?}")))?;
+        Ok(super::regression::regress_confidence(
+            &values,
+            dims,
+            [self.max_disp, h, w],
+            self.align_corners,
+            prior.as_deref(),
+            measure,
+        ))
     }
 
     /// Evaluation forward: normalised, padded images `[B, 3, H, W]` -> disparity `[B, H, W]`.

@@ -377,6 +377,80 @@ pub fn regress_fused(
     align_corners: bool,
     prior: Option<&HintPrior>,
 ) -> Vec<f32> {
+    regress_rows(cost, dims, size, align_corners, prior, None).0
+}
+
+/// How a pixel's confidence is read off its softmax distribution `p` over the levels, whose
+/// mean is the estimate `d`. Each is in [0, 1], 1 for all the mass on one level.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ConfidenceMeasure {
+    /// The mass within `radius` px of the estimate, `Σ_{|l - d| <= radius} p(l)`: low for a
+    /// flat distribution and for a multi-modal one whose mean falls between the modes.
+    Mass {
+        /// Half-width of the window, px.
+        radius: f32,
+    },
+    /// The largest probability, `max_l p(l)`.
+    Peak,
+    /// One minus the entropy over its largest value, `1 - H(p) / ln D`.
+    Entropy,
+}
+
+/// [`regress_fused`] and, per pixel, the network's confidence in its estimate by `measure`
+/// (see [`ConfidenceMeasure`]). Computed in the same pass from the same softmax, so the
+/// disparity is bit-identical to [`regress_fused`]'s. Returns `(disparity, confidence)`,
+/// both `[B, H, W]` row-major.
+pub fn regress_confidence(
+    cost: &[f32],
+    dims: [usize; 5],
+    size: [usize; 3],
+    align_corners: bool,
+    prior: Option<&HintPrior>,
+    measure: ConfidenceMeasure,
+) -> (Vec<f32>, Vec<f32>) {
+    let (disp, conf) = regress_rows(cost, dims, size, align_corners, prior, Some(measure));
+    (disp, conf.expect("asked for"))
+}
+
+/// The confidence of one pixel by `measure`: `e` holds `exp(level - max)` of its levels,
+/// `den` their sum and `d` the estimate.
+fn confidence_of(e: &[f32], den: f32, d: f32, measure: ConfidenceMeasure) -> f32 {
+    let c = match measure {
+        ConfidenceMeasure::Mass { radius } => {
+            let lo = (d - radius).ceil().max(0.0) as usize;
+            let hi = ((d + radius).floor().max(0.0) as usize).min(e.len() - 1);
+            e.get(lo..=hi).map_or(0.0, |f| f.iter().sum::<f32>()) / den
+        }
+        // The largest e is exp(0) = 1.
+        ConfidenceMeasure::Peak => 1.0 / den,
+        ConfidenceMeasure::Entropy => {
+            let h: f32 = e
+                .iter()
+                .map(|&v| {
+                    let p = v / den;
+                    if p > 0.0 {
+                        -p * p.ln()
+                    } else {
+                        0.0
+                    }
+                })
+                .sum();
+            1.0 - h / (e.len() as f32).ln()
+        }
+    };
+    c.clamp(0.0, 1.0)
+}
+
+/// The pass behind [`regress_fused`] and [`regress_confidence`]: the confidence only when
+/// `measure` is given.
+fn regress_rows(
+    cost: &[f32],
+    dims: [usize; 5],
+    size: [usize; 3],
+    align_corners: bool,
+    prior: Option<&HintPrior>,
+    measure: Option<ConfidenceMeasure>,
+) -> (Vec<f32>, Option<Vec<f32>>) {
     use rayon::prelude::*;
     let [b, _, d4, h4, w4] = dims;
     let [d, h, w] = size;
@@ -385,29 +459,41 @@ pub fn regress_fused(
     let wt = linear_taps(w4, w, align_corners);
     let plane = h4 * w4;
     let mut out = vec![0f32; b * h * w];
-    out.par_chunks_mut(w).enumerate().for_each_init(
-        || (vec![0f32; d4], vec![0f32; d]),
-        |(coarse, fine), (row, dst)| {
-            let (bi, y) = (row / h, row % h);
-            let (y0, y1, ly) = ht[y];
-            let vol = &cost[bi * d4 * plane..(bi + 1) * d4 * plane];
-            for (x, o) in dst.iter_mut().enumerate() {
-                let (x0, x1, lx) = wt[x];
-                let (num, den, _) = softmax_levels(
-                    vol,
-                    [w4, plane],
-                    (y0, y1, ly),
-                    (x0, x1, lx),
-                    &dt,
-                    prior.map(|p| (p, row * w + x)),
-                    coarse,
-                    fine,
-                );
-                *o = num / den;
-            }
-        },
-    );
-    out
+    let mut conf = measure.map(|_| vec![0f32; b * h * w]);
+    // Rows of the confidence go along with rows of the output (an empty row when not asked).
+    let conf_rows: Vec<&mut [f32]> = match &mut conf {
+        Some(c) => c.chunks_mut(w).collect(),
+        None => (0..b * h).map(|_| <&mut [f32]>::default()).collect(),
+    };
+    out.par_chunks_mut(w)
+        .zip(conf_rows)
+        .enumerate()
+        .for_each_init(
+            || (vec![0f32; d4], vec![0f32; d]),
+            |(coarse, fine), (row, (dst, conf_dst))| {
+                let (bi, y) = (row / h, row % h);
+                let (y0, y1, ly) = ht[y];
+                let vol = &cost[bi * d4 * plane..(bi + 1) * d4 * plane];
+                for (x, o) in dst.iter_mut().enumerate() {
+                    let (x0, x1, lx) = wt[x];
+                    let (num, den, _) = softmax_levels(
+                        vol,
+                        [w4, plane],
+                        (y0, y1, ly),
+                        (x0, x1, lx),
+                        &dt,
+                        prior.map(|p| (p, row * w + x)),
+                        coarse,
+                        fine,
+                    );
+                    *o = num / den;
+                    if let Some(m) = measure {
+                        conf_dst[x] = confidence_of(fine, den, *o, m);
+                    }
+                }
+            },
+        );
+    (out, conf)
 }
 
 /// Gradient of [`regress_fused`] with respect to `cost`, given `grad` (`[B, H, W]`) of its
@@ -543,6 +629,64 @@ mod tests {
             let d: f32 = (via - reference).abs().max().into_scalar::<f32>();
             assert!(d < 1e-4, "regress, align_corners {ac}: max diff {d}");
         }
+    }
+
+    #[test]
+    fn confidence_is_read_off_the_same_softmax_as_the_disparity() {
+        let device = Device::flex();
+        let dims = DIMS;
+        let data = test_cost(0.7);
+        let cost = Tensor::<5>::from_data(TensorData::new(data.clone(), dims), &device);
+        let size = [24, 20, 28];
+        // The reference distribution: the differentiable composition's softmax.
+        let up = upsample_cost(cost, size, true);
+        let prob: Vec<f32> = softmax(up, 1).into_data().to_vec().unwrap();
+        let plane = 20 * 28;
+        let fused = regress_fused(&data, dims, size, true, None);
+        for (measure, name) in [
+            (ConfidenceMeasure::Mass { radius: 1.5 }, "mass 1.5"),
+            (ConfidenceMeasure::Mass { radius: 4.0 }, "mass 4"),
+            (ConfidenceMeasure::Peak, "peak"),
+            (ConfidenceMeasure::Entropy, "entropy"),
+        ] {
+            let (disp, conf) = regress_confidence(&data, dims, size, true, None, measure);
+            assert_eq!(
+                disp, fused,
+                "{name}: the disparity is regress_fused's, bit for bit"
+            );
+            for i in 0..2 * plane {
+                let (b, px) = (i / plane, i % plane);
+                let p: Vec<f32> = (0..24).map(|l| prob[(b * 24 + l) * plane + px]).collect();
+                let want = match measure {
+                    ConfidenceMeasure::Mass { radius } => p
+                        .iter()
+                        .enumerate()
+                        .filter(|(l, _)| (*l as f32 - disp[i]).abs() <= radius)
+                        .map(|(_, v)| v)
+                        .sum::<f32>(),
+                    ConfidenceMeasure::Peak => p.iter().copied().fold(0.0, f32::max),
+                    ConfidenceMeasure::Entropy => {
+                        1.0 + p.iter().map(|&v| v * v.ln()).sum::<f32>() / 24f32.ln()
+                    }
+                };
+                assert!(
+                    (conf[i] - want).abs() < 1e-5,
+                    "{name}, pixel {i}: {} vs {want}",
+                    conf[i]
+                );
+                assert!((0.0..=1.0).contains(&conf[i]));
+            }
+        }
+        // A window wider than the levels holds all the mass.
+        let (_, all) = regress_confidence(
+            &data,
+            dims,
+            size,
+            true,
+            None,
+            ConfidenceMeasure::Mass { radius: 100.0 },
+        );
+        assert!(all.iter().all(|&c| (c - 1.0).abs() < 1e-5));
     }
 
     #[test]
