@@ -640,7 +640,7 @@ mod tests {
         let size = [24, 20, 28];
         // The reference distribution: the differentiable composition's softmax.
         let up = upsample_cost(cost, size, true);
-        let prob: Vec<f32> = softmax(up, 1).into_data().to_vec().unwrap();
+        let prob: Vec<f32> = softmax(up, 1).into_data().try_to_vec::<f32>().unwrap();
         let plane = 20 * 28;
         let fused = regress_fused(&data, dims, size, true, None);
         for (measure, name) in [

@@ -1,0 +1,36 @@
+"""guided-stereo: deep stereo matching (PSMNet) with sparse depth guidance, in Rust.
+
+Images are H x W x 3 uint8 RGB arrays; disparity, confidence and hints are H x W float32
+arrays in pixels of the left view (a hint of 0 or NaN is no hint)::
+
+    import guided_stereo as gs
+    model = gs.StereoModel.kitti2015()
+    disparity = model.predict(left, right)
+    disparity, confidence = model.predict_with_confidence(left, right, hints=hints)
+    xyz, rgb, conf = gs.point_cloud(disparity, left, gs.Calibration.read("calib.txt"), confidence)
+
+Errors raise GuidedStereoError (OSError for files), with the library's message. The GIL is
+released while the network runs.
+"""
+
+from ._native import (
+    Calibration,
+    GuidedStereoError,
+    StereoModel,
+    metrics,
+    point_cloud,
+    read_disparity,
+    read_rgb,
+    sparsification_curve,
+)
+
+__all__ = [
+    "Calibration",
+    "GuidedStereoError",
+    "StereoModel",
+    "metrics",
+    "point_cloud",
+    "read_disparity",
+    "read_rgb",
+    "sparsification_curve",
+]

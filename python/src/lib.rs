@@ -1,0 +1,426 @@
+//! Python bindings of guided-stereo: `guided_stereo.StereoModel` and friends, numpy arrays in
+//! and out, errors as Python exceptions carrying the library's message, and the GIL
+//! released while the network runs (other Python threads go on).
+//!
+//! Conventions, the library's: images `H x W x 3` `uint8` RGB; disparity, confidence and
+//! hints `H x W` `float32` in pixels of the left view; a hint of 0 or NaN is no hint.
+
+use std::path::PathBuf;
+use std::sync::Mutex;
+
+use guided_stereo::eval::{evaluate, sparsification};
+use guided_stereo::io::calib::Calibration as RustCalibration;
+use guided_stereo::io::pointcloud::point_cloud as rust_point_cloud;
+use guided_stereo::{
+    burn::prelude::Device, Confidence, Disparity, GuidanceConfig, GuidanceMode, HintGuidance,
+    PsmNetConfig, RgbImage, SparseHints, StereoModel as RustModel, WeightsSource,
+};
+use numpy::ndarray::{Array1, Array2};
+use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray2, PyReadonlyArray3};
+use pyo3::create_exception;
+use pyo3::exceptions::{PyException, PyOSError};
+use pyo3::prelude::*;
+
+create_exception!(
+    _native,
+    GuidedStereoError,
+    PyException,
+    "Bad input or a failure of guided-stereo; the message names the file or parameter."
+);
+
+/// The library's error as a Python exception: `OSError` for files that cannot be read or
+/// written, `GuidedStereoError` for the rest, with the library's message either way.
+fn py_err(e: guided_stereo::Error) -> PyErr {
+    match e {
+        guided_stereo::Error::Io { .. } => PyOSError::new_err(e.to_string()),
+        other => GuidedStereoError::new_err(other.to_string()),
+    }
+}
+
+fn invalid(message: String) -> PyErr {
+    GuidedStereoError::new_err(message)
+}
+
+/// An `H x W x 3` uint8 array (any strides) as the library's image; `what` names it in errors.
+fn image_from(a: &PyReadonlyArray3<'_, u8>, what: &str) -> PyResult<RgbImage> {
+    let v = a.as_array();
+    let (h, w, c) = v.dim();
+    if c != 3 {
+        return Err(invalid(format!(
+            "{what}: expected an H x W x 3 RGB array, found shape ({h}, {w}, {c})"
+        )));
+    }
+    let bytes: Vec<u8> = v.iter().copied().collect();
+    RgbImage::from_rgb8(w, h, &bytes).map_err(py_err)
+}
+
+/// An `H x W` float32 array (any strides) as row-major values.
+fn map_from(a: &PyReadonlyArray2<'_, f32>) -> (usize, usize, Vec<f32>) {
+    let v = a.as_array();
+    let (h, w) = v.dim();
+    (w, h, v.iter().copied().collect())
+}
+
+fn to_2d(py: Python<'_>, w: usize, h: usize, data: Vec<f32>) -> Bound<'_, PyArray2<f32>> {
+    Array2::from_shape_vec((h, w), data)
+        .expect("h * w values")
+        .into_pyarray(py)
+}
+
+/// The guidance mode named `name` (none, gsm, expand, f, fs).
+fn mode_from(name: &str) -> PyResult<GuidanceMode> {
+    name.parse::<GuidanceMode>().map_err(|_| {
+        invalid(format!(
+            "guidance '{name}': expected none, gsm, expand, f or fs"
+        ))
+    })
+}
+
+/// A PSMNet with its weights, ready to predict disparity from a rectified stereo pair (and
+/// sparse hints). Load one with `StereoModel.kitti2015()`, `StereoModel.guided()` or
+/// `StereoModel.load(path)`.
+#[pyclass(module = "guided_stereo")]
+struct StereoModel {
+    // predict takes &self, but one forward at a time keeps the memory one forward needs.
+    model: Mutex<RustModel>,
+}
+
+impl StereoModel {
+    fn from(source: WeightsSource<'_>) -> PyResult<Self> {
+        guided_stereo::device::configure_cpu_threads();
+        let model =
+            RustModel::load(&PsmNetConfig::new(), source, &Device::flex()).map_err(py_err)?;
+        Ok(Self {
+            model: Mutex::new(model),
+        })
+    }
+
+    /// Runs the network (the GIL released) and returns (disparity, confidence) values.
+    fn run(
+        &self,
+        py: Python<'_>,
+        left: PyReadonlyArray3<'_, u8>,
+        right: PyReadonlyArray3<'_, u8>,
+        hints: Option<PyReadonlyArray2<'_, f32>>,
+        guidance: Option<&str>,
+        confidence: bool,
+    ) -> PyResult<(usize, usize, Vec<f32>, Option<Vec<f32>>)> {
+        let (l, r) = (image_from(&left, "left")?, image_from(&right, "right")?);
+        let hints = hints
+            .map(|h| {
+                let (w, h, mut data) = map_from(&h);
+                // NaN = no hint, as the library's readers mark it.
+                for d in &mut data {
+                    if d.is_nan() {
+                        *d = 0.0;
+                    }
+                }
+                SparseHints {
+                    width: w,
+                    height: h,
+                    data,
+                }
+            })
+            .map(|h| {
+                h.check_size(l.width, l.height)
+                    .map_err(|e| invalid(format!("hints: {e}")))?;
+                Ok::<_, PyErr>(h)
+            })
+            .transpose()?;
+        let mode = guidance.map(mode_from).transpose()?;
+        if hints.is_none() && mode.is_some_and(|m| m != GuidanceMode::None) {
+            return Err(invalid(format!(
+                "guidance '{}' needs hints",
+                guidance.unwrap_or_default()
+            )));
+        }
+        let model = self.model.lock().expect("a forward panicked before");
+        let guidance = match (&hints, mode) {
+            (None, _) => None,
+            (Some(_), None) => Some(model.guidance(model.default_guidance(GuidanceConfig::new()))),
+            (Some(_), Some(m)) => Some(model.guidance(GuidanceConfig::new().with_mode(m))),
+        }
+        .transpose()
+        .map_err(py_err)?;
+        let (w, h) = (l.width, l.height);
+        py.detach(|| {
+            let guided = hints
+                .as_ref()
+                .zip(guidance.as_ref())
+                .map(|(h, g)| HintGuidance {
+                    hints: h,
+                    guidance: g,
+                });
+            if confidence {
+                let p = model.predict_confident(&l, &r, guided)?;
+                Ok((w, h, p.disparity.data, Some(p.confidence.data)))
+            } else {
+                let d = match guided {
+                    Some(g) => model.predict_guided(&l, &r, g.hints, g.guidance)?,
+                    None => model.predict(&l, &r)?,
+                };
+                Ok((w, h, d.data, None))
+            }
+        })
+        .map_err(py_err)
+    }
+}
+
+#[pymethods]
+impl StereoModel {
+    /// The official PSMNet KITTI 2015 weights (embedded): no guidance.
+    #[staticmethod]
+    fn kitti2015() -> PyResult<Self> {
+        Self::from(WeightsSource::Kitti2015)
+    }
+
+    /// The recommended guided checkpoint (embedded): with hints, it runs the guidance it was
+    /// trained with.
+    #[staticmethod]
+    fn guided() -> PyResult<Self> {
+        Self::from(WeightsSource::Guided)
+    }
+
+    /// Weights from a file: burn safetensors, a training checkpoint's model.bpk, or an
+    /// official PyTorch checkpoint (.tar / .pth, read without executing code from it).
+    #[staticmethod]
+    fn load(path: PathBuf) -> PyResult<Self> {
+        Self::from(WeightsSource::File(&path))
+    }
+
+    /// Disparity of the left view, `H x W` float32, from `left` and `right` (`H x W x 3`
+    /// uint8 RGB). `hints`: `H x W` float32 disparities, 0 or NaN where there is none.
+    /// `guidance`: none, gsm, expand, f or fs (default with hints: what the weights
+    /// recorded, else fs).
+    #[pyo3(signature = (left, right, hints=None, guidance=None))]
+    fn predict<'py>(
+        &self,
+        py: Python<'py>,
+        left: PyReadonlyArray3<'py, u8>,
+        right: PyReadonlyArray3<'py, u8>,
+        hints: Option<PyReadonlyArray2<'py, f32>>,
+        guidance: Option<&str>,
+    ) -> PyResult<Bound<'py, PyArray2<f32>>> {
+        let (w, h, disp, _) = self.run(py, left, right, hints, guidance, false)?;
+        Ok(to_2d(py, w, h, disp))
+    }
+
+    /// `(disparity, confidence)`, both `H x W` float32, as `predict`; the confidence (0..1)
+    /// is the network's probability mass within 4 px of its estimate.
+    #[pyo3(signature = (left, right, hints=None, guidance=None))]
+    fn predict_with_confidence<'py>(
+        &self,
+        py: Python<'py>,
+        left: PyReadonlyArray3<'py, u8>,
+        right: PyReadonlyArray3<'py, u8>,
+        hints: Option<PyReadonlyArray2<'py, f32>>,
+        guidance: Option<&str>,
+    ) -> PyResult<(Bound<'py, PyArray2<f32>>, Bound<'py, PyArray2<f32>>)> {
+        let (w, h, disp, conf) = self.run(py, left, right, hints, guidance, true)?;
+        Ok((
+            to_2d(py, w, h, disp),
+            to_2d(py, w, h, conf.expect("asked for")),
+        ))
+    }
+
+    /// The guidance these weights were trained with, as a dict (None for unguided weights).
+    fn trained_guidance<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyAny>>> {
+        let model = self.model.lock().expect("a forward panicked before");
+        model
+            .trained_guidance
+            .as_ref()
+            .map(|g| {
+                let json = serde_json::to_string(g).expect("serialisable");
+                py.import("json")?.call_method1("loads", (json,))
+            })
+            .transpose()
+    }
+}
+
+/// The geometry of a rectified pair: focal length and principal point in pixels, baseline
+/// (depth comes out in its unit) and `doffs` (`Z = f B / (d + doffs)`). `Calibration.read`
+/// takes Middlebury calib.txt, KITTI calib_cam_to_cam.txt, OpenCV / ROS YAML or JSON.
+#[pyclass(module = "guided_stereo", frozen)]
+#[derive(Clone)]
+struct Calibration {
+    inner: RustCalibration,
+}
+
+#[pymethods]
+impl Calibration {
+    #[new]
+    #[pyo3(signature = (focal, baseline, cx, cy, doffs=0.0))]
+    fn new(focal: f64, baseline: f64, cx: f64, cy: f64, doffs: f64) -> PyResult<Self> {
+        let inner = RustCalibration {
+            focal,
+            cx,
+            cy,
+            baseline,
+            doffs,
+            unit: None,
+            format: "Python",
+        };
+        inner.validate().map_err(invalid)?;
+        Ok(Self { inner })
+    }
+
+    /// Reads a calibration file, its format detected by content.
+    #[staticmethod]
+    fn read(path: PathBuf) -> PyResult<Self> {
+        Ok(Self {
+            inner: RustCalibration::read(&path).map_err(py_err)?,
+        })
+    }
+
+    #[getter]
+    fn focal(&self) -> f64 {
+        self.inner.focal
+    }
+    #[getter]
+    fn baseline(&self) -> f64 {
+        self.inner.baseline
+    }
+    #[getter]
+    fn cx(&self) -> f64 {
+        self.inner.cx
+    }
+    #[getter]
+    fn cy(&self) -> f64 {
+        self.inner.cy
+    }
+    #[getter]
+    fn doffs(&self) -> f64 {
+        self.inner.doffs
+    }
+    /// The unit of the baseline as the file states it ("mm", "m"), or None.
+    #[getter]
+    fn unit(&self) -> Option<&'static str> {
+        self.inner.unit
+    }
+
+    fn __repr__(&self) -> String {
+        let c = &self.inner;
+        format!(
+            "Calibration(focal={}, baseline={}, cx={}, cy={}, doffs={})",
+            c.focal, c.baseline, c.cx, c.cy, c.doffs
+        )
+    }
+}
+
+/// The coloured point cloud of a disparity map: `(xyz, rgb, confidence)` with `xyz` `N x 3`
+/// float32 (left camera frame, X right, Y down, Z forward, the baseline's unit), `rgb` `N x 3`
+/// uint8 from `left`, and `confidence` `N` float32 when a confidence map is given (else
+/// None), for the pixels with a valid disparity and depth at most `max_depth`.
+#[pyfunction]
+#[pyo3(signature = (disparity, left, calibration, confidence=None, max_depth=None))]
+#[allow(clippy::type_complexity)]
+fn point_cloud<'py>(
+    py: Python<'py>,
+    disparity: PyReadonlyArray2<'py, f32>,
+    left: PyReadonlyArray3<'py, u8>,
+    calibration: &Calibration,
+    confidence: Option<PyReadonlyArray2<'py, f32>>,
+    max_depth: Option<f64>,
+) -> PyResult<(
+    Bound<'py, PyArray2<f32>>,
+    Bound<'py, PyArray2<u8>>,
+    Option<Bound<'py, PyArray1<f32>>>,
+)> {
+    let (w, h, data) = map_from(&disparity);
+    let disp = Disparity::new(w, h, data).map_err(py_err)?;
+    let img = image_from(&left, "left")?;
+    let conf = confidence
+        .map(|c| {
+            let (w, h, data) = map_from(&c);
+            Confidence::new(w, h, data).map_err(py_err)
+        })
+        .transpose()?;
+    let points = rust_point_cloud(&disp, conf.as_ref(), &img, &calibration.inner, max_depth)
+        .map_err(py_err)?;
+    let n = points.len();
+    let xyz: Vec<f32> = points.iter().flat_map(|p| p.xyz).collect();
+    let rgb: Vec<u8> = points.iter().flat_map(|p| p.rgb).collect();
+    let c = conf.map(|_| {
+        Array1::from_vec(points.iter().map(|p| p.confidence.unwrap_or(0.0)).collect())
+            .into_pyarray(py)
+    });
+    Ok((
+        Array2::from_shape_vec((n, 3), xyz)
+            .expect("3 per point")
+            .into_pyarray(py),
+        Array2::from_shape_vec((n, 3), rgb)
+            .expect("3 per point")
+            .into_pyarray(py),
+        c,
+    ))
+}
+
+/// Reads an image file (PNG) as an `H x W x 3` uint8 RGB array, as the command line does.
+#[pyfunction]
+fn read_rgb(py: Python<'_>, path: PathBuf) -> PyResult<Bound<'_, numpy::PyArray3<u8>>> {
+    let img = guided_stereo::read_rgb(&path).map_err(py_err)?;
+    Ok(
+        numpy::ndarray::Array3::from_shape_vec((img.height, img.width, 3), img.to_rgb8())
+            .expect("3 per pixel")
+            .into_pyarray(py),
+    )
+}
+
+/// Reads a disparity map (KITTI 16-bit PNG, d * 256, or PFM) as `H x W` float32, NaN where
+/// invalid.
+#[pyfunction]
+fn read_disparity(py: Python<'_>, path: PathBuf) -> PyResult<Bound<'_, PyArray2<f32>>> {
+    let d = Disparity::read(&path).map_err(py_err)?;
+    Ok(to_2d(py, d.width, d.height, d.data))
+}
+
+/// Scores a disparity map against ground truth (NaN / 0 invalid): a dict with epe, bad1 ..
+/// bad5, d1 and valid_px, as `guided-stereo eval --json`.
+#[pyfunction]
+fn metrics<'py>(
+    py: Python<'py>,
+    disparity: PyReadonlyArray2<'py, f32>,
+    ground_truth: PyReadonlyArray2<'py, f32>,
+) -> PyResult<Bound<'py, PyAny>> {
+    let (w, h, d) = map_from(&disparity);
+    let (gw, gh, g) = map_from(&ground_truth);
+    let pred = Disparity::new(w, h, d).map_err(py_err)?;
+    let gt = Disparity::new(gw, gh, g).map_err(py_err)?;
+    let m = evaluate(&pred, &gt, None).map_err(py_err)?;
+    py.import("json")?
+        .call_method1("loads", (serde_json::to_string(&m).expect("serialisable"),))
+}
+
+/// The sparsification curve of a confidence map against ground truth: a dict with kept,
+/// epe, oracle, auc, oracle_auc, half_ratio and pixels (20 steps), as `eval --json`.
+#[pyfunction]
+fn sparsification_curve<'py>(
+    py: Python<'py>,
+    disparity: PyReadonlyArray2<'py, f32>,
+    confidence: PyReadonlyArray2<'py, f32>,
+    ground_truth: PyReadonlyArray2<'py, f32>,
+) -> PyResult<Bound<'py, PyAny>> {
+    let (w, h, d) = map_from(&disparity);
+    let (cw, ch, c) = map_from(&confidence);
+    let (gw, gh, g) = map_from(&ground_truth);
+    let pred = Disparity::new(w, h, d).map_err(py_err)?;
+    let conf = Confidence::new(cw, ch, c).map_err(py_err)?;
+    let gt = Disparity::new(gw, gh, g).map_err(py_err)?;
+    let s = sparsification(&pred, &conf, &gt, 20).map_err(py_err)?;
+    py.import("json")?
+        .call_method1("loads", (serde_json::to_string(&s).expect("serialisable"),))
+}
+
+/// The extension module behind the `guided_stereo` package.
+#[pymodule]
+fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<StereoModel>()?;
+    m.add_class::<Calibration>()?;
+    m.add_function(wrap_pyfunction!(point_cloud, m)?)?;
+    m.add_function(wrap_pyfunction!(read_rgb, m)?)?;
+    m.add_function(wrap_pyfunction!(read_disparity, m)?)?;
+    m.add_function(wrap_pyfunction!(metrics, m)?)?;
+    m.add_function(wrap_pyfunction!(sparsification_curve, m)?)?;
+    m.add("GuidedStereoError", m.py().get_type::<GuidedStereoError>())?;
+    Ok(())
+}

@@ -1,0 +1,156 @@
+"""The Python package against the command line on the bundled pair: the same disparity,
+confidence and point cloud; errors as exceptions with the library's message; the GIL
+released during inference.
+
+The command line is `target/release/guided-stereo` (or $GUIDED_STEREO_BIN): build it first
+with `cargo build --release`.
+"""
+
+import os
+import subprocess
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import guided_stereo as gs
+
+ROOT = Path(__file__).resolve().parents[2]
+DATA = ROOT / "data" / "motorcycle"
+BIN = Path(os.environ.get("GUIDED_STEREO_BIN", ROOT / "target" / "release" / "guided-stereo"))
+
+
+def cli(*args):
+    assert BIN.is_file(), f"{BIN}: build the command line first (cargo build --release)"
+    out = subprocess.run([str(BIN), *map(str, args)], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    return out.stdout
+
+
+def read_pfm(path):
+    """A little-endian grey PFM as the CLI writes it (rows bottom to top)."""
+    data = Path(path).read_bytes()
+    magic, size, scale, rest = data.split(b"\n", 3)
+    assert magic == b"Pf" and float(scale) < 0
+    w, h = map(int, size.split())
+    return np.frombuffer(rest[: 4 * w * h], dtype="<f4").reshape(h, w)[::-1]
+
+
+def write_pfm(path, values):
+    h, w = values.shape
+    body = np.ascontiguousarray(values[::-1], dtype="<f4").tobytes()
+    Path(path).write_bytes(f"Pf\n{w} {h}\n-1.0\n".encode() + body)
+
+
+def read_ply(path):
+    """The CLI's binary PLY: x y z float, red green blue uchar, confidence float."""
+    data = Path(path).read_bytes()
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    header = data[:end].decode()
+    assert "property float confidence" in header
+    n = int(header.split("element vertex ")[1].split()[0])
+    dt = np.dtype([("xyz", "<f4", 3), ("rgb", "u1", 3), ("confidence", "<f4")])
+    return np.frombuffer(data[end:], dtype=dt, count=n)
+
+
+@pytest.fixture(scope="module")
+def pair():
+    return gs.read_rgb(DATA / "left.png"), gs.read_rgb(DATA / "right.png")
+
+
+@pytest.fixture(scope="module")
+def kitti():
+    return gs.StereoModel.kitti2015()
+
+
+def test_disparity_confidence_and_points_equal_the_command_line(tmp_path, pair, kitti):
+    left, right = pair
+    assert left.shape == (500, 741, 3) and left.dtype == np.uint8
+    pfm, conf, ply = tmp_path / "d.pfm", tmp_path / "c.pfm", tmp_path / "p.ply"
+    calib = DATA / "calib.json"
+    cli("infer", "--left", DATA / "left.png", "--right", DATA / "right.png", "--pfm", pfm,
+        "--confidence", conf, "--ply", ply, "--calib", calib)
+    disparity, confidence = kitti.predict_with_confidence(left, right)
+    assert disparity.shape == (500, 741) and disparity.dtype == np.float32
+    np.testing.assert_array_equal(disparity, read_pfm(pfm))
+    np.testing.assert_array_equal(confidence, read_pfm(conf))
+    assert confidence.min() >= 0 and confidence.max() <= 1
+    # predict gives the same disparity without the confidence.
+    np.testing.assert_array_equal(kitti.predict(left, right), disparity)
+    # The point cloud, from the same disparity and calibration.
+    xyz, rgb, c = gs.point_cloud(disparity, left, gs.Calibration.read(calib), confidence)
+    points = read_ply(ply)
+    assert len(points) == len(xyz) > 100_000
+    np.testing.assert_array_equal(points["xyz"], xyz)
+    np.testing.assert_array_equal(points["rgb"], rgb)
+    np.testing.assert_array_equal(points["confidence"], c)
+    # The scores the command line prints.
+    gt = gs.read_disparity(DATA / "disp_gt.png")
+    m = gs.metrics(disparity, gt)
+    assert abs(m["epe"] - 1.7993) < 1e-4 and m["valid_px"] == 343274
+    s = gs.sparsification_curve(disparity, confidence, gt)
+    assert len(s["kept"]) == 20 and s["oracle_auc"] < s["auc"] < m["epe"]
+
+
+def test_guided_prediction_with_hints_equals_the_command_line(tmp_path, pair):
+    left, right = pair
+    gt = gs.read_disparity(DATA / "disp_gt.png")
+    rng = np.random.default_rng(0)
+    hints = np.where((rng.random(gt.shape) < 0.05) & np.isfinite(gt), gt, 0).astype(np.float32)
+    write_pfm(tmp_path / "hints.pfm", hints)
+    pfm = tmp_path / "g.pfm"
+    cli("infer", "--left", DATA / "left.png", "--right", DATA / "right.png", "--weights",
+        "guided", "--hints", tmp_path / "hints.pfm", "--pfm", pfm)
+    guided = gs.StereoModel.guided()
+    assert guided.trained_guidance()["prior_logit"] > 0
+    # NaN is no hint, as 0 is.
+    with_nan = np.where(hints > 0, hints, np.nan).astype(np.float32)
+    disparity = guided.predict(left, right, hints=with_nan)
+    np.testing.assert_array_equal(disparity, read_pfm(pfm))
+    assert gs.metrics(disparity, gt)["epe"] < 0.6 * gs.metrics(guided.predict(left, right), gt)["epe"]
+
+
+def test_bad_input_raises_with_the_library_message(pair, kitti, tmp_path):
+    left, right = pair
+    with pytest.raises(gs.GuidedStereoError, match="stereo pair.*741x500.*740x500"):
+        kitti.predict(left, right[:, :740])
+    with pytest.raises(gs.GuidedStereoError, match=r"H x W x 3.*\(500, 741, 4\)"):
+        kitti.predict(np.zeros((500, 741, 4), np.uint8), right)
+    with pytest.raises(TypeError):
+        kitti.predict(left.astype(np.float32), right)
+    with pytest.raises(gs.GuidedStereoError, match="hints"):
+        kitti.predict(left, right, hints=np.zeros((10, 10), np.float32))
+    with pytest.raises(gs.GuidedStereoError, match="expected none, gsm, expand, f or fs"):
+        kitti.predict(left, right, hints=np.zeros((500, 741), np.float32), guidance="sideways")
+    bad = np.zeros((500, 741), np.float32)
+    bad[3, 7] = -5
+    with pytest.raises(gs.GuidedStereoError, match=r"\(7, 3\)"):
+        kitti.predict(left, right, hints=bad)
+    with pytest.raises(gs.GuidedStereoError, match="too small"):
+        kitti.predict(left[:64, :64], right[:64, :64])
+    with pytest.raises(OSError, match="missing.safetensors"):
+        gs.StereoModel.load(tmp_path / "missing.safetensors")
+    with pytest.raises(gs.GuidedStereoError, match="baseline"):
+        gs.Calibration(focal=100.0, baseline=0.0, cx=1.0, cy=1.0)
+    (tmp_path / "calib.txt").write_text("nothing here\n")
+    with pytest.raises(gs.GuidedStereoError, match="calib.txt.*not a calibration"):
+        gs.Calibration.read(tmp_path / "calib.txt")
+
+
+def test_the_gil_is_released_while_the_network_runs(pair, kitti):
+    left, right = pair
+    # A crop as numpy views (not contiguous): the strides are honoured.
+    view_l, view_r = left[150:406, 300:556], right[150:406, 300:556]
+    assert not view_l.flags["C_CONTIGUOUS"]
+    result = {}
+    worker = threading.Thread(target=lambda: result.update(d=kitti.predict(view_l, view_r)))
+    ticks = 0
+    worker.start()
+    while worker.is_alive():
+        ticks += 1
+    worker.join()
+    # Holding the GIL, the network would have stopped this loop for the whole forward.
+    assert ticks > 100_000, ticks
+    contiguous = kitti.predict(np.ascontiguousarray(view_l), np.ascontiguousarray(view_r))
+    np.testing.assert_array_equal(result["d"], contiguous)
