@@ -15,10 +15,12 @@ fn main() -> guided_stereo::Result<()> {
     let model = StereoModel::kitti2015(&Device::flex())?;
     let (left, right) = read_pair(l.as_ref(), r.as_ref())?;
     let disp = model.predict(&left, &right)?;
+    // Turbo on the robust default range, with a colour bar in pixels of disparity.
     disp.write_color(
         out.as_ref(),
         guided_stereo::io::colormap::Colormap::Turbo,
         None,
+        Some(guided_stereo::io::legend::LegendScale::Disparity),
     )?;
     println!("{}x{} disparity written to {out}", disp.width, disp.height);
     Ok(())

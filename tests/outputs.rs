@@ -60,7 +60,7 @@ fn infer_writes_the_point_cloud_of_its_disparity_with_the_calibration_and_overri
             pfm.to_str().unwrap(),
         ])
         .args(["--color", color.to_str().unwrap(), "--colormap", "gray"])
-        .args(["--color-range", "20:60"])
+        .args(["--color-range", "20:60", "--legend"])
         .args(["--confidence", conf.to_str().unwrap()])
         .output()
         .unwrap();
@@ -74,6 +74,15 @@ fn infer_writes_the_point_cloud_of_its_disparity_with_the_calibration_and_overri
     assert_eq!(conf.data.len(), disp.data.len());
     // The picture: grey levels of the disparity on the given range, clamped.
     let grey = image::open(&color).unwrap().to_rgb8();
+    // --legend: a 30-row colour bar under the picture (ticks in metres: the calibration
+    // has a baseline in mm), grey from black to white along it.
+    assert_eq!((grey.width(), grey.height()), (256, 256 + 30));
+    let bar = |x: u32| grey.get_pixel(x, 256 + 9)[0];
+    assert!(
+        bar(4) == 0 && bar(60) < bar(120) && bar(120) < bar(200),
+        "{}",
+        bar(120)
+    );
     for (i, &d) in disp.data.iter().enumerate().step_by(97) {
         let want = (((d - 20.0) / 40.0).clamp(0.0, 1.0) * 255.0).round() as u8;
         assert_eq!(grey.as_raw()[3 * i], want, "pixel {i}: d {d}");

@@ -61,7 +61,18 @@ fn map_from(a: &PyReadonlyArray2<'_, f32>) -> (usize, usize, Vec<f32>) {
     (w, h, v.iter().copied().collect())
 }
 
-fn to_2d(py: Python<'_>, w: usize, h: usize, data: Vec<f32>) -> Bound<'_, PyArray2<f32>> {
+/// An `H x W` float32 numpy array.
+type Map<'py> = Bound<'py, PyArray2<f32>>;
+
+/// What one forward gives: the size, the disparity and the confidence when asked for.
+struct Output {
+    width: usize,
+    height: usize,
+    disparity: Vec<f32>,
+    confidence: Option<Vec<f32>>,
+}
+
+fn to_2d(py: Python<'_>, w: usize, h: usize, data: Vec<f32>) -> Map<'_> {
     Array2::from_shape_vec((h, w), data)
         .expect("h * w values")
         .into_pyarray(py)
@@ -104,7 +115,7 @@ impl StereoModel {
         hints: Option<PyReadonlyArray2<'_, f32>>,
         guidance: Option<&str>,
         confidence: bool,
-    ) -> PyResult<(usize, usize, Vec<f32>, Option<Vec<f32>>)> {
+    ) -> PyResult<Output> {
         let (l, r) = (image_from(&left, "left")?, image_from(&right, "right")?);
         let hints = hints
             .map(|h| {
@@ -151,16 +162,22 @@ impl StereoModel {
                     hints: h,
                     guidance: g,
                 });
-            if confidence {
+            let (disparity, confidence) = if confidence {
                 let p = model.predict_confident(&l, &r, guided)?;
-                Ok((w, h, p.disparity.data, Some(p.confidence.data)))
+                (p.disparity.data, Some(p.confidence.data))
             } else {
                 let d = match guided {
                     Some(g) => model.predict_guided(&l, &r, g.hints, g.guidance)?,
                     None => model.predict(&l, &r)?,
                 };
-                Ok((w, h, d.data, None))
-            }
+                (d.data, None)
+            };
+            Ok(Output {
+                width: w,
+                height: h,
+                disparity,
+                confidence,
+            })
         })
         .map_err(py_err)
     }
@@ -200,9 +217,9 @@ impl StereoModel {
         right: PyReadonlyArray3<'py, u8>,
         hints: Option<PyReadonlyArray2<'py, f32>>,
         guidance: Option<&str>,
-    ) -> PyResult<Bound<'py, PyArray2<f32>>> {
-        let (w, h, disp, _) = self.run(py, left, right, hints, guidance, false)?;
-        Ok(to_2d(py, w, h, disp))
+    ) -> PyResult<Map<'py>> {
+        let o = self.run(py, left, right, hints, guidance, false)?;
+        Ok(to_2d(py, o.width, o.height, o.disparity))
     }
 
     /// `(disparity, confidence)`, both `H x W` float32, as `predict`; the confidence (0..1)
@@ -215,11 +232,12 @@ impl StereoModel {
         right: PyReadonlyArray3<'py, u8>,
         hints: Option<PyReadonlyArray2<'py, f32>>,
         guidance: Option<&str>,
-    ) -> PyResult<(Bound<'py, PyArray2<f32>>, Bound<'py, PyArray2<f32>>)> {
-        let (w, h, disp, conf) = self.run(py, left, right, hints, guidance, true)?;
+    ) -> PyResult<(Map<'py>, Map<'py>)> {
+        let o = self.run(py, left, right, hints, guidance, true)?;
+        let confidence = o.confidence.expect("asked for");
         Ok((
-            to_2d(py, w, h, disp),
-            to_2d(py, w, h, conf.expect("asked for")),
+            to_2d(py, o.width, o.height, o.disparity),
+            to_2d(py, o.width, o.height, confidence),
         ))
     }
 
@@ -369,7 +387,7 @@ fn read_rgb(py: Python<'_>, path: PathBuf) -> PyResult<Bound<'_, numpy::PyArray3
 /// Reads a disparity map (KITTI 16-bit PNG, d * 256, or PFM) as `H x W` float32, NaN where
 /// invalid.
 #[pyfunction]
-fn read_disparity(py: Python<'_>, path: PathBuf) -> PyResult<Bound<'_, PyArray2<f32>>> {
+fn read_disparity(py: Python<'_>, path: PathBuf) -> PyResult<Map<'_>> {
     let d = Disparity::read(&path).map_err(py_err)?;
     Ok(to_2d(py, d.width, d.height, d.data))
 }

@@ -91,6 +91,11 @@ pub(crate) struct OutputArgs {
     /// 99th percentile of the picture's values, kitti 0 to the largest).
     #[arg(long, requires = "color")]
     pub(crate) color_range: Option<ColorRange>,
+    /// Add a colour bar under the --color picture, labelled in depth (metres when the
+    /// calibration's baseline is in mm or m) with --calib or --focal and --baseline, else in
+    /// pixels of disparity.
+    #[arg(long, requires = "color")]
+    pub(crate) legend: bool,
     /// Depth map (PFM float in the unit of the baseline, or 16-bit PNG in --depth-scale
     /// units); needs --calib, or --focal and --baseline.
     #[arg(long)]

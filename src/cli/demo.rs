@@ -15,6 +15,7 @@ use crate::guidance::{GuidanceConfig, SparseHints};
 use crate::io::calib::Calibration;
 use crate::io::colormap::{ColorRange, Colormap};
 use crate::io::image::decode_rgb;
+use crate::io::legend::LegendScale;
 use crate::io::pointcloud::{point_cloud, write_ply};
 use crate::{evaluate, Backend, Disparity, PsmNetConfig, StereoModel, WeightsSource};
 
@@ -61,11 +62,13 @@ pub(crate) fn demo(a: DemoArgs) -> Result<()> {
     let png = a.out_dir.join("motorcycle_disparity.png");
     // One colour scale for every picture, the ground truth's: they compare at a glance.
     let range = ColorRange::of(&gt.data, Colormap::Turbo);
-    disp.write_color(&color, Colormap::Turbo, range)?;
-    disp.write_kitti_png(&png)?;
-    // The point cloud with the pair's own calibration (embedded, read like a user's file).
+    // The pair's own calibration (embedded, read like a user's file): the pictures' colour
+    // bar in metres, the point cloud.
     let cal =
         Calibration::parse(DEMO_CALIB).map_err(|e| anyhow::anyhow!("embedded calib.json: {e}"))?;
+    let legend = LegendScale::depth(&cal);
+    disp.write_color(&color, Colormap::Turbo, range, Some(legend))?;
+    disp.write_kitti_png(&png)?;
     let ply = a.out_dir.join("motorcycle_points.ply");
     let points = point_cloud(disp, Some(conf), &l, &cal, None)?;
     write_ply(&ply, &points)?;
@@ -144,7 +147,7 @@ pub(crate) fn demo(a: DemoArgs) -> Result<()> {
             let m = evaluate(d, &gt, None)?;
             let color = a.out_dir.join(format!("motorcycle_{name}_color.png"));
             let png = a.out_dir.join(format!("motorcycle_{name}.png"));
-            d.write_color(&color, Colormap::Turbo, range)?;
+            d.write_color(&color, Colormap::Turbo, range, Some(legend))?;
             d.write_kitti_png(&png)?;
             if !a.json {
                 println!("{name:>9}: {}  [{secs:.2} s] ({what})", metrics_line(&m));

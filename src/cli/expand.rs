@@ -57,7 +57,7 @@ pub(crate) fn expand(a: ExpandArgs) -> Result<()> {
     let map = Disparity::new(fields.width, fields.height, data)?;
     map.write_kitti_png(&a.out)?;
     if let Some(c) = &a.color {
-        map.write_color(c, Colormap::Turbo, None)?;
+        map.write_color(c, Colormap::Turbo, None, None)?;
     }
     let coverage = fields.region_px() as f64 / fields.disp.len() as f64;
     if a.json {

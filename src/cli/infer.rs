@@ -13,6 +13,7 @@ use crate::inference::confidence::{check_min_confidence, confidence_filter};
 use crate::inference::lr_check::{check_threshold, left_right_check};
 use crate::inference::HintGuidance;
 use crate::io::calib::Calibration;
+use crate::io::legend::LegendScale;
 use crate::io::pointcloud::{point_cloud, write_ply};
 use crate::{read_pair, Confidence, Disparity, RgbImage};
 
@@ -245,7 +246,13 @@ pub(crate) fn write_outputs(
         match *o {
             Output::Kitti => disp.write_kitti_png(p)?,
             Output::Pfm => disp.write_pfm(p)?,
-            Output::Color => disp.write_color(p, out.colormap, out.color_range)?,
+            Output::Color => {
+                // The legend in depth when the camera is known, else in pixels.
+                let legend = out
+                    .legend
+                    .then(|| cam.map_or(LegendScale::Disparity, LegendScale::depth));
+                disp.write_color(p, out.colormap, out.color_range, legend)?
+            }
             Output::Ply => {
                 let c = cam.with_context(|| needs_camera("--ply"))?;
                 write_ply(p, &point_cloud(disp, confidence, left, c, out.max_depth)?)?;

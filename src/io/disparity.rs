@@ -6,6 +6,7 @@ use std::path::Path;
 use crate::error::{Error, Result};
 use crate::io::atomic::{save_image, write_atomic};
 use crate::io::colormap::{ColorRange, Colormap};
+use crate::io::legend::{add_legend, LegendScale};
 
 /// A disparity map for the left view, in pixels, row-major `H x W`.
 /// Invalid pixels (in ground truth) are `NaN`; predictions are always finite.
@@ -119,14 +120,24 @@ impl Disparity {
     }
 
     /// Writes a colour-mapped PNG with `map`, scaled to `range` (by default the map's own
-    /// range of these values, [`ColorRange::of`]); invalid pixels are black.
-    pub fn write_color(&self, path: &Path, map: Colormap, range: Option<ColorRange>) -> Result<()> {
+    /// range of these values, [`ColorRange::of`]); invalid pixels are black. With a
+    /// `legend`, a colour bar labelled in its scale is added below the picture.
+    pub fn write_color(
+        &self,
+        path: &Path,
+        map: Colormap,
+        range: Option<ColorRange>,
+        legend: Option<LegendScale>,
+    ) -> Result<()> {
         let range = range
             .or_else(|| ColorRange::of(&self.data, map))
             .unwrap_or(ColorRange { min: 0.0, max: 1.0 });
         let rgb = map.paint(&self.data, range);
-        let img =
-            image::RgbImage::from_raw(self.width as u32, self.height as u32, rgb).expect("size");
+        let (rgb, height) = match legend {
+            Some(scale) => add_legend(rgb, self.width, self.height, map, range, scale),
+            None => (rgb, self.height),
+        };
+        let img = image::RgbImage::from_raw(self.width as u32, height as u32, rgb).expect("size");
         save_image(&image::DynamicImage::ImageRgb8(img), path)
     }
 

@@ -9,6 +9,7 @@
 //! - [`calib`]: stereo calibration files (Middlebury, KITTI, OpenCV / ROS YAML, JSON);
 //! - [`pointcloud`]: coloured point clouds as PLY;
 //! - [`colormap`]: Turbo, KITTI and grey pictures on a robust range;
+//! - [`legend`]: the colour bar under a picture, in pixels or metres;
 //! - `atomic`: temporary file + rename for every write;
 //! - [`plot`]: line plots of training curves and density sweeps (feature `plot`).
 
@@ -18,6 +19,7 @@ pub mod colormap;
 pub mod confidence;
 pub mod disparity;
 pub mod image;
+pub mod legend;
 #[cfg(feature = "plot")]
 pub mod plot;
 pub mod pointcloud;
