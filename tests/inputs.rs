@@ -592,3 +592,49 @@ fn inputs_too_large_for_the_memory_run_in_strips_or_stop_with_a_plan() {
     let d = Disparity::read(&pfm).unwrap();
     assert_eq!((d.width, d.height), (741, 500));
 }
+
+#[test]
+fn the_instruction_set_cap_is_checked_and_reported() {
+    let run = |isa: &str| {
+        let out = Command::new(env!("CARGO_BIN_EXE_guided-stereo"))
+            .env(guided_stereo::ISA_VAR, isa)
+            .args([
+                "bench",
+                "--no-forward",
+                "--gemm",
+                "64",
+                "--runs",
+                "1",
+                "--json",
+            ])
+            .output()
+            .unwrap();
+        (
+            out.status.success(),
+            String::from_utf8_lossy(&out.stdout).into_owned(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
+    };
+    let (ok, _, e) = run("sse9");
+    assert!(
+        !ok && e.contains("GUIDED_STEREO_ISA") && e.contains("avx512, avx2 or portable"),
+        "{e}"
+    );
+    let (ok, _, e) = run("amx");
+    assert!(!ok && e.contains("no bf16 kernels"), "{e}");
+    // Every set this CPU has can be forced, and the results say which ran.
+    for isa in [
+        guided_stereo::Isa::Portable,
+        guided_stereo::Isa::Avx2,
+        guided_stereo::Isa::Avx512,
+    ] {
+        let (ok, stdout, e) = run(isa.name());
+        if isa <= guided_stereo::Isa::detect() {
+            assert!(ok, "{e}");
+            let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+            assert_eq!(v["isa"], isa.name(), "{v}");
+        } else {
+            assert!(!ok && e.contains("this CPU has only"), "{e}");
+        }
+    }
+}

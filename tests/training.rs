@@ -607,22 +607,30 @@ fn exported(out: &Path, step: u64) -> Vec<u8> {
 
 #[test]
 fn sigkill_at_random_moments_then_resume_ends_with_the_weights_of_an_uninterrupted_run() {
-    // 12 kills (SIGKILL, no chance to save) at seeded random moments: during steps, during
-    // checkpoint writes (a checkpoint every step: model, Adam state, state, `latest`), during
-    // start-up; each time the run resumes from what is on disk.
+    // At least 12 kills (SIGKILL, no chance to save) at seeded random moments: during steps,
+    // during checkpoint writes (a checkpoint every step: model, Adam state, state, `latest`),
+    // during start-up; each time the run resumes from what is on disk. Where the moments fall
+    // depends on the machine's speed: the kills go on until one has hit a checkpoint write
+    // (at most 48), and a run that finishes before that starts again from nothing.
     let (dir, config, _) = tiny_on_disk(20);
     let (a, b) = (dir.path().join("a"), dir.path().join("b"));
     assert!(spawn_train(&config, &a).wait().unwrap().success());
     let started = Instant::now();
     let mut rng = guided_stereo::rng::SplitMix64(11);
-    let (mut kills, mut in_write, mut finished) = (0, 0, false);
-    while kills < 12 {
+    let (mut kills, mut in_write, mut finished, mut restarts) = (0, 0, false, 0);
+    while (kills < 12 || in_write == 0) && kills < 48 {
         let mut child = spawn_train(&config, &b);
         let delay = 150 + rng.next_u64() % 1000;
         std::thread::sleep(Duration::from_millis(delay));
         if child.try_wait().unwrap().is_some() {
             finished = true;
-            break;
+            if kills >= 12 && in_write > 0 {
+                break;
+            }
+            // Finished before a kill hit a write: again, from nothing.
+            std::fs::remove_dir_all(&b).unwrap();
+            (finished, restarts) = (false, restarts + 1);
+            continue;
         }
         child.kill().unwrap();
         child.wait().unwrap();
@@ -644,10 +652,10 @@ fn sigkill_at_random_moments_then_resume_ends_with_the_weights_of_an_uninterrupt
         );
     }
     println!(
-        "{kills} kills ({in_write} during a checkpoint write) in {:?}",
+        "{kills} kills ({in_write} during a checkpoint write, {restarts} fresh starts) in {:?}",
         started.elapsed()
     );
-    assert!(kills >= 10, "only {kills} kills before the run finished");
+    assert!(kills >= 12, "only {kills} kills");
     assert!(in_write >= 1, "no kill hit a checkpoint write");
     let left: Vec<_> = std::fs::read_dir(b.join("checkpoints"))
         .unwrap()

@@ -49,6 +49,11 @@ enum Command {
 pub fn run() -> ExitCode {
     crate::device::configure_cpu_threads();
     let cli = Cli::parse();
+    // A bad GUIDED_STEREO_ISA is refused before anything runs (the kernels read it once).
+    if let Err(e) = crate::kernels::cpu::Isa::from_env() {
+        eprintln!("error: {e}");
+        return ExitCode::FAILURE;
+    }
     let result = match cli.command {
         Command::Infer(a) => infer::infer(a),
         Command::Demo(a) => demo::demo(a),

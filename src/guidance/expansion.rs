@@ -233,7 +233,7 @@ impl<'a> Job<'a> {
             tau,
             // Longer arms than the image are the same arms.
             length: length.min(w.max(h)),
-            isa: Isa::detect(),
+            isa: Isa::current(),
         }
     }
 

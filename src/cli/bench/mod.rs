@@ -57,6 +57,15 @@ pub(crate) struct BenchArgs {
 
 pub(crate) fn bench(a: BenchArgs) -> Result<()> {
     let device = a.device.device()?;
+    // The instruction set the kernels run (GUIDED_STEREO_ISA caps it), in every result.
+    let isa = crate::kernels::cpu::Isa::current().name();
+    if !a.json {
+        println!(
+            "kernels: {isa} (this CPU: {}; {} caps it)",
+            crate::kernels::cpu::Isa::detect().name(),
+            crate::kernels::cpu::ISA_VAR
+        );
+    }
     if !a.no_forward {
         let net = PsmNetConfig::new()
             .with_variant(a.variant)
@@ -67,7 +76,9 @@ pub(crate) fn bench(a: BenchArgs) -> Result<()> {
             net.check_input_size(h, w)?;
             let r = bench_forward(&net, h, w, a.runs, &a.device.to_string());
             if a.json {
-                println!("{}", serde_json::to_string(&r)?);
+                let mut v = serde_json::to_value(&r)?;
+                v["isa"] = json!(isa);
+                println!("{v}");
             } else {
                 println!(
                     "{:?} {}x{} D={} on {} ({} threads): min {:.2} s, median {:.2} s, {:.1} GFLOP -> {:.1} GFLOP/s (min), peak RSS {} MiB, load {:?} -> {:?}",
@@ -96,7 +107,7 @@ pub(crate) fn bench(a: BenchArgs) -> Result<()> {
     if a.conv_ops {
         for r in harness::bench_conv_ops(a.runs) {
             if a.json {
-                println!("{}", json!({"mode": "conv-op", "result": r}));
+                println!("{}", json!({"mode": "conv-op", "isa": isa, "result": r}));
             } else {
                 for (i, name) in ["forward", "dX", "dW"].into_iter().enumerate() {
                     println!(
@@ -119,7 +130,7 @@ pub(crate) fn bench(a: BenchArgs) -> Result<()> {
     if let Some(n) = a.gemm {
         let g = harness::bench_gemm(n, a.runs.max(5), &device);
         if a.json {
-            println!("{}", json!({"mode": "gemm", "result": g}));
+            println!("{}", json!({"mode": "gemm", "isa": isa, "result": g}));
         } else {
             println!(
                 "fp32 GEMM {n}x{n} on {} ({} threads): min {:.3} s, median {:.3} s -> {:.1} GFLOP/s (min), {:.1} (median)",
@@ -131,7 +142,7 @@ pub(crate) fn bench(a: BenchArgs) -> Result<()> {
         let (h, w) = parse_size(&a.size[0])?;
         let t = harness::bench_train_step(h, w, a.max_disp, a.runs)?;
         if a.json {
-            println!("{}", json!({"mode": "train-step", "result": t}));
+            println!("{}", json!({"mode": "train-step", "isa": isa, "result": t}));
         } else {
             println!(
                 "train step {}x{} D={} ({} threads): min {:.2} s, median {:.2} s, peak RSS {} MiB",
@@ -154,7 +165,7 @@ pub(crate) fn bench(a: BenchArgs) -> Result<()> {
             let cfg = GuidanceConfig::new().with_mode(GuidanceMode::Fs);
             let e = harness::bench_expansion(&l, &hints, &cfg, a.runs.max(10))?;
             if a.json {
-                println!("{}", json!({"mode": "expansion", "result": e}));
+                println!("{}", json!({"mode": "expansion", "isa": isa, "result": e}));
             } else {
                 println!(
                     "expansion + 1/4 downsampling {}x{}, {} hints, {} threads: min {:.2} ms, median {:.2} ms (coverage {:.1} %)",
@@ -167,7 +178,10 @@ pub(crate) fn bench(a: BenchArgs) -> Result<()> {
             let guidance = model.guidance(GuidanceConfig::new().with_mode(mode))?;
             let g = harness::bench_guided(&model, &l, &r, &hints, &guidance, a.runs)?;
             if a.json {
-                println!("{}", json!({"mode": "guided-vs-unguided", "result": g}));
+                println!(
+                    "{}",
+                    json!({"mode": "guided-vs-unguided", "isa": isa, "result": g})
+                );
             } else {
                 println!(
                     "guided ({}) vs unguided forward {}x{}, {} threads: ratio min {:.3}, median {:.3} (unguided {:?} s, guided {:?} s); guidance work alone min {:.1} ms = {:.2} % of the unguided forward",

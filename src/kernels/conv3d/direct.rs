@@ -1,4 +1,4 @@
-//! Direct (im2col-free) stride-1 convolution with an AVX-512 micro-kernel: PSMNet's
+//! Direct (im2col-free) stride-1 convolution with an AVX-512 or AVX2 micro-kernel: PSMNet's
 //! full-resolution 3-D convolutions and its stride-1 2-D ones, forward and (as a forward
 //! convolution of the output gradient) the input gradient.
 //!
@@ -16,6 +16,11 @@
 //! 24 accumulators in registers for the whole `ci x taps` reduction. The `Wp - OW` padding
 //! columns of each row are computed too and dropped when the tile is copied out (1.6 % extra
 //! work at PSMNet's 128-wide volume).
+//!
+//! AVX2 has 16 registers of 8 lanes, too few for the 24 x 16-lane accumulators of that tile:
+//! its kernel computes the same 8 x 48 tile as four 4-channel x 24-position sub-tiles (12
+//! accumulators, 3 loads and 4 broadcasts per 12 FMAs), each over the whole `ci x taps`
+//! reduction of its chunk, so packing, tasks and write-out are the same for both.
 
 use super::{Epilogue, Geometry, SharedMut};
 use crate::kernels::cpu::Isa;
@@ -33,10 +38,10 @@ const CI_CHUNK: usize = 8;
 /// Positions per rayon task, roughly: a few rows of the padded grid.
 const TASK_POSITIONS: usize = 512;
 
-/// Whether this CPU runs the direct kernel ([`Isa::Avx512`]); elsewhere callers use
-/// im2col + GEMM.
+/// Whether the direct kernel runs here ([`Isa::current`] AVX2 or wider); elsewhere callers
+/// use im2col + GEMM.
 pub(crate) fn available() -> bool {
-    Isa::detect() >= Isa::Avx512
+    Isa::current() >= Isa::Avx2
 }
 
 /// Whether [`conv3d_forward_direct`] handles `g` (stride 1) on this CPU.
@@ -136,10 +141,12 @@ impl Padded {
 
     /// Output channels `8 * cb ..` of the grid run `start .. start + 48 * blocks` into `tile`
     /// (8 rows of `tile_len`): the taps `shifts`, the block's packed weights `wb`
-    /// (`[ci][tap][8]`), `ci` input channels in chunks of [`CI_CHUNK`].
+    /// (`[ci][tap][8]`), `ci` input channels in chunks of [`CI_CHUNK`], with the micro-kernel
+    /// of `isa` (AVX2 or wider).
     #[allow(clippy::too_many_arguments)]
     fn run_block(
         &self,
+        isa: Isa,
         shifts: &[usize],
         wb: &[f32],
         ci: usize,
@@ -156,28 +163,30 @@ impl Padded {
             shifts.iter().all(|&t| t + reach < self.data.len()),
             "direct: grid bounds"
         );
-        if !available() {
-            unreachable!("the direct convolution needs AVX-512F");
-        }
+        assert!(
+            isa >= Isa::Avx2 && isa <= Isa::detect(),
+            "the direct convolution needs AVX2 + FMA or AVX-512 on this CPU, got {isa:?}"
+        );
         for c0 in (0..ci).step_by(CI_CHUNK) {
             let cc = CI_CHUNK.min(ci - c0);
             for b in 0..blocks {
                 let first = c0 * cstride + start + b * POS_BLOCK;
-                // SAFETY: AVX-512F is available (checked above). The tile reads
+                let (x, w) = (
+                    self.data[first..].as_ptr(),
+                    wb[c0 * taps * CO_BLOCK..].as_ptr(),
+                );
+                let out = tile[b * POS_BLOCK..].as_mut_ptr();
+                // SAFETY: the CPU has the set `isa` names (asserted above: AVX-512F for the
+                // first, AVX2 + FMA for the second). Either kernel reads
                 // `first + shift + cstride * (cc - 1) + 47` at most, inside `data` (asserted
                 // above), weights `(c0 .. c0 + cc) x taps x 8` of `wb` and writes 8 rows of
                 // 48 at `b * 48` in `tile` (both asserted above).
                 unsafe {
-                    tile_8x48(
-                        self.data.as_ptr().add(first),
-                        cstride,
-                        shifts,
-                        cc,
-                        wb.as_ptr().add(c0 * taps * CO_BLOCK),
-                        tile.as_mut_ptr().add(b * POS_BLOCK),
-                        tile_len,
-                        c0 > 0,
-                    );
+                    if isa >= Isa::Avx512 {
+                        tile_8x48(x, cstride, shifts, cc, w, out, tile_len, c0 > 0);
+                    } else {
+                        tile_8x48_avx2(x, cstride, shifts, cc, w, out, tile_len, c0 > 0);
+                    }
                 }
             }
         }
@@ -222,9 +231,20 @@ pub(crate) fn conv3d_forward_direct(
     w: &[f32],
     epi: Option<&Epilogue<'_>>,
 ) -> Vec<f32> {
+    conv3d_forward_direct_with(Isa::current(), g, x, w, epi)
+}
+
+/// [`conv3d_forward_direct`] with the micro-kernel of `isa` (the tests run each one).
+pub(crate) fn conv3d_forward_direct_with(
+    isa: Isa,
+    g: &Geometry,
+    x: &[f32],
+    w: &[f32],
+    epi: Option<&Epilogue<'_>>,
+) -> Vec<f32> {
     assert!(
-        applies(g),
-        "conv3d_forward_direct: stride 1 on an AVX-512 CPU"
+        g.stride == [1; 3] && isa >= Isa::Avx2,
+        "conv3d_forward_direct: stride 1 on an AVX2 or AVX-512 CPU"
     );
     assert_eq!(x.len(), g.n * g.ci * g.in_len(), "conv3d: input size");
     assert_eq!(w.len(), g.co * g.rows(), "conv3d: kernel size");
@@ -258,7 +278,7 @@ pub(crate) fn conv3d_forward_direct(
                 let blocks = (rows * wp).div_ceil(POS_BLOCK);
                 for cb in 0..co_blocks {
                     let wb = &packed[cb * k * CO_BLOCK..(cb + 1) * k * CO_BLOCK];
-                    padded.run_block(&padded.shifts, wb, g.ci, start, blocks, tile, tile_len);
+                    padded.run_block(isa, &padded.shifts, wb, g.ci, start, blocks, tile, tile_len);
                     for j in 0..CO_BLOCK.min(g.co - cb * CO_BLOCK) {
                         let o = cb * CO_BLOCK + j;
                         for r in 0..rows {
@@ -348,7 +368,21 @@ pub(crate) fn conv_transpose3d_direct(
     w: &[f32],
     epi: Option<&Epilogue<'_>>,
 ) -> Vec<f32> {
-    assert!(available(), "conv_transpose3d_direct: AVX-512 CPU");
+    conv_transpose3d_direct_with(Isa::current(), t, x, w, epi)
+}
+
+/// [`conv_transpose3d_direct`] with the micro-kernel of `isa` (the tests run each one).
+pub(crate) fn conv_transpose3d_direct_with(
+    isa: Isa,
+    t: &TransposeGeometry,
+    x: &[f32],
+    w: &[f32],
+    epi: Option<&Epilogue<'_>>,
+) -> Vec<f32> {
+    assert!(
+        isa >= Isa::Avx2,
+        "conv_transpose3d_direct: AVX2 or AVX-512 CPU"
+    );
     let [id_n, ih_n, iw_n] = t.input;
     let [sd, sh, sw] = t.stride;
     let out_dims = t.output();
@@ -445,6 +479,7 @@ pub(crate) fn conv_transpose3d_direct(
                                 }
                                 let wb = &packed[cb * k * CO_BLOCK..(cb + 1) * k * CO_BLOCK];
                                 padded.run_block(
+                                    isa,
                                     &shifts[phase],
                                     wb,
                                     t.ci,
@@ -565,6 +600,82 @@ unsafe fn tile_8x48(
             _mm512_storeu_ps(at, sum);
         }
     }
+}
+
+/// [`tile_8x48`] with AVX2: the same 8 x 48 tile, same contract, as four sub-tiles of 4
+/// output channels x 24 positions (12 accumulators in the 16 ymm registers), each reducing
+/// over every channel and tap of the chunk before the next starts (its inputs are in L1 from
+/// the previous sub-tile).
+///
+/// # Safety
+/// The CPU has AVX2 and FMA; `x`, `w` and `out` are valid for the reads and writes of
+/// [`tile_8x48`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn tile_8x48_avx2(
+    x: *const f32,
+    cstride: usize,
+    shifts: &[usize],
+    ci: usize,
+    w: *const f32,
+    out: *mut f32,
+    ld: usize,
+    accumulate: bool,
+) {
+    use std::arch::x86_64::*;
+    for j0 in [0, 4] {
+        for p0 in [0, 24] {
+            let mut acc = [[_mm256_setzero_ps(); 3]; 4];
+            let mut wk = w.add(j0);
+            for c in 0..ci {
+                let xc = x.add(c * cstride + p0);
+                for &s in shifts {
+                    let a = xc.add(s);
+                    let v = [
+                        _mm256_loadu_ps(a),
+                        _mm256_loadu_ps(a.add(8)),
+                        _mm256_loadu_ps(a.add(16)),
+                    ];
+                    for (j, row) in acc.iter_mut().enumerate() {
+                        let b = _mm256_broadcast_ss(&*wk.add(j));
+                        row[0] = _mm256_fmadd_ps(v[0], b, row[0]);
+                        row[1] = _mm256_fmadd_ps(v[1], b, row[1]);
+                        row[2] = _mm256_fmadd_ps(v[2], b, row[2]);
+                    }
+                    wk = wk.add(CO_BLOCK);
+                }
+            }
+            for (j, row) in acc.iter().enumerate() {
+                let o = out.add((j0 + j) * ld + p0);
+                for (v, &a) in row.iter().enumerate() {
+                    let at = o.add(8 * v);
+                    let sum = if accumulate {
+                        _mm256_add_ps(_mm256_loadu_ps(at), a)
+                    } else {
+                        a
+                    };
+                    _mm256_storeu_ps(at, sum);
+                }
+            }
+        }
+    }
+}
+
+/// Never called: [`available`] is false off x86-64.
+#[cfg(not(target_arch = "x86_64"))]
+#[allow(clippy::too_many_arguments)]
+unsafe fn tile_8x48_avx2(
+    _x: *const f32,
+    _cstride: usize,
+    _shifts: &[usize],
+    _ci: usize,
+    _w: *const f32,
+    _out: *mut f32,
+    _ld: usize,
+    _accumulate: bool,
+) {
+    unreachable!("the direct convolution needs x86-64 AVX2")
 }
 
 /// Never called: [`available`] is false off x86-64.

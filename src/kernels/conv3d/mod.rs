@@ -190,6 +190,7 @@ pub(crate) fn conv_transpose3d_affine(
 mod tests {
     use super::backend::transpose_geometry;
     use super::*;
+    use crate::kernels::cpu::Isa;
     use burn::tensor::Distribution;
 
     /// Max |a - b| relative to max |b|.
@@ -326,8 +327,13 @@ mod tests {
 
     #[test]
     fn direct_kernel_equals_im2col_gemm() {
-        if !direct::available() {
-            eprintln!("skipped: this CPU has no AVX-512F, the direct kernel never runs here");
+        // Every micro-kernel this CPU can run (AVX2, AVX-512), whatever GUIDED_STEREO_ISA says.
+        let isas: Vec<Isa> = Isa::available()
+            .into_iter()
+            .filter(|&i| i >= Isa::Avx2)
+            .collect();
+        if isas.is_empty() {
+            eprintln!("skipped: this CPU has no AVX2, the direct kernel never runs here");
             return;
         }
         let plain = Device::flex();
@@ -352,21 +358,25 @@ mod tests {
             let g = Geometry::of_conv(xs, ws, &options).unwrap();
             let values = |t: &Tensor<5>| t.to_data().try_into_vec::<f32>().unwrap();
             let (xv, wv) = (values(&x), values(&w));
-            let (a, b) = (
-                conv3d_forward_direct(&g, &xv, &wv, None),
-                conv3d_forward(&g, &xv, &wv),
-            );
-            assert_eq!(a.len(), b.len());
+            let b = conv3d_forward(&g, &xv, &wv);
             let scale = b.iter().fold(0f32, |m, v| m.max(v.abs()));
             assert!(scale > 0.1, "{xs:?} * {ws:?}: degenerate reference");
-            let diff = a
-                .iter()
-                .zip(&b)
-                .fold(0f32, |m, (p, q)| m.max((p - q).abs()));
-            assert!(
-                diff <= 2e-5 * scale,
-                "{xs:?} * {ws:?} pad {pad:?} dil {dil:?}: max diff {diff} of {scale}"
-            );
+            let mut outputs = Vec::new();
+            for &isa in &isas {
+                let a = direct::conv3d_forward_direct_with(isa, &g, &xv, &wv, None);
+                assert_eq!(a.len(), b.len());
+                let diff = a
+                    .iter()
+                    .zip(&b)
+                    .fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+                assert!(
+                    diff <= 2e-5 * scale,
+                    "{isa:?} {xs:?} * {ws:?} pad {pad:?} dil {dil:?}: max diff {diff} of {scale}"
+                );
+                outputs.push(a);
+            }
+            // The AVX2 sub-tiles add in the AVX-512 tile's order: the same bits.
+            assert!(outputs.windows(2).all(|w| w[0] == w[1]), "{xs:?} * {ws:?}");
         }
     }
 
@@ -434,14 +444,30 @@ mod tests {
         ] {
             let (x, w) = (u(xs), u(ws));
             let options = ConvTransposeOptions::new([stride; 3], [pad; 3], [pad_out; 3], [1; 3], 1);
-            if direct::available() {
-                assert!(
-                    transpose_geometry(xs, ws, &options).is_some(),
-                    "{xs:?} {ws:?}"
-                );
-            }
             let want =
                 burn::tensor::module::conv_transpose3d(x.clone(), w.clone(), None, options.clone());
+            if direct::available() {
+                let t = transpose_geometry(xs, ws, &options);
+                assert!(t.is_some(), "{xs:?} {ws:?}");
+                // Each micro-kernel this CPU has, directly.
+                let values = |t: &Tensor<5>| t.to_data().try_into_vec::<f32>().unwrap();
+                let (xv, wv, wantv) = (values(&x), values(&w), values(&want));
+                let scale = wantv.iter().fold(0f32, |m, v| m.max(v.abs()));
+                for isa in Isa::available().into_iter().filter(|&i| i >= Isa::Avx2) {
+                    let got = direct::conv_transpose3d_direct_with(
+                        isa,
+                        t.as_ref().unwrap(),
+                        &xv,
+                        &wv,
+                        None,
+                    );
+                    let diff = got
+                        .iter()
+                        .zip(&wantv)
+                        .fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+                    assert!(diff <= 2e-5 * scale, "{isa:?} {xs:?} * {ws:?}: {diff}");
+                }
+            }
             let got = conv_transpose3d(x.clone(), w.clone(), options.clone());
             assert_eq!(got.dims(), want.dims());
             let e = rel_err(got, want.clone());
