@@ -10,7 +10,10 @@ guided forward's overhead and the sparsity-expansion time.
 Usage (from the repository root, after `cargo build --release`):
   VENV=$(bash ../shared/peer/setup.sh)
   python3 benches/compare_torch.py --python $VENV/bin/python --peer ../shared/peer [--rounds 3]
-      [--threads 2] [--quick] [--json out.json]
+      [--threads 2] [--quick] [--json out.json] [--avx2-binary PATH]
+
+--avx2-binary: an AVX2-only build of ours, made by removing "x86-v4" from burn's features in a
+copy of Cargo.toml (`CARGO_TARGET_DIR=/tmp/tv3 cargo build --release`).
 
 The PyTorch side is the CPU-patched official code in the team's shared folder (not part of this
 repository). Timings on shared machines are noisy: read min and median, and the load.
@@ -97,6 +100,10 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--quick", action="store_true", help="256x512 only (eval and train), 2 rounds")
     ap.add_argument("--json", help="also write all records to this file")
+    ap.add_argument("--avx2-binary", help="also compare on AVX2 only: this guided-stereo binary, "
+                    "built without burn's x86-v4 feature (gemm and burn-flex then have no AVX-512 "
+                    "code) and run with GUIDED_STEREO_ISA=avx2, against PyTorch with "
+                    "ONEDNN_MAX_CPU_ISA=AVX2 (eval 256x512)")
     a = ap.parse_args()
     rounds = 2 if a.quick else a.rounds
 
@@ -114,6 +121,14 @@ def main():
                         lambda: ours_eval(b, env, size, d, 1),
                         lambda: torch_run(py, peer, env, "eval", size, d, 1, th), rounds)
         rec.update(kind="eval", size=size, max_disp=d)
+        records.append(rec)
+    if a.avx2_binary:
+        ours_env = dict(env, GUIDED_STEREO_ISA="avx2")
+        torch_env = dict(env, ONEDNN_MAX_CPU_ISA="AVX2")
+        rec = alternate("eval 256x512 D=192 AVX2",
+                        lambda: ours_eval(a.avx2_binary, ours_env, "256x512", 192, 1),
+                        lambda: torch_run(py, peer, torch_env, "eval", "256x512", 192, 1, th), rounds)
+        rec.update(kind="eval-avx2", size="256x512", max_disp=192)
         records.append(rec)
     rec = alternate("train step 256x512 D=192",
                     lambda: ours_train(b, env, "256x512", 192, 1),

@@ -44,9 +44,14 @@ pub(crate) fn available() -> bool {
     Isa::current() >= Isa::Avx2
 }
 
-/// Whether [`conv3d_forward_direct`] handles `g` (stride 1) on this CPU.
+/// Whether [`conv3d_forward_direct`] handles `g` on this CPU: stride 1, and with AVX2 only
+/// (no AVX-512) a true 3-D kernel. Why: on an AVX2-only build (`GUIDED_STEREO_ISA=avx2`,
+/// burn without `x86-v4`, 256x512) the direct kernel took the 3-D aggregation from 4.1-4.7 s
+/// to 2.6-2.7 s, but the 2-D feature convolutions (depth-1 kernels) from 0.99-1.01 s to
+/// 1.18-1.25 s (`docs/results/avx2_direct/`): those stay on im2col + GEMM there.
 pub(crate) fn applies(g: &Geometry) -> bool {
-    g.stride == [1; 3] && available()
+    let isa = Isa::current();
+    g.stride == [1; 3] && (isa >= Isa::Avx512 || (isa >= Isa::Avx2 && g.offsets[0].len() > 1))
 }
 
 /// The zero-padded copy of one batch item and the shape of its grid.
