@@ -241,20 +241,30 @@ fn directory_jobs_are_matched_by_name_sharded_and_resumed() {
     assert!(!ok && e.contains("2/2") && e.contains("I/N"), "{e}");
 }
 
-#[test]
-fn the_left_right_check_drops_inconsistent_pixels_and_keeps_the_rest_unchanged() {
-    let dir = tempfile::tempdir().unwrap();
-    let mut paths = Vec::new();
-    for name in ["left.png", "right.png"] {
+/// The crop (x, y, w, h) of the bundled pair the left-right and confidence tests run on.
+const CROP: (usize, usize, usize, usize) = (200, 120, 320, 256);
+
+/// `crop` of the bundled left and right images written as PNGs into `dir`: their paths.
+fn motorcycle_crop(
+    dir: &std::path::Path,
+    (x, y, w, h): (usize, usize, usize, usize),
+) -> [std::path::PathBuf; 2] {
+    ["left.png", "right.png"].map(|name| {
         let img = read_rgb(&data(&format!("motorcycle/{name}"))).unwrap();
-        let c = img.crop(200, 120, 320, 256).unwrap();
-        let p = dir.path().join(name);
-        image::RgbImage::from_raw(320, 256, c.to_rgb8())
+        let c = img.crop(x, y, w, h).unwrap();
+        let p = dir.join(name);
+        image::RgbImage::from_raw(w as u32, h as u32, c.to_rgb8())
             .unwrap()
             .save(&p)
             .unwrap();
-        paths.push(p);
-    }
+        p
+    })
+}
+
+#[test]
+fn the_left_right_check_drops_inconsistent_pixels_and_keeps_the_rest_unchanged() {
+    let dir = tempfile::tempdir().unwrap();
+    let paths = motorcycle_crop(dir.path(), CROP);
     let (l, r) = (paths[0].to_str().unwrap(), paths[1].to_str().unwrap());
     let run = |extra: &[&str], out: &str| {
         let pfm = dir.path().join(out);
@@ -306,18 +316,8 @@ fn the_left_right_check_drops_inconsistent_pixels_and_keeps_the_rest_unchanged()
 #[test]
 fn the_confidence_ranks_pixels_by_their_error_and_filters_them() {
     let dir = tempfile::tempdir().unwrap();
-    let (x, y, w, h) = (200, 120, 320, 256);
-    let mut paths = Vec::new();
-    for name in ["left.png", "right.png"] {
-        let img = read_rgb(&data(&format!("motorcycle/{name}"))).unwrap();
-        let c = img.crop(x, y, w, h).unwrap();
-        let p = dir.path().join(name);
-        image::RgbImage::from_raw(w as u32, h as u32, c.to_rgb8())
-            .unwrap()
-            .save(&p)
-            .unwrap();
-        paths.push(p);
-    }
+    let (x, y, w, h) = CROP;
+    let paths = motorcycle_crop(dir.path(), CROP);
     let gt = Disparity::read(&data("motorcycle/disp_gt.png"))
         .unwrap()
         .crop(x, y, w, h)
