@@ -212,7 +212,9 @@ struct Job<'a> {
     h: usize,
     tau: u8,
     length: usize,
-    /// Instruction set of [`Job::run_cells`]: the widest the CPU has (tests pick others).
+    /// Instruction set of [`Job::run_cells`]: [`Isa::current`] (tests pick others); read
+    /// only by the x86-64 lanes.
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     isa: Isa,
 }
 

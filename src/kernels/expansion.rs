@@ -202,6 +202,7 @@ impl Planes {
 /// `(lo, hi - lo)` of the values within `tau` of `a` (`lo = a - tau`, `hi = a + tau`,
 /// saturated to 0..=255): `v` passes when `v.wrapping_sub(lo) <= hi - lo`.
 #[inline(always)]
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))] // only the SIMD lanes use it
 pub(crate) fn color_range(a: u8, tau: u8) -> (u8, u8) {
     let lo = a.saturating_sub(tau);
     (lo, a.saturating_add(tau) - lo)
