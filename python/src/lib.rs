@@ -9,6 +9,7 @@ use std::path::PathBuf;
 use std::sync::Mutex;
 
 use guided_stereo::eval::{evaluate, sparsification};
+use guided_stereo::inference::confidence::DEFAULT_MEASURE;
 use guided_stereo::io::calib::Calibration as RustCalibration;
 use guided_stereo::io::pointcloud::point_cloud as rust_point_cloud;
 use guided_stereo::{
@@ -117,27 +118,20 @@ impl StereoModel {
         confidence: bool,
     ) -> PyResult<Output> {
         let (l, r) = (image_from(&left, "left")?, image_from(&right, "right")?);
-        let hints = hints
-            .map(|h| {
-                let (w, h, mut data) = map_from(&h);
-                // NaN = no hint, as the library's readers mark it.
-                for d in &mut data {
-                    if d.is_nan() {
-                        *d = 0.0;
-                    }
+        let hints = hints.map(|h| {
+            let (w, h, mut data) = map_from(&h);
+            // NaN = no hint, as the library's readers mark it.
+            for d in &mut data {
+                if d.is_nan() {
+                    *d = 0.0;
                 }
-                SparseHints {
-                    width: w,
-                    height: h,
-                    data,
-                }
-            })
-            .map(|h| {
-                h.check_size(l.width, l.height)
-                    .map_err(|e| invalid(format!("hints: {e}")))?;
-                Ok::<_, PyErr>(h)
-            })
-            .transpose()?;
+            }
+            SparseHints {
+                width: w,
+                height: h,
+                data,
+            }
+        });
         let mode = guidance.map(mode_from).transpose()?;
         if hints.is_none() && mode.is_some_and(|m| m != GuidanceMode::None) {
             return Err(invalid(format!(
@@ -162,21 +156,13 @@ impl StereoModel {
                     hints: h,
                     guidance: g,
                 });
-            let (disparity, confidence) = if confidence {
-                let p = model.predict_confident(&l, &r, guided)?;
-                (p.disparity.data, Some(p.confidence.data))
-            } else {
-                let d = match guided {
-                    Some(g) => model.predict_guided(&l, &r, g.hints, g.guidance)?,
-                    None => model.predict(&l, &r)?,
-                };
-                (d.data, None)
-            };
+            let measure = confidence.then_some(DEFAULT_MEASURE);
+            let (d, c) = model.predict_full(&l, &r, guided, measure)?;
             Ok(Output {
                 width: w,
                 height: h,
-                disparity,
-                confidence,
+                disparity: d.data,
+                confidence: c.map(|c| c.data),
             })
         })
         .map_err(py_err)

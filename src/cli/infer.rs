@@ -9,7 +9,7 @@ use serde_json::json;
 
 use super::args::{needs_camera, CameraArgs, HintArgs, ModelArgs, OutputArgs};
 use crate::guidance::GuidanceMode;
-use crate::inference::confidence::{check_min_confidence, confidence_filter};
+use crate::inference::confidence::{check_min_confidence, confidence_filter, DEFAULT_MEASURE};
 use crate::inference::lr_check::{check_threshold, left_right_check};
 use crate::inference::HintGuidance;
 use crate::io::calib::Calibration;
@@ -408,17 +408,10 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
             hints: h,
             guidance: &guidance,
         });
-        let (disp, confidence) = if want_confidence {
-            let p = model.predict_confident(&li, &ri, guided);
-            p.map(|p| (p.disparity, Some(p.confidence)))
-        } else {
-            match guided {
-                Some(g) => model.predict_guided(&li, &ri, g.hints, g.guidance),
-                None => model.predict(&li, &ri),
-            }
-            .map(|d| (d, None))
-        }
-        .with_context(|| format!("pair {} / {}", l.display(), r.display()))?;
+        let measure = want_confidence.then_some(DEFAULT_MEASURE);
+        let (disp, confidence) = model
+            .predict_full(&li, &ri, guided, measure)
+            .with_context(|| format!("pair {} / {}", l.display(), r.display()))?;
         let (disp, conf_dropped) = match (a.min_confidence, &confidence) {
             (Some(min), Some(c)) => {
                 let (kept, dropped) = confidence_filter(&disp, c, min)?;

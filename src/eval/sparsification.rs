@@ -68,34 +68,32 @@ pub fn sparsification(
             "no pixel with valid ground truth",
         ));
     }
-    let mut by_conf: Vec<f64> = {
+    let by_conf: Vec<f64> = {
         let mut order: Vec<usize> = (0..px.len()).collect();
         order.sort_by(|&a, &b| px[b].1.total_cmp(&px[a].1));
         order.into_iter().map(|i| px[i].0).collect()
     };
     let mut by_err: Vec<f64> = px.iter().map(|p| p.0).collect();
     by_err.sort_by(f64::total_cmp);
-    let curve = |errors: &mut Vec<f64>| -> Vec<f64> {
-        // Prefix sums, then the mean of the first k at each fraction.
+    // The mean error of the first k of `errors`, for every k, from one pass of prefix sums.
+    let means = |errors: Vec<f64>| -> Vec<f64> {
         let mut sum = 0.0;
-        for e in errors.iter_mut() {
-            sum += *e;
-            *e = sum;
-        }
-        (1..=steps)
-            .map(|s| {
-                let k = ((s * errors.len()) as f64 / steps as f64).round().max(1.0) as usize;
-                errors[k - 1] / k as f64
-            })
+        let prefix = errors.into_iter().map(|e| {
+            sum += e;
+            sum
+        });
+        prefix
+            .enumerate()
+            .map(|(i, s)| s / (i + 1) as f64)
             .collect()
     };
     let n = px.len();
-    let half = n.div_ceil(2);
-    let epe_all = by_conf.iter().sum::<f64>() / n as f64;
-    let epe_half = by_conf[..half].iter().sum::<f64>() / half as f64;
+    let at = |s: usize| ((s * n) as f64 / steps as f64).round().max(1.0) as usize - 1;
+    let (conf_means, err_means) = (means(by_conf), means(by_err));
     let kept: Vec<f64> = (1..=steps).map(|s| s as f64 / steps as f64).collect();
-    let epe = curve(&mut by_conf);
-    let oracle = curve(&mut by_err);
+    let epe: Vec<f64> = (1..=steps).map(|s| conf_means[at(s)]).collect();
+    let oracle: Vec<f64> = (1..=steps).map(|s| err_means[at(s)]).collect();
+    let (epe_half, epe_all) = (conf_means[n.div_ceil(2) - 1], conf_means[n - 1]);
     let area = |y: &[f64]| -> f64 {
         y.windows(2)
             .zip(kept.windows(2))

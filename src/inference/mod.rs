@@ -254,10 +254,7 @@ impl StereoModel {
     /// Dense disparity of the left view (official preprocessing, padding and crop), in strips
     /// when [`StereoModel::tiling`] is set.
     pub fn predict(&self, left: &RgbImage, right: &RgbImage) -> Result<Disparity> {
-        match self.tiling {
-            Some(t) => self.predict_tiled(left, right, None, t),
-            None => self.predict_with(left, right, |v| v),
-        }
+        Ok(self.predict_full(left, right, None, None)?.0)
     }
 
     /// Dense disparity guided by sparse hints: the guidance fields (expanded or hint-only,
@@ -271,19 +268,77 @@ impl StereoModel {
         hints: &SparseHints,
         guidance: &Guidance,
     ) -> Result<Disparity> {
-        hints.check_size(left.width, left.height)?;
-        // The consistency check sees the whole image's hints, also when tiled.
-        let hints = guidance.config.consistent_hints(left, hints)?;
-        let hints = hints.as_ref();
+        let guided = HintGuidance { hints, guidance };
+        Ok(self.predict_full(left, right, Some(guided), None)?.0)
+    }
+
+    /// Dense disparity and the network's confidence in it by `measure` ([`confidence`];
+    /// [`confidence::DEFAULT_MEASURE`] is the one chosen for the product), guided
+    /// when `guided` is given, in strips when [`StereoModel::tiling`] is set. The disparity
+    /// is the one [`StereoModel::predict`] / [`StereoModel::predict_guided`] give.
+    pub fn predict_with_confidence(
+        &self,
+        left: &RgbImage,
+        right: &RgbImage,
+        guided: Option<HintGuidance<'_>>,
+        measure: ConfidenceMeasure,
+    ) -> Result<Prediction> {
+        let (disparity, confidence) = self.predict_full(left, right, guided, Some(measure))?;
+        Ok(Prediction {
+            disparity,
+            confidence: confidence.expect("asked for"),
+        })
+    }
+
+    /// The one path behind [`StereoModel::predict`], [`StereoModel::predict_guided`] and
+    /// [`StereoModel::predict_with_confidence`]: guided when `guided` is given (the hints'
+    /// consistency check on the whole image, also when tiled), with the confidence by
+    /// `measure` when it is given, in strips when [`StereoModel::tiling`] is set.
+    pub fn predict_full(
+        &self,
+        left: &RgbImage,
+        right: &RgbImage,
+        guided: Option<HintGuidance<'_>>,
+        measure: Option<ConfidenceMeasure>,
+    ) -> Result<(Disparity, Option<Confidence>)> {
+        if let Some(m) = measure {
+            confidence::check_measure(m)?;
+        }
+        let consistent = match &guided {
+            Some(g) => {
+                g.hints.check_size(left.width, left.height)?;
+                Some(g.guidance.config.consistent_hints(left, g.hints)?)
+            }
+            None => None,
+        };
+        let guided = guided.zip(consistent.as_ref()).map(|(g, h)| HintGuidance {
+            hints: h.as_ref(),
+            guidance: g.guidance,
+        });
         match self.tiling {
-            Some(t) => self.predict_tiled(left, right, Some(HintGuidance { hints, guidance }), t),
-            None => Ok(self
-                .predict_guided_whole(left, right, hints, guidance, None)?
-                .0),
+            Some(t) => self.tiled(left, right, guided, t, measure),
+            None => self.whole(left, right, guided, measure),
         }
     }
 
-    /// [`StereoModel::predict_guided`] on the whole image.
+    /// The whole image, guided or not, with the confidence when `measure` is given.
+    fn whole(
+        &self,
+        left: &RgbImage,
+        right: &RgbImage,
+        guided: Option<HintGuidance<'_>>,
+        measure: Option<ConfidenceMeasure>,
+    ) -> Result<(Disparity, Option<Confidence>)> {
+        match guided {
+            Some(g) => self.predict_guided_whole(left, right, g.hints, g.guidance, measure),
+            None => {
+                let pad = self.check_pair(left, right)?;
+                self.run(left, right, pad, |v| v, None, measure)
+            }
+        }
+    }
+
+    /// The guided forward on the whole image (hints already checked for consistency).
     fn predict_guided_whole(
         &self,
         left: &RgbImage,
@@ -343,20 +398,19 @@ impl StereoModel {
             let rows = strip.input.end - strip.input.start;
             let crop = |img: &RgbImage| img.crop(0, strip.input.start, w, rows);
             let (l, r) = (crop(left)?, crop(right)?);
-            let (disp, c) = match &guidance {
-                Some(g) => {
-                    let hints = SparseHints {
-                        width: w,
-                        height: rows,
-                        data: g.hints.data[strip.input.start * w..strip.input.end * w].to_vec(),
-                    };
-                    self.predict_guided_whole(&l, &r, &hints, g.guidance, measure)?
-                }
-                None => {
-                    let pad = self.check_pair(&l, &r)?;
-                    self.run(&l, &r, pad, |v| v, None, measure)?
-                }
-            };
+            let strip_hints = guidance.map(|g| SparseHints {
+                width: w,
+                height: rows,
+                data: g.hints.data[strip.input.start * w..strip.input.end * w].to_vec(),
+            });
+            let strip_guidance =
+                guidance
+                    .zip(strip_hints.as_ref())
+                    .map(|(g, hints)| HintGuidance {
+                        hints,
+                        guidance: g.guidance,
+                    });
+            let (disp, c) = self.whole(&l, &r, strip_guidance, measure)?;
             let skip = strip.output.start - strip.input.start;
             let keep = (strip.output.end - strip.output.start) * w;
             let rows_out = strip.output.start * w..strip.output.end * w;
@@ -369,46 +423,6 @@ impl StereoModel {
             Disparity::new(w, h, out)?,
             conf.map(|c| Confidence::new(w, h, c)).transpose()?,
         ))
-    }
-
-    /// Dense disparity and the network's confidence in it by `measure` ([`confidence`];
-    /// [`confidence::DEFAULT_MEASURE`] is the one chosen for the product), guided
-    /// when `guided` is given, in strips when [`StereoModel::tiling`] is set. The disparity
-    /// is the one [`StereoModel::predict`] / [`StereoModel::predict_guided`] give.
-    pub fn predict_with_confidence(
-        &self,
-        left: &RgbImage,
-        right: &RgbImage,
-        guided: Option<HintGuidance<'_>>,
-        measure: ConfidenceMeasure,
-    ) -> Result<Prediction> {
-        confidence::check_measure(measure)?;
-        // The consistency check sees the whole image's hints, also when tiled.
-        let consistent = match &guided {
-            Some(g) => {
-                g.hints.check_size(left.width, left.height)?;
-                Some(g.guidance.config.consistent_hints(left, g.hints)?)
-            }
-            None => None,
-        };
-        let guided = guided.zip(consistent.as_ref()).map(|(g, h)| HintGuidance {
-            hints: h.as_ref(),
-            guidance: g.guidance,
-        });
-        let (disparity, confidence) = match (guided, self.tiling) {
-            (g, Some(t)) => self.tiled(left, right, g, t, Some(measure))?,
-            (Some(g), None) => {
-                self.predict_guided_whole(left, right, g.hints, g.guidance, Some(measure))?
-            }
-            (None, None) => {
-                let pad = self.check_pair(left, right)?;
-                self.run(left, right, pad, |v| v, None, Some(measure))?
-            }
-        };
-        Ok(Prediction {
-            disparity,
-            confidence: confidence.expect("asked for"),
-        })
     }
 }
 

@@ -5,8 +5,8 @@
 use std::path::Path;
 
 use crate::error::{Error, Result};
-use crate::io::atomic::save_image;
 use crate::io::disparity::{read_pfm_raw, write_pfm_values};
+use crate::io::image::{read_u16_png, write_u16_png};
 
 /// A confidence map for the left view, row-major `H x W`, values in [0, 1].
 #[derive(Debug, Clone, PartialEq)]
@@ -48,20 +48,14 @@ impl Confidence {
     /// 16-bit grey PNG of `round(c * 65535)`.
     pub fn write(&self, path: &Path) -> Result<()> {
         if is_pfm(path) {
-            return write_pfm_values(path, self.width, self.height, &self.data);
+            return write_pfm_values(path, self.width, self.height, &self.data, |c| c);
         }
         let raw: Vec<u16> = self
             .data
             .iter()
             .map(|&c| (c * PNG_SCALE).round() as u16)
             .collect();
-        let img = image::ImageBuffer::<image::Luma<u16>, _>::from_raw(
-            self.width as u32,
-            self.height as u32,
-            raw,
-        )
-        .ok_or_else(|| Error::invalid("confidence", "buffer size"))?;
-        save_image(&image::DynamicImage::ImageLuma16(img), path)
+        write_u16_png(path, self.width, self.height, raw)
     }
 
     /// Reads a map written by [`Confidence::write`] (PFM, or 16-bit PNG scaled by 65535); a
@@ -71,8 +65,7 @@ impl Confidence {
             let d = read_pfm_raw(path)?;
             (d.width, d.height, d.data)
         } else {
-            let (w, h, raw) =
-                crate::io::image::read_u16_png(path, "a confidence PNG (value = c * 65535)")?;
+            let (w, h, raw) = read_u16_png(path, "a confidence PNG (value = c * 65535)")?;
             (
                 w,
                 h,

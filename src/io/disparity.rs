@@ -6,6 +6,7 @@ use std::path::Path;
 use crate::error::{Error, Result};
 use crate::io::atomic::{save_image, write_atomic};
 use crate::io::colormap::{ColorRange, Colormap};
+use crate::io::image::write_u16_png;
 use crate::io::legend::{add_legend, LegendScale};
 
 /// A disparity map for the left view, in pixels, row-major `H x W`.
@@ -100,23 +101,13 @@ impl Disparity {
                 }
             })
             .collect();
-        let img = image::ImageBuffer::<image::Luma<u16>, _>::from_raw(
-            self.width as u32,
-            self.height as u32,
-            raw,
-        )
-        .ok_or_else(|| Error::invalid("disparity", "buffer size"))?;
-        save_image(&image::DynamicImage::ImageLuma16(img), path)
+        write_u16_png(path, self.width, self.height, raw)
     }
 
     /// Writes a little-endian grey PFM (`Pf`, scale -1, rows bottom-to-top). Invalid = inf.
     pub fn write_pfm(&self, path: &Path) -> Result<()> {
-        let data: Vec<f32> = self
-            .data
-            .iter()
-            .map(|&v| if v.is_nan() { f32::INFINITY } else { v })
-            .collect();
-        write_pfm_values(path, self.width, self.height, &data)
+        let invalid_as_inf = |v: f32| if v.is_nan() { f32::INFINITY } else { v };
+        write_pfm_values(path, self.width, self.height, &self.data, invalid_as_inf)
     }
 
     /// Writes a colour-mapped PNG with `map`, scaled to `range` (by default the map's own
@@ -183,14 +174,21 @@ impl Disparity {
     }
 }
 
-/// Writes `data` (`h x w`, row-major) as a little-endian grey PFM (`Pf`, scale -1, rows
-/// bottom-to-top), atomically: the one PFM writer (disparity, depth, confidence).
-pub(crate) fn write_pfm_values(path: &Path, w: usize, h: usize, data: &[f32]) -> Result<()> {
+/// Writes `map(v)` of each value of `data` (`h x w`, row-major) as a little-endian grey PFM
+/// (`Pf`, scale -1, rows bottom-to-top), atomically: the one PFM writer (disparity, depth,
+/// confidence).
+pub(crate) fn write_pfm_values(
+    path: &Path,
+    w: usize,
+    h: usize,
+    data: &[f32],
+    map: impl Fn(f32) -> f32,
+) -> Result<()> {
     let mut out = format!("Pf\n{w} {h}\n-1.0\n").into_bytes();
     out.reserve(4 * data.len());
     for row in (0..h).rev() {
         for &v in &data[row * w..(row + 1) * w] {
-            out.extend_from_slice(&v.to_le_bytes());
+            out.extend_from_slice(&map(v).to_le_bytes());
         }
     }
     write_atomic(path, &out)

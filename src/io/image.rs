@@ -3,6 +3,7 @@
 use std::path::Path;
 
 use crate::error::{Error, Result};
+use crate::io::atomic::save_image;
 
 /// A `[0, 1]` channel value as the 8-bit value it was read from (rounded; out-of-range
 /// values saturate, NaN gives 0). Branch-free so that loops over it vectorise: `max` and
@@ -182,6 +183,14 @@ pub fn read_pair(left: &Path, right: &Path) -> Result<(RgbImage, RgbImage)> {
 /// format is an error naming the file and saying what `what` must be.
 pub(crate) fn read_u16_png(path: &Path, what: &str) -> Result<(usize, usize, Vec<u16>)> {
     u16_from(open_image(path)?, path, what)
+}
+
+/// Writes `raw` (`w x h` values, row-major) as a 16-bit grey PNG, atomically: the one
+/// 16-bit writer (KITTI disparity and depth PNGs, confidence PNGs).
+pub(crate) fn write_u16_png(path: &Path, w: usize, h: usize, raw: Vec<u16>) -> Result<()> {
+    let img = image::ImageBuffer::<image::Luma<u16>, _>::from_raw(w as u32, h as u32, raw)
+        .ok_or_else(|| Error::invalid("16-bit PNG", format!("buffer size for {w}x{h}")))?;
+    save_image(&image::DynamicImage::ImageLuma16(img), path)
 }
 
 /// [`read_u16_png`] on image bytes; `origin` names them in errors.

@@ -124,6 +124,14 @@ fn nice_step(span: f64, n: usize) -> f64 {
         .unwrap_or(10.0 * p)
 }
 
+/// The multiples of a nice step (see [`nice_step`], about `n` of them) within `lo ..= hi`,
+/// and the step.
+fn nice_ticks(lo: f64, hi: f64, n: usize) -> (f64, Vec<f64>) {
+    let step = nice_step(hi - lo, n);
+    let (first, last) = ((lo / step).ceil() as i64, (hi / step).floor() as i64);
+    (step, (first..=last).map(|k| k as f64 * step).collect())
+}
+
 /// `rgb` (a `width x height` RGB8 picture painted with `map` on `range`) with a legend strip
 /// added below it: the colour bar over the range and ticks labelled by `scale`, the unit at
 /// the right end. Returns the taller picture and its height.
@@ -169,16 +177,13 @@ pub fn add_legend(
     if !unit.is_empty() {
         cv.text(x1 + margin, top + (bar_h - 7 * s) / 2, unit, s, white);
     }
-    // Candidate ticks as (value, disparity), then the ones whose labels do not overlap.
+    // Candidate ticks as (value, disparity) at one nice step, then the ones whose labels do
+    // not overlap.
     let (lo, hi) = (range.min as f64, range.max as f64);
-    let candidates: Vec<(f64, f64, f64)> = match scale {
+    let (step, candidates): (f64, Vec<(f64, f64)>) = match scale {
         LegendScale::Disparity => {
-            let step = nice_step(hi - lo, 8);
-            let first = (lo / step).ceil() as i64;
-            let last = (hi / step).floor() as i64;
-            (first..=last)
-                .map(|k| (k as f64 * step, k as f64 * step, step))
-                .collect()
+            let (step, values) = nice_ticks(lo, hi, 8);
+            (step, values.into_iter().map(|d| (d, d)).collect())
         }
         LegendScale::Depth {
             focal,
@@ -197,26 +202,19 @@ pub fn add_legend(
             };
             let (z_near, z_far) = (z(hi), z(d_far));
             if !(z_near.is_finite() && z_far.is_finite() && z_far > z_near && z_near > 0.0) {
-                Vec::new()
+                (1.0, Vec::new())
             } else {
-                let step = nice_step(z_far - z_near, 8);
-                let first = (z_near / step).ceil() as i64;
-                let last = (z_far / step).floor() as i64;
-                (first..=last)
-                    .map(|k| {
-                        let zv = k as f64 * step;
-                        (zv, fb / zv - doffs, step)
-                    })
-                    .filter(|(zv, _, _)| *zv > 0.0)
-                    .collect()
+                let (step, values) = nice_ticks(z_near, z_far, 8);
+                let ticks = values.into_iter().filter(|zv| *zv > 0.0);
+                (step, ticks.map(|zv| (zv, fb / zv - doffs)).collect())
             }
         }
     };
     let mut placed_until = 0usize;
     let mut ticks: Vec<(usize, String)> = candidates
         .into_iter()
-        .filter(|(_, d, _)| (lo..=hi).contains(d))
-        .map(|(v, d, step)| {
+        .filter(|(_, d)| (lo..=hi).contains(d))
+        .map(|(v, d)| {
             let t = (d - lo) / (hi - lo);
             let x = (x0 as f64 + t * (bar_w - 1) as f64).round() as usize;
             (x, label(v, step))

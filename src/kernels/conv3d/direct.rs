@@ -50,8 +50,7 @@ pub(crate) fn available() -> bool {
 /// to 2.6-2.7 s, but the 2-D feature convolutions (depth-1 kernels) from 0.99-1.01 s to
 /// 1.18-1.25 s (`docs/results/avx2_direct/`): those stay on im2col + GEMM there.
 pub(crate) fn applies(g: &Geometry) -> bool {
-    let isa = Isa::current();
-    g.stride == [1; 3] && (isa >= Isa::Avx512 || (isa >= Isa::Avx2 && g.offsets[0].len() > 1))
+    g.stride == [1; 3] && available() && (Isa::current() >= Isa::Avx512 || g.offsets[0].len() > 1)
 }
 
 /// The zero-padded copy of one batch item and the shape of its grid.
