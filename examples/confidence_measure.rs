@@ -44,6 +44,7 @@ fn main() -> guided_stereo::Result<()> {
     let model = StereoModel::kitti2015(&device)?;
     let cfg = SyntheticConfig {
         weak_texture: weak,
+        slant: 0.0,
         ..SyntheticConfig::default()
     };
     // [radius][scene] -> (half ratio, auc - oracle auc)

@@ -12,11 +12,19 @@
 //!
 //!     cargo run --release --example tune_prior -- [SCENES] [--stage 1] [--json]
 //!     cargo run --release --example tune_prior -- [SCENES] --recommended | --weights W.safetensors
+//!     cargo run --release --example tune_prior -- [SCENES] --sparse [--slant G] [--json]
+//!
+//! `--sparse`: the recommended model's guidance at every density of issue 13's sweep (0.5 to
+//! 5 %, clean and with heavy noise) and on the noisy and LiDAR-like sets, with each
+//! consistency fit (`median`, `plane`) and without the check; also how many correct hints
+//! (within 1 px of the truth) each fit drops and how many outliers (3 px off or more) it
+//! keeps. `--slant G`: foreground layers slanted up to G px per px (`SyntheticConfig::slant`).
 
 use guided_stereo::burn::prelude::*;
 use guided_stereo::data::synthetic::{generate, SyntheticConfig};
 use guided_stereo::eval::paste;
 use guided_stereo::guidance::patterns::{valid_range, HintNoise, HintPattern};
+use guided_stereo::guidance::consistency::ConsistencyFit;
 use guided_stereo::guidance::{
     cross_expand, hint_prior, quarter_fields, GuidanceConfig, GuidanceMode, HintPrior, SparseHints,
 };
@@ -74,6 +82,7 @@ const SCENES: SyntheticConfig = SyntheticConfig {
     max_disp: 96.0,
     layers: 8,
     weak_texture: 0.5,
+    slant: 0.0,
 };
 
 /// Unguided, paste and the model's own default guidance on each hint set (mean EPE).
@@ -133,6 +142,148 @@ fn score_recorded(model: &StereoModel, scenes: u64, json: bool) -> guided_stereo
     Ok(())
 }
 
+/// `--sparse` (module doc): one forward per scene, the regression repeated per hint set and
+/// consistency setting (the recommended guidance has no volume modulation).
+fn score_sparse(
+    model: &StereoModel,
+    scenes: u64,
+    slant: f32,
+    json: bool,
+) -> guided_stereo::Result<()> {
+    let device = Device::flex();
+    let base = model.default_guidance(GuidanceConfig::new());
+    assert!(
+        !base.mode.expands() && base.mode != GuidanceMode::Gsm,
+        "--sparse expects guidance without volume modulation"
+    );
+    let gen = SyntheticConfig { slant, ..SCENES };
+    let heavy = HintNoise {
+        sigma: 1.0,
+        outliers: 0.1,
+    };
+    let fits: [(&str, Option<f64>, ConsistencyFit); 3] = [
+        ("no check", Some(0.0), ConsistencyFit::Plane),
+        ("median", None, ConsistencyFit::Median),
+        ("plane", None, ConsistencyFit::Plane),
+    ];
+    // Per set: [unguided, paste, guided per fit] EPE sums, and per fit (correct dropped,
+    // correct total, outliers kept, outliers total).
+    let mut names: Vec<String> = Vec::new();
+    let mut epe: Vec<[f64; 5]> = Vec::new();
+    let mut counts: Vec<[[usize; 4]; 3]> = Vec::new();
+    for s in 0..scenes {
+        let seed = 90_000 + s;
+        let pair = generate(&gen, seed);
+        let gt = &pair.disparity;
+        let mut sets: Vec<(String, SparseHints)> = Vec::new();
+        for p in [0.005, 0.01, 0.02, 0.05] {
+            let clean = SparseHints::sample_from_gt(gt, p, seed)?;
+            let noisy = heavy.apply(&clean, valid_range(gt), 192, seed)?;
+            sets.push((format!("clean {}%", p * 100.0), clean));
+            sets.push((format!("heavy noise {}%", p * 100.0), noisy));
+        }
+        let [_, noisy, lidar] = hint_sets(gt, seed)?;
+        sets.push(("noisy 5%".into(), noisy));
+        sets.push(("lidar 5%".into(), lidar));
+        let pad = model.check_pair(&pair.left, &pair.right)?;
+        let (h, w) = (pair.left.height + pad.top, pair.left.width + pad.right);
+        let l = image_tensor(&pair.left, pad, &device);
+        let r = image_tensor(&pair.right, pad, &device);
+        let (fl, fr) = model.net.features(l, r);
+        let c = model
+            .net
+            .aggregate(model.net.cost_volume(fl, fr), false)
+            .pop()
+            .expect("one head");
+        let dims = c.dims();
+        let cost = c.into_data().try_to_vec::<f32>().expect("f32 cost");
+        let predict = |prior: Option<&HintPrior>| -> guided_stereo::Result<Disparity> {
+            let out = regress_fused(&cost, dims, [192, h, w], true, prior);
+            let t = Tensor::<3>::from_data(TensorData::new(out, [1, h, w]), &device);
+            crop_prediction(t, pad, pair.left.height, pair.left.width)
+        };
+        let unguided = predict(None)?;
+        for (k, (name, hints)) in sets.iter().enumerate() {
+            if s == 0 {
+                names.push(name.clone());
+                epe.push([0.0; 5]);
+                counts.push([[0; 4]; 3]);
+            }
+            let fields = cross_expand(&pair.left.to_rgb8(), hints, base.tau as f32, base.length)?;
+            epe[k][0] += evaluate(&unguided, gt, None)?.epe;
+            epe[k][1] += evaluate(&paste(&unguided, &fields)?, gt, None)?.epe;
+            for (f, &(_, reject, fit)) in fits.iter().enumerate() {
+                let cfg = base
+                    .clone()
+                    .with_reject(reject.or(base.reject))
+                    .with_reject_fit(Some(fit));
+                let kept = cfg.consistent_hints(&pair.left, hints)?;
+                for (i, &d) in hints.data.iter().enumerate() {
+                    if d <= 0.0 {
+                        continue;
+                    }
+                    let err = (d - gt.data[i]).abs();
+                    let dropped = kept.data[i] <= 0.0;
+                    let c = &mut counts[k][f];
+                    if err < 1.0 {
+                        c[0] += dropped as usize;
+                        c[1] += 1;
+                    } else if err >= 3.0 {
+                        c[2] += !dropped as usize;
+                        c[3] += 1;
+                    }
+                }
+                let prior = hint_prior(&pair.left, &kept, &cfg, pad)?;
+                epe[k][2 + f] += evaluate(&predict(prior.as_ref())?, gt, None)?.epe;
+            }
+        }
+        eprintln!("scene {seed} done");
+    }
+    let n = scenes as f64;
+    let rows: Vec<_> = names
+        .iter()
+        .zip(&epe)
+        .zip(&counts)
+        .map(|((name, e), c)| {
+            let per_fit: Vec<_> = fits
+                .iter()
+                .enumerate()
+                .map(|(f, (fit, _, _))| {
+                    serde_json::json!({"fit": fit, "epe": e[2 + f] / n,
+                        "correct_dropped": c[f][0], "correct": c[f][1],
+                        "outliers_kept": c[f][2], "outliers": c[f][3]})
+                })
+                .collect();
+            serde_json::json!({"hints": name, "unguided": e[0] / n, "paste": e[1] / n,
+                "guided": per_fit})
+        })
+        .collect();
+    if json {
+        println!(
+            "{}",
+            serde_json::json!({"scenes": scenes, "slant": slant, "guidance": base, "rows": rows})
+        );
+    } else {
+        println!("scenes {scenes}, slant {slant}: EPE unguided / paste / guided (no check, median, plane); correct dropped, outliers kept");
+        for r in &rows {
+            let g = r["guided"].as_array().expect("fits");
+            let f = |i: usize, k: &str| g[i][k].as_f64().unwrap_or(0.0);
+            println!(
+                "{:>18}: {:.3} / {:.3} / {:.3} {:.3} {:.3}; median {}/{} {}/{}, plane {}/{} {}/{}",
+                r["hints"].as_str().unwrap_or(""),
+                r["unguided"].as_f64().unwrap_or(0.0),
+                r["paste"].as_f64().unwrap_or(0.0),
+                f(0, "epe"),
+                f(1, "epe"),
+                f(2, "epe"),
+                g[1]["correct_dropped"], g[1]["correct"], g[1]["outliers_kept"], g[1]["outliers"],
+                g[2]["correct_dropped"], g[2]["correct"], g[2]["outliers_kept"], g[2]["outliers"],
+            );
+        }
+    }
+    Ok(())
+}
+
 fn main() -> guided_stereo::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let scenes: u64 = args
@@ -148,7 +299,8 @@ fn main() -> guided_stereo::Result<()> {
         .windows(2)
         .find(|w| w[0] == "--weights")
         .map(|w| std::path::PathBuf::from(&w[1]));
-    let only_recorded = weights.is_some() || args.iter().any(|a| a == "--recommended");
+    let sparse = args.iter().any(|a| a == "--sparse");
+    let only_recorded = weights.is_some() || sparse || args.iter().any(|a| a == "--recommended");
     let model = match &weights {
         Some(p) => StereoModel::load(&PsmNetConfig::new(), WeightsSource::File(p), &device)?,
         None if only_recorded => {
@@ -156,6 +308,13 @@ fn main() -> guided_stereo::Result<()> {
         }
         None => StereoModel::load(&PsmNetConfig::new(), WeightsSource::GuidedFs, &device)?,
     };
+    if sparse {
+        let slant = args
+            .windows(2)
+            .find(|w| w[0] == "--slant")
+            .map_or(0.0, |w| w[1].parse().expect("a slant in px per px"));
+        return score_sparse(&model, scenes, slant, json);
+    }
     if only_recorded {
         return score_recorded(&model, scenes, json);
     }

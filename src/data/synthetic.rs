@@ -2,11 +2,13 @@
 //! quick training runs and tests (no real scene needed).
 //!
 //! A scene is a background whose disparity varies linearly with the row (a ground-plane-like
-//! slant) and a few fronto-parallel foreground layers (rectangles and ellipses) at larger
-//! disparities. Every layer carries a continuous procedural texture defined in left-image
-//! coordinates, so the right image is rendered exactly: right pixel `(x, y)` shows the
-//! front-most layer that covers left position `(x + d, y)`, with that layer's texture there.
-//! Occlusions follow from the depth order. Ground truth is the left-view disparity.
+//! slant) and a few foreground layers (rectangles and ellipses) at larger disparities,
+//! fronto-parallel by default or, with [`SyntheticConfig::slant`], slanted planes. Every layer
+//! carries a continuous procedural texture defined in left-image coordinates, so the right
+//! image is rendered exactly: right pixel `(x, y)` shows the front-most layer (largest
+//! disparity) whose left position `x_l` with `x_l - d(x_l, y) = x` it covers, with that
+//! layer's texture at `x_l`. Occlusions follow from the depth order. Ground truth is the
+//! left-view disparity.
 
 use crate::io::disparity::Disparity;
 use crate::io::image::RgbImage;
@@ -44,6 +46,14 @@ pub struct SyntheticConfig {
     /// learn to read the guidance.
     #[serde(default)]
     pub weak_texture: f32,
+    /// Largest disparity gradient of a foreground layer, px per px along x and along y (each
+    /// drawn uniformly in `[-slant, slant]`): slanted surfaces like walls seen at an angle,
+    /// table tops and car sides, where the disparity of one surface changes across it. 0 (the
+    /// default and every shipped checkpoint's setting) keeps the layers fronto-parallel and
+    /// the scenes exactly as before. Below 1 so that every layer stays visible in the right
+    /// view in order.
+    #[serde(default)]
+    pub slant: f32,
 }
 
 impl Default for SyntheticConfig {
@@ -55,7 +65,32 @@ impl Default for SyntheticConfig {
             max_disp: 120.0,
             layers: 6,
             weak_texture: 0.0,
+            slant: 0.0,
         }
+    }
+}
+
+/// A foreground layer: a plane of disparity `d + gx (x - cx) + gy (y - cy)` over a shape.
+#[derive(Debug, Clone)]
+struct Layer {
+    d: f32,
+    gx: f32,
+    gy: f32,
+    cx: f32,
+    cy: f32,
+    shape: Shape,
+    tex: Texture,
+}
+
+impl Layer {
+    fn disp(&self, x: f32, y: f32) -> f32 {
+        self.d + self.gx * (x - self.cx) + self.gy * (y - self.cy)
+    }
+
+    /// The left position `x_l` this layer shows at right pixel `(x, y)`: the solution of
+    /// `x_l - disp(x_l, y) = x` (one, as `gx < 1`).
+    fn left_x(&self, x: f32, y: f32) -> f32 {
+        (x + self.d - self.gx * self.cx + self.gy * (y - self.cy)) / (1.0 - self.gx)
     }
 }
 
@@ -163,7 +198,7 @@ pub fn generate(config: &SyntheticConfig, seed: u64) -> SyntheticPair {
     let bg_bottom = bg_top + 0.35 * span * u(&mut rng);
     let mut bg_tex = Texture::random(&mut rng);
     // Foreground layers, sorted far to near.
-    let mut layers: Vec<(f32, Shape, Texture)> = (0..config.layers)
+    let mut layers: Vec<Layer> = (0..config.layers)
         .map(|_| {
             let d = bg_bottom.max(bg_top) + (config.max_disp - bg_bottom.max(bg_top)) * u(&mut rng);
             let (cx, cy) = (u(&mut rng) * w as f32, u(&mut rng) * h as f32);
@@ -186,7 +221,15 @@ pub fn generate(config: &SyntheticConfig, seed: u64) -> SyntheticPair {
                     ry: sy / 2.0,
                 }
             };
-            (d, shape, Texture::random(&mut rng))
+            Layer {
+                d,
+                gx: 0.0,
+                gy: 0.0,
+                cx,
+                cy,
+                shape,
+                tex: Texture::random(&mut rng),
+            }
         })
         .collect();
     // Weak textures come from a separate random stream, so that `weak_texture = 0` gives
@@ -200,10 +243,28 @@ pub fn generate(config: &SyntheticConfig, seed: u64) -> SyntheticPair {
         };
         maybe(&mut bg_tex);
         for l in &mut layers {
-            maybe(&mut l.2);
+            maybe(&mut l.tex);
         }
     }
-    layers.sort_by(|a, b| a.0.total_cmp(&b.0));
+    // Slants likewise from their own stream. The gradient is clipped so that the layer's
+    // disparity stays within [min_disp, max_disp] over its bounding box (kept in range like
+    // the fronto-parallel layers).
+    if config.slant > 0.0 {
+        let mut sl = SplitMix64(seed ^ 0x51A7_7ED5_CE4E);
+        let g = config.slant.min(0.9);
+        for l in &mut layers {
+            let (hx, hy) = match l.shape {
+                Shape::Rect { x0, y0, x1, y1 } => ((x1 - x0) / 2.0, (y1 - y0) / 2.0),
+                Shape::Ellipse { rx, ry, .. } => (rx, ry),
+            };
+            let (gx, gy) = (g * (2.0 * u(&mut sl) - 1.0), g * (2.0 * u(&mut sl) - 1.0));
+            let reach = gx.abs() * hx + gy.abs() * hy;
+            let room = (l.d - config.min_disp).min(config.max_disp - l.d).max(0.0);
+            let k = if reach > room { room / reach } else { 1.0 };
+            (l.gx, l.gy) = (gx * k, gy * k);
+        }
+    }
+    layers.sort_by(|a, b| a.d.total_cmp(&b.d));
     let bg_disp = |y: f32| bg_top + (bg_bottom - bg_top) * y / (h.max(2) - 1) as f32;
 
     let mut left = vec![0f32; w * h * 3];
@@ -213,16 +274,32 @@ pub fn generate(config: &SyntheticConfig, seed: u64) -> SyntheticPair {
         let yf = y as f32;
         for x in 0..w {
             let xf = x as f32;
-            // Left view: the nearest layer containing the pixel.
-            let (d, c) = match layers.iter().rev().find(|l| l.1.contains(xf, yf)) {
-                Some((d, _, t)) => (*d, t.sample(xf, yf)),
+            // Left view: the nearest layer (largest disparity here) containing the pixel.
+            // Ties go to the later layer in the sorted order, so that without slants the
+            // choice is exactly the former one (the last sorted layer containing the pixel).
+            let nearest = |hits: &mut dyn Iterator<Item = (f32, &Layer, f32)>| {
+                hits.fold(None, |best: Option<(f32, &Layer, f32)>, hit| match best {
+                    Some(b) if b.0 > hit.0 => Some(b),
+                    _ => Some(hit),
+                })
+            };
+            let (d, c) = match nearest(&mut layers.iter().filter_map(|l| {
+                l.shape
+                    .contains(xf, yf)
+                    .then(|| (l.disp(xf, yf), l, xf))
+            })) {
+                Some((d, l, _)) => (d, l.tex.sample(xf, yf)),
                 None => (bg_disp(yf), bg_tex.sample(xf, yf)),
             };
             disp[y * w + x] = d;
             left[(y * w + x) * 3..(y * w + x) * 3 + 3].copy_from_slice(&c);
-            // Right view: the nearest layer whose left position x + d covers this pixel.
-            let c = match layers.iter().rev().find(|l| l.1.contains(xf + l.0, yf)) {
-                Some((d, _, t)) => t.sample(xf + d, yf),
+            // Right view: the nearest layer whose left position x_l (x_l - d = x) covers
+            // this pixel.
+            let c = match nearest(&mut layers.iter().filter_map(|l| {
+                let xl = l.left_x(xf, yf);
+                l.shape.contains(xl, yf).then(|| (l.disp(xl, yf), l, xl))
+            })) {
+                Some((_, l, xl)) => l.tex.sample(xl, yf),
                 None => bg_tex.sample(xf + bg_disp(yf), yf),
             };
             right[(y * w + x) * 3..(y * w + x) * 3 + 3].copy_from_slice(&c);
@@ -262,6 +339,7 @@ mod tests {
             max_disp: 30.0,
             layers: 3,
             weak_texture: 0.0,
+            slant: 0.0,
         };
         let a = generate(&cfg, 3);
         assert_eq!(a, generate(&cfg, 3));
@@ -283,6 +361,7 @@ mod tests {
             max_disp: 30.0,
             layers: 3,
             weak_texture: 0.0,
+            slant: 0.0,
         };
         let weak_cfg = SyntheticConfig {
             weak_texture: 1.0,
@@ -311,5 +390,69 @@ mod tests {
         // ones (tau 15, L 30).
         let (a, b) = (sums.0 / 4.0, sums.1 / 4.0);
         assert!(b > 0.95 && b > a + 0.2, "coverage {a} -> {b}");
+    }
+
+    /// Slanted layers: the disparity changes across a layer, stays in range, the right view
+    /// is the left one seen through the ground truth (warping it back matches the left
+    /// image far better than a disparity off by 2 px does), and the slant changes the scene.
+    #[test]
+    fn slanted_layers_are_rendered_consistently() {
+        let cfg = SyntheticConfig {
+            width: 160,
+            height: 96,
+            min_disp: 2.0,
+            max_disp: 40.0,
+            layers: 4,
+            weak_texture: 0.0,
+            slant: 0.3,
+        };
+        let warp_error = |p: &SyntheticPair, offset: f32| {
+            let (w, h) = (p.left.width, p.left.height);
+            let (mut sum, mut n) = (0.0f64, 0usize);
+            for y in 0..h {
+                for x in 0..w {
+                    let d = p.disparity.data[y * w + x] + offset;
+                    let xr = x as f32 - d;
+                    if xr < 0.0 || xr >= (w - 1) as f32 {
+                        continue;
+                    }
+                    let (i, f) = (xr.floor() as usize, xr - xr.floor());
+                    for c in 0..3 {
+                        let r = p.right.data[(y * w + i) * 3 + c] * (1.0 - f)
+                            + p.right.data[(y * w + i + 1) * 3 + c] * f;
+                        sum += (r - p.left.data[(y * w + x) * 3 + c]).abs() as f64;
+                    }
+                    n += 3;
+                }
+            }
+            sum / n as f64
+        };
+        let mut slanted_pixels = 0;
+        for seed in 0..4 {
+            let p = generate(&cfg, seed);
+            assert_eq!(p, generate(&cfg, seed));
+            assert!(p.disparity.data.iter().all(|&d| (2.0..=40.0).contains(&d)));
+            // Horizontal neighbours on one layer that differ by a non-zero amount below the
+            // gradient bound: a slant (fronto-parallel layers and the row-slanted background
+            // have none along x).
+            slanted_pixels += p
+                .disparity
+                .data
+                .windows(2)
+                .filter(|d| {
+                    let g = (d[1] - d[0]).abs();
+                    g > 1e-3 && g <= 0.3 + 1e-4
+                })
+                .count();
+            let (right, wrong) = (warp_error(&p, 0.0), warp_error(&p, 2.0));
+            assert!(
+                right < 0.5 * wrong,
+                "scene {seed}: warp error {right} at the ground truth, {wrong} 2 px off"
+            );
+            let flat = generate(&SyntheticConfig { slant: 0.0, ..cfg }, seed);
+            assert_ne!(flat.disparity, p.disparity);
+            assert_eq!(flat.left.width, p.left.width);
+        }
+        assert!(slanted_pixels > 1000, "{slanted_pixels} slanted pixels");
     }
 }

@@ -2,7 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::consistency::reject_inconsistent;
+use super::consistency::{reject_inconsistent, ConsistencyFit};
 use super::fields::Downsample;
 use super::hints::SparseHints;
 use super::prior::PriorParams;
@@ -155,6 +155,10 @@ pub struct GuidanceConfig {
     /// spacings, 10 to 60 px).
     #[cfg_attr(feature = "cli", arg(long))]
     pub reject_radius: Option<usize>,
+    /// What the consistency check compares a hint with: `plane` (default), a robust plane
+    /// through its neighbours, or `median`, their median (the first guided checkpoints').
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub reject_fit: Option<ConsistencyFit>,
 }
 
 impl Default for GuidanceConfig {
@@ -182,6 +186,7 @@ impl Default for GuidanceConfig {
             prior_wide_length: None,
             reject: None,
             reject_radius: None,
+            reject_fit: None,
         }
     }
 }
@@ -244,6 +249,7 @@ impl GuidanceConfig {
         with_prior_wide_length => prior_wide_length: Option<usize>,
         with_reject => reject: Option<f64>,
         with_reject_radius => reject_radius: Option<usize>,
+        with_reject_fit => reject_fit: Option<ConsistencyFit>,
     }
 
     /// The parameters with the paper's inference-only defaults filled in (SPEC §2): GSM
@@ -287,8 +293,9 @@ impl GuidanceConfig {
         match self.reject {
             Some(t) if t > 0.0 => {
                 let radius = self.reject_radius.unwrap_or_else(|| adaptive_radius(hints));
+                let fit = self.reject_fit.unwrap_or_default();
                 let (kept, _) =
-                    reject_inconsistent(left, hints, t as f32, radius, self.tau as f32)?;
+                    reject_inconsistent(left, hints, t as f32, radius, self.tau as f32, fit)?;
                 Ok(std::borrow::Cow::Owned(kept))
             }
             _ => Ok(std::borrow::Cow::Borrowed(hints)),
@@ -366,6 +373,7 @@ impl GuidanceConfig {
             prior_wide_length: self.prior_wide_length.or(from.prior_wide_length),
             reject: self.reject.or(from.reject),
             reject_radius: self.reject_radius.or(from.reject_radius),
+            reject_fit: self.reject_fit.or(from.reject_fit),
             ..self
         }
     }

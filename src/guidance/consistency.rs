@@ -9,17 +9,145 @@
 //! [`MIN_NEIGHBOURS`] of them, `i` is dropped when `|d_i - median_j d_j| > threshold`. Fewer
 //! neighbours: kept (nothing to compare with). The median, not the mean, so that one outlier
 //! does not make its neighbours look wrong; the decision for each hint uses the original
-//! hints, so the order does not matter. On a slanted surface the neighbours lie on both
-//! sides, so their median stays close to the hint's own value.
+//! hints, so the order does not matter.
+//!
+//! **Decision** (`ConsistencyFit::Plane`, the default): what `d_i` is compared with is the
+//! value at `i` of a plane fitted to the neighbours, not their median. The median is right
+//! on a fronto-parallel surface, and on a slanted one when the neighbours lie evenly on both
+//! sides of the hint; near a surface's edge, or on a scan line, they lie on one side and the
+//! median is off by the slope times half the radius (0.1 px/px over a 40 px radius: 2 px),
+//! so correct hints are dropped, most where hints are sparse and the radius is large. The
+//! fit is robust in three steps: neighbours within `threshold + 0.5 px/px x distance` of the
+//! median (any plausible slope) start it; a least-squares plane through them (its slope
+//! pulled towards 0 by a small ridge term, so that neighbours on one line give that line's
+//! fit); the neighbours within `threshold` of that plane fit it once more. Fewer than
+//! [`MIN_NEIGHBOURS`] at any step: the median decides, as before.
 
 use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
 
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::guidance::hints::SparseHints;
 use crate::io::image::RgbImage;
 
 /// Fewest same-colour neighbours a hint needs to be judged.
 pub(crate) const MIN_NEIGHBOURS: usize = 3;
+
+/// Largest disparity slope (px per px) the plane fit's first step allows around the median.
+const MAX_SLOPE: f32 = 0.5;
+
+/// Ridge weight on the plane's slope, in px² per neighbour: negligible when the neighbours
+/// spread over a few px, decisive along a direction they do not spread in.
+const RIDGE: f64 = 4.0;
+
+/// What a hint is compared with: its same-colour neighbours' median, or the value at the
+/// hint of a robust plane through them (the default; module doc).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum ConsistencyFit {
+    /// The neighbours' median (fronto-parallel surfaces; the first checkpoints' check).
+    Median,
+    /// A robust plane through the neighbours, evaluated at the hint.
+    #[default]
+    Plane,
+}
+
+impl std::str::FromStr for ConsistencyFit {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "median" => Ok(Self::Median),
+            "plane" => Ok(Self::Plane),
+            o => Err(Error::invalid(
+                "consistency fit",
+                format!("'{o}' (expected median or plane)"),
+            )),
+        }
+    }
+}
+
+/// A neighbour relative to the hint: (dx, dy, disparity).
+type Near = (f32, f32, f32);
+
+/// A plane `a + gx dx + gy dy` of disparity around the hint (which sits at dx = dy = 0).
+#[derive(Debug, Clone, Copy)]
+struct Plane {
+    a: f64,
+    gx: f64,
+    gy: f64,
+}
+
+impl Plane {
+    fn at(&self, x: f32, y: f32) -> f32 {
+        (self.a + self.gx * x as f64 + self.gy * y as f64) as f32
+    }
+}
+
+/// Least-squares plane through the points, the slope pulled towards 0 by the ridge term;
+/// `None` when the system is singular.
+fn plane_fit(points: impl Iterator<Item = Near> + Clone) -> Option<Plane> {
+    let (mut n, mut sx, mut sy, mut sd) = (0f64, 0f64, 0f64, 0f64);
+    for (x, y, d) in points.clone() {
+        n += 1.0;
+        sx += x as f64;
+        sy += y as f64;
+        sd += d as f64;
+    }
+    let (mx, my, md) = (sx / n, sy / n, sd / n);
+    let (mut xx, mut xy, mut yy, mut xd, mut yd) = (0f64, 0f64, 0f64, 0f64, 0f64);
+    for (x, y, d) in points {
+        let (x, y, d) = (x as f64 - mx, y as f64 - my, d as f64 - md);
+        xx += x * x;
+        xy += x * y;
+        yy += y * y;
+        xd += x * d;
+        yd += y * d;
+    }
+    // Centred normal equations of the slope, with the ridge term on its diagonal.
+    let (xx, yy) = (xx + RIDGE * n, yy + RIDGE * n);
+    let det = xx * yy - xy * xy;
+    if !(det.is_finite() && det > 0.0) {
+        return None;
+    }
+    let gx = (xd * yy - yd * xy) / det;
+    let gy = (yd * xx - xd * xy) / det;
+    // The plane passes through the centroid.
+    Some(Plane {
+        a: md - gx * mx - gy * my,
+        gx,
+        gy,
+    })
+}
+
+/// The value the neighbours predict at the hint (module doc), `None` when they are too few.
+fn predicted(near: &mut [Near], threshold: f32, fit: ConsistencyFit) -> Option<f32> {
+    if near.len() < MIN_NEIGHBOURS {
+        return None;
+    }
+    let mid = near.len() / 2;
+    let median = near.select_nth_unstable_by(mid, |a, b| a.2.total_cmp(&b.2)).1 .2;
+    if fit == ConsistencyFit::Median {
+        return Some(median);
+    }
+    let start = near
+        .iter()
+        .copied()
+        .filter(|&(x, y, d)| (d - median).abs() <= threshold + MAX_SLOPE * x.abs().max(y.abs()));
+    if start.clone().count() < MIN_NEIGHBOURS {
+        return Some(median);
+    }
+    let Some(first) = plane_fit(start) else {
+        return Some(median);
+    };
+    let inliers = near
+        .iter()
+        .copied()
+        .filter(|&(x, y, d)| (d - first.at(x, y)).abs() <= threshold);
+    if inliers.clone().count() < MIN_NEIGHBOURS {
+        return Some(median);
+    }
+    Some(plane_fit(inliers).map_or(median, |p| p.at(0.0, 0.0)))
+}
 
 /// The hints that pass the check, and how many were dropped. `threshold` in px, `radius` in
 /// px, `tau` on 0..255.
@@ -29,6 +157,7 @@ pub fn reject_inconsistent(
     threshold: f32,
     radius: usize,
     tau: f32,
+    fit: ConsistencyFit,
 ) -> Result<(SparseHints, usize)> {
     hints.check_size(left.width, left.height)?;
     let rgb = left.to_rgb8();
@@ -47,7 +176,7 @@ pub fn reject_inconsistent(
     };
     let drop: Vec<bool> = list
         .par_iter()
-        .map_init(Vec::new, |near: &mut Vec<f32>, p| {
+        .map_init(Vec::new, |near: &mut Vec<Near>, p| {
             near.clear();
             let c = colour(p.x, p.y);
             let (cx, cy) = (p.x / cell, p.y / cell);
@@ -64,17 +193,13 @@ pub fn reject_inconsistent(
                         let cq = colour(q.x, q.y);
                         let diff = (0..3).map(|i| (cq[i] - c[i]).abs()).fold(0f32, f32::max);
                         if diff <= tau {
-                            near.push(q.d);
+                            let dx = q.x as f32 - p.x as f32;
+                            near.push((dx, q.y as f32 - p.y as f32, q.d));
                         }
                     }
                 }
             }
-            if near.len() < MIN_NEIGHBOURS {
-                return false;
-            }
-            let mid = near.len() / 2;
-            let (_, median, _) = near.select_nth_unstable_by(mid, f32::total_cmp);
-            (p.d - *median).abs() > threshold
+            predicted(near, threshold, fit).is_some_and(|v| (p.d - v).abs() > threshold)
         })
         .collect();
     let mut out = hints.clone();
@@ -112,20 +237,65 @@ mod tests {
 
     #[test]
     fn outliers_go_edges_and_slants_stay() {
-        let (img, mut hints) = scene();
-        // A gross outlier on each surface, and a left-surface hint next to the edge with the
-        // right surface's value (what LiDAR parallax does).
-        hints.data[9 * 60 + 9] = 80.0;
-        hints.data[12 * 60 + 45] = 5.0;
-        hints.data[15 * 60 + 27] = 50.0;
-        let (kept, dropped) = reject_inconsistent(&img, &hints, 3.0, 8, 15.0).unwrap();
-        assert_eq!(dropped, 3, "exactly the three wrong hints");
-        for i in [9 * 60 + 9, 12 * 60 + 45, 15 * 60 + 27] {
-            assert_eq!(kept.data[i], 0.0, "hint {i} kept");
+        for fit in [ConsistencyFit::Median, ConsistencyFit::Plane] {
+            let (img, mut hints) = scene();
+            // A gross outlier on each surface, and a left-surface hint next to the edge with
+            // the right surface's value (what LiDAR parallax does).
+            hints.data[9 * 60 + 9] = 80.0;
+            hints.data[12 * 60 + 45] = 5.0;
+            hints.data[15 * 60 + 27] = 50.0;
+            let (kept, dropped) = reject_inconsistent(&img, &hints, 3.0, 8, 15.0, fit).unwrap();
+            assert_eq!(dropped, 3, "{fit:?}: exactly the three wrong hints");
+            for i in [9 * 60 + 9, 12 * 60 + 45, 15 * 60 + 27] {
+                assert_eq!(kept.data[i], 0.0, "{fit:?}: hint {i} kept");
+            }
+            // Everything else stays, the slant (0.2 px a pixel, 1.6 px over the radius) and
+            // the hints on both sides of the edge included.
+            assert_eq!(kept.count(), hints.count() - 3);
         }
-        // Everything else stays, the slant (0.2 px a pixel, 1.6 px over the radius) and the
-        // hints on both sides of the edge included.
-        assert_eq!(kept.count(), hints.count() - 3);
+    }
+
+    /// A steep slant (0.25 px a pixel along x) judged over a large radius: the median
+    /// drops correct hints near the surface's ends, where the neighbours lie on one side;
+    /// the plane keeps every correct hint and still drops the outliers, also on a single
+    /// scan line (neighbours along one row only).
+    #[test]
+    fn the_plane_keeps_slanted_surfaces_and_drops_outliers() {
+        let (w, h) = (80, 40);
+        let img = RgbImage::from_rgb8(w, h, &vec![90u8; 3 * w * h]).unwrap();
+        let mut hints = SparseHints::empty(w, h);
+        for y in (0..h).step_by(4) {
+            for x in (0..w).step_by(4) {
+                hints.data[y * w + x] = 10.0 + 0.25 * x as f32 + 0.05 * y as f32;
+            }
+        }
+        let outliers = [8 * w + 40, 20 * w + 4, 36 * w + 76];
+        for &i in &outliers {
+            hints.data[i] += 12.0;
+        }
+        let (median, dropped_median) =
+            reject_inconsistent(&img, &hints, 3.0, 24, 15.0, ConsistencyFit::Median).unwrap();
+        let (plane, dropped_plane) =
+            reject_inconsistent(&img, &hints, 3.0, 24, 15.0, ConsistencyFit::Plane).unwrap();
+        assert_eq!(dropped_plane, 3, "the plane drops exactly the outliers");
+        for &i in &outliers {
+            assert_eq!(plane.data[i], 0.0);
+        }
+        assert!(
+            dropped_median > 10,
+            "the median drops correct hints too ({dropped_median})"
+        );
+        assert!(median.count() < plane.count());
+
+        // One scan line: the slope along y cannot be seen, the ridge keeps it at 0.
+        let mut line = SparseHints::empty(w, h);
+        for x in (0..w).step_by(2) {
+            line.data[20 * w + x] = 10.0 + 0.25 * x as f32;
+        }
+        line.data[20 * w + 2] = 40.0;
+        let (kept, dropped) =
+            reject_inconsistent(&img, &line, 3.0, 24, 15.0, ConsistencyFit::Plane).unwrap();
+        assert_eq!((dropped, kept.data[20 * w + 2]), (1, 0.0));
     }
 
     #[test]
@@ -134,7 +304,17 @@ mod tests {
         let mut hints = SparseHints::empty(60, 30);
         hints.data[5 * 60 + 5] = 20.0;
         hints.data[5 * 60 + 8] = 90.0;
-        let (kept, dropped) = reject_inconsistent(&img, &hints, 3.0, 8, 15.0).unwrap();
-        assert_eq!((dropped, kept), (0, hints));
+        for fit in [ConsistencyFit::Median, ConsistencyFit::Plane] {
+            let (kept, dropped) = reject_inconsistent(&img, &hints, 3.0, 8, 15.0, fit).unwrap();
+            assert_eq!((dropped, &kept), (0, &hints));
+        }
+    }
+
+    #[test]
+    fn the_fit_parses() {
+        assert_eq!("plane".parse::<ConsistencyFit>().unwrap(), ConsistencyFit::Plane);
+        assert_eq!("median".parse::<ConsistencyFit>().unwrap(), ConsistencyFit::Median);
+        let e = "mean".parse::<ConsistencyFit>().unwrap_err().to_string();
+        assert!(e.contains("'mean'") && e.contains("median or plane"), "{e}");
     }
 }
