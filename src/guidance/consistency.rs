@@ -6,10 +6,23 @@
 //! default three mean hint spacings, see `GuidanceConfig::consistent_hints`)
 //! whose pixel colour is within the expansion's `tau` of `i`'s (max over R, G, B on 0..255,
 //! as the expansion compares colours: the same surface, most likely). With at least
-//! [`MIN_NEIGHBOURS`] of them, `i` is dropped when `|d_i - median_j d_j| > threshold`. Fewer
-//! neighbours: kept (nothing to compare with). The median, not the mean, so that one outlier
-//! does not make its neighbours look wrong; the decision for each hint uses the original
-//! hints, so the order does not matter.
+//! [`MIN_NEIGHBOURS`] of them, `i` is dropped when `|d_i - m| > threshold`, `m` what they
+//! predict at `i` (below; at first their median). The median, not the mean, so that one
+//! outlier does not make its neighbours look wrong; the decision for each hint uses the
+//! original hints, so the order does not matter.
+//!
+//! **Decision** (fewer than [`MIN_NEIGHBOURS`] of the same colour): every hint within the
+//! radius judges, whatever its colour. The hint stays when at least [`MIN_SUPPORT`] of them
+//! agree with it (within `threshold + 0.1 px/px x distance`): a correct hint on a small or
+//! richly textured surface has its own surface's hints around; an outlier rarely has two by
+//! chance. Otherwise it is compared with what they predict, as above. Until this rule such
+//! hints were kept unjudged, and on textured surfaces (colours vary more than `tau` over a
+//! few px) that was most of them: on generated scenes with slanted layers (`examples/
+//! tune_prior.rs --sparse --slant 0.2`, 4 scenes, N(0, 1 px) noise and 10 % outliers) 42 % of
+//! the outliers at 0.5 % hints and 20 % at 5 % went through; with the rule 14 % and 5 %,
+//! guided EPE 1.49 -> 1.35 (0.5 %), 1.43 -> 1.18 (1 %), 1.44 -> 1.04 (2 %), 1.19 -> 0.88
+//! (5 %), while on clean hints it cost 0.811 -> 0.814 (0.5 %) and 0.566 -> 0.586 (1 %), nothing
+//! from 2 % on (one support instead of two: half the gain; three: more loss on clean hints).
 //!
 //! **Decision** (`ConsistencyFit::Plane`, the default): what `d_i` is compared with is the
 //! value at `i` of a plane fitted to the neighbours, not their median. The median is right
@@ -32,6 +45,12 @@ use crate::io::image::RgbImage;
 
 /// Fewest same-colour neighbours a hint needs to be judged.
 pub(crate) const MIN_NEIGHBOURS: usize = 3;
+
+/// Hints that must agree with a hint judged by neighbours of any colour for it to stay.
+const MIN_SUPPORT: usize = 2;
+
+/// Slope (px per px) allowed between a hint and a neighbour that supports it.
+const SUPPORT_SLOPE: f32 = 0.1;
 
 /// Largest disparity slope (px per px) the plane fit's first step allows around the median.
 const MAX_SLOPE: f32 = 0.5;
@@ -176,8 +195,9 @@ pub fn reject_inconsistent(
     };
     let drop: Vec<bool> = list
         .par_iter()
-        .map_init(Vec::new, |near: &mut Vec<Near>, p| {
+        .map_init(|| (Vec::new(), Vec::new()), |(near, other): &mut (Vec<Near>, Vec<Near>), p| {
             near.clear();
+            other.clear();
             let c = colour(p.x, p.y);
             let (cx, cy) = (p.x / cell, p.y / cell);
             for gy in cy.saturating_sub(1)..(cy + 2).min(gh) {
@@ -192,11 +212,26 @@ pub fn reject_inconsistent(
                         }
                         let cq = colour(q.x, q.y);
                         let diff = (0..3).map(|i| (cq[i] - c[i]).abs()).fold(0f32, f32::max);
+                        let dx = q.x as f32 - p.x as f32;
                         if diff <= tau {
-                            let dx = q.x as f32 - p.x as f32;
                             near.push((dx, q.y as f32 - p.y as f32, q.d));
+                        } else {
+                            other.push((dx, q.y as f32 - p.y as f32, q.d));
                         }
                     }
+                }
+            }
+            if near.len() < MIN_NEIGHBOURS {
+                // Too few on the same surface: judged by every hint around (module doc).
+                near.extend_from_slice(other);
+                let support = near
+                    .iter()
+                    .filter(|&&(x, y, d)| {
+                        (d - p.d).abs() <= threshold + SUPPORT_SLOPE * x.abs().max(y.abs())
+                    })
+                    .count();
+                if support >= MIN_SUPPORT {
+                    return false;
                 }
             }
             predicted(near, threshold, fit).is_some_and(|v| (p.d - v).abs() > threshold)
@@ -296,6 +331,45 @@ mod tests {
         let (kept, dropped) =
             reject_inconsistent(&img, &line, 3.0, 24, 15.0, ConsistencyFit::Plane).unwrap();
         assert_eq!((dropped, kept.data[20 * w + 2]), (1, 0.0));
+    }
+
+    /// A richly textured surface (no two hints share a colour within tau): every hint is
+    /// judged by the hints around, whatever their colour. An outlier goes; a small object of
+    /// three hints in front stays, each supported by the other two; a hint alone on its own
+    /// small object goes (nothing supports it).
+    #[test]
+    fn hints_without_same_colour_neighbours_are_judged_by_all_around() {
+        let (w, h) = (60, 40);
+        let mut hints = SparseHints::empty(w, h);
+        let mut put = |x: usize, y: usize, d: f32| hints.data[y * w + x] = d;
+        for y in (2..h).step_by(6) {
+            for x in (2..w).step_by(6) {
+                put(x, y, 30.0 + 0.05 * x as f32);
+            }
+        }
+        put(32, 14, 75.0); // an outlier
+        for (x, y) in [(20, 20), (23, 21), (21, 23)] {
+            put(x, y, 60.0); // a small object in front
+        }
+        put(44, 30, 50.0); // alone on its object
+        // Each hint pixel its own colour, 20 grey levels or more from every other one: no
+        // same-colour neighbours, the fallback is what is tested.
+        let mut data = vec![128u8; 3 * w * h];
+        for (k, p) in hints.list().iter().enumerate() {
+            let i = 3 * (p.y * w + p.x);
+            data[i] = (20 * (k % 12)) as u8;
+            data[i + 1] = (20 * (k / 12 % 12)) as u8;
+        }
+        let img = RgbImage::from_rgb8(w, h, &data).unwrap();
+        for fit in [ConsistencyFit::Median, ConsistencyFit::Plane] {
+            let (kept, dropped) = reject_inconsistent(&img, &hints, 3.0, 12, 15.0, fit).unwrap();
+            assert_eq!(kept.data[14 * w + 32], 0.0, "{fit:?}: the outlier stayed");
+            assert_eq!(kept.data[30 * w + 44], 0.0, "{fit:?}: the lone hint stayed");
+            for (x, y) in [(20, 20), (23, 21), (21, 23)] {
+                assert_eq!(kept.data[y * w + x], 60.0, "{fit:?}: object hint ({x}, {y})");
+            }
+            assert_eq!(dropped, 2, "{fit:?}: only those two");
+        }
     }
 
     #[test]
