@@ -157,6 +157,11 @@ fn score_sparse(
         "--sparse expects guidance without volume modulation"
     );
     let gen = SyntheticConfig { slant, ..SCENES };
+    let fixed_width: Option<f64> = std::env::args()
+        .collect::<Vec<_>>()
+        .windows(2)
+        .find(|w| w[0] == "--fixed-width")
+        .map(|w| w[1].parse().expect("a width in px"));
     let heavy = HintNoise {
         sigma: 1.0,
         outliers: 0.1,
@@ -171,6 +176,7 @@ fn score_sparse(
     let mut names: Vec<String> = Vec::new();
     let mut epe: Vec<[f64; 5]> = Vec::new();
     let mut counts: Vec<[[usize; 4]; 3]> = Vec::new();
+    let mut noise: Vec<f64> = Vec::new();
     for s in 0..scenes {
         let seed = 90_000 + s;
         let pair = generate(&gen, seed);
@@ -208,16 +214,24 @@ fn score_sparse(
                 names.push(name.clone());
                 epe.push([0.0; 5]);
                 counts.push([[0; 4]; 3]);
+                noise.push(0.0);
             }
             let fields = cross_expand(&pair.left.to_rgb8(), hints, base.tau as f32, base.length)?;
             epe[k][0] += evaluate(&unguided, gt, None)?.epe;
             epe[k][1] += evaluate(&paste(&unguided, &fields)?, gt, None)?.epe;
             for (f, &(_, reject, fit)) in fits.iter().enumerate() {
-                let cfg = base
+                let mut cfg = base
                     .clone()
                     .with_reject(reject.or(base.reject))
                     .with_reject_fit(Some(fit));
-                let kept = cfg.consistent_hints(&pair.left, hints)?;
+                // `--fixed-width W`: the prior width W, not widened by the noise estimate.
+                if let Some(w) = fixed_width {
+                    cfg = cfg.with_prior_width(Some(w)).with_prior_noise(Some(0.0));
+                }
+                let (kept, cfg) = cfg.consistent_hints(&pair.left, hints)?;
+                if fit == ConsistencyFit::Plane && reject.is_none() {
+                    noise[k] += cfg.prior_noise.unwrap_or(0.0);
+                }
                 for (i, &d) in hints.data.iter().enumerate() {
                     if d <= 0.0 {
                         continue;
@@ -244,7 +258,8 @@ fn score_sparse(
         .iter()
         .zip(&epe)
         .zip(&counts)
-        .map(|((name, e), c)| {
+        .zip(&noise)
+        .map(|(((name, e), c), noise)| {
             let per_fit: Vec<_> = fits
                 .iter()
                 .enumerate()
@@ -255,7 +270,7 @@ fn score_sparse(
                 })
                 .collect();
             serde_json::json!({"hints": name, "unguided": e[0] / n, "paste": e[1] / n,
-                "guided": per_fit})
+                "guided": per_fit, "noise_estimate": noise / n})
         })
         .collect();
     if json {
@@ -269,7 +284,7 @@ fn score_sparse(
             let g = r["guided"].as_array().expect("fits");
             let f = |i: usize, k: &str| g[i][k].as_f64().unwrap_or(0.0);
             println!(
-                "{:>18}: {:.3} / {:.3} / {:.3} {:.3} {:.3}; median {}/{} {}/{}, plane {}/{} {}/{}",
+                "{:>18}: {:.3} / {:.3} / {:.3} {:.3} {:.3}; median {}/{} {}/{}, plane {}/{} {}/{}; noise {:.2}",
                 r["hints"].as_str().unwrap_or(""),
                 r["unguided"].as_f64().unwrap_or(0.0),
                 r["paste"].as_f64().unwrap_or(0.0),
@@ -278,6 +293,7 @@ fn score_sparse(
                 f(2, "epe"),
                 g[1]["correct_dropped"], g[1]["correct"], g[1]["outliers_kept"], g[1]["outliers"],
                 g[2]["correct_dropped"], g[2]["correct"], g[2]["outliers_kept"], g[2]["outliers"],
+                r["noise_estimate"].as_f64().unwrap_or(0.0),
             );
         }
     }
@@ -409,7 +425,8 @@ fn main() -> guided_stereo::Result<()> {
             add(format!("{set}|unguided"), split(&unguided)?);
             for &reject in rejects {
                 let cfg = fs.clone().with_reject(Some(reject));
-                let kept = cfg.consistent_hints(&pair.left, hints)?;
+                // The grid sets the width itself: the noise estimate is left out.
+                let (kept, _) = cfg.consistent_hints(&pair.left, hints)?;
                 let guided = cost(Some(&kept))?;
                 add(
                     format!("{set}|fs|reject {reject}"),

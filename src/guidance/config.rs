@@ -2,7 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::consistency::{reject_inconsistent, ConsistencyFit};
+use super::consistency::{reject_inconsistent, CheckedHints, ConsistencyFit};
 use super::fields::Downsample;
 use super::hints::SparseHints;
 use super::prior::PriorParams;
@@ -135,6 +135,11 @@ pub struct GuidanceConfig {
     /// Temperature `T` of the network's distribution where the hint prior acts (default 1).
     #[cfg_attr(feature = "cli", arg(long))]
     pub prior_temp: Option<f64>,
+    /// The hints' noise in px: the prior's Gaussian is `sqrt(prior_width² + noise²)` wide.
+    /// Unset: the consistency check's estimate from the hints themselves (0 without the
+    /// check); 0: the width as given.
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub prior_noise: Option<f64>,
     /// Log-odds of the hint prior's wide layer: a second expansion with a larger colour
     /// threshold and longer arms (`prior_wide_tau`, `prior_wide_length`) that reaches pixels
     /// the first misses, with a weaker prior; unset or 0: no wide layer.
@@ -181,6 +186,7 @@ impl Default for GuidanceConfig {
             prior_width: None,
             prior_dist: None,
             prior_temp: None,
+            prior_noise: None,
             prior_wide_logit: None,
             prior_wide_tau: None,
             prior_wide_length: None,
@@ -244,6 +250,7 @@ impl GuidanceConfig {
         with_prior_width => prior_width: Option<f64>,
         with_prior_dist => prior_dist: Option<f64>,
         with_prior_temp => prior_temp: Option<f64>,
+        with_prior_noise => prior_noise: Option<f64>,
         with_prior_wide_logit => prior_wide_logit: Option<f64>,
         with_prior_wide_tau => prior_wide_tau: Option<f64>,
         with_prior_wide_length => prior_wide_length: Option<usize>,
@@ -272,33 +279,51 @@ impl GuidanceConfig {
     }
 
     /// The hint prior's parameters with their defaults filled in (log-odds 0 = off, width
-    /// 1 px, distance scale 30 px, temperature 1).
+    /// 1 px widened by the hints' noise, distance scale 30 px, temperature 1).
+    ///
+    /// **Decision**: the width is `sqrt(prior_width² + noise²)`, the Gaussian of a hint
+    /// that is itself off by N(0, noise): the likelihood of a noisy measurement. The prior
+    /// width was chosen on clean and mildly noisy hints (0.5 px); with N(0, 1 px) noise a
+    /// fixed 0.5 px makes the prior pull the output onto each hint's error. Measured on
+    /// generated scenes with slanted layers (`examples/tune_prior.rs --sparse --slant 0.2`):
+    /// fixed widths 0.5 / 1.0 / 1.5 px give 0.814 / 0.820 / 0.876 at clean 0.5 % hints and
+    /// 1.345 / 1.249 / 1.190 with N(0, 1 px) noise and 10 % outliers: no fixed width suits
+    /// both, the estimate (module `consistency`, `CheckedHints::noise`) picks per image.
     pub fn prior_params(&self) -> PriorParams {
+        let width = self.prior_width.unwrap_or(1.0);
+        let noise = self.prior_noise.unwrap_or(0.0);
         PriorParams {
             logit: self.prior_logit.unwrap_or(0.0),
-            width: self.prior_width.unwrap_or(1.0),
+            width: (width * width + noise * noise).sqrt(),
             dist: self.prior_dist.unwrap_or(30.0),
             temp: self.prior_temp.unwrap_or(1.0),
         }
     }
 
-    /// The hints that pass the consistency check (all of them when it is off). The radius is `reject_radius`, or by default three times the mean hint
-    /// spacing (`sqrt(W H / n)`), between 10 and 60 px, so that sparse hints still have
-    /// neighbours to be judged by.
+    /// The hints that pass the consistency check (all of them when it is off), and this
+    /// config with the noise the check estimated filled in where `prior_noise` is unset (the
+    /// config to build these hints' prior with). The radius is `reject_radius`, or by default
+    /// three times the mean hint spacing (`sqrt(W H / n)`), between 10 and 60 px, so that
+    /// sparse hints still have neighbours to be judged by.
     pub fn consistent_hints<'a>(
         &self,
         left: &RgbImage,
         hints: &'a SparseHints,
-    ) -> Result<std::borrow::Cow<'a, SparseHints>> {
+    ) -> Result<(std::borrow::Cow<'a, SparseHints>, GuidanceConfig)> {
         match self.reject {
             Some(t) if t > 0.0 => {
                 let radius = self.reject_radius.unwrap_or_else(|| adaptive_radius(hints));
                 let fit = self.reject_fit.unwrap_or_default();
-                let (kept, _) =
-                    reject_inconsistent(left, hints, t as f32, radius, self.tau as f32, fit)?;
-                Ok(std::borrow::Cow::Owned(kept))
+                let CheckedHints {
+                    hints: kept, noise, ..
+                } = reject_inconsistent(left, hints, t as f32, radius, self.tau as f32, fit)?;
+                let cfg = GuidanceConfig {
+                    prior_noise: self.prior_noise.or(noise.map(f64::from)),
+                    ..self.clone()
+                };
+                Ok((std::borrow::Cow::Owned(kept), cfg))
             }
-            _ => Ok(std::borrow::Cow::Borrowed(hints)),
+            _ => Ok((std::borrow::Cow::Borrowed(hints), self.clone())),
         }
     }
 
@@ -338,6 +363,7 @@ impl GuidanceConfig {
         for (name, v) in [
             ("prior_wide_logit", self.prior_wide_logit),
             ("prior_wide_tau", self.prior_wide_tau),
+            ("prior_noise", self.prior_noise),
             ("reject", self.reject),
         ] {
             if let Some(v) = v {
@@ -368,6 +394,7 @@ impl GuidanceConfig {
             prior_width: self.prior_width.or(from.prior_width),
             prior_dist: self.prior_dist.or(from.prior_dist),
             prior_temp: self.prior_temp.or(from.prior_temp),
+            prior_noise: self.prior_noise.or(from.prior_noise),
             prior_wide_logit: self.prior_wide_logit.or(from.prior_wide_logit),
             prior_wide_tau: self.prior_wide_tau.or(from.prior_wide_tau),
             prior_wide_length: self.prior_wide_length.or(from.prior_wide_length),

@@ -168,8 +168,27 @@ fn predicted(near: &mut [Near], threshold: f32, fit: ConsistencyFit) -> Option<f
     Some(plane_fit(inliers).map_or(median, |p| p.at(0.0, 0.0)))
 }
 
-/// The hints that pass the check, and how many were dropped. `threshold` in px, `radius` in
-/// px, `tau` on 0..255.
+/// Fewest judged hints for a noise estimate.
+const MIN_NOISE_SAMPLES: usize = 20;
+
+/// The outcome of the check: the hints that pass, how many were dropped, and an estimate
+/// of the kept hints' noise.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CheckedHints {
+    /// The hints that pass.
+    pub hints: SparseHints,
+    /// How many were dropped.
+    pub dropped: usize,
+    /// **Decision**: the kept hints' noise in px, `1.4826 x` the median absolute difference
+    /// between each judged, kept hint and what its neighbours predict (a robust standard
+    /// deviation); `None` with fewer than 20 judged hints. It widens the hint prior
+    /// (`GuidanceConfig::prior_params`): clean hints leave it near 0, N(0, 1 px) noise
+    /// gives about 1.
+    pub noise: Option<f32>,
+}
+
+/// The hints that pass the check, how many were dropped and the kept hints' noise.
+/// `threshold` in px, `radius` in px, `tau` on 0..255.
 pub fn reject_inconsistent(
     left: &RgbImage,
     hints: &SparseHints,
@@ -177,7 +196,7 @@ pub fn reject_inconsistent(
     radius: usize,
     tau: f32,
     fit: ConsistencyFit,
-) -> Result<(SparseHints, usize)> {
+) -> Result<CheckedHints> {
     hints.check_size(left.width, left.height)?;
     let rgb = left.to_rgb8();
     let list = hints.list();
@@ -193,7 +212,8 @@ pub fn reject_inconsistent(
         let i = 3 * (y * w + x);
         [rgb[i] as f32, rgb[i + 1] as f32, rgb[i + 2] as f32]
     };
-    let drop: Vec<bool> = list
+    // Per hint: dropped, and its difference from the neighbours' prediction when judged.
+    let verdicts: Vec<(bool, Option<f32>)> = list
         .par_iter()
         .map_init(|| (Vec::new(), Vec::new()), |(near, other): &mut (Vec<Near>, Vec<Near>), p| {
             near.clear();
@@ -231,21 +251,35 @@ pub fn reject_inconsistent(
                     })
                     .count();
                 if support >= MIN_SUPPORT {
-                    return false;
+                    return (false, None);
                 }
             }
-            predicted(near, threshold, fit).is_some_and(|v| (p.d - v).abs() > threshold)
+            match predicted(near, threshold, fit) {
+                Some(v) => ((p.d - v).abs() > threshold, Some((p.d - v).abs())),
+                None => (false, None),
+            }
         })
         .collect();
     let mut out = hints.clone();
     let mut dropped = 0;
-    for (p, &d) in list.iter().zip(&drop) {
-        if d {
+    let mut residuals = Vec::new();
+    for (p, &(drop, residual)) in list.iter().zip(&verdicts) {
+        if drop {
             out.data[p.y * w + p.x] = 0.0;
             dropped += 1;
+        } else if let Some(r) = residual {
+            residuals.push(r);
         }
     }
-    Ok((out, dropped))
+    let noise = (residuals.len() >= MIN_NOISE_SAMPLES).then(|| {
+        let mid = residuals.len() / 2;
+        1.4826 * *residuals.select_nth_unstable_by(mid, f32::total_cmp).1
+    });
+    Ok(CheckedHints {
+        hints: out,
+        dropped,
+        noise,
+    })
 }
 
 #[cfg(test)]
@@ -279,7 +313,7 @@ mod tests {
             hints.data[9 * 60 + 9] = 80.0;
             hints.data[12 * 60 + 45] = 5.0;
             hints.data[15 * 60 + 27] = 50.0;
-            let (kept, dropped) = reject_inconsistent(&img, &hints, 3.0, 8, 15.0, fit).unwrap();
+            let CheckedHints { hints: kept, dropped, .. } = reject_inconsistent(&img, &hints, 3.0, 8, 15.0, fit).unwrap();
             assert_eq!(dropped, 3, "{fit:?}: exactly the three wrong hints");
             for i in [9 * 60 + 9, 12 * 60 + 45, 15 * 60 + 27] {
                 assert_eq!(kept.data[i], 0.0, "{fit:?}: hint {i} kept");
@@ -308,10 +342,16 @@ mod tests {
         for &i in &outliers {
             hints.data[i] += 12.0;
         }
-        let (median, dropped_median) =
-            reject_inconsistent(&img, &hints, 3.0, 24, 15.0, ConsistencyFit::Median).unwrap();
-        let (plane, dropped_plane) =
-            reject_inconsistent(&img, &hints, 3.0, 24, 15.0, ConsistencyFit::Plane).unwrap();
+        let CheckedHints {
+            hints: median,
+            dropped: dropped_median,
+            ..
+        } = reject_inconsistent(&img, &hints, 3.0, 24, 15.0, ConsistencyFit::Median).unwrap();
+        let CheckedHints {
+            hints: plane,
+            dropped: dropped_plane,
+            ..
+        } = reject_inconsistent(&img, &hints, 3.0, 24, 15.0, ConsistencyFit::Plane).unwrap();
         assert_eq!(dropped_plane, 3, "the plane drops exactly the outliers");
         for &i in &outliers {
             assert_eq!(plane.data[i], 0.0);
@@ -328,8 +368,11 @@ mod tests {
             line.data[20 * w + x] = 10.0 + 0.25 * x as f32;
         }
         line.data[20 * w + 2] = 40.0;
-        let (kept, dropped) =
-            reject_inconsistent(&img, &line, 3.0, 24, 15.0, ConsistencyFit::Plane).unwrap();
+        let CheckedHints {
+            hints: kept,
+            dropped,
+            ..
+        } = reject_inconsistent(&img, &line, 3.0, 24, 15.0, ConsistencyFit::Plane).unwrap();
         assert_eq!((dropped, kept.data[20 * w + 2]), (1, 0.0));
     }
 
@@ -362,7 +405,7 @@ mod tests {
         }
         let img = RgbImage::from_rgb8(w, h, &data).unwrap();
         for fit in [ConsistencyFit::Median, ConsistencyFit::Plane] {
-            let (kept, dropped) = reject_inconsistent(&img, &hints, 3.0, 12, 15.0, fit).unwrap();
+            let CheckedHints { hints: kept, dropped, .. } = reject_inconsistent(&img, &hints, 3.0, 12, 15.0, fit).unwrap();
             assert_eq!(kept.data[14 * w + 32], 0.0, "{fit:?}: the outlier stayed");
             assert_eq!(kept.data[30 * w + 44], 0.0, "{fit:?}: the lone hint stayed");
             for (x, y) in [(20, 20), (23, 21), (21, 23)] {
@@ -379,7 +422,7 @@ mod tests {
         hints.data[5 * 60 + 5] = 20.0;
         hints.data[5 * 60 + 8] = 90.0;
         for fit in [ConsistencyFit::Median, ConsistencyFit::Plane] {
-            let (kept, dropped) = reject_inconsistent(&img, &hints, 3.0, 8, 15.0, fit).unwrap();
+            let CheckedHints { hints: kept, dropped, .. } = reject_inconsistent(&img, &hints, 3.0, 8, 15.0, fit).unwrap();
             assert_eq!((dropped, &kept), (0, &hints));
         }
     }

@@ -304,16 +304,23 @@ impl StereoModel {
         if let Some(m) = measure {
             confidence::check_measure(m)?;
         }
+        // The check runs on the whole image; its noise estimate widens the prior
+        // (`GuidanceConfig::prior_params`), so the guidance is rebuilt with that config.
         let consistent = match &guided {
             Some(g) => {
                 g.hints.check_size(left.width, left.height)?;
-                Some(g.guidance.config.consistent_hints(left, g.hints)?)
+                let (hints, config) = g.guidance.config.consistent_hints(left, g.hints)?;
+                let guidance = Guidance {
+                    config,
+                    layer: g.guidance.layer.clone(),
+                };
+                Some((hints, guidance))
             }
             None => None,
         };
-        let guided = guided.zip(consistent.as_ref()).map(|(g, h)| HintGuidance {
+        let guided = consistent.as_ref().map(|(h, g)| HintGuidance {
             hints: h.as_ref(),
-            guidance: g.guidance,
+            guidance: g,
         });
         match self.tiling {
             Some(t) => self.tiled(left, right, guided, t, measure),

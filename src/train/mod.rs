@@ -337,11 +337,11 @@ impl Trainer {
         let mut s = random_crop(&full, h, w, &mut rng)?;
         photometric(&mut s, cfg.data.photometric, &mut rng);
         let hints = self.hints_for(&s, &mut rng)?;
-        let hints = self.gcfg.consistent_hints(&s.left, &hints)?;
+        let (hints, gcfg) = self.gcfg.consistent_hints(&s.left, &hints)?;
         let hints = hints.into_owned();
         let pad = Padding { top: 0, right: 0 };
-        let q = quarter_fields(&s.left, &hints, &self.gcfg, pad)?;
-        let prior = hint_prior(&s.left, &hints, &self.gcfg, pad)?;
+        let q = quarter_fields(&s.left, &hints, &gcfg, pad)?;
+        let prior = hint_prior(&s.left, &hints, &gcfg, pad)?;
         Ok((s, hints, q, prior))
     }
 
@@ -590,12 +590,12 @@ impl Trainer {
                     Some(h) => h.clone(),
                     None => SparseHints::sample_from_gt(gt, mid, self.cfg.seed ^ i as u64)?,
                 };
-                let hints = self.gcfg.consistent_hints(&s.left, &hints)?;
-                let q = quarter_fields(&s.left, &hints, &self.gcfg, pad)?;
+                let (hints, gcfg) = self.gcfg.consistent_hints(&s.left, &hints)?;
+                let q = quarter_fields(&s.left, &hints, &gcfg, pad)?;
                 let w = model
                     .guidance
                     .weights(&[q], model.net.levels(), &self.plain);
-                let prior = hint_prior(&s.left, &hints, &self.gcfg, pad)?;
+                let prior = hint_prior(&s.left, &hints, &gcfg, pad)?;
                 gu.push(evaluate(&run(w, prior)?, gt, None)?);
             }
         }
