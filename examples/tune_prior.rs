@@ -23,8 +23,8 @@
 use guided_stereo::burn::prelude::*;
 use guided_stereo::data::synthetic::{generate, SyntheticConfig};
 use guided_stereo::eval::paste;
-use guided_stereo::guidance::patterns::{valid_range, HintNoise, HintPattern};
 use guided_stereo::guidance::consistency::ConsistencyFit;
+use guided_stereo::guidance::patterns::{valid_range, HintNoise, HintPattern};
 use guided_stereo::guidance::{
     cross_expand, hint_prior, quarter_fields, GuidanceConfig, GuidanceMode, HintPrior, SparseHints,
 };

@@ -188,9 +188,7 @@ impl Shape {
 }
 
 /// The hit with the largest disparity of `(disparity, layer, x)` hits, ties to the last.
-fn nearest<'a>(
-    hits: impl Iterator<Item = (f32, &'a Layer, f32)>,
-) -> Option<(f32, &'a Layer, f32)> {
+fn nearest<'a>(hits: impl Iterator<Item = (f32, &'a Layer, f32)>) -> Option<(f32, &'a Layer, f32)> {
     hits.fold(None, |best, hit| match best {
         Some(b) if b.0 > hit.0 => Some(b),
         _ => Some(hit),
@@ -287,11 +285,11 @@ pub fn generate(config: &SyntheticConfig, seed: u64) -> SyntheticPair {
             // Left view: the nearest layer (largest disparity here) containing the pixel.
             // Ties go to the later layer in the sorted order, so that without slants the
             // choice is exactly the former one (the last sorted layer containing the pixel).
-            let (d, c) = match nearest(layers.iter().filter_map(|l| {
-                l.shape
-                    .contains(xf, yf)
-                    .then(|| (l.disp(xf, yf), l, xf))
-            })) {
+            let (d, c) = match nearest(
+                layers
+                    .iter()
+                    .filter_map(|l| l.shape.contains(xf, yf).then(|| (l.disp(xf, yf), l, xf))),
+            ) {
                 Some((d, l, _)) => (d, l.tex.sample(xf, yf)),
                 None => (bg_disp(yf), bg_tex.sample(xf, yf)),
             };

@@ -410,6 +410,55 @@ impl GuidanceConfig {
 mod tests {
     use super::*;
 
+    /// The prior's width is widened by the hints' noise: the check's estimate when
+    /// `prior_noise` is unset, the caller's value when set; a negative noise is refused.
+    #[test]
+    fn the_prior_width_follows_the_hint_noise() {
+        let cfg = GuidanceConfig::new()
+            .with_prior_logit(Some(40.0))
+            .with_prior_width(Some(0.5));
+        assert_eq!(cfg.prior_params().width, 0.5);
+        let width = cfg.clone().with_prior_noise(Some(1.2)).prior_params().width;
+        assert!(
+            (width - 1.3).abs() < 1e-12,
+            "sqrt(0.25 + 1.44) = 1.3, got {width}"
+        );
+
+        // Hints on a plane with +-0.8 px alternating errors: the check keeps them all and
+        // estimates their spread.
+        let (w, h) = (60, 40);
+        let img = RgbImage::from_rgb8(w, h, &vec![80u8; 3 * w * h]).unwrap();
+        let mut hints = SparseHints::empty(w, h);
+        for (k, i) in (0..w * h).step_by(7).enumerate() {
+            hints.data[i] = 30.0 + if k % 2 == 0 { 0.8 } else { -0.8 };
+        }
+        let checked = cfg.clone().with_reject(Some(3.0));
+        let (kept, with_noise) = checked.consistent_hints(&img, &hints).unwrap();
+        assert_eq!(kept.count(), hints.count());
+        let noise = with_noise.prior_noise.expect("estimated");
+        assert!(
+            (1.0..1.4).contains(&noise),
+            "noise {noise} (1.4826 x 0.8 = 1.19)"
+        );
+        assert!(with_noise.prior_params().width > 0.9);
+        // The caller's value wins; without the check nothing is estimated.
+        let (_, set) = checked
+            .clone()
+            .with_prior_noise(Some(0.0))
+            .consistent_hints(&img, &hints)
+            .unwrap();
+        assert_eq!(set.prior_noise, Some(0.0));
+        let (_, off) = cfg.consistent_hints(&img, &hints).unwrap();
+        assert_eq!(off.prior_noise, None);
+
+        let e = cfg
+            .with_prior_noise(Some(-1.0))
+            .validate()
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("prior_noise") && e.contains(">= 0"), "{e}");
+    }
+
     #[test]
     fn the_default_consistency_radius_follows_the_hint_spacing() {
         let mut h = SparseHints::empty(100, 100);

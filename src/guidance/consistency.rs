@@ -144,7 +144,10 @@ fn predicted(near: &mut [Near], threshold: f32, fit: ConsistencyFit) -> Option<f
         return None;
     }
     let mid = near.len() / 2;
-    let median = near.select_nth_unstable_by(mid, |a, b| a.2.total_cmp(&b.2)).1 .2;
+    let median = near
+        .select_nth_unstable_by(mid, |a, b| a.2.total_cmp(&b.2))
+        .1
+         .2;
     if fit == ConsistencyFit::Median {
         return Some(median);
     }
@@ -215,50 +218,53 @@ pub fn reject_inconsistent(
     // Per hint: dropped, and its difference from the neighbours' prediction when judged.
     let verdicts: Vec<(bool, Option<f32>)> = list
         .par_iter()
-        .map_init(|| (Vec::new(), Vec::new()), |(near, other): &mut (Vec<Near>, Vec<Near>), p| {
-            near.clear();
-            other.clear();
-            let c = colour(p.x, p.y);
-            let (cx, cy) = (p.x / cell, p.y / cell);
-            for gy in cy.saturating_sub(1)..(cy + 2).min(gh) {
-                for gx in cx.saturating_sub(1)..(cx + 2).min(gw) {
-                    for &k in &grid[gy * gw + gx] {
-                        let q = list[k as usize];
-                        if (q.x, q.y) == (p.x, p.y)
-                            || q.x.abs_diff(p.x) > radius
-                            || q.y.abs_diff(p.y) > radius
-                        {
-                            continue;
-                        }
-                        let cq = colour(q.x, q.y);
-                        let diff = (0..3).map(|i| (cq[i] - c[i]).abs()).fold(0f32, f32::max);
-                        let dx = q.x as f32 - p.x as f32;
-                        if diff <= tau {
-                            near.push((dx, q.y as f32 - p.y as f32, q.d));
-                        } else {
-                            other.push((dx, q.y as f32 - p.y as f32, q.d));
+        .map_init(
+            || (Vec::new(), Vec::new()),
+            |(near, other): &mut (Vec<Near>, Vec<Near>), p| {
+                near.clear();
+                other.clear();
+                let c = colour(p.x, p.y);
+                let (cx, cy) = (p.x / cell, p.y / cell);
+                for gy in cy.saturating_sub(1)..(cy + 2).min(gh) {
+                    for gx in cx.saturating_sub(1)..(cx + 2).min(gw) {
+                        for &k in &grid[gy * gw + gx] {
+                            let q = list[k as usize];
+                            if (q.x, q.y) == (p.x, p.y)
+                                || q.x.abs_diff(p.x) > radius
+                                || q.y.abs_diff(p.y) > radius
+                            {
+                                continue;
+                            }
+                            let cq = colour(q.x, q.y);
+                            let diff = (0..3).map(|i| (cq[i] - c[i]).abs()).fold(0f32, f32::max);
+                            let dx = q.x as f32 - p.x as f32;
+                            if diff <= tau {
+                                near.push((dx, q.y as f32 - p.y as f32, q.d));
+                            } else {
+                                other.push((dx, q.y as f32 - p.y as f32, q.d));
+                            }
                         }
                     }
                 }
-            }
-            if near.len() < MIN_NEIGHBOURS {
-                // Too few on the same surface: judged by every hint around (module doc).
-                near.extend_from_slice(other);
-                let support = near
-                    .iter()
-                    .filter(|&&(x, y, d)| {
-                        (d - p.d).abs() <= threshold + SUPPORT_SLOPE * x.abs().max(y.abs())
-                    })
-                    .count();
-                if support >= MIN_SUPPORT {
-                    return (false, None);
+                if near.len() < MIN_NEIGHBOURS {
+                    // Too few on the same surface: judged by every hint around (module doc).
+                    near.extend_from_slice(other);
+                    let support = near
+                        .iter()
+                        .filter(|&&(x, y, d)| {
+                            (d - p.d).abs() <= threshold + SUPPORT_SLOPE * x.abs().max(y.abs())
+                        })
+                        .count();
+                    if support >= MIN_SUPPORT {
+                        return (false, None);
+                    }
                 }
-            }
-            match predicted(near, threshold, fit) {
-                Some(v) => ((p.d - v).abs() > threshold, Some((p.d - v).abs())),
-                None => (false, None),
-            }
-        })
+                match predicted(near, threshold, fit) {
+                    Some(v) => ((p.d - v).abs() > threshold, Some((p.d - v).abs())),
+                    None => (false, None),
+                }
+            },
+        )
         .collect();
     let mut out = hints.clone();
     let mut dropped = 0;
@@ -313,7 +319,11 @@ mod tests {
             hints.data[9 * 60 + 9] = 80.0;
             hints.data[12 * 60 + 45] = 5.0;
             hints.data[15 * 60 + 27] = 50.0;
-            let CheckedHints { hints: kept, dropped, .. } = reject_inconsistent(&img, &hints, 3.0, 8, 15.0, fit).unwrap();
+            let CheckedHints {
+                hints: kept,
+                dropped,
+                ..
+            } = reject_inconsistent(&img, &hints, 3.0, 8, 15.0, fit).unwrap();
             assert_eq!(dropped, 3, "{fit:?}: exactly the three wrong hints");
             for i in [9 * 60 + 9, 12 * 60 + 45, 15 * 60 + 27] {
                 assert_eq!(kept.data[i], 0.0, "{fit:?}: hint {i} kept");
@@ -395,8 +405,8 @@ mod tests {
             put(x, y, 60.0); // a small object in front
         }
         put(44, 30, 50.0); // alone on its object
-        // Each hint pixel its own colour, 20 grey levels or more from every other one: no
-        // same-colour neighbours, the fallback is what is tested.
+                           // Each hint pixel its own colour, 20 grey levels or more from every other one: no
+                           // same-colour neighbours, the fallback is what is tested.
         let mut data = vec![128u8; 3 * w * h];
         for (k, p) in hints.list().iter().enumerate() {
             let i = 3 * (p.y * w + p.x);
@@ -405,14 +415,58 @@ mod tests {
         }
         let img = RgbImage::from_rgb8(w, h, &data).unwrap();
         for fit in [ConsistencyFit::Median, ConsistencyFit::Plane] {
-            let CheckedHints { hints: kept, dropped, .. } = reject_inconsistent(&img, &hints, 3.0, 12, 15.0, fit).unwrap();
+            let CheckedHints {
+                hints: kept,
+                dropped,
+                ..
+            } = reject_inconsistent(&img, &hints, 3.0, 12, 15.0, fit).unwrap();
             assert_eq!(kept.data[14 * w + 32], 0.0, "{fit:?}: the outlier stayed");
             assert_eq!(kept.data[30 * w + 44], 0.0, "{fit:?}: the lone hint stayed");
             for (x, y) in [(20, 20), (23, 21), (21, 23)] {
-                assert_eq!(kept.data[y * w + x], 60.0, "{fit:?}: object hint ({x}, {y})");
+                assert_eq!(
+                    kept.data[y * w + x],
+                    60.0,
+                    "{fit:?}: object hint ({x}, {y})"
+                );
             }
             assert_eq!(dropped, 2, "{fit:?}: only those two");
         }
+    }
+
+    /// The noise estimate: near 0 for exact hints on a slanted plane, near sigma for
+    /// N(0, sigma) noise (Box-Muller from the seeded generator), none with too few hints.
+    #[test]
+    fn the_kept_hints_noise_is_estimated() {
+        let (w, h) = (120, 80);
+        let img = RgbImage::from_rgb8(w, h, &vec![100u8; 3 * w * h]).unwrap();
+        let mut rng = crate::rng::SplitMix64(7);
+        let mut normal = || {
+            let (u1, u2) = (crate::rng::unit(&mut rng), crate::rng::unit(&mut rng));
+            ((-2.0 * (1.0 - u1).ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
+        };
+        for sigma in [0.0f32, 0.5, 1.0] {
+            let mut hints = SparseHints::empty(w, h);
+            for y in (0..h).step_by(5) {
+                for x in (0..w).step_by(5) {
+                    hints.data[y * w + x] =
+                        20.0 + 0.1 * x as f32 + 0.05 * y as f32 + sigma * normal();
+                }
+            }
+            let c =
+                reject_inconsistent(&img, &hints, 3.0, 15, 15.0, ConsistencyFit::Plane).unwrap();
+            let noise = c.noise.expect("384 hints judged");
+            // The neighbours' own noise adds to the spread a little (their plane is fitted).
+            assert!(
+                (noise - sigma).abs() <= 0.15 * sigma + 0.02,
+                "sigma {sigma}: estimated {noise}"
+            );
+        }
+        let mut few = SparseHints::empty(w, h);
+        for x in (0..60).step_by(5) {
+            few.data[10 * w + x] = 30.0;
+        }
+        let c = reject_inconsistent(&img, &few, 3.0, 15, 15.0, ConsistencyFit::Plane).unwrap();
+        assert_eq!(c.noise, None, "12 hints: too few for an estimate");
     }
 
     #[test]
@@ -422,15 +476,25 @@ mod tests {
         hints.data[5 * 60 + 5] = 20.0;
         hints.data[5 * 60 + 8] = 90.0;
         for fit in [ConsistencyFit::Median, ConsistencyFit::Plane] {
-            let CheckedHints { hints: kept, dropped, .. } = reject_inconsistent(&img, &hints, 3.0, 8, 15.0, fit).unwrap();
+            let CheckedHints {
+                hints: kept,
+                dropped,
+                ..
+            } = reject_inconsistent(&img, &hints, 3.0, 8, 15.0, fit).unwrap();
             assert_eq!((dropped, &kept), (0, &hints));
         }
     }
 
     #[test]
     fn the_fit_parses() {
-        assert_eq!("plane".parse::<ConsistencyFit>().unwrap(), ConsistencyFit::Plane);
-        assert_eq!("median".parse::<ConsistencyFit>().unwrap(), ConsistencyFit::Median);
+        assert_eq!(
+            "plane".parse::<ConsistencyFit>().unwrap(),
+            ConsistencyFit::Plane
+        );
+        assert_eq!(
+            "median".parse::<ConsistencyFit>().unwrap(),
+            ConsistencyFit::Median
+        );
         let e = "mean".parse::<ConsistencyFit>().unwrap_err().to_string();
         assert!(e.contains("'mean'") && e.contains("median or plane"), "{e}");
     }
