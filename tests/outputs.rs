@@ -402,3 +402,61 @@ fn the_confidence_ranks_pixels_by_their_error_and_filters_them() {
         "{e}"
     );
 }
+
+/// `infer --json` with hints reports what the consistency check kept and the noise it
+/// estimated (which widens the prior): near 0 for hints from the ground truth, near 1 px for
+/// N(0, 1 px) noise with 10 % outliers, most of which it drops.
+#[test]
+fn infer_reports_the_kept_hints_and_their_noise() {
+    use guided_stereo::guidance::patterns::{valid_range, HintNoise};
+    use guided_stereo::guidance::SparseHints;
+    let dir = tempfile::tempdir().unwrap();
+    let (x, y, w, h) = CROP;
+    let paths = motorcycle_crop(dir.path(), CROP);
+    let gt = Disparity::read(&data("motorcycle/disp_gt.png"))
+        .unwrap()
+        .crop(x, y, w, h)
+        .unwrap();
+    let clean = SparseHints::sample_from_gt(&gt, 0.05, 3).unwrap();
+    let noise = HintNoise {
+        sigma: 1.0,
+        outliers: 0.1,
+    };
+    let noisy = noise.apply(&clean, valid_range(&gt), 192, 3).unwrap();
+    let mut report = Vec::new();
+    for (name, hints) in [("clean", &clean), ("noisy", &noisy)] {
+        let hp = dir.path().join(format!("{name}_hints.png"));
+        hints.write_png(&hp).unwrap();
+        let out = dir.path().join(format!("{name}.pfm"));
+        let (ok, stdout, e) = cli(&[
+            "infer",
+            "--left",
+            paths[0].to_str().unwrap(),
+            "--right",
+            paths[1].to_str().unwrap(),
+            "--weights",
+            "guided",
+            "--hints",
+            hp.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--json",
+        ]);
+        assert!(ok, "{e}");
+        let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+        let (n, kept) = (v["hints"].as_u64().unwrap(), v["hints_kept"].as_u64().unwrap());
+        let noise = v["hint_noise_px"].as_f64().unwrap();
+        report.push((n, kept, noise));
+    }
+    let [(n0, k0, s0), (n1, k1, s1)] = report[..] else {
+        unreachable!()
+    };
+    assert_eq!(n0, n1);
+    assert!(s0 < 0.3, "clean hints: noise {s0}");
+    assert!((0.7..1.6).contains(&s1), "N(0, 1 px) hints: noise {s1}");
+    assert!(k0 as f64 > 0.97 * n0 as f64, "clean: {k0} of {n0} kept");
+    assert!(
+        k1 < n1 && (n1 - k1) as f64 > 0.06 * n1 as f64,
+        "noisy: {k1} of {n1} kept (10 % outliers)"
+    );
+}

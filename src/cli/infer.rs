@@ -428,6 +428,15 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
             None => (disp, None),
         };
         let secs = t.elapsed().as_secs_f64();
+        // What the consistency check made of the hints (the same check as the forward's, a
+        // few ms): how many it kept and the noise it estimated, which widened the prior.
+        let checked = match &hints {
+            Some(h) => {
+                let (kept, cfg) = guidance.config.consistent_hints(&li, h)?;
+                Some((kept.count(), cfg.prior_noise))
+            }
+            None => None,
+        };
         let cal = camera.calibration(li.width, li.height)?;
         let written = write_outputs(&disp, confidence.as_ref(), &li, out, cal.as_ref(), planned)?;
         let mean_conf = confidence
@@ -439,6 +448,8 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
                 json!({"left": l, "right": r, "width": disp.width, "height": disp.height,
                        "seconds": secs, "written": written, "guidance": guidance.config.mode.name(),
                        "hints": hints.as_ref().map(|h| h.count()),
+                       "hints_kept": checked.map(|c| c.0),
+                       "hint_noise_px": checked.and_then(|c| c.1),
                        "tile_rows": model.tiling.map(|t| t.rows), "lr_invalidated": lr_dropped,
                        "confidence_invalidated": conf_dropped, "mean_confidence": mean_conf,
                        "tile_overlap": model.tiling.map(|t| t.overlap),
