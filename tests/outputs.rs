@@ -444,7 +444,10 @@ fn infer_reports_the_kept_hints_and_their_noise() {
         ]);
         assert!(ok, "{e}");
         let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
-        let (n, kept) = (v["hints"].as_u64().unwrap(), v["hints_kept"].as_u64().unwrap());
+        let (n, kept) = (
+            v["hints"].as_u64().unwrap(),
+            v["hints_kept"].as_u64().unwrap(),
+        );
         let noise = v["hint_noise_px"].as_f64().unwrap();
         report.push((n, kept, noise));
     }

@@ -288,7 +288,8 @@ pub fn generate(config: &SyntheticConfig, seed: u64) -> SyntheticPair {
             let (d, c) = match nearest(
                 layers
                     .iter()
-                    .filter_map(|l| l.shape.contains(xf, yf).then(|| (l.disp(xf, yf), l, xf))),
+                    .filter(|l| l.shape.contains(xf, yf))
+                    .map(|l| (l.disp(xf, yf), l, xf)),
             ) {
                 Some((d, l, _)) => (d, l.tex.sample(xf, yf)),
                 None => (bg_disp(yf), bg_tex.sample(xf, yf)),
