@@ -44,13 +44,15 @@ pub(crate) fn available() -> bool {
     Isa::current() >= Isa::Avx2
 }
 
-/// Whether [`conv3d_forward_direct`] handles `g` on this CPU: stride 1, and with AVX2 only
-/// (no AVX-512) a true 3-D kernel. Why: on an AVX2-only build (`GUIDED_STEREO_ISA=avx2`,
-/// burn without `x86-v4`, 256x512) the direct kernel took the 3-D aggregation from 4.1-4.7 s
-/// to 2.6-2.7 s, but the 2-D feature convolutions (depth-1 kernels) from 0.99-1.01 s to
-/// 1.18-1.25 s (`docs/results/avx2_direct/`): those stay on im2col + GEMM there.
+/// Whether [`conv3d_forward_direct`] handles `g` on this CPU: stride 1 with AVX2 or wider,
+/// 3-D and 2-D (depth-1) kernels alike. Why the 2-D ones too: session 9 kept them on im2col +
+/// GEMM with AVX2 only (1.18-1.25 s against 0.99-1.01 s for the feature stage at 256x512 on an
+/// AVX-512 CPU capped to AVX2), when the AVX2 step kept one accumulator on the stack. With the
+/// step in `asm!` ([`tile_8x48_avx2`]) the direct kernel wins there as well: feature stage
+/// 1.26-1.59 s against 1.81-2.02 s through im2col + GEMM, four alternating runs on the
+/// AVX2-only Zen 2 of session 11 (`docs/results/avx2_asm/`).
 pub(crate) fn applies(g: &Geometry) -> bool {
-    g.stride == [1; 3] && available() && (Isa::current() >= Isa::Avx512 || g.offsets[0].len() > 1)
+    g.stride == [1; 3] && available()
 }
 
 /// The zero-padded copy of one batch item and the shape of its grid.
@@ -636,17 +638,55 @@ unsafe fn tile_8x48_avx2(
                 let xc = x.add(c * cstride + p0);
                 for &s in shifts {
                     let a = xc.add(s);
-                    let v = [
-                        _mm256_loadu_ps(a),
-                        _mm256_loadu_ps(a.add(8)),
-                        _mm256_loadu_ps(a.add(16)),
-                    ];
-                    for (j, row) in acc.iter_mut().enumerate() {
-                        let b = _mm256_broadcast_ss(&*wk.add(j));
-                        row[0] = _mm256_fmadd_ps(v[0], b, row[0]);
-                        row[1] = _mm256_fmadd_ps(v[1], b, row[1]);
-                        row[2] = _mm256_fmadd_ps(v[2], b, row[2]);
-                    }
+                    // One (channel, tap) step: 3 loads, 4 broadcasts, 12 FMAs. In `asm!` so
+                    // that the 12 accumulators stay in registers: the same step in intrinsics
+                    // needs 17 ymm registers as LLVM schedules it (two broadcasts in flight),
+                    // so it kept one accumulator on the stack, and the store and reload in
+                    // that FMA chain held the kernel to ~27 GFLOP/s per core on the Zen 2
+                    // machine of session 11, ~41 with this block (`docs/results/avx2_asm/`).
+                    // Same FMAs in the same order per accumulator: the same bits.
+                    // SAFETY: reads 96 bytes at `a` and 16 at `wk`, inside the extents the
+                    // caller guarantees (this function's contract); writes only registers.
+                    std::arch::asm!(
+                        "vmovups {v0}, [{a}]",
+                        "vmovups {v1}, [{a} + 32]",
+                        "vmovups {v2}, [{a} + 64]",
+                        "vbroadcastss {b}, [{w}]",
+                        "vfmadd231ps {c00}, {v0}, {b}",
+                        "vfmadd231ps {c01}, {v1}, {b}",
+                        "vfmadd231ps {c02}, {v2}, {b}",
+                        "vbroadcastss {b}, [{w} + 4]",
+                        "vfmadd231ps {c10}, {v0}, {b}",
+                        "vfmadd231ps {c11}, {v1}, {b}",
+                        "vfmadd231ps {c12}, {v2}, {b}",
+                        "vbroadcastss {b}, [{w} + 8]",
+                        "vfmadd231ps {c20}, {v0}, {b}",
+                        "vfmadd231ps {c21}, {v1}, {b}",
+                        "vfmadd231ps {c22}, {v2}, {b}",
+                        "vbroadcastss {b}, [{w} + 12]",
+                        "vfmadd231ps {c30}, {v0}, {b}",
+                        "vfmadd231ps {c31}, {v1}, {b}",
+                        "vfmadd231ps {c32}, {v2}, {b}",
+                        a = in(reg) a,
+                        w = in(reg) wk,
+                        v0 = out(ymm_reg) _,
+                        v1 = out(ymm_reg) _,
+                        v2 = out(ymm_reg) _,
+                        b = out(ymm_reg) _,
+                        c00 = inout(ymm_reg) acc[0][0],
+                        c01 = inout(ymm_reg) acc[0][1],
+                        c02 = inout(ymm_reg) acc[0][2],
+                        c10 = inout(ymm_reg) acc[1][0],
+                        c11 = inout(ymm_reg) acc[1][1],
+                        c12 = inout(ymm_reg) acc[1][2],
+                        c20 = inout(ymm_reg) acc[2][0],
+                        c21 = inout(ymm_reg) acc[2][1],
+                        c22 = inout(ymm_reg) acc[2][2],
+                        c30 = inout(ymm_reg) acc[3][0],
+                        c31 = inout(ymm_reg) acc[3][1],
+                        c32 = inout(ymm_reg) acc[3][2],
+                        options(pure, readonly, nostack, preserves_flags),
+                    );
                     wk = wk.add(CO_BLOCK);
                 }
             }
