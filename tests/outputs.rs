@@ -261,6 +261,15 @@ fn motorcycle_crop(
     })
 }
 
+/// The ground truth of [`CROP`], cropped as [`motorcycle_crop`] crops the images.
+fn motorcycle_crop_gt() -> Disparity {
+    let (x, y, w, h) = CROP;
+    Disparity::read(&data("motorcycle/disp_gt.png"))
+        .unwrap()
+        .crop(x, y, w, h)
+        .unwrap()
+}
+
 #[test]
 fn the_left_right_check_drops_inconsistent_pixels_and_keeps_the_rest_unchanged() {
     let dir = tempfile::tempdir().unwrap();
@@ -316,12 +325,8 @@ fn the_left_right_check_drops_inconsistent_pixels_and_keeps_the_rest_unchanged()
 #[test]
 fn the_confidence_ranks_pixels_by_their_error_and_filters_them() {
     let dir = tempfile::tempdir().unwrap();
-    let (x, y, w, h) = CROP;
     let paths = motorcycle_crop(dir.path(), CROP);
-    let gt = Disparity::read(&data("motorcycle/disp_gt.png"))
-        .unwrap()
-        .crop(x, y, w, h)
-        .unwrap();
+    let gt = motorcycle_crop_gt();
     let (l, r) = (paths[0].to_str().unwrap(), paths[1].to_str().unwrap());
     let p = |n: &str| dir.path().join(n).to_string_lossy().into_owned();
     let (plain_p, c_pfm, kept_p, c_png) = (p("plain.pfm"), p("c.pfm"), p("kept.pfm"), p("c.png"));
@@ -411,12 +416,8 @@ fn infer_reports_the_kept_hints_and_their_noise() {
     use guided_stereo::guidance::patterns::{valid_range, HintNoise};
     use guided_stereo::guidance::SparseHints;
     let dir = tempfile::tempdir().unwrap();
-    let (x, y, w, h) = CROP;
     let paths = motorcycle_crop(dir.path(), CROP);
-    let gt = Disparity::read(&data("motorcycle/disp_gt.png"))
-        .unwrap()
-        .crop(x, y, w, h)
-        .unwrap();
+    let gt = motorcycle_crop_gt();
     let clean = SparseHints::sample_from_gt(&gt, 0.05, 3).unwrap();
     let noise = HintNoise {
         sigma: 1.0,
