@@ -148,6 +148,7 @@ fn score_sparse(
     model: &StereoModel,
     scenes: u64,
     slant: f32,
+    fixed_width: Option<f64>,
     json: bool,
 ) -> guided_stereo::Result<()> {
     let device = Device::flex();
@@ -157,11 +158,6 @@ fn score_sparse(
         "--sparse expects guidance without volume modulation"
     );
     let gen = SyntheticConfig { slant, ..SCENES };
-    let fixed_width: Option<f64> = std::env::args()
-        .collect::<Vec<_>>()
-        .windows(2)
-        .find(|w| w[0] == "--fixed-width")
-        .map(|w| w[1].parse().expect("a width in px"));
     let heavy = HintNoise {
         sigma: 1.0,
         outliers: 0.1,
@@ -302,10 +298,15 @@ fn score_sparse(
 
 fn main() -> guided_stereo::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
+    // SCENES: the first argument that is neither a flag nor a flag's value.
+    let takes_value = ["--weights", "--slant", "--fixed-width"];
     let scenes: u64 = args
         .iter()
-        .find(|a| !a.starts_with("--"))
-        .map(|a| a.parse().expect("SCENES is a number"))
+        .enumerate()
+        .find(|&(i, a)| {
+            !a.starts_with("--") && (i == 0 || !takes_value.contains(&args[i - 1].as_str()))
+        })
+        .map(|(_, a)| a.parse().expect("SCENES is a number"))
         .unwrap_or(4);
     let json = args.iter().any(|a| a == "--json");
     let device = Device::flex();
@@ -329,7 +330,11 @@ fn main() -> guided_stereo::Result<()> {
             .windows(2)
             .find(|w| w[0] == "--slant")
             .map_or(0.0, |w| w[1].parse().expect("a slant in px per px"));
-        return score_sparse(&model, scenes, slant, json);
+        let fixed_width: Option<f64> = args
+            .windows(2)
+            .find(|w| w[0] == "--fixed-width")
+            .map(|w| w[1].parse().expect("a width in px"));
+        return score_sparse(&model, scenes, slant, fixed_width, json);
     }
     if only_recorded {
         return score_recorded(&model, scenes, json);
