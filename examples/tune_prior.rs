@@ -86,12 +86,17 @@ const SCENES: SyntheticConfig = SyntheticConfig {
 };
 
 /// Unguided, paste and the model's own default guidance on each hint set (mean EPE).
-fn score_recorded(model: &StereoModel, scenes: u64, json: bool) -> guided_stereo::Result<()> {
+/// `reject_radius` (`--reject-radius R`): a fixed radius to compare with the default
+/// (adaptive) one.
+fn score_recorded(
+    model: &StereoModel,
+    scenes: u64,
+    reject_radius: Option<usize>,
+    json: bool,
+) -> guided_stereo::Result<()> {
     let mut cfg = model.default_guidance(GuidanceConfig::new());
-    // `--reject-radius R`: compare a fixed radius with the default (adaptive) one.
-    let args: Vec<String> = std::env::args().collect();
-    if let Some(w) = args.windows(2).find(|w| w[0] == "--reject-radius") {
-        cfg.reject_radius = Some(w[1].parse().expect("a radius in px"));
+    if reject_radius.is_some() {
+        cfg.reject_radius = reject_radius;
     }
     let guidance = model.guidance(cfg)?;
     let cfg = &guidance.config;
@@ -296,15 +301,31 @@ fn score_sparse(
     Ok(())
 }
 
+/// The flags that take a value (SCENES is never one of their values).
+const VALUE_FLAGS: [&str; 5] = [
+    "--weights",
+    "--slant",
+    "--fixed-width",
+    "--reject-radius",
+    "--stage",
+];
+
+/// The value after `flag` on the command line, if it is given.
+fn flag_value<'a>(args: &'a [String], flag: &str) -> Option<&'a str> {
+    debug_assert!(VALUE_FLAGS.contains(&flag));
+    args.windows(2)
+        .find(|w| w[0] == flag)
+        .map(|w| w[1].as_str())
+}
+
 fn main() -> guided_stereo::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     // SCENES: the first argument that is neither a flag nor a flag's value.
-    let takes_value = ["--weights", "--slant", "--fixed-width"];
     let scenes: u64 = args
         .iter()
         .enumerate()
         .find(|&(i, a)| {
-            !a.starts_with("--") && (i == 0 || !takes_value.contains(&args[i - 1].as_str()))
+            !a.starts_with("--") && (i == 0 || !VALUE_FLAGS.contains(&args[i - 1].as_str()))
         })
         .map(|(_, a)| a.parse().expect("SCENES is a number"))
         .unwrap_or(4);
@@ -312,10 +333,7 @@ fn main() -> guided_stereo::Result<()> {
     let device = Device::flex();
     // `--weights FILE`: score another checkpoint (e.g. a fine-tuning run's export) with its
     // recorded guidance only (`--recommended` does the same for the bundled guided model).
-    let weights = args
-        .windows(2)
-        .find(|w| w[0] == "--weights")
-        .map(|w| std::path::PathBuf::from(&w[1]));
+    let weights = flag_value(&args, "--weights").map(std::path::PathBuf::from);
     let sparse = args.iter().any(|a| a == "--sparse");
     let only_recorded = weights.is_some() || sparse || args.iter().any(|a| a == "--recommended");
     let model = match &weights {
@@ -326,18 +344,16 @@ fn main() -> guided_stereo::Result<()> {
         None => StereoModel::load(&PsmNetConfig::new(), WeightsSource::GuidedFs, &device)?,
     };
     if sparse {
-        let slant = args
-            .windows(2)
-            .find(|w| w[0] == "--slant")
-            .map_or(0.0, |w| w[1].parse().expect("a slant in px per px"));
-        let fixed_width: Option<f64> = args
-            .windows(2)
-            .find(|w| w[0] == "--fixed-width")
-            .map(|w| w[1].parse().expect("a width in px"));
+        let slant =
+            flag_value(&args, "--slant").map_or(0.0, |v| v.parse().expect("a slant in px per px"));
+        let fixed_width: Option<f64> =
+            flag_value(&args, "--fixed-width").map(|v| v.parse().expect("a width in px"));
         return score_sparse(&model, scenes, slant, fixed_width, json);
     }
     if only_recorded {
-        return score_recorded(&model, scenes, json);
+        let reject_radius =
+            flag_value(&args, "--reject-radius").map(|v| v.parse().expect("a radius in px"));
+        return score_recorded(&model, scenes, reject_radius, json);
     }
     let guidance = model.guidance(GuidanceConfig::new().with_mode(GuidanceMode::Fs))?;
     let (fs, layer) = (&guidance.config, &guidance.layer);
@@ -347,7 +363,7 @@ fn main() -> guided_stereo::Result<()> {
     // consistency threshold): (log-odds, temperature, wide log-odds, wide tau, wide L).
     // Width 0.5 px and v 30 px throughout (a first grid showed v from 10 to 30 px changing
     // nothing and widths above 0.5 px losing).
-    let stage1 = args.windows(2).any(|w| w[0] == "--stage" && w[1] == "1");
+    let stage1 = flag_value(&args, "--stage") == Some("1");
     let grid: Vec<(f64, f64, f64, f64, usize)> = if stage1 {
         [20.0, 40.0, 80.0]
             .iter()

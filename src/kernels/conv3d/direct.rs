@@ -643,7 +643,7 @@ unsafe fn tile_8x48_avx2(
                     // needs 17 ymm registers as LLVM schedules it (two broadcasts in flight),
                     // so it kept one accumulator on the stack, and the store and reload in
                     // that FMA chain held the kernel to 23-28 GFLOP/s per core on the Zen 2
-                    // of session 11, 38-45 with this block; PSMNet's stride-1 layers 1.5-2.1x
+                    // of session 11, 37-43 with this block; PSMNet's stride-1 layers 1.5-2.1x
                     // faster (`docs/results/avx2_asm/`).
                     // Same FMAs in the same order per accumulator: the same bits.
                     // SAFETY: reads 96 bytes at `a` and 16 at `wk`, inside the extents the

@@ -9,8 +9,8 @@
 //!   long reduction over output positions split across rayon threads;
 //! - the input gradient of a stride-1 convolution as a forward convolution of the output
 //!   gradient with the flipped, transposed kernel;
-//! - the forward of stride-1 convolutions (and so the stride-1 dX) with a direct AVX-512
-//!   micro-kernel that reads a padded copy of the input instead of an im2col matrix
+//! - the forward of stride-1 convolutions (and so the stride-1 dX) with a direct AVX-512 or
+//!   AVX2 micro-kernel that reads a padded copy of the input instead of an im2col matrix
 //!   ([`direct`]); other strides with the same blocked im2col + GEMM, written straight into
 //!   the output;
 //! - at inference, the BatchNorm folded into a per-channel scale and shift and applied, with
@@ -50,7 +50,7 @@ pub(crate) use im2col::{conv3d_forward, conv3d_weight_grad};
 pub(crate) use single::conv3d_forward_single;
 
 /// The fastest forward kernel for `g`: the single-channel stencil for the classifiers, the
-/// direct AVX-512 kernel for other stride-1 convolutions, im2col + GEMM otherwise.
+/// direct kernel (AVX-512 or AVX2) for other stride-1 convolutions, im2col + GEMM otherwise.
 pub(crate) fn forward_best(g: &Geometry, x: &[f32], w: &[f32]) -> Vec<f32> {
     forward_best_with(g, x, w, None)
 }
