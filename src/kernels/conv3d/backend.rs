@@ -14,7 +14,7 @@ use burn::backend::{backend_extension, Backend, Flex};
 use burn::tensor::{DType, TensorData};
 
 use super::{
-    conv3d_weight_grad, direct, flip_transpose_kernel, forward_best, forward_best_with, Epilogue,
+    direct, flip_transpose_kernel, forward_best, forward_best_with, weight_grad_best, Epilogue,
     Geometry,
 };
 
@@ -448,7 +448,7 @@ pub(crate) fn flex_x_grad(
     Some(flex_tensor(forward_best(&g, &gs, &flipped), xd))
 }
 
-/// [`conv3d_weight_grad`] on Flex tensors; `None` where the fast path does not apply.
+/// [`weight_grad_best`] on Flex tensors; `None` where the fast path does not apply.
 pub(crate) fn flex_weight_grad(
     x: &FlexTensor,
     w: &FlexTensor,
@@ -460,7 +460,7 @@ pub(crate) fn flex_weight_grad(
     if [g.n, g.co, g.output[0], g.output[1], g.output[2]] != gd {
         return None;
     }
-    Some(flex_tensor(conv3d_weight_grad(&g, &xs, &gs), wd))
+    Some(flex_tensor(weight_grad_best(&g, &xs, &gs), wd))
 }
 
 /// The 5-D shape of a Flex tensor, `None` for other ranks.

@@ -55,25 +55,29 @@ pub(crate) fn applies(g: &Geometry) -> bool {
     g.stride == [1; 3] && available()
 }
 
-/// The zero-padded copy of one batch item and the shape of its grid.
-struct Padded {
+/// The zero-padded copy of one batch item and the shape of its grid (shared with the direct
+/// weight gradient, [`super::weight_grad`]).
+pub(super) struct Padded {
     /// `[ci, dp, hp, wp]` values, then slack so that the last tile may read past the end.
-    data: Vec<f32>,
+    pub(super) data: Vec<f32>,
     /// Padded extents (d, h, w).
-    dims: [usize; 3],
+    pub(super) dims: [usize; 3],
     /// Input offset of grid coordinate 0, per dimension (the smallest tap offset).
     lo: [isize; 3],
     /// Flattened shift of each kernel tap, in [`Geometry::offsets`] order (d, h, w).
-    shifts: Vec<usize>,
+    pub(super) shifts: Vec<usize>,
 }
 
 impl Padded {
     /// Copies `x` (`[ci, d, h, w]`) into the padded grid of `g`: grid coordinate `e` holds input
-    /// coordinate `e + min(offsets)` per dimension (0 outside the input).
-    fn new(g: &Geometry, x: &[f32]) -> Self {
+    /// coordinate `e + min(offsets)` per dimension (0 outside the input). The grid spans every
+    /// input an output reads: `(output - 1) * stride + 1` plus the taps' reach.
+    pub(super) fn new(g: &Geometry, x: &[f32]) -> Self {
         let lo: [isize; 3] = std::array::from_fn(|i| *g.offsets[i].iter().min().unwrap_or(&0));
         let hi: [isize; 3] = std::array::from_fn(|i| *g.offsets[i].iter().max().unwrap_or(&0));
-        let dims: [usize; 3] = std::array::from_fn(|i| g.output[i] + (hi[i] - lo[i]) as usize);
+        let dims: [usize; 3] = std::array::from_fn(|i| {
+            (g.output[i].max(1) - 1) * g.stride[i] + 1 + (hi[i] - lo[i]) as usize
+        });
         let [dp, hp, wp] = dims;
         let plane = dp * hp * wp;
         let [id_n, ih_n, iw_n] = g.input;
@@ -133,7 +137,7 @@ impl Padded {
         }
     }
 
-    fn channel_stride(&self) -> usize {
+    pub(super) fn channel_stride(&self) -> usize {
         self.dims.iter().product()
     }
 

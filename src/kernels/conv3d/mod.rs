@@ -42,6 +42,7 @@ mod epilogue;
 mod geometry;
 mod im2col;
 mod single;
+mod weight_grad;
 
 pub(crate) use backend::{flex_f32, Conv3dOps};
 pub(crate) use epilogue::Epilogue;
@@ -75,6 +76,16 @@ pub(crate) fn forward_best_with(
         e.apply_in_place(&mut out, g.co, g.out_len());
     }
     out
+}
+
+/// The fastest weight-gradient kernel for `g`: the direct one on AVX2 CPUs
+/// ([`weight_grad::applies`]), im2col + GEMM otherwise.
+pub(crate) fn weight_grad_best(g: &Geometry, x: &[f32], dy: &[f32]) -> Vec<f32> {
+    if weight_grad::applies(g) {
+        weight_grad::conv3d_weight_grad_direct(g, x, dy)
+    } else {
+        conv3d_weight_grad(g, x, dy)
+    }
 }
 
 /// Whether tensors on `device` take this module's kernels (Flex, NdArray, and autodiff over
@@ -525,13 +536,70 @@ mod tests {
         // Dilation 2 (PSMNet's layer4 in 2-D), a 1x3x3 kernel (how 2-D convolutions run here).
         check_conv_dilated([1, 3, 5, 8, 9], [4, 3, 3, 3, 3], 1, 2, 2);
         check_conv_dilated([1, 3, 1, 8, 9], [4, 3, 1, 3, 3], 2, 0, 1);
+        // 8 or more output channels: the direct weight gradient on AVX2 CPUs.
+        check_conv([1, 3, 4, 5, 6], [12, 3, 3, 3, 3], 1);
+        check_conv([2, 5, 6, 7, 9], [20, 5, 3, 3, 3], 2);
+    }
+
+    #[test]
+    fn direct_weight_grad_equals_im2col_gemm() {
+        if Isa::detect() < Isa::Avx2 {
+            eprintln!("skipped: this CPU has no AVX2, the direct weight gradient never runs here");
+            return;
+        }
+        let plain = Device::flex();
+        // (input, kernel, stride, padding, dilation): output channels off the 16-lane tile
+        // (8, 12, 20) and on it (32), (channel, tap) pairs off the 6-pair group (3 x 27, 2 x 9,
+        // 5 x 1), runs longer than one call (W 600), a batch of 2, the strides PSMNet uses
+        // (2 in all dimensions, 2 in H and W only for 2-D), dilation 2, no padding, padding
+        // past the kernel's reach, 1x1x1.
+        for (xs, ws, stride, pad, dil) in [
+            ([2, 3, 5, 6, 7], [12, 3, 3, 3, 3], 1, 1, 1),
+            ([1, 16, 6, 9, 40], [32, 16, 3, 3, 3], 1, 1, 1),
+            ([1, 4, 1, 3, 600], [8, 4, 1, 3, 3], 1, 1, 1),
+            ([1, 3, 5, 8, 9], [20, 3, 3, 3, 3], 1, 2, 2),
+            ([1, 2, 1, 8, 9], [9, 2, 1, 3, 3], 1, 0, 1),
+            ([2, 5, 3, 4, 5], [16, 5, 1, 1, 1], 1, 0, 1),
+            ([1, 3, 3, 4, 5], [8, 3, 3, 3, 3], 1, 3, 1),
+            ([2, 6, 7, 9, 12], [20, 6, 3, 3, 3], 2, 1, 1),
+            ([1, 3, 1, 17, 33], [32, 3, 1, 3, 3], 2, 1, 1),
+            ([1, 4, 6, 7, 8], [12, 4, 3, 3, 3], 2, 2, 2),
+        ] {
+            let x = Tensor::<5>::random(xs, Distribution::Uniform(-1.0, 1.0), &plain);
+            let w = Tensor::<5>::random(ws, Distribution::Uniform(-1.0, 1.0), &plain);
+            let d = ws[2] == 1;
+            let stride = if d { [1, stride, stride] } else { [stride; 3] };
+            let pad = if d { [0, pad, pad] } else { [pad; 3] };
+            let dil = if d { [1, dil, dil] } else { [dil; 3] };
+            let options = ConvOptions::new(stride, pad, dil, 1);
+            let g = Geometry::of_conv(xs, ws, &options).unwrap();
+            let y = burn::tensor::module::conv3d(x.clone(), w.clone(), None, options);
+            let values = |t: &Tensor<5>| t.to_data().try_into_vec::<f32>().unwrap();
+            let dy = values(&y.random_like(Distribution::Uniform(-1.0, 1.0)));
+            let xv = values(&x);
+            let b = conv3d_weight_grad(&g, &xv, &dy);
+            let a = weight_grad::conv3d_weight_grad_direct(&g, &xv, &dy);
+            assert_eq!(a.len(), b.len());
+            let scale = b.iter().fold(0f32, |m, v| m.max(v.abs()));
+            assert!(scale > 0.1, "{xs:?} * {ws:?}: degenerate reference");
+            let diff = a
+                .iter()
+                .zip(&b)
+                .fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+            assert!(
+                diff <= 2e-5 * scale,
+                "{xs:?} * {ws:?} stride {stride:?} pad {pad:?} dil {dil:?}: max diff {diff} of {scale}"
+            );
+        }
     }
 
     #[test]
     fn conv_transpose3d_and_its_gradients_match_burn() {
         let plain = Device::flex();
-        let x = Tensor::<5>::random([2, 4, 3, 4, 5], Distribution::Uniform(-1.0, 1.0), &plain);
-        let w = Tensor::<5>::random([4, 3, 3, 3, 3], Distribution::Uniform(-1.0, 1.0), &plain);
+        // 10 input channels: the weight gradient (a convolution's, with 10 "output" channels)
+        // takes the direct kernel on AVX2 CPUs.
+        let x = Tensor::<5>::random([2, 10, 3, 4, 5], Distribution::Uniform(-1.0, 1.0), &plain);
+        let w = Tensor::<5>::random([10, 3, 3, 3, 3], Distribution::Uniform(-1.0, 1.0), &plain);
         let options = ConvTransposeOptions::new([2; 3], [1; 3], [1; 3], [1; 3], 1);
         let reference =
             burn::tensor::module::conv_transpose3d(x.clone(), w.clone(), None, options.clone());

@@ -1,0 +1,306 @@
+//! Direct (im2col-free) weight gradient with an AVX2 micro-kernel, any stride and dilation:
+//! `dW[co, ci, t] = sum over output positions o of dy[co, o] * x[ci, o * stride + offset_t]`.
+//!
+//! Why: through im2col + GEMM ([`super::conv3d_weight_grad`]) every input value is copied
+//! once per kernel tap into a matrix the GEMM then packs again, and the reduction runs along
+//! the long (positions) side of that matrix. On the AVX2-only Zen 2 of session 11 the weight
+//! gradients ran at 30-60 GFLOP/s on 2 threads against 80-120 for the direct forward, and
+//! were the largest part of a training step's convolution time (`bench --no-forward
+//! --conv-ops`, `docs/results/avx2_asm/`).
+//!
+//! How: the input is copied once into the forward's zero-padded grid ([`Padded`]), where a
+//! tap is a constant shift, and the output gradient once into `dyt[co_block][row][col][16]`
+//! (16 output channels side by side; zero past `co` and in the grid's padding columns). The
+//! micro-kernel holds 16 output channels x 6 (input channel, tap) pairs of `dW` in 12 ymm
+//! accumulators and walks a run of output positions: per position 2 loads of `dyt`, 6
+//! broadcasts of inputs, 12 FMAs. The reduction is over positions, so the accumulators stay
+//! in registers for a whole run, and the kernel reads no im2col matrix. With stride 1 the
+//! grid's rows are contiguous, so a run is several rows at once (the padding columns add
+//! zeros); with a stride a run is one output row, its inputs `stride` apart.
+//!
+//! Each rayon thread sums its share of the rows into its own `dW`, and the shares are added
+//! at the end in a fixed order: the same bits for the same thread count.
+//!
+//! Decision: AVX2 CPUs only ([`applies`]). On AVX-512 CPUs the `gemm` crate's AVX-512
+//! kernels run the im2col path at twice the vector width, and this kernel has not been timed
+//! against them there (the development machines of the sessions since 10 had no AVX-512).
+
+use super::direct::Padded;
+use super::Geometry;
+use crate::kernels::cpu::Isa;
+use rayon::prelude::*;
+
+/// Output channels per micro-kernel tile: two 8-lane vectors.
+const CO_LANES: usize = 16;
+/// (input channel, tap) pairs per micro-kernel tile: 6 broadcasts.
+const K_GROUP: usize = 6;
+/// Output positions per run of the micro-kernel, roughly: `dyt` for one block of 16
+/// channels (64 bytes a position, ~24 KB) stays in L1 while every (channel, tap) group
+/// walks it.
+const RUN_POSITIONS: usize = 384;
+
+/// Whether [`conv3d_weight_grad_direct`] handles `g` here: an AVX2 CPU (not AVX-512: see
+/// the module's decision) and at least 8 output channels (one output channel fills 1 of a
+/// tile's 16 lanes; PSMNet's 32 -> 1 classifiers stay on im2col + GEMM).
+pub(crate) fn applies(g: &Geometry) -> bool {
+    Isa::current() == Isa::Avx2 && g.co >= 8
+}
+
+/// The weight gradient `[co, ci, kd, kh, kw]` of the convolution `g` for the input `x`
+/// (`[n, ci, d, h, w]`) and output gradient `dy` (`[n, co, od, oh, ow]`), both contiguous:
+/// the contract of [`super::conv3d_weight_grad`]. Callers check [`applies`] (the tests
+/// call it directly on every CPU with AVX2).
+pub(crate) fn conv3d_weight_grad_direct(g: &Geometry, x: &[f32], dy: &[f32]) -> Vec<f32> {
+    assert!(
+        Isa::detect() >= Isa::Avx2,
+        "conv3d_weight_grad_direct: needs AVX2 + FMA"
+    );
+    let (taps, p) = (g.taps(), g.out_len());
+    assert_eq!(x.len(), g.n * g.ci * g.in_len(), "conv3d dW: input size");
+    assert_eq!(dy.len(), g.n * g.co * p, "conv3d dW: output-gradient size");
+    let k = g.ci * taps;
+    let groups = k.div_ceil(K_GROUP);
+    let co_blocks = g.co.div_ceil(CO_LANES);
+    let co_pad = co_blocks * CO_LANES;
+    // Partial sums `[k padded to groups * 6][co_pad]`, one per share of the rows.
+    let size = groups * K_GROUP * co_pad;
+    if p == 0 || k == 0 {
+        return vec![0.0; g.co * k];
+    }
+    let mut total = vec![0.0f32; size];
+    let [od_n, oh_n, ow_n] = g.output;
+    let [sd, sh, sw] = g.stride;
+    let x_item = g.ci * g.in_len();
+    let threads = rayon::current_num_threads().max(1);
+    for n in 0..g.n {
+        let padded = Padded::new(g, &x[n * x_item..(n + 1) * x_item]);
+        let [_, hp, wp] = padded.dims;
+        let cstride = padded.channel_stride();
+        // Stride 1 along W: a `dyt` row is a whole grid row (padding columns zero), so the
+        // rows of one depth slice are one run. Otherwise a row holds the `ow_n` outputs.
+        let contiguous = sw == 1 && sh == 1;
+        let row_len = if contiguous { wp } else { ow_n };
+        let dyt = transpose_output_grad(&dy[n * g.co * p..(n + 1) * g.co * p], g, row_len);
+        let block_len = od_n * oh_n * row_len * CO_LANES;
+        // Byte offsets of each (channel, tap) in the grid; the last group's spare slots
+        // repeat the first pair (their sums are never read).
+        let offsets: Vec<usize> = (0..groups * K_GROUP)
+            .map(|kk| {
+                let kk = if kk < k { kk } else { 0 };
+                4 * ((kk / taps) * cstride + padded.shifts[kk % taps])
+            })
+            .collect();
+        let rows_per_run = (RUN_POSITIONS / row_len).clamp(1, oh_n);
+        let runs_per_slice = oh_n.div_ceil(rows_per_run);
+        let runs = od_n * runs_per_slice;
+        let shares = threads.min(runs);
+        let partials: Vec<Vec<f32>> = (0..shares)
+            .into_par_iter()
+            .map(|share| {
+                let mut acc = vec![0.0f32; size];
+                let (r0, r1) = (share * runs / shares, (share + 1) * runs / shares);
+                for run in r0..r1 {
+                    let (od, oh0) = (run / runs_per_slice, (run % runs_per_slice) * rows_per_run);
+                    let rows = rows_per_run.min(oh_n - oh0);
+                    // (first grid index, first dyt position, steps) of each call.
+                    let calls: Vec<(usize, usize, usize)> = if contiguous {
+                        vec![(
+                            (od * sd * hp + oh0) * wp,
+                            (od * oh_n + oh0) * row_len,
+                            rows * row_len,
+                        )]
+                    } else {
+                        (oh0..oh0 + rows)
+                            .map(|oh| {
+                                (
+                                    (od * sd * hp + oh * sh) * wp,
+                                    (od * oh_n + oh) * row_len,
+                                    ow_n,
+                                )
+                            })
+                            .collect()
+                    };
+                    for cb in 0..co_blocks {
+                        let block = &dyt[cb * block_len..(cb + 1) * block_len];
+                        for grp in 0..groups {
+                            let offs: &[usize; K_GROUP] = offsets[grp * K_GROUP..][..K_GROUP]
+                                .try_into()
+                                .expect("six offsets");
+                            let tile = &mut acc[grp * K_GROUP * co_pad + cb * CO_LANES..];
+                            run_group(&padded.data, block, sw, &calls, offs, tile, co_pad);
+                        }
+                    }
+                }
+                acc
+            })
+            .collect();
+        for part in &partials {
+            total.iter_mut().zip(part).for_each(|(t, v)| *t += v);
+        }
+    }
+    // `[k][co_pad]` -> `[co][k]`.
+    let mut out = vec![0.0f32; g.co * k];
+    for (o, row) in out.chunks_exact_mut(k).enumerate() {
+        for (kk, v) in row.iter_mut().enumerate() {
+            *v = total[kk * co_pad + o];
+        }
+    }
+    out
+}
+
+/// `dy` of one batch item (`[co, od, oh, ow]`) as `[co_block][od][oh][row_len][16]`: 16
+/// output channels per position, zero past `co` and in columns `ow_n .. row_len`.
+fn transpose_output_grad(dy: &[f32], g: &Geometry, row_len: usize) -> Vec<f32> {
+    let [od_n, oh_n, ow_n] = g.output;
+    let (rows, p) = (od_n * oh_n, g.out_len());
+    let co_blocks = g.co.div_ceil(CO_LANES);
+    let mut out = vec![0.0f32; co_blocks * rows * row_len * CO_LANES];
+    out.par_chunks_mut(row_len * CO_LANES)
+        .enumerate()
+        .for_each(|(i, dst)| {
+            let (cb, row) = (i / rows, i % rows);
+            for j in 0..CO_LANES.min(g.co - cb * CO_LANES) {
+                let src = &dy[(cb * CO_LANES + j) * p + row * ow_n..][..ow_n];
+                for (col, &v) in src.iter().enumerate() {
+                    dst[col * CO_LANES + j] = v;
+                }
+            }
+        });
+    out
+}
+
+/// Adds, for one block of 16 output channels and one group of 6 (channel, tap) pairs, the
+/// products over every call `(grid index, dyt position, steps)` to `tile` (6 rows of 16 at
+/// row stride `ld`). Grid index advances by `step` per position, `dyt` by one position.
+fn run_group(
+    grid: &[f32],
+    dyt: &[f32],
+    step: usize,
+    calls: &[(usize, usize, usize)],
+    offsets: &[usize; K_GROUP],
+    tile: &mut [f32],
+    ld: usize,
+) {
+    assert!(
+        tile.len() >= (K_GROUP - 1) * ld + CO_LANES,
+        "dW tile bounds"
+    );
+    let reach = offsets.iter().max().copied().unwrap_or(0) / 4;
+    for &(first, pos, steps) in calls {
+        assert!(steps > 0, "dW: empty run");
+        assert!(
+            first + (steps - 1) * step + reach < grid.len()
+                && (pos + steps) * CO_LANES <= dyt.len(),
+            "dW: run bounds"
+        );
+    }
+    // SAFETY: the CPU has AVX2 + FMA (asserted by the caller, which checks `Isa::detect`);
+    // every call reads grid values `first + i * step + offset / 4` for i < steps, at most
+    // `first + (steps - 1) * step + reach`, and `dyt[(pos .. pos + steps) * 16]`, both
+    // inside their slices (asserted above); the tile's 6 rows of 16 lie inside `tile`.
+    #[cfg(target_arch = "x86_64")]
+    unsafe {
+        group_avx2(
+            grid.as_ptr(),
+            dyt.as_ptr(),
+            step,
+            calls,
+            offsets,
+            tile.as_mut_ptr(),
+            ld,
+        )
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    unreachable!("the direct weight gradient needs x86-64 AVX2")
+}
+
+/// The AVX2 body of [`run_group`]: loads the 12 accumulators from `tile`, runs the
+/// micro-kernel over each call and stores them back.
+///
+/// # Safety
+/// The CPU has AVX2 and FMA; the reads and writes [`run_group`] checks are in bounds.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn group_avx2(
+    grid: *const f32,
+    dyt: *const f32,
+    step: usize,
+    calls: &[(usize, usize, usize)],
+    offsets: &[usize; K_GROUP],
+    tile: *mut f32,
+    ld: usize,
+) {
+    use std::arch::x86_64::*;
+    let mut c = [[_mm256_setzero_ps(); 2]; K_GROUP];
+    for (i, row) in c.iter_mut().enumerate() {
+        row[0] = _mm256_loadu_ps(tile.add(i * ld));
+        row[1] = _mm256_loadu_ps(tile.add(i * ld + 8));
+    }
+    let step_bytes = 4 * step;
+    for &(first, pos, steps) in calls {
+        // The run: per position 2 loads of 16 output-gradient lanes, 6 input broadcasts and
+        // 12 FMAs, the accumulators in registers throughout (in `asm!` so that they stay
+        // there: the intrinsics of the forward's step spilled one, see
+        // `direct::tile_8x48_avx2`).
+        // SAFETY: reads `steps` positions of 64 bytes from `dyt + pos * 16` and the grid
+        // values the caller bounds; writes only registers and the pointer copies.
+        std::arch::asm!(
+            "2:",
+            "vmovups {d0}, [{dy}]",
+            "vmovups {d1}, [{dy} + 32]",
+            "vbroadcastss {b0}, [{x} + {o0}]",
+            "vfmadd231ps {c00}, {d0}, {b0}",
+            "vfmadd231ps {c01}, {d1}, {b0}",
+            "vbroadcastss {b1}, [{x} + {o1}]",
+            "vfmadd231ps {c10}, {d0}, {b1}",
+            "vfmadd231ps {c11}, {d1}, {b1}",
+            "vbroadcastss {b0}, [{x} + {o2}]",
+            "vfmadd231ps {c20}, {d0}, {b0}",
+            "vfmadd231ps {c21}, {d1}, {b0}",
+            "vbroadcastss {b1}, [{x} + {o3}]",
+            "vfmadd231ps {c30}, {d0}, {b1}",
+            "vfmadd231ps {c31}, {d1}, {b1}",
+            "vbroadcastss {b0}, [{x} + {o4}]",
+            "vfmadd231ps {c40}, {d0}, {b0}",
+            "vfmadd231ps {c41}, {d1}, {b0}",
+            "vbroadcastss {b1}, [{x} + {o5}]",
+            "vfmadd231ps {c50}, {d0}, {b1}",
+            "vfmadd231ps {c51}, {d1}, {b1}",
+            "add {dy}, 64",
+            "add {x}, {sb}",
+            "dec {n}",
+            "jnz 2b",
+            dy = inout(reg) dyt.add(pos * CO_LANES) => _,
+            x = inout(reg) grid.add(first) => _,
+            n = inout(reg) steps => _,
+            sb = in(reg) step_bytes,
+            o0 = in(reg) offsets[0],
+            o1 = in(reg) offsets[1],
+            o2 = in(reg) offsets[2],
+            o3 = in(reg) offsets[3],
+            o4 = in(reg) offsets[4],
+            o5 = in(reg) offsets[5],
+            d0 = out(ymm_reg) _,
+            d1 = out(ymm_reg) _,
+            b0 = out(ymm_reg) _,
+            b1 = out(ymm_reg) _,
+            c00 = inout(ymm_reg) c[0][0],
+            c01 = inout(ymm_reg) c[0][1],
+            c10 = inout(ymm_reg) c[1][0],
+            c11 = inout(ymm_reg) c[1][1],
+            c20 = inout(ymm_reg) c[2][0],
+            c21 = inout(ymm_reg) c[2][1],
+            c30 = inout(ymm_reg) c[3][0],
+            c31 = inout(ymm_reg) c[3][1],
+            c40 = inout(ymm_reg) c[4][0],
+            c41 = inout(ymm_reg) c[4][1],
+            c50 = inout(ymm_reg) c[5][0],
+            c51 = inout(ymm_reg) c[5][1],
+            options(readonly, nostack),
+        );
+    }
+    for (i, row) in c.iter().enumerate() {
+        _mm256_storeu_ps(tile.add(i * ld), row[0]);
+        _mm256_storeu_ps(tile.add(i * ld + 8), row[1]);
+    }
+}
