@@ -412,8 +412,8 @@ pub(crate) fn flex_forward(
     ))
 }
 
-/// Stride-1 input gradient as `conv3d(dy, flip_transpose(w), padding k-1-p)`; `None` for
-/// strided convolutions (burn's transposed convolution handles those) or unsupported cases.
+/// Input gradient: stride 1 as `conv3d(dy, flip_transpose(w), padding k-1-p)`, strided as
+/// the direct transposed convolution ([`strided_x_grad`]); `None` for unsupported cases.
 pub(crate) fn flex_x_grad(
     x: &FlexTensor,
     w: &FlexTensor,
@@ -424,12 +424,10 @@ pub(crate) fn flex_x_grad(
         return None;
     }
     let xd = dims5(x)?;
-    if options.stride != [1, 1, 1] {
-        // burn-flex's transposed convolution computes this one as fast (measured with
-        // `bench --conv-ops`), so strided dX stays with burn.
-        return None;
-    }
     let ((ws, wd), (gs, gd)) = (f32_data(w)?, f32_data(dy)?);
+    if options.stride != [1, 1, 1] {
+        return strided_x_grad(xd, (&ws, wd), (&gs, gd), options);
+    }
     let [co, ci, kd, kh, kw] = wd;
     let k = [kd, kh, kw];
     let (begin, end) = (options.padding_begin(), options.padding_end());
@@ -461,6 +459,42 @@ pub(crate) fn flex_weight_grad(
         return None;
     }
     Some(flex_tensor(weight_grad_best(&g, &xs, &gs), wd))
+}
+
+/// The input gradient of a strided convolution: the transposed convolution of `dy` by the
+/// same kernel (`[co, ci, k]` is a transposed kernel `[ci', co', k]` with the roles
+/// swapped), with the output padding that gives back the input's size. Runs on the direct
+/// transposed kernel when its geometry fits (PSMNet's stride-2 layers: an input `stride`
+/// times the output), `None` otherwise (burn's op). Why: burn-flex's scatter ran the
+/// hourglasses' stride-2 dX at ~73 GFLOP/s on the AVX2 Zen 2, where the direct transposed
+/// kernel runs the up-sampling forward at ~120 (`bench --conv-ops`,
+/// `docs/results/avx2_dw/`).
+fn strided_x_grad(
+    xd: [usize; 5],
+    (ws, wd): (&[f32], [usize; 5]),
+    (gs, gd): (&[f32], [usize; 5]),
+    options: &ConvOptions<3>,
+) -> Option<FlexTensor> {
+    let (begin, end) = (options.padding_begin(), options.padding_end());
+    if begin != end {
+        return None;
+    }
+    let mut padding_out = [0; 3];
+    for i in 0..3 {
+        let (s, k, p) = (options.stride[i], wd[2 + i], begin[i]);
+        // Transposed size without output padding: (in - 1) * s - 2p + k.
+        let base = ((gd[2 + i].max(1) - 1) * s + k).checked_sub(2 * p)?;
+        padding_out[i] = xd[2 + i].checked_sub(base).filter(|&po| po < s)?;
+    }
+    let t_opts = ConvTransposeOptions::new(options.stride, begin, padding_out, [1; 3], 1);
+    let t = transpose_geometry(gd, wd, &t_opts)?;
+    if t.co != xd[1] || t.output() != [xd[2], xd[3], xd[4]] || t.n != xd[0] {
+        return None;
+    }
+    Some(flex_tensor(
+        direct::conv_transpose3d_direct(&t, gs, ws, None),
+        xd,
+    ))
 }
 
 /// The 5-D shape of a Flex tensor, `None` for other ranks.

@@ -267,10 +267,15 @@ mod tests {
         padding: usize,
         dilation: usize,
     ) {
+        let options = ConvOptions::new([stride; 3], [padding; 3], [dilation; 3], 1);
+        check_conv_options(x_shape, w_shape, options);
+    }
+
+    fn check_conv_options(x_shape: [usize; 5], w_shape: [usize; 5], options: ConvOptions<3>) {
+        let stride = options.stride;
         let plain = Device::flex();
         let x = Tensor::<5>::random(x_shape, Distribution::Uniform(-1.0, 1.0), &plain);
         let w = Tensor::<5>::random(w_shape, Distribution::Uniform(-1.0, 1.0), &plain);
-        let options = ConvOptions::new([stride; 3], [padding; 3], [dilation; 3], 1);
         let reference = burn::tensor::module::conv3d(x.clone(), w.clone(), None, options.clone());
         let g = reference.random_like(Distribution::Uniform(-1.0, 1.0));
         let device = Device::flex().autodiff();
@@ -299,7 +304,7 @@ mod tests {
             let e = rel_err(a, b);
             assert!(
                 e < 2e-5,
-                "conv {x_shape:?} * {w_shape:?} s{stride}: {name} rel err {e}"
+                "conv {x_shape:?} * {w_shape:?} s{stride:?}: {name} rel err {e}"
             );
         }
     }
@@ -539,6 +544,13 @@ mod tests {
         // 8 or more output channels: the direct weight gradient on AVX2 CPUs.
         check_conv([1, 3, 4, 5, 6], [12, 3, 3, 3, 3], 1);
         check_conv([2, 5, 6, 7, 9], [20, 5, 3, 3, 3], 2);
+        // Even sizes at stride 2: the input gradient takes the direct transposed kernel.
+        check_conv([2, 4, 6, 8, 10], [12, 4, 3, 3, 3], 2);
+        check_conv_options(
+            [1, 3, 1, 8, 10],
+            [16, 3, 1, 3, 3],
+            ConvOptions::new([1, 2, 2], [0, 1, 1], [1; 3], 1),
+        );
     }
 
     #[test]
