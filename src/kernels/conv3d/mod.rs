@@ -42,6 +42,7 @@ mod epilogue;
 mod geometry;
 mod im2col;
 mod single;
+mod strided;
 mod weight_grad;
 
 pub(crate) use backend::{flex_f32, Conv3dOps};
@@ -51,7 +52,8 @@ pub(crate) use im2col::{conv3d_forward, conv3d_weight_grad};
 pub(crate) use single::conv3d_forward_single;
 
 /// The fastest forward kernel for `g`: the single-channel stencil for the classifiers, the
-/// direct kernel (AVX-512 or AVX2) for other stride-1 convolutions, im2col + GEMM otherwise.
+/// direct kernel (AVX-512 or AVX2) for other stride-1 convolutions, the channel-lane kernel
+/// for strided ones on AVX2 ([`strided::applies`]), im2col + GEMM otherwise.
 pub(crate) fn forward_best(g: &Geometry, x: &[f32], w: &[f32]) -> Vec<f32> {
     forward_best_with(g, x, w, None)
 }
@@ -69,6 +71,8 @@ pub(crate) fn forward_best_with(
     }
     let mut out = if g.co == 1 && g.stride == [1; 3] {
         conv3d_forward_single(g, x, w)
+    } else if strided::applies(g) {
+        strided::conv3d_forward_strided(g, x, w)
     } else {
         conv3d_forward(g, x, w)
     };
@@ -554,9 +558,10 @@ mod tests {
     }
 
     #[test]
-    fn direct_weight_grad_equals_im2col_gemm() {
+    fn channel_lane_kernels_equal_im2col_gemm() {
+        // The direct weight gradient and the strided forward (any stride works for both).
         if Isa::detect() < Isa::Avx2 {
-            eprintln!("skipped: this CPU has no AVX2, the direct weight gradient never runs here");
+            eprintln!("skipped: this CPU has no AVX2, the channel-lane kernels never run here");
             return;
         }
         let plain = Device::flex();
@@ -588,20 +593,32 @@ mod tests {
             let y = burn::tensor::module::conv3d(x.clone(), w.clone(), None, options);
             let values = |t: &Tensor<5>| t.to_data().try_into_vec::<f32>().unwrap();
             let dy = values(&y.random_like(Distribution::Uniform(-1.0, 1.0)));
-            let xv = values(&x);
-            let b = conv3d_weight_grad(&g, &xv, &dy);
-            let a = weight_grad::conv3d_weight_grad_direct(&g, &xv, &dy);
-            assert_eq!(a.len(), b.len());
-            let scale = b.iter().fold(0f32, |m, v| m.max(v.abs()));
-            assert!(scale > 0.1, "{xs:?} * {ws:?}: degenerate reference");
-            let diff = a
-                .iter()
-                .zip(&b)
-                .fold(0f32, |m, (p, q)| m.max((p - q).abs()));
-            assert!(
-                diff <= 2e-5 * scale,
-                "{xs:?} * {ws:?} stride {stride:?} pad {pad:?} dil {dil:?}: max diff {diff} of {scale}"
-            );
+            let (xv, wv) = (values(&x), values(&w));
+            let pairs = [
+                (
+                    "dW",
+                    weight_grad::conv3d_weight_grad_direct(&g, &xv, &dy),
+                    conv3d_weight_grad(&g, &xv, &dy),
+                ),
+                (
+                    "forward",
+                    strided::conv3d_forward_strided(&g, &xv, &wv),
+                    conv3d_forward(&g, &xv, &wv),
+                ),
+            ];
+            for (name, a, b) in pairs {
+                assert_eq!(a.len(), b.len());
+                let scale = b.iter().fold(0f32, |m, v| m.max(v.abs()));
+                assert!(scale > 0.1, "{xs:?} * {ws:?}: degenerate reference");
+                let diff = a
+                    .iter()
+                    .zip(&b)
+                    .fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+                assert!(
+                    diff <= 2e-5 * scale,
+                    "{name} {xs:?} * {ws:?} stride {stride:?} pad {pad:?} dil {dil:?}: max diff {diff} of {scale}"
+                );
+            }
         }
     }
 

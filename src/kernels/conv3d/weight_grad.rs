@@ -31,7 +31,7 @@ use crate::kernels::cpu::Isa;
 use rayon::prelude::*;
 
 /// Output channels per micro-kernel tile: two 8-lane vectors.
-const CO_LANES: usize = 16;
+pub(super) const CO_LANES: usize = 16;
 /// (input channel, tap) pairs per micro-kernel tile: 6 broadcasts.
 const K_GROUP: usize = 6;
 /// Output positions per run of the micro-kernel, roughly: `dyt` for one block of 16
@@ -80,7 +80,13 @@ pub(crate) fn conv3d_weight_grad_direct(g: &Geometry, x: &[f32], dy: &[f32]) -> 
         // rows of one depth slice are one run. Otherwise a row holds the `ow_n` outputs.
         let contiguous = sw == 1 && sh == 1;
         let row_len = if contiguous { wp } else { ow_n };
-        let dyt = transpose_output_grad(&dy[n * g.co * p..(n + 1) * g.co * p], g, row_len);
+        let dyt = channel_lanes(
+            &dy[n * g.co * p..(n + 1) * g.co * p],
+            g.co,
+            od_n * oh_n,
+            ow_n,
+            row_len,
+        );
         let block_len = od_n * oh_n * row_len * CO_LANES;
         // Byte offsets of each (channel, tap) in the grid; the last group's spare slots
         // repeat the first pair (their sums are never read).
@@ -148,20 +154,27 @@ pub(crate) fn conv3d_weight_grad_direct(g: &Geometry, x: &[f32], dy: &[f32]) -> 
     out
 }
 
-/// `dy` of one batch item (`[co, od, oh, ow]`) as `[co_block][od][oh][row_len][16]`: 16
-/// output channels per position, zero past `co` and in columns `ow_n .. row_len`.
-fn transpose_output_grad(dy: &[f32], g: &Geometry, row_len: usize) -> Vec<f32> {
-    let [od_n, oh_n, ow_n] = g.output;
-    let (rows, p) = (od_n * oh_n, g.out_len());
-    let co_blocks = g.co.div_ceil(CO_LANES);
-    let mut out = vec![0.0f32; co_blocks * rows * row_len * CO_LANES];
-    out.par_chunks_mut(row_len * CO_LANES)
+/// `src` (`[channels][rows][row_in]`) as `[channel_block][rows][row_out][16]`: 16 channels
+/// side by side per element, zero past `channels` and in columns `row_in .. row_out`. The
+/// layout both channel-lane kernels read: the output gradient here, the weights in
+/// [`super::strided`].
+pub(super) fn channel_lanes(
+    src: &[f32],
+    channels: usize,
+    rows: usize,
+    row_in: usize,
+    row_out: usize,
+) -> Vec<f32> {
+    assert!(row_out >= row_in && src.len() == channels * rows * row_in);
+    let blocks = channels.div_ceil(CO_LANES);
+    let mut out = vec![0.0f32; blocks * rows * row_out * CO_LANES];
+    out.par_chunks_mut(row_out * CO_LANES)
         .enumerate()
         .for_each(|(i, dst)| {
             let (cb, row) = (i / rows, i % rows);
-            for j in 0..CO_LANES.min(g.co - cb * CO_LANES) {
-                let src = &dy[(cb * CO_LANES + j) * p + row * ow_n..][..ow_n];
-                for (col, &v) in src.iter().enumerate() {
+            for j in 0..CO_LANES.min(channels - cb * CO_LANES) {
+                let from = &src[((cb * CO_LANES + j) * rows + row) * row_in..][..row_in];
+                for (col, &v) in from.iter().enumerate() {
                     dst[col * CO_LANES + j] = v;
                 }
             }
