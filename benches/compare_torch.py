@@ -10,7 +10,10 @@ guided forward's overhead and the sparsity-expansion time.
 Usage (from the repository root, after `cargo build --release`):
   VENV=$(bash ../shared/peer/setup.sh)
   python3 benches/compare_torch.py --python $VENV/bin/python --peer ../shared/peer [--rounds 3]
-      [--threads 2] [--quick] [--json out.json] [--avx2-binary PATH]
+      [--threads 2] [--quick] [--json out.json] [--avx2-binary PATH] [--bf16 auto|on|off]
+
+--bf16: rows of ours (fp32, our only precision) against PyTorch's bf16 autocast, its fastest
+CPU setting; by default only on CPUs with AMX or AVX512-BF16, elsewhere skipped with the reason.
 
 --avx2-binary: an AVX2-only build of ours, made by removing "x86-v4" from burn's features in a
 copy of Cargo.toml (`CARGO_TARGET_DIR=/tmp/tv3 cargo build --release`).
@@ -62,12 +65,30 @@ def ours_train(binary, env, size, max_disp, runs):
     return r["runs_s"], r.get("peak_rss_mib"), r
 
 
-def torch_run(python, peer, env, mode, size, max_disp, runs, threads):
+def torch_run(python, peer, env, mode, size, max_disp, runs, threads, precision="fp32"):
     objs = run_json([python, os.path.join(peer, "bench_torch.py"), "--mode", mode, "--size", size,
-                     "--max-disp", str(max_disp), "--runs", str(runs), "--threads", str(threads)], env)
+                     "--max-disp", str(max_disp), "--runs", str(runs), "--threads", str(threads),
+                     "--precision", precision], env)
     times = [o["seconds"] for o in objs if "seconds" in o]
     summary = next(o for o in objs if o.get("summary"))
     return times, summary["peak_rss_gib"] * 1024, summary
+
+
+def cpu_flags():
+    """The CPU's feature flags from /proc/cpuinfo (empty where there is none)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def bf16_hardware(flags):
+    """The bf16 instruction sets this CPU has (oneDNN's bf16 kernels need one of them)."""
+    return [f for f in ("amx_bf16", "avx512_bf16") if f in flags]
 
 
 def alternate(name, ours, theirs, rounds):
@@ -104,8 +125,15 @@ def main():
                     "built without burn's x86-v4 feature (gemm and burn-flex then have no AVX-512 "
                     "code) and run with GUIDED_STEREO_ISA=avx2, against PyTorch with "
                     "ONEDNN_MAX_CPU_ISA=AVX2 (eval 256x512)")
+    ap.add_argument("--bf16", choices=["auto", "on", "off"], default="auto",
+                    help="rows against PyTorch's bf16 autocast (its fastest CPU setting; ours runs "
+                    "fp32, our only precision): auto = only on CPUs with AMX or AVX512-BF16 (elsewhere "
+                    "oneDNN has no bf16 kernels: one forward took over 600 s on an AVX2-only Zen 2)")
     a = ap.parse_args()
     rounds = 2 if a.quick else a.rounds
+    flags = cpu_flags()
+    bf16_isa = bf16_hardware(flags)
+    run_bf16 = a.bf16 == "on" or (a.bf16 == "auto" and bool(bf16_isa))
 
     env = dict(os.environ)
     env["RAYON_NUM_THREADS"] = str(a.threads)
@@ -135,6 +163,27 @@ def main():
                     lambda: torch_run(py, peer, env, "train", "256x512", 192, 1, th), rounds)
     rec.update(kind="train", size="256x512", max_disp=192)
     records.append(rec)
+    skipped = []
+    if run_bf16:
+        bf16_evals = evals if not a.quick else [("256x512", 192)]
+        for size, d in bf16_evals:
+            rec = alternate(f"eval {size} D={d} vs bf16",
+                            lambda: ours_eval(b, env, size, d, 1),
+                            lambda: torch_run(py, peer, env, "eval", size, d, 1, th, "bf16"), rounds)
+            rec.update(kind="eval-vs-bf16", size=size, max_disp=d)
+            records.append(rec)
+        rec = alternate("train 256x512 vs bf16",
+                        lambda: ours_train(b, env, "256x512", 192, 1),
+                        lambda: torch_run(py, peer, env, "train", "256x512", 192, 1, th, "bf16"),
+                        rounds)
+        rec.update(kind="train-vs-bf16", size="256x512", max_disp=192)
+        records.append(rec)
+    else:
+        why = ("--bf16 off" if a.bf16 == "off" else
+               "this CPU has neither amx_bf16 nor avx512_bf16, so PyTorch's bf16 autocast has no "
+               "bf16 kernels here (one forward took over 600 s on an AVX2-only Zen 2); fp32 is "
+               "PyTorch's fastest setting on this CPU")
+        skipped.append({"kind": "vs-bf16", "skipped": why})
 
     gemm = next(o for o in run_json([b, "bench", "--no-forward", "--gemm", "2048", "--json"], env)
                 if o.get("mode") == "gemm")["result"]
@@ -158,6 +207,12 @@ def main():
               f"{r['ratio_min']:>7.2f} / {r['ratio_median']:<7.2f} "
               f"{r['ours_rss_mib']:>8.0f} / {r['torch_rss_mib']:<8.0f} "
               f"{min(loads) if loads else float('nan'):>4.1f}-{max(loads) if loads else float('nan'):<4.1f}")
+    isa = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "neither AVX2 nor AVX-512"
+    print(f"CPU: {isa}; bf16 hardware: {', '.join(bf16_isa) or 'none'}"
+          + (" (the rows above are this CPU's AVX2 rows: ours runs its AVX2 kernels, oneDNN its AVX2 ones)"
+             if isa == "AVX2" else ""))
+    for sk in skipped:
+        print(f"rows against PyTorch bf16 autocast skipped: {sk['skipped']}")
     peak = gemm["gflops_at_min"]
     print(f"\nfp32 GEMM 2048 (this CPU's practical peak, {gemm['threads']} threads): "
           f"{gemm['gflops_at_min']:.1f} GFLOP/s (min time), {gemm['gflops_at_median']:.1f} (median)")
@@ -185,7 +240,8 @@ def main():
               f"{e['min_ms']:.1f} ms (min), {e['median_ms']:.1f} ms (median)")
     if a.json:
         with open(a.json, "w") as f:
-            json.dump({"records": records, "extras": extras, "threads": th, "rounds": rounds}, f, indent=1)
+            json.dump({"records": records, "extras": extras, "threads": th, "rounds": rounds,
+                       "cpu": {"isa": isa, "bf16": bf16_isa}, "skipped": skipped}, f, indent=1)
 
 
 if __name__ == "__main__":
