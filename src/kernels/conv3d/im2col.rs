@@ -1,6 +1,8 @@
 //! Blocked im2col + GEMM (the `gemm` crate, as burn-flex uses it): the forward of strided
-//! convolutions and every weight gradient, the long reduction over output positions split
-//! across rayon threads.
+//! convolutions and the weight gradients where the AVX2 channel-lane kernels do not run
+//! (AVX-512 and portable CPUs, fewer than 8 output channels), the long reduction over output
+//! positions split across rayon threads; also the reference the faster kernels are tested
+//! against.
 
 use rayon::prelude::*;
 

@@ -5,14 +5,18 @@
 //! ~40 for the forward (`shared/BURN-NOTES.md` §3), so a training step cost ~4x more per FLOP
 //! than inference. This module computes
 //!
-//! - the weight gradient as blocked im2col + GEMM ([`im2col`]) (the `gemm` crate flex itself uses), with the
-//!   long reduction over output positions split across rayon threads;
+//! - the weight gradient on AVX2 CPUs with a direct channel-lane micro-kernel that reduces
+//!   over output positions with 16 output channels x 6 (channel, tap) pairs in registers
+//!   ([`weight_grad`]), elsewhere as blocked im2col + GEMM ([`im2col`]) (the `gemm` crate
+//!   flex itself uses), the long reduction over output positions split across rayon threads;
 //! - the input gradient of a stride-1 convolution as a forward convolution of the output
-//!   gradient with the flipped, transposed kernel;
+//!   gradient with the flipped, transposed kernel, of a strided one as the direct transposed
+//!   convolution of the output gradient (`backend::strided_x_grad`);
 //! - the forward of stride-1 convolutions (and so the stride-1 dX) with a direct AVX-512 or
 //!   AVX2 micro-kernel that reads a padded copy of the input instead of an im2col matrix
-//!   ([`direct`]); other strides with the same blocked im2col + GEMM, written straight into
-//!   the output;
+//!   ([`direct`]); strided ones on AVX2 with the weight gradient's tile turned around, 16
+//!   output channels x 6 positions ([`strided`]), elsewhere with blocked im2col + GEMM
+//!   written straight into the output;
 //! - at inference, the BatchNorm folded into a per-channel scale and shift and applied, with
 //!   the residual add and the ReLU, as the output is written ([`conv3d_affine`], [`Epilogue`]):
 //!   burn's BatchNorm, add and ReLU each made a pass over the volume;
@@ -22,12 +26,14 @@
 //! - 2-D convolutions too, as depth-1 3-D ones (`layers::conv2d_fast`).
 //!
 //! `guided-stereo bench --conv-ops` times each PSMNet layer against burn-flex's op (README
-//! "Speed": dW 2.5-5x faster, stride-1 forward and dX 2-3x, strided forward 1.3-1.4x).
+//! "Speed": on AVX-512 dW 2.5-5x faster, stride-1 forward and dX 2-3x, strided forward
+//! 1.3-1.4x; on the AVX2 Zen 2 the lane kernels made dW 2.2-3.4x and strided forward 1.5x
+//! faster than im2col + GEMM, `docs/results/avx2_dw/`).
 //!
 //! It plugs into burn as a backend extension (`Conv3dOps`): Flex runs these kernels, NdArray
 //! runs burn's own ops, and the `Autodiff` implementation records a backward step that calls
 //! them. Any other backend (wgpu) takes burn's `conv3d` unchanged, so the model runs anywhere.
-//! Only f32 and groups 1 take the fast path (stride-1 for the kernels' own dX); anything
+//! Only f32 and groups 1 take the fast path (dilation 1 for the kernels' own dX); anything
 //! else falls back to burn.
 
 use burn::backend::ops::{ConvOptions, ConvTransposeOptions};
