@@ -66,7 +66,6 @@ pub(crate) fn conv3d_forward_strided(g: &Geometry, x: &[f32], w: &[f32]) -> Vec<
         let offsets: Vec<usize> = (0..k)
             .map(|kk| 4 * ((kk / taps) * cstride + padded.shifts[kk % taps]))
             .collect();
-        let reach = offsets.iter().max().copied().unwrap_or(0) / 4;
         // Grid index of output position `q`'s first input (tap shifts come on top).
         let base = |q: usize| {
             let (od, rest) = (q / (oh_n * ow_n), q % (oh_n * ow_n));
@@ -81,26 +80,9 @@ pub(crate) fn conv3d_forward_strided(g: &Geometry, x: &[f32], w: &[f32]) -> Vec<
                 let valid = POS_TILE.min(p - q0);
                 // The last tile repeats its last position in the spare slots.
                 let bases: [usize; POS_TILE] = std::array::from_fn(|i| base(q0 + i.min(valid - 1)));
-                assert!(
-                    bases.iter().all(|&b| b + reach < padded.data.len()),
-                    "strided: grid bounds"
-                );
                 for cb in 0..co_blocks {
                     let wb = &packed[cb * k * CO_LANES..(cb + 1) * k * CO_LANES];
-                    // SAFETY: the CPU has AVX2 + FMA (asserted above); the kernel reads
-                    // grid values `bases[i] + offsets[kk] / 4` (inside `data`: asserted
-                    // above), `k` offsets, `k * 16` weights of `wb`, and writes the 96
-                    // values of `tile`.
-                    #[cfg(target_arch = "x86_64")]
-                    unsafe {
-                        tile_avx2(
-                            padded.data.as_ptr(),
-                            &bases,
-                            &offsets,
-                            wb.as_ptr(),
-                            &mut tile,
-                        )
-                    };
+                    run_tile(&padded.data, &bases, &offsets, wb, &mut tile);
                     for j in 0..CO_LANES.min(g.co - cb * CO_LANES) {
                         let o = cb * CO_LANES + j;
                         for i in 0..valid {
@@ -114,6 +96,31 @@ pub(crate) fn conv3d_forward_strided(g: &Geometry, x: &[f32], w: &[f32]) -> Vec<
         });
     }
     out
+}
+
+/// [`tile_avx2`] after checking its reads: every `bases[i] + offsets[kk] / 4` inside `grid`,
+/// `offsets.len() * 16` weights in `w`.
+fn run_tile(
+    grid: &[f32],
+    bases: &[usize; POS_TILE],
+    offsets: &[usize],
+    w: &[f32],
+    tile: &mut [f32; POS_TILE * CO_LANES],
+) {
+    let reach = offsets.iter().max().copied().unwrap_or(0) / 4;
+    assert!(
+        bases.iter().all(|&b| b + reach < grid.len()) && w.len() >= offsets.len() * CO_LANES,
+        "strided: grid or weight bounds"
+    );
+    assert!(Isa::detect() >= Isa::Avx2, "strided: needs AVX2 + FMA");
+    // SAFETY: the CPU has AVX2 + FMA and the kernel's reads are inside `grid` and `w`
+    // (both asserted above); it writes the 96 values of `tile`.
+    #[cfg(target_arch = "x86_64")]
+    unsafe {
+        tile_avx2(grid.as_ptr(), bases, offsets, w.as_ptr(), tile)
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    unreachable!("the strided kernel needs x86-64 AVX2 ({tile:?})")
 }
 
 /// `tile[i * 16 + j] = sum over kk of w[kk * 16 + j] * grid[bases[i] + offsets[kk] / 4]`: 16
