@@ -55,8 +55,8 @@ pub(crate) fn applies(g: &Geometry) -> bool {
     g.stride == [1; 3] && available()
 }
 
-/// The zero-padded copy of one batch item and the shape of its grid (shared with the direct
-/// weight gradient, [`super::weight_grad`]).
+/// The zero-padded copy of one batch item and the shape of its grid (shared with the
+/// channel-lane kernels, [`super::weight_grad`] and [`super::strided`]).
 pub(super) struct Padded {
     /// `[ci, dp, hp, wp]` values, then slack so that the last tile may read past the end.
     pub(super) data: Vec<f32>,
@@ -66,6 +66,15 @@ pub(super) struct Padded {
     lo: [isize; 3],
     /// Flattened shift of each kernel tap, in [`Geometry::offsets`] order (d, h, w).
     pub(super) shifts: Vec<usize>,
+}
+
+/// Byte offsets of (input channel, tap) pairs in a [`Padded`] grid, with the largest in
+/// elements, found once, for the channel-lane kernels' bounds checks.
+pub(super) struct PairOffsets {
+    /// Byte offset of each pair, in the order the kernels read them.
+    pub(super) bytes: Vec<usize>,
+    /// The largest offset, in elements.
+    pub(super) reach: usize,
 }
 
 impl Padded {
@@ -137,8 +146,28 @@ impl Padded {
         }
     }
 
-    pub(super) fn channel_stride(&self) -> usize {
+    fn channel_stride(&self) -> usize {
         self.dims.iter().product()
+    }
+
+    /// Grid index of the first input (tap shift 0) of output position `o` of a convolution
+    /// with `stride`: the channel-lane kernels add the taps' shifts to it.
+    pub(super) fn origin(&self, stride: [usize; 3], o: [usize; 3]) -> usize {
+        let [_, hp, wp] = self.dims;
+        (o[0] * stride[0] * hp + o[1] * stride[1]) * wp + o[2] * stride[2]
+    }
+
+    /// The grid offsets of the (input channel, tap) pairs `kk = c * taps + t` for
+    /// `kk < len`: channel `c`'s plane plus tap `t`'s shift. Pairs at or past `ci * taps`
+    /// (a kernel tile's spare slots) repeat pair 0, so that every offset is a valid read.
+    pub(super) fn pair_offsets(&self, ci: usize, len: usize) -> PairOffsets {
+        let (taps, cstride) = (self.shifts.len(), self.channel_stride());
+        let bytes: Vec<usize> = (0..len)
+            .map(|kk| if kk < ci * taps { kk } else { 0 })
+            .map(|kk| 4 * ((kk / taps) * cstride + self.shifts[kk % taps]))
+            .collect();
+        let reach = bytes.iter().max().copied().unwrap_or(0) / 4;
+        PairOffsets { bytes, reach }
     }
 
     /// Flattened grid shift of a tap with input offsets `(d, h, w)` (within the offsets the

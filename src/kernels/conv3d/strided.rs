@@ -18,7 +18,7 @@
 //! Decision: AVX2 CPUs only, as for the weight gradient (not timed against the `gemm`
 //! crate's AVX-512 kernels on an AVX-512 CPU).
 
-use super::direct::Padded;
+use super::direct::{Padded, PairOffsets};
 use super::weight_grad::{channel_lanes, CO_LANES};
 use super::{Geometry, SharedMut};
 use crate::kernels::cpu::Isa;
@@ -45,7 +45,7 @@ pub(crate) fn conv3d_forward_strided(g: &Geometry, x: &[f32], w: &[f32]) -> Vec<
         Isa::detect() >= Isa::Avx2,
         "conv3d_forward_strided: needs AVX2 + FMA"
     );
-    let (taps, k, p) = (g.taps(), g.rows(), g.out_len());
+    let (k, p) = (g.rows(), g.out_len());
     assert_eq!(x.len(), g.n * g.ci * g.in_len(), "conv3d: input size");
     assert_eq!(w.len(), g.co * k, "conv3d: kernel size");
     let mut out = vec![0.0f32; g.n * g.co * p];
@@ -55,22 +55,16 @@ pub(crate) fn conv3d_forward_strided(g: &Geometry, x: &[f32], w: &[f32]) -> Vec<
     let packed = channel_lanes(w, g.co, 1, k, k);
     let co_blocks = g.co.div_ceil(CO_LANES);
     let [_, oh_n, ow_n] = g.output;
-    let [sd, sh, sw] = g.stride;
     let x_item = g.ci * g.in_len();
     let tiles = p.div_ceil(POS_TILE);
     let tasks = tiles.div_ceil(TASK_TILES);
     for n in 0..g.n {
         let padded = Padded::new(g, &x[n * x_item..(n + 1) * x_item]);
-        let [_, hp, wp] = padded.dims;
-        let cstride = padded.channel_stride();
-        let offsets: Vec<usize> = (0..k)
-            .map(|kk| 4 * ((kk / taps) * cstride + padded.shifts[kk % taps]))
-            .collect();
+        let offsets = padded.pair_offsets(g.ci, k);
         // Grid index of output position `q`'s first input (tap shifts come on top).
         let base = |q: usize| {
             let (od, rest) = (q / (oh_n * ow_n), q % (oh_n * ow_n));
-            let (oh, ow) = (rest / ow_n, rest % ow_n);
-            (od * sd * hp + oh * sh) * wp + ow * sw
+            padded.origin(g.stride, [od, rest / ow_n, rest % ow_n])
         };
         let dst = SharedMut(out[n * g.co * p..].as_mut_ptr());
         (0..tasks).into_par_iter().for_each(|task| {
@@ -98,18 +92,18 @@ pub(crate) fn conv3d_forward_strided(g: &Geometry, x: &[f32], w: &[f32]) -> Vec<
     out
 }
 
-/// [`tile_avx2`] after checking its reads: every `bases[i] + offsets[kk] / 4` inside `grid`,
-/// `offsets.len() * 16` weights in `w`.
+/// [`tile_avx2`] after checking its reads: every `bases[i] + offset / 4` inside `grid`,
+/// `offsets.bytes.len() * 16` weights in `w`.
 fn run_tile(
     grid: &[f32],
     bases: &[usize; POS_TILE],
-    offsets: &[usize],
+    offsets: &PairOffsets,
     w: &[f32],
     tile: &mut [f32; POS_TILE * CO_LANES],
 ) {
-    let reach = offsets.iter().max().copied().unwrap_or(0) / 4;
     assert!(
-        bases.iter().all(|&b| b + reach < grid.len()) && w.len() >= offsets.len() * CO_LANES,
+        bases.iter().all(|&b| b + offsets.reach < grid.len())
+            && w.len() >= offsets.bytes.len() * CO_LANES,
         "strided: grid or weight bounds"
     );
     assert!(Isa::detect() >= Isa::Avx2, "strided: needs AVX2 + FMA");
@@ -117,7 +111,7 @@ fn run_tile(
     // (both asserted above); it writes the 96 values of `tile`.
     #[cfg(target_arch = "x86_64")]
     unsafe {
-        tile_avx2(grid.as_ptr(), bases, offsets, w.as_ptr(), tile)
+        tile_avx2(grid.as_ptr(), bases, &offsets.bytes, w.as_ptr(), tile)
     };
     #[cfg(not(target_arch = "x86_64"))]
     unreachable!("the strided kernel needs x86-64 AVX2 ({tile:?})")

@@ -25,7 +25,7 @@
 //! kernels run the im2col path at twice the vector width, and this kernel has not been timed
 //! against them there (the development machines of the sessions since 10 had no AVX-512).
 
-use super::direct::Padded;
+use super::direct::{Padded, PairOffsets};
 use super::Geometry;
 use crate::kernels::cpu::Isa;
 use rayon::prelude::*;
@@ -69,13 +69,12 @@ pub(crate) fn conv3d_weight_grad_direct(g: &Geometry, x: &[f32], dy: &[f32]) -> 
     }
     let mut total = vec![0.0f32; size];
     let [od_n, oh_n, ow_n] = g.output;
-    let [sd, sh, sw] = g.stride;
+    let [_, sh, sw] = g.stride;
     let x_item = g.ci * g.in_len();
     let threads = rayon::current_num_threads().max(1);
     for n in 0..g.n {
         let padded = Padded::new(g, &x[n * x_item..(n + 1) * x_item]);
-        let [_, hp, wp] = padded.dims;
-        let cstride = padded.channel_stride();
+        let wp = padded.dims[2];
         // Stride 1 along W: a `dyt` row is a whole grid row (padding columns zero), so the
         // rows of one depth slice are one run. Otherwise a row holds the `ow_n` outputs.
         let contiguous = sw == 1 && sh == 1;
@@ -88,14 +87,8 @@ pub(crate) fn conv3d_weight_grad_direct(g: &Geometry, x: &[f32], dy: &[f32]) -> 
             row_len,
         );
         let block_len = od_n * oh_n * row_len * CO_LANES;
-        // Byte offsets of each (channel, tap) in the grid; the last group's spare slots
-        // repeat the first pair (their sums are never read).
-        let offsets: Vec<usize> = (0..groups * K_GROUP)
-            .map(|kk| {
-                let kk = if kk < k { kk } else { 0 };
-                4 * ((kk / taps) * cstride + padded.shifts[kk % taps])
-            })
-            .collect();
+        // The last group's spare slots read pair 0 (their sums are never read).
+        let offsets = padded.pair_offsets(g.ci, groups * K_GROUP);
         let rows_per_run = (RUN_POSITIONS / row_len).clamp(1, oh_n);
         let runs_per_slice = oh_n.div_ceil(rows_per_run);
         let runs = od_n * runs_per_slice;
@@ -111,7 +104,7 @@ pub(crate) fn conv3d_weight_grad_direct(g: &Geometry, x: &[f32], dy: &[f32]) -> 
                     // (first grid index, first dyt position, steps) of each call.
                     let calls: Vec<(usize, usize, usize)> = if contiguous {
                         vec![(
-                            (od * sd * hp + oh0) * wp,
+                            padded.origin(g.stride, [od, oh0, 0]),
                             (od * oh_n + oh0) * row_len,
                             rows * row_len,
                         )]
@@ -119,7 +112,7 @@ pub(crate) fn conv3d_weight_grad_direct(g: &Geometry, x: &[f32], dy: &[f32]) -> 
                         (oh0..oh0 + rows)
                             .map(|oh| {
                                 (
-                                    (od * sd * hp + oh * sh) * wp,
+                                    padded.origin(g.stride, [od, oh, 0]),
                                     (od * oh_n + oh) * row_len,
                                     ow_n,
                                 )
@@ -129,11 +122,8 @@ pub(crate) fn conv3d_weight_grad_direct(g: &Geometry, x: &[f32], dy: &[f32]) -> 
                     for cb in 0..co_blocks {
                         let block = &dyt[cb * block_len..(cb + 1) * block_len];
                         for grp in 0..groups {
-                            let offs: &[usize; K_GROUP] = offsets[grp * K_GROUP..][..K_GROUP]
-                                .try_into()
-                                .expect("six offsets");
                             let tile = &mut acc[grp * K_GROUP * co_pad + cb * CO_LANES..];
-                            run_group(&padded.data, block, sw, &calls, offs, tile, co_pad);
+                            run_group(&padded.data, block, sw, &calls, &offsets, grp, tile, co_pad);
                         }
                     }
                 }
@@ -182,15 +172,18 @@ pub(super) fn channel_lanes(
     out
 }
 
-/// Adds, for one block of 16 output channels and one group of 6 (channel, tap) pairs, the
-/// products over every call `(grid index, dyt position, steps)` to `tile` (6 rows of 16 at
-/// row stride `ld`). Grid index advances by `step` per position, `dyt` by one position.
+/// Adds, for one block of 16 output channels and the 6 (channel, tap) pairs of group `grp`
+/// of `offsets`, the products over every call `(grid index, dyt position, steps)` to `tile`
+/// (6 rows of 16 at row stride `ld`). Grid index advances by `step` per position, `dyt` by
+/// one position.
+#[allow(clippy::too_many_arguments)]
 fn run_group(
     grid: &[f32],
     dyt: &[f32],
     step: usize,
     calls: &[(usize, usize, usize)],
-    offsets: &[usize; K_GROUP],
+    offsets: &PairOffsets,
+    grp: usize,
     tile: &mut [f32],
     ld: usize,
 ) {
@@ -198,7 +191,11 @@ fn run_group(
         tile.len() >= (K_GROUP - 1) * ld + CO_LANES,
         "dW tile bounds"
     );
-    let reach = offsets.iter().max().copied().unwrap_or(0) / 4;
+    assert!(Isa::detect() >= Isa::Avx2, "dW: needs AVX2 + FMA");
+    let group: &[usize; K_GROUP] = offsets.bytes[grp * K_GROUP..][..K_GROUP]
+        .try_into()
+        .expect("six offsets");
+    let reach = offsets.reach;
     for &(first, pos, steps) in calls {
         assert!(steps > 0, "dW: empty run");
         assert!(
@@ -207,10 +204,11 @@ fn run_group(
             "dW: run bounds"
         );
     }
-    // SAFETY: the CPU has AVX2 + FMA (asserted by the caller, which checks `Isa::detect`);
-    // every call reads grid values `first + i * step + offset / 4` for i < steps, at most
-    // `first + (steps - 1) * step + reach`, and `dyt[(pos .. pos + steps) * 16]`, both
-    // inside their slices (asserted above); the tile's 6 rows of 16 lie inside `tile`.
+    // SAFETY: the CPU has AVX2 + FMA (asserted above); every call reads grid values
+    // `first + i * step + offset / 4` for i < steps, at most `first + (steps - 1) * step +
+    // reach` (`reach` is the largest offset of all groups), and `dyt[(pos .. pos + steps) *
+    // 16]`, both inside their slices (asserted above); the tile's 6 rows of 16 lie inside
+    // `tile`.
     #[cfg(target_arch = "x86_64")]
     unsafe {
         group_avx2(
@@ -218,13 +216,13 @@ fn run_group(
             dyt.as_ptr(),
             step,
             calls,
-            offsets,
+            group,
             tile.as_mut_ptr(),
             ld,
         )
     }
     #[cfg(not(target_arch = "x86_64"))]
-    unreachable!("the direct weight gradient needs x86-64 AVX2")
+    unreachable!("the direct weight gradient needs x86-64 AVX2 ({group:?})")
 }
 
 /// The AVX2 body of [`run_group`]: loads the 12 accumulators from `tile`, runs the
