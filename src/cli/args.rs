@@ -9,7 +9,7 @@ use crate::eval::Metrics;
 use crate::guidance::{GuidanceConfig, GuidanceMode, SparseHints};
 use crate::io::calib::Calibration;
 use crate::io::colormap::{ColorRange, Colormap};
-use crate::{Backend, PsmNetConfig, StereoModel, Tiling, Variant, WeightsSource};
+use crate::{Backend, Isa, Precision, PsmNetConfig, StereoModel, Tiling, Variant, WeightsSource};
 
 /// Options that choose the network and its weights.
 #[derive(Args, Clone)]
@@ -40,6 +40,34 @@ pub(crate) struct ModelArgs {
     /// Rows of context above and below each strip (with --tile-rows).
     #[arg(long, default_value_t = 64, requires = "tile_rows")]
     pub(crate) tile_overlap: usize,
+    #[command(flatten)]
+    pub(crate) precision: PrecisionArgs,
+}
+
+/// The convolutions' arithmetic, for every command that runs the network.
+#[derive(Args, Clone)]
+pub(crate) struct PrecisionArgs {
+    /// Convolution arithmetic: fp32 (the default: the same results on every CPU, parity with
+    /// the official code), bf16 (CPUs with AMX only: inputs and weights rounded to bf16, sums
+    /// in fp32; README "Precision"), or auto (bf16 where the CPU has AMX, else fp32).
+    #[arg(long, default_value = "fp32", value_parser = ["fp32", "bf16", "auto"])]
+    pub(crate) precision: String,
+}
+
+impl PrecisionArgs {
+    /// Sets the process's precision ([`Precision::set`]); `auto` says on stderr what it picked.
+    pub(crate) fn apply(&self) -> Result<Precision> {
+        let p: Precision = self.precision.parse()?;
+        p.set()?;
+        if self.precision == "auto" {
+            eprintln!(
+                "precision: {p} (auto: the kernels run {}{})",
+                Isa::current().name(),
+                if p == Precision::Fp32 { ", no AMX" } else { "" }
+            );
+        }
+        Ok(p)
+    }
 }
 
 impl ModelArgs {
@@ -51,6 +79,7 @@ impl ModelArgs {
     }
 
     pub(crate) fn load(&self) -> Result<StereoModel> {
+        self.precision.apply()?;
         let device = self.device.device()?;
         let source = match self.weights.as_deref() {
             None => WeightsSource::Kitti2015,

@@ -8,7 +8,7 @@ use anyhow::{Context, Result};
 use clap::Args;
 use serde_json::json;
 
-use super::args::metrics_line;
+use super::args::{metrics_line, PrecisionArgs};
 use crate::eval::modes::SPARSIFICATION_STEPS;
 use crate::eval::sparsification;
 use crate::guidance::{GuidanceConfig, SparseHints};
@@ -30,6 +30,8 @@ pub(crate) struct DemoArgs {
     /// Skip the second half (the bundled guided checkpoint with 5 % hints).
     #[arg(long)]
     pub(crate) no_guided: bool,
+    #[command(flatten)]
+    pub(crate) precision: PrecisionArgs,
     /// Print one JSON object on stdout.
     #[arg(long)]
     pub(crate) json: bool,
@@ -47,6 +49,7 @@ pub(crate) fn demo(a: DemoArgs) -> Result<()> {
     // The embedded files go through the same readers as user files.
     let (l, r, gt) = demo_pair()?;
     let t = Instant::now();
+    let precision = a.precision.apply()?;
     let model = StereoModel::kitti2015(&a.device.device()?)?;
     let load_s = t.elapsed().as_secs_f64();
     let t = Instant::now();
@@ -100,6 +103,7 @@ pub(crate) fn demo(a: DemoArgs) -> Result<()> {
     v["confidence"] = json!({"path": conf_png, "half_ratio": sp.half_ratio, "auc": sp.auc,
                              "oracle_auc": sp.oracle_auc});
     v["device"] = json!(a.device.to_string());
+    v["precision"] = json!(precision.name());
     if !a.no_guided {
         // The product's point: the guided model with a few accurate depth points, beside the
         // same network unguided and beside pasting the expanded hints over that (the simplest

@@ -164,12 +164,14 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
             // time and its confidence's sparsification curve.
             let mut v = serde_json::to_value(records[0].all)?;
             v["seconds"] = json!(records[0].seconds);
+            v["precision"] = json!(crate::Precision::current().name());
             v["sparsification"] = json!(records[0].sparsification);
             println!("{v}");
         } else {
             println!(
                 "{}",
                 json!({"left": a.left, "gt": a.gt, "hints": hints.count(), "density": density,
+                       "precision": crate::Precision::current().name(),
                        "pattern": a.hint_pattern.to_string(), "noise": noise,
                        "seed": a.seed, "records": records})
             );
@@ -318,6 +320,7 @@ pub(crate) fn sweep(
         println!(
             "{}",
             json!({"left": a.left, "gt": a.gt, "seed": a.seed, "plot": a.plot,
+                   "precision": crate::Precision::current().name(),
                    "pattern": a.hint_pattern.to_string(), "records": records})
         );
     } else {

@@ -10,13 +10,21 @@
 //!   set: on AVX-512 CPUs the `gemm` crate's AVX-512 path keeps those (untimed against them
 //!   there), so `GUIDED_STEREO_ISA=avx2` on an AVX-512 CPU runs them too;
 //! - [`Isa::Avx512`]: AVX-512F and AVX-512BW on top (the direct convolution's 8 x 48 tile,
-//!   64-byte colour masks).
+//!   64-byte colour masks);
+//! - [`Isa::Amx`]: AMX tiles with bf16 dot products (AMX-TILE, AMX-BF16) on top, and Linux's
+//!   permission to use the tile data (`arch_prctl(ARCH_REQ_XCOMP_PERM)`: without it the first
+//!   tile instruction kills the process). Only the bf16 convolutions use it
+//!   ([`Precision::Bf16`], `kernels/conv3d/amx.rs`); fp32 work runs the AVX-512 paths.
 //!
-//! `GUIDED_STEREO_ISA=avx512|avx2|portable` caps the set ([`Isa::current`]): a CPU with
+//! `GUIDED_STEREO_ISA=amx|avx512|avx2|portable` caps the set ([`Isa::current`]): a CPU with
 //! AVX-512 then runs the paths an AVX2-only CPU (most laptops and small robot computers)
 //! would, to measure them. A value wider than the CPU has, or unknown, is an error
 //! ([`Isa::from_env`]); the command line checks it at start.
+//!
+//! The arithmetic of the convolutions, [`Precision`], is chosen here too (process-wide, as the
+//! instruction set): fp32 by default, bf16 on request where the set reaches AMX.
 
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::OnceLock;
 
 /// An instruction set the kernels have code for, narrowest first.
@@ -28,6 +36,8 @@ pub enum Isa {
     Avx2,
     /// AVX-512F + AVX-512BW, with AVX2 + FMA.
     Avx512,
+    /// AMX-TILE + AMX-BF16 with the tile-data permission granted, with AVX-512.
+    Amx,
 }
 
 /// The environment variable that caps the instruction set.
@@ -40,6 +50,7 @@ impl Isa {
             Self::Portable => "portable",
             Self::Avx2 => "avx2",
             Self::Avx512 => "avx512",
+            Self::Amx => "amx",
         }
     }
 
@@ -53,7 +64,7 @@ impl Isa {
                 && std::arch::is_x86_feature_detected!("avx512f")
                 && std::arch::is_x86_feature_detected!("avx512bw")
             {
-                return Isa::Avx512;
+                return if amx_granted() { Isa::Amx } else { Isa::Avx512 };
             }
             if avx2 {
                 return Isa::Avx2;
@@ -73,12 +84,18 @@ impl Isa {
             "portable" => Isa::Portable,
             "avx2" => Isa::Avx2,
             "avx512" => Isa::Avx512,
-            "amx" | "avx512bf16" => {
+            "amx" => Isa::Amx,
+            "avx512bf16" => {
                 return Err(bad(format!(
-                    "'{v}': this build has no bf16 kernels yet (fp32 paths: avx512, avx2, portable)"
+                    "'{v}': this build has no AVX512-BF16 kernels (bf16 runs on AMX; fp32 \
+                     paths: avx512, avx2, portable)"
                 )))
             }
-            _ => return Err(bad(format!("'{v}' (expected avx512, avx2 or portable)"))),
+            _ => {
+                return Err(bad(format!(
+                    "'{v}' (expected amx, avx512, avx2 or portable)"
+                )))
+            }
         };
         let cpu = Self::detect();
         if isa > cpu {
@@ -108,9 +125,136 @@ impl Isa {
     #[cfg(test)]
     pub(crate) fn available() -> Vec<Self> {
         let widest = Self::detect();
-        [Isa::Portable, Isa::Avx2, Isa::Avx512]
+        [Isa::Portable, Isa::Avx2, Isa::Avx512, Isa::Amx]
             .into_iter()
             .filter(|&i| i <= widest)
             .collect()
+    }
+}
+
+/// Whether this CPU has AMX-TILE and AMX-BF16 (CPUID leaf 7) and Linux grants the process the
+/// tile data (`arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)`), asked once. The request
+/// must come before any tile instruction; where it is refused (an older kernel) the CPU counts
+/// as AVX-512 only.
+#[cfg(target_arch = "x86_64")]
+fn amx_granted() -> bool {
+    static GRANTED: OnceLock<bool> = OnceLock::new();
+    *GRANTED.get_or_init(|| {
+        let leaf7 = std::arch::x86_64::__cpuid_count(7, 0);
+        let (bf16, tile) = ((leaf7.edx >> 22) & 1 == 1, (leaf7.edx >> 24) & 1 == 1);
+        bf16 && tile && request_tile_data()
+    })
+}
+
+/// `arch_prctl(ARCH_REQ_XCOMP_PERM = 0x1023, XFEATURE_XTILEDATA = 18)`: 0 when granted.
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+fn request_tile_data() -> bool {
+    let ret: isize;
+    // SAFETY: the arch_prctl system call (158) with these arguments only changes the
+    // process's permission to use AMX tile state; it reads and writes no memory of ours.
+    // `syscall` clobbers rcx and r11, declared here.
+    unsafe {
+        std::arch::asm!(
+            "syscall",
+            inlateout("rax") 158isize => ret,
+            in("rdi") 0x1023usize,
+            in("rsi") 18usize,
+            lateout("rcx") _,
+            lateout("r11") _,
+            options(nostack),
+        );
+    }
+    ret == 0
+}
+
+/// Other systems: no tile-data request is made, so the AMX kernels never run.
+#[cfg(all(target_arch = "x86_64", not(target_os = "linux")))]
+fn request_tile_data() -> bool {
+    false
+}
+
+/// The arithmetic the convolutions compute in. Activations, BatchNorm, the soft-argmin and
+/// everything outside the convolutions stay fp32 either way.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Precision {
+    /// fp32 everywhere: the same results on every CPU (to rounding order), parity with the
+    /// official code. The default, for that reason.
+    #[default]
+    Fp32,
+    /// Convolution inputs and weights rounded to bf16 (8 bits of mantissa), products summed in
+    /// fp32 on AMX tiles; outputs fp32. Only where [`Isa::current`] reaches [`Isa::Amx`].
+    Bf16,
+}
+
+static BF16: AtomicBool = AtomicBool::new(false);
+
+impl Precision {
+    /// The name `--precision` and `--json` use.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Fp32 => "fp32",
+            Self::Bf16 => "bf16",
+        }
+    }
+
+    /// bf16 where the kernels' set reaches AMX, else fp32: what `--precision auto` picks. bf16
+    /// without AMX would be slower than fp32 (no bf16 kernels for other sets; PyTorch's bf16
+    /// autocast on an AVX2-only CPU took over 100x its fp32 time, `docs/results/avx2_asm/`).
+    pub fn auto() -> Self {
+        if Isa::current() >= Isa::Amx {
+            Self::Bf16
+        } else {
+            Self::Fp32
+        }
+    }
+
+    /// The precision the convolutions run now ([`Precision::set`]; fp32 until then).
+    pub fn current() -> Self {
+        if BF16.load(Ordering::Relaxed) {
+            Self::Bf16
+        } else {
+            Self::Fp32
+        }
+    }
+
+    /// Makes the convolutions of this process compute in `self` from now on (a process-wide
+    /// switch, as `GUIDED_STEREO_ISA`). bf16 is refused where [`Isa::current`] has no AMX,
+    /// naming what this CPU has, rather than running it slowly or silently in fp32.
+    pub fn set(self) -> crate::Result<()> {
+        if self == Self::Bf16 && Isa::current() < Isa::Amx {
+            return Err(crate::Error::invalid(
+                "precision",
+                format!(
+                    "bf16 needs AMX (AMX-TILE + AMX-BF16); the kernels here run {} (this CPU: \
+                     {}); use fp32 or auto",
+                    Isa::current().name(),
+                    Isa::detect().name()
+                ),
+            ));
+        }
+        BF16.store(self == Self::Bf16, Ordering::Relaxed);
+        Ok(())
+    }
+}
+
+impl std::str::FromStr for Precision {
+    type Err = crate::Error;
+    /// `fp32`, `bf16`, or `auto` ([`Precision::auto`]).
+    fn from_str(s: &str) -> crate::Result<Self> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "fp32" | "f32" => Ok(Self::Fp32),
+            "bf16" => Ok(Self::Bf16),
+            "auto" => Ok(Self::auto()),
+            other => Err(crate::Error::invalid(
+                "precision",
+                format!("'{other}' (expected fp32, bf16 or auto)"),
+            )),
+        }
+    }
+}
+
+impl std::fmt::Display for Precision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
     }
 }

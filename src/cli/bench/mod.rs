@@ -6,7 +6,7 @@ use anyhow::Result;
 use clap::Args;
 use serde_json::json;
 
-use super::args::parse_size;
+use super::args::{parse_size, PrecisionArgs};
 use super::demo::demo_pair;
 use crate::guidance::{GuidanceConfig, GuidanceMode, SparseHints};
 use crate::{Backend, PsmNetConfig, StereoModel, Variant};
@@ -50,18 +50,27 @@ pub(crate) struct BenchArgs {
     /// Skip the plain forward benchmark (with --expansion / --guided / --train / --gemm).
     #[arg(long)]
     pub(crate) no_forward: bool,
+    #[command(flatten)]
+    pub(crate) precision: PrecisionArgs,
     /// Print one JSON object per measurement on stdout.
     #[arg(long)]
     pub(crate) json: bool,
 }
 
 pub(crate) fn bench(a: BenchArgs) -> Result<()> {
+    let precision = a.precision.apply()?.name();
+    if a.train && precision != "fp32" {
+        anyhow::bail!(
+            "--train with --precision {precision}: training runs in fp32 only (bf16 covers \
+             inference: the forward, --conv-ops, --guided)"
+        );
+    }
     let device = a.device.device()?;
     // The instruction set the kernels run (GUIDED_STEREO_ISA caps it), in every result.
     let isa = crate::kernels::cpu::Isa::current().name();
     if !a.json {
         println!(
-            "kernels: {isa} (this CPU: {}; {} caps it)",
+            "kernels: {isa} (this CPU: {}; {} caps it), precision {precision}",
             crate::kernels::cpu::Isa::detect().name(),
             crate::kernels::cpu::ISA_VAR
         );
@@ -78,6 +87,7 @@ pub(crate) fn bench(a: BenchArgs) -> Result<()> {
             if a.json {
                 let mut v = serde_json::to_value(&r)?;
                 v["isa"] = json!(isa);
+                v["precision"] = json!(precision);
                 println!("{v}");
             } else {
                 println!(
@@ -107,7 +117,10 @@ pub(crate) fn bench(a: BenchArgs) -> Result<()> {
     if a.conv_ops {
         for r in harness::bench_conv_ops(a.runs) {
             if a.json {
-                println!("{}", json!({"mode": "conv-op", "isa": isa, "result": r}));
+                println!(
+                    "{}",
+                    json!({"mode": "conv-op", "isa": isa, "precision": precision, "result": r})
+                );
             } else {
                 for (i, name) in ["forward", "dX", "dW"].into_iter().enumerate() {
                     println!(
@@ -130,7 +143,10 @@ pub(crate) fn bench(a: BenchArgs) -> Result<()> {
     if let Some(n) = a.gemm {
         let g = harness::bench_gemm(n, a.runs.max(5), &device);
         if a.json {
-            println!("{}", json!({"mode": "gemm", "isa": isa, "result": g}));
+            println!(
+                "{}",
+                json!({"mode": "gemm", "isa": isa, "precision": precision, "result": g})
+            );
         } else {
             println!(
                 "fp32 GEMM {n}x{n} on {} ({} threads): min {:.3} s, median {:.3} s -> {:.1} GFLOP/s (min), {:.1} (median)",
@@ -142,7 +158,10 @@ pub(crate) fn bench(a: BenchArgs) -> Result<()> {
         let (h, w) = parse_size(&a.size[0])?;
         let t = harness::bench_train_step(h, w, a.max_disp, a.runs)?;
         if a.json {
-            println!("{}", json!({"mode": "train-step", "isa": isa, "result": t}));
+            println!(
+                "{}",
+                json!({"mode": "train-step", "isa": isa, "precision": precision, "result": t})
+            );
         } else {
             println!(
                 "train step {}x{} D={} ({} threads): min {:.2} s, median {:.2} s, peak RSS {} MiB",
@@ -165,7 +184,10 @@ pub(crate) fn bench(a: BenchArgs) -> Result<()> {
             let cfg = GuidanceConfig::new().with_mode(GuidanceMode::Fs);
             let e = harness::bench_expansion(&l, &hints, &cfg, a.runs.max(10))?;
             if a.json {
-                println!("{}", json!({"mode": "expansion", "isa": isa, "result": e}));
+                println!(
+                    "{}",
+                    json!({"mode": "expansion", "isa": isa, "precision": precision, "result": e})
+                );
             } else {
                 println!(
                     "expansion + 1/4 downsampling {}x{}, {} hints, {} threads: min {:.2} ms, median {:.2} ms (coverage {:.1} %)",
@@ -180,7 +202,7 @@ pub(crate) fn bench(a: BenchArgs) -> Result<()> {
             if a.json {
                 println!(
                     "{}",
-                    json!({"mode": "guided-vs-unguided", "isa": isa, "result": g})
+                    json!({"mode": "guided-vs-unguided", "isa": isa, "precision": precision, "result": g})
                 );
             } else {
                 println!(

@@ -40,6 +40,7 @@ use burn::backend::ops::{ConvOptions, ConvTransposeOptions};
 use burn::backend::{Dispatch, DispatchDevice};
 use burn::prelude::*;
 
+mod amx;
 mod backend;
 mod backward;
 pub(crate) mod direct;
@@ -57,8 +58,9 @@ pub(crate) use geometry::{flip_transpose_kernel, valid_range, Geometry, SharedMu
 pub(crate) use im2col::{conv3d_forward, conv3d_weight_grad};
 pub(crate) use single::conv3d_forward_single;
 
-/// The fastest forward kernel for `g`: the single-channel stencil for the classifiers, the
-/// direct kernel (AVX-512 or AVX2) for other stride-1 convolutions, the channel-lane kernel
+/// The fastest forward kernel for `g`: with bf16 precision on AMX the tile kernel for
+/// stride-1 convolutions ([`amx::applies`]); the single-channel stencil for the classifiers,
+/// the direct kernel (AVX-512 or AVX2) for other stride-1 convolutions, the channel-lane kernel
 /// for strided ones on AVX2 ([`strided::applies`]), im2col + GEMM otherwise.
 pub(crate) fn forward_best(g: &Geometry, x: &[f32], w: &[f32]) -> Vec<f32> {
     forward_best_with(g, x, w, None)
@@ -72,6 +74,9 @@ pub(crate) fn forward_best_with(
     w: &[f32],
     epi: Option<&Epilogue<'_>>,
 ) -> Vec<f32> {
+    if amx::applies(g) {
+        return amx::conv3d_forward_amx(g, x, w, epi);
+    }
     if direct::applies(g) && g.co > 1 {
         return conv3d_forward_direct(g, x, w, epi);
     }
@@ -349,6 +354,100 @@ mod tests {
                 "{xs:?} * {ws:?}: max diff {diff} of {scale}"
             );
         }
+    }
+
+    #[test]
+    fn amx_kernel_equals_fp32_of_bf16_rounded_values() {
+        if Isa::detect() < Isa::Amx {
+            eprintln!("skipped: this CPU has no AMX (or no tile permission), the bf16 kernel never runs here");
+            return;
+        }
+        let plain = Device::flex();
+        // (input, kernel, padding, dilation): PSMNet's 32 -> 32 and 64 -> 32 3-D layers and a
+        // 2-D 32 -> 64 one; input channels off the 32-channel tile (3, 40: a zero-padded last
+        // pair, a second partial block), output channels off the 32-channel block (48, 2),
+        // batch 2, a row wider than a task (W 600), 1x1x1, dilation 2, padding past the reach.
+        for (xs, ws, pad, dil) in [
+            ([1, 32, 4, 6, 20], [32, 32, 3, 3, 3], 1, 1),
+            ([2, 64, 3, 5, 9], [32, 64, 3, 3, 3], 1, 1),
+            ([1, 32, 1, 7, 37], [64, 32, 1, 3, 3], 1, 1),
+            ([1, 3, 3, 4, 5], [48, 3, 3, 3, 3], 1, 1),
+            ([1, 40, 2, 3, 600], [2, 40, 1, 3, 3], 1, 1),
+            ([2, 33, 3, 4, 5], [17, 33, 1, 1, 1], 0, 1),
+            ([1, 8, 5, 8, 9], [32, 8, 3, 3, 3], 2, 2),
+            ([1, 5, 3, 4, 5], [32, 5, 3, 3, 3], 3, 1),
+        ] {
+            let x = Tensor::<5>::random(xs, Distribution::Uniform(-1.0, 1.0), &plain);
+            let w = Tensor::<5>::random(ws, Distribution::Uniform(-1.0, 1.0), &plain);
+            let pad = if ws[2] == 1 { [0, pad, pad] } else { [pad; 3] };
+            let dil = if ws[2] == 1 { [1, dil, dil] } else { [dil; 3] };
+            let options = ConvOptions::new([1; 3], pad, dil, 1);
+            let g = Geometry::of_conv(xs, ws, &options).unwrap();
+            let values = |t: &Tensor<5>| t.to_data().try_into_vec::<f32>().unwrap();
+            let (xv, wv) = (values(&x), values(&w));
+            let round = |v: &[f32]| -> Vec<f32> {
+                v.iter().map(|&q| amx::from_bf16(amx::to_bf16(q))).collect()
+            };
+            // What the tiles compute: fp32 sums of products of bf16-rounded values.
+            let want = conv3d_forward(&g, &round(&xv), &round(&wv));
+            let exact = conv3d_forward(&g, &xv, &wv);
+            let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+            assert!(scale > 0.1, "{xs:?} * {ws:?}: degenerate reference");
+            let got = amx::conv3d_forward_amx(&g, &xv, &wv, None);
+            assert_eq!(got.len(), want.len());
+            let max_diff =
+                |a: &[f32], b: &[f32]| a.iter().zip(b).fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+            let diff = max_diff(&got, &want);
+            assert!(
+                diff <= 2e-5 * scale,
+                "{xs:?} * {ws:?} pad {pad:?} dil {dil:?}: max diff {diff} of {scale}"
+            );
+            // And it is bf16, not fp32: the rounding shows against the unrounded sums.
+            let rounding = max_diff(&got, &exact);
+            assert!(
+                rounding > 1e-4 * scale && rounding < 2e-2 * scale,
+                "{xs:?} * {ws:?}: bf16 rounding {rounding} of {scale}"
+            );
+        }
+        // The epilogue is applied as the output is written, as in the direct kernel.
+        let (xs, ws) = ([1, 32, 3, 4, 18], [32, 32, 3, 3, 3]);
+        let x = Tensor::<5>::random(xs, Distribution::Uniform(-1.0, 1.0), &plain);
+        let w = Tensor::<5>::random(ws, Distribution::Uniform(-1.0, 1.0), &plain);
+        let options = ConvOptions::new([1; 3], [1; 3], [1; 3], 1);
+        let g = Geometry::of_conv(xs, ws, &options).unwrap();
+        let (xv, wv) = (
+            x.to_data().try_into_vec::<f32>().unwrap(),
+            w.to_data().try_into_vec::<f32>().unwrap(),
+        );
+        let scale: Vec<f32> = (0..32).map(|o| 0.5 + o as f32 / 32.0).collect();
+        let shift: Vec<f32> = (0..32).map(|o| o as f32 / 8.0 - 2.0).collect();
+        let residual: Vec<f32> = (0..g.co * g.out_len())
+            .map(|i| (i % 7) as f32 - 3.0)
+            .collect();
+        let epi = Epilogue {
+            scale: &scale,
+            shift: &shift,
+            residual: Some(&residual),
+            relu: true,
+        };
+        let mut want = amx::conv3d_forward_amx(&g, &xv, &wv, None);
+        epi.apply_in_place(&mut want, g.co, g.out_len());
+        let got = amx::conv3d_forward_amx(&g, &xv, &wv, Some(&epi));
+        assert_eq!(got, want);
+        assert!(got.contains(&0.0) && got.iter().any(|&v| v > 1.0));
+    }
+
+    #[test]
+    fn bf16_rounding_is_to_nearest_even() {
+        // 1 + 2^-8 is halfway between bf16 1.0 and 1 + 2^-7: ties go to the even mantissa.
+        assert_eq!(amx::to_bf16(1.0), 0x3F80);
+        assert_eq!(amx::to_bf16(1.0 + 1.0 / 256.0), 0x3F80);
+        assert_eq!(amx::to_bf16(1.0 + 3.0 / 256.0), 0x3F82);
+        assert_eq!(amx::to_bf16(1.0 + 1.5 / 256.0), 0x3F81);
+        assert_eq!(amx::to_bf16(-2.5), 0xC020);
+        assert!(amx::from_bf16(amx::to_bf16(f32::NAN)).is_nan());
+        assert_eq!(amx::from_bf16(amx::to_bf16(f32::INFINITY)), f32::INFINITY);
+        assert_eq!(amx::from_bf16(amx::to_bf16(f32::MAX)), f32::INFINITY);
     }
 
     #[test]
