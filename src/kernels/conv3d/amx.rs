@@ -1,14 +1,17 @@
-//! bf16 stride-1 convolutions on AMX tiles ([`Precision::Bf16`]): PSMNet's full-resolution
-//! 3-D convolutions and its stride-1 2-D ones, forward.
+//! bf16 convolutions on AMX tiles ([`Precision::Bf16`]), forward: PSMNet's 3-D and 2-D
+//! convolutions, stride 1 and strided (every one but the single-channel classifiers and the
+//! transposed up-sampling).
 //!
 //! Why: an AMX tile multiply (`tdpbf16ps`) does 16 x 16 x 32 multiply-adds in one instruction,
 //! 16 times the work of an AVX-512 FMA per cycle; PyTorch's bf16 autocast runs PSMNet on them
 //! through oneDNN (issue 14).
 //!
-//! How: the grid of the direct kernel ([`Padded`]: zero-padded, each tap a constant shift of
-//! the flattened position) in bf16 with the input channels in pairs, `[pair][position][2]`,
-//! which is the layout the tile multiply wants for its second operand: 16 rows of channel
-//! pairs x 16 consecutive positions, one `tileloadd` with the pair plane as row stride. The
+//! How: as in the direct kernel ([`super::direct`]), the input is copied once into a
+//! zero-padded grid where each tap is a constant shift of the flattened position; here in
+//! bf16, with the input channels in pairs, `[pair][position][2]`, the layout the tile
+//! multiply wants for its second operand (16 rows of channel pairs x 16 consecutive
+//! positions: one `tileloadd` with the pair plane as row stride), and split into stride
+//! phases so that strided convolutions read consecutive positions too ([`PairGrid`]). The
 //! weights are packed as the first operand, 16 output channels x 32 input channels per tap.
 //! A block of 32 output channels x 32 positions is 4 accumulator tiles (tmm0-3) fed by 2
 //! weight tiles (tmm4-5) and 2 input tiles (tmm6-7): per (tap, 32 input channels) 4 loads and
@@ -17,15 +20,16 @@
 //!
 //! Decisions: inputs and weights are rounded to nearest even bf16 (as PyTorch's autocast
 //! does), the output stays fp32 (autocast rounds it to bf16 too; keeping it fp32 costs nothing
-//! here and loses less). Channels are padded with zeros to a multiple of 32 and output
-//! channels to a multiple of 32 (PSMNet's are multiples of 32). The pair plane's stride is an
-//! odd number of cache lines, so the 16 rows of an input tile fall in 16 different L1 sets.
+//! here and loses less). Input channels are padded with zeros to a multiple of 32 and output
+//! channels to a multiple of 32 (PSMNet's are, but for the first 3-channel convolution). The
+//! pair plane's stride is an odd number of cache lines, so the 16 rows of an input tile fall
+//! in 16 different L1 sets.
 //!
 //! Tile state is per thread: each task loads the tile configuration (`ldtilecfg`) before its
 //! first tile instruction and releases it (`tilerelease`) after its last. The process's
 //! permission to use tile data is asked for once, in [`Isa::detect`].
 
-use super::direct::Padded;
+use super::direct::{write_phase_row, TransposeGeometry};
 use super::{Epilogue, Geometry, SharedMut};
 use crate::kernels::cpu::{Isa, Precision};
 use rayon::prelude::*;
@@ -40,13 +44,10 @@ const POS_BLOCK: usize = 32;
 const TASK_POSITIONS: usize = 512;
 
 /// Whether [`conv3d_forward_amx`] runs `g`: bf16 precision ([`Precision::current`]) where the
-/// kernels' set reaches AMX, stride 1, more than one output channel (the classifiers keep the
+/// kernels' set reaches AMX, more than one output channel (the classifiers keep the
 /// single-channel stencil).
 pub(crate) fn applies(g: &Geometry) -> bool {
-    g.stride == [1; 3]
-        && g.co > 1
-        && Precision::current() == Precision::Bf16
-        && Isa::current() >= Isa::Amx
+    g.co > 1 && Precision::current() == Precision::Bf16 && Isa::current() >= Isa::Amx
 }
 
 /// `v` rounded to the nearest bf16, ties to even (NaN stays NaN).
@@ -64,74 +65,140 @@ pub(crate) fn from_bf16(h: u16) -> f32 {
     f32::from_bits((h as u32) << 16)
 }
 
-/// One batch item's padded grid in bf16 channel pairs: `data[pair * pstride + position]` holds
-/// channels `2 * pair` (low half) and `2 * pair + 1` (high half), zero past `ci`.
+/// One batch item's zero-padded input in bf16 channel pairs, split into the `stride` phases
+/// of each dimension: `data[pair * pstride + phase * phase_len + position]` holds channels
+/// `2 * pair` (low half) and `2 * pair + 1` (high half), zero past `ci`.
+///
+/// Phase `(a, b, c)` position `m` holds input `m * stride + (a, b, c) + min(offsets)`, so a
+/// tap at grid coordinate `t` (per dimension, `offset - min(offsets)`) reads phase
+/// `t % stride` at `output + t / stride`: every convolution, strided or not, becomes a sum
+/// of shifted reads of consecutive positions, what a tile load wants. With stride 1 there is
+/// one phase and this is the direct kernel's padded grid.
 struct PairGrid {
     data: Vec<u32>,
     /// Elements (pairs) between two pair planes: an odd number of 16-element cache lines.
     pstride: usize,
-    /// Padded extents (d, h, w), as [`Padded::dims`].
+    /// Extents (d, h, w) of one phase: output + the taps' reach / stride.
     dims: [usize; 3],
-    /// Flattened shift of each tap, as [`Padded::shifts`].
-    shifts: Vec<usize>,
+    /// Offset of each tap (phase plane + shift), in [`Geometry::offsets`] order (d, h, w).
+    taps: Vec<usize>,
+    /// Input offset of grid coordinate 0, per dimension (the smallest tap offset).
+    lo: [isize; 3],
+    /// The stride the phases are for.
+    stride: [usize; 3],
 }
 
 impl PairGrid {
     fn new(g: &Geometry, x: &[f32]) -> Self {
-        let padded = Padded::new(g, x);
-        let plane: usize = padded.dims.iter().product();
+        let lo: [isize; 3] = std::array::from_fn(|i| *g.offsets[i].iter().min().unwrap_or(&0));
+        let hi: [isize; 3] = std::array::from_fn(|i| *g.offsets[i].iter().max().unwrap_or(&0));
+        let s = g.stride;
+        let dims: [usize; 3] =
+            std::array::from_fn(|i| g.output[i] + (hi[i] - lo[i]) as usize / s[i]);
+        let [p0, p1, p2] = dims;
+        let phase_len = p0 * p1 * p2;
+        let plane = s[0] * s[1] * s[2] * phase_len;
         let lines = plane.div_ceil(16);
         let pstride = 16 * (lines + 1 - lines % 2);
+        let mut taps = Vec::with_capacity(g.taps());
+        for &fd in &g.offsets[0] {
+            for &fh in &g.offsets[1] {
+                for &fw in &g.offsets[2] {
+                    let t = [fd - lo[0], fh - lo[1], fw - lo[2]].map(|v| v as usize);
+                    let phase = ((t[0] % s[0]) * s[1] + t[1] % s[1]) * s[2] + t[2] % s[2];
+                    let shift = ((t[0] / s[0]) * p1 + t[1] / s[1]) * p2 + t[2] / s[2];
+                    taps.push(phase * phase_len + shift);
+                }
+            }
+        }
         let pairs = g.ci.div_ceil(K_TILE) * (K_TILE / 2);
-        let reach = padded.shifts.iter().max().copied().unwrap_or(0) + POS_BLOCK;
+        // A block may start up to a phase past the last output and read 32 positions on.
+        let reach = taps.iter().max().copied().unwrap_or(0) + phase_len + POS_BLOCK;
         let mut data = vec![0u32; pairs * pstride + reach];
+        let [id_n, ih_n, iw_n] = g.input;
+        let in_len = id_n * ih_n * iw_n;
+        let inside = |v: isize, n: usize| (v >= 0 && (v as usize) < n).then_some(v as usize);
         data[..pairs * pstride]
             .par_chunks_mut(pstride)
             .enumerate()
             .for_each(|(pair, dst)| {
-                let channel = |c: usize| (c < g.ci).then(|| &padded.data[c * plane..][..plane]);
-                match (channel(2 * pair), channel(2 * pair + 1)) {
-                    (Some(lo), Some(hi)) => {
-                        for ((d, &l), &h) in dst.iter_mut().zip(lo).zip(hi) {
-                            *d = to_bf16(l) as u32 | (to_bf16(h) as u32) << 16;
+                let channel = |c: usize| (c < g.ci).then(|| &x[c * in_len..][..in_len]);
+                let (lo_ch, hi_ch) = (channel(2 * pair), channel(2 * pair + 1));
+                let Some(lo_ch) = lo_ch else { return };
+                for phase in 0..s[0] * s[1] * s[2] {
+                    let (a, b, c) = (phase / (s[1] * s[2]), phase / s[2] % s[1], phase % s[2]);
+                    for m0 in 0..p0 {
+                        let Some(d) = inside((m0 * s[0] + a) as isize + lo[0], id_n) else {
+                            continue;
+                        };
+                        for m1 in 0..p1 {
+                            let Some(h) = inside((m1 * s[1] + b) as isize + lo[1], ih_n) else {
+                                continue;
+                            };
+                            let row = (d * ih_n + h) * iw_n;
+                            let out = &mut dst[phase * phase_len + (m0 * p1 + m1) * p2..][..p2];
+                            for (m2, o) in out.iter_mut().enumerate() {
+                                let Some(w) = inside((m2 * s[2] + c) as isize + lo[2], iw_n) else {
+                                    continue;
+                                };
+                                let low = to_bf16(lo_ch[row + w]) as u32;
+                                let high = hi_ch.map_or(0, |hc| to_bf16(hc[row + w]) as u32);
+                                *o = low | high << 16;
+                            }
                         }
                     }
-                    (Some(lo), None) => {
-                        for (d, &l) in dst.iter_mut().zip(lo) {
-                            *d = to_bf16(l) as u32;
-                        }
-                    }
-                    _ => {}
                 }
             });
         Self {
             data,
             pstride,
-            dims: padded.dims,
-            shifts: padded.shifts,
+            dims,
+            taps,
+            lo,
+            stride: s,
         }
+    }
+
+    /// Grid offset of a tap with input offsets `o` (d, h, w) in a stride-1 grid (within the
+    /// offsets the grid was built for).
+    fn offset(&self, o: [isize; 3]) -> usize {
+        assert_eq!(self.stride, [1; 3], "amx: tap offsets of a strided grid");
+        let [_, p1, p2] = self.dims;
+        let e: [usize; 3] = std::array::from_fn(|i| (o[i] - self.lo[i]) as usize);
+        (e[0] * p1 + e[1]) * p2 + e[2]
     }
 }
 
-/// The kernel `[co, ci, taps]` as tile-multiply first operands in bf16:
-/// `[co / 32][tap][ci / 32][32 output channels][32 input channels]` (zeros past `co`, `ci`),
-/// so that a step's two weight tiles are 2 x 1 KiB one after the other.
+/// The kernel `[co, ci, taps]` as tile-multiply first operands in bf16 ([`pack`]).
 fn pack_weights(g: &Geometry, w: &[f32]) -> Vec<u16> {
-    let (taps, kbs) = (g.taps(), g.ci.div_ceil(K_TILE));
-    let mut out = vec![0u16; g.co.div_ceil(CO_BLOCK) * taps * kbs * CO_BLOCK * K_TILE];
-    for o in 0..g.co {
-        for c in 0..g.ci {
+    let taps = g.taps();
+    pack(g.co, g.ci, taps, |o, c, t| w[(o * g.ci + c) * taps + t])
+}
+
+/// `weight(o, c, t)` (output channel, input channel, tap) in bf16 as tile-multiply first
+/// operands, `[co / 32][tap][ci / 32][32 output channels][32 input channels]` (zeros past
+/// `co`, `ci`), so that a step's two weight tiles are 2 x 1 KiB one after the other.
+fn pack(
+    co: usize,
+    ci: usize,
+    taps: usize,
+    weight: impl Fn(usize, usize, usize) -> f32,
+) -> Vec<u16> {
+    let kbs = ci.div_ceil(K_TILE);
+    let mut out = vec![0u16; co.div_ceil(CO_BLOCK) * taps * kbs * CO_BLOCK * K_TILE];
+    for o in 0..co {
+        for c in 0..ci {
             for t in 0..taps {
                 let step = (o / CO_BLOCK * taps + t) * kbs + c / K_TILE;
                 out[(step * CO_BLOCK + o % CO_BLOCK) * K_TILE + c % K_TILE] =
-                    to_bf16(w[(o * g.ci + c) * taps + t]);
+                    to_bf16(weight(o, c, t));
             }
         }
     }
     out
 }
 
-/// bf16 forward stride-1 convolution (no bias), same contract as
+/// bf16 forward convolution (no bias, any stride and dilation), same contract as
 /// [`super::conv3d_forward_direct`]: `x` `[n, ci, d, h, w]`, `w` `[co, ci, kd, kh, kw]`,
 /// returns the fp32 `[n, co, od, oh, ow]` output with `epi` applied as it is written.
 /// Needs AMX ([`Isa::detect`]); callers check [`applies`].
@@ -142,8 +209,8 @@ pub(crate) fn conv3d_forward_amx(
     epi: Option<&Epilogue<'_>>,
 ) -> Vec<f32> {
     assert!(
-        g.stride == [1; 3] && Isa::detect() >= Isa::Amx,
-        "conv3d_forward_amx: stride 1 on a CPU with AMX"
+        Isa::detect() >= Isa::Amx,
+        "conv3d_forward_amx: needs a CPU with AMX"
     );
     assert_eq!(x.len(), g.n * g.ci * g.in_len(), "conv3d: input size");
     assert_eq!(w.len(), g.co * g.rows(), "conv3d: kernel size");
@@ -153,7 +220,9 @@ pub(crate) fn conv3d_forward_amx(
     if total == 0 {
         return Vec::new();
     }
-    let mut out = vec![0.0f32; total];
+    // Every element is written exactly once below (each task copies out its rows of every
+    // channel), so the output is not zeroed first.
+    let mut out: Vec<f32> = Vec::with_capacity(total);
     let packed = pack_weights(g, w);
     let (taps, kbs) = (g.taps(), g.ci.div_ceil(K_TILE));
     let step_len = CO_BLOCK * K_TILE;
@@ -178,7 +247,8 @@ pub(crate) fn conv3d_forward_amx(
                 for cb in 0..co_blocks {
                     let wb = &packed[cb * taps * kbs * step_len..][..taps * kbs * step_len];
                     for b in 0..blocks {
-                        run_block(&grid, kbs, start + b * POS_BLOCK, wb, tile, tile_len, b);
+                        let first = start + b * POS_BLOCK;
+                        run_block(&grid, &grid.taps, kbs, first, wb, tile, tile_len, b);
                     }
                     for j in 0..CO_BLOCK.min(g.co - cb * CO_BLOCK) {
                         let o = cb * CO_BLOCK + j;
@@ -203,6 +273,132 @@ pub(crate) fn conv3d_forward_amx(
             },
         );
     }
+    // SAFETY: the tasks above wrote all `total` elements (rows (n, o, od, oh) for every n,
+    // o < co, od < OD, oh < OH, each `ow_n` long).
+    unsafe { out.set_len(total) };
+    out
+}
+
+/// Whether [`conv_transpose3d_amx`] runs the transposed convolutions: bf16 precision where the
+/// kernels' set reaches AMX (the geometry is the direct kernel's, [`TransposeGeometry`]).
+pub(crate) fn applies_transposed() -> bool {
+    Precision::current() == Precision::Bf16 && Isa::current() >= Isa::Amx
+}
+
+/// bf16 transposed convolution, same contract and phase decomposition as
+/// [`super::direct::conv_transpose3d_direct`]: each output phase a stride-1 convolution of
+/// the input with its sub-kernel, all read from one bf16 pair grid, the W phases interleaved
+/// as the rows are written. Needs AMX; callers check [`applies_transposed`].
+pub(crate) fn conv_transpose3d_amx(
+    t: &TransposeGeometry,
+    x: &[f32],
+    w: &[f32],
+    epi: Option<&Epilogue<'_>>,
+) -> Vec<f32> {
+    assert!(
+        Isa::detect() >= Isa::Amx,
+        "conv_transpose3d_amx: needs a CPU with AMX"
+    );
+    let [id_n, ih_n, iw_n] = t.input;
+    let [sd, sh, sw] = t.stride;
+    let [od_n, oh_n, ow_n] = t.output();
+    let taps_all: usize = t.kernel.iter().product();
+    assert_eq!(
+        x.len(),
+        t.n * t.ci * id_n * ih_n * iw_n,
+        "conv_transpose3d: input size"
+    );
+    assert_eq!(
+        w.len(),
+        t.ci * t.co * taps_all,
+        "conv_transpose3d: kernel size"
+    );
+    let p = od_n * oh_n * ow_n;
+    let total = t.n * t.co * p;
+    if total == 0 {
+        return Vec::new();
+    }
+    let grid_geometry = t.grid();
+    let kbs = t.ci.div_ceil(K_TILE);
+    let step_len = CO_BLOCK * K_TILE;
+    let co_blocks = t.co.div_ceil(CO_BLOCK);
+    // Per phase: its taps and packed weights. The transposed kernel is `[ci, co, k]`.
+    let phases: Vec<_> = t
+        .phases()
+        .into_iter()
+        .map(|taps| {
+            let packed = pack(t.co, t.ci, taps.len(), |o, c, tap| {
+                w[(c * t.co + o) * taps_all + taps[tap].0]
+            });
+            (taps, packed)
+        })
+        .collect();
+    let mut out: Vec<f32> = Vec::with_capacity(total);
+    let dst = SharedMut(out.as_mut_ptr());
+    let x_item = t.ci * id_n * ih_n * iw_n;
+    for n in 0..t.n {
+        let grid = PairGrid::new(&grid_geometry, &x[n * x_item..(n + 1) * x_item]);
+        let [_, hp, wp] = grid.dims;
+        let offsets: Vec<Vec<usize>> = phases
+            .iter()
+            .map(|(taps, _)| taps.iter().map(|&(_, o)| grid.offset(o)).collect())
+            .collect();
+        let rows_per_task = (TASK_POSITIONS / wp).clamp(1, ih_n);
+        let groups = ih_n.div_ceil(rows_per_task);
+        let tile_len = (rows_per_task * wp).div_ceil(POS_BLOCK) * POS_BLOCK;
+        (0..id_n * groups).into_par_iter().for_each_init(
+            || vec![0.0f32; sw * CO_BLOCK * tile_len],
+            |tiles, task| {
+                let (md, group) = (task / groups, task % groups);
+                let mh0 = group * rows_per_task;
+                let rows = rows_per_task.min(ih_n - mh0);
+                let start = (md * hp + mh0) * wp;
+                let blocks = (rows * wp).div_ceil(POS_BLOCK);
+                let _tiles = TileConfig::load();
+                for pd in 0..sd {
+                    for ph in 0..sh {
+                        for cb in 0..co_blocks {
+                            for (pw, tile) in
+                                tiles.chunks_exact_mut(CO_BLOCK * tile_len).enumerate()
+                            {
+                                let phase = (pd * sh + ph) * sw + pw;
+                                let (taps, packed) = &phases[phase];
+                                if taps.is_empty() {
+                                    tile.fill(0.0);
+                                    continue;
+                                }
+                                let len = taps.len() * kbs * step_len;
+                                let wb = &packed[cb * len..(cb + 1) * len];
+                                for b in 0..blocks {
+                                    let first = start + b * POS_BLOCK;
+                                    let taps = &offsets[phase];
+                                    run_block(&grid, taps, kbs, first, wb, tile, tile_len, b);
+                                }
+                            }
+                            for j in 0..CO_BLOCK.min(t.co - cb * CO_BLOCK) {
+                                let o = cb * CO_BLOCK + j;
+                                for r in 0..rows {
+                                    let (od, oh) = (sd * md + pd, sh * (mh0 + r) + ph);
+                                    let at = (n * t.co + o) * p + (od * oh_n + oh) * ow_n;
+                                    let phase_row = |pw: usize| {
+                                        &tiles[pw * CO_BLOCK * tile_len + j * tile_len + r * wp..]
+                                            [..iw_n]
+                                    };
+                                    // SAFETY: output row (n, o, od, oh) belongs to this task
+                                    // alone (od = s*md + pd, oh = s*(mh0 + r) + ph) and lies
+                                    // inside `out`'s capacity.
+                                    unsafe { write_phase_row(dst, at, sw, phase_row, o, epi) };
+                                }
+                            }
+                        }
+                    }
+                }
+            },
+        );
+    }
+    // SAFETY: the tasks above wrote every row (n, o, od, oh) of the output: each (md, mh)
+    // with each phase (pd, ph) once, each row `ow_n` long.
+    unsafe { out.set_len(total) };
     out
 }
 
@@ -242,10 +438,13 @@ impl Drop for TileConfig {
 }
 
 /// Output channels `32 * cb ..` (weights `wb`, `[tap][kb][32][32]`) of the 32 grid positions
-/// from `first` into columns `32 * b ..` of `tile` (32 rows of `tile_len`), over every tap and
-/// all `kbs` blocks of 32 input channels. The tile configuration must be loaded.
+/// from `first` into columns `32 * b ..` of `tile` (32 rows of `tile_len`), over the `taps`
+/// (grid offsets) and all `kbs` blocks of 32 input channels. The tile configuration must be
+/// loaded.
+#[allow(clippy::too_many_arguments)]
 fn run_block(
     grid: &PairGrid,
+    taps: &[usize],
     kbs: usize,
     first: usize,
     wb: &[u16],
@@ -253,15 +452,14 @@ fn run_block(
     tile_len: usize,
     b: usize,
 ) {
-    let taps = grid.shifts.len();
     let pairs = kbs * K_TILE / 2;
     let reach = (pairs - 1) * grid.pstride + first + POS_BLOCK - 1;
     assert!(
-        grid.shifts.iter().all(|&s| s + reach < grid.data.len()),
+        taps.iter().all(|&s| s + reach < grid.data.len()),
         "amx: grid bounds"
     );
     assert!(
-        wb.len() >= taps * kbs * CO_BLOCK * K_TILE,
+        wb.len() >= taps.len() * kbs * CO_BLOCK * K_TILE,
         "amx: weight bounds"
     );
     assert!(
@@ -279,6 +477,7 @@ fn run_block(
     unsafe {
         block_amx(
             grid,
+            taps,
             kbs,
             first,
             wb.as_ptr(),
@@ -287,7 +486,7 @@ fn run_block(
         )
     };
     #[cfg(not(target_arch = "x86_64"))]
-    unreachable!("the AMX kernel needs x86-64 ({kbs}, {first}, {tile_len}, {b}, {wb:?})")
+    unreachable!("the AMX kernel needs x86-64 ({taps:?} {kbs} {first} {tile_len} {b} {wb:?})")
 }
 
 /// The tile body of [`run_block`].
@@ -298,6 +497,7 @@ fn run_block(
 #[cfg(target_arch = "x86_64")]
 unsafe fn block_amx(
     grid: &PairGrid,
+    taps: &[usize],
     kbs: usize,
     first: usize,
     wb: *const u16,
@@ -315,7 +515,7 @@ unsafe fn block_amx(
         options(nostack, nomem)
     );
     let mut a = wb;
-    for &shift in &grid.shifts {
+    for &shift in taps {
         for kb in 0..kbs {
             let xb = x.add(shift + kb * kb_pairs);
             asm!(

@@ -382,6 +382,50 @@ impl TransposeGeometry {
         std::array::from_fn(|i| self.stride[i] * self.input[i])
     }
 
+    /// Per output phase (d, h, w order), its taps: (index into the kernel's taps, input
+    /// offsets `[d, h, w]`). Each phase is a stride-1 convolution of the input.
+    pub(super) fn phases(&self) -> Vec<Vec<(usize, [isize; 3])>> {
+        let phases = self.phase_taps();
+        let [_, kh_n, kw_n] = self.kernel;
+        let mut list = Vec::new();
+        for pd in &phases[0] {
+            for ph in &phases[1] {
+                for pw in &phases[2] {
+                    let mut taps = Vec::new();
+                    for &(kd, od) in pd {
+                        for &(kh, oh) in ph {
+                            for &(kw, ow) in pw {
+                                taps.push(((kd * kh_n + kh) * kw_n + kw, [od, oh, ow]));
+                            }
+                        }
+                    }
+                    list.push(taps);
+                }
+            }
+        }
+        list
+    }
+
+    /// The stride-1 geometry of the one padded grid every phase reads: input-sized output,
+    /// offsets from the smallest to the largest of all phases.
+    pub(super) fn grid(&self) -> Geometry {
+        let phases = self.phase_taps();
+        let span = |i: usize| {
+            let offs = phases[i].iter().flatten().map(|&(_, o)| o);
+            let (lo, hi) = (offs.clone().min().unwrap_or(0), offs.max().unwrap_or(0));
+            (lo..=hi).collect::<Vec<isize>>()
+        };
+        Geometry {
+            n: 1,
+            ci: self.ci,
+            co: self.co,
+            input: self.input,
+            output: self.input,
+            stride: [1; 3],
+            offsets: [span(0), span(1), span(2)],
+        }
+    }
+
     /// Per dimension and output phase, the taps `(k, input offset)`.
     fn phase_taps(&self) -> [Vec<Vec<(usize, isize)>>; 3] {
         std::array::from_fn(|i| {
@@ -400,13 +444,17 @@ impl TransposeGeometry {
 
 /// Transposed convolution of `x` `[n, ci, d, h, w]` by `w` `[ci, co, kd, kh, kw]` (no bias)
 /// for the geometry `t` (see [`TransposeGeometry`]), with `epi` applied to each output row as
-/// it is written. Returns `[n, co, s*d, s*h, s*w]`. Callers check [`available`].
+/// it is written. Returns `[n, co, s*d, s*h, s*w]`. Callers check [`available`]. With bf16
+/// precision on AMX the tile kernel runs it ([`super::amx::conv_transpose3d_amx`]).
 pub(crate) fn conv_transpose3d_direct(
     t: &TransposeGeometry,
     x: &[f32],
     w: &[f32],
     epi: Option<&Epilogue<'_>>,
 ) -> Vec<f32> {
+    if super::amx::applies_transposed() {
+        return super::amx::conv_transpose3d_amx(t, x, w, epi);
+    }
     conv_transpose3d_direct_with(Isa::current(), t, x, w, epi)
 }
 
@@ -442,46 +490,21 @@ pub(crate) fn conv_transpose3d_direct_with(
     if total == 0 {
         return Vec::new();
     }
-    let phases = t.phase_taps();
-    // One padded grid for every phase: offsets from the smallest to the largest.
-    let span = |i: usize| {
-        let offs = phases[i].iter().flatten().map(|&(_, o)| o);
-        let (lo, hi) = (offs.clone().min().unwrap_or(0), offs.max().unwrap_or(0));
-        (lo..=hi).collect::<Vec<isize>>()
-    };
-    let grid = Geometry {
-        n: 1,
-        ci: t.ci,
-        co: t.co,
-        input: t.input,
-        output: t.input,
-        stride: [1; 3],
-        offsets: [span(0), span(1), span(2)],
-    };
+    let grid = t.grid();
     let co_blocks = t.co.div_ceil(CO_BLOCK);
-    let [_, kh_n, kw_n] = t.kernel;
     // Per phase (d, h, w order): its taps' (kernel index, offsets) and packed weights
     // `[co_block][ci][tap][8]`.
-    let mut phase_list = Vec::with_capacity(sd * sh * sw);
-    for pd in &phases[0] {
-        for ph in &phases[1] {
-            for pw in &phases[2] {
-                let mut taps = Vec::new();
-                for &(kd, od) in pd {
-                    for &(kh, oh) in ph {
-                        for &(kw, ow) in pw {
-                            taps.push(((kd * kh_n + kh) * kw_n + kw, [od, oh, ow]));
-                        }
-                    }
-                }
-                // The transposed kernel is `[ci, co, k]`.
-                let packed = pack(t.co, t.ci, taps.len(), |o, c, tap| {
-                    w[(c * t.co + o) * taps_all + taps[tap].0]
-                });
-                phase_list.push((taps, packed));
-            }
-        }
-    }
+    let phase_list: Vec<_> = t
+        .phases()
+        .into_iter()
+        .map(|taps| {
+            // The transposed kernel is `[ci, co, k]`.
+            let packed = pack(t.co, t.ci, taps.len(), |o, c, tap| {
+                w[(c * t.co + o) * taps_all + taps[tap].0]
+            });
+            (taps, packed)
+        })
+        .collect();
     let mut out: Vec<f32> = Vec::with_capacity(total);
     let dst = SharedMut(out.as_mut_ptr());
     let x_item = t.ci * id_n * ih_n * iw_n;
@@ -533,44 +556,14 @@ pub(crate) fn conv_transpose3d_direct_with(
                                 for r in 0..rows {
                                     let (od, oh) = (sd * md + pd, sh * (mh0 + r) + ph);
                                     let at = (n * t.co + o) * p + (od * oh_n + oh) * ow_n;
-                                    // SAFETY: output row (n, o, od, oh) belongs to this task
-                                    // alone (od = s*md + pd, oh = s*(mh0 + r) + ph) and lies
-                                    // inside `out`'s capacity.
-                                    let slots = unsafe {
-                                        std::slice::from_raw_parts_mut(
-                                            dst.get().add(at).cast::<std::mem::MaybeUninit<f32>>(),
-                                            ow_n,
-                                        )
-                                    };
                                     let phase_row = |pw: usize| {
                                         &tiles[pw * CO_BLOCK * tile_len + j * tile_len + r * wp..]
                                             [..iw_n]
                                     };
-                                    // Interleave the W phases: output column s * m + phase.
-                                    if sw == 2 {
-                                        let (even, odd) = (phase_row(0), phase_row(1));
-                                        for ((d, &a), &b) in
-                                            slots.chunks_exact_mut(2).zip(even).zip(odd)
-                                        {
-                                            d[0].write(a);
-                                            d[1].write(b);
-                                        }
-                                    } else {
-                                        for pw in 0..sw {
-                                            for (m, &v) in phase_row(pw).iter().enumerate() {
-                                                slots[sw * m + pw].write(v);
-                                            }
-                                        }
-                                    }
-                                    // SAFETY: every element of the row was written just above
-                                    // (ow_n = s * iw_n: each column s * m + phase once).
-                                    let row = unsafe {
-                                        &mut *(slots as *mut [std::mem::MaybeUninit<f32>]
-                                            as *mut [f32])
-                                    };
-                                    if let Some(e) = epi {
-                                        e.apply_row(o, at, row);
-                                    }
+                                    // SAFETY: output row (n, o, od, oh) belongs to this task
+                                    // alone (od = s*md + pd, oh = s*(mh0 + r) + ph) and lies
+                                    // inside `out`'s capacity.
+                                    unsafe { write_phase_row(dst, at, sw, phase_row, o, epi) };
                                 }
                             }
                         }
@@ -583,6 +576,50 @@ pub(crate) fn conv_transpose3d_direct_with(
     // with each phase (pd, ph) once, each row `ow_n` long.
     unsafe { out.set_len(total) };
     out
+}
+
+/// Writes output row `at` of a transposed convolution, `sw * iw` values, from the rows of its
+/// `sw` W phases (`phase_row(pw)`, `iw` values each: output column `sw * m + pw`), then
+/// applies `epi` for output channel `o`.
+///
+/// # Safety
+/// `dst + at .. + sw * iw` lies inside the output's capacity and no other task writes it.
+pub(super) unsafe fn write_phase_row<'a>(
+    dst: SharedMut,
+    at: usize,
+    sw: usize,
+    phase_row: impl Fn(usize) -> &'a [f32],
+    o: usize,
+    epi: Option<&Epilogue<'_>>,
+) {
+    let iw = phase_row(0).len();
+    // SAFETY: the caller gives the row to this call alone.
+    let slots = unsafe {
+        std::slice::from_raw_parts_mut(
+            dst.get().add(at).cast::<std::mem::MaybeUninit<f32>>(),
+            sw * iw,
+        )
+    };
+    // Interleave the W phases: output column s * m + phase.
+    if sw == 2 {
+        let (even, odd) = (phase_row(0), phase_row(1));
+        for ((d, &a), &b) in slots.chunks_exact_mut(2).zip(even).zip(odd) {
+            d[0].write(a);
+            d[1].write(b);
+        }
+    } else {
+        for pw in 0..sw {
+            for (m, &v) in phase_row(pw).iter().enumerate() {
+                slots[sw * m + pw].write(v);
+            }
+        }
+    }
+    // SAFETY: every element of the row was written just above (each column s * m + phase
+    // once).
+    let row = unsafe { &mut *(slots as *mut [std::mem::MaybeUninit<f32>] as *mut [f32]) };
+    if let Some(e) = epi {
+        e.apply_row(o, at, row);
+    }
 }
 
 /// One tile: `out[j * ld + v] (+)= sum over c < ci, t of w[(c * taps + t) * 8 + j] *

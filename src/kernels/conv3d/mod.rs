@@ -367,21 +367,30 @@ mod tests {
         // 2-D 32 -> 64 one; input channels off the 32-channel tile (3, 40: a zero-padded last
         // pair, a second partial block), output channels off the 32-channel block (48, 2),
         // batch 2, a row wider than a task (W 600), 1x1x1, dilation 2, padding past the reach.
-        for (xs, ws, pad, dil) in [
-            ([1, 32, 4, 6, 20], [32, 32, 3, 3, 3], 1, 1),
-            ([2, 64, 3, 5, 9], [32, 64, 3, 3, 3], 1, 1),
-            ([1, 32, 1, 7, 37], [64, 32, 1, 3, 3], 1, 1),
-            ([1, 3, 3, 4, 5], [48, 3, 3, 3, 3], 1, 1),
-            ([1, 40, 2, 3, 600], [2, 40, 1, 3, 3], 1, 1),
-            ([2, 33, 3, 4, 5], [17, 33, 1, 1, 1], 0, 1),
-            ([1, 8, 5, 8, 9], [32, 8, 3, 3, 3], 2, 2),
-            ([1, 5, 3, 4, 5], [32, 5, 3, 3, 3], 3, 1),
+        // Strided: PSMNet's hourglass 32 -> 64 (3-D, stride 2, odd and even sizes), its 2-D
+        // stride-2 3 -> 32 first convolution and 1x1 stride-2 shortcut, stride 3.
+        for (xs, ws, stride, pad, dil) in [
+            ([1, 32, 4, 6, 20], [32, 32, 3, 3, 3], 1, 1, 1),
+            ([2, 64, 3, 5, 9], [32, 64, 3, 3, 3], 1, 1, 1),
+            ([1, 32, 1, 7, 37], [64, 32, 1, 3, 3], 1, 1, 1),
+            ([1, 3, 3, 4, 5], [48, 3, 3, 3, 3], 1, 1, 1),
+            ([1, 40, 2, 3, 600], [2, 40, 1, 3, 3], 1, 1, 1),
+            ([2, 33, 3, 4, 5], [17, 33, 1, 1, 1], 1, 0, 1),
+            ([1, 8, 5, 8, 9], [32, 8, 3, 3, 3], 1, 2, 2),
+            ([1, 5, 3, 4, 5], [32, 5, 3, 3, 3], 1, 3, 1),
+            ([1, 32, 6, 8, 20], [64, 32, 3, 3, 3], 2, 1, 1),
+            ([2, 32, 5, 7, 9], [64, 32, 3, 3, 3], 2, 1, 1),
+            ([1, 3, 1, 9, 40], [32, 3, 1, 3, 3], 2, 1, 1),
+            ([1, 32, 1, 8, 10], [64, 32, 1, 1, 1], 2, 0, 1),
+            ([1, 16, 7, 8, 11], [32, 16, 3, 3, 3], 3, 1, 2),
         ] {
             let x = Tensor::<5>::random(xs, Distribution::Uniform(-1.0, 1.0), &plain);
             let w = Tensor::<5>::random(ws, Distribution::Uniform(-1.0, 1.0), &plain);
-            let pad = if ws[2] == 1 { [0, pad, pad] } else { [pad; 3] };
-            let dil = if ws[2] == 1 { [1, dil, dil] } else { [dil; 3] };
-            let options = ConvOptions::new([1; 3], pad, dil, 1);
+            let d = ws[2] == 1;
+            let pad = if d { [0, pad, pad] } else { [pad; 3] };
+            let dil = if d { [1, dil, dil] } else { [dil; 3] };
+            let stride = if d { [1, stride, stride] } else { [stride; 3] };
+            let options = ConvOptions::new(stride, pad, dil, 1);
             let g = Geometry::of_conv(xs, ws, &options).unwrap();
             let values = |t: &Tensor<5>| t.to_data().try_into_vec::<f32>().unwrap();
             let (xv, wv) = (values(&x), values(&w));
@@ -400,7 +409,7 @@ mod tests {
             let diff = max_diff(&got, &want);
             assert!(
                 diff <= 2e-5 * scale,
-                "{xs:?} * {ws:?} pad {pad:?} dil {dil:?}: max diff {diff} of {scale}"
+                "{xs:?} * {ws:?} stride {stride:?} pad {pad:?} dil {dil:?}: max diff {diff} of {scale}"
             );
             // And it is bf16, not fp32: the rounding shows against the unrounded sums.
             let rounding = max_diff(&got, &exact);
@@ -435,6 +444,57 @@ mod tests {
         let got = amx::conv3d_forward_amx(&g, &xv, &wv, Some(&epi));
         assert_eq!(got, want);
         assert!(got.contains(&0.0) && got.iter().any(|&v| v > 1.0));
+    }
+
+    #[test]
+    fn amx_transposed_convolution_equals_fp32_of_bf16_rounded_values() {
+        if Isa::detect() < Isa::Amx {
+            eprintln!("skipped: this CPU has no AMX (or no tile permission), the bf16 kernel never runs here");
+            return;
+        }
+        let plain = Device::flex();
+        // PSMNet's up-sampling 64 -> 32 and 64 -> 64 (k3 s2 p1 po1), channels off the 32-channel
+        // blocks (40 in, 17 out), a row wider than a task, a batch of 2, k4 s2 p1 and k2 s2.
+        for (xs, ws, stride, pad, pad_out) in [
+            ([1, 64, 3, 4, 9], [64, 32, 3, 3, 3], 2, 1, 1),
+            ([2, 64, 2, 3, 5], [64, 64, 3, 3, 3], 2, 1, 1),
+            ([1, 40, 2, 3, 300], [40, 17, 3, 3, 3], 2, 1, 1),
+            ([1, 32, 3, 4, 5], [32, 32, 4, 4, 4], 2, 1, 0),
+            ([1, 32, 2, 3, 4], [32, 33, 2, 2, 2], 2, 0, 0),
+        ] {
+            let options = ConvTransposeOptions::new([stride; 3], [pad; 3], [pad_out; 3], [1; 3], 1);
+            let t = transpose_geometry(xs, ws, &options).expect("a direct geometry");
+            let x = Tensor::<5>::random(xs, Distribution::Uniform(-1.0, 1.0), &plain);
+            let w = Tensor::<5>::random(ws, Distribution::Uniform(-1.0, 1.0), &plain);
+            let values = |t: &Tensor<5>| t.to_data().try_into_vec::<f32>().unwrap();
+            let round = |v: Vec<f32>| -> Vec<f32> {
+                v.iter().map(|&q| amx::from_bf16(amx::to_bf16(q))).collect()
+            };
+            let (xv, wv) = (values(&x), values(&w));
+            let want = direct::conv_transpose3d_direct_with(
+                Isa::Avx2,
+                &t,
+                &round(xv.clone()),
+                &round(wv.clone()),
+                None,
+            );
+            let exact = direct::conv_transpose3d_direct_with(Isa::Avx2, &t, &xv, &wv, None);
+            let got = amx::conv_transpose3d_amx(&t, &xv, &wv, None);
+            assert_eq!(got.len(), want.len());
+            let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+            let max_diff =
+                |a: &[f32], b: &[f32]| a.iter().zip(b).fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+            let diff = max_diff(&got, &want);
+            assert!(
+                diff <= 2e-5 * scale,
+                "{xs:?} * {ws:?}: max diff {diff} of {scale}"
+            );
+            let rounding = max_diff(&got, &exact);
+            assert!(
+                rounding > 1e-4 * scale && rounding < 2e-2 * scale,
+                "{xs:?} * {ws:?}: bf16 rounding {rounding} of {scale}"
+            );
+        }
     }
 
     #[test]
