@@ -12,8 +12,10 @@ Usage (from the repository root, after `cargo build --release`):
   python3 benches/compare_torch.py --python $VENV/bin/python --peer ../shared/peer [--rounds 3]
       [--threads 2] [--quick] [--json out.json] [--avx2-binary PATH] [--bf16 auto|on|off]
 
---bf16: rows of ours (fp32, our only precision) against PyTorch's bf16 autocast, its fastest
-CPU setting; by default only on CPUs with AMX or AVX512-BF16, elsewhere skipped with the reason.
+--bf16: rows against PyTorch's bf16 autocast, its fastest CPU setting; by default only on CPUs
+with AMX or AVX512-BF16, elsewhere skipped with the reason. Ours runs `--precision bf16` in the
+eval rows where the CPU has AMX (our bf16 kernels are AMX ones), fp32 otherwise and in the
+training row (our training is fp32).
 
 --avx2-binary: an AVX2-only build of ours, made by removing "x86-v4" from burn's features in a
 copy of Cargo.toml (`CARGO_TARGET_DIR=/tmp/tv3 cargo build --release`).
@@ -51,9 +53,9 @@ def run_json(cmd, env):
     return objs
 
 
-def ours_eval(binary, env, size, max_disp, runs):
+def ours_eval(binary, env, size, max_disp, runs, precision="fp32"):
     objs = run_json([binary, "bench", "--size", size, "--max-disp", str(max_disp), "--runs", str(runs),
-                     "--json"], env)
+                     "--precision", precision, "--json"], env)
     r = next(o for o in objs if o.get("mode") == "eval-forward")
     return r["runs_s"], r.get("peak_rss_mib"), r
 
@@ -127,7 +129,7 @@ def main():
                     "ONEDNN_MAX_CPU_ISA=AVX2 (eval 256x512)")
     ap.add_argument("--bf16", choices=["auto", "on", "off"], default="auto",
                     help="rows against PyTorch's bf16 autocast (its fastest CPU setting; ours runs "
-                    "fp32, our only precision): auto = only on CPUs with AMX or AVX512-BF16 (elsewhere "
+                    "bf16 in the eval rows on AMX CPUs): auto = only on CPUs with AMX or AVX512-BF16 (elsewhere "
                     "oneDNN has no bf16 kernels: one forward took over 600 s on an AVX2-only Zen 2)")
     a = ap.parse_args()
     rounds = 2 if a.quick else a.rounds
@@ -166,13 +168,14 @@ def main():
     skipped = []
     if run_bf16:
         bf16_evals = evals if not a.quick else [("256x512", 192)]
+        ours_precision = "bf16" if "amx_bf16" in flags else "fp32"
         for size, d in bf16_evals:
-            rec = alternate(f"eval {size} D={d} vs bf16",
-                            lambda: ours_eval(b, env, size, d, 1),
+            rec = alternate(f"eval {size} D={d} {ours_precision} vs bf16",
+                            lambda: ours_eval(b, env, size, d, 1, ours_precision),
                             lambda: torch_run(py, peer, env, "eval", size, d, 1, th, "bf16"), rounds)
-            rec.update(kind="eval-vs-bf16", size=size, max_disp=d)
+            rec.update(kind="eval-vs-bf16", size=size, max_disp=d, ours_precision=ours_precision)
             records.append(rec)
-        rec = alternate("train 256x512 vs bf16",
+        rec = alternate("train 256x512 fp32 vs bf16",
                         lambda: ours_train(b, env, "256x512", 192, 1),
                         lambda: torch_run(py, peer, env, "train", "256x512", 192, 1, th, "bf16"),
                         rounds)
@@ -198,11 +201,11 @@ def main():
     gflop = {("256x512", 192): 369.39, ("384x1248", 192): 1350.59}
     print(f"\nguided-stereo (burn-flex) vs PyTorch {records[0].get('torch', '')}CPU, {th} threads, "
           f"alternating, {rounds} rounds, {time.time() - started:.0f} s in all")
-    print(f"{'measurement':<28} {'burn min/median s':>19} {'torch min/median s':>19} "
+    print(f"{'measurement':<34} {'burn min/median s':>19} {'torch min/median s':>19} "
           f"{'ratio min/median':>17} {'RSS burn/torch MiB':>19} {'load':>10}")
     for r in records:
         loads = [x for x in r["load"] if x is not None]
-        print(f"{r['name']:<28} {r['ours_min_s']:>8.2f} / {r['ours_median_s']:<8.2f} "
+        print(f"{r['name']:<34} {r['ours_min_s']:>8.2f} / {r['ours_median_s']:<8.2f} "
               f"{r['torch_min_s']:>8.2f} / {r['torch_median_s']:<8.2f} "
               f"{r['ratio_min']:>7.2f} / {r['ratio_median']:<7.2f} "
               f"{r['ours_rss_mib']:>8.0f} / {r['torch_rss_mib']:<8.0f} "

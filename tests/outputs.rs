@@ -464,3 +464,93 @@ fn infer_reports_the_kept_hints_and_their_noise() {
         "noisy: {k1} of {n1} kept (10 % outliers)"
     );
 }
+
+/// `--precision bf16` on a CPU with AMX: on the Motorcycle crop, unguided and guided (5 %
+/// hints from the ground truth), the disparities stay within 0.05 px of fp32 on average and
+/// the EPE within 0.01 px (issue 14's accuracy bounds). Everywhere: with the kernels capped
+/// below AMX, bf16 is refused with the reason and `auto` runs fp32.
+#[test]
+fn bf16_disparities_match_fp32_and_bf16_is_refused_without_amx() {
+    use guided_stereo::guidance::SparseHints;
+    use guided_stereo::{evaluate, Isa};
+    let dir = tempfile::tempdir().unwrap();
+    let paths = motorcycle_crop(dir.path(), CROP);
+    let gt = motorcycle_crop_gt();
+    let hp = dir.path().join("hints.png");
+    SparseHints::sample_from_gt(&gt, 0.05, 5)
+        .unwrap()
+        .write_png(&hp)
+        .unwrap();
+    let run = |precision: &str, guided: bool, isa: Option<&str>| {
+        let out = dir.path().join(format!("{precision}_{guided}.pfm"));
+        let mut args = vec![
+            "infer",
+            "--left",
+            paths[0].to_str().unwrap(),
+            "--right",
+            paths[1].to_str().unwrap(),
+            "--pfm",
+            out.to_str().unwrap(),
+            "--precision",
+            precision,
+            "--json",
+        ];
+        if guided {
+            args.extend(["--weights", "guided", "--hints", hp.to_str().unwrap()]);
+        }
+        let mut c = Command::new(env!("CARGO_BIN_EXE_guided-stereo"));
+        if let Some(isa) = isa {
+            c.env("GUIDED_STEREO_ISA", isa);
+        }
+        let o = c.args(&args).output().unwrap();
+        let (stdout, stderr) = (
+            String::from_utf8_lossy(&o.stdout).into_owned(),
+            String::from_utf8_lossy(&o.stderr).into_owned(),
+        );
+        (o.status.success(), stdout, stderr, out)
+    };
+    let (ok, _, e, _) = run("bf16", false, Some("avx2"));
+    assert!(
+        !ok && e.contains("bf16 needs AMX") && e.contains("avx2"),
+        "{e}"
+    );
+    let (ok, stdout, e, _) = run("auto", false, Some("avx2"));
+    assert!(ok, "{e}");
+    assert!(e.contains("precision: fp32 (auto"), "{e}");
+    let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    assert_eq!(v["precision"], "fp32");
+    if Isa::detect() < Isa::Amx {
+        eprintln!("bf16 accuracy skipped: this CPU has no AMX");
+        return;
+    }
+    for guided in [false, true] {
+        let mut preds = Vec::new();
+        for precision in ["fp32", "bf16"] {
+            let (ok, stdout, e, out) = run(precision, guided, None);
+            assert!(ok, "{e}");
+            let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+            assert_eq!(v["precision"], precision);
+            preds.push(Disparity::read(&out).unwrap());
+        }
+        let (a, b) = (&preds[0], &preds[1]);
+        let mean = a
+            .data
+            .iter()
+            .zip(&b.data)
+            .map(|(p, q)| (p - q).abs() as f64)
+            .sum::<f64>()
+            / a.data.len() as f64;
+        let (ea, eb) = (
+            evaluate(a, &gt, None).unwrap().epe,
+            evaluate(b, &gt, None).unwrap().epe,
+        );
+        assert!(
+            mean > 0.0 && mean <= 0.05,
+            "guided {guided}: mean |bf16 - fp32| {mean} px"
+        );
+        assert!(
+            (ea - eb).abs() <= 0.01,
+            "guided {guided}: EPE fp32 {ea}, bf16 {eb}"
+        );
+    }
+}
