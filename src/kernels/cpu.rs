@@ -5,10 +5,9 @@
 //! one question (`isa >= Isa::Avx2`) and the tests can run every path this CPU has
 //! ([`Isa::available`]):
 //! - [`Isa::Avx2`]: AVX2 and FMA (the direct convolution's 4 x 24 sub-tiles, the
-//!   single-channel stencil, the colour masks of the expansion); the two channel-lane
-//!   kernels (the convolutions' weight gradient and strided forward) run at exactly this
-//!   set: on AVX-512 CPUs the `gemm` crate's AVX-512 path keeps those (untimed against them
-//!   there), so `GUIDED_STEREO_ISA=avx2` on an AVX-512 CPU runs them too;
+//!   single-channel stencil, the colour masks of the expansion, the channel-lane weight
+//!   gradient on every wider set too); the channel-lane strided forward runs at exactly this
+//!   set (on AVX-512 CPUs the `gemm` crate's AVX-512 path was as fast: `strided.rs`);
 //! - [`Isa::Avx512`]: AVX-512F and AVX-512BW on top (the direct convolution's 8 x 48 tile,
 //!   64-byte colour masks);
 //! - [`Isa::Amx`]: AMX tiles with bf16 dot products (AMX-TILE, AMX-BF16) on top, and Linux's

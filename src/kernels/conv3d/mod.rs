@@ -5,7 +5,7 @@
 //! ~40 for the forward (`shared/BURN-NOTES.md` §3), so a training step cost ~4x more per FLOP
 //! than inference. This module computes
 //!
-//! - the weight gradient on AVX2 CPUs with a direct channel-lane micro-kernel that reduces
+//! - the weight gradient on AVX2 and AVX-512 CPUs with a direct channel-lane micro-kernel that reduces
 //!   over output positions with 16 output channels x 6 (channel, tap) pairs in registers
 //!   ([`weight_grad`]), elsewhere as blocked im2col + GEMM ([`im2col`]) (the `gemm` crate
 //!   flex itself uses), the long reduction over output positions split across rayon threads;
@@ -96,7 +96,7 @@ pub(crate) fn forward_best_with(
     out
 }
 
-/// The fastest weight-gradient kernel for `g`: the direct one on AVX2 CPUs
+/// The fastest weight-gradient kernel for `g`: the direct one on AVX2 and AVX-512 CPUs
 /// ([`weight_grad::applies`]), im2col + GEMM otherwise.
 pub(crate) fn weight_grad_best(g: &Geometry, x: &[f32], dy: &[f32]) -> Vec<f32> {
     if weight_grad::applies(g) {
@@ -713,7 +713,7 @@ mod tests {
         // Dilation 2 (PSMNet's layer4 in 2-D), a 1x3x3 kernel (how 2-D convolutions run here).
         check_conv_dilated([1, 3, 5, 8, 9], [4, 3, 3, 3, 3], 1, 2, 2);
         check_conv_dilated([1, 3, 1, 8, 9], [4, 3, 1, 3, 3], 2, 0, 1);
-        // 8 or more output channels: the direct weight gradient on AVX2 CPUs.
+        // 8 or more output channels: the direct weight gradient on AVX2 and AVX-512 CPUs.
         check_conv([1, 3, 4, 5, 6], [12, 3, 3, 3, 3], 1);
         check_conv([2, 5, 6, 7, 9], [20, 5, 3, 3, 3], 2);
         // Even sizes at stride 2: the input gradient takes the direct transposed kernel.

@@ -21,9 +21,14 @@
 //! Each rayon thread sums its share of the rows into its own `dW`, and the shares are added
 //! at the end in a fixed order: the same bits for the same thread count.
 //!
-//! Decision: AVX2 CPUs only ([`applies`]). On AVX-512 CPUs the `gemm` crate's AVX-512
-//! kernels run the im2col path at twice the vector width, and this kernel has not been timed
-//! against them there (the development machines of the sessions since 10 had no AVX-512).
+//! Decision: every CPU with AVX2, AVX-512 ones too ([`applies`]). On a 2-core Sapphire
+//! Rapids (session 13) this AVX2 kernel beat the `gemm` crate's AVX-512 im2col path on every
+//! PSMNet layer with 32+ output channels, alternating `GUIDED_STEREO_ISA=avx2` and the
+//! AVX-512 default over two rounds of `bench --no-forward --conv-ops`: dres0 64->32 0.27-0.29
+//! s against 0.54-0.60 s, dres1 0.13 against 0.25-0.27, hourglass conv1 s2 0.038-0.040
+//! against 0.056-0.064, conv2 0.064-0.066 against 0.088-0.091, deconv 0.040-0.043 against
+//! 0.054-0.066 (`docs/results/avx512_lane_dw/`); the 32 -> 1 classifiers, equal there, stay on
+//! im2col + GEMM.
 
 use super::direct::{Padded, PairOffsets};
 use super::Geometry;
@@ -39,11 +44,11 @@ const K_GROUP: usize = 6;
 /// walks it.
 const RUN_POSITIONS: usize = 384;
 
-/// Whether [`conv3d_weight_grad_direct`] handles `g` here: an AVX2 CPU (not AVX-512: see
-/// the module's decision) and at least 8 output channels (one output channel fills 1 of a
-/// tile's 16 lanes; PSMNet's 32 -> 1 classifiers stay on im2col + GEMM).
+/// Whether [`conv3d_weight_grad_direct`] handles `g` here: a CPU with AVX2 (AVX-512 ones
+/// too: see the module's decision) and at least 8 output channels (one output channel fills 1
+/// of a tile's 16 lanes; PSMNet's 32 -> 1 classifiers stay on im2col + GEMM).
 pub(crate) fn applies(g: &Geometry) -> bool {
-    Isa::current() == Isa::Avx2 && g.co >= 8
+    Isa::current() >= Isa::Avx2 && g.co >= 8
 }
 
 /// The weight gradient `[co, ci, kd, kh, kw]` of the convolution `g` for the input `x`
