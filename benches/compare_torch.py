@@ -13,9 +13,8 @@ Usage (from the repository root, after `cargo build --release`):
       [--threads 2] [--quick] [--json out.json] [--avx2-binary PATH] [--bf16 auto|on|off]
 
 --bf16: rows against PyTorch's bf16 autocast, its fastest CPU setting; by default only on CPUs
-with AMX or AVX512-BF16, elsewhere skipped with the reason. Ours runs `--precision bf16` in the
-eval rows where the CPU has AMX (our bf16 kernels are AMX ones), fp32 otherwise and in the
-training row (our training is fp32).
+with AMX or AVX512-BF16, elsewhere skipped with the reason. Ours runs `--precision bf16` in
+those rows where the CPU has AMX (our bf16 kernels are AMX ones), fp32 otherwise.
 
 --avx2-binary: an AVX2-only build of ours, made by removing "x86-v4" from burn's features in a
 copy of Cargo.toml (`CARGO_TARGET_DIR=/tmp/tv3 cargo build --release`).
@@ -60,9 +59,9 @@ def ours_eval(binary, env, size, max_disp, runs, precision="fp32"):
     return r["runs_s"], r.get("peak_rss_mib"), r
 
 
-def ours_train(binary, env, size, max_disp, runs):
+def ours_train(binary, env, size, max_disp, runs, precision="fp32"):
     objs = run_json([binary, "bench", "--no-forward", "--train", "--size", size, "--max-disp",
-                     str(max_disp), "--runs", str(runs), "--json"], env)
+                     str(max_disp), "--runs", str(runs), "--precision", precision, "--json"], env)
     r = next(o for o in objs if o.get("mode") == "train-step")["result"]
     return r["runs_s"], r.get("peak_rss_mib"), r
 
@@ -129,7 +128,7 @@ def main():
                     "ONEDNN_MAX_CPU_ISA=AVX2 (eval 256x512)")
     ap.add_argument("--bf16", choices=["auto", "on", "off"], default="auto",
                     help="rows against PyTorch's bf16 autocast (its fastest CPU setting; ours runs "
-                    "bf16 in the eval rows on AMX CPUs): auto = only on CPUs with AMX or AVX512-BF16 (elsewhere "
+                    "bf16 in them on AMX CPUs): auto = only on CPUs with AMX or AVX512-BF16 (elsewhere "
                     "oneDNN has no bf16 kernels: one forward took over 600 s on an AVX2-only Zen 2)")
     a = ap.parse_args()
     rounds = 2 if a.quick else a.rounds
@@ -175,11 +174,11 @@ def main():
                             lambda: torch_run(py, peer, env, "eval", size, d, 1, th, "bf16"), rounds)
             rec.update(kind="eval-vs-bf16", size=size, max_disp=d, ours_precision=ours_precision)
             records.append(rec)
-        rec = alternate("train 256x512 fp32 vs bf16",
-                        lambda: ours_train(b, env, "256x512", 192, 1),
+        rec = alternate(f"train 256x512 {ours_precision} vs bf16",
+                        lambda: ours_train(b, env, "256x512", 192, 1, ours_precision),
                         lambda: torch_run(py, peer, env, "train", "256x512", 192, 1, th, "bf16"),
                         rounds)
-        rec.update(kind="train-vs-bf16", size="256x512", max_disp=192)
+        rec.update(kind="train-vs-bf16", size="256x512", max_disp=192, ours_precision=ours_precision)
         records.append(rec)
     else:
         why = ("--bf16 off" if a.bf16 == "off" else

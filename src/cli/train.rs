@@ -5,6 +5,8 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::Args;
 
+use super::args::PrecisionArgs;
+
 #[derive(Args)]
 pub(crate) struct TrainArgs {
     /// Training config (TOML), e.g. configs/quick_synthetic.toml.
@@ -19,6 +21,11 @@ pub(crate) struct TrainArgs {
     /// Override the number of steps of the config.
     #[arg(long)]
     pub(crate) steps: Option<u64>,
+    // Mixed precision: with bf16, the convolutions' forward and input gradients run on AMX
+    // in bf16; weight gradients, loss, master weights and Adam's state stay fp32. Not
+    // recorded in the run folder: pass the same value with --resume.
+    #[command(flatten)]
+    pub(crate) precision: PrecisionArgs,
     /// Print one JSON object per log line on stdout instead of a progress bar.
     #[arg(long)]
     pub(crate) json: bool,
@@ -27,6 +34,7 @@ pub(crate) struct TrainArgs {
 pub(crate) fn train(a: TrainArgs) -> Result<()> {
     use std::sync::atomic::{AtomicBool, Ordering};
     use std::sync::Arc;
+    a.precision.apply()?;
     let mut cfg = crate::train::TrainConfig::read(&a.config)?;
     if let Some(s) = a.steps {
         cfg.steps = s;

@@ -59,12 +59,6 @@ pub(crate) struct BenchArgs {
 
 pub(crate) fn bench(a: BenchArgs) -> Result<()> {
     let precision = a.precision.apply()?.name();
-    if a.train && precision != "fp32" {
-        anyhow::bail!(
-            "--train with --precision {precision}: training runs in fp32 only (bf16 covers \
-             inference: the forward, --conv-ops, --guided)"
-        );
-    }
     let device = a.device.device()?;
     // The instruction set the kernels run (GUIDED_STEREO_ISA caps it), in every result.
     let isa = crate::kernels::cpu::Isa::current().name();
