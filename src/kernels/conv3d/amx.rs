@@ -25,12 +25,15 @@
 //! pair plane's stride is an odd number of cache lines, so the 16 rows of an input tile fall
 //! in 16 different L1 sets.
 //!
-//! Tile state is per thread: each task loads the tile configuration (`ldtilecfg`) before its
-//! first tile instruction and releases it (`tilerelease`) after its last. The process's
+//! The task loops (rows into rayon tasks, the write-out) are the direct kernel's
+//! ([`super::direct::forward_tasks`], [`super::direct::transposed_tasks`]). Tile state is per
+//! thread: each job (one tile of 32 output channels over a task's run of positions) loads the
+//! tile configuration (`ldtilecfg`) before its first tile instruction and releases it
+//! (`tilerelease`) after its last. The process's
 //! permission to use tile data is asked for once, in [`Isa::detect`].
 
-use super::direct::{write_phase_row, TransposeGeometry};
-use super::{Epilogue, Geometry, SharedMut};
+use super::direct::{forward_tasks, transposed_tasks, TileJob, TransposeGeometry};
+use super::{Epilogue, Geometry};
 use crate::kernels::cpu::{Isa, Precision};
 use rayon::prelude::*;
 
@@ -40,8 +43,6 @@ const K_TILE: usize = 32;
 const CO_BLOCK: usize = 32;
 /// Positions per block: two accumulator tiles of 16 columns.
 const POS_BLOCK: usize = 32;
-/// Positions per rayon task, roughly: a few rows of the padded grid.
-const TASK_POSITIONS: usize = 512;
 
 /// Whether [`conv3d_forward_amx`] runs `g`: bf16 precision ([`Precision::current`]) where the
 /// kernels' set reaches AMX, more than one output channel (the classifiers keep the
@@ -212,71 +213,20 @@ pub(crate) fn conv3d_forward_amx(
         Isa::detect() >= Isa::Amx,
         "conv3d_forward_amx: needs a CPU with AMX"
     );
-    assert_eq!(x.len(), g.n * g.ci * g.in_len(), "conv3d: input size");
-    assert_eq!(w.len(), g.co * g.rows(), "conv3d: kernel size");
-    let [od_n, oh_n, ow_n] = g.output;
-    let p = g.out_len();
-    let total = g.n * g.co * p;
-    if total == 0 {
-        return Vec::new();
-    }
-    // Every element is written exactly once below (each task copies out its rows of every
-    // channel), so the output is not zeroed first.
-    let mut out: Vec<f32> = Vec::with_capacity(total);
     let packed = pack_weights(g, w);
     let (taps, kbs) = (g.taps(), g.ci.div_ceil(K_TILE));
     let step_len = CO_BLOCK * K_TILE;
-    let co_blocks = g.co.div_ceil(CO_BLOCK);
     let x_item = g.ci * g.in_len();
-    let dst = SharedMut(out.as_mut_ptr());
-    for n in 0..g.n {
-        let grid = PairGrid::new(g, &x[n * x_item..(n + 1) * x_item]);
-        let [_, hp, wp] = grid.dims;
-        let rows_per_task = (TASK_POSITIONS / wp).clamp(1, oh_n);
-        let groups = oh_n.div_ceil(rows_per_task);
-        let tile_len = (rows_per_task * wp).div_ceil(POS_BLOCK) * POS_BLOCK;
-        (0..od_n * groups).into_par_iter().for_each_init(
-            || vec![0.0f32; CO_BLOCK * tile_len],
-            |tile, task| {
-                let (od, group) = (task / groups, task % groups);
-                let oh0 = group * rows_per_task;
-                let rows = rows_per_task.min(oh_n - oh0);
-                let start = (od * hp + oh0) * wp;
-                let blocks = (rows * wp).div_ceil(POS_BLOCK);
-                let _tiles = TileConfig::load();
-                for cb in 0..co_blocks {
-                    let wb = &packed[cb * taps * kbs * step_len..][..taps * kbs * step_len];
-                    for b in 0..blocks {
-                        let first = start + b * POS_BLOCK;
-                        run_block(&grid, &grid.taps, kbs, first, wb, tile, tile_len, b);
-                    }
-                    for j in 0..CO_BLOCK.min(g.co - cb * CO_BLOCK) {
-                        let o = cb * CO_BLOCK + j;
-                        for r in 0..rows {
-                            let src = &mut tile[j * tile_len + r * wp..][..ow_n];
-                            let at = (n * g.co + o) * p + (od * oh_n + oh0 + r) * ow_n;
-                            if let Some(e) = epi {
-                                e.apply_row(o, at, src);
-                            }
-                            // SAFETY: output row (n, o, od, oh0 + r) belongs to this task
-                            // alone and lies inside `out`.
-                            unsafe {
-                                std::ptr::copy_nonoverlapping(
-                                    src.as_ptr(),
-                                    dst.get().add(at),
-                                    ow_n,
-                                );
-                            }
-                        }
-                    }
-                }
-            },
-        );
-    }
-    // SAFETY: the tasks above wrote all `total` elements (rows (n, o, od, oh) for every n,
-    // o < co, od < OD, oh < OH, each `ow_n` long).
-    unsafe { out.set_len(total) };
-    out
+    let item = |n: usize| PairGrid::new(g, &x[n * x_item..(n + 1) * x_item]);
+    let run = |grid: &PairGrid, job: TileJob<'_>| {
+        let wb = &packed[job.cb * taps * kbs * step_len..][..taps * kbs * step_len];
+        let _tiles = TileConfig::load();
+        for b in 0..job.positions.div_ceil(POS_BLOCK) {
+            let first = job.start + b * POS_BLOCK;
+            run_block(grid, &grid.taps, kbs, first, wb, job.tile, job.tile_len, b);
+        }
+    };
+    forward_tasks(g, x, w, CO_BLOCK, POS_BLOCK, |p| p.dims, item, run, epi)
 }
 
 /// Whether [`conv_transpose3d_amx`] runs the transposed convolutions: bf16 precision where the
@@ -299,107 +249,36 @@ pub(crate) fn conv_transpose3d_amx(
         Isa::detect() >= Isa::Amx,
         "conv_transpose3d_amx: needs a CPU with AMX"
     );
-    let [id_n, ih_n, iw_n] = t.input;
-    let [sd, sh, sw] = t.stride;
-    let [od_n, oh_n, ow_n] = t.output();
-    let taps_all: usize = t.kernel.iter().product();
-    assert_eq!(
-        x.len(),
-        t.n * t.ci * id_n * ih_n * iw_n,
-        "conv_transpose3d: input size"
-    );
-    assert_eq!(
-        w.len(),
-        t.ci * t.co * taps_all,
-        "conv_transpose3d: kernel size"
-    );
-    let p = od_n * oh_n * ow_n;
-    let total = t.n * t.co * p;
-    if total == 0 {
-        return Vec::new();
-    }
+    t.check_sizes(x, w);
     let grid_geometry = t.grid();
     let kbs = t.ci.div_ceil(K_TILE);
-    let step_len = CO_BLOCK * K_TILE;
-    let co_blocks = t.co.div_ceil(CO_BLOCK);
-    // Per phase: its taps and packed weights. The transposed kernel is `[ci, co, k]`.
-    let phases: Vec<_> = t
-        .phases()
-        .into_iter()
-        .map(|taps| {
-            let packed = pack(t.co, t.ci, taps.len(), |o, c, tap| {
-                w[(c * t.co + o) * taps_all + taps[tap].0]
-            });
-            (taps, packed)
-        })
-        .collect();
-    let mut out: Vec<f32> = Vec::with_capacity(total);
-    let dst = SharedMut(out.as_mut_ptr());
-    let x_item = t.ci * id_n * ih_n * iw_n;
-    for n in 0..t.n {
+    // Per phase: its taps and packed weights.
+    let phases = t.packed_phases(w, |co, ci, taps, weight| pack(co, ci, taps, weight));
+    let x_item = t.ci * t.input.iter().product::<usize>();
+    let item = |n: usize| {
         let grid = PairGrid::new(&grid_geometry, &x[n * x_item..(n + 1) * x_item]);
-        let [_, hp, wp] = grid.dims;
         let offsets: Vec<Vec<usize>> = phases
             .iter()
             .map(|(taps, _)| taps.iter().map(|&(_, o)| grid.offset(o)).collect())
             .collect();
-        let rows_per_task = (TASK_POSITIONS / wp).clamp(1, ih_n);
-        let groups = ih_n.div_ceil(rows_per_task);
-        let tile_len = (rows_per_task * wp).div_ceil(POS_BLOCK) * POS_BLOCK;
-        (0..id_n * groups).into_par_iter().for_each_init(
-            || vec![0.0f32; sw * CO_BLOCK * tile_len],
-            |tiles, task| {
-                let (md, group) = (task / groups, task % groups);
-                let mh0 = group * rows_per_task;
-                let rows = rows_per_task.min(ih_n - mh0);
-                let start = (md * hp + mh0) * wp;
-                let blocks = (rows * wp).div_ceil(POS_BLOCK);
-                let _tiles = TileConfig::load();
-                for pd in 0..sd {
-                    for ph in 0..sh {
-                        for cb in 0..co_blocks {
-                            for (pw, tile) in
-                                tiles.chunks_exact_mut(CO_BLOCK * tile_len).enumerate()
-                            {
-                                let phase = (pd * sh + ph) * sw + pw;
-                                let (taps, packed) = &phases[phase];
-                                if taps.is_empty() {
-                                    tile.fill(0.0);
-                                    continue;
-                                }
-                                let len = taps.len() * kbs * step_len;
-                                let wb = &packed[cb * len..(cb + 1) * len];
-                                for b in 0..blocks {
-                                    let first = start + b * POS_BLOCK;
-                                    let taps = &offsets[phase];
-                                    run_block(&grid, taps, kbs, first, wb, tile, tile_len, b);
-                                }
-                            }
-                            for j in 0..CO_BLOCK.min(t.co - cb * CO_BLOCK) {
-                                let o = cb * CO_BLOCK + j;
-                                for r in 0..rows {
-                                    let (od, oh) = (sd * md + pd, sh * (mh0 + r) + ph);
-                                    let at = (n * t.co + o) * p + (od * oh_n + oh) * ow_n;
-                                    let phase_row = |pw: usize| {
-                                        &tiles[pw * CO_BLOCK * tile_len + j * tile_len + r * wp..]
-                                            [..iw_n]
-                                    };
-                                    // SAFETY: output row (n, o, od, oh) belongs to this task
-                                    // alone (od = s*md + pd, oh = s*(mh0 + r) + ph) and lies
-                                    // inside `out`'s capacity.
-                                    unsafe { write_phase_row(dst, at, sw, phase_row, o, epi) };
-                                }
-                            }
-                        }
-                    }
-                }
-            },
-        );
-    }
-    // SAFETY: the tasks above wrote every row (n, o, od, oh) of the output: each (md, mh)
-    // with each phase (pd, ph) once, each row `ow_n` long.
-    unsafe { out.set_len(total) };
-    out
+        (grid, offsets)
+    };
+    let run = |(grid, offsets): &(PairGrid, Vec<Vec<usize>>), job: TileJob<'_>| {
+        let (taps, packed) = &phases[job.phase];
+        if taps.is_empty() {
+            job.tile.fill(0.0);
+            return;
+        }
+        let len = taps.len() * kbs * CO_BLOCK * K_TILE;
+        let wb = &packed[job.cb * len..(job.cb + 1) * len];
+        let _tiles = TileConfig::load();
+        for b in 0..job.positions.div_ceil(POS_BLOCK) {
+            let first = job.start + b * POS_BLOCK;
+            let taps = &offsets[job.phase];
+            run_block(grid, taps, kbs, first, wb, job.tile, job.tile_len, b);
+        }
+    };
+    transposed_tasks(t, CO_BLOCK, POS_BLOCK, |g| g.0.dims, item, run, epi)
 }
 
 /// This thread's tile configuration, loaded on creation, released on drop: 8 tiles of 16 rows

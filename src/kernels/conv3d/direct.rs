@@ -285,6 +285,50 @@ pub(crate) fn conv3d_forward_direct_with(
         g.stride == [1; 3] && isa >= Isa::Avx2,
         "conv3d_forward_direct: stride 1 on an AVX2 or AVX-512 CPU"
     );
+    let packed = pack_weights(g, w);
+    let k = g.rows();
+    let x_item = g.ci * g.in_len();
+    let item = |n: usize| Padded::new(g, &x[n * x_item..(n + 1) * x_item]);
+    let run = |padded: &Padded, job: TileJob<'_>| {
+        let wb = &packed[job.cb * k * CO_BLOCK..(job.cb + 1) * k * CO_BLOCK];
+        let blocks = job.positions.div_ceil(POS_BLOCK);
+        let (start, shifts) = (job.start, &padded.shifts);
+        padded.run_block(isa, shifts, wb, g.ci, start, blocks, job.tile, job.tile_len);
+    };
+    forward_tasks(g, x, w, CO_BLOCK, POS_BLOCK, |p| p.dims, item, run, epi)
+}
+
+/// One piece of work of [`forward_tasks`] and [`transposed_tasks`]: output channels
+/// `co_block * cb ..` of output phase `phase` (d, h, w order; 0 for a forward convolution)
+/// for the `positions` grid positions from `start`, into `tile` (`co_block` rows of
+/// `tile_len`).
+pub(super) struct TileJob<'a> {
+    pub(super) phase: usize,
+    pub(super) cb: usize,
+    pub(super) start: usize,
+    pub(super) positions: usize,
+    pub(super) tile: &'a mut [f32],
+    pub(super) tile_len: usize,
+}
+
+/// The task loop every forward convolution kernel on a padded grid shares: per batch item
+/// `item(n)` builds the grid (its extents by `dims`, output `(od, oh, ow)` at grid position
+/// `(od * hp + oh) * wp + ow`); the output rows are split into rayon tasks; per task and block
+/// of `co_block` output channels, `run` fills one tile ([`TileJob`]), then its rows are
+/// copied out (padding columns dropped) with `epi` applied. Tiles hold runs rounded up to
+/// `pos_block` positions. Checks the sizes of `x` (`[n, ci, d, h, w]`) and `w`.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn forward_tasks<G: Sync>(
+    g: &Geometry,
+    x: &[f32],
+    w: &[f32],
+    co_block: usize,
+    pos_block: usize,
+    dims: impl Fn(&G) -> [usize; 3],
+    item: impl Fn(usize) -> G,
+    run: impl Fn(&G, TileJob<'_>) + Sync,
+    epi: Option<&Epilogue<'_>>,
+) -> Vec<f32> {
     assert_eq!(x.len(), g.n * g.ci * g.in_len(), "conv3d: input size");
     assert_eq!(w.len(), g.co * g.rows(), "conv3d: kernel size");
     let [od_n, oh_n, ow_n] = g.output;
@@ -296,30 +340,33 @@ pub(crate) fn conv3d_forward_direct_with(
     // Every element is written exactly once below (each task copies out its rows of every
     // channel), so the output is not zeroed first.
     let mut out: Vec<f32> = Vec::with_capacity(total);
-    let packed = pack_weights(g, w);
-    let co_blocks = g.co.div_ceil(CO_BLOCK);
-    let k = g.rows();
-    let x_item = g.ci * g.in_len();
+    let co_blocks = g.co.div_ceil(co_block);
     let dst = SharedMut(out.as_mut_ptr());
     for n in 0..g.n {
-        let padded = Padded::new(g, &x[n * x_item..(n + 1) * x_item]);
-        let [_, hp, wp] = padded.dims;
+        let grid = item(n);
+        let [_, hp, wp] = dims(&grid);
         let rows_per_task = (TASK_POSITIONS / wp).clamp(1, oh_n);
         let groups = oh_n.div_ceil(rows_per_task);
-        let tile_len = (rows_per_task * wp).div_ceil(POS_BLOCK) * POS_BLOCK;
+        let tile_len = (rows_per_task * wp).div_ceil(pos_block) * pos_block;
         (0..od_n * groups).into_par_iter().for_each_init(
-            || vec![0.0f32; CO_BLOCK * tile_len],
+            || vec![0.0f32; co_block * tile_len],
             |tile, task| {
                 let (od, group) = (task / groups, task % groups);
                 let oh0 = group * rows_per_task;
                 let rows = rows_per_task.min(oh_n - oh0);
                 let start = (od * hp + oh0) * wp;
-                let blocks = (rows * wp).div_ceil(POS_BLOCK);
                 for cb in 0..co_blocks {
-                    let wb = &packed[cb * k * CO_BLOCK..(cb + 1) * k * CO_BLOCK];
-                    padded.run_block(isa, &padded.shifts, wb, g.ci, start, blocks, tile, tile_len);
-                    for j in 0..CO_BLOCK.min(g.co - cb * CO_BLOCK) {
-                        let o = cb * CO_BLOCK + j;
+                    let job = TileJob {
+                        phase: 0,
+                        cb,
+                        start,
+                        positions: rows * wp,
+                        tile,
+                        tile_len,
+                    };
+                    run(&grid, job);
+                    for j in 0..co_block.min(g.co - cb * co_block) {
+                        let o = cb * co_block + j;
                         for r in 0..rows {
                             let src = &mut tile[j * tile_len + r * wp..][..ow_n];
                             let at = (n * g.co + o) * p + (od * oh_n + oh0 + r) * ow_n;
@@ -327,7 +374,7 @@ pub(crate) fn conv3d_forward_direct_with(
                                 e.apply_row(o, at, src);
                             }
                             // SAFETY: output row (n, o, od, oh0 + r) belongs to this task
-                            // alone and lies inside `out`.
+                            // alone and lies inside `out`'s capacity.
                             unsafe {
                                 std::ptr::copy_nonoverlapping(
                                     src.as_ptr(),
@@ -376,6 +423,10 @@ pub struct TransposeGeometry {
     pub padding: [usize; 3],
 }
 
+/// The taps of one output phase of a transposed convolution: (index into the kernel's taps,
+/// input offsets `[d, h, w]`).
+pub(super) type PhaseTaps = Vec<(usize, [isize; 3])>;
+
 impl TransposeGeometry {
     /// The output size.
     pub(crate) fn output(&self) -> [usize; 3] {
@@ -384,7 +435,7 @@ impl TransposeGeometry {
 
     /// Per output phase (d, h, w order), its taps: (index into the kernel's taps, input
     /// offsets `[d, h, w]`). Each phase is a stride-1 convolution of the input.
-    pub(super) fn phases(&self) -> Vec<Vec<(usize, [isize; 3])>> {
+    pub(super) fn phases(&self) -> Vec<PhaseTaps> {
         let phases = self.phase_taps();
         let [_, kh_n, kw_n] = self.kernel;
         let mut list = Vec::new();
@@ -404,6 +455,44 @@ impl TransposeGeometry {
             }
         }
         list
+    }
+
+    /// Asserts the sizes of `x` and `w` (`[n, ci, d, h, w]`, `[ci, co, k]`); returns the
+    /// kernel's taps.
+    pub(super) fn check_sizes(&self, x: &[f32], w: &[f32]) -> usize {
+        let taps: usize = self.kernel.iter().product();
+        let in_len: usize = self.input.iter().product();
+        assert_eq!(
+            x.len(),
+            self.n * self.ci * in_len,
+            "conv_transpose3d: input size"
+        );
+        assert_eq!(
+            w.len(),
+            self.ci * self.co * taps,
+            "conv_transpose3d: kernel size"
+        );
+        taps
+    }
+
+    /// Per output phase ([`TransposeGeometry::phases`]) its taps and its sub-kernel packed
+    /// by `pack(co, ci, taps, weight(o, c, tap))` for a kernel, from the transposed kernel
+    /// `w` (`[ci, co, k]`).
+    pub(super) fn packed_phases<T>(
+        &self,
+        w: &[f32],
+        pack: impl Fn(usize, usize, usize, &dyn Fn(usize, usize, usize) -> f32) -> Vec<T>,
+    ) -> Vec<(PhaseTaps, Vec<T>)> {
+        let taps_all: usize = self.kernel.iter().product();
+        self.phases()
+            .into_iter()
+            .map(|taps| {
+                let weight =
+                    |o: usize, c: usize, tap: usize| w[(c * self.co + o) * taps_all + taps[tap].0];
+                let packed = pack(self.co, self.ci, taps.len(), &weight);
+                (taps, packed)
+            })
+            .collect()
     }
 
     /// The stride-1 geometry of the one padded grid every phase reads: input-sized output,
@@ -470,94 +559,95 @@ pub(crate) fn conv_transpose3d_direct_with(
         isa >= Isa::Avx2,
         "conv_transpose3d_direct: AVX2 or AVX-512 CPU"
     );
+    t.check_sizes(x, w);
+    let grid = t.grid();
+    // Per phase: its taps and packed weights `[co_block][ci][tap][8]`.
+    let phase_list = t.packed_phases(w, |co, ci, taps, weight| pack(co, ci, taps, weight));
+    let x_item = t.ci * t.input.iter().product::<usize>();
+    let item = |n: usize| {
+        let padded = Padded::new(&grid, &x[n * x_item..(n + 1) * x_item]);
+        let shifts: Vec<Vec<usize>> = phase_list
+            .iter()
+            .map(|(taps, _)| taps.iter().map(|&(_, o)| padded.shift(o)).collect())
+            .collect();
+        (padded, shifts)
+    };
+    let run = |(padded, shifts): &(Padded, Vec<Vec<usize>>), job: TileJob<'_>| {
+        let (taps, packed) = &phase_list[job.phase];
+        if taps.is_empty() {
+            job.tile.fill(0.0);
+            return;
+        }
+        let k = t.ci * taps.len();
+        let wb = &packed[job.cb * k * CO_BLOCK..(job.cb + 1) * k * CO_BLOCK];
+        let (start, blocks) = (job.start, job.positions.div_ceil(POS_BLOCK));
+        let shifts = &shifts[job.phase];
+        padded.run_block(isa, shifts, wb, t.ci, start, blocks, job.tile, job.tile_len);
+    };
+    transposed_tasks(t, CO_BLOCK, POS_BLOCK, |g| g.0.dims, item, run, epi)
+}
+
+/// The task loop every transposed convolution kernel shares: per batch item `item(n)` builds
+/// the grid (its extents by `dims`); the input's rows are split into rayon tasks; per task,
+/// output phase (d, h) and block of `co_block` output channels, `run` fills one tile per W
+/// phase ([`TileJob`]), then the rows are written with the W phases interleaved and `epi`
+/// applied ([`write_phase_row`]). Tiles hold runs rounded up to `pos_block` positions.
+pub(super) fn transposed_tasks<G: Sync>(
+    t: &TransposeGeometry,
+    co_block: usize,
+    pos_block: usize,
+    dims: impl Fn(&G) -> [usize; 3],
+    item: impl Fn(usize) -> G,
+    run: impl Fn(&G, TileJob<'_>) + Sync,
+    epi: Option<&Epilogue<'_>>,
+) -> Vec<f32> {
     let [id_n, ih_n, iw_n] = t.input;
     let [sd, sh, sw] = t.stride;
-    let out_dims = t.output();
-    let [od_n, oh_n, ow_n] = out_dims;
-    let taps_all: usize = t.kernel.iter().product();
-    assert_eq!(
-        x.len(),
-        t.n * t.ci * id_n * ih_n * iw_n,
-        "conv_transpose3d: input size"
-    );
-    assert_eq!(
-        w.len(),
-        t.ci * t.co * taps_all,
-        "conv_transpose3d: kernel size"
-    );
+    let [od_n, oh_n, ow_n] = t.output();
     let p = od_n * oh_n * ow_n;
     let total = t.n * t.co * p;
     if total == 0 {
         return Vec::new();
     }
-    let grid = t.grid();
-    let co_blocks = t.co.div_ceil(CO_BLOCK);
-    // Per phase (d, h, w order): its taps' (kernel index, offsets) and packed weights
-    // `[co_block][ci][tap][8]`.
-    let phase_list: Vec<_> = t
-        .phases()
-        .into_iter()
-        .map(|taps| {
-            // The transposed kernel is `[ci, co, k]`.
-            let packed = pack(t.co, t.ci, taps.len(), |o, c, tap| {
-                w[(c * t.co + o) * taps_all + taps[tap].0]
-            });
-            (taps, packed)
-        })
-        .collect();
+    let co_blocks = t.co.div_ceil(co_block);
     let mut out: Vec<f32> = Vec::with_capacity(total);
     let dst = SharedMut(out.as_mut_ptr());
-    let x_item = t.ci * id_n * ih_n * iw_n;
     for n in 0..t.n {
-        let padded = Padded::new(&grid, &x[n * x_item..(n + 1) * x_item]);
-        let [_, hp, wp] = padded.dims;
-        let shifts: Vec<Vec<usize>> = phase_list
-            .iter()
-            .map(|(taps, _)| taps.iter().map(|&(_, o)| padded.shift(o)).collect())
-            .collect();
+        let grid = item(n);
+        let [_, hp, wp] = dims(&grid);
         let rows_per_task = (TASK_POSITIONS / wp).clamp(1, ih_n);
         let groups = ih_n.div_ceil(rows_per_task);
-        let tile_len = (rows_per_task * wp).div_ceil(POS_BLOCK) * POS_BLOCK;
+        let tile_len = (rows_per_task * wp).div_ceil(pos_block) * pos_block;
         (0..id_n * groups).into_par_iter().for_each_init(
-            || vec![0.0f32; sw * CO_BLOCK * tile_len],
+            || vec![0.0f32; sw * co_block * tile_len],
             |tiles, task| {
                 let (md, group) = (task / groups, task % groups);
                 let mh0 = group * rows_per_task;
                 let rows = rows_per_task.min(ih_n - mh0);
                 let start = (md * hp + mh0) * wp;
-                let blocks = (rows * wp).div_ceil(POS_BLOCK);
                 for pd in 0..sd {
                     for ph in 0..sh {
                         for cb in 0..co_blocks {
                             for (pw, tile) in
-                                tiles.chunks_exact_mut(CO_BLOCK * tile_len).enumerate()
+                                tiles.chunks_exact_mut(co_block * tile_len).enumerate()
                             {
-                                let phase = (pd * sh + ph) * sw + pw;
-                                let (taps, packed) = &phase_list[phase];
-                                let k = t.ci * taps.len();
-                                if taps.is_empty() {
-                                    tile.fill(0.0);
-                                    continue;
-                                }
-                                let wb = &packed[cb * k * CO_BLOCK..(cb + 1) * k * CO_BLOCK];
-                                padded.run_block(
-                                    isa,
-                                    &shifts[phase],
-                                    wb,
-                                    t.ci,
+                                let job = TileJob {
+                                    phase: (pd * sh + ph) * sw + pw,
+                                    cb,
                                     start,
-                                    blocks,
+                                    positions: rows * wp,
                                     tile,
                                     tile_len,
-                                );
+                                };
+                                run(&grid, job);
                             }
-                            for j in 0..CO_BLOCK.min(t.co - cb * CO_BLOCK) {
-                                let o = cb * CO_BLOCK + j;
+                            for j in 0..co_block.min(t.co - cb * co_block) {
+                                let o = cb * co_block + j;
                                 for r in 0..rows {
                                     let (od, oh) = (sd * md + pd, sh * (mh0 + r) + ph);
                                     let at = (n * t.co + o) * p + (od * oh_n + oh) * ow_n;
                                     let phase_row = |pw: usize| {
-                                        &tiles[pw * CO_BLOCK * tile_len + j * tile_len + r * wp..]
+                                        &tiles[pw * co_block * tile_len + j * tile_len + r * wp..]
                                             [..iw_n]
                                     };
                                     // SAFETY: output row (n, o, od, oh) belongs to this task
@@ -584,7 +674,7 @@ pub(crate) fn conv_transpose3d_direct_with(
 ///
 /// # Safety
 /// `dst + at .. + sw * iw` lies inside the output's capacity and no other task writes it.
-pub(super) unsafe fn write_phase_row<'a>(
+unsafe fn write_phase_row<'a>(
     dst: SharedMut,
     at: usize,
     sw: usize,
