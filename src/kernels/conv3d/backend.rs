@@ -14,8 +14,8 @@ use burn::backend::{backend_extension, Backend, Flex};
 use burn::tensor::{DType, TensorData};
 
 use super::{
-    direct, flip_transpose_kernel, forward_best, forward_best_with, weight_grad_best, Epilogue,
-    Geometry,
+    direct, flip_transpose_kernel, forward_best, forward_best_with, transpose_best,
+    weight_grad_best, Epilogue, Geometry,
 };
 
 /// The values of an f32 Flex tensor, row-major: a view when it is contiguous, else a copy;
@@ -315,7 +315,7 @@ pub(crate) fn flex_transpose(
         None => None,
     };
     let epi = values.as_ref().map(|v| v.epilogue());
-    let out = direct::conv_transpose3d_direct(&t, &xs, &ws, epi.as_ref());
+    let out = transpose_best(&t, &xs, &ws, epi.as_ref());
     Some(flex_tensor(out, [t.n, t.co, od, oh, ow]))
 }
 
@@ -494,10 +494,7 @@ fn strided_x_grad(
     if t.co != xd[1] || t.output() != [xd[2], xd[3], xd[4]] || t.n != xd[0] {
         return None;
     }
-    Some(flex_tensor(
-        direct::conv_transpose3d_direct(&t, gs, ws, None),
-        xd,
-    ))
+    Some(flex_tensor(transpose_best(&t, gs, ws, None), xd))
 }
 
 /// The 5-D shape of a Flex tensor, `None` for other ranks.

@@ -533,17 +533,14 @@ impl TransposeGeometry {
 
 /// Transposed convolution of `x` `[n, ci, d, h, w]` by `w` `[ci, co, kd, kh, kw]` (no bias)
 /// for the geometry `t` (see [`TransposeGeometry`]), with `epi` applied to each output row as
-/// it is written. Returns `[n, co, s*d, s*h, s*w]`. Callers check [`available`]. With bf16
-/// precision on AMX the tile kernel runs it ([`super::amx::conv_transpose3d_amx`]).
+/// it is written. Returns `[n, co, s*d, s*h, s*w]`. Callers check [`available`] (and take
+/// the AMX kernel first with bf16 precision: `super::transpose_best`).
 pub(crate) fn conv_transpose3d_direct(
     t: &TransposeGeometry,
     x: &[f32],
     w: &[f32],
     epi: Option<&Epilogue<'_>>,
 ) -> Vec<f32> {
-    if super::amx::applies_transposed() {
-        return super::amx::conv_transpose3d_amx(t, x, w, epi);
-    }
     conv_transpose3d_direct_with(Isa::current(), t, x, w, epi)
 }
 

@@ -96,6 +96,21 @@ pub(crate) fn forward_best_with(
     out
 }
 
+/// The fastest transposed-convolution kernel for `t`: with bf16 precision on AMX the tile
+/// kernel ([`amx::applies_transposed`]), else the direct one (callers check
+/// [`direct::available`]).
+pub(crate) fn transpose_best(
+    t: &direct::TransposeGeometry,
+    x: &[f32],
+    w: &[f32],
+    epi: Option<&Epilogue<'_>>,
+) -> Vec<f32> {
+    if amx::applies_transposed() {
+        return amx::conv_transpose3d_amx(t, x, w, epi);
+    }
+    direct::conv_transpose3d_direct(t, x, w, epi)
+}
+
 /// The fastest weight-gradient kernel for `g`: the direct one on AVX2 and AVX-512 CPUs
 /// ([`weight_grad::applies`]), im2col + GEMM otherwise.
 pub(crate) fn weight_grad_best(g: &Geometry, x: &[f32], dy: &[f32]) -> Vec<f32> {
