@@ -439,7 +439,7 @@ fn infer_reports_the_kept_hints_and_their_noise() {
             "guided",
             "--hints",
             hp.to_str().unwrap(),
-            "--out",
+            "--pfm",
             out.to_str().unwrap(),
             "--json",
         ]);
@@ -553,4 +553,50 @@ fn bf16_disparities_match_fp32_and_bf16_is_refused_without_amx() {
             "guided {guided}: EPE fp32 {ea}, bf16 {eb}"
         );
     }
+}
+
+/// An output file named for another format is refused before the network runs, naming the
+/// file, the flag and the format it writes (`--out D.pfm` would have been a PNG).
+#[test]
+fn an_output_named_for_another_format_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let (l, r) = (data("motorcycle/left.png"), data("motorcycle/right.png"));
+    // The calibration --ply needs (checked first).
+    let calib = data("motorcycle/calib.json");
+    for (flag, name, wants) in [
+        ("--out", "d.pfm", ".png"),
+        ("--pfm", "d.png", ".pfm"),
+        ("--color", "c.jpg", ".png"),
+        ("--ply", "p.pcd", ".ply"),
+    ] {
+        let target = dir.path().join(name);
+        let (ok, _, e) = cli(&[
+            "infer",
+            "--left",
+            l.to_str().unwrap(),
+            "--right",
+            r.to_str().unwrap(),
+            "--calib",
+            calib.to_str().unwrap(),
+            flag,
+            target.to_str().unwrap(),
+        ]);
+        assert!(
+            !ok && e.contains(name) && e.contains(flag) && e.contains(wants),
+            "{flag} {name}: {e}"
+        );
+        assert!(!target.exists(), "{flag} {name}: written anyway");
+    }
+    // Upper-case extensions are the same format.
+    let target = dir.path().join("D.PNG");
+    let (ok, _, e) = cli(&[
+        "infer",
+        "--left",
+        l.to_str().unwrap(),
+        "--right",
+        r.to_str().unwrap(),
+        "--out",
+        target.to_str().unwrap(),
+    ]);
+    assert!(ok && target.exists(), "{e}");
 }

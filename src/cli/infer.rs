@@ -217,7 +217,22 @@ pub(crate) fn plan_outputs(
     ]
     .into_iter()
     .filter_map(|(o, t, ext)| t.map(|t| (o, t, ext)))
-    .map(|(o, t, ext)| Ok((o, output_for(t, input, many, ext)?)))
+    .map(|(o, t, ext)| {
+        // A file named for another format would silently hold this one (`--out D.pfm` is a
+        // KITTI PNG): refused. Depth and confidence take their format from the name.
+        let fixed = matches!(o, Output::Kitti | Output::Pfm | Output::Color | Output::Ply);
+        if let (false, true, Some(e)) = (many, fixed, t.extension().and_then(|e| e.to_str())) {
+            if !e.eq_ignore_ascii_case(ext) {
+                bail!(
+                    "{}: {} writes a .{ext} file, not .{e} (name it .{ext}; PFM floats: --pfm, \
+                     KITTI 16-bit PNG: --out)",
+                    t.display(),
+                    o.flag()
+                );
+            }
+        }
+        Ok((o, output_for(t, input, many, ext)?))
+    })
     .collect::<Result<_>>()?;
     for (i, (oa, pa)) in planned.iter().enumerate() {
         if let Some((ob, _)) = planned[..i].iter().find(|(_, pb)| pb == pa) {
