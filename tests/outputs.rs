@@ -563,14 +563,8 @@ fn an_output_named_for_another_format_is_refused() {
     let (l, r) = (data("motorcycle/left.png"), data("motorcycle/right.png"));
     // The calibration --ply needs (checked first).
     let calib = data("motorcycle/calib.json");
-    for (flag, name, wants) in [
-        ("--out", "d.pfm", ".png"),
-        ("--pfm", "d.png", ".pfm"),
-        ("--color", "c.jpg", ".png"),
-        ("--ply", "p.pcd", ".ply"),
-    ] {
-        let target = dir.path().join(name);
-        let (ok, _, e) = cli(&[
+    let infer = |flag: &str, target: &std::path::Path| {
+        cli(&[
             "infer",
             "--left",
             l.to_str().unwrap(),
@@ -580,7 +574,16 @@ fn an_output_named_for_another_format_is_refused() {
             calib.to_str().unwrap(),
             flag,
             target.to_str().unwrap(),
-        ]);
+        ])
+    };
+    for (flag, name, wants) in [
+        ("--out", "d.pfm", ".png"),
+        ("--pfm", "d.png", ".pfm"),
+        ("--color", "c.jpg", ".png"),
+        ("--ply", "p.pcd", ".ply"),
+    ] {
+        let target = dir.path().join(name);
+        let (ok, _, e) = infer(flag, &target);
         assert!(
             !ok && e.contains(name) && e.contains(flag) && e.contains(wants),
             "{flag} {name}: {e}"
@@ -589,14 +592,6 @@ fn an_output_named_for_another_format_is_refused() {
     }
     // Upper-case extensions are the same format.
     let target = dir.path().join("D.PNG");
-    let (ok, _, e) = cli(&[
-        "infer",
-        "--left",
-        l.to_str().unwrap(),
-        "--right",
-        r.to_str().unwrap(),
-        "--out",
-        target.to_str().unwrap(),
-    ]);
+    let (ok, _, e) = infer("--out", &target);
     assert!(ok && target.exists(), "{e}");
 }

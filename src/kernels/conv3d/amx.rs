@@ -220,11 +220,7 @@ pub(crate) fn conv3d_forward_amx(
     let item = |n: usize| PairGrid::new(g, &x[n * x_item..(n + 1) * x_item]);
     let run = |grid: &PairGrid, job: TileJob<'_>| {
         let wb = &packed[job.cb * taps * kbs * step_len..][..taps * kbs * step_len];
-        let _tiles = TileConfig::load();
-        for b in 0..job.positions.div_ceil(POS_BLOCK) {
-            let first = job.start + b * POS_BLOCK;
-            run_block(grid, &grid.taps, kbs, first, wb, job.tile, job.tile_len, b);
-        }
+        run_job(grid, &grid.taps, kbs, wb, job);
     };
     forward_tasks(g, x, w, CO_BLOCK, POS_BLOCK, |p| p.dims, item, run, epi)
 }
@@ -271,14 +267,19 @@ pub(crate) fn conv_transpose3d_amx(
         }
         let len = taps.len() * kbs * CO_BLOCK * K_TILE;
         let wb = &packed[job.cb * len..(job.cb + 1) * len];
-        let _tiles = TileConfig::load();
-        for b in 0..job.positions.div_ceil(POS_BLOCK) {
-            let first = job.start + b * POS_BLOCK;
-            let taps = &offsets[job.phase];
-            run_block(grid, taps, kbs, first, wb, job.tile, job.tile_len, b);
-        }
+        run_job(grid, &offsets[job.phase], kbs, wb, job);
     };
     transposed_tasks(t, CO_BLOCK, POS_BLOCK, |g| g.0.dims, item, run, epi)
+}
+
+/// One [`TileJob`] on the tiles: the configuration loaded, then every 32-position block of
+/// the job's run ([`run_block`]) over the `taps` (grid offsets) with the packed weights `wb`.
+fn run_job(grid: &PairGrid, taps: &[usize], kbs: usize, wb: &[u16], job: TileJob<'_>) {
+    let _tiles = TileConfig::load();
+    for b in 0..job.positions.div_ceil(POS_BLOCK) {
+        let first = job.start + b * POS_BLOCK;
+        run_block(grid, taps, kbs, first, wb, job.tile, job.tile_len, b);
+    }
 }
 
 /// This thread's tile configuration, loaded on creation, released on drop: 8 tiles of 16 rows
