@@ -52,12 +52,25 @@ pub(crate) fn applies(g: &Geometry) -> bool {
 }
 
 /// `v` rounded to the nearest bf16, ties to even (NaN stays NaN).
+/// Branch-free (a select), so that loops over slices of it vectorise.
+#[inline]
 pub(crate) fn to_bf16(v: f32) -> u16 {
     let b = v.to_bits();
-    if v.is_nan() {
-        return ((b >> 16) | 0x40) as u16;
+    let nan = (b & 0x7FFF_FFFF) > 0x7F80_0000;
+    let rounded = b.wrapping_add(0x7FFF + ((b >> 16) & 1)) >> 16;
+    (if nan { (b >> 16) | 0x40 } else { rounded }) as u16
+}
+
+/// `src` rounded into `dst` by [`to_bf16`], `step` elements apart in `src` (vectorised for a
+/// step of 1).
+pub(super) fn round_run(dst: &mut [u16], src: &[f32], step: usize) {
+    if step == 1 {
+        dst.iter_mut().zip(src).for_each(|(o, &v)| *o = to_bf16(v));
+    } else {
+        dst.iter_mut()
+            .zip(src.iter().step_by(step))
+            .for_each(|(o, &v)| *o = to_bf16(v));
     }
-    ((b + 0x7FFF + ((b >> 16) & 1)) >> 16) as u16
 }
 
 /// The bf16 value `h` as f32 (exact).
@@ -66,41 +79,35 @@ pub(crate) fn from_bf16(h: u16) -> f32 {
     f32::from_bits((h as u32) << 16)
 }
 
-/// One batch item's zero-padded input in bf16 channel pairs, split into the `stride` phases
-/// of each dimension: `data[pair * pstride + phase * phase_len + position]` holds channels
-/// `2 * pair` (low half) and `2 * pair + 1` (high half), zero past `ci`.
-///
-/// Phase `(a, b, c)` position `m` holds input `m * stride + (a, b, c) + min(offsets)`, so a
+/// The stride phases of a convolution's zero-padded input, the layout both AMX kernels read:
+/// phase `(a, b, c)` position `m` holds input `m * stride + (a, b, c) + min(offsets)`, so a
 /// tap at grid coordinate `t` (per dimension, `offset - min(offsets)`) reads phase
 /// `t % stride` at `output + t / stride`: every convolution, strided or not, becomes a sum
 /// of shifted reads of consecutive positions, what a tile load wants. With stride 1 there is
-/// one phase and this is the direct kernel's padded grid.
-struct PairGrid {
-    data: Vec<u32>,
-    /// Elements (pairs) between two pair planes: an odd number of 16-element cache lines.
-    pstride: usize,
+/// one phase and this is the direct kernel's padded grid. Output `o` (flattened in [`dims`])
+/// reads tap `t` at plane position `taps[t] + o`.
+///
+/// [`dims`]: Self::dims
+pub(super) struct Phases {
     /// Extents (d, h, w) of one phase: output + the taps' reach / stride.
-    dims: [usize; 3],
+    pub(super) dims: [usize; 3],
     /// Offset of each tap (phase plane + shift), in [`Geometry::offsets`] order (d, h, w).
-    taps: Vec<usize>,
+    pub(super) taps: Vec<usize>,
     /// Input offset of grid coordinate 0, per dimension (the smallest tap offset).
     lo: [isize; 3],
     /// The stride the phases are for.
     stride: [usize; 3],
 }
 
-impl PairGrid {
-    fn new(g: &Geometry, x: &[f32]) -> Self {
+impl Phases {
+    pub(super) fn new(g: &Geometry) -> Self {
         let lo: [isize; 3] = std::array::from_fn(|i| *g.offsets[i].iter().min().unwrap_or(&0));
         let hi: [isize; 3] = std::array::from_fn(|i| *g.offsets[i].iter().max().unwrap_or(&0));
         let s = g.stride;
         let dims: [usize; 3] =
             std::array::from_fn(|i| g.output[i] + (hi[i] - lo[i]) as usize / s[i]);
-        let [p0, p1, p2] = dims;
-        let phase_len = p0 * p1 * p2;
-        let plane = s[0] * s[1] * s[2] * phase_len;
-        let lines = plane.div_ceil(16);
-        let pstride = 16 * (lines + 1 - lines % 2);
+        let [_, p1, p2] = dims;
+        let phase_len: usize = dims.iter().product();
         let mut taps = Vec::with_capacity(g.taps());
         for &fd in &g.offsets[0] {
             for &fh in &g.offsets[1] {
@@ -112,51 +119,54 @@ impl PairGrid {
                 }
             }
         }
-        let pairs = g.ci.div_ceil(K_TILE) * (K_TILE / 2);
-        // A block may start up to a phase past the last output and read 32 positions on.
-        let reach = taps.iter().max().copied().unwrap_or(0) + phase_len + POS_BLOCK;
-        let mut data = vec![0u32; pairs * pstride + reach];
-        let [id_n, ih_n, iw_n] = g.input;
-        let in_len = id_n * ih_n * iw_n;
-        let inside = |v: isize, n: usize| (v >= 0 && (v as usize) < n).then_some(v as usize);
-        data[..pairs * pstride]
-            .par_chunks_mut(pstride)
-            .enumerate()
-            .for_each(|(pair, dst)| {
-                let channel = |c: usize| (c < g.ci).then(|| &x[c * in_len..][..in_len]);
-                let (lo_ch, hi_ch) = (channel(2 * pair), channel(2 * pair + 1));
-                let Some(lo_ch) = lo_ch else { return };
-                for phase in 0..s[0] * s[1] * s[2] {
-                    let (a, b, c) = (phase / (s[1] * s[2]), phase / s[2] % s[1], phase % s[2]);
-                    for m0 in 0..p0 {
-                        let Some(d) = inside((m0 * s[0] + a) as isize + lo[0], id_n) else {
-                            continue;
-                        };
-                        for m1 in 0..p1 {
-                            let Some(h) = inside((m1 * s[1] + b) as isize + lo[1], ih_n) else {
-                                continue;
-                            };
-                            let row = (d * ih_n + h) * iw_n;
-                            let out = &mut dst[phase * phase_len + (m0 * p1 + m1) * p2..][..p2];
-                            for (m2, o) in out.iter_mut().enumerate() {
-                                let Some(w) = inside((m2 * s[2] + c) as isize + lo[2], iw_n) else {
-                                    continue;
-                                };
-                                let low = to_bf16(lo_ch[row + w]) as u32;
-                                let high = hi_ch.map_or(0, |hc| to_bf16(hc[row + w]) as u32);
-                                *o = low | high << 16;
-                            }
-                        }
-                    }
-                }
-            });
         Self {
-            data,
-            pstride,
             dims,
             taps,
             lo,
             stride: s,
+        }
+    }
+
+    /// Positions of one phase.
+    pub(super) fn phase_len(&self) -> usize {
+        self.dims.iter().product()
+    }
+
+    /// Positions of all phases, one after the other.
+    pub(super) fn plane(&self) -> usize {
+        self.stride.iter().product::<usize>() * self.phase_len()
+    }
+
+    /// Calls `put(plane position, input position, len)` for every run of plane positions
+    /// that hold input values (the rest is padding, zero): plane positions `at .. at + len`
+    /// hold inputs `i, i + stride[2], ..` (flattened in `g.input`), the W stride apart.
+    pub(super) fn for_each_run(&self, g: &Geometry, mut put: impl FnMut(usize, usize, usize)) {
+        let (s, lo, [p0, p1, p2]) = (self.stride, self.lo, self.dims);
+        let [id_n, ih_n, iw_n] = g.input;
+        let inside = |v: isize, n: usize| (v >= 0 && (v as usize) < n).then_some(v as usize);
+        for phase in 0..s[0] * s[1] * s[2] {
+            let (a, b, c) = (phase / (s[1] * s[2]), phase / s[2] % s[1], phase % s[2]);
+            // W: m2 * s + off inside 0 .. iw_n for m2 in first .. end.
+            let (off, sw) = (c as isize + lo[2], s[2] as isize);
+            let first = if off >= 0 { 0 } else { (-off + sw - 1) / sw };
+            let end = ((iw_n as isize - off + sw - 1) / sw).clamp(0, p2 as isize);
+            if end <= first {
+                continue;
+            }
+            let (first, len) = (first as usize, (end - first) as usize);
+            let w0 = (first as isize * sw + off) as usize;
+            for m0 in 0..p0 {
+                let Some(d) = inside((m0 * s[0] + a) as isize + lo[0], id_n) else {
+                    continue;
+                };
+                for m1 in 0..p1 {
+                    let Some(h) = inside((m1 * s[1] + b) as isize + lo[1], ih_n) else {
+                        continue;
+                    };
+                    let at = phase * self.phase_len() + (m0 * p1 + m1) * p2 + first;
+                    put(at, (d * ih_n + h) * iw_n + w0, len);
+                }
+            }
         }
     }
 
@@ -167,6 +177,51 @@ impl PairGrid {
         let [_, p1, p2] = self.dims;
         let e: [usize; 3] = std::array::from_fn(|i| (o[i] - self.lo[i]) as usize);
         (e[0] * p1 + e[1]) * p2 + e[2]
+    }
+}
+
+/// One batch item's zero-padded input ([`Phases`]) in bf16 channel pairs:
+/// `data[pair * pstride + position]` holds channels `2 * pair` (low half) and `2 * pair + 1`
+/// (high half) at that plane position, zero past `ci`.
+struct PairGrid {
+    data: Vec<u32>,
+    /// Elements (pairs) between two pair planes: an odd number of 16-element cache lines.
+    pstride: usize,
+    /// The phases and taps of the plane.
+    layout: Phases,
+}
+
+impl PairGrid {
+    fn new(g: &Geometry, x: &[f32]) -> Self {
+        let layout = Phases::new(g);
+        let lines = layout.plane().div_ceil(16);
+        let pstride = 16 * (lines + 1 - lines % 2);
+        let pairs = g.ci.div_ceil(K_TILE) * (K_TILE / 2);
+        // A block may start up to a phase past the last output and read 32 positions on.
+        let reach = layout.taps.iter().max().copied().unwrap_or(0) + layout.phase_len() + POS_BLOCK;
+        let mut data = vec![0u32; pairs * pstride + reach];
+        let in_len = g.in_len();
+        data[..pairs * pstride]
+            .par_chunks_mut(pstride)
+            .enumerate()
+            .for_each(|(pair, dst)| {
+                let channel = |c: usize| (c < g.ci).then(|| &x[c * in_len..][..in_len]);
+                let (lo_ch, hi_ch) = (channel(2 * pair), channel(2 * pair + 1));
+                let Some(lo_ch) = lo_ch else { return };
+                let sw = g.stride[2];
+                layout.for_each_run(g, |at, i, len| {
+                    for (k, o) in dst[at..at + len].iter_mut().enumerate() {
+                        let low = to_bf16(lo_ch[i + k * sw]) as u32;
+                        let high = hi_ch.map_or(0, |hc| to_bf16(hc[i + k * sw]) as u32);
+                        *o = low | high << 16;
+                    }
+                });
+            });
+        Self {
+            data,
+            pstride,
+            layout,
+        }
     }
 }
 
@@ -220,9 +275,19 @@ pub(crate) fn conv3d_forward_amx(
     let item = |n: usize| PairGrid::new(g, &x[n * x_item..(n + 1) * x_item]);
     let run = |grid: &PairGrid, job: TileJob<'_>| {
         let wb = &packed[job.cb * taps * kbs * step_len..][..taps * kbs * step_len];
-        run_job(grid, &grid.taps, kbs, wb, job);
+        run_job(grid, &grid.layout.taps, kbs, wb, job);
     };
-    forward_tasks(g, x, w, CO_BLOCK, POS_BLOCK, |p| p.dims, item, run, epi)
+    forward_tasks(
+        g,
+        x,
+        w,
+        CO_BLOCK,
+        POS_BLOCK,
+        |p| p.layout.dims,
+        item,
+        run,
+        epi,
+    )
 }
 
 /// Whether [`conv_transpose3d_amx`] runs the transposed convolutions: bf16 precision where the
@@ -255,7 +320,7 @@ pub(crate) fn conv_transpose3d_amx(
         let grid = PairGrid::new(&grid_geometry, &x[n * x_item..(n + 1) * x_item]);
         let offsets: Vec<Vec<usize>> = phases
             .iter()
-            .map(|(taps, _)| taps.iter().map(|&(_, o)| grid.offset(o)).collect())
+            .map(|(taps, _)| taps.iter().map(|&(_, o)| grid.layout.offset(o)).collect())
             .collect();
         (grid, offsets)
     };
@@ -269,7 +334,7 @@ pub(crate) fn conv_transpose3d_amx(
         let wb = &packed[job.cb * len..(job.cb + 1) * len];
         run_job(grid, &offsets[job.phase], kbs, wb, job);
     };
-    transposed_tasks(t, CO_BLOCK, POS_BLOCK, |g| g.0.dims, item, run, epi)
+    transposed_tasks(t, CO_BLOCK, POS_BLOCK, |g| g.0.layout.dims, item, run, epi)
 }
 
 /// One [`TileJob`] on the tiles: the configuration loaded, then every 32-position block of
@@ -284,10 +349,10 @@ fn run_job(grid: &PairGrid, taps: &[usize], kbs: usize, wb: &[u16], job: TileJob
 
 /// This thread's tile configuration, loaded on creation, released on drop: 8 tiles of 16 rows
 /// x 64 bytes (palette 1).
-struct TileConfig;
+pub(super) struct TileConfig;
 
 impl TileConfig {
-    fn load() -> Self {
+    pub(super) fn load() -> Self {
         assert!(Isa::detect() >= Isa::Amx, "AMX tiles: not on this CPU");
         let mut cfg = [0u8; 64];
         cfg[0] = 1;

@@ -44,6 +44,7 @@ use burn::backend::{Dispatch, DispatchDevice};
 use burn::prelude::*;
 
 mod amx;
+mod amx_weight_grad;
 mod backend;
 mod backward;
 pub(crate) mod direct;
@@ -111,10 +112,13 @@ pub(crate) fn transpose_best(
     direct::conv_transpose3d_direct(t, x, w, epi)
 }
 
-/// The fastest weight-gradient kernel for `g`: the direct one on AVX2 and AVX-512 CPUs
+/// The fastest weight-gradient kernel for `g`: under bf16 the AMX one
+/// ([`amx_weight_grad::applies`]), else the direct one on AVX2 and AVX-512 CPUs
 /// ([`weight_grad::applies`]), im2col + GEMM otherwise.
 pub(crate) fn weight_grad_best(g: &Geometry, x: &[f32], dy: &[f32]) -> Vec<f32> {
-    if weight_grad::applies(g) {
+    if amx_weight_grad::applies(g) {
+        amx_weight_grad::conv3d_weight_grad_amx(g, x, dy)
+    } else if weight_grad::applies(g) {
         weight_grad::conv3d_weight_grad_direct(g, x, dy)
     } else {
         conv3d_weight_grad(g, x, dy)
@@ -462,6 +466,68 @@ mod tests {
         let got = amx::conv3d_forward_amx(&g, &xv, &wv, Some(&epi));
         assert_eq!(got, want);
         assert!(got.contains(&0.0) && got.iter().any(|&v| v > 1.0));
+    }
+
+    #[test]
+    fn amx_weight_gradient_equals_fp32_of_bf16_rounded_values() {
+        if Isa::detect() < Isa::Amx {
+            eprintln!("skipped: this CPU has no AMX (or no tile permission), the bf16 kernel never runs here");
+            return;
+        }
+        let plain = Device::flex();
+        // (input, kernel, stride, padding, dilation): PSMNet's 64 -> 32 and 32 -> 32 3-D
+        // layers, its hourglass 32 -> 64 stride 2 (odd and even sizes), a 2-D 32 -> 64 and its
+        // stride-2 3 -> 32 first layer; channels off the 32-blocks (3, 5, 33, 40 in; 2, 17, 48
+        // out), batch 2, a row wider than a chunk (W 600), 1x1x1, dilation 2, stride 3, and an
+        // output range shorter than one tile multiply.
+        for (xs, ws, stride, pad, dil) in [
+            ([2, 64, 3, 5, 9], [32, 64, 3, 3, 3], 1, 1, 1),
+            ([1, 32, 4, 6, 20], [32, 32, 3, 3, 3], 1, 1, 1),
+            ([1, 32, 6, 8, 20], [64, 32, 3, 3, 3], 2, 1, 1),
+            ([2, 32, 5, 7, 9], [64, 32, 3, 3, 3], 2, 1, 1),
+            ([1, 32, 1, 7, 37], [64, 32, 1, 3, 3], 1, 1, 1),
+            ([1, 3, 1, 9, 40], [32, 3, 1, 3, 3], 2, 1, 1),
+            ([1, 3, 3, 4, 5], [48, 3, 3, 3, 3], 1, 1, 1),
+            ([1, 40, 2, 3, 600], [2, 40, 1, 3, 3], 1, 1, 1),
+            ([2, 33, 3, 4, 5], [17, 33, 1, 1, 1], 1, 0, 1),
+            ([1, 8, 5, 8, 9], [32, 8, 3, 3, 3], 1, 2, 2),
+            ([1, 16, 7, 8, 11], [32, 16, 3, 3, 3], 3, 1, 2),
+            ([1, 5, 1, 2, 3], [32, 5, 1, 1, 1], 1, 0, 1),
+        ] {
+            let d = ws[2] == 1;
+            let pad = if d { [0, pad, pad] } else { [pad; 3] };
+            let dil = if d { [1, dil, dil] } else { [dil; 3] };
+            let stride = if d { [1, stride, stride] } else { [stride; 3] };
+            let options = ConvOptions::new(stride, pad, dil, 1);
+            let g = Geometry::of_conv(xs, ws, &options).unwrap();
+            let ys = [xs[0], ws[0], g.output[0], g.output[1], g.output[2]];
+            let x = Tensor::<5>::random(xs, Distribution::Uniform(-1.0, 1.0), &plain);
+            let dy = Tensor::<5>::random(ys, Distribution::Uniform(-1.0, 1.0), &plain);
+            let values = |t: &Tensor<5>| t.to_data().try_into_vec::<f32>().unwrap();
+            let (xv, dyv) = (values(&x), values(&dy));
+            let round = |v: &[f32]| -> Vec<f32> {
+                v.iter().map(|&q| amx::from_bf16(amx::to_bf16(q))).collect()
+            };
+            // What the tiles compute: fp32 sums of products of bf16-rounded values.
+            let want = conv3d_weight_grad(&g, &round(&xv), &round(&dyv));
+            let exact = conv3d_weight_grad(&g, &xv, &dyv);
+            let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+            assert!(scale > 0.1, "{xs:?} * {ws:?}: degenerate reference");
+            let got = amx_weight_grad::conv3d_weight_grad_amx(&g, &xv, &dyv);
+            assert_eq!(got.len(), want.len());
+            let max_diff =
+                |a: &[f32], b: &[f32]| a.iter().zip(b).fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+            let diff = max_diff(&got, &want);
+            assert!(
+                diff <= 2e-5 * scale,
+                "{xs:?} * {ws:?} stride {stride:?} pad {pad:?} dil {dil:?}: max diff {diff} of {scale}"
+            );
+            let rounding = max_diff(&got, &exact);
+            assert!(
+                rounding > 1e-4 * scale && rounding < 2e-2 * scale,
+                "{xs:?} * {ws:?}: bf16 rounding {rounding} of {scale}"
+            );
+        }
     }
 
     #[test]
