@@ -86,13 +86,23 @@ fn fused_inference(device: &Device) -> bool {
     crate::kernels::conv3d::fuses_inference(device)
 }
 
-/// `act(bn(y) [+ residual])` with burn's ops: the unfused path.
+/// `act(bn(y) [+ residual])` outside the fused inference kernels: in training on Flex the
+/// BatchNorm (and a ReLU right after it) in fused passes
+/// ([`crate::kernels::batch_norm::batch_norm_train`]), else burn's module and ops.
 fn bn_residual_act<const D: usize>(
     bn: &BatchNorm,
     y: Tensor<D>,
     residual: Option<Tensor<D>>,
     relu_out: bool,
 ) -> Tensor<D> {
+    let fuse_relu = relu_out && residual.is_none();
+    if let Some(y) = crate::kernels::batch_norm::batch_norm_train(bn, &y, fuse_relu) {
+        return match residual {
+            Some(r) if relu_out => relu(y + r),
+            Some(r) => y + r,
+            None => y,
+        };
+    }
     let y = bn.forward(y);
     let y = match residual {
         Some(r) => y + r,
