@@ -61,15 +61,111 @@ pub(crate) fn to_bf16(v: f32) -> u16 {
     (if nan { (b >> 16) | 0x40 } else { rounded }) as u16
 }
 
-/// `src` rounded into `dst` by [`to_bf16`], `step` elements apart in `src` (vectorised for a
-/// step of 1).
+/// `src` rounded into `dst` by [`to_bf16`], `step` elements apart in `src`. On AVX-512
+/// CPUs (every AMX one) a step of 1 takes 16 values an instruction ([`bf16_avx512`]).
 pub(super) fn round_run(dst: &mut [u16], src: &[f32], step: usize) {
-    if step == 1 {
-        dst.iter_mut().zip(src).for_each(|(o, &v)| *o = to_bf16(v));
-    } else {
-        dst.iter_mut()
-            .zip(src.iter().step_by(step))
-            .for_each(|(o, &v)| *o = to_bf16(v));
+    let len = dst.len();
+    assert!(len == 0 || (len - 1) * step < src.len(), "bf16 run bounds");
+    #[cfg(target_arch = "x86_64")]
+    if step == 1 && Isa::detect() >= Isa::Avx512 {
+        // SAFETY: the CPU has AVX-512F and BW (detected); `src` holds the `len` values read
+        // (asserted above).
+        unsafe { round_run_avx512(dst, src) };
+        return;
+    }
+    dst.iter_mut()
+        .zip(src.iter().step_by(step))
+        .for_each(|(o, &v)| *o = to_bf16(v));
+}
+
+/// `dst[k] = to_bf16(low[k * step]) | to_bf16(high[k * step]) << 16` (zero high halves
+/// without `high`): a run of [`PairGrid`] channel pairs. On AVX-512 CPUs a step of 1 takes
+/// 16 positions an instruction ([`bf16_avx512`]).
+pub(super) fn pair_run(dst: &mut [u32], low: &[f32], high: Option<&[f32]>, step: usize) {
+    let len = dst.len();
+    let inside = |v: &[f32]| len == 0 || (len - 1) * step < v.len();
+    assert!(
+        inside(low) && high.is_none_or(inside),
+        "bf16 pair run bounds"
+    );
+    #[cfg(target_arch = "x86_64")]
+    if step == 1 && Isa::detect() >= Isa::Avx512 {
+        // SAFETY: the CPU has AVX-512F and BW (detected); `low` and `high` hold the `len`
+        // values read (asserted above).
+        unsafe { pair_run_avx512(dst, low, high) };
+        return;
+    }
+    for (k, o) in dst.iter_mut().enumerate() {
+        let hi = high.map_or(0, |h| to_bf16(h[k * step]) as u32);
+        *o = to_bf16(low[k * step]) as u32 | hi << 16;
+    }
+}
+
+/// [`to_bf16`] of 16 lanes, each result in the low half of its 32-bit lane: the same integer
+/// rounding (add `0x7FFF` plus the kept mantissa's lowest bit, shift), NaNs made quiet.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw")]
+fn bf16_avx512(v: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512i {
+    use std::arch::x86_64::*;
+    let b = _mm512_castps_si512(v);
+    let high = _mm512_srli_epi32(b, 16);
+    let lsb = _mm512_and_si512(high, _mm512_set1_epi32(1));
+    let bias = _mm512_add_epi32(lsb, _mm512_set1_epi32(0x7FFF));
+    let rounded = _mm512_srli_epi32(_mm512_add_epi32(b, bias), 16);
+    let magnitude = _mm512_and_si512(b, _mm512_set1_epi32(0x7FFF_FFFF));
+    let nan = _mm512_cmpgt_epi32_mask(magnitude, _mm512_set1_epi32(0x7F80_0000));
+    let quiet = _mm512_or_si512(high, _mm512_set1_epi32(0x40));
+    _mm512_mask_blend_epi32(nan, rounded, quiet)
+}
+
+/// The AVX-512 body of [`round_run`] for a step of 1.
+///
+/// # Safety
+/// The CPU has AVX-512F and BW; `src` holds at least `dst.len()` values.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw")]
+unsafe fn round_run_avx512(dst: &mut [u16], src: &[f32]) {
+    use std::arch::x86_64::*;
+    let full = dst.len() / 16 * 16;
+    for k in (0..full).step_by(16) {
+        // SAFETY: lanes `k .. k + 16` of both slices exist (k + 16 <= full <= len).
+        unsafe {
+            let v = _mm512_loadu_ps(src.as_ptr().add(k));
+            let h = _mm512_cvtepi32_epi16(bf16_avx512(v));
+            _mm256_storeu_si256(dst.as_mut_ptr().add(k) as *mut __m256i, h);
+        }
+    }
+    for k in full..dst.len() {
+        dst[k] = to_bf16(src[k]);
+    }
+}
+
+/// The AVX-512 body of [`pair_run`] for a step of 1.
+///
+/// # Safety
+/// The CPU has AVX-512F and BW; `low` (and `high`) hold at least `dst.len()` values.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw")]
+unsafe fn pair_run_avx512(dst: &mut [u32], low: &[f32], high: Option<&[f32]>) {
+    use std::arch::x86_64::*;
+    let full = dst.len() / 16 * 16;
+    for k in (0..full).step_by(16) {
+        // SAFETY: lanes `k .. k + 16` of the slices exist (k + 16 <= full <= len).
+        unsafe {
+            let lo = bf16_avx512(_mm512_loadu_ps(low.as_ptr().add(k)));
+            let hi = match high {
+                Some(h) => _mm512_slli_epi32(bf16_avx512(_mm512_loadu_ps(h.as_ptr().add(k))), 16),
+                None => _mm512_setzero_si512(),
+            };
+            _mm512_storeu_si512(
+                dst.as_mut_ptr().add(k) as *mut __m512i,
+                _mm512_or_si512(lo, hi),
+            );
+        }
+    }
+    for k in full..dst.len() {
+        let hi = high.map_or(0, |h| to_bf16(h[k]) as u32);
+        dst[k] = to_bf16(low[k]) as u32 | hi << 16;
     }
 }
 
@@ -210,11 +306,8 @@ impl PairGrid {
                 let Some(lo_ch) = lo_ch else { return };
                 let sw = g.stride[2];
                 layout.for_each_run(g, |at, i, len| {
-                    for (k, o) in dst[at..at + len].iter_mut().enumerate() {
-                        let low = to_bf16(lo_ch[i + k * sw]) as u32;
-                        let high = hi_ch.map_or(0, |hc| to_bf16(hc[i + k * sw]) as u32);
-                        *o = low | high << 16;
-                    }
+                    let high = hi_ch.map(|hc| &hc[i..]);
+                    pair_run(&mut dst[at..at + len], &lo_ch[i..], high, sw);
                 });
             });
         Self {

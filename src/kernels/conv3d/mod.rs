@@ -592,6 +592,55 @@ mod tests {
         assert!(amx::from_bf16(amx::to_bf16(f32::NAN)).is_nan());
         assert_eq!(amx::from_bf16(amx::to_bf16(f32::INFINITY)), f32::INFINITY);
         assert_eq!(amx::from_bf16(amx::to_bf16(f32::MAX)), f32::INFINITY);
+        // The vector conversions (AVX-512 on this CPU if it has it, the scalar loop
+        // otherwise, and for strided runs) round every value as `to_bf16`: ties, NaNs,
+        // infinities, overflow, subnormals, signed zeros, and lengths off the 16 lanes.
+        let special = [
+            1.0 + 1.0 / 256.0,
+            1.0 + 3.0 / 256.0,
+            -2.5,
+            f32::NAN,
+            -f32::NAN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::MAX,
+            f32::MIN,
+            1e-40,
+            -1e-40,
+            0.0,
+            -0.0,
+        ];
+        let values: Vec<f32> = (0..83)
+            .map(|i| {
+                special
+                    .get(i % 20)
+                    .copied()
+                    .unwrap_or((i as f32 * 0.737).sin() * 1e3)
+            })
+            .collect();
+        let bits = |v: &[f32]| v.iter().map(|&x| amx::to_bf16(x)).collect::<Vec<u16>>();
+        for len in [0, 5, 16, 37, 83] {
+            for step in [1, 2] {
+                let n = if step == 1 { len } else { len / 2 };
+                let src: Vec<f32> = values[..len].iter().step_by(step).copied().collect();
+                let want = bits(&src[..n]);
+                let mut got = vec![0u16; n];
+                amx::round_run(&mut got, &values, step);
+                assert_eq!(got, want, "round_run len {n} step {step}");
+                let high: Vec<f32> = values.iter().rev().copied().collect();
+                let mut pairs = vec![0u32; n];
+                amx::pair_run(&mut pairs, &values, Some(&high), step);
+                let want_high = bits(&high.iter().step_by(step).copied().collect::<Vec<_>>()[..n]);
+                let expect: Vec<u32> = want
+                    .iter()
+                    .zip(&want_high)
+                    .map(|(&l, &h)| l as u32 | (h as u32) << 16)
+                    .collect();
+                assert_eq!(pairs, expect, "pair_run len {n} step {step}");
+                amx::pair_run(&mut pairs, &values, None, step);
+                assert_eq!(pairs, want.iter().map(|&l| l as u32).collect::<Vec<_>>());
+            }
+        }
     }
 
     #[test]
