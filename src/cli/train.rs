@@ -21,9 +21,10 @@ pub(crate) struct TrainArgs {
     /// Override the number of steps of the config.
     #[arg(long)]
     pub(crate) steps: Option<u64>,
-    // Mixed precision: with bf16, the convolutions' forward and input gradients run on AMX
-    // in bf16; weight gradients, loss, master weights and Adam's state stay fp32. Not
-    // recorded in the run folder: pass the same value with --resume.
+    // Mixed precision: with bf16, the convolutions' forward, input and weight gradients run
+    // on AMX with bf16 operands and fp32 sums; the weight gradients themselves, BatchNorm,
+    // loss, master weights and Adam's state stay fp32. Not recorded in the run folder: pass
+    // the same value with --resume.
     #[command(flatten)]
     pub(crate) precision: PrecisionArgs,
     /// Print one JSON object per log line on stdout instead of a progress bar.

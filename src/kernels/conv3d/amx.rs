@@ -1,6 +1,8 @@
 //! bf16 convolutions on AMX tiles ([`Precision::Bf16`]), forward: PSMNet's 3-D and 2-D
-//! convolutions, stride 1 and strided (every one but the single-channel classifiers and the
-//! transposed up-sampling).
+//! convolutions, stride 1, strided and transposed (every one but the single-channel
+//! classifiers); with training, the input gradients too (they are such convolutions). The
+//! stride-phase layout ([`Phases`]) and the bf16 conversions are shared with the weight
+//! gradient ([`super::amx_weight_grad`]).
 //!
 //! Why: an AMX tile multiply (`tdpbf16ps`) does 16 x 16 x 32 multiply-adds in one instruction,
 //! 16 times the work of an AVX-512 FMA per cycle; PyTorch's bf16 autocast runs PSMNet on them
@@ -46,9 +48,13 @@ const POS_BLOCK: usize = 32;
 
 /// Whether [`conv3d_forward_amx`] runs `g`: bf16 precision ([`Precision::current`]) where the
 /// kernels' set reaches AMX, more than one output channel (the classifiers keep the
-/// single-channel stencil).
+/// single-channel stencil) and more than 3 input channels. Decision: with one input channel
+/// (the classifiers' input gradient) 31 of a tile's 32 channel rows are zeros and the fp32
+/// direct kernel measured 3x faster (0.006-0.008 s against 0.021-0.024 s, `bench --no-forward
+/// --conv-ops --precision bf16`, session 14); with 3 (the feature stage's first convolution)
+/// both gave the same eval time (0.74 / 0.73 s), so it stays fp32.
 pub(crate) fn applies(g: &Geometry) -> bool {
-    g.co > 1 && Precision::current() == Precision::Bf16 && Isa::current() >= Isa::Amx
+    g.co > 1 && g.ci > 3 && Precision::current() == Precision::Bf16 && Isa::current() >= Isa::Amx
 }
 
 /// `v` rounded to the nearest bf16, ties to even (NaN stays NaN).
