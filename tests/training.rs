@@ -704,3 +704,55 @@ fn a_full_disk_during_a_checkpoint_write_is_an_error_and_the_previous_checkpoint
     let t = Trainer::new(cfg, &out, true).unwrap();
     assert_eq!(t.step, 2);
 }
+
+/// Each checkpoint records the run's precision, and `--resume` without `--precision`
+/// continues in it; a bf16 run resumed where bf16 cannot run is refused with the way out.
+#[test]
+fn checkpoints_record_the_precision_and_resume_continues_in_it() {
+    let (dir, config, _) = tiny_on_disk(3);
+    let out = dir.path().join("run");
+    let run = |steps: &str, extra: &[&str], isa: Option<&str>| {
+        let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_guided-stereo"));
+        c.args(["train", "--config", config.to_str().unwrap()])
+            .args(["--out", out.to_str().unwrap(), "--json", "--steps", steps])
+            .args(extra);
+        if let Some(isa) = isa {
+            c.env(guided_stereo::ISA_VAR, isa);
+        }
+        let o = c.output().unwrap();
+        (
+            o.status.success(),
+            String::from_utf8_lossy(&o.stderr).to_string(),
+        )
+    };
+    let state = |step: u64| -> serde_json::Value {
+        let p = out.join(format!("checkpoints/step_{step:08}/state.json"));
+        serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+    };
+    let (ok, e) = run("1", &["--precision", "fp32"], None);
+    assert!(ok, "{e}");
+    assert_eq!(state(1)["precision"], "fp32");
+    // As if step 1 had been trained on an AMX machine: resuming it where the kernels stop
+    // at AVX2 names the run, its precision and the way to go on.
+    let path = out.join("checkpoints/step_00000001/state.json");
+    let mut s = state(1);
+    s["precision"] = "bf16".into();
+    std::fs::write(&path, serde_json::to_string(&s).unwrap()).unwrap();
+    let (ok, e) = run("2", &["--resume"], Some("avx2"));
+    assert!(
+        !ok && e.contains(out.to_str().unwrap())
+            && e.contains("trained in bf16")
+            && e.contains("--precision fp32"),
+        "{e}"
+    );
+    if guided_stereo::Isa::detect() >= guided_stereo::Isa::Amx {
+        // Here it continues in bf16 and says so.
+        let (ok, e) = run("2", &["--resume"], None);
+        assert!(ok && e.contains("precision: bf16 (recorded"), "{e}");
+        assert_eq!(state(2)["precision"], "bf16");
+    }
+    // An explicit --precision wins over the record.
+    let (ok, e) = run("3", &["--resume", "--precision", "fp32"], Some("avx2"));
+    assert!(ok, "{e}");
+    assert_eq!(state(3)["precision"], "fp32");
+}

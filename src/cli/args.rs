@@ -48,18 +48,20 @@ pub(crate) struct ModelArgs {
 #[derive(Args, Clone)]
 pub(crate) struct PrecisionArgs {
     /// Convolution arithmetic: fp32 (the default: the same results on every CPU, parity with
-    /// the official code), bf16 (CPUs with AMX only: inputs and weights rounded to bf16, sums
-    /// in fp32; README "Precision"), or auto (bf16 where the CPU has AMX, else fp32).
-    #[arg(long, default_value = "fp32", value_parser = ["fp32", "bf16", "auto"])]
-    pub(crate) precision: String,
+    /// the official code; `train --resume`: the precision the run recorded), bf16 (CPUs with
+    /// AMX only: inputs and weights rounded to bf16, sums in fp32; README "Precision"), or
+    /// auto (bf16 where the CPU has AMX, else fp32).
+    #[arg(long, value_parser = ["fp32", "bf16", "auto"])]
+    pub(crate) precision: Option<String>,
 }
 
 impl PrecisionArgs {
-    /// Sets the process's precision ([`Precision::set`]); `auto` says on stderr what it picked.
+    /// Sets the process's precision ([`Precision::set`]), fp32 unless `--precision` says
+    /// otherwise; `auto` says on stderr what it picked.
     pub(crate) fn apply(&self) -> Result<Precision> {
-        let p: Precision = self.precision.parse()?;
+        let p: Precision = self.precision.as_deref().unwrap_or("fp32").parse()?;
         p.set()?;
-        if self.precision == "auto" {
+        if self.precision.as_deref() == Some("auto") {
             eprintln!(
                 "precision: {p} (auto: the kernels run {}{})",
                 Isa::current().name(),
@@ -67,6 +69,11 @@ impl PrecisionArgs {
             );
         }
         Ok(p)
+    }
+
+    /// Whether `--precision` was given.
+    pub(crate) fn given(&self) -> bool {
+        self.precision.is_some()
     }
 }
 

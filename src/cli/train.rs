@@ -23,8 +23,8 @@ pub(crate) struct TrainArgs {
     pub(crate) steps: Option<u64>,
     // Mixed precision: with bf16, the convolutions' forward, input and weight gradients run
     // on AMX with bf16 operands and fp32 sums; the weight gradients themselves, BatchNorm,
-    // loss, master weights and Adam's state stay fp32. Not recorded in the run folder: pass
-    // the same value with --resume.
+    // loss, master weights and Adam's state stay fp32. Each checkpoint records it
+    // (`state.json`); `--resume` without `--precision` continues in it.
     #[command(flatten)]
     pub(crate) precision: PrecisionArgs,
     /// Print one JSON object per log line on stdout instead of a progress bar.
@@ -42,6 +42,16 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
     }
     let out = a.out.clone().unwrap_or_else(|| cfg.default_out());
     let mut trainer = crate::train::Trainer::new(cfg, &out, a.resume)?;
+    // Resumed without --precision: the run's own (no convolution has run yet).
+    if let (false, Some(p)) = (a.precision.given(), trainer.recorded_precision()) {
+        p.set().with_context(|| {
+            format!(
+                "{}: the run trained in {p}; pass --precision fp32 to continue it in fp32",
+                out.display()
+            )
+        })?;
+        eprintln!("precision: {p} (recorded in the run's checkpoint)");
+    }
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = stop.clone();

@@ -35,6 +35,7 @@ use crate::inference::{image_tensor, raw_tensor};
 use crate::io::atomic::write_atomic;
 use crate::io::disparity::Disparity;
 use crate::io::image::Padding;
+use crate::kernels::cpu::Precision;
 use crate::net::psmnet::GuidedPsmNet;
 use crate::net::weights;
 use crate::rng::unit;
@@ -89,6 +90,10 @@ pub struct CheckpointState {
     pub best_epe: Option<f64>,
     /// The run's config.
     pub config: TrainConfig,
+    /// The convolution precision the run trained with (`fp32`, `bf16`), so that `--resume`
+    /// continues in it; absent in checkpoints of earlier versions (they trained in fp32).
+    #[serde(default)]
+    pub precision: Option<String>,
 }
 
 /// A training run in progress.
@@ -110,6 +115,7 @@ pub struct Trainer {
     val: Dataset,
     val_idx: Vec<usize>,
     gcfg: GuidanceConfig,
+    recorded_precision: Option<Precision>,
 }
 
 fn err(path: &Path, e: impl std::fmt::Display) -> Error {
@@ -259,7 +265,7 @@ impl Trainer {
             .with_beta_1(cfg.optim.beta1)
             .with_beta_2(cfg.optim.beta2);
         let mut optim = adam.init();
-        let (mut step, mut best_epe) = (0, None);
+        let (mut step, mut best_epe, mut recorded_precision) = (0, None, None);
         let latest = out.join("checkpoints/latest");
         // Temporary folders of checkpoint writes that a killed process left behind are
         // incomplete by construction (a checkpoint exists only once renamed): removed.
@@ -294,6 +300,13 @@ impl Trainer {
                 .map_err(|e| err(&dir.join("optim.bpk"), format!("{e:?}")))?;
             step = state.step;
             best_epe = state.best_epe;
+            recorded_precision =
+                match state.precision.as_deref() {
+                    None => None,
+                    Some(p) => Some(p.parse::<Precision>().map_err(|e| {
+                        err(&dir.join("state.json"), format!("precision '{p}': {e}"))
+                    })?),
+                };
             truncate_metrics(&out.join("metrics.jsonl"), step)?;
         } else if resume {
             return Err(Error::bad_file(
@@ -324,7 +337,14 @@ impl Trainer {
             val,
             val_idx,
             gcfg,
+            recorded_precision,
         })
+    }
+
+    /// The precision the resumed checkpoint recorded (`None` for a new run or a checkpoint
+    /// of an earlier version).
+    pub fn recorded_precision(&self) -> Option<Precision> {
+        self.recorded_precision
     }
 
     /// Loads, crops and augments one sample for `(step, micro, slot)` and draws its hints.
@@ -639,6 +659,7 @@ impl Trainer {
             step: self.step,
             best_epe: self.best_epe,
             config: self.cfg.clone(),
+            precision: Some(Precision::current().name().to_string()),
         };
         let json = serde_json::to_string_pretty(&state)
             .map_err(|e| Error::invalid("state", e.to_string()))?;
