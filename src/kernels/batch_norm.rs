@@ -357,9 +357,10 @@ fn normalize(x: &[f32], n: usize, c: usize, len: usize, maps: &[[f32; 3]], relu:
         .enumerate()
         .for_each(|(row, (dst, src))| {
             let [a, b, _] = maps[row % c];
-            let floor = if relu { 0.0 } else { f32::NEG_INFINITY };
+            // Not `max`: it would turn a NaN (a diverged run) into 0, hiding the divergence.
             for (o, &v) in dst.iter_mut().zip(src) {
-                *o = (v * a + b).max(floor);
+                let y = v * a + b;
+                *o = if relu && y < 0.0 { 0.0 } else { y };
             }
         });
     out
@@ -382,9 +383,9 @@ fn normalize_backward(
         "BatchNorm backward: sizes"
     );
     let count = (n * len).max(1) as f64;
-    let floor = if relu { 0.0 } else { f32::NEG_INFINITY };
-    // The output gradient through the ReLU: zero where `a x + b <= 0`.
-    let masked = move |[a, b, _]: [f32; 3], x: f32, g: f32| if x * a + b > floor { g } else { 0.0 };
+    // The output gradient through the ReLU: zero where `a x + b <= 0` (as the forward).
+    let masked =
+        move |[a, b, _]: [f32; 3], x: f32, g: f32| if relu && x * a + b <= 0.0 { 0.0 } else { g };
     let sums: Vec<(f64, f64)> = (0..c)
         .into_par_iter()
         .map(|ch| {
@@ -520,6 +521,16 @@ mod tests {
         // not a multiple of the 8 lanes.
         check([2, 3, 4, 5, 7]);
         check([1, 5, 9, 13]);
+        // A NaN (a diverged run) stays NaN through the fused ReLU: `max` would hide it.
+        let device = Device::flex().autodiff();
+        let mut v = vec![0.5f32; 2 * 3 * 4];
+        v[5] = f32::NAN;
+        let x = Tensor::<4>::from_data(TensorData::new(v, [1, 2, 3, 4]), &device);
+        let bn = BatchNormConfig::new(2).init(&device);
+        let y = batch_norm_train(&bn, &x, true).unwrap();
+        let y = y.to_data().try_into_vec::<f32>().unwrap();
+        assert!(y[..12].iter().all(|v| v.is_nan()), "{y:?}");
+        assert!(y[12..].iter().all(|v| v.is_finite()), "{y:?}");
         // Not Flex autodiff: not routed here.
         let plain = Tensor::<4>::zeros([1, 2, 3, 3], &Device::flex());
         let bn = BatchNormConfig::new(2).init(&Device::flex());
