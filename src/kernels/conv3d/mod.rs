@@ -378,6 +378,45 @@ mod tests {
         }
     }
 
+    /// The geometry of a bf16 test case: kernels of depth 1 are 2-D (padding, dilation and
+    /// stride in H and W only), the others 3-D.
+    fn bf16_case(
+        xs: [usize; 5],
+        ws: [usize; 5],
+        stride: usize,
+        pad: usize,
+        dil: usize,
+    ) -> Geometry {
+        let d = ws[2] == 1;
+        let pad = if d { [0, pad, pad] } else { [pad; 3] };
+        let dil = if d { [1, dil, dil] } else { [dil; 3] };
+        let stride = if d { [1, stride, stride] } else { [stride; 3] };
+        Geometry::of_conv(xs, ws, &ConvOptions::new(stride, pad, dil, 1)).unwrap()
+    }
+
+    /// `v` rounded to bf16 and back.
+    fn bf16_rounded(v: &[f32]) -> Vec<f32> {
+        v.iter().map(|&q| amx::from_bf16(amx::to_bf16(q))).collect()
+    }
+
+    /// An AMX result `got` equals `want`, the fp32 sums of products of bf16-rounded values
+    /// (what the tiles compute), to 2e-5 of its scale, and is bf16, not fp32: it differs from
+    /// `exact` (the unrounded sums) by a bf16 amount.
+    fn assert_bf16_sums(label: &str, got: &[f32], want: &[f32], exact: &[f32]) {
+        let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+        assert!(scale > 0.1, "{label}: degenerate reference");
+        assert_eq!(got.len(), want.len(), "{label}");
+        let max_diff =
+            |a: &[f32], b: &[f32]| a.iter().zip(b).fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+        let diff = max_diff(got, want);
+        assert!(diff <= 2e-5 * scale, "{label}: max diff {diff} of {scale}");
+        let rounding = max_diff(got, exact);
+        assert!(
+            rounding > 1e-4 * scale && rounding < 2e-2 * scale,
+            "{label}: bf16 rounding {rounding} of {scale}"
+        );
+    }
+
     #[test]
     fn amx_kernel_equals_fp32_of_bf16_rounded_values() {
         if Isa::detect() < Isa::Amx {
@@ -406,38 +445,17 @@ mod tests {
             ([1, 32, 1, 8, 10], [64, 32, 1, 1, 1], 2, 0, 1),
             ([1, 16, 7, 8, 11], [32, 16, 3, 3, 3], 3, 1, 2),
         ] {
+            let g = bf16_case(xs, ws, stride, pad, dil);
             let x = Tensor::<5>::random(xs, Distribution::Uniform(-1.0, 1.0), &plain);
             let w = Tensor::<5>::random(ws, Distribution::Uniform(-1.0, 1.0), &plain);
-            let d = ws[2] == 1;
-            let pad = if d { [0, pad, pad] } else { [pad; 3] };
-            let dil = if d { [1, dil, dil] } else { [dil; 3] };
-            let stride = if d { [1, stride, stride] } else { [stride; 3] };
-            let options = ConvOptions::new(stride, pad, dil, 1);
-            let g = Geometry::of_conv(xs, ws, &options).unwrap();
             let values = |t: &Tensor<5>| t.to_data().try_into_vec::<f32>().unwrap();
             let (xv, wv) = (values(&x), values(&w));
-            let round = |v: &[f32]| -> Vec<f32> {
-                v.iter().map(|&q| amx::from_bf16(amx::to_bf16(q))).collect()
-            };
-            // What the tiles compute: fp32 sums of products of bf16-rounded values.
-            let want = conv3d_forward(&g, &round(&xv), &round(&wv));
-            let exact = conv3d_forward(&g, &xv, &wv);
-            let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
-            assert!(scale > 0.1, "{xs:?} * {ws:?}: degenerate reference");
-            let got = amx::conv3d_forward_amx(&g, &xv, &wv, None);
-            assert_eq!(got.len(), want.len());
-            let max_diff =
-                |a: &[f32], b: &[f32]| a.iter().zip(b).fold(0f32, |m, (p, q)| m.max((p - q).abs()));
-            let diff = max_diff(&got, &want);
-            assert!(
-                diff <= 2e-5 * scale,
-                "{xs:?} * {ws:?} stride {stride:?} pad {pad:?} dil {dil:?}: max diff {diff} of {scale}"
-            );
-            // And it is bf16, not fp32: the rounding shows against the unrounded sums.
-            let rounding = max_diff(&got, &exact);
-            assert!(
-                rounding > 1e-4 * scale && rounding < 2e-2 * scale,
-                "{xs:?} * {ws:?}: bf16 rounding {rounding} of {scale}"
+            let label = format!("{xs:?} * {ws:?} stride {stride} pad {pad} dil {dil}");
+            assert_bf16_sums(
+                &label,
+                &amx::conv3d_forward_amx(&g, &xv, &wv, None),
+                &conv3d_forward(&g, &bf16_rounded(&xv), &bf16_rounded(&wv)),
+                &conv3d_forward(&g, &xv, &wv),
             );
         }
         // The epilogue is applied as the output is written, as in the direct kernel.
@@ -494,38 +512,18 @@ mod tests {
             ([1, 16, 7, 8, 11], [32, 16, 3, 3, 3], 3, 1, 2),
             ([1, 5, 1, 2, 3], [32, 5, 1, 1, 1], 1, 0, 1),
         ] {
-            let d = ws[2] == 1;
-            let pad = if d { [0, pad, pad] } else { [pad; 3] };
-            let dil = if d { [1, dil, dil] } else { [dil; 3] };
-            let stride = if d { [1, stride, stride] } else { [stride; 3] };
-            let options = ConvOptions::new(stride, pad, dil, 1);
-            let g = Geometry::of_conv(xs, ws, &options).unwrap();
+            let g = bf16_case(xs, ws, stride, pad, dil);
             let ys = [xs[0], ws[0], g.output[0], g.output[1], g.output[2]];
             let x = Tensor::<5>::random(xs, Distribution::Uniform(-1.0, 1.0), &plain);
             let dy = Tensor::<5>::random(ys, Distribution::Uniform(-1.0, 1.0), &plain);
             let values = |t: &Tensor<5>| t.to_data().try_into_vec::<f32>().unwrap();
             let (xv, dyv) = (values(&x), values(&dy));
-            let round = |v: &[f32]| -> Vec<f32> {
-                v.iter().map(|&q| amx::from_bf16(amx::to_bf16(q))).collect()
-            };
-            // What the tiles compute: fp32 sums of products of bf16-rounded values.
-            let want = conv3d_weight_grad(&g, &round(&xv), &round(&dyv));
-            let exact = conv3d_weight_grad(&g, &xv, &dyv);
-            let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
-            assert!(scale > 0.1, "{xs:?} * {ws:?}: degenerate reference");
-            let got = amx_weight_grad::conv3d_weight_grad_amx(&g, &xv, &dyv);
-            assert_eq!(got.len(), want.len());
-            let max_diff =
-                |a: &[f32], b: &[f32]| a.iter().zip(b).fold(0f32, |m, (p, q)| m.max((p - q).abs()));
-            let diff = max_diff(&got, &want);
-            assert!(
-                diff <= 2e-5 * scale,
-                "{xs:?} * {ws:?} stride {stride:?} pad {pad:?} dil {dil:?}: max diff {diff} of {scale}"
-            );
-            let rounding = max_diff(&got, &exact);
-            assert!(
-                rounding > 1e-4 * scale && rounding < 2e-2 * scale,
-                "{xs:?} * {ws:?}: bf16 rounding {rounding} of {scale}"
+            let label = format!("dW {xs:?} * {ws:?} stride {stride} pad {pad} dil {dil}");
+            assert_bf16_sums(
+                &label,
+                &amx_weight_grad::conv3d_weight_grad_amx(&g, &xv, &dyv),
+                &conv3d_weight_grad(&g, &bf16_rounded(&xv), &bf16_rounded(&dyv)),
+                &conv3d_weight_grad(&g, &xv, &dyv),
             );
         }
     }
@@ -551,32 +549,13 @@ mod tests {
             let x = Tensor::<5>::random(xs, Distribution::Uniform(-1.0, 1.0), &plain);
             let w = Tensor::<5>::random(ws, Distribution::Uniform(-1.0, 1.0), &plain);
             let values = |t: &Tensor<5>| t.to_data().try_into_vec::<f32>().unwrap();
-            let round = |v: Vec<f32>| -> Vec<f32> {
-                v.iter().map(|&q| amx::from_bf16(amx::to_bf16(q))).collect()
-            };
             let (xv, wv) = (values(&x), values(&w));
-            let want = direct::conv_transpose3d_direct_with(
-                Isa::Avx2,
-                &t,
-                &round(xv.clone()),
-                &round(wv.clone()),
-                None,
-            );
-            let exact = direct::conv_transpose3d_direct_with(Isa::Avx2, &t, &xv, &wv, None);
-            let got = amx::conv_transpose3d_amx(&t, &xv, &wv, None);
-            assert_eq!(got.len(), want.len());
-            let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
-            let max_diff =
-                |a: &[f32], b: &[f32]| a.iter().zip(b).fold(0f32, |m, (p, q)| m.max((p - q).abs()));
-            let diff = max_diff(&got, &want);
-            assert!(
-                diff <= 2e-5 * scale,
-                "{xs:?} * {ws:?}: max diff {diff} of {scale}"
-            );
-            let rounding = max_diff(&got, &exact);
-            assert!(
-                rounding > 1e-4 * scale && rounding < 2e-2 * scale,
-                "{xs:?} * {ws:?}: bf16 rounding {rounding} of {scale}"
+            let (rx, rw) = (bf16_rounded(&xv), bf16_rounded(&wv));
+            assert_bf16_sums(
+                &format!("transposed {xs:?} * {ws:?}"),
+                &amx::conv_transpose3d_amx(&t, &xv, &wv, None),
+                &direct::conv_transpose3d_direct_with(Isa::Avx2, &t, &rx, &rw, None),
+                &direct::conv_transpose3d_direct_with(Isa::Avx2, &t, &xv, &wv, None),
             );
         }
     }
