@@ -3,8 +3,8 @@
 //!
 //! Why: burn's `batch_norm_train` is composed of tensor ops (a mean, a centred square and
 //! its mean, then normalise, scale and shift, each a pass over the volume and most a new
-//! one), and so is its backward (about a dozen passes). PSMNet has 38 BatchNorms on 3-D
-//! volumes of up to 32 x 48 x 64 x 128 values; with the convolutions on the AMX tiles they
+//! one), and so is its backward (about a dozen passes). Most of PSMNet's BatchNorms sit
+//! on 3-D volumes of 32 x 48 x 64 x 128 values at 256x512; with the convolutions on the AMX tiles they
 //! were the largest remaining part of a bf16 training step (`perf` of `bench --train
 //! --precision bf16`, session 14: BatchNorm forward and backward ~18 % of the samples).
 //!
