@@ -284,22 +284,27 @@ impl<B: Backend + BatchNormOps, C: CheckpointStrategy> BatchNormOps for Autodiff
     }
 }
 
-/// Sum of `v` in f64, 8 lanes (vectorised).
-fn sum_f64(v: &[f32], mut f: impl FnMut(usize, f32) -> f64) -> f64 {
-    let mut acc = [0f64; 8];
-    let chunks = v.chunks_exact(8);
-    let rest = chunks.remainder();
-    for (k, chunk) in chunks.enumerate() {
-        for (i, (a, &x)) in acc.iter_mut().zip(chunk).enumerate() {
-            *a += f(8 * k + i, x);
+/// The `K` sums over `k` of `f(x[k], y[k])` in f64, 8 lanes each (vectorised): one read of
+/// both slices for all `K` sums.
+fn sums_f64<const K: usize>(x: &[f32], y: &[f32], f: impl Fn(f32, f32) -> [f64; K]) -> [f64; K] {
+    assert_eq!(x.len(), y.len(), "BatchNorm sums: lengths");
+    let mut acc = [[0f64; 8]; K];
+    let (xs, ys) = (x.chunks_exact(8), y.chunks_exact(8));
+    let (xr, yr) = (xs.remainder(), ys.remainder());
+    for (cx, cy) in xs.zip(ys) {
+        for i in 0..8 {
+            for (a, v) in acc.iter_mut().zip(f(cx[i], cy[i])) {
+                a[i] += v;
+            }
         }
     }
-    let tail: f64 = rest
-        .iter()
-        .enumerate()
-        .map(|(i, &x)| f(v.len() - rest.len() + i, x))
-        .sum();
-    acc.iter().sum::<f64>() + tail
+    let mut out = acc.map(|a| a.iter().sum::<f64>());
+    for (&u, &v) in xr.iter().zip(yr) {
+        for (o, t) in out.iter_mut().zip(f(u, v)) {
+            *o += t;
+        }
+    }
+    out
 }
 
 /// Per-channel mean and biased variance of `x` (`[n][c][len]`), as `[means.., variances..]`:
@@ -311,14 +316,12 @@ pub(crate) fn channel_stats(x: &[f32], n: usize, c: usize, len: usize) -> Vec<f3
     let per: Vec<(f32, f32)> = (0..c)
         .into_par_iter()
         .map(|ch| {
-            let mean = rows(ch).map(|r| sum_f64(r, |_, v| v as f64)).sum::<f64>() / count;
+            let mean = rows(ch)
+                .map(|r| sums_f64(r, r, |v, _| [v as f64])[0])
+                .sum::<f64>()
+                / count;
             let var = rows(ch)
-                .map(|r| {
-                    sum_f64(r, |_, v| {
-                        let d = v as f64 - mean;
-                        d * d
-                    })
-                })
+                .map(|r| sums_f64(r, r, |v, _| [(v as f64 - mean).powi(2)])[0])
                 .sum::<f64>()
                 / count;
             (mean as f32, var as f32)
@@ -393,9 +396,13 @@ fn normalize_backward(
             let (mut sg, mut sgx) = (0f64, 0f64);
             for i in 0..n {
                 let at = (i * c + ch) * len;
-                let (xr, gr) = (&x[at..at + len], &dy[at..at + len]);
-                sg += sum_f64(gr, |k, g| masked(map, xr[k], g) as f64);
-                sgx += sum_f64(gr, |k, g| (masked(map, xr[k], g) * (xr[k] - mean)) as f64);
+                // Both sums in one read of the row.
+                let [g, gx] = sums_f64(&x[at..at + len], &dy[at..at + len], |xv, g| {
+                    let g = masked(map, xv, g);
+                    [g as f64, (g * (xv - mean)) as f64]
+                });
+                sg += g;
+                sgx += gx;
             }
             (sg, sgx)
         })

@@ -83,8 +83,9 @@ pub(crate) fn conv3d_weight_grad_amx(g: &Geometry, x: &[f32], dy: &[f32]) -> Vec
     let shares = rayon::current_num_threads().max(1).min(blocks);
     let mut partials = vec![vec![0.0f32; size]; shares];
     let x_item = g.ci * g.in_len();
+    let index = output_index(g, &layout, blocks);
     for n in 0..g.n {
-        let dyb = output_gradient_pairs(g, &dy[n * g.co * p..][..g.co * p], &layout, blocks);
+        let dyb = output_gradient_pairs(g, &dy[n * g.co * p..][..g.co * p], &index);
         let xa = input_rows(g, &x[n * x_item..][..x_item], &layout, row);
         partials
             .par_iter_mut()
@@ -129,15 +130,11 @@ pub(crate) fn conv3d_weight_grad_amx(g: &Geometry, x: &[f32], dy: &[f32]) -> Vec
     out
 }
 
-/// One batch item's output gradient `[co][output]` as second operands in bf16,
-/// `[co / 16][block][16 pairs][16 channels][2]`: pair `k` of block `b` holds output positions
-/// `32 b + 2 k` and `+ 1` (flattened in the phase extents, zero where no output is), zero
-/// past `co` (padded to a multiple of 32). Written a tile at a time (1 KiB, in L1).
-fn output_gradient_pairs(g: &Geometry, dy: &[f32], layout: &Phases, blocks: usize) -> Vec<u16> {
+/// The output index of each of the `blocks * 32` flattened positions (in the phase extents
+/// of `layout`), `u32::MAX` where no output is: the same for every batch item.
+fn output_index(g: &Geometry, layout: &Phases, blocks: usize) -> Vec<u32> {
     let [od_n, oh_n, ow_n] = g.output;
     let [_, p1, p2] = layout.dims;
-    let p = g.out_len();
-    // Output index of each flattened position, `u32::MAX` where none is.
     let mut index = vec![u32::MAX; blocks * POS];
     for od in 0..od_n {
         for oh in 0..oh_n {
@@ -148,6 +145,15 @@ fn output_gradient_pairs(g: &Geometry, dy: &[f32], layout: &Phases, blocks: usiz
             }
         }
     }
+    index
+}
+
+/// One batch item's output gradient `[co][output]` as second operands in bf16,
+/// `[co / 16][block][16 pairs][16 channels][2]`: pair `k` of block `b` holds flattened
+/// positions `32 b + 2 k` and `+ 1` (outputs by [`output_index`], zero where no output is),
+/// zero past `co` (padded to a multiple of 32). Written a tile at a time (1 KiB, in L1).
+fn output_gradient_pairs(g: &Geometry, dy: &[f32], index: &[u32]) -> Vec<u16> {
+    let (p, blocks) = (g.out_len(), index.len() / POS);
     let halves = g.co.div_ceil(BLOCK) * 2;
     let mut out = vec![0u16; halves * blocks * TILE];
     out.par_chunks_mut(blocks * TILE)

@@ -18,8 +18,9 @@
 //!   output channels x 6 positions ([`strided`]), elsewhere with blocked im2col + GEMM
 //!   written straight into the output;
 //! - with bf16 precision ([`crate::kernels::cpu::Precision::Bf16`]) on AMX CPUs, the forward
-//!   of every convolution but the single-channel classifiers, stride 1, strided and
-//!   transposed, on AMX tiles ([`amx`]);
+//!   (and so the input gradient) of every convolution with more than one output and more
+//!   than 3 input channels, stride 1, strided and transposed, on AMX tiles ([`amx`]), and
+//!   the weight gradients of those with more than one output channel ([`amx_weight_grad`]);
 //! - at inference, the BatchNorm folded into a per-channel scale and shift and applied, with
 //!   the residual add and the ReLU, as the output is written ([`conv3d_affine`], [`Epilogue`]):
 //!   burn's BatchNorm, add and ReLU each made a pass over the volume;
