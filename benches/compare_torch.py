@@ -14,7 +14,9 @@ Usage (from the repository root, after `cargo build --release`):
 
 --bf16: rows against PyTorch's bf16 autocast, its fastest CPU setting; by default only on CPUs
 with AMX or AVX512-BF16, elsewhere skipped with the reason. Ours runs `--precision bf16` in
-those rows where the CPU has AMX (our bf16 kernels are AMX ones), fp32 otherwise.
+those rows (AMX kernels, or AVX512-BF16 ones on CPUs without AMX). On CPUs with both, one more
+row forces the AVX512-BF16 path on both sides (GUIDED_STEREO_ISA=avx512bf16 against
+ONEDNN_MAX_CPU_ISA=AVX512_CORE_BF16, eval 256x512): what a CPU without AMX would run.
 
 --avx2-binary: an AVX2-only build of ours, made by removing "x86-v4" from burn's features in a
 copy of Cargo.toml (`CARGO_TARGET_DIR=/tmp/tv3 cargo build --release`).
@@ -128,7 +130,7 @@ def main():
                     "ONEDNN_MAX_CPU_ISA=AVX2 (eval 256x512)")
     ap.add_argument("--bf16", choices=["auto", "on", "off"], default="auto",
                     help="rows against PyTorch's bf16 autocast (its fastest CPU setting; ours runs "
-                    "bf16 in them on AMX CPUs): auto = only on CPUs with AMX or AVX512-BF16 (elsewhere "
+                    "bf16 in them): auto = only on CPUs with AMX or AVX512-BF16 (elsewhere "
                     "oneDNN has no bf16 kernels: one forward took over 600 s on an AVX2-only Zen 2)")
     a = ap.parse_args()
     rounds = 2 if a.quick else a.rounds
@@ -167,7 +169,7 @@ def main():
     skipped = []
     if run_bf16:
         bf16_evals = evals if not a.quick else [("256x512", 192)]
-        ours_precision = "bf16" if "amx_bf16" in flags else "fp32"
+        ours_precision = "bf16"
         for size, d in bf16_evals:
             rec = alternate(f"eval {size} D={d} {ours_precision} vs bf16",
                             lambda: ours_eval(b, env, size, d, 1, ours_precision),
@@ -180,6 +182,15 @@ def main():
                         rounds)
         rec.update(kind="train-vs-bf16", size="256x512", max_disp=192, ours_precision=ours_precision)
         records.append(rec)
+        if "amx_bf16" in flags and "avx512_bf16" in flags:
+            ours_env = dict(env, GUIDED_STEREO_ISA="avx512bf16")
+            torch_env = dict(env, ONEDNN_MAX_CPU_ISA="AVX512_CORE_BF16")
+            rec = alternate("eval 256x512 bf16 AVX512-BF16",
+                            lambda: ours_eval(b, ours_env, "256x512", 192, 1, "bf16"),
+                            lambda: torch_run(py, peer, torch_env, "eval", "256x512", 192, 1, th, "bf16"),
+                            rounds)
+            rec.update(kind="eval-vs-bf16-avx512bf16", size="256x512", max_disp=192, ours_precision="bf16")
+            records.append(rec)
     else:
         why = ("--bf16 off" if a.bf16 == "off" else
                "this CPU has neither amx_bf16 nor avx512_bf16, so PyTorch's bf16 autocast has no "

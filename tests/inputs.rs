@@ -617,16 +617,16 @@ fn the_instruction_set_cap_is_checked_and_reported() {
     };
     let (ok, _, e) = run("sse9");
     assert!(
-        !ok && e.contains("GUIDED_STEREO_ISA") && e.contains("amx, avx512, avx2 or portable"),
+        !ok && e.contains("GUIDED_STEREO_ISA")
+            && e.contains("amx, avx512bf16, avx512, avx2 or portable"),
         "{e}"
     );
-    let (ok, _, e) = run("avx512bf16");
-    assert!(!ok && e.contains("no AVX512-BF16 kernels"), "{e}");
     // Every set this CPU has can be forced, and the results say which ran.
     for isa in [
         guided_stereo::Isa::Portable,
         guided_stereo::Isa::Avx2,
         guided_stereo::Isa::Avx512,
+        guided_stereo::Isa::Avx512Bf16,
         guided_stereo::Isa::Amx,
     ] {
         let (ok, stdout, e) = run(isa.name());

@@ -465,12 +465,13 @@ fn infer_reports_the_kept_hints_and_their_noise() {
     );
 }
 
-/// `--precision bf16` on a CPU with AMX: on the Motorcycle crop, unguided and guided (5 %
-/// hints from the ground truth), the disparities stay within 0.05 px of fp32 on average and
-/// the EPE within 0.01 px (issue 14's accuracy bounds). Everywhere: with the kernels capped
-/// below AMX, bf16 is refused with the reason and `auto` runs fp32.
+/// `--precision bf16` on each bf16 path this CPU has (AMX, AVX512-BF16): on the Motorcycle
+/// crop, unguided and guided (5 % hints from the ground truth), the disparities stay within
+/// 0.05 px of fp32 on average and the EPE within 0.01 px (issue 14's accuracy bounds).
+/// Everywhere: with the kernels capped below AVX512-BF16, bf16 is refused with the reason and
+/// `auto` runs fp32; `auto` picks bf16 only with AMX.
 #[test]
-fn bf16_disparities_match_fp32_and_bf16_is_refused_without_amx() {
+fn bf16_disparities_match_fp32_and_bf16_is_refused_without_bf16_kernels() {
     use guided_stereo::guidance::SparseHints;
     use guided_stereo::{evaluate, Isa};
     let dir = tempfile::tempdir().unwrap();
@@ -482,7 +483,9 @@ fn bf16_disparities_match_fp32_and_bf16_is_refused_without_amx() {
         .write_png(&hp)
         .unwrap();
     let run = |precision: &str, guided: bool, isa: Option<&str>| {
-        let out = dir.path().join(format!("{precision}_{guided}.pfm"));
+        let out = dir
+            .path()
+            .join(format!("{precision}_{guided}_{}.pfm", isa.unwrap_or("cpu")));
         let mut args = vec![
             "infer",
             "--left",
@@ -511,7 +514,7 @@ fn bf16_disparities_match_fp32_and_bf16_is_refused_without_amx() {
     };
     let (ok, _, e, _) = run("bf16", false, Some("avx2"));
     assert!(
-        !ok && e.contains("bf16 needs AMX") && e.contains("avx2"),
+        !ok && e.contains("bf16 needs AVX512-BF16 or AMX") && e.contains("avx2"),
         "{e}"
     );
     let (ok, stdout, e, _) = run("auto", false, Some("avx2"));
@@ -519,17 +522,29 @@ fn bf16_disparities_match_fp32_and_bf16_is_refused_without_amx() {
     assert!(e.contains("precision: fp32 (auto"), "{e}");
     let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
     assert_eq!(v["precision"], "fp32");
-    if Isa::detect() < Isa::Amx {
-        eprintln!("bf16 accuracy skipped: this CPU has no AMX");
+    if Isa::detect() < Isa::Avx512Bf16 {
+        eprintln!("bf16 accuracy skipped: this CPU has neither AVX512-BF16 nor AMX");
         return;
     }
-    for guided in [false, true] {
+    // Capped to AVX512-BF16, auto stays fp32 (measured slower there) and says why.
+    let (ok, stdout, e, _) = run("auto", false, Some("avx512bf16"));
+    assert!(ok && e.contains("AVX512-BF16 alone measured slower"), "{e}");
+    let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    assert_eq!(v["precision"], "fp32");
+    let paths: Vec<Option<&str>> = if Isa::detect() >= Isa::Amx {
+        vec![None, Some("avx512bf16")]
+    } else {
+        vec![None]
+    };
+    for (isa, guided) in paths.into_iter().flat_map(|i| [(i, false), (i, true)]) {
         let mut preds = Vec::new();
         for precision in ["fp32", "bf16"] {
-            let (ok, stdout, e, out) = run(precision, guided, None);
+            let (ok, stdout, e, out) = run(precision, guided, isa);
             assert!(ok, "{e}");
             let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
             assert_eq!(v["precision"], precision);
+            let want = isa.map_or(Isa::detect().name(), |i| i);
+            assert_eq!(v["isa"], want, "{v}");
             preds.push(Disparity::read(&out).unwrap());
         }
         let (a, b) = (&preds[0], &preds[1]);
@@ -546,11 +561,11 @@ fn bf16_disparities_match_fp32_and_bf16_is_refused_without_amx() {
         );
         assert!(
             mean > 0.0 && mean <= 0.05,
-            "guided {guided}: mean |bf16 - fp32| {mean} px"
+            "{isa:?} guided {guided}: mean |bf16 - fp32| {mean} px"
         );
         assert!(
             (ea - eb).abs() <= 0.01,
-            "guided {guided}: EPE fp32 {ea}, bf16 {eb}"
+            "{isa:?} guided {guided}: EPE fp32 {ea}, bf16 {eb}"
         );
     }
 }

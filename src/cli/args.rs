@@ -49,8 +49,9 @@ pub(crate) struct ModelArgs {
 pub(crate) struct PrecisionArgs {
     /// Convolution arithmetic: fp32 (the default: the same results on every CPU, parity with
     /// the official code; `train --resume`: the precision the run recorded), bf16 (CPUs with
-    /// AMX only: inputs and weights rounded to bf16, sums in fp32; README "Precision"), or
-    /// auto (bf16 where the CPU has AMX, else fp32).
+    /// AMX or AVX512-BF16: inputs and weights rounded to bf16, sums in fp32; README
+    /// "Precision"), or auto (bf16 where the CPU has AMX, else fp32: AVX512-BF16 alone was
+    /// slower than fp32 where measured).
     #[arg(long, value_parser = ["fp32", "bf16", "auto"])]
     pub(crate) precision: Option<String>,
 }
@@ -65,7 +66,14 @@ impl PrecisionArgs {
             eprintln!(
                 "precision: {p} (auto: the kernels run {}{})",
                 Isa::current().name(),
-                if p == Precision::Fp32 { ", no AMX" } else { "" }
+                match (p, Isa::current()) {
+                    (Precision::Bf16, _) => "",
+                    (_, Isa::Avx512Bf16) => {
+                        ", no AMX; AVX512-BF16 alone measured slower than fp32, --precision bf16 \
+                         runs it"
+                    }
+                    _ => ", no AMX",
+                }
             );
         }
         Ok(p)

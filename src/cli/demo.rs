@@ -104,6 +104,7 @@ pub(crate) fn demo(a: DemoArgs) -> Result<()> {
                              "oracle_auc": sp.oracle_auc});
     v["device"] = json!(a.device.to_string());
     v["precision"] = json!(precision.name());
+    v["isa"] = json!(crate::Isa::current().name());
     if !a.no_guided {
         // The product's point: the guided model with a few accurate depth points, beside the
         // same network unguided and beside pasting the expanded hints over that (the simplest

@@ -165,6 +165,7 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
             let mut v = serde_json::to_value(records[0].all)?;
             v["seconds"] = json!(records[0].seconds);
             v["precision"] = json!(crate::Precision::current().name());
+            v["isa"] = json!(crate::Isa::current().name());
             v["sparsification"] = json!(records[0].sparsification);
             println!("{v}");
         } else {
@@ -172,6 +173,7 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
                 "{}",
                 json!({"left": a.left, "gt": a.gt, "hints": hints.count(), "density": density,
                        "precision": crate::Precision::current().name(),
+                       "isa": crate::Isa::current().name(),
                        "pattern": a.hint_pattern.to_string(), "noise": noise,
                        "seed": a.seed, "records": records})
             );
@@ -321,6 +323,7 @@ pub(crate) fn sweep(
             "{}",
             json!({"left": a.left, "gt": a.gt, "seed": a.seed, "plot": a.plot,
                    "precision": crate::Precision::current().name(),
+                   "isa": crate::Isa::current().name(),
                    "pattern": a.hint_pattern.to_string(), "records": records})
         );
     } else {

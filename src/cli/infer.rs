@@ -463,6 +463,7 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
                 json!({"left": l, "right": r, "width": disp.width, "height": disp.height,
                        "seconds": secs, "written": written, "guidance": guidance.config.mode.name(),
                        "precision": crate::Precision::current().name(),
+                       "isa": crate::Isa::current().name(),
                        "hints": hints.as_ref().map(|h| h.count()),
                        "hints_kept": checked.map(|c| c.0),
                        "hint_noise_px": checked.and_then(|c| c.1),

@@ -22,7 +22,8 @@ pub(crate) struct TrainArgs {
     #[arg(long)]
     pub(crate) steps: Option<u64>,
     // Mixed precision: with bf16, the convolutions' forward, input and weight gradients run
-    // on AMX with bf16 operands and fp32 sums; the weight gradients themselves, BatchNorm,
+    // on AMX with bf16 operands and fp32 sums (on AVX512-BF16 without AMX the forward and
+    // input gradients; weight gradients fp32); the weight gradients themselves, BatchNorm,
     // loss, master weights and Adam's state stay fp32. Each checkpoint records it
     // (`state.json`); `--resume` without `--precision` continues in it.
     #[command(flatten)]

@@ -410,9 +410,9 @@ impl<'a> Job<'a> {
     fn cells_dispatch(&self, pass: &CellPass, first: usize, hints: &[Hint], grid: &mut [u32]) {
         #[cfg(target_arch = "x86_64")]
         match self.isa {
-            // SAFETY: `Isa::Avx512` and `Isa::Amx` are only set where the CPU has AVX-512F
+            // SAFETY: `Isa::Avx512` and the wider sets are only set where the CPU has AVX-512F
             // and BW.
-            Isa::Avx512 | Isa::Amx => {
+            Isa::Avx512 | Isa::Avx512Bf16 | Isa::Amx => {
                 return unsafe { self.cells_avx512(pass, first, hints, grid) }
             }
             // SAFETY: `Isa::Avx2` is only set where the CPU has AVX2.

@@ -10,18 +10,21 @@
 //!   set (on AVX-512 CPUs the `gemm` crate's AVX-512 path was as fast: `strided.rs`);
 //! - [`Isa::Avx512`]: AVX-512F and AVX-512BW on top (the direct convolution's 8 x 48 tile,
 //!   64-byte colour masks);
+//! - [`Isa::Avx512Bf16`]: AVX512-BF16 on top (`vdpbf16ps`, 16 lanes of two-term bf16 dot
+//!   products summed in fp32: AMD Zen 4 and 5, Intel Cooper Lake). Only the bf16
+//!   convolutions use it ([`Precision::Bf16`], `kernels/conv3d/avx512_bf16.rs`);
 //! - [`Isa::Amx`]: AMX tiles with bf16 dot products (AMX-TILE, AMX-BF16) on top, and Linux's
 //!   permission to use the tile data (`arch_prctl(ARCH_REQ_XCOMP_PERM)`: without it the first
 //!   tile instruction kills the process). Only the bf16 convolutions use it
 //!   ([`Precision::Bf16`], `kernels/conv3d/amx.rs`); fp32 work runs the AVX-512 paths.
 //!
-//! `GUIDED_STEREO_ISA=amx|avx512|avx2|portable` caps the set ([`Isa::current`]): a CPU with
+//! `GUIDED_STEREO_ISA=amx|avx512bf16|avx512|avx2|portable` caps the set ([`Isa::current`]): a CPU with
 //! AVX-512 then runs the paths an AVX2-only CPU (most laptops and small robot computers)
 //! would, to measure them. A value wider than the CPU has, or unknown, is an error
 //! ([`Isa::from_env`]); the command line checks it at start.
 //!
 //! The arithmetic of the convolutions, [`Precision`], is chosen here too (process-wide, as the
-//! instruction set): fp32 by default, bf16 on request where the set reaches AMX.
+//! instruction set): fp32 by default, bf16 on request where the set reaches AVX512-BF16.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::OnceLock;
@@ -35,7 +38,9 @@ pub enum Isa {
     Avx2,
     /// AVX-512F + AVX-512BW, with AVX2 + FMA.
     Avx512,
-    /// AMX-TILE + AMX-BF16 with the tile-data permission granted, with AVX-512.
+    /// AVX512-BF16, with AVX-512.
+    Avx512Bf16,
+    /// AMX-TILE + AMX-BF16 with the tile-data permission granted, with AVX512-BF16.
     Amx,
 }
 
@@ -49,6 +54,7 @@ impl Isa {
             Self::Portable => "portable",
             Self::Avx2 => "avx2",
             Self::Avx512 => "avx512",
+            Self::Avx512Bf16 => "avx512bf16",
             Self::Amx => "amx",
         }
     }
@@ -63,7 +69,14 @@ impl Isa {
                 && std::arch::is_x86_feature_detected!("avx512f")
                 && std::arch::is_x86_feature_detected!("avx512bw")
             {
-                return if amx_granted() { Isa::Amx } else { Isa::Avx512 };
+                if !std::arch::is_x86_feature_detected!("avx512bf16") {
+                    return Isa::Avx512;
+                }
+                return if amx_granted() {
+                    Isa::Amx
+                } else {
+                    Isa::Avx512Bf16
+                };
             }
             if avx2 {
                 return Isa::Avx2;
@@ -83,16 +96,11 @@ impl Isa {
             "portable" => Isa::Portable,
             "avx2" => Isa::Avx2,
             "avx512" => Isa::Avx512,
+            "avx512bf16" => Isa::Avx512Bf16,
             "amx" => Isa::Amx,
-            "avx512bf16" => {
-                return Err(bad(format!(
-                    "'{v}': this build has no AVX512-BF16 kernels (bf16 runs on AMX; fp32 \
-                     paths: avx512, avx2, portable)"
-                )))
-            }
             _ => {
                 return Err(bad(format!(
-                    "'{v}' (expected amx, avx512, avx2 or portable)"
+                    "'{v}' (expected amx, avx512bf16, avx512, avx2 or portable)"
                 )))
             }
         };
@@ -124,10 +132,16 @@ impl Isa {
     #[cfg(test)]
     pub(crate) fn available() -> Vec<Self> {
         let widest = Self::detect();
-        [Isa::Portable, Isa::Avx2, Isa::Avx512, Isa::Amx]
-            .into_iter()
-            .filter(|&i| i <= widest)
-            .collect()
+        [
+            Isa::Portable,
+            Isa::Avx2,
+            Isa::Avx512,
+            Isa::Avx512Bf16,
+            Isa::Amx,
+        ]
+        .into_iter()
+        .filter(|&i| i <= widest)
+        .collect()
     }
 }
 
@@ -181,7 +195,8 @@ pub enum Precision {
     #[default]
     Fp32,
     /// Convolution inputs and weights rounded to bf16 (8 bits of mantissa), products summed in
-    /// fp32 on AMX tiles; outputs fp32. Only where [`Isa::current`] reaches [`Isa::Amx`].
+    /// fp32 (on AMX tiles, else with AVX512-BF16 dot products); outputs fp32. Only where
+    /// [`Isa::current`] reaches [`Isa::Avx512Bf16`].
     Bf16,
 }
 
@@ -196,9 +211,16 @@ impl Precision {
         }
     }
 
-    /// bf16 where the kernels' set reaches AMX, else fp32: what `--precision auto` picks. bf16
-    /// without AMX would be slower than fp32 (no bf16 kernels for other sets; PyTorch's bf16
-    /// autocast on an AVX2-only CPU took over 100x its fp32 time, `docs/results/avx2_asm/`).
+    /// bf16 where the kernels' set reaches AMX, else fp32: what `--precision auto` picks.
+    /// Decision: not on [`Isa::Avx512Bf16`] alone. On this project's Sapphire Rapids a
+    /// `vdpbf16ps` retires every other cycle, a quarter of the FMA's rate for twice its
+    /// multiply-adds, so the AVX512-BF16 kernels are slower than fp32 there: eval 256x512
+    /// 2.84 / 3.17 s against 2.00 / 2.21 s (min, `GUIDED_STEREO_ISA=avx512bf16 bench
+    /// [--precision bf16] --runs 3`, two alternating rounds, `docs/results/avx512_bf16/`).
+    /// CPUs where it runs at the FMA's rate (AMD Zen 4 and 5, by AMD's tables) were not
+    /// measured, so bf16 stays a request there. Without either, bf16 would be slower still
+    /// (PyTorch's bf16 autocast on an AVX2-only CPU took over 100x its fp32 time,
+    /// `docs/results/avx2_asm/`).
     pub fn auto() -> Self {
         if Isa::current() >= Isa::Amx {
             Self::Bf16
@@ -217,15 +239,16 @@ impl Precision {
     }
 
     /// Makes the convolutions of this process compute in `self` from now on (a process-wide
-    /// switch, as `GUIDED_STEREO_ISA`). bf16 is refused where [`Isa::current`] has no AMX,
-    /// naming what this CPU has, rather than running it slowly or silently in fp32.
+    /// switch, as `GUIDED_STEREO_ISA`). bf16 is refused where [`Isa::current`] has neither
+    /// AMX nor AVX512-BF16, naming what this CPU has, rather than running it slowly or
+    /// silently in fp32.
     pub fn set(self) -> crate::Result<()> {
-        if self == Self::Bf16 && Isa::current() < Isa::Amx {
+        if self == Self::Bf16 && Isa::current() < Isa::Avx512Bf16 {
             return Err(crate::Error::invalid(
                 "precision",
                 format!(
-                    "bf16 needs AMX (AMX-TILE + AMX-BF16); the kernels here run {} (this CPU: \
-                     {}); use fp32 or auto",
+                    "bf16 needs AVX512-BF16 or AMX; the kernels here run {} (this CPU: {}); \
+                     use fp32 or auto",
                     Isa::current().name(),
                     Isa::detect().name()
                 ),

@@ -1,8 +1,9 @@
 //! bf16 convolutions on AMX tiles ([`Precision::Bf16`]), forward: PSMNet's 3-D and 2-D
 //! convolutions, stride 1, strided and transposed (every one but the single-channel
 //! classifiers); with training, the input gradients too (they are such convolutions). The
-//! stride-phase layout ([`Phases`]) and the bf16 conversions are shared with the weight
-//! gradient ([`super::amx_weight_grad`]).
+//! bf16 rounding and the stride-phase pair layout ([`PairGrid`]) are [`super::bf16`]'s,
+//! shared with the weight gradient ([`super::amx_weight_grad`]) and the AVX512-BF16 kernel
+//! ([`super::avx512_bf16`]).
 //!
 //! Why: an AMX tile multiply (`tdpbf16ps`) does 16 x 16 x 32 multiply-adds in one instruction,
 //! 16 times the work of an AVX-512 FMA per cycle; PyTorch's bf16 autocast runs PSMNet on them
@@ -34,10 +35,10 @@
 //! (`tilerelease`) after its last. The process's
 //! permission to use tile data is asked for once, in [`Isa::detect`].
 
+use super::bf16::{to_bf16, PairGrid};
 use super::direct::{forward_tasks, transposed_tasks, TileJob, TransposeGeometry};
 use super::{Epilogue, Geometry};
 use crate::kernels::cpu::{Isa, Precision};
-use rayon::prelude::*;
 
 /// Input channels per tile (16 pairs of bf16 in a 64-byte row).
 const K_TILE: usize = 32;
@@ -55,273 +56,6 @@ const POS_BLOCK: usize = 32;
 /// both gave the same eval time (0.74 / 0.73 s), so it stays fp32.
 pub(crate) fn applies(g: &Geometry) -> bool {
     g.co > 1 && g.ci > 3 && Precision::current() == Precision::Bf16 && Isa::current() >= Isa::Amx
-}
-
-/// `v` rounded to the nearest bf16, ties to even (NaN stays NaN).
-/// Branch-free (a select), so that loops over slices of it vectorise.
-#[inline]
-pub(crate) fn to_bf16(v: f32) -> u16 {
-    let b = v.to_bits();
-    let nan = (b & 0x7FFF_FFFF) > 0x7F80_0000;
-    let rounded = b.wrapping_add(0x7FFF + ((b >> 16) & 1)) >> 16;
-    (if nan { (b >> 16) | 0x40 } else { rounded }) as u16
-}
-
-/// `src` rounded into `dst` by [`to_bf16`], `step` elements apart in `src`. On AVX-512
-/// CPUs (every AMX one) a step of 1 takes 16 values an instruction ([`bf16_avx512`]).
-pub(super) fn round_run(dst: &mut [u16], src: &[f32], step: usize) {
-    let len = dst.len();
-    assert!(len == 0 || (len - 1) * step < src.len(), "bf16 run bounds");
-    #[cfg(target_arch = "x86_64")]
-    if step == 1 && Isa::detect() >= Isa::Avx512 {
-        // SAFETY: the CPU has AVX-512F and BW (detected); `src` holds the `len` values read
-        // (asserted above).
-        unsafe { round_run_avx512(dst, src) };
-        return;
-    }
-    dst.iter_mut()
-        .zip(src.iter().step_by(step))
-        .for_each(|(o, &v)| *o = to_bf16(v));
-}
-
-/// `dst[k] = to_bf16(low[k * step]) | to_bf16(high[k * step]) << 16` (zero high halves
-/// without `high`): a run of [`PairGrid`] channel pairs. On AVX-512 CPUs a step of 1 takes
-/// 16 positions an instruction ([`bf16_avx512`]).
-pub(super) fn pair_run(dst: &mut [u32], low: &[f32], high: Option<&[f32]>, step: usize) {
-    let len = dst.len();
-    let inside = |v: &[f32]| len == 0 || (len - 1) * step < v.len();
-    assert!(
-        inside(low) && high.is_none_or(inside),
-        "bf16 pair run bounds"
-    );
-    #[cfg(target_arch = "x86_64")]
-    if step == 1 && Isa::detect() >= Isa::Avx512 {
-        // SAFETY: the CPU has AVX-512F and BW (detected); `low` and `high` hold the `len`
-        // values read (asserted above).
-        unsafe { pair_run_avx512(dst, low, high) };
-        return;
-    }
-    for (k, o) in dst.iter_mut().enumerate() {
-        let hi = high.map_or(0, |h| to_bf16(h[k * step]) as u32);
-        *o = to_bf16(low[k * step]) as u32 | hi << 16;
-    }
-}
-
-/// [`to_bf16`] of 16 lanes, each result in the low half of its 32-bit lane: the same integer
-/// rounding (add `0x7FFF` plus the kept mantissa's lowest bit, shift), NaNs made quiet.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512bw")]
-fn bf16_avx512(v: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512i {
-    use std::arch::x86_64::*;
-    let b = _mm512_castps_si512(v);
-    let high = _mm512_srli_epi32(b, 16);
-    let lsb = _mm512_and_si512(high, _mm512_set1_epi32(1));
-    let bias = _mm512_add_epi32(lsb, _mm512_set1_epi32(0x7FFF));
-    let rounded = _mm512_srli_epi32(_mm512_add_epi32(b, bias), 16);
-    let magnitude = _mm512_and_si512(b, _mm512_set1_epi32(0x7FFF_FFFF));
-    let nan = _mm512_cmpgt_epi32_mask(magnitude, _mm512_set1_epi32(0x7F80_0000));
-    let quiet = _mm512_or_si512(high, _mm512_set1_epi32(0x40));
-    _mm512_mask_blend_epi32(nan, rounded, quiet)
-}
-
-/// The AVX-512 body of [`round_run`] for a step of 1.
-///
-/// # Safety
-/// The CPU has AVX-512F and BW; `src` holds at least `dst.len()` values.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512bw")]
-unsafe fn round_run_avx512(dst: &mut [u16], src: &[f32]) {
-    use std::arch::x86_64::*;
-    let full = dst.len() / 16 * 16;
-    for k in (0..full).step_by(16) {
-        // SAFETY: lanes `k .. k + 16` of both slices exist (k + 16 <= full <= len).
-        unsafe {
-            let v = _mm512_loadu_ps(src.as_ptr().add(k));
-            let h = _mm512_cvtepi32_epi16(bf16_avx512(v));
-            _mm256_storeu_si256(dst.as_mut_ptr().add(k) as *mut __m256i, h);
-        }
-    }
-    for k in full..dst.len() {
-        dst[k] = to_bf16(src[k]);
-    }
-}
-
-/// The AVX-512 body of [`pair_run`] for a step of 1.
-///
-/// # Safety
-/// The CPU has AVX-512F and BW; `low` (and `high`) hold at least `dst.len()` values.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512bw")]
-unsafe fn pair_run_avx512(dst: &mut [u32], low: &[f32], high: Option<&[f32]>) {
-    use std::arch::x86_64::*;
-    let full = dst.len() / 16 * 16;
-    for k in (0..full).step_by(16) {
-        // SAFETY: lanes `k .. k + 16` of the slices exist (k + 16 <= full <= len).
-        unsafe {
-            let lo = bf16_avx512(_mm512_loadu_ps(low.as_ptr().add(k)));
-            let hi = match high {
-                Some(h) => _mm512_slli_epi32(bf16_avx512(_mm512_loadu_ps(h.as_ptr().add(k))), 16),
-                None => _mm512_setzero_si512(),
-            };
-            _mm512_storeu_si512(
-                dst.as_mut_ptr().add(k) as *mut __m512i,
-                _mm512_or_si512(lo, hi),
-            );
-        }
-    }
-    for k in full..dst.len() {
-        let hi = high.map_or(0, |h| to_bf16(h[k]) as u32);
-        dst[k] = to_bf16(low[k]) as u32 | hi << 16;
-    }
-}
-
-/// The bf16 value `h` as f32 (exact).
-#[cfg(test)]
-pub(crate) fn from_bf16(h: u16) -> f32 {
-    f32::from_bits((h as u32) << 16)
-}
-
-/// The stride phases of a convolution's zero-padded input, the layout both AMX kernels read:
-/// phase `(a, b, c)` position `m` holds input `m * stride + (a, b, c) + min(offsets)`, so a
-/// tap at grid coordinate `t` (per dimension, `offset - min(offsets)`) reads phase
-/// `t % stride` at `output + t / stride`: every convolution, strided or not, becomes a sum
-/// of shifted reads of consecutive positions, what a tile load wants. With stride 1 there is
-/// one phase and this is the direct kernel's padded grid. Output `o` (flattened in [`dims`])
-/// reads tap `t` at plane position `taps[t] + o`.
-///
-/// [`dims`]: Self::dims
-pub(super) struct Phases {
-    /// Extents (d, h, w) of one phase: output + the taps' reach / stride.
-    pub(super) dims: [usize; 3],
-    /// Offset of each tap (phase plane + shift), in [`Geometry::offsets`] order (d, h, w).
-    pub(super) taps: Vec<usize>,
-    /// Input offset of grid coordinate 0, per dimension (the smallest tap offset).
-    lo: [isize; 3],
-    /// The stride the phases are for.
-    stride: [usize; 3],
-}
-
-impl Phases {
-    pub(super) fn new(g: &Geometry) -> Self {
-        let lo: [isize; 3] = std::array::from_fn(|i| *g.offsets[i].iter().min().unwrap_or(&0));
-        let hi: [isize; 3] = std::array::from_fn(|i| *g.offsets[i].iter().max().unwrap_or(&0));
-        let s = g.stride;
-        let dims: [usize; 3] =
-            std::array::from_fn(|i| g.output[i] + (hi[i] - lo[i]) as usize / s[i]);
-        let [_, p1, p2] = dims;
-        let phase_len: usize = dims.iter().product();
-        let mut taps = Vec::with_capacity(g.taps());
-        for &fd in &g.offsets[0] {
-            for &fh in &g.offsets[1] {
-                for &fw in &g.offsets[2] {
-                    let t = [fd - lo[0], fh - lo[1], fw - lo[2]].map(|v| v as usize);
-                    let phase = ((t[0] % s[0]) * s[1] + t[1] % s[1]) * s[2] + t[2] % s[2];
-                    let shift = ((t[0] / s[0]) * p1 + t[1] / s[1]) * p2 + t[2] / s[2];
-                    taps.push(phase * phase_len + shift);
-                }
-            }
-        }
-        Self {
-            dims,
-            taps,
-            lo,
-            stride: s,
-        }
-    }
-
-    /// Positions of one phase.
-    pub(super) fn phase_len(&self) -> usize {
-        self.dims.iter().product()
-    }
-
-    /// Positions of all phases, one after the other.
-    pub(super) fn plane(&self) -> usize {
-        self.stride.iter().product::<usize>() * self.phase_len()
-    }
-
-    /// Calls `put(plane position, input position, len)` for every run of plane positions
-    /// that hold input values (the rest is padding, zero): plane positions `at .. at + len`
-    /// hold inputs `i, i + stride[2], ..` (flattened in `g.input`), the W stride apart.
-    pub(super) fn for_each_run(&self, g: &Geometry, mut put: impl FnMut(usize, usize, usize)) {
-        let (s, lo, [p0, p1, p2]) = (self.stride, self.lo, self.dims);
-        let [id_n, ih_n, iw_n] = g.input;
-        let inside = |v: isize, n: usize| (v >= 0 && (v as usize) < n).then_some(v as usize);
-        for phase in 0..s[0] * s[1] * s[2] {
-            let (a, b, c) = (phase / (s[1] * s[2]), phase / s[2] % s[1], phase % s[2]);
-            // W: m2 * s + off inside 0 .. iw_n for m2 in first .. end.
-            let (off, sw) = (c as isize + lo[2], s[2] as isize);
-            let first = if off >= 0 { 0 } else { (-off + sw - 1) / sw };
-            let end = ((iw_n as isize - off + sw - 1) / sw).clamp(0, p2 as isize);
-            if end <= first {
-                continue;
-            }
-            let (first, len) = (first as usize, (end - first) as usize);
-            let w0 = (first as isize * sw + off) as usize;
-            for m0 in 0..p0 {
-                let Some(d) = inside((m0 * s[0] + a) as isize + lo[0], id_n) else {
-                    continue;
-                };
-                for m1 in 0..p1 {
-                    let Some(h) = inside((m1 * s[1] + b) as isize + lo[1], ih_n) else {
-                        continue;
-                    };
-                    let at = phase * self.phase_len() + (m0 * p1 + m1) * p2 + first;
-                    put(at, (d * ih_n + h) * iw_n + w0, len);
-                }
-            }
-        }
-    }
-
-    /// Grid offset of a tap with input offsets `o` (d, h, w) in a stride-1 grid (within the
-    /// offsets the grid was built for).
-    fn offset(&self, o: [isize; 3]) -> usize {
-        assert_eq!(self.stride, [1; 3], "amx: tap offsets of a strided grid");
-        let [_, p1, p2] = self.dims;
-        let e: [usize; 3] = std::array::from_fn(|i| (o[i] - self.lo[i]) as usize);
-        (e[0] * p1 + e[1]) * p2 + e[2]
-    }
-}
-
-/// One batch item's zero-padded input ([`Phases`]) in bf16 channel pairs:
-/// `data[pair * pstride + position]` holds channels `2 * pair` (low half) and `2 * pair + 1`
-/// (high half) at that plane position, zero past `ci`.
-struct PairGrid {
-    data: Vec<u32>,
-    /// Elements (pairs) between two pair planes: an odd number of 16-element cache lines.
-    pstride: usize,
-    /// The phases and taps of the plane.
-    layout: Phases,
-}
-
-impl PairGrid {
-    fn new(g: &Geometry, x: &[f32]) -> Self {
-        let layout = Phases::new(g);
-        let lines = layout.plane().div_ceil(16);
-        let pstride = 16 * (lines + 1 - lines % 2);
-        let pairs = g.ci.div_ceil(K_TILE) * (K_TILE / 2);
-        // A block may start up to a phase past the last output and read 32 positions on.
-        let reach = layout.taps.iter().max().copied().unwrap_or(0) + layout.phase_len() + POS_BLOCK;
-        let mut data = vec![0u32; pairs * pstride + reach];
-        let in_len = g.in_len();
-        data[..pairs * pstride]
-            .par_chunks_mut(pstride)
-            .enumerate()
-            .for_each(|(pair, dst)| {
-                let channel = |c: usize| (c < g.ci).then(|| &x[c * in_len..][..in_len]);
-                let (lo_ch, hi_ch) = (channel(2 * pair), channel(2 * pair + 1));
-                let Some(lo_ch) = lo_ch else { return };
-                let sw = g.stride[2];
-                layout.for_each_run(g, |at, i, len| {
-                    let high = hi_ch.map(|hc| &hc[i..]);
-                    pair_run(&mut dst[at..at + len], &lo_ch[i..], high, sw);
-                });
-            });
-        Self {
-            data,
-            pstride,
-            layout,
-        }
-    }
 }
 
 /// The kernel `[co, ci, taps]` as tile-multiply first operands in bf16 ([`pack`]).
@@ -371,7 +105,7 @@ pub(crate) fn conv3d_forward_amx(
     let (taps, kbs) = (g.taps(), g.ci.div_ceil(K_TILE));
     let step_len = CO_BLOCK * K_TILE;
     let x_item = g.ci * g.in_len();
-    let item = |n: usize| PairGrid::new(g, &x[n * x_item..(n + 1) * x_item]);
+    let item = |n: usize| PairGrid::new(g, &x[n * x_item..(n + 1) * x_item], K_TILE, POS_BLOCK);
     let run = |grid: &PairGrid, job: TileJob<'_>| {
         let wb = &packed[job.cb * taps * kbs * step_len..][..taps * kbs * step_len];
         run_job(grid, &grid.layout.taps, kbs, wb, job);
@@ -416,7 +150,12 @@ pub(crate) fn conv_transpose3d_amx(
     let phases = t.packed_phases(w, |co, ci, taps, weight| pack(co, ci, taps, weight));
     let x_item = t.ci * t.input.iter().product::<usize>();
     let item = |n: usize| {
-        let grid = PairGrid::new(&grid_geometry, &x[n * x_item..(n + 1) * x_item]);
+        let grid = PairGrid::new(
+            &grid_geometry,
+            &x[n * x_item..(n + 1) * x_item],
+            K_TILE,
+            POS_BLOCK,
+        );
         let offsets: Vec<Vec<usize>> = phases
             .iter()
             .map(|(taps, _)| taps.iter().map(|&(_, o)| grid.layout.offset(o)).collect())

@@ -28,7 +28,8 @@
 //! ([`to_bf16`]); sums and the result fp32, so training keeps fp32 weight gradients for its
 //! fp32 master weights and Adam state. Channels are padded with zeros to multiples of 32.
 
-use super::amx::{round_run, to_bf16, Phases, TileConfig};
+use super::amx::TileConfig;
+use super::bf16::{round_run, to_bf16, Phases};
 use super::Geometry;
 use crate::kernels::cpu::{Isa, Precision};
 use rayon::prelude::*;

@@ -21,6 +21,9 @@
 //!   (and so the input gradient) of every convolution with more than one output and more
 //!   than 3 input channels, stride 1, strided and transposed, on AMX tiles ([`amx`]), and
 //!   the weight gradients of those with more than one output channel ([`amx_weight_grad`]);
+//!   on CPUs with AVX512-BF16 but no AMX, the same forwards with `vdpbf16ps` dot products
+//!   ([`avx512_bf16`]; weight gradients fp32 there); the bf16 rounding and the channel-pair
+//!   layout both read are one module ([`bf16`]);
 //! - at inference, the BatchNorm folded into a per-channel scale and shift and applied, with
 //!   the residual add and the ReLU, as the output is written ([`conv3d_affine`], [`Epilogue`]):
 //!   burn's BatchNorm, add and ReLU each made a pass over the volume;
@@ -46,8 +49,10 @@ use burn::prelude::*;
 
 mod amx;
 mod amx_weight_grad;
+mod avx512_bf16;
 mod backend;
 mod backward;
+mod bf16;
 pub(crate) mod direct;
 pub(crate) use direct::conv3d_forward_direct;
 mod epilogue;
@@ -63,8 +68,9 @@ pub(crate) use geometry::{flip_transpose_kernel, valid_range, Geometry, SharedMu
 pub(crate) use im2col::{conv3d_forward, conv3d_weight_grad};
 pub(crate) use single::conv3d_forward_single;
 
-/// The fastest forward kernel for `g`: with bf16 precision on AMX the tile kernel for
-/// stride-1 convolutions ([`amx::applies`]); the single-channel stencil for the classifiers,
+/// The fastest forward kernel for `g`: with bf16 precision on AMX the tile kernel
+/// ([`amx::applies`]), on AVX512-BF16 without AMX the dot-product kernel
+/// ([`avx512_bf16::applies`]); the single-channel stencil for the classifiers,
 /// the direct kernel (AVX-512 or AVX2) for other stride-1 convolutions, the channel-lane kernel
 /// for strided ones on AVX2 ([`strided::applies`]), im2col + GEMM otherwise.
 pub(crate) fn forward_best(g: &Geometry, x: &[f32], w: &[f32]) -> Vec<f32> {
@@ -81,6 +87,9 @@ pub(crate) fn forward_best_with(
 ) -> Vec<f32> {
     if amx::applies(g) {
         return amx::conv3d_forward_amx(g, x, w, epi);
+    }
+    if avx512_bf16::applies(g) {
+        return avx512_bf16::conv3d_forward_avx512_bf16(g, x, w, epi);
     }
     if direct::applies(g) && g.co > 1 {
         return conv3d_forward_direct(g, x, w, epi);
@@ -99,7 +108,8 @@ pub(crate) fn forward_best_with(
 }
 
 /// The fastest transposed-convolution kernel for `t`: with bf16 precision on AMX the tile
-/// kernel ([`amx::applies_transposed`]), else the direct one (callers check
+/// kernel ([`amx::applies_transposed`]), on AVX512-BF16 without AMX the dot-product one
+/// ([`avx512_bf16::applies_transposed`]), else the direct one (callers check
 /// [`direct::available`]).
 pub(crate) fn transpose_best(
     t: &direct::TransposeGeometry,
@@ -109,6 +119,9 @@ pub(crate) fn transpose_best(
 ) -> Vec<f32> {
     if amx::applies_transposed() {
         return amx::conv_transpose3d_amx(t, x, w, epi);
+    }
+    if avx512_bf16::applies_transposed() {
+        return avx512_bf16::conv_transpose3d_avx512_bf16(t, x, w, epi);
     }
     direct::conv_transpose3d_direct(t, x, w, epi)
 }
@@ -397,7 +410,9 @@ mod tests {
 
     /// `v` rounded to bf16 and back.
     fn bf16_rounded(v: &[f32]) -> Vec<f32> {
-        v.iter().map(|&q| amx::from_bf16(amx::to_bf16(q))).collect()
+        v.iter()
+            .map(|&q| bf16::from_bf16(bf16::to_bf16(q)))
+            .collect()
     }
 
     /// An AMX result `got` equals `want`, the fp32 sums of products of bf16-rounded values
@@ -418,20 +433,40 @@ mod tests {
         );
     }
 
-    #[test]
-    fn amx_kernel_equals_fp32_of_bf16_rounded_values() {
-        if Isa::detect() < Isa::Amx {
-            eprintln!("skipped: this CPU has no AMX (or no tile permission), the bf16 kernel never runs here");
-            return;
+    /// A forward-convolution kernel's signature.
+    type ForwardKernel = fn(&Geometry, &[f32], &[f32], Option<&Epilogue<'_>>) -> Vec<f32>;
+
+    /// A transposed-convolution kernel's signature.
+    type TransposedKernel =
+        fn(&direct::TransposeGeometry, &[f32], &[f32], Option<&Epilogue<'_>>) -> Vec<f32>;
+
+    /// The bf16 forward kernels this CPU can run, by name: AMX tiles and AVX512-BF16 dot
+    /// products (whatever GUIDED_STEREO_ISA says).
+    fn bf16_forward_kernels() -> Vec<(&'static str, ForwardKernel)> {
+        let mut kernels: Vec<(&str, ForwardKernel)> = Vec::new();
+        if Isa::detect() >= Isa::Avx512Bf16 {
+            kernels.push(("avx512bf16", avx512_bf16::conv3d_forward_avx512_bf16));
         }
+        if Isa::detect() >= Isa::Amx {
+            kernels.push(("amx", amx::conv3d_forward_amx));
+        }
+        if kernels.is_empty() {
+            eprintln!("skipped: this CPU has neither AVX512-BF16 nor AMX (with tile permission), the bf16 kernels never run here");
+        }
+        kernels
+    }
+
+    #[test]
+    fn bf16_kernels_equal_fp32_of_bf16_rounded_values() {
         let plain = Device::flex();
         // (input, kernel, padding, dilation): PSMNet's 32 -> 32 and 64 -> 32 3-D layers and a
-        // 2-D 32 -> 64 one; input channels off the 32-channel tile (3, 40: a zero-padded last
-        // pair, a second partial block), output channels off the 32-channel block (48, 2),
-        // batch 2, a row wider than a task (W 600), 1x1x1, dilation 2, padding past the reach.
-        // Strided: PSMNet's hourglass 32 -> 64 (3-D, stride 2, odd and even sizes), its 2-D
-        // stride-2 3 -> 32 first convolution and 1x1 stride-2 shortcut, stride 3.
-        for (xs, ws, stride, pad, dil) in [
+        // 2-D 32 -> 64 one; input channels off the 32-channel tile and off the pairs (3, 5,
+        // 33, 40: a zero-padded last pair, a second partial block), output channels off the
+        // 32- and 8-channel blocks (48, 2, 17), batch 2, a row wider than a task (W 600),
+        // 1x1x1, dilation 2, padding past the reach. Strided: PSMNet's hourglass 32 -> 64
+        // (3-D, stride 2, odd and even sizes), its 2-D stride-2 3 -> 32 first convolution and
+        // 1x1 stride-2 shortcut, stride 3.
+        let cases = [
             ([1, 32, 4, 6, 20], [32, 32, 3, 3, 3], 1, 1, 1),
             ([2, 64, 3, 5, 9], [32, 64, 3, 3, 3], 1, 1, 1),
             ([1, 32, 1, 7, 37], [64, 32, 1, 3, 3], 1, 1, 1),
@@ -445,46 +480,46 @@ mod tests {
             ([1, 3, 1, 9, 40], [32, 3, 1, 3, 3], 2, 1, 1),
             ([1, 32, 1, 8, 10], [64, 32, 1, 1, 1], 2, 0, 1),
             ([1, 16, 7, 8, 11], [32, 16, 3, 3, 3], 3, 1, 2),
-        ] {
-            let g = bf16_case(xs, ws, stride, pad, dil);
+        ];
+        let values = |t: &Tensor<5>| t.to_data().try_into_vec::<f32>().unwrap();
+        for (name, kernel) in bf16_forward_kernels() {
+            for (xs, ws, stride, pad, dil) in cases {
+                let g = bf16_case(xs, ws, stride, pad, dil);
+                let x = Tensor::<5>::random(xs, Distribution::Uniform(-1.0, 1.0), &plain);
+                let w = Tensor::<5>::random(ws, Distribution::Uniform(-1.0, 1.0), &plain);
+                let (xv, wv) = (values(&x), values(&w));
+                let label = format!("{name} {xs:?} * {ws:?} stride {stride} pad {pad} dil {dil}");
+                assert_bf16_sums(
+                    &label,
+                    &kernel(&g, &xv, &wv, None),
+                    &conv3d_forward(&g, &bf16_rounded(&xv), &bf16_rounded(&wv)),
+                    &conv3d_forward(&g, &xv, &wv),
+                );
+            }
+            // The epilogue is applied as the output is written, as in the direct kernel.
+            let (xs, ws) = ([1, 32, 3, 4, 18], [32, 32, 3, 3, 3]);
             let x = Tensor::<5>::random(xs, Distribution::Uniform(-1.0, 1.0), &plain);
             let w = Tensor::<5>::random(ws, Distribution::Uniform(-1.0, 1.0), &plain);
-            let values = |t: &Tensor<5>| t.to_data().try_into_vec::<f32>().unwrap();
+            let options = ConvOptions::new([1; 3], [1; 3], [1; 3], 1);
+            let g = Geometry::of_conv(xs, ws, &options).unwrap();
             let (xv, wv) = (values(&x), values(&w));
-            let label = format!("{xs:?} * {ws:?} stride {stride} pad {pad} dil {dil}");
-            assert_bf16_sums(
-                &label,
-                &amx::conv3d_forward_amx(&g, &xv, &wv, None),
-                &conv3d_forward(&g, &bf16_rounded(&xv), &bf16_rounded(&wv)),
-                &conv3d_forward(&g, &xv, &wv),
-            );
+            let scale: Vec<f32> = (0..32).map(|o| 0.5 + o as f32 / 32.0).collect();
+            let shift: Vec<f32> = (0..32).map(|o| o as f32 / 8.0 - 2.0).collect();
+            let residual: Vec<f32> = (0..g.co * g.out_len())
+                .map(|i| (i % 7) as f32 - 3.0)
+                .collect();
+            let epi = Epilogue {
+                scale: &scale,
+                shift: &shift,
+                residual: Some(&residual),
+                relu: true,
+            };
+            let mut want = kernel(&g, &xv, &wv, None);
+            epi.apply_in_place(&mut want, g.co, g.out_len());
+            let got = kernel(&g, &xv, &wv, Some(&epi));
+            assert_eq!(got, want, "{name}: epilogue");
+            assert!(got.contains(&0.0) && got.iter().any(|&v| v > 1.0));
         }
-        // The epilogue is applied as the output is written, as in the direct kernel.
-        let (xs, ws) = ([1, 32, 3, 4, 18], [32, 32, 3, 3, 3]);
-        let x = Tensor::<5>::random(xs, Distribution::Uniform(-1.0, 1.0), &plain);
-        let w = Tensor::<5>::random(ws, Distribution::Uniform(-1.0, 1.0), &plain);
-        let options = ConvOptions::new([1; 3], [1; 3], [1; 3], 1);
-        let g = Geometry::of_conv(xs, ws, &options).unwrap();
-        let (xv, wv) = (
-            x.to_data().try_into_vec::<f32>().unwrap(),
-            w.to_data().try_into_vec::<f32>().unwrap(),
-        );
-        let scale: Vec<f32> = (0..32).map(|o| 0.5 + o as f32 / 32.0).collect();
-        let shift: Vec<f32> = (0..32).map(|o| o as f32 / 8.0 - 2.0).collect();
-        let residual: Vec<f32> = (0..g.co * g.out_len())
-            .map(|i| (i % 7) as f32 - 3.0)
-            .collect();
-        let epi = Epilogue {
-            scale: &scale,
-            shift: &shift,
-            residual: Some(&residual),
-            relu: true,
-        };
-        let mut want = amx::conv3d_forward_amx(&g, &xv, &wv, None);
-        epi.apply_in_place(&mut want, g.co, g.out_len());
-        let got = amx::conv3d_forward_amx(&g, &xv, &wv, Some(&epi));
-        assert_eq!(got, want);
-        assert!(got.contains(&0.0) && got.iter().any(|&v| v > 1.0));
     }
 
     #[test]
@@ -530,48 +565,54 @@ mod tests {
     }
 
     #[test]
-    fn amx_transposed_convolution_equals_fp32_of_bf16_rounded_values() {
-        if Isa::detect() < Isa::Amx {
-            eprintln!("skipped: this CPU has no AMX (or no tile permission), the bf16 kernel never runs here");
-            return;
+    fn bf16_transposed_convolutions_equal_fp32_of_bf16_rounded_values() {
+        let mut kernels: Vec<(&str, TransposedKernel)> = Vec::new();
+        if Isa::detect() >= Isa::Avx512Bf16 {
+            kernels.push(("avx512bf16", avx512_bf16::conv_transpose3d_avx512_bf16));
+        }
+        if Isa::detect() >= Isa::Amx {
+            kernels.push(("amx", amx::conv_transpose3d_amx));
         }
         let plain = Device::flex();
         // PSMNet's up-sampling 64 -> 32 and 64 -> 64 (k3 s2 p1 po1), channels off the 32-channel
         // blocks (40 in, 17 out), a row wider than a task, a batch of 2, k4 s2 p1 and k2 s2.
-        for (xs, ws, stride, pad, pad_out) in [
-            ([1, 64, 3, 4, 9], [64, 32, 3, 3, 3], 2, 1, 1),
-            ([2, 64, 2, 3, 5], [64, 64, 3, 3, 3], 2, 1, 1),
-            ([1, 40, 2, 3, 300], [40, 17, 3, 3, 3], 2, 1, 1),
-            ([1, 32, 3, 4, 5], [32, 32, 4, 4, 4], 2, 1, 0),
-            ([1, 32, 2, 3, 4], [32, 33, 2, 2, 2], 2, 0, 0),
-        ] {
-            let options = ConvTransposeOptions::new([stride; 3], [pad; 3], [pad_out; 3], [1; 3], 1);
-            let t = transpose_geometry(xs, ws, &options).expect("a direct geometry");
-            let x = Tensor::<5>::random(xs, Distribution::Uniform(-1.0, 1.0), &plain);
-            let w = Tensor::<5>::random(ws, Distribution::Uniform(-1.0, 1.0), &plain);
-            let values = |t: &Tensor<5>| t.to_data().try_into_vec::<f32>().unwrap();
-            let (xv, wv) = (values(&x), values(&w));
-            let (rx, rw) = (bf16_rounded(&xv), bf16_rounded(&wv));
-            assert_bf16_sums(
-                &format!("transposed {xs:?} * {ws:?}"),
-                &amx::conv_transpose3d_amx(&t, &xv, &wv, None),
-                &direct::conv_transpose3d_direct_with(Isa::Avx2, &t, &rx, &rw, None),
-                &direct::conv_transpose3d_direct_with(Isa::Avx2, &t, &xv, &wv, None),
-            );
+        for (name, kernel) in kernels {
+            for (xs, ws, stride, pad, pad_out) in [
+                ([1, 64, 3, 4, 9], [64, 32, 3, 3, 3], 2, 1, 1),
+                ([2, 64, 2, 3, 5], [64, 64, 3, 3, 3], 2, 1, 1),
+                ([1, 40, 2, 3, 300], [40, 17, 3, 3, 3], 2, 1, 1),
+                ([1, 32, 3, 4, 5], [32, 32, 4, 4, 4], 2, 1, 0),
+                ([1, 32, 2, 3, 4], [32, 33, 2, 2, 2], 2, 0, 0),
+            ] {
+                let options =
+                    ConvTransposeOptions::new([stride; 3], [pad; 3], [pad_out; 3], [1; 3], 1);
+                let t = transpose_geometry(xs, ws, &options).expect("a direct geometry");
+                let x = Tensor::<5>::random(xs, Distribution::Uniform(-1.0, 1.0), &plain);
+                let w = Tensor::<5>::random(ws, Distribution::Uniform(-1.0, 1.0), &plain);
+                let values = |t: &Tensor<5>| t.to_data().try_into_vec::<f32>().unwrap();
+                let (xv, wv) = (values(&x), values(&w));
+                let (rx, rw) = (bf16_rounded(&xv), bf16_rounded(&wv));
+                assert_bf16_sums(
+                    &format!("{name} transposed {xs:?} * {ws:?}"),
+                    &kernel(&t, &xv, &wv, None),
+                    &direct::conv_transpose3d_direct_with(Isa::Avx2, &t, &rx, &rw, None),
+                    &direct::conv_transpose3d_direct_with(Isa::Avx2, &t, &xv, &wv, None),
+                );
+            }
         }
     }
 
     #[test]
     fn bf16_rounding_is_to_nearest_even() {
         // 1 + 2^-8 is halfway between bf16 1.0 and 1 + 2^-7: ties go to the even mantissa.
-        assert_eq!(amx::to_bf16(1.0), 0x3F80);
-        assert_eq!(amx::to_bf16(1.0 + 1.0 / 256.0), 0x3F80);
-        assert_eq!(amx::to_bf16(1.0 + 3.0 / 256.0), 0x3F82);
-        assert_eq!(amx::to_bf16(1.0 + 1.5 / 256.0), 0x3F81);
-        assert_eq!(amx::to_bf16(-2.5), 0xC020);
-        assert!(amx::from_bf16(amx::to_bf16(f32::NAN)).is_nan());
-        assert_eq!(amx::from_bf16(amx::to_bf16(f32::INFINITY)), f32::INFINITY);
-        assert_eq!(amx::from_bf16(amx::to_bf16(f32::MAX)), f32::INFINITY);
+        assert_eq!(bf16::to_bf16(1.0), 0x3F80);
+        assert_eq!(bf16::to_bf16(1.0 + 1.0 / 256.0), 0x3F80);
+        assert_eq!(bf16::to_bf16(1.0 + 3.0 / 256.0), 0x3F82);
+        assert_eq!(bf16::to_bf16(1.0 + 1.5 / 256.0), 0x3F81);
+        assert_eq!(bf16::to_bf16(-2.5), 0xC020);
+        assert!(bf16::from_bf16(bf16::to_bf16(f32::NAN)).is_nan());
+        assert_eq!(bf16::from_bf16(bf16::to_bf16(f32::INFINITY)), f32::INFINITY);
+        assert_eq!(bf16::from_bf16(bf16::to_bf16(f32::MAX)), f32::INFINITY);
         // The vector conversions (AVX-512 on this CPU if it has it, the scalar loop
         // otherwise, and for strided runs) round every value as `to_bf16`: ties, NaNs,
         // infinities, overflow, subnormals, signed zeros, and lengths off the 16 lanes.
@@ -598,18 +639,18 @@ mod tests {
                     .unwrap_or((i as f32 * 0.737).sin() * 1e3)
             })
             .collect();
-        let bits = |v: &[f32]| v.iter().map(|&x| amx::to_bf16(x)).collect::<Vec<u16>>();
+        let bits = |v: &[f32]| v.iter().map(|&x| bf16::to_bf16(x)).collect::<Vec<u16>>();
         for len in [0, 5, 16, 37, 83] {
             for step in [1, 2] {
                 let n = if step == 1 { len } else { len / 2 };
                 let src: Vec<f32> = values[..len].iter().step_by(step).copied().collect();
                 let want = bits(&src[..n]);
                 let mut got = vec![0u16; n];
-                amx::round_run(&mut got, &values, step);
+                bf16::round_run(&mut got, &values, step);
                 assert_eq!(got, want, "round_run len {n} step {step}");
                 let high: Vec<f32> = values.iter().rev().copied().collect();
                 let mut pairs = vec![0u32; n];
-                amx::pair_run(&mut pairs, &values, Some(&high), step);
+                bf16::pair_run(&mut pairs, &values, Some(&high), step);
                 let want_high = bits(&high.iter().step_by(step).copied().collect::<Vec<_>>()[..n]);
                 let expect: Vec<u32> = want
                     .iter()
@@ -617,7 +658,7 @@ mod tests {
                     .map(|(&l, &h)| l as u32 | (h as u32) << 16)
                     .collect();
                 assert_eq!(pairs, expect, "pair_run len {n} step {step}");
-                amx::pair_run(&mut pairs, &values, None, step);
+                bf16::pair_run(&mut pairs, &values, None, step);
                 assert_eq!(pairs, want.iter().map(|&l| l as u32).collect::<Vec<_>>());
             }
         }
