@@ -15,8 +15,9 @@ Usage (from the repository root, after `cargo build --release`):
 --bf16: rows against PyTorch's bf16 autocast, its fastest CPU setting; by default only on CPUs
 with AMX or AVX512-BF16, elsewhere skipped with the reason. Ours runs `--precision bf16` in
 those rows (AMX kernels, or AVX512-BF16 ones on CPUs without AMX). On CPUs with both, one more
-row forces the AVX512-BF16 path on both sides (GUIDED_STEREO_ISA=avx512bf16 against
-ONEDNN_MAX_CPU_ISA=AVX512_CORE_BF16, eval 256x512): what a CPU without AMX would run.
+pair of rows forces the AVX512-BF16 path on both sides (GUIDED_STEREO_ISA=avx512bf16 against
+ONEDNN_MAX_CPU_ISA=AVX512_CORE_BF16, eval 256x512), ours in bf16 and in `--precision auto`:
+what a CPU without AMX would run.
 
 --avx2-binary: an AVX2-only build of ours, made by removing "x86-v4" from burn's features in a
 copy of Cargo.toml (`CARGO_TARGET_DIR=/tmp/tv3 cargo build --release`).
@@ -190,6 +191,14 @@ def main():
                             lambda: torch_run(py, peer, torch_env, "eval", "256x512", 192, 1, th, "bf16"),
                             rounds)
             rec.update(kind="eval-vs-bf16-avx512bf16", size="256x512", max_disp=192, ours_precision="bf16")
+            records.append(rec)
+            # What `--precision auto` runs there (fp32: our AVX512-BF16 kernels measured slower).
+            rec = alternate("eval 256x512 auto AVX512-BF16",
+                            lambda: ours_eval(b, ours_env, "256x512", 192, 1, "auto"),
+                            lambda: torch_run(py, peer, torch_env, "eval", "256x512", 192, 1, th, "bf16"),
+                            rounds)
+            rec.update(kind="eval-auto-vs-bf16-avx512bf16", size="256x512", max_disp=192,
+                       ours_precision="auto")
             records.append(rec)
     else:
         why = ("--bf16 off" if a.bf16 == "off" else

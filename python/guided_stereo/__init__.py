@@ -9,6 +9,9 @@ arrays in pixels of the left view (a hint of 0 or NaN is no hint)::
     disparity, confidence = model.predict_with_confidence(left, right, hints=hints)
     xyz, rgb, conf = gs.point_cloud(disparity, left, gs.Calibration.read("calib.txt"), confidence)
 
+``gs.set_precision("bf16")`` runs the convolutions in bf16 where the CPU has AMX or AVX512-BF16
+(process-wide, as ``--precision``; fp32 by default).
+
 Errors raise GuidedStereoError (OSError for files), with the library's message. The GIL is
 released while the network runs.
 """
@@ -17,10 +20,13 @@ from ._native import (
     Calibration,
     GuidedStereoError,
     StereoModel,
+    instruction_set,
     metrics,
     point_cloud,
+    precision,
     read_disparity,
     read_rgb,
+    set_precision,
     sparsification_curve,
 )
 
@@ -28,9 +34,12 @@ __all__ = [
     "Calibration",
     "GuidedStereoError",
     "StereoModel",
+    "instruction_set",
     "metrics",
     "point_cloud",
+    "precision",
     "read_disparity",
     "read_rgb",
+    "set_precision",
     "sparsification_curve",
 ]

@@ -415,6 +415,30 @@ fn sparsification_curve<'py>(
         .call_method1("loads", (serde_json::to_string(&s).expect("serialisable"),))
 }
 
+/// Sets the arithmetic of this process's convolutions, as `--precision`: "fp32" (the
+/// default: the same results on every CPU), "bf16" (CPUs with AMX or AVX512-BF16: inputs and
+/// weights rounded to bf16, sums in fp32) or "auto" (bf16 with AMX, else fp32). Returns the
+/// precision now in use; refused with the reason where bf16 cannot run.
+#[pyfunction]
+fn set_precision(name: &str) -> PyResult<&'static str> {
+    let p: guided_stereo::Precision = name.parse().map_err(py_err)?;
+    p.set().map_err(py_err)?;
+    Ok(p.name())
+}
+
+/// The arithmetic the convolutions run in now: "fp32" or "bf16".
+#[pyfunction]
+fn precision() -> &'static str {
+    guided_stereo::Precision::current().name()
+}
+
+/// The instruction set the kernels run ("amx", "avx512bf16", "avx512", "avx2" or
+/// "portable"): the CPU's widest, capped by `GUIDED_STEREO_ISA`.
+#[pyfunction]
+fn instruction_set() -> &'static str {
+    guided_stereo::Isa::current().name()
+}
+
 /// The extension module behind the `guided_stereo` package.
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -425,6 +449,9 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(read_disparity, m)?)?;
     m.add_function(wrap_pyfunction!(metrics, m)?)?;
     m.add_function(wrap_pyfunction!(sparsification_curve, m)?)?;
+    m.add_function(wrap_pyfunction!(set_precision, m)?)?;
+    m.add_function(wrap_pyfunction!(precision, m)?)?;
+    m.add_function(wrap_pyfunction!(instruction_set, m)?)?;
     m.add("GuidedStereoError", m.py().get_type::<GuidedStereoError>())?;
     Ok(())
 }

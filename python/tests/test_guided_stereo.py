@@ -154,3 +154,29 @@ def test_the_gil_is_released_while_the_network_runs(pair, kitti):
     assert ticks > 100_000, ticks
     contiguous = kitti.predict(np.ascontiguousarray(view_l), np.ascontiguousarray(view_r))
     np.testing.assert_array_equal(result["d"], contiguous)
+
+
+def test_precision_is_process_wide_and_bf16_stays_near_fp32(pair, kitti):
+    left, right = pair
+    crop_l = np.ascontiguousarray(left[150:406, 300:556])
+    crop_r = np.ascontiguousarray(right[150:406, 300:556])
+    assert gs.precision() == "fp32"
+    with pytest.raises(gs.GuidedStereoError, match="expected fp32, bf16 or auto"):
+        gs.set_precision("fp16")
+    isa = gs.instruction_set()
+    assert isa in ("amx", "avx512bf16", "avx512", "avx2", "portable")
+    try:
+        fp32 = kitti.predict(crop_l, crop_r)
+        if isa in ("amx", "avx512bf16"):
+            assert gs.set_precision("bf16") == "bf16" and gs.precision() == "bf16"
+            bf16 = kitti.predict(crop_l, crop_r)
+            diff = float(np.abs(bf16 - fp32).mean())
+            assert 0 < diff <= 0.05, diff
+        else:
+            with pytest.raises(gs.GuidedStereoError, match="bf16 needs AVX512-BF16 or AMX"):
+                gs.set_precision("bf16")
+        assert gs.set_precision("auto") == ("bf16" if isa == "amx" else "fp32")
+    finally:
+        gs.set_precision("fp32")
+    assert gs.precision() == "fp32"
+    np.testing.assert_array_equal(kitti.predict(crop_l, crop_r), fp32)
