@@ -57,7 +57,7 @@ pub(crate) fn applies(g: &Geometry) -> bool {
 /// (`[n, ci, d, h, w]`) and output gradient `dy` (`[n, co, od, oh, ow]`), fp32 sums of
 /// products of bf16-rounded values: the contract of [`super::conv3d_weight_grad`]. Needs AMX
 /// ([`Isa::detect`]); callers check [`applies`].
-pub(crate) fn conv3d_weight_grad_amx(g: &Geometry, x: &[f32], dy: &[f32]) -> Vec<f32> {
+pub(crate) fn conv3d_weight_grad_amx(g: &Geometry, x: Input<'_>, dy: &[f32]) -> Vec<f32> {
     assert!(
         Isa::detect() >= Isa::Amx,
         "conv3d_weight_grad_amx: needs a CPU with AMX"
@@ -87,7 +87,7 @@ pub(crate) fn conv3d_weight_grad_amx(g: &Geometry, x: &[f32], dy: &[f32]) -> Vec
     let index = output_index(g, &layout, blocks);
     for n in 0..g.n {
         let dyb = output_gradient_pairs(g, &dy[n * g.co * p..][..g.co * p], &index);
-        let xa = input_rows(g, &x[n * x_item..][..x_item], &layout, row);
+        let xa = input_rows(g, x.item(n * x_item, x_item), &layout, row);
         partials
             .par_iter_mut()
             .enumerate()
@@ -183,17 +183,54 @@ fn output_gradient_pairs(g: &Geometry, dy: &[f32], index: &[u32]) -> Vec<u16> {
 /// One batch item's input `[ci][input]` in its phase plane ([`Phases`]) as first operands
 /// in bf16, `[ci][row]`: channel `c`'s plane position `q` at `c * row + q`, zero in the
 /// padding, past the plane and past `ci` (padded to a multiple of 32).
-fn input_rows(g: &Geometry, x: &[f32], layout: &Phases, row: usize) -> Vec<u16> {
+fn input_rows(g: &Geometry, x: Input<'_>, layout: &Phases, row: usize) -> Vec<u16> {
     let (in_len, sw) = (g.in_len(), g.stride[2]);
     let mut out = vec![0u16; g.ci.div_ceil(BLOCK) * BLOCK * row];
     out.par_chunks_mut(row)
-        .zip(x.par_chunks(in_len))
-        .for_each(|(dst, src)| {
+        .take(g.ci)
+        .enumerate()
+        .for_each(|(c, dst)| {
+            let src = x.item(c * in_len, in_len);
             layout.for_each_run(g, |at, i, len| {
-                round_run(&mut dst[at..at + len], &src[i..], sw);
+                let dst = &mut dst[at..at + len];
+                match src {
+                    Input::F32(v) => round_run(dst, &v[i..], sw),
+                    Input::Bf16(v) if sw == 1 => dst.copy_from_slice(&v[i..i + len]),
+                    Input::Bf16(v) => dst
+                        .iter_mut()
+                        .zip(v[i..].iter().step_by(sw))
+                        .for_each(|(d, &h)| *d = h),
+                }
             });
         });
     out
+}
+
+/// A convolution's input as [`conv3d_weight_grad_amx`] reads it: f32 values, rounded to
+/// bf16 there, or the bits of values already rounded so ([`to_bf16`]: the bf16 copy a
+/// training step keeps for the backward, `backend::bf16_saved_input`). Either gives the same
+/// gradient.
+#[derive(Clone, Copy)]
+pub(crate) enum Input<'a> {
+    F32(&'a [f32]),
+    Bf16(&'a [u16]),
+}
+
+impl Input<'_> {
+    fn len(self) -> usize {
+        match self {
+            Self::F32(v) => v.len(),
+            Self::Bf16(v) => v.len(),
+        }
+    }
+
+    /// Values `start .. start + len`.
+    fn item(self, start: usize, len: usize) -> Self {
+        match self {
+            Self::F32(v) => Self::F32(&v[start..][..len]),
+            Self::Bf16(v) => Self::Bf16(&v[start..][..len]),
+        }
+    }
 }
 
 /// Adds to one job's sums `acc` (`[32 ci][32 co]` fp32) the products of `count` tile

@@ -13,10 +13,14 @@ use burn::backend::TensorMetadata;
 use burn::backend::{backend_extension, Backend, Flex};
 use burn::tensor::{DType, TensorData};
 
+use super::amx_weight_grad;
+use super::bf16::round_run;
 use super::{
     direct, flip_transpose_kernel, forward_best, forward_best_with, transpose_best,
     weight_grad_best, Epilogue, Geometry,
 };
+use half::slice::HalfFloatSliceExt;
+use rayon::prelude::*;
 
 /// The values of an f32 Flex tensor, row-major: a view when it is contiguous, else a copy;
 /// `None` for other dtypes. Shared with the fused regression.
@@ -74,6 +78,18 @@ pub(crate) trait Conv3dOps: Backend {
         options: ConvOptions<3>,
     ) -> FloatTensor<Self> {
         Self::conv3d_weight_backward(x, weight, output_grad, options)
+    }
+
+    /// What the backward of [`Conv3dOps::gs_conv3d`] keeps of its input `x`: `x` itself
+    /// (burn's default, every fp32 path); on Flex a bf16 copy where the weight gradient will
+    /// round `x` to bf16 anyway ([`bf16_saved_input`]).
+    fn gs_conv3d_saved_input(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        options: ConvOptions<3>,
+    ) -> FloatTensor<Self> {
+        let _ = (weight, options);
+        x
     }
 
     /// 3-D transposed convolution without bias.
@@ -194,6 +210,7 @@ impl Conv3dOps for Flex {
         options: ConvOptions<3>,
     ) -> FlexTensor {
         flex_x_grad(&x, &weight, &output_grad, &options).unwrap_or_else(|| {
+            let x = restored_input(&x).unwrap_or(x);
             <Flex as ModuleOps<Flex>>::conv3d_x_backward(x, weight, output_grad, options)
         })
     }
@@ -205,8 +222,20 @@ impl Conv3dOps for Flex {
         options: ConvOptions<3>,
     ) -> FlexTensor {
         flex_weight_grad(&x, &weight, &output_grad, &options).unwrap_or_else(|| {
-            <Flex as ModuleOps<Flex>>::conv3d_weight_backward(x, weight, output_grad, options)
+            // A bf16 saved input where the AMX kernel does not run after all: its f32 values.
+            let x = restored_input(&x).unwrap_or(x);
+            flex_weight_grad(&x, &weight, &output_grad, &options).unwrap_or_else(|| {
+                <Flex as ModuleOps<Flex>>::conv3d_weight_backward(x, weight, output_grad, options)
+            })
         })
+    }
+
+    fn gs_conv3d_saved_input(
+        x: FlexTensor,
+        weight: FlexTensor,
+        options: ConvOptions<3>,
+    ) -> FlexTensor {
+        bf16_saved_input(&x, &weight, &options).unwrap_or(x)
     }
 
     fn gs_conv3d_affine(
@@ -453,11 +482,22 @@ pub(crate) fn flex_weight_grad(
     dy: &FlexTensor,
     options: &ConvOptions<3>,
 ) -> Option<FlexTensor> {
-    let ((xs, xd), (gs, gd), wd) = (f32_data(x)?, f32_data(dy)?, dims5(w)?);
+    let ((gs, gd), xd, wd) = (f32_data(dy)?, dims5(x)?, dims5(w)?);
     let g = Geometry::of_conv(xd, wd, options)?;
     if [g.n, g.co, g.output[0], g.output[1], g.output[2]] != gd {
         return None;
     }
+    if x.dtype() == DType::BF16 {
+        // A saved input of `bf16_saved_input`: read as it is.
+        if !amx_weight_grad::applies(&g) {
+            return None;
+        }
+        let x = x.to_contiguous();
+        let h = x.as_slice::<half::bf16>()?.reinterpret_cast();
+        let dw = amx_weight_grad::conv3d_weight_grad_amx(&g, amx_weight_grad::Input::Bf16(h), &gs);
+        return Some(flex_tensor(dw, wd));
+    }
+    let xs = flex_f32(x)?;
     Some(flex_tensor(weight_grad_best(&g, &xs, &gs), wd))
 }
 
@@ -498,6 +538,56 @@ fn strided_x_grad(
 }
 
 /// The 5-D shape of a Flex tensor, `None` for other ranks.
+/// A bf16 copy of a convolution's f32 input `x` (nearest even, [`super::bf16::to_bf16`]) for its backward
+/// to keep, where its weight gradient runs on AMX ([`amx_weight_grad::applies`]): that kernel
+/// rounds `x` so itself, so the gradient is the same to the bit, and the copy is half the
+/// memory. The input gradient reads only its shape; `flex_weight_grad` reads the bf16 values
+/// as they are. Why: a training step's peak RSS is mostly the inputs the backward keeps, and in
+/// bf16 training PyTorch's autocast keeps bf16 ones (issue 14: peak RSS no higher than
+/// PyTorch's). `None` (keep `x`) elsewhere.
+pub(crate) fn bf16_saved_input(
+    x: &FlexTensor,
+    w: &FlexTensor,
+    options: &ConvOptions<3>,
+) -> Option<FlexTensor> {
+    let ((xs, xd), wd) = (f32_data(x)?, dims5(w)?);
+    let g = Geometry::of_conv(xd, wd, options)?;
+    if !amx_weight_grad::applies(&g) {
+        return None;
+    }
+    Some(bf16_copy(&xs, xd))
+}
+
+/// `xs` rounded to bf16 ([`round_run`]) as a bf16 Flex tensor of `shape`.
+pub(crate) fn bf16_copy(xs: &[f32], shape: [usize; 5]) -> FlexTensor {
+    let mut h = vec![half::bf16::ZERO; xs.len()];
+    h.par_chunks_mut(1 << 14)
+        .zip(xs.par_chunks(1 << 14))
+        .for_each(|(dst, src)| round_run(dst.reinterpret_cast_mut(), src, 1));
+    FlexTensor::from_data(TensorData::new(h, shape))
+}
+
+/// The f32 values of a bf16 tensor from [`bf16_saved_input`] (exact), for the ops that take
+/// f32 only; `None` for other dtypes.
+pub(crate) fn restored_input(x: &FlexTensor) -> Option<FlexTensor> {
+    if x.dtype() != DType::BF16 {
+        return None;
+    }
+    let shape = dims5(x)?;
+    let x = x.to_contiguous();
+    let h = x.as_slice::<half::bf16>()?.reinterpret_cast();
+    let mut values = vec![0f32; h.len()];
+    values
+        .par_chunks_mut(1 << 14)
+        .zip(h.par_chunks(1 << 14))
+        .for_each(|(dst, src)| {
+            for (d, &s) in dst.iter_mut().zip(src) {
+                *d = f32::from_bits((s as u32) << 16);
+            }
+        });
+    Some(flex_tensor(values, shape))
+}
+
 pub(crate) fn dims5(t: &FlexTensor) -> Option<[usize; 5]> {
     let shape = t.shape();
     (shape.num_dims() == 5).then(|| shape.dims::<5>())

@@ -18,7 +18,9 @@ use super::Conv3dOps;
 pub(crate) struct Conv3dBackward;
 
 impl<B: Conv3dOps> Backward<B, 2> for Conv3dBackward {
-    type State = (NodeId, NodeId, ConvOptions<3>);
+    /// The input as [`Conv3dOps::gs_conv3d_saved_input`] kept it (bf16 where the weight
+    /// gradient rounds it so anyway), the kernel's node, the options.
+    type State = (FloatTensor<B>, NodeId, ConvOptions<3>);
 
     fn backward(
         self,
@@ -28,8 +30,7 @@ impl<B: Conv3dOps> Backward<B, 2> for Conv3dBackward {
     ) {
         let [node_x, node_weight] = ops.parents;
         let grad = grads.consume::<B>(&ops.node);
-        let (x_state, weight_state, options) = ops.state;
-        let x = checkpointer.retrieve_node_output::<FloatTensor<B>>(x_state);
+        let (x, weight_state, options) = ops.state;
         let weight = checkpointer.retrieve_node_output::<FloatTensor<B>>(weight_state);
         if let Some(node) = node_x {
             let dx = B::gs_conv3d_x_grad(x.clone(), weight.clone(), grad.clone(), options.clone());
@@ -95,11 +96,15 @@ impl<B: Backend + Conv3dOps, C: CheckpointStrategy> Conv3dOps for Autodiff<B, C>
             .stateful()
         {
             OpsKind::Tracked(mut prep) => {
-                let x_state = prep.checkpoint(&x);
                 let weight_state = prep.checkpoint(&weight);
+                let x_saved = B::gs_conv3d_saved_input(
+                    x.clone().into_primitive(),
+                    weight.clone().into_primitive(),
+                    options.clone(),
+                );
                 let out =
                     B::gs_conv3d(x.into_primitive(), weight.into_primitive(), options.clone());
-                prep.finish((x_state, weight_state, options), out)
+                prep.finish((x_saved, weight_state, options), out)
             }
             OpsKind::UnTracked(prep) => prep.finish(B::gs_conv3d(
                 x.into_primitive(),

@@ -131,7 +131,7 @@ pub(crate) fn transpose_best(
 /// ([`weight_grad::applies`]), im2col + GEMM otherwise.
 pub(crate) fn weight_grad_best(g: &Geometry, x: &[f32], dy: &[f32]) -> Vec<f32> {
     if amx_weight_grad::applies(g) {
-        amx_weight_grad::conv3d_weight_grad_amx(g, x, dy)
+        amx_weight_grad::conv3d_weight_grad_amx(g, amx_weight_grad::Input::F32(x), dy)
     } else if weight_grad::applies(g) {
         weight_grad::conv3d_weight_grad_direct(g, x, dy)
     } else {
@@ -557,10 +557,67 @@ mod tests {
             let label = format!("dW {xs:?} * {ws:?} stride {stride} pad {pad} dil {dil}");
             assert_bf16_sums(
                 &label,
-                &amx_weight_grad::conv3d_weight_grad_amx(&g, &xv, &dyv),
+                &amx_weight_grad::conv3d_weight_grad_amx(
+                    &g,
+                    amx_weight_grad::Input::F32(&xv),
+                    &dyv,
+                ),
                 &conv3d_weight_grad(&g, &bf16_rounded(&xv), &bf16_rounded(&dyv)),
                 &conv3d_weight_grad(&g, &xv, &dyv),
             );
+        }
+    }
+
+    #[test]
+    fn saved_bf16_inputs_give_the_gradients_of_their_rounded_values() {
+        use backend::{bf16_copy, bf16_saved_input, dims5, flex_f32, flex_tensor, restored_input};
+        use burn::backend::Flex;
+        use burn::tensor::DType;
+        let value = |i: usize| ((i * 7919 % 1000) as f32 / 500.0 - 1.0) * 1.37;
+        for (xs, ws, stride) in [
+            ([2, 32, 3, 4, 9], [32, 32, 3, 3, 3], 1),
+            ([1, 32, 5, 6, 9], [64, 32, 3, 3, 3], 2),
+        ] {
+            let options = ConvOptions::new([stride; 3], [1; 3], [1; 3], 1);
+            let g = Geometry::of_conv(xs, ws, &options).unwrap();
+            let ys = [xs[0], ws[0], g.output[0], g.output[1], g.output[2]];
+            let xv: Vec<f32> = (0..xs.iter().product()).map(value).collect();
+            let wv: Vec<f32> = (0..ws.iter().product()).map(|i| value(i + 3)).collect();
+            let dyv: Vec<f32> = (0..ys.iter().product()).map(|i| value(i + 11)).collect();
+            let (x, w, dy) = (
+                flex_tensor(xv.clone(), xs),
+                flex_tensor(wv.clone(), ws),
+                flex_tensor(dyv.clone(), ys),
+            );
+            // fp32 precision (the tests'): the backward keeps the f32 input itself.
+            assert!(bf16_saved_input(&x, &w, &options).is_none());
+            let rounded = bf16_rounded(&xv);
+            let saved = bf16_copy(&xv, xs);
+            assert_eq!((saved.dtype(), dims5(&saved)), (DType::BF16, Some(xs)));
+            let back = restored_input(&saved).unwrap();
+            assert_eq!(flex_f32(&back).unwrap().as_ref(), &rounded[..]);
+            // The AMX weight gradient reads the bits as they are: the gradient of the f32
+            // values, to the bit (it rounds them so itself).
+            if Isa::detect() >= Isa::Amx {
+                let bits: Vec<u16> = xv.iter().map(|&v| bf16::to_bf16(v)).collect();
+                use amx_weight_grad::{conv3d_weight_grad_amx, Input};
+                assert_eq!(
+                    conv3d_weight_grad_amx(&g, Input::Bf16(&bits), &dyv),
+                    conv3d_weight_grad_amx(&g, Input::F32(&xv), &dyv),
+                    "stride {stride}"
+                );
+            }
+            // Where it does not run (fp32 here), the f32 values are restored for the kernel
+            // that does; the input gradient reads only the input's shape.
+            let dw =
+                Flex::gs_conv3d_weight_grad(saved.clone(), w.clone(), dy.clone(), options.clone());
+            assert_eq!(
+                flex_f32(&dw).unwrap().as_ref(),
+                &weight_grad_best(&g, &rounded, &dyv)[..]
+            );
+            let dx = Flex::gs_conv3d_x_grad(saved, w.clone(), dy.clone(), options.clone());
+            let want = Flex::gs_conv3d_x_grad(x, w, dy, options);
+            assert_eq!(flex_f32(&dx).unwrap(), flex_f32(&want).unwrap());
         }
     }
 
