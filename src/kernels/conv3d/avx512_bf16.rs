@@ -209,7 +209,7 @@ fn run_job(grid: &PairGrid, taps: &[usize], pairs: usize, wb: &[u32], job: TileJ
                 tile_8x48(x, pstride, taps, pc, w, out, job.tile_len, p0 > 0)
             };
             #[cfg(not(target_arch = "x86_64"))]
-            unreachable!("AVX512-BF16 needs x86-64 ({x:?} {w:?} {out:?})");
+            unreachable!("AVX512-BF16 needs x86-64 ({x:?} {w:?} {out:?} {pc})");
         }
     }
 }

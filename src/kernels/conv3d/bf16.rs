@@ -10,6 +10,7 @@
 //! [`Precision::Bf16`]: crate::kernels::cpu::Precision::Bf16
 
 use super::Geometry;
+#[cfg(target_arch = "x86_64")]
 use crate::kernels::cpu::Isa;
 use rayon::prelude::*;
 
