@@ -35,8 +35,8 @@
 //! (`tilerelease`) after its last. The process's
 //! permission to use tile data is asked for once, in [`Isa::detect`].
 
-use super::bf16::{to_bf16, PairGrid};
-use super::direct::{forward_tasks, transposed_tasks, TileJob, TransposeGeometry};
+use super::bf16::{forward_on_pairs, to_bf16, transposed_on_pairs, PairGrid, PairTiles};
+use super::direct::{TileJob, TransposeGeometry};
 use super::{Epilogue, Geometry};
 use crate::kernels::cpu::{Isa, Precision};
 
@@ -46,6 +46,12 @@ const K_TILE: usize = 32;
 const CO_BLOCK: usize = 32;
 /// Positions per block: two accumulator tiles of 16 columns.
 const POS_BLOCK: usize = 32;
+/// The grid and tiles the kernel reads: pair planes for a multiple of 32 input channels.
+const TILES: PairTiles = PairTiles {
+    channels: K_TILE,
+    co_block: CO_BLOCK,
+    pos_block: POS_BLOCK,
+};
 
 /// Whether [`conv3d_forward_amx`] runs `g`: bf16 precision ([`Precision::current`]) where the
 /// kernels' set reaches AMX, more than one output channel (the classifiers keep the
@@ -103,24 +109,11 @@ pub(crate) fn conv3d_forward_amx(
     );
     let packed = pack_weights(g, w);
     let (taps, kbs) = (g.taps(), g.ci.div_ceil(K_TILE));
-    let step_len = CO_BLOCK * K_TILE;
-    let x_item = g.ci * g.in_len();
-    let item = |n: usize| PairGrid::new(g, &x[n * x_item..(n + 1) * x_item], K_TILE, POS_BLOCK);
-    let run = |grid: &PairGrid, job: TileJob<'_>| {
-        let wb = &packed[job.cb * taps * kbs * step_len..][..taps * kbs * step_len];
-        run_job(grid, &grid.layout.taps, kbs, wb, job);
+    let len = taps * kbs * CO_BLOCK * K_TILE;
+    let run = |grid: &PairGrid, taps: &[usize], job: TileJob<'_>| {
+        run_job(grid, taps, kbs, &packed[job.cb * len..][..len], job);
     };
-    forward_tasks(
-        g,
-        x,
-        w,
-        CO_BLOCK,
-        POS_BLOCK,
-        |p| p.layout.dims,
-        item,
-        run,
-        epi,
-    )
+    forward_on_pairs(g, x, w, TILES, run, epi)
 }
 
 /// Whether [`conv_transpose3d_amx`] runs the transposed convolutions: bf16 precision where the
@@ -144,35 +137,15 @@ pub(crate) fn conv_transpose3d_amx(
         "conv_transpose3d_amx: needs a CPU with AMX"
     );
     t.check_sizes(x, w);
-    let grid_geometry = t.grid();
     let kbs = t.ci.div_ceil(K_TILE);
     // Per phase: its taps and packed weights.
     let phases = t.packed_phases(w, |co, ci, taps, weight| pack(co, ci, taps, weight));
-    let x_item = t.ci * t.input.iter().product::<usize>();
-    let item = |n: usize| {
-        let grid = PairGrid::new(
-            &grid_geometry,
-            &x[n * x_item..(n + 1) * x_item],
-            K_TILE,
-            POS_BLOCK,
-        );
-        let offsets: Vec<Vec<usize>> = phases
-            .iter()
-            .map(|(taps, _)| taps.iter().map(|&(_, o)| grid.layout.offset(o)).collect())
-            .collect();
-        (grid, offsets)
-    };
-    let run = |(grid, offsets): &(PairGrid, Vec<Vec<usize>>), job: TileJob<'_>| {
-        let (taps, packed) = &phases[job.phase];
-        if taps.is_empty() {
-            job.tile.fill(0.0);
-            return;
-        }
+    let run = |grid: &PairGrid, taps: &[usize], job: TileJob<'_>| {
         let len = taps.len() * kbs * CO_BLOCK * K_TILE;
-        let wb = &packed[job.cb * len..(job.cb + 1) * len];
-        run_job(grid, &offsets[job.phase], kbs, wb, job);
+        let wb = &phases[job.phase].1[job.cb * len..][..len];
+        run_job(grid, taps, kbs, wb, job);
     };
-    transposed_tasks(t, CO_BLOCK, POS_BLOCK, |g| g.0.layout.dims, item, run, epi)
+    transposed_on_pairs(t, x, TILES, run, epi)
 }
 
 /// One [`TileJob`] on the tiles: the configuration loaded, then every 32-position block of

@@ -15,13 +15,13 @@
 //! chunks. Weights are packed as pairs too, `[co / 8][pair][tap][8]`.
 //!
 //! Decisions, as on AMX: inputs and weights rounded to nearest even bf16, sums and output
-//! fp32, the [`Epilogue`] applied as rows are written (the same task loops,
-//! [`forward_tasks`], [`transposed_tasks`]). Weight gradients stay fp32 on this set (the
+//! fp32, the [`Epilogue`] applied as rows are written (the same drivers as the AMX kernel,
+//! [`forward_on_pairs`], [`transposed_on_pairs`]). Weight gradients stay fp32 on this set (the
 //! channel-lane kernel, [`super::weight_grad`]), so a bf16 training step here is bf16
 //! forward and input gradients with fp32 weight gradients.
 
-use super::bf16::{to_bf16, PairGrid};
-use super::direct::{forward_tasks, transposed_tasks, TileJob, TransposeGeometry};
+use super::bf16::{forward_on_pairs, to_bf16, transposed_on_pairs, PairGrid, PairTiles};
+use super::direct::{TileJob, TransposeGeometry};
 use super::{Epilogue, Geometry};
 use crate::kernels::cpu::{Isa, Precision};
 
@@ -31,6 +31,12 @@ const CO_BLOCK: usize = 8;
 const POS_BLOCK: usize = 48;
 /// Channel pairs per pass over a task's tiles (see the module doc).
 const PAIR_CHUNK: usize = 8;
+/// The grid and tiles the kernel reads: pair planes for every input channel pair.
+const TILES: PairTiles = PairTiles {
+    channels: 2,
+    co_block: CO_BLOCK,
+    pos_block: POS_BLOCK,
+};
 
 /// Whether [`conv3d_forward_avx512_bf16`] runs `g`: bf16 precision where the kernels' set is
 /// AVX512-BF16 without AMX, and more than one output channel (the classifiers keep the
@@ -94,29 +100,11 @@ pub(crate) fn conv3d_forward_avx512_bf16(
     );
     let (taps, pairs) = (g.taps(), g.ci.div_ceil(2));
     let packed = pack(g.co, g.ci, taps, |o, c, t| w[(o * g.ci + c) * taps + t]);
-    let x_item = g.ci * g.in_len();
-    let item = |n: usize| PairGrid::new(g, &x[n * x_item..(n + 1) * x_item], 2, POS_BLOCK);
-    let run = |grid: &PairGrid, job: TileJob<'_>| {
-        let k = pairs * taps * CO_BLOCK;
-        run_job(
-            grid,
-            &grid.layout.taps,
-            pairs,
-            &packed[job.cb * k..][..k],
-            job,
-        );
+    let k = pairs * taps * CO_BLOCK;
+    let run = |grid: &PairGrid, taps: &[usize], job: TileJob<'_>| {
+        run_job(grid, taps, pairs, &packed[job.cb * k..][..k], job);
     };
-    forward_tasks(
-        g,
-        x,
-        w,
-        CO_BLOCK,
-        POS_BLOCK,
-        |p| p.layout.dims,
-        item,
-        run,
-        epi,
-    )
+    forward_on_pairs(g, x, w, TILES, run, epi)
 }
 
 /// bf16 transposed convolution, same contract and phase decomposition as
@@ -134,39 +122,19 @@ pub(crate) fn conv_transpose3d_avx512_bf16(
         "conv_transpose3d_avx512_bf16: needs a CPU with AVX512-BF16"
     );
     t.check_sizes(x, w);
-    let grid_geometry = t.grid();
     let pairs = t.ci.div_ceil(2);
     let phases = t.packed_phases(w, |co, ci, taps, weight| pack(co, ci, taps, weight));
-    let x_item = t.ci * t.input.iter().product::<usize>();
-    let item = |n: usize| {
-        let grid = PairGrid::new(
-            &grid_geometry,
-            &x[n * x_item..(n + 1) * x_item],
-            2,
-            POS_BLOCK,
-        );
-        let offsets: Vec<Vec<usize>> = phases
-            .iter()
-            .map(|(taps, _)| taps.iter().map(|&(_, o)| grid.layout.offset(o)).collect())
-            .collect();
-        (grid, offsets)
-    };
-    let run = |(grid, offsets): &(PairGrid, Vec<Vec<usize>>), job: TileJob<'_>| {
-        let (taps, packed) = &phases[job.phase];
-        if taps.is_empty() {
-            job.tile.fill(0.0);
-            return;
-        }
+    let run = |grid: &PairGrid, taps: &[usize], job: TileJob<'_>| {
         let k = pairs * taps.len() * CO_BLOCK;
         run_job(
             grid,
-            &offsets[job.phase],
+            taps,
             pairs,
-            &packed[job.cb * k..][..k],
+            &phases[job.phase].1[job.cb * k..][..k],
             job,
         );
     };
-    transposed_tasks(t, CO_BLOCK, POS_BLOCK, |g| g.0.layout.dims, item, run, epi)
+    transposed_on_pairs(t, x, TILES, run, epi)
 }
 
 /// One [`TileJob`]: output channels `8 * cb ..` of the job's positions, over the `taps`
@@ -258,16 +226,5 @@ unsafe fn tile_8x48(
             wk = wk.add(CO_BLOCK);
         }
     }
-    for (j, row) in acc.iter().enumerate() {
-        let o = out.add(j * ld);
-        for (v, &a) in row.iter().enumerate() {
-            let at = o.add(16 * v);
-            let sum = if accumulate {
-                _mm512_add_ps(_mm512_loadu_ps(at), a)
-            } else {
-                a
-            };
-            _mm512_storeu_ps(at, sum);
-        }
-    }
+    super::direct::store_8x48(&acc, out, ld, accumulate);
 }

@@ -9,7 +9,8 @@
 //!
 //! [`Precision::Bf16`]: crate::kernels::cpu::Precision::Bf16
 
-use super::Geometry;
+use super::direct::{forward_tasks, transposed_tasks, TileJob, TransposeGeometry};
+use super::{Epilogue, Geometry};
 #[cfg(target_arch = "x86_64")]
 use crate::kernels::cpu::Isa;
 use rayon::prelude::*;
@@ -283,4 +284,66 @@ impl PairGrid {
             layout,
         }
     }
+}
+
+/// How a bf16 kernel reads a [`PairGrid`]: the channel multiple its pair planes are padded to,
+/// and the output channels and positions of one tile.
+#[derive(Clone, Copy)]
+pub(super) struct PairTiles {
+    pub(super) channels: usize,
+    pub(super) co_block: usize,
+    pub(super) pos_block: usize,
+}
+
+/// The forward driver both bf16 kernel families share: one [`PairGrid`] per batch item and the
+/// direct kernel's task loop ([`forward_tasks`]); `run(grid, taps, job)` fills a job's tile
+/// over the tap offsets `taps`.
+pub(super) fn forward_on_pairs(
+    g: &Geometry,
+    x: &[f32],
+    w: &[f32],
+    k: PairTiles,
+    run: impl Fn(&PairGrid, &[usize], TileJob<'_>) + Sync,
+    epi: Option<&Epilogue<'_>>,
+) -> Vec<f32> {
+    let x_item = g.ci * g.in_len();
+    let item =
+        |n: usize| PairGrid::new(g, &x[n * x_item..(n + 1) * x_item], k.channels, k.pos_block);
+    let job = |grid: &PairGrid, job: TileJob<'_>| run(grid, &grid.layout.taps, job);
+    let dims = |p: &PairGrid| p.layout.dims;
+    forward_tasks(g, x, w, k.co_block, k.pos_block, dims, item, job, epi)
+}
+
+/// The transposed driver both bf16 kernel families share ([`TransposeGeometry`]'s phase
+/// decomposition): one [`PairGrid`] per batch item for every output phase, the task loop of
+/// [`transposed_tasks`]; `run(grid, taps, job)` fills a job's tile over its phase's tap
+/// offsets (a phase without taps gives zeros). Callers check the sizes.
+pub(super) fn transposed_on_pairs(
+    t: &TransposeGeometry,
+    x: &[f32],
+    k: PairTiles,
+    run: impl Fn(&PairGrid, &[usize], TileJob<'_>) + Sync,
+    epi: Option<&Epilogue<'_>>,
+) -> Vec<f32> {
+    let (grid_geometry, phases) = (t.grid(), t.phases());
+    let x_item = t.ci * t.input.iter().product::<usize>();
+    let item = |n: usize| {
+        let x = &x[n * x_item..(n + 1) * x_item];
+        let grid = PairGrid::new(&grid_geometry, x, k.channels, k.pos_block);
+        let offsets: Vec<Vec<usize>> = phases
+            .iter()
+            .map(|taps| taps.iter().map(|&(_, o)| grid.layout.offset(o)).collect())
+            .collect();
+        (grid, offsets)
+    };
+    let job = |(grid, offsets): &(PairGrid, Vec<Vec<usize>>), job: TileJob<'_>| {
+        let taps = &offsets[job.phase];
+        if taps.is_empty() {
+            job.tile.fill(0.0);
+        } else {
+            run(grid, taps, job);
+        }
+    };
+    let dims = |g: &(PairGrid, Vec<Vec<usize>>)| g.0.layout.dims;
+    transposed_tasks(t, k.co_block, k.pos_block, dims, item, job, epi)
 }

@@ -751,6 +751,24 @@ unsafe fn tile_8x48(
     }
     // Each chunk of channels is summed from zero and then added to the previous chunks' sum
     // (rounding error grows with ~216 terms, not ~ci x 27).
+    store_8x48(&acc, out, ld, accumulate);
+}
+
+/// The end of an 8 x 48 AVX-512 tile (the fp32 one above and the AVX512-BF16 one,
+/// `avx512_bf16.rs`): `acc[j]` (3 x 16 sums) written to `out + j * ld`, or added to what it
+/// holds when `accumulate`.
+///
+/// # Safety
+/// The CPU has AVX-512F; `out` is valid for 8 rows of 48 values `ld` apart.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+pub(super) unsafe fn store_8x48(
+    acc: &[[std::arch::x86_64::__m512; 3]; CO_BLOCK],
+    out: *mut f32,
+    ld: usize,
+    accumulate: bool,
+) {
+    use std::arch::x86_64::*;
     for (j, row) in acc.iter().enumerate() {
         let o = out.add(j * ld);
         for (v, &a) in row.iter().enumerate() {
