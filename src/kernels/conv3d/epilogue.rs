@@ -22,7 +22,9 @@ impl Epilogue<'_> {
     #[inline]
     pub(crate) fn apply_row(&self, o: usize, at: usize, row: &mut [f32]) {
         let (s, t, relu) = (self.scale[o], self.shift[o], self.relu);
-        let act = |v: f32| if relu { v.max(0.0) } else { v };
+        // Not `max`: it would turn a NaN (a broken checkpoint, an overflow) into 0 and give
+        // plausible disparities instead of the NaN that shows something went wrong.
+        let act = |v: f32| if relu && v < 0.0 { 0.0 } else { v };
         match self.residual {
             Some(r) => {
                 let r = &r[at..at + row.len()];
@@ -43,5 +45,30 @@ impl Epilogue<'_> {
         out.par_chunks_mut(p)
             .enumerate()
             .for_each(|(row, chunk)| self.apply_row(row % co, row * p, chunk));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Epilogue;
+
+    #[test]
+    fn the_epilogue_maps_rows_and_keeps_nans() {
+        let (scale, shift) = ([2.0f32, 0.5], [1.0f32, -1.0]);
+        let residual: Vec<f32> = (0..8).map(|i| i as f32).collect();
+        let epi = Epilogue {
+            scale: &scale,
+            shift: &shift,
+            residual: Some(&residual),
+            relu: true,
+        };
+        let mut out = [1.0, -3.0, f32::NAN, 0.0, 4.0, -8.0, f32::NAN, 2.0];
+        epi.apply_in_place(&mut out, 2, 2);
+        // Channel 0: 2v + 1 + r; channel 1: v / 2 - 1 + r; batch item 2 repeats them.
+        assert_eq!(&out[..2], &[3.0, 0.0]);
+        assert!(out[2].is_nan(), "{out:?}");
+        assert_eq!(&out[3..6], &[2.0, 13.0, 0.0]);
+        assert!(out[6].is_nan(), "{out:?}");
+        assert_eq!(out[7], 7.0);
     }
 }
