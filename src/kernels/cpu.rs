@@ -212,11 +212,12 @@ impl Precision {
     }
 
     /// bf16 where the kernels' set reaches AMX, else fp32: what `--precision auto` picks.
-    /// Decision: not on [`Isa::Avx512Bf16`] alone. On this project's Sapphire Rapids a
-    /// `vdpbf16ps` retires every other cycle, a quarter of the FMA's rate for twice its
-    /// multiply-adds, so the AVX512-BF16 kernels are slower than fp32 there: eval 256x512
-    /// 2.84 / 3.17 s against 2.00 / 2.21 s (min, `GUIDED_STEREO_ISA=avx512bf16 bench
-    /// [--precision bf16] --runs 3`, two alternating rounds, `docs/results/avx512_bf16/`).
+    /// Decision: not on [`Isa::Avx512Bf16`] alone. On this project's Sapphire Rapids one core
+    /// retires 1.2-1.6 G `vdpbf16ps` a second against 5.7-6.6 G FMAs (a quarter of the rate
+    /// for twice the multiply-adds, `docs/results/avx512_bf16/throughput.txt`), so the
+    /// AVX512-BF16 kernels are slower than fp32 there: eval 256x512 2.87 / 2.81 s against
+    /// 1.98 / 1.95 s (min, `GUIDED_STEREO_ISA=avx512bf16 bench --precision bf16|fp32 --runs
+    /// 3`, two alternating rounds, `docs/results/avx512_bf16/eval_avx512bf16.jsonl`).
     /// CPUs where it runs at the FMA's rate (AMD Zen 4 and 5, by AMD's tables) were not
     /// measured, so bf16 stays a request there. Without either, bf16 would be slower still
     /// (PyTorch's bf16 autocast on an AVX2-only CPU took over 100x its fp32 time,

@@ -140,12 +140,11 @@ pub(crate) fn conv_transpose3d_amx(
     let kbs = t.ci.div_ceil(K_TILE);
     // Per phase: its taps and packed weights.
     let phases = t.packed_phases(w, |co, ci, taps, weight| pack(co, ci, taps, weight));
-    let run = |grid: &PairGrid, taps: &[usize], job: TileJob<'_>| {
+    let run = |grid: &PairGrid, taps: &[usize], packed: &[u16], job: TileJob<'_>| {
         let len = taps.len() * kbs * CO_BLOCK * K_TILE;
-        let wb = &phases[job.phase].1[job.cb * len..][..len];
-        run_job(grid, taps, kbs, wb, job);
+        run_job(grid, taps, kbs, &packed[job.cb * len..][..len], job);
     };
-    transposed_on_pairs(t, x, TILES, run, epi)
+    transposed_on_pairs(t, x, &phases, TILES, run, epi)
 }
 
 /// One [`TileJob`] on the tiles: the configuration loaded, then every 32-position block of

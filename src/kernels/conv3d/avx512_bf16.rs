@@ -3,7 +3,10 @@
 //! input gradients of training: the same convolutions the AMX kernel ([`super::amx`]) runs.
 //!
 //! Why: `vdpbf16ps` multiplies 16 lanes of two bf16 each and adds both products to the lane's
-//! fp32 sum: twice the multiply-adds of an fp32 FMA per instruction, from half the bytes.
+//! fp32 sum: twice the multiply-adds of an fp32 FMA per instruction, from half the bytes. That
+//! pays where it issues at the FMA's rate (AMD Zen 4 and 5 by AMD's tables; not measured
+//! here); on Sapphire Rapids it issues at a quarter of it and these kernels are slower than
+//! fp32 ([`applies`], `Precision::auto`).
 //!
 //! How: the input is the AMX kernel's bf16 pair grid ([`PairGrid`], `[pair][position]`, two
 //! consecutive input channels in each 32-bit lane, split into stride phases), so a vector load
@@ -43,8 +46,9 @@ const TILES: PairTiles = PairTiles {
 /// single-channel stencil). Decision: on AMX CPUs the convolutions the tile kernel leaves
 /// (fewer than 4 input channels, [`super::amx::applies`]) stay fp32, not here: on the
 /// Sapphire Rapids this was measured on, a `vdpbf16ps` has a quarter of an FMA's throughput
-/// (0.5 against 2 a cycle), so these kernels were slower than fp32 per layer (dres1 32->32
-/// forward 0.141 s against 0.092, `bench --no-forward --conv-ops`, `docs/results/avx512_bf16/`).
+/// (`docs/results/avx512_bf16/throughput.txt`), so these kernels were slower than fp32 per
+/// layer (dres1 32->32 forward 0.145 s against 0.090, `GUIDED_STEREO_ISA=avx512bf16 bench
+/// --no-forward --conv-ops`, `docs/results/avx512_bf16/conv_ops_avx512bf16_*.txt`).
 pub(crate) fn applies(g: &Geometry) -> bool {
     g.co > 1 && applies_transposed()
 }
@@ -124,17 +128,11 @@ pub(crate) fn conv_transpose3d_avx512_bf16(
     t.check_sizes(x, w);
     let pairs = t.ci.div_ceil(2);
     let phases = t.packed_phases(w, |co, ci, taps, weight| pack(co, ci, taps, weight));
-    let run = |grid: &PairGrid, taps: &[usize], job: TileJob<'_>| {
+    let run = |grid: &PairGrid, taps: &[usize], packed: &[u32], job: TileJob<'_>| {
         let k = pairs * taps.len() * CO_BLOCK;
-        run_job(
-            grid,
-            taps,
-            pairs,
-            &phases[job.phase].1[job.cb * k..][..k],
-            job,
-        );
+        run_job(grid, taps, pairs, &packed[job.cb * k..][..k], job);
     };
-    transposed_on_pairs(t, x, TILES, run, epi)
+    transposed_on_pairs(t, x, &phases, TILES, run, epi)
 }
 
 /// One [`TileJob`]: output channels `8 * cb ..` of the job's positions, over the `taps`

@@ -14,7 +14,7 @@ use burn::backend::{backend_extension, Backend, Flex};
 use burn::tensor::{DType, TensorData};
 
 use super::amx_weight_grad;
-use super::bf16::round_run;
+use super::bf16::{from_bf16, round_run};
 use super::{
     direct, flip_transpose_kernel, forward_best, forward_best_with, transpose_best,
     weight_grad_best, Epilogue, Geometry,
@@ -222,11 +222,8 @@ impl Conv3dOps for Flex {
         options: ConvOptions<3>,
     ) -> FlexTensor {
         flex_weight_grad(&x, &weight, &output_grad, &options).unwrap_or_else(|| {
-            // A bf16 saved input where the AMX kernel does not run after all: its f32 values.
             let x = restored_input(&x).unwrap_or(x);
-            flex_weight_grad(&x, &weight, &output_grad, &options).unwrap_or_else(|| {
-                <Flex as ModuleOps<Flex>>::conv3d_weight_backward(x, weight, output_grad, options)
-            })
+            <Flex as ModuleOps<Flex>>::conv3d_weight_backward(x, weight, output_grad, options)
         })
     }
 
@@ -487,17 +484,16 @@ pub(crate) fn flex_weight_grad(
     if [g.n, g.co, g.output[0], g.output[1], g.output[2]] != gd {
         return None;
     }
-    if x.dtype() == DType::BF16 {
-        // A saved input of `bf16_saved_input`: read as it is.
-        if !amx_weight_grad::applies(&g) {
-            return None;
+    // A saved input of `bf16_saved_input`: the AMX kernel reads its bits as they are; any
+    // other kernel gets its f32 values.
+    if amx_weight_grad::applies(&g) {
+        use amx_weight_grad::{conv3d_weight_grad_amx, Input};
+        if let Some(dw) = with_bf16_bits(x, |h| conv3d_weight_grad_amx(&g, Input::Bf16(h), &gs)) {
+            return Some(flex_tensor(dw, wd));
         }
-        let x = x.to_contiguous();
-        let h = x.as_slice::<half::bf16>()?.reinterpret_cast();
-        let dw = amx_weight_grad::conv3d_weight_grad_amx(&g, amx_weight_grad::Input::Bf16(h), &gs);
-        return Some(flex_tensor(dw, wd));
     }
-    let xs = flex_f32(x)?;
+    let restored = restored_input(x);
+    let xs = flex_f32(restored.as_ref().unwrap_or(x))?;
     Some(flex_tensor(weight_grad_best(&g, &xs, &gs), wd))
 }
 
@@ -537,14 +533,13 @@ fn strided_x_grad(
     Some(flex_tensor(transpose_best(&t, gs, ws, None), xd))
 }
 
-/// The 5-D shape of a Flex tensor, `None` for other ranks.
-/// A bf16 copy of a convolution's f32 input `x` (nearest even, [`super::bf16::to_bf16`]) for its backward
-/// to keep, where its weight gradient runs on AMX ([`amx_weight_grad::applies`]): that kernel
-/// rounds `x` so itself, so the gradient is the same to the bit, and the copy is half the
-/// memory. The input gradient reads only its shape; `flex_weight_grad` reads the bf16 values
-/// as they are. Why: a training step's peak RSS is mostly the inputs the backward keeps, and in
-/// bf16 training PyTorch's autocast keeps bf16 ones (issue 14: peak RSS no higher than
-/// PyTorch's). `None` (keep `x`) elsewhere.
+/// A bf16 copy of a convolution's f32 input `x` (nearest even, [`super::bf16::to_bf16`])
+/// for its backward to keep, where its weight gradient runs on AMX
+/// ([`amx_weight_grad::applies`]): that kernel rounds `x` so itself, so the gradient is the
+/// same to the bit, and the copy is half the memory. The input gradient reads only its shape;
+/// `flex_weight_grad` reads the bf16 values as they are. Why: a training step's peak RSS is
+/// mostly the inputs the backward keeps, and in bf16 training PyTorch's autocast keeps bf16
+/// ones (issue 14: peak RSS no higher than PyTorch's). `None` (keep `x`) elsewhere.
 pub(crate) fn bf16_saved_input(
     x: &FlexTensor,
     w: &FlexTensor,
@@ -567,27 +562,35 @@ pub(crate) fn bf16_copy(xs: &[f32], shape: [usize; 5]) -> FlexTensor {
     FlexTensor::from_data(TensorData::new(h, shape))
 }
 
-/// The f32 values of a bf16 tensor from [`bf16_saved_input`] (exact), for the ops that take
-/// f32 only; `None` for other dtypes.
-pub(crate) fn restored_input(x: &FlexTensor) -> Option<FlexTensor> {
+/// `f` of the bits of a bf16 tensor (a [`bf16_saved_input`]); `None` for other dtypes.
+fn with_bf16_bits<R>(x: &FlexTensor, f: impl FnOnce(&[u16]) -> R) -> Option<R> {
     if x.dtype() != DType::BF16 {
         return None;
     }
-    let shape = dims5(x)?;
     let x = x.to_contiguous();
-    let h = x.as_slice::<half::bf16>()?.reinterpret_cast();
-    let mut values = vec![0f32; h.len()];
-    values
-        .par_chunks_mut(1 << 14)
-        .zip(h.par_chunks(1 << 14))
-        .for_each(|(dst, src)| {
-            for (d, &s) in dst.iter_mut().zip(src) {
-                *d = f32::from_bits((s as u32) << 16);
-            }
-        });
+    Some(f(x.as_slice::<half::bf16>()?.reinterpret_cast()))
+}
+
+/// The f32 values of a bf16 tensor from [`bf16_saved_input`] (exact), for the ops that take
+/// f32 only; `None` for other dtypes.
+pub(crate) fn restored_input(x: &FlexTensor) -> Option<FlexTensor> {
+    let shape = dims5(x)?;
+    let values = with_bf16_bits(x, |h| {
+        let mut values = vec![0f32; h.len()];
+        values
+            .par_chunks_mut(1 << 14)
+            .zip(h.par_chunks(1 << 14))
+            .for_each(|(dst, src)| {
+                for (d, &s) in dst.iter_mut().zip(src) {
+                    *d = from_bf16(s);
+                }
+            });
+        values
+    })?;
     Some(flex_tensor(values, shape))
 }
 
+/// The 5-D shape of a Flex tensor, `None` for other ranks.
 pub(crate) fn dims5(t: &FlexTensor) -> Option<[usize; 5]> {
     let shape = t.shape();
     (shape.num_dims() == 5).then(|| shape.dims::<5>())

@@ -9,7 +9,7 @@
 //!
 //! [`Precision::Bf16`]: crate::kernels::cpu::Precision::Bf16
 
-use super::direct::{forward_tasks, transposed_tasks, TileJob, TransposeGeometry};
+use super::direct::{forward_tasks, transposed_tasks, PhaseTaps, TileJob, TransposeGeometry};
 use super::{Epilogue, Geometry};
 #[cfg(target_arch = "x86_64")]
 use crate::kernels::cpu::Isa;
@@ -134,7 +134,7 @@ unsafe fn pair_run_avx512(dst: &mut [u32], low: &[f32], high: Option<&[f32]>) {
 }
 
 /// The bf16 value `h` as f32 (exact).
-#[cfg(test)]
+#[inline]
 pub(crate) fn from_bf16(h: u16) -> f32 {
     f32::from_bits((h as u32) << 16)
 }
@@ -233,7 +233,10 @@ impl Phases {
     /// Grid offset of a tap with input offsets `o` (d, h, w) in a stride-1 grid (within the
     /// offsets the grid was built for).
     pub(super) fn offset(&self, o: [isize; 3]) -> usize {
-        assert_eq!(self.stride, [1; 3], "amx: tap offsets of a strided grid");
+        assert_eq!(
+            self.stride, [1; 3],
+            "bf16 grid: tap offsets of a strided grid"
+        );
         let [_, p1, p2] = self.dims;
         let e: [usize; 3] = std::array::from_fn(|i| (o[i] - self.lo[i]) as usize);
         (e[0] * p1 + e[1]) * p2 + e[2]
@@ -316,23 +319,26 @@ pub(super) fn forward_on_pairs(
 
 /// The transposed driver both bf16 kernel families share ([`TransposeGeometry`]'s phase
 /// decomposition): one [`PairGrid`] per batch item for every output phase, the task loop of
-/// [`transposed_tasks`]; `run(grid, taps, job)` fills a job's tile over its phase's tap
-/// offsets (a phase without taps gives zeros). Callers check the sizes.
-pub(super) fn transposed_on_pairs(
+/// [`transposed_tasks`]; `run(grid, taps, packed, job)` fills a job's tile over its phase's
+/// tap offsets with that phase's packed weights (`phases`, from
+/// [`TransposeGeometry::packed_phases`]; a phase without taps gives zeros). Callers check the
+/// sizes.
+pub(super) fn transposed_on_pairs<T: Sync>(
     t: &TransposeGeometry,
     x: &[f32],
+    phases: &[(PhaseTaps, Vec<T>)],
     k: PairTiles,
-    run: impl Fn(&PairGrid, &[usize], TileJob<'_>) + Sync,
+    run: impl Fn(&PairGrid, &[usize], &[T], TileJob<'_>) + Sync,
     epi: Option<&Epilogue<'_>>,
 ) -> Vec<f32> {
-    let (grid_geometry, phases) = (t.grid(), t.phases());
+    let grid_geometry = t.grid();
     let x_item = t.ci * t.input.iter().product::<usize>();
     let item = |n: usize| {
         let x = &x[n * x_item..(n + 1) * x_item];
         let grid = PairGrid::new(&grid_geometry, x, k.channels, k.pos_block);
         let offsets: Vec<Vec<usize>> = phases
             .iter()
-            .map(|taps| taps.iter().map(|&(_, o)| grid.layout.offset(o)).collect())
+            .map(|(taps, _)| taps.iter().map(|&(_, o)| grid.layout.offset(o)).collect())
             .collect();
         (grid, offsets)
     };
@@ -341,7 +347,7 @@ pub(super) fn transposed_on_pairs(
         if taps.is_empty() {
             job.tile.fill(0.0);
         } else {
-            run(grid, taps, job);
+            run(grid, taps, &phases[job.phase].1, job);
         }
     };
     let dims = |g: &(PairGrid, Vec<Vec<usize>>)| g.0.layout.dims;

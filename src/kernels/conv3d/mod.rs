@@ -415,8 +415,8 @@ mod tests {
             .collect()
     }
 
-    /// An AMX result `got` equals `want`, the fp32 sums of products of bf16-rounded values
-    /// (what the tiles compute), to 2e-5 of its scale, and is bf16, not fp32: it differs from
+    /// A bf16 kernel's result `got` equals `want`, the fp32 sums of products of bf16-rounded
+    /// values (what the tiles and dot products compute), to 2e-5 of its scale, and is bf16, not fp32: it differs from
     /// `exact` (the unrounded sums) by a bf16 amount.
     fn assert_bf16_sums(label: &str, got: &[f32], want: &[f32], exact: &[f32]) {
         let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
@@ -440,15 +440,15 @@ mod tests {
     type TransposedKernel =
         fn(&direct::TransposeGeometry, &[f32], &[f32], Option<&Epilogue<'_>>) -> Vec<f32>;
 
-    /// The bf16 forward kernels this CPU can run, by name: AMX tiles and AVX512-BF16 dot
-    /// products (whatever GUIDED_STEREO_ISA says).
-    fn bf16_forward_kernels() -> Vec<(&'static str, ForwardKernel)> {
-        let mut kernels: Vec<(&str, ForwardKernel)> = Vec::new();
+    /// Of a bf16 kernel's two versions, the ones this CPU can run, by name: AVX512-BF16 dot
+    /// products and AMX tiles (whatever GUIDED_STEREO_ISA says).
+    fn bf16_kernels<K>(avx512bf16: K, amx: K) -> Vec<(&'static str, K)> {
+        let mut kernels = Vec::new();
         if Isa::detect() >= Isa::Avx512Bf16 {
-            kernels.push(("avx512bf16", avx512_bf16::conv3d_forward_avx512_bf16));
+            kernels.push(("avx512bf16", avx512bf16));
         }
         if Isa::detect() >= Isa::Amx {
-            kernels.push(("amx", amx::conv3d_forward_amx));
+            kernels.push(("amx", amx));
         }
         if kernels.is_empty() {
             eprintln!("skipped: this CPU has neither AVX512-BF16 nor AMX (with tile permission), the bf16 kernels never run here");
@@ -482,7 +482,11 @@ mod tests {
             ([1, 16, 7, 8, 11], [32, 16, 3, 3, 3], 3, 1, 2),
         ];
         let values = |t: &Tensor<5>| t.to_data().try_into_vec::<f32>().unwrap();
-        for (name, kernel) in bf16_forward_kernels() {
+        let kernels: [ForwardKernel; 2] = [
+            avx512_bf16::conv3d_forward_avx512_bf16,
+            amx::conv3d_forward_amx,
+        ];
+        for (name, kernel) in bf16_kernels(kernels[0], kernels[1]) {
             for (xs, ws, stride, pad, dil) in cases {
                 let g = bf16_case(xs, ws, stride, pad, dil);
                 let x = Tensor::<5>::random(xs, Distribution::Uniform(-1.0, 1.0), &plain);
@@ -623,17 +627,14 @@ mod tests {
 
     #[test]
     fn bf16_transposed_convolutions_equal_fp32_of_bf16_rounded_values() {
-        let mut kernels: Vec<(&str, TransposedKernel)> = Vec::new();
-        if Isa::detect() >= Isa::Avx512Bf16 {
-            kernels.push(("avx512bf16", avx512_bf16::conv_transpose3d_avx512_bf16));
-        }
-        if Isa::detect() >= Isa::Amx {
-            kernels.push(("amx", amx::conv_transpose3d_amx));
-        }
+        let kernels: [TransposedKernel; 2] = [
+            avx512_bf16::conv_transpose3d_avx512_bf16,
+            amx::conv_transpose3d_amx,
+        ];
         let plain = Device::flex();
         // PSMNet's up-sampling 64 -> 32 and 64 -> 64 (k3 s2 p1 po1), channels off the 32-channel
         // blocks (40 in, 17 out), a row wider than a task, a batch of 2, k4 s2 p1 and k2 s2.
-        for (name, kernel) in kernels {
+        for (name, kernel) in bf16_kernels(kernels[0], kernels[1]) {
             for (xs, ws, stride, pad, pad_out) in [
                 ([1, 64, 3, 4, 9], [64, 32, 3, 3, 3], 2, 1, 1),
                 ([2, 64, 2, 3, 5], [64, 64, 3, 3, 3], 2, 1, 1),
