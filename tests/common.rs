@@ -69,3 +69,58 @@ pub fn diff(a: &[f32], b: &[f32]) -> (f32, f32, f32) {
     }
     (max, (sum / a.len() as f64) as f32, range)
 }
+
+/// The test binary's allocator: the system's, counting the bytes each thread holds, so that a
+/// test can bound what the code it runs on its own thread allocates whatever the tests
+/// beside it do (the process's peak RSS counts every test running at the time).
+pub struct CountingAlloc;
+
+thread_local! {
+    // Const-initialised, no destructor: using them never allocates.
+    static LIVE: std::cell::Cell<i64> = const { std::cell::Cell::new(0) };
+    static PEAK: std::cell::Cell<i64> = const { std::cell::Cell::new(0) };
+}
+
+fn count(delta: i64) {
+    // `try_with`: nothing is counted while a thread's locals are torn down.
+    let _ = LIVE.try_with(|l| {
+        let v = l.get() + delta;
+        l.set(v);
+        let _ = PEAK.try_with(|p| p.set(p.get().max(v)));
+    });
+}
+
+// SAFETY: every call forwards to the system allocator with the caller's layout and pointer
+// unchanged; the counting touches only this thread's const-initialised cells.
+unsafe impl std::alloc::GlobalAlloc for CountingAlloc {
+    unsafe fn alloc(&self, layout: std::alloc::Layout) -> *mut u8 {
+        count(layout.size() as i64);
+        // SAFETY: the caller's contract for `alloc` is passed on as it is.
+        unsafe { std::alloc::System.alloc(layout) }
+    }
+    unsafe fn alloc_zeroed(&self, layout: std::alloc::Layout) -> *mut u8 {
+        count(layout.size() as i64);
+        // SAFETY: as for `alloc`.
+        unsafe { std::alloc::System.alloc_zeroed(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: std::alloc::Layout) {
+        count(-(layout.size() as i64));
+        // SAFETY: `ptr` came from this allocator (so from `System`) with `layout`.
+        unsafe { std::alloc::System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: std::alloc::Layout, new: usize) -> *mut u8 {
+        count(new as i64 - layout.size() as i64);
+        // SAFETY: `ptr` came from `System` with `layout`; the caller's contract holds.
+        unsafe { std::alloc::System.realloc(ptr, layout, new) }
+    }
+}
+
+/// The most bytes the calling thread held at once while `f` ran, above what it held before
+/// (frees of memory that other threads allocated count as this thread's, so the figure can
+/// only be lower than the truth by those).
+pub fn peak_bytes_of<R>(f: impl FnOnce() -> R) -> (R, i64) {
+    let base = LIVE.with(|l| l.get());
+    PEAK.with(|p| p.set(base));
+    let r = f();
+    (r, PEAK.with(|p| p.get()) - base)
+}

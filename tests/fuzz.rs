@@ -1,9 +1,10 @@
-//! Bounded mutation fuzzing of every parser of outside data (issue 17), on stable Rust: each
+//! Bounded mutation fuzzing of every parser of outside data, on stable Rust: each
 //! target starts from a committed seed corpus (`tests/fixtures/` and in-test seeds), applies
 //! seeded mutations (bit flips, random bytes, insertions, deletions, truncation, chunk
 //! copies, and numbers in the header made huge), and asserts that the parser returns `Ok` or
-//! `Err` without panicking, within a time bound and without a large allocation (a header that
-//! claims 10^6 x 10^6 pixels must be refused before anything is allocated).
+//! `Err` without panicking, never far slower than the median input and without a large
+//! allocation on its thread (a header that claims 10^6 x 10^6 pixels must be refused before
+//! anything is allocated).
 //!
 //! `GUIDED_STEREO_FUZZ_ITERS` sets the mutations per seed (default 1500: about 15 s in CI);
 //! the closing notes report long runs.
@@ -17,7 +18,7 @@ use guided_stereo::guidance::SparseHints;
 use guided_stereo::rng::SplitMix64;
 use guided_stereo::{Disparity, PsmNetConfig, Variant};
 
-use crate::common::{data, fixture};
+use crate::common::{data, fixture, peak_bytes_of};
 
 fn iters() -> usize {
     std::env::var("GUIDED_STEREO_FUZZ_ITERS")
@@ -63,12 +64,16 @@ fn mutate(seed: &[u8], rng: &mut SplitMix64) -> Vec<u8> {
     v
 }
 
-/// Runs `parse` on `iters()` mutations of each seed: never a panic, never slow, never a
-/// large allocation. Returns the number of executions.
+/// Runs `parse` on `iters()` mutations of each seed: never a panic, never far slower than
+/// the typical input, never a large allocation. Returns the number of executions.
+///
+/// Both bounds hold on a slow or busy machine: the time is compared with the median of the
+/// same run's executions, and the memory is what this thread held (`peak_bytes_of`), not
+/// the process's peak, which counts the tests running beside it.
 fn fuzz(name: &str, seeds: &[Vec<u8>], parse: impl Fn(&[u8])) -> usize {
     let mut rng = SplitMix64(0xF022 ^ name.len() as u64);
-    let start_rss = guided_stereo::inference::memory::peak_rss_mib().unwrap_or(0.0);
-    let mut runs = 0;
+    let (mut runs, mut peak) = (0, 0i64);
+    let mut times = Vec::new();
     for seed in seeds {
         // The seed itself, then its mutations.
         for i in 0..=iters() {
@@ -78,26 +83,36 @@ fn fuzz(name: &str, seeds: &[Vec<u8>], parse: impl Fn(&[u8])) -> usize {
                 mutate(seed, &mut rng)
             };
             let t = Instant::now();
-            let r = catch_unwind(AssertUnwindSafe(|| parse(&input)));
+            let (r, bytes) = peak_bytes_of(|| catch_unwind(AssertUnwindSafe(|| parse(&input))));
+            times.push((t.elapsed(), i));
             assert!(
                 r.is_ok(),
                 "{name}: the parser panicked on mutation {i} ({} bytes)",
                 input.len()
             );
             assert!(
-                t.elapsed() < Duration::from_secs(10),
-                "{name}: mutation {i} took {:?}",
-                t.elapsed()
+                bytes < 1 << 30,
+                "{name}: mutation {i} ({} bytes) held {} MiB at once",
+                input.len(),
+                bytes >> 20
             );
+            peak = peak.max(bytes);
             runs += 1;
         }
     }
-    let grown = guided_stereo::inference::memory::peak_rss_mib().unwrap_or(0.0) - start_rss;
+    times.sort();
+    let median = times[times.len() / 2].0;
+    let (slowest, i) = *times.last().unwrap();
+    // A parser that loops on a crafted header is thousands of times slower than the median;
+    // the second is for scheduling on a busy machine.
     assert!(
-        grown < 1024.0,
-        "{name}: the peak memory grew by {grown:.0} MiB"
+        slowest <= median * 1000 + Duration::from_secs(1),
+        "{name}: mutation {i} took {slowest:?} (median {median:?})"
     );
-    println!("fuzz {name}: {runs} executions, 0 panics, peak RSS +{grown:.0} MiB");
+    println!(
+        "fuzz {name}: {runs} executions, 0 panics, slowest {slowest:?} (median {median:?}), at most {} KiB held",
+        peak >> 10
+    );
     runs
 }
 

@@ -7,6 +7,11 @@
 //! - `wgpu` (feature `wgpu`): burn-wgpu gives the disparities of burn-flex.
 
 mod common;
+
+/// Counts each thread's allocations (`common::peak_bytes_of`) for the fuzz tests' memory bound.
+#[global_allocator]
+static ALLOC: common::CountingAlloc = common::CountingAlloc;
+
 mod fuzz;
 mod gradients;
 mod guidance;

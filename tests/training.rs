@@ -4,7 +4,7 @@
 
 use std::path::Path;
 use std::sync::atomic::AtomicBool;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use guided_stereo::burn::module::{Module, ModuleVisitor, Param};
 use guided_stereo::burn::optim::GradientsParams;
@@ -606,44 +606,174 @@ fn exported(out: &Path, step: u64) -> Vec<u8> {
     std::fs::read(file).unwrap()
 }
 
+/// The metrics a run logged, without the step times (the only field that may differ between
+/// an interrupted and an uninterrupted run).
+fn logged(out: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(out.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+            v.as_object_mut().unwrap().remove("seconds");
+            v
+        })
+        .collect()
+}
+
+/// Temporary files and folders of interrupted writes in `dir` (`.tmp-*` folders, `.*.tmp`
+/// files).
+fn leftovers(dir: &Path) -> Vec<String> {
+    std::fs::read_dir(dir)
+        .map(|d| {
+            d.flatten()
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|n| n.starts_with(".tmp-") || (n.starts_with('.') && n.ends_with(".tmp")))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// The run stopped dead at every crash point of `io::crash` (abort: for what reaches the
+/// disk the same as SIGKILL), twice each at seeded hits, in seeded order, resuming from what
+/// is on disk after each stop; before that a few real SIGKILLs at moments scaled to the
+/// measured length of the uninterrupted run. The resumed run ends with the uninterrupted
+/// run's exported weights and metrics. The crash points are reached by the run's own
+/// progress, so nothing here depends on the machine's speed.
 #[test]
-fn sigkill_at_random_moments_then_resume_ends_with_the_weights_of_an_uninterrupted_run() {
-    // At least 12 kills (SIGKILL, no chance to save) at seeded random moments: during steps,
-    // during checkpoint writes (a checkpoint every step: model, Adam state, state, `latest`),
-    // during start-up; each time the run resumes from what is on disk. Where the moments fall
-    // depends on the machine's speed: the kills go on until one has hit a checkpoint write
-    // (at most 48), and a run that finishes before that starts again from nothing.
-    let (dir, config, _) = tiny_on_disk(20);
+fn stopped_at_every_crash_point_and_sigkilled_then_resumed_ends_as_an_uninterrupted_run() {
+    use guided_stereo::io::crash::{CRASH_POINTS, CRASH_VAR};
+    use std::os::unix::process::ExitStatusExt;
+    const STEPS: u64 = 10;
+    let (dir, config, mut cfg) = tiny_on_disk(STEPS);
+    // A validation set and validations, so that best/ is written too.
+    cfg.data.val_fraction = 0.34;
+    cfg.checkpoint.validate_every = 3;
+    std::fs::write(&config, toml::to_string(&cfg).unwrap()).unwrap();
     let (a, b) = (dir.path().join("a"), dir.path().join("b"));
-    assert!(spawn_train(&config, &a).wait().unwrap().success());
+    let ckpts = b.join("checkpoints");
     let started = Instant::now();
+    assert!(spawn_train(&config, &a).wait().unwrap().success());
+    let uninterrupted = started.elapsed();
     let mut rng = guided_stereo::rng::SplitMix64(11);
-    let (mut kills, mut in_write, mut finished, mut restarts) = (0, 0, false, 0);
-    while (kills < 12 || in_write == 0) && kills < 48 {
+
+    // Real SIGKILLs, each from a fresh start, at 20-80 % of the uninterrupted run's length.
+    let mut landed = 0;
+    for _ in 0..3 {
+        let _ = std::fs::remove_dir_all(&b);
         let mut child = spawn_train(&config, &b);
-        let delay = 150 + rng.next_u64() % 1000;
-        std::thread::sleep(Duration::from_millis(delay));
-        if child.try_wait().unwrap().is_some() {
-            finished = true;
-            if kills >= 12 && in_write > 0 {
-                break;
-            }
-            // Finished before a kill hit a write: again, from nothing.
-            std::fs::remove_dir_all(&b).unwrap();
-            (finished, restarts) = (false, restarts + 1);
-            continue;
+        let at = uninterrupted.mul_f64(0.2 + 0.6 * (rng.next_u64() % 1000) as f64 / 1000.0);
+        std::thread::sleep(at);
+        if child.try_wait().unwrap().is_none() {
+            landed += 1;
         }
         child.kill().unwrap();
         child.wait().unwrap();
-        kills += 1;
-        // A temporary checkpoint folder left behind: that kill hit a checkpoint write.
-        let ckpts = b.join("checkpoints");
-        if std::fs::read_dir(&ckpts).is_ok_and(|d| {
-            d.flatten()
-                .any(|e| e.file_name().to_string_lossy().starts_with(".tmp-"))
-        }) {
-            // (the next start removes it, so each kill is counted on its own).
-            in_write += 1;
+        // Whatever that kill left, the next start resumes from it (or starts afresh).
+        let mut next = spawn_train(&config, &b);
+        assert!(next.wait().unwrap().success(), "resumed after a SIGKILL");
+        assert_eq!(exported(&b, STEPS), exported(&a, STEPS));
+    }
+
+    let _ = std::fs::remove_dir_all(&b);
+    let mut order: Vec<&str> = CRASH_POINTS.iter().map(|(p, _)| *p).collect();
+    let (mut stops, mut fresh_starts) = (0, 0);
+    let mut finished = false;
+    // First a stop after the first step's metrics line and before any checkpoint: the next
+    // start is a fresh one in a folder that already has a metrics file. Then every point
+    // twice, in seeded order.
+    let mut plan = vec![("step.logged", 1)];
+    for _round in 0..2 {
+        for i in (1..order.len()).rev() {
+            order.swap(i, (rng.next_u64() % (i as u64 + 1)) as usize);
+        }
+        for &point in &order {
+            // `start` is reached once per process; the others once or more per step.
+            let n = if point == "start" {
+                1
+            } else {
+                1 + rng.next_u64() % 2
+            };
+            plan.push((point, n));
+        }
+    }
+    {
+        for &(point, n) in &plan {
+            let mut again = false;
+            let o = loop {
+                let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_guided-stereo"));
+                c.args(["train", "--config", config.to_str().unwrap()])
+                    .args(["--out", b.to_str().unwrap(), "--json"])
+                    .env(CRASH_VAR, format!("{point}:{n}"));
+                if ckpts.join("latest").is_file() {
+                    c.arg("--resume");
+                }
+                let o = c.output().unwrap();
+                if !o.status.success() {
+                    break o;
+                }
+                // The run finished before reaching the point: again from nothing (a fresh
+                // run reaches every point, best/ at its first validation).
+                assert!(!again, "{point}:{n} never reached by a fresh run");
+                std::fs::remove_dir_all(&b).unwrap();
+                (again, fresh_starts) = (true, fresh_starts + 1);
+            };
+            let err = String::from_utf8_lossy(&o.stderr);
+            assert_eq!(o.status.signal(), Some(6), "{point}:{n} aborted: {err}");
+            assert!(
+                err.contains(&format!("crash point {point}: hit {n}, aborting")),
+                "{err}"
+            );
+            stops += 1;
+            // What the stop left on disk is what that point says.
+            let latest = std::fs::read_to_string(ckpts.join("latest")).ok();
+            match point {
+                "checkpoint.model" | "checkpoint.optim" | "checkpoint.state" => {
+                    let tmp = leftovers(&ckpts);
+                    assert!(tmp.iter().any(|t| t.starts_with(".tmp-step_")), "{tmp:?}");
+                }
+                "checkpoint.best" => {
+                    assert!(leftovers(&ckpts).contains(&".tmp-best".to_string()));
+                }
+                "checkpoint.renamed" => {
+                    // The newest step folder exists, and `latest` names the one before.
+                    let mut steps: Vec<String> = std::fs::read_dir(&ckpts)
+                        .unwrap()
+                        .flatten()
+                        .map(|e| e.file_name().to_string_lossy().into_owned())
+                        .filter(|n| n.starts_with("step_"))
+                        .collect();
+                    steps.sort();
+                    assert_ne!(latest.as_deref(), steps.last().map(|s| s.as_str()));
+                }
+                "atomic.synced" => {
+                    let mut tmp = leftovers(&b);
+                    tmp.extend(leftovers(&ckpts));
+                    tmp.extend(
+                        std::fs::read_dir(&ckpts)
+                            .into_iter()
+                            .flatten()
+                            .flatten()
+                            .filter(|e| e.file_name().to_string_lossy().starts_with(".tmp-"))
+                            .flat_map(|e| leftovers(&e.path())),
+                    );
+                    assert!(tmp.iter().any(|t| t.ends_with(".tmp")), "{tmp:?}");
+                }
+                _ => {}
+            }
+            // The metrics up to the checkpoint a resume would start from are the
+            // uninterrupted run's (lines after it are dropped on resume).
+            let at = latest
+                .as_deref()
+                .map_or(0, |l| l.trim()["step_".len()..].parse::<u64>().unwrap());
+            let upto = |v: Vec<serde_json::Value>| -> Vec<serde_json::Value> {
+                v.into_iter()
+                    .filter(|l| l["step"].as_u64().unwrap() <= at)
+                    .collect()
+            };
+            if latest.is_some() {
+                assert_eq!(upto(logged(&b)), upto(logged(&a)), "{point}:{n}");
+            }
+            finished = at == STEPS;
         }
     }
     if !finished {
@@ -653,22 +783,47 @@ fn sigkill_at_random_moments_then_resume_ends_with_the_weights_of_an_uninterrupt
         );
     }
     println!(
-        "{kills} kills ({in_write} during a checkpoint write, {restarts} fresh starts) in {:?}",
+        "{landed} of 3 SIGKILLs before the run's end (uninterrupted {uninterrupted:?}); \
+         {stops} stops at {} crash points, {fresh_starts} fresh starts, in {:?}",
+        CRASH_POINTS.len(),
         started.elapsed()
     );
-    assert!(kills >= 12, "only {kills} kills");
-    assert!(in_write >= 1, "no kill hit a checkpoint write");
-    let left: Vec<_> = std::fs::read_dir(b.join("checkpoints"))
-        .unwrap()
-        .flatten()
-        .filter(|e| e.file_name().to_string_lossy().starts_with(".tmp-"))
-        .collect();
-    assert!(left.is_empty(), "no temporary folder left: {left:?}");
+    assert_eq!(stops, plan.len());
+    for d in [&b, &ckpts] {
+        assert!(leftovers(d).is_empty(), "{:?}", leftovers(d));
+    }
     assert_eq!(
-        exported(&a, 20),
-        exported(&b, 20),
+        exported(&a, STEPS),
+        exported(&b, STEPS),
         "same weights as the uninterrupted run"
     );
+    assert_eq!(
+        logged(&a),
+        logged(&b),
+        "same metrics as the uninterrupted run"
+    );
+}
+
+/// A crash point name or hit number the process does not know is refused loudly, never
+/// taken as a point that was not reached.
+#[test]
+fn an_unknown_crash_point_is_refused() {
+    let (dir, config, _) = tiny_on_disk(1);
+    for bad in ["checkpoint.modle:1", "step:0", "step"] {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_guided-stereo"))
+            .args(["train", "--config", config.to_str().unwrap()])
+            .args(["--out", dir.path().join("run").to_str().unwrap()])
+            .env(guided_stereo::io::crash::CRASH_VAR, bad)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{bad}");
+        assert!(
+            err.contains(&format!("GUIDED_STEREO_CRASH_AT={bad}: expected NAME:N"))
+                && err.contains("checkpoint.model"),
+            "{err}"
+        );
+    }
 }
 
 #[test]

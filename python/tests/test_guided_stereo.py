@@ -8,7 +8,9 @@ with `cargo build --release`.
 
 import os
 import subprocess
+import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -143,17 +145,33 @@ def test_the_gil_is_released_while_the_network_runs(pair, kitti):
     # A crop as numpy views (not contiguous): the strides are honoured.
     view_l, view_r = left[150:406, 300:556], right[150:406, 300:556]
     assert not view_l.flags["C_CONTIGUOUS"]
-    result = {}
-    worker = threading.Thread(target=lambda: result.update(d=kitti.predict(view_l, view_r)))
-    ticks = 0
-    worker.start()
-    while worker.is_alive():
-        ticks += 1
-    worker.join()
-    # Holding the GIL, the network would have stopped this loop for the whole forward.
-    assert ticks > 100_000, ticks
+    # A ticker thread that gives the GIL up after every tick (sleep(0) releases it), and a
+    # switch interval so long that the interpreter never takes the GIL from the main thread:
+    # the ticker can then tick during predict only if predict itself releases the GIL. Held,
+    # the count cannot move (at most the one tick in flight), however fast or busy the
+    # machine is; released, it moves for as long as the forward runs.
+    ticks, stop = [0], threading.Event()
+
+    def tick():
+        while not stop.is_set():
+            ticks[0] += 1
+            time.sleep(0)
+
+    interval = sys.getswitchinterval()
+    ticker = threading.Thread(target=tick)
+    try:
+        sys.setswitchinterval(1000.0)
+        ticker.start()
+        before = ticks[0]
+        d = kitti.predict(view_l, view_r)
+        during = ticks[0] - before
+    finally:
+        stop.set()
+        sys.setswitchinterval(interval)
+        ticker.join()
+    assert during > 1, during
     contiguous = kitti.predict(np.ascontiguousarray(view_l), np.ascontiguousarray(view_r))
-    np.testing.assert_array_equal(result["d"], contiguous)
+    np.testing.assert_array_equal(d, contiguous)
 
 
 def test_precision_is_process_wide_and_bf16_stays_near_fp32(pair, kitti):

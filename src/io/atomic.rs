@@ -23,6 +23,7 @@ pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     f.write_all(bytes)
         .and_then(|_| f.sync_all())
         .map_err(|e| Error::io(path, e))?;
+    super::crash::crash_point("atomic.synced");
     std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
 }
 

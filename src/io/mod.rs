@@ -11,12 +11,14 @@
 //! - [`colormap`]: Turbo, KITTI and grey pictures on a robust range;
 //! - [`legend`]: the colour bar under a picture, in pixels or metres;
 //! - `atomic`: temporary file + rename for every write;
+//! - [`crash`]: named crash points for the durability tests (inert unless a test sets them);
 //! - [`plot`]: line plots of training curves and density sweeps (feature `plot`).
 
 pub(crate) mod atomic;
 pub mod calib;
 pub mod colormap;
 pub mod confidence;
+pub mod crash;
 pub mod disparity;
 pub mod image;
 pub mod legend;

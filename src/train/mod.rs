@@ -6,6 +6,8 @@
 //! `state.json`, each written into a temporary folder that is renamed when complete),
 //! `checkpoints/latest`, `checkpoints/best/` and `curves.png`. Every random choice is a pure
 //! function of `(seed, step, slot)`, so `--resume` continues exactly where a run stopped.
+//! Crash points (`crate::io::crash`) mark the moments of a step and of a checkpoint write at
+//! which the durability tests stop the process.
 
 pub mod config;
 pub mod loss;
@@ -33,6 +35,7 @@ use crate::guidance::{
 };
 use crate::inference::{image_tensor, raw_tensor};
 use crate::io::atomic::write_atomic;
+use crate::io::crash::crash_point;
 use crate::io::disparity::Disparity;
 use crate::io::image::Padding;
 use crate::kernels::cpu::Precision;
@@ -267,15 +270,20 @@ impl Trainer {
         let mut optim = adam.init();
         let (mut step, mut best_epe, mut recorded_precision) = (0, None, None);
         let latest = out.join("checkpoints/latest");
-        // Temporary folders of checkpoint writes that a killed process left behind are
-        // incomplete by construction (a checkpoint exists only once renamed): removed.
-        if let Ok(entries) = std::fs::read_dir(out.join("checkpoints")) {
-            for e in entries.flatten() {
-                if e.file_name().to_string_lossy().starts_with(".tmp-") {
+        // Temporary folders of checkpoint writes and temporary files of atomic writes that a
+        // killed process left behind are incomplete by construction (a checkpoint or a file
+        // exists only once renamed): removed.
+        for folder in [out.to_path_buf(), out.join("checkpoints")] {
+            for e in std::fs::read_dir(&folder).into_iter().flatten().flatten() {
+                let name = e.file_name().to_string_lossy().into_owned();
+                if name.starts_with(".tmp-") {
                     let _ = std::fs::remove_dir_all(e.path());
+                } else if name.starts_with('.') && name.ends_with(".tmp") {
+                    let _ = std::fs::remove_file(e.path());
                 }
             }
         }
+        crash_point("start");
         if resume && latest.is_file() {
             let name = std::fs::read_to_string(&latest).map_err(|e| Error::io(&latest, e))?;
             let dir = out.join("checkpoints").join(name.trim());
@@ -307,7 +315,7 @@ impl Trainer {
                         err(&dir.join("state.json"), format!("precision '{p}': {e}"))
                     })?),
                 };
-            truncate_metrics(&out.join("metrics.jsonl"), step)?;
+            truncate_metrics(&out.join("metrics.jsonl"), Some(step))?;
         } else if resume {
             return Err(Error::bad_file(
                 &latest,
@@ -318,6 +326,10 @@ impl Trainer {
                 out,
                 "this run folder already has checkpoints: pass --resume to continue, or choose another --out",
             ));
+        } else {
+            // A fresh start: lines a start that died before its first checkpoint logged
+            // belong to no checkpoint, and would repeat the ones this run logs.
+            truncate_metrics(&out.join("metrics.jsonl"), None)?;
         }
         let text =
             toml::to_string_pretty(&cfg).map_err(|e| Error::invalid("config", e.to_string()))?;
@@ -544,6 +556,7 @@ impl Trainer {
     pub fn step_once(&mut self) -> Result<StepLog> {
         let t = Instant::now();
         let (total, grads) = self.gradients()?;
+        crash_point("step");
         let lr = self.cfg.optim.lr_at(self.step);
         // Module clones share their tensors; the step returns the updated module.
         let mut model = self.optim.step(lr, self.model.clone(), grads);
@@ -652,9 +665,11 @@ impl Trainer {
             .valid()
             .save_into(&mut store)
             .map_err(|e| err(&tmp.join("model.bpk"), e))?;
+        crash_point("checkpoint.model");
         self.optim
             .save(tmp.join("optim.bpk"))
             .map_err(|e| err(&tmp.join("optim.bpk"), format!("{e:?}")))?;
+        crash_point("checkpoint.optim");
         let state = CheckpointState {
             step: self.step,
             best_epe: self.best_epe,
@@ -664,10 +679,13 @@ impl Trainer {
         let json = serde_json::to_string_pretty(&state)
             .map_err(|e| Error::invalid("state", e.to_string()))?;
         write_atomic(&tmp.join("state.json"), json.as_bytes())?;
+        crash_point("checkpoint.state");
         let dir = ckpts.join(&name);
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::rename(&tmp, &dir).map_err(|e| Error::io(&dir, e))?;
+        crash_point("checkpoint.renamed");
         write_atomic(&ckpts.join("latest"), name.as_bytes())?;
+        crash_point("checkpoint.latest");
         if best {
             let b = ckpts.join("best");
             let btmp = ckpts.join(".tmp-best");
@@ -677,6 +695,7 @@ impl Trainer {
                 std::fs::copy(dir.join(f), btmp.join(f)).map_err(|e| Error::io(&btmp, e))?;
             }
             self.export(&btmp.join("psmnet.safetensors"))?;
+            crash_point("checkpoint.best");
             let _ = std::fs::remove_dir_all(&b);
             std::fs::rename(&btmp, &b).map_err(|e| Error::io(&b, e))?;
         }
@@ -719,6 +738,7 @@ impl Trainer {
             let log = self.step_once()?;
             append_line(&metrics, &log)?;
             on_log(&log);
+            crash_point("step.logged");
             let last = self.step == self.cfg.steps;
             let stopping = stop.load(Ordering::SeqCst);
             let mut best = false;
@@ -806,14 +826,19 @@ fn append_line(path: &Path, log: &StepLog) -> Result<()> {
     writeln!(f, "{line}").map_err(|e| Error::io(path, e))
 }
 
-/// Drops log lines after `step` (written after the checkpoint a run resumes from).
-fn truncate_metrics(path: &Path, step: u64) -> Result<()> {
+/// Drops log lines after `step` (written after the checkpoint a run resumes from), all of
+/// them for `None` (a fresh start).
+fn truncate_metrics(path: &Path, step: Option<u64>) -> Result<()> {
     let Ok(text) = std::fs::read_to_string(path) else {
         return Ok(());
     };
     let kept: Vec<&str> = text
         .lines()
-        .filter(|l| serde_json::from_str::<StepLog>(l).is_ok_and(|s| s.step <= step))
+        .filter(|l| {
+            step.is_some_and(|step| {
+                serde_json::from_str::<StepLog>(l).is_ok_and(|s| s.step <= step)
+            })
+        })
         .collect();
     let mut out = kept.join("\n");
     if !out.is_empty() {
