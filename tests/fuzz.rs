@@ -179,6 +179,10 @@ fn fuzz_checkpoint_readers() {
     let n = iters();
     let mut rng = SplitMix64(7);
     let head = 4096.min(guided.len());
+    // One network, cloned for each load (a load returns a new module; the clone's tensors
+    // are shared, never written): initialising 5 M parameters per mutation was most of the
+    // test's time.
+    let fresh = PsmNetConfig::new().init(&device).unwrap();
     let t = Instant::now();
     for i in 0..n {
         let mut b = mutate(&guided[..head], &mut rng);
@@ -186,9 +190,8 @@ fn fuzz_checkpoint_readers() {
         let r = catch_unwind(AssertUnwindSafe(|| {
             let _ =
                 guided_stereo::net::weights::read_trained_guidance(&b, Path::new("w.safetensors"));
-            let net = PsmNetConfig::new().init(&device).unwrap();
             let _ = guided_stereo::net::weights::load_safetensors_bytes(
-                net,
+                fresh.clone(),
                 b,
                 Path::new("w.safetensors"),
             );

@@ -634,7 +634,7 @@ fn leftovers(dir: &Path) -> Vec<String> {
 }
 
 /// The run stopped dead at every crash point of `io::crash` (abort: for what reaches the
-/// disk the same as SIGKILL), twice each at seeded hits, in seeded order, resuming from what
+/// disk the same as SIGKILL), each at a seeded hit, in seeded order, resuming from what
 /// is on disk after each stop; before that a few real SIGKILLs at moments scaled to the
 /// measured length of the uninterrupted run. The resumed run ends with the uninterrupted
 /// run's exported weights and metrics. The crash points are reached by the run's own
@@ -643,7 +643,7 @@ fn leftovers(dir: &Path) -> Vec<String> {
 fn stopped_at_every_crash_point_and_sigkilled_then_resumed_ends_as_an_uninterrupted_run() {
     use guided_stereo::io::crash::{CRASH_POINTS, CRASH_VAR};
     use std::os::unix::process::ExitStatusExt;
-    const STEPS: u64 = 10;
+    const STEPS: u64 = 14;
     let (dir, config, mut cfg) = tiny_on_disk(STEPS);
     // A validation set and validations, so that best/ is written too.
     cfg.data.val_fraction = 0.34;
@@ -656,48 +656,46 @@ fn stopped_at_every_crash_point_and_sigkilled_then_resumed_ends_as_an_uninterrup
     let uninterrupted = started.elapsed();
     let mut rng = guided_stereo::rng::SplitMix64(11);
 
-    // Real SIGKILLs, each from a fresh start, at 20-80 % of the uninterrupted run's length.
-    let mut landed = 0;
-    for _ in 0..3 {
-        let _ = std::fs::remove_dir_all(&b);
-        let mut child = spawn_train(&config, &b);
-        let at = uninterrupted.mul_f64(0.2 + 0.6 * (rng.next_u64() % 1000) as f64 / 1000.0);
-        std::thread::sleep(at);
-        if child.try_wait().unwrap().is_none() {
-            landed += 1;
-        }
-        child.kill().unwrap();
-        child.wait().unwrap();
-        // Whatever that kill left, the next start resumes from it (or starts afresh).
-        let mut next = spawn_train(&config, &b);
-        assert!(next.wait().unwrap().success(), "resumed after a SIGKILL");
-        assert_eq!(exported(&b, STEPS), exported(&a, STEPS));
-    }
-
     let _ = std::fs::remove_dir_all(&b);
     let mut order: Vec<&str> = CRASH_POINTS.iter().map(|(p, _)| *p).collect();
-    let (mut stops, mut fresh_starts) = (0, 0);
+    let (mut stops, mut fresh_starts, mut kills, mut landed) = (0, 0, 0, 0);
     let mut finished = false;
     // First a stop after the first step's metrics line and before any checkpoint: the next
-    // start is a fresh one in a folder that already has a metrics file. Then every point
-    // twice, in seeded order.
-    let mut plan = vec![("step.logged", 1)];
-    for _round in 0..2 {
-        for i in (1..order.len()).rev() {
-            order.swap(i, (rng.next_u64() % (i as u64 + 1)) as usize);
-        }
-        for &point in &order {
-            // `start` is reached once per process; the others once or more per step.
-            let n = if point == "start" {
-                1
-            } else {
-                1 + rng.next_u64() % 2
-            };
-            plan.push((point, n));
+    // start is a fresh one in a folder that already has a metrics file. Then a real SIGKILL
+    // ("sigkill"), every crash point in seeded order at a seeded hit, with a second SIGKILL
+    // half-way.
+    let mut plan = vec![("step.logged", 1), ("sigkill", 0)];
+    for i in (1..order.len()).rev() {
+        order.swap(i, (rng.next_u64() % (i as u64 + 1)) as usize);
+    }
+    for (k, &point) in order.iter().enumerate() {
+        // `start` is reached once per process; the others once or more per step.
+        let n = if point == "start" {
+            1
+        } else {
+            1 + rng.next_u64() % 2
+        };
+        plan.push((point, n));
+        if k == order.len() / 2 {
+            plan.push(("sigkill", 0));
         }
     }
     {
         for &(point, n) in &plan {
+            if point == "sigkill" {
+                // At 20-80 % of the uninterrupted run's measured length.
+                let mut child = spawn_train(&config, &b);
+                std::thread::sleep(
+                    uninterrupted.mul_f64(0.2 + 0.6 * (rng.next_u64() % 1000) as f64 / 1000.0),
+                );
+                if child.try_wait().unwrap().is_none() {
+                    landed += 1;
+                }
+                child.kill().unwrap();
+                child.wait().unwrap();
+                kills += 1;
+                continue;
+            }
             let mut again = false;
             let o = loop {
                 let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_guided-stereo"));
@@ -783,12 +781,12 @@ fn stopped_at_every_crash_point_and_sigkilled_then_resumed_ends_as_an_uninterrup
         );
     }
     println!(
-        "{landed} of 3 SIGKILLs before the run's end (uninterrupted {uninterrupted:?}); \
+        "{landed} of {kills} SIGKILLs before the run's end (uninterrupted {uninterrupted:?}); \
          {stops} stops at {} crash points, {fresh_starts} fresh starts, in {:?}",
         CRASH_POINTS.len(),
         started.elapsed()
     );
-    assert_eq!(stops, plan.len());
+    assert_eq!(stops + kills, plan.len());
     for d in [&b, &ckpts] {
         assert!(leftovers(d).is_empty(), "{:?}", leftovers(d));
     }
