@@ -208,15 +208,15 @@ fn fuzz_checkpoint_readers() {
         .iter()
         .map(|f| read(&fixture("..").join(f)))
         .collect();
+    let basic = PsmNetConfig::new()
+        .with_variant(Variant::Basic)
+        .with_max_disp(16)
+        .with_spp_pools([8, 4, 2, 1])
+        .init(&Device::flex())
+        .unwrap();
     fuzz("pytorch checkpoint", &seeds, |b| {
         std::fs::write(&p, b).unwrap();
-        let net = PsmNetConfig::new()
-            .with_variant(Variant::Basic)
-            .with_max_disp(16)
-            .with_spp_pools([8, 4, 2, 1])
-            .init(&Device::flex())
-            .unwrap();
-        let _ = guided_stereo::net::weights::import_pytorch(net, &p);
+        let _ = guided_stereo::net::weights::import_pytorch(basic.clone(), &p);
     });
 }
 

@@ -502,9 +502,11 @@ fn bf16_disparities_match_fp32_and_bf16_is_refused_without_bf16_kernels() {
             args.extend(["--weights", "guided", "--hints", hp.to_str().unwrap()]);
         }
         let mut c = Command::new(env!("CARGO_BIN_EXE_guided-stereo"));
-        if let Some(isa) = isa {
-            c.env("GUIDED_STEREO_ISA", isa);
-        }
+        // `None` is the CPU's own set, also when the tests run under a cap.
+        match isa {
+            Some(isa) => c.env(guided_stereo::ISA_VAR, isa),
+            None => c.env_remove(guided_stereo::ISA_VAR),
+        };
         let o = c.args(&args).output().unwrap();
         let (stdout, stderr) = (
             String::from_utf8_lossy(&o.stdout).into_owned(),
@@ -575,7 +577,8 @@ fn bf16_disparities_match_fp32_and_bf16_is_refused_without_bf16_kernels() {
 #[test]
 fn an_output_named_for_another_format_is_refused() {
     let dir = tempfile::tempdir().unwrap();
-    let (l, r) = (data("motorcycle/left.png"), data("motorcycle/right.png"));
+    // A crop: the one output written at the end needs a forward, the refusals none.
+    let [l, r] = motorcycle_crop(dir.path(), CROP);
     // The calibration --ply needs (checked first).
     let calib = data("motorcycle/calib.json");
     let infer = |flag: &str, target: &std::path::Path| {
