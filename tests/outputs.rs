@@ -528,11 +528,17 @@ fn bf16_disparities_match_fp32_and_bf16_is_refused_without_bf16_kernels() {
         eprintln!("bf16 accuracy skipped: this CPU has neither AVX512-BF16 nor AMX");
         return;
     }
-    // Capped to AVX512-BF16, auto stays fp32 (measured slower there) and says why.
+    // Capped to AVX512-BF16, auto is bf16 on AMD (measured about 2x faster there) and fp32
+    // on Intel (measured slower), and says why.
     let (ok, stdout, e, _) = run("auto", false, Some("avx512bf16"));
-    assert!(ok && e.contains("AVX512-BF16 alone measured slower"), "{e}");
+    let (want, why) = if Isa::bf16_dots_pay() {
+        ("bf16", "AVX512-BF16 on AMD")
+    } else {
+        ("fp32", "AVX512-BF16 alone measured slower")
+    };
+    assert!(ok && e.contains(why), "{e}");
     let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
-    assert_eq!(v["precision"], "fp32");
+    assert_eq!(v["precision"], want);
     let paths: Vec<Option<&str>> = if Isa::detect() >= Isa::Amx {
         vec![None, Some("avx512bf16")]
     } else {

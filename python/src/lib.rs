@@ -417,7 +417,7 @@ fn sparsification_curve<'py>(
 
 /// Sets the arithmetic of this process's convolutions, as `--precision`: "fp32" (the
 /// default: the same results on every CPU), "bf16" (CPUs with AMX or AVX512-BF16: inputs and
-/// weights rounded to bf16, sums in fp32) or "auto" (bf16 with AMX, else fp32). Returns the
+/// weights rounded to bf16, sums in fp32) or "auto" (bf16 with AMX or with AVX512-BF16 on AMD, else fp32). Returns the
 /// precision now in use; refused with the reason where bf16 cannot run.
 #[pyfunction]
 fn set_precision(name: &str) -> PyResult<&'static str> {

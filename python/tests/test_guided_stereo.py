@@ -193,7 +193,10 @@ def test_precision_is_process_wide_and_bf16_stays_near_fp32(pair, kitti):
         else:
             with pytest.raises(gs.GuidedStereoError, match="bf16 needs AVX512-BF16 or AMX"):
                 gs.set_precision("bf16")
-        assert gs.set_precision("auto") == ("bf16" if isa == "amx" else "fp32")
+        # auto: bf16 with AMX, and with AVX512-BF16 on AMD (measured about 2x faster there).
+        amd = "AuthenticAMD" in Path("/proc/cpuinfo").read_text()
+        auto = "bf16" if isa == "amx" or (isa == "avx512bf16" and amd) else "fp32"
+        assert gs.set_precision("auto") == auto
     finally:
         gs.set_precision("fp32")
     assert gs.precision() == "fp32"

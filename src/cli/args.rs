@@ -50,8 +50,8 @@ pub(crate) struct PrecisionArgs {
     /// Convolution arithmetic: fp32 (the default: the same results on every CPU, parity with
     /// the official code; `train --resume`: the precision the run recorded), bf16 (CPUs with
     /// AMX or AVX512-BF16: inputs and weights rounded to bf16, sums in fp32; README
-    /// "Precision"), or auto (bf16 where the CPU has AMX, else fp32: AVX512-BF16 alone was
-    /// slower than fp32 where measured).
+    /// "Precision"), or auto (bf16 where the CPU has AMX, or AVX512-BF16 on AMD, else fp32:
+    /// AVX512-BF16 alone was slower than fp32 on Intel, about 2x faster on AMD Zen 4).
     #[arg(long, value_parser = ["fp32", "bf16", "auto"])]
     pub(crate) precision: Option<String>,
 }
@@ -64,16 +64,9 @@ impl PrecisionArgs {
         p.set()?;
         if self.precision.as_deref() == Some("auto") {
             eprintln!(
-                "precision: {p} (auto: the kernels run {}{})",
+                "precision: {p} (auto: the kernels run {}, {})",
                 Isa::current().name(),
-                match (p, Isa::current()) {
-                    (Precision::Bf16, _) => "",
-                    (_, Isa::Avx512Bf16) => {
-                        ", no AMX; AVX512-BF16 alone measured slower than fp32, --precision bf16 \
-                         runs it"
-                    }
-                    _ => ", no AMX",
-                }
+                Precision::auto_reason()
             );
         }
         Ok(p)

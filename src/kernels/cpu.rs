@@ -12,7 +12,8 @@
 //!   64-byte colour masks);
 //! - [`Isa::Avx512Bf16`]: AVX512-BF16 on top (`vdpbf16ps`, 16 lanes of two-term bf16 dot
 //!   products summed in fp32: AMD Zen 4 and 5, Intel Cooper Lake). Only the bf16
-//!   convolutions use it ([`Precision::Bf16`], `kernels/conv3d/avx512_bf16.rs`);
+//!   convolutions use it ([`Precision::Bf16`], `kernels/conv3d/avx512_bf16.rs`); where it pays
+//!   is a property of the vendor, not of the set ([`Isa::bf16_dots_pay`]);
 //! - [`Isa::Amx`]: AMX tiles with bf16 dot products (AMX-TILE, AMX-BF16) on top, and Linux's
 //!   permission to use the tile data (`arch_prctl(ARCH_REQ_XCOMP_PERM)`: without it the first
 //!   tile instruction kills the process). Only the bf16 convolutions use it
@@ -24,7 +25,8 @@
 //! ([`Isa::from_env`]); the command line checks it at start.
 //!
 //! The arithmetic of the convolutions, [`Precision`], is chosen here too (process-wide, as the
-//! instruction set): fp32 by default, bf16 on request where the set reaches AVX512-BF16.
+//! instruction set): fp32 by default, bf16 on request where the set reaches AVX512-BF16,
+//! `auto` where it was measured faster ([`Precision::auto`]).
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::OnceLock;
@@ -83,6 +85,21 @@ impl Isa {
             }
         }
         Isa::Portable
+    }
+
+    /// Whether this CPU's `vdpbf16ps` (AVX512-BF16 dot products) beats its fp32 FMAs, so that
+    /// the AVX512-BF16 kernels are worth running without AMX: on AMD (Zen 4 and 5 run it at
+    /// the FMA's rate, two multiply-adds a lane), not on Intel (a quarter of the FMA's rate on
+    /// Sapphire Rapids). Measured both ways: [`Precision::auto`].
+    pub fn bf16_dots_pay() -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            std::arch::is_x86_feature_detected!("avx512bf16") && vendor_is_amd()
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            false
+        }
     }
 
     /// The cap `GUIDED_STEREO_ISA` sets, if any: an error names the variable and says what
@@ -159,6 +176,16 @@ fn amx_granted() -> bool {
     })
 }
 
+/// Whether CPUID names AMD as the vendor ("AuthenticAMD", leaf 0).
+#[cfg(target_arch = "x86_64")]
+fn vendor_is_amd() -> bool {
+    let l0 = std::arch::x86_64::__cpuid(0);
+    [l0.ebx, l0.edx, l0.ecx]
+        .iter()
+        .flat_map(|r| r.to_le_bytes())
+        .eq(*b"AuthenticAMD")
+}
+
 /// `arch_prctl(ARCH_REQ_XCOMP_PERM = 0x1023, XFEATURE_XTILEDATA = 18)`: 0 when granted.
 #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
 fn request_tile_data() -> bool {
@@ -211,22 +238,39 @@ impl Precision {
         }
     }
 
-    /// bf16 where the kernels' set reaches AMX, else fp32: what `--precision auto` picks.
-    /// Decision: not on [`Isa::Avx512Bf16`] alone. On this project's Sapphire Rapids one core
-    /// retires 1.2-1.6 G `vdpbf16ps` a second against 5.7-6.6 G FMAs (a quarter of the rate
-    /// for twice the multiply-adds, `docs/results/avx512_bf16/throughput.txt`), so the
-    /// AVX512-BF16 kernels are slower than fp32 there: eval 256x512 2.87 / 2.81 s against
-    /// 1.98 / 1.95 s (min, `GUIDED_STEREO_ISA=avx512bf16 bench --precision bf16|fp32 --runs
-    /// 3`, two alternating rounds, `docs/results/avx512_bf16/eval_avx512bf16.jsonl`).
-    /// CPUs where it runs at the FMA's rate (AMD Zen 4 and 5, by AMD's tables) were not
-    /// measured, so bf16 stays a request there. Without either, bf16 would be slower still
-    /// (PyTorch's bf16 autocast on an AVX2-only CPU took over 100x its fp32 time,
-    /// `docs/results/avx2_asm/`).
+    /// bf16 where the kernels' set reaches AMX, or AVX512-BF16 on a CPU where its dot
+    /// products pay ([`Isa::bf16_dots_pay`]: AMD), else fp32: what `--precision auto` picks.
+    /// Decision, measured both ways on 2 cores, eval 256x512:
+    /// - AMD EPYC (Zen 4: family 25 model 17, AVX512-BF16, no AMX), 2026-12-20: bf16 1.59 /
+    ///   1.75 s against fp32 2.58 / 2.96 s (min / median; `benches/compare_torch.py --quick
+    ///   --bf16 on`, `docs/results/zen4_bf16/compare_torch_quick.txt`), the bundled demo's
+    ///   unguided forward 5.56 s against 10.69 s, at fp32's accuracy to 0.0076 px mean.
+    /// - Sapphire Rapids forced to AVX512-BF16: one core retires 1.2-1.6 G `vdpbf16ps` a
+    ///   second against 5.7-6.6 G FMAs (`docs/results/avx512_bf16/throughput.txt`), so bf16
+    ///   took 2.87 / 2.81 s against fp32 1.98 / 1.95 s
+    ///   (`docs/results/avx512_bf16/eval_avx512bf16.jsonl`); Intel CPUs without AMX (Cooper
+    ///   Lake) stay fp32 unmeasured.
+    ///
+    /// Without either set bf16 would be slower still (PyTorch's bf16 autocast on an AVX2-only
+    /// CPU took over 100x its fp32 time, `docs/results/avx2_asm/`).
     pub fn auto() -> Self {
-        if Isa::current() >= Isa::Amx {
-            Self::Bf16
-        } else {
-            Self::Fp32
+        match Isa::current() {
+            Isa::Amx => Self::Bf16,
+            Isa::Avx512Bf16 if Isa::bf16_dots_pay() => Self::Bf16,
+            _ => Self::Fp32,
+        }
+    }
+
+    /// Why [`Precision::auto`] picked what it picks here, for the line `--precision auto`
+    /// prints on stderr.
+    pub fn auto_reason() -> &'static str {
+        match (Self::auto(), Isa::current()) {
+            (Self::Bf16, Isa::Amx) => "AMX",
+            (Self::Bf16, _) => "AVX512-BF16 on AMD, measured about 2x faster than fp32",
+            (_, Isa::Avx512Bf16) => {
+                "no AMX; AVX512-BF16 alone measured slower than fp32 on Intel, --precision bf16 runs it"
+            }
+            _ => "no AMX",
         }
     }
 
