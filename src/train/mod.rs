@@ -34,7 +34,7 @@ use crate::guidance::{
     hint_prior, quarter_fields, GuidanceConfig, HintPrior, QuarterFields, SparseHints,
 };
 use crate::inference::{image_tensor, raw_tensor};
-use crate::io::atomic::write_atomic;
+use crate::io::atomic::{tmp_path, write_atomic};
 use crate::io::crash::crash_point;
 use crate::io::disparity::Disparity;
 use crate::io::image::Padding;
@@ -270,18 +270,26 @@ impl Trainer {
         let mut optim = adam.init();
         let (mut step, mut best_epe, mut recorded_precision) = (0, None, None);
         let latest = out.join("checkpoints/latest");
-        // Temporary folders of checkpoint writes and temporary files of atomic writes that a
-        // killed process left behind are incomplete by construction (a checkpoint or a file
-        // exists only once renamed): removed.
-        for folder in [out.to_path_buf(), out.join("checkpoints")] {
-            for e in std::fs::read_dir(&folder).into_iter().flatten().flatten() {
-                let name = e.file_name().to_string_lossy().into_owned();
-                if name.starts_with(".tmp-") {
-                    let _ = std::fs::remove_dir_all(e.path());
-                } else if name.starts_with('.') && name.ends_with(".tmp") {
-                    let _ = std::fs::remove_file(e.path());
-                }
+        // Temporary folders of checkpoint writes, and the temporary files of this run's
+        // atomic writes, that a killed process left behind are incomplete by construction (a
+        // checkpoint or a file exists only once renamed): removed. Only those names: the
+        // run folder may hold the user's own files.
+        for e in std::fs::read_dir(out.join("checkpoints"))
+            .into_iter()
+            .flatten()
+            .flatten()
+        {
+            if e.file_name().to_string_lossy().starts_with(".tmp-") {
+                let _ = std::fs::remove_dir_all(e.path());
             }
+        }
+        for f in [
+            "config.toml",
+            "metrics.jsonl",
+            "curves.png",
+            "checkpoints/latest",
+        ] {
+            let _ = std::fs::remove_file(tmp_path(&out.join(f)));
         }
         crash_point("start");
         if resume && latest.is_file() {
