@@ -908,4 +908,34 @@ fn checkpoints_record_the_precision_and_resume_continues_in_it() {
     let (ok, e) = run("3", &["--resume", "--precision", "fp32"], Some("avx2"));
     assert!(ok, "{e}");
     assert_eq!(state(3)["precision"], "fp32");
+    // `auto` for training is bf16 only with AMX (AVX512-BF16 alone measured no faster for
+    // training even where it is for inference), and the run records what it picked.
+    use guided_stereo::{Isa, Precision, Workload};
+    let fresh = dir.path().join("auto");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_guided-stereo"))
+        .args(["train", "--config", config.to_str().unwrap()])
+        .args([
+            "--out",
+            fresh.to_str().unwrap(),
+            "--steps",
+            "1",
+            "--precision",
+            "auto",
+        ])
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{e}");
+    let want = if Isa::current() == Isa::Amx {
+        "bf16"
+    } else {
+        "fp32"
+    };
+    assert_eq!(Precision::auto_for(Workload::Training).name(), want);
+    assert!(e.contains(&format!("precision: {want} (auto")), "{e}");
+    let s: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(fresh.join("checkpoints/step_00000001/state.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(s["precision"], want);
 }

@@ -9,7 +9,9 @@ use crate::eval::Metrics;
 use crate::guidance::{GuidanceConfig, GuidanceMode, SparseHints};
 use crate::io::calib::Calibration;
 use crate::io::colormap::{ColorRange, Colormap};
-use crate::{Backend, Isa, Precision, PsmNetConfig, StereoModel, Tiling, Variant, WeightsSource};
+use crate::{
+    Backend, Isa, Precision, PsmNetConfig, StereoModel, Tiling, Variant, WeightsSource, Workload,
+};
 
 /// Options that choose the network and its weights.
 #[derive(Args, Clone)]
@@ -50,23 +52,32 @@ pub(crate) struct PrecisionArgs {
     /// Convolution arithmetic: fp32 (the default: the same results on every CPU, parity with
     /// the official code; `train --resume`: the precision the run recorded), bf16 (CPUs with
     /// AMX or AVX512-BF16: inputs and weights rounded to bf16, sums in fp32; README
-    /// "Precision"), or auto (bf16 where the CPU has AMX, or AVX512-BF16 on AMD, else fp32:
-    /// AVX512-BF16 alone was slower than fp32 on Intel, about 2x faster on AMD Zen 4).
+    /// "Precision"), or auto (bf16 where the CPU has AMX, or AVX512-BF16 on AMD except for
+    /// training, else fp32: AVX512-BF16 alone was slower than fp32 on Intel, about 2x faster
+    /// on AMD Zen 4 for inference, no faster for training).
     #[arg(long, value_parser = ["fp32", "bf16", "auto"])]
     pub(crate) precision: Option<String>,
 }
 
 impl PrecisionArgs {
-    /// Sets the process's precision ([`Precision::set`]), fp32 unless `--precision` says
-    /// otherwise; `auto` says on stderr what it picked.
+    /// Sets the process's precision ([`Precision::set`]) for inference, fp32 unless
+    /// `--precision` says otherwise; `auto` says on stderr what it picked.
     pub(crate) fn apply(&self) -> Result<Precision> {
-        let p: Precision = self.precision.as_deref().unwrap_or("fp32").parse()?;
+        self.apply_for(Workload::Inference)
+    }
+
+    /// [`PrecisionArgs::apply`] for `work` (`auto` is [`Precision::auto_for`]).
+    pub(crate) fn apply_for(&self, work: Workload) -> Result<Precision> {
+        let p = match self.precision.as_deref() {
+            Some("auto") => Precision::auto_for(work),
+            given => given.unwrap_or("fp32").parse()?,
+        };
         p.set()?;
         if self.precision.as_deref() == Some("auto") {
             eprintln!(
                 "precision: {p} (auto: the kernels run {}, {})",
                 Isa::current().name(),
-                Precision::auto_reason()
+                Precision::auto_reason(work)
             );
         }
         Ok(p)

@@ -36,7 +36,7 @@ pub(crate) struct TrainArgs {
 pub(crate) fn train(a: TrainArgs) -> Result<()> {
     use std::sync::atomic::{AtomicBool, Ordering};
     use std::sync::Arc;
-    a.precision.apply()?;
+    a.precision.apply_for(crate::Workload::Training)?;
     let mut cfg = crate::train::TrainConfig::read(&a.config)?;
     if let Some(s) = a.steps {
         cfg.steps = s;

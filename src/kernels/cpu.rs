@@ -229,6 +229,16 @@ pub enum Precision {
 
 static BF16: AtomicBool = AtomicBool::new(false);
 
+/// What the convolutions compute for, where [`Precision::auto_for`] weighs bf16 differently:
+/// some CPUs have fast bf16 forward kernels but fp32 weight gradients.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Workload {
+    /// Forward passes only (`infer`, `eval`, `demo`, `bench`, the Python package).
+    Inference,
+    /// Forward and backward passes (`train`).
+    Training,
+}
+
 impl Precision {
     /// The name `--precision` and `--json` use.
     pub fn name(self) -> &'static str {
@@ -239,7 +249,8 @@ impl Precision {
     }
 
     /// bf16 where the kernels' set reaches AMX, or AVX512-BF16 on a CPU where its dot
-    /// products pay ([`Isa::bf16_dots_pay`]: AMD), else fp32: what `--precision auto` picks.
+    /// products pay ([`Isa::bf16_dots_pay`]: AMD), else fp32: what `--precision auto` picks
+    /// for inference ([`Precision::auto_for`] for training).
     /// Decision, measured both ways on 2 cores, eval 256x512:
     /// - AMD EPYC (Zen 4: family 25 model 17, AVX512-BF16, no AMX), 2026-12-20: bf16 1.59 /
     ///   1.75 s against fp32 2.58 / 2.96 s (min / median; `benches/compare_torch.py --quick
@@ -254,19 +265,31 @@ impl Precision {
     /// Without either set bf16 would be slower still (PyTorch's bf16 autocast on an AVX2-only
     /// CPU took over 100x its fp32 time, `docs/results/avx2_asm/`).
     pub fn auto() -> Self {
-        match Isa::current() {
-            Isa::Amx => Self::Bf16,
-            Isa::Avx512Bf16 if Isa::bf16_dots_pay() => Self::Bf16,
+        Self::auto_for(Workload::Inference)
+    }
+
+    /// [`Precision::auto`] for `work`. Training is bf16 only with AMX: on AVX512-BF16 the
+    /// weight gradients stay fp32 (`kernels/conv3d/avx512_bf16.rs`), and the Zen 4 above took
+    /// 10.67 / 10.72 s a 256x512 step in bf16 against 9.24 / 10.78 s in fp32, with a higher
+    /// peak RSS (2676 MiB, `docs/results/zen4_bf16/`): no gain.
+    pub fn auto_for(work: Workload) -> Self {
+        match (Isa::current(), work) {
+            (Isa::Amx, _) => Self::Bf16,
+            (Isa::Avx512Bf16, Workload::Inference) if Isa::bf16_dots_pay() => Self::Bf16,
             _ => Self::Fp32,
         }
     }
 
-    /// Why [`Precision::auto`] picked what it picks here, for the line `--precision auto`
+    /// Why [`Precision::auto_for`] picks what it picks here, for the line `--precision auto`
     /// prints on stderr.
-    pub fn auto_reason() -> &'static str {
-        match (Self::auto(), Isa::current()) {
+    pub fn auto_reason(work: Workload) -> &'static str {
+        match (Self::auto_for(work), Isa::current()) {
             (Self::Bf16, Isa::Amx) => "AMX",
             (Self::Bf16, _) => "AVX512-BF16 on AMD, measured about 2x faster than fp32",
+            (_, Isa::Avx512Bf16) if Isa::bf16_dots_pay() => {
+                "no AMX; training with AVX512-BF16 alone measured no faster than fp32, \
+                 --precision bf16 runs it"
+            }
             (_, Isa::Avx512Bf16) => {
                 "no AMX; AVX512-BF16 alone measured slower than fp32 on Intel, --precision bf16 runs it"
             }

@@ -4,9 +4,9 @@
 //!
 //! Why: `vdpbf16ps` multiplies 16 lanes of two bf16 each and adds both products to the lane's
 //! fp32 sum: twice the multiply-adds of an fp32 FMA per instruction, from half the bytes. That
-//! pays where it issues at the FMA's rate (AMD Zen 4 and 5 by AMD's tables; not measured
-//! here); on Sapphire Rapids it issues at a quarter of it and these kernels are slower than
-//! fp32 ([`applies`], `Precision::auto`).
+//! pays where it issues at the FMA's rate: on a Zen 4 EPYC a 256x512 eval took 0.59-0.62 of
+//! the fp32 one (`docs/results/zen4_bf16/`); on Sapphire Rapids it issues at a quarter of it
+//! and these kernels are slower than fp32 ([`applies`], `Precision::auto`).
 //!
 //! How: the input is the AMX kernel's bf16 pair grid ([`PairGrid`], `[pair][position]`, two
 //! consecutive input channels in each 32-bit lane, split into stride phases), so a vector load
