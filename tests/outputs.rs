@@ -528,7 +528,7 @@ fn bf16_disparities_match_fp32_and_bf16_is_refused_without_bf16_kernels() {
         eprintln!("bf16 accuracy skipped: this CPU has neither AVX512-BF16 nor AMX");
         return;
     }
-    // Capped to AVX512-BF16, auto is bf16 on AMD (measured about 2x faster there) and fp32
+    // Capped to AVX512-BF16, auto is bf16 on AMD (measured 1.6-1.9x faster there) and fp32
     // on Intel (measured slower), and says why.
     let (ok, stdout, e, _) = run("auto", false, Some("avx512bf16"));
     let (want, why) = if Isa::bf16_dots_pay() {

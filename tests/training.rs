@@ -564,7 +564,8 @@ fn a_diverging_run_stops_naming_the_step_and_terms_and_resumes_from_the_last_goo
 }
 
 /// `guided-stereo train` on `cfg` in `out` (resuming when a checkpoint exists), as a child.
-fn spawn_train(config: &Path, out: &Path) -> std::process::Child {
+/// `train --config config --out out --json`, with `--resume` once `out` has a checkpoint.
+fn train_command(config: &Path, out: &Path) -> std::process::Command {
     let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_guided-stereo"));
     c.args([
         "train",
@@ -577,7 +578,12 @@ fn spawn_train(config: &Path, out: &Path) -> std::process::Child {
     if out.join("checkpoints/latest").is_file() {
         c.arg("--resume");
     }
-    c.stdout(std::process::Stdio::null())
+    c
+}
+
+fn spawn_train(config: &Path, out: &Path) -> std::process::Child {
+    train_command(config, out)
+        .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())
         .spawn()
         .unwrap()
@@ -635,7 +641,7 @@ fn leftovers(dir: &Path) -> Vec<String> {
 
 /// The run stopped dead at every crash point of `io::crash` (abort: for what reaches the
 /// disk the same as SIGKILL), each at a seeded hit, in seeded order, resuming from what
-/// is on disk after each stop; before that a few real SIGKILLs at moments scaled to the
+/// is on disk after each stop; between them two real SIGKILLs at moments scaled to the
 /// measured length of the uninterrupted run. The resumed run ends with the uninterrupted
 /// run's exported weights and metrics. The crash points are reached by the run's own
 /// progress, so nothing here depends on the machine's speed.
@@ -680,99 +686,93 @@ fn stopped_at_every_crash_point_and_sigkilled_then_resumed_ends_as_an_uninterrup
             plan.push(("sigkill", 0));
         }
     }
-    {
-        for &(point, n) in &plan {
-            if point == "sigkill" {
-                // At 20-80 % of the uninterrupted run's measured length.
-                let mut child = spawn_train(&config, &b);
-                std::thread::sleep(
-                    uninterrupted.mul_f64(0.2 + 0.6 * (rng.next_u64() % 1000) as f64 / 1000.0),
-                );
-                if child.try_wait().unwrap().is_none() {
-                    landed += 1;
-                }
-                child.kill().unwrap();
-                child.wait().unwrap();
-                kills += 1;
-                continue;
-            }
-            let mut again = false;
-            let o = loop {
-                let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_guided-stereo"));
-                c.args(["train", "--config", config.to_str().unwrap()])
-                    .args(["--out", b.to_str().unwrap(), "--json"])
-                    .env(CRASH_VAR, format!("{point}:{n}"));
-                if ckpts.join("latest").is_file() {
-                    c.arg("--resume");
-                }
-                let o = c.output().unwrap();
-                if !o.status.success() {
-                    break o;
-                }
-                // The run finished before reaching the point: again from nothing (a fresh
-                // run reaches every point, best/ at its first validation).
-                assert!(!again, "{point}:{n} never reached by a fresh run");
-                std::fs::remove_dir_all(&b).unwrap();
-                (again, fresh_starts) = (true, fresh_starts + 1);
-            };
-            let err = String::from_utf8_lossy(&o.stderr);
-            assert_eq!(o.status.signal(), Some(6), "{point}:{n} aborted: {err}");
-            assert!(
-                err.contains(&format!("crash point {point}: hit {n}, aborting")),
-                "{err}"
+    for &(point, n) in &plan {
+        if point == "sigkill" {
+            // At 20-80 % of the uninterrupted run's measured length.
+            let mut child = spawn_train(&config, &b);
+            std::thread::sleep(
+                uninterrupted.mul_f64(0.2 + 0.6 * (rng.next_u64() % 1000) as f64 / 1000.0),
             );
-            stops += 1;
-            // What the stop left on disk is what that point says.
-            let latest = std::fs::read_to_string(ckpts.join("latest")).ok();
-            match point {
-                "checkpoint.model" | "checkpoint.optim" | "checkpoint.state" => {
-                    let tmp = leftovers(&ckpts);
-                    assert!(tmp.iter().any(|t| t.starts_with(".tmp-step_")), "{tmp:?}");
-                }
-                "checkpoint.best" => {
-                    assert!(leftovers(&ckpts).contains(&".tmp-best".to_string()));
-                }
-                "checkpoint.renamed" => {
-                    // The newest step folder exists, and `latest` names the one before.
-                    let mut steps: Vec<String> = std::fs::read_dir(&ckpts)
-                        .unwrap()
-                        .flatten()
-                        .map(|e| e.file_name().to_string_lossy().into_owned())
-                        .filter(|n| n.starts_with("step_"))
-                        .collect();
-                    steps.sort();
-                    assert_ne!(latest.as_deref(), steps.last().map(|s| s.as_str()));
-                }
-                "atomic.synced" => {
-                    let mut tmp = leftovers(&b);
-                    tmp.extend(leftovers(&ckpts));
-                    tmp.extend(
-                        std::fs::read_dir(&ckpts)
-                            .into_iter()
-                            .flatten()
-                            .flatten()
-                            .filter(|e| e.file_name().to_string_lossy().starts_with(".tmp-"))
-                            .flat_map(|e| leftovers(&e.path())),
-                    );
-                    assert!(tmp.iter().any(|t| t.ends_with(".tmp")), "{tmp:?}");
-                }
-                _ => {}
+            if child.try_wait().unwrap().is_none() {
+                landed += 1;
             }
-            // The metrics up to the checkpoint a resume would start from are the
-            // uninterrupted run's (lines after it are dropped on resume).
-            let at = latest
-                .as_deref()
-                .map_or(0, |l| l.trim()["step_".len()..].parse::<u64>().unwrap());
-            let upto = |v: Vec<serde_json::Value>| -> Vec<serde_json::Value> {
-                v.into_iter()
-                    .filter(|l| l["step"].as_u64().unwrap() <= at)
-                    .collect()
-            };
-            if latest.is_some() {
-                assert_eq!(upto(logged(&b)), upto(logged(&a)), "{point}:{n}");
-            }
-            finished = at == STEPS;
+            child.kill().unwrap();
+            child.wait().unwrap();
+            kills += 1;
+            continue;
         }
+        let mut again = false;
+        let o = loop {
+            let o = train_command(&config, &b)
+                .env(CRASH_VAR, format!("{point}:{n}"))
+                .output()
+                .unwrap();
+            if !o.status.success() {
+                break o;
+            }
+            // The run finished before reaching the point: again from nothing (a fresh
+            // run reaches every point, best/ at its first validation).
+            assert!(!again, "{point}:{n} never reached by a fresh run");
+            std::fs::remove_dir_all(&b).unwrap();
+            (again, fresh_starts) = (true, fresh_starts + 1);
+        };
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.signal(), Some(6), "{point}:{n} aborted: {err}");
+        assert!(
+            err.contains(&format!("crash point {point}: hit {n}, aborting")),
+            "{err}"
+        );
+        stops += 1;
+        // What the stop left on disk is what that point says.
+        let latest = std::fs::read_to_string(ckpts.join("latest")).ok();
+        match point {
+            "checkpoint.model" | "checkpoint.optim" | "checkpoint.state" => {
+                let tmp = leftovers(&ckpts);
+                assert!(tmp.iter().any(|t| t.starts_with(".tmp-step_")), "{tmp:?}");
+            }
+            "checkpoint.best" => {
+                assert!(leftovers(&ckpts).contains(&".tmp-best".to_string()));
+            }
+            "checkpoint.renamed" => {
+                // The newest step folder exists, and `latest` names the one before.
+                let mut steps: Vec<String> = std::fs::read_dir(&ckpts)
+                    .unwrap()
+                    .flatten()
+                    .map(|e| e.file_name().to_string_lossy().into_owned())
+                    .filter(|n| n.starts_with("step_"))
+                    .collect();
+                steps.sort();
+                assert_ne!(latest.as_deref(), steps.last().map(|s| s.as_str()));
+            }
+            "atomic.synced" => {
+                let mut tmp = leftovers(&b);
+                tmp.extend(leftovers(&ckpts));
+                tmp.extend(
+                    std::fs::read_dir(&ckpts)
+                        .into_iter()
+                        .flatten()
+                        .flatten()
+                        .filter(|e| e.file_name().to_string_lossy().starts_with(".tmp-"))
+                        .flat_map(|e| leftovers(&e.path())),
+                );
+                assert!(tmp.iter().any(|t| t.ends_with(".tmp")), "{tmp:?}");
+            }
+            _ => {}
+        }
+        // The metrics up to the checkpoint a resume would start from are the
+        // uninterrupted run's (lines after it are dropped on resume).
+        let at = latest
+            .as_deref()
+            .map_or(0, |l| l.trim()["step_".len()..].parse::<u64>().unwrap());
+        let upto = |v: Vec<serde_json::Value>| -> Vec<serde_json::Value> {
+            v.into_iter()
+                .filter(|l| l["step"].as_u64().unwrap() <= at)
+                .collect()
+        };
+        if latest.is_some() {
+            assert_eq!(upto(logged(&b)), upto(logged(&a)), "{point}:{n}");
+        }
+        finished = at == STEPS;
     }
     if !finished {
         assert!(

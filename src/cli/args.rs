@@ -53,7 +53,7 @@ pub(crate) struct PrecisionArgs {
     /// the official code; `train --resume`: the precision the run recorded), bf16 (CPUs with
     /// AMX or AVX512-BF16: inputs and weights rounded to bf16, sums in fp32; README
     /// "Precision"), or auto (bf16 where the CPU has AMX, or AVX512-BF16 on AMD except for
-    /// training, else fp32: AVX512-BF16 alone was slower than fp32 on Intel, about 2x faster
+    /// training, else fp32: AVX512-BF16 alone was slower than fp32 on Intel, 1.6-1.9x faster
     /// on AMD Zen 4 for inference, no faster for training).
     #[arg(long, value_parser = ["fp32", "bf16", "auto"])]
     pub(crate) precision: Option<String>,

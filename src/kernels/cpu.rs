@@ -285,7 +285,7 @@ impl Precision {
     pub fn auto_reason(work: Workload) -> &'static str {
         match (Self::auto_for(work), Isa::current()) {
             (Self::Bf16, Isa::Amx) => "AMX",
-            (Self::Bf16, _) => "AVX512-BF16 on AMD, measured about 2x faster than fp32",
+            (Self::Bf16, _) => "AVX512-BF16 on AMD, measured 1.6-1.9x faster than fp32",
             (_, Isa::Avx512Bf16) if Isa::bf16_dots_pay() => {
                 "no AMX; training with AVX512-BF16 alone measured no faster than fp32, \
                  --precision bf16 runs it"
