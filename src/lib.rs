@@ -9,6 +9,8 @@
 //! modules above it in this list:
 //! - [`error`], [`rng`], [`device`]: the error type, the seeded generator, backend choice;
 //! - [`io`]: images, disparity maps and their formats, atomic writes, plots;
+//! - [`rectify`]: rectification of raw pairs (OpenCV's `stereoRectify`, lens models,
+//!   remap) and the check that a pair's rows line up;
 //! - `kernels` (crate-internal): the CPU kernels and the one instruction-set decision;
 //! - [`guidance`]: hints, sparsity expansion, guidance fields, the enhancement layer, the
 //!   hint prior, and the one [`guidance::GuidanceConfig`];
@@ -27,6 +29,7 @@ pub mod inference;
 pub mod io;
 pub(crate) mod kernels;
 pub mod net;
+pub mod rectify;
 pub mod rng;
 pub mod train;
 

@@ -3,6 +3,8 @@
 //! - `inputs`: bad input gives clear errors, through the library and the CLI;
 //! - `outputs`: `infer --calib --ply` against points computed by hand, sharded and resumed
 //!   directory jobs;
+//! - `rectify`: rectification against OpenCV's values, calibration formats, the alignment
+//!   check, `rectify` and `infer --rectify`;
 //! - `fuzz`: bounded mutation fuzzing of every parser of outside data;
 //! - `wgpu` (feature `wgpu`): burn-wgpu gives the disparities of burn-flex.
 
@@ -18,6 +20,7 @@ mod guidance;
 mod inputs;
 mod outputs;
 mod parity;
+mod rectify;
 mod tiling;
 mod training;
 mod weights;

@@ -10,7 +10,7 @@ use guided_stereo::{read_rgb, Confidence, Disparity, RgbImage};
 use ply_rs_bw::parser::Parser;
 use ply_rs_bw::ply::{DefaultElement, Property};
 
-use crate::common::data;
+use crate::common::{cli, data};
 
 #[test]
 fn infer_writes_the_point_cloud_of_its_disparity_with_the_calibration_and_overrides() {
@@ -136,18 +136,6 @@ fn infer_writes_the_point_cloud_of_its_disparity_with_the_calibration_and_overri
             c[..]
         );
     }
-}
-
-fn cli(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_guided-stereo"))
-        .args(args)
-        .output()
-        .unwrap();
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
 }
 
 #[test]

@@ -9,6 +9,11 @@ arrays in pixels of the left view (a hint of 0 or NaN is no hint)::
     disparity, confidence = model.predict_with_confidence(left, right, hints=hints)
     xyz, rgb, conf = gs.point_cloud(disparity, left, gs.Calibration.read("calib.txt"), confidence)
 
+A raw pair from a calibrated rig is rectified first (OpenCV's stereoRectify + remap)::
+
+    left, right, calib, info = gs.rectify(left, right, ["stereo.yml"], alpha=0.0)
+    gs.check_alignment(left, right)["vertical_px"]   # < 1 px on a rectified pair
+
 ``gs.set_precision("bf16")`` runs the convolutions in bf16 where the CPU has AMX or AVX512-BF16
 (process-wide, as ``--precision``; fp32 by default).
 
@@ -20,12 +25,14 @@ from ._native import (
     Calibration,
     GuidedStereoError,
     StereoModel,
+    check_alignment,
     instruction_set,
     metrics,
     point_cloud,
     precision,
     read_disparity,
     read_rgb,
+    rectify,
     set_precision,
     sparsification_curve,
 )
@@ -34,12 +41,14 @@ __all__ = [
     "Calibration",
     "GuidedStereoError",
     "StereoModel",
+    "check_alignment",
     "instruction_set",
     "metrics",
     "point_cloud",
     "precision",
     "read_disparity",
     "read_rgb",
+    "rectify",
     "set_precision",
     "sparsification_curve",
 ]

@@ -12,6 +12,8 @@ use guided_stereo::eval::{evaluate, sparsification};
 use guided_stereo::inference::confidence::DEFAULT_MEASURE;
 use guided_stereo::io::calib::Calibration as RustCalibration;
 use guided_stereo::io::pointcloud::point_cloud as rust_point_cloud;
+use guided_stereo::io::rig::RigFile;
+use guided_stereo::rectify::{check_alignment as rust_check_alignment, Rectifier};
 use guided_stereo::{
     burn::prelude::Device, Confidence, Disparity, GuidanceConfig, GuidanceMode, HintGuidance,
     PsmNetConfig, RgbImage, SparseHints, StereoModel as RustModel, WeightsSource,
@@ -439,6 +441,68 @@ fn instruction_set() -> &'static str {
     guided_stereo::Isa::current().name()
 }
 
+fn rgb_array<'py>(py: Python<'py>, img: &RgbImage) -> Bound<'py, numpy::PyArray3<u8>> {
+    numpy::ndarray::Array3::from_shape_vec((img.height, img.width, 3), img.to_rgb8())
+        .expect("3 per pixel")
+        .into_pyarray(py)
+}
+
+/// A JSON value as the Python object `json.loads` makes of it.
+fn py_json<'py>(py: Python<'py>, v: &serde_json::Value) -> PyResult<Bound<'py, PyAny>> {
+    py.import("json")?.call_method1("loads", (v.to_string(),))
+}
+
+/// Rectifies a raw pair (`H x W x 3` uint8) with its calibration files (OpenCV
+/// stereoCalibrate YAML/XML, Kalibr camchain, ROS camera_info; several files are read as
+/// one, in order), as OpenCV's stereoRectify + remap with `alpha`: returns `(left, right,
+/// calibration, info)`, the rectified images, the rectified camera, and a dict with R1 R2
+/// P1 P2 Q and where the rectification came from.
+#[pyfunction]
+#[pyo3(signature = (left, right, calib, alpha=0.0))]
+#[allow(clippy::type_complexity)]
+fn rectify<'py>(
+    py: Python<'py>,
+    left: PyReadonlyArray3<'py, u8>,
+    right: PyReadonlyArray3<'py, u8>,
+    calib: Vec<PathBuf>,
+    alpha: f64,
+) -> PyResult<(
+    Bound<'py, numpy::PyArray3<u8>>,
+    Bound<'py, numpy::PyArray3<u8>>,
+    Calibration,
+    Bound<'py, PyAny>,
+)> {
+    let (l, r) = (image_from(&left, "left")?, image_from(&right, "right")?);
+    let rig = RigFile::read(&calib).map_err(py_err)?;
+    let rc = Rectifier::new(&rig, l.width, l.height, alpha).map_err(invalid)?;
+    let (lr, rr) = py.detach(|| rc.rectify(&l, &r)).map_err(py_err)?;
+    Ok((
+        rgb_array(py, &lr),
+        rgb_array(py, &rr),
+        Calibration {
+            inner: rc.calibration,
+        },
+        py_json(py, &rc.summary())?,
+    ))
+}
+
+/// Whether a pair's rows line up: a dict with `vertical_px` (median |vertical offset| of
+/// sparse matches, None with too few), `matches`, `misaligned` (>= 1 px) and `ms`.
+#[pyfunction]
+#[pyo3(signature = (left, right, max_disp=192))]
+fn check_alignment<'py>(
+    py: Python<'py>,
+    left: PyReadonlyArray3<'py, u8>,
+    right: PyReadonlyArray3<'py, u8>,
+    max_disp: usize,
+) -> PyResult<Bound<'py, PyAny>> {
+    let (l, r) = (image_from(&left, "left")?, image_from(&right, "right")?);
+    let al = py.detach(|| rust_check_alignment(&l, &r, max_disp));
+    let mut v = serde_json::to_value(&al).map_err(|e| invalid(e.to_string()))?;
+    v["misaligned"] = serde_json::json!(al.misaligned());
+    py_json(py, &v)
+}
+
 /// The extension module behind the `guided_stereo` package.
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -446,6 +510,8 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Calibration>()?;
     m.add_function(wrap_pyfunction!(point_cloud, m)?)?;
     m.add_function(wrap_pyfunction!(read_rgb, m)?)?;
+    m.add_function(wrap_pyfunction!(rectify, m)?)?;
+    m.add_function(wrap_pyfunction!(check_alignment, m)?)?;
     m.add_function(wrap_pyfunction!(read_disparity, m)?)?;
     m.add_function(wrap_pyfunction!(metrics, m)?)?;
     m.add_function(wrap_pyfunction!(sparsification_curve, m)?)?;

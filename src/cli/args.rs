@@ -9,8 +9,11 @@ use crate::eval::Metrics;
 use crate::guidance::{GuidanceConfig, GuidanceMode, SparseHints};
 use crate::io::calib::Calibration;
 use crate::io::colormap::{ColorRange, Colormap};
+use crate::io::rig::{read_rectified, RigFile};
+use crate::rectify::{check_alignment, rectified_calibration, Rectifier};
 use crate::{
-    Backend, Isa, Precision, PsmNetConfig, StereoModel, Tiling, Variant, WeightsSource, Workload,
+    Backend, Isa, Precision, PsmNetConfig, RgbImage, StereoModel, Tiling, Variant, WeightsSource,
+    Workload,
 };
 
 /// Options that choose the network and its weights.
@@ -172,9 +175,31 @@ pub(crate) struct OutputArgs {
 #[derive(Args, Clone, Default)]
 pub(crate) struct CameraArgs {
     /// Calibration file, its format detected by content: Middlebury calib.txt, KITTI
-    /// calib_cam_to_cam.txt, OpenCV / ROS stereo YAML, stereodemo or guided-stereo JSON.
+    /// calib_cam_to_cam.txt, OpenCV / ROS stereo YAML, stereodemo or guided-stereo JSON; with
+    /// --rectify also OpenCV stereoCalibrate YAML/XML (K1 D1 K2 D2 R T), Kalibr camchain.yaml,
+    /// ROS camera_info. Repeat it for a calibration in two files (intrinsics.yml
+    /// extrinsics.yml; left.yaml right.yaml): they are read as one, in order.
     #[arg(long)]
-    pub(crate) calib: Option<PathBuf>,
+    pub(crate) calib: Vec<PathBuf>,
+    /// Rectify each pair with --calib first (OpenCV's stereoRectify and remap): for pairs
+    /// straight from the cameras. Hints and every output are then in the rectified left
+    /// image, depth and points with the rectified camera.
+    #[arg(long, requires = "calib")]
+    pub(crate) rectify: bool,
+    /// --rectify's free scaling, as OpenCV's alpha: 0 keeps only pixels seen by both raw
+    /// images (no black borders), 1 keeps every raw pixel; a negative value keeps the
+    /// cameras' mean focal length.
+    #[arg(
+        long,
+        default_value_t = 0.0,
+        requires = "rectify",
+        allow_hyphen_values = true
+    )]
+    pub(crate) alpha: f64,
+    /// Skip the check that the pair's rows line up (sparse matches, a few ms; it warns when
+    /// the pair does not look rectified).
+    #[arg(long)]
+    pub(crate) no_rectification_check: bool,
     /// Focal length in pixels (overrides --calib).
     #[arg(long)]
     pub(crate) focal: Option<f64>,
@@ -197,9 +222,42 @@ pub(crate) struct CameraArgs {
 impl CameraArgs {
     /// The camera of this run: `--calib` read and checked once, the flags on top of it.
     pub(crate) fn camera(&self) -> Result<Camera<'_>> {
-        let file = self.calib.as_deref().map(Calibration::read).transpose()?;
-        Ok(Camera { args: self, file })
+        let (file, rig) = match (self.calib.is_empty(), self.rectify) {
+            (true, _) => (None, None),
+            (false, false) => (Some(read_rectified(&self.calib)?), None),
+            (false, true) => (None, Some(RigFile::read(&self.calib)?)),
+        };
+        Ok(Camera {
+            args: self,
+            file,
+            rig,
+        })
     }
+}
+
+/// The rectification check of a pair (none with --no-rectification-check): a warning on
+/// stderr, naming `name`, when its rows do not line up; the `"rectification"` value of
+/// `--json`, with the rectification applied (`rectifier`) when there was one.
+pub(crate) fn rectification_report(
+    args: &CameraArgs,
+    left: &RgbImage,
+    right: &RgbImage,
+    max_disp: usize,
+    rectifier: Option<&Rectifier>,
+    name: &Path,
+) -> serde_json::Value {
+    let applied = rectifier.map(Rectifier::summary);
+    if args.no_rectification_check {
+        return serde_json::json!({"checked": false, "applied": applied});
+    }
+    let al = check_alignment(left, right, max_disp);
+    if let Some(w) = al.warning() {
+        eprintln!("warning: {}: {w}", name.display());
+    }
+    serde_json::json!({"checked": true, "vertical_px": al.vertical_px,
+                       "median_offset_px": al.median_offset_px, "matches": al.matches,
+                       "corners": al.corners, "ms": al.millis, "misaligned": al.misaligned(),
+                       "applied": applied})
 }
 
 /// What a subcommand says when it needs a camera and has none.
@@ -211,7 +269,10 @@ pub(crate) fn needs_camera(what: &str) -> String {
 /// without reading the file again.
 pub(crate) struct Camera<'a> {
     args: &'a CameraArgs,
+    /// The file's rectified camera (without --rectify).
     file: Option<Calibration>,
+    /// The files' rig (with --rectify): the rectified camera depends on the image size.
+    rig: Option<RigFile>,
 }
 
 impl Camera<'_> {
@@ -219,7 +280,11 @@ impl Camera<'_> {
     /// top, the principal point by default the image centre; `None` when neither gives a
     /// focal length and a baseline.
     pub(crate) fn calibration(&self, width: usize, height: usize) -> Result<Option<Calibration>> {
-        let (a, file) = (self.args, self.file);
+        let a = self.args;
+        let file = match &self.rig {
+            Some(rig) => Some(self.rectified(rig, width, height)?),
+            None => self.file,
+        };
         let (Some(focal), Some(baseline)) = (
             a.focal.or(file.map(|c| c.focal)),
             a.baseline.or(file.map(|c| c.baseline)),
@@ -254,6 +319,56 @@ impl Camera<'_> {
         // The flags go through the same checks as a file's values.
         cal.validate().map_err(anyhow::Error::msg)?;
         Ok(Some(cal))
+    }
+
+    /// The rectified camera of `rig` for `width x height` pairs; a size of 0 (asked before
+    /// any image is read) takes the size the calibration states.
+    fn rectified(&self, rig: &RigFile, width: usize, height: usize) -> Result<Calibration> {
+        let size = match (width, rig) {
+            (0, RigFile::Raw(r)) => r.size,
+            (0, RigFile::Solved(r)) => r.size,
+            _ => Some((width, height)),
+        };
+        let (w, h) = match size {
+            Some(s) => s,
+            // Focal length and baseline only: the image size does not matter for a rig file
+            // of rectified images.
+            None if matches!(rig, RigFile::Rectified(_)) => (2, 2),
+            None => bail!(
+                "{}: the calibration states no image size, which the rectified camera needs \
+                 before the pair is read (--hints-depth-scale with --rectify)",
+                self.calib_names()
+            ),
+        };
+        rectified_calibration(rig, w, h, self.args.alpha)
+            .map_err(|m| anyhow::anyhow!("{}: {m}", self.calib_names()))
+    }
+
+    /// The rectification of `width x height` pairs with --rectify, `None` without.
+    pub(crate) fn rectifier(&self, width: usize, height: usize) -> Result<Option<Rectifier>> {
+        let Some(rig) = &self.rig else {
+            return Ok(None);
+        };
+        Rectifier::new(rig, width, height, self.args.alpha)
+            .map(Some)
+            .map_err(|m| anyhow::anyhow!("{}: {m}", self.calib_names()))
+    }
+
+    fn calib_names(&self) -> String {
+        self.args
+            .calib
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect::<Vec<_>>()
+            .join(" + ")
+    }
+
+    /// Whether a camera is given (before any image is read): errors as [`Camera::required`].
+    pub(crate) fn check_given(&self, what: &str) -> Result<()> {
+        if self.rig.is_some() {
+            return Ok(());
+        }
+        self.required(1, 1, what).map(|_| ())
     }
 
     /// [`Camera::calibration`], required by `what`.

@@ -8,7 +8,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use serde_json::json;
 
-use super::args::{metrics_line, CameraArgs, HintArgs, ModelArgs};
+use super::args::{metrics_line, rectification_report, CameraArgs, HintArgs, ModelArgs};
 use crate::eval::{evaluate_modes, table, EvalMode, ModeRecord};
 use crate::guidance::patterns::{valid_range, HintNoise, HintPattern};
 use crate::guidance::{GuidanceConfig, GuidanceMode, SparseHints};
@@ -71,6 +71,12 @@ pub(crate) struct EvalArgs {
 }
 
 pub(crate) fn eval(a: EvalArgs) -> Result<()> {
+    if a.camera.rectify {
+        bail!(
+            "eval scores against ground truth in the pair's own frame: rectify the pair (and \
+             its ground truth) first, with `guided-stereo rectify`"
+        );
+    }
     let (l, r) = read_pair(&a.left, &a.right)?;
     let gt = Disparity::read(&a.gt)?;
     if (gt.width, gt.height) != (l.width, l.height) {
@@ -138,6 +144,7 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
         modes
     };
     let pair = (&l, &r, &gt);
+    let rectification = rectification_report(&a.camera, &l, &r, a.model.max_disp, None, &a.left);
 
     let hints_at = |p: f64| -> Result<SparseHints> {
         let clean = a.hint_pattern.sample(&gt, p, a.seed)?;
@@ -167,6 +174,7 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
             v["precision"] = json!(crate::Precision::current().name());
             v["isa"] = json!(crate::Isa::current().name());
             v["sparsification"] = json!(records[0].sparsification);
+            v["rectification"] = rectification;
             println!("{v}");
         } else {
             println!(
@@ -175,7 +183,7 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
                        "precision": crate::Precision::current().name(),
                        "isa": crate::Isa::current().name(),
                        "pattern": a.hint_pattern.to_string(), "noise": noise,
-                       "seed": a.seed, "records": records})
+                       "seed": a.seed, "records": records, "rectification": rectification})
             );
         }
     } else if !guided {

@@ -7,7 +7,9 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use serde_json::json;
 
-use super::args::{needs_camera, CameraArgs, HintArgs, ModelArgs, OutputArgs};
+use super::args::{
+    needs_camera, rectification_report, CameraArgs, HintArgs, ModelArgs, OutputArgs,
+};
 use crate::guidance::GuidanceMode;
 use crate::inference::confidence::{check_min_confidence, confidence_filter, DEFAULT_MEASURE};
 use crate::inference::lr_check::{check_threshold, left_right_check};
@@ -365,7 +367,7 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
         ("--ply", out.ply.is_some()),
     ] {
         if wanted {
-            camera.required(1, 1, flag)?;
+            camera.check_given(flag)?;
         }
     }
     if a.hints.path.is_some() && many {
@@ -406,6 +408,13 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
             continue;
         }
         let (li, ri) = read_pair(l, r)?;
+        let rectifier = camera.rectifier(li.width, li.height)?;
+        let (li, ri) = match &rectifier {
+            Some(rc) => rc.rectify(&li, &ri)?,
+            None => (li, ri),
+        };
+        let rectification =
+            rectification_report(&a.camera, &li, &ri, a.model.max_disp, rectifier.as_ref(), l);
         if let Some(t) = model.fit_memory(li.height, li.width)? {
             eprintln!(
                 "{}: the whole image would not fit the available memory: running in strips of {} rows (--tile-rows)",
@@ -470,6 +479,7 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
                        "tile_rows": model.tiling.map(|t| t.rows), "lr_invalidated": lr_dropped,
                        "confidence_invalidated": conf_dropped, "mean_confidence": mean_conf,
                        "tile_overlap": model.tiling.map(|t| t.overlap),
+                       "rectification": rectification,
                        "peak_rss_mib": crate::inference::memory::peak_rss_mib()})
             );
         } else if !many {

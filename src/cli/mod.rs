@@ -9,6 +9,7 @@ mod demo;
 mod eval;
 mod expand;
 mod infer;
+mod rectify;
 mod train;
 
 use std::process::ExitCode;
@@ -40,6 +41,8 @@ enum Command {
     Expand(expand::ExpandArgs),
     /// Times the evaluation forward pass (time, GFLOP/s, peak memory).
     Bench(bench::BenchArgs),
+    /// Rectifies a raw pair with its calibration (OpenCV stereoCalibrate, Kalibr, ROS).
+    Rectify(rectify::RectifyArgs),
     /// Trains (supervised or self-supervised, with or without guidance) from a TOML config.
     Train(train::TrainArgs),
 }
@@ -61,6 +64,7 @@ pub fn run() -> ExitCode {
         Command::Convert(a) => convert::convert(a),
         Command::Expand(a) => expand::expand(a),
         Command::Bench(a) => bench::bench(a),
+        Command::Rectify(a) => rectify::rectify(a),
         Command::Train(a) => train::train(a),
     };
     match result {

@@ -9,7 +9,8 @@
 //!   `camera_info` style YAML with a left and a right `projection_matrix` (the right one's
 //!   `Tx = -f B`);
 //! - JSON: stereodemo's (`fx`, `cx0`, `cx1`, `cy`, `baseline_meters`) and this repository's
-//!   `data/*/calib.json` (`focal_px`, `cx_left_px`, `cy_px`, `doffs_px`, `baseline_mm`).
+//!   `data/*/calib.json` (`focal_px`, `cx_left_px`, `cy_px`, `doffs_px`, `baseline_mm`, or
+//!   `baseline` with `unit` as `rectify --out-calib` writes it).
 //!
 //! Units: focal length and principal point in pixels, the baseline in the file's unit
 //! (depth and points come out in it), `doffs` in pixels: `Z = f B / (d + doffs)`.
@@ -246,9 +247,18 @@ fn json(text: &str) -> std::result::Result<Calibration, String> {
             focal: need("focal_px")?,
             cx: need("cx_left_px")?,
             cy: need("cy_px")?,
-            baseline: need("baseline_mm")?,
+            // `baseline_mm`, or (as `rectify --out-calib` writes it) `baseline` in `unit`.
+            baseline: match num("baseline_mm") {
+                Some(b) => b,
+                None => num("baseline")
+                    .ok_or("guided-stereo calib.json: no number 'baseline_mm' (or 'baseline')")?,
+            },
             doffs: num("doffs_px").unwrap_or(0.0),
-            unit: Some("mm"),
+            unit: match (v.get("baseline_mm"), v.get("unit").and_then(|u| u.as_str())) {
+                (Some(_), _) | (None, Some("mm")) => Some("mm"),
+                (None, Some("m")) => Some("m"),
+                _ => None,
+            },
             format: "guided-stereo JSON",
         });
     }

@@ -55,6 +55,13 @@ impl RgbImage {
         self.data.par_iter().map(|&v| unit_to_u8(v)).collect()
     }
 
+    /// Writes the image as an 8-bit RGB PNG (values rounded), atomically.
+    pub fn write_png(&self, path: &Path) -> Result<()> {
+        let img = image::RgbImage::from_raw(self.width as u32, self.height as u32, self.to_rgb8())
+            .ok_or_else(|| Error::invalid("image", "data length does not match its size"))?;
+        save_image(&image::DynamicImage::ImageRgb8(img), path)
+    }
+
     /// The image mirrored left to right (column `x` becomes `W - 1 - x`).
     pub fn mirrored(&self) -> Self {
         let mut data = Vec::with_capacity(self.data.len());

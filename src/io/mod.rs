@@ -7,6 +7,8 @@
 //!   map), depth conversion;
 //! - [`confidence`]: per-pixel confidence maps and their files (PFM, 16-bit PNG);
 //! - [`calib`]: stereo calibration files (Middlebury, KITTI, OpenCV / ROS YAML, JSON);
+//! - [`rig`]: calibrations of unrectified rigs (OpenCV `stereoCalibrate`, Kalibr, ROS
+//!   `camera_info`): intrinsics, distortion, pose;
 //! - [`pointcloud`]: coloured point clouds as PLY;
 //! - [`colormap`]: Turbo, KITTI and grey pictures on a robust range;
 //! - [`legend`]: the colour bar under a picture, in pixels or metres;
@@ -25,3 +27,4 @@ pub mod legend;
 #[cfg(feature = "plot")]
 pub mod plot;
 pub mod pointcloud;
+pub mod rig;
