@@ -513,7 +513,9 @@ fn bf16_disparities_match_fp32_and_bf16_is_refused_without_bf16_kernels() {
     let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
     assert_eq!(v["precision"], "fp32");
     if Isa::detect() < Isa::Avx512Bf16 {
-        eprintln!("bf16 accuracy skipped: this CPU has neither AVX512-BF16 nor AMX");
+        guided_stereo::test_skipped(
+            "this CPU has neither AVX512-BF16 nor AMX: bf16 accuracy is not measured (only the refusal)",
+        );
         return;
     }
     // Capped to AVX512-BF16, auto is bf16 on AMD (measured 1.6-1.9x faster there) and fp32

@@ -903,6 +903,10 @@ fn checkpoints_record_the_precision_and_resume_continues_in_it() {
         let (ok, e) = run("2", &["--resume"], None);
         assert!(ok && e.contains("precision: bf16 (recorded"), "{e}");
         assert_eq!(state(2)["precision"], "bf16");
+    } else {
+        guided_stereo::test_skipped(
+            "this CPU has no AMX: a bf16 run resumed in bf16 is not checked (only the refusal)",
+        );
     }
     // An explicit --precision wins over the record.
     let (ok, e) = run("3", &["--resume", "--precision", "fp32"], Some("avx2"));

@@ -1077,6 +1077,11 @@ mod tests {
         {
             assert!(Isa::available().contains(&Isa::Avx2));
         }
+        if Isa::detect() < Isa::Avx512 {
+            crate::kernels::cpu::test_skipped(
+                "this CPU has no AVX-512BW: the AVX-512 cell lanes never run here",
+            );
+        }
     }
 
     #[test]
@@ -1089,22 +1094,30 @@ mod tests {
             let list = hints.list();
             let planes = Planes::new(&rgb, w, h);
             for (tau, length) in [(0u8, 5), (4, 1), (6, 17), (20, 31), (255, 31), (10, 0)] {
-                let job = Job {
-                    planes: &planes,
-                    list: &list,
-                    w,
-                    h,
-                    tau,
-                    length: length.min(w.max(h)),
-                    isa: Isa::detect(),
-                };
-                assert!(job.masks_fit());
-                let (mut a, mut b) = (GuidanceFields::empty(w, h), GuidanceFields::empty(w, h));
-                job.run_any(&mut a, false);
-                job.run_any(&mut b, true);
-                assert_eq!(a, b, "{w}x{h} tau {tau} L {length}");
-                assert!(a.region_px() >= list.len());
+                // Each mask lane this CPU has (the portable generic path is the reference).
+                for isa in Isa::available() {
+                    let job = Job {
+                        planes: &planes,
+                        list: &list,
+                        w,
+                        h,
+                        tau,
+                        length: length.min(w.max(h)),
+                        isa,
+                    };
+                    assert!(job.masks_fit());
+                    let (mut a, mut b) = (GuidanceFields::empty(w, h), GuidanceFields::empty(w, h));
+                    job.run_any(&mut a, false);
+                    job.run_any(&mut b, true);
+                    assert_eq!(a, b, "{w}x{h} tau {tau} L {length} {isa:?}");
+                    assert!(a.region_px() >= list.len());
+                }
             }
+        }
+        if Isa::detect() < Isa::Avx512 {
+            crate::kernels::cpu::test_skipped(
+                "this CPU has no AVX-512BW: the AVX-512 mask lanes never run here",
+            );
         }
     }
 }

@@ -162,6 +162,33 @@ impl Isa {
     }
 }
 
+/// The variable naming the file that [`test_skipped`] appends to (`.ci/run` sets it, then
+/// prints and counts the lines).
+pub const SKIP_LOG_VAR: &str = "GUIDED_STEREO_SKIP_LOG";
+
+/// Says that a part of a test did not run because this CPU lacks what it tests (an
+/// instruction set, a second path to compare with): `SKIPPED <test>: <reason>` on stderr, and
+/// the same line appended to the file [`SKIP_LOG_VAR`] names, so that a suite that passes on a
+/// CPU without AMX or AVX-512 says what it did not check. The test is the current thread's
+/// name (the test harness names each test's thread after it). For the test suites only.
+#[doc(hidden)]
+pub fn test_skipped(reason: &str) {
+    let thread = std::thread::current();
+    let line = format!("{}: {reason}", thread.name().unwrap_or("(unnamed test)"));
+    eprintln!("SKIPPED {line}");
+    if let Some(path) = std::env::var_os(SKIP_LOG_VAR) {
+        use std::io::Write;
+        // One short line per write with O_APPEND: lines of parallel tests do not interleave.
+        if let Ok(mut f) = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+        {
+            let _ = f.write_all(format!("{line}\n").as_bytes());
+        }
+    }
+}
+
 /// Whether this CPU has AMX-TILE and AMX-BF16 (CPUID leaf 7) and Linux grants the process the
 /// tile data (`arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)`), asked once. The request
 /// must come before any tile instruction; where it is refused (an older kernel) the CPU counts

@@ -451,7 +451,9 @@ mod tests {
             kernels.push(("amx", amx));
         }
         if kernels.is_empty() {
-            eprintln!("skipped: this CPU has neither AVX512-BF16 nor AMX (with tile permission), the bf16 kernels never run here");
+            crate::kernels::cpu::test_skipped(
+                "this CPU has neither AVX512-BF16 nor AMX (with tile permission): the bf16 kernels never run here",
+            );
         }
         kernels
     }
@@ -529,7 +531,9 @@ mod tests {
     #[test]
     fn amx_weight_gradient_equals_fp32_of_bf16_rounded_values() {
         if Isa::detect() < Isa::Amx {
-            eprintln!("skipped: this CPU has no AMX (or no tile permission), the bf16 kernel never runs here");
+            crate::kernels::cpu::test_skipped(
+                "this CPU has no AMX (or no tile permission): the AMX weight gradient never runs here",
+            );
             return;
         }
         let plain = Device::flex();
@@ -602,7 +606,11 @@ mod tests {
             assert_eq!(flex_f32(&back).unwrap().as_ref(), &rounded[..]);
             // The AMX weight gradient reads the bits as they are: the gradient of the f32
             // values, to the bit (it rounds them so itself).
-            if Isa::detect() >= Isa::Amx {
+            if Isa::detect() < Isa::Amx {
+                crate::kernels::cpu::test_skipped(
+                    "this CPU has no AMX: the AMX weight gradient of the saved bf16 input is not checked",
+                );
+            } else {
                 let bits: Vec<u16> = xv.iter().map(|&v| bf16::to_bf16(v)).collect();
                 use amx_weight_grad::{conv3d_weight_grad_amx, Input};
                 assert_eq!(
@@ -730,7 +738,9 @@ mod tests {
             .filter(|&i| i >= Isa::Avx2)
             .collect();
         if isas.is_empty() {
-            eprintln!("skipped: this CPU has no AVX2, the direct kernel never runs here");
+            crate::kernels::cpu::test_skipped(
+                "this CPU has no AVX2: the direct kernel never runs here",
+            );
             return;
         }
         let plain = Device::flex();
@@ -774,6 +784,11 @@ mod tests {
             }
             // The AVX2 sub-tiles add in the AVX-512 tile's order: the same bits.
             assert!(outputs.windows(2).all(|w| w[0] == w[1]), "{xs:?} * {ws:?}");
+        }
+        if isas.len() < 2 {
+            crate::kernels::cpu::test_skipped(
+                "this CPU has no AVX-512: the AVX2 and AVX-512 micro-kernels' same-bits check compares nothing",
+            );
         }
     }
 
@@ -824,6 +839,15 @@ mod tests {
 
     #[test]
     fn direct_transposed_convolution_equals_burn_and_fuses_its_affine() {
+        if !direct::available() {
+            crate::kernels::cpu::test_skipped(
+                "this CPU has no AVX2: the direct transposed kernels never run here (burn's path only)",
+            );
+        } else if Isa::detect() < Isa::Avx512 {
+            crate::kernels::cpu::test_skipped(
+                "this CPU has no AVX-512: the AVX-512 transposed micro-kernel never runs here",
+            );
+        }
         let plain = Device::flex();
         let u = |shape: [usize; 5]| {
             Tensor::<5>::random(shape, Distribution::Uniform(-1.0, 1.0), &plain)
@@ -938,7 +962,9 @@ mod tests {
     fn channel_lane_kernels_equal_im2col_gemm() {
         // The direct weight gradient and the strided forward (any stride works for both).
         if Isa::detect() < Isa::Avx2 {
-            eprintln!("skipped: this CPU has no AVX2, the channel-lane kernels never run here");
+            crate::kernels::cpu::test_skipped(
+                "this CPU has no AVX2: the channel-lane kernels never run here",
+            );
             return;
         }
         let plain = Device::flex();
