@@ -295,7 +295,7 @@ fn rectified_pairs_raise_no_warning() {
         }
     }
     eprintln!("vertical misalignment of rectified pairs (px): {seen:?}");
-    assert!(seen.iter().all(|s| !(s.1 >= MISALIGNED_PX)));
+    assert!(seen.iter().all(|s| s.1.is_nan() || s.1 < MISALIGNED_PX));
     // No texture at all: no verdict, no warning.
     let flat = RgbImage {
         width: 320,
@@ -449,7 +449,7 @@ fn rectify_and_infer_rectify_agree_and_the_raw_pair_is_warned_about() {
         "{v}"
     );
     let lib = stereo_rectify(
-        &raw(RigFile::read(&[calib.clone()]).unwrap()),
+        &raw(RigFile::read(std::slice::from_ref(&calib)).unwrap()),
         384,
         256,
         0.0,

@@ -152,6 +152,8 @@ impl RectifiedRig {
 
 /// What one or several calibration files describe.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
+// One value per run, read once: boxing the large variants would buy nothing.
+#[allow(clippy::large_enum_variant)]
 pub enum RigFile {
     /// The images are rectified already: nothing to warp.
     Rectified(Calibration),
