@@ -609,3 +609,83 @@ fn an_output_named_for_another_format_is_refused() {
     let (ok, _, e) = infer("--out", &target);
     assert!(ok && target.exists(), "{e}");
 }
+
+/// `infer --sequence` over a directory of generated frames: the first frame runs alone, each
+/// later one with the previous frame's confident disparities as hints (reported per frame),
+/// and it cannot be sharded or given a bad prior.
+#[test]
+fn a_sequence_carries_each_frame_to_the_next() {
+    use guided_stereo::data::synthetic::{generate_sequence, SequenceMotion, SyntheticConfig};
+    let dir = tempfile::tempdir().unwrap();
+    let (l, r) = (dir.path().join("left"), dir.path().join("right"));
+    std::fs::create_dir_all(&l).unwrap();
+    std::fs::create_dir_all(&r).unwrap();
+    let cfg = SyntheticConfig {
+        width: 256,
+        height: 256,
+        max_disp: 60.0,
+        layers: 4,
+        weak_texture: 0.5,
+        ..SyntheticConfig::default()
+    };
+    let motion = SequenceMotion {
+        camera: 0.03,
+        movers: 1,
+        speed: (3.0, 1.0),
+    };
+    for (t, f) in generate_sequence(&cfg, 3, 3, motion).iter().enumerate() {
+        f.pair
+            .left
+            .write_png(&l.join(format!("{t:03}.png")))
+            .unwrap();
+        f.pair
+            .right
+            .write_png(&r.join(format!("{t:03}.png")))
+            .unwrap();
+    }
+    let s = |p: &std::path::Path| p.to_str().unwrap().to_string();
+    let out = dir.path().join("out");
+    let (ok, stdout, err) = cli(&[
+        "infer",
+        "--left",
+        &s(&l),
+        "--right",
+        &s(&r),
+        "--pfm",
+        &s(&out),
+        "--sequence",
+        "--json",
+    ]);
+    assert!(ok, "{err}");
+    let frames: Vec<serde_json::Value> = stdout
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(frames.len(), 3);
+    assert!(frames[0]["temporal_hints"].is_null(), "{}", frames[0]);
+    for f in &frames[1..] {
+        // A 4-px grid of a 256 x 256 frame has 4096 pixels; most are confident.
+        let n = f["temporal_hints"].as_u64().unwrap();
+        assert!(n > 1000 && n <= 4096, "{f}");
+    }
+    assert!(out.join("002.pfm").is_file());
+    for (extra, want) in [
+        (vec!["--shard", "0/2"], "--shard"),
+        (vec!["--temporal-logit", "0"], "log-odds 0"),
+    ] {
+        let (ls, rs, os) = (s(&l), s(&r), s(&out));
+        let mut args = vec![
+            "infer",
+            "--left",
+            &ls,
+            "--right",
+            &rs,
+            "--pfm",
+            &os,
+            "--sequence",
+        ];
+        args.extend(extra);
+        let (ok, _, err) = cli(&args);
+        assert!(!ok && err.contains(want), "{want}: {err}");
+    }
+}

@@ -13,7 +13,7 @@ use super::args::{
 use crate::guidance::GuidanceMode;
 use crate::inference::confidence::{check_min_confidence, confidence_filter, DEFAULT_MEASURE};
 use crate::inference::lr_check::{check_threshold, left_right_check};
-use crate::inference::HintGuidance;
+use crate::inference::{HintGuidance, TemporalPrior};
 use crate::io::calib::Calibration;
 use crate::io::legend::LegendScale;
 use crate::io::pointcloud::{point_cloud, write_ply};
@@ -43,6 +43,20 @@ pub(crate) struct InferArgs {
     /// the left-right check does: 0 in the KITTI PNG, inf in the PFM, no point in the PLY.
     #[arg(long, value_name = "C")]
     pub(crate) min_confidence: Option<f32>,
+    /// The pairs are the frames of a video, in sorted order: each frame after the first
+    /// takes the previous frame's confident disparities as a weak prior (steadier output
+    /// where the images are ambiguous; module `inference::temporal`). Not with --shard.
+    #[arg(long, conflicts_with = "shard")]
+    pub(crate) sequence: bool,
+    /// --sequence: log-odds of the previous-frame prior (weaker than a sensor's hints).
+    #[arg(long, default_value_t = TemporalPrior::default().logit, requires = "sequence")]
+    pub(crate) temporal_logit: f64,
+    /// --sequence: grid step in px of the previous-frame hints.
+    #[arg(long, default_value_t = TemporalPrior::default().stride, requires = "sequence")]
+    pub(crate) temporal_stride: usize,
+    /// --sequence: previous-frame pixels below this confidence give no hint.
+    #[arg(long, default_value_t = TemporalPrior::default().min_confidence, requires = "sequence")]
+    pub(crate) temporal_min_confidence: f32,
     /// Skip a pair whose outputs all exist already (every output is written atomically, so
     /// an existing file is complete): a job that was stopped resumes where it was.
     #[arg(long)]
@@ -377,10 +391,30 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
     let base = a.hints.config(GuidanceMode::None);
     let mut model = a.model.load()?;
     let guidance = model.guidance(match (&hints, a.guidance_mode) {
-        (None, _) => base,
-        (Some(_), None) => model.default_guidance(base),
-        (Some(_), Some(m)) => base.with_mode(m),
+        (None, _) => base.clone(),
+        (Some(_), None) => model.default_guidance(base.clone()),
+        (Some(_), Some(m)) => base.clone().with_mode(m),
     })?;
+    // --sequence: the previous frame's prior, with the guidance the weights recommend and
+    // weak log-odds (the CLI takes user hints for single pairs only).
+    let temporal = a.sequence.then_some(TemporalPrior {
+        min_confidence: a.temporal_min_confidence,
+        stride: a.temporal_stride,
+        logit: a.temporal_logit,
+    });
+    let temporal_guidance = match &temporal {
+        Some(t) => {
+            t.validate()?;
+            // The mode of --guidance, else what the weights recommend.
+            let cfg = match a.guidance_mode {
+                Some(m) => base.clone().with_mode(m),
+                None => model.default_guidance(base.clone()),
+            };
+            Some(model.guidance(t.guidance(&cfg, hints.is_some()))?)
+        }
+        None => None,
+    };
+    let mut previous: Option<(Disparity, Confidence)> = None;
     let bar = if many && !a.json {
         indicatif::ProgressBar::new(pairs.len() as u64).with_style(
             indicatif::ProgressStyle::with_template(
@@ -397,6 +431,8 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
         let planned = plan_outputs(out, l, many)?;
         if a.skip_existing && planned.iter().all(|(_, p)| p.is_file()) {
             skipped += 1;
+            // A frame not computed gives the next one no prior.
+            previous = None;
             if a.json {
                 println!(
                     "{}",
@@ -428,11 +464,23 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
                 .with_context(|| format!("{}", path.display()))?;
         }
         let t = Instant::now();
-        let guided = hints.as_ref().map(|h| HintGuidance {
-            hints: h,
-            guidance: &guidance,
-        });
-        let measure = want_confidence.then_some(DEFAULT_MEASURE);
+        let temporal_hints = match (&temporal, &previous) {
+            (Some(t), Some((d, c))) if (d.width, d.height) == (li.width, li.height) => {
+                Some(t.hints(d, c, hints.as_ref())?)
+            }
+            _ => None,
+        };
+        let guided = match (&temporal_hints, &temporal_guidance) {
+            (Some(th), Some(tg)) => Some(HintGuidance {
+                hints: th,
+                guidance: if hints.is_some() { &guidance } else { tg },
+            }),
+            _ => hints.as_ref().map(|h| HintGuidance {
+                hints: h,
+                guidance: &guidance,
+            }),
+        };
+        let measure = (want_confidence || temporal.is_some()).then_some(DEFAULT_MEASURE);
         let (disp, confidence) = model
             .predict_full(&li, &ri, guided, measure)
             .with_context(|| format!("pair {} / {}", l.display(), r.display()))?;
@@ -452,6 +500,12 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
             None => (disp, None),
         };
         let secs = t.elapsed().as_secs_f64();
+        if temporal.is_some() {
+            let c = confidence
+                .clone()
+                .context("the confidence was not computed")?;
+            previous = Some((disp.clone(), c));
+        }
         // What the consistency check made of the hints (the same check as the forward's, a
         // few ms): how many it kept and the noise it estimated, which widened the prior.
         let checked = match &hints {
@@ -480,6 +534,7 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
                        "confidence_invalidated": conf_dropped, "mean_confidence": mean_conf,
                        "tile_overlap": model.tiling.map(|t| t.overlap),
                        "rectification": rectification,
+                       "temporal_hints": temporal_hints.as_ref().map(|h| h.count()),
                        "peak_rss_mib": crate::inference::memory::peak_rss_mib()})
             );
         } else if !many {

@@ -16,7 +16,9 @@ use crate::io::disparity::Disparity;
 use crate::io::image::{read_pair, RgbImage};
 use crate::rng::{unit, SplitMix64};
 
-pub use synthetic::{generate, SyntheticConfig, SyntheticPair};
+pub use synthetic::{
+    generate, generate_sequence, SequenceMotion, SyntheticConfig, SyntheticFrame, SyntheticPair,
+};
 
 /// One training or validation sample.
 #[derive(Debug, Clone)]

@@ -97,6 +97,8 @@ impl Layer {
 /// A continuous random texture: a few sinusoids plus bilinear value noise, per channel.
 #[derive(Debug, Clone)]
 struct Texture {
+    /// The texture is drawn at `(x - shift.0, y - shift.1)`: moved with its layer.
+    shift: (f32, f32),
     base: [f32; 3],
     waves: Vec<(f32, f32, f32, [f32; 3])>, // (kx, ky, phase, amplitude per channel)
     noise_scale: f32,
@@ -130,6 +132,7 @@ impl Texture {
             })
             .collect();
         Self {
+            shift: (0.0, 0.0),
             base,
             waves,
             noise_scale: 1.0 + 6.0 * u(),
@@ -139,6 +142,7 @@ impl Texture {
     }
 
     fn sample(&self, x: f32, y: f32) -> [f32; 3] {
+        let (x, y) = (x - self.shift.0, y - self.shift.1);
         let (gx, gy) = (x / self.noise_scale, y / self.noise_scale);
         let (ix, iy) = (gx.floor() as i64, gy.floor() as i64);
         let (fx, fy) = (gx - ix as f32, gy - iy as f32);
@@ -195,8 +199,27 @@ fn nearest<'a>(hits: impl Iterator<Item = (f32, &'a Layer, f32)>) -> Option<(f32
     })
 }
 
+/// A generated scene before it is rendered: the background (disparity from `bg_top` at the
+/// top row to `bg_bottom` at the bottom, its texture moved by `camera * disparity`) and the
+/// layers, far to near.
+#[derive(Debug, Clone)]
+struct Scene {
+    w: usize,
+    h: usize,
+    bg_top: f32,
+    bg_bottom: f32,
+    bg_tex: Texture,
+    /// Image shift of the background per px of disparity (a sideways camera motion).
+    camera: f32,
+    layers: Vec<Layer>,
+}
+
 /// Generates the scene numbered `seed` (the same seed always gives the same pair).
 pub fn generate(config: &SyntheticConfig, seed: u64) -> SyntheticPair {
+    render(&scene(config, seed)).0
+}
+
+fn scene(config: &SyntheticConfig, seed: u64) -> Scene {
     let (w, h) = (config.width, config.height);
     let mut rng = SplitMix64(seed ^ 0x5EED_0F5C_E4E5);
     let u = |rng: &mut SplitMix64| (rng.next_u64() >> 40) as f32 / (1u64 << 24) as f32;
@@ -273,7 +296,23 @@ pub fn generate(config: &SyntheticConfig, seed: u64) -> SyntheticPair {
         }
     }
     layers.sort_by(|a, b| a.d.total_cmp(&b.d));
+    Scene {
+        w,
+        h,
+        bg_top,
+        bg_bottom,
+        bg_tex,
+        camera: 0.0,
+        layers,
+    }
+}
+
+/// The pair of a scene, and which layer each left pixel shows (`None`: the background).
+fn render(scene: &Scene) -> (SyntheticPair, Vec<Option<usize>>) {
+    let (w, h, layers, bg_tex) = (scene.w, scene.h, &scene.layers, &scene.bg_tex);
+    let (bg_top, bg_bottom, cam) = (scene.bg_top, scene.bg_bottom, scene.camera);
     let bg_disp = |y: f32| bg_top + (bg_bottom - bg_top) * y / (h.max(2) - 1) as f32;
+    let mut owner = vec![None; w * h];
 
     let mut left = vec![0f32; w * h * 3];
     let mut right = vec![0f32; w * h * 3];
@@ -291,8 +330,11 @@ pub fn generate(config: &SyntheticConfig, seed: u64) -> SyntheticPair {
                     .filter(|l| l.shape.contains(xf, yf))
                     .map(|l| (l.disp(xf, yf), l, xf)),
             ) {
-                Some((d, l, _)) => (d, l.tex.sample(xf, yf)),
-                None => (bg_disp(yf), bg_tex.sample(xf, yf)),
+                Some((d, l, _)) => {
+                    owner[y * w + x] = layers.iter().position(|k| std::ptr::eq(k, l));
+                    (d, l.tex.sample(xf, yf))
+                }
+                None => (bg_disp(yf), bg_tex.sample(xf - cam * bg_disp(yf), yf)),
             };
             disp[y * w + x] = d;
             left[(y * w + x) * 3..(y * w + x) * 3 + 3].copy_from_slice(&c);
@@ -303,14 +345,14 @@ pub fn generate(config: &SyntheticConfig, seed: u64) -> SyntheticPair {
                 l.shape.contains(xl, yf).then(|| (l.disp(xl, yf), l, xl))
             })) {
                 Some((_, l, xl)) => l.tex.sample(xl, yf),
-                None => bg_tex.sample(xf + bg_disp(yf), yf),
+                None => bg_tex.sample(xf + bg_disp(yf) - cam * bg_disp(yf), yf),
             };
             right[(y * w + x) * 3..(y * w + x) * 3 + 3].copy_from_slice(&c);
         }
     }
     // Quantise to 8 bits like a camera (and like the official preprocessing expects).
     let q = |v: Vec<f32>| v.into_iter().map(|x| (x * 255.0).round() / 255.0).collect();
-    SyntheticPair {
+    let pair = SyntheticPair {
         left: RgbImage {
             width: w,
             height: h,
@@ -326,7 +368,116 @@ pub fn generate(config: &SyntheticConfig, seed: u64) -> SyntheticPair {
             height: h,
             data: disp,
         },
+    };
+    (pair, owner)
+}
+
+/// How a generated sequence moves, in px per frame.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct SequenceMotion {
+    /// Sideways camera motion: everything moves by `camera * disparity` px per frame (near
+    /// surfaces more than far ones, as a camera translating along its baseline sees them).
+    pub camera: f32,
+    /// How many of the nearest layers also move by themselves (vehicles, people).
+    pub movers: usize,
+    /// Their own motion, px per frame (horizontal, vertical).
+    pub speed: (f32, f32),
+}
+
+/// One frame of a generated sequence.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SyntheticFrame {
+    /// The pair and its exact disparity.
+    pub pair: SyntheticPair,
+    /// Where each left pixel's surface point was in the previous frame's left image,
+    /// `(x, y)`, when it was visible there on the same surface; `None` for the first frame,
+    /// at disocclusions and where the point came from outside the image.
+    pub previous: Vec<Option<(f32, f32)>>,
+    /// Whether the pixel shows a layer that moves by itself.
+    pub moving: Vec<bool>,
+}
+
+/// A sequence of `frames` views of scene `seed`: the layers and the background move as
+/// `motion` says (the layers rigidly, with their textures), the disparities stay attached to
+/// the surfaces. Frame 0 is [`generate`]'s pair.
+pub fn generate_sequence(
+    config: &SyntheticConfig,
+    seed: u64,
+    frames: usize,
+    motion: SequenceMotion,
+) -> Vec<SyntheticFrame> {
+    let first = scene(config, seed);
+    let n = first.layers.len();
+    let mover = |k: usize| k + motion.movers >= n;
+    let shift = |k: usize, t: f32| {
+        let l = &first.layers[k];
+        let own = if mover(k) { motion.speed } else { (0.0, 0.0) };
+        (t * (motion.camera * l.d + own.0), t * own.1)
+    };
+    let at = |t: usize| {
+        let mut s = first.clone();
+        s.camera = motion.camera * t as f32;
+        for (k, l) in s.layers.iter_mut().enumerate() {
+            let (dx, dy) = shift(k, t as f32);
+            l.cx += dx;
+            l.cy += dy;
+            l.shape = match l.shape {
+                Shape::Rect { x0, y0, x1, y1 } => Shape::Rect {
+                    x0: x0 + dx,
+                    y0: y0 + dy,
+                    x1: x1 + dx,
+                    y1: y1 + dy,
+                },
+                Shape::Ellipse { cx, cy, rx, ry } => Shape::Ellipse {
+                    cx: cx + dx,
+                    cy: cy + dy,
+                    rx,
+                    ry,
+                },
+            };
+            l.tex.shift = (dx, dy);
+        }
+        s
+    };
+    let (w, h) = (first.w, first.h);
+    let mut out: Vec<SyntheticFrame> = Vec::with_capacity(frames);
+    let mut prev_owner: Option<Vec<Option<usize>>> = None;
+    for t in 0..frames {
+        let s = at(t);
+        let (pair, owner) = render(&s);
+        let bg_disp =
+            |y: usize| s.bg_top + (s.bg_bottom - s.bg_top) * y as f32 / (h.max(2) - 1) as f32;
+        let previous = match &prev_owner {
+            None => vec![None; w * h],
+            Some(po) => (0..w * h)
+                .map(|i| {
+                    let (x, y) = ((i % w) as f32, (i / w) as f32);
+                    let (dx, dy) = match owner[i] {
+                        Some(k) => {
+                            let (a, b) = (shift(k, t as f32), shift(k, t as f32 - 1.0));
+                            (a.0 - b.0, a.1 - b.1)
+                        }
+                        None => (motion.camera * bg_disp(i / w), 0.0),
+                    };
+                    let (px, py) = (x - dx, y - dy);
+                    let (rx, ry) = (px.round(), py.round());
+                    if rx < 0.0 || ry < 0.0 || rx >= w as f32 || ry >= h as f32 {
+                        return None;
+                    }
+                    // The same surface there in the previous frame: not a disocclusion.
+                    (po[ry as usize * w + rx as usize] == owner[i]).then_some((px, py))
+                })
+                .collect(),
+        };
+        let moving = owner.iter().map(|o| o.is_some_and(mover)).collect();
+        out.push(SyntheticFrame {
+            pair,
+            previous,
+            moving,
+        });
+        prev_owner = Some(owner);
     }
+    out
 }
 
 #[cfg(test)]
@@ -393,6 +544,73 @@ mod tests {
         // ones (tau 15, L 30).
         let (a, b) = (sums.0 / 4.0, sums.1 / 4.0);
         assert!(b > 0.95 && b > a + 0.2, "coverage {a} -> {b}");
+    }
+
+    /// Sequences: frame 0 is the scene `generate` gives; each later frame shows the same
+    /// surfaces moved as the motion says, with the disparity attached to them, and
+    /// `previous` says where each point was (its colour there is its colour now).
+    #[test]
+    fn sequences_move_surfaces_and_say_where_each_point_was() {
+        let cfg = SyntheticConfig {
+            width: 160,
+            height: 96,
+            min_disp: 2.0,
+            max_disp: 40.0,
+            layers: 4,
+            weak_texture: 0.0,
+            slant: 0.2,
+        };
+        for (camera, movers) in [(0.05, 0), (0.0, 2), (0.05, 1)] {
+            let motion = SequenceMotion {
+                camera,
+                movers,
+                speed: (2.0, 1.0),
+            };
+            let seq = generate_sequence(&cfg, 7, 3, motion);
+            assert_eq!(seq.len(), 3);
+            assert_eq!(seq[0].pair, generate(&cfg, 7));
+            assert!(seq[0].previous.iter().all(Option::is_none));
+            assert_ne!(
+                seq[1].pair.left, seq[0].pair.left,
+                "{motion:?}: nothing moved"
+            );
+            assert_eq!(seq[1].moving.iter().any(|&m| m), movers > 0, "{motion:?}");
+            for t in 1..3 {
+                let (now, before) = (&seq[t].pair, &seq[t - 1].pair);
+                let (mut colour, mut disp, mut n) = (0.0f64, 0.0f64, 0usize);
+                for (i, p) in seq[t].previous.iter().enumerate() {
+                    let Some((px, py)) = *p else { continue };
+                    if px > 158.0 || py > 94.0 {
+                        continue;
+                    }
+                    // Bilinear in the previous frame (the shifts are sub-pixel).
+                    let (x0, y0) = (px.floor() as usize, py.floor() as usize);
+                    let (fx, fy) = (px - x0 as f32, py - y0 as f32);
+                    let at = |c: usize| {
+                        let q = |x: usize, y: usize| before.left.data[(y * 160 + x) * 3 + c];
+                        (q(x0, y0) * (1.0 - fx) + q(x0 + 1, y0) * fx) * (1.0 - fy)
+                            + (q(x0, y0 + 1) * (1.0 - fx) + q(x0 + 1, y0 + 1) * fx) * fy
+                    };
+                    for c in 0..3 {
+                        colour += (now.left.data[i * 3 + c] - at(c)).abs() as f64;
+                    }
+                    let j = py.round() as usize * 160 + px.round() as usize;
+                    disp += (now.disparity.data[i] - before.disparity.data[j]).abs() as f64;
+                    n += 1;
+                }
+                assert!(
+                    n > 160 * 96 * 8 / 10,
+                    "{motion:?} frame {t}: {n} points tracked"
+                );
+                // Sub-pixel shifts rounded to the pixel: a small colour change, the same
+                // disparity up to the slant over half a pixel.
+                let (colour, disp) = (colour / (3 * n) as f64, disp / n as f64);
+                assert!(
+                    colour < 0.03 && disp < 0.12,
+                    "{motion:?} frame {t}: colour {colour}, disparity {disp}"
+                );
+            }
+        }
     }
 
     /// Slanted layers: the disparity changes across a layer, stays in range, and the right

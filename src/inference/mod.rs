@@ -14,6 +14,7 @@ pub mod confidence;
 pub mod lr_check;
 pub mod memory;
 pub mod preprocess;
+pub mod temporal;
 pub mod tiling;
 
 use std::path::Path;
@@ -24,6 +25,7 @@ use burn::prelude::*;
 pub use confidence::Prediction;
 pub use lr_check::left_right_check;
 pub use preprocess::{crop_prediction, crop_values, image_tensor, raw_tensor};
+pub use temporal::TemporalPrior;
 pub use tiling::{Strip, Tiling};
 
 use crate::error::{Error, Result};

@@ -1,0 +1,195 @@
+//! Steady video: the temporal prior (`inference/temporal.rs`) against frame-by-frame
+//! inference on generated sequences with ground truth (generated scenes only: the data
+//! policy keeps real scenes out of tuning).
+//!
+//! Three kinds of sequence: `pan` (the camera moves sideways: everything shifts by 0.03 px
+//! per px of disparity per frame, slanted layers), `objects` (a still camera, the two nearest
+//! layers moving by (3, 1) px per frame), `both`. For each, the scene's frames run through
+//! the network frame by frame and with the previous frame's confident disparities as a weak
+//! prior. Reported per mode: EPE over all pixels, EPE on the moving layers, and the flicker:
+//! the mean frame-to-frame change of the signed error at the same surface point, over the
+//! pixels of still layers visible in both frames (the generator knows where each point was).
+//!
+//!     cargo run --release --example temporal -- [--frames 6] [--size 160x320] [--seeds 2]
+//!         [--weights guided|kitti2015] [--logit 4] [--stride 4] [--min-confidence 0.5] [--json F]
+
+use guided_stereo::burn::prelude::*;
+use guided_stereo::data::synthetic::{generate_sequence, SequenceMotion, SyntheticConfig};
+use guided_stereo::inference::confidence::DEFAULT_MEASURE;
+use guided_stereo::inference::TemporalPrior;
+use guided_stereo::{
+    Confidence, Disparity, GuidanceConfig, HintGuidance, PsmNetConfig, StereoModel, WeightsSource,
+};
+
+/// Per-mode sums over a sequence's frames.
+#[derive(Default, Clone, Copy, serde::Serialize)]
+struct Score {
+    epe: f64,
+    moving_epe: f64,
+    flicker: f64,
+    frames: usize,
+    flicker_frames: usize,
+    moving_frames: usize,
+    temporal_hints: f64,
+}
+
+fn arg<T: std::str::FromStr>(args: &[String], name: &str, default: T) -> T {
+    args.iter()
+        .position(|a| a == name)
+        .and_then(|i| args.get(i + 1))
+        .map(|v| {
+            v.parse()
+                .unwrap_or_else(|_| panic!("{name}: bad value {v}"))
+        })
+        .unwrap_or(default)
+}
+
+fn main() -> guided_stereo::Result<()> {
+    guided_stereo::device::configure_cpu_threads();
+    let args: Vec<String> = std::env::args().collect();
+    let frames: usize = arg(&args, "--frames", 6);
+    let seeds: u64 = arg(&args, "--seeds", 2);
+    let size: String = arg(&args, "--size", "160x320".to_string());
+    let (h, w) = size
+        .split_once('x')
+        .map(|(a, b)| (a.parse().unwrap(), b.parse().unwrap()))
+        .expect("--size HxW");
+    let weights: String = arg(&args, "--weights", "guided".to_string());
+    let prior = TemporalPrior {
+        min_confidence: arg(&args, "--min-confidence", 0.5),
+        stride: arg(&args, "--stride", 4),
+        logit: arg(&args, "--logit", 4.0),
+    };
+    prior.validate()?;
+    let json: Option<String> = args
+        .iter()
+        .position(|a| a == "--json")
+        .and_then(|i| args.get(i + 1).cloned());
+    let device = Device::flex();
+    let source = match weights.as_str() {
+        "guided" => WeightsSource::Guided,
+        "kitti2015" => WeightsSource::Kitti2015,
+        other => panic!("--weights {other}: guided or kitti2015"),
+    };
+    let model = StereoModel::load(&PsmNetConfig::new(), source, &device)?;
+    let base = model.default_guidance(GuidanceConfig::new());
+    let guidance = model.guidance(prior.guidance(&base, false))?;
+    let cfg = SyntheticConfig {
+        width: w,
+        height: h,
+        min_disp: 4.0,
+        max_disp: 80.0,
+        layers: 5,
+        weak_texture: 0.5,
+        slant: 0.2,
+    };
+    let kinds = [
+        (
+            "pan",
+            SequenceMotion {
+                camera: 0.03,
+                movers: 0,
+                speed: (0.0, 0.0),
+            },
+        ),
+        (
+            "objects",
+            SequenceMotion {
+                camera: 0.0,
+                movers: 2,
+                speed: (3.0, 1.0),
+            },
+        ),
+        (
+            "both",
+            SequenceMotion {
+                camera: 0.03,
+                movers: 2,
+                speed: (3.0, 1.0),
+            },
+        ),
+    ];
+    let mut rows = Vec::new();
+    for (kind, motion) in kinds {
+        let mut scores = [Score::default(); 2];
+        for seed in 0..seeds {
+            let seq = generate_sequence(&cfg, 9000 + seed, frames, motion);
+            for (m, score) in scores.iter_mut().enumerate() {
+                let mut prev: Option<(Disparity, Confidence)> = None;
+                let mut prev_err: Option<Vec<f32>> = None;
+                for f in &seq {
+                    let (l, r, gt) = (&f.pair.left, &f.pair.right, &f.pair.disparity);
+                    let hints = match (&prev, m) {
+                        (Some((d, c)), 1) => Some(prior.hints(d, c, None)?),
+                        _ => None,
+                    };
+                    let guided = hints.as_ref().map(|h| HintGuidance {
+                        hints: h,
+                        guidance: &guidance,
+                    });
+                    let (disp, conf) = model.predict_full(l, r, guided, Some(DEFAULT_MEASURE))?;
+                    let conf = conf.expect("asked for");
+                    let err: Vec<f32> =
+                        disp.data.iter().zip(&gt.data).map(|(d, g)| d - g).collect();
+                    score.epe += err.iter().map(|e| e.abs() as f64).sum::<f64>() / err.len() as f64;
+                    score.frames += 1;
+                    score.temporal_hints += hints.as_ref().map_or(0.0, |h| h.count() as f64);
+                    let moving: Vec<f64> = err
+                        .iter()
+                        .zip(&f.moving)
+                        .filter(|(_, &m)| m)
+                        .map(|(e, _)| e.abs() as f64)
+                        .collect();
+                    if !moving.is_empty() {
+                        score.moving_epe += moving.iter().sum::<f64>() / moving.len() as f64;
+                        score.moving_frames += 1;
+                    }
+                    if let Some(pe) = &prev_err {
+                        let (mut sum, mut n) = (0.0, 0usize);
+                        for (i, p) in f.previous.iter().enumerate() {
+                            if let (Some((px, py)), false) = (p, f.moving[i]) {
+                                let j = py.round() as usize * w + px.round() as usize;
+                                sum += (err[i] - pe[j]).abs() as f64;
+                                n += 1;
+                            }
+                        }
+                        if n > 0 {
+                            score.flicker += sum / n as f64;
+                            score.flicker_frames += 1;
+                        }
+                    }
+                    prev_err = Some(err);
+                    prev = Some((disp, conf));
+                }
+            }
+        }
+        let mean = |s: &Score| {
+            serde_json::json!({
+                "epe": s.epe / s.frames as f64,
+                "moving_epe": s.moving_epe / s.moving_frames.max(1) as f64,
+                "flicker": s.flicker / s.flicker_frames.max(1) as f64,
+                "temporal_hints_per_frame": s.temporal_hints / s.frames as f64,
+            })
+        };
+        let (a, b) = (mean(&scores[0]), mean(&scores[1]));
+        println!(
+            "{kind:8} frame-by-frame: EPE {:.4}  moving EPE {:.4}  flicker {:.4}   temporal: EPE {:.4}  moving EPE {:.4}  flicker {:.4} ({:.0} hints/frame)",
+            a["epe"].as_f64().unwrap(),
+            a["moving_epe"].as_f64().unwrap(),
+            a["flicker"].as_f64().unwrap(),
+            b["epe"].as_f64().unwrap(),
+            b["moving_epe"].as_f64().unwrap(),
+            b["flicker"].as_f64().unwrap(),
+            b["temporal_hints_per_frame"].as_f64().unwrap(),
+        );
+        rows.push(
+            serde_json::json!({"kind": kind, "motion": motion, "frame_by_frame": a, "temporal": b}),
+        );
+    }
+    let out = serde_json::json!({"weights": weights, "prior": prior, "frames": frames, "seeds": seeds,
+                                 "size": [h, w], "scene": cfg, "rows": rows});
+    if let Some(p) = json {
+        std::fs::write(&p, format!("{out:#}\n")).expect("write --json");
+    }
+    Ok(())
+}

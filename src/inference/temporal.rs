@@ -1,0 +1,201 @@
+//! Steady video: the previous frame's confident disparities as weak hints for the next frame
+//! of a sequence, through the hint prior (`guidance::prior`) and its consistency check.
+//!
+//! Frame-by-frame inference flickers where the matching cost is flat (weak texture,
+//! repetition): nothing ties one frame's guess to the next. A weak prior at the previous
+//! frame's answer decides exactly there and nowhere else: the prior moves the output only
+//! where the network's own logit gap is below `T λ` (module `guidance::prior`), so where the
+//! images are clear, and on moving objects whose disparity changed, the network keeps its own
+//! answer; the consistency check also drops previous-frame hints that disagree with the
+//! hints around them (an object that moved into the background's place).
+//!
+//! Decision (ours): hints at the pixels of a `stride`-px grid whose previous confidence is at
+//! least `min_confidence`, without motion compensation (the pixel's own previous disparity;
+//! on a surface a small motion leaves it nearly unchanged, at depth edges the check and the
+//! confidence filter keep the wrong ones out). With the user's hints: those are kept as they
+//! are, and previous-frame hints are added only farther than `stride` px from every one of
+//! them; the prior is then the user's hints' (one prior per forward); without user hints the
+//! prior's log-odds are set to `logit` (weak). The values are measured in
+//! `examples/temporal.rs` on generated sequences.
+
+use crate::error::{Error, Result};
+use crate::guidance::{GuidanceConfig, SparseHints};
+use crate::io::confidence::Confidence;
+use crate::io::disparity::Disparity;
+
+/// The settings of the temporal prior.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct TemporalPrior {
+    /// Previous-frame pixels below this confidence give no hint.
+    pub min_confidence: f32,
+    /// Grid step of the previous-frame hints, px.
+    pub stride: usize,
+    /// Log-odds `λ` of the prior from previous-frame hints alone (weaker than a sensor's).
+    pub logit: f64,
+}
+
+impl Default for TemporalPrior {
+    fn default() -> Self {
+        Self {
+            min_confidence: 0.5,
+            stride: 4,
+            logit: 4.0,
+        }
+    }
+}
+
+impl TemporalPrior {
+    /// Checks the settings: a confidence in [0, 1], a stride >= 1, log-odds > 0.
+    pub fn validate(&self) -> Result<()> {
+        if !(0.0..=1.0).contains(&self.min_confidence) {
+            return Err(Error::invalid(
+                "temporal prior",
+                format!("min confidence {} is not in [0, 1]", self.min_confidence),
+            ));
+        }
+        if self.stride == 0 {
+            return Err(Error::invalid("temporal prior", "stride 0"));
+        }
+        if !(self.logit.is_finite() && self.logit > 0.0) {
+            return Err(Error::invalid(
+                "temporal prior",
+                format!("log-odds {} must be > 0", self.logit),
+            ));
+        }
+        Ok(())
+    }
+
+    /// The hints of the next frame: `user` hints (if any) as they are, plus the previous
+    /// frame's disparity at the grid pixels with enough confidence, valid (finite, > 0) and
+    /// farther than `stride` px from every user hint.
+    pub fn hints(
+        &self,
+        previous: &Disparity,
+        confidence: &Confidence,
+        user: Option<&SparseHints>,
+    ) -> Result<SparseHints> {
+        let (w, h) = (previous.width, previous.height);
+        if (confidence.width, confidence.height) != (w, h) {
+            return Err(Error::sizes(
+                "temporal prior",
+                ("previous disparity", w, h),
+                ("its confidence", confidence.width, confidence.height),
+            ));
+        }
+        let mut out = match user {
+            Some(u) => {
+                u.check_size(w, h)?;
+                u.clone()
+            }
+            None => SparseHints::empty(w, h),
+        };
+        // Pixels within `stride` of a user hint (a dilated mask, separable).
+        let near_user = user.map(|u| {
+            let r = self.stride;
+            let mut rows = vec![false; w * h];
+            for y in 0..h {
+                let mut last: Option<usize> = None;
+                let mut next = vec![usize::MAX; w];
+                let mut n = usize::MAX;
+                for x in (0..w).rev() {
+                    if u.data[y * w + x] > 0.0 {
+                        n = x;
+                    }
+                    next[x] = n;
+                }
+                for x in 0..w {
+                    if u.data[y * w + x] > 0.0 {
+                        last = Some(x);
+                    }
+                    rows[y * w + x] = last.is_some_and(|l| x - l <= r)
+                        || (next[x] != usize::MAX && next[x] - x <= r);
+                }
+            }
+            let mut near = vec![false; w * h];
+            for x in 0..w {
+                for y in 0..h {
+                    if rows[y * w + x] {
+                        for yy in y.saturating_sub(r)..(y + r + 1).min(h) {
+                            near[yy * w + x] = true;
+                        }
+                    }
+                }
+            }
+            near
+        });
+        for y in (0..h).step_by(self.stride) {
+            for x in (0..w).step_by(self.stride) {
+                let i = y * w + x;
+                let d = previous.data[i];
+                if d.is_finite()
+                    && d > 0.0
+                    && confidence.data[i] >= self.min_confidence
+                    && near_user.as_ref().is_none_or(|n| !n[i])
+                    && out.data[i] == 0.0
+                {
+                    out.data[i] = d;
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    /// The guidance for a frame: `base` (the user's hints' guidance) when there are user
+    /// hints, else `base` with the prior's log-odds set to [`TemporalPrior::logit`].
+    pub fn guidance(&self, base: &GuidanceConfig, user_hints: bool) -> GuidanceConfig {
+        if user_hints {
+            base.clone()
+        } else {
+            GuidanceConfig {
+                prior_logit: Some(self.logit),
+                ..base.clone()
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn hints_come_from_confident_grid_pixels_away_from_the_users() {
+        let (w, h) = (12, 8);
+        let prev = Disparity::new(w, h, (0..w * h).map(|i| 10.0 + i as f32).collect()).unwrap();
+        let mut conf = Confidence {
+            width: w,
+            height: h,
+            data: vec![0.9; w * h],
+        };
+        conf.data[4] = 0.1; // (4, 0): not confident
+        let t = TemporalPrior {
+            min_confidence: 0.5,
+            stride: 4,
+            logit: 3.0,
+        };
+        let alone = t.hints(&prev, &conf, None).unwrap();
+        let kept: Vec<usize> = (0..w * h).filter(|&i| alone.data[i] > 0.0).collect();
+        // Grid (0|4|8, 0|4): six pixels, (4, 0) not confident.
+        assert_eq!(kept, vec![0, 8, 48, 52, 56]);
+        assert_eq!(alone.data[52], prev.data[52]);
+        let mut user = SparseHints::empty(w, h);
+        user.data[5 * w + 9] = 3.0; // (9, 5): within 4 px of (8, 4)
+        let both = t.hints(&prev, &conf, Some(&user)).unwrap();
+        let kept: Vec<usize> = (0..w * h).filter(|&i| both.data[i] > 0.0).collect();
+        assert_eq!(kept, vec![0, 8, 48, 52, 5 * w + 9]);
+        assert_eq!(both.data[5 * w + 9], 3.0);
+        // Guidance: weak log-odds only without user hints.
+        let base = GuidanceConfig::new().with_prior_logit(Some(20.0));
+        assert_eq!(t.guidance(&base, false).prior_logit, Some(3.0));
+        assert_eq!(t.guidance(&base, true).prior_logit, Some(20.0));
+        assert!(TemporalPrior { stride: 0, ..t }.validate().is_err());
+        assert!(TemporalPrior { logit: 0.0, ..t }.validate().is_err());
+        let small = Confidence {
+            width: 3,
+            height: 3,
+            data: vec![1.0; 9],
+        };
+        let e = t.hints(&prev, &small, None).unwrap_err().to_string();
+        assert!(e.contains("12x8") && e.contains("3x3"), "{e}");
+    }
+}
