@@ -117,6 +117,27 @@ fn every_calibration_format_reads_as_the_same_rig() {
     ));
 }
 
+/// Our maps of both cameras at OpenCV's sampled pixels (`[x, y, map_x, map_y]` per side),
+/// within 2e-3 px (float maps).
+fn assert_maps(what: &str, rig: &RectifiedRig, want: &Value) {
+    for (side, cam) in [("left", &rig.left), ("right", &rig.right)] {
+        let map = RemapTable::new(cam, 741, 500).unwrap();
+        for s in want[side].as_array().unwrap() {
+            let s = matrix(s);
+            let i = s[1] as usize * 741 + s[0] as usize;
+            let (x, y) = (map.x[i] as f64, map.y[i] as f64);
+            assert!(
+                (x - s[2]).abs() < 2e-3 && (y - s[3]).abs() < 2e-3,
+                "{what} {side} map at ({}, {}): ours ({x}, {y}), OpenCV ({}, {})",
+                s[0],
+                s[1],
+                s[2],
+                s[3]
+            );
+        }
+    }
+}
+
 #[test]
 fn stereo_rectify_gives_opencvs_matrices_and_maps() {
     let r = reference();
@@ -158,45 +179,14 @@ fn stereo_rectify_gives_opencvs_matrices_and_maps() {
             q[15] /= scale;
             assert_close(&format!("{what} Q"), &q, &matrix(&want["Q"]), 1e-6);
             // initUndistortRectifyMap at the sampled pixels (float maps).
-            for (side, cam) in [("left", &got.left), ("right", &got.right)] {
-                let map = RemapTable::new(cam, 741, 500).unwrap();
-                for s in want["maps"][side].as_array().unwrap() {
-                    let s = matrix(s);
-                    let i = s[1] as usize * 741 + s[0] as usize;
-                    let (x, y) = (map.x[i] as f64, map.y[i] as f64);
-                    assert!(
-                        (x - s[2]).abs() < 2e-3 && (y - s[3]).abs() < 2e-3,
-                        "{what} {side} map at ({}, {}): ours ({x}, {y}), OpenCV ({}, {})",
-                        s[0],
-                        s[1],
-                        s[2],
-                        s[3]
-                    );
-                }
-            }
+            assert_maps(&what, &got, &want["maps"]);
         }
     }
     // The equidistant model: ROS files with OpenCV's fisheye rectification, our maps
     // against cv::fisheye::initUndistortRectifyMap.
     let rc = Rectifier::new(&read(&["left.yaml", "right.yaml"]), 741, 500, 0.0).unwrap();
     assert_eq!(rc.source, "file");
-    let rig = rc.rig.unwrap();
-    for (side, cam) in [("left", &rig.left), ("right", &rig.right)] {
-        let map = RemapTable::new(cam, 741, 500).unwrap();
-        for s in r["fisheye"]["maps"][side].as_array().unwrap() {
-            let s = matrix(s);
-            let i = s[1] as usize * 741 + s[0] as usize;
-            let (x, y) = (map.x[i] as f64, map.y[i] as f64);
-            assert!(
-                (x - s[2]).abs() < 2e-3 && (y - s[3]).abs() < 2e-3,
-                "fisheye {side} ({}, {}): ours ({x}, {y}), OpenCV ({}, {})",
-                s[0],
-                s[1],
-                s[2],
-                s[3]
-            );
-        }
-    }
+    assert_maps("fisheye", &rc.rig.unwrap(), &r["fisheye"]["maps"]);
     // A Kalibr equidistant rig rectifies (Bouguet's steps with the fisheye model).
     let fe = raw(read(&["camchain_equidistant.yaml"]));
     let solved = stereo_rectify(&fe, 741, 500, 0.0).unwrap();

@@ -91,7 +91,7 @@ impl Calibration {
 }
 
 /// The numbers of `s`, split at whitespace, commas, semicolons and brackets.
-fn numbers(s: &str) -> std::result::Result<Vec<f64>, String> {
+pub(crate) fn numbers(s: &str) -> std::result::Result<Vec<f64>, String> {
     s.split(|c: char| c.is_whitespace() || matches!(c, ',' | ';' | '[' | ']'))
         .filter(|t| !t.is_empty())
         .map(|t| {

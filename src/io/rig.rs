@@ -24,7 +24,7 @@
 use std::path::PathBuf;
 
 use crate::error::{Error, Result};
-use crate::io::calib::Calibration;
+use crate::io::calib::{numbers, Calibration};
 
 /// A 3x3 matrix, row-major.
 pub type Mat3 = [[f64; 3]; 3];
@@ -352,17 +352,6 @@ fn bracketed(text: &str) -> Option<Vec<f64>> {
         }
     }
     None
-}
-
-/// The numbers of `s`, split at whitespace, commas, semicolons and brackets.
-fn numbers(s: &str) -> std::result::Result<Vec<f64>, String> {
-    s.split(|c: char| c.is_whitespace() || matches!(c, ',' | ';' | '[' | ']'))
-        .filter(|t| !t.is_empty())
-        .map(|t| {
-            t.parse::<f64>()
-                .map_err(|_| format!("'{t}' is not a number"))
-        })
-        .collect()
 }
 
 /// Matrix `key` with `n` numbers, or an error naming it.

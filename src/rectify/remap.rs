@@ -10,7 +10,7 @@ use rayon::prelude::*;
 
 use super::camera::{apply, distort, inverse, left3, mul, undistort_rectify};
 use crate::io::image::RgbImage;
-use crate::io::rig::RectifiedCamera;
+use crate::io::rig::{Distortion, RectifiedCamera};
 
 /// Where each pixel of a `w x h` rectified image comes from in the raw image: `x` and `y`
 /// source coordinates, row-major.
@@ -27,11 +27,12 @@ pub struct RemapTable {
 }
 
 impl RemapTable {
-    /// The map of one camera: each rectified pixel back through `P^-1`, the rectifying
-    /// rotation's inverse and the lens model (`initUndistortRectifyMap`). `None` when
-    /// `P R` is singular.
-    pub fn new(cam: &RectifiedCamera, width: usize, height: usize) -> Option<Self> {
-        let ir = inverse(&mul(&left3(&cam.projection), &cam.rotation))?;
+    /// The table of `width x height` pixels whose source is `at(column, row)`.
+    fn from_fn(
+        width: usize,
+        height: usize,
+        at: impl Fn(usize, usize) -> (f64, f64) + Sync,
+    ) -> Self {
         let mut x = vec![0f32; width * height];
         let mut y = vec![0f32; width * height];
         x.par_chunks_mut(width)
@@ -39,51 +40,7 @@ impl RemapTable {
             .enumerate()
             .for_each(|(i, (xr, yr))| {
                 for j in 0..width {
-                    let q = apply(&ir, [j as f64, i as f64, 1.0]);
-                    let (u, v) = if q[2] > 0.0
-                        || matches!(
-                            cam.intrinsics.distortion,
-                            crate::io::rig::Distortion::Radial(_)
-                        ) {
-                        distort(&cam.intrinsics, q[0] / q[2], q[1] / q[2])
-                    } else {
-                        // Behind an equidistant camera: nothing to sample.
-                        (-1e6, -1e6)
-                    };
-                    xr[j] = u as f32;
-                    yr[j] = v as f32;
-                }
-            });
-        Some(Self {
-            width,
-            height,
-            x,
-            y,
-        })
-    }
-
-    /// The inverse map: where each pixel of the raw `width x height` image lands in the
-    /// rectified one (OpenCV's `initInverseRectificationMap`), so that [`RemapTable::apply`]
-    /// turns a rectified image into what the raw camera saw: rectified results shown on the
-    /// raw image, or raw pairs made from rectified ones (the tests do). The pinhole model's
-    /// undistortion runs 20 steps here (converged for ordinary lenses), not OpenCV's 5.
-    pub fn inverse(cam: &RectifiedCamera, width: usize, height: usize) -> Self {
-        let p = left3(&cam.projection);
-        let mut x = vec![0f32; width * height];
-        let mut y = vec![0f32; width * height];
-        x.par_chunks_mut(width)
-            .zip(y.par_chunks_mut(width))
-            .enumerate()
-            .for_each(|(i, (xr, yr))| {
-                for j in 0..width {
-                    let (u, v) = undistort_rectify(
-                        &cam.intrinsics,
-                        &cam.rotation,
-                        &p,
-                        j as f64,
-                        i as f64,
-                        20,
-                    );
+                    let (u, v) = at(j, i);
                     xr[j] = u as f32;
                     yr[j] = v as f32;
                 }
@@ -94,6 +51,35 @@ impl RemapTable {
             x,
             y,
         }
+    }
+
+    /// The map of one camera: each rectified pixel back through `P^-1`, the rectifying
+    /// rotation's inverse and the lens model (`initUndistortRectifyMap`). `None` when
+    /// `P R` is singular.
+    pub fn new(cam: &RectifiedCamera, width: usize, height: usize) -> Option<Self> {
+        let ir = inverse(&mul(&left3(&cam.projection), &cam.rotation))?;
+        let radial = matches!(cam.intrinsics.distortion, Distortion::Radial(_));
+        Some(Self::from_fn(width, height, |j, i| {
+            let q = apply(&ir, [j as f64, i as f64, 1.0]);
+            if q[2] > 0.0 || radial {
+                distort(&cam.intrinsics, q[0] / q[2], q[1] / q[2])
+            } else {
+                // Behind an equidistant camera: nothing to sample.
+                (-1e6, -1e6)
+            }
+        }))
+    }
+
+    /// The inverse map: where each pixel of the raw `width x height` image lands in the
+    /// rectified one (OpenCV's `initInverseRectificationMap`), so that [`RemapTable::apply`]
+    /// turns a rectified image into what the raw camera saw: rectified results shown on the
+    /// raw image, or raw pairs made from rectified ones (the tests do). The pinhole model's
+    /// undistortion runs 20 steps here (converged for ordinary lenses), not OpenCV's 5.
+    pub fn inverse(cam: &RectifiedCamera, width: usize, height: usize) -> Self {
+        let p = left3(&cam.projection);
+        Self::from_fn(width, height, |j, i| {
+            undistort_rectify(&cam.intrinsics, &cam.rotation, &p, j as f64, i as f64, 20)
+        })
     }
 
     /// `image` resampled through the map: bilinear, 0 (black) outside the raw image.
