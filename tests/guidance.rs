@@ -90,10 +90,11 @@ fn guided_disparities_match_the_fixture() {
             "{name}: max |d| {max:.3e} px, mean {mean:.3e} px, EPE {:.6} (official {epe:.6})",
             m.epe
         );
+        // Per pixel, not only on average (measured on an AVX2 Zen 1: max 2.0e-3 px, mean
+        // 1e-5 px for both modes).
         assert!(
-            max <= 5e-3 || (m.epe - epe).abs() <= 1e-3,
-            "{name}: max {max}, EPE {}",
-            m.epe
+            max <= 5e-3 && mean <= 1e-4,
+            "{name}: max |d| {max} px, mean {mean} px against the official code"
         );
         assert!(
             (m.epe - epe).abs() <= 1e-3,
