@@ -487,6 +487,7 @@ impl<'a> Job<'a> {
                         }
                         continue;
                     }
+                    // SAFETY: the caller guarantees `S`'s instruction set, all `mask` needs.
                     let mask = unsafe { S::mask(p, xi, y, anchor, tau) };
                     if mask >> 32 & 1 == 0 {
                         break;
@@ -503,16 +504,22 @@ impl<'a> Job<'a> {
                     let cell_row = pp / 4;
                     if cell_row != acc_row {
                         if acc_row != usize::MAX {
+                            // SAFETY: `S`'s instruction set (the caller); the slice holds at
+                            // least 16 keys: a row has `w4 + 2 CELL_REACH` and the window
+                            // starts at `base <= w4` (`run_cells`).
                             unsafe { acc.flush(&mut grid[acc_row * stride + base..]) };
                         }
+                        // SAFETY: the caller guarantees `S`'s instruction set.
                         acc = unsafe { S::empty() };
                         acc_row = cell_row;
                     }
                     let dy = step as u32;
                     let row_key = ((dy * dy) << 21) | (((pp % 4) as u32 * 4) << 17) | idx;
+                    // SAFETY: the caller guarantees `S`'s instruction set.
                     acc = unsafe { acc.accumulate(table, row_key, lo, hi) };
                 }
                 if acc_row != usize::MAX {
+                    // SAFETY: as the flush above: the instruction set, 16 keys in the slice.
                     unsafe { acc.flush(&mut grid[acc_row * stride + base..]) };
                 }
             }
