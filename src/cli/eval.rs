@@ -112,15 +112,19 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
     let modes = if !a.modes.is_empty() {
         a.modes.clone()
     } else if guided {
-        vec![
+        // Unguided, paste, the weights' guidance, then every other mode of the enum.
+        let mut all = vec![
             EvalMode::Net(GuidanceMode::None),
             EvalMode::Paste,
             EvalMode::Guided,
-            EvalMode::Net(GuidanceMode::Gsm),
-            EvalMode::Net(GuidanceMode::Expand),
-            EvalMode::Net(GuidanceMode::F),
-            EvalMode::Net(GuidanceMode::Fs),
-        ]
+        ];
+        all.extend(
+            GuidanceMode::ALL
+                .into_iter()
+                .filter(|&m| m != GuidanceMode::None)
+                .map(EvalMode::Net),
+        );
+        all
     } else {
         vec![EvalMode::Net(GuidanceMode::None)]
     };

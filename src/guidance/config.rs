@@ -27,6 +27,10 @@ pub enum GuidanceMode {
 }
 
 impl GuidanceMode {
+    /// Every mode, in this order (evaluation tables list them so): a new variant goes here
+    /// too, and `eval` then shows it without further change.
+    pub const ALL: [GuidanceMode; 5] = [Self::None, Self::Gsm, Self::Expand, Self::F, Self::Fs];
+
     /// The name used on the command line and in configs.
     pub fn name(self) -> &'static str {
         match self {
@@ -409,6 +413,15 @@ impl GuidanceConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// `ALL` lists each mode once, and each reads back from its name.
+    #[test]
+    fn every_mode_is_listed_once_and_reads_back_from_its_name() {
+        for (i, m) in GuidanceMode::ALL.iter().enumerate() {
+            assert_eq!(m.name().parse::<GuidanceMode>().unwrap(), *m);
+            assert!(!GuidanceMode::ALL[..i].contains(m), "{m:?} twice");
+        }
+    }
 
     /// The prior's width is widened by the hints' noise: the check's estimate when
     /// `prior_noise` is unset, the caller's value when set; a negative noise is refused.
