@@ -6,7 +6,7 @@
 //! one), and so is its backward (about a dozen passes). Most of PSMNet's BatchNorms sit
 //! on 3-D volumes of 32 x 48 x 64 x 128 values at 256x512; with the convolutions on the AMX tiles they
 //! were the largest remaining part of a bf16 training step (`perf` of `bench --train
-//! --precision bf16`, session 14: BatchNorm forward and backward ~18 % of the samples).
+//! --precision bf16`, 2-core Sapphire Rapids, 2026-12-17, `docs/results/amx_dw/`: BatchNorm forward and backward ~18 % of the samples).
 //!
 //! How: [`channel_stats`] reads each channel twice (mean, then the centred squares, in f64);
 //! [`normalize`] writes `act(x * a + b)` in one pass; the backward reads `x` and the output

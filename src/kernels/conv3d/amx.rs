@@ -58,7 +58,7 @@ const TILES: PairTiles = PairTiles {
 /// single-channel stencil) and more than 3 input channels. Decision: with one input channel
 /// (the classifiers' input gradient) 31 of a tile's 32 channel rows are zeros and the fp32
 /// direct kernel measured 3x faster (0.006-0.008 s against 0.021-0.024 s, `bench --no-forward
-/// --conv-ops --precision bf16`, session 14); with 3 (the feature stage's first convolution)
+/// --conv-ops --precision bf16`, Sapphire Rapids, `docs/results/amx_dw/`); with 3 (the feature stage's first convolution)
 /// both gave the same eval time (0.74 / 0.73 s), so it stays fp32.
 pub(crate) fn applies(g: &Geometry) -> bool {
     g.co > 1 && g.ci > 3 && Precision::current() == Precision::Bf16 && Isa::current() >= Isa::Amx

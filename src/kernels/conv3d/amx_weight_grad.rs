@@ -3,7 +3,7 @@
 //!
 //! Why: with the forwards and input gradients on the tiles ([`super::amx`]), the fp32 weight
 //! gradient ([`super::weight_grad`]) was the largest part of a bf16 training step: 32 % of
-//! it under `perf` on the 2-core Sapphire Rapids of session 13, 7.9-8.2 s a step against
+//! it under `perf` on a 2-core Sapphire Rapids (2026-12-17, `docs/results/amx_bf16/`), 7.9-8.2 s a step against
 //! PyTorch's bf16 autocast 5.4-5.9 s (`docs/results/amx_bf16/`). PyTorch's autocast computes
 //! these gradients in bf16 too.
 //!

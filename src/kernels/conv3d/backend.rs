@@ -507,7 +507,7 @@ pub(crate) fn flex_weight_grad(
 /// `docs/results/avx2_dw/`): conv1 s2 dX 0.070 -> 0.041 s there. On AVX-512 CPUs it is the
 /// same operation at the same shapes as the up-sampling forward (conv1's dX is conv6's 64 ->
 /// 32 transposed convolution), where the direct kernel replaced that scatter measured faster;
-/// the dX itself was not timed there (no AVX-512 CPU since session 10).
+/// the dX itself was not timed there (no AVX-512 CPU was at hand when it was written).
 fn strided_x_grad(
     xd: [usize; 5],
     (ws, wd): (&[f32], [usize; 5]),

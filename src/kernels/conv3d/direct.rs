@@ -45,12 +45,12 @@ pub(crate) fn available() -> bool {
 }
 
 /// Whether [`conv3d_forward_direct`] handles `g` on this CPU: stride 1 with AVX2 or wider,
-/// 3-D and 2-D (depth-1) kernels alike. Why the 2-D ones too: session 9 kept them on im2col +
+/// 3-D and 2-D (depth-1) kernels alike. Why the 2-D ones too: the first version kept them on im2col +
 /// GEMM with AVX2 only (1.18-1.25 s against 0.99-1.01 s for the feature stage at 256x512 on an
 /// AVX-512 CPU capped to AVX2), when the AVX2 step kept one accumulator on the stack. With the
 /// step in `asm!` ([`tile_8x48_avx2`]) the direct kernel wins there as well: feature stage
 /// 1.26-1.59 s against 1.81-2.02 s through im2col + GEMM, four alternating runs on the
-/// AVX2-only Zen 2 of session 11 (`docs/results/avx2_asm/`).
+/// AVX2-only AMD EPYC Zen 2, 2026-12-17 (`docs/results/avx2_asm/`).
 pub(crate) fn applies(g: &Geometry) -> bool {
     g.stride == [1; 3] && available()
 }
@@ -818,7 +818,7 @@ unsafe fn tile_8x48_avx2(
                     // needs 17 ymm registers as LLVM schedules it (two broadcasts in flight),
                     // so it kept one accumulator on the stack, and the store and reload in
                     // that FMA chain held the kernel to 23-28 GFLOP/s per core on the Zen 2
-                    // of session 11, 37-43 with this block; PSMNet's stride-1 layers 1.5-2.1x
+                    // of `docs/results/avx2_asm/`, 37-43 with this block; PSMNet's stride-1 layers 1.5-2.1x
                     // faster (`docs/results/avx2_asm/`).
                     // Same FMAs in the same order per accumulator: the same bits.
                     // SAFETY: reads 96 bytes at `a` and 16 at `wk`, inside the extents the

@@ -15,7 +15,7 @@
 //! positions (each at its own grid address plus the tap's shift, so any stride and any
 //! positions work), 12 FMAs. The 6 x 16 results are then written to the 16 output rows.
 //!
-//! Decision: AVX2-only CPUs. On a 2-core Sapphire Rapids (session 13), hourglass conv1 s2
+//! Decision: AVX2-only CPUs. On a 2-core Sapphire Rapids (2026-12-17), hourglass conv1 s2
 //! forward took 0.043-0.073 s here against 0.048-0.053 s on the `gemm` crate's AVX-512 im2col
 //! path (four alternating `bench --no-forward --conv-ops` runs, `docs/results/avx512_lane_dw/`):
 //! no gain there, so AVX-512 CPUs keep the GEMM (and, with bf16, the AMX kernel).

@@ -3,7 +3,7 @@
 //!
 //! Why: through im2col + GEMM ([`super::conv3d_weight_grad`]) every input value is copied
 //! once per kernel tap into a matrix the GEMM then packs again, and the reduction runs along
-//! the long (positions) side of that matrix. On the AVX2-only Zen 2 of session 11 the weight
+//! the long (positions) side of that matrix. On an AVX2-only AMD EPYC Zen 2 (2026-12-17) the weight
 //! gradients ran at 30-60 GFLOP/s on 2 threads against 80-120 for the direct forward, and
 //! were the largest part of a training step's convolution time (`bench --no-forward
 //! --conv-ops`, `docs/results/avx2_asm/`).
@@ -22,7 +22,7 @@
 //! at the end in a fixed order: the same bits for the same thread count.
 //!
 //! Decision: every CPU with AVX2, AVX-512 ones too ([`applies`]). On a 2-core Sapphire
-//! Rapids (session 13) this AVX2 kernel beat the `gemm` crate's AVX-512 im2col path on every
+//! Rapids (2026-12-17, `docs/results/avx512_lane_dw/`) this AVX2 kernel beat the `gemm` crate's AVX-512 im2col path on every
 //! PSMNet layer with 32+ output channels, alternating `GUIDED_STEREO_ISA=avx2` and the
 //! AVX-512 default over two rounds of `bench --no-forward --conv-ops`: dres0 64->32 0.27-0.29
 //! s against 0.54-0.60 s, dres1 0.13 against 0.25-0.27, hourglass conv1 s2 0.038-0.040
