@@ -365,11 +365,7 @@ fn point_cloud<'py>(
 #[pyfunction]
 fn read_rgb(py: Python<'_>, path: PathBuf) -> PyResult<Bound<'_, numpy::PyArray3<u8>>> {
     let img = guided_stereo::read_rgb(&path).map_err(py_err)?;
-    Ok(
-        numpy::ndarray::Array3::from_shape_vec((img.height, img.width, 3), img.to_rgb8())
-            .expect("3 per pixel")
-            .into_pyarray(py),
-    )
+    Ok(rgb_array(py, &img))
 }
 
 /// Reads a disparity map (KITTI 16-bit PNG, d * 256, or PFM) as `H x W` float32, NaN where

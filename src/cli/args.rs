@@ -9,7 +9,7 @@ use crate::eval::Metrics;
 use crate::guidance::{GuidanceConfig, GuidanceMode, SparseHints};
 use crate::io::calib::Calibration;
 use crate::io::colormap::{ColorRange, Colormap};
-use crate::io::rig::{read_rectified, RigFile};
+use crate::io::rig::{file_names, read_rectified, RigFile};
 use crate::rectify::{check_alignment, rectified_calibration, Rectifier};
 use crate::{
     Backend, Isa, Precision, PsmNetConfig, RgbImage, StereoModel, Tiling, Variant, WeightsSource,
@@ -331,9 +331,6 @@ impl Camera<'_> {
         };
         let (w, h) = match size {
             Some(s) => s,
-            // Focal length and baseline only: the image size does not matter for a rig file
-            // of rectified images.
-            None if matches!(rig, RigFile::Rectified(_)) => (2, 2),
             None => bail!(
                 "{}: the calibration states no image size, which the rectified camera needs \
                  before the pair is read (--hints-depth-scale with --rectify)",
@@ -355,12 +352,7 @@ impl Camera<'_> {
     }
 
     fn calib_names(&self) -> String {
-        self.args
-            .calib
-            .iter()
-            .map(|p| p.display().to_string())
-            .collect::<Vec<_>>()
-            .join(" + ")
+        file_names(&self.args.calib)
     }
 
     /// Whether a camera is given (before any image is read): errors as [`Camera::required`].

@@ -415,6 +415,7 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
         None => None,
     };
     let mut previous: Option<(Disparity, Confidence)> = None;
+    let mut rectifier: Option<crate::rectify::Rectifier> = None;
     let bar = if many && !a.json {
         indicatif::ProgressBar::new(pairs.len() as u64).with_style(
             indicatif::ProgressStyle::with_template(
@@ -444,7 +445,10 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
             continue;
         }
         let (li, ri) = read_pair(l, r)?;
-        let rectifier = camera.rectifier(li.width, li.height)?;
+        // The maps are made once per image size, not per pair.
+        if rectifier.as_ref().map(|rc| rc.size) != Some((li.width, li.height)) {
+            rectifier = camera.rectifier(li.width, li.height)?;
+        }
         let (li, ri) = match &rectifier {
             Some(rc) => rc.rectify(&li, &ri)?,
             None => (li, ri),

@@ -8,7 +8,7 @@ use anyhow::{Context, Result};
 use clap::Args;
 use serde_json::json;
 
-use crate::io::rig::RigFile;
+use crate::io::rig::{file_names, RigFile};
 use crate::read_pair;
 use crate::rectify::{check_alignment, Rectifier};
 
@@ -51,15 +51,8 @@ pub(crate) struct RectifyArgs {
 pub(crate) fn rectify(a: RectifyArgs) -> Result<()> {
     let rig = RigFile::read(&a.calib)?;
     let (l, r) = read_pair(&a.left, &a.right)?;
-    let names = || {
-        a.calib
-            .iter()
-            .map(|p| p.display().to_string())
-            .collect::<Vec<_>>()
-            .join(" + ")
-    };
     let rc = Rectifier::new(&rig, l.width, l.height, a.alpha)
-        .map_err(|m| anyhow::anyhow!("{}: {m}", names()))?;
+        .map_err(|m| anyhow::anyhow!("{}: {m}", file_names(&a.calib)))?;
     let before = check_alignment(&l, &r, a.max_disp);
     let (lr, rr) = rc.rectify(&l, &r)?;
     let after = check_alignment(&lr, &rr, a.max_disp);

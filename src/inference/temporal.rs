@@ -89,36 +89,14 @@ impl TemporalPrior {
             }
             None => SparseHints::empty(w, h),
         };
-        // Pixels within `stride` of a user hint (a dilated mask, separable).
+        // Pixels within `stride` px (Chebyshev) of a user hint.
         let near_user = user.map(|u| {
             let r = self.stride;
-            let mut rows = vec![false; w * h];
-            for y in 0..h {
-                let mut last: Option<usize> = None;
-                let mut next = vec![usize::MAX; w];
-                let mut n = usize::MAX;
-                for x in (0..w).rev() {
-                    if u.data[y * w + x] > 0.0 {
-                        n = x;
-                    }
-                    next[x] = n;
-                }
-                for x in 0..w {
-                    if u.data[y * w + x] > 0.0 {
-                        last = Some(x);
-                    }
-                    rows[y * w + x] = last.is_some_and(|l| x - l <= r)
-                        || (next[x] != usize::MAX && next[x] - x <= r);
-                }
-            }
             let mut near = vec![false; w * h];
-            for x in 0..w {
-                for y in 0..h {
-                    if rows[y * w + x] {
-                        for yy in y.saturating_sub(r)..(y + r + 1).min(h) {
-                            near[yy * w + x] = true;
-                        }
-                    }
+            for hint in u.list() {
+                for y in hint.y.saturating_sub(r)..(hint.y + r + 1).min(h) {
+                    near[y * w + hint.x.saturating_sub(r)..y * w + (hint.x + r + 1).min(w)]
+                        .fill(true);
                 }
             }
             near

@@ -5,7 +5,7 @@
 //! - KITTI `calib_cam_to_cam.txt`: `P_rect_02:` and `P_rect_03:` (3x4, row-major); the
 //!   baseline is `(P02[3] - P03[3]) / f` in metres, `doffs` the difference of the principal
 //!   points;
-//! - OpenCV `FileStorage` YAML of `stereoRectify` (`P1:` / `P2:` with `data: [...]`) or ROS
+//! - OpenCV `FileStorage` YAML or XML of `stereoRectify` (`P1` / `P2`) or ROS
 //!   `camera_info` style YAML with a left and a right `projection_matrix` (the right one's
 //!   `Tx = -f B`);
 //! - JSON: stereodemo's (`fx`, `cx0`, `cx1`, `cy`, `baseline_meters`) and this repository's
@@ -55,7 +55,7 @@ impl Calibration {
             middlebury(text)?
         } else if text.contains("P_rect_02") {
             kitti(text)?
-        } else if text.contains("projection_matrix") || yaml_matrix(text, "P1").is_some() {
+        } else if text.contains("projection_matrix") || matrix(text, "P1").is_some() {
             yaml(text)?
         } else {
             return Err(
@@ -91,7 +91,7 @@ impl Calibration {
 }
 
 /// The numbers of `s`, split at whitespace, commas, semicolons and brackets.
-pub(crate) fn numbers(s: &str) -> std::result::Result<Vec<f64>, String> {
+fn numbers(s: &str) -> std::result::Result<Vec<f64>, String> {
     s.split(|c: char| c.is_whitespace() || matches!(c, ',' | ';' | '[' | ']'))
         .filter(|t| !t.is_empty())
         .map(|t| {
@@ -176,30 +176,113 @@ fn from_projections(
     })
 }
 
-/// The `data: [...]` list of matrix `key` in an OpenCV YAML (`key: !!opencv-matrix`).
-fn yaml_matrix(text: &str, key: &str) -> Option<Vec<f64>> {
-    let start = text
-        .lines()
-        .scan(0usize, |pos, l| {
-            let at = *pos;
-            *pos += l.len() + 1;
-            Some((at, l))
-        })
-        .find(|(_, l)| {
-            l.trim_start()
-                .strip_prefix(key)
-                .is_some_and(|r| r.trim_start().starts_with(':'))
-        })?
-        .0;
-    bracket_list(&text[start..])
+/// The numbers of matrix `key`: OpenCV YAML (`key: !!opencv-matrix` ... `data: [...]`) or a
+/// ROS field (`key:` ... `data: [...]`), a YAML list on the key's line (`key: [...]`), or
+/// OpenCV XML (`<key type_id="opencv-matrix">` ... `<data>...</data>`).
+pub(crate) fn matrix(text: &str, key: &str) -> Option<Vec<f64>> {
+    matrices(text, key).into_iter().next()
 }
 
-/// The first `data: [...]` list in `text`.
-fn bracket_list(text: &str) -> Option<Vec<f64>> {
-    let d = text.find("data")?;
-    let open = d + text[d..].find('[')?;
-    let close = open + text[open..].find(']')?;
-    numbers(&text[open + 1..close]).ok()
+/// Every occurrence of matrix `key`, in order (two ROS `camera_info` files read as one).
+pub(crate) fn matrices(text: &str, key: &str) -> Vec<Vec<f64>> {
+    let mut out = Vec::new();
+    // XML
+    let open = format!("<{key}");
+    let mut rest = text;
+    while let Some(i) = rest.find(&open) {
+        let after = &rest[i + open.len()..];
+        rest = after;
+        if !after.starts_with([' ', '>', '\t', '\n']) {
+            continue;
+        }
+        let end = after.find(&format!("</{key}>")).unwrap_or(after.len());
+        let body = &after[..end];
+        if let (Some(a), Some(b)) = (body.find("<data>"), body.find("</data>")) {
+            if let Ok(v) = numbers(&body[a + 6..b]) {
+                out.push(v);
+            }
+        } else if let Some(gt) = body.find('>') {
+            // A plain sequence: <T>1 2 3</T>
+            if let Ok(v) = numbers(&body[gt + 1..]) {
+                out.push(v);
+            }
+        }
+    }
+    if !out.is_empty() {
+        return out;
+    }
+    // YAML: lines `key:` at any indentation.
+    let mut pos = 0;
+    for line in text.split_inclusive('\n') {
+        let at = pos;
+        pos += line.len();
+        let t = line.trim_start();
+        let Some(r) = t.strip_prefix(key) else {
+            continue;
+        };
+        let r = r.trim_start();
+        let Some(value) = r.strip_prefix(':') else {
+            continue;
+        };
+        let value = value.trim();
+        if !value.is_empty() && !value.starts_with('[') {
+            if let Ok(v) = numbers(value) {
+                out.push(v);
+                continue;
+            }
+        }
+        if value.starts_with('[') {
+            if let Some(v) = bracketed(&text[at..]) {
+                out.push(v);
+            }
+            continue;
+        }
+        // The block under the key: `data: [...]` (OpenCV, ROS) or `- [...]` rows (Kalibr).
+        let indent = line.len() - t.len();
+        let mut block = String::new();
+        for next in text[pos..].lines() {
+            let ni = next.len() - next.trim_start().len();
+            if !next.trim().is_empty() && ni <= indent && !next.trim_start().starts_with('-') {
+                break;
+            }
+            block.push_str(next);
+            block.push('\n');
+        }
+        if let Some(d) = block.find("data") {
+            if let Some(v) = bracketed(&block[d..]) {
+                out.push(v);
+            }
+        } else if block.trim_start().starts_with('-') {
+            let rows: String = block
+                .lines()
+                .map(|l| l.trim_start().strip_prefix('-').unwrap_or(l))
+                .collect::<Vec<_>>()
+                .join("\n");
+            if let Ok(v) = numbers(&rows) {
+                out.push(v);
+            }
+        }
+    }
+    out
+}
+
+/// The numbers between the first `[` of `text` and its `]` (nested brackets flattened).
+fn bracketed(text: &str) -> Option<Vec<f64>> {
+    let open = text.find('[')?;
+    let mut depth = 0;
+    for (i, c) in text[open..].char_indices() {
+        match c {
+            '[' => depth += 1,
+            ']' => {
+                depth -= 1;
+                if depth == 0 {
+                    return numbers(&text[open..open + i]).ok();
+                }
+            }
+            _ => {}
+        }
+    }
+    None
 }
 
 fn yaml(text: &str) -> std::result::Result<Calibration, String> {
@@ -213,18 +296,19 @@ fn yaml(text: &str) -> std::result::Result<Calibration, String> {
             ))
         }
     };
-    if let Some(p1) = yaml_matrix(text, "P1") {
-        let p2 = yaml_matrix(text, "P2")
-            .ok_or("OpenCV YAML: P1 but no P2 (the right camera's projection matrix)")?;
-        return from_projections(&check(p1, "P1")?, &check(p2, "P2")?, "OpenCV YAML", None);
+    let format = if text.contains("<opencv_storage") {
+        "OpenCV XML"
+    } else {
+        "OpenCV YAML"
+    };
+    if let Some(p1) = matrix(text, "P1") {
+        let p2 = matrix(text, "P2").ok_or(format!(
+            "{format}: P1 but no P2 (the right camera's projection matrix)"
+        ))?;
+        return from_projections(&check(p1, "P1")?, &check(p2, "P2")?, format, None);
     }
     // ROS camera_info style: the left camera's projection_matrix first, then the right's.
-    let mut lists = Vec::new();
-    let mut rest = text;
-    while let Some(i) = rest.find("projection_matrix") {
-        rest = &rest[i + "projection_matrix".len()..];
-        lists.push(bracket_list(rest).ok_or("ROS YAML: a projection_matrix without data: [...]")?);
-    }
+    let mut lists = matrices(text, "projection_matrix");
     match lists.len() {
         2 => {
             let r = check(lists.pop().expect("two"), "right projection_matrix")?;

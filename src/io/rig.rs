@@ -24,7 +24,7 @@
 use std::path::PathBuf;
 
 use crate::error::{Error, Result};
-use crate::io::calib::{numbers, Calibration};
+use crate::io::calib::{matrices, matrix, Calibration};
 
 /// A 3x3 matrix, row-major.
 pub type Mat3 = [[f64; 3]; 3];
@@ -183,25 +183,6 @@ impl RigFile {
         if (has("K1") || has("M1")) && has("R") && has("T") {
             return opencv(text).map(Self::Raw);
         }
-        if text.contains("<P1") && text.contains("<P2") {
-            // OpenCV XML of a rectified rig.
-            let p = |k: &str| -> std::result::Result<Vec<f64>, String> {
-                need(text, k, 12, "OpenCV XML")
-            };
-            let (p1, p2) = (p("P1")?, p("P2")?);
-            let f = p1[0];
-            let cal = Calibration {
-                focal: f,
-                cx: p1[2],
-                cy: p1[6],
-                baseline: -p2[3] / p2[0],
-                doffs: p2[2] - p1[2],
-                unit: None,
-                format: "OpenCV XML",
-            };
-            cal.validate()?;
-            return Ok(Self::Rectified(cal));
-        }
         Calibration::parse(text).map(Self::Rectified)
     }
 }
@@ -216,12 +197,16 @@ fn read_texts(paths: &[PathBuf]) -> Result<(String, PathBuf)> {
         text.push_str(&std::fs::read_to_string(p).map_err(|e| Error::io(p, e))?);
         text.push('\n');
     }
-    let named = paths
+    Ok((text, PathBuf::from(file_names(paths))))
+}
+
+/// Calibration files as errors name them: their paths joined by ` + `.
+pub fn file_names(paths: &[PathBuf]) -> String {
+    paths
         .iter()
         .map(|p| p.display().to_string())
         .collect::<Vec<_>>()
-        .join(" + ");
-    Ok((text, PathBuf::from(named)))
+        .join(" + ")
 }
 
 /// The rectified geometry the files give without rectifying anything ([`Calibration::parse`]
@@ -243,115 +228,6 @@ pub fn read_rectified(paths: &[PathBuf]) -> Result<Calibration> {
             },
         )),
     }
-}
-
-/// The numbers of matrix `key`: OpenCV YAML (`key: !!opencv-matrix` ... `data: [...]`) or a
-/// ROS field (`key:` ... `data: [...]`), a YAML list on the key's line (`key: [...]`), or
-/// OpenCV XML (`<key type_id="opencv-matrix">` ... `<data>...</data>`).
-pub(crate) fn matrix(text: &str, key: &str) -> Option<Vec<f64>> {
-    matrices(text, key).into_iter().next()
-}
-
-/// Every occurrence of matrix `key`, in order (two ROS `camera_info` files read as one).
-fn matrices(text: &str, key: &str) -> Vec<Vec<f64>> {
-    let mut out = Vec::new();
-    // XML
-    let open = format!("<{key}");
-    let mut rest = text;
-    while let Some(i) = rest.find(&open) {
-        let after = &rest[i + open.len()..];
-        rest = after;
-        if !after.starts_with([' ', '>', '\t', '\n']) {
-            continue;
-        }
-        let end = after.find(&format!("</{key}>")).unwrap_or(after.len());
-        let body = &after[..end];
-        if let (Some(a), Some(b)) = (body.find("<data>"), body.find("</data>")) {
-            if let Ok(v) = numbers(&body[a + 6..b]) {
-                out.push(v);
-            }
-        } else if let Some(gt) = body.find('>') {
-            // A plain sequence: <T>1 2 3</T>
-            if let Ok(v) = numbers(&body[gt + 1..]) {
-                out.push(v);
-            }
-        }
-    }
-    if !out.is_empty() {
-        return out;
-    }
-    // YAML: lines `key:` at any indentation.
-    let mut pos = 0;
-    for line in text.split_inclusive('\n') {
-        let at = pos;
-        pos += line.len();
-        let t = line.trim_start();
-        let Some(r) = t.strip_prefix(key) else {
-            continue;
-        };
-        let r = r.trim_start();
-        let Some(value) = r.strip_prefix(':') else {
-            continue;
-        };
-        let value = value.trim();
-        if !value.is_empty() && !value.starts_with('[') {
-            if let Ok(v) = numbers(value) {
-                out.push(v);
-                continue;
-            }
-        }
-        if value.starts_with('[') {
-            if let Some(v) = bracketed(&text[at..]) {
-                out.push(v);
-            }
-            continue;
-        }
-        // The block under the key: `data: [...]` (OpenCV, ROS) or `- [...]` rows (Kalibr).
-        let indent = line.len() - t.len();
-        let mut block = String::new();
-        for next in text[pos..].lines() {
-            let ni = next.len() - next.trim_start().len();
-            if !next.trim().is_empty() && ni <= indent && !next.trim_start().starts_with('-') {
-                break;
-            }
-            block.push_str(next);
-            block.push('\n');
-        }
-        if let Some(d) = block.find("data") {
-            if let Some(v) = bracketed(&block[d..]) {
-                out.push(v);
-            }
-        } else if block.trim_start().starts_with('-') {
-            let rows: String = block
-                .lines()
-                .map(|l| l.trim_start().strip_prefix('-').unwrap_or(l))
-                .collect::<Vec<_>>()
-                .join("\n");
-            if let Ok(v) = numbers(&rows) {
-                out.push(v);
-            }
-        }
-    }
-    out
-}
-
-/// The numbers between the first `[` of `text` and its `]` (nested brackets flattened).
-fn bracketed(text: &str) -> Option<Vec<f64>> {
-    let open = text.find('[')?;
-    let mut depth = 0;
-    for (i, c) in text[open..].char_indices() {
-        match c {
-            '[' => depth += 1,
-            ']' => {
-                depth -= 1;
-                if depth == 0 {
-                    return numbers(&text[open..open + i]).ok();
-                }
-            }
-            _ => {}
-        }
-    }
-    None
 }
 
 /// Matrix `key` with `n` numbers, or an error naming it.

@@ -110,13 +110,17 @@ fn solve(file: &RigFile, width: usize, height: usize, alpha: f64) -> Result<Solv
     if !alpha.is_finite() {
         return Err(format!("alpha is {alpha}"));
     }
-    if width < 2 || height < 2 {
-        return Err(format!("a {width}x{height} image cannot be rectified"));
-    }
+    let sizes = |file_size: Option<(usize, usize)>| {
+        if width < 2 || height < 2 {
+            return Err(format!("a {width}x{height} image cannot be rectified"));
+        }
+        size_matches(file_size, (width, height))
+    };
     let (rig, source, alpha) = match file {
+        // Rectified images pass through at any size.
         RigFile::Rectified(cal) => return Ok((None, "none", None, *cal)),
         RigFile::Raw(raw) => {
-            size_matches(raw.size, (width, height))?;
+            sizes(raw.size)?;
             (
                 stereo_rectify(raw, width, height, alpha)?,
                 "stereoRectify",
@@ -124,7 +128,7 @@ fn solve(file: &RigFile, width: usize, height: usize, alpha: f64) -> Result<Solv
             )
         }
         RigFile::Solved(solved) => {
-            size_matches(solved.size, (width, height))?;
+            sizes(solved.size)?;
             (*solved, "file", None)
         }
     };
