@@ -413,7 +413,7 @@ fn main() -> guided_stereo::Result<()> {
             let mut v = model.net.cost_volume(fl, fr);
             if let Some(hints) = hints {
                 let q = quarter_fields(&pair.left, hints, fs, pad)?;
-                if let Some(wv) = layer.weights(&[q], model.net.levels(), &device) {
+                if let Some(wv) = layer.weights(&[q], model.net.full_band(), &device) {
                     v = v * wv;
                 }
             }

@@ -20,6 +20,7 @@
 //! - [`data`], [`train`]: datasets, synthetic scenes, losses and the trainer;
 //! - `cli` (feature `cli`): the command-line tool, one file per subcommand.
 
+pub mod band;
 pub mod data;
 pub mod device;
 pub mod error;
@@ -36,12 +37,15 @@ pub mod train;
 #[cfg(feature = "cli")]
 pub mod cli;
 
+pub use band::DisparityBand;
 pub use burn;
 pub use device::Backend;
 pub use error::{Error, Result};
 pub use eval::{evaluate, Metrics};
 pub use guidance::{Guidance, GuidanceConfig, GuidanceMode, SparseHints};
-pub use inference::{HintGuidance, Prediction, StereoModel, Tiling, WeightsSource};
+pub use inference::{
+    BandChoice, BandReport, Estimate, HintGuidance, Prediction, StereoModel, Tiling, WeightsSource,
+};
 pub use io::confidence::Confidence;
 pub use io::disparity::Disparity;
 pub use io::image::{read_pair, read_rgb, RgbImage};

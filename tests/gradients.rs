@@ -168,7 +168,11 @@ fn weight_loss(
     r: &Tensor<5>,
 ) -> (Tensor<1>, f64) {
     let w = layer
-        .weights(std::slice::from_ref(q), levels, &r.device())
+        .weights(
+            std::slice::from_ref(q),
+            guided_stereo::DisparityBand::full(4 * levels),
+            &r.device(),
+        )
         .unwrap();
     let loss = (w * r.clone()).sum();
     let v = values(loss.clone())[0] as f64;

@@ -337,8 +337,26 @@ fn demo_runs_on_the_embedded_pair_and_reports_the_official_score() {
     for key in ["epe", "bad1", "bad2", "bad3", "d1", "valid_px", "seconds"] {
         assert!(v.get(key).is_some(), "no {key} in {v}");
     }
-    assert!((v["epe"].as_f64().unwrap() - 1.7993).abs() < 1e-3, "{v}");
+    // The official code's EPE and D1 on this pair, and its disparity pixel by pixel (the
+    // float map the demo writes; this is the parity test of the whole pair: padding top 12 /
+    // right 11, crop back).
+    assert!(
+        (v["epe"].as_f64().unwrap() - 1.7992630509968426).abs() < 1e-3,
+        "{v}"
+    );
+    assert!(
+        (v["d1"].as_f64().unwrap() - 0.08440196461136003).abs() < 1e-3,
+        "{v}"
+    );
     assert_eq!(v["valid_px"], 343274);
+    let full = Disparity::read(&out.join("motorcycle_disparity.pfm")).unwrap();
+    assert_eq!((full.width, full.height), (741, 500));
+    let (max, mean, _) = crate::common::diff(
+        &full.data,
+        &crate::common::read_tensor("full.safetensors", "disp_ac_true").1,
+    );
+    println!("full disparity against the official code: max |d| {max:.3e} px, mean {mean:.3e} px");
+    assert!(max <= 5e-3 && mean <= 1e-4, "max {max}, mean {mean}");
     assert!(out.join("motorcycle_disparity_color.png").is_file());
     let d = Disparity::read(&out.join("motorcycle_disparity.png")).unwrap();
     assert_eq!((d.width, d.height), (741, 500));

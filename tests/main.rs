@@ -5,6 +5,8 @@
 //!   directory jobs;
 //! - `rectify`: rectification against OpenCV's values, calibration formats, the alignment
 //!   check, `rectify` and `infer --rectify`;
+//! - `band`: the disparity search band against every level, its widening, hints with
+//!   outliers, `infer --disp-range` and the band in `--json`;
 //! - `fuzz`: bounded mutation fuzzing of every parser of outside data;
 //! - `wgpu` (feature `wgpu`): burn-wgpu gives the disparities of burn-flex.
 
@@ -14,6 +16,7 @@ mod common;
 #[global_allocator]
 static ALLOC: common::CountingAlloc = common::CountingAlloc;
 
+mod band;
 mod fuzz;
 mod gradients;
 mod guidance;

@@ -5,9 +5,7 @@ use guided_stereo::burn::prelude::*;
 use guided_stereo::inference::image_tensor;
 use guided_stereo::io::image::Padding;
 use guided_stereo::train::loss::supervised_loss;
-use guided_stereo::{
-    evaluate, read_pair, Disparity, PsmNet, PsmNetConfig, StereoModel, WeightsSource,
-};
+use guided_stereo::{read_pair, PsmNet, PsmNetConfig, StereoModel, WeightsSource};
 
 use crate::common::{diff, fixture, fixture_tensor, read_tensor, values};
 
@@ -87,35 +85,9 @@ fn crop_features_cost_and_disparity() {
     );
 }
 
-/// Full Motorcycle pair through the library (padding top 12 / right 11, crop back): the
-/// disparity equals the fixture's and the EPE against GT equals the official 1.7993 px.
-#[test]
-fn full_motorcycle_epe() {
-    let device = Device::flex();
-    let model = StereoModel::kitti2015(&device).unwrap();
-    let (l, r) = read_pair(
-        &crate::common::data("motorcycle/left.png"),
-        &crate::common::data("motorcycle/right.png"),
-    )
-    .unwrap();
-    let disp = model.predict(&l, &r).unwrap();
-    assert_eq!((disp.width, disp.height), (741, 500));
-    let (max, mean, _) = diff(
-        &disp.data,
-        &read_tensor("full.safetensors", "disp_ac_true").1,
-    );
-    println!("full disparity: max |d| {max:.3e} px, mean {mean:.3e} px");
-    assert!(
-        max <= 5e-3 && mean <= 1e-4,
-        "full disparity: max {max}, mean {mean}"
-    );
-    let gt = Disparity::read(&crate::common::data("motorcycle/disp_gt.png")).unwrap();
-    let m = evaluate(&disp, &gt, None).unwrap();
-    println!("full EPE {:.6} (official 1.799263), D1 {:.6}", m.epe, m.d1);
-    assert_eq!(m.valid_px, 343274);
-    assert!((m.epe - 1.7992630509968426).abs() <= 1e-3, "EPE {}", m.epe);
-    assert!((m.d1 - 0.08440196461136003).abs() <= 1e-3, "D1 {}", m.d1);
-}
+// The full Motorcycle pair against the official code (disparity pixel by pixel, EPE 1.7993,
+// D1) is checked through the demo, which runs it anyway: `inputs::demo_runs_on_the_embedded_
+// pair_and_reports_the_official_score`.
 
 /// Training-mode forward on the crop (BatchNorm on batch statistics): the three-head loss to
 /// 1e-4 relative and the gradients of four parameters to 1e-3 of their largest value.

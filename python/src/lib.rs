@@ -15,8 +15,8 @@ use guided_stereo::io::pointcloud::point_cloud as rust_point_cloud;
 use guided_stereo::io::rig::RigFile;
 use guided_stereo::rectify::{check_alignment as rust_check_alignment, Rectifier};
 use guided_stereo::{
-    burn::prelude::Device, Confidence, Disparity, GuidanceConfig, GuidanceMode, HintGuidance,
-    PsmNetConfig, RgbImage, SparseHints, StereoModel as RustModel, WeightsSource,
+    burn::prelude::Device, BandChoice, Confidence, Disparity, GuidanceConfig, GuidanceMode,
+    HintGuidance, PsmNetConfig, RgbImage, SparseHints, StereoModel as RustModel, WeightsSource,
 };
 use numpy::ndarray::{Array1, Array2};
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray2, PyReadonlyArray3};
@@ -110,6 +110,7 @@ impl StereoModel {
     }
 
     /// Runs the network (the GIL released) and returns (disparity, confidence) values.
+    #[allow(clippy::too_many_arguments)]
     fn run(
         &self,
         py: Python<'_>,
@@ -118,8 +119,10 @@ impl StereoModel {
         hints: Option<PyReadonlyArray2<'_, f32>>,
         guidance: Option<&str>,
         confidence: bool,
+        disp_range: &str,
     ) -> PyResult<Output> {
         let (l, r) = (image_from(&left, "left")?, image_from(&right, "right")?);
+        let band: BandChoice = disp_range.parse().map_err(py_err)?;
         let hints = hints.map(|h| {
             let (w, h, mut data) = map_from(&h);
             // NaN = no hint, as the library's readers mark it.
@@ -159,12 +162,12 @@ impl StereoModel {
                     guidance: g,
                 });
             let measure = confidence.then_some(DEFAULT_MEASURE);
-            let (d, c) = model.predict_full(&l, &r, guided, measure)?;
+            let e = model.estimate(&l, &r, guided, measure, band)?;
             Ok(Output {
                 width: w,
                 height: h,
-                disparity: d.data,
-                confidence: c.map(|c| c.data),
+                disparity: e.disparity.data,
+                confidence: e.confidence.map(|c| c.data),
             })
         })
         .map_err(py_err)
@@ -196,8 +199,10 @@ impl StereoModel {
     /// Disparity of the left view, `H x W` float32, from `left` and `right` (`H x W x 3`
     /// uint8 RGB). `hints`: `H x W` float32 disparities, 0 or NaN where there is none.
     /// `guidance`: none, gsm, expand, f or fs (default with hints: what the weights
-    /// recorded, else fs).
-    #[pyo3(signature = (left, right, hints=None, guidance=None))]
+    /// recorded, else fs). `disp_range`: the disparity search band, as the command line's
+    /// `--disp-range`: "auto" (from the hints, every level without them), "full" or
+    /// "MIN:MAX" in px.
+    #[pyo3(signature = (left, right, hints=None, guidance=None, disp_range="auto"))]
     fn predict<'py>(
         &self,
         py: Python<'py>,
@@ -205,14 +210,15 @@ impl StereoModel {
         right: PyReadonlyArray3<'py, u8>,
         hints: Option<PyReadonlyArray2<'py, f32>>,
         guidance: Option<&str>,
+        disp_range: &str,
     ) -> PyResult<Map<'py>> {
-        let o = self.run(py, left, right, hints, guidance, false)?;
+        let o = self.run(py, left, right, hints, guidance, false, disp_range)?;
         Ok(to_2d(py, o.width, o.height, o.disparity))
     }
 
     /// `(disparity, confidence)`, both `H x W` float32, as `predict`; the confidence (0..1)
     /// is the network's probability mass within 4 px of its estimate.
-    #[pyo3(signature = (left, right, hints=None, guidance=None))]
+    #[pyo3(signature = (left, right, hints=None, guidance=None, disp_range="auto"))]
     fn predict_with_confidence<'py>(
         &self,
         py: Python<'py>,
@@ -220,8 +226,9 @@ impl StereoModel {
         right: PyReadonlyArray3<'py, u8>,
         hints: Option<PyReadonlyArray2<'py, f32>>,
         guidance: Option<&str>,
+        disp_range: &str,
     ) -> PyResult<(Map<'py>, Map<'py>)> {
-        let o = self.run(py, left, right, hints, guidance, true)?;
+        let o = self.run(py, left, right, hints, guidance, true, disp_range)?;
         let confidence = o.confidence.expect("asked for");
         Ok((
             to_2d(py, o.width, o.height, o.disparity),

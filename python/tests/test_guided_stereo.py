@@ -78,8 +78,11 @@ def test_disparity_confidence_and_points_equal_the_command_line(tmp_path, pair, 
     np.testing.assert_array_equal(disparity, read_pfm(pfm))
     np.testing.assert_array_equal(confidence, read_pfm(conf))
     assert confidence.min() >= 0 and confidence.max() <= 1
-    # predict gives the same disparity without the confidence.
-    np.testing.assert_array_equal(kitti.predict(left, right), disparity)
+    # predict gives the same disparity without the confidence (on a crop: a third forward
+    # of the whole pair would double this test's time).
+    crop_l, crop_r = left[100:356, 200:456], right[100:356, 200:456]
+    np.testing.assert_array_equal(
+        kitti.predict(crop_l, crop_r), kitti.predict_with_confidence(crop_l, crop_r)[0])
     # The point cloud, from the same disparity and calibration.
     xyz, rgb, c = gs.point_cloud(disparity, left, gs.Calibration.read(calib), confidence)
     points = read_ply(ply)
@@ -110,7 +113,18 @@ def test_guided_prediction_with_hints_equals_the_command_line(tmp_path, pair):
     with_nan = np.where(hints > 0, hints, np.nan).astype(np.float32)
     disparity = guided.predict(left, right, hints=with_nan)
     np.testing.assert_array_equal(disparity, read_pfm(pfm))
-    assert gs.metrics(disparity, gt)["epe"] < 0.6 * gs.metrics(guided.predict(left, right), gt)["epe"]
+    # The same network without hints: EPE 1.5071 on this pair (the demo's test measures it).
+    assert gs.metrics(disparity, gt)["epe"] < 0.6 * 1.5071
+    # The band: the command line's default (`auto`, from the hints) here too; `full` searches
+    # every level, `MIN:MAX` a range, a bad one is refused with the library's message.
+    # (On a crop: two more forwards of the whole pair would double this test's time.)
+    c = (slice(100, 356), slice(200, 456))
+    auto = guided.predict(left[c], right[c], hints=hints[c])
+    full = guided.predict(left[c], right[c], hints=hints[c], disp_range="full")
+    assert 0 < np.abs(full - auto).mean() < 0.2
+    assert abs(gs.metrics(full, gt[c])["epe"] - gs.metrics(auto, gt[c])["epe"]) < 0.05
+    with pytest.raises(gs.GuidedStereoError, match="70:16"):
+        guided.predict(left, right, disp_range="70:16")
 
 
 def test_bad_input_raises_with_the_library_message(pair, kitti, tmp_path):

@@ -45,6 +45,13 @@ pub(crate) struct ModelArgs {
     /// Rows of context above and below each strip (with --tile-rows).
     #[arg(long, default_value_t = 64, requires = "tile_rows")]
     pub(crate) tile_overlap: usize,
+    /// Disparity search band: `auto` (the default: from the hints that pass the consistency
+    /// check, their 1-99 % quantiles widened by max(64 px, a quarter of their span), every
+    /// level without hints), `full` (every level: the official search) or `MIN:MAX` in px.
+    /// Pixels piled up at a band edge widen it and the frame runs again (README "Disparity
+    /// band").
+    #[arg(long, default_value = "auto")]
+    pub(crate) disp_range: crate::BandChoice,
     #[command(flatten)]
     pub(crate) precision: PrecisionArgs,
 }
@@ -118,6 +125,7 @@ impl ModelArgs {
             rows,
             overlap: self.tile_overlap,
         });
+        model.band = self.disp_range;
         Ok(model)
     }
 }

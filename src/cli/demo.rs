@@ -72,6 +72,9 @@ pub(crate) fn demo(a: DemoArgs) -> Result<()> {
     let legend = LegendScale::depth(&cal);
     disp.write_color(&color, Colormap::Turbo, range, Some(legend))?;
     disp.write_kitti_png(&png)?;
+    // The same disparity in float (the 16-bit PNG rounds to 1/256 px).
+    let pfm = a.out_dir.join("motorcycle_disparity.pfm");
+    disp.write_pfm(&pfm)?;
     let ply = a.out_dir.join("motorcycle_points.ply");
     let points = point_cloud(disp, Some(conf), &l, &cal, None)?;
     write_ply(&ply, &points)?;
@@ -82,7 +85,12 @@ pub(crate) fn demo(a: DemoArgs) -> Result<()> {
         );
         println!("{}", metrics_line(&m));
         println!("inference {secs:.2} s (weights loaded in {load_s:.2} s)");
-        println!("wrote {} and {}", color.display(), png.display());
+        println!(
+            "wrote {}, {} and {}",
+            color.display(),
+            png.display(),
+            pfm.display()
+        );
         println!(
             "wrote {} (confidence: the most confident half of the pixels has {:.2}x the EPE of all)",
             conf_png.display(),
@@ -99,6 +107,7 @@ pub(crate) fn demo(a: DemoArgs) -> Result<()> {
     v["load_seconds"] = json!(load_s);
     v["color"] = json!(color);
     v["disparity"] = json!(png);
+    v["disparity_pfm"] = json!(pfm);
     v["point_cloud"] = json!({"path": ply, "points": points.len(), "unit": cal.unit});
     v["confidence"] = json!({"path": conf_png, "half_ratio": sp.half_ratio, "auc": sp.auc,
                              "oracle_auc": sp.oracle_auc});

@@ -485,9 +485,10 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
             }),
         };
         let measure = (want_confidence || temporal.is_some()).then_some(DEFAULT_MEASURE);
-        let (disp, confidence) = model
-            .predict_full(&li, &ri, guided, measure)
+        let estimate = model
+            .estimate(&li, &ri, guided, measure, model.band)
             .with_context(|| format!("pair {} / {}", l.display(), r.display()))?;
+        let (disp, confidence, band) = (estimate.disparity, estimate.confidence, estimate.band);
         let (disp, conf_dropped) = match (a.min_confidence, &confidence) {
             (Some(min), Some(c)) => {
                 let (kept, dropped) = confidence_filter(&disp, c, min)?;
@@ -497,7 +498,12 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
         };
         let (disp, lr_dropped) = match a.lr_check {
             Some(threshold) => {
-                let right = model.predict_right(&li, &ri)?;
+                // The right view searches the left view's band.
+                let same = crate::BandChoice::Range {
+                    min: band.band.start() as f32,
+                    max: (band.band.end() - 1) as f32,
+                };
+                let right = model.predict_right_band(&li, &ri, same)?;
                 let (kept, dropped) = left_right_check(&disp, &right, threshold)?;
                 (kept, Some(dropped as f64 / disp.data.len() as f64))
             }
@@ -538,6 +544,7 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
                        "confidence_invalidated": conf_dropped, "mean_confidence": mean_conf,
                        "tile_overlap": model.tiling.map(|t| t.overlap),
                        "rectification": rectification,
+                       "band": band.to_json(),
                        "temporal_hints": temporal_hints.as_ref().map(|h| h.count()),
                        "peak_rss_mib": crate::inference::memory::peak_rss_mib()})
             );

@@ -18,6 +18,7 @@ use burn::prelude::*;
 
 use super::config::{GuidanceConfig, GuidanceMode};
 use super::fields::QuarterFields;
+use crate::band::DisparityBand;
 use crate::error::{Error, Result};
 
 impl GuidanceConfig {
@@ -130,13 +131,15 @@ impl GuidanceLayer {
             .with_learnable(false)
     }
 
-    /// The weight volume `[B, 1, levels, H4, W4]` for a batch of 1/4 fields;
-    /// `max_disp` = `4 * levels` full-resolution levels. `None` when no cell is guided
-    /// (or the mode is `none`): the volume is then left untouched.
+    /// The weight volume `[B, 1, band.levels, H4, W4]` for a batch of 1/4 fields over the
+    /// quarter levels of `band` (the whole volume: [`crate::net::PsmNet::full_band`]); the
+    /// level mapping is the full volume's (`max_disp = 4 * band.total`), so a band's weights
+    /// are the full volume's weights at its levels. `None` when no cell is guided (or the mode
+    /// is `none`): the volume is then left untouched.
     pub fn weights(
         &self,
         fields: &[QuarterFields],
-        levels: usize,
+        band: DisparityBand,
         device: &Device,
     ) -> Option<Tensor<5>> {
         let mode = self.mode();
@@ -149,18 +152,20 @@ impl GuidanceLayer {
             let data: Vec<f32> = fields.iter().flat_map(get).collect();
             Tensor::<5>::from_data(TensorData::new(data, [b, 1, 1, h4, w4]), device)
         };
-        let max_disp = 4 * levels;
+        let (total, levels) = (band.total, band.levels);
+        let max_disp = 4 * total;
         // Full-resolution disparity -> quarter level (SPEC §2.1 "Level mapping").
-        let s = if self.exact_levels && levels > 1 {
-            (levels - 1) as f32 / (max_disp - 1) as f32
+        let s = if self.exact_levels && total > 1 {
+            (total - 1) as f32 / (max_disp - 1) as f32
         } else {
             0.25
         };
         let d_hint = stack(&|f| f.disp.iter().map(|d| d * s).collect());
         let region = stack(&|f| f.region.iter().map(|&r| r as u8 as f32).collect());
-        let level = Tensor::<1, Int>::arange(0..levels as i64, device)
-            .float()
-            .reshape([1, 1, levels, 1, 1]);
+        let level =
+            Tensor::<1, Int>::arange(band.first as i64..(band.first + levels) as i64, device)
+                .float()
+                .reshape([1, 1, levels, 1, 1]);
         let sq = (level - d_hint).powf_scalar(2.0); // [B, 1, L, H4, W4]
         let gauss = |width: &Param<Tensor<1>>| {
             let wq = scalar5(width).mul_scalar(s);
@@ -209,7 +214,8 @@ impl GuidanceLayer {
                 ));
             }
         }
-        Ok(match self.weights(fields, levels, &volume.device()) {
+        let band = DisparityBand::full(4 * levels);
+        Ok(match self.weights(fields, band, &volume.device()) {
             Some(w) => volume * w,
             None => volume,
         })

@@ -212,19 +212,25 @@ impl HintPrior {
             .count()
     }
 
-    /// The levels `lo..hi` (clamped to `0..levels`) where pixel `i`'s term is not negligible,
-    /// with `μ` and `ln A`; `None` where the pixel has no prior (its logits are then left
-    /// as they are, temperature included).
+    /// The levels `lo..hi` (clamped to `levels`, the full-resolution levels of the volume or
+    /// of a disparity band) where pixel `i`'s term is not negligible, with `μ` and `ln A`;
+    /// `None` where the pixel has no prior (its logits are then left as they are,
+    /// temperature included).
     #[inline]
-    pub(crate) fn span(&self, i: usize, levels: usize) -> Option<(usize, usize, f32, f32)> {
+    pub(crate) fn span(
+        &self,
+        i: usize,
+        levels: std::ops::Range<usize>,
+    ) -> Option<(usize, usize, f32, f32)> {
         if !self.has_prior(i) {
             return None;
         }
         let (mu, lg) = (self.mu[i], self.log_gain[i]);
         // softplus(ln A - z²/2) < 1e-8 beyond z = sqrt(2 (ln A - NEGLIGIBLE_LN)).
         let r = (2.0 * (lg - NEGLIGIBLE_LN)).sqrt() * self.sigma;
-        let lo = (mu - r).floor().clamp(0.0, levels as f32) as usize;
-        let hi = ((mu + r).ceil() + 1.0).clamp(0.0, levels as f32) as usize;
+        let (first, end) = (levels.start as f32, levels.end as f32);
+        let lo = (mu - r).floor().clamp(first, end) as usize;
+        let hi = ((mu + r).ceil() + 1.0).clamp(first, end) as usize;
         Some((lo, hi, mu, lg))
     }
 
@@ -235,20 +241,21 @@ impl HintPrior {
         softplus(log_gain - (z * z) / (2.0 * self.sigma * self.sigma))
     }
 
-    /// The dense term `[B, levels, H, W]` and the per-pixel factor on the cost `[B, 1, H,
-    /// W]` (`1 / T` with a prior, 1 without), for the differentiable composition on backends
-    /// without the fused regression.
-    pub fn dense(&self, levels: usize) -> (Vec<f32>, Vec<f32>) {
+    /// The dense term `[B, levels.len(), H, W]` over full-resolution levels `levels` and the
+    /// per-pixel factor on the cost `[B, 1, H, W]` (`1 / T` with a prior, 1 without), for the
+    /// differentiable composition on backends without the fused regression.
+    pub fn dense(&self, range: std::ops::Range<usize>) -> (Vec<f32>, Vec<f32>) {
+        let (first, levels) = (range.start, range.len());
         let plane = self.height * self.width;
         let mut out = vec![0f32; self.batch * levels * plane];
         let mut scale = vec![1f32; self.batch * plane];
         for b in 0..self.batch {
             for p in 0..plane {
                 let i = b * plane + p;
-                if let Some((lo, hi, mu, lg)) = self.span(i, levels) {
+                if let Some((lo, hi, mu, lg)) = self.span(i, range.clone()) {
                     scale[i] = 1.0 / self.temp;
                     for l in lo..hi {
-                        out[(b * levels + l) * plane + p] = self.term(l, mu, lg);
+                        out[(b * levels + l - first) * plane + p] = self.term(l, mu, lg);
                     }
                 }
             }
@@ -324,7 +331,7 @@ mod tests {
     #[test]
     fn span_covers_every_non_negligible_level_and_the_term_is_finite() {
         let prior = HintPrior::from_layers(&[fields()], None, &params(200.0)).unwrap();
-        let (lo, hi, mu, lg) = prior.span(1, 192).unwrap();
+        let (lo, hi, mu, lg) = prior.span(1, 0..192).unwrap();
         assert_eq!(mu, 10.0);
         for l in 0..192 {
             let t = prior.term(l, mu, lg);
@@ -337,9 +344,9 @@ mod tests {
         assert!((prior.term(10, mu, lg) - 200.0).abs() < 1e-3);
         assert!((softplus(0.0) - 2f32.ln()).abs() < 1e-6);
         // Clamped to the levels there are.
-        let (_, hi, _, _) = prior.span(6, 22).unwrap();
+        let (_, hi, _, _) = prior.span(6, 0..22).unwrap();
         assert_eq!(hi, 22);
-        assert!(prior.span(0, 192).is_none());
+        assert!(prior.span(0, 0..192).is_none());
     }
 
     #[test]

@@ -19,9 +19,19 @@ impl StereoModel {
     /// The disparity of the right view (`x_L = x_R + d_R`), unguided: hints belong to the
     /// left view.
     pub fn predict_right(&self, left: &RgbImage, right: &RgbImage) -> Result<Disparity> {
-        Ok(self
-            .predict(&right.mirrored(), &left.mirrored())?
-            .mirrored())
+        self.predict_right_band(left, right, crate::BandChoice::Full)
+    }
+
+    /// [`StereoModel::predict_right`] over a disparity band (the left view's, so that both
+    /// views search the same levels; see [`crate::inference::band`]).
+    pub fn predict_right_band(
+        &self,
+        left: &RgbImage,
+        right: &RgbImage,
+        band: crate::BandChoice,
+    ) -> Result<Disparity> {
+        let e = self.estimate(&right.mirrored(), &left.mirrored(), None, None, band)?;
+        Ok(e.disparity.mirrored())
     }
 }
 

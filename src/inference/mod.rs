@@ -5,11 +5,14 @@
 //!   multiple of 16, crop back). Unlike the official script, an image that needs only top
 //!   padding is cropped correctly (its `[top:, :-right]` slice is empty when right = 0);
 //! - [`tiling`]: strips of rows for images whose cost volume does not fit;
+//! - [`band`]: the disparity search band of a prediction (from the hints, a range, or every
+//!   level) and the check that it did not cut the scene off;
 //! - [`memory`]: how much memory a forward needs, and the plan that makes it fit;
 //! - [`lr_check`]: the right view's disparity and the left-right consistency check;
 //! - [`confidence`]: the network's confidence in its estimate, and the filter on it;
 //! - [`StereoModel`]: weights, guidance resolution and the predict functions.
 
+pub mod band;
 pub mod confidence;
 pub mod lr_check;
 pub mod memory;
@@ -22,12 +25,14 @@ use std::sync::Arc;
 
 use burn::prelude::*;
 
+pub use band::{BandChoice, BandReport};
 pub use confidence::Prediction;
 pub use lr_check::left_right_check;
 pub use preprocess::{crop_prediction, crop_values, image_tensor, raw_tensor};
 pub use temporal::TemporalPrior;
 pub use tiling::{Strip, Tiling};
 
+use crate::band::DisparityBand;
 use crate::error::{Error, Result};
 use crate::guidance::{hint_prior, quarter_fields, Guidance, GuidanceConfig, SparseHints};
 use crate::io::confidence::Confidence;
@@ -65,6 +70,9 @@ pub struct StereoModel {
     pub trained_guidance: Option<GuidanceConfig>,
     /// Inference in strips of rows (less memory, see [`Tiling`]); `None`: the whole image.
     pub tiling: Option<Tiling>,
+    /// The disparity levels every prediction searches ([`band`]): every level by default
+    /// (the official search); [`BandChoice::Auto`] draws a band from the hints.
+    pub band: BandChoice,
 }
 
 /// Whether a path looks like a PyTorch checkpoint rather than safetensors.
@@ -118,6 +126,7 @@ impl StereoModel {
             device: device.clone(),
             trained_guidance,
             tiling: None,
+            band: BandChoice::Full,
         })
     }
 
@@ -218,11 +227,13 @@ impl StereoModel {
         volume_hook: impl FnOnce(Tensor<5>) -> Tensor<5>,
     ) -> Result<Disparity> {
         let pad = self.check_pair(left, right)?;
-        Ok(self.run(left, right, pad, volume_hook, None, None)?.0)
+        let band = self.net.full_band();
+        Ok(self.run(left, right, pad, volume_hook, None, None, band)?.0)
     }
 
-    /// The forward on a checked pair: padding, the network with the volume hook and the hint
-    /// prior, crop back; with the confidence by `measure` when it is given.
+    /// The forward on a checked pair over `band`: padding, the network with the volume hook
+    /// and the hint prior, crop back; with the confidence by `measure` when it is given.
+    #[allow(clippy::too_many_arguments)]
     fn run(
         &self,
         left: &RgbImage,
@@ -231,6 +242,7 @@ impl StereoModel {
         volume_hook: impl FnOnce(Tensor<5>) -> Tensor<5>,
         prior: Option<Arc<crate::guidance::HintPrior>>,
         measure: Option<ConfidenceMeasure>,
+        band: DisparityBand,
     ) -> Result<(Disparity, Option<Confidence>)> {
         let l = image_tensor(left, pad, &self.device);
         let r = image_tensor(right, pad, &self.device);
@@ -238,7 +250,7 @@ impl StereoModel {
         let Some(measure) = measure else {
             let disp = self
                 .net
-                .forward_guided(l, r, false, volume_hook, prior)
+                .forward_band(l, r, false, volume_hook, prior, band)
                 .pop()
                 .expect("one head");
             return Ok((crop_prediction(disp, pad, h, w)?, None));
@@ -246,7 +258,7 @@ impl StereoModel {
         let wp = w + pad.right;
         let (disp, conf) = self
             .net
-            .forward_confidence(l, r, volume_hook, prior, measure)?;
+            .forward_confidence(l, r, volume_hook, prior, measure, band)?;
         Ok((
             Disparity::new(w, h, crop_values(&disp, wp, pad, h, w))?,
             Some(Confidence::new(w, h, crop_values(&conf, wp, pad, h, w))?),
@@ -303,6 +315,22 @@ impl StereoModel {
         guided: Option<HintGuidance<'_>>,
         measure: Option<ConfidenceMeasure>,
     ) -> Result<(Disparity, Option<Confidence>)> {
+        let e = self.estimate(left, right, guided, measure, self.band)?;
+        Ok((e.disparity, e.confidence))
+    }
+
+    /// [`StereoModel::predict_full`] over the disparity band `choice` picks ([`band`]): the
+    /// band from the hints that pass the consistency check (`Auto`), a known range, or every
+    /// level; a band that cuts off pixels (its edge check) is widened and the frame run
+    /// again. Returns the prediction and which band it used, and why.
+    pub fn estimate(
+        &self,
+        left: &RgbImage,
+        right: &RgbImage,
+        guided: Option<HintGuidance<'_>>,
+        measure: Option<ConfidenceMeasure>,
+        choice: BandChoice,
+    ) -> Result<Estimate> {
         if let Some(m) = measure {
             confidence::check_measure(m)?;
         }
@@ -324,25 +352,50 @@ impl StereoModel {
             hints: h.as_ref(),
             guidance: g,
         });
-        match self.tiling {
-            Some(t) => self.tiled(left, right, guided, t, measure),
-            None => self.whole(left, right, guided, measure),
+        let max_disp = self.net.max_disp;
+        let mut report = band::initial_band(choice, guided.map(|g| g.hints), max_disp)?;
+        loop {
+            let band = report.band;
+            let (disparity, confidence) = match self.tiling {
+                Some(t) => self.tiled(left, right, guided, t, measure, band)?,
+                None => self.whole(left, right, guided, measure, band)?,
+            };
+            report.edge_fraction = band::edge_fraction(&disparity, band);
+            match band::widen(band, report.edge_fraction) {
+                Some(wider) if !band.is_full() => {
+                    report.widenings += 1;
+                    report.band = if report.widenings > band::MAX_WIDENINGS {
+                        DisparityBand::full(max_disp)
+                    } else {
+                        wider
+                    };
+                }
+                _ => {
+                    return Ok(Estimate {
+                        disparity,
+                        confidence,
+                        band: report,
+                    })
+                }
+            }
         }
     }
 
-    /// The whole image, guided or not, with the confidence when `measure` is given.
+    /// The whole image over `band`, guided or not, with the confidence when `measure` is
+    /// given.
     fn whole(
         &self,
         left: &RgbImage,
         right: &RgbImage,
         guided: Option<HintGuidance<'_>>,
         measure: Option<ConfidenceMeasure>,
+        band: DisparityBand,
     ) -> Result<(Disparity, Option<Confidence>)> {
         match guided {
-            Some(g) => self.predict_guided_whole(left, right, g.hints, g.guidance, measure),
+            Some(g) => self.predict_guided_whole(left, right, g.hints, g.guidance, measure, band),
             None => {
                 let pad = self.check_pair(left, right)?;
-                self.run(left, right, pad, |v| v, None, measure)
+                self.run(left, right, pad, |v| v, None, measure, band)
             }
         }
     }
@@ -355,19 +408,18 @@ impl StereoModel {
         hints: &SparseHints,
         guidance: &Guidance,
         measure: Option<ConfidenceMeasure>,
+        band: DisparityBand,
     ) -> Result<(Disparity, Option<Confidence>)> {
         let pad = self.check_pair(left, right)?;
         hints.validate(self.net.max_disp)?;
         let q = quarter_fields(left, hints, &guidance.config, pad)?;
-        let weights = guidance
-            .layer
-            .weights(&[q], self.net.levels(), &self.device);
+        let weights = guidance.layer.weights(&[q], band, &self.device);
         let prior = hint_prior(left, hints, &guidance.config, pad)?.map(Arc::new);
         let hook = |v: Tensor<5>| match weights {
             Some(w) => v * w,
             None => v,
         };
-        self.run(left, right, pad, hook, prior, measure)
+        self.run(left, right, pad, hook, prior, measure, band)
     }
 
     /// The prediction (guided when `guidance` is given) in horizontal strips of `tiling.rows`
@@ -381,7 +433,9 @@ impl StereoModel {
         guidance: Option<HintGuidance<'_>>,
         tiling: Tiling,
     ) -> Result<Disparity> {
-        Ok(self.tiled(left, right, guidance, tiling, None)?.0)
+        Ok(self
+            .tiled(left, right, guidance, tiling, None, self.net.full_band())?
+            .0)
     }
 
     /// [`StereoModel::predict_tiled`], with the confidence when `measure` is given.
@@ -392,6 +446,7 @@ impl StereoModel {
         guidance: Option<HintGuidance<'_>>,
         tiling: Tiling,
         measure: Option<ConfidenceMeasure>,
+        band: DisparityBand,
     ) -> Result<(Disparity, Option<Confidence>)> {
         self.check_pair(left, right)?;
         if let Some(g) = &guidance {
@@ -419,7 +474,7 @@ impl StereoModel {
                         hints,
                         guidance: g.guidance,
                     });
-            let (disp, c) = self.whole(&l, &r, strip_guidance, measure)?;
+            let (disp, c) = self.whole(&l, &r, strip_guidance, measure, band)?;
             let skip = strip.output.start - strip.input.start;
             let keep = (strip.output.end - strip.output.start) * w;
             let rows_out = strip.output.start * w..strip.output.end * w;
@@ -433,6 +488,17 @@ impl StereoModel {
             conf.map(|c| Confidence::new(w, h, c)).transpose()?,
         ))
     }
+}
+
+/// A prediction with the band it searched ([`StereoModel::estimate`]).
+#[derive(Debug, Clone)]
+pub struct Estimate {
+    /// Disparity of the left view.
+    pub disparity: Disparity,
+    /// The network's confidence, when a measure was asked for.
+    pub confidence: Option<Confidence>,
+    /// Which disparity band the prediction searched, and why.
+    pub band: BandReport,
 }
 
 /// Hints and how they guide the cost volume, for [`StereoModel::predict_tiled`].

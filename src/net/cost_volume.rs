@@ -9,11 +9,22 @@ use burn::prelude::*;
 /// Builds the concatenation volume from left/right features `[B, C, H, W]` with `levels`
 /// disparity levels (`max_disp / 4`). Differentiable in both feature maps.
 pub fn concat_volume(left: Tensor<4>, right: Tensor<4>, levels: usize) -> Tensor<5> {
+    concat_volume_from(left, right, 0, levels)
+}
+
+/// The concatenation volume of quarter levels `first..first + levels` only (a disparity band,
+/// [`crate::net::band`]): slice `j` is level `first + j` of [`concat_volume`]'s.
+pub fn concat_volume_from(
+    left: Tensor<4>,
+    right: Tensor<4>,
+    first: usize,
+    levels: usize,
+) -> Tensor<5> {
     let [b, c, h, w] = left.dims();
     let device = left.device();
     let pair = Tensor::cat(vec![left.clone(), right.clone()], 1); // [B, 2C, H, W]
     let mut slices = Vec::with_capacity(levels);
-    for i in 0..levels {
+    for i in first..first + levels {
         let level = if i == 0 {
             pair.clone()
         } else if i >= w {

@@ -7,12 +7,13 @@ use std::sync::Arc;
 use burn::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::band::DisparityBand;
 use crate::error::{Error, Result};
 use crate::guidance::prior::HintPrior;
-use crate::net::cost_volume::concat_volume;
+use crate::net::cost_volume::concat_volume_from;
 use crate::net::feature::FeatureExtraction;
 use crate::net::hourglass::{Aggregation, BasicAggregation, Costs, StackedHourglass};
-use crate::net::regression::{regress_with_prior, ConfidenceMeasure};
+use crate::net::regression::{regress_band, ConfidenceMeasure};
 
 /// Which PSMNet aggregation network to build.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -131,6 +132,11 @@ impl PsmNet {
         self.max_disp / 4
     }
 
+    /// Every disparity level of this network (the official search).
+    pub fn full_band(&self) -> DisparityBand {
+        DisparityBand::full(self.max_disp)
+    }
+
     /// Checks that an input of `h x w` pixels can go through the network: both multiples of
     /// 16 (two stride-2 steps below 1/4 and back) and the 1/4 map at least as large as the
     /// biggest SPP pool. [`crate::StereoModel`] pads images to satisfy the first rule.
@@ -166,7 +172,17 @@ impl PsmNet {
 
     /// Stage 2: the concatenation volume `[B, 64, D/4, H/4, W/4]`.
     pub fn cost_volume(&self, left_feat: Tensor<4>, right_feat: Tensor<4>) -> Tensor<5> {
-        concat_volume(left_feat, right_feat, self.levels())
+        self.cost_volume_band(left_feat, right_feat, self.full_band())
+    }
+
+    /// Stage 2 over a disparity band: `[B, 64, band.levels, H/4, W/4]`.
+    pub fn cost_volume_band(
+        &self,
+        left_feat: Tensor<4>,
+        right_feat: Tensor<4>,
+        band: DisparityBand,
+    ) -> Tensor<5> {
+        concat_volume_from(left_feat, right_feat, band.first, band.levels)
     }
 
     /// Stage 3: aggregation, costs before upsampling (three heads only when `all_heads` and
@@ -189,11 +205,20 @@ impl PsmNet {
         w: usize,
         prior: Option<Arc<HintPrior>>,
     ) -> Vec<Tensor<3>> {
+        self.regress_band(costs, [h, w], self.full_band(), prior)
+    }
+
+    /// [`PsmNet::regress_guided`] of costs over a disparity band (absolute disparities out).
+    pub fn regress_band(
+        &self,
+        costs: Costs,
+        [h, w]: [usize; 2],
+        band: DisparityBand,
+        prior: Option<Arc<HintPrior>>,
+    ) -> Vec<Tensor<3>> {
         costs
             .into_iter()
-            .map(|c| {
-                regress_with_prior(c, [self.max_disp, h, w], self.align_corners, prior.clone())
-            })
+            .map(|c| regress_band(c, [h, w], band, self.align_corners, prior.clone()))
             .collect()
     }
 
@@ -219,10 +244,25 @@ impl PsmNet {
         volume_hook: impl FnOnce(Tensor<5>) -> Tensor<5>,
         prior: Option<Arc<HintPrior>>,
     ) -> Vec<Tensor<3>> {
+        let band = self.full_band();
+        self.forward_band(left, right, all_heads, volume_hook, prior, band)
+    }
+
+    /// [`PsmNet::forward_guided`] searching only the levels of `band` ([`crate::net::band`]):
+    /// the volume hook gets the band's volume, the prior acts on the band's levels.
+    pub fn forward_band(
+        &self,
+        left: Tensor<4>,
+        right: Tensor<4>,
+        all_heads: bool,
+        volume_hook: impl FnOnce(Tensor<5>) -> Tensor<5>,
+        prior: Option<Arc<HintPrior>>,
+        band: DisparityBand,
+    ) -> Vec<Tensor<3>> {
         let [_, _, h, w] = left.dims();
         let (fl, fr) = self.features(left, right);
-        let volume = volume_hook(self.cost_volume(fl, fr));
-        self.regress_guided(self.aggregate(volume, all_heads), h, w, prior)
+        let volume = volume_hook(self.cost_volume_band(fl, fr, band));
+        self.regress_band(self.aggregate(volume, all_heads), [h, w], band, prior)
     }
 
     /// [`PsmNet::forward_guided`] (final head only) that also returns the confidence of each
@@ -237,10 +277,11 @@ impl PsmNet {
         volume_hook: impl FnOnce(Tensor<5>) -> Tensor<5>,
         prior: Option<Arc<HintPrior>>,
         measure: ConfidenceMeasure,
+        band: DisparityBand,
     ) -> Result<(Vec<f32>, Vec<f32>)> {
         let [_, _, h, w] = left.dims();
         let (fl, fr) = self.features(left, right);
-        let volume = volume_hook(self.cost_volume(fl, fr));
+        let volume = volume_hook(self.cost_volume_band(fl, fr, band));
         let cost = self.aggregate(volume, false).pop().expect("the final head");
         let dims = cost.dims();
         let values = cost
@@ -248,10 +289,11 @@ impl PsmNet {
             .convert::<f32>()
             .try_into_vec::<f32>()
             .map_err(|e| Error::invalid("cost volume", format!("{e:?}")))?;
-        Ok(super::regression::regress_confidence(
+        Ok(super::regression::regress_confidence_band(
             &values,
             dims,
-            [self.max_disp, h, w],
+            [h, w],
+            band,
             self.align_corners,
             prior.as_deref(),
             measure,

@@ -27,6 +27,7 @@ use burn::prelude::*;
 use burn::tensor::activation::softmax;
 use burn::tensor::DType;
 
+use crate::band::DisparityBand;
 use crate::guidance::prior::HintPrior;
 
 /// Source coordinate of output index `dst` for 1-D linear resizing `n_in -> n_out`,
@@ -46,7 +47,11 @@ fn source_coord(dst: usize, n_in: usize, n_out: usize, align_corners: bool) -> f
 
 /// The two source indices and the weight of the second, `(i0, i1, lambda)`, of each output
 /// index of 1-D linear resizing `n_in -> n_out`.
-fn linear_taps(n_in: usize, n_out: usize, align_corners: bool) -> Vec<(usize, usize, f32)> {
+pub(crate) fn linear_taps(
+    n_in: usize,
+    n_out: usize,
+    align_corners: bool,
+) -> Vec<(usize, usize, f32)> {
     (0..n_out)
         .map(|d| {
             let src = source_coord(d, n_in, n_out, align_corners);
@@ -102,11 +107,29 @@ pub fn resize_bilinear(x: Tensor<4>, size: [usize; 2], align_corners: bool) -> T
 
 /// Trilinear upsampling of a cost `[B, 1, D4, H4, W4]` to `[B, D, H, W]`.
 pub fn upsample_cost(cost: Tensor<5>, size: [usize; 3], align_corners: bool) -> Tensor<4> {
-    let [b, _, d4, h4, w4] = cost.dims();
     let [d, h, w] = size;
+    upsample_cost_band(cost, [h, w], DisparityBand::full(d), align_corners)
+}
+
+/// [`upsample_cost`] of a band's cost `[B, 1, band.levels, H4, W4]` to its full-resolution
+/// levels `[B, band.out_levels(), H, W]` (the full volume's interpolation, see
+/// [`crate::net::band`]).
+pub fn upsample_cost_band(
+    cost: Tensor<5>,
+    [h, w]: [usize; 2],
+    band: DisparityBand,
+    align_corners: bool,
+) -> Tensor<4> {
+    let [b, _, d4, h4, w4] = cost.dims();
+    let d = band.out_levels();
     let device = cost.device();
     // Linear along D first (on the small grid): [D, D4] x [B, D4, H4*W4] -> [B, D, H4*W4].
-    let m = resize_matrix(d4, d, align_corners, &device)
+    let mut md = vec![0f32; d * d4];
+    for (i, (i0, i1, lambda)) in band.level_taps(align_corners).into_iter().enumerate() {
+        md[i * d4 + i0] += 1.0 - lambda;
+        md[i * d4 + i1] += lambda;
+    }
+    let m = Tensor::<2>::from_data(TensorData::new(md, [d, d4]), &device)
         .unsqueeze::<3>()
         .expand([b, d, d4]);
     let x = cost.reshape([b, d4, h4 * w4]);
@@ -118,10 +141,15 @@ pub fn upsample_cost(cost: Tensor<5>, size: [usize; 3], align_corners: bool) -> 
 /// Soft-argmin over the level axis: `softmax(cost, dim 1)` then `Σ_d d · p(d)`.
 /// `[B, D, H, W]` -> disparity `[B, H, W]`.
 pub fn disparity_regression(cost: Tensor<4>) -> Tensor<3> {
+    disparity_regression_from(cost, 0)
+}
+
+/// [`disparity_regression`] over levels `first..first + D` (a band's full-resolution levels).
+pub fn disparity_regression_from(cost: Tensor<4>, first: usize) -> Tensor<3> {
     let [_, d, _, _] = cost.dims();
     let device = cost.device();
     let prob = softmax(cost, 1);
-    let levels = Tensor::<1, Int>::arange(0..d as i64, &device)
+    let levels = Tensor::<1, Int>::arange(first as i64..(first + d) as i64, &device)
         .float()
         .reshape([1, d, 1, 1]);
     (prob * levels).sum_dim(1).squeeze_dim::<3>(1)
@@ -152,6 +180,26 @@ pub fn regress_with_prior(
     align_corners: bool,
     prior: Option<Arc<HintPrior>>,
 ) -> Tensor<3> {
+    let [d, h, w] = size;
+    regress_band(cost, [h, w], DisparityBand::full(d), align_corners, prior)
+}
+
+/// [`regress_with_prior`] of a band's cost `[B, 1, band.levels, H4, W4]`: the softmax over
+/// the band's full-resolution levels only, the soft-argmin in absolute disparities, the prior
+/// on the levels it covers.
+pub fn regress_band(
+    cost: Tensor<5>,
+    [h, w]: [usize; 2],
+    band: DisparityBand,
+    align_corners: bool,
+    prior: Option<Arc<HintPrior>>,
+) -> Tensor<3> {
+    let size = [band.out_levels(), h, w];
+    assert_eq!(
+        cost.dims()[2],
+        band.levels,
+        "the cost has the band's levels"
+    );
     if let Some(p) = &prior {
         let [b, ..] = cost.dims();
         assert_eq!(
@@ -168,23 +216,25 @@ pub fn regress_with_prior(
                 size,
                 align_corners,
                 prior,
+                band,
             },
         ));
     }
-    let up = upsample_cost(cost, size, align_corners);
+    let up = upsample_cost_band(cost, [h, w], band, align_corners);
     let up = match prior {
-        Some(p) => with_prior(up, &p),
+        Some(p) => with_prior(up, &p, band.start()),
         None => up,
     };
-    disparity_regression(up)
+    disparity_regression_from(up, band.start())
 }
 
-/// The upsampled cost `[B, D, H, W]` with the hint prior applied: `cost / T + term` at
-/// pixels with a prior (the differentiable composition of what the fused kernel does).
-pub fn with_prior(up: Tensor<4>, prior: &HintPrior) -> Tensor<4> {
+/// The upsampled cost `[B, D, H, W]` of levels `first..first + D` with the hint prior
+/// applied: `cost / T + term` at pixels with a prior (the differentiable composition of what
+/// the fused kernel does).
+pub fn with_prior(up: Tensor<4>, prior: &HintPrior, first: usize) -> Tensor<4> {
     let [b, d, h, w] = up.dims();
     let device = up.device();
-    let (term, scale) = prior.dense(d);
+    let (term, scale) = prior.dense(first..first + d);
     let term = Tensor::<4>::from_data(TensorData::new(term, [b, d, h, w]), &device);
     let scale = Tensor::<4>::from_data(TensorData::new(scale, [b, 1, h, w]), &device);
     up * scale + term
@@ -200,6 +250,8 @@ pub struct RegressShape {
     pub align_corners: bool,
     /// Logit term added before the softmax (shared, not copied, by forward and backward).
     pub prior: Option<Arc<HintPrior>>,
+    /// The levels the cost holds (`size[0]` = its full-resolution levels).
+    pub band: DisparityBand,
 }
 
 /// Backend operations behind the fused [`regress`]: burn-flex runs the kernels of this
@@ -227,13 +279,16 @@ impl RegressionOps for Flex {
     fn gs_regress(cost: FlexTensor, shape: RegressShape) -> FlexTensor {
         let (values, dims) = (flex_values(&cost), cost.shape().dims::<5>());
         let [_, h, w] = shape.size;
-        let out = regress_fused(
+        let out = regress_rows(
             &values,
             dims,
-            shape.size,
+            [h, w],
+            shape.band,
             shape.align_corners,
             shape.prior.as_deref(),
-        );
+            None,
+        )
+        .0;
         FlexTensor::from_data(TensorData::new(out, [dims[0], h, w]))
     }
 
@@ -244,11 +299,13 @@ impl RegressionOps for Flex {
     ) -> FlexTensor {
         let (values, dims) = (flex_values(&cost), cost.shape().dims::<5>());
         let grad = flex_values(&output_grad);
+        let [_, h, w] = shape.size;
         let out = regress_fused_backward(
             &values,
             dims,
             &grad,
-            shape.size,
+            [h, w],
+            shape.band,
             shape.align_corners,
             shape.prior.as_deref(),
         );
@@ -316,8 +373,9 @@ impl<B: Backend + RegressionOps, C: CheckpointStrategy> RegressionOps for Autodi
 /// and `s` is the derivative of a level's logit by its cost (`1 / T` under a prior, else 1). `vol` is one batch item
 /// `[D4, H4, W4]`, `[w4, plane]` its row length and plane size, `(i0, i1, lambda)` the taps of
 /// the pixel's row and column and `dt` those along D; `prior` the pixel's hint prior (its
-/// logit term is added to the levels where it is not negligible). Shared by the forward and
-/// the backward.
+/// logit term is added to the levels where it is not negligible); `first` the full-resolution
+/// level of `fine[0]` (a band's start, 0 for the full volume). Shared by the forward and the
+/// backward.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn softmax_levels(
@@ -325,7 +383,7 @@ fn softmax_levels(
     [w4, plane]: [usize; 2],
     (y0, y1, ly): (usize, usize, f32),
     (x0, x1, lx): (usize, usize, f32),
-    dt: &[(usize, usize, f32)],
+    (dt, first): (&[(usize, usize, f32)], usize),
     prior: Option<(&HintPrior, usize)>,
     coarse: &mut [f32],
     fine: &mut [f32],
@@ -345,11 +403,11 @@ fn softmax_levels(
     // with a prior pay for the second pass.
     let mut slope = 1.0;
     if let Some((lo, hi, mu, lg, p)) = prior.and_then(|(p, i)| {
-        p.span(i, fine.len())
+        p.span(i, first..first + fine.len())
             .map(|(lo, hi, mu, lg)| (lo, hi, mu, lg, p))
     }) {
         slope = 1.0 / p.temp;
-        for (level, f) in fine.iter_mut().enumerate() {
+        for (level, f) in (first..).zip(fine.iter_mut()) {
             *f *= slope;
             if (lo..hi).contains(&level) {
                 *f += p.term(level, mu, lg);
@@ -358,7 +416,7 @@ fn softmax_levels(
         max = fine.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     }
     let (mut num, mut den) = (0f32, 0f32);
-    for (level, f) in fine.iter_mut().enumerate() {
+    for (level, f) in (first..).zip(fine.iter_mut()) {
         *f = (*f - max).exp();
         num += level as f32 * *f;
         den += *f;
@@ -377,7 +435,9 @@ pub fn regress_fused(
     align_corners: bool,
     prior: Option<&HintPrior>,
 ) -> Vec<f32> {
-    regress_rows(cost, dims, size, align_corners, prior, None).0
+    let [d, h, w] = size;
+    let band = DisparityBand::full(d);
+    regress_rows(cost, dims, [h, w], band, align_corners, prior, None).0
 }
 
 /// How a pixel's confidence is read off its softmax distribution `p` over the levels, whose
@@ -408,7 +468,30 @@ pub fn regress_confidence(
     prior: Option<&HintPrior>,
     measure: ConfidenceMeasure,
 ) -> (Vec<f32>, Vec<f32>) {
-    let (disp, conf) = regress_rows(cost, dims, size, align_corners, prior, Some(measure));
+    let [d, h, w] = size;
+    regress_confidence_band(
+        cost,
+        dims,
+        [h, w],
+        DisparityBand::full(d),
+        align_corners,
+        prior,
+        measure,
+    )
+}
+
+/// [`regress_confidence`] of a band's cost (see [`regress_band`]); the confidence is read
+/// off the softmax over the band's levels.
+pub fn regress_confidence_band(
+    cost: &[f32],
+    dims: [usize; 5],
+    size: [usize; 2],
+    band: DisparityBand,
+    align_corners: bool,
+    prior: Option<&HintPrior>,
+    measure: ConfidenceMeasure,
+) -> (Vec<f32>, Vec<f32>) {
+    let (disp, conf) = regress_rows(cost, dims, size, band, align_corners, prior, Some(measure));
     (disp, conf.expect("asked for"))
 }
 
@@ -446,15 +529,17 @@ fn confidence_of(e: &[f32], den: f32, d: f32, measure: ConfidenceMeasure) -> f32
 fn regress_rows(
     cost: &[f32],
     dims: [usize; 5],
-    size: [usize; 3],
+    [h, w]: [usize; 2],
+    band: DisparityBand,
     align_corners: bool,
     prior: Option<&HintPrior>,
     measure: Option<ConfidenceMeasure>,
 ) -> (Vec<f32>, Option<Vec<f32>>) {
     use rayon::prelude::*;
     let [b, _, d4, h4, w4] = dims;
-    let [d, h, w] = size;
-    let dt = linear_taps(d4, d, align_corners);
+    assert_eq!(d4, band.levels, "the cost has the band's levels");
+    let (d, first) = (band.out_levels(), band.start());
+    let dt = band.level_taps(align_corners);
     let ht = linear_taps(h4, h, align_corners);
     let wt = linear_taps(w4, w, align_corners);
     let plane = h4 * w4;
@@ -481,14 +566,14 @@ fn regress_rows(
                         [w4, plane],
                         (y0, y1, ly),
                         (x0, x1, lx),
-                        &dt,
+                        (&dt, first),
                         prior.map(|p| (p, row * w + x)),
                         coarse,
                         fine,
                     );
                     *o = num / den;
                     if let Some(m) = measure {
-                        conf_dst[x] = confidence_of(fine, den, *o, m);
+                        conf_dst[x] = confidence_of(fine, den, *o - first as f32, m);
                     }
                 }
             },
@@ -505,14 +590,16 @@ pub(crate) fn regress_fused_backward(
     cost: &[f32],
     dims: [usize; 5],
     grad: &[f32],
-    size: [usize; 3],
+    [h, w]: [usize; 2],
+    band: DisparityBand,
     align_corners: bool,
     prior: Option<&HintPrior>,
 ) -> Vec<f32> {
     use rayon::prelude::*;
     let [b, _, d4, h4, w4] = dims;
-    let [d, h, w] = size;
-    let dt = linear_taps(d4, d, align_corners);
+    assert_eq!(d4, band.levels, "the cost has the band's levels");
+    let (d, first) = (band.out_levels(), band.start());
+    let dt = band.level_taps(align_corners);
     let ht = linear_taps(h4, h, align_corners);
     let wt = linear_taps(w4, w, align_corners);
     let plane = h4 * w4;
@@ -536,7 +623,7 @@ pub(crate) fn regress_fused_backward(
                     [w4, plane],
                     (y0, y1, ly),
                     (x0, x1, lx),
-                    &dt,
+                    (&dt, first),
                     prior.map(|p| (p, row * w + x)),
                     coarse,
                     fine,
@@ -544,7 +631,7 @@ pub(crate) fn regress_fused_backward(
                 let out = num / den;
                 let scale = slope * g / den;
                 gcoarse.fill(0.0);
-                for (level, (&e, &(k0, k1, l))) in fine.iter().zip(&dt).enumerate() {
+                for (level, (&e, &(k0, k1, l))) in (first..).zip(fine.iter().zip(&dt)) {
                     let gl = scale * e * (level as f32 - out);
                     gcoarse[k0] += (1.0 - l) * gl;
                     gcoarse[k1] += l * gl;
@@ -762,7 +849,7 @@ mod tests {
         let size = [24, 20, 28];
         for ac in [true, false] {
             let reference =
-                disparity_regression(with_prior(upsample_cost(cost.clone(), size, ac), &prior));
+                disparity_regression(with_prior(upsample_cost(cost.clone(), size, ac), &prior, 0));
             let fused = regress_fused(&data, dims, size, ac, Some(&prior));
             let fused_t =
                 Tensor::<3>::from_data(TensorData::new(fused.clone(), [2, 20, 28]), &device);
@@ -831,7 +918,11 @@ mod tests {
             let out = if fused {
                 regress_with_prior(cost.clone(), size, true, Some(prior.clone()))
             } else {
-                disparity_regression(with_prior(upsample_cost(cost.clone(), size, true), &prior))
+                disparity_regression(with_prior(
+                    upsample_cost(cost.clone(), size, true),
+                    &prior,
+                    0,
+                ))
             };
             let weight = Tensor::<3>::from_data(TensorData::new(g.clone(), [2, 20, 28]), &device);
             let grads = (out * weight).sum().backward();
@@ -846,6 +937,113 @@ mod tests {
             d < 1e-4 * scale.max(1.0),
             "gradient max diff {d} (max {scale})"
         );
+    }
+
+    /// A band's regression, fused (forward and backward) and composed, agree; its output
+    /// is in absolute disparities inside the band; its prior acts at absolute levels; and a
+    /// cost that lives inside the band gives the full volume's disparity.
+    #[test]
+    fn banded_regression_is_the_full_one_shifted_and_fused_equals_composed() {
+        let plain = Device::flex();
+        let device = Device::flex().autodiff();
+        // A band of 4 of 12 quarter levels (max_disp 48), starting at quarter level 4.
+        let band = DisparityBand {
+            first: 4,
+            levels: 4,
+            total: 12,
+        };
+        let dims = [2, 1, 4, 5, 7];
+        let n: usize = dims.iter().product();
+        let data: Vec<f32> = (0..n)
+            .map(|i| (((i * 37) % 23) as f32 - 11.0) * 0.4)
+            .collect();
+        // The prior of test_prior() moved into the band (hints at 17.5..37.3 px).
+        let mut prior = (*test_prior()).clone();
+        prior.mu.iter_mut().for_each(|m| *m += 16.0);
+        let prior = Arc::new(prior);
+        let g: Vec<f32> = (0..2 * 20 * 28)
+            .map(|i| ((i * 13) % 7) as f32 * 0.3 - 0.9)
+            .collect();
+        for ac in [true, false] {
+            for with in [None, Some(prior.clone())] {
+                let run = |fused: bool| {
+                    let cost = Tensor::<5>::from_data(TensorData::new(data.clone(), dims), &device)
+                        .require_grad();
+                    let out = if fused {
+                        regress_band(cost.clone(), [20, 28], band, ac, with.clone())
+                    } else {
+                        let up = upsample_cost_band(cost.clone(), [20, 28], band, ac);
+                        let up = match &with {
+                            Some(p) => with_prior(up, p, band.start()),
+                            None => up,
+                        };
+                        disparity_regression_from(up, band.start())
+                    };
+                    let weight =
+                        Tensor::<3>::from_data(TensorData::new(g.clone(), [2, 20, 28]), &device);
+                    let grads = (out.clone() * weight).sum().backward();
+                    let dc = cost.grad(&grads).expect("gradient of the cost");
+                    (
+                        Tensor::<3>::from_data(out.to_data(), &plain),
+                        Tensor::<5>::from_data(dc.to_data(), &plain),
+                    )
+                };
+                let ((of, gf), (or, gr)) = (run(true), run(false));
+                let d: f32 = (of.clone() - or).abs().max().into_scalar();
+                assert!(
+                    d < 1e-4,
+                    "ac {ac}, prior {}: output max diff {d}",
+                    with.is_some()
+                );
+                let scale: f32 = gr.clone().abs().max().into_scalar();
+                let d: f32 = (gf - gr).abs().max().into_scalar();
+                assert!(
+                    scale > 1e-3 && d < 1e-4 * scale.max(1.0),
+                    "gradient {d} of {scale}"
+                );
+                let out = of.into_data().try_to_vec::<f32>().unwrap();
+                assert!(
+                    out.iter().all(|&d| (16.0..=31.0).contains(&d)),
+                    "absolute disparities inside the band 16..32"
+                );
+            }
+        }
+        // A scene inside the band: the cost peaks on the band's inner levels and is very low
+        // outside it. The full volume's disparity is then the band's: the levels next to the
+        // edges, where the band clamps and the full volume mixes in the levels beyond, hold
+        // little mass either way. A band shifted by one quarter level would be 4 px off.
+        let plane = 5 * 7;
+        let inner: Vec<f32> = data
+            .iter()
+            .enumerate()
+            .map(|(i, &v)| {
+                let k = (i / plane) % 4;
+                if k == 0 || k == 3 {
+                    v - 12.0
+                } else {
+                    v
+                }
+            })
+            .collect();
+        let full_dims = [2, 1, 12, 5, 7];
+        let mut full = vec![-60f32; full_dims.iter().product()];
+        for b in 0..2 {
+            for k in 0..4 {
+                let src = &inner[(b * 4 + k) * plane..][..plane];
+                full[(b * 12 + 4 + k) * plane..][..plane].copy_from_slice(src);
+            }
+        }
+        let a = regress_fused(&full, full_dims, [48, 20, 28], false, None);
+        let b = regress_rows(&inner, dims, [20, 28], band, false, None, None).0;
+        let worst = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max);
+        let mean = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).sum::<f32>() / a.len() as f32;
+        println!("band vs full volume: max |d| {worst}, mean {mean}");
+        assert!(worst < 0.01, "band vs full volume: max |d| {worst}");
+        assert!(mean < 1e-3, "band vs full volume: mean |d| {mean}");
     }
 
     #[test]

@@ -495,7 +495,9 @@ impl Trainer {
     /// The loss terms of one batch by name (differentiable; the loss is their sum).
     fn loss(&self, b: Batch) -> Result<Vec<(String, Tensor<1>)>> {
         let m = &self.model;
-        let weights = m.guidance.weights(&b.fields, m.net.levels(), &self.device);
+        let weights = m
+            .guidance
+            .weights(&b.fields, m.net.full_band(), &self.device);
         let hook = |v: Tensor<5>| match weights {
             Some(w) => v * w,
             None => v,
@@ -635,7 +637,7 @@ impl Trainer {
                 let q = quarter_fields(&s.left, &hints, &gcfg, pad)?;
                 let w = model
                     .guidance
-                    .weights(&[q], model.net.levels(), &self.plain);
+                    .weights(&[q], model.net.full_band(), &self.plain);
                 let prior = hint_prior(&s.left, &hints, &gcfg, pad)?;
                 gu.push(evaluate(&run(w, prior)?, gt, None)?);
             }

@@ -590,7 +590,7 @@ pub(crate) fn bench_guided(
         let a = t.elapsed().as_secs_f64();
         let t = Instant::now();
         let q = crate::guidance::quarter_fields(left, hints, config, pad)?;
-        if let Some(w) = layer.weights(&[q], levels, &model.device) {
+        if let Some(w) = layer.weights(&[q], model.net.full_band(), &model.device) {
             let _ = (volume.clone() * w)
                 .slice(s![0..1, 0..1, 0..1, 0..1, 0..1])
                 .into_data();

@@ -1,0 +1,210 @@
+//! The disparity search band (`guided_stereo::band`, `inference::band`): a band that holds
+//! the scene against every level, a band that cuts it off and is widened, hints with outliers,
+//! and what `infer --json` says about the band.
+
+use guided_stereo::burn::prelude::*;
+use guided_stereo::inference::band::{BandSource, EDGE_FRACTION};
+use guided_stereo::io::disparity::Disparity;
+use guided_stereo::{
+    evaluate, read_pair, BandChoice, HintGuidance, RgbImage, SparseHints, StereoModel,
+    WeightsSource,
+};
+
+use crate::common::{cli, data};
+
+/// A 256x256 crop of Motorcycle (its disparities 7-60 px) with its ground truth.
+fn crop() -> (RgbImage, RgbImage, Disparity) {
+    let (l, r) = read_pair(&data("motorcycle/left.png"), &data("motorcycle/right.png")).unwrap();
+    let gt = Disparity::read(&data("motorcycle/disp_gt.pfm")).unwrap();
+    let (x, y, w, h) = (250, 90, 256, 256);
+    (
+        l.crop(x, y, w, h).unwrap(),
+        r.crop(x, y, w, h).unwrap(),
+        gt.crop(x, y, w, h).unwrap(),
+    )
+}
+
+fn mean_abs(a: &Disparity, b: &Disparity) -> f64 {
+    a.data
+        .iter()
+        .zip(&b.data)
+        .map(|(x, y)| (x - y).abs() as f64)
+        .sum::<f64>()
+        / a.data.len() as f64
+}
+
+#[test]
+fn a_band_holding_the_scene_gives_the_full_result_and_a_cut_band_is_widened() {
+    let device = Device::flex();
+    let model = StereoModel::kitti2015(&device).unwrap();
+    let (l, r, gt) = crop();
+    let top = gt
+        .data
+        .iter()
+        .copied()
+        .filter(|d| d.is_finite())
+        .fold(0f32, f32::max);
+    assert!(
+        top > 40.0 && top < 64.0,
+        "the crop's largest disparity: {top}"
+    );
+    let full = model
+        .estimate(&l, &r, None, None, BandChoice::Full)
+        .unwrap();
+    assert!(full.band.band.is_full() && full.band.source == BandSource::Full);
+    assert_eq!(full.band.widenings, 0);
+    // Every level is what predict gives, bit for bit.
+    assert_eq!(full.disparity, model.predict(&l, &r).unwrap());
+    let epe_full = evaluate(&full.disparity, &gt, None).unwrap().epe;
+
+    // 0..128: two thirds of the volume, the scene inside it with 64 px to spare.
+    let inside = model
+        .estimate(
+            &l,
+            &r,
+            None,
+            None,
+            BandChoice::Range {
+                min: 0.0,
+                max: 127.0,
+            },
+        )
+        .unwrap();
+    assert_eq!((inside.band.band.start(), inside.band.band.end()), (0, 128));
+    assert_eq!(inside.band.widenings, 0, "{:?}", inside.band);
+    let epe_inside = evaluate(&inside.disparity, &gt, None).unwrap().epe;
+    let d = mean_abs(&inside.disparity, &full.disparity);
+    println!(
+        "band 0..128 vs every level: mean |d| {d:.4} px, EPE {epe_inside:.4} vs {epe_full:.4}"
+    );
+    assert!(d < 0.15, "mean |d| {d}");
+    assert!(
+        (epe_inside - epe_full).abs() < 0.05,
+        "{epe_inside} vs {epe_full}"
+    );
+
+    // 0..32 cuts the scene off: its pixels pile up at the edge, the band is widened until it
+    // holds them, and the result is then as good as the full one.
+    let cut = model
+        .estimate(
+            &l,
+            &r,
+            None,
+            None,
+            BandChoice::Range {
+                min: 0.0,
+                max: 31.0,
+            },
+        )
+        .unwrap();
+    let b = cut.band;
+    println!("cut band: {b:?}");
+    assert_eq!((b.initial.start(), b.initial.end()), (0, 32));
+    assert!(b.widenings >= 1, "{b:?}");
+    assert!(b.band.end() as f32 > top + 2.0, "{b:?}");
+    assert!(b.edge_fraction.1 <= EDGE_FRACTION, "{b:?}");
+    let epe_cut = evaluate(&cut.disparity, &gt, None).unwrap().epe;
+    assert!(epe_cut < epe_full + 0.3, "{epe_cut} vs {epe_full}");
+    // Without the widening that band would have been much worse: its pixels sit at 30 px.
+    let at_edge = guided_stereo::inference::band::edge_fraction(&cut.disparity, b.initial);
+    assert!(at_edge.1 > 0.2, "{at_edge:?}");
+}
+
+#[test]
+fn the_automatic_band_comes_from_the_kept_hints_and_infer_reports_it() {
+    let device = Device::flex();
+    let model = StereoModel::load(
+        &guided_stereo::PsmNetConfig::new(),
+        WeightsSource::Guided,
+        &device,
+    )
+    .unwrap();
+    let (l, r, gt) = crop();
+    let mut hints = SparseHints::sample_from_gt(&gt, 0.05, 3).unwrap();
+    // 3 % of the hints are outliers at 170-180 px: the 99 % quantile of all the hints would
+    // be one of them, the consistency check drops them.
+    let idx: Vec<usize> = (0..hints.data.len())
+        .filter(|&i| hints.data[i] > 0.0)
+        .collect();
+    for (k, &i) in idx.iter().enumerate().filter(|(k, _)| k % 33 == 0) {
+        hints.data[i] = 170.0 + (k % 11) as f32;
+    }
+    let guidance = model
+        .guidance(model.default_guidance(guided_stereo::GuidanceConfig::new()))
+        .unwrap();
+    let g = HintGuidance {
+        hints: &hints,
+        guidance: &guidance,
+    };
+    let auto = model
+        .estimate(&l, &r, Some(g), None, BandChoice::Auto)
+        .unwrap();
+    let b = auto.band;
+    println!("automatic band: {b:?}");
+    assert_eq!(b.source, BandSource::Hints);
+    let (lo, hi) = b.hint_quantiles.unwrap();
+    assert!(
+        lo > 5.0 && hi < 64.0,
+        "quantiles of the kept hints: {lo} {hi}"
+    );
+    assert!(b.band.end() <= 128 && !b.band.is_full(), "{b:?}");
+    let full = model
+        .estimate(&l, &r, Some(g), None, BandChoice::Full)
+        .unwrap();
+    let (ea, ef) = (
+        evaluate(&auto.disparity, &gt, None).unwrap().epe,
+        evaluate(&full.disparity, &gt, None).unwrap().epe,
+    );
+    println!("guided EPE, automatic band {ea:.4}, every level {ef:.4}");
+    assert!(ea < ef + 0.05, "{ea} vs {ef}");
+    // Without hints `auto` searches every level.
+    let none = model
+        .estimate(&l, &r, None, None, BandChoice::Auto)
+        .unwrap();
+    assert!(none.band.band.is_full() && none.band.source == BandSource::NoHints);
+
+    // The command line: the band in --json, `full` and ranges, bad ranges named.
+    let dir = tempfile::tempdir().unwrap();
+    let (lp, rp, hp) = (
+        dir.path().join("l.png"),
+        dir.path().join("r.png"),
+        dir.path().join("h.png"),
+    );
+    l.write_png(&lp).unwrap();
+    r.write_png(&rp).unwrap();
+    hints.write_png(&hp).unwrap();
+    let args = |extra: &[&str]| -> Vec<String> {
+        let mut v: Vec<String> = ["infer", "--left", lp.to_str().unwrap(), "--right"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        v.push(rp.to_str().unwrap().into());
+        v.extend(["--weights", "guided", "--json", "--pfm"].map(String::from));
+        v.push(dir.path().join("d.pfm").to_str().unwrap().into());
+        v.extend(extra.iter().map(|s| s.to_string()));
+        v
+    };
+    let run = |extra: &[&str]| {
+        let a = args(extra);
+        let a: Vec<&str> = a.iter().map(|s| s.as_str()).collect();
+        cli(&a)
+    };
+    let (ok, out, err) = run(&["--hints", hp.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!(v["band"]["source"], "hints", "{v}");
+    assert_eq!(
+        v["band"]["min"].as_u64(),
+        Some(b.band.start() as u64),
+        "{v}"
+    );
+    assert_eq!(v["band"]["max"].as_u64(), Some(b.band.end() as u64), "{v}");
+    let (ok, out, err) = run(&["--disp-range", "16:70"]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!(v["band"]["source"], "range", "{v}");
+    assert_eq!(v["band"]["initial"], serde_json::json!([16, 80]), "{v}");
+    let (ok, _, err) = run(&["--disp-range", "70:16"]);
+    assert!(!ok);
+    assert!(err.contains("70:16") && err.contains("MIN:MAX"), "{err}");
+}
