@@ -1,4 +1,4 @@
-"""The Python package against the command line on the bundled pair: the same disparity,
+"""The Python package against the command line on a crop of the bundled pair: the same disparity,
 confidence and point cloud; errors as exceptions with the library's message; the GIL
 released during inference.
 
@@ -6,11 +6,14 @@ The command line is `target/release/guided-stereo` (or $GUIDED_STEREO_BIN): buil
 with `cargo build --release`.
 """
 
+import json
 import os
+import struct
 import subprocess
 import sys
 import threading
 import time
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -45,6 +48,34 @@ def write_pfm(path, values):
     Path(path).write_bytes(f"Pf\n{w} {h}\n-1.0\n".encode() + body)
 
 
+def write_png(path, rgb):
+    """An 8-bit RGB PNG (no filter), so that the command line reads the same crop."""
+    h, w, _ = rgb.shape
+    rows = b"".join(b"\x00" + np.ascontiguousarray(rgb[y]).tobytes() for y in range(h))
+
+    def chunk(kind, body):
+        return (struct.pack(">I", len(body)) + kind + body
+                + struct.pack(">I", zlib.crc32(kind + body) & 0xFFFFFFFF))
+
+    Path(path).write_bytes(b"\x89PNG\r\n\x1a\n"
+                           + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+                           + chunk(b"IDAT", zlib.compress(rows)) + chunk(b"IEND", b""))
+
+
+# A 256x320 crop of the pair: the package against the command line on it (each forward of the
+# whole pair costs half a minute on a 2-core CI machine).
+CROP = (slice(100, 356), slice(200, 520))
+
+
+@pytest.fixture(scope="module")
+def crop_files(tmp_path_factory, pair):
+    d = tmp_path_factory.mktemp("crop")
+    left, right = pair
+    write_png(d / "l.png", left[CROP])
+    write_png(d / "r.png", right[CROP])
+    return d / "l.png", d / "r.png"
+
+
 def read_ply(path):
     """The CLI's binary PLY: x y z float, red green blue uchar, confidence float."""
     data = Path(path).read_bytes()
@@ -66,63 +97,66 @@ def kitti():
     return gs.StereoModel.kitti2015()
 
 
-def test_disparity_confidence_and_points_equal_the_command_line(tmp_path, pair, kitti):
+def test_disparity_confidence_and_points_equal_the_command_line(tmp_path, pair, kitti,
+                                                              crop_files):
     left, right = pair
     assert left.shape == (500, 741, 3) and left.dtype == np.uint8
+    assert (gs.read_rgb(crop_files[0]) == left[CROP]).all(), "the crop's PNG reads back"
+    left, right = left[CROP], right[CROP]
     pfm, conf, ply = tmp_path / "d.pfm", tmp_path / "c.pfm", tmp_path / "p.ply"
     calib = DATA / "calib.json"
-    cli("infer", "--left", DATA / "left.png", "--right", DATA / "right.png", "--pfm", pfm,
+    cli("infer", "--left", crop_files[0], "--right", crop_files[1], "--pfm", pfm,
         "--confidence", conf, "--ply", ply, "--calib", calib)
     disparity, confidence = kitti.predict_with_confidence(left, right)
-    assert disparity.shape == (500, 741) and disparity.dtype == np.float32
+    assert disparity.shape == (256, 320) and disparity.dtype == np.float32
     np.testing.assert_array_equal(disparity, read_pfm(pfm))
     np.testing.assert_array_equal(confidence, read_pfm(conf))
     assert confidence.min() >= 0 and confidence.max() <= 1
-    # predict gives the same disparity without the confidence (on a crop: a third forward
-    # of the whole pair would double this test's time).
-    crop_l, crop_r = left[100:356, 200:456], right[100:356, 200:456]
-    np.testing.assert_array_equal(
-        kitti.predict(crop_l, crop_r), kitti.predict_with_confidence(crop_l, crop_r)[0])
+    # predict gives the same disparity without the confidence.
+    np.testing.assert_array_equal(kitti.predict(left, right), disparity)
     # The point cloud, from the same disparity and calibration.
     xyz, rgb, c = gs.point_cloud(disparity, left, gs.Calibration.read(calib), confidence)
     points = read_ply(ply)
-    assert len(points) == len(xyz) > 100_000
+    assert len(points) == len(xyz) > 50_000
     np.testing.assert_array_equal(points["xyz"], xyz)
     np.testing.assert_array_equal(points["rgb"], rgb)
     np.testing.assert_array_equal(points["confidence"], c)
-    # The scores the command line prints.
-    gt = gs.read_disparity(DATA / "disp_gt.png")
+    # The scores, against numpy's own (the whole pair's 1.7993 is the demo's test).
+    gt = gs.read_disparity(DATA / "disp_gt.png")[CROP]
     m = gs.metrics(disparity, gt)
-    assert abs(m["epe"] - 1.7993) < 1e-4 and m["valid_px"] == 343274
+    valid = np.isfinite(gt) & (gt > 0)
+    assert m["valid_px"] == valid.sum() > 50_000
+    assert abs(m["epe"] - np.abs(disparity - gt)[valid].mean()) < 1e-5
+    assert abs(m["bad3"] - (np.abs(disparity - gt)[valid] > 3).mean()) < 1e-6
     s = gs.sparsification_curve(disparity, confidence, gt)
     assert len(s["kept"]) == 20 and s["oracle_auc"] < s["auc"] < m["epe"]
 
 
-def test_guided_prediction_with_hints_equals_the_command_line(tmp_path, pair):
-    left, right = pair
-    gt = gs.read_disparity(DATA / "disp_gt.png")
+def test_guided_prediction_with_hints_equals_the_command_line(tmp_path, pair, crop_files):
+    left, right = pair[0][CROP], pair[1][CROP]
+    gt = gs.read_disparity(DATA / "disp_gt.png")[CROP]
     rng = np.random.default_rng(0)
     hints = np.where((rng.random(gt.shape) < 0.05) & np.isfinite(gt), gt, 0).astype(np.float32)
     write_pfm(tmp_path / "hints.pfm", hints)
     pfm = tmp_path / "g.pfm"
-    cli("infer", "--left", DATA / "left.png", "--right", DATA / "right.png", "--weights",
-        "guided", "--hints", tmp_path / "hints.pfm", "--pfm", pfm)
+    out = cli("infer", "--left", crop_files[0], "--right", crop_files[1], "--weights",
+              "guided", "--hints", tmp_path / "hints.pfm", "--pfm", pfm, "--json")
+    band = json.loads(out)["band"]
     guided = gs.StereoModel.guided()
     assert guided.trained_guidance()["prior_logit"] > 0
     # NaN is no hint, as 0 is.
     with_nan = np.where(hints > 0, hints, np.nan).astype(np.float32)
     disparity = guided.predict(left, right, hints=with_nan)
     np.testing.assert_array_equal(disparity, read_pfm(pfm))
-    # The same network without hints: EPE 1.5071 on this pair (the demo's test measures it).
-    assert gs.metrics(disparity, gt)["epe"] < 0.6 * 1.5071
-    # The band: the command line's default (`auto`, from the hints) here too; `full` searches
-    # every level, `MIN:MAX` a range, a bad one is refused with the library's message.
-    # (On a crop: two more forwards of the whole pair would double this test's time.)
-    c = (slice(100, 356), slice(200, 456))
-    auto = guided.predict(left[c], right[c], hints=hints[c])
-    full = guided.predict(left[c], right[c], hints=hints[c], disp_range="full")
-    assert 0 < np.abs(full - auto).mean() < 0.2
-    assert abs(gs.metrics(full, gt[c])["epe"] - gs.metrics(auto, gt[c])["epe"]) < 0.05
+    unguided = guided.predict(left, right)
+    assert gs.metrics(disparity, gt)["epe"] < 0.6 * gs.metrics(unguided, gt)["epe"]
+    # The band: the command line's default (`auto`, from the hints, here 0:128) is Python's
+    # too; `full` searches every level, `MIN:MAX` a range; a bad one is refused with the
+    # library's message.
+    assert band["source"] == "hints" and (band["min"], band["max"]) == (0, 128), band
+    full = guided.predict(left, right, hints=hints, disp_range="full")
+    assert 0 < np.abs(full - disparity).mean() < 0.2
+    assert abs(gs.metrics(full, gt)["epe"] - gs.metrics(disparity, gt)["epe"]) < 0.05
     with pytest.raises(gs.GuidedStereoError, match="70:16"):
         guided.predict(left, right, disp_range="70:16")
 
