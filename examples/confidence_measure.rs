@@ -70,7 +70,8 @@ fn main() -> guided_stereo::Result<()> {
             let (d, c) = regress_confidence(
                 &values,
                 dims,
-                [model.net.max_disp, hp, wp],
+                [hp, wp],
+                model.net.full_band(),
                 model.net.align_corners,
                 None,
                 measure,

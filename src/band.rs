@@ -150,15 +150,7 @@ impl DisparityBand {
         let (n_in, n_out) = (self.total, 4 * self.total);
         (self.start()..self.end())
             .map(|d| {
-                let src = if align_corners {
-                    if n_out <= 1 {
-                        0.0
-                    } else {
-                        d as f64 * (n_in as f64 - 1.0) / (n_out as f64 - 1.0)
-                    }
-                } else {
-                    ((d as f64 + 0.5) * n_in as f64 / n_out as f64 - 0.5).max(0.0)
-                };
+                let src = linear_source(d, n_in, n_out, align_corners);
                 let last = self.levels - 1;
                 let local = (src - self.first as f64).max(0.0);
                 let i0 = (local.floor() as usize).min(last);
@@ -171,6 +163,22 @@ impl DisparityBand {
                 (i0, i1, lambda)
             })
             .collect()
+    }
+}
+
+/// Source coordinate of output index `dst` for 1-D linear resizing `n_in -> n_out`, with
+/// PyTorch's conventions for `align_corners`: the one definition behind the levels' taps here
+/// and the regression's upsampling along H and W (`net/regression.rs`).
+pub(crate) fn linear_source(dst: usize, n_in: usize, n_out: usize, align_corners: bool) -> f64 {
+    if align_corners {
+        if n_out <= 1 {
+            0.0
+        } else {
+            dst as f64 * (n_in as f64 - 1.0) / (n_out as f64 - 1.0)
+        }
+    } else {
+        let scale = n_in as f64 / n_out as f64;
+        ((dst as f64 + 0.5) * scale - 0.5).max(0.0)
     }
 }
 

@@ -250,7 +250,7 @@ impl StereoModel {
         let Some(measure) = measure else {
             let disp = self
                 .net
-                .forward_band(l, r, false, volume_hook, prior, band)
+                .forward_guided(l, r, false, volume_hook, prior, band)
                 .pop()
                 .expect("one head");
             return Ok((crop_prediction(disp, pad, h, w)?, None));

@@ -231,26 +231,15 @@ impl PsmNet {
         all_heads: bool,
         volume_hook: impl FnOnce(Tensor<5>) -> Tensor<5>,
     ) -> Vec<Tensor<3>> {
-        self.forward_guided(left, right, all_heads, volume_hook, None)
+        self.forward_guided(left, right, all_heads, volume_hook, None, self.full_band())
     }
 
-    /// [`PsmNet::forward_with`] with guidance at its second place too: the hint prior on
-    /// the matching cost before each head's soft-argmin (`prior` covers the padded input).
+    /// [`PsmNet::forward_with`] with guidance at its second place too, the hint prior on the
+    /// matching cost before each head's soft-argmin (`prior` covers the padded input), over
+    /// the disparity levels of `band` ([`crate::band`]; every level:
+    /// [`PsmNet::full_band`]): the volume hook gets the band's volume, the prior acts on the
+    /// band's levels, the disparities are absolute.
     pub fn forward_guided(
-        &self,
-        left: Tensor<4>,
-        right: Tensor<4>,
-        all_heads: bool,
-        volume_hook: impl FnOnce(Tensor<5>) -> Tensor<5>,
-        prior: Option<Arc<HintPrior>>,
-    ) -> Vec<Tensor<3>> {
-        let band = self.full_band();
-        self.forward_band(left, right, all_heads, volume_hook, prior, band)
-    }
-
-    /// [`PsmNet::forward_guided`] searching only the levels of `band` ([`crate::net::band`]):
-    /// the volume hook gets the band's volume, the prior acts on the band's levels.
-    pub fn forward_band(
         &self,
         left: Tensor<4>,
         right: Tensor<4>,
@@ -289,7 +278,7 @@ impl PsmNet {
             .convert::<f32>()
             .try_into_vec::<f32>()
             .map_err(|e| Error::invalid("cost volume", format!("{e:?}")))?;
-        Ok(super::regression::regress_confidence_band(
+        Ok(super::regression::regress_confidence(
             &values,
             dims,
             [h, w],

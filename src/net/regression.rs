@@ -27,23 +27,8 @@ use burn::prelude::*;
 use burn::tensor::activation::softmax;
 use burn::tensor::DType;
 
-use crate::band::DisparityBand;
+use crate::band::{linear_source, DisparityBand};
 use crate::guidance::prior::HintPrior;
-
-/// Source coordinate of output index `dst` for 1-D linear resizing `n_in -> n_out`,
-/// with PyTorch's conventions for `align_corners`.
-fn source_coord(dst: usize, n_in: usize, n_out: usize, align_corners: bool) -> f64 {
-    if align_corners {
-        if n_out <= 1 {
-            0.0
-        } else {
-            dst as f64 * (n_in as f64 - 1.0) / (n_out as f64 - 1.0)
-        }
-    } else {
-        let scale = n_in as f64 / n_out as f64;
-        ((dst as f64 + 0.5) * scale - 0.5).max(0.0)
-    }
-}
 
 /// The two source indices and the weight of the second, `(i0, i1, lambda)`, of each output
 /// index of 1-D linear resizing `n_in -> n_out`.
@@ -54,7 +39,7 @@ pub(crate) fn linear_taps(
 ) -> Vec<(usize, usize, f32)> {
     (0..n_out)
         .map(|d| {
-            let src = source_coord(d, n_in, n_out, align_corners);
+            let src = linear_source(d, n_in, n_out, align_corners);
             let i0 = (src.floor() as usize).min(n_in - 1);
             let i1 = (i0 + 1).min(n_in - 1);
             (i0, i1, (src - i0 as f64) as f32)
@@ -456,33 +441,12 @@ pub enum ConfidenceMeasure {
     Entropy,
 }
 
-/// [`regress_fused`] and, per pixel, the network's confidence in its estimate by `measure`
-/// (see [`ConfidenceMeasure`]). Computed in the same pass from the same softmax, so the
-/// disparity is bit-identical to [`regress_fused`]'s. Returns `(disparity, confidence)`,
-/// both `[B, H, W]` row-major.
+/// [`regress_fused`] over `band`'s levels (the whole volume: [`DisparityBand::full`]) and,
+/// per pixel, the network's confidence in its estimate by `measure` (see
+/// [`ConfidenceMeasure`]), read off the softmax over the band's levels. Computed in the same
+/// pass from the same softmax, so the disparity is bit-identical to [`regress_fused`]'s.
+/// Returns `(disparity, confidence)`, both `[B, H, W]` row-major.
 pub fn regress_confidence(
-    cost: &[f32],
-    dims: [usize; 5],
-    size: [usize; 3],
-    align_corners: bool,
-    prior: Option<&HintPrior>,
-    measure: ConfidenceMeasure,
-) -> (Vec<f32>, Vec<f32>) {
-    let [d, h, w] = size;
-    regress_confidence_band(
-        cost,
-        dims,
-        [h, w],
-        DisparityBand::full(d),
-        align_corners,
-        prior,
-        measure,
-    )
-}
-
-/// [`regress_confidence`] of a band's cost (see [`regress_band`]); the confidence is read
-/// off the softmax over the band's levels.
-pub fn regress_confidence_band(
     cost: &[f32],
     dims: [usize; 5],
     size: [usize; 2],
@@ -736,7 +700,8 @@ mod tests {
             (ConfidenceMeasure::Peak, "peak"),
             (ConfidenceMeasure::Entropy, "entropy"),
         ] {
-            let (disp, conf) = regress_confidence(&data, dims, size, true, None, measure);
+            let full = DisparityBand::full(24);
+            let (disp, conf) = regress_confidence(&data, dims, [20, 28], full, true, None, measure);
             assert_eq!(
                 disp, fused,
                 "{name}: the disparity is regress_fused's, bit for bit"
@@ -768,7 +733,8 @@ mod tests {
         let (_, all) = regress_confidence(
             &data,
             dims,
-            size,
+            [20, 28],
+            DisparityBand::full(24),
             true,
             None,
             ConfidenceMeasure::Mass { radius: 100.0 },

@@ -502,7 +502,10 @@ impl Trainer {
             Some(w) => v * w,
             None => v,
         };
-        let preds = m.net.forward_guided(b.left, b.right, true, hook, b.prior);
+        let band = m.net.full_band();
+        let preds = m
+            .net
+            .forward_guided(b.left, b.right, true, hook, b.prior, band);
         Ok(match self.cfg.loss.kind {
             LossKind::Supervised => supervised_terms(&preds, b.gt, m.net.max_disp),
             LossKind::SelfSupervised => self_supervised_terms(
@@ -617,9 +620,14 @@ impl Trainer {
                     None => v,
                 };
                 let prior = prior.map(std::sync::Arc::new);
-                let d = model
-                    .net
-                    .forward_guided(l.clone(), r.clone(), false, hook, prior);
+                let d = model.net.forward_guided(
+                    l.clone(),
+                    r.clone(),
+                    false,
+                    hook,
+                    prior,
+                    model.net.full_band(),
+                );
                 crate::inference::crop_prediction(
                     d.into_iter().last().expect("pred"),
                     pad,
