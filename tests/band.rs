@@ -58,18 +58,11 @@ fn a_band_holding_the_scene_gives_the_full_result_and_a_cut_band_is_widened() {
     let epe_full = evaluate(&full.disparity, &gt, None).unwrap().epe;
 
     // 0..128: two thirds of the volume, the scene inside it with 64 px to spare.
-    let inside = model
-        .estimate(
-            &l,
-            &r,
-            None,
-            None,
-            BandChoice::Range {
-                min: 0.0,
-                max: 127.0,
-            },
-        )
-        .unwrap();
+    let in_range = |min, max| {
+        let choice = BandChoice::Range { min, max };
+        model.estimate(&l, &r, None, None, choice).unwrap()
+    };
+    let inside = in_range(0.0, 127.0);
     assert_eq!((inside.band.band.start(), inside.band.band.end()), (0, 128));
     assert_eq!(inside.band.widenings, 0, "{:?}", inside.band);
     let epe_inside = evaluate(&inside.disparity, &gt, None).unwrap().epe;
@@ -85,18 +78,7 @@ fn a_band_holding_the_scene_gives_the_full_result_and_a_cut_band_is_widened() {
 
     // 0..32 cuts the scene off: its pixels pile up at the edge, the band is widened until it
     // holds them, and the result is then as good as the full one.
-    let cut = model
-        .estimate(
-            &l,
-            &r,
-            None,
-            None,
-            BandChoice::Range {
-                min: 0.0,
-                max: 31.0,
-            },
-        )
-        .unwrap();
+    let cut = in_range(0.0, 31.0);
     let b = cut.band;
     println!("cut band: {b:?}");
     assert_eq!((b.initial.start(), b.initial.end()), (0, 32));
