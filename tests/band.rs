@@ -189,4 +189,28 @@ fn the_automatic_band_comes_from_the_kept_hints_and_infer_reports_it() {
     let (ok, _, err) = run(&["--disp-range", "70:16"]);
     assert!(!ok);
     assert!(err.contains("70:16") && err.contains("MIN:MAX"), "{err}");
+    // eval's guided rows say which band they searched.
+    let gp = dir.path().join("gt.pfm");
+    gt.write_pfm(&gp).unwrap();
+    let (ok, out, err) = cli(&[
+        "eval",
+        "--left",
+        lp.to_str().unwrap(),
+        "--right",
+        rp.to_str().unwrap(),
+        "--gt",
+        gp.to_str().unwrap(),
+        "--hints",
+        hp.to_str().unwrap(),
+        "--weights",
+        "guided",
+        "--modes",
+        "guided",
+        "--json",
+    ]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    let band = &v["records"][0]["band"];
+    assert_eq!(band["source"], "hints", "{v}");
+    assert_eq!(band["max"].as_u64(), Some(b.band.end() as u64), "{v}");
 }

@@ -103,6 +103,9 @@ pub struct ModeRecord {
     /// The sparsification curve of the network's confidence (None for `paste`, which has
     /// none of its own).
     pub sparsification: Option<Sparsification>,
+    /// The disparity band a guided row searched and why ([`crate::inference::band`], as
+    /// `infer --json` writes it); None for `none` and `paste`.
+    pub band: Option<serde_json::Value>,
 }
 
 /// Fractions kept at which the sparsification curves of an evaluation are read (5 % steps).
@@ -164,6 +167,7 @@ impl<'a> Split<'a> {
             sparsification: confidence
                 .map(|c| sparsification(disp, c, self.gt, SPARSIFICATION_STEPS))
                 .transpose()?,
+            band: None,
         })
     }
 }
@@ -249,17 +253,19 @@ pub fn evaluate_modes(
                 let cfg = &guidance.config;
                 let m = cfg.mode;
                 let t = Instant::now();
-                let pred = model.predict_confident(
-                    left,
-                    right,
-                    Some(HintGuidance {
-                        hints,
-                        guidance: &guidance,
-                    }),
-                )?;
+                let guided = HintGuidance {
+                    hints,
+                    guidance: &guidance,
+                };
+                let measure = Some(crate::inference::confidence::DEFAULT_MEASURE);
+                let est = model.estimate(left, right, Some(guided), measure, model.band)?;
                 let seconds = t.elapsed().as_secs_f64();
+                let pred = Prediction {
+                    disparity: est.disparity,
+                    confidence: est.confidence.expect("asked for"),
+                };
                 let prior = cfg.prior_params();
-                split.record(
+                let mut rec = split.record(
                     mode,
                     &pred.disparity,
                     Some(&pred.confidence),
@@ -268,7 +274,9 @@ pub fn evaluate_modes(
                     (m != GuidanceMode::None).then(|| cfg.resolved()),
                     prior.active().then_some(prior),
                     seconds,
-                )?
+                )?;
+                rec.band = Some(est.band.to_json());
+                rec
             }
             (EvalMode::Paste, None) => {
                 unreachable!("the unguided prediction is computed for paste")
