@@ -63,7 +63,6 @@ impl DisparityBand {
         let start = (lo as usize / unit) * unit;
         // The level holding `hi` plus one, rounded up to the unit.
         let end = (hi.floor() as usize + 1).div_ceil(unit) * unit;
-        let end = end.min(4 * total.next_multiple_of(BAND_ALIGN));
         let band = Self {
             first: start / 4,
             levels: (end - start) / 4,
@@ -179,12 +178,6 @@ pub(crate) fn linear_source(dst: usize, n_in: usize, n_out: usize, align_corners
     } else {
         let scale = n_in as f64 / n_out as f64;
         ((dst as f64 + 0.5) * scale - 0.5).max(0.0)
-    }
-}
-
-impl std::fmt::Display for DisparityBand {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "{}:{}", self.start(), self.end())
     }
 }
 

@@ -362,7 +362,8 @@ impl StereoModel {
             };
             report.edge_fraction = band::edge_fraction(&disparity, band);
             match band::widen(band, report.edge_fraction) {
-                Some(wider) if !band.is_full() => {
+                // Every level cuts nothing: `widen` is None there.
+                Some(wider) => {
                     report.widenings += 1;
                     report.band = if report.widenings > band::MAX_WIDENINGS {
                         DisparityBand::full(max_disp)

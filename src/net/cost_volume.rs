@@ -13,7 +13,7 @@ pub fn concat_volume(left: Tensor<4>, right: Tensor<4>, levels: usize) -> Tensor
 }
 
 /// The concatenation volume of quarter levels `first..first + levels` only (a disparity band,
-/// [`crate::net::band`]): slice `j` is level `first + j` of [`concat_volume`]'s.
+/// [`crate::band`]): slice `j` is level `first + j` of [`concat_volume`]'s.
 pub fn concat_volume_from(
     left: Tensor<4>,
     right: Tensor<4>,

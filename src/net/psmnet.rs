@@ -193,22 +193,11 @@ impl PsmNet {
 
     /// Stage 4: each cost to a full-resolution disparity `[B, H, W]`.
     pub fn regress(&self, costs: Costs, h: usize, w: usize) -> Vec<Tensor<3>> {
-        self.regress_guided(costs, h, w, None)
+        self.regress_band(costs, [h, w], self.full_band(), None)
     }
 
-    /// Stage 4 with the hint prior (guidance before the soft-argmin, see
-    /// [`crate::guidance::prior`]) on every head.
-    pub fn regress_guided(
-        &self,
-        costs: Costs,
-        h: usize,
-        w: usize,
-        prior: Option<Arc<HintPrior>>,
-    ) -> Vec<Tensor<3>> {
-        self.regress_band(costs, [h, w], self.full_band(), prior)
-    }
-
-    /// [`PsmNet::regress_guided`] of costs over a disparity band (absolute disparities out).
+    /// Stage 4 over a disparity band (absolute disparities out), with the hint prior
+    /// (guidance before the soft-argmin, see [`crate::guidance::prior`]) on every head.
     pub fn regress_band(
         &self,
         costs: Costs,

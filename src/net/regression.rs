@@ -49,11 +49,13 @@ pub(crate) fn linear_taps(
 
 /// The `[n_out, n_in]` matrix of 1-D linear interpolation (two non-zeros per row).
 pub(crate) fn linear_resize_matrix(n_in: usize, n_out: usize, align_corners: bool) -> Vec<f32> {
-    let mut m = vec![0f32; n_out * n_in];
-    for (d, (i0, i1, lambda)) in linear_taps(n_in, n_out, align_corners)
-        .into_iter()
-        .enumerate()
-    {
+    taps_matrix(&linear_taps(n_in, n_out, align_corners), n_in)
+}
+
+/// The `[taps.len(), n_in]` matrix of the taps `(i0, i1, lambda)` (two non-zeros per row).
+fn taps_matrix(taps: &[(usize, usize, f32)], n_in: usize) -> Vec<f32> {
+    let mut m = vec![0f32; taps.len() * n_in];
+    for (d, &(i0, i1, lambda)) in taps.iter().enumerate() {
         m[d * n_in + i0] += 1.0 - lambda;
         m[d * n_in + i1] += lambda;
     }
@@ -98,7 +100,7 @@ pub fn upsample_cost(cost: Tensor<5>, size: [usize; 3], align_corners: bool) -> 
 
 /// [`upsample_cost`] of a band's cost `[B, 1, band.levels, H4, W4]` to its full-resolution
 /// levels `[B, band.out_levels(), H, W]` (the full volume's interpolation, see
-/// [`crate::net::band`]).
+/// [`crate::band`]).
 pub fn upsample_cost_band(
     cost: Tensor<5>,
     [h, w]: [usize; 2],
@@ -109,11 +111,7 @@ pub fn upsample_cost_band(
     let d = band.out_levels();
     let device = cost.device();
     // Linear along D first (on the small grid): [D, D4] x [B, D4, H4*W4] -> [B, D, H4*W4].
-    let mut md = vec![0f32; d * d4];
-    for (i, (i0, i1, lambda)) in band.level_taps(align_corners).into_iter().enumerate() {
-        md[i * d4 + i0] += 1.0 - lambda;
-        md[i * d4 + i1] += lambda;
-    }
+    let md = taps_matrix(&band.level_taps(align_corners), d4);
     let m = Tensor::<2>::from_data(TensorData::new(md, [d, d4]), &device)
         .unsqueeze::<3>()
         .expand([b, d, d4]);
