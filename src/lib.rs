@@ -49,5 +49,7 @@ pub use inference::{
 pub use io::confidence::Confidence;
 pub use io::disparity::Disparity;
 pub use io::image::{read_pair, read_rgb, RgbImage};
-pub use kernels::cpu::{test_skipped, Isa, Precision, Workload, ISA_VAR, SKIP_LOG_VAR};
+pub use kernels::cpu::{
+    test_skipped, Conv3dAlgorithm, Isa, Precision, Workload, ISA_VAR, SKIP_LOG_VAR,
+};
 pub use net::{PsmNet, PsmNetConfig, Variant};

@@ -15,7 +15,8 @@ A raw pair from a calibrated rig is rectified first (OpenCV's stereoRectify + re
     gs.check_alignment(left, right)["vertical_px"]   # < 1 px on a rectified pair
 
 ``gs.set_precision("bf16")`` runs the convolutions in bf16 where the CPU has AMX or AVX512-BF16
-(process-wide, as ``--precision``; fp32 by default).
+(process-wide, as ``--precision``; fp32 by default); ``gs.set_conv3d("direct")`` keeps the
+3x3x3 convolutions off Winograd (as ``--conv3d``; "auto" by default).
 
 Errors raise GuidedStereoError (OSError for files), with the library's message. The GIL is
 released while the network runs.
@@ -33,6 +34,7 @@ from ._native import (
     read_disparity,
     read_rgb,
     rectify,
+    set_conv3d,
     set_precision,
     sparsification_curve,
 )
@@ -49,6 +51,7 @@ __all__ = [
     "read_disparity",
     "read_rgb",
     "rectify",
+    "set_conv3d",
     "set_precision",
     "sparsification_curve",
 ]

@@ -437,6 +437,17 @@ fn precision() -> &'static str {
     guided_stereo::Precision::current().name()
 }
 
+/// Sets how this process's fp32 stride-1 3x3x3 convolutions are computed, as `--conv3d`:
+/// "auto" (the default: Winograd where it was measured faster, AVX2 CPUs), "direct" (the
+/// direct kernel, the same bits as before Winograd) or "winograd". Returns what now runs
+/// ("direct" or "winograd").
+#[pyfunction]
+fn set_conv3d(name: &str) -> PyResult<&'static str> {
+    let a: guided_stereo::Conv3dAlgorithm = name.parse().map_err(py_err)?;
+    a.set();
+    Ok(guided_stereo::Conv3dAlgorithm::in_effect().name())
+}
+
 /// The instruction set the kernels run ("amx", "avx512bf16", "avx512", "avx2" or
 /// "portable"): the CPU's widest, capped by `GUIDED_STEREO_ISA`.
 #[pyfunction]
@@ -520,6 +531,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(sparsification_curve, m)?)?;
     m.add_function(wrap_pyfunction!(set_precision, m)?)?;
     m.add_function(wrap_pyfunction!(precision, m)?)?;
+    m.add_function(wrap_pyfunction!(set_conv3d, m)?)?;
     m.add_function(wrap_pyfunction!(instruction_set, m)?)?;
     m.add("GuidedStereoError", m.py().get_type::<GuidedStereoError>())?;
     Ok(())

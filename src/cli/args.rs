@@ -67,6 +67,12 @@ pub(crate) struct PrecisionArgs {
     /// on AMD Zen 4 for inference, no faster for training).
     #[arg(long, value_parser = ["fp32", "bf16", "auto"])]
     pub(crate) precision: Option<String>,
+    /// The fp32 stride-1 3x3x3 convolutions (most of the aggregation): auto (the default:
+    /// Winograd F(2x2x2, 3x3x3) where it was measured faster, AVX2 CPUs), direct (the direct
+    /// kernel: bit-identical to the figures measured before Winograd, parity with the
+    /// official code to rounding) or winograd (wherever it runs). README "Speed".
+    #[arg(long, default_value = "auto")]
+    pub(crate) conv3d: crate::Conv3dAlgorithm,
 }
 
 impl PrecisionArgs {
@@ -83,6 +89,7 @@ impl PrecisionArgs {
             given => given.unwrap_or("fp32").parse()?,
         };
         p.set()?;
+        self.conv3d.set();
         if self.precision.as_deref() == Some("auto") {
             eprintln!(
                 "precision: {p} (auto: the kernels run {}, {})",

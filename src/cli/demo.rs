@@ -113,6 +113,7 @@ pub(crate) fn demo(a: DemoArgs) -> Result<()> {
                              "oracle_auc": sp.oracle_auc});
     v["device"] = json!(a.device.to_string());
     v["precision"] = json!(precision.name());
+    v["conv3d"] = json!(crate::Conv3dAlgorithm::in_effect().name());
     v["isa"] = json!(crate::Isa::current().name());
     if !a.no_guided {
         // The product's point: the guided model with a few accurate depth points, beside the

@@ -176,6 +176,7 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
             let mut v = serde_json::to_value(records[0].all)?;
             v["seconds"] = json!(records[0].seconds);
             v["precision"] = json!(crate::Precision::current().name());
+            v["conv3d"] = json!(crate::Conv3dAlgorithm::in_effect().name());
             v["isa"] = json!(crate::Isa::current().name());
             v["sparsification"] = json!(records[0].sparsification);
             v["rectification"] = rectification;
@@ -185,6 +186,7 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
                 "{}",
                 json!({"left": a.left, "gt": a.gt, "hints": hints.count(), "density": density,
                        "precision": crate::Precision::current().name(),
+                       "conv3d": crate::Conv3dAlgorithm::in_effect().name(),
                        "isa": crate::Isa::current().name(),
                        "pattern": a.hint_pattern.to_string(), "noise": noise,
                        "seed": a.seed, "records": records, "rectification": rectification})
@@ -335,6 +337,7 @@ pub(crate) fn sweep(
             "{}",
             json!({"left": a.left, "gt": a.gt, "seed": a.seed, "plot": a.plot,
                    "precision": crate::Precision::current().name(),
+                       "conv3d": crate::Conv3dAlgorithm::in_effect().name(),
                    "isa": crate::Isa::current().name(),
                    "pattern": a.hint_pattern.to_string(), "records": records})
         );

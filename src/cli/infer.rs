@@ -536,6 +536,7 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
                 json!({"left": l, "right": r, "width": disp.width, "height": disp.height,
                        "seconds": secs, "written": written, "guidance": guidance.config.mode.name(),
                        "precision": crate::Precision::current().name(),
+                       "conv3d": crate::Conv3dAlgorithm::in_effect().name(),
                        "isa": crate::Isa::current().name(),
                        "hints": hints.as_ref().map(|h| h.count()),
                        "hints_kept": checked.map(|c| c.0),

@@ -375,3 +375,99 @@ impl std::fmt::Display for Precision {
         f.write_str(self.name())
     }
 }
+
+/// How the fp32 stride-1 3x3x3 convolutions (most of the aggregation's arithmetic) are
+/// computed: the direct kernel (`kernels/conv3d/direct.rs`) or Winograd F(2x2x2, 3x3x3)
+/// (`kernels/conv3d/winograd/`), 3.4x fewer multiplications at a rounding difference of
+/// ~1e-6 relative. A process-wide switch, as [`Precision`]; bf16 convolutions are unaffected.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Conv3dAlgorithm {
+    /// Winograd where it was measured faster than the direct kernel: fp32 on CPUs whose
+    /// kernels run AVX2 (not AVX-512, where it is unmeasured). The default.
+    #[default]
+    Auto,
+    /// The direct kernel everywhere: the same bits as before Winograd existed (the parity
+    /// figures against the official code were measured this way).
+    Direct,
+    /// Winograd wherever its kernel runs (AVX2 or wider), also where it is unmeasured.
+    Winograd,
+}
+
+static CONV3D: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(0);
+
+impl Conv3dAlgorithm {
+    /// The name `--conv3d` and `--json` use.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Auto => "auto",
+            Self::Direct => "direct",
+            Self::Winograd => "winograd",
+        }
+    }
+
+    /// The algorithm the convolutions run now ([`Conv3dAlgorithm::set`]; `Auto` until then).
+    pub fn current() -> Self {
+        match CONV3D.load(Ordering::Relaxed) {
+            1 => Self::Direct,
+            2 => Self::Winograd,
+            _ => Self::Auto,
+        }
+    }
+
+    /// Makes the convolutions of this process use `self` from now on.
+    pub fn set(self) {
+        let v = match self {
+            Self::Auto => 0,
+            Self::Direct => 1,
+            Self::Winograd => 2,
+        };
+        CONV3D.store(v, Ordering::Relaxed);
+    }
+
+    /// What the fp32 stride-1 3x3x3 convolutions run now, `Direct` or `Winograd` (`Auto`
+    /// resolved for [`Isa::current`]; `Direct` under bf16, whose kernels are direct): the
+    /// value `--json` reports.
+    pub fn in_effect() -> Self {
+        if Precision::current() == Precision::Fp32
+            && Self::current().runs_winograd(Isa::current())
+        {
+            Self::Winograd
+        } else {
+            Self::Direct
+        }
+    }
+
+    /// Whether fp32 stride-1 3x3x3 convolutions run Winograd when the kernels run `isa`.
+    /// Decision (`Auto`): measured faster than the direct kernel on the AVX2-only AMD EPYC
+    /// (Zen 1), README "Speed", `docs/results/winograd/`; on AVX-512 CPUs unmeasured, so the
+    /// direct kernel's 8 x 48 AVX-512 tile stays there until a measurement says otherwise.
+    pub fn runs_winograd(self, isa: Isa) -> bool {
+        match self {
+            Self::Auto => isa == Isa::Avx2,
+            Self::Direct => false,
+            Self::Winograd => isa >= Isa::Avx2,
+        }
+    }
+}
+
+impl std::str::FromStr for Conv3dAlgorithm {
+    type Err = crate::Error;
+    /// `auto`, `direct` or `winograd`.
+    fn from_str(s: &str) -> crate::Result<Self> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "auto" => Ok(Self::Auto),
+            "direct" => Ok(Self::Direct),
+            "winograd" => Ok(Self::Winograd),
+            other => Err(crate::Error::invalid(
+                "conv3d",
+                format!("'{other}' (expected auto, direct or winograd)"),
+            )),
+        }
+    }
+}
+
+impl std::fmt::Display for Conv3dAlgorithm {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}

@@ -64,9 +64,10 @@ pub(crate) fn bench(a: BenchArgs) -> Result<()> {
     let isa = crate::kernels::cpu::Isa::current().name();
     if !a.json {
         println!(
-            "kernels: {isa} (this CPU: {}; {} caps it), precision {precision}",
+            "kernels: {isa} (this CPU: {}; {} caps it), precision {precision}, 3x3x3 convolutions {}",
             crate::kernels::cpu::Isa::detect().name(),
-            crate::kernels::cpu::ISA_VAR
+            crate::kernels::cpu::ISA_VAR,
+            crate::Conv3dAlgorithm::in_effect().name()
         );
     }
     if !a.no_forward {
@@ -82,6 +83,7 @@ pub(crate) fn bench(a: BenchArgs) -> Result<()> {
                 let mut v = serde_json::to_value(&r)?;
                 v["isa"] = json!(isa);
                 v["precision"] = json!(precision);
+                v["conv3d"] = json!(crate::Conv3dAlgorithm::in_effect().name());
                 println!("{v}");
             } else {
                 println!(

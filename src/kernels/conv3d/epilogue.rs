@@ -36,6 +36,21 @@ impl Epilogue<'_> {
         }
     }
 
+    /// `act(v * scale[o] + shift[o] + residual[at])` for one value of output channel `o` at
+    /// offset `at` of the whole output (the same arithmetic as [`Epilogue::apply_row`]).
+    #[inline]
+    pub(crate) fn value(&self, o: usize, at: usize, v: f32) -> f32 {
+        let mut y = v * self.scale[o] + self.shift[o];
+        if let Some(r) = self.residual {
+            y += r[at];
+        }
+        if self.relu && y < 0.0 {
+            0.0
+        } else {
+            y
+        }
+    }
+
     /// Applies the epilogue in place to a whole output, `[n, co, p]` with `p` positions per
     /// channel.
     pub(crate) fn apply_in_place(&self, out: &mut [f32], co: usize, p: usize) {

@@ -61,6 +61,7 @@ mod im2col;
 mod single;
 mod strided;
 mod weight_grad;
+pub(crate) mod winograd;
 
 pub(crate) use backend::{flex_f32, Conv3dOps};
 pub(crate) use epilogue::Epilogue;
@@ -70,8 +71,9 @@ pub(crate) use single::conv3d_forward_single;
 
 /// The fastest forward kernel for `g`: with bf16 precision on AMX the tile kernel
 /// ([`amx::applies`]), on AVX512-BF16 without AMX the dot-product kernel
-/// ([`avx512_bf16::applies`]); the single-channel stencil for the classifiers,
-/// the direct kernel (AVX-512 or AVX2) for other stride-1 convolutions, the channel-lane kernel
+/// ([`avx512_bf16::applies`]); Winograd for fp32 stride-1 3x3x3 ones where
+/// [`crate::kernels::cpu::Conv3dAlgorithm`] chooses it ([`winograd::applies`]); the
+/// single-channel stencil for the classifiers, the direct kernel (AVX-512 or AVX2) for other stride-1 convolutions, the channel-lane kernel
 /// for strided ones on AVX2 ([`strided::applies`]), im2col + GEMM otherwise.
 pub(crate) fn forward_best(g: &Geometry, x: &[f32], w: &[f32]) -> Vec<f32> {
     forward_best_with(g, x, w, None)
@@ -90,6 +92,9 @@ pub(crate) fn forward_best_with(
     }
     if avx512_bf16::applies(g) {
         return avx512_bf16::conv3d_forward_avx512_bf16(g, x, w, epi);
+    }
+    if winograd::applies(g) {
+        return winograd::conv3d_forward_winograd(g, x, w, epi);
     }
     if direct::applies(g) && g.co > 1 {
         return conv3d_forward_direct(g, x, w, epi);

@@ -1,0 +1,637 @@
+//! Winograd F(2x2x2, 3x3x3) for the stride-1 3x3x3 convolutions of the cost-volume
+//! aggregation (forward, and so the stride-1 input gradient), fp32.
+//!
+//! Why: the direct kernel ([`super::direct`]) already runs near the CPU's FMA peak, so only
+//! less arithmetic makes the aggregation faster. F(2, 3) along each of the three axes gives
+//! a 2x2x2 block of outputs from a 4x4x4 block of inputs with 64 multiplications per (input,
+//! output channel) pair instead of 8 x 27 = 216: 3.4x fewer. The transforms add and subtract
+//! only (their cost is ~10 % of the products at 32 channels), and the products are 64
+//! independent small GEMMs, which run at the FMA's rate.
+//!
+//! How, per batch item:
+//! 1. the kernel transform `U[k][ci][co] = G g Gᵀ` along the three axes, once per call
+//!    ([`transform_kernel`]);
+//! 2. the input copied once into a zero-padded, channel-last grid `[ci/8][Dp][Hp][Wp][8]`
+//!    whose coordinate 0 is input coordinate -1 ([`pack_input`]), so that one tile's 4x4x4
+//!    inputs for 8 channels are 64 vector loads;
+//! 3. the output tiles taken in blocks that fit L2 ([`Plan::block_tiles`]); per block the
+//!    input transform `V[k][tile][ci] = Bᵀ d B` (8 channels a vector), the 64 GEMMs
+//!    `M[k] = V[k] U[k]` (6 tiles x 16 output channels in registers), the output transform
+//!    `Y = Aᵀ m A`, then the epilogue (folded BatchNorm, residual, ReLU) as `Y` is written
+//!    into the `[co, d, h, w]` output.
+//!
+//! The matrices are the usual ones for the points 0, 1, -1, ∞ (Lavin and Gray, "Fast
+//! Algorithms for Convolutional Neural Networks", CVPR 2016): `Bᵀ = [1 0 -1 0; 0 1 1 0;
+//! 0 -1 1 0; 0 1 0 -1]`, `G = [1 0 0; ½ ½ ½; ½ -½ ½; 0 0 1]`, `Aᵀ = [1 1 1 0; 0 1 -1 -1]`.
+//! Their entries are 0, ±1 and ±½, so the transforms themselves round nothing beyond the
+//! sums; against the direct kernel the outputs differ by rounding (~1e-6 relative, measured
+//! in the tests and on the network's output, `docs/results/winograd/`).
+//!
+//! The three primitives (input tile, GEMM tile, output tile) are written once over
+//! [`Lanes`], 8 fp32 lanes, and compiled per instruction set: [`portable`] (`[f32; 8]`, any
+//! CPU: the tests' second path) and [`avx2`] (`__m256` with FMA). Which one runs and whether
+//! Winograd runs at all is [`applies`] ([`crate::kernels::cpu::Conv3dAlgorithm`]).
+
+use std::ops::Range;
+
+use rayon::prelude::*;
+
+use super::{Epilogue, Geometry, SharedMut};
+use crate::kernels::cpu::{Conv3dAlgorithm, Isa, Precision};
+
+mod avx2;
+mod portable;
+
+/// Channels per vector.
+const LANES: usize = 8;
+/// Transformed values per tile (4 x 4 x 4).
+const K: usize = 64;
+/// Tiles per GEMM micro-kernel tile (rows); with 16 output channels (two vectors) that is
+/// 12 accumulators, two weight vectors and one broadcast: 15 of AVX2's 16 registers.
+const MR: usize = 6;
+/// Bytes of a block's transformed inputs and products together: they stay in L2 (512 KB a
+/// core on Zen 1 and 2, 1-2 MB on newer CPUs) between the three stages.
+const BLOCK_BYTES: usize = 256 * 1024;
+
+/// Eight fp32 lanes and the operations the three stages use. Implemented per instruction set.
+pub(super) trait Lanes: Copy {
+    /// All lanes 0.
+    fn zero() -> Self;
+    /// All lanes `v`.
+    fn splat(v: f32) -> Self;
+    /// The first 8 values of `s` (panics when `s` is shorter).
+    fn load(s: &[f32]) -> Self;
+    /// Writes the lanes to the first 8 values of `s` (panics when `s` is shorter).
+    fn store(self, s: &mut [f32]);
+    /// Lane-wise `self + o`.
+    fn add(self, o: Self) -> Self;
+    /// Lane-wise `self - o`.
+    fn sub(self, o: Self) -> Self;
+    /// Lane-wise `self * b + c` (fused where the set has FMA).
+    fn mul_add(self, b: Self, c: Self) -> Self;
+}
+
+/// Whether Winograd computes `g` with some instruction set: stride 1, a 3x3x3 kernel with
+/// padding 1 and dilation 1 (tap offsets -1, 0, 1 on every axis), channel counts multiples
+/// of 8 (PSMNet's are 32 and 64; the 1-channel classifiers take the stencil kernel).
+pub(crate) fn shape_fits(g: &Geometry) -> bool {
+    g.stride == [1; 3]
+        && g.offsets.iter().all(|o| o.as_slice() == [-1, 0, 1])
+        && g.ci > 0
+        && g.co > 0
+        && g.ci % LANES == 0
+        && g.co % LANES == 0
+        && g.output == g.input
+}
+
+/// Whether [`conv3d_forward_winograd`] runs `g` here: it fits ([`shape_fits`]), the
+/// convolutions run fp32, and [`Conv3dAlgorithm::current`] chooses Winograd for
+/// [`Isa::current`].
+pub(crate) fn applies(g: &Geometry) -> bool {
+    shape_fits(g)
+        && Precision::current() == Precision::Fp32
+        && Conv3dAlgorithm::current().runs_winograd(Isa::current())
+}
+
+/// `conv3d(x, w)` (then `epi`) for `g` by Winograd with the widest primitives
+/// [`Isa::current`] has.
+pub(crate) fn conv3d_forward_winograd(
+    g: &Geometry,
+    x: &[f32],
+    w: &[f32],
+    epi: Option<&Epilogue<'_>>,
+) -> Vec<f32> {
+    conv3d_forward_winograd_with(Isa::current(), g, x, w, epi)
+}
+
+/// [`conv3d_forward_winograd`] with the primitives of `isa` ([`Isa::Portable`]: plain Rust;
+/// any wider set: AVX2, which must be present).
+pub(crate) fn conv3d_forward_winograd_with(
+    isa: Isa,
+    g: &Geometry,
+    x: &[f32],
+    w: &[f32],
+    epi: Option<&Epilogue<'_>>,
+) -> Vec<f32> {
+    assert!(shape_fits(g), "Winograd F(2,3) does not fit {g:?}");
+    assert_eq!(x.len(), g.n * g.ci * g.in_len(), "input length");
+    assert_eq!(w.len(), g.co * g.ci * 27, "kernel length");
+    let plan = Plan::new(g);
+    let u = transform_kernel(g, w);
+    let (co, out_len) = (g.co, g.out_len());
+    let mut out = vec![0f32; g.n * co * out_len];
+    let blocks = plan.tiles.div_ceil(plan.block_tiles);
+    for n in 0..g.n {
+        let grid = pack_input(&plan, &x[n * g.ci * g.in_len()..][..g.ci * g.in_len()]);
+        let dst = SharedMut(out[n * co * out_len..].as_mut_ptr());
+        (0..blocks).into_par_iter().for_each_init(
+            || Scratch::new(&plan),
+            |s, b| {
+                let tiles = b * plan.block_tiles..((b + 1) * plan.block_tiles).min(plan.tiles);
+                match isa {
+                    Isa::Portable => portable::block(&plan, &grid, &u, tiles.len(), tiles.start, s),
+                    _ => avx2::block(&plan, &grid, &u, tiles.len(), tiles.start, s),
+                }
+                write_block(&plan, s, tiles, dst, n, epi);
+            },
+        );
+    }
+    out
+}
+
+/// The tiling of one convolution: sizes of the output, of the tile grid and of the padded
+/// channel-last input grid, and the tiles per block.
+pub(super) struct Plan {
+    /// Input (= output) extents (d, h, w).
+    dims: [usize; 3],
+    /// Tiles per axis (each 2 outputs, the last one cut where the extent is odd).
+    tile_dims: [usize; 3],
+    /// All tiles of one batch item.
+    tiles: usize,
+    /// Input and output channels.
+    ci: usize,
+    co: usize,
+    /// Padded grid extents: `2 * tiles + 2` per axis.
+    grid_dims: [usize; 3],
+    /// Tiles per block.
+    block_tiles: usize,
+}
+
+impl Plan {
+    fn new(g: &Geometry) -> Self {
+        let dims = g.output;
+        let tile_dims = dims.map(|e| e.div_ceil(2));
+        let per_tile = K * (g.ci + g.co) * 4;
+        let block_tiles = (BLOCK_BYTES / per_tile / MR).max(1) * MR;
+        Self {
+            dims,
+            tile_dims,
+            tiles: tile_dims.iter().product(),
+            ci: g.ci,
+            co: g.co,
+            grid_dims: tile_dims.map(|t| 2 * t + 2),
+            block_tiles,
+        }
+    }
+
+    /// Floats between grid rows (one step in h) and planes (one step in d).
+    fn grid_strides(&self) -> (usize, usize) {
+        let [_, hp, wp] = self.grid_dims;
+        (wp * LANES, hp * wp * LANES)
+    }
+
+    /// Floats per 8-channel block of the grid.
+    fn channel_block_len(&self) -> usize {
+        self.grid_dims.iter().product::<usize>() * LANES
+    }
+
+    /// Tile `t`'s coordinates in the tile grid.
+    fn tile_coords(&self, t: usize) -> [usize; 3] {
+        let [_, th, tw] = self.tile_dims;
+        [t / (th * tw), (t / tw) % th, t % tw]
+    }
+
+    /// Grid index (in floats, within one 8-channel block) of tile `t`'s first input.
+    fn tile_origin(&self, t: usize) -> usize {
+        let [a, b, c] = self.tile_coords(t);
+        let (row, plane) = self.grid_strides();
+        2 * a * plane + 2 * b * row + 2 * c * LANES
+    }
+}
+
+/// One block's transformed inputs `v[k][tile][ci]`, products `m[k][tile][co]` and outputs
+/// `y[tile][8 positions][co]`: per rayon task, reused across its blocks.
+pub(super) struct Scratch {
+    v: Vec<f32>,
+    m: Vec<f32>,
+    y: Vec<f32>,
+}
+
+impl Scratch {
+    fn new(p: &Plan) -> Self {
+        Self {
+            v: vec![0.0; K * p.block_tiles * p.ci],
+            m: vec![0.0; K * p.block_tiles * p.co],
+            y: vec![0.0; p.block_tiles * 8 * p.co],
+        }
+    }
+}
+
+/// The three stages for `count` tiles from tile `first`, with the primitives of `L`: the
+/// per-set entry points ([`portable::block`], [`avx2::block`]) compile this body for their
+/// set. Leaves the outputs in `s.y`.
+#[inline(always)]
+fn block_with<L: Lanes>(
+    p: &Plan,
+    grid: &[f32],
+    u: &[f32],
+    count: usize,
+    first: usize,
+    s: &mut Scratch,
+) {
+    let (ci, co, bt) = (p.ci, p.co, p.block_tiles);
+    let (row, plane) = p.grid_strides();
+    let cblock = p.channel_block_len();
+    for j in 0..count {
+        let origin = p.tile_origin(first + j);
+        for cb in 0..ci / LANES {
+            let src = &grid[cb * cblock + origin..];
+            input_tile::<L>(src, row, plane, &mut s.v[j * ci + cb * LANES..], bt * ci);
+        }
+    }
+    for k in 0..K {
+        let v = &s.v[k * bt * ci..][..count * ci];
+        let uk = &u[k * ci * co..][..ci * co];
+        let m = &mut s.m[k * bt * co..][..count * co];
+        gemm::<L>(v, uk, m, count, ci, co);
+    }
+    for j in 0..count {
+        for ob in 0..co / LANES {
+            let at = j * co + ob * LANES;
+            output_tile::<L>(&s.m[at..], bt * co, &mut s.y[j * 8 * co + ob * LANES..], co);
+        }
+    }
+}
+
+/// `Bᵀ` on four values: `[d0 - d2, d1 + d2, d2 - d1, d1 - d3]`, in place at indices `i`.
+#[inline(always)]
+fn input_step<L: Lanes>(d: &mut [L; K], i: [usize; 4]) {
+    let (a, b, c, e) = (d[i[0]], d[i[1]], d[i[2]], d[i[3]]);
+    d[i[0]] = a.sub(c);
+    d[i[1]] = b.add(c);
+    d[i[2]] = c.sub(b);
+    d[i[3]] = b.sub(e);
+}
+
+/// The input transform of one tile for 8 channels: the 4x4x4 vectors from `src` (grid rows
+/// `row` and planes `plane` floats apart), `Bᵀ` along w, h and d, value `k = (z*4 + y)*4 + x`
+/// written to `dst[k * kstride ..]`.
+#[inline(always)]
+fn input_tile<L: Lanes>(src: &[f32], row: usize, plane: usize, dst: &mut [f32], kstride: usize) {
+    let mut d = [L::zero(); K];
+    for z in 0..4 {
+        for y in 0..4 {
+            let r = &src[z * plane + y * row..][..4 * LANES];
+            let i = (z * 4 + y) * 4;
+            for x in 0..4 {
+                d[i + x] = L::load(&r[x * LANES..]);
+            }
+            input_step(&mut d, [i, i + 1, i + 2, i + 3]);
+        }
+    }
+    for z in 0..4 {
+        for x in 0..4 {
+            let i = |y: usize| (z * 4 + y) * 4 + x;
+            input_step(&mut d, [i(0), i(1), i(2), i(3)]);
+        }
+    }
+    for y in 0..4 {
+        for x in 0..4 {
+            let i = |z: usize| (z * 4 + y) * 4 + x;
+            input_step(&mut d, [i(0), i(1), i(2), i(3)]);
+        }
+    }
+    for (k, v) in d.iter().enumerate() {
+        v.store(&mut dst[k * kstride..]);
+    }
+}
+
+/// `Aᵀ` on four values, `[m0 + m1 + m2, m1 - m2 - m3]`, written to indices `i[0]`, `i[1]`.
+#[inline(always)]
+fn output_step<L: Lanes>(d: &mut [L; K], i: [usize; 4]) {
+    let (a, b, c, e) = (d[i[0]], d[i[1]], d[i[2]], d[i[3]]);
+    d[i[0]] = a.add(b).add(c);
+    d[i[1]] = b.sub(c).sub(e);
+}
+
+/// The output transform of one tile for 8 output channels: the 64 products from
+/// `m[k * kstride ..]`, `Aᵀ` along w, h and d, output `(z, y, x)` of the 2x2x2 block written to
+/// `y[((z*2 + y)*2 + x) * pos_stride ..]`.
+#[inline(always)]
+fn output_tile<L: Lanes>(m: &[f32], kstride: usize, out: &mut [f32], pos_stride: usize) {
+    let mut d = [L::zero(); K];
+    for (k, v) in d.iter_mut().enumerate() {
+        *v = L::load(&m[k * kstride..]);
+    }
+    for z in 0..4 {
+        for y in 0..4 {
+            let i = (z * 4 + y) * 4;
+            output_step(&mut d, [i, i + 1, i + 2, i + 3]);
+        }
+    }
+    for z in 0..4 {
+        for x in 0..2 {
+            let i = |y: usize| (z * 4 + y) * 4 + x;
+            output_step(&mut d, [i(0), i(1), i(2), i(3)]);
+        }
+    }
+    for y in 0..2 {
+        for x in 0..2 {
+            let i = |z: usize| (z * 4 + y) * 4 + x;
+            output_step(&mut d, [i(0), i(1), i(2), i(3)]);
+        }
+    }
+    for z in 0..2 {
+        for y in 0..2 {
+            for x in 0..2 {
+                let v = d[(z * 4 + y) * 4 + x];
+                v.store(&mut out[((z * 2 + y) * 2 + x) * pos_stride..]);
+            }
+        }
+    }
+}
+
+/// `m[rows][co] = v[rows][ci] · u[ci][co]` in micro-tiles of up to [`MR`] rows x 16 columns.
+#[inline(always)]
+fn gemm<L: Lanes>(v: &[f32], u: &[f32], m: &mut [f32], rows: usize, ci: usize, co: usize) {
+    let mut r0 = 0;
+    while r0 < rows {
+        let nr = (rows - r0).min(MR);
+        let (vr, mr) = (&v[r0 * ci..][..nr * ci], &mut m[r0 * co..][..nr * co]);
+        let mut j = 0;
+        while j < co {
+            if co - j >= 2 * LANES {
+                gemm_rows::<L, 2>(nr, vr, u, mr, ci, co, j);
+                j += 2 * LANES;
+            } else {
+                gemm_rows::<L, 1>(nr, vr, u, mr, ci, co, j);
+                j += LANES;
+            }
+        }
+        r0 += nr;
+    }
+}
+
+/// [`gemm_tile`] for `nr` (1 to [`MR`]) rows, a constant for the compiler.
+#[inline(always)]
+fn gemm_rows<L: Lanes, const C: usize>(
+    nr: usize,
+    v: &[f32],
+    u: &[f32],
+    m: &mut [f32],
+    ci: usize,
+    co: usize,
+    j: usize,
+) {
+    match nr {
+        6 => gemm_tile::<L, 6, C>(v, u, m, ci, co, j),
+        5 => gemm_tile::<L, 5, C>(v, u, m, ci, co, j),
+        4 => gemm_tile::<L, 4, C>(v, u, m, ci, co, j),
+        3 => gemm_tile::<L, 3, C>(v, u, m, ci, co, j),
+        2 => gemm_tile::<L, 2, C>(v, u, m, ci, co, j),
+        _ => gemm_tile::<L, 1, C>(v, u, m, ci, co, j),
+    }
+}
+
+/// Columns `j .. j + 8C` of `R` rows of `m = v · u`, the `R x C` accumulators in registers
+/// over the whole `ci` reduction.
+#[inline(always)]
+fn gemm_tile<L: Lanes, const R: usize, const C: usize>(
+    v: &[f32],
+    u: &[f32],
+    m: &mut [f32],
+    ci: usize,
+    co: usize,
+    j: usize,
+) {
+    let mut acc = [[L::zero(); C]; R];
+    let rows: [&[f32]; R] = std::array::from_fn(|r| &v[r * ci..][..ci]);
+    for c in 0..ci {
+        let ur = &u[c * co + j..][..C * LANES];
+        let us: [L; C] = std::array::from_fn(|q| L::load(&ur[q * LANES..]));
+        for r in 0..R {
+            let b = L::splat(rows[r][c]);
+            for q in 0..C {
+                acc[r][q] = b.mul_add(us[q], acc[r][q]);
+            }
+        }
+    }
+    for (r, a) in acc.iter().enumerate() {
+        for (q, v) in a.iter().enumerate() {
+            v.store(&mut m[r * co + j + q * LANES..]);
+        }
+    }
+}
+
+/// `U[k][ci][co]`: each 3x3x3 kernel `g` as `G g Gᵀ` along d, h and w (4x4x4 values, `k =
+/// (z*4 + y)*4 + x`).
+fn transform_kernel(g: &Geometry, w: &[f32]) -> Vec<f32> {
+    let (ci, co) = (g.ci, g.co);
+    let gt = |a: [f32; 3]| [a[0], 0.5 * (a[0] + a[1] + a[2]), 0.5 * (a[0] - a[1] + a[2]), a[2]];
+    let mut u = vec![0f32; K * ci * co];
+    for o in 0..co {
+        for c in 0..ci {
+            let k = &w[(o * ci + c) * 27..][..27];
+            // Along w, then h, then d: t[z][y][x] with 3 -> 4 on each axis in turn.
+            let mut t1 = [[[0f32; 4]; 3]; 3];
+            for (d, plane) in t1.iter_mut().enumerate() {
+                for (h, row) in plane.iter_mut().enumerate() {
+                    let i = (d * 3 + h) * 3;
+                    *row = gt([k[i], k[i + 1], k[i + 2]]);
+                }
+            }
+            let mut t2 = [[[0f32; 4]; 4]; 3];
+            for d in 0..3 {
+                for x in 0..4 {
+                    let col = gt([t1[d][0][x], t1[d][1][x], t1[d][2][x]]);
+                    for y in 0..4 {
+                        t2[d][y][x] = col[y];
+                    }
+                }
+            }
+            for y in 0..4 {
+                for x in 0..4 {
+                    let col = gt([t2[0][y][x], t2[1][y][x], t2[2][y][x]]);
+                    for (z, &value) in col.iter().enumerate() {
+                        u[(((z * 4 + y) * 4 + x) * ci + c) * co + o] = value;
+                    }
+                }
+            }
+        }
+    }
+    u
+}
+
+/// One batch item `x` (`[ci, d, h, w]`) as the zero-padded channel-last grid
+/// `[ci/8][Dp][Hp][Wp][8]`, grid coordinate `e` holding input coordinate `e - 1` per axis.
+fn pack_input(p: &Plan, x: &[f32]) -> Vec<f32> {
+    let [d, h, w] = p.dims;
+    let [dp, hp, wp] = p.grid_dims;
+    let mut grid = vec![0f32; (p.ci / LANES) * p.channel_block_len()];
+    grid.par_chunks_mut(hp * wp * LANES)
+        .enumerate()
+        .for_each(|(slab, dst)| {
+            let (cb, z) = (slab / dp, slab % dp);
+            if z == 0 || z > d {
+                return;
+            }
+            for l in 0..LANES {
+                let c = cb * LANES + l;
+                let src = &x[(c * d + z - 1) * h * w..][..h * w];
+                for (yy, line) in src.chunks_exact(w).enumerate() {
+                    let row = &mut dst[((yy + 1) * wp + 1) * LANES..][..w * LANES];
+                    for (xx, &v) in line.iter().enumerate() {
+                        row[xx * LANES + l] = v;
+                    }
+                }
+            }
+        });
+    grid
+}
+
+/// Writes the block's outputs `s.y` (tiles `tiles` of batch item `n`) into the output
+/// `[co, d, h, w]` at `dst`, through `epi` when given; positions past an odd extent are
+/// dropped.
+fn write_block(
+    p: &Plan,
+    s: &Scratch,
+    tiles: Range<usize>,
+    dst: SharedMut,
+    n: usize,
+    epi: Option<&Epilogue<'_>>,
+) {
+    let [d, h, w] = p.dims;
+    let (co, len) = (p.co, d * h * w);
+    for (j, t) in tiles.enumerate() {
+        let [a, b, c] = p.tile_coords(t);
+        for pos in 0..8 {
+            let (z, y, x) = (2 * a + (pos >> 2), 2 * b + ((pos >> 1) & 1), 2 * c + (pos & 1));
+            if z >= d || y >= h || x >= w {
+                continue;
+            }
+            let at = (z * h + y) * w + x;
+            let values = &s.y[(j * 8 + pos) * co..][..co];
+            for (o, &v) in values.iter().enumerate() {
+                let v = epi.map_or(v, |e| e.value(o, (n * co + o) * len + at, v));
+                // SAFETY: `dst` points at this batch item's `co * len` outputs, and
+                // `o * len + at < co * len` (o < co, at < len, checked above). Each output
+                // position belongs to exactly one tile and each tile to one block, so no
+                // other task writes this element.
+                unsafe { *dst.get().add(o * len + at) = v };
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::{conv3d_forward, Epilogue, Geometry};
+    use super::*;
+    use burn::backend::ops::ConvOptions;
+
+    /// A deterministic pseudo-random vector in [-1, 1).
+    fn values(len: usize, seed: u64) -> Vec<f32> {
+        let mut rng = crate::rng::SplitMix64(seed);
+        (0..len)
+            .map(|_| (2.0 * crate::rng::unit(&mut rng) - 1.0) as f32)
+            .collect()
+    }
+
+    fn geometry(x: [usize; 5], co: usize) -> Geometry {
+        let options = ConvOptions::new([1; 3], [1; 3], [1; 3], 1);
+        Geometry::of_conv(x, [co, x[1], 3, 3, 3], &options).unwrap()
+    }
+
+    /// The primitives this CPU can run: plain Rust always, AVX2 where the CPU has it.
+    fn isas() -> Vec<Isa> {
+        let mut v = vec![Isa::Portable];
+        if Isa::detect() >= Isa::Avx2 {
+            v.push(Isa::Avx2);
+        } else {
+            crate::kernels::cpu::test_skipped(
+                "this CPU has no AVX2: the AVX2 Winograd primitives never run here",
+            );
+        }
+        v
+    }
+
+    #[test]
+    fn winograd_equals_im2col_gemm_on_every_set() {
+        // (input [n, ci, d, h, w], co): odd and even extents, one-voxel axes, a block
+        // boundary inside a row (w 40: 20 tiles a row), more tiles than a block, 8-wide
+        // column remainders (co 8, 24), PSMNet's 64 -> 32 and 64 -> 64.
+        for (xs, co) in [
+            ([1, 8, 3, 5, 7], 8),
+            ([2, 16, 4, 4, 4], 24),
+            ([1, 8, 1, 1, 1], 16),
+            ([1, 32, 5, 6, 40], 32),
+            ([1, 64, 3, 9, 11], 32),
+            ([1, 64, 4, 5, 6], 64),
+        ] {
+            let g = geometry(xs, co);
+            assert!(shape_fits(&g), "{g:?}");
+            let x = values(g.n * g.ci * g.in_len(), 7);
+            let w = values(co * g.ci * 27, 11);
+            let want = conv3d_forward(&g, &x, &w);
+            let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+            assert!(scale > 1.0, "{xs:?}: degenerate reference");
+            for isa in isas() {
+                let got = conv3d_forward_winograd_with(isa, &g, &x, &w, None);
+                assert_eq!(got.len(), want.len());
+                let (max, mean) = diff(&got, &want);
+                // Rounding only: a wrong tap, tile or transform entry is off by O(1).
+                assert!(
+                    max <= 2e-5 * scale && mean <= 2e-6 * scale,
+                    "{isa:?} {xs:?} -> {co}: max {max} mean {mean} of {scale}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn winograd_applies_the_epilogue_as_the_direct_kernel_does() {
+        let g = geometry([2, 8, 3, 4, 5], 16);
+        let x = values(g.n * g.ci * g.in_len(), 3);
+        let w = values(g.co * g.ci * 27, 5);
+        let residual = values(g.n * g.co * g.out_len(), 9);
+        let scale: Vec<f32> = (0..g.co).map(|o| 0.5 + o as f32 / 8.0).collect();
+        let shift: Vec<f32> = (0..g.co).map(|o| o as f32 / 4.0 - 2.0).collect();
+        let epi = Epilogue {
+            scale: &scale,
+            shift: &shift,
+            residual: Some(&residual),
+            relu: true,
+        };
+        for isa in isas() {
+            let mut want = conv3d_forward_winograd_with(isa, &g, &x, &w, None);
+            epi.apply_in_place(&mut want, g.co, g.out_len());
+            let got = conv3d_forward_winograd_with(isa, &g, &x, &w, Some(&epi));
+            assert_eq!(got, want, "{isa:?}");
+            assert!(got.iter().any(|&v| v == 0.0) && got.iter().any(|&v| v > 0.0));
+        }
+    }
+
+    #[test]
+    fn winograd_takes_only_what_it_computes() {
+        let fits = |x: [usize; 5], w: [usize; 5], stride, pad, dil| {
+            let options = ConvOptions::new([stride; 3], [pad; 3], [dil; 3], 1);
+            shape_fits(&Geometry::of_conv(x, w, &options).unwrap())
+        };
+        assert!(fits([1, 32, 8, 8, 8], [32, 32, 3, 3, 3], 1, 1, 1));
+        assert!(!fits([1, 32, 8, 8, 8], [32, 32, 3, 3, 3], 2, 1, 1), "stride 2");
+        assert!(!fits([1, 32, 8, 8, 8], [32, 32, 3, 3, 3], 1, 0, 1), "no padding");
+        assert!(!fits([1, 32, 8, 8, 8], [32, 32, 3, 3, 3], 1, 2, 2), "dilation 2");
+        assert!(!fits([1, 32, 8, 8, 8], [1, 32, 3, 3, 3], 1, 1, 1), "one output");
+        assert!(!fits([1, 3, 8, 8, 8], [32, 3, 3, 3, 3], 1, 1, 1), "3 inputs");
+        assert!(!fits([1, 32, 1, 8, 8], [32, 32, 1, 3, 3], 1, 1, 1), "2-D kernel");
+        // The switch: `direct` never, `winograd` on any set with a kernel, `auto` on AVX2.
+        assert!(!Conv3dAlgorithm::Direct.runs_winograd(Isa::Avx2));
+        assert!(Conv3dAlgorithm::Auto.runs_winograd(Isa::Avx2));
+        assert!(!Conv3dAlgorithm::Auto.runs_winograd(Isa::Avx512));
+        assert!(Conv3dAlgorithm::Winograd.runs_winograd(Isa::Avx512));
+        assert!(!Conv3dAlgorithm::Winograd.runs_winograd(Isa::Portable));
+        let err = "fast".parse::<Conv3dAlgorithm>().unwrap_err().to_string();
+        assert!(err.contains("'fast'") && err.contains("direct"), "{err}");
+    }
+
+    /// Max and mean |a - b|.
+    fn diff(a: &[f32], b: &[f32]) -> (f32, f32) {
+        let (mut max, mut sum) = (0f32, 0f64);
+        for (p, q) in a.iter().zip(b) {
+            let d = (p - q).abs();
+            max = max.max(d);
+            sum += d as f64;
+        }
+        (max, (sum / a.len() as f64) as f32)
+    }
+}
