@@ -694,3 +694,95 @@ pub(crate) fn bench_train_step(
         peak_rss_mib: peak_rss_mib(),
     })
 }
+
+/// One PSMNet convolution timed with the direct kernel and with Winograd (fp32).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct WinogradBench {
+    /// Which layer of the 256x512 network this shape is.
+    pub layer: String,
+    /// Input shape `[n, c, d, h, w]` (depth 1: a 2-D convolution).
+    pub input: [usize; 5],
+    /// Kernel shape `[co, ci, kd, 3, 3]`.
+    pub kernel: [usize; 5],
+    /// GFLOP of the direct convolution (2 per multiply-accumulate).
+    pub gflop: f64,
+    /// Direct kernel: min / median seconds.
+    pub direct_s: [f64; 2],
+    /// Winograd: min / median seconds.
+    pub winograd_s: [f64; 2],
+    /// Winograd / direct, min and median.
+    pub ratio: [f64; 2],
+    /// Largest |Winograd - direct| over the output, relative to the largest |direct|.
+    pub max_rel_diff: f64,
+}
+
+/// Times the fp32 stride-1 3x3 convolutions of PSMNet at 256x512 (the aggregation's 3x3x3
+/// ones at 1/4, 1/8 and 1/16 resolution, the feature extractor's 3x3 ones at 1/2 and 1/4)
+/// with the direct kernel and with Winograd, alternating, `runs` timed runs each after one
+/// warm-up. Empty where the direct kernel does not run (no AVX2).
+pub(crate) fn bench_winograd(runs: usize) -> Vec<WinogradBench> {
+    use crate::kernels::conv3d::{direct, winograd, Geometry};
+    use crate::kernels::cpu::Isa;
+    use burn::tensor::ops::ConvOptions;
+    if !direct::available() {
+        return Vec::new();
+    }
+    let cases: [(&str, [usize; 5], usize); 8] = [
+        ("dres0.0 64->32", [1, 64, 48, 64, 128], 32),
+        ("dres1 32->32", [1, 32, 48, 64, 128], 32),
+        ("hourglass conv2 64->64", [1, 64, 24, 32, 64], 64),
+        ("hourglass conv4 64->64", [1, 64, 12, 16, 32], 64),
+        ("features layer1 32->32 (2-D)", [2, 32, 1, 128, 256], 32),
+        ("features layer2 64->64 (2-D)", [2, 64, 1, 64, 128], 64),
+        ("features layer3 128->128 (2-D)", [2, 128, 1, 64, 128], 128),
+        ("features lastconv 320->128 (2-D)", [2, 320, 1, 64, 128], 128),
+    ];
+    let mut out = Vec::new();
+    for (layer, input, co) in cases {
+        let kd = if input[2] == 1 { 1 } else { 3 };
+        let kernel = [co, input[1], kd, 3, 3];
+        let options = ConvOptions::new([1; 3], [kd / 2, 1, 1], [1; 3], 1);
+        let g = Geometry::of_conv(input, kernel, &options).expect("a PSMNet layer");
+        let mut state = 0x2545_F491_4F6C_DD1Du64;
+        let mut random = |n: usize| -> Vec<f32> {
+            (0..n)
+                .map(|_| {
+                    state ^= state << 13;
+                    state ^= state >> 7;
+                    state ^= state << 17;
+                    (state >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+                })
+                .collect()
+        };
+        let x = random(input.iter().product());
+        let w = random(kernel.iter().product());
+        let timed = |f: &dyn Fn() -> Vec<f32>| {
+            let t = Instant::now();
+            let y = f();
+            (t.elapsed().as_secs_f64(), y)
+        };
+        let run_direct = || direct::conv3d_forward_direct(&g, &x, &w, None);
+        let run_winograd = || winograd::conv3d_forward_winograd_with(Isa::Avx2, &g, &x, &w, None);
+        let (_, a) = timed(&run_direct);
+        let (_, b) = timed(&run_winograd);
+        let scale = a.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-30);
+        let diff = a.iter().zip(&b).fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+        let (mut d, mut wi) = (Vec::new(), Vec::new());
+        for _ in 0..runs.max(1) {
+            d.push(timed(&run_direct).0);
+            wi.push(timed(&run_winograd).0);
+        }
+        let (direct_s, winograd_s) = ([min(&d), median(&d)], [min(&wi), median(&wi)]);
+        out.push(WinogradBench {
+            layer: layer.into(),
+            input,
+            kernel,
+            gflop: 2.0 * (g.co * g.rows() * g.out_len() * g.n) as f64 / 1e9,
+            direct_s,
+            winograd_s,
+            ratio: [winograd_s[0] / direct_s[0], winograd_s[1] / direct_s[1]],
+            max_rel_diff: (diff / scale) as f64,
+        });
+    }
+    out
+}

@@ -47,6 +47,10 @@ pub(crate) struct BenchArgs {
     /// burn-flex's ops against this crate's kernels.
     #[arg(long)]
     pub(crate) conv_ops: bool,
+    /// Also time the fp32 stride-1 3x3 convolutions of the 256x512 network (aggregation and
+    /// features) with the direct kernel against Winograd, alternating (AVX2 CPUs).
+    #[arg(long)]
+    pub(crate) winograd: bool,
     /// Skip the plain forward benchmark (with --expansion / --guided / --train / --gemm).
     #[arg(long)]
     pub(crate) no_forward: bool,
@@ -106,6 +110,30 @@ pub(crate) fn bench(a: BenchArgs) -> Result<()> {
                 println!(
                     "  stages: features {:.2} s, cost volume {:.2} s, aggregation {:.2} s, regression {:.2} s",
                     st.features, st.cost_volume, st.aggregation, st.regression
+                );
+            }
+        }
+    }
+    if a.winograd {
+        let rows = harness::bench_winograd(a.runs);
+        if rows.is_empty() {
+            eprintln!("bench --winograd: the direct kernel needs AVX2, which this CPU lacks");
+        }
+        for r in rows {
+            if a.json {
+                println!("{}", json!({"mode": "winograd", "isa": isa, "result": r}));
+            } else {
+                println!(
+                    "{:<34} {:>6.1} GFLOP  direct {:.3} / {:.3} s  winograd {:.3} / {:.3} s  ratio {:.2} / {:.2}  max rel diff {:.1e}",
+                    r.layer,
+                    r.gflop,
+                    r.direct_s[0],
+                    r.direct_s[1],
+                    r.winograd_s[0],
+                    r.winograd_s[1],
+                    r.ratio[0],
+                    r.ratio[1],
+                    r.max_rel_diff
                 );
             }
         }

@@ -1,10 +1,13 @@
 //! Winograd F(2x2x2, 3x3x3) for the stride-1 3x3x3 convolutions of the cost-volume
-//! aggregation (forward, and so the stride-1 input gradient), fp32.
+//! aggregation, and F(2x2, 3x3) for the stride-1 3x3 ones of the feature extractor (1x3x3
+//! kernels of depth-1 volumes, `layers::conv2d_fast`): forward, and so the stride-1 input
+//! gradient, fp32.
 //!
 //! Why: the direct kernel ([`super::direct`]) already runs near the CPU's FMA peak, so only
 //! less arithmetic makes the aggregation faster. F(2, 3) along each of the three axes gives
 //! a 2x2x2 block of outputs from a 4x4x4 block of inputs with 64 multiplications per (input,
-//! output channel) pair instead of 8 x 27 = 216: 3.4x fewer. The transforms add and subtract
+//! output channel) pair instead of 8 x 27 = 216: 3.4x fewer (in 2-D, 16 for a 2x2 block
+//! instead of 36: 2.25x). The transforms add and subtract
 //! only (their cost is ~10 % of the products at 32 channels), and the products are 64
 //! independent small GEMMs, which run at the FMA's rate.
 //!
@@ -44,7 +47,7 @@ mod portable;
 
 /// Channels per vector.
 const LANES: usize = 8;
-/// Transformed values per tile (4 x 4 x 4).
+/// Transformed values per tile at most (4 x 4 x 4; 1 x 4 x 4 in 2-D).
 const K: usize = 64;
 /// Tiles per GEMM micro-kernel tile (rows); with 16 output channels (two vectors) that is
 /// 12 accumulators, two weight vectors and one broadcast: 15 of AVX2's 16 registers.
@@ -72,11 +75,14 @@ pub(super) trait Lanes: Copy {
 }
 
 /// Whether Winograd computes `g` with some instruction set: stride 1, a 3x3x3 kernel with
-/// padding 1 and dilation 1 (tap offsets -1, 0, 1 on every axis), channel counts multiples
-/// of 8 (PSMNet's are 32 and 64; the 1-channel classifiers take the stencil kernel).
+/// padding 1 and dilation 1 (tap offsets -1, 0, 1 on every axis) or a 1x3x3 one (offset 0
+/// in depth: a 2-D convolution), channel counts multiples of 8 (PSMNet's are 32 to 128; the
+/// 1-channel classifiers take the stencil kernel, the 3-channel first layer im2col).
 pub(crate) fn shape_fits(g: &Geometry) -> bool {
+    let taps = [-1, 0, 1];
     g.stride == [1; 3]
-        && g.offsets.iter().all(|o| o.as_slice() == [-1, 0, 1])
+        && (g.offsets[0] == taps || g.offsets[0] == [0])
+        && g.offsets[1..].iter().all(|o| o.as_slice() == taps)
         && g.ci > 0
         && g.co > 0
         && g.ci % LANES == 0
@@ -115,7 +121,7 @@ pub(crate) fn conv3d_forward_winograd_with(
 ) -> Vec<f32> {
     assert!(shape_fits(g), "Winograd F(2,3) does not fit {g:?}");
     assert_eq!(x.len(), g.n * g.ci * g.in_len(), "input length");
-    assert_eq!(w.len(), g.co * g.ci * 27, "kernel length");
+    assert_eq!(w.len(), g.co * g.ci * g.taps(), "kernel length");
     let plan = Plan::new(g);
     let u = transform_kernel(g, w);
     let (co, out_len) = (g.co, g.out_len());
@@ -142,6 +148,9 @@ pub(crate) fn conv3d_forward_winograd_with(
 /// The tiling of one convolution: sizes of the output, of the tile grid and of the padded
 /// channel-last input grid, and the tiles per block.
 pub(super) struct Plan {
+    /// Inputs per tile in depth: 4 for a 3x3x3 kernel, 1 for a 1x3x3 one (no transform in
+    /// depth, one output per tile).
+    kd: usize,
     /// Input (= output) extents (d, h, w).
     dims: [usize; 3],
     /// Tiles per axis (each 2 outputs, the last one cut where the extent is odd).
@@ -151,7 +160,7 @@ pub(super) struct Plan {
     /// Input and output channels.
     ci: usize,
     co: usize,
-    /// Padded grid extents: `2 * tiles + 2` per axis.
+    /// Padded grid extents: `2 * tiles + 2` per axis (in depth `tiles` for a 1x3x3 kernel).
     grid_dims: [usize; 3],
     /// Tiles per block.
     block_tiles: usize,
@@ -160,18 +169,46 @@ pub(super) struct Plan {
 impl Plan {
     fn new(g: &Geometry) -> Self {
         let dims = g.output;
-        let tile_dims = dims.map(|e| e.div_ceil(2));
-        let per_tile = K * (g.ci + g.co) * 4;
+        let kd = if g.offsets[0].len() == 3 { 4 } else { 1 };
+        let md = Self::outputs_in_depth(kd);
+        let tile_dims = [dims[0].div_ceil(md), dims[1].div_ceil(2), dims[2].div_ceil(2)];
+        let per_tile = kd * 16 * (g.ci + g.co) * 4;
         let block_tiles = (BLOCK_BYTES / per_tile / MR).max(1) * MR;
+        let [td, th, tw] = tile_dims;
         Self {
+            kd,
             dims,
             tile_dims,
             tiles: tile_dims.iter().product(),
             ci: g.ci,
             co: g.co,
-            grid_dims: tile_dims.map(|t| 2 * t + 2),
+            grid_dims: [md * td + kd - md, 2 * th + 2, 2 * tw + 2],
             block_tiles,
         }
+    }
+
+    /// Outputs per tile in depth for `kd` inputs: 2 (F(2, 3)) or 1 (no transform).
+    const fn outputs_in_depth(kd: usize) -> usize {
+        if kd == 4 {
+            2
+        } else {
+            1
+        }
+    }
+
+    /// Transformed values per tile.
+    fn values(&self) -> usize {
+        self.kd * 16
+    }
+
+    /// Outputs per tile.
+    fn outputs(&self) -> usize {
+        Self::outputs_in_depth(self.kd) * 4
+    }
+
+    /// Padding before the input in depth: 1 for a 3x3x3 kernel, 0 for a 1x3x3 one.
+    fn depth_padding(&self) -> usize {
+        usize::from(self.kd == 4)
     }
 
     /// Floats between grid rows (one step in h) and planes (one step in d).
@@ -195,12 +232,12 @@ impl Plan {
     fn tile_origin(&self, t: usize) -> usize {
         let [a, b, c] = self.tile_coords(t);
         let (row, plane) = self.grid_strides();
-        2 * a * plane + 2 * b * row + 2 * c * LANES
+        Self::outputs_in_depth(self.kd) * a * plane + 2 * b * row + 2 * c * LANES
     }
 }
 
 /// One block's transformed inputs `v[k][tile][ci]`, products `m[k][tile][co]` and outputs
-/// `y[tile][8 positions][co]`: per rayon task, reused across its blocks.
+/// `y[tile][position][co]`: per rayon task, reused across its blocks.
 pub(super) struct Scratch {
     v: Vec<f32>,
     m: Vec<f32>,
@@ -210,9 +247,9 @@ pub(super) struct Scratch {
 impl Scratch {
     fn new(p: &Plan) -> Self {
         Self {
-            v: vec![0.0; K * p.block_tiles * p.ci],
-            m: vec![0.0; K * p.block_tiles * p.co],
-            y: vec![0.0; p.block_tiles * 8 * p.co],
+            v: vec![0.0; p.values() * p.block_tiles * p.ci],
+            m: vec![0.0; p.values() * p.block_tiles * p.co],
+            y: vec![0.0; p.block_tiles * p.outputs() * p.co],
         }
     }
 }
@@ -229,6 +266,23 @@ fn block_with<L: Lanes>(
     first: usize,
     s: &mut Scratch,
 ) {
+    if p.kd == 4 {
+        block_kd::<L, 4>(p, grid, u, count, first, s)
+    } else {
+        block_kd::<L, 1>(p, grid, u, count, first, s)
+    }
+}
+
+/// [`block_with`] for `KD` inputs per tile in depth (4 or 1), a constant for the compiler.
+#[inline(always)]
+fn block_kd<L: Lanes, const KD: usize>(
+    p: &Plan,
+    grid: &[f32],
+    u: &[f32],
+    count: usize,
+    first: usize,
+    s: &mut Scratch,
+) {
     let (ci, co, bt) = (p.ci, p.co, p.block_tiles);
     let (row, plane) = p.grid_strides();
     let cblock = p.channel_block_len();
@@ -236,19 +290,20 @@ fn block_with<L: Lanes>(
         let origin = p.tile_origin(first + j);
         for cb in 0..ci / LANES {
             let src = &grid[cb * cblock + origin..];
-            input_tile::<L>(src, row, plane, &mut s.v[j * ci + cb * LANES..], bt * ci);
+            input_tile::<L, KD>(src, row, plane, &mut s.v[j * ci + cb * LANES..], bt * ci);
         }
     }
-    for k in 0..K {
+    for k in 0..KD * 16 {
         let v = &s.v[k * bt * ci..][..count * ci];
         let uk = &u[k * ci * co..][..ci * co];
         let m = &mut s.m[k * bt * co..][..count * co];
         gemm::<L>(v, uk, m, count, ci, co);
     }
+    let outputs = Plan::outputs_in_depth(KD) * 4;
     for j in 0..count {
         for ob in 0..co / LANES {
-            let at = j * co + ob * LANES;
-            output_tile::<L>(&s.m[at..], bt * co, &mut s.y[j * 8 * co + ob * LANES..], co);
+            let (at, to) = (j * co + ob * LANES, j * outputs * co + ob * LANES);
+            output_tile::<L, KD>(&s.m[at..], bt * co, &mut s.y[to..], co);
         }
     }
 }
@@ -263,13 +318,19 @@ fn input_step<L: Lanes>(d: &mut [L; K], i: [usize; 4]) {
     d[i[3]] = b.sub(e);
 }
 
-/// The input transform of one tile for 8 channels: the 4x4x4 vectors from `src` (grid rows
-/// `row` and planes `plane` floats apart), `Bᵀ` along w, h and d, value `k = (z*4 + y)*4 + x`
-/// written to `dst[k * kstride ..]`.
+/// The input transform of one tile for 8 channels: the KDx4x4 vectors from `src` (grid rows
+/// `row` and planes `plane` floats apart), `Bᵀ` along w, h and (KD = 4) d, value
+/// `k = (z*4 + y)*4 + x` written to `dst[k * kstride ..]`.
 #[inline(always)]
-fn input_tile<L: Lanes>(src: &[f32], row: usize, plane: usize, dst: &mut [f32], kstride: usize) {
+fn input_tile<L: Lanes, const KD: usize>(
+    src: &[f32],
+    row: usize,
+    plane: usize,
+    dst: &mut [f32],
+    kstride: usize,
+) {
     let mut d = [L::zero(); K];
-    for z in 0..4 {
+    for z in 0..KD {
         for y in 0..4 {
             let r = &src[z * plane + y * row..][..4 * LANES];
             let i = (z * 4 + y) * 4;
@@ -279,19 +340,21 @@ fn input_tile<L: Lanes>(src: &[f32], row: usize, plane: usize, dst: &mut [f32], 
             input_step(&mut d, [i, i + 1, i + 2, i + 3]);
         }
     }
-    for z in 0..4 {
+    for z in 0..KD {
         for x in 0..4 {
             let i = |y: usize| (z * 4 + y) * 4 + x;
             input_step(&mut d, [i(0), i(1), i(2), i(3)]);
         }
     }
-    for y in 0..4 {
-        for x in 0..4 {
-            let i = |z: usize| (z * 4 + y) * 4 + x;
-            input_step(&mut d, [i(0), i(1), i(2), i(3)]);
+    if KD == 4 {
+        for y in 0..4 {
+            for x in 0..4 {
+                let i = |z: usize| (z * 4 + y) * 4 + x;
+                input_step(&mut d, [i(0), i(1), i(2), i(3)]);
+            }
         }
     }
-    for (k, v) in d.iter().enumerate() {
+    for (k, v) in d[..KD * 16].iter().enumerate() {
         v.store(&mut dst[k * kstride..]);
     }
 }
@@ -304,34 +367,41 @@ fn output_step<L: Lanes>(d: &mut [L; K], i: [usize; 4]) {
     d[i[1]] = b.sub(c).sub(e);
 }
 
-/// The output transform of one tile for 8 output channels: the 64 products from
-/// `m[k * kstride ..]`, `Aᵀ` along w, h and d, output `(z, y, x)` of the 2x2x2 block written to
-/// `y[((z*2 + y)*2 + x) * pos_stride ..]`.
+/// The output transform of one tile for 8 output channels: the KD x 16 products from
+/// `m[k * kstride ..]`, `Aᵀ` along w, h and (KD = 4) d, output `(z, y, x)` of the 2x2x2 block
+/// (1x2x2 for KD = 1) written to `y[((z*2 + y)*2 + x) * pos_stride ..]`.
 #[inline(always)]
-fn output_tile<L: Lanes>(m: &[f32], kstride: usize, out: &mut [f32], pos_stride: usize) {
+fn output_tile<L: Lanes, const KD: usize>(
+    m: &[f32],
+    kstride: usize,
+    out: &mut [f32],
+    pos_stride: usize,
+) {
     let mut d = [L::zero(); K];
-    for (k, v) in d.iter_mut().enumerate() {
+    for (k, v) in d[..KD * 16].iter_mut().enumerate() {
         *v = L::load(&m[k * kstride..]);
     }
-    for z in 0..4 {
+    for z in 0..KD {
         for y in 0..4 {
             let i = (z * 4 + y) * 4;
             output_step(&mut d, [i, i + 1, i + 2, i + 3]);
         }
     }
-    for z in 0..4 {
+    for z in 0..KD {
         for x in 0..2 {
             let i = |y: usize| (z * 4 + y) * 4 + x;
             output_step(&mut d, [i(0), i(1), i(2), i(3)]);
         }
     }
-    for y in 0..2 {
-        for x in 0..2 {
-            let i = |z: usize| (z * 4 + y) * 4 + x;
-            output_step(&mut d, [i(0), i(1), i(2), i(3)]);
+    if KD == 4 {
+        for y in 0..2 {
+            for x in 0..2 {
+                let i = |z: usize| (z * 4 + y) * 4 + x;
+                output_step(&mut d, [i(0), i(1), i(2), i(3)]);
+            }
         }
     }
-    for z in 0..2 {
+    for z in 0..Plan::outputs_in_depth(KD) {
         for y in 0..2 {
             for x in 0..2 {
                 let v = d[(z * 4 + y) * 4 + x];
@@ -414,10 +484,26 @@ fn gemm_tile<L: Lanes, const R: usize, const C: usize>(
 }
 
 /// `U[k][ci][co]`: each 3x3x3 kernel `g` as `G g Gᵀ` along d, h and w (4x4x4 values, `k =
-/// (z*4 + y)*4 + x`).
+/// (z*4 + y)*4 + x`); a 1x3x3 one along h and w only (4x4 values, `k = y*4 + x`).
 fn transform_kernel(g: &Geometry, w: &[f32]) -> Vec<f32> {
     let (ci, co) = (g.ci, g.co);
     let gt = |a: [f32; 3]| [a[0], 0.5 * (a[0] + a[1] + a[2]), 0.5 * (a[0] - a[1] + a[2]), a[2]];
+    if g.offsets[0].len() == 1 {
+        let mut u = vec![0f32; 16 * ci * co];
+        for o in 0..co {
+            for c in 0..ci {
+                let k = &w[(o * ci + c) * 9..][..9];
+                let rows: [[f32; 4]; 3] = std::array::from_fn(|h| gt([k[3 * h], k[3 * h + 1], k[3 * h + 2]]));
+                for x in 0..4 {
+                    let col = gt([rows[0][x], rows[1][x], rows[2][x]]);
+                    for (y, &value) in col.iter().enumerate() {
+                        u[((y * 4 + x) * ci + c) * co + o] = value;
+                    }
+                }
+            }
+        }
+        return u;
+    }
     let mut u = vec![0f32; K * ci * co];
     for o in 0..co {
         for c in 0..ci {
@@ -453,21 +539,23 @@ fn transform_kernel(g: &Geometry, w: &[f32]) -> Vec<f32> {
 }
 
 /// One batch item `x` (`[ci, d, h, w]`) as the zero-padded channel-last grid
-/// `[ci/8][Dp][Hp][Wp][8]`, grid coordinate `e` holding input coordinate `e - 1` per axis.
+/// `[ci/8][Dp][Hp][Wp][8]`, grid coordinate `e` holding input coordinate `e - 1` along h and
+/// w, and along d for a 3x3x3 kernel (`e` for a 1x3x3 one).
 fn pack_input(p: &Plan, x: &[f32]) -> Vec<f32> {
     let [d, h, w] = p.dims;
     let [dp, hp, wp] = p.grid_dims;
+    let pd = p.depth_padding();
     let mut grid = vec![0f32; (p.ci / LANES) * p.channel_block_len()];
     grid.par_chunks_mut(hp * wp * LANES)
         .enumerate()
         .for_each(|(slab, dst)| {
             let (cb, z) = (slab / dp, slab % dp);
-            if z == 0 || z > d {
+            if z < pd || z - pd >= d {
                 return;
             }
             for l in 0..LANES {
                 let c = cb * LANES + l;
-                let src = &x[(c * d + z - 1) * h * w..][..h * w];
+                let src = &x[(c * d + z - pd) * h * w..][..h * w];
                 for (yy, line) in src.chunks_exact(w).enumerate() {
                     let row = &mut dst[((yy + 1) * wp + 1) * LANES..][..w * LANES];
                     for (xx, &v) in line.iter().enumerate() {
@@ -481,7 +569,9 @@ fn pack_input(p: &Plan, x: &[f32]) -> Vec<f32> {
 
 /// Writes the block's outputs `s.y` (tiles `tiles` of batch item `n`) into the output
 /// `[co, d, h, w]` at `dst`, through `epi` when given; positions past an odd extent are
-/// dropped.
+/// dropped. Channel by channel, so that consecutive tiles of a row write consecutive
+/// outputs (tile by tile, all channels at once, each tile wrote 8 bytes into each of 4 x co
+/// rows: 3x slower).
 fn write_block(
     p: &Plan,
     s: &Scratch,
@@ -491,24 +581,34 @@ fn write_block(
     epi: Option<&Epilogue<'_>>,
 ) {
     let [d, h, w] = p.dims;
-    let (co, len) = (p.co, d * h * w);
-    for (j, t) in tiles.enumerate() {
+    let (co, len, outputs) = (p.co, d * h * w, p.outputs());
+    let md = Plan::outputs_in_depth(p.kd);
+    // Each tile's output offsets (`usize::MAX`: past an odd extent) and outputs' rows in `s.y`.
+    let mut places = Vec::with_capacity(tiles.len() * outputs);
+    for t in tiles {
         let [a, b, c] = p.tile_coords(t);
-        for pos in 0..8 {
-            let (z, y, x) = (2 * a + (pos >> 2), 2 * b + ((pos >> 1) & 1), 2 * c + (pos & 1));
-            if z >= d || y >= h || x >= w {
+        for pos in 0..outputs {
+            let (z, y, x) = (md * a + (pos >> 2), 2 * b + ((pos >> 1) & 1), 2 * c + (pos & 1));
+            places.push(if z < d && y < h && x < w {
+                (z * h + y) * w + x
+            } else {
+                usize::MAX
+            });
+        }
+    }
+    for o in 0..co {
+        let residual_at = (n * co + o) * len;
+        for (i, &at) in places.iter().enumerate() {
+            if at == usize::MAX {
                 continue;
             }
-            let at = (z * h + y) * w + x;
-            let values = &s.y[(j * 8 + pos) * co..][..co];
-            for (o, &v) in values.iter().enumerate() {
-                let v = epi.map_or(v, |e| e.value(o, (n * co + o) * len + at, v));
-                // SAFETY: `dst` points at this batch item's `co * len` outputs, and
-                // `o * len + at < co * len` (o < co, at < len, checked above). Each output
-                // position belongs to exactly one tile and each tile to one block, so no
-                // other task writes this element.
-                unsafe { *dst.get().add(o * len + at) = v };
-            }
+            let v = s.y[i * co + o];
+            let v = epi.map_or(v, |e| e.value(o, residual_at + at, v));
+            // SAFETY: `dst` points at this batch item's `co * len` outputs, and
+            // `o * len + at < co * len` (o < co, at < len: positions past an extent were
+            // marked above). Each output position belongs to exactly one tile and each tile
+            // to one block, so no other task writes this element.
+            unsafe { *dst.get().add(o * len + at) = v };
         }
     }
 }
@@ -527,9 +627,12 @@ mod tests {
             .collect()
     }
 
+    /// A 3x3x3 convolution with padding 1, or a 1x3x3 one (padding 0 in depth) when the
+    /// input has depth 1.
     fn geometry(x: [usize; 5], co: usize) -> Geometry {
-        let options = ConvOptions::new([1; 3], [1; 3], [1; 3], 1);
-        Geometry::of_conv(x, [co, x[1], 3, 3, 3], &options).unwrap()
+        let kd = if x[2] == 1 { 1 } else { 3 };
+        let options = ConvOptions::new([1; 3], [kd / 2, 1, 1], [1; 3], 1);
+        Geometry::of_conv(x, [co, x[1], kd, 3, 3], &options).unwrap()
     }
 
     /// The primitives this CPU can run: plain Rust always, AVX2 where the CPU has it.
@@ -549,11 +652,15 @@ mod tests {
     fn winograd_equals_im2col_gemm_on_every_set() {
         // (input [n, ci, d, h, w], co): odd and even extents, one-voxel axes, a block
         // boundary inside a row (w 40: 20 tiles a row), more tiles than a block, 8-wide
-        // column remainders (co 8, 24), PSMNet's 64 -> 32 and 64 -> 64.
+        // column remainders (co 8, 24), PSMNet's 64 -> 32 and 64 -> 64; depth 1: the 2-D
+        // (1x3x3) form, batch 2, PSMNet's 128 and 320 -> 128 channels.
         for (xs, co) in [
             ([1, 8, 3, 5, 7], 8),
             ([2, 16, 4, 4, 4], 24),
-            ([1, 8, 1, 1, 1], 16),
+            ([1, 8, 2, 1, 1], 16),
+            ([2, 8, 1, 5, 7], 16),
+            ([1, 128, 1, 9, 12], 128),
+            ([1, 320, 1, 4, 6], 128),
             ([1, 32, 5, 6, 40], 32),
             ([1, 64, 3, 9, 11], 32),
             ([1, 64, 4, 5, 6], 64),
@@ -561,7 +668,7 @@ mod tests {
             let g = geometry(xs, co);
             assert!(shape_fits(&g), "{g:?}");
             let x = values(g.n * g.ci * g.in_len(), 7);
-            let w = values(co * g.ci * 27, 11);
+            let w = values(co * g.ci * g.taps(), 11);
             let want = conv3d_forward(&g, &x, &w);
             let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
             assert!(scale > 1.0, "{xs:?}: degenerate reference");
@@ -603,17 +710,21 @@ mod tests {
 
     #[test]
     fn winograd_takes_only_what_it_computes() {
-        let fits = |x: [usize; 5], w: [usize; 5], stride, pad, dil| {
-            let options = ConvOptions::new([stride; 3], [pad; 3], [dil; 3], 1);
+        let fits = |x: [usize; 5], w: [usize; 5], stride, pad: [usize; 3], dil| {
+            let options = ConvOptions::new([stride; 3], pad, [dil; 3], 1);
             shape_fits(&Geometry::of_conv(x, w, &options).unwrap())
         };
-        assert!(fits([1, 32, 8, 8, 8], [32, 32, 3, 3, 3], 1, 1, 1));
-        assert!(!fits([1, 32, 8, 8, 8], [32, 32, 3, 3, 3], 2, 1, 1), "stride 2");
-        assert!(!fits([1, 32, 8, 8, 8], [32, 32, 3, 3, 3], 1, 0, 1), "no padding");
-        assert!(!fits([1, 32, 8, 8, 8], [32, 32, 3, 3, 3], 1, 2, 2), "dilation 2");
-        assert!(!fits([1, 32, 8, 8, 8], [1, 32, 3, 3, 3], 1, 1, 1), "one output");
-        assert!(!fits([1, 3, 8, 8, 8], [32, 3, 3, 3, 3], 1, 1, 1), "3 inputs");
-        assert!(!fits([1, 32, 1, 8, 8], [32, 32, 1, 3, 3], 1, 1, 1), "2-D kernel");
+        let (x, k) = ([1, 32, 8, 8, 8], [32, 32, 3, 3, 3]);
+        assert!(fits(x, k, 1, [1; 3], 1));
+        assert!(!fits(x, k, 2, [1; 3], 1), "stride 2");
+        assert!(!fits(x, k, 1, [0; 3], 1), "no padding");
+        assert!(!fits(x, k, 1, [2; 3], 2), "dilation 2");
+        assert!(!fits(x, [1, 32, 3, 3, 3], 1, [1; 3], 1), "one output");
+        assert!(!fits([1, 3, 8, 8, 8], [32, 3, 3, 3, 3], 1, [1; 3], 1), "3 inputs");
+        let (x2, k2) = ([1, 32, 1, 8, 8], [32, 32, 1, 3, 3]);
+        assert!(fits(x2, k2, 1, [0, 1, 1], 1), "2-D kernel");
+        assert!(!fits(x2, k2, 1, [1; 3], 1), "depth padding");
+        assert!(!fits(x2, [32, 32, 1, 1, 1], 1, [0; 3], 1), "1x1x1 kernel");
         // The switch: `direct` never, `winograd` on any set with a kernel, `auto` on AVX2.
         assert!(!Conv3dAlgorithm::Direct.runs_winograd(Isa::Avx2));
         assert!(Conv3dAlgorithm::Auto.runs_winograd(Isa::Avx2));
