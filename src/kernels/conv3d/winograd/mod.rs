@@ -465,12 +465,15 @@ fn gemm_tile<L: Lanes, const R: usize, const C: usize>(
     j: usize,
 ) {
     let mut acc = [[L::zero(); C]; R];
-    let rows: [&[f32]; R] = std::array::from_fn(|r| &v[r * ci..][..ci]);
+    let v = &v[..R * ci];
     for c in 0..ci {
         let ur = &u[c * co + j..][..C * LANES];
         let us: [L; C] = std::array::from_fn(|q| L::load(&ur[q * LANES..]));
         for r in 0..R {
-            let b = L::splat(rows[r][c]);
+            // SAFETY: r < R and c < ci, so r * ci + c < R * ci = v.len() (sliced above).
+            // Unchecked because the six bounds checks a step, with the six row pointers
+            // they need, spilled the micro-kernel's registers to the stack.
+            let b = L::splat(unsafe { *v.get_unchecked(r * ci + c) });
             for q in 0..C {
                 acc[r][q] = b.mul_add(us[q], acc[r][q]);
             }
