@@ -1,9 +1,11 @@
 #!/usr/bin/env python3
-"""The disparity band against every level: accuracy and time of the guided prediction.
+"""The disparity band against every level, and Winograd against the direct kernel: accuracy
+and time of the guided prediction.
 
 Runs `guided-stereo eval --modes guided --weights guided --hint-density D` on a pair with
-ground truth, once per `--disp-range` value and round, alternating the values within each
-round so that all of them see the same minutes of a shared machine. Prints per range: the
+ground truth, once per (`--disp-range`, `--conv3d`) setting and round, alternating the
+settings within each round so that all of them see the same minutes of a shared machine.
+Prints per setting: the
 band's EPE and bad-3 (the same every round: the hints are seeded), the guided prediction's
 seconds (min and median over the rounds; eval's `seconds` of the row: consistency check,
 expansion, fields, prior and forward, without loading), their ratio to `full`, and the load
@@ -11,7 +13,8 @@ average before each run.
 
 Usage (from the repository root, after `cargo build --release`):
   python3 benches/band_compare.py [--rounds 3] [--density 0.05] \
-      [--range full --range auto --range 0:95 ...] [--json out.json]
+      [--range full --range auto --range 0:95 ...] [--conv3d direct --conv3d winograd] \
+      [--json out.json]
 """
 import argparse
 import json
@@ -40,12 +43,12 @@ def cpu():
     return f"{model}; flags {' '.join(wanted)}; {os.cpu_count()} cores"
 
 
-def run(binary, pair, density, band, seed):
+def run(binary, pair, density, band, conv3d, seed):
     left, right, gt = pair
     out = subprocess.run(
         [binary, "eval", "--left", left, "--right", right, "--gt", gt, "--weights", "guided",
          "--modes", "guided", "--hint-density", str(density), "--seed", str(seed),
-         "--disp-range", band, "--json"],
+         "--disp-range", band, "--conv3d", conv3d, "--json"],
         check=True, capture_output=True, text=True).stdout
     v = json.loads(out.strip().splitlines()[-1])
     rec = v["records"][0]
@@ -62,22 +65,31 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--range", action="append", help="--disp-range values (default full, auto)")
+    ap.add_argument("--conv3d", action="append",
+                    help="--conv3d values (default auto); several: every range with each")
     ap.add_argument("--json", help="write the results here")
     a = ap.parse_args()
-    ranges = a.range or ["full", "auto"]
+    convs = a.conv3d or ["auto"]
+    # A setting is the range, with its --conv3d value after a slash when there are several.
+    settings = [(r, c) for r in (a.range or ["full", "auto"]) for c in convs]
+    name = {s: s[0] if len(convs) == 1 else f"{s[0]} / {s[1]}" for s in settings}
+    ranges = [name[s] for s in settings]
     pair = (a.left, a.right, a.gt)
     rows = {r: {"epe": None, "bad3": None, "seconds": [], "load": []} for r in ranges}
     for i in range(a.rounds):
-        order = ranges if i % 2 == 0 else list(reversed(ranges))
-        for r in order:
+        order = settings if i % 2 == 0 else list(reversed(settings))
+        for band, conv in order:
+            r = name[(band, conv)]
             rows[r]["load"].append(load())
-            epe, bad3, secs = run(a.binary, pair, a.density, r, a.seed)
+            epe, bad3, secs = run(a.binary, pair, a.density, band, conv, a.seed)
             rows[r].update(epe=epe, bad3=bad3)
             rows[r]["seconds"].append(secs)
-    base = rows.get("full")
+    base = rows.get(name.get(("full", convs[0])))
     print(f"CPU: {cpu()}")
     print(f"pair {a.left}, guided weights, {100 * a.density:g} % hints (seed {a.seed}), {a.rounds} rounds")
-    print("| --disp-range | EPE | bad-3 | s (min) | s (median) | time / full (median) | load |")
+    first = ranges[0] if base is None else name[("full", convs[0])]
+    print(f"| --disp-range{'' if len(convs) == 1 else ' / --conv3d'} | EPE | bad-3 | s (min) | "
+          f"s (median) | time / {first} (median) | load |")
     print("|---|---|---|---|---|---|---|")
     for r in ranges:
         s = rows[r]["seconds"]

@@ -428,8 +428,7 @@ impl Conv3dAlgorithm {
     /// resolved for [`Isa::current`]; `Direct` under bf16, whose kernels are direct): the
     /// value `--json` reports.
     pub fn in_effect() -> Self {
-        if Precision::current() == Precision::Fp32
-            && Self::current().runs_winograd(Isa::current())
+        if Precision::current() == Precision::Fp32 && Self::current().runs_winograd(Isa::current())
         {
             Self::Winograd
         } else {

@@ -735,7 +735,11 @@ pub(crate) fn bench_winograd(runs: usize) -> Vec<WinogradBench> {
         ("features layer1 32->32 (2-D)", [2, 32, 1, 128, 256], 32),
         ("features layer2 64->64 (2-D)", [2, 64, 1, 64, 128], 64),
         ("features layer3 128->128 (2-D)", [2, 128, 1, 64, 128], 128),
-        ("features lastconv 320->128 (2-D)", [2, 320, 1, 64, 128], 128),
+        (
+            "features lastconv 320->128 (2-D)",
+            [2, 320, 1, 64, 128],
+            128,
+        ),
     ];
     let mut out = Vec::new();
     for (layer, input, co) in cases {
@@ -766,7 +770,10 @@ pub(crate) fn bench_winograd(runs: usize) -> Vec<WinogradBench> {
         let (_, a) = timed(&run_direct);
         let (_, b) = timed(&run_winograd);
         let scale = a.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-30);
-        let diff = a.iter().zip(&b).fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+        let diff = a
+            .iter()
+            .zip(&b)
+            .fold(0f32, |m, (p, q)| m.max((p - q).abs()));
         let (mut d, mut wi) = (Vec::new(), Vec::new());
         for _ in 0..runs.max(1) {
             d.push(timed(&run_direct).0);

@@ -56,7 +56,14 @@ impl Lanes for Ymm {
 
 /// [`super::block_with`] on `ymm` registers. Panics on a CPU without AVX2 and FMA (the
 /// dispatch, `super::applies`, sends only AVX2 CPUs here).
-pub(super) fn block(p: &Plan, grid: &[f32], u: &[f32], count: usize, first: usize, s: &mut Scratch) {
+pub(super) fn block(
+    p: &Plan,
+    grid: &[f32],
+    u: &[f32],
+    count: usize,
+    first: usize,
+    s: &mut Scratch,
+) {
     #[cfg(target_arch = "x86_64")]
     {
         assert!(
@@ -76,6 +83,13 @@ pub(super) fn block(p: &Plan, grid: &[f32], u: &[f32], count: usize, first: usiz
 /// The three stages compiled with AVX2 and FMA enabled, so that [`Ymm`]'s intrinsics inline.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn block_avx2(p: &Plan, grid: &[f32], u: &[f32], count: usize, first: usize, s: &mut Scratch) {
+unsafe fn block_avx2(
+    p: &Plan,
+    grid: &[f32],
+    u: &[f32],
+    count: usize,
+    first: usize,
+    s: &mut Scratch,
+) {
     super::block_with::<Ymm>(p, grid, u, count, first, s);
 }

@@ -85,8 +85,8 @@ pub(crate) fn shape_fits(g: &Geometry) -> bool {
         && g.offsets[1..].iter().all(|o| o.as_slice() == taps)
         && g.ci > 0
         && g.co > 0
-        && g.ci % LANES == 0
-        && g.co % LANES == 0
+        && g.ci.is_multiple_of(LANES)
+        && g.co.is_multiple_of(LANES)
         && g.output == g.input
 }
 
@@ -171,7 +171,11 @@ impl Plan {
         let dims = g.output;
         let kd = if g.offsets[0].len() == 3 { 4 } else { 1 };
         let md = Self::outputs_in_depth(kd);
-        let tile_dims = [dims[0].div_ceil(md), dims[1].div_ceil(2), dims[2].div_ceil(2)];
+        let tile_dims = [
+            dims[0].div_ceil(md),
+            dims[1].div_ceil(2),
+            dims[2].div_ceil(2),
+        ];
         let per_tile = kd * 16 * (g.ci + g.co) * 4;
         let block_tiles = (BLOCK_BYTES / per_tile / MR).max(1) * MR;
         let [td, th, tw] = tile_dims;
@@ -469,13 +473,13 @@ fn gemm_tile<L: Lanes, const R: usize, const C: usize>(
     for c in 0..ci {
         let ur = &u[c * co + j..][..C * LANES];
         let us: [L; C] = std::array::from_fn(|q| L::load(&ur[q * LANES..]));
-        for r in 0..R {
+        for (r, row) in acc.iter_mut().enumerate() {
             // SAFETY: r < R and c < ci, so r * ci + c < R * ci = v.len() (sliced above).
             // Unchecked because the six bounds checks a step, with the six row pointers
             // they need, spilled the micro-kernel's registers to the stack.
             let b = L::splat(unsafe { *v.get_unchecked(r * ci + c) });
-            for q in 0..C {
-                acc[r][q] = b.mul_add(us[q], acc[r][q]);
+            for (a, &uq) in row.iter_mut().zip(&us) {
+                *a = b.mul_add(uq, *a);
             }
         }
     }
@@ -490,13 +494,21 @@ fn gemm_tile<L: Lanes, const R: usize, const C: usize>(
 /// (z*4 + y)*4 + x`); a 1x3x3 one along h and w only (4x4 values, `k = y*4 + x`).
 fn transform_kernel(g: &Geometry, w: &[f32]) -> Vec<f32> {
     let (ci, co) = (g.ci, g.co);
-    let gt = |a: [f32; 3]| [a[0], 0.5 * (a[0] + a[1] + a[2]), 0.5 * (a[0] - a[1] + a[2]), a[2]];
+    let gt = |a: [f32; 3]| {
+        [
+            a[0],
+            0.5 * (a[0] + a[1] + a[2]),
+            0.5 * (a[0] - a[1] + a[2]),
+            a[2],
+        ]
+    };
     if g.offsets[0].len() == 1 {
         let mut u = vec![0f32; 16 * ci * co];
         for o in 0..co {
             for c in 0..ci {
                 let k = &w[(o * ci + c) * 9..][..9];
-                let rows: [[f32; 4]; 3] = std::array::from_fn(|h| gt([k[3 * h], k[3 * h + 1], k[3 * h + 2]]));
+                let rows: [[f32; 4]; 3] =
+                    std::array::from_fn(|h| gt([k[3 * h], k[3 * h + 1], k[3 * h + 2]]));
                 for x in 0..4 {
                     let col = gt([rows[0][x], rows[1][x], rows[2][x]]);
                     for (y, &value) in col.iter().enumerate() {
@@ -591,7 +603,11 @@ fn write_block(
     for t in tiles {
         let [a, b, c] = p.tile_coords(t);
         for pos in 0..outputs {
-            let (z, y, x) = (md * a + (pos >> 2), 2 * b + ((pos >> 1) & 1), 2 * c + (pos & 1));
+            let (z, y, x) = (
+                md * a + (pos >> 2),
+                2 * b + ((pos >> 1) & 1),
+                2 * c + (pos & 1),
+            );
             places.push(if z < d && y < h && x < w {
                 (z * h + y) * w + x
             } else {
@@ -707,7 +723,7 @@ mod tests {
             epi.apply_in_place(&mut want, g.co, g.out_len());
             let got = conv3d_forward_winograd_with(isa, &g, &x, &w, Some(&epi));
             assert_eq!(got, want, "{isa:?}");
-            assert!(got.iter().any(|&v| v == 0.0) && got.iter().any(|&v| v > 0.0));
+            assert!(got.contains(&0.0) && got.iter().any(|&v| v > 0.0));
         }
     }
 
@@ -723,7 +739,10 @@ mod tests {
         assert!(!fits(x, k, 1, [0; 3], 1), "no padding");
         assert!(!fits(x, k, 1, [2; 3], 2), "dilation 2");
         assert!(!fits(x, [1, 32, 3, 3, 3], 1, [1; 3], 1), "one output");
-        assert!(!fits([1, 3, 8, 8, 8], [32, 3, 3, 3, 3], 1, [1; 3], 1), "3 inputs");
+        assert!(
+            !fits([1, 3, 8, 8, 8], [32, 3, 3, 3, 3], 1, [1; 3], 1),
+            "3 inputs"
+        );
         let (x2, k2) = ([1, 32, 1, 8, 8], [32, 32, 1, 3, 3]);
         assert!(fits(x2, k2, 1, [0, 1, 1], 1), "2-D kernel");
         assert!(!fits(x2, k2, 1, [1; 3], 1), "depth padding");

@@ -39,6 +39,13 @@ impl Lanes for Array {
 }
 
 /// [`super::block_with`] on arrays.
-pub(super) fn block(p: &Plan, grid: &[f32], u: &[f32], count: usize, first: usize, s: &mut Scratch) {
+pub(super) fn block(
+    p: &Plan,
+    grid: &[f32],
+    u: &[f32],
+    count: usize,
+    first: usize,
+    s: &mut Scratch,
+) {
     super::block_with::<Array>(p, grid, u, count, first, s);
 }
