@@ -9,7 +9,8 @@ with `--left/--right`; `full` is the whole pair, which PyTorch gets padded to a 
 16) and round, in fresh processes, the order reversed every other round:
   - ours guided, defaults:    eval --modes guided --weights guided --hint-density 0.05
   - ours guided, before:      the same with --disp-range full --conv3d direct
-  - ours unguided, defaults:  eval --modes none (the official KITTI 2015 weights)
+  - ours unguided, defaults:  eval --modes none --weights guided (the same network, no hints;
+    `auto` without hints searches every level), and before
   - PyTorch: bench_torch.py --mode eval, fp32 (add --torch-precision bf16 on AMX CPUs)
 Ours is eval's `seconds` of the row (consistency check, expansion, fields, prior, forward;
 no image or weights loading), PyTorch's the timed forward after its warm-up. Prints min and
@@ -75,6 +76,8 @@ def ours(binary, pair, mode, extra):
            "--seed", "0", "--json"] + extra
     v = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
                    .strip().splitlines()[-1])
+    if "records" not in v:  # `--modes none` alone prints the plain eval object
+        return v["seconds"], v["epe"], v["bad3"]
     r = v["records"][0]
     return r["seconds"], r["all"]["epe"], r["all"]["bad3"]
 
@@ -112,10 +115,10 @@ def main():
     settings = {
         "guided 5 %, defaults": ("guided", hints + ["--disp-range", "auto", "--conv3d", "auto"]),
         "guided 5 %, before": ("guided", hints + ["--disp-range", "full", "--conv3d", "direct"]),
-        "unguided, defaults": ("none", ["--precision", a.precision, "--disp-range", "auto",
-                                        "--conv3d", "auto"]),
-        "unguided, before": ("none", ["--precision", a.precision, "--disp-range", "full",
-                                      "--conv3d", "direct"]),
+        "unguided, defaults": ("none", ["--weights", "guided", "--precision", a.precision,
+                                        "--disp-range", "auto", "--conv3d", "auto"]),
+        "unguided, before": ("none", ["--weights", "guided", "--precision", a.precision,
+                                      "--disp-range", "full", "--conv3d", "direct"]),
     }
     names = list(settings) + ["PyTorch eval"]
     results = {}

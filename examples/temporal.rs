@@ -16,10 +16,8 @@
 use guided_stereo::burn::prelude::*;
 use guided_stereo::data::synthetic::{generate_sequence, SequenceMotion, SyntheticConfig};
 use guided_stereo::inference::confidence::DEFAULT_MEASURE;
-use guided_stereo::inference::TemporalPrior;
-use guided_stereo::{
-    Confidence, Disparity, GuidanceConfig, HintGuidance, PsmNetConfig, StereoModel, WeightsSource,
-};
+use guided_stereo::inference::{Stream, TemporalPrior};
+use guided_stereo::{GuidanceConfig, PsmNetConfig, StereoModel, WeightsSource};
 
 /// Per-mode sums over a sequence's frames.
 #[derive(Default, Clone, Copy, serde::Serialize)]
@@ -73,7 +71,6 @@ fn main() -> guided_stereo::Result<()> {
     };
     let model = StereoModel::load(&PsmNetConfig::new(), source, &device)?;
     let base = model.default_guidance(GuidanceConfig::new());
-    let guidance = model.guidance(prior.guidance(&base, false))?;
     let cfg = SyntheticConfig {
         width: w,
         height: h,
@@ -115,25 +112,19 @@ fn main() -> guided_stereo::Result<()> {
         for seed in 0..seeds {
             let seq = generate_sequence(&cfg, 9000 + seed, frames, motion);
             for (m, score) in scores.iter_mut().enumerate() {
-                let mut prev: Option<(Disparity, Confidence)> = None;
+                // Frame by frame (m = 0), or with the previous frame's prior (m = 1).
+                let mut stream = Stream::new(&model, (m == 1).then_some((prior, &base)), false)?;
                 let mut prev_err: Option<Vec<f32>> = None;
                 for f in &seq {
                     let (l, r, gt) = (&f.pair.left, &f.pair.right, &f.pair.disparity);
-                    let hints = match (&prev, m) {
-                        (Some((d, c)), 1) => Some(prior.hints(d, c, None)?),
-                        _ => None,
-                    };
-                    let guided = hints.as_ref().map(|h| HintGuidance {
-                        hints: h,
-                        guidance: &guidance,
-                    });
-                    let (disp, conf) = model.predict_full(l, r, guided, Some(DEFAULT_MEASURE))?;
-                    let conf = conf.expect("asked for");
+                    let frame =
+                        stream.next(&model, l, r, None, Some(DEFAULT_MEASURE), model.band)?;
+                    let (disp, hints) = (frame.estimate.disparity, frame.temporal_hints);
                     let err: Vec<f32> =
                         disp.data.iter().zip(&gt.data).map(|(d, g)| d - g).collect();
                     score.epe += err.iter().map(|e| e.abs() as f64).sum::<f64>() / err.len() as f64;
                     score.frames += 1;
-                    score.temporal_hints += hints.as_ref().map_or(0.0, |h| h.count() as f64);
+                    score.temporal_hints += hints.map_or(0.0, |n| n as f64);
                     let moving: Vec<f64> = err
                         .iter()
                         .zip(&f.moving)
@@ -159,7 +150,6 @@ fn main() -> guided_stereo::Result<()> {
                         }
                     }
                     prev_err = Some(err);
-                    prev = Some((disp, conf));
                 }
             }
         }

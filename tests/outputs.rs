@@ -663,10 +663,18 @@ fn a_sequence_carries_each_frame_to_the_next() {
         .collect();
     assert_eq!(frames.len(), 3);
     assert!(frames[0]["temporal_hints"].is_null(), "{}", frames[0]);
+    // `--disp-range auto` without sensor hints: every level for the first frame, then the
+    // band of the previous frame's disparities (their quantiles and a 64 px margin).
+    assert_eq!(frames[0]["band"]["source"], "no_hints", "{}", frames[0]);
+    assert_eq!(frames[0]["band"]["max"], 192, "{}", frames[0]);
     for f in &frames[1..] {
         // A 4-px grid of a 256 x 256 frame has 4096 pixels; most are confident.
         let n = f["temporal_hints"].as_u64().unwrap();
         assert!(n > 1000 && n <= 4096, "{f}");
+        assert_eq!(f["band"]["source"], "previous_frame", "{f}");
+        let top = f["band"]["max"].as_f64().unwrap();
+        let q_hi = f["band"]["hint_quantiles"][1].as_f64().unwrap();
+        assert!(top >= q_hi + 64.0 && top < 192.0, "{f}");
     }
     assert!(out.join("002.pfm").is_file());
     for (extra, want) in [
@@ -688,4 +696,50 @@ fn a_sequence_carries_each_frame_to_the_next() {
         let (ok, _, err) = cli(&args);
         assert!(!ok && err.contains(want), "{want}: {err}");
     }
+}
+
+/// `bench --stream N`: the stream (previous frame's prior and band) against the same frames
+/// one by one over every level, each frame's time, band and EPE against the generated truth.
+#[test]
+fn bench_stream_reports_both_ways_over_the_same_frames() {
+    let (ok, stdout, err) = cli(&[
+        "bench",
+        "--no-forward",
+        "--stream",
+        "2",
+        "--size",
+        "256x256",
+        "--json",
+    ]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    assert_eq!(v["mode"], "stream", "{v}");
+    let r = &v["result"];
+    assert_eq!(
+        (r["height"].as_u64(), r["width"].as_u64()),
+        (Some(256), Some(256))
+    );
+    let runs = r["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 2, "{r}");
+    assert_eq!(
+        (runs[0]["mode"].as_str(), runs[1]["mode"].as_str()),
+        (Some("stream"), Some("frame-by-frame"))
+    );
+    for run in runs {
+        assert_eq!(run["seconds"].as_array().unwrap().len(), 2, "{run}");
+        assert!(run["fps"].as_f64().unwrap() > 0.0, "{run}");
+        for e in run["epe"].as_array().unwrap() {
+            // Generated layers at 4-80 px: the guided weights are within a few px.
+            let e = e.as_f64().unwrap();
+            assert!(e > 0.0 && e < 10.0, "{run}");
+        }
+    }
+    let band = |run: usize, frame: usize| runs[run]["bands"][frame].clone();
+    // Both start over every level; then only the stream narrows it, from the previous frame.
+    assert_eq!(band(0, 0), serde_json::json!([[0, 192], "no_hints"]));
+    assert_eq!(band(0, 1)[1], "previous_frame", "{r}");
+    assert!(band(0, 1)[0][1].as_u64().unwrap() < 192, "{r}");
+    assert_eq!(band(1, 1), serde_json::json!([[0, 192], "full"]));
+    // The first frame is the same prediction both ways.
+    assert_eq!(runs[0]["epe"][0], runs[1]["epe"][0], "{r}");
 }

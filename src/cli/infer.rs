@@ -402,19 +402,16 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
         stride: a.temporal_stride,
         logit: a.temporal_logit,
     });
-    let temporal_guidance = match &temporal {
-        Some(t) => {
-            t.validate()?;
-            // The mode of --guidance, else what the weights recommend.
-            let cfg = match a.guidance_mode {
-                Some(m) => base.clone().with_mode(m),
-                None => model.default_guidance(base.clone()),
-            };
-            Some(model.guidance(t.guidance(&cfg, hints.is_some()))?)
-        }
-        None => None,
+    // The mode of --guidance, else what the weights recommend.
+    let temporal_base = match a.guidance_mode {
+        Some(m) => base.clone().with_mode(m),
+        None => model.default_guidance(base.clone()),
     };
-    let mut previous: Option<(Disparity, Confidence)> = None;
+    let mut stream = crate::inference::Stream::new(
+        &model,
+        temporal.map(|t| (t, &temporal_base)),
+        hints.is_some(),
+    )?;
     let mut rectifier: Option<crate::rectify::Rectifier> = None;
     let bar = if many && !a.json {
         indicatif::ProgressBar::new(pairs.len() as u64).with_style(
@@ -433,7 +430,7 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
         if a.skip_existing && planned.iter().all(|(_, p)| p.is_file()) {
             skipped += 1;
             // A frame not computed gives the next one no prior.
-            previous = None;
+            stream.forget();
             if a.json {
                 println!(
                     "{}",
@@ -468,26 +465,15 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
                 .with_context(|| format!("{}", path.display()))?;
         }
         let t = Instant::now();
-        let temporal_hints = match (&temporal, &previous) {
-            (Some(t), Some((d, c))) if (d.width, d.height) == (li.width, li.height) => {
-                Some(t.hints(d, c, hints.as_ref())?)
-            }
-            _ => None,
-        };
-        let guided = match (&temporal_hints, &temporal_guidance) {
-            (Some(th), Some(tg)) => Some(HintGuidance {
-                hints: th,
-                guidance: if hints.is_some() { &guidance } else { tg },
-            }),
-            _ => hints.as_ref().map(|h| HintGuidance {
-                hints: h,
-                guidance: &guidance,
-            }),
-        };
-        let measure = (want_confidence || temporal.is_some()).then_some(DEFAULT_MEASURE);
-        let estimate = model
-            .estimate(&li, &ri, guided, measure, model.band)
+        let user = hints.as_ref().map(|h| HintGuidance {
+            hints: h,
+            guidance: &guidance,
+        });
+        let measure = want_confidence.then_some(DEFAULT_MEASURE);
+        let frame = stream
+            .next(&model, &li, &ri, user, measure, model.band)
             .with_context(|| format!("pair {} / {}", l.display(), r.display()))?;
+        let (estimate, temporal_hints) = (frame.estimate, frame.temporal_hints);
         let (disp, confidence, band) = (estimate.disparity, estimate.confidence, estimate.band);
         let (disp, conf_dropped) = match (a.min_confidence, &confidence) {
             (Some(min), Some(c)) => {
@@ -510,11 +496,8 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
             None => (disp, None),
         };
         let secs = t.elapsed().as_secs_f64();
-        if temporal.is_some() {
-            let c = confidence
-                .clone()
-                .context("the confidence was not computed")?;
-            previous = Some((disp.clone(), c));
+        if let Some(c) = &confidence {
+            stream.remember(disp.clone(), c.clone());
         }
         // What the consistency check made of the hints (the same check as the forward's, a
         // few ms): how many it kept and the noise it estimated, which widened the prior.
@@ -546,7 +529,7 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
                        "tile_overlap": model.tiling.map(|t| t.overlap),
                        "rectification": rectification,
                        "band": band.to_json(),
-                       "temporal_hints": temporal_hints.as_ref().map(|h| h.count()),
+                       "temporal_hints": temporal_hints,
                        "peak_rss_mib": crate::inference::memory::peak_rss_mib()})
             );
         } else if !many {

@@ -98,6 +98,9 @@ pub enum BandSource {
     Hints,
     /// `auto` without enough kept hints: every level.
     NoHints,
+    /// `auto` in a sequence without sensor hints: the quantiles and margin of the previous
+    /// frame's confident disparities (`inference::temporal::Stream`).
+    PreviousFrame,
 }
 
 /// Which band a prediction used, why, and what its edge check found.

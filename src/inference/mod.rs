@@ -29,7 +29,7 @@ pub use band::{BandChoice, BandReport};
 pub use confidence::Prediction;
 pub use lr_check::left_right_check;
 pub use preprocess::{crop_prediction, crop_values, image_tensor, raw_tensor};
-pub use temporal::TemporalPrior;
+pub use temporal::{Stream, StreamFrame, TemporalPrior};
 pub use tiling::{Strip, Tiling};
 
 use crate::band::DisparityBand;

@@ -17,11 +17,21 @@
 //! them; the prior is then the user's hints' (one prior per forward); without user hints the
 //! prior's log-odds are set to `logit` (weak). The values are measured in
 //! `examples/temporal.rs` on generated sequences.
+//!
+//! [`Stream`] is the sequence loop every caller runs (`infer --sequence`, `bench --stream`,
+//! the example): one model, the previous frame kept, its hints made for the next frame; with
+//! [`BandChoice::Auto`] the band then comes from them too (source `previous_frame`), so a
+//! sequence without sensor hints searches a band from its second frame on.
 
 use crate::error::{Error, Result};
-use crate::guidance::{GuidanceConfig, SparseHints};
+use crate::guidance::{Guidance, GuidanceConfig, SparseHints};
+use crate::inference::band::{BandChoice, BandSource};
+use crate::inference::confidence::DEFAULT_MEASURE;
+use crate::inference::{Estimate, HintGuidance, StereoModel};
 use crate::io::confidence::Confidence;
 use crate::io::disparity::Disparity;
+use crate::io::image::RgbImage;
+use crate::net::regression::ConfidenceMeasure;
 
 /// The settings of the temporal prior.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
@@ -129,6 +139,105 @@ impl TemporalPrior {
                 ..base.clone()
             }
         }
+    }
+}
+
+/// Frames of one sequence through one model (module documentation): with a
+/// [`TemporalPrior`] each frame's confident disparities become weak hints of the next.
+pub struct Stream {
+    /// The prior and the guidance its hints get when there are no user hints.
+    prior: Option<(TemporalPrior, Guidance)>,
+    previous: Option<(Disparity, Confidence)>,
+}
+
+/// One frame of a [`Stream`].
+pub struct StreamFrame {
+    /// The prediction, its confidence and its band.
+    pub estimate: Estimate,
+    /// How many hints the previous frame gave this one (user hints included), when it did.
+    pub temporal_hints: Option<usize>,
+}
+
+impl Stream {
+    /// A stream through `model`; `prior`: the temporal prior and the guidance settings its
+    /// hints use (`base`, its log-odds set by [`TemporalPrior::guidance`]), `user_hints`
+    /// whether the frames come with hints of their own. `None`: frame by frame.
+    pub fn new(
+        model: &StereoModel,
+        prior: Option<(TemporalPrior, &GuidanceConfig)>,
+        user_hints: bool,
+    ) -> Result<Self> {
+        let prior = match prior {
+            Some((t, base)) => {
+                t.validate()?;
+                Some((t, model.guidance(t.guidance(base, user_hints))?))
+            }
+            None => None,
+        };
+        Ok(Self {
+            prior,
+            previous: None,
+        })
+    }
+
+    /// The next frame through `model` (the one the stream was made with: its guidance
+    /// layer): `user` hints (if any) and, with a prior, the previous frame's, over the band
+    /// `choice` picks. With a prior the confidence is always measured (`measure`,
+    /// else [`DEFAULT_MEASURE`]): the next frame's hints need it. The prediction is kept
+    /// for the next frame ([`Stream::remember`] replaces it, e.g. once filtered).
+    pub fn next(
+        &mut self,
+        model: &StereoModel,
+        left: &RgbImage,
+        right: &RgbImage,
+        user: Option<HintGuidance<'_>>,
+        measure: Option<ConfidenceMeasure>,
+        choice: BandChoice,
+    ) -> Result<StreamFrame> {
+        let temporal_hints = match (&self.prior, &self.previous) {
+            (Some((t, _)), Some((d, c))) if (d.width, d.height) == (left.width, left.height) => {
+                Some(t.hints(d, c, user.map(|u| u.hints))?)
+            }
+            _ => None,
+        };
+        let guided = match (&temporal_hints, &self.prior) {
+            (Some(hints), Some((_, own))) => Some(HintGuidance {
+                hints,
+                guidance: user.map_or(own, |u| u.guidance),
+            }),
+            _ => user,
+        };
+        let measure = match self.prior {
+            Some(_) => Some(measure.unwrap_or(DEFAULT_MEASURE)),
+            None => measure,
+        };
+        let mut estimate = model.estimate(left, right, guided, measure, choice)?;
+        if temporal_hints.is_some() && user.is_none() && estimate.band.source == BandSource::Hints {
+            estimate.band.source = BandSource::PreviousFrame;
+        }
+        if self.prior.is_some() {
+            let confidence = estimate.confidence.clone().ok_or_else(|| {
+                Error::invalid("temporal prior", "the frame's confidence was not computed")
+            })?;
+            self.previous = Some((estimate.disparity.clone(), confidence));
+        }
+        Ok(StreamFrame {
+            estimate,
+            temporal_hints: temporal_hints.map(|h| h.count()),
+        })
+    }
+
+    /// Keeps `disparity` (e.g. after a confidence filter or a left-right check: the pixels
+    /// it dropped give no hint) as the previous frame, with a prior; without one, nothing.
+    pub fn remember(&mut self, disparity: Disparity, confidence: Confidence) {
+        if self.prior.is_some() {
+            self.previous = Some((disparity, confidence));
+        }
+    }
+
+    /// Forgets the previous frame (a frame skipped or not computed gives the next no prior).
+    pub fn forget(&mut self) {
+        self.previous = None;
     }
 }
 

@@ -19,39 +19,84 @@ pub(crate) fn forward_flop(
     max_disp: usize,
     pools: [usize; 4],
 ) -> f64 {
+    network_flop(variant, h, w, max_disp, pools, false)
+}
+
+/// The multiply-adds the kernels execute in one forward, FLOP: [`forward_flop`] with
+/// Winograd's products in place of the direct count for the stride-1 3x3x3 convolutions
+/// (64 per 2x2x2 output block and channel pair, against 216) and the 2-D 3x3 ones `auto`
+/// gives it (16 per 2x2 block against 36, from 64 input channels on:
+/// `kernels::conv3d::winograd`), where [`crate::Conv3dAlgorithm::in_effect`] runs Winograd;
+/// the transforms' additions are not counted. Equals [`forward_flop`] with the direct kernel.
+pub(crate) fn executed_flop(
+    variant: Variant,
+    h: usize,
+    w: usize,
+    max_disp: usize,
+    pools: [usize; 4],
+) -> f64 {
+    let winograd = crate::Conv3dAlgorithm::in_effect() == crate::Conv3dAlgorithm::Winograd;
+    network_flop(variant, h, w, max_disp, pools, winograd)
+}
+
+/// [`forward_flop`], or with `winograd` [`executed_flop`].
+fn network_flop(
+    variant: Variant,
+    h: usize,
+    w: usize,
+    max_disp: usize,
+    pools: [usize; 4],
+    winograd: bool,
+) -> f64 {
     let half = |n: usize| n.div_ceil(2);
     let (h2, w2) = (half(h), half(w));
     let (h4, w4) = (half(h2), half(w2));
     let (a2, a4) = ((h2 * w2) as f64, (h4 * w4) as f64);
     let conv = |cin: usize, cout: usize, k: usize, area: f64| 2.0 * (cin * cout * k) as f64 * area;
-    let mut fe = conv(3, 32, 9, a2) + 2.0 * conv(32, 32, 9, a2); // firstconv
-    fe += 6.0 * conv(32, 32, 9, a2); // layer1
-    fe += conv(32, 64, 9, a4) + conv(64, 64, 9, a4) + conv(32, 64, 1, a4);
-    fe += 30.0 * conv(64, 64, 9, a4); // layer2
-    fe += conv(64, 128, 9, a4) + conv(128, 128, 9, a4) + conv(64, 128, 1, a4);
-    fe += 4.0 * conv(128, 128, 9, a4); // layer3
-    fe += 6.0 * conv(128, 128, 9, a4); // layer4
+    // Stride-1 3x3 2-D convolutions over r x c, and 3x3x3 ones over d x r x c.
+    let s2 = |cin: usize, cout: usize, r: usize, c: usize| {
+        if winograd && cin >= 64 {
+            conv(cin, cout, 16, (half(r) * half(c)) as f64)
+        } else {
+            conv(cin, cout, 9, (r * c) as f64)
+        }
+    };
+    let s3 = |cin: usize, cout: usize, [d, r, c]: [usize; 3]| {
+        if winograd {
+            conv(cin, cout, 64, (half(d) * half(r) * half(c)) as f64)
+        } else {
+            conv(cin, cout, 27, (d * r * c) as f64)
+        }
+    };
+    let mut fe = conv(3, 32, 9, a2) + 2.0 * s2(32, 32, h2, w2); // firstconv
+    fe += 6.0 * s2(32, 32, h2, w2); // layer1
+    fe += conv(32, 64, 9, a4) + s2(64, 64, h4, w4) + conv(32, 64, 1, a4);
+    fe += 30.0 * s2(64, 64, h4, w4); // layer2
+    fe += s2(64, 128, h4, w4) + s2(128, 128, h4, w4) + conv(64, 128, 1, a4);
+    fe += 4.0 * s2(128, 128, h4, w4); // layer3
+    fe += 6.0 * conv(128, 128, 9, a4); // layer4 (dilation 2: the direct kernel)
     for k in pools {
         fe += conv(128, 32, 1, ((h4 / k) * (w4 / k)) as f64);
     }
-    fe += conv(320, 128, 9, a4) + conv(128, 32, 1, a4);
+    fe += s2(320, 128, h4, w4) + conv(128, 32, 1, a4);
     let d4 = max_disp / 4;
-    let v = (d4 * h4 * w4) as f64;
-    let v8 = (half(d4) * half(h4) * half(w4)) as f64;
-    let v64 = (half(half(d4)) * half(half(h4)) * half(half(w4))) as f64;
-    let head = conv(32, 32, 27, v) + conv(32, 1, 27, v);
-    let mut agg = conv(64, 32, 27, v) + conv(32, 32, 27, v) + 2.0 * conv(32, 32, 27, v);
+    let v1 = [d4, h4, w4];
+    let v8 = v1.map(half);
+    let v64 = v8.map(half);
+    let vol = |[d, r, c]: [usize; 3]| (d * r * c) as f64;
+    let head = s3(32, 32, v1) + conv(32, 1, 27, vol(v1));
+    let mut agg = s3(64, 32, v1) + s3(32, 32, v1) + 2.0 * s3(32, 32, v1);
     match variant {
         Variant::Stacked => {
-            let hg = conv(32, 64, 27, v8)
-                + conv(64, 64, 27, v8)
-                + conv(64, 64, 27, v64)
-                + conv(64, 64, 27, v64)
-                + conv(64, 64, 27, v64) // conv5 (transposed): input at 1/16
-                + conv(64, 32, 27, v8); // conv6 (transposed): input at 1/8
+            let hg = conv(32, 64, 27, vol(v8)) // conv1 (stride 2)
+                + s3(64, 64, v8)
+                + conv(64, 64, 27, vol(v64)) // conv3 (stride 2)
+                + s3(64, 64, v64)
+                + conv(64, 64, 27, vol(v64)) // conv5 (transposed): input at 1/16
+                + conv(64, 32, 27, vol(v8)); // conv6 (transposed): input at 1/8
             agg += 3.0 * hg + 3.0 * head;
         }
-        Variant::Basic => agg += 3.0 * 2.0 * conv(32, 32, 27, v) + head,
+        Variant::Basic => agg += 3.0 * 2.0 * s3(32, 32, v1) + head,
     }
     2.0 * fe + agg
 }
@@ -91,6 +136,9 @@ pub struct BenchResult {
     pub median_s: f64,
     /// Convolution work per forward, GFLOP.
     pub gflop: f64,
+    /// The multiply-adds the kernels executed, GFLOP ([`executed_flop`]: fewer than
+    /// `gflop` where Winograd ran).
+    pub executed_gflop: f64,
     /// `gflop / min_s`.
     pub gflops_at_min: f64,
     /// `gflop / median_s`.
@@ -209,6 +257,7 @@ pub(crate) fn bench_forward(
     let stages_s = time_stages(net, left.clone(), right.clone());
     let variant = net.variant();
     let gflop = forward_flop(variant, h, w, net.max_disp, net.spp_pools) / 1e9;
+    let executed_gflop = executed_flop(variant, h, w, net.max_disp, net.spp_pools) / 1e9;
     BenchResult {
         mode: "eval-forward".into(),
         variant,
@@ -221,6 +270,7 @@ pub(crate) fn bench_forward(
         min_s,
         median_s,
         gflop,
+        executed_gflop,
         gflops_at_min: gflop / min_s,
         gflops_at_median: gflop / median_s,
         peak_rss_mib: peak_rss_mib(),
@@ -485,6 +535,28 @@ mod tests {
         assert!((g(Variant::Stacked, 384, 1248) - 1350.59).abs() < 0.01);
         assert!((g(Variant::Basic, 256, 512) - 377.54).abs() < 0.01);
         assert!((g(Variant::Basic, 384, 1248) - 1380.40).abs() < 0.01);
+        // Winograd's count: every 3x3x3 stride-1 layer at 64/216 of its products where
+        // the volume's sides are even (256x512, D 192: 48 x 64 x 128 levels and positions).
+        let both = |v, h, w| {
+            (
+                network_flop(v, h, w, 192, p, false),
+                network_flop(v, h, w, 192, p, true),
+            )
+        };
+        let (direct, wino) = both(Variant::Basic, 256, 512);
+        // Basic: dres0 (64->32, 32->32), dres1 (2x), 6 more 32->32 and the head's first
+        // conv, all at 48 x 64 x 128: 11 convs, 10 of them 32->32; 2-D from 64 channels.
+        let v = (48 * 64 * 128) as f64;
+        let three_d = 2.0 * 27.0 * v * (64.0 * 32.0 + 10.0 * 32.0 * 32.0) * (1.0 - 64.0 / 216.0);
+        let a4 = (64 * 128) as f64;
+        let c2 = |ci: f64, co: f64| 2.0 * 2.0 * 9.0 * a4 * ci * co * (1.0 - 16.0 / 36.0);
+        let two_d =
+            31.0 * c2(64.0, 64.0) + c2(64.0, 128.0) + 5.0 * c2(128.0, 128.0) + c2(320.0, 128.0);
+        let want = three_d + two_d;
+        assert!(
+            ((direct - wino) - want).abs() < 1e-6 * want,
+            "{direct} {wino} {want}"
+        );
     }
 }
 

@@ -1,6 +1,7 @@
 //! `guided-stereo bench`: times the forward pass and its parts ([`harness`] measures).
 
 pub(crate) mod harness;
+pub(crate) mod stream;
 
 use anyhow::Result;
 use clap::Args;
@@ -51,6 +52,15 @@ pub(crate) struct BenchArgs {
     /// features) with the direct kernel against Winograd, alternating (AVX2 CPUs).
     #[arg(long)]
     pub(crate) winograd: bool,
+    /// Also run N generated frames at the first --size as a video (`infer --sequence`: the
+    /// previous frame's prior and band) against the same frames one by one over every
+    /// level, alternating: frames per second and EPE of each (bundled guided weights).
+    #[arg(long, value_name = "N")]
+    pub(crate) stream: Option<usize>,
+    /// --stream: the stream's disparity band (`auto`: from the previous frame, every level
+    /// for the first).
+    #[arg(long, default_value = "auto", requires = "stream")]
+    pub(crate) disp_range: crate::BandChoice,
     /// Skip the plain forward benchmark (with --expansion / --guided / --train / --gemm).
     #[arg(long)]
     pub(crate) no_forward: bool,
@@ -91,7 +101,7 @@ pub(crate) fn bench(a: BenchArgs) -> Result<()> {
                 println!("{v}");
             } else {
                 println!(
-                    "{:?} {}x{} D={} on {} ({} threads): min {:.2} s, median {:.2} s, {:.1} GFLOP -> {:.1} GFLOP/s (min), peak RSS {} MiB, load {:?} -> {:?}",
+                    "{:?} {}x{} D={} on {} ({} threads): min {:.2} s, median {:.2} s, {:.1} GFLOP ({:.1} executed) -> {:.1} GFLOP/s (min), peak RSS {} MiB, load {:?} -> {:?}",
                     r.variant,
                     h,
                     w,
@@ -101,6 +111,7 @@ pub(crate) fn bench(a: BenchArgs) -> Result<()> {
                     r.min_s,
                     r.median_s,
                     r.gflop,
+                    r.executed_gflop,
                     r.gflops_at_min,
                     r.peak_rss_mib.map(|m| format!("{m:.0}")).unwrap_or("?".into()),
                     r.load_before,
@@ -110,6 +121,40 @@ pub(crate) fn bench(a: BenchArgs) -> Result<()> {
                 println!(
                     "  stages: features {:.2} s, cost volume {:.2} s, aggregation {:.2} s, regression {:.2} s",
                     st.features, st.cost_volume, st.aggregation, st.regression
+                );
+            }
+        }
+    }
+    if let Some(n) = a.stream {
+        let (h, w) = parse_size(&a.size[0])?;
+        let r = stream::bench_stream(n, h, w, a.disp_range, &device)?;
+        if a.json {
+            println!(
+                "{}",
+                json!({"mode": "stream", "isa": isa, "precision": precision,
+                       "conv3d": crate::Conv3dAlgorithm::in_effect().name(), "result": r})
+            );
+        } else {
+            for run in &r.runs {
+                let band = |(b, s): &([usize; 2], crate::inference::band::BandSource)| {
+                    format!(
+                        "{}:{} {}",
+                        b[0],
+                        b[1],
+                        serde_json::to_value(s).unwrap_or_default()
+                    )
+                };
+                println!(
+                    "{} {}x{}, {} frames: {:.2} frames/s ({:.2} from the second frame on), s per frame {:.2?}, EPE {:.3?}, bands [{}]",
+                    run.mode,
+                    r.height,
+                    r.width,
+                    r.frames,
+                    run.fps,
+                    run.fps_after_first,
+                    run.seconds,
+                    run.epe,
+                    run.bands.iter().map(band).collect::<Vec<_>>().join(", ")
                 );
             }
         }

@@ -94,10 +94,25 @@ pub(crate) fn shape_fits(g: &Geometry) -> bool {
 /// convolutions run fp32, and [`Conv3dAlgorithm::current`] chooses Winograd for
 /// [`Isa::current`].
 pub(crate) fn applies(g: &Geometry) -> bool {
+    let algorithm = Conv3dAlgorithm::current();
     shape_fits(g)
         && Precision::current() == Precision::Fp32
-        && Conv3dAlgorithm::current().runs_winograd(Isa::current())
+        && algorithm.runs_winograd(Isa::current())
+        && (algorithm != Conv3dAlgorithm::Auto || pays(g))
 }
+
+/// Whether `Auto` takes Winograd for a shape that fits: every 3x3x3 one, and the 2-D ones
+/// with at least [`MIN_CHANNELS_2D`] input channels. Decision: F(2x2, 3x3) saves only 2.25x
+/// of the multiplications while its transforms cost the same per channel, and on the
+/// feature extractor's 32-channel layer (128x256) it ran 1.02-1.17x the direct kernel's time
+/// (64 and more channels: 0.61-0.75x; AMD EPYC Zen 1, AVX2, 2026-12-22,
+/// `docs/results/winograd/layers.txt`). `--conv3d winograd` runs it there too.
+fn pays(g: &Geometry) -> bool {
+    g.offsets[0].len() == 3 || g.ci >= MIN_CHANNELS_2D
+}
+
+/// Fewest input channels of a 2-D convolution `Auto` runs by Winograd ([`pays`]).
+const MIN_CHANNELS_2D: usize = 64;
 
 /// `conv3d(x, w)` (then `epi`) for `g` by Winograd with the widest primitives
 /// [`Isa::current`] has.
@@ -747,6 +762,15 @@ mod tests {
         assert!(fits(x2, k2, 1, [0, 1, 1], 1), "2-D kernel");
         assert!(!fits(x2, k2, 1, [1; 3], 1), "depth padding");
         assert!(!fits(x2, [32, 32, 1, 1, 1], 1, [0; 3], 1), "1x1x1 kernel");
+        // `auto` leaves the 32-channel 2-D layers to the direct kernel (measured slower).
+        let geometry = |x, w, pad| {
+            let options = ConvOptions::new([1; 3], pad, [1; 3], 1);
+            Geometry::of_conv(x, w, &options).unwrap()
+        };
+        assert!(pays(&geometry(x, k, [1; 3])), "3x3x3, 32 channels");
+        assert!(!pays(&geometry(x2, k2, [0, 1, 1])), "2-D, 32 channels");
+        let (x64, k64) = ([1, 64, 1, 8, 8], [64, 64, 1, 3, 3]);
+        assert!(pays(&geometry(x64, k64, [0, 1, 1])), "2-D, 64 channels");
         // The switch: `direct` never, `winograd` on any set with a kernel, `auto` on AVX2.
         assert!(!Conv3dAlgorithm::Direct.runs_winograd(Isa::Avx2));
         assert!(Conv3dAlgorithm::Auto.runs_winograd(Isa::Avx2));
