@@ -71,15 +71,7 @@ fn main() -> guided_stereo::Result<()> {
     };
     let model = StereoModel::load(&PsmNetConfig::new(), source, &device)?;
     let base = model.default_guidance(GuidanceConfig::new());
-    let cfg = SyntheticConfig {
-        width: w,
-        height: h,
-        min_disp: 4.0,
-        max_disp: 80.0,
-        layers: 5,
-        weak_texture: 0.5,
-        slant: 0.2,
-    };
+    let cfg = SyntheticConfig::video(w, h);
     let kinds = [
         (
             "pan",
@@ -97,14 +89,7 @@ fn main() -> guided_stereo::Result<()> {
                 speed: (3.0, 1.0),
             },
         ),
-        (
-            "both",
-            SequenceMotion {
-                camera: 0.03,
-                movers: 2,
-                speed: (3.0, 1.0),
-            },
-        ),
+        ("both", SequenceMotion::PAN_AND_OBJECTS),
     ];
     let mut rows = Vec::new();
     for (kind, motion) in kinds {

@@ -70,6 +70,22 @@ impl Default for SyntheticConfig {
     }
 }
 
+impl SyntheticConfig {
+    /// The scenes of the video measurements (`examples/temporal.rs`, `bench --stream`):
+    /// 5 layers at 4-80 px, half the surfaces weakly textured, slants up to 0.2 px/px.
+    pub fn video(width: usize, height: usize) -> Self {
+        Self {
+            width,
+            height,
+            min_disp: 4.0,
+            max_disp: 80.0,
+            layers: 5,
+            weak_texture: 0.5,
+            slant: 0.2,
+        }
+    }
+}
+
 /// A foreground layer: a plane of disparity `d + gx (x - cx) + gy (y - cy)` over a shape.
 #[derive(Debug, Clone)]
 struct Layer {
@@ -382,6 +398,16 @@ pub struct SequenceMotion {
     pub movers: usize,
     /// Their own motion, px per frame (horizontal, vertical).
     pub speed: (f32, f32),
+}
+
+impl SequenceMotion {
+    /// The camera pans (0.03 px per px of disparity per frame) and the two nearest layers
+    /// move by (3, 1) px per frame: the "both" sequences of the video measurements.
+    pub const PAN_AND_OBJECTS: Self = Self {
+        camera: 0.03,
+        movers: 2,
+        speed: (3.0, 1.0),
+    };
 }
 
 /// One frame of a generated sequence.

@@ -58,21 +58,8 @@ pub(crate) fn bench_stream(
     device: &Device,
 ) -> Result<StreamBench> {
     let model = StereoModel::load(&PsmNetConfig::new(), WeightsSource::Guided, device)?;
-    let cfg = SyntheticConfig {
-        width: w,
-        height: h,
-        min_disp: 4.0,
-        max_disp: 80.0,
-        layers: 5,
-        weak_texture: 0.5,
-        slant: 0.2,
-    };
-    let motion = SequenceMotion {
-        camera: 0.03,
-        movers: 2,
-        speed: (3.0, 1.0),
-    };
-    let seq = generate_sequence(&cfg, 9000, frames.max(1), motion);
+    let cfg = SyntheticConfig::video(w, h);
+    let seq = generate_sequence(&cfg, 9000, frames.max(1), SequenceMotion::PAN_AND_OBJECTS);
     let base = model.default_guidance(GuidanceConfig::new());
     let mut streams = [
         (
