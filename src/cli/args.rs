@@ -57,6 +57,18 @@ pub(crate) struct ModelArgs {
 }
 
 /// The convolutions' arithmetic, for every command that runs the network.
+/// What `--precision` asks for: a precision, or `auto`, which [`Precision::auto_for`]
+/// resolves for the command's workload.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub(crate) enum PrecisionChoice {
+    /// fp32 everywhere.
+    Fp32,
+    /// bf16 operands, fp32 sums (AMX or AVX512-BF16).
+    Bf16,
+    /// bf16 where it was measured faster for the workload, else fp32.
+    Auto,
+}
+
 #[derive(Args, Clone)]
 pub(crate) struct PrecisionArgs {
     /// Convolution arithmetic: fp32 (the default: the same results on every CPU, parity with
@@ -65,8 +77,8 @@ pub(crate) struct PrecisionArgs {
     /// "Precision"), or auto (bf16 where the CPU has AMX, or AVX512-BF16 on AMD except for
     /// training, else fp32: AVX512-BF16 alone was slower than fp32 on Intel, 1.6-1.9x faster
     /// on AMD Zen 4 for inference, no faster for training).
-    #[arg(long, value_parser = ["fp32", "bf16", "auto"])]
-    pub(crate) precision: Option<String>,
+    #[arg(long, value_enum)]
+    pub(crate) precision: Option<PrecisionChoice>,
     /// The fp32 stride-1 3x3x3 convolutions (most of the aggregation): auto (the default:
     /// Winograd F(2x2x2, 3x3x3) where it was measured faster, AVX2 CPUs), direct (the direct
     /// kernel: bit-identical to the figures measured before Winograd, parity with the
@@ -84,13 +96,14 @@ impl PrecisionArgs {
 
     /// [`PrecisionArgs::apply`] for `work` (`auto` is [`Precision::auto_for`]).
     pub(crate) fn apply_for(&self, work: Workload) -> Result<Precision> {
-        let p = match self.precision.as_deref() {
-            Some("auto") => Precision::auto_for(work),
-            given => given.unwrap_or("fp32").parse()?,
+        let p = match self.precision {
+            Some(PrecisionChoice::Auto) => Precision::auto_for(work),
+            Some(PrecisionChoice::Bf16) => Precision::Bf16,
+            Some(PrecisionChoice::Fp32) | None => Precision::Fp32,
         };
         p.set()?;
         self.conv3d.set();
-        if self.precision.as_deref() == Some("auto") {
+        if self.precision == Some(PrecisionChoice::Auto) {
             eprintln!(
                 "precision: {p} (auto: the kernels run {}, {})",
                 Isa::current().name(),

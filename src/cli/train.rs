@@ -85,8 +85,8 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
             println!("{}", serde_json::to_string(log).unwrap_or_default());
             return;
         }
-        match log.kind.as_str() {
-            "train" => {
+        match log.kind {
+            crate::train::StepKind::Train => {
                 b2.set_position(log.step);
                 b2.set_message(format!(
                     "loss {:.4} lr {:.1e} {:.1} s/step",
@@ -95,7 +95,7 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
                     log.seconds.unwrap_or(f64::NAN)
                 ));
             }
-            _ => b2.println(format!(
+            crate::train::StepKind::Val => b2.println(format!(
                 "step {}: val EPE unguided {} guided {}",
                 log.step,
                 log.val_unguided

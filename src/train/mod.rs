@@ -60,11 +60,21 @@ struct Batch {
     prior: Option<std::sync::Arc<HintPrior>>,
 }
 
+/// What a line of `metrics.jsonl` records (written `"train"` / `"val"`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StepKind {
+    /// An optimiser step: its loss, learning rate and time.
+    Train,
+    /// A validation pass: its metrics with and without guidance.
+    Val,
+}
+
 /// One line of `metrics.jsonl`.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct StepLog {
-    /// `train` or `val`.
-    pub kind: String,
+    /// A training step or a validation.
+    pub kind: StepKind,
     /// Optimiser step (1-based after the update).
     pub step: u64,
     /// Training loss of the step.
@@ -584,7 +594,7 @@ impl Trainer {
         self.model = model;
         self.step += 1;
         Ok(StepLog {
-            kind: "train".into(),
+            kind: StepKind::Train,
             step: self.step,
             loss: Some(total),
             lr: Some(lr),
@@ -654,7 +664,7 @@ impl Trainer {
             return Ok(None);
         }
         Ok(Some(StepLog {
-            kind: "val".into(),
+            kind: StepKind::Val,
             step: self.step,
             loss: None,
             lr: None,
@@ -910,4 +920,23 @@ pub(crate) fn plot_curves(metrics: &Path, out: &Path) -> Result<()> {
         &series,
         (800, 500),
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn step_kinds_are_written_and_read_as_the_log_files_spell_them() {
+        // metrics.jsonl files written before the kind was typed say "train" / "val".
+        assert_eq!(
+            serde_json::to_string(&StepKind::Train).unwrap(),
+            "\"train\""
+        );
+        let old = r#"{"kind":"val","step":3,"val_unguided":null,"val_guided":null}"#;
+        let log: StepLog = serde_json::from_str(old).unwrap();
+        assert_eq!((log.kind, log.step), (StepKind::Val, 3));
+        let bad = r#"{"kind":"test","step":3}"#;
+        assert!(serde_json::from_str::<StepLog>(bad).is_err());
+    }
 }
