@@ -98,7 +98,7 @@ fn main() -> guided_stereo::Result<()> {
             let seq = generate_sequence(&cfg, 9000 + seed, frames, motion);
             for (m, score) in scores.iter_mut().enumerate() {
                 // Frame by frame (m = 0), or with the previous frame's prior (m = 1).
-                let mut stream = Stream::new(&model, (m == 1).then_some((prior, &base)), false)?;
+                let mut stream = Stream::new(&model, (m == 1).then_some((prior, &base)))?;
                 let mut prev_err: Option<Vec<f32>> = None;
                 for f in &seq {
                     let (l, r, gt) = (&f.pair.left, &f.pair.right, &f.pair.disparity);

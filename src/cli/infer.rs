@@ -407,11 +407,7 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
         Some(m) => base.clone().with_mode(m),
         None => model.default_guidance(base.clone()),
     };
-    let mut stream = crate::inference::Stream::new(
-        &model,
-        temporal.map(|t| (t, &temporal_base)),
-        hints.is_some(),
-    )?;
+    let mut stream = crate::inference::Stream::new(&model, temporal.map(|t| (t, &temporal_base)))?;
     let mut rectifier: Option<crate::rectify::Rectifier> = None;
     let bar = if many && !a.json {
         indicatif::ProgressBar::new(pairs.len() as u64).with_style(

@@ -160,17 +160,17 @@ pub struct StreamFrame {
 
 impl Stream {
     /// A stream through `model`; `prior`: the temporal prior and the guidance settings its
-    /// hints use (`base`, its log-odds set by [`TemporalPrior::guidance`]), `user_hints`
-    /// whether the frames come with hints of their own. `None`: frame by frame.
+    /// hints use on frames without hints of their own (`base` with the prior's weak
+    /// log-odds, [`TemporalPrior::guidance`]; a frame with user hints takes theirs).
+    /// `None`: frame by frame.
     pub fn new(
         model: &StereoModel,
         prior: Option<(TemporalPrior, &GuidanceConfig)>,
-        user_hints: bool,
     ) -> Result<Self> {
         let prior = match prior {
             Some((t, base)) => {
                 t.validate()?;
-                Some((t, model.guidance(t.guidance(base, user_hints))?))
+                Some((t, model.guidance(t.guidance(base, false))?))
             }
             None => None,
         };

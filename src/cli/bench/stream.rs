@@ -64,12 +64,12 @@ pub(crate) fn bench_stream(
     let mut streams = [
         (
             "stream",
-            Stream::new(&model, Some((TemporalPrior::default(), &base)), false)?,
+            Stream::new(&model, Some((TemporalPrior::default(), &base)))?,
             band,
         ),
         (
             "frame-by-frame",
-            Stream::new(&model, None, false)?,
+            Stream::new(&model, None)?,
             BandChoice::Full,
         ),
     ];
