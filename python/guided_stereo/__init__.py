@@ -14,6 +14,10 @@ A raw pair from a calibrated rig is rectified first (OpenCV's stereoRectify + re
     left, right, calib, info = gs.rectify(left, right, ["stereo.yml"], alpha=0.0)
     gs.check_alignment(left, right)["vertical_px"]   # < 1 px on a rectified pair
 
+A video: ``seq = gs.Sequence(model)``, then ``seq.predict_with_confidence(left, right)`` per
+frame: the previous frame's confident disparities are weak hints, and its band, for the next
+(as ``infer --sequence``); ``seq.reset()`` at a cut.
+
 ``gs.set_precision("bf16")`` runs the convolutions in bf16 where the CPU has AMX or AVX512-BF16
 (process-wide, as ``--precision``; fp32 by default); ``gs.set_conv3d("direct")`` keeps the
 3x3x3 convolutions off Winograd (as ``--conv3d``; "auto" by default).
@@ -25,6 +29,7 @@ released while the network runs.
 from ._native import (
     Calibration,
     GuidedStereoError,
+    Sequence,
     StereoModel,
     check_alignment,
     instruction_set,

@@ -10,6 +10,7 @@ use std::sync::Mutex;
 
 use guided_stereo::eval::{evaluate, sparsification};
 use guided_stereo::inference::confidence::DEFAULT_MEASURE;
+use guided_stereo::inference::{Stream, TemporalPrior};
 use guided_stereo::io::calib::Calibration as RustCalibration;
 use guided_stereo::io::pointcloud::point_cloud as rust_point_cloud;
 use guided_stereo::io::rig::RigFile;
@@ -120,6 +121,7 @@ impl StereoModel {
         guidance: Option<&str>,
         confidence: bool,
         disp_range: &str,
+        stream: Option<&mut Stream>,
     ) -> PyResult<Output> {
         let (l, r) = (image_from(&left, "left")?, image_from(&right, "right")?);
         let band: BandChoice = disp_range.parse().map_err(py_err)?;
@@ -162,7 +164,10 @@ impl StereoModel {
                     guidance: g,
                 });
             let measure = confidence.then_some(DEFAULT_MEASURE);
-            let e = model.estimate(&l, &r, guided, measure, band)?;
+            let e = match stream {
+                Some(s) => s.next(&model, &l, &r, guided, measure, band)?.estimate,
+                None => model.estimate(&l, &r, guided, measure, band)?,
+            };
             Ok(Output {
                 width: w,
                 height: h,
@@ -212,7 +217,7 @@ impl StereoModel {
         guidance: Option<&str>,
         disp_range: &str,
     ) -> PyResult<Map<'py>> {
-        let o = self.run(py, left, right, hints, guidance, false, disp_range)?;
+        let o = self.run(py, left, right, hints, guidance, false, disp_range, None)?;
         Ok(to_2d(py, o.width, o.height, o.disparity))
     }
 
@@ -228,7 +233,7 @@ impl StereoModel {
         guidance: Option<&str>,
         disp_range: &str,
     ) -> PyResult<(Map<'py>, Map<'py>)> {
-        let o = self.run(py, left, right, hints, guidance, true, disp_range)?;
+        let o = self.run(py, left, right, hints, guidance, true, disp_range, None)?;
         let confidence = o.confidence.expect("asked for");
         Ok((
             to_2d(py, o.width, o.height, o.disparity),
@@ -253,6 +258,84 @@ impl StereoModel {
 /// The geometry of a rectified pair: focal length and principal point in pixels, baseline
 /// (depth comes out in its unit) and `doffs` (`Z = f B / (d + doffs)`). `Calibration.read`
 /// takes Middlebury calib.txt, KITTI calib_cam_to_cam.txt, OpenCV / ROS YAML or JSON.
+/// The frames of a video through one model, as `infer --sequence`: each frame's confident
+/// disparities are weak hints, and with `disp_range="auto"` the band, of the next.
+#[pyclass(module = "guided_stereo")]
+struct Sequence {
+    model: Py<StereoModel>,
+    stream: Mutex<Stream>,
+}
+
+#[pymethods]
+impl Sequence {
+    /// A video through `model`; the prior's settings as `infer --sequence`'s
+    /// `--temporal-logit`, `--temporal-stride` and `--temporal-min-confidence`.
+    #[new]
+    #[pyo3(signature = (model, temporal_logit=4.0, temporal_stride=4, temporal_min_confidence=0.5))]
+    fn new(
+        py: Python<'_>,
+        model: Py<StereoModel>,
+        temporal_logit: f64,
+        temporal_stride: usize,
+        temporal_min_confidence: f32,
+    ) -> PyResult<Self> {
+        let prior = TemporalPrior {
+            min_confidence: temporal_min_confidence,
+            stride: temporal_stride,
+            logit: temporal_logit,
+        };
+        let stream = {
+            let m = model.bind(py).borrow();
+            let m = m.model.lock().expect("a forward panicked before");
+            let base = m.default_guidance(GuidanceConfig::new());
+            Stream::new(&m, Some((prior, &base))).map_err(py_err)?
+        };
+        Ok(Self {
+            model,
+            stream: Mutex::new(stream),
+        })
+    }
+
+    /// The next frame's `(disparity, confidence)`, with `StereoModel.predict_with_confidence`'s
+    /// arguments (`hints`: the frame's own, which take precedence over the previous frame's).
+    #[pyo3(signature = (left, right, hints=None, guidance=None, disp_range="auto"))]
+    fn predict_with_confidence<'py>(
+        &self,
+        py: Python<'py>,
+        left: PyReadonlyArray3<'py, u8>,
+        right: PyReadonlyArray3<'py, u8>,
+        hints: Option<PyReadonlyArray2<'py, f32>>,
+        guidance: Option<&str>,
+        disp_range: &str,
+    ) -> PyResult<(Map<'py>, Map<'py>)> {
+        let model = self.model.bind(py).borrow();
+        let mut stream = self.stream.lock().expect("a frame panicked before");
+        let o = model.run(
+            py,
+            left,
+            right,
+            hints,
+            guidance,
+            true,
+            disp_range,
+            Some(&mut stream),
+        )?;
+        let confidence = o.confidence.expect("a sequence measures it");
+        Ok((
+            to_2d(py, o.width, o.height, o.disparity),
+            to_2d(py, o.width, o.height, confidence),
+        ))
+    }
+
+    /// Forgets the previous frame (a cut in the video: the next frame runs alone).
+    fn reset(&self) {
+        self.stream
+            .lock()
+            .expect("a frame panicked before")
+            .forget();
+    }
+}
+
 #[pyclass(module = "guided_stereo", frozen)]
 #[derive(Clone)]
 struct Calibration {
@@ -521,6 +604,7 @@ fn check_alignment<'py>(
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<StereoModel>()?;
+    m.add_class::<Sequence>()?;
     m.add_class::<Calibration>()?;
     m.add_function(wrap_pyfunction!(point_cloud, m)?)?;
     m.add_function(wrap_pyfunction!(read_rgb, m)?)?;

@@ -265,3 +265,31 @@ def test_precision_is_process_wide_and_bf16_stays_near_fp32(pair, kitti):
         assert float(diff.mean()) > 0, "Winograd and the direct kernel gave the same bits"
     else:
         np.testing.assert_array_equal(direct, fp32)
+
+
+def test_a_sequence_equals_infer_sequence_and_carries_each_frame_to_the_next(tmp_path, pair, kitti,
+                                                                            crop_files):
+    """Two frames (the crop twice) through gs.Sequence and `infer --sequence`: the same
+    disparities; the second frame differs from the first (it had the first as hints)."""
+    left, right = pair
+    l, r = np.ascontiguousarray(left[CROP]), np.ascontiguousarray(right[CROP])
+    seq = gs.Sequence(kitti)
+    first, conf = seq.predict_with_confidence(l, r)
+    second, _ = seq.predict_with_confidence(l, r)
+    assert first.shape == conf.shape == l.shape[:2]
+    np.testing.assert_array_equal(first, kitti.predict(l, r))
+    assert float(np.abs(second - first).max()) > 0, "the previous frame changed nothing"
+    seq.reset()
+    np.testing.assert_array_equal(seq.predict_with_confidence(l, r)[0], first)
+    dirs = {}
+    for side, src in (("l", crop_files[0]), ("r", crop_files[1])):
+        d = tmp_path / side
+        d.mkdir()
+        for t in range(2):
+            (d / f"{t:03}.png").write_bytes(Path(src).read_bytes())
+        dirs[side] = d
+    cli("infer", "--left", dirs["l"], "--right", dirs["r"], "--pfm", tmp_path / "out", "--sequence")
+    np.testing.assert_array_equal(read_pfm(tmp_path / "out" / "000.pfm"), first)
+    np.testing.assert_array_equal(read_pfm(tmp_path / "out" / "001.pfm"), second)
+    with pytest.raises(gs.GuidedStereoError, match="log-odds"):
+        gs.Sequence(kitti, temporal_logit=0.0)
