@@ -76,6 +76,17 @@ struct Output {
     confidence: Option<Vec<f32>>,
 }
 
+impl Output {
+    /// `(disparity, confidence)` as `H x W` arrays (the confidence was asked for).
+    fn with_confidence(self, py: Python<'_>) -> (Map<'_>, Map<'_>) {
+        let confidence = self.confidence.expect("asked for");
+        (
+            to_2d(py, self.width, self.height, self.disparity),
+            to_2d(py, self.width, self.height, confidence),
+        )
+    }
+}
+
 fn to_2d(py: Python<'_>, w: usize, h: usize, data: Vec<f32>) -> Map<'_> {
     Array2::from_shape_vec((h, w), data)
         .expect("h * w values")
@@ -234,11 +245,7 @@ impl StereoModel {
         disp_range: &str,
     ) -> PyResult<(Map<'py>, Map<'py>)> {
         let o = self.run(py, left, right, hints, guidance, true, disp_range, None)?;
-        let confidence = o.confidence.expect("asked for");
-        Ok((
-            to_2d(py, o.width, o.height, o.disparity),
-            to_2d(py, o.width, o.height, confidence),
-        ))
+        Ok(o.with_confidence(py))
     }
 
     /// The guidance these weights were trained with, as a dict (None for unguided weights).
@@ -320,11 +327,7 @@ impl Sequence {
             disp_range,
             Some(&mut stream),
         )?;
-        let confidence = o.confidence.expect("a sequence measures it");
-        Ok((
-            to_2d(py, o.width, o.height, o.disparity),
-            to_2d(py, o.width, o.height, confidence),
-        ))
+        Ok(o.with_confidence(py))
     }
 
     /// Forgets the previous frame (a cut in the video: the next frame runs alone).
