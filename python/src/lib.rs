@@ -278,18 +278,20 @@ impl Sequence {
     /// A video through `model`; the prior's settings as `infer --sequence`'s
     /// `--temporal-logit`, `--temporal-stride` and `--temporal-min-confidence`.
     #[new]
-    #[pyo3(signature = (model, temporal_logit=4.0, temporal_stride=4, temporal_min_confidence=0.5))]
+    #[pyo3(signature = (model, temporal_logit=4.0, temporal_stride=4, temporal_min_confidence=0.5, temporal_track_radius=4))]
     fn new(
         py: Python<'_>,
         model: Py<StereoModel>,
         temporal_logit: f64,
         temporal_stride: usize,
         temporal_min_confidence: f32,
+        temporal_track_radius: usize,
     ) -> PyResult<Self> {
         let prior = TemporalPrior {
             min_confidence: temporal_min_confidence,
             stride: temporal_stride,
             logit: temporal_logit,
+            track_radius: temporal_track_radius,
         };
         let stream = {
             let m = model.bind(py).borrow();

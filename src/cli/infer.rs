@@ -57,6 +57,10 @@ pub(crate) struct InferArgs {
     /// --sequence: previous-frame pixels below this confidence give no hint.
     #[arg(long, default_value_t = TemporalPrior::default().min_confidence, requires = "sequence")]
     pub(crate) temporal_min_confidence: f32,
+    /// --sequence: motion compensation, px: each previous-frame hint comes from where its
+    /// patch was in the previous left image, searched this far (0: the pixel's own).
+    #[arg(long, default_value_t = TemporalPrior::default().track_radius, requires = "sequence")]
+    pub(crate) temporal_track_radius: usize,
     /// Skip a pair whose outputs all exist already (every output is written atomically, so
     /// an existing file is complete): a job that was stopped resumes where it was.
     #[arg(long)]
@@ -401,6 +405,7 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
         min_confidence: a.temporal_min_confidence,
         stride: a.temporal_stride,
         logit: a.temporal_logit,
+        track_radius: a.temporal_track_radius,
     });
     // The mode of --guidance, else what the weights recommend.
     let temporal_base = match a.guidance_mode {

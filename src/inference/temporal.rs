@@ -9,10 +9,11 @@
 //! answer; the consistency check also drops previous-frame hints that disagree with the
 //! hints around them (an object that moved into the background's place).
 //!
-//! Decision (ours): hints at the pixels of a `stride`-px grid whose previous confidence is at
-//! least `min_confidence`, without motion compensation (the pixel's own previous disparity;
-//! on a surface a small motion leaves it nearly unchanged, at depth edges the check and the
-//! confidence filter keep the wrong ones out). With the user's hints: those are kept as they
+//! Decision (ours): hints at the pixels of a `stride`-px grid, each taking the previous
+//! disparity where its 5 x 5 patch was in the previous left image (block matching within
+//! `track_radius` px, [`track`]; flat patches stay put), when the confidence there is at
+//! least `min_confidence`; at depth edges the check and the confidence filter keep the
+//! wrong ones out. With the user's hints: those are kept as they
 //! are, and previous-frame hints are added only farther than `stride` px from every one of
 //! them; the prior is then the user's hints' (one prior per forward); without user hints the
 //! prior's log-odds are set to `logit` (weak). The values are measured in
@@ -42,6 +43,13 @@ pub struct TemporalPrior {
     pub stride: usize,
     /// Log-odds `λ` of the prior from previous-frame hints alone (weaker than a sensor's).
     pub logit: f64,
+    /// Motion compensation: each grid pixel takes the previous disparity where its patch
+    /// was in the previous left image, searched within this many px ([`track`]); 0: the
+    /// pixel's own previous disparity. Decision: 4 px, measured on the generated sequences
+    /// of `examples/temporal.rs` (camera pan up to 2.4 px a frame, objects 3 px): EPE,
+    /// moving objects' EPE and flicker lower on all three kinds than without
+    /// (`docs/results/temporal/guided_track4.txt` against `guided_logit4.txt`).
+    pub track_radius: usize,
 }
 
 impl Default for TemporalPrior {
@@ -50,8 +58,77 @@ impl Default for TemporalPrior {
             min_confidence: 0.5,
             stride: 4,
             logit: 4.0,
+            track_radius: 4,
         }
     }
+}
+
+/// Half the side of the patches [`track`] compares (5 x 5 px).
+const TRACK_PATCH: usize = 2;
+/// A displacement wins over staying put only with a patch difference below this fraction
+/// of staying put's: flat patches (weak texture), where every displacement matches about
+/// as well, keep their own pixel.
+const TRACK_GAIN: f32 = 0.8;
+
+/// Grey values (mean of R, G and B) of `img`, row-major.
+fn grey(img: &RgbImage) -> Vec<f32> {
+    img.data
+        .chunks_exact(3)
+        .map(|p| (p[0] + p[1] + p[2]) / 3.0)
+        .collect()
+}
+
+/// Where the surface point at pixel `(x, y)` of `cur` was in `prev` (both `w x h` grey):
+/// the displacement within `radius` px whose 5 x 5 patch in `prev` differs least (sum of
+/// absolute differences) from the one around `(x, y)` in `cur`, smaller displacements first
+/// on ties, and no displacement unless it beats staying put by [`TRACK_GAIN`]. Pixels whose
+/// patch does not fit stay put.
+pub(crate) fn track(
+    prev: &[f32],
+    cur: &[f32],
+    (w, h): (usize, usize),
+    (x, y): (usize, usize),
+    radius: usize,
+) -> (usize, usize) {
+    let p = TRACK_PATCH;
+    if x < p || y < p || x + p >= w || y + p >= h {
+        return (x, y);
+    }
+    let sad = |qx: usize, qy: usize| {
+        let mut s = 0f32;
+        for dy in 0..=2 * p {
+            let (rc, rp) = ((y + dy - p) * w, (qy + dy - p) * w);
+            for dx in 0..=2 * p {
+                s += (cur[rc + x + dx - p] - prev[rp + qx + dx - p]).abs();
+            }
+        }
+        s
+    };
+    let still = sad(x, y);
+    let (mut best, mut at) = (still * TRACK_GAIN, (x, y));
+    let r = radius as isize;
+    for ring in 1..=r {
+        for dy in -ring..=ring {
+            for dx in -ring..=ring {
+                if dx.abs().max(dy.abs()) != ring {
+                    continue;
+                }
+                let (qx, qy) = (x as isize + dx, y as isize + dy);
+                if qx < p as isize
+                    || qy < p as isize
+                    || qx as usize + p >= w
+                    || qy as usize + p >= h
+                {
+                    continue;
+                }
+                let v = sad(qx as usize, qy as usize);
+                if v < best {
+                    (best, at) = (v, (qx as usize, qy as usize));
+                }
+            }
+        }
+    }
+    at
 }
 
 impl TemporalPrior {
@@ -77,12 +154,15 @@ impl TemporalPrior {
 
     /// The hints of the next frame: `user` hints (if any) as they are, plus the previous
     /// frame's disparity at the grid pixels with enough confidence, valid (finite, > 0) and
-    /// farther than `stride` px from every user hint.
+    /// farther than `stride` px from every user hint. With `images` (the previous and the
+    /// current left image) and a [`TemporalPrior::track_radius`], each grid pixel reads the
+    /// previous disparity and confidence where [`track`] finds its patch.
     pub fn hints(
         &self,
         previous: &Disparity,
         confidence: &Confidence,
         user: Option<&SparseHints>,
+        images: Option<(&RgbImage, &RgbImage)>,
     ) -> Result<SparseHints> {
         let (w, h) = (previous.width, previous.height);
         if (confidence.width, confidence.height) != (w, h) {
@@ -111,13 +191,33 @@ impl TemporalPrior {
             }
             near
         });
+        let tracked = match images {
+            Some((before, now)) if self.track_radius > 0 => {
+                for (what, img) in [("previous left image", before), ("left image", now)] {
+                    if (img.width, img.height) != (w, h) {
+                        return Err(Error::sizes(
+                            "temporal prior",
+                            ("previous disparity", w, h),
+                            (what, img.width, img.height),
+                        ));
+                    }
+                }
+                Some((grey(before), grey(now)))
+            }
+            _ => None,
+        };
         for y in (0..h).step_by(self.stride) {
             for x in (0..w).step_by(self.stride) {
                 let i = y * w + x;
-                let d = previous.data[i];
+                let (px, py) = match &tracked {
+                    Some((b, n)) => track(b, n, (w, h), (x, y), self.track_radius),
+                    None => (x, y),
+                };
+                let j = py * w + px;
+                let d = previous.data[j];
                 if d.is_finite()
                     && d > 0.0
-                    && confidence.data[i] >= self.min_confidence
+                    && confidence.data[j] >= self.min_confidence
                     && near_user.as_ref().is_none_or(|n| !n[i])
                     && out.data[i] == 0.0
                 {
@@ -147,7 +247,8 @@ impl TemporalPrior {
 pub struct Stream {
     /// The prior and the guidance its hints get when there are no user hints.
     prior: Option<(TemporalPrior, Guidance)>,
-    previous: Option<(Disparity, Confidence)>,
+    /// The previous frame's disparity, confidence and left image.
+    previous: Option<(Disparity, Confidence, RgbImage)>,
 }
 
 /// One frame of a [`Stream`].
@@ -195,8 +296,10 @@ impl Stream {
         choice: BandChoice,
     ) -> Result<StreamFrame> {
         let temporal_hints = match (&self.prior, &self.previous) {
-            (Some((t, _)), Some((d, c))) if (d.width, d.height) == (left.width, left.height) => {
-                Some(t.hints(d, c, user.map(|u| u.hints))?)
+            (Some((t, _)), Some((d, c, before)))
+                if (d.width, d.height) == (left.width, left.height) =>
+            {
+                Some(t.hints(d, c, user.map(|u| u.hints), Some((before, left)))?)
             }
             _ => None,
         };
@@ -219,7 +322,7 @@ impl Stream {
             let confidence = estimate.confidence.clone().ok_or_else(|| {
                 Error::invalid("temporal prior", "the frame's confidence was not computed")
             })?;
-            self.previous = Some((estimate.disparity.clone(), confidence));
+            self.previous = Some((estimate.disparity.clone(), confidence, left.clone()));
         }
         Ok(StreamFrame {
             estimate,
@@ -230,8 +333,8 @@ impl Stream {
     /// Keeps `disparity` (e.g. after a confidence filter or a left-right check: the pixels
     /// it dropped give no hint) as the previous frame, with a prior; without one, nothing.
     pub fn remember(&mut self, disparity: Disparity, confidence: Confidence) {
-        if self.prior.is_some() {
-            self.previous = Some((disparity, confidence));
+        if let Some((d, c, _)) = &mut self.previous {
+            (*d, *c) = (disparity, confidence);
         }
     }
 
@@ -244,6 +347,32 @@ impl Stream {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn tracking_finds_where_a_textured_patch_was_and_leaves_flat_ones() {
+        let (w, h) = (24, 16);
+        // A texture that moved by (+2, +1) px from `before` to `now`.
+        let tex = |x: usize, y: usize| {
+            let v = (x as u64 * 73_856_093) ^ (y as u64 * 19_349_663);
+            (v.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 54) as f32 / 1024.0
+        };
+        let before: Vec<f32> = (0..w * h).map(|i| tex(i % w + 64, i / w + 64)).collect();
+        let now: Vec<f32> = (0..w * h)
+            .map(|i| {
+                let (x, y) = (i % w, i / w);
+                tex(x + 64 - 2, y + 64 - 1)
+            })
+            .collect();
+        // Pixel (10, 8) now shows what was at (8, 7).
+        assert_eq!(track(&before, &now, (w, h), (10, 8), 4), (8, 7));
+        // Radius 0: no search.
+        assert_eq!(track(&before, &now, (w, h), (10, 8), 0), (10, 8));
+        // A flat image: every displacement matches as well as none.
+        let flat = vec![0.5; w * h];
+        assert_eq!(track(&flat, &flat, (w, h), (10, 8), 4), (10, 8));
+        // A patch that does not fit stays put.
+        assert_eq!(track(&before, &now, (w, h), (1, 8), 4), (1, 8));
+    }
 
     #[test]
     fn hints_come_from_confident_grid_pixels_away_from_the_users() {
@@ -259,15 +388,16 @@ mod tests {
             min_confidence: 0.5,
             stride: 4,
             logit: 3.0,
+            track_radius: 0,
         };
-        let alone = t.hints(&prev, &conf, None).unwrap();
+        let alone = t.hints(&prev, &conf, None, None).unwrap();
         let kept: Vec<usize> = (0..w * h).filter(|&i| alone.data[i] > 0.0).collect();
         // Grid (0|4|8, 0|4): six pixels, (4, 0) not confident.
         assert_eq!(kept, vec![0, 8, 48, 52, 56]);
         assert_eq!(alone.data[52], prev.data[52]);
         let mut user = SparseHints::empty(w, h);
         user.data[5 * w + 9] = 3.0; // (9, 5): within 4 px of (8, 4)
-        let both = t.hints(&prev, &conf, Some(&user)).unwrap();
+        let both = t.hints(&prev, &conf, Some(&user), None).unwrap();
         let kept: Vec<usize> = (0..w * h).filter(|&i| both.data[i] > 0.0).collect();
         assert_eq!(kept, vec![0, 8, 48, 52, 5 * w + 9]);
         assert_eq!(both.data[5 * w + 9], 3.0);
@@ -282,7 +412,25 @@ mod tests {
             height: 3,
             data: vec![1.0; 9],
         };
-        let e = t.hints(&prev, &small, None).unwrap_err().to_string();
+        let e = t.hints(&prev, &small, None, None).unwrap_err().to_string();
         assert!(e.contains("12x8") && e.contains("3x3"), "{e}");
+        // Tracking needs both left images at the disparity's size.
+        let img = RgbImage {
+            width: 3,
+            height: 3,
+            data: vec![0.0; 27],
+        };
+        let tracked = TemporalPrior {
+            track_radius: 4,
+            ..t
+        };
+        let e = tracked
+            .hints(&prev, &conf, None, Some((&img, &img)))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("previous left image") && e.contains("3x3"),
+            "{e}"
+        );
     }
 }
