@@ -11,7 +11,7 @@
 //! pixels of still layers visible in both frames (the generator knows where each point was).
 //!
 //!     cargo run --release --example temporal -- [--frames 6] [--size 160x320] [--seeds 2]
-//!         [--weights guided|kitti2015] [--logit 4] [--stride 4] [--min-confidence 0.5] [--track R] [--json F]
+//!         [--weights guided|kitti2015] [--logit 12] [--stride 4] [--min-confidence 0.5] [--track 4] [--json F]
 
 use guided_stereo::burn::prelude::*;
 use guided_stereo::data::synthetic::{generate_sequence, SequenceMotion, SyntheticConfig};
@@ -56,7 +56,7 @@ fn main() -> guided_stereo::Result<()> {
     let prior = TemporalPrior {
         min_confidence: arg(&args, "--min-confidence", 0.5),
         stride: arg(&args, "--stride", 4),
-        logit: arg(&args, "--logit", 4.0),
+        logit: arg(&args, "--logit", TemporalPrior::default().logit),
         track_radius: arg(&args, "--track", TemporalPrior::default().track_radius),
     };
     prior.validate()?;

@@ -278,7 +278,7 @@ impl Sequence {
     /// A video through `model`; the prior's settings as `infer --sequence`'s
     /// `--temporal-logit`, `--temporal-stride` and `--temporal-min-confidence`.
     #[new]
-    #[pyo3(signature = (model, temporal_logit=4.0, temporal_stride=4, temporal_min_confidence=0.5, temporal_track_radius=4))]
+    #[pyo3(signature = (model, temporal_logit=12.0, temporal_stride=4, temporal_min_confidence=0.5, temporal_track_radius=4))]
     fn new(
         py: Python<'_>,
         model: Py<StereoModel>,

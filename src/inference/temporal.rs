@@ -41,7 +41,11 @@ pub struct TemporalPrior {
     pub min_confidence: f32,
     /// Grid step of the previous-frame hints, px.
     pub stride: usize,
-    /// Log-odds `λ` of the prior from previous-frame hints alone (weaker than a sensor's).
+    /// Log-odds `λ` of the prior from previous-frame hints alone (weaker than a sensor's:
+    /// the guided checkpoint's prior has 40). Decision: 12, measured with tracking on the
+    /// generated sequences of two seeds (`docs/results/temporal/seeds2.txt`): EPE, moving
+    /// objects' EPE and flicker lower than with 4 on all three kinds; 20 was no better on
+    /// one seed.
     pub logit: f64,
     /// Motion compensation: each grid pixel takes the previous disparity where its patch
     /// was in the previous left image, searched within this many px ([`track`]); 0: the
@@ -57,7 +61,7 @@ impl Default for TemporalPrior {
         Self {
             min_confidence: 0.5,
             stride: 4,
-            logit: 4.0,
+            logit: 12.0,
             track_radius: 4,
         }
     }
