@@ -11,7 +11,7 @@
 //! pixels of still layers visible in both frames (the generator knows where each point was).
 //!
 //!     cargo run --release --example temporal -- [--frames 6] [--size 160x320] [--seeds 2]
-//!         [--weights guided|kitti2015] [--logit 12] [--stride 4] [--min-confidence 0.5] [--track 4] [--json F]
+//!         [--weights guided|kitti2015] [--logit 12] [--stride 4] [--min-confidence 0.5] [--track 4] [--first-seed 0] [--json F]
 
 use guided_stereo::burn::prelude::*;
 use guided_stereo::data::synthetic::{generate_sequence, SequenceMotion, SyntheticConfig};
@@ -47,6 +47,8 @@ fn main() -> guided_stereo::Result<()> {
     let args: Vec<String> = std::env::args().collect();
     let frames: usize = arg(&args, "--frames", 6);
     let seeds: u64 = arg(&args, "--seeds", 2);
+    // Scenes 9000 + first-seed .. : a later range checks settings chosen on the first ones.
+    let first_seed: u64 = arg(&args, "--first-seed", 0);
     let size: String = arg(&args, "--size", "160x320".to_string());
     let (h, w) = size
         .split_once('x')
@@ -95,7 +97,7 @@ fn main() -> guided_stereo::Result<()> {
     let mut rows = Vec::new();
     for (kind, motion) in kinds {
         let mut scores = [Score::default(); 2];
-        for seed in 0..seeds {
+        for seed in first_seed..first_seed + seeds {
             let seq = generate_sequence(&cfg, 9000 + seed, frames, motion);
             for (m, score) in scores.iter_mut().enumerate() {
                 // Frame by frame (m = 0), or with the previous frame's prior (m = 1).

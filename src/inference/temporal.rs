@@ -45,7 +45,8 @@ pub struct TemporalPrior {
     /// the guided checkpoint's prior has 40). Decision: 12, measured with tracking on the
     /// generated sequences of two seeds (`docs/results/temporal/seeds2.txt`): EPE, moving
     /// objects' EPE and flicker lower than with 4 on all three kinds; 20 was no better on
-    /// one seed.
+    /// one seed. On two further scenes (`heldout.txt`) EPE and flicker lower again, but the
+    /// moving objects' EPE of the sequence with both motions higher than frame by frame.
     pub logit: f64,
     /// Motion compensation: each grid pixel takes the previous disparity where its patch
     /// was in the previous left image, searched within this many px ([`track`]); 0: the
