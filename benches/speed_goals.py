@@ -16,8 +16,8 @@ Ours is eval's `seconds` of the row (consistency check, expansion, fields, prior
 no image or weights loading), PyTorch's the timed forward after its warm-up. Prints min and
 median seconds, the ratio of medians and of minima to PyTorch, EPE and bad-3 on the crop.
 
-Usage (from the repository root, after `cargo build --release`; the peer venv has numpy and
-Pillow, which this script needs for the crops):
+Usage (from the repository root, after `cargo build --release`; the peer venv has Pillow,
+which this script needs for the crops):
   V=$(bash ../shared/peer/setup.sh)
   $V/bin/python benches/speed_goals.py --python $V/bin/python --peer ../shared/peer \
       [--size 256x512 --size full] [--rounds 2] [--json out.json]
@@ -30,26 +30,11 @@ import subprocess
 import sys
 import tempfile
 
-import numpy as np
 from PIL import Image
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from band_compare import cpu, load  # noqa: E402
-
-
-def read_pfm(path):
-    with open(path, "rb") as f:
-        assert f.readline().strip() == b"Pf", f"{path}: not a greyscale PFM"
-        w, h = map(int, f.readline().split())
-        scale = float(f.readline())
-        data = np.frombuffer(f.read(4 * w * h), "<f4" if scale < 0 else ">f4").reshape(h, w)
-    return np.flipud(data)
-
-
-def write_pfm(path, a):
-    with open(path, "wb") as f:
-        f.write(b"Pf\n%d %d\n-1.0\n" % (a.shape[1], a.shape[0]))
-        f.write(np.ascontiguousarray(np.flipud(a), "<f4").tobytes())
+from pfm import crop_pfm  # noqa: E402
 
 
 def crop_pair(left, right, gt, size, folder):
@@ -66,7 +51,7 @@ def crop_pair(left, right, gt, size, folder):
         im.crop((0, 0, w, h)).save(q)
         out.append(q)
     q = os.path.join(folder, f"{size}_gt.pfm")
-    write_pfm(q, read_pfm(gt)[:h, :w])
+    crop_pfm(gt, q, h, w)
     return out[0], out[1], q
 
 

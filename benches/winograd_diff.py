@@ -12,26 +12,12 @@ import argparse
 import json
 import os
 import random
-import struct
 import subprocess
+import sys
 import tempfile
 
-
-def read_pfm(path):
-    with open(path, "rb") as f:
-        kind = f.readline().strip()
-        assert kind == b"Pf", f"{path}: not a greyscale PFM"
-        w, h = map(int, f.readline().split())
-        scale = float(f.readline())
-        fmt = "<" if scale < 0 else ">"
-        data = struct.unpack(f"{fmt}{w * h}f", f.read(4 * w * h))
-    return w, h, data
-
-
-def write_pfm(path, w, h, data):
-    with open(path, "wb") as f:
-        f.write(b"Pf\n%d %d\n-1\n" % (w, h))
-        f.write(struct.pack(f"<{w * h}f", *data))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from pfm import read_pfm, write_pfm  # noqa: E402
 
 
 def infer(binary, left, right, conv, out, extra):

@@ -55,11 +55,12 @@ fn main() -> guided_stereo::Result<()> {
         .map(|(a, b)| (a.parse().unwrap(), b.parse().unwrap()))
         .expect("--size HxW");
     let weights: String = arg(&args, "--weights", "guided".to_string());
+    let d = TemporalPrior::default();
     let prior = TemporalPrior {
-        min_confidence: arg(&args, "--min-confidence", 0.5),
-        stride: arg(&args, "--stride", 4),
-        logit: arg(&args, "--logit", TemporalPrior::default().logit),
-        track_radius: arg(&args, "--track", TemporalPrior::default().track_radius),
+        min_confidence: arg(&args, "--min-confidence", d.min_confidence),
+        stride: arg(&args, "--stride", d.stride),
+        logit: arg(&args, "--logit", d.logit),
+        track_radius: arg(&args, "--track", d.track_radius),
     };
     prior.validate()?;
     let json: Option<String> = args

@@ -262,9 +262,6 @@ impl StereoModel {
     }
 }
 
-/// The geometry of a rectified pair: focal length and principal point in pixels, baseline
-/// (depth comes out in its unit) and `doffs` (`Z = f B / (d + doffs)`). `Calibration.read`
-/// takes Middlebury calib.txt, KITTI calib_cam_to_cam.txt, OpenCV / ROS YAML or JSON.
 /// The frames of a video through one model, as `infer --sequence`: each frame's confident
 /// disparities are weak hints, and with `disp_range="auto"` the band, of the next.
 #[pyclass(module = "guided_stereo")]
@@ -276,22 +273,24 @@ struct Sequence {
 #[pymethods]
 impl Sequence {
     /// A video through `model`; the prior's settings as `infer --sequence`'s
-    /// `--temporal-logit`, `--temporal-stride` and `--temporal-min-confidence`.
+    /// `--temporal-logit`, `--temporal-stride`, `--temporal-min-confidence` and
+    /// `--temporal-track-radius`, with their defaults where not given.
     #[new]
-    #[pyo3(signature = (model, temporal_logit=12.0, temporal_stride=4, temporal_min_confidence=0.5, temporal_track_radius=4))]
+    #[pyo3(signature = (model, temporal_logit=None, temporal_stride=None, temporal_min_confidence=None, temporal_track_radius=None))]
     fn new(
         py: Python<'_>,
         model: Py<StereoModel>,
-        temporal_logit: f64,
-        temporal_stride: usize,
-        temporal_min_confidence: f32,
-        temporal_track_radius: usize,
+        temporal_logit: Option<f64>,
+        temporal_stride: Option<usize>,
+        temporal_min_confidence: Option<f32>,
+        temporal_track_radius: Option<usize>,
     ) -> PyResult<Self> {
+        let d = TemporalPrior::default();
         let prior = TemporalPrior {
-            min_confidence: temporal_min_confidence,
-            stride: temporal_stride,
-            logit: temporal_logit,
-            track_radius: temporal_track_radius,
+            min_confidence: temporal_min_confidence.unwrap_or(d.min_confidence),
+            stride: temporal_stride.unwrap_or(d.stride),
+            logit: temporal_logit.unwrap_or(d.logit),
+            track_radius: temporal_track_radius.unwrap_or(d.track_radius),
         };
         let stream = {
             let m = model.bind(py).borrow();
@@ -341,6 +340,9 @@ impl Sequence {
     }
 }
 
+/// The geometry of a rectified pair: focal length and principal point in pixels, baseline
+/// (depth comes out in its unit) and `doffs` (`Z = f B / (d + doffs)`). `Calibration.read`
+/// takes Middlebury calib.txt, KITTI calib_cam_to_cam.txt, OpenCV / ROS YAML or JSON.
 #[pyclass(module = "guided_stereo", frozen)]
 #[derive(Clone)]
 struct Calibration {

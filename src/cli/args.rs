@@ -56,7 +56,6 @@ pub(crate) struct ModelArgs {
     pub(crate) precision: PrecisionArgs,
 }
 
-/// The convolutions' arithmetic, for every command that runs the network.
 /// What `--precision` asks for: a precision, or `auto`, which [`Precision::auto_for`]
 /// resolves for the command's workload.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -69,6 +68,7 @@ pub(crate) enum PrecisionChoice {
     Auto,
 }
 
+/// The convolutions' arithmetic, for every command that runs the network.
 #[derive(Args, Clone)]
 pub(crate) struct PrecisionArgs {
     /// Convolution arithmetic: fp32 (the default: the same results on every CPU, parity with

@@ -394,10 +394,15 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
     let hints = a.hints.read(&camera, a.model.max_disp)?;
     let base = a.hints.config(GuidanceMode::None);
     let mut model = a.model.load()?;
-    let guidance = model.guidance(match (&hints, a.guidance_mode) {
-        (None, _) => base.clone(),
-        (Some(_), None) => model.default_guidance(base.clone()),
-        (Some(_), Some(m)) => base.clone().with_mode(m),
+    // The mode of --guidance, else what the weights recommend: the user's hints' and the
+    // previous frame's guidance.
+    let hinted = match a.guidance_mode {
+        Some(m) => base.clone().with_mode(m),
+        None => model.default_guidance(base.clone()),
+    };
+    let guidance = model.guidance(match &hints {
+        Some(_) => hinted.clone(),
+        None => base.clone(),
     })?;
     // --sequence: the previous frame's prior, with the guidance the weights recommend and
     // weak log-odds (the CLI takes user hints for single pairs only).
@@ -407,12 +412,7 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
         logit: a.temporal_logit,
         track_radius: a.temporal_track_radius,
     });
-    // The mode of --guidance, else what the weights recommend.
-    let temporal_base = match a.guidance_mode {
-        Some(m) => base.clone().with_mode(m),
-        None => model.default_guidance(base.clone()),
-    };
-    let mut stream = crate::inference::Stream::new(&model, temporal.map(|t| (t, &temporal_base)))?;
+    let mut stream = crate::inference::Stream::new(&model, temporal.map(|t| (t, &hinted)))?;
     let mut rectifier: Option<crate::rectify::Rectifier> = None;
     let bar = if many && !a.json {
         indicatif::ProgressBar::new(pairs.len() as u64).with_style(
@@ -497,8 +497,9 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
             None => (disp, None),
         };
         let secs = t.elapsed().as_secs_f64();
-        if let Some(c) = &confidence {
-            stream.remember(disp.clone(), c.clone());
+        if conf_dropped.is_some() || lr_dropped.is_some() {
+            // The filtered pixels give the next frame no hint.
+            stream.remember(disp.clone());
         }
         // What the consistency check made of the hints (the same check as the forward's, a
         // few ms): how many it kept and the noise it estimated, which widened the prior.

@@ -290,7 +290,7 @@ impl Stream {
     /// layer): `user` hints (if any) and, with a prior, the previous frame's, over the band
     /// `choice` picks. With a prior the confidence is always measured (`measure`,
     /// else [`DEFAULT_MEASURE`]): the next frame's hints need it. The prediction is kept
-    /// for the next frame ([`Stream::remember`] replaces it, e.g. once filtered).
+    /// for the next frame ([`Stream::remember`] replaces its disparity, e.g. once filtered).
     pub fn next(
         &mut self,
         model: &StereoModel,
@@ -335,11 +335,12 @@ impl Stream {
         })
     }
 
-    /// Keeps `disparity` (e.g. after a confidence filter or a left-right check: the pixels
-    /// it dropped give no hint) as the previous frame, with a prior; without one, nothing.
-    pub fn remember(&mut self, disparity: Disparity, confidence: Confidence) {
-        if let Some((d, c, _)) = &mut self.previous {
-            (*d, *c) = (disparity, confidence);
+    /// Keeps `disparity`, the last frame's after a confidence filter or a left-right check
+    /// (the pixels it dropped give no hint), as the previous frame's, with a prior; without
+    /// one, nothing.
+    pub fn remember(&mut self, disparity: Disparity) {
+        if let Some((d, _, _)) = &mut self.previous {
+            *d = disparity;
         }
     }
 

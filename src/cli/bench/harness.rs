@@ -19,15 +19,14 @@ pub(crate) fn forward_flop(
     max_disp: usize,
     pools: [usize; 4],
 ) -> f64 {
-    network_flop(variant, h, w, max_disp, pools, false)
+    network_flop(variant, h, w, max_disp, pools, &|_, _| false)
 }
 
 /// The multiply-adds the kernels execute in one forward, FLOP: [`forward_flop`] with
 /// Winograd's products in place of the direct count for the stride-1 3x3x3 convolutions
-/// (64 per 2x2x2 output block and channel pair, against 216) and the 2-D 3x3 ones `auto`
-/// gives it (16 per 2x2 block against 36, from 64 input channels on:
-/// `kernels::conv3d::winograd`), where [`crate::Conv3dAlgorithm::in_effect`] runs Winograd;
-/// the transforms' additions are not counted. Equals [`forward_flop`] with the direct kernel.
+/// (64 per 2x2x2 output block and channel pair, against 216) and the 2-D 3x3 ones (16 per
+/// 2x2 block against 36) that run Winograd now (`kernels::conv3d::winograd::takes`); the
+/// transforms' additions are not counted. Equals [`forward_flop`] with the direct kernel.
 pub(crate) fn executed_flop(
     variant: Variant,
     h: usize,
@@ -35,18 +34,19 @@ pub(crate) fn executed_flop(
     max_disp: usize,
     pools: [usize; 4],
 ) -> f64 {
-    let winograd = crate::Conv3dAlgorithm::in_effect() == crate::Conv3dAlgorithm::Winograd;
-    network_flop(variant, h, w, max_disp, pools, winograd)
+    let takes = crate::kernels::conv3d::winograd::takes;
+    network_flop(variant, h, w, max_disp, pools, &takes)
 }
 
-/// [`forward_flop`], or with `winograd` [`executed_flop`].
+/// The convolution FLOP of one forward, Winograd's count for the stride-1 3x3(x3) layers
+/// for which `winograd(three_d, input channels)` holds: [`forward_flop`], [`executed_flop`].
 fn network_flop(
     variant: Variant,
     h: usize,
     w: usize,
     max_disp: usize,
     pools: [usize; 4],
-    winograd: bool,
+    winograd: &dyn Fn(bool, usize) -> bool,
 ) -> f64 {
     let half = |n: usize| n.div_ceil(2);
     let (h2, w2) = (half(h), half(w));
@@ -55,14 +55,14 @@ fn network_flop(
     let conv = |cin: usize, cout: usize, k: usize, area: f64| 2.0 * (cin * cout * k) as f64 * area;
     // Stride-1 3x3 2-D convolutions over r x c, and 3x3x3 ones over d x r x c.
     let s2 = |cin: usize, cout: usize, r: usize, c: usize| {
-        if winograd && cin >= 64 {
+        if winograd(false, cin) {
             conv(cin, cout, 16, (half(r) * half(c)) as f64)
         } else {
             conv(cin, cout, 9, (r * c) as f64)
         }
     };
     let s3 = |cin: usize, cout: usize, [d, r, c]: [usize; 3]| {
-        if winograd {
+        if winograd(true, cin) {
             conv(cin, cout, 64, (half(d) * half(r) * half(c)) as f64)
         } else {
             conv(cin, cout, 27, (d * r * c) as f64)
@@ -99,6 +99,19 @@ fn network_flop(
         Variant::Basic => agg += 3.0 * 2.0 * s3(32, 32, v1) + head,
     }
     2.0 * fe + agg
+}
+
+/// `n` pseudo-random values in [-0.5, 0.5) from the xorshift64 state `state` (advanced):
+/// the benchmarks' inputs, the same on every run.
+fn xorshift_values(n: usize, state: &mut u64) -> Vec<f32> {
+    (0..n)
+        .map(|_| {
+            *state ^= *state << 13;
+            *state ^= *state >> 7;
+            *state ^= *state << 17;
+            (*state >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+        })
+        .collect()
 }
 
 /// The 1-minute load average, where Linux tells it.
@@ -226,14 +239,11 @@ pub(crate) fn bench_forward(
     backend: &str,
 ) -> BenchResult {
     let device = net.feature_extraction.firstconv[0].conv.weight.device();
-    let mut state = 0x2545F4914F6CDD1Du64;
-    let mut next = || {
-        state ^= state << 13;
-        state ^= state >> 7;
-        state ^= state << 17;
-        (state >> 40) as f32 / (1u64 << 24) as f32 * 4.0 - 2.0
-    };
-    let data: Vec<f32> = (0..3 * h * w).map(|_| next()).collect();
+    // Uniform in [-2, 2).
+    let data: Vec<f32> = xorshift_values(3 * h * w, &mut 0x2545F4914F6CDD1Du64)
+        .into_iter()
+        .map(|v| 4.0 * v)
+        .collect();
     let left = Tensor::<4>::from_data(TensorData::new(data, [1, 3, h, w]), &device);
     let right = Tensor::cat(
         vec![
@@ -359,15 +369,7 @@ pub(crate) fn bench_conv_ops(runs: usize) -> Vec<ConvOpBench> {
     type M = Flex;
     let random = |shape: [usize; 5], seed: u64| {
         let n: usize = shape.iter().product();
-        let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        let values: Vec<f32> = (0..n)
-            .map(|_| {
-                state ^= state << 13;
-                state ^= state >> 7;
-                state ^= state << 17;
-                (state >> 40) as f32 / (1u64 << 24) as f32 - 0.5
-            })
-            .collect();
+        let values = xorshift_values(n, &mut (seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1));
         FlexTensor::from_data(TensorData::new(values, shape))
     };
     let time = |f: &dyn Fn() -> FlexTensor| {
@@ -539,8 +541,8 @@ mod tests {
         // the volume's sides are even (256x512, D 192: 48 x 64 x 128 levels and positions).
         let both = |v, h, w| {
             (
-                network_flop(v, h, w, 192, p, false),
-                network_flop(v, h, w, 192, p, true),
+                network_flop(v, h, w, 192, p, &|_, _| false),
+                network_flop(v, h, w, 192, p, &crate::kernels::conv3d::winograd::pays),
             )
         };
         let (direct, wino) = both(Variant::Basic, 256, 512);
@@ -820,18 +822,8 @@ pub(crate) fn bench_winograd(runs: usize) -> Vec<WinogradBench> {
         let options = ConvOptions::new([1; 3], [kd / 2, 1, 1], [1; 3], 1);
         let g = Geometry::of_conv(input, kernel, &options).expect("a PSMNet layer");
         let mut state = 0x2545_F491_4F6C_DD1Du64;
-        let mut random = |n: usize| -> Vec<f32> {
-            (0..n)
-                .map(|_| {
-                    state ^= state << 13;
-                    state ^= state >> 7;
-                    state ^= state << 17;
-                    (state >> 40) as f32 / (1u64 << 24) as f32 - 0.5
-                })
-                .collect()
-        };
-        let x = random(input.iter().product());
-        let w = random(kernel.iter().product());
+        let x = xorshift_values(input.iter().product(), &mut state);
+        let w = xorshift_values(kernel.iter().product(), &mut state);
         let timed = |f: &dyn Fn() -> Vec<f32>| {
             let t = Instant::now();
             let y = f();

@@ -135,28 +135,7 @@ pub(crate) fn bench(a: BenchArgs) -> Result<()> {
                        "conv3d": crate::Conv3dAlgorithm::in_effect().name(), "result": r})
             );
         } else {
-            for run in &r.runs {
-                let band = |(b, s): &([usize; 2], crate::inference::band::BandSource)| {
-                    format!(
-                        "{}:{} {}",
-                        b[0],
-                        b[1],
-                        serde_json::to_value(s).unwrap_or_default()
-                    )
-                };
-                println!(
-                    "{} {}x{}, {} frames: {:.2} frames/s ({:.2} from the second frame on), s per frame {:.2?}, EPE {:.3?}, bands [{}]",
-                    run.mode,
-                    r.height,
-                    r.width,
-                    r.frames,
-                    run.fps,
-                    run.fps_after_first,
-                    run.seconds,
-                    run.epe,
-                    run.bands.iter().map(band).collect::<Vec<_>>().join(", ")
-                );
-            }
+            r.print();
         }
     }
     if a.winograd {

@@ -48,6 +48,34 @@ pub struct StreamBench {
     pub runs: Vec<StreamRun>,
 }
 
+impl StreamBench {
+    /// One line per way: frames per second, each frame's seconds, EPE and band.
+    pub(crate) fn print(&self) {
+        for run in &self.runs {
+            let band = |(b, s): &([usize; 2], BandSource)| {
+                format!(
+                    "{}:{} {}",
+                    b[0],
+                    b[1],
+                    serde_json::to_value(s).unwrap_or_default()
+                )
+            };
+            println!(
+                "{} {}x{}, {} frames: {:.2} frames/s ({:.2} from the second frame on), s per frame {:.2?}, EPE {:.3?}, bands [{}]",
+                run.mode,
+                self.height,
+                self.width,
+                self.frames,
+                run.fps,
+                run.fps_after_first,
+                run.seconds,
+                run.epe,
+                run.bands.iter().map(band).collect::<Vec<_>>().join(", ")
+            );
+        }
+    }
+}
+
 /// Runs `frames` generated `h x w` frames through the bundled guided weights as a stream
 /// (`band`, default prior) and frame by frame over every level, alternating.
 pub(crate) fn bench_stream(

@@ -90,25 +90,31 @@ pub(crate) fn shape_fits(g: &Geometry) -> bool {
         && g.output == g.input
 }
 
-/// Whether [`conv3d_forward_winograd`] runs `g` here: it fits ([`shape_fits`]), the
-/// convolutions run fp32, and [`Conv3dAlgorithm::current`] chooses Winograd for
-/// [`Isa::current`].
+/// Whether [`conv3d_forward_winograd`] runs `g` here: it fits ([`shape_fits`]) and
+/// [`takes`] its kind.
 pub(crate) fn applies(g: &Geometry) -> bool {
+    shape_fits(g) && takes(g.offsets[0].len() == 3, g.ci)
+}
+
+/// Whether a fitting convolution, 3x3x3 (`three_d`) or 2-D with `ci` input channels, runs
+/// Winograd now: the convolutions run fp32, [`Conv3dAlgorithm::current`] chooses Winograd
+/// for [`Isa::current`], and under `Auto` it [`pays`]. Also what `bench` counts as executed.
+pub(crate) fn takes(three_d: bool, ci: usize) -> bool {
     let algorithm = Conv3dAlgorithm::current();
-    shape_fits(g)
-        && Precision::current() == Precision::Fp32
+    Precision::current() == Precision::Fp32
         && algorithm.runs_winograd(Isa::current())
-        && (algorithm != Conv3dAlgorithm::Auto || pays(g))
+        && (algorithm != Conv3dAlgorithm::Auto || pays(three_d, ci))
 }
 
 /// Whether `Auto` takes Winograd for a shape that fits: every 3x3x3 one, and the 2-D ones
 /// with at least [`MIN_CHANNELS_2D`] input channels. Decision: F(2x2, 3x3) saves only 2.25x
 /// of the multiplications while its transforms cost the same per channel, and on the
-/// feature extractor's 32-channel layer (128x256) it ran 1.02-1.17x the direct kernel's time
-/// (64 and more channels: 0.61-0.75x; AMD EPYC Zen 1, AVX2, 2026-12-22,
-/// `docs/results/winograd/layers.txt`). `--conv3d winograd` runs it there too.
-fn pays(g: &Geometry) -> bool {
-    g.offsets[0].len() == 3 || g.ci >= MIN_CHANNELS_2D
+/// feature extractor's 32-channel layer (128x256) it ran 0.97-1.02x the direct kernel's
+/// time (64 and more channels: 0.57-0.80x; AMD EPYC Zen 1, AVX2, 2026-12-22,
+/// `docs/results/winograd/layers.txt`; 1.02-1.17x on the 32-channel layer in runs of the
+/// same day not kept). `--conv3d winograd` runs it there too.
+pub(crate) fn pays(three_d: bool, ci: usize) -> bool {
+    three_d || ci >= MIN_CHANNELS_2D
 }
 
 /// Fewest input channels of a 2-D convolution `Auto` runs by Winograd ([`pays`]).
@@ -505,10 +511,13 @@ fn gemm_tile<L: Lanes, const R: usize, const C: usize>(
     }
 }
 
-/// `U[k][ci][co]`: each 3x3x3 kernel `g` as `G g Gᵀ` along d, h and w (4x4x4 values, `k =
-/// (z*4 + y)*4 + x`); a 1x3x3 one along h and w only (4x4 values, `k = y*4 + x`).
+/// `U[k][ci][co]`: each 3x3x3 kernel `g` as `G g Gᵀ` along w, h and d (4x4x4 values, `k =
+/// (z*4 + y)*4 + x`); a 1x3x3 one along w and h only (4x4 values, `k = y*4 + x`).
 fn transform_kernel(g: &Geometry, w: &[f32]) -> Vec<f32> {
     let (ci, co) = (g.ci, g.co);
+    // Kernel taps and transformed values in depth: 3 -> 4, or 1 -> 1 (no transform).
+    let depth = g.offsets[0].len();
+    let kd = if depth == 3 { 4 } else { 1 };
     let gt = |a: [f32; 3]| {
         [
             a[0],
@@ -517,48 +526,33 @@ fn transform_kernel(g: &Geometry, w: &[f32]) -> Vec<f32> {
             a[2],
         ]
     };
-    if g.offsets[0].len() == 1 {
-        let mut u = vec![0f32; 16 * ci * co];
-        for o in 0..co {
-            for c in 0..ci {
-                let k = &w[(o * ci + c) * 9..][..9];
-                let rows: [[f32; 4]; 3] =
-                    std::array::from_fn(|h| gt([k[3 * h], k[3 * h + 1], k[3 * h + 2]]));
-                for x in 0..4 {
-                    let col = gt([rows[0][x], rows[1][x], rows[2][x]]);
-                    for (y, &value) in col.iter().enumerate() {
-                        u[((y * 4 + x) * ci + c) * co + o] = value;
-                    }
-                }
-            }
-        }
-        return u;
-    }
-    let mut u = vec![0f32; K * ci * co];
+    let mut u = vec![0f32; kd * 16 * ci * co];
     for o in 0..co {
         for c in 0..ci {
-            let k = &w[(o * ci + c) * 27..][..27];
-            // Along w, then h, then d: t[z][y][x] with 3 -> 4 on each axis in turn.
-            let mut t1 = [[[0f32; 4]; 3]; 3];
-            for (d, plane) in t1.iter_mut().enumerate() {
-                for (h, row) in plane.iter_mut().enumerate() {
-                    let i = (d * 3 + h) * 3;
-                    *row = gt([k[i], k[i + 1], k[i + 2]]);
-                }
-            }
-            let mut t2 = [[[0f32; 4]; 4]; 3];
-            for d in 0..3 {
+            let k = &w[(o * ci + c) * depth * 9..][..depth * 9];
+            // Along w, then h, per depth tap: t[z][y][x], 3 x 3 -> 4 x 4.
+            let mut t = [[[0f32; 4]; 4]; 3];
+            for (z, plane) in t.iter_mut().enumerate().take(depth) {
+                let rows: [[f32; 4]; 3] = std::array::from_fn(|h| {
+                    let i = (z * 3 + h) * 3;
+                    gt([k[i], k[i + 1], k[i + 2]])
+                });
                 for x in 0..4 {
-                    let col = gt([t1[d][0][x], t1[d][1][x], t1[d][2][x]]);
-                    for y in 0..4 {
-                        t2[d][y][x] = col[y];
+                    let col = gt([rows[0][x], rows[1][x], rows[2][x]]);
+                    for (y, row) in plane.iter_mut().enumerate() {
+                        row[x] = col[y];
                     }
                 }
             }
+            // Then along d (3x3x3 kernels only).
             for y in 0..4 {
                 for x in 0..4 {
-                    let col = gt([t2[0][y][x], t2[1][y][x], t2[2][y][x]]);
-                    for (z, &value) in col.iter().enumerate() {
+                    let col = if depth == 3 {
+                        gt([t[0][y][x], t[1][y][x], t[2][y][x]])
+                    } else {
+                        [t[0][y][x]; 4]
+                    };
+                    for (z, &value) in col.iter().enumerate().take(kd) {
                         u[(((z * 4 + y) * 4 + x) * ci + c) * co + o] = value;
                     }
                 }
@@ -763,14 +757,15 @@ mod tests {
         assert!(!fits(x2, k2, 1, [1; 3], 1), "depth padding");
         assert!(!fits(x2, [32, 32, 1, 1, 1], 1, [0; 3], 1), "1x1x1 kernel");
         // `auto` leaves the 32-channel 2-D layers to the direct kernel (measured slower).
-        let geometry = |x, w, pad| {
+        let pays_for = |x, w, pad| {
             let options = ConvOptions::new([1; 3], pad, [1; 3], 1);
-            Geometry::of_conv(x, w, &options).unwrap()
+            let g = Geometry::of_conv(x, w, &options).unwrap();
+            pays(g.offsets[0].len() == 3, g.ci)
         };
-        assert!(pays(&geometry(x, k, [1; 3])), "3x3x3, 32 channels");
-        assert!(!pays(&geometry(x2, k2, [0, 1, 1])), "2-D, 32 channels");
+        assert!(pays_for(x, k, [1; 3]), "3x3x3, 32 channels");
+        assert!(!pays_for(x2, k2, [0, 1, 1]), "2-D, 32 channels");
         let (x64, k64) = ([1, 64, 1, 8, 8], [64, 64, 1, 3, 3]);
-        assert!(pays(&geometry(x64, k64, [0, 1, 1])), "2-D, 64 channels");
+        assert!(pays_for(x64, k64, [0, 1, 1]), "2-D, 64 channels");
         // The switch: `direct` never, `winograd` on any set with a kernel, `auto` on AVX2.
         assert!(!Conv3dAlgorithm::Direct.runs_winograd(Isa::Avx2));
         assert!(Conv3dAlgorithm::Auto.runs_winograd(Isa::Avx2));
