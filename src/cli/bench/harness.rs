@@ -74,7 +74,16 @@ fn network_flop(
     fe += 30.0 * s2(64, 64, h4, w4); // layer2
     fe += s2(64, 128, h4, w4) + s2(128, 128, h4, w4) + conv(64, 128, 1, a4);
     fe += 4.0 * s2(128, 128, h4, w4); // layer3
-    fe += 6.0 * conv(128, 128, 9, a4); // layer4 (dilation 2: the direct kernel)
+                                      // layer4: dilation 2, so Winograd runs its 2 x 2 phases (each r/2 x c/2) where h and w
+                                      // are even (`kernels::conv3d::winograd::shape_fits`), the direct kernel otherwise.
+    let dilated = |cin: usize, cout: usize, r: usize, c: usize| {
+        if winograd(false, cin) && r % 2 == 0 && c % 2 == 0 {
+            4.0 * s2(cin, cout, r / 2, c / 2)
+        } else {
+            conv(cin, cout, 9, (r * c) as f64)
+        }
+    };
+    fe += 6.0 * dilated(128, 128, h4, w4);
     for k in pools {
         fe += conv(128, 32, 1, ((h4 / k) * (w4 / k)) as f64);
     }
@@ -547,13 +556,14 @@ mod tests {
         };
         let (direct, wino) = both(Variant::Basic, 256, 512);
         // Basic: dres0 (64->32, 32->32), dres1 (2x), 6 more 32->32 and the head's first
-        // conv, all at 48 x 64 x 128: 11 convs, 10 of them 32->32; 2-D from 64 channels.
+        // conv, all at 48 x 64 x 128: 11 convs, 10 of them 32->32; 2-D from 64 channels,
+        // layer4's six dilated 128->128 (phase by phase) among the 128-channel ones.
         let v = (48 * 64 * 128) as f64;
         let three_d = 2.0 * 27.0 * v * (64.0 * 32.0 + 10.0 * 32.0 * 32.0) * (1.0 - 64.0 / 216.0);
         let a4 = (64 * 128) as f64;
         let c2 = |ci: f64, co: f64| 2.0 * 2.0 * 9.0 * a4 * ci * co * (1.0 - 16.0 / 36.0);
         let two_d =
-            31.0 * c2(64.0, 64.0) + c2(64.0, 128.0) + 5.0 * c2(128.0, 128.0) + c2(320.0, 128.0);
+            31.0 * c2(64.0, 64.0) + c2(64.0, 128.0) + 11.0 * c2(128.0, 128.0) + c2(320.0, 128.0);
         let want = three_d + two_d;
         assert!(
             ((direct - wino) - want).abs() < 1e-6 * want,
@@ -801,25 +811,38 @@ pub(crate) fn bench_winograd(runs: usize) -> Vec<WinogradBench> {
     if !direct::available() {
         return Vec::new();
     }
-    let cases: [(&str, [usize; 5], usize); 8] = [
-        ("dres0.0 64->32", [1, 64, 48, 64, 128], 32),
-        ("dres1 32->32", [1, 32, 48, 64, 128], 32),
-        ("hourglass conv2 64->64", [1, 64, 24, 32, 64], 64),
-        ("hourglass conv4 64->64", [1, 64, 12, 16, 32], 64),
-        ("features layer1 32->32 (2-D)", [2, 32, 1, 128, 256], 32),
-        ("features layer2 64->64 (2-D)", [2, 64, 1, 64, 128], 64),
-        ("features layer3 128->128 (2-D)", [2, 128, 1, 64, 128], 128),
+    // (layer, input, output channels, dilation in h and w)
+    let cases: [(&str, [usize; 5], usize, usize); 9] = [
+        ("dres0.0 64->32", [1, 64, 48, 64, 128], 32, 1),
+        ("dres1 32->32", [1, 32, 48, 64, 128], 32, 1),
+        ("hourglass conv2 64->64", [1, 64, 24, 32, 64], 64, 1),
+        ("hourglass conv4 64->64", [1, 64, 12, 16, 32], 64, 1),
+        ("features layer1 32->32 (2-D)", [2, 32, 1, 128, 256], 32, 1),
+        ("features layer2 64->64 (2-D)", [2, 64, 1, 64, 128], 64, 1),
+        (
+            "features layer3 128->128 (2-D)",
+            [2, 128, 1, 64, 128],
+            128,
+            1,
+        ),
+        (
+            "features layer4 128->128 dil2 (2-D)",
+            [2, 128, 1, 64, 128],
+            128,
+            2,
+        ),
         (
             "features lastconv 320->128 (2-D)",
             [2, 320, 1, 64, 128],
             128,
+            1,
         ),
     ];
     let mut out = Vec::new();
-    for (layer, input, co) in cases {
+    for (layer, input, co, dil) in cases {
         let kd = if input[2] == 1 { 1 } else { 3 };
         let kernel = [co, input[1], kd, 3, 3];
-        let options = ConvOptions::new([1; 3], [kd / 2, 1, 1], [1; 3], 1);
+        let options = ConvOptions::new([1; 3], [kd / 2, dil, dil], [1, dil, dil], 1);
         let g = Geometry::of_conv(input, kernel, &options).expect("a PSMNet layer");
         let mut state = 0x2545_F491_4F6C_DD1Du64;
         let x = xorshift_values(input.iter().product(), &mut state);

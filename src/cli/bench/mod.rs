@@ -148,7 +148,7 @@ pub(crate) fn bench(a: BenchArgs) -> Result<()> {
                 println!("{}", json!({"mode": "winograd", "isa": isa, "result": r}));
             } else {
                 println!(
-                    "{:<34} {:>6.1} GFLOP  direct {:.3} / {:.3} s  winograd {:.3} / {:.3} s  ratio {:.2} / {:.2}  max rel diff {:.1e}",
+                    "{:<36} {:>6.1} GFLOP  direct {:.3} / {:.3} s  winograd {:.3} / {:.3} s  ratio {:.2} / {:.2}  max rel diff {:.1e}",
                     r.layer,
                     r.gflop,
                     r.direct_s[0],

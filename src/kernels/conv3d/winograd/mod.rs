@@ -1,7 +1,7 @@
 //! Winograd F(2x2x2, 3x3x3) for the stride-1 3x3x3 convolutions of the cost-volume
 //! aggregation, and F(2x2, 3x3) for the stride-1 3x3 ones of the feature extractor (1x3x3
-//! kernels of depth-1 volumes, `layers::conv2d_fast`): forward, and so the stride-1 input
-//! gradient, fp32.
+//! kernels of depth-1 volumes, `layers::conv2d_fast`), also the dilated ones (phase by
+//! phase, [`spacing`]): forward, and so the stride-1 input gradient, fp32.
 //!
 //! Why: the direct kernel ([`super::direct`]) already runs near the CPU's FMA peak, so only
 //! less arithmetic makes the aggregation faster. F(2, 3) along each of the three axes gives
@@ -76,18 +76,41 @@ pub(super) trait Lanes: Copy {
 
 /// Whether Winograd computes `g` with some instruction set: stride 1, a 3x3x3 kernel with
 /// padding 1 and dilation 1 (tap offsets -1, 0, 1 on every axis) or a 1x3x3 one (offset 0
-/// in depth: a 2-D convolution), channel counts multiples of 8 (PSMNet's are 32 to 128; the
-/// 1-channel classifiers take the stencil kernel, the 3-channel first layer im2col).
+/// in depth: a 2-D convolution), also dilated ([`spacing`]), channel counts multiples of 8
+/// (PSMNet's are 32 to 128; the 1-channel classifiers take the stencil kernel, the
+/// 3-channel first layer im2col).
 pub(crate) fn shape_fits(g: &Geometry) -> bool {
-    let taps = [-1, 0, 1];
-    g.stride == [1; 3]
-        && (g.offsets[0] == taps || g.offsets[0] == [0])
-        && g.offsets[1..].iter().all(|o| o.as_slice() == taps)
+    spacing(g).is_some()
+        && g.stride == [1; 3]
         && g.ci > 0
         && g.co > 0
         && g.ci.is_multiple_of(LANES)
         && g.co.is_multiple_of(LANES)
         && g.output == g.input
+}
+
+/// The spacing `r` of `g`'s taps when they are `-r, 0, r` along h and w and `-r, 0, r` or
+/// `0` in depth: 1 for the plain 3x3(x3) convolutions with padding 1; `r > 1` for a 2-D one
+/// with dilation and padding `r` (the feature extractor's `layer4`, r = 2) whose height and
+/// width `r` divides. Decision: a dilated convolution is `r x r` plain ones, one per phase
+/// (the outputs at `(r*y + py, r*x + px)` read only inputs of the same phase, one phase step
+/// apart), so [`Plan`] packs one phase's inputs and writes its outputs back in place, and
+/// the same F(2x2, 3x3) runs on each (no copies of the input, output or residual).
+fn spacing(g: &Geometry) -> Option<usize> {
+    let r = *g.offsets[2].last()?;
+    let taps = [-r, 0, r];
+    if r < 1 || g.offsets[1] != taps || g.offsets[2] != taps {
+        return None;
+    }
+    let r = r as usize;
+    let depth = &g.offsets[0];
+    match depth.len() {
+        3 if r == 1 && *depth == [-1, 0, 1] => Some(1),
+        1 if depth[0] == 0 && g.input[1].is_multiple_of(r) && g.input[2].is_multiple_of(r) => {
+            Some(r)
+        }
+        _ => None,
+    }
 }
 
 /// Whether [`conv3d_forward_winograd`] runs `g` here: it fits ([`shape_fits`]) and
@@ -143,25 +166,30 @@ pub(crate) fn conv3d_forward_winograd_with(
     assert!(shape_fits(g), "Winograd F(2,3) does not fit {g:?}");
     assert_eq!(x.len(), g.n * g.ci * g.in_len(), "input length");
     assert_eq!(w.len(), g.co * g.ci * g.taps(), "kernel length");
-    let plan = Plan::new(g);
+    let r = spacing(g).expect("shape_fits");
     let u = transform_kernel(g, w);
     let (co, out_len) = (g.co, g.out_len());
     let mut out = vec![0f32; g.n * co * out_len];
-    let blocks = plan.tiles.div_ceil(plan.block_tiles);
     for n in 0..g.n {
-        let grid = pack_input(&plan, &x[n * g.ci * g.in_len()..][..g.ci * g.in_len()]);
         let dst = SharedMut(out[n * co * out_len..].as_mut_ptr());
-        (0..blocks).into_par_iter().for_each_init(
-            || Scratch::new(&plan),
-            |s, b| {
-                let tiles = b * plan.block_tiles..((b + 1) * plan.block_tiles).min(plan.tiles);
-                match isa {
-                    Isa::Portable => portable::block(&plan, &grid, &u, tiles.len(), tiles.start, s),
-                    _ => avx2::block(&plan, &grid, &u, tiles.len(), tiles.start, s),
-                }
-                write_block(&plan, s, tiles, dst, n, epi);
-            },
-        );
+        for phase in 0..r * r {
+            let plan = Plan::new(g, r, [phase / r, phase % r]);
+            let grid = pack_input(&plan, &x[n * g.ci * g.in_len()..][..g.ci * g.in_len()]);
+            let blocks = plan.tiles.div_ceil(plan.block_tiles);
+            (0..blocks).into_par_iter().for_each_init(
+                || Scratch::new(&plan),
+                |s, b| {
+                    let tiles = b * plan.block_tiles..((b + 1) * plan.block_tiles).min(plan.tiles);
+                    match isa {
+                        Isa::Portable => {
+                            portable::block(&plan, &grid, &u, tiles.len(), tiles.start, s)
+                        }
+                        _ => avx2::block(&plan, &grid, &u, tiles.len(), tiles.start, s),
+                    }
+                    write_block(&plan, s, tiles, dst, n, epi);
+                },
+            );
+        }
     }
     out
 }
@@ -172,8 +200,16 @@ pub(super) struct Plan {
     /// Inputs per tile in depth: 4 for a 3x3x3 kernel, 1 for a 1x3x3 one (no transform in
     /// depth, one output per tile).
     kd: usize,
-    /// Input (= output) extents (d, h, w).
+    /// Input (= output) extents (d, h, w) of the phase this plan computes: the whole
+    /// convolution's for spacing 1, `1/r` of its h and w for a dilated one ([`spacing`]).
     dims: [usize; 3],
+    /// The whole convolution's extents (d, h, w), which [`pack_input`] reads and
+    /// [`write_block`] writes.
+    full: [usize; 3],
+    /// Tap spacing `r` ([`spacing`]) and the phase `(py, px)`: phase coordinate `(y, x)` is
+    /// full coordinate `(r*y + py, r*x + px)`.
+    spacing: usize,
+    phase: [usize; 2],
     /// Tiles per axis (each 2 outputs, the last one cut where the extent is odd).
     tile_dims: [usize; 3],
     /// All tiles of one batch item.
@@ -188,8 +224,10 @@ pub(super) struct Plan {
 }
 
 impl Plan {
-    fn new(g: &Geometry) -> Self {
-        let dims = g.output;
+    /// The plan of phase `phase` of `g` with tap spacing `r` ([`spacing`]).
+    fn new(g: &Geometry, r: usize, phase: [usize; 2]) -> Self {
+        let full = g.output;
+        let dims = [full[0], full[1] / r, full[2] / r];
         let kd = if g.offsets[0].len() == 3 { 4 } else { 1 };
         let md = Self::outputs_in_depth(kd);
         let tile_dims = [
@@ -203,6 +241,9 @@ impl Plan {
         Self {
             kd,
             dims,
+            full,
+            spacing: r,
+            phase,
             tile_dims,
             tiles: tile_dims.iter().product(),
             ci: g.ci,
@@ -562,11 +603,13 @@ fn transform_kernel(g: &Geometry, w: &[f32]) -> Vec<f32> {
     u
 }
 
-/// One batch item `x` (`[ci, d, h, w]`) as the zero-padded channel-last grid
-/// `[ci/8][Dp][Hp][Wp][8]`, grid coordinate `e` holding input coordinate `e - 1` along h and
-/// w, and along d for a 3x3x3 kernel (`e` for a 1x3x3 one).
+/// The plan's phase of one batch item `x` (`[ci, d, h, w]`, the whole extents) as the
+/// zero-padded channel-last grid `[ci/8][Dp][Hp][Wp][8]`, grid coordinate `e` holding phase
+/// coordinate `e - 1` along h and w, and along d for a 3x3x3 kernel (`e` for a 1x3x3 one).
 fn pack_input(p: &Plan, x: &[f32]) -> Vec<f32> {
     let [d, h, w] = p.dims;
+    let [_, fh, fw] = p.full;
+    let (r, [py, px]) = (p.spacing, p.phase);
     let [dp, hp, wp] = p.grid_dims;
     let pd = p.depth_padding();
     let mut grid = vec![0f32; (p.ci / LANES) * p.channel_block_len()];
@@ -579,11 +622,12 @@ fn pack_input(p: &Plan, x: &[f32]) -> Vec<f32> {
             }
             for l in 0..LANES {
                 let c = cb * LANES + l;
-                let src = &x[(c * d + z - pd) * h * w..][..h * w];
-                for (yy, line) in src.chunks_exact(w).enumerate() {
+                let src = &x[(c * d + z - pd) * fh * fw..][..fh * fw];
+                for yy in 0..h {
+                    let line = &src[(r * yy + py) * fw..][..fw];
                     let row = &mut dst[((yy + 1) * wp + 1) * LANES..][..w * LANES];
-                    for (xx, &v) in line.iter().enumerate() {
-                        row[xx * LANES + l] = v;
+                    for xx in 0..w {
+                        row[xx * LANES + l] = line[r * xx + px];
                     }
                 }
             }
@@ -592,7 +636,8 @@ fn pack_input(p: &Plan, x: &[f32]) -> Vec<f32> {
 }
 
 /// Writes the block's outputs `s.y` (tiles `tiles` of batch item `n`) into the output
-/// `[co, d, h, w]` at `dst`, through `epi` when given; positions past an odd extent are
+/// `[co, d, h, w]` (the whole extents, at the plan's phase positions) at `dst`, through `epi`
+/// when given; positions past an odd extent are
 /// dropped. Channel by channel, so that consecutive tiles of a row write consecutive
 /// outputs (tile by tile, all channels at once, each tile wrote 8 bytes into each of 4 x co
 /// rows: 3x slower).
@@ -605,7 +650,9 @@ fn write_block(
     epi: Option<&Epilogue<'_>>,
 ) {
     let [d, h, w] = p.dims;
-    let (co, len, outputs) = (p.co, d * h * w, p.outputs());
+    let [_, fh, fw] = p.full;
+    let (r, [py, px]) = (p.spacing, p.phase);
+    let (co, len, outputs) = (p.co, d * fh * fw, p.outputs());
     let md = Plan::outputs_in_depth(p.kd);
     // Each tile's output offsets (`usize::MAX`: past an odd extent) and outputs' rows in `s.y`.
     let mut places = Vec::with_capacity(tiles.len() * outputs);
@@ -618,7 +665,7 @@ fn write_block(
                 2 * c + (pos & 1),
             );
             places.push(if z < d && y < h && x < w {
-                (z * h + y) * w + x
+                (z * fh + r * y + py) * fw + r * x + px
             } else {
                 usize::MAX
             });
@@ -635,7 +682,8 @@ fn write_block(
             // SAFETY: `dst` points at this batch item's `co * len` outputs, and
             // `o * len + at < co * len` (o < co, at < len: positions past an extent were
             // marked above). Each output position belongs to exactly one tile and each tile
-            // to one block, so no other task writes this element.
+            // to one block (of one phase: the phases run one after another), so no other
+            // task writes this element.
             unsafe { *dst.get().add(o * len + at) = v };
         }
     }
@@ -714,6 +762,47 @@ mod tests {
     }
 
     #[test]
+    fn dilated_winograd_equals_im2col_gemm_phase_by_phase() {
+        // (input, co, dilation): PSMNet's layer4 (dilation 2, 128 channels) at a small
+        // size, batch 2 with few channels, dilation 3; each with a residual, BatchNorm and
+        // ReLU, which must land on the same output positions as the products.
+        for (xs, co, r) in [
+            ([1, 128, 1, 6, 10], 128, 2),
+            ([2, 16, 1, 8, 4], 8, 2),
+            ([1, 8, 1, 9, 6], 16, 3),
+        ] {
+            let options = ConvOptions::new([1; 3], [0, r, r], [1, r, r], 1);
+            let g = Geometry::of_conv(xs, [co, xs[1], 1, 3, 3], &options).unwrap();
+            assert!(shape_fits(&g), "{g:?}");
+            assert_eq!(spacing(&g), Some(r));
+            let x = values(g.n * g.ci * g.in_len(), 13);
+            let w = values(co * g.ci * 9, 17);
+            let residual = values(g.n * co * g.out_len(), 19);
+            let scale: Vec<f32> = (0..co).map(|o| 0.5 + o as f32 / 64.0).collect();
+            let shift: Vec<f32> = (0..co).map(|o| o as f32 / 32.0 - 1.0).collect();
+            let epi = Epilogue {
+                scale: &scale,
+                shift: &shift,
+                residual: Some(&residual),
+                relu: true,
+            };
+            let mut want = conv3d_forward(&g, &x, &w);
+            epi.apply_in_place(&mut want, co, g.out_len());
+            let top = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+            assert!(top > 1.0, "{xs:?}: degenerate reference");
+            for isa in isas() {
+                let got = conv3d_forward_winograd_with(isa, &g, &x, &w, Some(&epi));
+                assert_eq!(got.len(), want.len());
+                let (max, mean) = diff(&got, &want);
+                assert!(
+                    max <= 2e-5 * top && mean <= 2e-6 * top,
+                    "{isa:?} {xs:?} dilation {r}: max {max} mean {mean} of {top}"
+                );
+            }
+        }
+    }
+
+    #[test]
     fn winograd_applies_the_epilogue_as_the_direct_kernel_does() {
         let g = geometry([2, 8, 3, 4, 5], 16);
         let x = values(g.n * g.ci * g.in_len(), 3);
@@ -746,7 +835,7 @@ mod tests {
         assert!(fits(x, k, 1, [1; 3], 1));
         assert!(!fits(x, k, 2, [1; 3], 1), "stride 2");
         assert!(!fits(x, k, 1, [0; 3], 1), "no padding");
-        assert!(!fits(x, k, 1, [2; 3], 2), "dilation 2");
+        assert!(!fits(x, k, 1, [2; 3], 2), "3-D dilation 2");
         assert!(!fits(x, [1, 32, 3, 3, 3], 1, [1; 3], 1), "one output");
         assert!(
             !fits([1, 3, 8, 8, 8], [32, 3, 3, 3, 3], 1, [1; 3], 1),
@@ -756,6 +845,16 @@ mod tests {
         assert!(fits(x2, k2, 1, [0, 1, 1], 1), "2-D kernel");
         assert!(!fits(x2, k2, 1, [1; 3], 1), "depth padding");
         assert!(!fits(x2, [32, 32, 1, 1, 1], 1, [0; 3], 1), "1x1x1 kernel");
+        let dilated = |x: [usize; 5], pad: usize, dil: usize| {
+            let options = ConvOptions::new([1; 3], [0, pad, pad], [1, dil, dil], 1);
+            shape_fits(&Geometry::of_conv(x, k2, &options).unwrap())
+        };
+        assert!(dilated(x2, 2, 2), "2-D dilation 2");
+        assert!(
+            !dilated([1, 32, 1, 8, 7], 2, 2),
+            "odd width: phases of two sizes"
+        );
+        assert!(!dilated(x2, 1, 2), "dilation 2 with padding 1");
         // `auto` leaves the 32-channel 2-D layers to the direct kernel (measured slower).
         let pays_for = |x, w, pad| {
             let options = ConvOptions::new([1; 3], pad, [1; 3], 1);
