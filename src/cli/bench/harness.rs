@@ -7,6 +7,7 @@ use burn::prelude::*;
 use serde::Serialize;
 
 use crate::inference::memory::{peak_rss_mib, reset_peak_rss};
+use crate::kernels::conv3d::winograd::Tile;
 use crate::net::psmnet::{PsmNet, Variant};
 
 /// Convolution work of one forward pass in FLOP (2 per multiply-add), counted the way
@@ -54,20 +55,24 @@ fn network_flop(
     let (a2, a4) = ((h2 * w2) as f64, (h4 * w4) as f64);
     let conv = |cin: usize, cout: usize, k: usize, area: f64| 2.0 * (cin * cout * k) as f64 * area;
     // Stride-1 3x3 2-D convolutions over r x c, and 3x3x3 ones over d x r x c.
-    let s2 = |cin: usize, cout: usize, r: usize, c: usize| {
-        if winograd(false, cin) {
-            conv(cin, cout, 16, (half(r) * half(c)) as f64)
+    // Stride-1 3x3 2-D convolutions of `items` images (both views: 2) over r x c, and
+    // 3x3x3 ones over d x r x c: Winograd's products in the tile the kernel picks.
+    let winograd_or = |three_d: bool, cin: usize, cout: usize, items: usize, dims: [usize; 3]| {
+        if winograd(three_d, cin) {
+            let tile = Tile::for_extent(three_d, items, dims);
+            conv(cin, cout, tile.products(three_d, dims), 1.0)
         } else {
-            conv(cin, cout, 9, (r * c) as f64)
+            conv(
+                cin,
+                cout,
+                if three_d { 27 } else { 9 },
+                dims.iter().product::<usize>() as f64,
+            )
         }
     };
-    let s3 = |cin: usize, cout: usize, [d, r, c]: [usize; 3]| {
-        if winograd(true, cin) {
-            conv(cin, cout, 64, (half(d) * half(r) * half(c)) as f64)
-        } else {
-            conv(cin, cout, 27, (d * r * c) as f64)
-        }
-    };
+    let s2 =
+        |cin: usize, cout: usize, r: usize, c: usize| winograd_or(false, cin, cout, 2, [1, r, c]);
+    let s3 = |cin: usize, cout: usize, dims: [usize; 3]| winograd_or(true, cin, cout, 1, dims);
     let mut fe = conv(3, 32, 9, a2) + 2.0 * s2(32, 32, h2, w2); // firstconv
     fe += 6.0 * s2(32, 32, h2, w2); // layer1
     fe += conv(32, 64, 9, a4) + s2(64, 64, h4, w4) + conv(32, 64, 1, a4);
@@ -78,7 +83,7 @@ fn network_flop(
                                       // are even (`kernels::conv3d::winograd::shape_fits`), the direct kernel otherwise.
     let dilated = |cin: usize, cout: usize, r: usize, c: usize| {
         if winograd(false, cin) && r % 2 == 0 && c % 2 == 0 {
-            4.0 * s2(cin, cout, r / 2, c / 2)
+            4.0 * winograd_or(false, cin, cout, 8, [1, r / 2, c / 2])
         } else {
             conv(cin, cout, 9, (r * c) as f64)
         }
@@ -546,8 +551,9 @@ mod tests {
         assert!((g(Variant::Stacked, 384, 1248) - 1350.59).abs() < 0.01);
         assert!((g(Variant::Basic, 256, 512) - 377.54).abs() < 0.01);
         assert!((g(Variant::Basic, 384, 1248) - 1380.40).abs() < 0.01);
-        // Winograd's count: every 3x3x3 stride-1 layer at 64/216 of its products where
-        // the volume's sides are even (256x512, D 192: 48 x 64 x 128 levels and positions).
+        // Winograd's count: every 3x3x3 stride-1 layer at 216/(64 x 27) of its products
+        // where F(4, 3) tiles the volume exactly (256x512, D 192: 48 x 64 x 128 levels and
+        // positions), the 2-D ones at 36/(16 x 9).
         let both = |v, h, w| {
             (
                 network_flop(v, h, w, 192, p, &|_, _| false),
@@ -559,9 +565,10 @@ mod tests {
         // conv, all at 48 x 64 x 128: 11 convs, 10 of them 32->32; 2-D from 64 channels,
         // layer4's six dilated 128->128 (phase by phase) among the 128-channel ones.
         let v = (48 * 64 * 128) as f64;
-        let three_d = 2.0 * 27.0 * v * (64.0 * 32.0 + 10.0 * 32.0 * 32.0) * (1.0 - 64.0 / 216.0);
+        let three_d =
+            2.0 * 27.0 * v * (64.0 * 32.0 + 10.0 * 32.0 * 32.0) * (1.0 - 216.0 / (64.0 * 27.0));
         let a4 = (64 * 128) as f64;
-        let c2 = |ci: f64, co: f64| 2.0 * 2.0 * 9.0 * a4 * ci * co * (1.0 - 16.0 / 36.0);
+        let c2 = |ci: f64, co: f64| 2.0 * 2.0 * 9.0 * a4 * ci * co * (1.0 - 36.0 / (16.0 * 9.0));
         let two_d =
             31.0 * c2(64.0, 64.0) + c2(64.0, 128.0) + 11.0 * c2(128.0, 128.0) + c2(320.0, 128.0);
         let want = three_d + two_d;
@@ -792,8 +799,17 @@ pub struct WinogradBench {
     pub gflop: f64,
     /// Direct kernel: min / median seconds.
     pub direct_s: [f64; 2],
-    /// Winograd: min / median seconds.
-    pub winograd_s: [f64; 2],
+    /// Winograd in each tile, F(2, 3) then F(4, 3).
+    pub tiles: Vec<WinogradTileBench>,
+}
+
+/// One Winograd tile on one layer of [`WinogradBench`].
+#[derive(Debug, Clone, Serialize)]
+pub struct WinogradTileBench {
+    /// `"F2"` (F(2x2x2, 3x3x3) / F(2x2, 3x3)) or `"F4"` (F(4x4x4, 3x3x3) / F(4x4, 3x3)).
+    pub tile: String,
+    /// Min / median seconds.
+    pub seconds: [f64; 2],
     /// Winograd / direct, min and median.
     pub ratio: [f64; 2],
     /// Largest |Winograd - direct| over the output, relative to the largest |direct|.
@@ -812,11 +828,12 @@ pub(crate) fn bench_winograd(runs: usize) -> Vec<WinogradBench> {
         return Vec::new();
     }
     // (layer, input, output channels, dilation in h and w)
-    let cases: [(&str, [usize; 5], usize, usize); 9] = [
+    let cases: [(&str, [usize; 5], usize, usize); 10] = [
         ("dres0.0 64->32", [1, 64, 48, 64, 128], 32, 1),
         ("dres1 32->32", [1, 32, 48, 64, 128], 32, 1),
         ("hourglass conv2 64->64", [1, 64, 24, 32, 64], 64, 1),
         ("hourglass conv4 64->64", [1, 64, 12, 16, 32], 64, 1),
+        ("hourglass conv4 at 384x1248", [1, 64, 12, 24, 78], 64, 1),
         ("features layer1 32->32 (2-D)", [2, 32, 1, 128, 256], 32, 1),
         ("features layer2 64->64 (2-D)", [2, 64, 1, 64, 128], 64, 1),
         (
@@ -852,30 +869,51 @@ pub(crate) fn bench_winograd(runs: usize) -> Vec<WinogradBench> {
             let y = f();
             (t.elapsed().as_secs_f64(), y)
         };
+        let tiles = [winograd::Tile::F2, winograd::Tile::F4];
         let run_direct = || direct::conv3d_forward_direct(&g, &x, &w, None);
-        let run_winograd = || winograd::conv3d_forward_winograd_with(Isa::Avx2, &g, &x, &w, None);
+        let run = |t| winograd::conv3d_forward_winograd_tile(Isa::Avx2, t, &g, &x, &w, None);
         let (_, a) = timed(&run_direct);
-        let (_, b) = timed(&run_winograd);
         let scale = a.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-30);
-        let diff = a
+        let max_rel: Vec<f64> = tiles
             .iter()
-            .zip(&b)
-            .fold(0f32, |m, (p, q)| m.max((p - q).abs()));
-        let (mut d, mut wi) = (Vec::new(), Vec::new());
+            .map(|&t| {
+                let b = run(t);
+                let diff = a
+                    .iter()
+                    .zip(&b)
+                    .fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+                (diff / scale) as f64
+            })
+            .collect();
+        let mut d = Vec::new();
+        let mut wi = vec![Vec::new(); tiles.len()];
         for _ in 0..runs.max(1) {
             d.push(timed(&run_direct).0);
-            wi.push(timed(&run_winograd).0);
+            for (times, &t) in wi.iter_mut().zip(&tiles) {
+                times.push(timed(&|| run(t)).0);
+            }
         }
-        let (direct_s, winograd_s) = ([min(&d), median(&d)], [min(&wi), median(&wi)]);
+        let direct_s = [min(&d), median(&d)];
         out.push(WinogradBench {
             layer: layer.into(),
             input,
             kernel,
             gflop: 2.0 * (g.co * g.rows() * g.out_len() * g.n) as f64 / 1e9,
             direct_s,
-            winograd_s,
-            ratio: [winograd_s[0] / direct_s[0], winograd_s[1] / direct_s[1]],
-            max_rel_diff: (diff / scale) as f64,
+            tiles: tiles
+                .iter()
+                .zip(&wi)
+                .zip(max_rel)
+                .map(|((t, times), max_rel_diff)| {
+                    let seconds = [min(times), median(times)];
+                    WinogradTileBench {
+                        tile: format!("{t:?}"),
+                        seconds,
+                        ratio: [seconds[0] / direct_s[0], seconds[1] / direct_s[1]],
+                        max_rel_diff,
+                    }
+                })
+                .collect(),
         });
     }
     out

@@ -147,18 +147,17 @@ pub(crate) fn bench(a: BenchArgs) -> Result<()> {
             if a.json {
                 println!("{}", json!({"mode": "winograd", "isa": isa, "result": r}));
             } else {
-                println!(
-                    "{:<36} {:>6.1} GFLOP  direct {:.3} / {:.3} s  winograd {:.3} / {:.3} s  ratio {:.2} / {:.2}  max rel diff {:.1e}",
-                    r.layer,
-                    r.gflop,
-                    r.direct_s[0],
-                    r.direct_s[1],
-                    r.winograd_s[0],
-                    r.winograd_s[1],
-                    r.ratio[0],
-                    r.ratio[1],
-                    r.max_rel_diff
+                let mut line = format!(
+                    "{:<36} {:>6.1} GFLOP  direct {:.3} / {:.3} s",
+                    r.layer, r.gflop, r.direct_s[0], r.direct_s[1]
                 );
+                for t in &r.tiles {
+                    line += &format!(
+                        "  {} {:.3} / {:.3} s = {:.2} / {:.2} (max rel diff {:.1e})",
+                        t.tile, t.seconds[0], t.seconds[1], t.ratio[0], t.ratio[1], t.max_rel_diff
+                    );
+                }
+                println!("{line}");
             }
         }
     }

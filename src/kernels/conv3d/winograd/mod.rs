@@ -1,34 +1,38 @@
-//! Winograd F(2x2x2, 3x3x3) for the stride-1 3x3x3 convolutions of the cost-volume
-//! aggregation, and F(2x2, 3x3) for the stride-1 3x3 ones of the feature extractor (1x3x3
-//! kernels of depth-1 volumes, `layers::conv2d_fast`), also the dilated ones (phase by
-//! phase, [`spacing`]): forward, and so the stride-1 input gradient, fp32.
+//! Winograd F(4x4x4, 3x3x3) and F(2x2x2, 3x3x3) for the stride-1 3x3x3 convolutions of the
+//! cost-volume aggregation, and F(4x4, 3x3) / F(2x2, 3x3) for the stride-1 3x3 ones of the
+//! feature extractor (1x3x3 kernels of depth-1 volumes, `layers::conv2d_fast`), also the
+//! dilated ones (phase by phase, [`spacing`]): forward, and so the stride-1 input gradient,
+//! fp32.
 //!
 //! Why: the direct kernel ([`super::direct`]) already runs near the CPU's FMA peak, so only
-//! less arithmetic makes the aggregation faster. F(2, 3) along each of the three axes gives
-//! a 2x2x2 block of outputs from a 4x4x4 block of inputs with 64 multiplications per (input,
-//! output channel) pair instead of 8 x 27 = 216: 3.4x fewer (in 2-D, 16 for a 2x2 block
-//! instead of 36: 2.25x). The transforms add and subtract
-//! only (their cost is ~10 % of the products at 32 channels), and the products are 64
-//! independent small GEMMs, which run at the FMA's rate.
+//! less arithmetic makes the aggregation faster. F(m, 3) along each of the three axes gives
+//! an m x m x m block of outputs from an (m+2)^3 block of inputs with (m+2)^3
+//! multiplications per (input, output channel) pair instead of 27 m^3: F(4, 3) 216 for 64
+//! outputs, 8x fewer; F(2, 3) 64 for 8, 3.4x (in 2-D 36 for 16, 4x, and 16 for 4, 2.25x).
+//! The transforms cost about the same per output for both tiles, and the products are
+//! (m+2)^3 independent small GEMMs, which run at the FMA's rate. [`Tile::for_extent`]
+//! chooses the tile: F(4, 3) unless the call has few tiles.
 //!
 //! How, per batch item:
 //! 1. the kernel transform `U[k][ci][co] = G g Gᵀ` along the three axes, once per call
 //!    ([`transform_kernel`]);
 //! 2. the input copied once into a zero-padded, channel-last grid `[ci/8][Dp][Hp][Wp][8]`
-//!    whose coordinate 0 is input coordinate -1 ([`pack_input`]), so that one tile's 4x4x4
-//!    inputs for 8 channels are 64 vector loads;
+//!    whose coordinate 0 is input coordinate -1 ([`pack_input`]), so that one tile's
+//!    (m+2)^3 inputs for 8 channels are as many vector loads;
 //! 3. the output tiles taken in blocks that fit L2 ([`Plan::block_tiles`]); per block the
-//!    input transform `V[k][tile][ci] = Bᵀ d B` (8 channels a vector), the 64 GEMMs
+//!    input transform `V[k][tile][ci] = Bᵀ d B` (8 channels a vector), the GEMMs
 //!    `M[k] = V[k] U[k]` (6 tiles x 16 output channels in registers), the output transform
 //!    `Y = Aᵀ m A`, then the epilogue (folded BatchNorm, residual, ReLU) as `Y` is written
 //!    into the `[co, d, h, w]` output.
 //!
-//! The matrices are the usual ones for the points 0, 1, -1, ∞ (Lavin and Gray, "Fast
-//! Algorithms for Convolutional Neural Networks", CVPR 2016): `Bᵀ = [1 0 -1 0; 0 1 1 0;
-//! 0 -1 1 0; 0 1 0 -1]`, `G = [1 0 0; ½ ½ ½; ½ -½ ½; 0 0 1]`, `Aᵀ = [1 1 1 0; 0 1 -1 -1]`.
-//! Their entries are 0, ±1 and ±½, so the transforms themselves round nothing beyond the
-//! sums; against the direct kernel the outputs differ by rounding (~1e-6 relative, measured
-//! in the tests and on the network's output, `docs/results/winograd/`).
+//! The matrices are the usual ones (Lavin and Gray, "Fast Algorithms for Convolutional
+//! Neural Networks", CVPR 2016): for F(2, 3) the points 0, 1, -1, ∞, `Bᵀ = [1 0 -1 0;
+//! 0 1 1 0; 0 -1 1 0; 0 1 0 -1]`, `G = [1 0 0; ½ ½ ½; ½ -½ ½; 0 0 1]`, `Aᵀ = [1 1 1 0;
+//! 0 1 -1 -1]`, entries 0, ±1 and ±½: against the direct kernel the outputs differ by the
+//! sums' rounding (~1e-6 relative); for F(4, 3) the points 0, ±1, ±2, ∞ (matrices at
+//! [`input_step`], [`output_step`], [`transform_kernel`]), entries up to 8 and down to 1/24:
+//! ~3e-5 relative per layer, 1.5e-3 px at most on the network's output over Motorcycle
+//! (tests and `docs/results/winograd/`).
 //!
 //! The three primitives (input tile, GEMM tile, output tile) are written once over
 //! [`Lanes`], 8 fp32 lanes, and compiled per instruction set: [`portable`] (`[f32; 8]`, any
@@ -47,8 +51,6 @@ mod portable;
 
 /// Channels per vector.
 const LANES: usize = 8;
-/// Transformed values per tile at most (4 x 4 x 4; 1 x 4 x 4 in 2-D).
-const K: usize = 64;
 /// Tiles per GEMM micro-kernel tile (rows); with 16 output channels (two vectors) that is
 /// 12 accumulators, two weight vectors and one broadcast: 15 of AVX2's 16 registers.
 const MR: usize = 6;
@@ -143,6 +145,71 @@ pub(crate) fn pays(three_d: bool, ci: usize) -> bool {
 /// Fewest input channels of a 2-D convolution `Auto` runs by Winograd ([`pays`]).
 const MIN_CHANNELS_2D: usize = 64;
 
+/// The Winograd tile: F(2, 3) along each axis (2 outputs from 4 inputs: 64 products per
+/// 2x2x2 outputs and channel pair, 16 per 2x2 in 2-D) or F(4, 3) (4 from 6: 216 per 4x4x4,
+/// 36 per 4x4: 8x and 4x fewer than direct, against 3.4x and 2.25x).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Tile {
+    /// F(2, 3).
+    F2,
+    /// F(4, 3).
+    F4,
+}
+
+impl Tile {
+    /// Outputs per tile along an axis.
+    pub(crate) fn outputs(self) -> usize {
+        match self {
+            Self::F2 => 2,
+            Self::F4 => 4,
+        }
+    }
+
+    /// The tile `g` runs in ([`Tile::for_extent`]).
+    pub(crate) fn for_shape(g: &Geometry) -> Self {
+        let r = spacing(g).unwrap_or(1);
+        let [d, h, w] = g.output;
+        Self::for_extent(g.offsets[0].len() == 3, g.n * r * r, [d, h / r, w / r])
+    }
+
+    /// The tile for `items` convolutions (batch items times phases) of extent `dims`, 3x3x3
+    /// (`three_d`) or 1x3x3: F(4, 3) when that makes at least [`MIN_F4_TILES`] tiles, else
+    /// F(2, 3). Decision: the kernel transform (216 values per channel pair for F(4, 3) in
+    /// 3-D, 3.4x F(2, 3)'s) is made once per call, and F(4, 3) wastes the cut tiles at the
+    /// edges; on the hourglass's 1/16 volume of a 256x512 frame (96 tiles) F(4, 3) took
+    /// 1.09x the direct kernel's time where F(2, 3) took 0.71x; with 360 tiles (the same
+    /// layer at 384x1248) 0.58x against 0.70x, on the larger layers 0.38-0.46x against
+    /// 0.57-0.76x (AMD EPYC Zen 1, AVX2, 2026-12-22, `docs/results/winograd/layers.txt`).
+    pub(crate) fn for_extent(three_d: bool, items: usize, dims: [usize; 3]) -> Self {
+        let depth = if three_d {
+            dims[0].div_ceil(4)
+        } else {
+            dims[0]
+        };
+        let tiles = items * depth * dims[1].div_ceil(4) * dims[2].div_ceil(4);
+        if tiles >= MIN_F4_TILES {
+            Self::F4
+        } else {
+            Self::F2
+        }
+    }
+
+    /// The multiplications of one (input, output channel) pair over `dims` in this tile:
+    /// transformed values per tile times tiles (`bench`'s executed count).
+    pub(crate) fn products(self, three_d: bool, dims: [usize; 3]) -> usize {
+        let (m, t) = (self.outputs(), self.outputs() + 2);
+        let (depth, kd) = if three_d {
+            (dims[0].div_ceil(m), t)
+        } else {
+            (dims[0], 1)
+        };
+        depth * dims[1].div_ceil(m) * dims[2].div_ceil(m) * kd * t * t
+    }
+}
+
+/// Fewest tiles of a call that [`Tile::for_extent`] runs in F(4, 3).
+const MIN_F4_TILES: usize = 192;
+
 /// `conv3d(x, w)` (then `epi`) for `g` by Winograd with the widest primitives
 /// [`Isa::current`] has.
 pub(crate) fn conv3d_forward_winograd(
@@ -155,7 +222,7 @@ pub(crate) fn conv3d_forward_winograd(
 }
 
 /// [`conv3d_forward_winograd`] with the primitives of `isa` ([`Isa::Portable`]: plain Rust;
-/// any wider set: AVX2, which must be present).
+/// any wider set: AVX2, which must be present) in the tiles [`Tile::for_shape`] picks.
 pub(crate) fn conv3d_forward_winograd_with(
     isa: Isa,
     g: &Geometry,
@@ -163,17 +230,29 @@ pub(crate) fn conv3d_forward_winograd_with(
     w: &[f32],
     epi: Option<&Epilogue<'_>>,
 ) -> Vec<f32> {
-    assert!(shape_fits(g), "Winograd F(2,3) does not fit {g:?}");
+    conv3d_forward_winograd_tile(isa, Tile::for_shape(g), g, x, w, epi)
+}
+
+/// [`conv3d_forward_winograd_with`] in tiles of `tile`.
+pub(crate) fn conv3d_forward_winograd_tile(
+    isa: Isa,
+    tile: Tile,
+    g: &Geometry,
+    x: &[f32],
+    w: &[f32],
+    epi: Option<&Epilogue<'_>>,
+) -> Vec<f32> {
+    assert!(shape_fits(g), "Winograd does not fit {g:?}");
     assert_eq!(x.len(), g.n * g.ci * g.in_len(), "input length");
     assert_eq!(w.len(), g.co * g.ci * g.taps(), "kernel length");
     let r = spacing(g).expect("shape_fits");
-    let u = transform_kernel(g, w);
+    let u = transform_kernel(g, tile, w);
     let (co, out_len) = (g.co, g.out_len());
     let mut out = vec![0f32; g.n * co * out_len];
     for n in 0..g.n {
         let dst = SharedMut(out[n * co * out_len..].as_mut_ptr());
         for phase in 0..r * r {
-            let plan = Plan::new(g, r, [phase / r, phase % r]);
+            let plan = Plan::new(g, tile, r, [phase / r, phase % r]);
             let grid = pack_input(&plan, &x[n * g.ci * g.in_len()..][..g.ci * g.in_len()]);
             let blocks = plan.tiles.div_ceil(plan.block_tiles);
             (0..blocks).into_par_iter().for_each_init(
@@ -197,7 +276,12 @@ pub(crate) fn conv3d_forward_winograd_with(
 /// The tiling of one convolution: sizes of the output, of the tile grid and of the padded
 /// channel-last input grid, and the tiles per block.
 pub(super) struct Plan {
-    /// Inputs per tile in depth: 4 for a 3x3x3 kernel, 1 for a 1x3x3 one (no transform in
+    /// Outputs per tile along h and w (and d for a 3x3x3 kernel): 2 for F(2, 3), 4 for
+    /// F(4, 3) ([`Tile`]).
+    m: usize,
+    /// Inputs per tile along h and w: `m + 2`.
+    t: usize,
+    /// Inputs per tile in depth: `t` for a 3x3x3 kernel, 1 for a 1x3x3 one (no transform in
     /// depth, one output per tile).
     kd: usize,
     /// Input (= output) extents (d, h, w) of the phase this plan computes: the whole
@@ -210,35 +294,41 @@ pub(super) struct Plan {
     /// full coordinate `(r*y + py, r*x + px)`.
     spacing: usize,
     phase: [usize; 2],
-    /// Tiles per axis (each 2 outputs, the last one cut where the extent is odd).
+    /// Tiles per axis (each `m` outputs, the last one cut where `m` does not divide the
+    /// extent).
     tile_dims: [usize; 3],
     /// All tiles of one batch item.
     tiles: usize,
     /// Input and output channels.
     ci: usize,
     co: usize,
-    /// Padded grid extents: `2 * tiles + 2` per axis (in depth `tiles` for a 1x3x3 kernel).
+    /// Padded grid extents: `m * tiles + 2` per axis (in depth `tiles` for a 1x3x3 kernel).
     grid_dims: [usize; 3],
     /// Tiles per block.
     block_tiles: usize,
 }
 
 impl Plan {
-    /// The plan of phase `phase` of `g` with tap spacing `r` ([`spacing`]).
-    fn new(g: &Geometry, r: usize, phase: [usize; 2]) -> Self {
+    /// The plan of phase `phase` of `g` with tap spacing `r` ([`spacing`]) in tiles of
+    /// `tile`.
+    fn new(g: &Geometry, tile: Tile, r: usize, phase: [usize; 2]) -> Self {
         let full = g.output;
         let dims = [full[0], full[1] / r, full[2] / r];
-        let kd = if g.offsets[0].len() == 3 { 4 } else { 1 };
-        let md = Self::outputs_in_depth(kd);
+        let m = tile.outputs();
+        let t = m + 2;
+        let kd = if g.offsets[0].len() == 3 { t } else { 1 };
+        let md = if kd == 1 { 1 } else { m };
         let tile_dims = [
             dims[0].div_ceil(md),
-            dims[1].div_ceil(2),
-            dims[2].div_ceil(2),
+            dims[1].div_ceil(m),
+            dims[2].div_ceil(m),
         ];
-        let per_tile = kd * 16 * (g.ci + g.co) * 4;
+        let per_tile = kd * t * t * (g.ci + g.co) * 4;
         let block_tiles = (BLOCK_BYTES / per_tile / MR).max(1) * MR;
         let [td, th, tw] = tile_dims;
         Self {
+            m,
+            t,
             kd,
             dims,
             full,
@@ -248,33 +338,33 @@ impl Plan {
             tiles: tile_dims.iter().product(),
             ci: g.ci,
             co: g.co,
-            grid_dims: [md * td + kd - md, 2 * th + 2, 2 * tw + 2],
+            grid_dims: [md * td + kd - md, m * th + 2, m * tw + 2],
             block_tiles,
         }
     }
 
-    /// Outputs per tile in depth for `kd` inputs: 2 (F(2, 3)) or 1 (no transform).
-    const fn outputs_in_depth(kd: usize) -> usize {
-        if kd == 4 {
-            2
-        } else {
+    /// Outputs per tile in depth: `m`, or 1 for a 1x3x3 kernel.
+    fn outputs_in_depth(&self) -> usize {
+        if self.kd == 1 {
             1
+        } else {
+            self.m
         }
     }
 
     /// Transformed values per tile.
     fn values(&self) -> usize {
-        self.kd * 16
+        self.kd * self.t * self.t
     }
 
     /// Outputs per tile.
     fn outputs(&self) -> usize {
-        Self::outputs_in_depth(self.kd) * 4
+        self.outputs_in_depth() * self.m * self.m
     }
 
     /// Padding before the input in depth: 1 for a 3x3x3 kernel, 0 for a 1x3x3 one.
     fn depth_padding(&self) -> usize {
-        usize::from(self.kd == 4)
+        usize::from(self.kd > 1)
     }
 
     /// Floats between grid rows (one step in h) and planes (one step in d).
@@ -298,7 +388,7 @@ impl Plan {
     fn tile_origin(&self, t: usize) -> usize {
         let [a, b, c] = self.tile_coords(t);
         let (row, plane) = self.grid_strides();
-        Self::outputs_in_depth(self.kd) * a * plane + 2 * b * row + 2 * c * LANES
+        self.outputs_in_depth() * a * plane + self.m * (b * row + c * LANES)
     }
 }
 
@@ -332,16 +422,18 @@ fn block_with<L: Lanes>(
     first: usize,
     s: &mut Scratch,
 ) {
-    if p.kd == 4 {
-        block_kd::<L, 4>(p, grid, u, count, first, s)
-    } else {
-        block_kd::<L, 1>(p, grid, u, count, first, s)
+    match (p.t, p.kd) {
+        (4, 4) => block_kd::<L, 4, 4, 64>(p, grid, u, count, first, s),
+        (4, _) => block_kd::<L, 1, 4, 16>(p, grid, u, count, first, s),
+        (_, 1) => block_kd::<L, 1, 6, 36>(p, grid, u, count, first, s),
+        _ => block_kd::<L, 6, 6, 216>(p, grid, u, count, first, s),
     }
 }
 
-/// [`block_with`] for `KD` inputs per tile in depth (4 or 1), a constant for the compiler.
+/// [`block_with`] for `T` inputs per tile along h and w (4 or 6), `KD` in depth (`T` or 1)
+/// and `K = KD * T * T` transformed values: constants for the compiler.
 #[inline(always)]
-fn block_kd<L: Lanes, const KD: usize>(
+fn block_kd<L: Lanes, const KD: usize, const T: usize, const K: usize>(
     p: &Plan,
     grid: &[f32],
     u: &[f32],
@@ -356,39 +448,63 @@ fn block_kd<L: Lanes, const KD: usize>(
         let origin = p.tile_origin(first + j);
         for cb in 0..ci / LANES {
             let src = &grid[cb * cblock + origin..];
-            input_tile::<L, KD>(src, row, plane, &mut s.v[j * ci + cb * LANES..], bt * ci);
+            let dst = &mut s.v[j * ci + cb * LANES..];
+            input_tile::<L, KD, T, K>(src, row, plane, dst, bt * ci);
         }
     }
-    for k in 0..KD * 16 {
+    for k in 0..K {
         let v = &s.v[k * bt * ci..][..count * ci];
         let uk = &u[k * ci * co..][..ci * co];
         let m = &mut s.m[k * bt * co..][..count * co];
         gemm::<L>(v, uk, m, count, ci, co);
     }
-    let outputs = Plan::outputs_in_depth(KD) * 4;
+    let outputs = p.outputs();
     for j in 0..count {
         for ob in 0..co / LANES {
             let (at, to) = (j * co + ob * LANES, j * outputs * co + ob * LANES);
-            output_tile::<L, KD>(&s.m[at..], bt * co, &mut s.y[to..], co);
+            output_tile::<L, KD, T, K>(&s.m[at..], bt * co, &mut s.y[to..], co);
         }
     }
 }
 
-/// `Bᵀ` on four values: `[d0 - d2, d1 + d2, d2 - d1, d1 - d3]`, in place at indices `i`.
+/// Indices `f(0) .. f(T-1)` of one line of a tile (the rest 0, unused).
 #[inline(always)]
-fn input_step<L: Lanes>(d: &mut [L; K], i: [usize; 4]) {
-    let (a, b, c, e) = (d[i[0]], d[i[1]], d[i[2]], d[i[3]]);
-    d[i[0]] = a.sub(c);
-    d[i[1]] = b.add(c);
-    d[i[2]] = c.sub(b);
-    d[i[3]] = b.sub(e);
+fn line<const T: usize>(f: impl Fn(usize) -> usize) -> [usize; 6] {
+    std::array::from_fn(|q| if q < T { f(q) } else { 0 })
 }
 
-/// The input transform of one tile for 8 channels: the KDx4x4 vectors from `src` (grid rows
-/// `row` and planes `plane` floats apart), `Bᵀ` along w, h and (KD = 4) d, value
-/// `k = (z*4 + y)*4 + x` written to `dst[k * kstride ..]`.
+/// `Bᵀ` on the `T` values at indices `i`, in place. F(2, 3): `[d0 - d2, d1 + d2, d2 - d1,
+/// d1 - d3]`. F(4, 3), `Bᵀ = [4 0 -5 0 1 0; 0 -4 -4 1 1 0; 0 4 -4 -1 1 0; 0 -2 -1 2 1 0;
+/// 0 2 -1 -2 1 0; 0 4 0 -5 0 1]`, through the shared terms `d4 - 4 d2`, `d3 - 4 d1`,
+/// `d4 - d2` and `d3 - d1`.
 #[inline(always)]
-fn input_tile<L: Lanes, const KD: usize>(
+fn input_step<L: Lanes, const T: usize, const K: usize>(d: &mut [L; K], i: [usize; 6]) {
+    if T == 4 {
+        let (a, b, c, e) = (d[i[0]], d[i[1]], d[i[2]], d[i[3]]);
+        d[i[0]] = a.sub(c);
+        d[i[1]] = b.add(c);
+        d[i[2]] = c.sub(b);
+        d[i[3]] = b.sub(e);
+    } else {
+        let x: [L; 6] = std::array::from_fn(|q| d[i[q]]);
+        let (four, five, two) = (L::splat(4.0), L::splat(-5.0), L::splat(2.0));
+        let t0 = x[2].mul_add(L::splat(-4.0), x[4]);
+        let t1 = x[1].mul_add(L::splat(-4.0), x[3]);
+        let (t2, t3) = (x[4].sub(x[2]), x[3].sub(x[1]));
+        d[i[0]] = x[0].mul_add(four, x[2].mul_add(five, x[4]));
+        d[i[1]] = t0.add(t1);
+        d[i[2]] = t0.sub(t1);
+        d[i[3]] = t3.mul_add(two, t2);
+        d[i[4]] = t2.sub(t3.add(t3));
+        d[i[5]] = x[1].mul_add(four, x[3].mul_add(five, x[5]));
+    }
+}
+
+/// The input transform of one tile for 8 channels: the KD x T x T vectors from `src` (grid
+/// rows `row` and planes `plane` floats apart), `Bᵀ` along w, h and (KD = T) d, value
+/// `k = (z*T + y)*T + x` written to `dst[k * kstride ..]`.
+#[inline(always)]
+fn input_tile<L: Lanes, const KD: usize, const T: usize, const K: usize>(
     src: &[f32],
     row: usize,
     plane: usize,
@@ -397,81 +513,91 @@ fn input_tile<L: Lanes, const KD: usize>(
 ) {
     let mut d = [L::zero(); K];
     for z in 0..KD {
-        for y in 0..4 {
-            let r = &src[z * plane + y * row..][..4 * LANES];
-            let i = (z * 4 + y) * 4;
-            for x in 0..4 {
+        for y in 0..T {
+            let r = &src[z * plane + y * row..][..T * LANES];
+            let i = (z * T + y) * T;
+            for x in 0..T {
                 d[i + x] = L::load(&r[x * LANES..]);
             }
-            input_step(&mut d, [i, i + 1, i + 2, i + 3]);
+            input_step::<L, T, K>(&mut d, line::<T>(|q| i + q));
         }
     }
     for z in 0..KD {
-        for x in 0..4 {
-            let i = |y: usize| (z * 4 + y) * 4 + x;
-            input_step(&mut d, [i(0), i(1), i(2), i(3)]);
+        for x in 0..T {
+            input_step::<L, T, K>(&mut d, line::<T>(|q| (z * T + q) * T + x));
         }
     }
-    if KD == 4 {
-        for y in 0..4 {
-            for x in 0..4 {
-                let i = |z: usize| (z * 4 + y) * 4 + x;
-                input_step(&mut d, [i(0), i(1), i(2), i(3)]);
+    if KD > 1 {
+        for y in 0..T {
+            for x in 0..T {
+                input_step::<L, T, K>(&mut d, line::<T>(|q| (q * T + y) * T + x));
             }
         }
     }
-    for (k, v) in d[..KD * 16].iter().enumerate() {
+    for (k, v) in d.iter().enumerate() {
         v.store(&mut dst[k * kstride..]);
     }
 }
 
-/// `Aᵀ` on four values, `[m0 + m1 + m2, m1 - m2 - m3]`, written to indices `i[0]`, `i[1]`.
+/// `Aᵀ` on the `T` values at indices `i`, the `T - 2` results written to the first indices.
+/// F(2, 3): `[m0 + m1 + m2, m1 - m2 - m3]`. F(4, 3), `Aᵀ = [1 1 1 1 1 0; 0 1 -1 2 -2 0;
+/// 0 1 1 4 4 0; 0 1 -1 8 -8 1]`, through `m1 ± m2` and `m3 ± m4`.
 #[inline(always)]
-fn output_step<L: Lanes>(d: &mut [L; K], i: [usize; 4]) {
-    let (a, b, c, e) = (d[i[0]], d[i[1]], d[i[2]], d[i[3]]);
-    d[i[0]] = a.add(b).add(c);
-    d[i[1]] = b.sub(c).sub(e);
+fn output_step<L: Lanes, const T: usize, const K: usize>(d: &mut [L; K], i: [usize; 6]) {
+    if T == 4 {
+        let (a, b, c, e) = (d[i[0]], d[i[1]], d[i[2]], d[i[3]]);
+        d[i[0]] = a.add(b).add(c);
+        d[i[1]] = b.sub(c).sub(e);
+    } else {
+        let x: [L; 6] = std::array::from_fn(|q| d[i[q]]);
+        let (a, b) = (x[1].add(x[2]), x[1].sub(x[2]));
+        let (c, e) = (x[3].add(x[4]), x[3].sub(x[4]));
+        d[i[0]] = x[0].add(a).add(c);
+        d[i[1]] = e.mul_add(L::splat(2.0), b);
+        d[i[2]] = c.mul_add(L::splat(4.0), a);
+        d[i[3]] = e.mul_add(L::splat(8.0), b).add(x[5]);
+    }
 }
 
-/// The output transform of one tile for 8 output channels: the KD x 16 products from
-/// `m[k * kstride ..]`, `Aᵀ` along w, h and (KD = 4) d, output `(z, y, x)` of the 2x2x2 block
-/// (1x2x2 for KD = 1) written to `y[((z*2 + y)*2 + x) * pos_stride ..]`.
+/// The output transform of one tile for 8 output channels: the K products from
+/// `m[k * kstride ..]`, `Aᵀ` along w, h and (KD = T) d, output `(z, y, x)` of the M x M x M
+/// block (1 x M x M for KD = 1; M = T - 2) written to `y[((z*M + y)*M + x) * pos_stride ..]`.
 #[inline(always)]
-fn output_tile<L: Lanes, const KD: usize>(
+fn output_tile<L: Lanes, const KD: usize, const T: usize, const K: usize>(
     m: &[f32],
     kstride: usize,
     out: &mut [f32],
     pos_stride: usize,
 ) {
+    let mo = T - 2;
+    let md = if KD > 1 { mo } else { 1 };
     let mut d = [L::zero(); K];
-    for (k, v) in d[..KD * 16].iter_mut().enumerate() {
+    for (k, v) in d.iter_mut().enumerate() {
         *v = L::load(&m[k * kstride..]);
     }
     for z in 0..KD {
-        for y in 0..4 {
-            let i = (z * 4 + y) * 4;
-            output_step(&mut d, [i, i + 1, i + 2, i + 3]);
+        for y in 0..T {
+            let i = (z * T + y) * T;
+            output_step::<L, T, K>(&mut d, line::<T>(|q| i + q));
         }
     }
     for z in 0..KD {
-        for x in 0..2 {
-            let i = |y: usize| (z * 4 + y) * 4 + x;
-            output_step(&mut d, [i(0), i(1), i(2), i(3)]);
+        for x in 0..mo {
+            output_step::<L, T, K>(&mut d, line::<T>(|q| (z * T + q) * T + x));
         }
     }
-    if KD == 4 {
-        for y in 0..2 {
-            for x in 0..2 {
-                let i = |z: usize| (z * 4 + y) * 4 + x;
-                output_step(&mut d, [i(0), i(1), i(2), i(3)]);
+    if KD > 1 {
+        for y in 0..mo {
+            for x in 0..mo {
+                output_step::<L, T, K>(&mut d, line::<T>(|q| (q * T + y) * T + x));
             }
         }
     }
-    for z in 0..Plan::outputs_in_depth(KD) {
-        for y in 0..2 {
-            for x in 0..2 {
-                let v = d[(z * 4 + y) * 4 + x];
-                v.store(&mut out[((z * 2 + y) * 2 + x) * pos_stride..]);
+    for z in 0..md {
+        for y in 0..mo {
+            for x in 0..mo {
+                let v = d[(z * T + y) * T + x];
+                v.store(&mut out[((z * mo + y) * mo + x) * pos_stride..]);
             }
         }
     }
@@ -552,49 +678,65 @@ fn gemm_tile<L: Lanes, const R: usize, const C: usize>(
     }
 }
 
-/// `U[k][ci][co]`: each 3x3x3 kernel `g` as `G g Gᵀ` along w, h and d (4x4x4 values, `k =
-/// (z*4 + y)*4 + x`); a 1x3x3 one along w and h only (4x4 values, `k = y*4 + x`).
-fn transform_kernel(g: &Geometry, w: &[f32]) -> Vec<f32> {
+/// `U[k][ci][co]`: each 3x3x3 kernel `g` as `G g Gᵀ` along w, h and d (T x T x T values
+/// for tiles of `T - 2` outputs, `k = (z*T + y)*T + x`); a 1x3x3 one along w and h only
+/// (T x T values, `k = y*T + x`). F(2, 3): `G = [1 0 0; ½ ½ ½; ½ -½ ½; 0 0 1]`; F(4, 3):
+/// `G = [¼ 0 0; -⅙ -⅙ -⅙; -⅙ ⅙ -⅙; 1/24 1/12 ⅙; 1/24 -1/12 ⅙; 0 0 1]`.
+fn transform_kernel(g: &Geometry, tile: Tile, w: &[f32]) -> Vec<f32> {
     let (ci, co) = (g.ci, g.co);
-    // Kernel taps and transformed values in depth: 3 -> 4, or 1 -> 1 (no transform).
+    let t = tile.outputs() + 2;
+    // Kernel taps and transformed values in depth: 3 -> T, or 1 -> 1 (no transform).
     let depth = g.offsets[0].len();
-    let kd = if depth == 3 { 4 } else { 1 };
-    let gt = |a: [f32; 3]| {
-        [
-            a[0],
-            0.5 * (a[0] + a[1] + a[2]),
-            0.5 * (a[0] - a[1] + a[2]),
-            a[2],
-        ]
+    let kd = if depth == 3 { t } else { 1 };
+    let gt = |a: [f32; 3]| -> [f32; 6] {
+        if t == 4 {
+            [
+                a[0],
+                0.5 * (a[0] + a[1] + a[2]),
+                0.5 * (a[0] - a[1] + a[2]),
+                a[2],
+                0.0,
+                0.0,
+            ]
+        } else {
+            [
+                a[0] / 4.0,
+                -(a[0] + a[1] + a[2]) / 6.0,
+                -(a[0] - a[1] + a[2]) / 6.0,
+                a[0] / 24.0 + a[1] / 12.0 + a[2] / 6.0,
+                a[0] / 24.0 - a[1] / 12.0 + a[2] / 6.0,
+                a[2],
+            ]
+        }
     };
-    let mut u = vec![0f32; kd * 16 * ci * co];
+    let mut u = vec![0f32; kd * t * t * ci * co];
     for o in 0..co {
         for c in 0..ci {
             let k = &w[(o * ci + c) * depth * 9..][..depth * 9];
-            // Along w, then h, per depth tap: t[z][y][x], 3 x 3 -> 4 x 4.
-            let mut t = [[[0f32; 4]; 4]; 3];
-            for (z, plane) in t.iter_mut().enumerate().take(depth) {
-                let rows: [[f32; 4]; 3] = std::array::from_fn(|h| {
+            // Along w, then h, per depth tap: v[z][y][x], 3 x 3 -> T x T.
+            let mut v = [[[0f32; 6]; 6]; 3];
+            for (z, plane) in v.iter_mut().enumerate().take(depth) {
+                let rows: [[f32; 6]; 3] = std::array::from_fn(|h| {
                     let i = (z * 3 + h) * 3;
                     gt([k[i], k[i + 1], k[i + 2]])
                 });
-                for x in 0..4 {
+                for x in 0..t {
                     let col = gt([rows[0][x], rows[1][x], rows[2][x]]);
-                    for (y, row) in plane.iter_mut().enumerate() {
+                    for (y, row) in plane.iter_mut().enumerate().take(t) {
                         row[x] = col[y];
                     }
                 }
             }
             // Then along d (3x3x3 kernels only).
-            for y in 0..4 {
-                for x in 0..4 {
+            for y in 0..t {
+                for x in 0..t {
                     let col = if depth == 3 {
-                        gt([t[0][y][x], t[1][y][x], t[2][y][x]])
+                        gt([v[0][y][x], v[1][y][x], v[2][y][x]])
                     } else {
-                        [t[0][y][x]; 4]
+                        [v[0][y][x]; 6]
                     };
                     for (z, &value) in col.iter().enumerate().take(kd) {
-                        u[(((z * 4 + y) * 4 + x) * ci + c) * co + o] = value;
+                        u[(((z * t + y) * t + x) * ci + c) * co + o] = value;
                     }
                 }
             }
@@ -653,16 +795,16 @@ fn write_block(
     let [_, fh, fw] = p.full;
     let (r, [py, px]) = (p.spacing, p.phase);
     let (co, len, outputs) = (p.co, d * fh * fw, p.outputs());
-    let md = Plan::outputs_in_depth(p.kd);
+    let (m, md) = (p.m, p.outputs_in_depth());
     // Each tile's output offsets (`usize::MAX`: past an odd extent) and outputs' rows in `s.y`.
     let mut places = Vec::with_capacity(tiles.len() * outputs);
     for t in tiles {
         let [a, b, c] = p.tile_coords(t);
         for pos in 0..outputs {
             let (z, y, x) = (
-                md * a + (pos >> 2),
-                2 * b + ((pos >> 1) & 1),
-                2 * c + (pos & 1),
+                md * a + pos / (m * m),
+                m * b + (pos / m) % m,
+                m * c + pos % m,
             );
             places.push(if z < d && y < h && x < w {
                 (z * fh + r * y + py) * fw + r * x + px
@@ -724,6 +866,24 @@ mod tests {
         v
     }
 
+    /// Every instruction set of [`isas`] with each tile.
+    fn isas_and_tiles() -> Vec<(Isa, Tile)> {
+        isas()
+            .into_iter()
+            .flat_map(|isa| [(isa, Tile::F2), (isa, Tile::F4)])
+            .collect()
+    }
+
+    /// Largest and mean |Winograd - im2col| allowed, relative to the output's largest
+    /// magnitude: rounding only (a wrong tap or transform entry is off by O(1)). F(4, 3)'s
+    /// transforms have entries up to 8 and 1/24, so it rounds more.
+    fn tolerance(tile: Tile) -> (f32, f32) {
+        match tile {
+            Tile::F2 => (2e-5, 2e-6),
+            Tile::F4 => (2e-4, 2e-5),
+        }
+    }
+
     #[test]
     fn winograd_equals_im2col_gemm_on_every_set() {
         // (input [n, ci, d, h, w], co): odd and even extents, one-voxel axes, a block
@@ -748,14 +908,15 @@ mod tests {
             let want = conv3d_forward(&g, &x, &w);
             let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
             assert!(scale > 1.0, "{xs:?}: degenerate reference");
-            for isa in isas() {
-                let got = conv3d_forward_winograd_with(isa, &g, &x, &w, None);
+            for (isa, tile) in isas_and_tiles() {
+                let got = conv3d_forward_winograd_tile(isa, tile, &g, &x, &w, None);
                 assert_eq!(got.len(), want.len());
                 let (max, mean) = diff(&got, &want);
                 // Rounding only: a wrong tap, tile or transform entry is off by O(1).
+                let (tmax, tmean) = tolerance(tile);
                 assert!(
-                    max <= 2e-5 * scale && mean <= 2e-6 * scale,
-                    "{isa:?} {xs:?} -> {co}: max {max} mean {mean} of {scale}"
+                    max <= tmax * scale && mean <= tmean * scale,
+                    "{isa:?} {tile:?} {xs:?} -> {co}: max {max} mean {mean} of {scale}"
                 );
             }
         }
@@ -790,13 +951,14 @@ mod tests {
             epi.apply_in_place(&mut want, co, g.out_len());
             let top = want.iter().fold(0f32, |m, v| m.max(v.abs()));
             assert!(top > 1.0, "{xs:?}: degenerate reference");
-            for isa in isas() {
-                let got = conv3d_forward_winograd_with(isa, &g, &x, &w, Some(&epi));
+            for (isa, tile) in isas_and_tiles() {
+                let got = conv3d_forward_winograd_tile(isa, tile, &g, &x, &w, Some(&epi));
                 assert_eq!(got.len(), want.len());
                 let (max, mean) = diff(&got, &want);
+                let (tmax, tmean) = tolerance(tile);
                 assert!(
-                    max <= 2e-5 * top && mean <= 2e-6 * top,
-                    "{isa:?} {xs:?} dilation {r}: max {max} mean {mean} of {top}"
+                    max <= tmax * top && mean <= tmean * top,
+                    "{isa:?} {tile:?} {xs:?} dilation {r}: max {max} mean {mean} of {top}"
                 );
             }
         }
@@ -816,11 +978,11 @@ mod tests {
             residual: Some(&residual),
             relu: true,
         };
-        for isa in isas() {
-            let mut want = conv3d_forward_winograd_with(isa, &g, &x, &w, None);
+        for (isa, tile) in isas_and_tiles() {
+            let mut want = conv3d_forward_winograd_tile(isa, tile, &g, &x, &w, None);
             epi.apply_in_place(&mut want, g.co, g.out_len());
-            let got = conv3d_forward_winograd_with(isa, &g, &x, &w, Some(&epi));
-            assert_eq!(got, want, "{isa:?}");
+            let got = conv3d_forward_winograd_tile(isa, tile, &g, &x, &w, Some(&epi));
+            assert_eq!(got, want, "{isa:?} {tile:?}");
             assert!(got.contains(&0.0) && got.iter().any(|&v| v > 0.0));
         }
     }
@@ -865,6 +1027,17 @@ mod tests {
         assert!(!pays_for(x2, k2, [0, 1, 1]), "2-D, 32 channels");
         let (x64, k64) = ([1, 64, 1, 8, 8], [64, 64, 1, 3, 3]);
         assert!(pays_for(x64, k64, [0, 1, 1]), "2-D, 64 channels");
+        // The tile: F(4, 3) from 192 tiles a call (hourglass volumes of 256x512 and
+        // 384x1248 at 1/16, the 1/4 volume; 2-D: both views' 1/4 features, 4 phases of
+        // layer4), with its products per channel pair (cut edge tiles counted whole).
+        assert_eq!(Tile::for_extent(true, 1, [12, 16, 32]), Tile::F2);
+        assert_eq!(Tile::for_extent(true, 1, [12, 24, 78]), Tile::F4);
+        assert_eq!(Tile::for_extent(true, 1, [48, 64, 128]), Tile::F4);
+        assert_eq!(Tile::for_extent(false, 8, [1, 32, 64]), Tile::F4);
+        assert_eq!(Tile::for_extent(false, 1, [1, 52, 52]), Tile::F2);
+        assert_eq!(Tile::F4.products(true, [48, 64, 128]), 12 * 16 * 32 * 216);
+        assert_eq!(Tile::F2.products(true, [3, 5, 8]), 2 * 3 * 4 * 64);
+        assert_eq!(Tile::F4.products(false, [1, 6, 9]), 2 * 3 * 36);
         // The switch: `direct` never, `winograd` on any set with a kernel, `auto` on AVX2.
         assert!(!Conv3dAlgorithm::Direct.runs_winograd(Isa::Avx2));
         assert!(Conv3dAlgorithm::Auto.runs_winograd(Isa::Avx2));
