@@ -132,12 +132,11 @@ pub(crate) fn takes(three_d: bool, ci: usize) -> bool {
 }
 
 /// Whether `Auto` takes Winograd for a shape that fits: every 3x3x3 one, and the 2-D ones
-/// with at least [`MIN_CHANNELS_2D`] input channels. Decision: F(2x2, 3x3) saves only 2.25x
-/// of the multiplications while its transforms cost the same per channel, and on the
-/// feature extractor's 32-channel layer (128x256) it ran 0.97-1.02x the direct kernel's
-/// time (64 and more channels: 0.57-0.80x; AMD EPYC Zen 1, AVX2, 2026-12-22,
-/// `docs/results/winograd/layers.txt`; 1.02-1.17x on the 32-channel layer in runs of the
-/// same day not kept). `--conv3d winograd` runs it there too.
+/// with at least [`MIN_CHANNELS_2D`] input channels. Decision: on the feature extractor's
+/// 32-channel layer (128x256, both views) F(2x2, 3x3) ran 0.97-1.08x the direct kernel's
+/// time and F(4x4, 3x3) 0.88-0.96x (64 and more channels: 0.54-0.68x; AMD EPYC Zen 1, AVX2,
+/// 2026-12-22, `docs/results/winograd/layers.txt`): no clear gain, so the direct kernel
+/// stays there. `--conv3d winograd` runs it there too.
 pub(crate) fn pays(three_d: bool, ci: usize) -> bool {
     three_d || ci >= MIN_CHANNELS_2D
 }
