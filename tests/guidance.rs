@@ -108,11 +108,12 @@ fn guided_disparities_match_the_fixture() {
 /// prior before the soft-argmin, its wide layer and the consistency check) against the simplest thing a user could do
 /// instead, pasting the expanded hints over the same network's unguided output, on a crop of
 /// the real Motorcycle pair (held out of training and tuning): clean hints, and noisy hints
-/// with outliers, where paste collapses.
+/// with outliers, where paste collapses; and against completing the hints alone (IP-Basic),
+/// each row set against the best of them, and scored inside and outside a hint region.
 #[test]
 fn the_recommended_guidance_beats_paste_and_survives_noisy_hints() {
-    use guided_stereo::eval::{evaluate_modes, paste, EvalMode};
-    use guided_stereo::guidance::patterns::{valid_range, HintNoise};
+    use guided_stereo::eval::{complete, evaluate_modes, paste, EvalMode};
+    use guided_stereo::guidance::patterns::{valid_range, HintNoise, HintRegion};
     use guided_stereo::{PsmNetConfig, WeightsSource};
     let device = Device::flex();
     let model = StereoModel::load(&PsmNetConfig::new(), WeightsSource::Guided, &device).unwrap();
@@ -151,17 +152,37 @@ fn the_recommended_guidance_beats_paste_and_survives_noisy_hints() {
         EvalMode::Net(GuidanceMode::None),
         EvalMode::Paste,
         EvalMode::Guided,
+        EvalMode::Complete,
     ];
     let base = GuidanceConfig::new();
-    let clean = evaluate_modes(&model, (&l, &r, &gt), &crop, &modes, &base, None, None).unwrap();
-    let (none, pasted, guided) = (&clean[0], &clean[1], &clean[2]);
+    let pair = (&l, &r, &gt);
+    let clean = evaluate_modes(&model, pair, &crop, &modes, &base, None, None, None).unwrap();
+    let (none, pasted, guided, completed) = (&clean[0], &clean[1], &clean[2], &clean[3]);
     println!(
-        "clean: none {:.3}, paste {:.3}, guided {:.3} (region {:.1} %)",
+        "clean: none {:.3}, paste {:.3}, complete {:.3}, guided {:.3} (region {:.1} %)",
         none.all.epe,
         pasted.all.epe,
+        completed.all.epe,
         guided.all.epe,
         100.0 * guided.region_share
     );
+    // `complete` is the hints completed alone, and every row is set against the best of the
+    // three simple ones.
+    assert_eq!(
+        evaluate(&complete(&crop).unwrap(), &gt, None).unwrap(),
+        completed.all
+    );
+    assert!(completed.sparsification.is_none() && completed.band.is_none());
+    let best = none.all.epe.min(pasted.all.epe).min(completed.all.epe);
+    for rec in &clean {
+        let want = rec.all.epe / best;
+        assert!(
+            (rec.epe_vs_best_simple.unwrap() - want).abs() < 1e-12,
+            "{want}"
+        );
+        assert!(rec.covered.is_none() && rec.uncovered.is_none());
+    }
+    assert!(guided.epe_vs_best_simple.unwrap() < 0.9);
     // Paste is what it says: the expanded hints where they cover, unguided elsewhere.
     let unguided = model.predict(&l, &r).unwrap();
     let fields = cross_expand(&l.to_rgb8(), &crop, 15.0, 30).unwrap();
@@ -180,15 +201,46 @@ fn the_recommended_guidance_beats_paste_and_survives_noisy_hints() {
         pasted.all.epe
     );
     assert!(guided.all.bad3 <= pasted.all.bad3);
-    let noisy = evaluate_modes(&model, (&l, &r, &gt), &noisy, &modes, &base, None, None).unwrap();
-    let best_simple = noisy[0].all.epe.min(noisy[1].all.epe);
+    let noisy = evaluate_modes(&model, pair, &noisy, &modes, &base, None, None, None).unwrap();
+    let best_simple = noisy[0].all.epe.min(noisy[1].all.epe).min(noisy[3].all.epe);
     println!(
-        "noisy: none {:.3}, paste {:.3}, guided {:.3}",
-        noisy[0].all.epe, noisy[1].all.epe, noisy[2].all.epe
+        "noisy: none {:.3}, paste {:.3}, complete {:.3}, guided {:.3}",
+        noisy[0].all.epe, noisy[1].all.epe, noisy[3].all.epe, noisy[2].all.epe
     );
     assert!(
         noisy[2].all.epe < 0.9 * best_simple,
         "{} vs {best_simple}",
         noisy[2].all.epe
+    );
+    // Hints in the lower half only: each row is also scored inside and outside that half.
+    let lower: HintRegion = "rows:0.5:1".parse().unwrap();
+    let partial = lower.apply(&crop);
+    assert!(partial.count() > 0 && partial.count() < crop.count());
+    let recs = evaluate_modes(
+        &model,
+        pair,
+        &partial,
+        &[EvalMode::Complete],
+        &base,
+        None,
+        None,
+        Some(&lower),
+    )
+    .unwrap();
+    let filled = complete(&partial).unwrap();
+    let mask = lower.mask(w, h);
+    let outside: Vec<bool> = mask.iter().map(|m| !m).collect();
+    assert_eq!(
+        recs[0].covered,
+        Some(evaluate(&filled, &gt, Some(&mask)).unwrap())
+    );
+    assert_eq!(
+        recs[0].uncovered,
+        Some(evaluate(&filled, &gt, Some(&outside)).unwrap())
+    );
+    assert_eq!(
+        recs[0].epe_vs_best_simple,
+        Some(1.0),
+        "its own best simple row"
     );
 }

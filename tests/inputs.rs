@@ -416,6 +416,41 @@ fn eval_modes_patterns_and_noise_are_checked() {
     ]);
     assert_eq!(code, 1);
     assert!(err.contains("prior_temp"), "{err}");
+    // Hint regions: a bad one is named, one without hints refused, one kept in the JSON
+    // with every row scored inside and outside it (`complete` alone: no network pass).
+    let (code, _, err) = run(&["--hint-density", "0.05", "--hint-region", "rows:0.6:0.4"]);
+    assert_ne!(code, 0);
+    assert!(
+        err.contains("rows:0.6:0.4") && err.contains("FROM < TO"),
+        "{err}"
+    );
+    let (code, _, err) = run(&["--hint-region", "rows:0.4:1"]);
+    assert_eq!(code, 1);
+    assert!(err.contains("--hint-region"), "{err}");
+    let (code, out, err) = run(&[
+        "--hint-density",
+        "0.05",
+        "--hint-region",
+        "rows:0.4:1",
+        "--modes",
+        "complete",
+        "--json",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["region"], "rows:0.4:1", "{v}");
+    let rec = &v["records"][0];
+    assert_eq!(rec["mode"], "complete");
+    let px = |k: &str| rec[k]["valid_px"].as_u64().unwrap();
+    assert_eq!(px("covered") + px("uncovered"), px("all"), "{rec}");
+    // 5 % of the valid pixels, kept only in the lower 60 % of the rows.
+    let hints = v["hints"].as_u64().unwrap() as f64;
+    let valid = px("all") as f64;
+    assert!(
+        hints > 0.02 * valid && hints < 0.045 * valid,
+        "{hints} of {valid}"
+    );
+    assert_eq!(rec["epe_vs_best_simple"], 1.0);
 }
 
 /// The fault cases of issue 17 that are about one file or one flag: each an error that names

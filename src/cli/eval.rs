@@ -1,5 +1,6 @@
 //! `guided-stereo eval`: scores predictions against ground truth, one row per guidance mode
-//! beside the unguided network and pasting the expanded hints; density sweeps.
+//! beside the simple alternatives (the unguided network, pasting the expanded hints,
+//! completing the hints alone); density sweeps; hints restricted to a sensor's region.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -10,7 +11,7 @@ use serde_json::json;
 
 use super::args::{metrics_line, rectification_report, CameraArgs, HintArgs, ModelArgs};
 use crate::eval::{evaluate_modes, table, EvalMode, ModeRecord};
-use crate::guidance::patterns::{valid_range, HintNoise, HintPattern};
+use crate::guidance::patterns::{valid_range, HintNoise, HintPattern, HintRegion};
 use crate::guidance::{GuidanceConfig, GuidanceMode, SparseHints};
 use crate::io::plot::{line_plot, Series};
 use crate::{read_pair, Disparity, StereoModel};
@@ -37,9 +38,10 @@ pub(crate) struct EvalArgs {
     #[arg(long, default_value_t = 0)]
     pub(crate) seed: u64,
     /// Modes to compare, comma-separated: none, paste (expanded hints over the unguided
-    /// output), guided (what the weights recorded, e.g. `--weights guided`), gsm, expand, f,
-    /// fs (default: none without hints; with hints none, paste, guided when the weights
-    /// recorded a guidance, gsm, expand, f, fs).
+    /// output), complete (the hints completed alone, no stereo: IP-Basic), guided (what the
+    /// weights recorded, e.g. `--weights guided`), gsm, expand, f, fs (default: none without
+    /// hints; with hints none, paste, complete, guided when the weights recorded a guidance,
+    /// gsm, expand, f, fs).
     #[arg(long, value_delimiter = ',')]
     pub(crate) modes: Vec<EvalMode>,
     /// How hints are sampled from the ground truth (with --hint-density / --densities):
@@ -52,6 +54,12 @@ pub(crate) struct EvalArgs {
     /// Fraction of hints replaced by a uniform value over the ground truth's range.
     #[arg(long, default_value_t = 0.0)]
     pub(crate) hint_outliers: f64,
+    /// Keep only the hints inside this part of the image, as a sensor that covers part of
+    /// it: rows:FROM:TO (a forward LiDAR's band, e.g. rows:0.4:1 for the lower 60 %),
+    /// cols:FROM:TO or box:X0:Y0:X1:Y1, fractions of the image. Sampled hints keep their
+    /// density inside it; every row is then also scored inside and outside it.
+    #[arg(long)]
+    pub(crate) hint_region: Option<HintRegion>,
     /// Density sweep: sample hints at each density and compare the modes (writes --plot).
     #[arg(long, value_delimiter = ',', conflicts_with_all = ["hints", "hint_density"])]
     pub(crate) densities: Vec<f64>,
@@ -95,6 +103,11 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
         }
     }
     let file_hints = a.hints.read(&a.camera.camera()?, a.model.max_disp)?;
+    let region = a.hint_region;
+    let file_hints = file_hints.map(|h| match region {
+        Some(r) => r.apply(&h),
+        None => h,
+    });
     if let Some(h) = &file_hints {
         h.check_size(l.width, l.height)
             .with_context(|| format!("{}", a.hints.path.as_ref().unwrap().display()))?;
@@ -109,27 +122,11 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
     let base = a.hints.config(GuidanceMode::None);
     base.validate()?;
     let unguided_only = |m: &EvalMode| *m == EvalMode::Net(GuidanceMode::None);
-    let modes = if !a.modes.is_empty() {
-        a.modes.clone()
-    } else if guided {
-        // Unguided, paste, the weights' guidance, then every other mode of the enum.
-        let mut all = vec![
-            EvalMode::Net(GuidanceMode::None),
-            EvalMode::Paste,
-            EvalMode::Guided,
-        ];
-        all.extend(
-            GuidanceMode::ALL
-                .into_iter()
-                .filter(|&m| m != GuidanceMode::None)
-                .map(EvalMode::Net),
-        );
-        all
-    } else {
-        vec![EvalMode::Net(GuidanceMode::None)]
-    };
-    if !guided && !modes.iter().all(unguided_only) {
+    if !guided && !a.modes.iter().all(unguided_only) {
         bail!("guidance modes need hints: give --hints, --hint-density or --densities");
+    }
+    if region.is_some() && !guided {
+        bail!("--hint-region restricts hints: give --hints, --hint-density or --densities");
     }
     let mut model = a.model.load()?;
     if let Some(t) = model.fit_memory(l.height, l.width)? {
@@ -138,20 +135,21 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
             t.rows
         );
     }
-    // `guided` only where the weights recorded a guidance (explicitly asked: an error).
-    let modes: Vec<EvalMode> = if a.modes.is_empty() && !model.has_guidance() {
-        modes
-            .into_iter()
-            .filter(|m| *m != EvalMode::Guided)
-            .collect()
+    // `guided` by default only where the weights recorded a guidance (explicitly asked: an
+    // error).
+    let modes = if a.modes.is_empty() {
+        EvalMode::defaults(guided, model.has_guidance())
     } else {
-        modes
+        a.modes.clone()
     };
     let pair = (&l, &r, &gt);
     let rectification = rectification_report(&a.camera, &l, &r, a.model.max_disp, None, &a.left);
 
     let hints_at = |p: f64| -> Result<SparseHints> {
-        let clean = a.hint_pattern.sample(&gt, p, a.seed)?;
+        let mut clean = a.hint_pattern.sample(&gt, p, a.seed)?;
+        if let Some(r) = region {
+            clean = r.apply(&clean);
+        }
         Ok(noise.apply(&clean, valid_range(&gt), a.model.max_disp, a.seed)?)
     };
     if !a.densities.is_empty() {
@@ -165,7 +163,16 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
         (None, Some(p)) => (hints_at(p)?, Some(p)),
         (None, None) => (SparseHints::empty(l.width, l.height), None),
     };
-    let records = evaluate_modes(&model, pair, &hints, &modes, &base, density, None)?;
+    let records = evaluate_modes(
+        &model,
+        pair,
+        &hints,
+        &modes,
+        &base,
+        density,
+        None,
+        region.as_ref(),
+    )?;
     if let Some(plot) = &a.sparsification {
         sparsification_plot(plot, &a.left, &records)?;
     }
@@ -189,6 +196,7 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
                        "conv3d": crate::Conv3dAlgorithm::in_effect().name(),
                        "isa": crate::Isa::current().name(),
                        "pattern": a.hint_pattern.to_string(), "noise": noise,
+                       "region": region.map(|r| r.to_string()),
                        "seed": a.seed, "records": records, "rectification": rectification})
             );
         }
@@ -306,6 +314,7 @@ pub(crate) fn sweep(
             base,
             Some(p),
             unguided.as_ref(),
+            a.hint_region.as_ref(),
         )?);
         bar.inc(modes.len() as u64);
     }
@@ -339,7 +348,9 @@ pub(crate) fn sweep(
                    "precision": crate::Precision::current().name(),
                        "conv3d": crate::Conv3dAlgorithm::in_effect().name(),
                    "isa": crate::Isa::current().name(),
-                   "pattern": a.hint_pattern.to_string(), "records": records})
+                   "pattern": a.hint_pattern.to_string(),
+                   "noise": HintNoise { sigma: a.hint_noise, outliers: a.hint_outliers },
+                   "region": a.hint_region.map(|r| r.to_string()), "records": records})
         );
     } else {
         print!("{}", table(&records));

@@ -1,6 +1,8 @@
 //! Paper-style evaluation of guidance modes on a pair with ground truth: one record per
-//! mode (and `paste`, the baseline a feature must beat) with metrics over all valid pixels,
-//! inside and outside the expanded region and over pixels without a hint, and density sweeps.
+//! mode (and the simple alternatives a feature must beat: the unguided network, `paste`,
+//! `complete`) with metrics over all valid pixels, inside and outside the expanded region,
+//! over pixels without a hint and, with a hint region, inside and outside it; each row's EPE
+//! and bad-3 against the best simple alternative's.
 
 use std::time::Instant;
 
@@ -9,6 +11,7 @@ use serde::Serialize;
 use super::metrics::{evaluate, Metrics};
 use super::sparsification::{sparsification, Sparsification};
 use crate::error::Result;
+use crate::guidance::patterns::HintRegion;
 use crate::guidance::{
     cross_expand, GuidanceConfig, GuidanceFields, GuidanceMode, GuidanceParams, PriorParams,
     SparseHints,
@@ -27,6 +30,8 @@ pub enum EvalMode {
     Net(GuidanceMode),
     /// Expanded hints pasted over the unguided output.
     Paste,
+    /// The hints completed alone, no stereo ([`super::completion`], IP-Basic).
+    Complete,
     /// The guidance the weights recorded (mode and every parameter, the hint prior
     /// included): what `infer --hints` runs by default.
     Guided,
@@ -38,8 +43,38 @@ impl EvalMode {
         match self {
             Self::Net(m) => m.name(),
             Self::Paste => "paste",
+            Self::Complete => "complete",
             Self::Guided => "guided",
         }
+    }
+
+    /// Whether the row is one of the simple alternatives guidance is measured against: the
+    /// unguided network, paste and complete.
+    pub fn is_simple(self) -> bool {
+        matches!(
+            self,
+            Self::Net(GuidanceMode::None) | Self::Paste | Self::Complete
+        )
+    }
+
+    /// `eval`'s rows when none are named: without hints the unguided network; with hints the
+    /// simple alternatives (unguided, paste, complete), the weights' guidance when they
+    /// recorded one (`with_guided`), then every other mode of [`GuidanceMode::ALL`].
+    pub fn defaults(with_hints: bool, with_guided: bool) -> Vec<Self> {
+        let mut all = vec![Self::Net(GuidanceMode::None)];
+        if with_hints {
+            all.extend([Self::Paste, Self::Complete]);
+            if with_guided {
+                all.push(Self::Guided);
+            }
+            all.extend(
+                GuidanceMode::ALL
+                    .into_iter()
+                    .filter(|&m| m != GuidanceMode::None)
+                    .map(Self::Net),
+            );
+        }
+        all
     }
 
     /// Whether the row needs the unguided prediction (`none` is it, `paste` builds on it).
@@ -53,13 +88,15 @@ impl std::str::FromStr for EvalMode {
     fn from_str(s: &str) -> Result<Self> {
         if s.eq_ignore_ascii_case("paste") {
             Ok(Self::Paste)
+        } else if s.eq_ignore_ascii_case("complete") {
+            Ok(Self::Complete)
         } else if s.eq_ignore_ascii_case("guided") {
             Ok(Self::Guided)
         } else {
             s.parse().map(Self::Net).map_err(|_| {
                 crate::error::Error::invalid(
                     "mode",
-                    format!("'{s}' (expected none, paste, guided, gsm, expand, f or fs)"),
+                    format!("'{s}' (expected none, paste, complete, guided, gsm, expand, f or fs)"),
                 )
             })
         }
@@ -76,7 +113,8 @@ fn serialize_name<S: serde::Serializer>(
 /// The result of one mode.
 #[derive(Debug, Clone, Serialize)]
 pub struct ModeRecord {
-    /// The mode (written by its name: `none`, `paste`, `guided`, `gsm`, `expand`, `f`, `fs`).
+    /// The mode (written by its name: `none`, `paste`, `complete`, `guided`, `gsm`, `expand`,
+    /// `f`, `fs`).
     #[serde(serialize_with = "serialize_name")]
     pub mode: EvalMode,
     /// Hint density the hints were sampled at (None for hints from a file).
@@ -94,6 +132,17 @@ pub struct ModeRecord {
     pub outside: Option<Metrics>,
     /// Share of the valid pixels inside the expanded region.
     pub region_share: f64,
+    /// With a hint region (`--hint-region`): metrics over the valid pixels inside it (where
+    /// the sensor sees) and outside it; None without one or where a part is empty.
+    pub covered: Option<Metrics>,
+    /// See `covered`.
+    pub uncovered: Option<Metrics>,
+    /// This row's EPE over the best (lowest) EPE among the simple rows of the same hints
+    /// (`none`, `paste`, `complete`, those that ran): below 1 the row beats all of them.
+    /// None when no simple row ran.
+    pub epe_vs_best_simple: Option<f64>,
+    /// The same for bad-3 (None also when the best simple bad-3 is 0).
+    pub bad3_vs_best_simple: Option<f64>,
     /// The guidance parameters used (None for `none` and `paste`).
     pub params: Option<GuidanceParams>,
     /// The hint prior's parameters, when it was on.
@@ -119,10 +168,17 @@ struct Split<'a> {
     region: Vec<bool>,
     outside: Vec<bool>,
     share: f64,
+    /// Inside and outside the hint region, when there is one.
+    coverage: Option<(Vec<bool>, Vec<bool>)>,
 }
 
 impl<'a> Split<'a> {
-    fn new(gt: &'a Disparity, hints: &SparseHints, fields: &GuidanceFields) -> Self {
+    fn new(
+        gt: &'a Disparity,
+        hints: &SparseHints,
+        fields: &GuidanceFields,
+        coverage: Option<&HintRegion>,
+    ) -> Self {
         let region: Vec<bool> = (0..gt.data.len()).map(|i| fields.in_region(i)).collect();
         let valid = gt.data.iter().filter(|&&g| Disparity::is_valid(g)).count();
         let inside = gt
@@ -137,6 +193,11 @@ impl<'a> Split<'a> {
             outside: region.iter().map(|r| !r).collect(),
             region,
             share: inside as f64 / valid.max(1) as f64,
+            coverage: coverage.map(|c| {
+                let inside = c.mask(gt.width, gt.height);
+                let outside = inside.iter().map(|v| !v).collect();
+                (inside, outside)
+            }),
         }
     }
 
@@ -161,6 +222,16 @@ impl<'a> Split<'a> {
             region: evaluate(disp, self.gt, Some(&self.region)).ok(),
             outside: evaluate(disp, self.gt, Some(&self.outside)).ok(),
             region_share: self.share,
+            covered: self
+                .coverage
+                .as_ref()
+                .and_then(|(c, _)| evaluate(disp, self.gt, Some(c)).ok()),
+            uncovered: self
+                .coverage
+                .as_ref()
+                .and_then(|(_, u)| evaluate(disp, self.gt, Some(u)).ok()),
+            epe_vs_best_simple: None,
+            bad3_vs_best_simple: None,
             params,
             prior,
             seconds,
@@ -194,6 +265,10 @@ pub fn paste(unguided: &Disparity, fields: &GuidanceFields) -> Result<Disparity>
 /// predictions against `gt`. `unguided`: the model's unguided prediction with its time, if
 /// already computed (it does not depend on the hints). Every network row is predicted with
 /// its confidence ([`StereoModel::predict_confident`]) and carries its sparsification curve.
+/// `coverage`: the region the hints were restricted to, if any (records split by it). Each
+/// record's EPE and bad-3 are then set against the best simple row's
+/// ([`ModeRecord::epe_vs_best_simple`]).
+#[allow(clippy::too_many_arguments)]
 pub fn evaluate_modes(
     model: &StereoModel,
     (left, right, gt): (&RgbImage, &RgbImage, &Disparity),
@@ -202,10 +277,11 @@ pub fn evaluate_modes(
     base: &GuidanceConfig,
     density: Option<f64>,
     unguided: Option<&(Prediction, f64)>,
+    coverage: Option<&HintRegion>,
 ) -> Result<Vec<ModeRecord>> {
     hints.check_size(left.width, left.height)?;
     let fields = cross_expand(&left.to_rgb8(), hints, base.tau as f32, base.length)?;
-    let split = Split::new(gt, hints, &fields);
+    let split = Split::new(gt, hints, &fields, coverage);
     let needs_plain = modes.iter().any(|m| m.needs_unguided());
     let computed;
     let plain = match (unguided, needs_plain) {
@@ -221,6 +297,21 @@ pub fn evaluate_modes(
     let mut out = Vec::with_capacity(modes.len());
     for &mode in modes {
         let rec = match (mode, plain) {
+            (EvalMode::Complete, _) => {
+                let t = Instant::now();
+                let completed = super::completion::complete(hints)?;
+                let s = t.elapsed().as_secs_f64();
+                split.record(
+                    mode,
+                    &completed,
+                    None,
+                    hints.count(),
+                    density,
+                    None,
+                    None,
+                    s,
+                )?
+            }
             (EvalMode::Paste, Some((pred, secs))) => {
                 let t = Instant::now();
                 let pasted = paste(&pred.disparity, &fields)?;
@@ -284,41 +375,74 @@ pub fn evaluate_modes(
         };
         out.push(rec);
     }
+    against_best_simple(&mut out);
     Ok(out)
 }
 
+/// Sets each record's EPE and bad-3 over the best among the simple rows of `records` (one
+/// hint set).
+fn against_best_simple(records: &mut [ModeRecord]) {
+    let simple = || records.iter().filter(|r| r.mode.is_simple());
+    let best_epe = simple().map(|r| r.all.epe).reduce(f64::min);
+    let best_bad3 = simple().map(|r| r.all.bad3).reduce(f64::min);
+    for r in records.iter_mut() {
+        r.epe_vs_best_simple = best_epe.map(|b| r.all.epe / b);
+        r.bad3_vs_best_simple = best_bad3.filter(|&b| b > 0.0).map(|b| r.all.bad3 / b);
+    }
+}
+
 /// The records as a Markdown table: EPE, bad-2, bad-3, D1 over all pixels, EPE and bad-3
-/// inside and outside the expanded region, and over pixels without a hint.
+/// against the best simple row's, inside and outside the expanded region, over pixels
+/// without a hint and, when the hints had a region, inside and outside it.
 pub fn table(records: &[ModeRecord]) -> String {
+    let coverage = records
+        .iter()
+        .any(|r| r.covered.is_some() || r.uncovered.is_some());
     let mut s = String::from(
-        "| mode | density | EPE | bad-2 | bad-3 | D1 | region | EPE in region | bad-3 in region | EPE outside | bad-3 outside | EPE (no hint) | bad-3 (no hint) | s |\n\
-         |---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+        "| mode | density | EPE | bad-2 | bad-3 | D1 | EPE / best simple | bad-3 / best simple | region | EPE in region | bad-3 in region | EPE outside | bad-3 outside | EPE (no hint) | bad-3 (no hint) |",
     );
+    if coverage {
+        s.push_str(" EPE covered | bad-3 covered | EPE uncovered | bad-3 uncovered |");
+    }
+    s.push_str(" s |\n");
+    let columns = 16 + if coverage { 4 } else { 0 };
+    s.push_str(&"|---".repeat(columns));
+    s.push_str("|\n");
+    let part = |m: &Option<Metrics>| match m {
+        Some(m) => format!("{:.3} | {:.4}", m.epe, m.bad3),
+        None => "- | -".into(),
+    };
+    let ratio = |v: Option<f64>| v.map_or_else(|| "-".into(), |v| format!("{v:.2}"));
     for r in records {
         let d = r
             .density
             .map(|d| format!("{} %", d * 100.0))
             .unwrap_or_else(|| format!("{} hints", r.hints));
-        let part = |m: &Option<Metrics>| match m {
-            Some(m) => format!("{:.3} | {:.4}", m.epe, m.bad3),
-            None => "- | -".into(),
-        };
         s.push_str(&format!(
-            "| {} | {} | {:.3} | {:.4} | {:.4} | {:.4} | {:.1} % | {} | {} | {:.3} | {:.4} | {:.1} |\n",
+            "| {} | {} | {:.3} | {:.4} | {:.4} | {:.4} | {} | {} | {:.1} % | {} | {} | {:.3} | {:.4} |",
             r.mode.name(),
             d,
             r.all.epe,
             r.all.bad2,
             r.all.bad3,
             r.all.d1,
+            ratio(r.epe_vs_best_simple),
+            ratio(r.bad3_vs_best_simple),
             100.0 * r.region_share,
             part(&r.region),
             part(&r.outside),
             r.nohint.epe,
             r.nohint.bad3,
-            r.seconds
         ));
+        if coverage {
+            s.push_str(&format!(" {} | {} |", part(&r.covered), part(&r.uncovered)));
+        }
+        s.push_str(&format!(" {:.1} |\n", r.seconds));
     }
-    s.push_str("(region: share of the valid pixels inside the hints' expansion, tau and L of the guidance settings)\n");
+    s.push_str("(best simple: the lowest of none, paste and complete for the same hints; region: share of the valid pixels inside the hints' expansion, tau and L of the guidance settings");
+    if coverage {
+        s.push_str("; covered: inside --hint-region");
+    }
+    s.push_str(")\n");
     s
 }

@@ -1,6 +1,7 @@
 //! Hints as sensors deliver them, sampled from ground truth for evaluation: a sampling
-//! pattern (uniform, LiDAR-like scan lines, a regular grid) and a noise model (Gaussian noise
-//! on every hint and a fraction of gross outliers). Everything is a function of the seed.
+//! pattern (uniform, LiDAR-like scan lines, a regular grid), the part of the image the sensor
+//! covers (a band of rows, a box) and a noise model (Gaussian noise on every hint and a
+//! fraction of gross outliers). Everything is a function of the seed.
 
 use std::str::FromStr;
 
@@ -156,6 +157,125 @@ fn edge_parallax(gt: &Disparity, x: usize, y: usize, rng: &mut SplitMix64) -> f3
     }
 }
 
+/// The part of the image a sensor covers, in fractions of the image's width and height: a
+/// forward LiDAR sees a band of rows, a ToF camera with a narrower field of view a box.
+/// Hints outside it are dropped ([`HintRegion::apply`]) after sampling at the asked density
+/// over the whole image, so the covered part keeps that density.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+#[serde(rename_all = "lowercase", tag = "kind")]
+pub enum HintRegion {
+    /// Rows from `from * height` to `to * height` (`rows:FROM:TO`).
+    Rows {
+        /// First row, fraction of the height.
+        from: f64,
+        /// End row, fraction of the height.
+        to: f64,
+    },
+    /// Columns from `from * width` to `to * width` (`cols:FROM:TO`).
+    Cols {
+        /// First column, fraction of the width.
+        from: f64,
+        /// End column, fraction of the width.
+        to: f64,
+    },
+    /// A box `x0..x1` by `y0..y1` (`box:X0:Y0:X1:Y1`), fractions.
+    Box {
+        /// Left edge, fraction of the width.
+        x0: f64,
+        /// Top edge, fraction of the height.
+        y0: f64,
+        /// Right edge, fraction of the width.
+        x1: f64,
+        /// Bottom edge, fraction of the height.
+        y1: f64,
+    },
+}
+
+impl HintRegion {
+    /// The fractions' ranges `(x0, x1, y0, y1)`.
+    fn bounds(&self) -> (f64, f64, f64, f64) {
+        match *self {
+            Self::Rows { from, to } => (0.0, 1.0, from, to),
+            Self::Cols { from, to } => (from, to, 0.0, 1.0),
+            Self::Box { x0, y0, x1, y1 } => (x0, x1, y0, y1),
+        }
+    }
+
+    /// Whether pixel `(x, y)` of a `w x h` image is inside (its centre within the bounds).
+    pub fn contains(&self, x: usize, y: usize, w: usize, h: usize) -> bool {
+        let (x0, x1, y0, y1) = self.bounds();
+        let (fx, fy) = ((x as f64 + 0.5) / w as f64, (y as f64 + 0.5) / h as f64);
+        (x0..x1).contains(&fx) && (y0..y1).contains(&fy)
+    }
+
+    /// Per pixel of a `w x h` image, row-major: inside.
+    pub fn mask(&self, w: usize, h: usize) -> Vec<bool> {
+        (0..w * h)
+            .map(|i| self.contains(i % w, i / w, w, h))
+            .collect()
+    }
+
+    /// `hints` with those outside the region removed.
+    pub fn apply(&self, hints: &SparseHints) -> SparseHints {
+        let mut out = hints.clone();
+        let (w, h) = (hints.width, hints.height);
+        for (i, d) in out.data.iter_mut().enumerate() {
+            if !self.contains(i % w, i / w, w, h) {
+                *d = 0.0;
+            }
+        }
+        out
+    }
+}
+
+impl FromStr for HintRegion {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        let bad = |why: &str| {
+            Error::invalid(
+                "hint region",
+                format!(
+                    "'{s}': {why} (expected rows:FROM:TO, cols:FROM:TO or box:X0:Y0:X1:Y1, \
+                     fractions of the image from 0 to 1, e.g. rows:0.4:1)"
+                ),
+            )
+        };
+        let (kind, rest) = s.split_once(':').ok_or_else(|| bad("no ':'"))?;
+        let v: Vec<f64> = rest
+            .split(':')
+            .map(|p| p.trim().parse::<f64>())
+            .collect::<std::result::Result<_, _>>()
+            .map_err(|_| bad("a bound is not a number"))?;
+        let span = |a: f64, b: f64| {
+            if (0.0..=1.0).contains(&a) && (0.0..=1.0).contains(&b) && a < b {
+                Ok(())
+            } else {
+                Err(bad("each range must be FROM < TO within [0, 1]"))
+            }
+        };
+        match (kind, v.as_slice()) {
+            ("rows", &[from, to]) => span(from, to).map(|_| Self::Rows { from, to }),
+            ("cols", &[from, to]) => span(from, to).map(|_| Self::Cols { from, to }),
+            ("box", &[x0, y0, x1, y1]) => {
+                span(x0, x1)?;
+                span(y0, y1).map(|_| Self::Box { x0, y0, x1, y1 })
+            }
+            ("rows" | "cols" | "box", _) => Err(bad("wrong number of bounds")),
+            _ => Err(bad("unknown kind")),
+        }
+    }
+}
+
+impl std::fmt::Display for HintRegion {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match *self {
+            Self::Rows { from, to } => write!(f, "rows:{from}:{to}"),
+            Self::Cols { from, to } => write!(f, "cols:{from}:{to}"),
+            Self::Box { x0, y0, x1, y1 } => write!(f, "box:{x0}:{y0}:{x1}:{y1}"),
+        }
+    }
+}
+
 /// Noise on hints: every hint plus `N(0, sigma)` px, and a fraction `outliers` of them
 /// replaced by a uniform value over `range` (the ground truth's range in evaluation).
 #[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
@@ -235,6 +355,39 @@ pub fn valid_range(gt: &Disparity) -> (f32, f32) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_hint_region_keeps_only_the_hints_it_covers() {
+        let r: HintRegion = "rows:0.4:1".parse().unwrap();
+        assert_eq!(r, HintRegion::Rows { from: 0.4, to: 1.0 });
+        assert_eq!(r.to_string(), "rows:0.4:1");
+        let mut hints = SparseHints::empty(10, 10);
+        hints.data.iter_mut().for_each(|d| *d = 5.0);
+        let kept = r.apply(&hints);
+        // Rows 4..10 (centres 0.45 .. 0.95) stay, rows 0..4 go.
+        assert_eq!(kept.count(), 60);
+        assert!(kept.data[..40].iter().all(|&d| d == 0.0));
+        assert_eq!(
+            r.mask(10, 10),
+            (0..100).map(|i| i >= 40).collect::<Vec<_>>()
+        );
+        let b: HintRegion = "box:0.2:0.2:0.6:0.5".parse().unwrap();
+        assert_eq!(b.apply(&hints).count(), 4 * 3);
+        assert!(b.contains(2, 2, 10, 10) && !b.contains(6, 2, 10, 10));
+        let c: HintRegion = "cols:0:0.5".parse().unwrap();
+        assert_eq!(c.apply(&hints).count(), 50);
+        for (bad, why) in [
+            ("rows:0.6:0.4", "FROM < TO"),
+            ("rows:0.2", "number of bounds"),
+            ("rows:a:1", "not a number"),
+            ("disc:0:1", "unknown kind"),
+            ("rows:0:1.5", "within [0, 1]"),
+            ("rows", "no ':'"),
+        ] {
+            let err = bad.parse::<HintRegion>().unwrap_err().to_string();
+            assert!(err.contains(why) && err.contains(bad), "{bad}: {err}");
+        }
+    }
 
     /// 200 x 120 ground truth: a background at 20 px with a foreground block at 60 px, the
     /// top rows invalid.
