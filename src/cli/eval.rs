@@ -60,6 +60,11 @@ pub(crate) struct EvalArgs {
     /// density inside it; every row is then also scored inside and outside it.
     #[arg(long)]
     pub(crate) hint_region: Option<HintRegion>,
+    /// Score every row also inside and outside this part of the image (same syntax as
+    /// --hint-region, which it defaults to) without restricting the hints: full coverage
+    /// scored on the rows a partial run covers.
+    #[arg(long)]
+    pub(crate) score_region: Option<HintRegion>,
     /// Density sweep: sample hints at each density and compare the modes (writes --plot).
     #[arg(long, value_delimiter = ',', conflicts_with_all = ["hints", "hint_density"])]
     pub(crate) densities: Vec<f64>,
@@ -171,7 +176,7 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
         &base,
         density,
         None,
-        region.as_ref(),
+        a.score_region.or(region).as_ref(),
     )?;
     if let Some(plot) = &a.sparsification {
         sparsification_plot(plot, &a.left, &records)?;
@@ -197,6 +202,7 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
                        "isa": crate::Isa::current().name(),
                        "pattern": a.hint_pattern.to_string(), "noise": noise,
                        "region": region.map(|r| r.to_string()),
+                       "score_region": a.score_region.or(region).map(|r| r.to_string()),
                        "seed": a.seed, "records": records, "rectification": rectification})
             );
         }
@@ -314,7 +320,7 @@ pub(crate) fn sweep(
             base,
             Some(p),
             unguided.as_ref(),
-            a.hint_region.as_ref(),
+            a.score_region.or(a.hint_region).as_ref(),
         )?);
         bar.inc(modes.len() as u64);
     }
@@ -350,7 +356,9 @@ pub(crate) fn sweep(
                    "isa": crate::Isa::current().name(),
                    "pattern": a.hint_pattern.to_string(),
                    "noise": HintNoise { sigma: a.hint_noise, outliers: a.hint_outliers },
-                   "region": a.hint_region.map(|r| r.to_string()), "records": records})
+                   "region": a.hint_region.map(|r| r.to_string()),
+                   "score_region": a.score_region.or(a.hint_region).map(|r| r.to_string()),
+                   "records": records})
         );
     } else {
         print!("{}", table(&records));

@@ -82,7 +82,7 @@ fn network_flop(
                                       // layer4: dilation 2, so Winograd runs its 2 x 2 phases (each r/2 x c/2) where h and w
                                       // are even (`kernels::conv3d::winograd::shape_fits`), the direct kernel otherwise.
     let dilated = |cin: usize, cout: usize, r: usize, c: usize| {
-        if winograd(false, cin) && r % 2 == 0 && c % 2 == 0 {
+        if winograd(false, cin) && r.is_multiple_of(2) && c.is_multiple_of(2) {
             4.0 * winograd_or(false, cin, cout, 8, [1, r / 2, c / 2])
         } else {
             conv(cin, cout, 9, (r * c) as f64)
