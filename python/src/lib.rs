@@ -274,9 +274,10 @@ struct Sequence {
 impl Sequence {
     /// A video through `model`; the prior's settings as `infer --sequence`'s
     /// `--temporal-logit`, `--temporal-stride`, `--temporal-min-confidence` and
-    /// `--temporal-track-radius`, with their defaults where not given.
+    /// `--temporal-track-radius`, `--temporal-smoothing` and `--temporal-gate`, with their
+    /// defaults where not given.
     #[new]
-    #[pyo3(signature = (model, temporal_logit=None, temporal_stride=None, temporal_min_confidence=None, temporal_track_radius=None))]
+    #[pyo3(signature = (model, temporal_logit=None, temporal_stride=None, temporal_min_confidence=None, temporal_track_radius=None, temporal_smoothing=None, temporal_gate=None))]
     fn new(
         py: Python<'_>,
         model: Py<StereoModel>,
@@ -284,6 +285,8 @@ impl Sequence {
         temporal_stride: Option<usize>,
         temporal_min_confidence: Option<f32>,
         temporal_track_radius: Option<usize>,
+        temporal_smoothing: Option<f32>,
+        temporal_gate: Option<f32>,
     ) -> PyResult<Self> {
         let d = TemporalPrior::default();
         let prior = TemporalPrior {
@@ -291,6 +294,8 @@ impl Sequence {
             stride: temporal_stride.unwrap_or(d.stride),
             logit: temporal_logit.unwrap_or(d.logit),
             track_radius: temporal_track_radius.unwrap_or(d.track_radius),
+            smoothing: temporal_smoothing.unwrap_or(d.smoothing),
+            gate: temporal_gate.unwrap_or(d.gate),
         };
         let stream = {
             let m = model.bind(py).borrow();

@@ -61,6 +61,13 @@ pub(crate) struct InferArgs {
     /// patch was in the previous left image, searched this far (0: the pixel's own).
     #[arg(long, default_value_t = TemporalPrior::default().track_radius, requires = "sequence")]
     pub(crate) temporal_track_radius: usize,
+    /// --sequence: output smoothing, the previous output's weight where this frame's
+    /// disparity agrees with it within --temporal-gate px (0: off).
+    #[arg(long, default_value_t = TemporalPrior::default().smoothing, requires = "sequence")]
+    pub(crate) temporal_smoothing: f32,
+    /// --sequence: largest disagreement (px) with the previous output that is smoothed.
+    #[arg(long, default_value_t = TemporalPrior::default().gate, requires = "sequence")]
+    pub(crate) temporal_gate: f32,
     /// Skip a pair whose outputs all exist already (every output is written atomically, so
     /// an existing file is complete): a job that was stopped resumes where it was.
     #[arg(long)]
@@ -411,6 +418,8 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
         stride: a.temporal_stride,
         logit: a.temporal_logit,
         track_radius: a.temporal_track_radius,
+        smoothing: a.temporal_smoothing,
+        gate: a.temporal_gate,
     });
     let mut stream = crate::inference::Stream::new(&model, temporal.map(|t| (t, &hinted)))?;
     let mut rectifier: Option<crate::rectify::Rectifier> = None;

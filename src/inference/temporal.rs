@@ -39,7 +39,10 @@ use crate::net::regression::ConfidenceMeasure;
 pub struct TemporalPrior {
     /// Previous-frame pixels below this confidence give no hint.
     pub min_confidence: f32,
-    /// Grid step of the previous-frame hints, px.
+    /// Grid step of the previous-frame hints, px. Decision: 2 (was 4): with the smoothing
+    /// below, the pan's flicker 0.182 against 0.220 at 4 on seeds 9000-9001 (0.44x frame by
+    /// frame against 0.53x), EPE 1.116 against 1.055 (frame by frame 1.498)
+    /// (`docs/results/temporal/smoothing.txt`).
     pub stride: usize,
     /// Log-odds `λ` of the prior from previous-frame hints alone (weaker than a sensor's:
     /// the guided checkpoint's prior has 40). Decision: 12, measured with tracking on the
@@ -50,20 +53,35 @@ pub struct TemporalPrior {
     pub logit: f64,
     /// Motion compensation: each grid pixel takes the previous disparity where its patch
     /// was in the previous left image, searched within this many px ([`track`]); 0: the
-    /// pixel's own previous disparity. Decision: 4 px, measured on the generated sequences
-    /// of `examples/temporal.rs` (camera pan up to 2.4 px a frame, objects 3 px): EPE,
-    /// moving objects' EPE and flicker lower on all three kinds than without
-    /// (`docs/results/temporal/guided_track4.txt` against `guided_logit4.txt`).
+    /// pixel's own previous disparity. Decision: 6 px, measured on the generated sequences
+    /// of `examples/temporal.rs` (camera pan up to 2.4 px a frame, objects 3 px, so up to
+    /// 5.4 px together): 4 px (EPE, moving objects' EPE and flicker lower on all three kinds
+    /// than without, `docs/results/temporal/guided_track4.txt`) let the moving objects of the
+    /// sequence with both motions outrun it (their EPE 2.77 against 2.47 frame by frame on
+    /// seeds 9002-9003; 2.28 with 6).
     pub track_radius: usize,
+    /// Output smoothing: where a frame's disparity agrees within [`TemporalPrior::gate`] px
+    /// with the previous frame's output where the pixel's patch was ([`track`], as for the
+    /// hints; confident there), the output is `smoothing * previous + (1 - smoothing) *
+    /// this frame's`, a recursive average over the frames a surface point stays put in;
+    /// elsewhere (a moving object's new disparity, an occlusion, a new surface) the frame's
+    /// own. 0: off. The prior only decides where the cost is flat; this also steadies the
+    /// sub-pixel wobble of confident pixels.
+    pub smoothing: f32,
+    /// Largest difference (px) between a frame's disparity and the tracked previous output
+    /// that [`TemporalPrior::smoothing`] averages.
+    pub gate: f32,
 }
 
 impl Default for TemporalPrior {
     fn default() -> Self {
         Self {
             min_confidence: 0.5,
-            stride: 4,
+            stride: 2,
             logit: 12.0,
-            track_radius: 4,
+            track_radius: 6,
+            smoothing: 0.8,
+            gate: 3.0,
         }
     }
 }
@@ -154,7 +172,66 @@ impl TemporalPrior {
                 format!("log-odds {} must be > 0", self.logit),
             ));
         }
+        if !(0.0..1.0).contains(&self.smoothing) {
+            return Err(Error::invalid(
+                "temporal prior",
+                format!("smoothing {} is not in [0, 1)", self.smoothing),
+            ));
+        }
+        if !(self.gate.is_finite() && self.gate >= 0.0) {
+            return Err(Error::invalid(
+                "temporal prior",
+                format!("smoothing gate {} px must be finite and >= 0", self.gate),
+            ));
+        }
         Ok(())
+    }
+
+    /// [`TemporalPrior::smoothing`] of `now` (this frame's disparity, left image `left`)
+    /// towards `previous` (the previous output, its confidence and left image `before`, all
+    /// of `now`'s size).
+    fn smooth(
+        &self,
+        now: &mut Disparity,
+        (previous, confidence, before): (&Disparity, &Confidence, &RgbImage),
+        left: &RgbImage,
+    ) {
+        use rayon::prelude::*;
+        let (w, h) = (now.width, now.height);
+        let (a, gb, gn) = (self.smoothing, grey(before), grey(left));
+        // Decision: one displacement per 2 x 2 block (tracked at its top-left pixel), a
+        // quarter of the block matching; on the generated sequences of seeds 9000-9001 the
+        // pan's flicker 0.182 against 0.187 per pixel (defaults), and per pixel refined to a
+        // sub-pixel displacement (parabola through the patch differences) 0.225 against
+        // 0.224 unrefined (stride 4, smoothing 0.7, gate 2): not kept.
+        now.data
+            .par_chunks_mut(2 * w)
+            .enumerate()
+            .for_each(|(by, rows)| {
+                for bx in 0..w.div_ceil(2) {
+                    let (x0, y0) = (2 * bx, 2 * by);
+                    let (px, py) = track(&gb, &gn, (w, h), (x0, y0), self.track_radius);
+                    let (dx, dy) = (px as isize - x0 as isize, py as isize - y0 as isize);
+                    for (r, row) in rows.chunks_mut(w).enumerate() {
+                        for x in x0..(x0 + 2).min(w) {
+                            let (qx, qy) = (x as isize + dx, (y0 + r) as isize + dy);
+                            if qx < 0 || qy < 0 || qx >= w as isize || qy >= h as isize {
+                                continue;
+                            }
+                            let j = qy as usize * w + qx as usize;
+                            let (d, p) = (&mut row[x], previous.data[j]);
+                            if d.is_finite()
+                                && p.is_finite()
+                                && p > 0.0
+                                && confidence.data[j] >= self.min_confidence
+                                && (*d - p).abs() <= self.gate
+                            {
+                                *d = a * p + (1.0 - a) * *d;
+                            }
+                        }
+                    }
+                }
+            });
     }
 
     /// The hints of the next frame: `user` hints (if any) as they are, plus the previous
@@ -320,6 +397,12 @@ impl Stream {
             None => measure,
         };
         let mut estimate = model.estimate(left, right, guided, measure, choice)?;
+        if let (Some((t, _)), Some((d, c, before))) = (&self.prior, &self.previous) {
+            let same = |w, h| (w, h) == (left.width, left.height);
+            if t.smoothing > 0.0 && same(d.width, d.height) && same(before.width, before.height) {
+                t.smooth(&mut estimate.disparity, (d, c, before), left);
+            }
+        }
         if temporal_hints.is_some() && user.is_none() && estimate.band.source == BandSource::Hints {
             estimate.band.source = BandSource::PreviousFrame;
         }
@@ -381,6 +464,76 @@ mod tests {
     }
 
     #[test]
+    fn smoothing_averages_with_the_tracked_previous_output_only_where_they_agree() {
+        let (w, h) = (16, 12);
+        // A textured still image: tracking keeps every pixel where it is.
+        let img = RgbImage {
+            width: w,
+            height: h,
+            data: (0..w * h * 3)
+                .map(|i| ((i / 3) as u64 * 2_654_435_761 % 97) as f32 / 97.0)
+                .collect(),
+        };
+        let previous = Disparity::new(w, h, vec![20.0; w * h]).unwrap();
+        let mut confidence = Confidence {
+            width: w,
+            height: h,
+            data: vec![0.9; w * h],
+        };
+        confidence.data[0] = 0.1; // (0, 0): the previous output is not trusted there
+                                  // This frame: 1 px off the previous output on the left half, 10 px (a moving object)
+                                  // on the right half.
+        let now: Vec<f32> = (0..w * h)
+            .map(|i| if i % w < w / 2 { 21.0 } else { 30.0 })
+            .collect();
+        let t = TemporalPrior::default();
+        assert_eq!((t.smoothing, t.gate), (0.8, 3.0));
+        let mut d = Disparity::new(w, h, now.clone()).unwrap();
+        t.smooth(&mut d, (&previous, &confidence, &img), &img);
+        let smoothed = 0.8 * 20.0 + 0.2 * 21.0;
+        for (i, (&got, &was)) in d.data.iter().zip(&now).enumerate() {
+            let want = if i == 0 || i % w >= w / 2 {
+                was
+            } else {
+                smoothed
+            };
+            assert!((got - want).abs() < 1e-5, "pixel {i}: {got} vs {want}");
+        }
+        // A shifted texture: the pixel reads the previous output where its patch was.
+        let moved = RgbImage {
+            width: w,
+            height: h,
+            data: (0..w * h * 3)
+                .map(|i| {
+                    let (x, y, c) = ((i / 3) % w, (i / 3) / w, i % 3);
+                    img.data[(y * w + x.saturating_sub(2)) * 3 + c]
+                })
+                .collect(),
+        };
+        let ramp = Disparity::new(
+            w,
+            h,
+            (0..w * h).map(|i| 10.0 + (i % w) as f32 * 0.1).collect(),
+        )
+        .unwrap();
+        let mut d = Disparity::new(w, h, vec![10.6; w * h]).unwrap();
+        t.smooth(&mut d, (&ramp, &confidence, &img), &moved);
+        // Pixel (8, 6) now shows what was at (6, 6): previous 10.6, so it stays 10.6.
+        assert!(
+            (d.data[6 * w + 8] - 10.6).abs() < 1e-5,
+            "{}",
+            d.data[6 * w + 8]
+        );
+        assert!(TemporalPrior {
+            smoothing: 1.0,
+            ..t
+        }
+        .validate()
+        .is_err());
+        assert!(TemporalPrior { gate: -1.0, ..t }.validate().is_err());
+    }
+
+    #[test]
     fn hints_come_from_confident_grid_pixels_away_from_the_users() {
         let (w, h) = (12, 8);
         let prev = Disparity::new(w, h, (0..w * h).map(|i| 10.0 + i as f32).collect()).unwrap();
@@ -395,6 +548,7 @@ mod tests {
             stride: 4,
             logit: 3.0,
             track_radius: 0,
+            ..TemporalPrior::default()
         };
         let alone = t.hints(&prev, &conf, None, None).unwrap();
         let kept: Vec<usize> = (0..w * h).filter(|&i| alone.data[i] > 0.0).collect();
