@@ -39,10 +39,12 @@ use crate::net::regression::ConfidenceMeasure;
 pub struct TemporalPrior {
     /// Previous-frame pixels below this confidence give no hint.
     pub min_confidence: f32,
-    /// Grid step of the previous-frame hints, px. Decision: 2 (was 4): with the smoothing
-    /// below, the pan's flicker 0.182 against 0.220 at 4 on seeds 9000-9001 (0.44x frame by
-    /// frame against 0.53x), EPE 1.116 against 1.055 (frame by frame 1.498)
-    /// (`docs/results/temporal/smoothing.txt`).
+    /// Grid step of the previous-frame hints, px. Decision: 4. Every 2nd pixel halves the
+    /// flicker on 8 of 9 generated sequences instead of 5 (the pan of seeds 9000-9001 0.44x
+    /// frame by frame against 0.52x) at an EPE 0.06-0.11 px higher (still below frame by
+    /// frame), but its 4x hints made a 384x1248 stream frame slower than frame by frame
+    /// (8.2-9.8 s against 6.9-7.7; `docs/results/temporal/smoothing.txt`,
+    /// `docs/results/stream/`): `--temporal-stride 2` where steadiness matters more.
     pub stride: usize,
     /// Log-odds `λ` of the prior from previous-frame hints alone (weaker than a sensor's:
     /// the guided checkpoint's prior has 40). Decision: 12, measured with tracking on the
@@ -77,7 +79,7 @@ impl Default for TemporalPrior {
     fn default() -> Self {
         Self {
             min_confidence: 0.5,
-            stride: 2,
+            stride: 4,
             logit: 12.0,
             track_radius: 6,
             smoothing: 0.8,
