@@ -278,6 +278,7 @@ impl Sequence {
     /// defaults where not given.
     #[new]
     #[pyo3(signature = (model, temporal_logit=None, temporal_stride=None, temporal_min_confidence=None, temporal_track_radius=None, temporal_smoothing=None, temporal_gate=None))]
+    #[allow(clippy::too_many_arguments)] // Python's keyword arguments, one per setting
     fn new(
         py: Python<'_>,
         model: Py<StereoModel>,

@@ -215,13 +215,14 @@ impl TemporalPrior {
                     let (px, py) = track(&gb, &gn, (w, h), (x0, y0), self.track_radius);
                     let (dx, dy) = (px as isize - x0 as isize, py as isize - y0 as isize);
                     for (r, row) in rows.chunks_mut(w).enumerate() {
-                        for x in x0..(x0 + 2).min(w) {
+                        let end = (x0 + 2).min(w);
+                        for (x, d) in row.iter_mut().enumerate().take(end).skip(x0) {
                             let (qx, qy) = (x as isize + dx, (y0 + r) as isize + dy);
                             if qx < 0 || qy < 0 || qx >= w as isize || qy >= h as isize {
                                 continue;
                             }
                             let j = qy as usize * w + qx as usize;
-                            let (d, p) = (&mut row[x], previous.data[j]);
+                            let p = previous.data[j];
                             if d.is_finite()
                                 && p.is_finite()
                                 && p > 0.0
