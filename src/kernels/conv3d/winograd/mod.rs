@@ -195,6 +195,7 @@ impl Tile {
 
     /// The multiplications of one (input, output channel) pair over `dims` in this tile:
     /// transformed values per tile times tiles (`bench`'s executed count).
+    #[cfg_attr(not(feature = "cli"), allow(dead_code))] // `bench` (the CLI) counts with it
     pub(crate) fn products(self, three_d: bool, dims: [usize; 3]) -> usize {
         let (m, t) = (self.outputs(), self.outputs() + 2);
         let (depth, kd) = if three_d {
