@@ -11,8 +11,8 @@
 //! pixels of still layers visible in both frames (the generator knows where each point was).
 //!
 //!     cargo run --release --example temporal -- [--frames 6] [--size 160x320] [--seeds 2]
-//!         [--weights guided|kitti2015] [--logit 12] [--stride 4] [--min-confidence 0.5] [--track 4]
-//!         [--smoothing 0] [--gate 1] [--first-seed 0] [--json F]
+//!         [--weights guided|kitti2015] [--logit 12] [--stride 4] [--min-confidence 0.5] [--track 6]
+//!         [--smoothing 0.8] [--gate 3] [--first-seed 0] [--json F]
 
 use guided_stereo::burn::prelude::*;
 use guided_stereo::data::synthetic::{generate_sequence, SequenceMotion, SyntheticConfig};

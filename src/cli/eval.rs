@@ -83,6 +83,22 @@ pub(crate) struct EvalArgs {
     pub(crate) json: bool,
 }
 
+impl EvalArgs {
+    /// The region every row is also scored inside and outside: `--score-region`, else
+    /// `--hint-region`.
+    fn score_region(&self) -> Option<HintRegion> {
+        self.score_region.or(self.hint_region)
+    }
+
+    /// The noise `--hint-noise` and `--hint-outliers` put on the hints.
+    fn noise(&self) -> HintNoise {
+        HintNoise {
+            sigma: self.hint_noise,
+            outliers: self.hint_outliers,
+        }
+    }
+}
+
 pub(crate) fn eval(a: EvalArgs) -> Result<()> {
     if a.camera.rectify {
         bail!(
@@ -118,10 +134,7 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
             .with_context(|| format!("{}", a.hints.path.as_ref().unwrap().display()))?;
     }
     let guided = file_hints.is_some() || a.hint_density.is_some() || !a.densities.is_empty();
-    let noise = HintNoise {
-        sigma: a.hint_noise,
-        outliers: a.hint_outliers,
-    };
+    let noise = a.noise();
     noise.validate()?;
     // Parameters are checked before the network runs.
     let base = a.hints.config(GuidanceMode::None);
@@ -176,7 +189,7 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
         &base,
         density,
         None,
-        a.score_region.or(region).as_ref(),
+        a.score_region().as_ref(),
     )?;
     if let Some(plot) = &a.sparsification {
         sparsification_plot(plot, &a.left, &records)?;
@@ -202,7 +215,7 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
                        "isa": crate::Isa::current().name(),
                        "pattern": a.hint_pattern.to_string(), "noise": noise,
                        "region": region.map(|r| r.to_string()),
-                       "score_region": a.score_region.or(region).map(|r| r.to_string()),
+                       "score_region": a.score_region().map(|r| r.to_string()),
                        "seed": a.seed, "records": records, "rectification": rectification})
             );
         }
@@ -320,7 +333,7 @@ pub(crate) fn sweep(
             base,
             Some(p),
             unguided.as_ref(),
-            a.score_region.or(a.hint_region).as_ref(),
+            a.score_region().as_ref(),
         )?);
         bar.inc(modes.len() as u64);
     }
@@ -355,9 +368,9 @@ pub(crate) fn sweep(
                        "conv3d": crate::Conv3dAlgorithm::in_effect().name(),
                    "isa": crate::Isa::current().name(),
                    "pattern": a.hint_pattern.to_string(),
-                   "noise": HintNoise { sigma: a.hint_noise, outliers: a.hint_outliers },
+                   "noise": a.noise(),
                    "region": a.hint_region.map(|r| r.to_string()),
-                   "score_region": a.score_region.or(a.hint_region).map(|r| r.to_string()),
+                   "score_region": a.score_region().map(|r| r.to_string()),
                    "records": records})
         );
     } else {

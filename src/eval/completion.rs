@@ -52,12 +52,15 @@ pub fn complete(hints: &SparseHints) -> Result<Disparity> {
     d.fill_empty_from(&d.dilate(3));
     // 4. Extrapolation: columns up to the top, then the 31x31 dilation until nothing is empty.
     d.extend_to_top();
-    while d.v.contains(&0.0) {
-        let before = d.v.iter().filter(|&&v| v == 0.0).count();
+    let empty = |d: &Plane| d.v.iter().filter(|&&v| v == 0.0).count();
+    let mut left = empty(&d);
+    while left > 0 {
         d.fill_empty_from(&d.dilate(15));
-        if d.v.iter().filter(|&&v| v == 0.0).count() == before {
+        let now = empty(&d);
+        if now == left {
             break;
         }
+        left = now;
     }
     // 5. and 6.: median, then bilateral.
     let d = d.median5().bilateral(2, 1.5, 2.0);

@@ -132,8 +132,9 @@ pub struct ModeRecord {
     pub outside: Option<Metrics>,
     /// Share of the valid pixels inside the expanded region.
     pub region_share: f64,
-    /// With a hint region (`--hint-region`): metrics over the valid pixels inside it (where
-    /// the sensor sees) and outside it; None without one or where a part is empty.
+    /// With a region to score by (`--score-region`, else `--hint-region`): metrics over the
+    /// valid pixels inside it (where the sensor sees) and outside it; None without one or
+    /// where a part is empty.
     pub covered: Option<Metrics>,
     /// See `covered`.
     pub uncovered: Option<Metrics>,
@@ -265,7 +266,8 @@ pub fn paste(unguided: &Disparity, fields: &GuidanceFields) -> Result<Disparity>
 /// predictions against `gt`. `unguided`: the model's unguided prediction with its time, if
 /// already computed (it does not depend on the hints). Every network row is predicted with
 /// its confidence ([`StereoModel::predict_confident`]) and carries its sparsification curve.
-/// `coverage`: the region the hints were restricted to, if any (records split by it). Each
+/// `coverage`: the region the records are also split by, if any (the one the hints were
+/// restricted to, or one to compare full coverage on the same pixels). Each
 /// record's EPE and bad-3 are then set against the best simple row's
 /// ([`ModeRecord::epe_vs_best_simple`]).
 #[allow(clippy::too_many_arguments)]

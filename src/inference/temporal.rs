@@ -189,30 +189,31 @@ impl TemporalPrior {
         Ok(())
     }
 
-    /// [`TemporalPrior::smoothing`] of `now` (this frame's disparity, left image `left`)
-    /// towards `previous` (the previous output, its confidence and left image `before`, all
-    /// of `now`'s size).
+    /// [`TemporalPrior::smoothing`] of `now` (this frame's disparity) towards `previous`
+    /// (the previous output and its confidence), `(gb, gn)` the previous and this frame's
+    /// left images in grey ([`grey`]), all of `now`'s size.
     fn smooth(
         &self,
         now: &mut Disparity,
-        (previous, confidence, before): (&Disparity, &Confidence, &RgbImage),
-        left: &RgbImage,
+        (previous, confidence): (&Disparity, &Confidence),
+        (gb, gn): (&[f32], &[f32]),
     ) {
         use rayon::prelude::*;
         let (w, h) = (now.width, now.height);
-        let (a, gb, gn) = (self.smoothing, grey(before), grey(left));
+        let a = self.smoothing;
         // Decision: one displacement per 2 x 2 block (tracked at its top-left pixel), a
         // quarter of the block matching; on the generated sequences of seeds 9000-9001 the
-        // pan's flicker 0.182 against 0.187 per pixel (defaults), and per pixel refined to a
-        // sub-pixel displacement (parabola through the patch differences) 0.225 against
-        // 0.224 unrefined (stride 4, smoothing 0.7, gate 2): not kept.
+        // pan's flicker 0.182 per block against 0.187 per pixel with a sub-pixel refinement
+        // (parabola through the patch differences, bilinear read; stride 2, track 6,
+        // smoothing 0.8, gate 3), and the refinement alone 0.225 against 0.224 per pixel
+        // without it (stride 4, track 4, smoothing 0.7, gate 2): not kept.
         now.data
             .par_chunks_mut(2 * w)
             .enumerate()
             .for_each(|(by, rows)| {
                 for bx in 0..w.div_ceil(2) {
                     let (x0, y0) = (2 * bx, 2 * by);
-                    let (px, py) = track(&gb, &gn, (w, h), (x0, y0), self.track_radius);
+                    let (px, py) = track(gb, gn, (w, h), (x0, y0), self.track_radius);
                     let (dx, dy) = (px as isize - x0 as isize, py as isize - y0 as isize);
                     for (r, row) in rows.chunks_mut(w).enumerate() {
                         let end = (x0 + 2).min(w);
@@ -250,6 +251,35 @@ impl TemporalPrior {
         images: Option<(&RgbImage, &RgbImage)>,
     ) -> Result<SparseHints> {
         let (w, h) = (previous.width, previous.height);
+        let greys = match images {
+            Some((before, now)) if self.track_radius > 0 => {
+                for (what, img) in [("previous left image", before), ("left image", now)] {
+                    if (img.width, img.height) != (w, h) {
+                        return Err(Error::sizes(
+                            "temporal prior",
+                            ("previous disparity", w, h),
+                            (what, img.width, img.height),
+                        ));
+                    }
+                }
+                Some((grey(before), grey(now)))
+            }
+            _ => None,
+        };
+        let greys = greys.as_ref().map(|(b, n)| (b.as_slice(), n.as_slice()));
+        self.hints_tracked(previous, confidence, user, greys)
+    }
+
+    /// [`TemporalPrior::hints`] with the two left images already in grey ([`grey`], of the
+    /// disparity's size): what [`Stream`] calls, which also smooths with them.
+    fn hints_tracked(
+        &self,
+        previous: &Disparity,
+        confidence: &Confidence,
+        user: Option<&SparseHints>,
+        greys: Option<(&[f32], &[f32])>,
+    ) -> Result<SparseHints> {
+        let (w, h) = (previous.width, previous.height);
         if (confidence.width, confidence.height) != (w, h) {
             return Err(Error::sizes(
                 "temporal prior",
@@ -276,27 +306,14 @@ impl TemporalPrior {
             }
             near
         });
-        let tracked = match images {
-            Some((before, now)) if self.track_radius > 0 => {
-                for (what, img) in [("previous left image", before), ("left image", now)] {
-                    if (img.width, img.height) != (w, h) {
-                        return Err(Error::sizes(
-                            "temporal prior",
-                            ("previous disparity", w, h),
-                            (what, img.width, img.height),
-                        ));
-                    }
-                }
-                Some((grey(before), grey(now)))
-            }
-            _ => None,
-        };
         for y in (0..h).step_by(self.stride) {
             for x in (0..w).step_by(self.stride) {
                 let i = y * w + x;
-                let (px, py) = match &tracked {
-                    Some((b, n)) => track(b, n, (w, h), (x, y), self.track_radius),
-                    None => (x, y),
+                let (px, py) = match greys {
+                    Some((b, n)) if self.track_radius > 0 => {
+                        track(b, n, (w, h), (x, y), self.track_radius)
+                    }
+                    _ => (x, y),
                 };
                 let j = py * w + px;
                 let d = previous.data[j];
@@ -380,13 +397,22 @@ impl Stream {
         measure: Option<ConfidenceMeasure>,
         choice: BandChoice,
     ) -> Result<StreamFrame> {
-        let temporal_hints = match (&self.prior, &self.previous) {
+        // The previous frame, when it can carry over (the same size), with both left images
+        // in grey for the hints' and the smoothing's tracking.
+        let carried = match (&self.prior, &self.previous) {
             (Some((t, _)), Some((d, c, before)))
-                if (d.width, d.height) == (left.width, left.height) =>
+                if (d.width, d.height) == (left.width, left.height)
+                    && (before.width, before.height) == (left.width, left.height) =>
             {
-                Some(t.hints(d, c, user.map(|u| u.hints), Some((before, left)))?)
+                Some((t, d, c, grey(before), grey(left)))
             }
             _ => None,
+        };
+        let temporal_hints = match &carried {
+            Some((t, d, c, gb, gn)) => {
+                Some(t.hints_tracked(d, c, user.map(|u| u.hints), Some((gb, gn)))?)
+            }
+            None => None,
         };
         let guided = match (&temporal_hints, &self.prior) {
             (Some(hints), Some((_, own))) => Some(HintGuidance {
@@ -400,10 +426,9 @@ impl Stream {
             None => measure,
         };
         let mut estimate = model.estimate(left, right, guided, measure, choice)?;
-        if let (Some((t, _)), Some((d, c, before))) = (&self.prior, &self.previous) {
-            let same = |w, h| (w, h) == (left.width, left.height);
-            if t.smoothing > 0.0 && same(d.width, d.height) && same(before.width, before.height) {
-                t.smooth(&mut estimate.disparity, (d, c, before), left);
+        if let Some((t, d, c, gb, gn)) = &carried {
+            if t.smoothing > 0.0 {
+                t.smooth(&mut estimate.disparity, (d, c), (gb, gn));
             }
         }
         if temporal_hints.is_some() && user.is_none() && estimate.band.source == BandSource::Hints {
@@ -483,16 +508,18 @@ mod tests {
             height: h,
             data: vec![0.9; w * h],
         };
-        confidence.data[0] = 0.1; // (0, 0): the previous output is not trusted there
-                                  // This frame: 1 px off the previous output on the left half, 10 px (a moving object)
-                                  // on the right half.
+        // (0, 0): the previous output is not trusted there.
+        confidence.data[0] = 0.1;
+        // This frame: 1 px off the previous output on the left half, 10 px (a moving object)
+        // on the right half.
         let now: Vec<f32> = (0..w * h)
             .map(|i| if i % w < w / 2 { 21.0 } else { 30.0 })
             .collect();
         let t = TemporalPrior::default();
         assert_eq!((t.smoothing, t.gate), (0.8, 3.0));
         let mut d = Disparity::new(w, h, now.clone()).unwrap();
-        t.smooth(&mut d, (&previous, &confidence, &img), &img);
+        let g = grey(&img);
+        t.smooth(&mut d, (&previous, &confidence), (&g, &g));
         let smoothed = 0.8 * 20.0 + 0.2 * 21.0;
         for (i, (&got, &was)) in d.data.iter().zip(&now).enumerate() {
             let want = if i == 0 || i % w >= w / 2 {
@@ -520,7 +547,7 @@ mod tests {
         )
         .unwrap();
         let mut d = Disparity::new(w, h, vec![10.6; w * h]).unwrap();
-        t.smooth(&mut d, (&ramp, &confidence, &img), &moved);
+        t.smooth(&mut d, (&ramp, &confidence), (&g, &grey(&moved)));
         // Pixel (8, 6) now shows what was at (6, 6): previous 10.6, so it stays 10.6.
         assert!(
             (d.data[6 * w + 8] - 10.6).abs() < 1e-5,

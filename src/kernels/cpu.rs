@@ -379,7 +379,7 @@ impl std::fmt::Display for Precision {
 /// How the fp32 stride-1 3x3x3 convolutions (most of the aggregation's arithmetic) are
 /// computed: the direct kernel (`kernels/conv3d/direct.rs`) or Winograd F(4x4x4, 3x3x3) /
 /// F(2x2x2, 3x3x3) (`kernels/conv3d/winograd/`), 8x / 3.4x fewer multiplications at a
-/// rounding difference of ~3e-5 / ~1e-6 relative per layer. A process-wide switch, as
+/// rounding difference of up to 4e-5 / 8e-7 relative per layer. A process-wide switch, as
 /// [`Precision`]; bf16 convolutions are unaffected.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Conv3dAlgorithm {

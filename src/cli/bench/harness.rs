@@ -54,7 +54,6 @@ fn network_flop(
     let (h4, w4) = (half(h2), half(w2));
     let (a2, a4) = ((h2 * w2) as f64, (h4 * w4) as f64);
     let conv = |cin: usize, cout: usize, k: usize, area: f64| 2.0 * (cin * cout * k) as f64 * area;
-    // Stride-1 3x3 2-D convolutions over r x c, and 3x3x3 ones over d x r x c.
     // Stride-1 3x3 2-D convolutions of `items` images (both views: 2) over r x c, and
     // 3x3x3 ones over d x r x c: Winograd's products in the tile the kernel picks.
     let winograd_or = |three_d: bool, cin: usize, cout: usize, items: usize, dims: [usize; 3]| {

@@ -31,7 +31,7 @@
 //! 0 1 -1 -1]`, entries 0, ±1 and ±½: against the direct kernel the outputs differ by the
 //! sums' rounding (~1e-6 relative); for F(4, 3) the points 0, ±1, ±2, ∞ (matrices at
 //! [`input_step`], [`output_step`], [`transform_kernel`]), entries up to 8 and down to 1/24:
-//! ~3e-5 relative per layer, 1.5e-3 px at most on the network's output over Motorcycle
+//! up to 4e-5 relative per layer, 1.5e-3 px at most on the network's output over Motorcycle
 //! (tests and `docs/results/winograd/`).
 //!
 //! The three primitives (input tile, GEMM tile, output tile) are written once over
@@ -176,9 +176,10 @@ impl Tile {
     /// F(2, 3). Decision: the kernel transform (216 values per channel pair for F(4, 3) in
     /// 3-D, 3.4x F(2, 3)'s) is made once per call, and F(4, 3) wastes the cut tiles at the
     /// edges; on the hourglass's 1/16 volume of a 256x512 frame (96 tiles) F(4, 3) took
-    /// 1.09x the direct kernel's time where F(2, 3) took 0.71x; with 360 tiles (the same
-    /// layer at 384x1248) 0.58x against 0.70x, on the larger layers 0.38-0.46x against
-    /// 0.57-0.76x (AMD EPYC Zen 1, AVX2, 2026-12-22, `docs/results/winograd/layers.txt`).
+    /// 1.09-1.11x the direct kernel's time where F(2, 3) took 0.74x; with 360 tiles (the
+    /// same layer at 384x1248) 0.54-0.63x against 0.67-0.79x, on the larger 3-D layers
+    /// 0.37-0.44x against 0.62-0.74x (AMD EPYC Zen 1, AVX2, 2026-12-22,
+    /// `docs/results/winograd/layers.txt`).
     pub(crate) fn for_extent(three_d: bool, items: usize, dims: [usize; 3]) -> Self {
         let depth = if three_d {
             dims[0].div_ceil(4)
