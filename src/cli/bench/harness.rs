@@ -78,8 +78,9 @@ fn network_flop(
     fe += 30.0 * s2(64, 64, h4, w4); // layer2
     fe += s2(64, 128, h4, w4) + s2(128, 128, h4, w4) + conv(64, 128, 1, a4);
     fe += 4.0 * s2(128, 128, h4, w4); // layer3
-                                      // layer4: dilation 2, so Winograd runs its 2 x 2 phases (each r/2 x c/2) where h and w
-                                      // are even (`kernels::conv3d::winograd::shape_fits`), the direct kernel otherwise.
+
+    // layer4: dilation 2, so Winograd runs its 2 x 2 phases (each r/2 x c/2) where h and w
+    // are even (`kernels::conv3d::winograd::shape_fits`), the direct kernel otherwise.
     let dilated = |cin: usize, cout: usize, r: usize, c: usize| {
         if winograd(false, cin) && r.is_multiple_of(2) && c.is_multiple_of(2) {
             4.0 * winograd_or(false, cin, cout, 8, [1, r / 2, c / 2])
