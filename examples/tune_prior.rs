@@ -26,7 +26,8 @@ use guided_stereo::eval::paste;
 use guided_stereo::guidance::consistency::ConsistencyFit;
 use guided_stereo::guidance::patterns::{valid_range, HintNoise, HintPattern};
 use guided_stereo::guidance::{
-    cross_expand, hint_prior, quarter_fields, GuidanceConfig, GuidanceMode, HintPrior, SparseHints,
+    cross_expand, hint_prior, quarter_fields, CheckedGuidance, GuidanceConfig, GuidanceMode,
+    HintPrior, SparseHints,
 };
 use guided_stereo::inference::{crop_prediction, image_tensor};
 use guided_stereo::net::regression::regress_fused;
@@ -229,9 +230,10 @@ fn score_sparse(
                 if let Some(w) = fixed_width {
                     cfg = cfg.with_prior_width(Some(w)).with_prior_noise(Some(0.0));
                 }
-                let (kept, cfg) = cfg.consistent_hints(&pair.left, hints)?;
+                let checked = CheckedGuidance::check(&pair.left, hints, &cfg, 192)?;
+                let kept = checked.hints.as_ref();
                 if fit == ConsistencyFit::Plane && reject.is_none() {
-                    noise[k] += cfg.prior_noise.unwrap_or(0.0);
+                    noise[k] += checked.report().noise_px.unwrap_or(0.0);
                 }
                 for (i, &d) in hints.data.iter().enumerate() {
                     if d <= 0.0 {
@@ -248,7 +250,7 @@ fn score_sparse(
                         c[3] += 1;
                     }
                 }
-                let prior = hint_prior(&pair.left, &kept, &cfg, pad)?;
+                let prior = checked.inputs(&pair.left, pad)?.prior;
                 epe[k][2 + f] += evaluate(&predict(prior.as_ref())?, gt, None)?.epe;
             }
         }
@@ -413,9 +415,7 @@ fn main() -> guided_stereo::Result<()> {
             let mut v = model.net.cost_volume(fl, fr);
             if let Some(hints) = hints {
                 let q = quarter_fields(&pair.left, hints, fs, pad)?;
-                if let Some(wv) = layer.weights(&[q], model.net.full_band(), &device) {
-                    v = v * wv;
-                }
+                v = layer.volume_hook(&[q], model.net.full_band(), &device)(v);
             }
             let c = model.net.aggregate(v, false).pop().expect("one head");
             let dims = c.dims();
@@ -446,8 +446,10 @@ fn main() -> guided_stereo::Result<()> {
             add(format!("{set}|unguided"), split(&unguided)?);
             for &reject in rejects {
                 let cfg = fs.clone().with_reject(Some(reject));
-                // The grid sets the width itself: the noise estimate is left out.
-                let (kept, _) = cfg.consistent_hints(&pair.left, hints)?;
+                // The grid sets the width itself: the noise estimate is left out. The check
+                // runs once per threshold; the prior grid below shares its kept hints (each
+                // prior by `hint_prior`, the pipeline's prior step alone).
+                let kept = CheckedGuidance::check(&pair.left, hints, &cfg, 192)?.hints;
                 let guided = cost(Some(&kept))?;
                 add(
                     format!("{set}|fs|reject {reject}"),

@@ -485,6 +485,9 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
             .with_context(|| format!("pair {} / {}", l.display(), r.display()))?;
         let (estimate, temporal_hints) = (frame.estimate, frame.temporal_hints);
         let (disp, confidence, band) = (estimate.disparity, estimate.confidence, estimate.band);
+        // What the forward's consistency check made of the hints: how many it kept and the
+        // noise it estimated, which widened the prior.
+        let checked = estimate.hints;
         let (disp, conf_dropped) = match (a.min_confidence, &confidence) {
             (Some(min), Some(c)) => {
                 let (kept, dropped) = confidence_filter(&disp, c, min)?;
@@ -510,15 +513,6 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
             // The filtered pixels give the next frame no hint.
             stream.remember(disp.clone());
         }
-        // What the consistency check made of the hints (the same check as the forward's, a
-        // few ms): how many it kept and the noise it estimated, which widened the prior.
-        let checked = match &hints {
-            Some(h) => {
-                let (kept, cfg) = guidance.config.consistent_hints(&li, h)?;
-                Some((kept.count(), cfg.prior_noise))
-            }
-            None => None,
-        };
         let cal = camera.calibration(li.width, li.height)?;
         let written = write_outputs(&disp, confidence.as_ref(), &li, out, cal.as_ref(), planned)?;
         let mean_conf = confidence
@@ -533,8 +527,8 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
                        "conv3d": crate::Conv3dAlgorithm::in_effect().name(),
                        "isa": crate::Isa::current().name(),
                        "hints": hints.as_ref().map(|h| h.count()),
-                       "hints_kept": checked.map(|c| c.0),
-                       "hint_noise_px": checked.and_then(|c| c.1),
+                       "hints_kept": checked.map(|c| c.kept),
+                       "hint_noise_px": checked.and_then(|c| c.noise_px),
                        "tile_rows": model.tiling.map(|t| t.rows), "lr_invalidated": lr_dropped,
                        "confidence_invalidated": conf_dropped, "mean_confidence": mean_conf,
                        "tile_overlap": model.tiling.map(|t| t.overlap),

@@ -131,6 +131,22 @@ impl GuidanceLayer {
             .with_learnable(false)
     }
 
+    /// The cost-volume hook of a guided forward (`volume_hook` of
+    /// [`crate::net::PsmNet::forward_guided`]): the volume times the weight volume of
+    /// `fields` over `band` ([`GuidanceLayer::weights`]), or unchanged without guided cells.
+    pub fn volume_hook(
+        &self,
+        fields: &[QuarterFields],
+        band: DisparityBand,
+        device: &Device,
+    ) -> impl FnOnce(Tensor<5>) -> Tensor<5> {
+        let weights = self.weights(fields, band, device);
+        move |v| match weights {
+            Some(w) => v * w,
+            None => v,
+        }
+    }
+
     /// The weight volume `[B, 1, band.levels, H4, W4]` for a batch of 1/4 fields over the
     /// quarter levels of `band` (the whole volume: [`crate::net::PsmNet::full_band`]); the
     /// level mapping is the full volume's (`max_disp = 4 * band.total`), so a band's weights
@@ -215,10 +231,7 @@ impl GuidanceLayer {
             }
         }
         let band = DisparityBand::full(4 * levels);
-        Ok(match self.weights(fields, band, &volume.device()) {
-            Some(w) => volume * w,
-            None => volume,
-        })
+        Ok(self.volume_hook(fields, band, &volume.device())(volume))
     }
 }
 

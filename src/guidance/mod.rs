@@ -11,7 +11,9 @@
 //! - [`enhancement`]: the differentiable layer that multiplies the concatenation volume
 //!   (GSM, expansion, distance-weighted `f` and shifted `f^s`, paper 3.2 and 3.4);
 //! - [`prior`]: the hint prior on the matching cost before the soft-argmin (beyond the
-//!   paper: a robust Bayesian fusion of the network's distribution with the expanded hints).
+//!   paper: a robust Bayesian fusion of the network's distribution with the expanded hints);
+//! - [`pipeline`]: the guided pipeline of one image, which every caller runs: the hints
+//!   checked once, then expanded once for the fields and the prior.
 
 pub mod config;
 pub mod consistency;
@@ -20,6 +22,7 @@ pub mod expansion;
 pub mod fields;
 pub mod hints;
 pub mod patterns;
+pub mod pipeline;
 pub mod prior;
 
 pub use config::{GuidanceConfig, GuidanceMode, GuidanceParams};
@@ -27,6 +30,7 @@ pub use enhancement::GuidanceLayer;
 pub use expansion::{cross_expand, cross_expand_quarter, hint_only};
 pub use fields::{Downsample, GuidanceFields, QuarterFields};
 pub use hints::SparseHints;
+pub use pipeline::{CheckedGuidance, GuidanceInputs, HintReport};
 pub use prior::{HintPrior, PriorParams};
 
 use burn::prelude::Device;
@@ -71,63 +75,33 @@ pub fn full_fields(
 }
 
 /// The 1/4 fields that the enhancement layer consumes: [`full_fields`], padded like the
-/// images, then downsampled by the configured rule.
+/// images, then downsampled by the configured rule (for the expanding modes in one pass, the
+/// same result). [`CheckedGuidance::inputs`] is the pipeline's way to them.
 pub fn quarter_fields(
     left: &RgbImage,
     hints: &SparseHints,
     config: &GuidanceConfig,
     pad: Padding,
 ) -> Result<QuarterFields> {
-    if config.mode.expands() {
-        // Expansion and downsampling in one pass (same result, tested in `expansion`).
-        hints.check_size(left.width, left.height)?;
-        return cross_expand_quarter(
-            left,
-            hints,
-            config.tau as f32,
-            config.length,
-            pad.top,
-            pad.right,
-            config.downsample_mode(),
-        );
-    }
-    full_fields(left, hints, config)?
-        .pad(pad.top, pad.right)
-        .downsample(config.downsample_mode())
+    hints.check_size(left.width, left.height)?;
+    pipeline::quarter_fields_of(left, hints, config, pad)
 }
 
 /// The hint prior of one image: the expanded hints (tau, L of `config`, whatever the volume
 /// mode) on the padded full-resolution grid, and the wide layer's expansion where it is on;
-/// `None` when the prior is off.
+/// `None` when the prior is off. [`CheckedGuidance::inputs`] is the pipeline's way to it.
 pub fn hint_prior(
     left: &RgbImage,
     hints: &SparseHints,
     config: &GuidanceConfig,
     pad: Padding,
 ) -> Result<Option<HintPrior>> {
-    let p = config.prior_params();
-    if !p.active() {
+    if !config.prior_params().active() {
         return Ok(None);
     }
     hints.check_size(left.width, left.height)?;
     let rgb = left.to_rgb8();
-    let fields =
+    let expanded =
         cross_expand(&rgb, hints, config.tau as f32, config.length)?.pad(pad.top, pad.right);
-    let wide = match config.prior_wide_logit {
-        Some(logit) if logit > 0.0 => {
-            let tau = config.prior_wide_tau.unwrap_or(40.0) as f32;
-            let length = config.prior_wide_length.unwrap_or(60);
-            Some((
-                cross_expand(&rgb, hints, tau, length)?.pad(pad.top, pad.right),
-                logit,
-            ))
-        }
-        _ => None,
-    };
-    let wide = wide.as_ref().map(|(f, l)| (std::slice::from_ref(f), *l));
-    Ok(HintPrior::from_layers(
-        std::slice::from_ref(&fields),
-        wide,
-        &p,
-    ))
+    pipeline::prior_of(&rgb, hints, config, pad, &expanded)
 }

@@ -34,7 +34,9 @@ pub use tiling::{Strip, Tiling};
 
 use crate::band::DisparityBand;
 use crate::error::{Error, Result};
-use crate::guidance::{hint_prior, quarter_fields, Guidance, GuidanceConfig, SparseHints};
+use crate::guidance::{
+    CheckedGuidance, Guidance, GuidanceConfig, GuidanceLayer, HintReport, SparseHints,
+};
 use crate::io::confidence::Confidence;
 use crate::io::disparity::Disparity;
 use crate::io::image::{Padding, RgbImage};
@@ -322,7 +324,8 @@ impl StereoModel {
     /// [`StereoModel::predict_full`] over the disparity band `choice` picks ([`band`]): the
     /// band from the hints that pass the consistency check (`Auto`), a known range, or every
     /// level; a band that cuts off pixels (its edge check) is widened and the frame run
-    /// again. Returns the prediction and which band it used, and why.
+    /// again. Returns the prediction, which band it used and why, and what the check made of
+    /// the hints.
     pub fn estimate(
         &self,
         left: &RgbImage,
@@ -334,26 +337,14 @@ impl StereoModel {
         if let Some(m) = measure {
             confidence::check_measure(m)?;
         }
-        // The check runs on the whole image; its noise estimate widens the prior
-        // (`GuidanceConfig::prior_params`), so the guidance is rebuilt with that config.
-        let consistent = match &guided {
-            Some(g) => {
-                g.hints.check_size(left.width, left.height)?;
-                let (hints, config) = g.guidance.config.consistent_hints(left, g.hints)?;
-                let guidance = Guidance {
-                    config,
-                    layer: g.guidance.layer.clone(),
-                };
-                Some((hints, guidance))
-            }
-            None => None,
-        };
-        let guided = consistent.as_ref().map(|(h, g)| HintGuidance {
-            hints: h.as_ref(),
-            guidance: g,
-        });
+        self.check_pair(left, right)?;
+        // The check runs once, on the whole image (also when tiled); its noise estimate
+        // widens the prior (`GuidanceConfig::prior_params`).
+        let checked = self.check_hints(left, guided)?;
+        let guided = checked.as_ref().map(|(c, layer)| (c, *layer));
         let max_disp = self.net.max_disp;
-        let mut report = band::initial_band(choice, guided.map(|g| g.hints), max_disp)?;
+        let mut report =
+            band::initial_band(choice, guided.map(|(c, _)| c.hints.as_ref()), max_disp)?;
         loop {
             let band = report.band;
             let (disparity, confidence) = match self.tiling {
@@ -376,57 +367,55 @@ impl StereoModel {
                         disparity,
                         confidence,
                         band: report,
+                        hints: checked.as_ref().map(|(c, _)| c.report()),
                     })
                 }
             }
         }
     }
 
-    /// The whole image over `band`, guided or not, with the confidence when `measure` is
-    /// given.
+    /// The guided pipeline's first step for `left`: the hints of `guided` checked once
+    /// ([`CheckedGuidance::check`]), with the layer they run through.
+    fn check_hints<'g>(
+        &self,
+        left: &RgbImage,
+        guided: Option<HintGuidance<'g>>,
+    ) -> Result<Option<(CheckedGuidance<'g>, &'g GuidanceLayer)>> {
+        guided
+            .map(|g| {
+                let c =
+                    CheckedGuidance::check(left, g.hints, &g.guidance.config, self.net.max_disp)?;
+                Ok((c, &g.guidance.layer))
+            })
+            .transpose()
+    }
+
+    /// The whole image over `band`, guided by checked hints or not, with the confidence when
+    /// `measure` is given: the pipeline's second step (fields and prior of the padded image,
+    /// the weight volume of the band) and the forward.
     fn whole(
         &self,
         left: &RgbImage,
         right: &RgbImage,
-        guided: Option<HintGuidance<'_>>,
-        measure: Option<ConfidenceMeasure>,
-        band: DisparityBand,
-    ) -> Result<(Disparity, Option<Confidence>)> {
-        match guided {
-            Some(g) => self.predict_guided_whole(left, right, g.hints, g.guidance, measure, band),
-            None => {
-                let pad = self.check_pair(left, right)?;
-                self.run(left, right, pad, |v| v, None, measure, band)
-            }
-        }
-    }
-
-    /// The guided forward on the whole image (hints already checked for consistency).
-    fn predict_guided_whole(
-        &self,
-        left: &RgbImage,
-        right: &RgbImage,
-        hints: &SparseHints,
-        guidance: &Guidance,
+        guided: Option<(&CheckedGuidance<'_>, &GuidanceLayer)>,
         measure: Option<ConfidenceMeasure>,
         band: DisparityBand,
     ) -> Result<(Disparity, Option<Confidence>)> {
         let pad = self.check_pair(left, right)?;
-        hints.validate(self.net.max_disp)?;
-        let q = quarter_fields(left, hints, &guidance.config, pad)?;
-        let weights = guidance.layer.weights(&[q], band, &self.device);
-        let prior = hint_prior(left, hints, &guidance.config, pad)?.map(Arc::new);
-        let hook = |v: Tensor<5>| match weights {
-            Some(w) => v * w,
-            None => v,
+        let Some((checked, layer)) = guided else {
+            return self.run(left, right, pad, |v| v, None, measure, band);
         };
+        let inputs = checked.inputs(left, pad)?;
+        let hook = layer.volume_hook(&[inputs.fields], band, &self.device);
+        let prior = inputs.prior.map(Arc::new);
         self.run(left, right, pad, hook, prior, measure, band)
     }
 
     /// The prediction (guided when `guidance` is given) in horizontal strips of `tiling.rows`
-    /// output rows, each run with `tiling.overlap` rows of context above and below and only its own rows kept: the memory of a strip instead of
-    /// the whole image's cost volume (see [`Tiling`] for what it costs in accuracy). An image
-    /// that fits one strip is predicted whole (the same result as without tiling).
+    /// output rows, each run with `tiling.overlap` rows of context above and below and only
+    /// its own rows kept: the memory of a strip instead of the whole image's cost volume (see
+    /// [`Tiling`] for what it costs in accuracy). The hints are checked on the whole image.
+    /// An image that fits one strip is predicted whole (the same result as without tiling).
     pub fn predict_tiled(
         &self,
         left: &RgbImage,
@@ -434,26 +423,25 @@ impl StereoModel {
         guidance: Option<HintGuidance<'_>>,
         tiling: Tiling,
     ) -> Result<Disparity> {
+        self.check_pair(left, right)?;
+        let checked = self.check_hints(left, guidance)?;
+        let guided = checked.as_ref().map(|(c, layer)| (c, *layer));
         Ok(self
-            .tiled(left, right, guidance, tiling, None, self.net.full_band())?
+            .tiled(left, right, guided, tiling, None, self.net.full_band())?
             .0)
     }
 
-    /// [`StereoModel::predict_tiled`], with the confidence when `measure` is given.
+    /// [`StereoModel::predict_tiled`] of checked hints, with the confidence when `measure`
+    /// is given.
     fn tiled(
         &self,
         left: &RgbImage,
         right: &RgbImage,
-        guidance: Option<HintGuidance<'_>>,
+        guided: Option<(&CheckedGuidance<'_>, &GuidanceLayer)>,
         tiling: Tiling,
         measure: Option<ConfidenceMeasure>,
         band: DisparityBand,
     ) -> Result<(Disparity, Option<Confidence>)> {
-        self.check_pair(left, right)?;
-        if let Some(g) = &guidance {
-            g.hints.check_size(left.width, left.height)?;
-            g.hints.validate(self.net.max_disp)?;
-        }
         let pad = Padding::to_multiple(left.height, left.width, 16);
         let strips = tiling.strips(left.height, self.min_size(), pad.top)?;
         let (w, h) = (left.width, left.height);
@@ -463,19 +451,9 @@ impl StereoModel {
             let rows = strip.input.end - strip.input.start;
             let crop = |img: &RgbImage| img.crop(0, strip.input.start, w, rows);
             let (l, r) = (crop(left)?, crop(right)?);
-            let strip_hints = guidance.map(|g| SparseHints {
-                width: w,
-                height: rows,
-                data: g.hints.data[strip.input.start * w..strip.input.end * w].to_vec(),
-            });
-            let strip_guidance =
-                guidance
-                    .zip(strip_hints.as_ref())
-                    .map(|(g, hints)| HintGuidance {
-                        hints,
-                        guidance: g.guidance,
-                    });
-            let (disp, c) = self.whole(&l, &r, strip_guidance, measure, band)?;
+            let strip_checked = guided.map(|(c, layer)| (c.rows(strip.input.clone()), layer));
+            let strip_guided = strip_checked.as_ref().map(|(c, layer)| (c, *layer));
+            let (disp, c) = self.whole(&l, &r, strip_guided, measure, band)?;
             let skip = strip.output.start - strip.input.start;
             let keep = (strip.output.end - strip.output.start) * w;
             let rows_out = strip.output.start * w..strip.output.end * w;
@@ -500,6 +478,8 @@ pub struct Estimate {
     pub confidence: Option<Confidence>,
     /// Which disparity band the prediction searched, and why.
     pub band: BandReport,
+    /// What the consistency check made of the hints, when there were hints.
+    pub hints: Option<HintReport>,
 }
 
 /// Hints and how they guide the cost volume, for [`StereoModel::predict_tiled`].

@@ -31,7 +31,7 @@ use crate::error::{Error, Result};
 use crate::eval::metrics::{evaluate, Metrics};
 use crate::guidance::patterns::{valid_range, HintNoise, HintPattern};
 use crate::guidance::{
-    hint_prior, quarter_fields, GuidanceConfig, HintPrior, QuarterFields, SparseHints,
+    CheckedGuidance, GuidanceConfig, GuidanceInputs, HintPrior, QuarterFields, SparseHints,
 };
 use crate::inference::{image_tensor, raw_tensor};
 use crate::io::atomic::{tmp_path, write_atomic};
@@ -387,12 +387,13 @@ impl Trainer {
         let mut s = random_crop(&full, h, w, &mut rng)?;
         photometric(&mut s, cfg.data.photometric, &mut rng);
         let hints = self.hints_for(&s, &mut rng)?;
-        let (hints, gcfg) = self.gcfg.consistent_hints(&s.left, &hints)?;
-        let hints = hints.into_owned();
-        let pad = Padding { top: 0, right: 0 };
-        let q = quarter_fields(&s.left, &hints, &gcfg, pad)?;
-        let prior = hint_prior(&s.left, &hints, &gcfg, pad)?;
-        Ok((s, hints, q, prior))
+        // A hint at or beyond max_disp cannot be represented in the volume: an error naming
+        // the sample (its hint file) and the pixel, as for `infer --hints`, not a silent drop.
+        let checked = CheckedGuidance::check(&s.left, &hints, &self.gcfg, self.cfg.model.max_disp)
+            .map_err(|e| Error::invalid(format!("sample {}", s.name), e.to_string()))?;
+        let GuidanceInputs { fields, prior } =
+            checked.inputs(&s.left, Padding { top: 0, right: 0 })?;
+        Ok((s, checked.hints.into_owned(), fields, prior))
     }
 
     fn hints_for(&self, s: &Sample, rng: &mut crate::rng::SplitMix64) -> Result<SparseHints> {
@@ -426,11 +427,6 @@ impl Trainer {
                 seed ^ 0x006e_6f69_7365,
             )?;
         }
-        // A hint at or beyond max_disp cannot be represented in the volume: an error naming
-        // the sample (its hint file) and the pixel, as for `infer --hints`, not a silent drop.
-        hints
-            .validate(self.cfg.model.max_disp)
-            .map_err(|e| Error::invalid(format!("sample {}", s.name), e.to_string()))?;
         Ok(hints)
     }
 
@@ -505,14 +501,8 @@ impl Trainer {
     /// The loss terms of one batch by name (differentiable; the loss is their sum).
     fn loss(&self, b: Batch) -> Result<Vec<(String, Tensor<1>)>> {
         let m = &self.model;
-        let weights = m
-            .guidance
-            .weights(&b.fields, m.net.full_band(), &self.device);
-        let hook = |v: Tensor<5>| match weights {
-            Some(w) => v * w,
-            None => v,
-        };
         let band = m.net.full_band();
+        let hook = m.guidance.volume_hook(&b.fields, band, &self.device);
         let preds = m
             .net
             .forward_guided(b.left, b.right, true, hook, b.prior, band);
@@ -624,20 +614,13 @@ impl Trainer {
                 .check_input_size(s.left.height + pad.top, s.left.width + pad.right)?;
             let l = image_tensor(&s.left, pad, &self.plain);
             let r = image_tensor(&s.right, pad, &self.plain);
-            let run = |w: Option<Tensor<5>>, prior: Option<HintPrior>| -> Result<Disparity> {
-                let hook = |v: Tensor<5>| match w {
-                    Some(w) => v * w,
-                    None => v,
-                };
+            let run = |fields: &[QuarterFields], prior: Option<HintPrior>| -> Result<Disparity> {
+                let band = model.net.full_band();
+                let hook = model.guidance.volume_hook(fields, band, &self.plain);
                 let prior = prior.map(std::sync::Arc::new);
-                let d = model.net.forward_guided(
-                    l.clone(),
-                    r.clone(),
-                    false,
-                    hook,
-                    prior,
-                    model.net.full_band(),
-                );
+                let d = model
+                    .net
+                    .forward_guided(l.clone(), r.clone(), false, hook, prior, band);
                 crate::inference::crop_prediction(
                     d.into_iter().last().expect("pred"),
                     pad,
@@ -645,19 +628,17 @@ impl Trainer {
                     s.left.width,
                 )
             };
-            un.push(evaluate(&run(None, None)?, gt, None)?);
+            un.push(evaluate(&run(&[], None)?, gt, None)?);
             if self.guided() {
                 let hints = match &s.hints {
                     Some(h) => h.clone(),
                     None => SparseHints::sample_from_gt(gt, mid, self.cfg.seed ^ i as u64)?,
                 };
-                let (hints, gcfg) = self.gcfg.consistent_hints(&s.left, &hints)?;
-                let q = quarter_fields(&s.left, &hints, &gcfg, pad)?;
-                let w = model
-                    .guidance
-                    .weights(&[q], model.net.full_band(), &self.plain);
-                let prior = hint_prior(&s.left, &hints, &gcfg, pad)?;
-                gu.push(evaluate(&run(w, prior)?, gt, None)?);
+                let checked =
+                    CheckedGuidance::check(&s.left, &hints, &self.gcfg, model.net.max_disp)
+                        .map_err(|e| Error::invalid(format!("sample {}", s.name), e.to_string()))?;
+                let GuidanceInputs { fields, prior } = checked.inputs(&s.left, pad)?;
+                gu.push(evaluate(&run(&[fields], prior)?, gt, None)?);
             }
         }
         if un.is_empty() {

@@ -6,6 +6,7 @@ use std::time::Instant;
 use burn::prelude::*;
 use serde::Serialize;
 
+use crate::guidance::CheckedGuidance;
 use crate::inference::memory::{peak_rss_mib, reset_peak_rss};
 use crate::kernels::conv3d::winograd::Tile;
 use crate::net::psmnet::{PsmNet, Variant};
@@ -651,8 +652,9 @@ pub struct GuidedBench {
     pub ratio_min: f64,
     /// median(guided) / median(unguided).
     pub ratio_median: f64,
-    /// Seconds of the guidance work alone in each round (1/4 fields from the hints, the
-    /// weight volume, and its product with a volume of the network's shape), timed between
+    /// Seconds of the guidance work alone in each round (the guided pipeline's steps: the
+    /// hints' checks, the 1/4 fields and the prior, the weight volume and its product with a
+    /// volume of the network's shape), timed between
     /// the two forwards: the overhead without the noise of two 5-8 s runs on a shared machine.
     pub guidance_s: Vec<f64>,
     /// min(guidance work) / min(unguided forward).
@@ -680,12 +682,13 @@ pub(crate) fn bench_guided(
         std::hint::black_box(model.predict(left, right)?);
         let a = t.elapsed().as_secs_f64();
         let t = Instant::now();
-        let q = crate::guidance::quarter_fields(left, hints, config, pad)?;
-        if let Some(w) = layer.weights(&[q], model.net.full_band(), &model.device) {
-            let _ = (volume.clone() * w)
-                .slice(s![0..1, 0..1, 0..1, 0..1, 0..1])
-                .into_data();
-        }
+        let checked = CheckedGuidance::check(left, hints, config, model.net.max_disp)?;
+        let inputs = checked.inputs(left, pad)?;
+        let hook = layer.volume_hook(&[inputs.fields], model.net.full_band(), &model.device);
+        let _ = hook(volume.clone())
+            .slice(s![0..1, 0..1, 0..1, 0..1, 0..1])
+            .into_data();
+        std::hint::black_box(&inputs.prior);
         let c = t.elapsed().as_secs_f64();
         let t = Instant::now();
         std::hint::black_box(model.predict_guided(left, right, hints, guidance)?);

@@ -1,0 +1,270 @@
+//! The guided pipeline of one image, in one place: the hints are checked once (their size,
+//! their values, the consistency check and its noise estimate: [`CheckedGuidance::check`]),
+//! then expanded once for both the 1/4 fields of the cost volume and the hint prior
+//! ([`CheckedGuidance::inputs`]). Inference (whole images and strips), training (samples and
+//! validation), the benchmarks and the examples all go through it, so that a new step (a
+//! band, a temporal prior) enters once.
+
+use std::borrow::Cow;
+use std::ops::Range;
+
+use serde::Serialize;
+
+use super::expansion::{cross_expand, cross_expand_quarter, hint_only};
+use super::fields::{GuidanceFields, QuarterFields};
+use super::prior::HintPrior;
+use super::{GuidanceConfig, SparseHints};
+use crate::error::Result;
+use crate::io::image::{Padding, RgbImage};
+
+/// Hints checked for one image: the ones that passed the consistency check and the
+/// configuration they run with. Strips of a tiled image take their rows
+/// ([`CheckedGuidance::rows`]): the check runs on the whole image.
+#[derive(Debug, Clone)]
+pub struct CheckedGuidance<'a> {
+    /// The hints that passed the consistency check (all the given ones when it is off).
+    pub hints: Cow<'a, SparseHints>,
+    /// The settings they run with: the given ones, with the noise the check estimated as
+    /// the prior's noise where none was set ([`GuidanceConfig::consistent_hints`]).
+    pub config: GuidanceConfig,
+    /// How many hints were given, before the check.
+    pub given: usize,
+}
+
+/// What the check made of the hints, for reports (`infer --json`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct HintReport {
+    /// Hints given.
+    pub given: usize,
+    /// Hints that passed the consistency check.
+    pub kept: usize,
+    /// The noise (px) that widened the prior: the check's estimate, or the one set.
+    pub noise_px: Option<f64>,
+}
+
+/// The guidance of one (padded) image, ready for the network: the 1/4 fields the
+/// enhancement layer turns into the weight volume, and the hint prior where it is on.
+#[derive(Debug, Clone)]
+pub struct GuidanceInputs {
+    /// 1/4 fields of the padded image.
+    pub fields: QuarterFields,
+    /// The hint prior on the padded full-resolution grid, `None` when it is off.
+    pub prior: Option<HintPrior>,
+}
+
+impl<'a> CheckedGuidance<'a> {
+    /// Checks `hints` for `left` once: their size, their values (finite, > 0, below
+    /// `max_disp`), then the consistency check of `config` (which drops hints that disagree
+    /// with their same-colour neighbours and estimates the noise of the rest).
+    pub fn check(
+        left: &RgbImage,
+        hints: &'a SparseHints,
+        config: &GuidanceConfig,
+        max_disp: usize,
+    ) -> Result<Self> {
+        hints.check_size(left.width, left.height)?;
+        hints.validate(max_disp)?;
+        let (kept, config) = config.consistent_hints(left, hints)?;
+        Ok(Self {
+            hints: kept,
+            config,
+            given: hints.count(),
+        })
+    }
+
+    /// What the check kept and estimated.
+    pub fn report(&self) -> HintReport {
+        HintReport {
+            given: self.given,
+            kept: self.hints.count(),
+            noise_px: self.config.prior_noise,
+        }
+    }
+
+    /// The image rows `rows` of the checked hints (a strip of a tiled image), with the same
+    /// settings.
+    pub fn rows(&self, rows: Range<usize>) -> CheckedGuidance<'static> {
+        let w = self.hints.width;
+        CheckedGuidance {
+            hints: Cow::Owned(SparseHints {
+                width: w,
+                height: rows.len(),
+                data: self.hints.data[rows.start * w..rows.end * w].to_vec(),
+            }),
+            config: self.config.clone(),
+            given: self.given,
+        }
+    }
+
+    /// The 1/4 fields and the prior of `left` padded by `pad` (`left` of the hints' size).
+    /// **Decision**: the expansion runs once when both need it (an expanding mode with the
+    /// prior on): the prior's full-resolution fields are padded and downsampled for the
+    /// volume, the same fields as the fused 1/4 expansion's (tested in `expansion`).
+    pub fn inputs(&self, left: &RgbImage, pad: Padding) -> Result<GuidanceInputs> {
+        let (config, hints) = (&self.config, self.hints.as_ref());
+        hints.check_size(left.width, left.height)?;
+        let p = config.prior_params();
+        if !p.active() {
+            return Ok(GuidanceInputs {
+                fields: quarter_fields_of(left, hints, config, pad)?,
+                prior: None,
+            });
+        }
+        let rgb = left.to_rgb8();
+        let expanded =
+            cross_expand(&rgb, hints, config.tau as f32, config.length)?.pad(pad.top, pad.right);
+        let fields = if config.mode.expands() {
+            expanded.downsample(config.downsample_mode())?
+        } else {
+            hint_only(hints)
+                .pad(pad.top, pad.right)
+                .downsample(config.downsample_mode())?
+        };
+        let prior = prior_of(&rgb, hints, config, pad, &expanded)?;
+        Ok(GuidanceInputs { fields, prior })
+    }
+}
+
+/// The 1/4 fields of `left` (of the hints' size) without the size check: expansion and
+/// downsampling in one pass for the expanding modes, the hint pixels alone otherwise.
+pub(super) fn quarter_fields_of(
+    left: &RgbImage,
+    hints: &SparseHints,
+    config: &GuidanceConfig,
+    pad: Padding,
+) -> Result<QuarterFields> {
+    if config.mode.expands() {
+        cross_expand_quarter(
+            left,
+            hints,
+            config.tau as f32,
+            config.length,
+            pad.top,
+            pad.right,
+            config.downsample_mode(),
+        )
+    } else {
+        hint_only(hints)
+            .pad(pad.top, pad.right)
+            .downsample(config.downsample_mode())
+    }
+}
+
+/// The hint prior from the expanded hints `expanded` (tau, L of `config`, padded by `pad`),
+/// with the wide layer's expansion of `rgb` where it is on; `None` when the prior is off.
+pub(super) fn prior_of(
+    rgb: &[u8],
+    hints: &SparseHints,
+    config: &GuidanceConfig,
+    pad: Padding,
+    expanded: &GuidanceFields,
+) -> Result<Option<HintPrior>> {
+    let p = config.prior_params();
+    if !p.active() {
+        return Ok(None);
+    }
+    let wide = match config.prior_wide_logit {
+        Some(logit) if logit > 0.0 => {
+            let tau = config.prior_wide_tau.unwrap_or(40.0) as f32;
+            let length = config.prior_wide_length.unwrap_or(60);
+            Some((
+                cross_expand(rgb, hints, tau, length)?.pad(pad.top, pad.right),
+                logit,
+            ))
+        }
+        _ => None,
+    };
+    let wide = wide.as_ref().map(|(f, l)| (std::slice::from_ref(f), *l));
+    Ok(HintPrior::from_layers(
+        std::slice::from_ref(expanded),
+        wide,
+        &p,
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::guidance::{hint_prior, quarter_fields, GuidanceMode};
+
+    /// A 37x29 image of two colour halves with a hint every 5th pixel of every 3rd row,
+    /// and one hint far off its neighbours (an outlier the check drops).
+    fn scene() -> (RgbImage, SparseHints) {
+        let (w, h) = (37, 29);
+        let mut rgb = vec![0u8; w * h * 3];
+        for y in 0..h {
+            for x in 0..w {
+                let v = if x < w / 2 { 40 } else { 200 };
+                rgb[(y * w + x) * 3..][..3].copy_from_slice(&[v, v / 2, 255 - v]);
+            }
+        }
+        let mut hints = SparseHints::empty(w, h);
+        for y in (0..h).step_by(3) {
+            for x in (0..w).step_by(5) {
+                hints.data[y * w + x] = if x < w / 2 { 20.0 } else { 50.0 };
+            }
+        }
+        hints.data[9 * w + 5] = 90.0;
+        (RgbImage::from_rgb8(w, h, &rgb).unwrap(), hints)
+    }
+
+    #[test]
+    fn inputs_equal_the_separate_fields_and_prior_for_every_mode() {
+        let (left, hints) = scene();
+        let pad = Padding::to_multiple(left.height, left.width, 16);
+        for mode in [
+            GuidanceMode::None,
+            GuidanceMode::Gsm,
+            GuidanceMode::Expand,
+            GuidanceMode::F,
+            GuidanceMode::Fs,
+        ] {
+            for logit in [None, Some(40.0)] {
+                let config = GuidanceConfig::new()
+                    .with_mode(mode)
+                    .with_prior_logit(logit)
+                    .with_reject(Some(3.0));
+                let checked = CheckedGuidance::check(&left, &hints, &config, 192).unwrap();
+                // The outlier is dropped, the rest kept.
+                assert_eq!(checked.given, hints.count(), "{mode:?}");
+                assert_eq!(checked.hints.data[9 * 37 + 5], 0.0, "{mode:?}");
+                assert_eq!(checked.report().kept, hints.count() - 1, "{mode:?}");
+                let got = checked.inputs(&left, pad).unwrap();
+                let want_q = quarter_fields(&left, &checked.hints, &checked.config, pad).unwrap();
+                let want_p = hint_prior(&left, &checked.hints, &checked.config, pad).unwrap();
+                assert_eq!(got.fields, want_q, "{mode:?} {logit:?}");
+                assert_eq!(got.prior.is_some(), logit.is_some(), "{mode:?}");
+                if let (Some(a), Some(b)) = (&got.prior, &want_p) {
+                    assert_eq!(a.dense(0..a.guided_px()), b.dense(0..b.guided_px()));
+                    assert_eq!(a.guided_px(), b.guided_px());
+                    assert!(a.guided_px() > 0);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_check_names_bad_hints_once_and_strips_keep_their_rows() {
+        let (left, hints) = scene();
+        let config = GuidanceConfig::new().with_mode(GuidanceMode::Fs);
+        let small = SparseHints::empty(10, 10);
+        let e = CheckedGuidance::check(&left, &small, &config, 192)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("10x10") && e.contains("37x29"), "{e}");
+        let mut bad = hints.clone();
+        bad.data[3] = 500.0;
+        let e = CheckedGuidance::check(&left, &bad, &config, 192)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("500"), "{e}");
+        let checked = CheckedGuidance::check(&left, &hints, &config, 192).unwrap();
+        // Without the consistency check every hint is kept and the noise is not estimated.
+        assert_eq!(checked.report().kept, hints.count());
+        assert_eq!(checked.report().noise_px, None);
+        let strip = checked.rows(6..13);
+        assert_eq!((strip.hints.width, strip.hints.height), (37, 7));
+        assert_eq!(strip.hints.data[..], hints.data[6 * 37..13 * 37]);
+        assert_eq!(strip.given, hints.count());
+    }
+}
