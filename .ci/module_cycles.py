@@ -1,14 +1,18 @@
 #!/usr/bin/env python3
-"""Import cycles between the crate's modules (exit 1 if any).
+"""Import cycles between the crate's modules, and the layer order of ARCHITECTURE.md (exit 1
+if a cycle or an upward use is found).
 
 For every folder module P, its children are the nodes and A -> B is an edge when code in A
 (or below it) names something in B (or below it), through `crate::...`, `super::...` or
 `self::...` paths, re-exports resolved (`pub use child::Name` in a `mod.rs` makes
 `parent::Name` a use of `child`). Comments and `#[cfg(test)]` test modules are left out:
 tests may reach anywhere. Printed: the edges between the top-level modules, then every
-cycle found at any level.
+cycle found at any level. Then the top-level edges against the layer table of
+ARCHITECTURE.md ("## Layers": one line per layer, its modules first, top to bottom): a
+module may use modules on its own line (without cycles) or on a line above, never below;
+a top-level module missing from the table is an error too.
 
-Usage: python3 .ci/module_cycles.py [src]
+Usage: python3 .ci/module_cycles.py [src] [ARCHITECTURE.md]
 """
 
 import re
@@ -16,6 +20,26 @@ import sys
 from pathlib import Path
 
 SRC = Path(sys.argv[1] if len(sys.argv) > 1 else "src")
+MAP = Path(sys.argv[2] if len(sys.argv) > 2 else SRC.parent / "ARCHITECTURE.md")
+
+
+def layer_table(path: Path) -> dict:
+    """Top-level module name -> its line (0 = top) in the first code block of "## Layers"."""
+    text = path.read_text()
+    section = text.split("\n## Layers", 1)[1]
+    block = section.split("```", 2)[1]
+    layers = {}
+    line_no = 0
+    for line in block.splitlines():
+        if not line.strip() or line.startswith(" "):
+            continue  # a continuation of the description column
+        names = re.split(r"\s{2,}", line.strip(), maxsplit=1)[0]
+        names = re.sub(r"\(.*?\)", "", names)
+        for name in re.split(r"[,\s]+", names):
+            if name:
+                layers[name] = line_no
+        line_no += 1
+    return layers
 
 
 def module_of(path: Path) -> tuple:
@@ -163,9 +187,28 @@ for parent in sorted(modules, key=len):
 print("top-level module dependencies:")
 for a in sorted(top_edges):
     print(f"  {'::'.join(a):<10} -> {', '.join(sorted('::'.join(b) for b in top_edges[a])) or '-'}")
+layers = layer_table(MAP)
+upward = []
+for a in sorted(top_edges):
+    name = "::".join(a)
+    if name not in layers:
+        upward.append(f"{name} is not in the layer table of {MAP}")
+        continue
+    for b in sorted(top_edges[a]):
+        target = "::".join(b)
+        if target not in layers:
+            upward.append(f"{target} is not in the layer table of {MAP}")
+        elif layers[target] > layers[name]:
+            upward.append(f"{name} (line {layers[name] + 1}) uses {target} (line {layers[target] + 1}, below it)")
+if upward:
+    print(f"{len(upward)} use(s) against the layer order of {MAP}:")
+    for u in sorted(set(upward)):
+        print("  " + u)
 if cycles:
     print(f"{len(cycles)} import cycle(s):")
     for c in cycles:
         print("  " + c)
+if cycles or upward:
     sys.exit(1)
-print(f"no import cycles among {len(modules)} modules")
+print(f"no import cycles among {len(modules)} modules; every top-level use follows the "
+      f"layer order of {MAP} ({len(layers)} modules on {len(set(layers.values()))} lines)")
