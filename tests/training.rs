@@ -250,7 +250,7 @@ fn an_interrupted_and_resumed_run_ends_with_the_same_weights() {
     }
     // A later stage of a recipe starts from it: `init = ".../model.bpk"`.
     let mut stage2 = tiny("");
-    stage2.model.init = bpk.display().to_string();
+    stage2.model.init = guided_stereo::train::InitWeights::Weights(bpk.clone());
     let c = tempfile::tempdir().unwrap();
     let w2 = weights_of(&Trainer::new(stage2, c.path(), false).unwrap());
     for (name, v) in &loaded {
@@ -267,15 +267,15 @@ fn an_interrupted_and_resumed_run_ends_with_the_same_weights() {
 
 #[test]
 fn frozen_batch_norm_and_frozen_parts_keep_their_statistics() {
-    use guided_stereo::train::BatchNormMode;
-    let run = |bn: BatchNormMode, freeze: &[&str]| {
+    use guided_stereo::train::{BatchNormMode, FrozenPart};
+    let run = |bn: BatchNormMode, freeze: &[FrozenPart]| {
         let mut cfg = tiny("");
         cfg.steps = 2;
         // Pre-trained statistics: a random network normalised by its initial running
         // statistics (mean 0, variance 1) saturates the softmax and has zero gradients.
         cfg.model.init = "kitti2015".into();
         cfg.model.batch_norm = bn;
-        cfg.model.freeze = freeze.iter().map(|s| s.to_string()).collect();
+        cfg.model.freeze = freeze.to_vec();
         let dir = tempfile::tempdir().unwrap();
         let mut t = Trainer::new(cfg, dir.path(), false).unwrap();
         let before = weights_of(&t);
@@ -303,7 +303,7 @@ fn frozen_batch_norm_and_frozen_parts_keep_their_statistics() {
         .any(|n| n.ends_with("bn.weight") || n.ends_with(".1.weight")));
     assert!(moved.iter().any(feature), "the feature extractor trains");
     // A frozen part changes in no way, statistics included; the rest trains.
-    let moved = run(BatchNormMode::Train, &["feature_extraction"]);
+    let moved = run(BatchNormMode::Train, &[FrozenPart::FeatureExtraction]);
     assert!(!moved.iter().any(feature), "{moved:?}");
     assert!(moved.iter().any(|n| stats(n) && !feature(n)), "{moved:?}");
 }
@@ -407,7 +407,20 @@ fn config_errors_name_the_field() {
     let e = err(&base.replace("kind = \"synthetic\"", "kind = \"kitty\""));
     assert!(e.contains("kitty"), "{e}");
     let e = err(&base.replace("[model]", "[model]\nfreeze = [\"head\"]"));
-    assert!(e.contains("model.freeze") && e.contains("head"), "{e}");
+    assert!(
+        e.contains("freeze") && e.contains("head") && e.contains("feature_extraction"),
+        "{e}"
+    );
+    // `[model] init` takes every name `--weights` takes.
+    let guided = TrainConfig::from_toml(
+        &base.replace("[model]", "[model]\ninit = \"guided\""),
+        Path::new("ok.toml"),
+    )
+    .unwrap();
+    assert_eq!(
+        guided.model.init,
+        guided_stereo::train::InitWeights::Weights("guided".into())
+    );
     // A dataset folder that is not there is named.
     let cfg = TrainConfig::from_toml(
         &base.replace(

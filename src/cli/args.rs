@@ -130,13 +130,10 @@ impl ModelArgs {
     pub(crate) fn load(&self) -> Result<StereoModel> {
         self.precision.apply()?;
         let device = self.device.device()?;
-        let source = match self.weights.as_deref() {
-            None => WeightsSource::Kitti2015,
-            Some(p) if p == Path::new("kitti2015") => WeightsSource::Kitti2015,
-            Some(p) if p == Path::new("guided-fs") => WeightsSource::GuidedFs,
-            Some(p) if p == Path::new("guided") => WeightsSource::Guided,
-            Some(p) => WeightsSource::File(p),
-        };
+        let source = self
+            .weights
+            .as_deref()
+            .map_or(WeightsSource::Kitti2015, WeightsSource::from_name);
         if self.variant == Variant::Basic && !matches!(source, WeightsSource::File(_)) {
             bail!("the bundled weights are for the stacked variant; pass --weights for basic")
         }

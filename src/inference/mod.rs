@@ -85,44 +85,75 @@ pub(crate) fn is_pytorch_checkpoint(path: &Path) -> bool {
         .unwrap_or(false)
 }
 
-impl StereoModel {
-    /// Builds the network described by `config` and loads weights into it.
-    pub fn load(config: &PsmNetConfig, weights: WeightsSource, device: &Device) -> Result<Self> {
-        let net = config.init(device)?;
+impl<'a> WeightsSource<'a> {
+    /// The names of the embedded weights, in [`WeightsSource::from_name`]'s order.
+    pub const EMBEDDED: [&'static str; 3] = ["kitti2015", "guided-fs", "guided"];
+
+    /// The weights a name stands for: one of [`WeightsSource::EMBEDDED`], else a file. The
+    /// one reading of a weights name: `--weights`, the training TOML's `[model] init`.
+    pub fn from_name(name: &'a Path) -> Self {
+        match name.to_str() {
+            Some("kitti2015") => Self::Kitti2015,
+            Some("guided-fs") => Self::GuidedFs,
+            Some("guided") => Self::Guided,
+            _ => Self::File(name),
+        }
+    }
+
+    /// `net` with these weights loaded, and the guidance they recorded (safetensors, embedded
+    /// or on disk, may record one).
+    pub(crate) fn load_into(
+        &self,
+        net: PsmNet,
+        device: &Device,
+    ) -> Result<(PsmNet, Option<GuidanceConfig>)> {
         // Safetensors (embedded or on disk) may record the guidance they were trained with.
-        let safetensors = |net, bytes: Vec<u8>, origin: &Path| -> Result<_> {
+        fn safetensors(
+            net: PsmNet,
+            bytes: Vec<u8>,
+            origin: &Path,
+        ) -> Result<(PsmNet, Option<GuidanceConfig>)> {
             let trained = weights::read_trained_guidance(&bytes, origin)?;
             Ok((
                 weights::load_safetensors_bytes(net, bytes, origin)?,
                 trained,
             ))
+        }
+        let embedded = |bytes: &[u8], file: &str| {
+            (
+                bytes.to_vec(),
+                std::path::PathBuf::from(format!("<embedded {file}>")),
+            )
         };
-        let (net, trained_guidance) = match weights {
-            WeightsSource::Kitti2015 => safetensors(
-                net,
-                weights::KITTI2015_SAFETENSORS.to_vec(),
-                Path::new("<embedded psmnet_kitti2015.safetensors>"),
-            )?,
-            WeightsSource::GuidedFs => safetensors(
-                net,
-                weights::GUIDED_FS_SAFETENSORS.to_vec(),
-                Path::new("<embedded psmnet_guided_fs.safetensors>"),
-            )?,
-            WeightsSource::Guided => safetensors(
-                net,
-                weights::GUIDED_SAFETENSORS.to_vec(),
-                Path::new("<embedded psmnet_guided.safetensors>"),
-            )?,
-            WeightsSource::File(p) if p.extension().is_some_and(|e| e == "bpk") => {
-                (weights::load_training_checkpoint(net, p, device)?, None)
+        let (bytes, origin) = match self {
+            Self::Kitti2015 => embedded(
+                weights::KITTI2015_SAFETENSORS,
+                "psmnet_kitti2015.safetensors",
+            ),
+            Self::GuidedFs => embedded(
+                weights::GUIDED_FS_SAFETENSORS,
+                "psmnet_guided_fs.safetensors",
+            ),
+            Self::Guided => embedded(weights::GUIDED_SAFETENSORS, "psmnet_guided.safetensors"),
+            Self::File(p) if p.extension().is_some_and(|e| e == "bpk") => {
+                return Ok((weights::load_training_checkpoint(net, p, device)?, None));
             }
-            WeightsSource::File(p) if is_pytorch_checkpoint(p) => {
-                (weights::import_pytorch(net, p)?.0, None)
+            Self::File(p) if is_pytorch_checkpoint(p) => {
+                return Ok((weights::import_pytorch(net, p)?.0, None));
             }
-            WeightsSource::File(p) => {
-                safetensors(net, std::fs::read(p).map_err(|e| Error::io(p, e))?, p)?
-            }
+            Self::File(p) => (
+                std::fs::read(p).map_err(|e| Error::io(*p, e))?,
+                p.to_path_buf(),
+            ),
         };
+        safetensors(net, bytes, &origin)
+    }
+}
+
+impl StereoModel {
+    /// Builds the network described by `config` and loads weights into it.
+    pub fn load(config: &PsmNetConfig, weights: WeightsSource, device: &Device) -> Result<Self> {
+        let (net, trained_guidance) = weights.load_into(config.init(device)?, device)?;
         Ok(Self {
             net,
             device: device.clone(),

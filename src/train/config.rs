@@ -60,20 +60,75 @@ pub struct ModelSection {
     /// SPP pool sizes (small values for small crops).
     #[serde(default = "default_pools")]
     pub spp_pools: [usize; 4],
-    /// Initial weights: `kitti2015` (bundled), `guided-fs` (the bundled guided checkpoint),
-    /// `random`, a weight file (`.safetensors`, an
-    /// official `.tar`/`.pth`), or another run's `model.bpk` (a recipe in stages).
-    #[serde(default = "default_init")]
-    pub init: String,
+    /// Initial weights: `random`, or a weights name as `--weights` takes it: `kitti2015`
+    /// (bundled), `guided-fs`, `guided` (the bundled guided checkpoints), a weight file
+    /// (`.safetensors`, an official `.tar`/`.pth`), or another run's `model.bpk` (a recipe
+    /// in stages).
+    #[serde(default)]
+    pub init: InitWeights,
     /// Parts that are not trained: `feature_extraction`, `aggregation`, `guidance`.
     /// A frozen part also keeps its BatchNorm statistics (its BN runs in eval mode).
     #[serde(default)]
-    pub freeze: Vec<String>,
+    pub freeze: Vec<FrozenPart>,
     /// BatchNorm during training: `train` (batch statistics, running statistics updated: the
     /// official recipe, meant for batch 12) or `frozen` (running statistics, affine trained:
     /// what keeps a pre-trained network accurate when fine-tuning with batch 1).
     #[serde(default)]
     pub batch_norm: BatchNormMode,
+}
+
+/// The initial weights of a run (`[model] init`; a string in the TOML and the run's
+/// recorded config, as before the type).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(from = "String", into = "String")]
+pub enum InitWeights {
+    /// Random, seeded with the run's seed (reproducible).
+    Random,
+    /// A weights name, read by [`crate::WeightsSource::from_name`] as `--weights` is.
+    Weights(PathBuf),
+}
+
+impl Default for InitWeights {
+    fn default() -> Self {
+        Self::Weights(PathBuf::from("kitti2015"))
+    }
+}
+
+impl From<String> for InitWeights {
+    fn from(s: String) -> Self {
+        if s == "random" {
+            Self::Random
+        } else {
+            Self::Weights(PathBuf::from(s))
+        }
+    }
+}
+
+impl From<&str> for InitWeights {
+    fn from(s: &str) -> Self {
+        Self::from(s.to_string())
+    }
+}
+
+impl From<InitWeights> for String {
+    fn from(w: InitWeights) -> Self {
+        match w {
+            InitWeights::Random => "random".into(),
+            InitWeights::Weights(p) => p.display().to_string(),
+        }
+    }
+}
+
+/// A part of the network that a run does not train (`[model] freeze`).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum FrozenPart {
+    /// The feature extractor (`feature_extraction`).
+    FeatureExtraction,
+    /// The cost aggregation: the 3-D convolutions and hourglasses.
+    Aggregation,
+    /// The guidance layer's parameters.
+    Guidance,
 }
 
 /// How BatchNorm behaves while training.
@@ -95,9 +150,6 @@ fn default_true() -> bool {
 }
 fn default_pools() -> [usize; 4] {
     [64, 32, 16, 8]
-}
-fn default_init() -> String {
-    "kitti2015".into()
 }
 
 impl ModelSection {
@@ -434,17 +486,6 @@ impl TrainConfig {
         }
         if self.optim.lr.is_nan() || self.optim.lr <= 0.0 {
             return Err(Error::invalid("optim.lr", "must be > 0"));
-        }
-        for f in &self.model.freeze {
-            if !matches!(
-                f.as_str(),
-                "feature_extraction" | "aggregation" | "guidance"
-            ) {
-                return Err(Error::invalid(
-                    "model.freeze",
-                    format!("'{f}' (expected feature_extraction, aggregation or guidance)"),
-                ));
-            }
         }
         if self.checkpoint.every == 0 {
             return Err(Error::invalid("checkpoint.every", "must be >= 1"));

@@ -23,7 +23,7 @@ use burn::store::{BurnpackStore, ModuleSnapshot};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-pub use config::{BatchNormMode, LossKind, TrainConfig};
+pub use config::{BatchNormMode, FrozenPart, InitWeights, LossKind, TrainConfig};
 
 use crate::data::{photometric, random_crop, sample_rng, Dataset, Sample};
 use crate::device::Backend;
@@ -33,7 +33,7 @@ use crate::guidance::patterns::{valid_range, HintNoise, HintPattern};
 use crate::guidance::{
     CheckedGuidance, GuidanceConfig, GuidanceInputs, HintPrior, QuarterFields, SparseHints,
 };
-use crate::inference::{image_tensor, raw_tensor};
+use crate::inference::{image_tensor, raw_tensor, WeightsSource};
 use crate::io::atomic::{tmp_path, write_atomic};
 use crate::io::crash::crash_point;
 use crate::io::disparity::Disparity;
@@ -193,29 +193,10 @@ pub fn export_checkpoint(step_dir: &Path, output: &Path) -> Result<Option<Guidan
 /// initialisation is seeded with the run's seed, so it is reproducible.
 pub(crate) fn build_model(cfg: &TrainConfig, device: &Device) -> Result<GuidedPsmNet> {
     let net = cfg.model.config().init(device)?;
-    let net = match cfg.model.init.as_str() {
-        "random" => net.reinit_seeded(cfg.seed),
-        "kitti2015" => weights::load_safetensors_bytes(
-            net,
-            weights::KITTI2015_SAFETENSORS.to_vec(),
-            Path::new("<embedded psmnet_kitti2015.safetensors>"),
-        )?,
-        "guided-fs" => weights::load_safetensors_bytes(
-            net,
-            weights::GUIDED_FS_SAFETENSORS.to_vec(),
-            Path::new("<embedded psmnet_guided_fs.safetensors>"),
-        )?,
-        path => {
-            let p = Path::new(path);
-            if p.extension().is_some_and(|e| e == "bpk") {
-                // Another run's checkpoint (a later stage of a recipe starts from an earlier one).
-                weights::load_training_checkpoint(net, p, device)?
-            } else if crate::inference::is_pytorch_checkpoint(p) {
-                weights::import_pytorch(net, p)?.0
-            } else {
-                weights::load_safetensors(net, p)?
-            }
-        }
+    let net = match &cfg.model.init {
+        InitWeights::Random => net.reinit_seeded(cfg.seed),
+        // Another run's `model.bpk` too (a later stage of a recipe starts from an earlier one).
+        InitWeights::Weights(name) => WeightsSource::from_name(name).load_into(net, device)?.0,
     };
     let mut model = GuidedPsmNet {
         net,
@@ -227,12 +208,12 @@ pub(crate) fn build_model(cfg: &TrainConfig, device: &Device) -> Result<GuidedPs
     // `freeze` (not `no_grad`): a frozen part must also stop its BatchNorm from using batch
     // statistics and rewriting its running statistics.
     for part in &cfg.model.freeze {
-        match part.as_str() {
-            "feature_extraction" => {
+        match part {
+            FrozenPart::FeatureExtraction => {
                 model.net.feature_extraction = model.net.feature_extraction.freeze()
             }
-            "aggregation" => model.net.aggregation = model.net.aggregation.freeze(),
-            _ => model.guidance = model.guidance.freeze(),
+            FrozenPart::Aggregation => model.net.aggregation = model.net.aggregation.freeze(),
+            FrozenPart::Guidance => model.guidance = model.guidance.freeze(),
         }
     }
     Ok(model)
