@@ -1,11 +1,12 @@
 //! Guidance against the official-code fixtures (`guidance.safetensors`): expansion fields,
-//! 1/4 fields, and the guided Motorcycle disparities for `fs` and `gsm`.
+//! 1/4 fields, and the guided Motorcycle disparities for `fs` and `gsm`; the weight volume of
+//! every mode against the formulas computed independently (`guidance_weights.json`).
 
 use guided_stereo::burn::prelude::*;
 use guided_stereo::guidance::{
-    cross_expand, hint_only, Downsample, GuidanceConfig, GuidanceMode, SparseHints,
+    cross_expand, hint_only, Downsample, GuidanceConfig, GuidanceMode, QuarterFields, SparseHints,
 };
-use guided_stereo::{evaluate, read_pair, Disparity, StereoModel};
+use guided_stereo::{evaluate, read_pair, Disparity, DisparityBand, StereoModel};
 
 use crate::common::{data, diff, fixture, read_tensor};
 
@@ -243,4 +244,81 @@ fn the_recommended_guidance_beats_paste_and_survives_noisy_hints() {
         Some(1.0),
         "its own best simple row"
     );
+}
+
+/// The weight volume of every mode (`GuidanceLayer::weights`) against values computed from
+/// the paper's formulas in SPEC 2.1's units alone, in double precision, by
+/// `tests/fixtures/make_guidance_weights.py` (no project code): `f` and `expand` have no
+/// official-code fixture, so this is their reference; guided and unguided cells, distances
+/// below and beyond `v`, both level mappings.
+#[test]
+fn weight_volumes_equal_the_formulas_computed_independently() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/guidance_weights.json");
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let size = |k: &str| v[k].as_u64().unwrap() as usize;
+    let floats = |k: &str| -> Vec<f32> {
+        v[k].as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap() as f32)
+            .collect()
+    };
+    let q = QuarterFields {
+        width: size("width"),
+        height: size("height"),
+        disp: floats("disp"),
+        dist: floats("dist"),
+        region: v["region"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|r| r.as_bool().unwrap())
+            .collect(),
+    };
+    let cells = q.width * q.height;
+    let device = Device::flex();
+    let mut modes = std::collections::BTreeSet::new();
+    for case in v["cases"].as_array().unwrap() {
+        let mode: GuidanceMode = case["mode"].as_str().unwrap().parse().unwrap();
+        let p = |k: &str| case["params"][k].as_f64();
+        let exact = case["exact_levels"].as_bool().unwrap();
+        let config = GuidanceConfig::new()
+            .with_mode(mode)
+            .with_k(p("k"))
+            .with_c(p("c"))
+            .with_h(p("h"))
+            .with_w(p("w"))
+            .with_v(p("v"))
+            .with_b(p("b"))
+            .with_exact_levels(exact);
+        let layer = config.init(&device).unwrap();
+        let got = layer
+            .weights(
+                std::slice::from_ref(&q),
+                DisparityBand::full(size("max_disp")),
+                &device,
+            )
+            .unwrap();
+        let levels = size("max_disp") / 4;
+        assert_eq!(got.dims(), [1, 1, levels, q.height, q.width]);
+        let got = got.into_data().try_to_vec::<f32>().unwrap();
+        let want = case["weights"].as_array().unwrap();
+        let mut worst = 0.0f64;
+        for (l, row) in want.iter().enumerate() {
+            for (c, w) in row.as_array().unwrap().iter().enumerate() {
+                let (w, g) = (w.as_f64().unwrap(), got[l * cells + c] as f64);
+                let err = (g - w).abs() / w.abs().max(1.0);
+                worst = worst.max(err);
+                assert!(
+                    err <= 2e-5,
+                    "{mode:?} exact {exact}: level {l} cell {c}: {g} vs {w} (formula)"
+                );
+            }
+        }
+        println!("{mode:?} exact levels {exact}: worst relative difference {worst:.2e}");
+        modes.insert(mode.name());
+    }
+    assert_eq!(modes.len(), 4, "every guided mode has a case: {modes:?}");
 }
