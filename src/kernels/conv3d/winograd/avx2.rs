@@ -1,6 +1,8 @@
 //! The Winograd primitives on AVX2 `__m256` vectors with FMA.
 
-use super::{Lanes, Plan, Scratch};
+use std::ops::Range;
+
+use super::{Lanes, Out, Plan, Scratch};
 
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
@@ -52,6 +54,67 @@ impl Lanes for Ymm {
         // SAFETY: FMA is present (see `Ymm`).
         Self(unsafe { _mm256_fmadd_ps(self.0, b.0, c.0) })
     }
+    #[inline(always)]
+    fn mul(self, o: Self) -> Self {
+        // SAFETY: AVX is present (see `Ymm`).
+        Self(unsafe { _mm256_mul_ps(self.0, o.0) })
+    }
+    #[inline(always)]
+    fn relu(self) -> Self {
+        // SAFETY: AVX is present (see `Ymm`). The ordered "less than" is false for NaN, so
+        // a NaN lane is kept.
+        Self(unsafe {
+            let negative = _mm256_cmp_ps::<_CMP_LT_OQ>(self.0, _mm256_setzero_ps());
+            _mm256_andnot_ps(negative, self.0)
+        })
+    }
+    #[inline(always)]
+    fn transpose(r: [Self; 8]) -> [Self; 8] {
+        // SAFETY: AVX is present (see `Ymm`). Pairs of rows interleaved, then pairs of
+        // pairs, then the 128-bit halves swapped across.
+        unsafe {
+            let t0 = _mm256_unpacklo_ps(r[0].0, r[1].0);
+            let t1 = _mm256_unpackhi_ps(r[0].0, r[1].0);
+            let t2 = _mm256_unpacklo_ps(r[2].0, r[3].0);
+            let t3 = _mm256_unpackhi_ps(r[2].0, r[3].0);
+            let t4 = _mm256_unpacklo_ps(r[4].0, r[5].0);
+            let t5 = _mm256_unpackhi_ps(r[4].0, r[5].0);
+            let t6 = _mm256_unpacklo_ps(r[6].0, r[7].0);
+            let t7 = _mm256_unpackhi_ps(r[6].0, r[7].0);
+            let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+            let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+            let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+            let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+            let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+            let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+            let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+            let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+            [
+                Self(_mm256_permute2f128_ps::<0x20>(u0, u4)),
+                Self(_mm256_permute2f128_ps::<0x20>(u1, u5)),
+                Self(_mm256_permute2f128_ps::<0x20>(u2, u6)),
+                Self(_mm256_permute2f128_ps::<0x20>(u3, u7)),
+                Self(_mm256_permute2f128_ps::<0x31>(u0, u4)),
+                Self(_mm256_permute2f128_ps::<0x31>(u1, u5)),
+                Self(_mm256_permute2f128_ps::<0x31>(u2, u6)),
+                Self(_mm256_permute2f128_ps::<0x31>(u3, u7)),
+            ]
+        }
+    }
+    #[inline(always)]
+    fn load_halves(lo: &[f32], hi: &[f32]) -> Self {
+        assert!(lo.len() >= 4 && hi.len() >= 4);
+        // SAFETY: AVX is present (see `Ymm`) and both slices hold the 4 values read
+        // (asserted); unaligned loads.
+        Self(unsafe { _mm256_loadu2_m128(hi.as_ptr(), lo.as_ptr()) })
+    }
+    #[inline(always)]
+    fn store_halves(self, lo: &mut [f32], hi: &mut [f32]) {
+        assert!(lo.len() >= 4 && hi.len() >= 4);
+        // SAFETY: AVX is present (see `Ymm`) and both slices hold the 4 values written
+        // (asserted); unaligned stores.
+        unsafe { _mm256_storeu2_m128(hi.as_mut_ptr(), lo.as_mut_ptr(), self.0) }
+    }
 }
 
 /// [`super::block_with`] on `ymm` registers. Panics on a CPU without AVX2 and FMA (the
@@ -60,9 +123,9 @@ pub(super) fn block(
     p: &Plan,
     grid: &[f32],
     u: &[f32],
-    count: usize,
-    first: usize,
+    tiles: Range<usize>,
     s: &mut Scratch,
+    out: &Out<'_>,
 ) {
     #[cfg(target_arch = "x86_64")]
     {
@@ -71,11 +134,11 @@ pub(super) fn block(
             "the AVX2 Winograd kernel on a CPU without AVX2 and FMA"
         );
         // SAFETY: AVX2 and FMA were checked just above.
-        unsafe { block_avx2(p, grid, u, count, first, s) }
+        unsafe { block_avx2(p, grid, u, tiles, s, out) }
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        let _ = (p, grid, u, count, first, s);
+        let _ = (p, grid, u, tiles, s, out);
         unreachable!("the AVX2 Winograd kernel outside x86_64")
     }
 }
@@ -87,9 +150,21 @@ unsafe fn block_avx2(
     p: &Plan,
     grid: &[f32],
     u: &[f32],
-    count: usize,
-    first: usize,
+    tiles: Range<usize>,
     s: &mut Scratch,
+    out: &Out<'_>,
 ) {
-    super::block_with::<Ymm>(p, grid, u, count, first, s);
+    super::block_with::<Ymm>(p, grid, u, tiles, s, out);
+}
+
+/// [`super::moves`] on `ymm` registers (tests; the caller checks that the CPU has AVX2).
+#[cfg(all(test, target_arch = "x86_64"))]
+pub(super) fn check_moves(v: &[f32]) -> Vec<f32> {
+    assert!(crate::kernels::cpu::Isa::detect() >= crate::kernels::cpu::Isa::Avx2);
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn run(v: &[f32]) -> Vec<f32> {
+        super::moves::<Ymm>(v)
+    }
+    // SAFETY: AVX2 and FMA were checked just above.
+    unsafe { run(v) }
 }

@@ -74,6 +74,17 @@ pub(super) trait Lanes: Copy {
     fn sub(self, o: Self) -> Self;
     /// Lane-wise `self * b + c` (fused where the set has FMA).
     fn mul_add(self, b: Self, c: Self) -> Self;
+    /// Lane-wise `self * o`, rounded (never fused: the epilogue's arithmetic is the scalar
+    /// one's, [`Epilogue::value`]).
+    fn mul(self, o: Self) -> Self;
+    /// Lane-wise ReLU that keeps NaN (`v < 0` becomes 0, as [`Epilogue::value`]).
+    fn relu(self) -> Self;
+    /// The 8 x 8 transpose: lane `j` of output `i` is lane `i` of input `j`.
+    fn transpose(rows: [Self; 8]) -> [Self; 8];
+    /// Lanes 0-3 from `lo`, 4-7 from `hi` (panics when either is shorter than 4).
+    fn load_halves(lo: &[f32], hi: &[f32]) -> Self;
+    /// Writes lanes 0-3 to `lo`, 4-7 to `hi` (panics when either is shorter than 4).
+    fn store_halves(self, lo: &mut [f32], hi: &mut [f32]);
 }
 
 /// Whether Winograd computes `g` with some instruction set: stride 1, a 3x3x3 kernel with
@@ -249,9 +260,16 @@ pub(crate) fn conv3d_forward_winograd_tile(
     let r = spacing(g).expect("shape_fits");
     let u = transform_kernel(g, tile, w);
     let (co, out_len) = (g.co, g.out_len());
-    let mut out = vec![0f32; g.n * co * out_len];
+    // Not zeroed: every element is written below (each output position lies in one tile
+    // of one phase), and zeroing it first cost a pass over the output.
+    let total = g.n * co * out_len;
+    let mut out: Vec<f32> = Vec::with_capacity(total);
+    // In the tests the elements start as NaN, so that one left unwritten fails them.
+    #[cfg(test)]
+    out.spare_capacity_mut()[..total].fill(std::mem::MaybeUninit::new(f32::NAN));
     for n in 0..g.n {
-        let dst = SharedMut(out[n * co * out_len..].as_mut_ptr());
+        // SAFETY: `n * co * out_len < total`, within the allocation.
+        let dst = SharedMut(unsafe { out.as_mut_ptr().add(n * co * out_len) });
         for phase in 0..r * r {
             let plan = Plan::new(g, tile, r, [phase / r, phase % r]);
             let grid = pack_input(&plan, &x[n * g.ci * g.in_len()..][..g.ci * g.in_len()]);
@@ -260,17 +278,19 @@ pub(crate) fn conv3d_forward_winograd_tile(
                 || Scratch::new(&plan),
                 |s, b| {
                     let tiles = b * plan.block_tiles..((b + 1) * plan.block_tiles).min(plan.tiles);
+                    let out = Out { dst, n, epi };
                     match isa {
-                        Isa::Portable => {
-                            portable::block(&plan, &grid, &u, tiles.len(), tiles.start, s)
-                        }
-                        _ => avx2::block(&plan, &grid, &u, tiles.len(), tiles.start, s),
+                        Isa::Portable => portable::block(&plan, &grid, &u, tiles, s, &out),
+                        _ => avx2::block(&plan, &grid, &u, tiles, s, &out),
                     }
-                    write_block(&plan, s, tiles, dst, n, epi);
                 },
             );
         }
     }
+    // SAFETY: the writes above went to every one of the `total` elements: the tiles of a
+    // phase cover its `dims` (`tile_dims` rounds up, positions past an extent are skipped,
+    // not left out), the phases together cover the whole extents, and every batch item ran.
+    unsafe { out.set_len(total) };
     out
 }
 
@@ -411,24 +431,34 @@ impl Scratch {
     }
 }
 
-/// The three stages for `count` tiles from tile `first`, with the primitives of `L`: the
-/// per-set entry points ([`portable::block`], [`avx2::block`]) compile this body for their
-/// set. Leaves the outputs in `s.y`.
+/// Where a block's outputs go: batch item `n` of the output at `dst` (`[n, co, d, h, w]`),
+/// through the epilogue `epi` when given.
+pub(super) struct Out<'a> {
+    dst: SharedMut,
+    n: usize,
+    epi: Option<&'a Epilogue<'a>>,
+}
+
+/// The three stages for the tiles `tiles`, with the primitives of `L`, then their outputs
+/// written ([`write_block`]): the per-set entry points ([`portable::block`],
+/// [`avx2::block`]) compile this body for their set.
 #[inline(always)]
 fn block_with<L: Lanes>(
     p: &Plan,
     grid: &[f32],
     u: &[f32],
-    count: usize,
-    first: usize,
+    tiles: Range<usize>,
     s: &mut Scratch,
+    out: &Out<'_>,
 ) {
+    let (count, first) = (tiles.len(), tiles.start);
     match (p.t, p.kd) {
         (4, 4) => block_kd::<L, 4, 4, 64>(p, grid, u, count, first, s),
         (4, _) => block_kd::<L, 1, 4, 16>(p, grid, u, count, first, s),
         (_, 1) => block_kd::<L, 1, 6, 36>(p, grid, u, count, first, s),
         _ => block_kd::<L, 6, 6, 216>(p, grid, u, count, first, s),
     }
+    write_block::<L>(p, s, tiles, out);
 }
 
 /// [`block_with`] for `T` inputs per tile along h and w (4 or 6), `KD` in depth (`T` or 1)
@@ -778,20 +808,77 @@ fn pack_input(p: &Plan, x: &[f32]) -> Vec<f32> {
     grid
 }
 
-/// Writes the block's outputs `s.y` (tiles `tiles` of batch item `n`) into the output
-/// `[co, d, h, w]` (the whole extents, at the plan's phase positions) at `dst`, through `epi`
-/// when given; positions past an odd extent are
-/// dropped. Channel by channel, so that consecutive tiles of a row write consecutive
+/// Writes the block's outputs `s.y` (tiles `tiles`) into the output `[co, d, h, w]` of
+/// `out` (the whole extents, at the plan's phase positions), through its epilogue when given.
+///
+/// **Decision**: whole F(4, 3) tiles of an undilated convolution go 8 channels x 8 outputs
+/// at a time: eight vectors of `s.y` (8 positions of the tile, 8 channels each) transposed
+/// into one vector per channel, two rows of 4 consecutive outputs, the epilogue applied to
+/// the vector (the same rounded multiply and adds as [`Epilogue::value`], so the outputs are
+/// the same bits) and stored as two halves. Tiles cut by an extent, F(2, 3) tiles and the
+/// phases of a dilated convolution take [`write_values`], value by value. Measured on the
+/// 2-core AVX2 EPYC, 2026-12-22: the value-by-value write was 10 % of a guided 256x512 frame.
+#[inline(always)]
+fn write_block<L: Lanes>(p: &Plan, s: &Scratch, tiles: Range<usize>, out: &Out<'_>) {
+    let [d, h, w] = p.dims;
+    let (co, outputs, md) = (p.co, p.outputs(), p.outputs_in_depth());
+    if p.m != 4 || p.spacing != 1 {
+        return write_values(p, s, tiles, 0, out);
+    }
+    let len = d * h * w;
+    for (j, t) in tiles.clone().enumerate() {
+        let [a, b, c] = p.tile_coords(t);
+        let (z0, y0, x0) = (md * a, 4 * b, 4 * c);
+        if z0 + md > d || y0 + 4 > h || x0 + 4 > w {
+            write_values(p, s, t..t + 1, j, out);
+            continue;
+        }
+        // Positions `8 q .. 8 q + 8` of the tile: rows y0 + 2 (q % 2) and the next one of
+        // plane z0 + q / 2 (position = (z * 4 + y) * 4 + x within the tile).
+        for q in 0..outputs / 8 {
+            let (z, y) = (z0 + q / 2, y0 + 2 * (q % 2));
+            let at = (z * h + y) * w + x0;
+            let first = (j * outputs + 8 * q) * co;
+            for ob in 0..co / LANES {
+                let rows: [L; 8] =
+                    std::array::from_fn(|k| L::load(&s.y[first + k * co + ob * LANES..]));
+                let channels = L::transpose(rows);
+                for (l, mut v) in channels.into_iter().enumerate() {
+                    let o = ob * LANES + l;
+                    if let Some(e) = out.epi {
+                        v = v.mul(L::splat(e.scale[o])).add(L::splat(e.shift[o]));
+                        if let Some(r) = e.residual {
+                            let r = &r[(out.n * co + o) * len + at..];
+                            v = v.add(L::load_halves(&r[..4], &r[w..w + 4]));
+                        }
+                        if e.relu {
+                            v = v.relu();
+                        }
+                    }
+                    // SAFETY: `out.dst` points at this batch item's `co * len` outputs;
+                    // `o * len + at + w + 4 <= co * len` (o < co, rows y and y + 1 < h,
+                    // x0 + 4 <= w: the tile is whole). The two runs of 4 belong to this
+                    // tile alone and each tile to one block, so no other task touches them
+                    // while these slices live.
+                    let (lo, hi) = unsafe {
+                        let base = out.dst.get().add(o * len + at);
+                        (
+                            std::slice::from_raw_parts_mut(base, 4),
+                            std::slice::from_raw_parts_mut(base.add(w), 4),
+                        )
+                    };
+                    v.store_halves(lo, hi);
+                }
+            }
+        }
+    }
+}
+
+/// [`write_block`] value by value for the tiles `tiles`, whose outputs start at tile row
+/// `row` of `s.y`: channel by channel, so that consecutive tiles of a row write consecutive
 /// outputs (tile by tile, all channels at once, each tile wrote 8 bytes into each of 4 x co
-/// rows: 3x slower).
-fn write_block(
-    p: &Plan,
-    s: &Scratch,
-    tiles: Range<usize>,
-    dst: SharedMut,
-    n: usize,
-    epi: Option<&Epilogue<'_>>,
-) {
+/// rows: 3x slower); positions past an odd extent are dropped.
+fn write_values(p: &Plan, s: &Scratch, tiles: Range<usize>, row: usize, out: &Out<'_>) {
     let [d, h, w] = p.dims;
     let [_, fh, fw] = p.full;
     let (r, [py, px]) = (p.spacing, p.phase);
@@ -815,21 +902,35 @@ fn write_block(
         }
     }
     for o in 0..co {
-        let residual_at = (n * co + o) * len;
+        let residual_at = (out.n * co + o) * len;
         for (i, &at) in places.iter().enumerate() {
             if at == usize::MAX {
                 continue;
             }
-            let v = s.y[i * co + o];
-            let v = epi.map_or(v, |e| e.value(o, residual_at + at, v));
-            // SAFETY: `dst` points at this batch item's `co * len` outputs, and
+            let v = s.y[(row * outputs + i) * co + o];
+            let v = out.epi.map_or(v, |e| e.value(o, residual_at + at, v));
+            // SAFETY: `out.dst` points at this batch item's `co * len` outputs, and
             // `o * len + at < co * len` (o < co, at < len: positions past an extent were
             // marked above). Each output position belongs to exactly one tile and each tile
             // to one block (of one phase: the phases run one after another), so no other
             // task writes this element.
-            unsafe { *dst.get().add(o * len + at) = v };
+            unsafe { *out.dst.get().add(o * len + at) = v };
         }
     }
+}
+
+/// Eight rows of `v` (64 values) loaded in halves, transposed and stored in halves: the
+/// moves of [`write_block`], for the tests of each set's primitives.
+#[cfg(test)]
+#[inline(always)]
+fn moves<L: Lanes>(v: &[f32]) -> Vec<f32> {
+    let rows: [L; 8] = std::array::from_fn(|i| L::load_halves(&v[8 * i..], &v[8 * i + 4..]));
+    let mut out = vec![0.0; 64];
+    for (i, c) in L::transpose(rows).into_iter().enumerate() {
+        let (lo, hi) = out[8 * i..8 * i + 8].split_at_mut(4);
+        c.store_halves(lo, hi);
+    }
+    out
 }
 
 #[cfg(test)]
@@ -967,24 +1068,57 @@ mod tests {
 
     #[test]
     fn winograd_applies_the_epilogue_as_the_direct_kernel_does() {
-        let g = geometry([2, 8, 3, 4, 5], 16);
-        let x = values(g.n * g.ci * g.in_len(), 3);
-        let w = values(g.co * g.ci * 27, 5);
-        let residual = values(g.n * g.co * g.out_len(), 9);
-        let scale: Vec<f32> = (0..g.co).map(|o| 0.5 + o as f32 / 8.0).collect();
-        let shift: Vec<f32> = (0..g.co).map(|o| o as f32 / 4.0 - 2.0).collect();
-        let epi = Epilogue {
-            scale: &scale,
-            shift: &shift,
-            residual: Some(&residual),
-            relu: true,
-        };
-        for (isa, tile) in isas_and_tiles() {
-            let mut want = conv3d_forward_winograd_tile(isa, tile, &g, &x, &w, None);
-            epi.apply_in_place(&mut want, g.co, g.out_len());
-            let got = conv3d_forward_winograd_tile(isa, tile, &g, &x, &w, Some(&epi));
-            assert_eq!(got, want, "{isa:?} {tile:?}");
-            assert!(got.contains(&0.0) && got.iter().any(|&v| v > 0.0));
+        // Bit for bit as the epilogue applied afterwards: whole F(4, 3) tiles (the vector
+        // write, `write_block`) and tiles cut by every extent (value by value), 3-D and 2-D,
+        // with and without a residual, and a NaN in the residual kept through the ReLU.
+        for (x, co) in [
+            ([2, 8, 3, 4, 5], 16),
+            ([1, 8, 9, 8, 13], 16),
+            ([1, 16, 4, 12, 8], 8),
+            ([2, 8, 1, 9, 16], 24),
+        ] {
+            let g = geometry(x, co);
+            let x = values(g.n * g.ci * g.in_len(), 3);
+            let w = values(g.co * g.ci * g.taps(), 5);
+            let mut residual = values(g.n * g.co * g.out_len(), 9);
+            residual[g.out_len() + 1] = f32::NAN;
+            let scale: Vec<f32> = (0..g.co).map(|o| 0.5 + o as f32 / 8.0).collect();
+            let shift: Vec<f32> = (0..g.co).map(|o| o as f32 / 4.0 - 2.0).collect();
+            for (residual, relu) in [(Some(&residual[..]), true), (None, false), (None, true)] {
+                let epi = Epilogue {
+                    scale: &scale,
+                    shift: &shift,
+                    residual,
+                    relu,
+                };
+                for (isa, tile) in isas_and_tiles() {
+                    let mut want = conv3d_forward_winograd_tile(isa, tile, &g, &x, &w, None);
+                    epi.apply_in_place(&mut want, g.co, g.out_len());
+                    let got = conv3d_forward_winograd_tile(isa, tile, &g, &x, &w, Some(&epi));
+                    let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+                    assert!(
+                        bits(&got) == bits(&want),
+                        "{isa:?} {tile:?} {:?} residual {} relu {relu}",
+                        g.output,
+                        residual.is_some()
+                    );
+                    assert_eq!(got.contains(&0.0), relu);
+                    assert_eq!(got.iter().any(|v| v.is_nan()), residual.is_some());
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_transpose_and_half_moves_of_every_set_equal_the_portable_ones() {
+        let rows: [[f32; 8]; 8] =
+            std::array::from_fn(|i| std::array::from_fn(|j| (8 * i + j) as f32));
+        let flat: Vec<f32> = rows.iter().flatten().copied().collect();
+        let want: Vec<f32> = (0..64).map(|k| flat[(k % 8) * 8 + k / 8]).collect();
+        assert_eq!(portable::check_moves(&flat), want);
+        #[cfg(target_arch = "x86_64")]
+        if isas().contains(&Isa::Avx2) {
+            assert_eq!(avx2::check_moves(&flat), want);
         }
     }
 
