@@ -143,6 +143,31 @@ pub(super) fn block(
     }
 }
 
+/// [`super::pack_slab_with`] on `ymm` registers. Panics on a CPU without AVX2 and FMA.
+pub(super) fn pack_slab(p: &Plan, x: &[f32], slab: usize, dst: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        assert!(
+            crate::kernels::cpu::Isa::detect() >= crate::kernels::cpu::Isa::Avx2,
+            "the AVX2 Winograd kernel on a CPU without AVX2 and FMA"
+        );
+        // SAFETY: AVX2 and FMA were checked just above.
+        unsafe { pack_slab_avx2(p, x, slab, dst) }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (p, x, slab, dst);
+        unreachable!("the AVX2 Winograd kernel outside x86_64")
+    }
+}
+
+/// [`super::pack_slab_with`] compiled with AVX2 and FMA enabled.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn pack_slab_avx2(p: &Plan, x: &[f32], slab: usize, dst: &mut [f32]) {
+    super::pack_slab_with::<Ymm>(p, x, slab, dst);
+}
+
 /// The three stages compiled with AVX2 and FMA enabled, so that [`Ymm`]'s intrinsics inline.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]

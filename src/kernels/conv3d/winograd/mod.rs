@@ -272,7 +272,15 @@ pub(crate) fn conv3d_forward_winograd_tile(
         let dst = SharedMut(unsafe { out.as_mut_ptr().add(n * co * out_len) });
         for phase in 0..r * r {
             let plan = Plan::new(g, tile, r, [phase / r, phase % r]);
-            let grid = pack_input(&plan, &x[n * g.ci * g.in_len()..][..g.ci * g.in_len()]);
+            let slab: SlabFn = match isa {
+                Isa::Portable => portable::pack_slab,
+                _ => avx2::pack_slab,
+            };
+            let grid = pack_input(
+                &plan,
+                &x[n * g.ci * g.in_len()..][..g.ci * g.in_len()],
+                slab,
+            );
             let blocks = plan.tiles.div_ceil(plan.block_tiles);
             (0..blocks).into_par_iter().for_each_init(
                 || Scratch::new(&plan),
@@ -776,36 +784,59 @@ fn transform_kernel(g: &Geometry, tile: Tile, w: &[f32]) -> Vec<f32> {
     u
 }
 
+/// One instruction set's [`pack_slab_with`]: slab `slab` of the grid from `x`.
+type SlabFn = fn(&Plan, &[f32], usize, &mut [f32]);
+
 /// The plan's phase of one batch item `x` (`[ci, d, h, w]`, the whole extents) as the
 /// zero-padded channel-last grid `[ci/8][Dp][Hp][Wp][8]`, grid coordinate `e` holding phase
-/// coordinate `e - 1` along h and w, and along d for a 3x3x3 kernel (`e` for a 1x3x3 one).
-fn pack_input(p: &Plan, x: &[f32]) -> Vec<f32> {
-    let [d, h, w] = p.dims;
-    let [_, fh, fw] = p.full;
-    let (r, [py, px]) = (p.spacing, p.phase);
-    let [dp, hp, wp] = p.grid_dims;
-    let pd = p.depth_padding();
+/// coordinate `e - 1` along h and w, and along d for a 3x3x3 kernel (`e` for a 1x3x3 one):
+/// one `[Hp][Wp][8]` slab a task, by `slab` ([`pack_slab_with`] of the set).
+fn pack_input(p: &Plan, x: &[f32], slab: SlabFn) -> Vec<f32> {
+    let [_, hp, wp] = p.grid_dims;
     let mut grid = vec![0f32; (p.ci / LANES) * p.channel_block_len()];
     grid.par_chunks_mut(hp * wp * LANES)
         .enumerate()
-        .for_each(|(slab, dst)| {
-            let (cb, z) = (slab / dp, slab % dp);
-            if z < pd || z - pd >= d {
-                return;
-            }
-            for l in 0..LANES {
-                let c = cb * LANES + l;
-                let src = &x[(c * d + z - pd) * fh * fw..][..fh * fw];
-                for yy in 0..h {
-                    let line = &src[(r * yy + py) * fw..][..fw];
-                    let row = &mut dst[((yy + 1) * wp + 1) * LANES..][..w * LANES];
-                    for xx in 0..w {
-                        row[xx * LANES + l] = line[r * xx + px];
-                    }
-                }
-            }
-        });
+        .for_each(|(i, dst)| slab(p, x, i, dst));
     grid
+}
+
+/// Slab `slab` (channel block `slab / Dp`, grid plane `slab % Dp`) of [`pack_input`]'s grid
+/// into `dst` (zeroed: the padding stays 0). **Decision**: undilated rows go 8 positions
+/// at a time, 8 channels' runs transposed into 8 channel vectors ([`Lanes::transpose`]),
+/// the rest value by value.
+#[inline(always)]
+fn pack_slab_with<L: Lanes>(p: &Plan, x: &[f32], slab: usize, dst: &mut [f32]) {
+    let [d, h, w] = p.dims;
+    let [_, fh, fw] = p.full;
+    let (r, [py, px]) = (p.spacing, p.phase);
+    let [dp, _, wp] = p.grid_dims;
+    let pd = p.depth_padding();
+    let (cb, z) = (slab / dp, slab % dp);
+    if z < pd || z - pd >= d {
+        return;
+    }
+    let plane = |l: usize| &x[((cb * LANES + l) * d + z - pd) * fh * fw..][..fh * fw];
+    let planes: [&[f32]; LANES] = std::array::from_fn(plane);
+    for yy in 0..h {
+        let row = &mut dst[((yy + 1) * wp + 1) * LANES..][..w * LANES];
+        let lines: [&[f32]; LANES] =
+            std::array::from_fn(|l| &planes[l][(r * yy + py) * fw..][..fw]);
+        let mut xx = 0;
+        if r == 1 {
+            while xx + LANES <= w {
+                let runs: [L; 8] = std::array::from_fn(|l| L::load(&lines[l][xx..]));
+                for (k, v) in L::transpose(runs).into_iter().enumerate() {
+                    v.store(&mut row[(xx + k) * LANES..]);
+                }
+                xx += LANES;
+            }
+        }
+        for xx in xx..w {
+            for (l, line) in lines.iter().enumerate() {
+                row[xx * LANES + l] = line[r * xx + px];
+            }
+        }
+    }
 }
 
 /// Writes the block's outputs `s.y` (tiles `tiles`) into the output `[co, d, h, w]` of

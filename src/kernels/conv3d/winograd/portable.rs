@@ -75,6 +75,11 @@ pub(super) fn block(
     super::block_with::<Array>(p, grid, u, tiles, s, out);
 }
 
+/// [`super::pack_slab_with`] on arrays.
+pub(super) fn pack_slab(p: &Plan, x: &[f32], slab: usize, dst: &mut [f32]) {
+    super::pack_slab_with::<Array>(p, x, slab, dst);
+}
+
 /// [`super::moves`] on arrays (tests).
 #[cfg(test)]
 pub(super) fn check_moves(v: &[f32]) -> Vec<f32> {
