@@ -112,6 +112,17 @@ impl std::str::FromStr for Shard {
     }
 }
 
+impl Shard {
+    /// The pairs of this slice: pair k belongs to slice k mod count.
+    fn slice<T>(self, all: Vec<T>) -> Vec<T> {
+        all.into_iter()
+            .enumerate()
+            .filter(|(k, _)| k % self.count == self.index)
+            .map(|(_, p)| p)
+            .collect()
+    }
+}
+
 /// The left and right files of `--left` / `--right`, paired: directories by file name (an
 /// unmatched name is an error that names it), otherwise by sorted order (equal counts).
 pub(crate) fn pair_inputs(left: &str, right: &str) -> Result<Vec<(PathBuf, PathBuf)>> {
@@ -355,15 +366,57 @@ pub(crate) fn write_depth_png(depth: &Disparity, scale: f32, p: &Path) -> Result
 pub(crate) fn infer(a: InferArgs) -> Result<()> {
     let all = pair_inputs(&a.left, &a.right)?;
     let many = all.len() > 1 || Path::new(&a.left).is_dir();
-    let pairs: Vec<(PathBuf, PathBuf)> = match a.shard {
-        Some(s) => all
-            .into_iter()
-            .enumerate()
-            .filter(|(k, _)| k % s.count == s.index)
-            .map(|(_, p)| p)
-            .collect(),
+    let pairs = match a.shard {
+        Some(s) => s.slice(all),
         None => all,
     };
+    let want_confidence = check_flags(&a, many)?;
+    let mut job = Job::new(&a, want_confidence)?;
+    let bar = progress_bar(many && !a.json, pairs.len());
+    let mut skipped = 0;
+    for (l, r) in &pairs {
+        bar.set_message(l.display().to_string());
+        let planned = plan_outputs(&a.output, l, many)?;
+        if a.skip_existing && planned.iter().all(|(_, p)| p.is_file()) {
+            skipped += 1;
+            // A frame not computed gives the next one no prior.
+            job.stream.forget();
+            if a.json {
+                let written: Vec<_> = planned.iter().map(|(_, p)| p).collect();
+                println!(
+                    "{}",
+                    json!({"left": l, "right": r, "skipped": true, "written": written})
+                );
+            }
+        } else {
+            let frame = job.frame(l, r, planned)?;
+            if a.json {
+                println!("{}", frame.to_json(&job, l, r));
+            } else if !many {
+                println!("{}", frame.summary());
+            }
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    if many && !a.json {
+        let shard = a
+            .shard
+            .map(|s| format!(" (slice {}/{})", s.index, s.count))
+            .unwrap_or_default();
+        println!(
+            "{} pairs done{shard}, {skipped} skipped (outputs already there)",
+            pairs.len() - skipped
+        );
+    }
+    Ok(())
+}
+
+/// Checks the flags before anything is read: something to write, the thresholds, the
+/// camera where an output needs it, one hint file for one pair. Returns whether the
+/// confidence is needed (an output or the filter uses it; it comes from the same softmax
+/// as the disparity, no second forward).
+fn check_flags(a: &InferArgs, many: bool) -> Result<bool> {
     let out = &a.output;
     if out.out.is_none()
         && out.pfm.is_none()
@@ -380,193 +433,278 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
     if let Some(c) = a.min_confidence {
         check_min_confidence(c).with_context(|| format!("--min-confidence {c}"))?;
     }
-    // The confidence comes from the same softmax as the disparity (no second forward): it
-    // is computed whenever an output or the filter uses it, the point cloud included.
-    let want_confidence =
-        out.confidence.is_some() || out.ply.is_some() || a.min_confidence.is_some();
-    // The camera is read and checked before the network runs (its principal point defaults
-    // to each image's centre, so the calibration itself is made per pair).
-    let camera = a.camera.camera()?;
-    for (flag, wanted) in [
-        ("--depth", out.depth.is_some()),
-        ("--ply", out.ply.is_some()),
-    ] {
-        if wanted {
-            camera.check_given(flag)?;
-        }
-    }
     if a.hints.path.is_some() && many {
         bail!("--hints takes one hint file: use it with a single pair");
     }
-    let hints = a.hints.read(&camera, a.model.max_disp)?;
-    let base = a.hints.config(GuidanceMode::None);
-    let mut model = a.model.load()?;
-    // The mode of --guidance, else what the weights recommend: the user's hints' and the
-    // previous frame's guidance.
-    let hinted = match a.guidance_mode {
-        Some(m) => base.clone().with_mode(m),
-        None => model.default_guidance(base.clone()),
-    };
-    let guidance = model.guidance(match &hints {
-        Some(_) => hinted.clone(),
-        None => base.clone(),
-    })?;
-    // --sequence: the previous frame's prior, with the guidance the weights recommend and
-    // weak log-odds (the CLI takes user hints for single pairs only).
-    let temporal = a.sequence.then_some(TemporalPrior {
-        min_confidence: a.temporal_min_confidence,
-        stride: a.temporal_stride,
-        logit: a.temporal_logit,
-        track_radius: a.temporal_track_radius,
-        smoothing: a.temporal_smoothing,
-        gate: a.temporal_gate,
-    });
-    let mut stream = crate::inference::Stream::new(&model, temporal.map(|t| (t, &hinted)))?;
-    let mut rectifier: Option<crate::rectify::Rectifier> = None;
-    let bar = if many && !a.json {
-        indicatif::ProgressBar::new(pairs.len() as u64).with_style(
-            indicatif::ProgressStyle::with_template(
-                "{bar:30} {pos}/{len} pairs, {elapsed} elapsed, ETA {eta} {msg}",
-            )
-            .expect("template"),
+    Ok(out.confidence.is_some() || out.ply.is_some() || a.min_confidence.is_some())
+}
+
+/// A hidden bar unless `shown`.
+fn progress_bar(shown: bool, len: usize) -> indicatif::ProgressBar {
+    if !shown {
+        return indicatif::ProgressBar::hidden();
+    }
+    indicatif::ProgressBar::new(len as u64).with_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:30} {pos}/{len} pairs, {elapsed} elapsed, ETA {eta} {msg}",
         )
-    } else {
-        indicatif::ProgressBar::hidden()
-    };
-    let mut skipped = 0;
-    for (l, r) in &pairs {
-        bar.set_message(l.display().to_string());
-        let planned = plan_outputs(out, l, many)?;
-        if a.skip_existing && planned.iter().all(|(_, p)| p.is_file()) {
-            skipped += 1;
-            // A frame not computed gives the next one no prior.
-            stream.forget();
-            if a.json {
-                println!(
-                    "{}",
-                    json!({"left": l, "right": r, "skipped": true,
-                                      "written": planned.iter().map(|(_, p)| p).collect::<Vec<_>>()})
-                );
+        .expect("template"),
+    )
+}
+
+/// What stays the same from pair to pair: the model, the guidance, the camera, the user's
+/// hints, the stream (the previous frame) and the rectification maps of the last size.
+struct Job<'a> {
+    a: &'a InferArgs,
+    model: crate::StereoModel,
+    guidance: crate::guidance::Guidance,
+    camera: super::args::Camera<'a>,
+    hints: Option<crate::guidance::SparseHints>,
+    stream: crate::inference::Stream,
+    rectifier: Option<crate::rectify::Rectifier>,
+    want_confidence: bool,
+}
+
+impl<'a> Job<'a> {
+    /// Reads the camera (checked before the network runs; its principal point defaults to
+    /// each image's centre, so the calibration itself is made per pair) and the hints, loads
+    /// the model and builds the guidance and the stream.
+    fn new(a: &'a InferArgs, want_confidence: bool) -> Result<Self> {
+        let camera = a.camera.camera()?;
+        for (flag, wanted) in [
+            ("--depth", a.output.depth.is_some()),
+            ("--ply", a.output.ply.is_some()),
+        ] {
+            if wanted {
+                camera.check_given(flag)?;
             }
-            bar.inc(1);
-            continue;
         }
+        let hints = a.hints.read(&camera, a.model.max_disp)?;
+        let base = a.hints.config(GuidanceMode::None);
+        let model = a.model.load()?;
+        // The mode of --guidance, else what the weights recommend: the user's hints' and the
+        // previous frame's guidance.
+        let hinted = match a.guidance_mode {
+            Some(m) => base.clone().with_mode(m),
+            None => model.default_guidance(base.clone()),
+        };
+        let guidance = model.guidance(match &hints {
+            Some(_) => hinted.clone(),
+            None => base,
+        })?;
+        // --sequence: the previous frame's prior, with the guidance the weights recommend
+        // and weak log-odds (the CLI takes user hints for single pairs only).
+        let temporal = a.sequence.then_some(TemporalPrior {
+            min_confidence: a.temporal_min_confidence,
+            stride: a.temporal_stride,
+            logit: a.temporal_logit,
+            track_radius: a.temporal_track_radius,
+            smoothing: a.temporal_smoothing,
+            gate: a.temporal_gate,
+        });
+        let stream = crate::inference::Stream::new(&model, temporal.map(|t| (t, &hinted)))?;
+        Ok(Self {
+            a,
+            model,
+            guidance,
+            camera,
+            hints,
+            stream,
+            rectifier: None,
+            want_confidence,
+        })
+    }
+
+    /// One pair: read, rectified where asked, checked for rows that do not line up, run
+    /// through the stream, filtered, written to `planned`.
+    fn frame(&mut self, l: &Path, r: &Path, planned: Vec<(Output, PathBuf)>) -> Result<Frame> {
+        let a = self.a;
         let (li, ri) = read_pair(l, r)?;
         // The maps are made once per image size, not per pair.
-        if rectifier.as_ref().map(|rc| rc.size) != Some((li.width, li.height)) {
-            rectifier = camera.rectifier(li.width, li.height)?;
+        if self.rectifier.as_ref().map(|rc| rc.size) != Some((li.width, li.height)) {
+            self.rectifier = self.camera.rectifier(li.width, li.height)?;
         }
-        let (li, ri) = match &rectifier {
+        let (li, ri) = match &self.rectifier {
             Some(rc) => rc.rectify(&li, &ri)?,
             None => (li, ri),
         };
-        let rectification =
-            rectification_report(&a.camera, &li, &ri, a.model.max_disp, rectifier.as_ref(), l);
-        if let Some(t) = model.fit_memory(li.height, li.width)? {
+        let rectification = rectification_report(
+            &a.camera,
+            &li,
+            &ri,
+            a.model.max_disp,
+            self.rectifier.as_ref(),
+            l,
+        );
+        if let Some(t) = self.model.fit_memory(li.height, li.width)? {
             eprintln!(
                 "{}: the whole image would not fit the available memory: running in strips of {} rows (--tile-rows)",
                 l.display(),
                 t.rows
             );
         }
-        if let (Some(h), Some(path)) = (&hints, &a.hints.path) {
+        if let (Some(h), Some(path)) = (&self.hints, &a.hints.path) {
             // Named here: the hint file is the one of the wrong size, not the pair.
             h.check_size(li.width, li.height)
                 .with_context(|| format!("{}", path.display()))?;
         }
         let t = Instant::now();
-        let user = hints.as_ref().map(|h| HintGuidance {
+        let user = self.hints.as_ref().map(|h| HintGuidance {
             hints: h,
-            guidance: &guidance,
+            guidance: &self.guidance,
         });
-        let measure = want_confidence.then_some(DEFAULT_MEASURE);
-        let frame = stream
-            .next(&model, &li, &ri, user, measure, model.band)
+        let measure = self.want_confidence.then_some(DEFAULT_MEASURE);
+        let frame = self
+            .stream
+            .next(&self.model, &li, &ri, user, measure, self.model.band)
             .with_context(|| format!("pair {} / {}", l.display(), r.display()))?;
-        let (estimate, temporal_hints) = (frame.estimate, frame.temporal_hints);
-        let (disp, confidence, band) = (estimate.disparity, estimate.confidence, estimate.band);
-        // What the forward's consistency check made of the hints: how many it kept and the
-        // noise it estimated, which widened the prior.
-        let checked = estimate.hints;
-        let (disp, conf_dropped) = match (a.min_confidence, &confidence) {
+        let estimate = frame.estimate;
+        let (disp, filtered) = self.filters(
+            &li,
+            &ri,
+            estimate.disparity,
+            &estimate.confidence,
+            &estimate.band,
+        )?;
+        let seconds = t.elapsed().as_secs_f64();
+        if filtered.confidence.is_some() || filtered.lr.is_some() {
+            // The filtered pixels give the next frame no hint.
+            self.stream.remember(disp.clone());
+        }
+        let cal = self.camera.calibration(li.width, li.height)?;
+        let written = write_outputs(
+            &disp,
+            estimate.confidence.as_ref(),
+            &li,
+            &a.output,
+            cal.as_ref(),
+            planned,
+        )?;
+        let mean_confidence = estimate
+            .confidence
+            .as_ref()
+            .map(|c| c.data.iter().map(|&v| v as f64).sum::<f64>() / c.data.len() as f64);
+        Ok(Frame {
+            size: (disp.width, disp.height),
+            seconds,
+            written,
+            filtered,
+            mean_confidence,
+            rectification,
+            band: estimate.band,
+            hints: estimate.hints,
+            temporal_hints: frame.temporal_hints,
+        })
+    }
+
+    /// `--min-confidence` and `--lr-check` on the frame's disparity: the kept disparity and
+    /// the fraction each invalidated.
+    fn filters(
+        &self,
+        li: &RgbImage,
+        ri: &RgbImage,
+        disp: Disparity,
+        confidence: &Option<Confidence>,
+        band: &crate::BandReport,
+    ) -> Result<(Disparity, Filtered)> {
+        let share = |dropped: usize, d: &Disparity| dropped as f64 / d.data.len() as f64;
+        let (disp, conf_dropped) = match (self.a.min_confidence, confidence) {
             (Some(min), Some(c)) => {
                 let (kept, dropped) = confidence_filter(&disp, c, min)?;
-                (kept, Some(dropped as f64 / disp.data.len() as f64))
+                let f = share(dropped, &disp);
+                (kept, Some(f))
             }
             _ => (disp, None),
         };
-        let (disp, lr_dropped) = match a.lr_check {
+        let (disp, lr_dropped) = match self.a.lr_check {
             Some(threshold) => {
                 // The right view searches the left view's band.
                 let same = crate::BandChoice::Range {
                     min: band.band.start() as f32,
                     max: (band.band.end() - 1) as f32,
                 };
-                let right = model.predict_right_band(&li, &ri, same)?;
+                let right = self.model.predict_right_band(li, ri, same)?;
                 let (kept, dropped) = left_right_check(&disp, &right, threshold)?;
-                (kept, Some(dropped as f64 / disp.data.len() as f64))
+                let f = share(dropped, &disp);
+                (kept, Some(f))
             }
             None => (disp, None),
         };
-        let secs = t.elapsed().as_secs_f64();
-        if conf_dropped.is_some() || lr_dropped.is_some() {
-            // The filtered pixels give the next frame no hint.
-            stream.remember(disp.clone());
-        }
-        let cal = camera.calibration(li.width, li.height)?;
-        let written = write_outputs(&disp, confidence.as_ref(), &li, out, cal.as_ref(), planned)?;
-        let mean_conf = confidence
-            .as_ref()
-            .map(|c| c.data.iter().map(|&v| v as f64).sum::<f64>() / c.data.len() as f64);
-        if a.json {
-            println!(
-                "{}",
-                json!({"left": l, "right": r, "width": disp.width, "height": disp.height,
-                       "seconds": secs, "written": written, "guidance": guidance.config.mode.name(),
-                       "precision": crate::Precision::current().name(),
-                       "conv3d": crate::Conv3dAlgorithm::in_effect().name(),
-                       "isa": crate::Isa::current().name(),
-                       "hints": hints.as_ref().map(|h| h.count()),
-                       "hints_kept": checked.map(|c| c.kept),
-                       "hint_noise_px": checked.and_then(|c| c.noise_px),
-                       "tile_rows": model.tiling.map(|t| t.rows), "lr_invalidated": lr_dropped,
-                       "confidence_invalidated": conf_dropped, "mean_confidence": mean_conf,
-                       "tile_overlap": model.tiling.map(|t| t.overlap),
-                       "rectification": rectification,
-                       "band": band.to_json(),
-                       "temporal_hints": temporal_hints,
-                       "peak_rss_mib": crate::inference::memory::peak_rss_mib()})
-            );
-        } else if !many {
-            let lr = lr_dropped
-                .map(|f| format!(" (left-right check: {:.1} % invalidated)", 100.0 * f))
-                .unwrap_or_default()
-                + &conf_dropped
-                    .map(|f| format!(" (confidence filter: {:.1} % invalidated)", 100.0 * f))
-                    .unwrap_or_default();
-            println!(
-                "{}x{} in {secs:.2} s{lr} -> {}",
-                disp.width,
-                disp.height,
-                written
-                    .iter()
-                    .map(|p| p.display().to_string())
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            );
-        }
-        bar.inc(1);
+        Ok((
+            disp,
+            Filtered {
+                confidence: conf_dropped,
+                lr: lr_dropped,
+            },
+        ))
     }
-    bar.finish_and_clear();
-    if many && !a.json {
-        let shard = a
-            .shard
-            .map(|s| format!(" (slice {}/{})", s.index, s.count))
-            .unwrap_or_default();
-        println!(
-            "{} pairs done{shard}, {skipped} skipped (outputs already there)",
-            pairs.len() - skipped
-        );
+}
+
+/// Fractions of the pixels the filters invalidated, where they ran.
+struct Filtered {
+    confidence: Option<f64>,
+    lr: Option<f64>,
+}
+
+/// What one pair gave, for the report.
+struct Frame {
+    size: (usize, usize),
+    seconds: f64,
+    written: Vec<PathBuf>,
+    filtered: Filtered,
+    mean_confidence: Option<f64>,
+    rectification: serde_json::Value,
+    band: crate::BandReport,
+    hints: Option<crate::guidance::HintReport>,
+    temporal_hints: Option<usize>,
+}
+
+impl Frame {
+    /// The `--json` line of the pair.
+    fn to_json(&self, job: &Job<'_>, l: &Path, r: &Path) -> serde_json::Value {
+        let model = &job.model;
+        json!({"left": l, "right": r, "width": self.size.0, "height": self.size.1,
+               "seconds": self.seconds, "written": self.written,
+               "guidance": job.guidance.config.mode.name(),
+               "precision": crate::Precision::current().name(),
+               "conv3d": crate::Conv3dAlgorithm::in_effect().name(),
+               "isa": crate::Isa::current().name(),
+               "hints": job.hints.as_ref().map(|h| h.count()),
+               "hints_kept": self.hints.map(|c| c.kept),
+               "hint_noise_px": self.hints.and_then(|c| c.noise_px),
+               "tile_rows": model.tiling.map(|t| t.rows), "lr_invalidated": self.filtered.lr,
+               "confidence_invalidated": self.filtered.confidence,
+               "mean_confidence": self.mean_confidence,
+               "tile_overlap": model.tiling.map(|t| t.overlap),
+               "rectification": self.rectification,
+               "band": self.band.to_json(),
+               "temporal_hints": self.temporal_hints,
+               "peak_rss_mib": crate::inference::memory::peak_rss_mib()})
     }
-    Ok(())
+
+    /// The one-line summary of a single pair.
+    fn summary(&self) -> String {
+        let lr = self
+            .filtered
+            .lr
+            .map(|f| format!(" (left-right check: {:.1} % invalidated)", 100.0 * f))
+            .unwrap_or_default()
+            + &self
+                .filtered
+                .confidence
+                .map(|f| format!(" (confidence filter: {:.1} % invalidated)", 100.0 * f))
+                .unwrap_or_default();
+        let written: Vec<String> = self
+            .written
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect();
+        format!(
+            "{}x{} in {:.2} s{lr} -> {}",
+            self.size.0,
+            self.size.1,
+            self.seconds,
+            written.join(", ")
+        )
+    }
 }
