@@ -683,7 +683,7 @@ fn the_instruction_set_cap_is_checked_and_reported() {
         guided_stereo::Isa::Amx,
     ] {
         let (ok, stdout, e) = run(isa.name());
-        if isa <= guided_stereo::Isa::detect() {
+        if isa.within(guided_stereo::Isa::detect()) {
             assert!(ok, "{e}");
             let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
             assert_eq!(v["isa"], isa.name(), "{v}");

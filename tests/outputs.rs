@@ -512,7 +512,7 @@ fn bf16_disparities_match_fp32_and_bf16_is_refused_without_bf16_kernels() {
     assert!(e.contains("precision: fp32 (auto"), "{e}");
     let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
     assert_eq!(v["precision"], "fp32");
-    if Isa::detect() < Isa::Avx512Bf16 {
+    if !Isa::detect().has_avx512_bf16() {
         guided_stereo::test_skipped(
             "this CPU has neither AVX512-BF16 nor AMX: bf16 accuracy is not measured (only the refusal)",
         );
@@ -529,7 +529,7 @@ fn bf16_disparities_match_fp32_and_bf16_is_refused_without_bf16_kernels() {
     assert!(ok && e.contains(why), "{e}");
     let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
     assert_eq!(v["precision"], want);
-    let paths: Vec<Option<&str>> = if Isa::detect() >= Isa::Amx {
+    let paths: Vec<Option<&str>> = if Isa::detect().has_amx() {
         vec![None, Some("avx512bf16")]
     } else {
         vec![None]

@@ -911,7 +911,7 @@ fn checkpoints_record_the_precision_and_resume_continues_in_it() {
             && e.contains("--precision fp32"),
         "{e}"
     );
-    if guided_stereo::Isa::detect() >= guided_stereo::Isa::Amx {
+    if guided_stereo::Isa::detect().has_amx() {
         // Here it continues in bf16 and says so.
         let (ok, e) = run("2", &["--resume"], None);
         assert!(ok && e.contains("precision: bf16 (recorded"), "{e}");

@@ -582,7 +582,7 @@ impl<'a> Job<'a> {
         best: &mut [u32],
     ) {
         #[cfg(target_arch = "x86_64")]
-        if self.isa >= Isa::Avx2 {
+        if self.isa.has_avx2() {
             // SAFETY: the CPU supports AVX2 (`Isa::Avx2` or wider, checked just above); `band_mask_avx2` only
             // enables it for code the compiler generates from the same safe Rust.
             unsafe { self.band_mask_avx2(y0, arms, dx_keys, best) };
@@ -691,7 +691,7 @@ impl<'a> Job<'a> {
     /// Runs [`Job::band`] with AVX2 code when the CPU has it (same results either way).
     fn band_dispatch<K: Key>(&self, y0: usize, arms: &[(usize, usize)], best: &mut [K]) {
         #[cfg(target_arch = "x86_64")]
-        if self.isa >= Isa::Avx2 {
+        if self.isa.has_avx2() {
             // SAFETY: the CPU supports AVX2 (`Isa::Avx2` or wider, checked just above); `band_avx2` only enables
             // it for code the compiler generates from the same safe Rust.
             unsafe { self.band_avx2(y0, arms, best) };
@@ -1084,7 +1084,7 @@ mod tests {
         {
             assert!(Isa::available().contains(&Isa::Avx2));
         }
-        if Isa::detect() < Isa::Avx512 {
+        if !Isa::detect().has_avx512() {
             crate::kernels::cpu::test_skipped(
                 "this CPU has no AVX-512BW: the AVX-512 cell lanes never run here",
             );
@@ -1121,7 +1121,7 @@ mod tests {
                 }
             }
         }
-        if Isa::detect() < Isa::Avx512 {
+        if !Isa::detect().has_avx512() {
             crate::kernels::cpu::test_skipped(
                 "this CPU has no AVX-512BW: the AVX-512 mask lanes never run here",
             );

@@ -1,9 +1,11 @@
 //! The one place that decides which instruction set the kernels run (run-time detection;
 //! every kernel keeps a portable path for other CPUs and other architectures).
 //!
-//! The sets are nested, each wider one including the narrower ones, so that a kernel asks
-//! one question (`isa >= Isa::Avx2`) and the tests can run every path this CPU has
-//! ([`Isa::available`]):
+//! An [`Isa`] names a set of capabilities ([`Features`]); a kernel asks for the capability
+//! it uses (`isa.has_avx2()`), never for an order between sets, so that a set that is not a
+//! superset of another (NEON, AVX-VNNI, a CPU with AMX but a cap below it) has a place. The
+//! tests run every set this CPU has ([`Isa::available`]: the named sets whose capabilities
+//! it has). The named sets today:
 //! - [`Isa::Avx2`]: AVX2 and FMA (the direct convolution's 4 x 24 sub-tiles, the
 //!   single-channel stencil, the colour masks of the expansion, the channel-lane weight
 //!   gradient on every wider set too); the channel-lane strided forward runs at exactly this
@@ -31,8 +33,9 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::OnceLock;
 
-/// An instruction set the kernels have code for, narrowest first.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+/// A named set of instruction-set capabilities the kernels have code for
+/// ([`Isa::features`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Isa {
     /// Plain Rust, any CPU.
     Portable,
@@ -46,10 +49,81 @@ pub enum Isa {
     Amx,
 }
 
+/// The capabilities the kernels ask for, each a CPU feature (or group of features that
+/// only come together) with code behind it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Features {
+    /// AVX2 and FMA.
+    pub avx2: bool,
+    /// AVX-512F and AVX-512BW.
+    pub avx512: bool,
+    /// AVX512-BF16 (`vdpbf16ps`).
+    pub avx512_bf16: bool,
+    /// AMX-TILE and AMX-BF16, with Linux's tile-data permission granted.
+    pub amx: bool,
+}
+
+impl Features {
+    /// Whether every capability of `self` is in `other`.
+    pub fn within(self, other: Features) -> bool {
+        (!self.avx2 || other.avx2)
+            && (!self.avx512 || other.avx512)
+            && (!self.avx512_bf16 || other.avx512_bf16)
+            && (!self.amx || other.amx)
+    }
+}
+
 /// The environment variable that caps the instruction set.
 pub const ISA_VAR: &str = "GUIDED_STEREO_ISA";
 
 impl Isa {
+    /// Every named set, in the order `GUIDED_STEREO_ISA`'s message lists them (widest first).
+    pub const ALL: [Isa; 5] = [
+        Isa::Amx,
+        Isa::Avx512Bf16,
+        Isa::Avx512,
+        Isa::Avx2,
+        Isa::Portable,
+    ];
+
+    /// The capabilities of the set.
+    pub fn features(self) -> Features {
+        let avx2 = !matches!(self, Self::Portable);
+        let avx512 = matches!(self, Self::Avx512 | Self::Avx512Bf16 | Self::Amx);
+        let avx512_bf16 = matches!(self, Self::Avx512Bf16 | Self::Amx);
+        Features {
+            avx2,
+            avx512,
+            avx512_bf16,
+            amx: self == Self::Amx,
+        }
+    }
+
+    /// Whether the set has AVX2 and FMA.
+    pub fn has_avx2(self) -> bool {
+        self.features().avx2
+    }
+
+    /// Whether the set has AVX-512F and AVX-512BW.
+    pub fn has_avx512(self) -> bool {
+        self.features().avx512
+    }
+
+    /// Whether the set has AVX512-BF16.
+    pub fn has_avx512_bf16(self) -> bool {
+        self.features().avx512_bf16
+    }
+
+    /// Whether the set has AMX tiles (with the permission to use them).
+    pub fn has_amx(self) -> bool {
+        self.features().amx
+    }
+
+    /// Whether every capability of `self` is in `other` (a cap can only remove some).
+    pub fn within(self, other: Isa) -> bool {
+        self.features().within(other.features())
+    }
+
     /// The name `GUIDED_STEREO_ISA` and `bench --json` use.
     pub fn name(self) -> &'static str {
         match self {
@@ -122,7 +196,7 @@ impl Isa {
             }
         };
         let cpu = Self::detect();
-        if isa > cpu {
+        if !isa.within(cpu) {
             return Err(bad(format!(
                 "'{v}' but this CPU has only {} (a cap can only lower the set)",
                 cpu.name()
@@ -145,20 +219,14 @@ impl Isa {
         })
     }
 
-    /// This CPU's set and every narrower one: the paths the tests run here.
+    /// Every named set whose capabilities this CPU has, narrowest first: the paths the tests
+    /// run here.
     #[cfg(test)]
     pub(crate) fn available() -> Vec<Self> {
-        let widest = Self::detect();
-        [
-            Isa::Portable,
-            Isa::Avx2,
-            Isa::Avx512,
-            Isa::Avx512Bf16,
-            Isa::Amx,
-        ]
-        .into_iter()
-        .filter(|&i| i <= widest)
-        .collect()
+        let cpu = Self::detect();
+        let mut sets: Vec<Self> = Self::ALL.into_iter().filter(|i| i.within(cpu)).collect();
+        sets.reverse();
+        sets
     }
 }
 
@@ -338,7 +406,7 @@ impl Precision {
     /// AMX nor AVX512-BF16, naming what this CPU has, rather than running it slowly or
     /// silently in fp32.
     pub fn set(self) -> crate::Result<()> {
-        if self == Self::Bf16 && Isa::current() < Isa::Avx512Bf16 {
+        if self == Self::Bf16 && !Isa::current().has_avx512_bf16() {
             return Err(crate::Error::invalid(
                 "precision",
                 format!(
@@ -443,9 +511,9 @@ impl Conv3dAlgorithm {
     /// direct kernel's 8 x 48 AVX-512 tile stays there until a measurement says otherwise.
     pub fn runs_winograd(self, isa: Isa) -> bool {
         match self {
-            Self::Auto => isa == Isa::Avx2,
+            Self::Auto => isa.has_avx2() && !isa.has_avx512(),
             Self::Direct => false,
-            Self::Winograd => isa >= Isa::Avx2,
+            Self::Winograd => isa.has_avx2(),
         }
     }
 }
@@ -469,5 +537,38 @@ impl std::str::FromStr for Conv3dAlgorithm {
 impl std::fmt::Display for Conv3dAlgorithm {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(self.name())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sets_are_capabilities_and_caps_only_remove_them() {
+        let f = |i: Isa| i.features();
+        assert_eq!(f(Isa::Portable), Features::default());
+        assert!(f(Isa::Avx2).avx2 && !f(Isa::Avx2).avx512);
+        assert!(Isa::Avx512.has_avx512() && !Isa::Avx512.has_avx512_bf16());
+        assert!(Isa::Avx512Bf16.has_avx512_bf16() && !Isa::Avx512Bf16.has_amx());
+        assert!(Isa::Amx.has_amx() && Isa::Amx.has_avx2());
+        for a in Isa::ALL {
+            assert!(Isa::Portable.within(a) && a.within(a) && a.within(Isa::Amx));
+            assert_eq!(a.within(Isa::Portable), a == Isa::Portable, "{a:?}");
+        }
+        assert!(Isa::Avx2.within(Isa::Avx512) && !Isa::Avx512.within(Isa::Avx2));
+        // A capability set that is no named set's superset: within only what has it all.
+        let vnni_like = Features {
+            avx2: true,
+            amx: true,
+            ..Features::default()
+        };
+        assert!(!vnni_like.within(Isa::Avx512Bf16.features()));
+        assert!(vnni_like.within(Isa::Amx.features()));
+        // The tests' paths: every named set within this CPU's, narrowest first.
+        let here = Isa::available();
+        assert_eq!(here[0], Isa::Portable);
+        assert_eq!(*here.last().unwrap(), Isa::detect());
+        assert!(here.iter().all(|i| i.within(Isa::detect())));
     }
 }

@@ -61,7 +61,7 @@ const TILES: PairTiles = PairTiles {
 /// --conv-ops --precision bf16`, Sapphire Rapids, `docs/results/amx_dw/`); with 3 (the feature stage's first convolution)
 /// both gave the same eval time (0.74 / 0.73 s), so it stays fp32.
 pub(crate) fn applies(g: &Geometry) -> bool {
-    g.co > 1 && g.ci > 3 && Precision::current() == Precision::Bf16 && Isa::current() >= Isa::Amx
+    g.co > 1 && g.ci > 3 && Precision::current() == Precision::Bf16 && Isa::current().has_amx()
 }
 
 /// The kernel `[co, ci, taps]` as tile-multiply first operands in bf16 ([`pack`]).
@@ -104,7 +104,7 @@ pub(crate) fn conv3d_forward_amx(
     epi: Option<&Epilogue<'_>>,
 ) -> Vec<f32> {
     assert!(
-        Isa::detect() >= Isa::Amx,
+        Isa::detect().has_amx(),
         "conv3d_forward_amx: needs a CPU with AMX"
     );
     let packed = pack_weights(g, w);
@@ -119,7 +119,7 @@ pub(crate) fn conv3d_forward_amx(
 /// Whether [`conv_transpose3d_amx`] runs the transposed convolutions: bf16 precision where the
 /// kernels' set reaches AMX (the geometry is the direct kernel's, [`TransposeGeometry`]).
 pub(crate) fn applies_transposed() -> bool {
-    Precision::current() == Precision::Bf16 && Isa::current() >= Isa::Amx
+    Precision::current() == Precision::Bf16 && Isa::current().has_amx()
 }
 
 /// bf16 transposed convolution, same contract and phase decomposition as
@@ -133,7 +133,7 @@ pub(crate) fn conv_transpose3d_amx(
     epi: Option<&Epilogue<'_>>,
 ) -> Vec<f32> {
     assert!(
-        Isa::detect() >= Isa::Amx,
+        Isa::detect().has_amx(),
         "conv_transpose3d_amx: needs a CPU with AMX"
     );
     t.check_sizes(x, w);
@@ -163,7 +163,7 @@ pub(super) struct TileConfig;
 
 impl TileConfig {
     pub(super) fn load() -> Self {
-        assert!(Isa::detect() >= Isa::Amx, "AMX tiles: not on this CPU");
+        assert!(Isa::detect().has_amx(), "AMX tiles: not on this CPU");
         let mut cfg = [0u8; 64];
         cfg[0] = 1;
         for t in 0..8 {
@@ -221,7 +221,7 @@ fn run_block(
         tile.len() >= (CO_BLOCK - 1) * tile_len + (b + 1) * POS_BLOCK,
         "amx: tile bounds"
     );
-    assert!(Isa::detect() >= Isa::Amx, "amx: not on this CPU");
+    assert!(Isa::detect().has_amx(), "amx: not on this CPU");
     // SAFETY: AMX is present with tile-data permission (asserted above) and the caller has
     // loaded the 16 x 64-byte configuration. Every input tile reads 16 rows of 64 bytes at
     // `first + shift (+ 16) + row * pstride (+ kb * 16 * pstride)`, at most

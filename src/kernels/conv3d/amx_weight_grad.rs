@@ -50,7 +50,7 @@ const CHUNK: usize = 16;
 /// the kernels' set reaches AMX, more than one output channel (the classifiers' 32 -> 1 would
 /// use 1 of 16 columns; they keep the fp32 path).
 pub(crate) fn applies(g: &Geometry) -> bool {
-    g.co > 1 && Precision::current() == Precision::Bf16 && Isa::current() >= Isa::Amx
+    g.co > 1 && Precision::current() == Precision::Bf16 && Isa::current().has_amx()
 }
 
 /// The bf16 weight gradient `[co, ci, kd, kh, kw]` of the convolution `g` for the input `x`
@@ -59,7 +59,7 @@ pub(crate) fn applies(g: &Geometry) -> bool {
 /// ([`Isa::detect`]); callers check [`applies`].
 pub(crate) fn conv3d_weight_grad_amx(g: &Geometry, x: Input<'_>, dy: &[f32]) -> Vec<f32> {
     assert!(
-        Isa::detect() >= Isa::Amx,
+        Isa::detect().has_amx(),
         "conv3d_weight_grad_amx: needs a CPU with AMX"
     );
     let (taps, p) = (g.taps(), g.out_len());
@@ -255,7 +255,7 @@ fn accumulate(
         "amx dW: output-gradient bounds"
     );
     assert!(acc.len() >= BLOCK * BLOCK, "amx dW: sum bounds");
-    assert!(Isa::detect() >= Isa::Amx, "amx dW: not on this CPU");
+    assert!(Isa::detect().has_amx(), "amx dW: not on this CPU");
     // SAFETY: AMX is present with tile-data permission (asserted above) and the caller has
     // loaded the 16 x 64-byte configuration. The 4 accumulator loads and stores cover the
     // 32 x 32 floats of `acc`; step `s < count` reads 16 rows of 32 positions from

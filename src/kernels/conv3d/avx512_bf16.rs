@@ -99,7 +99,7 @@ pub(crate) fn conv3d_forward_avx512_bf16(
     epi: Option<&Epilogue<'_>>,
 ) -> Vec<f32> {
     assert!(
-        Isa::detect() >= Isa::Avx512Bf16,
+        Isa::detect().has_avx512_bf16(),
         "conv3d_forward_avx512_bf16: needs a CPU with AVX512-BF16"
     );
     let (taps, pairs) = (g.taps(), g.ci.div_ceil(2));
@@ -122,7 +122,7 @@ pub(crate) fn conv_transpose3d_avx512_bf16(
     epi: Option<&Epilogue<'_>>,
 ) -> Vec<f32> {
     assert!(
-        Isa::detect() >= Isa::Avx512Bf16,
+        Isa::detect().has_avx512_bf16(),
         "conv_transpose3d_avx512_bf16: needs a CPU with AVX512-BF16"
     );
     t.check_sizes(x, w);
@@ -154,7 +154,7 @@ fn run_job(grid: &PairGrid, taps: &[usize], pairs: usize, wb: &[u32], job: TileJ
         "avx512-bf16: grid bounds"
     );
     assert!(
-        Isa::detect() >= Isa::Avx512Bf16,
+        Isa::detect().has_avx512_bf16(),
         "avx512-bf16: not on this CPU"
     );
     for p0 in (0..pairs).step_by(PAIR_CHUNK) {

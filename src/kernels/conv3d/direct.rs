@@ -41,7 +41,7 @@ const TASK_POSITIONS: usize = 512;
 /// Whether the direct kernel runs here ([`Isa::current`] AVX2 or wider); elsewhere callers
 /// use im2col + GEMM.
 pub(crate) fn available() -> bool {
-    Isa::current() >= Isa::Avx2
+    Isa::current().has_avx2()
 }
 
 /// Whether [`conv3d_forward_direct`] handles `g` on this CPU: stride 1 with AVX2 or wider,
@@ -203,7 +203,7 @@ impl Padded {
             "direct: grid bounds"
         );
         assert!(
-            isa >= Isa::Avx2 && isa <= Isa::detect(),
+            isa.has_avx2() && isa.within(Isa::detect()),
             "the direct convolution needs AVX2 + FMA or AVX-512 on this CPU, got {isa:?}"
         );
         for c0 in (0..ci).step_by(CI_CHUNK) {
@@ -221,7 +221,7 @@ impl Padded {
                 // above), weights `(c0 .. c0 + cc) x taps x 8` of `wb` and writes 8 rows of
                 // 48 at `b * 48` in `tile` (both asserted above).
                 unsafe {
-                    if isa >= Isa::Avx512 {
+                    if isa.has_avx512() {
                         tile_8x48(x, cstride, shifts, cc, w, out, tile_len, c0 > 0);
                     } else {
                         tile_8x48_avx2(x, cstride, shifts, cc, w, out, tile_len, c0 > 0);
@@ -282,7 +282,7 @@ pub(crate) fn conv3d_forward_direct_with(
     epi: Option<&Epilogue<'_>>,
 ) -> Vec<f32> {
     assert!(
-        g.stride == [1; 3] && isa >= Isa::Avx2,
+        g.stride == [1; 3] && isa.has_avx2(),
         "conv3d_forward_direct: stride 1 on an AVX2 or AVX-512 CPU"
     );
     let packed = pack_weights(g, w);
@@ -553,7 +553,7 @@ pub(crate) fn conv_transpose3d_direct_with(
     epi: Option<&Epilogue<'_>>,
 ) -> Vec<f32> {
     assert!(
-        isa >= Isa::Avx2,
+        isa.has_avx2(),
         "conv_transpose3d_direct: AVX2 or AVX-512 CPU"
     );
     t.check_sizes(x, w);

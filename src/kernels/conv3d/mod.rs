@@ -449,10 +449,10 @@ mod tests {
     /// products and AMX tiles (whatever GUIDED_STEREO_ISA says).
     fn bf16_kernels<K>(avx512bf16: K, amx: K) -> Vec<(&'static str, K)> {
         let mut kernels = Vec::new();
-        if Isa::detect() >= Isa::Avx512Bf16 {
+        if Isa::detect().has_avx512_bf16() {
             kernels.push(("avx512bf16", avx512bf16));
         }
-        if Isa::detect() >= Isa::Amx {
+        if Isa::detect().has_amx() {
             kernels.push(("amx", amx));
         }
         if kernels.is_empty() {
@@ -535,7 +535,7 @@ mod tests {
 
     #[test]
     fn amx_weight_gradient_equals_fp32_of_bf16_rounded_values() {
-        if Isa::detect() < Isa::Amx {
+        if !Isa::detect().has_amx() {
             crate::kernels::cpu::test_skipped(
                 "this CPU has no AMX (or no tile permission): the AMX weight gradient never runs here",
             );
@@ -611,7 +611,7 @@ mod tests {
             assert_eq!(flex_f32(&back).unwrap().as_ref(), &rounded[..]);
             // The AMX weight gradient reads the bits as they are: the gradient of the f32
             // values, to the bit (it rounds them so itself).
-            if Isa::detect() < Isa::Amx {
+            if !Isa::detect().has_amx() {
                 crate::kernels::cpu::test_skipped(
                     "this CPU has no AMX: the AMX weight gradient of the saved bf16 input is not checked",
                 );
@@ -740,7 +740,7 @@ mod tests {
         // Every micro-kernel this CPU can run (AVX2, AVX-512), whatever GUIDED_STEREO_ISA says.
         let isas: Vec<Isa> = Isa::available()
             .into_iter()
-            .filter(|&i| i >= Isa::Avx2)
+            .filter(|i| i.has_avx2())
             .collect();
         if isas.is_empty() {
             crate::kernels::cpu::test_skipped(
@@ -848,7 +848,7 @@ mod tests {
             crate::kernels::cpu::test_skipped(
                 "this CPU has no AVX2: the direct transposed kernels never run here (burn's path only)",
             );
-        } else if Isa::detect() < Isa::Avx512 {
+        } else if !Isa::detect().has_avx512() {
             crate::kernels::cpu::test_skipped(
                 "this CPU has no AVX-512: the AVX-512 transposed micro-kernel never runs here",
             );
@@ -879,7 +879,7 @@ mod tests {
                 let values = |t: &Tensor<5>| t.to_data().try_into_vec::<f32>().unwrap();
                 let (xv, wv, wantv) = (values(&x), values(&w), values(&want));
                 let scale = wantv.iter().fold(0f32, |m, v| m.max(v.abs()));
-                for isa in Isa::available().into_iter().filter(|&i| i >= Isa::Avx2) {
+                for isa in Isa::available().into_iter().filter(|i| i.has_avx2()) {
                     let got = direct::conv_transpose3d_direct_with(
                         isa,
                         t.as_ref().unwrap(),
@@ -966,7 +966,7 @@ mod tests {
     #[test]
     fn channel_lane_kernels_equal_im2col_gemm() {
         // The direct weight gradient and the strided forward (any stride works for both).
-        if Isa::detect() < Isa::Avx2 {
+        if !Isa::detect().has_avx2() {
             crate::kernels::cpu::test_skipped(
                 "this CPU has no AVX2: the channel-lane kernels never run here",
             );

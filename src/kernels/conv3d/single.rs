@@ -32,7 +32,7 @@ pub(crate) fn conv3d_forward_single(g: &Geometry, x: &[f32], w: &[f32]) -> Vec<f
 /// rounding of the fused multiply-add).
 pub(crate) fn single_row_dispatch(g: &Geometry, x: &[f32], w: &[f32], row: usize, dst: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
-    if crate::kernels::cpu::Isa::current() >= crate::kernels::cpu::Isa::Avx2 {
+    if crate::kernels::cpu::Isa::current().has_avx2() {
         // SAFETY: the CPU supports AVX2 and FMA (`Isa::Avx2`, checked just above); the function only
         // enables them for code generated from the same safe Rust.
         unsafe { single_row_avx2(g, x, w, row, dst) };

@@ -44,7 +44,7 @@ pub(crate) fn applies(g: &Geometry) -> bool {
 /// every CPU with AVX2).
 pub(crate) fn conv3d_forward_strided(g: &Geometry, x: &[f32], w: &[f32]) -> Vec<f32> {
     assert!(
-        Isa::detect() >= Isa::Avx2,
+        Isa::detect().has_avx2(),
         "conv3d_forward_strided: needs AVX2 + FMA"
     );
     let (k, p) = (g.rows(), g.out_len());
@@ -108,7 +108,7 @@ fn run_tile(
             && w.len() >= offsets.bytes.len() * CO_LANES,
         "strided: grid or weight bounds"
     );
-    assert!(Isa::detect() >= Isa::Avx2, "strided: needs AVX2 + FMA");
+    assert!(Isa::detect().has_avx2(), "strided: needs AVX2 + FMA");
     // SAFETY: the CPU has AVX2 + FMA and the kernel's reads are inside `grid` and `w`
     // (both asserted above); it writes the 96 values of `tile`.
     #[cfg(target_arch = "x86_64")]

@@ -48,7 +48,7 @@ const RUN_POSITIONS: usize = 384;
 /// too: see the module's decision) and at least 8 output channels (one output channel fills 1
 /// of a tile's 16 lanes; PSMNet's 32 -> 1 classifiers stay on im2col + GEMM).
 pub(crate) fn applies(g: &Geometry) -> bool {
-    Isa::current() >= Isa::Avx2 && g.co >= 8
+    Isa::current().has_avx2() && g.co >= 8
 }
 
 /// The weight gradient `[co, ci, kd, kh, kw]` of the convolution `g` for the input `x`
@@ -57,7 +57,7 @@ pub(crate) fn applies(g: &Geometry) -> bool {
 /// call it directly on every CPU with AVX2).
 pub(crate) fn conv3d_weight_grad_direct(g: &Geometry, x: &[f32], dy: &[f32]) -> Vec<f32> {
     assert!(
-        Isa::detect() >= Isa::Avx2,
+        Isa::detect().has_avx2(),
         "conv3d_weight_grad_direct: needs AVX2 + FMA"
     );
     let (taps, p) = (g.taps(), g.out_len());
@@ -196,7 +196,7 @@ fn run_group(
         tile.len() >= (K_GROUP - 1) * ld + CO_LANES,
         "dW tile bounds"
     );
-    assert!(Isa::detect() >= Isa::Avx2, "dW: needs AVX2 + FMA");
+    assert!(Isa::detect().has_avx2(), "dW: needs AVX2 + FMA");
     let group: &[usize; K_GROUP] = offsets.bytes[grp * K_GROUP..][..K_GROUP]
         .try_into()
         .expect("six offsets");

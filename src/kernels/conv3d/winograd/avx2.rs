@@ -130,7 +130,7 @@ pub(super) fn block(
     #[cfg(target_arch = "x86_64")]
     {
         assert!(
-            crate::kernels::cpu::Isa::detect() >= crate::kernels::cpu::Isa::Avx2,
+            crate::kernels::cpu::Isa::detect().has_avx2(),
             "the AVX2 Winograd kernel on a CPU without AVX2 and FMA"
         );
         // SAFETY: AVX2 and FMA were checked just above.
@@ -148,7 +148,7 @@ pub(super) fn pack_slab(p: &Plan, x: &[f32], slab: usize, dst: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     {
         assert!(
-            crate::kernels::cpu::Isa::detect() >= crate::kernels::cpu::Isa::Avx2,
+            crate::kernels::cpu::Isa::detect().has_avx2(),
             "the AVX2 Winograd kernel on a CPU without AVX2 and FMA"
         );
         // SAFETY: AVX2 and FMA were checked just above.
@@ -185,7 +185,7 @@ unsafe fn block_avx2(
 /// [`super::moves`] on `ymm` registers (tests; the caller checks that the CPU has AVX2).
 #[cfg(all(test, target_arch = "x86_64"))]
 pub(super) fn check_moves(v: &[f32]) -> Vec<f32> {
-    assert!(crate::kernels::cpu::Isa::detect() >= crate::kernels::cpu::Isa::Avx2);
+    assert!(crate::kernels::cpu::Isa::detect().has_avx2());
     #[target_feature(enable = "avx2,fma")]
     unsafe fn run(v: &[f32]) -> Vec<f32> {
         super::moves::<Ymm>(v)

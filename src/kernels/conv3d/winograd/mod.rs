@@ -989,7 +989,7 @@ mod tests {
     /// The primitives this CPU can run: plain Rust always, AVX2 where the CPU has it.
     fn isas() -> Vec<Isa> {
         let mut v = vec![Isa::Portable];
-        if Isa::detect() >= Isa::Avx2 {
+        if Isa::detect().has_avx2() {
             v.push(Isa::Avx2);
         } else {
             crate::kernels::cpu::test_skipped(
