@@ -139,11 +139,42 @@ fn the_automatic_band_comes_from_the_kept_hints_and_infer_reports_it() {
     );
     println!("guided EPE, automatic band {ea:.4}, every level {ef:.4}");
     assert!(ea < ef + 0.05, "{ea} vs {ef}");
-    // Without hints `auto` searches every level.
+    // Without hints `auto` takes the band of sparse patch matches (the first pass), whose
+    // quantiles lie in the scene's range; the result stays close to every level's.
     let none = model
         .estimate(&l, &r, None, None, BandChoice::Auto)
         .unwrap();
-    assert!(none.band.band.is_full() && none.band.source == BandSource::NoHints);
+    assert_eq!(none.band.source, BandSource::Matches, "{:?}", none.band);
+    assert!(!none.band.band.is_full() && none.band.first_pass_ms.is_some());
+    let (lo, hi) = none.band.hint_quantiles.unwrap();
+    let valid: Vec<f32> = gt
+        .data
+        .iter()
+        .copied()
+        .filter(|v| v.is_finite() && *v > 0.0)
+        .collect();
+    let (gmin, gmax) = valid
+        .iter()
+        .fold((f32::MAX, 0f32), |(a, b), &v| (a.min(v), b.max(v)));
+    assert!(
+        lo >= gmin - 3.0 && hi <= gmax + 3.0,
+        "matches {lo}..{hi}, scene {gmin}..{gmax}"
+    );
+    let every = model
+        .estimate(&l, &r, None, None, BandChoice::Full)
+        .unwrap();
+    let (en, ee) = (
+        evaluate(&none.disparity, &gt, None).unwrap().epe,
+        evaluate(&every.disparity, &gt, None).unwrap().epe,
+    );
+    println!("unguided EPE, band of the matches {en:.4}, every level {ee:.4}");
+    assert!(en < ee + 0.05, "{en} vs {ee}");
+    // A pair without texture has no matches: every level.
+    let flat = guided_stereo::RgbImage::from_rgb8(256, 256, &[128; 256 * 256 * 3]).unwrap();
+    let flat = model
+        .estimate(&flat, &flat, None, None, BandChoice::Auto)
+        .unwrap();
+    assert!(flat.band.band.is_full() && flat.band.source == BandSource::NoHints);
 
     // The command line: the band in --json, `full` and ranges, bad ranges named.
     let dir = tempfile::tempdir().unwrap();

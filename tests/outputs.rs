@@ -663,8 +663,10 @@ fn a_sequence_carries_each_frame_to_the_next() {
         .collect();
     assert_eq!(frames.len(), 3);
     assert!(frames[0]["temporal_hints"].is_null(), "{}", frames[0]);
-    // `--disp-range auto` without sensor hints: every level for the first frame, then the
-    // band of the previous frame's disparities (their quantiles and a 64 px margin).
+    // `--disp-range auto` without sensor hints: for the first frame the band of sparse
+    // patch matches, here too few of them on the generated layers (14 of 19 corners: fewer
+    // than 20), so every level; then the band of the previous frame's disparities (their
+    // quantiles and a 64 px margin).
     assert_eq!(frames[0]["band"]["source"], "no_hints", "{}", frames[0]);
     assert_eq!(frames[0]["band"]["max"], 192, "{}", frames[0]);
     for f in &frames[1..] {
@@ -735,11 +737,13 @@ fn bench_stream_reports_both_ways_over_the_same_frames() {
         }
     }
     let band = |run: usize, frame: usize| runs[run]["bands"][frame].clone();
-    // Both start over every level; then only the stream narrows it, from the previous frame.
-    assert_eq!(band(0, 0), serde_json::json!([[0, 192], "no_hints"]));
+    // The stream starts from the band of sparse matches, then takes the previous frame's;
+    // frame by frame searches every level.
+    assert_eq!(band(0, 0)[1], "matches", "{r}");
     assert_eq!(band(0, 1)[1], "previous_frame", "{r}");
     assert!(band(0, 1)[0][1].as_u64().unwrap() < 192, "{r}");
     assert_eq!(band(1, 1), serde_json::json!([[0, 192], "full"]));
-    // The first frame is the same prediction both ways.
-    assert_eq!(runs[0]["epe"][0], runs[1]["epe"][0], "{r}");
+    // The first frame (no prior yet) differs only by its band.
+    let first = |run: usize| runs[run]["epe"][0].as_f64().unwrap();
+    assert!((first(0) - first(1)).abs() < 0.1, "{r}");
 }

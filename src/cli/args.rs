@@ -46,8 +46,9 @@ pub(crate) struct ModelArgs {
     #[arg(long, default_value_t = 64, requires = "tile_rows")]
     pub(crate) tile_overlap: usize,
     /// Disparity search band: `auto` (the default: from the hints that pass the consistency
-    /// check, their 1-99 % quantiles widened by max(64 px, a quarter of their span), every
-    /// level without hints), `full` (every level: the official search) or `MIN:MAX` in px.
+    /// check, their 1-99 % quantiles widened by max(64 px, a quarter of their span); without
+    /// hints the same from sparse patch matches; every level on a pair without texture),
+    /// `full` (every level: the official search) or `MIN:MAX` in px.
     /// Pixels piled up at a band edge widen it and the frame runs again (README "Disparity
     /// band").
     #[arg(long, default_value = "auto")]

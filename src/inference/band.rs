@@ -8,7 +8,10 @@
 //! - [`BandChoice::Auto`]: from the hints that pass the consistency check, when there are at
 //!   least [`MIN_BAND_HINTS`]: their [`HINT_QUANTILE`] and `1 - HINT_QUANTILE` quantiles,
 //!   widened by [`band_margin`] on each side (so the check's outliers, and the few real
-//!   hints beyond the quantiles, do not widen it); without enough hints, every level.
+//!   hints beyond the quantiles, do not widen it); without enough hints, the same from the
+//!   disparities of sparse, distinctive, left-right consistent patch matches (the cheap
+//!   first pass: [`from_matches`], the matches of the rectification check); without enough
+//!   of those either, every level.
 //!
 //! **Edge check** (every band that cuts the range): a pixel whose true disparity lies outside
 //! the band gets its probability mass on the band's edge levels, so its estimate lands within
@@ -96,7 +99,10 @@ pub enum BandSource {
     Range,
     /// The kept hints' quantiles and margin.
     Hints,
-    /// `auto` without enough kept hints: every level.
+    /// `auto` without enough kept hints: the quantiles and margin of sparse patch matches'
+    /// disparities ([`from_matches`]).
+    Matches,
+    /// `auto` without enough kept hints or matches: every level.
     NoHints,
     /// `auto` in a sequence without sensor hints: the quantiles and margin of the previous
     /// frame's confident disparities (`inference::temporal::Stream`).
@@ -119,6 +125,8 @@ pub struct BandReport {
     pub edge_fraction: (f64, f64),
     /// How many times the band was widened and the frame run again.
     pub widenings: usize,
+    /// Milliseconds of the first pass that chose the band (the sparse matches), when one ran.
+    pub first_pass_ms: Option<f64>,
 }
 
 impl BandReport {
@@ -133,6 +141,7 @@ impl BandReport {
             "work_fraction": self.band.work_fraction(),
             "edge_fraction": [self.edge_fraction.0, self.edge_fraction.1],
             "widenings": self.widenings,
+            "first_pass_ms": self.first_pass_ms,
         })
     }
 }
@@ -149,20 +158,14 @@ fn quantile(sorted: &[f32], q: f64) -> f32 {
 }
 
 /// The first band of a prediction by `choice`, as a report before any run (no widening, no
-/// edge found yet). `hints`: the hints that passed the consistency check (if any).
+/// edge found yet). `hints`: the hints that passed the consistency check (if any). `Auto`
+/// without enough of them gives every level here (source [`BandSource::NoHints`]):
+/// [`from_matches`] is the next try.
 pub fn initial_band(
     choice: BandChoice,
     hints: Option<&SparseHints>,
     max_disp: usize,
 ) -> Result<BandReport> {
-    let report = |band, source, hint_quantiles| BandReport {
-        band,
-        initial: band,
-        source,
-        hint_quantiles,
-        edge_fraction: (0.0, 0.0),
-        widenings: 0,
-    };
     Ok(match choice {
         BandChoice::Full => report(DisparityBand::full(max_disp), BandSource::Full, None),
         BandChoice::Range { min, max } => report(
@@ -171,26 +174,73 @@ pub fn initial_band(
             None,
         ),
         BandChoice::Auto => {
-            let mut d: Vec<f32> = hints
+            let d: Vec<f32> = hints
                 .map(|h| h.data.iter().copied().filter(|&v| v > 0.0).collect())
                 .unwrap_or_default();
-            if d.len() < MIN_BAND_HINTS {
-                let full = DisparityBand::full(max_disp);
-                return Ok(report(full, BandSource::NoHints, None));
+            match from_values(d, BandSource::Hints, max_disp)? {
+                Some(r) => r,
+                None => report(DisparityBand::full(max_disp), BandSource::NoHints, None),
             }
-            d.sort_by(f32::total_cmp);
-            let (lo, hi) = (
-                quantile(&d, HINT_QUANTILE),
-                quantile(&d, 1.0 - HINT_QUANTILE),
-            );
-            let m = band_margin(lo, hi);
-            report(
-                DisparityBand::covering(lo - m, hi + m, max_disp)?,
-                BandSource::Hints,
-                Some((lo, hi)),
-            )
         }
     })
+}
+
+/// The band of `auto` without hints: from the disparities of the sparse matches the
+/// rectification check finds ([`crate::rectify::check_alignment`]: corners matched
+/// by normalised cross-correlation, distinctive and consistent both ways), their quantiles
+/// and margin as for hints; `None` with fewer than [`MIN_BAND_HINTS`] matches (weak
+/// texture). A match at a wrong disparity can only widen the band; a part of the scene
+/// without matches is what the edge check is for.
+pub fn from_matches(
+    left: &crate::RgbImage,
+    right: &crate::RgbImage,
+    max_disp: usize,
+) -> Result<Option<BandReport>> {
+    let start = std::time::Instant::now();
+    let found = crate::rectify::check_alignment(left, right, max_disp);
+    let d: Vec<f32> = found.disparities.into_iter().filter(|&v| v > 0.0).collect();
+    Ok(
+        from_values(d, BandSource::Matches, max_disp)?.map(|r| BandReport {
+            first_pass_ms: Some(start.elapsed().as_secs_f64() * 1e3),
+            ..r
+        }),
+    )
+}
+
+/// A report of a band before any run.
+fn report(
+    band: DisparityBand,
+    source: BandSource,
+    hint_quantiles: Option<(f32, f32)>,
+) -> BandReport {
+    BandReport {
+        band,
+        initial: band,
+        source,
+        hint_quantiles,
+        edge_fraction: (0.0, 0.0),
+        widenings: 0,
+        first_pass_ms: None,
+    }
+}
+
+/// The band of disparities `d` (px, > 0): their quantiles widened by [`band_margin`];
+/// `None` with fewer than [`MIN_BAND_HINTS`].
+fn from_values(mut d: Vec<f32>, source: BandSource, max_disp: usize) -> Result<Option<BandReport>> {
+    if d.len() < MIN_BAND_HINTS {
+        return Ok(None);
+    }
+    d.sort_by(f32::total_cmp);
+    let (lo, hi) = (
+        quantile(&d, HINT_QUANTILE),
+        quantile(&d, 1.0 - HINT_QUANTILE),
+    );
+    let m = band_margin(lo, hi);
+    Ok(Some(report(
+        DisparityBand::covering(lo - m, hi + m, max_disp)?,
+        source,
+        Some((lo, hi)),
+    )))
 }
 
 /// Fractions of `disp`'s valid pixels within [`EDGE_PX`] of `band`'s low and high edges

@@ -376,6 +376,11 @@ impl StereoModel {
         let max_disp = self.net.max_disp;
         let mut report =
             band::initial_band(choice, guided.map(|(c, _)| c.hints.as_ref()), max_disp)?;
+        if report.source == band::BandSource::NoHints {
+            if let Some(r) = band::from_matches(left, right, max_disp)? {
+                report = r;
+            }
+        }
         loop {
             let band = report.band;
             let (disparity, confidence) = match self.tiling {

@@ -43,6 +43,11 @@ pub struct Alignment {
     pub corners: usize,
     /// Time the check took, milliseconds.
     pub millis: f64,
+    /// The kept matches' disparities (left column - right column), pixels of the input:
+    /// what an automatic disparity band without hints starts from
+    /// (`inference::band::from_matches`).
+    #[serde(skip)]
+    pub disparities: Vec<f32>,
 }
 
 impl Alignment {
@@ -274,6 +279,7 @@ pub fn check_alignment(left: &RgbImage, right: &RgbImage, max_disp: usize) -> Al
         matches: 0,
         corners,
         millis: start.elapsed().as_secs_f64() * 1e3,
+        disparities: Vec::new(),
     };
     if (left.width, left.height) != (right.width, right.height) {
         return none(0);
@@ -310,7 +316,7 @@ pub fn check_alignment(left: &RgbImage, right: &RgbImage, max_disp: usize) -> Al
         }
     }
     let (lv, rv) = (View::new(gl, w, h), View::new(gr, w, h));
-    let offsets: Vec<f64> = corners
+    let found: Vec<(f64, f32)> = corners
         .par_iter()
         .filter_map(|&(x, y)| {
             let p = lv.patch(x, y);
@@ -321,12 +327,15 @@ pub fn check_alignment(left: &RgbImage, right: &RgbImage, max_disp: usize) -> Al
             let q = rv.patch(rx, ry);
             let (bx, by, ..) = search(&lv, &q, rx, ry, max_d, 1)?;
             ((bx as i64 - x as i64).abs() <= 1 && (by as i64 - y as i64).abs() <= 1)
-                .then_some(off * scale)
+                .then_some((off * scale, ((x - rx) as f64 * scale) as f32))
         })
         .collect();
+    let offsets: Vec<f64> = found.iter().map(|f| f.0).collect();
+    let disparities: Vec<f32> = found.iter().map(|f| f.1).collect();
     if offsets.len() < MIN_MATCHES {
         return Alignment {
             matches: offsets.len(),
+            disparities,
             ..none(corners.len())
         };
     }
@@ -345,5 +354,6 @@ pub fn check_alignment(left: &RgbImage, right: &RgbImage, max_disp: usize) -> Al
         matches: offsets.len(),
         corners: corners.len(),
         millis: start.elapsed().as_secs_f64() * 1e3,
+        disparities,
     }
 }
