@@ -116,78 +116,89 @@ pub(crate) fn demo(a: DemoArgs) -> Result<()> {
     v["conv3d"] = json!(crate::Conv3dAlgorithm::in_effect().name());
     v["isa"] = json!(crate::Isa::current().name());
     if !a.no_guided {
-        // The product's point: the guided model with a few accurate depth points, beside the
-        // same network unguided and beside pasting the expanded hints over that (the simplest
-        // thing a user could do instead). Hints: 5 % of the ground-truth pixels (seed 0).
-        let hints = SparseHints::sample_from_gt(&gt, 0.05, 0)?;
-        let guided = StereoModel::load(&PsmNetConfig::new(), WeightsSource::Guided, &model.device)?;
-        let guidance = guided.guidance(guided.default_guidance(GuidanceConfig::new()))?;
-        let cfg = &guidance.config;
-        let t = Instant::now();
-        let gd = guided.predict_guided(&l, &r, &hints, &guidance)?;
-        let gsecs = t.elapsed().as_secs_f64();
-        let t = Instant::now();
-        let unguided = guided.predict(&l, &r)?;
-        let usecs = t.elapsed().as_secs_f64();
-        let fields =
-            crate::guidance::cross_expand(&l.to_rgb8(), &hints, cfg.tau as f32, cfg.length)?;
-        let pasted = crate::eval::paste(&unguided, &fields)?;
-        let mut rows = serde_json::Map::new();
-        if !a.json {
-            println!(
-                "\nguided checkpoint with {} hints (5 % of the ground truth), side by side:",
-                hints.count()
-            );
-        }
-        for (name, d, secs, what) in [
-            (
-                "unguided",
-                &unguided,
-                usecs,
-                "the same network without hints",
-            ),
-            (
-                "paste",
-                &pasted,
-                usecs,
-                "expanded hints pasted over the unguided output",
-            ),
-            (
-                "guided",
-                &gd,
-                gsecs,
-                "hint prior before the soft-argmin, recommended settings",
-            ),
-        ] {
-            let m = evaluate(d, &gt, None)?;
-            let color = a.out_dir.join(format!("motorcycle_{name}_color.png"));
-            let png = a.out_dir.join(format!("motorcycle_{name}.png"));
-            d.write_color(&color, Colormap::Turbo, range, Some(legend))?;
-            d.write_kitti_png(&png)?;
-            if !a.json {
-                println!("{name:>9}: {}  [{secs:.2} s] ({what})", metrics_line(&m));
-            }
-            let mut g = serde_json::to_value(m)?;
-            g["seconds"] = json!(secs);
-            g["color"] = json!(color);
-            g["disparity"] = json!(png);
-            rows.insert(name.into(), g);
-        }
-        if !a.json {
-            println!(
-                "wrote motorcycle_{{unguided,paste,guided}}[_color].png in {}",
-                a.out_dir.display()
-            );
-        }
-        let mut g = serde_json::Value::Object(rows);
-        g["hints"] = json!(hints.count());
-        g["guidance"] = serde_json::to_value(cfg)?;
-        v["guided"] = g;
+        v["guided"] = guided_half(&a, &model.device, (&l, &r, &gt), (range, legend))?;
     }
     if a.json {
         println!("{v}");
     }
     Ok(())
+}
+
+/// The demo's second half: the guided model with a few accurate depth points, beside the same
+/// network unguided and beside pasting the expanded hints over that (the simplest thing a
+/// user could do instead), each written in the first half's colours; its `--json` object.
+fn guided_half(
+    a: &DemoArgs,
+    device: &burn::prelude::Device,
+    (l, r, gt): (&crate::RgbImage, &crate::RgbImage, &Disparity),
+    (range, legend): (Option<ColorRange>, LegendScale),
+) -> Result<serde_json::Value> {
+    // The product's point: the guided model with a few accurate depth points, beside the
+    // same network unguided and beside pasting the expanded hints over that (the simplest
+    // thing a user could do instead). Hints: 5 % of the ground-truth pixels (seed 0).
+    let hints = SparseHints::sample_from_gt(gt, 0.05, 0)?;
+    let guided = StereoModel::load(&PsmNetConfig::new(), WeightsSource::Guided, device)?;
+    let guidance = guided.guidance(guided.default_guidance(GuidanceConfig::new()))?;
+    let cfg = &guidance.config;
+    let t = Instant::now();
+    let gd = guided.predict_guided(l, r, &hints, &guidance)?;
+    let gsecs = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let unguided = guided.predict(l, r)?;
+    let usecs = t.elapsed().as_secs_f64();
+    let fields = crate::guidance::cross_expand(&l.to_rgb8(), &hints, cfg.tau as f32, cfg.length)?;
+    let pasted = crate::eval::paste(&unguided, &fields)?;
+    let mut rows = serde_json::Map::new();
+    if !a.json {
+        println!(
+            "\nguided checkpoint with {} hints (5 % of the ground truth), side by side:",
+            hints.count()
+        );
+    }
+    for (name, d, secs, what) in [
+        (
+            "unguided",
+            &unguided,
+            usecs,
+            "the same network without hints",
+        ),
+        (
+            "paste",
+            &pasted,
+            usecs,
+            "expanded hints pasted over the unguided output",
+        ),
+        (
+            "guided",
+            &gd,
+            gsecs,
+            "hint prior before the soft-argmin, recommended settings",
+        ),
+    ] {
+        let m = evaluate(d, gt, None)?;
+        let color = a.out_dir.join(format!("motorcycle_{name}_color.png"));
+        let png = a.out_dir.join(format!("motorcycle_{name}.png"));
+        d.write_color(&color, Colormap::Turbo, range, Some(legend))?;
+        d.write_kitti_png(&png)?;
+        if !a.json {
+            println!("{name:>9}: {}  [{secs:.2} s] ({what})", metrics_line(&m));
+        }
+        let mut g = serde_json::to_value(m)?;
+        g["seconds"] = json!(secs);
+        g["color"] = json!(color);
+        g["disparity"] = json!(png);
+        rows.insert(name.into(), g);
+    }
+    if !a.json {
+        println!(
+            "wrote motorcycle_{{unguided,paste,guided}}[_color].png in {}",
+            a.out_dir.display()
+        );
+    }
+    let mut g = serde_json::Value::Object(rows);
+    g["hints"] = json!(hints.count());
+    g["guidance"] = serde_json::to_value(cfg)?;
+    Ok(g)
 }
 
 /// The bundled Motorcycle pair and its ground truth, decoded from the embedded PNGs by the
