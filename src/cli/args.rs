@@ -196,6 +196,22 @@ pub(crate) struct OutputArgs {
     pub(crate) confidence: Option<PathBuf>,
 }
 
+impl OutputArgs {
+    /// Whether no output was asked for (each output flag is listed here once).
+    pub(crate) fn none_given(&self) -> bool {
+        [
+            &self.out,
+            &self.pfm,
+            &self.color,
+            &self.depth,
+            &self.ply,
+            &self.confidence,
+        ]
+        .iter()
+        .all(|o| o.is_none())
+    }
+}
+
 /// Camera geometry, for depth and point-cloud output and depth-map hints: a calibration
 /// file, each value of which a flag may override.
 #[derive(Args, Clone, Default)]

@@ -418,13 +418,7 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
 /// as the disparity, no second forward).
 fn check_flags(a: &InferArgs, many: bool) -> Result<bool> {
     let out = &a.output;
-    if out.out.is_none()
-        && out.pfm.is_none()
-        && out.color.is_none()
-        && out.depth.is_none()
-        && out.ply.is_none()
-        && out.confidence.is_none()
-    {
+    if out.none_given() {
         bail!("nothing to write: give --out, --pfm, --color, --depth, --ply or --confidence");
     }
     if let Some(t) = a.lr_check {
