@@ -219,6 +219,98 @@ pub(crate) fn build_model(cfg: &TrainConfig, device: &Device) -> Result<GuidedPs
     Ok(model)
 }
 
+/// The training and validation datasets of `cfg` with the indices each uses (the
+/// validation set, or a split of the training set); an error when no training sample is
+/// left.
+fn open_datasets(cfg: &TrainConfig) -> Result<(Dataset, Vec<usize>, Dataset, Vec<usize>)> {
+    let train = cfg.data.train.open()?;
+    let (train_idx, val, val_idx) = match &cfg.data.val {
+        Some(v) => {
+            let val = v.open()?;
+            let n = val.len();
+            ((0..train.len()).collect(), val, (0..n).collect())
+        }
+        None => {
+            let (t, v) = train.split(cfg.data.val_fraction);
+            (t, train.clone(), v)
+        }
+    };
+    if train_idx.is_empty() {
+        return Err(Error::invalid(
+            "data.train",
+            "no training samples left after the split",
+        ));
+    }
+    Ok((train, train_idx, val, val_idx))
+}
+
+/// Removes what a killed process left behind in the run folder `out`: temporary folders of
+/// checkpoint writes and the temporary files of the run's atomic writes, incomplete by
+/// construction (a checkpoint or a file exists only once renamed). Only those names: the
+/// run folder may hold the user's own files.
+fn remove_interrupted_writes(out: &Path) {
+    for e in std::fs::read_dir(out.join("checkpoints"))
+        .into_iter()
+        .flatten()
+        .flatten()
+    {
+        if e.file_name().to_string_lossy().starts_with(".tmp-") {
+            let _ = std::fs::remove_dir_all(e.path());
+        }
+    }
+    for f in [
+        "config.toml",
+        "metrics.jsonl",
+        "curves.png",
+        "checkpoints/latest",
+    ] {
+        let _ = std::fs::remove_file(tmp_path(&out.join(f)));
+    }
+}
+
+/// The state of the checkpoint `latest` names: the model loaded into `model`, the optimizer,
+/// the step, the best validation EPE and the precision it recorded; the metrics log cut
+/// back to that step. Refused when the checkpoint was made with another config (only
+/// `steps` and `[optim]` may change).
+fn resume_from(
+    out: &Path,
+    latest: &Path,
+    cfg: &TrainConfig,
+    model: &mut GuidedPsmNet,
+    optim: ModuleOptimizer,
+) -> Result<(ModuleOptimizer, u64, Option<f64>, Option<Precision>)> {
+    let name = std::fs::read_to_string(latest).map_err(|e| Error::io(latest, e))?;
+    let dir = out.join("checkpoints").join(name.trim());
+    let state: CheckpointState = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("state.json")).map_err(|e| Error::io(&dir, e))?,
+    )
+    .map_err(|e| err(&dir.join("state.json"), e))?;
+    // `steps` and `[optim]` may change on resume (a longer run; a lower rate after a
+    // divergence), nothing else.
+    let mut cfg_check = state.config.clone();
+    cfg_check.steps = cfg.steps;
+    cfg_check.optim = cfg.optim.clone();
+    if cfg_check != *cfg {
+        return Err(Error::bad_file(
+                &dir,
+                "the checkpoint was made with a different config (only `steps` and `[optim]` may change on resume)",
+            ));
+    }
+    load_model_bpk(model, &dir.join("model.bpk"))?;
+    let optim = optim
+        .load(dir.join("optim.bpk"))
+        .map_err(|e| err(&dir.join("optim.bpk"), format!("{e:?}")))?;
+    let precision = match state.precision.as_deref() {
+        None => None,
+        Some(p) => Some(
+            p.parse::<Precision>()
+                .map_err(|e| err(&dir.join("state.json"), format!("precision '{p}': {e}")))?,
+        ),
+    };
+    truncate_metrics(&out.join("metrics.jsonl"), Some(state.step))?;
+    Ok((optim, state.step, state.best_epe, precision))
+}
+
 impl Trainer {
     /// Starts a run in `out`, or resumes the latest checkpoint there when `resume`.
     pub fn new(cfg: TrainConfig, out: &Path, resume: bool) -> Result<Self> {
@@ -235,24 +327,7 @@ impl Trainer {
 
         let plain = cfg.backend.device()?;
         let device = plain.clone().autodiff();
-        let train = cfg.data.train.open()?;
-        let (train_idx, val, val_idx) = match &cfg.data.val {
-            Some(v) => {
-                let val = v.open()?;
-                let n = val.len();
-                ((0..train.len()).collect(), val, (0..n).collect())
-            }
-            None => {
-                let (t, v) = train.split(cfg.data.val_fraction);
-                (t, train.clone(), v)
-            }
-        };
-        if train_idx.is_empty() {
-            return Err(Error::invalid(
-                "data.train",
-                "no training samples left after the split",
-            ));
-        }
+        let (train, train_idx, val, val_idx) = open_datasets(&cfg)?;
         std::fs::create_dir_all(out.join("checkpoints")).map_err(|e| Error::io(out, e))?;
         let mut model = build_model(&cfg, &device)?;
         let adam = AdamConfig::new()
@@ -261,60 +336,11 @@ impl Trainer {
         let mut optim = adam.init();
         let (mut step, mut best_epe, mut recorded_precision) = (0, None, None);
         let latest = out.join("checkpoints/latest");
-        // Temporary folders of checkpoint writes, and the temporary files of this run's
-        // atomic writes, that a killed process left behind are incomplete by construction (a
-        // checkpoint or a file exists only once renamed): removed. Only those names: the
-        // run folder may hold the user's own files.
-        for e in std::fs::read_dir(out.join("checkpoints"))
-            .into_iter()
-            .flatten()
-            .flatten()
-        {
-            if e.file_name().to_string_lossy().starts_with(".tmp-") {
-                let _ = std::fs::remove_dir_all(e.path());
-            }
-        }
-        for f in [
-            "config.toml",
-            "metrics.jsonl",
-            "curves.png",
-            "checkpoints/latest",
-        ] {
-            let _ = std::fs::remove_file(tmp_path(&out.join(f)));
-        }
+        remove_interrupted_writes(out);
         crash_point("start");
         if resume && latest.is_file() {
-            let name = std::fs::read_to_string(&latest).map_err(|e| Error::io(&latest, e))?;
-            let dir = out.join("checkpoints").join(name.trim());
-            let state: CheckpointState = serde_json::from_str(
-                &std::fs::read_to_string(dir.join("state.json")).map_err(|e| Error::io(&dir, e))?,
-            )
-            .map_err(|e| err(&dir.join("state.json"), e))?;
-            // `steps` and `[optim]` may change on resume (a longer run; a lower rate after a
-            // divergence), nothing else.
-            let mut cfg_check = state.config.clone();
-            cfg_check.steps = cfg.steps;
-            cfg_check.optim = cfg.optim.clone();
-            if cfg_check != cfg {
-                return Err(Error::bad_file(
-                    &dir,
-                    "the checkpoint was made with a different config (only `steps` and `[optim]` may change on resume)",
-                ));
-            }
-            load_model_bpk(&mut model, &dir.join("model.bpk"))?;
-            optim = optim
-                .load(dir.join("optim.bpk"))
-                .map_err(|e| err(&dir.join("optim.bpk"), format!("{e:?}")))?;
-            step = state.step;
-            best_epe = state.best_epe;
-            recorded_precision =
-                match state.precision.as_deref() {
-                    None => None,
-                    Some(p) => Some(p.parse::<Precision>().map_err(|e| {
-                        err(&dir.join("state.json"), format!("precision '{p}': {e}"))
-                    })?),
-                };
-            truncate_metrics(&out.join("metrics.jsonl"), Some(step))?;
+            (optim, step, best_epe, recorded_precision) =
+                resume_from(out, &latest, &cfg, &mut model, optim)?;
         } else if resume {
             return Err(Error::bad_file(
                 &latest,
