@@ -6,9 +6,16 @@ use std::time::Instant;
 use burn::prelude::*;
 use serde::Serialize;
 
+use burn::backend::flex::FlexTensor;
+use burn::backend::ops::ModuleOps;
+use burn::backend::{Flex, TensorMetadata};
+use burn::tensor::ops::{ConvOptions, ConvTransposeOptions};
+use burn::tensor::TensorData;
+
 use crate::guidance::CheckedGuidance;
 use crate::inference::memory::{peak_rss_mib, reset_peak_rss};
 use crate::kernels::conv3d::winograd::Tile;
+use crate::kernels::conv3d::Conv3dOps;
 use crate::net::psmnet::{PsmNet, Variant};
 
 /// Convolution work of one forward pass in FLOP (2 per multiply-add), counted the way
@@ -375,148 +382,20 @@ pub struct ConvOpBench {
 /// 256x512 cost volume (48 x 64 x 128 at 1/4 resolution), burn-flex against [`crate::kernels::conv3d`],
 /// alternating, `runs` timed runs each after one warm-up.
 pub(crate) fn bench_conv_ops(runs: usize) -> Vec<ConvOpBench> {
-    use crate::kernels::conv3d::Conv3dOps;
-    use burn::backend::flex::FlexTensor;
-    use burn::backend::ops::ModuleOps;
-    use burn::backend::{Flex, TensorMetadata};
-    use burn::tensor::ops::{ConvOptions, ConvTransposeOptions};
-    use burn::tensor::TensorData;
-    type M = Flex;
-    let random = |shape: [usize; 5], seed: u64| {
-        let n: usize = shape.iter().product();
-        let values = xorshift_values(n, &mut (seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1));
-        FlexTensor::from_data(TensorData::new(values, shape))
-    };
-    let time = |f: &dyn Fn() -> FlexTensor| {
-        let t = Instant::now();
-        let out = f();
-        std::hint::black_box(out.as_slice::<f32>().map(|s| s[0]));
-        t.elapsed().as_secs_f64()
-    };
-    // (layer, input, kernel, stride, transposed)
-    type Case = (&'static str, [usize; 5], [usize; 5], usize, bool);
-    let cases: [Case; 6] = [
-        (
-            "dres0.0 64->32",
-            [1, 64, 48, 64, 128],
-            [32, 64, 3, 3, 3],
-            1,
-            false,
-        ),
-        (
-            "dres1 32->32",
-            [1, 32, 48, 64, 128],
-            [32, 32, 3, 3, 3],
-            1,
-            false,
-        ),
-        (
-            "hourglass conv1 32->64 s2",
-            [1, 32, 48, 64, 128],
-            [64, 32, 3, 3, 3],
-            2,
-            false,
-        ),
-        (
-            "hourglass conv2 64->64",
-            [1, 64, 24, 32, 64],
-            [64, 64, 3, 3, 3],
-            1,
-            false,
-        ),
-        (
-            "hourglass conv6 deconv 64->32",
-            [1, 64, 24, 32, 64],
-            [64, 32, 3, 3, 3],
-            2,
-            true,
-        ),
-        (
-            "classif 32->1",
-            [1, 32, 48, 64, 128],
-            [1, 32, 3, 3, 3],
-            1,
-            false,
-        ),
-    ];
     let mut out = Vec::new();
-    for (layer, input, kernel, stride, transposed) in cases {
-        let x = random(input, 1);
-        let w = random(kernel, 2);
+    for (layer, input, kernel, stride, transposed) in CONV_OP_CASES {
+        let x = flex_random(input, 1);
+        let w = flex_random(kernel, 2);
         let conv = ConvOptions::new([stride; 3], [1; 3], [1; 3], 1);
         let tconv = ConvTransposeOptions::new([stride; 3], [1; 3], [1; 3], [1; 3], 1);
         let y = if transposed {
-            M::conv_transpose3d(x.clone(), w.clone(), None, tconv.clone())
+            Flex::conv_transpose3d(x.clone(), w.clone(), None, tconv.clone())
         } else {
-            M::conv3d(x.clone(), w.clone(), None, conv.clone())
+            Flex::conv3d(x.clone(), w.clone(), None, conv.clone())
         };
-        let dy = random(y.shape().dims::<5>(), 3);
-        // Each entry: (burn, ours). For the transposed convolution, dX is a strided
-        // convolution of dY and dW a convolution weight gradient with x and dY swapped.
-        type Op<'a> = Box<dyn Fn() -> FlexTensor + 'a>;
-        let ops: [(Op, Op); 3] = if transposed {
-            [
-                (
-                    Box::new(|| M::conv_transpose3d(x.clone(), w.clone(), None, tconv.clone())),
-                    Box::new(|| M::gs_conv_transpose3d(x.clone(), w.clone(), tconv.clone())),
-                ),
-                (
-                    Box::new(|| {
-                        M::conv_transpose3d_x_backward(w.clone(), dy.clone(), tconv.clone())
-                    }),
-                    Box::new(|| M::gs_conv3d(dy.clone(), w.clone(), conv.clone())),
-                ),
-                (
-                    Box::new(|| {
-                        M::conv_transpose3d_weight_backward(
-                            x.clone(),
-                            w.clone(),
-                            dy.clone(),
-                            tconv.clone(),
-                        )
-                    }),
-                    Box::new(|| {
-                        M::gs_conv3d_weight_grad(dy.clone(), w.clone(), x.clone(), conv.clone())
-                    }),
-                ),
-            ]
-        } else {
-            [
-                (
-                    Box::new(|| M::conv3d(x.clone(), w.clone(), None, conv.clone())),
-                    Box::new(|| M::gs_conv3d(x.clone(), w.clone(), conv.clone())),
-                ),
-                (
-                    Box::new(|| {
-                        M::conv3d_x_backward(x.clone(), w.clone(), dy.clone(), conv.clone())
-                    }),
-                    Box::new(|| {
-                        M::gs_conv3d_x_grad(x.clone(), w.clone(), dy.clone(), conv.clone())
-                    }),
-                ),
-                (
-                    Box::new(|| {
-                        M::conv3d_weight_backward(x.clone(), w.clone(), dy.clone(), conv.clone())
-                    }),
-                    Box::new(|| {
-                        M::gs_conv3d_weight_grad(x.clone(), w.clone(), dy.clone(), conv.clone())
-                    }),
-                ),
-            ]
-        };
-        let mut burn_s = [[0.0; 2]; 3];
-        let mut ours_s = [[0.0; 2]; 3];
-        for (i, (theirs, mine)) in ops.iter().enumerate() {
-            time(theirs.as_ref());
-            time(mine.as_ref());
-            let (mut a, mut b) = (Vec::new(), Vec::new());
-            for _ in 0..runs.max(1) {
-                a.push(time(theirs.as_ref()));
-                b.push(time(mine.as_ref()));
-            }
-            burn_s[i] = [min(&a), median(&a)];
-            ours_s[i] = [min(&b), median(&b)];
-        }
+        let dy = flex_random(y.shape().dims::<5>(), 3);
+        let ops = conv_op_pairs(&x, &w, &dy, &conv, &tconv, transposed);
+        let (burn_s, ours_s) = time_op_pairs(&ops, runs);
         // Both kernel layouts hold the two channel counts in their first two dims.
         let (co, ci) = (kernel[0], kernel[1]);
         let positions: usize = if transposed {
@@ -537,6 +416,139 @@ pub(crate) fn bench_conv_ops(runs: usize) -> Vec<ConvOpBench> {
         });
     }
     out
+}
+
+/// A layer of [`bench_conv_ops`]: name, input, kernel, stride, transposed.
+type ConvOpCase = (&'static str, [usize; 5], [usize; 5], usize, bool);
+
+/// PSMNet's 3-D convolution shapes at the 256x512 cost volume.
+const CONV_OP_CASES: [ConvOpCase; 6] = [
+    (
+        "dres0.0 64->32",
+        [1, 64, 48, 64, 128],
+        [32, 64, 3, 3, 3],
+        1,
+        false,
+    ),
+    (
+        "dres1 32->32",
+        [1, 32, 48, 64, 128],
+        [32, 32, 3, 3, 3],
+        1,
+        false,
+    ),
+    (
+        "hourglass conv1 32->64 s2",
+        [1, 32, 48, 64, 128],
+        [64, 32, 3, 3, 3],
+        2,
+        false,
+    ),
+    (
+        "hourglass conv2 64->64",
+        [1, 64, 24, 32, 64],
+        [64, 64, 3, 3, 3],
+        1,
+        false,
+    ),
+    (
+        "hourglass conv6 deconv 64->32",
+        [1, 64, 24, 32, 64],
+        [64, 32, 3, 3, 3],
+        2,
+        true,
+    ),
+    (
+        "classif 32->1",
+        [1, 32, 48, 64, 128],
+        [1, 32, 3, 3, 3],
+        1,
+        false,
+    ),
+];
+
+/// A deterministic burn-flex tensor of `shape`.
+fn flex_random(shape: [usize; 5], seed: u64) -> FlexTensor {
+    let n: usize = shape.iter().product();
+    let values = xorshift_values(n, &mut (seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1));
+    FlexTensor::from_data(TensorData::new(values, shape))
+}
+
+/// One convolution op as a timed closure.
+type ConvOp<'a> = Box<dyn Fn() -> FlexTensor + 'a>;
+
+/// The (burn, ours) pairs of forward, dX and dW. For the transposed convolution, dX is a
+/// strided convolution of dY and dW a convolution weight gradient with x and dY swapped.
+fn conv_op_pairs<'a>(
+    x: &'a FlexTensor,
+    w: &'a FlexTensor,
+    dy: &'a FlexTensor,
+    conv: &'a ConvOptions<3>,
+    tconv: &'a ConvTransposeOptions<3>,
+    transposed: bool,
+) -> [(ConvOp<'a>, ConvOp<'a>); 3] {
+    type M = Flex;
+    let c = |t: &FlexTensor| t.clone();
+    if transposed {
+        return [
+            (
+                Box::new(move || M::conv_transpose3d(c(x), c(w), None, tconv.clone())),
+                Box::new(move || M::gs_conv_transpose3d(c(x), c(w), tconv.clone())),
+            ),
+            (
+                Box::new(move || M::conv_transpose3d_x_backward(c(w), c(dy), tconv.clone())),
+                Box::new(move || M::gs_conv3d(c(dy), c(w), conv.clone())),
+            ),
+            (
+                Box::new(move || {
+                    M::conv_transpose3d_weight_backward(c(x), c(w), c(dy), tconv.clone())
+                }),
+                Box::new(move || M::gs_conv3d_weight_grad(c(dy), c(w), c(x), conv.clone())),
+            ),
+        ];
+    }
+    [
+        (
+            Box::new(move || M::conv3d(c(x), c(w), None, conv.clone())),
+            Box::new(move || M::gs_conv3d(c(x), c(w), conv.clone())),
+        ),
+        (
+            Box::new(move || M::conv3d_x_backward(c(x), c(w), c(dy), conv.clone())),
+            Box::new(move || M::gs_conv3d_x_grad(c(x), c(w), c(dy), conv.clone())),
+        ),
+        (
+            Box::new(move || M::conv3d_weight_backward(c(x), c(w), c(dy), conv.clone())),
+            Box::new(move || M::gs_conv3d_weight_grad(c(x), c(w), c(dy), conv.clone())),
+        ),
+    ]
+}
+
+/// Min and median seconds of each pair, burn's and ours alternating `runs` times after one
+/// warm-up each.
+fn time_op_pairs(
+    ops: &[(ConvOp<'_>, ConvOp<'_>); 3],
+    runs: usize,
+) -> ([[f64; 2]; 3], [[f64; 2]; 3]) {
+    let time = |f: &dyn Fn() -> FlexTensor| {
+        let t = Instant::now();
+        let out = f();
+        std::hint::black_box(out.as_slice::<f32>().map(|s| s[0]));
+        t.elapsed().as_secs_f64()
+    };
+    let mut burn_s = [[0.0; 2]; 3];
+    let mut ours_s = [[0.0; 2]; 3];
+    for (i, (theirs, mine)) in ops.iter().enumerate() {
+        time(theirs.as_ref());
+        time(mine.as_ref());
+        let (mut a, mut b) = (Vec::new(), Vec::new());
+        for _ in 0..runs.max(1) {
+            a.push(time(theirs.as_ref()));
+            b.push(time(mine.as_ref()));
+        }
+        burn_s[i] = [min(&a), median(&a)];
+        ours_s[i] = [min(&b), median(&b)];
+    }
+    (burn_s, ours_s)
 }
 
 #[cfg(test)]
@@ -826,7 +838,6 @@ pub struct WinogradTileBench {
 pub(crate) fn bench_winograd(runs: usize) -> Vec<WinogradBench> {
     use crate::kernels::conv3d::{direct, winograd, Geometry};
     use crate::kernels::cpu::Isa;
-    use burn::tensor::ops::ConvOptions;
     if !direct::available() {
         return Vec::new();
     }
