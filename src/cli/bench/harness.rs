@@ -836,99 +836,104 @@ pub struct WinogradTileBench {
 /// with the direct kernel and with Winograd, alternating, `runs` timed runs each after one
 /// warm-up. Empty where the direct kernel does not run (no AVX2).
 pub(crate) fn bench_winograd(runs: usize) -> Vec<WinogradBench> {
-    use crate::kernels::conv3d::{direct, winograd, Geometry};
-    use crate::kernels::cpu::Isa;
-    if !direct::available() {
+    if !crate::kernels::conv3d::direct::available() {
         return Vec::new();
     }
-    // (layer, input, output channels, dilation in h and w)
-    let cases: [(&str, [usize; 5], usize, usize); 10] = [
-        ("dres0.0 64->32", [1, 64, 48, 64, 128], 32, 1),
-        ("dres1 32->32", [1, 32, 48, 64, 128], 32, 1),
-        ("hourglass conv2 64->64", [1, 64, 24, 32, 64], 64, 1),
-        ("hourglass conv4 64->64", [1, 64, 12, 16, 32], 64, 1),
-        ("hourglass conv4 at 384x1248", [1, 64, 12, 24, 78], 64, 1),
-        ("features layer1 32->32 (2-D)", [2, 32, 1, 128, 256], 32, 1),
-        ("features layer2 64->64 (2-D)", [2, 64, 1, 64, 128], 64, 1),
-        (
-            "features layer3 128->128 (2-D)",
-            [2, 128, 1, 64, 128],
-            128,
-            1,
-        ),
-        (
-            "features layer4 128->128 dil2 (2-D)",
-            [2, 128, 1, 64, 128],
-            128,
-            2,
-        ),
-        (
-            "features lastconv 320->128 (2-D)",
-            [2, 320, 1, 64, 128],
-            128,
-            1,
-        ),
-    ];
-    let mut out = Vec::new();
-    for (layer, input, co, dil) in cases {
-        let kd = if input[2] == 1 { 1 } else { 3 };
-        let kernel = [co, input[1], kd, 3, 3];
-        let options = ConvOptions::new([1; 3], [kd / 2, dil, dil], [1, dil, dil], 1);
-        let g = Geometry::of_conv(input, kernel, &options).expect("a PSMNet layer");
-        let mut state = 0x2545_F491_4F6C_DD1Du64;
-        let x = xorshift_values(input.iter().product(), &mut state);
-        let w = xorshift_values(kernel.iter().product(), &mut state);
-        let timed = |f: &dyn Fn() -> Vec<f32>| {
-            let t = Instant::now();
-            let y = f();
-            (t.elapsed().as_secs_f64(), y)
-        };
-        let tiles = [winograd::Tile::F2, winograd::Tile::F4];
-        let run_direct = || direct::conv3d_forward_direct(&g, &x, &w, None);
-        let run = |t| winograd::conv3d_forward_winograd_tile(Isa::Avx2, t, &g, &x, &w, None);
-        let (_, a) = timed(&run_direct);
-        let scale = a.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-30);
-        let max_rel: Vec<f64> = tiles
+    WINOGRAD_CASES
+        .into_iter()
+        .map(|(layer, input, co, dil)| bench_winograd_layer(layer, input, co, dil, runs))
+        .collect()
+}
+
+/// The layers of [`bench_winograd`]: name, input, output channels, dilation in h and w.
+const WINOGRAD_CASES: [(&str, [usize; 5], usize, usize); 10] = [
+    ("dres0.0 64->32", [1, 64, 48, 64, 128], 32, 1),
+    ("dres1 32->32", [1, 32, 48, 64, 128], 32, 1),
+    ("hourglass conv2 64->64", [1, 64, 24, 32, 64], 64, 1),
+    ("hourglass conv4 64->64", [1, 64, 12, 16, 32], 64, 1),
+    ("hourglass conv4 at 384x1248", [1, 64, 12, 24, 78], 64, 1),
+    ("features layer1 32->32 (2-D)", [2, 32, 1, 128, 256], 32, 1),
+    ("features layer2 64->64 (2-D)", [2, 64, 1, 64, 128], 64, 1),
+    (
+        "features layer3 128->128 (2-D)",
+        [2, 128, 1, 64, 128],
+        128,
+        1,
+    ),
+    (
+        "features layer4 128->128 dil2 (2-D)",
+        [2, 128, 1, 64, 128],
+        128,
+        2,
+    ),
+    (
+        "features lastconv 320->128 (2-D)",
+        [2, 320, 1, 64, 128],
+        128,
+        1,
+    ),
+];
+
+/// One layer of [`bench_winograd`]: the direct kernel and each tile alternating `runs`
+/// times, and each tile's largest difference from the direct output relative to its
+/// largest magnitude.
+fn bench_winograd_layer(
+    layer: &str,
+    input: [usize; 5],
+    co: usize,
+    dil: usize,
+    runs: usize,
+) -> WinogradBench {
+    use crate::kernels::conv3d::{direct, winograd, Geometry};
+    use crate::kernels::cpu::Isa;
+    let kd = if input[2] == 1 { 1 } else { 3 };
+    let kernel = [co, input[1], kd, 3, 3];
+    let options = ConvOptions::new([1; 3], [kd / 2, dil, dil], [1, dil, dil], 1);
+    let g = Geometry::of_conv(input, kernel, &options).expect("a PSMNet layer");
+    let mut state = 0x2545_F491_4F6C_DD1Du64;
+    let x = xorshift_values(input.iter().product(), &mut state);
+    let w = xorshift_values(kernel.iter().product(), &mut state);
+    let timed = |f: &dyn Fn() -> Vec<f32>| {
+        let t = Instant::now();
+        let y = f();
+        (t.elapsed().as_secs_f64(), y)
+    };
+    let tiles = [winograd::Tile::F2, winograd::Tile::F4];
+    let run_direct = || direct::conv3d_forward_direct(&g, &x, &w, None);
+    let run = |t| winograd::conv3d_forward_winograd_tile(Isa::Avx2, t, &g, &x, &w, None);
+    let (_, a) = timed(&run_direct);
+    let scale = a.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-30);
+    let max_rel = tiles.map(|t| {
+        let diff = a
             .iter()
-            .map(|&t| {
-                let b = run(t);
-                let diff = a
-                    .iter()
-                    .zip(&b)
-                    .fold(0f32, |m, (p, q)| m.max((p - q).abs()));
-                (diff / scale) as f64
-            })
-            .collect();
-        let mut d = Vec::new();
-        let mut wi = vec![Vec::new(); tiles.len()];
-        for _ in 0..runs.max(1) {
-            d.push(timed(&run_direct).0);
-            for (times, &t) in wi.iter_mut().zip(&tiles) {
-                times.push(timed(&|| run(t)).0);
-            }
+            .zip(&run(t))
+            .fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+        (diff / scale) as f64
+    });
+    let mut d = Vec::new();
+    let mut wi = vec![Vec::new(); tiles.len()];
+    for _ in 0..runs.max(1) {
+        d.push(timed(&run_direct).0);
+        for (times, &t) in wi.iter_mut().zip(&tiles) {
+            times.push(timed(&|| run(t)).0);
         }
-        let direct_s = [min(&d), median(&d)];
-        out.push(WinogradBench {
-            layer: layer.into(),
-            input,
-            kernel,
-            gflop: 2.0 * (g.co * g.rows() * g.out_len() * g.n) as f64 / 1e9,
-            direct_s,
-            tiles: tiles
-                .iter()
-                .zip(&wi)
-                .zip(max_rel)
-                .map(|((t, times), max_rel_diff)| {
-                    let seconds = [min(times), median(times)];
-                    WinogradTileBench {
-                        tile: format!("{t:?}"),
-                        seconds,
-                        ratio: [seconds[0] / direct_s[0], seconds[1] / direct_s[1]],
-                        max_rel_diff,
-                    }
-                })
-                .collect(),
-        });
     }
-    out
+    let direct_s = [min(&d), median(&d)];
+    let tile_bench = |((t, times), max_rel_diff): ((&winograd::Tile, &Vec<f64>), f64)| {
+        let seconds = [min(times), median(times)];
+        WinogradTileBench {
+            tile: format!("{t:?}"),
+            seconds,
+            ratio: [seconds[0] / direct_s[0], seconds[1] / direct_s[1]],
+            max_rel_diff,
+        }
+    };
+    WinogradBench {
+        layer: layer.into(),
+        input,
+        kernel,
+        gflop: 2.0 * (g.co * g.rows() * g.out_len() * g.n) as f64 / 1e9,
+        direct_s,
+        tiles: tiles.iter().zip(&wi).zip(max_rel).map(tile_bench).collect(),
+    }
 }
