@@ -106,33 +106,8 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
              its ground truth) first, with `guided-stereo rectify`"
         );
     }
-    let (l, r) = read_pair(&a.left, &a.right)?;
-    let gt = Disparity::read(&a.gt)?;
-    if (gt.width, gt.height) != (l.width, l.height) {
-        bail!(
-            "{}: ground truth is {}x{} but the images are {}x{}",
-            a.gt.display(),
-            gt.width,
-            gt.height,
-            l.width,
-            l.height
-        );
-    }
-    for &d in a.densities.iter().chain(&a.hint_density) {
-        if !(d > 0.0 && d <= 1.0) {
-            bail!("hint density {d} is not in (0, 1]");
-        }
-    }
-    let file_hints = a.hints.read(&a.camera.camera()?, a.model.max_disp)?;
+    let (l, r, gt, file_hints) = read_inputs(&a)?;
     let region = a.hint_region;
-    let file_hints = file_hints.map(|h| match region {
-        Some(r) => r.apply(&h),
-        None => h,
-    });
-    if let Some(h) = &file_hints {
-        h.check_size(l.width, l.height)
-            .with_context(|| format!("{}", a.hints.path.as_ref().unwrap().display()))?;
-    }
     let guided = file_hints.is_some() || a.hint_density.is_some() || !a.densities.is_empty();
     let noise = a.noise();
     noise.validate()?;
@@ -194,6 +169,59 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
     if let Some(plot) = &a.sparsification {
         sparsification_plot(plot, &a.left, &records)?;
     }
+    print_records(&a, &records, &hints, density, guided, rectification)
+}
+
+/// The pair, its ground truth (of the pair's size) and the hint file (restricted to
+/// `--hint-region`, of the pair's size), with the densities checked.
+fn read_inputs(
+    a: &EvalArgs,
+) -> Result<(
+    crate::RgbImage,
+    crate::RgbImage,
+    Disparity,
+    Option<SparseHints>,
+)> {
+    let (l, r) = read_pair(&a.left, &a.right)?;
+    let gt = Disparity::read(&a.gt)?;
+    if (gt.width, gt.height) != (l.width, l.height) {
+        bail!(
+            "{}: ground truth is {}x{} but the images are {}x{}",
+            a.gt.display(),
+            gt.width,
+            gt.height,
+            l.width,
+            l.height
+        );
+    }
+    for &d in a.densities.iter().chain(&a.hint_density) {
+        if !(d > 0.0 && d <= 1.0) {
+            bail!("hint density {d} is not in (0, 1]");
+        }
+    }
+    let file_hints = a.hints.read(&a.camera.camera()?, a.model.max_disp)?;
+    let file_hints = file_hints.map(|h| match a.hint_region {
+        Some(r) => r.apply(&h),
+        None => h,
+    });
+    if let Some(h) = &file_hints {
+        h.check_size(l.width, l.height)
+            .with_context(|| format!("{}", a.hints.path.as_ref().unwrap().display()))?;
+    }
+    Ok((l, r, gt, file_hints))
+}
+
+/// The records of one density: `--json` (the plain metrics object without hints), or the
+/// metrics line / mode table, then the sparsification table.
+fn print_records(
+    a: &EvalArgs,
+    records: &[ModeRecord],
+    hints: &SparseHints,
+    density: Option<f64>,
+    guided: bool,
+    rectification: serde_json::Value,
+) -> Result<()> {
+    let (noise, region) = (a.noise(), a.hint_region);
     if a.json {
         if !guided {
             // The plain form: one metrics object (epe, bad1 .. bad5, d1, valid_px), its
@@ -226,10 +254,10 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
             records[0].seconds
         );
     } else {
-        print!("{}", table(&records));
+        print!("{}", table(records));
     }
     if !a.json {
-        print!("{}", sparsification_table(&records));
+        print!("{}", sparsification_table(records));
         if let Some(plot) = &a.sparsification {
             println!("plot: {}", plot.display());
         }
