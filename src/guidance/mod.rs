@@ -96,12 +96,13 @@ pub fn hint_prior(
     config: &GuidanceConfig,
     pad: Padding,
 ) -> Result<Option<HintPrior>> {
-    if !config.prior_params().active() {
+    let p = config.prior_params();
+    if !p.active() {
         return Ok(None);
     }
     hints.check_size(left.width, left.height)?;
     let rgb = left.to_rgb8();
     let expanded =
         cross_expand(&rgb, hints, config.tau as f32, config.length)?.pad(pad.top, pad.right);
-    pipeline::prior_of(&rgb, hints, config, pad, &expanded)
+    pipeline::prior_of(&rgb, hints, config, &p, pad, &expanded)
 }

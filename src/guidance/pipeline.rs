@@ -12,7 +12,7 @@ use serde::Serialize;
 
 use super::expansion::{cross_expand, cross_expand_quarter, hint_only};
 use super::fields::{GuidanceFields, QuarterFields};
-use super::prior::HintPrior;
+use super::prior::{HintPrior, PriorParams};
 use super::{GuidanceConfig, SparseHints};
 use crate::error::Result;
 use crate::io::image::{Padding, RgbImage};
@@ -120,7 +120,7 @@ impl<'a> CheckedGuidance<'a> {
                 .pad(pad.top, pad.right)
                 .downsample(config.downsample_mode())?
         };
-        let prior = prior_of(&rgb, hints, config, pad, &expanded)?;
+        let prior = prior_of(&rgb, hints, config, &p, pad, &expanded)?;
         Ok(GuidanceInputs { fields, prior })
     }
 }
@@ -150,19 +150,17 @@ pub(super) fn quarter_fields_of(
     }
 }
 
-/// The hint prior from the expanded hints `expanded` (tau, L of `config`, padded by `pad`),
-/// with the wide layer's expansion of `rgb` where it is on; `None` when the prior is off.
+/// The hint prior of parameters `p` (`config`'s, on: the callers return early when it is
+/// off) from the expanded hints `expanded` (tau, L of `config`, padded by `pad`), with the
+/// wide layer's expansion of `rgb` where it is on.
 pub(super) fn prior_of(
     rgb: &[u8],
     hints: &SparseHints,
     config: &GuidanceConfig,
+    p: &PriorParams,
     pad: Padding,
     expanded: &GuidanceFields,
 ) -> Result<Option<HintPrior>> {
-    let p = config.prior_params();
-    if !p.active() {
-        return Ok(None);
-    }
     let wide = match config.prior_wide_logit {
         Some(logit) if logit > 0.0 => {
             let tau = config.prior_wide_tau.unwrap_or(40.0) as f32;
@@ -178,7 +176,7 @@ pub(super) fn prior_of(
     Ok(HintPrior::from_layers(
         std::slice::from_ref(expanded),
         wide,
-        &p,
+        p,
     ))
 }
 

@@ -196,12 +196,11 @@ pub fn from_matches(
     right: &crate::RgbImage,
     max_disp: usize,
 ) -> Result<Option<BandReport>> {
-    let start = std::time::Instant::now();
     let found = crate::rectify::check_alignment(left, right, max_disp);
     let d: Vec<f32> = found.disparities.into_iter().filter(|&v| v > 0.0).collect();
     Ok(
         from_values(d, BandSource::Matches, max_disp)?.map(|r| BandReport {
-            first_pass_ms: Some(start.elapsed().as_secs_f64() * 1e3),
+            first_pass_ms: Some(found.millis),
             ..r
         }),
     )

@@ -86,11 +86,9 @@ pub(crate) fn is_pytorch_checkpoint(path: &Path) -> bool {
 }
 
 impl<'a> WeightsSource<'a> {
-    /// The names of the embedded weights, in [`WeightsSource::from_name`]'s order.
-    pub const EMBEDDED: [&'static str; 3] = ["kitti2015", "guided-fs", "guided"];
-
-    /// The weights a name stands for: one of [`WeightsSource::EMBEDDED`], else a file. The
-    /// one reading of a weights name: `--weights`, the training TOML's `[model] init`.
+    /// The weights a name stands for: `kitti2015`, `guided-fs` or `guided` (the embedded
+    /// weights), else a file. The one reading of a weights name: `--weights`, the training
+    /// TOML's `[model] init`.
     pub fn from_name(name: &'a Path) -> Self {
         match name.to_str() {
             Some("kitti2015") => Self::Kitti2015,

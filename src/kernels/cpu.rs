@@ -183,17 +183,14 @@ impl Isa {
             return Ok(None);
         };
         let bad = |m: String| crate::Error::invalid(ISA_VAR, m);
-        let isa = match v.trim().to_ascii_lowercase().as_str() {
-            "portable" => Isa::Portable,
-            "avx2" => Isa::Avx2,
-            "avx512" => Isa::Avx512,
-            "avx512bf16" => Isa::Avx512Bf16,
-            "amx" => Isa::Amx,
-            _ => {
-                return Err(bad(format!(
-                    "'{v}' (expected amx, avx512bf16, avx512, avx2 or portable)"
-                )))
-            }
+        let wanted = v.trim().to_ascii_lowercase();
+        let Some(isa) = Self::ALL.into_iter().find(|i| i.name() == wanted) else {
+            let names: Vec<&str> = Self::ALL.iter().map(|i| i.name()).collect();
+            let (last, rest) = names.split_last().expect("named sets");
+            return Err(bad(format!(
+                "'{v}' (expected {} or {last})",
+                rest.join(", ")
+            )));
         };
         let cpu = Self::detect();
         if !isa.within(cpu) {

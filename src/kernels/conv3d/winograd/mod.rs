@@ -267,15 +267,16 @@ pub(crate) fn conv3d_forward_winograd_tile(
     // In the tests the elements start as NaN, so that one left unwritten fails them.
     #[cfg(test)]
     out.spare_capacity_mut()[..total].fill(std::mem::MaybeUninit::new(f32::NAN));
+    // The one dispatch on the instruction set: its packing and its blocks.
+    let (slab, block): (SlabFn, BlockFn) = match isa {
+        Isa::Portable => (portable::pack_slab, portable::block),
+        _ => (avx2::pack_slab, avx2::block),
+    };
     for n in 0..g.n {
         // SAFETY: `n * co * out_len < total`, within the allocation.
         let dst = SharedMut(unsafe { out.as_mut_ptr().add(n * co * out_len) });
         for phase in 0..r * r {
             let plan = Plan::new(g, tile, r, [phase / r, phase % r]);
-            let slab: SlabFn = match isa {
-                Isa::Portable => portable::pack_slab,
-                _ => avx2::pack_slab,
-            };
             let grid = pack_input(
                 &plan,
                 &x[n * g.ci * g.in_len()..][..g.ci * g.in_len()],
@@ -286,11 +287,7 @@ pub(crate) fn conv3d_forward_winograd_tile(
                 || Scratch::new(&plan),
                 |s, b| {
                     let tiles = b * plan.block_tiles..((b + 1) * plan.block_tiles).min(plan.tiles);
-                    let out = Out { dst, n, epi };
-                    match isa {
-                        Isa::Portable => portable::block(&plan, &grid, &u, tiles, s, &out),
-                        _ => avx2::block(&plan, &grid, &u, tiles, s, &out),
-                    }
+                    block(&plan, &grid, &u, tiles, s, &Out { dst, n, epi });
                 },
             );
         }
@@ -786,6 +783,9 @@ fn transform_kernel(g: &Geometry, tile: Tile, w: &[f32]) -> Vec<f32> {
 
 /// One instruction set's [`pack_slab_with`]: slab `slab` of the grid from `x`.
 type SlabFn = fn(&Plan, &[f32], usize, &mut [f32]);
+
+/// One instruction set's [`block_with`]: the tiles `tiles` computed and written.
+type BlockFn = fn(&Plan, &[f32], &[f32], Range<usize>, &mut Scratch, &Out<'_>);
 
 /// The plan's phase of one batch item `x` (`[ci, d, h, w]`, the whole extents) as the
 /// zero-padded channel-last grid `[ci/8][Dp][Hp][Wp][8]`, grid coordinate `e` holding phase
