@@ -163,7 +163,24 @@ impl PsmNet {
     }
 
     /// Stage 1: features of both images, `[B, 32, H/4, W/4]` each.
+    ///
+    /// Decision: at inference on the CPU backend both images go through the extractor as one
+    /// batch of `2B` (each item is computed on its own, so the features are the same bits):
+    /// each layer's Winograd kernel transform is made once instead of twice, and the small
+    /// layers have twice the work to share between the threads. In training the official
+    /// code's two calls stay, since there BatchNorm normalises over the batch.
     pub fn features(&self, left: Tensor<4>, right: Tensor<4>) -> (Tensor<4>, Tensor<4>) {
+        let b = left.dims()[0];
+        if crate::kernels::conv3d::fuses_inference(&left.device()) && left.dims() == right.dims() {
+            let both = self
+                .feature_extraction
+                .forward(Tensor::cat(vec![left, right], 0));
+            let [_, c, h, w] = both.dims();
+            return (
+                both.clone().slice([0..b, 0..c, 0..h, 0..w]),
+                both.slice([b..2 * b, 0..c, 0..h, 0..w]),
+            );
+        }
         (
             self.feature_extraction.forward(left),
             self.feature_extraction.forward(right),

@@ -724,37 +724,50 @@ fn transform_kernel(g: &Geometry, tile: Tile, w: &[f32]) -> Vec<f32> {
     // Kernel taps and transformed values in depth: 3 -> T, or 1 -> 1 (no transform).
     let depth = g.offsets[0].len();
     let kd = if depth == 3 { t } else { 1 };
-    let gt = |a: [f32; 3]| -> [f32; 6] {
+    // `G` on three taps, lane by lane: lane `l` is output channel `o + l`'s kernel (the
+    // scalar arithmetic per lane, so the values do not depend on the grouping).
+    type Taps = [f32; LANES];
+    let lanes = |f: &dyn Fn(usize) -> f32| -> Taps { std::array::from_fn(f) };
+    let gt = |a: [Taps; 3]| -> [Taps; 6] {
+        let [a0, a1, a2] = a;
         if t == 4 {
             [
-                a[0],
-                0.5 * (a[0] + a[1] + a[2]),
-                0.5 * (a[0] - a[1] + a[2]),
-                a[2],
-                0.0,
-                0.0,
+                a0,
+                lanes(&|l| 0.5 * (a0[l] + a1[l] + a2[l])),
+                lanes(&|l| 0.5 * (a0[l] - a1[l] + a2[l])),
+                a2,
+                [0.0; LANES],
+                [0.0; LANES],
             ]
         } else {
             [
-                a[0] / 4.0,
-                -(a[0] + a[1] + a[2]) / 6.0,
-                -(a[0] - a[1] + a[2]) / 6.0,
-                a[0] / 24.0 + a[1] / 12.0 + a[2] / 6.0,
-                a[0] / 24.0 - a[1] / 12.0 + a[2] / 6.0,
-                a[2],
+                lanes(&|l| a0[l] / 4.0),
+                lanes(&|l| -(a0[l] + a1[l] + a2[l]) / 6.0),
+                lanes(&|l| -(a0[l] - a1[l] + a2[l]) / 6.0),
+                lanes(&|l| a0[l] / 24.0 + a1[l] / 12.0 + a2[l] / 6.0),
+                lanes(&|l| a0[l] / 24.0 - a1[l] / 12.0 + a2[l] / 6.0),
+                a2,
             ]
         }
     };
-    let mut u = vec![0f32; kd * t * t * ci * co];
-    for o in 0..co {
-        for c in 0..ci {
-            let k = &w[(o * ci + c) * depth * 9..][..depth * 9];
+    // Decision: in parallel over the input channels, 8 output channels at a time (their
+    // values side by side, as `u` holds them), each task writing its channel's rows
+    // `u[k][c][..]`. One kernel after another, value by value over all input channels, as
+    // before, every value went to a line evicted since: 0.2 s of a guided 256x512 frame's
+    // 1.9 s (2-core AVX2 EPYC, 2026-12-23), for arithmetic of a few milliseconds.
+    let values = kd * t * t;
+    let total = values * ci * co;
+    let mut u: Vec<f32> = Vec::with_capacity(total);
+    let dst = SharedMut(u.as_mut_ptr());
+    (0..ci).into_par_iter().for_each(|c| {
+        for o in (0..co).step_by(LANES) {
+            let tap = |i: usize| lanes(&|l| w[((o + l) * ci + c) * depth * 9 + i]);
             // Along w, then h, per depth tap: v[z][y][x], 3 x 3 -> T x T.
-            let mut v = [[[0f32; 6]; 6]; 3];
+            let mut v = [[[[0f32; LANES]; 6]; 6]; 3];
             for (z, plane) in v.iter_mut().enumerate().take(depth) {
-                let rows: [[f32; 6]; 3] = std::array::from_fn(|h| {
+                let rows: [[Taps; 6]; 3] = std::array::from_fn(|h| {
                     let i = (z * 3 + h) * 3;
-                    gt([k[i], k[i + 1], k[i + 2]])
+                    gt([tap(i), tap(i + 1), tap(i + 2)])
                 });
                 for x in 0..t {
                     let col = gt([rows[0][x], rows[1][x], rows[2][x]]);
@@ -771,13 +784,21 @@ fn transform_kernel(g: &Geometry, tile: Tile, w: &[f32]) -> Vec<f32> {
                     } else {
                         [v[0][y][x]; 6]
                     };
-                    for (z, &value) in col.iter().enumerate().take(kd) {
-                        u[(((z * t + y) * t + x) * ci + c) * co + o] = value;
+                    for (z, value) in col.iter().enumerate().take(kd) {
+                        let i = (((z * t + y) * t + x) * ci + c) * co + o;
+                        // SAFETY: o + LANES <= co (co is a multiple of LANES, shape_fits),
+                        // so i + LANES <= values * ci * co = total, the capacity; this task
+                        // alone writes the indices of input channel c.
+                        unsafe {
+                            std::ptr::copy_nonoverlapping(value.as_ptr(), dst.get().add(i), LANES)
+                        };
                     }
                 }
             }
         }
-    }
+    });
+    // SAFETY: every index was written above: each (k, c, 8 output channels) once, by task c.
+    unsafe { u.set_len(total) };
     u
 }
 
