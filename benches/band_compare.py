@@ -37,7 +37,11 @@ def cpu():
             text = f.read()
     except OSError:
         return platform.processor()
-    model = next((l.split(":", 1)[1].strip() for l in text.splitlines() if l.startswith("model name")), "?")
+    def field(name):
+        return next((l.split(":", 1)[1].strip() for l in text.splitlines()
+                     if l.split(":", 1)[0].strip() == name), "?")
+    # "AMD EPYC" alone names Zen 1 to Zen 4 alike: the family and model tell them apart.
+    model = f"{field('model name')} (family {field('cpu family')} model {field('model')})"
     flags = next((l.split(":", 1)[1].split() for l in text.splitlines() if l.startswith("flags")), [])
     wanted = [f for f in flags if f.startswith(("avx", "amx", "fma"))]
     return f"{model}; flags {' '.join(wanted)}; {os.cpu_count()} cores"
