@@ -49,6 +49,20 @@ fn crop_features_cost_and_disparity() {
         max / range
     );
     assert!(max / range <= 1e-4, "features: max {max} of range {range}");
+    // At inference `features` takes both images as one batch: the same bits as one image
+    // at a time (the official code's two calls, which training keeps).
+    let alone = values(net.feature_extraction.forward(right.clone()));
+    let batched = values(fr.clone());
+    assert_eq!(alone.len(), batched.len());
+    let differ = alone
+        .iter()
+        .zip(&batched)
+        .filter(|(a, b)| a.to_bits() != b.to_bits())
+        .count();
+    assert_eq!(
+        differ, 0,
+        "{differ} right features differ from the image alone"
+    );
 
     let cost3 = net.aggregate(net.cost_volume(fl, fr), false).pop().unwrap();
     let (max, _, range) = diff(
