@@ -777,22 +777,20 @@ fn transform_kernel(g: &Geometry, tile: Tile, w: &[f32]) -> Vec<f32> {
                 }
             }
             // Then along d (3x3x3 kernels only).
-            for y in 0..t {
-                for x in 0..t {
-                    let col = if depth == 3 {
-                        gt([v[0][y][x], v[1][y][x], v[2][y][x]])
-                    } else {
-                        [v[0][y][x]; 6]
+            for (y, x) in (0..t).flat_map(|y| (0..t).map(move |x| (y, x))) {
+                let col = if depth == 3 {
+                    gt([v[0][y][x], v[1][y][x], v[2][y][x]])
+                } else {
+                    [v[0][y][x]; 6]
+                };
+                for (z, value) in col.iter().enumerate().take(kd) {
+                    let i = (((z * t + y) * t + x) * ci + c) * co + o;
+                    // SAFETY: o + LANES <= co (co is a multiple of LANES, shape_fits), so
+                    // i + LANES <= values * ci * co = total, the capacity; this task alone
+                    // writes the indices of input channel c.
+                    unsafe {
+                        std::ptr::copy_nonoverlapping(value.as_ptr(), dst.get().add(i), LANES)
                     };
-                    for (z, value) in col.iter().enumerate().take(kd) {
-                        let i = (((z * t + y) * t + x) * ci + c) * co + o;
-                        // SAFETY: o + LANES <= co (co is a multiple of LANES, shape_fits),
-                        // so i + LANES <= values * ci * co = total, the capacity; this task
-                        // alone writes the indices of input channel c.
-                        unsafe {
-                            std::ptr::copy_nonoverlapping(value.as_ptr(), dst.get().add(i), LANES)
-                        };
-                    }
                 }
             }
         }
