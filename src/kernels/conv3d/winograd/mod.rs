@@ -727,25 +727,25 @@ fn transform_kernel(g: &Geometry, tile: Tile, w: &[f32]) -> Vec<f32> {
     // `G` on three taps, lane by lane: lane `l` is output channel `o + l`'s kernel (the
     // scalar arithmetic per lane, so the values do not depend on the grouping).
     type Taps = [f32; LANES];
-    let lanes = |f: &dyn Fn(usize) -> f32| -> Taps { std::array::from_fn(f) };
+    use std::array::from_fn as lanes;
     let gt = |a: [Taps; 3]| -> [Taps; 6] {
         let [a0, a1, a2] = a;
         if t == 4 {
             [
                 a0,
-                lanes(&|l| 0.5 * (a0[l] + a1[l] + a2[l])),
-                lanes(&|l| 0.5 * (a0[l] - a1[l] + a2[l])),
+                lanes(|l| 0.5 * (a0[l] + a1[l] + a2[l])),
+                lanes(|l| 0.5 * (a0[l] - a1[l] + a2[l])),
                 a2,
                 [0.0; LANES],
                 [0.0; LANES],
             ]
         } else {
             [
-                lanes(&|l| a0[l] / 4.0),
-                lanes(&|l| -(a0[l] + a1[l] + a2[l]) / 6.0),
-                lanes(&|l| -(a0[l] - a1[l] + a2[l]) / 6.0),
-                lanes(&|l| a0[l] / 24.0 + a1[l] / 12.0 + a2[l] / 6.0),
-                lanes(&|l| a0[l] / 24.0 - a1[l] / 12.0 + a2[l] / 6.0),
+                lanes(|l| a0[l] / 4.0),
+                lanes(|l| -(a0[l] + a1[l] + a2[l]) / 6.0),
+                lanes(|l| -(a0[l] - a1[l] + a2[l]) / 6.0),
+                lanes(|l| a0[l] / 24.0 + a1[l] / 12.0 + a2[l] / 6.0),
+                lanes(|l| a0[l] / 24.0 - a1[l] / 12.0 + a2[l] / 6.0),
                 a2,
             ]
         }
@@ -761,7 +761,7 @@ fn transform_kernel(g: &Geometry, tile: Tile, w: &[f32]) -> Vec<f32> {
     let dst = SharedMut(u.as_mut_ptr());
     (0..ci).into_par_iter().for_each(|c| {
         for o in (0..co).step_by(LANES) {
-            let tap = |i: usize| lanes(&|l| w[((o + l) * ci + c) * depth * 9 + i]);
+            let tap = |i: usize| lanes(|l| w[((o + l) * ci + c) * depth * 9 + i]);
             // Along w, then h, per depth tap: v[z][y][x], 3 x 3 -> T x T.
             let mut v = [[[[0f32; LANES]; 6]; 6]; 3];
             for (z, plane) in v.iter_mut().enumerate().take(depth) {
