@@ -5,6 +5,7 @@
 //! stay zero. This is the volume that the guidance layer multiplies right before `dres0`.
 
 use burn::prelude::*;
+use burn::tensor::TensorData;
 
 /// Builds the concatenation volume from left/right features `[B, C, H, W]` with `levels`
 /// disparity levels (`max_disp / 4`). Differentiable in both feature maps.
@@ -14,6 +15,12 @@ pub fn concat_volume(left: Tensor<4>, right: Tensor<4>, levels: usize) -> Tensor
 
 /// The concatenation volume of quarter levels `first..first + levels` only (a disparity band,
 /// [`crate::band`]): slice `j` is level `first + j` of [`concat_volume`]'s.
+///
+/// Decision: at inference on the CPU backend (burn-flex, no autodiff) the volume is written in
+/// one parallel pass ([`concat_values`]) instead of burn's per-level slices and concatenations:
+/// those copied the volume three times on one thread, and the first touch of its pages (the
+/// largest tensor of the forward) ran there too (about 0.5 s of a 4.5 s guided Motorcycle
+/// frame on a 2-core Zen 3 EPYC with the other core idle). Same values either way.
 pub fn concat_volume_from(
     left: Tensor<4>,
     right: Tensor<4>,
@@ -22,6 +29,15 @@ pub fn concat_volume_from(
 ) -> Tensor<5> {
     let [b, c, h, w] = left.dims();
     let device = left.device();
+    if crate::kernels::conv3d::fuses_inference(&device) {
+        if let (Ok(l), Ok(r)) = (
+            left.clone().into_data().try_into_vec::<f32>(),
+            right.clone().into_data().try_into_vec::<f32>(),
+        ) {
+            let values = concat_values(&l, &r, [b, c, h, w], first, levels);
+            return Tensor::from_data(TensorData::new(values, [b, 2 * c, levels, h, w]), &device);
+        }
+    }
     let pair = Tensor::cat(vec![left.clone(), right.clone()], 1); // [B, 2C, H, W]
     let mut slices = Vec::with_capacity(levels);
     for i in first..first + levels {
@@ -39,4 +55,84 @@ pub fn concat_volume_from(
         slices.push(level.unsqueeze_dim::<5>(2));
     }
     Tensor::cat(slices, 2)
+}
+
+/// The values of [`concat_volume_from`]'s volume, `[B, 2C, levels, H, W]` row-major, from
+/// row-major features `[B, C, H, W]`: one task per (item, channel)
+/// ([`crate::kernels::par_zeroed`]: the pages are first touched by the workers), each
+/// writing its levels' planes (left channels `x >= i` from `left[x]`, right channels from
+/// `right[x - i]`, zeros elsewhere, as the zero-initialised volume of the official code).
+fn concat_values(
+    left: &[f32],
+    right: &[f32],
+    [b, c, h, w]: [usize; 4],
+    first: usize,
+    levels: usize,
+) -> Vec<f32> {
+    let plane = h * w;
+    crate::kernels::par_zeroed(b * 2 * c * levels * plane, levels * plane, |task, dst| {
+        let (item, ch) = (task / (2 * c), task % (2 * c));
+        let (src, from_right) = if ch < c {
+            (&left[(item * c + ch) * plane..][..plane], false)
+        } else {
+            (&right[(item * c + ch - c) * plane..][..plane], true)
+        };
+        for (j, level) in dst.chunks_exact_mut(plane).enumerate() {
+            let i = first + j;
+            if i >= w {
+                continue;
+            }
+            for (row, out_row) in src.chunks_exact(w).zip(level.chunks_exact_mut(w)) {
+                if from_right {
+                    out_row[i..].copy_from_slice(&row[..w - i]);
+                } else {
+                    out_row[i..].copy_from_slice(&row[i..]);
+                }
+            }
+        }
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    /// The one-pass volume of inference equals burn's per-level ops (the path of training,
+    /// taken on an autodiff device) bit for bit, over the full range and a band that starts
+    /// inside the image and runs past its width, and each value is where the layout says.
+    #[test]
+    fn parallel_volume_equals_burn_ops() {
+        let plain = Device::flex();
+        let [b, c, h, w] = [2, 3, 4, 9];
+        let left = Tensor::<4>::random([b, c, h, w], Distribution::Normal(0.0, 1.0), &plain);
+        let right = Tensor::<4>::random([b, c, h, w], Distribution::Normal(0.0, 1.0), &plain);
+        let grad_dev = Device::flex().autodiff();
+        let on = |t: &Tensor<4>| Tensor::<4>::from_data(t.to_data(), &grad_dev);
+        let l: Vec<f32> = left.to_data().try_into_vec().unwrap();
+        let r: Vec<f32> = right.to_data().try_into_vec().unwrap();
+        for (first, levels) in [(0, 6), (3, 9), (0, 1)] {
+            let fast = concat_volume_from(left.clone(), right.clone(), first, levels);
+            let slow = concat_volume_from(on(&left), on(&right), first, levels);
+            assert_eq!(fast.dims(), [b, 2 * c, levels, h, w]);
+            let fast: Vec<f32> = fast.into_data().try_into_vec().unwrap();
+            let slow: Vec<f32> = slow.into_data().try_into_vec().unwrap();
+            assert_eq!(fast, slow, "band {first}+{levels}");
+            let at = |n: usize, ch: usize, j: usize, y: usize, x: usize| {
+                fast[(((n * 2 * c + ch) * levels + j) * h + y) * w + x]
+            };
+            for j in 0..levels {
+                let i = first + j;
+                for x in 0..w {
+                    let (lv, rv) = (at(1, 2, j, 3, x), at(1, c + 1, j, 3, x));
+                    if x < i {
+                        assert_eq!((lv, rv), (0.0, 0.0), "level {i} column {x}");
+                    } else {
+                        assert_eq!(lv, l[((c + 2) * h + 3) * w + x]);
+                        assert_eq!(rv, r[((c + 1) * h + 3) * w + x - i]);
+                    }
+                }
+            }
+        }
+    }
 }

@@ -812,11 +812,11 @@ type BlockFn = fn(&Plan, &[f32], &[f32], Range<usize>, &mut Scratch, &Out<'_>);
 /// one `[Hp][Wp][8]` slab a task, by `slab` ([`pack_slab_with`] of the set).
 fn pack_input(p: &Plan, x: &[f32], slab: SlabFn) -> Vec<f32> {
     let [_, hp, wp] = p.grid_dims;
-    let mut grid = vec![0f32; (p.ci / LANES) * p.channel_block_len()];
-    grid.par_chunks_mut(hp * wp * LANES)
-        .enumerate()
-        .for_each(|(i, dst)| slab(p, x, i, dst));
-    grid
+    crate::kernels::par_zeroed(
+        (p.ci / LANES) * p.channel_block_len(),
+        hp * wp * LANES,
+        |i, dst| slab(p, x, i, dst),
+    )
 }
 
 /// Slab `slab` (channel block `slab / Dp`, grid plane `slab % Dp`) of [`pack_input`]'s grid
