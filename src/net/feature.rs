@@ -188,7 +188,7 @@ impl FeatureExtraction {
         let b3 = self.branch3.forward(skip.clone(), [h, w], ac);
         let b2 = self.branch2.forward(skip.clone(), [h, w], ac);
         let b1 = self.branch1.forward(skip.clone(), [h, w], ac);
-        let cat = Tensor::cat(vec![raw, skip, b4, b3, b2, b1], 1);
+        let cat = crate::net::layers::cat_channels(vec![raw, skip, b4, b3, b2, b1]);
         crate::net::layers::conv2d_fast(&self.lastconv.conv, self.lastconv.convbn.forward_relu(cat))
     }
 }

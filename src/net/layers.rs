@@ -8,6 +8,7 @@ use burn::nn::{BatchNorm, BatchNormConfig, Initializer, PaddingConfig2d, Padding
 use burn::prelude::*;
 use burn::tensor::activation::relu;
 use burn::tensor::ops::{ConvOptions, ConvTransposeOptions};
+use rayon::prelude::*;
 
 /// The options of a bias-free `Conv3d` module with explicit (or no) padding, the case the
 /// fast kernels take; `None` otherwise.
@@ -113,6 +114,44 @@ fn bn_residual_act<const D: usize>(
     } else {
         y
     }
+}
+
+/// `Tensor::cat(parts, 1)` of `[B, C_k, H, W]` tensors. Decision: at inference on the CPU
+/// backend the planes are copied in parallel into a buffer whose pages the workers touch
+/// first ([`crate::kernels::par_zeroed`]); burn's cat copied the feature extractor's
+/// 320-channel concatenation on one thread while the other waited (about 60 ms of a guided
+/// Motorcycle frame on a 2-core Zen 3 EPYC, `perf`). Same values either way.
+pub(crate) fn cat_channels(parts: Vec<Tensor<4>>) -> Tensor<4> {
+    let device = parts[0].device();
+    let [b, _, h, w] = parts[0].dims();
+    let same = parts
+        .iter()
+        .all(|p| matches!(p.dims(), [pb, _, ph, pw] if [pb, ph, pw] == [b, h, w]));
+    if !(fused_inference(&device) && same) {
+        return Tensor::cat(parts, 1);
+    }
+    let channels: Vec<usize> = parts.iter().map(|p| p.dims()[1]).collect();
+    // The parts' values in parallel too: a part still shared is copied by `into_data`.
+    let Ok(values) = parts
+        .par_iter()
+        .map(|p| p.clone().into_data().try_into_vec::<f32>())
+        .collect::<std::result::Result<Vec<Vec<f32>>, _>>()
+    else {
+        return Tensor::cat(parts, 1);
+    };
+    drop(parts);
+    let c: usize = channels.iter().sum();
+    // Output plane `k` (item k / c, channel k % c) from its part's plane.
+    let mut source = Vec::with_capacity(c);
+    for (part, &ck) in channels.iter().enumerate() {
+        source.extend((0..ck).map(|ch| (part, ch)));
+    }
+    let plane = h * w;
+    let out = crate::kernels::par_zeroed(b * c * plane, plane, |k, dst| {
+        let (item, (part, ch)) = (k / c, source[k % c]);
+        dst.copy_from_slice(&values[part][(item * channels[part] + ch) * plane..][..plane]);
+    });
+    Tensor::from_data(burn::tensor::TensorData::new(out, [b, c, h, w]), &device)
 }
 
 /// Runs a bias-free `ConvTranspose3d` module through [`crate::kernels::conv3d::conv_transpose3d`]
@@ -310,5 +349,35 @@ impl DeconvBn3d {
         }
         let y = conv_transpose3d_fast(&self.conv, x);
         bn_residual_act(&self.bn, y, residual, relu_out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    /// The parallel channel concatenation of inference equals burn's cat (the path of
+    /// training, on an autodiff device) bit for bit, parts of different widths, batch 2.
+    #[test]
+    fn cat_channels_equals_burn_cat() {
+        let plain = Device::flex();
+        let grad_dev = Device::flex().autodiff();
+        let parts: Vec<Tensor<4>> = [3, 1, 4]
+            .iter()
+            .map(|&c| Tensor::random([2, c, 3, 5], Distribution::Normal(0.0, 1.0), &plain))
+            .collect();
+        let slow: Vec<Tensor<4>> = parts
+            .iter()
+            .map(|p| Tensor::from_data(p.to_data(), &grad_dev))
+            .collect();
+        let fast = cat_channels(parts.clone());
+        assert_eq!(fast.dims(), [2, 8, 3, 5]);
+        let fast: Vec<f32> = fast.into_data().try_into_vec().unwrap();
+        let slow: Vec<f32> = cat_channels(slow).into_data().try_into_vec().unwrap();
+        assert_eq!(fast, slow);
+        // Item 1, channel 4 is the third part's channel 0.
+        let third: Vec<f32> = parts[2].to_data().try_into_vec().unwrap();
+        assert_eq!(fast[(8 + 4) * 15..][..15], third[4 * 15..][..15]);
     }
 }
