@@ -40,7 +40,7 @@ use crate::guidance::{
 use crate::io::confidence::Confidence;
 use crate::io::disparity::Disparity;
 use crate::io::image::{Padding, RgbImage};
-use crate::net::psmnet::{PsmNet, PsmNetConfig};
+use crate::net::psmnet::{PsmNet, PsmNetConfig, VolumeHook};
 use crate::net::regression::ConfidenceMeasure;
 use crate::net::weights;
 
@@ -259,7 +259,8 @@ impl StereoModel {
     ) -> Result<Disparity> {
         let pad = self.check_pair(left, right)?;
         let band = self.net.full_band();
-        Ok(self.run(left, right, pad, volume_hook, None, None, band)?.0)
+        let hook = VolumeHook::Map(Box::new(volume_hook));
+        Ok(self.run(left, right, pad, hook, None, None, band)?.0)
     }
 
     /// The forward on a checked pair over `band`: padding, the network with the volume hook
@@ -270,7 +271,7 @@ impl StereoModel {
         left: &RgbImage,
         right: &RgbImage,
         pad: Padding,
-        volume_hook: impl FnOnce(Tensor<5>) -> Tensor<5>,
+        volume_hook: VolumeHook<'_>,
         prior: Option<Arc<crate::guidance::HintPrior>>,
         measure: Option<ConfidenceMeasure>,
         band: DisparityBand,
@@ -437,10 +438,10 @@ impl StereoModel {
     ) -> Result<(Disparity, Option<Confidence>)> {
         let pad = self.check_pair(left, right)?;
         let Some((checked, layer)) = guided else {
-            return self.run(left, right, pad, |v| v, None, measure, band);
+            return self.run(left, right, pad, VolumeHook::None, None, measure, band);
         };
         let inputs = checked.inputs(left, pad)?;
-        let hook = layer.volume_hook(&[inputs.fields], band, &self.device);
+        let hook = VolumeHook::from(layer.weights(&[inputs.fields], band, &self.device));
         let prior = inputs.prior.map(Arc::new);
         self.run(left, right, pad, hook, prior, measure, band)
     }

@@ -93,6 +93,117 @@ fn concat_values(
     })
 }
 
+/// The first convolution of the aggregation over the concatenation volume of `band`
+/// (`dres0`'s 64 -> 32, 3x3x3, padding 1), with its BatchNorm folded to `scale`, `shift` and
+/// the ReLU, **without building the volume**: `[B, co, levels, H, W]` row-major from the
+/// row-major features `[B, C, H, W]` and the kernel `[co, 2C, 3, 3, 3]`.
+///
+/// Decision (inference on the CPU backend, when the volume is not weighted by guidance and
+/// the 3-D convolutions run Winograd; `--conv3d direct` keeps the direct kernel on the built
+/// volume and its bits): level `i` of the volume holds the left features at column `x`
+/// and the right ones at `x - i`, zero left of column `i`. So each tap (`dj`, `dy`, `dx`)
+/// of the convolution reads the same left row at every level, and the same right row
+/// shifted by the level: the sums over channels and height taps are 2-D convolutions of
+/// each image done once, `P[o, dj, dx]` and `Q[o, dj, dx]` (a 3 x 1 kernel, 9 maps per
+/// output channel), and each output is the sum of at most 18 of their values, read where
+/// the level puts them: `sum over dj, dx of P[o, dj, dx][y][x'] + Q[o, dj, dx][y][x' - i']`
+/// (`x' = x + dx - 1`, `i'` the level of `j + dj - 1`, terms outside the volume or left of
+/// its level's first column left out). The 64-channel volume (192 MB over the band 0:128 of
+/// the Motorcycle pair) and its convolution over every level (27 taps x 64 channels per
+/// output) become two 2-D convolutions and adds; the sums run in another order than the
+/// direct kernel's (differences of float rounding, as Winograd's).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn first_conv_of_volume(
+    left: &[f32],
+    right: &[f32],
+    [b, c, h, w]: [usize; 4],
+    first: usize,
+    levels: usize,
+    weight: &[f32],
+    scale: &[f32],
+    shift: &[f32],
+) -> Vec<f32> {
+    use crate::kernels::conv3d::{forward_best, Geometry};
+    use burn::tensor::ops::ConvOptions;
+    let co = scale.len();
+    assert_eq!(
+        weight.len(),
+        co * 2 * c * 27,
+        "first_conv_of_volume: kernel [co, 2C, 3, 3, 3]"
+    );
+    assert_eq!(
+        left.len(),
+        b * c * h * w,
+        "first_conv_of_volume: left features"
+    );
+    assert_eq!(
+        right.len(),
+        left.len(),
+        "first_conv_of_volume: right features"
+    );
+    // The 3 x 1 kernels: output map (o, dj, dx), input channel ci, height tap dy.
+    let part = |offset: usize| -> Vec<f32> {
+        let mut k = vec![0.0f32; co * 9 * c * 3];
+        for o in 0..co {
+            for ci in 0..c {
+                for dj in 0..3 {
+                    for dy in 0..3 {
+                        for dx in 0..3 {
+                            let src = (((o * 2 * c + offset + ci) * 3 + dj) * 3 + dy) * 3 + dx;
+                            k[((o * 9 + dj * 3 + dx) * c + ci) * 3 + dy] = weight[src];
+                        }
+                    }
+                }
+            }
+        }
+        k
+    };
+    let options = ConvOptions::new([1; 3], [0, 1, 0], [1; 3], 1);
+    let g = Geometry::of_conv([b, c, 1, h, w], [co * 9, c, 1, 3, 1], &options)
+        .expect("a 3 x 1 convolution");
+    let p = forward_best(&g, left, &part(0));
+    let q = forward_best(&g, right, &part(c));
+    let plane = h * w;
+    crate::kernels::par_zeroed(b * co * levels * plane, plane, |task, out| {
+        let (item, o, j) = (task / (co * levels), (task / levels) % co, task % levels);
+        let map = |dj: usize, dx: usize| ((item * co + o) * 9 + dj * 3 + dx) * plane;
+        for dj in 0..3 {
+            // The level this tap reads, inside the band.
+            let Some(jj) = (j + dj).checked_sub(1).filter(|&jj| jj < levels) else {
+                continue;
+            };
+            let level = first + jj;
+            if level >= w {
+                continue;
+            }
+            for dx in 0..3 {
+                let at = map(dj, dx);
+                // Columns x whose tap column x' = x + dx - 1 is inside the image and at or
+                // right of the level (the volume is zero left of it).
+                let x_lo = (level + 1).saturating_sub(dx);
+                let x_hi = (w + 1 - dx).min(w);
+                if x_lo >= x_hi {
+                    continue;
+                }
+                for y in 0..h {
+                    let row = &mut out[y * w..][..w];
+                    let xp = x_lo + dx - 1;
+                    let n = x_hi - x_lo;
+                    let pr = &p[at + y * w + xp..][..n];
+                    let qr = &q[at + y * w + xp - level..][..n];
+                    for ((o, &a), &b) in row[x_lo..x_hi].iter_mut().zip(pr).zip(qr) {
+                        *o += a + b;
+                    }
+                }
+            }
+        }
+        let (sc, sh) = (scale[o], shift[o]);
+        for v in out.iter_mut() {
+            *v = (*v * sc + sh).max(0.0);
+        }
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

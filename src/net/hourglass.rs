@@ -86,13 +86,7 @@ impl Classifier {
     }
 }
 
-/// Two convbn_3d with a ReLU between (and, when `relu_out`, after): `dres0` (64->32, ReLU
-/// after), `dres1` and the basic variant's `dres2..4` (32->32, no final ReLU).
-pub(crate) fn two_convbn(block: &[ConvBn3d], x: Tensor<5>, relu_out: bool) -> Tensor<5> {
-    block[1].forward_fused(block[0].forward_relu(x), None, relu_out)
-}
-
-/// [`two_convbn`] plus a residual on its input, `convbn(relu(convbn(x))) + x` (`dres1` and the
+/// Two convbn_3d with a ReLU between, plus a residual on its input, `convbn(relu(convbn(x))) + x` (`dres1` and the
 /// basic variant's `dres2..4`), the add fused into the second convolution at inference.
 pub(crate) fn two_convbn_residual(block: &[ConvBn3d], x: Tensor<5>) -> Tensor<5> {
     block[1].forward_fused(block[0].forward_relu(x.clone()), Some(x), false)
@@ -147,7 +141,12 @@ impl StackedHourglass {
 
     /// Volume -> `[cost1, cost2, cost3]` (all three only when `all_heads`, else `[cost3]`).
     pub fn forward(&self, cost: Tensor<5>, all_heads: bool) -> Costs {
-        let cost0 = two_convbn(&self.dres0, cost, true);
+        self.forward_from(self.dres0[0].forward_relu(cost), all_heads)
+    }
+
+    /// [`StackedHourglass::forward`] from the output of `dres0`'s first convolution.
+    pub(crate) fn forward_from(&self, first: Tensor<5>, all_heads: bool) -> Costs {
+        let cost0 = self.dres0[1].forward_fused(first, None, true);
         let cost0 = two_convbn_residual(&self.dres1, cost0);
         let (out1, pre1, post1) = self.dres2.forward(cost0.clone(), None, None);
         let out1 = out1 + cost0.clone();
@@ -201,7 +200,12 @@ impl BasicAggregation {
 
     /// Volume -> `[cost]`.
     pub fn forward(&self, cost: Tensor<5>) -> Costs {
-        let mut cost0 = two_convbn(&self.dres0, cost, true);
+        self.forward_from(self.dres0[0].forward_relu(cost))
+    }
+
+    /// [`BasicAggregation::forward`] from the output of `dres0`'s first convolution.
+    pub(crate) fn forward_from(&self, first: Tensor<5>) -> Costs {
+        let mut cost0 = self.dres0[1].forward_fused(first, None, true);
         for block in [&self.dres1, &self.dres2, &self.dres3, &self.dres4] {
             cost0 = two_convbn_residual(block, cost0);
         }
@@ -226,6 +230,22 @@ impl Aggregation {
         match self {
             Self::Stacked(m) => m.forward(cost, all_heads),
             Self::Basic(m) => m.forward(cost),
+        }
+    }
+
+    /// `dres0`'s first convolution (64 -> 32), the one that reads the volume.
+    pub(crate) fn first(&self) -> &crate::net::layers::ConvBn3d {
+        match self {
+            Self::Stacked(m) => &m.dres0[0],
+            Self::Basic(m) => &m.dres0[0],
+        }
+    }
+
+    /// [`Aggregation::forward`] from the output of [`Aggregation::first`].
+    pub(crate) fn forward_from(&self, first: Tensor<5>, all_heads: bool) -> Costs {
+        match self {
+            Self::Stacked(m) => m.forward_from(first, all_heads),
+            Self::Basic(m) => m.forward_from(first),
         }
     }
 }

@@ -297,6 +297,64 @@ impl ConvBn3d {
     }
 }
 
+impl ConvBn3d {
+    /// [`ConvBn3d::forward_relu`] of the concatenation volume of `left` and `right` over
+    /// `band` without building it ([`crate::net::cost_volume::first_conv_of_volume`]), where
+    /// that applies: inference on the CPU backend, f32 features of one size, a stride-1
+    /// 3x3x3 convolution over `2C` channels, and the 3-D convolutions running Winograd
+    /// (`--conv3d direct` keeps the built volume and its bits). `None` elsewhere.
+    pub(crate) fn forward_relu_of_volume(
+        &self,
+        left: &Tensor<4>,
+        right: &Tensor<4>,
+        band: crate::band::DisparityBand,
+    ) -> Option<Tensor<5>> {
+        let device = left.device();
+        let [b, c, h, w] = left.dims();
+        let [co, ci, kd, kh, kw] = self.conv.weight.dims();
+        let options = conv3d_options(&self.conv)?;
+        let plain = options.stride == [1; 3]
+            && options.dilation == [1; 3]
+            && options.padding == [(1, 1); 3]
+            && options.groups == 1;
+        if !(fused_inference(&device)
+            && right.dims() == left.dims()
+            && [ci, kd, kh, kw] == [2 * c, 3, 3, 3]
+            && plain
+            && crate::kernels::conv3d::winograd::takes(true, ci))
+        {
+            return None;
+        }
+        let l = left.clone().into_data().try_into_vec::<f32>().ok()?;
+        let r = right.clone().into_data().try_into_vec::<f32>().ok()?;
+        let weight = self
+            .conv
+            .weight
+            .val()
+            .into_data()
+            .try_into_vec::<f32>()
+            .ok()?;
+        let (scale, shift) = folded_batch_norm(&self.bn);
+        let scale = scale.into_data().try_into_vec::<f32>().ok()?;
+        let shift = shift.into_data().try_into_vec::<f32>().ok()?;
+        let out = crate::net::cost_volume::first_conv_of_volume(
+            &l,
+            &r,
+            [b, c, h, w],
+            band.first,
+            band.levels,
+            &weight,
+            &scale,
+            &shift,
+        );
+        debug_assert_eq!(out.len(), b * co * band.levels * h * w);
+        Some(Tensor::from_data(
+            burn::tensor::TensorData::new(out, [b, co, band.levels, h, w]),
+            &device,
+        ))
+    }
+}
+
 /// ConvTranspose3d (k3, s2, p1, output_padding 1, no bias) + BatchNorm3d: the hourglass
 /// up-sampling step (`conv5`, `conv6` in the official `hourglass`). It doubles D, H and W.
 #[derive(Module, Debug)]
@@ -356,6 +414,64 @@ impl DeconvBn3d {
 mod tests {
     use super::*;
     use burn::tensor::Distribution;
+
+    /// The first convolution computed from the features alone equals the convolution of
+    /// the built concatenation volume (to float rounding: the sums run in another order),
+    /// over the full range, a band inside the image, and one whose levels run past its width
+    /// (zero volume there); with trained-looking BatchNorm statistics.
+    #[test]
+    fn first_convolution_without_the_volume_equals_the_built_one() {
+        let device = Device::flex();
+        let [b, c, h, w] = [2, 8, 5, 13];
+        let mut layer = ConvBn3d::new(2 * c, 8, 1, &device);
+        let stats = |lo: f64, hi: f64| {
+            burn::module::Param::from_tensor(Tensor::<1>::random(
+                [8],
+                Distribution::Uniform(lo, hi),
+                &device,
+            ))
+        };
+        layer.bn.gamma = stats(0.5, 1.5);
+        layer.bn.beta = stats(-0.3, 0.3);
+        layer.bn.running_mean = burn::module::RunningState::new(Tensor::<1>::random(
+            [8],
+            Distribution::Uniform(-0.2, 0.2),
+            &device,
+        ));
+        let left = Tensor::<4>::random([b, c, h, w], Distribution::Normal(0.0, 1.0), &device);
+        let right = Tensor::<4>::random([b, c, h, w], Distribution::Normal(0.0, 1.0), &device);
+        if !crate::kernels::conv3d::winograd::takes(true, 2 * c) {
+            crate::kernels::cpu::test_skipped(
+                "the volume-free first convolution (no Winograd here)",
+            );
+            return;
+        }
+        for (first, levels) in [(0, 6), (3, 5), (9, 7)] {
+            let band = crate::band::DisparityBand {
+                first,
+                levels,
+                ..crate::band::DisparityBand::full(4 * 16)
+            };
+            let fast = layer
+                .forward_relu_of_volume(&left, &right, band)
+                .expect("applies on the CPU backend");
+            let volume = crate::net::cost_volume::concat_volume_from(
+                left.clone(),
+                right.clone(),
+                first,
+                levels,
+            );
+            let built = layer.forward_relu(volume);
+            assert_eq!(fast.dims(), built.dims());
+            let scale: f32 = built.clone().abs().max().into_scalar();
+            let diff: f32 = (fast - built).abs().max().into_scalar();
+            assert!(scale > 0.1, "a volume with values ({scale})");
+            assert!(
+                diff <= 1e-5 * scale,
+                "band {first}+{levels}: max diff {diff} of {scale}"
+            );
+        }
+    }
 
     /// The parallel channel concatenation of inference equals burn's cat (the path of
     /// training, on an autodiff device) bit for bit, parts of different widths, batch 2.

@@ -237,7 +237,8 @@ impl PsmNet {
         all_heads: bool,
         volume_hook: impl FnOnce(Tensor<5>) -> Tensor<5>,
     ) -> Vec<Tensor<3>> {
-        self.forward_guided(left, right, all_heads, volume_hook, None, self.full_band())
+        let hook = VolumeHook::Map(Box::new(volume_hook));
+        self.forward_guided(left, right, all_heads, hook, None, self.full_band())
     }
 
     /// [`PsmNet::forward_with`] with guidance at its second place too, the hint prior on the
@@ -250,14 +251,39 @@ impl PsmNet {
         left: Tensor<4>,
         right: Tensor<4>,
         all_heads: bool,
-        volume_hook: impl FnOnce(Tensor<5>) -> Tensor<5>,
+        volume_hook: VolumeHook<'_>,
         prior: Option<Arc<HintPrior>>,
         band: DisparityBand,
     ) -> Vec<Tensor<3>> {
         let [_, _, h, w] = left.dims();
         let (fl, fr) = self.features(left, right);
-        let volume = volume_hook(self.cost_volume_band(fl, fr, band));
-        self.regress_band(self.aggregate(volume, all_heads), [h, w], band, prior)
+        let costs = self.aggregate_features(fl, fr, volume_hook, band, all_heads);
+        self.regress_band(costs, [h, w], band, prior)
+    }
+
+    /// Stages 2 and 3 from the features: the volume over `band`, the hook, the aggregation.
+    /// Decision: without a hook, at inference on the CPU backend, the volume is never built
+    /// ([`crate::net::cost_volume::first_conv_of_volume`]: `dres0`'s first convolution from
+    /// the features, where it applies).
+    fn aggregate_features(
+        &self,
+        fl: Tensor<4>,
+        fr: Tensor<4>,
+        volume_hook: VolumeHook<'_>,
+        band: DisparityBand,
+        all_heads: bool,
+    ) -> Costs {
+        if let VolumeHook::None = volume_hook {
+            if let Some(first) = self
+                .aggregation
+                .first()
+                .forward_relu_of_volume(&fl, &fr, band)
+            {
+                return self.aggregation.forward_from(first, all_heads);
+            }
+        }
+        let volume = volume_hook.apply(self.cost_volume_band(fl, fr, band));
+        self.aggregate(volume, all_heads)
     }
 
     /// [`PsmNet::forward_guided`] (final head only) that also returns the confidence of each
@@ -269,15 +295,17 @@ impl PsmNet {
         &self,
         left: Tensor<4>,
         right: Tensor<4>,
-        volume_hook: impl FnOnce(Tensor<5>) -> Tensor<5>,
+        volume_hook: VolumeHook<'_>,
         prior: Option<Arc<HintPrior>>,
         measure: ConfidenceMeasure,
         band: DisparityBand,
     ) -> Result<(Vec<f32>, Vec<f32>)> {
         let [_, _, h, w] = left.dims();
         let (fl, fr) = self.features(left, right);
-        let volume = volume_hook(self.cost_volume_band(fl, fr, band));
-        let cost = self.aggregate(volume, false).pop().expect("the final head");
+        let cost = self
+            .aggregate_features(fl, fr, volume_hook, band, false)
+            .pop()
+            .expect("the final head");
         let dims = cost.dims();
         let values = cost
             .into_data()
@@ -297,14 +325,44 @@ impl PsmNet {
 
     /// Evaluation forward: normalised, padded images `[B, 3, H, W]` -> disparity `[B, H, W]`.
     pub fn forward(&self, left: Tensor<4>, right: Tensor<4>) -> Tensor<3> {
-        self.forward_with(left, right, false, |v| v)
+        self.forward_guided(left, right, false, VolumeHook::None, None, self.full_band())
             .pop()
             .expect("one head")
     }
 
     /// Training forward: `[pred1, pred2, pred3]` for the stacked hourglass, `[pred]` for basic.
     pub fn forward_train(&self, left: Tensor<4>, right: Tensor<4>) -> Vec<Tensor<3>> {
-        self.forward_with(left, right, true, |v| v)
+        self.forward_guided(left, right, true, VolumeHook::None, None, self.full_band())
+    }
+}
+
+/// What guidance does to the concatenation volume right before `dres0` (SPEC §2: GSM, `f`,
+/// `f^s` multiply it by a weight volume; the hint prior acts later, on the costs).
+pub enum VolumeHook<'a> {
+    /// Nothing: at inference on the CPU backend the volume is then not built at all
+    /// ([`crate::net::cost_volume::first_conv_of_volume`]).
+    None,
+    /// Multiplied by a weight volume `[B, 1, levels, H/4, W/4]` (broadcast over channels).
+    Weights(Tensor<5>),
+    /// Any map of the volume (tests, experiments).
+    Map(Box<dyn FnOnce(Tensor<5>) -> Tensor<5> + 'a>),
+}
+
+impl VolumeHook<'_> {
+    /// The hook applied to `volume`.
+    pub fn apply(self, volume: Tensor<5>) -> Tensor<5> {
+        match self {
+            Self::None => volume,
+            Self::Weights(w) => volume * w,
+            Self::Map(f) => f(volume),
+        }
+    }
+}
+
+impl From<Option<Tensor<5>>> for VolumeHook<'_> {
+    /// A weight volume, or none ([`crate::guidance::GuidanceLayer::weights`]' answer).
+    fn from(weights: Option<Tensor<5>>) -> Self {
+        weights.map_or(Self::None, Self::Weights)
     }
 }
 
