@@ -337,7 +337,9 @@ impl PsmNet {
 }
 
 /// What guidance does to the concatenation volume right before `dres0` (SPEC §2: GSM, `f`,
-/// `f^s` multiply it by a weight volume; the hint prior acts later, on the costs).
+/// `f^s` multiply it by a weight volume; the hint prior acts later, on the costs). One per
+/// forward, so the size of the tensor variant does not matter.
+#[allow(clippy::large_enum_variant)]
 pub enum VolumeHook<'a> {
     /// Nothing: at inference on the CPU backend the volume is then not built at all
     /// ([`crate::net::cost_volume::first_conv_of_volume`]).

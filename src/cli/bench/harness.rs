@@ -35,7 +35,9 @@ pub(crate) fn forward_flop(
 /// Winograd's products in place of the direct count for the stride-1 3x3x3 convolutions
 /// (64 per 2x2x2 output block and channel pair, against 216) and the 2-D 3x3 ones (16 per
 /// 2x2 block against 36) that run Winograd now (`kernels::conv3d::winograd::takes`); the
-/// transforms' additions are not counted. Equals [`forward_flop`] with the direct kernel.
+/// transforms' additions are not counted; `dres0`'s first convolution as the two 2-D ones
+/// that replace it there (`net::cost_volume::first_conv_of_volume`). Equals
+/// [`forward_flop`] with the direct kernel.
 pub(crate) fn executed_flop(
     variant: Variant,
     h: usize,
@@ -107,7 +109,15 @@ fn network_flop(
     let v64 = v8.map(half);
     let vol = |[d, r, c]: [usize; 3]| (d * r * c) as f64;
     let head = s3(32, 32, v1) + conv(32, 1, 27, vol(v1));
-    let mut agg = s3(64, 32, v1) + s3(32, 32, v1) + 2.0 * s3(32, 32, v1);
+    // dres0's first convolution: without the volume where Winograd runs (the forward has no
+    // volume hook here): two 3 x 1 convolutions to 9 x 32 maps, one per image
+    // (`net::cost_volume::first_conv_of_volume`; its adds are not counted).
+    let first = if winograd(true, 64) {
+        2.0 * conv(32, 32 * 9, 3, a4)
+    } else {
+        s3(64, 32, v1)
+    };
+    let mut agg = first + s3(32, 32, v1) + 2.0 * s3(32, 32, v1);
     match variant {
         Variant::Stacked => {
             let hg = conv(32, 64, 27, vol(v8)) // conv1 (stride 2)
@@ -181,7 +191,9 @@ pub struct BenchResult {
     /// Peak RSS during this configuration, MiB (None where unknown).
     pub peak_rss_mib: Option<f64>,
     /// Seconds of each stage in one extra run after the timed ones: feature extraction (both
-    /// images), cost volume, 3-D aggregation, regression (upsampling, soft-argmin).
+    /// images), cost volume, 3-D aggregation, regression (upsampling, soft-argmin). This run
+    /// builds the volume to time it; the timed runs do not where
+    /// `net::cost_volume::first_conv_of_volume` applies, so their sum is more than a run's.
     pub stages_s: StageTimes,
     /// 1-minute load average before and after.
     pub load_before: Option<f64>,
