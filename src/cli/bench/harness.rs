@@ -587,12 +587,14 @@ mod tests {
         };
         let (direct, wino) = both(Variant::Basic, 256, 512);
         // Basic: dres0 (64->32, 32->32), dres1 (2x), 6 more 32->32 and the head's first
-        // conv, all at 48 x 64 x 128: 11 convs, 10 of them 32->32; 2-D from 64 channels,
-        // layer4's six dilated 128->128 (phase by phase) among the 128-channel ones.
+        // conv, all at 48 x 64 x 128: 11 convs, 10 of them 32->32 under Winograd, the first
+        // (64->32) as two 3x1 2-D convolutions to 9 x 32 maps over 64 x 128
+        // (`first_conv_of_volume`); 2-D from 64 channels, layer4's six dilated 128->128
+        // (phase by phase) among the 128-channel ones.
         let v = (48 * 64 * 128) as f64;
-        let three_d =
-            2.0 * 27.0 * v * (64.0 * 32.0 + 10.0 * 32.0 * 32.0) * (1.0 - 216.0 / (64.0 * 27.0));
         let a4 = (64 * 128) as f64;
+        let first = 2.0 * 27.0 * v * 64.0 * 32.0 - 2.0 * (2.0 * 32.0 * 288.0 * 3.0 * a4);
+        let three_d = first + 2.0 * 27.0 * v * (10.0 * 32.0 * 32.0) * (1.0 - 216.0 / (64.0 * 27.0));
         let c2 = |ci: f64, co: f64| 2.0 * 2.0 * 9.0 * a4 * ci * co * (1.0 - 36.0 / (16.0 * 9.0));
         let two_d =
             31.0 * c2(64.0, 64.0) + c2(64.0, 128.0) + 11.0 * c2(128.0, 128.0) + c2(320.0, 128.0);
