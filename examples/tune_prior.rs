@@ -415,7 +415,9 @@ fn main() -> guided_stereo::Result<()> {
             let mut v = model.net.cost_volume(fl, fr);
             if let Some(hints) = hints {
                 let q = quarter_fields(&pair.left, hints, fs, pad)?;
-                v = layer.volume_hook(&[q], model.net.full_band(), &device)(v);
+                v = layer
+                    .volume_hook(&[q], model.net.full_band(), &device)
+                    .apply(v);
             }
             let c = model.net.aggregate(v, false).pop().expect("one head");
             let dims = c.dims();

@@ -131,20 +131,17 @@ impl GuidanceLayer {
             .with_learnable(false)
     }
 
-    /// The cost-volume hook of a guided forward (`volume_hook` of
-    /// [`crate::net::PsmNet::forward_guided`]): the volume times the weight volume of
-    /// `fields` over `band` ([`GuidanceLayer::weights`]), or unchanged without guided cells.
+    /// The cost-volume hook of a guided forward (of [`crate::net::PsmNet::forward_guided`]):
+    /// the volume times the weight volume of `fields` over `band` ([`GuidanceLayer::weights`]),
+    /// or [`VolumeHook::None`] without guided cells.
     pub fn volume_hook(
         &self,
         fields: &[QuarterFields],
         band: DisparityBand,
         device: &Device,
-    ) -> impl FnOnce(Tensor<5>) -> Tensor<5> {
-        let weights = self.weights(fields, band, device);
-        move |v| match weights {
-            Some(w) => v * w,
-            None => v,
-        }
+    ) -> VolumeHook<'static> {
+        self.weights(fields, band, device)
+            .map_or(VolumeHook::None, VolumeHook::Weights)
     }
 
     /// The weight volume `[B, 1, band.levels, H4, W4]` for a batch of 1/4 fields over the
@@ -231,7 +228,35 @@ impl GuidanceLayer {
             }
         }
         let band = DisparityBand::full(4 * levels);
-        Ok(self.volume_hook(fields, band, &volume.device())(volume))
+        Ok(self
+            .volume_hook(fields, band, &volume.device())
+            .apply(volume))
+    }
+}
+
+/// What guidance does to the concatenation volume right before `dres0` (SPEC §2: GSM, `f`,
+/// `f^s` multiply it by a weight volume; the hint prior acts later, on the costs). One per
+/// forward, so the size of the tensor variant does not matter.
+#[allow(clippy::large_enum_variant)]
+pub enum VolumeHook<'a> {
+    /// Nothing: at inference on the CPU backend the volume is then not built at all
+    /// ([`crate::net::cost_volume::first_conv_of_volume`]): what
+    /// [`GuidanceLayer::volume_hook`] gives without guided cells.
+    None,
+    /// Multiplied by a weight volume `[B, 1, levels, H/4, W/4]` (broadcast over channels).
+    Weights(Tensor<5>),
+    /// Any map of the volume (tests, experiments).
+    Map(Box<dyn FnOnce(Tensor<5>) -> Tensor<5> + 'a>),
+}
+
+impl VolumeHook<'_> {
+    /// The hook applied to `volume`.
+    pub fn apply(self, volume: Tensor<5>) -> Tensor<5> {
+        match self {
+            Self::None => volume,
+            Self::Weights(w) => volume * w,
+            Self::Map(f) => f(volume),
+        }
     }
 }
 

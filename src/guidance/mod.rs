@@ -26,7 +26,7 @@ pub mod pipeline;
 pub mod prior;
 
 pub use config::{GuidanceConfig, GuidanceMode, GuidanceParams};
-pub use enhancement::GuidanceLayer;
+pub use enhancement::{GuidanceLayer, VolumeHook};
 pub use expansion::{cross_expand, cross_expand_quarter, hint_only};
 pub use fields::{Downsample, GuidanceFields, QuarterFields};
 pub use hints::SparseHints;

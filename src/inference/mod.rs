@@ -34,13 +34,14 @@ pub use tiling::{Strip, Tiling};
 
 use crate::band::DisparityBand;
 use crate::error::{Error, Result};
+use crate::guidance::VolumeHook;
 use crate::guidance::{
     CheckedGuidance, Guidance, GuidanceConfig, GuidanceLayer, HintReport, SparseHints,
 };
 use crate::io::confidence::Confidence;
 use crate::io::disparity::Disparity;
 use crate::io::image::{Padding, RgbImage};
-use crate::net::psmnet::{PsmNet, PsmNetConfig, VolumeHook};
+use crate::net::psmnet::{PsmNet, PsmNetConfig};
 use crate::net::regression::ConfidenceMeasure;
 use crate::net::weights;
 
@@ -441,7 +442,7 @@ impl StereoModel {
             return self.run(left, right, pad, VolumeHook::None, None, measure, band);
         };
         let inputs = checked.inputs(left, pad)?;
-        let hook = VolumeHook::from(layer.weights(&[inputs.fields], band, &self.device));
+        let hook = layer.volume_hook(&[inputs.fields], band, &self.device);
         let prior = inputs.prior.map(Arc::new);
         self.run(left, right, pad, hook, prior, measure, band)
     }

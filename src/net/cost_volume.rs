@@ -123,7 +123,7 @@ pub(crate) fn first_conv_of_volume(
     scale: &[f32],
     shift: &[f32],
 ) -> Vec<f32> {
-    use crate::kernels::conv3d::{forward_best, Geometry};
+    use crate::kernels::conv3d::{forward_best, Epilogue, Geometry};
     use burn::tensor::ops::ConvOptions;
     let co = scale.len();
     assert_eq!(
@@ -164,6 +164,13 @@ pub(crate) fn first_conv_of_volume(
     let p = forward_best(&g, left, &part(0));
     let q = forward_best(&g, right, &part(c));
     let plane = h * w;
+    // The folded BatchNorm and ReLU of the fused kernels (a NaN stays a NaN).
+    let epilogue = Epilogue {
+        scale,
+        shift,
+        residual: None,
+        relu: true,
+    };
     crate::kernels::par_zeroed(b * co * levels * plane, plane, |task, out| {
         let (item, o, j) = (task / (co * levels), (task / levels) % co, task % levels);
         let map = |dj: usize, dx: usize| ((item * co + o) * 9 + dj * 3 + dx) * plane;
@@ -197,10 +204,7 @@ pub(crate) fn first_conv_of_volume(
                 }
             }
         }
-        let (sc, sh) = (scale[o], shift[o]);
-        for v in out.iter_mut() {
-            *v = (*v * sc + sh).max(0.0);
-        }
+        epilogue.apply_row(o, 0, out);
     })
 }
 

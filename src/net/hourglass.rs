@@ -86,8 +86,9 @@ impl Classifier {
     }
 }
 
-/// Two convbn_3d with a ReLU between, plus a residual on its input, `convbn(relu(convbn(x))) + x` (`dres1` and the
-/// basic variant's `dres2..4`), the add fused into the second convolution at inference.
+/// Two convbn_3d with a ReLU between, plus a residual on its input,
+/// `convbn(relu(convbn(x))) + x` (`dres1` and the basic variant's `dres2..4`), the add fused
+/// into the second convolution at inference.
 pub(crate) fn two_convbn_residual(block: &[ConvBn3d], x: Tensor<5>) -> Tensor<5> {
     block[1].forward_fused(block[0].forward_relu(x.clone()), Some(x), false)
 }

@@ -19,4 +19,4 @@ pub mod psmnet;
 pub mod regression;
 pub mod weights;
 
-pub use psmnet::{GuidedPsmNet, PsmNet, PsmNetConfig, Variant, VolumeHook};
+pub use psmnet::{GuidedPsmNet, PsmNet, PsmNetConfig, Variant};

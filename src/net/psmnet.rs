@@ -10,6 +10,7 @@ use serde::{Deserialize, Serialize};
 use crate::band::DisparityBand;
 use crate::error::{Error, Result};
 use crate::guidance::prior::HintPrior;
+use crate::guidance::VolumeHook;
 use crate::net::cost_volume::concat_volume_from;
 use crate::net::feature::FeatureExtraction;
 use crate::net::hourglass::{Aggregation, BasicAggregation, Costs, StackedHourglass};
@@ -333,38 +334,6 @@ impl PsmNet {
     /// Training forward: `[pred1, pred2, pred3]` for the stacked hourglass, `[pred]` for basic.
     pub fn forward_train(&self, left: Tensor<4>, right: Tensor<4>) -> Vec<Tensor<3>> {
         self.forward_guided(left, right, true, VolumeHook::None, None, self.full_band())
-    }
-}
-
-/// What guidance does to the concatenation volume right before `dres0` (SPEC §2: GSM, `f`,
-/// `f^s` multiply it by a weight volume; the hint prior acts later, on the costs). One per
-/// forward, so the size of the tensor variant does not matter.
-#[allow(clippy::large_enum_variant)]
-pub enum VolumeHook<'a> {
-    /// Nothing: at inference on the CPU backend the volume is then not built at all
-    /// ([`crate::net::cost_volume::first_conv_of_volume`]).
-    None,
-    /// Multiplied by a weight volume `[B, 1, levels, H/4, W/4]` (broadcast over channels).
-    Weights(Tensor<5>),
-    /// Any map of the volume (tests, experiments).
-    Map(Box<dyn FnOnce(Tensor<5>) -> Tensor<5> + 'a>),
-}
-
-impl VolumeHook<'_> {
-    /// The hook applied to `volume`.
-    pub fn apply(self, volume: Tensor<5>) -> Tensor<5> {
-        match self {
-            Self::None => volume,
-            Self::Weights(w) => volume * w,
-            Self::Map(f) => f(volume),
-        }
-    }
-}
-
-impl From<Option<Tensor<5>>> for VolumeHook<'_> {
-    /// A weight volume, or none ([`crate::guidance::GuidanceLayer::weights`]' answer).
-    fn from(weights: Option<Tensor<5>>) -> Self {
-        weights.map_or(Self::None, Self::Weights)
     }
 }
 

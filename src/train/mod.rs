@@ -41,7 +41,6 @@ use crate::io::image::Padding;
 use crate::kernels::cpu::Precision;
 use crate::net::psmnet::GuidedPsmNet;
 use crate::net::weights;
-use crate::net::VolumeHook;
 use crate::rng::unit;
 use crate::train::loss::{self_supervised_terms, sum_terms, supervised_terms};
 
@@ -510,7 +509,7 @@ impl Trainer {
     fn loss(&self, b: Batch) -> Result<Vec<(String, Tensor<1>)>> {
         let m = &self.model;
         let band = m.net.full_band();
-        let hook = VolumeHook::from(m.guidance.weights(&b.fields, band, &self.device));
+        let hook = m.guidance.volume_hook(&b.fields, band, &self.device);
         let preds = m
             .net
             .forward_guided(b.left, b.right, true, hook, b.prior, band);
@@ -624,7 +623,7 @@ impl Trainer {
             let r = image_tensor(&s.right, pad, &self.plain);
             let run = |fields: &[QuarterFields], prior: Option<HintPrior>| -> Result<Disparity> {
                 let band = model.net.full_band();
-                let hook = VolumeHook::from(model.guidance.weights(fields, band, &self.plain));
+                let hook = model.guidance.volume_hook(fields, band, &self.plain);
                 let prior = prior.map(std::sync::Arc::new);
                 let d = model
                     .net

@@ -711,7 +711,8 @@ pub(crate) fn bench_guided(
         let checked = CheckedGuidance::check(left, hints, config, model.net.max_disp)?;
         let inputs = checked.inputs(left, pad)?;
         let hook = layer.volume_hook(&[inputs.fields], model.net.full_band(), &model.device);
-        let _ = hook(volume.clone())
+        let _ = hook
+            .apply(volume.clone())
             .slice(s![0..1, 0..1, 0..1, 0..1, 0..1])
             .into_data();
         std::hint::black_box(&inputs.prior);
