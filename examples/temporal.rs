@@ -12,7 +12,10 @@
 //!
 //!     cargo run --release --example temporal -- [--frames 6] [--size 160x320] [--seeds 2]
 //!         [--weights guided|kitti2015] [--logit 12] [--stride 4] [--min-confidence 0.5] [--track 6]
-//!         [--smoothing 0.8] [--gate 3] [--first-seed 0] [--json F]
+//!         [--smoothing 0.8] [--gate 3] [--warm-start true] [--first-seed 0] [--json F]
+//!
+//! The flicker is also given per transition (frame 1 to 2, 2 to 3, ...; mean over the
+//! scenes): the first shows what the warm start (`TemporalPrior::warm_start`) is for.
 
 use guided_stereo::burn::prelude::*;
 use guided_stereo::data::synthetic::{generate_sequence, SequenceMotion, SyntheticConfig};
@@ -28,6 +31,10 @@ struct Score {
     flicker: f64,
     frames: usize,
     flicker_frames: usize,
+    /// Flicker sums per transition index (0: frame 1 to 2), over the scenes.
+    transitions: [f64; 16],
+    /// Scenes that reached each transition.
+    transition_counts: [usize; 16],
     moving_frames: usize,
     temporal_hints: f64,
 }
@@ -64,6 +71,7 @@ fn main() -> guided_stereo::Result<()> {
         track_radius: arg(&args, "--track", d.track_radius),
         smoothing: arg(&args, "--smoothing", d.smoothing),
         gate: arg(&args, "--gate", d.gate),
+        warm_start: arg(&args, "--warm-start", d.warm_start),
     };
     prior.validate()?;
     let json: Option<String> = args
@@ -107,7 +115,7 @@ fn main() -> guided_stereo::Result<()> {
                 // Frame by frame (m = 0), or with the previous frame's prior (m = 1).
                 let mut stream = Stream::new(&model, (m == 1).then_some((prior, &base)))?;
                 let mut prev_err: Option<Vec<f32>> = None;
-                for f in &seq {
+                for (t, f) in seq.iter().enumerate() {
                     let (l, r, gt) = (&f.pair.left, &f.pair.right, &f.pair.disparity);
                     let frame =
                         stream.next(&model, l, r, None, Some(DEFAULT_MEASURE), model.band)?;
@@ -139,6 +147,14 @@ fn main() -> guided_stereo::Result<()> {
                         if n > 0 {
                             score.flicker += sum / n as f64;
                             score.flicker_frames += 1;
+                            // Transition t - 1 (frame t to t + 1, counted from 1).
+                            if let (Some(f), Some(c)) = (
+                                score.transitions.get_mut(t - 1),
+                                score.transition_counts.get_mut(t - 1),
+                            ) {
+                                *f += sum / n as f64;
+                                *c += 1;
+                            }
                         }
                     }
                     prev_err = Some(err);
@@ -151,9 +167,20 @@ fn main() -> guided_stereo::Result<()> {
                 "moving_epe": s.moving_epe / s.moving_frames.max(1) as f64,
                 "flicker": s.flicker / s.flicker_frames.max(1) as f64,
                 "temporal_hints_per_frame": s.temporal_hints / s.frames as f64,
+                "flicker_per_transition": s.transitions.iter().zip(&s.transition_counts)
+                    .take_while(|(_, &n)| n > 0).map(|(f, &n)| f / n as f64).collect::<Vec<_>>(),
             })
         };
         let (a, b) = (mean(&scores[0]), mean(&scores[1]));
+        let per = |v: &serde_json::Value| {
+            v["flicker_per_transition"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|x| format!("{:.3}", x.as_f64().unwrap()))
+                .collect::<Vec<_>>()
+                .join(" ")
+        };
         println!(
             "{kind:8} frame-by-frame: EPE {:.4}  moving EPE {:.4}  flicker {:.4}   temporal: EPE {:.4}  moving EPE {:.4}  flicker {:.4} ({:.0} hints/frame)",
             a["epe"].as_f64().unwrap(),
@@ -163,6 +190,12 @@ fn main() -> guided_stereo::Result<()> {
             b["moving_epe"].as_f64().unwrap(),
             b["flicker"].as_f64().unwrap(),
             b["temporal_hints_per_frame"].as_f64().unwrap(),
+        );
+        println!(
+            "{:8} flicker per transition: frame by frame {}   temporal {}",
+            "",
+            per(&a),
+            per(&b)
         );
         rows.push(
             serde_json::json!({"kind": kind, "motion": motion, "frame_by_frame": a, "temporal": b}),

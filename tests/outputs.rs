@@ -662,23 +662,48 @@ fn a_sequence_carries_each_frame_to_the_next() {
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
     assert_eq!(frames.len(), 3);
-    assert!(frames[0]["temporal_hints"].is_null(), "{}", frames[0]);
-    // `--disp-range auto` without sensor hints: for the first frame the band of sparse
-    // patch matches, here too few of them on the generated layers (14 of 19 corners: fewer
-    // than 20), so every level; then the band of the previous frame's disparities (their
-    // quantiles and a 64 px margin).
-    assert_eq!(frames[0]["band"]["source"], "no_hints", "{}", frames[0]);
-    assert_eq!(frames[0]["band"]["max"], 192, "{}", frames[0]);
-    for f in &frames[1..] {
+    // `--disp-range auto` without sensor hints: the first frame's first pass takes the band
+    // of sparse patch matches, here too few of them on the generated layers (14 of 19
+    // corners: fewer than 20), so every level; the warm start runs the frame again with
+    // that pass's disparities as hints and their band (source `first_pass`); later frames
+    // take the band of the previous frame's disparities (their quantiles and a 64 px margin).
+    for (t, f) in frames.iter().enumerate() {
         // A 4-px grid of a 256 x 256 frame has 4096 pixels; most are confident.
         let n = f["temporal_hints"].as_u64().unwrap();
         assert!(n > 1000 && n <= 4096, "{f}");
-        assert_eq!(f["band"]["source"], "previous_frame", "{f}");
+        let source = if t == 0 {
+            "first_pass"
+        } else {
+            "previous_frame"
+        };
+        assert_eq!(f["band"]["source"], source, "{f}");
         let top = f["band"]["max"].as_f64().unwrap();
         let q_hi = f["band"]["hint_quantiles"][1].as_f64().unwrap();
         assert!(top >= q_hi + 64.0 && top < 192.0, "{f}");
     }
     assert!(out.join("002.pfm").is_file());
+    // Without the warm start the first frame has no prior and searches every level.
+    let cold = dir.path().join("cold");
+    let (ok, stdout, err) = cli(&[
+        "infer",
+        "--left",
+        &s(&l),
+        "--right",
+        &s(&r),
+        "--pfm",
+        &s(&cold),
+        "--sequence",
+        "--temporal-warm-start",
+        "false",
+        "--json",
+    ]);
+    assert!(ok, "{err}");
+    let first: serde_json::Value = serde_json::from_str(stdout.lines().next().unwrap()).unwrap();
+    assert!(first["temporal_hints"].is_null(), "{first}");
+    assert_eq!(first["band"]["source"], "no_hints", "{first}");
+    assert_eq!(first["band"]["max"], 192, "{first}");
+    let pfm = |p: std::path::PathBuf| Disparity::read(&p).unwrap().data;
+    assert_ne!(pfm(cold.join("000.pfm")), pfm(out.join("000.pfm")));
     for (extra, want) in [
         (vec!["--shard", "0/2"], "--shard"),
         (vec!["--temporal-logit", "0"], "log-odds 0"),
@@ -737,13 +762,13 @@ fn bench_stream_reports_both_ways_over_the_same_frames() {
         }
     }
     let band = |run: usize, frame: usize| runs[run]["bands"][frame].clone();
-    // The stream starts from the band of sparse matches, then takes the previous frame's;
-    // frame by frame searches every level.
-    assert_eq!(band(0, 0)[1], "matches", "{r}");
+    // The stream's first frame takes the band of its first pass (the warm start), then
+    // the previous frame's; frame by frame searches every level.
+    assert_eq!(band(0, 0)[1], "first_pass", "{r}");
     assert_eq!(band(0, 1)[1], "previous_frame", "{r}");
     assert!(band(0, 1)[0][1].as_u64().unwrap() < 192, "{r}");
     assert_eq!(band(1, 1), serde_json::json!([[0, 192], "full"]));
-    // The first frame (no prior yet) differs only by its band.
+    // The warm-started first frame is more accurate than the same frame one by one.
     let first = |run: usize| runs[run]["epe"][0].as_f64().unwrap();
-    assert!((first(0) - first(1)).abs() < 0.1, "{r}");
+    assert!(first(0) < first(1), "{r}");
 }

@@ -274,10 +274,10 @@ struct Sequence {
 impl Sequence {
     /// A video through `model`; the prior's settings as `infer --sequence`'s
     /// `--temporal-logit`, `--temporal-stride`, `--temporal-min-confidence` and
-    /// `--temporal-track-radius`, `--temporal-smoothing` and `--temporal-gate`, with their
-    /// defaults where not given.
+    /// `--temporal-track-radius`, `--temporal-smoothing`, `--temporal-gate` and
+    /// `--temporal-warm-start`, with their defaults where not given.
     #[new]
-    #[pyo3(signature = (model, temporal_logit=None, temporal_stride=None, temporal_min_confidence=None, temporal_track_radius=None, temporal_smoothing=None, temporal_gate=None))]
+    #[pyo3(signature = (model, temporal_logit=None, temporal_stride=None, temporal_min_confidence=None, temporal_track_radius=None, temporal_smoothing=None, temporal_gate=None, temporal_warm_start=None))]
     #[allow(clippy::too_many_arguments)] // Python's keyword arguments, one per setting
     fn new(
         py: Python<'_>,
@@ -288,6 +288,7 @@ impl Sequence {
         temporal_track_radius: Option<usize>,
         temporal_smoothing: Option<f32>,
         temporal_gate: Option<f32>,
+        temporal_warm_start: Option<bool>,
     ) -> PyResult<Self> {
         let d = TemporalPrior::default();
         let prior = TemporalPrior {
@@ -297,6 +298,7 @@ impl Sequence {
             track_radius: temporal_track_radius.unwrap_or(d.track_radius),
             smoothing: temporal_smoothing.unwrap_or(d.smoothing),
             gate: temporal_gate.unwrap_or(d.gate),
+            warm_start: temporal_warm_start.unwrap_or(d.warm_start),
         };
         let stream = {
             let m = model.bind(py).borrow();

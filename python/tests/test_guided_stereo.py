@@ -270,14 +270,18 @@ def test_precision_is_process_wide_and_bf16_stays_near_fp32(pair, kitti):
 def test_a_sequence_equals_infer_sequence_and_carries_each_frame_to_the_next(tmp_path, pair, kitti,
                                                                             crop_files):
     """Two frames (the crop twice) through gs.Sequence and `infer --sequence`: the same
-    disparities; the second frame differs from the first (it had the first as hints)."""
+    disparities; the second frame differs from the first (it had the first as hints); the
+    first is the warm start's second pass, one by one's without it."""
     left, right = pair
     l, r = np.ascontiguousarray(left[CROP]), np.ascontiguousarray(right[CROP])
     seq = gs.Sequence(kitti)
     first, conf = seq.predict_with_confidence(l, r)
     second, _ = seq.predict_with_confidence(l, r)
     assert first.shape == conf.shape == l.shape[:2]
-    np.testing.assert_array_equal(first, kitti.predict(l, r))
+    alone = kitti.predict(l, r)
+    assert float(np.abs(first - alone).max()) > 0, "the warm start changed nothing"
+    cold = gs.Sequence(kitti, temporal_warm_start=False)
+    np.testing.assert_array_equal(cold.predict_with_confidence(l, r)[0], alone)
     assert float(np.abs(second - first).max()) > 0, "the previous frame changed nothing"
     seq.reset()
     np.testing.assert_array_equal(seq.predict_with_confidence(l, r)[0], first)

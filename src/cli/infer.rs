@@ -68,6 +68,12 @@ pub(crate) struct InferArgs {
     /// --sequence: largest disagreement (px) with the previous output that is smoothed.
     #[arg(long, default_value_t = TemporalPrior::default().gate, requires = "sequence")]
     pub(crate) temporal_gate: f32,
+    /// --sequence: run the first frame twice, the second time with the first pass's
+    /// confident disparities as its prior, as later frames get their predecessor's (one
+    /// forward more per sequence; without it the change from the first to the second frame
+    /// is the sequence's largest).
+    #[arg(long, default_value_t = TemporalPrior::default().warm_start, action = clap::ArgAction::Set, requires = "sequence", value_name = "BOOL")]
+    pub(crate) temporal_warm_start: bool,
     /// Skip a pair whose outputs all exist already (every output is written atomically, so
     /// an existing file is complete): a job that was stopped resumes where it was.
     #[arg(long)]
@@ -495,6 +501,7 @@ impl<'a> Job<'a> {
             track_radius: a.temporal_track_radius,
             smoothing: a.temporal_smoothing,
             gate: a.temporal_gate,
+            warm_start: a.temporal_warm_start,
         });
         let stream = crate::inference::Stream::new(&model, temporal.map(|t| (t, &hinted)))?;
         Ok(Self {

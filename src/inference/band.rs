@@ -107,6 +107,10 @@ pub enum BandSource {
     /// `auto` in a sequence without sensor hints: the quantiles and margin of the previous
     /// frame's confident disparities (`inference::temporal::Stream`).
     PreviousFrame,
+    /// `auto` on the first frame of a sequence without sensor hints, with the temporal
+    /// prior's warm start: the quantiles and margin of the first pass's confident
+    /// disparities (`inference::temporal::TemporalPrior::warm_start`).
+    FirstPass,
 }
 
 /// Which band a prediction used, why, and what its edge check found.

@@ -20,7 +20,8 @@
 //! `examples/temporal.rs` on generated sequences.
 //!
 //! [`Stream`] is the sequence loop every caller runs (`infer --sequence`, `bench --stream`,
-//! the example): one model, the previous frame kept, its hints made for the next frame; with
+//! the example): one model, the previous frame kept, its hints made for the next frame (the
+//! first frame's from its own first pass: [`TemporalPrior::warm_start`]); with
 //! [`BandChoice::Auto`] the band then comes from them too (source `previous_frame`), so a
 //! sequence without sensor hints searches a band from its second frame on.
 
@@ -73,6 +74,18 @@ pub struct TemporalPrior {
     /// Largest difference (px) between a frame's disparity and the tracked previous output
     /// that [`TemporalPrior::smoothing`] averages.
     pub gate: f32,
+    /// Warm start: the first frame of a sequence (and the first after
+    /// [`Stream::forget`]) runs twice, the second time with the first pass's confident
+    /// disparities as its hints, as every later frame gets its predecessor's. Without it
+    /// the first frame is the only one without the prior, and the change from it to the
+    /// second frame was the largest of a sequence: on the generated sequences of
+    /// `examples/temporal.rs` (seeds 9000-9005, 5 frames, three pairs of scenes) the first
+    /// transition's flicker was 0.70-2.81x frame by frame's while later ones were
+    /// 0.10-0.46x; with the warm start 0.17-0.54x and 0.04-0.26x, flicker over the
+    /// sequences 0.11-0.28x instead of 0.34-0.74x, EPE lower on all nine
+    /// (`docs/results/temporal/warm_start.txt`). Decision: on by default; costs one
+    /// forward per sequence.
+    pub warm_start: bool,
 }
 
 impl Default for TemporalPrior {
@@ -84,6 +97,7 @@ impl Default for TemporalPrior {
             track_radius: 6,
             smoothing: 0.8,
             gate: 3.0,
+            warm_start: true,
         }
     }
 }
@@ -357,7 +371,8 @@ pub struct Stream {
 pub struct StreamFrame {
     /// The prediction, its confidence and its band.
     pub estimate: Estimate,
-    /// How many hints the previous frame gave this one (user hints included), when it did.
+    /// How many hints the previous frame gave this one (user hints included), when it did;
+    /// on a warm-started first frame, how many its first pass gave it.
     pub temporal_hints: Option<usize>,
 }
 
@@ -426,12 +441,33 @@ impl Stream {
             None => measure,
         };
         let mut estimate = model.estimate(left, right, guided, measure, choice)?;
+        let mut temporal_hints = temporal_hints;
+        if let (None, Some((t, own))) = (&carried, &self.prior) {
+            if t.warm_start {
+                // The first frame again, its first pass as its previous frame (the same
+                // image: no tracking, no smoothing).
+                let confidence = estimate.confidence.as_ref().ok_or_else(|| {
+                    Error::invalid("temporal prior", "the frame's confidence was not computed")
+                })?;
+                let hints =
+                    t.hints_tracked(&estimate.disparity, confidence, user.map(|u| u.hints), None)?;
+                let guided = HintGuidance {
+                    hints: &hints,
+                    guidance: user.map_or(own, |u| u.guidance),
+                };
+                estimate = model.estimate(left, right, Some(guided), measure, choice)?;
+                if user.is_none() && estimate.band.source == BandSource::Hints {
+                    estimate.band.source = BandSource::FirstPass;
+                }
+                temporal_hints = Some(hints);
+            }
+        }
         if let Some((t, d, c, gb, gn)) = &carried {
             if t.smoothing > 0.0 {
                 t.smooth(&mut estimate.disparity, (d, c), (gb, gn));
             }
         }
-        if temporal_hints.is_some() && user.is_none() && estimate.band.source == BandSource::Hints {
+        if carried.is_some() && user.is_none() && estimate.band.source == BandSource::Hints {
             estimate.band.source = BandSource::PreviousFrame;
         }
         if self.prior.is_some() {
