@@ -772,3 +772,47 @@ fn bench_stream_reports_both_ways_over_the_same_frames() {
     let first = |run: usize| runs[run]["epe"][0].as_f64().unwrap();
     assert!(first(0) < first(1), "{r}");
 }
+
+/// A still real scene (the Motorcycle crop, the same pair three times) through a stream with
+/// the official KITTI weights, the command line's default: no frame is worse than the
+/// pair one by one. When the previous frame's hints went into the cost volume (the f^s
+/// guidance these weights are given), the second frame of the whole pair had EPE 2.97
+/// against the first's 1.81 and the error grew every frame.
+#[test]
+fn a_still_real_scene_gets_no_worse_frame_after_frame() {
+    use guided_stereo::eval::metrics::evaluate;
+    use guided_stereo::inference::band::BandChoice;
+    use guided_stereo::inference::{Stream, TemporalPrior};
+    use guided_stereo::{GuidanceConfig, PsmNetConfig, StereoModel, WeightsSource};
+    let device = guided_stereo::burn::prelude::Device::flex();
+    let model = StereoModel::load(&PsmNetConfig::new(), WeightsSource::Kitti2015, &device).unwrap();
+    let (x, y, w, h) = CROP;
+    let [left, right] = ["left.png", "right.png"].map(|n| {
+        read_rgb(&data(&format!("motorcycle/{n}")))
+            .unwrap()
+            .crop(x, y, w, h)
+            .unwrap()
+    });
+    let gt = motorcycle_crop_gt();
+    let alone = model
+        .estimate(&left, &right, None, None, BandChoice::Auto)
+        .unwrap();
+    let one = evaluate(&alone.disparity, &gt, None).unwrap();
+    let base = model.default_guidance(GuidanceConfig::new());
+    let mut stream = Stream::new(&model, Some((TemporalPrior::default(), &base))).unwrap();
+    for t in 0..3 {
+        let frame = stream
+            .next(&model, &left, &right, None, None, BandChoice::Auto)
+            .unwrap();
+        assert!(frame.temporal_hints.unwrap() > 1000, "frame {t}");
+        let m = evaluate(&frame.estimate.disparity, &gt, None).unwrap();
+        assert!(
+            m.epe <= one.epe + 0.02 && m.bad3 <= one.bad3 + 0.005,
+            "frame {t}: EPE {} bad-3 {} against {} {} one by one",
+            m.epe,
+            m.bad3,
+            one.epe,
+            one.bad3
+        );
+    }
+}

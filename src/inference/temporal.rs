@@ -26,7 +26,7 @@
 //! sequence without sensor hints searches a band from its second frame on.
 
 use crate::error::{Error, Result};
-use crate::guidance::{Guidance, GuidanceConfig, SparseHints};
+use crate::guidance::{Guidance, GuidanceConfig, GuidanceMode, SparseHints};
 use crate::inference::band::{BandChoice, BandSource};
 use crate::inference::confidence::DEFAULT_MEASURE;
 use crate::inference::{Estimate, HintGuidance, StereoModel};
@@ -101,6 +101,14 @@ impl Default for TemporalPrior {
         }
     }
 }
+
+/// The consistency check's threshold (px) for the previous frame's hints when the
+/// guidance sets none (the guided weights record 3 too): a hint farther than this from its
+/// same-colour neighbours' robust plane is dropped. Decision, measured with the KITTI
+/// weights on the generated sequences of seeds 9000-9001 (`examples/temporal.rs --weights
+/// kitti2015`): without the check flicker 0.20-0.24x frame by frame but EPE 0.1-0.46 px
+/// higher; with it 0.30-0.39x and EPE within -0.18..+0.18 px.
+pub(crate) const TEMPORAL_REJECT: f64 = 3.0;
 
 /// Half the side of the patches [`track`] compares (5 x 5 px).
 const TRACK_PATCH: usize = 2;
@@ -345,13 +353,28 @@ impl TemporalPrior {
     }
 
     /// The guidance for a frame: `base` (the user's hints' guidance) when there are user
-    /// hints, else `base` with the prior's log-odds set to [`TemporalPrior::logit`].
+    /// hints, else `base` as the hint prior alone (mode `none`: nothing in the cost volume),
+    /// its log-odds set to [`TemporalPrior::logit`], and the consistency check on
+    /// ([`TEMPORAL_REJECT`]) unless `base` sets it.
+    ///
+    /// Decision: the previous frame's hints never enter the cost volume. With the official
+    /// KITTI weights (the command line's default) the weights' recommended guidance is
+    /// f^s in the volume, and there the network's own disparities, expanded along colour
+    /// regions that cross depth edges, made a still real scene worse with every frame
+    /// (Motorcycle twice, the second frame's EPE 2.97 against the first's 1.81, bad-3 22 %
+    /// against 8 %) and the generated sequences of `examples/temporal.rs --weights
+    /// kitti2015` too (EPE 17.5 against 10.3 frame by frame, flicker 4.6x); the prior
+    /// alone improved the still scene (1.79) and cut the flicker to 0.30-0.39x
+    /// (`docs/results/temporal/kitti_weights.txt`). The guided weights' own guidance is the
+    /// prior alone already (their results are unchanged).
     pub fn guidance(&self, base: &GuidanceConfig, user_hints: bool) -> GuidanceConfig {
         if user_hints {
             base.clone()
         } else {
             GuidanceConfig {
+                mode: GuidanceMode::None,
                 prior_logit: Some(self.logit),
+                reject: base.reject.or(Some(TEMPORAL_REJECT)),
                 ..base.clone()
             }
         }
@@ -627,10 +650,18 @@ mod tests {
         let kept: Vec<usize> = (0..w * h).filter(|&i| both.data[i] > 0.0).collect();
         assert_eq!(kept, vec![0, 8, 48, 52, 5 * w + 9]);
         assert_eq!(both.data[5 * w + 9], 3.0);
-        // Guidance: weak log-odds only without user hints.
-        let base = GuidanceConfig::new().with_prior_logit(Some(20.0));
-        assert_eq!(t.guidance(&base, false).prior_logit, Some(3.0));
-        assert_eq!(t.guidance(&base, true).prior_logit, Some(20.0));
+        // Guidance: without user hints the prior alone (nothing in the cost volume), weak
+        // log-odds and the consistency check; with them the user's as given.
+        let base = GuidanceConfig::new()
+            .with_mode(GuidanceMode::Fs)
+            .with_prior_logit(Some(20.0));
+        let own = t.guidance(&base, false);
+        assert_eq!(own.mode, GuidanceMode::None);
+        assert_eq!(own.prior_logit, Some(3.0));
+        assert_eq!(own.reject, Some(TEMPORAL_REJECT));
+        let checked = t.guidance(&base.clone().with_reject(Some(5.0)), false);
+        assert_eq!(checked.reject, Some(5.0));
+        assert_eq!(t.guidance(&base, true), base);
         assert!(TemporalPrior { stride: 0, ..t }.validate().is_err());
         assert!(TemporalPrior { logit: 0.0, ..t }.validate().is_err());
         let small = Confidence {
