@@ -12,15 +12,21 @@
 //!
 //!     cargo run --release --example temporal -- [--frames 6] [--size 160x320] [--seeds 2]
 //!         [--weights guided|kitti2015] [--logit 12] [--stride 4] [--min-confidence 0.5] [--track 6]
-//!         [--smoothing 0.8] [--gate 3] [--warm-start true] [--first-seed 0] [--json F]
+//!         [--smoothing 0.8] [--gate 3] [--warm-start true] [--first-seed 0] [--hints 0]
+//!         [--json F]
+//!
+//! `--hints P`: P % of each frame's ground-truth pixels as sensor hints (a new sample per
+//! frame), in both modes: frame by frame with them alone, the stream with the previous
+//! frame's hints added away from them (how the two combine: module `inference::temporal`).
 //!
 //! The flicker is also given per transition (frame 1 to 2, 2 to 3, ...; mean over the
 //! scenes): the first shows what the warm start (`TemporalPrior::warm_start`) is for.
 
 use guided_stereo::burn::prelude::*;
 use guided_stereo::data::synthetic::{generate_sequence, SequenceMotion, SyntheticConfig};
+use guided_stereo::guidance::SparseHints;
 use guided_stereo::inference::confidence::DEFAULT_MEASURE;
-use guided_stereo::inference::{Stream, TemporalPrior};
+use guided_stereo::inference::{HintGuidance, Stream, TemporalPrior};
 use guided_stereo::{GuidanceConfig, PsmNetConfig, StereoModel, WeightsSource};
 
 /// Per-mode sums over a sequence's frames.
@@ -63,6 +69,7 @@ fn main() -> guided_stereo::Result<()> {
         .map(|(a, b)| (a.parse().unwrap(), b.parse().unwrap()))
         .expect("--size HxW");
     let weights: String = arg(&args, "--weights", "guided".to_string());
+    let hint_percent: f64 = arg(&args, "--hints", 0.0);
     let d = TemporalPrior::default();
     let prior = TemporalPrior {
         min_confidence: arg(&args, "--min-confidence", d.min_confidence),
@@ -86,6 +93,7 @@ fn main() -> guided_stereo::Result<()> {
     };
     let model = StereoModel::load(&PsmNetConfig::new(), source, &device)?;
     let base = model.default_guidance(GuidanceConfig::new());
+    let sensor = model.guidance(base.clone())?;
     let cfg = SyntheticConfig::video(w, h);
     let kinds = [
         (
@@ -117,8 +125,21 @@ fn main() -> guided_stereo::Result<()> {
                 let mut prev_err: Option<Vec<f32>> = None;
                 for (t, f) in seq.iter().enumerate() {
                     let (l, r, gt) = (&f.pair.left, &f.pair.right, &f.pair.disparity);
+                    let hints = (hint_percent > 0.0)
+                        .then(|| {
+                            SparseHints::sample_from_gt(
+                                gt,
+                                hint_percent / 100.0,
+                                seed * 1000 + t as u64,
+                            )
+                        })
+                        .transpose()?;
+                    let user = hints.as_ref().map(|hints| HintGuidance {
+                        hints,
+                        guidance: &sensor,
+                    });
                     let frame =
-                        stream.next(&model, l, r, None, Some(DEFAULT_MEASURE), model.band)?;
+                        stream.next(&model, l, r, user, Some(DEFAULT_MEASURE), model.band)?;
                     let (disp, hints) = (frame.estimate.disparity, frame.temporal_hints);
                     let err: Vec<f32> =
                         disp.data.iter().zip(&gt.data).map(|(d, g)| d - g).collect();
@@ -202,6 +223,7 @@ fn main() -> guided_stereo::Result<()> {
         );
     }
     let out = serde_json::json!({"weights": weights, "prior": prior, "frames": frames, "seeds": seeds,
+                                 "hint_percent": hint_percent,
                                  "size": [h, w], "scene": cfg, "rows": rows});
     if let Some(p) = json {
         std::fs::write(&p, format!("{out:#}\n")).expect("write --json");
