@@ -39,9 +39,9 @@ pub(crate) struct EvalArgs {
     pub(crate) seed: u64,
     /// Modes to compare, comma-separated: none, paste (expanded hints over the unguided
     /// output), complete (the hints completed alone, no stereo: IP-Basic), guided (what the
-    /// weights recorded, e.g. `--weights guided`), gsm, expand, f, fs (default: none without
-    /// hints; with hints none, paste, complete, guided when the weights recorded a guidance,
-    /// gsm, expand, f, fs).
+    /// weights recorded, e.g. `--weights guided`; weights that recorded none, the guided
+    /// checkpoint's: the hint prior), gsm, expand, f, fs (default: none without hints; with
+    /// hints all of them).
     #[arg(long, value_delimiter = ',')]
     pub(crate) modes: Vec<EvalMode>,
     /// How hints are sampled from the ground truth (with --hint-density / --densities):
@@ -128,10 +128,8 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
             t.rows
         );
     }
-    // `guided` by default only where the weights recorded a guidance (explicitly asked: an
-    // error).
     let modes = if a.modes.is_empty() {
-        EvalMode::defaults(guided, model.has_guidance())
+        EvalMode::defaults(guided)
     } else {
         a.modes.clone()
     };

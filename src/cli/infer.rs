@@ -85,7 +85,8 @@ pub(crate) struct InferArgs {
     #[command(flatten)]
     pub(crate) hints: HintArgs,
     /// Guidance mode used with --hints: none, gsm, expand, f or fs (default: what the weights
-    /// recorded, with all its parameters; fs for weights that recorded none).
+    /// recorded, with all its parameters; for weights that recorded none, such as the
+    /// official ones, the bundled guided checkpoint's: the hint prior, mode none).
     #[arg(long = "guidance")]
     pub(crate) guidance_mode: Option<GuidanceMode>,
     #[command(flatten)]

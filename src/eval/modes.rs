@@ -58,15 +58,12 @@ impl EvalMode {
     }
 
     /// `eval`'s rows when none are named: without hints the unguided network; with hints the
-    /// simple alternatives (unguided, paste, complete), the weights' guidance when they
-    /// recorded one (`with_guided`), then every other mode of [`GuidanceMode::ALL`].
-    pub fn defaults(with_hints: bool, with_guided: bool) -> Vec<Self> {
+    /// simple alternatives (unguided, paste, complete), the weights' recommended guidance
+    /// (`StereoModel::default_guidance`), then every other mode of [`GuidanceMode::ALL`].
+    pub fn defaults(with_hints: bool) -> Vec<Self> {
         let mut all = vec![Self::Net(GuidanceMode::None)];
         if with_hints {
-            all.extend([Self::Paste, Self::Complete]);
-            if with_guided {
-                all.push(Self::Guided);
-            }
+            all.extend([Self::Paste, Self::Complete, Self::Guided]);
             all.extend(
                 GuidanceMode::ALL
                     .into_iter()
@@ -331,12 +328,6 @@ pub fn evaluate_modes(
                 None,
                 *secs,
             )?,
-            (EvalMode::Guided, _) if !model.has_guidance() => {
-                return Err(crate::error::Error::invalid(
-                    "mode guided",
-                    "these weights recorded no guidance (use --weights guided or name a mode)",
-                ))
-            }
             (EvalMode::Net(_) | EvalMode::Guided, _) => {
                 let cfg = match mode {
                     EvalMode::Net(m) => base.clone().with_mode(m),

@@ -173,14 +173,26 @@ impl StereoModel {
     }
 
     /// The guidance to use with hints when the caller names no mode: the one these weights
-    /// recorded (mode and every parameter, the hint prior included), else f^s with the
-    /// paper's parameters; values set in `cfg` win.
+    /// recorded (mode and every parameter, the hint prior included), else the one the
+    /// bundled guided checkpoint recorded ([`weights::bundled_guidance`]: the hint prior,
+    /// nothing in the cost volume); values set in `cfg` win.
+    ///
+    /// Decision: weights trained without guidance (the official KITTI weights, the command
+    /// line's default) get the hint prior, not the paper's f^s. The volume modes applied
+    /// to a network not trained with them made the hints worse than none: Motorcycle with
+    /// 0.5 / 1 / 5 % of its ground truth as hints (seed 0), f^s EPE 2.85 / 2.95 / 3.95
+    /// against 1.81 without hints; the prior with the guided checkpoint's settings 1.23 /
+    /// 0.96 / 0.48 (the guided checkpoint itself 1.16 / 0.94 / 0.49; README "Sparse
+    /// guidance"). Its settings were chosen on generated scenes for the guided checkpoint,
+    /// not on Motorcycle.
     pub fn default_guidance(&self, cfg: GuidanceConfig) -> GuidanceConfig {
-        let mode = self
-            .trained_guidance
-            .as_ref()
-            .map_or(crate::guidance::GuidanceMode::Fs, |t| t.mode);
-        self.resolve_guidance(cfg.with_mode(mode))
+        match &self.trained_guidance {
+            Some(t) => self.resolve_guidance(cfg.with_mode(t.mode)),
+            None => {
+                let bundled = weights::bundled_guidance();
+                cfg.with_mode(bundled.mode).with_unset_from(bundled)
+            }
+        }
     }
 
     /// `cfg` resolved against these weights ([`StereoModel::resolve_guidance`]), validated,

@@ -368,6 +368,23 @@ fn save_safetensors_with(
     std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
 }
 
+/// The guidance the bundled guided checkpoint ([`GUIDED_SAFETENSORS`]) recorded: the hint
+/// prior before the soft-argmin with its consistency check and wide layer, nothing in the
+/// cost volume. What weights that recorded none use with hints
+/// (`StereoModel::default_guidance`). Read once from the embedded file's header.
+pub fn bundled_guidance() -> &'static GuidanceConfig {
+    static BUNDLED: std::sync::LazyLock<GuidanceConfig> = std::sync::LazyLock::new(|| {
+        read_trained_guidance(
+            GUIDED_SAFETENSORS,
+            Path::new("<embedded psmnet_guided.safetensors>"),
+        )
+        .ok()
+        .flatten()
+        .expect("the bundled guided checkpoint records its guidance (a unit test checks it)")
+    });
+    &BUNDLED
+}
+
 /// The guidance a safetensors weight file was trained with, if it records one
 /// ([`save_guided_safetensors`]); `origin` names the file in errors.
 pub fn read_trained_guidance(bytes: &[u8], origin: &Path) -> Result<Option<GuidanceConfig>> {
@@ -394,6 +411,19 @@ pub fn read_trained_guidance(bytes: &[u8], origin: &Path) -> Result<Option<Guida
 #[cfg(test)]
 mod tests {
     use super::torch_to_burn_key;
+
+    /// The guidance weights without one fall back to: the bundled guided checkpoint's hint
+    /// prior, nothing in the cost volume.
+    #[test]
+    fn the_bundled_guidance_is_the_guided_checkpoints_prior() {
+        let g = super::bundled_guidance();
+        assert_eq!(g.mode, crate::guidance::GuidanceMode::None);
+        assert_eq!(
+            (g.prior_logit, g.prior_temp, g.prior_width, g.reject),
+            (Some(40.0), Some(3.0), Some(0.5), Some(3.0))
+        );
+        assert_eq!(g.prior_wide_logit, Some(15.0));
+    }
 
     fn map(k: &str) -> String {
         torch_to_burn_key(k).unwrap().unwrap()
