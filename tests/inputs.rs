@@ -390,13 +390,6 @@ fn eval_modes_patterns_and_noise_are_checked() {
         let args: Vec<&str> = base.iter().chain(extra).copied().collect();
         cli(&args)
     };
-    // `guided` needs weights that come with a guidance.
-    let (code, _, err) = run(&["--hint-density", "0.05", "--modes", "guided"]);
-    assert_eq!(code, 1);
-    assert!(
-        err.contains("guided") && err.contains("--weights guided"),
-        "{err}"
-    );
     let (code, _, err) = run(&["--hint-density", "0.05", "--modes", "pasta"]);
     assert_ne!(code, 0);
     assert!(err.contains("pasta") && err.contains("paste"), "{err}");

@@ -783,7 +783,7 @@ fn a_still_real_scene_gets_no_worse_frame_after_frame() {
     use guided_stereo::eval::metrics::evaluate;
     use guided_stereo::inference::band::BandChoice;
     use guided_stereo::inference::{Stream, TemporalPrior};
-    use guided_stereo::{GuidanceConfig, PsmNetConfig, StereoModel, WeightsSource};
+    use guided_stereo::{GuidanceConfig, GuidanceMode, PsmNetConfig, StereoModel, WeightsSource};
     let device = guided_stereo::burn::prelude::Device::flex();
     let model = StereoModel::load(&PsmNetConfig::new(), WeightsSource::Kitti2015, &device).unwrap();
     let (x, y, w, h) = CROP;
@@ -798,7 +798,16 @@ fn a_still_real_scene_gets_no_worse_frame_after_frame() {
         .estimate(&left, &right, None, None, BandChoice::Auto)
         .unwrap();
     let one = evaluate(&alone.disparity, &gt, None).unwrap();
+    // These weights recorded no guidance: with hints they take the bundled guided
+    // checkpoint's (the hint prior, nothing in the cost volume), values set by the caller
+    // winning.
     let base = model.default_guidance(GuidanceConfig::new());
+    assert_eq!(
+        (base.mode, base.prior_logit, base.prior_temp, base.reject),
+        (GuidanceMode::None, Some(40.0), Some(3.0), Some(3.0))
+    );
+    let mine = model.default_guidance(GuidanceConfig::new().with_prior_logit(Some(7.0)));
+    assert_eq!(mine.prior_logit, Some(7.0));
     let mut stream = Stream::new(&model, Some((TemporalPrior::default(), &base))).unwrap();
     for t in 0..3 {
         let frame = stream
