@@ -644,23 +644,33 @@ fn a_sequence_carries_each_frame_to_the_next() {
             .unwrap();
     }
     let s = |p: &std::path::Path| p.to_str().unwrap().to_string();
+    // `infer --sequence` over the frames into `out`, `extra` added: (ok, stdout, stderr).
+    let sequence = |out: &std::path::Path, extra: &[&str]| {
+        let (ls, rs, os) = (s(&l), s(&r), s(out));
+        let mut args = vec![
+            "infer",
+            "--left",
+            &ls,
+            "--right",
+            &rs,
+            "--pfm",
+            &os,
+            "--sequence",
+        ];
+        args.extend(extra);
+        cli(&args)
+    };
+    // Its `--json` lines, one a frame.
+    let frames_of = |out: &std::path::Path, extra: &[&str]| -> Vec<serde_json::Value> {
+        let (ok, stdout, err) = sequence(out, &[extra, &["--json"]].concat());
+        assert!(ok, "{err}");
+        stdout
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect()
+    };
     let out = dir.path().join("out");
-    let (ok, stdout, err) = cli(&[
-        "infer",
-        "--left",
-        &s(&l),
-        "--right",
-        &s(&r),
-        "--pfm",
-        &s(&out),
-        "--sequence",
-        "--json",
-    ]);
-    assert!(ok, "{err}");
-    let frames: Vec<serde_json::Value> = stdout
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
+    let frames = frames_of(&out, &[]);
     assert_eq!(frames.len(), 3);
     // `--disp-range auto` without sensor hints: the first frame's first pass takes the band
     // of sparse patch matches, here too few of them on the generated layers (14 of 19
@@ -684,43 +694,17 @@ fn a_sequence_carries_each_frame_to_the_next() {
     assert!(out.join("002.pfm").is_file());
     // Without the warm start the first frame has no prior and searches every level.
     let cold = dir.path().join("cold");
-    let (ok, stdout, err) = cli(&[
-        "infer",
-        "--left",
-        &s(&l),
-        "--right",
-        &s(&r),
-        "--pfm",
-        &s(&cold),
-        "--sequence",
-        "--temporal-warm-start",
-        "false",
-        "--json",
-    ]);
-    assert!(ok, "{err}");
-    let first: serde_json::Value = serde_json::from_str(stdout.lines().next().unwrap()).unwrap();
+    let first = frames_of(&cold, &["--temporal-warm-start", "false"]).remove(0);
     assert!(first["temporal_hints"].is_null(), "{first}");
     assert_eq!(first["band"]["source"], "no_hints", "{first}");
     assert_eq!(first["band"]["max"], 192, "{first}");
     let pfm = |p: std::path::PathBuf| Disparity::read(&p).unwrap().data;
     assert_ne!(pfm(cold.join("000.pfm")), pfm(out.join("000.pfm")));
     for (extra, want) in [
-        (vec!["--shard", "0/2"], "--shard"),
-        (vec!["--temporal-logit", "0"], "log-odds 0"),
+        (["--shard", "0/2"], "--shard"),
+        (["--temporal-logit", "0"], "log-odds 0"),
     ] {
-        let (ls, rs, os) = (s(&l), s(&r), s(&out));
-        let mut args = vec![
-            "infer",
-            "--left",
-            &ls,
-            "--right",
-            &rs,
-            "--pfm",
-            &os,
-            "--sequence",
-        ];
-        args.extend(extra);
-        let (ok, _, err) = cli(&args);
+        let (ok, _, err) = sequence(&out, &extra);
         assert!(!ok && err.contains(want), "{want}: {err}");
     }
 }
