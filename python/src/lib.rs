@@ -215,7 +215,7 @@ impl StereoModel {
     /// Disparity of the left view, `H x W` float32, from `left` and `right` (`H x W x 3`
     /// uint8 RGB). `hints`: `H x W` float32 disparities, 0 or NaN where there is none.
     /// `guidance`: none, gsm, expand, f or fs (default with hints: what the weights
-    /// recorded, else fs). `disp_range`: the disparity search band, as the command line's
+    /// recorded, else the guided checkpoint's: the hint prior). `disp_range`: the disparity search band, as the command line's
     /// `--disp-range`: "auto" (from the hints, else from sparse patch matches), "full" or
     /// "MIN:MAX" in px.
     #[pyo3(signature = (left, right, hints=None, guidance=None, disp_range="auto"))]
