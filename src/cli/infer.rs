@@ -386,7 +386,7 @@ pub(crate) fn infer(a: InferArgs) -> Result<()> {
         let planned = plan_outputs(&a.output, l, many)?;
         if a.skip_existing && planned.iter().all(|(_, p)| p.is_file()) {
             skipped += 1;
-            // A frame not computed gives the next one no prior.
+            // A frame not computed gives the next one no prior (it starts afresh).
             job.stream.forget();
             if a.json {
                 let written: Vec<_> = planned.iter().map(|(_, p)| p).collect();

@@ -514,7 +514,8 @@ impl Stream {
         }
     }
 
-    /// Forgets the previous frame (a frame skipped or not computed gives the next no prior).
+    /// Forgets the previous frame (a frame skipped or not computed gives the next no prior:
+    /// the next is a first frame, warm-started when [`TemporalPrior::warm_start`] is on).
     pub fn forget(&mut self) {
         self.previous = None;
     }
