@@ -16,7 +16,8 @@ A raw pair from a calibrated rig is rectified first (OpenCV's stereoRectify + re
 
 A video: ``seq = gs.Sequence(model)``, then ``seq.predict_with_confidence(left, right)`` per
 frame: the previous frame's confident disparities are weak hints, and its band, for the next
-(as ``infer --sequence``); ``seq.reset()`` at a cut.
+(as ``infer --sequence``; the first frame runs twice, its first pass as the previous frame);
+``seq.reset()`` at a cut.
 
 ``gs.set_precision("bf16")`` runs the convolutions in bf16 where the CPU has AMX or AVX512-BF16
 (process-wide, as ``--precision``; fp32 by default); ``gs.set_conv3d("direct")`` keeps the
