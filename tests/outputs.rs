@@ -809,3 +809,46 @@ fn a_still_real_scene_gets_no_worse_frame_after_frame() {
         );
     }
 }
+
+/// `infer --refine`: each pair twice, the second pass with the first's confident
+/// disparities as weak hints; on the Motorcycle crop with the default weights more accurate
+/// than one pass, reported in `--json`; not with `--sequence`.
+#[test]
+fn infer_refine_runs_a_second_pass_on_the_first_ones_disparities() {
+    use guided_stereo::eval::metrics::evaluate;
+    let dir = tempfile::tempdir().unwrap();
+    let paths = motorcycle_crop(dir.path(), CROP);
+    let (l, r) = (paths[0].to_str().unwrap(), paths[1].to_str().unwrap());
+    let gt = motorcycle_crop_gt();
+    let run = |extra: &[&str], out: &str| {
+        let pfm = dir.path().join(out);
+        let args = [
+            &["infer", "--left", l, "--right", r, "--json", "--pfm"],
+            &[pfm.to_str().unwrap()][..],
+            extra,
+        ]
+        .concat();
+        let (ok, stdout, e) = cli(&args);
+        assert!(ok, "{e}");
+        let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+        (
+            evaluate(&Disparity::read(&pfm).unwrap(), &gt, None).unwrap(),
+            v,
+        )
+    };
+    let (one, v1) = run(&[], "one.pfm");
+    let (two, v2) = run(&["--refine"], "two.pfm");
+    assert!(v1["temporal_hints"].is_null(), "{v1}");
+    assert!(v2["temporal_hints"].as_u64().unwrap() > 1000, "{v2}");
+    assert_eq!(v2["band"]["source"], "first_pass", "{v2}");
+    assert!(
+        two.epe < one.epe && two.bad3 <= one.bad3,
+        "refined EPE {} bad-3 {} against {} {}",
+        two.epe,
+        two.bad3,
+        one.epe,
+        one.bad3
+    );
+    let (ok, _, e) = cli(&["infer", "--left", l, "--right", r, "--refine", "--sequence"]);
+    assert!(!ok && e.contains("--sequence"), "{e}");
+}

@@ -48,6 +48,11 @@ pub(crate) struct InferArgs {
     /// where the images are ambiguous; module `inference::temporal`). Not with --shard.
     #[arg(long, conflicts_with = "shard")]
     pub(crate) sequence: bool,
+    /// Each pair runs twice, the second time with the first pass's confident disparities as
+    /// weak hints (the --sequence warm start on every pair alone): twice the time, more
+    /// accurate without hints or with sparse ones (README "Sparse guidance").
+    #[arg(long, conflicts_with = "sequence")]
+    pub(crate) refine: bool,
     /// --sequence: log-odds of the previous-frame prior (weaker than a sensor's hints).
     #[arg(long, default_value_t = TemporalPrior::default().logit, requires = "sequence")]
     pub(crate) temporal_logit: f64,
@@ -494,15 +499,16 @@ impl<'a> Job<'a> {
             None => base,
         })?;
         // --sequence: the previous frame's prior, with the guidance the weights recommend
-        // and weak log-odds (the CLI takes user hints for single pairs only).
-        let temporal = a.sequence.then_some(TemporalPrior {
+        // and weak log-odds (the CLI takes user hints for single pairs only); --refine: the
+        // same prior, every pair a first frame (`Job::frame` forgets the one before).
+        let temporal = (a.sequence || a.refine).then_some(TemporalPrior {
             min_confidence: a.temporal_min_confidence,
             stride: a.temporal_stride,
             logit: a.temporal_logit,
             track_radius: a.temporal_track_radius,
             smoothing: a.temporal_smoothing,
             gate: a.temporal_gate,
-            warm_start: a.temporal_warm_start,
+            warm_start: a.temporal_warm_start || a.refine,
         });
         let stream = crate::inference::Stream::new(&model, temporal.map(|t| (t, &hinted)))?;
         Ok(Self {
@@ -549,6 +555,10 @@ impl<'a> Job<'a> {
             // Named here: the hint file is the one of the wrong size, not the pair.
             h.check_size(li.width, li.height)
                 .with_context(|| format!("{}", path.display()))?;
+        }
+        if a.refine {
+            // Every pair alone: the warm start's two passes, no previous frame.
+            self.stream.forget();
         }
         let t = Instant::now();
         let user = self.hints.as_ref().map(|h| HintGuidance {
