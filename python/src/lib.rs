@@ -190,6 +190,20 @@ impl StereoModel {
     }
 }
 
+impl StereoModel {
+    /// With `refine`, a one-pair stream whose warm start is `infer --refine`'s second pass.
+    fn refiner(&self, refine: bool) -> PyResult<Option<Stream>> {
+        if !refine {
+            return Ok(None);
+        }
+        let m = self.model.lock().expect("a forward panicked before");
+        let base = m.default_guidance(GuidanceConfig::new());
+        Stream::new(&m, Some((TemporalPrior::default(), &base)))
+            .map(Some)
+            .map_err(py_err)
+    }
+}
+
 #[pymethods]
 impl StereoModel {
     /// The official PSMNet KITTI 2015 weights (embedded): no guidance.
@@ -217,8 +231,10 @@ impl StereoModel {
     /// `guidance`: none, gsm, expand, f or fs (default with hints: what the weights
     /// recorded, else the guided checkpoint's: the hint prior). `disp_range`: the disparity search band, as the command line's
     /// `--disp-range`: "auto" (from the hints, else from sparse patch matches), "full" or
-    /// "MIN:MAX" in px.
-    #[pyo3(signature = (left, right, hints=None, guidance=None, disp_range="auto"))]
+    /// "MIN:MAX" in px. `refine`: two passes, the second with the first's confident
+    /// disparities as weak hints, as `infer --refine` (twice the time).
+    #[pyo3(signature = (left, right, hints=None, guidance=None, disp_range="auto", refine=false))]
+    #[allow(clippy::too_many_arguments)] // Python's keyword arguments
     fn predict<'py>(
         &self,
         py: Python<'py>,
@@ -227,14 +243,26 @@ impl StereoModel {
         hints: Option<PyReadonlyArray2<'py, f32>>,
         guidance: Option<&str>,
         disp_range: &str,
+        refine: bool,
     ) -> PyResult<Map<'py>> {
-        let o = self.run(py, left, right, hints, guidance, false, disp_range, None)?;
+        let mut s = self.refiner(refine)?;
+        let o = self.run(
+            py,
+            left,
+            right,
+            hints,
+            guidance,
+            false,
+            disp_range,
+            s.as_mut(),
+        )?;
         Ok(to_2d(py, o.width, o.height, o.disparity))
     }
 
     /// `(disparity, confidence)`, both `H x W` float32, as `predict`; the confidence (0..1)
     /// is the network's probability mass within 4 px of its estimate.
-    #[pyo3(signature = (left, right, hints=None, guidance=None, disp_range="auto"))]
+    #[pyo3(signature = (left, right, hints=None, guidance=None, disp_range="auto", refine=false))]
+    #[allow(clippy::too_many_arguments)] // Python's keyword arguments
     fn predict_with_confidence<'py>(
         &self,
         py: Python<'py>,
@@ -243,8 +271,19 @@ impl StereoModel {
         hints: Option<PyReadonlyArray2<'py, f32>>,
         guidance: Option<&str>,
         disp_range: &str,
+        refine: bool,
     ) -> PyResult<(Map<'py>, Map<'py>)> {
-        let o = self.run(py, left, right, hints, guidance, true, disp_range, None)?;
+        let mut s = self.refiner(refine)?;
+        let o = self.run(
+            py,
+            left,
+            right,
+            hints,
+            guidance,
+            true,
+            disp_range,
+            s.as_mut(),
+        )?;
         Ok(o.with_confidence(py))
     }
 

@@ -267,6 +267,18 @@ def test_precision_is_process_wide_and_bf16_stays_near_fp32(pair, kitti):
         np.testing.assert_array_equal(direct, fp32)
 
 
+def test_refine_equals_infer_refine(tmp_path, pair, kitti, crop_files):
+    """`predict(refine=True)`: two passes, as `infer --refine`, bit for bit, and not the one
+    pass's output."""
+    left, right = pair
+    l, r = np.ascontiguousarray(left[CROP]), np.ascontiguousarray(right[CROP])
+    refined = kitti.predict(l, r, refine=True)
+    assert float(np.abs(refined - kitti.predict(l, r)).max()) > 0, "refine changed nothing"
+    cli("infer", "--left", crop_files[0], "--right", crop_files[1], "--pfm", tmp_path / "r.pfm",
+        "--refine")
+    np.testing.assert_array_equal(read_pfm(tmp_path / "r.pfm"), refined)
+
+
 def test_a_sequence_equals_infer_sequence_and_carries_each_frame_to_the_next(tmp_path, pair, kitti,
                                                                             crop_files):
     """Two frames (the crop twice) through gs.Sequence and `infer --sequence`: the same
