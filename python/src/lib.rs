@@ -191,16 +191,19 @@ impl StereoModel {
 }
 
 impl StereoModel {
-    /// With `refine`, a one-pair stream whose warm start is `infer --refine`'s second pass.
-    fn refiner(&self, refine: bool) -> PyResult<Option<Stream>> {
-        if !refine {
-            return Ok(None);
-        }
+    /// A stream through this model with `prior` and the guidance the weights recommend, as
+    /// `infer --sequence` and `--refine` make it.
+    fn stream(&self, prior: TemporalPrior) -> PyResult<Stream> {
         let m = self.model.lock().expect("a forward panicked before");
         let base = m.default_guidance(GuidanceConfig::new());
-        Stream::new(&m, Some((TemporalPrior::default(), &base)))
-            .map(Some)
-            .map_err(py_err)
+        Stream::new(&m, Some((prior, &base))).map_err(py_err)
+    }
+
+    /// With `refine`, a one-pair stream whose warm start is `infer --refine`'s second pass.
+    fn refiner(&self, refine: bool) -> PyResult<Option<Stream>> {
+        refine
+            .then(|| self.stream(TemporalPrior::default()))
+            .transpose()
     }
 }
 
@@ -339,12 +342,7 @@ impl Sequence {
             gate: temporal_gate.unwrap_or(d.gate),
             warm_start: temporal_warm_start.unwrap_or(d.warm_start),
         };
-        let stream = {
-            let m = model.bind(py).borrow();
-            let m = m.model.lock().expect("a forward panicked before");
-            let base = m.default_guidance(GuidanceConfig::new());
-            Stream::new(&m, Some((prior, &base))).map_err(py_err)?
-        };
+        let stream = model.bind(py).borrow().stream(prior)?;
         Ok(Self {
             model,
             stream: Mutex::new(stream),

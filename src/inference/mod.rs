@@ -186,13 +186,11 @@ impl StereoModel {
     /// guidance"). Its settings were chosen on generated scenes for the guided checkpoint,
     /// not on Motorcycle.
     pub fn default_guidance(&self, cfg: GuidanceConfig) -> GuidanceConfig {
-        match &self.trained_guidance {
-            Some(t) => self.resolve_guidance(cfg.with_mode(t.mode)),
-            None => {
-                let bundled = weights::bundled_guidance();
-                cfg.with_mode(bundled.mode).with_unset_from(bundled)
-            }
-        }
+        let recorded = self
+            .trained_guidance
+            .as_ref()
+            .unwrap_or_else(|| weights::bundled_guidance());
+        cfg.with_mode(recorded.mode).with_unset_from(recorded)
     }
 
     /// `cfg` resolved against these weights ([`StereoModel::resolve_guidance`]), validated,

@@ -103,9 +103,11 @@ impl Default for TemporalPrior {
 }
 
 /// The consistency check's threshold (px) for the previous frame's hints when the
-/// guidance sets none (the guided weights record 3 too): a hint farther than this from its
-/// same-colour neighbours' robust plane is dropped. Decision, measured with the KITTI
-/// weights on the generated sequences of seeds 9000-9001 (`examples/temporal.rs --weights
+/// guidance sets none (the guided checkpoint records 3 too, and weights without a guidance
+/// take its settings; the f^s checkpoint records no check): a hint farther than this from
+/// its same-colour neighbours' robust plane is dropped. Decision, measured with the KITTI
+/// weights and the prior's plain settings (before they took the guided checkpoint's) on
+/// the generated sequences of seeds 9000-9001 (`examples/temporal.rs --weights
 /// kitti2015`): without the check flicker 0.20-0.24x frame by frame but EPE 0.1-0.46 px
 /// higher; with it 0.30-0.39x and EPE within -0.18..+0.18 px.
 pub(crate) const TEMPORAL_REJECT: f64 = 3.0;
@@ -363,10 +365,12 @@ impl TemporalPrior {
     /// regions that cross depth edges, made a still real scene worse with every frame
     /// (Motorcycle twice, the second frame's EPE 2.97 against the first's 1.81, bad-3 22 %
     /// against 8 %) and the generated sequences of `examples/temporal.rs --weights
-    /// kitti2015` too (EPE 17.5 against 10.3 frame by frame, flicker 4.6x); the prior
-    /// alone improved the still scene (1.79) and cut the flicker to 0.30-0.39x
-    /// (`docs/results/temporal/kitti_weights.txt`). The guided weights' own guidance is the
-    /// prior alone already (their results are unchanged).
+    /// kitti2015` too (EPE 17.5 against 10.3 frame by frame, flicker 3.0-4.6x); the prior
+    /// alone (the guided checkpoint's settings, which these weights now take,
+    /// `StereoModel::default_guidance`) improves the still scene, three frames 1.67 / 1.64
+    /// / 1.64, and cuts the flicker to 0.19-0.37x (`docs/results/temporal/kitti_weights.txt`,
+    /// `benches/still_scene.py`). The guided weights' own guidance is the prior alone
+    /// already (their results are unchanged).
     pub fn guidance(&self, base: &GuidanceConfig, user_hints: bool) -> GuidanceConfig {
         if user_hints {
             base.clone()
