@@ -13,6 +13,7 @@ rows (`--hint-region`). Prints two Markdown tables:
 Usage (from the repository root, after `cargo build --release`):
   python3 benches/guidance_table.py [--left L --right R --gt GT] [--weights guided]
       [--densities 0.005,0.01,0.02,0.05,0.1] [--region rows:0.4:1] [--json out.json]
+      [--guidance='--residual-sigma 20']
 """
 import argparse
 import json
@@ -32,6 +33,7 @@ def sweep(a, sigma, outliers, region=None, score=None):
         cmd += ["--hint-region", region]
     if score:
         cmd += ["--score-region", score]
+    cmd += a.guidance.split()
     print("$ " + " ".join(cmd), file=sys.stderr)
     out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
     return json.loads(out)["records"]
@@ -48,6 +50,8 @@ def main():
     ap.add_argument("--region", default="rows:0.4:1")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", help="write every record here")
+    ap.add_argument("--guidance", default="",
+                    help="guidance flags for eval, e.g. '--residual-sigma 20'")
     a = ap.parse_args()
 
     # Full coverage, also scored on the rows the partial run covers.

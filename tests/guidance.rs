@@ -322,3 +322,66 @@ fn weight_volumes_equal_the_formulas_computed_independently() {
     }
     assert_eq!(modes.len(), 4, "every guided mode has a case: {modes:?}");
 }
+
+#[test]
+fn residual_propagation_changes_only_pixels_the_prior_leaves_and_is_off_by_default() {
+    use guided_stereo::{PsmNetConfig, WeightsSource};
+    let device = Device::flex();
+    let model = StereoModel::load(&PsmNetConfig::new(), WeightsSource::Guided, &device).unwrap();
+    let (l, r, hints) = motorcycle();
+    let (x, y, w, h) = (250, 90, 256, 256);
+    let (l, r) = (l.crop(x, y, w, h).unwrap(), r.crop(x, y, w, h).unwrap());
+    // Every fourth hint of the fixture's: the prior leaves part of the crop uncovered.
+    let mut crop = SparseHints::empty(w, h);
+    let mut n = 0;
+    for yy in 0..h {
+        for xx in 0..w {
+            let v = hints.data[(y + yy) * hints.width + x + xx];
+            if v > 0.0 {
+                n += 1;
+                if n % 4 == 0 {
+                    crop.data[yy * w + xx] = v;
+                }
+            }
+        }
+    }
+    let run = |cfg: GuidanceConfig| {
+        let g = model.guidance(cfg).unwrap();
+        model.predict_guided(&l, &r, &crop, &g).unwrap()
+    };
+    let default = run(GuidanceConfig::new());
+    let off = run(GuidanceConfig::new().with_residual_sigma(Some(0.0)));
+    assert_eq!(default.data, off.data, "off unless asked for");
+    let on = run(GuidanceConfig::new().with_residual_sigma(Some(20.0)));
+    // The prior of the hints that pass the consistency check, as inference builds it.
+    let cfg = model.guidance(GuidanceConfig::new()).unwrap().config;
+    let checked = guided_stereo::guidance::CheckedGuidance::check(&l, &crop, &cfg, 192).unwrap();
+    let pad = guided_stereo::io::image::Padding::to_multiple(h, w, 16);
+    let prior = guided_stereo::guidance::hint_prior(&l, &checked.hints, &checked.config, pad)
+        .unwrap()
+        .expect("the guided weights record the prior");
+    let (mut changed, mut uncovered) = (0, 0);
+    for yy in 0..h {
+        for xx in 0..w {
+            let i = yy * w + xx;
+            let covered = prior.has_prior((yy + pad.top) * (w + pad.right) + xx);
+            uncovered += usize::from(!covered);
+            if on.data[i] != off.data[i] {
+                changed += 1;
+                assert!(!covered, "({xx}, {yy}) is covered by the prior yet changed");
+                assert!((on.data[i] - off.data[i]).abs() < 60.0);
+            }
+        }
+    }
+    println!(
+        "{changed} of {uncovered} uncovered pixels changed ({} hints)",
+        crop.count()
+    );
+    assert!(uncovered > 500, "{uncovered}");
+    assert!(changed > uncovered / 4, "{changed} of {uncovered}");
+    let e = model
+        .guidance(GuidanceConfig::new().with_residual_disp(Some(-1.0)))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("residual_disp"), "{e}");
+}

@@ -6,6 +6,7 @@ use super::consistency::{reject_inconsistent, CheckedHints, ConsistencyFit};
 use super::fields::Downsample;
 use super::hints::SparseHints;
 use super::prior::PriorParams;
+use super::residual::ResidualParams;
 use crate::error::{Error, Result};
 use crate::io::image::RgbImage;
 
@@ -155,6 +156,22 @@ pub struct GuidanceConfig {
     /// Arm length of the wide layer in px (default 60).
     #[cfg_attr(feature = "cli", arg(long))]
     pub prior_wide_length: Option<usize>,
+    /// Spatial scale `σ` in px of the residual propagation (module `guidance::residual`):
+    /// the hints' residuals against the network's own output carried to the pixels the hint
+    /// prior does not reach. Unset or 0: off; 20 is the measured setting (opt-in: it helped
+    /// on generated scenes, not on the held-out real pair).
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub residual_sigma: Option<f64>,
+    /// Colour scale of the residual propagation, RGB distance on 0..255 (default 30).
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub residual_colour: Option<f64>,
+    /// Disparity scale in px of the residual propagation, on the network's own output
+    /// (default 4).
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub residual_disp: Option<f64>,
+    /// Support floor `ε` of the residual propagation (default 1e-3).
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub residual_floor: Option<f64>,
     /// Hint-consistency check before expansion (module `guidance::consistency`): a hint
     /// further than this many px from the median of its same-colour neighbours is dropped;
     /// unset: what the checkpoint recorded, else off; 0: every hint is used.
@@ -194,6 +211,10 @@ impl Default for GuidanceConfig {
             prior_wide_logit: None,
             prior_wide_tau: None,
             prior_wide_length: None,
+            residual_sigma: None,
+            residual_colour: None,
+            residual_disp: None,
+            residual_floor: None,
             reject: None,
             reject_radius: None,
             reject_fit: None,
@@ -258,6 +279,10 @@ impl GuidanceConfig {
         with_prior_wide_logit => prior_wide_logit: Option<f64>,
         with_prior_wide_tau => prior_wide_tau: Option<f64>,
         with_prior_wide_length => prior_wide_length: Option<usize>,
+        with_residual_sigma => residual_sigma: Option<f64>,
+        with_residual_colour => residual_colour: Option<f64>,
+        with_residual_disp => residual_disp: Option<f64>,
+        with_residual_floor => residual_floor: Option<f64>,
         with_reject => reject: Option<f64>,
         with_reject_radius => reject_radius: Option<usize>,
         with_reject_fit => reject_fit: Option<ConsistencyFit>,
@@ -279,6 +304,22 @@ impl GuidanceConfig {
             w: self.w.unwrap_or(1.0),
             v: self.v.unwrap_or(v_default),
             b: self.b.unwrap_or(0.1),
+        }
+    }
+
+    /// The residual propagation's parameters with their defaults filled in (module
+    /// `guidance::residual`, where they were chosen and measured): `σ` unset is off; colour
+    /// 30; disparity 4 px; floor 1e-3.
+    ///
+    /// **Decision**: off unless asked for. It lowered the EPE on generated scenes at every
+    /// density (0.5 %: 0.977 -> 0.800) but not on the held-out real pair: Motorcycle's
+    /// bad-3 rose at every density (module docs).
+    pub fn residual_params(&self) -> ResidualParams {
+        ResidualParams {
+            sigma: self.residual_sigma.unwrap_or(0.0),
+            colour: self.residual_colour.unwrap_or(30.0),
+            disp: self.residual_disp.unwrap_or(4.0),
+            floor: self.residual_floor.unwrap_or(1e-3),
         }
     }
 
@@ -379,7 +420,8 @@ impl GuidanceConfig {
                 }
             }
         }
-        self.prior_params().validate()
+        self.prior_params().validate()?;
+        self.residual_params().validate()
     }
 
     /// This config with every parameter it leaves unset taken from `from` (the mode, tau, L
@@ -402,6 +444,10 @@ impl GuidanceConfig {
             prior_wide_logit: self.prior_wide_logit.or(from.prior_wide_logit),
             prior_wide_tau: self.prior_wide_tau.or(from.prior_wide_tau),
             prior_wide_length: self.prior_wide_length.or(from.prior_wide_length),
+            residual_sigma: self.residual_sigma.or(from.residual_sigma),
+            residual_colour: self.residual_colour.or(from.residual_colour),
+            residual_disp: self.residual_disp.or(from.residual_disp),
+            residual_floor: self.residual_floor.or(from.residual_floor),
             reject: self.reject.or(from.reject),
             reject_radius: self.reject_radius.or(from.reject_radius),
             reject_fit: self.reject_fit.or(from.reject_fit),

@@ -12,6 +12,8 @@
 //!   (GSM, expansion, distance-weighted `f` and shifted `f^s`, paper 3.2 and 3.4);
 //! - [`prior`]: the hint prior on the matching cost before the soft-argmin (beyond the
 //!   paper: a robust Bayesian fusion of the network's distribution with the expanded hints);
+//! - [`residual`]: the hints' residuals against the network's own output, propagated to
+//!   the pixels the prior does not reach (beyond the paper);
 //! - [`pipeline`]: the guided pipeline of one image, which every caller runs: the hints
 //!   checked once, then expanded once for the fields and the prior.
 
@@ -24,6 +26,7 @@ pub mod hints;
 pub mod patterns;
 pub mod pipeline;
 pub mod prior;
+pub mod residual;
 
 pub use config::{GuidanceConfig, GuidanceMode, GuidanceParams};
 pub use enhancement::{GuidanceLayer, VolumeHook};
@@ -32,6 +35,7 @@ pub use fields::{Downsample, GuidanceFields, QuarterFields};
 pub use hints::SparseHints;
 pub use pipeline::{CheckedGuidance, GuidanceInputs, HintReport};
 pub use prior::{HintPrior, PriorParams};
+pub use residual::ResidualParams;
 
 use burn::prelude::Device;
 

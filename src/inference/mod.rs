@@ -34,7 +34,7 @@ pub use tiling::{Strip, Tiling};
 
 use crate::band::DisparityBand;
 use crate::error::{Error, Result};
-use crate::guidance::VolumeHook;
+use crate::guidance::{residual, VolumeHook};
 use crate::guidance::{
     CheckedGuidance, Guidance, GuidanceConfig, GuidanceLayer, HintReport, SparseHints,
 };
@@ -271,11 +271,13 @@ impl StereoModel {
         let pad = self.check_pair(left, right)?;
         let band = self.net.full_band();
         let hook = VolumeHook::Map(Box::new(volume_hook));
-        Ok(self.run(left, right, pad, hook, None, None, band)?.0)
+        Ok(self.run(left, right, pad, hook, None, None, band, false)?.0)
     }
 
     /// The forward on a checked pair over `band`: padding, the network with the volume hook
-    /// and the hint prior, crop back; with the confidence by `measure` when it is given.
+    /// and the hint prior, crop back; with the confidence by `measure` when it is given, and
+    /// with `plain` also the disparity without the prior (the final cost read back to the
+    /// host and regressed twice: the disparity stays bit-identical on burn-flex).
     #[allow(clippy::too_many_arguments)]
     fn run(
         &self,
@@ -286,25 +288,36 @@ impl StereoModel {
         prior: Option<Arc<crate::guidance::HintPrior>>,
         measure: Option<ConfidenceMeasure>,
         band: DisparityBand,
-    ) -> Result<(Disparity, Option<Confidence>)> {
+        plain: bool,
+    ) -> Result<Forward> {
         let l = image_tensor(left, pad, &self.device);
         let r = image_tensor(right, pad, &self.device);
         let (h, w) = (left.height, left.width);
-        let Some(measure) = measure else {
+        if measure.is_none() && !plain {
             let disp = self
                 .net
                 .forward_guided(l, r, false, volume_hook, prior, band)
                 .pop()
                 .expect("one head");
-            return Ok((crop_prediction(disp, pad, h, w)?, None));
-        };
+            return Ok((crop_prediction(disp, pad, h, w)?, None, None));
+        }
         let wp = w + pad.right;
-        let (disp, conf) = self
-            .net
-            .forward_confidence(l, r, volume_hook, prior, measure, band)?;
+        let crop = |v: &[f32]| crop_values(v, wp, pad, h, w);
+        let (disp, conf, plain) = self.net.forward_confidence(
+            l,
+            r,
+            volume_hook,
+            prior,
+            measure.unwrap_or(confidence::DEFAULT_MEASURE),
+            band,
+            plain,
+        )?;
         Ok((
-            Disparity::new(w, h, crop_values(&disp, wp, pad, h, w))?,
-            Some(Confidence::new(w, h, crop_values(&conf, wp, pad, h, w))?),
+            Disparity::new(w, h, crop(&disp))?,
+            measure
+                .map(|_| Confidence::new(w, h, crop(&conf)))
+                .transpose()?,
+            plain.map(|d| crop(&d)),
         ))
     }
 
@@ -438,7 +451,9 @@ impl StereoModel {
 
     /// The whole image over `band`, guided by checked hints or not, with the confidence when
     /// `measure` is given: the pipeline's second step (fields and prior of the padded image,
-    /// the weight volume of the band) and the forward.
+    /// the weight volume of the band), the forward, and the residual propagation where it is
+    /// on ([`crate::guidance::residual`]: the hints' residuals against the network's output
+    /// without the prior, carried to the pixels the prior does not cover).
     fn whole(
         &self,
         left: &RgbImage,
@@ -449,12 +464,40 @@ impl StereoModel {
     ) -> Result<(Disparity, Option<Confidence>)> {
         let pad = self.check_pair(left, right)?;
         let Some((checked, layer)) = guided else {
-            return self.run(left, right, pad, VolumeHook::None, None, measure, band);
+            let (d, c, _) = self.run(
+                left,
+                right,
+                pad,
+                VolumeHook::None,
+                None,
+                measure,
+                band,
+                false,
+            )?;
+            return Ok((d, c));
         };
         let inputs = checked.inputs(left, pad)?;
         let hook = layer.volume_hook(&[inputs.fields], band, &self.device);
         let prior = inputs.prior.map(Arc::new);
-        self.run(left, right, pad, hook, prior, measure, band)
+        let residual = checked.config.residual_params();
+        let propagate = residual.active() && checked.hints.count() > 0;
+        let covered = prior
+            .as_ref()
+            .filter(|_| propagate)
+            .map(|p| covered_pixels(p, pad, left.height, left.width));
+        let (mut disp, conf, plain) =
+            self.run(left, right, pad, hook, prior, measure, band, propagate)?;
+        if let Some(plain) = plain {
+            residual::propagate(
+                left,
+                &checked.hints,
+                &plain,
+                &mut disp.data,
+                covered.as_deref(),
+                &residual,
+            )?;
+        }
+        Ok((disp, conf))
     }
 
     /// The prediction (guided when `guidance` is given) in horizontal strips of `tiling.rows`
@@ -513,6 +556,25 @@ impl StereoModel {
             conf.map(|c| Confidence::new(w, h, c)).transpose()?,
         ))
     }
+}
+
+/// What [`StereoModel::run`] returns: the disparity, the confidence when asked for, and the
+/// disparity without the prior when asked for (cropped, row-major).
+type Forward = (Disparity, Option<Confidence>, Option<Vec<f32>>);
+
+/// Which pixels of the image (`h x w`, cropped from the prior's padded grid) the hint prior
+/// covers.
+fn covered_pixels(
+    prior: &crate::guidance::HintPrior,
+    pad: Padding,
+    h: usize,
+    w: usize,
+) -> Vec<bool> {
+    let wp = w + pad.right;
+    (0..h)
+        .flat_map(|y| (0..w).map(move |x| (y + pad.top) * wp + x))
+        .map(|i| prior.has_prior(i))
+        .collect()
 }
 
 /// A prediction with the band it searched ([`StereoModel::estimate`]).

@@ -16,6 +16,10 @@ use crate::net::feature::FeatureExtraction;
 use crate::net::hourglass::{Aggregation, BasicAggregation, Costs, StackedHourglass};
 use crate::net::regression::{regress_band, ConfidenceMeasure};
 
+/// What [`PsmNet::forward_confidence`] returns: disparity and confidence, and the disparity
+/// without the hint prior when asked for (`[B, H, W]` row-major each).
+pub type ConfidentForward = (Vec<f32>, Vec<f32>, Option<Vec<f32>>);
+
 /// Which PSMNet aggregation network to build.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
@@ -291,7 +295,10 @@ impl PsmNet {
     /// pixel by `measure` ([`crate::net::regression::regress_confidence`]). The final cost is read back to the
     /// host and regressed there, on any backend; on burn-flex the disparity is bit-identical
     /// to [`PsmNet::forward_guided`]'s. Returns `(disparity, confidence)`, `[B, H, W]`
-    /// row-major each.
+    /// row-major each. With `plain`, also the disparity without the prior from the same cost
+    /// (one regression more, no forward more): what the network alone says, for the residual
+    /// propagation ([`crate::guidance::residual`]).
+    #[allow(clippy::too_many_arguments)]
     pub fn forward_confidence(
         &self,
         left: Tensor<4>,
@@ -300,7 +307,8 @@ impl PsmNet {
         prior: Option<Arc<HintPrior>>,
         measure: ConfidenceMeasure,
         band: DisparityBand,
-    ) -> Result<(Vec<f32>, Vec<f32>)> {
+        plain: bool,
+    ) -> Result<ConfidentForward> {
         let [_, _, h, w] = left.dims();
         let (fl, fr) = self.features(left, right);
         let cost = self
@@ -313,7 +321,10 @@ impl PsmNet {
             .convert::<f32>()
             .try_into_vec::<f32>()
             .map_err(|e| Error::invalid("cost volume", format!("{e:?}")))?;
-        Ok(super::regression::regress_confidence(
+        let plain = plain.then(|| {
+            super::regression::regress_band_values(&values, dims, [h, w], band, self.align_corners)
+        });
+        let (disp, conf) = super::regression::regress_confidence(
             &values,
             dims,
             [h, w],
@@ -321,7 +332,8 @@ impl PsmNet {
             self.align_corners,
             prior.as_deref(),
             measure,
-        ))
+        );
+        Ok((disp, conf, plain))
     }
 
     /// Evaluation forward: normalised, padded images `[B, 3, H, W]` -> disparity `[B, H, W]`.

@@ -423,6 +423,18 @@ pub fn regress_fused(
     regress_rows(cost, dims, [h, w], band, align_corners, prior, None).0
 }
 
+/// [`regress_fused`] without a prior over `band`'s levels: the network's own disparity from
+/// cost values already on the host (`[B, H, W]` row-major).
+pub(crate) fn regress_band_values(
+    cost: &[f32],
+    dims: [usize; 5],
+    size: [usize; 2],
+    band: DisparityBand,
+    align_corners: bool,
+) -> Vec<f32> {
+    regress_rows(cost, dims, size, band, align_corners, None, None).0
+}
+
 /// How a pixel's confidence is read off its softmax distribution `p` over the levels, whose
 /// mean is the estimate `d`. Each is in [0, 1], 1 for all the mass on one level.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -1,0 +1,69 @@
+#!/usr/bin/env python3
+"""Residual propagation (`--residual-sigma`, module `guidance::residual`) on generated scenes:
+the guided checkpoint's `eval` with and without it, mean EPE and bad-3 over the scenes that
+`examples/write_scenes.rs` writes (seeds 90000.., never used for training), per hint density
+and noise. The generated scenes are where its settings were chosen; Motorcycle is checked with
+`benches/guidance_table.py --guidance='--residual-sigma 20'`.
+
+Usage (from the repository root, after `cargo build --release --examples`):
+  python3 benches/residual_generated.py [--scenes 8] [--densities 0.005,0.01,0.02,0.05,0.1]
+      [--guidance='--residual-sigma 20'] [--json out.json]
+"""
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+
+NOISES = [("clean", 0.0, 0.0), ("N(0,0.5)+5%", 0.5, 0.05), ("N(0,1)+10%", 1.0, 0.10)]
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--binary", default="target/release/guided-stereo")
+    ap.add_argument("--writer", default="target/release/examples/write_scenes")
+    ap.add_argument("--scenes", type=int, default=8)
+    ap.add_argument("--densities", default="0.005,0.01,0.02,0.05,0.1")
+    ap.add_argument("--guidance", default="--residual-sigma 20")
+    ap.add_argument("--json", help="write every record here")
+    a = ap.parse_args()
+    out = []
+    with tempfile.TemporaryDirectory() as tmp:
+        subprocess.run([a.writer, tmp, str(a.scenes)], check=True, capture_output=True)
+        for name, sigma, outliers in NOISES:
+            for variant, flags in [("off", []), ("on", a.guidance.split())]:
+                for s in range(a.scenes):
+                    d = os.path.join(tmp, f"s{s}")
+                    cmd = [a.binary, "eval", "--left", f"{d}/left.png", "--right",
+                           f"{d}/right.png", "--gt", f"{d}/gt.pfm", "--weights", "guided",
+                           "--modes", "guided", "--densities", a.densities,
+                           "--hint-noise", str(sigma), "--hint-outliers", str(outliers),
+                           "--seed", str(s), "--plot", "/dev/null", "--json"] + flags
+                    print("$ " + " ".join(cmd), file=sys.stderr)
+                    res = json.loads(subprocess.run(cmd, check=True, capture_output=True,
+                                                    text=True).stdout)
+                    for r in res["records"]:
+                        out.append({"noise": name, "variant": variant, "scene": s,
+                                    "density": r["density"], "epe": r["all"]["epe"],
+                                    "bad3": r["all"]["bad3"]})
+    print(f"{a.scenes} generated scenes (seeds 90000..), guided weights; on: {a.guidance}")
+    print("| density | noise | EPE off | EPE on | on / off | bad-3 off | bad-3 on |")
+    print("|---|---|---|---|---|---|---|")
+    for name, _, _ in NOISES:
+        for p in sorted({r["density"] for r in out}):
+            m = {}
+            for v in ("off", "on"):
+                rs = [r for r in out if r["noise"] == name and r["variant"] == v
+                      and r["density"] == p]
+                m[v] = (sum(r["epe"] for r in rs) / len(rs), sum(r["bad3"] for r in rs) / len(rs))
+            print(f"| {100 * p:g} % | {name} | {m['off'][0]:.3f} | {m['on'][0]:.3f} | "
+                  f"{m['on'][0] / m['off'][0]:.2f} | {100 * m['off'][1]:.2f} % | "
+                  f"{100 * m['on'][1]:.2f} % |")
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(out, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,44 @@
+//! Writes generated validation scenes to disk for the benchmark scripts: `DIR/s<i>/left.png`,
+//! `right.png` and `gt.pfm` (exact disparity) for seeds 90000.. (`tune_prior`'s validation
+//! seeds, far from every training seed), 512 x 256, 8 layers at 4-96 px, half the surfaces
+//! weakly textured, slants up to `SLANT` px per px.
+//!
+//!     cargo run --release --example write_scenes -- DIR [COUNT] [SLANT]
+//!
+//! Defaults: 8 scenes, slant 0.2 (`benches/residual_generated.py` runs it so).
+
+use std::path::PathBuf;
+
+use guided_stereo::data::synthetic::{generate, SyntheticConfig};
+use guided_stereo::Error;
+
+fn main() -> guided_stereo::Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let usage = || Error::invalid("arguments", "usage: write_scenes DIR [COUNT] [SLANT]");
+    let dir = PathBuf::from(args.first().ok_or_else(usage)?);
+    let count: u64 = args
+        .get(1)
+        .map_or(Ok(8), |s| s.parse().map_err(|_| usage()))?;
+    let slant: f32 = args
+        .get(2)
+        .map_or(Ok(0.2), |s| s.parse().map_err(|_| usage()))?;
+    let config = SyntheticConfig {
+        width: 512,
+        height: 256,
+        min_disp: 4.0,
+        max_disp: 96.0,
+        layers: 8,
+        weak_texture: 0.5,
+        slant,
+    };
+    for i in 0..count {
+        let pair = generate(&config, 90000 + i);
+        let d = dir.join(format!("s{i}"));
+        std::fs::create_dir_all(&d).map_err(|e| Error::io(&d, e))?;
+        pair.left.write_png(&d.join("left.png"))?;
+        pair.right.write_png(&d.join("right.png"))?;
+        pair.disparity.write_pfm(&d.join("gt.pfm"))?;
+    }
+    println!("{count} scenes in {}", dir.display());
+    Ok(())
+}
