@@ -24,12 +24,14 @@
 //!
 //! **Decision** (the defaults, chosen on generated scenes only: 8 validation scenes of
 //! `tune_prior`'s generator, seeds 90000-90007, slants up to 0.2, guided checkpoint, clean
-//! uniform hints): over `σ ∈ {20, 40, 80}`, `σ_c ∈ {10, 20, 40}`, `σ_d ∈ {1, 2, 4}`,
-//! `ε ∈ {1e-3, 1e-2}` every setting lowered the EPE (0.5 %: 0.884 without, 0.709-0.821 with;
-//! 1 %: 0.641 without, 0.525-0.596 with); `σ = 20`, `σ_c = 30`, `σ_d = 4`, `ε = 1e-3` are
-//! within 0.01 px of the best at both densities. Larger floors (0.05 / 0.2 / 0.5) and a gate
-//! by the network's confidence gave back most of the gain there (0.5 %: 0.824 / 0.852 / 0.878;
-//! gated by `1 - c`: 0.953, the network being confidently wrong on weak textures).
+//! uniform hints), first with a numpy prototype of this kernel (no `3 σ` cut-off, the prior's
+//! reach read off where the output moved): over `σ ∈ {20, 40, 80}`, `σ_c ∈ {10, 20, 40}`,
+//! `σ_d ∈ {1, 2, 4}`, `ε ∈ {1e-3, 1e-2}` every setting lowered the EPE (0.5 %: 0.884
+//! without, 0.709-0.821 with; 1 %: 0.641 without, 0.525-0.596 with); `σ = 20`, `σ_c = 30`,
+//! `σ_d = 4`, `ε = 1e-3` are within 0.01 px of the best at both densities. Then with this
+//! code (other hint draws: 0.977 without, 0.800 with these settings at 0.5 %): larger floors
+//! 0.05 / 0.2 / 0.5 gave 0.824 / 0.852 / 0.878, and scaling the correction by `1 - c`, `c`
+//! the network's confidence, 0.953 (the network is confidently wrong on weak textures).
 //!
 //! **Decision**: off by default ([`crate::guidance::GuidanceConfig::residual_params`]). With
 //! these settings the generated scenes gain at every density and noise level
