@@ -74,17 +74,8 @@ fn hint_sets(gt: &Disparity, seed: u64) -> guided_stereo::Result<[SparseHints; 3
     Ok([clean, noisy, lidar])
 }
 
-/// The validation scenes: seeds 90000.. (far from every training seed), half weak surfaces,
-/// 256 x 512 like the training crops.
-const SCENES: SyntheticConfig = SyntheticConfig {
-    width: 512,
-    height: 256,
-    min_disp: 4.0,
-    max_disp: 96.0,
-    layers: 8,
-    weak_texture: 0.5,
-    slant: 0.0,
-};
+/// The validation scenes: seeds 90000.. (far from every training seed).
+const SCENES: SyntheticConfig = SyntheticConfig::VALIDATION;
 
 /// Unguided, paste and the model's own default guidance on each hint set (mean EPE).
 /// `reject_radius` (`--reject-radius R`): a fixed radius to compare with the default

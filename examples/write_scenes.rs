@@ -1,7 +1,7 @@
 //! Writes generated validation scenes to disk for the benchmark scripts: `DIR/s<i>/left.png`,
 //! `right.png` and `gt.pfm` (exact disparity) for seeds 90000.. (`tune_prior`'s validation
-//! seeds, far from every training seed), 512 x 256, 8 layers at 4-96 px, half the surfaces
-//! weakly textured, slants up to `SLANT` px per px.
+//! seeds, far from every training seed: [`SyntheticConfig::VALIDATION`]), slants up to
+//! `SLANT` px per px.
 //!
 //!     cargo run --release --example write_scenes -- DIR [COUNT] [SLANT]
 //!
@@ -23,13 +23,8 @@ fn main() -> guided_stereo::Result<()> {
         .get(2)
         .map_or(Ok(0.2), |s| s.parse().map_err(|_| usage()))?;
     let config = SyntheticConfig {
-        width: 512,
-        height: 256,
-        min_disp: 4.0,
-        max_disp: 96.0,
-        layers: 8,
-        weak_texture: 0.5,
         slant,
+        ..SyntheticConfig::VALIDATION
     };
     for i in 0..count {
         let pair = generate(&config, 90000 + i);

@@ -71,6 +71,20 @@ impl Default for SyntheticConfig {
 }
 
 impl SyntheticConfig {
+    /// The validation scenes of the tuning examples (`examples/tune_prior.rs`,
+    /// `examples/write_scenes.rs`; seeds 90000.., far from every training seed): 512 x 256
+    /// like the training crops, 8 layers at 4-96 px, half the surfaces weakly textured,
+    /// fronto-parallel.
+    pub const VALIDATION: Self = Self {
+        width: 512,
+        height: 256,
+        min_disp: 4.0,
+        max_disp: 96.0,
+        layers: 8,
+        weak_texture: 0.5,
+        slant: 0.0,
+    };
+
     /// The scenes of the video measurements (`examples/temporal.rs`, `bench --stream`):
     /// 5 layers at 4-80 px, half the surfaces weakly textured, slants up to 0.2 px/px.
     pub fn video(width: usize, height: usize) -> Self {
