@@ -312,8 +312,8 @@ impl GuidanceConfig {
     /// 30; disparity 4 px; floor 1e-3.
     ///
     /// **Decision**: off unless asked for. It lowered the EPE on generated scenes at every
-    /// density (0.5 %: 0.977 -> 0.800) but not on the held-out real pair: Motorcycle's
-    /// bad-3 rose at every density (module docs).
+    /// density (0.5 %: 0.904 -> 0.727, `docs/results/residual/generated.txt`) but not on the
+    /// held-out real pair: Motorcycle's bad-3 rose at every density (module docs).
     pub fn residual_params(&self) -> ResidualParams {
         ResidualParams {
             sigma: self.residual_sigma.unwrap_or(0.0),
