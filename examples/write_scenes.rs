@@ -5,7 +5,7 @@
 //!
 //!     cargo run --release --example write_scenes -- DIR [COUNT] [SLANT]
 //!
-//! Defaults: 8 scenes, slant 0.2 (`benches/residual_generated.py` runs it so).
+//! Defaults: 8 scenes, slant 0.2 (`benches/generated_scenes.py` runs it so).
 
 use std::path::PathBuf;
 

@@ -44,7 +44,8 @@ pub use error::{Error, Result};
 pub use eval::{evaluate, Metrics};
 pub use guidance::{Guidance, GuidanceConfig, GuidanceMode, SparseHints};
 pub use inference::{
-    BandChoice, BandReport, Estimate, HintGuidance, Prediction, StereoModel, Tiling, WeightsSource,
+    BandChoice, BandReport, Estimate, HintGuidance, Prediction, StereoModel, Tiling,
+    WeightedMedian, WeightsSource,
 };
 pub use io::confidence::Confidence;
 pub use io::disparity::Disparity;

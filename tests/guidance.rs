@@ -385,3 +385,62 @@ fn residual_propagation_changes_only_pixels_the_prior_leaves_and_is_off_by_defau
         .to_string();
     assert!(e.contains("residual_disp"), "{e}");
 }
+
+/// The median filter of `StereoModel::median` is applied to what `estimate` returns, exactly
+/// as `WeightedMedian::apply` filters the unfiltered output, and it lowers the error of the
+/// guided output on a Motorcycle crop with sparse hints (every 16th of the fixture's, about
+/// 0.3 %), where the error left is at depth edges; unset, nothing changes.
+#[test]
+fn the_median_filter_is_what_estimate_returns_and_lowers_the_error_on_a_real_crop() {
+    use guided_stereo::{PsmNetConfig, WeightedMedian, WeightsSource};
+    let device = Device::flex();
+    let mut model =
+        StereoModel::load(&PsmNetConfig::new(), WeightsSource::Guided, &device).unwrap();
+    let (l, r, hints) = motorcycle();
+    let gt = Disparity::read(&data("motorcycle/disp_gt.pfm")).unwrap();
+    let (x, y, w, h) = (250, 90, 256, 256);
+    let (l, r) = (l.crop(x, y, w, h).unwrap(), r.crop(x, y, w, h).unwrap());
+    let mut crop = SparseHints::empty(w, h);
+    let mut truth = vec![0.0f32; w * h];
+    let mut n = 0;
+    for yy in 0..h {
+        for xx in 0..w {
+            let i = (y + yy) * hints.width + x + xx;
+            truth[yy * w + xx] = gt.data[i];
+            if hints.data[i] > 0.0 {
+                n += 1;
+                if n % 16 == 0 {
+                    crop.data[yy * w + xx] = hints.data[i];
+                }
+            }
+        }
+    }
+    let truth = Disparity::new(w, h, truth).unwrap();
+    let g = model.guidance(GuidanceConfig::new()).unwrap();
+    let plain = model.predict_guided(&l, &r, &crop, &g).unwrap();
+    let m = WeightedMedian::default();
+    model.median = Some(m);
+    let filtered = model.predict_guided(&l, &r, &crop, &g).unwrap();
+    assert_eq!(filtered.data, m.apply(&l, &plain).unwrap().data);
+    let changed = filtered
+        .data
+        .iter()
+        .zip(&plain.data)
+        .filter(|(a, b)| a != b)
+        .count();
+    let (before, after) = (
+        evaluate(&plain, &truth, None).unwrap().epe,
+        evaluate(&filtered, &truth, None).unwrap().epe,
+    );
+    println!(
+        "{} hints; EPE {before:.4} -> {after:.4} with the median filter, {changed} px changed",
+        crop.count()
+    );
+    assert!(changed > w * h / 20, "{changed}");
+    assert!(after < before, "{before} -> {after}");
+    model.median = None;
+    assert_eq!(
+        model.predict_guided(&l, &r, &crop, &g).unwrap().data,
+        plain.data
+    );
+}

@@ -53,8 +53,28 @@ pub(crate) struct ModelArgs {
     /// band").
     #[arg(long, default_value = "auto")]
     pub(crate) disp_range: crate::BandChoice,
+    /// Colour-weighted median filter of the output (moves the disparity's edges onto the
+    /// left image's colour edges): `off` (the default), `on` (radius 3, stride 2, colour 20)
+    /// or RADIUS:STRIDE:COLOUR (samples a side, px between them, RGB scale on 0..255).
+    #[arg(long, default_value = "off")]
+    pub(crate) median: MedianChoice,
     #[command(flatten)]
     pub(crate) precision: PrecisionArgs,
+}
+
+/// What `--median` asks for: no filter, or the filter with these settings.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct MedianChoice(pub(crate) Option<crate::WeightedMedian>);
+
+impl std::str::FromStr for MedianChoice {
+    type Err = crate::Error;
+    fn from_str(s: &str) -> std::result::Result<Self, Self::Err> {
+        Ok(Self(match s {
+            "off" => None,
+            "on" => Some(crate::WeightedMedian::default()),
+            _ => Some(s.parse()?),
+        }))
+    }
 }
 
 /// What `--precision` asks for: a precision, or `auto`, which [`Precision::auto_for`]
@@ -144,6 +164,7 @@ impl ModelArgs {
             overlap: self.tile_overlap,
         });
         model.band = self.disp_range;
+        model.median = self.median.0;
         Ok(model)
     }
 }

@@ -35,7 +35,7 @@
 //!
 //! **Decision**: off by default ([`crate::guidance::GuidanceConfig::residual_params`]). With
 //! these settings the generated scenes gain at every density and noise level
-//! (`benches/residual_generated.py`, `docs/results/residual/generated.txt`: EPE 0.80x at 0.5 %
+//! (`benches/generated_scenes.py`, `docs/results/residual/generated.txt`: EPE 0.80x at 0.5 %
 //! clean, 0.96x at 5 %), but the held-out real pair does not (`docs/results/residual/
 //! motorcycle.txt`): Motorcycle's EPE is 0.96-0.97x at 1-10 % clean hints and 1.01x at 0.5 %,
 //! its bad-3 is higher at every density (0.5 %: 5.48 % against 4.84 %), 0.5 % hints with

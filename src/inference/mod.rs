@@ -10,11 +10,13 @@
 //! - [`memory`]: how much memory a forward needs, and the plan that makes it fit;
 //! - [`lr_check`]: the right view's disparity and the left-right consistency check;
 //! - [`confidence`]: the network's confidence in its estimate, and the filter on it;
+//! - [`median`]: the colour-weighted median filter of the output (edges onto colour edges);
 //! - [`StereoModel`]: weights, guidance resolution and the predict functions.
 
 pub mod band;
 pub mod confidence;
 pub mod lr_check;
+pub mod median;
 pub mod memory;
 pub mod preprocess;
 pub mod temporal;
@@ -28,6 +30,7 @@ use burn::prelude::*;
 pub use band::{BandChoice, BandReport};
 pub use confidence::Prediction;
 pub use lr_check::left_right_check;
+pub use median::WeightedMedian;
 pub use preprocess::{crop_prediction, crop_values, image_tensor, raw_tensor};
 pub use temporal::{Stream, StreamFrame, TemporalPrior};
 pub use tiling::{Strip, Tiling};
@@ -76,6 +79,10 @@ pub struct StereoModel {
     /// The disparity levels every prediction searches ([`band`]): every level by default
     /// (the official search); [`BandChoice::Auto`] draws a band from the hints.
     pub band: BandChoice,
+    /// The colour-weighted median filter applied to every prediction of
+    /// [`StereoModel::estimate`] ([`median`]); `None` (the default): the network's output
+    /// as it is, as the official code gives it.
+    pub median: Option<WeightedMedian>,
 }
 
 /// Whether a path looks like a PyTorch checkpoint rather than safetensors.
@@ -159,6 +166,7 @@ impl StereoModel {
             trained_guidance,
             tiling: None,
             band: BandChoice::Full,
+            median: None,
         })
     }
 
@@ -378,8 +386,9 @@ impl StereoModel {
     /// [`StereoModel::predict_full`] over the disparity band `choice` picks ([`band`]): the
     /// band from the hints that pass the consistency check (`Auto`), a known range, or every
     /// level; a band that cuts off pixels (its edge check) is widened and the frame run
-    /// again. Returns the prediction, which band it used and why, and what the check made of
-    /// the hints.
+    /// again; then the median filter where [`StereoModel::median`] is set (the confidence
+    /// stays the network's). Returns the prediction, which band it used and why, and what the
+    /// check made of the hints.
     pub fn estimate(
         &self,
         left: &RgbImage,
@@ -422,12 +431,16 @@ impl StereoModel {
                     };
                 }
                 _ => {
+                    let disparity = match self.median {
+                        Some(m) => m.apply(left, &disparity)?,
+                        None => disparity,
+                    };
                     return Ok(Estimate {
                         disparity,
                         confidence,
                         band: report,
                         hints: checked.as_ref().map(|(c, _)| c.report()),
-                    })
+                    });
                 }
             }
         }

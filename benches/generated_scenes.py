@@ -1,13 +1,14 @@
 #!/usr/bin/env python3
-"""Residual propagation (`--residual-sigma`, module `guidance::residual`) on generated scenes:
-the guided checkpoint's `eval` with and without it, mean EPE and bad-3 over the scenes that
-`examples/write_scenes.rs` writes (seeds 90000.., never used for training), per hint density
-and noise. The generated scenes are where its settings were chosen; Motorcycle is checked with
-`benches/guidance_table.py --guidance='--residual-sigma 20'`.
+"""An `eval` option on generated scenes: the guided checkpoint's `eval` with and without the
+flags of `--guidance` (residual propagation `--residual-sigma 20`, the default; the median
+filter `--median on`), mean EPE and bad-3 over the scenes that `examples/write_scenes.rs`
+writes (seeds 90000.., never used for training), per hint density, noise and mode. The
+generated scenes are where such settings are chosen; Motorcycle is checked with
+`benches/guidance_table.py --guidance='...'`.
 
 Usage (from the repository root, after `cargo build --release --examples`):
-  python3 benches/residual_generated.py [--scenes 8] [--densities 0.005,0.01,0.02,0.05,0.1]
-      [--guidance='--residual-sigma 20'] [--json out.json]
+  python3 benches/generated_scenes.py [--scenes 8] [--densities 0.005,0.01,0.02,0.05,0.1]
+      [--guidance='--residual-sigma 20'] [--modes guided] [--json out.json]
 """
 import argparse
 import json
@@ -26,6 +27,8 @@ def main():
     ap.add_argument("--scenes", type=int, default=8)
     ap.add_argument("--densities", default="0.005,0.01,0.02,0.05,0.1")
     ap.add_argument("--guidance", default="--residual-sigma 20")
+    ap.add_argument("--modes", default="guided",
+                    help="eval modes, comma-separated (e.g. none,paste,guided)")
     ap.add_argument("--json", help="write every record here")
     a = ap.parse_args()
     out = []
@@ -37,7 +40,7 @@ def main():
                     d = os.path.join(tmp, f"s{s}")
                     cmd = [a.binary, "eval", "--left", f"{d}/left.png", "--right",
                            f"{d}/right.png", "--gt", f"{d}/gt.pfm", "--weights", "guided",
-                           "--modes", "guided", "--densities", a.densities,
+                           "--modes", a.modes, "--densities", a.densities,
                            "--hint-noise", str(sigma), "--hint-outliers", str(outliers),
                            "--seed", str(s), "--plot", "/dev/null", "--json"] + flags
                     print("$ " + " ".join(cmd), file=sys.stderr)
@@ -45,21 +48,25 @@ def main():
                                                     text=True).stdout)
                     for r in res["records"]:
                         out.append({"noise": name, "variant": variant, "scene": s,
+                                    "mode": r["mode"],
                                     "density": r["density"], "epe": r["all"]["epe"],
                                     "bad3": r["all"]["bad3"]})
     print(f"{a.scenes} generated scenes (seeds 90000..), guided weights; on: {a.guidance}")
-    print("| density | noise | EPE off | EPE on | on / off | bad-3 off | bad-3 on |")
-    print("|---|---|---|---|---|---|---|")
+    modes = list(dict.fromkeys(r["mode"] for r in out))
+    print("| density | noise | mode | EPE off | EPE on | on / off | bad-3 off | bad-3 on |")
+    print("|---|---|---|---|---|---|---|---|")
     for name, _, _ in NOISES:
         for p in sorted({r["density"] for r in out}):
-            m = {}
-            for v in ("off", "on"):
-                rs = [r for r in out if r["noise"] == name and r["variant"] == v
-                      and r["density"] == p]
-                m[v] = (sum(r["epe"] for r in rs) / len(rs), sum(r["bad3"] for r in rs) / len(rs))
-            print(f"| {100 * p:g} % | {name} | {m['off'][0]:.3f} | {m['on'][0]:.3f} | "
-                  f"{m['on'][0] / m['off'][0]:.2f} | {100 * m['off'][1]:.2f} % | "
-                  f"{100 * m['on'][1]:.2f} % |")
+            for mode in modes:
+                m = {}
+                for v in ("off", "on"):
+                    rs = [r for r in out if r["noise"] == name and r["variant"] == v
+                          and r["density"] == p and r["mode"] == mode]
+                    m[v] = (sum(r["epe"] for r in rs) / len(rs),
+                            sum(r["bad3"] for r in rs) / len(rs))
+                print(f"| {100 * p:g} % | {name} | {mode} | {m['off'][0]:.3f} | "
+                      f"{m['on'][0]:.3f} | {m['on'][0] / m['off'][0]:.2f} | "
+                      f"{100 * m['off'][1]:.2f} % | {100 * m['on'][1]:.2f} % |")
     if a.json:
         with open(a.json, "w") as f:
             json.dump(out, f, indent=1)
