@@ -220,6 +220,15 @@ fn the_automatic_band_comes_from_the_kept_hints_and_infer_reports_it() {
     let (ok, _, err) = run(&["--disp-range", "70:16"]);
     assert!(!ok);
     assert!(err.contains("70:16") && err.contains("MIN:MAX"), "{err}");
+    // The median filter: said in --json (null when off), a bad setting refused by name.
+    assert_eq!(v["median"], serde_json::Value::Null, "{v}");
+    let (ok, out, err) = run(&["--disp-range", "16:70", "--median", "on"]);
+    assert!(ok, "{err}");
+    let m: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!(m["median"], "3:2:20", "{m}");
+    let (ok, _, err) = run(&["--median", "3:0:20"]);
+    assert!(!ok);
+    assert!(err.contains("stride 0"), "{err}");
     // eval's guided rows say which band they searched.
     let gp = dir.path().join("gt.pfm");
     gt.write_pfm(&gp).unwrap();

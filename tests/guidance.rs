@@ -387,9 +387,10 @@ fn residual_propagation_changes_only_pixels_the_prior_leaves_and_is_off_by_defau
 }
 
 /// The median filter of `StereoModel::median` is applied to what `estimate` returns, exactly
-/// as `WeightedMedian::apply` filters the unfiltered output, and it lowers the error of the
-/// guided output on a Motorcycle crop with sparse hints (every 16th of the fixture's, about
-/// 0.3 %), where the error left is at depth edges; unset, nothing changes.
+/// as `WeightedMedian::apply_keeping` filters the unfiltered output outside the region the
+/// clean hints pin, and it lowers the error of the guided output on a Motorcycle crop with
+/// sparse hints (every 16th of the fixture's, about 0.3 %), where the error left is at depth
+/// edges; unset, nothing changes.
 #[test]
 fn the_median_filter_is_what_estimate_returns_and_lowers_the_error_on_a_real_crop() {
     use guided_stereo::{PsmNetConfig, WeightedMedian, WeightsSource};
@@ -421,7 +422,16 @@ fn the_median_filter_is_what_estimate_returns_and_lowers_the_error_on_a_real_cro
     let m = WeightedMedian::default();
     model.median = Some(m);
     let filtered = model.predict_guided(&l, &r, &crop, &g).unwrap();
-    assert_eq!(filtered.data, m.apply(&l, &plain).unwrap().data);
+    // Clean hints: the pixels of their expansion region keep the prior's output.
+    let checked =
+        guided_stereo::guidance::CheckedGuidance::check(&l, &crop, &g.config, 192).unwrap();
+    let keep = guided_stereo::inference::median::pinned(&l, &checked)
+        .unwrap()
+        .expect("clean hints pin their region");
+    let kept = keep.iter().filter(|&&k| k).count();
+    assert!(kept > w * h / 10 && kept < w * h, "{kept}");
+    let want = m.apply_keeping(&l, &plain, Some(&keep)).unwrap();
+    assert_eq!(filtered.data, want.data);
     let changed = filtered
         .data
         .iter()
@@ -433,7 +443,8 @@ fn the_median_filter_is_what_estimate_returns_and_lowers_the_error_on_a_real_cro
         evaluate(&filtered, &truth, None).unwrap().epe,
     );
     println!(
-        "{} hints; EPE {before:.4} -> {after:.4} with the median filter, {changed} px changed",
+        "{} hints; EPE {before:.4} -> {after:.4} with the median filter, {changed} px changed, \
+         {kept} kept",
         crop.count()
     );
     assert!(changed > w * h / 20, "{changed}");

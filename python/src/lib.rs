@@ -17,7 +17,8 @@ use guided_stereo::io::rig::RigFile;
 use guided_stereo::rectify::{check_alignment as rust_check_alignment, Rectifier};
 use guided_stereo::{
     burn::prelude::Device, BandChoice, Confidence, Disparity, GuidanceConfig, GuidanceMode,
-    HintGuidance, PsmNetConfig, RgbImage, SparseHints, StereoModel as RustModel, WeightsSource,
+    HintGuidance, PsmNetConfig, RgbImage, SparseHints, StereoModel as RustModel, WeightedMedian,
+    WeightsSource,
 };
 use numpy::ndarray::{Array1, Array2};
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray2, PyReadonlyArray3};
@@ -288,6 +289,22 @@ impl StereoModel {
             s.as_mut(),
         )?;
         Ok(o.with_confidence(py))
+    }
+
+    /// The colour-weighted median filter of every prediction, as the command line's
+    /// `--median`: "off" (the default), "on" or "RADIUS:STRIDE:COLOUR".
+    #[setter]
+    fn set_median(&self, value: &str) -> PyResult<()> {
+        let median = WeightedMedian::from_setting(value).map_err(py_err)?;
+        self.model.lock().expect("a forward panicked before").median = median;
+        Ok(())
+    }
+
+    /// The median filter's setting: "off" or "RADIUS:STRIDE:COLOUR".
+    #[getter]
+    fn median(&self) -> String {
+        let m = self.model.lock().expect("a forward panicked before").median;
+        m.map_or("off".into(), |m| m.to_string())
     }
 
     /// The guidance these weights were trained with, as a dict (None for unguided weights).

@@ -279,6 +279,27 @@ def test_refine_equals_infer_refine(tmp_path, pair, kitti, crop_files):
     np.testing.assert_array_equal(read_pfm(tmp_path / "r.pfm"), refined)
 
 
+def test_the_median_filter_equals_infer_median(tmp_path, pair, crop_files):
+    """`model.median = "on"` filters every prediction as `infer --median on` does, bit for
+    bit; "off" gives the network's output back; a bad setting is refused by name."""
+    left, right = pair
+    l, r = np.ascontiguousarray(left[CROP]), np.ascontiguousarray(right[CROP])
+    model = gs.StereoModel.kitti2015()
+    assert model.median == "off"
+    plain = model.predict(l, r)
+    model.median = "on"
+    assert model.median == "3:2:20"
+    filtered = model.predict(l, r)
+    assert float(np.abs(filtered - plain).max()) > 0, "the filter changed nothing"
+    cli("infer", "--left", crop_files[0], "--right", crop_files[1], "--pfm", tmp_path / "m.pfm",
+        "--median", "on")
+    np.testing.assert_array_equal(read_pfm(tmp_path / "m.pfm"), filtered)
+    with pytest.raises(gs.GuidedStereoError, match="stride 0"):
+        model.median = "3:0:20"
+    model.median = "off"
+    np.testing.assert_array_equal(model.predict(l, r), plain)
+
+
 def test_a_sequence_equals_infer_sequence_and_carries_each_frame_to_the_next(tmp_path, pair, kitti,
                                                                             crop_files):
     """Two frames (the crop twice) through gs.Sequence and `infer --sequence`: the same

@@ -69,11 +69,7 @@ pub(crate) struct MedianChoice(pub(crate) Option<crate::WeightedMedian>);
 impl std::str::FromStr for MedianChoice {
     type Err = crate::Error;
     fn from_str(s: &str) -> std::result::Result<Self, Self::Err> {
-        Ok(Self(match s {
-            "off" => None,
-            "on" => Some(crate::WeightedMedian::default()),
-            _ => Some(s.parse()?),
-        }))
+        crate::WeightedMedian::from_setting(s).map(Self)
     }
 }
 

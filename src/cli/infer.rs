@@ -690,6 +690,7 @@ impl Frame {
                "tile_overlap": model.tiling.map(|t| t.overlap),
                "rectification": self.rectification,
                "band": self.band.to_json(),
+               "median": model.median.map(|m| m.to_string()),
                "temporal_hints": self.temporal_hints,
                "peak_rss_mib": crate::inference::memory::peak_rss_mib()})
     }

@@ -22,12 +22,44 @@
 //! (`SyntheticConfig::VALIDATION`, slant 0.2, 8 scenes, the guided checkpoint at 0.5 % and
 //! 5 % hints): of radius 2-6, stride 2-3 and colour 5-40 it was the one setting among the
 //! best at both densities (larger windows won at 0.5 % and lost at 5 %).
+//!
+//! Decision: where the hint prior pins the output to clean hints, the filter leaves it
+//! ([`pinned`]): the expansion region of the kept hints (the prior's first layer), when the
+//! consistency check's noise estimate is below [`PINNED_NOISE_PX`]. On the same generated
+//! scenes with clean hints the filter made those pixels worse (EPE inside the region 0.343
+//! -> 0.437 at 0.5 % hints, 0.143 -> 0.153 at 5 %) while it mended the rest (2.26 -> 1.82,
+//! 0.60 -> 0.52); with N(0, 0.5 px) noise and 5 % outliers it mended both (inside 0.409 ->
+//! 0.278 at 5 %), since there it removes the hints' own noise that the prior copies.
 
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
+use crate::guidance::{cross_expand, CheckedGuidance};
 use crate::io::disparity::Disparity;
 use crate::io::image::RgbImage;
+
+/// Hints whose estimated noise is below this (px) count as clean: the filter leaves the
+/// pixels their prior pins ([`pinned`]). The consistency check estimates 0.03 px on clean
+/// generated hints, 0.09 on clean Motorcycle hints, 0.56 with N(0, 0.5 px) noise.
+pub const PINNED_NOISE_PX: f64 = 0.25;
+
+/// The pixels the filter leaves as they are, for checked hints over `left`: the expansion
+/// region of the kept hints (tau and arm length of their config) when the hint prior is on
+/// and the hints are clean (noise estimate below [`PINNED_NOISE_PX`]); `None` otherwise
+/// (every pixel is filtered).
+pub fn pinned(left: &RgbImage, checked: &CheckedGuidance<'_>) -> Result<Option<Vec<bool>>> {
+    let cfg = &checked.config;
+    let clean = cfg.prior_noise.unwrap_or(0.0) < PINNED_NOISE_PX;
+    if !clean || !cfg.prior_params().active() || checked.hints.count() == 0 {
+        return Ok(None);
+    }
+    let fields = cross_expand(&left.to_rgb8(), &checked.hints, cfg.tau as f32, cfg.length)?;
+    Ok(Some(
+        (0..left.width * left.height)
+            .map(|i| fields.in_region(i))
+            .collect(),
+    ))
+}
 
 /// The settings of the colour-weighted median filter: how many samples, how far apart, and
 /// how fast a sample's weight falls with its colour difference.
@@ -71,6 +103,17 @@ impl WeightedMedian {
 
     /// The filtered disparity of `disp`, weighted by the colours of `left` (same size).
     pub fn apply(&self, left: &RgbImage, disp: &Disparity) -> Result<Disparity> {
+        self.apply_keeping(left, disp, None)
+    }
+
+    /// [`WeightedMedian::apply`], except that the pixels `keep` marks (row-major, one per
+    /// pixel) keep their value; they are still samples of the pixels around them.
+    pub fn apply_keeping(
+        &self,
+        left: &RgbImage,
+        disp: &Disparity,
+        keep: Option<&[bool]>,
+    ) -> Result<Disparity> {
         self.validate()?;
         let (w, h) = (disp.width, disp.height);
         if left.width != w || left.height != h {
@@ -79,6 +122,15 @@ impl WeightedMedian {
                 format!(
                     "disparity {w}x{h} against a left image of {}x{}",
                     left.width, left.height
+                ),
+            ));
+        }
+        if keep.is_some_and(|k| k.len() != w * h) {
+            return Err(Error::invalid(
+                "median filter",
+                format!(
+                    "a mask of {} pixels for {w}x{h}",
+                    keep.map_or(0, <[bool]>::len)
                 ),
             ));
         }
@@ -93,6 +145,10 @@ impl WeightedMedian {
         out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
             let mut samples: Vec<(f32, f32)> = Vec::with_capacity(offsets.len());
             for (x, o) in row.iter_mut().enumerate() {
+                if keep.is_some_and(|k| k[y * w + x]) {
+                    *o = disp.data[y * w + x];
+                    continue;
+                }
                 let p = &left.data[(y * w + x) * 3..(y * w + x) * 3 + 3];
                 samples.clear();
                 let mut total = 0.0f32;
@@ -119,6 +175,25 @@ impl WeightedMedian {
             }
         });
         Disparity::new(w, h, out)
+    }
+}
+
+impl WeightedMedian {
+    /// A setting as the command line's `--median` and the Python package take it: `off`
+    /// (no filter), `on` (the default filter) or `RADIUS:STRIDE:COLOUR`.
+    pub fn from_setting(s: &str) -> Result<Option<Self>> {
+        match s.trim() {
+            "off" => Ok(None),
+            "on" => Ok(Some(Self::default())),
+            other => other.parse().map(Some),
+        }
+    }
+}
+
+impl std::fmt::Display for WeightedMedian {
+    /// `RADIUS:STRIDE:COLOUR`, the form [`WeightedMedian::from_setting`] reads back.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}:{}:{}", self.radius, self.stride, self.colour)
     }
 }
 
@@ -217,6 +292,71 @@ mod tests {
         assert_eq!(out.data[2 * w], 0.0);
     }
 
+    /// Kept pixels keep their value and still count as samples of their neighbours; the
+    /// prior's pixels are pinned for clean hints only.
+    #[test]
+    fn kept_pixels_keep_their_value_and_clean_hints_pin_their_region() {
+        let (w, h) = (9, 9);
+        let left = image(w, h, |_, _| [0.5; 3]);
+        let mut data: Vec<f32> = (0..w * h).map(|i| (i % w) as f32).collect();
+        data[4 * w + 4] = 100.0;
+        let disp = Disparity::new(w, h, data.clone()).unwrap();
+        let m = WeightedMedian {
+            radius: 1,
+            stride: 1,
+            colour: 20.0,
+        };
+        let mut keep = vec![false; w * h];
+        keep[4 * w + 4] = true;
+        let out = m.apply_keeping(&left, &disp, Some(&keep)).unwrap();
+        assert_eq!(out.data[4 * w + 4], 100.0, "kept");
+        assert_eq!(
+            out.data[4 * w + 3],
+            3.0,
+            "one high sample of nine moves no median"
+        );
+        let all = m.apply(&left, &disp).unwrap();
+        assert_eq!(all.data[4 * w + 4], 4.0);
+        let e = m
+            .apply_keeping(&left, &disp, Some(&keep[1..]))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("a mask of 80 pixels for 9x9"), "{e}");
+
+        let mut hints = crate::guidance::SparseHints::empty(w, h);
+        hints.data[4 * w + 4] = 5.0;
+        let mut cfg = crate::GuidanceConfig::new().with_prior_logit(Some(40.0));
+        cfg.prior_noise = Some(0.05);
+        let checked = CheckedGuidance {
+            hints: std::borrow::Cow::Borrowed(&hints),
+            config: cfg.clone(),
+            given: 1,
+        };
+        let region = pinned(&left, &checked).unwrap().expect("clean hints pin");
+        assert!(
+            region[4 * w + 4] && region[0],
+            "one colour: the whole image is the region"
+        );
+        let noisy = CheckedGuidance {
+            config: cfg.clone().with_prior_noise(Some(0.6)),
+            ..checked.clone()
+        };
+        assert_eq!(
+            pinned(&left, &noisy).unwrap(),
+            None,
+            "noisy hints pin nothing"
+        );
+        let off = CheckedGuidance {
+            config: cfg.with_prior_logit(Some(0.0)),
+            ..checked
+        };
+        assert_eq!(
+            pinned(&left, &off).unwrap(),
+            None,
+            "no prior, nothing pinned"
+        );
+    }
+
     #[test]
     fn bad_settings_and_sizes_are_named() {
         let e = "3:0:20".parse::<WeightedMedian>().unwrap_err().to_string();
@@ -225,14 +365,23 @@ mod tests {
         assert!(e.contains("RADIUS:STRIDE:COLOUR"), "{e}");
         let e = "3:2:-1".parse::<WeightedMedian>().unwrap_err().to_string();
         assert!(e.contains("colour scale -1"), "{e}");
+        let m = WeightedMedian {
+            radius: 2,
+            stride: 3,
+            colour: 15.0,
+        };
+        assert_eq!("2:3:15".parse::<WeightedMedian>().unwrap(), m);
         assert_eq!(
-            "2:3:15".parse::<WeightedMedian>().unwrap(),
-            WeightedMedian {
-                radius: 2,
-                stride: 3,
-                colour: 15.0
-            }
+            WeightedMedian::from_setting(&m.to_string()).unwrap(),
+            Some(m)
         );
+        assert_eq!(WeightedMedian::from_setting("off").unwrap(), None);
+        assert_eq!(
+            WeightedMedian::from_setting("on").unwrap(),
+            Some(WeightedMedian::default())
+        );
+        let e = WeightedMedian::from_setting("yes").unwrap_err().to_string();
+        assert!(e.contains("'yes' (expected 'off', 'on' or RADIUS"), "{e}");
         let left = image(4, 4, |_, _| [0.0; 3]);
         let disp = Disparity::new(5, 4, vec![1.0; 20]).unwrap();
         let e = WeightedMedian::default()

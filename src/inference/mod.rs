@@ -386,8 +386,9 @@ impl StereoModel {
     /// [`StereoModel::predict_full`] over the disparity band `choice` picks ([`band`]): the
     /// band from the hints that pass the consistency check (`Auto`), a known range, or every
     /// level; a band that cuts off pixels (its edge check) is widened and the frame run
-    /// again; then the median filter where [`StereoModel::median`] is set (the confidence
-    /// stays the network's). Returns the prediction, which band it used and why, and what the
+    /// again; then the median filter where [`StereoModel::median`] is set, which leaves the
+    /// pixels the prior pins to clean hints ([`median::pinned`]; the confidence stays the
+    /// network's). Returns the prediction, which band it used and why, and what the
     /// check made of the hints.
     pub fn estimate(
         &self,
@@ -432,7 +433,13 @@ impl StereoModel {
                 }
                 _ => {
                     let disparity = match self.median {
-                        Some(m) => m.apply(left, &disparity)?,
+                        Some(m) => {
+                            let keep = match &checked {
+                                Some((c, _)) => median::pinned(left, c)?,
+                                None => None,
+                            };
+                            m.apply_keeping(left, &disparity, keep.as_deref())?
+                        }
                         None => disparity,
                     };
                     return Ok(Estimate {
