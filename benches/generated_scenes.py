@@ -8,7 +8,7 @@ generated scenes are where such settings are chosen; Motorcycle is checked with
 
 Usage (from the repository root, after `cargo build --release --examples`):
   python3 benches/generated_scenes.py [--scenes 8] [--densities 0.005,0.01,0.02,0.05,0.1]
-      [--guidance='--residual-sigma 20'] [--modes guided] [--json out.json]
+      [--guidance='--residual-sigma 20'] [--modes guided] [--weights guided] [--json out.json]
 """
 import argparse
 import json
@@ -27,6 +27,7 @@ def main():
     ap.add_argument("--scenes", type=int, default=8)
     ap.add_argument("--densities", default="0.005,0.01,0.02,0.05,0.1")
     ap.add_argument("--guidance", default="--residual-sigma 20")
+    ap.add_argument("--weights", default="guided", help="eval --weights")
     ap.add_argument("--modes", default="guided",
                     help="eval modes, comma-separated (e.g. none,paste,guided)")
     ap.add_argument("--json", help="write every record here")
@@ -39,7 +40,7 @@ def main():
                 for s in range(a.scenes):
                     d = os.path.join(tmp, f"s{s}")
                     cmd = [a.binary, "eval", "--left", f"{d}/left.png", "--right",
-                           f"{d}/right.png", "--gt", f"{d}/gt.pfm", "--weights", "guided",
+                           f"{d}/right.png", "--gt", f"{d}/gt.pfm", "--weights", a.weights,
                            "--modes", a.modes, "--densities", a.densities,
                            "--hint-noise", str(sigma), "--hint-outliers", str(outliers),
                            "--seed", str(s), "--plot", "/dev/null", "--json"] + flags
@@ -51,7 +52,7 @@ def main():
                                     "mode": r["mode"],
                                     "density": r["density"], "epe": r["all"]["epe"],
                                     "bad3": r["all"]["bad3"]})
-    print(f"{a.scenes} generated scenes (seeds 90000..), guided weights; on: {a.guidance}")
+    print(f"{a.scenes} generated scenes (seeds 90000..), weights {a.weights}; on: {a.guidance}")
     modes = list(dict.fromkeys(r["mode"] for r in out))
     print("| density | noise | mode | EPE off | EPE on | on / off | bad-3 off | bad-3 on |")
     print("|---|---|---|---|---|---|---|---|")
