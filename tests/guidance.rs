@@ -389,7 +389,7 @@ fn residual_propagation_changes_only_pixels_the_prior_leaves_and_is_off_by_defau
 /// The median filter of `StereoModel::median` is applied to what `estimate` returns, exactly
 /// as `WeightedMedian::apply_keeping` filters the unfiltered output outside the region the
 /// clean hints pin, and it lowers the error of the guided output on a Motorcycle crop with
-/// sparse hints (every 16th of the fixture's, about 0.3 %), where the error left is at depth
+/// sparse hints (every 4th of the fixture's, about 1.1 %), where the error left is at depth
 /// edges; unset, nothing changes.
 #[test]
 fn the_median_filter_is_what_estimate_returns_and_lowers_the_error_on_a_real_crop() {
@@ -410,7 +410,7 @@ fn the_median_filter_is_what_estimate_returns_and_lowers_the_error_on_a_real_cro
             truth[yy * w + xx] = gt.data[i];
             if hints.data[i] > 0.0 {
                 n += 1;
-                if n % 16 == 0 {
+                if n % 4 == 0 {
                     crop.data[yy * w + xx] = hints.data[i];
                 }
             }
@@ -425,6 +425,7 @@ fn the_median_filter_is_what_estimate_returns_and_lowers_the_error_on_a_real_cro
     // Clean hints: the pixels of their expansion region keep the prior's output.
     let checked =
         guided_stereo::guidance::CheckedGuidance::check(&l, &crop, &g.config, 192).unwrap();
+    println!("noise estimate {:?} px", checked.config.prior_noise);
     let keep = guided_stereo::inference::median::pinned(&l, &checked)
         .unwrap()
         .expect("clean hints pin their region");
