@@ -20,7 +20,19 @@ fn configure_allocator() {
     }
 }
 
+/// A closed pipe ends the process quietly, as it ends other command-line tools
+/// (`guided-stereo eval --json | head`): Rust ignores SIGPIPE, so the write to the closed pipe
+/// fails and `println!` panics instead.
+#[cfg(unix)]
+fn default_sigpipe() {
+    // SAFETY: called once at the start of main, before any other thread exists; SIG_DFL is a
+    // valid disposition for SIGPIPE.
+    unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
+}
+
 fn main() -> std::process::ExitCode {
+    #[cfg(unix)]
+    default_sigpipe();
     configure_allocator();
     guided_stereo::cli::run()
 }

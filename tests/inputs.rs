@@ -284,6 +284,27 @@ fn expand_command_and_bad_hints() {
     assert_eq!((e.width, e.height), (741, 500));
     assert!(color.is_file());
 
+    // A reader that closed the pipe (`... --json | head -c 0`) ends the command quietly
+    // (SIGPIPE), not with a panic on the failed write.
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_guided-stereo"))
+        .args(["expand", "--left", s(&left), "--hints", s(&hints)])
+        .args(["--out", s(&out), "--json"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let closed = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&closed.stderr);
+    assert!(!err.contains("panicked"), "{err}");
+    #[cfg(unix)]
+    {
+        use std::os::unix::process::ExitStatusExt;
+        // SIGPIPE, or (if the line reached the pipe before it closed) a normal exit.
+        let quiet = closed.status.signal() == Some(libc_sigpipe()) || closed.status.success();
+        assert!(quiet, "{:?}", closed.status);
+    }
+
     // Hints of another size, and hints beyond max_disp, are errors naming the file.
     let small = dir.path().join("small_hints.png");
     let mut h = guided_stereo::guidance::SparseHints::empty(20, 10);
@@ -684,4 +705,10 @@ fn the_instruction_set_cap_is_checked_and_reported() {
             assert!(!ok && e.contains("this CPU has only"), "{e}");
         }
     }
+}
+
+/// SIGPIPE's number (13 on every Unix the tests run on).
+#[cfg(unix)]
+fn libc_sigpipe() -> i32 {
+    13
 }
