@@ -301,7 +301,7 @@ fn expand_command_and_bad_hints() {
     {
         use std::os::unix::process::ExitStatusExt;
         // SIGPIPE, or (if the line reached the pipe before it closed) a normal exit.
-        let quiet = closed.status.signal() == Some(libc_sigpipe()) || closed.status.success();
+        let quiet = closed.status.signal() == Some(SIGPIPE) || closed.status.success();
         assert!(quiet, "{:?}", closed.status);
     }
 
@@ -709,6 +709,4 @@ fn the_instruction_set_cap_is_checked_and_reported() {
 
 /// SIGPIPE's number (13 on every Unix the tests run on).
 #[cfg(unix)]
-fn libc_sigpipe() -> i32 {
-    13
-}
+const SIGPIPE: i32 = 13;

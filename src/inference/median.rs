@@ -85,6 +85,16 @@ impl Default for WeightedMedian {
 }
 
 impl WeightedMedian {
+    /// A setting as the command line's `--median` and the Python package take it: `off`
+    /// (no filter), `on` (the default filter) or `RADIUS:STRIDE:COLOUR`.
+    pub fn from_setting(s: &str) -> Result<Option<Self>> {
+        match s.trim() {
+            "off" => Ok(None),
+            "on" => Ok(Some(Self::default())),
+            other => other.parse().map(Some),
+        }
+    }
+
     /// Refuses settings that filter nothing or weigh nothing: a radius or stride of 0, a
     /// window over 31 samples a side, a colour scale that is not positive and finite.
     pub fn validate(&self) -> Result<()> {
@@ -175,18 +185,6 @@ impl WeightedMedian {
             }
         });
         Disparity::new(w, h, out)
-    }
-}
-
-impl WeightedMedian {
-    /// A setting as the command line's `--median` and the Python package take it: `off`
-    /// (no filter), `on` (the default filter) or `RADIUS:STRIDE:COLOUR`.
-    pub fn from_setting(s: &str) -> Result<Option<Self>> {
-        match s.trim() {
-            "off" => Ok(None),
-            "on" => Ok(Some(Self::default())),
-            other => other.parse().map(Some),
-        }
     }
 }
 
