@@ -1,14 +1,16 @@
 #!/usr/bin/env python3
 """An `eval` option on generated scenes: the guided checkpoint's `eval` with and without the
 flags of `--guidance` (residual propagation `--residual-sigma 20`, the default; the median
-filter `--median on`), mean EPE and bad-3 over the scenes that `examples/write_scenes.rs`
+filter `--median on`; `--pin on` over `--base='--pin off'`), or of two checkpoints
+(`--weights-on`), mean EPE and bad-3 over the scenes that `examples/write_scenes.rs`
 writes (seeds 90000.., never used for training), per hint density, noise and mode. The
 generated scenes are where such settings are chosen; Motorcycle is checked with
 `benches/guidance_table.py --guidance='...'`.
 
 Usage (from the repository root, after `cargo build --release --examples`):
   python3 benches/generated_scenes.py [--scenes 8] [--densities 0.005,0.01,0.02,0.05,0.1]
-      [--guidance='--residual-sigma 20'] [--modes guided] [--weights guided] [--json out.json]
+      [--guidance='--residual-sigma 20'] [--base='FLAGS OF BOTH'] [--modes guided]
+      [--weights guided] [--weights-on FILE] [--json out.json]
 """
 import argparse
 import json
@@ -27,7 +29,9 @@ def main():
     ap.add_argument("--scenes", type=int, default=8)
     ap.add_argument("--densities", default="0.005,0.01,0.02,0.05,0.1")
     ap.add_argument("--guidance", default="--residual-sigma 20")
+    ap.add_argument("--base", default="", help="eval flags of both variants")
     ap.add_argument("--weights", default="guided", help="eval --weights")
+    ap.add_argument("--weights-on", help="eval --weights of the 'on' variant (default: --weights)")
     ap.add_argument("--modes", default="guided",
                     help="eval modes, comma-separated (e.g. none,paste,guided)")
     ap.add_argument("--json", help="write every record here")
@@ -36,14 +40,15 @@ def main():
     with tempfile.TemporaryDirectory() as tmp:
         subprocess.run([a.writer, tmp, str(a.scenes)], check=True, capture_output=True)
         for name, sigma, outliers in NOISES:
-            for variant, flags in [("off", []), ("on", a.guidance.split())]:
+            for variant, flags, weights in [("off", [], a.weights),
+                                            ("on", a.guidance.split(), a.weights_on or a.weights)]:
                 for s in range(a.scenes):
                     d = os.path.join(tmp, f"s{s}")
                     cmd = [a.binary, "eval", "--left", f"{d}/left.png", "--right",
-                           f"{d}/right.png", "--gt", f"{d}/gt.pfm", "--weights", a.weights,
+                           f"{d}/right.png", "--gt", f"{d}/gt.pfm", "--weights", weights,
                            "--modes", a.modes, "--densities", a.densities,
                            "--hint-noise", str(sigma), "--hint-outliers", str(outliers),
-                           "--seed", str(s), "--plot", "/dev/null", "--json"] + flags
+                           "--seed", str(s), "--plot", "/dev/null", "--json"] + a.base.split() + flags
                     print("$ " + " ".join(cmd), file=sys.stderr)
                     res = json.loads(subprocess.run(cmd, check=True, capture_output=True,
                                                     text=True).stdout)
@@ -52,7 +57,8 @@ def main():
                                     "mode": r["mode"],
                                     "density": r["density"], "epe": r["all"]["epe"],
                                     "bad3": r["all"]["bad3"]})
-    print(f"{a.scenes} generated scenes (seeds 90000..), weights {a.weights}; on: {a.guidance}")
+    print(f"{a.scenes} generated scenes (seeds 90000..), weights {a.weights}; both: {a.base!r}; "
+          f"on: {a.guidance!r}, weights {a.weights_on or a.weights}")
     modes = list(dict.fromkeys(r["mode"] for r in out))
     print("| density | noise | mode | EPE off | EPE on | on / off | bad-3 off | bad-3 on |")
     print("|---|---|---|---|---|---|---|---|")

@@ -212,6 +212,21 @@ fn the_automatic_band_comes_from_the_kept_hints_and_infer_reports_it() {
         "{v}"
     );
     assert_eq!(v["band"]["max"].as_u64(), Some(b.band.end() as u64), "{v}");
+    // Exact hints are clean: they pin their expansion region (on by default), not with
+    // `--pin off`; a bad value is refused by name.
+    assert_eq!(v["pin"], true, "{v}");
+    assert!(v["pinned_px"].as_u64().unwrap() > 0, "{v}");
+    let (ok, out, err) = run(&["--hints", hp.to_str().unwrap(), "--pin", "off"]);
+    assert!(ok, "{err}");
+    let p: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!(
+        (&p["pin"], &p["pinned_px"]),
+        (&false.into(), &0.into()),
+        "{p}"
+    );
+    let (ok, _, err) = run(&["--pin", "maybe"]);
+    assert!(!ok);
+    assert!(err.contains("'maybe' (expected on or off)"), "{err}");
     let (ok, out, err) = run(&["--disp-range", "16:70"]);
     assert!(ok, "{err}");
     let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();

@@ -386,17 +386,19 @@ fn residual_propagation_changes_only_pixels_the_prior_leaves_and_is_off_by_defau
     assert!(e.contains("residual_disp"), "{e}");
 }
 
-/// The median filter of `StereoModel::median` is applied to what `estimate` returns, exactly
-/// as `WeightedMedian::apply_keeping` filters the unfiltered output outside the region the
-/// clean hints pin, and it lowers the error of the guided output on a Motorcycle crop with
-/// sparse hints (every 4th of the fixture's, about 1.1 %), where the error left is at depth
-/// edges; unset, nothing changes.
+/// Clean hints pin their expansion region (`StereoModel::pin`, on by default) to the
+/// expanded value, exactly `pin::pin` over the network's output, and the median filter of
+/// `StereoModel::median` filters the other pixels, exactly `WeightedMedian::apply_keeping`;
+/// on a Motorcycle crop with sparse hints (every 4th of the fixture's, about 1.1 %) each
+/// lowers the error of the guided output; unset, nothing changes.
 #[test]
-fn the_median_filter_is_what_estimate_returns_and_lowers_the_error_on_a_real_crop() {
+fn pinning_and_the_median_filter_are_what_estimate_returns_and_lower_the_error_on_a_real_crop() {
+    use guided_stereo::inference::pin;
     use guided_stereo::{PsmNetConfig, WeightedMedian, WeightsSource};
     let device = Device::flex();
     let mut model =
         StereoModel::load(&PsmNetConfig::new(), WeightsSource::Guided, &device).unwrap();
+    assert!(model.pin, "on by default");
     let (l, r, hints) = motorcycle();
     let gt = Disparity::read(&data("motorcycle/disp_gt.pfm")).unwrap();
     let (x, y, w, h) = (250, 90, 256, 256);
@@ -418,19 +420,46 @@ fn the_median_filter_is_what_estimate_returns_and_lowers_the_error_on_a_real_cro
     }
     let truth = Disparity::new(w, h, truth).unwrap();
     let g = model.guidance(GuidanceConfig::new()).unwrap();
+    let epe = |d: &Disparity| evaluate(d, &truth, None).unwrap().epe;
+    model.pin = false;
+    let network = model.predict_guided(&l, &r, &crop, &g).unwrap();
+    model.pin = true;
     let plain = model.predict_guided(&l, &r, &crop, &g).unwrap();
-    let m = WeightedMedian::default();
-    model.median = Some(m);
-    let filtered = model.predict_guided(&l, &r, &crop, &g).unwrap();
-    // Clean hints: the pixels of their expansion region keep the prior's output.
+    // Clean hints: their expansion region takes the expanded values.
     let checked =
         guided_stereo::guidance::CheckedGuidance::check(&l, &crop, &g.config, 192).unwrap();
     println!("noise estimate {:?} px", checked.config.prior_noise);
-    let keep = guided_stereo::inference::median::pinned(&l, &checked)
+    let fields = pin::clean_region(&l, &checked)
         .unwrap()
         .expect("clean hints pin their region");
-    let kept = keep.iter().filter(|&&k| k).count();
+    let mut want = network.clone();
+    let kept = pin::pin(&mut want, &fields);
     assert!(kept > w * h / 10 && kept < w * h, "{kept}");
+    assert_eq!(plain.data, want.data);
+    let e = model
+        .estimate(
+            &l,
+            &r,
+            Some(guided_stereo::inference::HintGuidance {
+                hints: &crop,
+                guidance: &g,
+            }),
+            None,
+            model.band,
+        )
+        .unwrap();
+    assert_eq!(e.pinned_px, kept);
+    println!(
+        "{} hints; EPE {:.4} -> {:.4} pinned ({kept} px)",
+        crop.count(),
+        epe(&network),
+        epe(&plain)
+    );
+    assert!(epe(&plain) < epe(&network));
+    let m = WeightedMedian::default();
+    model.median = Some(m);
+    let filtered = model.predict_guided(&l, &r, &crop, &g).unwrap();
+    let keep = pin::mask(&fields);
     let want = m.apply_keeping(&l, &plain, Some(&keep)).unwrap();
     assert_eq!(filtered.data, want.data);
     let changed = filtered
@@ -439,15 +468,8 @@ fn the_median_filter_is_what_estimate_returns_and_lowers_the_error_on_a_real_cro
         .zip(&plain.data)
         .filter(|(a, b)| a != b)
         .count();
-    let (before, after) = (
-        evaluate(&plain, &truth, None).unwrap().epe,
-        evaluate(&filtered, &truth, None).unwrap().epe,
-    );
-    println!(
-        "{} hints; EPE {before:.4} -> {after:.4} with the median filter, {changed} px changed, \
-         {kept} kept",
-        crop.count()
-    );
+    let (before, after) = (epe(&plain), epe(&filtered));
+    println!("EPE {before:.4} -> {after:.4} with the median filter, {changed} px changed");
     assert!(changed > w * h / 20, "{changed}");
     assert!(after < before, "{before} -> {after}");
     model.median = None;

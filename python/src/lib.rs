@@ -307,6 +307,19 @@ impl StereoModel {
         m.map_or("off".into(), |m| m.to_string())
     }
 
+    /// Whether clean hints pin the output in their expansion region, as the command line's
+    /// `--pin`: True (the default) or False.
+    #[setter]
+    fn set_pin(&self, value: bool) {
+        self.model.lock().expect("a forward panicked before").pin = value;
+    }
+
+    /// Whether clean hints pin the output in their expansion region.
+    #[getter]
+    fn pin(&self) -> bool {
+        self.model.lock().expect("a forward panicked before").pin
+    }
+
     /// The guidance these weights were trained with, as a dict (None for unguided weights).
     fn trained_guidance<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyAny>>> {
         let model = self.model.lock().expect("a forward panicked before");

@@ -300,6 +300,28 @@ def test_the_median_filter_equals_infer_median(tmp_path, pair, crop_files):
     np.testing.assert_array_equal(model.predict(l, r), plain)
 
 
+def test_pinning_equals_infer_pin(tmp_path, pair, crop_files):
+    """`model.pin` (True by default) pins clean hints' expansion region as `infer --pin`
+    does, bit for bit; False gives the output with the prior alone, as `--pin off`."""
+    left, right = pair
+    l, r = np.ascontiguousarray(left[CROP]), np.ascontiguousarray(right[CROP])
+    gt = gs.read_disparity(DATA / "disp_gt.png")[CROP]
+    rng = np.random.default_rng(3)
+    hints = np.where((rng.random(gt.shape) < 0.02) & np.isfinite(gt), gt, 0).astype(np.float32)
+    write_pfm(tmp_path / "h.pfm", hints)
+    guided = gs.StereoModel.guided()
+    assert guided.pin is True
+    pinned = guided.predict(l, r, hints=hints)
+    guided.pin = False
+    assert guided.pin is False
+    unpinned = guided.predict(l, r, hints=hints)
+    assert float(np.abs(pinned - unpinned).max()) > 0, "pinning changed nothing"
+    for flag, want in (("on", pinned), ("off", unpinned)):
+        cli("infer", "--left", crop_files[0], "--right", crop_files[1], "--weights", "guided",
+            "--hints", tmp_path / "h.pfm", "--pfm", tmp_path / "p.pfm", "--pin", flag)
+        np.testing.assert_array_equal(read_pfm(tmp_path / "p.pfm"), want)
+
+
 def test_a_sequence_equals_infer_sequence_and_carries_each_frame_to_the_next(tmp_path, pair, kitti,
                                                                             crop_files):
     """Two frames (the crop twice) through gs.Sequence and `infer --sequence`: the same

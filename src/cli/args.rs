@@ -58,8 +58,22 @@ pub(crate) struct ModelArgs {
     /// or RADIUS:STRIDE:COLOUR (samples a side, px between them, RGB scale on 0..255).
     #[arg(long, default_value = "off")]
     pub(crate) median: MedianChoice,
+    /// Whether clean hints (noise estimate below 0.25 px) pin the output in their expansion
+    /// region to the expanded hint's disparity: `on` (the default) or `off` (the network's
+    /// output with the hint prior everywhere). README "Guidance".
+    #[arg(long, default_value = "on", action = clap::ArgAction::Set, value_parser = parse_on_off, overrides_with = "pin")]
+    pub(crate) pin: bool,
     #[command(flatten)]
     pub(crate) precision: PrecisionArgs,
+}
+
+/// `on` or `off`, as `--pin` takes it.
+fn parse_on_off(s: &str) -> std::result::Result<bool, String> {
+    match s {
+        "on" => Ok(true),
+        "off" => Ok(false),
+        _ => Err(format!("'{s}' (expected on or off)")),
+    }
 }
 
 /// What `--median` asks for: no filter, or the filter with these settings.
@@ -161,6 +175,7 @@ impl ModelArgs {
         });
         model.band = self.disp_range;
         model.median = self.median.0;
+        model.pin = self.pin;
         Ok(model)
     }
 }

@@ -605,6 +605,7 @@ impl<'a> Job<'a> {
             rectification,
             band: estimate.band,
             hints: estimate.hints,
+            pinned_px: estimate.pinned_px,
             temporal_hints: frame.temporal_hints,
         })
     }
@@ -668,6 +669,7 @@ struct Frame {
     rectification: serde_json::Value,
     band: crate::BandReport,
     hints: Option<crate::guidance::HintReport>,
+    pinned_px: usize,
     temporal_hints: Option<usize>,
 }
 
@@ -691,6 +693,7 @@ impl Frame {
                "rectification": self.rectification,
                "band": self.band.to_json(),
                "median": model.median.map(|m| m.to_string()),
+               "pin": model.pin, "pinned_px": self.pinned_px,
                "temporal_hints": self.temporal_hints,
                "peak_rss_mib": crate::inference::memory::peak_rss_mib()})
     }

@@ -153,6 +153,12 @@ pub struct ModeRecord {
     /// The disparity band a guided row searched and why ([`crate::inference::band`], as
     /// `infer --json` writes it); None for `none` and `paste`.
     pub band: Option<serde_json::Value>,
+    /// How many pixels clean hints pinned in a guided row ([`crate::inference::pin`]); None
+    /// for the rows that do not run the network with hints.
+    pub pinned_px: Option<usize>,
+    /// What the consistency check made of the hints of a guided row (given, kept, noise
+    /// estimate); None for the other rows.
+    pub checked: Option<crate::guidance::HintReport>,
 }
 
 /// Fractions kept at which the sparsification curves of an evaluation are read (5 % steps).
@@ -237,6 +243,8 @@ impl<'a> Split<'a> {
                 .map(|c| sparsification(disp, c, self.gt, SPARSIFICATION_STEPS))
                 .transpose()?,
             band: None,
+            pinned_px: None,
+            checked: None,
         })
     }
 }
@@ -360,6 +368,8 @@ pub fn evaluate_modes(
                     seconds,
                 )?;
                 rec.band = Some(est.band.to_json());
+                rec.pinned_px = Some(est.pinned_px);
+                rec.checked = est.hints;
                 rec
             }
             (EvalMode::Paste, None) => {

@@ -23,9 +23,9 @@
 //! 5 % hints): of radius 2-6, stride 2-3 and colour 5-40 it was the one setting among the
 //! best at both densities (larger windows won at 0.5 % and lost at 5 %).
 //!
-//! Decision: where the hint prior pins the output to clean hints, the filter leaves it
-//! ([`pinned`]): the expansion region of the kept hints (the prior's first layer), when the
-//! consistency check's noise estimate is below [`PINNED_NOISE_PX`]. On the same generated
+//! Decision: where clean hints pin the output ([`super::pin`]: the expansion region of the
+//! kept hints, when the consistency check's noise estimate is below
+//! [`super::pin::CLEAN_NOISE_PX`]), the filter leaves it. On the same generated
 //! scenes with clean hints the filter made those pixels worse (EPE inside the region 0.343
 //! -> 0.437 at 0.5 % hints, 0.143 -> 0.153 at 5 %) while it mended the rest (2.26 -> 1.82,
 //! 0.60 -> 0.52); with N(0, 0.5 px) noise and 5 % outliers it mended both (inside 0.409 ->
@@ -34,32 +34,8 @@
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
-use crate::guidance::{cross_expand, CheckedGuidance};
 use crate::io::disparity::Disparity;
 use crate::io::image::RgbImage;
-
-/// Hints whose estimated noise is below this (px) count as clean: the filter leaves the
-/// pixels their prior pins ([`pinned`]). The consistency check estimates 0.03 px on clean
-/// generated hints, 0.09 on clean Motorcycle hints, 0.56 with N(0, 0.5 px) noise.
-pub const PINNED_NOISE_PX: f64 = 0.25;
-
-/// The pixels the filter leaves as they are, for checked hints over `left`: the expansion
-/// region of the kept hints (tau and arm length of their config) when the hint prior is on
-/// and the hints are clean (noise estimate below [`PINNED_NOISE_PX`]); `None` otherwise
-/// (every pixel is filtered).
-pub fn pinned(left: &RgbImage, checked: &CheckedGuidance<'_>) -> Result<Option<Vec<bool>>> {
-    let cfg = &checked.config;
-    let clean = cfg.prior_noise.unwrap_or(0.0) < PINNED_NOISE_PX;
-    if !clean || !cfg.prior_params().active() || checked.hints.count() == 0 {
-        return Ok(None);
-    }
-    let fields = cross_expand(&left.to_rgb8(), &checked.hints, cfg.tau as f32, cfg.length)?;
-    Ok(Some(
-        (0..left.width * left.height)
-            .map(|i| fields.in_region(i))
-            .collect(),
-    ))
-}
 
 /// The settings of the colour-weighted median filter: how many samples, how far apart, and
 /// how fast a sample's weight falls with its colour difference.
@@ -290,10 +266,9 @@ mod tests {
         assert_eq!(out.data[2 * w], 0.0);
     }
 
-    /// Kept pixels keep their value and still count as samples of their neighbours; the
-    /// prior's pixels are pinned for clean hints only.
+    /// Kept pixels keep their value and still count as samples of their neighbours.
     #[test]
-    fn kept_pixels_keep_their_value_and_clean_hints_pin_their_region() {
+    fn kept_pixels_keep_their_value() {
         let (w, h) = (9, 9);
         let left = image(w, h, |_, _| [0.5; 3]);
         let mut data: Vec<f32> = (0..w * h).map(|i| (i % w) as f32).collect();
@@ -320,39 +295,6 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("a mask of 80 pixels for 9x9"), "{e}");
-
-        let mut hints = crate::guidance::SparseHints::empty(w, h);
-        hints.data[4 * w + 4] = 5.0;
-        let mut cfg = crate::GuidanceConfig::new().with_prior_logit(Some(40.0));
-        cfg.prior_noise = Some(0.05);
-        let checked = CheckedGuidance {
-            hints: std::borrow::Cow::Borrowed(&hints),
-            config: cfg.clone(),
-            given: 1,
-        };
-        let region = pinned(&left, &checked).unwrap().expect("clean hints pin");
-        assert!(
-            region[4 * w + 4] && region[0],
-            "one colour: the whole image is the region"
-        );
-        let noisy = CheckedGuidance {
-            config: cfg.clone().with_prior_noise(Some(0.6)),
-            ..checked.clone()
-        };
-        assert_eq!(
-            pinned(&left, &noisy).unwrap(),
-            None,
-            "noisy hints pin nothing"
-        );
-        let off = CheckedGuidance {
-            config: cfg.with_prior_logit(Some(0.0)),
-            ..checked
-        };
-        assert_eq!(
-            pinned(&left, &off).unwrap(),
-            None,
-            "no prior, nothing pinned"
-        );
     }
 
     #[test]

@@ -10,6 +10,7 @@
 //! - [`memory`]: how much memory a forward needs, and the plan that makes it fit;
 //! - [`lr_check`]: the right view's disparity and the left-right consistency check;
 //! - [`confidence`]: the network's confidence in its estimate, and the filter on it;
+//! - [`pin`]: clean hints pin the output in their expansion region (the expanded value);
 //! - [`median`]: the colour-weighted median filter of the output (edges onto colour edges);
 //! - [`StereoModel`]: weights, guidance resolution and the predict functions.
 
@@ -18,6 +19,7 @@ pub mod confidence;
 pub mod lr_check;
 pub mod median;
 pub mod memory;
+pub mod pin;
 pub mod preprocess;
 pub mod temporal;
 pub mod tiling;
@@ -83,6 +85,9 @@ pub struct StereoModel {
     /// [`StereoModel::estimate`] ([`median`]); `None` (the default): the network's output
     /// as it is, as the official code gives it.
     pub median: Option<WeightedMedian>,
+    /// Whether clean hints pin the output in their expansion region ([`pin`]); `true` by
+    /// default (measured better there than the prior's soft pull, see [`pin`]).
+    pub pin: bool,
 }
 
 /// Whether a path looks like a PyTorch checkpoint rather than safetensors.
@@ -167,6 +172,7 @@ impl StereoModel {
             tiling: None,
             band: BandChoice::Full,
             median: None,
+            pin: true,
         })
     }
 
@@ -386,9 +392,9 @@ impl StereoModel {
     /// [`StereoModel::predict_full`] over the disparity band `choice` picks ([`band`]): the
     /// band from the hints that pass the consistency check (`Auto`), a known range, or every
     /// level; a band that cuts off pixels (its edge check) is widened and the frame run
-    /// again; then the median filter where [`StereoModel::median`] is set, which leaves the
-    /// pixels the prior pins to clean hints ([`median::pinned`]; the confidence stays the
-    /// network's). Returns the prediction, which band it used and why, and what the
+    /// again; then clean hints pin their expansion region where [`StereoModel::pin`] is set
+    /// ([`pin`]), and the median filter where [`StereoModel::median`] is set filters the
+    /// other pixels (the confidence stays the network's). Returns the prediction, which band it used and why, and what the
     /// check made of the hints.
     pub fn estimate(
         &self,
@@ -397,6 +403,20 @@ impl StereoModel {
         guided: Option<HintGuidance<'_>>,
         measure: Option<ConfidenceMeasure>,
         choice: BandChoice,
+    ) -> Result<Estimate> {
+        self.estimate_pinning(left, right, guided, measure, choice, self.pin)
+    }
+
+    /// [`StereoModel::estimate`] with pinning on or off whatever [`StereoModel::pin`] says:
+    /// the temporal prior's hints (the previous frame's output) must not pin ([`pin`]).
+    pub(crate) fn estimate_pinning(
+        &self,
+        left: &RgbImage,
+        right: &RgbImage,
+        guided: Option<HintGuidance<'_>>,
+        measure: Option<ConfidenceMeasure>,
+        choice: BandChoice,
+        pin_hints: bool,
     ) -> Result<Estimate> {
         if let Some(m) = measure {
             confidence::check_measure(m)?;
@@ -432,21 +452,27 @@ impl StereoModel {
                     };
                 }
                 _ => {
-                    let disparity = match self.median {
-                        Some(m) => {
-                            let keep = match &checked {
-                                Some((c, _)) => median::pinned(left, c)?,
-                                None => None,
-                            };
-                            m.apply_keeping(left, &disparity, keep.as_deref())?
+                    let mut disparity = disparity;
+                    let region = match &checked {
+                        Some((c, _)) if pin_hints || self.median.is_some() => {
+                            pin::clean_region(left, c)?
                         }
-                        None => disparity,
+                        _ => None,
                     };
+                    let pinned_px = match &region {
+                        Some(f) if pin_hints => pin::pin(&mut disparity, f),
+                        _ => 0,
+                    };
+                    if let Some(m) = self.median {
+                        let keep = region.as_ref().map(pin::mask);
+                        disparity = m.apply_keeping(left, &disparity, keep.as_deref())?;
+                    }
                     return Ok(Estimate {
                         disparity,
                         confidence,
                         band: report,
                         hints: checked.as_ref().map(|(c, _)| c.report()),
+                        pinned_px,
                     });
                 }
             }
@@ -608,6 +634,8 @@ pub struct Estimate {
     pub band: BandReport,
     /// What the consistency check made of the hints, when there were hints.
     pub hints: Option<HintReport>,
+    /// How many pixels clean hints pinned ([`pin`]; 0 without hints or pinning).
+    pub pinned_px: usize,
 }
 
 /// Hints and how they guide the cost volume, for [`StereoModel::predict_tiled`].

@@ -467,7 +467,9 @@ impl Stream {
             Some(_) => Some(measure.unwrap_or(DEFAULT_MEASURE)),
             None => measure,
         };
-        let mut estimate = model.estimate(left, right, guided, measure, choice)?;
+        // The previous frame's disparities are no sensor's hints: they pin nothing (`pin`).
+        let pin = model.pin && temporal_hints.is_none();
+        let mut estimate = model.estimate_pinning(left, right, guided, measure, choice, pin)?;
         let mut temporal_hints = temporal_hints;
         if let (None, Some((t, own))) = (&carried, &self.prior) {
             if t.warm_start {
@@ -482,7 +484,8 @@ impl Stream {
                     hints: &hints,
                     guidance: user.map_or(own, |u| u.guidance),
                 };
-                estimate = model.estimate(left, right, Some(guided), measure, choice)?;
+                estimate =
+                    model.estimate_pinning(left, right, Some(guided), measure, choice, false)?;
                 if user.is_none() && estimate.band.source == BandSource::Hints {
                     estimate.band.source = BandSource::FirstPass;
                 }
