@@ -307,14 +307,14 @@ impl StereoModel {
         m.map_or("off".into(), |m| m.to_string())
     }
 
-    /// Whether clean hints pin the output in their expansion region, as the command line's
-    /// `--pin`: True (the default) or False.
+    /// Whether clean hints pin the pixels of their expansion region within 6 px of them, as
+    /// the command line's `--pin`: True (the default) or False.
     #[setter]
     fn set_pin(&self, value: bool) {
         self.model.lock().expect("a forward panicked before").pin = value;
     }
 
-    /// Whether clean hints pin the output in their expansion region.
+    /// Whether clean hints pin the pixels near them.
     #[getter]
     fn pin(&self) -> bool {
         self.model.lock().expect("a forward panicked before").pin

@@ -58,9 +58,9 @@ pub(crate) struct ModelArgs {
     /// or RADIUS:STRIDE:COLOUR (samples a side, px between them, RGB scale on 0..255).
     #[arg(long, default_value = "off")]
     pub(crate) median: MedianChoice,
-    /// Whether clean hints (noise estimate below 0.25 px) pin the output in their expansion
-    /// region to the expanded hint's disparity: `on` (the default) or `off` (the network's
-    /// output with the hint prior everywhere). README "Guidance".
+    /// Whether clean hints (noise estimate below 0.25 px) pin the pixels of their expansion
+    /// region within 6 px of them to the expanded hint's disparity: `on` (the default) or
+    /// `off` (the network's output with the hint prior everywhere). README "Guidance".
     #[arg(long, default_value = "on", action = clap::ArgAction::Set, value_parser = parse_on_off, overrides_with = "pin")]
     pub(crate) pin: bool,
     #[command(flatten)]

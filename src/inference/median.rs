@@ -23,9 +23,10 @@
 //! 5 % hints): of radius 2-6, stride 2-3 and colour 5-40 it was the one setting among the
 //! best at both densities (larger windows won at 0.5 % and lost at 5 %).
 //!
-//! Decision: where clean hints pin the output ([`super::pin`]: the expansion region of the
-//! kept hints, when the consistency check's noise estimate is below
-//! [`super::pin::CLEAN_NOISE_PX`]), the filter leaves it. On the same generated
+//! Decision: the filter leaves the expansion region of clean hints as it is
+//! ([`super::pin::clean_region`]: the kept hints' region, when the consistency check's noise
+//! estimate is below [`super::pin::CLEAN_NOISE_PX`]; pinned within
+//! [`super::pin::PIN_RADIUS_PX`] of a hint, the prior's output beyond). On the same generated
 //! scenes with clean hints the filter made those pixels worse (EPE inside the region 0.343
 //! -> 0.437 at 0.5 % hints, 0.143 -> 0.153 at 5 %) while it mended the rest (2.26 -> 1.82,
 //! 0.60 -> 0.52); with N(0, 0.5 px) noise and 5 % outliers it mended both (inside 0.409 ->

@@ -10,7 +10,7 @@
 //! - [`memory`]: how much memory a forward needs, and the plan that makes it fit;
 //! - [`lr_check`]: the right view's disparity and the left-right consistency check;
 //! - [`confidence`]: the network's confidence in its estimate, and the filter on it;
-//! - [`pin`]: clean hints pin the output in their expansion region (the expanded value);
+//! - [`pin`]: clean hints pin the pixels near them (their expanded value);
 //! - [`median`]: the colour-weighted median filter of the output (edges onto colour edges);
 //! - [`StereoModel`]: weights, guidance resolution and the predict functions.
 
@@ -85,8 +85,9 @@ pub struct StereoModel {
     /// [`StereoModel::estimate`] ([`median`]); `None` (the default): the network's output
     /// as it is, as the official code gives it.
     pub median: Option<WeightedMedian>,
-    /// Whether clean hints pin the output in their expansion region ([`pin`]); `true` by
-    /// default (measured better there than the prior's soft pull, see [`pin`]).
+    /// Whether clean hints pin the pixels of their expansion region within
+    /// [`pin::PIN_RADIUS_PX`] of them ([`pin`]); `true` by default (measured better there
+    /// than the prior's soft pull, see [`pin`]).
     pub pin: bool,
 }
 
@@ -392,10 +393,11 @@ impl StereoModel {
     /// [`StereoModel::predict_full`] over the disparity band `choice` picks ([`band`]): the
     /// band from the hints that pass the consistency check (`Auto`), a known range, or every
     /// level; a band that cuts off pixels (its edge check) is widened and the frame run
-    /// again; then clean hints pin their expansion region where [`StereoModel::pin`] is set
-    /// ([`pin`]), and the median filter where [`StereoModel::median`] is set filters the
-    /// other pixels (the confidence stays the network's). Returns the prediction, which band it used and why, and what the
-    /// check made of the hints.
+    /// again; then clean hints pin the pixels of their expansion region near them where
+    /// [`StereoModel::pin`] is set ([`pin`]), and the median filter where
+    /// [`StereoModel::median`] is set filters the pixels outside that region (the confidence
+    /// stays the network's). Returns the prediction, which band it used and why, what the
+    /// check made of the hints and how many pixels they pinned.
     pub fn estimate(
         &self,
         left: &RgbImage,
