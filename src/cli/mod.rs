@@ -1,5 +1,5 @@
 //! The command-line tool, a thin layer over the library: one file per subcommand, the
-//! options they share in [`args`]. Behind the `cli` feature (on by default), so that a
+//! options they share in `args`. Behind the `cli` feature (on by default), so that a
 //! library user with `default-features = false` compiles none of clap, indicatif, plotters.
 
 mod args;

@@ -6,7 +6,7 @@
 //! - [`completion`]: the hints completed alone, no stereo (IP-Basic), the `complete` row;
 //! - [`modes`]: one row per mode on one pair and hint set, split inside / outside the
 //!   expanded region, and the paper-style table;
-//! - [`sparsification`]: whether a confidence map ranks pixels by their error.
+//! - [`mod@sparsification`]: whether a confidence map ranks pixels by their error.
 
 pub mod completion;
 pub mod metrics;

@@ -6,13 +6,13 @@
 //! default three mean hint spacings, see `GuidanceConfig::consistent_hints`)
 //! whose pixel colour is within the expansion's `tau` of `i`'s (max over R, G, B on 0..255,
 //! as the expansion compares colours: the same surface, most likely). With at least
-//! [`MIN_NEIGHBOURS`] of them, `i` is dropped when `|d_i - m| > threshold`, `m` what they
+//! `MIN_NEIGHBOURS` of them, `i` is dropped when `|d_i - m| > threshold`, `m` what they
 //! predict at `i` (below; at first their median). The median, not the mean, so that one
 //! outlier does not make its neighbours look wrong; the decision for each hint uses the
 //! original hints, so the order does not matter.
 //!
-//! **Decision** (fewer than [`MIN_NEIGHBOURS`] of the same colour): every hint within the
-//! radius judges, whatever its colour. The hint stays when at least [`MIN_SUPPORT`] of them
+//! **Decision** (fewer than `MIN_NEIGHBOURS` of the same colour): every hint within the
+//! radius judges, whatever its colour. The hint stays when at least `MIN_SUPPORT` of them
 //! agree with it (within `threshold + 0.1 px/px x distance`): a correct hint on a small or
 //! richly textured surface has its own surface's hints around; an outlier rarely has two by
 //! chance. Otherwise it is compared with what they predict, as above. Until this rule such
@@ -34,7 +34,7 @@
 //! median (any plausible slope) start it; a least-squares plane through them (its slope
 //! pulled towards 0 by a small ridge term, so that neighbours on one line give that line's
 //! fit); the neighbours within `threshold` of that plane fit it once more. Fewer than
-//! [`MIN_NEIGHBOURS`] at any step: the median decides, as before.
+//! `MIN_NEIGHBOURS` at any step: the median decides, as before.
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};

@@ -240,7 +240,7 @@ impl GuidanceLayer {
 #[allow(clippy::large_enum_variant)]
 pub enum VolumeHook<'a> {
     /// Nothing: at inference on the CPU backend the volume is then not built at all
-    /// ([`crate::net::cost_volume::first_conv_of_volume`]): what
+    /// (`crate::net::cost_volume::first_conv_of_volume`): what
     /// [`GuidanceLayer::volume_hook`] gives without guided cells.
     None,
     /// Multiplied by a weight volume `[B, 1, levels, H/4, W/4]` (broadcast over channels).

@@ -106,7 +106,7 @@ pub fn cross_expand(
 /// [`cross_expand`] straight to the 1/4 grid: the same result as
 /// `cross_expand(&left.to_rgb8(), ..)?.pad(top, right).downsample(mode)` (tested) without the
 /// full-resolution fields. With `L <= 30` (the paper's 30 included) every region is merged
-/// straight into the cells of the 1/4 grid ([`Job::run_cells`]: 3.2 ms at 741x500 with 5 %
+/// straight into the cells of the 1/4 grid (`Job::run_cells`: 3.2 ms at 741x500 with 5 %
 /// hints against 5.7 ms for the per-pixel bands, alternating binaries); longer arms take
 /// bands of 16 padded rows whose cells are picked from a per-pixel key buffer. The colour
 /// planes are built straight from `left`.

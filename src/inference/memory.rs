@@ -141,7 +141,7 @@ pub(crate) fn peak_rss_bytes() -> Option<u64> {
     Some(kb * 1024)
 }
 
-/// [`peak_rss_bytes`] in MiB.
+/// `peak_rss_bytes` in MiB.
 pub fn peak_rss_mib() -> Option<f64> {
     peak_rss_bytes().map(|b| b as f64 / 1048576.0)
 }

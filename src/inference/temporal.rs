@@ -11,7 +11,7 @@
 //!
 //! Decision (ours): hints at the pixels of a `stride`-px grid, each taking the previous
 //! disparity where its 5 x 5 patch was in the previous left image (block matching within
-//! `track_radius` px, [`track`]; flat patches stay put), when the confidence there is at
+//! `track_radius` px, `track`; flat patches stay put), when the confidence there is at
 //! least `min_confidence`; at depth edges the check and the confidence filter keep the
 //! wrong ones out. With the user's hints: those are kept as they
 //! are, and previous-frame hints are added only farther than `stride` px from every one of
@@ -55,7 +55,7 @@ pub struct TemporalPrior {
     /// moving objects' EPE of the sequence with both motions higher than frame by frame.
     pub logit: f64,
     /// Motion compensation: each grid pixel takes the previous disparity where its patch
-    /// was in the previous left image, searched within this many px ([`track`]); 0: the
+    /// was in the previous left image, searched within this many px (`track`); 0: the
     /// pixel's own previous disparity. Decision: 6 px, measured on the generated sequences
     /// of `examples/temporal.rs` (camera pan up to 2.4 px a frame, objects 3 px, so up to
     /// 5.4 px together): 4 px (EPE, moving objects' EPE and flicker lower on all three kinds
@@ -64,7 +64,7 @@ pub struct TemporalPrior {
     /// seeds 9002-9003; 2.28 with 6).
     pub track_radius: usize,
     /// Output smoothing: where a frame's disparity agrees within [`TemporalPrior::gate`] px
-    /// with the previous frame's output where the pixel's patch was ([`track`], as for the
+    /// with the previous frame's output where the pixel's patch was (`track`, as for the
     /// hints; confident there), the output is `smoothing * previous + (1 - smoothing) *
     /// this frame's`, a recursive average over the frames a surface point stays put in;
     /// elsewhere (a moving object's new disparity, an occlusion, a new surface) the frame's
@@ -266,7 +266,7 @@ impl TemporalPrior {
     /// frame's disparity at the grid pixels with enough confidence, valid (finite, > 0) and
     /// farther than `stride` px from every user hint. With `images` (the previous and the
     /// current left image) and a [`TemporalPrior::track_radius`], each grid pixel reads the
-    /// previous disparity and confidence where [`track`] finds its patch.
+    /// previous disparity and confidence where `track` finds its patch.
     pub fn hints(
         &self,
         previous: &Disparity,
@@ -357,7 +357,7 @@ impl TemporalPrior {
     /// The guidance for a frame: `base` (the user's hints' guidance) when there are user
     /// hints, else `base` as the hint prior alone (mode `none`: nothing in the cost volume),
     /// its log-odds set to [`TemporalPrior::logit`], and the consistency check on
-    /// ([`TEMPORAL_REJECT`]) unless `base` sets it.
+    /// (`TEMPORAL_REJECT`) unless `base` sets it.
     ///
     /// Decision: the previous frame's hints never enter the cost volume. With the official
     /// KITTI weights (the command line's default) the weights' recommended guidance is

@@ -4,7 +4,7 @@ use crate::error::{Error, Result};
 #[cfg(test)]
 use crate::io::image::Padding;
 
-/// Horizontal strips for [`StereoModel::predict_tiled`]: `rows` output rows per strip, run
+/// Horizontal strips for [`crate::StereoModel::predict_tiled`]: `rows` output rows per strip, run
 /// with `overlap` rows of the image above and below as context.
 ///
 /// Why strips of rows: the disparity search runs along rows, so a strip keeps every match

@@ -17,7 +17,7 @@ pub fn concat_volume(left: Tensor<4>, right: Tensor<4>, levels: usize) -> Tensor
 /// [`crate::band`]): slice `j` is level `first + j` of [`concat_volume`]'s.
 ///
 /// Decision: at inference on the CPU backend (burn-flex, no autodiff) the volume is written in
-/// one parallel pass ([`concat_values`]) instead of burn's per-level slices and concatenations:
+/// one parallel pass (`concat_values`) instead of burn's per-level slices and concatenations:
 /// those copied the volume three times on one thread, and the first touch of its pages (the
 /// largest tensor of the forward) ran there too (about 0.5 s of a 4.5 s guided Motorcycle
 /// frame on a 2-core Zen 3 EPYC with the other core idle). Same values either way.

@@ -140,8 +140,8 @@ pub fn disparity_regression_from(cost: Tensor<4>, first: usize) -> Tensor<3> {
 
 /// Cost before upsampling -> full-resolution disparity `[B, H, W]`.
 ///
-/// On burn-flex, with or without autodiff, this is one fused operation ([`RegressionOps`]:
-/// [`regress_fused`] forward, [`regress_fused_backward`] backward) that never builds the
+/// On burn-flex, with or without autodiff, this is one fused operation (`RegressionOps`:
+/// [`regress_fused`] forward, `regress_fused_backward` backward) that never builds the
 /// `[B, D, H, W]` volume: 25 M values at 256x512, of which the differentiable composition
 /// keeps three per head for its backward pass (upsampled cost, softmax, product): ~0.9 GiB
 /// of a training step's peak, and 0.67 s of a 3.8 s forward went to the matmuls, softmax

@@ -33,7 +33,7 @@ const GRID: (usize, usize) = (16, 10);
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct Alignment {
     /// Median |vertical offset| of the kept matches in pixels of the input; `None` with
-    /// fewer than [`MIN_MATCHES`] matches.
+    /// fewer than `MIN_MATCHES` matches.
     pub vertical_px: Option<f64>,
     /// Median signed vertical offset (right row - left row), pixels.
     pub median_offset_px: Option<f64>,

@@ -220,7 +220,7 @@ impl Default for HintSampling {
 }
 
 impl<'de> Deserialize<'de> for GuidanceSection {
-    /// One table split by key: [`HintSampling::KEYS`] to the sampling, the rest to the
+    /// One table split by key: `HintSampling::KEYS` to the sampling, the rest to the
     /// [`GuidanceConfig`], each rejecting what it does not know.
     fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
         use serde::de::Error as _;
