@@ -459,7 +459,7 @@ fn pinning_and_the_median_filter_are_what_estimate_returns_and_lower_the_error_o
     let m = WeightedMedian::default();
     model.median = Some(m);
     let filtered = model.predict_guided(&l, &r, &crop, &g).unwrap();
-    let keep = pin::mask(&fields);
+    let keep = fields.region_mask();
     let want = m.apply_keeping(&l, &plain, Some(&keep)).unwrap();
     assert_eq!(filtered.data, want.data);
     let changed = filtered

@@ -183,7 +183,7 @@ impl<'a> Split<'a> {
         fields: &GuidanceFields,
         coverage: Option<&HintRegion>,
     ) -> Self {
-        let region: Vec<bool> = (0..gt.data.len()).map(|i| fields.in_region(i)).collect();
+        let region = fields.region_mask();
         let valid = gt.data.iter().filter(|&&g| Disparity::is_valid(g)).count();
         let inside = gt
             .data

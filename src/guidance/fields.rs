@@ -38,6 +38,11 @@ impl GuidanceFields {
         self.dist2[i] != NO_DIST2
     }
 
+    /// One flag per pixel (row-major): whether it is inside a region.
+    pub fn region_mask(&self) -> Vec<bool> {
+        self.dist2.iter().map(|&d| d != NO_DIST2).collect()
+    }
+
     /// Number of pixels inside a region.
     pub fn region_px(&self) -> usize {
         self.dist2.iter().filter(|&&d| d != NO_DIST2).count()

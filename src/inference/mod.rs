@@ -41,7 +41,8 @@ use crate::band::DisparityBand;
 use crate::error::{Error, Result};
 use crate::guidance::{residual, VolumeHook};
 use crate::guidance::{
-    CheckedGuidance, Guidance, GuidanceConfig, GuidanceLayer, HintReport, SparseHints,
+    CheckedGuidance, Guidance, GuidanceConfig, GuidanceFields, GuidanceLayer, HintReport,
+    SparseHints,
 };
 use crate::io::confidence::Confidence;
 use crate::io::disparity::Disparity;
@@ -466,7 +467,7 @@ impl StereoModel {
                         _ => 0,
                     };
                     if let Some(m) = self.median {
-                        let keep = region.as_ref().map(pin::mask);
+                        let keep = region.as_ref().map(GuidanceFields::region_mask);
                         disparity = m.apply_keeping(left, &disparity, keep.as_deref())?;
                     }
                     return Ok(Estimate {

@@ -16,11 +16,15 @@
 //! are pinned. With the whole region pinned, sparse hints lost (generated scenes, the
 //! checkpoint of 2026-12-24 step 600, EPE without / with pinning: 0.7600 / 0.7612 at 0.5 %,
 //! 0.5000 / 0.4955 at 1 %, 0.3236 / 0.3142 at 2 %, 0.1828 / 0.1656 at 5 %, 0.1282 / 0.1037 at
-//! 10 %):
-//! a region reaches up to 30 px along colour, where a slanted surface has moved on and where
-//! the check dropped a correct hint (it drops 1-4 % of clean hints, at thin structures) the
-//! neighbour's value is pasted over it. Of 3, 6, 10 and 15 px, 6 was best or level at every
-//! density: 0.7568 / 0.4940 / 0.3135 / 0.1653 / 0.1035.
+//! 10 %), and on Motorcycle it cost 1.4 % at 0.5 % (1.100 -> 1.115): a region reaches up
+//! to 30 px from its hint along a colour. Of 3, 6, 10 and 15 px, 6 was best or level at every
+//! density on the generated scenes: 0.7568 / 0.4940 / 0.3135 / 0.1653 / 0.1035.
+//!
+//! What pinning cannot mend: the check drops 0.8-4.3 % of clean hints (one generated scene at
+//! 0.5 %: 5 of 655; Motorcycle: 73 of 1716 at 0.5 %, 320 of 34,327 at 10 %). The pixels only a
+//! dropped hint reaches keep the network's output; on that generated scene they held the gap
+//! between guided and paste inside the region (whole regions pinned: 0.512 against 0.389; on
+//! every pinned pixel the kept hints' expanded value equalled all the hints').
 //!
 //! Decision: hints count as clean when the check's noise estimate is below
 //! [`CLEAN_NOISE_PX`] (the check estimates 0.03 px on clean generated hints, 0.09 on clean
@@ -78,15 +82,6 @@ pub fn pin(disp: &mut Disparity, fields: &GuidanceFields) -> usize {
     n
 }
 
-/// The pixels of the region of `fields`, one flag per pixel (row-major): those the median
-/// filter leaves as they are (pinned or, farther than [`PIN_RADIUS_PX`] from their hint, the
-/// network's output under the prior).
-pub fn mask(fields: &GuidanceFields) -> Vec<bool> {
-    (0..fields.width * fields.height)
-        .map(|i| fields.in_region(i))
-        .collect()
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -122,7 +117,7 @@ mod tests {
         // One colour and tau 15, arm 30: the whole 9x9 image is the hint's region.
         assert_eq!(pin(&mut disp, &fields), w * h);
         assert!(disp.data.iter().all(|&d| d == 5.0));
-        assert!(mask(&fields).iter().all(|&m| m));
+        assert!(fields.region_mask().iter().all(|&m| m));
 
         let noisy = CheckedGuidance {
             config: cfg.clone().with_prior_noise(Some(0.3)),
@@ -163,7 +158,7 @@ mod tests {
             given: 1,
         };
         let fields = clean_region(&left, &checked).unwrap().unwrap();
-        let region = mask(&fields);
+        let region = fields.region_mask();
         let mut disp = Disparity::new(w, h, vec![1.0; w * h]).unwrap();
         let n = pin(&mut disp, &fields);
         let mut want_n = 0;
