@@ -10,7 +10,7 @@ generated scenes are where such settings are chosen; Motorcycle is checked with
 Usage (from the repository root, after `cargo build --release --examples`):
   python3 benches/generated_scenes.py [--scenes 8] [--densities 0.005,0.01,0.02,0.05,0.1]
       [--guidance='--residual-sigma 20'] [--base='FLAGS OF BOTH'] [--modes guided]
-      [--weights guided] [--weights-on FILE] [--json out.json]
+      [--weights guided] [--weights-on FILE] [--thin 0.4] [--json out.json]
 """
 import argparse
 import json
@@ -34,11 +34,14 @@ def main():
     ap.add_argument("--weights-on", help="eval --weights of the 'on' variant (default: --weights)")
     ap.add_argument("--modes", default="guided",
                     help="eval modes, comma-separated (e.g. none,paste,guided)")
+    ap.add_argument("--thin", type=float, default=0.0,
+                    help="share of layers drawn as thin bars and wheels (write_scenes THIN)")
     ap.add_argument("--json", help="write every record here")
     a = ap.parse_args()
     out = []
     with tempfile.TemporaryDirectory() as tmp:
-        subprocess.run([a.writer, tmp, str(a.scenes)], check=True, capture_output=True)
+        subprocess.run([a.writer, tmp, str(a.scenes), "0.2", str(a.thin)], check=True,
+                       capture_output=True)
         for name, sigma, outliers in NOISES:
             for variant, flags, weights in [("off", [], a.weights),
                                             ("on", a.guidance.split(), a.weights_on or a.weights)]:
@@ -57,7 +60,8 @@ def main():
                                     "mode": r["mode"],
                                     "density": r["density"], "epe": r["all"]["epe"],
                                     "bad3": r["all"]["bad3"]})
-    print(f"{a.scenes} generated scenes (seeds 90000..), weights {a.weights}; both: {a.base!r}; "
+    print(f"{a.scenes} generated scenes (seeds 90000.., slant 0.2, thin {a.thin:g}), "
+          f"weights {a.weights}; both: {a.base!r}; "
           f"on: {a.guidance!r}, weights {a.weights_on or a.weights}")
     modes = list(dict.fromkeys(r["mode"] for r in out))
     print("| density | noise | mode | EPE off | EPE on | on / off | bad-3 off | bad-3 on |")

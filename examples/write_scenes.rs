@@ -1,11 +1,13 @@
 //! Writes generated validation scenes to disk for the benchmark scripts: `DIR/s<i>/left.png`,
 //! `right.png` and `gt.pfm` (exact disparity) for seeds 90000.. (`tune_prior`'s validation
 //! seeds, far from every training seed: [`SyntheticConfig::VALIDATION`]), slants up to
-//! `SLANT` px per px.
+//! `SLANT` px per px, a share `THIN` of the layers thin bars and wheels
+//! (`SyntheticConfig::thin`).
 //!
-//!     cargo run --release --example write_scenes -- DIR [COUNT] [SLANT]
+//!     cargo run --release --example write_scenes -- DIR [COUNT] [SLANT] [THIN]
 //!
-//! Defaults: 8 scenes, slant 0.2 (`benches/generated_scenes.py` runs it so).
+//! Defaults: 8 scenes, slant 0.2, no thin structures (`benches/generated_scenes.py` runs it
+//! so; `--thin 0.4` there for scenes like `configs/guided_prior_thin.toml`'s).
 
 use std::path::PathBuf;
 
@@ -14,7 +16,12 @@ use guided_stereo::Error;
 
 fn main() -> guided_stereo::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let usage = || Error::invalid("arguments", "usage: write_scenes DIR [COUNT] [SLANT]");
+    let usage = || {
+        Error::invalid(
+            "arguments",
+            "usage: write_scenes DIR [COUNT] [SLANT] [THIN]",
+        )
+    };
     let dir = PathBuf::from(args.first().ok_or_else(usage)?);
     let count: u64 = args
         .get(1)
@@ -22,8 +29,12 @@ fn main() -> guided_stereo::Result<()> {
     let slant: f32 = args
         .get(2)
         .map_or(Ok(0.2), |s| s.parse().map_err(|_| usage()))?;
+    let thin: f32 = args
+        .get(3)
+        .map_or(Ok(0.0), |s| s.parse().map_err(|_| usage()))?;
     let config = SyntheticConfig {
         slant,
+        thin,
         ..SyntheticConfig::VALIDATION
     };
     for i in 0..count {

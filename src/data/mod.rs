@@ -183,6 +183,17 @@ impl DatasetConfig {
                 if *count == 0 {
                     return Err(Error::invalid("data.count", "must be > 0"));
                 }
+                for (key, v) in [
+                    ("data.weak_texture", config.weak_texture),
+                    ("data.thin", config.thin),
+                ] {
+                    if !(0.0..=1.0).contains(&v) {
+                        return Err(Error::invalid(
+                            key,
+                            format!("{v} is not a probability in [0, 1]"),
+                        ));
+                    }
+                }
                 return Ok(Dataset::Synthetic {
                     config: *config,
                     seeds: (0..*count as u64).map(|i| seed + i).collect(),

@@ -2,8 +2,9 @@
 //! quick training runs and tests (no real scene needed).
 //!
 //! A scene is a background whose disparity varies linearly with the row (a ground-plane-like
-//! slant) and a few foreground layers (rectangles and ellipses) at larger disparities,
-//! fronto-parallel by default or, with [`SyntheticConfig::slant`], slanted planes. Every layer
+//! slant) and a few foreground layers (rectangles and ellipses; with [`SyntheticConfig::thin`]
+//! also thin bars and spoked wheels) at larger disparities, fronto-parallel by default or,
+//! with [`SyntheticConfig::slant`], slanted planes. Every layer
 //! carries a continuous procedural texture defined in left-image coordinates, so the right
 //! image is rendered exactly: right pixel `(x, y)` shows the front-most layer (largest
 //! disparity) whose left position `x_l` with `x_l - d(x_l, y) = x` it covers, with that
@@ -54,6 +55,15 @@ pub struct SyntheticConfig {
     /// view in order.
     #[serde(default)]
     pub slant: f32,
+    /// Probability that a foreground layer is a thin structure instead of a rectangle or an
+    /// ellipse: a bar 1.5-7.5 px wide (poles, handlebars, fence posts) or a wheel (an
+    /// elliptical rim 2-8 px wide with up to 12 spokes 1-3 px wide). Real scenes are full of
+    /// them, and their depth edges and the occlusions beside them are where most of the error
+    /// left on a held-out scene is (`benches/error_anatomy.py`); blocks and discs have few
+    /// such pixels. 0 (the default and the setting of every checkpoint before
+    /// `configs/guided_prior_thin.toml`) gives exactly the scenes as before.
+    #[serde(default)]
+    pub thin: f32,
 }
 
 impl Default for SyntheticConfig {
@@ -66,6 +76,7 @@ impl Default for SyntheticConfig {
             layers: 6,
             weak_texture: 0.0,
             slant: 0.0,
+            thin: 0.0,
         }
     }
 }
@@ -83,6 +94,7 @@ impl SyntheticConfig {
         layers: 8,
         weak_texture: 0.5,
         slant: 0.0,
+        thin: 0.0,
     };
 
     /// The scenes of the video measurements (`examples/temporal.rs`, `bench --stream`):
@@ -96,6 +108,7 @@ impl SyntheticConfig {
             layers: 5,
             weak_texture: 0.5,
             slant: 0.2,
+            thin: 0.0,
         }
     }
 }
@@ -205,8 +218,40 @@ impl Texture {
 
 #[derive(Debug, Clone)]
 enum Shape {
-    Rect { x0: f32, y0: f32, x1: f32, y1: f32 },
-    Ellipse { cx: f32, cy: f32, rx: f32, ry: f32 },
+    Rect {
+        x0: f32,
+        y0: f32,
+        x1: f32,
+        y1: f32,
+    },
+    Ellipse {
+        cx: f32,
+        cy: f32,
+        rx: f32,
+        ry: f32,
+    },
+    /// A straight bar through `(cx, cy)` along `(cos, sin)`: `half_len` along it,
+    /// `half_width` across.
+    Bar {
+        cx: f32,
+        cy: f32,
+        cos: f32,
+        sin: f32,
+        half_len: f32,
+        half_width: f32,
+    },
+    /// A wheel: the `rim` px inside the ellipse's boundary and `spokes` lines through the
+    /// hub at angles `phase + k pi / spokes`, each `spoke` px wide, within the ellipse.
+    Wheel {
+        cx: f32,
+        cy: f32,
+        rx: f32,
+        ry: f32,
+        rim: f32,
+        spokes: u32,
+        spoke: f32,
+        phase: f32,
+    },
 }
 
 impl Shape {
@@ -216,6 +261,104 @@ impl Shape {
             Shape::Ellipse { cx, cy, rx, ry } => {
                 let (dx, dy) = ((x - cx) / rx, (y - cy) / ry);
                 dx * dx + dy * dy <= 1.0
+            }
+            Shape::Bar {
+                cx,
+                cy,
+                cos,
+                sin,
+                half_len,
+                half_width,
+            } => {
+                let (dx, dy) = (x - cx, y - cy);
+                (dx * cos + dy * sin).abs() <= half_len && (dy * cos - dx * sin).abs() <= half_width
+            }
+            Shape::Wheel {
+                cx,
+                cy,
+                rx,
+                ry,
+                rim,
+                spokes,
+                spoke,
+                phase,
+            } => {
+                let (dx, dy) = (x - cx, y - cy);
+                let rho = ((dx / rx).powi(2) + (dy / ry).powi(2)).sqrt();
+                if rho > 1.0 {
+                    return false;
+                }
+                // Distance to the boundary, px, along the ray (exact on a circle).
+                if (1.0 - rho) * rx.min(ry) <= rim {
+                    return true;
+                }
+                (0..spokes).any(|k| {
+                    let a = phase + k as f32 * std::f32::consts::PI / spokes as f32;
+                    (dx * a.sin() - dy * a.cos()).abs() <= spoke / 2.0
+                })
+            }
+        }
+    }
+
+    /// Half the width and half the height of the bounding box.
+    fn half_extent(&self) -> (f32, f32) {
+        match *self {
+            Shape::Rect { x0, y0, x1, y1 } => ((x1 - x0) / 2.0, (y1 - y0) / 2.0),
+            Shape::Ellipse { rx, ry, .. } | Shape::Wheel { rx, ry, .. } => (rx, ry),
+            Shape::Bar {
+                cos,
+                sin,
+                half_len,
+                half_width,
+                ..
+            } => (
+                half_len * cos.abs() + half_width * sin.abs(),
+                half_len * sin.abs() + half_width * cos.abs(),
+            ),
+        }
+    }
+
+    /// The same shape moved by `(dx, dy)`.
+    fn moved(&self, dx: f32, dy: f32) -> Self {
+        let mut s = self.clone();
+        match &mut s {
+            Shape::Rect { x0, y0, x1, y1 } => {
+                (*x0, *y0, *x1, *y1) = (*x0 + dx, *y0 + dy, *x1 + dx, *y1 + dy);
+            }
+            Shape::Ellipse { cx, cy, .. }
+            | Shape::Bar { cx, cy, .. }
+            | Shape::Wheel { cx, cy, .. } => {
+                (*cx, *cy) = (*cx + dx, *cy + dy);
+            }
+        }
+        s
+    }
+
+    /// A thin structure centred at `(cx, cy)` of a `w x h` scene: a bar (half the time) or
+    /// a wheel, sizes as [`SyntheticConfig::thin`] says.
+    fn thin(cx: f32, cy: f32, w: f32, h: f32, rng: &mut SplitMix64) -> Self {
+        let mut u = || (rng.next_u64() >> 40) as f32 / (1u64 << 24) as f32;
+        if u() < 0.5 {
+            let a = u() * std::f32::consts::PI;
+            Shape::Bar {
+                cx,
+                cy,
+                cos: a.cos(),
+                sin: a.sin(),
+                half_len: (0.05 + 0.3 * u()) * w,
+                half_width: 0.75 + 3.0 * u(),
+            }
+        } else {
+            let r = (0.06 + 0.2 * u()) * w.min(h);
+            Shape::Wheel {
+                cx,
+                cy,
+                rx: r,
+                ry: r * (0.6 + 0.4 * u()),
+                rim: 2.0 + 6.0 * u(),
+                spokes: (u() * 13.0) as u32,
+                spoke: 1.0 + 2.0 * u(),
+                phase: u() * std::f32::consts::PI,
             }
         }
     }
@@ -307,6 +450,16 @@ fn scene(config: &SyntheticConfig, seed: u64) -> Scene {
             maybe(&mut l.tex);
         }
     }
+    // Thin structures likewise: each layer, with probability `thin`, becomes a bar or a
+    // wheel at the same centre and depth.
+    if config.thin > 0.0 {
+        let mut th = SplitMix64(seed ^ 0x7412_57A1_CE55);
+        for l in &mut layers {
+            if u(&mut th) < config.thin {
+                l.shape = Shape::thin(l.cx, l.cy, w as f32, h as f32, &mut th);
+            }
+        }
+    }
     // Slants likewise from their own stream. The gradient is clipped so that the layer's
     // disparity stays within [min_disp, max_disp] over its bounding box (kept in range like
     // the fronto-parallel layers).
@@ -314,10 +467,7 @@ fn scene(config: &SyntheticConfig, seed: u64) -> Scene {
         let mut sl = SplitMix64(seed ^ 0x51A7_7ED5_CE4E);
         let g = config.slant.min(0.9);
         for l in &mut layers {
-            let (hx, hy) = match l.shape {
-                Shape::Rect { x0, y0, x1, y1 } => ((x1 - x0) / 2.0, (y1 - y0) / 2.0),
-                Shape::Ellipse { rx, ry, .. } => (rx, ry),
-            };
+            let (hx, hy) = l.shape.half_extent();
             let (gx, gy) = (g * (2.0 * u(&mut sl) - 1.0), g * (2.0 * u(&mut sl) - 1.0));
             let reach = gx.abs() * hx + gy.abs() * hy;
             let room = (l.d - config.min_disp).min(config.max_disp - l.d).max(0.0);
@@ -461,20 +611,7 @@ pub fn generate_sequence(
             let (dx, dy) = shift(k, t as f32);
             l.cx += dx;
             l.cy += dy;
-            l.shape = match l.shape {
-                Shape::Rect { x0, y0, x1, y1 } => Shape::Rect {
-                    x0: x0 + dx,
-                    y0: y0 + dy,
-                    x1: x1 + dx,
-                    y1: y1 + dy,
-                },
-                Shape::Ellipse { cx, cy, rx, ry } => Shape::Ellipse {
-                    cx: cx + dx,
-                    cy: cy + dy,
-                    rx,
-                    ry,
-                },
-            };
+            l.shape = l.shape.moved(dx, dy);
             l.tex.shift = (dx, dy);
         }
         s
@@ -534,6 +671,7 @@ mod tests {
             layers: 3,
             weak_texture: 0.0,
             slant: 0.0,
+            thin: 0.0,
         };
         let a = generate(&cfg, 3);
         assert_eq!(a, generate(&cfg, 3));
@@ -556,6 +694,7 @@ mod tests {
             layers: 3,
             weak_texture: 0.0,
             slant: 0.0,
+            thin: 0.0,
         };
         let weak_cfg = SyntheticConfig {
             weak_texture: 1.0,
@@ -599,6 +738,7 @@ mod tests {
             layers: 4,
             weak_texture: 0.0,
             slant: 0.2,
+            thin: 0.0,
         };
         for (camera, movers) in [(0.05, 0), (0.0, 2), (0.05, 1)] {
             let motion = SequenceMotion {
@@ -653,6 +793,96 @@ mod tests {
         }
     }
 
+    /// The mean colour difference between the left image and the right one warped back by
+    /// the ground truth plus `offset` px (pixels that land outside the right image left out).
+    fn warp_error(p: &SyntheticPair, offset: f32) -> f64 {
+        let (w, h) = (p.left.width, p.left.height);
+        let (mut sum, mut n) = (0.0f64, 0usize);
+        for y in 0..h {
+            for x in 0..w {
+                let d = p.disparity.data[y * w + x] + offset;
+                let xr = x as f32 - d;
+                if xr < 0.0 || xr >= (w - 1) as f32 {
+                    continue;
+                }
+                let (i, f) = (xr.floor() as usize, xr - xr.floor());
+                for c in 0..3 {
+                    let r = p.right.data[(y * w + i) * 3 + c] * (1.0 - f)
+                        + p.right.data[(y * w + i + 1) * 3 + c] * f;
+                    sum += (r - p.left.data[(y * w + x) * 3 + c]).abs() as f64;
+                }
+                n += 3;
+            }
+        }
+        sum / n as f64
+    }
+
+    /// Thin structures: with `thin = 1` every layer is a bar or a wheel, so the scene has
+    /// many foreground runs a few px wide along the rows (blocks and discs have almost none),
+    /// and the right view is still the left one seen through the truth.
+    #[test]
+    fn thin_structures_are_thin_and_rendered_consistently() {
+        let cfg = SyntheticConfig {
+            width: 192,
+            height: 128,
+            min_disp: 2.0,
+            max_disp: 40.0,
+            layers: 6,
+            weak_texture: 0.0,
+            slant: 0.2,
+            thin: 0.0,
+        };
+        let thin_cfg = SyntheticConfig { thin: 1.0, ..cfg };
+        // Runs of pixels along a row whose disparity stands at least 2 px above both ends'
+        // neighbours, at most `max` px long: foreground slivers.
+        let slivers = |p: &SyntheticPair, max: usize| {
+            let (w, d) = (p.disparity.width, &p.disparity.data);
+            let mut n = 0;
+            for row in d.chunks(w) {
+                let mut x = 1;
+                while x + 1 < w {
+                    if row[x] > row[x - 1] + 2.0 {
+                        let start = x;
+                        while x + 1 < w && (row[x + 1] - row[x]).abs() < 1.0 {
+                            x += 1;
+                        }
+                        let len = x + 1 - start;
+                        if x + 1 < w && row[x + 1] + 2.0 < row[x] && len <= max {
+                            n += len;
+                        }
+                    }
+                    x += 1;
+                }
+            }
+            n
+        };
+        let (mut thin_px, mut block_px) = (0, 0);
+        for seed in 0..4 {
+            let (a, b) = (generate(&cfg, seed), generate(&thin_cfg, seed));
+            assert_eq!(
+                b,
+                generate(&thin_cfg, seed),
+                "scene {seed}: not deterministic"
+            );
+            assert_ne!(
+                a.disparity, b.disparity,
+                "scene {seed}: thin changed nothing"
+            );
+            assert!(b.disparity.data.iter().all(|&d| (2.0..=40.0).contains(&d)));
+            thin_px += slivers(&b, 8);
+            block_px += slivers(&a, 8);
+            let (right, wrong) = (warp_error(&b, 0.0), warp_error(&b, 2.0));
+            assert!(
+                right < 0.6 * wrong,
+                "scene {seed}: warp error {right} at the truth, {wrong} 2 px off"
+            );
+        }
+        assert!(
+            thin_px > 500 && thin_px > 10 * block_px.max(1),
+            "sliver pixels: {thin_px} with thin structures, {block_px} without"
+        );
+    }
+
     /// Slanted layers: the disparity changes across a layer, stays in range, and the right
     /// view is the left one seen through the ground truth (warping it back matches the left
     /// image as well as in the fronto-parallel scene and better than 2 px off).
@@ -666,27 +896,7 @@ mod tests {
             layers: 4,
             weak_texture: 0.0,
             slant: 0.3,
-        };
-        let warp_error = |p: &SyntheticPair, offset: f32| {
-            let (w, h) = (p.left.width, p.left.height);
-            let (mut sum, mut n) = (0.0f64, 0usize);
-            for y in 0..h {
-                for x in 0..w {
-                    let d = p.disparity.data[y * w + x] + offset;
-                    let xr = x as f32 - d;
-                    if xr < 0.0 || xr >= (w - 1) as f32 {
-                        continue;
-                    }
-                    let (i, f) = (xr.floor() as usize, xr - xr.floor());
-                    for c in 0..3 {
-                        let r = p.right.data[(y * w + i) * 3 + c] * (1.0 - f)
-                            + p.right.data[(y * w + i + 1) * 3 + c] * f;
-                        sum += (r - p.left.data[(y * w + x) * 3 + c]).abs() as f64;
-                    }
-                    n += 3;
-                }
-            }
-            sum / n as f64
+            thin: 0.0,
         };
         let mut slanted_pixels = 0;
         for seed in 0..4 {

@@ -194,16 +194,23 @@ pub struct HintSampling {
     /// Share of samples whose hints are LiDAR-like scan lines (16 to 64 beams, parallax
     /// outliers at depth edges) instead of uniform.
     pub lidar_fraction: f64,
+    /// Share of samples whose hints cover only the rows below a random line (from 20-70 %
+    /// of the height to the bottom: a forward LiDAR's band), so that the network learns
+    /// where there are no hints as well as where there are (eval's `--hint-region
+    /// rows:0.4:1`). 0 (the default and every recipe before `guided_prior_thin.toml`) draws
+    /// nothing more, so earlier recipes sample exactly the hints they did.
+    pub partial_fraction: f64,
 }
 
 impl HintSampling {
     /// The table keys of this struct (the rest of `[guidance]` is [`GuidanceConfig`]'s).
-    const KEYS: [&'static str; 5] = [
+    const KEYS: [&'static str; 6] = [
         "hint_density",
         "no_hint_fraction",
         "hint_noise",
         "hint_outliers",
         "lidar_fraction",
+        "partial_fraction",
     ];
 }
 
@@ -215,6 +222,7 @@ impl Default for HintSampling {
             hint_noise: 0.0,
             hint_outliers: 0.0,
             lidar_fraction: 0.0,
+            partial_fraction: 0.0,
         }
     }
 }
@@ -465,11 +473,19 @@ impl TrainConfig {
         }
         .validate()
         .map_err(|e| Error::invalid("guidance.hint_noise / hint_outliers", e.to_string()))?;
-        if !(0.0..=1.0).contains(&self.guidance.sampling.lidar_fraction) {
-            return Err(Error::invalid(
+        for (key, v) in [
+            (
                 "guidance.lidar_fraction",
-                format!("{} is not in [0, 1]", self.guidance.sampling.lidar_fraction),
-            ));
+                self.guidance.sampling.lidar_fraction,
+            ),
+            (
+                "guidance.partial_fraction",
+                self.guidance.sampling.partial_fraction,
+            ),
+        ] {
+            if !(0.0..=1.0).contains(&v) {
+                return Err(Error::invalid(key, format!("{v} is not in [0, 1]")));
+            }
         }
         self.guidance
             .layer

@@ -29,7 +29,7 @@ use crate::data::{photometric, random_crop, sample_rng, Dataset, Sample};
 use crate::device::Backend;
 use crate::error::{Error, Result};
 use crate::eval::metrics::{evaluate, Metrics};
-use crate::guidance::patterns::{valid_range, HintNoise, HintPattern};
+use crate::guidance::patterns::{valid_range, HintNoise, HintPattern, HintRegion};
 use crate::guidance::{
     CheckedGuidance, GuidanceConfig, GuidanceInputs, HintPrior, QuarterFields, SparseHints,
 };
@@ -419,6 +419,11 @@ impl Trainer {
             (None, Some(gt)) => SparseHints::sample_from_gt(gt, density, seed)?,
             (None, None) => SparseHints::empty(s.left.width, s.left.height),
         };
+        // Drawn only when asked for, so that recipes without it keep their hints.
+        if g.sampling.partial_fraction > 0.0 && unit(rng) < g.sampling.partial_fraction {
+            let from = 0.2 + 0.5 * unit(rng);
+            hints = HintRegion::Rows { from, to: 1.0 }.apply(&hints);
+        }
         let noise = HintNoise {
             sigma: g.sampling.hint_noise,
             outliers: g.sampling.hint_outliers,
@@ -926,5 +931,85 @@ mod tests {
         assert_eq!((log.kind, log.step), (StepKind::Val, 3));
         let bad = r#"{"kind":"test","step":3}"#;
         assert!(serde_json::from_str::<StepLog>(bad).is_err());
+    }
+
+    /// `partial_fraction`: that share of the samples has hints only below a random row (20-70 %
+    /// of the height down), the rest over the whole crop; without it the hints are exactly
+    /// those drawn before the option existed (no extra draw from the sample's generator).
+    #[test]
+    fn partial_coverage_keeps_hints_below_a_random_row_in_its_share_of_samples() {
+        let config_thin = |partial: f64, thin: f64| {
+            let text = format!(
+                r#"
+name = "partial"
+seed = 3
+steps = 1
+[model]
+max_disp = 32
+spp_pools = [8, 4, 2, 1]
+init = "random"
+[guidance]
+mode = "none"
+hint_density = [0.05, 0.05]
+partial_fraction = {partial}
+[data]
+train = {{ kind = "synthetic", width = 128, height = 96, min_disp = 1.0, max_disp = 24.0, layers = 3, thin = {thin}, count = 4 }}
+val_fraction = 0.0
+crop = [96, 128]
+batch_size = 1
+"#
+            );
+            TrainConfig::from_toml(&text, Path::new("partial.toml"))
+        };
+        let config = |partial: f64| config_thin(partial, 0.5).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let hints = |partial: f64| {
+            let t = Trainer::new(
+                config(partial),
+                &dir.path().join(format!("{partial}")),
+                false,
+            )
+            .unwrap();
+            (0..40)
+                .map(|step| t.sample(step, 0, 0).unwrap().1)
+                .collect::<Vec<_>>()
+        };
+        // The first row with a hint, as a fraction of the height.
+        let first_row = |h: &SparseHints| {
+            let i = h.data.iter().position(|&d| d > 0.0).unwrap();
+            (i / h.width) as f64 / h.height as f64
+        };
+        let (whole, partial, none) = (hints(0.0), hints(0.5), hints(1.0));
+        assert!(whole.iter().all(|h| first_row(h) < 0.1));
+        let cut: Vec<f64> = none.iter().map(first_row).collect();
+        assert!(cut.iter().all(|&r| (0.2..0.75).contains(&r)), "{cut:?}");
+        assert!(
+            cut.iter().any(|&r| r < 0.35) && cut.iter().any(|&r| r > 0.55),
+            "{cut:?}"
+        );
+        let n = partial.iter().filter(|h| first_row(h) >= 0.2).count();
+        assert!(
+            (10..=30).contains(&n),
+            "{n} of 40 samples partly covered at 0.5"
+        );
+        // Below the cut the hints are the whole-image ones of the same sample.
+        for (w, p) in whole.iter().zip(&none) {
+            let start = p.data.iter().position(|&d| d > 0.0).unwrap() / p.width * p.width;
+            assert_eq!(w.data[start..], p.data[start..]);
+        }
+        let e = config_thin(1.5, 0.5).unwrap_err().to_string();
+        assert!(
+            e.contains("partial.toml") && e.contains("partial_fraction") && e.contains("1.5"),
+            "{e}"
+        );
+        let e = Trainer::new(
+            config_thin(0.0, 2.0).unwrap(),
+            &dir.path().join("bad"),
+            false,
+        )
+        .err()
+        .expect("thin = 2 is refused")
+        .to_string();
+        assert!(e.contains("data.thin") && e.contains("probability"), "{e}");
     }
 }
