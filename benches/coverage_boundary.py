@@ -25,31 +25,10 @@ import tempfile
 import cv2
 import numpy as np
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from disparity_np import read_disp, read_pfm  # noqa: E402
+
 BANDS = [(0, 8), (8, 16), (16, 32), (32, 64), (64, 128), (128, 10**6)]
-
-
-def read_pfm(path):
-    with open(path, "rb") as f:
-        kind = f.readline().strip()
-        if kind not in (b"Pf", b"PF"):
-            sys.exit(f"{path}: not a PFM file")
-        w, h = map(int, f.readline().split())
-        scale = float(f.readline())
-        chans = 3 if kind == b"PF" else 1
-        d = np.fromfile(f, "<f4" if scale < 0 else ">f4", w * h * chans)
-    if d.size != w * h * chans:
-        sys.exit(f"{path}: truncated PFM")
-    d = d.reshape(h, w, chans)[..., 0] if chans == 3 else d.reshape(h, w)
-    return np.flipud(d).astype(np.float64)
-
-
-def read_disp(path):
-    if path.endswith(".pfm"):
-        return read_pfm(path)
-    png = cv2.imread(path, cv2.IMREAD_UNCHANGED)
-    if png is None:
-        sys.exit(f"{path}: not a readable disparity PNG")
-    return png.astype(np.float64) / 256.0
 
 
 def main():
