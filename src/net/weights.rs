@@ -38,7 +38,8 @@ pub const GUIDED_FS_SAFETENSORS: &[u8] = include_bytes!(concat!(
 /// The recommended guided model (`--weights guided`): the guided checkpoint above fine-tuned
 /// with the hint prior before the soft-argmin active in its forward, on noisy, outlier and
 /// LiDAR-like hints (`configs/guided_prior_synthetic.toml`), then on sparse hints and slanted
-/// surfaces (`configs/guided_prior_sparse.toml`); it records that guidance (no
+/// surfaces (`configs/guided_prior_sparse.toml`), then on thin structures and partly covered
+/// hints (`configs/guided_prior_mix.toml`); it records that guidance (no
 /// volume modulation, the prior with its wide layer, the consistency check), whose values were
 /// chosen on generated scenes only (`examples/tune_prior.rs`).
 pub const GUIDED_SAFETENSORS: &[u8] = include_bytes!(concat!(
