@@ -934,8 +934,8 @@ mod tests {
     }
 
     /// `partial_fraction`: that share of the samples has hints only below a random row (20-70 %
-    /// of the height down), the rest over the whole crop; without it the hints are exactly
-    /// those drawn before the option existed (no extra draw from the sample's generator).
+    /// of the height down), the rest over the whole crop; below the cut a sample's hints are
+    /// those it has without the option (the cut is drawn after the hints).
     #[test]
     fn partial_coverage_keeps_hints_below_a_random_row_in_its_share_of_samples() {
         let config_thin = |partial: f64, thin: f64| {
