@@ -467,7 +467,8 @@ impl Stream {
             Some(_) => Some(measure.unwrap_or(DEFAULT_MEASURE)),
             None => measure,
         };
-        // The previous frame's disparities are no sensor's hints: they pin nothing (`pin`).
+        // The previous frame's disparities are no sensor's hints, and merged with the user's
+        // they cannot be told apart: a frame that carries them pins nothing (`pin`).
         let pin = model.pin && temporal_hints.is_none();
         let mut estimate = model.estimate_pinning(left, right, guided, measure, choice, pin)?;
         let mut temporal_hints = temporal_hints;

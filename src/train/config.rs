@@ -475,6 +475,10 @@ impl TrainConfig {
         .map_err(|e| Error::invalid("guidance.hint_noise / hint_outliers", e.to_string()))?;
         for (key, v) in [
             (
+                "guidance.no_hint_fraction",
+                self.guidance.sampling.no_hint_fraction,
+            ),
+            (
                 "guidance.lidar_fraction",
                 self.guidance.sampling.lidar_fraction,
             ),
@@ -491,15 +495,6 @@ impl TrainConfig {
             .layer
             .validate()
             .map_err(|e| Error::invalid("guidance", e.to_string()))?;
-        if !(0.0..=1.0).contains(&self.guidance.sampling.no_hint_fraction) {
-            return Err(Error::invalid(
-                "guidance.no_hint_fraction",
-                format!(
-                    "{} is not in [0, 1]",
-                    self.guidance.sampling.no_hint_fraction
-                ),
-            ));
-        }
         if self.optim.lr.is_nan() || self.optim.lr <= 0.0 {
             return Err(Error::invalid("optim.lr", "must be > 0"));
         }
