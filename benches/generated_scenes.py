@@ -10,7 +10,10 @@ generated scenes are where such settings are chosen; Motorcycle is checked with
 Usage (from the repository root, after `cargo build --release --examples`):
   python3 benches/generated_scenes.py [--scenes 8] [--densities 0.005,0.01,0.02,0.05,0.1]
       [--guidance='--residual-sigma 20'] [--base='FLAGS OF BOTH'] [--modes guided]
-      [--weights guided] [--weights-on FILE] [--thin 0.4] [--json out.json]
+      [--weights guided] [--weights-on FILE] [--thin 0.4] [--noises clean] [--json out.json]
+
+With `--base='--hint-region rows:0.4:1'` (hints only in part of the image) the table adds the
+EPE of the covered and the uncovered rows, each variant's.
 """
 import argparse
 import json
@@ -36,13 +39,21 @@ def main():
                     help="eval modes, comma-separated (e.g. none,paste,guided)")
     ap.add_argument("--thin", type=float, default=0.0,
                     help="share of layers drawn as thin bars and wheels (write_scenes THIN)")
+    ap.add_argument("--noises", default=",".join(n for n, _, _ in NOISES),
+                    help="hint noise levels, comma-separated, of: "
+                    + ", ".join(n for n, _, _ in NOISES))
     ap.add_argument("--json", help="write every record here")
     a = ap.parse_args()
+    wanted = a.noises.split(",")
+    unknown = [n for n in wanted if n not in [m for m, _, _ in NOISES]]
+    if unknown:
+        ap.error(f"--noises: unknown level(s) {', '.join(unknown)}")
+    noises = [n for n in NOISES if n[0] in wanted]
     out = []
     with tempfile.TemporaryDirectory() as tmp:
         subprocess.run([a.writer, tmp, str(a.scenes), "0.2", str(a.thin)], check=True,
                        capture_output=True)
-        for name, sigma, outliers in NOISES:
+        for name, sigma, outliers in noises:
             for variant, flags, weights in [("off", [], a.weights),
                                             ("on", a.guidance.split(), a.weights_on or a.weights)]:
                 for s in range(a.scenes):
@@ -59,25 +70,38 @@ def main():
                         out.append({"noise": name, "variant": variant, "scene": s,
                                     "mode": r["mode"],
                                     "density": r["density"], "epe": r["all"]["epe"],
-                                    "bad3": r["all"]["bad3"]})
+                                    "bad3": r["all"]["bad3"],
+                                    "covered": (r.get("covered") or {}).get("epe"),
+                                    "uncovered": (r.get("uncovered") or {}).get("epe")})
     print(f"{a.scenes} generated scenes (seeds 90000.., slant 0.2, thin {a.thin:g}), "
           f"weights {a.weights}; both: {a.base!r}; "
           f"on: {a.guidance!r}, weights {a.weights_on or a.weights}")
     modes = list(dict.fromkeys(r["mode"] for r in out))
-    print("| density | noise | mode | EPE off | EPE on | on / off | bad-3 off | bad-3 on |")
-    print("|---|---|---|---|---|---|---|---|")
-    for name, _, _ in NOISES:
+    parts = all(r["covered"] is not None and r["uncovered"] is not None for r in out)
+    head = "| density | noise | mode | EPE off | EPE on | on / off | bad-3 off | bad-3 on |"
+    rule = "|---|---|---|---|---|---|---|---|"
+    if parts:
+        head += " covered off | covered on | uncovered off | uncovered on |"
+        rule += "---|---|---|---|"
+    print(head)
+    print(rule)
+    for name, _, _ in noises:
         for p in sorted({r["density"] for r in out}):
             for mode in modes:
                 m = {}
                 for v in ("off", "on"):
                     rs = [r for r in out if r["noise"] == name and r["variant"] == v
                           and r["density"] == p and r["mode"] == mode]
-                    m[v] = (sum(r["epe"] for r in rs) / len(rs),
-                            sum(r["bad3"] for r in rs) / len(rs))
-                print(f"| {100 * p:g} % | {name} | {mode} | {m['off'][0]:.3f} | "
-                      f"{m['on'][0]:.3f} | {m['on'][0] / m['off'][0]:.2f} | "
-                      f"{100 * m['off'][1]:.2f} % | {100 * m['on'][1]:.2f} % |")
+                    m[v] = [sum(r[k] for r in rs) / len(rs)
+                            for k in (["epe", "bad3", "covered", "uncovered"] if parts
+                                      else ["epe", "bad3"])]
+                line = (f"| {100 * p:g} % | {name} | {mode} | {m['off'][0]:.3f} | "
+                        f"{m['on'][0]:.3f} | {m['on'][0] / m['off'][0]:.2f} | "
+                        f"{100 * m['off'][1]:.2f} % | {100 * m['on'][1]:.2f} % |")
+                if parts:
+                    line += (f" {m['off'][2]:.3f} | {m['on'][2]:.3f} | {m['off'][3]:.3f} |"
+                             f" {m['on'][3]:.3f} |")
+                print(line)
     if a.json:
         with open(a.json, "w") as f:
             json.dump(out, f, indent=1)
