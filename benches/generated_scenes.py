@@ -39,15 +39,14 @@ def main():
                     help="eval modes, comma-separated (e.g. none,paste,guided)")
     ap.add_argument("--thin", type=float, default=0.0,
                     help="share of layers drawn as thin bars and wheels (write_scenes THIN)")
-    ap.add_argument("--noises", default=",".join(n for n, _, _ in NOISES),
-                    help="hint noise levels, comma-separated, of: "
-                    + ", ".join(n for n, _, _ in NOISES))
+    ap.add_argument("--noises", help="hint noise levels, ';'-separated (default: all), of: "
+                    + "; ".join(n for n, _, _ in NOISES))
     ap.add_argument("--json", help="write every record here")
     a = ap.parse_args()
-    wanted = a.noises.split(",")
+    wanted = a.noises.split(";") if a.noises else [n for n, _, _ in NOISES]
     unknown = [n for n in wanted if n not in [m for m, _, _ in NOISES]]
     if unknown:
-        ap.error(f"--noises: unknown level(s) {', '.join(unknown)}")
+        ap.error(f"--noises: unknown level(s) {'; '.join(unknown)}")
     noises = [n for n in NOISES if n[0] in wanted]
     out = []
     with tempfile.TemporaryDirectory() as tmp:
