@@ -10,7 +10,7 @@ generated scenes are where such settings are chosen; Motorcycle is checked with
 Usage (from the repository root, after `cargo build --release --examples`):
   python3 benches/generated_scenes.py [--scenes 8] [--densities 0.005,0.01,0.02,0.05,0.1]
       [--guidance='--residual-sigma 20'] [--base='FLAGS OF BOTH'] [--modes guided]
-      [--weights guided] [--weights-on FILE] [--thin 0.4] [--noises clean] [--json out.json]
+      [--weights guided] [--weights-on FILE] [--thin 0.4] [--weak 0] [--noises clean] [--json out.json]
 
 With `--base='--hint-region rows:0.4:1'` (hints only in part of the image) the table adds the
 EPE of the covered and the uncovered rows, each variant's.
@@ -39,6 +39,8 @@ def main():
                     help="eval modes, comma-separated (e.g. none,paste,guided)")
     ap.add_argument("--thin", type=float, default=0.0,
                     help="share of layers drawn as thin bars and wheels (write_scenes THIN)")
+    ap.add_argument("--weak", type=float, default=0.5,
+                    help="share of weakly textured surfaces (write_scenes WEAK)")
     ap.add_argument("--noises", help="hint noise levels, ';'-separated (default: all), of: "
                     + "; ".join(n for n, _, _ in NOISES))
     ap.add_argument("--json", help="write every record here")
@@ -50,7 +52,8 @@ def main():
     noises = [n for n in NOISES if n[0] in wanted]
     out = []
     with tempfile.TemporaryDirectory() as tmp:
-        subprocess.run([a.writer, tmp, str(a.scenes), "0.2", str(a.thin)], check=True,
+        subprocess.run([a.writer, tmp, str(a.scenes), "0.2", str(a.thin), str(a.weak)],
+                       check=True,
                        capture_output=True)
         for name, sigma, outliers in noises:
             for variant, flags, weights in [("off", [], a.weights),
@@ -72,7 +75,8 @@ def main():
                                     "bad3": r["all"]["bad3"],
                                     "covered": (r.get("covered") or {}).get("epe"),
                                     "uncovered": (r.get("uncovered") or {}).get("epe")})
-    print(f"{a.scenes} generated scenes (seeds 90000.., slant 0.2, thin {a.thin:g}), "
+    print(f"{a.scenes} generated scenes (seeds 90000.., slant 0.2, thin {a.thin:g}, "
+          f"weak texture {a.weak:g}), "
           f"weights {a.weights}; both: {a.base!r}; "
           f"on: {a.guidance!r}, weights {a.weights_on or a.weights}")
     modes = list(dict.fromkeys(r["mode"] for r in out))

@@ -13,7 +13,10 @@ rows (`--hint-region`). Prints two Markdown tables:
 Usage (from the repository root, after `cargo build --release`):
   python3 benches/guidance_table.py [--left L --right R --gt GT] [--weights guided]
       [--densities 0.005,0.01,0.02,0.05,0.1] [--region rows:0.4:1] [--json out.json]
-      [--guidance='--residual-sigma 20']
+      [--guidance='--residual-sigma 20'] [--noises clean]
+
+`--region holes:12:0.08` scores dropouts of whole areas instead of a band of rows (the
+uncovered pixels are then those of the discs).
 """
 import argparse
 import json
@@ -50,12 +53,20 @@ def main():
     ap.add_argument("--region", default="rows:0.4:1")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", help="write every record here")
+    ap.add_argument("--noises", help="hint noise levels of the full-coverage table, "
+                    "';'-separated (default: all; clean always runs), of: "
+                    + "; ".join(n for n, _, _ in NOISES))
     ap.add_argument("--guidance", default="",
                     help="guidance flags for eval, e.g. '--residual-sigma 20'")
     a = ap.parse_args()
+    wanted = set(a.noises.split(";")) | {"clean"} if a.noises else {n for n, _, _ in NOISES}
+    unknown = wanted - {n for n, _, _ in NOISES}
+    if unknown:
+        ap.error(f"--noises: unknown level(s) {'; '.join(sorted(unknown))}")
 
     # Full coverage, also scored on the rows the partial run covers.
-    results = {name: sweep(a, s, o, score=a.region) for name, s, o in NOISES}
+    results = {name: sweep(a, s, o, score=a.region) for name, s, o in NOISES
+               if name in wanted}
     partial = sweep(a, 0.0, 0.0, a.region)
 
     print(f"pair {a.left}, weights {a.weights}, seed {a.seed}")

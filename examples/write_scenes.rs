@@ -2,12 +2,14 @@
 //! `right.png` and `gt.pfm` (exact disparity) for seeds 90000.. (`tune_prior`'s validation
 //! seeds, far from every training seed: [`SyntheticConfig::VALIDATION`]), slants up to
 //! `SLANT` px per px, a share `THIN` of the layers thin bars and wheels
-//! (`SyntheticConfig::thin`).
+//! (`SyntheticConfig::thin`), a share `WEAK` of the surfaces weakly textured
+//! (`SyntheticConfig::weak_texture`).
 //!
-//!     cargo run --release --example write_scenes -- DIR [COUNT] [SLANT] [THIN]
+//!     cargo run --release --example write_scenes -- DIR [COUNT] [SLANT] [THIN] [WEAK]
 //!
-//! Defaults: 8 scenes, slant 0.2, no thin structures (`benches/generated_scenes.py` runs it
-//! so; `--thin 0.4` there for scenes like `configs/guided_prior_thin.toml`'s).
+//! Defaults: 8 scenes, slant 0.2, no thin structures, half the surfaces weakly textured
+//! (`benches/generated_scenes.py` runs it so; `--thin 0.4` there for scenes like
+//! `configs/guided_prior_thin.toml`'s, `--weak 0` for richly textured ones).
 
 use std::path::PathBuf;
 
@@ -19,7 +21,7 @@ fn main() -> guided_stereo::Result<()> {
     let usage = || {
         Error::invalid(
             "arguments",
-            "usage: write_scenes DIR [COUNT] [SLANT] [THIN]",
+            "usage: write_scenes DIR [COUNT] [SLANT] [THIN] [WEAK]",
         )
     };
     let dir = PathBuf::from(args.first().ok_or_else(usage)?);
@@ -32,9 +34,15 @@ fn main() -> guided_stereo::Result<()> {
     let thin: f32 = args
         .get(3)
         .map_or(Ok(0.0), |s| s.parse().map_err(|_| usage()))?;
+    let weak_texture: f32 = args
+        .get(4)
+        .map_or(Ok(SyntheticConfig::VALIDATION.weak_texture), |s| {
+            s.parse().map_err(|_| usage())
+        })?;
     let config = SyntheticConfig {
         slant,
         thin,
+        weak_texture,
         ..SyntheticConfig::VALIDATION
     };
     for i in 0..count {

@@ -465,6 +465,36 @@ fn eval_modes_patterns_and_noise_are_checked() {
         "{hints} of {valid}"
     );
     assert_eq!(rec["epe_vs_best_simple"], 1.0);
+    // Dropouts of whole areas: the discs' pixels are the uncovered ones, and hold no hint.
+    let (code, out, err) = run(&[
+        "--hint-density",
+        "0.05",
+        "--hint-region",
+        "holes:6:0.15:2",
+        "--modes",
+        "complete",
+        "--json",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["region"], "holes:6:0.15:2", "{v}");
+    let rec = &v["records"][0];
+    let px = |k: &str| rec[k]["valid_px"].as_u64().unwrap();
+    assert_eq!(px("covered") + px("uncovered"), px("all"), "{rec}");
+    let dropped = px("uncovered") as f64 / px("all") as f64;
+    assert!(dropped > 0.02 && dropped < 0.5, "{dropped}");
+    let hints = v["hints"].as_u64().unwrap() as f64;
+    let (lo, hi) = (0.05 * px("covered") as f64, 0.05 * px("all") as f64);
+    assert!(
+        hints > 0.7 * lo && hints < hi,
+        "{hints} hints, {lo}..{hi} expected"
+    );
+    let (code, _, err) = run(&["--hint-density", "0.05", "--hint-region", "holes:0:0.1"]);
+    assert_ne!(code, 0);
+    assert!(
+        err.contains("holes:0:0.1") && err.contains("COUNT"),
+        "{err}"
+    );
 }
 
 /// The fault cases of issue 17 that are about one file or one flag: each an error that names

@@ -56,8 +56,10 @@ pub(crate) struct EvalArgs {
     pub(crate) hint_outliers: f64,
     /// Keep only the hints inside this part of the image, as a sensor that covers part of
     /// it: rows:FROM:TO (a forward LiDAR's band, e.g. rows:0.4:1 for the lower 60 %),
-    /// cols:FROM:TO or box:X0:Y0:X1:Y1, fractions of the image. Sampled hints keep their
-    /// density inside it; every row is then also scored inside and outside it.
+    /// cols:FROM:TO or box:X0:Y0:X1:Y1, fractions of the image, or holes:COUNT:RADIUS[:SEED]
+    /// for dropouts of whole areas (the image but COUNT random discs of RADIUS times the
+    /// height, e.g. holes:12:0.08). Sampled hints keep their density inside it; every row is
+    /// then also scored inside and outside it.
     #[arg(long)]
     pub(crate) hint_region: Option<HintRegion>,
     /// Score every row also inside and outside this part of the image (same syntax as

@@ -158,7 +158,8 @@ fn edge_parallax(gt: &Disparity, x: usize, y: usize, rng: &mut SplitMix64) -> f3
 }
 
 /// The part of the image a sensor covers, in fractions of the image's width and height: a
-/// forward LiDAR sees a band of rows, a ToF camera with a narrower field of view a box.
+/// forward LiDAR sees a band of rows, a ToF camera with a narrower field of view a box, and
+/// either loses whole areas (no returns from glass, dark or distant surfaces: `holes`).
 /// Hints outside it are dropped ([`HintRegion::apply`]) after sampling at the asked density
 /// over the whole image, so the covered part keeps that density.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
@@ -189,38 +190,77 @@ pub enum HintRegion {
         /// Bottom edge, fraction of the height.
         y1: f64,
     },
+    /// The whole image but `count` discs of radius `radius * height` px whose centres are
+    /// uniform over the image, drawn from `seed` (`holes:COUNT:RADIUS[:SEED]`, seed 0 unless
+    /// given): dropouts of whole areas. The discs may overlap and reach past the border.
+    Holes {
+        /// Number of discs, 1 to [`MAX_HOLES`].
+        count: u32,
+        /// Radius, fraction of the height, in (0, 1].
+        radius: f64,
+        /// Seed of the centres.
+        seed: u64,
+    },
 }
 
+/// Most discs a `holes` region may have.
+pub const MAX_HOLES: u32 = 1000;
+
 impl HintRegion {
-    /// The fractions' ranges `(x0, x1, y0, y1)`.
-    fn bounds(&self) -> (f64, f64, f64, f64) {
-        match *self {
+    /// Whether pixel `(x, y)` of a `w x h` image is inside: its centre within the bounds,
+    /// or for `holes` outside every disc. For many pixels use [`Self::mask`], which draws
+    /// the discs once.
+    pub fn contains(&self, x: usize, y: usize, w: usize, h: usize) -> bool {
+        self.inside(w, h)(x, y)
+    }
+
+    /// The test of [`Self::contains`] for a `w x h` image, with the discs of `holes` drawn
+    /// once.
+    fn inside(&self, w: usize, h: usize) -> impl Fn(usize, usize) -> bool {
+        let (x0, x1, y0, y1) = match *self {
             Self::Rows { from, to } => (0.0, 1.0, from, to),
             Self::Cols { from, to } => (from, to, 0.0, 1.0),
             Self::Box { x0, y0, x1, y1 } => (x0, x1, y0, y1),
+            Self::Holes { .. } => (0.0, 1.0, 0.0, 1.0),
+        };
+        let (centres, r2) = match *self {
+            Self::Holes {
+                count,
+                radius,
+                seed,
+            } => {
+                let mut rng = SplitMix64(seed ^ 0x4F1E_5D0C_7A3B_9E21);
+                let centres: Vec<(f64, f64)> = (0..count)
+                    .map(|_| (unit(&mut rng) * w as f64, unit(&mut rng) * h as f64))
+                    .collect();
+                (centres, (radius * h as f64).powi(2))
+            }
+            _ => (Vec::new(), 0.0),
+        };
+        move |x, y| {
+            let (px, py) = (x as f64 + 0.5, y as f64 + 0.5);
+            let (fx, fy) = (px / w as f64, py / h as f64);
+            (x0..x1).contains(&fx)
+                && (y0..y1).contains(&fy)
+                && centres
+                    .iter()
+                    .all(|&(cx, cy)| (px - cx).powi(2) + (py - cy).powi(2) > r2)
         }
-    }
-
-    /// Whether pixel `(x, y)` of a `w x h` image is inside (its centre within the bounds).
-    pub fn contains(&self, x: usize, y: usize, w: usize, h: usize) -> bool {
-        let (x0, x1, y0, y1) = self.bounds();
-        let (fx, fy) = ((x as f64 + 0.5) / w as f64, (y as f64 + 0.5) / h as f64);
-        (x0..x1).contains(&fx) && (y0..y1).contains(&fy)
     }
 
     /// Per pixel of a `w x h` image, row-major: inside.
     pub fn mask(&self, w: usize, h: usize) -> Vec<bool> {
-        (0..w * h)
-            .map(|i| self.contains(i % w, i / w, w, h))
-            .collect()
+        let inside = self.inside(w, h);
+        (0..w * h).map(|i| inside(i % w, i / w)).collect()
     }
 
     /// `hints` with those outside the region removed.
     pub fn apply(&self, hints: &SparseHints) -> SparseHints {
         let mut out = hints.clone();
-        let (w, h) = (hints.width, hints.height);
+        let w = hints.width;
+        let inside = self.inside(w, hints.height);
         for (i, d) in out.data.iter_mut().enumerate() {
-            if !self.contains(i % w, i / w, w, h) {
+            if !inside(i % w, i / w) {
                 *d = 0.0;
             }
         }
@@ -236,14 +276,46 @@ impl FromStr for HintRegion {
                 "hint region",
                 format!(
                     "'{s}': {why} (expected rows:FROM:TO, cols:FROM:TO or box:X0:Y0:X1:Y1, \
-                     fractions of the image from 0 to 1, e.g. rows:0.4:1)"
+                     fractions of the image from 0 to 1, e.g. rows:0.4:1, or \
+                     holes:COUNT:RADIUS[:SEED], COUNT discs of RADIUS times the height, e.g. \
+                     holes:12:0.08)"
                 ),
             )
         };
         let (kind, rest) = s.split_once(':').ok_or_else(|| bad("no ':'"))?;
-        let v: Vec<f64> = rest
-            .split(':')
-            .map(|p| p.trim().parse::<f64>())
+        let parts: Vec<&str> = rest.split(':').map(str::trim).collect();
+        if kind == "holes" {
+            let (count, radius, seed) = match parts.as_slice() {
+                &[c, r] => (c, r, "0"),
+                &[c, r, seed] => (c, r, seed),
+                _ => return Err(bad("wrong number of values")),
+            };
+            let count: u32 = count
+                .parse()
+                .ok()
+                .filter(|c| (1..=MAX_HOLES).contains(c))
+                .ok_or_else(|| {
+                    bad(&format!(
+                        "COUNT must be a whole number from 1 to {MAX_HOLES}"
+                    ))
+                })?;
+            let radius: f64 = radius
+                .parse()
+                .ok()
+                .filter(|r| *r > 0.0 && *r <= 1.0)
+                .ok_or_else(|| bad("RADIUS must be a number in (0, 1]"))?;
+            let seed: u64 = seed
+                .parse()
+                .map_err(|_| bad("SEED must be a whole number >= 0"))?;
+            return Ok(Self::Holes {
+                count,
+                radius,
+                seed,
+            });
+        }
+        let v: Vec<f64> = parts
+            .iter()
+            .map(|p| p.parse::<f64>())
             .collect::<std::result::Result<_, _>>()
             .map_err(|_| bad("a bound is not a number"))?;
         let span = |a: f64, b: f64| {
@@ -272,6 +344,11 @@ impl std::fmt::Display for HintRegion {
             Self::Rows { from, to } => write!(f, "rows:{from}:{to}"),
             Self::Cols { from, to } => write!(f, "cols:{from}:{to}"),
             Self::Box { x0, y0, x1, y1 } => write!(f, "box:{x0}:{y0}:{x1}:{y1}"),
+            Self::Holes {
+                count,
+                radius,
+                seed,
+            } => write!(f, "holes:{count}:{radius}:{seed}"),
         }
     }
 }
@@ -383,6 +460,81 @@ mod tests {
             ("disc:0:1", "unknown kind"),
             ("rows:0:1.5", "within [0, 1]"),
             ("rows", "no ':'"),
+        ] {
+            let err = bad.parse::<HintRegion>().unwrap_err().to_string();
+            assert!(err.contains(why) && err.contains(bad), "{bad}: {err}");
+        }
+    }
+
+    #[test]
+    fn holes_drop_the_hints_in_random_discs() {
+        let r: HintRegion = "holes:12:0.08:3".parse().unwrap();
+        assert_eq!(
+            r,
+            HintRegion::Holes {
+                count: 12,
+                radius: 0.08,
+                seed: 3
+            }
+        );
+        assert_eq!(r.to_string(), "holes:12:0.08:3");
+        let seed0 = HintRegion::Holes {
+            count: 12,
+            radius: 0.08,
+            seed: 0,
+        };
+        assert_eq!("holes:12:0.08".parse::<HintRegion>().unwrap(), seed0);
+        let (w, h) = (400, 300);
+        let mask = r.mask(w, h);
+        assert_eq!(mask, r.mask(w, h), "deterministic");
+        assert_ne!(mask, seed0.mask(w, h), "the seed moves the discs");
+        assert!((0..w * h)
+            .step_by(97)
+            .all(|i| r.contains(i % w, i / w, w, h) == mask[i]));
+        // 12 discs of 24 px drop at most 12 π 24² px (18.1 % of the image; less where they
+        // overlap or cross the border).
+        let dropped = mask.iter().filter(|m| !**m).count() as f64 / (w * h) as f64;
+        assert!(dropped > 0.05 && dropped <= 0.181, "{dropped}");
+        let mut hints = SparseHints::empty(w, h);
+        hints.data.iter_mut().for_each(|d| *d = 5.0);
+        let kept = r.apply(&hints);
+        assert_eq!(kept.count(), mask.iter().filter(|m| **m).count());
+        assert!(kept.data.iter().zip(&mask).all(|(&d, &m)| (d > 0.0) == m));
+        // One hole away from the border is one disc of radius 30 px: its pixels span 60 px
+        // each way and number π 30².
+        for seed in 0..20 {
+            let one = HintRegion::Holes {
+                count: 1,
+                radius: 0.1,
+                seed,
+            }
+            .mask(w, h);
+            let out: Vec<(usize, usize)> = (0..w * h)
+                .filter(|&i| !one[i])
+                .map(|i| (i % w, i / w))
+                .collect();
+            let span = |v: &dyn Fn(&(usize, usize)) -> usize| {
+                out.iter().map(v).max().unwrap() - out.iter().map(v).min().unwrap() + 1
+            };
+            let (sx, sy) = (span(&|p| p.0), span(&|p| p.1));
+            assert!(sx <= 61 && sy <= 61, "seed {seed}: {sx} x {sy}");
+            if sx >= 59 && sy >= 59 {
+                let area = std::f64::consts::PI * 900.0;
+                assert!(
+                    (out.len() as f64 - area).abs() < 0.03 * area,
+                    "seed {seed}: {} px",
+                    out.len()
+                );
+            }
+        }
+        for (bad, why) in [
+            ("holes:0:0.1", "COUNT"),
+            ("holes:1001:0.1", "COUNT"),
+            ("holes:2.5:0.1", "COUNT"),
+            ("holes:3:0", "RADIUS"),
+            ("holes:3:1.5", "RADIUS"),
+            ("holes:3:0.1:x", "SEED"),
+            ("holes:3", "number of values"),
         ] {
             let err = bad.parse::<HintRegion>().unwrap_err().to_string();
             assert!(err.contains(why) && err.contains(bad), "{bad}: {err}");
