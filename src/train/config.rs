@@ -200,17 +200,22 @@ pub struct HintSampling {
     /// rows:0.4:1`). 0 (the default and every recipe before `guided_prior_thin.toml`) draws
     /// nothing more, so earlier recipes sample exactly the hints they did.
     pub partial_fraction: f64,
+    /// Share of samples that lose their hints inside 1 to 12 random discs of 3-18 % of the
+    /// height in radius (eval's `--hint-region holes:COUNT:RADIUS`): a sensor's dropouts of
+    /// whole areas (glass, dark or distant surfaces). 0, the default, draws nothing more.
+    pub dropout_fraction: f64,
 }
 
 impl HintSampling {
     /// The table keys of this struct (the rest of `[guidance]` is [`GuidanceConfig`]'s).
-    const KEYS: [&'static str; 6] = [
+    const KEYS: [&'static str; 7] = [
         "hint_density",
         "no_hint_fraction",
         "hint_noise",
         "hint_outliers",
         "lidar_fraction",
         "partial_fraction",
+        "dropout_fraction",
     ];
 }
 
@@ -223,6 +228,7 @@ impl Default for HintSampling {
             hint_outliers: 0.0,
             lidar_fraction: 0.0,
             partial_fraction: 0.0,
+            dropout_fraction: 0.0,
         }
     }
 }
@@ -485,6 +491,10 @@ impl TrainConfig {
             (
                 "guidance.partial_fraction",
                 self.guidance.sampling.partial_fraction,
+            ),
+            (
+                "guidance.dropout_fraction",
+                self.guidance.sampling.dropout_fraction,
             ),
         ] {
             if !(0.0..=1.0).contains(&v) {

@@ -424,6 +424,14 @@ impl Trainer {
             let from = 0.2 + 0.5 * unit(rng);
             hints = HintRegion::Rows { from, to: 1.0 }.apply(&hints);
         }
+        if g.sampling.dropout_fraction > 0.0 && unit(rng) < g.sampling.dropout_fraction {
+            let holes = HintRegion::Holes {
+                count: 1 + (rng.next_u64() % 12) as u32,
+                radius: 0.03 + 0.15 * unit(rng),
+                seed: rng.next_u64(),
+            };
+            hints = holes.apply(&hints);
+        }
         let noise = HintNoise {
             sigma: g.sampling.hint_noise,
             outliers: g.sampling.hint_outliers,
@@ -1011,5 +1019,75 @@ batch_size = 1
         .expect("thin = 2 is refused")
         .to_string();
         assert!(e.contains("data.thin") && e.contains("probability"), "{e}");
+    }
+
+    #[test]
+    fn dropouts_remove_the_hints_of_random_discs_in_their_share_of_samples() {
+        let config = |dropout: f64| {
+            let text = format!(
+                r#"
+name = "dropout"
+seed = 4
+steps = 1
+[model]
+max_disp = 32
+spp_pools = [8, 4, 2, 1]
+init = "random"
+[guidance]
+mode = "none"
+hint_density = [0.05, 0.05]
+dropout_fraction = {dropout}
+[data]
+train = {{ kind = "synthetic", width = 128, height = 96, min_disp = 1.0, max_disp = 24.0, layers = 3, count = 4 }}
+val_fraction = 0.0
+crop = [96, 128]
+batch_size = 1
+"#
+            );
+            TrainConfig::from_toml(&text, Path::new("dropout.toml"))
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let hints = |dropout: f64| {
+            let t = Trainer::new(
+                config(dropout).unwrap(),
+                &dir.path().join(format!("{dropout}")),
+                false,
+            )
+            .unwrap();
+            (0..30)
+                .map(|step| t.sample(step, 0, 0).unwrap().1)
+                .collect::<Vec<_>>()
+        };
+        let (whole, half, all) = (hints(0.0), hints(0.5), hints(1.0));
+        // Kept hints are the whole-image sample's, bit for bit; what goes is a share of them.
+        let lost = |w: &SparseHints, d: &SparseHints| {
+            assert!(w
+                .data
+                .iter()
+                .zip(&d.data)
+                .all(|(&a, &b)| b == 0.0 || a == b));
+            1.0 - d.count() as f64 / w.count() as f64
+        };
+        let shares: Vec<f64> = whole.iter().zip(&all).map(|(w, d)| lost(w, d)).collect();
+        assert!(shares.iter().all(|&s| s > 0.0 && s < 0.9), "{shares:?}");
+        assert!(
+            shares.iter().any(|&s| s < 0.05) && shares.iter().any(|&s| s > 0.2),
+            "the discs' number and size vary: {shares:?}"
+        );
+        let n = whole
+            .iter()
+            .zip(&half)
+            .filter(|(w, d)| lost(w, d) > 0.0)
+            .count();
+        assert!(
+            (8..=22).contains(&n),
+            "{n} of 30 samples with dropouts at 0.5"
+        );
+        // (The discs' geometry: `patterns::tests::holes_drop_the_hints_in_random_discs`.)
+        let e = config(1.5).unwrap_err().to_string();
+        assert!(
+            e.contains("dropout.toml") && e.contains("dropout_fraction") && e.contains("1.5"),
+            "{e}"
+        );
     }
 }
