@@ -285,9 +285,9 @@ impl FromStr for HintRegion {
         let (kind, rest) = s.split_once(':').ok_or_else(|| bad("no ':'"))?;
         let parts: Vec<&str> = rest.split(':').map(str::trim).collect();
         if kind == "holes" {
-            let (count, radius, seed) = match parts.as_slice() {
-                &[c, r] => (c, r, "0"),
-                &[c, r, seed] => (c, r, seed),
+            let (count, radius, seed) = match *parts.as_slice() {
+                [c, r] => (c, r, "0"),
+                [c, r, seed] => (c, r, seed),
                 _ => return Err(bad("wrong number of values")),
             };
             let count: u32 = count
