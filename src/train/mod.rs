@@ -941,16 +941,13 @@ mod tests {
         assert!(serde_json::from_str::<StepLog>(bad).is_err());
     }
 
-    /// `partial_fraction`: that share of the samples has hints only below a random row (20-70 %
-    /// of the height down), the rest over the whole crop; below the cut a sample's hints are
-    /// those it has without the option (the cut is drawn after the hints).
-    #[test]
-    fn partial_coverage_keeps_hints_below_a_random_row_in_its_share_of_samples() {
-        let config_thin = |partial: f64, thin: f64| {
-            let text = format!(
-                r#"
-name = "partial"
-seed = 3
+    /// A one-step recipe `NAME.toml` on 4 small synthetic scenes with 5 % hints: `guidance`
+    /// added to its `[guidance]` table, `data` (`key = value, ` pairs) to its dataset.
+    fn sampling_recipe(name: &str, seed: u64, guidance: &str, data: &str) -> Result<TrainConfig> {
+        let text = format!(
+            r#"
+name = "{name}"
+seed = {seed}
 steps = 1
 [model]
 max_disp = 32
@@ -959,28 +956,40 @@ init = "random"
 [guidance]
 mode = "none"
 hint_density = [0.05, 0.05]
-partial_fraction = {partial}
+{guidance}
 [data]
-train = {{ kind = "synthetic", width = 128, height = 96, min_disp = 1.0, max_disp = 24.0, layers = 3, thin = {thin}, count = 4 }}
+train = {{ kind = "synthetic", width = 128, height = 96, min_disp = 1.0, max_disp = 24.0, layers = 3, {data}count = 4 }}
 val_fraction = 0.0
 crop = [96, 128]
 batch_size = 1
 "#
-            );
-            TrainConfig::from_toml(&text, Path::new("partial.toml"))
+        );
+        TrainConfig::from_toml(&text, Path::new(&format!("{name}.toml")))
+    }
+
+    /// The hints of the first `n` samples a new run of `cfg` in `dir` draws.
+    fn sampled_hints(cfg: TrainConfig, dir: &Path, n: u64) -> Vec<SparseHints> {
+        let t = Trainer::new(cfg, dir, false).unwrap();
+        (0..n).map(|step| t.sample(step, 0, 0).unwrap().1).collect()
+    }
+
+    /// `partial_fraction`: that share of the samples has hints only below a random row (20-70 %
+    /// of the height down), the rest over the whole crop; below the cut a sample's hints are
+    /// those it has without the option (the cut is drawn after the hints).
+    #[test]
+    fn partial_coverage_keeps_hints_below_a_random_row_in_its_share_of_samples() {
+        let config_thin = |partial: f64, thin: f64| {
+            sampling_recipe(
+                "partial",
+                3,
+                &format!("partial_fraction = {partial}"),
+                &format!("thin = {thin}, "),
+            )
         };
         let config = |partial: f64| config_thin(partial, 0.5).unwrap();
         let dir = tempfile::tempdir().unwrap();
         let hints = |partial: f64| {
-            let t = Trainer::new(
-                config(partial),
-                &dir.path().join(format!("{partial}")),
-                false,
-            )
-            .unwrap();
-            (0..40)
-                .map(|step| t.sample(step, 0, 0).unwrap().1)
-                .collect::<Vec<_>>()
+            sampled_hints(config(partial), &dir.path().join(format!("{partial}")), 40)
         };
         // The first row with a hint, as a fraction of the height.
         let first_row = |h: &SparseHints| {
@@ -1024,39 +1033,15 @@ batch_size = 1
     #[test]
     fn dropouts_remove_the_hints_of_random_discs_in_their_share_of_samples() {
         let config = |dropout: f64| {
-            let text = format!(
-                r#"
-name = "dropout"
-seed = 4
-steps = 1
-[model]
-max_disp = 32
-spp_pools = [8, 4, 2, 1]
-init = "random"
-[guidance]
-mode = "none"
-hint_density = [0.05, 0.05]
-dropout_fraction = {dropout}
-[data]
-train = {{ kind = "synthetic", width = 128, height = 96, min_disp = 1.0, max_disp = 24.0, layers = 3, count = 4 }}
-val_fraction = 0.0
-crop = [96, 128]
-batch_size = 1
-"#
-            );
-            TrainConfig::from_toml(&text, Path::new("dropout.toml"))
+            sampling_recipe("dropout", 4, &format!("dropout_fraction = {dropout}"), "")
         };
         let dir = tempfile::tempdir().unwrap();
         let hints = |dropout: f64| {
-            let t = Trainer::new(
+            sampled_hints(
                 config(dropout).unwrap(),
                 &dir.path().join(format!("{dropout}")),
-                false,
+                30,
             )
-            .unwrap();
-            (0..30)
-                .map(|step| t.sample(step, 0, 0).unwrap().1)
-                .collect::<Vec<_>>()
         };
         let (whole, half, all) = (hints(0.0), hints(0.5), hints(1.0));
         // Kept hints are the whole-image sample's, bit for bit; what goes is a share of them.
