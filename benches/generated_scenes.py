@@ -22,7 +22,8 @@ import subprocess
 import sys
 import tempfile
 
-NOISES = [("clean", 0.0, 0.0), ("N(0,0.5)+5%", 0.5, 0.05), ("N(0,1)+10%", 1.0, 0.10)]
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from noise_levels import add_noises_argument, chosen_noises  # noqa: E402
 
 
 def main():
@@ -41,15 +42,10 @@ def main():
                     help="share of layers drawn as thin bars and wheels (write_scenes THIN)")
     ap.add_argument("--weak", type=float, default=0.5,
                     help="share of weakly textured surfaces (write_scenes WEAK)")
-    ap.add_argument("--noises", help="hint noise levels, ';'-separated (default: all), of: "
-                    + "; ".join(n for n, _, _ in NOISES))
+    add_noises_argument(ap)
     ap.add_argument("--json", help="write every record here")
     a = ap.parse_args()
-    wanted = a.noises.split(";") if a.noises else [n for n, _, _ in NOISES]
-    unknown = [n for n in wanted if n not in [m for m, _, _ in NOISES]]
-    if unknown:
-        ap.error(f"--noises: unknown level(s) {'; '.join(unknown)}")
-    noises = [n for n in NOISES if n[0] in wanted]
+    noises = chosen_noises(ap, a.noises)
     out = []
     with tempfile.TemporaryDirectory() as tmp:
         subprocess.run([a.writer, tmp, str(a.scenes), "0.2", str(a.thin), str(a.weak)],

@@ -20,10 +20,13 @@ uncovered pixels are then those of the discs).
 """
 import argparse
 import json
+import os
 import subprocess
 import sys
 
-NOISES = [("clean", 0.0, 0.0), ("N(0,0.5)+5%", 0.5, 0.05), ("N(0,1)+10%", 1.0, 0.10)]
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from noise_levels import add_noises_argument, chosen_noises  # noqa: E402
+
 MODES = "none,paste,complete,guided"
 
 
@@ -53,20 +56,14 @@ def main():
     ap.add_argument("--region", default="rows:0.4:1")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", help="write every record here")
-    ap.add_argument("--noises", help="hint noise levels of the full-coverage table, "
-                    "';'-separated (default: all; clean always runs), of: "
-                    + "; ".join(n for n, _, _ in NOISES))
+    add_noises_argument(ap, "hint noise levels of the full-coverage table (clean always runs)")
     ap.add_argument("--guidance", default="",
                     help="guidance flags for eval, e.g. '--residual-sigma 20'")
     a = ap.parse_args()
-    wanted = set(a.noises.split(";")) | {"clean"} if a.noises else {n for n, _, _ in NOISES}
-    unknown = wanted - {n for n, _, _ in NOISES}
-    if unknown:
-        ap.error(f"--noises: unknown level(s) {'; '.join(sorted(unknown))}")
+    noises = chosen_noises(ap, a.noises, always=["clean"])
 
     # Full coverage, also scored on the rows the partial run covers.
-    results = {name: sweep(a, s, o, score=a.region) for name, s, o in NOISES
-               if name in wanted}
+    results = {name: sweep(a, s, o, score=a.region) for name, s, o in noises}
     partial = sweep(a, 0.0, 0.0, a.region)
 
     print(f"pair {a.left}, weights {a.weights}, seed {a.seed}")
