@@ -156,6 +156,10 @@ pub struct GuidanceConfig {
     /// Arm length of the wide layer in px (default 60).
     #[cfg_attr(feature = "cli", arg(long))]
     pub prior_wide_length: Option<usize>,
+    /// Distance scale in px of the wide layer's log-odds, which fall by `dist² / (2 V²)` with
+    /// the distance to the pixel's hint; unset: the first layer's `prior_dist`.
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub prior_wide_dist: Option<f64>,
     /// Spatial scale `σ` in px of the residual propagation (module `guidance::residual`):
     /// the hints' residuals against the network's own output carried to the pixels the hint
     /// prior does not reach. Unset or 0: off; 20 is the measured setting (opt-in: it helped
@@ -211,6 +215,7 @@ impl Default for GuidanceConfig {
             prior_wide_logit: None,
             prior_wide_tau: None,
             prior_wide_length: None,
+            prior_wide_dist: None,
             residual_sigma: None,
             residual_colour: None,
             residual_disp: None,
@@ -279,6 +284,7 @@ impl GuidanceConfig {
         with_prior_wide_logit => prior_wide_logit: Option<f64>,
         with_prior_wide_tau => prior_wide_tau: Option<f64>,
         with_prior_wide_length => prior_wide_length: Option<usize>,
+        with_prior_wide_dist => prior_wide_dist: Option<f64>,
         with_residual_sigma => residual_sigma: Option<f64>,
         with_residual_colour => residual_colour: Option<f64>,
         with_residual_disp => residual_disp: Option<f64>,
@@ -420,6 +426,14 @@ impl GuidanceConfig {
                 }
             }
         }
+        if let Some(v) = self.prior_wide_dist {
+            if !v.is_finite() || v <= 0.0 {
+                return Err(Error::invalid(
+                    "guidance parameter prior_wide_dist",
+                    format!("{v} (must be finite and > 0)"),
+                ));
+            }
+        }
         self.prior_params().validate()?;
         self.residual_params().validate()
     }
@@ -444,6 +458,7 @@ impl GuidanceConfig {
             prior_wide_logit: self.prior_wide_logit.or(from.prior_wide_logit),
             prior_wide_tau: self.prior_wide_tau.or(from.prior_wide_tau),
             prior_wide_length: self.prior_wide_length.or(from.prior_wide_length),
+            prior_wide_dist: self.prior_wide_dist.or(from.prior_wide_dist),
             residual_sigma: self.residual_sigma.or(from.residual_sigma),
             residual_colour: self.residual_colour.or(from.residual_colour),
             residual_disp: self.residual_disp.or(from.residual_disp),

@@ -12,7 +12,7 @@ use serde::Serialize;
 
 use super::expansion::{cross_expand, cross_expand_quarter, hint_only};
 use super::fields::{GuidanceFields, QuarterFields};
-use super::prior::{HintPrior, PriorParams};
+use super::prior::{HintPrior, PriorParams, WideLayer};
 use super::{GuidanceConfig, SparseHints};
 use crate::error::Result;
 use crate::io::image::{Padding, RgbImage};
@@ -172,7 +172,12 @@ pub(super) fn prior_of(
         }
         _ => None,
     };
-    let wide = wide.as_ref().map(|(f, l)| (std::slice::from_ref(f), *l));
+    let wide = wide.as_ref().map(|(f, logit)| WideLayer {
+        fields: std::slice::from_ref(f),
+        logit: *logit,
+        // Unset: the first layer's scale, as before the option existed.
+        dist: config.prior_wide_dist.unwrap_or(p.dist),
+    });
     Ok(HintPrior::from_layers(
         std::slice::from_ref(expanded),
         wide,
@@ -238,6 +243,58 @@ mod tests {
                     assert!(a.guided_px() > 0);
                 }
             }
+        }
+    }
+
+    /// `prior_wide_dist` changes the log-odds of the wide layer's own pixels, by its scale
+    /// against the distance the expansion gives them, and of no other pixel; unset it is
+    /// the first layer's `prior_dist`; 0 or NaN is an error naming it.
+    #[test]
+    fn the_wide_layer_takes_its_own_distance_scale() {
+        let (left, hints) = scene();
+        let pad = Padding::to_multiple(left.height, left.width, 16);
+        // Short first arms, so that the wide layer (60 px arms) has pixels of its own.
+        let base = GuidanceConfig::new()
+            .with_mode(GuidanceMode::None)
+            .with_length(1)
+            .with_prior_logit(Some(40.0))
+            .with_prior_dist(Some(30.0))
+            .with_prior_wide_logit(Some(15.0));
+        let prior = |cfg: &GuidanceConfig| {
+            let checked = CheckedGuidance::check(&left, &hints, cfg, 192).unwrap();
+            checked.inputs(&left, pad).unwrap().prior.expect("a prior")
+        };
+        let same = prior(&base);
+        let unset_is_first = prior(&base.clone().with_prior_wide_dist(Some(30.0)));
+        assert_eq!(same, unset_is_first);
+        let own = prior(&base.clone().with_prior_wide_dist(Some(3.0)));
+        let (mut wide_px, mut first_px) = (0, 0);
+        for (i, (&a, &b)) in same.log_gain.iter().zip(&own.log_gain).enumerate() {
+            assert_eq!(same.mu[i], own.mu[i], "pixel {i}");
+            if a == f32::NEG_INFINITY || a > 15.0 {
+                // No prior, or the first layer's (log-odds 40): untouched.
+                assert_eq!(a, b, "pixel {i}");
+                first_px += usize::from(a > 15.0);
+                continue;
+            }
+            // A wide pixel: 15 - d² / 1800 with v = 30, so 15 - d² / 18 with 3.
+            let d2 = ((15.0 - a as f64) * 1800.0).round();
+            let want = 15.0 - d2 / 18.0;
+            assert!(
+                (b as f64 - want).abs() < 1e-3,
+                "pixel {i}: d² {d2}, {b} against {want}"
+            );
+            wide_px += usize::from(d2 > 0.0);
+        }
+        assert!(wide_px > 20 && first_px > 20, "{wide_px} {first_px}");
+        for bad in [0.0, -2.0, f64::NAN] {
+            let e = base
+                .clone()
+                .with_prior_wide_dist(Some(bad))
+                .validate()
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("prior_wide_dist") && e.contains("> 0"), "{e}");
         }
     }
 

@@ -91,6 +91,18 @@ impl PriorParams {
     }
 }
 
+/// The prior's wide layer of a batch: its expansion (one per image, padded like the first
+/// layer's), its log-odds and its distance scale in px.
+#[derive(Debug, Clone, Copy)]
+pub struct WideLayer<'a> {
+    /// The wide expansion of each image of the batch.
+    pub fields: &'a [GuidanceFields],
+    /// Log-odds of a level at the hint against the outlier floor (below the first layer's).
+    pub logit: f64,
+    /// Distance scale in px: the log-odds fall by `dist² / (2 dist_scale²)`.
+    pub dist: f64,
+}
+
 /// The per-pixel prior of a batch on the padded full-resolution grid `[B, H, W]`: the hint
 /// disparity `μ` and the log-gain `ln A` of each pixel (`-inf`: no prior), and the common
 /// width `σ` and temperature `T`.
@@ -116,11 +128,12 @@ impl HintPrior {
     /// The prior of a batch from its full-resolution guidance fields (already padded like
     /// the images), or `None` when the prior is off or no pixel is guided. `wide`: a second,
     /// wider expansion (larger colour threshold and arms: the "wide layer") whose pixels
-    /// outside the first expansion get a weaker prior, log-odds `wide_logit` instead of `λ`.
-    /// Pixels that neither expansion reaches keep the network's output.
+    /// outside the first expansion get a weaker prior: log-odds `logit` instead of `λ`,
+    /// falling with the distance to the pixel's hint on a scale `dist` of its own (px)
+    /// instead of `v`. Pixels that neither expansion reaches keep the network's output.
     pub fn from_layers(
         fields: &[GuidanceFields],
-        wide: Option<(&[GuidanceFields], f64)>,
+        wide: Option<WideLayer<'_>>,
         p: &PriorParams,
     ) -> Option<Self> {
         if !p.active() || fields.is_empty() {
@@ -136,11 +149,13 @@ impl HintPrior {
                 (h, w),
                 "fields of one batch share a size"
             );
-            let wf = wide.map(|(wf, logit)| (&wf[b], logit));
+            let wf = wide.map(|l| (&l.fields[b], l.logit, 1.0 / (2.0 * l.dist * l.dist)));
             for (i, (&d, &d2)) in f.disp.iter().zip(&f.dist2).enumerate() {
-                let (d, d2, logit) = match wf {
-                    _ if f.in_region(i) => (d, d2, p.logit),
-                    Some((wf, logit)) if wf.in_region(i) => (wf.disp[i], wf.dist2[i], logit),
+                let (d, d2, logit, inv2v2) = match wf {
+                    _ if f.in_region(i) => (d, d2, p.logit, inv2v2),
+                    Some((wf, logit, wide_inv2v2)) if wf.in_region(i) => {
+                        (wf.disp[i], wf.dist2[i], logit, wide_inv2v2)
+                    }
                     _ => {
                         mu.push(0.0);
                         log_gain.push(f32::NEG_INFINITY);
@@ -309,13 +324,24 @@ mod tests {
         wide.disp[3] = 30.0;
         wide.dist2[3] = 4;
         let p = params(40.0);
-        let prior = HintPrior::from_layers(&[fields()], Some((&[wide], 8.0)), &p).unwrap();
+        let layer = |dist| WideLayer {
+            fields: std::slice::from_ref(&wide),
+            logit: 8.0,
+            dist,
+        };
+        let prior = HintPrior::from_layers(&[fields()], Some(layer(3.0)), &p).unwrap();
         assert_eq!(prior.guided_px(), 3);
         assert_eq!((prior.mu[1], prior.log_gain[1]), (10.0, 40.0));
         // dist² = 4, v = 3: 8 - 4 / 18.
         assert_eq!(prior.mu[3], 30.0);
         assert!((prior.log_gain[3] - (8.0 - 4.0 / 18.0)).abs() < 1e-5);
         assert!(!prior.has_prior(0));
+        // Its own distance scale acts on its pixels only: dist² = 4, scale 1: 8 - 4 / 2;
+        // the first layer's pixel at dist² = 9 keeps v = 3.
+        let own = HintPrior::from_layers(&[fields()], Some(layer(1.0)), &p).unwrap();
+        assert!((own.log_gain[3] - 6.0).abs() < 1e-5);
+        assert_eq!(own.log_gain[6], prior.log_gain[6]);
+        assert!((own.log_gain[6] - 39.5).abs() < 1e-5);
     }
 
     #[test]
