@@ -157,7 +157,7 @@ pub struct GuidanceConfig {
     #[cfg_attr(feature = "cli", arg(long))]
     pub prior_wide_length: Option<usize>,
     /// Distance scale in px of the wide layer's log-odds, which fall by `dist² / (2 V²)` with
-    /// the distance to the pixel's hint; unset: the first layer's `prior_dist`.
+    /// the distance to the pixel's hint (default 20; the recipes before it trained with 30).
     #[cfg_attr(feature = "cli", arg(long))]
     pub prior_wide_dist: Option<f64>,
     /// Spatial scale `σ` in px of the residual propagation (module `guidance::residual`):

@@ -150,6 +150,17 @@ pub(super) fn quarter_fields_of(
     }
 }
 
+/// Distance scale in px of the wide layer's log-odds where `prior_wide_dist` is unset.
+///
+/// Decision (`docs/results/wide_dist/RULE.md`, fixed before its figures): 20 rather than the
+/// first layer's 30, the value every recipe trained with. A hole in the hints is reached by
+/// the wide layer's 60 px arms from hints on its border; with 30 px its log-odds fell by only
+/// 2 there and it overrode a network that had those pixels right. On the generated scenes
+/// (clean hints at 0.5, 2, 10 %, 4 holes of 0.2 x the height) 20 gains 0.7 % (richly
+/// textured) and 0.4 % (half weakly textured) inside the holes and nothing with full
+/// coverage (ratios 1.000); 15 lost 1.7 % inside the weakly textured set's holes.
+pub(crate) const DEFAULT_WIDE_DIST: f64 = 20.0;
+
 /// The hint prior of parameters `p` (`config`'s, on: the callers return early when it is
 /// off) from the expanded hints `expanded` (tau, L of `config`, padded by `pad`), with the
 /// wide layer's expansion of `rgb` where it is on.
@@ -175,8 +186,7 @@ pub(super) fn prior_of(
     let wide = wide.as_ref().map(|(f, logit)| WideLayer {
         fields: std::slice::from_ref(f),
         logit: *logit,
-        // Unset: the first layer's scale, as before the option existed.
-        dist: config.prior_wide_dist.unwrap_or(p.dist),
+        dist: config.prior_wide_dist.unwrap_or(DEFAULT_WIDE_DIST),
     });
     Ok(HintPrior::from_layers(
         std::slice::from_ref(expanded),
@@ -248,7 +258,7 @@ mod tests {
 
     /// `prior_wide_dist` changes the log-odds of the wide layer's own pixels, by its scale
     /// against the distance the expansion gives them, and of no other pixel; unset it is
-    /// the first layer's `prior_dist`; 0 or NaN is an error naming it.
+    /// [`DEFAULT_WIDE_DIST`]; 0 or NaN is an error naming it.
     #[test]
     fn the_wide_layer_takes_its_own_distance_scale() {
         let (left, hints) = scene();
@@ -264,9 +274,11 @@ mod tests {
             let checked = CheckedGuidance::check(&left, &hints, cfg, 192).unwrap();
             checked.inputs(&left, pad).unwrap().prior.expect("a prior")
         };
-        let same = prior(&base);
-        let unset_is_first = prior(&base.clone().with_prior_wide_dist(Some(30.0)));
-        assert_eq!(same, unset_is_first);
+        let same = prior(&base.clone().with_prior_wide_dist(Some(30.0)));
+        let unset = prior(&base);
+        let default = prior(&base.clone().with_prior_wide_dist(Some(DEFAULT_WIDE_DIST)));
+        assert_eq!(unset, default);
+        assert_ne!(unset, same);
         let own = prior(&base.clone().with_prior_wide_dist(Some(3.0)));
         let (mut wide_px, mut first_px) = (0, 0);
         for (i, (&a, &b)) in same.log_gain.iter().zip(&own.log_gain).enumerate() {
