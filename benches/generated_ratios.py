@@ -8,20 +8,24 @@ Usage: python3 benches/generated_ratios.py FILE.json [FILE.json ...] [--mode gui
 """
 import argparse
 import json
+import os
 import statistics
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from generated_scenes import variant_means  # noqa: E402
 
 
 def ratios(records, mode, key):
-    """On / off ratio of the mean of `key` over the scenes, per (noise, density)."""
-    groups = {}
-    for r in records:
-        if r["mode"] != mode or r.get(key) is None:
-            continue
-        groups.setdefault((r["noise"], r["density"]), {}).setdefault(r["variant"], []).append(r[key])
+    """On / off ratio of the mean of `key` over the scenes, per (noise, density); none when
+    the records lack `key` (no `--hint-region` for `uncovered`)."""
+    rows = [r for r in records if r["mode"] == mode]
+    if any(r.get(key) is None for r in rows):
+        return []
     out = []
-    for (noise, density), by in sorted(groups.items()):
-        if "on" in by and "off" in by:
-            out.append((noise, density, statistics.mean(by["on"]) / statistics.mean(by["off"])))
+    for noise, density in sorted({(r["noise"], r["density"]) for r in rows}):
+        m = variant_means(rows, noise, density, mode, [key])
+        out.append((noise, density, m["on"][0] / m["off"][0]))
     return out
 
 

@@ -26,6 +26,17 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from noise_levels import add_noises_argument, chosen_noises  # noqa: E402
 
 
+def variant_means(records, noise, density, mode, keys):
+    """Per variant (`off`, `on`): the mean over the scenes of each of `keys` in one row of
+    the table (noise, density, mode). `benches/generated_ratios.py` reads the records so."""
+    means = {}
+    for v in ("off", "on"):
+        rs = [r for r in records if r["noise"] == noise and r["variant"] == v
+              and r["density"] == density and r["mode"] == mode]
+        means[v] = [sum(r[k] for r in rs) / len(rs) for k in keys]
+    return means
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--binary", default="target/release/guided-stereo")
@@ -87,13 +98,9 @@ def main():
     for name, _, _ in noises:
         for p in sorted({r["density"] for r in out}):
             for mode in modes:
-                m = {}
-                for v in ("off", "on"):
-                    rs = [r for r in out if r["noise"] == name and r["variant"] == v
-                          and r["density"] == p and r["mode"] == mode]
-                    m[v] = [sum(r[k] for r in rs) / len(rs)
-                            for k in (["epe", "bad3", "covered", "uncovered"] if parts
-                                      else ["epe", "bad3"])]
+                m = variant_means(out, name, p, mode,
+                                  ["epe", "bad3", "covered", "uncovered"] if parts
+                                  else ["epe", "bad3"])
                 line = (f"| {100 * p:g} % | {name} | {mode} | {m['off'][0]:.3f} | "
                         f"{m['on'][0]:.3f} | {m['on'][0] / m['off'][0]:.2f} | "
                         f"{100 * m['off'][1]:.2f} % | {100 * m['on'][1]:.2f} % |")

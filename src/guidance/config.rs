@@ -411,27 +411,24 @@ impl GuidanceConfig {
         if !self.tau.is_finite() {
             return Err(Error::invalid("tau", "must be finite"));
         }
-        for (name, v) in [
-            ("prior_wide_logit", self.prior_wide_logit),
-            ("prior_wide_tau", self.prior_wide_tau),
-            ("prior_noise", self.prior_noise),
-            ("reject", self.reject),
+        // Optional ones, checked where set: (name, value, must be > 0 rather than >= 0).
+        for (name, v, positive) in [
+            ("prior_wide_logit", self.prior_wide_logit, false),
+            ("prior_wide_tau", self.prior_wide_tau, false),
+            ("prior_wide_dist", self.prior_wide_dist, true),
+            ("prior_noise", self.prior_noise, false),
+            ("reject", self.reject, false),
         ] {
             if let Some(v) = v {
-                if !v.is_finite() || v < 0.0 {
+                if !v.is_finite() || v < 0.0 || (positive && v == 0.0) {
                     return Err(Error::invalid(
                         format!("guidance parameter {name}"),
-                        format!("{v} (must be finite and >= 0)"),
+                        format!(
+                            "{v} (must be finite and {})",
+                            if positive { "> 0" } else { ">= 0" }
+                        ),
                     ));
                 }
-            }
-        }
-        if let Some(v) = self.prior_wide_dist {
-            if !v.is_finite() || v <= 0.0 {
-                return Err(Error::invalid(
-                    "guidance parameter prior_wide_dist",
-                    format!("{v} (must be finite and > 0)"),
-                ));
             }
         }
         self.prior_params().validate()?;

@@ -99,7 +99,8 @@ pub struct WideLayer<'a> {
     pub fields: &'a [GuidanceFields],
     /// Log-odds of a level at the hint against the outlier floor (below the first layer's).
     pub logit: f64,
-    /// Distance scale in px: the log-odds fall by `dist² / (2 dist_scale²)`.
+    /// Distance scale in px: the log-odds fall by `d² / (2 dist²)`, `d` the pixel's distance
+    /// to its hint.
     pub dist: f64,
 }
 
