@@ -160,6 +160,11 @@ pub struct GuidanceConfig {
     /// the distance to the pixel's hint (default 20; the recipes before it trained with 30).
     #[cfg_attr(feature = "cli", arg(long))]
     pub prior_wide_dist: Option<f64>,
+    /// How far the wide layer reaches into gaps in the hints (module `guidance::reach`): it
+    /// acts only within this many times the 25th percentile of the distance to the nearest
+    /// hint (the hints' own spacing) of a hint. 0: no limit (the recipes before it).
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub prior_wide_reach: Option<f64>,
     /// Spatial scale `σ` in px of the residual propagation (module `guidance::residual`):
     /// the hints' residuals against the network's own output carried to the pixels the hint
     /// prior does not reach. Unset or 0: off; 20 is the measured setting (opt-in: it helped
@@ -216,6 +221,7 @@ impl Default for GuidanceConfig {
             prior_wide_tau: None,
             prior_wide_length: None,
             prior_wide_dist: None,
+            prior_wide_reach: None,
             residual_sigma: None,
             residual_colour: None,
             residual_disp: None,
@@ -285,6 +291,7 @@ impl GuidanceConfig {
         with_prior_wide_tau => prior_wide_tau: Option<f64>,
         with_prior_wide_length => prior_wide_length: Option<usize>,
         with_prior_wide_dist => prior_wide_dist: Option<f64>,
+        with_prior_wide_reach => prior_wide_reach: Option<f64>,
         with_residual_sigma => residual_sigma: Option<f64>,
         with_residual_colour => residual_colour: Option<f64>,
         with_residual_disp => residual_disp: Option<f64>,
@@ -416,6 +423,7 @@ impl GuidanceConfig {
             ("prior_wide_logit", self.prior_wide_logit, false),
             ("prior_wide_tau", self.prior_wide_tau, false),
             ("prior_wide_dist", self.prior_wide_dist, true),
+            ("prior_wide_reach", self.prior_wide_reach, false),
             ("prior_noise", self.prior_noise, false),
             ("reject", self.reject, false),
         ] {
@@ -456,6 +464,7 @@ impl GuidanceConfig {
             prior_wide_tau: self.prior_wide_tau.or(from.prior_wide_tau),
             prior_wide_length: self.prior_wide_length.or(from.prior_wide_length),
             prior_wide_dist: self.prior_wide_dist.or(from.prior_wide_dist),
+            prior_wide_reach: self.prior_wide_reach.or(from.prior_wide_reach),
             residual_sigma: self.residual_sigma.or(from.residual_sigma),
             residual_colour: self.residual_colour.or(from.residual_colour),
             residual_disp: self.residual_disp.or(from.residual_disp),

@@ -12,6 +12,8 @@
 //!   (GSM, expansion, distance-weighted `f` and shifted `f^s`, paper 3.2 and 3.4);
 //! - [`prior`]: the hint prior on the matching cost before the soft-argmin (beyond the
 //!   paper: a robust Bayesian fusion of the network's distribution with the expanded hints);
+//! - `reach`: how far the prior's wide layer reaches into gaps in the hints (beyond the
+//!   paper: not past a multiple of the hints' own spacing);
 //! - [`residual`]: the hints' residuals against the network's own output, propagated to
 //!   the pixels the prior does not reach (beyond the paper);
 //! - [`pipeline`]: the guided pipeline of one image, which every caller runs: the hints
@@ -26,6 +28,7 @@ pub mod hints;
 pub mod patterns;
 pub mod pipeline;
 pub mod prior;
+pub(crate) mod reach;
 pub mod residual;
 
 pub use config::{GuidanceConfig, GuidanceMode, GuidanceParams};
@@ -108,5 +111,6 @@ pub fn hint_prior(
     let rgb = left.to_rgb8();
     let expanded =
         cross_expand(&rgb, hints, config.tau as f32, config.length)?.pad(pad.top, pad.right);
-    pipeline::prior_of(&rgb, hints, config, &p, pad, &expanded)
+    let reach = pipeline::wide_reach_of(hints, config);
+    pipeline::prior_of(&rgb, hints, config, &p, pad, &expanded, reach)
 }

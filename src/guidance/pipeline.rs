@@ -13,6 +13,7 @@ use serde::Serialize;
 use super::expansion::{cross_expand, cross_expand_quarter, hint_only};
 use super::fields::{GuidanceFields, QuarterFields};
 use super::prior::{HintPrior, PriorParams, WideLayer};
+use super::reach::{limit_reach, wide_reach};
 use super::{GuidanceConfig, SparseHints};
 use crate::error::Result;
 use crate::io::image::{Padding, RgbImage};
@@ -29,6 +30,9 @@ pub struct CheckedGuidance<'a> {
     pub config: GuidanceConfig,
     /// How many hints were given, before the check.
     pub given: usize,
+    /// How far in px the prior's wide layer reaches from the nearest hint (`None`: no
+    /// limit), from the whole image's checked hints ([`wide_reach_of`]): strips keep it.
+    pub wide_reach: Option<f64>,
 }
 
 /// What the check made of the hints, for reports (`infer --json`).
@@ -65,10 +69,12 @@ impl<'a> CheckedGuidance<'a> {
         hints.check_size(left.width, left.height)?;
         hints.validate(max_disp)?;
         let (kept, config) = config.consistent_hints(left, hints)?;
+        let wide_reach = wide_reach_of(&kept, &config);
         Ok(Self {
             hints: kept,
             config,
             given: hints.count(),
+            wide_reach,
         })
     }
 
@@ -93,6 +99,7 @@ impl<'a> CheckedGuidance<'a> {
             }),
             config: self.config.clone(),
             given: self.given,
+            wide_reach: self.wide_reach,
         }
     }
 
@@ -120,7 +127,7 @@ impl<'a> CheckedGuidance<'a> {
                 .pad(pad.top, pad.right)
                 .downsample(config.downsample_mode())?
         };
-        let prior = prior_of(&rgb, hints, config, &p, pad, &expanded)?;
+        let prior = prior_of(&rgb, hints, config, &p, pad, &expanded, self.wide_reach)?;
         Ok(GuidanceInputs { fields, prior })
     }
 }
@@ -161,9 +168,24 @@ pub(super) fn quarter_fields_of(
 /// coverage (ratios 1.000); 15 lost 1.7 % inside the weakly textured set's holes.
 pub(crate) const DEFAULT_WIDE_DIST: f64 = 20.0;
 
+/// The multiple of the hints' own spacing that the wide layer reaches from the nearest hint
+/// where `prior_wide_reach` is unset (`guidance::reach`); 0 is no limit. **Decision**
+/// (`docs/results/wide_reach/RULE.md`): off. On the generated scenes with holes in the hints a
+/// reach of 5 gains 8 % inside the holes of richly textured scenes and loses 24 % where half the
+/// surfaces are weakly textured, where the far-carried hints are what the network lacks.
+pub(crate) const DEFAULT_WIDE_REACH: f64 = 0.0;
+
+/// The wide layer's reach in px for `hints` (a whole image's) under `config`: `None` where
+/// the prior or its wide layer is off or `prior_wide_reach` is 0.
+pub(crate) fn wide_reach_of(hints: &SparseHints, config: &GuidanceConfig) -> Option<f64> {
+    let wide_on = config.prior_params().active() && config.prior_wide_logit.unwrap_or(0.0) > 0.0;
+    let k = config.prior_wide_reach.unwrap_or(DEFAULT_WIDE_REACH);
+    wide_on.then(|| wide_reach(hints, k)).flatten()
+}
+
 /// The hint prior of parameters `p` (`config`'s, on: the callers return early when it is
 /// off) from the expanded hints `expanded` (tau, L of `config`, padded by `pad`), with the
-/// wide layer's expansion of `rgb` where it is on.
+/// wide layer's expansion of `rgb` where it is on, cut to `reach` px from the nearest hint.
 pub(super) fn prior_of(
     rgb: &[u8],
     hints: &SparseHints,
@@ -171,15 +193,17 @@ pub(super) fn prior_of(
     p: &PriorParams,
     pad: Padding,
     expanded: &GuidanceFields,
+    reach: Option<f64>,
 ) -> Result<Option<HintPrior>> {
     let wide = match config.prior_wide_logit {
         Some(logit) if logit > 0.0 => {
             let tau = config.prior_wide_tau.unwrap_or(40.0) as f32;
             let length = config.prior_wide_length.unwrap_or(60);
-            Some((
-                cross_expand(rgb, hints, tau, length)?.pad(pad.top, pad.right),
-                logit,
-            ))
+            let mut fields = cross_expand(rgb, hints, tau, length)?;
+            if let Some(r) = reach {
+                limit_reach(&mut fields, hints, r);
+            }
+            Some((fields.pad(pad.top, pad.right), logit))
         }
         _ => None,
     };
@@ -310,6 +334,76 @@ mod tests {
         }
     }
 
+    /// `prior_wide_reach`: with the hints only in the upper half, the wide layer keeps the
+    /// pixels within `K q` px of their nearest hint and loses the rest (the lower half's deep
+    /// rows); the first layer's pixels and the wide pixels within reach are untouched; 0 is
+    /// no limit; strips keep the whole image's reach; negative or NaN is an error naming it.
+    #[test]
+    fn the_wide_layer_stops_short_of_gaps_in_the_hints() {
+        let (left, mut hints) = scene();
+        let (w, h) = (hints.width, hints.height);
+        hints.data[15 * w..].fill(0.0);
+        let pad = Padding::to_multiple(h, w, 16);
+        let base = GuidanceConfig::new()
+            .with_mode(GuidanceMode::None)
+            .with_length(1)
+            .with_prior_logit(Some(40.0))
+            .with_prior_wide_logit(Some(15.0));
+        let run = |k: f64| {
+            let cfg = base.clone().with_prior_wide_reach(Some(k));
+            let checked = CheckedGuidance::check(&left, &hints, &cfg, 192).unwrap();
+            let prior = checked.inputs(&left, pad).unwrap().prior.expect("a prior");
+            (checked, prior)
+        };
+        let (all_checked, all) = run(0.0);
+        assert_eq!(all_checked.wide_reach, None, "0: no limit");
+        let (checked, cut) = run(2.0);
+        let reach = checked.wide_reach.expect("a reach");
+        // Brute force: the distance from each pixel to its nearest hint.
+        let pts: Vec<(usize, usize)> = (0..w * h)
+            .filter(|&i| hints.data[i] > 0.0)
+            .map(|i| (i % w, i / w))
+            .collect();
+        let (mut kept, mut lost) = (0, 0);
+        for y in 0..h {
+            for x in 0..w {
+                let e2 = pts
+                    .iter()
+                    .map(|&(a, b)| (x.abs_diff(a).pow(2) + y.abs_diff(b).pow(2)) as f64)
+                    .fold(f64::INFINITY, f64::min);
+                let i = (y + pad.top) * (w + pad.right) + x;
+                let (a, b) = (all.log_gain[i], cut.log_gain[i]);
+                let wide = a != f32::NEG_INFINITY && a <= 15.0;
+                if wide && e2 > reach * reach {
+                    assert_eq!(b, f32::NEG_INFINITY, "({x}, {y}) e² {e2} beyond {reach}");
+                    lost += 1;
+                } else {
+                    assert_eq!((a, all.mu[i]), (b, cut.mu[i]), "({x}, {y})");
+                    kept += usize::from(wide);
+                }
+            }
+        }
+        assert!(lost > 20 && kept > 20, "lost {lost}, kept {kept}");
+        assert!(reach > 1.0 && reach < 10.0, "{reach}");
+        assert_eq!(checked.rows(20..29).wide_reach, Some(reach));
+        let unset = base.clone();
+        let default = CheckedGuidance::check(&left, &hints, &unset, 192).unwrap();
+        assert_eq!(
+            default.wide_reach,
+            wide_reach(&hints, DEFAULT_WIDE_REACH),
+            "unset: the default"
+        );
+        for bad in [-1.0, f64::NAN] {
+            let e = base
+                .clone()
+                .with_prior_wide_reach(Some(bad))
+                .validate()
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("prior_wide_reach") && e.contains(">= 0"), "{e}");
+        }
+    }
+
     #[test]
     fn the_check_names_bad_hints_once_and_strips_keep_their_rows() {
         let (left, hints) = scene();
@@ -333,5 +427,10 @@ mod tests {
         assert_eq!((strip.hints.width, strip.hints.height), (37, 7));
         assert_eq!(strip.hints.data[..], hints.data[6 * 37..13 * 37]);
         assert_eq!(strip.given, hints.count());
+        assert_eq!(
+            (checked.wide_reach, strip.wide_reach),
+            (None, None),
+            "no wide layer"
+        );
     }
 }

@@ -109,6 +109,7 @@ mod tests {
             hints: std::borrow::Cow::Borrowed(&hints),
             config: cfg.clone(),
             given: 1,
+            wide_reach: None,
         };
         let fields = clean_region(&left, &checked)
             .unwrap()
@@ -156,6 +157,7 @@ mod tests {
             hints: std::borrow::Cow::Borrowed(&hints),
             config: cfg,
             given: 1,
+            wide_reach: None,
         };
         let fields = clean_region(&left, &checked).unwrap().unwrap();
         let region = fields.region_mask();
