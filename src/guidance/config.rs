@@ -165,6 +165,11 @@ pub struct GuidanceConfig {
     /// hint (the hints' own spacing) of a hint. 0: no limit (the recipes before it).
     #[cfg_attr(feature = "cli", arg(long))]
     pub prior_wide_reach: Option<f64>,
+    /// Beyond `prior_wide_reach`, the wide layer still acts where the image's texture (7x7
+    /// mean |Sobel x| of the grey left image, 0..255) is below this: where stereo is blind.
+    /// 0: nowhere beyond the reach.
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub prior_wide_texture: Option<f64>,
     /// Spatial scale `σ` in px of the residual propagation (module `guidance::residual`):
     /// the hints' residuals against the network's own output carried to the pixels the hint
     /// prior does not reach. Unset or 0: off; 20 is the measured setting (opt-in: it helped
@@ -222,6 +227,7 @@ impl Default for GuidanceConfig {
             prior_wide_length: None,
             prior_wide_dist: None,
             prior_wide_reach: None,
+            prior_wide_texture: None,
             residual_sigma: None,
             residual_colour: None,
             residual_disp: None,
@@ -292,6 +298,7 @@ impl GuidanceConfig {
         with_prior_wide_length => prior_wide_length: Option<usize>,
         with_prior_wide_dist => prior_wide_dist: Option<f64>,
         with_prior_wide_reach => prior_wide_reach: Option<f64>,
+        with_prior_wide_texture => prior_wide_texture: Option<f64>,
         with_residual_sigma => residual_sigma: Option<f64>,
         with_residual_colour => residual_colour: Option<f64>,
         with_residual_disp => residual_disp: Option<f64>,
@@ -424,6 +431,7 @@ impl GuidanceConfig {
             ("prior_wide_tau", self.prior_wide_tau, false),
             ("prior_wide_dist", self.prior_wide_dist, true),
             ("prior_wide_reach", self.prior_wide_reach, false),
+            ("prior_wide_texture", self.prior_wide_texture, false),
             ("prior_noise", self.prior_noise, false),
             ("reject", self.reject, false),
         ] {
@@ -465,6 +473,7 @@ impl GuidanceConfig {
             prior_wide_length: self.prior_wide_length.or(from.prior_wide_length),
             prior_wide_dist: self.prior_wide_dist.or(from.prior_wide_dist),
             prior_wide_reach: self.prior_wide_reach.or(from.prior_wide_reach),
+            prior_wide_texture: self.prior_wide_texture.or(from.prior_wide_texture),
             residual_sigma: self.residual_sigma.or(from.residual_sigma),
             residual_colour: self.residual_colour.or(from.residual_colour),
             residual_disp: self.residual_disp.or(from.residual_disp),

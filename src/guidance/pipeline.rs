@@ -13,7 +13,7 @@ use serde::Serialize;
 use super::expansion::{cross_expand, cross_expand_quarter, hint_only};
 use super::fields::{GuidanceFields, QuarterFields};
 use super::prior::{HintPrior, PriorParams, WideLayer};
-use super::reach::{limit_reach, wide_reach};
+use super::reach::{limit_reach, texture, wide_reach};
 use super::{GuidanceConfig, SparseHints};
 use crate::error::Result;
 use crate::io::image::{Padding, RgbImage};
@@ -175,6 +175,10 @@ pub(crate) const DEFAULT_WIDE_DIST: f64 = 20.0;
 /// surfaces are weakly textured, where the far-carried hints are what the network lacks.
 pub(crate) const DEFAULT_WIDE_REACH: f64 = 0.0;
 
+/// The texture below which the wide layer acts beyond its reach where `prior_wide_texture`
+/// is unset (`guidance::reach`); 0 is nowhere.
+pub(crate) const DEFAULT_WIDE_TEXTURE: f64 = 0.0;
+
 /// The wide layer's reach in px for `hints` (a whole image's) under `config`: `None` where
 /// the prior or its wide layer is off or `prior_wide_reach` is 0.
 pub(crate) fn wide_reach_of(hints: &SparseHints, config: &GuidanceConfig) -> Option<f64> {
@@ -185,7 +189,8 @@ pub(crate) fn wide_reach_of(hints: &SparseHints, config: &GuidanceConfig) -> Opt
 
 /// The hint prior of parameters `p` (`config`'s, on: the callers return early when it is
 /// off) from the expanded hints `expanded` (tau, L of `config`, padded by `pad`), with the
-/// wide layer's expansion of `rgb` where it is on, cut to `reach` px from the nearest hint.
+/// wide layer's expansion of `rgb` where it is on, cut to `reach` px from the nearest hint
+/// but where the image is weakly textured (`prior_wide_texture`).
 pub(super) fn prior_of(
     rgb: &[u8],
     hints: &SparseHints,
@@ -201,7 +206,10 @@ pub(super) fn prior_of(
             let length = config.prior_wide_length.unwrap_or(60);
             let mut fields = cross_expand(rgb, hints, tau, length)?;
             if let Some(r) = reach {
-                limit_reach(&mut fields, hints, r);
+                let weak = config.prior_wide_texture.unwrap_or(DEFAULT_WIDE_TEXTURE);
+                let tex = (weak > 0.0).then(|| texture(rgb, hints.width, hints.height));
+                let keep = |i: usize| tex.as_ref().is_some_and(|t| (t[i] as f64) < weak);
+                limit_reach(&mut fields, hints, r, keep);
             }
             Some((fields.pad(pad.top, pad.right), logit))
         }

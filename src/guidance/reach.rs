@@ -19,6 +19,10 @@
 //! same reach. **Decision** (`docs/results/wide_reach/RULE.md`): off by default; it gains
 //! inside the holes of richly textured generated scenes and loses where surfaces are weakly
 //! textured, where the far-carried hints are what the network lacks.
+//!
+//! Beyond the reach, `prior_wide_texture` X keeps the wide layer where the image is weakly
+//! textured ([`texture`] below X): where stereo is blind the far-carried hints are all there
+//! is, where it sees the network's own answer stands.
 
 use super::fields::{GuidanceFields, NO_DIST2};
 use super::SparseHints;
@@ -116,8 +120,13 @@ pub(crate) fn wide_reach(hints: &SparseHints, k: f64) -> Option<f64> {
 }
 
 /// Takes out of `fields` (the wide layer's expansion of `hints`, of their size) every pixel
-/// farther than `reach` px from its nearest hint.
-pub(crate) fn limit_reach(fields: &mut GuidanceFields, hints: &SparseHints, reach: f64) {
+/// farther than `reach` px from its nearest hint, but those that `keep` (by index).
+pub(crate) fn limit_reach(
+    fields: &mut GuidanceFields,
+    hints: &SparseHints,
+    reach: f64,
+    keep: impl Fn(usize) -> bool,
+) {
     assert_eq!(
         (fields.width, fields.height),
         (hints.width, hints.height),
@@ -125,11 +134,50 @@ pub(crate) fn limit_reach(fields: &mut GuidanceFields, hints: &SparseHints, reac
     );
     let r2 = reach * reach;
     for (i, e2) in nearest_hint_dist2(hints).into_iter().enumerate() {
-        if e2 as f64 > r2 {
+        if e2 as f64 > r2 && !keep(i) {
             fields.disp[i] = 0.0;
             fields.dist2[i] = NO_DIST2;
         }
     }
+}
+
+/// The texture of each pixel of `rgb` (`w x h` RGB8, row-major): the 7x7 mean of |Sobel x|
+/// of the grey image (0.299 R + 0.587 G + 0.114 B, 0..255), borders replicated. Below 4 is
+/// weak: the definition of `benches/error_anatomy.py`, which puts 93 % of the pixels of the
+/// generated scenes' weak surfaces and 0.1 % of their textured ones there.
+pub(crate) fn texture(rgb: &[u8], w: usize, h: usize) -> Vec<f32> {
+    assert_eq!(rgb.len(), w * h * 3, "an RGB8 image of w x h");
+    let grey: Vec<f32> = rgb
+        .chunks_exact(3)
+        .map(|p| 0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32)
+        .collect();
+    let at = |x: isize, y: isize, v: &[f32]| {
+        let (x, y) = (x.clamp(0, w as isize - 1), y.clamp(0, h as isize - 1));
+        v[y as usize * w + x as usize]
+    };
+    // |Sobel x|: the column difference of the rows above, at and below, weighted 1, 2, 1.
+    let mut sobel = vec![0f32; w * h];
+    for y in 0..h as isize {
+        for x in 0..w as isize {
+            let dx = |dy: isize| at(x + 1, y + dy, &grey) - at(x - 1, y + dy, &grey);
+            sobel[y as usize * w + x as usize] = (dx(-1) + 2.0 * dx(0) + dx(1)).abs();
+        }
+    }
+    // The 7x7 mean, one direction at a time.
+    let mut rows = vec![0f32; w * h];
+    for y in 0..h as isize {
+        for x in 0..w as isize {
+            rows[y as usize * w + x as usize] = (-3..=3).map(|d| at(x + d, y, &sobel)).sum();
+        }
+    }
+    let mut out = vec![0f32; w * h];
+    for y in 0..h as isize {
+        for x in 0..w as isize {
+            let sum: f32 = (-3..=3).map(|d| at(x, y + d, &rows)).sum();
+            out[y as usize * w + x as usize] = sum / 49.0;
+        }
+    }
+    out
 }
 
 #[cfg(test)]
@@ -214,8 +262,42 @@ mod tests {
             fields.disp[x] = 7.0;
             fields.dist2[x] = (x * x) as u32;
         }
-        limit_reach(&mut fields, &one, 3.5);
+        let mut kept = fields.clone();
+        limit_reach(&mut fields, &one, 3.5, |_| false);
         assert!((0..=3).all(|x| fields.in_region(x) && fields.disp[x] == 7.0));
         assert!((4..10).all(|x| !fields.in_region(x) && fields.disp[x] == 0.0));
+        // What `keep` names stays beyond the reach too.
+        limit_reach(&mut kept, &one, 3.5, |i| i == 6);
+        assert!((0..10).all(|x| kept.in_region(x) == (x <= 3 || x == 6)));
+    }
+
+    #[test]
+    fn texture_is_the_mean_absolute_horizontal_sobel() {
+        // A grey ramp of 2 per column: Sobel x is (1 + 2 + 1) x (2 + 2) = 16 away from the
+        // left and right borders (replicated: half there).
+        let (w, h) = (20, 9);
+        let ramp: Vec<u8> = (0..w * h).flat_map(|i| [2 * (i % w) as u8; 3]).collect();
+        let t = texture(&ramp, w, h);
+        for y in 0..h {
+            for x in 4..w - 4 {
+                assert!((t[y * w + x] - 16.0).abs() < 1e-3, "({x}, {y}): {}", t[y * w + x]);
+            }
+        }
+        // A step from 0 to 100 between columns 9 and 10: Sobel x is 400 in those two columns
+        // and 0 elsewhere, so 2 x 7 x 400 / 49 within 3 columns of both, 0 beyond 3 of either.
+        let step: Vec<u8> = (0..w * h)
+            .flat_map(|i| [if i % w < 10 { 0 } else { 100 }; 3])
+            .collect();
+        let t = texture(&step, w, h);
+        let want = 2.0 * 7.0 * 400.0 / 49.0;
+        assert!((t[4 * w + 9] - want).abs() < 1e-2, "{}", t[4 * w + 9]);
+        assert!((t[4 * w + 7] - want).abs() < 1e-2, "{}", t[4 * w + 7]);
+        assert!(t[4 * w + 5] == 0.0 && t[4 * w + 14] == 0.0);
+        // Colour weights: pure green at 100 weighs 58.7.
+        let green: Vec<u8> = (0..w * h)
+            .flat_map(|i| if i % w < 10 { [0, 0, 0] } else { [0, 100, 0] })
+            .collect();
+        let t = texture(&green, w, h);
+        assert!((t[4 * w + 9] - want * 0.587).abs() < 1e-2, "{}", t[4 * w + 9]);
     }
 }
