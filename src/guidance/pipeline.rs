@@ -345,7 +345,8 @@ mod tests {
     /// `prior_wide_reach`: with the hints only in the upper half, the wide layer keeps the
     /// pixels within `K q` px of their nearest hint and loses the rest (the lower half's deep
     /// rows); the first layer's pixels and the wide pixels within reach are untouched; 0 is
-    /// no limit; strips keep the whole image's reach; negative or NaN is an error naming it.
+    /// no limit; `prior_wide_texture` keeps the weakly textured pixels beyond the reach;
+    /// strips keep the whole image's reach; negative or NaN is an error naming it.
     #[test]
     fn the_wide_layer_stops_short_of_gaps_in_the_hints() {
         let (left, mut hints) = scene();
@@ -357,15 +358,23 @@ mod tests {
             .with_length(1)
             .with_prior_logit(Some(40.0))
             .with_prior_wide_logit(Some(15.0));
-        let run = |k: f64| {
-            let cfg = base.clone().with_prior_wide_reach(Some(k));
+        let run = |k: f64, tex: f64| {
+            let cfg = base
+                .clone()
+                .with_prior_wide_reach(Some(k))
+                .with_prior_wide_texture(Some(tex));
             let checked = CheckedGuidance::check(&left, &hints, &cfg, 192).unwrap();
             let prior = checked.inputs(&left, pad).unwrap().prior.expect("a prior");
             (checked, prior)
         };
-        let (all_checked, all) = run(0.0);
+        let (all_checked, all) = run(0.0, 0.0);
         assert_eq!(all_checked.wide_reach, None, "0: no limit");
-        let (checked, cut) = run(2.0);
+        let (checked, cut) = run(2.0, 0.0);
+        // Beyond the reach, texture 4 keeps the flat halves and cuts the columns near the
+        // colour edge between them (their 7x7 window sees it).
+        let (_, gated) = run(2.0, 4.0);
+        let tex = texture(&left.to_rgb8(), w, h);
+        let mut gated_lost = 0;
         let reach = checked.wide_reach.expect("a reach");
         // Brute force: the distance from each pixel to its nearest hint.
         let pts: Vec<(usize, usize)> = (0..w * h)
@@ -382,16 +391,25 @@ mod tests {
                 let i = (y + pad.top) * (w + pad.right) + x;
                 let (a, b) = (all.log_gain[i], cut.log_gain[i]);
                 let wide = a != f32::NEG_INFINITY && a <= 15.0;
+                let g = gated.log_gain[i];
                 if wide && e2 > reach * reach {
                     assert_eq!(b, f32::NEG_INFINITY, "({x}, {y}) e² {e2} beyond {reach}");
                     lost += 1;
+                    if tex[y * w + x] < 4.0 {
+                        assert_eq!((g, gated.mu[i]), (a, all.mu[i]), "({x}, {y}) weak");
+                    } else {
+                        assert_eq!(g, f32::NEG_INFINITY, "({x}, {y}) textured");
+                        gated_lost += 1;
+                    }
                 } else {
+                    assert_eq!(a, g, "({x}, {y})");
                     assert_eq!((a, all.mu[i]), (b, cut.mu[i]), "({x}, {y})");
                     kept += usize::from(wide);
                 }
             }
         }
         assert!(lost > 20 && kept > 20, "lost {lost}, kept {kept}");
+        assert!(gated_lost > 0 && gated_lost < lost / 2, "{gated_lost} of {lost}");
         assert!(reach > 1.0 && reach < 10.0, "{reach}");
         assert_eq!(checked.rows(20..29).wide_reach, Some(reach));
         let unset = base.clone();
@@ -409,6 +427,13 @@ mod tests {
                 .unwrap_err()
                 .to_string();
             assert!(e.contains("prior_wide_reach") && e.contains(">= 0"), "{e}");
+            let e = base
+                .clone()
+                .with_prior_wide_texture(Some(bad))
+                .validate()
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("prior_wide_texture") && e.contains(">= 0"), "{e}");
         }
     }
 
