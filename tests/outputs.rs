@@ -438,6 +438,8 @@ fn infer_reports_the_kept_hints_and_their_noise() {
             v["hints_kept"].as_u64().unwrap(),
         );
         let noise = v["hint_noise_px"].as_f64().unwrap();
+        // The wide layer's reach is off by default: no limit reported.
+        assert!(v["hint_wide_reach_px"].is_null(), "{v}");
         report.push((n, kept, noise));
     }
     let [(n0, k0, s0), (n1, k1, s1)] = report[..] else {

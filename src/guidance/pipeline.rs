@@ -44,6 +44,9 @@ pub struct HintReport {
     pub kept: usize,
     /// The noise (px) that widened the prior: the check's estimate, or the one set.
     pub noise_px: Option<f64>,
+    /// How far (px) the prior's wide layer reaches from the nearest hint
+    /// (`prior_wide_reach`); `None`: no limit.
+    pub wide_reach_px: Option<f64>,
 }
 
 /// The guidance of one (padded) image, ready for the network: the 1/4 fields the
@@ -84,6 +87,7 @@ impl<'a> CheckedGuidance<'a> {
             given: self.given,
             kept: self.hints.count(),
             noise_px: self.config.prior_noise,
+            wide_reach_px: self.wide_reach,
         }
     }
 
@@ -409,8 +413,12 @@ mod tests {
             }
         }
         assert!(lost > 20 && kept > 20, "lost {lost}, kept {kept}");
-        assert!(gated_lost > 0 && gated_lost < lost / 2, "{gated_lost} of {lost}");
+        assert!(
+            gated_lost > 0 && gated_lost < lost / 2,
+            "{gated_lost} of {lost}"
+        );
         assert!(reach > 1.0 && reach < 10.0, "{reach}");
+        assert_eq!(checked.report().wide_reach_px, Some(reach));
         assert_eq!(checked.rows(20..29).wide_reach, Some(reach));
         let unset = base.clone();
         let default = CheckedGuidance::check(&left, &hints, &unset, 192).unwrap();
@@ -433,7 +441,10 @@ mod tests {
                 .validate()
                 .unwrap_err()
                 .to_string();
-            assert!(e.contains("prior_wide_texture") && e.contains(">= 0"), "{e}");
+            assert!(
+                e.contains("prior_wide_texture") && e.contains(">= 0"),
+                "{e}"
+            );
         }
     }
 

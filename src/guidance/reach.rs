@@ -280,7 +280,11 @@ mod tests {
         let t = texture(&ramp, w, h);
         for y in 0..h {
             for x in 4..w - 4 {
-                assert!((t[y * w + x] - 16.0).abs() < 1e-3, "({x}, {y}): {}", t[y * w + x]);
+                assert!(
+                    (t[y * w + x] - 16.0).abs() < 1e-3,
+                    "({x}, {y}): {}",
+                    t[y * w + x]
+                );
             }
         }
         // A step from 0 to 100 between columns 9 and 10: Sobel x is 400 in those two columns
@@ -298,6 +302,10 @@ mod tests {
             .flat_map(|i| if i % w < 10 { [0, 0, 0] } else { [0, 100, 0] })
             .collect();
         let t = texture(&green, w, h);
-        assert!((t[4 * w + 9] - want * 0.587).abs() < 1e-2, "{}", t[4 * w + 9]);
+        assert!(
+            (t[4 * w + 9] - want * 0.587).abs() < 1e-2,
+            "{}",
+            t[4 * w + 9]
+        );
     }
 }
