@@ -31,7 +31,8 @@ pub struct CheckedGuidance<'a> {
     /// How many hints were given, before the check.
     pub given: usize,
     /// How far in px the prior's wide layer reaches from the nearest hint (`None`: no
-    /// limit), from the whole image's checked hints ([`wide_reach_of`]): strips keep it.
+    /// limit), from the whole image's checked hints (`prior_wide_reach` times their spacing):
+    /// strips keep it.
     pub wide_reach: Option<f64>,
 }
 
