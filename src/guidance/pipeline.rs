@@ -258,6 +258,12 @@ mod tests {
         (RgbImage::from_rgb8(w, h, &rgb).unwrap(), hints)
     }
 
+    /// `cfg` must fail validation with an error that names `name` and says `why`.
+    fn rejected(cfg: GuidanceConfig, name: &str, why: &str) {
+        let e = cfg.validate().unwrap_err().to_string();
+        assert!(e.contains(name) && e.contains(why), "{e}");
+    }
+
     #[test]
     fn inputs_equal_the_separate_fields_and_prior_for_every_mode() {
         let (left, hints) = scene();
@@ -337,13 +343,11 @@ mod tests {
         }
         assert!(wide_px > 20 && first_px > 20, "{wide_px} {first_px}");
         for bad in [0.0, -2.0, f64::NAN] {
-            let e = base
-                .clone()
-                .with_prior_wide_dist(Some(bad))
-                .validate()
-                .unwrap_err()
-                .to_string();
-            assert!(e.contains("prior_wide_dist") && e.contains("> 0"), "{e}");
+            rejected(
+                base.clone().with_prior_wide_dist(Some(bad)),
+                "prior_wide_dist",
+                "> 0",
+            );
         }
     }
 
@@ -429,23 +433,10 @@ mod tests {
             "unset: the default"
         );
         for bad in [-1.0, f64::NAN] {
-            let e = base
-                .clone()
-                .with_prior_wide_reach(Some(bad))
-                .validate()
-                .unwrap_err()
-                .to_string();
-            assert!(e.contains("prior_wide_reach") && e.contains(">= 0"), "{e}");
-            let e = base
-                .clone()
-                .with_prior_wide_texture(Some(bad))
-                .validate()
-                .unwrap_err()
-                .to_string();
-            assert!(
-                e.contains("prior_wide_texture") && e.contains(">= 0"),
-                "{e}"
-            );
+            let reach = base.clone().with_prior_wide_reach(Some(bad));
+            rejected(reach, "prior_wide_reach", ">= 0");
+            let texture = base.clone().with_prior_wide_texture(Some(bad));
+            rejected(texture, "prior_wide_texture", ">= 0");
         }
     }
 
