@@ -181,7 +181,11 @@ pub(crate) const DEFAULT_WIDE_DIST: f64 = 20.0;
 pub(crate) const DEFAULT_WIDE_REACH: f64 = 0.0;
 
 /// The texture below which the wide layer acts beyond its reach where `prior_wide_texture`
-/// is unset (`guidance::reach`); 0 is nowhere.
+/// is unset (`guidance::reach`); 0 is nowhere. **Decision**
+/// (`docs/results/wide_reach/RULE_texture.md`): 0, with the reach off. Reach 5 with texture 4
+/// draws inside the holes of the half weakly textured generated scenes (0.9999) and gains in
+/// the richly textured ones (0.924), but loses 2.5 % on the rows without hints of the former
+/// and 0.9 % with full coverage at 10 % in the latter; on Motorcycle it is the opt-in for holes.
 pub(crate) const DEFAULT_WIDE_TEXTURE: f64 = 0.0;
 
 /// The wide layer's reach in px for `hints` (a whole image's) under `config`: `None` where
