@@ -76,3 +76,29 @@ impl Error {
 
 /// Result with [`Error`].
 pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// What a numeric setting must be besides finite ([`check_number`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) enum Bound {
+    /// Any finite value.
+    Finite,
+    /// Finite and >= 0.
+    NonNegative,
+    /// Finite and > 0.
+    Positive,
+}
+
+/// The one check of a numeric setting: `v` finite and within `bound`, else an
+/// [`Error::Invalid`] naming `what`, the value and what it must be ("3 (must be finite and
+/// > 0)").
+pub(crate) fn check_number(what: &str, v: f64, bound: Bound) -> Result<()> {
+    let (within, must) = match bound {
+        Bound::Finite => (true, ""),
+        Bound::NonNegative => (v >= 0.0, " and >= 0"),
+        Bound::Positive => (v > 0.0, " and > 0"),
+    };
+    if v.is_finite() && within {
+        return Ok(());
+    }
+    Err(Error::invalid(what, format!("{v} (must be finite{must})")))
+}

@@ -7,7 +7,7 @@ use super::fields::Downsample;
 use super::hints::SparseHints;
 use super::prior::PriorParams;
 use super::residual::ResidualParams;
-use crate::error::{Error, Result};
+use crate::error::{check_number, Bound, Error, Result};
 use crate::io::image::RgbImage;
 
 /// Which enhancement to apply.
@@ -404,47 +404,43 @@ impl GuidanceConfig {
     /// Checks the parameters (widths and v > 0, everything finite).
     pub fn validate(&self) -> Result<()> {
         let p = self.resolved();
-        for (name, val, positive) in [
-            ("k", p.k, false),
-            ("c", p.c, true),
-            ("h", p.h, false),
-            ("w", p.w, true),
-            ("v", p.v, true),
-            ("b", p.b, false),
+        for (name, val, bound) in [
+            ("k", p.k, Bound::Finite),
+            ("c", p.c, Bound::Positive),
+            ("h", p.h, Bound::Finite),
+            ("w", p.w, Bound::Positive),
+            ("v", p.v, Bound::Positive),
+            ("b", p.b, Bound::Finite),
         ] {
-            if !val.is_finite() || (positive && val <= 0.0) {
-                return Err(Error::invalid(
-                    format!("guidance parameter {name}"),
-                    format!(
-                        "{val} (must be finite{})",
-                        if positive { " and > 0" } else { "" }
-                    ),
-                ));
-            }
+            check_number(&format!("guidance parameter {name}"), val, bound)?;
         }
         if !self.tau.is_finite() {
             return Err(Error::invalid("tau", "must be finite"));
         }
-        // Optional ones, checked where set: (name, value, must be > 0 rather than >= 0).
-        for (name, v, positive) in [
-            ("prior_wide_logit", self.prior_wide_logit, false),
-            ("prior_wide_tau", self.prior_wide_tau, false),
-            ("prior_wide_dist", self.prior_wide_dist, true),
-            ("prior_wide_reach", self.prior_wide_reach, false),
-            ("prior_wide_texture", self.prior_wide_texture, false),
-            ("prior_noise", self.prior_noise, false),
-            ("reject", self.reject, false),
+        // Optional ones, checked where set.
+        for (name, v, bound) in [
+            (
+                "prior_wide_logit",
+                self.prior_wide_logit,
+                Bound::NonNegative,
+            ),
+            ("prior_wide_tau", self.prior_wide_tau, Bound::NonNegative),
+            ("prior_wide_dist", self.prior_wide_dist, Bound::Positive),
+            (
+                "prior_wide_reach",
+                self.prior_wide_reach,
+                Bound::NonNegative,
+            ),
+            (
+                "prior_wide_texture",
+                self.prior_wide_texture,
+                Bound::NonNegative,
+            ),
+            ("prior_noise", self.prior_noise, Bound::NonNegative),
+            ("reject", self.reject, Bound::NonNegative),
         ] {
             if let Some(v) = v {
-                if !v.is_finite() || v < 0.0 || (positive && v == 0.0) {
-                    return Err(Error::invalid(
-                        format!("guidance parameter {name}"),
-                        format!(
-                            "{v} (must be finite and {})",
-                            if positive { "> 0" } else { ">= 0" }
-                        ),
-                    ));
-                }
+                check_number(&format!("guidance parameter {name}"), v, bound)?;
             }
         }
         self.prior_params().validate()?;

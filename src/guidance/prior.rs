@@ -30,7 +30,7 @@
 //! ([`crate::net::regression::regress_with_prior`]) and in the differentiable composition
 //! (other backends); gradients reach the cost volume through the posterior.
 
-use crate::error::{Error, Result};
+use crate::error::{check_number, Bound, Result};
 use crate::guidance::fields::GuidanceFields;
 
 /// `ln` of the largest term the kernels leave out (softplus(x) < 1e-8 for x below this):
@@ -64,23 +64,17 @@ impl PriorParams {
     /// Checks the parameters: log-odds finite and >= 0; width, distance scale and
     /// temperature finite and > 0.
     pub fn validate(&self) -> Result<()> {
-        if !self.logit.is_finite() || self.logit < 0.0 {
-            return Err(Error::invalid(
-                "guidance parameter prior_logit",
-                format!("{} (must be finite and >= 0)", self.logit),
-            ));
-        }
+        check_number(
+            "guidance parameter prior_logit",
+            self.logit,
+            Bound::NonNegative,
+        )?;
         for (name, v) in [
             ("prior_width", self.width),
             ("prior_dist", self.dist),
             ("prior_temp", self.temp),
         ] {
-            if !v.is_finite() || v <= 0.0 {
-                return Err(Error::invalid(
-                    format!("guidance parameter {name}"),
-                    format!("{v} (must be finite and > 0)"),
-                ));
-            }
+            check_number(&format!("guidance parameter {name}"), v, Bound::Positive)?;
         }
         Ok(())
     }

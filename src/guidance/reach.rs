@@ -13,9 +13,9 @@
 //! spacing; inside a gap it grows with the depth into the gap. The option
 //! (`prior_wide_reach` K): the wide layer acts only where `e <= K q`, `q` the 25th percentile
 //! of `e` over the pixels without a hint. That percentile is the hints' own spacing, whatever
-//! their pattern (uniform hints: ~0.3 x their mean spacing; scan lines: ~1/8 of the gap
-//! between lines; a grid: ~0.28 x its cell), and gaps that cover less than 3/4 of the image do
-//! not move it. `q` comes from the whole image, once, so the strips of a tiled image use the
+//! their pattern (derived, not measured: uniform hints ~0.3 x their mean spacing; scan lines
+//! ~1/8 of the gap between lines; a grid ~0.28 x its cell; 1 px measured on generated scenes
+//! with 10 % uniform hints), and gaps that cover less than 3/4 of the image do not move it. `q` comes from the whole image, once, so the strips of a tiled image use the
 //! same reach. **Decision** (`docs/results/wide_reach/RULE.md`): off by default; it gains
 //! inside the holes of richly textured generated scenes and loses where surfaces are weakly
 //! textured, where the far-carried hints are what the network lacks.

@@ -47,7 +47,7 @@
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::error::{Error, Result};
+use crate::error::{check_number, Bound, Error, Result};
 use crate::guidance::SparseHints;
 use crate::io::image::RgbImage;
 
@@ -73,23 +73,17 @@ impl ResidualParams {
 
     /// Checks the parameters: the spatial scale finite and >= 0, the others finite and > 0.
     pub fn validate(&self) -> Result<()> {
-        if !self.sigma.is_finite() || self.sigma < 0.0 {
-            return Err(Error::invalid(
-                "guidance parameter residual_sigma",
-                format!("{} (must be finite and >= 0)", self.sigma),
-            ));
-        }
+        check_number(
+            "guidance parameter residual_sigma",
+            self.sigma,
+            Bound::NonNegative,
+        )?;
         for (name, v) in [
             ("residual_colour", self.colour),
             ("residual_disp", self.disp),
             ("residual_floor", self.floor),
         ] {
-            if !v.is_finite() || v <= 0.0 {
-                return Err(Error::invalid(
-                    format!("guidance parameter {name}"),
-                    format!("{v} (must be finite and > 0)"),
-                ));
-            }
+            check_number(&format!("guidance parameter {name}"), v, Bound::Positive)?;
         }
         Ok(())
     }
