@@ -199,6 +199,13 @@ pub struct GuidanceConfig {
     /// through its neighbours, or `median`, their median (the first guided checkpoints').
     #[cfg_attr(feature = "cli", arg(long))]
     pub reject_fit: Option<ConsistencyFit>,
+    /// Carry each hint along its surface's slope, at most this steep (px per px), instead of
+    /// at a constant value (beyond the paper; `consistency::hint_slopes`): the slope of a
+    /// robust plane through the hint's same-colour neighbours within the consistency check's
+    /// radius. Both the prior's layers and the expanding modes' fields take it. 0: the
+    /// paper's constant value (the default, `pipeline::DEFAULT_EXPAND_SLOPE`).
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub expand_slope: Option<f64>,
 }
 
 impl Default for GuidanceConfig {
@@ -235,6 +242,7 @@ impl Default for GuidanceConfig {
             reject: None,
             reject_radius: None,
             reject_fit: None,
+            expand_slope: None,
         }
     }
 }
@@ -306,6 +314,7 @@ impl GuidanceConfig {
         with_reject => reject: Option<f64>,
         with_reject_radius => reject_radius: Option<usize>,
         with_reject_fit => reject_fit: Option<ConsistencyFit>,
+        with_expand_slope => expand_slope: Option<f64>,
     }
 
     /// The parameters with the paper's inference-only defaults filled in (SPEC §2): GSM
@@ -438,6 +447,7 @@ impl GuidanceConfig {
             ),
             ("prior_noise", self.prior_noise, Bound::NonNegative),
             ("reject", self.reject, Bound::NonNegative),
+            ("expand_slope", self.expand_slope, Bound::NonNegative),
         ] {
             if let Some(v) = v {
                 check_number(&format!("guidance parameter {name}"), v, bound)?;
@@ -477,6 +487,7 @@ impl GuidanceConfig {
             reject: self.reject.or(from.reject),
             reject_radius: self.reject_radius.or(from.reject_radius),
             reject_fit: self.reject_fit.or(from.reject_fit),
+            expand_slope: self.expand_slope.or(from.expand_slope),
             ..self
         }
     }

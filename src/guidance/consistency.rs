@@ -40,7 +40,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::guidance::hints::SparseHints;
+use crate::guidance::hints::{Hint, SparseHints};
 use crate::io::image::RgbImage;
 
 /// Fewest same-colour neighbours a hint needs to be judged.
@@ -171,6 +171,92 @@ fn predicted(near: &mut [Near], threshold: f32, fit: ConsistencyFit) -> Option<f
     Some(plane_fit(inliers).map_or(median, |p| p.at(0.0, 0.0)))
 }
 
+/// The hints of an image bucketed in cells of `radius` px, to find each hint's neighbours:
+/// the other hints within `radius` px (Chebyshev), split by whether their pixel's colour is
+/// within `tau` of the hint's (max over R, G, B on 0..255, as the expansion compares).
+struct Neighbourhood<'a> {
+    list: &'a [Hint],
+    rgb: Vec<u8>,
+    w: usize,
+    radius: usize,
+    cell: usize,
+    gw: usize,
+    gh: usize,
+    grid: Vec<Vec<u32>>,
+    tau: f32,
+}
+
+impl<'a> Neighbourhood<'a> {
+    /// `list` is `hints.list()`; `hints` of `left`'s size (checked by the callers).
+    fn new(
+        left: &RgbImage,
+        hints: &SparseHints,
+        list: &'a [Hint],
+        radius: usize,
+        tau: f32,
+    ) -> Self {
+        let (w, h) = (hints.width, hints.height);
+        let cell = radius.max(1);
+        let (gw, gh) = (w.div_ceil(cell), h.div_ceil(cell));
+        // The neighbours of a hint lie in the 3x3 cells around its own.
+        let mut grid: Vec<Vec<u32>> = vec![Vec::new(); gw * gh];
+        for (k, p) in list.iter().enumerate() {
+            grid[(p.y / cell) * gw + p.x / cell].push(k as u32);
+        }
+        Self {
+            list,
+            rgb: left.to_rgb8(),
+            w,
+            radius,
+            cell,
+            gw,
+            gh,
+            grid,
+            tau,
+        }
+    }
+
+    fn colour(&self, x: usize, y: usize) -> [f32; 3] {
+        let i = 3 * (y * self.w + x);
+        [
+            self.rgb[i] as f32,
+            self.rgb[i + 1] as f32,
+            self.rgb[i + 2] as f32,
+        ]
+    }
+
+    /// `p`'s neighbours relative to it: those of its colour into `near`, the others into
+    /// `other` (both cleared first).
+    fn collect(&self, p: &Hint, near: &mut Vec<Near>, other: &mut Vec<Near>) {
+        near.clear();
+        other.clear();
+        let (radius, cell) = (self.radius, self.cell);
+        let c = self.colour(p.x, p.y);
+        let (cx, cy) = (p.x / cell, p.y / cell);
+        for gy in cy.saturating_sub(1)..(cy + 2).min(self.gh) {
+            for gx in cx.saturating_sub(1)..(cx + 2).min(self.gw) {
+                for &k in &self.grid[gy * self.gw + gx] {
+                    let q = self.list[k as usize];
+                    if (q.x, q.y) == (p.x, p.y)
+                        || q.x.abs_diff(p.x) > radius
+                        || q.y.abs_diff(p.y) > radius
+                    {
+                        continue;
+                    }
+                    let cq = self.colour(q.x, q.y);
+                    let diff = (0..3).map(|i| (cq[i] - c[i]).abs()).fold(0f32, f32::max);
+                    let rel = (q.x as f32 - p.x as f32, q.y as f32 - p.y as f32, q.d);
+                    if diff <= self.tau {
+                        near.push(rel);
+                    } else {
+                        other.push(rel);
+                    }
+                }
+            }
+        }
+    }
+}
+
 /// Fewest judged hints for a noise estimate.
 const MIN_NOISE_SAMPLES: usize = 20;
 
@@ -201,51 +287,15 @@ pub fn reject_inconsistent(
     fit: ConsistencyFit,
 ) -> Result<CheckedHints> {
     hints.check_size(left.width, left.height)?;
-    let rgb = left.to_rgb8();
     let list = hints.list();
-    let (w, h) = (hints.width, hints.height);
-    let cell = radius.max(1);
-    let (gw, gh) = (w.div_ceil(cell), h.div_ceil(cell));
-    // Hints bucketed in cells of `radius` px: the neighbours lie in the 3x3 cells around.
-    let mut grid: Vec<Vec<u32>> = vec![Vec::new(); gw * gh];
-    for (k, p) in list.iter().enumerate() {
-        grid[(p.y / cell) * gw + p.x / cell].push(k as u32);
-    }
-    let colour = |x: usize, y: usize| {
-        let i = 3 * (y * w + x);
-        [rgb[i] as f32, rgb[i + 1] as f32, rgb[i + 2] as f32]
-    };
+    let around = Neighbourhood::new(left, hints, &list, radius, tau);
     // Per hint: dropped, and its difference from the neighbours' prediction when judged.
     let verdicts: Vec<(bool, Option<f32>)> = list
         .par_iter()
         .map_init(
             || (Vec::new(), Vec::new()),
             |(near, other): &mut (Vec<Near>, Vec<Near>), p| {
-                near.clear();
-                other.clear();
-                let c = colour(p.x, p.y);
-                let (cx, cy) = (p.x / cell, p.y / cell);
-                for gy in cy.saturating_sub(1)..(cy + 2).min(gh) {
-                    for gx in cx.saturating_sub(1)..(cx + 2).min(gw) {
-                        for &k in &grid[gy * gw + gx] {
-                            let q = list[k as usize];
-                            if (q.x, q.y) == (p.x, p.y)
-                                || q.x.abs_diff(p.x) > radius
-                                || q.y.abs_diff(p.y) > radius
-                            {
-                                continue;
-                            }
-                            let cq = colour(q.x, q.y);
-                            let diff = (0..3).map(|i| (cq[i] - c[i]).abs()).fold(0f32, f32::max);
-                            let dx = q.x as f32 - p.x as f32;
-                            if diff <= tau {
-                                near.push((dx, q.y as f32 - p.y as f32, q.d));
-                            } else {
-                                other.push((dx, q.y as f32 - p.y as f32, q.d));
-                            }
-                        }
-                    }
-                }
+                around.collect(p, near, other);
                 if near.len() < MIN_NEIGHBOURS {
                     // Too few on the same surface: judged by every hint around (module doc).
                     near.extend_from_slice(other);
@@ -266,6 +316,7 @@ pub fn reject_inconsistent(
             },
         )
         .collect();
+    let w = hints.width;
     let mut out = hints.clone();
     let mut dropped = 0;
     let mut residuals = Vec::new();
@@ -286,6 +337,65 @@ pub fn reject_inconsistent(
         dropped,
         noise,
     })
+}
+
+/// The disparity slope `(gx, gy)` (px per px along x and along y) of the surface under each
+/// hint, in `hints.list()` order: what the tilted expansion carries a hint along
+/// (`GuidanceConfig::expand_slope`; `expansion::cross_expand_tilted`).
+///
+/// **Decision**: the check's robust plane, through the hint and its same-colour neighbours
+/// within `radius` px (`tau` on 0..255): those within `threshold + 0.5 px/px x distance` of
+/// the hint's value start it, those within `threshold` of that first plane fit it again, the
+/// hint itself in both. Only the slope is used, anchored at the hint's own value (a kept hint
+/// is trusted at its pixel). Fewer than [`MIN_NEIGHBOURS`] neighbours at either step, or a
+/// singular fit: slope 0, the paper's constant value. Same colour only, unlike the check's
+/// fallback: a slope taken across a colour edge would carry one surface's tilt onto another.
+/// The ridge term keeps the slope at 0 along a direction the neighbours do not spread in (one
+/// scan line). A slope steeper than `max_slope` is scaled down to it.
+pub(crate) fn hint_slopes(
+    left: &RgbImage,
+    hints: &SparseHints,
+    radius: usize,
+    tau: f32,
+    threshold: f32,
+    max_slope: f32,
+) -> Result<Vec<(f32, f32)>> {
+    hints.check_size(left.width, left.height)?;
+    let list = hints.list();
+    let around = Neighbourhood::new(left, hints, &list, radius, tau);
+    Ok(list
+        .par_iter()
+        .map_init(
+            || (Vec::new(), Vec::new()),
+            |(near, other): &mut (Vec<Near>, Vec<Near>), p| {
+                around.collect(p, near, other);
+                near.retain(|&(x, y, d)| {
+                    (d - p.d).abs() <= threshold + MAX_SLOPE * x.abs().max(y.abs())
+                });
+                if near.len() < MIN_NEIGHBOURS {
+                    return (0.0, 0.0);
+                }
+                near.push((0.0, 0.0, p.d));
+                let Some(first) = plane_fit(near.iter().copied()) else {
+                    return (0.0, 0.0);
+                };
+                near.retain(|&(x, y, d)| (d - first.at(x, y)).abs() <= threshold);
+                if near.len() <= MIN_NEIGHBOURS {
+                    return (0.0, 0.0);
+                }
+                let Some(plane) = plane_fit(near.iter().copied()) else {
+                    return (0.0, 0.0);
+                };
+                let norm = plane.gx.hypot(plane.gy) as f32;
+                let k = if norm > max_slope {
+                    max_slope / norm
+                } else {
+                    1.0
+                };
+                (k * plane.gx as f32, k * plane.gy as f32)
+            },
+        )
+        .collect())
 }
 
 #[cfg(test)]
@@ -497,5 +607,71 @@ mod tests {
         );
         let e = "mean".parse::<ConsistencyFit>().unwrap_err().to_string();
         assert!(e.contains("'mean'") && e.contains("median or plane"), "{e}");
+    }
+
+    /// The slopes the tilted expansion carries hints along: on a plane seen by scan lines
+    /// (rows 12 px apart, a hint every 3 px) every hint gets the plane's slope (less the
+    /// ridge term's pull towards 0); on one scan
+    /// line the ridge keeps the slope across it at 0; beside a colour edge a hint takes its
+    /// own surface's slope, not the other's; a slope above the limit is scaled down to it in
+    /// the same direction; a hint without three same-colour neighbours gets 0.
+    #[test]
+    fn hint_slopes_follow_the_surface_under_each_hint() {
+        let (w, h) = (72, 48);
+        let mut data = vec![0u8; 3 * w * h];
+        let mut hints = SparseHints::empty(w, h);
+        let plane = |x: usize, y: usize| {
+            if x < 36 {
+                20.0 + 0.2 * x as f32 - 0.1 * y as f32
+            } else {
+                40.0 + 0.05 * y as f32
+            }
+        };
+        for y in 0..h {
+            for x in 0..w {
+                let v: u8 = if x < 36 { 60 } else { 200 };
+                data[3 * (y * w + x)..][..3].copy_from_slice(&[v, v, v]);
+                if y % 12 == 6 && x % 3 == 0 {
+                    hints.data[y * w + x] = plane(x, y);
+                }
+            }
+        }
+        let img = RgbImage::from_rgb8(w, h, &data).unwrap();
+        let slopes = hint_slopes(&img, &hints, 30, 15.0, 3.0, 0.5).unwrap();
+        let list = hints.list();
+        assert_eq!(slopes.len(), list.len());
+        for (p, &(gx, gy)) in list.iter().zip(&slopes) {
+            let want = if p.x < 36 { (0.2, -0.1) } else { (0.0, 0.05) };
+            // Within the ridge term's pull towards 0 (a few % here).
+            let near = |g: f32, want: f32| (g - want).abs() <= 0.1 * want.abs() + 1e-3;
+            assert!(
+                near(gx, want.0) && near(gy, want.1),
+                "({}, {}): ({gx}, {gy}) against {want:?}",
+                p.x,
+                p.y
+            );
+        }
+        // The limit scales the slope, keeping its direction.
+        let limited = hint_slopes(&img, &hints, 30, 15.0, 3.0, 0.1).unwrap();
+        for (&(gx, gy), &(lx, ly)) in slopes.iter().zip(&limited) {
+            let norm = gx.hypot(gy);
+            let k = if norm > 0.1 { 0.1 / norm } else { 1.0 };
+            assert!((lx - k * gx).abs() < 1e-6 && (ly - k * gy).abs() < 1e-6);
+        }
+        // One scan line: nothing says how the surface tilts across it.
+        let mut line = SparseHints::empty(w, h);
+        for x in (0..30).step_by(2) {
+            line.data[20 * w + x] = plane(x, 20);
+        }
+        for &(gx, gy) in &hint_slopes(&img, &line, 30, 15.0, 3.0, 0.5).unwrap() {
+            assert!((gx - 0.2).abs() < 0.02 && gy == 0.0, "({gx}, {gy})");
+        }
+        // Two hints of one colour: too few neighbours, the constant value.
+        let mut pair = SparseHints::empty(w, h);
+        pair.data[10 * w + 5] = 21.0;
+        pair.data[10 * w + 9] = 22.0;
+        pair.data[30 * w + 50] = 41.0;
+        let few = hint_slopes(&img, &pair, 30, 15.0, 3.0, 0.5).unwrap();
+        assert_eq!(few, vec![(0.0, 0.0); 3]);
     }
 }

@@ -90,14 +90,37 @@ pub fn cross_expand(
     tau: f32,
     length: usize,
 ) -> Result<GuidanceFields> {
+    cross_expand_tilted(rgb, hints, &[], tau, length)
+}
+
+/// [`cross_expand`] with each hint carried along its surface's slope (beyond the paper): a
+/// pixel that takes hint `i` at `(x_i, y_i)` gets `d_i + gx (x - x_i) + gy (y - y_i)`,
+/// `(gx, gy) = slopes[i]` in `hints.list()` order (`consistency::hint_slopes`), not below 0.
+/// Regions and distances are [`cross_expand`]'s; `slopes` empty is [`cross_expand`] itself.
+/// Why: a hint carried 30 px at a constant value onto a surface slanted by 0.1 px/px is 3 px
+/// off at the arm's end, where the hints' own spacing is large (scan lines 30 px apart).
+pub(crate) fn cross_expand_tilted(
+    rgb: &[u8],
+    hints: &SparseHints,
+    slopes: &[(f32, f32)],
+    tau: f32,
+    length: usize,
+) -> Result<GuidanceFields> {
     let (w, h) = (hints.width, hints.height);
     let list = hints.list();
+    if !slopes.is_empty() && slopes.len() != list.len() {
+        return Err(Error::invalid(
+            "hint slopes",
+            format!("{} slopes for {} hints", slopes.len(), list.len()),
+        ));
+    }
     let Some(tau) = checked_tau(rgb.len(), hints, list.len(), tau)? else {
         // Nothing passes the colour test: each region is its hint pixel.
         return Ok(hint_only(hints));
     };
     let planes = Planes::new(rgb, w, h);
-    let job = Job::new(&planes, &list, w, h, tau, length);
+    let mut job = Job::new(&planes, &list, w, h, tau, length);
+    job.slopes = slopes;
     let mut fields = GuidanceFields::empty(w, h);
     job.run_any(&mut fields, false);
     Ok(fields)
@@ -212,6 +235,9 @@ struct Job<'a> {
     h: usize,
     tau: u8,
     length: usize,
+    /// Per hint of `list`, the slope it is carried along (empty: the constant value; only
+    /// [`Job::run`], the full-resolution fields, reads it).
+    slopes: &'a [(f32, f32)],
     /// Instruction set of [`Job::run_cells`]: [`Isa::current`] (tests pick others); read
     /// only by the x86-64 lanes.
     #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
@@ -235,6 +261,7 @@ impl<'a> Job<'a> {
             tau,
             // Longer arms than the image are the same arms.
             length: length.min(w.max(h)),
+            slopes: &[],
             isa: Isa::current(),
         }
     }
@@ -559,15 +586,25 @@ impl<'a> Job<'a> {
             .for_each(|(band, (disp, dist2))| {
                 let mut best = vec![K::NONE; disp.len()];
                 self.merge_rows(band * BAND, &arms, &dx_keys, &mut best, generic);
-                self.write_band(&best, disp, dist2);
+                self.write_band(band * BAND, &best, disp, dist2);
             });
     }
 
-    /// Each pixel's winning hint (disparity, squared distance) from the band's merged keys.
-    fn write_band<K: Key>(&self, best: &[K], disp: &mut [f32], dist2: &mut [u32]) {
+    /// Each pixel's winning hint (disparity, squared distance) from the merged keys of the
+    /// band that starts at image row `y0`; the disparity along the hint's slope where
+    /// [`Job::slopes`] has one.
+    fn write_band<K: Key>(&self, y0: usize, best: &[K], disp: &mut [f32], dist2: &mut [u32]) {
         for (i, &key) in best.iter().enumerate() {
             if key != K::NONE {
-                disp[i] = self.list[key.index()].d;
+                let k = key.index();
+                let q = self.list[k];
+                disp[i] = match self.slopes.get(k) {
+                    Some(&(gx, gy)) => {
+                        let (x, y) = ((i % self.w) as f32, (y0 + i / self.w) as f32);
+                        (q.d + gx * (x - q.x as f32) + gy * (y - q.y as f32)).max(0.0)
+                    }
+                    None => q.d,
+                };
                 dist2[i] = key.dist2();
             }
         }
@@ -1003,6 +1040,61 @@ mod tests {
         assert!(a.region_px() > 300);
     }
 
+    /// The tilted expansion: the same regions and distances as the paper's, each pixel's
+    /// value its hint's plus the hint's slope times the offset (clamped at 0), on the mask
+    /// path, the generic path and the u64 keys, over several row bands; no slopes is the
+    /// paper's expansion; a slope count that is not the hints' is an error.
+    #[test]
+    fn tilted_expansion_adds_each_hints_slope_to_its_region() {
+        let (w, h) = (61, 53);
+        let (rgb, mut hints) = scene(w, h, 77, w * h / 25, &[]);
+        // Distinct values, so that each pixel's hint is known from the paper's expansion.
+        let list = hints.list();
+        for (k, p) in list.iter().enumerate() {
+            hints.data[p.y * w + p.x] = 20.0 + 0.01 * k as f32;
+        }
+        let list = hints.list();
+        let slopes: Vec<(f32, f32)> = (0..list.len())
+            .map(|k| {
+                (
+                    0.3 * ((k % 7) as f32 - 3.0) / 3.0,
+                    0.25 - 0.05 * (k % 11) as f32,
+                )
+            })
+            .collect();
+        for (tau, length) in [(20.0, 17), (20.0, 40), (30.0, 50), (-1.0, 9)] {
+            let flat = cross_expand(&rgb, &hints, tau, length).unwrap();
+            let tilted = cross_expand_tilted(&rgb, &hints, &slopes, tau, length).unwrap();
+            assert_eq!(tilted.dist2, flat.dist2, "tau {tau} L {length}");
+            let none = cross_expand_tilted(&rgb, &hints, &[], tau, length).unwrap();
+            assert_eq!(none, flat);
+            let mut moved = 0;
+            for i in 0..w * h {
+                if !flat.in_region(i) {
+                    assert_eq!(tilted.disp[i], 0.0);
+                    continue;
+                }
+                let k = ((flat.disp[i] - 20.0) / 0.01).round() as usize;
+                let (q, (gx, gy)) = (list[k], slopes[k]);
+                let (x, y) = ((i % w) as f32, (i / w) as f32);
+                let want = (q.d + gx * (x - q.x as f32) + gy * (y - q.y as f32)).max(0.0);
+                assert!(
+                    (tilted.disp[i] - want).abs() < 1e-4,
+                    "({x}, {y}) L {length}: {} against {want}",
+                    tilted.disp[i]
+                );
+                moved += usize::from(tilted.disp[i] != flat.disp[i]);
+            }
+            if tau > 0.0 {
+                assert!(moved > w * h / 4, "L {length}: {moved} moved");
+            }
+        }
+        let e = cross_expand_tilted(&rgb, &hints, &slopes[1..], 20.0, 17)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("slopes for") && e.contains("hints"), "{e}");
+    }
+
     #[test]
     fn quarter_path_equals_expand_pad_downsample() {
         for (w, h) in [(13, 9), (64, 30), (131, 37)] {
@@ -1110,6 +1202,7 @@ mod tests {
                         h,
                         tau,
                         length: length.min(w.max(h)),
+                        slopes: &[],
                         isa,
                     };
                     assert!(job.masks_fit());

@@ -67,7 +67,8 @@ impl Guidance {
 }
 
 /// Full-resolution guidance fields for a left image and its hints: sparsity expansion for
-/// the expanding modes, the hint pixels alone for `gsm` (and `none`).
+/// the expanding modes (along the hints' slopes where `expand_slope` is on), the hint pixels
+/// alone for `gsm` (and `none`).
 pub fn full_fields(
     left: &RgbImage,
     hints: &SparseHints,
@@ -75,7 +76,14 @@ pub fn full_fields(
 ) -> Result<GuidanceFields> {
     hints.check_size(left.width, left.height)?;
     if config.mode.expands() {
-        cross_expand(&left.to_rgb8(), hints, config.tau as f32, config.length)
+        let slopes = pipeline::slopes_of(left, hints, config)?;
+        expansion::cross_expand_tilted(
+            &left.to_rgb8(),
+            hints,
+            &slopes,
+            config.tau as f32,
+            config.length,
+        )
     } else {
         Ok(hint_only(hints))
     }
@@ -91,7 +99,8 @@ pub fn quarter_fields(
     pad: Padding,
 ) -> Result<QuarterFields> {
     hints.check_size(left.width, left.height)?;
-    pipeline::quarter_fields_of(left, hints, config, pad)
+    let slopes = pipeline::slopes_of(left, hints, config)?;
+    pipeline::quarter_fields_of(left, hints, &slopes, config, pad)
 }
 
 /// The hint prior of one image: the expanded hints (tau, L of `config`, whatever the volume
@@ -109,8 +118,10 @@ pub fn hint_prior(
     }
     hints.check_size(left.width, left.height)?;
     let rgb = left.to_rgb8();
+    let slopes = pipeline::slopes_of(left, hints, config)?;
     let expanded =
-        cross_expand(&rgb, hints, config.tau as f32, config.length)?.pad(pad.top, pad.right);
+        expansion::cross_expand_tilted(&rgb, hints, &slopes, config.tau as f32, config.length)?
+            .pad(pad.top, pad.right);
     let reach = pipeline::wide_reach_of(hints, config);
-    pipeline::prior_of(&rgb, hints, config, &p, pad, &expanded, reach)
+    pipeline::prior_of(&rgb, hints, &slopes, config, &p, pad, &expanded, reach)
 }

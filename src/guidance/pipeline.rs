@@ -10,7 +10,9 @@ use std::ops::Range;
 
 use serde::Serialize;
 
-use super::expansion::{cross_expand, cross_expand_quarter, hint_only};
+use super::config::adaptive_radius;
+use super::consistency::hint_slopes;
+use super::expansion::{cross_expand_quarter, cross_expand_tilted, hint_only};
 use super::fields::{GuidanceFields, QuarterFields};
 use super::prior::{HintPrior, PriorParams, WideLayer};
 use super::reach::{limit_reach, texture, wide_reach};
@@ -34,6 +36,10 @@ pub struct CheckedGuidance<'a> {
     /// limit), from the whole image's checked hints (`prior_wide_reach` times their spacing):
     /// strips keep it.
     pub wide_reach: Option<f64>,
+    /// Per checked hint (row-major, `hints.list()` order), the slope the expansion carries
+    /// it along (`expand_slope`); empty: the paper's constant value. From the whole image's
+    /// hints: strips take their rows' part.
+    pub slopes: Vec<(f32, f32)>,
 }
 
 /// What the check made of the hints, for reports (`infer --json`).
@@ -74,11 +80,13 @@ impl<'a> CheckedGuidance<'a> {
         hints.validate(max_disp)?;
         let (kept, config) = config.consistent_hints(left, hints)?;
         let wide_reach = wide_reach_of(&kept, &config);
+        let slopes = slopes_of(left, &kept, &config)?;
         Ok(Self {
             hints: kept,
             config,
             given: hints.count(),
             wide_reach,
+            slopes,
         })
     }
 
@@ -96,16 +104,33 @@ impl<'a> CheckedGuidance<'a> {
     /// settings.
     pub fn rows(&self, rows: Range<usize>) -> CheckedGuidance<'static> {
         let w = self.hints.width;
+        let data = self.hints.data[rows.start * w..rows.end * w].to_vec();
+        // The list is row-major: the strip's hints are one run of it.
+        let slopes = if self.slopes.is_empty() {
+            Vec::new()
+        } else {
+            let count = |d: &[f32]| d.iter().filter(|&&v| v > 0.0).count();
+            let before = count(&self.hints.data[..rows.start * w]);
+            self.slopes[before..before + count(&data)].to_vec()
+        };
         CheckedGuidance {
             hints: Cow::Owned(SparseHints {
                 width: w,
                 height: rows.len(),
-                data: self.hints.data[rows.start * w..rows.end * w].to_vec(),
+                data,
             }),
             config: self.config.clone(),
             given: self.given,
             wide_reach: self.wide_reach,
+            slopes,
         }
+    }
+
+    /// The checked hints expanded over `rgb` (8-bit RGB of their size) with colour threshold
+    /// `tau` and arm length `length`, each along its slope where `expand_slope` is on: the
+    /// one expansion of the prior's layers, the volume's fields and the pinned region.
+    pub fn expand(&self, rgb: &[u8], tau: f64, length: usize) -> Result<GuidanceFields> {
+        cross_expand_tilted(rgb, &self.hints, &self.slopes, tau as f32, length)
     }
 
     /// The 1/4 fields and the prior of `left` padded by `pad` (`left` of the hints' size).
@@ -118,13 +143,14 @@ impl<'a> CheckedGuidance<'a> {
         let p = config.prior_params();
         if !p.active() {
             return Ok(GuidanceInputs {
-                fields: quarter_fields_of(left, hints, config, pad)?,
+                fields: quarter_fields_of(left, hints, &self.slopes, config, pad)?,
                 prior: None,
             });
         }
         let rgb = left.to_rgb8();
-        let expanded =
-            cross_expand(&rgb, hints, config.tau as f32, config.length)?.pad(pad.top, pad.right);
+        let expanded = self
+            .expand(&rgb, config.tau, config.length)?
+            .pad(pad.top, pad.right);
         let fields = if config.mode.expands() {
             expanded.downsample(config.downsample_mode())?
         } else {
@@ -132,20 +158,36 @@ impl<'a> CheckedGuidance<'a> {
                 .pad(pad.top, pad.right)
                 .downsample(config.downsample_mode())?
         };
-        let prior = prior_of(&rgb, hints, config, &p, pad, &expanded, self.wide_reach)?;
+        let prior = prior_of(
+            &rgb,
+            hints,
+            &self.slopes,
+            config,
+            &p,
+            pad,
+            &expanded,
+            self.wide_reach,
+        )?;
         Ok(GuidanceInputs { fields, prior })
     }
 }
 
 /// The 1/4 fields of `left` (of the hints' size) without the size check: expansion and
-/// downsampling in one pass for the expanding modes, the hint pixels alone otherwise.
+/// downsampling in one pass for the expanding modes (through the full-resolution fields when
+/// the hints carry `slopes`), the hint pixels alone otherwise.
 pub(super) fn quarter_fields_of(
     left: &RgbImage,
     hints: &SparseHints,
+    slopes: &[(f32, f32)],
     config: &GuidanceConfig,
     pad: Padding,
 ) -> Result<QuarterFields> {
-    if config.mode.expands() {
+    if config.mode.expands() && !slopes.is_empty() {
+        let rgb = left.to_rgb8();
+        cross_expand_tilted(&rgb, hints, slopes, config.tau as f32, config.length)?
+            .pad(pad.top, pad.right)
+            .downsample(config.downsample_mode())
+    } else if config.mode.expands() {
         cross_expand_quarter(
             left,
             hints,
@@ -188,6 +230,37 @@ pub(crate) const DEFAULT_WIDE_REACH: f64 = 0.0;
 /// and 0.9 % with full coverage at 10 % in the latter; on Motorcycle it is the opt-in for holes.
 pub(crate) const DEFAULT_WIDE_TEXTURE: f64 = 0.0;
 
+/// The steepest slope (px per px) along which the expansion carries a hint where
+/// `expand_slope` is unset; 0 is the paper's constant value. **Decision**: 0 until a rule on
+/// the generated scenes says otherwise (`docs/results/expand_slope/RULE.md`).
+pub(crate) const DEFAULT_EXPAND_SLOPE: f64 = 0.0;
+
+/// Per hint of `hints` (a whole image's, checked), the slope the expansion carries it along
+/// under `config` (`consistency::hint_slopes` over the consistency check's radius, tau and
+/// threshold, 3 px where the check is off); empty where `expand_slope` is 0.
+pub(crate) fn slopes_of(
+    left: &RgbImage,
+    hints: &SparseHints,
+    config: &GuidanceConfig,
+) -> Result<Vec<(f32, f32)>> {
+    let max = config.expand_slope.unwrap_or(DEFAULT_EXPAND_SLOPE);
+    if max <= 0.0 || hints.count() == 0 {
+        return Ok(Vec::new());
+    }
+    let radius = config
+        .reject_radius
+        .unwrap_or_else(|| adaptive_radius(hints));
+    let threshold = config.reject.filter(|&t| t > 0.0).unwrap_or(3.0);
+    hint_slopes(
+        left,
+        hints,
+        radius,
+        config.tau as f32,
+        threshold as f32,
+        max as f32,
+    )
+}
+
 /// The wide layer's reach in px for `hints` (a whole image's) under `config`: `None` where
 /// the prior or its wide layer is off or `prior_wide_reach` is 0.
 pub(crate) fn wide_reach_of(hints: &SparseHints, config: &GuidanceConfig) -> Option<f64> {
@@ -198,11 +271,14 @@ pub(crate) fn wide_reach_of(hints: &SparseHints, config: &GuidanceConfig) -> Opt
 
 /// The hint prior of parameters `p` (`config`'s, on: the callers return early when it is
 /// off) from the expanded hints `expanded` (tau, L of `config`, padded by `pad`), with the
-/// wide layer's expansion of `rgb` where it is on, cut to `reach` px from the nearest hint
-/// but where the image is weakly textured (`prior_wide_texture`).
+/// wide layer's expansion of `rgb` (along the hints' `slopes`) where it is on, cut to
+/// `reach` px from the nearest hint but where the image is weakly textured
+/// (`prior_wide_texture`).
+#[allow(clippy::too_many_arguments)]
 pub(super) fn prior_of(
     rgb: &[u8],
     hints: &SparseHints,
+    slopes: &[(f32, f32)],
     config: &GuidanceConfig,
     p: &PriorParams,
     pad: Padding,
@@ -213,7 +289,7 @@ pub(super) fn prior_of(
         Some(logit) if logit > 0.0 => {
             let tau = config.prior_wide_tau.unwrap_or(40.0) as f32;
             let length = config.prior_wide_length.unwrap_or(60);
-            let mut fields = cross_expand(rgb, hints, tau, length)?;
+            let mut fields = cross_expand_tilted(rgb, hints, slopes, tau, length)?;
             if let Some(r) = reach {
                 let weak = config.prior_wide_texture.unwrap_or(DEFAULT_WIDE_TEXTURE);
                 let tex = (weak > 0.0).then(|| texture(rgb, hints.width, hints.height));
@@ -472,5 +548,79 @@ mod tests {
             (None, None),
             "no wide layer"
         );
+    }
+
+    /// `expand_slope`: on a slanted plane seen by scan lines 10 px apart, the prior's first
+    /// and wide layers (every pixel guided, the same log-odds) and the volume's fields with
+    /// and without the prior carry each hint along the plane (within the ridge term's pull),
+    /// where the paper's constant value is off by the slope times the offset; strips take their rows' slopes; unset is the default (off, no slopes); -1 and
+    /// NaN are errors naming it.
+    #[test]
+    fn hints_are_carried_along_their_surfaces_slope() {
+        let (w, h) = (48, 41);
+        let left = RgbImage::from_rgb8(w, h, &vec![90u8; 3 * w * h]).unwrap();
+        let plane = |x: usize, y: usize| 30.0 + 0.15 * x as f32 - 0.2 * y as f32;
+        let mut hints = SparseHints::empty(w, h);
+        for y in (0..h).step_by(10) {
+            for x in (0..w).step_by(4) {
+                hints.data[y * w + x] = plane(x, y);
+            }
+        }
+        let pad = Padding::to_multiple(h, w, 16);
+        let base = GuidanceConfig::new()
+            .with_mode(GuidanceMode::Fs)
+            .with_length(3)
+            .with_prior_logit(Some(40.0))
+            .with_prior_wide_logit(Some(15.0));
+        let tilted_cfg = base.clone().with_expand_slope(Some(0.5));
+        let checked = CheckedGuidance::check(&left, &hints, &tilted_cfg, 192).unwrap();
+        assert_eq!(checked.slopes.len(), hints.count());
+        let inputs = checked.inputs(&left, pad).unwrap();
+        let prior = inputs.prior.expect("a prior");
+        let flat = CheckedGuidance::check(&left, &hints, &base, 192).unwrap();
+        assert!(flat.slopes.is_empty(), "unset: off");
+        let flat_prior = flat.inputs(&left, pad).unwrap().prior.expect("a prior");
+        let (mut worst, mut flat_worst) = (0f32, 0f32);
+        for y in 0..h {
+            for x in 0..w {
+                let i = (y + pad.top) * (w + pad.right) + x;
+                assert!(prior.log_gain[i] > f32::NEG_INFINITY, "({x}, {y}) guided");
+                worst = worst.max((prior.mu[i] - plane(x, y)).abs());
+                flat_worst = flat_worst.max((flat_prior.mu[i] - plane(x, y)).abs());
+                assert_eq!(prior.log_gain[i], flat_prior.log_gain[i]);
+            }
+        }
+        // Rows 4-6 of every gap are the wide layer's (the first one's arms are 3 px).
+        assert!(worst < 0.2 && flat_worst > 0.9, "{worst} / {flat_worst}");
+        // The volume's fields: the tilted expansion downsampled.
+        let want = cross_expand_tilted(&left.to_rgb8(), &hints, &checked.slopes, 15.0, 3)
+            .unwrap()
+            .pad(pad.top, pad.right)
+            .downsample(tilted_cfg.downsample_mode())
+            .unwrap();
+        assert_eq!(inputs.fields, want);
+        let without_prior = CheckedGuidance::check(
+            &left,
+            &hints,
+            &tilted_cfg.clone().with_prior_logit(None),
+            192,
+        )
+        .unwrap();
+        assert_eq!(without_prior.inputs(&left, pad).unwrap().fields, want);
+        // A strip of rows 15..35 holds the hints of rows 20 and 30, with their slopes.
+        let strip = checked.rows(15..35);
+        let first = hints.data[..20 * w].iter().filter(|&&d| d > 0.0).count();
+        assert_eq!(strip.slopes.len(), strip.hints.count());
+        assert_eq!(
+            strip.slopes[..],
+            checked.slopes[first..first + strip.slopes.len()]
+        );
+        for bad in [-1.0, f64::NAN] {
+            rejected(
+                base.clone().with_expand_slope(Some(bad)),
+                "expand_slope",
+                ">= 0",
+            );
+        }
     }
 }

@@ -35,7 +35,7 @@
 //! ([`super::median`]) leaves the same pixels as they are.
 
 use crate::error::Result;
-use crate::guidance::{cross_expand, CheckedGuidance, GuidanceFields};
+use crate::guidance::{CheckedGuidance, GuidanceFields};
 use crate::io::disparity::Disparity;
 use crate::io::image::RgbImage;
 
@@ -59,10 +59,9 @@ pub fn clean_region(
     if !clean || !cfg.prior_params().active() || checked.hints.count() == 0 {
         return Ok(None);
     }
-    Ok(Some(cross_expand(
+    Ok(Some(checked.expand(
         &left.to_rgb8(),
-        &checked.hints,
-        cfg.tau as f32,
+        cfg.tau,
         cfg.length,
     )?))
 }
@@ -110,6 +109,7 @@ mod tests {
             config: cfg.clone(),
             given: 1,
             wide_reach: None,
+            slopes: Vec::new(),
         };
         let fields = clean_region(&left, &checked)
             .unwrap()
@@ -158,6 +158,7 @@ mod tests {
             config: cfg,
             given: 1,
             wide_reach: None,
+            slopes: Vec::new(),
         };
         let fields = clean_region(&left, &checked).unwrap().unwrap();
         let region = fields.region_mask();
