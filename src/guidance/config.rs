@@ -203,7 +203,8 @@ pub struct GuidanceConfig {
     /// at a constant value (beyond the paper; `consistency::hint_slopes`): the slope of a
     /// robust plane through the hint's same-colour neighbours within the consistency check's
     /// radius. Both the prior's layers and the expanding modes' fields take it. 0: the
-    /// paper's constant value (the default, `pipeline::DEFAULT_EXPAND_SLOPE`).
+    /// paper's constant value. Unset: 0.5 where the hint prior is on
+    /// (`pipeline::DEFAULT_EXPAND_SLOPE`), the paper's constant value without it.
     #[cfg_attr(feature = "cli", arg(long))]
     pub expand_slope: Option<f64>,
 }

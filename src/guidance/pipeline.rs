@@ -231,19 +231,31 @@ pub(crate) const DEFAULT_WIDE_REACH: f64 = 0.0;
 pub(crate) const DEFAULT_WIDE_TEXTURE: f64 = 0.0;
 
 /// The steepest slope (px per px) along which the expansion carries a hint where
-/// `expand_slope` is unset; 0 is the paper's constant value. **Decision**: 0 until a rule on
-/// the generated scenes says otherwise (`docs/results/expand_slope/RULE.md`).
-pub(crate) const DEFAULT_EXPAND_SLOPE: f64 = 0.0;
+/// `expand_slope` is unset and the hint prior is on; 0 is the paper's constant value.
+/// **Decision** (`docs/results/expand_slope/RULE.md`, fixed before its figures): 0.5, the
+/// consistency check's own largest plausible slope, not tuned. On the generated scenes with
+/// clean hints at 0.5 / 2 / 10 % it lowers guided EPE to 0.97 / 0.90 / 0.68x (richly
+/// textured) and 0.79 / 0.67 / 0.50x (half weakly textured), with 16 LiDAR beams to 0.93x /
+/// 0.78x, inside holes in the hints to 0.94x / 0.72x; with N(0, 1 px) noise and 10 % outliers
+/// it is level (1.002x / 0.985x). Without the prior (the paper's volume modes, the
+/// `guided-fs` checkpoint) nothing measured it: they keep the constant value unless set.
+pub(crate) const DEFAULT_EXPAND_SLOPE: f64 = 0.5;
 
 /// Per hint of `hints` (a whole image's, checked), the slope the expansion carries it along
 /// under `config` (`consistency::hint_slopes` over the consistency check's radius, tau and
-/// threshold, 3 px where the check is off); empty where `expand_slope` is 0.
+/// threshold, 3 px where the check is off); empty where `expand_slope` is 0, or unset with
+/// the prior off.
 pub(crate) fn slopes_of(
     left: &RgbImage,
     hints: &SparseHints,
     config: &GuidanceConfig,
 ) -> Result<Vec<(f32, f32)>> {
-    let max = config.expand_slope.unwrap_or(DEFAULT_EXPAND_SLOPE);
+    let default = if config.prior_params().active() {
+        DEFAULT_EXPAND_SLOPE
+    } else {
+        0.0
+    };
+    let max = config.expand_slope.unwrap_or(default);
     if max <= 0.0 || hints.count() == 0 {
         return Ok(Vec::new());
     }
@@ -553,7 +565,8 @@ mod tests {
     /// `expand_slope`: on a slanted plane seen by scan lines 10 px apart, the prior's first
     /// and wide layers (every pixel guided, the same log-odds) and the volume's fields with
     /// and without the prior carry each hint along the plane (within the ridge term's pull),
-    /// where the paper's constant value is off by the slope times the offset; strips take their rows' slopes; unset is the default (off, no slopes); -1 and
+    /// where the paper's constant value is off by the slope times the offset; strips take
+    /// their rows' slopes; unset is the default with the prior on and off without it; -1 and
     /// NaN are errors naming it.
     #[test]
     fn hints_are_carried_along_their_surfaces_slope() {
@@ -577,8 +590,18 @@ mod tests {
         assert_eq!(checked.slopes.len(), hints.count());
         let inputs = checked.inputs(&left, pad).unwrap();
         let prior = inputs.prior.expect("a prior");
-        let flat = CheckedGuidance::check(&left, &hints, &base, 192).unwrap();
-        assert!(flat.slopes.is_empty(), "unset: off");
+        let off = base.clone().with_expand_slope(Some(0.0));
+        let flat = CheckedGuidance::check(&left, &hints, &off, 192).unwrap();
+        assert!(flat.slopes.is_empty(), "0: off");
+        // Unset: the default with the prior on, off without it.
+        let unset = CheckedGuidance::check(&left, &hints, &base, 192).unwrap();
+        let default = base.clone().with_expand_slope(Some(DEFAULT_EXPAND_SLOPE));
+        let want = CheckedGuidance::check(&left, &hints, &default, 192).unwrap();
+        assert_eq!(unset.slopes, want.slopes);
+        assert!(!unset.slopes.is_empty());
+        let no_prior = base.clone().with_prior_logit(None);
+        let paper = CheckedGuidance::check(&left, &hints, &no_prior, 192).unwrap();
+        assert!(paper.slopes.is_empty(), "the paper's modes: off");
         let flat_prior = flat.inputs(&left, pad).unwrap().prior.expect("a prior");
         let (mut worst, mut flat_worst) = (0f32, 0f32);
         for y in 0..h {

@@ -1,6 +1,7 @@
 //! Clean hints pin the output (beyond the paper): where the consistency check finds the
 //! hints clean, the pixels of their expansion region take the expanded hint's disparity
-//! instead of the network's.
+//! (along the hint's slope where `expand_slope` is on: `CheckedGuidance::expand`) instead of
+//! the network's.
 //!
 //! Why: the hint prior before the soft-argmin pulls the network's distribution towards the
 //! hint, but it is a soft pull: where the network is sure of another level, the output lands
