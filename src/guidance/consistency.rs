@@ -35,6 +35,9 @@
 //! pulled towards 0 by a small ridge term, so that neighbours on one line give that line's
 //! fit); the neighbours within `threshold` of that plane fit it once more. Fewer than
 //! `MIN_NEIGHBOURS` at any step: the median decides, as before.
+//!
+//! The same neighbourhood and fit give each kept hint the slope of its surface, which the
+//! expansion carries it along (`expand_slope`, `hint_slopes`).
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};

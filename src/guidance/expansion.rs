@@ -1,6 +1,7 @@
 //! Sparsity expansion (paper 3.3, SPEC §2 and §2.1): each hint grows a cross-based region
 //! (Zhang et al. 2009) over pixels of similar colour, and every pixel of a region takes the
-//! hint's disparity.
+//! hint's disparity (beyond the paper, `cross_expand_tilted`: the value of the hint's
+//! plane, its disparity plus its surface's slope times the offset).
 //!
 //! Rules (the **decisions** of SPEC §2, documented where they are coded):
 //! - colour difference = max over R, G, B of `|I_c(p) - I_c(anchor)|` on 0..255 values,
