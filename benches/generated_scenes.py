@@ -10,7 +10,8 @@ generated scenes are where such settings are chosen; Motorcycle is checked with
 Usage (from the repository root, after `cargo build --release --examples`):
   python3 benches/generated_scenes.py [--scenes 8] [--densities 0.005,0.01,0.02,0.05,0.1]
       [--guidance='--residual-sigma 20'] [--base='FLAGS OF BOTH'] [--modes guided]
-      [--weights guided] [--weights-on FILE] [--thin 0.4] [--weak 0] [--noises clean] [--json out.json]
+      [--weights guided] [--weights-on FILE] [--thin 0.4] [--weak 0] [--curve 0.002]
+      [--noises clean] [--json out.json]
 
 With `--base='--hint-region rows:0.4:1'` (hints only in part of the image) the table adds the
 EPE of the covered and the uncovered rows, each variant's.
@@ -53,13 +54,16 @@ def main():
                     help="share of layers drawn as thin bars and wheels (write_scenes THIN)")
     ap.add_argument("--weak", type=float, default=0.5,
                     help="share of weakly textured surfaces (write_scenes WEAK)")
+    ap.add_argument("--curve", type=float, default=0.0,
+                    help="largest curvature of a layer, px per px² (write_scenes CURVE)")
     add_noises_argument(ap)
     ap.add_argument("--json", help="write every record here")
     a = ap.parse_args()
     noises = chosen_noises(ap, a.noises)
     out = []
     with tempfile.TemporaryDirectory() as tmp:
-        subprocess.run([a.writer, tmp, str(a.scenes), "0.2", str(a.thin), str(a.weak)],
+        subprocess.run([a.writer, tmp, str(a.scenes), "0.2", str(a.thin), str(a.weak),
+                        str(a.curve)],
                        check=True,
                        capture_output=True)
         for name, sigma, outliers in noises:
@@ -82,8 +86,9 @@ def main():
                                     "bad3": r["all"]["bad3"],
                                     "covered": (r.get("covered") or {}).get("epe"),
                                     "uncovered": (r.get("uncovered") or {}).get("epe")})
+    curve = f", curve {a.curve:g}" if a.curve else ""
     print(f"{a.scenes} generated scenes (seeds 90000.., slant 0.2, thin {a.thin:g}, "
-          f"weak texture {a.weak:g}), "
+          f"weak texture {a.weak:g}{curve}), "
           f"weights {a.weights}; both: {a.base!r}; "
           f"on: {a.guidance!r}, weights {a.weights_on or a.weights}")
     modes = list(dict.fromkeys(r["mode"] for r in out))

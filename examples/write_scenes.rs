@@ -3,11 +3,12 @@
 //! seeds, far from every training seed: [`SyntheticConfig::VALIDATION`]), slants up to
 //! `SLANT` px per px, a share `THIN` of the layers thin bars and wheels
 //! (`SyntheticConfig::thin`), a share `WEAK` of the surfaces weakly textured
-//! (`SyntheticConfig::weak_texture`).
+//! (`SyntheticConfig::weak_texture`), curvatures up to `CURVE` px per px²
+//! (`SyntheticConfig::curve`).
 //!
-//!     cargo run --release --example write_scenes -- DIR [COUNT] [SLANT] [THIN] [WEAK]
+//!     cargo run --release --example write_scenes -- DIR [COUNT] [SLANT] [THIN] [WEAK] [CURVE]
 //!
-//! Defaults: 8 scenes, slant 0.2, no thin structures, half the surfaces weakly textured
+//! Defaults: 8 scenes, slant 0.2, no thin structures, half the surfaces weakly textured, flat
 //! (`benches/generated_scenes.py` runs it so; `--thin 0.4` there for scenes like
 //! `configs/guided_prior_thin.toml`'s, `--weak 0` for richly textured ones).
 
@@ -21,7 +22,7 @@ fn main() -> guided_stereo::Result<()> {
     let usage = || {
         Error::invalid(
             "arguments",
-            "usage: write_scenes DIR [COUNT] [SLANT] [THIN] [WEAK]",
+            "usage: write_scenes DIR [COUNT] [SLANT] [THIN] [WEAK] [CURVE]",
         )
     };
     let dir = PathBuf::from(args.first().ok_or_else(usage)?);
@@ -39,10 +40,14 @@ fn main() -> guided_stereo::Result<()> {
         .map_or(Ok(SyntheticConfig::VALIDATION.weak_texture), |s| {
             s.parse().map_err(|_| usage())
         })?;
+    let curve: f32 = args
+        .get(5)
+        .map_or(Ok(0.0), |s| s.parse().map_err(|_| usage()))?;
     let config = SyntheticConfig {
         slant,
         thin,
         weak_texture,
+        curve,
         ..SyntheticConfig::VALIDATION
     };
     for i in 0..count {

@@ -103,6 +103,7 @@ fn warping_loss_is_near_zero_for_the_true_disparity_and_larger_for_a_wrong_one()
             weak_texture: 0.0,
             slant: 0.0,
             thin: 0.0,
+            curve: 0.0,
         },
         11,
     );

@@ -64,6 +64,14 @@ pub struct SyntheticConfig {
     /// `configs/guided_prior_thin.toml`) gives exactly the scenes as before.
     #[serde(default)]
     pub thin: f32,
+    /// Largest curvature of a foreground layer, px of disparity per px² along x and along y
+    /// (each drawn uniformly in `[-curve, curve]`, then scaled down so that the layer keeps
+    /// its disparity in range and its view in order): bulging and hollow surfaces (car
+    /// bodies, cylinders, a motorcycle's tank), on which a plane fitted to a few hints is only
+    /// right near them. 0 (the default and every checkpoint's setting) gives exactly the
+    /// scenes as before.
+    #[serde(default)]
+    pub curve: f32,
 }
 
 impl Default for SyntheticConfig {
@@ -77,6 +85,7 @@ impl Default for SyntheticConfig {
             weak_texture: 0.0,
             slant: 0.0,
             thin: 0.0,
+            curve: 0.0,
         }
     }
 }
@@ -95,6 +104,7 @@ impl SyntheticConfig {
         weak_texture: 0.5,
         slant: 0.0,
         thin: 0.0,
+        curve: 0.0,
     };
 
     /// The scenes of the video measurements (`examples/temporal.rs`, `bench --stream`):
@@ -109,16 +119,20 @@ impl SyntheticConfig {
             weak_texture: 0.5,
             slant: 0.2,
             thin: 0.0,
+            curve: 0.0,
         }
     }
 }
 
-/// A foreground layer: a plane of disparity `d + gx (x - cx) + gy (y - cy)` over a shape.
+/// A foreground layer: disparity `d + gx u + gy v + kx u² + ky v²` (`u = x - cx`,
+/// `v = y - cy`; a plane where `kx = ky = 0`) over a shape.
 #[derive(Debug, Clone)]
 struct Layer {
     d: f32,
     gx: f32,
     gy: f32,
+    kx: f32,
+    ky: f32,
     cx: f32,
     cy: f32,
     shape: Shape,
@@ -127,13 +141,32 @@ struct Layer {
 
 impl Layer {
     fn disp(&self, x: f32, y: f32) -> f32 {
-        self.d + self.gx * (x - self.cx) + self.gy * (y - self.cy)
+        let plane = self.d + self.gx * (x - self.cx) + self.gy * (y - self.cy);
+        if self.kx == 0.0 && self.ky == 0.0 {
+            return plane;
+        }
+        let (u, v) = (x - self.cx, y - self.cy);
+        plane + self.kx * u * u + self.ky * v * v
     }
 
     /// The left position `x_l` this layer shows at right pixel `(x, y)`: the solution of
-    /// `x_l - disp(x_l, y) = x` (one, as `gx < 1`).
+    /// `x_l - disp(x_l, y) = x` (one within the layer, as `|gx| + 2 |kx| |u| < 1` there);
+    /// NaN where a curved layer has none (its shape contains no NaN).
     fn left_x(&self, x: f32, y: f32) -> f32 {
-        (x + self.d - self.gx * self.cx + self.gy * (y - self.cy)) / (1.0 - self.gx)
+        if self.kx == 0.0 && self.ky == 0.0 {
+            // The plane's closed form, exactly as before curvature existed.
+            return (x + self.d - self.gx * self.cx + self.gy * (y - self.cy)) / (1.0 - self.gx);
+        }
+        // kx u² - (1 - gx) u + c = 0 with c = x - cx + d + gy v + ky v²; the root on the
+        // increasing branch of x_l - disp, in the form that stays exact as kx -> 0.
+        let v = y - self.cy;
+        let c = x - self.cx + self.d + self.gy * v + self.ky * v * v;
+        let b = 1.0 - self.gx;
+        let disc = b * b - 4.0 * self.kx * c;
+        if disc < 0.0 {
+            return f32::NAN;
+        }
+        self.cx + 2.0 * c / (b + disc.sqrt())
     }
 }
 
@@ -429,6 +462,8 @@ fn scene(config: &SyntheticConfig, seed: u64) -> Scene {
                 d,
                 gx: 0.0,
                 gy: 0.0,
+                kx: 0.0,
+                ky: 0.0,
                 cx,
                 cy,
                 shape,
@@ -473,6 +508,27 @@ fn scene(config: &SyntheticConfig, seed: u64) -> Scene {
             let room = (l.d - config.min_disp).min(config.max_disp - l.d).max(0.0);
             let k = if reach > room { room / reach } else { 1.0 };
             (l.gx, l.gy) = (gx * k, gy * k);
+        }
+    }
+    // Curvature likewise from its own stream, within what the slant left of the range, and
+    // with `|gx| + 2 |kx| hx <= 0.9` so that the layer's view keeps its order.
+    if config.curve > 0.0 {
+        let mut cu = SplitMix64(seed ^ 0xC0A7_ED5C_E4E5);
+        for l in &mut layers {
+            let (hx, hy) = l.shape.half_extent();
+            let (kx, ky) = (
+                config.curve * (2.0 * u(&mut cu) - 1.0),
+                config.curve * (2.0 * u(&mut cu) - 1.0),
+            );
+            let used = l.gx.abs() * hx + l.gy.abs() * hy;
+            let room = ((l.d - config.min_disp).min(config.max_disp - l.d) - used).max(0.0);
+            let reach = kx.abs() * hx * hx + ky.abs() * hy * hy;
+            let mut k = if reach > room { room / reach } else { 1.0 };
+            let order = (0.9 - l.gx.abs()).max(0.0) / (2.0 * hx.max(1e-3));
+            if kx.abs() * k > order {
+                k = order / kx.abs();
+            }
+            (l.kx, l.ky) = (kx * k, ky * k);
         }
     }
     layers.sort_by(|a, b| a.d.total_cmp(&b.d));
@@ -672,6 +728,7 @@ mod tests {
             weak_texture: 0.0,
             slant: 0.0,
             thin: 0.0,
+            curve: 0.0,
         };
         let a = generate(&cfg, 3);
         assert_eq!(a, generate(&cfg, 3));
@@ -695,6 +752,7 @@ mod tests {
             weak_texture: 0.0,
             slant: 0.0,
             thin: 0.0,
+            curve: 0.0,
         };
         let weak_cfg = SyntheticConfig {
             weak_texture: 1.0,
@@ -739,6 +797,7 @@ mod tests {
             weak_texture: 0.0,
             slant: 0.2,
             thin: 0.0,
+            curve: 0.0,
         };
         for (camera, movers) in [(0.05, 0), (0.0, 2), (0.05, 1)] {
             let motion = SequenceMotion {
@@ -831,6 +890,7 @@ mod tests {
             weak_texture: 0.0,
             slant: 0.2,
             thin: 0.0,
+            curve: 0.0,
         };
         let thin_cfg = SyntheticConfig { thin: 1.0, ..cfg };
         // Runs of pixels along a row whose disparity stands at least 2 px above both ends'
@@ -897,6 +957,7 @@ mod tests {
             weak_texture: 0.0,
             slant: 0.3,
             thin: 0.0,
+            curve: 0.0,
         };
         let mut slanted_pixels = 0;
         for seed in 0..4 {
@@ -929,5 +990,50 @@ mod tests {
             );
         }
         assert!(slanted_pixels > 1000, "{slanted_pixels} slanted pixels");
+    }
+
+    /// Curved layers: the disparity bends across a layer (second differences along x that a
+    /// plane has not), stays in range, and the right view is still the left one seen through
+    /// the ground truth (warping back matches as well as in the planar scene of the same
+    /// seed, better than 2 px off); the same seed gives the same scene.
+    #[test]
+    fn curved_layers_are_rendered_consistently() {
+        let cfg = SyntheticConfig {
+            width: 160,
+            height: 96,
+            min_disp: 2.0,
+            max_disp: 40.0,
+            layers: 4,
+            weak_texture: 0.0,
+            slant: 0.2,
+            thin: 0.0,
+            curve: 0.01,
+        };
+        let mut bent = 0;
+        for seed in 0..4 {
+            let p = generate(&cfg, seed);
+            assert_eq!(p, generate(&cfg, seed));
+            assert!(p.disparity.data.iter().all(|&d| (2.0..=40.0).contains(&d)));
+            // Three neighbours on one surface (steps below 1 px) whose steps differ: bent.
+            bent += p
+                .disparity
+                .data
+                .windows(3)
+                .filter(|d| {
+                    let (a, b) = (d[1] - d[0], d[2] - d[1]);
+                    a.abs() < 1.0 && b.abs() < 1.0 && (b - a).abs() > 1e-3
+                })
+                .count();
+            let planar = generate(&SyntheticConfig { curve: 0.0, ..cfg }, seed);
+            assert_ne!(planar.disparity, p.disparity);
+            let (right, wrong) = (warp_error(&p, 0.0), warp_error(&p, 2.0));
+            let planar_right = warp_error(&planar, 0.0);
+            assert!(
+                right < 0.6 * wrong && right < 1.25 * planar_right,
+                "scene {seed}: warp error {right} at the ground truth, {wrong} 2 px off, \
+                 {planar_right} planar"
+            );
+        }
+        assert!(bent > 1000, "{bent} bent pixels");
     }
 }
