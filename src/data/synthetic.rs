@@ -943,9 +943,40 @@ mod tests {
         );
     }
 
-    /// Slanted layers: the disparity changes across a layer, stays in range, and the right
-    /// view is the left one seen through the ground truth (warping it back matches the left
-    /// image as well as in the fronto-parallel scene and better than 2 px off).
+    /// Scenes 0..4 of `cfg` against those of `simpler` (the same without the feature under
+    /// test): each is deterministic, in range (2-40 px) and differs from the simpler one, and
+    /// the right view is the left one seen through the ground truth (warping it back leaves
+    /// no more than 1.25x what it leaves in the simpler scene, less than 0.6x what 2 px off
+    /// leaves). Returns the sum over the scenes of `count` on the disparity.
+    fn rendered_through_the_truth(
+        cfg: SyntheticConfig,
+        simpler: SyntheticConfig,
+        count: impl Fn(&[f32]) -> usize,
+    ) -> usize {
+        let mut n = 0;
+        for seed in 0..4 {
+            let p = generate(&cfg, seed);
+            assert_eq!(p, generate(&cfg, seed));
+            assert!(p.disparity.data.iter().all(|&d| (2.0..=40.0).contains(&d)));
+            n += count(&p.disparity.data);
+            let plain = generate(&simpler, seed);
+            assert_ne!(plain.disparity, p.disparity);
+            let (right, wrong) = (warp_error(&p, 0.0), warp_error(&p, 2.0));
+            let plain_right = warp_error(&plain, 0.0);
+            assert!(
+                right < 0.6 * wrong && right < 1.25 * plain_right,
+                "scene {seed}: warp error {right} at the ground truth, {wrong} 2 px off, \
+                 {plain_right} without"
+            );
+        }
+        n
+    }
+
+    /// Slanted layers: the disparity changes across a layer (horizontal neighbours that
+    /// differ by a non-zero amount below the gradient bound; fronto-parallel layers and the
+    /// row-slanted background have none along x), and the scenes render through the truth
+    /// like the fronto-parallel ones (measured warp errors: 0.042 vs 0.041, 0.023 vs 0.026;
+    /// 2 px off 0.099, 0.044).
     #[test]
     fn slanted_layers_are_rendered_consistently() {
         let cfg = SyntheticConfig {
@@ -959,43 +990,20 @@ mod tests {
             thin: 0.0,
             curve: 0.0,
         };
-        let mut slanted_pixels = 0;
-        for seed in 0..4 {
-            let p = generate(&cfg, seed);
-            assert_eq!(p, generate(&cfg, seed));
-            assert!(p.disparity.data.iter().all(|&d| (2.0..=40.0).contains(&d)));
-            // Horizontal neighbours on one layer that differ by a non-zero amount below the
-            // gradient bound: a slant (fronto-parallel layers and the row-slanted background
-            // have none along x).
-            slanted_pixels += p
-                .disparity
-                .data
-                .windows(2)
+        let slanted = rendered_through_the_truth(cfg, SyntheticConfig { slant: 0.0, ..cfg }, |d| {
+            d.windows(2)
                 .filter(|d| {
                     let g = (d[1] - d[0]).abs();
                     g > 1e-3 && g <= 0.3 + 1e-4
                 })
-                .count();
-            // Warping back by the truth leaves what interpolation and occlusions leave in the
-            // fronto-parallel scene of the same seed (measured: 0.042 vs 0.041, 0.023 vs
-            // 0.026), and clearly less than 2 px off does (0.099, 0.044).
-            let flat = generate(&SyntheticConfig { slant: 0.0, ..cfg }, seed);
-            assert_ne!(flat.disparity, p.disparity);
-            let (right, wrong) = (warp_error(&p, 0.0), warp_error(&p, 2.0));
-            let flat_right = warp_error(&flat, 0.0);
-            assert!(
-                right < 0.6 * wrong && right < 1.25 * flat_right,
-                "scene {seed}: warp error {right} at the ground truth, {wrong} 2 px off, \
-                 {flat_right} fronto-parallel"
-            );
-        }
-        assert!(slanted_pixels > 1000, "{slanted_pixels} slanted pixels");
+                .count()
+        });
+        assert!(slanted > 1000, "{slanted} slanted pixels");
     }
 
-    /// Curved layers: the disparity bends across a layer (second differences along x that a
-    /// plane has not), stays in range, and the right view is still the left one seen through
-    /// the ground truth (warping back matches as well as in the planar scene of the same
-    /// seed, better than 2 px off); the same seed gives the same scene.
+    /// Curved layers: the disparity bends across a layer (three neighbours on one surface,
+    /// steps below 1 px, whose steps differ: a plane has none), and the scenes render through
+    /// the truth like the planar ones of the same seeds.
     #[test]
     fn curved_layers_are_rendered_consistently() {
         let cfg = SyntheticConfig {
@@ -1009,31 +1017,14 @@ mod tests {
             thin: 0.0,
             curve: 0.01,
         };
-        let mut bent = 0;
-        for seed in 0..4 {
-            let p = generate(&cfg, seed);
-            assert_eq!(p, generate(&cfg, seed));
-            assert!(p.disparity.data.iter().all(|&d| (2.0..=40.0).contains(&d)));
-            // Three neighbours on one surface (steps below 1 px) whose steps differ: bent.
-            bent += p
-                .disparity
-                .data
-                .windows(3)
+        let bent = rendered_through_the_truth(cfg, SyntheticConfig { curve: 0.0, ..cfg }, |d| {
+            d.windows(3)
                 .filter(|d| {
                     let (a, b) = (d[1] - d[0], d[2] - d[1]);
                     a.abs() < 1.0 && b.abs() < 1.0 && (b - a).abs() > 1e-3
                 })
-                .count();
-            let planar = generate(&SyntheticConfig { curve: 0.0, ..cfg }, seed);
-            assert_ne!(planar.disparity, p.disparity);
-            let (right, wrong) = (warp_error(&p, 0.0), warp_error(&p, 2.0));
-            let planar_right = warp_error(&planar, 0.0);
-            assert!(
-                right < 0.6 * wrong && right < 1.25 * planar_right,
-                "scene {seed}: warp error {right} at the ground truth, {wrong} 2 px off, \
-                 {planar_right} planar"
-            );
-        }
+                .count()
+        });
         assert!(bent > 1000, "{bent} bent pixels");
     }
 }
