@@ -440,6 +440,13 @@ fn infer_reports_the_kept_hints_and_their_noise() {
         let noise = v["hint_noise_px"].as_f64().unwrap();
         // The wide layer's reach is off by default: no limit reported.
         assert!(v["hint_wide_reach_px"].is_null(), "{v}");
+        // The slope is on by default with the prior: some kept hints carry one, no more
+        // than were kept.
+        let tilted = v["hints_tilted"].as_u64().unwrap();
+        assert!(
+            tilted > kept / 2 && tilted <= kept,
+            "{tilted} of {kept}: {v}"
+        );
         report.push((n, kept, noise));
     }
     let [(n0, k0, s0), (n1, k1, s1)] = report[..] else {

@@ -54,6 +54,9 @@ pub struct HintReport {
     /// How far (px) the prior's wide layer reaches from the nearest hint
     /// (`prior_wide_reach`); `None`: no limit.
     pub wide_reach_px: Option<f64>,
+    /// Kept hints the expansion carries along a non-zero slope (`expand_slope`); `None`
+    /// where the slope is off (the paper's constant value).
+    pub tilted: Option<usize>,
 }
 
 /// The guidance of one (padded) image, ready for the network: the 1/4 fields the
@@ -97,6 +100,8 @@ impl<'a> CheckedGuidance<'a> {
             kept: self.hints.count(),
             noise_px: self.config.prior_noise,
             wide_reach_px: self.wide_reach,
+            tilted: (!self.slopes.is_empty())
+                .then(|| self.slopes.iter().filter(|s| **s != (0.0, 0.0)).count()),
         }
     }
 
@@ -634,6 +639,9 @@ mod tests {
         let strip = checked.rows(15..35);
         let first = hints.data[..20 * w].iter().filter(|&&d| d > 0.0).count();
         assert_eq!(strip.slopes.len(), strip.hints.count());
+        // The report counts the hints with a slope: all of them on this plane.
+        assert_eq!(checked.report().tilted, Some(hints.count()));
+        assert_eq!(flat.report().tilted, None);
         assert_eq!(
             strip.slopes[..],
             checked.slopes[first..first + strip.slopes.len()]
