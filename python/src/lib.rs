@@ -603,7 +603,7 @@ fn precision() -> &'static str {
 }
 
 /// Sets how this process's fp32 stride-1 3x3x3 convolutions are computed, as `--conv3d`:
-/// "auto" (the default: Winograd where it was measured faster, AVX2 CPUs), "direct" (the
+/// "auto" (the default: Winograd where it was measured faster, AVX2 CPUs and AVX-512 ones without AMX), "direct" (the
 /// direct kernel, the same bits as before Winograd) or "winograd". Returns what now runs
 /// ("direct" or "winograd").
 #[pyfunction]

@@ -111,7 +111,7 @@ pub(crate) struct PrecisionArgs {
     #[arg(long, value_enum)]
     pub(crate) precision: Option<PrecisionChoice>,
     /// The fp32 stride-1 3x3x3 convolutions (most of the aggregation): auto (the default:
-    /// Winograd, F(4, 3) or F(2, 3) tiles, where it was measured faster: AVX2 CPUs), direct (the direct
+    /// Winograd, F(4, 3) or F(2, 3) tiles, where it was measured faster: AVX2 CPUs and AVX-512 ones without AMX), direct (the direct
     /// kernel: bit-identical to the figures measured before Winograd, parity with the
     /// official code to rounding) or winograd (wherever it runs). README "Speed".
     #[arg(long, default_value = "auto")]

@@ -504,11 +504,14 @@ impl Conv3dAlgorithm {
 
     /// Whether fp32 stride-1 3x3x3 convolutions run Winograd when the kernels run `isa`.
     /// Decision (`Auto`): measured faster than the direct kernel on the AVX2-only AMD EPYC
-    /// (Zen 1), README "Speed", `docs/results/winograd/`; on AVX-512 CPUs unmeasured, so the
-    /// direct kernel's 8 x 48 AVX-512 tile stays there until a measurement says otherwise.
+    /// (Zen 1), README "Speed", `docs/results/winograd/`, and on an AVX-512 AMD EPYC without
+    /// AMX (Zen 5: the 3-D layers 0.49-0.79x with F(4, 3), a whole Motorcycle frame 4.16 s
+    /// against 5.71 s, the EPE the same to 4 decimals; `docs/results/winograd_avx512/`). On
+    /// AMX CPUs (Sapphire Rapids) it is unmeasured, so the direct kernel's 8 x 48 AVX-512
+    /// tile stays there until a measurement says otherwise.
     pub fn runs_winograd(self, isa: Isa) -> bool {
         match self {
-            Self::Auto => isa.has_avx2() && !isa.has_avx512(),
+            Self::Auto => isa.has_avx2() && !isa.has_amx(),
             Self::Direct => false,
             Self::Winograd => isa.has_avx2(),
         }

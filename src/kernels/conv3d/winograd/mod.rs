@@ -1223,10 +1223,14 @@ mod tests {
         assert_eq!(Tile::F4.products(true, [48, 64, 128]), 12 * 16 * 32 * 216);
         assert_eq!(Tile::F2.products(true, [3, 5, 8]), 2 * 3 * 4 * 64);
         assert_eq!(Tile::F4.products(false, [1, 6, 9]), 2 * 3 * 36);
-        // The switch: `direct` never, `winograd` on any set with a kernel, `auto` on AVX2.
+        // The switch: `direct` never, `winograd` on any set with a kernel, `auto` on AVX2 and
+        // AVX-512 without AMX (measured faster there), not on AMX CPUs (unmeasured).
         assert!(!Conv3dAlgorithm::Direct.runs_winograd(Isa::Avx2));
         assert!(Conv3dAlgorithm::Auto.runs_winograd(Isa::Avx2));
-        assert!(!Conv3dAlgorithm::Auto.runs_winograd(Isa::Avx512));
+        assert!(Conv3dAlgorithm::Auto.runs_winograd(Isa::Avx512));
+        assert!(Conv3dAlgorithm::Auto.runs_winograd(Isa::Avx512Bf16));
+        assert!(!Conv3dAlgorithm::Auto.runs_winograd(Isa::Amx));
+        assert!(!Conv3dAlgorithm::Auto.runs_winograd(Isa::Portable));
         assert!(Conv3dAlgorithm::Winograd.runs_winograd(Isa::Avx512));
         assert!(!Conv3dAlgorithm::Winograd.runs_winograd(Isa::Portable));
         let err = "fast".parse::<Conv3dAlgorithm>().unwrap_err().to_string();
