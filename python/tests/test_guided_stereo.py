@@ -249,8 +249,8 @@ def test_precision_is_process_wide_and_bf16_stays_near_fp32(pair, kitti):
         gs.set_precision("fp32")
     assert gs.precision() == "fp32"
     np.testing.assert_array_equal(kitti.predict(crop_l, crop_r), fp32)
-    # The 3x3x3 convolutions: Winograd by default on AVX2 kernels, the direct kernel on
-    # request, the same disparities to rounding.
+    # The 3x3x3 convolutions: Winograd by default on AVX2 and AVX-512 kernels without AMX,
+    # the direct kernel on request, the same disparities to rounding.
     with pytest.raises(gs.GuidedStereoError, match="expected auto, direct or winograd"):
         gs.set_conv3d("fft")
     try:
@@ -258,7 +258,7 @@ def test_precision_is_process_wide_and_bf16_stays_near_fp32(pair, kitti):
         direct = kitti.predict(crop_l, crop_r)
     finally:
         resolved = gs.set_conv3d("auto")
-    assert resolved == ("winograd" if isa == "avx2" else "direct")
+    assert resolved == ("winograd" if isa in ("avx2", "avx512", "avx512bf16") else "direct")
     diff = np.abs(direct - fp32)
     assert float(diff.max()) <= 0.01, float(diff.max())
     if resolved == "winograd":
