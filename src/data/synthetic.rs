@@ -141,12 +141,9 @@ struct Layer {
 
 impl Layer {
     fn disp(&self, x: f32, y: f32) -> f32 {
-        let plane = self.d + self.gx * (x - self.cx) + self.gy * (y - self.cy);
-        if self.kx == 0.0 && self.ky == 0.0 {
-            return plane;
-        }
+        // A plane's value is unchanged: kx = ky = 0 adds exact zeros.
         let (u, v) = (x - self.cx, y - self.cy);
-        plane + self.kx * u * u + self.ky * v * v
+        self.d + self.gx * u + self.gy * v + self.kx * u * u + self.ky * v * v
     }
 
     /// The left position `x_l` this layer shows at right pixel `(x, y)`: the solution of
@@ -717,6 +714,20 @@ pub fn generate_sequence(
 mod tests {
     use super::*;
 
+    /// Small scenes of 4 layers at 2-40 px, richly textured, slanted up to 0.2 px/px: the
+    /// base of the sequence and rendering tests.
+    const SMALL: SyntheticConfig = SyntheticConfig {
+        width: 160,
+        height: 96,
+        min_disp: 2.0,
+        max_disp: 40.0,
+        layers: 4,
+        weak_texture: 0.0,
+        slant: 0.2,
+        thin: 0.0,
+        curve: 0.0,
+    };
+
     #[test]
     fn scenes_are_deterministic_varied_and_within_range() {
         let cfg = SyntheticConfig {
@@ -788,17 +799,7 @@ mod tests {
     /// `previous` says where each point was (its colour there is its colour now).
     #[test]
     fn sequences_move_surfaces_and_say_where_each_point_was() {
-        let cfg = SyntheticConfig {
-            width: 160,
-            height: 96,
-            min_disp: 2.0,
-            max_disp: 40.0,
-            layers: 4,
-            weak_texture: 0.0,
-            slant: 0.2,
-            thin: 0.0,
-            curve: 0.0,
-        };
+        let cfg = SMALL;
         for (camera, movers) in [(0.05, 0), (0.0, 2), (0.05, 1)] {
             let motion = SequenceMotion {
                 camera,
@@ -980,15 +981,8 @@ mod tests {
     #[test]
     fn slanted_layers_are_rendered_consistently() {
         let cfg = SyntheticConfig {
-            width: 160,
-            height: 96,
-            min_disp: 2.0,
-            max_disp: 40.0,
-            layers: 4,
-            weak_texture: 0.0,
             slant: 0.3,
-            thin: 0.0,
-            curve: 0.0,
+            ..SMALL
         };
         let slanted = rendered_through_the_truth(cfg, SyntheticConfig { slant: 0.0, ..cfg }, |d| {
             d.windows(2)
@@ -1007,15 +1001,8 @@ mod tests {
     #[test]
     fn curved_layers_are_rendered_consistently() {
         let cfg = SyntheticConfig {
-            width: 160,
-            height: 96,
-            min_disp: 2.0,
-            max_disp: 40.0,
-            layers: 4,
-            weak_texture: 0.0,
-            slant: 0.2,
-            thin: 0.0,
             curve: 0.01,
+            ..SMALL
         };
         let bent = rendered_through_the_truth(cfg, SyntheticConfig { curve: 0.0, ..cfg }, |d| {
             d.windows(3)
