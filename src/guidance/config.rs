@@ -170,6 +170,12 @@ pub struct GuidanceConfig {
     /// 0: nowhere beyond the reach.
     #[cfg_attr(feature = "cli", arg(long))]
     pub prior_wide_texture: Option<f64>,
+    /// Above this hint noise in px (the consistency check's estimate, or `prior_noise` as
+    /// set), the wide layer acts only where the image is weakly textured (below
+    /// `prior_wide_texture`, 4 when unset): far-carried noisy hints only where stereo is
+    /// blind. 0: never (module `guidance::reach`).
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub prior_wide_noise: Option<f64>,
     /// Spatial scale `σ` in px of the residual propagation (module `guidance::residual`):
     /// the hints' residuals against the network's own output carried to the pixels the hint
     /// prior does not reach. Unset or 0: off; 20 is the measured setting (opt-in: it helped
@@ -236,6 +242,7 @@ impl Default for GuidanceConfig {
             prior_wide_dist: None,
             prior_wide_reach: None,
             prior_wide_texture: None,
+            prior_wide_noise: None,
             residual_sigma: None,
             residual_colour: None,
             residual_disp: None,
@@ -308,6 +315,7 @@ impl GuidanceConfig {
         with_prior_wide_dist => prior_wide_dist: Option<f64>,
         with_prior_wide_reach => prior_wide_reach: Option<f64>,
         with_prior_wide_texture => prior_wide_texture: Option<f64>,
+        with_prior_wide_noise => prior_wide_noise: Option<f64>,
         with_residual_sigma => residual_sigma: Option<f64>,
         with_residual_colour => residual_colour: Option<f64>,
         with_residual_disp => residual_disp: Option<f64>,
@@ -446,6 +454,11 @@ impl GuidanceConfig {
                 self.prior_wide_texture,
                 Bound::NonNegative,
             ),
+            (
+                "prior_wide_noise",
+                self.prior_wide_noise,
+                Bound::NonNegative,
+            ),
             ("prior_noise", self.prior_noise, Bound::NonNegative),
             ("reject", self.reject, Bound::NonNegative),
             ("expand_slope", self.expand_slope, Bound::NonNegative),
@@ -481,6 +494,7 @@ impl GuidanceConfig {
             prior_wide_dist: self.prior_wide_dist.or(from.prior_wide_dist),
             prior_wide_reach: self.prior_wide_reach.or(from.prior_wide_reach),
             prior_wide_texture: self.prior_wide_texture.or(from.prior_wide_texture),
+            prior_wide_noise: self.prior_wide_noise.or(from.prior_wide_noise),
             residual_sigma: self.residual_sigma.or(from.residual_sigma),
             residual_colour: self.residual_colour.or(from.residual_colour),
             residual_disp: self.residual_disp.or(from.residual_disp),

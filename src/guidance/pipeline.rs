@@ -33,8 +33,8 @@ pub struct CheckedGuidance<'a> {
     /// How many hints were given, before the check.
     pub given: usize,
     /// How far in px the prior's wide layer reaches from the nearest hint (`None`: no
-    /// limit), from the whole image's checked hints (`prior_wide_reach` times their spacing):
-    /// strips keep it.
+    /// limit), from the whole image's checked hints (`prior_wide_reach` times their spacing;
+    /// 0 where they are too noisy for it, `prior_wide_noise`): strips keep it.
     pub wide_reach: Option<f64>,
     /// Per checked hint (row-major, `hints.list()` order), the slope the expansion carries
     /// it along (`expand_slope`); empty: the paper's constant value. From the whole image's
@@ -52,7 +52,8 @@ pub struct HintReport {
     /// The noise (px) that widened the prior: the check's estimate, or the one set.
     pub noise_px: Option<f64>,
     /// How far (px) the prior's wide layer reaches from the nearest hint
-    /// (`prior_wide_reach`); `None`: no limit.
+    /// (`prior_wide_reach`); `None`: no limit; 0: only where the image is weakly textured
+    /// (noisy hints, `prior_wide_noise`).
     pub wide_reach_px: Option<f64>,
     /// Kept hints the expansion carries along a non-zero slope (`expand_slope`); `None`
     /// where the slope is off (the paper's constant value).
@@ -235,6 +236,22 @@ pub(crate) const DEFAULT_WIDE_REACH: f64 = 0.0;
 /// and 0.9 % with full coverage at 10 % in the latter; on Motorcycle it is the opt-in for holes.
 pub(crate) const DEFAULT_WIDE_TEXTURE: f64 = 0.0;
 
+/// The hint noise (px) above which the wide layer keeps to weakly textured pixels where
+/// `prior_wide_noise` is unset; 0 is never. **Decision**
+/// (`docs/results/wide_noise/RULE.md`, fixed before its figures): pending its figures, 0.
+pub(crate) const DEFAULT_WIDE_NOISE: f64 = 0.0;
+
+/// The texture below which the wide layer still acts with noisy hints (`prior_wide_noise`)
+/// where `prior_wide_texture` is unset: the weak texture of `guidance::reach::texture`.
+pub(crate) const NOISY_WIDE_TEXTURE: f64 = 4.0;
+
+/// Whether `config`'s hints are too noisy for the wide layer beyond weak texture: their
+/// noise (`prior_noise`, the check's estimate once checked) above `prior_wide_noise` (> 0).
+fn wide_noisy(config: &GuidanceConfig) -> bool {
+    let limit = config.prior_wide_noise.unwrap_or(DEFAULT_WIDE_NOISE);
+    limit > 0.0 && config.prior_noise.unwrap_or(0.0) > limit
+}
+
 /// The steepest slope (px per px) along which the expansion carries a hint where
 /// `expand_slope` is unset and the hint prior is on; 0 is the paper's constant value.
 /// **Decision** (`docs/results/expand_slope/RULE.md`, fixed before its figures): 0.5, the
@@ -279,18 +296,25 @@ pub(crate) fn slopes_of(
 }
 
 /// The wide layer's reach in px for `hints` (a whole image's) under `config`: `None` where
-/// the prior or its wide layer is off or `prior_wide_reach` is 0.
+/// the prior or its wide layer is off or `prior_wide_reach` is 0; 0 px where the hints are
+/// too noisy for it (`prior_wide_noise`: weak texture only).
 pub(crate) fn wide_reach_of(hints: &SparseHints, config: &GuidanceConfig) -> Option<f64> {
     let wide_on = config.prior_params().active() && config.prior_wide_logit.unwrap_or(0.0) > 0.0;
+    if !wide_on {
+        return None;
+    }
+    if wide_noisy(config) {
+        return Some(0.0);
+    }
     let k = config.prior_wide_reach.unwrap_or(DEFAULT_WIDE_REACH);
-    wide_on.then(|| wide_reach(hints, k)).flatten()
+    wide_reach(hints, k)
 }
 
 /// The hint prior of parameters `p` (`config`'s, on: the callers return early when it is
 /// off) from the expanded hints `expanded` (tau, L of `config`, padded by `pad`), with the
 /// wide layer's expansion of `rgb` (along the hints' `slopes`) where it is on, cut to
 /// `reach` px from the nearest hint but where the image is weakly textured
-/// (`prior_wide_texture`).
+/// (`prior_wide_texture`; with noisy hints, `prior_wide_noise`, 4 when unset).
 #[allow(clippy::too_many_arguments)]
 pub(super) fn prior_of(
     rgb: &[u8],
@@ -308,7 +332,11 @@ pub(super) fn prior_of(
             let length = config.prior_wide_length.unwrap_or(60);
             let mut fields = cross_expand_tilted(rgb, hints, slopes, tau, length)?;
             if let Some(r) = reach {
-                let weak = config.prior_wide_texture.unwrap_or(DEFAULT_WIDE_TEXTURE);
+                let weak = config.prior_wide_texture.unwrap_or(if wide_noisy(config) {
+                    NOISY_WIDE_TEXTURE
+                } else {
+                    DEFAULT_WIDE_TEXTURE
+                });
                 let tex = (weak > 0.0).then(|| texture(rgb, hints.width, hints.height));
                 let keep = |i: usize| tex.as_ref().is_some_and(|t| (t[i] as f64) < weak);
                 limit_reach(&mut fields, hints, r, keep);
@@ -534,6 +562,68 @@ mod tests {
             rejected(reach, "prior_wide_reach", ">= 0");
             let texture = base.clone().with_prior_wide_texture(Some(bad));
             rejected(texture, "prior_wide_texture", ">= 0");
+        }
+    }
+
+    /// `prior_wide_noise`: with hints noisier than it, the wide layer keeps only the weakly
+    /// textured pixels (the flat halves) and loses the textured ones (beside the colour edge);
+    /// the first layer is untouched; hints at or below it, 0 and an explicit
+    /// `prior_wide_texture` above every pixel's texture change nothing; the report says reach
+    /// 0 and strips keep it; negative or NaN is an error naming it.
+    #[test]
+    fn noisy_hints_keep_the_wide_layer_to_weak_texture() {
+        let (left, hints) = scene();
+        let (w, h) = (hints.width, hints.height);
+        let pad = Padding::to_multiple(h, w, 16);
+        let base = GuidanceConfig::new()
+            .with_mode(GuidanceMode::None)
+            .with_length(1)
+            .with_prior_logit(Some(40.0))
+            .with_prior_wide_logit(Some(15.0))
+            .with_prior_noise(Some(1.5));
+        let run = |cfg: GuidanceConfig| {
+            let checked = CheckedGuidance::check(&left, &hints, &cfg, 192).unwrap();
+            let prior = checked.inputs(&left, pad).unwrap().prior.expect("a prior");
+            (checked, prior)
+        };
+        let (plain_checked, plain) = run(base.clone());
+        assert_eq!(plain_checked.wide_reach, None, "unset: never");
+        let (checked, noisy) = run(base.clone().with_prior_wide_noise(Some(1.0)));
+        assert_eq!(checked.report().wide_reach_px, Some(0.0));
+        assert_eq!(checked.rows(9..20).wide_reach, Some(0.0));
+        let tex = texture(&left.to_rgb8(), w, h);
+        let (mut kept, mut lost) = (0, 0);
+        for y in 0..h {
+            for x in 0..w {
+                let i = (y + pad.top) * (w + pad.right) + x;
+                let (a, g) = (plain.log_gain[i], noisy.log_gain[i]);
+                let wide = a != f32::NEG_INFINITY && a <= 15.0 && hints.data[y * w + x] == 0.0;
+                if wide && tex[y * w + x] >= 4.0 {
+                    assert_eq!(g, f32::NEG_INFINITY, "({x}, {y}) textured");
+                    lost += 1;
+                } else {
+                    assert_eq!((g, noisy.mu[i]), (a, plain.mu[i]), "({x}, {y})");
+                    kept += usize::from(wide);
+                }
+            }
+        }
+        assert!(lost > 5 && kept > 5 * lost, "lost {lost}, kept {kept}");
+        for same in [
+            base.clone()
+                .with_prior_wide_noise(Some(1.0))
+                .with_prior_noise(Some(1.0)),
+            base.clone().with_prior_wide_noise(Some(0.0)),
+            base.clone()
+                .with_prior_wide_noise(Some(1.0))
+                .with_prior_wide_texture(Some(1e6)),
+        ] {
+            let (_, p) = run(same.clone());
+            assert_eq!(p.log_gain, plain.log_gain, "{same:?}");
+            assert_eq!(p.mu, plain.mu);
+        }
+        for bad in [-1.0, f64::NAN] {
+            let cfg = base.clone().with_prior_wide_noise(Some(bad));
+            rejected(cfg, "prior_wide_noise", ">= 0");
         }
     }
 

@@ -23,6 +23,12 @@
 //! Beyond the reach, `prior_wide_texture` X keeps the wide layer where the image is weakly
 //! textured ([`texture`] below X): where stereo is blind the far-carried hints are all there
 //! is, where it sees the network's own answer stands.
+//!
+//! With noisy hints (`prior_wide_noise` G: their noise, the consistency check's estimate,
+//! above G px) the reach is 0: the wide layer acts only where the image is weakly textured
+//! (`prior_wide_texture`, 4 when unset). Each outlier the check lets through is carried up to
+//! 60 px across colour differences up to 40; where stereo sees, the network's answer is the
+//! better one. Decision and figures: `docs/results/wide_noise/RULE.md`.
 
 use super::fields::{GuidanceFields, NO_DIST2};
 use super::SparseHints;
