@@ -238,7 +238,9 @@ pub(crate) const DEFAULT_WIDE_TEXTURE: f64 = 0.0;
 
 /// The hint noise (px) above which the wide layer keeps to weakly textured pixels where
 /// `prior_wide_noise` is unset; 0 is never. **Decision**
-/// (`docs/results/wide_noise/RULE.md`, fixed before its figures): pending its figures, 0.
+/// (`docs/results/wide_noise/RULE.md`, fixed before its figures): 0. With N(0, 1 px) noise
+/// and 10 % outliers, G = 1 loses 25-77 % on the richly textured generated scenes, where the
+/// wide layer is what makes noisy hints work; on Motorcycle it gained 3 % (0.5 % hints).
 pub(crate) const DEFAULT_WIDE_NOISE: f64 = 0.0;
 
 /// The texture below which the wide layer still acts with noisy hints (`prior_wide_noise`)
