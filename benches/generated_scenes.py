@@ -2,7 +2,7 @@
 """An `eval` option on generated scenes: the guided checkpoint's `eval` with and without the
 flags of `--guidance` (residual propagation `--residual-sigma 20`, the default; the median
 filter `--median on`; `--pin on` over `--base='--pin off'`), or of two checkpoints
-(`--weights-on`), mean EPE and bad-3 over the scenes that `examples/write_scenes.rs`
+(`--weights-on`) or two binaries (`--binary-on`, a code change), mean EPE and bad-3 over the scenes that `examples/write_scenes.rs`
 writes (seeds 90000.., never used for training), per hint density, noise and mode. The
 generated scenes are where such settings are chosen; Motorcycle is checked with
 `benches/guidance_table.py --guidance='...'`.
@@ -48,6 +48,9 @@ def main():
     ap.add_argument("--base", default="", help="eval flags of both variants")
     ap.add_argument("--weights", default="guided", help="eval --weights")
     ap.add_argument("--weights-on", help="eval --weights of the 'on' variant (default: --weights)")
+    ap.add_argument("--binary-on",
+                    help="guided-stereo binary of the 'on' variant (default: --binary): a code "
+                         "change against a copy of the binary before it")
     ap.add_argument("--modes", default="guided",
                     help="eval modes, comma-separated (e.g. none,paste,guided)")
     ap.add_argument("--thin", type=float, default=0.0,
@@ -67,11 +70,12 @@ def main():
                        check=True,
                        capture_output=True)
         for name, sigma, outliers in noises:
-            for variant, flags, weights in [("off", [], a.weights),
-                                            ("on", a.guidance.split(), a.weights_on or a.weights)]:
+            for variant, flags, weights, binary in [
+                    ("off", [], a.weights, a.binary),
+                    ("on", a.guidance.split(), a.weights_on or a.weights, a.binary_on or a.binary)]:
                 for s in range(a.scenes):
                     d = os.path.join(tmp, f"s{s}")
-                    cmd = [a.binary, "eval", "--left", f"{d}/left.png", "--right",
+                    cmd = [binary, "eval", "--left", f"{d}/left.png", "--right",
                            f"{d}/right.png", "--gt", f"{d}/gt.pfm", "--weights", weights,
                            "--modes", a.modes, "--densities", a.densities,
                            "--hint-noise", str(sigma), "--hint-outliers", str(outliers),
@@ -91,7 +95,8 @@ def main():
     print(f"{a.scenes} generated scenes (seeds 90000.., slant 0.2, thin {a.thin:g}, "
           f"weak texture {a.weak:g}{curve}), "
           f"weights {a.weights}; both: {a.base!r}; "
-          f"on: {a.guidance!r}, weights {a.weights_on or a.weights}")
+          f"on: {a.guidance!r}, weights {a.weights_on or a.weights}"
+          + (f", binary {a.binary_on}" if a.binary_on else ""))
     modes = list(dict.fromkeys(r["mode"] for r in out))
     parts = all(r["covered"] is not None and r["uncovered"] is not None for r in out)
     head = "| density | noise | mode | EPE off | EPE on | on / off | bad-3 off | bad-3 on |"
