@@ -16,6 +16,7 @@ use crate::guidance::{
     cross_expand, GuidanceConfig, GuidanceFields, GuidanceMode, GuidanceParams, PriorParams,
     SparseHints,
 };
+use crate::guidance::CheckedGuidance;
 use crate::inference::{HintGuidance, Prediction, StereoModel};
 use crate::io::confidence::Confidence;
 use crate::io::disparity::Disparity;
@@ -159,6 +160,52 @@ pub struct ModeRecord {
     /// What the consistency check made of the hints of a guided row (given, kept, noise
     /// estimate); None for the other rows.
     pub checked: Option<crate::guidance::HintReport>,
+    /// The consistency check against the ground truth in a guided row (None for the others
+    /// and where the check is off).
+    pub check_vs_truth: Option<CheckAudit>,
+}
+
+/// What the consistency check did against the ground truth: a hint is wrong when it is more
+/// than [`WRONG_HINT_PX`] off the truth at its pixel (hints on invalid truth are not counted).
+/// What a user with ground truth for a sensor wants to know: how many wrong hints went
+/// through, how many right ones were lost.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct CheckAudit {
+    /// Hints given on valid ground truth.
+    pub given: usize,
+    /// Of those, the wrong ones.
+    pub wrong_given: usize,
+    /// Wrong hints the check kept.
+    pub wrong_kept: usize,
+    /// Right hints the check dropped.
+    pub right_dropped: usize,
+}
+
+/// How far (px) off the truth a hint is wrong for [`CheckAudit`]: bad-3's threshold.
+pub const WRONG_HINT_PX: f32 = 3.0;
+
+impl CheckAudit {
+    /// `given` hints, `kept` those the check passed (of the same size), against `gt`.
+    pub fn of(given: &SparseHints, kept: &SparseHints, gt: &Disparity) -> Self {
+        let mut a = Self {
+            given: 0,
+            wrong_given: 0,
+            wrong_kept: 0,
+            right_dropped: 0,
+        };
+        for (i, (&d, &k)) in given.data.iter().zip(&kept.data).enumerate() {
+            let g = gt.data[i];
+            if d <= 0.0 || !Disparity::is_valid(g) {
+                continue;
+            }
+            let wrong = (d - g).abs() > WRONG_HINT_PX;
+            a.given += 1;
+            a.wrong_given += usize::from(wrong);
+            a.wrong_kept += usize::from(wrong && k > 0.0);
+            a.right_dropped += usize::from(!wrong && k <= 0.0);
+        }
+        a
+    }
 }
 
 /// Fractions kept at which the sparsification curves of an evaluation are read (5 % steps).
@@ -245,6 +292,7 @@ impl<'a> Split<'a> {
             band: None,
             pinned_px: None,
             checked: None,
+            check_vs_truth: None,
         })
     }
 }
@@ -370,6 +418,10 @@ pub fn evaluate_modes(
                 rec.band = Some(est.band.to_json());
                 rec.pinned_px = Some(est.pinned_px);
                 rec.checked = est.hints;
+                if cfg.reject.is_some_and(|t| t > 0.0) {
+                    let checked = CheckedGuidance::check(left, hints, cfg, model.net.max_disp)?;
+                    rec.check_vs_truth = Some(CheckAudit::of(hints, &checked.hints, gt));
+                }
                 rec
             }
             (EvalMode::Paste, None) => {
@@ -448,4 +500,40 @@ pub fn table(records: &[ModeRecord]) -> String {
     }
     s.push_str(")\n");
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Wrong hints (more than 3 px off) and right ones, kept and dropped, against the truth;
+    /// hints on invalid truth are not counted.
+    #[test]
+    fn the_audit_counts_the_checks_mistakes_against_the_truth() {
+        let gt = Disparity {
+            width: 6,
+            height: 1,
+            data: vec![10.0, 10.0, 10.0, 10.0, f32::INFINITY, 10.0],
+        };
+        let hints = |d: [f32; 6]| SparseHints {
+            width: 6,
+            height: 1,
+            data: d.to_vec(),
+        };
+        // Right, wrong (4 px off), right at 3 px, wrong, on invalid truth, none.
+        let given = hints([10.0, 14.0, 13.0, 2.0, 30.0, 0.0]);
+        // The check kept the first wrong one and dropped the right one at 3 px.
+        let kept = hints([10.0, 14.0, 0.0, 0.0, 30.0, 0.0]);
+        let a = CheckAudit::of(&given, &kept, &gt);
+        assert_eq!(
+            a,
+            CheckAudit {
+                given: 4,
+                wrong_given: 2,
+                wrong_kept: 1,
+                right_dropped: 1,
+            }
+        );
+        assert_eq!(CheckAudit::of(&given, &given, &gt).right_dropped, 0);
+    }
 }
