@@ -12,11 +12,11 @@ use super::metrics::{evaluate, Metrics};
 use super::sparsification::{sparsification, Sparsification};
 use crate::error::Result;
 use crate::guidance::patterns::HintRegion;
+use crate::guidance::CheckedGuidance;
 use crate::guidance::{
     cross_expand, GuidanceConfig, GuidanceFields, GuidanceMode, GuidanceParams, PriorParams,
     SparseHints,
 };
-use crate::guidance::CheckedGuidance;
 use crate::inference::{HintGuidance, Prediction, StereoModel};
 use crate::io::confidence::Confidence;
 use crate::io::disparity::Disparity;
