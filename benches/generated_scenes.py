@@ -90,7 +90,8 @@ def main():
                                     "bad3": r["all"]["bad3"],
                                     "covered": (r.get("covered") or {}).get("epe"),
                                     "uncovered": (r.get("uncovered") or {}).get("epe"),
-                                    "noise_px": (r.get("checked") or {}).get("noise_px")})
+                                    "noise_px": (r.get("checked") or {}).get("noise_px"),
+                                    "check": r.get("check_vs_truth")})
     curve = f", curve {a.curve:g}" if a.curve else ""
     print(f"{a.scenes} generated scenes (seeds 90000.., slant 0.2, thin {a.thin:g}, "
           f"weak texture {a.weak:g}{curve}), "

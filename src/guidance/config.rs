@@ -2,7 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::consistency::{reject_inconsistent, CheckedHints, ConsistencyFit};
+use super::consistency::{reject_inconsistent, CheckedHints, ConsistencyFit, DEFAULT_PASSES};
 use super::fields::Downsample;
 use super::hints::SparseHints;
 use super::prior::PriorParams;
@@ -201,6 +201,10 @@ pub struct GuidanceConfig {
     /// spacings, 10 to 60 px).
     #[cfg_attr(feature = "cli", arg(long))]
     pub reject_radius: Option<usize>,
+    /// Passes of the consistency check: 1, or 2 (every hint judged again by the hints that
+    /// passed the first; module `guidance::consistency`). Unset: the default (1).
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub reject_passes: Option<usize>,
     /// What the consistency check compares a hint with: `plane` (default), a robust plane
     /// through its neighbours, or `median`, their median (the first guided checkpoints').
     #[cfg_attr(feature = "cli", arg(long))]
@@ -249,6 +253,7 @@ impl Default for GuidanceConfig {
             residual_floor: None,
             reject: None,
             reject_radius: None,
+            reject_passes: None,
             reject_fit: None,
             expand_slope: None,
         }
@@ -322,6 +327,7 @@ impl GuidanceConfig {
         with_residual_floor => residual_floor: Option<f64>,
         with_reject => reject: Option<f64>,
         with_reject_radius => reject_radius: Option<usize>,
+        with_reject_passes => reject_passes: Option<usize>,
         with_reject_fit => reject_fit: Option<ConsistencyFit>,
         with_expand_slope => expand_slope: Option<f64>,
     }
@@ -397,9 +403,18 @@ impl GuidanceConfig {
             Some(t) if t > 0.0 => {
                 let radius = self.reject_radius.unwrap_or_else(|| adaptive_radius(hints));
                 let fit = self.reject_fit.unwrap_or_default();
+                let passes = self.reject_passes.unwrap_or(DEFAULT_PASSES);
                 let CheckedHints {
                     hints: kept, noise, ..
-                } = reject_inconsistent(left, hints, t as f32, radius, self.tau as f32, fit)?;
+                } = reject_inconsistent(
+                    left,
+                    hints,
+                    t as f32,
+                    radius,
+                    self.tau as f32,
+                    fit,
+                    passes,
+                )?;
                 let cfg = GuidanceConfig {
                     prior_noise: self.prior_noise.or(noise.map(f64::from)),
                     ..self.clone()
@@ -467,6 +482,14 @@ impl GuidanceConfig {
                 check_number(&format!("guidance parameter {name}"), v, bound)?;
             }
         }
+        if let Some(n) = self.reject_passes {
+            if !(1..=2).contains(&n) {
+                return Err(Error::invalid(
+                    "guidance parameter reject_passes",
+                    format!("{n} (expected 1 or 2)"),
+                ));
+            }
+        }
         self.prior_params().validate()?;
         self.residual_params().validate()
     }
@@ -501,6 +524,7 @@ impl GuidanceConfig {
             residual_floor: self.residual_floor.or(from.residual_floor),
             reject: self.reject.or(from.reject),
             reject_radius: self.reject_radius.or(from.reject_radius),
+            reject_passes: self.reject_passes.or(from.reject_passes),
             reject_fit: self.reject_fit.or(from.reject_fit),
             expand_slope: self.expand_slope.or(from.expand_slope),
             ..self

@@ -9,7 +9,8 @@
 //! `MIN_NEIGHBOURS` of them, `i` is dropped when `|d_i - m| > threshold`, `m` what they
 //! predict at `i` (below; at first their median). The median, not the mean, so that one
 //! outlier does not make its neighbours look wrong; the decision for each hint uses the
-//! original hints, so the order does not matter.
+//! original hints, so the order does not matter. A second pass (`reject_passes` 2) judges
+//! every hint again by the hints the first let through ([`reject_inconsistent`]).
 //!
 //! **Decision** (fewer than `MIN_NEIGHBOURS` of the same colour): every hint within the
 //! radius judges, whatever its colour. The hint stays when at least `MIN_SUPPORT` of them
@@ -279,8 +280,46 @@ pub struct CheckedHints {
     pub noise: Option<f32>,
 }
 
+/// Passes of the check where `reject_passes` is unset. **Decision**
+/// (`docs/results/check_passes/RULE.md`, fixed before its figures): pending its figures, 1.
+pub(crate) const DEFAULT_PASSES: usize = 1;
+
+/// Whether `p` is dropped, and its difference from what its neighbours in `around` predict
+/// when they judge it (the rules of the module doc).
+fn verdict(
+    around: &Neighbourhood,
+    p: &Hint,
+    threshold: f32,
+    fit: ConsistencyFit,
+    (near, other): &mut (Vec<Near>, Vec<Near>),
+) -> (bool, Option<f32>) {
+    around.collect(p, near, other);
+    if near.len() < MIN_NEIGHBOURS {
+        // Too few on the same surface: judged by every hint around (module doc).
+        near.extend_from_slice(other);
+        let support = near
+            .iter()
+            .filter(|&&(x, y, d)| {
+                (d - p.d).abs() <= threshold + SUPPORT_SLOPE * x.abs().max(y.abs())
+            })
+            .count();
+        if support >= MIN_SUPPORT {
+            return (false, None);
+        }
+    }
+    match predicted(near, threshold, fit) {
+        Some(v) => ((p.d - v).abs() > threshold, Some((p.d - v).abs())),
+        None => (false, None),
+    }
+}
+
 /// The hints that pass the check, how many were dropped and the kept hints' noise.
-/// `threshold` in px, `radius` in px, `tau` on 0..255.
+/// `threshold` in px, `radius` in px, `tau` on 0..255, `passes` 1 or 2.
+///
+/// With 2 passes every given hint is judged again, by the same rules, by the hints that
+/// passed the first pass only: outliers among a hint's neighbours no longer bend its fit or
+/// lend support to other outliers, and a right hint the first pass dropped for that reason
+/// comes back. The second pass's verdicts and residuals are the result.
 pub fn reject_inconsistent(
     left: &RgbImage,
     hints: &SparseHints,
@@ -288,37 +327,36 @@ pub fn reject_inconsistent(
     radius: usize,
     tau: f32,
     fit: ConsistencyFit,
+    passes: usize,
 ) -> Result<CheckedHints> {
     hints.check_size(left.width, left.height)?;
+    if !(1..=2).contains(&passes) {
+        return Err(Error::invalid(
+            "reject_passes",
+            format!("{passes} (expected 1 or 2)"),
+        ));
+    }
     let list = hints.list();
-    let around = Neighbourhood::new(left, hints, &list, radius, tau);
-    // Per hint: dropped, and its difference from the neighbours' prediction when judged.
-    let verdicts: Vec<(bool, Option<f32>)> = list
-        .par_iter()
-        .map_init(
-            || (Vec::new(), Vec::new()),
-            |(near, other): &mut (Vec<Near>, Vec<Near>), p| {
-                around.collect(p, near, other);
-                if near.len() < MIN_NEIGHBOURS {
-                    // Too few on the same surface: judged by every hint around (module doc).
-                    near.extend_from_slice(other);
-                    let support = near
-                        .iter()
-                        .filter(|&&(x, y, d)| {
-                            (d - p.d).abs() <= threshold + SUPPORT_SLOPE * x.abs().max(y.abs())
-                        })
-                        .count();
-                    if support >= MIN_SUPPORT {
-                        return (false, None);
-                    }
-                }
-                match predicted(near, threshold, fit) {
-                    Some(v) => ((p.d - v).abs() > threshold, Some((p.d - v).abs())),
-                    None => (false, None),
-                }
-            },
-        )
-        .collect();
+    // Per hint: dropped, and its difference from the judges' prediction when judged.
+    let judged_by = |judges: &[Hint]| -> Vec<(bool, Option<f32>)> {
+        let around = Neighbourhood::new(left, hints, judges, radius, tau);
+        list.par_iter()
+            .map_init(
+                || (Vec::new(), Vec::new()),
+                |scratch, p| verdict(&around, p, threshold, fit, scratch),
+            )
+            .collect()
+    };
+    let mut verdicts = judged_by(&list);
+    if passes == 2 {
+        let kept: Vec<Hint> = list
+            .iter()
+            .zip(&verdicts)
+            .filter(|(_, v)| !v.0)
+            .map(|(p, _)| *p)
+            .collect();
+        verdicts = judged_by(&kept);
+    }
     let w = hints.width;
     let mut out = hints.clone();
     let mut dropped = 0;
@@ -423,6 +461,60 @@ mod tests {
         (RgbImage::from_rgb8(w, h, &data).unwrap(), hints)
     }
 
+    /// A second pass judges every hint by the hints the first let through: with a quarter of
+    /// the hints outliers (random, 30-90 px on a 20 px surface), the second pass drops at
+    /// least as many outliers and gives back right hints the first pass dropped because the
+    /// outliers around them bent their fit; without outliers both passes agree; 0 or 3
+    /// passes are an error naming the setting.
+    #[test]
+    fn a_second_pass_judges_by_the_hints_that_passed() {
+        // A richly textured surface at 20 px (every pixel its own grey: few hints share a
+        // colour, so most are judged by all around and the support rule decides).
+        let (w, h) = (60, 30);
+        let mut rng = crate::rng::SplitMix64(11);
+        let grey: Vec<u8> = (0..w * h)
+            .flat_map(|_| [(rng.next_u64() % 256) as u8; 3])
+            .collect();
+        let img = RgbImage::from_rgb8(w, h, &grey).unwrap();
+        let mut clean = SparseHints::empty(w, h);
+        for y in (0..h).step_by(3) {
+            for x in (0..w).step_by(3) {
+                clean.data[y * w + x] = 20.0;
+            }
+        }
+        let mut hints = clean.clone();
+        let mut wrong = vec![false; hints.data.len()];
+        for (i, d) in hints.data.iter_mut().enumerate() {
+            if *d > 0.0 && rng.next_u64() % 10 < 4 {
+                *d = 25.0 + (rng.next_u64() % 20) as f32;
+                wrong[i] = true;
+            }
+        }
+        let audit = |passes: usize| {
+            let c = reject_inconsistent(&img, &hints, 3.0, 8, 15.0, ConsistencyFit::Plane, passes)
+                .unwrap();
+            let kept = |i: usize| c.hints.data[i] > 0.0;
+            let given = (0..hints.data.len()).filter(|&i| hints.data[i] > 0.0);
+            let wrong_kept = given.clone().filter(|&i| wrong[i] && kept(i)).count();
+            let right_dropped = given.filter(|&i| !wrong[i] && !kept(i)).count();
+            (wrong_kept, right_dropped)
+        };
+        let (one, two) = (audit(1), audit(2));
+        // Measured: one pass keeps 42 of the 80 outliers and drops 20 right hints, two 38 and 2.
+        assert!(two.0 <= one.0 && two.1 < one.1, "one {one:?}, two {two:?}");
+        for fit in [ConsistencyFit::Median, ConsistencyFit::Plane] {
+            let a = reject_inconsistent(&img, &clean, 3.0, 8, 15.0, fit, 1).unwrap();
+            let b = reject_inconsistent(&img, &clean, 3.0, 8, 15.0, fit, 2).unwrap();
+            assert_eq!(a, b);
+        }
+        for bad in [0, 3] {
+            let e = reject_inconsistent(&img, &hints, 3.0, 8, 15.0, ConsistencyFit::Plane, bad)
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("reject_passes") && e.contains("1 or 2"), "{e}");
+        }
+    }
+
     #[test]
     fn outliers_go_edges_and_slants_stay() {
         for fit in [ConsistencyFit::Median, ConsistencyFit::Plane] {
@@ -436,7 +528,7 @@ mod tests {
                 hints: kept,
                 dropped,
                 ..
-            } = reject_inconsistent(&img, &hints, 3.0, 8, 15.0, fit).unwrap();
+            } = reject_inconsistent(&img, &hints, 3.0, 8, 15.0, fit, 1).unwrap();
             assert_eq!(dropped, 3, "{fit:?}: exactly the three wrong hints");
             for i in [9 * 60 + 9, 12 * 60 + 45, 15 * 60 + 27] {
                 assert_eq!(kept.data[i], 0.0, "{fit:?}: hint {i} kept");
@@ -469,12 +561,12 @@ mod tests {
             hints: median,
             dropped: dropped_median,
             ..
-        } = reject_inconsistent(&img, &hints, 3.0, 24, 15.0, ConsistencyFit::Median).unwrap();
+        } = reject_inconsistent(&img, &hints, 3.0, 24, 15.0, ConsistencyFit::Median, 1).unwrap();
         let CheckedHints {
             hints: plane,
             dropped: dropped_plane,
             ..
-        } = reject_inconsistent(&img, &hints, 3.0, 24, 15.0, ConsistencyFit::Plane).unwrap();
+        } = reject_inconsistent(&img, &hints, 3.0, 24, 15.0, ConsistencyFit::Plane, 1).unwrap();
         assert_eq!(dropped_plane, 3, "the plane drops exactly the outliers");
         for &i in &outliers {
             assert_eq!(plane.data[i], 0.0);
@@ -495,7 +587,7 @@ mod tests {
             hints: kept,
             dropped,
             ..
-        } = reject_inconsistent(&img, &line, 3.0, 24, 15.0, ConsistencyFit::Plane).unwrap();
+        } = reject_inconsistent(&img, &line, 3.0, 24, 15.0, ConsistencyFit::Plane, 1).unwrap();
         assert_eq!((dropped, kept.data[20 * w + 2]), (1, 0.0));
     }
 
@@ -532,7 +624,7 @@ mod tests {
                 hints: kept,
                 dropped,
                 ..
-            } = reject_inconsistent(&img, &hints, 3.0, 12, 15.0, fit).unwrap();
+            } = reject_inconsistent(&img, &hints, 3.0, 12, 15.0, fit, 1).unwrap();
             assert_eq!(kept.data[14 * w + 32], 0.0, "{fit:?}: the outlier stayed");
             assert_eq!(kept.data[30 * w + 44], 0.0, "{fit:?}: the lone hint stayed");
             for (x, y) in [(20, 20), (23, 21), (21, 23)] {
@@ -566,7 +658,7 @@ mod tests {
                 }
             }
             let c =
-                reject_inconsistent(&img, &hints, 3.0, 15, 15.0, ConsistencyFit::Plane).unwrap();
+                reject_inconsistent(&img, &hints, 3.0, 15, 15.0, ConsistencyFit::Plane, 1).unwrap();
             let noise = c.noise.expect("384 hints judged");
             // The neighbours' own noise adds to the spread a little (their plane is fitted).
             assert!(
@@ -578,7 +670,7 @@ mod tests {
         for x in (0..60).step_by(5) {
             few.data[10 * w + x] = 30.0;
         }
-        let c = reject_inconsistent(&img, &few, 3.0, 15, 15.0, ConsistencyFit::Plane).unwrap();
+        let c = reject_inconsistent(&img, &few, 3.0, 15, 15.0, ConsistencyFit::Plane, 1).unwrap();
         assert_eq!(c.noise, None, "12 hints: too few for an estimate");
     }
 
@@ -593,7 +685,7 @@ mod tests {
                 hints: kept,
                 dropped,
                 ..
-            } = reject_inconsistent(&img, &hints, 3.0, 8, 15.0, fit).unwrap();
+            } = reject_inconsistent(&img, &hints, 3.0, 8, 15.0, fit, 1).unwrap();
             assert_eq!((dropped, &kept), (0, &hints));
         }
     }
