@@ -281,7 +281,10 @@ pub struct CheckedHints {
 }
 
 /// Passes of the check where `reject_passes` is unset. **Decision**
-/// (`docs/results/check_passes/RULE.md`, fixed before its figures): pending its figures, 1.
+/// (`docs/results/check_passes/RULE.md`, fixed before its figures): 1. On the richly textured
+/// generated scenes 2 passes gain 1.7 % with N(0, 1 px) + 10 % uniform hints (most of the right
+/// hints the first pass drops come back) but lose 0.9 % along 16 scan lines (2.6 % at 10 %),
+/// where wrong hints come back with them.
 pub(crate) const DEFAULT_PASSES: usize = 1;
 
 /// Whether `p` is dropped, and its difference from what its neighbours in `around` predict
