@@ -2,7 +2,10 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::consistency::{reject_inconsistent, CheckedHints, ConsistencyFit, DEFAULT_PASSES};
+use super::consistency::{
+    reject_inconsistent, CheckRule, CheckedHints, ConsistencyFit, DEFAULT_PASSES,
+    DEFAULT_SUPPORT_NEAREST,
+};
 use super::fields::Downsample;
 use super::hints::SparseHints;
 use super::prior::PriorParams;
@@ -205,6 +208,11 @@ pub struct GuidanceConfig {
     /// passed the first; module `guidance::consistency`). Unset: the default (1).
     #[cfg_attr(feature = "cli", arg(long))]
     pub reject_passes: Option<usize>,
+    /// A hint with too few same-colour neighbours stays when 2 hints agree with it among its
+    /// this many nearest neighbours of any colour (module `guidance::consistency`). Unset:
+    /// the default (0); 0: among all within the radius.
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub reject_support_nearest: Option<usize>,
     /// What the consistency check compares a hint with: `plane` (default), a robust plane
     /// through its neighbours, or `median`, their median (the first guided checkpoints').
     #[cfg_attr(feature = "cli", arg(long))]
@@ -254,6 +262,7 @@ impl Default for GuidanceConfig {
             reject: None,
             reject_radius: None,
             reject_passes: None,
+            reject_support_nearest: None,
             reject_fit: None,
             expand_slope: None,
         }
@@ -328,6 +337,7 @@ impl GuidanceConfig {
         with_reject => reject: Option<f64>,
         with_reject_radius => reject_radius: Option<usize>,
         with_reject_passes => reject_passes: Option<usize>,
+        with_reject_support_nearest => reject_support_nearest: Option<usize>,
         with_reject_fit => reject_fit: Option<ConsistencyFit>,
         with_expand_slope => expand_slope: Option<f64>,
     }
@@ -402,19 +412,17 @@ impl GuidanceConfig {
         match self.reject {
             Some(t) if t > 0.0 => {
                 let radius = self.reject_radius.unwrap_or_else(|| adaptive_radius(hints));
-                let fit = self.reject_fit.unwrap_or_default();
-                let passes = self.reject_passes.unwrap_or(DEFAULT_PASSES);
+                let rule = CheckRule {
+                    fit: self.reject_fit.unwrap_or_default(),
+                    passes: self.reject_passes.unwrap_or(DEFAULT_PASSES),
+                    support_nearest: self
+                        .reject_support_nearest
+                        .unwrap_or(DEFAULT_SUPPORT_NEAREST),
+                    ..CheckRule::new(t as f32, radius, self.tau as f32)
+                };
                 let CheckedHints {
                     hints: kept, noise, ..
-                } = reject_inconsistent(
-                    left,
-                    hints,
-                    t as f32,
-                    radius,
-                    self.tau as f32,
-                    fit,
-                    passes,
-                )?;
+                } = reject_inconsistent(left, hints, &rule)?;
                 let cfg = GuidanceConfig {
                     prior_noise: self.prior_noise.or(noise.map(f64::from)),
                     ..self.clone()
@@ -525,6 +533,7 @@ impl GuidanceConfig {
             reject: self.reject.or(from.reject),
             reject_radius: self.reject_radius.or(from.reject_radius),
             reject_passes: self.reject_passes.or(from.reject_passes),
+            reject_support_nearest: self.reject_support_nearest.or(from.reject_support_nearest),
             reject_fit: self.reject_fit.or(from.reject_fit),
             expand_slope: self.expand_slope.or(from.expand_slope),
             ..self

@@ -292,20 +292,25 @@ pub(crate) const DEFAULT_PASSES: usize = 1;
 fn verdict(
     around: &Neighbourhood,
     p: &Hint,
-    threshold: f32,
-    fit: ConsistencyFit,
+    rule: &CheckRule,
     (near, other): &mut (Vec<Near>, Vec<Near>),
 ) -> (bool, Option<f32>) {
+    let (threshold, fit) = (rule.threshold, rule.fit);
     around.collect(p, near, other);
     if near.len() < MIN_NEIGHBOURS {
         // Too few on the same surface: judged by every hint around (module doc).
         near.extend_from_slice(other);
-        let support = near
-            .iter()
-            .filter(|&&(x, y, d)| {
-                (d - p.d).abs() <= threshold + SUPPORT_SLOPE * x.abs().max(y.abs())
-            })
-            .count();
+        let agrees =
+            |&(x, y, d): &Near| (d - p.d).abs() <= threshold + SUPPORT_SLOPE * x.abs().max(y.abs());
+        let support = if rule.support_nearest > 0 && near.len() > rule.support_nearest {
+            // Among the nearest only ([`CheckRule::support_nearest`]).
+            let k = rule.support_nearest;
+            let dist2 = |&(x, y, _): &Near| x * x + y * y;
+            near.select_nth_unstable_by(k - 1, |a, b| dist2(a).total_cmp(&dist2(b)));
+            near[..k].iter().filter(|q| agrees(q)).count()
+        } else {
+            near.iter().filter(|q| agrees(q)).count()
+        };
         if support >= MIN_SUPPORT {
             return (false, None);
         }
@@ -316,8 +321,46 @@ fn verdict(
     }
 }
 
-/// The hints that pass the check, how many were dropped and the kept hints' noise.
-/// `threshold` in px, `radius` in px, `tau` on 0..255, `passes` 1 or 2.
+/// How the check judges: its threshold (px), neighbourhood radius (px), colour threshold (on
+/// 0..255), fit, passes (1 or 2) and where supporters are looked for.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CheckRule {
+    /// A hint farther than this (px) from what its neighbours predict is dropped.
+    pub threshold: f32,
+    /// Neighbourhood radius in px (Chebyshev).
+    pub radius: usize,
+    /// Colour threshold on 0..255: the same surface, most likely.
+    pub tau: f32,
+    /// What a hint is compared with.
+    pub fit: ConsistencyFit,
+    /// 1, or 2: every hint judged again by the hints the first pass let through.
+    pub passes: usize,
+    /// A hint with too few same-colour neighbours stays when `MIN_SUPPORT` hints agree with
+    /// it among its this many nearest neighbours of any colour (0: all within the radius).
+    pub support_nearest: usize,
+}
+
+impl CheckRule {
+    /// The rule of `threshold`, `radius` and `tau` with the plane fit, one pass and
+    /// supporters anywhere within the radius.
+    pub fn new(threshold: f32, radius: usize, tau: f32) -> Self {
+        Self {
+            threshold,
+            radius,
+            tau,
+            fit: ConsistencyFit::Plane,
+            passes: DEFAULT_PASSES,
+            support_nearest: DEFAULT_SUPPORT_NEAREST,
+        }
+    }
+}
+
+/// Nearest neighbours the support rule looks among where `reject_support_nearest` is unset
+/// ([`CheckRule::support_nearest`]); 0 is all within the radius. **Decision**
+/// (`docs/results/support_nearest/RULE.md`, fixed before its figures): pending its figures, 0.
+pub(crate) const DEFAULT_SUPPORT_NEAREST: usize = 0;
+
+/// The hints that pass the check of `rule`, how many were dropped and the kept hints' noise.
 ///
 /// With 2 passes every given hint is judged again, by the same rules, by the hints that
 /// passed the first pass only: outliers among a hint's neighbours no longer bend its fit or
@@ -326,13 +369,10 @@ fn verdict(
 pub fn reject_inconsistent(
     left: &RgbImage,
     hints: &SparseHints,
-    threshold: f32,
-    radius: usize,
-    tau: f32,
-    fit: ConsistencyFit,
-    passes: usize,
+    rule: &CheckRule,
 ) -> Result<CheckedHints> {
     hints.check_size(left.width, left.height)?;
+    let (radius, tau, passes) = (rule.radius, rule.tau, rule.passes);
     if !(1..=2).contains(&passes) {
         return Err(Error::invalid(
             "reject_passes",
@@ -346,7 +386,7 @@ pub fn reject_inconsistent(
         list.par_iter()
             .map_init(
                 || (Vec::new(), Vec::new()),
-                |scratch, p| verdict(&around, p, threshold, fit, scratch),
+                |scratch, p| verdict(&around, p, rule, scratch),
             )
             .collect()
     };
@@ -464,15 +504,10 @@ mod tests {
         (RgbImage::from_rgb8(w, h, &data).unwrap(), hints)
     }
 
-    /// A second pass judges every hint by the hints the first let through: with a quarter of
-    /// the hints outliers (random, 30-90 px on a 20 px surface), the second pass drops at
-    /// least as many outliers and gives back right hints the first pass dropped because the
-    /// outliers around them bent their fit; without outliers both passes agree; 0 or 3
-    /// passes are an error naming the setting.
-    #[test]
-    fn a_second_pass_judges_by_the_hints_that_passed() {
-        // A richly textured surface at 20 px (every pixel its own grey: few hints share a
-        // colour, so most are judged by all around and the support rule decides).
+    /// A richly textured surface at 20 px (every pixel its own grey: few hints share a
+    /// colour, so most are judged by all around and the support rule decides), a hint every
+    /// 3 px; the same with 40 % of them outliers (25-45 px), and which those are.
+    fn textured_with_outliers() -> (RgbImage, SparseHints, SparseHints, Vec<bool>) {
         let (w, h) = (60, 30);
         let mut rng = crate::rng::SplitMix64(11);
         let grey: Vec<u8> = (0..w * h)
@@ -493,29 +528,102 @@ mod tests {
                 wrong[i] = true;
             }
         }
+        (img, clean, hints, wrong)
+    }
+
+    /// Wrong hints the check of `rule` keeps and right ones it drops.
+    fn audit(
+        img: &RgbImage,
+        hints: &SparseHints,
+        wrong: &[bool],
+        rule: &CheckRule,
+    ) -> (usize, usize) {
+        let c = reject_inconsistent(img, hints, rule).unwrap();
+        let kept = |i: usize| c.hints.data[i] > 0.0;
+        let given = (0..hints.data.len()).filter(|&i| hints.data[i] > 0.0);
+        let wrong_kept = given.clone().filter(|&i| wrong[i] && kept(i)).count();
+        let right_dropped = given.filter(|&i| !wrong[i] && !kept(i)).count();
+        (wrong_kept, right_dropped)
+    }
+
+    /// A second pass judges every hint by the hints the first let through: on the textured
+    /// surface with 40 % outliers it keeps at most as many outliers and gives back right hints
+    /// the first pass dropped because the outliers around them bent their fit; without
+    /// outliers both passes agree; 0 or 3 passes are an error naming the setting.
+    #[test]
+    fn a_second_pass_judges_by_the_hints_that_passed() {
+        let (img, clean, hints, wrong) = textured_with_outliers();
         let audit = |passes: usize| {
-            let c = reject_inconsistent(&img, &hints, 3.0, 8, 15.0, ConsistencyFit::Plane, passes)
-                .unwrap();
-            let kept = |i: usize| c.hints.data[i] > 0.0;
-            let given = (0..hints.data.len()).filter(|&i| hints.data[i] > 0.0);
-            let wrong_kept = given.clone().filter(|&i| wrong[i] && kept(i)).count();
-            let right_dropped = given.filter(|&i| !wrong[i] && !kept(i)).count();
-            (wrong_kept, right_dropped)
+            let rule = CheckRule {
+                passes,
+                ..CheckRule::new(3.0, 8, 15.0)
+            };
+            audit(&img, &hints, &wrong, &rule)
         };
         let (one, two) = (audit(1), audit(2));
         // Measured: one pass keeps 42 of the 80 outliers and drops 20 right hints, two 38 and 2.
         assert!(two.0 <= one.0 && two.1 < one.1, "one {one:?}, two {two:?}");
         for fit in [ConsistencyFit::Median, ConsistencyFit::Plane] {
-            let a = reject_inconsistent(&img, &clean, 3.0, 8, 15.0, fit, 1).unwrap();
-            let b = reject_inconsistent(&img, &clean, 3.0, 8, 15.0, fit, 2).unwrap();
+            let a = reject_inconsistent(
+                &img,
+                &clean,
+                &CheckRule {
+                    fit,
+                    ..CheckRule::new(3.0, 8, 15.0)
+                },
+            )
+            .unwrap();
+            let b = reject_inconsistent(
+                &img,
+                &clean,
+                &CheckRule {
+                    fit,
+                    passes: 2,
+                    ..CheckRule::new(3.0, 8, 15.0)
+                },
+            )
+            .unwrap();
             assert_eq!(a, b);
         }
         for bad in [0, 3] {
-            let e = reject_inconsistent(&img, &hints, 3.0, 8, 15.0, ConsistencyFit::Plane, bad)
-                .unwrap_err()
-                .to_string();
+            let e = reject_inconsistent(
+                &img,
+                &hints,
+                &CheckRule {
+                    passes: bad,
+                    ..CheckRule::new(3.0, 8, 15.0)
+                },
+            )
+            .unwrap_err()
+            .to_string();
             assert!(e.contains("reject_passes") && e.contains("1 or 2"), "{e}");
         }
+    }
+
+    /// Supporters among the nearest neighbours only: on the textured surface with 40 %
+    /// outliers, K = 6 keeps under half the outliers that supporters anywhere within the
+    /// radius keep, and drops at most a few more right hints; without outliers nothing changes; K above the neighbours'
+    /// count is all of them.
+    #[test]
+    fn support_is_looked_for_among_the_nearest_neighbours() {
+        let (img, clean, hints, wrong) = textured_with_outliers();
+        let rule = |k: usize| CheckRule {
+            support_nearest: k,
+            ..CheckRule::new(3.0, 8, 15.0)
+        };
+        let (all, near) = (
+            audit(&img, &hints, &wrong, &rule(0)),
+            audit(&img, &hints, &wrong, &rule(6)),
+        );
+        // Measured: supporters anywhere keep 42 of the 80 outliers and drop 20 right hints;
+        // among the 6 nearest 11 and 20.
+        assert!(
+            2 * near.0 < all.0 && near.1 <= all.1 + 5,
+            "all {all:?}, nearest {near:?}"
+        );
+        let check = |h: &SparseHints, k: usize| reject_inconsistent(&img, h, &rule(k)).unwrap();
+        assert_eq!(check(&clean, 6), check(&clean, 0));
+        assert_eq!(check(&hints, 1000), check(&hints, 0));
     }
 
     #[test]
@@ -531,7 +639,15 @@ mod tests {
                 hints: kept,
                 dropped,
                 ..
-            } = reject_inconsistent(&img, &hints, 3.0, 8, 15.0, fit, 1).unwrap();
+            } = reject_inconsistent(
+                &img,
+                &hints,
+                &CheckRule {
+                    fit,
+                    ..CheckRule::new(3.0, 8, 15.0)
+                },
+            )
+            .unwrap();
             assert_eq!(dropped, 3, "{fit:?}: exactly the three wrong hints");
             for i in [9 * 60 + 9, 12 * 60 + 45, 15 * 60 + 27] {
                 assert_eq!(kept.data[i], 0.0, "{fit:?}: hint {i} kept");
@@ -564,12 +680,20 @@ mod tests {
             hints: median,
             dropped: dropped_median,
             ..
-        } = reject_inconsistent(&img, &hints, 3.0, 24, 15.0, ConsistencyFit::Median, 1).unwrap();
+        } = reject_inconsistent(
+            &img,
+            &hints,
+            &CheckRule {
+                fit: ConsistencyFit::Median,
+                ..CheckRule::new(3.0, 24, 15.0)
+            },
+        )
+        .unwrap();
         let CheckedHints {
             hints: plane,
             dropped: dropped_plane,
             ..
-        } = reject_inconsistent(&img, &hints, 3.0, 24, 15.0, ConsistencyFit::Plane, 1).unwrap();
+        } = reject_inconsistent(&img, &hints, &CheckRule::new(3.0, 24, 15.0)).unwrap();
         assert_eq!(dropped_plane, 3, "the plane drops exactly the outliers");
         for &i in &outliers {
             assert_eq!(plane.data[i], 0.0);
@@ -590,7 +714,7 @@ mod tests {
             hints: kept,
             dropped,
             ..
-        } = reject_inconsistent(&img, &line, 3.0, 24, 15.0, ConsistencyFit::Plane, 1).unwrap();
+        } = reject_inconsistent(&img, &line, &CheckRule::new(3.0, 24, 15.0)).unwrap();
         assert_eq!((dropped, kept.data[20 * w + 2]), (1, 0.0));
     }
 
@@ -627,7 +751,15 @@ mod tests {
                 hints: kept,
                 dropped,
                 ..
-            } = reject_inconsistent(&img, &hints, 3.0, 12, 15.0, fit, 1).unwrap();
+            } = reject_inconsistent(
+                &img,
+                &hints,
+                &CheckRule {
+                    fit,
+                    ..CheckRule::new(3.0, 12, 15.0)
+                },
+            )
+            .unwrap();
             assert_eq!(kept.data[14 * w + 32], 0.0, "{fit:?}: the outlier stayed");
             assert_eq!(kept.data[30 * w + 44], 0.0, "{fit:?}: the lone hint stayed");
             for (x, y) in [(20, 20), (23, 21), (21, 23)] {
@@ -660,8 +792,7 @@ mod tests {
                         20.0 + 0.1 * x as f32 + 0.05 * y as f32 + sigma * normal();
                 }
             }
-            let c =
-                reject_inconsistent(&img, &hints, 3.0, 15, 15.0, ConsistencyFit::Plane, 1).unwrap();
+            let c = reject_inconsistent(&img, &hints, &CheckRule::new(3.0, 15, 15.0)).unwrap();
             let noise = c.noise.expect("384 hints judged");
             // The neighbours' own noise adds to the spread a little (their plane is fitted).
             assert!(
@@ -673,7 +804,7 @@ mod tests {
         for x in (0..60).step_by(5) {
             few.data[10 * w + x] = 30.0;
         }
-        let c = reject_inconsistent(&img, &few, 3.0, 15, 15.0, ConsistencyFit::Plane, 1).unwrap();
+        let c = reject_inconsistent(&img, &few, &CheckRule::new(3.0, 15, 15.0)).unwrap();
         assert_eq!(c.noise, None, "12 hints: too few for an estimate");
     }
 
@@ -688,7 +819,15 @@ mod tests {
                 hints: kept,
                 dropped,
                 ..
-            } = reject_inconsistent(&img, &hints, 3.0, 8, 15.0, fit, 1).unwrap();
+            } = reject_inconsistent(
+                &img,
+                &hints,
+                &CheckRule {
+                    fit,
+                    ..CheckRule::new(3.0, 8, 15.0)
+                },
+            )
+            .unwrap();
             assert_eq!((dropped, &kept), (0, &hints));
         }
     }
