@@ -335,8 +335,12 @@ pub struct CheckRule {
     pub fit: ConsistencyFit,
     /// 1, or 2: every hint judged again by the hints the first pass let through.
     pub passes: usize,
-    /// A hint with too few same-colour neighbours stays when `MIN_SUPPORT` hints agree with
-    /// it among its this many nearest neighbours of any colour (0: all within the radius).
+    /// With noisy hints (the estimate of the check with supporters anywhere at least
+    /// [`CLEAN_NOISE_PX`]), a hint with too few same-colour neighbours stays when
+    /// `MIN_SUPPORT` hints agree with it among its this many nearest neighbours of any colour
+    /// (0: all within the radius, whatever the noise). Clean hints are checked as with 0: the
+    /// nearest-neighbour support only drops right hints there, often a small surface's only
+    /// one (`docs/results/support_nearest/RULE.md`).
     pub support_nearest: usize,
 }
 
@@ -355,9 +359,17 @@ impl CheckRule {
     }
 }
 
+/// Hints whose estimated noise (px, [`CheckedHints::noise`]) is below this count as clean:
+/// the pin acts on them (`inference::pin`), and the support rule among the nearest
+/// neighbours ([`CheckRule::support_nearest`]) does not.
+pub const CLEAN_NOISE_PX: f64 = 0.25;
+
 /// Nearest neighbours the support rule looks among where `reject_support_nearest` is unset
 /// ([`CheckRule::support_nearest`]); 0 is all within the radius. **Decision**
-/// (`docs/results/support_nearest/RULE.md`, fixed before its figures): pending its figures, 0.
+/// (`docs/results/support_nearest_noisy/RULE.md`, fixed before its figures): pending its
+/// figures, 0. For every hint (`docs/results/support_nearest/RULE.md`), 6 gained 3-9 % with
+/// noisy hints on the generated scenes and lost 2.5-3.6 % with clean ones: it acts on noisy
+/// hints only.
 pub(crate) const DEFAULT_SUPPORT_NEAREST: usize = 0;
 
 /// The hints that pass the check of `rule`, how many were dropped and the kept hints' noise.
@@ -372,13 +384,33 @@ pub fn reject_inconsistent(
     rule: &CheckRule,
 ) -> Result<CheckedHints> {
     hints.check_size(left.width, left.height)?;
-    let (radius, tau, passes) = (rule.radius, rule.tau, rule.passes);
-    if !(1..=2).contains(&passes) {
+    if !(1..=2).contains(&rule.passes) {
         return Err(Error::invalid(
             "reject_passes",
-            format!("{passes} (expected 1 or 2)"),
+            format!("{} (expected 1 or 2)", rule.passes),
         ));
     }
+    let anywhere = checked_by(
+        left,
+        hints,
+        &CheckRule {
+            support_nearest: 0,
+            ..*rule
+        },
+    );
+    let noisy = anywhere
+        .noise
+        .is_some_and(|n| f64::from(n) >= CLEAN_NOISE_PX);
+    Ok(if rule.support_nearest > 0 && noisy {
+        checked_by(left, hints, rule)
+    } else {
+        anywhere
+    })
+}
+
+/// The check of `rule` as it stands (no gate on the noise), on validated inputs.
+fn checked_by(left: &RgbImage, hints: &SparseHints, rule: &CheckRule) -> CheckedHints {
+    let (radius, tau, passes) = (rule.radius, rule.tau, rule.passes);
     let list = hints.list();
     // Per hint: dropped, and its difference from the judges' prediction when judged.
     let judged_by = |judges: &[Hint]| -> Vec<(bool, Option<f32>)> {
@@ -416,11 +448,11 @@ pub fn reject_inconsistent(
         let mid = residuals.len() / 2;
         1.4826 * *residuals.select_nth_unstable_by(mid, f32::total_cmp).1
     });
-    Ok(CheckedHints {
+    CheckedHints {
         hints: out,
         dropped,
         noise,
-    })
+    }
 }
 
 /// The disparity slope `(gx, gy)` (px per px along x and along y) of the surface under each
@@ -505,19 +537,31 @@ mod tests {
     }
 
     /// A richly textured surface at 20 px (every pixel its own grey: few hints share a
-    /// colour, so most are judged by all around and the support rule decides), a hint every
-    /// 3 px; the same with 40 % of them outliers (25-45 px), and which those are.
-    fn textured_with_outliers() -> (RgbImage, SparseHints, SparseHints, Vec<bool>) {
+    /// colour, so most are judged by all around and the support rule decides) but for its
+    /// first `flat` columns (one grey), a hint every 3 px, off by up to `noise` px; the same
+    /// with 40 % of them outliers (25-45 px), and which those are.
+    fn textured_with_outliers(
+        flat: usize,
+        noise: f32,
+    ) -> (RgbImage, SparseHints, SparseHints, Vec<bool>) {
         let (w, h) = (60, 30);
         let mut rng = crate::rng::SplitMix64(11);
         let grey: Vec<u8> = (0..w * h)
-            .flat_map(|_| [(rng.next_u64() % 256) as u8; 3])
+            .flat_map(|i| {
+                let g = (rng.next_u64() % 256) as u8;
+                [if i % w < flat { 128 } else { g }; 3]
+            })
             .collect();
         let img = RgbImage::from_rgb8(w, h, &grey).unwrap();
         let mut clean = SparseHints::empty(w, h);
         for y in (0..h).step_by(3) {
             for x in (0..w).step_by(3) {
-                clean.data[y * w + x] = 20.0;
+                let off = if noise > 0.0 {
+                    noise * (2.0 * (rng.next_u64() % 1001) as f32 / 1000.0 - 1.0)
+                } else {
+                    0.0
+                };
+                clean.data[y * w + x] = 20.0 + off;
             }
         }
         let mut hints = clean.clone();
@@ -552,7 +596,7 @@ mod tests {
     /// outliers both passes agree; 0 or 3 passes are an error naming the setting.
     #[test]
     fn a_second_pass_judges_by_the_hints_that_passed() {
-        let (img, clean, hints, wrong) = textured_with_outliers();
+        let (img, clean, hints, wrong) = textured_with_outliers(0, 0.0);
         let audit = |passes: usize| {
             let rule = CheckRule {
                 passes,
@@ -600,13 +644,16 @@ mod tests {
         }
     }
 
-    /// Supporters among the nearest neighbours only: on the textured surface with 40 %
-    /// outliers, K = 6 keeps under half the outliers that supporters anywhere within the
-    /// radius keep, and drops at most a few more right hints; without outliers nothing changes; K above the neighbours'
-    /// count is all of them.
+    /// Supporters among the nearest neighbours only, for noisy hints: on the textured surface
+    /// with 40 % outliers and the right hints off by up to 1 px (the check estimates them
+    /// noisy), K = 6 keeps under half the outliers that supporters anywhere within the radius
+    /// keep and drops at most a few more right hints; K above the neighbours' count is all of
+    /// them; clean hints (the same scene, exact right hints: estimate below 0.25 px) are
+    /// checked as with supporters anywhere.
+
     #[test]
     fn support_is_looked_for_among_the_nearest_neighbours() {
-        let (img, clean, hints, wrong) = textured_with_outliers();
+        let (img, _, hints, wrong) = textured_with_outliers(20, 1.0);
         let rule = |k: usize| CheckRule {
             support_nearest: k,
             ..CheckRule::new(3.0, 8, 15.0)
@@ -615,15 +662,21 @@ mod tests {
             audit(&img, &hints, &wrong, &rule(0)),
             audit(&img, &hints, &wrong, &rule(6)),
         );
-        // Measured: supporters anywhere keep 42 of the 80 outliers and drop 20 right hints;
-        // among the 6 nearest 11 and 20.
+        // Measured: supporters anywhere keep 31 of the 80 outliers and drop 19 right hints;
+        // among the 6 nearest 13 and 20.
         assert!(
             2 * near.0 < all.0 && near.1 <= all.1 + 5,
             "all {all:?}, nearest {near:?}"
         );
         let check = |h: &SparseHints, k: usize| reject_inconsistent(&img, h, &rule(k)).unwrap();
-        assert_eq!(check(&clean, 6), check(&clean, 0));
+        let noise = check(&hints, 0).noise.expect("an estimate");
+        assert!(f64::from(noise) >= CLEAN_NOISE_PX, "{noise}");
         assert_eq!(check(&hints, 1000), check(&hints, 0));
+        let (img, _, exact, _) = textured_with_outliers(20, 0.0);
+        let check = |k: usize| reject_inconsistent(&img, &exact, &rule(k)).unwrap();
+        let noise = check(0).noise.expect("an estimate");
+        assert!(f64::from(noise) < CLEAN_NOISE_PX, "{noise}");
+        assert_eq!(check(6), check(0));
     }
 
     #[test]

@@ -41,8 +41,8 @@ use crate::io::disparity::Disparity;
 use crate::io::image::RgbImage;
 
 /// Hints whose estimated noise (px) is below this count as clean: their expansion region
-/// pins the output ([`clean_region`]).
-pub const CLEAN_NOISE_PX: f64 = 0.25;
+/// pins the output ([`clean_region`]). One definition with the consistency check's.
+pub use crate::guidance::consistency::CLEAN_NOISE_PX;
 
 /// Pixels farther than this (px) from the hint whose value they take keep the network's
 /// output ([`pin`]; module docs).
