@@ -209,8 +209,9 @@ pub struct GuidanceConfig {
     #[cfg_attr(feature = "cli", arg(long))]
     pub reject_passes: Option<usize>,
     /// A hint with too few same-colour neighbours stays when 2 hints agree with it among its
-    /// this many nearest neighbours of any colour (module `guidance::consistency`). Unset:
-    /// the default (0); 0: among all within the radius.
+    /// this many nearest neighbours of any colour, where the check estimates the hints noisy
+    /// (module `guidance::consistency`). Unset: the default (6); 0: among all within the
+    /// radius.
     #[cfg_attr(feature = "cli", arg(long))]
     pub reject_support_nearest: Option<usize>,
     /// What the consistency check compares a hint with: `plane` (default), a robust plane

@@ -25,6 +25,14 @@
 //! (5 %), while on clean hints it cost 0.811 -> 0.814 (0.5 %) and 0.566 -> 0.586 (1 %), nothing
 //! from 2 % on (one support instead of two: half the gain; three: more loss on clean hints).
 //!
+//! **Decision** (noisy hints, `docs/results/support_nearest_noisy/RULE.md`): where the check's
+//! noise estimate is at least [`CLEAN_NOISE_PX`], the check runs again with the supporters
+//! looked for among the hint's 6 nearest neighbours of any colour, not all within the radius.
+//! Among ~30 hints on several surfaces two agree with a random value by chance: on generated
+//! scenes with N(0, 1 px) noise and 10 % outliers at 0.5 % hints 147 of the 152 wrong hints
+//! that passed did so by support. Clean hints keep the support anywhere: there the nearest
+//! only drops right hints, often a small surface's only one (2.5-3.6 % lost).
+//!
 //! **Decision** (`ConsistencyFit::Plane`, the default): what `d_i` is compared with is the
 //! value at `i` of a plane fitted to the neighbours, not their median. The median is right
 //! on a fronto-parallel surface, and on a slanted one when the neighbours lie evenly on both
@@ -345,8 +353,8 @@ pub struct CheckRule {
 }
 
 impl CheckRule {
-    /// The rule of `threshold`, `radius` and `tau` with the plane fit, one pass and
-    /// supporters anywhere within the radius.
+    /// The rule of `threshold`, `radius` and `tau` with the defaults: the plane fit, one
+    /// pass, supporters among the nearest neighbours for noisy hints.
     pub fn new(threshold: f32, radius: usize, tau: f32) -> Self {
         Self {
             threshold,
@@ -366,11 +374,14 @@ pub const CLEAN_NOISE_PX: f64 = 0.25;
 
 /// Nearest neighbours the support rule looks among where `reject_support_nearest` is unset
 /// ([`CheckRule::support_nearest`]); 0 is all within the radius. **Decision**
-/// (`docs/results/support_nearest_noisy/RULE.md`, fixed before its figures): pending its
-/// figures, 0. For every hint (`docs/results/support_nearest/RULE.md`), 6 gained 3-9 % with
-/// noisy hints on the generated scenes and lost 2.5-3.6 % with clean ones: it acts on noisy
-/// hints only.
-pub(crate) const DEFAULT_SUPPORT_NEAREST: usize = 0;
+/// (`docs/results/support_nearest_noisy/RULE.md`, fixed before its figures): 6, the first
+/// ring of neighbours of a uniform pattern, not tuned. For every hint
+/// (`docs/results/support_nearest/RULE.md`) it gained 3-9 % with noisy hints on the generated
+/// scenes and lost 2.5-3.6 % with clean ones, where it only drops right hints; acting on noisy
+/// hints only, it gains on two other generated sets (curved, thin structures) 8.7 % / 4.1 % with
+/// N(0, 1 px) + 10 % outliers, 2.8 % / 1.5 % with N(0, 0.5 px) + 5 %, 6.7 % / 2.1 % along 16
+/// scan lines, and leaves clean hints as they were.
+pub(crate) const DEFAULT_SUPPORT_NEAREST: usize = 6;
 
 /// The hints that pass the check of `rule`, how many were dropped and the kept hints' noise.
 ///
