@@ -3,7 +3,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::consistency::{
-    reject_inconsistent, CheckRule, CheckedHints, ConsistencyFit, DEFAULT_PASSES,
+    reject_inconsistent, CheckRule, CheckedHints, ConsistencyFit, DEFAULT_DENOISE, DEFAULT_PASSES,
     DEFAULT_SUPPORT_NEAREST,
 };
 use super::fields::Downsample;
@@ -214,6 +214,11 @@ pub struct GuidanceConfig {
     /// radius.
     #[cfg_attr(feature = "cli", arg(long))]
     pub reject_support_nearest: Option<usize>,
+    /// Where the check estimates the hints noisy, each hint its neighbours judged is drawn
+    /// this far (0..1) towards their plane's value at it (module `guidance::consistency`).
+    /// Unset: the default (0); 0: off.
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub reject_denoise: Option<f64>,
     /// What the consistency check compares a hint with: `plane` (default), a robust plane
     /// through its neighbours, or `median`, their median (the first guided checkpoints').
     #[cfg_attr(feature = "cli", arg(long))]
@@ -264,6 +269,7 @@ impl Default for GuidanceConfig {
             reject_radius: None,
             reject_passes: None,
             reject_support_nearest: None,
+            reject_denoise: None,
             reject_fit: None,
             expand_slope: None,
         }
@@ -339,6 +345,7 @@ impl GuidanceConfig {
         with_reject_radius => reject_radius: Option<usize>,
         with_reject_passes => reject_passes: Option<usize>,
         with_reject_support_nearest => reject_support_nearest: Option<usize>,
+        with_reject_denoise => reject_denoise: Option<f64>,
         with_reject_fit => reject_fit: Option<ConsistencyFit>,
         with_expand_slope => expand_slope: Option<f64>,
     }
@@ -419,6 +426,7 @@ impl GuidanceConfig {
                     support_nearest: self
                         .reject_support_nearest
                         .unwrap_or(DEFAULT_SUPPORT_NEAREST),
+                    denoise: self.reject_denoise.map_or(DEFAULT_DENOISE, |w| w as f32),
                     ..CheckRule::new(t as f32, radius, self.tau as f32)
                 };
                 let CheckedHints {
@@ -491,6 +499,14 @@ impl GuidanceConfig {
                 check_number(&format!("guidance parameter {name}"), v, bound)?;
             }
         }
+        if let Some(d) = self.reject_denoise {
+            if !(0.0..=1.0).contains(&d) {
+                return Err(Error::invalid(
+                    "guidance parameter reject_denoise",
+                    format!("{d} (expected 0 to 1)"),
+                ));
+            }
+        }
         if let Some(n) = self.reject_passes {
             if !(1..=2).contains(&n) {
                 return Err(Error::invalid(
@@ -535,6 +551,7 @@ impl GuidanceConfig {
             reject_radius: self.reject_radius.or(from.reject_radius),
             reject_passes: self.reject_passes.or(from.reject_passes),
             reject_support_nearest: self.reject_support_nearest.or(from.reject_support_nearest),
+            reject_denoise: self.reject_denoise.or(from.reject_denoise),
             reject_fit: self.reject_fit.or(from.reject_fit),
             expand_slope: self.expand_slope.or(from.expand_slope),
             ..self

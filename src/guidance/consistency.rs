@@ -295,8 +295,8 @@ pub struct CheckedHints {
 /// where wrong hints come back with them.
 pub(crate) const DEFAULT_PASSES: usize = 1;
 
-/// Whether `p` is dropped, and its difference from what its neighbours in `around` predict
-/// when they judge it (the rules of the module doc).
+/// Whether `p` is dropped, and what its neighbours in `around` predict at it when they judge
+/// it (the rules of the module doc).
 fn verdict(
     around: &Neighbourhood,
     p: &Hint,
@@ -324,7 +324,7 @@ fn verdict(
         }
     }
     match predicted(near, threshold, fit) {
-        Some(v) => ((p.d - v).abs() > threshold, Some((p.d - v).abs())),
+        Some(v) => ((p.d - v).abs() > threshold, Some(v)),
         None => (false, None),
     }
 }
@@ -350,6 +350,10 @@ pub struct CheckRule {
     /// nearest-neighbour support only drops right hints there, often a small surface's only
     /// one (`docs/results/support_nearest/RULE.md`).
     pub support_nearest: usize,
+    /// With noisy hints (as for `support_nearest`), each kept hint its neighbours judged
+    /// takes `(1 - denoise) d + denoise v`, `v` their plane's value at it (0: its own `d`):
+    /// one hint's noise averaged with the ~30 around it.
+    pub denoise: f32,
 }
 
 impl CheckRule {
@@ -363,9 +367,15 @@ impl CheckRule {
             fit: ConsistencyFit::Plane,
             passes: DEFAULT_PASSES,
             support_nearest: DEFAULT_SUPPORT_NEAREST,
+            denoise: DEFAULT_DENOISE,
         }
     }
 }
+
+/// How far noisy hints are drawn to their neighbours' plane where `reject_denoise` is unset
+/// ([`CheckRule::denoise`]). **Decision** (`docs/results/denoise/RULE.md`, fixed before its
+/// figures): pending its figures, 0.
+pub(crate) const DEFAULT_DENOISE: f32 = 0.0;
 
 /// Hints whose estimated noise (px, [`CheckedHints::noise`]) is below this count as clean:
 /// the pin acts on them (`inference::pin`), and the support rule among the nearest
@@ -410,20 +420,41 @@ pub fn reject_inconsistent(
         },
     );
     let noisy = anywhere
+        .0
         .noise
         .is_some_and(|n| f64::from(n) >= CLEAN_NOISE_PX);
-    Ok(if rule.support_nearest > 0 && noisy {
+    let (mut out, predictions) = if rule.support_nearest > 0 && noisy {
         checked_by(left, hints, rule)
     } else {
         anywhere
-    })
+    };
+    if noisy && rule.denoise > 0.0 {
+        // Halfway (`denoise`) to the neighbours' plane, within the given hints' range.
+        let top = hints.data.iter().copied().fold(0f32, f32::max);
+        let w = hints.width;
+        for (p, v) in hints.list().iter().zip(&predictions) {
+            let i = p.y * w + p.x;
+            if let (Some(v), true) = (v, out.hints.data[i] > 0.0) {
+                let mixed = (1.0 - rule.denoise) * p.d + rule.denoise * v;
+                if mixed > 0.0 {
+                    out.hints.data[i] = mixed.min(top);
+                }
+            }
+        }
+    }
+    Ok(out)
 }
 
-/// The check of `rule` as it stands (no gate on the noise), on validated inputs.
-fn checked_by(left: &RgbImage, hints: &SparseHints, rule: &CheckRule) -> CheckedHints {
+/// The check of `rule` as it stands (no gate on the noise), on validated inputs, with what the
+/// neighbours predict at each hint they judged (`hints.list()` order).
+fn checked_by(
+    left: &RgbImage,
+    hints: &SparseHints,
+    rule: &CheckRule,
+) -> (CheckedHints, Vec<Option<f32>>) {
     let (radius, tau, passes) = (rule.radius, rule.tau, rule.passes);
     let list = hints.list();
-    // Per hint: dropped, and its difference from the judges' prediction when judged.
+    // Per hint: dropped, and the judges' prediction when judged.
     let judged_by = |judges: &[Hint]| -> Vec<(bool, Option<f32>)> {
         let around = Neighbourhood::new(left, hints, judges, radius, tau);
         list.par_iter()
@@ -447,23 +478,27 @@ fn checked_by(left: &RgbImage, hints: &SparseHints, rule: &CheckRule) -> Checked
     let mut out = hints.clone();
     let mut dropped = 0;
     let mut residuals = Vec::new();
-    for (p, &(drop, residual)) in list.iter().zip(&verdicts) {
+    for (p, &(drop, prediction)) in list.iter().zip(&verdicts) {
         if drop {
             out.data[p.y * w + p.x] = 0.0;
             dropped += 1;
-        } else if let Some(r) = residual {
-            residuals.push(r);
+        } else if let Some(v) = prediction {
+            residuals.push((p.d - v).abs());
         }
     }
     let noise = (residuals.len() >= MIN_NOISE_SAMPLES).then(|| {
         let mid = residuals.len() / 2;
         1.4826 * *residuals.select_nth_unstable_by(mid, f32::total_cmp).1
     });
-    CheckedHints {
-        hints: out,
-        dropped,
-        noise,
-    }
+    let predictions = verdicts.into_iter().map(|(_, v)| v).collect();
+    (
+        CheckedHints {
+            hints: out,
+            dropped,
+            noise,
+        },
+        predictions,
+    )
 }
 
 /// The disparity slope `(gx, gy)` (px per px along x and along y) of the surface under each
