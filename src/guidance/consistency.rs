@@ -725,6 +725,60 @@ mod tests {
         assert_eq!(check(6), check(0));
     }
 
+    /// Noisy hints drawn halfway to their neighbours' plane: on one flat grey surface at 20 px
+    /// with every hint off by up to 1 px (the check estimates them noisy), W = 0.5 brings them
+    /// closer to the truth on average (each judged one to `(d + v) / 2`); exact hints change
+    /// nothing; W outside 0..1 is an error naming it.
+    #[test]
+    fn noisy_hints_are_drawn_towards_their_neighbours_plane() {
+        let (w, h) = (40, 30);
+        let img = RgbImage::from_rgb8(w, h, &vec![90; 3 * w * h]).unwrap();
+        let mut rng = crate::rng::SplitMix64(5);
+        let (mut exact, mut noisy) = (SparseHints::empty(w, h), SparseHints::empty(w, h));
+        for y in (1..h).step_by(3) {
+            for x in (1..w).step_by(3) {
+                exact.data[y * w + x] = 20.0;
+                noisy.data[y * w + x] = 20.0 + 2.0 * (rng.next_u64() % 1001) as f32 / 1000.0 - 1.0;
+            }
+        }
+        let rule = |d: f32| CheckRule {
+            denoise: d,
+            ..CheckRule::new(3.0, 8, 15.0)
+        };
+        let check = |h: &SparseHints, d: f32| reject_inconsistent(&img, h, &rule(d)).unwrap();
+        let err = |c: &CheckedHints| {
+            let kept: Vec<f32> = c.hints.data.iter().copied().filter(|&d| d > 0.0).collect();
+            kept.iter().map(|d| (d - 20.0).abs()).sum::<f32>() / kept.len() as f32
+        };
+        let (plain, drawn) = (check(&noisy, 0.0), check(&noisy, 0.5));
+        assert!(f64::from(plain.noise.unwrap()) >= CLEAN_NOISE_PX);
+        assert_eq!(
+            plain.hints.count(),
+            drawn.hints.count(),
+            "the same hints kept"
+        );
+        assert!(
+            err(&drawn) < 0.75 * err(&plain),
+            "{} {}",
+            err(&drawn),
+            err(&plain)
+        );
+        // Most hints were judged, and moved.
+        let moved = (0..w * h)
+            .filter(|&i| drawn.hints.data[i] != plain.hints.data[i])
+            .count();
+        assert!(moved > plain.hints.count() / 2, "{moved}");
+        assert_eq!(check(&exact, 0.5), check(&exact, 0.0), "clean: untouched");
+        for bad in [-0.1, 1.5, f64::NAN] {
+            let e = crate::guidance::GuidanceConfig::new()
+                .with_reject_denoise(Some(bad))
+                .validate()
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("reject_denoise"), "{e}");
+        }
+    }
+
     #[test]
     fn outliers_go_edges_and_slants_stay() {
         for fit in [ConsistencyFit::Median, ConsistencyFit::Plane] {
