@@ -216,7 +216,7 @@ pub struct GuidanceConfig {
     pub reject_support_nearest: Option<usize>,
     /// Where the check estimates the hints noisy, each hint its neighbours judged is drawn
     /// this far (0..1) towards their plane's value at it (module `guidance::consistency`).
-    /// Unset: the default (0); 0: off.
+    /// Unset: the default (0.5); 0: off.
     #[cfg_attr(feature = "cli", arg(long))]
     pub reject_denoise: Option<f64>,
     /// What the consistency check compares a hint with: `plane` (default), a robust plane

@@ -33,6 +33,10 @@
 //! that passed did so by support. Clean hints keep the support anywhere: there the nearest
 //! only drops right hints, often a small surface's only one (2.5-3.6 % lost).
 //!
+//! **Decision** (noisy hints, `docs/results/denoise/RULE.md`): where the check estimates the
+//! hints noisy, each kept hint its neighbours judged is drawn halfway to their plane's value
+//! at it (`CheckRule::denoise`): one hint's noise averaged with the plane of the ~30 around it.
+//!
 //! **Decision** (`ConsistencyFit::Plane`, the default): what `d_i` is compared with is the
 //! value at `i` of a plane fitted to the neighbours, not their median. The median is right
 //! on a fronto-parallel surface, and on a slanted one when the neighbours lie evenly on both
@@ -374,8 +378,12 @@ impl CheckRule {
 
 /// How far noisy hints are drawn to their neighbours' plane where `reject_denoise` is unset
 /// ([`CheckRule::denoise`]). **Decision** (`docs/results/denoise/RULE.md`, fixed before its
-/// figures): pending its figures, 0.
-pub(crate) const DEFAULT_DENOISE: f32 = 0.0;
+/// figures): 0.5, the even mix, not tuned. On the generated scenes (richly textured, half weakly
+/// textured, curved) guided EPE with N(0, 1 px) + 10 % outliers falls to 0.903 / 0.789 / 0.903x
+/// (at 10 % hints 0.77 / 0.70 / 0.77x), with N(0, 0.5 px) + 5 % to 0.906 / 0.797 / 0.906x, along
+/// 16 scan lines to 0.939 / 0.842 / 0.939x; clean hints are untouched. The noise estimate (the
+/// prior's width) stays the hints' own, from before the draw.
+pub(crate) const DEFAULT_DENOISE: f32 = 0.5;
 
 /// Hints whose estimated noise (px, [`CheckedHints::noise`]) is below this count as clean:
 /// the pin acts on them (`inference::pin`), and the support rule among the nearest
