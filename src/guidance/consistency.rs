@@ -572,6 +572,20 @@ pub(crate) fn hint_slopes(
 mod tests {
     use super::*;
 
+    /// The check with `fit` and the default rule otherwise: threshold 3 px, `radius`, tau 15.
+    fn check_fit(
+        img: &RgbImage,
+        hints: &SparseHints,
+        fit: ConsistencyFit,
+        radius: usize,
+    ) -> CheckedHints {
+        let rule = CheckRule {
+            fit,
+            ..CheckRule::new(3.0, radius, 15.0)
+        };
+        reject_inconsistent(img, hints, &rule).unwrap()
+    }
+
     /// Two surfaces side by side (grey 60 at 20 px, grey 200 at 50 px, a slant on the
     /// left one), hints every 3 px.
     fn scene() -> (RgbImage, SparseHints) {
@@ -662,15 +676,7 @@ mod tests {
         // Measured: one pass keeps 42 of the 80 outliers and drops 20 right hints, two 38 and 2.
         assert!(two.0 <= one.0 && two.1 < one.1, "one {one:?}, two {two:?}");
         for fit in [ConsistencyFit::Median, ConsistencyFit::Plane] {
-            let a = reject_inconsistent(
-                &img,
-                &clean,
-                &CheckRule {
-                    fit,
-                    ..CheckRule::new(3.0, 8, 15.0)
-                },
-            )
-            .unwrap();
+            let a = check_fit(&img, &clean, fit, 8);
             let b = reject_inconsistent(
                 &img,
                 &clean,
@@ -800,15 +806,7 @@ mod tests {
                 hints: kept,
                 dropped,
                 ..
-            } = reject_inconsistent(
-                &img,
-                &hints,
-                &CheckRule {
-                    fit,
-                    ..CheckRule::new(3.0, 8, 15.0)
-                },
-            )
-            .unwrap();
+            } = check_fit(&img, &hints, fit, 8);
             assert_eq!(dropped, 3, "{fit:?}: exactly the three wrong hints");
             for i in [9 * 60 + 9, 12 * 60 + 45, 15 * 60 + 27] {
                 assert_eq!(kept.data[i], 0.0, "{fit:?}: hint {i} kept");
@@ -841,15 +839,7 @@ mod tests {
             hints: median,
             dropped: dropped_median,
             ..
-        } = reject_inconsistent(
-            &img,
-            &hints,
-            &CheckRule {
-                fit: ConsistencyFit::Median,
-                ..CheckRule::new(3.0, 24, 15.0)
-            },
-        )
-        .unwrap();
+        } = check_fit(&img, &hints, ConsistencyFit::Median, 24);
         let CheckedHints {
             hints: plane,
             dropped: dropped_plane,
@@ -912,15 +902,7 @@ mod tests {
                 hints: kept,
                 dropped,
                 ..
-            } = reject_inconsistent(
-                &img,
-                &hints,
-                &CheckRule {
-                    fit,
-                    ..CheckRule::new(3.0, 12, 15.0)
-                },
-            )
-            .unwrap();
+            } = check_fit(&img, &hints, fit, 12);
             assert_eq!(kept.data[14 * w + 32], 0.0, "{fit:?}: the outlier stayed");
             assert_eq!(kept.data[30 * w + 44], 0.0, "{fit:?}: the lone hint stayed");
             for (x, y) in [(20, 20), (23, 21), (21, 23)] {
@@ -980,15 +962,7 @@ mod tests {
                 hints: kept,
                 dropped,
                 ..
-            } = reject_inconsistent(
-                &img,
-                &hints,
-                &CheckRule {
-                    fit,
-                    ..CheckRule::new(3.0, 8, 15.0)
-                },
-            )
-            .unwrap();
+            } = check_fit(&img, &hints, fit, 8);
             assert_eq!((dropped, &kept), (0, &hints));
         }
     }
