@@ -192,7 +192,7 @@ fn predicted(near: &mut [Near], threshold: f32, fit: ConsistencyFit) -> Option<f
 /// within `tau` of the hint's (max over R, G, B on 0..255, as the expansion compares).
 struct Neighbourhood<'a> {
     list: &'a [Hint],
-    rgb: Vec<u8>,
+    rgb: &'a [u8],
     w: usize,
     radius: usize,
     cell: usize,
@@ -203,14 +203,9 @@ struct Neighbourhood<'a> {
 }
 
 impl<'a> Neighbourhood<'a> {
-    /// `list` is `hints.list()`; `hints` of `left`'s size (checked by the callers).
-    fn new(
-        left: &RgbImage,
-        hints: &SparseHints,
-        list: &'a [Hint],
-        radius: usize,
-        tau: f32,
-    ) -> Self {
+    /// `list` the judges (some of `hints.list()`); `rgb` the left image's 8-bit RGB, of the
+    /// hints' size (checked by the callers).
+    fn new(rgb: &'a [u8], hints: &SparseHints, list: &'a [Hint], radius: usize, tau: f32) -> Self {
         let (w, h) = (hints.width, hints.height);
         let cell = radius.max(1);
         let (gw, gh) = (w.div_ceil(cell), h.div_ceil(cell));
@@ -221,7 +216,7 @@ impl<'a> Neighbourhood<'a> {
         }
         Self {
             list,
-            rgb: left.to_rgb8(),
+            rgb,
             w,
             radius,
             cell,
@@ -419,8 +414,10 @@ pub fn reject_inconsistent(
             format!("{} (expected 1 or 2)", rule.passes),
         ));
     }
+    // The image's colours and the hints' list once, for every run of the check below.
+    let (rgb, list) = (left.to_rgb8(), hints.list());
     let anywhere = checked_by(
-        left,
+        (&rgb, &list),
         hints,
         &CheckRule {
             support_nearest: 0,
@@ -432,7 +429,7 @@ pub fn reject_inconsistent(
         .noise
         .is_some_and(|n| f64::from(n) >= CLEAN_NOISE_PX);
     let (mut out, predictions) = if rule.support_nearest > 0 && noisy {
-        checked_by(left, hints, rule)
+        checked_by((&rgb, &list), hints, rule)
     } else {
         anywhere
     };
@@ -440,7 +437,7 @@ pub fn reject_inconsistent(
         // Halfway (`denoise`) to the neighbours' plane, within the given hints' range.
         let top = hints.data.iter().copied().fold(0f32, f32::max);
         let w = hints.width;
-        for (p, v) in hints.list().iter().zip(&predictions) {
+        for (p, v) in list.iter().zip(&predictions) {
             let i = p.y * w + p.x;
             if let (Some(v), true) = (v, out.hints.data[i] > 0.0) {
                 let mixed = (1.0 - rule.denoise) * p.d + rule.denoise * v;
@@ -453,18 +450,18 @@ pub fn reject_inconsistent(
     Ok(out)
 }
 
-/// The check of `rule` as it stands (no gate on the noise), on validated inputs, with what the
-/// neighbours predict at each hint they judged (`hints.list()` order).
+/// The check of `rule` as it stands (no gate on the noise), on validated inputs (`rgb` the
+/// left image's 8-bit RGB, `list` = `hints.list()`), with what the neighbours predict at each
+/// hint they judged (in `list` order).
 fn checked_by(
-    left: &RgbImage,
+    (rgb, list): (&[u8], &[Hint]),
     hints: &SparseHints,
     rule: &CheckRule,
 ) -> (CheckedHints, Vec<Option<f32>>) {
     let (radius, tau, passes) = (rule.radius, rule.tau, rule.passes);
-    let list = hints.list();
     // Per hint: dropped, and the judges' prediction when judged.
     let judged_by = |judges: &[Hint]| -> Vec<(bool, Option<f32>)> {
-        let around = Neighbourhood::new(left, hints, judges, radius, tau);
+        let around = Neighbourhood::new(rgb, hints, judges, radius, tau);
         list.par_iter()
             .map_init(
                 || (Vec::new(), Vec::new()),
@@ -472,7 +469,7 @@ fn checked_by(
             )
             .collect()
     };
-    let mut verdicts = judged_by(&list);
+    let mut verdicts = judged_by(list);
     if passes == 2 {
         let kept: Vec<Hint> = list
             .iter()
@@ -531,8 +528,8 @@ pub(crate) fn hint_slopes(
     max_slope: f32,
 ) -> Result<Vec<(f32, f32)>> {
     hints.check_size(left.width, left.height)?;
-    let list = hints.list();
-    let around = Neighbourhood::new(left, hints, &list, radius, tau);
+    let (rgb, list) = (left.to_rgb8(), hints.list());
+    let around = Neighbourhood::new(&rgb, hints, &list, radius, tau);
     Ok(list
         .par_iter()
         .map_init(
