@@ -3,7 +3,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::consistency::{
-    reject_inconsistent, CheckRule, CheckedHints, ConsistencyFit, DEFAULT_DENOISE, DEFAULT_PASSES,
+    reject_inconsistent, CheckRule, CheckedHints, ConsistencyFit, DEFAULT_DENOISE, DEFAULT_NOISE_DRAWN, DEFAULT_PASSES,
     DEFAULT_SUPPORT_NEAREST,
 };
 use super::fields::Downsample;
@@ -219,6 +219,12 @@ pub struct GuidanceConfig {
     /// Unset: the default (0.5); 0: off.
     #[cfg_attr(feature = "cli", arg(long))]
     pub reject_denoise: Option<f64>,
+    /// Where the check drew noisy hints towards their plane (`reject_denoise`), the prior's
+    /// noise is this times the check's estimate (the hints' own noise, before the draw):
+    /// the drawn hints are less noisy than that. Unset: the default (1, the estimate as is);
+    /// a `prior_noise` that is set is used as set.
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub prior_noise_drawn: Option<f64>,
     /// What the consistency check compares a hint with: `plane` (default), a robust plane
     /// through its neighbours, or `median`, their median (the first guided checkpoints').
     #[cfg_attr(feature = "cli", arg(long))]
@@ -270,6 +276,7 @@ impl Default for GuidanceConfig {
             reject_passes: None,
             reject_support_nearest: None,
             reject_denoise: None,
+            prior_noise_drawn: None,
             reject_fit: None,
             expand_slope: None,
         }
@@ -346,6 +353,7 @@ impl GuidanceConfig {
         with_reject_passes => reject_passes: Option<usize>,
         with_reject_support_nearest => reject_support_nearest: Option<usize>,
         with_reject_denoise => reject_denoise: Option<f64>,
+        with_prior_noise_drawn => prior_noise_drawn: Option<f64>,
         with_reject_fit => reject_fit: Option<ConsistencyFit>,
         with_expand_slope => expand_slope: Option<f64>,
     }
@@ -407,16 +415,22 @@ impl GuidanceConfig {
         }
     }
 
-    /// The hints that pass the consistency check (all of them when it is off), and this
-    /// config with the noise the check estimated filled in where `prior_noise` is unset (the
-    /// config to build these hints' prior with). The radius is `reject_radius`, or by default
-    /// three times the mean hint spacing (`sqrt(W H / n)`), between 10 and 60 px, so that
-    /// sparse hints still have neighbours to be judged by.
+    /// The hints that pass the consistency check (all of them when it is off), this config
+    /// with the prior's noise filled in where `prior_noise` is unset (the config to build
+    /// these hints' prior with), and the hints' own noise (the check's estimate, or
+    /// `prior_noise` as set; `None` without either). The prior's noise is the estimate, times
+    /// `prior_noise_drawn` where the check drew the hints towards their plane. The radius is
+    /// `reject_radius`, or by default three times the mean hint spacing (`sqrt(W H / n)`),
+    /// between 10 and 60 px, so that sparse hints still have neighbours to be judged by.
     pub fn consistent_hints<'a>(
         &self,
         left: &RgbImage,
         hints: &'a SparseHints,
-    ) -> Result<(std::borrow::Cow<'a, SparseHints>, GuidanceConfig)> {
+    ) -> Result<(
+        std::borrow::Cow<'a, SparseHints>,
+        GuidanceConfig,
+        Option<f64>,
+    )> {
         match self.reject {
             Some(t) if t > 0.0 => {
                 let radius = self.reject_radius.unwrap_or_else(|| adaptive_radius(hints));
@@ -430,15 +444,28 @@ impl GuidanceConfig {
                     ..CheckRule::new(t as f32, radius, self.tau as f32)
                 };
                 let CheckedHints {
-                    hints: kept, noise, ..
+                    hints: kept,
+                    noise,
+                    drawn,
+                    ..
                 } = reject_inconsistent(left, hints, &rule)?;
+                let own = noise.map(f64::from);
+                let factor = if drawn > 0 {
+                    self.prior_noise_drawn.unwrap_or(DEFAULT_NOISE_DRAWN)
+                } else {
+                    1.0
+                };
                 let cfg = GuidanceConfig {
-                    prior_noise: self.prior_noise.or(noise.map(f64::from)),
+                    prior_noise: self.prior_noise.or(own.map(|n| n * factor)),
                     ..self.clone()
                 };
-                Ok((std::borrow::Cow::Owned(kept), cfg))
+                Ok((std::borrow::Cow::Owned(kept), cfg, self.prior_noise.or(own)))
             }
-            _ => Ok((std::borrow::Cow::Borrowed(hints), self.clone())),
+            _ => Ok((
+                std::borrow::Cow::Borrowed(hints),
+                self.clone(),
+                self.prior_noise,
+            )),
         }
     }
 
@@ -492,6 +519,11 @@ impl GuidanceConfig {
                 Bound::NonNegative,
             ),
             ("prior_noise", self.prior_noise, Bound::NonNegative),
+            (
+                "prior_noise_drawn",
+                self.prior_noise_drawn,
+                Bound::NonNegative,
+            ),
             ("reject", self.reject, Bound::NonNegative),
             ("expand_slope", self.expand_slope, Bound::NonNegative),
         ] {
@@ -552,6 +584,7 @@ impl GuidanceConfig {
             reject_passes: self.reject_passes.or(from.reject_passes),
             reject_support_nearest: self.reject_support_nearest.or(from.reject_support_nearest),
             reject_denoise: self.reject_denoise.or(from.reject_denoise),
+            prior_noise_drawn: self.prior_noise_drawn.or(from.prior_noise_drawn),
             reject_fit: self.reject_fit.or(from.reject_fit),
             expand_slope: self.expand_slope.or(from.expand_slope),
             ..self
@@ -595,22 +628,32 @@ mod tests {
             hints.data[i] = 30.0 + if k % 2 == 0 { 0.8 } else { -0.8 };
         }
         let checked = cfg.clone().with_reject(Some(3.0));
-        let (kept, with_noise) = checked.consistent_hints(&img, &hints).unwrap();
+        let (kept, with_noise, own) = checked.consistent_hints(&img, &hints).unwrap();
         assert_eq!(kept.count(), hints.count());
         let noise = with_noise.prior_noise.expect("estimated");
+        // The hints are drawn towards their plane; by default the prior's noise is their own.
+        assert_eq!(own, Some(noise));
+        let (_, halved, own_too) = checked
+            .clone()
+            .with_prior_noise_drawn(Some(0.5))
+            .consistent_hints(&img, &hints)
+            .unwrap();
+        assert_eq!(own_too, own, "the hints' own noise does not follow the factor");
+        let half = halved.prior_noise.expect("estimated");
+        assert!((half - 0.5 * noise).abs() < 1e-9, "{half} against {noise}");
         assert!(
             (1.0..1.4).contains(&noise),
             "noise {noise} (1.4826 x 0.8 = 1.19)"
         );
         assert!(with_noise.prior_params().width > 0.9);
         // The caller's value wins; without the check nothing is estimated.
-        let (_, set) = checked
+        let (_, set, _) = checked
             .clone()
             .with_prior_noise(Some(0.0))
             .consistent_hints(&img, &hints)
             .unwrap();
         assert_eq!(set.prior_noise, Some(0.0));
-        let (_, off) = cfg.consistent_hints(&img, &hints).unwrap();
+        let (_, off, _) = cfg.consistent_hints(&img, &hints).unwrap();
         assert_eq!(off.prior_noise, None);
 
         let e = cfg

@@ -285,6 +285,9 @@ pub struct CheckedHints {
     /// (`GuidanceConfig::prior_params`): clean hints leave it near 0, N(0, 1 px) noise
     /// gives about 1.
     pub noise: Option<f32>,
+    /// How many kept hints were drawn towards their neighbours' plane
+    /// ([`CheckRule::denoise`]; 0 for clean hints).
+    pub drawn: usize,
 }
 
 /// Passes of the check where `reject_passes` is unset. **Decision**
@@ -380,6 +383,10 @@ impl CheckRule {
 /// prior's width) stays the hints' own, from before the draw.
 pub(crate) const DEFAULT_DENOISE: f32 = 0.5;
 
+/// The factor on the check's noise estimate that gives the prior's noise where the check drew
+/// the hints (`prior_noise_drawn` unset): 1, the hints' own noise, as before the draw.
+pub(crate) const DEFAULT_NOISE_DRAWN: f64 = 1.0;
+
 /// Hints whose estimated noise (px, [`CheckedHints::noise`]) is below this count as clean:
 /// the pin acts on them (`inference::pin`), and the support rule among the nearest
 /// neighbours ([`CheckRule::support_nearest`]) does not.
@@ -443,6 +450,7 @@ pub fn reject_inconsistent(
                 let mixed = (1.0 - rule.denoise) * p.d + rule.denoise * v;
                 if mixed > 0.0 {
                     out.hints.data[i] = mixed.min(top);
+                    out.drawn += 1;
                 }
             }
         }
@@ -501,6 +509,7 @@ fn checked_by(
             hints: out,
             dropped,
             noise,
+            drawn: 0,
         },
         predictions,
     )

@@ -32,6 +32,11 @@ pub struct CheckedGuidance<'a> {
     pub config: GuidanceConfig,
     /// How many hints were given, before the check.
     pub given: usize,
+    /// The hints' own noise in px: the check's estimate, or `prior_noise` as set (`None`
+    /// without either). The prior's noise (`config.prior_noise`) is less where the check
+    /// drew the hints (`prior_noise_drawn`); the pin (`inference::pin`) tells clean hints by
+    /// this one.
+    pub noise_px: Option<f64>,
     /// How far in px the prior's wide layer reaches from the nearest hint (`None`: no
     /// limit), from the whole image's checked hints (`prior_wide_reach` times their spacing;
     /// 0 where they are too noisy for it, `prior_wide_noise`): strips keep it.
@@ -49,7 +54,8 @@ pub struct HintReport {
     pub given: usize,
     /// Hints that passed the consistency check.
     pub kept: usize,
-    /// The noise (px) that widened the prior: the check's estimate, or the one set.
+    /// The hints' own noise (px): the check's estimate, or the one set. It widens the prior
+    /// (times `prior_noise_drawn` where the check drew the hints).
     pub noise_px: Option<f64>,
     /// How far (px) the prior's wide layer reaches from the nearest hint
     /// (`prior_wide_reach`); `None`: no limit; 0: only where the image is weakly textured
@@ -82,13 +88,14 @@ impl<'a> CheckedGuidance<'a> {
     ) -> Result<Self> {
         hints.check_size(left.width, left.height)?;
         hints.validate(max_disp)?;
-        let (kept, config) = config.consistent_hints(left, hints)?;
+        let (kept, config, noise_px) = config.consistent_hints(left, hints)?;
         let wide_reach = wide_reach_of(&kept, &config);
         let slopes = slopes_of(left, &kept, &config)?;
         Ok(Self {
             hints: kept,
             config,
             given: hints.count(),
+            noise_px,
             wide_reach,
             slopes,
         })
@@ -99,7 +106,7 @@ impl<'a> CheckedGuidance<'a> {
         HintReport {
             given: self.given,
             kept: self.hints.count(),
-            noise_px: self.config.prior_noise,
+            noise_px: self.noise_px,
             wide_reach_px: self.wide_reach,
             tilted: (!self.slopes.is_empty())
                 .then(|| self.slopes.iter().filter(|s| **s != (0.0, 0.0)).count()),
@@ -127,6 +134,7 @@ impl<'a> CheckedGuidance<'a> {
             }),
             config: self.config.clone(),
             given: self.given,
+            noise_px: self.noise_px,
             wide_reach: self.wide_reach,
             slopes,
         }

@@ -56,7 +56,7 @@ pub fn clean_region(
     checked: &CheckedGuidance<'_>,
 ) -> Result<Option<GuidanceFields>> {
     let cfg = &checked.config;
-    let clean = cfg.prior_noise.unwrap_or(0.0) < CLEAN_NOISE_PX;
+    let clean = checked.noise_px.unwrap_or(0.0) < CLEAN_NOISE_PX;
     if !clean || !cfg.prior_params().active() || checked.hints.count() == 0 {
         return Ok(None);
     }
@@ -109,6 +109,7 @@ mod tests {
             hints: std::borrow::Cow::Borrowed(&hints),
             config: cfg.clone(),
             given: 1,
+            noise_px: Some(0.05),
             wide_reach: None,
             slopes: Vec::new(),
         };
@@ -121,8 +122,9 @@ mod tests {
         assert!(disp.data.iter().all(|&d| d == 5.0));
         assert!(fields.region_mask().iter().all(|&m| m));
 
+        // The hints' own noise decides, not the prior's (less where the check drew them).
         let noisy = CheckedGuidance {
-            config: cfg.clone().with_prior_noise(Some(0.3)),
+            noise_px: Some(0.3),
             ..checked.clone()
         };
         assert!(clean_region(&left, &noisy).unwrap().is_none(), "noisy");
@@ -158,6 +160,7 @@ mod tests {
             hints: std::borrow::Cow::Borrowed(&hints),
             config: cfg,
             given: 1,
+            noise_px: Some(0.0),
             wide_reach: None,
             slopes: Vec::new(),
         };
