@@ -219,6 +219,10 @@ pub struct GuidanceConfig {
     /// Unset: the default (0.5); 0: off.
     #[cfg_attr(feature = "cli", arg(long))]
     pub reject_denoise: Option<f64>,
+    /// The same for the hints judged by every hint around them (too few of their own colour
+    /// within the radius): their neighbours' plane may mix surfaces. Unset: `reject_denoise`.
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub reject_denoise_other: Option<f64>,
     /// Where the check drew noisy hints towards their plane (`reject_denoise`), the prior's
     /// noise is this times the check's estimate (the hints' own noise, before the draw):
     /// the drawn hints are less noisy than that. Unset: the default (1, the estimate as is);
@@ -276,6 +280,7 @@ impl Default for GuidanceConfig {
             reject_passes: None,
             reject_support_nearest: None,
             reject_denoise: None,
+            reject_denoise_other: None,
             prior_noise_drawn: None,
             reject_fit: None,
             expand_slope: None,
@@ -353,6 +358,7 @@ impl GuidanceConfig {
         with_reject_passes => reject_passes: Option<usize>,
         with_reject_support_nearest => reject_support_nearest: Option<usize>,
         with_reject_denoise => reject_denoise: Option<f64>,
+        with_reject_denoise_other => reject_denoise_other: Option<f64>,
         with_prior_noise_drawn => prior_noise_drawn: Option<f64>,
         with_reject_fit => reject_fit: Option<ConsistencyFit>,
         with_expand_slope => expand_slope: Option<f64>,
@@ -441,6 +447,10 @@ impl GuidanceConfig {
                         .reject_support_nearest
                         .unwrap_or(DEFAULT_SUPPORT_NEAREST),
                     denoise: self.reject_denoise.map_or(DEFAULT_DENOISE, |w| w as f32),
+                    denoise_other: self
+                        .reject_denoise_other
+                        .or(self.reject_denoise)
+                        .map_or(DEFAULT_DENOISE, |w| w as f32),
                     ..CheckRule::new(t as f32, radius, self.tau as f32)
                 };
                 let CheckedHints {
@@ -531,10 +541,13 @@ impl GuidanceConfig {
                 check_number(&format!("guidance parameter {name}"), v, bound)?;
             }
         }
-        if let Some(d) = self.reject_denoise {
-            if !(0.0..=1.0).contains(&d) {
+        for (name, d) in [
+            ("reject_denoise", self.reject_denoise),
+            ("reject_denoise_other", self.reject_denoise_other),
+        ] {
+            if let Some(d) = d.filter(|d| !(0.0..=1.0).contains(d)) {
                 return Err(Error::invalid(
-                    "guidance parameter reject_denoise",
+                    format!("guidance parameter {name}"),
                     format!("{d} (expected 0 to 1)"),
                 ));
             }
@@ -584,6 +597,7 @@ impl GuidanceConfig {
             reject_passes: self.reject_passes.or(from.reject_passes),
             reject_support_nearest: self.reject_support_nearest.or(from.reject_support_nearest),
             reject_denoise: self.reject_denoise.or(from.reject_denoise),
+            reject_denoise_other: self.reject_denoise_other.or(from.reject_denoise_other),
             prior_noise_drawn: self.prior_noise_drawn.or(from.prior_noise_drawn),
             reject_fit: self.reject_fit.or(from.reject_fit),
             expand_slope: self.expand_slope.or(from.expand_slope),

@@ -297,6 +297,14 @@ pub struct CheckedHints {
 /// where wrong hints come back with them.
 pub(crate) const DEFAULT_PASSES: usize = 1;
 
+/// What a hint's neighbours predict at it when they judge it, and whether they were of its
+/// own colour (its surface, most likely) or every hint around (too few of its colour).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Judged {
+    v: f32,
+    own_colour: bool,
+}
+
 /// Whether `p` is dropped, and what its neighbours in `around` predict at it when they judge
 /// it (the rules of the module doc).
 fn verdict(
@@ -304,10 +312,11 @@ fn verdict(
     p: &Hint,
     rule: &CheckRule,
     (near, other): &mut (Vec<Near>, Vec<Near>),
-) -> (bool, Option<f32>) {
+) -> (bool, Option<Judged>) {
     let (threshold, fit) = (rule.threshold, rule.fit);
     around.collect(p, near, other);
-    if near.len() < MIN_NEIGHBOURS {
+    let own_colour = near.len() >= MIN_NEIGHBOURS;
+    if !own_colour {
         // Too few on the same surface: judged by every hint around (module doc).
         near.extend_from_slice(other);
         let agrees =
@@ -326,7 +335,7 @@ fn verdict(
         }
     }
     match predicted(near, threshold, fit) {
-        Some(v) => ((p.d - v).abs() > threshold, Some(v)),
+        Some(v) => ((p.d - v).abs() > threshold, Some(Judged { v, own_colour })),
         None => (false, None),
     }
 }
@@ -354,8 +363,12 @@ pub struct CheckRule {
     pub support_nearest: usize,
     /// With noisy hints (as for `support_nearest`), each kept hint its neighbours judged
     /// takes `(1 - denoise) d + denoise v`, `v` their plane's value at it (0: its own `d`):
-    /// one hint's noise averaged with the ~30 around it.
+    /// one hint's noise averaged with the ~30 around it. For hints judged by neighbours of
+    /// their own colour; see `denoise_other`.
     pub denoise: f32,
+    /// The same for hints judged by every hint around (too few of their own colour): a
+    /// plane that may mix surfaces.
+    pub denoise_other: f32,
 }
 
 impl CheckRule {
@@ -370,6 +383,7 @@ impl CheckRule {
             passes: DEFAULT_PASSES,
             support_nearest: DEFAULT_SUPPORT_NEAREST,
             denoise: DEFAULT_DENOISE,
+            denoise_other: DEFAULT_DENOISE,
         }
     }
 }
@@ -440,18 +454,25 @@ pub fn reject_inconsistent(
     } else {
         anywhere
     };
-    if noisy && rule.denoise > 0.0 {
-        // Halfway (`denoise`) to the neighbours' plane, within the given hints' range.
+    if noisy {
+        // Towards the neighbours' plane (`denoise`, `denoise_other`), within the given
+        // hints' range.
         let top = hints.data.iter().copied().fold(0f32, f32::max);
         let w = hints.width;
-        for (p, v) in list.iter().zip(&predictions) {
+        for (p, j) in list.iter().zip(&predictions) {
             let i = p.y * w + p.x;
-            if let (Some(v), true) = (v, out.hints.data[i] > 0.0) {
-                let mixed = (1.0 - rule.denoise) * p.d + rule.denoise * v;
-                if mixed > 0.0 {
-                    out.hints.data[i] = mixed.min(top);
-                    out.drawn += 1;
-                }
+            let Some(j) = j.filter(|_| out.hints.data[i] > 0.0) else {
+                continue;
+            };
+            let weight = if j.own_colour {
+                rule.denoise
+            } else {
+                rule.denoise_other
+            };
+            let mixed = (1.0 - weight) * p.d + weight * j.v;
+            if weight > 0.0 && mixed > 0.0 {
+                out.hints.data[i] = mixed.min(top);
+                out.drawn += 1;
             }
         }
     }
@@ -465,10 +486,10 @@ fn checked_by(
     (rgb, list): (&[u8], &[Hint]),
     hints: &SparseHints,
     rule: &CheckRule,
-) -> (CheckedHints, Vec<Option<f32>>) {
+) -> (CheckedHints, Vec<Option<Judged>>) {
     let (radius, tau, passes) = (rule.radius, rule.tau, rule.passes);
     // Per hint: dropped, and the judges' prediction when judged.
-    let judged_by = |judges: &[Hint]| -> Vec<(bool, Option<f32>)> {
+    let judged_by = |judges: &[Hint]| -> Vec<(bool, Option<Judged>)> {
         let around = Neighbourhood::new(rgb, hints, judges, radius, tau);
         list.par_iter()
             .map_init(
@@ -495,8 +516,8 @@ fn checked_by(
         if drop {
             out.data[p.y * w + p.x] = 0.0;
             dropped += 1;
-        } else if let Some(v) = prediction {
-            residuals.push((p.d - v).abs());
+        } else if let Some(j) = prediction {
+            residuals.push((p.d - j.v).abs());
         }
     }
     let noise = (residuals.len() >= MIN_NOISE_SAMPLES).then(|| {
