@@ -223,6 +223,11 @@ pub struct GuidanceConfig {
     /// within the radius): their neighbours' plane may mix surfaces. Unset: `reject_denoise`.
     #[cfg_attr(feature = "cli", arg(long))]
     pub reject_denoise_other: Option<f64>,
+    /// The same for the hints on weakly textured pixels (7x7 mean |Sobel x| below 4), whoever
+    /// judged them: where stereo is blind the drawn value is what the output takes. Unset:
+    /// `reject_denoise`.
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub reject_denoise_weak: Option<f64>,
     /// Where the check drew noisy hints towards their plane (`reject_denoise`), the prior's
     /// noise is this times the check's estimate (the hints' own noise, before the draw):
     /// the drawn hints are less noisy than that. Unset: the default (1, the estimate as is);
@@ -281,6 +286,7 @@ impl Default for GuidanceConfig {
             reject_support_nearest: None,
             reject_denoise: None,
             reject_denoise_other: None,
+            reject_denoise_weak: None,
             prior_noise_drawn: None,
             reject_fit: None,
             expand_slope: None,
@@ -359,6 +365,7 @@ impl GuidanceConfig {
         with_reject_support_nearest => reject_support_nearest: Option<usize>,
         with_reject_denoise => reject_denoise: Option<f64>,
         with_reject_denoise_other => reject_denoise_other: Option<f64>,
+        with_reject_denoise_weak => reject_denoise_weak: Option<f64>,
         with_prior_noise_drawn => prior_noise_drawn: Option<f64>,
         with_reject_fit => reject_fit: Option<ConsistencyFit>,
         with_expand_slope => expand_slope: Option<f64>,
@@ -449,6 +456,10 @@ impl GuidanceConfig {
                     denoise: self.reject_denoise.map_or(DEFAULT_DENOISE, |w| w as f32),
                     denoise_other: self
                         .reject_denoise_other
+                        .or(self.reject_denoise)
+                        .map_or(DEFAULT_DENOISE, |w| w as f32),
+                    denoise_weak: self
+                        .reject_denoise_weak
                         .or(self.reject_denoise)
                         .map_or(DEFAULT_DENOISE, |w| w as f32),
                     ..CheckRule::new(t as f32, radius, self.tau as f32)
@@ -544,6 +555,7 @@ impl GuidanceConfig {
         for (name, d) in [
             ("reject_denoise", self.reject_denoise),
             ("reject_denoise_other", self.reject_denoise_other),
+            ("reject_denoise_weak", self.reject_denoise_weak),
         ] {
             if let Some(d) = d.filter(|d| !(0.0..=1.0).contains(d)) {
                 return Err(Error::invalid(
@@ -598,6 +610,7 @@ impl GuidanceConfig {
             reject_support_nearest: self.reject_support_nearest.or(from.reject_support_nearest),
             reject_denoise: self.reject_denoise.or(from.reject_denoise),
             reject_denoise_other: self.reject_denoise_other.or(from.reject_denoise_other),
+            reject_denoise_weak: self.reject_denoise_weak.or(from.reject_denoise_weak),
             prior_noise_drawn: self.prior_noise_drawn.or(from.prior_noise_drawn),
             reject_fit: self.reject_fit.or(from.reject_fit),
             expand_slope: self.expand_slope.or(from.expand_slope),

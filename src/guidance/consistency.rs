@@ -57,6 +57,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::guidance::hints::{Hint, SparseHints};
+use crate::guidance::reach::{texture, WEAK_TEXTURE};
 use crate::io::image::RgbImage;
 
 /// Fewest same-colour neighbours a hint needs to be judged.
@@ -369,6 +370,10 @@ pub struct CheckRule {
     /// The same for hints judged by every hint around (too few of their own colour): a
     /// plane that may mix surfaces.
     pub denoise_other: f32,
+    /// The same for the hints on weakly textured pixels (texture below
+    /// [`WEAK_TEXTURE`](super::reach::WEAK_TEXTURE)), whoever judged them: where stereo is
+    /// blind the drawn value is what the output takes.
+    pub denoise_weak: f32,
 }
 
 impl CheckRule {
@@ -384,6 +389,7 @@ impl CheckRule {
             support_nearest: DEFAULT_SUPPORT_NEAREST,
             denoise: DEFAULT_DENOISE,
             denoise_other: DEFAULT_DENOISE,
+            denoise_weak: DEFAULT_DENOISE,
         }
     }
 }
@@ -459,12 +465,17 @@ pub fn reject_inconsistent(
         // hints' range.
         let top = hints.data.iter().copied().fold(0f32, f32::max);
         let w = hints.width;
+        // The texture only where weakly textured hints are drawn apart.
+        let weak =
+            (rule.denoise_weak != rule.denoise).then(|| texture(&rgb, hints.width, hints.height));
         for (p, j) in list.iter().zip(&predictions) {
             let i = p.y * w + p.x;
             let Some(j) = j.filter(|_| out.hints.data[i] > 0.0) else {
                 continue;
             };
-            let weight = if j.own_colour {
+            let weight = if weak.as_ref().is_some_and(|t| t[i] < WEAK_TEXTURE) {
+                rule.denoise_weak
+            } else if j.own_colour {
                 rule.denoise
             } else {
                 rule.denoise_other

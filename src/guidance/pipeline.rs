@@ -15,7 +15,7 @@ use super::consistency::hint_slopes;
 use super::expansion::{cross_expand_quarter, cross_expand_tilted, hint_only};
 use super::fields::{GuidanceFields, QuarterFields};
 use super::prior::{HintPrior, PriorParams, WideLayer};
-use super::reach::{limit_reach, texture, wide_reach};
+use super::reach::{limit_reach, texture, wide_reach, WEAK_TEXTURE};
 use super::{GuidanceConfig, SparseHints};
 use crate::error::Result;
 use crate::io::image::{Padding, RgbImage};
@@ -253,7 +253,7 @@ pub(crate) const DEFAULT_WIDE_NOISE: f64 = 0.0;
 
 /// The texture below which the wide layer still acts with noisy hints (`prior_wide_noise`)
 /// where `prior_wide_texture` is unset: the weak texture of `guidance::reach::texture`.
-pub(crate) const NOISY_WIDE_TEXTURE: f64 = 4.0;
+pub(crate) const NOISY_WIDE_TEXTURE: f64 = WEAK_TEXTURE as f64;
 
 /// Whether `config`'s hints are too noisy for the wide layer beyond weak texture: their
 /// noise (`prior_noise`, the check's estimate once checked) above `prior_wide_noise` (> 0).

@@ -147,6 +147,9 @@ pub(crate) fn limit_reach(
     }
 }
 
+/// Texture ([`texture`]) below which a pixel is weakly textured.
+pub(crate) const WEAK_TEXTURE: f32 = 4.0;
+
 /// The texture of each pixel of `rgb` (`w x h` RGB8, row-major): the 7x7 mean of |Sobel x|
 /// of the grey image (0.299 R + 0.587 G + 0.114 B, 0..255), borders replicated. Below 4 is
 /// weak: the definition of `benches/error_anatomy.py`, which puts 93 % of the pixels of the
