@@ -219,10 +219,6 @@ pub struct GuidanceConfig {
     /// Unset: the default (0.5); 0: off.
     #[cfg_attr(feature = "cli", arg(long))]
     pub reject_denoise: Option<f64>,
-    /// The same for the hints judged by every hint around them (too few of their own colour
-    /// within the radius): their neighbours' plane may mix surfaces. Unset: `reject_denoise`.
-    #[cfg_attr(feature = "cli", arg(long))]
-    pub reject_denoise_other: Option<f64>,
     /// The same for the hints on weakly textured pixels (7x7 mean |Sobel x| below 4), whoever
     /// judged them: where stereo is blind the drawn value is what the output takes. Unset:
     /// `reject_denoise`.
@@ -285,7 +281,6 @@ impl Default for GuidanceConfig {
             reject_passes: None,
             reject_support_nearest: None,
             reject_denoise: None,
-            reject_denoise_other: None,
             reject_denoise_weak: None,
             prior_noise_drawn: None,
             reject_fit: None,
@@ -364,7 +359,6 @@ impl GuidanceConfig {
         with_reject_passes => reject_passes: Option<usize>,
         with_reject_support_nearest => reject_support_nearest: Option<usize>,
         with_reject_denoise => reject_denoise: Option<f64>,
-        with_reject_denoise_other => reject_denoise_other: Option<f64>,
         with_reject_denoise_weak => reject_denoise_weak: Option<f64>,
         with_prior_noise_drawn => prior_noise_drawn: Option<f64>,
         with_reject_fit => reject_fit: Option<ConsistencyFit>,
@@ -454,10 +448,6 @@ impl GuidanceConfig {
                         .reject_support_nearest
                         .unwrap_or(DEFAULT_SUPPORT_NEAREST),
                     denoise: self.reject_denoise.map_or(DEFAULT_DENOISE, |w| w as f32),
-                    denoise_other: self
-                        .reject_denoise_other
-                        .or(self.reject_denoise)
-                        .map_or(DEFAULT_DENOISE, |w| w as f32),
                     denoise_weak: self
                         .reject_denoise_weak
                         .or(self.reject_denoise)
@@ -554,7 +544,6 @@ impl GuidanceConfig {
         }
         for (name, d) in [
             ("reject_denoise", self.reject_denoise),
-            ("reject_denoise_other", self.reject_denoise_other),
             ("reject_denoise_weak", self.reject_denoise_weak),
         ] {
             if let Some(d) = d.filter(|d| !(0.0..=1.0).contains(d)) {
@@ -609,7 +598,6 @@ impl GuidanceConfig {
             reject_passes: self.reject_passes.or(from.reject_passes),
             reject_support_nearest: self.reject_support_nearest.or(from.reject_support_nearest),
             reject_denoise: self.reject_denoise.or(from.reject_denoise),
-            reject_denoise_other: self.reject_denoise_other.or(from.reject_denoise_other),
             reject_denoise_weak: self.reject_denoise_weak.or(from.reject_denoise_weak),
             prior_noise_drawn: self.prior_noise_drawn.or(from.prior_noise_drawn),
             reject_fit: self.reject_fit.or(from.reject_fit),

@@ -298,14 +298,6 @@ pub struct CheckedHints {
 /// where wrong hints come back with them.
 pub(crate) const DEFAULT_PASSES: usize = 1;
 
-/// What a hint's neighbours predict at it when they judge it, and whether they were of its
-/// own colour (its surface, most likely) or every hint around (too few of its colour).
-#[derive(Debug, Clone, Copy, PartialEq)]
-struct Judged {
-    v: f32,
-    own_colour: bool,
-}
-
 /// Whether `p` is dropped, and what its neighbours in `around` predict at it when they judge
 /// it (the rules of the module doc).
 fn verdict(
@@ -313,11 +305,10 @@ fn verdict(
     p: &Hint,
     rule: &CheckRule,
     (near, other): &mut (Vec<Near>, Vec<Near>),
-) -> (bool, Option<Judged>) {
+) -> (bool, Option<f32>) {
     let (threshold, fit) = (rule.threshold, rule.fit);
     around.collect(p, near, other);
-    let own_colour = near.len() >= MIN_NEIGHBOURS;
-    if !own_colour {
+    if near.len() < MIN_NEIGHBOURS {
         // Too few on the same surface: judged by every hint around (module doc).
         near.extend_from_slice(other);
         let agrees =
@@ -336,7 +327,7 @@ fn verdict(
         }
     }
     match predicted(near, threshold, fit) {
-        Some(v) => ((p.d - v).abs() > threshold, Some(Judged { v, own_colour })),
+        Some(v) => ((p.d - v).abs() > threshold, Some(v)),
         None => (false, None),
     }
 }
@@ -364,12 +355,9 @@ pub struct CheckRule {
     pub support_nearest: usize,
     /// With noisy hints (as for `support_nearest`), each kept hint its neighbours judged
     /// takes `(1 - denoise) d + denoise v`, `v` their plane's value at it (0: its own `d`):
-    /// one hint's noise averaged with the ~30 around it. For hints judged by neighbours of
-    /// their own colour; see `denoise_other`.
+    /// one hint's noise averaged with the ~30 around it. For the hints on textured pixels;
+    /// see `denoise_weak`.
     pub denoise: f32,
-    /// The same for hints judged by every hint around (too few of their own colour): a
-    /// plane that may mix surfaces.
-    pub denoise_other: f32,
     /// The same for the hints on weakly textured pixels (texture below
     /// [`WEAK_TEXTURE`](super::reach::WEAK_TEXTURE)), whoever judged them: where stereo is
     /// blind the drawn value is what the output takes.
@@ -388,7 +376,6 @@ impl CheckRule {
             passes: DEFAULT_PASSES,
             support_nearest: DEFAULT_SUPPORT_NEAREST,
             denoise: DEFAULT_DENOISE,
-            denoise_other: DEFAULT_DENOISE,
             denoise_weak: DEFAULT_DENOISE,
         }
     }
@@ -461,26 +448,24 @@ pub fn reject_inconsistent(
         anywhere
     };
     if noisy {
-        // Towards the neighbours' plane (`denoise`, `denoise_other`), within the given
+        // Towards the neighbours' plane (`denoise`, `denoise_weak`), within the given
         // hints' range.
         let top = hints.data.iter().copied().fold(0f32, f32::max);
         let w = hints.width;
         // The texture only where weakly textured hints are drawn apart.
         let weak =
             (rule.denoise_weak != rule.denoise).then(|| texture(&rgb, hints.width, hints.height));
-        for (p, j) in list.iter().zip(&predictions) {
+        for (p, v) in list.iter().zip(&predictions) {
             let i = p.y * w + p.x;
-            let Some(j) = j.filter(|_| out.hints.data[i] > 0.0) else {
+            let Some(v) = v.filter(|_| out.hints.data[i] > 0.0) else {
                 continue;
             };
             let weight = if weak.as_ref().is_some_and(|t| t[i] < WEAK_TEXTURE) {
                 rule.denoise_weak
-            } else if j.own_colour {
-                rule.denoise
             } else {
-                rule.denoise_other
+                rule.denoise
             };
-            let mixed = (1.0 - weight) * p.d + weight * j.v;
+            let mixed = (1.0 - weight) * p.d + weight * v;
             if weight > 0.0 && mixed > 0.0 {
                 out.hints.data[i] = mixed.min(top);
                 out.drawn += 1;
@@ -497,10 +482,10 @@ fn checked_by(
     (rgb, list): (&[u8], &[Hint]),
     hints: &SparseHints,
     rule: &CheckRule,
-) -> (CheckedHints, Vec<Option<Judged>>) {
+) -> (CheckedHints, Vec<Option<f32>>) {
     let (radius, tau, passes) = (rule.radius, rule.tau, rule.passes);
     // Per hint: dropped, and the judges' prediction when judged.
-    let judged_by = |judges: &[Hint]| -> Vec<(bool, Option<Judged>)> {
+    let judged_by = |judges: &[Hint]| -> Vec<(bool, Option<f32>)> {
         let around = Neighbourhood::new(rgb, hints, judges, radius, tau);
         list.par_iter()
             .map_init(
@@ -527,8 +512,8 @@ fn checked_by(
         if drop {
             out.data[p.y * w + p.x] = 0.0;
             dropped += 1;
-        } else if let Some(j) = prediction {
-            residuals.push((p.d - j.v).abs());
+        } else if let Some(v) = prediction {
+            residuals.push((p.d - v).abs());
         }
     }
     let noise = (residuals.len() >= MIN_NOISE_SAMPLES).then(|| {
@@ -795,6 +780,7 @@ mod tests {
         }
         let rule = |d: f32| CheckRule {
             denoise: d,
+            denoise_weak: d,
             ..CheckRule::new(3.0, 8, 15.0)
         };
         let check = |h: &SparseHints, d: f32| reject_inconsistent(&img, h, &rule(d)).unwrap();
@@ -828,6 +814,64 @@ mod tests {
                 .unwrap_err()
                 .to_string();
             assert!(e.contains("reject_denoise"), "{e}");
+        }
+    }
+
+    /// Hints on weakly textured pixels take `denoise_weak`, the others `denoise`: on an image
+    /// whose left half is one grey and whose right half alternates two black and two white
+    /// columns (texture far above 4).
+    #[test]
+    fn the_draw_follows_the_texture() {
+        let (w, h) = (48, 30);
+        let mut rgb = vec![90u8; 3 * w * h];
+        for y in 0..h {
+            for x in w / 2..w {
+                let v = if x % 4 < 2 { 0 } else { 255 };
+                rgb[3 * (y * w + x)..3 * (y * w + x) + 3].copy_from_slice(&[v; 3]);
+            }
+        }
+        let halves = RgbImage::from_rgb8(w, h, &rgb).unwrap();
+        let mut rng = crate::rng::SplitMix64(8);
+        let mut noisy = SparseHints::empty(w, h);
+        for y in (1..h).step_by(2) {
+            for x in (1..w).step_by(2) {
+                noisy.data[y * w + x] = 20.0 + 2.0 * (rng.next_u64() % 1001) as f32 / 1000.0 - 1.0;
+            }
+        }
+        let rule = |d: f32, weak: f32| CheckRule {
+            denoise: d,
+            denoise_weak: weak,
+            ..CheckRule::new(3.0, 6, 15.0)
+        };
+        let moved = |img: &RgbImage, r: CheckRule| {
+            let c = reject_inconsistent(img, &noisy, &r).unwrap();
+            let moved: Vec<usize> = (0..w * h)
+                .filter(|&i| c.hints.data[i] != noisy.data[i])
+                .collect();
+            assert_eq!(moved.len(), c.drawn, "drawn counts the moved hints");
+            // The left half's last 3 columns see the stripes in their 7x7 window: left out.
+            let left = moved.iter().filter(|&&i| i % w < w / 2 - 3).count();
+            let right = moved.iter().filter(|&&i| i % w >= w / 2).count();
+            (left, right)
+        };
+        let per_half = (w / 2 / 2) * (h / 2);
+        let (left, right) = moved(&halves, rule(0.0, 1.0));
+        assert!(left > per_half / 2 && right == 0, "weak only: {left} {right}");
+        let (left, right) = moved(&halves, rule(0.5, 0.0));
+        assert!(left == 0 && right > per_half / 2, "textured only: {left} {right}");
+
+        for (name, cfg) in [
+            (
+                "reject_denoise",
+                crate::guidance::GuidanceConfig::new().with_reject_denoise(Some(1.5)),
+            ),
+            (
+                "reject_denoise_weak",
+                crate::guidance::GuidanceConfig::new().with_reject_denoise_weak(Some(-0.5)),
+            ),
+        ] {
+            let e = cfg.validate().unwrap_err().to_string();
+            assert!(e.contains(name) && e.contains("0 to 1"), "{e}");
         }
     }
 
