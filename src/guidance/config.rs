@@ -3,8 +3,8 @@
 use serde::{Deserialize, Serialize};
 
 use super::consistency::{
-    reject_inconsistent, CheckRule, CheckedHints, ConsistencyFit, DEFAULT_DENOISE, DEFAULT_NOISE_DRAWN, DEFAULT_PASSES,
-    DEFAULT_SUPPORT_NEAREST,
+    reject_inconsistent, CheckRule, CheckedHints, ConsistencyFit, DEFAULT_DENOISE,
+    DEFAULT_NOISE_DRAWN, DEFAULT_PASSES, DEFAULT_SUPPORT_NEAREST,
 };
 use super::fields::Downsample;
 use super::hints::SparseHints;
@@ -230,6 +230,11 @@ pub struct GuidanceConfig {
     /// a `prior_noise` that is set is used as set.
     #[cfg_attr(feature = "cli", arg(long))]
     pub prior_noise_drawn: Option<f64>,
+    /// At weakly textured pixels (7x7 mean |Sobel x| below 4), where stereo is blind, the
+    /// prior's noise is this times what it is elsewhere (its width `sqrt(prior_width² +
+    /// (this x noise)²)`). Unset: 1, one width everywhere.
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub prior_noise_weak: Option<f64>,
     /// What the consistency check compares a hint with: `plane` (default), a robust plane
     /// through its neighbours, or `median`, their median (the first guided checkpoints').
     #[cfg_attr(feature = "cli", arg(long))]
@@ -283,6 +288,7 @@ impl Default for GuidanceConfig {
             reject_denoise: None,
             reject_denoise_weak: None,
             prior_noise_drawn: None,
+            prior_noise_weak: None,
             reject_fit: None,
             expand_slope: None,
         }
@@ -361,6 +367,7 @@ impl GuidanceConfig {
         with_reject_denoise => reject_denoise: Option<f64>,
         with_reject_denoise_weak => reject_denoise_weak: Option<f64>,
         with_prior_noise_drawn => prior_noise_drawn: Option<f64>,
+        with_prior_noise_weak => prior_noise_weak: Option<f64>,
         with_reject_fit => reject_fit: Option<ConsistencyFit>,
         with_expand_slope => expand_slope: Option<f64>,
     }
@@ -420,6 +427,15 @@ impl GuidanceConfig {
             dist: self.prior_dist.unwrap_or(30.0),
             temp: self.prior_temp.unwrap_or(1.0),
         }
+    }
+
+    /// The prior's width at weakly textured pixels where it differs from
+    /// [`prior_params`](Self::prior_params)'s (`prior_noise_weak` set and not 1).
+    pub fn prior_weak_width(&self) -> Option<f64> {
+        let f = self.prior_noise_weak.filter(|&f| f != 1.0)?;
+        let width = self.prior_width.unwrap_or(1.0);
+        let noise = f * self.prior_noise.unwrap_or(0.0);
+        Some((width * width + noise * noise).sqrt())
     }
 
     /// The hints that pass the consistency check (all of them when it is off), this config
@@ -535,6 +551,11 @@ impl GuidanceConfig {
                 self.prior_noise_drawn,
                 Bound::NonNegative,
             ),
+            (
+                "prior_noise_weak",
+                self.prior_noise_weak,
+                Bound::NonNegative,
+            ),
             ("reject", self.reject, Bound::NonNegative),
             ("expand_slope", self.expand_slope, Bound::NonNegative),
         ] {
@@ -600,6 +621,7 @@ impl GuidanceConfig {
             reject_denoise: self.reject_denoise.or(from.reject_denoise),
             reject_denoise_weak: self.reject_denoise_weak.or(from.reject_denoise_weak),
             prior_noise_drawn: self.prior_noise_drawn.or(from.prior_noise_drawn),
+            prior_noise_weak: self.prior_noise_weak.or(from.prior_noise_weak),
             reject_fit: self.reject_fit.or(from.reject_fit),
             expand_slope: self.expand_slope.or(from.expand_slope),
             ..self
@@ -653,7 +675,10 @@ mod tests {
             .with_prior_noise_drawn(Some(0.5))
             .consistent_hints(&img, &hints)
             .unwrap();
-        assert_eq!(own_too, own, "the hints' own noise does not follow the factor");
+        assert_eq!(
+            own_too, own,
+            "the hints' own noise does not follow the factor"
+        );
         let half = halved.prior_noise.expect("estimated");
         assert!((half - 0.5 * noise).abs() < 1e-9, "{half} against {noise}");
         assert!(

@@ -856,9 +856,15 @@ mod tests {
         };
         let per_half = (w / 2 / 2) * (h / 2);
         let (left, right) = moved(&halves, rule(0.0, 1.0));
-        assert!(left > per_half / 2 && right == 0, "weak only: {left} {right}");
+        assert!(
+            left > per_half / 2 && right == 0,
+            "weak only: {left} {right}"
+        );
         let (left, right) = moved(&halves, rule(0.5, 0.0));
-        assert!(left == 0 && right > per_half / 2, "textured only: {left} {right}");
+        assert!(
+            left == 0 && right > per_half / 2,
+            "textured only: {left} {right}"
+        );
 
         for (name, cfg) in [
             (

@@ -360,11 +360,25 @@ pub(super) fn prior_of(
         logit: *logit,
         dist: config.prior_wide_dist.unwrap_or(DEFAULT_WIDE_DIST),
     });
-    Ok(HintPrior::from_layers(
-        std::slice::from_ref(expanded),
-        wide,
-        p,
-    ))
+    let prior = HintPrior::from_layers(std::slice::from_ref(expanded), wide, p);
+    Ok(match (prior, config.prior_weak_width()) {
+        (Some(prior), Some(sigma)) => {
+            // Weakly textured pixels of the image, on the padded grid (rows added on top,
+            // columns on the right).
+            let (w, h) = (hints.width, hints.height);
+            let tex = texture(rgb, w, h);
+            let pw = prior.width;
+            let weak = |i: usize| {
+                let (y, x) = (i / pw, i % pw);
+                y >= pad.top
+                    && x < w
+                    && y - pad.top < h
+                    && tex[(y - pad.top) * w + x] < WEAK_TEXTURE
+            };
+            Some(prior.with_sigma_where(sigma as f32, weak))
+        }
+        (prior, _) => prior,
+    })
 }
 
 #[cfg(test)]
@@ -635,6 +649,56 @@ mod tests {
             let cfg = base.clone().with_prior_wide_noise(Some(bad));
             rejected(cfg, "prior_wide_noise", ">= 0");
         }
+    }
+
+    /// `prior_noise_weak`: the prior is narrower at the weakly textured pixels (the flat
+    /// halves), as wide as before beside the colour edge and where it is unset or 1; the
+    /// values and gains are untouched; negative is an error naming it.
+    #[test]
+    fn weakly_textured_pixels_take_a_narrower_prior() {
+        let (left, hints) = scene();
+        let (w, h) = (hints.width, hints.height);
+        let pad = Padding::to_multiple(h, w, 16);
+        let base = GuidanceConfig::new()
+            .with_mode(GuidanceMode::None)
+            .with_prior_logit(Some(40.0))
+            .with_prior_width(Some(0.5))
+            .with_prior_noise(Some(1.2));
+        let run = |cfg: GuidanceConfig| {
+            let checked = CheckedGuidance::check(&left, &hints, &cfg, 192).unwrap();
+            checked.inputs(&left, pad).unwrap().prior.expect("a prior")
+        };
+        let plain = run(base.clone());
+        assert!(plain.sigma_px.is_empty());
+        let narrow = run(base.clone().with_prior_noise_weak(Some(0.5)));
+        assert_eq!(
+            (narrow.mu.clone(), narrow.log_gain.clone()),
+            (plain.mu.clone(), plain.log_gain.clone())
+        );
+        let (wide, thin) = ((0.25f32 + 1.44).sqrt(), (0.25f32 + 0.36).sqrt());
+        assert!((plain.sigma - wide).abs() < 1e-6);
+        let tex = texture(&left.to_rgb8(), w, h);
+        let (mut weak, mut textured) = (0, 0);
+        for y in 0..h {
+            for x in 0..w {
+                let i = (y + pad.top) * (w + pad.right) + x;
+                if tex[y * w + x] < WEAK_TEXTURE {
+                    assert!((narrow.sigma_at(i) - thin).abs() < 1e-6, "({x}, {y})");
+                    weak += 1;
+                } else {
+                    assert_eq!(narrow.sigma_at(i), plain.sigma, "({x}, {y})");
+                    textured += 1;
+                }
+            }
+        }
+        assert!(weak > 2 * textured && textured > 0, "{weak} {textured}");
+        let one = run(base.clone().with_prior_noise_weak(Some(1.0)));
+        assert!(one.sigma_px.is_empty(), "1: one width");
+        rejected(
+            base.with_prior_noise_weak(Some(-0.5)),
+            "prior_noise_weak",
+            ">= 0",
+        );
     }
 
     #[test]

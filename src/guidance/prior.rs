@@ -115,6 +115,9 @@ pub struct HintPrior {
     pub log_gain: Vec<f32>,
     /// Gaussian width `σ` in px.
     pub sigma: f32,
+    /// Per-pixel `σ` (`[B, H, W]`) where some pixels have their own
+    /// ([`HintPrior::with_sigma_where`]); empty: `sigma` everywhere.
+    pub sigma_px: Vec<f32>,
     /// Temperature `T` of the network's logits at pixels with a prior.
     pub temp: f32,
 }
@@ -168,6 +171,7 @@ impl HintPrior {
             mu,
             log_gain,
             sigma: p.width as f32,
+            sigma_px: Vec::new(),
             temp: p.temp as f32,
         };
         (prior.guided_px() > 0).then_some(prior)
@@ -180,7 +184,9 @@ impl HintPrior {
         let first = items.iter().flatten().next()?;
         let (sigma, temp) = (first.sigma, first.temp);
         let batch = items.len();
+        let own_sigma = items.iter().flatten().any(|p| !p.sigma_px.is_empty());
         let (mut mu, mut log_gain) = (Vec::with_capacity(batch * h * w), Vec::new());
+        let mut sigma_px = Vec::new();
         for p in &items {
             match p {
                 Some(p) => {
@@ -191,10 +197,16 @@ impl HintPrior {
                     );
                     mu.extend_from_slice(&p.mu);
                     log_gain.extend_from_slice(&p.log_gain);
+                    if own_sigma {
+                        sigma_px.extend((0..h * w).map(|i| p.sigma_at(i)));
+                    }
                 }
                 None => {
                     mu.extend(std::iter::repeat_n(0.0, h * w));
                     log_gain.extend(std::iter::repeat_n(f32::NEG_INFINITY, h * w));
+                    if own_sigma {
+                        sigma_px.extend(std::iter::repeat_n(sigma, h * w));
+                    }
                 }
             }
         }
@@ -205,8 +217,29 @@ impl HintPrior {
             mu,
             log_gain,
             sigma,
+            sigma_px,
             temp,
         })
+    }
+
+    /// This prior with width `sigma` at the pixels `at` picks (by index into `[B, H, W]`):
+    /// weakly textured pixels, where stereo is blind, take a narrower one
+    /// (`GuidanceConfig::prior_noise_weak`).
+    pub(crate) fn with_sigma_where(mut self, sigma: f32, at: impl Fn(usize) -> bool) -> Self {
+        let n = self.mu.len();
+        let base = self.sigma;
+        self.sigma_px = (0..n).map(|i| if at(i) { sigma } else { base }).collect();
+        self
+    }
+
+    /// The Gaussian width `σ` at pixel `i`.
+    #[inline]
+    pub fn sigma_at(&self, i: usize) -> f32 {
+        if self.sigma_px.is_empty() {
+            self.sigma
+        } else {
+            self.sigma_px[i]
+        }
     }
 
     /// Whether pixel `i` has a prior (its term is not negligible somewhere).
@@ -223,7 +256,7 @@ impl HintPrior {
     }
 
     /// The levels `lo..hi` (clamped to `levels`, the full-resolution levels of the volume or
-    /// of a disparity band) where pixel `i`'s term is not negligible, with `μ` and `ln A`;
+    /// of a disparity band) where pixel `i`'s term is not negligible, with `μ`, `ln A` and `σ`;
     /// `None` where the pixel has no prior (its logits are then left as they are,
     /// temperature included).
     #[inline]
@@ -231,24 +264,24 @@ impl HintPrior {
         &self,
         i: usize,
         levels: std::ops::Range<usize>,
-    ) -> Option<(usize, usize, f32, f32)> {
+    ) -> Option<(usize, usize, f32, f32, f32)> {
         if !self.has_prior(i) {
             return None;
         }
-        let (mu, lg) = (self.mu[i], self.log_gain[i]);
+        let (mu, lg, sigma) = (self.mu[i], self.log_gain[i], self.sigma_at(i));
         // softplus(ln A - z²/2) < 1e-8 beyond z = sqrt(2 (ln A - NEGLIGIBLE_LN)).
-        let r = (2.0 * (lg - NEGLIGIBLE_LN)).sqrt() * self.sigma;
+        let r = (2.0 * (lg - NEGLIGIBLE_LN)).sqrt() * sigma;
         let (first, end) = (levels.start as f32, levels.end as f32);
         let lo = (mu - r).floor().clamp(first, end) as usize;
         let hi = ((mu + r).ceil() + 1.0).clamp(first, end) as usize;
-        Some((lo, hi, mu, lg))
+        Some((lo, hi, mu, lg, sigma))
     }
 
     /// The logit term `softplus(ln A - (l - μ)² / (2 σ²))` of level `l`.
     #[inline]
-    pub(crate) fn term(&self, level: usize, mu: f32, log_gain: f32) -> f32 {
+    pub(crate) fn term(level: usize, mu: f32, log_gain: f32, sigma: f32) -> f32 {
         let z = level as f32 - mu;
-        softplus(log_gain - (z * z) / (2.0 * self.sigma * self.sigma))
+        softplus(log_gain - (z * z) / (2.0 * sigma * sigma))
     }
 
     /// The dense term `[B, levels.len(), H, W]` over full-resolution levels `levels` and the
@@ -262,10 +295,10 @@ impl HintPrior {
         for b in 0..self.batch {
             for p in 0..plane {
                 let i = b * plane + p;
-                if let Some((lo, hi, mu, lg)) = self.span(i, range.clone()) {
+                if let Some((lo, hi, mu, lg, sigma)) = self.span(i, range.clone()) {
                     scale[i] = 1.0 / self.temp;
                     for l in lo..hi {
-                        out[(b * levels + l - first) * plane + p] = self.term(l, mu, lg);
+                        out[(b * levels + l - first) * plane + p] = Self::term(l, mu, lg, sigma);
                     }
                 }
             }
@@ -349,23 +382,49 @@ mod tests {
         assert!(HintPrior::stack(vec![None, None], 2, 4).is_none());
     }
 
+    /// Pixels given their own width keep it through the span, the term and a batch; the
+    /// others keep the prior's.
+    #[test]
+    fn a_narrower_width_where_picked() {
+        let one = HintPrior::from_layers(&[fields()], None, &params(200.0)).unwrap();
+        let narrow = one.clone().with_sigma_where(0.5, |i| i == 1);
+        assert_eq!((narrow.sigma_at(1), narrow.sigma_at(6)), (0.5, 1.5));
+        let (lo, hi, _, _, sigma) = narrow.span(1, 0..192).unwrap();
+        let (wide_lo, wide_hi, _, _, _) = one.span(1, 0..192).unwrap();
+        assert_eq!(sigma, 0.5);
+        assert!(
+            lo >= wide_lo && hi < wide_hi,
+            "{lo}..{hi} within {wide_lo}..{wide_hi}"
+        );
+        // One level off the hint: the narrow term is lower by (1/0.5² - 1/1.5²) / 2.
+        let (mu, lg) = (narrow.mu[1], narrow.log_gain[1]);
+        let drop = HintPrior::term(11, mu, lg, 1.5) - HintPrior::term(11, mu, lg, 0.5);
+        assert!((drop - (2.0 - 1.0 / 4.5)).abs() < 1e-3, "{drop}");
+        let b = HintPrior::stack(vec![Some(one), Some(narrow)], 2, 4).unwrap();
+        assert_eq!(b.sigma_px.len(), 16);
+        assert_eq!(
+            (b.sigma_at(1), b.sigma_at(8 + 1), b.sigma_at(8 + 6)),
+            (1.5, 0.5, 1.5)
+        );
+    }
+
     #[test]
     fn span_covers_every_non_negligible_level_and_the_term_is_finite() {
         let prior = HintPrior::from_layers(&[fields()], None, &params(200.0)).unwrap();
-        let (lo, hi, mu, lg) = prior.span(1, 0..192).unwrap();
-        assert_eq!(mu, 10.0);
+        let (lo, hi, mu, lg, sigma) = prior.span(1, 0..192).unwrap();
+        assert_eq!((mu, sigma), (10.0, 1.5));
         for l in 0..192 {
-            let t = prior.term(l, mu, lg);
+            let t = HintPrior::term(l, mu, lg, sigma);
             assert!(t.is_finite() && t >= 0.0, "level {l}: {t}");
             if l < lo || l >= hi {
                 assert!(t < 1e-7, "level {l} outside {lo}..{hi} has term {t}");
             }
         }
         // At the hint the term is ln(1 + A) = softplus(200) ~ 200.
-        assert!((prior.term(10, mu, lg) - 200.0).abs() < 1e-3);
+        assert!((HintPrior::term(10, mu, lg, sigma) - 200.0).abs() < 1e-3);
         assert!((softplus(0.0) - 2f32.ln()).abs() < 1e-6);
         // Clamped to the levels there are.
-        let (_, hi, _, _) = prior.span(6, 0..22).unwrap();
+        let (_, hi, _, _, _) = prior.span(6, 0..22).unwrap();
         assert_eq!(hi, 22);
         assert!(prior.span(0, 0..192).is_none());
     }

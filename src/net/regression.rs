@@ -385,15 +385,15 @@ fn softmax_levels(
     // The hint prior: logits / T plus the prior's term (crate::guidance::prior); only pixels
     // with a prior pay for the second pass.
     let mut slope = 1.0;
-    if let Some((lo, hi, mu, lg, p)) = prior.and_then(|(p, i)| {
+    if let Some((lo, hi, mu, lg, sigma, p)) = prior.and_then(|(p, i)| {
         p.span(i, first..first + fine.len())
-            .map(|(lo, hi, mu, lg)| (lo, hi, mu, lg, p))
+            .map(|(lo, hi, mu, lg, sigma)| (lo, hi, mu, lg, sigma, p))
     }) {
         slope = 1.0 / p.temp;
         for (level, f) in (first..).zip(fine.iter_mut()) {
             *f *= slope;
             if (lo..hi).contains(&level) {
-                *f += p.term(level, mu, lg);
+                *f += HintPrior::term(level, mu, lg, sigma);
             }
         }
         max = fine.iter().copied().fold(f32::NEG_INFINITY, f32::max);
@@ -811,6 +811,7 @@ mod tests {
             mu,
             log_gain,
             sigma: 1.3,
+            sigma_px: Vec::new(),
             temp: 2.5,
         })
     }
