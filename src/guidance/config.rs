@@ -4,7 +4,7 @@ use serde::{Deserialize, Serialize};
 
 use super::consistency::{
     reject_inconsistent, CheckRule, CheckedHints, ConsistencyFit, DEFAULT_DENOISE,
-    DEFAULT_NOISE_DRAWN, DEFAULT_PASSES, DEFAULT_SUPPORT_NEAREST,
+    DEFAULT_DENOISE_WEAK, DEFAULT_NOISE_DRAWN, DEFAULT_PASSES, DEFAULT_SUPPORT_NEAREST,
 };
 use super::fields::Downsample;
 use super::hints::SparseHints;
@@ -220,8 +220,8 @@ pub struct GuidanceConfig {
     #[cfg_attr(feature = "cli", arg(long))]
     pub reject_denoise: Option<f64>,
     /// The same for the hints on weakly textured pixels (7x7 mean |Sobel x| below 4), whoever
-    /// judged them: where stereo is blind the drawn value is what the output takes. Unset:
-    /// `reject_denoise`.
+    /// judged them: where stereo is blind the drawn value is what the output takes. Unset: the
+    /// default (1, the plane's value), or 0 where `reject_denoise` is 0.
     #[cfg_attr(feature = "cli", arg(long))]
     pub reject_denoise_weak: Option<f64>,
     /// Where the check drew noisy hints towards their plane (`reject_denoise`), the prior's
@@ -232,7 +232,7 @@ pub struct GuidanceConfig {
     pub prior_noise_drawn: Option<f64>,
     /// At weakly textured pixels (7x7 mean |Sobel x| below 4), where stereo is blind, the
     /// prior's noise is this times what it is elsewhere (its width `sqrt(prior_width² +
-    /// (this x noise)²)`). Unset: 1, one width everywhere.
+    /// (this x noise)²)`). Unset: the default (0.707); 1: one width everywhere.
     #[cfg_attr(feature = "cli", arg(long))]
     pub prior_noise_weak: Option<f64>,
     /// What the consistency check compares a hint with: `plane` (default), a robust plane
@@ -324,6 +324,16 @@ pub struct GuidanceParams {
     /// f^s floor.
     pub b: f64,
 }
+
+/// The prior's noise at weakly textured pixels as a factor of its noise elsewhere where
+/// `prior_noise_weak` is unset ([`GuidanceConfig::prior_weak_width`]). **Decision**
+/// (`docs/results/denoise_strength/RULE_weak_width.md`, fixed before its figures, with the full
+/// draw there, `consistency::DEFAULT_DENOISE_WEAK`): `1 / √2`, the noise of a hint drawn fully to
+/// a plane as noisy as one hint. Where the image is textured a narrower prior overrides a network
+/// that sees (0.5x the noise everywhere: 5-20 % lost on the richly textured generated scenes,
+/// `RULE.md` there); where it is weak the network's distribution carries little and the drawn
+/// hint is what the output takes.
+pub(crate) const DEFAULT_NOISE_WEAK: f64 = 0.707;
 
 impl GuidanceConfig {
     /// The default configuration ([`GuidanceConfig::default`]).
@@ -430,9 +440,13 @@ impl GuidanceConfig {
     }
 
     /// The prior's width at weakly textured pixels where it differs from
-    /// [`prior_params`](Self::prior_params)'s (`prior_noise_weak` set and not 1).
+    /// [`prior_params`](Self::prior_params)'s (`prior_noise_weak`, by default 0.707; `None`
+    /// where it is 1).
     pub fn prior_weak_width(&self) -> Option<f64> {
-        let f = self.prior_noise_weak.filter(|&f| f != 1.0)?;
+        let f = self.prior_noise_weak.unwrap_or(DEFAULT_NOISE_WEAK);
+        if f == 1.0 {
+            return None;
+        }
         let width = self.prior_width.unwrap_or(1.0);
         let noise = f * self.prior_noise.unwrap_or(0.0);
         Some((width * width + noise * noise).sqrt())
@@ -464,10 +478,11 @@ impl GuidanceConfig {
                         .reject_support_nearest
                         .unwrap_or(DEFAULT_SUPPORT_NEAREST),
                     denoise: self.reject_denoise.map_or(DEFAULT_DENOISE, |w| w as f32),
+                    // `reject_denoise 0` turns every draw off, unless this one is set.
                     denoise_weak: self
                         .reject_denoise_weak
-                        .or(self.reject_denoise)
-                        .map_or(DEFAULT_DENOISE, |w| w as f32),
+                        .or(self.reject_denoise.filter(|&w| w == 0.0))
+                        .map_or(DEFAULT_DENOISE_WEAK, |w| w as f32),
                     ..CheckRule::new(t as f32, radius, self.tau as f32)
                 };
                 let CheckedHints {

@@ -36,6 +36,8 @@
 //! **Decision** (noisy hints, `docs/results/denoise/RULE.md`): where the check estimates the
 //! hints noisy, each kept hint its neighbours judged is drawn halfway to their plane's value
 //! at it (`CheckRule::denoise`): one hint's noise averaged with the plane of the ~30 around it.
+//! On weakly textured pixels, where stereo is blind, it takes the plane's value
+//! (`CheckRule::denoise_weak`, `docs/results/denoise_strength/RULE_weak_width.md`).
 //!
 //! **Decision** (`ConsistencyFit::Plane`, the default): what `d_i` is compared with is the
 //! value at `i` of a plane fitted to the neighbours, not their median. The median is right
@@ -360,7 +362,7 @@ pub struct CheckRule {
     pub denoise: f32,
     /// The same for the hints on weakly textured pixels (texture below
     /// [`WEAK_TEXTURE`](super::reach::WEAK_TEXTURE)), whoever judged them: where stereo is
-    /// blind the drawn value is what the output takes.
+    /// blind the drawn value is what the output takes (by default 1, the plane's value).
     pub denoise_weak: f32,
 }
 
@@ -376,7 +378,7 @@ impl CheckRule {
             passes: DEFAULT_PASSES,
             support_nearest: DEFAULT_SUPPORT_NEAREST,
             denoise: DEFAULT_DENOISE,
-            denoise_weak: DEFAULT_DENOISE,
+            denoise_weak: DEFAULT_DENOISE_WEAK,
         }
     }
 }
@@ -389,6 +391,18 @@ impl CheckRule {
 /// 16 scan lines to 0.939 / 0.842 / 0.939x; clean hints are untouched. The noise estimate (the
 /// prior's width) stays the hints' own, from before the draw.
 pub(crate) const DEFAULT_DENOISE: f32 = 0.5;
+
+/// How far noisy hints on weakly textured pixels are drawn to their neighbours' plane where
+/// `reject_denoise_weak` is unset ([`CheckRule::denoise_weak`]). **Decision**
+/// (`docs/results/denoise_strength/RULE_weak_width.md`, fixed before its figures, with the
+/// narrower prior there, `config::DEFAULT_NOISE_WEAK`): 1, the plane's value. Where stereo is
+/// blind the output takes the drawn value, and the plane through the ~30 hints around is far
+/// better than one hint; where it sees, the full draw costs (W = 1 everywhere: 1-3 % lost on
+/// the richly textured generated scenes, `RULE.md` there). On the half weakly textured
+/// generated scenes guided EPE with N(0, 1 px) + 10 % outliers falls to 0.847x (0.928 / 0.847 /
+/// 0.766 at 0.5 / 2 / 10 %), with N(0, 0.5 px) + 5 % to 0.876x, along 16 scan lines to 0.899x;
+/// on the richly textured ones and with clean hints it stays within 0.03 %.
+pub(crate) const DEFAULT_DENOISE_WEAK: f32 = 1.0;
 
 /// The factor on the check's noise estimate that gives the prior's noise where the check drew
 /// the hints (`prior_noise_drawn` unset): 1, the hints' own noise, as before the draw.

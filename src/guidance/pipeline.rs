@@ -652,8 +652,9 @@ mod tests {
     }
 
     /// `prior_noise_weak`: the prior is narrower at the weakly textured pixels (the flat
-    /// halves), as wide as before beside the colour edge and where it is unset or 1; the
-    /// values and gains are untouched; negative is an error naming it.
+    /// halves), as wide as before beside the colour edge; 1 is one width everywhere, unset
+    /// the default factor 0.707; the values and gains are untouched; negative is an error
+    /// naming it.
     #[test]
     fn weakly_textured_pixels_take_a_narrower_prior() {
         let (left, hints) = scene();
@@ -668,8 +669,8 @@ mod tests {
             let checked = CheckedGuidance::check(&left, &hints, &cfg, 192).unwrap();
             checked.inputs(&left, pad).unwrap().prior.expect("a prior")
         };
-        let plain = run(base.clone());
-        assert!(plain.sigma_px.is_empty());
+        let plain = run(base.clone().with_prior_noise_weak(Some(1.0)));
+        assert!(plain.sigma_px.is_empty(), "1: one width");
         let narrow = run(base.clone().with_prior_noise_weak(Some(0.5)));
         assert_eq!(
             (narrow.mu.clone(), narrow.log_gain.clone()),
@@ -692,8 +693,11 @@ mod tests {
             }
         }
         assert!(weak > 2 * textured && textured > 0, "{weak} {textured}");
-        let one = run(base.clone().with_prior_noise_weak(Some(1.0)));
-        assert!(one.sigma_px.is_empty(), "1: one width");
+        let default = run(base.clone());
+        let i = (3 + pad.top) * (w + pad.right) + 2;
+        let expected = (0.25f32 + (0.707f32 * 1.2).powi(2)).sqrt();
+        assert!(tex[3 * w + 2] < WEAK_TEXTURE);
+        assert!((default.sigma_at(i) - expected).abs() < 1e-6, "unset: 0.707");
         rejected(
             base.with_prior_noise_weak(Some(-0.5)),
             "prior_noise_weak",
