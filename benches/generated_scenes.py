@@ -10,7 +10,7 @@ generated scenes are where such settings are chosen; Motorcycle is checked with
 Usage (from the repository root, after `cargo build --release --examples`):
   python3 benches/generated_scenes.py [--scenes 8] [--densities 0.005,0.01,0.02,0.05,0.1]
       [--guidance='--residual-sigma 20'] [--base='FLAGS OF BOTH'] [--modes guided]
-      [--weights guided] [--weights-on FILE] [--thin 0.4] [--weak 0] [--curve 0.002]
+      [--weights guided] [--weights-on FILE] [--thin 0.4] [--weak 0] [--curve 0.002] [--layers 30]
       [--noises clean] [--json out.json]
 
 With `--base='--hint-region rows:0.4:1'` (hints only in part of the image) the table adds the
@@ -59,6 +59,8 @@ def main():
                     help="share of weakly textured surfaces (write_scenes WEAK)")
     ap.add_argument("--curve", type=float, default=0.0,
                     help="largest curvature of a layer, px per px² (write_scenes CURVE)")
+    ap.add_argument("--layers", type=int, default=8,
+                    help="foreground layers per scene (write_scenes LAYERS)")
     add_noises_argument(ap)
     ap.add_argument("--json", help="write every record here")
     a = ap.parse_args()
@@ -66,7 +68,7 @@ def main():
     out = []
     with tempfile.TemporaryDirectory() as tmp:
         subprocess.run([a.writer, tmp, str(a.scenes), "0.2", str(a.thin), str(a.weak),
-                        str(a.curve)],
+                        str(a.curve), str(a.layers)],
                        check=True,
                        capture_output=True)
         for name, sigma, outliers in noises:
@@ -92,7 +94,8 @@ def main():
                                     "uncovered": (r.get("uncovered") or {}).get("epe"),
                                     "noise_px": (r.get("checked") or {}).get("noise_px"),
                                     "check": r.get("check_vs_truth")})
-    curve = f", curve {a.curve:g}" if a.curve else ""
+    curve = (f", curve {a.curve:g}" if a.curve else "") + (
+        f", {a.layers} layers" if a.layers != 8 else "")
     print(f"{a.scenes} generated scenes (seeds 90000.., slant 0.2, thin {a.thin:g}, "
           f"weak texture {a.weak:g}{curve}), "
           f"weights {a.weights}; both: {a.base!r}; "

@@ -4,11 +4,12 @@
 //! `SLANT` px per px, a share `THIN` of the layers thin bars and wheels
 //! (`SyntheticConfig::thin`), a share `WEAK` of the surfaces weakly textured
 //! (`SyntheticConfig::weak_texture`), curvatures up to `CURVE` px per px²
-//! (`SyntheticConfig::curve`).
+//! (`SyntheticConfig::curve`), `LAYERS` foreground layers.
 //!
-//!     cargo run --release --example write_scenes -- DIR [COUNT] [SLANT] [THIN] [WEAK] [CURVE]
+//!     cargo run --release --example write_scenes -- DIR [COUNT] [SLANT] [THIN] [WEAK] [CURVE] [LAYERS]
 //!
-//! Defaults: 8 scenes, slant 0.2, no thin structures, half the surfaces weakly textured, flat
+//! Defaults: 8 scenes, slant 0.2, no thin structures, half the surfaces weakly textured, flat,
+//! 8 layers
 //! (`benches/generated_scenes.py` runs it so; `--thin 0.4` there for scenes like
 //! `configs/guided_prior_thin.toml`'s, `--weak 0` for richly textured ones).
 
@@ -22,7 +23,7 @@ fn main() -> guided_stereo::Result<()> {
     let usage = || {
         Error::invalid(
             "arguments",
-            "usage: write_scenes DIR [COUNT] [SLANT] [THIN] [WEAK] [CURVE]",
+            "usage: write_scenes DIR [COUNT] [SLANT] [THIN] [WEAK] [CURVE] [LAYERS]",
         )
     };
     let dir = PathBuf::from(args.first().ok_or_else(usage)?);
@@ -43,7 +44,13 @@ fn main() -> guided_stereo::Result<()> {
     let curve: f32 = args
         .get(5)
         .map_or(Ok(0.0), |s| s.parse().map_err(|_| usage()))?;
+    let layers: usize = args
+        .get(6)
+        .map_or(Ok(SyntheticConfig::VALIDATION.layers), |s| {
+            s.parse().map_err(|_| usage())
+        })?;
     let config = SyntheticConfig {
+        layers,
         slant,
         thin,
         weak_texture,
