@@ -360,8 +360,8 @@ pub struct CheckRule {
     /// one hint's noise averaged with the ~30 around it. For the hints on textured pixels;
     /// see `denoise_weak`.
     pub denoise: f32,
-    /// The same for the hints on weakly textured pixels (texture below
-    /// [`WEAK_TEXTURE`](super::reach::WEAK_TEXTURE)), whoever judged them: where stereo is
+    /// The same for the hints on weakly textured pixels (7x7 mean |Sobel x| of the grey image
+    /// below 4, `guidance::reach`), whoever judged them: where stereo is
     /// blind the drawn value is what the output takes (by default 1, the plane's value).
     pub denoise_weak: f32,
 }

@@ -697,7 +697,10 @@ mod tests {
         let i = (3 + pad.top) * (w + pad.right) + 2;
         let expected = (0.25f32 + (0.707f32 * 1.2).powi(2)).sqrt();
         assert!(tex[3 * w + 2] < WEAK_TEXTURE);
-        assert!((default.sigma_at(i) - expected).abs() < 1e-6, "unset: 0.707");
+        assert!(
+            (default.sigma_at(i) - expected).abs() < 1e-6,
+            "unset: 0.707"
+        );
         rejected(
             base.with_prior_noise_weak(Some(-0.5)),
             "prior_noise_weak",

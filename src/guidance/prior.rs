@@ -116,7 +116,7 @@ pub struct HintPrior {
     /// Gaussian width `σ` in px.
     pub sigma: f32,
     /// Per-pixel `σ` (`[B, H, W]`) where some pixels have their own
-    /// ([`HintPrior::with_sigma_where`]); empty: `sigma` everywhere.
+    /// (weakly textured pixels: `GuidanceConfig::prior_noise_weak`); empty: `sigma` everywhere.
     pub sigma_px: Vec<f32>,
     /// Temperature `T` of the network's logits at pixels with a prior.
     pub temp: f32,
