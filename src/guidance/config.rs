@@ -4,7 +4,8 @@ use serde::{Deserialize, Serialize};
 
 use super::consistency::{
     reject_inconsistent, CheckRule, CheckedHints, ConsistencyFit, DEFAULT_DENOISE,
-    DEFAULT_DENOISE_WEAK, DEFAULT_NOISE_DRAWN, DEFAULT_PASSES, DEFAULT_SUPPORT_NEAREST,
+    DEFAULT_DENOISE_WEAK, DEFAULT_NOISE_DRAWN, DEFAULT_PASSES, DEFAULT_RESCUE_NEAREST,
+    DEFAULT_SUPPORT_NEAREST,
 };
 use super::fields::Downsample;
 use super::hints::SparseHints;
@@ -214,6 +215,11 @@ pub struct GuidanceConfig {
     /// radius.
     #[cfg_attr(feature = "cli", arg(long))]
     pub reject_support_nearest: Option<usize>,
+    /// Where the check estimates the hints clean, a hint its neighbours' plane would drop
+    /// stays when 2 of its this many nearest neighbours of any colour agree with it (module
+    /// `guidance::consistency`). Unset: the default (0, off).
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub reject_rescue_nearest: Option<usize>,
     /// Where the check estimates the hints noisy, each hint its neighbours judged is drawn
     /// this far (0..1) towards their plane's value at it (module `guidance::consistency`).
     /// Unset: the default (0.5); 0: off.
@@ -285,6 +291,7 @@ impl Default for GuidanceConfig {
             reject_radius: None,
             reject_passes: None,
             reject_support_nearest: None,
+            reject_rescue_nearest: None,
             reject_denoise: None,
             reject_denoise_weak: None,
             prior_noise_drawn: None,
@@ -374,6 +381,7 @@ impl GuidanceConfig {
         with_reject_radius => reject_radius: Option<usize>,
         with_reject_passes => reject_passes: Option<usize>,
         with_reject_support_nearest => reject_support_nearest: Option<usize>,
+        with_reject_rescue_nearest => reject_rescue_nearest: Option<usize>,
         with_reject_denoise => reject_denoise: Option<f64>,
         with_reject_denoise_weak => reject_denoise_weak: Option<f64>,
         with_prior_noise_drawn => prior_noise_drawn: Option<f64>,
@@ -477,6 +485,7 @@ impl GuidanceConfig {
                     support_nearest: self
                         .reject_support_nearest
                         .unwrap_or(DEFAULT_SUPPORT_NEAREST),
+                    rescue_nearest: self.reject_rescue_nearest.unwrap_or(DEFAULT_RESCUE_NEAREST),
                     denoise: self.reject_denoise.map_or(DEFAULT_DENOISE, |w| w as f32),
                     // `reject_denoise 0` turns every draw off, unless this one is set.
                     denoise_weak: self
@@ -633,6 +642,7 @@ impl GuidanceConfig {
             reject_radius: self.reject_radius.or(from.reject_radius),
             reject_passes: self.reject_passes.or(from.reject_passes),
             reject_support_nearest: self.reject_support_nearest.or(from.reject_support_nearest),
+            reject_rescue_nearest: self.reject_rescue_nearest.or(from.reject_rescue_nearest),
             reject_denoise: self.reject_denoise.or(from.reject_denoise),
             reject_denoise_weak: self.reject_denoise_weak.or(from.reject_denoise_weak),
             prior_noise_drawn: self.prior_noise_drawn.or(from.prior_noise_drawn),

@@ -328,7 +328,31 @@ fn verdict(
             return (false, None);
         }
     }
+    let own_colour = near.len();
     match predicted(near, threshold, fit) {
+        Some(v) if (p.d - v).abs() > threshold && rule.rescue_nearest > 0 => {
+            // Clean hints: rescued by their nearest neighbours of any colour
+            // ([`CheckRule::rescue_nearest`]); out of the noise estimate like supported ones.
+            if own_colour >= MIN_NEIGHBOURS {
+                near.extend_from_slice(other);
+            }
+            let k = rule.rescue_nearest.min(near.len());
+            if k > 0 {
+                let dist2 = |&(x, y, _): &Near| x * x + y * y;
+                near.select_nth_unstable_by(k - 1, |a, b| dist2(a).total_cmp(&dist2(b)));
+            }
+            let agree = near[..k]
+                .iter()
+                .filter(|&&(x, y, d)| {
+                    (d - p.d).abs() <= threshold + SUPPORT_SLOPE * x.abs().max(y.abs())
+                })
+                .count();
+            if agree >= MIN_SUPPORT {
+                (false, None)
+            } else {
+                (true, Some(v))
+            }
+        }
         Some(v) => ((p.d - v).abs() > threshold, Some(v)),
         None => (false, None),
     }
@@ -364,6 +388,11 @@ pub struct CheckRule {
     /// below 4, `guidance::reach`), whoever judged them: where stereo is
     /// blind the drawn value is what the output takes (by default 1, the plane's value).
     pub denoise_weak: f32,
+    /// With clean hints (the estimate below [`CLEAN_NOISE_PX`]), a hint its neighbours'
+    /// plane would drop stays when `MIN_SUPPORT` of its this many nearest neighbours of any
+    /// colour agree with it (0: off): a thin or small surface judged by another surface's
+    /// hints of its colour.
+    pub rescue_nearest: usize,
 }
 
 impl CheckRule {
@@ -379,6 +408,7 @@ impl CheckRule {
             support_nearest: DEFAULT_SUPPORT_NEAREST,
             denoise: DEFAULT_DENOISE,
             denoise_weak: DEFAULT_DENOISE_WEAK,
+            rescue_nearest: DEFAULT_RESCUE_NEAREST,
         }
     }
 }
@@ -403,6 +433,10 @@ pub(crate) const DEFAULT_DENOISE: f32 = 0.5;
 /// 0.766 at 0.5 / 2 / 10 %), with N(0, 0.5 px) + 5 % to 0.876x, along 16 scan lines to 0.899x;
 /// on the richly textured ones and with clean hints it stays within 0.03 %.
 pub(crate) const DEFAULT_DENOISE_WEAK: f32 = 1.0;
+
+/// Nearest neighbours that can rescue a clean hint where `reject_rescue_nearest` is unset
+/// ([`CheckRule::rescue_nearest`]); 0 is off.
+pub(crate) const DEFAULT_RESCUE_NEAREST: usize = 0;
 
 /// The factor on the check's noise estimate that gives the prior's noise where the check drew
 /// the hints (`prior_noise_drawn` unset): 1, the hints' own noise, as before the draw.
@@ -449,6 +483,7 @@ pub fn reject_inconsistent(
         hints,
         &CheckRule {
             support_nearest: 0,
+            rescue_nearest: 0,
             ..*rule
         },
     );
@@ -457,7 +492,23 @@ pub fn reject_inconsistent(
         .noise
         .is_some_and(|n| f64::from(n) >= CLEAN_NOISE_PX);
     let (mut out, predictions) = if rule.support_nearest > 0 && noisy {
-        checked_by((&rgb, &list), hints, rule)
+        checked_by(
+            (&rgb, &list),
+            hints,
+            &CheckRule {
+                rescue_nearest: 0,
+                ..*rule
+            },
+        )
+    } else if rule.rescue_nearest > 0 && !noisy {
+        checked_by(
+            (&rgb, &list),
+            hints,
+            &CheckRule {
+                support_nearest: 0,
+                ..*rule
+            },
+        )
     } else {
         anywhere
     };
@@ -893,6 +944,57 @@ mod tests {
             let e = cfg.validate().unwrap_err().to_string();
             assert!(e.contains(name) && e.contains("0 to 1"), "{e}");
         }
+    }
+
+    /// `rescue_nearest`: exact hints on a thin bar of the background's colour (its same-colour
+    /// judges are the background's) are dropped by the plane and rescued by the bar's own
+    /// hints beside them; a lone outlier is not; noisy hints are checked as without it.
+    #[test]
+    fn clean_hints_on_a_thin_bar_are_rescued_by_their_nearest_neighbours() {
+        let (w, h) = (44, 40);
+        let img = RgbImage::from_rgb8(w, h, &vec![90; 3 * w * h]).unwrap();
+        let mut hints = SparseHints::empty(w, h);
+        for y in (1..h).step_by(4) {
+            for x in (1..w).step_by(4).filter(|&x| x.abs_diff(21) > 2) {
+                hints.data[y * w + x] = 20.0;
+            }
+        }
+        for y in (0..h).step_by(2) {
+            hints.data[y * w + 21] = 40.0;
+        }
+        hints.data[9 * w + 5] = 60.0;
+        let rule = |k: usize| CheckRule {
+            rescue_nearest: k,
+            ..CheckRule::new(3.0, 8, 15.0)
+        };
+        let bar = |c: &CheckedHints| (0..h).filter(|&y| c.hints.data[y * w + 21] > 0.0).count();
+        let (plain, rescued) = (
+            reject_inconsistent(&img, &hints, &rule(0)).unwrap(),
+            reject_inconsistent(&img, &hints, &rule(6)).unwrap(),
+        );
+        assert!(f64::from(plain.noise.unwrap()) < CLEAN_NOISE_PX);
+        assert!(
+            bar(&plain) < h / 4,
+            "the plane drops the bar: {}",
+            bar(&plain)
+        );
+        assert_eq!(bar(&rescued), h / 2, "every bar hint rescued");
+        assert_eq!(
+            rescued.hints.data[9 * w + 5],
+            0.0,
+            "the lone outlier still goes"
+        );
+        assert_eq!(rescued.hints.count(), hints.count() - 1);
+        // Noisy hints: as without it.
+        let mut rng = crate::rng::SplitMix64(3);
+        let mut noisy = hints.clone();
+        for d in noisy.data.iter_mut().filter(|d| **d > 0.0) {
+            *d += 2.0 * (rng.next_u64() % 1001) as f32 / 1000.0 - 1.0;
+        }
+        assert_eq!(
+            reject_inconsistent(&img, &noisy, &rule(6)).unwrap(),
+            reject_inconsistent(&img, &noisy, &rule(0)).unwrap()
+        );
     }
 
     #[test]
