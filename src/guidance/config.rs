@@ -220,6 +220,10 @@ pub struct GuidanceConfig {
     /// `guidance::consistency`). Unset: the default (0, off).
     #[cfg_attr(feature = "cli", arg(long))]
     pub reject_rescue_nearest: Option<usize>,
+    /// With `reject_rescue_nearest`, only hints in front of the plane that would drop them
+    /// are rescued (a parallax outlier lies behind it). Unset: false.
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub reject_rescue_front: Option<bool>,
     /// Where the check estimates the hints noisy, each hint its neighbours judged is drawn
     /// this far (0..1) towards their plane's value at it (module `guidance::consistency`).
     /// Unset: the default (0.5); 0: off.
@@ -292,6 +296,7 @@ impl Default for GuidanceConfig {
             reject_passes: None,
             reject_support_nearest: None,
             reject_rescue_nearest: None,
+            reject_rescue_front: None,
             reject_denoise: None,
             reject_denoise_weak: None,
             prior_noise_drawn: None,
@@ -382,6 +387,7 @@ impl GuidanceConfig {
         with_reject_passes => reject_passes: Option<usize>,
         with_reject_support_nearest => reject_support_nearest: Option<usize>,
         with_reject_rescue_nearest => reject_rescue_nearest: Option<usize>,
+        with_reject_rescue_front => reject_rescue_front: Option<bool>,
         with_reject_denoise => reject_denoise: Option<f64>,
         with_reject_denoise_weak => reject_denoise_weak: Option<f64>,
         with_prior_noise_drawn => prior_noise_drawn: Option<f64>,
@@ -643,6 +649,7 @@ impl GuidanceConfig {
             reject_passes: self.reject_passes.or(from.reject_passes),
             reject_support_nearest: self.reject_support_nearest.or(from.reject_support_nearest),
             reject_rescue_nearest: self.reject_rescue_nearest.or(from.reject_rescue_nearest),
+            reject_rescue_front: self.reject_rescue_front.or(from.reject_rescue_front),
             reject_denoise: self.reject_denoise.or(from.reject_denoise),
             reject_denoise_weak: self.reject_denoise_weak.or(from.reject_denoise_weak),
             prior_noise_drawn: self.prior_noise_drawn.or(from.prior_noise_drawn),

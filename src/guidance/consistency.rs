@@ -330,7 +330,11 @@ fn verdict(
     }
     let own_colour = near.len();
     match predicted(near, threshold, fit) {
-        Some(v) if (p.d - v).abs() > threshold && rule.rescue_nearest > 0 => {
+        Some(v)
+            if (p.d - v).abs() > threshold
+                && rule.rescue_nearest > 0
+                && (!rule.rescue_front || p.d > v) =>
+        {
             // Clean hints: rescued by their nearest neighbours of any colour
             // ([`CheckRule::rescue_nearest`]); out of the noise estimate like supported ones.
             if own_colour >= MIN_NEIGHBOURS {
@@ -393,6 +397,9 @@ pub struct CheckRule {
     /// colour agree with it (0: off): a thin or small surface judged by another surface's
     /// hints of its colour.
     pub rescue_nearest: usize,
+    /// The rescue only for hints in front of (above) the plane that would drop them: a
+    /// parallax outlier, a farther surface's value beside a depth edge, lies behind it.
+    pub rescue_front: bool,
 }
 
 impl CheckRule {
@@ -409,6 +416,7 @@ impl CheckRule {
             denoise: DEFAULT_DENOISE,
             denoise_weak: DEFAULT_DENOISE_WEAK,
             rescue_nearest: DEFAULT_RESCUE_NEAREST,
+            rescue_front: false,
         }
     }
 }
@@ -948,7 +956,9 @@ mod tests {
 
     /// `rescue_nearest`: exact hints on a thin bar of the background's colour (its same-colour
     /// judges are the background's) are dropped by the plane and rescued by the bar's own
-    /// hints beside them; a lone outlier is not; noisy hints are checked as without it.
+    /// hints beside them; a lone outlier is not; noisy hints are checked as without it. With
+    /// `rescue_front` a second bar behind the background (as parallax outliers lie) is not
+    /// rescued, the bar in front still is.
     #[test]
     fn clean_hints_on_a_thin_bar_are_rescued_by_their_nearest_neighbours() {
         let (w, h) = (44, 40);
@@ -963,11 +973,18 @@ mod tests {
             hints.data[y * w + 21] = 40.0;
         }
         hints.data[9 * w + 5] = 60.0;
+        let behind = |hints: &mut SparseHints| {
+            for y in (0..h).step_by(2) {
+                hints.data[y * w + 31] = 10.0;
+            }
+        };
         let rule = |k: usize| CheckRule {
             rescue_nearest: k,
             ..CheckRule::new(3.0, 8, 15.0)
         };
-        let bar = |c: &CheckedHints| (0..h).filter(|&y| c.hints.data[y * w + 21] > 0.0).count();
+        let column =
+            |c: &CheckedHints, x: usize| (0..h).filter(|&y| c.hints.data[y * w + x] > 0.0).count();
+        let bar = |c: &CheckedHints| column(c, 21);
         let (plain, rescued) = (
             reject_inconsistent(&img, &hints, &rule(0)).unwrap(),
             reject_inconsistent(&img, &hints, &rule(6)).unwrap(),
@@ -985,6 +1002,19 @@ mod tests {
             "the lone outlier still goes"
         );
         assert_eq!(rescued.hints.count(), hints.count() - 1);
+        let mut both = hints.clone();
+        behind(&mut both);
+        let plain = reject_inconsistent(&img, &both, &rule(0)).unwrap();
+        assert!(column(&plain, 31) < h / 4, "{}", column(&plain, 31));
+        let all = reject_inconsistent(&img, &both, &rule(6)).unwrap();
+        assert_eq!((bar(&all), column(&all, 31)), (h / 2, h / 2));
+        let front = CheckRule {
+            rescue_front: true,
+            ..rule(6)
+        };
+        let front = reject_inconsistent(&img, &both, &front).unwrap();
+        assert_eq!(bar(&front), h / 2, "in front: rescued");
+        assert_eq!(column(&front, 31), column(&plain, 31), "behind: as without");
         // Noisy hints: as without it.
         let mut rng = crate::rng::SplitMix64(3);
         let mut noisy = hints.clone();
