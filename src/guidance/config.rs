@@ -492,6 +492,7 @@ impl GuidanceConfig {
                         .reject_support_nearest
                         .unwrap_or(DEFAULT_SUPPORT_NEAREST),
                     rescue_nearest: self.reject_rescue_nearest.unwrap_or(DEFAULT_RESCUE_NEAREST),
+                    rescue_front: self.reject_rescue_front.unwrap_or(false),
                     denoise: self.reject_denoise.map_or(DEFAULT_DENOISE, |w| w as f32),
                     // `reject_denoise 0` turns every draw off, unless this one is set.
                     denoise_weak: self
