@@ -737,6 +737,36 @@ mod tests {
         assert!(e.contains("prior_noise") && e.contains(">= 0"), "{e}");
     }
 
+    /// `reject_rescue_nearest` and `reject_rescue_front` reach the check: exact hints on a
+    /// bar behind a background of the same colour are dropped, rescued with K = 6, and not
+    /// rescued when only hints in front are.
+    #[test]
+    fn the_rescue_options_reach_the_check() {
+        let (w, h) = (44, 40);
+        let img = RgbImage::from_rgb8(w, h, &vec![90u8; 3 * w * h]).unwrap();
+        let mut hints = SparseHints::empty(w, h);
+        for y in (1..h).step_by(4) {
+            for x in (1..w).step_by(4) {
+                hints.data[y * w + x] = 20.0;
+            }
+        }
+        for y in (0..h).step_by(2) {
+            hints.data[y * w + 31] = 10.0;
+        }
+        let base = GuidanceConfig::new()
+            .with_reject(Some(3.0))
+            .with_reject_radius(Some(8));
+        let bar = |cfg: GuidanceConfig| {
+            let (kept, _, _) = cfg.consistent_hints(&img, &hints).unwrap();
+            (0..h).filter(|&y| kept.data[y * w + 31] > 0.0).count()
+        };
+        let plain = bar(base.clone());
+        assert!(plain < h / 4, "{plain}");
+        let rescue = base.with_reject_rescue_nearest(Some(6));
+        assert_eq!(bar(rescue.clone()), h / 2);
+        assert_eq!(bar(rescue.with_reject_rescue_front(Some(true))), plain);
+    }
+
     #[test]
     fn the_default_consistency_radius_follows_the_hint_spacing() {
         let mut h = SparseHints::empty(100, 100);
