@@ -300,6 +300,21 @@ pub struct CheckedHints {
 /// where wrong hints come back with them.
 pub(crate) const DEFAULT_PASSES: usize = 1;
 
+/// How many of `near` agree with a hint of disparity `d`: within `threshold` plus
+/// `SUPPORT_SLOPE` px/px times their distance (the support rule's test); among the `nearest`
+/// closest only, or all of them for 0 or at least their count. Reorders `near`.
+fn agreeing(near: &mut [Near], d: f32, threshold: f32, nearest: usize) -> usize {
+    let agrees =
+        |&(x, y, v): &Near| (v - d).abs() <= threshold + SUPPORT_SLOPE * x.abs().max(y.abs());
+    if nearest > 0 && near.len() > nearest {
+        let dist2 = |&(x, y, _): &Near| x * x + y * y;
+        near.select_nth_unstable_by(nearest - 1, |a, b| dist2(a).total_cmp(&dist2(b)));
+        near[..nearest].iter().filter(|q| agrees(q)).count()
+    } else {
+        near.iter().filter(|q| agrees(q)).count()
+    }
+}
+
 /// Whether `p` is dropped, and what its neighbours in `around` predict at it when they judge
 /// it (the rules of the module doc).
 fn verdict(
@@ -313,18 +328,8 @@ fn verdict(
     if near.len() < MIN_NEIGHBOURS {
         // Too few on the same surface: judged by every hint around (module doc).
         near.extend_from_slice(other);
-        let agrees =
-            |&(x, y, d): &Near| (d - p.d).abs() <= threshold + SUPPORT_SLOPE * x.abs().max(y.abs());
-        let support = if rule.support_nearest > 0 && near.len() > rule.support_nearest {
-            // Among the nearest only ([`CheckRule::support_nearest`]).
-            let k = rule.support_nearest;
-            let dist2 = |&(x, y, _): &Near| x * x + y * y;
-            near.select_nth_unstable_by(k - 1, |a, b| dist2(a).total_cmp(&dist2(b)));
-            near[..k].iter().filter(|q| agrees(q)).count()
-        } else {
-            near.iter().filter(|q| agrees(q)).count()
-        };
-        if support >= MIN_SUPPORT {
+        // Among the nearest only where `support_nearest` is set.
+        if agreeing(near, p.d, threshold, rule.support_nearest) >= MIN_SUPPORT {
             return (false, None);
         }
     }
@@ -340,18 +345,7 @@ fn verdict(
             if own_colour >= MIN_NEIGHBOURS {
                 near.extend_from_slice(other);
             }
-            let k = rule.rescue_nearest.min(near.len());
-            if k > 0 {
-                let dist2 = |&(x, y, _): &Near| x * x + y * y;
-                near.select_nth_unstable_by(k - 1, |a, b| dist2(a).total_cmp(&dist2(b)));
-            }
-            let agree = near[..k]
-                .iter()
-                .filter(|&&(x, y, d)| {
-                    (d - p.d).abs() <= threshold + SUPPORT_SLOPE * x.abs().max(y.abs())
-                })
-                .count();
-            if agree >= MIN_SUPPORT {
+            if agreeing(near, p.d, threshold, rule.rescue_nearest) >= MIN_SUPPORT {
                 (false, None)
             } else {
                 (true, Some(v))
@@ -806,7 +800,6 @@ mod tests {
     /// keep and drops at most a few more right hints; K above the neighbours' count is all of
     /// them; clean hints (the same scene, exact right hints: estimate below 0.25 px) are
     /// checked as with supporters anywhere.
-
     #[test]
     fn support_is_looked_for_among_the_nearest_neighbours() {
         let (img, _, hints, wrong) = textured_with_outliers(20, 1.0);

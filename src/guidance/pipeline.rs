@@ -336,6 +336,10 @@ pub(super) fn prior_of(
     expanded: &GuidanceFields,
     reach: Option<f64>,
 ) -> Result<Option<HintPrior>> {
+    // The image's texture, computed at most once: the wide layer's reach and the weakly
+    // textured pixels' width both read it.
+    let texture_map = std::cell::OnceCell::new();
+    let tex = || texture_map.get_or_init(|| texture(rgb, hints.width, hints.height));
     let wide = match config.prior_wide_logit {
         Some(logit) if logit > 0.0 => {
             let tau = config.prior_wide_tau.unwrap_or(40.0) as f32;
@@ -347,8 +351,7 @@ pub(super) fn prior_of(
                 } else {
                     DEFAULT_WIDE_TEXTURE
                 });
-                let tex = (weak > 0.0).then(|| texture(rgb, hints.width, hints.height));
-                let keep = |i: usize| tex.as_ref().is_some_and(|t| (t[i] as f64) < weak);
+                let keep = |i: usize| weak > 0.0 && (tex()[i] as f64) < weak;
                 limit_reach(&mut fields, hints, r, keep);
             }
             Some((fields.pad(pad.top, pad.right), logit))
@@ -365,8 +368,7 @@ pub(super) fn prior_of(
         (Some(prior), Some(sigma)) => {
             // Weakly textured pixels of the image, on the padded grid (rows added on top,
             // columns on the right).
-            let (w, h) = (hints.width, hints.height);
-            let tex = texture(rgb, w, h);
+            let (w, h, tex) = (hints.width, hints.height, tex());
             let pw = prior.width;
             let weak = |i: usize| {
                 let (y, x) = (i / pw, i % pw);
