@@ -714,6 +714,21 @@ mod tests {
         );
         let half = halved.prior_noise.expect("estimated");
         assert!((half - 0.5 * noise).abs() < 1e-9, "{half} against {noise}");
+        // One grey: every hint is on weak texture and drawn fully to its plane (about 30) by
+        // default; `reject_denoise 0` turns that draw off too, unless it is set.
+        let on = kept.data.iter().filter(|&&d| d > 0.0);
+        let off_plane = on.map(|d| (d - 30.0).abs()).fold(0f32, f32::max);
+        assert!(off_plane < 0.5, "{off_plane} (0.8 before the draw)");
+        let off = checked.clone().with_reject_denoise(Some(0.0));
+        assert_eq!(
+            off.consistent_hints(&img, &hints).unwrap().0.data,
+            hints.data
+        );
+        let weak_only = off.with_reject_denoise_weak(Some(1.0));
+        assert_eq!(
+            weak_only.consistent_hints(&img, &hints).unwrap().0.data,
+            kept.data
+        );
         assert!(
             (1.0..1.4).contains(&noise),
             "noise {noise} (1.4826 x 0.8 = 1.19)"
