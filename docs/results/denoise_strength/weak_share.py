@@ -23,11 +23,12 @@ def png(path):
         out[y]=cur; prev=cur
     img=out.reshape(h,w,ch)
     return img[...,:3] if ch>=3 else np.repeat(img,3,axis=2)
-img=png(sys.argv[1]).astype(np.float32)
-g=0.299*img[...,0]+0.587*img[...,1]+0.114*img[...,2]
-gp=np.pad(g,1,mode='edge'); dx=gp[:,2:]-gp[:,:-2]; s=np.abs(dx[:-2]+2*dx[1:-1]+dx[2:])
-sp=np.pad(s,3,mode='edge'); k=np.zeros_like(s)
-for a in range(7):
-    for b in range(7): k+=sp[a:a+s.shape[0],b:b+s.shape[1]]
-tex=k/49
-print(sys.argv[1], 'weak share %.2f %%'%(100*(tex<4).mean()))
+for path in sys.argv[1:]:
+    img=png(path).astype(np.float32)
+    g=0.299*img[...,0]+0.587*img[...,1]+0.114*img[...,2]
+    gp=np.pad(g,1,mode='edge'); dx=gp[:,2:]-gp[:,:-2]; s=np.abs(dx[:-2]+2*dx[1:-1]+dx[2:])
+    sp=np.pad(s,3,mode='edge'); k=np.zeros_like(s)
+    for a in range(7):
+        for b in range(7): k+=sp[a:a+s.shape[0],b:b+s.shape[1]]
+    tex=k/49
+    print(path, 'weak share %.2f %%'%(100*(tex<4).mean()))
