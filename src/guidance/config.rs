@@ -71,29 +71,9 @@ impl std::str::FromStr for GuidanceMode {
 }
 
 /// The consistency check's default radius: three mean hint spacings, 10 to 60 px.
-///
-/// **Decision** (`docs/results/covered_radius/RULE_curved.md`, pending): the spacing of the hints where they
-/// are, `sqrt(A / n)`, `A` the area of their bounding box widened by half that spacing on each
-/// side (within the image; a uniform or line pattern stops about half a spacing short of the
-/// area it samples). Over the whole image, a sensor that covers part of it (a forward LiDAR's
-/// rows) got a radius too large for its hints: 1.29x with 60 % of the rows covered, and the
-/// covered rows of Motorcycle 7-8 % worse than with full coverage at 5 % hints.
 pub(crate) fn adaptive_radius(hints: &SparseHints) -> usize {
-    let (w, h) = (hints.width, hints.height);
-    let n = hints.count();
-    let (mut x0, mut x1, mut y0, mut y1) = (w, 0, h, 0);
-    for (i, _) in hints.data.iter().enumerate().filter(|(_, &d)| d > 0.0) {
-        let (x, y) = (i % w, i / w);
-        (x0, x1, y0, y1) = (x0.min(x), x1.max(x), y0.min(y), y1.max(y));
-    }
-    let spacing = if n == 0 {
-        ((w * h) as f64).sqrt()
-    } else {
-        let (bw, bh) = ((x1 + 1 - x0) as f64, (y1 + 1 - y0) as f64);
-        let first = (bw * bh / n as f64).sqrt();
-        let (ww, wh) = ((bw + first).min(w as f64), (bh + first).min(h as f64));
-        (ww * wh / n as f64).sqrt()
-    };
+    let n = hints.count().max(1) as f64;
+    let spacing = ((hints.width * hints.height) as f64 / n).sqrt();
     (3.0 * spacing).round().clamp(10.0, 60.0) as usize
 }
 
@@ -491,9 +471,8 @@ impl GuidanceConfig {
     /// these hints' prior with), and the hints' own noise (the check's estimate, or
     /// `prior_noise` as set; `None` without either). The prior's noise is the estimate, times
     /// `prior_noise_drawn` where the check drew the hints towards their plane. The radius is
-    /// `reject_radius`, or by default three times the mean hint spacing where the hints are
-    /// (`sqrt(A / n)` over their bounding box, [`adaptive_radius`]), between 10 and 60 px, so
-    /// that sparse hints still have neighbours to be judged by.
+    /// `reject_radius`, or by default three times the mean hint spacing (`sqrt(W H / n)`),
+    /// between 10 and 60 px, so that sparse hints still have neighbours to be judged by.
     pub fn consistent_hints<'a>(
         &self,
         left: &RgbImage,
@@ -806,41 +785,18 @@ mod tests {
     #[test]
     fn the_default_consistency_radius_follows_the_hint_spacing() {
         let mut h = SparseHints::empty(100, 100);
-        assert_eq!(adaptive_radius(&h), 60, "no hints: the cap");
         h.data[0] = 1.0;
-        assert_eq!(adaptive_radius(&h), 10, "one hint: the floor");
+        assert_eq!(adaptive_radius(&h), 60, "one hint: the cap");
         for i in (0..10_000).step_by(4) {
             h.data[i] = 1.0;
         }
         // 2,500 hints on 10,000 px: spacing 2 px, radius at the floor.
         assert_eq!(adaptive_radius(&h), 10);
-        // A hint every 10 px in both directions, all over or only in the lower 60 rows (a
-        // sensor that covers part of the image): spacing 10 px where they are, three spacings.
-        let grid = |rows: std::ops::Range<usize>, w: usize, h: usize| {
-            let mut g = SparseHints::empty(w, h);
-            for y in rows.step_by(10) {
-                for x in (3..w).step_by(10) {
-                    g.data[y * w + x] = 1.0;
-                }
-            }
-            g
-        };
-        assert_eq!(adaptive_radius(&grid(5..100, 100, 100)), 30);
-        assert_eq!(adaptive_radius(&grid(45..100, 100, 100)), 30);
-        assert_eq!(adaptive_radius(&grid(5..40, 100, 200)), 30);
-        // Hints with random positions over the lower 60 % of the rows get the radius of the
-        // same density over the whole image (within a px), not 1.29x it.
-        let mut rng = crate::rng::SplitMix64(7);
-        let (w, hh) = (400, 300);
-        let mut all = SparseHints::empty(w, hh);
-        for v in all.data.iter_mut() {
-            if rng.next_u64() % 100 < 2 {
-                *v = 1.0;
-            }
+        let mut h = SparseHints::empty(100, 100);
+        for i in (0..10_000).step_by(100) {
+            h.data[i] = 1.0;
         }
-        let mut part = all.clone();
-        part.data[..120 * w].fill(0.0);
-        let (ra, rp) = (adaptive_radius(&all), adaptive_radius(&part));
-        assert!(ra.abs_diff(rp) <= 1 && ra.abs_diff(21) <= 1, "{ra} {rp}");
+        // 100 hints: spacing 10 px, three spacings.
+        assert_eq!(adaptive_radius(&h), 30);
     }
 }
