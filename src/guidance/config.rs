@@ -245,6 +245,12 @@ pub struct GuidanceConfig {
     /// (this x noise)²)`). Unset: the default (0.707); 1: one width everywhere.
     #[cfg_attr(feature = "cli", arg(long))]
     pub prior_noise_weak: Option<f64>,
+    /// The prior's temperature where the hints' own noise (the check's estimate, or
+    /// `prior_noise` as set) is above 1 px ([`NOISY_TEMP_PX`]): a noisy hint only says where
+    /// within about a pixel the surface is, and a sharper network picks the level within that.
+    /// Unset or 0: `prior_temp` whatever the noise.
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub prior_temp_noisy: Option<f64>,
     /// What the consistency check compares a hint with: `plane` (default), a robust plane
     /// through its neighbours, or `median`, their median (the first guided checkpoints').
     #[cfg_attr(feature = "cli", arg(long))]
@@ -301,6 +307,7 @@ impl Default for GuidanceConfig {
             reject_denoise_weak: None,
             prior_noise_drawn: None,
             prior_noise_weak: None,
+            prior_temp_noisy: None,
             reject_fit: None,
             expand_slope: None,
         }
@@ -347,6 +354,12 @@ pub struct GuidanceParams {
 /// hint is what the output takes.
 pub(crate) const DEFAULT_NOISE_WEAK: f64 = 0.707;
 
+/// The hints' noise in px above which `prior_temp_noisy` replaces the prior's temperature
+/// ([`GuidanceConfig::with_noisy_temp`]): the boundary between the sensor classes N(0, 0.5) and
+/// N(0, 1) of every table (check estimates 0.54-0.90 px and 1.01-1.83 px on generated scenes,
+/// `docs/results/wide_noise/RULE.md`), fixed there and not tuned.
+pub const NOISY_TEMP_PX: f64 = 1.0;
+
 impl GuidanceConfig {
     /// The default configuration ([`GuidanceConfig::default`]).
     pub fn new() -> Self {
@@ -392,6 +405,7 @@ impl GuidanceConfig {
         with_reject_denoise_weak => reject_denoise_weak: Option<f64>,
         with_prior_noise_drawn => prior_noise_drawn: Option<f64>,
         with_prior_noise_weak => prior_noise_weak: Option<f64>,
+        with_prior_temp_noisy => prior_temp_noisy: Option<f64>,
         with_reject_fit => reject_fit: Option<ConsistencyFit>,
         with_expand_slope => expand_slope: Option<f64>,
     }
@@ -517,13 +531,30 @@ impl GuidanceConfig {
                     prior_noise: self.prior_noise.or(own.map(|n| n * factor)),
                     ..self.clone()
                 };
-                Ok((std::borrow::Cow::Owned(kept), cfg, self.prior_noise.or(own)))
+                let own = self.prior_noise.or(own);
+                Ok((
+                    std::borrow::Cow::Owned(kept),
+                    cfg.with_noisy_temp(own),
+                    own,
+                ))
             }
             _ => Ok((
                 std::borrow::Cow::Borrowed(hints),
-                self.clone(),
+                self.with_noisy_temp(self.prior_noise),
                 self.prior_noise,
             )),
+        }
+    }
+
+    /// This config with `prior_temp_noisy` as its temperature where the hints' own noise
+    /// `noise` is above [`NOISY_TEMP_PX`] and that is set (not 0); else unchanged.
+    pub fn with_noisy_temp(&self, noise: Option<f64>) -> GuidanceConfig {
+        match self.prior_temp_noisy.filter(|&t| t > 0.0) {
+            Some(t) if noise.is_some_and(|n| n > NOISY_TEMP_PX) => GuidanceConfig {
+                prior_temp: Some(t),
+                ..self.clone()
+            },
+            _ => self.clone(),
         }
     }
 
@@ -585,6 +616,11 @@ impl GuidanceConfig {
             (
                 "prior_noise_weak",
                 self.prior_noise_weak,
+                Bound::NonNegative,
+            ),
+            (
+                "prior_temp_noisy",
+                self.prior_temp_noisy,
                 Bound::NonNegative,
             ),
             ("reject", self.reject, Bound::NonNegative),
@@ -655,6 +691,7 @@ impl GuidanceConfig {
             reject_denoise_weak: self.reject_denoise_weak.or(from.reject_denoise_weak),
             prior_noise_drawn: self.prior_noise_drawn.or(from.prior_noise_drawn),
             prior_noise_weak: self.prior_noise_weak.or(from.prior_noise_weak),
+            prior_temp_noisy: self.prior_temp_noisy.or(from.prior_temp_noisy),
             reject_fit: self.reject_fit.or(from.reject_fit),
             expand_slope: self.expand_slope.or(from.expand_slope),
             ..self
@@ -750,6 +787,53 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("prior_noise") && e.contains(">= 0"), "{e}");
+    }
+
+    /// `prior_temp_noisy` replaces the prior's temperature only where the hints' own noise
+    /// (the check's estimate, or `prior_noise` as set) is above 1 px, and only when set.
+    #[test]
+    fn the_noisy_temperature_follows_the_hints_own_noise() {
+        let (w, h) = (60, 40);
+        let img = RgbImage::from_rgb8(w, h, &vec![80u8; 3 * w * h]).unwrap();
+        let plane = |err: f32| {
+            let mut hints = SparseHints::empty(w, h);
+            for (k, i) in (0..w * h).step_by(7).enumerate() {
+                hints.data[i] = 30.0 + if k % 2 == 0 { err } else { -err };
+            }
+            hints
+        };
+        let cfg = GuidanceConfig::new()
+            .with_prior_logit(Some(40.0))
+            .with_prior_temp(Some(3.0))
+            .with_reject(Some(3.0));
+        let noisy = cfg.clone().with_prior_temp_noisy(Some(2.0));
+        let temp_of = |c: &GuidanceConfig, err: f32| {
+            let (_, c, own) = c.consistent_hints(&img, &plane(err)).unwrap();
+            (c.prior_params().temp, own.expect("estimated"))
+        };
+        // +-0.8 px: estimate 1.19 px (1.4826 x 0.8), above the limit; +-0.4 px: 0.59 px.
+        let (t, n) = temp_of(&noisy, 0.8);
+        assert!(n > NOISY_TEMP_PX && t == 2.0, "noise {n}, temperature {t}");
+        let (t, n) = temp_of(&noisy, 0.4);
+        assert!(n < NOISY_TEMP_PX && t == 3.0, "noise {n}, temperature {t}");
+        assert_eq!(temp_of(&cfg, 0.8).0, 3.0, "unset: the temperature as given");
+        let zero = cfg.clone().with_prior_temp_noisy(Some(0.0));
+        assert_eq!(temp_of(&zero, 0.8).0, 3.0, "0: off");
+        // Without the check the noise as set decides.
+        let unchecked = noisy.clone().with_reject(None);
+        for (noise, want) in [(1.5, 2.0), (1.0, 3.0), (0.5, 3.0)] {
+            let set = unchecked.clone().with_prior_noise(Some(noise));
+            let (_, c, _) = set.consistent_hints(&img, &plane(0.8)).unwrap();
+            assert_eq!(c.prior_params().temp, want, "prior_noise {noise}");
+        }
+        let (_, c, _) = unchecked.consistent_hints(&img, &plane(0.8)).unwrap();
+        assert_eq!(c.prior_params().temp, 3.0, "no check, no noise: unchanged");
+        let e = cfg
+            .with_prior_temp_noisy(Some(-2.0))
+            .validate()
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("prior_temp_noisy") && e.contains(">= 0"), "{e}");
     }
 
     /// `reject_rescue_nearest` and `reject_rescue_front` reach the check: exact hints on a
