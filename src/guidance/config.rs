@@ -246,11 +246,17 @@ pub struct GuidanceConfig {
     #[cfg_attr(feature = "cli", arg(long))]
     pub prior_noise_weak: Option<f64>,
     /// The prior's temperature where the hints' own noise (the check's estimate, or
-    /// `prior_noise` as set) is above 1 px ([`NOISY_TEMP_PX`]): a noisy hint only says where
+    /// `prior_noise` as set) is above 1 px (`NOISY_TEMP_PX`): a noisy hint only says where
     /// within about a pixel the surface is, and a sharper network picks the level within that.
     /// Unset or 0: `prior_temp` whatever the noise.
     #[cfg_attr(feature = "cli", arg(long))]
     pub prior_temp_noisy: Option<f64>,
+    /// Choose the prior's temperature per image among 1, 1.5, 2, 3 and 5 by how well each
+    /// predicts every kept hint from its nearest neighbour, the hint left out (module
+    /// `guidance::temperature`): a strong network gets a sharper distribution, a weak one a
+    /// flatter. Unset: false (the temperature as recorded or set).
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub prior_temp_auto: Option<bool>,
     /// What the consistency check compares a hint with: `plane` (default), a robust plane
     /// through its neighbours, or `median`, their median (the first guided checkpoints').
     #[cfg_attr(feature = "cli", arg(long))]
@@ -308,6 +314,7 @@ impl Default for GuidanceConfig {
             prior_noise_drawn: None,
             prior_noise_weak: None,
             prior_temp_noisy: None,
+            prior_temp_auto: None,
             reject_fit: None,
             expand_slope: None,
         }
@@ -406,6 +413,7 @@ impl GuidanceConfig {
         with_prior_noise_drawn => prior_noise_drawn: Option<f64>,
         with_prior_noise_weak => prior_noise_weak: Option<f64>,
         with_prior_temp_noisy => prior_temp_noisy: Option<f64>,
+        with_prior_temp_auto => prior_temp_auto: Option<bool>,
         with_reject_fit => reject_fit: Option<ConsistencyFit>,
         with_expand_slope => expand_slope: Option<f64>,
     }
@@ -532,11 +540,7 @@ impl GuidanceConfig {
                     ..self.clone()
                 };
                 let own = self.prior_noise.or(own);
-                Ok((
-                    std::borrow::Cow::Owned(kept),
-                    cfg.with_noisy_temp(own),
-                    own,
-                ))
+                Ok((std::borrow::Cow::Owned(kept), cfg.with_noisy_temp(own), own))
             }
             _ => Ok((
                 std::borrow::Cow::Borrowed(hints),
@@ -692,6 +696,7 @@ impl GuidanceConfig {
             prior_noise_drawn: self.prior_noise_drawn.or(from.prior_noise_drawn),
             prior_noise_weak: self.prior_noise_weak.or(from.prior_noise_weak),
             prior_temp_noisy: self.prior_temp_noisy.or(from.prior_temp_noisy),
+            prior_temp_auto: self.prior_temp_auto.or(from.prior_temp_auto),
             reject_fit: self.reject_fit.or(from.reject_fit),
             expand_slope: self.expand_slope.or(from.expand_slope),
             ..self

@@ -30,6 +30,7 @@ pub mod pipeline;
 pub mod prior;
 pub(crate) mod reach;
 pub mod residual;
+pub(crate) mod temperature;
 
 pub use config::{GuidanceConfig, GuidanceMode, GuidanceParams};
 pub use enhancement::{GuidanceLayer, VolumeHook};

@@ -16,6 +16,7 @@ use super::expansion::{cross_expand_quarter, cross_expand_tilted, hint_only};
 use super::fields::{GuidanceFields, QuarterFields};
 use super::prior::{HintPrior, PriorParams, WideLayer};
 use super::reach::{limit_reach, texture, wide_reach, WEAK_TEXTURE};
+use super::temperature;
 use super::{GuidanceConfig, SparseHints};
 use crate::error::Result;
 use crate::io::image::{Padding, RgbImage};
@@ -64,6 +65,10 @@ pub struct HintReport {
     /// Kept hints the expansion carries along a non-zero slope (`expand_slope`); `None`
     /// where the slope is off (the paper's constant value).
     pub tilted: Option<usize>,
+    /// The prior's temperature the hints chose for this image (`prior_temp_auto`, module
+    /// `guidance::temperature`; the mean over strips of a tiled image); `None` where it is
+    /// not chosen per image.
+    pub prior_temp: Option<f64>,
 }
 
 /// The guidance of one (padded) image, ready for the network: the 1/4 fields the
@@ -110,6 +115,7 @@ impl<'a> CheckedGuidance<'a> {
             wide_reach_px: self.wide_reach,
             tilted: (!self.slopes.is_empty())
                 .then(|| self.slopes.iter().filter(|s| **s != (0.0, 0.0)).count()),
+            prior_temp: None,
         }
     }
 
@@ -183,6 +189,44 @@ impl<'a> CheckedGuidance<'a> {
             self.wide_reach,
         )?;
         Ok(GuidanceInputs { fields, prior })
+    }
+}
+
+impl CheckedGuidance<'_> {
+    /// The kept hints held out one by one, each with the prior its nearest neighbour would
+    /// give its pixel without it (`guidance::temperature`), for `prior_temp_auto`: the first
+    /// layer's colour threshold, arms, log-odds and distance scale, then the wide layer's where
+    /// it is on; `prior` (of `left`, padded by `pad`) gives the width at each pixel.
+    pub(crate) fn held_out(
+        &self,
+        left: &RgbImage,
+        prior: &HintPrior,
+        pad: Padding,
+    ) -> Vec<temperature::HeldOut> {
+        let (config, p) = (&self.config, self.config.prior_params());
+        let colour = |tau: f64| tau.round().clamp(0.0, 255.0) as u8;
+        let mut layers = vec![temperature::Layer {
+            tau: colour(config.tau),
+            length: config.length,
+            logit: p.logit as f32,
+            dist: p.dist as f32,
+        }];
+        if let Some(logit) = config.prior_wide_logit.filter(|&l| l > 0.0) {
+            layers.push(temperature::Layer {
+                tau: colour(config.prior_wide_tau.unwrap_or(40.0)),
+                length: config.prior_wide_length.unwrap_or(60),
+                logit: logit as f32,
+                dist: config.prior_wide_dist.unwrap_or(DEFAULT_WIDE_DIST) as f32,
+            });
+        }
+        temperature::held_out(
+            &left.to_rgb8(),
+            &self.hints,
+            &self.slopes,
+            &layers,
+            prior,
+            pad,
+        )
     }
 }
 

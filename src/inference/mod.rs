@@ -39,7 +39,7 @@ pub use tiling::{Strip, Tiling};
 
 use crate::band::DisparityBand;
 use crate::error::{Error, Result};
-use crate::guidance::{residual, VolumeHook};
+use crate::guidance::{residual, temperature, VolumeHook};
 use crate::guidance::{
     CheckedGuidance, Guidance, GuidanceConfig, GuidanceFields, GuidanceLayer, HintReport,
     SparseHints,
@@ -287,13 +287,17 @@ impl StereoModel {
         let pad = self.check_pair(left, right)?;
         let band = self.net.full_band();
         let hook = VolumeHook::Map(Box::new(volume_hook));
-        Ok(self.run(left, right, pad, hook, None, None, band, false)?.0)
+        Ok(self
+            .run(left, right, pad, hook, None, &[], None, band, false)?
+            .disparity)
     }
 
     /// The forward on a checked pair over `band`: padding, the network with the volume hook
     /// and the hint prior, crop back; with the confidence by `measure` when it is given, and
     /// with `plain` also the disparity without the prior (the final cost read back to the
-    /// host and regressed twice: the disparity stays bit-identical on burn-flex).
+    /// host and regressed twice: the disparity stays bit-identical on burn-flex). With
+    /// `held_out` hints (`prior_temp_auto`), the prior's temperature is chosen from the
+    /// network's cost before the regression (`guidance::temperature`).
     #[allow(clippy::too_many_arguments)]
     fn run(
         &self,
@@ -301,7 +305,8 @@ impl StereoModel {
         right: &RgbImage,
         pad: Padding,
         volume_hook: VolumeHook<'_>,
-        prior: Option<Arc<crate::guidance::HintPrior>>,
+        prior: Option<crate::guidance::HintPrior>,
+        held_out: &[temperature::HeldOut],
         measure: Option<ConfidenceMeasure>,
         band: DisparityBand,
         plain: bool,
@@ -309,32 +314,55 @@ impl StereoModel {
         let l = image_tensor(left, pad, &self.device);
         let r = image_tensor(right, pad, &self.device);
         let (h, w) = (left.height, left.width);
-        if measure.is_none() && !plain {
+        let calibrate = !held_out.is_empty() && prior.is_some();
+        if measure.is_none() && !plain && !calibrate {
             let disp = self
                 .net
-                .forward_guided(l, r, false, volume_hook, prior, band)
+                .forward_guided(l, r, false, volume_hook, prior.map(Arc::new), band)
                 .pop()
                 .expect("one head");
-            return Ok((crop_prediction(disp, pad, h, w)?, None, None));
+            return Ok(Forward {
+                disparity: crop_prediction(disp, pad, h, w)?,
+                confidence: None,
+                plain: None,
+                temp: None,
+            });
         }
         let wp = w + pad.right;
         let crop = |v: &[f32]| crop_values(v, wp, pad, h, w);
-        let (disp, conf, plain) = self.net.forward_confidence(
+        let mut chosen = None;
+        let (disp, conf, plain) = self.net.forward_confidence_with(
             l,
             r,
             volume_hook,
-            prior,
+            |levels| {
+                let mut prior = prior?;
+                if calibrate {
+                    let mut coarse = vec![0f32; levels.coarse_len()];
+                    chosen = temperature::choose(
+                        held_out,
+                        levels.len(),
+                        levels.first(),
+                        prior.temp,
+                        |y, x, fine| levels.at(y, x, &mut coarse, fine),
+                    );
+                    prior.temp = chosen.unwrap_or(prior.temp);
+                    chosen = Some(prior.temp);
+                }
+                Some(Arc::new(prior))
+            },
             measure.unwrap_or(confidence::DEFAULT_MEASURE),
             band,
             plain,
         )?;
-        Ok((
-            Disparity::new(w, h, crop(&disp))?,
-            measure
+        Ok(Forward {
+            disparity: Disparity::new(w, h, crop(&disp))?,
+            confidence: measure
                 .map(|_| Confidence::new(w, h, crop(&conf)))
                 .transpose()?,
-            plain.map(|d| crop(&d)),
-        ))
+            plain: plain.map(|d| crop(&d)),
+            temp: chosen,
+        })
     }
 
     /// Dense disparity of the left view (official preprocessing, padding and crop), in strips
@@ -439,7 +467,7 @@ impl StereoModel {
         }
         loop {
             let band = report.band;
-            let (disparity, confidence) = match self.tiling {
+            let (disparity, confidence, temp) = match self.tiling {
                 Some(t) => self.tiled(left, right, guided, t, measure, band)?,
                 None => self.whole(left, right, guided, measure, band)?,
             };
@@ -474,7 +502,10 @@ impl StereoModel {
                         disparity,
                         confidence,
                         band: report,
-                        hints: checked.as_ref().map(|(c, _)| c.report()),
+                        hints: checked.as_ref().map(|(c, _)| HintReport {
+                            prior_temp: temp.map(f64::from),
+                            ..c.report()
+                        }),
                         pinned_px,
                     });
                 }
@@ -502,7 +533,8 @@ impl StereoModel {
     /// `measure` is given: the pipeline's second step (fields and prior of the padded image,
     /// the weight volume of the band), the forward, and the residual propagation where it is
     /// on ([`crate::guidance::residual`]: the hints' residuals against the network's output
-    /// without the prior, carried to the pixels the prior does not cover).
+    /// without the prior, carried to the pixels the prior does not cover). Also returns the
+    /// prior's temperature where it was chosen per image (`prior_temp_auto`).
     fn whole(
         &self,
         left: &RgbImage,
@@ -510,33 +542,42 @@ impl StereoModel {
         guided: Option<(&CheckedGuidance<'_>, &GuidanceLayer)>,
         measure: Option<ConfidenceMeasure>,
         band: DisparityBand,
-    ) -> Result<(Disparity, Option<Confidence>)> {
+    ) -> Result<Whole> {
         let pad = self.check_pair(left, right)?;
         let Some((checked, layer)) = guided else {
-            let (d, c, _) = self.run(
+            let f = self.run(
                 left,
                 right,
                 pad,
                 VolumeHook::None,
                 None,
+                &[],
                 measure,
                 band,
                 false,
             )?;
-            return Ok((d, c));
+            return Ok((f.disparity, f.confidence, None));
         };
         let inputs = checked.inputs(left, pad)?;
         let hook = layer.volume_hook(&[inputs.fields], band, &self.device);
-        let prior = inputs.prior.map(Arc::new);
+        let prior = inputs.prior;
+        let held_out = match &prior {
+            Some(p) if checked.config.prior_temp_auto == Some(true) => {
+                checked.held_out(left, p, pad)
+            }
+            _ => Vec::new(),
+        };
         let residual = checked.config.residual_params();
         let propagate = residual.active() && checked.hints.count() > 0;
         let covered = prior
             .as_ref()
             .filter(|_| propagate)
             .map(|p| covered_pixels(p, pad, left.height, left.width));
-        let (mut disp, conf, plain) =
-            self.run(left, right, pad, hook, prior, measure, band, propagate)?;
-        if let Some(plain) = plain {
+        let f = self.run(
+            left, right, pad, hook, prior, &held_out, measure, band, propagate,
+        )?;
+        let mut disp = f.disparity;
+        if let Some(plain) = f.plain {
             residual::propagate(
                 left,
                 &checked.hints,
@@ -546,7 +587,7 @@ impl StereoModel {
                 &residual,
             )?;
         }
-        Ok((disp, conf))
+        Ok((disp, f.confidence, f.temp))
     }
 
     /// The prediction (guided when `guidance` is given) in horizontal strips of `tiling.rows`
@@ -579,19 +620,21 @@ impl StereoModel {
         tiling: Tiling,
         measure: Option<ConfidenceMeasure>,
         band: DisparityBand,
-    ) -> Result<(Disparity, Option<Confidence>)> {
+    ) -> Result<Whole> {
         let pad = Padding::to_multiple(left.height, left.width, 16);
         let strips = tiling.strips(left.height, self.min_size(), pad.top)?;
         let (w, h) = (left.width, left.height);
         let mut out = vec![0.0f32; w * h];
         let mut conf = measure.map(|_| vec![0.0f32; w * h]);
+        let mut temps = Vec::new();
         for strip in &strips {
             let rows = strip.input.end - strip.input.start;
             let crop = |img: &RgbImage| img.crop(0, strip.input.start, w, rows);
             let (l, r) = (crop(left)?, crop(right)?);
             let strip_checked = guided.map(|(c, layer)| (c.rows(strip.input.clone()), layer));
             let strip_guided = strip_checked.as_ref().map(|(c, layer)| (c, *layer));
-            let (disp, c) = self.whole(&l, &r, strip_guided, measure, band)?;
+            let (disp, c, t) = self.whole(&l, &r, strip_guided, measure, band)?;
+            temps.extend(t);
             let skip = strip.output.start - strip.input.start;
             let keep = (strip.output.end - strip.output.start) * w;
             let rows_out = strip.output.start * w..strip.output.end * w;
@@ -600,16 +643,30 @@ impl StereoModel {
                 all[rows_out].copy_from_slice(&c.data[skip * w..skip * w + keep]);
             }
         }
+        // Each strip chooses its own temperature; the report gives their mean.
+        let temp = (!temps.is_empty()).then(|| temps.iter().sum::<f32>() / temps.len() as f32);
         Ok((
             Disparity::new(w, h, out)?,
             conf.map(|c| Confidence::new(w, h, c)).transpose()?,
+            temp,
         ))
     }
 }
 
-/// What [`StereoModel::run`] returns: the disparity, the confidence when asked for, and the
-/// disparity without the prior when asked for (cropped, row-major).
-type Forward = (Disparity, Option<Confidence>, Option<Vec<f32>>);
+/// What [`StereoModel::whole`] and [`StereoModel::tiled`] return: the disparity, the
+/// confidence when asked for, and the prior's temperature where it was chosen per image.
+type Whole = (Disparity, Option<Confidence>, Option<f32>);
+
+/// What [`StereoModel::run`] returns.
+struct Forward {
+    disparity: Disparity,
+    /// The confidence, when asked for.
+    confidence: Option<Confidence>,
+    /// The disparity without the prior, when asked for (cropped, row-major).
+    plain: Option<Vec<f32>>,
+    /// The prior's temperature, where it was chosen per image (`prior_temp_auto`).
+    temp: Option<f32>,
+}
 
 /// Which pixels of the image (`h x w`, cropped from the prior's padded grid) the hint prior
 /// covers.

@@ -14,7 +14,7 @@ use crate::guidance::VolumeHook;
 use crate::net::cost_volume::concat_volume_from;
 use crate::net::feature::FeatureExtraction;
 use crate::net::hourglass::{Aggregation, BasicAggregation, Costs, StackedHourglass};
-use crate::net::regression::{regress_band, ConfidenceMeasure};
+use crate::net::regression::{regress_band, ConfidenceMeasure, CostLevels};
 
 /// What [`PsmNet::forward_confidence`] returns: disparity and confidence, and the disparity
 /// without the hint prior when asked for (`[B, H, W]` row-major each).
@@ -309,6 +309,24 @@ impl PsmNet {
         band: DisparityBand,
         plain: bool,
     ) -> Result<ConfidentForward> {
+        self.forward_confidence_with(left, right, volume_hook, |_| prior, measure, band, plain)
+    }
+
+    /// [`PsmNet::forward_confidence`] with the prior made after the forward, from the
+    /// network's own cost: `prior` reads the full-resolution levels of any pixel of the padded
+    /// grid ([`CostLevels`]) before the regression (the temperature chosen per image,
+    /// `guidance::temperature`).
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn forward_confidence_with(
+        &self,
+        left: Tensor<4>,
+        right: Tensor<4>,
+        volume_hook: VolumeHook<'_>,
+        prior: impl FnOnce(&CostLevels<'_>) -> Option<Arc<HintPrior>>,
+        measure: ConfidenceMeasure,
+        band: DisparityBand,
+        plain: bool,
+    ) -> Result<ConfidentForward> {
         let [_, _, h, w] = left.dims();
         let (fl, fr) = self.features(left, right);
         let cost = self
@@ -321,6 +339,13 @@ impl PsmNet {
             .convert::<f32>()
             .try_into_vec::<f32>()
             .map_err(|e| Error::invalid("cost volume", format!("{e:?}")))?;
+        let prior = prior(&CostLevels::new(
+            &values,
+            dims,
+            [h, w],
+            band,
+            self.align_corners,
+        ));
         let plain = plain.then(|| {
             super::regression::regress_band_values(&values, dims, [h, w], band, self.align_corners)
         });

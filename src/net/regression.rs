@@ -364,24 +364,14 @@ impl<B: Backend + RegressionOps, C: CheckpointStrategy> RegressionOps for Autodi
 fn softmax_levels(
     vol: &[f32],
     [w4, plane]: [usize; 2],
-    (y0, y1, ly): (usize, usize, f32),
-    (x0, x1, lx): (usize, usize, f32),
+    ys: (usize, usize, f32),
+    xs: (usize, usize, f32),
     (dt, first): (&[(usize, usize, f32)], usize),
     prior: Option<(&HintPrior, usize)>,
     coarse: &mut [f32],
     fine: &mut [f32],
 ) -> (f32, f32, f32) {
-    for (k, c) in coarse.iter_mut().enumerate() {
-        let p = &vol[k * plane..];
-        let top = (1.0 - lx) * p[y0 * w4 + x0] + lx * p[y0 * w4 + x1];
-        let bottom = (1.0 - lx) * p[y1 * w4 + x0] + lx * p[y1 * w4 + x1];
-        *c = (1.0 - ly) * top + ly * bottom;
-    }
-    let mut max = f32::NEG_INFINITY;
-    for (f, &(k0, k1, l)) in fine.iter_mut().zip(dt) {
-        *f = (1.0 - l) * coarse[k0] + l * coarse[k1];
-        max = max.max(*f);
-    }
+    let mut max = upsampled_levels(vol, [w4, plane], ys, xs, dt, coarse, fine);
     // The hint prior: logits / T plus the prior's term (crate::guidance::prior); only pixels
     // with a prior pay for the second pass.
     let mut slope = 1.0;
@@ -405,6 +395,99 @@ fn softmax_levels(
         den += *f;
     }
     (num, den, slope)
+}
+
+/// One output pixel's upsampled cost: its `D4` coarse levels interpolated bilinearly
+/// (`coarse`), then linearly to the full-resolution levels of `dt` (`fine`). Returns the
+/// largest fine value.
+fn upsampled_levels(
+    vol: &[f32],
+    [w4, plane]: [usize; 2],
+    (y0, y1, ly): (usize, usize, f32),
+    (x0, x1, lx): (usize, usize, f32),
+    dt: &[(usize, usize, f32)],
+    coarse: &mut [f32],
+    fine: &mut [f32],
+) -> f32 {
+    for (k, c) in coarse.iter_mut().enumerate() {
+        let p = &vol[k * plane..];
+        let top = (1.0 - lx) * p[y0 * w4 + x0] + lx * p[y0 * w4 + x1];
+        let bottom = (1.0 - lx) * p[y1 * w4 + x0] + lx * p[y1 * w4 + x1];
+        *c = (1.0 - ly) * top + ly * bottom;
+    }
+    let mut max = f32::NEG_INFINITY;
+    for (f, &(k0, k1, l)) in fine.iter_mut().zip(dt) {
+        *f = (1.0 - l) * coarse[k0] + l * coarse[k1];
+        max = max.max(*f);
+    }
+    max
+}
+
+/// The network's final cost of one image, read back to the host, with the upsampling that
+/// takes it to full-resolution levels: what the regression's softmax sees at any pixel
+/// ([`CostLevels::at`]), without regressing the whole image. The prior's temperature is
+/// chosen from these (`guidance::temperature`).
+pub(crate) struct CostLevels<'a> {
+    vol: &'a [f32],
+    w4: usize,
+    plane: usize,
+    dt: Vec<(usize, usize, f32)>,
+    ht: Vec<(usize, usize, f32)>,
+    wt: Vec<(usize, usize, f32)>,
+    first: usize,
+}
+
+impl<'a> CostLevels<'a> {
+    /// The first image of `cost` (`[B, 1, band.levels, H4, W4]` row-major) upsampled to `[h, w]`
+    /// (the padded input's size) over `band`.
+    pub(crate) fn new(
+        cost: &'a [f32],
+        dims: [usize; 5],
+        [h, w]: [usize; 2],
+        band: DisparityBand,
+        align_corners: bool,
+    ) -> Self {
+        let [_, _, d4, h4, w4] = dims;
+        assert_eq!(d4, band.levels, "the cost has the band's levels");
+        CostLevels {
+            vol: &cost[..d4 * h4 * w4],
+            w4,
+            plane: h4 * w4,
+            dt: band.level_taps(align_corners),
+            ht: linear_taps(h4, h, align_corners),
+            wt: linear_taps(w4, w, align_corners),
+            first: band.start(),
+        }
+    }
+
+    /// The full-resolution level of `levels()[0]`.
+    pub(crate) fn first(&self) -> usize {
+        self.first
+    }
+
+    /// How many full-resolution levels a pixel has.
+    pub(crate) fn len(&self) -> usize {
+        self.dt.len()
+    }
+
+    /// The upsampled cost (the logits before the prior) of pixel `(y, x)` of the padded
+    /// grid, written to `fine` (`len()` values); `coarse` is scratch of `D4` values.
+    pub(crate) fn at(&self, y: usize, x: usize, coarse: &mut [f32], fine: &mut [f32]) {
+        upsampled_levels(
+            self.vol,
+            [self.w4, self.plane],
+            self.ht[y],
+            self.wt[x],
+            &self.dt,
+            coarse,
+            fine,
+        );
+    }
+
+    /// `D4`, the coarse levels (the size of `at`'s scratch).
+    pub(crate) fn coarse_len(&self) -> usize {
+        self.vol.len() / self.plane
+    }
 }
 
 /// Trilinear upsampling of `cost` (`[B, 1, D4, H4, W4]`, values row-major) to `size` = `[D, H,
