@@ -193,40 +193,63 @@ impl<'a> CheckedGuidance<'a> {
 }
 
 impl CheckedGuidance<'_> {
-    /// The kept hints held out one by one, each with the prior its nearest neighbour would
-    /// give its pixel without it (`guidance::temperature`), for `prior_temp_auto`: the first
-    /// layer's colour threshold, arms, log-odds and distance scale, then the wide layer's where
-    /// it is on; `prior` (of `left`, padded by `pad`) gives the width at each pixel.
+    /// The kept hints held out for `prior_temp_auto` (`guidance::temperature`), each with the
+    /// prior the pipeline itself gives its pixel without it: half of the hints (alternate ones
+    /// in row-major order) build the prior exactly as [`CheckedGuidance::inputs`] does (both
+    /// layers, slopes, widths), the other half is held out, then the halves swap. At most
+    /// `temperature::MAX_HELD_OUT`, evenly chosen; hints no region of the other half reaches
+    /// are left out. On `left` padded by `pad`.
     pub(crate) fn held_out(
         &self,
         left: &RgbImage,
-        prior: &HintPrior,
         pad: Padding,
-    ) -> Vec<temperature::HeldOut> {
+    ) -> Result<Vec<temperature::HeldOut>> {
         let (config, p) = (&self.config, self.config.prior_params());
-        let colour = |tau: f64| tau.round().clamp(0.0, 255.0) as u8;
-        let mut layers = vec![temperature::Layer {
-            tau: colour(config.tau),
-            length: config.length,
-            logit: p.logit as f32,
-            dist: p.dist as f32,
-        }];
-        if let Some(logit) = config.prior_wide_logit.filter(|&l| l > 0.0) {
-            layers.push(temperature::Layer {
-                tau: colour(config.prior_wide_tau.unwrap_or(40.0)),
-                length: config.prior_wide_length.unwrap_or(60),
-                logit: logit as f32,
-                dist: config.prior_wide_dist.unwrap_or(DEFAULT_WIDE_DIST) as f32,
-            });
+        if !p.active() {
+            return Ok(Vec::new());
         }
-        temperature::held_out(
-            &left.to_rgb8(),
-            &self.hints,
-            &self.slopes,
-            &layers,
-            prior,
-            pad,
-        )
+        let rgb = left.to_rgb8();
+        let list = self.hints.list();
+        let (w, h) = (self.hints.width, self.hints.height);
+        let mut out = Vec::new();
+        for fold in 0..2 {
+            let mut others = SparseHints::empty(w, h);
+            let mut slopes = Vec::new();
+            for (k, q) in list.iter().enumerate().filter(|(k, _)| k % 2 != fold) {
+                others.data[q.y * w + q.x] = q.d;
+                slopes.extend(self.slopes.get(k));
+            }
+            let expanded =
+                cross_expand_tilted(&rgb, &others, &slopes, config.tau as f32, config.length)?
+                    .pad(pad.top, pad.right);
+            let prior = prior_of(
+                &rgb,
+                &others,
+                &slopes,
+                config,
+                &p,
+                pad,
+                &expanded,
+                self.wide_reach,
+            )?;
+            let Some(prior) = prior else { continue };
+            for q in list.iter().skip(fold).step_by(2) {
+                let (y, x) = (q.y + pad.top, q.x);
+                let i = y * prior.width + x;
+                if prior.has_prior(i) {
+                    out.push(temperature::HeldOut {
+                        y,
+                        x,
+                        hint: q.d,
+                        mu: prior.mu[i],
+                        log_gain: prior.log_gain[i],
+                        sigma: prior.sigma_at(i),
+                    });
+                }
+            }
+        }
+        let step = out.len().div_ceil(temperature::MAX_HELD_OUT).max(1);
+        Ok(out.into_iter().step_by(step).collect())
     }
 }
 

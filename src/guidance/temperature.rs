@@ -6,26 +6,23 @@
 //! Where the network is weak (weakly textured or cluttered scenes) a flat network distribution
 //! lets correct hints decide; where it is strong a sharper one keeps what it sees well. No
 //! fixed value suits both, but every kept hint is a measurement at a pixel the prior would
-//! otherwise fill from its neighbours: leave it out, give its pixel the prior its nearest
-//! neighbour would ([`held_out`]), and see which candidate `T` brings the posterior closest to
-//! it ([`choose`]). The network's logits there are its own (the guided checkpoint's hints act
-//! only through the prior), so the test is exact on the network's side.
-//!
-//! What the neighbour's prior approximates: the first layer's region is a cross-based
-//! expansion; here it is the nearest other kept hint within the arm length whose pixel's colour
-//! is within the colour threshold (each channel), carried along its slope, with the layer's
-//! log-odds falling with the distance. The wide layer's reach limit (`prior_wide_reach`) is not
-//! modelled.
+//! otherwise fill from its neighbours: leave it out, give its pixel the prior the other hints
+//! give it, and see which candidate `T` brings the posterior closest to it ([`choose`]). The
+//! network's logits there are its own (the guided checkpoint's hints act only through the
+//! prior), so the test is exact on the network's side. The held-out priors are the pipeline's
+//! own, from half of the hints (`CheckedGuidance::held_out`): its regions exactly, at half the
+//! density. A first variant modelled each region by the held-out hint's nearest same-colour
+//! neighbour and chose T = 1 wrongly at sparse hints: that neighbour is often on another
+//! surface, which a cross-based region reaches only along a path of its colour
+//! (`docs/results/temp_auto/RULE.md`).
 
 use crate::guidance::prior::HintPrior;
-use crate::guidance::SparseHints;
-use crate::io::image::Padding;
 
 /// The temperatures tried, fixed by the rule and not tuned.
 pub(crate) const CANDIDATES: [f32; 5] = [1.0, 1.5, 2.0, 3.0, 5.0];
 
 /// At most this many kept hints are held out (evenly chosen): enough to rank five candidates.
-const MAX_HELD_OUT: usize = 2000;
+pub(crate) const MAX_HELD_OUT: usize = 2000;
 
 /// Fewer held-out hints than this keep the temperature as it is.
 const MIN_HELD_OUT: usize = 20;
@@ -38,20 +35,7 @@ const TIE_PX: f64 = 1e-3;
 /// pixel.
 const CAP_PX: f32 = 3.0;
 
-/// One expansion layer as the held-out test models it.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub(crate) struct Layer {
-    /// Colour threshold (each channel, 0..255).
-    pub tau: u8,
-    /// Arm length in px: neighbours farther than this in x or y are not in the region.
-    pub length: usize,
-    /// Log-odds `λ` at distance 0.
-    pub logit: f32,
-    /// Distance scale `v` in px: `ln A = λ - dist² / (2 v²)`.
-    pub dist: f32,
-}
-
-/// A kept hint with the prior its nearest neighbour gives its pixel without it.
+/// A kept hint with the prior the other half of the hints gives its pixel.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) struct HeldOut {
     /// Pixel on the padded grid.
@@ -60,100 +44,12 @@ pub(crate) struct HeldOut {
     pub x: usize,
     /// The hint's value.
     pub hint: f32,
-    /// The neighbour's value carried to the pixel.
+    /// The other hints' value carried to the pixel.
     pub mu: f32,
-    /// `ln A` of the neighbour's layer at the pixel.
+    /// `ln A` of the prior at the pixel.
     pub log_gain: f32,
     /// The prior's width at the pixel.
     pub sigma: f32,
-}
-
-/// The held-out set of `hints` (the kept ones, image grid; `slopes` in `hints.list()` order,
-/// empty for constant values) on the image `rgb`: each chosen hint with its nearest other
-/// hint's prior, from the first of `layers` whose region holds one; hints that none reaches
-/// are left out. `prior` gives the width at each pixel of the padded grid (`pad`).
-pub(crate) fn held_out(
-    rgb: &[u8],
-    hints: &SparseHints,
-    slopes: &[(f32, f32)],
-    layers: &[Layer],
-    prior: &HintPrior,
-    pad: Padding,
-) -> Vec<HeldOut> {
-    let list = hints.list();
-    let (w, h) = (hints.width, hints.height);
-    let Some(reach) = layers.iter().map(|l| l.length).max() else {
-        return Vec::new();
-    };
-    if list.len() < 2 || rgb.len() != 3 * w * h {
-        return Vec::new();
-    }
-    // Hints bucketed on a grid of `cell` px, so each search reads only nearby cells.
-    let cell = reach.clamp(8, 64);
-    let (cw, ch) = (w.div_ceil(cell), h.div_ceil(cell));
-    let mut buckets = vec![Vec::new(); cw * ch];
-    for (k, q) in list.iter().enumerate() {
-        buckets[(q.y / cell) * cw + q.x / cell].push(k);
-    }
-    let colour = |x: usize, y: usize| {
-        let i = 3 * (y * w + x);
-        [rgb[i], rgb[i + 1], rgb[i + 2]]
-    };
-    let step = list.len().div_ceil(MAX_HELD_OUT).max(1);
-    let mut out = Vec::new();
-    for (k, q) in list.iter().enumerate().step_by(step) {
-        let own = colour(q.x, q.y);
-        // Per layer, the nearest neighbour in its region: (distance², index).
-        let mut best: Vec<Option<(usize, usize)>> = vec![None; layers.len()];
-        let (cx0, cx1) = (
-            q.x.saturating_sub(reach) / cell,
-            (q.x + reach).min(w - 1) / cell,
-        );
-        let (cy0, cy1) = (
-            q.y.saturating_sub(reach) / cell,
-            (q.y + reach).min(h - 1) / cell,
-        );
-        for cy in cy0..=cy1 {
-            for cx in cx0..=cx1 {
-                for &j in &buckets[cy * cw + cx] {
-                    if j == k {
-                        continue;
-                    }
-                    let p = list[j];
-                    let (dx, dy) = (p.x.abs_diff(q.x), p.y.abs_diff(q.y));
-                    let d2 = dx * dx + dy * dy;
-                    let c = colour(p.x, p.y);
-                    let diff = (0..3).map(|ch| c[ch].abs_diff(own[ch])).max().unwrap_or(0);
-                    for (layer, slot) in layers.iter().zip(best.iter_mut()) {
-                        let inside = dx <= layer.length && dy <= layer.length && diff <= layer.tau;
-                        if inside && slot.is_none_or(|(b, _)| d2 < b) {
-                            *slot = Some((d2, j));
-                        }
-                    }
-                }
-            }
-        }
-        let Some((layer, (d2, j))) = layers
-            .iter()
-            .zip(&best)
-            .find_map(|(l, b)| b.map(|b| (l, b)))
-        else {
-            continue;
-        };
-        let p = list[j];
-        let (gx, gy) = slopes.get(j).copied().unwrap_or((0.0, 0.0));
-        let mu = (p.d + gx * (q.x as f32 - p.x as f32) + gy * (q.y as f32 - p.y as f32)).max(0.0);
-        let (y, x) = (q.y + pad.top, q.x);
-        out.push(HeldOut {
-            y,
-            x,
-            hint: q.d,
-            mu,
-            log_gain: layer.logit - d2 as f32 / (2.0 * layer.dist * layer.dist),
-            sigma: prior.sigma_at(y * prior.width + x),
-        });
-    }
-    out
 }
 
 /// The candidate temperature under which the held-out hints' posteriors come closest to them
@@ -277,69 +173,5 @@ mod tests {
             choose(&set, 64, 0, 3.0, |_, _, f| f.copy_from_slice(&agree)),
             None
         );
-    }
-
-    /// Each hint's neighbour is the nearest one of its colour within the arm length, carried
-    /// along its slope, with the first layer that holds one; a hint alone is left out.
-    #[test]
-    fn held_out_hints_take_their_nearest_same_colour_neighbour() {
-        let (w, h) = (40, 10);
-        let mut rgb = vec![0u8; 3 * w * h];
-        for y in 0..h {
-            for x in 0..w {
-                let v = if x < 20 { 50 } else { 200 };
-                rgb[3 * (y * w + x)..][..3].copy_from_slice(&[v, v, v]);
-            }
-        }
-        let mut hints = SparseHints::empty(w, h);
-        // Row 5: x 2, 8 and 18 on the dark half; 22 on the bright half; 39 alone far right.
-        for (x, d) in [(2, 10.0), (8, 11.0), (18, 30.0), (22, 5.0), (39, 7.0)] {
-            hints.data[5 * w + x] = d;
-        }
-        let slopes = vec![(0.5, 0.0), (0.0, 0.0), (0.0, 0.0), (0.0, 0.0), (0.0, 0.0)];
-        let first = Layer {
-            tau: 15,
-            length: 12,
-            logit: 40.0,
-            dist: 30.0,
-        };
-        let prior = HintPrior {
-            batch: 1,
-            height: h + 2,
-            width: w,
-            mu: vec![0.0; (h + 2) * w],
-            log_gain: vec![f32::NEG_INFINITY; (h + 2) * w],
-            sigma: 1.25,
-            sigma_px: Vec::new(),
-            temp: 3.0,
-        };
-        let pad = Padding { top: 2, right: 0 };
-        let out = held_out(&rgb, &hints, &slopes, &[first], &prior, pad);
-        // x 2 <- 8 (6 px); x 8 <- 2 along its slope 0.5: 10 + 3; x 18 <- 8 (10 px);
-        // x 22: the dark 18 is not its colour, 39 is 17 px away: left out; so is 39.
-        let got: Vec<(usize, f32, f32)> = out.iter().map(|o| (o.x, o.hint, o.mu)).collect();
-        assert_eq!(
-            got,
-            vec![(2, 10.0, 11.0), (8, 11.0, 13.0), (18, 30.0, 11.0)]
-        );
-        assert!(out.iter().all(|o| o.y == 7 && o.sigma == 1.25));
-        let lg = 40.0 - 36.0 / (2.0 * 900.0);
-        assert!((out[0].log_gain - lg).abs() < 1e-5);
-        // A wider second layer reaches 22 from 39 (17 px, any colour).
-        let wide = Layer {
-            tau: 255,
-            length: 20,
-            logit: 15.0,
-            dist: 20.0,
-        };
-        let out = held_out(&rgb, &hints, &slopes, &[first, wide], &prior, pad);
-        let far: Vec<(usize, f32)> = out
-            .iter()
-            .filter(|o| o.x >= 20)
-            .map(|o| (o.x, o.mu))
-            .collect();
-        assert_eq!(far, vec![(22, 30.0), (39, 5.0)]);
-        let lg = 15.0 - 16.0 / (2.0 * 400.0);
-        assert!((out.iter().find(|o| o.x == 22).unwrap().log_gain - lg).abs() < 1e-5);
     }
 }

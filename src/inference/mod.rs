@@ -562,8 +562,8 @@ impl StereoModel {
         let hook = layer.volume_hook(&[inputs.fields], band, &self.device);
         let prior = inputs.prior;
         let held_out = match &prior {
-            Some(p) if checked.config.prior_temp_auto == Some(true) => {
-                checked.held_out(left, p, pad)
+            Some(_) if checked.config.prior_temp_auto == Some(true) => {
+                checked.held_out(left, pad)?
             }
             _ => Vec::new(),
         };
