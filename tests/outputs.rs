@@ -462,6 +462,49 @@ fn infer_reports_the_kept_hints_and_their_noise() {
     );
 }
 
+/// `infer --prior-temp-auto true` reports the temperature the hints chose, one of the
+/// candidates, and the output is the one that temperature gives when set; without it nothing
+/// is reported.
+#[test]
+fn infer_with_the_temperature_chosen_by_the_hints_uses_the_one_it_reports() {
+    use guided_stereo::guidance::SparseHints;
+    let dir = tempfile::tempdir().unwrap();
+    let paths = motorcycle_crop(dir.path(), CROP);
+    let gt = motorcycle_crop_gt();
+    let hints = SparseHints::sample_from_gt(&gt, 0.05, 5).unwrap();
+    let hp = dir.path().join("hints.png");
+    hints.write_png(&hp).unwrap();
+    let run = |name: &str, flags: &[&str]| {
+        let out = dir.path().join(format!("{name}.pfm"));
+        let mut args = vec![
+            "infer",
+            "--left",
+            paths[0].to_str().unwrap(),
+            "--right",
+            paths[1].to_str().unwrap(),
+            "--weights",
+            "guided",
+            "--hints",
+            hp.to_str().unwrap(),
+            "--pfm",
+            out.to_str().unwrap(),
+            "--json",
+        ];
+        args.extend_from_slice(flags);
+        let (ok, stdout, e) = cli(&args);
+        assert!(ok, "{e}");
+        let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+        (v, std::fs::read(out).unwrap())
+    };
+    let (plain, _) = run("plain", &[]);
+    assert!(plain["hint_prior_temp"].is_null(), "{plain}");
+    let (auto, chosen) = run("auto", &["--prior-temp-auto", "true"]);
+    let t = auto["hint_prior_temp"].as_f64().expect("a temperature");
+    assert!([1.0, 1.5, 2.0, 3.0, 5.0].contains(&t), "{auto}");
+    let (_, set) = run("set", &["--prior-temp", &t.to_string()]);
+    assert!(chosen == set, "the output of temperature {t} set by hand");
+}
+
 /// `--precision bf16` on each bf16 path this CPU has (AMX, AVX512-BF16): on the Motorcycle
 /// crop, unguided and guided (5 % hints from the ground truth), the disparities stay within
 /// 0.05 px of fp32 on average and the EPE within 0.01 px (issue 14's accuracy bounds).

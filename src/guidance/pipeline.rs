@@ -194,11 +194,11 @@ impl<'a> CheckedGuidance<'a> {
 
 impl CheckedGuidance<'_> {
     /// The kept hints held out for `prior_temp_auto` (`guidance::temperature`), each with the
-    /// prior the pipeline itself gives its pixel without it: half of the hints (alternate ones
-    /// in row-major order) build the prior exactly as [`CheckedGuidance::inputs`] does (both
-    /// layers, slopes, widths), the other half is held out, then the halves swap. At most
-    /// `temperature::MAX_HELD_OUT`, evenly chosen; hints no region of the other half reaches
-    /// are left out. On `left` padded by `pad`.
+    /// prior the pipeline itself gives its pixel without it: in `temperature::FOLDS` folds
+    /// (hint `k` of the row-major list in fold `k mod FOLDS`), the other folds build the prior
+    /// exactly as [`CheckedGuidance::inputs`] does (both layers, slopes, widths) and the fold
+    /// is held out. At most `temperature::MAX_HELD_OUT`, evenly chosen; hints no region of the
+    /// other folds reaches are left out. On `left` padded by `pad`.
     pub(crate) fn held_out(
         &self,
         left: &RgbImage,
@@ -212,10 +212,11 @@ impl CheckedGuidance<'_> {
         let list = self.hints.list();
         let (w, h) = (self.hints.width, self.hints.height);
         let mut out = Vec::new();
-        for fold in 0..2 {
+        let folds = temperature::FOLDS;
+        for fold in 0..folds {
             let mut others = SparseHints::empty(w, h);
             let mut slopes = Vec::new();
-            for (k, q) in list.iter().enumerate().filter(|(k, _)| k % 2 != fold) {
+            for (k, q) in list.iter().enumerate().filter(|(k, _)| k % folds != fold) {
                 others.data[q.y * w + q.x] = q.d;
                 slopes.extend(self.slopes.get(k));
             }
@@ -233,7 +234,7 @@ impl CheckedGuidance<'_> {
                 self.wide_reach,
             )?;
             let Some(prior) = prior else { continue };
-            for q in list.iter().skip(fold).step_by(2) {
+            for q in list.iter().skip(fold).step_by(folds) {
                 let (y, x) = (q.y + pad.top, q.x);
                 let i = y * prior.width + x;
                 if prior.has_prior(i) {
@@ -474,6 +475,37 @@ mod tests {
         }
         hints.data[9 * w + 5] = 90.0;
         (RgbImage::from_rgb8(w, h, &rgb).unwrap(), hints)
+    }
+
+    /// The held-out hints of `prior_temp_auto`: every kept hint the other folds' regions
+    /// reach, at its padded pixel, with the prior those folds give it (each half of the scene
+    /// is one constant plane, so that is the hint's own value), the first layer's log-odds
+    /// there; none with the prior off.
+    #[test]
+    fn held_out_hints_get_the_prior_of_the_other_folds() {
+        let (left, hints) = scene();
+        let pad = Padding::to_multiple(left.height, left.width, 16);
+        let config = GuidanceConfig::new()
+            .with_prior_logit(Some(40.0))
+            .with_reject(Some(3.0));
+        let checked = CheckedGuidance::check(&left, &hints, &config, 192).unwrap();
+        let held = checked.held_out(&left, pad).unwrap();
+        let kept = checked.hints.list();
+        assert_eq!(held.len(), kept.len());
+        let mut seen: Vec<(usize, usize)> = held.iter().map(|o| (o.y - pad.top, o.x)).collect();
+        seen.sort();
+        let mut want: Vec<(usize, usize)> = kept.iter().map(|q| (q.y, q.x)).collect();
+        want.sort();
+        assert_eq!(seen, want, "each kept hint once, the dropped outlier not");
+        let prior = checked.inputs(&left, pad).unwrap().prior.unwrap();
+        for o in &held {
+            assert!((o.mu - o.hint).abs() < 1e-3, "{o:?}");
+            assert!(o.log_gain <= 40.0 && o.log_gain > 39.0, "{o:?}");
+            assert_eq!(o.sigma, prior.sigma_at(o.y * prior.width + o.x));
+            assert!([20.0, 50.0].contains(&o.hint), "{o:?}");
+        }
+        let off = CheckedGuidance::check(&left, &hints, &config.with_prior_logit(None), 192);
+        assert!(off.unwrap().held_out(&left, pad).unwrap().is_empty());
     }
 
     /// `cfg` must fail validation with an error that names `name` and says `why`.

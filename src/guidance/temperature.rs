@@ -10,8 +10,8 @@
 //! give it, and see which candidate `T` brings the posterior closest to it ([`choose`]). The
 //! network's logits there are its own (the guided checkpoint's hints act only through the
 //! prior), so the test is exact on the network's side. The held-out priors are the pipeline's
-//! own, from half of the hints (`CheckedGuidance::held_out`): its regions exactly, at half the
-//! density. A first variant modelled each region by the held-out hint's nearest same-colour
+//! own, from the other folds of the hints (`CheckedGuidance::held_out`): its regions exactly,
+//! at 3/4 of the density. A first variant modelled each region by the held-out hint's nearest same-colour
 //! neighbour and chose T = 1 wrongly at sparse hints: that neighbour is often on another
 //! surface, which a cross-based region reaches only along a path of its colour
 //! (`docs/results/temp_auto/RULE.md`).
@@ -23,6 +23,11 @@ pub(crate) const CANDIDATES: [f32; 5] = [1.0, 1.5, 2.0, 3.0, 5.0];
 
 /// At most this many kept hints are held out (evenly chosen): enough to rank five candidates.
 pub(crate) const MAX_HELD_OUT: usize = 2000;
+
+/// Folds of the held-out test: each fold's hints are judged by the prior of the other folds,
+/// at 3/4 of the density (1.15x the distance to their judges; halves, 1.41x, leaned to the
+/// network at sparse noisy hints: `docs/results/temp_auto/RULE.md`).
+pub(crate) const FOLDS: usize = 4;
 
 /// Fewer held-out hints than this keep the temperature as it is.
 const MIN_HELD_OUT: usize = 20;
