@@ -138,11 +138,11 @@ mod tests {
         }
     }
 
-    /// The posterior is the regression's: at temperature T the network's peak 40 logits high
-    /// loses to a hint of log-odds 40 for T = 3, and wins for T = 1.
+    /// The posterior is the regression's: the network's peak 50 logits high loses to a hint
+    /// of log-odds 40 at T = 3 (50 / 3 against 40) and wins at T = 1.
     #[test]
     fn the_posterior_follows_the_temperature() {
-        let l = peaked(64, 10, 40.0);
+        let l = peaked(64, 10, 50.0);
         let at_hint = posterior_mean(&l, 0, 3.0, 30.0, 40.0, 1.0);
         assert!((at_hint - 30.0).abs() < 0.1, "{at_hint}");
         let at_net = posterior_mean(&l, 0, 1.0, 30.0, 40.0, 1.0);
