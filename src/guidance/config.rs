@@ -504,25 +504,8 @@ impl GuidanceConfig {
         GuidanceConfig,
         Option<f64>,
     )> {
-        match self.reject {
-            Some(t) if t > 0.0 => {
-                let radius = self.reject_radius.unwrap_or_else(|| adaptive_radius(hints));
-                let rule = CheckRule {
-                    fit: self.reject_fit.unwrap_or_default(),
-                    passes: self.reject_passes.unwrap_or(DEFAULT_PASSES),
-                    support_nearest: self
-                        .reject_support_nearest
-                        .unwrap_or(DEFAULT_SUPPORT_NEAREST),
-                    rescue_nearest: self.reject_rescue_nearest.unwrap_or(DEFAULT_RESCUE_NEAREST),
-                    rescue_front: self.reject_rescue_front.unwrap_or(false),
-                    denoise: self.reject_denoise.map_or(DEFAULT_DENOISE, |w| w as f32),
-                    // `reject_denoise 0` turns every draw off, unless this one is set.
-                    denoise_weak: self
-                        .reject_denoise_weak
-                        .or(self.reject_denoise.filter(|&w| w == 0.0))
-                        .map_or(DEFAULT_DENOISE_WEAK, |w| w as f32),
-                    ..CheckRule::new(t as f32, radius, self.tau as f32)
-                };
+        match self.check_rule(hints) {
+            Some(rule) => {
                 let CheckedHints {
                     hints: kept,
                     noise,
@@ -548,6 +531,29 @@ impl GuidanceConfig {
                 self.prior_noise,
             )),
         }
+    }
+
+    /// The consistency check's rule for `hints` under this config (`None` where `reject` is
+    /// unset or 0): the one place the `reject_*` settings become a [`CheckRule`].
+    pub fn check_rule(&self, hints: &SparseHints) -> Option<CheckRule> {
+        let t = self.reject.filter(|&t| t > 0.0)?;
+        let radius = self.reject_radius.unwrap_or_else(|| adaptive_radius(hints));
+        Some(CheckRule {
+            fit: self.reject_fit.unwrap_or_default(),
+            passes: self.reject_passes.unwrap_or(DEFAULT_PASSES),
+            support_nearest: self
+                .reject_support_nearest
+                .unwrap_or(DEFAULT_SUPPORT_NEAREST),
+            rescue_nearest: self.reject_rescue_nearest.unwrap_or(DEFAULT_RESCUE_NEAREST),
+            rescue_front: self.reject_rescue_front.unwrap_or(false),
+            denoise: self.reject_denoise.map_or(DEFAULT_DENOISE, |w| w as f32),
+            // `reject_denoise 0` turns every draw off, unless this one is set.
+            denoise_weak: self
+                .reject_denoise_weak
+                .or(self.reject_denoise.filter(|&w| w == 0.0))
+                .map_or(DEFAULT_DENOISE_WEAK, |w| w as f32),
+            ..CheckRule::new(t as f32, radius, self.tau as f32)
+        })
     }
 
     /// This config with `prior_temp_noisy` as its temperature where the hints' own noise
@@ -792,6 +798,52 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("prior_noise") && e.contains(">= 0"), "{e}");
+    }
+
+    /// Every `reject_*` setting reaches the check's rule, each with its default when unset;
+    /// `reject_denoise 0` also turns the weak-texture draw off unless that is set.
+    #[test]
+    fn every_check_setting_reaches_the_rule() {
+        let hints = SparseHints::empty(100, 100);
+        assert_eq!(GuidanceConfig::new().check_rule(&hints), None, "no check");
+        let off = GuidanceConfig::new().with_reject(Some(0.0));
+        assert_eq!(off.check_rule(&hints), None, "0: no check");
+        let base = GuidanceConfig::new().with_reject(Some(3.0));
+        let defaults = base.check_rule(&hints).unwrap();
+        assert_eq!(defaults, CheckRule::new(3.0, adaptive_radius(&hints), 15.0));
+        let all = base
+            .clone()
+            .with_reject(Some(2.5))
+            .with_reject_radius(Some(17))
+            .with_tau(9.0)
+            .with_reject_fit(Some(ConsistencyFit::Median))
+            .with_reject_passes(Some(2))
+            .with_reject_support_nearest(Some(4))
+            .with_reject_rescue_nearest(Some(5))
+            .with_reject_rescue_front(Some(true))
+            .with_reject_denoise(Some(0.25))
+            .with_reject_denoise_weak(Some(0.75));
+        assert_eq!(
+            all.check_rule(&hints).unwrap(),
+            CheckRule {
+                threshold: 2.5,
+                radius: 17,
+                tau: 9.0,
+                fit: ConsistencyFit::Median,
+                passes: 2,
+                support_nearest: 4,
+                denoise: 0.25,
+                denoise_weak: 0.75,
+                rescue_nearest: 5,
+                rescue_front: true,
+            }
+        );
+        let no_draw = base.clone().with_reject_denoise(Some(0.0));
+        let rule = no_draw.check_rule(&hints).unwrap();
+        assert_eq!((rule.denoise, rule.denoise_weak), (0.0, 0.0));
+        let weak_only = no_draw.with_reject_denoise_weak(Some(1.0));
+        let rule = weak_only.check_rule(&hints).unwrap();
+        assert_eq!((rule.denoise, rule.denoise_weak), (0.0, 1.0));
     }
 
     /// `prior_temp_noisy` replaces the prior's temperature only where the hints' own noise
