@@ -257,6 +257,12 @@ pub struct GuidanceConfig {
     /// flatter. Unset: false (the temperature as recorded or set).
     #[cfg_attr(feature = "cli", arg(long))]
     pub prior_temp_auto: Option<bool>,
+    /// Choose the radius the slopes are fitted over (`expand_slope`) per image among 2, 3 and
+    /// 4.5 hint spacings by how close each carries the kept hints, held out in four folds, to
+    /// their own values (no network; `pipeline::choose_slope_radius`). A `reject_radius` that
+    /// is set is used as set. Unset: false (the check's radius).
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub expand_slope_auto: Option<bool>,
     /// What the consistency check compares a hint with: `plane` (default), a robust plane
     /// through its neighbours, or `median`, their median (the first guided checkpoints').
     #[cfg_attr(feature = "cli", arg(long))]
@@ -315,6 +321,7 @@ impl Default for GuidanceConfig {
             prior_noise_weak: None,
             prior_temp_noisy: None,
             prior_temp_auto: None,
+            expand_slope_auto: None,
             reject_fit: None,
             expand_slope: None,
         }
@@ -414,6 +421,7 @@ impl GuidanceConfig {
         with_prior_noise_weak => prior_noise_weak: Option<f64>,
         with_prior_temp_noisy => prior_temp_noisy: Option<f64>,
         with_prior_temp_auto => prior_temp_auto: Option<bool>,
+        with_expand_slope_auto => expand_slope_auto: Option<bool>,
         with_reject_fit => reject_fit: Option<ConsistencyFit>,
         with_expand_slope => expand_slope: Option<f64>,
     }
@@ -703,6 +711,7 @@ impl GuidanceConfig {
             prior_noise_weak: self.prior_noise_weak.or(from.prior_noise_weak),
             prior_temp_noisy: self.prior_temp_noisy.or(from.prior_temp_noisy),
             prior_temp_auto: self.prior_temp_auto.or(from.prior_temp_auto),
+            expand_slope_auto: self.expand_slope_auto.or(from.expand_slope_auto),
             reject_fit: self.reject_fit.or(from.reject_fit),
             expand_slope: self.expand_slope.or(from.expand_slope),
             ..self

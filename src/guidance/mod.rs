@@ -77,7 +77,7 @@ pub fn full_fields(
 ) -> Result<GuidanceFields> {
     hints.check_size(left.width, left.height)?;
     if config.mode.expands() {
-        let slopes = pipeline::slopes_of(left, hints, config)?;
+        let (slopes, _) = pipeline::slopes_of(left, hints, config)?;
         expansion::cross_expand_tilted(
             &left.to_rgb8(),
             hints,
@@ -100,7 +100,7 @@ pub fn quarter_fields(
     pad: Padding,
 ) -> Result<QuarterFields> {
     hints.check_size(left.width, left.height)?;
-    let slopes = pipeline::slopes_of(left, hints, config)?;
+    let (slopes, _) = pipeline::slopes_of(left, hints, config)?;
     pipeline::quarter_fields_of(left, hints, &slopes, config, pad)
 }
 
@@ -119,7 +119,7 @@ pub fn hint_prior(
     }
     hints.check_size(left.width, left.height)?;
     let rgb = left.to_rgb8();
-    let slopes = pipeline::slopes_of(left, hints, config)?;
+    let (slopes, _) = pipeline::slopes_of(left, hints, config)?;
     let expanded =
         expansion::cross_expand_tilted(&rgb, hints, &slopes, config.tau as f32, config.length)?
             .pad(pad.top, pad.right);

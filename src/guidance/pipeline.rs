@@ -46,6 +46,9 @@ pub struct CheckedGuidance<'a> {
     /// it along (`expand_slope`); empty: the paper's constant value. From the whole image's
     /// hints: strips take their rows' part.
     pub slopes: Vec<(f32, f32)>,
+    /// The radius in px the slopes were fitted over where the hints chose it
+    /// (`expand_slope_auto`); `None`: the check's radius.
+    pub slope_radius: Option<usize>,
 }
 
 /// What the check made of the hints, for reports (`infer --json`).
@@ -65,6 +68,9 @@ pub struct HintReport {
     /// Kept hints the expansion carries along a non-zero slope (`expand_slope`); `None`
     /// where the slope is off (the paper's constant value).
     pub tilted: Option<usize>,
+    /// The radius (px) of the slope fit where the hints chose it (`expand_slope_auto`);
+    /// `None`: the check's radius.
+    pub slope_radius_px: Option<usize>,
     /// The prior's temperature the hints chose for this image (`prior_temp_auto`, module
     /// `guidance::temperature`; the mean over strips of a tiled image); `None` where it is
     /// not chosen per image.
@@ -95,7 +101,7 @@ impl<'a> CheckedGuidance<'a> {
         hints.validate(max_disp)?;
         let (kept, config, noise_px) = config.consistent_hints(left, hints)?;
         let wide_reach = wide_reach_of(&kept, &config);
-        let slopes = slopes_of(left, &kept, &config)?;
+        let (slopes, slope_radius) = slopes_of(left, &kept, &config)?;
         Ok(Self {
             hints: kept,
             config,
@@ -103,6 +109,7 @@ impl<'a> CheckedGuidance<'a> {
             noise_px,
             wide_reach,
             slopes,
+            slope_radius,
         })
     }
 
@@ -115,6 +122,7 @@ impl<'a> CheckedGuidance<'a> {
             wide_reach_px: self.wide_reach,
             tilted: (!self.slopes.is_empty())
                 .then(|| self.slopes.iter().filter(|s| **s != (0.0, 0.0)).count()),
+            slope_radius_px: self.slope_radius,
             prior_temp: None,
         }
     }
@@ -143,6 +151,7 @@ impl<'a> CheckedGuidance<'a> {
             noise_px: self.noise_px,
             wide_reach: self.wide_reach,
             slopes,
+            slope_radius: self.slope_radius,
         }
     }
 
@@ -343,34 +352,104 @@ pub(crate) const DEFAULT_EXPAND_SLOPE: f64 = 0.5;
 
 /// Per hint of `hints` (a whole image's, checked), the slope the expansion carries it along
 /// under `config` (`consistency::hint_slopes` over the consistency check's radius, tau and
-/// threshold, 3 px where the check is off); empty where `expand_slope` is 0, or unset with
-/// the prior off.
+/// threshold, 3 px where the check is off; with `expand_slope_auto`, the radius the hints
+/// choose, [`choose_slope_radius`], returned too); empty where `expand_slope` is 0, or unset
+/// with the prior off.
 pub(crate) fn slopes_of(
     left: &RgbImage,
     hints: &SparseHints,
     config: &GuidanceConfig,
-) -> Result<Vec<(f32, f32)>> {
+) -> Result<(Vec<(f32, f32)>, Option<usize>)> {
     let default = if config.prior_params().active() {
         DEFAULT_EXPAND_SLOPE
     } else {
         0.0
     };
-    let max = config.expand_slope.unwrap_or(default);
+    let max = config.expand_slope.unwrap_or(default) as f32;
     if max <= 0.0 || hints.count() == 0 {
-        return Ok(Vec::new());
+        return Ok((Vec::new(), None));
     }
+    let threshold = config.reject.filter(|&t| t > 0.0).unwrap_or(3.0) as f32;
+    let chosen = match (config.expand_slope_auto, config.reject_radius) {
+        (Some(true), None) => choose_slope_radius(left, hints, config, threshold, max)?,
+        _ => None,
+    };
     let radius = config
         .reject_radius
+        .or(chosen)
         .unwrap_or_else(|| adaptive_radius(hints));
-    let threshold = config.reject.filter(|&t| t > 0.0).unwrap_or(3.0);
-    hint_slopes(
-        left,
-        hints,
-        radius,
-        config.tau as f32,
-        threshold as f32,
-        max as f32,
-    )
+    let slopes = hint_slopes(left, hints, radius, config.tau as f32, threshold, max)?;
+    Ok((slopes, chosen))
+}
+
+/// The candidate radii of `expand_slope_auto`, in mean hint spacings `sqrt(W H / n)` (each
+/// clamped to 10-60 px like the check's; 3 is the check's own). Fixed by
+/// `docs/results/slope_radius/RULE.md`, not tuned.
+const SLOPE_RADIUS_SPACINGS: [f64; 3] = [2.0, 3.0, 4.5];
+
+/// The radius of the slope fit that carries the kept `hints` closest to themselves, or `None`
+/// (the check's radius) on a tie (within 0.001 px a hint) or with fewer than 20 held out: in
+/// the folds of `guidance::temperature`, each fold's hints held out against the first-layer
+/// expansion of the others with their slopes fitted over each candidate radius, the error at
+/// each held-out hint the expansion reaches capped at 3 px. No network: a slope only carries
+/// a value, which a clean held-out hint measures exactly.
+fn choose_slope_radius(
+    left: &RgbImage,
+    hints: &SparseHints,
+    config: &GuidanceConfig,
+    threshold: f32,
+    max: f32,
+) -> Result<Option<usize>> {
+    let (w, h, n) = (hints.width, hints.height, hints.count());
+    let spacing = ((w * h) as f64 / n.max(1) as f64).sqrt();
+    let mut radii: Vec<usize> = SLOPE_RADIUS_SPACINGS
+        .iter()
+        .map(|k| (k * spacing).round().clamp(10.0, 60.0) as usize)
+        .collect();
+    radii.dedup();
+    let default = adaptive_radius(hints);
+    if radii.len() < 2 {
+        return Ok(None);
+    }
+    let (rgb, list) = (left.to_rgb8(), hints.list());
+    let tau = config.tau as f32;
+    let folds = temperature::FOLDS;
+    let mut errors = vec![0f64; radii.len()];
+    let mut held = 0;
+    for fold in 0..folds {
+        let mut others = SparseHints::empty(w, h);
+        for (_, q) in list.iter().enumerate().filter(|(k, _)| k % folds != fold) {
+            others.data[q.y * w + q.x] = q.d;
+        }
+        if others.count() == 0 {
+            continue;
+        }
+        for (c, (&r, e)) in radii.iter().zip(errors.iter_mut()).enumerate() {
+            let slopes = hint_slopes(left, &others, r, tau, threshold, max)?;
+            let f = cross_expand_tilted(&rgb, &others, &slopes, tau, config.length)?;
+            for q in list.iter().skip(fold).step_by(folds) {
+                let i = q.y * w + q.x;
+                if f.in_region(i) {
+                    *e += f64::from((f.disp[i] - q.d).abs().min(temperature::CAP_PX));
+                    held += usize::from(c == 0);
+                }
+            }
+        }
+    }
+    if held < temperature::MIN_HELD_OUT {
+        return Ok(None);
+    }
+    let (best, err) = radii
+        .iter()
+        .zip(&errors)
+        .min_by(|a, b| a.1.total_cmp(b.1))
+        .expect("candidates");
+    let at_default = radii.iter().zip(&errors).find(|(r, _)| **r == default);
+    Ok(match at_default {
+        Some((_, e)) if *e <= err + temperature::TIE_PX * held as f64 => None,
+        _ if *best == default => None,
+        _ => Some(*best),
+    })
 }
 
 /// The wide layer's reach in px for `hints` (a whole image's) under `config`: `None` where

@@ -15,6 +15,10 @@
 //! neighbour and chose T = 1 wrongly at sparse hints: that neighbour is often on another
 //! surface, which a cross-based region reaches only along a path of its colour
 //! (`docs/results/temp_auto/RULE.md`).
+//!
+//! The folds, the cap, the tie and the minimum count are shared with the slope fit's radius
+//! chosen the same way without the network (`pipeline::choose_slope_radius`,
+//! `expand_slope_auto`).
 
 use crate::guidance::prior::HintPrior;
 
@@ -30,15 +34,15 @@ pub(crate) const MAX_HELD_OUT: usize = 2000;
 pub(crate) const FOLDS: usize = 4;
 
 /// Fewer held-out hints than this keep the temperature as it is.
-const MIN_HELD_OUT: usize = 20;
+pub(crate) const MIN_HELD_OUT: usize = 20;
 
 /// A candidate replaces the current temperature only when it brings the held-out hints closer
 /// by more than this many px each on average (less is a tie, rounding).
-const TIE_PX: f64 = 1e-3;
+pub(crate) const TIE_PX: f64 = 1e-3;
 
 /// A held-out hint's error counts at most this many px: a kept outlier no more than a bad
 /// pixel.
-const CAP_PX: f32 = 3.0;
+pub(crate) const CAP_PX: f32 = 3.0;
 
 /// A kept hint with the prior the other half of the hints gives its pixel.
 #[derive(Debug, Clone, Copy, PartialEq)]

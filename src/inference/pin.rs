@@ -112,6 +112,7 @@ mod tests {
             noise_px: Some(0.05),
             wide_reach: None,
             slopes: Vec::new(),
+            slope_radius: None,
         };
         let fields = clean_region(&left, &checked)
             .unwrap()
@@ -163,6 +164,7 @@ mod tests {
             noise_px: Some(0.0),
             wide_reach: None,
             slopes: Vec::new(),
+            slope_radius: None,
         };
         let fields = clean_region(&left, &checked).unwrap().unwrap();
         let region = fields.region_mask();
