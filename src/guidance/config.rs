@@ -260,7 +260,8 @@ pub struct GuidanceConfig {
     /// Choose the radius the slopes are fitted over (`expand_slope`) per image among 2, 3 and
     /// 4.5 hint spacings by how close each carries the kept hints, held out in four folds, to
     /// their own values (no network; `pipeline::choose_slope_radius`). A `reject_radius` that
-    /// is set is used as set. Unset: false (the check's radius).
+    /// is set is used as set. Unset: true (`docs/results/slope_radius/RULE.md`); false: the
+    /// check's radius.
     #[cfg_attr(feature = "cli", arg(long))]
     pub expand_slope_auto: Option<bool>,
     /// What the consistency check compares a hint with: `plane` (default), a robust plane

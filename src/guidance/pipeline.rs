@@ -350,11 +350,20 @@ fn wide_noisy(config: &GuidanceConfig) -> bool {
 /// `guided-fs` checkpoint) nothing measured it: they keep the constant value unless set.
 pub(crate) const DEFAULT_EXPAND_SLOPE: f64 = 0.5;
 
+/// Whether the slope fit's radius is chosen per image ([`choose_slope_radius`]) where
+/// `expand_slope_auto` is unset. **Decision** (`docs/results/slope_radius/RULE.md`, fixed
+/// before its figures): on. On the generated scenes (richly / half weakly textured) guided
+/// EPE 0.972 / 0.967x over clean and noisy hints at 0.5-10 % (clean 10 % 0.877 / 0.851x; no
+/// row above 0.999), 0.978 / 0.964x with 16 LiDAR beams, covered rows 0.92x with hints only
+/// in rows 0.4-1; it costs about 0.2 s a Motorcycle frame at 5-10 % hints (12 slope fits and
+/// expansions).
+pub(crate) const DEFAULT_EXPAND_SLOPE_AUTO: bool = true;
+
 /// Per hint of `hints` (a whole image's, checked), the slope the expansion carries it along
 /// under `config` (`consistency::hint_slopes` over the consistency check's radius, tau and
-/// threshold, 3 px where the check is off; with `expand_slope_auto`, the radius the hints
-/// choose, [`choose_slope_radius`], returned too); empty where `expand_slope` is 0, or unset
-/// with the prior off.
+/// threshold, 3 px where the check is off; with `expand_slope_auto` (by default), the radius
+/// the hints choose, [`choose_slope_radius`], returned too); empty where `expand_slope` is 0,
+/// or unset with the prior off.
 pub(crate) fn slopes_of(
     left: &RgbImage,
     hints: &SparseHints,
@@ -370,8 +379,11 @@ pub(crate) fn slopes_of(
         return Ok((Vec::new(), None));
     }
     let threshold = config.reject.filter(|&t| t > 0.0).unwrap_or(3.0) as f32;
-    let chosen = match (config.expand_slope_auto, config.reject_radius) {
-        (Some(true), None) => choose_slope_radius(left, hints, config, threshold, max)?,
+    let auto = config
+        .expand_slope_auto
+        .unwrap_or(DEFAULT_EXPAND_SLOPE_AUTO);
+    let chosen = match config.reject_radius {
+        None if auto => choose_slope_radius(left, hints, config, threshold, max)?,
         _ => None,
     };
     let radius = config
