@@ -368,7 +368,7 @@ pub(crate) fn slopes_of(
     left: &RgbImage,
     hints: &SparseHints,
     config: &GuidanceConfig,
-) -> Result<(Vec<(f32, f32)>, Option<usize>)> {
+) -> Result<(Slopes, Option<usize>)> {
     let default = if config.prior_params().active() {
         DEFAULT_EXPAND_SLOPE
     } else {
@@ -393,6 +393,9 @@ pub(crate) fn slopes_of(
     let slopes = hint_slopes(left, hints, radius, config.tau as f32, threshold, max)?;
     Ok((slopes, chosen))
 }
+
+/// Per hint of a list, the slope `(gx, gy)` the expansion carries it along (empty: constant).
+type Slopes = Vec<(f32, f32)>;
 
 /// The candidate radii of `expand_slope_auto`, in mean hint spacings `sqrt(W H / n)` (each
 /// clamped to 10-60 px like the check's; 3 is the check's own). Fixed by
