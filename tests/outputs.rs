@@ -396,6 +396,34 @@ fn the_confidence_ranks_pixels_by_their_error_and_filters_them() {
     );
 }
 
+/// `infer --weights guided --json` of the pair `paths` with the hints `hints` and `flags`,
+/// its disparity written to `out`: the report, after asserting the run succeeded.
+fn infer_guided_json(
+    paths: &[std::path::PathBuf],
+    hints: &std::path::Path,
+    out: &std::path::Path,
+    flags: &[&str],
+) -> serde_json::Value {
+    let mut args = vec![
+        "infer",
+        "--left",
+        paths[0].to_str().unwrap(),
+        "--right",
+        paths[1].to_str().unwrap(),
+        "--weights",
+        "guided",
+        "--hints",
+        hints.to_str().unwrap(),
+        "--pfm",
+        out.to_str().unwrap(),
+        "--json",
+    ];
+    args.extend_from_slice(flags);
+    let (ok, stdout, e) = cli(&args);
+    assert!(ok, "{e}");
+    serde_json::from_str(stdout.trim()).unwrap()
+}
+
 /// `infer --json` with hints reports what the consistency check kept and the noise it
 /// estimated (which widens the prior): near 0 for hints from the ground truth, near 1 px for
 /// N(0, 1 px) noise with 10 % outliers, most of which it drops.
@@ -417,22 +445,7 @@ fn infer_reports_the_kept_hints_and_their_noise() {
         let hp = dir.path().join(format!("{name}_hints.png"));
         hints.write_png(&hp).unwrap();
         let out = dir.path().join(format!("{name}.pfm"));
-        let (ok, stdout, e) = cli(&[
-            "infer",
-            "--left",
-            paths[0].to_str().unwrap(),
-            "--right",
-            paths[1].to_str().unwrap(),
-            "--weights",
-            "guided",
-            "--hints",
-            hp.to_str().unwrap(),
-            "--pfm",
-            out.to_str().unwrap(),
-            "--json",
-        ]);
-        assert!(ok, "{e}");
-        let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+        let v = infer_guided_json(&paths, &hp, &out, &[]);
         let (n, kept) = (
             v["hints"].as_u64().unwrap(),
             v["hints_kept"].as_u64().unwrap(),
@@ -476,24 +489,7 @@ fn infer_with_the_temperature_chosen_by_the_hints_uses_the_one_it_reports() {
     hints.write_png(&hp).unwrap();
     let run = |name: &str, flags: &[&str]| {
         let out = dir.path().join(format!("{name}.pfm"));
-        let mut args = vec![
-            "infer",
-            "--left",
-            paths[0].to_str().unwrap(),
-            "--right",
-            paths[1].to_str().unwrap(),
-            "--weights",
-            "guided",
-            "--hints",
-            hp.to_str().unwrap(),
-            "--pfm",
-            out.to_str().unwrap(),
-            "--json",
-        ];
-        args.extend_from_slice(flags);
-        let (ok, stdout, e) = cli(&args);
-        assert!(ok, "{e}");
-        let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+        let v = infer_guided_json(&paths, &hp, &out, flags);
         (v, std::fs::read(out).unwrap())
     };
     let (plain, _) = run("plain", &[]);

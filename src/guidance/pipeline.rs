@@ -223,12 +223,7 @@ impl CheckedGuidance<'_> {
         let mut out = Vec::new();
         let folds = temperature::FOLDS;
         for fold in 0..folds {
-            let mut others = SparseHints::empty(w, h);
-            let mut slopes = Vec::new();
-            for (k, q) in list.iter().enumerate().filter(|(k, _)| k % folds != fold) {
-                others.data[q.y * w + q.x] = q.d;
-                slopes.extend(self.slopes.get(k));
-            }
+            let (others, slopes) = fold_complement(&list, w, h, fold, &self.slopes);
             let expanded =
                 cross_expand_tilted(&rgb, &others, &slopes, config.tau as f32, config.length)?
                     .pad(pad.top, pad.right);
@@ -397,6 +392,26 @@ pub(crate) fn slopes_of(
 /// Per hint of a list, the slope `(gx, gy)` the expansion carries it along (empty: constant).
 type Slopes = Vec<(f32, f32)>;
 
+/// The hints of `list` (row-major, of a `w x h` image) outside fold `fold` of the held-out
+/// tests (hint `k` is in fold `k mod temperature::FOLDS`), with their `slopes` where there
+/// are any: what judges that fold's hints.
+fn fold_complement(
+    list: &[crate::guidance::hints::Hint],
+    w: usize,
+    h: usize,
+    fold: usize,
+    slopes: &[(f32, f32)],
+) -> (SparseHints, Slopes) {
+    let mut others = SparseHints::empty(w, h);
+    let mut kept = Vec::new();
+    let folds = temperature::FOLDS;
+    for (k, q) in list.iter().enumerate().filter(|(k, _)| k % folds != fold) {
+        others.data[q.y * w + q.x] = q.d;
+        kept.extend(slopes.get(k));
+    }
+    (others, kept)
+}
+
 /// The candidate radii of `expand_slope_auto`, in mean hint spacings `sqrt(W H / n)` (each
 /// clamped to 10-60 px like the check's; 3 is the check's own). Fixed by
 /// `docs/results/slope_radius/RULE.md`, not tuned.
@@ -432,10 +447,7 @@ fn choose_slope_radius(
     let mut errors = vec![0f64; radii.len()];
     let mut held = 0;
     for fold in 0..folds {
-        let mut others = SparseHints::empty(w, h);
-        for (_, q) in list.iter().enumerate().filter(|(k, _)| k % folds != fold) {
-            others.data[q.y * w + q.x] = q.d;
-        }
+        let (others, _) = fold_complement(&list, w, h, fold, &[]);
         if others.count() == 0 {
             continue;
         }
@@ -600,6 +612,54 @@ mod tests {
         }
         let off = CheckedGuidance::check(&left, &hints, &config.with_prior_logit(None), 192);
         assert!(off.unwrap().held_out(&left, pad).unwrap().is_empty());
+    }
+
+    /// `expand_slope_auto`: on a surface whose slope changes (a sine of period 80 px in x), a
+    /// plane fitted over more neighbours averages its slope away (over a radius of 16, 24 and
+    /// 36 px about 0.85, 0.69 and 0.40 of it), so the held-out hints choose the smallest
+    /// candidate; on a plane the largest; a `reject_radius` that is set, or the option off,
+    /// keeps the check's radius.
+    #[test]
+    fn the_slope_radius_is_the_one_that_carries_held_out_hints_best() {
+        let (w, h) = (160, 160);
+        let left = RgbImage::from_rgb8(w, h, &vec![90u8; 3 * w * h]).unwrap();
+        let surface = |f: &dyn Fn(f32) -> f32| {
+            let mut hints = SparseHints::empty(w, h);
+            for y in (4..h).step_by(8) {
+                for x in (4..w).step_by(8) {
+                    hints.data[y * w + x] = f(x as f32);
+                }
+            }
+            hints
+        };
+        let period = 80.0 / std::f32::consts::TAU;
+        let wavy = surface(&|x| 40.0 + 5.0 * (x / period).sin());
+        let plane = surface(&|x| 30.0 + 0.1 * x);
+        // 400 hints on 25,600 px: spacing 8 px, candidates 16, 24 (the check's), 36.
+        assert_eq!(adaptive_radius(&wavy), 24);
+        let config = GuidanceConfig::new()
+            .with_prior_logit(Some(40.0))
+            .with_reject(Some(3.0));
+        let (slopes, chosen) = slopes_of(&left, &wavy, &config).unwrap();
+        assert_eq!(chosen, Some(16));
+        assert_eq!(slopes.len(), wavy.count());
+        let fixed = slopes_of(
+            &left,
+            &wavy,
+            &config.clone().with_expand_slope_auto(Some(false)),
+        );
+        let (fixed, none) = fixed.unwrap();
+        assert_eq!(none, None);
+        assert_ne!(fixed, slopes, "the radius chosen is the one fitted");
+        // On a plane the fit is exact but for its ridge term, which more neighbours weaken:
+        // the largest radius, as on the planar generated scenes.
+        assert_eq!(slopes_of(&left, &plane, &config).unwrap().1, Some(36));
+        let set = config.clone().with_reject_radius(Some(24));
+        assert_eq!(slopes_of(&left, &wavy, &set).unwrap().1, None);
+        // Through the check (which keeps the plane's clean hints as they are), reported.
+        let checked = CheckedGuidance::check(&left, &plane, &config, 192).unwrap();
+        assert_eq!(checked.report().slope_radius_px, Some(36));
+        assert_eq!(checked.rows(0..80).slope_radius, Some(36), "strips keep it");
     }
 
     /// `cfg` must fail validation with an error that names `name` and says `why`.
