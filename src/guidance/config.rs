@@ -252,9 +252,9 @@ pub struct GuidanceConfig {
     #[cfg_attr(feature = "cli", arg(long))]
     pub prior_temp_noisy: Option<f64>,
     /// Choose the prior's temperature per image among 1, 1.5, 2, 3 and 5 by how well each
-    /// predicts every kept hint from its nearest neighbour, the hint left out (module
-    /// `guidance::temperature`): a strong network gets a sharper distribution, a weak one a
-    /// flatter. Unset: false (the temperature as recorded or set).
+    /// predicts the kept hints held out in four folds, each under the prior the other folds
+    /// give it (module `guidance::temperature`): a strong network gets a sharper distribution,
+    /// a weak one a flatter. Unset: false (the temperature as recorded or set).
     #[cfg_attr(feature = "cli", arg(long))]
     pub prior_temp_auto: Option<bool>,
     /// Choose the radius the slopes are fitted over (`expand_slope`) per image among 2, 3 and

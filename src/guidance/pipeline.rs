@@ -437,6 +437,7 @@ fn choose_slope_radius(
         .map(|k| (k * spacing).round().clamp(10.0, 60.0) as usize)
         .collect();
     radii.dedup();
+    // The check's own radius: three spacings, the second candidate.
     let default = adaptive_radius(hints);
     if radii.len() < 2 {
         return Ok(None);
@@ -466,17 +467,9 @@ fn choose_slope_radius(
     if held < temperature::MIN_HELD_OUT {
         return Ok(None);
     }
-    let (best, err) = radii
-        .iter()
-        .zip(&errors)
-        .min_by(|a, b| a.1.total_cmp(b.1))
-        .expect("candidates");
-    let at_default = radii.iter().zip(&errors).find(|(r, _)| **r == default);
-    Ok(match at_default {
-        Some((_, e)) if *e <= err + temperature::TIE_PX * held as f64 => None,
-        _ if *best == default => None,
-        _ => Some(*best),
-    })
+    Ok(temperature::better_than_current(
+        &radii, &errors, default, held,
+    ))
 }
 
 /// The wide layer's reach in px for `hints` (a whole image's) under `config`: `None` where

@@ -9,16 +9,16 @@
 //! otherwise fill from its neighbours: leave it out, give its pixel the prior the other hints
 //! give it, and see which candidate `T` brings the posterior closest to it ([`choose`]). The
 //! network's logits there are its own (the guided checkpoint's hints act only through the
-//! prior), so the test is exact on the network's side. The held-out priors are the pipeline's
-//! own, from the other folds of the hints (`CheckedGuidance::held_out`): its regions exactly,
-//! at 3/4 of the density. A first variant modelled each region by the held-out hint's nearest same-colour
-//! neighbour and chose T = 1 wrongly at sparse hints: that neighbour is often on another
-//! surface, which a cross-based region reaches only along a path of its colour
-//! (`docs/results/temp_auto/RULE.md`).
+//! prior), so the test is exact on the network's side. The held-out priors are the
+//! pipeline's own, from the other folds of the hints (`CheckedGuidance::held_out`): its
+//! regions exactly, at 3/4 of the density. A first variant modelled each region by the
+//! held-out hint's nearest same-colour neighbour and chose T = 1 wrongly at sparse hints: that
+//! neighbour is often on another surface, which a cross-based region reaches only along a path
+//! of its colour (`docs/results/temp_auto/RULE.md`).
 //!
-//! The folds, the cap, the tie and the minimum count are shared with the slope fit's radius
-//! chosen the same way without the network (`pipeline::choose_slope_radius`,
-//! `expand_slope_auto`).
+//! The folds, the cap, the tie, the minimum count and the choice among candidates
+//! ([`better_than_current`]) are shared with the slope fit's radius chosen the same way
+//! without the network (`pipeline::choose_slope_radius`, `expand_slope_auto`).
 
 use crate::guidance::prior::HintPrior;
 
@@ -44,7 +44,7 @@ pub(crate) const TIE_PX: f64 = 1e-3;
 /// pixel.
 pub(crate) const CAP_PX: f32 = 3.0;
 
-/// A kept hint with the prior the other half of the hints gives its pixel.
+/// A kept hint with the prior the other folds of the hints give its pixel.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) struct HeldOut {
     /// Pixel on the padded grid.
@@ -63,9 +63,9 @@ pub(crate) struct HeldOut {
 
 /// The candidate temperature under which the held-out hints' posteriors come closest to them
 /// (the sum of their errors, each capped at 3 px), or `None` (keep the temperature as it is)
-/// with fewer than 20 of them or where `current` ties the best (within 0.001 px a hint). `logits(y, x, fine)` writes the
-/// network's full-resolution logits of a padded-grid pixel to `fine`, whose level 0 is
-/// `first`.
+/// with fewer than 20 of them or where `current` ties the best ([`better_than_current`]).
+/// `logits(y, x, fine)` writes the network's full-resolution logits of a padded-grid pixel to
+/// `fine`, whose level 0 is `first`.
 pub(crate) fn choose(
     held: &[HeldOut],
     levels: usize,
@@ -85,19 +85,25 @@ pub(crate) fn choose(
             *e += (d - h.hint).abs().min(CAP_PX) as f64;
         }
     }
-    let (best, err) = CANDIDATES
+    better_than_current(&CANDIDATES, &errors, current, held.len())
+}
+
+/// The candidate with the smallest summed error over `held` held-out hints, or `None` where
+/// `current` (if among the candidates) is within [`TIE_PX`] a hint of it: the choice of both
+/// held-out tests.
+pub(crate) fn better_than_current<T: Copy + PartialEq>(
+    candidates: &[T],
+    errors: &[f64],
+    current: T,
+    held: usize,
+) -> Option<T> {
+    let (best, err) = candidates
         .iter()
         .zip(errors)
-        .min_by(|a, b| a.1.total_cmp(&b.1))
-        .expect("candidates");
-    let kept = CANDIDATES
-        .iter()
-        .zip(errors)
-        .find(|(t, _)| **t == current)
-        .map(|(_, e)| e);
-    match kept {
-        Some(e) if e <= err + TIE_PX * held.len() as f64 => None,
-        _ if *best == current => None,
+        .min_by(|a, b| a.1.total_cmp(b.1))?;
+    let at_current = candidates.iter().zip(errors).find(|(c, _)| **c == current);
+    match at_current {
+        Some((_, e)) if *e <= err + TIE_PX * held as f64 => None,
         _ => Some(*best),
     }
 }
