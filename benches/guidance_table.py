@@ -13,7 +13,7 @@ rows (`--hint-region`). Prints two Markdown tables:
 Usage (from the repository root, after `cargo build --release`):
   python3 benches/guidance_table.py [--left L --right R --gt GT] [--weights guided]
       [--densities 0.005,0.01,0.02,0.05,0.1] [--region rows:0.4:1] [--json out.json]
-      [--guidance='--residual-sigma 20'] [--noises clean]
+      [--guidance='--residual-sigma 20'] [--noises clean] [--declare-region]
 
 `--region holes:12:0.08` scores dropouts of whole areas instead of a band of rows (the
 uncovered pixels are then those of the discs).
@@ -30,7 +30,7 @@ from noise_levels import add_noises_argument, chosen_noises  # noqa: E402
 MODES = "none,paste,complete,guided"
 
 
-def sweep(a, sigma, outliers, region=None, score=None):
+def sweep(a, sigma, outliers, region=None, score=None, extra=""):
     cmd = [a.binary, "eval", "--left", a.left, "--right", a.right, "--gt", a.gt,
            "--weights", a.weights, "--modes", MODES, "--densities", a.densities,
            "--hint-noise", str(sigma), "--hint-outliers", str(outliers),
@@ -39,7 +39,7 @@ def sweep(a, sigma, outliers, region=None, score=None):
         cmd += ["--hint-region", region]
     if score:
         cmd += ["--score-region", score]
-    cmd += a.guidance.split()
+    cmd += a.guidance.split() + extra.split()
     print("$ " + " ".join(cmd), file=sys.stderr)
     out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
     return json.loads(out)["records"]
@@ -59,12 +59,16 @@ def main():
     add_noises_argument(ap, "hint noise levels of the full-coverage table (clean always runs)")
     ap.add_argument("--guidance", default="",
                     help="guidance flags for eval, e.g. '--residual-sigma 20'")
+    ap.add_argument("--declare-region", action="store_true",
+                    help="the partial run declares --region as the sensor's coverage "
+                         "(--guided-area): outside it the network's own output")
     a = ap.parse_args()
     noises = chosen_noises(ap, a.noises, always=["clean"])
 
     # Full coverage, also scored on the rows the partial run covers.
     results = {name: sweep(a, s, o, score=a.region) for name, s, o in noises}
-    partial = sweep(a, 0.0, 0.0, a.region)
+    declared = f"--guided-area {a.region}" if a.declare_region else ""
+    partial = sweep(a, 0.0, 0.0, a.region, extra=declared)
 
     print(f"pair {a.left}, weights {a.weights}, seed {a.seed}")
     print("| density | noise | mode | EPE | bad-3 | EPE in region | EPE outside | EPE / best simple | bad-3 / best simple |")

@@ -495,6 +495,13 @@ fn eval_modes_patterns_and_noise_are_checked() {
         err.contains("holes:0:0.1") && err.contains("COUNT"),
         "{err}"
     );
+    // A declared sensor area is parsed alike, and a bad one named.
+    let (code, _, err) = run(&["--hint-density", "0.05", "--guided-area", "rows:1:0"]);
+    assert_ne!(code, 0);
+    assert!(
+        err.contains("--guided-area") && err.contains("FROM < TO"),
+        "{err}"
+    );
 }
 
 /// The fault cases of issue 17 that are about one file or one flag: each an error that names

@@ -475,6 +475,102 @@ fn infer_reports_the_kept_hints_and_their_noise() {
     );
 }
 
+/// `infer --guided-area rows:0.5:1` (a sensor that sees the lower half): above the line the
+/// output is the unguided network's, to the bit with every level searched (the guided
+/// checkpoint's cost volume takes no hints, and the prior and the pinned pixels stop at the
+/// area's border), where without it the hints' expansion reaches above; below it the hints
+/// guide; hints given above are dropped.
+#[test]
+fn outside_the_declared_area_the_output_is_the_unguided_networks() {
+    use guided_stereo::guidance::SparseHints;
+    let dir = tempfile::tempdir().unwrap();
+    let paths = motorcycle_crop(dir.path(), CROP);
+    let gt = motorcycle_crop_gt();
+    let hints = SparseHints::sample_from_gt(&gt, 0.05, 7).unwrap();
+    let hp = dir.path().join("hints.png");
+    hints.write_png(&hp).unwrap();
+    let run = |name: &str, flags: &[&str]| {
+        let out = dir.path().join(format!("{name}.pfm"));
+        let v = infer_guided_json(&paths, &hp, &out, flags);
+        (v, Disparity::read(&out).unwrap())
+    };
+    // Every level: a disparity band drawn from the hints would change the network's own
+    // output everywhere (README "Disparity band").
+    let full = ["--disp-range", "full"];
+    let (v, area) = run(
+        "area",
+        &[&full[..], &["--guided-area", "rows:0.5:1"]].concat(),
+    );
+    let (_, everywhere) = run("everywhere", &full);
+    let un = dir.path().join("unguided.pfm");
+    let (l, r) = (paths[0].to_str().unwrap(), paths[1].to_str().unwrap());
+    let args = ["infer", "--left", l, "--right", r, "--weights", "guided"];
+    let args = [&args[..], &full, &["--pfm"]].concat();
+    let (ok, _, e) = cli(&[&args[..], &[un.to_str().unwrap()]].concat());
+    assert!(ok, "{e}");
+    let unguided = Disparity::read(&un).unwrap();
+    let (w, line) = (area.width, area.height / 2);
+    let above = 0..line * w;
+    assert_eq!(area.data[above.clone()], unguided.data[above.clone()]);
+    assert_ne!(everywhere.data[above.clone()], unguided.data[above]);
+    let epe_below = |d: &Disparity| {
+        let (mut sum, mut n) = (0.0, 0usize);
+        for i in line * w..d.data.len() {
+            if gt.data[i] > 0.0 && gt.data[i].is_finite() {
+                sum += f64::from((d.data[i] - gt.data[i]).abs());
+                n += 1;
+            }
+        }
+        sum / n as f64
+    };
+    let (guided, plain) = (epe_below(&area), epe_below(&unguided));
+    assert!(
+        guided < 0.8 * plain,
+        "below the line: {guided} against {plain}"
+    );
+    let below = hints.data[line * w..].iter().filter(|&&d| d > 0.0).count();
+    assert_eq!(v["hints"].as_u64(), Some(hints.count() as u64), "{v}");
+    let kept = v["hints_kept"].as_u64().unwrap() as usize;
+    assert!(
+        kept <= below && kept > below * 9 / 10,
+        "{kept} of {below}: {v}"
+    );
+    // eval alike, paste too: above the line every mode scores the unguided network's EPE.
+    let gp = dir.path().join("gt.pfm");
+    gt.write_pfm(&gp).unwrap();
+    let (ok, out, e) = cli(&[
+        "eval",
+        "--left",
+        l,
+        "--right",
+        r,
+        "--gt",
+        gp.to_str().unwrap(),
+        "--weights",
+        "guided",
+        "--modes",
+        "none,paste,guided",
+        "--hint-density",
+        "0.05",
+        "--seed",
+        "7",
+        "--hint-region",
+        "rows:0.5:1",
+        "--guided-area",
+        "rows:0.5:1",
+        "--disp-range",
+        "full",
+        "--plot",
+        "/dev/null",
+        "--json",
+    ]);
+    assert!(ok, "{e}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let above = |k: usize| v["records"][k]["uncovered"]["epe"].as_f64().unwrap();
+    assert_eq!((above(1), above(2)), (above(0), above(0)), "{v}");
+    assert_eq!(v["records"][2]["mode"], "guided", "{v}");
+}
+
 /// `infer --prior-temp-auto true` reports the temperature the hints chose, one of the
 /// candidates, and the output is the one that temperature gives when set; without it nothing
 /// is reported.

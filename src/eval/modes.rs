@@ -335,7 +335,13 @@ pub fn evaluate_modes(
     coverage: Option<&HintRegion>,
 ) -> Result<Vec<ModeRecord>> {
     hints.check_size(left.width, left.height)?;
-    let fields = cross_expand(&left.to_rgb8(), hints, base.tau as f32, base.length)?;
+    // The paper's expansion (paste's, and the region the split scores), of the hints inside
+    // the declared area only and stopping at its border, as the guided pipeline's.
+    let inside = base.guided_area.map(|r| r.apply(hints));
+    let pasted = inside.as_ref().unwrap_or(hints);
+    let mut fields = cross_expand(&left.to_rgb8(), pasted, base.tau as f32, base.length)?;
+    let area = crate::guidance::pipeline::area_mask(base, left.width, left.height);
+    crate::guidance::pipeline::confine(&mut fields, area.as_deref());
     let split = Split::new(gt, hints, &fields, coverage);
     let needs_plain = modes.iter().any(|m| m.needs_unguided());
     let computed;

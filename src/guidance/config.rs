@@ -9,6 +9,7 @@ use super::consistency::{
 };
 use super::fields::Downsample;
 use super::hints::SparseHints;
+use super::patterns::HintRegion;
 use super::prior::PriorParams;
 use super::residual::ResidualParams;
 use crate::error::{check_number, Bound, Error, Result};
@@ -276,6 +277,37 @@ pub struct GuidanceConfig {
     /// (`pipeline::DEFAULT_EXPAND_SLOPE`), the paper's constant value without it.
     #[cfg_attr(feature = "cli", arg(long))]
     pub expand_slope: Option<f64>,
+    /// The part of the image the hints' sensor covers (`rows:FROM:TO`, `cols:FROM:TO`,
+    /// `box:X0:Y0:X1:Y1` or `holes:COUNT:RADIUS[:SEED]`, fractions, as `eval --hint-region`):
+    /// a forward LiDAR's band of rows. Hints outside it are dropped, and outside it the
+    /// output is the network's own: the prior's layers, the expanded fields and the pinned
+    /// pixels stop at its border (`pipeline::confine`). With the `guided` checkpoint, whose
+    /// cost volume takes no hints, and every level searched (`--disp-range full`) that is the
+    /// unguided output to the bit; a band drawn from the hints changes it a little. Unset:
+    /// the expansion reaches as far as it goes, beyond the hints' area too.
+    #[cfg_attr(feature = "cli", arg(long))]
+    #[serde(with = "area_text")]
+    pub guided_area: Option<HintRegion>,
+}
+
+/// `guided_area` in a `[guidance]` table and a checkpoint's record as the CLI writes it
+/// (`"rows:0.4:1"`), checked by the same parser.
+mod area_text {
+    use super::HintRegion;
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &Option<HintRegion>, s: S) -> Result<S::Ok, S::Error> {
+        match v {
+            Some(r) => s.serialize_some(&r.to_string()),
+            None => s.serialize_none(),
+        }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<HintRegion>, D::Error> {
+        Option::<String>::deserialize(d)?
+            .map(|t| t.parse().map_err(serde::de::Error::custom))
+            .transpose()
+    }
 }
 
 impl Default for GuidanceConfig {
@@ -325,6 +357,7 @@ impl Default for GuidanceConfig {
             expand_slope_auto: None,
             reject_fit: None,
             expand_slope: None,
+            guided_area: None,
         }
     }
 }
@@ -425,6 +458,7 @@ impl GuidanceConfig {
         with_expand_slope_auto => expand_slope_auto: Option<bool>,
         with_reject_fit => reject_fit: Option<ConsistencyFit>,
         with_expand_slope => expand_slope: Option<f64>,
+        with_guided_area => guided_area: Option<HintRegion>,
     }
 
     /// The parameters with the paper's inference-only defaults filled in (SPEC §2): GSM
@@ -715,6 +749,7 @@ impl GuidanceConfig {
             expand_slope_auto: self.expand_slope_auto.or(from.expand_slope_auto),
             reject_fit: self.reject_fit.or(from.reject_fit),
             expand_slope: self.expand_slope.or(from.expand_slope),
+            guided_area: self.guided_area.or(from.guided_area),
             ..self
         }
     }
@@ -949,5 +984,24 @@ mod tests {
         }
         // 100 hints: spacing 10 px, three spacings.
         assert_eq!(adaptive_radius(&h), 30);
+    }
+
+    /// A declared area is written and read as the CLI spells it, in a checkpoint's JSON
+    /// record and a TOML `[guidance]` table, through the CLI's parser (a bad one is an error
+    /// that says what is expected); absent, it stays unset.
+    #[test]
+    fn a_declared_area_round_trips_as_text() {
+        let cfg = GuidanceConfig::new().with_guided_area(Some("rows:0.4:1".parse().unwrap()));
+        let json = serde_json::to_string(&cfg).unwrap();
+        assert!(json.contains(r#""guided_area":"rows:0.4:1""#), "{json}");
+        assert_eq!(serde_json::from_str::<GuidanceConfig>(&json).unwrap(), cfg);
+        let t: GuidanceConfig = toml::from_str(r#"guided_area = "rows:0.4:1""#).unwrap();
+        assert_eq!(t.guided_area, cfg.guided_area);
+        let e = toml::from_str::<GuidanceConfig>(r#"guided_area = "rows:0.9:0.1""#)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("FROM < TO"), "{e}");
+        let none: GuidanceConfig = serde_json::from_str("{}").unwrap();
+        assert_eq!(none.guided_area, None);
     }
 }

@@ -67,26 +67,19 @@ impl Guidance {
     }
 }
 
-/// Full-resolution guidance fields for a left image and its hints: sparsity expansion for
-/// the expanding modes (along the hints' slopes where `expand_slope` is on), the hint pixels
-/// alone for `gsm` (and `none`).
+/// Full-resolution guidance fields for a left image and its hints, as given (no check):
+/// sparsity expansion for the expanding modes (along the hints' slopes where `expand_slope`
+/// is on), the hint pixels alone for `gsm` (and `none`); within the declared `guided_area`.
 pub fn full_fields(
     left: &RgbImage,
     hints: &SparseHints,
     config: &GuidanceConfig,
 ) -> Result<GuidanceFields> {
-    hints.check_size(left.width, left.height)?;
+    let g = CheckedGuidance::unchecked(left, hints, config)?;
     if config.mode.expands() {
-        let (slopes, _) = pipeline::slopes_of(left, hints, config)?;
-        expansion::cross_expand_tilted(
-            &left.to_rgb8(),
-            hints,
-            &slopes,
-            config.tau as f32,
-            config.length,
-        )
+        g.expand(&left.to_rgb8(), config.tau, config.length)
     } else {
-        Ok(hint_only(hints))
+        Ok(hint_only(&g.hints))
     }
 }
 
@@ -99,30 +92,23 @@ pub fn quarter_fields(
     config: &GuidanceConfig,
     pad: Padding,
 ) -> Result<QuarterFields> {
-    hints.check_size(left.width, left.height)?;
-    let (slopes, _) = pipeline::slopes_of(left, hints, config)?;
-    pipeline::quarter_fields_of(left, hints, &slopes, config, pad)
+    CheckedGuidance::unchecked(left, hints, config)?.quarter(left, pad)
 }
 
-/// The hint prior of one image: the expanded hints (tau, L of `config`, whatever the volume
-/// mode) on the padded full-resolution grid, and the wide layer's expansion where it is on;
-/// `None` when the prior is off. [`CheckedGuidance::inputs`] is the pipeline's way to it.
+/// The hint prior of one image, of its hints as given (no check): the expanded hints (tau,
+/// L of `config`, whatever the volume mode) on the padded full-resolution grid, and the wide
+/// layer's expansion where it is on; `None` when the prior is off.
+/// [`CheckedGuidance::inputs`] is the pipeline's way to it.
 pub fn hint_prior(
     left: &RgbImage,
     hints: &SparseHints,
     config: &GuidanceConfig,
     pad: Padding,
 ) -> Result<Option<HintPrior>> {
-    let p = config.prior_params();
-    if !p.active() {
+    if !config.prior_params().active() {
         return Ok(None);
     }
-    hints.check_size(left.width, left.height)?;
-    let rgb = left.to_rgb8();
-    let (slopes, _) = pipeline::slopes_of(left, hints, config)?;
-    let expanded =
-        expansion::cross_expand_tilted(&rgb, hints, &slopes, config.tau as f32, config.length)?
-            .pad(pad.top, pad.right);
-    let reach = pipeline::wide_reach_of(hints, config);
-    pipeline::prior_of(&rgb, hints, &slopes, config, &p, pad, &expanded, reach)
+    Ok(CheckedGuidance::unchecked(left, hints, config)?
+        .inputs(left, pad)?
+        .prior)
 }

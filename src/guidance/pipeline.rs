@@ -13,7 +13,7 @@ use serde::Serialize;
 use super::config::adaptive_radius;
 use super::consistency::hint_slopes;
 use super::expansion::{cross_expand_quarter, cross_expand_tilted, hint_only};
-use super::fields::{GuidanceFields, QuarterFields};
+use super::fields::{GuidanceFields, QuarterFields, NO_DIST2};
 use super::prior::{HintPrior, PriorParams, WideLayer};
 use super::reach::{limit_reach, texture, wide_reach, WEAK_TEXTURE};
 use super::temperature;
@@ -49,6 +49,9 @@ pub struct CheckedGuidance<'a> {
     /// The radius in px the slopes were fitted over where the hints chose it
     /// (`expand_slope_auto`); `None`: the check's radius.
     pub slope_radius: Option<usize>,
+    /// Per pixel (row-major, the hints' size), whether it is inside the declared
+    /// `guided_area`; `None` where none is declared. Strips take their rows.
+    pub area: Option<Vec<bool>>,
 }
 
 /// What the check made of the hints, for reports (`infer --json`).
@@ -99,7 +102,16 @@ impl<'a> CheckedGuidance<'a> {
     ) -> Result<Self> {
         hints.check_size(left.width, left.height)?;
         hints.validate(max_disp)?;
-        let (kept, config, noise_px) = config.consistent_hints(left, hints)?;
+        let area = area_mask(config, left.width, left.height);
+        // Hints outside the declared area are dropped before the check.
+        let (kept, config, noise_px) = match config.guided_area {
+            Some(region) => {
+                let inside = region.apply(hints);
+                let (kept, config, noise) = config.consistent_hints(left, &inside)?;
+                (Cow::Owned(kept.into_owned()), config, noise)
+            }
+            None => config.consistent_hints(left, hints)?,
+        };
         let wide_reach = wide_reach_of(&kept, &config);
         let (slopes, slope_radius) = slopes_of(left, &kept, &config)?;
         Ok(Self {
@@ -110,6 +122,37 @@ impl<'a> CheckedGuidance<'a> {
             wide_reach,
             slopes,
             slope_radius,
+            area,
+        })
+    }
+
+    /// `hints` for `left` as they are, without the check (hints already checked, or a
+    /// caller that wants every one), with all the pipeline derives from them: the declared
+    /// area (hints outside it dropped), the slopes and the wide layer's reach; the settings
+    /// as given. The library's separate entry points ([`crate::guidance::full_fields`],
+    /// [`crate::guidance::quarter_fields`], [`crate::guidance::hint_prior`]) run it.
+    pub fn unchecked(
+        left: &RgbImage,
+        hints: &'a SparseHints,
+        config: &GuidanceConfig,
+    ) -> Result<Self> {
+        hints.check_size(left.width, left.height)?;
+        let area = area_mask(config, left.width, left.height);
+        let given = hints.count();
+        let hints = match config.guided_area {
+            Some(region) => Cow::Owned(region.apply(hints)),
+            None => Cow::Borrowed(hints),
+        };
+        let (slopes, slope_radius) = slopes_of(left, &hints, config)?;
+        Ok(Self {
+            wide_reach: wide_reach_of(&hints, config),
+            hints,
+            config: config.clone(),
+            given,
+            noise_px: config.prior_noise,
+            slopes,
+            slope_radius,
+            area,
         })
     }
 
@@ -152,6 +195,10 @@ impl<'a> CheckedGuidance<'a> {
             wide_reach: self.wide_reach,
             slopes,
             slope_radius: self.slope_radius,
+            area: self
+                .area
+                .as_ref()
+                .map(|m| m[rows.start * w..rows.end * w].to_vec()),
         }
     }
 
@@ -159,7 +206,9 @@ impl<'a> CheckedGuidance<'a> {
     /// `tau` and arm length `length`, each along its slope where `expand_slope` is on: the
     /// one expansion of the prior's layers, the volume's fields and the pinned region.
     pub fn expand(&self, rgb: &[u8], tau: f64, length: usize) -> Result<GuidanceFields> {
-        cross_expand_tilted(rgb, &self.hints, &self.slopes, tau as f32, length)
+        let mut fields = cross_expand_tilted(rgb, &self.hints, &self.slopes, tau as f32, length)?;
+        confine(&mut fields, self.area.as_deref());
+        Ok(fields)
     }
 
     /// The 1/4 fields and the prior of `left` padded by `pad` (`left` of the hints' size).
@@ -172,7 +221,7 @@ impl<'a> CheckedGuidance<'a> {
         let p = config.prior_params();
         if !p.active() {
             return Ok(GuidanceInputs {
-                fields: quarter_fields_of(left, hints, &self.slopes, config, pad)?,
+                fields: self.quarter(left, pad)?,
                 prior: None,
             });
         }
@@ -195,13 +244,25 @@ impl<'a> CheckedGuidance<'a> {
             &p,
             pad,
             &expanded,
-            self.wide_reach,
+            Limits {
+                reach: self.wide_reach,
+                area: self.area.as_deref(),
+            },
         )?;
         Ok(GuidanceInputs { fields, prior })
     }
 }
 
 impl CheckedGuidance<'_> {
+    /// The 1/4 fields alone of `left` padded by `pad` (`left` of the hints' size): those of
+    /// [`CheckedGuidance::inputs`] without the prior (through the fused 1/4 expansion where
+    /// nothing needs the full-resolution one; the same fields, tested in `expansion`).
+    pub fn quarter(&self, left: &RgbImage, pad: Padding) -> Result<QuarterFields> {
+        self.hints.check_size(left.width, left.height)?;
+        let area = self.area.as_deref();
+        quarter_fields_of(left, &self.hints, &self.slopes, &self.config, pad, area)
+    }
+
     /// The kept hints held out for `prior_temp_auto` (`guidance::temperature`), each with the
     /// prior the pipeline itself gives its pixel without it: in `temperature::FOLDS` folds
     /// (hint `k` of the row-major list in fold `k mod FOLDS`), the other folds build the prior
@@ -224,19 +285,16 @@ impl CheckedGuidance<'_> {
         let folds = temperature::FOLDS;
         for fold in 0..folds {
             let (others, slopes) = fold_complement(&list, w, h, fold, &self.slopes);
-            let expanded =
-                cross_expand_tilted(&rgb, &others, &slopes, config.tau as f32, config.length)?
-                    .pad(pad.top, pad.right);
-            let prior = prior_of(
-                &rgb,
-                &others,
-                &slopes,
-                config,
-                &p,
-                pad,
-                &expanded,
-                self.wide_reach,
-            )?;
+            let area = self.area.as_deref();
+            let mut expanded =
+                cross_expand_tilted(&rgb, &others, &slopes, config.tau as f32, config.length)?;
+            confine(&mut expanded, area);
+            let expanded = expanded.pad(pad.top, pad.right);
+            let limits = Limits {
+                reach: self.wide_reach,
+                area,
+            };
+            let prior = prior_of(&rgb, &others, &slopes, config, &p, pad, &expanded, limits)?;
             let Some(prior) = prior else { continue };
             for q in list.iter().skip(fold).step_by(folds) {
                 let (y, x) = (q.y + pad.top, q.x);
@@ -260,17 +318,21 @@ impl CheckedGuidance<'_> {
 
 /// The 1/4 fields of `left` (of the hints' size) without the size check: expansion and
 /// downsampling in one pass for the expanding modes (through the full-resolution fields when
-/// the hints carry `slopes`), the hint pixels alone otherwise.
-pub(super) fn quarter_fields_of(
+/// the hints carry `slopes` or an `area` confines them), the hint pixels alone otherwise.
+fn quarter_fields_of(
     left: &RgbImage,
     hints: &SparseHints,
     slopes: &[(f32, f32)],
     config: &GuidanceConfig,
     pad: Padding,
+    area: Option<&[bool]>,
 ) -> Result<QuarterFields> {
-    if config.mode.expands() && !slopes.is_empty() {
+    if config.mode.expands() && (!slopes.is_empty() || area.is_some()) {
         let rgb = left.to_rgb8();
-        cross_expand_tilted(&rgb, hints, slopes, config.tau as f32, config.length)?
+        let mut fields =
+            cross_expand_tilted(&rgb, hints, slopes, config.tau as f32, config.length)?;
+        confine(&mut fields, area);
+        fields
             .pad(pad.top, pad.right)
             .downsample(config.downsample_mode())
     } else if config.mode.expands() {
@@ -353,6 +415,36 @@ pub(crate) const DEFAULT_EXPAND_SLOPE: f64 = 0.5;
 /// in rows 0.4-1; it costs about 0.2 s a Motorcycle frame at 5-10 % hints (12 slope fits and
 /// expansions).
 pub(crate) const DEFAULT_EXPAND_SLOPE_AUTO: bool = true;
+
+/// The declared `guided_area` of `config` as a `w x h` pixel mask, `None` where none is.
+pub(crate) fn area_mask(config: &GuidanceConfig, w: usize, h: usize) -> Option<Vec<bool>> {
+    config.guided_area.map(|r| r.mask(w, h))
+}
+
+/// Clears `fields` outside `area` (a mask of their size; `None`: nothing to clear): where
+/// the sensor does not see, no guidance.
+pub(crate) fn confine(fields: &mut GuidanceFields, area: Option<&[bool]>) {
+    let Some(area) = area else { return };
+    assert_eq!(
+        area.len(),
+        fields.disp.len(),
+        "the area and the fields share a size"
+    );
+    for (i, _) in area.iter().enumerate().filter(|(_, &inside)| !inside) {
+        fields.disp[i] = 0.0;
+        fields.dist2[i] = NO_DIST2;
+    }
+}
+
+/// Where the prior's wide layer stops: `reach` px from the nearest hint (`None`: no limit;
+/// `prior_wide_reach`) and the declared `area` (a mask of the hints' size; `None`: none).
+#[derive(Debug, Clone, Copy)]
+struct Limits<'a> {
+    /// The wide layer's reach from the nearest hint in px.
+    reach: Option<f64>,
+    /// Pixels inside the declared `guided_area`.
+    area: Option<&'a [bool]>,
+}
 
 /// Per hint of `hints` (a whole image's, checked), the slope the expansion carries it along
 /// under `config` (`consistency::hint_slopes` over the consistency check's radius, tau and
@@ -488,12 +580,13 @@ pub(crate) fn wide_reach_of(hints: &SparseHints, config: &GuidanceConfig) -> Opt
 }
 
 /// The hint prior of parameters `p` (`config`'s, on: the callers return early when it is
-/// off) from the expanded hints `expanded` (tau, L of `config`, padded by `pad`), with the
-/// wide layer's expansion of `rgb` (along the hints' `slopes`) where it is on, cut to
-/// `reach` px from the nearest hint but where the image is weakly textured
-/// (`prior_wide_texture`; with noisy hints, `prior_wide_noise`, 4 when unset).
+/// off) from the expanded hints `expanded` (tau, L of `config`, padded by `pad`, confined to
+/// the declared area), with the wide layer's expansion of `rgb` (along the hints' `slopes`)
+/// where it is on, cut to `limits.reach` px from the nearest hint but where the image is
+/// weakly textured (`prior_wide_texture`; with noisy hints, `prior_wide_noise`, 4 when
+/// unset) and to `limits.area`.
 #[allow(clippy::too_many_arguments)]
-pub(super) fn prior_of(
+fn prior_of(
     rgb: &[u8],
     hints: &SparseHints,
     slopes: &[(f32, f32)],
@@ -501,7 +594,7 @@ pub(super) fn prior_of(
     p: &PriorParams,
     pad: Padding,
     expanded: &GuidanceFields,
-    reach: Option<f64>,
+    limits: Limits,
 ) -> Result<Option<HintPrior>> {
     // The image's texture, computed at most once: the wide layer's reach and the weakly
     // textured pixels' width both read it.
@@ -512,7 +605,8 @@ pub(super) fn prior_of(
             let tau = config.prior_wide_tau.unwrap_or(40.0) as f32;
             let length = config.prior_wide_length.unwrap_or(60);
             let mut fields = cross_expand_tilted(rgb, hints, slopes, tau, length)?;
-            if let Some(r) = reach {
+            confine(&mut fields, limits.area);
+            if let Some(r) = limits.reach {
                 let weak = config.prior_wide_texture.unwrap_or(if wide_noisy(config) {
                     NOISY_WIDE_TEXTURE
                 } else {
@@ -653,6 +747,74 @@ mod tests {
         let checked = CheckedGuidance::check(&left, &plane, &config, 192).unwrap();
         assert_eq!(checked.report().slope_radius_px, Some(36));
         assert_eq!(checked.rows(0..80).slope_radius, Some(36), "strips keep it");
+    }
+
+    /// A declared `guided_area` (the lower half of the scene): the hints above its border are
+    /// dropped before the check, no prior, expanded or 1/4 field reaches above it, and below
+    /// it the guidance is that of the hints below alone; strips take their rows of it.
+    #[test]
+    fn a_declared_area_confines_the_guidance() {
+        use crate::guidance::patterns::HintRegion;
+        let (left, hints) = scene();
+        let (w, h) = (left.width, left.height);
+        let region: HintRegion = "rows:0.5:1".parse().unwrap();
+        let line = (0..h).find(|&y| region.contains(0, y, w, h)).unwrap();
+        assert_eq!(line, 14);
+        let config = GuidanceConfig::new()
+            .with_mode(GuidanceMode::Expand)
+            .with_prior_logit(Some(40.0))
+            .with_prior_wide_logit(Some(15.0))
+            .with_reject(Some(3.0));
+        let declared = config.clone().with_guided_area(Some(region));
+        let pad = Padding::to_multiple(h, w, 16);
+        let checked = CheckedGuidance::check(&left, &hints, &declared, 192).unwrap();
+        let below = region.apply(&hints);
+        let reference = CheckedGuidance::check(&left, &below, &config, 192).unwrap();
+        assert!(checked.hints.data[..line * w].iter().all(|&d| d == 0.0));
+        assert_eq!(checked.hints.data, reference.hints.data);
+        assert_eq!(checked.slopes, reference.slopes);
+        let got = checked.inputs(&left, pad).unwrap();
+        let want = reference.inputs(&left, pad).unwrap();
+        let (prior, free) = (got.prior.unwrap(), want.prior.unwrap());
+        let at = |y: usize, x: usize| (y + pad.top) * prior.width + x;
+        let reached_above = (0..line).any(|y| (0..w).any(|x| free.has_prior(at(y, x))));
+        assert!(
+            reached_above,
+            "without the area the expansion reaches above the line"
+        );
+        for y in 0..h {
+            for x in 0..w {
+                let i = at(y, x);
+                if y < line {
+                    assert!(!prior.has_prior(i), "({x}, {y})");
+                } else {
+                    assert_eq!(prior.has_prior(i), free.has_prior(i), "({x}, {y})");
+                    assert_eq!(prior.mu[i], free.mu[i], "({x}, {y})");
+                    assert_eq!(prior.log_gain[i], free.log_gain[i], "({x}, {y})");
+                }
+            }
+        }
+        let expanded = checked.expand(&left.to_rgb8(), 15.0, 30).unwrap();
+        assert!((0..line * w).all(|i| !expanded.in_region(i)));
+        assert!((line * w..h * w).any(|i| expanded.in_region(i)));
+        // The library's separate entry points confine alike, with or without the prior.
+        let want_q = quarter_fields(&left, &checked.hints, &checked.config, pad).unwrap();
+        assert_eq!(got.fields, want_q);
+        // Without the prior (the paper's volume modes) the 1/4 fields stop at it too: no cell
+        // wholly above the line is guided, where without the area some are.
+        let no_prior = config.clone().with_prior_logit(Some(0.0));
+        let quarter = |c: &GuidanceConfig| {
+            let checked = CheckedGuidance::check(&left, &below, c, 192).unwrap();
+            checked.inputs(&left, pad).unwrap().fields
+        };
+        let above = |q: &QuarterFields| {
+            let rows = (line + pad.top) / 4;
+            q.region[..rows * q.width].iter().any(|&g| g)
+        };
+        assert!(above(&quarter(&no_prior)));
+        assert!(!above(&quarter(&no_prior.with_guided_area(Some(region)))));
+        let top = checked.rows(0..line);
+        assert_eq!(top.area.map(|a| a.iter().any(|&b| b)), Some(false));
     }
 
     /// `cfg` must fail validation with an error that names `name` and says `why`.

@@ -113,6 +113,7 @@ mod tests {
             wide_reach: None,
             slopes: Vec::new(),
             slope_radius: None,
+            area: None,
         };
         let fields = clean_region(&left, &checked)
             .unwrap()
@@ -165,6 +166,7 @@ mod tests {
             wide_reach: None,
             slopes: Vec::new(),
             slope_radius: None,
+            area: None,
         };
         let fields = clean_region(&left, &checked).unwrap().unwrap();
         let region = fields.region_mask();
