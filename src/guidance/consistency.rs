@@ -325,7 +325,9 @@ fn verdict(
 ) -> (bool, Option<f32>) {
     let (threshold, fit) = (rule.threshold, rule.fit);
     around.collect(p, near, other);
-    if near.len() < MIN_NEIGHBOURS {
+    // How many share its colour, before the others join them.
+    let own_colour = near.len();
+    if own_colour < MIN_NEIGHBOURS {
         // Too few on the same surface: judged by every hint around (module doc).
         near.extend_from_slice(other);
         // Among the nearest only where `support_nearest` is set.
@@ -333,7 +335,6 @@ fn verdict(
             return (false, None);
         }
     }
-    let own_colour = near.len();
     match predicted(near, threshold, fit) {
         Some(v)
             if (p.d - v).abs() > threshold
@@ -342,6 +343,7 @@ fn verdict(
         {
             // Clean hints: rescued by their nearest neighbours of any colour
             // ([`CheckRule::rescue_nearest`]); out of the noise estimate like supported ones.
+            // The others join once: already there where too few shared its colour.
             if own_colour >= MIN_NEIGHBOURS {
                 near.extend_from_slice(other);
             }
@@ -945,6 +947,35 @@ mod tests {
             let e = cfg.validate().unwrap_err().to_string();
             assert!(e.contains(name) && e.contains("0 to 1"), "{e}");
         }
+    }
+
+    /// `rescue_nearest`: a hint with no neighbour of its own colour is judged by the others
+    /// once; the one among them that agrees with it is one supporter, not two, and does not
+    /// rescue it (as it did not keep it).
+    #[test]
+    fn a_hint_without_same_colour_neighbours_is_not_rescued_by_one_neighbour_twice() {
+        let (w, h) = (40, 40);
+        let (px, py) = (20, 20);
+        let mut rgb = vec![90u8; 3 * w * h];
+        rgb[3 * (py * w + px)..3 * (py * w + px) + 3].fill(200);
+        let img = RgbImage::from_rgb8(w, h, &rgb).unwrap();
+        let mut hints = SparseHints::empty(w, h);
+        for y in (2..h).step_by(4) {
+            for x in (2..w).step_by(4) {
+                hints.data[y * w + x] = 20.0;
+            }
+        }
+        hints.data[py * w + px] = 40.0;
+        // Its nearest neighbour, of the background's colour, agrees with it.
+        hints.data[py * w + px + 1] = 40.0;
+        let rule = CheckRule {
+            rescue_nearest: 6,
+            ..CheckRule::new(3.0, 8, 15.0)
+        };
+        let checked = reject_inconsistent(&img, &hints, &rule).unwrap();
+        assert!(f64::from(checked.noise.unwrap()) < CLEAN_NOISE_PX);
+        assert_eq!(checked.hints.data[py * w + px], 0.0, "one supporter does not rescue");
+        assert_eq!(checked.hints.data[(py - 2) * w + px + 2], 20.0);
     }
 
     /// `rescue_nearest`: exact hints on a thin bar of the background's colour (its same-colour
