@@ -62,6 +62,9 @@ def main():
     ap.add_argument("--weak", default="0,0.5",
                     help="shares of weakly textured surfaces, one generated set each")
     ap.add_argument("--curve", default="0", help="write_scenes CURVE of the generated sets")
+    ap.add_argument("--contrast", default="1", help="write_scenes CONTRAST of the generated sets")
+    ap.add_argument("--camouflage", default="0",
+                    help="write_scenes CAMOUFLAGE of the generated sets")
     ap.add_argument("--densities", default="0.005,0.02,0.1")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", help="write every record here")
@@ -76,7 +79,8 @@ def main():
             os.makedirs(d)
             # The generated sets of benches/generated_scenes.py: slant 0.2, no thin
             # structures, 8 layers.
-            subprocess.run([a.writer, d, str(a.scenes), "0.2", "0", weak, a.curve, "8"],
+            subprocess.run([a.writer, d, str(a.scenes), "0.2", "0", weak, a.curve, "8",
+                            a.contrast, a.camouflage],
                            check=True, capture_output=True)
             sources.append((f"generated, weak {weak}",
                             [os.path.join(d, f"s{s}", "left.png") for s in range(a.scenes)]))

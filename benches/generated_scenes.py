@@ -11,6 +11,7 @@ Usage (from the repository root, after `cargo build --release --examples`):
   python3 benches/generated_scenes.py [--scenes 8] [--densities 0.005,0.01,0.02,0.05,0.1]
       [--guidance='--residual-sigma 20'] [--base='FLAGS OF BOTH'] [--modes guided]
       [--weights guided] [--weights-on FILE] [--thin 0.4] [--weak 0] [--curve 0.002] [--layers 30]
+      [--contrast 0.5] [--camouflage 0.4]
       [--noises clean] [--json out.json]
 
 With `--base='--hint-region rows:0.4:1'` (hints only in part of the image) the table adds the
@@ -61,6 +62,10 @@ def main():
                     help="largest curvature of a layer, px per px² (write_scenes CURVE)")
     ap.add_argument("--layers", type=int, default=8,
                     help="foreground layers per scene (write_scenes LAYERS)")
+    ap.add_argument("--contrast", type=float, default=1.0,
+                    help="contrast of the rich textures (write_scenes CONTRAST)")
+    ap.add_argument("--camouflage", type=float, default=0.0,
+                    help="share of layers in the background's texture (write_scenes CAMOUFLAGE)")
     add_noises_argument(ap)
     ap.add_argument("--json", help="write every record here")
     a = ap.parse_args()
@@ -68,7 +73,7 @@ def main():
     out = []
     with tempfile.TemporaryDirectory() as tmp:
         subprocess.run([a.writer, tmp, str(a.scenes), "0.2", str(a.thin), str(a.weak),
-                        str(a.curve), str(a.layers)],
+                        str(a.curve), str(a.layers), str(a.contrast), str(a.camouflage)],
                        check=True,
                        capture_output=True)
         for name, sigma, outliers in noises:
@@ -95,7 +100,9 @@ def main():
                                     "noise_px": (r.get("checked") or {}).get("noise_px"),
                                     "check": r.get("check_vs_truth")})
     curve = (f", curve {a.curve:g}" if a.curve else "") + (
-        f", {a.layers} layers" if a.layers != 8 else "")
+        f", {a.layers} layers" if a.layers != 8 else "") + (
+        f", contrast {a.contrast:g}" if a.contrast != 1 else "") + (
+        f", camouflage {a.camouflage:g}" if a.camouflage else "")
     print(f"{a.scenes} generated scenes (seeds 90000.., slant 0.2, thin {a.thin:g}, "
           f"weak texture {a.weak:g}{curve}), "
           f"weights {a.weights}; both: {a.base!r}; "

@@ -4,12 +4,14 @@
 //! `SLANT` px per px, a share `THIN` of the layers thin bars and wheels
 //! (`SyntheticConfig::thin`), a share `WEAK` of the surfaces weakly textured
 //! (`SyntheticConfig::weak_texture`), curvatures up to `CURVE` px per px²
-//! (`SyntheticConfig::curve`), `LAYERS` foreground layers.
+//! (`SyntheticConfig::curve`), `LAYERS` foreground layers, rich textures at `CONTRAST`
+//! (`SyntheticConfig::texture_contrast`), a share `CAMOUFLAGE` of the layers in the
+//! background's texture (`SyntheticConfig::camouflage`).
 //!
-//!     cargo run --release --example write_scenes -- DIR [COUNT] [SLANT] [THIN] [WEAK] [CURVE] [LAYERS]
+//!     cargo run --release --example write_scenes -- DIR [COUNT] [SLANT] [THIN] [WEAK] [CURVE] [LAYERS] [CONTRAST] [CAMOUFLAGE]
 //!
 //! Defaults: 8 scenes, slant 0.2, no thin structures, half the surfaces weakly textured, flat,
-//! 8 layers
+//! 8 layers, contrast 1, no camouflage
 //! (`benches/generated_scenes.py` runs it so; `--thin 0.4` there for scenes like
 //! `configs/guided_prior_thin.toml`'s, `--weak 0` for richly textured ones).
 
@@ -23,7 +25,8 @@ fn main() -> guided_stereo::Result<()> {
     let usage = || {
         Error::invalid(
             "arguments",
-            "usage: write_scenes DIR [COUNT] [SLANT] [THIN] [WEAK] [CURVE] [LAYERS]",
+            "usage: write_scenes DIR [COUNT] [SLANT] [THIN] [WEAK] [CURVE] [LAYERS] [CONTRAST] \
+             [CAMOUFLAGE]",
         )
     };
     let dir = PathBuf::from(args.first().ok_or_else(usage)?);
@@ -49,8 +52,16 @@ fn main() -> guided_stereo::Result<()> {
         .map_or(Ok(SyntheticConfig::VALIDATION.layers), |s| {
             s.parse().map_err(|_| usage())
         })?;
+    let texture_contrast: f32 = args
+        .get(7)
+        .map_or(Ok(1.0), |s| s.parse().map_err(|_| usage()))?;
+    let camouflage: f32 = args
+        .get(8)
+        .map_or(Ok(0.0), |s| s.parse().map_err(|_| usage()))?;
     let config = SyntheticConfig {
         layers,
+        texture_contrast,
+        camouflage,
         slant,
         thin,
         weak_texture,

@@ -104,6 +104,8 @@ fn warping_loss_is_near_zero_for_the_true_disparity_and_larger_for_a_wrong_one()
             slant: 0.0,
             thin: 0.0,
             curve: 0.0,
+            texture_contrast: 1.0,
+            camouflage: 0.0,
         },
         11,
     );

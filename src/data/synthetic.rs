@@ -72,6 +72,24 @@ pub struct SyntheticConfig {
     /// scenes as before.
     #[serde(default)]
     pub curve: f32,
+    /// Contrast of the richly textured surfaces: their sinusoids' and value noise's
+    /// amplitudes times this (weak surfaces keep theirs). At 1 (the default and every
+    /// checkpoint's setting) the colour varies so fast that the first expansion layer reaches
+    /// 12 % of the pixels from 0.5 % hints, against 54-89 % on real images
+    /// (`benches/expansion_coverage.py`); 0.5 reaches 49 %.
+    #[serde(default = "unit_contrast")]
+    pub texture_contrast: f32,
+    /// Probability that a foreground layer takes the background's texture (another noise
+    /// seed): an object in front of a surface of its own colour, whose edge no colour region
+    /// stops at, as on real images where colour and depth edges part. 0 (the default and
+    /// every checkpoint's setting) gives exactly the scenes as before.
+    #[serde(default)]
+    pub camouflage: f32,
+}
+
+/// The default `texture_contrast`: the generator's textures as they always were.
+fn unit_contrast() -> f32 {
+    1.0
 }
 
 impl Default for SyntheticConfig {
@@ -86,6 +104,8 @@ impl Default for SyntheticConfig {
             slant: 0.0,
             thin: 0.0,
             curve: 0.0,
+            texture_contrast: 1.0,
+            camouflage: 0.0,
         }
     }
 }
@@ -105,6 +125,8 @@ impl SyntheticConfig {
         slant: 0.0,
         thin: 0.0,
         curve: 0.0,
+        texture_contrast: 1.0,
+        camouflage: 0.0,
     };
 
     /// The scenes of the video measurements (`examples/temporal.rs`, `bench --stream`):
@@ -120,6 +142,8 @@ impl SyntheticConfig {
             slant: 0.2,
             thin: 0.0,
             curve: 0.0,
+            texture_contrast: 1.0,
+            camouflage: 0.0,
         }
     }
 }
@@ -188,7 +212,10 @@ fn hash(seed: u64, x: i64, y: i64) -> f32 {
 }
 
 impl Texture {
-    fn random(rng: &mut SplitMix64) -> Self {
+    /// A random texture whose sinusoids and value noise have `contrast` times their usual
+    /// amplitudes (`SyntheticConfig::texture_contrast`).
+    fn random(rng: &mut SplitMix64, contrast: f32) -> Self {
+        let c = contrast;
         let mut u = || (rng.next_u64() >> 40) as f32 / (1u64 << 24) as f32;
         let base = [u(), u(), u()];
         let n = 2 + (u() * 3.0) as usize;
@@ -200,7 +227,7 @@ impl Texture {
                     f * a.cos(),
                     f * a.sin(),
                     u() * std::f32::consts::TAU,
-                    [0.25 * u(), 0.25 * u(), 0.25 * u()],
+                    [0.25 * u() * c, 0.25 * u() * c, 0.25 * u() * c],
                 )
             })
             .collect();
@@ -209,7 +236,7 @@ impl Texture {
             base,
             waves,
             noise_scale: 1.0 + 6.0 * u(),
-            noise_amp: 0.1 + 0.3 * u(),
+            noise_amp: (0.1 + 0.3 * u()) * c,
             seed: rng.next_u64(),
         }
     }
@@ -430,7 +457,7 @@ fn scene(config: &SyntheticConfig, seed: u64) -> Scene {
     // Background: disparity grows linearly from the top row to the bottom row.
     let bg_top = config.min_disp + 0.1 * span * u(&mut rng);
     let bg_bottom = bg_top + 0.35 * span * u(&mut rng);
-    let mut bg_tex = Texture::random(&mut rng);
+    let mut bg_tex = Texture::random(&mut rng, config.texture_contrast);
     // Foreground layers, sorted far to near.
     let mut layers: Vec<Layer> = (0..config.layers)
         .map(|_| {
@@ -464,7 +491,7 @@ fn scene(config: &SyntheticConfig, seed: u64) -> Scene {
                 cx,
                 cy,
                 shape,
-                tex: Texture::random(&mut rng),
+                tex: Texture::random(&mut rng, config.texture_contrast),
             }
         })
         .collect();
@@ -526,6 +553,18 @@ fn scene(config: &SyntheticConfig, seed: u64) -> Scene {
                 k = order / kx.abs();
             }
             (l.kx, l.ky) = (kx * k, ky * k);
+        }
+    }
+    // Camouflage likewise from its own stream: the background's texture (weak or not), with
+    // a noise seed of the layer's own.
+    if config.camouflage > 0.0 {
+        let mut cm = SplitMix64(seed ^ 0xCA40_F1A6_E000);
+        for l in &mut layers {
+            if u(&mut cm) < config.camouflage {
+                let mut t = bg_tex.clone();
+                t.seed = cm.next_u64();
+                l.tex = t;
+            }
         }
     }
     layers.sort_by(|a, b| a.d.total_cmp(&b.d));
@@ -726,6 +765,8 @@ mod tests {
         slant: 0.2,
         thin: 0.0,
         curve: 0.0,
+        texture_contrast: 1.0,
+        camouflage: 0.0,
     };
 
     #[test]
@@ -740,6 +781,8 @@ mod tests {
             slant: 0.0,
             thin: 0.0,
             curve: 0.0,
+            texture_contrast: 1.0,
+            camouflage: 0.0,
         };
         let a = generate(&cfg, 3);
         assert_eq!(a, generate(&cfg, 3));
@@ -748,6 +791,80 @@ mod tests {
         assert!(a.left.data.iter().all(|&v| (0.0..=1.0).contains(&v)));
         // Texture, not flat colour: neighbouring pixels differ somewhere.
         assert!(a.left.data.windows(6).any(|p| (p[0] - p[3]).abs() > 0.02));
+    }
+
+    /// `texture_contrast` scales the rich textures' amplitudes and nothing else (the same
+    /// geometry, and at 1 the same scenes); `camouflage` gives layers the background's
+    /// texture from its own stream (the same geometry; 0 the same scenes) so that the
+    /// expansion crosses their edges: it reaches more of a richly textured scene.
+    #[test]
+    fn contrast_and_camouflage_change_the_textures_only() {
+        use crate::guidance::expansion::cross_expand;
+        use crate::guidance::hints::SparseHints;
+        let cfg = SyntheticConfig {
+            weak_texture: 0.0,
+            slant: 0.2,
+            ..SyntheticConfig::VALIDATION
+        };
+        let (plain, seed) = (scene(&cfg, 90001), 90001);
+        let low = scene(
+            &SyntheticConfig {
+                texture_contrast: 0.5,
+                ..cfg
+            },
+            seed,
+        );
+        let camo = scene(
+            &SyntheticConfig {
+                camouflage: 1.0,
+                ..cfg
+            },
+            seed,
+        );
+        for (a, b) in [(&plain, &low), (&plain, &camo)] {
+            assert_eq!(a.layers.len(), b.layers.len());
+            for (p, q) in a.layers.iter().zip(&b.layers) {
+                assert_eq!((p.d, p.gx, p.gy, p.cx, p.cy), (q.d, q.gx, q.gy, q.cx, q.cy));
+            }
+        }
+        for (p, q) in plain.bg_tex.waves.iter().zip(&low.bg_tex.waves) {
+            assert_eq!((p.0, p.1, p.2), (q.0, q.1, q.2));
+            assert_eq!(p.3.map(|a| a * 0.5), q.3);
+        }
+        assert_eq!(plain.bg_tex.noise_amp * 0.5, low.bg_tex.noise_amp);
+        for l in &camo.layers {
+            assert_eq!(l.tex.base, camo.bg_tex.base);
+            assert_eq!(l.tex.waves, camo.bg_tex.waves);
+            assert_ne!(l.tex.seed, camo.bg_tex.seed);
+        }
+        let unchanged = SyntheticConfig {
+            texture_contrast: 1.0,
+            camouflage: 0.0,
+            ..cfg
+        };
+        assert_eq!(generate(&unchanged, seed), generate(&cfg, seed));
+        // 0.5 % hints on a grid: the first expansion layer reaches more of the camouflaged
+        // scene's pixels than of the plain one's.
+        let reach = |c: &SyntheticConfig| {
+            let pair = generate(c, seed);
+            let (w, h) = (pair.left.width, pair.left.height);
+            let mut hints = SparseHints::empty(w, h);
+            for y in (7..h).step_by(14) {
+                for x in (7..w).step_by(14) {
+                    hints.data[y * w + x] = 10.0;
+                }
+            }
+            let fields = cross_expand(&pair.left.to_rgb8(), &hints, 15.0, 30).unwrap();
+            fields.region_px() as f64 / (w * h) as f64
+        };
+        let (a, b) = (
+            reach(&cfg),
+            reach(&SyntheticConfig {
+                camouflage: 1.0,
+                ..cfg
+            }),
+        );
+        assert!(b > a, "{a} -> {b}");
     }
 
     #[test]
@@ -764,6 +881,8 @@ mod tests {
             slant: 0.0,
             thin: 0.0,
             curve: 0.0,
+            texture_contrast: 1.0,
+            camouflage: 0.0,
         };
         let weak_cfg = SyntheticConfig {
             weak_texture: 1.0,
@@ -892,6 +1011,8 @@ mod tests {
             slant: 0.2,
             thin: 0.0,
             curve: 0.0,
+            texture_contrast: 1.0,
+            camouflage: 0.0,
         };
         let thin_cfg = SyntheticConfig { thin: 1.0, ..cfg };
         // Runs of pixels along a row whose disparity stands at least 2 px above both ends'
@@ -1002,6 +1123,8 @@ mod tests {
     fn curved_layers_are_rendered_consistently() {
         let cfg = SyntheticConfig {
             curve: 0.01,
+            texture_contrast: 1.0,
+            camouflage: 0.0,
             ..SMALL
         };
         let bent = rendered_through_the_truth(cfg, SyntheticConfig { curve: 0.0, ..cfg }, |d| {

@@ -974,7 +974,11 @@ mod tests {
         };
         let checked = reject_inconsistent(&img, &hints, &rule).unwrap();
         assert!(f64::from(checked.noise.unwrap()) < CLEAN_NOISE_PX);
-        assert_eq!(checked.hints.data[py * w + px], 0.0, "one supporter does not rescue");
+        assert_eq!(
+            checked.hints.data[py * w + px],
+            0.0,
+            "one supporter does not rescue"
+        );
         assert_eq!(checked.hints.data[(py - 2) * w + px + 2], 20.0);
     }
 
