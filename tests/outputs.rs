@@ -501,7 +501,9 @@ fn outside_the_declared_area_the_output_is_the_unguided_networks() {
         "area",
         &[&full[..], &["--guided-area", "rows:0.5:1"]].concat(),
     );
-    let (_, everywhere) = run("everywhere", &full);
+    let (v_all, everywhere) = run("everywhere", &full);
+    assert_eq!(v["guided_area"], "rows:0.5:1", "{v}");
+    assert!(v_all["guided_area"].is_null(), "{v_all}");
     let un = dir.path().join("unguided.pfm");
     let (l, r) = (paths[0].to_str().unwrap(), paths[1].to_str().unwrap());
     let args = ["infer", "--left", l, "--right", r, "--weights", "guided"];

@@ -690,6 +690,7 @@ impl Frame {
                "hints_tilted": self.hints.and_then(|c| c.tilted),
                "hint_prior_temp": self.hints.and_then(|c| c.prior_temp),
                "hint_slope_radius_px": self.hints.and_then(|c| c.slope_radius_px),
+               "guided_area": job.guidance.config.guided_area.map(|a| a.to_string()),
                "tile_rows": model.tiling.map(|t| t.rows), "lr_invalidated": self.filtered.lr,
                "confidence_invalidated": self.filtered.confidence,
                "mean_confidence": self.mean_confidence,
