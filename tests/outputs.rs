@@ -475,6 +475,27 @@ fn infer_reports_the_kept_hints_and_their_noise() {
     );
 }
 
+/// A new temporary folder with the crop [`CROP`] of the bundled pair and 5 % of its ground
+/// truth as hints (seed `seed`) written into it: the folder, the pair's paths, the ground
+/// truth, the hints and their file.
+fn crop_with_hints(
+    seed: u64,
+) -> (
+    tempfile::TempDir,
+    [std::path::PathBuf; 2],
+    Disparity,
+    guided_stereo::guidance::SparseHints,
+    std::path::PathBuf,
+) {
+    let dir = tempfile::tempdir().unwrap();
+    let paths = motorcycle_crop(dir.path(), CROP);
+    let gt = motorcycle_crop_gt();
+    let hints = guided_stereo::guidance::SparseHints::sample_from_gt(&gt, 0.05, seed).unwrap();
+    let hp = dir.path().join("hints.png");
+    hints.write_png(&hp).unwrap();
+    (dir, paths, gt, hints, hp)
+}
+
 /// `infer --guided-area rows:0.5:1` (a sensor that sees the lower half): above the line the
 /// output is the unguided network's, to the bit with every level searched (the guided
 /// checkpoint's cost volume takes no hints, and the prior and the pinned pixels stop at the
@@ -482,13 +503,7 @@ fn infer_reports_the_kept_hints_and_their_noise() {
 /// guide; hints given above are dropped.
 #[test]
 fn outside_the_declared_area_the_output_is_the_unguided_networks() {
-    use guided_stereo::guidance::SparseHints;
-    let dir = tempfile::tempdir().unwrap();
-    let paths = motorcycle_crop(dir.path(), CROP);
-    let gt = motorcycle_crop_gt();
-    let hints = SparseHints::sample_from_gt(&gt, 0.05, 7).unwrap();
-    let hp = dir.path().join("hints.png");
-    hints.write_png(&hp).unwrap();
+    let (dir, paths, gt, hints, hp) = crop_with_hints(7);
     let run = |name: &str, flags: &[&str]| {
         let out = dir.path().join(format!("{name}.pfm"));
         let v = infer_guided_json(&paths, &hp, &out, flags);
@@ -578,13 +593,7 @@ fn outside_the_declared_area_the_output_is_the_unguided_networks() {
 /// is reported.
 #[test]
 fn infer_with_the_temperature_chosen_by_the_hints_uses_the_one_it_reports() {
-    use guided_stereo::guidance::SparseHints;
-    let dir = tempfile::tempdir().unwrap();
-    let paths = motorcycle_crop(dir.path(), CROP);
-    let gt = motorcycle_crop_gt();
-    let hints = SparseHints::sample_from_gt(&gt, 0.05, 5).unwrap();
-    let hp = dir.path().join("hints.png");
-    hints.write_png(&hp).unwrap();
+    let (dir, paths, _, _, hp) = crop_with_hints(5);
     let run = |name: &str, flags: &[&str]| {
         let out = dir.path().join(format!("{name}.pfm"));
         let v = infer_guided_json(&paths, &hp, &out, flags);

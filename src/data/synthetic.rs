@@ -794,9 +794,9 @@ mod tests {
     }
 
     /// `texture_contrast` scales the rich textures' amplitudes and nothing else (the same
-    /// geometry, and at 1 the same scenes); `camouflage` gives layers the background's
-    /// texture from its own stream (the same geometry; 0 the same scenes) so that the
-    /// expansion crosses their edges: it reaches more of a richly textured scene.
+    /// geometry); `camouflage` gives layers the background's texture from its own stream
+    /// (the same geometry; drawn for no layer, the same scene) so that the expansion crosses
+    /// their edges: it reaches more of a richly textured scene.
     #[test]
     fn contrast_and_camouflage_change_the_textures_only() {
         use crate::guidance::expansion::cross_expand;
@@ -837,12 +837,13 @@ mod tests {
             assert_eq!(l.tex.waves, camo.bg_tex.waves);
             assert_ne!(l.tex.seed, camo.bg_tex.seed);
         }
-        let unchanged = SyntheticConfig {
-            texture_contrast: 1.0,
-            camouflage: 0.0,
+        // Camouflage draws from its own stream: drawing it and choosing no layer leaves the
+        // scene exactly as without it.
+        let drawn = SyntheticConfig {
+            camouflage: 1e-9,
             ..cfg
         };
-        assert_eq!(generate(&unchanged, seed), generate(&cfg, seed));
+        assert_eq!(generate(&drawn, seed), generate(&cfg, seed));
         // 0.5 % hints on a grid: the first expansion layer reaches more of the camouflaged
         // scene's pixels than of the plain one's.
         let reach = |c: &SyntheticConfig| {

@@ -12,10 +12,9 @@ use super::metrics::{evaluate, Metrics};
 use super::sparsification::{sparsification, Sparsification};
 use crate::error::Result;
 use crate::guidance::patterns::HintRegion;
-use crate::guidance::CheckedGuidance;
+use crate::guidance::{pipeline, CheckedGuidance};
 use crate::guidance::{
-    cross_expand, GuidanceConfig, GuidanceFields, GuidanceMode, GuidanceParams, PriorParams,
-    SparseHints,
+    GuidanceConfig, GuidanceFields, GuidanceMode, GuidanceParams, PriorParams, SparseHints,
 };
 use crate::inference::{HintGuidance, Prediction, StereoModel};
 use crate::io::confidence::Confidence;
@@ -337,11 +336,10 @@ pub fn evaluate_modes(
     hints.check_size(left.width, left.height)?;
     // The paper's expansion (paste's, and the region the split scores), of the hints inside
     // the declared area only and stopping at its border, as the guided pipeline's.
-    let inside = base.guided_area.map(|r| r.apply(hints));
-    let pasted = inside.as_ref().unwrap_or(hints);
-    let mut fields = cross_expand(&left.to_rgb8(), pasted, base.tau as f32, base.length)?;
-    let area = crate::guidance::pipeline::area_mask(base, left.width, left.height);
-    crate::guidance::pipeline::confine(&mut fields, area.as_deref());
+    let (area, pasted) = pipeline::within_area(base, hints);
+    let (tau, length) = (base.tau as f32, base.length);
+    let rgb = left.to_rgb8();
+    let fields = pipeline::expand_within(&rgb, &pasted, &[], tau, length, area.as_deref())?;
     let split = Split::new(gt, hints, &fields, coverage);
     let needs_plain = modes.iter().any(|m| m.needs_unguided());
     let computed;

@@ -71,11 +71,15 @@ impl std::str::FromStr for GuidanceMode {
     }
 }
 
+/// The hints' mean spacing in px, `sqrt(W H / n)` over the whole image.
+pub(crate) fn hint_spacing(hints: &SparseHints) -> f64 {
+    let n = hints.count().max(1) as f64;
+    ((hints.width * hints.height) as f64 / n).sqrt()
+}
+
 /// The consistency check's default radius: three mean hint spacings, 10 to 60 px.
 pub(crate) fn adaptive_radius(hints: &SparseHints) -> usize {
-    let n = hints.count().max(1) as f64;
-    let spacing = ((hints.width * hints.height) as f64 / n).sqrt();
-    (3.0 * spacing).round().clamp(10.0, 60.0) as usize
+    (3.0 * hint_spacing(hints)).round().clamp(10.0, 60.0) as usize
 }
 
 /// Configuration of the guidance: mode, parameters (full-resolution units) and expansion

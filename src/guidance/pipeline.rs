@@ -10,7 +10,7 @@ use std::ops::Range;
 
 use serde::Serialize;
 
-use super::config::adaptive_radius;
+use super::config::{adaptive_radius, hint_spacing};
 use super::consistency::hint_slopes;
 use super::expansion::{cross_expand_quarter, cross_expand_tilted, hint_only};
 use super::fields::{GuidanceFields, QuarterFields, NO_DIST2};
@@ -102,28 +102,16 @@ impl<'a> CheckedGuidance<'a> {
     ) -> Result<Self> {
         hints.check_size(left.width, left.height)?;
         hints.validate(max_disp)?;
-        let area = area_mask(config, left.width, left.height);
         // Hints outside the declared area are dropped before the check.
-        let (kept, config, noise_px) = match config.guided_area {
-            Some(region) => {
-                let inside = region.apply(hints);
-                let (kept, config, noise) = config.consistent_hints(left, &inside)?;
+        let (area, inside) = within_area(config, hints);
+        let (kept, config, noise_px) = match inside {
+            Cow::Borrowed(h) => config.consistent_hints(left, h)?,
+            Cow::Owned(h) => {
+                let (kept, config, noise) = config.consistent_hints(left, &h)?;
                 (Cow::Owned(kept.into_owned()), config, noise)
             }
-            None => config.consistent_hints(left, hints)?,
         };
-        let wide_reach = wide_reach_of(&kept, &config);
-        let (slopes, slope_radius) = slopes_of(left, &kept, &config)?;
-        Ok(Self {
-            hints: kept,
-            config,
-            given: hints.count(),
-            noise_px,
-            wide_reach,
-            slopes,
-            slope_radius,
-            area,
-        })
+        Self::derived(left, kept, config, hints.count(), noise_px, area)
     }
 
     /// `hints` for `left` as they are, without the check (hints already checked, or a
@@ -137,19 +125,29 @@ impl<'a> CheckedGuidance<'a> {
         config: &GuidanceConfig,
     ) -> Result<Self> {
         hints.check_size(left.width, left.height)?;
-        let area = area_mask(config, left.width, left.height);
-        let given = hints.count();
-        let hints = match config.guided_area {
-            Some(region) => Cow::Owned(region.apply(hints)),
-            None => Cow::Borrowed(hints),
-        };
-        let (slopes, slope_radius) = slopes_of(left, &hints, config)?;
+        let (area, inside) = within_area(config, hints);
+        let noise = config.prior_noise;
+        Self::derived(left, inside, config.clone(), hints.count(), noise, area)
+    }
+
+    /// The hints to run with and what the pipeline derives from them: the wide layer's reach
+    /// and the slopes (with the radius they were fitted over where the hints chose it).
+    fn derived(
+        left: &RgbImage,
+        hints: Cow<'a, SparseHints>,
+        config: GuidanceConfig,
+        given: usize,
+        noise_px: Option<f64>,
+        area: Option<Vec<bool>>,
+    ) -> Result<Self> {
+        let wide_reach = wide_reach_of(&hints, &config);
+        let (slopes, slope_radius) = slopes_of(left, &hints, &config)?;
         Ok(Self {
-            wide_reach: wide_reach_of(&hints, config),
             hints,
-            config: config.clone(),
+            config,
             given,
-            noise_px: config.prior_noise,
+            noise_px,
+            wide_reach,
             slopes,
             slope_radius,
             area,
@@ -206,9 +204,8 @@ impl<'a> CheckedGuidance<'a> {
     /// `tau` and arm length `length`, each along its slope where `expand_slope` is on: the
     /// one expansion of the prior's layers, the volume's fields and the pinned region.
     pub fn expand(&self, rgb: &[u8], tau: f64, length: usize) -> Result<GuidanceFields> {
-        let mut fields = cross_expand_tilted(rgb, &self.hints, &self.slopes, tau as f32, length)?;
-        confine(&mut fields, self.area.as_deref());
-        Ok(fields)
+        let area = self.area.as_deref();
+        expand_within(rgb, &self.hints, &self.slopes, tau as f32, length, area)
     }
 
     /// The 1/4 fields and the prior of `left` padded by `pad` (`left` of the hints' size).
@@ -286,10 +283,9 @@ impl CheckedGuidance<'_> {
         for fold in 0..folds {
             let (others, slopes) = fold_complement(&list, w, h, fold, &self.slopes);
             let area = self.area.as_deref();
-            let mut expanded =
-                cross_expand_tilted(&rgb, &others, &slopes, config.tau as f32, config.length)?;
-            confine(&mut expanded, area);
-            let expanded = expanded.pad(pad.top, pad.right);
+            let (tau, length) = (config.tau as f32, config.length);
+            let expanded =
+                expand_within(&rgb, &others, &slopes, tau, length, area)?.pad(pad.top, pad.right);
             let limits = Limits {
                 reach: self.wide_reach,
                 area,
@@ -329,10 +325,7 @@ fn quarter_fields_of(
 ) -> Result<QuarterFields> {
     if config.mode.expands() && (!slopes.is_empty() || area.is_some()) {
         let rgb = left.to_rgb8();
-        let mut fields =
-            cross_expand_tilted(&rgb, hints, slopes, config.tau as f32, config.length)?;
-        confine(&mut fields, area);
-        fields
+        expand_within(&rgb, hints, slopes, config.tau as f32, config.length, area)?
             .pad(pad.top, pad.right)
             .downsample(config.downsample_mode())
     } else if config.mode.expands() {
@@ -416,14 +409,40 @@ pub(crate) const DEFAULT_EXPAND_SLOPE: f64 = 0.5;
 /// expansions).
 pub(crate) const DEFAULT_EXPAND_SLOPE_AUTO: bool = true;
 
-/// The declared `guided_area` of `config` as a `w x h` pixel mask, `None` where none is.
-pub(crate) fn area_mask(config: &GuidanceConfig, w: usize, h: usize) -> Option<Vec<bool>> {
-    config.guided_area.map(|r| r.mask(w, h))
+/// The declared `guided_area` of `config` as a pixel mask of the hints' size (`None` where
+/// none is), and the hints inside it (all of them without one).
+pub(crate) fn within_area<'h>(
+    config: &GuidanceConfig,
+    hints: &'h SparseHints,
+) -> (Option<Vec<bool>>, Cow<'h, SparseHints>) {
+    let Some(region) = config.guided_area else {
+        return (None, Cow::Borrowed(hints));
+    };
+    let mask = region.mask(hints.width, hints.height);
+    let mut inside = hints.clone();
+    for (d, _) in inside.data.iter_mut().zip(&mask).filter(|(_, &m)| !m) {
+        *d = 0.0;
+    }
+    (Some(mask), Cow::Owned(inside))
+}
+
+/// The cross-based expansion of `hints` along their `slopes`, cleared outside `area`.
+pub(crate) fn expand_within(
+    rgb: &[u8],
+    hints: &SparseHints,
+    slopes: &[(f32, f32)],
+    tau: f32,
+    length: usize,
+    area: Option<&[bool]>,
+) -> Result<GuidanceFields> {
+    let mut fields = cross_expand_tilted(rgb, hints, slopes, tau, length)?;
+    confine(&mut fields, area);
+    Ok(fields)
 }
 
 /// Clears `fields` outside `area` (a mask of their size; `None`: nothing to clear): where
 /// the sensor does not see, no guidance.
-pub(crate) fn confine(fields: &mut GuidanceFields, area: Option<&[bool]>) {
+fn confine(fields: &mut GuidanceFields, area: Option<&[bool]>) {
     let Some(area) = area else { return };
     assert_eq!(
         area.len(),
@@ -522,8 +541,8 @@ fn choose_slope_radius(
     threshold: f32,
     max: f32,
 ) -> Result<Option<usize>> {
-    let (w, h, n) = (hints.width, hints.height, hints.count());
-    let spacing = ((w * h) as f64 / n.max(1) as f64).sqrt();
+    let (w, h) = (hints.width, hints.height);
+    let spacing = hint_spacing(hints);
     let mut radii: Vec<usize> = SLOPE_RADIUS_SPACINGS
         .iter()
         .map(|k| (k * spacing).round().clamp(10.0, 60.0) as usize)
@@ -604,8 +623,7 @@ fn prior_of(
         Some(logit) if logit > 0.0 => {
             let tau = config.prior_wide_tau.unwrap_or(40.0) as f32;
             let length = config.prior_wide_length.unwrap_or(60);
-            let mut fields = cross_expand_tilted(rgb, hints, slopes, tau, length)?;
-            confine(&mut fields, limits.area);
+            let mut fields = expand_within(rgb, hints, slopes, tau, length, limits.area)?;
             if let Some(r) = limits.reach {
                 let weak = config.prior_wide_texture.unwrap_or(if wide_noisy(config) {
                     NOISY_WIDE_TEXTURE
