@@ -9,6 +9,7 @@ use std::path::PathBuf;
 use std::sync::Mutex;
 
 use guided_stereo::eval::{evaluate, sparsification};
+use guided_stereo::guidance::patterns::HintRegion;
 use guided_stereo::inference::confidence::DEFAULT_MEASURE;
 use guided_stereo::inference::{Stream, TemporalPrior};
 use guided_stereo::io::calib::Calibration as RustCalibration;
@@ -103,6 +104,24 @@ fn mode_from(name: &str) -> PyResult<GuidanceMode> {
     })
 }
 
+/// The part of the image the hints' sensor covers, as the command line's `--guided-area`
+/// (`rows:0.4:1`, any `--hint-region` form); a bad one is an error that names the argument.
+fn area_from(text: Option<&str>) -> PyResult<Option<HintRegion>> {
+    text.map(|t| {
+        t.parse::<HintRegion>()
+            .map_err(|e| invalid(format!("guided_area: {e}")))
+    })
+    .transpose()
+}
+
+/// The guidance settings every call starts from: the declared area, nothing else set.
+fn base_config(area: Option<HintRegion>) -> GuidanceConfig {
+    GuidanceConfig {
+        guided_area: area,
+        ..GuidanceConfig::new()
+    }
+}
+
 /// A PSMNet with its weights, ready to predict disparity from a rectified stereo pair (and
 /// sparse hints). Load one with `StereoModel.kitti2015()`, `StereoModel.guided()` or
 /// `StereoModel.load(path)`.
@@ -131,6 +150,7 @@ impl StereoModel {
         right: PyReadonlyArray3<'_, u8>,
         hints: Option<PyReadonlyArray2<'_, f32>>,
         guidance: Option<&str>,
+        area: Option<HintRegion>,
         confidence: bool,
         disp_range: &str,
         stream: Option<&mut Stream>,
@@ -161,8 +181,8 @@ impl StereoModel {
         let model = self.model.lock().expect("a forward panicked before");
         let guidance = match (&hints, mode) {
             (None, _) => None,
-            (Some(_), None) => Some(model.guidance(model.default_guidance(GuidanceConfig::new()))),
-            (Some(_), Some(m)) => Some(model.guidance(GuidanceConfig::new().with_mode(m))),
+            (Some(_), None) => Some(model.guidance(model.default_guidance(base_config(area)))),
+            (Some(_), Some(m)) => Some(model.guidance(base_config(area).with_mode(m))),
         }
         .transpose()
         .map_err(py_err)?;
@@ -192,18 +212,18 @@ impl StereoModel {
 }
 
 impl StereoModel {
-    /// A stream through this model with `prior` and the guidance the weights recommend, as
-    /// `infer --sequence` and `--refine` make it.
-    fn stream(&self, prior: TemporalPrior) -> PyResult<Stream> {
+    /// A stream through this model with `prior` and the guidance the weights recommend (in
+    /// `area`, when declared), as `infer --sequence` and `--refine` make it.
+    fn stream(&self, prior: TemporalPrior, area: Option<HintRegion>) -> PyResult<Stream> {
         let m = self.model.lock().expect("a forward panicked before");
-        let base = m.default_guidance(GuidanceConfig::new());
+        let base = m.default_guidance(base_config(area));
         Stream::new(&m, Some((prior, &base))).map_err(py_err)
     }
 
     /// With `refine`, a one-pair stream whose warm start is `infer --refine`'s second pass.
-    fn refiner(&self, refine: bool) -> PyResult<Option<Stream>> {
+    fn refiner(&self, refine: bool, area: Option<HintRegion>) -> PyResult<Option<Stream>> {
         refine
-            .then(|| self.stream(TemporalPrior::default()))
+            .then(|| self.stream(TemporalPrior::default(), area))
             .transpose()
     }
 }
@@ -236,8 +256,11 @@ impl StereoModel {
     /// recorded, else the guided checkpoint's: the hint prior). `disp_range`: the disparity search band, as the command line's
     /// `--disp-range`: "auto" (from the hints, else from sparse patch matches), "full" or
     /// "MIN:MAX" in px. `refine`: two passes, the second with the first's confident
-    /// disparities as weak hints, as `infer --refine` (twice the time).
-    #[pyo3(signature = (left, right, hints=None, guidance=None, disp_range="auto", refine=false))]
+    /// disparities as weak hints, as `infer --refine` (twice the time). `guided_area`: the
+    /// part of the image the hints' sensor covers, as `--guided-area` ("rows:0.4:1", any
+    /// `--hint-region` form): hints outside it are dropped and outside it the output is the
+    /// network's own (None: the guidance reaches as far as it goes).
+    #[pyo3(signature = (left, right, hints=None, guidance=None, disp_range="auto", refine=false, guided_area=None))]
     #[allow(clippy::too_many_arguments)] // Python's keyword arguments
     fn predict<'py>(
         &self,
@@ -248,14 +271,17 @@ impl StereoModel {
         guidance: Option<&str>,
         disp_range: &str,
         refine: bool,
+        guided_area: Option<&str>,
     ) -> PyResult<Map<'py>> {
-        let mut s = self.refiner(refine)?;
+        let area = area_from(guided_area)?;
+        let mut s = self.refiner(refine, area)?;
         let o = self.run(
             py,
             left,
             right,
             hints,
             guidance,
+            area,
             false,
             disp_range,
             s.as_mut(),
@@ -265,7 +291,7 @@ impl StereoModel {
 
     /// `(disparity, confidence)`, both `H x W` float32, as `predict`; the confidence (0..1)
     /// is the network's probability mass within 4 px of its estimate.
-    #[pyo3(signature = (left, right, hints=None, guidance=None, disp_range="auto", refine=false))]
+    #[pyo3(signature = (left, right, hints=None, guidance=None, disp_range="auto", refine=false, guided_area=None))]
     #[allow(clippy::too_many_arguments)] // Python's keyword arguments
     fn predict_with_confidence<'py>(
         &self,
@@ -276,14 +302,17 @@ impl StereoModel {
         guidance: Option<&str>,
         disp_range: &str,
         refine: bool,
+        guided_area: Option<&str>,
     ) -> PyResult<(Map<'py>, Map<'py>)> {
-        let mut s = self.refiner(refine)?;
+        let area = area_from(guided_area)?;
+        let mut s = self.refiner(refine, area)?;
         let o = self.run(
             py,
             left,
             right,
             hints,
             guidance,
+            area,
             true,
             disp_range,
             s.as_mut(),
@@ -340,6 +369,8 @@ impl StereoModel {
 struct Sequence {
     model: Py<StereoModel>,
     stream: Mutex<Stream>,
+    /// The declared sensor area of every frame's hints, the user's and the previous frame's.
+    area: Option<HintRegion>,
 }
 
 #[pymethods]
@@ -347,9 +378,10 @@ impl Sequence {
     /// A video through `model`; the prior's settings as `infer --sequence`'s
     /// `--temporal-logit`, `--temporal-stride`, `--temporal-min-confidence` and
     /// `--temporal-track-radius`, `--temporal-smoothing`, `--temporal-gate` and
-    /// `--temporal-warm-start`, with their defaults where not given.
+    /// `--temporal-warm-start`, with their defaults where not given; `guided_area` as
+    /// `--guided-area` (`StereoModel.predict`'s).
     #[new]
-    #[pyo3(signature = (model, temporal_logit=None, temporal_stride=None, temporal_min_confidence=None, temporal_track_radius=None, temporal_smoothing=None, temporal_gate=None, temporal_warm_start=None))]
+    #[pyo3(signature = (model, temporal_logit=None, temporal_stride=None, temporal_min_confidence=None, temporal_track_radius=None, temporal_smoothing=None, temporal_gate=None, temporal_warm_start=None, guided_area=None))]
     #[allow(clippy::too_many_arguments)] // Python's keyword arguments, one per setting
     fn new(
         py: Python<'_>,
@@ -361,7 +393,9 @@ impl Sequence {
         temporal_smoothing: Option<f32>,
         temporal_gate: Option<f32>,
         temporal_warm_start: Option<bool>,
+        guided_area: Option<&str>,
     ) -> PyResult<Self> {
+        let area = area_from(guided_area)?;
         let d = TemporalPrior::default();
         let prior = TemporalPrior {
             min_confidence: temporal_min_confidence.unwrap_or(d.min_confidence),
@@ -372,10 +406,11 @@ impl Sequence {
             gate: temporal_gate.unwrap_or(d.gate),
             warm_start: temporal_warm_start.unwrap_or(d.warm_start),
         };
-        let stream = model.bind(py).borrow().stream(prior)?;
+        let stream = model.bind(py).borrow().stream(prior, area)?;
         Ok(Self {
             model,
             stream: Mutex::new(stream),
+            area,
         })
     }
 
@@ -399,6 +434,7 @@ impl Sequence {
             right,
             hints,
             guidance,
+            self.area,
             true,
             disp_range,
             Some(&mut stream),

@@ -322,6 +322,36 @@ def test_pinning_equals_infer_pin(tmp_path, pair, crop_files):
         np.testing.assert_array_equal(read_pfm(tmp_path / "p.pfm"), want)
 
 
+def test_a_declared_area_equals_infer_guided_area(tmp_path, pair, crop_files):
+    """`guided_area` confines the guidance as `infer --guided-area` does, bit for bit: with
+    every level searched the rows outside are the unguided network's, which the hints' reach
+    beyond their rows changes without it; a bad area raises, naming the argument."""
+    left, right = pair
+    l, r = np.ascontiguousarray(left[CROP]), np.ascontiguousarray(right[CROP])
+    gt = gs.read_disparity(DATA / "disp_gt.png")[CROP]
+    line = l.shape[0] // 2
+    rng = np.random.default_rng(7)
+    hints = np.where((rng.random(gt.shape) < 0.02) & np.isfinite(gt), gt, 0).astype(np.float32)
+    hints[:line] = 0  # a sensor that sees the lower half only
+    write_pfm(tmp_path / "h.pfm", hints)
+    guided = gs.StereoModel.guided()
+    area = guided.predict(l, r, hints=hints, disp_range="full", guided_area="rows:0.5:1")
+    cli("infer", "--left", crop_files[0], "--right", crop_files[1], "--weights", "guided",
+        "--hints", tmp_path / "h.pfm", "--pfm", tmp_path / "a.pfm", "--disp-range", "full",
+        "--guided-area", "rows:0.5:1")
+    np.testing.assert_array_equal(read_pfm(tmp_path / "a.pfm"), area)
+    unguided = guided.predict(l, r, disp_range="full")
+    reaching = guided.predict(l, r, hints=hints, disp_range="full")
+    np.testing.assert_array_equal(area[:line], unguided[:line])
+    assert float(np.abs(reaching[:line] - unguided[:line]).max()) > 0, "no reach above the line"
+    below = gs.metrics(area[line:], gt[line:])["epe"]
+    assert below < 0.8 * gs.metrics(unguided[line:], gt[line:])["epe"], below
+    with pytest.raises(gs.GuidedStereoError, match="guided_area.*'sideways'"):
+        guided.predict(l, r, hints=hints, guided_area="sideways")
+    with pytest.raises(gs.GuidedStereoError, match="guided_area"):
+        gs.Sequence(guided, guided_area="rows:0.9:0.1")
+
+
 def test_a_sequence_equals_infer_sequence_and_carries_each_frame_to_the_next(tmp_path, pair, kitti,
                                                                             crop_files):
     """Two frames (the crop twice) through gs.Sequence and `infer --sequence`: the same
