@@ -325,7 +325,8 @@ def test_pinning_equals_infer_pin(tmp_path, pair, crop_files):
 def test_a_declared_area_equals_infer_guided_area(tmp_path, pair, crop_files):
     """`guided_area` confines the guidance as `infer --guided-area` does, bit for bit: with
     every level searched the rows outside are the unguided network's, which the hints' reach
-    beyond their rows changes without it; a bad area raises, naming the argument."""
+    beyond their rows changes without it; `refine` as `infer --refine --guided-area`; a bad
+    area raises, naming the argument."""
     left, right = pair
     l, r = np.ascontiguousarray(left[CROP]), np.ascontiguousarray(right[CROP])
     gt = gs.read_disparity(DATA / "disp_gt.png")[CROP]
@@ -346,6 +347,13 @@ def test_a_declared_area_equals_infer_guided_area(tmp_path, pair, crop_files):
     assert float(np.abs(reaching[:line] - unguided[:line]).max()) > 0, "no reach above the line"
     below = gs.metrics(area[line:], gt[line:])["epe"]
     assert below < 0.8 * gs.metrics(unguided[line:], gt[line:])["epe"], below
+    # --refine's second pass takes the first's confident disparities as hints: inside the
+    # area only, as the command line's.
+    refined = guided.predict(l, r, hints=hints, refine=True, guided_area="rows:0.5:1")
+    cli("infer", "--left", crop_files[0], "--right", crop_files[1], "--weights", "guided",
+        "--hints", tmp_path / "h.pfm", "--pfm", tmp_path / "r.pfm", "--refine",
+        "--guided-area", "rows:0.5:1")
+    np.testing.assert_array_equal(read_pfm(tmp_path / "r.pfm"), refined)
     with pytest.raises(gs.GuidedStereoError, match="guided_area.*'sideways'"):
         guided.predict(l, r, hints=hints, guided_area="sideways")
     with pytest.raises(gs.GuidedStereoError, match="guided_area"):
