@@ -26,6 +26,7 @@ use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray2, PyReadonlyArray3}
 use pyo3::create_exception;
 use pyo3::exceptions::{PyException, PyOSError};
 use pyo3::prelude::*;
+use pyo3::types::PyDict;
 
 create_exception!(
     _native,
@@ -104,22 +105,41 @@ fn mode_from(name: &str) -> PyResult<GuidanceMode> {
     })
 }
 
-/// The part of the image the hints' sensor covers, as the command line's `--guided-area`
-/// (`rows:0.4:1`, any `--hint-region` form); a bad one is an error that names the argument.
-fn area_from(text: Option<&str>) -> PyResult<Option<HintRegion>> {
-    text.map(|t| {
-        t.parse::<HintRegion>()
-            .map_err(|e| invalid(format!("guided_area: {e}")))
-    })
-    .transpose()
-}
-
-/// The guidance settings every call starts from: the declared area, nothing else set.
-fn base_config(area: Option<HintRegion>) -> GuidanceConfig {
-    GuidanceConfig {
-        guided_area: area,
-        ..GuidanceConfig::new()
+/// The guidance settings every call starts from: `settings`, a dict of the `[guidance]`
+/// table's keys (a training config's, a checkpoint's record: `reject_radius`, `prior_temp`,
+/// ...; the unset ones from the weights), and `guided_area`, the part of the image the hints'
+/// sensor covers as the command line's `--guided-area` (`rows:0.4:1`, any `--hint-region`
+/// form). A bad key or value is an error that names it; the mode is `guidance`'s.
+fn base_config(
+    settings: Option<&Bound<'_, PyDict>>,
+    guided_area: Option<&str>,
+) -> PyResult<GuidanceConfig> {
+    let mut cfg = match settings {
+        None => GuidanceConfig::new(),
+        Some(d) => {
+            if d.contains("mode")? {
+                return Err(invalid(
+                    "settings: 'mode' is not a setting; pass guidance='fs' etc.".into(),
+                ));
+            }
+            let text: String = d
+                .py()
+                .import("json")?
+                .call_method1("dumps", (d,))?
+                .extract()?;
+            serde_json::from_str(&text).map_err(|e| invalid(format!("settings: {e}")))?
+        }
+    };
+    if let Some(t) = guided_area {
+        if cfg.guided_area.is_some() {
+            return Err(invalid(
+                "guided_area given twice (in settings and as an argument)".into(),
+            ));
+        }
+        let area = t.parse::<HintRegion>();
+        cfg.guided_area = Some(area.map_err(|e| invalid(format!("guided_area: {e}")))?);
     }
+    Ok(cfg)
 }
 
 /// A PSMNet with its weights, ready to predict disparity from a rectified stereo pair (and
@@ -150,7 +170,7 @@ impl StereoModel {
         right: PyReadonlyArray3<'_, u8>,
         hints: Option<PyReadonlyArray2<'_, f32>>,
         guidance: Option<&str>,
-        area: Option<HintRegion>,
+        base: &GuidanceConfig,
         confidence: bool,
         disp_range: &str,
         stream: Option<&mut Stream>,
@@ -181,8 +201,8 @@ impl StereoModel {
         let model = self.model.lock().expect("a forward panicked before");
         let guidance = match (&hints, mode) {
             (None, _) => None,
-            (Some(_), None) => Some(model.guidance(model.default_guidance(base_config(area)))),
-            (Some(_), Some(m)) => Some(model.guidance(base_config(area).with_mode(m))),
+            (Some(_), None) => Some(model.guidance(model.default_guidance(base.clone()))),
+            (Some(_), Some(m)) => Some(model.guidance(base.clone().with_mode(m))),
         }
         .transpose()
         .map_err(py_err)?;
@@ -212,18 +232,18 @@ impl StereoModel {
 }
 
 impl StereoModel {
-    /// A stream through this model with `prior` and the guidance the weights recommend (in
-    /// `area`, when declared), as `infer --sequence` and `--refine` make it.
-    fn stream(&self, prior: TemporalPrior, area: Option<HintRegion>) -> PyResult<Stream> {
+    /// A stream through this model with `prior` and the guidance the weights recommend over
+    /// `base`, as `infer --sequence` and `--refine` make it.
+    fn stream(&self, prior: TemporalPrior, base: &GuidanceConfig) -> PyResult<Stream> {
         let m = self.model.lock().expect("a forward panicked before");
-        let base = m.default_guidance(base_config(area));
+        let base = m.default_guidance(base.clone());
         Stream::new(&m, Some((prior, &base))).map_err(py_err)
     }
 
     /// With `refine`, a one-pair stream whose warm start is `infer --refine`'s second pass.
-    fn refiner(&self, refine: bool, area: Option<HintRegion>) -> PyResult<Option<Stream>> {
+    fn refiner(&self, refine: bool, base: &GuidanceConfig) -> PyResult<Option<Stream>> {
         refine
-            .then(|| self.stream(TemporalPrior::default(), area))
+            .then(|| self.stream(TemporalPrior::default(), base))
             .transpose()
     }
 }
@@ -259,8 +279,11 @@ impl StereoModel {
     /// disparities as weak hints, as `infer --refine` (twice the time). `guided_area`: the
     /// part of the image the hints' sensor covers, as `--guided-area` ("rows:0.4:1", any
     /// `--hint-region` form): hints outside it are dropped and outside it the output is the
-    /// network's own (None: the guidance reaches as far as it goes).
-    #[pyo3(signature = (left, right, hints=None, guidance=None, disp_range="auto", refine=false, guided_area=None))]
+    /// network's own (None: the guidance reaches as far as it goes). `settings`: a dict of
+    /// guidance settings, the keys of a training config's `[guidance]` table and of the
+    /// command line's flags (`{"reject_radius": 21, "prior_temp_auto": True}` is
+    /// `--reject-radius 21 --prior-temp-auto true`); the rest the weights' own.
+    #[pyo3(signature = (left, right, hints=None, guidance=None, disp_range="auto", refine=false, guided_area=None, settings=None))]
     #[allow(clippy::too_many_arguments)] // Python's keyword arguments
     fn predict<'py>(
         &self,
@@ -272,16 +295,17 @@ impl StereoModel {
         disp_range: &str,
         refine: bool,
         guided_area: Option<&str>,
+        settings: Option<&Bound<'py, PyDict>>,
     ) -> PyResult<Map<'py>> {
-        let area = area_from(guided_area)?;
-        let mut s = self.refiner(refine, area)?;
+        let base = base_config(settings, guided_area)?;
+        let mut s = self.refiner(refine, &base)?;
         let o = self.run(
             py,
             left,
             right,
             hints,
             guidance,
-            area,
+            &base,
             false,
             disp_range,
             s.as_mut(),
@@ -291,7 +315,7 @@ impl StereoModel {
 
     /// `(disparity, confidence)`, both `H x W` float32, as `predict`; the confidence (0..1)
     /// is the network's probability mass within 4 px of its estimate.
-    #[pyo3(signature = (left, right, hints=None, guidance=None, disp_range="auto", refine=false, guided_area=None))]
+    #[pyo3(signature = (left, right, hints=None, guidance=None, disp_range="auto", refine=false, guided_area=None, settings=None))]
     #[allow(clippy::too_many_arguments)] // Python's keyword arguments
     fn predict_with_confidence<'py>(
         &self,
@@ -303,16 +327,17 @@ impl StereoModel {
         disp_range: &str,
         refine: bool,
         guided_area: Option<&str>,
+        settings: Option<&Bound<'py, PyDict>>,
     ) -> PyResult<(Map<'py>, Map<'py>)> {
-        let area = area_from(guided_area)?;
-        let mut s = self.refiner(refine, area)?;
+        let base = base_config(settings, guided_area)?;
+        let mut s = self.refiner(refine, &base)?;
         let o = self.run(
             py,
             left,
             right,
             hints,
             guidance,
-            area,
+            &base,
             true,
             disp_range,
             s.as_mut(),
@@ -369,8 +394,8 @@ impl StereoModel {
 struct Sequence {
     model: Py<StereoModel>,
     stream: Mutex<Stream>,
-    /// The declared sensor area of every frame's hints, the user's and the previous frame's.
-    area: Option<HintRegion>,
+    /// The guidance settings of every frame's hints, the user's and the previous frame's.
+    base: GuidanceConfig,
 }
 
 #[pymethods]
@@ -378,10 +403,10 @@ impl Sequence {
     /// A video through `model`; the prior's settings as `infer --sequence`'s
     /// `--temporal-logit`, `--temporal-stride`, `--temporal-min-confidence` and
     /// `--temporal-track-radius`, `--temporal-smoothing`, `--temporal-gate` and
-    /// `--temporal-warm-start`, with their defaults where not given; `guided_area` as
-    /// `--guided-area` (`StereoModel.predict`'s).
+    /// `--temporal-warm-start`, with their defaults where not given; `guided_area` and
+    /// `settings` as `StereoModel.predict`'s.
     #[new]
-    #[pyo3(signature = (model, temporal_logit=None, temporal_stride=None, temporal_min_confidence=None, temporal_track_radius=None, temporal_smoothing=None, temporal_gate=None, temporal_warm_start=None, guided_area=None))]
+    #[pyo3(signature = (model, temporal_logit=None, temporal_stride=None, temporal_min_confidence=None, temporal_track_radius=None, temporal_smoothing=None, temporal_gate=None, temporal_warm_start=None, guided_area=None, settings=None))]
     #[allow(clippy::too_many_arguments)] // Python's keyword arguments, one per setting
     fn new(
         py: Python<'_>,
@@ -394,8 +419,9 @@ impl Sequence {
         temporal_gate: Option<f32>,
         temporal_warm_start: Option<bool>,
         guided_area: Option<&str>,
+        settings: Option<&Bound<'_, PyDict>>,
     ) -> PyResult<Self> {
-        let area = area_from(guided_area)?;
+        let base = base_config(settings, guided_area)?;
         let d = TemporalPrior::default();
         let prior = TemporalPrior {
             min_confidence: temporal_min_confidence.unwrap_or(d.min_confidence),
@@ -406,11 +432,11 @@ impl Sequence {
             gate: temporal_gate.unwrap_or(d.gate),
             warm_start: temporal_warm_start.unwrap_or(d.warm_start),
         };
-        let stream = model.bind(py).borrow().stream(prior, area)?;
+        let stream = model.bind(py).borrow().stream(prior, &base)?;
         Ok(Self {
             model,
             stream: Mutex::new(stream),
-            area,
+            base,
         })
     }
 
@@ -434,7 +460,7 @@ impl Sequence {
             right,
             hints,
             guidance,
-            self.area,
+            &self.base,
             true,
             disp_range,
             Some(&mut stream),

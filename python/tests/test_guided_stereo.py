@@ -360,6 +360,36 @@ def test_a_declared_area_equals_infer_guided_area(tmp_path, pair, crop_files):
         gs.Sequence(guided, guided_area="rows:0.9:0.1")
 
 
+def test_guidance_settings_equal_the_command_lines_flags(tmp_path, pair, crop_files):
+    """`settings` takes the `[guidance]` table's keys, as the command line's flags: the output
+    of `{"reject_radius": 40, "prior_temp_auto": True}` is `--reject-radius 40
+    --prior-temp-auto true`'s, bit for bit, and not the default's; a misspelt key, `mode`, and
+    an area given twice raise, naming them."""
+    left, right = pair
+    l, r = np.ascontiguousarray(left[CROP]), np.ascontiguousarray(right[CROP])
+    gt = gs.read_disparity(DATA / "disp_gt.png")[CROP]
+    rng = np.random.default_rng(11)
+    hints = np.where((rng.random(gt.shape) < 0.02) & np.isfinite(gt), gt, 0).astype(np.float32)
+    write_pfm(tmp_path / "h.pfm", hints)
+    guided = gs.StereoModel.guided()
+    chosen = guided.predict(l, r, hints=hints,
+                            settings={"reject_radius": 40, "prior_temp_auto": True})
+    cli("infer", "--left", crop_files[0], "--right", crop_files[1], "--weights", "guided",
+        "--hints", tmp_path / "h.pfm", "--pfm", tmp_path / "s.pfm", "--reject-radius", "40",
+        "--prior-temp-auto", "true")
+    np.testing.assert_array_equal(read_pfm(tmp_path / "s.pfm"), chosen)
+    assert float(np.abs(chosen - guided.predict(l, r, hints=hints)).max()) > 0
+    with pytest.raises(gs.GuidedStereoError, match="settings: unknown field `reject_radus`"):
+        guided.predict(l, r, hints=hints, settings={"reject_radus": 40})
+    with pytest.raises(gs.GuidedStereoError, match="settings: invalid type"):
+        guided.predict(l, r, hints=hints, settings={"reject_radius": "wide"})
+    with pytest.raises(gs.GuidedStereoError, match="'mode' is not a setting"):
+        guided.predict(l, r, hints=hints, settings={"mode": "fs"})
+    with pytest.raises(gs.GuidedStereoError, match="guided_area given twice"):
+        guided.predict(l, r, hints=hints, guided_area="rows:0.5:1",
+                       settings={"guided_area": "rows:0.4:1"})
+
+
 def test_a_sequence_equals_infer_sequence_and_carries_each_frame_to_the_next(tmp_path, pair, kitti,
                                                                             crop_files):
     """Two frames (the crop twice) through gs.Sequence and `infer --sequence`: the same
