@@ -2,7 +2,11 @@
 """The decision figures of a rule over `generated_scenes.py --json` files: per file, the guided
 mode's mean EPE over the scenes with the option on against off, per density and noise, and the
 mean of those ratios; where the records have them (`--base='--hint-region ...'`), the same for
-the pixels inside the region without hints (`uncovered`).
+the pixels inside the region without hints (`uncovered`); then bad-3's mean ratio, and per
+scene the on / off EPE ratio averaged over the rows: its median over the scenes and on how many
+scenes it is above 1 (a mean EPE over a few scenes is carried by the worst of them: on weakly
+textured generated scenes, by how far the network guesses where nothing matches;
+`docs/results/guided_camo/RULE.md`).
 
 Usage: python3 benches/generated_ratios.py FILE.json [FILE.json ...] [--mode guided]
 """
@@ -29,6 +33,19 @@ def ratios(records, mode, key):
     return out
 
 
+def per_scene(records, mode):
+    """Per scene, the mean over (noise, density) rows of its on / off EPE ratio."""
+    by = {}
+    for r in records:
+        if r["mode"] == mode:
+            by.setdefault((r["scene"], r["noise"], r["density"]), {})[r["variant"]] = r["epe"]
+    scenes = {}
+    for (scene, _, _), v in by.items():
+        if "on" in v and "off" in v and v["off"] > 0:
+            scenes.setdefault(scene, []).append(v["on"] / v["off"])
+    return {s: statistics.mean(v) for s, v in sorted(scenes.items())}
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("files", nargs="+")
@@ -44,6 +61,14 @@ def main():
                 continue
             each = " ".join(f"{d * 100:g}% {noise} {r:.3f}" for noise, d, r in rs)
             line.append(f"{name} on/off {each}, mean {statistics.mean(r for _, _, r in rs):.3f};")
+        bad3 = ratios(records, args.mode, "bad3")
+        if bad3 and all(r == r for _, _, r in bad3):
+            line.append(f"bad-3 on/off mean {statistics.mean(r for _, _, r in bad3):.3f};")
+        scenes = per_scene(records, args.mode)
+        if scenes:
+            worse = sum(v > 1 for v in scenes.values())
+            line.append(f"per scene EPE on/off median {statistics.median(scenes.values()):.3f}, "
+                        f"above 1 on {worse} of {len(scenes)}")
         print(" ".join(line))
 
 
