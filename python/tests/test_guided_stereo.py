@@ -76,6 +76,17 @@ def crop_files(tmp_path_factory, pair):
     return d / "l.png", d / "r.png"
 
 
+def crop_and_hints(pair, seed, density=0.02):
+    """The crop of the pair (contiguous), its ground truth, and hints at `density` of its
+    valid pixels drawn with `seed`."""
+    left, right = pair
+    l, r = np.ascontiguousarray(left[CROP]), np.ascontiguousarray(right[CROP])
+    gt = gs.read_disparity(DATA / "disp_gt.png")[CROP]
+    rng = np.random.default_rng(seed)
+    hints = np.where((rng.random(gt.shape) < density) & np.isfinite(gt), gt, 0).astype(np.float32)
+    return l, r, gt, hints
+
+
 def read_ply(path):
     """The CLI's binary PLY: x y z float, red green blue uchar, confidence float."""
     data = Path(path).read_bytes()
@@ -303,11 +314,7 @@ def test_the_median_filter_equals_infer_median(tmp_path, pair, crop_files):
 def test_pinning_equals_infer_pin(tmp_path, pair, crop_files):
     """`model.pin` (True by default) pins clean hints' expansion region as `infer --pin`
     does, bit for bit; False gives the output with the prior alone, as `--pin off`."""
-    left, right = pair
-    l, r = np.ascontiguousarray(left[CROP]), np.ascontiguousarray(right[CROP])
-    gt = gs.read_disparity(DATA / "disp_gt.png")[CROP]
-    rng = np.random.default_rng(3)
-    hints = np.where((rng.random(gt.shape) < 0.02) & np.isfinite(gt), gt, 0).astype(np.float32)
+    l, r, _, hints = crop_and_hints(pair, 3)
     write_pfm(tmp_path / "h.pfm", hints)
     guided = gs.StereoModel.guided()
     assert guided.pin is True
@@ -327,12 +334,8 @@ def test_a_declared_area_equals_infer_guided_area(tmp_path, pair, crop_files):
     every level searched the rows outside are the unguided network's, which the hints' reach
     beyond their rows changes without it; `refine` as `infer --refine --guided-area`; a bad
     area raises, naming the argument."""
-    left, right = pair
-    l, r = np.ascontiguousarray(left[CROP]), np.ascontiguousarray(right[CROP])
-    gt = gs.read_disparity(DATA / "disp_gt.png")[CROP]
+    l, r, gt, hints = crop_and_hints(pair, 7)
     line = l.shape[0] // 2
-    rng = np.random.default_rng(7)
-    hints = np.where((rng.random(gt.shape) < 0.02) & np.isfinite(gt), gt, 0).astype(np.float32)
     hints[:line] = 0  # a sensor that sees the lower half only
     write_pfm(tmp_path / "h.pfm", hints)
     guided = gs.StereoModel.guided()
@@ -365,11 +368,7 @@ def test_guidance_settings_equal_the_command_lines_flags(tmp_path, pair, crop_fi
     of `{"reject_radius": 40, "prior_temp_auto": True}` is `--reject-radius 40
     --prior-temp-auto true`'s, bit for bit, and not the default's; a misspelt key, `mode`, and
     an area given twice raise, naming them."""
-    left, right = pair
-    l, r = np.ascontiguousarray(left[CROP]), np.ascontiguousarray(right[CROP])
-    gt = gs.read_disparity(DATA / "disp_gt.png")[CROP]
-    rng = np.random.default_rng(11)
-    hints = np.where((rng.random(gt.shape) < 0.02) & np.isfinite(gt), gt, 0).astype(np.float32)
+    l, r, _, hints = crop_and_hints(pair, 11)
     write_pfm(tmp_path / "h.pfm", hints)
     guided = gs.StereoModel.guided()
     chosen = guided.predict(l, r, hints=hints,
