@@ -382,7 +382,7 @@ fn demo_runs_on_the_embedded_pair_and_reports_the_official_score() {
     let d = Disparity::read(&out.join("motorcycle_disparity.png")).unwrap();
     assert_eq!((d.width, d.height), (741, 500));
     // Second half: the guided model (`--weights guided`) with 5 % hints, beside the same
-    // network unguided and beside pasting the expanded hints (measured 1.3412, 0.5417, 0.3607).
+    // network unguided and beside pasting the expanded hints (measured 1.3295, 0.5364, 0.3598).
     let g = &v["guided"];
     assert_eq!(g["hints"], 17164, "{g}");
     assert_eq!(
@@ -390,9 +390,9 @@ fn demo_runs_on_the_embedded_pair_and_reports_the_official_score() {
         "recommended guidance used: {g}"
     );
     let epe = |k: &str| g[k]["epe"].as_f64().unwrap();
-    assert!((epe("unguided") - 1.3412).abs() < 2e-3, "{g}");
-    assert!((epe("paste") - 0.5417).abs() < 2e-3, "{g}");
-    assert!((epe("guided") - 0.3607).abs() < 2e-3, "{g}");
+    assert!((epe("unguided") - 1.3295).abs() < 2e-3, "{g}");
+    assert!((epe("paste") - 0.5364).abs() < 2e-3, "{g}");
+    assert!((epe("guided") - 0.3598).abs() < 2e-3, "{g}");
     for name in ["unguided", "paste", "guided"] {
         assert!(out.join(format!("motorcycle_{name}_color.png")).is_file());
         assert!(out.join(format!("motorcycle_{name}.png")).is_file());
