@@ -90,10 +90,13 @@ def main():
         print(f"| images | {head} |")
         print("|---" * (1 + len(LAYERS) * len(densities)) + "|")
         for name, lefts in sources:
+            # Both layers from one call per image and density.
+            got = {dens: [coverage(a.binary, p, dens, a.seed, tmp) for p in lefts]
+                   for dens in densities}
             cells = []
             for layer, _, _ in LAYERS:
                 for dens in densities:
-                    vals = [coverage(a.binary, p, dens, a.seed, tmp)[layer] for p in lefts]
+                    vals = [c[layer] for c in got[dens]]
                     records.append({"images": name, "layer": layer, "density": dens,
                                     "coverage": vals})
                     mean = sum(vals) / len(vals)

@@ -18,9 +18,20 @@
 use std::path::PathBuf;
 
 use guided_stereo::data::synthetic::{generate, SyntheticConfig};
-use guided_stereo::Error;
+use guided_stereo::{Error, Result};
 
-fn main() -> guided_stereo::Result<()> {
+/// Argument `i`, or `default` where it is not given; one that does not parse is the usage.
+fn arg<T: std::str::FromStr>(
+    args: &[String],
+    i: usize,
+    default: T,
+    usage: impl Fn() -> Error,
+) -> Result<T> {
+    args.get(i)
+        .map_or(Ok(default), |s| s.parse().map_err(|_| usage()))
+}
+
+fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let usage = || {
         Error::invalid(
@@ -30,34 +41,15 @@ fn main() -> guided_stereo::Result<()> {
         )
     };
     let dir = PathBuf::from(args.first().ok_or_else(usage)?);
-    let count: u64 = args
-        .get(1)
-        .map_or(Ok(8), |s| s.parse().map_err(|_| usage()))?;
-    let slant: f32 = args
-        .get(2)
-        .map_or(Ok(0.2), |s| s.parse().map_err(|_| usage()))?;
-    let thin: f32 = args
-        .get(3)
-        .map_or(Ok(0.0), |s| s.parse().map_err(|_| usage()))?;
-    let weak_texture: f32 = args
-        .get(4)
-        .map_or(Ok(SyntheticConfig::VALIDATION.weak_texture), |s| {
-            s.parse().map_err(|_| usage())
-        })?;
-    let curve: f32 = args
-        .get(5)
-        .map_or(Ok(0.0), |s| s.parse().map_err(|_| usage()))?;
-    let layers: usize = args
-        .get(6)
-        .map_or(Ok(SyntheticConfig::VALIDATION.layers), |s| {
-            s.parse().map_err(|_| usage())
-        })?;
-    let texture_contrast: f32 = args
-        .get(7)
-        .map_or(Ok(1.0), |s| s.parse().map_err(|_| usage()))?;
-    let camouflage: f32 = args
-        .get(8)
-        .map_or(Ok(0.0), |s| s.parse().map_err(|_| usage()))?;
+    let v = SyntheticConfig::VALIDATION;
+    let count: u64 = arg(&args, 1, 8, usage)?;
+    let slant: f32 = arg(&args, 2, 0.2, usage)?;
+    let thin: f32 = arg(&args, 3, 0.0, usage)?;
+    let weak_texture: f32 = arg(&args, 4, v.weak_texture, usage)?;
+    let curve: f32 = arg(&args, 5, 0.0, usage)?;
+    let layers: usize = arg(&args, 6, v.layers, usage)?;
+    let texture_contrast: f32 = arg(&args, 7, 1.0, usage)?;
+    let camouflage: f32 = arg(&args, 8, 0.0, usage)?;
     let config = SyntheticConfig {
         layers,
         texture_contrast,

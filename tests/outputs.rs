@@ -530,15 +530,11 @@ fn outside_the_declared_area_the_output_is_the_unguided_networks() {
     let above = 0..line * w;
     assert_eq!(area.data[above.clone()], unguided.data[above.clone()]);
     assert_ne!(everywhere.data[above.clone()], unguided.data[above]);
+    let below_line: Vec<bool> = (0..gt.data.len()).map(|i| i >= line * w).collect();
     let epe_below = |d: &Disparity| {
-        let (mut sum, mut n) = (0.0, 0usize);
-        for i in line * w..d.data.len() {
-            if gt.data[i] > 0.0 && gt.data[i].is_finite() {
-                sum += f64::from((d.data[i] - gt.data[i]).abs());
-                n += 1;
-            }
-        }
-        sum / n as f64
+        guided_stereo::eval::evaluate(d, &gt, Some(&below_line))
+            .unwrap()
+            .epe
     };
     let (guided, plain) = (epe_below(&area), epe_below(&unguided));
     assert!(

@@ -1124,8 +1124,6 @@ mod tests {
     fn curved_layers_are_rendered_consistently() {
         let cfg = SyntheticConfig {
             curve: 0.01,
-            texture_contrast: 1.0,
-            camouflage: 0.0,
             ..SMALL
         };
         let bent = rendered_through_the_truth(cfg, SyntheticConfig { curve: 0.0, ..cfg }, |d| {

@@ -241,10 +241,7 @@ impl<'a> CheckedGuidance<'a> {
             &p,
             pad,
             &expanded,
-            Limits {
-                reach: self.wide_reach,
-                area: self.area.as_deref(),
-            },
+            self.limits(),
         )?;
         Ok(GuidanceInputs { fields, prior })
     }
@@ -258,6 +255,14 @@ impl CheckedGuidance<'_> {
         self.hints.check_size(left.width, left.height)?;
         let area = self.area.as_deref();
         quarter_fields_of(left, &self.hints, &self.slopes, &self.config, pad, area)
+    }
+
+    /// Where the wide layer stops: the hints' reach and the declared area.
+    fn limits(&self) -> Limits<'_> {
+        Limits {
+            reach: self.wide_reach,
+            area: self.area.as_deref(),
+        }
     }
 
     /// The kept hints held out for `prior_temp_auto` (`guidance::temperature`), each with the
@@ -280,16 +285,11 @@ impl CheckedGuidance<'_> {
         let (w, h) = (self.hints.width, self.hints.height);
         let mut out = Vec::new();
         let folds = temperature::FOLDS;
+        let (tau, length, limits) = (config.tau as f32, config.length, self.limits());
         for fold in 0..folds {
             let (others, slopes) = fold_complement(&list, w, h, fold, &self.slopes);
-            let area = self.area.as_deref();
-            let (tau, length) = (config.tau as f32, config.length);
-            let expanded =
-                expand_within(&rgb, &others, &slopes, tau, length, area)?.pad(pad.top, pad.right);
-            let limits = Limits {
-                reach: self.wide_reach,
-                area,
-            };
+            let expanded = expand_within(&rgb, &others, &slopes, tau, length, limits.area)?
+                .pad(pad.top, pad.right);
             let prior = prior_of(&rgb, &others, &slopes, config, &p, pad, &expanded, limits)?;
             let Some(prior) = prior else { continue };
             for q in list.iter().skip(fold).step_by(folds) {
