@@ -470,8 +470,8 @@ fn training_with_the_hint_prior_noise_and_lidar_hints_steps_and_records_the_prio
     cfg.guidance.layer.mode = guided_stereo::guidance::GuidanceMode::None;
     cfg.guidance.layer.learnable = false;
     cfg.guidance.sampling.no_hint_fraction = 0.0;
-    cfg.guidance.sampling.hint_noise = 0.3;
-    cfg.guidance.sampling.hint_outliers = 0.05;
+    cfg.guidance.sampling.hint_noise = 0.3.into();
+    cfg.guidance.sampling.hint_outliers = 0.05.into();
     cfg.guidance.sampling.lidar_fraction = 0.5;
     cfg.guidance.layer.prior_logit = Some(40.0);
     cfg.guidance.layer.prior_temp = Some(3.0);
@@ -507,7 +507,7 @@ fn training_with_the_hint_prior_noise_and_lidar_hints_steps_and_records_the_prio
     assert_eq!(g.reject, Some(3.0));
     // Bad noise settings are errors naming the field.
     let mut bad = cfg.clone();
-    bad.guidance.sampling.hint_outliers = 1.5;
+    bad.guidance.sampling.hint_outliers = 1.5.into();
     let e = bad.validate().unwrap_err().to_string();
     assert!(e.contains("hint_outliers"), "{e}");
     let mut bad = cfg;

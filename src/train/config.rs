@@ -186,11 +186,12 @@ pub struct HintSampling {
     /// (a first 40-step run with hints in every sample lost its unguided accuracy).
     pub no_hint_fraction: f64,
     /// Gaussian noise (px) on every training hint, so that the network learns hints as
-    /// sensors deliver them.
-    pub hint_noise: f64,
+    /// sensors deliver them: one value (`0.3`), or a range (`[0.0, 1.0]`) drawn per sample
+    /// so that one recipe sees clean and noisy sensors alike.
+    pub hint_noise: PerSample,
     /// Fraction of training hints replaced by a uniform value over the sample's ground-truth
-    /// range (gross outliers).
-    pub hint_outliers: f64,
+    /// range (gross outliers): one value or a range drawn per sample, as `hint_noise`.
+    pub hint_outliers: PerSample,
     /// Share of samples whose hints are LiDAR-like scan lines (16 to 64 beams, parallax
     /// outliers at depth edges) instead of uniform.
     pub lidar_fraction: f64,
@@ -204,6 +205,95 @@ pub struct HintSampling {
     /// height in radius (eval's `--hint-region holes:COUNT:RADIUS`): a sensor's dropouts of
     /// whole areas (glass, dark or distant surfaces). 0, the default, draws nothing more.
     pub dropout_fraction: f64,
+}
+
+/// A hint-sampling parameter: one value for every sample (`0.3`), or a range (`[0.0, 1.0]`)
+/// drawn uniformly per sample. One value draws nothing, so recipes written with one sample
+/// exactly the hints they did before ranges existed.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[serde(untagged)]
+pub enum PerSample {
+    /// The same value for every sample.
+    Fixed(f64),
+    /// `[lo, hi]`, drawn uniformly per sample.
+    Range([f64; 2]),
+}
+
+impl PerSample {
+    /// The smallest and the largest value it takes.
+    pub fn bounds(self) -> [f64; 2] {
+        match self {
+            Self::Fixed(v) => [v, v],
+            Self::Range(r) => r,
+        }
+    }
+
+    /// This sample's value: the fixed one, or one drawn from `rng` (which a fixed value
+    /// leaves untouched).
+    pub(crate) fn draw(self, rng: &mut crate::rng::SplitMix64) -> f64 {
+        match self {
+            Self::Fixed(v) => v,
+            Self::Range([lo, hi]) => lo + (hi - lo) * crate::rng::unit(rng),
+        }
+    }
+
+    /// An error naming `key` unless it is a value or an ordered range.
+    fn check(self, key: &str) -> Result<()> {
+        let [lo, hi] = self.bounds();
+        if lo.is_finite() && hi.is_finite() && lo <= hi {
+            return Ok(());
+        }
+        Err(Error::invalid(
+            key,
+            format!("[{lo}, {hi}] is not a range (expected lo <= hi, both finite)"),
+        ))
+    }
+}
+
+/// A number or a two-number list; anything else is an error that quotes it (serde's own
+/// untagged enums say only that no variant matched).
+impl<'de> Deserialize<'de> for PerSample {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        struct Visitor;
+        impl<'de> serde::de::Visitor<'de> for Visitor {
+            type Value = PerSample;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("a number or a range [lo, hi]")
+            }
+            fn visit_f64<E: serde::de::Error>(self, v: f64) -> std::result::Result<PerSample, E> {
+                Ok(PerSample::Fixed(v))
+            }
+            fn visit_i64<E: serde::de::Error>(self, v: i64) -> std::result::Result<PerSample, E> {
+                Ok(PerSample::Fixed(v as f64))
+            }
+            fn visit_u64<E: serde::de::Error>(self, v: u64) -> std::result::Result<PerSample, E> {
+                Ok(PerSample::Fixed(v as f64))
+            }
+            fn visit_seq<A: serde::de::SeqAccess<'de>>(
+                self,
+                mut seq: A,
+            ) -> std::result::Result<PerSample, A::Error> {
+                use serde::de::Error as _;
+                let lo: f64 = seq
+                    .next_element()?
+                    .ok_or_else(|| A::Error::invalid_length(0, &self))?;
+                let hi: f64 = seq
+                    .next_element()?
+                    .ok_or_else(|| A::Error::invalid_length(1, &self))?;
+                if seq.next_element::<f64>()?.is_some() {
+                    return Err(A::Error::invalid_length(3, &self));
+                }
+                Ok(PerSample::Range([lo, hi]))
+            }
+        }
+        d.deserialize_any(Visitor)
+    }
+}
+
+impl From<f64> for PerSample {
+    fn from(v: f64) -> Self {
+        Self::Fixed(v)
+    }
 }
 
 impl HintSampling {
@@ -224,8 +314,8 @@ impl Default for HintSampling {
         Self {
             hint_density: [0.02, 0.10],
             no_hint_fraction: 0.0,
-            hint_noise: 0.0,
-            hint_outliers: 0.0,
+            hint_noise: PerSample::Fixed(0.0),
+            hint_outliers: PerSample::Fixed(0.0),
             lidar_fraction: 0.0,
             partial_fraction: 0.0,
             dropout_fraction: 0.0,
@@ -473,12 +563,22 @@ impl TrainConfig {
                 format!("[{lo}, {hi}] is not a range in [0, 1]"),
             ));
         }
-        crate::guidance::patterns::HintNoise {
-            sigma: self.guidance.sampling.hint_noise,
-            outliers: self.guidance.sampling.hint_outliers,
+        let sampling = &self.guidance.sampling;
+        sampling.hint_noise.check("guidance.hint_noise")?;
+        sampling.hint_outliers.check("guidance.hint_outliers")?;
+        // Both ends of a range are noises the training draws: each is checked as one.
+        for (sigma, outliers) in sampling
+            .hint_noise
+            .bounds()
+            .into_iter()
+            .zip(sampling.hint_outliers.bounds())
+        {
+            crate::guidance::patterns::HintNoise { sigma, outliers }
+                .validate()
+                .map_err(|e| {
+                    Error::invalid("guidance.hint_noise / hint_outliers", e.to_string())
+                })?;
         }
-        .validate()
-        .map_err(|e| Error::invalid("guidance.hint_noise / hint_outliers", e.to_string()))?;
         for (key, v) in [
             (
                 "guidance.no_hint_fraction",
@@ -549,7 +649,7 @@ mod tests {
             (Some(2.5), Some(3.0))
         );
         assert_eq!((g.layer.tau, g.layer.length), (15.0, 30), "defaults");
-        assert_eq!(g.sampling.hint_noise, 0.3);
+        assert_eq!(g.sampling.hint_noise, PerSample::Fixed(0.3));
         assert_eq!(g.sampling.hint_density, [0.01, 0.05]);
         // What a run folder's config.toml holds reads back the same.
         let text = toml::to_string_pretty(&cfg).unwrap();
@@ -563,11 +663,48 @@ mod tests {
     }
 
     #[test]
+    fn hint_noise_is_one_value_or_a_range_drawn_per_sample() {
+        let cfg = parse("hint_noise = [0.0, 1.0]\nhint_outliers = 0\nhint_density = [0.01, 0.05]")
+            .unwrap();
+        let s = &cfg.guidance.sampling;
+        assert_eq!(s.hint_noise, PerSample::Range([0.0, 1.0]));
+        assert_eq!(
+            s.hint_outliers,
+            PerSample::Fixed(0.0),
+            "an integer is a value"
+        );
+        // A run folder's config.toml keeps the range.
+        let text = toml::to_string_pretty(&cfg).unwrap();
+        assert_eq!(
+            TrainConfig::from_toml(&text, Path::new("c.toml")).unwrap(),
+            cfg
+        );
+        // A range draws inside itself, the same from the same seed, and spreads over it.
+        let draws: Vec<f64> = (0..200)
+            .map(|k| s.hint_noise.draw(&mut crate::rng::SplitMix64(k)))
+            .collect();
+        assert!(draws.iter().all(|v| (0.0..1.0).contains(v)));
+        assert_eq!(draws[7], s.hint_noise.draw(&mut crate::rng::SplitMix64(7)));
+        let (lo, hi) = draws
+            .iter()
+            .fold((1.0f64, 0.0f64), |(a, b), &v| (a.min(v), b.max(v)));
+        assert!(lo < 0.05 && hi > 0.95, "{lo}..{hi}");
+        // A value draws nothing: the generator is where it was.
+        let mut rng = crate::rng::SplitMix64(3);
+        assert_eq!(PerSample::Fixed(0.3).draw(&mut rng), 0.3);
+        assert_eq!(rng.0, 3);
+    }
+
+    #[test]
     fn unknown_or_mistyped_guidance_keys_are_errors_that_name_them() {
         for (text, names) in [
             ("tua = 3.0", ["g.toml", "tua"]),
             ("mode = \"f^t\"", ["g.toml", "f^t"]),
             ("hint_noise = \"loud\"", ["g.toml", "loud"]),
+            ("hint_noise = [0.5]", ["g.toml", "range"]),
+            ("hint_noise = [0.1, 0.2, 0.3]", ["g.toml", "range"]),
+            ("hint_noise = [1.0, 0.5]", ["hint_noise", "[1, 0.5]"]),
+            ("hint_outliers = [0.0, 1.5]", ["hint_outliers", "1.5"]),
             ("prior_logit = -1.0", ["g.toml", "prior"]),
         ] {
             let e = parse(text).unwrap_err().to_string();

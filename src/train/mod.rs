@@ -432,9 +432,12 @@ impl Trainer {
             };
             hints = holes.apply(&hints);
         }
+        // Drawn from the hints' own seed, so that the draws above stay those of the recipes
+        // written before ranges existed.
+        let mut noise_rng = crate::rng::SplitMix64(seed ^ 0x0072_616e_6765);
         let noise = HintNoise {
-            sigma: g.sampling.hint_noise,
-            outliers: g.sampling.hint_outliers,
+            sigma: g.sampling.hint_noise.draw(&mut noise_rng),
+            outliers: g.sampling.hint_outliers.draw(&mut noise_rng),
         };
         if !noise.is_clean() {
             let range =
