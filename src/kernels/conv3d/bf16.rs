@@ -31,9 +31,9 @@ pub(super) fn round_run(dst: &mut [u16], src: &[f32], step: usize) {
     let len = dst.len();
     assert!(len == 0 || (len - 1) * step < src.len(), "bf16 run bounds");
     #[cfg(target_arch = "x86_64")]
-    if step == 1 && Isa::detect().has_avx512() {
-        // SAFETY: the CPU has AVX-512F and BW (detected); `src` holds the `len` values read
-        // (asserted above).
+    if step == 1 && Isa::current().has_avx512() {
+        // SAFETY: the CPU has AVX-512F and BW (`Isa::current` is the detected set, capped);
+        // `src` holds the `len` values read (asserted above).
         unsafe { round_run_avx512(dst, src) };
         return;
     }
@@ -53,9 +53,9 @@ pub(super) fn pair_run(dst: &mut [u32], low: &[f32], high: Option<&[f32]>, step:
         "bf16 pair run bounds"
     );
     #[cfg(target_arch = "x86_64")]
-    if step == 1 && Isa::detect().has_avx512() {
-        // SAFETY: the CPU has AVX-512F and BW (detected); `low` and `high` hold the `len`
-        // values read (asserted above).
+    if step == 1 && Isa::current().has_avx512() {
+        // SAFETY: the CPU has AVX-512F and BW (`Isa::current` is the detected set, capped);
+        // `low` and `high` hold the `len` values read (asserted above).
         unsafe { pair_run_avx512(dst, low, high) };
         return;
     }
