@@ -382,7 +382,8 @@ fn demo_runs_on_the_embedded_pair_and_reports_the_official_score() {
     let d = Disparity::read(&out.join("motorcycle_disparity.png")).unwrap();
     assert_eq!((d.width, d.height), (741, 500));
     // Second half: the guided model (`--weights guided`) with 5 % hints, beside the same
-    // network unguided and beside pasting the expanded hints (measured 1.3295, 0.5364, 0.3598).
+    // network unguided and beside pasting the expanded hints (measured 1.3295, 0.5364, 0.3598;
+    // bad-3 6.91, 2.10, 1.69 %, the README's figures).
     let g = &v["guided"];
     assert_eq!(g["hints"], 17164, "{g}");
     assert_eq!(
@@ -393,6 +394,10 @@ fn demo_runs_on_the_embedded_pair_and_reports_the_official_score() {
     assert!((epe("unguided") - 1.3295).abs() < 2e-3, "{g}");
     assert!((epe("paste") - 0.5364).abs() < 2e-3, "{g}");
     assert!((epe("guided") - 0.3598).abs() < 2e-3, "{g}");
+    let bad3 = |k: &str| g[k]["bad3"].as_f64().unwrap();
+    for (k, want) in [("unguided", 0.0691), ("paste", 0.0210), ("guided", 0.0169)] {
+        assert!((bad3(k) - want).abs() < 5e-4, "{k} bad-3: {g}");
+    }
     for name in ["unguided", "paste", "guided"] {
         assert!(out.join(format!("motorcycle_{name}_color.png")).is_file());
         assert!(out.join(format!("motorcycle_{name}.png")).is_file());
