@@ -237,15 +237,16 @@ impl PerSample {
         }
     }
 
-    /// An error naming `key` unless it is a value or an ordered range.
+    /// An error naming `key` unless it is a value or an ordered range (each end's own limits
+    /// are the caller's: [`TrainConfig::validate`] checks both as noises).
     fn check(self, key: &str) -> Result<()> {
         let [lo, hi] = self.bounds();
-        if lo.is_finite() && hi.is_finite() && lo <= hi {
+        if lo <= hi {
             return Ok(());
         }
         Err(Error::invalid(
             key,
-            format!("[{lo}, {hi}] is not a range (expected lo <= hi, both finite)"),
+            format!("[{lo}, {hi}] is not a range (expected lo <= hi)"),
         ))
     }
 }

@@ -23,12 +23,17 @@ def png(path):
         out[y]=cur; prev=cur
     img=out.reshape(h,w,ch)
     return img[...,:3] if ch>=3 else np.repeat(img,3,axis=2)
-for path in sys.argv[1:]:
-    img=png(path).astype(np.float32)
+WEAK_TEXTURE = 4
+def texture(img):
+    """`guidance::reach::texture` of an H x W x 3 image in 0..255 (float32 as here): the 7x7 mean
+    |Sobel x| of its grey image, borders replicated."""
     g=0.299*img[...,0]+0.587*img[...,1]+0.114*img[...,2]
     gp=np.pad(g,1,mode='edge'); dx=gp[:,2:]-gp[:,:-2]; s=np.abs(dx[:-2]+2*dx[1:-1]+dx[2:])
     sp=np.pad(s,3,mode='edge'); k=np.zeros_like(s)
     for a in range(7):
         for b in range(7): k+=sp[a:a+s.shape[0],b:b+s.shape[1]]
-    tex=k/49
-    print(path, 'weak share %.2f %%'%(100*(tex<4).mean()))
+    return k/49
+if __name__ == "__main__":
+    for path in sys.argv[1:]:
+        tex=texture(png(path).astype(np.float32))
+        print(path, 'weak share %.2f %%'%(100*(tex<WEAK_TEXTURE).mean()))

@@ -1,7 +1,7 @@
 """Where two checkpoints' unguided errors differ on generated scenes: per scene EPE, bad-3 and the
 99th percentile of the error, split by weak texture (7x7 mean |Sobel x| of the grey left image
-below 4, as `guidance::reach::texture`; borders replicated), for predictions written beside
-each scene's ground truth.
+below 4, as `guidance::reach::texture`: `../denoise_strength/weak_share.py`'s measure), for
+predictions written beside each scene's ground truth.
 
     target/release/examples/write_scenes /tmp/gA 8 0.2 0 0.5 0 8 1 0     # the default set
     for s in 0 1 2 3 4 5 6 7; do for w in guided camo300.safetensors; do
@@ -18,15 +18,8 @@ import numpy as np
 
 import guided_stereo as gs
 
-
-def weak_texture(rgb):
-    g = rgb.astype(np.float64) @ np.array([0.299, 0.587, 0.114])
-    p = np.pad(g, 1, mode="edge")
-    sx = (p[:-2, 2:] + 2 * p[1:-1, 2:] + p[2:, 2:]) - (p[:-2, :-2] + 2 * p[1:-1, :-2] + p[2:, :-2])
-    q = np.pad(np.abs(sx), 3, mode="edge")
-    c = np.pad(np.cumsum(np.cumsum(q, 0), 1), ((1, 0), (1, 0)))
-    mean = (c[7:, 7:] - c[:-7, 7:] - c[7:, :-7] + c[:-7, :-7]) / 49
-    return mean < 4
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "denoise_strength"))
+from weak_share import WEAK_TEXTURE, texture  # noqa: E402
 
 
 def main():
@@ -37,7 +30,7 @@ def main():
     for d in sorted(root.glob("s*")):
         gt = gs.read_disparity(d / "gt.pfm")
         valid = np.isfinite(gt) & (gt > 0)
-        weak = weak_texture(gs.read_rgb(d / "left.png"))
+        weak = texture(gs.read_rgb(d / "left.png").astype(np.float32)) < WEAK_TEXTURE
         cells = []
         for n in names:
             e = np.abs(gs.read_disparity(d / f"{n}.pfm") - gt)
